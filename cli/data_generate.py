@@ -1,0 +1,13 @@
+"""Placeholder until its module lands; replaced by the owner of this file."""
+
+import typer
+
+
+def generate() -> None:
+    """Not built yet."""
+    raise typer.Exit(3)
+
+
+def show() -> None:
+    """Not built yet."""
+    raise typer.Exit(3)

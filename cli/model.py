@@ -1,0 +1,14 @@
+"""`mmcd-model`: fit (teacher or KD student), eval, reproduce. Thin: arguments → frozen config →
+the module's `run(cfg)`."""
+
+import typer
+
+from cli import model_commands
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
+app.command("fit")(model_commands.fit)
+app.command("eval")(model_commands.evaluate)
+app.command("reproduce")(model_commands.reproduce)
+
+if __name__ == "__main__":
+    app()
