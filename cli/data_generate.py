@@ -6,8 +6,3 @@ import typer
 def generate() -> None:
     """Not built yet."""
     raise typer.Exit(3)
-
-
-def show() -> None:
-    """Not built yet."""
-    raise typer.Exit(3)

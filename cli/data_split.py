@@ -3,11 +3,6 @@
 import typer
 
 
-def ingest() -> None:
-    """Not built yet."""
-    raise typer.Exit(3)
-
-
 def split() -> None:
     """Not built yet."""
     raise typer.Exit(3)
