@@ -42,6 +42,8 @@ TOPIC_CALIBRATION = "/{agent}/camera/front/calibration"
 TOPIC_LIDAR = "/{agent}/lidar"
 TOPIC_TF = "/tf"
 TOPIC_ACTION = "/ego/action"
+# Per-agent kinematic state that FrameTransforms cannot carry: JSON {"speed": m/s}.
+TOPIC_STATE = "/{agent}/state"
 # Ground truth the generator knows from hit geometry IDs: per agent, LiDAR returns and camera
 # pixels on the hazard actor (the one that makes the ego brake). Sources without it omit it.
 TOPIC_HAZARD = "/ground_truth/hazard_visibility"
