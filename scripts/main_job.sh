@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# The main job on the built-in data, from a fresh machine: set up, generate the default set
+# (3 ground scenarios × 24 trials), look at one trial, ingest, split into the paper's cases,
+# verify, train the Case C teacher, the Case D KD student and the Case A baseline, evaluate each
+# on its test split and print the table. Outputs: data/ (trials, dataset) and runs/.
+# Rerunning reuses finished steps (generation and training are skipped when their outputs exist).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+# shellcheck disable=SC1091
+source .venv/bin/activate
+
+SEED=${SEED:-0}
+WORKERS=${WORKERS:-2}
+RAW=data/generated
+DATASET=data/dataset
+RUNS=runs/cpu
+
+step() { printf '\n== %s\n' "$*"; }
+
+step "generate: 3 ground scenarios × 24 trials (seed $SEED)"
+if [[ ! -f $RAW/.complete-$SEED ]]; then
+  mmcd-data generate --scenario all --trials 24 --seed "$SEED" --workers "$WORKERS" --out "$RAW"
+  touch "$RAW/.complete-$SEED"
+fi
+mmcd-data show "$RAW/overtaking-0000.mcap" --out "$RUNS/contact_sheet_overtaking-0000.png"
+
+step "ingest → $DATASET"
+mmcd-data ingest "$RAW" --out "$DATASET" --workers "$WORKERS"
+
+step "split: Cases A, C, D (collaborative), 12 train / 12 test trials per scenario"
+for c in A C D; do mmcd-data split "$DATASET" --case "$c"; done
+mmcd-data verify "$DATASET"
+mmcd-data info "$DATASET"
+
+step "train and evaluate: teacher (C), KD student (D), baseline (A); cpu preset"
+mmcd-model reproduce --data "$DATASET" --out "$RUNS" --preset cpu --grid main
