@@ -1,0 +1,198 @@
+"""Trial-level train/test split, per scenario, seeded, stratified by braking, pinned (DESIGN §4).
+
+The paper collects 24 trials per scenario, "12 used for training and 12 for testing" (§IV-A).
+Splitting by trial, never by frame, keeps the near-duplicate neighbouring frames of one trial on
+one side. Stratifying by "the trial contains braking" keeps the accident-prone trials (about 3 in
+12 in COOPERNAUT's data) from all landing on one side by chance.
+
+The chosen lists are pinned in a JSON file (`DATASET/manifests/split.json` by default) and reused
+on every later run, so a split never changes silently: if the dataset's trials no longer match
+the pin, or a seed / size that differs from the pinned one is asked for, `run` fails with an
+error that says so, unless `repin` is set.
+
+Fewer trials than `train + test` in a scenario is an error that names the scenario and the
+counts: silently training on fewer trials than the paper would skew every comparison. Pass
+smaller `train` / `test` to split a small dataset (a 2-trial scenario splits 1/1). Trials beyond
+`train + test` are listed as `unused` in the pin.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from mmcd_data import schema
+from mmcd_data.atomic import write_json
+
+PIN_FORMAT = "mmcd.split/1"
+PIN_FILE = "manifests/split.json"  # relative to the dataset
+DEFAULT_SEED = 0
+DEFAULT_TRAIN = 12  # paper §IV-A
+DEFAULT_TEST = 12
+BINS = ("train", "test", "unused")
+
+
+class SplitError(ValueError):
+    """A split that cannot be made or would change silently; one line naming the file and why."""
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    """`mmcd-data split`. `seed`, `train`, `test` left None follow the pin (or the defaults)."""
+
+    dataset: Path
+    cases: tuple[str, ...] = ()  # case folders to build, e.g. ("D", "D-solo"); () pins only
+    seed: int | None = None
+    train: int | None = None
+    test: int | None = None
+    pin: Path | None = None  # default: dataset / PIN_FILE
+    repin: bool = False
+    samples_per_shard: int | None = None  # None: as many per case shard as the dataset's shards
+
+    @property
+    def pin_path(self) -> Path:
+        return Path(self.pin) if self.pin is not None else Path(self.dataset) / PIN_FILE
+
+
+# --- Pure logic over manifest rows ---------------------------------------------------------------
+def trials_by_scenario(rows: Iterable[Mapping]) -> dict[str, dict[str, bool]]:
+    """scenario → trial_id → whether any of its frames has brake = 1."""
+    out: dict[str, dict[str, bool]] = {}
+    for r in rows:
+        trials = out.setdefault(str(r["scenario"]), {})
+        tid = str(r["trial_id"])
+        trials[tid] = trials.get(tid, False) or int(r["brake"]) == 1
+    return {s: dict(sorted(t.items())) for s, t in sorted(out.items())}
+
+
+def _rng(seed: int, scenario: str, stratum: str) -> random.Random:
+    # A digest, not hash(): Python's str hash is salted per process and would break reproducibility.
+    digest = hashlib.sha256(f"{seed}/{scenario}/{stratum}".encode()).digest()
+    return random.Random(int.from_bytes(digest[:8], "little"))
+
+
+def _largest_remainder(count: int, capacities: list[int]) -> list[int]:
+    """Share `count` items among bins in proportion to their capacities (Hamilton's method).
+
+    Each share is ≤ its bin's capacity because count ≤ sum(capacities); ties go to the earlier
+    bin (train before test), so the result is deterministic.
+    """
+    total = sum(capacities)
+    quotas = [count * c / total if total else 0.0 for c in capacities]
+    shares = [int(q) for q in quotas]
+    order = sorted(range(len(capacities)), key=lambda i: (-(quotas[i] - shares[i]), i))
+    for i in order[: count - sum(shares)]:
+        shares[i] += 1
+    return shares
+
+
+def split_scenario(scenario: str, trials: Mapping[str, bool], n_train: int, n_test: int, seed: int) -> dict[str, list[str]]:
+    """Seeded, braking-stratified choice of train / test / unused trial ids for one scenario."""
+    if n_train < 1 or n_test < 1:
+        raise SplitError(f"train and test must each be at least 1 trial, got {n_train} / {n_test}")
+    if len(trials) < n_train + n_test:
+        raise SplitError(
+            f"scenario {scenario!r} has {len(trials)} trials, fewer than the {n_train} train + "
+            f"{n_test} test asked for; pass --train/--test that fit (e.g. --train {max(1, len(trials) // 2)} "
+            f"--test {max(1, len(trials) - len(trials) // 2)})"
+        )
+    capacities = [n_train, n_test, len(trials) - n_train - n_test]
+    braking = [t for t, b in trials.items() if b]
+    steady = [t for t, b in trials.items() if not b]
+    shares_braking = _largest_remainder(len(braking), capacities)
+    shares_steady = [c - s for c, s in zip(capacities, shares_braking)]
+    chosen: dict[str, list[str]] = {b: [] for b in BINS}
+    for name, stratum, shares in (("braking", braking, shares_braking), ("steady", steady, shares_steady)):
+        pool = sorted(stratum)
+        _rng(seed, scenario, name).shuffle(pool)
+        start = 0
+        for bin_name, n in zip(BINS, shares):
+            chosen[bin_name] += pool[start : start + n]
+            start += n
+    return {b: sorted(v) for b, v in chosen.items()}
+
+
+def make_pin(trials: Mapping[str, Mapping[str, bool]], n_train: int, n_test: int, seed: int) -> dict:
+    scenarios = {}
+    for scenario, flags in trials.items():
+        lists = split_scenario(scenario, flags, n_train, n_test, seed)
+        scenarios[scenario] = {**lists, "braking": sorted(t for t, b in flags.items() if b)}
+    return {"format": PIN_FORMAT, "seed": seed, "train": n_train, "test": n_test, "scenarios": scenarios}
+
+
+def pin_mismatch(pin: Mapping, trials: Mapping[str, Mapping[str, bool]]) -> list[str]:
+    """How the dataset's trials differ from the pinned ones; [] when they agree."""
+    problems = []
+    pinned = pin["scenarios"]
+    for scenario in sorted(set(pinned) | set(trials)):
+        have = trials.get(scenario, {})
+        lists = pinned.get(scenario, {})
+        listed = {t for b in BINS for t in lists.get(b, [])}
+        if missing := sorted(listed - set(have)):
+            problems.append(f"{scenario}: pinned trials not in the dataset: {', '.join(missing)}")
+        if new := sorted(set(have) - listed):
+            problems.append(f"{scenario}: trials not in the pin: {', '.join(new)}")
+        flipped = sorted(t for t in listed & set(have) if have[t] != (t in set(lists.get("braking", []))))
+        if flipped:
+            problems.append(f"{scenario}: braking changed since pinning for {', '.join(flipped)}")
+    return problems
+
+
+def trial_sides(pin: Mapping) -> dict[str, str]:
+    """trial_id → 'train' / 'test' / 'unused'."""
+    return {t: b for lists in pin["scenarios"].values() for b in BINS for t in lists.get(b, [])}
+
+
+# --- The pin file ------------------------------------------------------------------------------
+def read_pin(path: Path) -> dict:
+    try:
+        pin = json.loads(Path(path).read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise SplitError(f"{path}: not a valid split pin: {e}") from None
+    if not isinstance(pin, dict) or pin.get("format") != PIN_FORMAT or not isinstance(pin.get("scenarios"), dict):
+        raise SplitError(f"{path}: not a split pin (expected format {PIN_FORMAT!r})")
+    return pin
+
+
+def _conflicts(pin: Mapping, cfg: SplitConfig) -> list[str]:
+    asked = {"seed": cfg.seed, "train": cfg.train, "test": cfg.test}
+    return [f"{k} {v} (pinned {pin[k]})" for k, v in asked.items() if v is not None and v != pin.get(k)]
+
+
+def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
+    """Reuse the pin when there is one and it matches; else make and write it. Never re-split silently."""
+    trials = trials_by_scenario(rows)
+    if not trials:
+        raise SplitError(f"{cfg.dataset}: the manifest holds no samples to split")
+    path = cfg.pin_path
+    if path.exists() and not cfg.repin:
+        pin = read_pin(path)
+        if conflicts := _conflicts(pin, cfg):
+            raise SplitError(f"{path} pins a different split than asked: {'; '.join(conflicts)}; pass --repin to replace it")
+        if problems := pin_mismatch(pin, trials):
+            raise SplitError(f"{path} no longer matches the dataset: {'; '.join(problems)}; pass --repin to re-split")
+        return pin
+    seed = DEFAULT_SEED if cfg.seed is None else cfg.seed
+    n_train = DEFAULT_TRAIN if cfg.train is None else cfg.train
+    n_test = DEFAULT_TEST if cfg.test is None else cfg.test
+    pin = make_pin(trials, n_train, n_test, seed)
+    write_json(path, pin)
+    return pin
+
+
+def run(cfg: SplitConfig) -> dict:
+    """Resolve the pin, then build every asked case folder; returns the pin."""
+    from mmcd_data import cases, manifest  # cases imports this module's config
+
+    manifest_path = Path(cfg.dataset) / schema.MANIFEST
+    if not manifest_path.exists():
+        raise SplitError(f"{manifest_path}: no manifest; run `mmcd-data ingest` first")
+    rows = manifest.read_manifest(manifest_path)
+    pin = resolve_pin(cfg, rows)
+    for name in cfg.cases:
+        cases.build_case(cfg.dataset, schema.case(name), rows, pin, cfg.samples_per_shard, config=asdict(cfg))
+    return pin

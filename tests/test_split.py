@@ -1,0 +1,116 @@
+"""Trial-level split: seeded, stratified by braking, pinned and never changed silently."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mmcd_data import split
+from mmcd_data.split import SplitConfig, SplitError
+
+
+def rows_for(trials: dict[str, dict[str, bool]], frames: int = 3) -> list[dict]:
+    """Manifest-like rows: braking trials brake on their last frame only."""
+    rows = []
+    for scenario, flags in trials.items():
+        for tid, braking in flags.items():
+            for f in range(frames):
+                rows.append({"scenario": scenario, "trial_id": tid, "frame": f, "brake": int(braking and f == frames - 1)})
+    return rows
+
+
+def scenario_trials(scenario: str, n: int, n_braking: int) -> dict[str, bool]:
+    return {f"{scenario}-{i:04d}": i < n_braking for i in range(n)}
+
+
+def test_trials_by_scenario_marks_a_trial_braking_if_any_row_brakes():
+    rows = rows_for({"left_turn": {"left_turn-0000": True, "left_turn-0001": False}})
+    assert split.trials_by_scenario(rows) == {"left_turn": {"left_turn-0000": True, "left_turn-0001": False}}
+
+
+def test_default_split_is_12_12_disjoint_and_stratified():
+    flags = scenario_trials("overtaking", 24, 6)
+    lists = split.split_scenario("overtaking", flags, 12, 12, seed=0)
+    train, test = set(lists["train"]), set(lists["test"])
+    assert len(train) == len(test) == 12 and not train & test and lists["unused"] == []
+    assert train | test == set(flags)
+    # 6 braking trials over two equal halves: 3 and 3, not whatever chance gives.
+    assert sum(flags[t] for t in train) == 3 and sum(flags[t] for t in test) == 3
+
+
+def test_split_is_seeded():
+    flags = scenario_trials("red_light", 24, 5)
+    a = split.split_scenario("red_light", flags, 12, 12, seed=1)
+    assert a == split.split_scenario("red_light", flags, 12, 12, seed=1)
+    others = [split.split_scenario("red_light", flags, 12, 12, seed=s) for s in range(2, 6)]
+    assert any(o != a for o in others)
+
+
+def test_extra_trials_are_listed_unused_and_stratification_holds():
+    flags = scenario_trials("overtaking", 30, 10)
+    lists = split.split_scenario("overtaking", flags, 12, 12, seed=3)
+    assert len(lists["unused"]) == 6
+    assert sorted(lists["train"] + lists["test"] + lists["unused"]) == sorted(flags)
+    assert [sum(flags[t] for t in lists[b]) for b in ("train", "test", "unused")] == [4, 4, 2]
+
+
+def test_two_trials_split_one_one():
+    flags = {"t-0000": True, "t-0001": False}
+    lists = split.split_scenario("s", flags, 1, 1, seed=0)
+    assert sorted(lists["train"] + lists["test"]) == ["t-0000", "t-0001"]
+    assert len(lists["train"]) == len(lists["test"]) == 1
+
+
+def test_fewer_trials_than_asked_is_a_clear_error():
+    with pytest.raises(SplitError, match=r"'overtaking' has 10 trials, fewer than the 12 train \+ 12 test"):
+        split.split_scenario("overtaking", scenario_trials("overtaking", 10, 2), 12, 12, seed=0)
+
+
+def test_pin_is_written_then_reused(tmp_path):
+    rows = rows_for({"overtaking": scenario_trials("overtaking", 8, 2), "left_turn": scenario_trials("left_turn", 6, 3)})
+    cfg = SplitConfig(dataset=tmp_path, seed=5, train=3, test=3)
+    pin = split.resolve_pin(cfg, rows)
+    path = tmp_path / split.PIN_FILE
+    assert json.loads(path.read_text()) == pin
+    assert pin["seed"] == 5 and set(pin["scenarios"]) == {"overtaking", "left_turn"}
+    before = path.read_bytes()
+    # Seed and sizes left out follow the pin; the file is reused as is.
+    assert split.resolve_pin(SplitConfig(dataset=tmp_path), rows) == pin
+    assert path.read_bytes() == before
+
+
+def test_a_different_seed_with_a_pin_is_refused_not_resplit(tmp_path):
+    rows = rows_for({"overtaking": scenario_trials("overtaking", 8, 2)})
+    pin = split.resolve_pin(SplitConfig(dataset=tmp_path, seed=0, train=4, test=4), rows)
+    with pytest.raises(SplitError, match=r"seed 9 \(pinned 0\).*--repin"):
+        split.resolve_pin(SplitConfig(dataset=tmp_path, seed=9), rows)
+    assert split.read_pin(tmp_path / split.PIN_FILE) == pin
+    repinned = split.resolve_pin(SplitConfig(dataset=tmp_path, seed=9, train=3, test=3, repin=True), rows)
+    assert repinned["seed"] == 9 and split.read_pin(tmp_path / split.PIN_FILE) == repinned
+
+
+def test_a_pin_that_no_longer_matches_the_dataset_is_refused(tmp_path):
+    pin_file = tmp_path / "elsewhere" / "split.json"
+    rows = rows_for({"overtaking": scenario_trials("overtaking", 4, 1)})
+    split.resolve_pin(SplitConfig(dataset=tmp_path, train=2, test=2, pin=pin_file), rows)
+    assert pin_file.exists() and not (tmp_path / split.PIN_FILE).exists()
+    grown = rows + rows_for({"overtaking": {"overtaking-0099": False}})
+    with pytest.raises(SplitError, match="trials not in the pin: overtaking-0099"):
+        split.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), grown)
+    relabelled = [{**r, "brake": 0} for r in rows]
+    with pytest.raises(SplitError, match="braking changed since pinning for overtaking-0000"):
+        split.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), relabelled)
+    shrunk = [r for r in rows if r["trial_id"] != "overtaking-0003"]
+    with pytest.raises(SplitError, match="pinned trials not in the dataset: overtaking-0003"):
+        split.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), shrunk)
+
+
+def test_a_file_that_is_not_a_pin_is_refused(tmp_path):
+    bad = tmp_path / "split.json"
+    bad.write_text('{"hello": 1}')
+    with pytest.raises(SplitError, match="not a split pin"):
+        split.read_pin(bad)
+    bad.write_text("{not json")
+    with pytest.raises(SplitError, match="not a valid split pin"):
+        split.read_pin(bad)
