@@ -1,0 +1,57 @@
+"""Cross-modal knowledge distillation loss (paper §III-C).
+
+    L_S = (1 − α) · BCE(y, S) + α · t² · KL(softmax(z_T / t) ‖ softmax(z_S / t))
+
+The model emits ONE brake logit z per sample. The paper's two-class formulation is recovered
+with the class logits [0, z] (class 0 = drive, class 1 = brake): softmax([0, z] / t) =
+[1 − σ(z/t), σ(z/t)], so the temperature-scaled two-class softmax is the sigmoid of z/t, and
+BCE on σ(z) is exactly the two-class cross-entropy. The paper writes the distillation term as
+the cross-entropy −Σ p_T log p_S; the KL divergence used here differs from it only by the
+teacher's entropy, a constant for the student, so the gradients are the same and the loss is 0
+when the student matches the teacher. t = 3 and α = 0.5 are the paper's values.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+PAPER_TEMPERATURE = 3.0
+PAPER_ALPHA = 0.5
+
+
+def bce_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Mean binary cross-entropy of brake logits (B,) against 0/1 targets (B,)."""
+    return F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype))
+
+
+def distillation_kl(student_logits: torch.Tensor, teacher_logits: torch.Tensor, t: float) -> torch.Tensor:
+    """Mean over the batch of KL(softmax([0, z_T]/t) ‖ softmax([0, z_S]/t)) for one-logit models."""
+    zs, zt = student_logits / t, teacher_logits.detach() / t
+    # log-probabilities of (brake, drive) via logsigmoid: finite for any logit
+    log_ps = torch.stack((F.logsigmoid(zs), F.logsigmoid(-zs)), dim=-1)
+    log_pt = torch.stack((F.logsigmoid(zt), F.logsigmoid(-zt)), dim=-1)
+    kl = (log_pt.exp() * (log_pt - log_ps)).sum(dim=-1)
+    return kl.mean()
+
+
+def kd_loss(
+    student_logits: torch.Tensor,
+    teacher_logits: torch.Tensor,
+    targets: torch.Tensor,
+    t: float = PAPER_TEMPERATURE,
+    alpha: float = PAPER_ALPHA,
+) -> torch.Tensor:
+    """(1 − α)·BCE(y, S) + α·t²·KL(p_T ‖ p_S); the teacher is detached (it is frozen)."""
+    if t <= 0:
+        raise ValueError(f"KD temperature must be positive, got {t}")
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"KD alpha must be in [0, 1], got {alpha}")
+    if student_logits.shape != teacher_logits.shape or student_logits.shape != targets.shape:
+        raise ValueError(
+            f"KD loss shapes differ: student {tuple(student_logits.shape)}, "
+            f"teacher {tuple(teacher_logits.shape)}, targets {tuple(targets.shape)}"
+        )
+    hard = bce_loss(student_logits, targets)
+    soft = distillation_kl(student_logits, teacher_logits, t)
+    return (1.0 - alpha) * hard + alpha * t * t * soft

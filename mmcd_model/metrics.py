@@ -1,0 +1,86 @@
+"""Evaluation metrics of the paper (§IV-A): ADR, IR and PS, overall and per scenario.
+
+- ADR, accident detection rate: recall of the brake frames (predicted brake among frames whose
+  label is brake). With no brake frame in the set it is undefined and reported as NaN (never 0
+  or 1, which would read as a measured result); a JSON writer should turn NaN into null.
+- IR, imitation rate: accuracy of the brake decision over all frames.
+- PS, package size: bytes of the message one collaborator sends, measured from the serialised
+  tensor as its raw little-endian buffer (`numpy().tobytes()`), i.e. payload only, no container
+  header: RGB 256 float32 = 1024 B = 1.0 KiB; LiDAR 128 × (128 + 3) float32 = 67072 B = 65.5 KiB.
+  The paper's "KB" are these 1024-byte units (65.5 KB = 67072 B).
+
+A frame is predicted "brake" when σ(logit) ≥ threshold (0.5: logit ≥ 0).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+
+OVERALL = "all"  # key of the all-scenarios row in metrics_by_scenario
+
+
+def predictions(logits: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
+    """Bool (B,): brake predicted where σ(logit) ≥ threshold."""
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"threshold must be in (0, 1), got {threshold}")
+    return torch.sigmoid(logits.detach().float()) >= threshold
+
+
+def accident_detection_rate(predicted: torch.Tensor, targets: torch.Tensor) -> float:
+    """ADR: recall of brake frames; NaN when there is no brake frame."""
+    brake = targets.bool()
+    n_brake = int(brake.sum())
+    if n_brake == 0:
+        return math.nan
+    return float((predicted.bool() & brake).sum()) / n_brake
+
+
+def imitation_rate(predicted: torch.Tensor, targets: torch.Tensor) -> float:
+    """IR: accuracy of the brake decision; NaN for an empty set."""
+    if targets.numel() == 0:
+        return math.nan
+    return float((predicted.bool() == targets.bool()).float().mean())
+
+
+def package_size_bytes(message: torch.Tensor) -> int:
+    """Bytes of one collaborator message: the tensor's raw buffer (dtype × elements)."""
+    return len(message.detach().cpu().contiguous().numpy().tobytes())
+
+
+def format_size(n_bytes: int) -> str:
+    """1024 → '1.0 KiB', 67072 → '65.5 KiB' (the paper's KB)."""
+    return f"{n_bytes / 1024:.1f} KiB"
+
+
+def _row(predicted: torch.Tensor, targets: torch.Tensor) -> dict:
+    return {
+        "adr": accident_detection_rate(predicted, targets),
+        "ir": imitation_rate(predicted, targets),
+        "n": int(targets.numel()),
+        "n_brake": int(targets.bool().sum()),
+    }
+
+
+def metrics_by_scenario(
+    logits: torch.Tensor, targets: torch.Tensor, scenarios: Sequence[str], threshold: float = 0.5
+) -> dict[str, dict]:
+    """{scenario: {"adr", "ir", "n", "n_brake"}, ..., "all": {...}} over frames (B,)."""
+    if not (logits.shape[0] == targets.shape[0] == len(scenarios)):
+        raise ValueError(
+            f"metrics inputs differ in length: {logits.shape[0]} logits, "
+            f"{targets.shape[0]} targets, {len(scenarios)} scenarios"
+        )
+    if OVERALL in scenarios:
+        raise ValueError(f"scenario name {OVERALL!r} is reserved for the overall row")
+    predicted = predictions(logits, threshold)
+    targets = targets.detach().cpu()
+    predicted = predicted.cpu()
+    result = {}
+    for name in sorted(set(scenarios)):
+        sel = torch.tensor([s == name for s in scenarios], dtype=torch.bool)
+        result[name] = _row(predicted[sel], targets[sel])
+    result[OVERALL] = _row(predicted, targets)
+    return result

@@ -1,0 +1,125 @@
+"""ResNet-18 trunk (He et al. 2016) with torchvision's exact parameter and buffer names.
+
+The RGB encoder of the paper (§III-B.1) uses ResNet-18 as its visual backbone. torchvision is
+not a dependency, so the trunk is written here; its module tree mirrors
+`torchvision.models.resnet18` (conv1, bn1, layer1..layer4 of BasicBlocks with conv1, bn1, conv2,
+bn2, downsample.0, downsample.1) so that a torchvision state dict loads unchanged with
+`load_torchvision_weights`. The classifier head (`fc`) is not part of the trunk.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+RESNET18_LAYERS = (2, 2, 2, 2)  # BasicBlocks per stage
+RESNET18_WIDTHS = (64, 128, 256, 512)
+TRUNK_CHANNELS = RESNET18_WIDTHS[-1]
+TRUNK_STRIDE = 32
+HEAD_PREFIX = "fc."  # torchvision's classifier: present in its state dict, ignored here
+
+
+class WeightsError(ValueError):
+    """A weights file that cannot be loaded into the trunk; the message names the file."""
+
+
+class BasicBlock(nn.Module):
+    """Two 3×3 convolutions with a residual; a 1×1 projection when the shape changes."""
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(out_channels)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(out_channels, out_channels, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(out_channels)
+        self.downsample: nn.Module | None = None
+        if stride != 1 or in_channels != out_channels:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False),
+                nn.BatchNorm2d(out_channels),
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return self.relu(out + identity)
+
+
+class ResNet18Trunk(nn.Module):
+    """(N, 3, H, W) → (N, 512, ⌈H/32⌉, ⌈W/32⌉): torchvision resnet18 without avgpool and fc."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, RESNET18_WIDTHS[0], 7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(RESNET18_WIDTHS[0])
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
+        in_channels = RESNET18_WIDTHS[0]
+        for i, (blocks, width) in enumerate(zip(RESNET18_LAYERS, RESNET18_WIDTHS)):
+            stride = 1 if i == 0 else 2
+            layer = [BasicBlock(in_channels, width, stride)]
+            layer += [BasicBlock(width, width) for _ in range(blocks - 1)]
+            self.add_module(f"layer{i + 1}", nn.Sequential(*layer))
+            in_channels = width
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        # torchvision's initialisation, so a from-scratch trunk trains like theirs.
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        return self.layer4(self.layer3(self.layer2(self.layer1(x))))
+
+
+def trunk_output_size(image_size: int) -> int:
+    """Side of the trunk's feature map for a square input: five stride-2 stages, each ⌈n/2⌉."""
+    if image_size < TRUNK_STRIDE:
+        raise ValueError(f"image size must be at least {TRUNK_STRIDE} px, got {image_size}")
+    side = image_size
+    for _ in range(5):  # conv1, maxpool, layer2, layer3, layer4 (k odd, padding k//2)
+        side = (side - 1) // 2 + 1
+    return side
+
+
+def load_torchvision_weights(trunk: nn.Module, path: str | Path) -> None:
+    """Load a torchvision `resnet18` state dict file into `trunk`; the `fc.*` head is ignored.
+
+    Strict on everything else: a missing, unexpected or mis-shaped tensor is a WeightsError
+    naming the file. Loaded with `weights_only=True`: never unpickles arbitrary objects.
+    """
+    path = Path(path)
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # corrupt file, pickle of a non-tensor object, ...
+        raise WeightsError(f"{path}: not a loadable state dict ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise WeightsError(f"{path}: expected a state dict of tensors (torchvision resnet18)")
+    trunk_state = {k: v for k, v in state.items() if not k.startswith(HEAD_PREFIX)}
+    expected = trunk.state_dict()
+    missing = sorted(set(expected) - set(trunk_state))
+    unexpected = sorted(set(trunk_state) - set(expected))
+    if missing or unexpected:
+        raise WeightsError(
+            f"{path}: not a resnet18 state dict: {len(missing)} missing keys "
+            f"{missing[:3]}, {len(unexpected)} unexpected keys {unexpected[:3]}"
+        )
+    wrong = [k for k, v in trunk_state.items() if v.shape != expected[k].shape]
+    if wrong:
+        k = wrong[0]
+        raise WeightsError(
+            f"{path}: {len(wrong)} tensors have the wrong shape, e.g. {k} "
+            f"{tuple(trunk_state[k].shape)} (expected {tuple(expected[k].shape)})"
+        )
+    trunk.load_state_dict(trunk_state, strict=True)

@@ -1,0 +1,59 @@
+"""KD loss of paper §III-C against a hand computation with the two class logits [0, z]."""
+
+import math
+
+import pytest
+import torch
+
+from mmcd_model.kd import kd_loss
+
+
+def softmax2(z0: float, z1: float) -> tuple[float, float]:
+    e0, e1 = math.exp(z0), math.exp(z1)
+    return e0 / (e0 + e1), e1 / (e0 + e1)
+
+
+def hand_kd(zs, zt, y, t, alpha):
+    bce, kl = 0.0, 0.0
+    for s, te, label in zip(zs, zt, y):
+        p = 1 / (1 + math.exp(-s))
+        bce += -(label * math.log(p) + (1 - label) * math.log(1 - p))
+        ps = softmax2(0.0, s / t)
+        pt = softmax2(0.0, te / t)
+        kl += sum(a * math.log(a / b) for a, b in zip(pt, ps))
+    n = len(zs)
+    return (1 - alpha) * bce / n + alpha * t * t * kl / n
+
+
+@pytest.mark.parametrize("t,alpha", [(3.0, 0.5), (1.0, 0.2), (5.0, 1.0)])
+def test_kd_loss_matches_hand_computation(t, alpha):
+    zs = [2.0, -1.5, 0.3, 4.0]
+    zt = [1.0, -3.0, 2.5, -0.5]
+    y = [1.0, 0.0, 1.0, 0.0]
+    got = kd_loss(torch.tensor(zs), torch.tensor(zt), torch.tensor(y), t=t, alpha=alpha)
+    assert got.item() == pytest.approx(hand_kd(zs, zt, y, t, alpha), rel=1e-5)
+
+
+def test_kd_term_vanishes_when_student_matches_teacher():
+    z = torch.tensor([0.7, -2.0, 3.0])
+    y = torch.tensor([1.0, 0.0, 1.0])
+    only_kd = kd_loss(z, z.clone(), y, t=3.0, alpha=1.0)
+    assert only_kd.item() == pytest.approx(0.0, abs=1e-7)
+
+
+def test_teacher_gets_no_gradient_and_student_does():
+    zs = torch.tensor([0.5, -0.5], requires_grad=True)
+    zt = torch.tensor([2.0, -2.0], requires_grad=True)
+    kd_loss(zs, zt, torch.tensor([1.0, 0.0])).backward()
+    assert zt.grad is None
+    assert zs.grad is not None and zs.grad.abs().sum() > 0
+
+
+def test_bad_arguments():
+    z = torch.zeros(3)
+    with pytest.raises(ValueError, match="shapes"):
+        kd_loss(z, torch.zeros(2), z)
+    with pytest.raises(ValueError, match="temperature"):
+        kd_loss(z, z, z, t=0.0)
+    with pytest.raises(ValueError, match="alpha"):
+        kd_loss(z, z, z, alpha=1.5)
