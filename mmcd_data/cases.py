@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable, Iterator, Mapping
 
-from mmcd_data import schema
+from mmcd_data import samples, schema
 
 
 def member_modality(name: str) -> tuple[str | None, str | None]:
@@ -42,20 +42,24 @@ def member_allowed(name: str, case: schema.Case, split: str) -> bool:
     return modality in case.modalities(split)
 
 
-def solo_meta(meta: Mapping) -> dict:
-    """meta.json of a solo case: the per-agent records of the ego only."""
+def masked_meta(meta: Mapping, case: schema.Case, split: str) -> dict:
+    """meta.json as the case sees it: a solo case lists only the ego (also in the hazard ground
+    truth), and each agent's `modalities` names only the ones the case keeps, so the metadata
+    never promises a member the shard does not carry."""
     out = dict(meta)
-    agents = meta.get("agents")
-    if isinstance(agents, Mapping):
-        out["agents"] = {a: v for a, v in agents.items() if a == schema.EGO}
-    elif isinstance(agents, list):
-        out["agents"] = [a for a in agents if a == schema.EGO]
+    allowed = case.modalities(split)
+    agents = meta.get("agents", {})
+    out["agents"] = {a: _agent_view(v, allowed) for a, v in agents.items() if not case.solo or a == schema.EGO}
+    hazard = meta.get("hazard")
+    if isinstance(hazard, Mapping) and isinstance(hazard.get("agents"), Mapping):
+        out["hazard"] = {**hazard, "agents": {a: v for a, v in hazard["agents"].items() if not case.solo or a == schema.EGO}}
     return out
 
 
-def encode_json(obj: object) -> bytes:
-    """The one JSON encoding of a member: sorted keys, so rewritten members are reproducible."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode("utf-8")
+def _agent_view(record: object, allowed: frozenset[str]) -> object:
+    if isinstance(record, Mapping) and "modalities" in record:
+        return {**record, "modalities": [m for m in record["modalities"] if m in allowed]}
+    return record
 
 
 def mask_sample(sample: Mapping[str, object], case: schema.Case, split: str) -> dict:
@@ -66,14 +70,14 @@ def mask_sample(sample: Mapping[str, object], case: schema.Case, split: str) -> 
             continue
         if member_allowed(name, case, split):
             out[name] = data
-    if case.solo and schema.MEMBER_META in out:
+    if schema.MEMBER_META in out:
         meta = json.loads(out[schema.MEMBER_META])
-        out[schema.MEMBER_META] = encode_json(solo_meta(meta))
+        out[schema.MEMBER_META] = samples.encode_json(masked_meta(meta, case, split))
     return out
 
 
-def mask_samples(samples: Iterable[Mapping], case: schema.Case, split: str) -> Iterator[dict]:
-    for s in samples:
+def mask_samples(stream: Iterable[Mapping], case: schema.Case, split: str) -> Iterator[dict]:
+    for s in stream:
         yield mask_sample(s, case, split)
 
 

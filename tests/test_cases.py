@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from mmcd_data import cases, schema
+from mmcd_data import cases, samples, schema
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -18,8 +18,12 @@ def sample(agents=("ego", "cav1", "cav2")) -> dict:
     for a in agents:
         s[schema.member(schema.MEMBER_RGB, a)] = f"jpeg-{a}".encode()
         s[schema.member(schema.MEMBER_LIDAR, a)] = f"npy-{a}".encode()
-    meta = {"scenario": "overtaking", "agents": {a: {"speed": 1.0, "distance_m": 0.0} for a in agents}, "brake_raw": 0.9}
-    s[schema.MEMBER_META] = json.dumps(meta).encode()
+    meta = {
+        "scenario": "overtaking", "brake_raw": 0.9,
+        "agents": {a: {"speed": 1.0, "distance_m": 0.0, "modalities": ["lidar", "rgb"]} for a in agents},
+        "hazard": {"actor": 7, "agents": {a: {"lidar_returns": 3, "pixels": 10} for a in agents}},
+    }
+    s[schema.MEMBER_META] = samples.encode_json(meta)
     return s
 
 
@@ -54,12 +58,16 @@ def test_solo_meta_lists_only_the_ego():
     masked = cases.mask_sample(sample(), schema.case("C-solo"), "train")
     meta = json.loads(masked[schema.MEMBER_META])
     assert list(meta["agents"]) == [schema.EGO] and meta["brake_raw"] == 0.9
+    assert list(meta["hazard"]["agents"]) == [schema.EGO]
     assert all(n.startswith("ego.") for n in masked if n not in ("__key__", schema.MEMBER_META, schema.MEMBER_BRAKE))
 
 
-def test_collaborative_meta_is_copied_unchanged():
+def test_meta_names_only_the_kept_modalities():
     s = sample()
-    assert cases.mask_sample(s, schema.case("A"), "test")[schema.MEMBER_META] == s[schema.MEMBER_META]
+    # Case C keeps everything: meta.json is the very same bytes.
+    assert cases.mask_sample(s, schema.case("C"), "test")[schema.MEMBER_META] == s[schema.MEMBER_META]
+    meta = json.loads(cases.mask_sample(s, schema.case("D"), "test")[schema.MEMBER_META])
+    assert {a: v["modalities"] for a, v in meta["agents"].items()} == {a: ["rgb"] for a in ("ego", "cav1", "cav2")}
 
 
 def test_an_unknown_member_is_an_error_not_a_silent_drop():
