@@ -1,0 +1,209 @@
+"""Write a `Trial` as one MCAP in our profile (DESIGN §3) and read it back as a `Recording`.
+
+Writer guarantees:
+- byte-deterministic: no wall clock anywhere, a fixed library string, channels registered in a
+  fixed order (agents sorted ego, cav*, uav*; per agent camera, calibration, LiDAR, state; then
+  /tf, /ego/action, hazard), deterministic protobuf and JSON (sorted keys) serialisation;
+- zstd chunks whose uncompressed content stays ≤ 1 MiB (a chunk is closed before a message
+  would push it past; a single larger message gets a chunk of its own);
+- every message of a frame has log time = publish time = the frame's `t_ns`;
+- atomic: written to a temporary sibling and renamed (mmcd_data/atomic.py).
+
+Round trip: JPEG bytes and LiDAR float32 come back bitwise; poses travel as foxglove
+FrameTransform translation + quaternion (float64), so they come back equal up to float64
+quaternion arithmetic (≈1e-16 per entry; tests check atol 1e-9). Mounts are repeated in every
+/tf message so Foxglove has them after a seek. Non-finite floats in the JSON messages (e.g. an
+infinite TTC) are written as null.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, BinaryIO
+
+import numpy as np
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.writer import CompressionType, Writer
+
+from mmcd_data import mcap_profile as mp
+from mmcd_data import schema
+from mmcd_data.atomic import atomic_path
+from mmcd_data.errors import DataError
+from mmcd_data.trial import Frame, Recording, Stamped, Trial, TrialInfo
+
+
+# --- writer ----------------------------------------------------------------------------------------
+class _ProfileWriter:
+    """An mcap Writer plus the bookkeeping that keeps chunks ≤ MCAP_CHUNK_SIZE."""
+
+    def __init__(self, stream: BinaryIO, layout: list[tuple[str | None, str]]):
+        self._writer = Writer(stream, chunk_size=schema.MCAP_CHUNK_SIZE, compression=CompressionType.ZSTD,
+                              enable_crcs=True, enable_data_crcs=True)
+        self._writer.start(profile=schema.MCAP_PROFILE, library=mp.LIBRARY)
+        self._pending = 0  # uncompressed bytes in the open chunk
+        self.channels: dict[tuple[str | None, str], int] = {}
+        schema_ids: dict[str, int] = {}
+        for agent, kind in layout:
+            if kind not in schema_ids:
+                name, encoding, data = mp.schema_record(kind)
+                schema_ids[kind] = self._writer.register_schema(name, encoding, data)
+                self._pending += mp.record_size(Schema(id=schema_ids[kind], name=name, encoding=encoding, data=data))
+            topic = _topic(agent, kind)
+            cid = self._writer.register_channel(topic, mp.message_encoding(kind), schema_ids[kind])
+            self._pending += mp.record_size(Channel(id=cid, topic=topic, message_encoding=mp.message_encoding(kind),
+                                                     schema_id=schema_ids[kind], metadata={}))
+            self.channels[(agent, kind)] = cid
+
+    def metadata(self, name: str, values: dict[str, str]) -> None:
+        self._writer.add_metadata(name, values)
+
+    def message(self, agent: str | None, kind: str, t_ns: int, sequence: int, data: bytes) -> None:
+        size = mp.MESSAGE_RECORD_OVERHEAD + len(data)
+        if self._pending and self._pending + size > schema.MCAP_CHUNK_SIZE:
+            self._writer.flush()  # closes the chunk (and flushes the file stream)
+            self._pending = 0
+        self._writer.add_message(self.channels[(agent, kind)], t_ns, data, t_ns, sequence)
+        self._pending = 0 if self._pending + size > schema.MCAP_CHUNK_SIZE else self._pending + size
+
+    def finish(self) -> None:
+        self._writer.finish()
+
+
+def _topic(agent: str | None, kind: str) -> str:
+    return schema.topic(mp.AGENT_TOPICS[kind], agent) if agent else mp.GLOBAL_TOPICS[kind]
+
+
+def channel_layout(trial: Trial) -> list[tuple[str | None, str]]:
+    """(agent, kind) of every channel the trial needs, in registration order."""
+    layout: list[tuple[str | None, str]] = []
+    for agent in trial.agents:
+        seen = [f.agents.get(agent) for f in trial.frames]
+        if any(a is not None and a.rgb_jpeg is not None for a in seen):
+            layout.append((agent, mp.CAMERA))
+        if agent in trial.cameras:
+            layout.append((agent, mp.CALIBRATION))
+        if any(a is not None and a.lidar is not None for a in seen):
+            layout.append((agent, mp.LIDAR))
+        layout.append((agent, mp.STATE))
+    layout += [(None, mp.TF), (None, mp.ACTION)]
+    if any(f.hazard is not None for f in trial.frames):
+        layout.append((None, mp.HAZARD))
+    return layout
+
+
+def _frame_transforms(trial: Trial, frame: Frame) -> bytes:
+    msg = FrameTransforms()
+    for agent in sorted(frame.agents, key=schema.agent_sort_key):
+        base = schema.topic(schema.FRAME_BASE, agent)
+        mp.add_transform(msg, frame.t_ns, schema.FRAME_WORLD, base, frame.agents[agent].pose)
+        if agent in trial.lidar_mounts:
+            mp.add_transform(msg, frame.t_ns, base, schema.topic(schema.FRAME_LIDAR, agent), trial.lidar_mounts[agent])
+        if agent in trial.camera_mounts:
+            mp.add_transform(msg, frame.t_ns, base, schema.topic(schema.FRAME_CAMERA, agent), trial.camera_mounts[agent])
+    return msg.SerializeToString(deterministic=True)
+
+
+def _write_frame(w: _ProfileWriter, trial: Trial, frame: Frame) -> None:
+    t, seq = frame.t_ns, frame.index
+    for agent in sorted(frame.agents, key=schema.agent_sort_key):
+        obs = frame.agents[agent]
+        if obs.rgb_jpeg is not None:
+            w.message(agent, mp.CAMERA, t, seq, mp.encode_image(agent, t, obs.rgb_jpeg))
+        if agent in trial.cameras:
+            w.message(agent, mp.CALIBRATION, t, seq, mp.encode_calibration(agent, t, trial.cameras[agent]))
+        if obs.lidar is not None:
+            w.message(agent, mp.LIDAR, t, seq, mp.encode_lidar(agent, t, obs.lidar))
+        w.message(agent, mp.STATE, t, seq, mp.encode_json({"speed": obs.speed}))
+    w.message(None, mp.TF, t, seq, _frame_transforms(trial, frame))
+    w.message(None, mp.ACTION, t, seq, mp.encode_json(frame.action))
+    if frame.hazard is not None:
+        w.message(None, mp.HAZARD, t, seq, mp.encode_json(frame.hazard))
+
+
+def write_trial(trial: Trial, path: str | os.PathLike) -> None:
+    """Record `trial` as one MCAP at `path` (atomic; same Trial → same bytes)."""
+    times = [f.t_ns for f in trial.frames]
+    if any(b < a for a, b in zip(times, times[1:])):
+        raise ValueError(f"trial {trial.info.trial_id}: frame times go backwards")
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as stream:
+            w = _ProfileWriter(stream, channel_layout(trial))
+            w.metadata(schema.METADATA_TRIAL, trial.info.as_metadata())
+            for frame in trial.frames:
+                _write_frame(w, trial, frame)
+            w.finish()
+
+
+# --- reader ----------------------------------------------------------------------------------------
+def read_recording(path: str | os.PathLike) -> Recording:
+    """Read a trial in our profile, CRCs validated. Raises DataError(path, problem)."""
+    path = str(path)
+    channels: dict[int, Channel] = {}
+    metadata: dict[str, str] | None = None
+    messages: list[Message] = []
+    for record in mp.iter_records(path):
+        if isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Metadata) and record.name == schema.METADATA_TRIAL:
+            metadata = dict(record.metadata)
+        elif isinstance(record, Message):
+            messages.append(record)
+    if metadata is None:
+        raise DataError(path, f"no {schema.METADATA_TRIAL!r} metadata record: not an mmcd trial")
+    try:
+        info = TrialInfo.from_metadata(metadata)
+    except ValueError as e:
+        raise DataError(path, f"bad {schema.METADATA_TRIAL} metadata: {e}") from None
+    rec = Recording(info=info, path=path)
+    for msg in messages:
+        channel = channels.get(msg.channel_id)
+        if channel is None:
+            raise DataError(path, f"message on unknown channel id {msg.channel_id}")
+        agent, kind = mp.parse_topic(channel.topic)
+        try:
+            _add_message(rec, agent, kind, msg.log_time, msg.data)
+        except (ValueError, KeyError, TypeError) as e:  # protobuf DecodeError is a ValueError
+            raise DataError(path, f"undecodable message on {channel.topic} at t={msg.log_time}: {e}") from None
+    for streams in (rec.images, rec.lidar, rec.poses, rec.speeds):
+        for items in streams.values():
+            items.sort(key=lambda s: s.t_ns)
+    return rec
+
+
+def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int, data: bytes) -> None:
+    if kind == mp.CAMERA:
+        rec.images.setdefault(agent, []).append(Stamped(t_ns, mp.decode_image(data)))
+    elif kind == mp.LIDAR:
+        rec.lidar.setdefault(agent, []).append(Stamped(t_ns, mp.decode_lidar(data)))
+    elif kind == mp.CALIBRATION:
+        rec.cameras.setdefault(agent, mp.decode_calibration(data))
+    elif kind == mp.STATE:
+        rec.speeds.setdefault(agent, []).append(Stamped(t_ns, float(mp.decode_json(data)["speed"])))
+    elif kind == mp.TF:
+        _add_transforms(rec, t_ns, mp.decode_transforms(data))
+    elif kind == mp.ACTION:
+        rec.actions.append(Stamped(t_ns, _action(mp.decode_json(data))))
+    elif kind == mp.HAZARD:
+        rec.hazard.append(Stamped(t_ns, mp.decode_json(data)))
+    # other topics (a viewer's annotations, say) are not part of the profile and are skipped
+
+
+def _action(value: Any) -> dict:
+    if not isinstance(value, dict) or "brake" not in value:
+        raise ValueError(f"action {value!r} lacks 'brake'")
+    return value
+
+
+def _add_transforms(rec: Recording, t_ns: int, transforms: list[tuple[str, str, np.ndarray]]) -> None:
+    for parent, child, pose in transforms:
+        head, _, frame = child.partition("/")
+        if not schema.is_agent(head):
+            continue
+        if parent == schema.FRAME_WORLD and child == schema.topic(schema.FRAME_BASE, head):
+            rec.poses.setdefault(head, []).append(Stamped(t_ns, pose))
+        elif parent == schema.topic(schema.FRAME_BASE, head):
+            if child == schema.topic(schema.FRAME_LIDAR, head):
+                rec.lidar_mounts.setdefault(head, pose)
+            elif child == schema.topic(schema.FRAME_CAMERA, head):
+                rec.camera_mounts.setdefault(head, pose)

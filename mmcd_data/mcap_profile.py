@@ -1,0 +1,219 @@
+"""The pieces of our MCAP trial profile (DESIGN §3) shared by the writer, reader and check:
+schemas, channel layout, message encoders/decoders and a CRC-validating record scan.
+
+Camera, calibration, LiDAR and transforms use the Foxglove protobuf schemas so Foxglove Studio
+opens a trial as is; the action, per-agent state and hazard ground truth are JSON with a JSON
+schema (encoding `jsonschema`), which Studio also plots.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from mcap.data_stream import RecordBuilder
+from mcap.records import Chunk, McapRecord
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from mmcd_data import __version__, schema
+from mmcd_data.errors import DataError
+from mmcd_data.quaternion import pose_from, split_pose
+from mmcd_data.trial import CameraIntrinsics
+
+# A fixed library string (no per-machine or per-run text) keeps files byte-identical.
+LIBRARY = f"mmcd-data/{__version__}"
+# MCAP spec, Message record: opcode 1 + length 8 + channel_id 2 + sequence 4 + log_time 8 +
+# publish_time 8, then the payload. Used to close a chunk before it would pass 1 MiB.
+MESSAGE_RECORD_OVERHEAD = 31
+
+# Channel kinds, in the order they are registered and written within a frame.
+CAMERA, CALIBRATION, LIDAR, STATE, TF, ACTION, HAZARD = (
+    "camera", "calibration", "lidar", "state", "tf", "action", "hazard")
+AGENT_TOPICS = {CAMERA: schema.TOPIC_CAMERA, CALIBRATION: schema.TOPIC_CALIBRATION,
+                LIDAR: schema.TOPIC_LIDAR, STATE: schema.TOPIC_STATE}
+GLOBAL_TOPICS = {TF: schema.TOPIC_TF, ACTION: schema.TOPIC_ACTION, HAZARD: schema.TOPIC_HAZARD}
+PROTOBUF_CLASSES = {CAMERA: CompressedImage, CALIBRATION: CameraCalibration,
+                    LIDAR: PointCloud, TF: FrameTransforms}
+
+_NUMBER = {"type": "number"}
+_NULLABLE_NUMBER = {"type": ["number", "null"]}
+JSON_SCHEMAS: dict[str, tuple[str, dict]] = {
+    ACTION: ("mmcd.Action", {
+        "title": "mmcd.Action", "type": "object",
+        "description": "The ego's action at a frame; brake is the 0/1 label, brake_raw the "
+                       "continuous value it came from; ttc_s and cause are the expert's inputs.",
+        "properties": {"brake": {"type": "integer"}, "throttle": _NUMBER, "steer": _NUMBER,
+                       "speed": _NUMBER, "brake_raw": _NULLABLE_NUMBER, "ttc_s": _NULLABLE_NUMBER,
+                       "cause": {"type": ["string", "integer", "null"]}},
+        "required": list(schema.ACTION_KEYS), "additionalProperties": True}),
+    STATE: ("mmcd.AgentState", {
+        "title": "mmcd.AgentState", "type": "object",
+        "properties": {"speed": _NUMBER}, "required": ["speed"]}),
+    HAZARD: ("mmcd.HazardVisibility", {
+        "title": "mmcd.HazardVisibility", "type": "object",
+        "description": "Per agent, LiDAR returns and camera pixels on the hazard actor.",
+        "properties": {"actor": {}, "agents": {"type": "object"}}, "additionalProperties": True}),
+}
+LIDAR_FIELDS = tuple((name, 4 * i, PackedElementField.FLOAT32) for i, name in enumerate(schema.LIDAR_COLUMNS))
+LIDAR_STRIDE = 4 * len(schema.LIDAR_COLUMNS)
+
+
+def record_size(record: McapRecord) -> int:
+    """Bytes `record` takes in a chunk, measured by serialising it as the writer will."""
+    builder = RecordBuilder()
+    record.write(builder)
+    return builder.count
+
+
+def schema_record(kind: str) -> tuple[str, str, bytes]:
+    """(name, encoding, data) of the MCAP Schema record for a channel kind."""
+    if kind in PROTOBUF_CLASSES:
+        cls = PROTOBUF_CLASSES[kind]
+        fds = build_file_descriptor_set(cls).SerializeToString(deterministic=True)
+        return cls.DESCRIPTOR.full_name, "protobuf", fds
+    name, body = JSON_SCHEMAS[kind]
+    return name, "jsonschema", json.dumps(body, sort_keys=True).encode()
+
+
+def message_encoding(kind: str) -> str:
+    return "protobuf" if kind in PROTOBUF_CLASSES else "json"
+
+
+def parse_topic(topic: str) -> tuple[str | None, str | None]:
+    """'/cav1/lidar' → ('cav1', 'lidar'); '/tf' → (None, 'tf'); unknown → (None, None)."""
+    for kind, template in GLOBAL_TOPICS.items():
+        if topic == template:
+            return None, kind
+    head, _, _ = topic.strip("/").partition("/")
+    if schema.is_agent(head):
+        for kind, template in AGENT_TOPICS.items():
+            if topic == schema.topic(template, head):
+                return head, kind
+    return None, None
+
+
+# --- JSON ----------------------------------------------------------------------------------------
+def jsonable(value: Any) -> Any:
+    """Plain JSON values: numpy scalars/arrays unwrapped, non-finite floats → null (strict JSON
+    has no NaN or Infinity, and Foxglove's parser rejects them)."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [jsonable(v) for v in (value.tolist() if isinstance(value, np.ndarray) else value)]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def encode_json(value: Any) -> bytes:
+    return json.dumps(jsonable(value), sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+# --- protobuf encoders ---------------------------------------------------------------------------
+def _stamp(msg, t_ns: int) -> None:
+    msg.timestamp.seconds, msg.timestamp.nanos = divmod(int(t_ns), 1_000_000_000)
+
+
+def encode_image(agent: str, t_ns: int, jpeg: bytes) -> bytes:
+    msg = CompressedImage(frame_id=schema.topic(schema.FRAME_CAMERA, agent), data=bytes(jpeg), format="jpeg")
+    _stamp(msg, t_ns)
+    return msg.SerializeToString(deterministic=True)
+
+
+def encode_calibration(agent: str, t_ns: int, cam: CameraIntrinsics) -> bytes:
+    msg = CameraCalibration(
+        frame_id=schema.topic(schema.FRAME_CAMERA, agent), width=cam.width, height=cam.height,
+        distortion_model="plumb_bob", D=[0.0] * 5,
+        K=[cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1], R=[1, 0, 0, 0, 1, 0, 0, 0, 1],
+        P=[cam.fx, 0, cam.cx, 0, 0, cam.fy, cam.cy, 0, 0, 0, 1, 0])
+    _stamp(msg, t_ns)
+    return msg.SerializeToString(deterministic=True)
+
+
+def encode_lidar(agent: str, t_ns: int, points: np.ndarray) -> bytes:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != LIDAR_STRIDE // 4 or points.dtype != schema.LIDAR_DTYPE:
+        raise ValueError(f"{agent} LiDAR must be (N, 4) float32, got {points.shape} {points.dtype}")
+    msg = PointCloud(frame_id=schema.topic(schema.FRAME_LIDAR, agent), point_stride=LIDAR_STRIDE,
+                     data=np.ascontiguousarray(points, dtype=schema.LIDAR_DTYPE).tobytes())
+    msg.pose.orientation.w = 1.0
+    msg.fields.extend(PackedElementField(name=n, offset=o, type=t) for n, o, t in LIDAR_FIELDS)
+    _stamp(msg, t_ns)
+    return msg.SerializeToString(deterministic=True)
+
+
+def add_transform(msg: FrameTransforms, t_ns: int, parent: str, child: str, pose: np.ndarray) -> None:
+    translation, quat = split_pose(pose)
+    tf = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
+    _stamp(tf, t_ns)
+    tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in translation)
+    tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in quat)
+
+
+# --- decoders (raise ValueError; the reader turns it into DataError naming the file) -------------
+def decode_lidar(data: bytes) -> np.ndarray:
+    msg = PointCloud.FromString(data)
+    layout = tuple((f.name, f.offset, f.type) for f in msg.fields)
+    if layout != LIDAR_FIELDS or msg.point_stride != LIDAR_STRIDE:
+        raise ValueError(f"PointCloud layout {layout} stride {msg.point_stride} is not x,y,z,intensity float32 stride 16")
+    if len(msg.data) % LIDAR_STRIDE:
+        raise ValueError(f"PointCloud data of {len(msg.data)} bytes is not a multiple of the stride")
+    return np.frombuffer(msg.data, dtype=schema.LIDAR_DTYPE).reshape(-1, 4).copy()
+
+
+def decode_image(data: bytes) -> bytes:
+    msg = CompressedImage.FromString(data)
+    if msg.format.lower() not in ("jpeg", "jpg"):
+        raise ValueError(f"CompressedImage format {msg.format!r} is not jpeg")
+    return bytes(msg.data)
+
+
+def decode_calibration(data: bytes) -> CameraIntrinsics:
+    msg = CameraCalibration.FromString(data)
+    if len(msg.K) != 9:
+        raise ValueError(f"CameraCalibration K has {len(msg.K)} values, expected 9")
+    k = msg.K
+    return CameraIntrinsics(int(msg.width), int(msg.height), k[0], k[4], k[2], k[5])
+
+
+def decode_transforms(data: bytes) -> list[tuple[str, str, np.ndarray]]:
+    out = []
+    for tf in FrameTransforms.FromString(data).transforms:
+        t, q = tf.translation, tf.rotation
+        out.append((tf.parent_frame_id, tf.child_frame_id, pose_from((t.x, t.y, t.z), (q.x, q.y, q.z, q.w))))
+    return out
+
+
+def decode_json(data: bytes) -> Any:
+    return json.loads(data)
+
+
+# --- record scan -----------------------------------------------------------------------------------
+def iter_records(path: str | os.PathLike) -> Iterator[Any]:
+    """Every record of the file in order, with chunk, data-section CRCs validated; a Chunk record
+    is yielded itself and then its contents. Any failure → DataError naming the file."""
+    try:
+        with open(path, "rb") as f:
+            reader = StreamReader(f, emit_chunks=True, validate_crcs=True)
+            for record in reader.records:
+                yield record
+                if isinstance(record, Chunk):
+                    yield from breakup_chunk(record, validate_crc=True)
+    except DataError:
+        raise
+    except OSError as e:
+        raise DataError(path, f"cannot read ({e.strerror or e})") from None
+    except Exception as e:  # the mcap library signals corruption with many types
+        raise DataError(path, f"not a readable MCAP ({type(e).__name__}: {e})") from None

@@ -1,0 +1,207 @@
+"""Our MCAP profile (DESIGN §3): deterministic bytes, readable by plain mcap + Foxglove
+schemas, exact round trip, and clear errors for damaged files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from mcap.reader import make_reader
+from mcap.writer import Writer
+from mcap.decoder import DecoderFactory as McapDecoderFactory
+from mcap_protobuf.decoder import DecoderFactory
+
+from mmcd_data import schema
+from mmcd_data.errors import DataError
+from mmcd_data.mcap_check import check_mcap
+from mmcd_data.mcap_io import read_recording, write_trial
+from mmcd_data import mcap_profile as mp
+from synthetic_trial import make_trial
+
+
+FOXGLOVE = {c.DESCRIPTOR.full_name: c for c in (CompressedImage, FrameTransforms, PointCloud, CameraCalibration)}
+
+
+class JsonDecoderFactory(McapDecoderFactory):
+    def decoder_for(self, message_encoding, schema):
+        return json.loads if message_encoding == "json" else None
+
+
+@pytest.fixture
+def trial_file(tmp_path):
+    trial = make_trial()
+    path = tmp_path / "t.mcap"
+    write_trial(trial, path)
+    return trial, path
+
+
+def test_same_trial_gives_same_bytes(tmp_path, trial_file):
+    trial, path = trial_file
+    write_trial(make_trial(), tmp_path / "again.mcap")
+    assert path.read_bytes() == (tmp_path / "again.mcap").read_bytes()
+    assert path.read_bytes() != _written(tmp_path, make_trial(seed=1))
+    assert not list(tmp_path.glob(".*partial"))
+
+
+def _written(tmp_path, trial) -> bytes:
+    p = tmp_path / "other.mcap"
+    write_trial(trial, p)
+    return p.read_bytes()
+
+
+def test_plain_mcap_reader_crcs_summary_and_foxglove_decoding(trial_file):
+    trial, path = trial_file
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
+        summary = reader.get_summary()
+        counts: dict[str, int] = {}
+        times = []
+        decoded = {}
+        for sch, channel, message, proto in reader.iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            times.append(message.log_time)
+            assert message.publish_time == message.log_time
+            if channel.message_encoding == "protobuf":
+                # the schema in the file decodes it, and so do the Foxglove classes themselves
+                cls = FOXGLOVE[sch.name]
+                assert type(proto).DESCRIPTOR.full_name == sch.name
+                assert cls.FromString(message.data).SerializeToString() == proto.SerializeToString()
+                proto = cls.FromString(message.data)
+            decoded.setdefault(channel.topic, proto)
+        md = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    stats = summary.statistics
+    assert stats.message_count == sum(counts.values())
+    assert (stats.message_start_time, stats.message_end_time) == (min(times), max(times))
+    by_topic = {summary.channels[c].topic: n for c, n in stats.channel_message_counts.items()}
+    assert by_topic == counts
+    assert all(c.compression == "zstd" and c.uncompressed_size <= schema.MCAP_CHUNK_SIZE for c in summary.chunk_indexes)
+    assert md[schema.METADATA_TRIAL] == trial.info.as_metadata()
+    assert isinstance(decoded["/ego/camera/front"], CompressedImage)
+    assert decoded["/ego/camera/front"].format == "jpeg"
+    assert decoded["/cav1/camera/front"].frame_id == "cav1/camera_front"
+    cloud = decoded["/cav1/lidar"]
+    assert isinstance(cloud, PointCloud) and cloud.point_stride == 16
+    assert [f.name for f in cloud.fields] == ["x", "y", "z", "intensity"]
+    tf = decoded["/tf"]
+    assert isinstance(tf, FrameTransforms)
+    pairs = {(t.parent_frame_id, t.child_frame_id) for t in tf.transforms}
+    assert {("world", "ego/base_link"), ("ego/base_link", "ego/lidar"), ("cav1/base_link", "cav1/camera_front")} <= pairs
+    action_schema = json.loads(next(s for s in summary.schemas.values() if s.name == "mmcd.Action").data)
+    assert set(schema.ACTION_KEYS) <= set(action_schema["properties"])
+    assert decoded["/ego/state"]["speed"] == trial.frames[0].agents["ego"].speed
+    assert check_mcap(path) == []
+
+
+def test_round_trip_is_exact(trial_file):
+    trial, path = trial_file
+    rec = read_recording(path)
+    assert rec.info == trial.info
+    assert rec.agents == ["ego", "cav1"]
+    for agent in rec.agents:
+        assert [s.t_ns for s in rec.lidar[agent]] == [f.t_ns for f in trial.frames]
+        for frame, img, pts, pose, speed in zip(trial.frames, rec.images[agent], rec.lidar[agent],
+                                                rec.poses[agent], rec.speeds[agent]):
+            obs = frame.agents[agent]
+            assert img.value == obs.rgb_jpeg
+            assert pts.value.dtype == np.float32 and pts.value.tobytes() == obs.lidar.tobytes()
+            assert np.allclose(pose.value, obs.pose, rtol=0, atol=1e-9)
+            assert speed.value == obs.speed
+        assert rec.cameras[agent] == trial.cameras[agent]
+        assert np.allclose(rec.lidar_mounts[agent], trial.lidar_mounts[agent], rtol=0, atol=1e-12)
+        assert np.allclose(rec.camera_mounts[agent], trial.camera_mounts[agent], rtol=0, atol=1e-12)
+    first, brake = rec.actions[0].value, rec.actions[1].value
+    assert brake == trial.frames[1].action
+    assert first["ttc_s"] is None  # infinite TTC is written as JSON null
+    assert [h.value for h in rec.hazard] == [f.hazard for f in trial.frames]
+
+
+def test_chunks_stay_under_one_mib(tmp_path):
+    trial = make_trial(n_frames=6, points=30_000)  # 480 KB per cloud: several chunks
+    path = tmp_path / "big.mcap"
+    write_trial(trial, path)
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert len(chunks) > 3
+    assert max(c.uncompressed_size for c in chunks) <= schema.MCAP_CHUNK_SIZE
+    assert check_mcap(path) == []
+    rec = read_recording(path)
+    assert rec.lidar["cav1"][5].value.tobytes() == trial.frames[5].agents["cav1"].lidar.tobytes()
+
+
+def test_no_hazard_channel_when_trial_has_none(tmp_path):
+    trial = make_trial()
+    for f in trial.frames:
+        f.hazard = None
+    write_trial(trial, tmp_path / "t.mcap")
+    rec = read_recording(tmp_path / "t.mcap")
+    assert rec.hazard == [] and len(rec.actions) == 3
+
+
+def test_truncated_file_names_the_path(trial_file):
+    _, path = trial_file
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DataError) as err:
+        read_recording(path)
+    assert err.value.path == str(path) and str(path) in str(err.value)
+    problems = check_mcap(path)
+    assert len(problems) == 1 and str(path) in problems[0]
+
+
+def test_flipped_byte_fails_crc(trial_file):
+    _, path = trial_file
+    data = bytearray(path.read_bytes())
+    data[len(data) // 3] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(DataError):
+        read_recording(path)
+    assert check_mcap(path)
+
+
+def test_summary_statistics_mismatch_is_reported(tmp_path):
+    """A file whose summary lies (written by hand: statistics from a different count)."""
+    path = tmp_path / "lie.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        cid = w.register_channel("/x", "json", sid)
+        w.add_message(cid, 1, b"{}", 1)
+        w._Writer__statistics.message_count = 5  # the summary now disagrees with the data
+        w.finish()
+    problems = check_mcap(path)
+    assert any("message_count = 5" in p for p in problems)
+
+
+def test_missing_trial_metadata_and_missing_file(tmp_path):
+    path = tmp_path / "plain.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.finish()
+    with pytest.raises(DataError, match="mmcd.trial"):
+        read_recording(path)
+    with pytest.raises(DataError, match="cannot read"):
+        read_recording(tmp_path / "absent.mcap")
+
+
+def test_wrong_pointcloud_layout_is_refused(tmp_path, monkeypatch):
+    bad = tuple((n, o, mp.PackedElementField.FLOAT64 if n == "intensity" else t) for n, o, t in mp.LIDAR_FIELDS)
+    monkeypatch.setattr(mp, "LIDAR_FIELDS", bad)
+    write_trial(make_trial(), tmp_path / "t.mcap")
+    monkeypatch.undo()
+    with pytest.raises(DataError, match="PointCloud layout"):
+        read_recording(tmp_path / "t.mcap")
+
+
+def test_writer_refuses_wrong_lidar_dtype(tmp_path):
+    trial = make_trial()
+    trial.frames[0].agents["ego"].lidar = trial.frames[0].agents["ego"].lidar.astype(np.float64)
+    with pytest.raises(ValueError, match="float32"):
+        write_trial(trial, tmp_path / "t.mcap")
+    assert not list(tmp_path.iterdir())
