@@ -1,0 +1,125 @@
+"""A synchronised `Trial` as WebDataset sample dicts, one per ego frame (DESIGN §4).
+
+A sample maps `__key__` to the key and each member name (`ego.rgb.jpg`, `cav1.lidar.npy`,
+`meta.json`, `brake.cls`) to its bytes. Encoding is deterministic: `.npy` in format 1.0 of
+little-endian float32 without pickle, `meta.json` with sorted keys and fixed separators.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from mmcd_data import schema
+from mmcd_data.trial import AgentFrame, CameraIntrinsics, Frame, Trial
+
+
+def encode_npy(points: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(points, dtype=schema.LIDAR_DTYPE), allow_pickle=False)
+    return buf.getvalue()
+
+
+def decode_npy(data: bytes) -> np.ndarray:
+    return np.load(io.BytesIO(data), allow_pickle=False)
+
+
+def encode_json(obj: Any) -> bytes:
+    return json.dumps(to_plain(obj), sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def to_plain(obj: Any) -> Any:
+    """numpy scalars and arrays → JSON-ready Python values."""
+    if isinstance(obj, dict):
+        return {str(k): to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def camera_dict(cam: CameraIntrinsics | None) -> dict[str, float] | None:
+    if cam is None:
+        return None
+    return {"width": cam.width, "height": cam.height, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}
+
+
+def agent_meta(trial: Trial, name: str, af: AgentFrame, ego: AgentFrame) -> dict[str, Any]:
+    """Pose (base_link → world), speed, distance to the ego, and the sensor mounts that let a
+    LiDAR model move this agent's points into the ego frame (paper §III-C)."""
+    return {
+        "pose": af.pose,
+        "speed": float(af.speed),
+        "distance_m": float(np.linalg.norm(af.pose[:3, 3] - ego.pose[:3, 3])),
+        "lidar_mount": trial.lidar_mounts.get(name),
+        "camera_mount": trial.camera_mounts.get(name),
+        "camera": camera_dict(trial.cameras.get(name)),
+        "modalities": agent_modalities(af),
+        "t_ns": dict(sorted(af.t_ns.items())),
+    }
+
+
+def agent_modalities(af: AgentFrame) -> list[str]:
+    return [m for m, present in ((schema.MODALITY_LIDAR, af.lidar is not None),
+                                 (schema.MODALITY_RGB, af.rgb_jpeg is not None)) if present]
+
+
+def frame_meta(trial: Trial, frame: Frame) -> dict[str, Any]:
+    ego = frame.agents[schema.EGO]
+    action = {k: v for k, v in frame.action.items() if k not in ("brake", "brake_raw")}
+    meta = {
+        "scenario": trial.info.scenario,
+        "trial_id": trial.info.trial_id,
+        "frame": frame.index,
+        "t_ns": frame.t_ns,
+        "brake": int(frame.action["brake"]),
+        "brake_raw": float(frame.action.get("brake_raw", frame.action["brake"])),
+        "action": action,
+        "agents": {name: agent_meta(trial, name, af, ego) for name, af in sorted_agents(frame)},
+    }
+    if frame.hazard is not None:
+        meta["hazard"] = frame.hazard
+    return meta
+
+
+def sorted_agents(frame: Frame) -> list[tuple[str, AgentFrame]]:
+    return sorted(frame.agents.items(), key=lambda kv: schema.agent_sort_key(kv[0]))
+
+
+def frame_sample(trial: Trial, frame: Frame) -> dict[str, Any]:
+    sample: dict[str, Any] = {"__key__": schema.sample_key(trial.info.trial_id, frame.index)}
+    for name, af in sorted_agents(frame):
+        if af.rgb_jpeg is not None:
+            sample[schema.member(schema.MEMBER_RGB, name)] = bytes(af.rgb_jpeg)
+        if af.lidar is not None:
+            sample[schema.member(schema.MEMBER_LIDAR, name)] = encode_npy(af.lidar)
+    sample[schema.MEMBER_META] = encode_json(frame_meta(trial, frame))
+    sample[schema.MEMBER_BRAKE] = b"1" if int(frame.action["brake"]) else b"0"
+    return sample
+
+
+def trial_samples(trial: Trial) -> Iterator[dict[str, Any]]:
+    for frame in trial.frames:
+        yield frame_sample(trial, frame)
+
+
+def sample_agents(sample: dict[str, Any]) -> list[str]:
+    names = {schema.parse_member(k)[0] for k in sample if not k.startswith("__")}
+    return sorted((n for n in names if n is not None), key=schema.agent_sort_key)
+
+
+def sample_modalities(sample: dict[str, Any]) -> list[str]:
+    found = set()
+    for k in sample:
+        agent, _ = schema.parse_member(k)
+        for modality, template in schema.MEMBER_BY_MODALITY.items():
+            if agent is not None and k == schema.member(template, agent):
+                found.add(modality)
+    return sorted(found)
