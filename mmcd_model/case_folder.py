@@ -1,0 +1,167 @@
+"""A case folder as the trainer sees it: which case it is, its shards, what they physically hold.
+
+`mmcd-data split` writes `DATASET/cases/{A..D}[-solo]/{train,test}/*.tar` with a resolved
+`config.json` naming the case (DESIGN §4). The trainer never takes the modalities from a flag:
+it reads the case here, and checks the tar headers (names only, no member bytes) so a shard that
+holds a modality its case masks, or lacks one it needs, is caught before any training step.
+"""
+
+from __future__ import annotations
+
+import json
+import tarfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from cli.errors import UserError
+from mmcd_data import schema
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    path: Path
+    keys: tuple[str, ...]  # sample keys in tar order
+    modalities: frozenset[str]  # modalities with at least one member in this shard
+    agents: frozenset[str]
+
+
+@dataclass(frozen=True)
+class CaseSplit:
+    case: schema.Case
+    split: str
+    folder: Path  # the split folder holding the shards
+    shards: tuple[ShardInfo, ...]
+
+    @property
+    def modalities(self) -> frozenset[str]:
+        return frozenset().union(*(s.modalities for s in self.shards))
+
+    @property
+    def n_samples(self) -> int:
+        return sum(len(s.keys) for s in self.shards)
+
+
+def case_root(path: Path) -> tuple[Path, str | None]:
+    """`cases/D` → (cases/D, None); `cases/D/test` → (cases/D, 'test')."""
+    path = Path(path)
+    if path.name in schema.SPLITS:
+        return path.parent, path.name
+    return path, None
+
+
+def read_case(root: Path) -> schema.Case:
+    """The case a folder holds: from its resolved config (as `mmcd-data split` writes it), else
+    from the folder name (`D`, `D-solo`)."""
+    config = root / schema.RESOLVED_CONFIG
+    if config.is_file():
+        try:
+            d = json.loads(config.read_text())
+        except (OSError, ValueError) as e:
+            raise UserError(f"{config}: unreadable case config ({e})") from None
+        name = _case_name_from_config(d)
+        if name is not None:
+            try:
+                return schema.case(name, solo=bool(d.get("solo", False)))
+            except ValueError as e:
+                raise UserError(f"{config}: {e}") from None
+    try:
+        return schema.case(root.name)
+    except ValueError:
+        raise UserError(
+            f"{root}: not a case folder: no {schema.RESOLVED_CONFIG} naming the case and the folder "
+            f"name is not one of {', '.join(c.folder for c in schema.ALL_CASES)}"
+        ) from None
+
+
+def _case_name_from_config(d: dict) -> str | None:
+    value = d.get("case")
+    if isinstance(value, dict):  # {"case": {"name": "D", "solo": true}}
+        solo = bool(value.get("solo", False))
+        name = value.get("name")
+        return f"{name}-solo" if solo and name and not str(name).endswith("-solo") else name
+    return value if isinstance(value, str) else None
+
+
+def open_split(path: Path, split: str | None = None) -> CaseSplit:
+    """Index the shards of one split of a case folder (the split from `path` or `split`)."""
+    root, named = case_root(Path(path))
+    split = named or split
+    if split not in schema.SPLITS:
+        raise UserError(f"{path}: name a split folder ({' or '.join(schema.SPLITS)})")
+    if not root.is_dir():
+        raise UserError(f"{root}: no such case folder")
+    case = read_case(root)
+    folder = root / split
+    tars = sorted(folder.glob("*.tar"))
+    if not tars:
+        raise UserError(f"{folder}: no .tar shards (run `mmcd-data split` for case {case.folder})")
+    return CaseSplit(case, split, folder, tuple(index_shard(t) for t in tars))
+
+
+def index_shard(path: Path) -> ShardInfo:
+    """Keys, modalities and agents of a shard from its tar headers alone (no member is read)."""
+    keys: dict[str, None] = {}
+    modalities: set[str] = set()
+    agents: set[str] = set()
+    try:
+        with tarfile.open(path, "r:") as tar:
+            for info in tar:
+                if not info.isreg():
+                    continue
+                key, member = _split_name(path, info.name)
+                keys.setdefault(key)
+                agent, rest = schema.parse_member(member)
+                if agent is not None:
+                    agents.add(agent)
+                    modalities.update(m for m in schema.MODALITIES if "." + rest == _suffix(m))
+    except (tarfile.TarError, OSError) as e:
+        raise UserError(f"{path}: not a readable tar shard ({e})") from None
+    if not keys:
+        raise UserError(f"{path}: shard holds no samples")
+    return ShardInfo(path, tuple(keys), frozenset(modalities), frozenset(agents))
+
+
+def _suffix(modality: str) -> str:
+    return schema.RGB_SUFFIX if modality == schema.MODALITY_RGB else schema.LIDAR_SUFFIX
+
+
+def _split_name(shard: Path, name: str) -> tuple[str, str]:
+    # DESIGN §7: member names are checked (no absolute paths, no '..').
+    if name.startswith("/") or ".." in name.split("/") or "/" in name:
+        raise UserError(f"{shard}: unsafe tar member name {name!r}")
+    key, dot, member = name.partition(".")
+    if not dot or not key:
+        raise UserError(f"{shard}: member {name!r} is not '<key>.<member>'")
+    return key, member
+
+
+def check_modalities(data: CaseSplit, needed: frozenset[str], exact: bool) -> None:
+    """The case and the shards must give what the model uses (exact: and nothing more)."""
+    declared = data.case.modalities(data.split)
+    present = data.modalities
+    if present - declared:
+        raise UserError(
+            f"{data.folder}: shards hold {_names(present - declared)} which case {data.case.folder} "
+            f"masks in its {data.split} split"
+        )
+    missing = needed - present
+    if missing:
+        raise UserError(
+            f"{data.folder}: the model needs {_names(missing)} but case {data.case.folder} "
+            f"{data.split} shards hold only {_names(present)}: wrong case for this model"
+        )
+    if exact and present != needed:
+        raise UserError(
+            f"{data.folder}: case {data.case.folder} {data.split} holds {_names(present)} but the "
+            f"model uses {_names(needed)}: wrong case for this model"
+        )
+
+
+def check_collaboration(data: CaseSplit, collaborative: bool) -> None:
+    if data.case.solo == collaborative:
+        model = "collaborative" if collaborative else "solo (non-collaborative)"
+        raise UserError(f"{data.folder}: case {data.case.folder} does not match a {model} model")
+
+
+def _names(mods: frozenset[str] | set[str]) -> str:
+    return "+".join(sorted(mods)) or "nothing"

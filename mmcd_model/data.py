@@ -1,0 +1,402 @@
+"""Case shards → the model's batch contract (DESIGN §4, §6).
+
+```
+batch = {
+  "rgb":          (B, V, 3, H, W) float32, ImageNet-normalised   # iff the model uses RGB
+  "rgb_mask":     (B, V) bool
+  "lidar":        (B, V, P, 4) float32, agent LiDAR frame         # iff the model uses LiDAR
+  "lidar_mask":   (B, V) bool
+  "lidar_to_ego": (B, V, 4, 4) float32
+  "brake":        (B,) float32
+  "scenario":     list[str], "key": list[str]
+}
+```
+Agent 0 is always the ego; the rest follow `schema.agent_sort_key`, padded to V (1 when solo).
+
+Members the model does not use are filtered by name in the tar reader (`select_files`), before
+their bytes are read: an RGB-only student never reads a `*.lidar.npy` byte (issue 4).
+
+Training order is a pure function of (seed, epoch, number of slots): a *slot* is one loader
+worker of one rank (world_size × max(1, workers) slots). Each epoch the sorted shard list is
+permuted with the same seed on every rank and slot s takes every S-th shard, so no slot is left
+without data, and every slot yields exactly `steps` chunks of `batch_size / S` samples (cycling
+its shards when short). A global batch is one chunk from every slot, so a one-process run with 2
+workers and a two-process run with 1 worker each see the same global batches.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import random
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+import webdataset as wds
+
+from cli.errors import UserError
+from mmcd_data import schema
+from mmcd_model.case_folder import ShardInfo
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+META_AGENTS = "agents"  # meta.json: {"agents": {name: {"pose": 4×4, "lidar_mount": 4×4, ...}}}
+META_POSE = "pose"
+META_LIDAR_MOUNT = "lidar_mount"
+
+
+@dataclass(frozen=True)
+class SampleSpec:
+    """What one decoded sample holds; sizes come from the model config."""
+
+    use_rgb: bool
+    use_lidar: bool
+    collaborative: bool
+    max_agents: int
+    image_size: int
+    lidar_points: int
+    frame_stride: int = 1  # keep frames whose index is a multiple of this (cpu preset)
+
+    @property
+    def views(self) -> int:
+        return self.max_agents if self.collaborative else 1
+
+    def keeps_key(self, key: str) -> bool:
+        return self.frame_stride <= 1 or frame_of(key) % self.frame_stride == 0
+
+    def keeps_member(self, fname: str) -> bool:
+        """Decide from the tar member name alone, before its bytes are read."""
+        key, _, member = fname.partition(".")
+        if not self.keeps_key(key):
+            return False
+        agent, rest = schema.parse_member(member)
+        if agent is None:
+            return member in (schema.MEMBER_META, schema.MEMBER_BRAKE)
+        if not self.collaborative and agent != schema.EGO:
+            return False
+        if "." + rest == schema.RGB_SUFFIX:
+            return self.use_rgb
+        if "." + rest == schema.LIDAR_SUFFIX:
+            return self.use_lidar
+        return False
+
+
+def frame_of(key: str) -> int:
+    return int(key.rsplit("_", 1)[1])
+
+
+# --- decoding one sample -----------------------------------------------------------------------
+def decode_sample(raw: dict, spec: SampleSpec) -> dict:
+    """One webdataset sample (member name → bytes) → tensors of the batch contract, no batch dim."""
+    where = f"{raw.get('__url__', '?')}:{raw['__key__']}"
+    key = raw["__key__"]
+    meta = _json(raw, schema.MEMBER_META, where)
+    agents = _agents(raw, spec)[: spec.views]
+    v = spec.views
+    out: dict = {"key": key, "scenario": str(meta.get("scenario", "")), "brake": _brake(raw, where)}
+    if spec.use_rgb:
+        out["rgb"] = torch.zeros(v, 3, spec.image_size, spec.image_size)
+        out["rgb_mask"] = torch.zeros(v, dtype=torch.bool)
+    if spec.use_lidar:
+        out["lidar"] = torch.zeros(v, spec.lidar_points, 4)
+        out["lidar_mask"] = torch.zeros(v, dtype=torch.bool)
+    out["lidar_to_ego"] = torch.eye(4).repeat(v, 1, 1)
+    for i, agent in enumerate(agents):
+        rgb = raw.get(schema.member(schema.MEMBER_RGB, agent))
+        if spec.use_rgb and rgb is not None:
+            out["rgb"][i] = torch.from_numpy(decode_image(rgb, spec.image_size, f"{where}/{agent}"))
+            out["rgb_mask"][i] = True
+        lidar = raw.get(schema.member(schema.MEMBER_LIDAR, agent))
+        if spec.use_lidar and lidar is not None:
+            points = decode_points(lidar, f"{where}/{agent}")
+            out["lidar"][i] = torch.from_numpy(sample_points(points, spec.lidar_points, f"{key}/{agent}"))
+            out["lidar_mask"][i] = True
+        out["lidar_to_ego"][i] = torch.from_numpy(lidar_to_ego(meta, agent, spec.use_lidar, where))
+    return out
+
+
+def _agents(raw: dict, spec: SampleSpec) -> list[str]:
+    names = {schema.parse_member(m)[0] for m in raw if not m.startswith("__")} - {None}
+    if schema.EGO not in names:
+        names.add(schema.EGO)  # the ego slot exists even if a member is masked; its mask says so
+    return sorted(names, key=schema.agent_sort_key)
+
+
+def _json(raw: dict, name: str, where: str) -> dict:
+    try:
+        return json.loads(raw[name])
+    except KeyError:
+        raise UserError(f"{where}: sample lacks {name}") from None
+    except ValueError as e:
+        raise UserError(f"{where}: {name} is not JSON ({e})") from None
+
+
+def _brake(raw: dict, where: str) -> float:
+    try:
+        value = int(raw[schema.MEMBER_BRAKE].decode().strip())
+    except KeyError:
+        raise UserError(f"{where}: sample lacks {schema.MEMBER_BRAKE}") from None
+    except ValueError:
+        raise UserError(f"{where}: {schema.MEMBER_BRAKE} is not 0 or 1") from None
+    if value not in (0, 1):
+        raise UserError(f"{where}: {schema.MEMBER_BRAKE} is {value}, not 0 or 1")
+    return float(value)
+
+
+def decode_image(jpeg: bytes, size: int, where: str) -> np.ndarray:
+    """JPEG → (3, size, size) float32, ImageNet-normalised (OpenCV, not Pillow)."""
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise UserError(f"{where}: corrupt JPEG")
+    # INTER_AREA: the least aliasing when shrinking a camera frame to the model's input size.
+    rgb = cv2.resize(bgr, (size, size), interpolation=cv2.INTER_AREA)[:, :, ::-1]
+    x = (rgb.astype(np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
+    return np.ascontiguousarray(x.transpose(2, 0, 1))  # (H, W, 3) → (3, H, W)
+
+
+def decode_points(npy: bytes, where: str) -> np.ndarray:
+    try:
+        points = np.load(io.BytesIO(npy), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise UserError(f"{where}: LiDAR member is not a plain .npy ({e})") from None
+    if points.ndim != 2 or points.shape[1] != len(schema.LIDAR_COLUMNS):
+        raise UserError(f"{where}: LiDAR array has shape {points.shape}, expected (N, 4)")
+    return points.astype(np.float32, copy=False)
+
+
+def sample_points(points: np.ndarray, n: int, seed_key: str) -> np.ndarray:
+    """Exactly n points, the same ones for the same sample key: a subset without replacement when
+    there are enough, else every point plus repeats (repeats change neither max-pool nor FPS)."""
+    rng = np.random.default_rng(zlib.crc32(seed_key.encode()))
+    have = len(points)
+    if have == 0:
+        return np.zeros((n, 4), np.float32)
+    if have >= n:
+        idx = np.sort(rng.choice(have, n, replace=False))
+    else:
+        idx = np.concatenate([np.arange(have), rng.integers(0, have, n - have)])
+    return np.ascontiguousarray(points[idx])
+
+
+def lidar_to_ego(meta: dict, agent: str, need_mount: bool, where: str) -> np.ndarray:
+    """T = inv(pose_ego @ mount_ego) @ pose_a @ mount_a: agent LiDAR frame → ego LiDAR frame."""
+    if agent == schema.EGO:
+        return np.eye(4, dtype=np.float32)
+    ego = _transform(meta, schema.EGO, need_mount, where)
+    other = _transform(meta, agent, need_mount, where)
+    return (np.linalg.inv(ego) @ other).astype(np.float32)
+
+
+def _transform(meta: dict, agent: str, need_mount: bool, where: str) -> np.ndarray:
+    entry = meta.get(META_AGENTS, {}).get(agent)
+    if entry is None or entry.get(META_POSE) is None:
+        raise UserError(f"{where}: meta.json has no {META_POSE} for agent {agent}")
+    pose = _matrix(entry[META_POSE], where, agent, META_POSE)
+    if entry.get(META_LIDAR_MOUNT) is not None:
+        return pose @ _matrix(entry[META_LIDAR_MOUNT], where, agent, META_LIDAR_MOUNT)
+    if need_mount:
+        raise UserError(f"{where}: meta.json has no {META_LIDAR_MOUNT} for agent {agent}")
+    return pose  # RGB-only: the transform is informational, base_link is close enough
+
+
+def _matrix(value, where: str, agent: str, name: str) -> np.ndarray:
+    m = np.asarray(value, dtype=np.float64)
+    if m.shape != (4, 4) or not np.isfinite(m).all():
+        raise UserError(f"{where}: meta.json {name} of {agent} is not a finite 4×4 matrix")
+    return m
+
+
+def collate(samples: list[dict]) -> dict:
+    out = {}
+    for k in samples[0]:
+        values = [s[k] for s in samples]
+        if k in ("key", "scenario"):
+            out[k] = values
+        elif k == "brake":
+            out[k] = torch.tensor(values, dtype=torch.float32)
+        else:
+            out[k] = torch.stack(values)
+    return out
+
+
+# --- streams of samples ------------------------------------------------------------------------
+def raw_samples(urls: list[str], spec: SampleSpec) -> Iterator[dict]:
+    """Shards in the given order → raw samples holding only the members `spec` keeps."""
+    pipeline = wds.DataPipeline(
+        wds.SimpleShardList(urls),
+        wds.tarfile_to_samples(select_files=spec.keeps_member),
+    )
+    for raw in pipeline:
+        if spec.keeps_key(raw["__key__"]):
+            yield raw
+
+
+def decoded(urls: list[str], spec: SampleSpec) -> Iterator[dict]:
+    for raw in raw_samples(urls, spec):
+        yield decode_sample(raw, spec)
+
+
+def chunks(samples: Iterator[dict], size: int, drop_last: bool) -> Iterator[dict]:
+    buf: list[dict] = []
+    for s in samples:
+        buf.append(s)
+        if len(buf) == size:
+            yield collate(buf)
+            buf = []
+    if buf and not drop_last:
+        yield collate(buf)
+
+
+def shuffled(samples: Iterator[dict], buffer: int, rng: random.Random) -> Iterator[dict]:
+    """A seeded shuffle buffer (the same order for the same seed, on any machine)."""
+    if buffer <= 1:
+        yield from samples
+        return
+    buf: list[dict] = []
+    for s in samples:
+        if len(buf) < buffer:
+            buf.append(s)
+            continue
+        i = rng.randrange(buffer)
+        yield buf[i]
+        buf[i] = s
+    rng.shuffle(buf)
+    yield from buf
+
+
+def spec_for(model_cfg, frame_stride: int = 1, extra_modalities: frozenset[str] = frozenset()) -> SampleSpec:
+    """The sample a model (plus, for distillation, its teacher's modalities) needs."""
+    return SampleSpec(
+        use_rgb=model_cfg.use_rgb or schema.MODALITY_RGB in extra_modalities,
+        use_lidar=model_cfg.use_lidar or schema.MODALITY_LIDAR in extra_modalities,
+        collaborative=model_cfg.collaborative,
+        max_agents=model_cfg.max_agents,
+        image_size=model_cfg.image_size,
+        lidar_points=model_cfg.lidar_points,
+        frame_stride=frame_stride,
+    )
+
+
+# --- training: deterministic slots -------------------------------------------------------------
+@dataclass(frozen=True)
+class TrainPlan:
+    shards: tuple[ShardInfo, ...]
+    spec: SampleSpec
+    batch_size: int  # global: one chunk of batch_size // slots from every slot
+    slots: int  # world_size × max(1, workers)
+    seed: int
+    shuffle_buffer: int
+
+    @property
+    def chunk(self) -> int:
+        return self.batch_size // self.slots
+
+    @property
+    def n_samples(self) -> int:
+        return sum(self._kept(s) for s in self.shards)
+
+    @property
+    def steps(self) -> int:
+        """Optimiser steps per epoch: about one pass over the kept samples."""
+        return max(1, self.n_samples // self.batch_size)
+
+    def _kept(self, shard: ShardInfo) -> int:
+        return sum(1 for k in shard.keys if self.spec.keeps_key(k))
+
+    def slot_shards(self, epoch: int, slot: int, cycle: int = 0) -> list[ShardInfo]:
+        rng = random.Random(f"{self.seed}/{epoch}")  # the same permutation on every rank
+        order = sorted(self.shards, key=lambda s: str(s.path))
+        rng.shuffle(order)
+        mine = order[slot :: self.slots]
+        if cycle:
+            random.Random(f"{self.seed}/{epoch}/{slot}/{cycle}").shuffle(mine)
+        return mine
+
+    def slot_stream(self, epoch: int, slot: int) -> Iterator[dict]:
+        """Exactly `steps` collated chunks for one slot of one epoch."""
+        if sum(self._kept(s) for s in self.slot_shards(epoch, slot)) == 0:
+            names = ", ".join(s.path.name for s in self.slot_shards(epoch, slot))
+            raise UserError(f"loader slot {slot} gets shards with no kept frames ({names})")
+
+        def cycling() -> Iterator[dict]:
+            cycle = 0
+            while True:
+                yield from raw_samples([str(s.path) for s in self.slot_shards(epoch, slot, cycle)], self.spec)
+                cycle += 1
+
+        rng = random.Random(f"{self.seed}/{epoch}/{slot}/shuffle")
+        raws = shuffled(cycling(), self.shuffle_buffer, rng)
+        needed = self.steps * self.chunk
+        samples = (decode_sample(r, self.spec) for _, r in zip(range(needed), raws))
+        yield from chunks(samples, self.chunk, drop_last=True)
+
+
+def make_plan(shards, spec: SampleSpec, batch_size: int, world_size: int, workers: int, seed: int,
+              shuffle_buffer: int) -> TrainPlan:
+    slots = world_size * max(1, workers)
+    if len(shards) < slots:
+        raise UserError(
+            f"{len(shards)} shards cannot feed {world_size} ranks × {max(1, workers)} loader workers "
+            f"= {slots} slots: use fewer ranks or workers, or split the case into more shards"
+        )
+    if batch_size % slots:
+        raise UserError(f"batch size {batch_size} must be a multiple of ranks × workers = {slots}")
+    plan = TrainPlan(tuple(shards), spec, batch_size, slots, seed, shuffle_buffer)
+    if plan.n_samples == 0:
+        raise UserError(f"no frames kept from {len(shards)} shards (frame stride {spec.frame_stride})")
+    return plan
+
+
+class _Slots(torch.utils.data.IterableDataset):
+    def __init__(self, plan: TrainPlan, epoch: int, slots: list[int]):
+        self.plan, self.epoch, self.slots = plan, epoch, slots
+
+    def __iter__(self):
+        info = torch.utils.data.get_worker_info()
+        yield from self.plan.slot_stream(self.epoch, self.slots[0 if info is None else info.id])
+
+
+def _quiet_worker(_: int) -> None:
+    # Each loader worker decodes on one thread: the main process owns the cores for training.
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+def train_steps(plan: TrainPlan, epoch: int, rank: int, workers: int) -> Iterator[list[dict]]:
+    """Per optimiser step, this rank's chunks (one per worker, in worker order)."""
+    per_rank = max(1, workers)
+    slots = [rank * per_rank + w for w in range(per_rank)]
+    loader = torch.utils.data.DataLoader(
+        _Slots(plan, epoch, slots), batch_size=None, num_workers=workers,
+        worker_init_fn=_quiet_worker if workers else None, prefetch_factor=4 if workers else None,
+    )
+    # With batch_size=None the DataLoader takes items from its workers strictly in turn, and every
+    # slot yields the same number of chunks, so chunk i*per_rank + w comes from worker w.
+    it = iter(loader)
+    for _ in range(plan.steps):
+        yield [next(it) for _ in range(per_rank)]
+
+
+# --- evaluation: every sample once -------------------------------------------------------------
+class _EvalShards(torch.utils.data.IterableDataset):
+    def __init__(self, urls: list[str], spec: SampleSpec, batch_size: int):
+        self.urls, self.spec, self.batch_size = urls, spec, batch_size
+
+    def __iter__(self):
+        info = torch.utils.data.get_worker_info()
+        urls = self.urls if info is None else self.urls[info.id :: info.num_workers]
+        yield from chunks(decoded(urls, self.spec), self.batch_size, drop_last=False)
+
+
+def eval_batches(shards, spec: SampleSpec, batch_size: int, workers: int) -> Iterator[dict]:
+    urls = [str(s.path) for s in sorted(shards, key=lambda s: str(s.path))]
+    workers = min(workers, len(urls))
+    loader = torch.utils.data.DataLoader(
+        _EvalShards(urls, spec, batch_size), batch_size=None, num_workers=workers,
+        worker_init_fn=_quiet_worker if workers else None,
+    )
+    yield from loader

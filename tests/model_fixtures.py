@@ -1,0 +1,131 @@
+"""Tiny case folders for the trainer's tests, written directly as tar shards with the member names
+of mmcd_data/schema.py, so the loader and trainer tests do not depend on the curation pipeline.
+
+The label is visible in both modalities (a brake frame has a red image and a LiDAR cluster close
+ahead), so a small model can learn it in a few steps.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import tarfile
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mmcd_data import schema
+
+TINY_MODEL = {  # sizes small enough for CPU tests in seconds
+    "image_size": 32,
+    "rgb_feature_dim": 32,
+    "attention_heads": 2,
+    "aggregator_dim": 32,
+    "lidar_points": 64,
+    "keypoints": [32, 16],
+    "lidar_feature_dim": 32,
+    "mlp_hidden": 32,
+}
+
+
+def tiny_preset(path: Path, epochs: int = 2, batch_size: int = 4, workers: int = 0, **train) -> Path:
+    lines = ["[train]", f"epochs = {epochs}", f"batch_size = {batch_size}", "lr = 1e-3", f"workers = {workers}",
+             "shuffle_buffer = 8", "frame_stride = 1"]
+    lines += [f"{k} = {json.dumps(v)}" for k, v in train.items()]
+    lines += ["", "[kd]", "temperature = 3.0", "alpha = 0.5", "", "[model]"]
+    lines += [f"{k} = {json.dumps(v)}" for k, v in TINY_MODEL.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def jpeg(brake: int, seed: int, size: tuple[int, int] = (40, 30)) -> bytes:
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 60, (size[1], size[0], 3), dtype=np.uint8)
+    img[..., 2 if brake else 0] += 150  # BGR: red when braking, blue otherwise
+    ok, buf = cv2.imencode(".jpg", img)
+    assert ok
+    return buf.tobytes()
+
+
+def points(brake: int, seed: int, n: int = 80) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    centre = np.array([4.0, 0.0, 0.0]) if brake else np.array([40.0, 10.0, 0.0])
+    xyz = centre + rng.normal(0, 1.0, (n, 3))
+    return np.concatenate([xyz, rng.uniform(0, 1, (n, 1))], axis=1).astype(np.float32)
+
+
+def npy(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    return buf.getvalue()
+
+
+def pose(x: float, y: float = 0.0, yaw: float = 0.0) -> list[list[float]]:
+    c, s = np.cos(yaw), np.sin(yaw)
+    m = np.eye(4)
+    m[:2, :2] = [[c, -s], [s, c]]
+    m[:2, 3] = (x, y)
+    return m.tolist()
+
+
+def lidar_mount(z: float = 1.8) -> list[list[float]]:
+    m = np.eye(4)
+    m[2, 3] = z
+    return m.tolist()
+
+
+def sample(trial: str, scenario: str, frame: int, agents: tuple[str, ...], case: schema.Case, split: str,
+           corrupt_lidar: bool = False) -> dict[str, bytes]:
+    brake = int(frame % 3 == 0)
+    key = schema.sample_key(trial, frame)
+    mods = case.modalities(split)
+    kept = agents if not case.solo else (schema.EGO,)
+    out: dict[str, bytes] = {}
+    meta_agents = {}
+    for k, agent in enumerate(kept):
+        seed = zlib.crc32(f"{trial}/{frame}/{agent}".encode())
+        if schema.MODALITY_RGB in mods:
+            out[schema.member(schema.MEMBER_RGB, agent)] = jpeg(brake, seed)
+        if schema.MODALITY_LIDAR in mods:
+            data = npy(points(brake, seed))
+            out[schema.member(schema.MEMBER_LIDAR, agent)] = b"\x00garbage" if corrupt_lidar else data
+        meta_agents[agent] = {"pose": pose(10.0 * k + 0.5 * frame, 2.0 * k, 0.1 * k), "lidar_mount": lidar_mount(),
+                              "speed": 5.0, "distance_m": 10.0 * k}
+    meta = {"scenario": scenario, "trial_id": trial, "frame": frame, "t_ns": frame * 100_000_000,
+            "brake_raw": float(brake), "agents": meta_agents}
+    out[schema.MEMBER_META] = json.dumps(meta, sort_keys=True).encode()
+    out[schema.MEMBER_BRAKE] = str(brake).encode()
+    return {f"{key}.{name}": data for name, data in sorted(out.items())}
+
+
+def write_tar(path: Path, members: dict[str, bytes]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(path, "w", format=tarfile.USTAR_FORMAT) as tar:
+        for name, data in members.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            info.mtime = schema.SHARD_MTIME
+            tar.addfile(info, io.BytesIO(data))
+
+
+def write_case(root: Path, name: str = "C", scenarios: tuple[str, ...] = ("overtaking", "left_turn"),
+               trials: int = 2, frames: int = 6, agents: tuple[str, ...] = ("ego", "cav1", "cav2"),
+               per_shard: int = 3, corrupt_lidar: bool = False, config: bool = True) -> Path:
+    """cases/<name>/{train,test}/*.tar (+ config.json naming the case); returns the case folder."""
+    case = schema.case(name)
+    folder = root / "cases" / case.folder
+    for split in schema.SPLITS:
+        members: list[dict[str, bytes]] = []
+        for scenario in scenarios:
+            for t in range(trials):
+                index = t if split == "train" else t + trials
+                trial = schema.trial_id(scenario, index)
+                members += [sample(trial, scenario, f, agents, case, split, corrupt_lidar) for f in range(frames)]
+        for i in range(0, len(members), per_shard):
+            shard = {k: v for m in members[i : i + per_shard] for k, v in m.items()}
+            write_tar(folder / split / f"part-{i // per_shard:05d}.tar", shard)
+    if config:
+        (folder / schema.RESOLVED_CONFIG).write_text(json.dumps({"case": case.name, "solo": case.solo}))
+    return folder
