@@ -1,18 +1,64 @@
-"""Placeholder until its module lands; replaced by the owner of this file."""
+"""`mmcd-data split`, `verify`, `info`: thin wrappers over mmcd_data.split / verify / info."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
 
 import typer
 
-
-def split() -> None:
-    """Not built yet."""
-    raise typer.Exit(3)
+from cli.errors import UserError, one_line_errors
+from mmcd_data import schema
 
 
-def verify() -> None:
-    """Not built yet."""
-    raise typer.Exit(3)
+def split(
+    dataset: Path = typer.Argument(..., help="dataset folder made by `mmcd-data ingest`"),
+    case: list[str] = typer.Option([], "--case", help="case to build: A, B, C or D (repeatable)"),
+    solo: bool = typer.Option(False, "--solo", help="build the non-collaborative -solo variant (ego members only)"),
+    all_cases: bool = typer.Option(False, "--all", help="build all eight cases: A-D, collaborative and solo"),
+    seed: int = typer.Option(None, "--seed", help="split seed (default: the pinned one, or 0)"),
+    train: int = typer.Option(None, "--train", help="train trials per scenario (default: pinned, or 12)"),
+    test: int = typer.Option(None, "--test", help="test trials per scenario (default: pinned, or 12)"),
+    pin: Path = typer.Option(None, "--pin", help="split pin file to reuse or write (default DATASET/manifests/split.json)"),
+    repin: bool = typer.Option(False, "--repin", help="replace an existing pin with a fresh split"),
+    samples_per_shard: int = typer.Option(None, "--samples-per-shard", help="samples per case shard (default: as the dataset's)"),
+) -> None:
+    """Split by trial per scenario (seeded, stratified by braking, pinned) and build case folders."""
+    from mmcd_data.split import SplitConfig, run
+
+    with one_line_errors():
+        if all_cases and case:
+            raise UserError("--all builds every case; drop --case or --all")
+        folders = tuple(c.folder for c in schema.ALL_CASES) if all_cases else tuple(
+            schema.case(name, solo).folder for name in case
+        )
+        cfg = SplitConfig(dataset=dataset, cases=folders, seed=seed, train=train, test=test,
+                          pin=pin, repin=repin, samples_per_shard=samples_per_shard)
+        pinned = run(cfg)
+        for scenario, lists in pinned["scenarios"].items():
+            print(f"{scenario}: {len(lists['train'])} train, {len(lists['test'])} test, {len(lists['unused'])} unused trials")
+        print(f"split pinned in {cfg.pin_path}" + (f"; built {', '.join(folders)}" if folders else ""))
 
 
-def info() -> None:
-    """Not built yet."""
-    raise typer.Exit(3)
+def verify(dataset: Path = typer.Argument(..., help="dataset folder to check")) -> None:
+    """Re-hash shards, check tar structure, MCAP CRCs and case masks; exit 1 naming each problem."""
+    from mmcd_data.verify import verify as verify_dataset
+
+    with one_line_errors():
+        if not dataset.is_dir():
+            raise UserError(f"{dataset}: not a folder")
+        problems = verify_dataset(dataset)
+    for p in problems:
+        print(p, file=sys.stderr)
+    if problems:
+        print(f"{dataset}: {len(problems)} problem(s)", file=sys.stderr)
+        raise typer.Exit(1)
+    print(f"{dataset}: ok")
+
+
+def info(dataset: Path = typer.Argument(..., help="dataset folder to describe")) -> None:
+    """Print a table of what the dataset holds: per scenario and per case."""
+    from mmcd_data.info import InfoConfig, run
+
+    with one_line_errors():
+        run(InfoConfig(dataset=dataset))

@@ -10,9 +10,20 @@ non-collaborative setting) keeps only `ego.*` members, and its `meta.json` lists
 from __future__ import annotations
 
 import json
+import os
+import shutil
+from collections import defaultdict
 from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
 
-from mmcd_data import samples, schema
+from tqdm import tqdm
+
+from mmcd_data import card, manifest, samples, schema, shards
+from mmcd_data.atomic import write_json
+from mmcd_data.errors import DataError
+
+BUILDING = ".building"  # suffix of a case folder being built; never read by verify / info / the trainer
+REPLACED = ".replaced"  # suffix of the previous build while the new one is swapped in
 
 
 def member_modality(name: str) -> tuple[str | None, str | None]:
@@ -81,8 +92,133 @@ def mask_samples(stream: Iterable[Mapping], case: schema.Case, split: str) -> It
         yield mask_sample(s, case, split)
 
 
-def masked_row(row: Mapping, case: schema.Case, split: str) -> dict:
-    """The manifest row of a masked sample, before its new shard / offset / sizes are known."""
-    agents = [a for a in row["agents"] if not case.solo or a == schema.EGO]
-    modalities = sorted(m for m in row["modalities"] if m in case.modalities(split))
-    return {**row, "agents": agents, "modalities": modalities}
+# --- Physical build: cases/{case}/{train,test}/*.tar + manifest + card + config ----------------
+def read_samples(root: Path, rows: list[Mapping]) -> Iterator[dict]:
+    """The dataset samples of `rows`, in key order, read shard by shard with the safe reader."""
+    wanted = {r["key"] for r in rows}
+    order: dict[str, str] = {}
+    for r in sorted(rows, key=lambda r: r["key"]):
+        order.setdefault(r["shard"], r["key"])
+    seen = 0
+    for shard in sorted(order, key=order.get):
+        for sample in shards.iter_shard(root / shard):
+            if sample["__key__"] in wanted:
+                seen += 1
+                yield sample
+    if seen != len(wanted):
+        raise DataError(root / schema.MANIFEST, f"{len(wanted) - seen} sample(s) of the manifest are not in their shards; run `mmcd-data verify`")
+
+
+def shard_size_of(rows: list[Mapping]) -> int:
+    """Samples per shard of the dataset: the fullest of its shards."""
+    counts = defaultdict(int)
+    for r in rows:
+        counts[r["shard"]] += 1
+    return max(counts.values(), default=1)
+
+
+def case_rows(infos: list[shards.ShardInfo], rows: Mapping[str, Mapping], case: schema.Case, split: str) -> list[dict]:
+    """Manifest rows of the written case shards, paths relative to the case folder."""
+    out = []
+    for info in infos:
+        for entry in info.samples:
+            row = rows[entry.key]
+            out.append({
+                **row,
+                "agents": [a for a in row["agents"] if not case.solo or a == schema.EGO],
+                "modalities": samples.sample_modalities(dict.fromkeys(entry.sizes)),
+                "shard": f"{split}/{info.name}", "offset": entry.offset, "sizes": dict(entry.sizes),
+                "sha256": info.sha256,
+            })
+    return out
+
+
+def write_split(root: Path, out: Path, case: schema.Case, split: str, rows: list[Mapping], per_shard: int | None) -> list[dict]:
+    """One split of a case: per scenario, the masked samples into `{scenario}-{nnnnn}.tar`."""
+    by_scenario: dict[str, list[Mapping]] = defaultdict(list)
+    for r in rows:
+        by_scenario[r["scenario"]].append(r)
+    written = []
+    for scenario, group in sorted(by_scenario.items()):
+        size = per_shard or shard_size_of(group)
+        stream = tqdm(mask_samples(read_samples(root, group), case, split), total=len(group),
+                      desc=f"{case.folder} {split} {scenario}", unit="sample", disable=None, leave=False)
+        infos = shards.write_shards(stream, out / split, scenario, size)
+        written += case_rows(infos, {r["key"]: r for r in group}, case, split)
+    (out / split).mkdir(parents=True, exist_ok=True)
+    return written
+
+
+def trial_sides(pin: Mapping) -> dict[str, str]:
+    """trial_id → 'train' / 'test' / 'unused', from a split pin (mmcd_data.split)."""
+    return {t: side for lists in pin["scenarios"].values() for side, trials in lists.items()
+            if side in (*schema.SPLITS, "unused") for t in trials}
+
+
+def case_config(case: schema.Case, pin: Mapping, per_shard: int | None, extra: Mapping | None) -> dict:
+    """The resolved config saved beside the case (DESIGN §8); the trainer reads `case` from it."""
+    return {
+        "case": case.folder, "name": case.name, "solo": case.solo,
+        "modalities": {s: sorted(case.modalities(s)) for s in schema.SPLITS},
+        "samples_per_shard": per_shard,
+        "split": {"seed": pin["seed"], "train": pin["train"], "test": pin["test"],
+                  "scenarios": {sc: {s: lists[s] for s in schema.SPLITS} for sc, lists in pin["scenarios"].items()}},
+        **({"command": dict(extra)} if extra else {}),
+    }
+
+
+def build_case(dataset: str | os.PathLike, case: schema.Case, rows: list[Mapping], pin: Mapping,
+               samples_per_shard: int | None = None, config: Mapping | None = None) -> Path:
+    """Build `DATASET/cases/{case.folder}` from scratch in a hidden sibling, then swap it in, so a
+    rerun never mixes old and new shards and an interrupted one leaves the old folder intact."""
+    root = Path(dataset)
+    final = root / schema.CASES_DIR / case.folder
+    remove_stale(final)
+    tmp = final.with_name(f".{case.folder}.{os.getpid()}{BUILDING}")
+    sides = trial_sides(pin)
+    try:
+        written = []
+        for split in schema.SPLITS:
+            chosen = [r for r in rows if sides.get(r["trial_id"]) == split]
+            written += write_split(root, tmp, case, split, chosen, samples_per_shard)
+        manifest.write_manifest(written, tmp / schema.MANIFEST)
+        write_card(tmp, case, written, pin)
+        write_json(tmp / schema.RESOLVED_CONFIG, case_config(case, pin, samples_per_shard, config))
+        swap_in(tmp, final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return final
+
+
+def swap_in(new: Path, final: Path) -> None:
+    old = final.with_name(f".{final.name}.{os.getpid()}{REPLACED}")
+    if final.exists():
+        os.replace(final, old)
+    os.replace(new, final)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def remove_stale(final: Path) -> None:
+    """Leftovers of an interrupted build of this case (hidden `.building` / `.replaced` folders)."""
+    parent = final.parent
+    if not parent.is_dir():
+        return
+    for p in parent.glob(f".{final.name}.*"):
+        if p.is_dir() and p.name.endswith((BUILDING, REPLACED)):
+            shutil.rmtree(p)
+
+
+def write_card(folder: Path, case: schema.Case, rows: list[Mapping], pin: Mapping) -> None:
+    """The case's dataset card, from its own manifest rows (mmcd_data.card)."""
+    kept = {s: " + ".join(sorted(case.modalities(s))) for s in schema.SPLITS}
+    creation = {
+        "case": case.folder,
+        "source": "the parent dataset's shards, copied with the case mask applied (paper §IV-A)",
+        "modalities": f"train {kept['train']}, test {kept['test']}" + ("; ego members only (solo)" if case.solo else ""),
+        "split": f"by trial per scenario, seed {pin['seed']}, {pin['train']} train / {pin['test']} test trials, "
+                 "stratified by whether a trial contains braking",
+    }
+    splits = {s: [f"{s}/*.tar"] for s in schema.SPLITS}
+    card.write_card(folder, rows, title=f"mmcd case {case.folder}", creation=creation, splits=splits)

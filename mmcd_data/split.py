@@ -25,7 +25,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from mmcd_data import schema
+from mmcd_data import cases, manifest, schema
 from mmcd_data.atomic import write_json
 
 PIN_FORMAT = "mmcd.split/1"
@@ -56,6 +56,11 @@ class SplitConfig:
     @property
     def pin_path(self) -> Path:
         return Path(self.pin) if self.pin is not None else Path(self.dataset) / PIN_FILE
+
+    def as_record(self) -> dict:
+        """JSON-ready, for the resolved config saved with each case folder."""
+        return {k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
+                for k, v in asdict(self).items()}
 
 
 # --- Pure logic over manifest rows ---------------------------------------------------------------
@@ -142,11 +147,6 @@ def pin_mismatch(pin: Mapping, trials: Mapping[str, Mapping[str, bool]]) -> list
     return problems
 
 
-def trial_sides(pin: Mapping) -> dict[str, str]:
-    """trial_id → 'train' / 'test' / 'unused'."""
-    return {t: b for lists in pin["scenarios"].values() for b in BINS for t in lists.get(b, [])}
-
-
 # --- The pin file ------------------------------------------------------------------------------
 def read_pin(path: Path) -> dict:
     try:
@@ -186,13 +186,11 @@ def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
 
 def run(cfg: SplitConfig) -> dict:
     """Resolve the pin, then build every asked case folder; returns the pin."""
-    from mmcd_data import cases, manifest  # cases imports this module's config
-
     manifest_path = Path(cfg.dataset) / schema.MANIFEST
     if not manifest_path.exists():
         raise SplitError(f"{manifest_path}: no manifest; run `mmcd-data ingest` first")
     rows = manifest.read_manifest(manifest_path)
     pin = resolve_pin(cfg, rows)
     for name in cfg.cases:
-        cases.build_case(cfg.dataset, schema.case(name), rows, pin, cfg.samples_per_shard, config=asdict(cfg))
+        cases.build_case(cfg.dataset, schema.case(name), rows, pin, cfg.samples_per_shard, config=cfg.as_record())
     return pin

@@ -74,3 +74,113 @@ def test_an_unknown_member_is_an_error_not_a_silent_drop():
     s = {**sample(), "cav1.depth.png": b"x"}
     with pytest.raises(ValueError, match="unexpected sample member 'cav1.depth.png'"):
         cases.mask_sample(s, schema.case("A"), "train")
+
+
+# --- Physical case folders built from a dataset --------------------------------------------------
+from mmcd_data import manifest, shards  # noqa: E402
+from mmcd_data.split import SplitConfig, run  # noqa: E402
+from mmcd_data.verify import verify  # noqa: E402
+from split_fixtures import build_dataset  # noqa: E402
+
+TRIALS = {"overtaking": [True, False, True, False], "left_turn": [True, False]}
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    root = tmp_path / "ds"
+    build_dataset(root, TRIALS, agents=("ego", "cav1", "cav2"))
+    return root
+
+
+def members_of(folder: Path) -> dict[str, set[str]]:
+    """split → every member suffix found in the split's shards."""
+    out = {}
+    for split in schema.SPLITS:
+        out[split] = {n for t in sorted((folder / split).glob("*.tar")) for s in shards.iter_shard(t)
+                      for n in s if not n.startswith("__")}
+    return out
+
+
+def tree_bytes(folder: Path) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_all_builds_eight_case_folders_each_with_manifest_card_and_config(dataset):
+    run(SplitConfig(dataset=dataset, cases=tuple(c.folder for c in schema.ALL_CASES), train=1, test=1))
+    folders = sorted(p.name for p in (dataset / schema.CASES_DIR).iterdir())
+    assert folders == sorted(c.folder for c in schema.ALL_CASES) and len(folders) == 8
+    for c in schema.ALL_CASES:
+        folder = dataset / schema.CASES_DIR / c.folder
+        rows = manifest.read_manifest(folder / schema.MANIFEST)
+        card = (folder / schema.DATASET_CARD).read_text()
+        assert card.startswith("---\n") and f"mmcd case {c.folder}" in card and "train/*.tar" in card
+        assert json.loads((folder / schema.RESOLVED_CONFIG).read_text())["case"] == c.folder
+        # 1 train + 1 test trial of each scenario, 3 frames each.
+        assert {s: sum(r["shard"].startswith(f"{s}/") for r in rows) for s in schema.SPLITS} == {"train": 6, "test": 6}
+    assert verify(dataset) == []
+
+
+def test_case_d_test_shards_physically_lack_lidar(dataset):
+    run(SplitConfig(dataset=dataset, cases=("D",), train=1, test=1))
+    found = members_of(dataset / schema.CASES_DIR / "D")
+    assert not any(n.endswith(schema.LIDAR_SUFFIX) for n in found["test"])
+    assert {"ego.lidar.npy", "cav1.lidar.npy", "cav2.lidar.npy", "ego.rgb.jpg"} <= found["train"]
+    raw = b"".join(p.read_bytes() for p in (dataset / schema.CASES_DIR / "D" / "test").glob("*.tar"))
+    assert schema.LIDAR_SUFFIX.encode() not in raw and b"\x93NUMPY" not in raw
+    rows = manifest.read_manifest(dataset / schema.CASES_DIR / "D" / schema.MANIFEST)
+    assert {tuple(r["modalities"]) for r in rows if r["shard"].startswith("test/")} == {("rgb",)}
+
+
+def test_solo_cases_hold_only_ego_members_and_meta(dataset):
+    run(SplitConfig(dataset=dataset, cases=("C-solo",), train=1, test=1))
+    folder = dataset / schema.CASES_DIR / "C-solo"
+    for split in schema.SPLITS:
+        for t in (folder / split).glob("*.tar"):
+            for s in shards.iter_shard(t):
+                names = {n for n in s if not n.startswith("__")}
+                assert names == {"ego.rgb.jpg", "ego.lidar.npy", schema.MEMBER_META, schema.MEMBER_BRAKE}
+                assert list(json.loads(s[schema.MEMBER_META])["agents"]) == ["ego"]
+    rows = manifest.read_manifest(folder / schema.MANIFEST)
+    assert {tuple(r["agents"]) for r in rows} == {("ego",)}
+
+
+def test_case_samples_are_the_dataset_bytes_of_the_kept_members(dataset):
+    run(SplitConfig(dataset=dataset, cases=("A",), train=1, test=1, pin=dataset.parent / "pin.json"))
+    source = {s["__key__"]: s for t in sorted((dataset / schema.SHARDS_DIR).glob("*.tar")) for s in shards.iter_shard(t)}
+    copied = 0
+    for t in sorted((dataset / schema.CASES_DIR / "A").rglob("*.tar")):
+        for s in shards.iter_shard(t):
+            for name, data in s.items():
+                if name.endswith(schema.RGB_SUFFIX) or name == schema.MEMBER_BRAKE:
+                    assert data == source[s["__key__"]][name]
+                    copied += 1
+    assert copied > 0
+
+
+def test_rerun_is_byte_identical_without_duplicates(dataset):
+    cfg = SplitConfig(dataset=dataset, cases=("D", "B-solo"), train=1, test=1)
+    run(cfg)
+    first = {c: tree_bytes(dataset / schema.CASES_DIR / c) for c in cfg.cases}
+    run(cfg)
+    assert {c: tree_bytes(dataset / schema.CASES_DIR / c) for c in cfg.cases} == first
+    assert sorted(p.name for p in (dataset / schema.CASES_DIR).iterdir()) == ["B-solo", "D"]
+
+
+def test_an_interrupted_build_keeps_the_previous_case_folder(dataset, monkeypatch):
+    cfg = SplitConfig(dataset=dataset, cases=("A",), train=1, test=1)
+    run(cfg)
+    before = tree_bytes(dataset / schema.CASES_DIR / "A")
+    calls = []
+
+    def failing(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    real = shards.write_shards
+    monkeypatch.setattr(shards, "write_shards", failing)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg)
+    assert tree_bytes(dataset / schema.CASES_DIR / "A") == before
+    assert [p.name for p in (dataset / schema.CASES_DIR).iterdir()] == ["A"]

@@ -1,0 +1,202 @@
+"""`mmcd-data verify DATASET`: every check a trainer needs before trusting a dataset (DESIGN §4, §7).
+
+- every shard re-hashed against the sha256 the manifest holds, and its tar structure read
+  member by member: regular files only, safe member names, each sample's members contiguous,
+  each manifest key present exactly once, sizes and offsets as the manifest says;
+- every trial MCAP read with CRCs on and its summary compared with a full scan
+  (`mcap_check.check_mcap`);
+- every case folder obeys its mask (paper §IV-A): no member of a masked modality, a `-solo` case
+  only `ego.*` members and a `meta.json` that lists only the ego, and no trial on both sides.
+
+Problems are returned as one line each, naming the file; an empty list means the dataset is sound.
+"""
+
+from __future__ import annotations
+
+import json
+import tarfile
+from collections import Counter, defaultdict
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+
+from mmcd_data import cases, manifest, schema, shards
+from mmcd_data.mcap_check import check_mcap
+
+
+def scan_tar(path: Path) -> Iterator[tuple[str, str, int, int, bytes | None]]:
+    """(key, member, header offset, size, data-or-None) per tar member; raises on bad structure.
+
+    Data is read only where a check needs it: meta.json (the solo check) and `.npy` members,
+    whose headers must not ask for pickled objects (DESIGN §7).
+    """
+    with tarfile.open(path, mode="r:") as tar:
+        for info in tar:
+            if not info.isreg():
+                raise ValueError(f"member {info.name!r} is not a regular file")
+            shards.check_member_name(info.name)
+            key, name = shards.split_member(info.name)
+            data = None
+            if name == schema.MEMBER_META or name.endswith(schema.LIDAR_SUFFIX):
+                data = tar.extractfile(info).read()
+            if name.endswith(schema.LIDAR_SUFFIX) and (bad := shards.npy_problem(data)):
+                raise ValueError(f"member {info.name!r} is {bad}")
+            yield key, name, info.offset, info.size, data if name == schema.MEMBER_META else None
+
+
+def check_shard(path: Path, rows: list[Mapping], label: str) -> tuple[list[str], dict[str, dict]]:
+    """Problems of one shard against its manifest rows, and what was found: key → {members, offset, meta}."""
+    problems: list[str] = []
+    digests = {r["sha256"] for r in rows}
+    if len(digests) > 1:
+        problems.append(f"{label}: manifest rows disagree on the shard's sha256")
+    if (digest := shards.file_digest(path)[0]) not in digests:
+        problems.append(f"{label}: sha256 {digest[:12]}… does not match the manifest's {sorted(digests)[0][:12]}…")
+    found: dict[str, dict] = {}
+    last = None
+    try:
+        for key, name, offset, size, data in scan_tar(path):
+            if key != last and key in found:
+                problems.append(f"{label}: sample {key} appears more than once")
+            sample = found.setdefault(key, {"members": {}, "offset": offset, "meta": None})
+            if name in sample["members"]:
+                problems.append(f"{label}: sample {key} has member {name} twice")
+            sample["members"][name] = size
+            sample["meta"] = data if data is not None else sample["meta"]
+            last = key
+    except (tarfile.TarError, ValueError, OSError, EOFError) as e:
+        problems.append(f"{label}: bad tar structure: {e}")
+    problems += _compare_rows(found, rows, label)
+    return problems, found
+
+
+def _compare_rows(found: Mapping[str, dict], rows: list[Mapping], label: str) -> list[str]:
+    problems = []
+    by_key = {r["key"]: r for r in rows}
+    if missing := sorted(set(by_key) - set(found)):
+        problems.append(f"{label}: {len(missing)} manifest sample(s) missing, first {missing[0]}")
+    if extra := sorted(set(found) - set(by_key)):
+        problems.append(f"{label}: {len(extra)} sample(s) not in the manifest, first {extra[0]}")
+    for key in sorted(set(by_key) & set(found)):
+        row, got = by_key[key], found[key]
+        if dict(row["sizes"]) != got["members"]:
+            problems.append(f"{label}: sample {key} members/sizes differ from the manifest")
+        if int(row["offset"]) != got["offset"]:
+            problems.append(f"{label}: sample {key} at offset {got['offset']}, manifest says {row['offset']}")
+    return problems
+
+
+def check_shards(folder: Path, rows: list[Mapping], shard_dirs: tuple[str, ...]) -> tuple[list[str], dict[str, dict]]:
+    """All shards a manifest names (paths relative to `folder`, which holds the manifest), plus
+    any `.tar` in `shard_dirs` that it does not name. Returns problems and, per shard, what was found."""
+    problems: list[str] = []
+    label = _label(folder)
+    if dup := sorted(k for k, n in Counter(r["key"] for r in rows).items() if n > 1):
+        problems.append(f"{label}/{schema.MANIFEST}: lists {len(dup)} key(s) more than once, first {dup[0]}")
+    by_shard: dict[str, list[Mapping]] = defaultdict(list)
+    for r in rows:
+        by_shard[r["shard"]].append(r)
+    found: dict[str, dict] = {}
+    for shard, shard_rows in sorted(by_shard.items()):
+        path = folder / shard
+        if shard.startswith("/") or ".." in shard.split("/"):
+            problems.append(f"{label}/{schema.MANIFEST}: shard path {shard!r} leaves the folder")
+            continue
+        if not path.is_file():
+            problems.append(f"{label}/{shard}: shard named in the manifest is missing")
+            continue
+        shard_problems, found[shard] = check_shard(path, shard_rows, f"{label}/{shard}")
+        problems += shard_problems
+    on_disk = {p.relative_to(folder).as_posix() for d in shard_dirs for p in (folder / d).glob("*.tar")}
+    for stray in sorted(on_disk - set(by_shard)):
+        problems.append(f"{label}/{stray}: shard not in the manifest")
+    return problems, found
+
+
+def _label(folder: Path) -> str:
+    """How problems name a folder: the dataset as given, a case as cases/NAME."""
+    return f"{schema.CASES_DIR}/{folder.name}" if folder.parent.name == schema.CASES_DIR else str(folder)
+
+
+def check_trials(root: Path, rows: list[Mapping]) -> list[str]:
+    problems = []
+    folder = root / schema.TRIALS_DIR
+    named = {r["trial_id"] for r in rows}
+    on_disk = {p.stem: p for p in sorted(folder.glob("*.mcap"))} if folder.is_dir() else {}
+    for tid in sorted(named - set(on_disk)):
+        problems.append(f"{folder / schema.TRIAL_FILE.format(trial_id=tid)}: trial of the manifest is missing")
+    for tid, path in on_disk.items():
+        problems += check_mcap(path)
+        if tid not in named:
+            problems.append(f"{path}: trial has no sample in the manifest")
+    return problems
+
+
+def _read_rows(path: Path) -> tuple[list[Mapping] | None, list[str]]:
+    if not path.is_file():
+        return None, [f"{path}: missing"]
+    try:
+        return manifest.read_manifest(path), []
+    except (ValueError, OSError) as e:
+        return None, [f"{path}: unreadable manifest: {e}"]
+
+
+def check_case(folder: Path, dataset_keys: set[str]) -> list[str]:
+    """One case folder: its shards, its mask, its train/test disjointness."""
+    label = _label(folder)
+    try:
+        case = schema.case(folder.name)
+    except ValueError as e:
+        return [f"{label}: {e}"]
+    rows, problems = _read_rows(folder / schema.MANIFEST)
+    if rows is None:
+        return problems
+    shard_problems, found = check_shards(folder, rows, schema.SPLITS)
+    problems += shard_problems
+    for shard, samples in found.items():
+        split = shard.split("/", 1)[0]
+        if split not in schema.SPLITS:
+            problems.append(f"{label}/{shard}: shard outside {'/'.join(schema.SPLITS)}")
+            continue
+        problems += _check_mask(case, split, samples, f"{label}/{shard}")
+    if stray := sorted({r["key"] for r in rows} - dataset_keys):
+        problems.append(f"{label}: {len(stray)} sample(s) not in the dataset's manifest, first {stray[0]}")
+    sides: dict[str, set[str]] = defaultdict(set)
+    for r in rows:
+        sides[r["trial_id"]].add(r["shard"].split("/", 1)[0])
+    if both := sorted(t for t, s in sides.items() if len(s) > 1):
+        problems.append(f"{label}: trial(s) in both train and test: {', '.join(both)}")
+    return problems
+
+
+def _check_mask(case: schema.Case, split: str, samples: Mapping[str, dict], label: str) -> list[str]:
+    problems = []
+    for key, sample in samples.items():
+        for name in sample["members"]:
+            try:
+                allowed = cases.member_allowed(name, case, split)
+            except ValueError as e:
+                problems.append(f"{label}: sample {key}: {e}")
+                continue
+            if not allowed:
+                problems.append(f"{label}: sample {key} carries {name}, masked in case {case.folder} {split}")
+        if case.solo and sample["meta"] is not None:
+            agents = json.loads(sample["meta"]).get("agents", {})
+            if others := sorted(a for a in agents if a != schema.EGO):
+                problems.append(f"{label}: sample {key} meta.json lists {', '.join(others)} in a solo case")
+    return problems
+
+
+def verify(dataset_dir: str | Path) -> list[str]:
+    """Every problem of the dataset at `dataset_dir`, one line each; [] when it is sound."""
+    root = Path(dataset_dir)
+    rows, problems = _read_rows(root / schema.MANIFEST)
+    if rows is None:
+        return problems
+    problems += check_shards(root, rows, (schema.SHARDS_DIR,))[0]
+    problems += check_trials(root, rows)
+    keys = {r["key"] for r in rows}
+    cases_dir = root / schema.CASES_DIR
+    if cases_dir.is_dir():
+        for folder in sorted(p for p in cases_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
+            problems += check_case(folder, keys)
+    return problems
