@@ -80,18 +80,35 @@ def _rng(seed: int, scenario: str, stratum: str) -> random.Random:
     return random.Random(int.from_bytes(digest[:8], "little"))
 
 
-def _largest_remainder(count: int, capacities: list[int]) -> list[int]:
+def _largest_remainder(count: int, capacities: list[int], rng: random.Random) -> list[int]:
     """Share `count` items among bins in proportion to their capacities (Hamilton's method).
 
-    Each share is ≤ its bin's capacity because count ≤ sum(capacities); ties go to the earlier
-    bin (train before test), so the result is deterministic.
+    Each share is ≤ its bin's capacity because count ≤ sum(capacities). Ties are broken in a
+    seeded order, not always towards train, so over many scenarios neither side is favoured.
     """
     total = sum(capacities)
     quotas = [count * c / total if total else 0.0 for c in capacities]
     shares = [int(q) for q in quotas]
-    order = sorted(range(len(capacities)), key=lambda i: (-(quotas[i] - shares[i]), i))
+    tie = rng.sample(range(len(capacities)), len(capacities))
+    order = sorted(range(len(capacities)), key=lambda i: (-(quotas[i] - shares[i]), tie.index(i)))
     for i in order[: count - sum(shares)]:
         shares[i] += 1
+    return shares
+
+
+def _both_sides_brake(shares: list[int], capacities: list[int]) -> list[int]:
+    """With two or more braking trials, train and test each get one: a test side without brake
+    frames cannot measure ADR (recall of brake frames, paper §IV), a train side cannot learn it.
+    The trial is taken from the unused bin first, else from the other side's surplus."""
+    shares = list(shares)
+    if sum(shares) < 2:
+        return shares
+    for side, other in ((0, 1), (1, 0)):
+        if shares[side] == 0 and capacities[side] > 0:
+            donor = 2 if shares[2] > 0 else other if shares[other] > 1 else None
+            if donor is not None:
+                shares[donor] -= 1
+                shares[side] += 1
     return shares
 
 
@@ -108,7 +125,8 @@ def split_scenario(scenario: str, trials: Mapping[str, bool], n_train: int, n_te
     capacities = [n_train, n_test, len(trials) - n_train - n_test]
     braking = [t for t, b in trials.items() if b]
     steady = [t for t, b in trials.items() if not b]
-    shares_braking = _largest_remainder(len(braking), capacities)
+    proportional = _largest_remainder(len(braking), capacities, _rng(seed, scenario, "ties"))
+    shares_braking = _both_sides_brake(proportional, capacities)
     shares_steady = [c - s for c, s in zip(capacities, shares_braking)]
     chosen: dict[str, list[str]] = {b: [] for b in BINS}
     for name, stratum, shares in (("braking", braking, shares_braking), ("steady", steady, shares_steady)):

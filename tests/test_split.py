@@ -62,6 +62,21 @@ def test_two_trials_split_one_one():
     assert len(lists["train"]) == len(lists["test"]) == 1
 
 
+def test_ties_do_not_always_favour_train():
+    # One braking and one steady trial split 1/1: which side brakes is a seeded coin, not fixed.
+    sides = {tuple(split.split_scenario(f"s{i}", {"a": True, "b": False}, 1, 1, seed=0)["test"]) for i in range(20)}
+    assert sides == {("a",), ("b",)}
+
+
+def test_with_two_braking_trials_both_sides_get_one():
+    # 2 braking of 8, 1/1 split: the proportional share would leave a side (or both) without any.
+    for seed in range(10):
+        flags = scenario_trials("left_turn", 8, 2)
+        lists = split.split_scenario("left_turn", flags, 1, 1, seed=seed)
+        assert [sum(flags[t] for t in lists[b]) for b in ("train", "test")] == [1, 1]
+        assert len(lists["unused"]) == 6
+
+
 def test_fewer_trials_than_asked_is_a_clear_error():
     with pytest.raises(SplitError, match=r"'overtaking' has 10 trials, fewer than the 12 train \+ 12 test"):
         split.split_scenario("overtaking", scenario_trials("overtaking", 10, 2), 12, 12, seed=0)
@@ -114,3 +129,29 @@ def test_a_file_that_is_not_a_pin_is_refused(tmp_path):
     bad.write_text("{not json")
     with pytest.raises(SplitError, match="not a valid split pin"):
         split.read_pin(bad)
+
+
+def test_split_cli_pins_reuses_and_refuses_a_silent_change(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.data import app
+    from split_fixtures import build_dataset
+
+    build_dataset(tmp_path, {"overtaking": [True, False, True, False]})
+    runner = CliRunner()
+    first = runner.invoke(app, ["split", str(tmp_path), "--case", "A", "--train", "2", "--test", "2", "--seed", "3"])
+    assert first.exit_code == 0, first.output
+    assert "overtaking: 2 train, 2 test, 0 unused trials" in first.output
+    pinned = (tmp_path / split.PIN_FILE).read_bytes()
+    again = runner.invoke(app, ["split", str(tmp_path), "--case", "B", "--solo"])  # follows the pin
+    assert again.exit_code == 0 and (tmp_path / "cases" / "B-solo").is_dir()
+    changed = runner.invoke(app, ["split", str(tmp_path), "--case", "A", "--seed", "4"])
+    assert changed.exit_code == 2 and "seed 4 (pinned 3)" in changed.output
+    assert (tmp_path / split.PIN_FILE).read_bytes() == pinned
+    both = runner.invoke(app, ["split", str(tmp_path), "--case", "A", "--all"])
+    assert both.exit_code == 2 and "drop --case or --all" in both.output
+    unknown = runner.invoke(app, ["split", str(tmp_path), "--case", "E"])
+    assert unknown.exit_code == 2 and "unknown case 'E'" in unknown.output
+    too_many = runner.invoke(app, ["split", str(tmp_path), "--train", "3", "--test", "3", "--repin"])
+    assert too_many.exit_code == 2 and "fewer than the 3 train + 3 test" in too_many.output
+    assert (tmp_path / split.PIN_FILE).read_bytes() == pinned

@@ -1,0 +1,117 @@
+"""`mmcd-data info DATASET`: a table of what a dataset holds, read from its manifests only.
+
+Per scenario: trials, frames, share of brake frames, mean agents per frame and sample bytes;
+then each case folder present with its train / test sizes. Nothing is re-hashed here: that is
+`mmcd-data verify`.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+from mmcd_data import manifest, schema
+
+
+@dataclass(frozen=True)
+class InfoConfig:
+    dataset: Path
+
+
+def scenario_rows(rows: Iterable[Mapping]) -> list[dict]:
+    """One summary per scenario, plus a final 'all' line."""
+    groups: dict[str, list[Mapping]] = defaultdict(list)
+    for r in rows:
+        groups[r["scenario"]].append(r)
+    out = [_summarise(name, group) for name, group in sorted(groups.items())]
+    if len(out) != 1:
+        out.append(_summarise("all", [r for g in groups.values() for r in g]))
+    return out
+
+
+def _summarise(name: str, rows: list[Mapping]) -> dict:
+    frames = len(rows)
+    return {
+        "scenario": name,
+        "trials": len({r["trial_id"] for r in rows}),
+        "frames": frames,
+        "brake_share": sum(int(r["brake"]) for r in rows) / frames if frames else 0.0,
+        "agents_per_frame": sum(len(r["agents"]) for r in rows) / frames if frames else 0.0,
+        "bytes": sum(sum(dict(r["sizes"]).values()) for r in rows),
+    }
+
+
+def case_rows(root: Path) -> list[dict]:
+    """Per case folder under cases/: trials, frames and bytes of each split."""
+    folder = root / schema.CASES_DIR
+    out = []
+    for case_dir in sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")) if folder.is_dir() else []:
+        path = case_dir / schema.MANIFEST
+        if not path.is_file():
+            out.append({"case": case_dir.name, "missing": True})
+            continue
+        by_split: dict[str, list[Mapping]] = defaultdict(list)
+        for r in manifest.read_manifest(path):
+            by_split[r["shard"].split("/", 1)[0]].append(r)
+        line: dict = {"case": case_dir.name}
+        for split in schema.SPLITS:
+            rows = by_split.get(split, [])
+            line[split] = {
+                "trials": len({r["trial_id"] for r in rows}),
+                "frames": len(rows),
+                "bytes": sum(sum(dict(r["sizes"]).values()) for r in rows),
+            }
+        out.append(line)
+    return out
+
+
+def human_bytes(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n} B"
+
+
+def _table(header: list[str], lines: list[list[str]]) -> str:
+    widths = [max(len(h), *(len(l[i]) for l in lines)) if lines else len(h) for i, h in enumerate(header)]
+
+    def fmt(cells: list[str]) -> str:  # first column left-aligned, numbers right-aligned
+        return "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+    return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *(fmt(l) for l in lines)])
+
+
+def format_info(root: Path, scenarios: list[dict], case_lines: list[dict]) -> str:
+    text = [f"dataset {root}", ""]
+    text.append(_table(
+        ["scenario", "trials", "frames", "brake", "agents/frame", "bytes"],
+        [[s["scenario"], str(s["trials"]), str(s["frames"]), f"{s['brake_share']:.1%}",
+          f"{s['agents_per_frame']:.2f}", human_bytes(s["bytes"])] for s in scenarios],
+    ))
+    text.append("")
+    if not case_lines:
+        text.append("cases: none built (mmcd-data split DATASET --case A|B|C|D [--solo] | --all)")
+        return "\n".join(text)
+    lines = []
+    for c in case_lines:
+        if c.get("missing"):
+            lines.append([c["case"], "no manifest", "", "", ""])
+            continue
+        tr, te = c["train"], c["test"]
+        lines.append([c["case"], f"{tr['trials']} / {te['trials']}", f"{tr['frames']} / {te['frames']}",
+                      human_bytes(tr["bytes"]), human_bytes(te["bytes"])])
+    text.append(_table(["case", "trials train/test", "frames train/test", "train bytes", "test bytes"], lines))
+    return "\n".join(text)
+
+
+def run(cfg: InfoConfig) -> str:
+    root = Path(cfg.dataset)
+    path = root / schema.MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no manifest; is {root} a dataset made by `mmcd-data ingest`?")
+    text = format_info(root, scenario_rows(manifest.read_manifest(path)), case_rows(root))
+    print(text)
+    return text
