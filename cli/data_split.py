@@ -19,9 +19,10 @@ def split(
     seed: int = typer.Option(None, "--seed", help="split seed (default: the pinned one, or 0)"),
     train: int = typer.Option(None, "--train", help="train trials per scenario (default: pinned, or 12)"),
     test: int = typer.Option(None, "--test", help="test trials per scenario (default: pinned, or 12)"),
-    pin: Path = typer.Option(None, "--pin", help="split pin file to reuse or write (default DATASET/manifests/split.json)"),
+    pin: Path = typer.Option(None, "--pin", help="split pin to reuse or write (default DATASET/manifests/split.json)"),
     repin: bool = typer.Option(False, "--repin", help="replace an existing pin with a fresh split"),
-    samples_per_shard: int = typer.Option(None, "--samples-per-shard", help="samples per case shard (default: as the dataset's)"),
+    samples_per_shard: int = typer.Option(None, "--samples-per-shard",
+                                          help="samples per case shard (default: as in the dataset's shards)"),
 ) -> None:
     """Split by trial per scenario (seeded, stratified by braking, pinned) and build case folders."""
     from mmcd_data.split import SplitConfig, run
@@ -36,7 +37,8 @@ def split(
                           pin=pin, repin=repin, samples_per_shard=samples_per_shard)
         pinned = run(cfg)
         for scenario, lists in pinned["scenarios"].items():
-            print(f"{scenario}: {len(lists['train'])} train, {len(lists['test'])} test, {len(lists['unused'])} unused trials")
+            counts = ", ".join(f"{len(lists[side])} {side}" for side in ("train", "test", "unused"))
+            print(f"{scenario}: {counts} trials")
         print(f"split pinned in {cfg.pin_path}" + (f"; built {', '.join(folders)}" if folders else ""))
 
 

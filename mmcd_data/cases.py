@@ -106,7 +106,8 @@ def read_samples(root: Path, rows: list[Mapping]) -> Iterator[dict]:
                 seen += 1
                 yield sample
     if seen != len(wanted):
-        raise DataError(root / schema.MANIFEST, f"{len(wanted) - seen} sample(s) of the manifest are not in their shards; run `mmcd-data verify`")
+        missing = len(wanted) - seen
+        raise DataError(root / schema.MANIFEST, f"{missing} sample(s) are not in their shards; run `mmcd-data verify`")
 
 
 def shard_size_of(rows: list[Mapping]) -> int:
@@ -133,7 +134,8 @@ def case_rows(infos: list[shards.ShardInfo], rows: Mapping[str, Mapping], case: 
     return out
 
 
-def write_split(root: Path, out: Path, case: schema.Case, split: str, rows: list[Mapping], per_shard: int | None) -> list[dict]:
+def write_split(root: Path, out: Path, case: schema.Case, split: str, rows: list[Mapping],
+                per_shard: int | None) -> list[dict]:
     """One split of a case: per scenario, the masked samples into `{scenario}-{nnnnn}.tar`."""
     by_scenario: dict[str, list[Mapping]] = defaultdict(list)
     for r in rows:

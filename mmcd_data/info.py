@@ -47,7 +47,8 @@ def case_rows(root: Path) -> list[dict]:
     """Per case folder under cases/: trials, frames and bytes of each split."""
     folder = root / schema.CASES_DIR
     out = []
-    for case_dir in sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")) if folder.is_dir() else []:
+    found = sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")) if folder.is_dir() else []
+    for case_dir in found:
         path = case_dir / schema.MANIFEST
         if not path.is_file():
             out.append({"case": case_dir.name, "missing": True})
