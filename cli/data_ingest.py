@@ -1,8 +1,39 @@
-"""Placeholder until its module lands; replaced by the owner of this file."""
+"""`mmcd-data ingest`: thin wrapper over mmcd_data.ingest.run."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+from cli.errors import one_line_errors
+from mmcd_data import schema
+from mmcd_data.ingest import IngestConfig, run
 
-def ingest() -> None:
-    """Not built yet."""
-    raise typer.Exit(3)
+
+def ingest(
+    src: list[Path] = typer.Argument(..., help="MCAP trials, rosbag2 folders, ROS 2 .mcap files or COOPERNAUT folders"),
+    out: Path = typer.Option(..., "--out", help="dataset folder (created; rerunning into it resumes)"),
+    fmt: str | None = typer.Option(None, "--format", help="force a source format instead of detecting it"),
+    topic_map: Path | None = typer.Option(None, "--topic-map", help="TOML overriding the ROS 2 topic map, ego role, brake threshold"),
+    workers: int = typer.Option(1, "--workers", min=1, help="processes for parallel trials"),
+    max_points: int = typer.Option(8192, "--max-points", help="LiDAR budget per scan; 0 keeps every point"),
+    comm_range: float = typer.Option(schema.DEFAULT_COMM_RANGE_M, "--comm-range", help="collaborators beyond this many metres from the ego are dropped"),
+    brake_threshold: float = typer.Option(schema.DEFAULT_BRAKE_THRESHOLD, "--brake-threshold", help="brake_raw ≥ this → label 1"),
+    samples_per_shard: int = typer.Option(100, "--samples-per-shard", min=1),
+    min_shards: int = typer.Option(8, "--min-shards", min=1, help="per scenario, so every rank × worker gets a shard"),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+) -> None:
+    """Synchronise recorded trials and write the dataset: trials/, shards/, manifest, quarantine, card."""
+    with one_line_errors():
+        if max_points < 0 or comm_range <= 0:
+            raise ValueError("--max-points must be ≥ 0 and --comm-range > 0")
+        cfg = IngestConfig(
+            sources=tuple(str(p) for p in src), out=str(out), fmt=fmt,
+            topic_map=str(topic_map) if topic_map else None, workers=workers,
+            max_points=max_points or None, comm_range_m=comm_range, brake_threshold=brake_threshold,
+            samples_per_shard=samples_per_shard, min_shards=min_shards, progress=progress,
+        )
+        report = run(cfg)
+        print(f"{out}: {len(report.trials)} trials ({len(report.built)} built, {len(report.skipped)} unchanged), "
+              f"{report.samples} samples in {report.shards} shards, {len(report.quarantine)} quarantine entries")

@@ -8,8 +8,9 @@ in key order with fixed settings, so the same rows give the same file.
 
 from __future__ import annotations
 
+import json
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import pyarrow as pa
@@ -17,6 +18,7 @@ import pyarrow.parquet as pq
 
 from mmcd_data import schema
 from mmcd_data.atomic import atomic_path
+from mmcd_data.samples import sample_agents, sample_modalities
 
 MANIFEST_SCHEMA = pa.schema([
     ("key", pa.string()),
@@ -62,3 +64,11 @@ def read_manifest(path: str | os.PathLike) -> list[dict[str, Any]]:
     for r in rows:
         r["sizes"] = dict(r["sizes"])
     return rows
+
+
+def sample_row(sample: Mapping[str, Any]) -> dict[str, Any]:
+    """The manifest facts a sample carries itself; the writer adds shard, offset, sizes, sha256."""
+    meta = json.loads(sample[schema.MEMBER_META])
+    return {"key": sample["__key__"], "trial_id": meta["trial_id"], "scenario": meta["scenario"],
+            "frame": int(meta["frame"]), "t_ns": int(meta["t_ns"]), "brake": int(sample[schema.MEMBER_BRAKE]),
+            "agents": sample_agents(sample), "modalities": sample_modalities(sample)}

@@ -1,0 +1,262 @@
+"""The dataset card `README.md` (DESIGN §4): Hugging Face YAML front matter and the sections
+Structure, Fields, Splits, Creation, Limitations, every figure computed from the manifest rows.
+
+General on purpose: ingest writes the root card, split writes one per case folder. `splits`
+maps a split name to shard path globs relative to the card's folder; rows fall in a split by
+their `shard` column. `creation` is rendered as given (settings that made the data), except
+`hazard_visibility`, a per-scenario table of the ground-truth visibility counts where the source
+has them, and `license`.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import os
+from collections import Counter, defaultdict
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mmcd_data import schema
+from mmcd_data.atomic import write_text
+from mmcd_data.trial import Trial
+
+DEFAULT_LICENSE = "apache-2.0"
+UNSPLIT = "full"  # the root dataset is not split; `mmcd-data split` writes train/test case folders
+
+
+def hazard_counts(trial: Trial) -> dict[str, int]:
+    """Over brake frames with ground-truth visibility: how often the ego sees the hazard actor not
+    at all, and how often a collaborator in range has more LiDAR returns on it than the ego."""
+    out = {"brake_frames": 0, "ego_blind": 0, "collab_sees_more": 0}
+    for f in trial.frames:
+        seen = (f.hazard or {}).get("agents") or {}
+        if not f.action["brake"] or schema.EGO not in seen:
+            continue
+        ego = seen[schema.EGO]
+        out["brake_frames"] += 1
+        out["ego_blind"] += int(not ego.get("lidar_returns") and not ego.get("pixels"))
+        out["collab_sees_more"] += int(any(seen[a].get("lidar_returns", 0) > ego.get("lidar_returns", 0)
+                                           for a in f.agents if a != schema.EGO and a in seen))
+    return out
+
+
+def merge_hazard(total: dict[str, int], counts: Mapping[str, int]) -> None:
+    for k, v in counts.items():
+        total[k] = total.get(k, 0) + v
+
+
+def split_rows(rows: list[Mapping], splits: Mapping[str, list[str]]) -> dict[str, list[Mapping]]:
+    return {name: [r for r in rows if any(fnmatch.fnmatch(r["shard"], p) for p in patterns)]
+            for name, patterns in splits.items()}
+
+
+def scenario_stats(rows: list[Mapping]) -> dict[str, Any]:
+    trials = {r["trial_id"] for r in rows}
+    braking_trials = {r["trial_id"] for r in rows if r["brake"]}
+    agents = [len(r["agents"]) for r in rows]
+    return {
+        "trials": len(trials),
+        "trials_with_braking": len(braking_trials),
+        "frames": len(rows),
+        "brake_frames": sum(int(r["brake"]) for r in rows),
+        "brake_share": sum(int(r["brake"]) for r in rows) / len(rows) if rows else 0.0,
+        "agents_mean": sum(agents) / len(agents) if agents else 0.0,
+        "agents_hist": dict(sorted(Counter(agents).items())),
+        "bytes": sum(sum(r["sizes"].values()) for r in rows),
+    }
+
+
+def by_scenario(rows: list[Mapping]) -> dict[str, list[Mapping]]:
+    out: dict[str, list[Mapping]] = defaultdict(list)
+    for r in rows:
+        out[r["scenario"]].append(r)
+    return dict(sorted(out.items()))
+
+
+def member_bytes(rows: list[Mapping]) -> dict[str, int]:
+    """Bytes per member kind: `rgb.jpg`, `lidar.npy`, `meta.json`, `brake.cls`."""
+    out: Counter = Counter()
+    for r in rows:
+        for name, size in r["sizes"].items():
+            out[schema.parse_member(name)[1]] += size
+    return dict(sorted(out.items()))
+
+
+def shard_bytes(folder: Path, rows: list[Mapping]) -> int:
+    shards = {r["shard"] for r in rows}
+    return sum(os.path.getsize(folder / s) for s in shards if (folder / s).exists())
+
+
+def features(rows: list[Mapping]) -> list[dict[str, Any]]:
+    """One feature per member name seen, typed as the Hugging Face WebDataset loader decodes them."""
+    names = sorted({n for r in rows for n in r["sizes"]}, key=lambda n: (schema.parse_member(n)[0] is None,
+                   schema.agent_sort_key(schema.parse_member(n)[0] or schema.EGO), n))
+    out = []
+    for n in names:
+        if n.endswith(schema.RGB_SUFFIX):
+            out.append({"name": n, "dtype": "image"})
+        elif n.endswith(schema.LIDAR_SUFFIX):
+            out.append({"name": n, "sequence": {"sequence": "float32"}})
+        elif n == schema.MEMBER_BRAKE:
+            out.append({"name": n, "dtype": "int64"})
+        elif n == schema.MEMBER_META:
+            out.append({"name": n, "struct": [{"name": "scenario", "dtype": "string"},
+                                              {"name": "trial_id", "dtype": "string"},
+                                              {"name": "frame", "dtype": "int64"},
+                                              {"name": "t_ns", "dtype": "int64"},
+                                              {"name": "brake", "dtype": "int64"},
+                                              {"name": "brake_raw", "dtype": "float64"}]})
+    return out
+
+
+def front_matter(title: str, rows: list[Mapping], parts: dict[str, list[Mapping]], splits: Mapping[str, list[str]],
+                 license_id: str) -> str:
+    configs = [{"config_name": "default", "default": True,
+                "data_files": [{"split": name, "path": list(patterns)} for name, patterns in splits.items()]}]
+    meta = {
+        "pretty_name": title,
+        "license": license_id,
+        "task_categories": ["robotics", "image-classification"],
+        "tags": ["autonomous-driving", "connected-autonomy", "collaborative-perception", "lidar", "webdataset"],
+        "size_categories": [size_category(len(rows))],
+        "configs": configs,
+        "dataset_info": {
+            "features": features(rows),
+            "splits": [{"name": name, "num_bytes": scenario_stats(part)["bytes"], "num_examples": len(part)}
+                       for name, part in parts.items()],
+        },
+    }
+    return "---\n" + yaml.safe_dump(meta, sort_keys=False, allow_unicode=True, width=120) + "---\n"
+
+
+def size_category(n: int) -> str:
+    for limit, label in ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_000_000, "100K<n<1M")):
+        if n < limit:
+            return label
+    return "1M<n<10M"
+
+
+def table(header: list[str], lines: list[list[Any]]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in line) + " |" for line in lines]
+    return "\n".join(out)
+
+
+def stats_table(rows: list[Mapping]) -> str:
+    lines = []
+    for scenario, part in [*by_scenario(rows).items(), ("**all**", rows)]:
+        s = scenario_stats(part)
+        hist = ", ".join(f"{k}: {v}" for k, v in s["agents_hist"].items())
+        lines.append([scenario, s["trials"], s["trials_with_braking"], s["frames"], s["brake_frames"],
+                      f"{100 * s['brake_share']:.1f} %", f"{s['agents_mean']:.2f}", hist, human(s["bytes"])])
+    return table(["scenario", "trials", "trials with braking", "frames", "brake frames", "brake share",
+                  "agents / frame", "agents per frame (count: frames)", "bytes"], lines)
+
+
+def human(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"
+
+
+def structure_section(folder: Path, rows: list[Mapping], splits: Mapping[str, list[str]]) -> str:
+    shards = sorted({r["shard"] for r in rows})
+    kinds = member_bytes(rows)
+    lines = [
+        "## Structure", "",
+        "WebDataset tar shards, one sample per ego frame, key `{trial_id}_{frame:06d}`; `manifest.parquet` "
+        "has one row per sample (key, trial_id, scenario, frame, t_ns, brake, agents, modalities, shard, "
+        "offset, sizes, sha256). Shards are byte-reproducible: fixed mtime, uid/gid 0, sorted members, "
+        "ustar format.", "",
+        f"- shards: {len(shards)} ({', '.join('`' + p + '`' for ps in splits.values() for p in ps)}), "
+        f"{human(shard_bytes(folder, rows))} on disk",
+        f"- samples: {len(rows)}; member bytes: " + ", ".join(f"`{k}` {human(v)}" for k, v in kinds.items()),
+    ]
+    if (folder / schema.TRIALS_DIR).is_dir():
+        n = len(list((folder / schema.TRIALS_DIR).glob("*.mcap")))
+        lines.append(f"- `{schema.TRIALS_DIR}/`: {n} canonical synchronised trials as MCAP (Foxglove protobuf schemas)")
+    if (folder / schema.QUARANTINE).exists():
+        lines.append(f"- `{schema.QUARANTINE}`: what was rejected and why, one JSON object per line")
+    return "\n".join(lines) + "\n"
+
+
+FIELDS = """## Fields
+
+| member | content |
+|---|---|
+| `{agent}.rgb.jpg` | front camera, JPEG as recorded (agents: `ego`, `cav1`…`cav4`, `uav1`…) |
+| `{agent}.lidar.npy` | float32 (N, 4) x, y, z, intensity in the agent's LiDAR frame (right-handed, x forward, z up); no pickle |
+| `meta.json` | `scenario`, `trial_id`, `frame`, `t_ns`, `brake`, `brake_raw`, `action` (throttle, steer, speed, source extras); per agent `pose` (4×4 base_link → world), `speed` (m/s), `distance_m` to the ego, `lidar_mount` and `camera_mount` (4×4 sensor → base_link), `camera` intrinsics, `modalities`, `t_ns` of each matched stream; `hazard` visibility counts where the source has them |
+| `brake.cls` | `0` or `1`: the expert's (or driver's) brake decision at this frame |
+"""
+
+
+def splits_section(parts: dict[str, list[Mapping]]) -> str:
+    lines = ["## Splits", ""]
+    for name, part in parts.items():
+        s = scenario_stats(part)
+        lines.append(f"- `{name}`: {s['trials']} trials, {s['frames']} frames, brake share {100 * s['brake_share']:.1f} %")
+    if list(parts) == [UNSPLIT]:
+        lines.append("\nThis folder holds every ingested trial, unsplit. `mmcd-data split DATASET --case A|B|C|D` "
+                     "writes trial-level train/test case folders under `cases/` (split per scenario, seeded, "
+                     "stratified by braking, pinned in `manifests/`).")
+    return "\n".join(lines) + "\n"
+
+
+def creation_section(creation: Mapping[str, Any]) -> str:
+    plain = [[f"`{k}`", format_value(v)] for k, v in creation.items() if k not in ("hazard_visibility", "license")]
+    out = "## Creation\n\n" + table(["setting", "value"], plain) + "\n"
+    hazard = creation.get("hazard_visibility")
+    if hazard:
+        lines = [[sc, h["brake_frames"], h["ego_blind"], h["collab_sees_more"]] for sc, h in sorted(hazard.items())]
+        out += ("\nHazard visibility (ground truth from the source, over brake frames that carry it): frames where "
+                "the ego's sensors see the hazard actor not at all, and frames where a collaborator has more LiDAR "
+                "returns on it than the ego.\n\n"
+                + table(["scenario", "brake frames with counts", "ego sees none", "a collaborator sees more"], lines) + "\n")
+    return out
+
+
+def format_value(v: Any) -> str:
+    if isinstance(v, (list, tuple)):
+        return ", ".join(str(x) for x in v) if v else "—"
+    return "—" if v is None else str(v)
+
+
+LIMITATIONS = """## Limitations
+
+- Frames whose ego pose, action or a sensor of the ego has no message within the sync tolerance are
+  dropped and listed in the quarantine, never filled; collaborators are dropped per frame when out of
+  communication range or without a pose there, so the number of agents varies per frame.
+- LiDAR scans above the point budget are randomly subsampled (seeded by trial, agent and scan time).
+- Labels are binary brake decisions thresholded from the recorded brake value; built-in scenarios are
+  synthetic (ray cast geometry, not photorealistic) and cover three accident-prone situations only.
+"""
+
+
+def write_card(dataset_dir: str | os.PathLike, rows: list[Mapping], title: str, creation: Mapping[str, Any],
+               splits: Mapping[str, list[str]] | None = None) -> str:
+    """Write `dataset_dir/README.md` and return its text."""
+    folder = Path(dataset_dir)
+    rows = sorted(rows, key=lambda r: r["key"])
+    splits = splits or {UNSPLIT: [f"{schema.SHARDS_DIR}/*.tar"]}
+    parts = split_rows(rows, splits)
+    text = "\n".join([
+        front_matter(title, rows, parts, splits, str(creation.get("license", DEFAULT_LICENSE))),
+        f"# {title}\n",
+        "Multi-vehicle RGB + LiDAR driving frames with a binary brake label, for collaborative decision "
+        "making (MMCD, Section IV). Each sample is one ego frame with the synchronised observations of the "
+        "collaborators in communication range.\n",
+        stats_table(rows) + "\n",
+        structure_section(folder, rows, splits),
+        FIELDS,
+        splits_section(parts),
+        creation_section(creation),
+        LIMITATIONS,
+    ])
+    write_text(folder / schema.DATASET_CARD, text)
+    return text

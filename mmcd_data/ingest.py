@@ -1,0 +1,370 @@
+"""`mmcd-data ingest SRC... --out DATASET`: recorded trials → the dataset of DESIGN §4.
+
+Two stages, each over plain functions:
+1. per source (in `workers` processes): fingerprint → load → validate → synchronise → canonical
+   `trials/{trial_id}.mcap`. A source whose content and sync settings match a trial already in
+   DATASET is skipped (its fingerprint is in `trials/{trial_id}.source.json`), so a rerun resumes.
+   The first source (in discovery order) to claim a trial_id wins; a later one is quarantined.
+2. from the canonical trials only, in key order: WebDataset shards per scenario, the manifest,
+   the quarantine, the card and the resolved config. Same canonical trials → same bytes.
+
+Every file is written to a temporary name and renamed (mmcd_data/atomic.py); leftovers of an
+interrupted run are removed when the next starts, and on the way out of this one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from mmcd_data import __version__, schema, sources
+from mmcd_data.atomic import remove_partials, write_json, write_text
+from mmcd_data.card import hazard_counts, merge_hazard, write_card
+from mmcd_data.errors import DataError
+from mmcd_data.manifest import sample_row, write_manifest
+from mmcd_data.mcap_io import read_recording, write_trial
+from mmcd_data.samples import trial_samples
+from mmcd_data.shards import EncodedSample, encode_sample, shard_plan, write_shards
+from mmcd_data.sync import SyncConfig, synchronise
+from mmcd_data.validate import validate_recording
+
+SIDECAR = "{trial_id}.source.json"  # next to the canonical trial: where it came from
+
+
+class IngestError(ValueError):
+    """Nothing could be ingested, or DATASET is inconsistent with this run: one line for the CLI."""
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    sources: tuple[str, ...]
+    out: str
+    fmt: str | None = None  # force a source format instead of detecting it
+    topic_map: str | None = None  # TOML file overriding the ROS 2 topic → (agent, modality) map
+    workers: int = 1
+    max_points: int | None = 8192  # LiDAR budget per scan (the model samples 2048 of them, DESIGN §6)
+    comm_range_m: float = schema.DEFAULT_COMM_RANGE_M
+    brake_threshold: float = schema.DEFAULT_BRAKE_THRESHOLD
+    tolerance_s: float | None = None  # None: half the measured ego frame period
+    samples_per_shard: int = 100
+    min_shards: int = 8  # per scenario: one for each rank × worker of e.g. 2 ranks × 4 loader workers
+    progress: bool = True
+
+    def sync(self) -> SyncConfig:
+        return SyncConfig(comm_range_m=self.comm_range_m, tolerance_s=self.tolerance_s,
+                          max_points=self.max_points, brake_threshold=self.brake_threshold)
+
+
+@dataclass
+class IngestReport:
+    trials: list[str] = field(default_factory=list)
+    built: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    samples: int = 0
+    shards: int = 0
+    quarantine: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Job:
+    index: int
+    item: sources.SourceItem
+    options: sources.SourceOptions
+    sync: SyncConfig
+    sync_id: str
+    known: dict[str, str]  # fingerprint → trial_id of canonical trials made with this sync_id
+    trials_dir: str
+
+
+@dataclass
+class Outcome:
+    index: int
+    path: str
+    fingerprint: str = ""
+    trial_id: str | None = None
+    scenario: str | None = None
+    frames: int = 0
+    staged: str | None = None  # the canonical trial, written under a temporary name
+    problems: list[dict[str, str]] = field(default_factory=list)  # quarantine entries
+    rejected: bool = False
+
+
+# --- helpers --------------------------------------------------------------------------------------
+def fingerprint(path: str | os.PathLike) -> str:
+    """sha256 over a source's content (a folder: every file's relative path and bytes, sorted)."""
+    root, h = Path(path), hashlib.sha256()
+    files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
+    for p in files:
+        h.update(p.relative_to(root).as_posix().encode() + b"\0" if p != root else b"\0")
+        with open(p, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def sync_digest(cfg: IngestConfig) -> str:
+    """What makes a canonical trial: the sync settings and how the source was read."""
+    topic_map = Path(cfg.topic_map).read_bytes().decode("utf-8", "replace") if cfg.topic_map else None
+    settings = {"sync": dataclasses.asdict(cfg.sync()), "fmt": cfg.fmt, "topic_map": topic_map}
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
+
+
+class Workers:
+    """`map` in order over `n` processes (inline for one), with at most two results per worker in
+    flight (a trial's samples are large: never queue them all). Leaving the `with` block
+    terminates the workers, so an interrupted run stops writing before its temporaries are removed."""
+
+    def __init__(self, n: int, progress: bool):
+        self.n, self.progress, self.pool = max(1, n), progress, None
+
+    def __enter__(self) -> "Workers":
+        if self.n > 1:
+            self.pool = get_context("fork").Pool(self.n)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.pool is not None:
+            self.pool.terminate()
+            self.pool.join()
+
+    def map(self, fn: Callable[[Any], Any], jobs: list[Any], desc: str) -> Iterator[Any]:
+        bar = tqdm(total=len(jobs), desc=desc, unit="trial", disable=not self.progress)
+        if self.pool is None:
+            results: Iterable[Any] = (fn(job) for job in jobs)
+        else:
+            results = self._parallel(fn, jobs)
+        for r in results:
+            yield r
+            bar.update()
+        bar.close()
+
+    def _parallel(self, fn: Callable[[Any], Any], jobs: list[Any]) -> Iterator[Any]:
+        pending: list[Any] = []
+        for job in jobs:
+            pending.append(self.pool.apply_async(fn, (job,)))
+            if len(pending) >= 2 * self.n:
+                yield pending.pop(0).get()
+        for p in pending:
+            yield p.get()
+
+
+def quarantine_entry(path: str, problem: str, stage: str, **extra: str) -> dict[str, str]:
+    return {"path": str(path), "problem": problem, "stage": stage, **extra}
+
+
+# --- stage 1: one source → one canonical trial ----------------------------------------------------
+def ingest_source(job: Job) -> Outcome:
+    out = Outcome(job.index, str(job.item.path))
+    stage = "fingerprint"
+    try:
+        out.fingerprint = fingerprint(job.item.path)
+        if out.fingerprint in job.known:
+            out.trial_id = job.known[out.fingerprint]
+            return out
+        stage = "load"
+        rec = sources.load(job.item, job.options)
+        stage = "validate"
+        validate_recording(rec)
+        stage = "sync"
+        problems: list[str] = []
+        trial = synchronise(rec, job.sync, problems)
+        out.problems = [quarantine_entry(out.path, p, "sync", trial_id=trial.info.trial_id) for p in problems]
+        stage = "write"
+        staged = Path(job.trials_dir) / f".{trial.info.trial_id}.{job.index}.staged.partial"
+        write_trial(trial, staged)
+    except DataError as e:
+        out.problems.append(quarantine_entry(e.path, e.problem, stage))
+        out.rejected = True
+        return out
+    except Exception as e:  # noqa: BLE001 — an adapter's unexpected failure rejects this source only
+        if stage == "write":
+            raise  # our own output failed (disk full, say): not the source's fault
+        out.problems.append(quarantine_entry(out.path, f"{type(e).__name__}: {e}", stage))
+        out.rejected = True
+        return out
+    out.trial_id, out.scenario, out.frames, out.staged = trial.info.trial_id, trial.info.scenario, len(trial.frames), str(staged)
+    return out
+
+
+def read_sidecars(trials_dir: Path) -> dict[str, dict[str, Any]]:
+    """trial_id → sidecar for every canonical trial that has both files; orphans of an interrupted
+    run (a trial without its sidecar or the reverse) are removed."""
+    found = {}
+    for side in sorted(trials_dir.glob(SIDECAR.format(trial_id="*"))):
+        tid = side.name[: -len(SIDECAR.format(trial_id=""))]
+        mcap = trials_dir / schema.TRIAL_FILE.format(trial_id=tid)
+        if mcap.exists():
+            found[tid] = json.loads(side.read_text())
+        else:
+            side.unlink()
+    for mcap in trials_dir.glob("*.mcap"):
+        if mcap.stem not in found:
+            mcap.unlink()
+    return found
+
+
+def check_settings(existing: dict[str, dict[str, Any]], sync_id: str, items: list[sources.SourceItem]) -> None:
+    given = {str(Path(i.path).resolve()) for i in items}
+    stale = [tid for tid, side in existing.items() if side["sync"] != sync_id and side["source"] not in given]
+    if stale:
+        raise IngestError(f"DATASET holds {len(stale)} trial(s) made with other sync settings, first {stale[0]}; "
+                          "pass their sources again or ingest into a new --out")
+
+
+def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], trials_dir: Path, sync_id: str,
+          report: IngestReport, items: list[sources.SourceItem]) -> None:
+    """Move staged trials into place in discovery order; the first claimant of a trial_id wins."""
+    claimed: dict[str, str] = {}
+    for o in outcomes:
+        report.quarantine += o.problems
+        if o.rejected:
+            continue
+        source = str(Path(items[o.index].path).resolve())
+        holder = claimed.get(o.trial_id) or other_source(existing.get(o.trial_id), source, o.staged is None)
+        if holder:
+            report.quarantine.append(quarantine_entry(o.path, f"duplicate trial_id {o.trial_id}: already ingested from {holder}", "claim"))
+            if o.staged:
+                Path(o.staged).unlink(missing_ok=True)
+            continue
+        claimed[o.trial_id] = source
+        if o.staged is None:
+            report.skipped.append(o.trial_id)
+            continue
+        os.replace(o.staged, trials_dir / schema.TRIAL_FILE.format(trial_id=o.trial_id))
+        side = {"trial_id": o.trial_id, "scenario": o.scenario, "frames": o.frames, "source": source,
+                "format": items[o.index].fmt, "fingerprint": o.fingerprint, "sync": sync_id}
+        write_json(trials_dir / SIDECAR.format(trial_id=o.trial_id), side)
+        existing[o.trial_id] = side
+        report.built.append(o.trial_id)
+
+
+def other_source(side: dict[str, Any] | None, source: str, skipped: bool) -> str | None:
+    """The other source an existing canonical trial came from, when it is not this one."""
+    if side is None or skipped or side["source"] == source:
+        return None
+    return side["source"]
+
+
+# --- stage 2: canonical trials → shards, manifest --------------------------------------------------
+def trial_shard_samples(job: tuple[str, SyncConfig]) -> tuple[list[tuple[EncodedSample, dict]], dict]:
+    """A canonical trial read back and re-synchronised (an identity: its streams already sit on
+    the frame times and within the budget), as encoded samples with their manifest facts."""
+    path, sync = job
+    trial = synchronise(read_recording(path), sync)
+    out = [(encode_sample(s), sample_row(s)) for s in trial_samples(trial)]
+    return out, hazard_counts(trial)
+
+
+def build_shards(out_dir: Path, existing: dict[str, dict[str, Any]], cfg: IngestConfig,
+                 workers: Workers) -> tuple[list[dict], dict, dict]:
+    by_scenario: dict[str, list[str]] = defaultdict(list)
+    for tid, side in existing.items():
+        by_scenario[side["scenario"]].append(tid)
+    rows, hazard, plan = [], {}, {}
+    for scenario, tids in sorted(by_scenario.items()):
+        tids.sort(key=lambda t: schema.sample_key(t, 0))  # key order across trials, not trial_id order
+        per = shard_plan(sum(existing[t]["frames"] for t in tids), cfg.samples_per_shard, cfg.min_shards)
+        plan[scenario] = per
+        jobs = [(str(out_dir / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t)), cfg.sync()) for t in tids]
+        facts: dict[str, dict] = {}
+
+        def encoded() -> Iterator[EncodedSample]:
+            for samples, counts in workers.map(trial_shard_samples, jobs, f"shards {scenario}"):
+                merge_hazard(hazard.setdefault(scenario, {}), counts)
+                for enc, fact in samples:
+                    facts[enc.key] = fact
+                    yield enc
+
+        for info in write_shards(encoded(), out_dir / schema.SHARDS_DIR, scenario, per):
+            shard = f"{schema.SHARDS_DIR}/{info.name}"
+            rows += [{**facts[e.key], "shard": shard, "offset": e.offset, "sizes": e.sizes, "sha256": info.sha256}
+                     for e in info.samples]
+    return rows, {k: v for k, v in hazard.items() if v.get("brake_frames")}, plan
+
+
+def prune_shards(out_dir: Path, rows: list[dict]) -> None:
+    """Remove shards of an earlier run that this run did not write (a scenario now has fewer)."""
+    keep = {r["shard"] for r in rows}
+    for p in (out_dir / schema.SHARDS_DIR).glob("*.tar"):
+        if f"{schema.SHARDS_DIR}/{p.name}" not in keep:
+            p.unlink()
+
+
+# --- the command -----------------------------------------------------------------------------------
+def run(cfg: IngestConfig) -> IngestReport:
+    out_dir = Path(cfg.out)
+    options = sources.SourceOptions(fmt=cfg.fmt, topic_map=cfg.topic_map, brake_threshold=cfg.brake_threshold)
+    try:
+        items = sources.discover(list(cfg.sources), options)
+    except DataError as e:
+        raise IngestError(str(e)) from None
+    created = not out_dir.exists()
+    trials_dir = out_dir / schema.TRIALS_DIR
+    trials_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        return ingest(cfg, out_dir, trials_dir, items)
+    except IngestError:
+        if created and not any(p.is_file() for p in out_dir.rglob("*")):
+            shutil.rmtree(out_dir, ignore_errors=True)  # refused input leaves nothing behind
+        raise
+    finally:
+        remove_partials(out_dir)
+
+
+def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sources.SourceItem]) -> IngestReport:
+    remove_partials(out_dir)
+    report = IngestReport()
+    sync_id = sync_digest(cfg)
+    existing = read_sidecars(trials_dir)
+    check_settings(existing, sync_id, items)
+    known = {side["fingerprint"]: tid for tid, side in existing.items() if side["sync"] == sync_id}
+    options = sources.SourceOptions(fmt=cfg.fmt, topic_map=cfg.topic_map, brake_threshold=cfg.brake_threshold)
+    jobs = [Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir)) for i, item in enumerate(items)]
+    with Workers(cfg.workers, cfg.progress) as workers:
+        claim(workers.map(ingest_source, jobs, "ingest"), existing, trials_dir, sync_id, report, items)
+        if not existing:
+            first = report.quarantine[0] if report.quarantine else {"path": ", ".join(cfg.sources), "problem": "no source"}
+            raise IngestError(f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: {first['problem']}")
+        rows, hazard, plan = build_shards(out_dir, existing, cfg, workers)
+    write_manifest(rows, out_dir / schema.MANIFEST)
+    prune_shards(out_dir, rows)
+    write_text(out_dir / schema.QUARANTINE, "".join(json.dumps(q, sort_keys=True) + "\n" for q in report.quarantine))
+    write_card(out_dir, rows, "MMCD collaborative driving dataset", creation(cfg, report, hazard, plan, items))
+    write_json(out_dir / schema.RESOLVED_CONFIG, resolved_config(cfg, plan))
+    report.trials = sorted(existing)
+    report.samples, report.shards = len(rows), len({r["shard"] for r in rows})
+    return report
+
+
+def creation(cfg: IngestConfig, report: IngestReport, hazard: dict, plan: dict, items: list) -> dict[str, Any]:
+    return {
+        "tool": f"mmcd-data ingest (mmcd {__version__})",
+        "source formats": sorted({i.fmt for i in items}),
+        "sources in this run": len(items),
+        "quarantined entries (this run)": len(report.quarantine),
+        "frames": "built at the ego LiDAR times (camera times when the ego has no LiDAR)",
+        "sync tolerance": "half the measured ego frame period" if cfg.tolerance_s is None else f"{cfg.tolerance_s} s",
+        "comm range (m)": cfg.comm_range_m,
+        "LiDAR budget (points per scan)": ("all points" if cfg.max_points is None else
+                                           f"{cfg.max_points}: larger scans keep a random subset seeded by trial, agent and scan time"),
+        "brake threshold": f"brake_raw ≥ {cfg.brake_threshold} → brake = 1",
+        "samples per shard": ", ".join(f"{s}: {n}" for s, n in sorted(plan.items())),
+        "min shards per scenario": cfg.min_shards,
+        "hazard_visibility": hazard,
+    }
+
+
+def resolved_config(cfg: IngestConfig, plan: dict) -> dict[str, Any]:
+    return {"command": "ingest", "version": __version__, "config": dataclasses.asdict(cfg),
+            "sync": dataclasses.asdict(cfg.sync()), "samples_per_shard_by_scenario": plan}

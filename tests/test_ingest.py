@@ -1,0 +1,291 @@
+"""`mmcd-data ingest` end to end on small synthetic trials written with the MCAP writer (DESIGN §4, §7)."""
+
+import json
+import tarfile
+
+import numpy as np
+import pytest
+import webdataset as wds
+import yaml
+from conftest import make_jpeg, make_trial
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from mmcd_data import schema
+from mmcd_data.ingest import IngestConfig, IngestError, run
+from mmcd_data.manifest import read_manifest
+from mmcd_data.mcap_io import write_trial
+from mmcd_data.samples import decode_npy
+
+
+def write_sources(folder, n=3, scenario="overtaking", agents=("ego", "cav1"), frames=4, start=0):
+    trials = [make_trial(n_frames=frames, agents=agents, trial_id=schema.trial_id(scenario, start + i),
+                         scenario=scenario, hazard=True) for i in range(n)]
+    for t in trials:
+        write_trial(t, folder / f"{t.info.trial_id}.mcap")
+    return trials
+
+
+def ingest(src, out, **kw):
+    return run(IngestConfig(sources=tuple(str(s) for s in src), out=str(out), progress=False, **kw))
+
+
+def quarantine(out):
+    return [json.loads(line) for line in (out / schema.QUARANTINE).read_text().splitlines()]
+
+
+def leftovers(folder):
+    return sorted(str(p) for p in folder.rglob("*.partial"))
+
+
+def test_round_trip_read_back_with_webdataset(tmp_path):
+    trials = write_sources(tmp_path / "src", 2) + write_sources(tmp_path / "src", 1, scenario="left_turn", frames=3)
+    report = ingest([tmp_path / "src"], tmp_path / "ds")
+    ds = tmp_path / "ds"
+    rows = read_manifest(ds / schema.MANIFEST)
+    assert report.samples == len(rows) == 2 * 4 + 3
+    assert sorted(p.stem for p in (ds / schema.TRIALS_DIR).glob("*.mcap")) == sorted(t.info.trial_id for t in trials)
+    urls = sorted(str(p) for p in (ds / schema.SHARDS_DIR).glob("*.tar"))
+    got = list(wds.WebDataset(urls, shardshuffle=False))
+    keys = [g["__key__"] for g in got]
+    assert sorted(keys) == sorted(r["key"] for r in rows) and len(set(keys)) == len(keys)
+    by_key = {g["__key__"]: g for g in got}
+    for t in trials:
+        for f in t.frames:
+            sample = by_key[schema.sample_key(t.info.trial_id, f.index)]
+            for agent, af in f.agents.items():
+                assert np.array_equal(decode_npy(sample[f"{agent}.lidar.npy"]), af.lidar)
+                assert sample[f"{agent}.rgb.jpg"] == af.rgb_jpeg
+            meta = json.loads(sample["meta.json"])
+            assert meta["brake"] == f.action["brake"] == int(sample["brake.cls"])
+            assert np.allclose(meta["agents"]["cav1"]["pose"], f.agents["cav1"].pose, atol=1e-9)
+    row = rows[0]
+    assert row["agents"] == ["ego", "cav1"] and row["modalities"] == ["lidar", "rgb"]
+    with open(ds / row["shard"], "rb") as fh:
+        fh.seek(row["offset"])
+        assert tarfile.TarInfo.frombuf(fh.read(512), "utf-8", "strict").name.startswith(row["key"] + ".")
+
+
+def test_card_front_matter_and_statistics(tmp_path):
+    write_sources(tmp_path / "src", 2)
+    ingest([tmp_path / "src"], tmp_path / "ds", max_points=4096, comm_range_m=120.0)
+    text = (tmp_path / "ds" / "README.md").read_text()
+    front = yaml.safe_load(text.split("---\n")[1])
+    assert front["license"] and front["task_categories"]
+    assert front["configs"][0]["data_files"][0]["path"] == ["shards/*.tar"]
+    assert front["dataset_info"]["splits"][0]["num_examples"] == 8
+    assert {f["name"] for f in front["dataset_info"]["features"]} >= {"ego.rgb.jpg", "ego.lidar.npy", "meta.json", "brake.cls"}
+    for section in ("## Structure", "## Fields", "## Splits", "## Creation", "## Limitations"):
+        assert section in text
+    assert "| overtaking | 2 | 2 | 8 | 4 | 50.0 % | 2.00 |" in text
+    assert "4096" in text and "120.0" in text and "brake_raw ≥ 0.5" in text
+    assert "| overtaking | 4 | 4 | 4 |" in text  # hazard: 4 brake frames, ego blind in all, cav1 sees more
+    config = json.loads((tmp_path / "ds" / schema.RESOLVED_CONFIG).read_text())
+    assert config["sync"]["max_points"] == 4096
+
+
+def test_same_sources_same_bytes_and_workers_agree(tmp_path):
+    write_sources(tmp_path / "src", 3)
+    ingest([tmp_path / "src"], tmp_path / "a")
+    ingest([tmp_path / "src"], tmp_path / "b", workers=2)
+    for rel in [schema.MANIFEST, schema.DATASET_CARD, *(f"shards/{p.name}" for p in (tmp_path / "a/shards").glob("*.tar")),
+                *(f"trials/{p.name}" for p in (tmp_path / "a/trials").glob("*.mcap"))]:
+        assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
+
+
+def test_shards_sized_for_every_rank_and_worker(tmp_path):
+    write_sources(tmp_path / "src", 3, frames=6)
+    ingest([tmp_path / "src"], tmp_path / "ds", samples_per_shard=100, min_shards=4)
+    shards = sorted((tmp_path / "ds" / "shards").glob("*.tar"))
+    assert len(shards) >= 4 and shards[0].name == "overtaking-00000.tar"
+
+
+def test_rerun_resumes_without_duplicates(tmp_path):
+    write_sources(tmp_path / "src", 2)
+    first = ingest([tmp_path / "src"], tmp_path / "ds")
+    manifest = (tmp_path / "ds" / schema.MANIFEST).read_bytes()
+    again = ingest([tmp_path / "src"], tmp_path / "ds")
+    assert sorted(again.skipped) == sorted(first.built) and not again.built
+    assert (tmp_path / "ds" / schema.MANIFEST).read_bytes() == manifest
+    write_sources(tmp_path / "more", 1, start=2)  # a new source is added, the old ones are kept
+    more = ingest([tmp_path / "src", tmp_path / "more"], tmp_path / "ds")
+    assert more.built == ["overtaking-0002"] and len(more.trials) == 3
+    rows = read_manifest(tmp_path / "ds" / schema.MANIFEST)
+    assert len(rows) == 12 and len({r["key"] for r in rows}) == 12
+    changed = make_trial(n_frames=2, trial_id="overtaking-0000")  # a source whose content changed is rebuilt
+    write_trial(changed, tmp_path / "src" / "overtaking-0000.mcap")
+    rebuilt = ingest([tmp_path / "src", tmp_path / "more"], tmp_path / "ds")
+    assert rebuilt.built == ["overtaking-0000"]
+    rows = read_manifest(tmp_path / "ds" / schema.MANIFEST)
+    assert sum(r["trial_id"] == "overtaking-0000" for r in rows) == 2 and len(rows) == 10
+    assert leftovers(tmp_path / "ds") == []
+
+
+def test_rerun_with_other_settings_refuses_stale_trials(tmp_path):
+    write_sources(tmp_path / "src", 1)
+    write_sources(tmp_path / "other", 1, start=5)
+    ingest([tmp_path / "src", tmp_path / "other"], tmp_path / "ds")
+    with pytest.raises(IngestError, match="other sync settings"):
+        ingest([tmp_path / "src"], tmp_path / "ds", max_points=16)
+    rebuilt = ingest([tmp_path / "src", tmp_path / "other"], tmp_path / "ds", max_points=16)
+    assert len(rebuilt.built) == 2
+
+
+def test_duplicate_trial_id_second_is_quarantined(tmp_path):
+    write_sources(tmp_path / "a", 1)
+    write_trial(make_trial(n_frames=3, trial_id="overtaking-0000"), tmp_path / "b.mcap")
+    report = ingest([tmp_path / "a", tmp_path / "b.mcap"], tmp_path / "ds")
+    assert report.trials == ["overtaking-0000"]
+    (q,) = quarantine(tmp_path / "ds")
+    assert q["path"].endswith("b.mcap") and "duplicate trial_id overtaking-0000" in q["problem"]
+    assert len(read_manifest(tmp_path / "ds" / schema.MANIFEST)) == 4  # the first source's 4 frames
+
+
+def test_interrupted_run_leaves_no_half_written_file(tmp_path, monkeypatch):
+    write_sources(tmp_path / "src", 3)
+    import mmcd_data.shards as shards
+
+    calls = {"n": 0}
+    real_write = shards._HashingWriter.write
+
+    def failing_write(self, data):
+        calls["n"] += 1
+        if calls["n"] == 3:  # mid-way through the second shard
+            raise KeyboardInterrupt
+        real_write(self, data)
+
+    monkeypatch.setattr(shards._HashingWriter, "write", failing_write)
+    with pytest.raises(KeyboardInterrupt):
+        ingest([tmp_path / "src"], tmp_path / "ds", samples_per_shard=2, min_shards=1)
+    ds = tmp_path / "ds"
+    assert leftovers(ds) == []
+    assert not (ds / schema.MANIFEST).exists()
+    for p in ds.rglob("*.tar"):
+        with tarfile.open(p) as tar:
+            tar.getmembers()  # every shard that exists is whole
+    monkeypatch.setattr(shards._HashingWriter, "write", real_write)
+    report = ingest([tmp_path / "src"], ds, samples_per_shard=2, min_shards=1)
+    assert report.skipped and report.samples == 12
+    ingest([tmp_path / "src"], tmp_path / "clean", samples_per_shard=2, min_shards=1)
+    assert (ds / schema.MANIFEST).read_bytes() == (tmp_path / "clean" / schema.MANIFEST).read_bytes()
+
+
+def test_nothing_ingestable_leaves_no_output(tmp_path):
+    (tmp_path / "src").mkdir()
+    (tmp_path / "src" / "junk.mcap").write_bytes(b"\x89MCAP0\r\n" + b"junk" * 10)
+    with pytest.raises(IngestError, match="nothing ingested.*junk.mcap"):
+        ingest([tmp_path / "src" / "junk.mcap"], tmp_path / "ds")
+    assert not (tmp_path / "ds").exists()
+
+
+# --- bad input: each in its own test, the good trial of the same run still written ---------------
+def good_and_bad(tmp_path, bad_trial=None):
+    write_sources(tmp_path / "src", 1)
+    bad = tmp_path / "src" / "overtaking-0009.mcap"
+    if bad_trial is not None:
+        write_trial(bad_trial, bad)
+    return bad
+
+
+def assert_quarantined(tmp_path, bad, words, stage=None):
+    report = ingest([tmp_path / "src"], tmp_path / "ds")
+    assert report.trials == ["overtaking-0000"]
+    assert {r["trial_id"] for r in read_manifest(tmp_path / "ds" / schema.MANIFEST)} == {"overtaking-0000"}
+    entries = [q for q in quarantine(tmp_path / "ds") if q["path"] == str(bad)]
+    assert len(entries) == 1, quarantine(tmp_path / "ds")
+    assert words in entries[0]["problem"]
+    if stage:
+        assert entries[0]["stage"] == stage
+    assert not (tmp_path / "ds" / "trials" / "overtaking-0009.mcap").exists()
+
+
+def bad_trial(**kw):
+    return make_trial(n_frames=3, trial_id="overtaking-0009", **kw)
+
+
+def test_bad_truncated_mcap(tmp_path):
+    bad = good_and_bad(tmp_path, bad_trial())
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    assert_quarantined(tmp_path, bad, "", stage="load")
+
+
+def test_bad_corrupt_jpeg(tmp_path):
+    t = bad_trial()
+    t.frames[1].agents["cav1"].rgb_jpeg = make_jpeg(5)[:100] + bytes(200) + b"\xff\xd9"
+    assert_quarantined(tmp_path, good_and_bad(tmp_path, t), "corrupt JPEG", stage="validate")
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_bad_non_finite_points(tmp_path, value):
+    t = bad_trial()
+    t.frames[2].agents["ego"].lidar[5, 1] = value
+    assert_quarantined(tmp_path, good_and_bad(tmp_path, t), "NaN or infinite", stage="validate")
+
+
+def rewrite_mcap(src, dst, change):
+    """Copy an MCAP message by message; `change(topic, log_time, data)` → (log_time, data) or None to drop."""
+    with open(src, "rb") as f:
+        reader = make_reader(f)
+        summary, metadata = reader.get_summary(), list(reader.iter_metadata())
+        messages = [(c.topic, m.log_time, m.data, m.channel_id) for _, c, m in reader.iter_messages(log_time_order=False)]
+    with open(dst, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sids = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in summary.schemas.values()}
+        cids = {c.id: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id]) for c in summary.channels.values()}
+        for md in metadata:
+            w.add_metadata(md.name, md.metadata)
+        for topic, t, data, cid in messages:
+            new = change(topic, t, data)
+            if new is not None:
+                w.add_message(cids[cid], new[0], new[1], new[0])
+        w.finish()
+
+
+def test_bad_time_going_backwards(tmp_path):
+    bad = good_and_bad(tmp_path, bad_trial())
+    orig = tmp_path / "orig.mcap"
+    bad.rename(orig)
+    swap = {100_000_000: 200_000_000, 200_000_000: 100_000_000}
+    rewrite_mcap(orig, bad, lambda topic, t, d: (swap.get(t, t), d) if topic == schema.TOPIC_ACTION else (t, d))
+    assert_quarantined(tmp_path, bad, "time goes backwards in ego action", stage="validate")
+
+
+def test_bad_missing_ego_stream(tmp_path):
+    t = bad_trial()
+    for f in t.frames:
+        f.agents["ego"].lidar = f.agents["ego"].rgb_jpeg = None
+    assert_quarantined(tmp_path, good_and_bad(tmp_path, t), "missing ego stream", stage="validate")
+
+
+def test_bad_collaborator_without_pose(tmp_path):
+    bad = good_and_bad(tmp_path, bad_trial())
+    orig = tmp_path / "orig.mcap"
+    bad.rename(orig)
+
+    def drop_cav1_pose(topic, t, data):
+        if topic != schema.TOPIC_TF:
+            return t, data
+        msg = FrameTransforms()
+        msg.ParseFromString(data)
+        keep = [tf for tf in msg.transforms if tf.child_frame_id != "cav1/base_link"]
+        del msg.transforms[:]
+        msg.transforms.extend(keep)
+        return t, msg.SerializeToString()
+
+    rewrite_mcap(orig, bad, drop_cav1_pose)
+    assert_quarantined(tmp_path, bad, "collaborator cav1 has sensor data but no pose", stage="validate")
+
+
+def test_frames_dropped_for_missing_ego_action_are_reported(tmp_path):
+    bad = good_and_bad(tmp_path, bad_trial())
+    orig = tmp_path / "orig.mcap"
+    bad.rename(orig)
+    rewrite_mcap(orig, bad, lambda topic, t, d: None if topic == schema.TOPIC_ACTION and t == 100_000_000 else (t, d))
+    report = ingest([tmp_path / "src"], tmp_path / "ds")
+    assert report.trials == ["overtaking-0000", "overtaking-0009"]
+    rows = [r for r in read_manifest(tmp_path / "ds" / schema.MANIFEST) if r["trial_id"] == "overtaking-0009"]
+    assert [r["t_ns"] for r in rows] == [0, 200_000_000] and [r["frame"] for r in rows] == [0, 1]
+    (q,) = quarantine(tmp_path / "ds")
+    assert q["stage"] == "sync" and "no ego action" in q["problem"] and q["trial_id"] == "overtaking-0009"
