@@ -1,18 +1,68 @@
-"""Placeholder until its module lands; replaced by the owner of this file."""
+"""`mmcd-model fit / eval / reproduce`: typer options → the module's frozen config → `run(cfg)`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
 
 import typer
 
-
-def fit() -> None:
-    """Not built yet."""
-    raise typer.Exit(3)
+from cli.errors import one_line_errors
 
 
-def evaluate() -> None:
-    """Not built yet."""
-    raise typer.Exit(3)
+def fit(
+    data: Path = typer.Option(..., help="case folder, e.g. DATASET/cases/C (the case decides the modalities)"),
+    out: Path = typer.Option(..., help="run folder: last.pt, best.pt, log.csv, plots"),
+    preset: str = typer.Option("cpu", help="cpu, paper, or a preset TOML file"),
+    teacher: Optional[Path] = typer.Option(None, help="teacher checkpoint: distil an RGB student (case D)"),
+    resume: bool = typer.Option(False, help="continue the run in --out from its last.pt"),
+    epochs: Optional[int] = typer.Option(None, help="override the preset's epochs"),
+    workers: Optional[int] = typer.Option(None, help="loader workers per rank (override the preset)"),
+    ablation: Optional[str] = typer.Option(None, help="no_self_attention or concat (paper ablations)"),
+    rgb_weights: Optional[Path] = typer.Option(None, help="torchvision resnet18 state dict for the RGB trunk"),
+    seed: int = typer.Option(0, help="seed of the initial weights and the data order"),
+    device: str = typer.Option("auto", help="auto, cpu, cuda"),
+) -> None:
+    """Train a teacher / plain model (BCE) or, with --teacher, an RGB student by distillation."""
+    from mmcd_model import train
+
+    with one_line_errors():
+        cfg = train.fit_config(
+            data, out, preset, epochs=epochs, workers=workers, teacher=str(teacher) if teacher else None,
+            resume=resume, ablation=ablation, rgb_weights=str(rgb_weights) if rgb_weights else None,
+            seed=seed, device=device,
+        )
+        train.run(cfg)
 
 
-def reproduce() -> None:
-    """Not built yet."""
-    raise typer.Exit(3)
+def evaluate(
+    ckpt: Path = typer.Option(..., help="checkpoint, e.g. runs/student/best.pt"),
+    data: Path = typer.Option(..., help="test split of a case, e.g. DATASET/cases/D/test"),
+    out: Optional[Path] = typer.Option(None, help="metrics file (default: metrics.json beside the checkpoint)"),
+    batch_size: int = typer.Option(16, help="frames per forward pass"),
+    workers: int = typer.Option(0, help="loader workers"),
+    device: str = typer.Option("auto", help="auto, cpu, cuda"),
+) -> None:
+    """Evaluate a checkpoint: ADR, IR per scenario and PS per modality → metrics.json."""
+    from mmcd_model import evaluate as ev
+
+    with one_line_errors():
+        ev.run(ev.EvalConfig(ckpt=str(ckpt), data=str(data), out=str(out) if out else None,
+                             batch_size=batch_size, workers=workers, device=device))
+
+
+def reproduce(
+    data: Path = typer.Option(..., help="dataset folder holding cases/"),
+    out: Path = typer.Option(Path("runs"), help="folder of the runs and results.md"),
+    preset: str = typer.Option("cpu", help="cpu, paper, or a preset TOML file"),
+    grid: str = typer.Option("main", help="main (teacher C, student D, baseline A) or full (A–D × collab/solo + ablations)"),
+    epochs: Optional[int] = typer.Option(None, help="override the preset's epochs"),
+    workers: Optional[int] = typer.Option(None, help="loader workers (override the preset)"),
+    device: str = typer.Option("auto", help="auto, cpu, cuda"),
+) -> None:
+    """Train and evaluate the paper's grid on DATASET; write results.md and results.json."""
+    from mmcd_model import reproduce as rp
+
+    with one_line_errors():
+        rp.run(rp.ReproduceConfig(data=str(data), out=str(out), preset=preset, grid=grid, epochs=epochs,
+                                  workers=workers, device=device))
