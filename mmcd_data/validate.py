@@ -37,8 +37,8 @@ def validate_recording(rec: Recording) -> None:
 def check_info(rec: Recording) -> None:
     if not schema.TRIAL_ID_RE.match(rec.info.trial_id or ""):
         raise DataError(rec.path, f"bad trial_id {rec.info.trial_id!r}: letters, digits, '-' and '_' only")
-    if not rec.info.scenario:
-        raise DataError(rec.path, "no scenario in the trial metadata")
+    if not schema.TRIAL_ID_RE.match(rec.info.scenario or ""):
+        raise DataError(rec.path, f"bad scenario {rec.info.scenario!r}: letters, digits, '-' and '_' only (it names shards)")
 
 
 def check_ego(rec: Recording) -> None:

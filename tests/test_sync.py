@@ -141,3 +141,10 @@ def test_validate_rejects_bad_trial_id():
 def test_ego_frames_keep_every_agent_stream_time():
     trial = synchronise(make_recording(n_frames=2), SyncConfig())
     assert set(trial.frames[0].agents[schema.EGO].t_ns) == {"pose", "rgb", "lidar"}
+
+
+def test_validate_rejects_bad_scenario_name():
+    rec = make_recording(n_frames=2)
+    object.__setattr__(rec.info, "scenario", "over/taking")
+    with pytest.raises(DataError, match="bad scenario"):
+        validate_recording(rec)
