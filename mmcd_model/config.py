@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 from mmcd_data import schema
+from mmcd_model.resnet import TRUNK_CHANNELS, TRUNK_STRIDE
 
 
 @dataclass(frozen=True)
@@ -27,7 +28,8 @@ class ModelConfig:
     # LiDAR model (COOPERNAUT-style Point Transformer)
     lidar_points: int = 2048
     keypoints: tuple[int, int] = (512, 128)
-    lidar_feature_dim: int = 128
+    lidar_feature_dim: int = 128  # keypoint feature width; f_lidar is their max-pool, same width
+    lidar_neighbors: int = 16  # k of the kNN grouping and vector attention (Zhao et al. 2021: 16)
     # Decision model
     mlp_hidden: int = 256
 
@@ -36,6 +38,21 @@ class ModelConfig:
             raise ValueError("a model needs at least one modality")
         if self.aggregator not in ("cross_attention", "concat"):
             raise ValueError(f"aggregator must be 'cross_attention' or 'concat', not {self.aggregator!r}")
+        if self.image_size < TRUNK_STRIDE:
+            raise ValueError(f"image_size must be at least {TRUNK_STRIDE} (the trunk's stride), got {self.image_size}")
+        if self.max_agents < 1:
+            raise ValueError(f"max_agents must be at least 1, got {self.max_agents}")
+        if TRUNK_CHANNELS % self.attention_heads:
+            raise ValueError(f"attention_heads must divide the trunk's {TRUNK_CHANNELS} channels, got {self.attention_heads}")
+        kp = self.keypoints
+        if not kp or any(a <= b for a, b in zip(kp, kp[1:])) or kp[-1] < 1:
+            raise ValueError(f"keypoints must be a decreasing sequence of counts, got {kp}")
+        if self.lidar_points < kp[-1]:
+            raise ValueError(f"lidar_points ({self.lidar_points}) is fewer than the {kp[-1]} keypoints")
+        if self.lidar_feature_dim % 2 ** len(kp):
+            raise ValueError(f"lidar_feature_dim must be divisible by {2 ** len(kp)}, got {self.lidar_feature_dim}")
+        if self.lidar_neighbors < 1:
+            raise ValueError(f"lidar_neighbors must be positive, got {self.lidar_neighbors}")
 
     @classmethod
     def for_case(cls, case: schema.Case, split: str = "train", **sizes) -> "ModelConfig":

@@ -1,0 +1,160 @@
+"""RGB model (paper §III-B.1): a per-vehicle RGB encoder and the ego's RGB aggregator.
+
+Encoder: ResNet-18 feature map → multi-head self-attention over its H'×W' positions → three
+conv + ReLU layers → flatten → FC → 256. Aggregator: the ego's feature queries the
+collaborators' features (cross-attention); the concatenation aggregator is the ablation of the
+paper's Table "Cross-attention vs. Concatenation".
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from mmcd_model.resnet import TRUNK_CHANNELS, ResNet18Trunk, trunk_output_size
+
+CONV_CHANNELS = (256, 128, 64)  # the paper gives no widths: halve per layer from the trunk's 512
+
+
+class SpatialSelfAttention(nn.Module):
+    """Multi-head self-attention over the positions of a feature map, with a learned positional
+    embedding, a residual and LayerNorm (the paper: "self-attention on the feature map to
+    dynamically compute the importance of features at different locations")."""
+
+    def __init__(self, channels: int, positions: int, heads: int) -> None:
+        super().__init__()
+        self.position = nn.Parameter(torch.zeros(1, positions, channels))
+        nn.init.trunc_normal_(self.position, std=0.02)
+        self.attention = nn.MultiheadAttention(channels, heads, batch_first=True)
+        self.norm = nn.LayerNorm(channels)
+
+    def forward(self, fmap: torch.Tensor) -> torch.Tensor:
+        n, c, h, w = fmap.shape
+        tokens = fmap.flatten(2).transpose(1, 2)  # (N, H'·W', C)
+        if tokens.shape[1] != self.position.shape[1]:
+            raise ValueError(
+                f"feature map has {h}×{w} positions but the encoder was built for "
+                f"{self.position.shape[1]}: images must have the configured image_size"
+            )
+        x = tokens + self.position
+        attended, _ = self.attention(x, x, x, need_weights=False)
+        out = self.norm(tokens + attended)  # (N, H'·W', C)
+        return out.transpose(1, 2).reshape(n, c, h, w)  # (N, C, H', W')
+
+
+class RGBEncoder(nn.Module):
+    """(N, 3, S, S) ImageNet-normalised images → (N, feature_dim) per-vehicle features."""
+
+    def __init__(self, image_size: int, feature_dim: int, self_attention: bool, heads: int) -> None:
+        super().__init__()
+        side = trunk_output_size(image_size)
+        self.image_size = image_size
+        self.feature_dim = feature_dim
+        self.trunk = ResNet18Trunk()
+        # Ablation (paper Table "with / without self-attention"): None skips the block.
+        self.attention = SpatialSelfAttention(TRUNK_CHANNELS, side * side, heads) if self_attention else None
+        layers: list[nn.Module] = []
+        in_channels = TRUNK_CHANNELS
+        for out_channels in CONV_CHANNELS:
+            layers += [nn.Conv2d(in_channels, out_channels, 3, padding=1), nn.ReLU(inplace=True)]
+            in_channels = out_channels
+        self.convs = nn.Sequential(*layers)
+        # Flatten rather than pool: where a hazard is in the image matters for braking.
+        self.fc = nn.Linear(in_channels * side * side, feature_dim)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if images.shape[-2:] != (self.image_size, self.image_size):
+            raise ValueError(
+                f"images are {tuple(images.shape[-2:])} but the encoder was built for "
+                f"{self.image_size}×{self.image_size}"
+            )
+        fmap = self.trunk(images)  # (N, 512, H', W')
+        if self.attention is not None:
+            fmap = self.attention(fmap)
+        fmap = self.convs(fmap)  # (N, 64, H', W')
+        return self.fc(fmap.flatten(1))  # (N, 64·H'·W') → (N, feature_dim)
+
+
+class CrossAttentionAggregator(nn.Module):
+    """Paper §III-B.1, RGB aggregator:
+    Q = f_ego W^Q, K = F_collab W^K, V = F_collab W^V, A = softmax(QKᵀ/√d), f_agg = AV,
+    f_rgb = f_ego W_ego + f_agg W_agg.
+
+    Absent collaborators get −inf scores, so they take no part in the softmax. With no
+    collaborator at all the ego path alone is used: f_rgb = f_ego W_ego (W_agg has no bias, so
+    this is the same as f_agg = 0).
+    """
+
+    def __init__(self, feature_dim: int, attention_dim: int) -> None:
+        super().__init__()
+        self.w_q = nn.Linear(feature_dim, attention_dim, bias=False)
+        self.w_k = nn.Linear(feature_dim, attention_dim, bias=False)
+        self.w_v = nn.Linear(feature_dim, attention_dim, bias=False)
+        self.w_ego = nn.Linear(feature_dim, feature_dim)
+        self.w_agg = nn.Linear(attention_dim, feature_dim, bias=False)
+        self.scale = 1.0 / math.sqrt(attention_dim)
+
+    def forward(self, f_ego: torch.Tensor, f_collab: torch.Tensor, collab_mask: torch.Tensor) -> torch.Tensor:
+        """f_ego (B, C), f_collab (B, N, C), collab_mask (B, N) True where present → (B, C)."""
+        # Absent rows are replaced, not multiplied, by zero: 0 · NaN would still be NaN.
+        f_collab = torch.where(collab_mask.unsqueeze(-1), f_collab, torch.zeros_like(f_collab))
+        q = self.w_q(f_ego).unsqueeze(1)  # (B, 1, d)
+        k, v = self.w_k(f_collab), self.w_v(f_collab)  # (B, N, d)
+        scores = (q @ k.transpose(1, 2)).squeeze(1) * self.scale  # (B, N)
+        scores = scores.masked_fill(~collab_mask, float("-inf"))
+        anyone = collab_mask.any(dim=1, keepdim=True)  # (B, 1)
+        # A row with nobody would be softmax(all −inf) = NaN: give it finite scores, then zero it.
+        scores = torch.where(anyone, scores, torch.zeros_like(scores))
+        attention = torch.softmax(scores, dim=1) * anyone  # (B, N)
+        f_agg = (attention.unsqueeze(1) @ v).squeeze(1)  # (B, d)
+        return self.w_ego(f_ego) + self.w_agg(f_agg)
+
+
+class ConcatAggregator(nn.Module):
+    """Ablation of the paper's Table "Cross-attention vs. Concatenation": a fixed-slot
+    concatenation [f_ego ‖ f_cav1 ‖ … ‖ f_cavN] → linear → C, the plain alternative to
+    attention. An absent collaborator's slot is zero, so it contributes nothing (the linear
+    layer's bias is applied once): a masked collaborator equals one left out, and with no
+    collaborator the ego path alone remains."""
+
+    def __init__(self, feature_dim: int, collaborator_slots: int) -> None:
+        super().__init__()
+        self.slots = collaborator_slots
+        self.project = nn.Linear((1 + collaborator_slots) * feature_dim, feature_dim)
+
+    def forward(self, f_ego: torch.Tensor, f_collab: torch.Tensor, collab_mask: torch.Tensor) -> torch.Tensor:
+        b, n, c = f_collab.shape
+        if n > self.slots:
+            raise ValueError(f"{n} collaborators but the concat aggregator has {self.slots} slots")
+        filled = torch.where(collab_mask.unsqueeze(-1), f_collab, torch.zeros_like(f_collab))  # (B, N, C)
+        padding = f_collab.new_zeros(b, self.slots - n, c)  # (B, slots − N, C)
+        slots = torch.cat((filled, padding), dim=1).reshape(b, self.slots * c)  # (B, slots·C)
+        return self.project(torch.cat((f_ego, slots), dim=1))  # (B, (1 + slots)·C) → (B, C)
+
+
+class RGBModel(nn.Module):
+    """Every present vehicle encodes its own image; the ego aggregates them → f_rgb (B, C)."""
+
+    def __init__(self, encoder: RGBEncoder, aggregator: nn.Module) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.aggregator = aggregator
+
+    def encode_present(self, images: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """images (B, V, 3, S, S), mask (B, V) → features (B, V, C), zero where absent.
+
+        Only present images go through the encoder: absent slots cost nothing and cannot
+        touch the trunk's batch-norm statistics."""
+        b, v = mask.shape
+        flat = images.reshape(b * v, *images.shape[2:])  # (B·V, 3, S, S)
+        present = mask.reshape(b * v)  # (B·V,)
+        encoded = self.encoder(flat[present])  # (P, C), P = present images
+        features = encoded.new_zeros(b * v, encoded.shape[1])
+        features = features.index_put((present.nonzero().squeeze(1),), encoded)  # (B·V, C)
+        return features.reshape(b, v, -1)  # (B, V, C)
+
+    def forward(self, images: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        features = self.encode_present(images, mask)  # (B, V, C)
+        return self.aggregator(features[:, 0], features[:, 1:], mask[:, 1:])  # (B, C)
