@@ -155,3 +155,58 @@ def test_split_cli_pins_reuses_and_refuses_a_silent_change(tmp_path):
     too_many = runner.invoke(app, ["split", str(tmp_path), "--train", "3", "--test", "3", "--repin"])
     assert too_many.exit_code == 2 and "fewer than the 3 train + 3 test" in too_many.output
     assert (tmp_path / split.PIN_FILE).read_bytes() == pinned
+
+
+def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
+    """Trials → ingest → split → the plain `webdataset` reader: every sample once, the recorded bytes
+    and arrays, no key or trial on both sides."""
+    import io
+
+    import numpy as np
+    import webdataset as wds
+
+    from mmcd_data import ingest, manifest, mcap_io, schema
+    from mmcd_data.verify import verify
+    from split_fixtures import dataset_trial
+
+    recorded = {}
+    for scenario, flags in {"overtaking": [True, False, True, False], "left_turn": [True, False]}.items():
+        for i, braking in enumerate(flags):
+            trial = dataset_trial(scenario, i, braking, n_frames=4, agents=("ego", "cav1", "cav2"))
+            mcap_io.write_trial(trial, tmp_path / "src" / f"{trial.info.trial_id}.mcap")
+            recorded[trial.info.trial_id] = trial
+    ds = tmp_path / "ds"
+    ingest.run(ingest.IngestConfig(sources=(str(tmp_path / "src"),), out=str(ds), progress=False))
+    pin = split.run(SplitConfig(dataset=ds, cases=("C",), train=1, test=1, seed=2))
+
+    case_dir = ds / schema.CASES_DIR / "C"
+    seen: dict[str, list[str]] = {s: [] for s in schema.SPLITS}
+    for side in schema.SPLITS:
+        urls = sorted(str(p) for p in (case_dir / side).glob("*.tar"))
+        for sample in wds.WebDataset(urls, shardshuffle=False, empty_check=False):
+            key = sample["__key__"]
+            seen[side].append(key)
+            trial_id, frame = key.rsplit("_", 1)
+            truth = recorded[trial_id].frames[int(frame)]
+            assert int(sample["brake.cls"]) == truth.action["brake"]
+            for agent, af in truth.agents.items():
+                assert sample[f"{agent}.rgb.jpg"] == af.rgb_jpeg
+                points = np.load(io.BytesIO(sample[f"{agent}.lidar.npy"]), allow_pickle=False)
+                np.testing.assert_array_equal(points, af.lidar)
+    rows = manifest.read_manifest(case_dir / schema.MANIFEST)
+    for side in schema.SPLITS:
+        listed = sorted(r["key"] for r in rows if r["shard"].startswith(f"{side}/"))
+        assert sorted(seen[side]) == listed and len(set(seen[side])) == len(seen[side])  # each exactly once
+    assert not set(seen["train"]) & set(seen["test"])
+    trials_of = {side: {k.rsplit("_", 1)[0] for k in keys} for side, keys in seen.items()}
+    assert not trials_of["train"] & trials_of["test"]
+    for side in schema.SPLITS:
+        assert trials_of[side] == {t for lists in pin["scenarios"].values() for t in lists[side]}
+        # the whole trial, every frame of it, is on its side
+        assert len(seen[side]) == 4 * len(trials_of[side])
+    # The dataset's own shards, read the same way: every manifest sample exactly once.
+    urls = sorted(str(p) for p in (ds / schema.SHARDS_DIR).glob("*.tar"))
+    all_keys = [s["__key__"] for s in wds.WebDataset(urls, shardshuffle=False, empty_check=False)]
+    assert sorted(all_keys) == sorted(r["key"] for r in manifest.read_manifest(ds / schema.MANIFEST))
+    assert len(all_keys) == 4 * len(recorded) and len(set(all_keys)) == len(all_keys)
+    assert verify(ds) == []
