@@ -1,0 +1,200 @@
+"""ROS 2 recordings as carla-ros-bridge writes them → `Recording` (DESIGN §3).
+
+Streams are found by the topic map (sources/topic_map.py); messages are decoded with
+mcap-ros2-support from the schemas in the file; times are `header.stamp` (the simulation time the
+bridge stamps in synchronous mode; the MCAP log time when a stamp is zero or `time_source="log"`).
+Poses come from nav_msgs/Odometry, or from /tf (`map`/`world` → `<role>`) when a role has no
+odometry; sensor mounts from /tf or /tf_static (`<role>` → the sensor's header.frame_id; identity
+when the sensor publishes in the vehicle frame itself). The ego action is
+CarlaEgoVehicleStatus.control (the control CARLA applied), else CarlaEgoVehicleControl (the
+command); brake = raw ≥ threshold, raw kept as `brake_raw`. With `left_handed = true` the map
+declares CARLA-native frames, converted here (sources/handedness.py).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap_ros2.decoder import DecoderFactory
+
+from mmcd_data import schema
+from mmcd_data.errors import DataError
+from mmcd_data.sources import handedness, ros2_decode as rd
+from mmcd_data.sources.naming import UNKNOWN_SCENARIO, measured_rate_hz, trial_id_for
+from mmcd_data.sources.options import SourceItem, SourceOptions
+from mmcd_data.sources.ros2_bag import BagMessage, bag_files, merge_messages, topic_types
+from mmcd_data.sources.topic_map import (CAMERA, CAMERA_INFO_TYPE, CONTROL, LIDAR, ODOMETRY, STATUS,
+                                         WORLD_FRAMES, ResolvedTopics, TopicMap, load_topic_map,
+                                         resolve_topics)
+from mmcd_data.trial import Recording, Stamped, TrialInfo
+
+
+def missing_requirements(resolved: ResolvedTopics) -> list[str]:
+    """What a recording lacks to make ego frames: a sensor, a pose source and an action."""
+    ego = schema.EGO
+    missing = []
+    if not (resolved.topic(ego, CAMERA) or resolved.topic(ego, LIDAR)):
+        missing.append("an ego camera or LiDAR (sensor_msgs/msg/Image, CompressedImage or PointCloud2)")
+    if not (resolved.topic(ego, ODOMETRY) or resolved.tf_topics):
+        missing.append("an ego pose (nav_msgs/msg/Odometry or /tf)")
+    if not (resolved.topic(ego, STATUS) or resolved.topic(ego, CONTROL)):
+        missing.append("an ego action (carla_msgs/msg/CarlaEgoVehicleStatus or CarlaEgoVehicleControl)")
+    return missing
+
+
+def _refuse(path: str, types: dict[str, str], tmap: TopicMap, missing: list[str]) -> DataError:
+    found = ", ".join(f"{t} ({ty})" for t, ty in sorted(types.items())) or "no topics"
+    return DataError(path, f"cannot make ego frames (ego role {tmap.ego_role!r}): missing {'; '.join(missing)}; "
+                           f"found topics: {found}")
+
+
+class _Collector:
+    """Decodes the messages of one recording into Recording streams."""
+
+    def __init__(self, rec: Recording, resolved: ResolvedTopics, types: dict[str, str], tmap: TopicMap,
+                 threshold: float):
+        self.rec, self.tmap, self.threshold = rec, tmap, threshold
+        self.role_of = {topic: key for key, topic in resolved.streams.items()}
+        info = {_camera_info_topic(t): a for (a, s), t in resolved.streams.items() if s == CAMERA}
+        self.info_topics = {t: a for t, a in info.items() if types.get(t) == CAMERA_INFO_TYPE}
+        self.tf_topics = set(resolved.tf_topics)
+        self.transforms: list[tuple[int, str, str, np.ndarray]] = []
+        self.sensor_frames: dict[tuple[str, str], str] = {}
+        self.status_actions: list[Stamped] = []
+        self.control_actions: list[Stamped] = []
+        self._decoders: dict[tuple[int, int], Callable[[bytes], Any]] = {}
+        self._factory = DecoderFactory()
+
+    def topics(self) -> set[str]:
+        return set(self.role_of) | set(self.info_topics) | self.tf_topics
+
+    def decode(self, m: BagMessage) -> Any:
+        key = (m.file_index, m.channel.schema_id)
+        if key not in self._decoders:
+            decoder = self._factory.decoder_for(m.channel.message_encoding, m.schema)
+            if decoder is None:
+                raise ValueError(f"no ROS 2 decoder for encoding {m.channel.message_encoding!r}")
+            self._decoders[key] = decoder
+        return self._decoders[key](m.message.data)
+
+    def time(self, msg: Any, m: BagMessage) -> int:
+        stamp = rd.stamp_ns(msg.header) if self.tmap.time_source == "header" else 0
+        return stamp if stamp > 0 else int(m.message.log_time)
+
+    def add(self, m: BagMessage) -> None:
+        msg = self.decode(m)
+        if m.topic in self.tf_topics:
+            self.transforms += rd.tf_transforms(msg)
+            return
+        if m.topic in self.info_topics:
+            self.rec.cameras.setdefault(self.info_topics[m.topic], rd.camera_info(msg))
+            return
+        agent, stream = self.role_of[m.topic]
+        t = self.time(msg, m)
+        if stream == CAMERA:
+            jpeg = rd.image_to_jpeg(msg) if hasattr(msg, "encoding") else rd.compressed_to_jpeg(msg)
+            self.rec.images.setdefault(agent, []).append(Stamped(t, jpeg))
+            self.sensor_frames.setdefault((agent, CAMERA), msg.header.frame_id.lstrip("/"))
+        elif stream == LIDAR:
+            self.rec.lidar.setdefault(agent, []).append(Stamped(t, rd.pointcloud_to_xyzi(msg)))
+            self.sensor_frames.setdefault((agent, LIDAR), msg.header.frame_id.lstrip("/"))
+        elif stream == ODOMETRY:
+            pose, speed = rd.odometry(msg)
+            self.rec.poses.setdefault(agent, []).append(Stamped(t, pose))
+            self.rec.speeds.setdefault(agent, []).append(Stamped(t, speed))
+        elif stream == STATUS and agent == schema.EGO:
+            self.status_actions.append(Stamped(t, rd.action_from_status(msg, self.threshold)))
+        elif stream == CONTROL and agent == schema.EGO:
+            self.control_actions.append(Stamped(t, rd.action_from_control(msg, self.threshold)))
+
+
+def _camera_info_topic(camera_topic: str) -> str:
+    """'/carla/ego_vehicle/rgb_front/image' → '/carla/ego_vehicle/rgb_front/camera_info'."""
+    head = camera_topic.removesuffix("/compressed").rsplit("/", 1)[0]
+    return f"{head}/camera_info"
+
+
+def _poses_from_tf(c: _Collector, frames: dict[str, str]) -> None:
+    for agent, frame in frames.items():
+        if agent in c.rec.poses:
+            continue
+        poses = [Stamped(t, T) for t, parent, child, T in c.transforms if parent in WORLD_FRAMES and child == frame]
+        if poses:
+            c.rec.poses[agent] = poses
+
+
+def _mounts_from_tf(c: _Collector, frames: dict[str, str]) -> None:
+    targets = {LIDAR: c.rec.lidar_mounts, CAMERA: c.rec.camera_mounts}
+    for (agent, stream), sensor_frame in c.sensor_frames.items():
+        base = frames.get(agent, "")
+        if sensor_frame in ("", base):
+            targets[stream][agent] = np.eye(4)
+            continue
+        found = next((T for _, parent, child, T in c.transforms if parent == base and child == sensor_frame), None)
+        if found is not None:
+            targets[stream][agent] = found
+        elif stream == LIDAR:
+            raise DataError(c.rec.path, f"{agent} LiDAR frame {sensor_frame!r} has no transform from {base!r} "
+                                        f"in {', '.join(c.tf_topics) or 'any /tf topic'}: its points cannot be placed")
+
+
+def _to_right_handed(rec: Recording) -> None:
+    for agent, scans in rec.lidar.items():
+        rec.lidar[agent] = [Stamped(s.t_ns, handedness.points_to_right_handed(s.value)) for s in scans]
+    for agent, poses in rec.poses.items():
+        rec.poses[agent] = [Stamped(s.t_ns, handedness.pose_to_right_handed(s.value)) for s in poses]
+    for mounts in (rec.lidar_mounts, rec.camera_mounts):
+        for agent in mounts:
+            mounts[agent] = handedness.pose_to_right_handed(mounts[agent])
+
+
+def _finish_actions(c: _Collector) -> None:
+    actions = sorted(c.status_actions or c.control_actions, key=lambda s: s.t_ns)
+    speeds = sorted(c.rec.speeds.get(schema.EGO, []), key=lambda s: s.t_ns)
+    times = np.array([s.t_ns for s in speeds], dtype=np.int64)
+    for a in actions:
+        if "speed" not in a.value and len(times):
+            a.value["speed"] = float(speeds[int(np.argmin(np.abs(times - a.t_ns)))].value)
+    c.rec.actions = actions
+    if schema.EGO not in c.rec.speeds and c.status_actions:
+        c.rec.speeds[schema.EGO] = [Stamped(a.t_ns, a.value["speed"]) for a in actions]
+
+
+def load_ros2(item: SourceItem, options: SourceOptions) -> Recording:
+    files = bag_files(item.path)
+    types = topic_types(files)
+    tmap = load_topic_map(options.topic_map)
+    resolved = resolve_topics(types, tmap)
+    missing = missing_requirements(resolved)
+    if missing:
+        raise _refuse(item.path, types, tmap, missing)
+    threshold = options.brake_threshold if tmap.brake_threshold is None else tmap.brake_threshold
+    scenario = options.scenario or tmap.scenario or UNKNOWN_SCENARIO
+    name = Path(item.path).name.removesuffix(".mcap")
+    info = TrialInfo(scenario, trial_id_for(scenario, name), None, "rosbag2", str(item.path))
+    rec = Recording(info=info, path=str(item.path))
+    c = _Collector(rec, resolved, types, tmap, threshold)
+    for m in merge_messages(files, c.topics()):
+        try:
+            c.add(m)
+        except (ValueError, AttributeError, KeyError, TypeError) as e:
+            raise DataError(files[m.file_index], f"undecodable message on {m.topic} at "
+                                                 f"log time {m.message.log_time}: {e}") from None
+    _poses_from_tf(c, resolved.frames)
+    _mounts_from_tf(c, resolved.frames)
+    _finish_actions(c)
+    if schema.EGO not in rec.poses:
+        raise DataError(item.path, f"no ego pose: no odometry for {tmap.ego_role!r} and no "
+                                   f"map→{tmap.ego_role} transform in {', '.join(resolved.tf_topics) or '/tf'}")
+    if tmap.left_handed:
+        _to_right_handed(rec)
+    for streams in (rec.images, rec.lidar, rec.poses, rec.speeds):
+        for agent in streams:
+            streams[agent].sort(key=lambda s: s.t_ns)
+    ref = rec.lidar.get(schema.EGO) or rec.images.get(schema.EGO) or []
+    rec.info = TrialInfo(info.scenario, info.trial_id, None, info.source, info.origin,
+                         measured_rate_hz([s.t_ns for s in ref]))
+    return rec

@@ -1,0 +1,145 @@
+"""Decoded ROS 2 messages (mcap-ros2-support objects) → our values.
+
+Fields read, per type:
+- sensor_msgs/Image: height, width, step, encoding (bgra8, bgr8, rgba8, rgb8, mono8), is_bigendian
+  (irrelevant for 8-bit), data → re-encoded as JPEG (quality JPEG_QUALITY);
+- sensor_msgs/CompressedImage: format, data → kept as is when JPEG, else decoded and re-encoded;
+- sensor_msgs/PointCloud2: fields (name, offset, datatype, count), is_bigendian, point_step,
+  row_step, height, width, data, is_dense → (N, 4) float32 x, y, z, intensity; when is_dense is
+  false the message declares invalid points may be present, and non-finite points are dropped;
+- sensor_msgs/CameraInfo: width, height, k → CameraIntrinsics;
+- nav_msgs/Odometry: pose.pose (position, orientation) → pose; twist.twist.linear → speed;
+- tf2_msgs/TFMessage: transforms[].header.frame_id, child_frame_id, header.stamp, transform;
+- carla_msgs/CarlaEgoVehicleStatus: velocity, control.{brake, throttle, steer};
+- carla_msgs/CarlaEgoVehicleControl: brake, throttle, steer.
+Each decoder raises ValueError with the reason; the adapter turns it into DataError naming file
+and topic.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from mmcd_data import schema
+from mmcd_data.quaternion import pose_from
+from mmcd_data.trial import CameraIntrinsics
+
+JPEG_QUALITY = 95
+NS_PER_S = 1_000_000_000
+# sensor_msgs/PointField datatype → numpy type
+POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+_CHANNELS = {"bgra8": 4, "rgba8": 4, "bgr8": 3, "rgb8": 3, "mono8": 1}
+_TO_BGR = {"bgra8": cv2.COLOR_BGRA2BGR, "rgba8": cv2.COLOR_RGBA2BGR, "rgb8": cv2.COLOR_RGB2BGR,
+           "mono8": cv2.COLOR_GRAY2BGR}
+
+
+def stamp_ns(header: Any) -> int:
+    return int(header.stamp.sec) * NS_PER_S + int(header.stamp.nanosec)
+
+
+def encode_jpeg(bgr: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def image_to_jpeg(msg: Any) -> bytes:
+    """sensor_msgs/Image (carla-ros-bridge publishes bgra8) → JPEG bytes."""
+    enc = msg.encoding.lower()
+    if enc not in _CHANNELS:
+        raise ValueError(f"image encoding {msg.encoding!r} not supported (expected one of {', '.join(_CHANNELS)})")
+    h, w, step, ch = int(msg.height), int(msg.width), int(msg.step), _CHANNELS[enc]
+    data = np.frombuffer(bytes(msg.data), dtype=np.uint8)
+    if h == 0 or w == 0 or step < w * ch or len(data) < h * step:
+        raise ValueError(f"image {w}x{h} step {step} {enc} does not fit its {len(data)} data bytes")
+    pixels = data[: h * step].reshape(h, step)[:, : w * ch].reshape(h, w, ch)
+    bgr = pixels if enc == "bgr8" else cv2.cvtColor(pixels, _TO_BGR[enc])
+    return encode_jpeg(np.ascontiguousarray(bgr))
+
+
+def compressed_to_jpeg(msg: Any) -> bytes:
+    """sensor_msgs/CompressedImage → JPEG bytes (JPEG kept byte for byte)."""
+    data = bytes(msg.data)
+    if "jpeg" in msg.format.lower() or "jpg" in msg.format.lower():
+        if not data.startswith(b"\xff\xd8"):
+            raise ValueError(f"CompressedImage says {msg.format!r} but the data is not JPEG")
+        return data
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"CompressedImage of format {msg.format!r} cannot be decoded")
+    return encode_jpeg(img)
+
+
+def pointcloud_to_xyzi(msg: Any) -> np.ndarray:
+    """sensor_msgs/PointCloud2 → (N, 4) float32 x, y, z, intensity, by field offset and datatype."""
+    fields = {f.name: f for f in msg.fields}
+    missing = [n for n in schema.LIDAR_COLUMNS if n not in fields]
+    if missing:
+        raise ValueError(f"PointCloud2 lacks field(s) {', '.join(missing)} (has {', '.join(fields) or 'none'})")
+    order = ">" if msg.is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for n in schema.LIDAR_COLUMNS:
+        f = fields[n]
+        if f.datatype not in POINTFIELD_DTYPES:
+            raise ValueError(f"PointCloud2 field {n} has unknown datatype {f.datatype}")
+        names.append(n)
+        formats.append(order + POINTFIELD_DTYPES[f.datatype])
+        offsets.append(int(f.offset))
+    step, width, height = int(msg.point_step), int(msg.width), int(msg.height)
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
+    data = bytes(msg.data)
+    row_step = int(msg.row_step) or width * step
+    if step <= 0 or row_step < width * step or len(data) < height * row_step:
+        raise ValueError(f"PointCloud2 {width}x{height} point_step {step} row_step {row_step} "
+                         f"does not fit its {len(data)} data bytes")
+    rows = np.frombuffer(data[: height * row_step], dtype=np.uint8).reshape(height, row_step)[:, : width * step]
+    structured = np.ascontiguousarray(rows).view(dtype).reshape(-1)
+    points = np.stack([structured[n].astype(np.float32) for n in names], axis=1)
+    if not msg.is_dense:
+        points = points[np.isfinite(points).all(axis=1)]
+    return np.ascontiguousarray(points, dtype=schema.LIDAR_DTYPE)
+
+
+def camera_info(msg: Any) -> CameraIntrinsics:
+    k = list(msg.k)
+    if len(k) != 9 or k[0] <= 0 or k[4] <= 0:
+        raise ValueError(f"CameraInfo k = {k} is not a pinhole matrix")
+    return CameraIntrinsics(int(msg.width), int(msg.height), float(k[0]), float(k[4]), float(k[2]), float(k[5]))
+
+
+def ros_pose(pose: Any) -> np.ndarray:
+    p, q = pose.position, pose.orientation
+    return pose_from((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+
+
+def odometry(msg: Any) -> tuple[np.ndarray, float]:
+    """nav_msgs/Odometry → (pose base → world, speed m/s)."""
+    v = msg.twist.twist.linear
+    return ros_pose(msg.pose.pose), float(np.linalg.norm([v.x, v.y, v.z]))
+
+
+def tf_transforms(msg: Any) -> list[tuple[int, str, str, np.ndarray]]:
+    """tf2_msgs/TFMessage → [(stamp ns, parent, child, 4×4 child → parent)]."""
+    out = []
+    for tf in msg.transforms:
+        t, q = tf.transform.translation, tf.transform.rotation
+        out.append((stamp_ns(tf.header), tf.header.frame_id.lstrip("/"), tf.child_frame_id.lstrip("/"),
+                    pose_from((t.x, t.y, t.z), (q.x, q.y, q.z, q.w))))
+    return out
+
+
+def action_from_control(control: Any, threshold: float) -> dict[str, Any]:
+    raw = float(control.brake)
+    return {"brake": int(raw >= threshold), "brake_raw": raw, "throttle": float(control.throttle),
+            "steer": float(control.steer)}
+
+
+def action_from_status(msg: Any, threshold: float) -> dict[str, Any]:
+    """CarlaEgoVehicleStatus: the control CARLA applied this tick, and the speed."""
+    action = action_from_control(msg.control, threshold)
+    action["speed"] = float(msg.velocity)
+    return action

@@ -1,0 +1,154 @@
+"""How a ROS 2 recording maps onto mmcd agents and streams (DESIGN §3, "overridable topic map").
+
+The built-in default follows carla-ros-bridge (ROS 2): every vehicle is a role under
+`/carla/<role>/…` (camera `<sensor>/image` sensor_msgs/Image bgra8 with `<sensor>/camera_info`,
+LiDAR `lidar` sensor_msgs/PointCloud2, `odometry` nav_msgs/Odometry, `vehicle_status`
+carla_msgs/CarlaEgoVehicleStatus, `vehicle_control_cmd` carla_msgs/CarlaEgoVehicleControl) and
+`/tf` carries `map` → `<role>` and `<role>` → `<role>/<sensor>`. `manifests/topic_map_carla.toml`
+is the same default written out (a test keeps the two equal); a TOML file given with
+`--topic-map` overrides any of its keys.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import re
+import tomllib
+from dataclasses import dataclass, field, replace
+
+from mmcd_data import schema
+
+CAMERA, LIDAR, ODOMETRY, STATUS, CONTROL = "camera", "lidar", "odometry", "status", "control"
+STREAMS = (CAMERA, LIDAR, ODOMETRY, STATUS, CONTROL)
+STREAM_TYPES = {
+    CAMERA: ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"),
+    LIDAR: ("sensor_msgs/msg/PointCloud2",),
+    ODOMETRY: ("nav_msgs/msg/Odometry",),
+    STATUS: ("carla_msgs/msg/CarlaEgoVehicleStatus",),
+    CONTROL: ("carla_msgs/msg/CarlaEgoVehicleControl",),
+}
+TF_TYPE = "tf2_msgs/msg/TFMessage"
+CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+ROLE_TOPIC_RE = re.compile(r"^/carla/([^/]+)/(.+)$")
+WORLD_FRAMES = ("map", "world")
+
+DEFAULT_PATTERNS = {
+    CAMERA: ("rgb_front/image", "rgb_front/image/compressed", "*rgb*/image", "*rgb*/image/compressed",
+             "*/image", "*/image/compressed"),
+    LIDAR: ("lidar", "lidar/point_cloud", "lidar/*/point_cloud", "lidar*"),
+    ODOMETRY: ("odometry", "odom"),
+    STATUS: ("vehicle_status",),
+    CONTROL: ("vehicle_control_cmd", "vehicle_control_cmd_manual"),
+}
+
+
+@dataclass(frozen=True)
+class TopicMap:
+    ego_role: str = "ego_vehicle"
+    # carla-ros-bridge publishes right-handed ROS frames already (see sources/handedness.py)
+    left_handed: bool = False
+    time_source: str = "header"  # "header": header.stamp (sim time); "log": the MCAP log time
+    brake_threshold: float | None = None  # set: overrides SourceOptions.brake_threshold
+    scenario: str | None = None
+    roles: dict[str, str] = field(default_factory=dict)  # role → agent ("cav2", "uav1")
+    topics: dict[str, str] = field(default_factory=dict)  # topic → "agent.stream", wins over patterns
+    patterns: dict[str, tuple[str, ...]] = field(default_factory=lambda: dict(DEFAULT_PATTERNS))
+    tf_topics: tuple[str, ...] = ("/tf", "/tf_static")
+
+
+def load_topic_map(path: str | None) -> TopicMap:
+    """The default map, with the keys of the TOML file at `path` (if any) overriding it."""
+    if path is None:
+        return TopicMap()
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ValueError(f"{path}: cannot read topic map ({e})") from None
+    return topic_map_from_dict(data, path)
+
+
+def topic_map_from_dict(data: dict, where: str = "topic map") -> TopicMap:
+    known = {"ego_role", "left_handed", "time_source", "brake_threshold", "scenario", "roles",
+             "topics", "patterns", "tf_topics"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {', '.join(unknown)}; expected {', '.join(sorted(known))}")
+    base = TopicMap()
+    patterns = dict(base.patterns)
+    for stream, pats in data.get("patterns", {}).items():
+        if stream not in STREAMS:
+            raise ValueError(f"{where}: [patterns] {stream!r} is not one of {', '.join(STREAMS)}")
+        patterns[stream] = tuple(pats)
+    for topic, target in data.get("topics", {}).items():
+        agent, _, stream = str(target).partition(".")
+        if not schema.is_agent(agent) or stream not in STREAMS:
+            raise ValueError(f"{where}: [topics] {topic!r} = {target!r} must be 'agent.stream' with agent "
+                             f"ego/cavN/uavN and stream one of {', '.join(STREAMS)}")
+    for role, agent in data.get("roles", {}).items():
+        if not schema.is_agent(agent):
+            raise ValueError(f"{where}: [roles] {role!r} = {agent!r} is not an agent name (ego, cav1…, uav1…)")
+    if data.get("time_source", "header") not in ("header", "log"):
+        raise ValueError(f"{where}: time_source must be 'header' or 'log'")
+    simple = {k: data[k] for k in ("ego_role", "left_handed", "time_source", "brake_threshold", "scenario") if k in data}
+    return replace(base, **simple, roles=dict(data.get("roles", {})), topics=dict(data.get("topics", {})),
+                   patterns=patterns, tf_topics=tuple(data.get("tf_topics", base.tf_topics)))
+
+
+@dataclass(frozen=True)
+class ResolvedTopics:
+    streams: dict[tuple[str, str], str]  # (agent, stream) → topic
+    frames: dict[str, str]  # agent → its base frame in /tf (the role name)
+    tf_topics: tuple[str, ...]
+
+    def topic(self, agent: str, stream: str) -> str | None:
+        return self.streams.get((agent, stream))
+
+    @property
+    def agents(self) -> list[str]:
+        return sorted({a for a, _ in self.streams}, key=schema.agent_sort_key)
+
+
+def _match_role_streams(suffixes: dict[str, str], types: dict[str, str],
+                        patterns: dict[str, tuple[str, ...]]) -> dict[str, str]:
+    """For one role: stream → topic, taking the first pattern that matches a topic of the right type."""
+    found: dict[str, str] = {}
+    for stream in STREAMS:
+        for pattern in patterns.get(stream, ()):
+            hits = sorted(t for suffix, t in suffixes.items()
+                          if fnmatch.fnmatchcase(suffix, pattern) and types[t] in STREAM_TYPES[stream])
+            if hits:
+                found[stream] = hits[0]
+                break
+    return found
+
+
+def resolve_topics(types: dict[str, str], tmap: TopicMap) -> ResolvedTopics:
+    """Assign the recording's topics (topic → ROS type) to (agent, stream) per the topic map."""
+    per_role: dict[str, dict[str, str]] = {}
+    for topic in types:
+        m = ROLE_TOPIC_RE.match(topic)
+        if m:
+            per_role.setdefault(m.group(1), {})[m.group(2)] = topic
+    matched = {role: _match_role_streams(s, types, tmap.patterns) for role, s in per_role.items()}
+    matched = {role: s for role, s in matched.items() if s}
+    agent_of = _name_roles(sorted(matched), tmap)
+    streams = {(agent_of[role], stream): topic for role, s in matched.items() for stream, topic in s.items()}
+    for topic, target in tmap.topics.items():
+        if topic in types:
+            agent, _, stream = target.partition(".")
+            streams[(agent, stream)] = topic
+    frames = {agent: role for role, agent in agent_of.items()}
+    return ResolvedTopics(streams, frames, tuple(t for t in tmap.tf_topics if types.get(t) == TF_TYPE))
+
+
+def _name_roles(roles: list[str], tmap: TopicMap) -> dict[str, str]:
+    """Ego role → ego, roles named in the map → their agent, the rest → cav1, cav2… in sorted order."""
+    agent_of = {r: schema.EGO for r in roles if r == tmap.ego_role}
+    agent_of.update({r: tmap.roles[r] for r in roles if r in tmap.roles})
+    taken = set(agent_of.values())
+    free = (f"cav{i}" for i in range(1, 10) if f"cav{i}" not in taken)
+    for role in roles:
+        if role not in agent_of:
+            agent_of[role] = next(free, None)
+    return {r: a for r, a in agent_of.items() if a is not None}

@@ -1,0 +1,154 @@
+"""ROS 2 recordings (carla-ros-bridge layout): a bag written here with the real message
+definitions, and the real bags in ../shared/fixtures/ written by other tools."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from mmcd_data.errors import DataError
+from mmcd_data.sources import FORMAT_ROSBAG2, SourceItem, SourceOptions, discover, load
+from mmcd_data.sources.ros2_bag import bag_files, merge_messages
+from mmcd_data.sources.ros2_decode import compressed_to_jpeg
+from mmcd_data.sources.topic_map import TopicMap, load_topic_map
+from mcap_ros2.decoder import DecoderFactory
+from ros2_synthetic import (BRAKE_RAW, CAV_MOUNT, EGO_MOUNT, LANDMARKS, PERIOD_NS, SIM_T0_NS, cav_pose,
+                            ego_pose, write_carla_bag)
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURES = ROOT.parent / "shared" / "fixtures"
+
+
+def _world(rec, agent, k):
+    scan, pose = rec.lidar[agent][k].value, rec.poses[agent][k].value
+    xyz1 = np.column_stack([scan[:, :3], np.ones(len(scan))])
+    return (pose @ rec.lidar_mounts[agent] @ xyz1.T).T[:, :3]
+
+
+def _check_scene(rec):
+    assert rec.agents == ["ego", "cav1"]  # ego_vehicle → ego, hero2 → cav1
+    for agent, truth_pose in (("ego", ego_pose), ("cav1", cav_pose)):
+        assert [s.t_ns for s in rec.lidar[agent]] == [SIM_T0_NS + i * PERIOD_NS for i in range(5)]  # header stamps
+        for k in range(5):
+            assert np.allclose(rec.poses[agent][k].value, truth_pose(k), atol=1e-9)
+            # points placed with pose and mount land on the world landmarks
+            assert np.allclose(_world(rec, agent, k), LANDMARKS, atol=1e-4)
+            assert np.allclose(rec.lidar[agent][k].value[:, 3], [0.0, 0.1, 0.2], atol=1e-6)
+    assert np.allclose(rec.lidar_mounts["ego"], EGO_MOUNT, atol=1e-9)
+    assert np.allclose(rec.lidar_mounts["cav1"], CAV_MOUNT, atol=1e-9)
+
+
+def test_bridge_bag_reads_into_agents_frames_poses_and_brake(tmp_path):
+    path = write_carla_bag(tmp_path / "drive.mcap")
+    items = discover([str(tmp_path)], SourceOptions())
+    assert items == [SourceItem(str(path), FORMAT_ROSBAG2)]
+    rec = load(items[0], SourceOptions(scenario="left_turn"))
+    _check_scene(rec)
+    assert rec.info.scenario == "left_turn" and rec.info.trial_id == "left_turn-drive" and rec.info.rate_hz == 10.0
+    # brake from CarlaEgoVehicleStatus.control (the command topic says 0 throughout)
+    assert [a.value["brake"] for a in rec.actions] == [int(b >= 0.5) for b in BRAKE_RAW]
+    assert np.allclose([a.value["brake_raw"] for a in rec.actions], BRAKE_RAW, atol=1e-6)
+    assert all(a.value["speed"] == 5.0 for a in rec.actions)
+    assert rec.speeds["cav1"][0].value == 2.0
+    img = cv2.imdecode(np.frombuffer(rec.images["ego"][2].value, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (24, 32, 3) and abs(int(img[5, 5, 2]) - 80) <= 3  # bgra8 red channel = 40·i
+    assert rec.cameras["ego"].fx == 16.0 and rec.cameras["ego"].cy == 12.0
+
+
+def test_left_handed_bag_is_converted_at_the_edge(tmp_path):
+    write_carla_bag(tmp_path / "native.mcap", left_handed=True)
+    raw = load(SourceItem(str(tmp_path / "native.mcap"), FORMAT_ROSBAG2), SourceOptions())
+    assert not np.allclose(_world(raw, "ego", 0), LANDMARKS, atol=1e-2)  # read as is, the geometry is mirrored
+    toml = tmp_path / "map.toml"
+    toml.write_text("left_handed = true\nbrake_threshold = 0.9\n")
+    rec = load(SourceItem(str(tmp_path / "native.mcap"), FORMAT_ROSBAG2), SourceOptions(topic_map=str(toml)))
+    _check_scene(rec)
+    assert [a.value["brake"] for a in rec.actions] == [int(b >= 0.9) for b in BRAKE_RAW]  # TOML threshold
+
+
+def test_action_falls_back_to_the_control_command(tmp_path):
+    write_carla_bag(tmp_path / "cmd.mcap", with_status=False)
+    rec = load(SourceItem(str(tmp_path / "cmd.mcap"), FORMAT_ROSBAG2), SourceOptions())
+    assert [a.value["brake_raw"] for a in rec.actions] == [0.0] * 5
+    assert all(a.value["speed"] == 5.0 for a in rec.actions)  # from the ego odometry
+
+
+def test_rosbag2_directory_split_over_files_reads_as_one(tmp_path):
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    write_carla_bag(bag / "bag_0.mcap", frames=5)
+    shutil.copy(bag / "bag_0.mcap", bag / "bag_1.mcap")
+    (bag / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": {
+        "storage_identifier": "mcap", "relative_file_paths": ["bag_0.mcap", "bag_1.mcap"]}}))
+    items = discover([str(tmp_path)], SourceOptions())
+    assert items == [SourceItem(str(bag), FORMAT_ROSBAG2)]
+    rec = load(items[0], SourceOptions())
+    assert len(rec.lidar["ego"]) == 10 and rec.info.trial_id == "unknown-bag"
+
+
+def test_split_fixture_merges_in_time_order():
+    bag = FIXTURES / "rosbag2-split"
+    files = bag_files(bag)
+    assert [Path(f).name for f in files] == [f"wbag_{i}.mcap" for i in range(5)]
+    total = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["message_count"]
+    for order in (files, files[::-1]):  # the merge orders by time, not by the order files are given
+        times = [m.message.log_time for m in merge_messages(order)]
+        assert len(times) == total == 6074
+        assert times == sorted(times)
+    assert {m.file_index for m in merge_messages(files, topics=["AAA"])} == set(range(5))
+
+
+@pytest.mark.parametrize("name", ["rosbag2-talker", "rosbag2-split", "ros2-compressed-image/lerobot.mcap"])
+def test_bags_without_the_needed_topics_are_refused(name):
+    items = discover([str(FIXTURES / name)], SourceOptions())
+    assert [i.fmt for i in items] == [FORMAT_ROSBAG2]
+    with pytest.raises(DataError) as err:
+        load(items[0], SourceOptions())
+    msg = str(err.value)
+    assert "missing an ego camera or LiDAR" in msg and "an ego pose" in msg and "an ego action" in msg
+    expected = {"rosbag2-talker": "/topic (std_msgs/msg/String)", "rosbag2-split": "AAA (std_msgs/msg/String)",
+                "ros2-compressed-image/lerobot.mcap": "vid1/episode_000000/CompressedImage (sensor_msgs/msg/CompressedImage)"}
+    assert expected[name] in msg
+
+
+def test_mapped_camera_of_a_real_bag_decodes_and_the_rest_is_named_missing(tmp_path):
+    path = FIXTURES / "ros2-compressed-image" / "lerobot.mcap"
+    toml = tmp_path / "map.toml"
+    toml.write_text('[topics]\n"vid1/episode_000000/CompressedImage" = "ego.camera"\n')
+    with pytest.raises(DataError) as err:
+        load(SourceItem(str(path), FORMAT_ROSBAG2), SourceOptions(topic_map=str(toml)))
+    assert "camera or LiDAR" not in str(err.value) and "an ego pose" in str(err.value)
+    factory, decoders, shapes = DecoderFactory(), {}, set()
+    for m in merge_messages([str(path)], topics=["vid1/episode_000000/CompressedImage"]):
+        decode = decoders.setdefault(m.channel.schema_id, factory.decoder_for("cdr", m.schema))
+        jpeg = compressed_to_jpeg(decode(m.message.data))
+        shapes.add(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR).shape)
+    assert len(decoders) == 1 and len(shapes) == 1 and next(iter(shapes))[2] == 3
+
+
+def test_truncated_bag_is_a_data_error(tmp_path):
+    path = write_carla_bag(tmp_path / "t.mcap")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) * 2 // 3])
+    with pytest.raises(DataError) as err:
+        load(SourceItem(str(path), FORMAT_ROSBAG2), SourceOptions())
+    assert str(path) in str(err.value)
+
+
+def test_default_topic_map_file_matches_the_built_in_one():
+    assert load_topic_map(str(ROOT / "manifests" / "topic_map_carla.toml")) == TopicMap()
+
+
+def test_bad_topic_map_is_a_one_line_value_error(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[topics]\n"/x" = "driver.camera"\n')
+    with pytest.raises(ValueError, match="agent.stream"):
+        load_topic_map(str(bad))
+    bad.write_text("ego = 'x'\n")
+    with pytest.raises(ValueError, match="unknown keys ego"):
+        load_topic_map(str(bad))
