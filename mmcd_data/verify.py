@@ -22,12 +22,15 @@ from pathlib import Path
 from mmcd_data import cases, manifest, schema, shards
 from mmcd_data.mcap_check import check_mcap
 
+KEPT_DATA = (schema.MEMBER_META, schema.MEMBER_BRAKE)  # members whose bytes verify looks at
+
 
 def scan_tar(path: Path) -> Iterator[tuple[str, str, int, int, bytes | None]]:
     """(key, member, header offset, size, data-or-None) per tar member; raises on bad structure.
 
-    Data is read only where a check needs it: meta.json (the solo check) and `.npy` members,
-    whose headers must not ask for pickled objects (DESIGN §7).
+    Data is read only where a check needs it: meta.json (the solo check), brake.cls (the label
+    the manifest and the split rely on) and `.npy` members, whose headers must not ask for
+    pickled objects (DESIGN §7).
     """
     with tarfile.open(path, mode="r:") as tar:
         for info in tar:
@@ -36,15 +39,15 @@ def scan_tar(path: Path) -> Iterator[tuple[str, str, int, int, bytes | None]]:
             shards.check_member_name(info.name)
             key, name = shards.split_member(info.name)
             data = None
-            if name == schema.MEMBER_META or name.endswith(schema.LIDAR_SUFFIX):
+            if name in KEPT_DATA or name.endswith(schema.LIDAR_SUFFIX):
                 data = tar.extractfile(info).read()
             if name.endswith(schema.LIDAR_SUFFIX) and (bad := shards.npy_problem(data)):
                 raise ValueError(f"member {info.name!r} is {bad}")
-            yield key, name, info.offset, info.size, data if name == schema.MEMBER_META else None
+            yield key, name, info.offset, info.size, data if name in KEPT_DATA else None
 
 
 def check_shard(path: Path, rows: list[Mapping], label: str) -> tuple[list[str], dict[str, dict]]:
-    """Problems of one shard against its manifest rows, and what was found: key → {members, offset, meta}."""
+    """Problems of one shard against its manifest rows, and what was found: key → {members, offset, data}."""
     problems: list[str] = []
     digests = {r["sha256"] for r in rows}
     if len(digests) > 1:
@@ -57,11 +60,12 @@ def check_shard(path: Path, rows: list[Mapping], label: str) -> tuple[list[str],
         for key, name, offset, size, data in scan_tar(path):
             if key != last and key in found:
                 problems.append(f"{label}: sample {key} appears more than once")
-            sample = found.setdefault(key, {"members": {}, "offset": offset, "meta": None})
+            sample = found.setdefault(key, {"members": {}, "offset": offset, "data": {}})
             if name in sample["members"]:
                 problems.append(f"{label}: sample {key} has member {name} twice")
             sample["members"][name] = size
-            sample["meta"] = data if data is not None else sample["meta"]
+            if data is not None:
+                sample["data"][name] = data
             last = key
     except (tarfile.TarError, ValueError, OSError, EOFError) as e:
         problems.append(f"{label}: bad tar structure: {e}")
@@ -82,6 +86,9 @@ def _compare_rows(found: Mapping[str, dict], rows: list[Mapping], label: str) ->
             problems.append(f"{label}: sample {key} members/sizes differ from the manifest")
         if int(row["offset"]) != got["offset"]:
             problems.append(f"{label}: sample {key} at offset {got['offset']}, manifest says {row['offset']}")
+        brake = got["data"].get(schema.MEMBER_BRAKE)
+        if brake is not None and brake.strip() != str(int(row["brake"])).encode():
+            problems.append(f"{label}: sample {key} brake.cls is {brake[:8]!r}, manifest says {row['brake']}")
     return problems
 
 
@@ -140,8 +147,9 @@ def _read_rows(path: Path) -> tuple[list[Mapping] | None, list[str]]:
         return None, [f"{path}: unreadable manifest: {e}"]
 
 
-def check_case(folder: Path, dataset_keys: set[str]) -> list[str]:
-    """One case folder: its shards, its mask, its train/test disjointness."""
+def check_case(folder: Path, dataset_keys: Mapping[str, str]) -> list[str]:
+    """One case folder: its shards, its mask, its train/test disjointness, whole trials only, and
+    the trial lists its resolved config records. `dataset_keys`: key → trial_id of the dataset."""
     label = _label(folder)
     try:
         case = schema.case(folder.name)
@@ -158,13 +166,37 @@ def check_case(folder: Path, dataset_keys: set[str]) -> list[str]:
             problems.append(f"{label}/{shard}: shard outside {'/'.join(schema.SPLITS)}")
             continue
         problems += _check_mask(case, split, samples, f"{label}/{shard}")
-    if stray := sorted({r["key"] for r in rows} - dataset_keys):
+    if stray := sorted({r["key"] for r in rows} - dataset_keys.keys()):
         problems.append(f"{label}: {len(stray)} sample(s) not in the dataset's manifest, first {stray[0]}")
     sides: dict[str, set[str]] = defaultdict(set)
     for r in rows:
         sides[r["trial_id"]].add(r["shard"].split("/", 1)[0])
     if both := sorted(t for t, s in sides.items() if len(s) > 1):
         problems.append(f"{label}: trial(s) in both train and test: {', '.join(both)}")
+    return problems + _check_whole_trials(rows, dataset_keys, label) + _check_recorded_split(folder, rows, label)
+
+
+def _check_whole_trials(rows: list[Mapping], dataset_keys: Mapping[str, str], label: str) -> list[str]:
+    have = {r["key"] for r in rows}
+    trials = {r["trial_id"] for r in rows}
+    partial = sorted({t for k, t in dataset_keys.items() if t in trials and k not in have})
+    return [f"{label}: trial(s) only partly in the case: {', '.join(partial)}"] if partial else []
+
+
+def _check_recorded_split(folder: Path, rows: list[Mapping], label: str) -> list[str]:
+    """The trials on each side are the ones the case's config.json says the split chose."""
+    path = folder / schema.RESOLVED_CONFIG
+    try:
+        recorded = json.loads(path.read_text(encoding="utf-8"))["split"]["scenarios"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return [f"{label}/{schema.RESOLVED_CONFIG}: no readable split record ({e.__class__.__name__}: {e})"]
+    problems = []
+    for side in schema.SPLITS:
+        expected = {t for lists in recorded.values() for t in lists.get(side, [])}
+        got = {r["trial_id"] for r in rows if r["shard"].startswith(f"{side}/")}
+        if got != expected:
+            diff = sorted(got ^ expected)
+            problems.append(f"{label}: {side} trials differ from {schema.RESOLVED_CONFIG}: {', '.join(diff)}")
     return problems
 
 
@@ -179,8 +211,9 @@ def _check_mask(case: schema.Case, split: str, samples: Mapping[str, dict], labe
                 continue
             if not allowed:
                 problems.append(f"{label}: sample {key} carries {name}, masked in case {case.folder} {split}")
-        if case.solo and sample["meta"] is not None:
-            agents = json.loads(sample["meta"]).get("agents", {})
+        meta = sample["data"].get(schema.MEMBER_META)
+        if case.solo and meta is not None:
+            agents = json.loads(meta).get("agents", {})
             if others := sorted(a for a in agents if a != schema.EGO):
                 problems.append(f"{label}: sample {key} meta.json lists {', '.join(others)} in a solo case")
     return problems
@@ -194,7 +227,7 @@ def verify(dataset_dir: str | Path) -> list[str]:
         return problems
     problems += check_shards(root, rows, (schema.SHARDS_DIR,))[0]
     problems += check_trials(root, rows)
-    keys = {r["key"] for r in rows}
+    keys = {r["key"]: r["trial_id"] for r in rows}
     cases_dir = root / schema.CASES_DIR
     if cases_dir.is_dir():
         for folder in sorted(p for p in cases_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):

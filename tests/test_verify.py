@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pickle
 
 import pytest
@@ -38,6 +39,9 @@ def hand_built_case(root, folder: str, split_of: dict[str, str], mask=None, side
                 out_rows.append({**rows[e.key], "shard": f"{split}/{info.name}", "offset": e.offset,
                                  "sizes": dict(e.sizes), "sha256": info.sha256})
     manifest.write_manifest(out_rows, root / schema.CASES_DIR / folder / schema.MANIFEST)
+    lists = {side: sorted(t for t, s in split_of.items() if s == side) for side in schema.SPLITS}
+    config = {"case": folder, "split": {"scenarios": {"overtaking": lists}}}
+    (root / schema.CASES_DIR / folder / schema.RESOLVED_CONFIG).write_text(json.dumps(config))
 
 
 def flip_byte(path, at: int) -> None:
@@ -87,7 +91,21 @@ def test_a_trial_on_both_sides_of_a_case_is_caught(dataset):
     # Frame 0 of overtaking-0000 goes to test, its other frames to train: a trial split across.
     hand_built_case(dataset, "C", {"overtaking-0000": "train", "overtaking-0001": "test"},
                     side=lambda row, split: "test" if row["trial_id"] == "overtaking-0000" and row["frame"] == 0 else split)
-    assert verify(dataset) == ["cases/C: trial(s) in both train and test: overtaking-0000"]
+    assert verify(dataset) == ["cases/C: trial(s) in both train and test: overtaking-0000",
+                               "cases/C: test trials differ from config.json: overtaking-0000"]
+
+
+def test_a_case_missing_frames_of_a_trial_or_off_its_recorded_split_is_caught(dataset):
+    from mmcd_data import cases
+
+    hand_built_case(dataset, "A", {"overtaking-0000": "train", "overtaking-0001": "test"},
+                    mask=lambda s, split: cases.mask_sample(s, schema.case("A"), split),
+                    side=lambda row, split: None if row["trial_id"] == "overtaking-0001" and row["frame"] == 2 else split)
+    assert verify(dataset) == ["cases/A: trial(s) only partly in the case: overtaking-0001"]
+    config = dataset / schema.CASES_DIR / "A" / schema.RESOLVED_CONFIG
+    config.write_text(json.dumps({"case": "A", "split": {"scenarios": {"overtaking": {"train": ["overtaking-0002"]}}}}))
+    problems = verify(dataset)
+    assert "cases/A: train trials differ from config.json: overtaking-0000, overtaking-0002" in problems
 
 
 def test_missing_stray_and_unlisted_shards_are_named(dataset):
@@ -134,3 +152,11 @@ def test_verify_cli_exits_non_zero_naming_each_problem(dataset):
     assert bad.exit_code == 1 and "left_turn-00000.tar" in bad.output and "1 problem(s)" in bad.output
     missing = runner.invoke(app, ["verify", str(dataset / "nope")])
     assert missing.exit_code == 2 and "not a folder" in missing.output
+
+
+def test_a_label_that_disagrees_with_the_manifest_is_caught(dataset):
+    rows = manifest.read_manifest(dataset / schema.MANIFEST)
+    rows[3] = {**rows[3], "brake": 1 - rows[3]["brake"]}
+    manifest.write_manifest(rows, dataset / schema.MANIFEST)
+    problems = verify(dataset)
+    assert len(problems) == 1 and f"sample {rows[3]['key']} brake.cls is" in problems[0]
