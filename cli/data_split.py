@@ -28,8 +28,10 @@ def split(
     from mmcd_data.split import SplitConfig, run
 
     with one_line_errors():
-        if all_cases and case:
-            raise UserError("--all builds every case; drop --case or --all")
+        if all_cases and (case or solo):
+            raise UserError("--all builds every case, solo ones included; drop --case/--solo or --all")
+        if solo and not case:
+            raise UserError("--solo needs --case A|B|C|D")
         folders = tuple(c.folder for c in schema.ALL_CASES) if all_cases else tuple(
             schema.case(name, solo).folder for name in case
         )

@@ -7,12 +7,14 @@ then each case folder present with its train / test sizes. Nothing is re-hashed 
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 from mmcd_data import manifest, schema
+from mmcd_data.split import PIN_FILE
 
 
 @dataclass(frozen=True)
@@ -85,8 +87,25 @@ def _table(header: list[str], lines: list[list[str]]) -> str:
     return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *(fmt(l) for l in lines)])
 
 
+def dataset_notes(root: Path) -> list[str]:
+    """The quarantine count and the split pin, when the dataset has them."""
+    notes = []
+    quarantine = root / schema.QUARANTINE
+    if quarantine.is_file():
+        n = sum(1 for line in quarantine.read_text(encoding="utf-8").splitlines() if line.strip())
+        notes.append(f"quarantined: {n} entr{'y' if n == 1 else 'ies'} in {schema.QUARANTINE}")
+    pin = root / PIN_FILE
+    if pin.is_file():
+        try:
+            p = json.loads(pin.read_text(encoding="utf-8"))
+            notes.append(f"split pinned in {PIN_FILE}: seed {p['seed']}, {p['train']} train / {p['test']} test trials")
+        except (ValueError, KeyError, TypeError):
+            notes.append(f"split pin {PIN_FILE} is unreadable")
+    return notes
+
+
 def format_info(root: Path, scenarios: list[dict], case_lines: list[dict]) -> str:
-    text = [f"dataset {root}", ""]
+    text = [f"dataset {root}", *dataset_notes(root), ""]
     text.append(_table(
         ["scenario", "trials", "frames", "brake", "agents/frame", "bytes"],
         [[s["scenario"], str(s["trials"]), str(s["frames"]), f"{s['brake_share']:.1%}",

@@ -27,6 +27,7 @@ def test_info_cli_prints_scenarios_and_cases(tmp_path):
     assert before.exit_code == 0 and "cases: none built" in before.output
     run(SplitConfig(dataset=tmp_path, cases=("D", "A-solo"), train=1, test=1))
     out = runner.invoke(app, ["info", str(tmp_path)]).output
+    assert "split pinned in manifests/split.json: seed 0, 1 train / 1 test trials" in out
     table = {line.split()[0]: line.split() for line in out.splitlines() if line.strip()}
     assert table["overtaking"][1:4] == ["4", "12", "16.7%"]
     assert table["left_turn"][1:4] == ["2", "6", "16.7%"]

@@ -149,7 +149,9 @@ def test_split_cli_pins_reuses_and_refuses_a_silent_change(tmp_path):
     assert changed.exit_code == 2 and "seed 4 (pinned 3)" in changed.output
     assert (tmp_path / split.PIN_FILE).read_bytes() == pinned
     both = runner.invoke(app, ["split", str(tmp_path), "--case", "A", "--all"])
-    assert both.exit_code == 2 and "drop --case or --all" in both.output
+    assert both.exit_code == 2 and "drop --case/--solo or --all" in both.output
+    lone = runner.invoke(app, ["split", str(tmp_path), "--solo"])
+    assert lone.exit_code == 2 and "--solo needs --case" in lone.output
     unknown = runner.invoke(app, ["split", str(tmp_path), "--case", "E"])
     assert unknown.exit_code == 2 and "unknown case 'E'" in unknown.output
     too_many = runner.invoke(app, ["split", str(tmp_path), "--train", "3", "--test", "3", "--repin"])
