@@ -81,7 +81,8 @@ def fit_config(data: str, out: str, preset: str = "cpu", epochs: int | None = No
         settings["epochs"] = epochs
     if workers is not None:
         settings["workers"] = workers
-    return FitConfig(data=str(data), out=str(out), preset=str(preset), model=p["model"], **settings, **options)
+    settings.update(options)
+    return FitConfig(data=str(data), out=str(out), preset=str(preset), model=p["model"], **settings)
 
 
 def model_config(cfg: FitConfig, case: schema.Case) -> ModelConfig:

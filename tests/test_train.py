@@ -1,0 +1,128 @@
+"""`mmcd-model fit`: learning, exact resume, the KD student's inputs, checkpoints and clear errors."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+
+import model_fixtures as fx
+from cli.errors import UserError
+from mmcd_data import schema
+from mmcd_model import checkpoint as ck
+from mmcd_model import data, train
+from mmcd_model.case_folder import open_split
+from mmcd_model.kd import bce_loss
+from mmcd_model.model import MMCDModel, build_model
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fit")
+    cases = {name: fx.write_case(root, name) for name in ("A", "C", "D")}
+    return root, cases, fx.tiny_preset(root / "tiny.toml", epochs=2)
+
+
+def fit(world, case, out, **kw):
+    root, cases, preset = world
+    cfg = train.fit_config(str(cases[case]), str(root / out), str(preset), **kw)
+    return train.run(cfg)
+
+
+def test_model_overfits_one_small_batch(world):
+    _, cases, preset = world
+    cfg = train.fit_config(str(cases["A"]), "unused", str(preset))
+    mcfg = train.model_config(cfg, schema.case("A"))
+    split = open_split(cases["A"] / "train")
+    batch = next(data.eval_batches(split.shards, data.spec_for(mcfg), 8, 0))
+    assert 0 < batch["brake"].sum() < 8
+    torch.manual_seed(0)
+    model = build_model(mcfg)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for _ in range(40):
+        opt.zero_grad()
+        loss = bce_loss(model(batch), batch["brake"])
+        loss.backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        predicted = model(batch) >= 0
+    assert loss.item() < 0.05
+    assert torch.equal(predicted, batch["brake"].bool())
+
+
+def test_resume_continues_exactly(world):
+    root = world[0]
+    straight = fit(world, "A", "straight")["history"]
+    fit(world, "A", "stopped", epochs=1)
+    with pytest.raises(UserError, match="already holds a run; pass --resume"):
+        fit(world, "A", "stopped", epochs=2)
+    resumed = fit(world, "A", "stopped", epochs=2, resume=True)["history"]
+    a = torch.load(root / "straight" / "last.pt", weights_only=True)
+    b = torch.load(root / "stopped" / "last.pt", weights_only=True)
+    assert a["step"] == b["step"] == 12 and a["epoch"] == b["epoch"] == 2
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    assert [r["loss"] for r in straight] == [r["loss"] for r in resumed]
+    rows = list(csv.DictReader(open(root / "stopped" / "log.csv")))
+    assert [r["epoch"] for r in rows] == ["1", "2"] and set(rows[0]) >= {"loss", "adr", "ir"}
+    for plot in ("loss.png", "adr.png", "ir.png"):
+        assert (root / "stopped" / plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(UserError, match=r"last.pt: was trained with different lr"):
+        train.run(train.fit_config(str(world[1]["A"]), str(root / "stopped"), str(world[2]), resume=True, lr=0.1))
+
+
+def test_checkpoint_rebuilds_model_and_reports_bad_files(world, tmp_path):
+    root = world[0]
+    fit(world, "A", "plain", epochs=1)
+    model, ckpt = ck.load_checkpoint(root / "plain" / "best.pt")
+    assert isinstance(model, MMCDModel) and model.modalities == {"rgb"}
+    assert ckpt["config"]["case"] == "A" and ckpt["metrics"]["history"][0]["epoch"] == 1
+    bad = tmp_path / "corrupt.pt"
+    bad.write_bytes((root / "plain" / "best.pt").read_bytes()[:500])
+    with pytest.raises(UserError, match=r"corrupt.pt: not a readable checkpoint"):
+        ck.load_checkpoint(bad)
+    shape = tmp_path / "shape.pt"
+    ckpt["model_config"] = {**ckpt["model_config"], "rgb_feature_dim": 48}
+    torch.save(ckpt, shape)
+    with pytest.raises(UserError, match=r"shape.pt: checkpoint weights do not fit this model shape"):
+        ck.load_checkpoint(shape)
+    pickled = tmp_path / "pickled.pt"
+    torch.save({"format": ck.FORMAT, "model": object()}, pickled)
+    with pytest.raises(UserError, match=r"pickled.pt: not a readable checkpoint"):
+        ck.load_checkpoint(pickled)
+
+
+def test_student_gets_rgb_only_and_teacher_both(world, monkeypatch):
+    root = world[0]
+    fit(world, "C", "teacher", epochs=1)
+    seen: list[tuple[frozenset, frozenset]] = []
+    forward = MMCDModel.forward
+
+    def spy(self, batch):
+        seen.append((self.modalities, frozenset(k for k in batch if isinstance(batch[k], torch.Tensor))))
+        return forward(self, batch)
+
+    monkeypatch.setattr(MMCDModel, "forward", spy)
+    history = fit(world, "D", "student", epochs=1, teacher=str(root / "teacher" / "best.pt"))["history"]
+    students = [keys for mods, keys in seen if mods == {"rgb"}]
+    teachers = [keys for mods, keys in seen if mods == {"rgb", "lidar"}]
+    assert len(students) == len(teachers) == history[0]["step"]
+    assert all("lidar" not in k and "lidar_mask" not in k for k in students)
+    assert all({"lidar", "rgb"} <= k for k in teachers)
+    saved = torch.load(root / "student" / "best.pt", weights_only=True)
+    assert saved["model_config"]["use_lidar"] is False and saved["config"]["fit"]["kd_alpha"] == 0.5
+
+
+def test_wrong_case_or_teacher_is_refused(world):
+    root = world[0]
+    with pytest.raises(UserError, match="case D trains the RGB student by distillation"):
+        fit(world, "D", "no-teacher")
+    fit(world, "A", "rgb-teacher", epochs=1)
+    with pytest.raises(UserError, match="--teacher distils into an RGB student on case D"):
+        fit(world, "C", "x", teacher=str(root / "rgb-teacher" / "best.pt"))
+    with pytest.raises(UserError, match="rgb-teacher/best.pt: a teacher must use LiDAR"):
+        fit(world, "D", "y", teacher=str(root / "rgb-teacher" / "best.pt"))
+    with pytest.raises(ValueError, match="ablation must be one of"):
+        fit(world, "A", "z", ablation="dropout")
