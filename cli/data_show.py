@@ -1,8 +1,26 @@
-"""Placeholder until its module lands; replaced by the owner of this file."""
+"""`mmcd-data show`: a contact sheet PNG of one frame of a trial."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
 
 import typer
 
+from cli.errors import UserError, one_line_errors
+from mmcd_data.errors import DataError
 
-def show() -> None:
-    """Not built yet."""
-    raise typer.Exit(3)
+
+def show(
+    trial: Annotated[str, typer.Argument(help="trial .mcap in the mmcd profile")],
+    out: Annotated[str, typer.Option("--out", help="PNG to write")],
+    frame: Annotated[Optional[int], typer.Option("--frame", help="frame index (default: first brake frame, else middle)")] = None,
+) -> None:
+    """Contact sheet: every agent's camera, a bird's-eye view of all LiDAR in the ego frame, the brake timeline."""
+    from mmcd_data.show import ShowConfig, run
+
+    with one_line_errors():
+        try:
+            path = run(ShowConfig(trial=trial, out=out, frame=frame))
+        except DataError as e:
+            raise UserError(str(e)) from None
+        typer.echo(f"wrote {path}")
