@@ -22,7 +22,9 @@ def split(
     pin: Path = typer.Option(None, "--pin", help="split pin to reuse or write (default DATASET/manifests/split.json)"),
     repin: bool = typer.Option(False, "--repin", help="replace an existing pin with a fresh split"),
     samples_per_shard: int = typer.Option(None, "--samples-per-shard",
-                                          help="samples per case shard (default: as in the dataset's shards)"),
+                                          help="most samples per case shard (default: the dataset's, else 100)"),
+    min_shards: int = typer.Option(None, "--min-shards",
+                                   help="fewest shards per split and scenario (default: the dataset's, else 8)"),
 ) -> None:
     """Split by trial per scenario (seeded, stratified by braking, pinned) and build case folders."""
     from mmcd_data.split import SplitConfig, run
@@ -36,7 +38,7 @@ def split(
             schema.case(name, solo).folder for name in case
         )
         cfg = SplitConfig(dataset=dataset, cases=folders, seed=seed, train=train, test=test,
-                          pin=pin, repin=repin, samples_per_shard=samples_per_shard)
+                          pin=pin, repin=repin, samples_per_shard=samples_per_shard, min_shards=min_shards)
         pinned = run(cfg)
         for scenario, lists in pinned["scenarios"].items():
             counts = ", ".join(f"{len(lists[side])} {side}" for side in ("train", "test", "unused"))

@@ -14,6 +14,7 @@ import os
 import shutil
 from collections import defaultdict
 from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
@@ -93,6 +94,33 @@ def mask_samples(stream: Iterable[Mapping], case: schema.Case, split: str) -> It
 
 
 # --- Physical build: cases/{case}/{train,test}/*.tar + manifest + card + config ----------------
+@dataclass(frozen=True)
+class ShardLayout:
+    """Shard sizing of a case: at most `samples_per_shard`, and at least `min_shards` per split and
+    scenario where there are that many samples (mmcd_data.shards.shard_plan, as ingest does)."""
+
+    samples_per_shard: int = 100
+    min_shards: int = 8
+
+    @classmethod
+    def of_dataset(cls, root: Path, samples_per_shard: int | None, min_shards: int | None) -> "ShardLayout":
+        """Unset values follow the dataset's own resolved config (written by ingest), else the defaults."""
+        try:
+            made = json.loads((root / schema.RESOLVED_CONFIG).read_text(encoding="utf-8")).get("config", {})
+        except (OSError, ValueError, AttributeError):
+            made = {}
+        made = made if isinstance(made, dict) else {}
+        layout = cls(samples_per_shard=_first_set(samples_per_shard, made.get("samples_per_shard"), cls.samples_per_shard),
+                     min_shards=_first_set(min_shards, made.get("min_shards"), cls.min_shards))
+        if layout.samples_per_shard < 1 or layout.min_shards < 1:
+            raise ValueError(f"samples per shard and min shards must be at least 1, got {layout}")
+        return layout
+
+
+def _first_set(*values: object) -> int:
+    return int(next(v for v in values if v is not None))
+
+
 def read_samples(root: Path, rows: list[Mapping]) -> Iterator[dict]:
     """The dataset samples of `rows`, in key order, read shard by shard with the safe reader."""
     wanted = {r["key"] for r in rows}
@@ -108,14 +136,6 @@ def read_samples(root: Path, rows: list[Mapping]) -> Iterator[dict]:
     if seen != len(wanted):
         missing = len(wanted) - seen
         raise DataError(root / schema.MANIFEST, f"{missing} sample(s) are not in their shards; run `mmcd-data verify`")
-
-
-def shard_size_of(rows: list[Mapping]) -> int:
-    """Samples per shard of the dataset: the fullest of its shards."""
-    counts = defaultdict(int)
-    for r in rows:
-        counts[r["shard"]] += 1
-    return max(counts.values(), default=1)
 
 
 def case_rows(infos: list[shards.ShardInfo], rows: Mapping[str, Mapping], case: schema.Case, split: str) -> list[dict]:
@@ -135,14 +155,15 @@ def case_rows(infos: list[shards.ShardInfo], rows: Mapping[str, Mapping], case: 
 
 
 def write_split(root: Path, out: Path, case: schema.Case, split: str, rows: list[Mapping],
-                per_shard: int | None) -> list[dict]:
-    """One split of a case: per scenario, the masked samples into `{scenario}-{nnnnn}.tar`."""
+                layout: ShardLayout) -> list[dict]:
+    """One split of a case: per scenario, the masked samples into `{scenario}-{nnnnn}.tar`, as many
+    per shard as lets each split of a scenario have `min_shards` shards (one per rank × worker)."""
     by_scenario: dict[str, list[Mapping]] = defaultdict(list)
     for r in rows:
         by_scenario[r["scenario"]].append(r)
     written = []
     for scenario, group in sorted(by_scenario.items()):
-        size = per_shard or shard_size_of(group)
+        size = shards.shard_plan(len(group), layout.samples_per_shard, layout.min_shards)
         stream = tqdm(mask_samples(read_samples(root, group), case, split), total=len(group),
                       desc=f"{case.folder} {split} {scenario}", unit="sample", disable=None, leave=False)
         infos = shards.write_shards(stream, out / split, scenario, size)
@@ -157,12 +178,12 @@ def trial_sides(pin: Mapping) -> dict[str, str]:
             if side in (*schema.SPLITS, "unused") for t in trials}
 
 
-def case_config(case: schema.Case, pin: Mapping, per_shard: int | None, extra: Mapping | None) -> dict:
+def case_config(case: schema.Case, pin: Mapping, layout: ShardLayout, extra: Mapping | None) -> dict:
     """The resolved config saved beside the case (DESIGN §8); the trainer reads `case` from it."""
     return {
         "case": case.folder, "name": case.name, "solo": case.solo,
         "modalities": {s: sorted(case.modalities(s)) for s in schema.SPLITS},
-        "samples_per_shard": per_shard,
+        "samples_per_shard": layout.samples_per_shard, "min_shards": layout.min_shards,
         "split": {"seed": pin["seed"], "train": pin["train"], "test": pin["test"],
                   "scenarios": {sc: {s: lists[s] for s in schema.SPLITS} for sc, lists in pin["scenarios"].items()}},
         **({"command": dict(extra)} if extra else {}),
@@ -170,7 +191,7 @@ def case_config(case: schema.Case, pin: Mapping, per_shard: int | None, extra: M
 
 
 def build_case(dataset: str | os.PathLike, case: schema.Case, rows: list[Mapping], pin: Mapping,
-               samples_per_shard: int | None = None, config: Mapping | None = None) -> Path:
+               layout: ShardLayout = ShardLayout(), config: Mapping | None = None) -> Path:
     """Build `DATASET/cases/{case.folder}` from scratch in a hidden sibling, then swap it in, so a
     rerun never mixes old and new shards and an interrupted one leaves the old folder intact."""
     root = Path(dataset)
@@ -182,10 +203,10 @@ def build_case(dataset: str | os.PathLike, case: schema.Case, rows: list[Mapping
         written = []
         for split in schema.SPLITS:
             chosen = [r for r in rows if sides.get(r["trial_id"]) == split]
-            written += write_split(root, tmp, case, split, chosen, samples_per_shard)
+            written += write_split(root, tmp, case, split, chosen, layout)
         manifest.write_manifest(written, tmp / schema.MANIFEST)
         write_card(tmp, case, written, pin)
-        write_json(tmp / schema.RESOLVED_CONFIG, case_config(case, pin, samples_per_shard, config))
+        write_json(tmp / schema.RESOLVED_CONFIG, case_config(case, pin, layout, config))
         swap_in(tmp, final)
     finally:
         if tmp.exists():

@@ -51,7 +51,8 @@ class SplitConfig:
     test: int | None = None
     pin: Path | None = None  # default: dataset / PIN_FILE
     repin: bool = False
-    samples_per_shard: int | None = None  # None: as many per case shard as the dataset's shards
+    samples_per_shard: int | None = None  # case shard cap; None: the dataset's (ingest config), else 100
+    min_shards: int | None = None  # per split and scenario; None: the dataset's, else 8
 
     @property
     def pin_path(self) -> Path:
@@ -209,6 +210,7 @@ def run(cfg: SplitConfig) -> dict:
         raise SplitError(f"{manifest_path}: no manifest; run `mmcd-data ingest` first")
     rows = manifest.read_manifest(manifest_path)
     pin = resolve_pin(cfg, rows)
+    layout = cases.ShardLayout.of_dataset(Path(cfg.dataset), cfg.samples_per_shard, cfg.min_shards)
     for name in cfg.cases:
-        cases.build_case(cfg.dataset, schema.case(name), rows, pin, cfg.samples_per_shard, config=cfg.as_record())
+        cases.build_case(cfg.dataset, schema.case(name), rows, pin, layout, config=cfg.as_record())
     return pin

@@ -184,3 +184,20 @@ def test_an_interrupted_build_keeps_the_previous_case_folder(dataset, monkeypatc
         run(cfg)
     assert tree_bytes(dataset / schema.CASES_DIR / "A") == before
     assert [p.name for p in (dataset / schema.CASES_DIR).iterdir()] == ["A"]
+
+
+def test_case_shards_follow_the_dataset_layout_or_the_options(dataset):
+    def shard_counts(folder):
+        return {s: len(list((folder / s).glob("*.tar"))) for s in schema.SPLITS}
+
+    # 2 train trials (1 per scenario) of 3 frames: at least 8 shards per split and scenario if possible.
+    run(SplitConfig(dataset=dataset, cases=("A",), train=1, test=1))
+    assert shard_counts(dataset / schema.CASES_DIR / "A") == {"train": 6, "test": 6}
+    run(SplitConfig(dataset=dataset, cases=("A",), samples_per_shard=2, min_shards=1))
+    assert shard_counts(dataset / schema.CASES_DIR / "A") == {"train": 4, "test": 4}  # 2 + 1 per scenario
+    (dataset / schema.RESOLVED_CONFIG).write_text(json.dumps({"config": {"samples_per_shard": 100, "min_shards": 1}}))
+    run(SplitConfig(dataset=dataset, cases=("A",)))
+    assert shard_counts(dataset / schema.CASES_DIR / "A") == {"train": 2, "test": 2}
+    config = json.loads((dataset / schema.CASES_DIR / "A" / schema.RESOLVED_CONFIG).read_text())
+    assert (config["samples_per_shard"], config["min_shards"]) == (100, 1)
+    assert verify(dataset) == []
