@@ -21,6 +21,7 @@ from pathlib import Path
 
 from mmcd_data import cases, manifest, schema, shards
 from mmcd_data.mcap_check import check_mcap
+from mmcd_data.split import PIN_FILE
 
 KEPT_DATA = (schema.MEMBER_META, schema.MEMBER_BRAKE)  # members whose bytes verify looks at
 
@@ -197,7 +198,26 @@ def _check_recorded_split(folder: Path, rows: list[Mapping], label: str) -> list
         if got != expected:
             diff = sorted(got ^ expected)
             problems.append(f"{label}: {side} trials differ from {schema.RESOLVED_CONFIG}: {', '.join(diff)}")
-    return problems
+    return problems + _check_against_pin(folder, recorded, label)
+
+
+def _check_against_pin(folder: Path, recorded: Mapping, label: str) -> list[str]:
+    """A case built from the dataset's default pin must still agree with it: after a `--repin`,
+    a case folder that was not rebuilt is stale."""
+    pin_path = folder.parent.parent / PIN_FILE
+    config = json.loads((folder / schema.RESOLVED_CONFIG).read_text(encoding="utf-8"))
+    if not pin_path.is_file() or (config.get("command") or {}).get("pin") is not None:
+        return []
+    try:
+        pinned = json.loads(pin_path.read_text(encoding="utf-8"))["scenarios"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return [f"{pin_path}: unreadable split pin"]
+    for scenario in sorted(set(pinned) | set(recorded)):
+        for side in schema.SPLITS:
+            if sorted(pinned.get(scenario, {}).get(side, [])) != sorted(recorded.get(scenario, {}).get(side, [])):
+                return [f"{label}: built from another split than {PIN_FILE} ({scenario} {side} differs); "
+                        f"rerun `mmcd-data split` for this case"]
+    return []
 
 
 def _check_mask(case: schema.Case, split: str, samples: Mapping[str, dict], label: str) -> list[str]:

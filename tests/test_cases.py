@@ -201,3 +201,16 @@ def test_case_shards_follow_the_dataset_layout_or_the_options(dataset):
     config = json.loads((dataset / schema.CASES_DIR / "A" / schema.RESOLVED_CONFIG).read_text())
     assert (config["samples_per_shard"], config["min_shards"]) == (100, 1)
     assert verify(dataset) == []
+
+
+def test_a_case_left_over_from_an_older_pin_is_reported_stale(dataset):
+    run(SplitConfig(dataset=dataset, cases=("A", "B"), train=1, test=1, seed=0))
+    seeds = iter(range(1, 50))
+    old = json.loads((dataset / "manifests" / "split.json").read_text())["scenarios"]
+    while True:  # a seed whose split differs from seed 0's
+        seed = next(seeds)
+        new = run(SplitConfig(dataset=dataset, cases=("A",), train=1, test=1, seed=seed, repin=True))["scenarios"]
+        if new != old:
+            break
+    problems = verify(dataset)
+    assert len(problems) == 1 and problems[0].startswith("cases/B: built from another split than manifests/split.json")
