@@ -4,7 +4,11 @@ A case folder `cases/{A,B,C,D}[-solo]/{train,test}/*.tar` holds copies of the da
 with only the members its case allows: a Case D test shard has no `*.lidar.npy` member at all, so
 a test can prove that no LiDAR byte reaches a Case D test run; a `-solo` case (the
 non-collaborative setting) keeps only `ego.*` members, and its `meta.json` lists only the ego.
-`meta.json` and `brake.cls` are kept in every case: they carry the label and the poses.
+`meta.json` and `brake.cls` are kept in every case: they carry the label and the poses; each
+agent's `modalities` in meta.json is cut to what the case keeps, so it never names a missing member.
+
+A case folder is built whole in a hidden sibling and renamed into place: a rerun replaces it
+without mixing old and new shards, an interrupted build leaves the previous folder as it was.
 """
 
 from __future__ import annotations

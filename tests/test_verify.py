@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.data import app
-from mmcd_data import manifest, samples, schema, shards
+from mmcd_data import manifest, schema, shards
 from mmcd_data.verify import verify
 from split_fixtures import build_dataset
 
