@@ -86,14 +86,13 @@ def _bev_xy(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _draw_bev(ax, rec: Recording, t: int, hazard: dict | None) -> None:
     ego_pose = nearest(rec.poses.get(schema.EGO), t)
-    ax.set_title("bird's-eye view, ego frame (x forward up, y left)")
+    ax.set_title("bird's-eye view, ego frame (x forward up, y left), metres")
     ax.set_aspect("equal")
-    ax.set_xlim(-BEV_RANGE_M, BEV_RANGE_M)
-    ax.set_ylim(-BEV_RANGE_M / 2, BEV_RANGE_M * 1.5)
     ax.set_facecolor("#f4f4f4")
     if ego_pose is None:
         ax.text(0.5, 0.5, "no ego pose", ha="center", va="center", transform=ax.transAxes)
         return
+    _fit_view(ax, rec, t, ego_pose.value)
     counts = (hazard or {}).get("agents", {})
     for agent in rec.agents:
         pose = nearest(rec.poses.get(agent), t)
@@ -114,6 +113,21 @@ def _draw_bev(ax, rec: Recording, t: int, hazard: dict | None) -> None:
         _draw_agent(ax, base_in_ego, colour, label)
     _draw_hazard(ax, hazard, ego_pose.value)
     ax.legend(loc="upper right", fontsize=8, markerscale=0.6)
+
+
+def _fit_view(ax, rec: Recording, t: int, ego_pose: np.ndarray) -> None:
+    """A square view holding the default window ahead of the ego and every agent (15 m margin)."""
+    xs, ys = [-BEV_RANGE_M, BEV_RANGE_M], [-BEV_RANGE_M / 2, BEV_RANGE_M * 1.5]
+    for agent in rec.agents:
+        pose = nearest(rec.poses.get(agent), t)
+        if pose is not None:
+            x, y = _bev_xy(_to_ego(pose.value, ego_pose)[None, :3, 3])
+            xs += [float(x[0]) - 15, float(x[0]) + 15]
+            ys += [float(y[0]) - 15, float(y[0]) + 15]
+    half = max(max(xs) - min(xs), max(ys) - min(ys)) / 2
+    cx, cy = (max(xs) + min(xs)) / 2, (max(ys) + min(ys)) / 2
+    ax.set_xlim(cx - half, cx + half)
+    ax.set_ylim(cy - half, cy + half)
 
 
 def _draw_agent(ax, base_in_ego: np.ndarray, colour: str, label: str) -> None:
@@ -166,8 +180,8 @@ def render_sheet(rec: Recording, frame: int | None = None) -> bytes:
         raise ValueError(f"{rec.path}: frame {frame} out of range 0..{len(times) - 1}")
     t = int(times[frame])
     agents = rec.agents
-    fig = plt.figure(figsize=SHEET_INCHES, dpi=SHEET_DPI)
-    grid = fig.add_gridspec(2, max(len(agents), 2), height_ratios=(1, 1.4))
+    fig = plt.figure(figsize=SHEET_INCHES, dpi=SHEET_DPI, layout="constrained")
+    grid = fig.add_gridspec(2, max(len(agents), 2), height_ratios=(1, 2.2))
     for col, agent in enumerate(agents):
         _draw_camera(fig.add_subplot(grid[0, col]), rec, agent, t)
     half = max(len(agents), 2) // 2
