@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -14,7 +15,7 @@ import yaml
 from mmcd_data.errors import DataError
 from mmcd_data.sources import FORMAT_ROSBAG2, SourceItem, SourceOptions, discover, load
 from mmcd_data.sources.ros2_bag import bag_files, merge_messages
-from mmcd_data.sources.ros2_decode import compressed_to_jpeg
+from mmcd_data.sources.ros2_decode import compressed_to_jpeg, image_to_jpeg, pointcloud_to_xyzi
 from mmcd_data.sources.topic_map import TopicMap, load_topic_map
 from mcap_ros2.decoder import DecoderFactory
 from ros2_synthetic import (BRAKE_RAW, CAV_MOUNT, EGO_MOUNT, LANDMARKS, PERIOD_NS, SIM_T0_NS, cav_pose,
@@ -152,3 +153,39 @@ def test_bad_topic_map_is_a_one_line_value_error(tmp_path):
     bad.write_text("ego = 'x'\n")
     with pytest.raises(ValueError, match="unknown keys ego"):
         load_topic_map(str(bad))
+
+
+def _field(name, offset, datatype):
+    return SimpleNamespace(name=name, offset=offset, datatype=datatype, count=1)
+
+
+def test_pointcloud2_by_offset_datatype_padding_and_density():
+    pts = np.array([[1.0, 2.0, 3.0, 9.0], [np.nan, 0.0, 0.0, 1.0], [4.0, 5.0, 6.0, 7.0]])
+    step, width = 40, 3  # x,y,z float64 at 8,16,24; intensity uint16 at 2; padding around them
+    rows = np.zeros((1, width * step + 8), np.uint8)  # row_step with 8 bytes of row padding
+    for i, p in enumerate(pts):
+        base = i * step
+        rows[0, base + 8: base + 32] = np.frombuffer(np.array(p[:3], ">f8").tobytes(), np.uint8)
+        rows[0, base + 2: base + 4] = np.frombuffer(np.array([p[3]], ">u2").tobytes(), np.uint8)
+    msg = SimpleNamespace(fields=[_field("intensity", 2, 4), _field("x", 8, 8), _field("y", 16, 8), _field("z", 24, 8)],
+                          is_bigendian=True, point_step=step, row_step=width * step + 8, height=1, width=width,
+                          data=rows.tobytes(), is_dense=False)
+    out = pointcloud_to_xyzi(msg)
+    assert out.dtype == np.float32 and out.tolist() == [[1, 2, 3, 9], [4, 5, 6, 7]]  # invalid point dropped
+    msg.is_dense = True
+    assert len(pointcloud_to_xyzi(msg)) == 3  # a dense cloud keeps what it says is valid (validation judges NaN)
+    msg.fields = msg.fields[1:]
+    with pytest.raises(ValueError, match="lacks field"):
+        pointcloud_to_xyzi(msg)
+
+
+@pytest.mark.parametrize("encoding,channels", [("rgb8", 3), ("bgr8", 3), ("rgba8", 4), ("mono8", 1)])
+def test_image_encodings_become_jpeg(encoding, channels):
+    h, w = 8, 6
+    data = np.full((h, w * channels + 2), 200, np.uint8)  # step with 2 bytes of padding per row
+    msg = SimpleNamespace(encoding=encoding, height=h, width=w, step=w * channels + 2, data=data.tobytes())
+    img = cv2.imdecode(np.frombuffer(image_to_jpeg(msg), np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (h, w, 3) and abs(int(img.mean()) - 200) <= 2
+    msg.encoding = "32FC1"
+    with pytest.raises(ValueError, match="not supported"):
+        image_to_jpeg(msg)
