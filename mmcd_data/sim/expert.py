@@ -1,0 +1,79 @@
+"""The privileged time-to-collision expert (DESIGN §5; COOPERNAUT / AutoCast's rule-based expert).
+
+It knows every actor's route and intent, visible or not, and asks: if the ego went on as planned
+(IDM along its route, overtaking manoeuvre included), when would its footprint first overlap
+another vehicle's? It rolls the whole scene forward with the same `Traffic.step` that drives the
+recording, so predicted and real motion agree. A conflict within `horizon_s` → brake; the ego
+then drives by that decision, so the label is exactly the motion recorded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mmcd_data import schema
+from mmcd_data.sim.traffic import MAX_DECEL, State, Traffic, footprints_overlap
+
+TTC_HORIZON_S = 3.0  # AutoCast's expert brakes for conflicts about 3 s ahead
+LOOKAHEAD_DT = 0.1
+
+
+@dataclass(frozen=True)
+class Conflict:
+    ttc_s: float
+    actor: int  # index of the actor the ego would hit first
+
+
+def first_conflict(traffic: Traffic, st: State, horizon_s: float = TTC_HORIZON_S,
+                   dt: float = LOOKAHEAD_DT) -> Conflict | None:
+    """Roll the scene forward with the ego proceeding; the earliest predicted overlap, if any."""
+    half_len, half_wid = traffic.length / 2, traffic.width / 2
+    e = traffic.ego
+    for k in range(int(round(horizon_s / dt)) + 1):
+        x, y, yaw = traffic.poses(st)
+        hit = footprints_overlap(x, y, yaw, half_len, half_wid, e)
+        if hit.any():
+            near = np.where(hit, np.hypot(x - x[e], y - y[e]), np.inf)
+            return Conflict(round(k * dt, 6), int(np.argmin(near)))
+        st, _ = traffic.step(st, dt, ego_brake=False)
+    return None
+
+
+@dataclass(frozen=True)
+class Action:
+    brake: int
+    brake_raw: float
+    throttle: float
+    steer: float
+    speed: float
+    ttc_s: float | None
+    cause: int | None  # actor index that made the ego brake
+
+    def as_dict(self) -> dict:
+        return {"brake": self.brake, "brake_raw": self.brake_raw, "throttle": self.throttle,
+                "steer": self.steer, "speed": self.speed, "ttc_s": self.ttc_s, "cause": self.cause}
+
+
+def action(traffic: Traffic, st: State, conflict: Conflict | None, accel: float,
+           yaw_rate: float, horizon_s: float = TTC_HORIZON_S) -> Action:
+    """The ego's recorded action: the expert's brake, or IDM's own braking when it is hard.
+
+    brake_raw is 1 for an expert brake, otherwise IDM's deceleration as a fraction of the
+    physical maximum, so gentle car-following stays below the label threshold.
+    """
+    e = traffic.ego
+    expert = conflict is not None and conflict.ttc_s <= horizon_s
+    raw = 1.0 if expert else float(np.clip(-accel / MAX_DECEL, 0.0, 1.0))
+    brake = int(raw >= schema.DEFAULT_BRAKE_THRESHOLD)
+    cause = conflict.actor if expert else None
+    if brake and cause is None:
+        _, lead = traffic.idm(st)
+        cause = int(lead[e]) if lead[e] >= 0 else None
+    v = float(st.v[e])
+    wheelbase = 0.6 * traffic.length[e]
+    steer = float(np.clip(np.arctan(wheelbase * yaw_rate / max(v, 1.0)) / 0.6, -1, 1))
+    throttle = 0.0 if brake else float(np.clip(accel / traffic.a_max[e], 0.0, 1.0))
+    return Action(brake, round(raw, 6), round(throttle, 6), round(steer, 6), round(v, 6),
+                  None if conflict is None else conflict.ttc_s, cause)

@@ -1,0 +1,136 @@
+"""`mmcd-data generate`: record built-in scenario trials, one MCAP per trial (DESIGN §3, §5).
+
+Each trial is a pure function of (seed, scenario, index), so the files are byte-identical for the
+same seed whatever the worker count or order; each is written under a temporary name and renamed
+(`mcap_io.write_trial`), so an interrupted run leaves only complete files.
+
+Defaults are sized to the issue's budget (3 ground scenarios × 24 trials in < 10 min on two
+cores, < 2 GB): 6 s trials at 10 Hz, a 160×120 camera (models train at 64–96 px on CPU) and a
+32-channel LiDAR cast at 256 azimuths (each return costs 16 bytes on disk; DESIGN's 1024 is one
+option away). bench/generate.py measures what these choices cost.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from mmcd_data import schema
+from mmcd_data.atomic import remove_partials, write_json
+from mmcd_data.mcap_io import write_trial
+from mmcd_data.sim.sensors import CameraSpec, LidarSpec
+from mmcd_data.sim.simulate import TrialSpec, simulate
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    out: Path
+    scenarios: tuple[str, ...] = schema.GROUND_SCENARIOS
+    trials: int = 24  # per scenario
+    seed: int = 0
+    workers: int = 2
+    frames: int = 60  # per trial
+    rate_hz: float = schema.DEFAULT_RATE_HZ
+    background: int = 30  # background vehicles per trial
+    lidar: LidarSpec = field(default_factory=lambda: LidarSpec(azimuths=256))
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    # Share of accident-prone trials. COOPERNAUT's data has about 3 in 12; we record half so
+    # both classes of the trial-level stratified split have data (issue 2 allows a higher share).
+    accident_share: float = 0.5
+    accident: bool | None = None  # force every trial accident-prone (True) or normal (False)
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.scenarios if s not in schema.SCENARIOS]
+        if unknown or not self.scenarios:
+            raise ValueError(f"unknown scenario {', '.join(unknown) or '(none)'}; expected all, aerial or "
+                             f"a comma list of {', '.join(schema.SCENARIOS)}")
+        for name in ("trials", "workers", "frames", "background"):
+            low = 0 if name == "background" else 1
+            if getattr(self, name) < low:
+                raise ValueError(f"--{name} must be at least {low}, got {getattr(self, name)}")
+        if not 0.0 <= self.accident_share <= 1.0:
+            raise ValueError(f"accident share must lie in [0, 1], got {self.accident_share}")
+        if self.rate_hz <= 0:
+            raise ValueError(f"rate must be positive, got {self.rate_hz}")
+
+
+def parse_scenarios(text: str) -> tuple[str, ...]:
+    """'all' → the ground scenarios, 'aerial' → the aerial ones, else a comma list of names."""
+    out: list[str] = []
+    for name in (part.strip() for part in text.split(",")):
+        expanded = {"all": schema.GROUND_SCENARIOS, "aerial": schema.AERIAL_SCENARIOS}.get(name, (name,))
+        out += [s for s in expanded if s not in out]
+    return tuple(out)
+
+
+def accident_prone(index: int, share: float) -> bool:
+    """Spread accident-prone trials evenly: exactly round-down(share·n) of the first n indices."""
+    return int((index + 1) * share) > int(index * share)
+
+
+def trial_specs(cfg: GenerateConfig) -> list[TrialSpec]:
+    return [TrialSpec(scenario, i, cfg.seed,
+                      accident_prone(i, cfg.accident_share) if cfg.accident is None else cfg.accident,
+                      cfg.frames, cfg.rate_hz, cfg.background, cfg.lidar, cfg.camera)
+            for scenario in cfg.scenarios for i in range(cfg.trials)]
+
+
+def trial_path(out: Path, spec: TrialSpec) -> Path:
+    return out / schema.TRIAL_FILE.format(trial_id=schema.trial_id(spec.scenario, spec.index))
+
+
+def generate_one(spec: TrialSpec, out: Path) -> Path:
+    path = trial_path(out, spec)
+    write_trial(simulate(spec), path)
+    return path
+
+
+def _generate_one_star(args: tuple[TrialSpec, Path]) -> Path:
+    return generate_one(*args)
+
+
+def _check_writable(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: output exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"{out}: cannot create output folder ({e.strerror})") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"{out}: output folder is not writable")
+
+
+def run(cfg: GenerateConfig) -> list[Path]:
+    """Generate every trial of `cfg` into cfg.out; returns the paths written, in spec order."""
+    from tqdm import tqdm
+
+    out = Path(cfg.out)
+    _check_writable(out)
+    remove_partials(out)
+    specs = trial_specs(cfg)
+    write_json(out / schema.RESOLVED_CONFIG, _resolved(cfg))
+    bar = tqdm(total=len(specs), desc="generate", unit="trial", disable=not cfg.progress)
+    try:
+        if cfg.workers == 1 or len(specs) == 1:
+            for spec in specs:
+                generate_one(spec, out)
+                bar.update()
+        else:
+            # spawn, not fork: Open3D keeps threads that a forked child must not inherit
+            with mp.get_context("spawn").Pool(min(cfg.workers, len(specs))) as pool:
+                for _ in pool.imap_unordered(_generate_one_star, [(s, out) for s in specs]):
+                    bar.update()
+    finally:
+        bar.close()
+        remove_partials(out)  # a terminated worker cannot clean up after itself
+    return [trial_path(out, s) for s in specs]
+
+
+def _resolved(cfg: GenerateConfig) -> dict:
+    d = asdict(cfg)
+    d["out"] = str(cfg.out)
+    d["scenarios"] = list(cfg.scenarios)
+    return {"command": "generate", **d}

@@ -1,0 +1,84 @@
+"""Routes: lane centrelines as arclength-parametrised polylines, looked up for many actors at once.
+
+A route is sampled every `ROUTE_DS` metres from lines and arcs, so curved turns and straight
+lanes share one representation; `RouteTable` stacks routes into one padded array so a traffic
+step looks up every actor's pose with a single vectorised interpolation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+ROUTE_DS = 0.25  # metres between samples: fine enough that linear interpolation is exact to mm
+LATERAL_ACCEL = 2.5  # m/s², comfortable cornering; sets the speed limit of a curve
+COMFORT_DECEL = 2.0  # m/s², how early a driver slows for a curve
+
+
+@dataclass(frozen=True)
+class Route:
+    xy: np.ndarray  # (K, 2)
+    yaw: np.ndarray  # (K,)
+
+    @property
+    def length(self) -> float:
+        return (len(self.xy) - 1) * ROUTE_DS
+
+
+def build_route(x: float, y: float, yaw: float, segments: list[tuple]) -> Route:
+    """Integrate ("line", length) and ("arc", radius, angle) segments from a start pose.
+
+    `angle` > 0 turns left (counter-clockwise, ISO 8855).
+    """
+    xs, ys, yaws = [x], [y], [yaw]
+    for seg in segments:
+        if seg[0] == "line":
+            n, turn_per_step = int(round(seg[1] / ROUTE_DS)), 0.0
+        else:
+            _, radius, angle = seg
+            n = int(round(abs(angle) * radius / ROUTE_DS))
+            turn_per_step = angle / max(n, 1)
+        for _ in range(n):
+            mid = yaw + turn_per_step / 2  # chord of the arc step: exact for circles
+            chord = ROUTE_DS if turn_per_step == 0 else 2 * abs(np.sin(turn_per_step / 2)) * abs(ROUTE_DS / turn_per_step)
+            x, y, yaw = x + chord * np.cos(mid), y + chord * np.sin(mid), yaw + turn_per_step
+            xs.append(x), ys.append(y), yaws.append(yaw)
+    return Route(np.stack([xs, ys], 1), np.asarray(yaws))
+
+
+def speed_profile(route: Route, cruise: float) -> np.ndarray:
+    """Highest comfortable speed at each sample: curvature limit, reached by braking gently."""
+    kappa = np.abs(np.gradient(np.unwrap(route.yaw), ROUTE_DS))
+    v = np.minimum(cruise, np.sqrt(LATERAL_ACCEL / np.maximum(kappa, 1e-6)))
+    for k in range(len(v) - 2, -1, -1):  # backward pass: v[k]² ≤ v[k+1]² + 2 b ds
+        v[k] = min(v[k], np.sqrt(v[k + 1] ** 2 + 2 * COMFORT_DECEL * ROUTE_DS))
+    return v
+
+
+class RouteTable:
+    """All routes of a scene, padded to one array for vectorised lookups."""
+
+    def __init__(self, routes: list[Route], cruise: float = 40.0):
+        k = max(len(r.xy) for r in routes)
+        self.lengths = np.array([r.length for r in routes])
+        self.table = np.zeros((len(routes), k, 4))  # x, y, yaw, curve speed limit
+        for i, r in enumerate(routes):
+            n = len(r.xy)
+            self.table[i, :n, :2], self.table[i, :n, 2] = r.xy, np.unwrap(r.yaw)
+            self.table[i, :n, 3] = speed_profile(r, cruise)
+            self.table[i, n:] = self.table[i, n - 1]  # beyond the end: extrapolated below
+
+    def lookup(self, route: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(x, y, yaw, curve speed limit) at arclength s on each route; straight on past the end."""
+        length = self.lengths[route]
+        sc = np.clip(s, 0.0, length)
+        f = sc / ROUTE_DS
+        i0 = np.minimum(np.floor(f).astype(int), self.table.shape[1] - 2)
+        w = (f - i0)[:, None]
+        a, b = self.table[route, i0], self.table[route, i0 + 1]
+        p = a * (1 - w) + b * w
+        over = s - sc  # metres past either end
+        x = p[:, 0] + over * np.cos(p[:, 2])
+        y = p[:, 1] + over * np.sin(p[:, 2])
+        return x, y, p[:, 2], p[:, 3]

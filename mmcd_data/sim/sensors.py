@@ -1,0 +1,167 @@
+"""LiDAR and pinhole camera, ray cast against the frame's triangle meshes with Open3D.
+
+One `RaycastingScene` per frame holds the static world and every vehicle at its pose; all agents'
+LiDAR and camera rays go through it in one batch, so occlusion is exact: a truck between the ego
+and a car stops the ego's rays (DESIGN §5). Each triangle knows its actor, so the hits on the
+hazard are counted, not estimated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from mmcd_data.sim.meshes import EMISSIVE, REFLECTIVITY, Mesh, VehicleShape
+from mmcd_data.trial import CameraIntrinsics
+
+NO_ACTOR = -1  # the static world
+
+
+@dataclass(frozen=True)
+class LidarSpec:
+    """Spinning LiDAR; defaults of DESIGN §5 (32 × 1024, +10°…−30°, 100 m)."""
+
+    channels: int = 32
+    azimuths: int = 1024  # DESIGN §5; `mmcd-data generate` records 256 by default to fit its disk budget
+    elevation_max_deg: float = 10.0
+    elevation_min_deg: float = -30.0
+    max_range_m: float = 100.0
+    range_noise_m: float = 0.02
+    dropout: float = 0.03  # fraction of returns lost (dark or specular spots, weather)
+    intensity_noise: float = 0.02
+
+    def directions(self) -> np.ndarray:
+        """(channels·azimuths, 3) unit rays in the sensor frame, channel-major, top channel first."""
+        el = np.deg2rad(np.linspace(self.elevation_max_deg, self.elevation_min_deg, self.channels))
+        az = np.linspace(0.0, 2 * np.pi, self.azimuths, endpoint=False)
+        el, az = np.meshgrid(el, az, indexing="ij")
+        d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
+        return d.astype(np.float32)
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    width: int = 160
+    height: int = 120
+    hfov_deg: float = 90.0
+    jpeg_quality: int = 90
+    pixel_noise: float = 2.0  # σ of sensor noise, 8-bit levels
+
+    def intrinsics(self) -> CameraIntrinsics:
+        f = (self.width / 2) / np.tan(np.deg2rad(self.hfov_deg) / 2)
+        return CameraIntrinsics(self.width, self.height, float(f), float(f), self.width / 2, self.height / 2)
+
+    def directions(self) -> np.ndarray:
+        """(H·W, 3) rays in the optical frame (z forward, x right, y down), row-major."""
+        k = self.intrinsics()
+        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        d = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u)], -1).reshape(-1, 3)
+        return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+
+
+# Optical frame (z fwd, x right, y down) → ISO 8855 body axes (x fwd, y left, z up).
+OPTICAL_TO_BODY = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=np.float64)
+
+
+def pitch_down(deg: float) -> np.ndarray:
+    """Rotation about +y by `deg`: a positive angle tilts the x axis toward the ground."""
+    a = np.deg2rad(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def mount(rotation: np.ndarray, xyz) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = rotation, xyz
+    return m
+
+
+def vehicle_lidar_mount(shape: VehicleShape) -> np.ndarray:
+    """On the roof centre, 0.3 m above it."""
+    return mount(np.eye(3), (0.0, 0.0, shape.height + 0.3))
+
+
+def vehicle_camera_mount(shape: VehicleShape) -> np.ndarray:
+    """On a roof bar ahead of the windscreen, 3° down: a sliver of hood, the road ahead."""
+    if shape.kind == "truck":
+        x, z = shape.length / 2 + 0.05, 2.6
+    else:
+        x, z = shape.length / 2 - 0.9, shape.height
+    return mount(pitch_down(3.0) @ OPTICAL_TO_BODY, (x, 0.0, z))
+
+
+def aerial_camera_mount(pitch_deg: float) -> np.ndarray:
+    return mount(pitch_down(pitch_deg) @ OPTICAL_TO_BODY, (0.3, 0.0, -0.2))
+
+
+def aerial_lidar_mount(pitch_deg: float) -> np.ndarray:
+    """Tilted with the camera so the scan sweeps the ground beneath rather than the horizon."""
+    return mount(pitch_down(pitch_deg), (0.0, 0.0, -0.3))
+
+
+def pose_matrix(x: float, y: float, yaw: float, z: float = 0.0) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return mount(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), (x, y, z))
+
+
+class FrameGeometry:
+    """The static world plus every vehicle's mesh, re-posed each frame and cast against."""
+
+    def __init__(self, static: Mesh, vehicles: list[Mesh]):
+        self.static_vertices = static.vertices
+        self.local = np.concatenate([m.vertices for m in vehicles]).astype(np.float32)
+        self.vertex_actor = np.concatenate([np.full(len(m.vertices), i) for i, m in enumerate(vehicles)])
+        offsets = np.cumsum([len(static.vertices)] + [len(m.vertices) for m in vehicles[:-1]])
+        self.triangles = np.concatenate([static.triangles] + [m.triangles + o for m, o in zip(vehicles, offsets)]).astype(np.uint32)
+        self.surface = np.concatenate([static.surface] + [m.surface for m in vehicles])
+        self.albedo = np.concatenate([static.albedo] + [m.albedo for m in vehicles])
+        self.actor = np.concatenate([np.full(static.n_triangles, NO_ACTOR)]
+                                    + [np.full(m.n_triangles, i) for i, m in enumerate(vehicles)])
+        self.reflectivity = REFLECTIVITY[self.surface]
+        self.emissive = EMISSIVE[self.surface]
+        self.scene: o3d.t.geometry.RaycastingScene | None = None
+
+    def place(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> None:
+        a = self.vertex_actor
+        c, s = np.cos(yaw[a]), np.sin(yaw[a])
+        lx, ly = self.local[:, 0], self.local[:, 1]
+        world = np.stack([c * lx - s * ly + x[a], s * lx + c * ly + y[a], self.local[:, 2]], 1)
+        vertices = np.concatenate([self.static_vertices, world.astype(np.float32)])
+        scene = o3d.t.geometry.RaycastingScene(nthreads=1)
+        scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(self.triangles))
+        self.scene = scene
+
+    def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t_hit (inf on a miss), primitive id (-1 on a miss), unit normal) per ray."""
+        rays = np.concatenate([origins, directions], 1).astype(np.float32)
+        out = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=1)
+        t = out["t_hit"].numpy()
+        prim = out["primitive_ids"].numpy().astype(np.int64)
+        hit = np.isfinite(t)
+        return t, np.where(hit, prim, -1), out["primitive_normals"].numpy()
+
+    def occluded(self, origins: np.ndarray, directions: np.ndarray, max_dist: float) -> np.ndarray:
+        """Whether anything lies within max_dist along each (unit) ray: shadow rays."""
+        rays = np.concatenate([origins, directions], 1).astype(np.float32)
+        out = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=max_dist, nthreads=1)
+        return out.numpy().astype(bool)
+
+
+def lidar_points(spec: LidarSpec, dirs_sensor: np.ndarray, t: np.ndarray, prim: np.ndarray,
+                 normals: np.ndarray, world_dirs: np.ndarray, geometry: FrameGeometry, self_actor: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4) float32 x, y, z, intensity in the sensor frame, and the actor of each return.
+
+    Intensity: reflectivity of the material × Lambert cosine of the incidence angle, with noise;
+    returns on the agent's own body are removed as real drivers' self-filters do.
+    """
+    actor = np.where(prim >= 0, geometry.actor[np.maximum(prim, 0)], NO_ACTOR)
+    keep = (prim >= 0) & (t <= spec.max_range_m) & (actor != self_actor)
+    keep &= rng.random(len(t)) >= spec.dropout
+    t_k = t[keep] + rng.normal(0.0, spec.range_noise_m, int(keep.sum()))
+    cos_inc = np.abs(np.sum(normals[keep] * world_dirs[keep], 1))
+    inten = geometry.reflectivity[prim[keep]] * (0.3 + 0.7 * cos_inc)
+    inten = np.clip(inten + rng.normal(0.0, spec.intensity_noise, len(inten)), 0.0, 1.0)
+    xyz = dirs_sensor[keep] * t_k[:, None]
+    return np.concatenate([xyz, inten[:, None]], 1).astype(np.float32), actor[keep]

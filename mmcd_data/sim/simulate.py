@@ -1,0 +1,160 @@
+"""One trial: build the scene, then per frame sense (all agents), decide (expert), move (traffic).
+
+Frame i is observed at t = START_NS + i/rate; its action is the expert's decision on that
+observation, and the world then advances by one period with the ego driving by that decision.
+"""
+
+from __future__ import annotations
+
+import time
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+import mmcd_data
+from mmcd_data import schema
+from mmcd_data.sim import expert, sensors
+from mmcd_data.sim.meshes import vehicle_mesh
+from mmcd_data.sim.scenarios import Scene, build_scene
+from mmcd_data.sim.sensors import CameraSpec, FrameGeometry, LidarSpec
+from mmcd_data.sim.shading import encode_jpeg, shade
+from mmcd_data.trial import AgentFrame, Frame, Trial, TrialInfo
+
+START_NS = 1_000_000_000  # a fixed, non-zero origin: recordings never carry wall-clock time
+SOURCE = "mmcd-sim"
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    scenario: str
+    index: int
+    seed: int
+    accident: bool
+    frames: int
+    rate_hz: float
+    n_background: int
+    lidar: LidarSpec
+    camera: CameraSpec
+    comm_range_m: float = schema.DEFAULT_COMM_RANGE_M
+
+
+def trial_rng(seed: int, scenario: str, index: int) -> np.random.Generator:
+    """Independent of worker count and order: a function of (seed, scenario, index) only."""
+    return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(scenario.encode()), index]))
+
+
+@dataclass
+class _Rig:
+    name: str
+    actor: int | None  # None for the aerial collaborator, which has no mesh
+    lidar_mount: np.ndarray
+    camera_mount: np.ndarray
+
+
+def _rigs(scene: Scene) -> list[_Rig]:
+    rigs = [_Rig(schema.EGO, scene.ego, *_vehicle_mounts(scene, scene.ego))]
+    rigs += [_Rig(name, i, *_vehicle_mounts(scene, i)) for name, i in scene.collaborators.items()]
+    if scene.hover is not None:
+        h = scene.hover
+        rigs.append(_Rig(schema.AERIAL_COLLABORATORS[0], None, sensors.aerial_lidar_mount(h.pitch_deg),
+                         sensors.aerial_camera_mount(h.pitch_deg)))
+    return rigs
+
+
+def _vehicle_mounts(scene: Scene, i: int) -> tuple[np.ndarray, np.ndarray]:
+    shape = scene.actors[i].shape
+    return sensors.vehicle_lidar_mount(shape), sensors.vehicle_camera_mount(shape)
+
+
+class _Clock:
+    """Accumulates seconds per stage, for the benchmark's time split."""
+
+    def __init__(self, sink: dict[str, float] | None):
+        self.sink, self.t = sink, time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        if self.sink is not None:
+            self.sink[stage] = self.sink.get(stage, 0.0) + now - self.t
+        self.t = now
+
+
+def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
+    rng = trial_rng(spec.seed, spec.scenario, spec.index)
+    scene_rng, noise_rng = rng.spawn(2)
+    dt = 1.0 / spec.rate_hz
+    scene = build_scene(spec.scenario, scene_rng, spec.accident, spec.n_background, dt)
+    traffic = scene.traffic()
+    geometry = FrameGeometry(scene.layout.mesh, [vehicle_mesh(a.shape, a.paint, a.cargo) for a in scene.actors])
+    rigs = _rigs(scene)
+    lidar_dirs, cam_dirs = spec.lidar.directions(), spec.camera.directions()
+    st, prev_yaw = traffic.initial_state(), None
+    frames = []
+    clock = _Clock(timings)
+    for i in range(spec.frames):
+        x, y, yaw = traffic.poses(st)
+        yaw_rate = 0.0 if prev_yaw is None else float(np.angle(np.exp(1j * (yaw[scene.ego] - prev_yaw)))) / dt
+        prev_yaw = yaw[scene.ego]
+        conflict = expert.first_conflict(traffic, st)
+        accel = float(traffic.idm(st)[0][scene.ego])
+        act = expert.action(traffic, st, conflict, accel, yaw_rate)
+        clock.lap("expert")
+        hazard = act.cause if act.brake else scene.threat
+        agents, counts = _sense(spec, scene, geometry, rigs, (x, y, yaw), st, lidar_dirs, cam_dirs, hazard, noise_rng, clock)
+        frames.append(Frame(i, START_NS + round(i * 1e9 / spec.rate_hz), agents, act.as_dict(),
+                            {"actor": hazard, "agents": counts}))
+        st, _ = traffic.step(st, dt, ego_brake=bool(act.brake))
+        clock.lap("expert")
+    info = TrialInfo(spec.scenario, schema.trial_id(spec.scenario, spec.index), spec.seed, SOURCE,
+                     f"{SOURCE} {mmcd_data.__version__}", spec.rate_hz, spec.comm_range_m)
+    cameras = {r.name: spec.camera.intrinsics() for r in rigs}
+    return Trial(info, frames, cameras, {r.name: r.lidar_mount for r in rigs}, {r.name: r.camera_mount for r in rigs})
+
+
+def _agent_pose(scene: Scene, rig: _Rig, xyyaw) -> np.ndarray:
+    if rig.actor is None:
+        h = scene.hover
+        return sensors.pose_matrix(h.x, h.y, h.yaw, h.z)
+    x, y, yaw = xyyaw
+    return sensors.pose_matrix(x[rig.actor], y[rig.actor], yaw[rig.actor])
+
+
+def _sense(spec, scene, geometry, rigs, xyyaw, st, lidar_dirs, cam_dirs, hazard, rng, clock):
+    """Cast every present agent's LiDAR and camera in one batch; shade, encode, count hazard hits."""
+    geometry.place(*xyyaw)
+    poses = {r.name: _agent_pose(scene, r, xyyaw) for r in rigs}
+    ego_xyz = poses[schema.EGO][:3, 3]
+    present = [r for r in rigs if np.linalg.norm(poses[r.name][:3, 3] - ego_xyz) <= spec.comm_range_m]
+    origins, dirs = [], []
+    for r in present:
+        for m, d in ((r.lidar_mount, lidar_dirs), (r.camera_mount, cam_dirs)):
+            world = poses[r.name] @ m
+            dirs.append(d @ world[:3, :3].T.astype(np.float32))
+            origins.append(np.broadcast_to(world[:3, 3].astype(np.float32), d.shape))
+    origins, dirs = np.concatenate(origins), np.concatenate(dirs)
+    clock.lap("setup")
+    t, prim, normals = geometry.cast(origins, dirs)
+    clock.lap("raycast")
+    n_l, n_c = len(lidar_dirs), len(cam_dirs)
+    cam_idx = np.concatenate([np.arange(k * (n_l + n_c) + n_l, (k + 1) * (n_l + n_c)) for k in range(len(present))])
+    colour = shade(geometry, origins[cam_idx], dirs[cam_idx], t[cam_idx], prim[cam_idx], normals[cam_idx], scene.lighting)
+    clock.lap("shading")
+    agents, counts = {}, {}
+    for k, r in enumerate(present):
+        lo = k * (n_l + n_c)
+        sl = slice(lo, lo + n_l)
+        points, hit_actor = sensors.lidar_points(spec.lidar, lidar_dirs, t[sl], prim[sl], normals[sl], dirs[sl],
+                                                 geometry, -2 if r.actor is None else r.actor, rng)
+        clock.lap("lidar")
+        cam = slice(k * n_c, (k + 1) * n_c)
+        jpeg, _ = encode_jpeg(colour[cam], spec.camera.width, spec.camera.height, spec.camera.jpeg_quality,
+                              spec.camera.pixel_noise, rng)
+        clock.lap("encode")
+        px_prim = prim[cam_idx][cam]
+        px_actor = np.where(px_prim >= 0, geometry.actor[np.maximum(px_prim, 0)], sensors.NO_ACTOR)
+        speed = 0.0 if r.actor is None else float(st.v[r.actor])
+        agents[r.name] = AgentFrame(poses[r.name], round(speed, 6), jpeg, points)
+        counts[r.name] = {"lidar_returns": int(np.sum(hit_actor == hazard)) if hazard is not None else 0,
+                          "pixels": int(np.sum(px_actor == hazard)) if hazard is not None else 0}
+    return agents, counts
