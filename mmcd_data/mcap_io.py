@@ -137,7 +137,10 @@ def write_trial(trial: Trial, path: str | os.PathLike) -> None:
 
 # --- reader ----------------------------------------------------------------------------------------
 def read_recording(path: str | os.PathLike) -> Recording:
-    """Read a trial in our profile, CRCs validated. Raises DataError(path, problem)."""
+    """Read a trial in our profile, CRCs validated. Raises DataError(path, problem).
+
+    Every stream keeps the order of the file (the writer's frame order): nothing is re-sorted, so
+    a file whose times go backwards reads back that way and validation can refuse it."""
     path = str(path)
     channels: dict[int, Channel] = {}
     metadata: dict[str, str] | None = None
@@ -165,10 +168,7 @@ def read_recording(path: str | os.PathLike) -> Recording:
             _add_message(rec, agent, kind, msg.log_time, msg.data)
         except (ValueError, KeyError, TypeError) as e:  # protobuf DecodeError is a ValueError
             raise DataError(path, f"undecodable message on {channel.topic} at t={msg.log_time}: {e}") from None
-    for streams in (rec.images, rec.lidar, rec.poses, rec.speeds):
-        for items in streams.values():
-            items.sort(key=lambda s: s.t_ns)
-    return rec
+    return rec  # streams in file order, unsorted, so validation can see time going backwards
 
 
 def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int, data: bytes) -> None:

@@ -205,3 +205,29 @@ def test_writer_refuses_wrong_lidar_dtype(tmp_path):
     with pytest.raises(ValueError, match="float32"):
         write_trial(trial, tmp_path / "t.mcap")
     assert not list(tmp_path.iterdir())
+
+
+def _hand_written(path, topic, kind, payloads):
+    """An MCAP with our metadata and one channel of the profile carrying `payloads` (t, bytes)."""
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        name, encoding, data = mp.schema_record(kind)
+        cid = w.register_channel(topic, mp.message_encoding(kind), w.register_schema(name, encoding, data))
+        w.add_metadata(schema.METADATA_TRIAL, make_trial().info.as_metadata())
+        for t, payload in payloads:
+            w.add_message(cid, t, payload, t)
+        w.finish()
+
+
+def test_undecodable_message_names_topic_and_time(tmp_path):
+    _hand_written(tmp_path / "bad.mcap", "/ego/lidar", mp.LIDAR, [(5, b"\xff\xff\xff garbage")])
+    with pytest.raises(DataError, match=r"undecodable message on /ego/lidar at t=5"):
+        read_recording(tmp_path / "bad.mcap")
+    assert check_mcap(tmp_path / "bad.mcap") == []  # intact as a file: only decoding finds it
+
+
+def test_streams_keep_file_order(tmp_path):
+    _hand_written(tmp_path / "back.mcap", "/ego/state", mp.STATE, [(20, b'{"speed":1}'), (10, b'{"speed":2}')])
+    rec = read_recording(tmp_path / "back.mcap")
+    assert [s.t_ns for s in rec.speeds["ego"]] == [20, 10]  # left for validation to refuse

@@ -8,7 +8,9 @@ odometry; sensor mounts from /tf or /tf_static (`<role>` → the sensor's header
 when the sensor publishes in the vehicle frame itself). The ego action is
 CarlaEgoVehicleStatus.control (the control CARLA applied), else CarlaEgoVehicleControl (the
 command); brake = raw ≥ threshold, raw kept as `brake_raw`. With `left_handed = true` the map
-declares CARLA-native frames, converted here (sources/handedness.py).
+declares CARLA-native frames, converted here (sources/handedness.py). Streams keep the
+recording's log-time order with their own stamps, never re-sorted: stamps that go backwards are
+left for validation to refuse.
 """
 
 from __future__ import annotations
@@ -152,8 +154,8 @@ def _to_right_handed(rec: Recording) -> None:
 
 
 def _finish_actions(c: _Collector) -> None:
-    actions = sorted(c.status_actions or c.control_actions, key=lambda s: s.t_ns)
-    speeds = sorted(c.rec.speeds.get(schema.EGO, []), key=lambda s: s.t_ns)
+    actions = c.status_actions or c.control_actions
+    speeds = c.rec.speeds.get(schema.EGO, [])
     times = np.array([s.t_ns for s in speeds], dtype=np.int64)
     for a in actions:
         if "speed" not in a.value and len(times):
@@ -191,9 +193,6 @@ def load_ros2(item: SourceItem, options: SourceOptions) -> Recording:
                                    f"map→{tmap.ego_role} transform in {', '.join(resolved.tf_topics) or '/tf'}")
     if tmap.left_handed:
         _to_right_handed(rec)
-    for streams in (rec.images, rec.lidar, rec.poses, rec.speeds):
-        for agent in streams:
-            streams[agent].sort(key=lambda s: s.t_ns)
     ref = rec.lidar.get(schema.EGO) or rec.images.get(schema.EGO) or []
     rec.info = TrialInfo(info.scenario, info.trial_id, None, info.source, info.origin,
                          measured_rate_hz([s.t_ns for s in ref]))
