@@ -23,6 +23,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from google.protobuf.message import DecodeError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
@@ -166,7 +167,7 @@ def read_recording(path: str | os.PathLike) -> Recording:
         agent, kind = mp.parse_topic(channel.topic)
         try:
             _add_message(rec, agent, kind, msg.log_time, msg.data)
-        except (ValueError, KeyError, TypeError) as e:  # protobuf DecodeError is a ValueError
+        except (ValueError, KeyError, TypeError, DecodeError) as e:
             raise DataError(path, f"undecodable message on {channel.topic} at t={msg.log_time}: {e}") from None
     return rec  # streams in file order, unsorted, so validation can see time going backwards
 

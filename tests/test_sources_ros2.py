@@ -189,3 +189,24 @@ def test_image_encodings_become_jpeg(encoding, channels):
     msg.encoding = "32FC1"
     with pytest.raises(ValueError, match="not supported"):
         image_to_jpeg(msg)
+
+
+def test_corrupt_cdr_message_is_a_data_error(tmp_path):
+    from mcap.writer import Writer as McapWriter
+
+    from mmcd_data.sources.ros_msgdefs import full_definition, ros_type
+
+    path = tmp_path / "corrupt.mcap"
+    with open(path, "wb") as f:
+        w = McapWriter(f)
+        w.start(profile="ros2")
+        for topic, name, payload in (("/carla/ego_vehicle/lidar", "sensor_msgs/PointCloud2", b"\x00\x01\x00\x00\xff"),
+                                     ("/carla/ego_vehicle/odometry", "nav_msgs/Odometry", b"\x00\x01"),
+                                     ("/carla/ego_vehicle/vehicle_status", "carla_msgs/CarlaEgoVehicleStatus", b"")):
+            sid = w.register_schema(ros_type(name), "ros2msg", full_definition(name).encode())
+            cid = w.register_channel(topic, "cdr", sid)
+            w.add_message(cid, 10, payload, 10)
+        w.finish()
+    with pytest.raises(DataError) as err:
+        load(SourceItem(str(path), FORMAT_ROSBAG2), SourceOptions())
+    assert err.value.path == str(path) and "undecodable message on /carla/ego_vehicle/" in err.value.problem

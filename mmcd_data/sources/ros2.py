@@ -15,11 +15,13 @@ left for validation to refuse.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.exceptions import McapError
 from mcap_ros2.decoder import DecoderFactory
 
 from mmcd_data import schema
@@ -182,7 +184,7 @@ def load_ros2(item: SourceItem, options: SourceOptions) -> Recording:
     for m in merge_messages(files, c.topics()):
         try:
             c.add(m)
-        except (ValueError, AttributeError, KeyError, TypeError) as e:
+        except (ValueError, AttributeError, KeyError, TypeError, IndexError, struct.error, McapError) as e:
             raise DataError(files[m.file_index], f"undecodable message on {m.topic} at "
                                                  f"log time {m.message.log_time}: {e}") from None
     _poses_from_tf(c, resolved.frames)
