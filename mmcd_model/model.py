@@ -95,8 +95,18 @@ class MMCDModel(nn.Module):
 
     def collaborator_message(self, batch: dict, agent: int, sample: int = 0) -> dict[str, torch.Tensor]:
         """What `agent` of batch item `sample` sends the ego: {"rgb": (256,)} and/or
-        {"lidar": (K, D + 3)} float32, per the modalities this model uses."""
+        {"lidar": (K, D + 3)} float32, per the modalities this model uses. Computed as at
+        deployment (eval mode, no gradient); the model's mode is restored afterwards."""
         message = {}
+        was_training = self.training
+        self.eval()
+        try:
+            self._encode_message(batch, agent, sample, message)
+        finally:
+            self.train(was_training)
+        return message
+
+    def _encode_message(self, batch: dict, agent: int, sample: int, message: dict) -> None:
         with torch.no_grad():
             if self.rgb is not None:
                 images = _require(batch, RGB, ndim=5)
@@ -106,7 +116,6 @@ class MMCDModel(nn.Module):
                 points = _require(batch, LIDAR, ndim=4)
                 self._check_present(batch, LIDAR_MASK, points, agent, sample)
                 message[LIDAR] = self.lidar.encoder(points[sample, agent].unsqueeze(0))[0]  # (K, D + 3)
-        return message
 
     def _mask(self, batch: dict, key: str, data: torch.Tensor) -> torch.Tensor:
         mask = _require(batch, key, ndim=2)
@@ -144,7 +153,8 @@ def build_model(cfg: ModelConfig) -> MMCDModel:
     if cfg.use_rgb:
         encoder = RGBEncoder(cfg.image_size, cfg.rgb_feature_dim, cfg.self_attention, cfg.attention_heads)
         if cfg.aggregator == "concat":
-            aggregator = ConcatAggregator(cfg.rgb_feature_dim, cfg.max_agents - 1)
+            slots = cfg.max_agents - 1 if cfg.collaborative else 0
+            aggregator = ConcatAggregator(cfg.rgb_feature_dim, slots)
         else:
             aggregator = CrossAttentionAggregator(cfg.rgb_feature_dim, cfg.aggregator_dim)
         rgb = RGBModel(encoder, aggregator)

@@ -156,9 +156,11 @@ def test_rgb_only_model_never_touches_lidar_keys():
 
 def test_collaborator_message_sizes_and_content():
     cfg = ModelConfig(image_size=32, lidar_points=512, keypoints=(256, 128), lidar_neighbors=8)
-    model = build_model(cfg).eval()
+    model = build_model(cfg).train()
     batch = make_batch(b=2, points=512)
     msg = model.collaborator_message(batch, agent=2, sample=1)
+    assert model.training  # mode restored
+    model.eval()
     assert set(msg) == {"rgb", "lidar"}
     assert msg["rgb"].shape == (256,) and msg["rgb"].dtype == torch.float32
     assert msg["lidar"].shape == (128, 131) and msg["lidar"].dtype == torch.float32
@@ -174,7 +176,9 @@ def test_collaborator_message_sizes_and_content():
 def test_ablation_switches_build_different_modules():
     plain = build_model(ModelConfig(self_attention=False, aggregator="concat", **SMALL))
     assert plain.rgb.encoder.attention is None
-    assert type(plain.rgb.aggregator).__name__ == "ConcatAggregator"
+    assert type(plain.rgb.aggregator).__name__ == "ConcatAggregator" and plain.rgb.aggregator.slots == 4
+    solo = build_model(ModelConfig(collaborative=False, aggregator="concat", **SMALL))
+    assert solo.rgb.aggregator.slots == 0
     full = build_model(ModelConfig(**SMALL))
     assert type(full.rgb.aggregator).__name__ == "CrossAttentionAggregator"
     # a model is rebuilt from its saved config: same parameter names and shapes
