@@ -15,6 +15,15 @@ from mmcd_model import data
 from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.config import ModelConfig
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One intra-op thread: on a shared 2-core runner, more threads spin against each other."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 
 def spec(use_rgb=True, use_lidar=True, collaborative=True, **kw) -> data.SampleSpec:
     return data.SampleSpec(use_rgb, use_lidar, collaborative, kw.pop("max_agents", 5), kw.pop("image_size", 16),

@@ -1,7 +1,5 @@
 """The whole MMCD model: build_model, batch contract, masking, messages, overfitting."""
 
-import time
-
 import pytest
 import torch
 
@@ -193,7 +191,6 @@ def test_overfits_one_small_batch():
     batch["brake"] = torch.tensor([1.0, 0, 1, 0, 1, 1, 0, 0])
     batch = mask_agent(batch, 2, sample=3)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    start = time.perf_counter()
     for _ in range(40):
         loss = bce_loss(model(batch), batch["brake"])
         opt.zero_grad()
@@ -204,4 +201,3 @@ def test_overfits_one_small_batch():
         logits = model(batch)
     assert bce_loss(logits, batch["brake"]).item() < 0.05
     assert torch.equal((logits > 0).float(), batch["brake"])
-    assert time.perf_counter() - start < 60

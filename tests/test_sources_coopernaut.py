@@ -120,3 +120,12 @@ def test_missing_ego_lidar_folder_and_bad_json(tmp_path):
     (ep / f"{EGO}_LIDAR").rmdir()
     with pytest.raises(DataError, match=f"no {EGO}_LIDAR folder"):
         load(discover([str(ep)], SourceOptions())[0], SourceOptions())
+
+
+@pytest.mark.parametrize("scene,name", [(6, "overtaking"), (8, "left_turn"), (10, "red_light")])
+def test_autocast_scene_numbers_name_the_scenario(tmp_path, scene, name):
+    from mmcd_data.sources.coopernaut import scenario_of
+
+    ep = tmp_path / f"AutoCast_{scene}" / "Val" / "7" / "episode_00001"
+    ep.mkdir(parents=True)
+    assert scenario_of(ep, SourceOptions()) == (name, ["Val", "7", "episode_00001"])

@@ -9,7 +9,7 @@ import pytest
 
 from mmcd_data.errors import DataError
 from mmcd_data.mcap_io import write_trial
-from mmcd_data.sources import (FORMAT_COOPERNAUT, FORMAT_MCAP, FORMAT_ROSBAG2, SourceItem, SourceOptions, discover,
+from mmcd_data.sources import (FORMAT_COOPERNAUT, FORMAT_MCAP, FORMAT_ROSBAG2, SourceOptions, discover,
                                load)
 from ros2_synthetic import write_carla_bag
 from synthetic_trial import make_trial

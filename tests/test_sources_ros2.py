@@ -210,3 +210,11 @@ def test_corrupt_cdr_message_is_a_data_error(tmp_path):
     with pytest.raises(DataError) as err:
         load(SourceItem(str(path), FORMAT_ROSBAG2), SourceOptions())
     assert err.value.path == str(path) and "undecodable message on /carla/ego_vehicle/" in err.value.problem
+
+
+def test_roles_can_be_named_in_the_topic_map(tmp_path):
+    write_carla_bag(tmp_path / "drive.mcap")
+    toml = tmp_path / "map.toml"
+    toml.write_text('[roles]\nhero2 = "uav1"\n')
+    rec = load(SourceItem(str(tmp_path / "drive.mcap"), FORMAT_ROSBAG2), SourceOptions(topic_map=str(toml)))
+    assert rec.agents == ["ego", "uav1"]
