@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
 from collections.abc import Iterator
 from typing import Any
 
@@ -22,7 +23,8 @@ from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from mcap.data_stream import RecordBuilder
 from mcap.records import Chunk, McapRecord
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.exceptions import EndOfFile, InvalidMagic
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from mmcd_data import __version__, schema
@@ -216,4 +218,15 @@ def iter_records(path: str | os.PathLike) -> Iterator[Any]:
     except OSError as e:
         raise DataError(path, f"cannot read ({e.strerror or e})") from None
     except Exception as e:  # the mcap library signals corruption with many types
-        raise DataError(path, f"not a readable MCAP ({type(e).__name__}: {e})") from None
+        raise DataError(path, describe_read_error(e)) from None
+
+
+def describe_read_error(e: Exception) -> str:
+    """A reader exception as the one-line problem a person can act on."""
+    if isinstance(e, (EndOfFile, struct.error)):
+        return "truncated MCAP: the file ends inside a record, before its footer (interrupted writer?)"
+    if isinstance(e, InvalidMagic):
+        return f"not an MCAP file (bad magic bytes: {e})"
+    if isinstance(e, CRCValidationError):
+        return f"corrupt MCAP: {e}"
+    return f"not a readable MCAP ({type(e).__name__}: {e})"

@@ -148,7 +148,7 @@ def test_truncated_file_names_the_path(trial_file):
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(DataError) as err:
         read_recording(path)
-    assert err.value.path == str(path) and str(path) in str(err.value)
+    assert err.value.path == str(path) and str(path) in str(err.value) and "truncated" in err.value.problem
     problems = check_mcap(path)
     assert len(problems) == 1 and str(path) in problems[0]
 
