@@ -18,6 +18,7 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 
 from mmcd_data.errors import DataError
+from mmcd_data.mcap_profile import describe_read_error
 
 METADATA_FILE = "metadata.yaml"
 ROS2_PROFILE = "ros2"
@@ -82,7 +83,7 @@ def _channels(path: str) -> list[tuple[Channel, Schema | None]]:
     except DataError:
         raise
     except Exception as e:
-        raise DataError(path, f"not a readable MCAP ({type(e).__name__}: {e})") from None
+        raise DataError(path, describe_read_error(e)) from None
 
 
 def _iter_file(path: str, index: int, topics: set[str] | None) -> Iterator[BagMessage]:
@@ -95,7 +96,7 @@ def _iter_file(path: str, index: int, topics: set[str] | None) -> Iterator[BagMe
     except DataError:
         raise
     except Exception as e:
-        raise DataError(path, f"cannot read messages ({type(e).__name__}: {e})") from None
+        raise DataError(path, describe_read_error(e)) from None
 
 
 def merge_messages(files: list[str], topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
