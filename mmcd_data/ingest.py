@@ -30,14 +30,12 @@ from tqdm import tqdm
 
 from mmcd_data import __version__, schema, sources
 from mmcd_data.atomic import remove_partials, write_json, write_text
-from mmcd_data.card import hazard_counts, merge_hazard, write_card
+from mmcd_data.card import merge_hazard, write_card
 from mmcd_data.errors import DataError
-from mmcd_data.manifest import sample_row, write_manifest
-from mmcd_data.mcap_io import read_recording, write_trial
-from mmcd_data.samples import trial_samples
-from mmcd_data.shards import EncodedSample, encode_sample, shard_plan, write_shards
-from mmcd_data.sync import SyncConfig, synchronise
-from mmcd_data.validate import validate_recording
+from mmcd_data.ingest_trial import Fresh, Job, Outcome, ingest_source, quarantine_entry, trial_shard_samples
+from mmcd_data.manifest import write_manifest
+from mmcd_data.shards import EncodedSample, shard_plan, write_shards
+from mmcd_data.sync import SyncConfig
 
 SIDECAR = "{trial_id}.source.json"  # next to the canonical trial: where it came from
 
@@ -74,43 +72,6 @@ class IngestReport:
     samples: int = 0
     shards: int = 0
     quarantine: list[dict[str, Any]] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class Job:
-    index: int
-    item: sources.SourceItem
-    options: sources.SourceOptions
-    sync: SyncConfig
-    sync_id: str
-    known: dict[str, str]  # fingerprint → trial_id of canonical trials made with this sync_id
-    trials_dir: str
-
-
-@dataclass
-class Outcome:
-    index: int
-    path: str
-    fingerprint: str = ""
-    trial_id: str | None = None
-    scenario: str | None = None
-    frames: int = 0
-    staged: str | None = None  # the canonical trial, written under a temporary name
-    problems: list[dict[str, str]] = field(default_factory=list)  # quarantine entries
-    rejected: bool = False
-
-
-# --- helpers --------------------------------------------------------------------------------------
-def fingerprint(path: str | os.PathLike) -> str:
-    """sha256 over a source's content (a folder: every file's relative path and bytes, sorted)."""
-    root, h = Path(path), hashlib.sha256()
-    files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
-    for p in files:
-        h.update(p.relative_to(root).as_posix().encode() + b"\0" if p != root else b"\0")
-        with open(p, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
-    return h.hexdigest()
 
 
 def sync_digest(cfg: IngestConfig) -> str:
@@ -159,44 +120,6 @@ class Workers:
             yield p.get()
 
 
-def quarantine_entry(path: str, problem: str, stage: str, **extra: str) -> dict[str, str]:
-    return {"path": str(path), "problem": problem, "stage": stage, **extra}
-
-
-# --- stage 1: one source → one canonical trial ----------------------------------------------------
-def ingest_source(job: Job) -> Outcome:
-    out = Outcome(job.index, str(job.item.path))
-    stage = "fingerprint"
-    try:
-        out.fingerprint = fingerprint(job.item.path)
-        if out.fingerprint in job.known:
-            out.trial_id = job.known[out.fingerprint]
-            return out
-        stage = "load"
-        rec = sources.load(job.item, job.options)
-        stage = "validate"
-        validate_recording(rec)
-        stage = "sync"
-        problems: list[str] = []
-        trial = synchronise(rec, job.sync, problems)
-        out.problems = [quarantine_entry(out.path, p, "sync", trial_id=trial.info.trial_id) for p in problems]
-        stage = "write"
-        staged = Path(job.trials_dir) / f".{trial.info.trial_id}.{job.index}.staged.partial"
-        write_trial(trial, staged)
-    except DataError as e:
-        out.problems.append(quarantine_entry(e.path, e.problem, stage))
-        out.rejected = True
-        return out
-    except Exception as e:  # noqa: BLE001 — an adapter's unexpected failure rejects this source only
-        if stage == "write":
-            raise  # our own output failed (disk full, say): not the source's fault
-        out.problems.append(quarantine_entry(out.path, f"{type(e).__name__}: {e}", stage))
-        out.rejected = True
-        return out
-    out.trial_id, out.scenario, out.frames, out.staged = trial.info.trial_id, trial.info.scenario, len(trial.frames), str(staged)
-    return out
-
-
 def read_sidecars(trials_dir: Path) -> dict[str, dict[str, Any]]:
     """trial_id → sidecar for every canonical trial that has both files; orphans of an interrupted
     run (a trial without its sidecar or the reverse) are removed."""
@@ -223,9 +146,10 @@ def check_settings(existing: dict[str, dict[str, Any]], sync_id: str, items: lis
 
 
 def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], trials_dir: Path, sync_id: str,
-          report: IngestReport, items: list[sources.SourceItem]) -> None:
+          report: IngestReport, items: list[sources.SourceItem]) -> dict[str, Fresh]:
     """Move staged trials into place in discovery order; the first claimant of a trial_id wins."""
     claimed: dict[str, str] = {}
+    fresh: dict[str, Fresh] = {}
     for o in outcomes:
         report.quarantine += o.problems
         if o.rejected:
@@ -236,6 +160,7 @@ def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], tria
             report.quarantine.append(quarantine_entry(o.path, f"duplicate trial_id {o.trial_id}: already ingested from {holder}", "claim"))
             if o.staged:
                 Path(o.staged).unlink(missing_ok=True)
+                o.fresh.discard()
             continue
         claimed[o.trial_id] = source
         if o.staged is None:
@@ -246,7 +171,9 @@ def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], tria
                 "format": items[o.index].fmt, "fingerprint": o.fingerprint, "sync": sync_id}
         write_json(trials_dir / SIDECAR.format(trial_id=o.trial_id), side)
         existing[o.trial_id] = side
+        fresh[o.trial_id] = o.fresh
         report.built.append(o.trial_id)
+    return fresh
 
 
 def other_source(side: dict[str, Any] | None, source: str, skipped: bool) -> str | None:
@@ -257,16 +184,7 @@ def other_source(side: dict[str, Any] | None, source: str, skipped: bool) -> str
 
 
 # --- stage 2: canonical trials → shards, manifest --------------------------------------------------
-def trial_shard_samples(job: tuple[str, SyncConfig]) -> tuple[list[tuple[EncodedSample, dict]], dict]:
-    """A canonical trial read back and re-synchronised (an identity: its streams already sit on
-    the frame times and within the budget), as encoded samples with their manifest facts."""
-    path, sync = job
-    trial = synchronise(read_recording(path), sync)
-    out = [(encode_sample(s), sample_row(s)) for s in trial_samples(trial)]
-    return out, hazard_counts(trial)
-
-
-def build_shards(out_dir: Path, existing: dict[str, dict[str, Any]], cfg: IngestConfig,
+def build_shards(out_dir: Path, existing: dict[str, dict[str, Any]], fresh: dict[str, Fresh], cfg: IngestConfig,
                  workers: Workers) -> tuple[list[dict], dict, dict]:
     by_scenario: dict[str, list[str]] = defaultdict(list)
     for tid, side in existing.items():
@@ -274,23 +192,33 @@ def build_shards(out_dir: Path, existing: dict[str, dict[str, Any]], cfg: Ingest
     rows, hazard, plan = [], {}, {}
     for scenario, tids in sorted(by_scenario.items()):
         tids.sort(key=lambda t: schema.sample_key(t, 0))  # key order across trials, not trial_id order
-        per = shard_plan(sum(existing[t]["frames"] for t in tids), cfg.samples_per_shard, cfg.min_shards)
-        plan[scenario] = per
-        jobs = [(str(out_dir / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t)), cfg.sync()) for t in tids]
+        plan[scenario] = shard_plan(sum(existing[t]["frames"] for t in tids), cfg.samples_per_shard, cfg.min_shards)
         facts: dict[str, dict] = {}
 
         def encoded() -> Iterator[EncodedSample]:
-            for samples, counts in workers.map(trial_shard_samples, jobs, f"shards {scenario}"):
+            for samples, counts in scenario_samples(out_dir, tids, fresh, cfg, workers, scenario):
                 merge_hazard(hazard.setdefault(scenario, {}), counts)
                 for enc, fact in samples:
                     facts[enc.key] = fact
                     yield enc
 
-        for info in write_shards(encoded(), out_dir / schema.SHARDS_DIR, scenario, per):
+        for info in write_shards(encoded(), out_dir / schema.SHARDS_DIR, scenario, plan[scenario]):
             shard = f"{schema.SHARDS_DIR}/{info.name}"
             rows += [{**facts[e.key], "shard": shard, "offset": e.offset, "sizes": e.sizes, "sha256": info.sha256}
                      for e in info.samples]
     return rows, {k: v for k, v in hazard.items() if v.get("brake_frames")}, plan
+
+
+def scenario_samples(out_dir: Path, tids: list[str], fresh: dict[str, Fresh], cfg: IngestConfig, workers: Workers,
+                     scenario: str) -> Iterator[tuple[list[tuple[EncodedSample, dict]], dict]]:
+    """Each trial's samples in order: copied from this run's staging, or read back (resumed trials)."""
+    old = [(str(out_dir / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t)), cfg.sync())
+           for t in tids if t not in fresh]
+    read_back = workers.map(trial_shard_samples, old, f"read back {scenario}")
+    for t in tids:
+        yield (fresh[t].load(), fresh[t].hazard) if t in fresh else next(read_back)
+    for _ in read_back:  # close the progress bar
+        pass
 
 
 def prune_shards(out_dir: Path, rows: list[dict]) -> None:
@@ -332,11 +260,11 @@ def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sourc
     options = sources.SourceOptions(fmt=cfg.fmt, topic_map=cfg.topic_map, brake_threshold=cfg.brake_threshold)
     jobs = [Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir)) for i, item in enumerate(items)]
     with Workers(cfg.workers, cfg.progress) as workers:
-        claim(workers.map(ingest_source, jobs, "ingest"), existing, trials_dir, sync_id, report, items)
+        fresh = claim(workers.map(ingest_source, jobs, "ingest"), existing, trials_dir, sync_id, report, items)
         if not existing:
             first = report.quarantine[0] if report.quarantine else {"path": ", ".join(cfg.sources), "problem": "no source"}
             raise IngestError(f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: {first['problem']}")
-        rows, hazard, plan = build_shards(out_dir, existing, cfg, workers)
+        rows, hazard, plan = build_shards(out_dir, existing, fresh, cfg, workers)
     write_manifest(rows, out_dir / schema.MANIFEST)
     prune_shards(out_dir, rows)
     write_text(out_dir / schema.QUARANTINE, "".join(json.dumps(q, sort_keys=True) + "\n" for q in report.quarantine))

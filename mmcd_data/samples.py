@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from collections.abc import Iterator
 from typing import Any
 
@@ -33,7 +34,8 @@ def encode_json(obj: Any) -> bytes:
 
 
 def to_plain(obj: Any) -> Any:
-    """numpy scalars and arrays → JSON-ready Python values."""
+    """numpy scalars and arrays → JSON-ready Python values; non-finite floats (an infinite
+    time-to-collision, say) → null, as strict JSON has no NaN or Infinity."""
     if isinstance(obj, dict):
         return {str(k): to_plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -41,7 +43,9 @@ def to_plain(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.generic):
-        return obj.item()
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
     return obj
 
 

@@ -139,8 +139,6 @@ def write_shard(path: Path, samples: list[EncodedSample]) -> ShardInfo:
             w.write(s.blob)
         end = w.size + 2 * BLOCK  # two zero blocks end the archive; pad to a whole record as tar does
         w.write(b"\0" * (2 * BLOCK + (-end % RECORD)))
-        f.flush()
-        os.fsync(f.fileno())
     return ShardInfo(path.name, w.h.hexdigest(), w.size, entries)
 
 

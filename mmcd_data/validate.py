@@ -86,20 +86,22 @@ def check_points(path: str, where: str, points: object) -> None:
         raise DataError(path, f"{where}: points have shape {arr.shape}, expected (N, {len(schema.LIDAR_COLUMNS)})")
     if arr.dtype.kind != "f":
         raise DataError(path, f"{where}: points have dtype {arr.dtype}, expected float32")
+    if np.isfinite(arr).all():  # one flat pass; the per-row count below only for the message
+        return
     bad = ~np.isfinite(arr).all(axis=1)
     if bad.any():
         raise DataError(path, f"{where}: {int(bad.sum())} of {len(arr)} points are NaN or infinite")
 
 
 def check_jpeg(path: str, where: str, data: object, size: tuple[int, int] | None) -> None:
-    """The JPEG must be whole (SOI … EOI) and decode; the grey 1/8-scale decode still runs the
-    entropy decoder over every byte, at a fraction of a full decode's cost."""
+    """The JPEG must be whole (SOI … EOI) and decode; the 1/8-scale decode still runs the entropy
+    decoder over every byte, at a third of a full decode's cost."""
     if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) < 4:
         raise DataError(path, f"{where}: image is not JPEG bytes")
     data = bytes(data)
     if not data.startswith(JPEG_SOI) or not data.rstrip(b"\x00").endswith(JPEG_EOI):
         raise DataError(path, f"{where}: corrupt JPEG (missing start or end marker)")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_COLOR_8)
     if img is None:
         raise DataError(path, f"{where}: corrupt JPEG (does not decode)")
     if size is not None:

@@ -289,3 +289,28 @@ def test_frames_dropped_for_missing_ego_action_are_reported(tmp_path):
     assert [r["t_ns"] for r in rows] == [0, 200_000_000] and [r["frame"] for r in rows] == [0, 1]
     (q,) = quarantine(tmp_path / "ds")
     assert q["stage"] == "sync" and "no ego action" in q["problem"] and q["trial_id"] == "overtaking-0009"
+
+
+def test_staged_samples_equal_the_canonical_file_read_back(tmp_path):
+    """Stage 2 copies samples encoded in memory (mmcd_data/canonical.py) instead of re-reading the
+    MCAP it just wrote: they must be the bytes the file gives, with rotations, late sensors,
+    non-finite and numpy values in the action, and a LiDAR budget that bites."""
+    from conftest import make_recording
+
+    from mmcd_data.canonical import as_recording
+    from mmcd_data.mcap_io import read_recording
+    from mmcd_data.samples import trial_samples
+    from mmcd_data.sync import SyncConfig, synchronise
+
+    rec = make_recording(n_frames=5, agents=("ego", "cav1", "uav1"), jitter_ns=20_000_000, n_points=300)
+    for i, s in enumerate(rec.poses["cav1"]):
+        c, si = np.cos(0.3 * i + 0.1), np.sin(0.3 * i + 0.1)
+        s.value[:3, :3] = [[c, -si, 0], [si, c, 0], [0, 0, 1]]
+    rec.actions[1].value.update(ttc=float("inf"), actor=np.int64(3), hazard_xy=np.array([1.5, -2.25]))
+    cfg = SyncConfig(max_points=100)
+    trial = synchronise(rec, cfg)
+    write_trial(trial, tmp_path / "t.mcap")
+    from_file = list(trial_samples(synchronise(read_recording(tmp_path / "t.mcap"), cfg)))
+    in_memory = list(trial_samples(synchronise(as_recording(trial, "t.mcap"), cfg)))
+    assert from_file == in_memory
+    assert json.loads(in_memory[1]["meta.json"])["action"]["ttc"] is None

@@ -1,0 +1,142 @@
+"""Ingest throughput against a bound measured in the same run (issue 3, DESIGN §8).
+
+    python bench/ingest.py [--quick] [--source DIR] [--workers N]
+
+Without --source it generates a set with `mmcd-data generate` (quick: 2 overtaking trials;
+full: the default set, 3 ground scenarios × 24 trials). The bound reads every message of the
+same trials with the same CRC-validating MCAP reader and writes their bytes to one tar, no other
+work. Ingest runs end to end (workers=1 unless told, as the bound is one process) under cProfile,
+which attributes its time to: source read+decode, validation (JPEG decode, finite checks), sync,
+canonical MCAP write, canonical read-back, sample encoding (npy, JSON), tar write + sha256,
+source fingerprint, manifest + card. Prints a table and ends with one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import pstats
+import shutil
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+from mcap.records import Message
+
+from mmcd_data import schema
+from mmcd_data.ingest import IngestConfig, run
+from mmcd_data.mcap_profile import iter_records
+from mmcd_data.shards import tar_header
+
+# (label, functions whose cumulative time it is); listed inner-first where they nest
+STAGES = [
+    ("source read + decode", ("/sources/", "load")),
+    ("validate (JPEG, points)", ("validate.py", "validate_recording")),
+    ("sync (match, downsample)", ("sync.py", "synchronise")),
+    ("canonical MCAP write", ("mcap_io.py", "write_trial")),
+    ("canonical read-back", ("mcap_io.py", "read_recording")),
+    ("encode samples (npy, json)", ("samples.py", "trial_samples")),
+    ("tar blocks", ("shards.py", "encode_sample")),
+    ("shard write + sha256", ("shards.py", "write_shard")),
+    ("source fingerprint", ("ingest.py", "fingerprint")),
+    ("manifest", ("manifest.py", "write_manifest")),
+    ("card", ("card.py", "write_card")),
+]
+
+
+def generate(out: Path, quick: bool) -> None:
+    if quick:
+        cmd = ["mmcd-data", "generate", "--scenario", "overtaking", "--trials", "2", "--seed", "0", "--out", str(out)]
+    else:
+        cmd = ["mmcd-data", "generate", "--scenario", "all", "--trials", "24", "--seed", "0", "--out", str(out)]
+    subprocess.run(cmd, check=True)
+
+
+def bound(trials: list[Path], out: Path) -> tuple[float, int, int]:
+    """Read every message (CRCs validated, as ingest's reader does) and tar its bytes."""
+    start, n_bytes, n_msgs = time.perf_counter(), 0, 0
+    with open(out, "wb") as f:
+        for path in trials:
+            for record in iter_records(path):
+                if isinstance(record, Message):
+                    name = f"{path.stem}_{n_msgs:06d}.meta.json"
+                    f.write(tar_header(name, len(record.data)))
+                    f.write(record.data)
+                    f.write(b"\0" * (-len(record.data) % tarfile.BLOCKSIZE))
+                    n_bytes += len(record.data)
+                    n_msgs += 1
+        f.write(b"\0" * 2 * tarfile.BLOCKSIZE)
+    return time.perf_counter() - start, n_bytes, n_msgs
+
+
+def stage_times(stats: pstats.Stats) -> dict[str, float]:
+    found = {}
+    for (file, _, func), (_, _, _, cum, _) in stats.stats.items():
+        for label, (suffix, name) in STAGES:
+            if func == name and suffix in file:
+                found[label] = found.get(label, 0.0) + cum
+    return found
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--source", type=Path, help="existing folder of MCAP trials instead of generating")
+    ap.add_argument("--workers", type=int, default=1)
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="bench-ingest-"))
+    try:
+        src = args.source or tmp / "src"
+        if args.source is None:
+            generate(src, args.quick)
+        trials = sorted(src.glob("*.mcap"))
+        source_bytes = sum(p.stat().st_size for p in trials)
+        t_bound, msg_bytes, n_msgs = bound(trials, tmp / "bound.tar")
+        prof = cProfile.Profile()
+        start = time.perf_counter()
+        prof.enable()
+        report = run(IngestConfig(sources=(str(src),), out=str(tmp / "ds"), workers=args.workers, progress=False))
+        prof.disable()
+        t_ingest = time.perf_counter() - start
+        stages = stage_times(pstats.Stats(prof)) if args.workers == 1 else {}
+        shard_bytes = sum(p.stat().st_size for p in (tmp / "ds" / schema.SHARDS_DIR).glob("*.tar"))
+        # the profiler's overhead is in t_ingest: rerun without it for the headline figure
+        shutil.rmtree(tmp / "ds")
+        start = time.perf_counter()
+        run(IngestConfig(sources=(str(src),), out=str(tmp / "ds"), workers=args.workers, progress=False))
+        t_plain = time.perf_counter() - start
+        print_table(len(trials), report.samples, source_bytes, t_bound, n_msgs, t_plain, t_ingest, stages, shard_bytes)
+        figures = {
+            "trials": len(trials), "samples": report.samples, "source_mb": source_bytes / 1e6,
+            "bound_s": t_bound, "bound_samples_per_s": report.samples / t_bound, "bound_mb_per_s": source_bytes / 1e6 / t_bound,
+            "ingest_s": t_plain, "ingest_samples_per_s": report.samples / t_plain,
+            "ingest_mb_per_s": source_bytes / 1e6 / t_plain, "ratio": t_bound / t_plain, "workers": args.workers,
+            "shard_mb": shard_bytes / 1e6, "stages_s": {k: round(v, 3) for k, v in stages.items()},
+        }
+        print(json.dumps(figures, sort_keys=True))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def print_table(n_trials, n_samples, source_bytes, t_bound, n_msgs, t_plain, t_prof, stages, shard_bytes) -> None:
+    mb = source_bytes / 1e6
+    print(f"{n_trials} trials, {n_samples} samples, {mb:.1f} MB of MCAP source, {n_msgs} messages")
+    print(f"{'':28} {'seconds':>8} {'samples/s':>10} {'MB/s':>8}")
+    print(f"{'bound (read + tar)':28} {t_bound:8.2f} {n_samples / t_bound:10.1f} {mb / t_bound:8.1f}")
+    print(f"{'ingest':28} {t_plain:8.2f} {n_samples / t_plain:10.1f} {mb / t_plain:8.1f}")
+    print(f"ratio ingest / bound throughput: {t_bound / t_plain:.2f}   (shards {shard_bytes / 1e6:.1f} MB)")
+    if stages:
+        print(f"\nwhere ingest's time goes (cProfile, {t_prof:.2f} s with profiler on; stages nest, so")
+        print("'canonical read-back' includes its share of decode and 'encode samples' excludes tar blocks):")
+        for label, _ in STAGES:
+            if label in stages:
+                print(f"  {label:30} {stages[label]:7.2f} s  {100 * stages[label] / t_prof:5.1f} %")
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,145 @@
+"""Stage 1 of ingest, per source (run in worker processes): one source → one canonical trial.
+
+fingerprint → load → validate → synchronise → `write_trial` under a temporary name, then the
+trial's samples encoded as the canonical file reads back (mmcd_data/canonical.py) into a
+temporary blob. A DataError at any stage rejects this source only, with a quarantine entry
+naming the stage; the main process decides which staged trial takes which trial_id.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mmcd_data import sources
+from mmcd_data.canonical import as_recording
+from mmcd_data.card import hazard_counts
+from mmcd_data.errors import DataError
+from mmcd_data.manifest import sample_row
+from mmcd_data.mcap_io import read_recording, write_trial
+from mmcd_data.samples import trial_samples
+from mmcd_data.shards import EncodedSample, encode_sample
+from mmcd_data.sync import SyncConfig, synchronise
+from mmcd_data.trial import Trial
+from mmcd_data.validate import validate_recording
+
+
+@dataclass(frozen=True)
+class Job:
+    index: int
+    item: sources.SourceItem
+    options: sources.SourceOptions
+    sync: SyncConfig
+    sync_id: str
+    known: dict[str, str]  # fingerprint → trial_id of canonical trials made with this sync_id
+    trials_dir: str
+
+
+@dataclass
+class Outcome:
+    index: int
+    path: str
+    fingerprint: str = ""
+    trial_id: str | None = None
+    scenario: str | None = None
+    frames: int = 0
+    staged: str | None = None  # the canonical trial, written under a temporary name
+    problems: list[dict[str, str]] = field(default_factory=list)  # quarantine entries
+    rejected: bool = False
+    fresh: Fresh | None = None  # its encoded samples, for stage 2
+
+
+@dataclass
+class Fresh:
+    """A trial built in this run: its samples' tar blocks in a temporary file, and their facts."""
+
+    blob: str
+    samples: list[tuple[str, int, dict[str, int], dict[str, Any]]]  # key, blob bytes, sizes, manifest facts
+    hazard: dict[str, int]
+
+    def load(self) -> list[tuple[EncodedSample, dict[str, Any]]]:
+        data, at, out = Path(self.blob).read_bytes(), 0, []
+        for key, n, sizes, facts in self.samples:
+            out.append((EncodedSample(key, data[at:at + n], sizes), facts))
+            at += n
+        Path(self.blob).unlink()
+        return out
+
+    def discard(self) -> None:
+        Path(self.blob).unlink(missing_ok=True)
+
+
+def fingerprint(path: str | os.PathLike) -> str:
+    """sha256 over a source's content (a folder: every file's relative path and bytes, sorted)."""
+    root, h = Path(path), hashlib.sha256()
+    files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
+    for p in files:
+        h.update(p.relative_to(root).as_posix().encode() + b"\0" if p != root else b"\0")
+        with open(p, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def quarantine_entry(path: str, problem: str, stage: str, **extra: str) -> dict[str, str]:
+    return {"path": str(path), "problem": problem, "stage": stage, **extra}
+
+
+def ingest_source(job: Job) -> Outcome:
+    out = Outcome(job.index, str(job.item.path))
+    stage = "fingerprint"
+    try:
+        out.fingerprint = fingerprint(job.item.path)
+        if out.fingerprint in job.known:
+            out.trial_id = job.known[out.fingerprint]
+            return out
+        stage = "load"
+        rec = sources.load(job.item, job.options)
+        stage = "validate"
+        validate_recording(rec)
+        stage = "sync"
+        problems: list[str] = []
+        trial = synchronise(rec, job.sync, problems)
+        out.problems = [quarantine_entry(out.path, p, "sync", trial_id=trial.info.trial_id) for p in problems]
+        stage = "write"
+        staged = Path(job.trials_dir) / f".{trial.info.trial_id}.{job.index}.staged.partial"
+        write_trial(trial, staged)
+        out.fresh = stage_samples(trial, staged, job.sync)
+    except DataError as e:
+        out.problems.append(quarantine_entry(e.path, e.problem, stage))
+        out.rejected = True
+        return out
+    except Exception as e:  # noqa: BLE001 — an adapter's unexpected failure rejects this source only
+        if stage == "write":
+            raise  # our own output failed (disk full, say): not the source's fault
+        out.problems.append(quarantine_entry(out.path, f"{type(e).__name__}: {e}", stage))
+        out.rejected = True
+        return out
+    out.trial_id, out.scenario, out.frames, out.staged = trial.info.trial_id, trial.info.scenario, len(trial.frames), str(staged)
+    return out
+
+
+def stage_samples(trial: Trial, staged: Path, sync: SyncConfig) -> Fresh:
+    """Encode the samples of the trial as its canonical file reads back (mmcd_data/canonical.py),
+    into a temporary file next to it, so stage 2 copies them instead of re-reading the MCAP."""
+    view = synchronise(as_recording(trial, str(staged)), sync)
+    blob = staged.with_name(staged.name.replace(".staged.partial", ".samples.partial"))
+    samples = []
+    with open(blob, "wb") as f:
+        for s in trial_samples(view):
+            enc = encode_sample(s)
+            f.write(enc.blob)
+            samples.append((enc.key, len(enc.blob), enc.sizes, sample_row(s)))
+    return Fresh(str(blob), samples, hazard_counts(view))
+
+
+def trial_shard_samples(job: tuple[str, SyncConfig]) -> tuple[list[tuple[EncodedSample, dict]], dict]:
+    """A canonical trial read back and re-synchronised (an identity: its streams already sit on
+    the frame times and within the budget), as encoded samples with their manifest facts."""
+    path, sync = job
+    trial = synchronise(read_recording(path), sync)
+    out = [(encode_sample(s), sample_row(s)) for s in trial_samples(trial)]
+    return out, hazard_counts(trial)
