@@ -6,9 +6,9 @@ Without --source it generates a set with `mmcd-data generate` (quick: 2 overtaki
 full: the default set, 3 ground scenarios × 24 trials). The bound reads every message of the
 same trials with the same CRC-validating MCAP reader and writes their bytes to one tar, no other
 work. Ingest runs end to end (workers=1 unless told, as the bound is one process) under cProfile,
-which attributes its time to: source read+decode, validation (JPEG decode, finite checks), sync,
-canonical MCAP write, canonical read-back, sample encoding (npy, JSON), tar write + sha256,
-source fingerprint, manifest + card. Prints a table and ends with one JSON line.
+which attributes its time to: source read + decode, validation (JPEG decode, finite checks),
+sync, canonical MCAP write, the in-memory canonical view, sample encoding (npy, JSON), tar
+blocks, shard write + sha256, source fingerprint, manifest, card. Prints a table and ends with one JSON line.
 """
 
 from __future__ import annotations
@@ -38,11 +38,12 @@ STAGES = [
     ("validate (JPEG, points)", ("validate.py", "validate_recording")),
     ("sync (match, downsample)", ("sync.py", "synchronise")),
     ("canonical MCAP write", ("mcap_io.py", "write_trial")),
-    ("canonical read-back", ("mcap_io.py", "read_recording")),
+    ("MCAP read (source, resumed)", ("mcap_io.py", "read_recording")),
+    ("canonical view (in memory)", ("canonical.py", "as_recording")),
     ("encode samples (npy, json)", ("samples.py", "trial_samples")),
     ("tar blocks", ("shards.py", "encode_sample")),
     ("shard write + sha256", ("shards.py", "write_shard")),
-    ("source fingerprint", ("ingest.py", "fingerprint")),
+    ("source fingerprint", ("ingest_trial.py", "fingerprint")),
     ("manifest", ("manifest.py", "write_manifest")),
     ("card", ("card.py", "write_card")),
 ]
@@ -130,8 +131,8 @@ def print_table(n_trials, n_samples, source_bytes, t_bound, n_msgs, t_plain, t_p
     print(f"{'ingest':28} {t_plain:8.2f} {n_samples / t_plain:10.1f} {mb / t_plain:8.1f}")
     print(f"ratio ingest / bound throughput: {t_bound / t_plain:.2f}   (shards {shard_bytes / 1e6:.1f} MB)")
     if stages:
-        print(f"\nwhere ingest's time goes (cProfile, {t_prof:.2f} s with profiler on; stages nest, so")
-        print("'canonical read-back' includes its share of decode and 'encode samples' excludes tar blocks):")
+        print(f"\nwhere ingest's time goes (cProfile, {t_prof:.2f} s with profiler on; stages overlap where")
+        print("they nest: 'source read' includes the MCAP read of an MCAP source):")
         for label, _ in STAGES:
             if label in stages:
                 print(f"  {label:30} {stages[label]:7.2f} s  {100 * stages[label] / t_prof:5.1f} %")

@@ -77,7 +77,7 @@ def downsample(points: np.ndarray, budget: int | None, seed_text: str) -> np.nda
     if budget is None or len(points) <= budget:
         return points
     seed = int.from_bytes(hashlib.sha256(seed_text.encode()).digest()[:8], "little")
-    keep = np.sort(np.random.default_rng(seed).choice(len(points), size=budget, replace=False))
+    keep = np.sort(np.random.default_rng(seed).choice(len(points), size=budget, replace=False, shuffle=False))
     return points[keep]
 
 
