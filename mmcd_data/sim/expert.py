@@ -17,6 +17,8 @@ from mmcd_data import schema
 from mmcd_data.sim.traffic import MAX_DECEL, State, Traffic, footprints_overlap
 
 TTC_HORIZON_S = 3.0  # AutoCast's expert brakes for conflicts about 3 s ahead
+RELEASE_HORIZON_S = 4.0  # once braking, hold the brake until no conflict within 4 s (hysteresis:
+# without it a nearly stopped ego toggles, since crawling pushes the conflict past 3 s)
 LOOKAHEAD_DT = 0.1
 
 
@@ -57,14 +59,15 @@ class Action:
 
 
 def action(traffic: Traffic, st: State, conflict: Conflict | None, accel: float,
-           yaw_rate: float, horizon_s: float = TTC_HORIZON_S) -> Action:
+           yaw_rate: float, braking: bool) -> Action:
     """The ego's recorded action: the expert's brake, or IDM's own braking when it is hard.
 
     brake_raw is 1 for an expert brake, otherwise IDM's deceleration as a fraction of the
     physical maximum, so gentle car-following stays below the label threshold.
     """
     e = traffic.ego
-    expert = conflict is not None and conflict.ttc_s <= horizon_s
+    horizon = RELEASE_HORIZON_S if braking else TTC_HORIZON_S
+    expert = conflict is not None and conflict.ttc_s <= horizon
     raw = 1.0 if expert else float(np.clip(-accel / MAX_DECEL, 0.0, 1.0))
     brake = int(raw >= schema.DEFAULT_BRAKE_THRESHOLD)
     cause = conflict.actor if expert else None
@@ -77,3 +80,8 @@ def action(traffic: Traffic, st: State, conflict: Conflict | None, accel: float,
     throttle = 0.0 if brake else float(np.clip(accel / traffic.a_max[e], 0.0, 1.0))
     return Action(brake, round(raw, 6), round(throttle, 6), round(steer, 6), round(v, 6),
                   None if conflict is None else conflict.ttc_s, cause)
+
+
+def decide(traffic: Traffic, st: State, accel: float, yaw_rate: float, braking: bool) -> Action:
+    """The expert's action at this state, given whether it was braking a frame ago."""
+    return action(traffic, st, first_conflict(traffic, st, RELEASE_HORIZON_S), accel, yaw_rate, braking)

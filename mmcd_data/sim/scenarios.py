@@ -177,7 +177,7 @@ def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: 
 
 def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: float):
     layout = world.crossroads(rng)
-    start_x = rng.uniform(-30, -22)
+    start_x = rng.uniform(-22, -15)
     b = _Builder(layout, rng, {"ego_left_turn": world.left_turn_route(start_x)})
     ego = b.add("ego", "car", "ego_left_turn", 0.0, rng.uniform(5.5, 7.0), rng.uniform(8.0, 9.5))
     truck = b.add_front("truck", "truck", "west_left", world.STOP_MAIN_X + 0.5, 1.75, 0.0, 0.0)
@@ -199,7 +199,9 @@ def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     b.forbid("south", b.s_at("south", 0, 16), b.s_at("south", 0, -30))
     b.forbid("east_through", b.s_at("east_through", -20, 0), b.s_at("east_through", 25, 0))
     b.background(n_background, list(layout.lanes))
-    return b, ego, threat, [north_car, truck, south_car], None, (1.7, 5.25)
+    # The truck faces the ego, so the threat is behind it: its LiDAR cannot see it; the cars
+    # waiting on the cross street look across the main road.
+    return b, ego, threat, [north_car, south_car], None, (1.7, 5.25)
 
 
 def red_light(rng: np.random.Generator, accident: bool, n_background: int, dt: float):
@@ -230,7 +232,7 @@ def red_light(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     b.forbid("south", b.actors[follower].s - 12, b.s_at("south", 0, -40))
     b.forbid("north", b.s_at("north", 0, -world.STOP_CROSS_Y - 6), b.s_at("north", 0, 20))
     b.background(n_background, list(layout.lanes))
-    witnesses = [south_car, trucks[0], follower, oncoming]
+    witnesses = [south_car, follower, trucks[0]]
     return b, ego, threat if accident else None, witnesses, None, (-1.75, -5.25)
 
 

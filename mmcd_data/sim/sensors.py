@@ -78,8 +78,10 @@ def mount(rotation: np.ndarray, xyz) -> np.ndarray:
 
 
 def vehicle_lidar_mount(shape: VehicleShape) -> np.ndarray:
-    """On the roof centre, 0.3 m above it."""
-    return mount(np.eye(3), (0.0, 0.0, shape.height + 0.3))
+    """On a 0.35 m riser: cars at the roof centre; trucks above the cab front, clear of the cargo box
+    ahead (a roof-centre LiDAR on a 10 m box would see mostly its own roof)."""
+    x = shape.length / 2 - 0.4 if shape.kind == "truck" else 0.0
+    return mount(np.eye(3), (x, 0.0, shape.height + 0.35))
 
 
 def vehicle_camera_mount(shape: VehicleShape) -> np.ndarray:

@@ -89,16 +89,16 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
     geometry = FrameGeometry(scene.layout.mesh, [vehicle_mesh(a.shape, a.paint, a.cargo) for a in scene.actors])
     rigs = _rigs(scene)
     lidar_dirs, cam_dirs = spec.lidar.directions(), spec.camera.directions()
-    st, prev_yaw = traffic.initial_state(), None
+    st, prev_yaw, braking = traffic.initial_state(), None, False
     frames = []
     clock = _Clock(timings)
     for i in range(spec.frames):
         x, y, yaw = traffic.poses(st)
         yaw_rate = 0.0 if prev_yaw is None else float(np.angle(np.exp(1j * (yaw[scene.ego] - prev_yaw)))) / dt
         prev_yaw = yaw[scene.ego]
-        conflict = expert.first_conflict(traffic, st)
         accel = float(traffic.idm(st)[0][scene.ego])
-        act = expert.action(traffic, st, conflict, accel, yaw_rate)
+        act = expert.decide(traffic, st, accel, yaw_rate, braking)
+        braking = bool(act.brake)
         clock.lap("expert")
         hazard = act.cause if act.brake else scene.threat
         agents, counts = _sense(spec, scene, geometry, rigs, (x, y, yaw), st, lidar_dirs, cam_dirs, hazard, noise_rng, clock)
