@@ -286,7 +286,9 @@ def creation(cfg: IngestConfig, report: IngestReport, hazard: dict, plan: dict, 
         "comm range (m)": cfg.comm_range_m,
         "LiDAR budget (points per scan)": ("all points" if cfg.max_points is None else
                                            f"{cfg.max_points}: larger scans keep a random subset seeded by trial, agent and scan time"),
-        "brake threshold": f"brake_raw ≥ {cfg.brake_threshold} → brake = 1",
+        "brake threshold": (f"brake_raw ≥ {cfg.brake_threshold} → brake = 1, applied by the source adapters to "
+                            "continuous brake (a ROS 2 topic map may set its own); generated trials carry "
+                            "the expert's decision"),
         "samples per shard": ", ".join(f"{s}: {n}" for s, n in sorted(plan.items())),
         "min shards per scenario": cfg.min_shards,
         "hazard_visibility": hazard,

@@ -108,11 +108,16 @@ class _Matcher:
 
 
 def binarise_action(action: dict[str, Any], threshold: float) -> dict[str, Any]:
-    """`brake` becomes the 0/1 label; the continuous value is kept as `brake_raw` (DESIGN §2)."""
+    """`brake` is the 0/1 label and `brake_raw` the continuous value (DESIGN §2). A source that
+    gives both has applied its threshold (a topic map may override it per recording, the
+    generator's label is the expert's decision): its label is kept. A source that gives one
+    continuous `brake` is binarised here with `threshold`."""
     out = dict(action)
-    raw = float(action.get("brake_raw", action["brake"]))
-    out["brake_raw"] = raw
-    out["brake"] = int(raw >= threshold)
+    if "brake_raw" in action and action["brake"] in (0, 1):
+        out["brake"], out["brake_raw"] = int(action["brake"]), float(action["brake_raw"])
+        return out
+    out["brake_raw"] = float(action["brake"])
+    out["brake"] = int(out["brake_raw"] >= threshold)
     return out
 
 

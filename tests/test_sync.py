@@ -148,3 +148,11 @@ def test_validate_rejects_bad_scenario_name():
     object.__setattr__(rec.info, "scenario", "over/taking")
     with pytest.raises(DataError, match="bad scenario"):
         validate_recording(rec)
+
+
+def test_source_label_kept_when_source_gave_raw_and_label():
+    rec = make_recording(n_frames=2)
+    rec.actions[0].value.update(brake=1, brake_raw=0.3)  # e.g. a topic map's threshold of 0.25
+    rec.actions[1].value.update(brake=0, brake_raw=0.6)
+    trial = synchronise(rec, SyncConfig(brake_threshold=0.5))
+    assert [(f.action["brake"], f.action["brake_raw"]) for f in trial.frames] == [(1, 0.3), (0, 0.6)]

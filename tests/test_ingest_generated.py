@@ -1,0 +1,84 @@
+"""Round trip (issue 3): generated trials → ingest → split → read back with the plain webdataset
+library. Every manifest sample is there once, arrays equal what the generator recorded, no key
+or trial is on both sides of a split, and a Case D test shard carries no LiDAR."""
+
+import json
+
+import numpy as np
+import pytest
+import webdataset as wds
+
+from mmcd_data import schema
+from mmcd_data.ingest import IngestConfig
+from mmcd_data.ingest import run as ingest
+from mmcd_data.manifest import read_manifest
+from mmcd_data.mcap_io import read_recording
+from mmcd_data.samples import decode_npy
+from mmcd_data.sim.generate import GenerateConfig
+from mmcd_data.sim.generate import run as generate
+from mmcd_data.sim.sensors import CameraSpec, LidarSpec
+from mmcd_data.split import SplitConfig
+from mmcd_data.split import run as split
+from mmcd_data.verify import verify
+
+SCENARIOS = ("overtaking", "aerial_left_turn")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("gen")
+    paths = generate(GenerateConfig(out=root / "src", scenarios=SCENARIOS, trials=2, frames=4, background=2,
+                                    workers=1, lidar=LidarSpec(channels=16, azimuths=64),
+                                    camera=CameraSpec(width=48, height=32), progress=False))
+    ingest(IngestConfig(sources=(str(root / "src"),), out=str(root / "ds"), progress=False, min_shards=2))
+    return root, paths
+
+
+def read_all(urls):
+    return list(wds.WebDataset(sorted(str(u) for u in urls), shardshuffle=False))
+
+
+def test_every_manifest_sample_once_and_arrays_as_recorded(dataset):
+    root, paths = dataset
+    ds = root / "ds"
+    rows = read_manifest(ds / schema.MANIFEST)
+    got = read_all((ds / schema.SHARDS_DIR).glob("*.tar"))
+    keys = [g["__key__"] for g in got]
+    assert len(keys) == len(set(keys)) and sorted(keys) == [r["key"] for r in rows]
+    by_key = {g["__key__"]: g for g in got}
+    assert {r["scenario"] for r in rows} == set(SCENARIOS) and len(paths) == 4
+    for path in paths:
+        rec = read_recording(path)
+        ego_t = [s.t_ns for s in rec.lidar["ego"]]
+        trial_rows = [r for r in rows if r["trial_id"] == rec.info.trial_id]
+        assert [r["t_ns"] for r in trial_rows] == ego_t  # a frame per ego scan, none dropped
+        for r in trial_rows:
+            sample, meta = by_key[r["key"]], json.loads(by_key[r["key"]]["meta.json"])
+            for agent in r["agents"]:
+                scan = next(s.value for s in rec.lidar[agent] if s.t_ns == r["t_ns"])
+                image = next(s.value for s in rec.images[agent] if s.t_ns == r["t_ns"])
+                assert np.array_equal(decode_npy(sample[f"{agent}.lidar.npy"]), scan)
+                assert sample[f"{agent}.rgb.jpg"] == image
+                assert meta["agents"][agent]["distance_m"] <= schema.DEFAULT_COMM_RANGE_M
+            action = next(s.value for s in rec.actions if s.t_ns == r["t_ns"])
+            assert int(sample["brake.cls"]) == r["brake"] == action["brake"] == meta["brake"]
+            assert meta["hazard"] == next(s.value for s in rec.hazard if s.t_ns == r["t_ns"])
+    assert verify(ds) == []
+
+
+def test_split_sides_disjoint_and_case_d_test_has_no_lidar(dataset):
+    root, _ = dataset
+    ds = root / "ds"
+    split(SplitConfig(dataset=ds, cases=("D",), train=1, test=1, seed=0))
+    case = ds / schema.CASES_DIR / "D"
+    train = read_all((case / "train").glob("*.tar"))
+    test = read_all((case / "test").glob("*.tar"))
+    assert train and test
+    train_keys, test_keys = {s["__key__"] for s in train}, {s["__key__"] for s in test}
+    assert not train_keys & test_keys
+    trial_of = lambda k: k.rsplit("_", 1)[0]  # noqa: E731
+    assert not {trial_of(k) for k in train_keys} & {trial_of(k) for k in test_keys}
+    assert all(not k.endswith(schema.LIDAR_SUFFIX) for s in test for k in s)
+    assert any(k.endswith(schema.LIDAR_SUFFIX) for s in train for k in s)
+    assert train_keys | test_keys == {r["key"] for r in read_manifest(ds / schema.MANIFEST)}
+    assert verify(ds) == []
