@@ -20,7 +20,7 @@ def generate(
     frames: int = typer.Option(60, "--frames", help="Frames per trial"),
     rate: float = typer.Option(10.0, "--rate", help="Frame rate, Hz"),
     background: int = typer.Option(30, "--background", help="Background vehicles per trial"),
-    image_size: str = typer.Option("160x120", "--image-size", help="Camera WIDTHxHEIGHT"),
+    image_size: str = typer.Option("224x168", "--image-size", help="Camera WIDTHxHEIGHT"),
     lidar_channels: int = typer.Option(32, "--lidar-channels"),
     lidar_azimuths: int = typer.Option(256, "--lidar-azimuths", help="Rays per channel (DESIGN §5: 1024)"),
     lidar_range: float = typer.Option(100.0, "--lidar-range", help="Maximum range, m"),
@@ -49,7 +49,7 @@ def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise ValueError(f"--image-size {text!r}: expected WIDTHxHEIGHT, e.g. 160x120") from None
+        raise ValueError(f"--image-size {text!r}: expected WIDTHxHEIGHT, e.g. 224x168") from None
     if w < 8 or h < 8:
         raise ValueError(f"--image-size {text!r}: each side must be at least 8 pixels")
     return w, h

@@ -5,9 +5,9 @@ same seed whatever the worker count or order; each is written under a temporary 
 (`mcap_io.write_trial`), so an interrupted run leaves only complete files.
 
 Defaults are sized to the issue's budget (3 ground scenarios × 24 trials in < 10 min on two
-cores, < 2 GB): 6 s trials at 10 Hz, a 160×120 camera (models train at 64–96 px on CPU) and a
-32-channel LiDAR cast at 256 azimuths (each return costs 16 bytes on disk; DESIGN's 1024 is one
-option away). bench/generate.py measures what these choices cost.
+cores, < 2 GB): 6 s trials at 10 Hz, a 224×168 camera (JPEG: ≈11 kB a view) and a 32-channel
+LiDAR cast at 256 azimuths (≈5 000 returns of 16 bytes a view, 90 % of the bytes; DESIGN's
+1024 azimuths is one option away but would quadruple the disk). bench/generate.py measures it.
 """
 
 from __future__ import annotations

@@ -150,7 +150,7 @@ def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: 
     truck_v = rng.uniform(10, 14) * KMH
     truck = b.add("truck", "truck", "east", 0.0, truck_v, truck_v)
     b.actors[truck].s = ego_s + b.actors[ego].shape.length / 2 + gap + b.actors[truck].shape.length / 2
-    plan = OvertakePlan(start_s=ego_s + rng.uniform(3.0, 8.0), truck=truck)
+    plan = OvertakePlan(start_s=ego_s + rng.uniform(7.0, 13.0), truck=truck)
     lead = b.add("witness", "car", "east", b.actors[truck].s + rng.uniform(20, 32), 9.0, rng.uniform(8, 10))
     tail = b.add("witness", "car", "east", ego_s - rng.uniform(11, 18), 5.5, 7.0)
     witnesses = [truck, lead]

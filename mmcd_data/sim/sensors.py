@@ -43,8 +43,8 @@ class LidarSpec:
 
 @dataclass(frozen=True)
 class CameraSpec:
-    width: int = 160
-    height: int = 120
+    width: int = 224  # the paper's input width; models that train smaller downscale
+    height: int = 168
     hfov_deg: float = 90.0
     jpeg_quality: int = 90
     pixel_noise: float = 2.0  # σ of sensor noise, 8-bit levels
