@@ -74,6 +74,14 @@ def bound(trials: list[Path], out: Path) -> tuple[float, int, int]:
     return time.perf_counter() - start, n_bytes, n_msgs
 
 
+def plain_ingest(src: Path, out: Path, workers: int) -> float:
+    """A fresh ingest without the profiler (its overhead would count against ingest)."""
+    shutil.rmtree(out, ignore_errors=True)
+    start = time.perf_counter()
+    run(IngestConfig(sources=(str(src),), out=str(out), workers=workers, progress=False))
+    return time.perf_counter() - start
+
+
 def stage_times(stats: pstats.Stats) -> dict[str, float]:
     found = {}
     for (file, _, func), (_, _, _, cum, _) in stats.stats.items():
@@ -88,6 +96,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--source", type=Path, help="existing folder of MCAP trials instead of generating")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=3, help="best of N for bound and ingest (a shared machine is noisy)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-ingest-"))
     try:
@@ -96,7 +105,7 @@ def main() -> None:
             generate(src, args.quick)
         trials = sorted(src.glob("*.mcap"))
         source_bytes = sum(p.stat().st_size for p in trials)
-        t_bound, msg_bytes, n_msgs = bound(trials, tmp / "bound.tar")
+        t_bound, msg_bytes, n_msgs = min(bound(trials, tmp / "bound.tar") for _ in range(args.repeat))
         prof = cProfile.Profile()
         start = time.perf_counter()
         prof.enable()
@@ -105,18 +114,14 @@ def main() -> None:
         t_ingest = time.perf_counter() - start
         stages = stage_times(pstats.Stats(prof)) if args.workers == 1 else {}
         shard_bytes = sum(p.stat().st_size for p in (tmp / "ds" / schema.SHARDS_DIR).glob("*.tar"))
-        # the profiler's overhead is in t_ingest: rerun without it for the headline figure
-        shutil.rmtree(tmp / "ds")
-        start = time.perf_counter()
-        run(IngestConfig(sources=(str(src),), out=str(tmp / "ds"), workers=args.workers, progress=False))
-        t_plain = time.perf_counter() - start
+        t_plain = min(plain_ingest(src, tmp / "ds", args.workers) for _ in range(args.repeat))
         print_table(len(trials), report.samples, source_bytes, t_bound, n_msgs, t_plain, t_ingest, stages, shard_bytes)
         figures = {
-            "trials": len(trials), "samples": report.samples, "source_mb": source_bytes / 1e6,
+            "trials": len(trials), "samples": report.samples, "source_mb": source_bytes / 1e6, "message_mb": msg_bytes / 1e6,
             "bound_s": t_bound, "bound_samples_per_s": report.samples / t_bound, "bound_mb_per_s": source_bytes / 1e6 / t_bound,
             "ingest_s": t_plain, "ingest_samples_per_s": report.samples / t_plain,
             "ingest_mb_per_s": source_bytes / 1e6 / t_plain, "ratio": t_bound / t_plain, "workers": args.workers,
-            "shard_mb": shard_bytes / 1e6, "stages_s": {k: round(v, 3) for k, v in stages.items()},
+            "shard_mb": shard_bytes / 1e6, "repeat": args.repeat, "stages_s": {k: round(v, 3) for k, v in stages.items()},
         }
         print(json.dumps(figures, sort_keys=True))
     finally:

@@ -100,6 +100,23 @@ def split_member(name: str) -> tuple[str, str]:
 
 
 def tar_header(name: str, size: int) -> bytes:
+    """The ustar header `tarfile` writes for a regular file with our fixed fields, packed directly
+    (a quarter of the time; tests check the bytes equal tarfile's). Long or non-ASCII names go
+    through tarfile, which splits them into prefix and name."""
+    raw = name.encode("utf-8")
+    if len(raw) > 100 or not name.isascii() or size >= 8 ** 11:
+        return _tarfile_header(name, size)
+    h = bytearray(BLOCK)
+    h[0:len(raw)] = raw
+    h[100:124] = b"0000644\x000000000\x000000000\x00"  # mode, uid, gid
+    h[124:148] = b"%011o\x00%011o\x00" % (size, schema.SHARD_MTIME)
+    h[148:157] = b"        0"  # checksum placeholder (8 spaces), type regular file
+    h[257:265] = b"ustar\x0000"
+    h[148:155] = b"%06o\x00" % sum(h)
+    return bytes(h)
+
+
+def _tarfile_header(name: str, size: int) -> bytes:
     info = tarfile.TarInfo(name)
     info.size, info.mtime, info.mode = size, schema.SHARD_MTIME, 0o644
     info.uid = info.gid = 0

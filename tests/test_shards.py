@@ -169,3 +169,10 @@ def test_manifest_round_trip_deterministic(tmp_path):
     assert back[1]["sizes"] == {"brake.cls": 1, "meta.json": 10}
     with pytest.raises(ValueError, match="repeat"):
         write_manifest(rows + rows[:1], tmp_path / "c.parquet")
+
+
+@pytest.mark.parametrize("name, size", [("overtaking-0000_000001.ego.rgb.jpg", 12345), ("x_000000.meta.json", 0),
+                                        ("k_000000." + "a" * 91, 8 ** 11 - 1), ("d/" * 60 + "k_000000.meta.json", 7)])
+def test_packed_tar_header_equals_tarfile(name, size):
+    from mmcd_data.shards import _tarfile_header, tar_header
+    assert tar_header(name, size) == _tarfile_header(name, size)
