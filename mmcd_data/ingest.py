@@ -19,8 +19,9 @@ import hashlib
 import json
 import os
 import shutil
-from collections import defaultdict
+from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -83,21 +84,22 @@ def sync_digest(cfg: IngestConfig) -> str:
 
 class Workers:
     """`map` in order over `n` processes (inline for one), with at most two results per worker in
-    flight (a trial's samples are large: never queue them all). Leaving the `with` block
-    terminates the workers, so an interrupted run stops writing before its temporaries are removed."""
+    flight (a trial's samples are large: never queue them all). A worker that dies breaks the
+    pool and raises here instead of hanging; leaving the `with` block cancels what has not
+    started and waits for what has, so an interrupted run stops writing before its temporaries
+    are removed."""
 
     def __init__(self, n: int, progress: bool):
         self.n, self.progress, self.pool = max(1, n), progress, None
 
     def __enter__(self) -> "Workers":
         if self.n > 1:
-            self.pool = get_context("fork").Pool(self.n)
+            self.pool = ProcessPoolExecutor(self.n, mp_context=get_context("fork"))
         return self
 
     def __exit__(self, *exc: object) -> None:
         if self.pool is not None:
-            self.pool.terminate()
-            self.pool.join()
+            self.pool.shutdown(wait=True, cancel_futures=True)
 
     def map(self, fn: Callable[[Any], Any], jobs: list[Any], desc: str) -> Iterator[Any]:
         bar = tqdm(total=len(jobs), desc=desc, unit="trial", disable=not self.progress)
@@ -111,13 +113,13 @@ class Workers:
         bar.close()
 
     def _parallel(self, fn: Callable[[Any], Any], jobs: list[Any]) -> Iterator[Any]:
-        pending: list[Any] = []
+        pending: deque[Future] = deque()
         for job in jobs:
-            pending.append(self.pool.apply_async(fn, (job,)))
+            pending.append(self.pool.submit(fn, job))
             if len(pending) >= 2 * self.n:
-                yield pending.pop(0).get()
-        for p in pending:
-            yield p.get()
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
 
 
 def read_sidecars(trials_dir: Path) -> dict[str, dict[str, Any]]:

@@ -314,3 +314,28 @@ def test_staged_samples_equal_the_canonical_file_read_back(tmp_path):
     in_memory = list(trial_samples(synchronise(as_recording(trial, "t.mcap"), cfg)))
     assert from_file == in_memory
     assert json.loads(in_memory[1]["meta.json"])["action"]["ttc"] is None
+
+
+def test_interrupted_worker_mid_trial_leaves_no_half_written_file(tmp_path, monkeypatch):
+    """An interrupt inside a worker process while it writes a canonical trial (workers=2)."""
+    import mmcd_data.ingest_trial as stage1
+
+    write_sources(tmp_path / "src", 4)
+    real = stage1.write_trial
+
+    def half_then_interrupt(trial, path):
+        if trial.info.trial_id == "overtaking-0002":
+            with open(path, "wb") as f:
+                f.write(b"\x89MCAP0\r\n half a trial")
+            raise KeyboardInterrupt
+        real(trial, path)
+
+    monkeypatch.setattr(stage1, "write_trial", half_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        ingest([tmp_path / "src"], tmp_path / "ds", workers=2)
+    ds = tmp_path / "ds"
+    assert leftovers(ds) == [] and not (ds / schema.MANIFEST).exists()
+    assert not (ds / "trials" / "overtaking-0002.mcap").exists()
+    monkeypatch.setattr(stage1, "write_trial", real)
+    report = ingest([tmp_path / "src"], ds, workers=2)
+    assert report.trials == [f"overtaking-{i:04d}" for i in range(4)] and report.samples == 16
