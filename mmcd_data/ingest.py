@@ -165,12 +165,13 @@ def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], tria
                 o.fresh.discard()
             continue
         claimed[o.trial_id] = source
-        if o.staged is None:
+        if o.staged is None:  # unchanged since it was made: its frame-level problems still hold
+            report.quarantine += existing[o.trial_id].get("quarantine", [])
             report.skipped.append(o.trial_id)
             continue
         os.replace(o.staged, trials_dir / schema.TRIAL_FILE.format(trial_id=o.trial_id))
         side = {"trial_id": o.trial_id, "scenario": o.scenario, "frames": o.frames, "source": source,
-                "format": items[o.index].fmt, "fingerprint": o.fingerprint, "sync": sync_id}
+                "format": items[o.index].fmt, "fingerprint": o.fingerprint, "sync": sync_id, "quarantine": o.problems}
         write_json(trials_dir / SIDECAR.format(trial_id=o.trial_id), side)
         existing[o.trial_id] = side
         fresh[o.trial_id] = o.fresh
@@ -243,7 +244,7 @@ def run(cfg: IngestConfig) -> IngestReport:
     trials_dir = out_dir / schema.TRIALS_DIR
     trials_dir.mkdir(parents=True, exist_ok=True)
     try:
-        return ingest(cfg, out_dir, trials_dir, items)
+        return ingest(cfg, out_dir, trials_dir, items, options)
     except IngestError:
         if created and not any(p.is_file() for p in out_dir.rglob("*")):
             shutil.rmtree(out_dir, ignore_errors=True)  # refused input leaves nothing behind
@@ -252,14 +253,14 @@ def run(cfg: IngestConfig) -> IngestReport:
         remove_partials(out_dir)
 
 
-def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sources.SourceItem]) -> IngestReport:
+def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sources.SourceItem],
+           options: sources.SourceOptions) -> IngestReport:
     remove_partials(out_dir)
     report = IngestReport()
     sync_id = sync_digest(cfg)
     existing = read_sidecars(trials_dir)
     check_settings(existing, sync_id, items)
     known = {side["fingerprint"]: tid for tid, side in existing.items() if side["sync"] == sync_id}
-    options = sources.SourceOptions(fmt=cfg.fmt, topic_map=cfg.topic_map, brake_threshold=cfg.brake_threshold)
     jobs = [Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir)) for i, item in enumerate(items)]
     with Workers(cfg.workers, cfg.progress) as workers:
         fresh = claim(workers.map(ingest_source, jobs, "ingest"), existing, trials_dir, sync_id, report, items)

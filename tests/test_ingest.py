@@ -289,6 +289,8 @@ def test_frames_dropped_for_missing_ego_action_are_reported(tmp_path):
     assert [r["t_ns"] for r in rows] == [0, 200_000_000] and [r["frame"] for r in rows] == [0, 1]
     (q,) = quarantine(tmp_path / "ds")
     assert q["stage"] == "sync" and "no ego action" in q["problem"] and q["trial_id"] == "overtaking-0009"
+    again = ingest([tmp_path / "src"], tmp_path / "ds")  # resumed: the dropped frame is still reported
+    assert again.skipped and quarantine(tmp_path / "ds") == [q]
 
 
 def test_staged_samples_equal_the_canonical_file_read_back(tmp_path):
