@@ -6,7 +6,9 @@ Two stages, each over plain functions:
    DATASET is skipped (its fingerprint is in `trials/{trial_id}.source.json`), so a rerun resumes.
    The first source (in discovery order) to claim a trial_id wins; a later one is quarantined.
 2. from the canonical trials only, in key order: WebDataset shards per scenario, the manifest,
-   the quarantine, the card and the resolved config. Same canonical trials → same bytes.
+   the quarantine, the card and the resolved config. Same canonical trials → same bytes. A
+   trial built in this run is not read back: stage 1 encoded its samples as the file reads back
+   (mmcd_data/canonical.py, byte-equality tested); a resumed trial is read from its file.
 
 Every file is written to a temporary name and renamed (mmcd_data/atomic.py); leftovers of an
 interrupted run are removed when the next starts, and on the way out of this one.
