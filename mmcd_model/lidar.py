@@ -113,7 +113,8 @@ class PointTransformerBlock(nn.Module):
         """xyz (M, S, 3), features (M, S, D), valid (M, S) or None → (M, S, D).
 
         Invalid points are never anyone's neighbour; their own outputs are meaningless."""
-        k = min(self.neighbours, xyz.shape[1])
+        # never more neighbours than the sample with the fewest valid points has (≥ the ego's)
+        k = min(self.neighbours, xyz.shape[1] if valid is None else int(valid.sum(dim=1).min()))
         nbr = nearest_neighbours(xyz, xyz, k, valid)  # (M, S, k)
         x = self.fc1(features)
         q = self.w_q(x).unsqueeze(2)  # (M, S, 1, D)

@@ -117,6 +117,9 @@ def test_point_transformer_ignores_invalid_points():
     masked = block(xyz, feats, valid)[0, :12]
     alone = block(xyz[:, :12], feats[:, :12])[0]
     assert torch.allclose(masked, alone, atol=1e-5)
+    few = valid.clone()
+    few[0, 3:] = False  # 3 valid points, fewer than k = 4: still only valid neighbours
+    assert torch.allclose(block(xyz, feats, few)[0, :3], block(xyz[:, :3], feats[:, :3])[0], atol=1e-5)
 
 
 def test_to_ego_frame():
