@@ -103,8 +103,9 @@ class Workers:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
-    def map(self, fn: Callable[[Any], Any], jobs: list[Any], desc: str) -> Iterator[Any]:
-        bar = tqdm(total=len(jobs), desc=desc, unit="trial", disable=not self.progress)
+    def map(self, fn: Callable[[Any], Any], jobs: list[Any], desc: str | None = None) -> Iterator[Any]:
+        """Results in job order; a progress bar when `desc` is given."""
+        bar = tqdm(total=len(jobs), desc=desc, unit="trial", disable=not self.progress or desc is None)
         if self.pool is None:
             results: Iterable[Any] = (fn(job) for job in jobs)
         else:
@@ -219,11 +220,9 @@ def scenario_samples(out_dir: Path, tids: list[str], fresh: dict[str, Fresh], cf
     """Each trial's samples in order: copied from this run's staging, or read back (resumed trials)."""
     old = [(str(out_dir / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t)), cfg.sync())
            for t in tids if t not in fresh]
-    read_back = workers.map(trial_shard_samples, old, f"read back {scenario}")
-    for t in tids:
+    read_back = workers.map(trial_shard_samples, old)
+    for t in tqdm(tids, desc=f"shards {scenario}", unit="trial", disable=not cfg.progress):
         yield (fresh[t].load(), fresh[t].hazard) if t in fresh else next(read_back)
-    for _ in read_back:  # close the progress bar
-        pass
 
 
 def prune_shards(out_dir: Path, rows: list[dict]) -> None:
