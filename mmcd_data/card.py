@@ -191,7 +191,7 @@ FIELDS = """## Fields
 |---|---|
 | `{agent}.rgb.jpg` | front camera, JPEG as recorded (agents: `ego`, `cav1`…`cav4`, `uav1`…) |
 | `{agent}.lidar.npy` | float32 (N, 4) x, y, z, intensity in the agent's LiDAR frame (right-handed, x forward, z up); no pickle |
-| `meta.json` | `scenario`, `trial_id`, `frame`, `t_ns`, `brake`, `brake_raw`, `action` (throttle, steer, speed, source extras); per agent `pose` (4×4 base_link → world), `speed` (m/s), `distance_m` to the ego, `lidar_mount` and `camera_mount` (4×4 sensor → base_link), `camera` intrinsics, `modalities`, `t_ns` of each matched stream; `hazard` visibility counts where the source has them |
+| `meta.json` | `scenario`, `trial_id`, `frame`, `t_ns`, `brake`, `brake_raw`, `action` (throttle, steer, speed, source extras); per agent `pose` (4×4 base_link → world), `speed` (m/s), `distance_m` to the ego, `lidar_mount` and `camera_mount` (4×4 sensor → base_link), `camera` intrinsics, `modalities`; `hazard` visibility counts where the source has them |
 | `brake.cls` | `0` or `1`: the expert's (or driver's) brake decision at this frame |
 """
 
@@ -233,6 +233,8 @@ LIMITATIONS = """## Limitations
   dropped and listed in the quarantine, never filled; collaborators are dropped per frame when out of
   communication range or without a pose there, so the number of agents varies per frame.
 - LiDAR scans above the point budget are randomly subsampled (seeded by trial, agent and scan time).
+- Matched streams are recorded at the frame time: how far each source message was from it (at most
+  the sync tolerance) is not kept.
 - Labels are binary brake decisions thresholded from the recorded brake value; built-in scenarios are
   synthetic (ray cast geometry, not photorealistic) and cover three accident-prone situations only.
 """

@@ -57,7 +57,8 @@ def camera_dict(cam: CameraIntrinsics | None) -> dict[str, float] | None:
 
 def agent_meta(trial: Trial, name: str, af: AgentFrame, ego: AgentFrame) -> dict[str, Any]:
     """Pose (base_link → world), speed, distance to the ego, and the sensor mounts that let a
-    LiDAR model move this agent's points into the ego frame (paper §III-C)."""
+    LiDAR model move this agent's points into the ego frame (paper §III-C). No per-stream source
+    time: the canonical MCAP records every stream at the frame time, and samples are what it holds."""
     return {
         "pose": af.pose,
         "speed": float(af.speed),
@@ -66,7 +67,6 @@ def agent_meta(trial: Trial, name: str, af: AgentFrame, ego: AgentFrame) -> dict
         "camera_mount": trial.camera_mounts.get(name),
         "camera": camera_dict(trial.cameras.get(name)),
         "modalities": agent_modalities(af),
-        "t_ns": dict(sorted(af.t_ns.items())),
     }
 
 

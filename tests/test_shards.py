@@ -176,3 +176,25 @@ def test_manifest_round_trip_deterministic(tmp_path):
 def test_packed_tar_header_equals_tarfile(name, size):
     from mmcd_data.shards import _tarfile_header, tar_header
     assert tar_header(name, size) == _tarfile_header(name, size)
+
+
+def test_card_with_splits_counts_rows_per_split(tmp_path):
+    import yaml
+
+    from mmcd_data.card import write_card
+
+    def row(i, side):
+        return {"key": f"t-{i:04d}_000000", "trial_id": f"t-{i:04d}", "scenario": "t", "frame": 0, "t_ns": 0,
+                "brake": i % 2, "agents": ["ego"], "modalities": ["rgb"], "shard": f"{side}/t-00000.tar",
+                "offset": 0, "sizes": {"ego.rgb.jpg": 100, "meta.json": 10, "brake.cls": 1}, "sha256": "0" * 64}
+
+    rows = [row(0, "train"), row(1, "train"), row(2, "test")]
+    text = write_card(tmp_path, rows, "case A", {"case": "A", "seed": 3},
+                      splits={"train": ["train/*.tar"], "test": ["test/*.tar"]})
+    front = yaml.safe_load(text.split("---\n")[1])
+    assert [(s["name"], s["num_examples"], s["num_bytes"]) for s in front["dataset_info"]["splits"]] == [
+        ("train", 2, 222), ("test", 1, 111)]
+    assert front["configs"][0]["data_files"] == [{"split": "train", "path": ["train/*.tar"]},
+                                                 {"split": "test", "path": ["test/*.tar"]}]
+    assert "- `train`: 2 trials, 2 frames, brake share 50.0 %" in text and "| `seed` | 3 |" in text
+    assert (tmp_path / "README.md").read_text() == text
