@@ -22,6 +22,7 @@ def validate_recording(rec: Recording) -> None:
     check_agents(rec)
     for name, stream in named_streams(rec):
         check_time_order(rec.path, name, stream)
+    check_reference_unique(rec)
     for agent, stream in rec.lidar.items():
         for i, s in enumerate(stream):
             check_points(rec.path, f"{schema.topic(schema.TOPIC_LIDAR, agent)} message {i}", s.value)
@@ -78,6 +79,16 @@ def check_time_order(path: str, name: str, stream: list[Stamped]) -> None:
     if len(back):
         i = int(back[0]) + 1
         raise DataError(path, f"time goes backwards in {name} at message {i}: {t[i]} ns after {t[i - 1]} ns")
+
+
+def check_reference_unique(rec: Recording) -> None:
+    """Frames are built at the ego LiDAR (else camera) times: two scans at one time would make
+    two frames of one instant."""
+    kind, stream = ("LiDAR", rec.lidar[schema.EGO]) if rec.lidar.get(schema.EGO) else ("camera", rec.images[schema.EGO])
+    t = np.array([s.t_ns for s in stream], dtype=np.int64)
+    same = np.flatnonzero(np.diff(t) == 0)
+    if len(same):
+        raise DataError(rec.path, f"ego {kind} messages {int(same[0])} and {int(same[0]) + 1} share the time {t[same[0]]} ns")
 
 
 def check_points(path: str, where: str, points: object) -> None:

@@ -112,6 +112,7 @@ def test_speed_from_poses_when_no_speed_stream():
     (lambda r: r.lidar["cav1"][1].value.__setitem__((3, 0), np.nan), "NaN or infinite"),
     (lambda r: r.lidar["ego"][0].value.__setitem__((0, 2), np.inf), "NaN or infinite"),
     (lambda r: setattr(r.lidar["ego"][2], "t_ns", 0), "time goes backwards"),
+    (lambda r: setattr(r.lidar["ego"][2], "t_ns", r.lidar["ego"][1].t_ns), "share the time"),
     (lambda r: r.poses.pop("ego"), "missing ego stream: pose"),
     (lambda r: setattr(r, "actions", []), "missing ego stream: action"),
     (lambda r: (r.lidar.pop("ego"), r.images.pop("ego")), "missing ego stream: sensor"),
