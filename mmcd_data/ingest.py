@@ -233,6 +233,10 @@ def prune_shards(out_dir: Path, rows: list[dict]) -> None:
             p.unlink()
 
 
+def inside(path: Path, folder: Path) -> bool:
+    return path.resolve().is_relative_to(folder.resolve())
+
+
 # --- the command -----------------------------------------------------------------------------------
 def run(cfg: IngestConfig) -> IngestReport:
     out_dir = Path(cfg.out)
@@ -241,6 +245,7 @@ def run(cfg: IngestConfig) -> IngestReport:
         items = sources.discover(list(cfg.sources), options)
     except DataError as e:
         raise IngestError(str(e)) from None
+    items = [i for i in items if not inside(Path(i.path), out_dir)]  # DATASET's own trials are outputs
     created = not out_dir.exists()
     trials_dir = out_dir / schema.TRIALS_DIR
     trials_dir.mkdir(parents=True, exist_ok=True)

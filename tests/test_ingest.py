@@ -341,3 +341,10 @@ def test_interrupted_worker_mid_trial_leaves_no_half_written_file(tmp_path, monk
     monkeypatch.setattr(stage1, "write_trial", real)
     report = ingest([tmp_path / "src"], ds, workers=2)
     assert report.trials == [f"overtaking-{i:04d}" for i in range(4)] and report.samples == 16
+
+
+def test_dataset_inside_the_source_folder_is_not_read_as_a_source(tmp_path):
+    write_sources(tmp_path / "src", 2)
+    first = ingest([tmp_path / "src"], tmp_path / "src" / "ds")
+    again = ingest([tmp_path / "src"], tmp_path / "src" / "ds")
+    assert sorted(again.skipped) == sorted(first.built) and quarantine(tmp_path / "src" / "ds") == []
