@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from dataclasses import dataclass
 from typing import Any
@@ -170,7 +171,8 @@ def synchronise(rec: Recording, cfg: SyncConfig, problems: list[str] | None = No
     if not frames:
         detail = f" ({problems[0]})" if problems else ""
         raise DataError(rec.path, f"no synchronised frame left{detail}")
-    return Trial(info=rec.info, frames=frames, cameras=dict(rec.cameras),
+    info = dataclasses.replace(rec.info, comm_range_m=cfg.comm_range_m)  # the range this trial was cut to
+    return Trial(info=info, frames=frames, cameras=dict(rec.cameras),
                  lidar_mounts=dict(rec.lidar_mounts), camera_mounts=dict(rec.camera_mounts))
 
 

@@ -157,3 +157,7 @@ def test_source_label_kept_when_source_gave_raw_and_label():
     rec.actions[1].value.update(brake=0, brake_raw=0.6)
     trial = synchronise(rec, SyncConfig(brake_threshold=0.5))
     assert [(f.action["brake"], f.action["brake_raw"]) for f in trial.frames] == [(1, 0.3), (0, 0.6)]
+
+
+def test_trial_records_the_comm_range_it_was_cut_to():
+    assert synchronise(make_recording(n_frames=2), SyncConfig(comm_range_m=80.0)).info.comm_range_m == 80.0
