@@ -207,7 +207,7 @@ def bad_trial(**kw):
 def test_bad_truncated_mcap(tmp_path):
     bad = good_and_bad(tmp_path, bad_trial())
     bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
-    assert_quarantined(tmp_path, bad, "", stage="load")
+    assert_quarantined(tmp_path, bad, "truncated", stage="load")
 
 
 def test_bad_corrupt_jpeg(tmp_path):
