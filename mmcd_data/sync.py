@@ -179,8 +179,9 @@ def synchronise(rec: Recording, cfg: SyncConfig, problems: list[str] | None = No
 def build_frame(rec: Recording, m: _Matcher, i: int, t: int, cfg: SyncConfig) -> Frame:
     ego = agent_frame(rec, m, schema.EGO, i, cfg.max_points)
     action = binarise_action(rec.actions[m.index(rec.actions, i)].value, cfg.brake_threshold)
-    if schema.EGO not in rec.speeds:
-        ego.speed = float(action.get("speed", ego.speed))
+    speed = action.get("speed")
+    if schema.EGO not in rec.speeds and isinstance(speed, (int, float)) and np.isfinite(speed):
+        ego.speed = float(speed)  # the action's speed is the recorded one; poses only estimate it
     agents = {schema.EGO: ego}
     for name in rec.agents:
         if name == schema.EGO:
