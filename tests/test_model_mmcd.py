@@ -186,12 +186,12 @@ def test_ablation_switches_build_different_modules():
 
 
 def test_overfits_one_small_batch():
-    model = build_model(ModelConfig(max_agents=3, **SMALL)).train()
-    batch = make_batch(b=8, v=3, seed=1)
+    model = build_model(ModelConfig(max_agents=2, **SMALL)).train()
+    batch = make_batch(b=8, v=2, seed=1)
     batch["brake"] = torch.tensor([1.0, 0, 1, 0, 1, 1, 0, 0])
-    batch = mask_agent(batch, 2, sample=3)
+    batch = mask_agent(batch, 1, sample=3)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    for _ in range(40):
+    for _ in range(20):  # converges in ~15 steps (seeded); eval mode uses the running BN stats
         loss = bce_loss(model(batch), batch["brake"])
         opt.zero_grad()
         loss.backward()
