@@ -198,3 +198,9 @@ def test_card_with_splits_counts_rows_per_split(tmp_path):
                                                  {"split": "test", "path": ["test/*.tar"]}]
     assert "- `train`: 2 trials, 2 frames, brake share 50.0 %" in text and "| `seed` | 3 |" in text
     assert (tmp_path / "README.md").read_text() == text
+
+
+def test_meta_json_turns_non_finite_values_into_null():
+    from mmcd_data.samples import encode_json
+    assert json.loads(encode_json({"ttc": float("inf"), "v": np.array([1.5, np.nan]), "n": np.int64(3)})) == {
+        "ttc": None, "v": [1.5, None], "n": 3}
