@@ -86,7 +86,7 @@ class TransitionDown(nn.Module):
         per_point = self.from_xyz(xyz) + self.from_features(features)  # (M, N, D)
         h = self.relu(gather(per_point, group) - self.from_xyz(centres).unsqueeze(2))  # (M, S, k, D)
         pooled = self.linear2(h).max(dim=2).values  # (M, S, D)
-        # Normalised after the pool, not per neighbour: the same statistics at 1/k the cost.
+        # LayerNorm after the pool, not per neighbour as PointNet++'s BN: k times fewer to normalise.
         return centres, self.relu(self.norm(pooled))  # (M, S, 3), (M, S, D)
 
 
