@@ -1,6 +1,7 @@
 """Forward / backward time of the MMCD model and its parts on synthetic tensors (no loader).
 
     python bench/model_step.py [--quick] [--batch 8] [--agents 5] [--image 64] [--points 1024]
+                               [--keypoints 512,128] [--neighbors 16,8]
 
 Times one training step (forward, backward, Adam) of the whole RGB+LiDAR model and, in the
 same run, of its parts: the bare ResNet-18 trunk (the bound the RGB encoder cannot beat), the
@@ -69,6 +70,8 @@ def main() -> None:
     p.add_argument("--agents", type=int, default=5)
     p.add_argument("--image", type=int, default=64)
     p.add_argument("--points", type=int, default=1024)
+    p.add_argument("--keypoints", default="512,128", help="keypoints per stage (paper: 512,128)")
+    p.add_argument("--neighbors", default="16,8", help="kNN sizes to time (--quick: the first)")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -83,9 +86,10 @@ def main() -> None:
     def record(name, seconds, samples=b):
         rows.append({"part": name, "ms": round(seconds * 1000, 1), "samples_per_s": round(samples / seconds, 2)})
 
-    neighbours = (16,) if args.quick else (16, 8)
-    for k in neighbours:
-        cfg = ModelConfig(image_size=args.image, lidar_points=args.points, lidar_neighbors=k)
+    keypoints = tuple(int(n) for n in args.keypoints.split(","))
+    neighbours = [int(k) for k in args.neighbors.split(",")]
+    for k in neighbours[:1] if args.quick else neighbours:
+        cfg = ModelConfig(image_size=args.image, lidar_points=args.points, keypoints=keypoints, lidar_neighbors=k)
         model = build_model(cfg).train()
         opt = torch.optim.Adam(model.parameters(), lr=1e-3)
         record(f"full step RGB+LiDAR, k={k}", best_of(lambda: train_step(model, batch, opt), repeats))
@@ -103,7 +107,8 @@ def main() -> None:
         record("eval forward RGB+LiDAR, no grad", best_of(lambda: model(batch), repeats))
 
     width = max(len(r["part"]) for r in rows)
-    print(f"batch {b} × {v} agents, {args.image} px, {args.points} points, {args.threads} threads")
+    print(f"batch {b} × {v} agents, {args.image} px, {args.points} points, keypoints {keypoints}, "
+          f"{args.threads} threads")
     print(f"{'part':<{width}}  {'ms':>9}  {'samples/s':>9}")
     for r in rows:
         print(f"{r['part']:<{width}}  {r['ms']:>9.1f}  {r['samples_per_s']:>9.2f}")
@@ -114,7 +119,7 @@ def main() -> None:
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps({
         "bench": "model_step", "batch": b, "agents": v, "image": args.image, "points": args.points,
-        "threads": args.threads, "ms": by_part, "rgb_encoder_over_trunk": round(rgb_ms / trunk_ms, 3),
+        "keypoints": list(keypoints), "threads": args.threads, "ms": by_part, "rgb_encoder_over_trunk": round(rgb_ms / trunk_ms, 3),
         "peak_rss_mib": round(peak_mib, 1),
     }))
 
