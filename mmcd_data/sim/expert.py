@@ -9,7 +9,7 @@ then drives by that decision, so the label is exactly the motion recorded.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -20,6 +20,9 @@ TTC_HORIZON_S = 3.0  # AutoCast's expert brakes for conflicts about 3 s ahead
 RELEASE_HORIZON_S = 4.0  # once braking, hold the brake until no conflict within 4 s (hysteresis:
 # without it a nearly stopped ego toggles, since crawling pushes the conflict past 3 s)
 LOOKAHEAD_DT = 0.1
+PROCEED_SPEED = 0.6  # share of its desired speed the ego is assumed to go on at: a slowed ego
+# still "would" meet the threat, so it waits for it to pass instead of creeping into its path
+FOLLOWING_GAP_M = 20.0
 
 
 @dataclass(frozen=True)
@@ -33,6 +36,11 @@ def first_conflict(traffic: Traffic, st: State, horizon_s: float = TTC_HORIZON_S
     """Roll the scene forward with the ego proceeding; the earliest predicted overlap, if any."""
     half_len, half_wid = traffic.length / 2, traffic.width / 2
     e = traffic.ego
+    gap, _, _ = traffic.leaders(st, *traffic.lane_frame(st))
+    if gap[e] > FOLLOWING_GAP_M:  # not when following a vehicle: that would be a phantom conflict
+        v = st.v.copy()
+        v[e] = max(v[e], PROCEED_SPEED * traffic.v0[e])
+        st = replace(st, v=v)
     for k in range(int(round(horizon_s / dt)) + 1):
         x, y, yaw = traffic.poses(st)
         hit = footprints_overlap(x, y, yaw, half_len, half_wid, e)

@@ -102,6 +102,20 @@ def aerial_lidar_mount(pitch_deg: float) -> np.ndarray:
     return mount(pitch_down(pitch_deg), (0.0, 0.0, -0.3))
 
 
+def rotate(vectors: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """vectors @ rotation.T written out per column: a (N, 3) @ (3, 3) product through BLAS spins up
+    its thread pool, which costs CPU for nothing when the workers already use every core."""
+    r = rotation.astype(np.float32)
+    v = vectors
+    return np.stack([v[:, 0] * r[k, 0] + v[:, 1] * r[k, 1] + v[:, 2] * r[k, 2] for k in range(3)], 1)
+
+
+def dot(vectors: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """vectors @ u without BLAS (see `rotate`)."""
+    u = u.astype(np.float32)
+    return vectors[:, 0] * u[0] + vectors[:, 1] * u[1] + vectors[:, 2] * u[2]
+
+
 def pose_matrix(x: float, y: float, yaw: float, z: float = 0.0) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return mount(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), (x, y, z))

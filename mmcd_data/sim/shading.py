@@ -14,10 +14,11 @@ import cv2
 import numpy as np
 
 from mmcd_data.sim.meshes import SURFACE
-from mmcd_data.sim.sensors import FrameGeometry
+from mmcd_data.sim.sensors import FrameGeometry, dot
 
 HAZE_M = 450.0  # distance at which 63 % of a surface's colour is replaced by haze
 SHADOW_RANGE_M = 150.0  # beyond this, haze hides shadows: no shadow ray is cast
+WINDOW = np.array([0.16, 0.20, 0.26], np.float32)
 SHADOW_RAY_M = 120.0  # the tallest building (28 m) at the lowest sun (22°) casts ≈70 m
 
 
@@ -40,16 +41,19 @@ def random_lighting(rng: np.random.Generator) -> Lighting:
 
 
 def sky(directions: np.ndarray, light: Lighting) -> np.ndarray:
-    up = np.clip(directions[:, 2], 0.0, 1.0) ** 0.6
-    c = light.horizon[None] * (1 - up[:, None]) + light.zenith[None] * up[:, None]
-    glow = np.clip(directions @ light.sun, 0.0, 1.0) ** 64  # the sun's halo
+    up = np.sqrt(np.clip(directions[:, 2], 0.0, 1.0))
+    horizon, zenith = light.horizon.astype(np.float32), light.zenith.astype(np.float32)
+    c = horizon[None] + (zenith - horizon)[None] * up[:, None]
+    glow = np.clip(dot(directions, light.sun), 0.0, 1.0)
+    for _ in range(6):  # glow**64 by squaring: the sun's halo
+        glow = glow * glow
     return np.clip(c + glow[:, None] * 0.6, 0, 1)
 
 
 def _grain(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Deterministic value noise in [-1, 1] on integer lattice points."""
-    h = np.sin(a * 12.9898 + b * 78.233) * 43758.5453
-    return 2.0 * (h - np.floor(h)) - 1.0
+    """Deterministic value noise in [-1, 1] on integer lattice points (an integer hash)."""
+    h = (a.astype(np.int64) * 73856093) ^ (b.astype(np.int64) * 19349663)
+    return ((h & 1023).astype(np.float32) / 511.5 - 1.0)
 
 
 def _detail(albedo, surface, points, normals) -> tuple[np.ndarray, np.ndarray]:
@@ -57,21 +61,22 @@ def _detail(albedo, surface, points, normals) -> tuple[np.ndarray, np.ndarray]:
 
     Returns the albedo and which hits are glazed (vehicle glass, facade windows)."""
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    out = albedo.copy()
+    gain = np.ones(len(surface), np.float32)  # one brightness factor per hit, applied once
     road = surface == SURFACE["road"]
-    out[road] *= (1 + 0.05 * _grain(np.floor(x[road] * 4), np.floor(y[road] * 4)))[:, None]
+    gain[road] += 0.05 * _grain(np.floor(x[road] * 4), np.floor(y[road] * 4))
     ground = surface == SURFACE["ground"]
-    out[ground] *= (1 + 0.12 * _grain(np.floor(x[ground] / 2), np.floor(y[ground] / 2)))[:, None]
-    walk = surface == SURFACE["sidewalk"]
+    gain[ground] += 0.12 * _grain(np.floor(x[ground] / 2), np.floor(y[ground] / 2))
+    walk = np.flatnonzero(surface == SURFACE["sidewalk"])
     seam = (np.mod(x[walk], 1.5) < 0.06) | (np.mod(y[walk], 1.5) < 0.06)
-    out[walk] *= np.where(seam, 0.78, 1.0)[:, None]
-    facade = (surface == SURFACE["building"]) & (np.abs(normals[:, 2]) < 0.5)
+    gain[walk[seam]] = 0.78
+    out = albedo * gain[:, None]
+    facade = np.flatnonzero((surface == SURFACE["building"]) & (np.abs(normals[:, 2]) < 0.5))
     u = np.where(np.abs(normals[facade, 1]) > np.abs(normals[facade, 0]), x[facade], y[facade])
-    zf = z[facade]
-    window = (np.mod(u, 3.2) > 0.8) & (np.mod(u, 3.2) < 2.4) & (np.mod(zf, 3.3) > 1.0) & (np.mod(zf, 3.3) < 2.6) & (zf > 2.0)
-    out[facade] = np.where(window[:, None], np.array([0.16, 0.20, 0.26]), out[facade])
+    zf, uf = np.mod(z[facade], 3.3), np.mod(u, 3.2)
+    window = facade[(uf > 0.8) & (uf < 2.4) & (zf > 1.0) & (zf < 2.6) & (z[facade] > 2.0)]
+    out[window] = WINDOW
     glazed = surface == SURFACE["glass"]
-    glazed[np.flatnonzero(facade)[window]] = True
+    glazed[window] = True
     return out, glazed
 
 
@@ -85,33 +90,37 @@ def shade(geometry: FrameGeometry, origins: np.ndarray, directions: np.ndarray, 
         return colour
     p, d = prim[hit], directions[hit]
     n = normals[hit]
-    n = np.where((np.sum(n * d, 1) > 0)[:, None], -n, n)  # face the viewer
+    n *= np.where(np.sum(n * d, 1) > 0, -1.0, 1.0).astype(np.float32)[:, None]  # face the viewer
     points = origins[hit] + d * t[hit, None]
     surface = geometry.surface[p]
     albedo, glass = _detail(geometry.albedo[p], surface, points, n)
-    cos_sun = np.clip(n @ light.sun, 0.0, 1.0)
+    sun = light.sun.astype(np.float32)
+    cos_sun = np.clip(dot(n, sun), 0.0, 1.0)
     lit = (cos_sun > 0) & (t[hit] < SHADOW_RANGE_M)
     shadow_origin = points[lit] + n[lit] * 0.03
     in_shadow = np.zeros(len(p), bool)
-    in_shadow[lit] = geometry.occluded(shadow_origin, np.broadcast_to(light.sun, shadow_origin.shape), SHADOW_RAY_M)
+    in_shadow[lit] = geometry.occluded(shadow_origin, np.broadcast_to(sun, shadow_origin.shape), SHADOW_RAY_M)
     sun_term = light.sun_intensity * cos_sun * ~in_shadow
     sky_term = light.ambient * (0.75 + 0.25 * np.clip(n[:, 2], 0, 1))  # more skylight on upward faces
     c = albedo * (sky_term + sun_term)[:, None]
-    reflected = d - 2 * np.sum(d * n, 1, keepdims=True) * n
-    c[glass] += 0.35 * sky(reflected[glass], light)
+    dg, ng = d[glass], n[glass]
+    c[glass] += 0.35 * sky(dg - 2 * np.sum(dg * ng, 1, keepdims=True) * ng, light)
     emissive = geometry.emissive[p]
     c[emissive] = albedo[emissive] * 1.05
     fog = 1 - np.exp(-t[hit] / HAZE_M)
-    colour[hit] = c * (1 - fog[:, None]) + light.horizon[None] * fog[:, None]
+    colour[hit] = c * (1 - fog[:, None]) + light.horizon.astype(np.float32)[None] * fog[:, None]
     return colour
+
+
+_GAMMA = (np.linspace(0, 1, 256) ** (1 / 1.15) * 255).round().astype(np.uint8)  # mild tone curve
 
 
 def encode_jpeg(rgb: np.ndarray, width: int, height: int, quality: int, noise: float,
                 rng: np.random.Generator) -> tuple[bytes, np.ndarray]:
-    """Gamma-encode, add sensor noise, JPEG at a fixed quality; returns the bytes and the 8-bit image."""
-    img = np.clip(rgb, 0, 1) ** (1 / 1.15) * 255.0
-    img = img.reshape(height, width, 3) + rng.normal(0.0, noise, (height, width, 3))
-    img8 = np.clip(np.round(img), 0, 255).astype(np.uint8)
+    """Tone-map, add sensor noise, JPEG at a fixed quality; returns the bytes and the 8-bit image."""
+    img = _GAMMA[np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)].reshape(height, width, 3)
+    img = img + rng.standard_normal((height, width, 3), dtype=np.float32) * np.float32(noise)
+    img8 = np.clip(img + 0.5, 0, 255).astype(np.uint8)
     ok, buf = cv2.imencode(".jpg", img8[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise RuntimeError("JPEG encoding failed")

@@ -130,7 +130,7 @@ def _sense(spec, scene, geometry, rigs, xyyaw, st, lidar_dirs, cam_dirs, hazard,
     for r in present:
         for m, d in ((r.lidar_mount, lidar_dirs), (r.camera_mount, cam_dirs)):
             world = poses[r.name] @ m
-            dirs.append(d @ world[:3, :3].T.astype(np.float32))
+            dirs.append(sensors.rotate(d, world[:3, :3]))
             origins.append(np.broadcast_to(world[:3, 3].astype(np.float32), d.shape))
     origins, dirs = np.concatenate(origins), np.concatenate(dirs)
     clock.lap("setup")

@@ -76,14 +76,21 @@ class Traffic:
         return State(np.array([a.s for a in self.actors], float), np.array([a.v for a in self.actors], float),
                      np.zeros(n), np.zeros(n))
 
-    def poses(self, st: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """World (x, y, yaw) of every actor's footprint centre."""
+    def lane_frame(self, st: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World (x, y) of every footprint centre and the heading of its route there."""
         x, y, yaw, _ = self.routes.lookup(self.route, st.s)
-        x, y = x - st.d * np.sin(yaw), y + st.d * np.cos(yaw)
+        return x - st.d * np.sin(yaw), y + st.d * np.cos(yaw), yaw
+
+    def poses(self, st: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World (x, y, yaw) of every actor's footprint centre; yaw turns with a lane change."""
+        x, y, yaw = self.lane_frame(st)
         return x, y, yaw + np.arctan2(st.d_rate, np.maximum(st.v, 0.1))
 
     def leaders(self, st: State, x, y, yaw) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per actor: bumper gap to the vehicle ahead in its path, that vehicle's speed along it, its index."""
+        """Per actor: bumper gap to the vehicle ahead in its path, that vehicle's speed along it, its index.
+
+        Judged in the lane frame (route heading), so a car starting a lane change still sees the
+        vehicle it follows until it is clear of it sideways."""
         dx_w, dy_w = x[None, :] - x[:, None], y[None, :] - y[:, None]  # (i, j): j seen from i
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         ahead, side = c * dx_w + s * dy_w, -s * dx_w + c * dy_w
@@ -98,8 +105,7 @@ class Traffic:
 
     def idm(self, st: State) -> tuple[np.ndarray, np.ndarray]:
         """IDM acceleration of every actor, and the index of the leader it reacts to (-1: none)."""
-        x, y, yaw = self.poses(st)
-        gap, v_lead, lead = self.leaders(st, x, y, yaw)
+        gap, v_lead, lead = self.leaders(st, *self.lane_frame(st))
         stop_gap = np.where(st.s < self.stop_s - 0.5, self.stop_s - st.s - self.length / 2, np.inf)
         use_stop = stop_gap < gap  # a red light is a stopped leader at the stop line
         gap = np.where(use_stop, stop_gap, gap)
