@@ -19,9 +19,9 @@ from mmcd_data import schema
 from mmcd_data.trial import Frame, Recording, Stamped, Trial
 
 
-def pose_through_tf(t_ns: int, parent: str, child: str, pose) -> object:
+def pose_through_tf(t_ns: int, parent: str, child: str, pose, known=None) -> object:
     msg = FrameTransforms()
-    mp.add_transform(msg, t_ns, parent, child, pose)
+    mp.add_transform(msg, t_ns, parent, child, pose, known)
     return mp.decode_transforms(msg.SerializeToString(deterministic=True))[0][2]
 
 
@@ -29,7 +29,7 @@ def through_json(value: object) -> object:
     return mp.decode_json(mp.encode_json(value))
 
 
-def add_agent(rec: Recording, trial: Trial, frame: Frame, agent: str) -> None:
+def add_agent(rec: Recording, trial: Trial, frame: Frame, agent: str, known=None) -> None:
     obs, t = frame.agents[agent], frame.t_ns
     base = schema.topic(schema.FRAME_BASE, agent)
     if obs.rgb_jpeg is not None:
@@ -39,19 +39,20 @@ def add_agent(rec: Recording, trial: Trial, frame: Frame, agent: str) -> None:
     if agent in trial.cameras and agent not in rec.cameras:
         rec.cameras[agent] = mp.decode_calibration(mp.encode_calibration(agent, t, trial.cameras[agent]))
     rec.speeds.setdefault(agent, []).append(Stamped(t, float(through_json({"speed": obs.speed})["speed"])))
-    rec.poses.setdefault(agent, []).append(Stamped(t, pose_through_tf(t, schema.FRAME_WORLD, base, obs.pose)))
+    rec.poses.setdefault(agent, []).append(Stamped(t, pose_through_tf(t, schema.FRAME_WORLD, base, obs.pose, known)))
     if agent in trial.lidar_mounts and agent not in rec.lidar_mounts:
-        rec.lidar_mounts[agent] = pose_through_tf(t, base, schema.topic(schema.FRAME_LIDAR, agent), trial.lidar_mounts[agent])
+        rec.lidar_mounts[agent] = pose_through_tf(t, base, schema.topic(schema.FRAME_LIDAR, agent), trial.lidar_mounts[agent], known)
     if agent in trial.camera_mounts and agent not in rec.camera_mounts:
-        rec.camera_mounts[agent] = pose_through_tf(t, base, schema.topic(schema.FRAME_CAMERA, agent), trial.camera_mounts[agent])
+        rec.camera_mounts[agent] = pose_through_tf(t, base, schema.topic(schema.FRAME_CAMERA, agent), trial.camera_mounts[agent], known)
 
 
-def as_recording(trial: Trial, path: str) -> Recording:
-    """What `read_recording` returns for the file `write_trial(trial, path)` writes."""
+def as_recording(trial: Trial, path: str, known=None) -> Recording:
+    """What `read_recording` returns for the file `write_trial(trial, path, reuse)` writes, with
+    `known` = `reuse.quaternions` (the source poses' quaternions, mmcd_data/quaternion.py)."""
     rec = Recording(info=trial.info, path=str(path))
     for frame in trial.frames:
         for agent in sorted(frame.agents, key=schema.agent_sort_key):
-            add_agent(rec, trial, frame, agent)
+            add_agent(rec, trial, frame, agent, known)
         rec.actions.append(Stamped(frame.t_ns, through_json(frame.action)))
         if frame.hazard is not None:
             rec.hazard.append(Stamped(frame.t_ns, through_json(frame.hazard)))

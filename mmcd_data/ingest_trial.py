@@ -20,6 +20,7 @@ from mmcd_data.card import hazard_counts
 from mmcd_data.errors import DataError
 from mmcd_data.manifest import sample_row
 from mmcd_data.mcap_io import read_recording, write_trial
+from mmcd_data.mcap_writer import SourceChunks
 from mmcd_data.samples import trial_samples
 from mmcd_data.shards import EncodedSample, encode_sample
 from mmcd_data.sync import SyncConfig, synchronise
@@ -97,7 +98,8 @@ def ingest_source(job: Job) -> Outcome:
             out.trial_id = job.known[out.fingerprint]
             return out
         stage = "load"
-        rec = sources.load(job.item, job.options)
+        reuse = SourceChunks() if job.item.fmt == sources.FORMAT_MCAP else None
+        rec = read_recording(job.item.path, reuse) if reuse is not None else sources.load(job.item, job.options)
         stage = "validate"
         validate_recording(rec)
         stage = "sync"
@@ -106,8 +108,8 @@ def ingest_source(job: Job) -> Outcome:
         out.problems = [quarantine_entry(out.path, p, "sync", trial_id=trial.info.trial_id) for p in problems]
         stage = "write"
         staged = Path(job.trials_dir) / f".{trial.info.trial_id}.{job.index}.staged.partial"
-        write_trial(trial, staged)
-        out.fresh = stage_samples(trial, staged, job.sync)
+        write_trial(trial, staged, reuse)  # an unchanged chunk of our own source is not compressed again
+        out.fresh = stage_samples(trial, staged, job.sync, reuse)
     except DataError as e:
         out.problems.append(quarantine_entry(e.path, e.problem, stage))
         out.rejected = True
@@ -122,10 +124,10 @@ def ingest_source(job: Job) -> Outcome:
     return out
 
 
-def stage_samples(trial: Trial, staged: Path, sync: SyncConfig) -> Fresh:
+def stage_samples(trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChunks | None = None) -> Fresh:
     """Encode the samples of the trial as its canonical file reads back (mmcd_data/canonical.py),
     into a temporary file next to it, so stage 2 copies them instead of re-reading the MCAP."""
-    view = synchronise(as_recording(trial, str(staged)), sync)
+    view = synchronise(as_recording(trial, str(staged), reuse.quaternions if reuse is not None else None), sync)
     blob = staged.with_name(staged.name.replace(".staged.partial", ".samples.partial"))
     samples = []
     with open(blob, "wb") as f:

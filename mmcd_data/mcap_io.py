@@ -24,48 +24,35 @@ from typing import Any, BinaryIO
 import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from google.protobuf.message import DecodeError
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.writer import CompressionType, Writer
+from mcap.records import Channel, Message, Metadata
 
 from mmcd_data import mcap_profile as mp
 from mmcd_data import schema
 from mmcd_data.atomic import atomic_path
 from mmcd_data.errors import DataError
+from mmcd_data.mcap_writer import ProfileWriter, SourceChunks
 from mmcd_data.trial import Frame, Recording, Stamped, Trial, TrialInfo
 
 
 # --- writer ----------------------------------------------------------------------------------------
 class _ProfileWriter:
-    """An mcap Writer plus the bookkeeping that keeps chunks ≤ MCAP_CHUNK_SIZE."""
+    """Channels registered in layout order on a `ProfileWriter`, messages addressed by (agent, kind)."""
 
-    def __init__(self, stream: BinaryIO, layout: list[tuple[str | None, str]]):
-        self._writer = Writer(stream, chunk_size=schema.MCAP_CHUNK_SIZE, compression=CompressionType.ZSTD,
-                              enable_crcs=True, enable_data_crcs=True)
-        self._writer.start(profile=schema.MCAP_PROFILE, library=mp.LIBRARY)
-        self._pending = 0  # uncompressed bytes in the open chunk
+    def __init__(self, stream: BinaryIO, layout: list[tuple[str | None, str]], reuse: SourceChunks | None):
+        self._writer = ProfileWriter(stream, schema.MCAP_PROFILE, mp.LIBRARY, reuse)
         self.channels: dict[tuple[str | None, str], int] = {}
         schema_ids: dict[str, int] = {}
         for agent, kind in layout:
             if kind not in schema_ids:
-                name, encoding, data = mp.schema_record(kind)
-                schema_ids[kind] = self._writer.register_schema(name, encoding, data)
-                self._pending += mp.record_size(Schema(id=schema_ids[kind], name=name, encoding=encoding, data=data))
-            topic = _topic(agent, kind)
-            cid = self._writer.register_channel(topic, mp.message_encoding(kind), schema_ids[kind])
-            self._pending += mp.record_size(Channel(id=cid, topic=topic, message_encoding=mp.message_encoding(kind),
-                                                     schema_id=schema_ids[kind], metadata={}))
-            self.channels[(agent, kind)] = cid
+                schema_ids[kind] = self._writer.register_schema(*mp.schema_record(kind))
+            self.channels[(agent, kind)] = self._writer.register_channel(
+                _topic(agent, kind), mp.message_encoding(kind), schema_ids[kind])
 
     def metadata(self, name: str, values: dict[str, str]) -> None:
         self._writer.add_metadata(name, values)
 
     def message(self, agent: str | None, kind: str, t_ns: int, sequence: int, data: bytes) -> None:
-        size = mp.MESSAGE_RECORD_OVERHEAD + len(data)
-        if self._pending and self._pending + size > schema.MCAP_CHUNK_SIZE:
-            self._writer.flush()  # closes the chunk (and flushes the file stream)
-            self._pending = 0
-        self._writer.add_message(self.channels[(agent, kind)], t_ns, data, t_ns, sequence)
-        self._pending = 0 if self._pending + size > schema.MCAP_CHUNK_SIZE else self._pending + size
+        self._writer.add_message(self.channels[(agent, kind)], t_ns, data, sequence)
 
     def finish(self) -> None:
         self._writer.finish()
@@ -93,19 +80,19 @@ def channel_layout(trial: Trial) -> list[tuple[str | None, str]]:
     return layout
 
 
-def _frame_transforms(trial: Trial, frame: Frame) -> bytes:
+def _frame_transforms(trial: Trial, frame: Frame, known: dict[bytes, np.ndarray] | None) -> bytes:
     msg = FrameTransforms()
     for agent in sorted(frame.agents, key=schema.agent_sort_key):
         base = schema.topic(schema.FRAME_BASE, agent)
-        mp.add_transform(msg, frame.t_ns, schema.FRAME_WORLD, base, frame.agents[agent].pose)
+        mp.add_transform(msg, frame.t_ns, schema.FRAME_WORLD, base, frame.agents[agent].pose, known)
         if agent in trial.lidar_mounts:
-            mp.add_transform(msg, frame.t_ns, base, schema.topic(schema.FRAME_LIDAR, agent), trial.lidar_mounts[agent])
+            mp.add_transform(msg, frame.t_ns, base, schema.topic(schema.FRAME_LIDAR, agent), trial.lidar_mounts[agent], known)
         if agent in trial.camera_mounts:
-            mp.add_transform(msg, frame.t_ns, base, schema.topic(schema.FRAME_CAMERA, agent), trial.camera_mounts[agent])
+            mp.add_transform(msg, frame.t_ns, base, schema.topic(schema.FRAME_CAMERA, agent), trial.camera_mounts[agent], known)
     return msg.SerializeToString(deterministic=True)
 
 
-def _write_frame(w: _ProfileWriter, trial: Trial, frame: Frame) -> None:
+def _write_frame(w: _ProfileWriter, trial: Trial, frame: Frame, known: dict[bytes, np.ndarray] | None) -> None:
     t, seq = frame.t_ns, frame.index
     for agent in sorted(frame.agents, key=schema.agent_sort_key):
         obs = frame.agents[agent]
@@ -116,29 +103,33 @@ def _write_frame(w: _ProfileWriter, trial: Trial, frame: Frame) -> None:
         if obs.lidar is not None:
             w.message(agent, mp.LIDAR, t, seq, mp.encode_lidar(agent, t, obs.lidar))
         w.message(agent, mp.STATE, t, seq, mp.encode_json({"speed": obs.speed}))
-    w.message(None, mp.TF, t, seq, _frame_transforms(trial, frame))
+    w.message(None, mp.TF, t, seq, _frame_transforms(trial, frame, known))
     w.message(None, mp.ACTION, t, seq, mp.encode_json(frame.action))
     if frame.hazard is not None:
         w.message(None, mp.HAZARD, t, seq, mp.encode_json(frame.hazard))
 
 
-def write_trial(trial: Trial, path: str | os.PathLike) -> None:
-    """Record `trial` as one MCAP at `path` (atomic; same Trial → same bytes)."""
+def write_trial(trial: Trial, path: str | os.PathLike, reuse: SourceChunks | None = None) -> None:
+    """Record `trial` as one MCAP at `path` (atomic; same Trial → same bytes). `reuse`: the chunks
+    of the source it was read from, whose compressed bytes are taken for chunks of equal content
+    (mmcd_data/mcap_writer.py)."""
     times = [f.t_ns for f in trial.frames]
     if any(b < a for a, b in zip(times, times[1:])):
         raise ValueError(f"trial {trial.info.trial_id}: frame times go backwards")
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as stream:
-            w = _ProfileWriter(stream, channel_layout(trial))
+            w = _ProfileWriter(stream, channel_layout(trial), reuse)
             w.metadata(schema.METADATA_TRIAL, trial.info.as_metadata())
             for frame in trial.frames:
-                _write_frame(w, trial, frame)
+                _write_frame(w, trial, frame, reuse.quaternions if reuse is not None else None)
             w.finish()
 
 
 # --- reader ----------------------------------------------------------------------------------------
-def read_recording(path: str | os.PathLike) -> Recording:
-    """Read a trial in our profile, CRCs validated. Raises DataError(path, problem).
+def read_recording(path: str | os.PathLike, chunks: SourceChunks | None = None) -> Recording:
+    """Read a trial in our profile, CRCs validated. Raises DataError(path, problem). `chunks`, if
+    given, collects every chunk with its uncompressed content and every pose's quaternion, for
+    `write_trial(reuse=...)`.
 
     Every stream keeps the order of the file (the writer's frame order): nothing is re-sorted, so
     a file whose times go backwards reads back that way and validation can refuse it."""
@@ -146,7 +137,7 @@ def read_recording(path: str | os.PathLike) -> Recording:
     channels: dict[int, Channel] = {}
     metadata: dict[str, str] | None = None
     messages: list[Message] = []
-    for record in mp.iter_records(path):
+    for record in mp.iter_records(path, chunks):
         if isinstance(record, Channel):
             channels[record.id] = record
         elif isinstance(record, Metadata) and record.name == schema.METADATA_TRIAL:
@@ -166,13 +157,14 @@ def read_recording(path: str | os.PathLike) -> Recording:
             raise DataError(path, f"message on unknown channel id {msg.channel_id}")
         agent, kind = mp.parse_topic(channel.topic)
         try:
-            _add_message(rec, agent, kind, msg.log_time, msg.data)
+            _add_message(rec, agent, kind, msg.log_time, msg.data, chunks)
         except (ValueError, KeyError, TypeError, DecodeError) as e:
             raise DataError(path, f"undecodable message on {channel.topic} at t={msg.log_time}: {e}") from None
     return rec  # streams in file order, unsorted, so validation can see time going backwards
 
 
-def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int, data: bytes) -> None:
+def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int, data: bytes,
+                 chunks: SourceChunks | None) -> None:
     if kind == mp.CAMERA:
         rec.images.setdefault(agent, []).append(Stamped(t_ns, mp.decode_image(data)))
     elif kind == mp.LIDAR:
@@ -182,7 +174,7 @@ def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int,
     elif kind == mp.STATE:
         rec.speeds.setdefault(agent, []).append(Stamped(t_ns, float(mp.decode_json(data)["speed"])))
     elif kind == mp.TF:
-        _add_transforms(rec, t_ns, mp.decode_transforms(data))
+        _add_transforms(rec, t_ns, mp.decode_transforms(data, chunks.quaternions if chunks is not None else None))
     elif kind == mp.ACTION:
         rec.actions.append(Stamped(t_ns, _action(mp.decode_json(data))))
     elif kind == mp.HAZARD:

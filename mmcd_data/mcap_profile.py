@@ -8,6 +8,7 @@ schema (encoding `jsonschema`), which Studio also plots.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -16,27 +17,25 @@ from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+import zstandard
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
-from mcap.data_stream import RecordBuilder
-from mcap.records import Chunk, McapRecord
+from mcap.records import Chunk
 from mcap.exceptions import EndOfFile, InvalidMagic
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from mmcd_data import __version__, schema
 from mmcd_data.errors import DataError
-from mmcd_data.quaternion import pose_from, split_pose
+from mmcd_data.mcap_writer import SourceChunks
+from mmcd_data.quaternion import pose_from, remember, split_pose
 from mmcd_data.trial import CameraIntrinsics
 
 # A fixed library string (no per-machine or per-run text) keeps files byte-identical.
 LIBRARY = f"mmcd-data/{__version__}"
-# MCAP spec, Message record: opcode 1 + length 8 + channel_id 2 + sequence 4 + log_time 8 +
-# publish_time 8, then the payload. Used to close a chunk before it would pass 1 MiB.
-MESSAGE_RECORD_OVERHEAD = 31
 
 # Channel kinds, in the order they are registered and written within a frame.
 CAMERA, CALIBRATION, LIDAR, STATE, TF, ACTION, HAZARD = (
@@ -68,13 +67,6 @@ JSON_SCHEMAS: dict[str, tuple[str, dict]] = {
 }
 LIDAR_FIELDS = tuple((name, 4 * i, PackedElementField.FLOAT32) for i, name in enumerate(schema.LIDAR_COLUMNS))
 LIDAR_STRIDE = 4 * len(schema.LIDAR_COLUMNS)
-
-
-def record_size(record: McapRecord) -> int:
-    """Bytes `record` takes in a chunk, measured by serialising it as the writer will."""
-    builder = RecordBuilder()
-    record.write(builder)
-    return builder.count
 
 
 def schema_record(kind: str) -> tuple[str, str, bytes]:
@@ -156,8 +148,9 @@ def encode_lidar(agent: str, t_ns: int, points: np.ndarray) -> bytes:
     return msg.SerializeToString(deterministic=True)
 
 
-def add_transform(msg: FrameTransforms, t_ns: int, parent: str, child: str, pose: np.ndarray) -> None:
-    translation, quat = split_pose(pose)
+def add_transform(msg: FrameTransforms, t_ns: int, parent: str, child: str, pose: np.ndarray,
+                  known: dict[bytes, np.ndarray] | None = None) -> None:
+    translation, quat = split_pose(pose, known)
     tf = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
     _stamp(tf, t_ns)
     tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in translation)
@@ -190,11 +183,16 @@ def decode_calibration(data: bytes) -> CameraIntrinsics:
     return CameraIntrinsics(int(msg.width), int(msg.height), k[0], k[4], k[2], k[5])
 
 
-def decode_transforms(data: bytes) -> list[tuple[str, str, np.ndarray]]:
+def decode_transforms(data: bytes, known: dict[bytes, np.ndarray] | None = None) -> list[tuple[str, str, np.ndarray]]:
+    """(parent, child, pose) of each transform; `known` collects pose bytes → quaternion."""
     out = []
     for tf in FrameTransforms.FromString(data).transforms:
         t, q = tf.translation, tf.rotation
-        out.append((tf.parent_frame_id, tf.child_frame_id, pose_from((t.x, t.y, t.z), (q.x, q.y, q.z, q.w))))
+        quat = (q.x, q.y, q.z, q.w)
+        pose = pose_from((t.x, t.y, t.z), quat)
+        if known is not None:
+            remember(known, pose, quat)
+        out.append((tf.parent_frame_id, tf.child_frame_id, pose))
     return out
 
 
@@ -203,22 +201,32 @@ def decode_json(data: bytes) -> Any:
 
 
 # --- record scan -----------------------------------------------------------------------------------
-def iter_records(path: str | os.PathLike) -> Iterator[Any]:
+def iter_records(path: str | os.PathLike, chunks: SourceChunks | None = None) -> Iterator[Any]:
     """Every record of the file in order, with chunk, data-section CRCs validated; a Chunk record
-    is yielded itself and then its contents. Any failure → DataError naming the file."""
+    is yielded itself and then its contents. Any failure → DataError naming the file. `chunks`,
+    if given, collects each chunk with its (CRC-checked) uncompressed content."""
     try:
         with open(path, "rb") as f:
             reader = StreamReader(f, emit_chunks=True, validate_crcs=True)
             for record in reader.records:
                 yield record
                 if isinstance(record, Chunk):
-                    yield from breakup_chunk(record, validate_crc=True)
+                    yield from _chunk_records(record, chunks)
     except DataError:
         raise
     except OSError as e:
         raise DataError(path, f"cannot read ({e.strerror or e})") from None
     except Exception as e:  # the mcap library signals corruption with many types
         raise DataError(path, describe_read_error(e)) from None
+
+
+def _chunk_records(chunk: Chunk, chunks: SourceChunks | None) -> list[Any]:
+    if chunks is None or chunk.compression != "zstd":
+        return breakup_chunk(chunk, validate_crc=True)
+    content = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    records = breakup_chunk(dataclasses.replace(chunk, compression="", data=content), validate_crc=True)
+    chunks.add(chunk, content)  # after the CRC check passed
+    return records
 
 
 def describe_read_error(e: Exception) -> str:

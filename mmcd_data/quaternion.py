@@ -4,6 +4,11 @@ geometry_msgs/Pose and tf2 carry.
 The round trip matrix → quaternion → matrix is exact up to float64 rounding (≈1e-16 per entry
 for a proper rotation): the quaternion is taken from the largest diagonal combination
 (Shepperd's method), which keeps the square root well conditioned for every rotation.
+
+Rounding makes quaternion → matrix → quaternion differ from the start in the last bits, so a
+trial read and written again would not reproduce its own /tf bytes. `split_pose` therefore takes
+`known`: matrix bytes → the unit quaternion a reader decoded them from (`remember`), and gives
+that quaternion back for a pose that is still bit for bit that matrix.
 """
 
 from __future__ import annotations
@@ -47,10 +52,19 @@ def matrix_from_quaternion(quat: np.ndarray) -> np.ndarray:
     )
 
 
-def split_pose(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def split_pose(pose: np.ndarray, known: dict[bytes, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(4, 4) pose → translation (3,), quaternion (4,) x, y, z, w."""
     pose = np.asarray(pose, dtype=np.float64)
-    return pose[:3, 3].copy(), quaternion_from_matrix(pose[:3, :3])
+    quat = known.get(pose.tobytes()) if known else None
+    return pose[:3, 3].copy(), (quat.copy() if quat is not None else quaternion_from_matrix(pose[:3, :3]))
+
+
+def remember(known: dict[bytes, np.ndarray], pose: np.ndarray, quat) -> None:
+    """Note that `pose` was made from `quat`, if that is a unit quaternion with w ≥ 0 (the form
+    `quaternion_from_matrix` gives: a canonical trial never carries another)."""
+    q = np.array(quat, dtype=np.float64)
+    if q.shape == (4,) and q[3] >= 0 and abs(float(q @ q) - 1.0) <= 4e-16:
+        known.setdefault(np.asarray(pose, dtype=np.float64).tobytes(), q)
 
 
 def pose_from(translation, quat) -> np.ndarray:

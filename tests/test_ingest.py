@@ -325,12 +325,12 @@ def test_interrupted_worker_mid_trial_leaves_no_half_written_file(tmp_path, monk
     write_sources(tmp_path / "src", 4)
     real = stage1.write_trial
 
-    def half_then_interrupt(trial, path):
+    def half_then_interrupt(trial, path, *args, **kwargs):
         if trial.info.trial_id == "overtaking-0002":
             with open(path, "wb") as f:
                 f.write(b"\x89MCAP0\r\n half a trial")
             raise KeyboardInterrupt
-        real(trial, path)
+        real(trial, path, *args, **kwargs)
 
     monkeypatch.setattr(stage1, "write_trial", half_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
