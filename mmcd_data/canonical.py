@@ -12,6 +12,7 @@ read-back file; a resumed run reads the file itself.
 
 from __future__ import annotations
 
+import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 
 from mmcd_data import mcap_profile as mp
@@ -20,6 +21,9 @@ from mmcd_data.trial import Frame, Recording, Stamped, Trial
 
 
 def pose_through_tf(t_ns: int, parent: str, child: str, pose, known=None) -> object:
+    if known and np.asarray(pose, dtype=np.float64).tobytes() in known:
+        # decoded from that quaternion and this translation: the file gives the same bits back
+        return np.array(pose, dtype=np.float64)
     msg = FrameTransforms()
     mp.add_transform(msg, t_ns, parent, child, pose, known)
     return mp.decode_transforms(msg.SerializeToString(deterministic=True))[0][2]

@@ -25,7 +25,7 @@ import numpy as np
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, MessageIndex, Metadata,
+from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Metadata,
                           MetadataIndex, Schema, Statistics, SummaryOffset)
 
 from mmcd_data import schema
@@ -146,12 +146,13 @@ class ProfileWriter:
                            chunk_start_offset=start, chunk_length=self._offset - start, message_index_offsets={},
                            message_index_length=0, compression="zstd", compressed_size=len(compressed),
                            uncompressed_size=len(content))
-        builder, index_start = RecordBuilder(), self._offset
+        parts, at = [], self._offset
         for channel_id, records in self._chunk_index.items():
-            index.message_index_offsets[channel_id] = index_start + builder.count
-            MessageIndex(channel_id=channel_id, records=records).write(builder)
-        index.message_index_length = builder.count
-        self._emit(builder.end())
+            index.message_index_offsets[channel_id] = at
+            parts.append(_message_index(channel_id, records))
+            at += len(parts[-1])
+        index.message_index_length = at - self._offset
+        self._emit(b"".join(parts))
         self._chunk_indexes.append(index)
         self._new_chunk()
 
@@ -191,6 +192,14 @@ class ProfileWriter:
         self._crc = zlib.crc32(data, self._crc)
         self._stream.write(data)
         self._offset += len(data)
+
+
+def _message_index(channel_id: int, records: list[tuple[int, int]]) -> bytes:
+    """MCAP spec, MessageIndex record: channel_id u16, then u32 byte length of (log_time u64,
+    offset u64) pairs (what `mcap.records.MessageIndex.write` writes, one pack per record)."""
+    n = len(records)
+    head = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 2 + 4 + 16 * n, channel_id, 16 * n)
+    return head + struct.pack(f"<{2 * n}Q", *(v for pair in records for v in pair))
 
 
 def _serialised(record) -> bytes:

@@ -231,3 +231,130 @@ def test_streams_keep_file_order(tmp_path):
     _hand_written(tmp_path / "back.mcap", "/ego/state", mp.STATE, [(20, b'{"speed":1}'), (10, b'{"speed":2}')])
     rec = read_recording(tmp_path / "back.mcap")
     assert [s.t_ns for s in rec.speeds["ego"]] == [20, 10]  # left for validation to refuse
+
+
+# --- the writer: same bytes as mcap's own Writer; a canonical trial rewrites bit-identically ----
+def _reference_write(trial, path):
+    """The trial written through `mcap.writer.Writer` with the profile's chunk rule (a chunk is
+    closed before a message would push it past 1 MiB), as the project wrote it before."""
+    from mcap.writer import CompressionType
+    from mmcd_data import mcap_io
+
+    class Reference:
+        def __init__(self, stream, layout):
+            self.w = Writer(stream, chunk_size=schema.MCAP_CHUNK_SIZE, compression=CompressionType.ZSTD,
+                            enable_crcs=True, enable_data_crcs=True)
+            self.w.start(profile=schema.MCAP_PROFILE, library=mp.LIBRARY)
+            self.pending, self.channels, sids = 0, {}, {}
+            for agent, kind in layout:
+                if kind not in sids:
+                    sids[kind] = self.w.register_schema(*mp.schema_record(kind))
+                    self.pending += 9 + 2 + sum(4 + len(x) for x in mp.schema_record(kind))
+                topic = mcap_io._topic(agent, kind)
+                self.channels[(agent, kind)] = self.w.register_channel(topic, mp.message_encoding(kind), sids[kind])
+                self.pending += 9 + 2 + 2 + 4 + len(topic) + 4 + len(mp.message_encoding(kind)) + 4
+
+        def metadata(self, name, values):
+            self.w.add_metadata(name, values)
+
+        def message(self, agent, kind, t, seq, data):
+            size = 31 + len(data)
+            if self.pending and self.pending + size > schema.MCAP_CHUNK_SIZE:
+                self.w.flush()
+                self.pending = 0
+            self.w.add_message(self.channels[(agent, kind)], t, data, t, seq)
+            self.pending = 0 if self.pending + size > schema.MCAP_CHUNK_SIZE else self.pending + size
+
+    with open(path, "wb") as f:
+        w = Reference(f, mcap_io.channel_layout(trial))
+        w.metadata(schema.METADATA_TRIAL, trial.info.as_metadata())
+        for frame in trial.frames:
+            mcap_io._write_frame(w, trial, frame, None)
+        w.w.finish()
+
+
+@pytest.mark.parametrize("points", [100, 40_000, 70_000])  # 70k points: a LiDAR message over 1 MiB
+def test_writer_bytes_equal_mcap_library_writer(tmp_path, points):
+    trial = make_trial(n_frames=4, points=points)
+    write_trial(trial, tmp_path / "ours.mcap")
+    _reference_write(trial, tmp_path / "mcap.mcap")
+    assert (tmp_path / "ours.mcap").read_bytes() == (tmp_path / "mcap.mcap").read_bytes()
+    assert check_mcap(tmp_path / "ours.mcap") == []
+
+
+def _synchronised(path, sync, chunks):
+    from mmcd_data.sync import synchronise
+    return synchronise(read_recording(path, chunks), sync)
+
+
+def _quaternions_only(chunks):
+    from mmcd_data.mcap_writer import SourceChunks
+    only = SourceChunks()
+    only.quaternions.update(chunks.quaternions)
+    return only
+
+
+def test_canonical_trial_rewrites_bit_identically(tmp_path):
+    """Read a canonical trial, synchronise it (nothing to change), write it again with what the
+    reader kept: the source's own bytes, every chunk reused; a fresh compression of the same
+    content (quaternions kept, no chunk reuse) gives those bytes too."""
+    from mmcd_data.mcap_writer import SourceChunks
+    from mmcd_data.sync import SyncConfig
+
+    src = tmp_path / "src.mcap"
+    write_trial(make_trial(n_frames=5, points=30_000), src)
+    chunks = SourceChunks()
+    trial = _synchronised(src, SyncConfig(max_points=None), chunks)
+    write_trial(trial, tmp_path / "again.mcap", reuse=chunks)
+    write_trial(trial, tmp_path / "fresh.mcap", reuse=_quaternions_only(chunks))
+    assert len(chunks) > 1
+    assert (tmp_path / "again.mcap").read_bytes() == src.read_bytes() == (tmp_path / "fresh.mcap").read_bytes()
+    # without the source's quaternions the /tf payloads re-round in the last bits
+    write_trial(trial, tmp_path / "plain.mcap")
+    assert _messages_by_topic(tmp_path / "plain.mcap")[schema.TOPIC_TF] != _messages_by_topic(src)[schema.TOPIC_TF]
+
+
+def test_any_sync_change_gives_a_freshly_compressed_chunk(tmp_path, monkeypatch):
+    """LiDAR downsampled / a narrower comm range: the content differs, so the changed chunks are
+    compressed anew and the file equals a write without chunk reuse (and not the source)."""
+    from mmcd_data.mcap_writer import ProfileWriter, SourceChunks
+    from mmcd_data.sync import SyncConfig
+
+    src = tmp_path / "src.mcap"
+    write_trial(make_trial(n_frames=5, points=30_000), src)
+    for sync in (SyncConfig(max_points=1000), SyncConfig(max_points=None, comm_range_m=1.0)):
+        chunks = SourceChunks()
+        trial = _synchronised(src, sync, chunks)
+        reused, real_finish = [], ProfileWriter._finish_chunk
+
+        def counting(self):
+            real_finish(self)
+            reused.append(self.chunks_reused)
+
+        monkeypatch.setattr(ProfileWriter, "_finish_chunk", counting)
+        write_trial(trial, tmp_path / "changed.mcap", reuse=chunks)
+        monkeypatch.undo()
+        write_trial(trial, tmp_path / "fresh.mcap", reuse=_quaternions_only(chunks))
+        assert (tmp_path / "changed.mcap").read_bytes() == (tmp_path / "fresh.mcap").read_bytes()
+        assert (tmp_path / "changed.mcap").read_bytes() != src.read_bytes()
+        assert max(reused) < len(chunks)
+
+
+def test_source_chunk_is_reused_only_for_equal_content():
+    from mcap.records import Chunk
+    from mmcd_data.mcap_writer import SourceChunks
+
+    chunks = SourceChunks()
+    chunk = Chunk(compression="zstd", data=b"z", message_start_time=0, message_end_time=0,
+                  uncompressed_crc=1, uncompressed_size=4)
+    chunks.add(chunk, b"abcd")
+    assert chunks.find(b"abcd") is chunk
+    assert chunks.find(b"abce") is None and chunks.find(b"abc") is None
+
+
+def _messages_by_topic(path):
+    out = {}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            out.setdefault(channel.topic, []).append(message.data)
+    return out
