@@ -163,9 +163,11 @@ def decode_lidar(data: bytes) -> np.ndarray:
     layout = tuple((f.name, f.offset, f.type) for f in msg.fields)
     if layout != LIDAR_FIELDS or msg.point_stride != LIDAR_STRIDE:
         raise ValueError(f"PointCloud layout {layout} stride {msg.point_stride} is not x,y,z,intensity float32 stride 16")
-    if len(msg.data) % LIDAR_STRIDE:
-        raise ValueError(f"PointCloud data of {len(msg.data)} bytes is not a multiple of the stride")
-    return np.frombuffer(msg.data, dtype=schema.LIDAR_DTYPE).reshape(-1, 4).copy()
+    points = msg.data  # each attribute read copies the payload out of the message: read it once
+    if len(points) % LIDAR_STRIDE:
+        raise ValueError(f"PointCloud data of {len(points)} bytes is not a multiple of the stride")
+    # a read-only view of those bytes, no further copy: a stage that changes points makes a new array
+    return np.frombuffer(points, dtype=schema.LIDAR_DTYPE).reshape(-1, 4)
 
 
 def decode_image(data: bytes) -> bytes:
