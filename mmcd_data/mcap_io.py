@@ -7,7 +7,11 @@ Writer guarantees:
 - zstd chunks whose uncompressed content stays ≤ 1 MiB (a chunk is closed before a message
   would push it past; a single larger message gets a chunk of its own);
 - every message of a frame has log time = publish time = the frame's `t_ns`;
-- atomic: written to a temporary sibling and renamed (mmcd_data/atomic.py).
+- atomic: written to a temporary sibling and renamed (mmcd_data/atomic.py);
+- cheap to re-write (mmcd_data/mcap_writer.py): given what `read_recording` kept of a source in
+  this profile (`SourceChunks`), poses take back the quaternions they were decoded from and a
+  chunk whose content equals a source chunk takes its compressed bytes, so a trial that
+  synchronisation left unchanged is written as the source's own bytes without running zstd.
 
 Round trip: JPEG bytes and LiDAR float32 come back bitwise; poses travel as foxglove
 FrameTransform translation + quaternion (float64), so they come back equal up to float64
