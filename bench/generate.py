@@ -62,6 +62,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     cfg = GenerateConfig(out=Path("unused"), workers=args.workers, progress=False)
+    load_start = os.getloadavg()[0]  # other processes on the cores inflate wall time, not CPU time
     tmp = Path(tempfile.mkdtemp(prefix="mmcd-bench-generate-"))
     try:
         s = sample(cfg, tmp / "sample")
@@ -83,7 +84,7 @@ def main() -> None:
                   "split_s": {st: round(s[st], 3) for st in STAGES},
                   "sample_mb_per_trial": round(per_trial_mb, 2),
                   "cpu_s_per_trial": round(cpu_per_trial, 2),
-                  "load_avg_1min": round(os.getloadavg()[0], 2),
+                  "load_avg_1min_start": round(load_start, 2),
                   "camera": f"{cfg.camera.width}x{cfg.camera.height}",
                   "lidar": f"{cfg.lidar.channels}x{cfg.lidar.azimuths}", "frames_per_trial": cfg.frames,
                   "cpus": os.cpu_count()}
@@ -95,6 +96,7 @@ def main() -> None:
             size = folder_bytes(out)
             print(f"default set: {len(paths)} trials in {elapsed:.0f} s with {args.workers} workers "
                   f"(goal < 600 s), {size / 1e9:.2f} GB (goal < 2 GB)")
+            result["load_avg_1min_end"] = round(os.getloadavg()[0], 2)
             result.update({"set_trials": len(paths), "set_seconds": round(elapsed, 1), "set_gb": round(size / 1e9, 3),
                            "set_workers": args.workers, "goal_ratio_time": round(elapsed / 600, 3),
                            "goal_ratio_disk": round(size / 2e9, 3)})

@@ -1,0 +1,6 @@
+"""Built-in scenario generator (DESIGN §5): the stand-in for CARLA.
+
+meshes (triangles with surface classes) → world (static streets) → scenarios (actors, threat,
+witnesses) → traffic (IDM) + expert (TTC brake) → sensors + shading (Open3D ray casting) →
+simulate (one Trial) → generate (`mmcd-data generate`, one MCAP per trial).
+"""

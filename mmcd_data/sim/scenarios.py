@@ -16,7 +16,7 @@ import numpy as np
 from mmcd_data import schema
 from mmcd_data.sim import world
 from mmcd_data.sim.meshes import cargo_colour, random_paint, random_shape
-from mmcd_data.sim.routes import Route, RouteTable
+from mmcd_data.sim.routes import ROUTE_DS, Route, RouteTable
 from mmcd_data.sim.shading import Lighting, random_lighting
 from mmcd_data.sim.traffic import Actor, OvertakePlan, Traffic
 
@@ -134,11 +134,11 @@ def _witnesses_then_nearby(b: _Builder, ego: int, witnesses: list[int], n: int, 
 
 
 def _xy(b: _Builder, i: int) -> tuple[float, float]:
+    """Where actor i starts (its route sample nearest its arclength)."""
     a = b.actors[i]
     r = b.route_list[a.route]
-    h = np.array([np.cos(r.yaw[0]), np.sin(r.yaw[0])])
-    p = r.xy[0] + h * a.s
-    return float(p[0]), float(p[1])
+    k = int(np.clip(round(a.s / ROUTE_DS), 0, len(r.xy) - 1))
+    return float(r.xy[k, 0]), float(r.xy[k, 1])
 
 
 def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: float):
@@ -152,7 +152,7 @@ def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: 
     b.actors[truck].s = ego_s + b.actors[ego].shape.length / 2 + gap + b.actors[truck].shape.length / 2
     plan = OvertakePlan(start_s=ego_s + rng.uniform(7.0, 13.0), truck=truck)
     lead = b.add("witness", "car", "east", b.actors[truck].s + rng.uniform(20, 32), 9.0, rng.uniform(8, 10))
-    tail = b.add("witness", "car", "east", ego_s - rng.uniform(11, 18), 5.5, 7.0)
+    b.add("background", "car", "east", ego_s - rng.uniform(11, 18), 5.5, 7.0)  # a follower, often a collaborator too
     witnesses = [truck, lead]
     threat = None
     if accident:
@@ -165,14 +165,14 @@ def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: 
         v_h = rng.uniform(30, 40) * KMH
         x_meet = alone.poses(st)[0][alone.ego]
         threat = b.add("threat", "car", "west", b.s_at("west", x_meet + v_h * t_meet, 0.0), v_h, v_h)
-        behind = b.add("witness", "car", "west", b.actors[threat].s - rng.uniform(22, 35), v_h, v_h)
-        witnesses.append(behind)
+        # a second oncoming car: the gap after the threat is too short to overtake in either
+        b.add("background", "car", "west", b.actors[threat].s - rng.uniform(22, 35), v_h, v_h)
     # Oncoming background keeps clear of the overtaking window; the own lane ahead of the truck is free.
     ego_x = _xy(b, ego)[0]
     b.forbid("west", b.s_at("west", ego_x + 230, 0), b.s_at("west", ego_x - 40, 0))
     b.forbid("east", ego_s - 30, b.actors[lead].s + 15)
     b.background(n_background, ["east", "west"])
-    return b, ego, threat, witnesses + [tail], plan, None
+    return b, ego, threat, witnesses, plan, None
 
 
 def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: float):
@@ -183,7 +183,7 @@ def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     truck = b.add_front("truck", "truck", "west_left", world.STOP_MAIN_X + 0.5, 1.75, 0.0, 0.0)
     north_car = b.add_front("witness", "car", "south", -1.75, world.STOP_CROSS_Y + 0.8, 0.0, 8.0)
     south_car = b.add_front("witness", "car", "north", 1.75, -world.STOP_CROSS_Y - 0.8, 0.0, 8.0)
-    tail = b.add("witness", "car", "east_left", b.s_at("east_left", start_x - rng.uniform(10, 16), -1.75), 5.0, 8.0)
+    b.add("background", "car", "east_left", b.s_at("east_left", start_x - rng.uniform(10, 16), -1.75), 5.0, 8.0)
     threat = None
     if accident:
         alone = _alone(b, [ego], ego)

@@ -153,6 +153,7 @@ def _sense(spec, scene, geometry, rigs, xyyaw, st, lidar_dirs, cam_dirs, hazard,
         clock.lap("encode")
         px_prim = prim[cam_idx][cam]
         px_actor = np.where(px_prim >= 0, geometry.actor[np.maximum(px_prim, 0)], sensors.NO_ACTOR)
+        px_actor[px_actor == r.actor] = sensors.NO_ACTOR  # an agent's own hood is not a sighting
         speed = 0.0 if r.actor is None else float(st.v[r.actor])
         agents[r.name] = AgentFrame(poses[r.name], round(speed, 6), jpeg, points)
         counts[r.name] = {"lidar_returns": int(np.sum(hit_actor == hazard)) if hazard is not None else 0,
