@@ -31,8 +31,7 @@ def validate_recording(rec: Recording) -> None:
         for i, s in enumerate(stream):
             check_jpeg(rec.path, f"{schema.topic(schema.TOPIC_CAMERA, agent)} message {i}", s.value, size)
     for agent, stream in rec.poses.items():
-        for i, s in enumerate(stream):
-            check_pose(rec.path, f"pose of {agent} message {i}", s.value)
+        check_poses(rec.path, agent, [s.value for s in stream])
 
 
 def check_info(rec: Recording) -> None:
@@ -119,6 +118,18 @@ def check_jpeg(path: str, where: str, data: object, size: tuple[int, int] | None
         expected = (-(-size[1] // 8), -(-size[0] // 8))
         if img.shape[:2] != expected:
             raise DataError(path, f"{where}: JPEG is not {size[0]}x{size[1]} as the camera calibration says")
+
+
+def check_poses(path: str, agent: str, poses: list[object]) -> None:
+    """All of an agent's poses in one array pass; on a failure the per-pose check names the first."""
+    try:
+        arr = np.asarray(poses, dtype=np.float64)
+        if arr.shape[1:] == (4, 4) and np.isfinite(arr).all() and np.allclose(arr[:, 3], (0, 0, 0, 1)):
+            return
+    except (ValueError, TypeError):
+        pass  # ragged or not numbers: the per-pose check says which
+    for i, pose in enumerate(poses):
+        check_pose(path, f"pose of {agent} message {i}", pose)
 
 
 def check_pose(path: str, where: str, pose: object) -> None:
