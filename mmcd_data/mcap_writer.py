@@ -9,7 +9,9 @@ with two changes that make a trial cheap to write (issue 3, Performance):
   by the reader from the same bytes it decoded, CRC-validated) takes that chunk's compressed
   bytes and CRC instead of running zstd again. The equality is checked byte for byte, so the
   chunk holds exactly the content this writer would compress; with the same zstd build the file
-  is bit-identical to a fresh write (tested).
+  is bit-identical to a fresh write (tested). Poses are written with the quaternions the reader
+  decoded them from (`SourceChunks.quaternions`, mmcd_data/quaternion.py), so a trial that
+  synchronisation left unchanged reproduces every chunk, and the file is the source's own bytes.
 
 Chunks close before their uncompressed content would pass `schema.MCAP_CHUNK_SIZE` (a single
 larger message gets a chunk of its own), as DESIGN §3 asks.
