@@ -44,6 +44,11 @@ from mmcd_model.case_folder import ShardInfo
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+# OpenCV's thread pool does not survive fork(): a DataLoader worker forked after this process
+# resized an image deadlocks in it. The frames are small, so OpenCV runs sequentially (0 = no
+# pool); PyTorch itself gives each worker one thread.
+cv2.setNumThreads(0)
+
 META_AGENTS = "agents"  # meta.json: {"agents": {name: {"pose": 4×4, "lidar_mount": 4×4, ...}}}
 META_POSE = "pose"
 META_LIDAR_MOUNT = "lidar_mount"
@@ -360,19 +365,13 @@ class _Slots(torch.utils.data.IterableDataset):
         yield from self.plan.slot_stream(self.epoch, self.slots[0 if info is None else info.id])
 
 
-def _quiet_worker(_: int) -> None:
-    # Each loader worker decodes on one thread: the main process owns the cores for training.
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-
-
 def train_steps(plan: TrainPlan, epoch: int, rank: int, workers: int) -> Iterator[list[dict]]:
     """Per optimiser step, this rank's chunks (one per worker, in worker order)."""
     per_rank = max(1, workers)
     slots = [rank * per_rank + w for w in range(per_rank)]
     loader = torch.utils.data.DataLoader(
         _Slots(plan, epoch, slots), batch_size=None, num_workers=workers,
-        worker_init_fn=_quiet_worker if workers else None, prefetch_factor=4 if workers else None,
+        prefetch_factor=4 if workers else None,
     )
     # With batch_size=None the DataLoader takes items from its workers strictly in turn, and every
     # slot yields the same number of chunks, so chunk i*per_rank + w comes from worker w.
@@ -397,6 +396,5 @@ def eval_batches(shards, spec: SampleSpec, batch_size: int, workers: int) -> Ite
     workers = min(workers, len(urls))
     loader = torch.utils.data.DataLoader(
         _EvalShards(urls, spec, batch_size), batch_size=None, num_workers=workers,
-        worker_init_fn=_quiet_worker if workers else None,
     )
     yield from loader

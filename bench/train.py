@@ -1,0 +1,149 @@
+"""Training throughput with the real loader vs the same model stepping on batches already in memory.
+
+    python bench/train.py [--data DATASET/cases/C] [--preset cpu] [--steps 12] [--quick]
+
+Bound, measured in the same run: the identical model and optimiser stepping over the same batches
+held in memory (no reading, decoding or collating). ratio = loader samples/s ÷ in-memory
+samples/s; the loader's cost is 1 − ratio (goal: < 10 %). Also: eval samples/s (forward only,
+with the real loader) and peak memory. Without --data it writes a synthetic case C shaped like the
+built-in generator's output (160×120 JPEG, ~6000 points per agent, 5 agents) to a temp folder.
+Ends with one JSON line of the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import resource
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from mmcd_data import schema
+from mmcd_model import data, train
+from mmcd_model.case_folder import open_split
+from mmcd_model.kd import bce_loss
+from mmcd_model.model import build_model
+
+
+def synthetic_case(root: Path, samples: int, per_shard: int = 8) -> Path:
+    """Case C shards with the generator's sizes; the label is random (only speed is measured)."""
+    rng = np.random.default_rng(0)
+    agents = ("ego", "cav1", "cav2", "cav3", "cav4")
+    folder = root / "cases" / "C"
+    for split in schema.SPLITS:
+        (folder / split).mkdir(parents=True)
+        for first in range(0, samples, per_shard):
+            with tarfile.open(folder / split / f"bench-{first // per_shard:05d}.tar", "w") as tar:
+                for i in range(first, min(first + per_shard, samples)):
+                    _add_sample(tar, rng, schema.sample_key("overtaking-0000", i), agents)
+    (folder / schema.RESOLVED_CONFIG).write_text(json.dumps({"case": "C", "solo": False}))
+    return folder
+
+
+def _add_sample(tar: tarfile.TarFile, rng, key: str, agents) -> None:
+    meta = {"scenario": "overtaking", "agents": {}}
+    members = {}
+    for k, a in enumerate(agents):
+        img = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+        img = cv2.GaussianBlur(img, (9, 9), 3)  # compresses like a rendered frame, not like noise
+        members[f"{a}.rgb.jpg"] = cv2.imencode(".jpg", img)[1].tobytes()
+        buf = io.BytesIO()
+        np.save(buf, rng.normal(0, 20, (6000, 4)).astype(np.float32), allow_pickle=False)
+        members[f"{a}.lidar.npy"] = buf.getvalue()
+        pose = np.eye(4)
+        pose[0, 3] = 10.0 * k
+        meta["agents"][a] = {"pose": pose.tolist(), "lidar_mount": np.eye(4).tolist()}
+    members["meta.json"] = json.dumps(meta).encode()
+    members["brake.cls"] = str(int(rng.integers(0, 2))).encode()
+    for name, payload in sorted(members.items()):
+        info = tarfile.TarInfo(f"{key}.{name}")
+        info.size = len(payload)
+        tar.addfile(info, io.BytesIO(payload))
+
+
+def step_all(model, opt, batches) -> float:
+    """Seconds to train on `batches` (lists of chunks, as the trainer gets them)."""
+    started = time.perf_counter()
+    for chunks in batches:
+        opt.zero_grad(set_to_none=True)
+        for chunk in chunks:
+            (bce_loss(model(chunk), chunk["brake"]) / len(chunks)).backward()
+        opt.step()
+    return time.perf_counter() - started
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, help="a case folder (default: a synthetic case C)")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--workers", type=int, default=None, help="loader workers (default: the preset's)")
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    ap.add_argument("--quick", action="store_true", help="4 steps")
+    args = ap.parse_args()
+    steps = 4 if args.quick else args.steps
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    tmp = tempfile.TemporaryDirectory()
+    cfg0 = train.fit_config(str(args.data or "unused"), "unused", args.preset, workers=args.workers)
+    folder = args.data or synthetic_case(Path(tmp.name), samples=(steps + 2) * cfg0.batch_size * cfg0.frame_stride)
+    split = open_split(Path(folder) / "train")
+    cfg = train.fit_config(str(folder), "unused", args.preset, workers=args.workers)
+    mcfg = train.model_config(cfg, split.case)
+    spec = data.spec_for(mcfg, cfg.frame_stride)
+    plan = data.make_plan(split.shards, spec, cfg.batch_size, 1, cfg.workers, cfg.seed, cfg.shuffle_buffer)
+    torch.manual_seed(0)
+    model = build_model(mcfg).train()
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+
+    step_all(model, opt, [[next(data.train_steps(plan, 0, 0, 0))[0]]])  # warm-up: allocator, kernels
+    loaded = []
+
+    def real_steps():
+        for i, chunks in enumerate(data.train_steps(plan, 0, 0, cfg.workers)):
+            if i == steps:
+                return
+            loaded.append(chunks)
+            yield chunks
+
+    t_loader = step_all(model, opt, real_steps())
+    n = sum(len(c["key"]) for chunks in loaded for c in chunks)
+    t_memory = step_all(model, opt, loaded)
+    loader_sps, memory_sps = n / t_loader, n / t_memory
+
+    model.eval()
+    started, n_eval = time.perf_counter(), 0
+    with torch.no_grad():
+        for batch in data.eval_batches(split.shards[: max(1, len(split.shards) // 2)], data.spec_for(mcfg),
+                                       cfg.batch_size, cfg.workers):
+            model(batch)
+            n_eval += len(batch["key"])
+    eval_sps = n_eval / (time.perf_counter() - started)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    ratio = loader_sps / memory_sps
+    figures = {
+        "bench": "train", "data": str(folder), "case": split.case.folder, "preset": args.preset,
+        "image_size": mcfg.image_size, "lidar_points": mcfg.lidar_points, "batch_size": cfg.batch_size,
+        "workers": cfg.workers, "threads": torch.get_num_threads(), "steps": len(loaded), "samples": n,
+        "train_samples_per_s_loader": round(loader_sps, 2), "train_samples_per_s_in_memory": round(memory_sps, 2),
+        "ratio": round(ratio, 3), "loader_cost": round(1 - ratio, 3), "eval_samples_per_s": round(eval_sps, 2),
+        "eval_samples": n_eval, "peak_rss_mib": round(peak, 1),
+    }
+    print(f"{'measure':<34} {'value':>10}")
+    for k in ("train_samples_per_s_loader", "train_samples_per_s_in_memory", "ratio", "loader_cost",
+              "eval_samples_per_s", "peak_rss_mib"):
+        print(f"{k:<34} {figures[k]:>10}")
+    print(json.dumps(figures), flush=True)
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
