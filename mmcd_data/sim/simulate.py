@@ -2,6 +2,13 @@
 
 Frame i is observed at t = START_NS + i/rate; its action is the expert's decision on that
 observation, and the world then advances by one period with the ego driving by that decision.
+
+Recorded per frame: action = {brake, brake_raw, throttle, steer, speed, ttc_s (first predicted
+overlap within the look-ahead, or None), cause (actor index that made it brake, or None)};
+hazard = {actor, agents: {agent: {lidar_returns, pixels}}} where actor is the cause while
+braking and otherwise the scenario's threat (None in normal trials), and the counts are the
+returns and pixels that hit that actor's triangles (an agent's own body never counts).
+Actor indices are stable within a trial (0 is the ego).
 """
 
 from __future__ import annotations
