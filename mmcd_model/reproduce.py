@@ -1,0 +1,193 @@
+"""`mmcd-model reproduce`: the paper's grid on our data → `results.md` (a table like the paper's
+Table II: PS, then ADR and IR per scenario) and `results.json`.
+
+Grids (paper §IV-A, §IV-B):
+- `main`: the Case C teacher (MMCD with RGB + LiDAR), the Case D KD student, the Case A baseline,
+  all collaborative;
+- `full`: cases A–D, collaborative and non-collaborative (`-solo`), plus the two RGB ablations on
+  collaborative Case A (no self-attention; concatenation instead of cross-attention).
+
+Finished runs are reused: training resumes from `last.pt` with the same settings (a run whose
+epochs are all done trains nothing; different settings are an error, never an overwrite), and a
+`metrics.json` newer than its `best.pt` is kept. The table reports what was measured, in the
+grid's order; it asserts no ranking.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from cli.errors import UserError
+from mmcd_data import schema
+from mmcd_data.atomic import write_json, write_text
+from mmcd_model import data, evaluate, train
+from mmcd_model.case_folder import open_split
+from mmcd_model.config import ModelConfig
+from mmcd_model.metrics import format_size
+from mmcd_model.presets import load_preset
+
+RESULTS_MD = "results.md"
+RESULTS_JSON = "results.json"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    name: str  # folder under --out
+    case: str  # case folder under DATASET/cases
+    label: str
+    teacher: str | None = None  # name of the run whose best.pt teaches this one
+    ablation: str | None = None
+
+
+def _collaborative(solo: bool) -> tuple[RunSpec, ...]:
+    s = "-solo" if solo else ""
+    return (
+        RunSpec(f"A{s}", f"A{s}", "Case A"),
+        RunSpec(f"B{s}", f"B{s}", "Case B"),
+        RunSpec(f"C{s}", f"C{s}", "Case C (MMCD)"),
+        RunSpec(f"D{s}", f"D{s}", "Case D (KD student)", teacher=f"C{s}"),
+    )
+
+
+GRIDS = {
+    "main": (RunSpec("C", "C", "Case C (MMCD teacher)"), RunSpec("D", "D", "Case D (KD student)", teacher="C"),
+             RunSpec("A", "A", "Case A (RGB baseline)")),
+    "full": (*_collaborative(True), *_collaborative(False),
+             RunSpec("A-no_self_attention", "A", "Case A without self-attention", ablation="no_self_attention"),
+             RunSpec("A-concat", "A", "Case A, concatenation aggregator", ablation="concat")),
+}
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    data: str  # the dataset folder (holding cases/)
+    out: str = "runs"
+    preset: str = "cpu"
+    grid: str = "main"
+    epochs: int | None = None
+    workers: int | None = None
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.grid not in GRIDS:
+            raise ValueError(f"grid must be one of {', '.join(GRIDS)}, not {self.grid!r}")
+
+
+def run(cfg: ReproduceConfig) -> dict:
+    out = Path(cfg.out)
+    cases = Path(cfg.data) / schema.CASES_DIR
+    grid = GRIDS[cfg.grid]
+    missing = sorted({s.case for s in grid if not (cases / s.case).is_dir()})
+    if missing:
+        flags = " ".join(f"--case {m.removesuffix('-solo')}{' --solo' if m.endswith('-solo') else ''}" for m in missing)
+        raise UserError(f"{cases}: no case folder {', '.join(missing)}; run `mmcd-data split {cfg.data} ...` "
+                        f"for each ({flags})")
+    results = {}
+    for spec in grid:
+        results[spec.name] = run_one(cfg, spec, cases, out)
+    summary = {"preset": cfg.preset, "grid": cfg.grid, "data": cfg.data, "runs": results,
+               "paper_size_ps_bytes": paper_size_ps(cfg, grid, cases)}
+    write_json(out / RESULTS_JSON, _json_safe(summary))
+    table = results_table(summary, grid)
+    write_text(out / RESULTS_MD, table)
+    print(table)
+    return summary
+
+
+def run_one(cfg: ReproduceConfig, spec: RunSpec, cases: Path, out: Path) -> dict:
+    folder = out / spec.name
+    teacher = str(out / spec.teacher / "best.pt") if spec.teacher else None
+    fit = train.fit_config(str(cases / spec.case), str(folder), cfg.preset, epochs=cfg.epochs, workers=cfg.workers,
+                           teacher=teacher, ablation=spec.ablation, resume=True, device=cfg.device)
+    print(f"== {spec.label}: fit {cases / spec.case} → {folder}", flush=True)
+    train.run(fit)
+    metrics = folder / evaluate.METRICS_FILE
+    test = cases / spec.case / "test"
+    if not _fresh(metrics, folder / "best.pt", test):
+        print(f"== {spec.label}: eval on {test}", flush=True)
+        evaluate.run(evaluate.EvalConfig(ckpt=str(folder / "best.pt"), data=str(test), out=str(metrics),
+                                         workers=fit.workers, device=cfg.device))
+    result = json.loads(metrics.read_text())
+    return {"label": spec.label, "case": spec.case, "teacher": spec.teacher, "ablation": spec.ablation,
+            "metrics": str(metrics), "overall": result["overall"], "scenarios": result["scenarios"],
+            "ps_bytes": result["ps_bytes"], "ps_bytes_total": result["ps_bytes_total"],
+            "samples_per_s": result["samples_per_s"]}
+
+
+def _fresh(metrics: Path, ckpt: Path, test: Path) -> bool:
+    if not metrics.exists() or metrics.stat().st_mtime < ckpt.stat().st_mtime:
+        return False
+    try:
+        return json.loads(metrics.read_text()).get("data") == str(test)
+    except ValueError:
+        return False
+
+
+def paper_size_ps(cfg: ReproduceConfig, grid, cases: Path) -> dict[str, int]:
+    """PS of the paper-size models (224 px, 2048 → 512 → 128 keypoints), measured on the real
+    `collaborator_message` of one test frame: what the paper's Table II column reports. It
+    depends on the sizes only, not on the weights, so an untrained model is enough."""
+    from mmcd_model.model import build_model
+
+    sizes = dict(load_preset("paper")["model"])
+    sizes["keypoints"] = tuple(sizes["keypoints"])
+    collaborative = [s for s in grid if not schema.case(s.case).solo]
+    if not collaborative:
+        return {}
+    widest = max(collaborative, key=lambda s: len(schema.case(s.case).test))  # C: both messages
+    split = open_split(cases / widest.case / "test")
+    mods = split.modalities
+    mcfg = ModelConfig.for_case(split.case, "test", **sizes)
+    model = build_model(mcfg).eval()
+    for batch in data.eval_batches(split.shards[:1], data.spec_for(mcfg), 1, 0):
+        with torch.no_grad():
+            message = evaluate.collaborator_message(model, batch)
+        if message and message["agent"] > 0:
+            return {m: message["sizes"][m] for m in sorted(mods)}
+    return {}
+
+
+def _json_safe(obj):
+    return evaluate._json_safe(obj)
+
+
+def _cell(v) -> str:
+    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
+
+
+def results_table(summary: dict, grid) -> str:
+    runs = summary["runs"]
+    scenarios = sorted({sc for r in runs.values() for sc in r["scenarios"]},
+                       key=lambda s: (schema.SCENARIOS.index(s) if s in schema.SCENARIOS else 99, s))
+    head = ["Approach", "Collab.", "Train", "Test", "PS", *[f"{s} {m}" for s in scenarios for m in ("ADR", "IR")],
+            "all ADR", "all IR"]
+    lines = [f"# Results: preset `{summary['preset']}`, grid `{summary['grid']}`, data `{summary['data']}`", "",
+             "ADR = recall of brake frames, IR = accuracy over all test frames, PS = bytes of one "
+             "collaborator's message as measured (KiB = 1024 B, the paper's KB).", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for spec in grid:
+        r = runs[spec.name]
+        case = schema.case(spec.case)
+        ps = format_size(r["ps_bytes_total"]) if r["ps_bytes_total"] else "–"
+        row = [r["label"], "no" if case.solo else "yes", _mods(case.train), _mods(case.test), ps]
+        for sc in scenarios:
+            m = r["scenarios"].get(sc, {})
+            row += [_cell(m.get("adr")), _cell(m.get("ir"))]
+        row += [_cell(r["overall"]["adr"]), _cell(r["overall"]["ir"])]
+        lines.append("| " + " | ".join(row) + " |")
+    paper = summary.get("paper_size_ps_bytes") or {}
+    if paper:
+        sizes = ", ".join(f"{m} {format_size(b)} ({b} B)" for m, b in paper.items())
+        lines += ["", f"Message size at the paper's model sizes (measured the same way): {sizes}."]
+    frames = {sc: m["n"] for r in runs.values() for sc, m in r["scenarios"].items()}
+    lines += ["", "Test frames per scenario: " + ", ".join(f"{k} {v}" for k, v in sorted(frames.items())) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def _mods(mods: frozenset[str]) -> str:
+    return " + ".join(m.replace("rgb", "RGB").replace("lidar", "LiDAR") for m in sorted(mods, reverse=True))

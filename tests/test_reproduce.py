@@ -1,0 +1,52 @@
+"""`mmcd-model reproduce --grid main`: three runs, a table of what was measured, reuse on rerun."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+import model_fixtures as fx
+from cli.errors import UserError
+from mmcd_model import reproduce
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_main_grid_table_and_reuse(tmp_path, capsys):
+    for name in ("A", "C", "D"):
+        fx.write_case(tmp_path / "ds", name, trials=1, frames=8)
+    preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=1)
+    cfg = reproduce.ReproduceConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset))
+    summary = reproduce.run(cfg)
+    assert list(summary["runs"]) == ["C", "D", "A"]
+    tiny = fx.TINY_MODEL
+    assert summary["runs"]["D"]["ps_bytes"] == {"rgb": 4 * tiny["rgb_feature_dim"]}
+    assert summary["runs"]["C"]["ps_bytes_total"] == 4 * tiny["rgb_feature_dim"] + 4 * tiny["keypoints"][-1] * (
+        tiny["lidar_feature_dim"] + 3)
+    # the paper-size message, measured on a real frame: 256 float32 and 128 × (128 + 3) float32
+    assert summary["paper_size_ps_bytes"] == {"lidar": 128 * 131 * 4, "rgb": 1024}
+    md = (tmp_path / "runs" / "results.md").read_text()
+    assert "| Case D (KD student) | yes | RGB + LiDAR | RGB |" in md
+    assert "overtaking ADR" in md and "65.5 KiB" in md
+    saved = json.loads((tmp_path / "runs" / "results.json").read_text())
+    assert saved["runs"]["A"]["overall"] == summary["runs"]["A"]["overall"]
+    stamps = {n: (tmp_path / "runs" / n / "best.pt").stat().st_mtime_ns for n in ("A", "C", "D")}
+    capsys.readouterr()
+    again = reproduce.run(cfg)  # everything is finished: nothing is trained or evaluated again
+    assert "eval on" not in capsys.readouterr().out
+    assert {n: (tmp_path / "runs" / n / "best.pt").stat().st_mtime_ns for n in stamps} == stamps
+    assert again["runs"]["C"]["overall"] == summary["runs"]["C"]["overall"]
+
+
+def test_missing_case_folder_names_the_split_command(tmp_path):
+    fx.write_case(tmp_path / "ds", "C")
+    with pytest.raises(UserError, match=r"no case folder A, D; run `mmcd-data split"):
+        reproduce.run(reproduce.ReproduceConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "runs")))
