@@ -31,7 +31,7 @@ import json
 import random
 import zlib
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -64,14 +64,15 @@ class SampleSpec:
     max_agents: int
     image_size: int
     lidar_points: int
-    frame_stride: int = 1  # keep frames whose index is a multiple of this (cpu preset)
+    frame_stride: int = 1  # keep every k-th frame (cpu preset) ...
+    frame_offset: int = 0  # ... those whose index ≡ offset (mod k); training rotates it per epoch
 
     @property
     def views(self) -> int:
         return self.max_agents if self.collaborative else 1
 
     def keeps_key(self, key: str) -> bool:
-        return self.frame_stride <= 1 or frame_of(key) % self.frame_stride == 0
+        return self.frame_stride <= 1 or frame_of(key) % self.frame_stride == self.frame_offset % self.frame_stride
 
     def keeps_member(self, fname: str) -> bool:
         """Decide from the tar member name alone, before its bytes are read."""
@@ -302,15 +303,20 @@ class TrainPlan:
 
     @property
     def n_samples(self) -> int:
-        return sum(self._kept(s) for s in self.shards)
+        """Frames one epoch draws: all of them / frame stride."""
+        return sum(len(s.keys) for s in self.shards) // self.spec.frame_stride
 
     @property
     def steps(self) -> int:
-        """Optimiser steps per epoch: about one pass over the kept samples."""
+        """Optimiser steps per epoch (the same every epoch): about one pass over its frames."""
         return max(1, self.n_samples // self.batch_size)
 
-    def _kept(self, shard: ShardInfo) -> int:
-        return sum(1 for k in shard.keys if self.spec.keeps_key(k))
+    def epoch_spec(self, epoch: int) -> SampleSpec:
+        """With a frame stride k, epoch e takes the frames ≡ e (mod k): k epochs see every frame."""
+        return replace(self.spec, frame_offset=epoch % self.spec.frame_stride)
+
+    def _kept(self, shard: ShardInfo, spec: SampleSpec) -> int:
+        return sum(1 for k in shard.keys if spec.keeps_key(k))
 
     def slot_shards(self, epoch: int, slot: int, cycle: int = 0) -> list[ShardInfo]:
         rng = random.Random(f"{self.seed}/{epoch}")  # the same permutation on every rank
@@ -323,20 +329,21 @@ class TrainPlan:
 
     def slot_stream(self, epoch: int, slot: int) -> Iterator[dict]:
         """Exactly `steps` collated chunks for one slot of one epoch."""
-        if sum(self._kept(s) for s in self.slot_shards(epoch, slot)) == 0:
+        spec = self.epoch_spec(epoch)
+        if sum(self._kept(s, spec) for s in self.slot_shards(epoch, slot)) == 0:
             names = ", ".join(s.path.name for s in self.slot_shards(epoch, slot))
             raise UserError(f"loader slot {slot} gets shards with no kept frames ({names})")
 
         def cycling() -> Iterator[dict]:
             cycle = 0
             while True:
-                yield from raw_samples([str(s.path) for s in self.slot_shards(epoch, slot, cycle)], self.spec)
+                yield from raw_samples([str(s.path) for s in self.slot_shards(epoch, slot, cycle)], spec)
                 cycle += 1
 
         rng = random.Random(f"{self.seed}/{epoch}/{slot}/shuffle")
         raws = shuffled(cycling(), self.shuffle_buffer, rng)
         needed = self.steps * self.chunk
-        samples = (decode_sample(r, self.spec) for _, r in zip(range(needed), raws))
+        samples = (decode_sample(r, spec) for _, r in zip(range(needed), raws))
         yield from chunks(samples, self.chunk, drop_last=True)
 
 

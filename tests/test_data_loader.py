@@ -161,3 +161,13 @@ def test_case_folder_errors(tmp_path):
     (d / "train" / "part-00000.tar").write_bytes(b"not a tar")
     with pytest.raises(UserError, match="part-00000.tar: not a readable tar"):
         open_split(d / "train")
+
+
+def test_frame_stride_rotates_per_epoch_so_every_frame_is_used(tmp_path):
+    folder = fx.write_case(tmp_path, "A", per_shard=4)
+    plan = data.make_plan(open_split(folder / "train").shards, spec(use_lidar=False, frame_stride=2), batch_size=2,
+                          world_size=1, workers=0, seed=0, shuffle_buffer=0)
+    assert plan.n_samples == 12 and plan.steps == 6
+    epochs = [{k for step in data.train_steps(plan, e, 0, 0) for c in step for k in c["key"]} for e in (0, 1)]
+    assert {data.frame_of(k) % 2 for k in epochs[0]} == {0} and {data.frame_of(k) % 2 for k in epochs[1]} == {1}
+    assert len(epochs[0] | epochs[1]) == 24  # two epochs of stride 2 see all 24 frames once
