@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from mmcd_data import schema
-from mmcd_model import data, train
+from mmcd_model import data, slots, train
 from mmcd_model.case_folder import open_split
 from mmcd_model.kd import bce_loss
 from mmcd_model.model import build_model
@@ -99,16 +99,16 @@ def main() -> None:
     cfg = train.fit_config(str(folder), "unused", args.preset, workers=args.workers)
     mcfg = train.model_config(cfg, split.case)
     spec = data.spec_for(mcfg, cfg.frame_stride)
-    plan = data.make_plan(split.shards, spec, cfg.batch_size, 1, cfg.workers, cfg.seed, cfg.shuffle_buffer)
+    plan = slots.make_plan(split.shards, spec, cfg.batch_size, 1, cfg.workers, cfg.seed, cfg.shuffle_buffer)
     torch.manual_seed(0)
     model = build_model(mcfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
 
-    step_all(model, opt, [[next(data.train_steps(plan, 0, 0, 0))[0]]])  # warm-up: allocator, kernels
+    step_all(model, opt, [[next(slots.train_steps(plan, 0, 0, 0))[0]]])  # warm-up: allocator, kernels
     loaded = []
 
     def real_steps():
-        for i, chunks in enumerate(data.train_steps(plan, 0, 0, cfg.workers)):
+        for i, chunks in enumerate(slots.train_steps(plan, 0, 0, cfg.workers)):
             if i == steps:
                 return
             loaded.append(chunks)

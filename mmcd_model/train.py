@@ -28,7 +28,7 @@ from cli.errors import UserError
 from mmcd_data import schema
 from mmcd_data.atomic import write_json
 from mmcd_model import checkpoint as ck
-from mmcd_model import data, distributed, runlog
+from mmcd_model import data, distributed, runlog, slots
 from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.config import ModelConfig
 from mmcd_model.presets import load_preset
@@ -134,7 +134,7 @@ class Trainer:
     mcfg: ModelConfig
     model: torch.nn.Module  # DDP-wrapped when distributed
     optimizer: torch.optim.Optimizer
-    plan: data.TrainPlan
+    plan: slots.TrainPlan
     ranks: distributed.Ranks
     teacher: torch.nn.Module | None = None
     teacher_cfg: ModelConfig | None = None
@@ -155,7 +155,7 @@ class Trainer:
         # sums over this rank: loss × n, n, brake frames, detected brake frames, correct frames
         stats = torch.zeros(5, dtype=torch.float64)
         started = time.perf_counter()
-        steps = data.train_steps(self.plan, epoch, self.ranks.rank, self.cfg.workers)
+        steps = slots.train_steps(self.plan, epoch, self.ranks.rank, self.cfg.workers)
         bar = tqdm(steps, total=self.plan.steps, desc=f"epoch {epoch + 1}/{self.cfg.epochs}", unit="step",
                    disable=not self.ranks.main, leave=False)
         for chunks in bar:
@@ -214,7 +214,7 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     check_modalities(split, needed, exact=True)
     check_collaboration(split, mcfg.collaborative)
     spec = data.spec_for(mcfg, cfg.frame_stride, needed)
-    plan = data.make_plan(split.shards, spec, cfg.batch_size, ranks.world_size, cfg.workers, cfg.seed, cfg.shuffle_buffer)
+    plan = slots.make_plan(split.shards, spec, cfg.batch_size, ranks.world_size, cfg.workers, cfg.seed, cfg.shuffle_buffer)
 
     from mmcd_model.model import build_model
 
@@ -247,7 +247,7 @@ def modalities_of(mcfg: ModelConfig) -> frozenset[str]:
     return frozenset(m for m, on in ((schema.MODALITY_RGB, mcfg.use_rgb), (schema.MODALITY_LIDAR, mcfg.use_lidar)) if on)
 
 
-def resolved(cfg: FitConfig, mcfg: ModelConfig, case: schema.Case, plan: data.TrainPlan) -> dict:
+def resolved(cfg: FitConfig, mcfg: ModelConfig, case: schema.Case, plan: slots.TrainPlan) -> dict:
     return {"fit": asdict(cfg), "case": case.folder, "model_config": mcfg.to_dict(),
             "steps_per_epoch": plan.steps, "train_samples": plan.n_samples, "slots": plan.slots}
 

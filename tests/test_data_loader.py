@@ -11,7 +11,7 @@ import torch
 import model_fixtures as fx
 from cli.errors import UserError
 from mmcd_data import schema
-from mmcd_model import data
+from mmcd_model import data, slots
 from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.config import ModelConfig
 
@@ -108,15 +108,15 @@ def test_two_slots_in_one_rank_equal_two_ranks_of_one_slot(tmp_path):
     folder = fx.write_case(tmp_path, "A", per_shard=2)
     shards = open_split(folder / "train").shards
     s = spec(use_lidar=False)
-    one = data.make_plan(shards, s, batch_size=4, world_size=1, workers=2, seed=3, shuffle_buffer=4)
-    two = data.make_plan(shards, s, batch_size=4, world_size=2, workers=1, seed=3, shuffle_buffer=4)
+    one = slots.make_plan(shards, s, batch_size=4, world_size=1, workers=2, seed=3, shuffle_buffer=4)
+    two = slots.make_plan(shards, s, batch_size=4, world_size=2, workers=1, seed=3, shuffle_buffer=4)
     assert one.steps == two.steps == 6 and one.chunk == two.chunk == 2
-    single = _keys(data.train_steps(one, epoch=1, rank=0, workers=2))
-    r0, r1 = (list(data.train_steps(two, epoch=1, rank=r, workers=1)) for r in (0, 1))
+    single = _keys(slots.train_steps(one, epoch=1, rank=0, workers=2))
+    r0, r1 = (list(slots.train_steps(two, epoch=1, rank=r, workers=1)) for r in (0, 1))
     union = [sorted(a[0]["key"] + b[0]["key"]) for a, b in zip(r0, r1)]
     assert single == union
-    assert _keys(data.train_steps(one, epoch=1, rank=0, workers=2)) == single  # deterministic
-    assert _keys(data.train_steps(one, epoch=2, rank=0, workers=2)) != single  # reshuffled per epoch
+    assert _keys(slots.train_steps(one, epoch=1, rank=0, workers=2)) == single  # deterministic
+    assert _keys(slots.train_steps(one, epoch=2, rank=0, workers=2)) != single  # reshuffled per epoch
     every = {k for step in single for k in step}
     assert len(every) >= 0.75 * one.n_samples  # about one pass per epoch
 
@@ -125,7 +125,7 @@ def test_too_few_shards_for_ranks_and_workers(tmp_path):
     folder = fx.write_case(tmp_path, "A", per_shard=100)  # one shard per split
     shards = open_split(folder / "train").shards
     with pytest.raises(UserError, match=r"1 shards cannot feed 2 ranks × 2 loader workers = 4 slots"):
-        data.make_plan(shards, spec(), 4, world_size=2, workers=2, seed=0, shuffle_buffer=0)
+        slots.make_plan(shards, spec(), 4, world_size=2, workers=2, seed=0, shuffle_buffer=0)
 
 
 def test_case_checks(tmp_path):
@@ -165,9 +165,9 @@ def test_case_folder_errors(tmp_path):
 
 def test_frame_stride_rotates_per_epoch_so_every_frame_is_used(tmp_path):
     folder = fx.write_case(tmp_path, "A", per_shard=4)
-    plan = data.make_plan(open_split(folder / "train").shards, spec(use_lidar=False, frame_stride=2), batch_size=2,
+    plan = slots.make_plan(open_split(folder / "train").shards, spec(use_lidar=False, frame_stride=2), batch_size=2,
                           world_size=1, workers=0, seed=0, shuffle_buffer=0)
     assert plan.n_samples == 12 and plan.steps == 6
-    epochs = [{k for step in data.train_steps(plan, e, 0, 0) for c in step for k in c["key"]} for e in (0, 1)]
+    epochs = [{k for step in slots.train_steps(plan, e, 0, 0) for c in step for k in c["key"]} for e in (0, 1)]
     assert {data.frame_of(k) % 2 for k in epochs[0]} == {0} and {data.frame_of(k) % 2 for k in epochs[1]} == {1}
     assert len(epochs[0] | epochs[1]) == 24  # two epochs of stride 2 see all 24 frames once
