@@ -87,9 +87,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--workers", type=int, default=None, help="loader workers (default: the preset's)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
-    ap.add_argument("--quick", action="store_true", help="4 steps")
+    ap.add_argument("--rounds", type=int, default=2, help="alternating loader / in-memory rounds")
+    ap.add_argument("--quick", action="store_true", help="4 steps, 1 round")
     args = ap.parse_args()
     steps = 4 if args.quick else args.steps
+    if args.quick:
+        args.rounds = 1
     if args.threads:
         torch.set_num_threads(args.threads)
     tmp = tempfile.TemporaryDirectory()
@@ -105,18 +108,22 @@ def main() -> None:
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
 
     step_all(model, opt, [[next(slots.train_steps(plan, 0, 0, 0))[0]]])  # warm-up: allocator, kernels
-    loaded = []
+    # Alternate loader and in-memory passes and keep the fastest of each, so a neighbour's burst
+    # of CPU on a shared machine does not land on one side only.
+    t_loader = t_memory = float("inf")
+    for round_ in range(args.rounds):
+        loaded = []
 
-    def real_steps():
-        for i, chunks in enumerate(slots.train_steps(plan, 0, 0, cfg.workers)):
-            if i == steps:
-                return
-            loaded.append(chunks)
-            yield chunks
+        def real_steps():
+            for i, chunks in enumerate(slots.train_steps(plan, round_, 0, cfg.workers)):
+                if i == steps:
+                    return
+                loaded.append(chunks)
+                yield chunks
 
-    t_loader = step_all(model, opt, real_steps())
+        t_loader = min(t_loader, step_all(model, opt, real_steps()))
+        t_memory = min(t_memory, step_all(model, opt, loaded))
     n = sum(len(c["key"]) for chunks in loaded for c in chunks)
-    t_memory = step_all(model, opt, loaded)
     loader_sps, memory_sps = n / t_loader, n / t_memory
 
     model.eval()
@@ -132,7 +139,7 @@ def main() -> None:
     figures = {
         "bench": "train", "data": str(folder), "case": split.case.folder, "preset": args.preset,
         "image_size": mcfg.image_size, "lidar_points": mcfg.lidar_points, "batch_size": cfg.batch_size,
-        "workers": cfg.workers, "threads": torch.get_num_threads(), "steps": len(loaded), "samples": n,
+        "workers": cfg.workers, "threads": torch.get_num_threads(), "steps": len(loaded), "rounds": args.rounds, "samples": n,
         "train_samples_per_s_loader": round(loader_sps, 2), "train_samples_per_s_in_memory": round(memory_sps, 2),
         "ratio": round(ratio, 3), "loader_cost": round(1 - ratio, 3), "eval_samples_per_s": round(eval_sps, 2),
         "eval_samples": n_eval, "peak_rss_mib": round(peak, 1),
