@@ -135,3 +135,16 @@ def test_wrong_case_or_teacher_is_refused(world):
         fit(world, "D", "y", teacher=str(root / "rgb-teacher" / "best.pt"))
     with pytest.raises(ValueError, match="ablation must be one of"):
         fit(world, "A", "z", ablation="dropout")
+
+
+def test_rgb_weights_file_initialises_the_trunk(world, tmp_path):
+    root, cases, preset = world
+    cfg = train.fit_config(str(cases["A"]), "unused", str(preset))
+    torch.manual_seed(123)
+    trunk = build_model(train.model_config(cfg, schema.case("A"))).rgb.encoder.trunk
+    state = {**trunk.state_dict(), "fc.weight": torch.zeros(1000, 512), "fc.bias": torch.zeros(1000)}
+    torch.save(state, tmp_path / "resnet18.pth")  # a torchvision resnet18 state dict's layout
+    fit(world, "A", "pretrained", epochs=1, lr=0.0, rgb_weights=str(tmp_path / "resnet18.pth"))
+    saved = torch.load(root / "pretrained" / "best.pt", weights_only=True)["model"]
+    assert torch.equal(saved["rgb.encoder.trunk.conv1.weight"], state["conv1.weight"])
+    assert torch.equal(saved["rgb.encoder.trunk.layer4.1.conv2.weight"], state["layer4.1.conv2.weight"])
