@@ -22,6 +22,8 @@ def fit(
     rgb_weights: Optional[Path] = typer.Option(None, help="torchvision resnet18 state dict for the RGB trunk"),
     seed: int = typer.Option(0, help="seed of the initial weights and the data order"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
+    brake_weight: Optional[str] = typer.Option(
+        None, help="weight of brake frames in the BCE term: a number, or 'balanced' (overrides the preset)"),
 ) -> None:
     """Train a teacher / plain model (BCE) or, with --teacher, an RGB student by distillation."""
     from mmcd_model import train
@@ -31,6 +33,7 @@ def fit(
             data, out, preset, epochs=epochs, workers=workers, teacher=str(teacher) if teacher else None,
             resume=resume, ablation=ablation, rgb_weights=str(rgb_weights) if rgb_weights else None,
             seed=seed, device=device,
+            **({} if brake_weight is None else {"brake_weight": train.parse_brake_weight(brake_weight)}),
         )
         train.run(cfg)
 

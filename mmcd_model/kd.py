@@ -20,9 +20,14 @@ PAPER_TEMPERATURE = 3.0
 PAPER_ALPHA = 0.5
 
 
-def bce_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    """Mean binary cross-entropy of brake logits (B,) against 0/1 targets (B,)."""
-    return F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype))
+def bce_loss(logits: torch.Tensor, targets: torch.Tensor, brake_weight: float = 1.0) -> torch.Tensor:
+    """Mean binary cross-entropy of brake logits (B,) against 0/1 targets (B,).
+
+    `brake_weight` scales the loss of brake frames (PyTorch's `pos_weight`); 1.0 is the paper's
+    plain BCE. A short CPU run on data with few brake frames otherwise learns "never brake".
+    """
+    weight = torch.tensor(brake_weight, dtype=logits.dtype, device=logits.device)
+    return F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype), pos_weight=weight)
 
 
 def distillation_kl(student_logits: torch.Tensor, teacher_logits: torch.Tensor, t: float) -> torch.Tensor:
@@ -41,8 +46,12 @@ def kd_loss(
     targets: torch.Tensor,
     t: float = PAPER_TEMPERATURE,
     alpha: float = PAPER_ALPHA,
+    brake_weight: float = 1.0,
 ) -> torch.Tensor:
-    """(1 − α)·BCE(y, S) + α·t²·KL(p_T ‖ p_S); the teacher is detached (it is frozen)."""
+    """(1 − α)·BCE(y, S) + α·t²·KL(p_T ‖ p_S); the teacher is detached (it is frozen).
+
+    `brake_weight` weighs brake frames in the hard (BCE) term only; the soft term is the paper's.
+    """
     if t <= 0:
         raise ValueError(f"KD temperature must be positive, got {t}")
     if not 0.0 <= alpha <= 1.0:
@@ -52,6 +61,6 @@ def kd_loss(
             f"KD loss shapes differ: student {tuple(student_logits.shape)}, "
             f"teacher {tuple(teacher_logits.shape)}, targets {tuple(targets.shape)}"
         )
-    hard = bce_loss(student_logits, targets)
+    hard = bce_loss(student_logits, targets, brake_weight)
     soft = distillation_kl(student_logits, teacher_logits, t)
     return (1.0 - alpha) * hard + alpha * t * t * soft

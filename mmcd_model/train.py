@@ -29,14 +29,14 @@ from mmcd_data import schema
 from mmcd_data.atomic import write_json
 from mmcd_model import checkpoint as ck
 from mmcd_model import data, distributed, runlog, slots
-from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
+from mmcd_model.case_folder import case_root, check_collaboration, check_modalities, open_split
 from mmcd_model.config import ModelConfig
 from mmcd_model.presets import load_preset
 
 ABLATIONS = {"no_self_attention": {"self_attention": False}, "concat": {"aggregator": "concat"}}
 # Settings that change the run's result: a resumed run must have the same ones.
 RESUME_KEYS = ("data", "teacher", "ablation", "rgb_weights", "seed", "batch_size", "lr", "workers",
-               "shuffle_buffer", "frame_stride", "kd_temperature", "kd_alpha", "model")
+               "shuffle_buffer", "frame_stride", "kd_temperature", "kd_alpha", "brake_weight", "model")
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,9 @@ class FitConfig:
     frame_stride: int = 1
     kd_temperature: float = 3.0
     kd_alpha: float = 0.5
+    # Weight of brake frames in the BCE term: a number, or "balanced" = drive frames / brake
+    # frames of the train split's manifest. The paper's plain BCE is 1.0 (preset `paper`).
+    brake_weight: float | str = 1.0
     model: dict = field(default_factory=dict)  # ModelConfig sizes from the preset
 
     def __post_init__(self) -> None:
@@ -65,6 +68,8 @@ class FitConfig:
             raise ValueError(f"ablation must be one of {', '.join(ABLATIONS)}, not {self.ablation!r}")
         if self.epochs < 1 or self.batch_size < 1 or self.frame_stride < 1 or self.workers < 0:
             raise ValueError("epochs, batch size and frame stride must be ≥ 1 and workers ≥ 0")
+        if self.brake_weight != "balanced" and not (isinstance(self.brake_weight, (int, float)) and self.brake_weight > 0):
+            raise ValueError(f"brake_weight must be a positive number or 'balanced', not {self.brake_weight!r}")
 
 
 def fit_config(data: str, out: str, preset: str = "cpu", epochs: int | None = None, workers: int | None = None,
@@ -72,7 +77,8 @@ def fit_config(data: str, out: str, preset: str = "cpu", epochs: int | None = No
     """A FitConfig from a preset plus the command line (which wins where it is given)."""
     p = load_preset(preset)
     t, kd = p["train"], p["kd"]
-    settings = {k: t[k] for k in ("epochs", "batch_size", "lr", "workers", "shuffle_buffer", "frame_stride") if k in t}
+    keys = ("epochs", "batch_size", "lr", "workers", "shuffle_buffer", "frame_stride", "brake_weight")
+    settings = {k: t[k] for k in keys if k in t}
     if "temperature" in kd:
         settings["kd_temperature"] = kd["temperature"]
     if "alpha" in kd:
@@ -139,16 +145,19 @@ class Trainer:
     teacher: torch.nn.Module | None = None
     teacher_cfg: ModelConfig | None = None
     step: int = 0
+    brake_weight: float = 1.0  # resolved from FitConfig.brake_weight
 
     def loss(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         from mmcd_model.kd import bce_loss, kd_loss
 
         logits = self.model(model_view(batch, self.mcfg))
         if self.teacher is None:
-            return bce_loss(logits, batch["brake"]), logits
+            return bce_loss(logits, batch["brake"], self.brake_weight), logits
         with torch.no_grad():
             teacher_logits = self.teacher(model_view(batch, self.teacher_cfg))
-        return kd_loss(logits, teacher_logits, batch["brake"], self.cfg.kd_temperature, self.cfg.kd_alpha), logits
+        loss = kd_loss(logits, teacher_logits, batch["brake"], self.cfg.kd_temperature, self.cfg.kd_alpha,
+                       self.brake_weight)
+        return loss, logits
 
     def epoch(self, epoch: int) -> dict:
         self.model.train()
@@ -229,9 +238,10 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     model.to(ranks.device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     history, start_epoch, step = _resume_or_start(cfg, out, model, optimizer, mcfg)
-    trainer = Trainer(cfg, mcfg, distributed.wrap(model, ranks), optimizer, plan, ranks, teacher, tcfg, step)
+    weight = resolve_brake_weight(cfg.brake_weight, Path(cfg.data))
+    trainer = Trainer(cfg, mcfg, distributed.wrap(model, ranks), optimizer, plan, ranks, teacher, tcfg, step, weight)
     if ranks.main:
-        write_json(out / schema.RESOLVED_CONFIG, resolved(cfg, mcfg, case, plan))
+        write_json(out / schema.RESOLVED_CONFIG, resolved(cfg, mcfg, case, plan) | {"brake_weight": weight})
     for epoch in range(start_epoch, cfg.epochs):
         row = trainer.epoch(epoch)
         history.append(row)
@@ -241,6 +251,34 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
                   f"IR {row['ir']:.3f}  {row['samples_per_s']:.1f} samples/s", flush=True)
         distributed.barrier(ranks)
     return {"history": history, "out": str(out)}
+
+
+def parse_brake_weight(text: str) -> float | str:
+    """'balanced' or a number, as the command line gives it."""
+    if text == "balanced":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise UserError(f"--brake-weight must be a number or 'balanced', not {text!r}") from None
+
+
+def resolve_brake_weight(setting: float | str, data: Path) -> float:
+    """A number as given; "balanced" = drive frames / brake frames among the train split's rows of
+    the case manifest (the split the model learns from: the test split is never looked at)."""
+    if setting != "balanced":
+        return float(setting)
+    from mmcd_data.manifest import read_manifest
+
+    root, _ = case_root(data)
+    path = root / schema.MANIFEST
+    if not path.is_file():
+        raise UserError(f"{path}: brake_weight = 'balanced' needs the case manifest (run `mmcd-data split`)")
+    train = [r for r in read_manifest(path) if str(r["shard"]).startswith("train/")]
+    brake = sum(int(r["brake"]) for r in train)
+    if not train or brake == 0:
+        raise UserError(f"{path}: brake_weight = 'balanced' needs brake frames in the train split; it has none")
+    return (len(train) - brake) / brake
 
 
 def modalities_of(mcfg: ModelConfig) -> frozenset[str]:

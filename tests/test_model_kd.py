@@ -57,3 +57,16 @@ def test_bad_arguments():
         kd_loss(z, z, z, t=0.0)
     with pytest.raises(ValueError, match="alpha"):
         kd_loss(z, z, z, alpha=1.5)
+
+
+def test_brake_weight_scales_only_the_hard_term_of_brake_frames():
+    s = torch.tensor([0.3, -1.2, 2.0])
+    te = torch.tensor([1.0, -0.5, 0.7])
+    y = torch.tensor([1.0, 0.0, 1.0])
+    w, t, a = 4.0, 3.0, 0.5
+    sig = torch.sigmoid(s)
+    hard = -(w * y * torch.log(sig) + (1 - y) * torch.log(1 - sig)).mean()
+    soft = kd_loss(s, te, y, t, alpha=1.0) / (t * t)  # α = 1 isolates the (unweighted) soft term
+    expected = (1 - a) * hard + a * t * t * soft
+    assert torch.allclose(kd_loss(s, te, y, t, a, brake_weight=w), expected, atol=1e-6)
+    assert torch.allclose(kd_loss(s, te, y, t, 1.0, brake_weight=w), kd_loss(s, te, y, t, 1.0), atol=1e-7)

@@ -148,3 +148,21 @@ def test_rgb_weights_file_initialises_the_trunk(world, tmp_path):
     saved = torch.load(root / "pretrained" / "best.pt", weights_only=True)["model"]
     assert torch.equal(saved["rgb.encoder.trunk.conv1.weight"], state["conv1.weight"])
     assert torch.equal(saved["rgb.encoder.trunk.layer4.1.conv2.weight"], state["layer4.1.conv2.weight"])
+
+
+def test_balanced_brake_weight_counts_the_train_split_only(tmp_path):
+    from mmcd_data.manifest import write_manifest
+    from mmcd_model.train import resolve_brake_weight
+
+    def row(i, shard, brake):
+        return {"key": f"t-0000_{i:06d}", "trial_id": "t-0000", "scenario": "overtaking", "frame": i, "t_ns": i,
+                "brake": brake, "agents": ["ego"], "modalities": ["rgb"], "shard": shard, "offset": 0,
+                "sizes": {"ego.rgb.jpg": 1}, "sha256": "0" * 64}
+
+    rows = [row(i, "train/a.tar", int(i < 2)) for i in range(10)] + [row(10 + i, "test/b.tar", 1) for i in range(5)]
+    write_manifest(rows, tmp_path / "manifest.parquet")
+    assert resolve_brake_weight("balanced", tmp_path / "train") == 8 / 2
+    assert resolve_brake_weight(2.5, tmp_path) == 2.5
+    write_manifest([r | {"brake": 0} for r in rows[:10]], tmp_path / "manifest.parquet")
+    with pytest.raises(UserError, match="no"):
+        resolve_brake_weight("balanced", tmp_path)
