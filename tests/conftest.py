@@ -84,3 +84,15 @@ def make_trial(n_frames: int = 4, agents: tuple[str, ...] = ("ego", "cav1"), tri
 @pytest.fixture
 def recording() -> Recording:
     return make_recording()
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op torch thread for a module: on a shared 2-core runner, more threads spin
+    against each other (use with `pytestmark = pytest.mark.usefixtures("one_torch_thread")`)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

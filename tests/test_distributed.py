@@ -24,12 +24,8 @@ from mmcd_model import train
 TOLERANCE = 1e-5
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_two_process_gloo_run_matches_one_process(tmp_path):

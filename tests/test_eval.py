@@ -14,13 +14,8 @@ from mmcd_model import data, evaluate, train
 from mmcd_model.case_folder import open_split
 from mmcd_model.metrics import metrics_by_scenario
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on a shared 2-core runner, more threads spin against each other."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 

@@ -12,12 +12,8 @@ from cli.errors import UserError
 from mmcd_model import reproduce
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_main_grid_table_and_reuse(tmp_path, capsys):

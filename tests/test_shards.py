@@ -116,7 +116,7 @@ def test_iter_shard_refuses_pickle_in_npy_member(tmp_path):
     with pytest.raises(DataError, match="not an .npy"):
         list(iter_shard(tmp_path / "p.tar"))
     buf = io.BytesIO()
-    np.save(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    np.save(buf, np.array([{"a": 1}], dtype=object))  # np.save pickles object arrays
     raw_tar(tmp_path / "o.tar", [("overtaking-0000_000000.ego.lidar.npy", buf.getvalue())])
     with pytest.raises(DataError, match="Python objects"):
         list(iter_shard(tmp_path / "o.tar"))

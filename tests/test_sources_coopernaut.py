@@ -104,7 +104,7 @@ def test_pickle_where_npy_should_be_is_refused(tmp_path, payload):
     if payload == "raw_pickle":
         bad.write_bytes(pickle.dumps({"points": [1, 2, 3]}))
     else:
-        np.save(bad, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+        np.save(bad, np.array([{"a": 1}], dtype=object))  # np.save pickles object arrays
     with pytest.raises(DataError) as err:
         load(discover([str(ep)], SourceOptions())[0], SourceOptions())
     assert err.value.path == str(bad) and "unpickle" in err.value.problem
