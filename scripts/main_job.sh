@@ -29,7 +29,11 @@ step "ingest → $DATASET"
 mmcd-data ingest "$RAW" --out "$DATASET" --workers "$WORKERS"
 
 step "split: Cases A, C, D (collaborative), 12 train / 12 test trials per scenario"
-for c in A C D; do mmcd-data split "$DATASET" --case "$c"; done
+# The built-in set of seed 0 has its split pinned in the repository: a changed generator that
+# changes which trials brake makes this step fail loudly instead of re-splitting silently.
+PIN=()
+[[ $SEED == 0 ]] && PIN=(--pin manifests/splits/builtin-seed0.json)
+mmcd-data split "$DATASET" --case A --case C --case D "${PIN[@]}"
 mmcd-data verify "$DATASET"
 mmcd-data info "$DATASET"
 
