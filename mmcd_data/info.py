@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mmcd_data import manifest, schema
+from mmcd_data.card import human
 from mmcd_data.split import PIN_FILE
 
 
@@ -70,14 +71,6 @@ def case_rows(root: Path) -> list[dict]:
     return out
 
 
-def human_bytes(n: int) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if n < 1024 or unit == "GiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return f"{n} B"
-
-
 def _table(header: list[str], lines: list[list[str]]) -> str:
     widths = [max(len(h), *(len(l[i]) for l in lines)) if lines else len(h) for i, h in enumerate(header)]
 
@@ -109,7 +102,7 @@ def format_info(root: Path, scenarios: list[dict], case_lines: list[dict]) -> st
     text.append(_table(
         ["scenario", "trials", "frames", "brake", "agents/frame", "bytes"],
         [[s["scenario"], str(s["trials"]), str(s["frames"]), f"{s['brake_share']:.1%}",
-          f"{s['agents_per_frame']:.2f}", human_bytes(s["bytes"])] for s in scenarios],
+          f"{s['agents_per_frame']:.2f}", human(s["bytes"])] for s in scenarios],
     ))
     text.append("")
     if not case_lines:
@@ -122,7 +115,7 @@ def format_info(root: Path, scenarios: list[dict], case_lines: list[dict]) -> st
             continue
         tr, te = c["train"], c["test"]
         lines.append([c["case"], f"{tr['trials']} / {te['trials']}", f"{tr['frames']} / {te['frames']}",
-                      human_bytes(tr["bytes"]), human_bytes(te["bytes"])])
+                      human(tr["bytes"]), human(te["bytes"])])
     text.append(_table(["case", "trials train/test", "frames train/test", "train bytes", "test bytes"], lines))
     return "\n".join(text)
 
