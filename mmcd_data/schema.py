@@ -16,7 +16,6 @@ EGO = "ego"
 MAX_GROUND_COLLABORATORS = 4
 GROUND_COLLABORATORS = tuple(f"cav{i}" for i in range(1, MAX_GROUND_COLLABORATORS + 1))
 AERIAL_COLLABORATORS = ("uav1", "uav2")
-AGENT_ORDER = (EGO, *GROUND_COLLABORATORS, *AERIAL_COLLABORATORS)
 AGENT_RE = re.compile(r"^(ego|cav[1-9]|uav[1-9])$")
 MAX_AGENTS = 5  # ego + 4 collaborators: the paper's "up to four connected vehicles"
 

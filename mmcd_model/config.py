@@ -6,7 +6,7 @@ The modalities a model uses come from the case (DESIGN §4), never from a separa
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 
 from mmcd_data import schema
 from mmcd_model.resnet import TRUNK_CHANNELS, TRUNK_STRIDE
@@ -63,9 +63,6 @@ class ModelConfig:
             collaborative=not case.solo,
             **sizes,
         )
-
-    def with_modalities(self, modalities: frozenset[str]) -> "ModelConfig":
-        return replace(self, use_rgb=schema.MODALITY_RGB in modalities, use_lidar=schema.MODALITY_LIDAR in modalities)
 
     def to_dict(self) -> dict:
         d = asdict(self)
