@@ -122,6 +122,8 @@ def test_speed_from_poses_when_no_speed_stream():
     (lambda r: setattr(r.images["ego"][0], "value", make_jpeg(3, 64, 48)), "not 32x24"),
     (lambda r: r.poses["ego"][0].value.__setitem__((0, 3), np.nan), "not a finite 4x4"),
     (lambda r: r.lidar.__setitem__("truck", r.lidar["cav1"]), "unknown agent name"),
+    (lambda r: object.__setattr__(r.info, "trial_id", "bad.id"), "bad trial_id"),
+    (lambda r: object.__setattr__(r.info, "scenario", "over/taking"), "bad scenario"),
 ])
 def test_validate_rejects(breakage, message):
     rec = make_recording(n_frames=3)
@@ -132,23 +134,9 @@ def test_validate_rejects(breakage, message):
     assert e.value.path == rec.path
 
 
-def test_validate_rejects_bad_trial_id():
-    rec = make_recording(n_frames=2)
-    object.__setattr__(rec.info, "trial_id", "bad.id")
-    with pytest.raises(DataError, match="bad trial_id"):
-        validate_recording(rec)
-
-
 def test_ego_frames_keep_every_agent_stream_time():
     trial = synchronise(make_recording(n_frames=2), SyncConfig())
     assert set(trial.frames[0].agents[schema.EGO].t_ns) == {"pose", "rgb", "lidar"}
-
-
-def test_validate_rejects_bad_scenario_name():
-    rec = make_recording(n_frames=2)
-    object.__setattr__(rec.info, "scenario", "over/taking")
-    with pytest.raises(DataError, match="bad scenario"):
-        validate_recording(rec)
 
 
 def test_source_label_kept_when_source_gave_raw_and_label():
