@@ -8,9 +8,9 @@ from collections.abc import Iterator
 
 import typer
 
+from mmcd_data.errors import UserError  # re-exported: the CLI reports it, the library raises it
 
-class UserError(Exception):
-    """A problem with the user's input or environment, reported as one line, exit code 2."""
+__all__ = ["UserError", "one_line_errors"]
 
 
 @contextlib.contextmanager

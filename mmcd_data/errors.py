@@ -17,3 +17,8 @@ class DataError(Exception):
 
     def as_record(self) -> dict[str, str]:
         return {"path": self.path, "problem": self.problem}
+
+
+class UserError(Exception):
+    """A problem with the user's input or environment (a setting, a folder, a checkpoint); the
+    command line reports it as one line with exit code 2 (cli/errors.py)."""

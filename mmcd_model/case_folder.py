@@ -13,7 +13,7 @@ import tarfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from cli.errors import UserError
+from mmcd_data.errors import UserError
 from mmcd_data import schema
 
 

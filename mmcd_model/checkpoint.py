@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from cli.errors import UserError
+from mmcd_data.errors import UserError
 from mmcd_data.atomic import atomic_path
 from mmcd_model.config import ModelConfig
 

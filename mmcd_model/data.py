@@ -33,7 +33,7 @@ import numpy as np
 import torch
 import webdataset as wds
 
-from cli.errors import UserError
+from mmcd_data.errors import UserError
 from mmcd_data import schema
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
-from cli.errors import UserError
+from mmcd_data.errors import UserError
 
 PRESETS_DIR = Path(__file__).resolve().parents[1] / "manifests" / "presets"
 TABLES = ("train", "kd", "model")

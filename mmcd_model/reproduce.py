@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from cli.errors import UserError
+from mmcd_data.errors import UserError
 from mmcd_data import schema
 from mmcd_data.atomic import write_json, write_text
 from mmcd_model import data, evaluate, train

@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from cli.errors import UserError
+from mmcd_data.errors import UserError
 from mmcd_model.case_folder import ShardInfo
 from mmcd_model.data import SampleSpec, chunks, decode_sample, raw_samples, shuffled
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from cli.errors import UserError
+from mmcd_data.errors import UserError
 from mmcd_data import schema
 from mmcd_data.atomic import write_json
 from mmcd_model import checkpoint as ck
