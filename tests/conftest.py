@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
+from fixtures_path import FIXTURES, in_ci, missing_reason
 
 from mmcd_data import schema
 from mmcd_data.trial import AgentFrame, CameraIntrinsics, Frame, Recording, Stamped, Trial, TrialInfo
@@ -79,6 +82,17 @@ def make_trial(n_frames: int = 4, agents: tuple[str, ...] = ("ego", "cav1"), tri
         frames.append(Frame(index=i, t_ns=t, agents=afs, action=action, hazard=hz if hazard else None))
     return Trial(info=make_info(trial_id, scenario), frames=frames, cameras={a: CAM for a in agents},
                  lidar_mounts={a: mount(1.8) for a in agents}, camera_mounts={a: mount(1.5) for a in agents})
+
+
+@pytest.fixture
+def shared_fixtures() -> Path:
+    """The shared fixtures folder (tests/fixtures_path.py); skips without it, fails in CI."""
+    reason = missing_reason(FIXTURES)
+    if reason is None:
+        return FIXTURES
+    if in_ci():
+        pytest.fail(f"{reason}; CI is set, so the tests that need it fail instead of skipping", pytrace=False)
+    pytest.skip(reason)
 
 
 @pytest.fixture

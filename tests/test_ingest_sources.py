@@ -3,7 +3,6 @@ fixture bags (refused, nothing left behind), COOPERNAUT episodes (and a pickle i
 
 import json
 import pickle
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,8 +16,6 @@ from mmcd_data.ingest import IngestConfig, IngestError, run
 from mmcd_data.manifest import read_manifest
 from mmcd_data.mcap_io import write_trial
 from mmcd_data.samples import decode_npy
-
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
 
 
 def ingest(src, out, **kw):
@@ -60,17 +57,17 @@ def test_ros2_bag_of_two_vehicles_ingests_into_frames(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["rosbag2-talker", "ros2-compressed-image/lerobot.mcap"])
-def test_real_bags_without_needed_topics_refused_leaving_nothing(tmp_path, name):
+def test_real_bags_without_needed_topics_refused_leaving_nothing(tmp_path, name, shared_fixtures):
     with pytest.raises(IngestError) as err:
-        ingest([FIXTURES / name], tmp_path / "ds")
+        ingest([shared_fixtures / name], tmp_path / "ds")
     msg = str(err.value)
     assert "\n" not in msg and "missing an ego camera or LiDAR" in msg and "found" in msg.lower()
     assert not (tmp_path / "ds").exists()
 
 
-def test_real_bag_refused_beside_a_good_trial_is_quarantined(tmp_path):
+def test_real_bag_refused_beside_a_good_trial_is_quarantined(tmp_path, shared_fixtures):
     write_trial(make_trial(n_frames=3), tmp_path / "good.mcap")
-    report = ingest([tmp_path / "good.mcap", FIXTURES / "rosbag2-split"], tmp_path / "ds")
+    report = ingest([tmp_path / "good.mcap", shared_fixtures / "rosbag2-split"], tmp_path / "ds")
     assert report.trials == ["overtaking-0000"]
     (q,) = [json.loads(line) for line in (tmp_path / "ds" / schema.QUARANTINE).read_text().splitlines()]
     assert q["stage"] == "load" and "rosbag2-split" in q["path"] and "AAA (std_msgs/msg/String)" in q["problem"]

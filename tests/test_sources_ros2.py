@@ -1,5 +1,6 @@
 """ROS 2 recordings (carla-ros-bridge layout): a bag written here with the real message
-definitions, and the real bags in ../shared/fixtures/ written by other tools."""
+definitions, and the real bags of the shared fixtures folder written by other tools
+(tests/fixtures_path.py; skipped without it, failed in CI)."""
 
 from __future__ import annotations
 
@@ -22,7 +23,6 @@ from ros2_synthetic import (BRAKE_RAW, CAV_MOUNT, EGO_MOUNT, LANDMARKS, PERIOD_N
                             ego_pose, write_carla_bag)
 
 ROOT = Path(__file__).resolve().parents[1]
-FIXTURES = ROOT.parent / "shared" / "fixtures"
 
 
 def _world(rec, agent, k):
@@ -92,8 +92,8 @@ def test_rosbag2_directory_split_over_files_reads_as_one(tmp_path):
     assert len(rec.lidar["ego"]) == 10 and rec.info.trial_id == "unknown-bag"
 
 
-def test_split_fixture_merges_in_time_order():
-    bag = FIXTURES / "rosbag2-split"
+def test_split_fixture_merges_in_time_order(shared_fixtures):
+    bag = shared_fixtures / "rosbag2-split"
     files = bag_files(bag)
     assert [Path(f).name for f in files] == [f"wbag_{i}.mcap" for i in range(5)]
     total = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["message_count"]
@@ -105,8 +105,8 @@ def test_split_fixture_merges_in_time_order():
 
 
 @pytest.mark.parametrize("name", ["rosbag2-talker", "rosbag2-split", "ros2-compressed-image/lerobot.mcap"])
-def test_bags_without_the_needed_topics_are_refused(name):
-    items = discover([str(FIXTURES / name)], SourceOptions())
+def test_bags_without_the_needed_topics_are_refused(name, shared_fixtures):
+    items = discover([str(shared_fixtures / name)], SourceOptions())
     assert [i.fmt for i in items] == [FORMAT_ROSBAG2]
     with pytest.raises(DataError) as err:
         load(items[0], SourceOptions())
@@ -117,8 +117,8 @@ def test_bags_without_the_needed_topics_are_refused(name):
     assert expected[name] in msg
 
 
-def test_mapped_camera_of_a_real_bag_decodes_and_the_rest_is_named_missing(tmp_path):
-    path = FIXTURES / "ros2-compressed-image" / "lerobot.mcap"
+def test_mapped_camera_of_a_real_bag_decodes_and_the_rest_is_named_missing(tmp_path, shared_fixtures):
+    path = shared_fixtures / "ros2-compressed-image" / "lerobot.mcap"
     toml = tmp_path / "map.toml"
     toml.write_text('[topics]\n"vid1/episode_000000/CompressedImage" = "ego.camera"\n')
     with pytest.raises(DataError) as err:
