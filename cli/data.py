@@ -1,5 +1,8 @@
 """`mmcd-data`: generate, show, ingest, split, verify, info. Thin: each command parses its
-arguments into its module's frozen config and calls that module's `run(cfg)`."""
+arguments into its module's frozen config and calls that module's `run(cfg)`.
+
+Commands import their library module when they run, not here, so `--help` and a bad option do
+not wait for Open3D or matplotlib to load; the edges still point down (docs/architecture.md §2)."""
 
 import typer
 

@@ -22,7 +22,7 @@ def generate(
     background: int = typer.Option(30, "--background", help="Background vehicles per trial"),
     image_size: str = typer.Option("224x168", "--image-size", help="Camera WIDTHxHEIGHT"),
     lidar_channels: int = typer.Option(32, "--lidar-channels"),
-    lidar_azimuths: int = typer.Option(256, "--lidar-azimuths", help="Rays per channel (DESIGN §5: 1024)"),
+    lidar_azimuths: int = typer.Option(256, "--lidar-azimuths", help="Rays per channel (1024, the design's, takes ≈ 4× the disk)"),
     lidar_range: float = typer.Option(100.0, "--lidar-range", help="Maximum range, m"),
     accident_share: float = typer.Option(0.5, "--accident-share", help="Share of accident-prone trials"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),

@@ -1,5 +1,6 @@
 """`mmcd-model`: fit (teacher or KD student), eval, reproduce. Thin: arguments → frozen config →
-the module's `run(cfg)`."""
+the module's `run(cfg)`. Each command imports its library module when it runs, so `--help` does
+not wait for torch to load (docs/architecture.md §2)."""
 
 import typer
 

@@ -1,6 +1,6 @@
 """The MCAP writer of our trial profile: the byte layout of `mcap.writer.Writer` (chunked, zstd,
 CRCs, message/chunk/metadata indexes, repeated schemas and channels, statistics, summary offsets)
-with two changes that make a trial cheap to write (issue 3, Performance):
+with two changes that make a trial cheap to write (ingest throughput, BENCHMARKS.md):
 
 - messages are packed into the chunk with one `struct.pack` each instead of mcap's per-field
   `RecordBuilder` calls (the record layout is the MCAP spec's, the same bytes:
@@ -14,7 +14,7 @@ with two changes that make a trial cheap to write (issue 3, Performance):
   synchronisation left unchanged reproduces every chunk, and the file is the source's own bytes.
 
 Chunks close before their uncompressed content would pass `schema.MCAP_CHUNK_SIZE` (a single
-larger message gets a chunk of its own), as DESIGN §3 asks.
+larger message gets a chunk of its own), as docs/data-contract.md §2.1 asks.
 """
 
 from __future__ import annotations
