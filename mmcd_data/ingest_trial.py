@@ -23,6 +23,7 @@ from mmcd_data.mcap_io import read_recording, write_trial
 from mmcd_data.mcap_writer import SourceChunks
 from mmcd_data.samples import trial_samples
 from mmcd_data.shards import EncodedSample, encode_sample
+from mmcd_data.sources.paths import files_under, regular_file
 from mmcd_data.sync import SyncConfig, synchronise
 from mmcd_data.trial import Trial
 from mmcd_data.validate import validate_recording
@@ -73,13 +74,16 @@ class Fresh:
         Path(self.blob).unlink(missing_ok=True)
 
 
-def fingerprint(path: str | os.PathLike) -> str:
-    """sha256 over a source's content (a folder: every file's relative path and bytes, sorted)."""
+def fingerprint(path: str | os.PathLike, source_root: str | os.PathLike | None = None) -> str:
+    """sha256 over a source's content (a folder: every file's relative path and bytes, sorted).
+    Every file passes the path rule first (sources/paths.py): a symlink out of `source_root` or a
+    FIFO refuses the source here, before anything of it is opened."""
     root, h = Path(path), hashlib.sha256()
-    files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
+    top = source_root if source_root is not None else path
+    files = [root] if not root.is_dir() else files_under(root, top)
     for p in files:
         h.update(p.relative_to(root).as_posix().encode() + b"\0" if p != root else b"\0")
-        with open(p, "rb") as f:
+        with open(regular_file(p, top), "rb") as f:
             for chunk in iter(lambda: f.read(1 << 20), b""):
                 h.update(chunk)
     return h.hexdigest()
@@ -93,7 +97,7 @@ def ingest_source(job: Job) -> Outcome:
     out = Outcome(job.index, str(job.item.path))
     stage = "fingerprint"
     try:
-        out.fingerprint = fingerprint(job.item.path)
+        out.fingerprint = fingerprint(job.item.path, job.item.source_root)
         if out.fingerprint in job.known:
             out.trial_id = job.known[out.fingerprint]
             return out

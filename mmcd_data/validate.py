@@ -1,19 +1,38 @@
-"""Checks on a `Recording` before it is synchronised (DESIGN §7).
+"""Checks on a `Recording` before it is synchronised (DESIGN §7), and the one numeric
+validator every source adapter uses while it reads (so a reason names the file and frame).
 
 Each check raises `DataError(path, problem)` with a one-line problem naming the stream and
 message at fault; ingest turns it into a quarantine entry and goes on with the other trials.
+`validate_recording` is the last gate for every adapter: every numeric field that reaches the
+dataset (action, speed, pose, sensor mounts, intrinsics, points) must be finite and in range.
+Nothing is repaired here; the only tolerated repair is a quaternion a little off unit norm
+(`unit_quaternion`), which the adapter records as a note on the recording (the card counts them).
 """
 
 from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Mapping
+from typing import Any
 
 import cv2
 import numpy as np
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError
-from mmcd_data.trial import Recording, Stamped
+from mmcd_data.trial import CameraIntrinsics, Recording, Stamped
 
 JPEG_SOI, JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+# Ranges of the action fields (CARLA's VehicleControl: brake and throttle 0…1, steer −1…1); speed
+# is bounded by what a road vehicle reaches (100 m/s = 360 km/h), so a unit mix-up is caught.
+MAX_SPEED_MS = 100.0
+ACTION_RANGES = {"brake_raw": (0.0, 1.0), "throttle": (0.0, 1.0), "steer": (-1.0, 1.0),
+                 "speed": (-MAX_SPEED_MS, MAX_SPEED_MS)}
+ROTATION_TOL = 1e-6  # |R Rᵀ − I| and |det R − 1| of a pose or mount
+QUATERNION_UNIT_TOL = 1e-6  # |‖q‖ − 1| within this is float rounding: taken as unit
+QUATERNION_NORMALISE_TOL = 1e-3  # within this it is normalised and noted; beyond, refused
 
 
 def validate_recording(rec: Recording) -> None:
@@ -25,13 +44,115 @@ def validate_recording(rec: Recording) -> None:
     check_reference_unique(rec)
     for agent, stream in rec.lidar.items():
         for i, s in enumerate(stream):
-            check_points(rec.path, f"{schema.topic(schema.TOPIC_LIDAR, agent)} message {i}", s.value)
+            check_points(rec.path, f"{schema.topic(schema.TOPIC_LIDAR, agent)} message {i} (t={s.t_ns} ns)", s.value)
     for agent, stream in rec.images.items():
         size = (rec.cameras[agent].width, rec.cameras[agent].height) if agent in rec.cameras else None
         for i, s in enumerate(stream):
-            check_jpeg(rec.path, f"{schema.topic(schema.TOPIC_CAMERA, agent)} message {i}", s.value, size)
+            check_jpeg(rec.path, f"{schema.topic(schema.TOPIC_CAMERA, agent)} message {i} (t={s.t_ns} ns)", s.value, size)
     for agent, stream in rec.poses.items():
         check_poses(rec.path, agent, [s.value for s in stream])
+    check_numbers(rec)
+
+
+def check_numbers(rec: Recording) -> None:
+    """Actions, speeds, mounts and intrinsics: finite and in range (points and poses above)."""
+    for i, s in enumerate(rec.actions):
+        check_action(rec.path, f"ego action message {i} (t={s.t_ns} ns)", s.value)
+    for agent, stream in rec.speeds.items():
+        for i, s in enumerate(stream):
+            check_scalar(rec.path, f"speed of {agent} message {i} (t={s.t_ns} ns)", s.value, -MAX_SPEED_MS, MAX_SPEED_MS)
+    for kind, mounts in (("LiDAR", rec.lidar_mounts), ("camera", rec.camera_mounts)):
+        for agent, m in mounts.items():
+            check_pose(rec.path, f"{kind} mount of {agent}", m)
+    for agent, cam in rec.cameras.items():
+        check_intrinsics(rec.path, f"camera calibration of {agent}", cam)
+
+
+def check_scalar(path: str, where: str, value: object, lo: float | None = None, hi: float | None = None) -> float:
+    """A finite number within [lo, hi]; returns it as float."""
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise DataError(path, f"{where}: {value!r} is not a number") from None
+    if not math.isfinite(x):
+        raise DataError(path, f"{where}: {x} is not finite")
+    if (lo is not None and x < lo) or (hi is not None and x > hi):
+        raise DataError(path, f"{where}: {x} is outside [{lo}, {hi}]")
+    return x
+
+
+def check_action(path: str, where: str, action: object) -> None:
+    """brake 0/1; brake_raw, throttle, steer, speed (those present) finite and in range."""
+    if not isinstance(action, Mapping) or "brake" not in action:
+        raise DataError(path, f"{where}: has no brake value")
+    if action["brake"] is None or float(check_scalar(path, f"{where}: brake", action["brake"])) not in (0.0, 1.0):
+        raise DataError(path, f"{where}: brake {action['brake']!r} is not 0 or 1")
+    for key, (lo, hi) in ACTION_RANGES.items():
+        if key in action:
+            check_scalar(path, f"{where}: {key}", action[key], lo, hi)
+
+
+def check_intrinsics(path: str, where: str, cam: CameraIntrinsics) -> None:
+    for name in ("width", "height", "fx", "fy"):
+        check_scalar(path, f"{where}: {name}", getattr(cam, name), 1e-9)
+    for name in ("cx", "cy"):
+        check_scalar(path, f"{where}: {name}", getattr(cam, name))
+
+
+def unit_quaternion(quat: Any) -> tuple[np.ndarray, float]:
+    """(x, y, z, w) → (unit quaternion, how far its norm was from 1). Raises ValueError when a
+    component is not finite or the norm is off by more than QUATERNION_NORMALISE_TOL: such a
+    quaternion is not a rotation with rounding error but a wrong one."""
+    q = np.asarray(quat, dtype=np.float64)
+    if q.shape != (4,) or not np.isfinite(q).all():
+        raise ValueError(f"quaternion {tuple(q.tolist())} is not four finite numbers")
+    norm = float(np.linalg.norm(q))
+    off = abs(norm - 1.0)
+    if off > QUATERNION_NORMALISE_TOL:
+        raise ValueError(f"quaternion {tuple(round(v, 6) for v in q.tolist())} has norm {norm:.6g}, "
+                         f"not 1 (more than {QUATERNION_NORMALISE_TOL} off): not a rotation")
+    return q / norm, (off if off > QUATERNION_UNIT_TOL else 0.0)
+
+
+def normalised_note(count: int, worst: float) -> str:
+    return (f"{count} quaternion(s) off unit norm by up to {worst:.1e} were normalised "
+            f"(tolerance {QUATERNION_NORMALISE_TOL})")
+
+
+class DecoderNoise:
+    """What a C decoder (libpng, libjpeg inside OpenCV) prints on stderr, captured at the file
+    descriptor so it lands in the reason instead of on the terminal. One temporary file per
+    process, reused."""
+
+    _sink: int | None = None
+
+    def __enter__(self) -> "DecoderNoise":
+        if DecoderNoise._sink is None:
+            fd, name = tempfile.mkstemp(prefix="mmcd-decoder-noise-")
+            os.unlink(name)
+            DecoderNoise._sink = fd
+        os.ftruncate(self._sink, 0)
+        os.lseek(self._sink, 0, os.SEEK_SET)
+        self._saved = os.dup(2)
+        os.dup2(self._sink, 2)
+        self.text = ""
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        os.dup2(self._saved, 2)
+        os.close(self._saved)
+        size = os.fstat(self._sink).st_size
+        if size:
+            os.lseek(self._sink, 0, os.SEEK_SET)
+            raw = os.read(self._sink, min(size, 4096)).decode("utf-8", "replace")
+            self.text = "; ".join(line.strip() for line in raw.splitlines() if line.strip())
+
+
+def decode_image(data: bytes, flags: int = cv2.IMREAD_COLOR) -> tuple[np.ndarray | None, str]:
+    """cv2.imdecode with the decoder's stderr captured: (image or None, what it printed)."""
+    with DecoderNoise() as noise:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    return img, noise.text
 
 
 def check_info(rec: Recording) -> None:
@@ -49,11 +170,6 @@ def check_ego(rec: Recording) -> None:
     ) if not ok]
     if missing:
         raise DataError(rec.path, f"missing ego stream: {', '.join(missing)}")
-    for i, s in enumerate(rec.actions):
-        if not isinstance(s.value, dict) or "brake" not in s.value:
-            raise DataError(rec.path, f"ego action message {i} has no brake value")
-        if not np.isfinite(float(s.value.get("brake_raw", s.value["brake"]))):
-            raise DataError(rec.path, f"ego action message {i} has a non-finite brake value")
 
 
 def check_agents(rec: Recording) -> None:
@@ -111,9 +227,9 @@ def check_jpeg(path: str, where: str, data: object, size: tuple[int, int] | None
     data = bytes(data)
     if not data.startswith(JPEG_SOI) or not data.rstrip(b"\x00").endswith(JPEG_EOI):
         raise DataError(path, f"{where}: corrupt JPEG (missing start or end marker)")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_COLOR_8)
-    if img is None:
-        raise DataError(path, f"{where}: corrupt JPEG (does not decode)")
+    img, noise = decode_image(data, cv2.IMREAD_REDUCED_COLOR_8)
+    if img is None or "Corrupt JPEG" in noise:  # libjpeg warns, then fills the damage with grey
+        raise DataError(path, f"{where}: corrupt JPEG ({noise or 'does not decode'})")
     if size is not None:
         expected = (-(-size[1] // 8), -(-size[0] // 8))
         if img.shape[:2] != expected:
@@ -124,7 +240,8 @@ def check_poses(path: str, agent: str, poses: list[object]) -> None:
     """All of an agent's poses in one array pass; on a failure the per-pose check names the first."""
     try:
         arr = np.asarray(poses, dtype=np.float64)
-        if arr.shape[1:] == (4, 4) and np.isfinite(arr).all() and np.allclose(arr[:, 3], (0, 0, 0, 1)):
+        if arr.shape[1:] == (4, 4) and np.isfinite(arr).all() and np.allclose(arr[:, 3], (0, 0, 0, 1)) \
+                and _proper_rotations(arr[:, :3, :3]):
             return
     except (ValueError, TypeError):
         pass  # ragged or not numbers: the per-pose check says which
@@ -138,3 +255,12 @@ def check_pose(path: str, where: str, pose: object) -> None:
         raise DataError(path, f"{where}: not a finite 4x4 transform")
     if not np.allclose(arr[3], (0, 0, 0, 1)):
         raise DataError(path, f"{where}: last row is not (0, 0, 0, 1)")
+    if not _proper_rotations(arr[None, :3, :3]):
+        raise DataError(path, f"{where}: rotation part is not a rotation (not orthonormal with det 1)")
+
+
+def _proper_rotations(r: np.ndarray) -> bool:
+    """Every (3, 3) of `r` orthonormal with determinant 1, within ROTATION_TOL."""
+    gram = r @ np.swapaxes(r, 1, 2)
+    return bool(np.abs(gram - np.eye(3)).max(initial=0.0) <= ROTATION_TOL
+                and np.abs(np.linalg.det(r) - 1.0).max(initial=0.0) <= ROTATION_TOL)

@@ -6,7 +6,7 @@
 Formats: "mcap" (our trial profile, mcap_io.read_recording), "rosbag2" (a rosbag2 directory or a
 bare ROS 2 .mcap as carla-ros-bridge writes it, sources/ros2.py), "coopernaut" (COOPERNAUT /
 AutoCast episode folders, sources/coopernaut.py). Every problem with the data is a
-`DataError(path, problem)`.
+`DataError(path, problem)`. No adapter reads outside the path it was given (sources/paths.py).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from __future__ import annotations
 from mmcd_data.sources.discover import discover
 from mmcd_data.sources.options import (FORMAT_COOPERNAUT, FORMAT_MCAP, FORMAT_ROSBAG2, FORMATS, SourceItem,
                                        SourceOptions)
+from mmcd_data.sources.paths import regular_file
 from mmcd_data.trial import Recording
 
 
@@ -24,6 +25,7 @@ def load(item: SourceItem, options: SourceOptions) -> Recording:
     from mmcd_data.sources.ros2 import load_ros2
 
     if item.fmt == FORMAT_MCAP:
+        regular_file(item.path, item.source_root)  # the path rule: sources/paths.py
         return read_recording(item.path)
     if item.fmt == FORMAT_ROSBAG2:
         return load_ros2(item, options)

@@ -20,10 +20,15 @@ carry no intensity: it is recorded as 0 (the dataset card says so). Time: AutoCa
 synchronously at `Utils.CarlaFPS` = 20 Hz and names files by frame number, so
 t = frame / 20 Hz. Scenario from the `AutoCast_N` folder: 6 overtaking, 8 left_turn,
 10 red_light (COOPERNAUT README, "Scene number").
+
+Every file is read through the path rule of sources/paths.py (nothing outside the source root,
+no FIFO) and every number through the shared validator (mmcd_data/validate.py) as it is read, so
+a reason names the file of the frame at fault: `…/260_LIDAR/00104.npy: truncated .npy …`.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import re
 from pathlib import Path
@@ -36,22 +41,30 @@ from mmcd_data.errors import DataError
 from mmcd_data.sources import handedness
 from mmcd_data.sources.naming import UNKNOWN_SCENARIO, measured_rate_hz, trial_id_for
 from mmcd_data.sources.options import SourceItem, SourceOptions
+from mmcd_data.sources.paths import folder_inside, read_bytes
 from mmcd_data.sources.ros2_decode import encode_jpeg
 from mmcd_data.trial import CameraIntrinsics, Recording, Stamped, TrialInfo
+from mmcd_data.validate import check_action, check_points, check_pose, check_scalar, decode_image
 
 AUTOCAST_SCENARIOS = {6: "overtaking", 8: "left_turn", 10: "red_light"}
 AUTOCAST_DIR_RE = re.compile(r"^AutoCast_(\d+)")
+SENSOR_DIR_RE = re.compile(r"^(\d+)_(LIDAR|RGB)$")  # an actor's sensor folder
 CARLA_FPS = 20.0
 LIDAR_ROOF_TOP_M = 0.5
 LIDAR_YAW_CORRECTION_DEG = 90.0
 CAMERA_HEIGHT_M = 50.0  # Utils.LidarRange: the BEV camera sits this far above the car
 CAMERA_FOV_DEG = 90.0
 MEASUREMENTS = "measurements"
+NPY_MAGIC = b"\x93NUMPY"
 _OPTICAL_TO_BODY = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
 
 
 def is_episode(path: Path) -> bool:
-    return (path / MEASUREMENTS).is_dir() and any((path / MEASUREMENTS).glob("*.json"))
+    """Looks like an episode (usable or not): a measurements/ folder or an actor's sensor folder.
+    Only names and stat: nothing is listed or opened outside the folder."""
+    if (path / MEASUREMENTS).is_dir():
+        return True
+    return path.is_dir() and any(SENSOR_DIR_RE.match(d.name) and d.is_dir() for d in path.iterdir())
 
 
 def scenario_of(path: Path, options: SourceOptions) -> tuple[str, list[str]]:
@@ -64,59 +77,94 @@ def scenario_of(path: Path, options: SourceOptions) -> tuple[str, list[str]]:
     return options.scenario or UNKNOWN_SCENARIO, list(parts[-2:])
 
 
-def load_npy(path: Path) -> np.ndarray:
-    """A LiDAR .npy: plain numeric (N, 3|4) array, never unpickled."""
+def _npy_header(path: Path, data: bytes) -> tuple[tuple[int, ...], np.dtype, int]:
+    """(shape, dtype, header bytes) of a .npy, with the real cause when it is not one."""
+    if data[:1] == b"\x80":  # pickle protocol ≥ 2 opcode PROTO
+        raise DataError(path, "a Python pickle, not a .npy array: refused to unpickle")
+    if not data.startswith(NPY_MAGIC):
+        raise DataError(path, f"not a .npy array: no NumPy header (starts with {data[:12]!r})")
+    f = io.BytesIO(data)
     try:
-        arr = np.load(path, allow_pickle=False)
-    except ValueError as e:  # numpy's refusal of pickled content
-        raise DataError(path, f"not a plain .npy array, refused to unpickle ({e})") from None
-    except OSError as e:
-        raise DataError(path, f"cannot read .npy ({e})") from None
-    if not isinstance(arr, np.ndarray) or arr.ndim != 2 or arr.shape[1] not in (3, 4) or arr.dtype.kind != "f":
-        raise DataError(path, f"expected a float (N, 3) or (N, 4) point array, got {getattr(arr, 'shape', '?')} "
-                              f"{getattr(arr, 'dtype', type(arr).__name__)}")
-    return arr
+        major, _ = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read(f)
+    except ValueError as e:
+        raise DataError(path, f"not a .npy array: bad header ({e})") from None
+    return shape, dtype, f.tell()
 
 
-def lidar_points(path: Path) -> np.ndarray:
+def load_npy(path: Path, root: str | Path) -> np.ndarray:
+    """A LiDAR .npy: plain numeric (N, 3|4) float array, never unpickled; the reason names the
+    real cause (empty, truncated, not an array, pickled, wrong shape, wrong dtype)."""
+    data = read_bytes(path, root)
+    shape, dtype, start = _npy_header(path, data)
+    if dtype.hasobject:
+        raise DataError(path, "holds Python objects (dtype object, stored pickled): refused to unpickle")
+    expected, held = int(np.prod(shape)) * dtype.itemsize, len(data) - start
+    if held < expected:
+        raise DataError(path, f"truncated .npy: its header says {shape} {dtype} ({expected} bytes), "
+                              f"the file holds {held}")
+    if len(shape) != 2 or shape[1] not in (3, 4):
+        raise DataError(path, f"wrong shape {shape}: expected (N, 3) or (N, 4) points")
+    if dtype.kind != "f":
+        raise DataError(path, f"wrong dtype {dtype}: expected float32 or float64 points")
+    return np.load(io.BytesIO(data), allow_pickle=False)
+
+
+def lidar_points(path: Path, root: str | Path) -> np.ndarray:
     """AutoCast .npy → (N, 4) float32 x, y, z, intensity in our right-handed LiDAR frame."""
-    arr = load_npy(path)
+    arr = load_npy(path, root)
     pts = np.zeros((len(arr), 4), dtype=schema.LIDAR_DTYPE)
     pts[:, :3] = arr[:, :3]
     if arr.shape[1] == 4:
         pts[:, 3] = arr[:, 3]
+    check_points(str(path), "points", pts)  # float64 beyond float32's range is infinite here
     pts[:, 2] = -pts[:, 2]  # undo AutoCast's stored z negation
     return handedness.points_to_right_handed(pts)
 
 
-def png_to_jpeg(path: Path) -> bytes:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+def png_to_jpeg(path: Path, root: str | Path, size: tuple[int, int] | None) -> bytes:
+    """A PNG → JPEG; `size` (w, h): what the episode's first image was (the calibration)."""
+    img, noise = decode_image(read_bytes(path, root))
     if img is None:
-        raise DataError(path, "not a readable PNG image")
+        raise DataError(path, f"not a readable PNG image ({noise or 'OpenCV cannot decode it'})")
+    if size is not None and (img.shape[1], img.shape[0]) != size:
+        raise DataError(path, f"image is {img.shape[1]}x{img.shape[0]}, the episode's first is {size[0]}x{size[1]}")
     return encode_jpeg(img)
 
 
-def _read_json(path: Path) -> dict:
+def _read_json(path: Path, root: str | Path) -> dict:
     try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as e:
+        m = json.loads(read_bytes(path, root))
+    except (UnicodeDecodeError, ValueError) as e:
         raise DataError(path, f"not a readable measurements JSON ({e})") from None
+    if not isinstance(m, dict):
+        raise DataError(path, f"measurements JSON is a {type(m).__name__}, not an object")
+    return m
 
 
-def _sensor_dirs(episode: Path, sensor: str) -> dict[str, Path]:
-    """actor id → its `<id>_<sensor>` folder."""
-    return {d.name.split("_", 1)[0]: d for d in episode.iterdir()
-            if d.is_dir() and d.name.split("_", 1)[-1] == sensor and d.name.split("_", 1)[0].isdigit()}
+def _sensor_dirs(episode: Path, sensor: str, root: str | Path) -> dict[str, Path]:
+    """actor id → its `<id>_<sensor>` folder (each checked against the source root)."""
+    dirs = {}
+    for d in sorted(episode.iterdir()):
+        m = SENSOR_DIR_RE.match(d.name)
+        if m and m.group(2) == sensor and d.is_dir():
+            folder_inside(d, root)
+            dirs[m.group(1)] = d
+    return dirs
 
 
-def _transform_pose(transform: dict) -> np.ndarray:
-    return handedness.carla_transform_to_pose(
-        float(transform["x"]), float(transform["y"]), float(transform["z"]), float(transform.get("roll", 0.0)),
-        float(transform.get("pitch", 0.0)), float(transform["yaw"]))
+def _transform_pose(path: Path, where: str, transform: dict) -> np.ndarray:
+    values = {k: check_scalar(str(path), f"{where} {k}", transform.get(k, 0.0 if k in ("roll", "pitch") else None))
+              for k in ("x", "y", "z", "roll", "pitch", "yaw")}
+    pose = handedness.carla_transform_to_pose(*values.values())
+    check_pose(str(path), where, pose)
+    return pose
 
 
-def _lidar_mount(actor: dict) -> np.ndarray:
-    height = 2 * abs(float(actor["bounding_box"]["extent_z"])) + LIDAR_ROOF_TOP_M
+def _lidar_mount(path: Path, actor_id: str, actor: dict) -> np.ndarray:
+    extent = check_scalar(str(path), f"other_actors.{actor_id}.bounding_box.extent_z", actor["bounding_box"]["extent_z"])
+    height = 2 * abs(extent) + LIDAR_ROOF_TOP_M
     return handedness.carla_transform_to_pose(0.0, 0.0, height, 0.0, 0.0, LIDAR_YAW_CORRECTION_DEG)
 
 
@@ -125,60 +173,87 @@ def _camera_mount() -> np.ndarray:
     return body @ _OPTICAL_TO_BODY
 
 
-def _add_frame(rec: Recording, m: dict, t: int, agents: dict[str, str], lidar_dirs: dict[str, Path],
-               rgb: Path | None, stem: str, threshold: float) -> None:
-    ego_id = str(m["ego_vehicle_id"])
-    if agents.get(ego_id) != schema.EGO:
-        raise ValueError(f"ego_vehicle_id {ego_id} differs from the episode's first frame")
-    actors = {str(k): v for k, v in m["other_actors"].items()}
-    for actor_id, agent in agents.items():
-        actor = actors.get(actor_id)
-        if agent == schema.EGO:
-            rec.poses.setdefault(agent, []).append(Stamped(t, _transform_pose(m["ego_vehicle_transform"])))
-            speed = float(actor["velocity"]) if actor else float(m.get("ego_vehicle_can_speed", 0.0))
-            rec.speeds.setdefault(agent, []).append(Stamped(t, speed))
-        elif actor is not None:
-            rec.poses.setdefault(agent, []).append(Stamped(t, _transform_pose(actor["transform"])))
-            rec.speeds.setdefault(agent, []).append(Stamped(t, float(actor["velocity"])))
-        if actor is not None and agent not in rec.lidar_mounts:
-            rec.lidar_mounts[agent] = _lidar_mount(actor)
-        npy = lidar_dirs[actor_id] / f"{stem}.npy"
-        if npy.exists():
-            rec.lidar.setdefault(agent, []).append(Stamped(t, lidar_points(npy)))
-    if rgb is not None and (rgb / f"{stem}.png").exists():
-        rec.images.setdefault(schema.EGO, []).append(Stamped(t, png_to_jpeg(rgb / f"{stem}.png")))
-    raw = float(m["brake"])
-    ego_speed = rec.speeds[schema.EGO][-1].value
-    rec.actions.append(Stamped(t, {"brake": int(raw >= threshold), "brake_raw": raw, "throttle": float(m["throttle"]),
-                                   "steer": float(m["steer"]), "speed": ego_speed}))
+class _Episode:
+    """One episode being read: its folders, agents and the recording they fill."""
+
+    def __init__(self, episode: Path, root: str, ego_id: str, rec: Recording, threshold: float):
+        self.episode, self.root, self.rec, self.threshold = episode, root, rec, threshold
+        self.lidar_dirs = _sensor_dirs(episode, "LIDAR", root)
+        if ego_id not in self.lidar_dirs:
+            raise DataError(episode, f"no {ego_id}_LIDAR folder for the ego (actor {ego_id}); LiDAR folders: "
+                                     f"{', '.join(sorted(d.name for d in self.lidar_dirs.values())) or 'none'}")
+        others = sorted((a for a in self.lidar_dirs if a != ego_id), key=int)
+        self.agents = {ego_id: schema.EGO, **{a: f"cav{i}" for i, a in enumerate(others, start=1) if i <= 9}}
+        self.rgb = _sensor_dirs(episode, "RGB", root).get(ego_id)
+        self.image_size: tuple[int, int] | None = None
+
+    def add_frame(self, path: Path, m: dict, t: int) -> None:
+        rec, where = self.rec, str(path)
+        ego_id = str(m["ego_vehicle_id"])
+        if self.agents.get(ego_id) != schema.EGO:
+            raise ValueError(f"ego_vehicle_id {ego_id} differs from the episode's first frame")
+        actors = {str(k): v for k, v in m["other_actors"].items()}
+        for actor_id, agent in self.agents.items():
+            actor = actors.get(actor_id)
+            if agent == schema.EGO:
+                rec.poses.setdefault(agent, []).append(Stamped(t, _transform_pose(path, "ego_vehicle_transform",
+                                                                                  m["ego_vehicle_transform"])))
+                speed = actor["velocity"] if actor else m.get("ego_vehicle_can_speed", 0.0)
+            elif actor is not None:
+                rec.poses.setdefault(agent, []).append(Stamped(t, _transform_pose(
+                    path, f"other_actors.{actor_id}.transform", actor["transform"])))
+                speed = actor["velocity"]
+            if agent == schema.EGO or actor is not None:
+                rec.speeds.setdefault(agent, []).append(Stamped(t, check_scalar(where, f"speed of actor {actor_id}", speed)))
+            if actor is not None and agent not in rec.lidar_mounts:
+                rec.lidar_mounts[agent] = _lidar_mount(path, actor_id, actor)
+            npy = self.lidar_dirs[actor_id] / f"{path.stem}.npy"
+            if npy.exists() or npy.is_symlink():
+                rec.lidar.setdefault(agent, []).append(Stamped(t, lidar_points(npy, self.root)))
+        png = self.rgb / f"{path.stem}.png" if self.rgb is not None else None
+        if png is not None and (png.exists() or png.is_symlink()):
+            rec.images.setdefault(schema.EGO, []).append(Stamped(t, png_to_jpeg(png, self.root, self.image_size)))
+            if self.image_size is None:
+                img = cv2.imdecode(np.frombuffer(rec.images[schema.EGO][0].value, np.uint8), cv2.IMREAD_COLOR)
+                self.image_size = (img.shape[1], img.shape[0])
+        raw = float(m["brake"])
+        action = {"brake": int(raw >= self.threshold) if np.isfinite(raw) else 0, "brake_raw": raw,
+                  "throttle": m["throttle"], "steer": m["steer"], "speed": rec.speeds[schema.EGO][-1].value}
+        check_action(where, "action", action)
+        action["throttle"], action["steer"] = float(action["throttle"]), float(action["steer"])
+        rec.actions.append(Stamped(t, action))
+
+
+def _frame_files(episode: Path, root: str) -> list[Path]:
+    folder = episode / MEASUREMENTS
+    if not folder.is_dir():
+        raise DataError(episode, f"no {MEASUREMENTS}/ folder: sensor folders without measurements cannot make frames")
+    folder_inside(folder, root)
+    files = sorted(folder.glob("*.json"), key=lambda p: int(p.stem) if p.stem.isdigit() else -1)
+    if not files:
+        raise DataError(folder, "empty: no <frame>.json files, so the episode has no frames")
+    if not files[0].stem.isdigit():
+        raise DataError(files[0], "measurements file name is not a frame number")
+    return files
 
 
 def load_coopernaut(item: SourceItem, options: SourceOptions) -> Recording:
-    episode = Path(item.path)
-    files = sorted((episode / MEASUREMENTS).glob("*.json"), key=lambda p: int(p.stem) if p.stem.isdigit() else -1)
-    if not files or not files[0].stem.isdigit():
-        raise DataError(episode, "no measurements/<frame>.json files")
-    first = _read_json(files[0])
-    ego_id = str(first.get("ego_vehicle_id", ""))
-    lidar_dirs = _sensor_dirs(episode, "LIDAR")
-    if ego_id not in lidar_dirs:
-        raise DataError(episode, f"no {ego_id}_LIDAR folder for the ego (actor {ego_id}); "
-                                 f"LiDAR folders: {', '.join(sorted(d.name for d in lidar_dirs.values())) or 'none'}")
-    others = sorted((a for a in lidar_dirs if a != ego_id), key=int)
-    agents = {ego_id: schema.EGO, **{a: f"cav{i}" for i, a in enumerate(others, start=1) if i <= 9}}
-    rgb = _sensor_dirs(episode, "RGB").get(ego_id)
+    episode, root = Path(item.path), item.source_root
+    folder_inside(episode, root)
+    files = _frame_files(episode, root)
+    first = _read_json(files[0], root)
     scenario, parts = scenario_of(episode, options)
     info = TrialInfo(scenario, trial_id_for(scenario, *parts), None, "coopernaut", str(episode))
     rec = Recording(info=info, path=str(episode))
+    ep = _Episode(episode, root, str(first.get("ego_vehicle_id", "")), rec, options.brake_threshold)
     for path in files:
-        m = _read_json(path)
+        m = _read_json(path, root)
         try:
-            _add_frame(rec, m, int(round(int(path.stem) * 1e9 / CARLA_FPS)), agents, lidar_dirs, rgb, path.stem,
-                       options.brake_threshold)
+            ep.add_frame(path, m, int(round(int(path.stem) * 1e9 / CARLA_FPS)))
         except (KeyError, TypeError, ValueError) as e:
             raise DataError(path, f"measurements lack a field we read: {e}") from None
-    if rgb is not None and schema.EGO in rec.images:
-        h, w = cv2.imdecode(np.frombuffer(rec.images[schema.EGO][0].value, np.uint8), cv2.IMREAD_COLOR).shape[:2]
+    if ep.image_size is not None:
+        w, h = ep.image_size
         f = float(w / (2 * np.tan(np.radians(CAMERA_FOV_DEG) / 2)))
         rec.cameras[schema.EGO] = CameraIntrinsics(w, h, f, f, w / 2, h / 2)
         rec.camera_mounts[schema.EGO] = _camera_mount()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from mmcd_data import schema
 
@@ -28,3 +28,10 @@ class SourceOptions:
 class SourceItem:
     path: str  # file or folder of ONE recording / trial
     fmt: str
+    # the path given on the command line that holds it: nothing outside it is read
+    # (sources/paths.py); None: the recording's own path
+    root: str | None = field(default=None, compare=False)
+
+    @property
+    def source_root(self) -> str:
+        return self.root or self.path

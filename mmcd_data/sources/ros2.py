@@ -168,7 +168,7 @@ def _finish_actions(c: _Collector) -> None:
 
 
 def load_ros2(item: SourceItem, options: SourceOptions) -> Recording:
-    files = bag_files(item.path)
+    files = bag_files(item.path, item.source_root)
     types = topic_types(files)
     tmap = load_topic_map(options.topic_map)
     resolved = resolve_topics(types, tmap)

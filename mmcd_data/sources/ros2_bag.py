@@ -19,6 +19,7 @@ from mcap.records import Channel, Message, Schema
 
 from mmcd_data.errors import DataError
 from mmcd_data.mcap_profile import describe_read_error
+from mmcd_data.sources.paths import read_bytes, regular_file
 
 METADATA_FILE = "metadata.yaml"
 ROS2_PROFILE = "ros2"
@@ -33,24 +34,29 @@ class BagMessage:
     file_index: int
 
 
-def bag_files(path: str | os.PathLike) -> list[str]:
-    """The .mcap files of a recording, in the order the bag lists them."""
+def bag_files(path: str | os.PathLike, root: str | os.PathLike | None = None) -> list[str]:
+    """The .mcap files of a recording, in the order the bag lists them; each must be a regular
+    file inside `root` (default: the recording itself), sources/paths.py."""
     path = Path(path)
-    if path.is_file():
+    root = path if root is None else root
+    if not path.is_dir():
+        regular_file(path, root)
         return [str(path)]
     meta_path = path / METADATA_FILE
     try:
-        info = yaml.safe_load(meta_path.read_text())["rosbag2_bagfile_information"]
-    except (OSError, yaml.YAMLError, KeyError, TypeError) as e:
+        info = yaml.safe_load(read_bytes(meta_path, root))["rosbag2_bagfile_information"]
+    except (UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError) as e:
         raise DataError(meta_path, f"not a readable rosbag2 metadata file ({type(e).__name__}: {e})") from None
     storage = info.get("storage_identifier", "")
     if storage != "mcap":
         raise DataError(meta_path, f"rosbag2 storage {storage!r} is not supported (only 'mcap')")
     names = info.get("relative_file_paths") or []
     files = [path / n for n in names]
-    missing = [str(f) for f in files if not f.is_file()]
+    missing = [str(f) for f in files if not f.exists() and not f.is_symlink()]
     if not files or missing:
         raise DataError(meta_path, f"bag lists files that are not there: {', '.join(missing) or 'none listed'}")
+    for f in files:
+        regular_file(f, root)
     return [str(f) for f in files]
 
 
