@@ -9,6 +9,7 @@ import typer
 from cli.errors import one_line_errors
 from mmcd_data import schema
 from mmcd_data.ingest import IngestConfig, run
+from mmcd_data.presence import parse_require
 
 
 def ingest(
@@ -20,6 +21,8 @@ def ingest(
     max_points: int = typer.Option(8192, "--max-points", help="LiDAR budget per scan; 0 keeps every point"),
     comm_range: float = typer.Option(schema.DEFAULT_COMM_RANGE_M, "--comm-range", help="collaborators beyond this many metres from the ego are dropped"),
     brake_threshold: float = typer.Option(schema.DEFAULT_BRAKE_THRESHOLD, "--brake-threshold", help="brake_raw ≥ this → label 1"),
+    require: str = typer.Option("", "--require", help="modalities every trial must have, else it is quarantined: "
+                                "'rgb,lidar' (the ego), 'cav1.lidar', 'all.rgb' (every agent)"),
     samples_per_shard: int = typer.Option(100, "--samples-per-shard", min=1),
     min_shards: int = typer.Option(8, "--min-shards", min=1, help="per scenario, so every rank × worker gets a shard"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
@@ -32,8 +35,9 @@ def ingest(
             sources=tuple(str(p) for p in src), out=str(out), fmt=fmt,
             topic_map=str(topic_map) if topic_map else None, workers=workers,
             max_points=max_points or None, comm_range_m=comm_range, brake_threshold=brake_threshold,
-            samples_per_shard=samples_per_shard, min_shards=min_shards, progress=progress,
+            require=parse_require(require), samples_per_shard=samples_per_shard, min_shards=min_shards, progress=progress,
         )
         report = run(cfg)
         print(f"{out}: {len(report.trials)} trials ({len(report.built)} built, {len(report.skipped)} unchanged), "
-              f"{report.samples} samples in {report.shards} shards, {len(report.quarantine)} quarantine entries")
+              f"{report.samples} samples in {report.shards} shards, {len(report.quarantine)} quarantine entries "
+              f"({sum(q.get('severity') == 'note' for q in report.quarantine)} notes on kept trials)")

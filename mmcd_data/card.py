@@ -43,6 +43,22 @@ def hazard_counts(trial: Trial) -> dict[str, int]:
     return out
 
 
+def notes_summary(entries: list[Mapping[str, Any]]) -> dict[str, str]:
+    """Card lines for what kept trials lack or had repaired (quarantine entries of severity
+    `note`): "ego rgb absent" → "in 2 trials". Nothing when there is nothing to say."""
+    absent: dict[str, set[str]] = defaultdict(set)
+    repaired: dict[str, set[str]] = defaultdict(set)
+    for e in entries:
+        if e.get("severity") != "note":
+            continue
+        if e.get("absent"):
+            agent, _, modality = e["absent"].partition(".")
+            absent[f"{agent} {modality} absent"].add(e.get("trial_id", e["path"]))
+        elif "normalised" in e["problem"]:
+            repaired["quaternions normalised (within tolerance of unit norm)"].add(e.get("trial_id", e["path"]))
+    return {k: f"in {len(v)} trial(s)" for k, v in sorted(absent.items()) + sorted(repaired.items())}
+
+
 def merge_hazard(total: dict[str, int], counts: Mapping[str, int]) -> None:
     for k, v in counts.items():
         total[k] = total.get(k, 0) + v

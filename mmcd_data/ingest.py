@@ -33,10 +33,11 @@ from tqdm import tqdm
 
 from mmcd_data import __version__, schema, sources
 from mmcd_data.atomic import remove_partials, write_json, write_text
-from mmcd_data.card import merge_hazard, write_card
+from mmcd_data.card import merge_hazard, notes_summary, write_card
 from mmcd_data.errors import DataError
 from mmcd_data.ingest_trial import Fresh, Job, Outcome, ingest_source, quarantine_entry, trial_shard_samples
 from mmcd_data.manifest import write_manifest
+from mmcd_data.presence import parse_require
 from mmcd_data.shards import EncodedSample, shard_plan, write_shards
 from mmcd_data.sync import SyncConfig
 
@@ -58,9 +59,13 @@ class IngestConfig:
     comm_range_m: float = schema.DEFAULT_COMM_RANGE_M
     brake_threshold: float = schema.DEFAULT_BRAKE_THRESHOLD
     tolerance_s: float | None = None  # None: half the measured ego frame period
+    require: tuple[str, ...] = ()  # "agent.modality" every trial must have (mmcd_data/presence.py)
     samples_per_shard: int = 100
     min_shards: int = 8  # per scenario: one for each rank × worker of e.g. 2 ranks × 4 loader workers
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "require", parse_require(self.require))
 
     def sync(self) -> SyncConfig:
         return SyncConfig(comm_range_m=self.comm_range_m, tolerance_s=self.tolerance_s,
@@ -81,6 +86,8 @@ def sync_digest(cfg: IngestConfig) -> str:
     """What makes a canonical trial: the sync settings and how the source was read."""
     topic_map = Path(cfg.topic_map).read_bytes().decode("utf-8", "replace") if cfg.topic_map else None
     settings = {"sync": dataclasses.asdict(cfg.sync()), "fmt": cfg.fmt, "topic_map": topic_map}
+    if cfg.require:  # only when given, so datasets made before the option keep their digest
+        settings["require"] = list(cfg.require)
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
 
 
@@ -267,7 +274,7 @@ def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sourc
     existing = read_sidecars(trials_dir)
     check_settings(existing, sync_id, items)
     known = {side["fingerprint"]: tid for tid, side in existing.items() if side["sync"] == sync_id}
-    jobs = [Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir)) for i, item in enumerate(items)]
+    jobs = [Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir), cfg.require) for i, item in enumerate(items)]
     with Workers(cfg.workers, cfg.progress) as workers:
         fresh = claim(workers.map(ingest_source, jobs, "ingest"), existing, trials_dir, sync_id, report, items)
         if not existing:
@@ -300,6 +307,8 @@ def creation(cfg: IngestConfig, report: IngestReport, hazard: dict, plan: dict, 
                             "the expert's decision"),
         "samples per shard": ", ".join(f"{s}: {n}" for s, n in sorted(plan.items())),
         "min shards per scenario": cfg.min_shards,
+        **({"required modalities": ", ".join(cfg.require)} if cfg.require else {}),
+        **notes_summary(report.quarantine),
         "hazard_visibility": hazard,
     }
 

@@ -21,12 +21,15 @@ from mmcd_data.errors import DataError
 from mmcd_data.manifest import sample_row
 from mmcd_data.mcap_io import read_recording, write_trial
 from mmcd_data.mcap_writer import SourceChunks
+from mmcd_data.presence import absence_problem, absent_modalities, check_required
 from mmcd_data.samples import trial_samples
 from mmcd_data.shards import EncodedSample, encode_sample
 from mmcd_data.sources.paths import files_under, regular_file
 from mmcd_data.sync import SyncConfig, synchronise
-from mmcd_data.trial import Trial
+from mmcd_data.trial import Recording, Trial
 from mmcd_data.validate import validate_recording
+
+NOTE = "note"  # severity of an entry for a trial that was kept
 
 
 @dataclass(frozen=True)
@@ -38,6 +41,7 @@ class Job:
     sync_id: str
     known: dict[str, str]  # fingerprint → trial_id of canonical trials made with this sync_id
     trials_dir: str
+    require: tuple[str, ...] = ()  # "agent.modality" a trial must have (mmcd_data/presence.py)
 
 
 @dataclass
@@ -93,6 +97,15 @@ def quarantine_entry(path: str, problem: str, stage: str, **extra: str) -> dict[
     return {"path": str(path), "problem": problem, "stage": stage, **extra}
 
 
+def note_entries(rec: Recording, trial_id: str) -> list[dict[str, str]]:
+    """What a kept trial lacks or had repaired, as quarantine entries of severity `note`
+    (`absent: agent.modality`, or the adapter's own note); the card counts them."""
+    out = [quarantine_entry(rec.path, absence_problem(a, m), "load", trial_id=trial_id, severity=NOTE,
+                            absent=f"{a}.{m}") for a, m in absent_modalities(rec)]
+    out += [quarantine_entry(rec.path, note, "load", trial_id=trial_id, severity=NOTE) for note in rec.notes]
+    return out
+
+
 def ingest_source(job: Job) -> Outcome:
     out = Outcome(job.index, str(job.item.path))
     stage = "fingerprint"
@@ -105,11 +118,13 @@ def ingest_source(job: Job) -> Outcome:
         reuse = SourceChunks() if job.item.fmt == sources.FORMAT_MCAP else None
         rec = read_recording(job.item.path, reuse) if reuse is not None else sources.load(job.item, job.options)
         stage = "validate"
+        check_required(rec, job.require)
         validate_recording(rec)
         stage = "sync"
         problems: list[str] = []
         trial = synchronise(rec, job.sync, problems)
-        out.problems = [quarantine_entry(out.path, p, "sync", trial_id=trial.info.trial_id) for p in problems]
+        out.problems = note_entries(rec, trial.info.trial_id)
+        out.problems += [quarantine_entry(out.path, p, "sync", trial_id=trial.info.trial_id) for p in problems]
         stage = "write"
         staged = Path(job.trials_dir) / f".{trial.info.trial_id}.{job.index}.staged.partial"
         write_trial(trial, staged, reuse)  # an unchanged chunk of our own source is not compressed again

@@ -36,6 +36,7 @@ from mmcd_data.atomic import atomic_path
 from mmcd_data.errors import DataError
 from mmcd_data.mcap_writer import ProfileWriter, SourceChunks
 from mmcd_data.trial import Frame, Recording, Stamped, Trial, TrialInfo
+from mmcd_data.validate import normalised_note
 
 
 # --- writer ----------------------------------------------------------------------------------------
@@ -155,20 +156,23 @@ def read_recording(path: str | os.PathLike, chunks: SourceChunks | None = None) 
     except ValueError as e:
         raise DataError(path, f"bad {schema.METADATA_TRIAL} metadata: {e}") from None
     rec = Recording(info=info, path=path)
+    normalised: list[float] = []
     for msg in messages:
         channel = channels.get(msg.channel_id)
         if channel is None:
             raise DataError(path, f"message on unknown channel id {msg.channel_id}")
         agent, kind = mp.parse_topic(channel.topic)
         try:
-            _add_message(rec, agent, kind, msg.log_time, msg.data, chunks)
+            _add_message(rec, agent, kind, msg.log_time, msg.data, chunks, normalised)
         except (ValueError, KeyError, TypeError, DecodeError) as e:
             raise DataError(path, f"undecodable message on {channel.topic} at t={msg.log_time}: {e}") from None
+    if normalised:
+        rec.notes.append(normalised_note(len(normalised), max(normalised)))
     return rec  # streams in file order, unsorted, so validation can see time going backwards
 
 
 def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int, data: bytes,
-                 chunks: SourceChunks | None) -> None:
+                 chunks: SourceChunks | None, normalised: list[float] | None = None) -> None:
     if kind == mp.CAMERA:
         rec.images.setdefault(agent, []).append(Stamped(t_ns, mp.decode_image(data)))
     elif kind == mp.LIDAR:
@@ -178,7 +182,8 @@ def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int,
     elif kind == mp.STATE:
         rec.speeds.setdefault(agent, []).append(Stamped(t_ns, float(mp.decode_json(data)["speed"])))
     elif kind == mp.TF:
-        _add_transforms(rec, t_ns, mp.decode_transforms(data, chunks.quaternions if chunks is not None else None))
+        _add_transforms(rec, t_ns, mp.decode_transforms(data, chunks.quaternions if chunks is not None else None,
+                                                        normalised))
     elif kind == mp.ACTION:
         rec.actions.append(Stamped(t_ns, _action(mp.decode_json(data))))
     elif kind == mp.HAZARD:

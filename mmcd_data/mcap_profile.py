@@ -33,6 +33,7 @@ from mmcd_data.errors import DataError
 from mmcd_data.mcap_writer import SourceChunks
 from mmcd_data.quaternion import pose_from, remember, split_pose
 from mmcd_data.trial import CameraIntrinsics
+from mmcd_data.validate import unit_quaternion
 
 # A fixed library string (no per-machine or per-run text) keeps files byte-identical.
 LIBRARY = f"mmcd-data/{__version__}"
@@ -185,12 +186,21 @@ def decode_calibration(data: bytes) -> CameraIntrinsics:
     return CameraIntrinsics(int(msg.width), int(msg.height), k[0], k[4], k[2], k[5])
 
 
-def decode_transforms(data: bytes, known: dict[bytes, np.ndarray] | None = None) -> list[tuple[str, str, np.ndarray]]:
-    """(parent, child, pose) of each transform; `known` collects pose bytes → quaternion."""
+def decode_transforms(data: bytes, known: dict[bytes, np.ndarray] | None = None,
+                      normalised: list[float] | None = None) -> list[tuple[str, str, np.ndarray]]:
+    """(parent, child, pose) of each transform; `known` collects pose bytes → quaternion. A
+    quaternion far from unit norm raises ValueError; one a little off is normalised and its offset
+    appended to `normalised` (mmcd_data/validate.py `unit_quaternion`)."""
     out = []
     for tf in FrameTransforms.FromString(data).transforms:
         t, q = tf.translation, tf.rotation
         quat = (q.x, q.y, q.z, q.w)
+        try:
+            off = unit_quaternion(quat)[1]
+        except ValueError as e:
+            raise ValueError(f"transform {tf.parent_frame_id} → {tf.child_frame_id}: {e}") from None
+        if off and normalised is not None:
+            normalised.append(off)
         pose = pose_from((t.x, t.y, t.z), quat)
         if known is not None:
             remember(known, pose, quat)

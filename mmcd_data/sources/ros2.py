@@ -5,7 +5,8 @@ mcap-ros2-support from the schemas in the file; times are `header.stamp` (the si
 bridge stamps in synchronous mode; the MCAP log time when a stamp is zero or `time_source="log"`).
 Poses come from nav_msgs/Odometry, or from /tf (`map`/`world` → `<role>`) when a role has no
 odometry; sensor mounts from /tf or /tf_static (`<role>` → the sensor's header.frame_id; identity
-when the sensor publishes in the vehicle frame itself). The ego action is
+when the sensor publishes in the vehicle frame itself; in the bridge's asynchronous mode, where
+only `map` → sensor is published, the vehicle's pose inverted times that at the same stamp). The ego action is
 CarlaEgoVehicleStatus.control (the control CARLA applied), else CarlaEgoVehicleControl (the
 command); brake = raw ≥ threshold, raw kept as `brake_raw`. With `left_handed = true` the map
 declares CARLA-native frames, converted here (sources/handedness.py). Streams keep the
@@ -34,6 +35,11 @@ from mmcd_data.sources.topic_map import (CAMERA, CAMERA_INFO_TYPE, CONTROL, LIDA
                                          WORLD_FRAMES, ResolvedTopics, TopicMap, load_topic_map,
                                          resolve_topics)
 from mmcd_data.trial import Recording, Stamped, TrialInfo
+from mmcd_data.validate import normalised_note
+
+# A mount composed from world poses differs between stamps by float rounding of the poses only;
+# more than this (metres, or rotation matrix entries) means the sensor moves on the vehicle.
+MOUNT_RIGID_TOL = 1e-4
 
 
 def missing_requirements(resolved: ResolvedTopics) -> list[str]:
@@ -67,6 +73,7 @@ class _Collector:
         self.tf_topics = set(resolved.tf_topics)
         self.transforms: list[tuple[int, str, str, np.ndarray]] = []
         self.sensor_frames: dict[tuple[str, str], str] = {}
+        self.normalised: list[float] = []  # how far each normalised quaternion was off unit norm
         self.status_actions: list[Stamped] = []
         self.control_actions: list[Stamped] = []
         self._decoders: dict[tuple[int, int], Callable[[bytes], Any]] = {}
@@ -91,7 +98,7 @@ class _Collector:
     def add(self, m: BagMessage) -> None:
         msg = self.decode(m)
         if m.topic in self.tf_topics:
-            self.transforms += rd.tf_transforms(msg)
+            self.transforms += rd.tf_transforms(msg, self.normalised)
             return
         if m.topic in self.info_topics:
             self.rec.cameras.setdefault(self.info_topics[m.topic], rd.camera_info(msg))
@@ -106,7 +113,7 @@ class _Collector:
             self.rec.lidar.setdefault(agent, []).append(Stamped(t, rd.pointcloud_to_xyzi(msg)))
             self.sensor_frames.setdefault((agent, LIDAR), msg.header.frame_id.lstrip("/"))
         elif stream == ODOMETRY:
-            pose, speed = rd.odometry(msg)
+            pose, speed = rd.odometry(msg, self.normalised)
             self.rec.poses.setdefault(agent, []).append(Stamped(t, pose))
             self.rec.speeds.setdefault(agent, []).append(Stamped(t, speed))
         elif stream == STATUS and agent == schema.EGO:
@@ -138,11 +145,31 @@ def _mounts_from_tf(c: _Collector, frames: dict[str, str]) -> None:
             targets[stream][agent] = np.eye(4)
             continue
         found = next((T for _, parent, child, T in c.transforms if parent == base and child == sensor_frame), None)
+        if found is None:
+            found = _mount_from_world(c, agent, sensor_frame)
         if found is not None:
             targets[stream][agent] = found
         elif stream == LIDAR:
             raise DataError(c.rec.path, f"{agent} LiDAR frame {sensor_frame!r} has no transform from {base!r} "
+                                        f"(nor from {' or '.join(WORLD_FRAMES)} at a time the vehicle has a pose) "
                                         f"in {', '.join(c.tf_topics) or 'any /tf topic'}: its points cannot be placed")
+
+
+def _mount_from_world(c: _Collector, agent: str, sensor_frame: str) -> np.ndarray | None:
+    """carla-ros-bridge in asynchronous mode publishes a sensor's world pose (`map` → sensor):
+    its mount is the vehicle's pose inverted times the sensor's world pose, at the same stamp.
+    Every such pair must give the same mount (a sensor is rigid on its vehicle)."""
+    poses = {s.t_ns: s.value for s in c.rec.poses.get(agent, [])}
+    mounts = [np.linalg.inv(poses[t]) @ T for t, parent, child, T in c.transforms
+              if parent in WORLD_FRAMES and child == sensor_frame and t in poses]
+    if not mounts:
+        return None
+    spread = max(float(np.abs(m - mounts[0]).max()) for m in mounts)
+    if spread > MOUNT_RIGID_TOL:
+        raise DataError(c.rec.path, f"{agent} sensor frame {sensor_frame!r}: the mount composed from its world pose "
+                                    f"and the vehicle's moves by {spread:.3g} between stamps (more than "
+                                    f"{MOUNT_RIGID_TOL}): not rigid on the vehicle")
+    return mounts[0]
 
 
 def _to_right_handed(rec: Recording) -> None:
@@ -190,6 +217,8 @@ def load_ros2(item: SourceItem, options: SourceOptions) -> Recording:
     _poses_from_tf(c, resolved.frames)
     _mounts_from_tf(c, resolved.frames)
     _finish_actions(c)
+    if c.normalised:
+        rec.notes.append(normalised_note(len(c.normalised), max(c.normalised)))
     if schema.EGO not in rec.poses:
         raise DataError(item.path, f"no ego pose: no odometry for {tmap.ego_role!r} and no "
                                    f"map→{tmap.ego_role} transform in {', '.join(resolved.tf_topics) or '/tf'}")

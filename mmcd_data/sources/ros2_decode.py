@@ -9,6 +9,7 @@ Fields read, per type:
   false the message declares invalid points may be present, and non-finite points are dropped;
 - sensor_msgs/CameraInfo: width, height, k → CameraIntrinsics;
 - nav_msgs/Odometry: pose.pose (position, orientation) → pose; twist.twist.linear → speed;
+  (every position and quaternion through `checked_pose`: finite, quaternion of unit norm);
 - tf2_msgs/TFMessage: transforms[].header.frame_id, child_frame_id, header.stamp, transform;
 - carla_msgs/CarlaEgoVehicleStatus: velocity, control.{brake, throttle, steer};
 - carla_msgs/CarlaEgoVehicleControl: brake, throttle, steer.
@@ -26,6 +27,7 @@ import numpy as np
 from mmcd_data import schema
 from mmcd_data.quaternion import pose_from
 from mmcd_data.trial import CameraIntrinsics
+from mmcd_data.validate import decode_image, unit_quaternion
 
 JPEG_QUALITY = 95
 NS_PER_S = 1_000_000_000
@@ -68,9 +70,9 @@ def compressed_to_jpeg(msg: Any) -> bytes:
         if not data.startswith(b"\xff\xd8"):
             raise ValueError(f"CompressedImage says {msg.format!r} but the data is not JPEG")
         return data
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    img, noise = decode_image(data)
     if img is None:
-        raise ValueError(f"CompressedImage of format {msg.format!r} cannot be decoded")
+        raise ValueError(f"CompressedImage of format {msg.format!r} cannot be decoded ({noise or 'OpenCV returned nothing'})")
     return encode_jpeg(img)
 
 
@@ -111,24 +113,40 @@ def camera_info(msg: Any) -> CameraIntrinsics:
     return CameraIntrinsics(int(msg.width), int(msg.height), float(k[0]), float(k[4]), float(k[2]), float(k[5]))
 
 
-def ros_pose(pose: Any) -> np.ndarray:
+def checked_pose(translation: tuple, quat: tuple, what: str, normalised: list[float]) -> np.ndarray:
+    """A pose from ROS translation + quaternion after the shared checks (mmcd_data/validate.py):
+    a non-finite value or a quaternion far from unit norm raises ValueError naming `what`; one a
+    little off is normalised and its offset appended to `normalised` (the adapter notes it)."""
+    if not np.isfinite(np.asarray(translation, dtype=np.float64)).all():
+        raise ValueError(f"{what}: translation {tuple(translation)} is not finite")
+    try:
+        unit, off = unit_quaternion(quat)
+    except ValueError as e:
+        raise ValueError(f"{what}: {e}") from None
+    if off:
+        normalised.append(off)
+    return pose_from(translation, unit)
+
+
+def ros_pose(pose: Any, what: str, normalised: list[float]) -> np.ndarray:
     p, q = pose.position, pose.orientation
-    return pose_from((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+    return checked_pose((p.x, p.y, p.z), (q.x, q.y, q.z, q.w), what, normalised)
 
 
-def odometry(msg: Any) -> tuple[np.ndarray, float]:
+def odometry(msg: Any, normalised: list[float]) -> tuple[np.ndarray, float]:
     """nav_msgs/Odometry → (pose base → world, speed m/s)."""
     v = msg.twist.twist.linear
-    return ros_pose(msg.pose.pose), float(np.linalg.norm([v.x, v.y, v.z]))
+    return ros_pose(msg.pose.pose, "odometry pose", normalised), float(np.linalg.norm([v.x, v.y, v.z]))
 
 
-def tf_transforms(msg: Any) -> list[tuple[int, str, str, np.ndarray]]:
+def tf_transforms(msg: Any, normalised: list[float]) -> list[tuple[int, str, str, np.ndarray]]:
     """tf2_msgs/TFMessage → [(stamp ns, parent, child, 4×4 child → parent)]."""
     out = []
     for tf in msg.transforms:
         t, q = tf.transform.translation, tf.transform.rotation
-        out.append((stamp_ns(tf.header), tf.header.frame_id.lstrip("/"), tf.child_frame_id.lstrip("/"),
-                    pose_from((t.x, t.y, t.z), (q.x, q.y, q.z, q.w))))
+        parent, child = tf.header.frame_id.lstrip("/"), tf.child_frame_id.lstrip("/")
+        out.append((stamp_ns(tf.header), parent, child, checked_pose(
+            (t.x, t.y, t.z), (q.x, q.y, q.z, q.w), f"transform {parent} → {child}", normalised)))
     return out
 
 
