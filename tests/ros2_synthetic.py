@@ -80,8 +80,13 @@ def sensor_points(pose: np.ndarray, mount: np.ndarray) -> np.ndarray:
     return np.column_stack([xyz, np.arange(len(xyz)) / 10.0]).astype(np.float32)
 
 
-def write_carla_bag(path: Path, frames: int = 5, left_handed: bool = False, with_status: bool = True) -> Path:
-    """Write the bag; with `left_handed`, every position, pose and point is stored CARLA-native."""
+def write_carla_bag(path: Path, frames: int = 5, left_handed: bool = False, with_status: bool = True,
+                    async_tf: bool = False, ego_mount: np.ndarray | None = None, odom_quat_scale: float = 1.0) -> Path:
+    """Write the bag; with `left_handed`, every position, pose and point is stored CARLA-native.
+    `async_tf`: as the bridge in asynchronous mode, sensor transforms are `map` → sensor with the
+    sensor's world pose; `ego_mount` replaces the published ego LiDAR mount (a NaN, say);
+    `odom_quat_scale` multiplies the ego odometry quaternion (a norm other than 1)."""
+    published_mount = EGO_MOUNT if ego_mount is None else ego_mount
     conv_pose = handedness.pose_to_right_handed if left_handed else (lambda p: p)  # S T S is its own inverse
     conv_pts = handedness.points_to_right_handed if left_handed else (lambda p: p)
     with open(path, "wb") as f:
@@ -94,7 +99,9 @@ def write_carla_bag(path: Path, frames: int = 5, left_handed: bool = False, with
             ego, cav = ego_pose(i), cav_pose(i)
             msgs = [
                 ("/tf", "tf2_msgs/TFMessage", {"transforms": [
-                    _transform(t, "ego_vehicle", "ego_vehicle/lidar", conv_pose(EGO_MOUNT)),
+                    _transform(t, "map", "ego_vehicle/lidar", conv_pose(ego @ published_mount)),
+                    _transform(t, "map", "hero2/lidar", conv_pose(cav @ CAV_MOUNT))] if async_tf else [
+                    _transform(t, "ego_vehicle", "ego_vehicle/lidar", conv_pose(published_mount)),
                     _transform(t, "hero2", "hero2/lidar", conv_pose(CAV_MOUNT))]}),
                 ("/carla/ego_vehicle/rgb_front/image", "sensor_msgs/Image", _image(t, "ego_vehicle/rgb_front", i)),
                 ("/carla/ego_vehicle/rgb_front/camera_info", "sensor_msgs/CameraInfo", {
@@ -107,7 +114,8 @@ def write_carla_bag(path: Path, frames: int = 5, left_handed: bool = False, with
                  _cloud(t, "ego_vehicle/lidar", conv_pts(sensor_points(ego, EGO_MOUNT)), "xyzi")),
                 ("/carla/hero2/lidar", "sensor_msgs/PointCloud2",
                  _cloud(t, "hero2/lidar", conv_pts(sensor_points(cav, CAV_MOUNT)), "ixyz")),
-                ("/carla/ego_vehicle/odometry", "nav_msgs/Odometry", _odometry(t, "ego_vehicle", conv_pose(ego), 5.0)),
+                ("/carla/ego_vehicle/odometry", "nav_msgs/Odometry",
+                 _odometry(t, "ego_vehicle", conv_pose(ego), 5.0, odom_quat_scale)),
                 ("/carla/hero2/odometry", "nav_msgs/Odometry", _odometry(t, "hero2", conv_pose(cav), 2.0)),
                 ("/carla/ego_vehicle/vehicle_control_cmd", "carla_msgs/CarlaEgoVehicleControl",
                  _control(t, 0.0)),  # the command; the status (what CARLA applied) must win
@@ -123,10 +131,12 @@ def write_carla_bag(path: Path, frames: int = 5, left_handed: bool = False, with
     return path
 
 
-def _odometry(t_ns: int, child: str, pose: np.ndarray, speed: float) -> dict:
+def _odometry(t_ns: int, child: str, pose: np.ndarray, speed: float, quat_scale: float = 1.0) -> dict:
     zero6 = [0.0] * 36
+    msg = _pose_msg(pose)
+    msg["orientation"] = {k: v * quat_scale for k, v in msg["orientation"].items()}
     return {"header": _header(t_ns, "map"), "child_frame_id": child,
-            "pose": {"pose": _pose_msg(pose), "covariance": zero6},
+            "pose": {"pose": msg, "covariance": zero6},
             "twist": {"twist": {"linear": {"x": speed, "y": 0, "z": 0}, "angular": {"x": 0, "y": 0, "z": 0}},
                       "covariance": zero6}}
 
