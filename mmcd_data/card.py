@@ -56,7 +56,9 @@ def notes_summary(entries: list[Mapping[str, Any]]) -> dict[str, str]:
             absent[f"{agent} {modality} absent"].add(e.get("trial_id", e["path"]))
         elif "normalised" in e["problem"]:
             repaired["quaternions normalised (within tolerance of unit norm)"].add(e.get("trial_id", e["path"]))
-    return {k: f"in {len(v)} trial(s)" for k, v in sorted(absent.items()) + sorted(repaired.items())}
+    lines = {k: f"in {len(v)} trial(s)" for k, v in sorted(absent.items()) + sorted(repaired.items())}
+    notes = sum(e.get("severity") == "note" for e in entries)
+    return {"notes on kept trials (this run)": notes, **lines} if notes else {}
 
 
 def merge_hazard(total: dict[str, int], counts: Mapping[str, int]) -> None:

@@ -35,7 +35,7 @@ from mmcd_data import __version__, schema, sources
 from mmcd_data.atomic import remove_partials, write_json, write_text
 from mmcd_data.card import merge_hazard, notes_summary, write_card
 from mmcd_data.errors import DataError
-from mmcd_data.ingest_trial import Fresh, Job, Outcome, ingest_source, quarantine_entry, trial_shard_samples
+from mmcd_data.ingest_trial import NOTE, Fresh, Job, Outcome, ingest_source, quarantine_entry, trial_shard_samples
 from mmcd_data.manifest import write_manifest
 from mmcd_data.presence import parse_require
 from mmcd_data.shards import EncodedSample, shard_plan, write_shards
@@ -281,7 +281,7 @@ def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sourc
             first = report.quarantine[0] if report.quarantine else {"path": ", ".join(cfg.sources), "problem": "no source"}
             raise IngestError(f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: {first['problem']}")
         rows, hazard, plan = build_shards(out_dir, existing, fresh, cfg, workers)
-    write_manifest(rows, out_dir / schema.MANIFEST)
+    write_manifest(rows, out_dir / schema.MANIFEST, absent_by_modality(report.quarantine, existing))
     prune_shards(out_dir, rows)
     write_text(out_dir / schema.QUARANTINE, "".join(json.dumps(q, sort_keys=True) + "\n" for q in report.quarantine))
     write_card(out_dir, rows, "MMCD collaborative driving dataset", creation(cfg, report, hazard, plan, items))
@@ -291,12 +291,21 @@ def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sourc
     return report
 
 
+def absent_by_modality(entries: list[dict[str, Any]], kept: dict[str, Any]) -> dict[str, list[str]]:
+    """"agent.modality" → the kept trials that lack it, from their notes."""
+    out: dict[str, set[str]] = defaultdict(set)
+    for e in entries:
+        if e.get("absent") and e.get("trial_id") in kept:
+            out[e["absent"]].add(e["trial_id"])
+    return {k: sorted(v) for k, v in out.items()}
+
+
 def creation(cfg: IngestConfig, report: IngestReport, hazard: dict, plan: dict, items: list) -> dict[str, Any]:
     return {
         "tool": f"mmcd-data ingest (mmcd {__version__})",
         "source formats": sorted({i.fmt for i in items}),
         "sources in this run": len(items),
-        "quarantined entries (this run)": len(report.quarantine),
+        "quarantined entries (this run)": sum(q.get("severity") != NOTE for q in report.quarantine),
         "frames": "built at the ego LiDAR times (camera times when the ego has no LiDAR)",
         "sync tolerance": "half the measured ego frame period" if cfg.tolerance_s is None else f"{cfg.tolerance_s} s",
         "comm range (m)": cfg.comm_range_m,

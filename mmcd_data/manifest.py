@@ -49,10 +49,26 @@ def to_table(rows: Iterable[dict[str, Any]]) -> pa.Table:
     return pa.table(columns, schema=MANIFEST_SCHEMA)
 
 
-def write_manifest(rows: Iterable[dict[str, Any]], path: str | os.PathLike) -> None:
+ABSENT_KEY = b"mmcd.absent_modalities"  # file metadata: "agent.modality" → trial_ids lacking it
+
+
+def write_manifest(rows: Iterable[dict[str, Any]], path: str | os.PathLike,
+                   absent: Mapping[str, list[str]] | None = None) -> None:
+    """`absent`: which trials lack a modality for an agent; stored as the file's key-value
+    metadata (per sample, the `sizes` column already shows which members a sample has), and only
+    when there is any, so a dataset without absences is the same file as before."""
     table = to_table(rows)
+    if absent:
+        doc = json.dumps({k: sorted(v) for k, v in sorted(absent.items())}, sort_keys=True)
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), ABSENT_KEY: doc.encode()})
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", write_statistics=True, store_schema=True)
+
+
+def read_absent(path: str | os.PathLike) -> dict[str, list[str]]:
+    """The `absent` mapping `write_manifest` stored ({} when every trial had every modality)."""
+    meta = pq.read_schema(path).metadata or {}
+    return json.loads(meta[ABSENT_KEY]) if ABSENT_KEY in meta else {}
 
 
 def read_manifest(path: str | os.PathLike) -> list[dict[str, Any]]:

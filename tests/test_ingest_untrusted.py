@@ -18,7 +18,7 @@ from test_sources_coopernaut import CAV, EGO, FRAMES, build_episode
 
 from mmcd_data import schema
 from mmcd_data.ingest import IngestConfig, run
-from mmcd_data.manifest import read_manifest
+from mmcd_data.manifest import read_absent, read_manifest
 from mmcd_data.mcap_io import write_trial
 from mmcd_data.samples import decode_npy
 
@@ -263,6 +263,9 @@ def test_missing_modality_is_noted_and_refused_when_required(tmp_path, build, ab
     assert note["severity"] == "note" and note["path"] == str(path)
     agent, _, modality = absent.partition(".")
     assert f"| `{agent} {modality} absent` | in 1 trial(s) |" in (tmp_path / "ds" / schema.DATASET_CARD).read_text()
+    (tid,) = read_absent(tmp_path / "ds" / schema.MANIFEST)[absent]
+    rows = [r for r in read_manifest(tmp_path / "ds" / schema.MANIFEST) if r["trial_id"] == tid]
+    assert rows and all(f"{absent}.{'jpg' if modality == 'rgb' else 'npy'}" not in r["sizes"] for r in rows)
     report = ingest([src], tmp_path / "req", require=require)
     assert report.trials == [GOOD]
     (refused,) = [e for e in entries(tmp_path / "req") if e.get("severity") != "note"]
@@ -341,3 +344,12 @@ def test_coopernaut_png_defects_name_the_file_and_capture_decoder_noise(tmp_path
     entry = assert_refused(tmp_path / "again", src, path, "not a readable PNG image")
     assert "libpng" in entry["problem"] or "cannot decode" in entry["problem"]
     assert "libpng" not in capfd.readouterr().err  # captured into the reason, not printed
+
+
+def test_notes_of_a_kept_trial_survive_a_resumed_run(tmp_path):
+    src, path = good_and(tmp_path, _without_ego_rgb)
+    ingest([src], tmp_path / "ds")
+    first = entries(tmp_path / "ds")
+    again = ingest([src], tmp_path / "ds")
+    assert len(again.skipped) == 2 and entries(tmp_path / "ds") == first
+    assert read_absent(tmp_path / "ds" / schema.MANIFEST)["ego.rgb"] == ["overtaking-Train-3-episode_00003"]

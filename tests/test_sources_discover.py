@@ -62,3 +62,32 @@ def test_paths_that_are_nothing_known(tmp_path):
         discover([str(tmp_path / "notes.txt")], SourceOptions())
     with pytest.raises(ValueError, match="unknown source format"):
         SourceOptions(fmt="bag")
+
+
+def test_episode_like_folders_are_listed_even_when_unusable(tmp_path):
+    """Discovery lists what looks like a recording; loading says why it is not one."""
+    ep = build_episode(tmp_path / "coop")
+    for f in (ep / "measurements").iterdir():
+        f.unlink()
+    (tmp_path / "coop" / "lonely" / "261_LIDAR").mkdir(parents=True)  # a sensor folder, no measurements/
+    items = discover([str(tmp_path)], SourceOptions())
+    assert [(i.path, i.fmt) for i in items] == [(str(ep), FORMAT_COOPERNAUT),
+                                                (str(tmp_path / "coop" / "lonely"), FORMAT_COOPERNAUT)]
+    assert all(i.root == str(tmp_path.resolve()) for i in items)
+    with pytest.raises(DataError, match="empty: no <frame>.json files"):
+        load(items[0], SourceOptions())
+    with pytest.raises(DataError, match="no measurements/ folder"):
+        load(items[1], SourceOptions())
+
+
+def test_a_mcap_symlink_out_of_the_root_is_listed_without_being_opened(tmp_path, monkeypatch):
+    import mmcd_data.sources.discover as disc
+
+    write_trial(make_trial(), tmp_path / "outside.mcap")
+    (tmp_path / "src").mkdir()
+    (tmp_path / "src" / "x.mcap").symlink_to(tmp_path / "outside.mcap")
+    monkeypatch.setattr(disc, "read_header_profile", lambda p: pytest.fail(f"{p} was opened"))
+    (item,) = discover([str(tmp_path / "src")], SourceOptions())
+    assert item.fmt == FORMAT_MCAP
+    with pytest.raises(DataError, match="outside the source"):
+        load(item, SourceOptions())
