@@ -81,8 +81,9 @@ def test_episode_like_folders_are_listed_even_when_unusable(tmp_path):
 
 
 def test_a_mcap_symlink_out_of_the_root_is_listed_without_being_opened(tmp_path, monkeypatch):
-    import mmcd_data.sources.discover as disc
+    import sys
 
+    disc = sys.modules["mmcd_data.sources.discover"]  # the package's `discover` names the function
     write_trial(make_trial(), tmp_path / "outside.mcap")
     (tmp_path / "src").mkdir()
     (tmp_path / "src" / "x.mcap").symlink_to(tmp_path / "outside.mcap")
