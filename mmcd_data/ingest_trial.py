@@ -116,7 +116,11 @@ def ingest_source(job: Job) -> Outcome:
             return out
         stage = "load"
         reuse = SourceChunks() if job.item.fmt == sources.FORMAT_MCAP else None
-        rec = read_recording(job.item.path, reuse) if reuse is not None else sources.load(job.item, job.options)
+        if reuse is not None:  # our own profile, read here to keep its chunks (the path rule as in sources.load)
+            regular_file(job.item.path, job.item.source_root, allow_empty=False)
+            rec = read_recording(job.item.path, reuse)
+        else:
+            rec = sources.load(job.item, job.options)
         stage = "validate"
         check_required(rec, job.require)
         validate_recording(rec)

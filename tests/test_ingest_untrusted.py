@@ -353,3 +353,25 @@ def test_notes_of_a_kept_trial_survive_a_resumed_run(tmp_path):
     again = ingest([src], tmp_path / "ds")
     assert len(again.skipped) == 2 and entries(tmp_path / "ds") == first
     assert read_absent(tmp_path / "ds" / schema.MANIFEST)["ego.rgb"] == ["overtaking-Train-3-episode_00003"]
+
+
+@pytest.mark.parametrize("name", ["overtaking-0009.mcap", "bag/d.mcap"])
+def test_zero_byte_recording_is_called_empty(tmp_path, name):
+    def build(src):
+        path = src / name
+        path.parent.mkdir(exist_ok=True)
+        path.write_bytes(b"")
+        if name.startswith("bag/"):
+            (src / "bag" / "metadata.yaml").write_text(
+                "rosbag2_bagfile_information:\n  storage_identifier: mcap\n  relative_file_paths: [d.mcap]\n")
+        return path
+
+    src, path = good_and(tmp_path, build)
+    assert_refused(tmp_path, src, path, "empty file (0 bytes)", stage="load")
+
+
+def test_a_source_named_through_a_symlink_is_followed(tmp_path):
+    """The path given on the command line is the root, symlink or not (what the user pointed at)."""
+    write_trial(make_trial(n_frames=3), tmp_path / "real" / f"{GOOD}.mcap")
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    assert ingest([tmp_path / "link"], tmp_path / "ds").trials == [GOOD]

@@ -25,7 +25,7 @@ def load(item: SourceItem, options: SourceOptions) -> Recording:
     from mmcd_data.sources.ros2 import load_ros2
 
     if item.fmt == FORMAT_MCAP:
-        regular_file(item.path, item.source_root)  # the path rule: sources/paths.py
+        regular_file(item.path, item.source_root, allow_empty=False)  # the path rule: sources/paths.py
         return read_recording(item.path)
     if item.fmt == FORMAT_ROSBAG2:
         return load_ros2(item, options)

@@ -40,7 +40,7 @@ def bag_files(path: str | os.PathLike, root: str | os.PathLike | None = None) ->
     path = Path(path)
     root = path if root is None else root
     if not path.is_dir():
-        regular_file(path, root)
+        regular_file(path, root, allow_empty=False)
         return [str(path)]
     meta_path = path / METADATA_FILE
     try:
@@ -56,7 +56,7 @@ def bag_files(path: str | os.PathLike, root: str | os.PathLike | None = None) ->
     if not files or missing:
         raise DataError(meta_path, f"bag lists files that are not there: {', '.join(missing) or 'none listed'}")
     for f in files:
-        regular_file(f, root)
+        regular_file(f, root, allow_empty=False)
     return [str(f) for f in files]
 
 
