@@ -338,12 +338,25 @@ def test_coopernaut_png_defects_name_the_file_and_capture_decoder_noise(tmp_path
 
     src, path = good_and(tmp_path, build)
     assert_refused(tmp_path, src, path, "image is 16x20, the episode's first is 16x16")
-    png = path.read_bytes()
-    path.write_bytes(png[: len(png) // 2])
+    png = bytearray(path.read_bytes())
+    png[60] ^= 0xFF  # a byte of the IDAT chunk: its CRC no longer matches
+    path.write_bytes(bytes(png))
     capfd.readouterr()
-    entry = assert_refused(tmp_path / "again", src, path, "not a readable PNG image")
-    assert "libpng" in entry["problem"] or "cannot decode" in entry["problem"]
+    assert_refused(tmp_path / "again", src, path, "not a readable PNG image (libpng error: IDAT")
     assert "libpng" not in capfd.readouterr().err  # captured into the reason, not printed
+
+
+def test_jpeg_that_decodes_only_with_libjpeg_warnings_is_corrupt(capfd):
+    from conftest import make_jpeg
+
+    from mmcd_data.errors import DataError
+    from mmcd_data.validate import check_jpeg
+
+    data = make_jpeg(1)
+    check_jpeg("t.mcap", "/ego/camera message 0", data, (32, 24))
+    with pytest.raises(DataError, match="Corrupt JPEG data: premature end of data segment"):
+        check_jpeg("t.mcap", "/ego/camera message 0", data[: len(data) // 2] + b"\xff\xd9", (32, 24))
+    assert "Corrupt JPEG" not in capfd.readouterr().err
 
 
 def test_notes_of_a_kept_trial_survive_a_resumed_run(tmp_path):
