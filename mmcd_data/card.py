@@ -47,16 +47,16 @@ def notes_summary(entries: list[Mapping[str, Any]]) -> dict[str, str]:
     """Card lines for what kept trials lack or had repaired (quarantine entries of severity
     `note`): "ego rgb absent" → "in 2 trials". Nothing when there is nothing to say."""
     absent: dict[str, set[str]] = defaultdict(set)
-    repaired: dict[str, set[str]] = defaultdict(set)
+    noted: dict[str, set[str]] = defaultdict(set)
     for e in entries:
         if e.get("severity") != "note":
             continue
         if e.get("absent"):
             agent, _, modality = e["absent"].partition(".")
             absent[f"{agent} {modality} absent"].add(e.get("trial_id", e["path"]))
-        elif "normalised" in e["problem"]:
-            repaired["quaternions normalised (within tolerance of unit norm)"].add(e.get("trial_id", e["path"]))
-    lines = {k: f"in {len(v)} trial(s)" for k, v in sorted(absent.items()) + sorted(repaired.items())}
+        elif e.get("note"):  # e.g. quaternions_normalised → "quaternions normalised"
+            noted[e["note"].replace("_", " ")].add(e.get("trial_id", e["path"]))
+    lines = {k: f"in {len(v)} trial(s)" for k, v in sorted(absent.items()) + sorted(noted.items())}
     notes = sum(e.get("severity") == "note" for e in entries)
     return {"notes on kept trials (this run)": notes, **lines} if notes else {}
 

@@ -99,10 +99,11 @@ def quarantine_entry(path: str, problem: str, stage: str, **extra: str) -> dict[
 
 def note_entries(rec: Recording, trial_id: str) -> list[dict[str, str]]:
     """What a kept trial lacks or had repaired, as quarantine entries of severity `note`
-    (`absent: agent.modality`, or the adapter's own note); the card counts them."""
+    (`absent: agent.modality`, or the adapter's `note: kind`); the card counts them."""
     out = [quarantine_entry(rec.path, absence_problem(a, m), "load", trial_id=trial_id, severity=NOTE,
                             absent=f"{a}.{m}") for a, m in absent_modalities(rec)]
-    out += [quarantine_entry(rec.path, note, "load", trial_id=trial_id, severity=NOTE) for note in rec.notes]
+    out += [quarantine_entry(rec.path, text, "load", trial_id=trial_id, severity=NOTE, note=kind)
+            for kind, text in sorted(rec.notes.items())]
     return out
 
 

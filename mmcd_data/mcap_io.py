@@ -166,8 +166,7 @@ def read_recording(path: str | os.PathLike, chunks: SourceChunks | None = None) 
             _add_message(rec, agent, kind, msg.log_time, msg.data, chunks, normalised)
         except (ValueError, KeyError, TypeError, DecodeError) as e:
             raise DataError(path, f"undecodable message on {channel.topic} at t={msg.log_time}: {e}") from None
-    if normalised:
-        rec.notes.append(normalised_note(len(normalised), max(normalised)))
+    normalised_note(rec, normalised)
     return rec  # streams in file order, unsorted, so validation can see time going backwards
 
 

@@ -128,9 +128,9 @@ class Recording:
     cameras: dict[str, CameraIntrinsics] = field(default_factory=dict)
     lidar_mounts: dict[str, np.ndarray] = field(default_factory=dict)
     camera_mounts: dict[str, np.ndarray] = field(default_factory=dict)
-    # what the adapter did or found without refusing the recording (e.g. quaternions normalised
-    # within tolerance): ingest lists each in the quarantine as a note and the card counts them
-    notes: list[str] = field(default_factory=list)
+    # what the adapter did or found without refusing the recording, kind → one line (e.g.
+    # "quaternions_normalised"): ingest lists each in the quarantine as a note, the card counts them
+    notes: dict[str, str] = field(default_factory=dict)
 
     @property
     def agents(self) -> list[str]:

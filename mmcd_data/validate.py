@@ -114,8 +114,14 @@ def unit_quaternion(quat: Any) -> tuple[np.ndarray, float]:
     return q / norm, (off if off > QUATERNION_UNIT_TOL else 0.0)
 
 
-def normalised_note(count: int, worst: float) -> str:
-    return (f"{count} quaternion(s) off unit norm by up to {worst:.1e} were normalised "
+QUATERNIONS_NORMALISED = "quaternions_normalised"  # the kind of note `normalised_note` makes
+
+
+def normalised_note(rec: Recording, offsets: list[float]) -> None:
+    """Note on `rec` that quaternions off unit norm by `offsets` (within tolerance) were normalised."""
+    if offsets:
+        rec.notes[QUATERNIONS_NORMALISED] = (
+            f"{len(offsets)} quaternion(s) off unit norm by up to {max(offsets):.1e} were normalised "
             f"(tolerance {QUATERNION_NORMALISE_TOL})")
 
 

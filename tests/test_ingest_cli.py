@@ -31,3 +31,20 @@ def test_cli_ingest_missing_source_is_one_line_error(tmp_path):
 def test_cli_ingest_rejects_bad_numbers(tmp_path):
     res = CliRunner().invoke(app, ["ingest", str(tmp_path), "--out", str(tmp_path / "ds"), "--comm-range", "-1"])
     assert res.exit_code == 2 and "comm-range" in res.output
+
+
+def test_cli_require_refuses_a_trial_without_the_modality(tmp_path):
+    t = make_trial(n_frames=3)
+    for f in t.frames:
+        f.agents["ego"].rgb_jpeg = None
+    write_trial(t, tmp_path / "t.mcap")
+    write_trial(make_trial(n_frames=3, trial_id="overtaking-0001"), tmp_path / "u.mcap")
+    res = CliRunner().invoke(app, ["ingest", str(tmp_path / "t.mcap"), str(tmp_path / "u.mcap"), "--out",
+                                   str(tmp_path / "ds"), "--require", "rgb,lidar", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "1 trials" in res.output
+    (q,) = [json.loads(line) for line in (tmp_path / "ds" / schema.QUARANTINE).read_text().splitlines()]
+    assert q["path"] == str(tmp_path / "t.mcap") and "--require names ego.rgb" in q["problem"]
+    res = CliRunner().invoke(app, ["ingest", str(tmp_path / "u.mcap"), "--out", str(tmp_path / "x"),
+                                   "--require", "sonar", "--no-progress"])
+    assert res.exit_code == 2 and "--require 'sonar'" in res.output and not (tmp_path / "x").exists()

@@ -195,9 +195,10 @@ def test_ros2_quaternion_of_norm_three_is_refused_and_a_small_offset_noted(tmp_p
     assert_refused(tmp_path, src, path, "/carla/ego_vehicle/odometry", "has norm 3", "not a rotation")
     write_carla_bag(tmp_path / "src" / "norm3.mcap", odom_quat_scale=1.0 + 2e-4)
     ingest([tmp_path / "src"], tmp_path / "ds2")
-    notes = [e for e in entries(tmp_path / "ds2") if "normalised" in e["problem"]]
-    assert len(notes) == 1 and notes[0]["severity"] == "note" and "5 quaternion(s)" in notes[0]["problem"]
-    assert "quaternions normalised" in (tmp_path / "ds2" / schema.DATASET_CARD).read_text()
+    notes = [e for e in entries(tmp_path / "ds2") if e.get("note") == "quaternions_normalised"]
+    assert len(notes) == 1 and notes[0]["severity"] == "note" and notes[0]["path"] == str(path)
+    assert "5 quaternion(s) off unit norm by up to 2.0e-04 were normalised" in notes[0]["problem"]
+    assert "| `quaternions normalised` | in 1 trial(s) |" in (tmp_path / "ds2" / schema.DATASET_CARD).read_text()
 
 
 def test_mcap_quaternion_far_from_unit_is_refused(tmp_path):

@@ -198,7 +198,7 @@ class _Episode:
             if agent == schema.EGO:
                 rec.poses.setdefault(agent, []).append(Stamped(t, _transform_pose(path, "ego_vehicle_transform",
                                                                                   m["ego_vehicle_transform"])))
-                speed = actor["velocity"] if actor else m.get("ego_vehicle_can_speed", 0.0)
+                speed = actor["velocity"] if actor else m["ego_vehicle_can_speed"]
             elif actor is not None:
                 rec.poses.setdefault(agent, []).append(Stamped(t, _transform_pose(
                     path, f"other_actors.{actor_id}.transform", actor["transform"])))

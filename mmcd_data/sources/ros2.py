@@ -217,8 +217,7 @@ def load_ros2(item: SourceItem, options: SourceOptions) -> Recording:
     _poses_from_tf(c, resolved.frames)
     _mounts_from_tf(c, resolved.frames)
     _finish_actions(c)
-    if c.normalised:
-        rec.notes.append(normalised_note(len(c.normalised), max(c.normalised)))
+    normalised_note(rec, c.normalised)
     if schema.EGO not in rec.poses:
         raise DataError(item.path, f"no ego pose: no odometry for {tmap.ego_role!r} and no "
                                    f"map→{tmap.ego_role} transform in {', '.join(resolved.tf_topics) or '/tf'}")
