@@ -42,6 +42,7 @@ def validate_recording(rec: Recording) -> None:
     for name, stream in named_streams(rec):
         check_time_order(rec.path, name, stream)
     check_reference_unique(rec)
+    check_numbers(rec)  # before the images: their size is checked against the intrinsics
     for agent, stream in rec.lidar.items():
         for i, s in enumerate(stream):
             check_points(rec.path, f"{schema.topic(schema.TOPIC_LIDAR, agent)} message {i} (t={s.t_ns} ns)", s.value)
@@ -51,7 +52,6 @@ def validate_recording(rec: Recording) -> None:
             check_jpeg(rec.path, f"{schema.topic(schema.TOPIC_CAMERA, agent)} message {i} (t={s.t_ns} ns)", s.value, size)
     for agent, stream in rec.poses.items():
         check_poses(rec.path, agent, [s.value for s in stream])
-    check_numbers(rec)
 
 
 def check_numbers(rec: Recording) -> None:
