@@ -99,19 +99,23 @@ def check_intrinsics(path: str, where: str, cam: CameraIntrinsics) -> None:
         check_scalar(path, f"{where}: {name}", getattr(cam, name))
 
 
-def unit_quaternion(quat: Any) -> tuple[np.ndarray, float]:
-    """(x, y, z, w) → (unit quaternion, how far its norm was from 1). Raises ValueError when a
-    component is not finite or the norm is off by more than QUATERNION_NORMALISE_TOL: such a
-    quaternion is not a rotation with rounding error but a wrong one."""
-    q = np.asarray(quat, dtype=np.float64)
-    if q.shape != (4,) or not np.isfinite(q).all():
-        raise ValueError(f"quaternion {tuple(q.tolist())} is not four finite numbers")
-    norm = float(np.linalg.norm(q))
+def unit_quaternion(quat: Any) -> tuple[tuple[float, float, float, float], float]:
+    """(x, y, z, w) → (unit quaternion, how far its norm was from 1; 0 within rounding). Raises
+    ValueError when a component is not finite or the norm is off by more than
+    QUATERNION_NORMALISE_TOL: such a quaternion is not a rotation with rounding error but a wrong
+    one. Plain floats: it runs once per transform of every trial read."""
+    try:
+        x, y, z, w = (float(v) for v in quat)
+    except (TypeError, ValueError):
+        raise ValueError(f"quaternion {quat!r} is not four numbers") from None
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if not math.isfinite(norm):
+        raise ValueError(f"quaternion {(x, y, z, w)} is not four finite numbers")
     off = abs(norm - 1.0)
     if off > QUATERNION_NORMALISE_TOL:
-        raise ValueError(f"quaternion {tuple(round(v, 6) for v in q.tolist())} has norm {norm:.6g}, "
+        raise ValueError(f"quaternion {tuple(round(v, 6) for v in (x, y, z, w))} has norm {norm:.6g}, "
                          f"not 1 (more than {QUATERNION_NORMALISE_TOL} off): not a rotation")
-    return q / norm, (off if off > QUATERNION_UNIT_TOL else 0.0)
+    return (x / norm, y / norm, z / norm, w / norm), (off if off > QUATERNION_UNIT_TOL else 0.0)
 
 
 QUATERNIONS_NORMALISED = "quaternions_normalised"  # the kind of note `normalised_note` makes
