@@ -163,11 +163,13 @@ def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], tria
     claimed: dict[str, str] = {}
     fresh: dict[str, Fresh] = {}
     for o in outcomes:
-        report.quarantine += o.problems
+        source = str(Path(items[o.index].path).resolve()) if not o.rejected else ""
+        holder = not o.rejected and (claimed.get(o.trial_id) or other_source(existing.get(o.trial_id), source,
+                                                                             o.staged is None))
+        # a source not kept has no notes: "… absent (trial kept)" would not hold
+        report.quarantine += [q for q in o.problems if not holder or q.get("severity") != NOTE]
         if o.rejected:
             continue
-        source = str(Path(items[o.index].path).resolve())
-        holder = claimed.get(o.trial_id) or other_source(existing.get(o.trial_id), source, o.staged is None)
         if holder:
             report.quarantine.append(quarantine_entry(o.path, f"duplicate trial_id {o.trial_id}: already ingested from {holder}", "claim"))
             if o.staged:

@@ -389,3 +389,15 @@ def test_a_source_named_through_a_symlink_is_followed(tmp_path):
     write_trial(make_trial(n_frames=3), tmp_path / "real" / f"{GOOD}.mcap")
     (tmp_path / "link").symlink_to(tmp_path / "real")
     assert ingest([tmp_path / "link"], tmp_path / "ds").trials == [GOOD]
+
+
+def test_a_duplicate_that_is_not_kept_leaves_no_note(tmp_path):
+    src, path = good_and(tmp_path, _mcap_without_ego_lidar)
+    t = make_trial(n_frames=3, trial_id="overtaking-0009")
+    for f in t.frames:
+        f.agents["ego"].lidar = None
+    write_trial(t, tmp_path / "zz-duplicate.mcap")  # after src in discovery order: loses the claim
+    ingest([src, tmp_path / "zz-duplicate.mcap"], tmp_path / "ds")
+    got = entries(tmp_path / "ds")
+    assert [e["path"] for e in got if e.get("severity") == "note"] == [str(path)]
+    assert any("duplicate trial_id" in e["problem"] and e["path"] == str(tmp_path / "zz-duplicate.mcap") for e in got)
