@@ -33,10 +33,11 @@ from tqdm import tqdm
 
 from mmcd_data import __version__, schema, sources
 from mmcd_data.atomic import remove_partials, write_json, write_text
-from mmcd_data.card import merge_hazard, write_card
+from mmcd_data.card import merge_hazard, notes_summary, write_card
 from mmcd_data.errors import DataError
-from mmcd_data.ingest_trial import Fresh, Job, Outcome, ingest_source, quarantine_entry, trial_shard_samples
+from mmcd_data.ingest_trial import NOTE, Fresh, Job, Outcome, ingest_source, quarantine_entry, trial_shard_samples
 from mmcd_data.manifest import write_manifest
+from mmcd_data.presence import parse_require
 from mmcd_data.shards import EncodedSample, shard_plan, write_shards
 from mmcd_data.sync import SyncConfig
 
@@ -58,9 +59,13 @@ class IngestConfig:
     comm_range_m: float = schema.DEFAULT_COMM_RANGE_M
     brake_threshold: float = schema.DEFAULT_BRAKE_THRESHOLD
     tolerance_s: float | None = None  # None: half the measured ego frame period
+    require: tuple[str, ...] = ()  # "agent.modality" every trial must have (mmcd_data/presence.py)
     samples_per_shard: int = 100
     min_shards: int = 8  # per scenario: one for each rank × worker of e.g. 2 ranks × 4 loader workers
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "require", parse_require(self.require))
 
     def sync(self) -> SyncConfig:
         return SyncConfig(comm_range_m=self.comm_range_m, tolerance_s=self.tolerance_s,
@@ -81,6 +86,8 @@ def sync_digest(cfg: IngestConfig) -> str:
     """What makes a canonical trial: the sync settings and how the source was read."""
     topic_map = Path(cfg.topic_map).read_bytes().decode("utf-8", "replace") if cfg.topic_map else None
     settings = {"sync": dataclasses.asdict(cfg.sync()), "fmt": cfg.fmt, "topic_map": topic_map}
+    if cfg.require:  # only when given, so datasets made before the option keep their digest
+        settings["require"] = list(cfg.require)
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
 
 
@@ -156,11 +163,13 @@ def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], tria
     claimed: dict[str, str] = {}
     fresh: dict[str, Fresh] = {}
     for o in outcomes:
-        report.quarantine += o.problems
+        source = str(Path(items[o.index].path).resolve()) if not o.rejected else ""
+        holder = not o.rejected and (claimed.get(o.trial_id) or other_source(existing.get(o.trial_id), source,
+                                                                             o.staged is None))
+        # a source not kept has no notes: "… absent (trial kept)" would not hold
+        report.quarantine += [q for q in o.problems if not holder or q.get("severity") != NOTE]
         if o.rejected:
             continue
-        source = str(Path(items[o.index].path).resolve())
-        holder = claimed.get(o.trial_id) or other_source(existing.get(o.trial_id), source, o.staged is None)
         if holder:
             report.quarantine.append(quarantine_entry(o.path, f"duplicate trial_id {o.trial_id}: already ingested from {holder}", "claim"))
             if o.staged:
@@ -267,14 +276,14 @@ def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sourc
     existing = read_sidecars(trials_dir)
     check_settings(existing, sync_id, items)
     known = {side["fingerprint"]: tid for tid, side in existing.items() if side["sync"] == sync_id}
-    jobs = [Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir)) for i, item in enumerate(items)]
+    jobs = [Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir), cfg.require) for i, item in enumerate(items)]
     with Workers(cfg.workers, cfg.progress) as workers:
         fresh = claim(workers.map(ingest_source, jobs, "ingest"), existing, trials_dir, sync_id, report, items)
         if not existing:
             first = report.quarantine[0] if report.quarantine else {"path": ", ".join(cfg.sources), "problem": "no source"}
             raise IngestError(f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: {first['problem']}")
         rows, hazard, plan = build_shards(out_dir, existing, fresh, cfg, workers)
-    write_manifest(rows, out_dir / schema.MANIFEST)
+    write_manifest(rows, out_dir / schema.MANIFEST, absent_by_modality(report.quarantine, existing))
     prune_shards(out_dir, rows)
     write_text(out_dir / schema.QUARANTINE, "".join(json.dumps(q, sort_keys=True) + "\n" for q in report.quarantine))
     write_card(out_dir, rows, "MMCD collaborative driving dataset", creation(cfg, report, hazard, plan, items))
@@ -284,12 +293,21 @@ def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sourc
     return report
 
 
+def absent_by_modality(entries: list[dict[str, Any]], kept: dict[str, Any]) -> dict[str, list[str]]:
+    """"agent.modality" → the kept trials that lack it, from their notes."""
+    out: dict[str, set[str]] = defaultdict(set)
+    for e in entries:
+        if e.get("absent") and e.get("trial_id") in kept:
+            out[e["absent"]].add(e["trial_id"])
+    return {k: sorted(v) for k, v in out.items()}
+
+
 def creation(cfg: IngestConfig, report: IngestReport, hazard: dict, plan: dict, items: list) -> dict[str, Any]:
     return {
         "tool": f"mmcd-data ingest (mmcd {__version__})",
         "source formats": sorted({i.fmt for i in items}),
         "sources in this run": len(items),
-        "quarantined entries (this run)": len(report.quarantine),
+        "quarantined entries (this run)": sum(q.get("severity") != NOTE for q in report.quarantine),
         "frames": "built at the ego LiDAR times (camera times when the ego has no LiDAR)",
         "sync tolerance": "half the measured ego frame period" if cfg.tolerance_s is None else f"{cfg.tolerance_s} s",
         "comm range (m)": cfg.comm_range_m,
@@ -300,6 +318,8 @@ def creation(cfg: IngestConfig, report: IngestReport, hazard: dict, plan: dict, 
                             "the expert's decision"),
         "samples per shard": ", ".join(f"{s}: {n}" for s, n in sorted(plan.items())),
         "min shards per scenario": cfg.min_shards,
+        **({"required modalities": ", ".join(cfg.require)} if cfg.require else {}),
+        **notes_summary(report.quarantine),
         "hazard_visibility": hazard,
     }
 

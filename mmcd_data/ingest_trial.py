@@ -21,11 +21,15 @@ from mmcd_data.errors import DataError
 from mmcd_data.manifest import sample_row
 from mmcd_data.mcap_io import read_recording, write_trial
 from mmcd_data.mcap_writer import SourceChunks
+from mmcd_data.presence import absence_problem, absent_modalities, check_required
 from mmcd_data.samples import trial_samples
 from mmcd_data.shards import EncodedSample, encode_sample
+from mmcd_data.sources.paths import files_under, regular_file
 from mmcd_data.sync import SyncConfig, synchronise
-from mmcd_data.trial import Trial
+from mmcd_data.trial import Recording, Trial
 from mmcd_data.validate import validate_recording
+
+NOTE = "note"  # severity of an entry for a trial that was kept
 
 
 @dataclass(frozen=True)
@@ -37,6 +41,7 @@ class Job:
     sync_id: str
     known: dict[str, str]  # fingerprint → trial_id of canonical trials made with this sync_id
     trials_dir: str
+    require: tuple[str, ...] = ()  # "agent.modality" a trial must have (mmcd_data/presence.py)
 
 
 @dataclass
@@ -73,13 +78,16 @@ class Fresh:
         Path(self.blob).unlink(missing_ok=True)
 
 
-def fingerprint(path: str | os.PathLike) -> str:
-    """sha256 over a source's content (a folder: every file's relative path and bytes, sorted)."""
+def fingerprint(path: str | os.PathLike, source_root: str | os.PathLike | None = None) -> str:
+    """sha256 over a source's content (a folder: every file's relative path and bytes, sorted).
+    Every file passes the path rule first (sources/paths.py): a symlink out of `source_root` or a
+    FIFO refuses the source here, before anything of it is opened."""
     root, h = Path(path), hashlib.sha256()
-    files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
+    top = source_root if source_root is not None else path
+    files = [root] if not root.is_dir() else files_under(root, top)
     for p in files:
         h.update(p.relative_to(root).as_posix().encode() + b"\0" if p != root else b"\0")
-        with open(p, "rb") as f:
+        with open(regular_file(p, top), "rb") as f:
             for chunk in iter(lambda: f.read(1 << 20), b""):
                 h.update(chunk)
     return h.hexdigest()
@@ -89,23 +97,39 @@ def quarantine_entry(path: str, problem: str, stage: str, **extra: str) -> dict[
     return {"path": str(path), "problem": problem, "stage": stage, **extra}
 
 
+def note_entries(rec: Recording, trial_id: str) -> list[dict[str, str]]:
+    """What a kept trial lacks or had repaired, as quarantine entries of severity `note`
+    (`absent: agent.modality`, or the adapter's `note: kind`); the card counts them."""
+    out = [quarantine_entry(rec.path, absence_problem(a, m), "load", trial_id=trial_id, severity=NOTE,
+                            absent=f"{a}.{m}") for a, m in absent_modalities(rec)]
+    out += [quarantine_entry(rec.path, text, "load", trial_id=trial_id, severity=NOTE, note=kind)
+            for kind, text in sorted(rec.notes.items())]
+    return out
+
+
 def ingest_source(job: Job) -> Outcome:
     out = Outcome(job.index, str(job.item.path))
     stage = "fingerprint"
     try:
-        out.fingerprint = fingerprint(job.item.path)
+        out.fingerprint = fingerprint(job.item.path, job.item.source_root)
         if out.fingerprint in job.known:
             out.trial_id = job.known[out.fingerprint]
             return out
         stage = "load"
         reuse = SourceChunks() if job.item.fmt == sources.FORMAT_MCAP else None
-        rec = read_recording(job.item.path, reuse) if reuse is not None else sources.load(job.item, job.options)
+        if reuse is not None:  # our own profile, read here to keep its chunks (the path rule as in sources.load)
+            regular_file(job.item.path, job.item.source_root, allow_empty=False)
+            rec = read_recording(job.item.path, reuse)
+        else:
+            rec = sources.load(job.item, job.options)
         stage = "validate"
+        check_required(rec, job.require)
         validate_recording(rec)
         stage = "sync"
         problems: list[str] = []
         trial = synchronise(rec, job.sync, problems)
-        out.problems = [quarantine_entry(out.path, p, "sync", trial_id=trial.info.trial_id) for p in problems]
+        out.problems = note_entries(rec, trial.info.trial_id)
+        out.problems += [quarantine_entry(out.path, p, "sync", trial_id=trial.info.trial_id) for p in problems]
         stage = "write"
         staged = Path(job.trials_dir) / f".{trial.info.trial_id}.{job.index}.staged.partial"
         write_trial(trial, staged, reuse)  # an unchanged chunk of our own source is not compressed again
