@@ -60,4 +60,6 @@ def as_recording(trial: Trial, path: str, known=None) -> Recording:
         rec.actions.append(Stamped(frame.t_ns, through_json(frame.action)))
         if frame.hazard is not None:
             rec.hazard.append(Stamped(frame.t_ns, through_json(frame.hazard)))
+        if frame.actors is not None:
+            rec.actors.append(Stamped(frame.t_ns, through_json(frame.actors)))
     return rec

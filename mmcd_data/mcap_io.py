@@ -3,7 +3,7 @@
 Writer guarantees:
 - byte-deterministic: no wall clock anywhere, a fixed library string, channels registered in a
   fixed order (agents sorted ego, cav*, uav*; per agent camera, calibration, LiDAR, state; then
-  /tf, /ego/action, hazard), deterministic protobuf and JSON (sorted keys) serialisation;
+  /tf, /ego/action, hazard, actors), deterministic protobuf and JSON (sorted keys) serialisation;
 - zstd chunks whose uncompressed content stays ≤ 1 MiB (a chunk is closed before a message
   would push it past; a single larger message gets a chunk of its own);
 - every message of a frame has log time = publish time = the frame's `t_ns`;
@@ -81,6 +81,8 @@ def channel_layout(trial: Trial) -> list[tuple[str | None, str]]:
     layout += [(None, mp.TF), (None, mp.ACTION)]
     if any(f.hazard is not None for f in trial.frames):
         layout.append((None, mp.HAZARD))
+    if any(f.actors is not None for f in trial.frames):
+        layout.append((None, mp.ACTORS))
     return layout
 
 
@@ -111,6 +113,8 @@ def _write_frame(w: _ProfileWriter, trial: Trial, frame: Frame, known: dict[byte
     w.message(None, mp.ACTION, t, seq, mp.encode_json(frame.action))
     if frame.hazard is not None:
         w.message(None, mp.HAZARD, t, seq, mp.encode_json(frame.hazard))
+    if frame.actors is not None:
+        w.message(None, mp.ACTORS, t, seq, mp.encode_json(frame.actors))
 
 
 def write_trial(trial: Trial, path: str | os.PathLike, reuse: SourceChunks | None = None) -> None:
@@ -183,6 +187,8 @@ def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int,
         rec.actions.append(Stamped(t_ns, _action(mp.decode_json(data))))
     elif kind == mp.HAZARD:
         rec.hazard.append(Stamped(t_ns, mp.decode_json(data)))
+    elif kind == mp.ACTORS:
+        rec.actors.append(Stamped(t_ns, mp.decode_json(data)))
     # other topics (a viewer's annotations, say) are not part of the profile and are skipped
 
 

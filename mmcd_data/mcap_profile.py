@@ -38,11 +38,12 @@ from mmcd_data.trial import CameraIntrinsics
 LIBRARY = f"mmcd-data/{__version__}"
 
 # Channel kinds, in the order they are registered and written within a frame.
-CAMERA, CALIBRATION, LIDAR, STATE, TF, ACTION, HAZARD = (
-    "camera", "calibration", "lidar", "state", "tf", "action", "hazard")
+CAMERA, CALIBRATION, LIDAR, STATE, TF, ACTION, HAZARD, ACTORS = (
+    "camera", "calibration", "lidar", "state", "tf", "action", "hazard", "actors")
 AGENT_TOPICS = {CAMERA: schema.TOPIC_CAMERA, CALIBRATION: schema.TOPIC_CALIBRATION,
                 LIDAR: schema.TOPIC_LIDAR, STATE: schema.TOPIC_STATE}
-GLOBAL_TOPICS = {TF: schema.TOPIC_TF, ACTION: schema.TOPIC_ACTION, HAZARD: schema.TOPIC_HAZARD}
+GLOBAL_TOPICS = {TF: schema.TOPIC_TF, ACTION: schema.TOPIC_ACTION, HAZARD: schema.TOPIC_HAZARD,
+                 ACTORS: schema.TOPIC_ACTORS}
 PROTOBUF_CLASSES = {CAMERA: CompressedImage, CALIBRATION: CameraCalibration,
                     LIDAR: PointCloud, TF: FrameTransforms}
 
@@ -64,6 +65,16 @@ JSON_SCHEMAS: dict[str, tuple[str, dict]] = {
         "title": "mmcd.HazardVisibility", "type": "object",
         "description": "Per agent, LiDAR returns and camera pixels on the hazard actor.",
         "properties": {"actor": {}, "agents": {"type": "object"}}, "additionalProperties": True}),
+    ACTORS: ("mmcd.GroundTruthActors", {
+        "title": "mmcd.GroundTruthActors", "type": "object",
+        "description": "Every actor's box in the world frame (centre, size l/w/h, yaw about +z) and "
+                       "velocity; hazard is the id of the hazard actor or null.",
+        "properties": {"hazard": {"type": ["integer", "null"]}, "actors": {"type": "array", "items": {
+            "type": "object", "required": ["id", "class", "center", "size", "yaw", "velocity"],
+            "properties": {"id": {"type": "integer"}, "class": {"type": "string"},
+                           "center": {"type": "array", "items": _NUMBER}, "size": {"type": "array", "items": _NUMBER},
+                           "yaw": _NUMBER, "velocity": {"type": "array", "items": _NUMBER}}}}},
+        "required": ["hazard", "actors"]}),
 }
 LIDAR_FIELDS = tuple((name, 4 * i, PackedElementField.FLOAT32) for i, name in enumerate(schema.LIDAR_COLUMNS))
 LIDAR_STRIDE = 4 * len(schema.LIDAR_COLUMNS)

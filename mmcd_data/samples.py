@@ -92,7 +92,17 @@ def frame_meta(trial: Trial, frame: Frame) -> dict[str, Any]:
     }
     if frame.hazard is not None:
         meta["hazard"] = frame.hazard
+    box = hazard_box(frame.actors)
+    if box is not None:
+        meta[schema.META_HAZARD_ACTOR] = box
     return meta
+
+
+def hazard_box(actors: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The hazard actor's entry of the ground-truth actors message, or None without one."""
+    if not actors or actors.get("hazard") is None:
+        return None
+    return next((a for a in actors.get("actors", []) if a.get("id") == actors["hazard"]), None)
 
 
 def sorted_agents(frame: Frame) -> list[tuple[str, AgentFrame]]:

@@ -46,6 +46,11 @@ TOPIC_STATE = "/{agent}/state"
 # Ground truth the generator knows from hit geometry IDs: per agent, LiDAR returns and camera
 # pixels on the hazard actor (the one that makes the ego brake). Sources without it omit it.
 TOPIC_HAZARD = "/ground_truth/hazard_visibility"
+# Ground-truth boxes the generator knows: JSON per frame {"hazard": actor id or null, "actors":
+# [{"id", "class", "center": [x, y, z], "size": [l, w, h], "yaw", "velocity": [vx, vy, vz]}]} in
+# the world frame (centre of the box, yaw about +z). Sources without it omit it.
+TOPIC_ACTORS = "/ground_truth/actors"
+ACTOR_CLASSES = ("car", "van", "truck", "uav")
 
 FRAME_WORLD = "world"
 FRAME_BASE = "{agent}/base_link"
@@ -80,6 +85,9 @@ MEMBER_RGB = "{agent}.rgb.jpg"
 MEMBER_LIDAR = "{agent}.lidar.npy"
 MEMBER_META = "meta.json"
 MEMBER_BRAKE = "brake.cls"
+# meta.json key of the hazard actor's ground-truth box (an entry of TOPIC_ACTORS), present only
+# in frames that have a hazard actor
+META_HAZARD_ACTOR = "hazard_actor"
 RGB_SUFFIX = ".rgb.jpg"
 LIDAR_SUFFIX = ".lidar.npy"
 LIDAR_DTYPE = np.dtype("<f4")

@@ -189,8 +189,9 @@ def build_frame(rec: Recording, m: _Matcher, i: int, t: int, cfg: SyncConfig) ->
         af = agent_frame(rec, m, name, i, cfg.max_points)
         if af is not None and distance_m(ego.pose, af.pose) <= cfg.comm_range_m:
             agents[name] = af
-    hi = m.index(rec.hazard, i)
-    return Frame(index=i, t_ns=t, agents=agents, action=action, hazard=rec.hazard[hi].value if hi >= 0 else None)
+    hi, ai = m.index(rec.hazard, i), m.index(rec.actors, i)
+    return Frame(index=i, t_ns=t, agents=agents, action=action, hazard=rec.hazard[hi].value if hi >= 0 else None,
+                 actors=rec.actors[ai].value if ai >= 0 else None)
 
 
 def distance_m(a: np.ndarray, b: np.ndarray) -> float:

@@ -89,6 +89,7 @@ class Frame:
     agents: dict[str, AgentFrame]  # always holds schema.EGO
     action: dict[str, Any]  # brake (0/1), throttle, steer, speed, brake_raw, + source extras
     hazard: dict[str, Any] | None = None  # {"actor": id, "agents": {agent: {"lidar_returns", "pixels"}}}
+    actors: dict[str, Any] | None = None  # ground-truth boxes, schema.TOPIC_ACTORS
 
 
 @dataclass
@@ -125,6 +126,7 @@ class Recording:
     speeds: dict[str, list[Stamped]] = field(default_factory=dict)  # agent → m/s (optional)
     actions: list[Stamped] = field(default_factory=list)  # ego action dicts
     hazard: list[Stamped] = field(default_factory=list)  # hazard visibility dicts (optional)
+    actors: list[Stamped] = field(default_factory=list)  # ground-truth actor boxes (optional)
     cameras: dict[str, CameraIntrinsics] = field(default_factory=dict)
     lidar_mounts: dict[str, np.ndarray] = field(default_factory=dict)
     camera_mounts: dict[str, np.ndarray] = field(default_factory=dict)

@@ -63,6 +63,15 @@ def test_every_manifest_sample_once_and_arrays_as_recorded(dataset):
             action = next(s.value for s in rec.actions if s.t_ns == r["t_ns"])
             assert int(sample["brake.cls"]) == r["brake"] == action["brake"] == meta["brake"]
             assert meta["hazard"] == next(s.value for s in rec.hazard if s.t_ns == r["t_ns"])
+            actors = next(s.value for s in rec.actors if s.t_ns == r["t_ns"])
+            assert actors["hazard"] == meta["hazard"]["actor"]
+            if actors["hazard"] is None:
+                assert schema.META_HAZARD_ACTOR not in meta
+            else:
+                box = meta[schema.META_HAZARD_ACTOR]
+                assert box == next(a for a in actors["actors"] if a["id"] == actors["hazard"])
+                assert box["class"] in schema.ACTOR_CLASSES and len(box["center"]) == len(box["size"]) == 3
+    assert any(schema.META_HAZARD_ACTOR in json.loads(s["meta.json"]) for s in got)
     assert verify(ds) == []
 
 

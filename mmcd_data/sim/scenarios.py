@@ -21,6 +21,7 @@ from mmcd_data.sim.shading import Lighting, random_lighting
 from mmcd_data.sim.traffic import Actor, OvertakePlan, Traffic
 
 KMH = 1 / 3.6
+WITNESS_HEADWAY_S = 0.3  # a close follower: about 4.5 m at 30 km/h, near enough to fill the camera
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,21 @@ class _Builder:
         self.actors.append(Actor(role, shape, random_paint(self.rng), self.route_index[lane], s, v, v0, stop, cargo))
         return len(self.actors) - 1
 
+    def add_platoon(self, threat: int, lane: str, rng: np.random.Generator) -> list[int]:
+        """Two cars close behind the threat: the first sees the threat; the ego must wait for it
+        too (the gap is too short to go in), and while it does the second one sees the first."""
+        first = self.add_behind(threat, lane, rng.uniform(4.0, 5.5))
+        return [first, self.add_behind(first, lane, rng.uniform(4.0, 5.5))]
+
+    def add_behind(self, lead: int, lane: str, gap: float) -> int:
+        """A witness car following `lead` closely (bumper gap `gap` m, short headway): it keeps the
+        lead in its camera and LiDAR at close range all the way, as the car behind a hazard does."""
+        a = self.actors[lead]
+        i = self.add("witness", "car", lane, 0.0, a.v, a.v * 1.08, obeys_red=a.stop_s < np.inf)
+        w = self.actors[i]
+        w.s, w.headway_s = a.s - (a.shape.length + w.shape.length) / 2 - gap, WITNESS_HEADWAY_S
+        return i
+
     def add_front(self, role: str, kind: str, lane: str, x: float, y: float, v: float, v0: float) -> int:
         """A vehicle whose front bumper is at (x, y), e.g. waiting at a stop line."""
         i = self.add(role, kind, lane, 0.0, v, v0)
@@ -125,11 +141,15 @@ def _alone(b: _Builder, keep: list[int], ego: int, overtake: OvertakePlan | None
 
 
 def _witnesses_then_nearby(b: _Builder, ego: int, witnesses: list[int], n: int, rng) -> list[int]:
-    """First a witness (a vehicle placed where it sees the hazard), then random vehicles nearby."""
-    chosen = [witnesses[rng.integers(len(witnesses))]]
+    """First the three best-placed witnesses (listed first: between them they have the hazard in
+    view while the ego brakes), then the other witnesses and vehicles nearby in random order."""
+    chosen = witnesses[:3]
     ex, ey = _xy(b, ego)
-    pool = [i for i, a in enumerate(b.actors) if i != ego and i not in chosen and np.hypot(*(np.subtract(_xy(b, i), (ex, ey)))) < 100]
-    rng.shuffle(pool)
+    near = [i for i, a in enumerate(b.actors) if i != ego and i not in witnesses and np.hypot(*(np.subtract(_xy(b, i), (ex, ey)))) < 100]
+    rest = list(witnesses[3:])
+    rng.shuffle(rest)
+    rng.shuffle(near)
+    pool = rest + near  # the other witnesses come before the nearby traffic
     return (chosen + pool)[:n]
 
 
@@ -152,8 +172,8 @@ def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: 
     b.actors[truck].s = ego_s + b.actors[ego].shape.length / 2 + gap + b.actors[truck].shape.length / 2
     plan = OvertakePlan(start_s=ego_s + rng.uniform(7.0, 13.0), truck=truck)
     lead = b.add("witness", "car", "east", b.actors[truck].s + rng.uniform(20, 32), 9.0, rng.uniform(8, 10))
-    b.add("background", "car", "east", ego_s - rng.uniform(11, 18), 5.5, 7.0)  # a follower, often a collaborator too
-    witnesses = [truck, lead]
+    follower = b.add("witness", "car", "east", ego_s - rng.uniform(11, 18), 5.5, 7.0)  # behind the ego
+    witnesses = [truck, lead, follower]
     threat = None
     if accident:
         alone = _alone(b, [ego, truck], ego, plan)
@@ -165,8 +185,9 @@ def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: 
         v_h = rng.uniform(30, 40) * KMH
         x_meet = alone.poses(st)[0][alone.ego]
         threat = b.add("threat", "car", "west", b.s_at("west", x_meet + v_h * t_meet, 0.0), v_h, v_h)
-        # a second oncoming car: the gap after the threat is too short to overtake in either
-        b.add("background", "car", "west", b.actors[threat].s - rng.uniform(22, 35), v_h, v_h)
+        # the oncoming car close behind it sees it all the way; the gap between them is too short
+        # to overtake in, so the ego waits for both
+        witnesses[:0] = b.add_platoon(threat, "west", rng)  # then the truck: it sees them pass its front
     # Oncoming background keeps clear of the overtaking window; the own lane ahead of the truck is free.
     ego_x = _xy(b, ego)[0]
     b.forbid("west", b.s_at("west", ego_x + 230, 0), b.s_at("west", ego_x - 40, 0))
@@ -184,14 +205,17 @@ def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     north_car = b.add_front("witness", "car", "south", -1.75, world.STOP_CROSS_Y + 0.8, 0.0, 8.0)
     south_car = b.add_front("witness", "car", "north", 1.75, -world.STOP_CROSS_Y - 0.8, 0.0, 8.0)
     b.add("background", "car", "east_left", b.s_at("east_left", start_x - rng.uniform(10, 16), -1.75), 5.0, 8.0)
+    witnesses = [north_car, south_car]
     threat = None
     if accident:
         alone = _alone(b, [ego], ego)
         t_arr = _arrival(alone, 9.0, dt, lambda x, y, st: y > 3.2)
         x_arr = 1.7
-        v_h = rng.uniform(26, 29) * KMH
+        v_h = rng.uniform(34, 40) * KMH
         x0 = x_arr + v_h * (t_arr + rng.uniform(-0.2, 0.9))
         threat = b.add("threat", "car", "west_through", b.s_at("west_through", x0, 5.25), v_h, v_h)
+        # the car waiting on the north side street sees each of them cross in front of it
+        witnesses[:] = b.add_platoon(threat, "west_through", rng) + [north_car, truck, south_car]
     b.forbid("west_through", b.s_at("west_through", 140, 0), b.s_at("west_through", -60, 0))
     b.forbid("west_left", b.s_at("west_left", 40, 0), b.s_at("west_left", -40, 0))
     b.forbid("east_left", b.s_at("east_left", start_x - 8, 0), b.s_at("east_left", 250, 0))
@@ -201,7 +225,7 @@ def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     b.background(n_background, list(layout.lanes))
     # The truck faces the ego, so the threat is behind it: its LiDAR cannot see it; the cars
     # waiting on the cross street look across the main road.
-    return b, ego, threat, [north_car, south_car], None, (1.7, 5.25)
+    return b, ego, threat, witnesses, None, (1.7, 5.25)
 
 
 def red_light(rng: np.random.Generator, accident: bool, n_background: int, dt: float):
@@ -216,9 +240,12 @@ def red_light(rng: np.random.Generator, accident: bool, n_background: int, dt: f
         trucks.append(b.add_front("truck", "truck", "east_left", front, -1.75, 0.0, 0.0))
         front -= b.actors[trucks[-1]].shape.length + rng.uniform(2.0, 3.5)
     south_car = b.add_front("witness", "car", "north", 1.75, -world.STOP_CROSS_Y - 0.8, 0.0, 8.0)
+    # Across the intersection a car waits to turn left (yielding to the ego): it faces the cross
+    # street from 9–11 m, so it has the red-light runner in view from its approach to its exit.
+    turner = b.add_front("witness", "car", "west_left", world.STOP_MAIN_X + rng.uniform(0.3, 2.0), 1.75, 0.0, 0.0)
     alone = _alone(b, [ego], ego)
     t_arr = _arrival(alone, 9.0, dt, lambda x, y, st: x > -1.75 - 3.0)
-    v_r = rng.uniform(15, 22) * KMH
+    v_r = rng.uniform(6, 9) * KMH  # slow: it crawls through on red, so the ego waits
     y0 = -5.25 + v_r * (t_arr + rng.uniform(-0.4, 0.7))
     if not accident:  # the same cross car, but it stops for its red light
         y0 = max(y0, world.STOP_CROSS_Y + 14.0)
@@ -232,7 +259,7 @@ def red_light(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     b.forbid("south", b.actors[follower].s - 12, b.s_at("south", 0, -40))
     b.forbid("north", b.s_at("north", 0, -world.STOP_CROSS_Y - 6), b.s_at("north", 0, 20))
     b.background(n_background, list(layout.lanes))
-    witnesses = [south_car, follower, trucks[0]]
+    witnesses = [turner, south_car, follower, trucks[0]]
     return b, ego, threat if accident else None, witnesses, None, (-1.75, -5.25)
 
 
@@ -244,7 +271,7 @@ def build_scene(scenario: str, rng: np.random.Generator, accident: bool, n_backg
     aerial = scenario.startswith("aerial_")
     ground = scenario.removeprefix("aerial_")
     b, ego, threat, witnesses, plan, conflict = BUILDERS[ground](rng, accident, n_background, dt)
-    n = 1 if aerial else (n_collaborators or int(rng.integers(1, schema.MAX_GROUND_COLLABORATORS + 1)))
+    n = 1 if aerial else (n_collaborators or int(rng.integers(3, schema.MAX_GROUND_COLLABORATORS + 1)))
     chosen = _witnesses_then_nearby(b, ego, witnesses, n, rng)
     collaborators = {schema.GROUND_COLLABORATORS[k]: i for k, i in enumerate(chosen)}
     hover = None

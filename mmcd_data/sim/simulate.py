@@ -8,7 +8,8 @@ overlap within the look-ahead, or None), cause (actor index that made it brake, 
 hazard = {actor, agents: {agent: {lidar_returns, pixels}}} where actor is the cause while
 braking and otherwise the scenario's threat (None in normal trials), and the counts are the
 returns and pixels that hit that actor's triangles (an agent's own body never counts).
-Actor indices are stable within a trial (0 is the ego).
+Actor indices are stable within a trial (0 is the ego). actors = every actor's ground-truth box
+and velocity in the world frame (`ground_truth.py`, schema.TOPIC_ACTORS).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 
 import mmcd_data
 from mmcd_data import schema
-from mmcd_data.sim import expert, sensors
+from mmcd_data.sim import expert, ground_truth, sensors
 from mmcd_data.sim.meshes import vehicle_mesh
 from mmcd_data.sim.scenarios import Scene, build_scene
 from mmcd_data.sim.sensors import CameraSpec, FrameGeometry, LidarSpec
@@ -93,7 +94,9 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
     dt = 1.0 / spec.rate_hz
     scene = build_scene(spec.scenario, scene_rng, spec.accident, spec.n_background, dt)
     traffic = scene.traffic()
-    geometry = FrameGeometry(scene.layout.mesh, [vehicle_mesh(a.shape, a.paint, a.cargo) for a in scene.actors])
+    meshes = [vehicle_mesh(a.shape, a.paint, a.cargo) for a in scene.actors]
+    geometry = FrameGeometry(scene.layout.mesh, meshes)
+    boxes = [ground_truth.local_box(m) for m in meshes]
     rigs = _rigs(scene)
     lidar_dirs, cam_dirs = spec.lidar.directions(), spec.camera.directions()
     st, prev_yaw, braking = traffic.initial_state(), None, False
@@ -109,8 +112,9 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
         clock.lap("expert")
         hazard = act.cause if act.brake else scene.threat
         agents, counts = _sense(spec, scene, geometry, rigs, (x, y, yaw), st, lidar_dirs, cam_dirs, hazard, noise_rng, clock)
+        actors = ground_truth.actors_message(scene, traffic, st, boxes, hazard)
         frames.append(Frame(i, START_NS + round(i * 1e9 / spec.rate_hz), agents, act.as_dict(),
-                            {"actor": hazard, "agents": counts}))
+                            {"actor": hazard, "agents": counts}, actors))
         st, _ = traffic.step(st, dt, ego_brake=bool(act.brake))
         clock.lap("expert")
     info = TrialInfo(spec.scenario, schema.trial_id(spec.scenario, spec.index), spec.seed, SOURCE,

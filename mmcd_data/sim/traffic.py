@@ -41,6 +41,7 @@ class Actor:
     v0: float  # desired speed, m/s
     stop_s: float = np.inf  # arclength of a red stop line on its route that it obeys
     cargo: np.ndarray | None = None
+    headway_s: float = IDM_HEADWAY_S  # IDM time headway; a witness following the threat keeps a short one
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,7 @@ class Traffic:
         self.width = np.array([a.shape.width for a in actors])
         self.v0 = np.array([a.v0 for a in actors])
         self.stop_s = np.array([a.stop_s for a in actors])
+        self.headway = np.array([a.headway_s for a in actors])
         self.a_max = np.where([a.shape.kind == "truck" for a in actors], 1.0, 1.6)
 
     def initial_state(self) -> State:
@@ -114,7 +116,7 @@ class Traffic:
         _, _, _, curve_limit = self.routes.lookup(self.route, st.s)
         v0 = np.maximum(np.minimum(self.v0, curve_limit), 1e-3)
         v = st.v
-        s_star = IDM_MIN_GAP + np.maximum(0.0, v * IDM_HEADWAY_S + v * (v - v_lead) / (2 * np.sqrt(self.a_max * IDM_COMFORT_DECEL)))
+        s_star = IDM_MIN_GAP + np.maximum(0.0, v * self.headway + v * (v - v_lead) / (2 * np.sqrt(self.a_max * IDM_COMFORT_DECEL)))
         free = 1.0 - (v / v0) ** IDM_DELTA
         interaction = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
         a = np.clip(self.a_max * (free - interaction), -MAX_DECEL, self.a_max)
