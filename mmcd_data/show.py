@@ -1,10 +1,13 @@
 """`mmcd-data show TRIAL.mcap --out sheet.png [--frame N]`: a contact sheet of one frame.
 
-Top: every agent's camera image at the frame. Bottom left: a bird's-eye view of all agents' LiDAR
-points moved into the ego frame (pose · mount · point, DESIGN §2), coloured per agent, with each
-agent's position and heading, the hazard's position when the recording carries one
-(`hazard["position"]`, world x, y, z) and the per-agent hazard hit counts. Bottom right: the brake
-timeline of the whole trial (label, raw value, TTC when recorded) with the frame marked.
+Top: every agent's camera image at the frame, with the hazard actor's ground-truth box
+(`/ground_truth/actors`) projected into it where that camera sees the hazard (recorded pixels on
+it, or without counts, any box corner in the image). Bottom left: a bird's-eye view of all agents'
+LiDAR points moved into the ego frame (pose · mount · point, docs/data-contract.md), coloured per
+agent, with each agent's position and heading, the hazard's box (or its position when the
+recording carries only `hazard["position"]`, world x, y, z) and the per-agent hazard hit counts.
+Bottom right: the brake timeline of the whole trial (label, raw value, TTC when recorded) with the
+frame marked.
 Default frame: the first brake frame, else the middle one.
 """
 
@@ -24,6 +27,7 @@ from mmcd_data import schema  # noqa: E402
 from mmcd_data.atomic import write_bytes  # noqa: E402
 from mmcd_data.mcap_io import read_recording  # noqa: E402
 from mmcd_data.quaternion import yaw_of  # noqa: E402
+from mmcd_data.samples import hazard_box  # noqa: E402
 from mmcd_data.trial import Recording, Stamped  # noqa: E402
 
 SHEET_INCHES = (16.0, 10.0)
@@ -61,7 +65,7 @@ def default_frame(rec: Recording, times: np.ndarray) -> int:
     return len(times) // 2
 
 
-def _draw_camera(ax, rec: Recording, agent: str, t: int) -> None:
+def _draw_camera(ax, rec: Recording, agent: str, t: int, box: dict | None = None, sees: bool | None = None) -> None:
     img = nearest(rec.images.get(agent), t)
     ax.set_axis_off()
     ax.set_title(agent, color=AGENT_COLOURS.get(agent, "k"), fontsize=12, fontweight="bold")
@@ -73,6 +77,42 @@ def _draw_camera(ax, rec: Recording, agent: str, t: int) -> None:
         ax.text(0.5, 0.5, "undecodable JPEG", ha="center", va="center", transform=ax.transAxes)
         return
     ax.imshow(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    pose, cam = nearest(rec.poses.get(agent), t), rec.cameras.get(agent)
+    if box is None or pose is None or cam is None or sees is False:
+        return
+    mount = rec.camera_mounts.get(agent, np.eye(4))
+    uv, front = project(box_corners(box), pose.value @ mount, cam.matrix())
+    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+    if not inside.any() and not sees:
+        return
+    for a, b in BOX_EDGES:
+        if front[a] and front[b]:
+            ax.plot(uv[[a, b], 0], uv[[a, b], 1], color="red", lw=1.5)
+    ax.set_xlim(0, cam.width)
+    ax.set_ylim(cam.height, 0)
+
+
+# The 12 edges of a box over corners numbered by bits (0: +x, 1: +y, 2: +z), see box_corners.
+BOX_EDGES = [(a, a | bit) for a in range(8) for bit in (1, 2, 4) if not a & bit]
+
+
+def box_corners(box: dict) -> np.ndarray:
+    """(8, 3) world corners of a ground-truth box {center, size, yaw}; corner k has bit 0 set for
+    +length/2, bit 1 for +width/2, bit 2 for +height/2."""
+    half = np.asarray(box["size"], np.float64) / 2
+    signs = np.array([[1 if k & bit else -1 for bit in (1, 2, 4)] for k in range(8)], np.float64)
+    local = signs * half
+    c, s = np.cos(box["yaw"]), np.sin(box["yaw"])
+    xy = local[:, :2] @ np.array([[c, s], [-s, c]])
+    return np.column_stack([xy, local[:, 2]]) + np.asarray(box["center"], np.float64)
+
+
+def project(world: np.ndarray, world_from_camera: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel (u, v) of world points in an optical camera (z forward), and whether each is in front."""
+    cam = (np.linalg.inv(world_from_camera) @ np.column_stack([world, np.ones(len(world))]).T).T[:, :3]
+    front = cam[:, 2] > 0.1
+    z = np.where(front, cam[:, 2], 1.0)
+    return np.column_stack([k[0, 0] * cam[:, 0] / z + k[0, 2], k[1, 1] * cam[:, 1] / z + k[1, 2]]), front
 
 
 def _to_ego(world_from_x: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
@@ -84,7 +124,7 @@ def _bev_xy(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return -points[:, 1], points[:, 0]
 
 
-def _draw_bev(ax, rec: Recording, t: int, hazard: dict | None) -> None:
+def _draw_bev(ax, rec: Recording, t: int, hazard: dict | None, box: dict | None = None) -> None:
     ego_pose = nearest(rec.poses.get(schema.EGO), t)
     ax.set_title("bird's-eye view, ego frame (x forward up, y left), metres")
     ax.set_aspect("equal")
@@ -111,7 +151,10 @@ def _draw_bev(ax, rec: Recording, t: int, hazard: dict | None) -> None:
         if agent in counts:
             label += f" (hazard: {counts[agent].get('lidar_returns', 0)} pts, {counts[agent].get('pixels', 0)} px)"
         _draw_agent(ax, base_in_ego, colour, label)
-    _draw_hazard(ax, hazard, ego_pose.value)
+    if box is not None:
+        _draw_box(ax, box, ego_pose.value)
+    else:
+        _draw_hazard(ax, hazard, ego_pose.value)
     ax.legend(loc="upper right", fontsize=8, markerscale=0.6)
 
 
@@ -148,6 +191,14 @@ def _draw_hazard(ax, hazard: dict | None, ego_pose: np.ndarray) -> None:
             label=f"hazard {hazard.get('actor', '')}")
 
 
+def _draw_box(ax, box: dict, ego_pose: np.ndarray) -> None:
+    """The hazard's footprint (the box's bottom face) in the ego frame, outlined in red."""
+    corners = box_corners(box)[[0, 1, 3, 2, 0]]  # bottom face, in order around it
+    p = (np.linalg.inv(ego_pose) @ np.column_stack([corners, np.ones(5)]).T).T
+    x, y = _bev_xy(p)
+    ax.plot(x, y, color="red", lw=2.5, label=f"hazard {box['id']} ({box['class']})")
+
+
 def _draw_timeline(ax, rec: Recording, times: np.ndarray, frame: int) -> None:
     idx = np.arange(len(times))
     actions = [nearest(rec.actions, int(t)) for t in times]
@@ -182,11 +233,16 @@ def render_sheet(rec: Recording, frame: int | None = None) -> bytes:
     agents = rec.agents
     fig = plt.figure(figsize=SHEET_INCHES, dpi=SHEET_DPI, layout="constrained")
     grid = fig.add_gridspec(2, max(len(agents), 2), height_ratios=(1, 2.2))
-    for col, agent in enumerate(agents):
-        _draw_camera(fig.add_subplot(grid[0, col]), rec, agent, t)
-    half = max(len(agents), 2) // 2
     hazard = nearest(rec.hazard, t)
-    _draw_bev(fig.add_subplot(grid[1, :half]), rec, t, hazard.value if hazard else None)
+    hazard = hazard.value if hazard else None
+    actors = nearest(rec.actors, t)
+    box = hazard_box(actors.value) if actors else None
+    counts = (hazard or {}).get("agents", {})
+    for col, agent in enumerate(agents):
+        sees = int(counts[agent].get("pixels", 0)) > 0 if agent in counts else None
+        _draw_camera(fig.add_subplot(grid[0, col]), rec, agent, t, box, sees)
+    half = max(len(agents), 2) // 2
+    _draw_bev(fig.add_subplot(grid[1, :half]), rec, t, hazard, box)
     _draw_timeline(fig.add_subplot(grid[1, half:]), rec, times, frame)
     fig.suptitle(f"{rec.info.trial_id} ({rec.info.scenario}, {rec.info.source}) — frame {frame} of {len(times)}, "
                  f"t = {t / 1e9:.3f} s", fontsize=14)

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 from PIL import Image
 from typer.testing import CliRunner
 
 from cli.data import app
 from mmcd_data.mcap_io import read_recording, write_trial
-from mmcd_data.show import SHEET_SIZE_PX, ShowConfig, default_frame, frame_times, render_sheet, run
+from mmcd_data.show import (BOX_EDGES, SHEET_SIZE_PX, ShowConfig, box_corners, default_frame, frame_times, project,
+                            render_sheet, run)
 from synthetic_trial import make_trial
 
 
@@ -43,3 +46,35 @@ def test_cli_writes_the_sheet_and_refuses_bad_input(tmp_path):
         lines = [ln for ln in res.output.splitlines() if ln.strip()]
         assert res.exit_code == 2 and len(lines) == 1 and needle in lines[0] and lines[0].startswith("error:")
     assert not (tmp_path / "x.png").exists()
+
+
+def _red_pixels(png: bytes) -> int:
+    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    return int(np.sum((rgb[..., 0] > 200) & (rgb[..., 1] < 60) & (rgb[..., 2] < 60)))
+
+
+def test_hazard_box_is_drawn_where_the_camera_sees_it(tmp_path):
+    trial = make_trial(n_frames=2, brake_frames=(0,))
+    for f in trial.frames:
+        ego = f.agents["ego"].pose
+        ahead = ego @ trial.camera_mounts["ego"] @ np.array([0.0, 0.0, 8.0, 1.0])  # 8 m along the optical axis
+        f.actors = {"hazard": 7, "actors": [{"id": 7, "class": "car", "center": ahead[:3].tolist(),
+                                             "size": [4.5, 1.8, 1.5], "yaw": 0.0, "velocity": [0.0, 0.0, 0.0]}]}
+    write_trial(trial, tmp_path / "t.mcap")
+    rec = read_recording(tmp_path / "t.mcap")
+    with_box = render_sheet(rec, 0)
+    rec.actors = []
+    assert _red_pixels(with_box) > _red_pixels(render_sheet(rec, 0)) + 100
+
+
+def test_box_corners_project_around_the_centre():
+    box = {"center": [10.0, 0.0, 1.0], "size": [2.0, 2.0, 2.0], "yaw": 0.3}
+    corners = box_corners(box)
+    assert np.allclose(corners.mean(0), box["center"])
+    assert np.allclose(np.linalg.norm(corners - box["center"], axis=1), np.sqrt(3))
+    camera = np.eye(4)
+    camera[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]  # optical axis along world +x
+    k = np.array([[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]])
+    uv, front = project(np.array([[10.0, 0.0, 0.0], [-5.0, 0.0, 0.0]]), camera, k)
+    assert front.tolist() == [True, False] and np.allclose(uv[0], [50, 40])
+    assert len(BOX_EDGES) == 12 and all(bin(a ^ b).count("1") == 1 for a, b in BOX_EDGES)

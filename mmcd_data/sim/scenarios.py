@@ -21,6 +21,8 @@ from mmcd_data.sim.shading import Lighting, random_lighting
 from mmcd_data.sim.traffic import Actor, OvertakePlan, Traffic
 
 KMH = 1 / 3.6
+FOURTH_SHARE = 0.25
+LATE_S = 10.0  # a normal trial's oncoming platoon meets the ego this long after the start
 WITNESS_HEADWAY_S = 0.3  # a close follower: about 4.5 m at 30 km/h, near enough to fill the camera
 
 
@@ -185,9 +187,13 @@ def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: 
         v_h = rng.uniform(30, 40) * KMH
         x_meet = alone.poses(st)[0][alone.ego]
         threat = b.add("threat", "car", "west", b.s_at("west", x_meet + v_h * t_meet, 0.0), v_h, v_h)
-        # the oncoming car close behind it sees it all the way; the gap between them is too short
-        # to overtake in, so the ego waits for both
-        witnesses[:0] = b.add_platoon(threat, "west", rng)  # then the truck: it sees them pass its front
+        # the oncoming cars close behind it see it all the way; the gaps are too short to overtake
+        # in, so the ego waits for them too (then the truck: it sees them pass its front)
+        witnesses[:0] = b.add_platoon(threat, "west", rng)
+    else:  # the same oncoming platoon, far enough off to meet the ego only after the trial
+        v_h = rng.uniform(30, 40) * KMH
+        lead_car = b.add("background", "car", "west", b.s_at("west", _xy(b, ego)[0] + (v_h + 8.0) * LATE_S, 0.0), v_h, v_h)
+        witnesses[:0] = b.add_platoon(lead_car, "west", rng)
     # Oncoming background keeps clear of the overtaking window; the own lane ahead of the truck is free.
     ego_x = _xy(b, ego)[0]
     b.forbid("west", b.s_at("west", ego_x + 230, 0), b.s_at("west", ego_x - 40, 0))
@@ -214,8 +220,16 @@ def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: f
         v_h = rng.uniform(34, 40) * KMH
         x0 = x_arr + v_h * (t_arr + rng.uniform(-0.2, 0.9))
         threat = b.add("threat", "car", "west_through", b.s_at("west_through", x0, 5.25), v_h, v_h)
-        # the car waiting on the north side street sees each of them cross in front of it
-        witnesses[:] = b.add_platoon(threat, "west_through", rng) + [north_car, truck, south_car]
+        platoon = b.add_platoon(threat, "west_through", rng)
+    else:  # the same platoon, arriving after the ego has turned
+        alone = _alone(b, [ego], ego)
+        t_arr = _arrival(alone, 9.0, dt, lambda x, y, st: y > 3.2)
+        v_h = rng.uniform(34, 40) * KMH
+        x0 = 1.7 + v_h * (t_arr + rng.uniform(3.5, 5.0))
+        lead_car = b.add("background", "car", "west_through", b.s_at("west_through", x0, 5.25), v_h, v_h)
+        platoon = b.add_platoon(lead_car, "west_through", rng)
+    # the car waiting on the north side street sees each of them cross in front of it
+    witnesses[:] = platoon + [north_car, truck, south_car]
     b.forbid("west_through", b.s_at("west_through", 140, 0), b.s_at("west_through", -60, 0))
     b.forbid("west_left", b.s_at("west_left", 40, 0), b.s_at("west_left", -40, 0))
     b.forbid("east_left", b.s_at("east_left", start_x - 8, 0), b.s_at("east_left", 250, 0))
@@ -271,7 +285,9 @@ def build_scene(scenario: str, rng: np.random.Generator, accident: bool, n_backg
     aerial = scenario.startswith("aerial_")
     ground = scenario.removeprefix("aerial_")
     b, ego, threat, witnesses, plan, conflict = BUILDERS[ground](rng, accident, n_background, dt)
-    n = 1 if aerial else (n_collaborators or int(rng.integers(3, schema.MAX_GROUND_COLLABORATORS + 1)))
+    # ground: the three witnesses, in a quarter of the trials with a fourth vehicle nearby (each
+    # agent costs ray casting and disk: four in every trial would put the default set near 2 GB)
+    n = 1 if aerial else (n_collaborators or 3 + int(rng.random() < FOURTH_SHARE))
     chosen = _witnesses_then_nearby(b, ego, witnesses, n, rng)
     collaborators = {schema.GROUND_COLLABORATORS[k]: i for k, i in enumerate(chosen)}
     hover = None
