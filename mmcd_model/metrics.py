@@ -1,9 +1,8 @@
 """Evaluation metrics of the paper (§IV-A): ADR, IR and PS, overall and per scenario.
 
-- ADR, accident detection rate: recall of the brake frames (predicted brake among frames whose
-  label is brake). With no brake frame in the set it is undefined and reported as NaN (never 0
-  or 1, which would read as a measured result); a JSON writer should turn NaN into null.
-- IR, imitation rate: accuracy of the brake decision over all frames.
+- ADR, accident detection rate: recall of the brake frames; NaN without a brake frame.
+- IR, imitation rate: accuracy of the brake decision over all frames. Both live in
+  `mmcd_data.metrics` (the dataset's learnability probe uses them too) and are re-exported here.
 - PS, package size: bytes of the message one collaborator sends, measured from the serialised
   tensor as its raw little-endian buffer (`numpy().tobytes()`), i.e. payload only, no container
   header: RGB 256 float32 = 1024 B = 1.0 KiB; LiDAR 128 × (128 + 3) float32 = 67072 B = 65.5 KiB.
@@ -19,6 +18,11 @@ from collections.abc import Sequence
 
 import torch
 
+from mmcd_data.metrics import accident_detection_rate, imitation_rate
+
+__all__ = ["OVERALL", "accident_detection_rate", "format_size", "imitation_rate", "metrics_by_scenario",
+           "package_size_bytes", "predictions"]
+
 OVERALL = "all"  # key of the all-scenarios row in metrics_by_scenario
 
 
@@ -27,22 +31,6 @@ def predictions(logits: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
     if not 0.0 < threshold < 1.0:
         raise ValueError(f"threshold must be in (0, 1), got {threshold}")
     return torch.sigmoid(logits.detach().float()) >= threshold
-
-
-def accident_detection_rate(predicted: torch.Tensor, targets: torch.Tensor) -> float:
-    """ADR: recall of brake frames; NaN when there is no brake frame."""
-    brake = targets.bool()
-    n_brake = int(brake.sum())
-    if n_brake == 0:
-        return math.nan
-    return float((predicted.bool() & brake).sum()) / n_brake
-
-
-def imitation_rate(predicted: torch.Tensor, targets: torch.Tensor) -> float:
-    """IR: accuracy of the brake decision; NaN for an empty set."""
-    if targets.numel() == 0:
-        return math.nan
-    return float((predicted.bool() == targets.bool()).float().mean())
 
 
 def package_size_bytes(message: torch.Tensor) -> int:

@@ -1,0 +1,33 @@
+"""The two decision metrics of the paper (§IV-A), on plain arrays, shared by the model's
+evaluation (`mmcd_model.metrics`) and the dataset's learnability probe (`mmcd_data.probe`).
+
+- ADR, accident detection rate: recall of the brake frames (predicted brake among frames whose
+  label is brake). With no brake frame in the set it is undefined and reported as NaN (never 0
+  or 1, which would read as a measured result); a JSON writer should turn NaN into null.
+- IR, imitation rate: accuracy of the brake decision over all frames; NaN for an empty set.
+
+Inputs are anything `numpy.asarray` takes: bool / 0-1 arrays, lists, CPU torch tensors.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def accident_detection_rate(predicted, targets) -> float:
+    """ADR: recall of brake frames; NaN when there is no brake frame."""
+    brake = np.asarray(targets).astype(bool).ravel()
+    n_brake = int(brake.sum())
+    if n_brake == 0:
+        return math.nan
+    return int((np.asarray(predicted).astype(bool).ravel() & brake).sum()) / n_brake
+
+
+def imitation_rate(predicted, targets) -> float:
+    """IR: accuracy of the brake decision; NaN for an empty set."""
+    truth = np.asarray(targets).astype(bool).ravel()
+    if truth.size == 0:
+        return math.nan
+    return int((np.asarray(predicted).astype(bool).ravel() == truth).sum()) / truth.size
