@@ -13,7 +13,6 @@ A frame is predicted "brake" when σ(logit) ≥ threshold (0.5: logit ≥ 0).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
