@@ -86,6 +86,10 @@ LIDAR_DTYPE = np.dtype("<f4")
 LIDAR_COLUMNS = ("x", "y", "z", "intensity")
 SHARD_MTIME = 0  # fixed tar mtime: shards are byte-reproducible
 
+# meta.json key of the hazard actor's ground truth in the world frame, present only in frames that
+# have one: {"id", "class", "center": [x, y, z], "size": [l, w, h], "yaw", "velocity": [vx, vy, vz]}.
+META_HAZARD_ACTOR = "hazard_actor"
+
 MODALITY_RGB = "rgb"
 MODALITY_LIDAR = "lidar"
 MODALITIES = (MODALITY_RGB, MODALITY_LIDAR)

@@ -1,0 +1,275 @@
+"""The learnability probe (`mmcd-data probe`): how predictable the brake label of a case folder is
+from each input, and how much collaboration adds (docs/data-contract.md, "Probe").
+
+For each scenario, small standard classifiers are trained on the case's `train` split and scored
+on its `test` split (the split is by trial, so no frame of a test trial is seen in training):
+
+- `oracle`: the hazard actor's privileged state relative to the ego (`probe_features.ORACLE_FEATURES`)
+  plus the ego's speed: how predictable the label is with perfect perception.
+- `lidar_ego` / `lidar_collab`: a bird's-eye occupancy grid of above-ground LiDAR returns in the
+  ego frame, of the ego alone / of the ego and every collaborator in the sample (moved into the
+  ego frame with pose × lidar_mount, as paper §III-C does). The gap is what collaboration carries.
+- `rgb_ego` / `rgb_collab`: the front camera image(s) averaged to a 16 × 12 colour grid, of the
+  ego alone / of the ego and every collaborator slot seen in the train split, in a fixed order.
+
+The perception probes get no ego speed: the MMCD decision model sees only sensor features
+(paper §III-D), so neither does its probe. Every probe is reported with ADR (recall of brake
+frames) and IR (accuracy) from `mmcd_data.metrics`, beside the test split's drive share (the IR
+of never braking), and pooled over scenarios as `all`.
+
+Classifiers (scikit-learn, a well-kept standard library; no tuning on the test split):
+- oracle: `HistGradientBoostingClassifier` — the expert's rule (a predicted path conflict within
+  a time-to-collision horizon) is a non-linear function of a few features, which shallow boosted
+  trees fit without feature engineering; no early stopping, so no random validation split.
+- LiDAR and RGB: standardised features and L2 `LogisticRegression` (a linear probe, the usual
+  measure of what a representation makes linearly decodable) with a fixed C; lbfgs is
+  deterministic.
+Class balance: brake frames are 5–40 % of a scenario, so every classifier weighs the classes
+inversely to their train-split frequency (`class_weight="balanced"`); without it the probes
+learn "never brake" and score the drive share as IR with ADR 0. The decision threshold is 0.5.
+
+Deterministic: samples are read in key order, estimators get `random_state=seed`, and
+`probe.json` (sorted keys, metrics rounded to 4 decimals, no timestamps) is written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from sklearn.ensemble import HistGradientBoostingClassifier
+from sklearn.linear_model import LogisticRegression
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+
+from mmcd_data import cases, manifest, probe_card, schema
+from mmcd_data.atomic import write_json
+from mmcd_data.errors import UserError
+from mmcd_data.metrics import accident_detection_rate, imitation_rate
+from mmcd_data.probe_features import ORACLE_FEATURES, GridSpec, lidar_grids, oracle_features, rgb_slots
+
+PROBE_FORMAT = "mmcd.probe/1"
+PROBE_FILE = "probe.json"  # in the case folder by default
+DEFAULT_CASE = "C"
+PROBES = ("oracle", "lidar_ego", "lidar_collab", "rgb_ego", "rgb_collab")
+LINEAR_C = 0.05  # L2 strength of the linear probes; fixed a priori, a few hundred features per 1k frames
+DIGITS = 4
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """`mmcd-data probe DATASET [--case C] [--seed S] [--out FILE]`."""
+
+    dataset: Path
+    case: str = DEFAULT_CASE
+    seed: int = 0
+    out: Path | None = None  # default: DATASET/cases/CASE/probe.json
+    write_cards: bool = True  # the "## Probe" section of the case card and of the dataset card
+    grid: GridSpec = field(default_factory=GridSpec)
+
+    @property
+    def case_dir(self) -> Path:
+        return Path(self.dataset) / schema.CASES_DIR / schema.case(self.case).folder
+
+    @property
+    def out_path(self) -> Path:
+        return Path(self.out) if self.out is not None else self.case_dir / PROBE_FILE
+
+
+# --- Reading: one pass over the case's shards, every probe's features at once ------------------
+@dataclass
+class Table:
+    """Per-frame features and labels of one split of one scenario, in key order."""
+
+    keys: list[str] = field(default_factory=list)
+    brake: list[int] = field(default_factory=list)
+    trials: set[str] = field(default_factory=set)
+    hazard: list[bool] = field(default_factory=list)
+    features: dict[str, list[np.ndarray]] = field(default_factory=lambda: defaultdict(list))
+
+    def matrix(self, probe: str) -> np.ndarray:
+        return np.stack(self.features[probe]) if self.features[probe] else np.zeros((0, 0))
+
+
+def read_case(case_dir: Path) -> tuple[list[dict], dict]:
+    manifest_path = case_dir / schema.MANIFEST
+    if not manifest_path.exists():
+        raise UserError(f"{case_dir}: no case folder (no {schema.MANIFEST}); run `mmcd-data split DATASET --case ...` first")
+    try:
+        config = json.loads((case_dir / schema.RESOLVED_CONFIG).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        config = {}
+    return manifest.read_manifest(manifest_path), config if isinstance(config, dict) else {}
+
+
+def rgb_agent_slots(rows: list[Mapping]) -> list[str]:
+    """Ego first, then every collaborator seen in the train split, in schema order."""
+    seen = {a for r in rows if str(r["shard"]).startswith("train/") for a in r["agents"]}
+    return sorted(seen | {schema.EGO}, key=schema.agent_sort_key)
+
+
+def collect(case_dir: Path, rows: list[Mapping], wanted: frozenset[str], grid: GridSpec) -> dict[tuple[str, str], Table]:
+    """(split, scenario) → Table of every wanted probe's features, from one pass over the shards."""
+    slots = rgb_agent_slots(rows)
+    split_of = {r["key"]: row_split(r) for r in rows}
+    tables: dict[tuple[str, str], Table] = defaultdict(Table)
+    for sample in cases.read_samples(case_dir, rows):
+        where = f"{case_dir}/{sample['__key__']}"
+        meta = json.loads(sample[schema.MEMBER_META])
+        table = tables[(split_of[sample["__key__"]], str(meta["scenario"]))]
+        table.keys.append(sample["__key__"])
+        table.brake.append(int(meta["brake"]))
+        table.trials.add(str(meta["trial_id"]))
+        table.hazard.append(bool(meta.get(schema.META_HAZARD_ACTOR)))
+        add_features(table, sample, meta, wanted, slots, grid, where)
+    return dict(tables)
+
+
+def row_split(row: Mapping) -> str:
+    return str(row["shard"]).split("/", 1)[0]
+
+
+def add_features(table: Table, sample: Mapping, meta: Mapping, wanted: frozenset[str], slots: list[str],
+                 grid: GridSpec, where: str) -> None:
+    if "oracle" in wanted:
+        table.features["oracle"].append(oracle_features(meta, where))
+    if wanted & {"lidar_ego", "lidar_collab"}:
+        ego, collab = lidar_grids(sample, meta, grid, where)
+        table.features["lidar_ego"].append(ego)
+        table.features["lidar_collab"].append(collab)
+    if "rgb_ego" in wanted:
+        table.features["rgb_ego"].append(rgb_slots(sample, [schema.EGO], grid, where))
+    if "rgb_collab" in wanted:
+        table.features["rgb_collab"].append(rgb_slots(sample, slots, grid, where))
+
+
+# --- Which probes a case allows ----------------------------------------------------------------
+def skipped_by_case(case: schema.Case) -> dict[str, str]:
+    """probe → why the case cannot run it (a modality masked in train or test, or no collaborators)."""
+    out = {}
+    for modality, names in ((schema.MODALITY_LIDAR, ("lidar_ego", "lidar_collab")), (schema.MODALITY_RGB, ("rgb_ego", "rgb_collab"))):
+        for split in schema.SPLITS:
+            if modality not in case.modalities(split):
+                out.update(dict.fromkeys(names, f"case {case.folder} has no {modality} in its {split} split"))
+    if case.solo:
+        out.setdefault("lidar_collab", f"case {case.folder} keeps the ego only")
+        out.setdefault("rgb_collab", f"case {case.folder} keeps the ego only")
+    return out
+
+
+# --- Fitting and scoring -----------------------------------------------------------------------
+def classifier(probe: str, seed: int):
+    if probe == "oracle":
+        return HistGradientBoostingClassifier(max_iter=200, learning_rate=0.1, max_leaf_nodes=15, early_stopping=False,
+                                              class_weight="balanced", random_state=seed)
+    return make_pipeline(StandardScaler(), LogisticRegression(C=LINEAR_C, class_weight="balanced", max_iter=2000,
+                                                              random_state=seed))
+
+
+def skip_reason(probe: str, train: Table, test: Table) -> str | None:
+    if probe == "oracle" and not any(train.hazard):
+        return f"no {schema.META_HAZARD_ACTOR!r} ground truth in the train split's meta.json"
+    if len(set(train.brake)) < 2:
+        return "the train split has a single class (all frames brake or none does)"
+    if not test.keys:
+        return "the test split has no frames"
+    return None
+
+
+def fit_predict(probe: str, train: Table, test: Table, seed: int) -> np.ndarray:
+    model = classifier(probe, seed)
+    model.fit(train.matrix(probe), np.asarray(train.brake))
+    return model.predict_proba(test.matrix(probe))[:, 1] >= 0.5
+
+
+def score(predicted: np.ndarray, brake: list[int]) -> dict:
+    return {"adr": rounded(accident_detection_rate(predicted, brake)), "ir": rounded(imitation_rate(predicted, brake))}
+
+
+def rounded(x: float) -> float | None:
+    return None if x is None or math.isnan(x) else round(float(x), DIGITS)
+
+
+def split_summary(table: Table) -> dict:
+    n = len(table.brake)
+    return {"frames": n, "brake_frames": int(sum(table.brake)), "trials": len(table.trials),
+            "frames_with_hazard_actor": int(sum(table.hazard)),
+            "drive_share": rounded(1 - sum(table.brake) / n) if n else None}
+
+
+def probe_scenario(train: Table, test: Table, skipped: Mapping[str, str], seed: int) -> tuple[dict, dict]:
+    """(result entry of the scenario, probe → test predictions of the probes that ran)."""
+    results, predictions = {}, {}
+    for probe in PROBES:
+        reason = skipped.get(probe) or skip_reason(probe, train, test)
+        if reason:
+            results[probe] = {"adr": None, "ir": None, "skipped": reason}
+            continue
+        predictions[probe] = fit_predict(probe, train, test, seed)
+        results[probe] = score(predictions[probe], test.brake)
+    entry = {"train": split_summary(train), "test": split_summary(test), "probes": results}
+    return entry, predictions
+
+
+def pooled(entries: Mapping[str, dict], predictions: Mapping[str, dict], tests: Mapping[str, Table]) -> dict:
+    """The `all` row: every scenario's test predictions together (probes that ran everywhere)."""
+    brake = [b for sc in entries for b in tests[sc].brake]
+    out = {}
+    for probe in PROBES:
+        if all(probe in predictions[sc] for sc in entries) and entries:
+            out[probe] = score(np.concatenate([predictions[sc][probe] for sc in entries]), brake)
+        else:
+            out[probe] = {"adr": None, "ir": None, "skipped": "not run in every scenario"}
+    summary = {"frames": len(brake), "brake_frames": int(sum(brake)),
+               "drive_share": rounded(1 - sum(brake) / len(brake)) if brake else None}
+    return {"test": summary, "probes": out}
+
+
+def probe_tables(tables: Mapping[tuple[str, str], Table], case: schema.Case, seed: int) -> dict:
+    skipped = skipped_by_case(case)
+    scenarios = sorted({sc for _, sc in tables})
+    entries, predictions, tests = {}, {}, {}
+    for sc in scenarios:
+        train, test = tables.get(("train", sc), Table()), tables.get(("test", sc), Table())
+        entries[sc], predictions[sc] = probe_scenario(train, test, skipped, seed)
+        tests[sc] = test
+    return {"scenarios": entries, "all": pooled(entries, predictions, tests)}
+
+
+def describe(cfg: ProbeConfig) -> dict:
+    g = cfg.grid
+    return {
+        "oracle": {"classifier": "sklearn HistGradientBoostingClassifier(max_iter=200, max_leaf_nodes=15, "
+                                 "class_weight=balanced)", "features": list(ORACLE_FEATURES)},
+        "lidar": {"classifier": f"StandardScaler + LogisticRegression(C={LINEAR_C}, class_weight=balanced)",
+                  "features": f"log(1 + above-ground returns) per {g.cell_m:g} m cell, ego base_link, x {g.x_min:g}…"
+                              f"{g.x_max:g} m, y {g.y_min:g}…{g.y_max:g} m, z {g.z_min:g}…{g.z_max:g} m",
+                  "agents": {"lidar_ego": "ego", "lidar_collab": "ego + every collaborator in the sample"}},
+        "rgb": {"classifier": f"StandardScaler + LogisticRegression(C={LINEAR_C}, class_weight=balanced)",
+                "features": f"front camera area-averaged to {g.image_w}×{g.image_h}×3 in [0, 1], + a presence flag",
+                "agents": {"rgb_ego": "ego", "rgb_collab": "ego + each collaborator slot seen in train, fixed order"}},
+        "threshold": 0.5,
+    }
+
+
+def run(cfg: ProbeConfig) -> dict:
+    """Probe the case folder, write probe.json (atomically) and the cards' Probe section."""
+    if not Path(cfg.dataset).is_dir():
+        raise UserError(f"{cfg.dataset}: not a dataset folder")
+    case = schema.case(cfg.case)
+    rows, _ = read_case(cfg.case_dir)
+    skipped = skipped_by_case(case)
+    wanted = frozenset(p for p in PROBES if p not in skipped)
+    tables = collect(cfg.case_dir, rows, wanted, cfg.grid)
+    result = {"format": PROBE_FORMAT, "case": case.folder, "seed": cfg.seed, "probes": describe(cfg),
+              **probe_tables(tables, case, cfg.seed)}
+    write_json(cfg.out_path, result)
+    if cfg.write_cards:
+        for folder in (cfg.case_dir, Path(cfg.dataset)):
+            probe_card.write_probe_section(folder / schema.DATASET_CARD, result)
+    return result
