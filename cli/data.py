@@ -1,15 +1,16 @@
-"""`mmcd-data`: generate, show, ingest, split, verify, info. Thin: each command parses its
+"""`mmcd-data`: generate, show, ingest, split, probe, verify, info. Thin: each command parses its
 arguments into its module's frozen config and calls that module's `run(cfg)`."""
 
 import typer
 
-from cli import data_generate, data_ingest, data_show, data_split
+from cli import data_generate, data_ingest, data_probe, data_show, data_split
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
 app.command("generate")(data_generate.generate)
 app.command("show")(data_show.show)
 app.command("ingest")(data_ingest.ingest)
 app.command("split")(data_split.split)
+app.command("probe")(data_probe.probe)
 app.command("verify")(data_split.verify)
 app.command("info")(data_split.info)
 

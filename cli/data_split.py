@@ -25,6 +25,8 @@ def split(
                                           help="most samples per case shard (default: the dataset's, else 100)"),
     min_shards: int = typer.Option(None, "--min-shards",
                                    help="fewest shards per split and scenario (default: the dataset's, else 8)"),
+    probe: bool = typer.Option(True, "--probe/--no-probe",
+                               help="after building case C, run `mmcd-data probe` on it (probe.json, card section)"),
 ) -> None:
     """Split by trial per scenario (seeded, stratified by braking, pinned) and build case folders."""
     from mmcd_data.split import SplitConfig, run
@@ -38,12 +40,17 @@ def split(
             schema.case(name, solo).folder for name in case
         )
         cfg = SplitConfig(dataset=dataset, cases=folders, seed=seed, train=train, test=test,
-                          pin=pin, repin=repin, samples_per_shard=samples_per_shard, min_shards=min_shards)
+                          pin=pin, repin=repin, samples_per_shard=samples_per_shard, min_shards=min_shards,
+                          probe=probe)
         pinned = run(cfg)
         for scenario, lists in pinned["scenarios"].items():
             counts = ", ".join(f"{len(lists[side])} {side}" for side in ("train", "test", "unused"))
             print(f"{scenario}: {counts} trials")
         print(f"split pinned in {cfg.pin_path}" + (f"; built {', '.join(folders)}" if folders else ""))
+        if cfg.probe_case:
+            from mmcd_data.probe import ProbeConfig
+
+            print(f"probe of case {cfg.probe_case}: {ProbeConfig(dataset=dataset, case=cfg.probe_case).out_path}")
 
 
 def verify(dataset: Path = typer.Argument(..., help="dataset folder to check")) -> None:

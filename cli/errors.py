@@ -8,7 +8,7 @@ from collections.abc import Iterator
 
 import typer
 
-from mmcd_data.errors import UserError  # re-exported: the CLI reports it, the library raises it
+from mmcd_data.errors import DataError, UserError  # UserError re-exported: the CLI reports it, the library raises it
 
 __all__ = ["UserError", "one_line_errors"]
 
@@ -17,7 +17,7 @@ __all__ = ["UserError", "one_line_errors"]
 def one_line_errors() -> Iterator[None]:
     try:
         yield
-    except (UserError, FileNotFoundError, PermissionError, ValueError) as e:
+    except (UserError, DataError, FileNotFoundError, PermissionError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise typer.Exit(2) from None
     except KeyboardInterrupt:

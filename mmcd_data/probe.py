@@ -273,3 +273,14 @@ def run(cfg: ProbeConfig) -> dict:
         for folder in (cfg.case_dir, Path(cfg.dataset)):
             probe_card.write_probe_section(folder / schema.DATASET_CARD, result)
     return result
+
+
+def format_result(result: Mapping) -> str:
+    """A terminal table: one line per scenario, ADR / IR of every probe."""
+    header = f"{'scenario':<20} {'test':>5} {'drive':>6}  " + "  ".join(f"{p:>13}" for p in PROBES)
+    lines = [f"case {result['case']}, seed {result['seed']}: ADR / IR on the test split", header]
+    for name, entry in [*result["scenarios"].items(), ("all", result["all"])]:
+        share = entry["test"]["drive_share"]
+        cells = "  ".join(f"{probe_card.cell(entry['probes'][p]):>13}" for p in PROBES)
+        lines.append(f"{name:<20} {entry['test']['frames']:>5} {'—' if share is None else f'{share:.3f}':>6}  {cells}")
+    return "\n".join(lines)

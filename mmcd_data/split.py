@@ -25,7 +25,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from mmcd_data import cases, manifest, schema
+from mmcd_data import cases, manifest, probe, schema
 from mmcd_data.atomic import write_json
 
 PIN_FORMAT = "mmcd.split/1"
@@ -53,6 +53,12 @@ class SplitConfig:
     repin: bool = False
     samples_per_shard: int | None = None  # case shard cap; None: the dataset's (ingest config), else 100
     min_shards: int | None = None  # per split and scenario; None: the dataset's, else 8
+    probe: bool = True  # after building case C: the learnability probe (mmcd_data.probe) and its card section
+
+    @property
+    def probe_case(self) -> str | None:
+        """The case the probe runs on: C (both modalities, collaborators) when it is built here."""
+        return probe.DEFAULT_CASE if self.probe and probe.DEFAULT_CASE in self.cases else None
 
     @property
     def pin_path(self) -> Path:
@@ -204,7 +210,7 @@ def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
 
 
 def run(cfg: SplitConfig) -> dict:
-    """Resolve the pin, then build every asked case folder; returns the pin."""
+    """Resolve the pin, build every asked case folder, probe case C if built; returns the pin."""
     manifest_path = Path(cfg.dataset) / schema.MANIFEST
     if not manifest_path.exists():
         raise SplitError(f"{manifest_path}: no manifest; run `mmcd-data ingest` first")
@@ -213,4 +219,6 @@ def run(cfg: SplitConfig) -> dict:
     layout = cases.ShardLayout.of_dataset(Path(cfg.dataset), cfg.samples_per_shard, cfg.min_shards)
     for name in cfg.cases:
         cases.build_case(cfg.dataset, schema.case(name), rows, pin, layout, config=cfg.as_record())
+    if cfg.probe_case:
+        probe.run(probe.ProbeConfig(dataset=Path(cfg.dataset), case=cfg.probe_case, seed=pin["seed"]))
     return pin
