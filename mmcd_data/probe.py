@@ -21,9 +21,11 @@ Classifiers (scikit-learn, a well-kept standard library; no tuning on the test s
 - oracle: `HistGradientBoostingClassifier` — the expert's rule (a predicted path conflict within
   a time-to-collision horizon) is a non-linear function of a few features, which shallow boosted
   trees fit without feature engineering; no early stopping, so no random validation split.
-- LiDAR and RGB: standardised features and L2 `LogisticRegression` (a linear probe, the usual
-  measure of what a representation makes linearly decodable) with a fixed C; lbfgs is
-  deterministic.
+- LiDAR and RGB: L2 `LogisticRegression` (a linear probe, the usual measure of what a
+  representation makes linearly decodable) on the raw features, which share one unit per probe
+  (log counts, intensities): standardising would blow up rarely hit far cells into noise as
+  loud as the hazard's. C is chosen from `C_GRID` by leave-trials-out cross-validation on the
+  train split (`choose_c`), never on the test split; lbfgs is deterministic.
 Class balance: brake frames are 5–40 % of a scenario, so every classifier weighs the classes
 inversely to their train-split frequency (`class_weight="balanced"`); without it the probes
 learn "never brake" and score the drive share as IR with ADR 0. The decision threshold is 0.5.
@@ -44,8 +46,8 @@ from pathlib import Path
 import numpy as np
 from sklearn.ensemble import HistGradientBoostingClassifier
 from sklearn.linear_model import LogisticRegression
-from sklearn.pipeline import make_pipeline
-from sklearn.preprocessing import StandardScaler
+from sklearn.model_selection import GroupKFold
+from threadpoolctl import threadpool_limits
 
 from mmcd_data import cases, manifest, probe_card, schema
 from mmcd_data.atomic import write_json
@@ -57,7 +59,9 @@ PROBE_FORMAT = "mmcd.probe/1"
 PROBE_FILE = "probe.json"  # in the case folder by default
 DEFAULT_CASE = "C"
 PROBES = ("oracle", "lidar_ego", "lidar_collab", "rgb_ego", "rgb_collab")
-LINEAR_C = 0.05  # L2 strength of the linear probes; fixed a priori, a few hundred features per 1k frames
+C_GRID = (0.001, 0.01, 0.1, 1.0)  # inverse L2 strengths the linear probes choose from, ascending
+LINEAR_C = 0.01  # the choice where the train split is too small to cross-validate
+CV_FOLDS = 3
 DIGITS = 4
 
 
@@ -88,7 +92,7 @@ class Table:
 
     keys: list[str] = field(default_factory=list)
     brake: list[int] = field(default_factory=list)
-    trials: set[str] = field(default_factory=set)
+    trial_ids: list[str] = field(default_factory=list)  # per frame, the groups of the cross-validation
     hazard: list[bool] = field(default_factory=list)
     features: dict[str, list[np.ndarray]] = field(default_factory=lambda: defaultdict(list))
 
@@ -124,7 +128,7 @@ def collect(case_dir: Path, rows: list[Mapping], wanted: frozenset[str], grid: G
         table = tables[(split_of[sample["__key__"]], str(meta["scenario"]))]
         table.keys.append(sample["__key__"])
         table.brake.append(int(meta["brake"]))
-        table.trials.add(str(meta["trial_id"]))
+        table.trial_ids.append(str(meta["trial_id"]))
         table.hazard.append(bool(meta.get(schema.META_HAZARD_ACTOR)))
         add_features(table, sample, meta, wanted, slots, grid, where)
     return dict(tables)
@@ -163,12 +167,37 @@ def skipped_by_case(case: schema.Case) -> dict[str, str]:
 
 
 # --- Fitting and scoring -----------------------------------------------------------------------
-def classifier(probe: str, seed: int):
-    if probe == "oracle":
-        return HistGradientBoostingClassifier(max_iter=200, learning_rate=0.1, max_leaf_nodes=15, early_stopping=False,
-                                              class_weight="balanced", random_state=seed)
-    return make_pipeline(StandardScaler(), LogisticRegression(C=LINEAR_C, class_weight="balanced", max_iter=2000,
-                                                              random_state=seed))
+def oracle_classifier(seed: int) -> HistGradientBoostingClassifier:
+    return HistGradientBoostingClassifier(max_iter=200, learning_rate=0.1, max_leaf_nodes=15, early_stopping=False,
+                                          class_weight="balanced", random_state=seed)
+
+
+def linear_classifier(c: float, seed: int) -> LogisticRegression:
+    return LogisticRegression(C=c, class_weight="balanced", max_iter=3000, random_state=seed)
+
+
+def balanced_accuracy(predicted: np.ndarray, brake: np.ndarray) -> float:
+    """Mean of ADR and the drive frames' recall: what `class_weight="balanced"` optimises."""
+    return (accident_detection_rate(predicted, brake) + imitation_rate(predicted[brake == 0], brake[brake == 0])) / 2
+
+
+def choose_c(x: np.ndarray, brake: np.ndarray, groups: np.ndarray, seed: int) -> float:
+    """The L2 strength of a linear probe, by leave-trials-out cross-validation on the train split
+    (GroupKFold by trial, so no trial is on both sides of a fold); LINEAR_C when the train split
+    has too few trials, or a fold whose training part has one class."""
+    n_folds = min(CV_FOLDS, len(set(groups)))
+    if n_folds < 2:
+        return LINEAR_C
+    folds = list(GroupKFold(n_splits=n_folds).split(x, brake, groups))
+    if any(len(set(brake[fit])) < 2 for fit, _ in folds):
+        return LINEAR_C
+    scores = []
+    for c in C_GRID:
+        predicted = np.zeros(len(brake), dtype=bool)
+        for fit, held in folds:
+            predicted[held] = linear_classifier(c, seed).fit(x[fit], brake[fit]).predict_proba(x[held])[:, 1] >= 0.5
+        scores.append(balanced_accuracy(predicted, brake))
+    return C_GRID[int(np.argmax(scores))]  # ties: the strongest regularisation (C_GRID is ascending)
 
 
 def skip_reason(probe: str, train: Table, test: Table) -> str | None:
@@ -181,10 +210,16 @@ def skip_reason(probe: str, train: Table, test: Table) -> str | None:
     return None
 
 
-def fit_predict(probe: str, train: Table, test: Table, seed: int) -> np.ndarray:
-    model = classifier(probe, seed)
-    model.fit(train.matrix(probe), np.asarray(train.brake))
-    return model.predict_proba(test.matrix(probe))[:, 1] >= 0.5
+def fit_predict(probe: str, train: Table, test: Table, seed: int) -> tuple[np.ndarray, dict]:
+    """Test predictions of `probe` trained on `train`, and the settings chosen on the train split."""
+    x, brake = train.matrix(probe), np.asarray(train.brake)
+    if probe == "oracle":
+        model, chosen = oracle_classifier(seed), {}
+    else:
+        c = choose_c(x, brake, np.asarray(train.trial_ids), seed)
+        model, chosen = linear_classifier(c, seed), {"C": c}
+    model.fit(x, brake)
+    return model.predict_proba(test.matrix(probe))[:, 1] >= 0.5, chosen
 
 
 def score(predicted: np.ndarray, brake: list[int]) -> dict:
@@ -197,7 +232,7 @@ def rounded(x: float) -> float | None:
 
 def split_summary(table: Table) -> dict:
     n = len(table.brake)
-    return {"frames": n, "brake_frames": int(sum(table.brake)), "trials": len(table.trials),
+    return {"frames": n, "brake_frames": int(sum(table.brake)), "trials": len(set(table.trial_ids)),
             "frames_with_hazard_actor": int(sum(table.hazard)),
             "drive_share": rounded(1 - sum(table.brake) / n) if n else None}
 
@@ -210,8 +245,8 @@ def probe_scenario(train: Table, test: Table, skipped: Mapping[str, str], seed: 
         if reason:
             results[probe] = {"adr": None, "ir": None, "skipped": reason}
             continue
-        predictions[probe] = fit_predict(probe, train, test, seed)
-        results[probe] = score(predictions[probe], test.brake)
+        predictions[probe], chosen = fit_predict(probe, train, test, seed)
+        results[probe] = {**score(predictions[probe], test.brake), **chosen}
     entry = {"train": split_summary(train), "test": split_summary(test), "probes": results}
     return entry, predictions
 
@@ -241,16 +276,20 @@ def probe_tables(tables: Mapping[tuple[str, str], Table], case: schema.Case, see
     return {"scenarios": entries, "all": pooled(entries, predictions, tests)}
 
 
+LINEAR_DESCRIPTION = (f"sklearn LogisticRegression(class_weight=balanced), C in {list(C_GRID)} chosen by "
+                      f"{CV_FOLDS}-fold leave-trials-out cross-validation on the train split (balanced accuracy)")
+
+
 def describe(cfg: ProbeConfig) -> dict:
     g = cfg.grid
     return {
         "oracle": {"classifier": "sklearn HistGradientBoostingClassifier(max_iter=200, max_leaf_nodes=15, "
                                  "class_weight=balanced)", "features": list(ORACLE_FEATURES)},
-        "lidar": {"classifier": f"StandardScaler + LogisticRegression(C={LINEAR_C}, class_weight=balanced)",
+        "lidar": {"classifier": LINEAR_DESCRIPTION,
                   "features": f"log(1 + above-ground returns) per {g.cell_m:g} m cell, ego base_link, x {g.x_min:g}…"
                               f"{g.x_max:g} m, y {g.y_min:g}…{g.y_max:g} m, z {g.z_min:g}…{g.z_max:g} m",
                   "agents": {"lidar_ego": "ego", "lidar_collab": "ego + every collaborator in the sample"}},
-        "rgb": {"classifier": f"StandardScaler + LogisticRegression(C={LINEAR_C}, class_weight=balanced)",
+        "rgb": {"classifier": LINEAR_DESCRIPTION,
                 "features": f"front camera area-averaged to {g.image_w}×{g.image_h}×3 in [0, 1], + a presence flag",
                 "agents": {"rgb_ego": "ego", "rgb_collab": "ego + each collaborator slot seen in train, fixed order"}},
         "threshold": 0.5,
@@ -266,8 +305,11 @@ def run(cfg: ProbeConfig) -> dict:
     skipped = skipped_by_case(case)
     wanted = frozenset(p for p in PROBES if p not in skipped)
     tables = collect(cfg.case_dir, rows, wanted, cfg.grid)
-    result = {"format": PROBE_FORMAT, "case": case.folder, "seed": cfg.seed, "probes": describe(cfg),
-              **probe_tables(tables, case, cfg.seed)}
+    # One BLAS / OpenMP thread: the fits are small, and many threads on a shared 2-core machine
+    # were measured 10× slower than one (BENCHMARKS.md); one thread also fixes the summation order.
+    with threadpool_limits(limits=1):
+        measured = probe_tables(tables, case, cfg.seed)
+    result = {"format": PROBE_FORMAT, "case": case.folder, "seed": cfg.seed, "probes": describe(cfg), **measured}
     write_json(cfg.out_path, result)
     if cfg.write_cards:
         for folder in (cfg.case_dir, Path(cfg.dataset)):
