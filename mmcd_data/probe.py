@@ -1,5 +1,5 @@
 """The learnability probe (`mmcd-data probe`): how predictable the brake label of a case folder is
-from each input, and how much collaboration adds (docs/data-contract.md, "Probe").
+from each input, and how much collaboration adds (README, "Learnability probe").
 
 For each scenario, small standard classifiers are trained on the case's `train` split and scored
 on its `test` split (the split is by trial, so no frame of a test trial is seen in training):

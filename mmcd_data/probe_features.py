@@ -9,7 +9,7 @@ the frame the decision is made in (paper §III-C moves collaborator LiDAR into i
 - `lidar_grid`: a bird's-eye occupancy grid of above-ground LiDAR returns, log(1 + count) per
   cell. Each agent's points go LiDAR frame → its base_link (`lidar_mount`) → world (`pose`) →
   ego base_link (inverse ego pose); ground returns are dropped by height, as a flat road is what
-  the built-in scenarios have (docs/generator.md).
+  the built-in scenarios have (README, "The built-in generator").
 - `rgb_grid`: the front camera image area-averaged to a coarse colour grid, in [0, 1].
 
 Pure functions over decoded meta.json dicts and member bytes; no file I/O.
@@ -40,7 +40,7 @@ class GridSpec:
     """The bird's-eye grid (metres, ego base_link) and the coarse image size of the probe.
 
     4 m cells over 100 m × 100 m, 20 m behind to 80 m ahead: wide enough for the oncoming car of
-    `overtaking` 40–60 m ahead and the cross traffic of `red_light` (docs/generator.md).
+    `overtaking` 40–60 m ahead and the cross traffic of `red_light` (README, "The built-in generator").
     """
 
     x_min: float = -20.0
