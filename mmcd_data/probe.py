@@ -51,7 +51,7 @@ from threadpoolctl import threadpool_limits
 
 from mmcd_data import cases, manifest, probe_card, schema
 from mmcd_data.atomic import write_json
-from mmcd_data.errors import UserError
+from mmcd_data.errors import DataError, UserError
 from mmcd_data.metrics import accident_detection_rate, imitation_rate
 from mmcd_data.probe_features import ORACLE_FEATURES, GridSpec, lidar_grids, oracle_features, rgb_slots
 
@@ -100,15 +100,22 @@ class Table:
         return np.stack(self.features[probe]) if self.features[probe] else np.zeros((0, 0))
 
 
-def read_case(case_dir: Path) -> tuple[list[dict], dict]:
+def read_case(case_dir: Path) -> list[dict]:
+    """The case folder's manifest rows; a one-line error if there is no case folder."""
     manifest_path = case_dir / schema.MANIFEST
     if not manifest_path.exists():
         raise UserError(f"{case_dir}: no case folder (no {schema.MANIFEST}); run `mmcd-data split DATASET --case ...` first")
+    return manifest.read_manifest(manifest_path)
+
+
+def frame_meta(sample: Mapping, where: str) -> dict:
+    """meta.json of a sample, checked for the fields every probe needs."""
     try:
-        config = json.loads((case_dir / schema.RESOLVED_CONFIG).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        config = {}
-    return manifest.read_manifest(manifest_path), config if isinstance(config, dict) else {}
+        meta = json.loads(sample[schema.MEMBER_META])
+        int(meta["brake"]), str(meta["scenario"]), str(meta["trial_id"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataError(where, f"{schema.MEMBER_META} is missing or lacks brake / scenario / trial_id ({e})") from None
+    return meta
 
 
 def rgb_agent_slots(rows: list[Mapping]) -> list[str]:
@@ -124,7 +131,7 @@ def collect(case_dir: Path, rows: list[Mapping], wanted: frozenset[str], grid: G
     tables: dict[tuple[str, str], Table] = defaultdict(Table)
     for sample in cases.read_samples(case_dir, rows):
         where = f"{case_dir}/{sample['__key__']}"
-        meta = json.loads(sample[schema.MEMBER_META])
+        meta = frame_meta(sample, where)
         table = tables[(split_of[sample["__key__"]], str(meta["scenario"]))]
         table.keys.append(sample["__key__"])
         table.brake.append(int(meta["brake"]))
@@ -301,7 +308,7 @@ def run(cfg: ProbeConfig) -> dict:
     if not Path(cfg.dataset).is_dir():
         raise UserError(f"{cfg.dataset}: not a dataset folder")
     case = schema.case(cfg.case)
-    rows, _ = read_case(cfg.case_dir)
+    rows = read_case(cfg.case_dir)
     skipped = skipped_by_case(case)
     wanted = frozenset(p for p in PROBES if p not in skipped)
     tables = collect(cfg.case_dir, rows, wanted, cfg.grid)

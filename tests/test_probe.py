@@ -158,3 +158,15 @@ def test_metrics_on_plain_arrays():
     assert accident_detection_rate([1, 0, 1], [1, 1, 0]) == pytest.approx(0.5)
     assert imitation_rate(np.array([True, False]), np.array([1, 0])) == 1.0
     assert math.isnan(accident_detection_rate([1], [0]))
+
+
+def test_cli_missing_shard_is_one_line_error(tmp_path):
+    root = tmp_path / "ds"
+    build_probe_dataset(root, ("overtaking",), trials=2, frames=6)
+    split.run(split.SplitConfig(dataset=root, cases=("C",), train=1, test=1, probe=False))
+    victim = sorted((root / schema.CASES_DIR / "C" / "test").glob("*.tar"))[0]
+    victim.unlink()
+    res = CliRunner().invoke(app, ["probe", str(root)])
+    lines = [line for line in res.output.splitlines() if line.strip()]
+    assert res.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error:") and victim.name in lines[0], res.output
+    assert not (root / schema.CASES_DIR / "C" / probe.PROBE_FILE).exists()
