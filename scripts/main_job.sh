@@ -28,7 +28,9 @@ mmcd-data show "$RAW/overtaking-0000.mcap" --out "$RUNS/contact_sheet_overtaking
 step "ingest → $DATASET"
 mmcd-data ingest "$RAW" --out "$DATASET" --workers "$WORKERS"
 
-step "split: Cases A, C, D (collaborative), 12 train / 12 test trials per scenario"
+step "split: Cases A, C, D (collaborative), 12 train / 12 test trials per scenario; probe of case C"
+# Building case C also runs the learnability probe (mmcd-data probe): cases/C/probe.json and the
+# "## Probe" section of the dataset cards.
 # The built-in set of seed 0 has its split pinned in the repository: a changed generator that
 # changes which trials brake makes this step fail loudly instead of re-splitting silently.
 PIN=()
