@@ -80,15 +80,14 @@ MEMBER_RGB = "{agent}.rgb.jpg"
 MEMBER_LIDAR = "{agent}.lidar.npy"
 MEMBER_META = "meta.json"
 MEMBER_BRAKE = "brake.cls"
+# meta.json key of the hazard actor's ground-truth box (an entry of TOPIC_ACTORS), present only
+# in frames that have a hazard actor
+META_HAZARD_ACTOR = "hazard_actor"
 RGB_SUFFIX = ".rgb.jpg"
 LIDAR_SUFFIX = ".lidar.npy"
 LIDAR_DTYPE = np.dtype("<f4")
 LIDAR_COLUMNS = ("x", "y", "z", "intensity")
 SHARD_MTIME = 0  # fixed tar mtime: shards are byte-reproducible
-
-# meta.json key of the hazard actor's ground truth in the world frame, present only in frames that
-# have one: {"id", "class", "center": [x, y, z], "size": [l, w, h], "yaw", "velocity": [vx, vy, vz]}.
-META_HAZARD_ACTOR = "hazard_actor"
 
 MODALITY_RGB = "rgb"
 MODALITY_LIDAR = "lidar"
