@@ -208,12 +208,12 @@ def choose_c(x: np.ndarray, brake: np.ndarray, groups: np.ndarray, seed: int) ->
 
 
 def skip_reason(probe: str, train: Table, test: Table) -> str | None:
+    if not train.keys or not test.keys:
+        return f"the {'train' if not train.keys else 'test'} split has no frames of this scenario"
     if probe == "oracle" and not any(train.hazard):
         return f"no {schema.META_HAZARD_ACTOR!r} ground truth in the train split's meta.json"
     if len(set(train.brake)) < 2:
         return "the train split has a single class (all frames brake or none does)"
-    if not test.keys:
-        return "the test split has no frames"
     return None
 
 
