@@ -1,4 +1,4 @@
-"""`mmcd-model`: fit (teacher or KD student), eval, reproduce. Thin: arguments → frozen config →
+"""`mmcd-model`: fit (teacher or KD student), eval, reproduce, stress. Thin: arguments → frozen config →
 the module's `run(cfg)`."""
 
 import typer
@@ -9,6 +9,7 @@ app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
 app.command("fit")(model_commands.fit)
 app.command("eval")(model_commands.evaluate)
 app.command("reproduce")(model_commands.reproduce)
+app.command("stress")(model_commands.stress)
 
 if __name__ == "__main__":
     app()

@@ -62,10 +62,35 @@ def reproduce(
     epochs: Optional[int] = typer.Option(None, help="override the preset's epochs"),
     workers: Optional[int] = typer.Option(None, help="loader workers (override the preset)"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
+    stress: bool = typer.Option(False, help="also run `mmcd-model stress` on the runs; tables go into results.md"),
+    stress_stride: int = typer.Option(4, help="stress on every k-th test frame of each trial"),
 ) -> None:
     """Train and evaluate the paper's grid on DATASET; write results.md and results.json."""
     from mmcd_model import reproduce as rp
 
     with one_line_errors():
         rp.run(rp.ReproduceConfig(data=str(data), out=str(out), preset=preset, grid=grid, epochs=epochs,
-                                  workers=workers, device=device))
+                                  workers=workers, device=device, stress=stress, stress_stride=stress_stride))
+
+
+def stress(
+    ckpt: Path = typer.Option(..., help="checkpoint, e.g. runs/C/best.pt (the teacher)"),
+    data: Path = typer.Option(..., help="test split of the checkpoint's case, e.g. DATASET/cases/C/test"),
+    out: Path = typer.Option(..., help="folder for stress.json, stress.md and one PNG per perturbation"),
+    student: Optional[Path] = typer.Option(None, help="an RGB-only KD student: adds its rows and the switching policy"),
+    seed: int = typer.Option(0, help="seed of the perturbation draws"),
+    perturbation: Optional[list[str]] = typer.Option(
+        None, help="lidar_failure, dropout, pose_translation, pose_yaw, latency, compression (repeatable; default all)"),
+    frame_stride: int = typer.Option(1, help="evaluate every k-th frame of each trial (faster)"),
+    batch_size: int = typer.Option(16, help="frames per forward pass"),
+    device: str = typer.Option("auto", help="auto, cpu, cuda"),
+) -> None:
+    """A checkpoint under LiDAR failure, collaborator dropout, pose noise, latency and compressed messages."""
+    from mmcd_model import perturb
+    from mmcd_model import stress as st
+
+    with one_line_errors():
+        names = tuple(perturbation) if perturbation else tuple(perturb.PERTURBATIONS)
+        st.run(st.StressConfig(ckpt=str(ckpt), data=str(data), out=str(out), student=str(student) if student else None,
+                               seed=seed, perturbations=names, frame_stride=frame_stride, batch_size=batch_size,
+                               device=device))

@@ -7,6 +7,8 @@ batch = {
   "lidar":        (B, V, P, 4) float32, agent LiDAR frame         # iff the model uses LiDAR
   "lidar_mask":   (B, V) bool
   "lidar_to_ego": (B, V, 4, 4) float32
+  "ego_to_world": (B, 4, 4) float64, ego LiDAR frame → world (identity when solo): lets a
+                  receiver place a collaborator's older message from the ego's current pose
   "brake":        (B,) float32
   "scenario":     list[str], "key": list[str]
 }
@@ -105,6 +107,9 @@ def decode_sample(raw: dict, spec: SampleSpec) -> dict:
         out["lidar"] = torch.zeros(v, spec.lidar_points, 4)
         out["lidar_mask"] = torch.zeros(v, dtype=torch.bool)
     out["lidar_to_ego"] = torch.eye(4).repeat(v, 1, 1)
+    out["ego_to_world"] = torch.eye(4, dtype=torch.float64)
+    if v > 1:  # the collaborators' transforms need the ego's pose anyway
+        out["ego_to_world"] = torch.from_numpy(_transform(meta, schema.EGO, spec.use_lidar, where))
     for i, agent in enumerate(agents):
         rgb = raw.get(schema.member(schema.MEMBER_RGB, agent))
         if spec.use_rgb and rgb is not None:

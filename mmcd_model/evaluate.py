@@ -68,18 +68,25 @@ def run(cfg: EvalConfig) -> dict:
 
 
 def collaborator_message(model, batch: dict) -> dict | None:
-    """PS is measured on a real message: the first collaborator present in this batch for every
-    modality the model uses; in a solo setting the ego's own message (what it would share)."""
+    """PS is measured on a real message (see `message_source`)."""
+    source = message_source(model, batch)
+    if source is None:
+        return None
+    sample, agent = source
+    return {"agent": agent, "sizes": _sizes(model.collaborator_message(batch, agent, sample))}
+
+
+def message_source(model, batch: dict) -> tuple[int, int] | None:
+    """(sample, agent) whose message PS is measured on: the first collaborator present in this
+    batch for every modality the model uses; in a solo setting the ego's own message (what it
+    would share); None when a collaborative batch has no such collaborator."""
     masks = [batch[f"{m}_mask"] for m in sorted(model.modalities)]
     present = torch.stack(masks).all(dim=0)  # (B, V)
     present[:, 0] = False
     found = present.nonzero()
     if len(found):
-        sample, agent = (int(i) for i in found[0])
-        return {"agent": agent, "sizes": _sizes(model.collaborator_message(batch, agent, sample))}
-    if not model.collaborative:
-        return {"agent": 0, "sizes": _sizes(model.collaborator_message(batch, 0, 0))}
-    return None
+        return int(found[0][0]), int(found[0][1])
+    return (0, 0) if not model.collaborative else None
 
 
 def _sizes(message: dict) -> dict[str, int]:

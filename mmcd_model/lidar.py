@@ -196,10 +196,26 @@ class LiDARModel(nn.Module):
         b, v = mask.shape
         flat = points.reshape(b * v, *points.shape[2:])  # (B·V, P, 4)
         present = mask.reshape(b * v)  # (B·V,)
+        if not bool(present.any()):  # every LiDAR failed: nothing to encode
+            width = self.encoder.feature_dim + XYZ
+            return points.new_zeros(b, v, self.encoder.keypoints, width)  # (B, V, K, D + 3)
         encoded = self.encoder(flat[present])  # (M, K, D + 3), M = present clouds
         messages = encoded.new_zeros(b * v, *encoded.shape[1:])
         messages = messages.index_put((present.nonzero().squeeze(1),), encoded)  # (B·V, K, D + 3)
         return messages.reshape(b, v, *encoded.shape[1:])  # (B, V, K, D + 3)
 
+    def fuse(self, messages: torch.Tensor, mask: torch.Tensor, lidar_to_ego: torch.Tensor) -> torch.Tensor:
+        """The ego's side: messages (B, V, K, D + 3), mask (B, V), transforms → f_lidar (B, D).
+
+        A sample in which no vehicle has LiDAR (the ego's failed, no collaborator's arrived)
+        gets f_lidar = 0, as an absent collaborator contributes nothing to the RGB aggregator."""
+        anyone = mask.any(dim=1)  # (B,)
+        if bool(anyone.all()):
+            return self.fusion(messages, mask, lidar_to_ego)
+        out = messages.new_zeros(mask.shape[0], self.fusion.feature_dim)  # (B, D)
+        if bool(anyone.any()):
+            out[anyone] = self.fusion(messages[anyone], mask[anyone], lidar_to_ego[anyone])
+        return out
+
     def forward(self, points: torch.Tensor, mask: torch.Tensor, lidar_to_ego: torch.Tensor) -> torch.Tensor:
-        return self.fusion(self.encode_present(points, mask), mask, lidar_to_ego)  # (B, D)
+        return self.fuse(self.encode_present(points, mask), mask, lidar_to_ego)  # (B, D)

@@ -70,28 +70,38 @@ class MMCDModel(nn.Module):
     def modalities(self) -> frozenset[str]:
         return frozenset(m for m, part in ((RGB, self.rgb), (LIDAR, self.lidar)) if part is not None)
 
-    # --- §III-B.1 and §III-B.2: each modality's final embedding ---------------------------------
-    def rgb_embedding(self, batch: dict) -> torch.Tensor:
-        images = _require(batch, RGB, ndim=5)  # (B, V, 3, S, S)
-        mask = self._mask(batch, RGB_MASK, images)  # (B, V)
-        return self.rgb(images, mask)  # (B, 256)
+    # --- §III-B.1 and §III-B.2, vehicle side: what every present agent sends ------------------
+    def encode(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Each present agent's message per modality the model uses: {"rgb": (B, V, C),
+        "lidar": (B, V, K, D + 3)}, zero where absent. `decide` is the ego's side, so a receiver
+        can lose, delay or compress messages in between (`mmcd_model.perturb`)."""
+        messages = {}
+        if self.rgb is not None:
+            images = _require(batch, RGB, ndim=5)  # (B, V, 3, S, S)
+            messages[RGB] = self.rgb.encode_present(images, self._mask(batch, RGB_MASK, images))
+        if self.lidar is not None:
+            points = _require(batch, LIDAR, ndim=4)  # (B, V, P, 4)
+            messages[LIDAR] = self.lidar.encode_present(points, self._mask(batch, LIDAR_MASK, points))
+        return messages
 
-    def lidar_embedding(self, batch: dict) -> torch.Tensor:
-        points = _require(batch, LIDAR, ndim=4)  # (B, V, P, 4)
-        mask = self._mask(batch, LIDAR_MASK, points)  # (B, V)
-        to_ego = _require(batch, LIDAR_TO_EGO, ndim=4)  # (B, V, 4, 4)
-        if to_ego.shape != (*mask.shape, 4, 4):
-            raise BatchError(f"{LIDAR_TO_EGO} is {tuple(to_ego.shape)}, expected {(*mask.shape, 4, 4)}")
-        return self.lidar(points, mask, to_ego)  # (B, D_lidar)
-
-    # --- §III-B.3: decision ---------------------------------------------------------------------
-    def forward(self, batch: dict) -> torch.Tensor:
+    # --- ego side: RGB aggregation, LiDAR fusion, §III-B.3 decision -----------------------------
+    def decide(self, messages: dict[str, torch.Tensor], batch: dict) -> torch.Tensor:
+        """Messages (as `encode` gives them) + the batch's masks and poses → brake logits (B,)."""
         embeddings = []
         if self.rgb is not None:
-            embeddings.append(self.rgb_embedding(batch))
+            features = messages[RGB]  # (B, V, C)
+            embeddings.append(self.rgb.aggregate(features, self._mask(batch, RGB_MASK, features)))  # (B, 256)
         if self.lidar is not None:
-            embeddings.append(self.lidar_embedding(batch))
+            keypoints = messages[LIDAR]  # (B, V, K, D + 3)
+            mask = self._mask(batch, LIDAR_MASK, keypoints)
+            to_ego = _require(batch, LIDAR_TO_EGO, ndim=4)  # (B, V, 4, 4)
+            if to_ego.shape != (*mask.shape, 4, 4):
+                raise BatchError(f"{LIDAR_TO_EGO} is {tuple(to_ego.shape)}, expected {(*mask.shape, 4, 4)}")
+            embeddings.append(self.lidar.fuse(keypoints, mask, to_ego))  # (B, D_lidar)
         return self.decision(torch.cat(embeddings, dim=1))  # (B, 256 + D_lidar) → (B,)
+
+    def forward(self, batch: dict) -> torch.Tensor:
+        return self.decide(self.encode(batch), batch)
 
     def collaborator_message(self, batch: dict, agent: int, sample: int = 0) -> dict[str, torch.Tensor]:
         """What `agent` of batch item `sample` sends the ego: {"rgb": (256,)} and/or
@@ -125,7 +135,9 @@ class MMCDModel(nn.Module):
         if v > self.max_agents:
             setting = "collaborative" if self.collaborative else "non-collaborative (ego only)"
             raise BatchError(f"batch has {v} agents but this {setting} model takes at most {self.max_agents}")
-        if not bool(mask[:, EGO_INDEX].all()):
+        # The ego's LiDAR may fail (a sample without any LiDAR gets f_lidar = 0, see
+        # LiDARModel.fuse); its camera is the one input every model here relies on.
+        if key != LIDAR_MASK and not bool(mask[:, EGO_INDEX].all()):
             raise BatchError(f"{key}: the ego (agent {EGO_INDEX}) observation is missing in some samples")
         return mask
 

@@ -7,6 +7,11 @@ Grids (paper §IV-A, §IV-B):
 - `full`: cases A–D, collaborative and non-collaborative (`-solo`), plus the two RGB ablations on
   collaborative Case A (no self-attention; concatenation instead of cross-attention).
 
+With `stress = True` each collaborative run also goes through `mmcd-model stress` (a teacher
+together with the student it taught, which adds the switching policy) on its case's test split,
+every `stress_stride`-th frame, into `OUT/stress/NAME/`; the overall tables are appended to
+`results.md` (README "Stress").
+
 Finished runs are reused: training resumes from `last.pt` with the same settings (a run whose
 epochs are all done trains nothing; different settings are an error, never an overwrite), and a
 `metrics.json` newer than its `best.pt` is kept. The table reports what was measured, in the
@@ -25,7 +30,7 @@ import torch
 from mmcd_data.errors import UserError
 from mmcd_data import schema
 from mmcd_data.atomic import write_json, write_text
-from mmcd_model import data, evaluate, train
+from mmcd_model import data, evaluate, stress, stress_report, train
 from mmcd_model.case_folder import open_split
 from mmcd_model.config import ModelConfig
 from mmcd_model.metrics import format_size
@@ -72,10 +77,15 @@ class ReproduceConfig:
     epochs: int | None = None
     workers: int | None = None
     device: str = "auto"
+    stress: bool = False  # also run `mmcd-model stress` on the runs
+    stress_stride: int = 4  # ... on every k-th test frame (see BENCHMARKS "Stress" for its time)
+    seed: int = 0  # of the stress draws
 
     def __post_init__(self) -> None:
         if self.grid not in GRIDS:
             raise ValueError(f"grid must be one of {', '.join(GRIDS)}, not {self.grid!r}")
+        if self.stress_stride < 1:
+            raise ValueError(f"stress_stride must be ≥ 1, got {self.stress_stride}")
 
 
 def run(cfg: ReproduceConfig) -> dict:
@@ -92,8 +102,10 @@ def run(cfg: ReproduceConfig) -> dict:
         results[spec.name] = run_one(cfg, spec, cases, out)
     summary = {"preset": cfg.preset, "grid": cfg.grid, "data": cfg.data, "runs": results,
                "paper_size_ps_bytes": paper_size_ps(cfg, grid, cases)}
+    stressed = stress_runs(cfg, grid, cases, out) if cfg.stress else {}
+    summary["stress"] = {name: str(out / STRESS_DIR / name / stress_report.STRESS_JSON) for name in stressed}
     write_json(out / RESULTS_JSON, _json_safe(summary))
-    table = results_table(summary, grid)
+    table = results_table(summary, grid) + "".join("\n" + stress_report.markdown(r, level=2) for r in stressed.values())
     write_text(out / RESULTS_MD, table)
     print(table)
     return summary
@@ -117,6 +129,41 @@ def run_one(cfg: ReproduceConfig, spec: RunSpec, cases: Path, out: Path) -> dict
             "metrics": str(metrics), "overall": result["overall"], "scenarios": result["scenarios"],
             "ps_bytes": result["ps_bytes"], "ps_bytes_total": result["ps_bytes_total"],
             "samples_per_s": result["samples_per_s"]}
+
+
+STRESS_DIR = "stress"
+
+
+def stress_runs(cfg: ReproduceConfig, grid, cases: Path, out: Path) -> dict[str, dict]:
+    """`mmcd-model stress` on each collaborative run that is not a student (a student goes with
+    its teacher); a stress.json newer than its checkpoints and made with the same settings is kept."""
+    done = {}
+    for spec in grid:
+        if spec.teacher or schema.case(spec.case).solo:
+            continue
+        pupil = next((s for s in grid if s.teacher == spec.name), None)
+        scfg = stress.StressConfig(
+            ckpt=str(out / spec.name / "best.pt"), data=str(cases / spec.case / "test"),
+            out=str(out / STRESS_DIR / spec.name), student=str(out / pupil.name / "best.pt") if pupil else None,
+            seed=cfg.seed, frame_stride=cfg.stress_stride, device=cfg.device)
+        saved = Path(scfg.out) / stress_report.STRESS_JSON
+        ckpts = [Path(scfg.ckpt)] + ([Path(scfg.student)] if scfg.student else [])
+        if _stress_fresh(saved, ckpts, scfg):
+            done[spec.name] = json.loads(saved.read_text())
+            continue
+        print(f"== {spec.label}: stress on {scfg.data}" + (f" with student {pupil.name}" if pupil else ""), flush=True)
+        done[spec.name] = _json_safe(stress.run(scfg))
+    return done
+
+
+def _stress_fresh(saved: Path, ckpts: list[Path], scfg) -> bool:
+    if not saved.exists() or any(saved.stat().st_mtime < c.stat().st_mtime for c in ckpts):
+        return False
+    try:
+        config = json.loads(saved.read_text()).get("config", {})
+    except ValueError:
+        return False
+    return config == _json_safe(stress.summary_config(scfg))
 
 
 def _fresh(metrics: Path, ckpt: Path, test: Path) -> bool:

@@ -155,6 +155,9 @@ class RGBModel(nn.Module):
         features = features.index_put((present.nonzero().squeeze(1),), encoded)  # (B·V, C)
         return features.reshape(b, v, -1)  # (B, V, C)
 
+    def aggregate(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The ego's side: features (B, V, C) as `encode_present` gives them, mask (B, V) → (B, C)."""
+        return self.aggregator(features[:, 0], features[:, 1:], mask[:, 1:])
+
     def forward(self, images: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        features = self.encode_present(images, mask)  # (B, V, C)
-        return self.aggregator(features[:, 0], features[:, 1:], mask[:, 1:])  # (B, C)
+        return self.aggregate(self.encode_present(images, mask), mask)  # (B, C)
