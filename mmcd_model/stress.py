@@ -3,7 +3,8 @@
 
 Every test frame is encoded once per model (`MMCDModel.encode`, each vehicle's own sensors);
 each grid cell then perturbs what reaches the ego and runs only the ego's side
-(`MMCDModel.decide`), so a cell costs the fusion, not the encoders. Latency needs earlier frames
+(`MMCDModel.decide`), so a cell costs the fusion, not the encoders; a cell whose inputs come out
+bit-identical to the clean ones (zero strength; pose noise on an RGB model) reuses the clean pass. Latency needs earlier frames
 of the same trial: the shards hold a trial's frames in key order, so a short per-trial history
 gives frame t − k. `--frame-stride k` evaluates every k-th frame of a trial (earlier frames
 are still decoded for latency).
@@ -64,6 +65,14 @@ class Member:
     model: torch.nn.Module
     mcfg: object
     trained_on: str | None
+    # sample key → its messages {modality: (V, ...)}, for the frames of the last chunk: the
+    # next chunk's frames t − k are often among them (latency)
+    recent: dict = field(default_factory=dict)
+
+    def reads(self) -> tuple[str, ...]:
+        """The batch fields `decide` reads besides the messages."""
+        return tuple(k for k, on in ((RGB_MASK, self.mcfg.use_rgb), (LIDAR_MASK, self.mcfg.use_lidar),
+                                     (LIDAR_TO_EGO, self.mcfg.use_lidar)) if on)
 
 
 @dataclass
@@ -226,6 +235,7 @@ def _member_cells(cfg, m: Member, batch: dict, older: dict | None, chunk: Chunk,
     ego's LiDAR was still there (the switching policy's rule)."""
     view = model_view(batch, m.mcfg)
     messages = m.model.encode(view)
+    clean = m.model.decide(messages, view)
     if m.role not in grid.ps:
         _measure_ps(grid, m, view, messages)
     stale = _stale_views(m, view, messages, older, chunk) if "latency" in names else {}
@@ -238,7 +248,10 @@ def _member_cells(cfg, m: Member, batch: dict, older: dict | None, chunk: Chunk,
                 got, b = perturb.latency(messages, view, *stale[strength])
             else:
                 got, b = perturb.compression(strength, messages, view)
-            grid.add((name, strength, m.role), m.model.decide(got, b))
+            # the same inputs give the same logits: a cell that changed nothing the model reads
+            # (zero strength, or a LiDAR perturbation on an RGB model) reuses the clean pass
+            same = _unchanged(got, messages) and all(torch.equal(b[k], view[k]) for k in m.reads())
+            grid.add((name, strength, m.role), clean if same else m.model.decide(got, b))
             if name == "lidar_failure" and LIDAR_MASK in b:
                 ego_lidar[strength] = b[LIDAR_MASK][:, 0].cpu()
     return ego_lidar
@@ -247,18 +260,38 @@ def _member_cells(cfg, m: Member, batch: dict, older: dict | None, chunk: Chunk,
 def _stale_views(m: Member, view: dict, messages: dict, older: dict | None, chunk: Chunk) -> dict:
     """Per lag k: (messages, batch fields, same-frame flags) of frame t − k, row for row."""
     all_messages, fields = messages, {k: view[k] for k in STALE_KEYS if k in view}
+    n = len(chunk.samples)
+    keys = list(view["key"])
     if older is not None:
         older_view = model_view(older, m.mcfg)
-        more = m.model.encode(older_view)
+        _encode_missing(m, older_view, n)
+        keys += older_view["key"]
+        more = {mod: torch.stack([m.recent[k][mod] for k in older_view["key"]]) for mod in messages}
         all_messages = {mod: torch.cat((t, more[mod])) for mod, t in messages.items()}
         fields = {k: torch.cat((t, older_view[k])) for k, t in fields.items()}
-    n = len(chunk.samples)
+    m.recent = {k: {mod: t[i] for mod, t in all_messages.items()} for i, k in enumerate(keys)}
     out = {}
     for k, rows in chunk.stale.items():
         index = torch.tensor(rows, device=next(iter(messages.values())).device)
         same = index == torch.arange(n, device=index.device)
         out[k] = ({mod: t[index] for mod, t in all_messages.items()}, {f: t[index] for f, t in fields.items()}, same)
     return out
+
+
+def _encode_missing(m: Member, view: dict, size: int) -> None:
+    """Encode the frames of `view` not in `m.recent`, `size` at a time (the earlier frames of a
+    chunk can be 3× as many as the chunk, and the LiDAR encoder's memory grows with the batch)."""
+    missing = [i for i, k in enumerate(view["key"]) if k not in m.recent]
+    for start in range(0, len(missing), size):
+        rows = missing[start : start + size]
+        piece = {k: (v[rows] if isinstance(v, torch.Tensor) else [v[i] for i in rows]) for k, v in view.items()}
+        encoded = m.model.encode(piece)
+        for j, i in enumerate(rows):
+            m.recent[view["key"][i]] = {mod: t[j] for mod, t in encoded.items()}
+
+
+def _unchanged(got: dict, messages: dict) -> bool:
+    return all(got[mod] is t or torch.equal(got[mod], t) for mod, t in messages.items())
 
 
 def _measure_ps(grid: Grid, m: Member, view: dict, messages: dict) -> None:

@@ -24,6 +24,10 @@ def write(out: Path, result: dict, timing: dict) -> list[Path]:
     return [out / STRESS_JSON, out / STRESS_MD, *(plot(out, name, p) for name, p in result["perturbations"].items())]
 
 
+def _every(stride: int) -> str:
+    return "every frame" if stride == 1 else f"one frame in {stride}"
+
+
 def _cell(v) -> str:
     return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"
 
@@ -50,8 +54,8 @@ def markdown(result: dict, level: int = 1) -> str:
     cfg = result["config"]
     lines = [f"{h} Stress: {result['data']} (case {result['case']})", "",
              f"Models: {models}." + (f" `switching` = {result['switching']}." if result["switching"] else ""),
-             f"{result['n_frames']} frames ({result['n_brake_frames']} brake), every {cfg['frame_stride']}. frame "
-             f"of each trial; seed {cfg['seed']}. ADR = recall of brake frames, IR = accuracy, PS = bytes of one "
+             f"{result['n_frames']} frames ({result['n_brake_frames']} brake), {_every(cfg['frame_stride'])} of each "
+             f"trial; seed {cfg['seed']}. ADR = recall of brake frames, IR = accuracy, PS = bytes of one "
              "collaborator's message as sent.", ""]
     scenarios = scenarios_of(result)
     for name, p in result["perturbations"].items():

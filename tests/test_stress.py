@@ -1,0 +1,288 @@
+"""`mmcd-model stress`: identities at zero strength, the switching policy, latency, message codecs,
+determinism, one-line errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+import model_fixtures as fx
+from cli.errors import UserError
+from cli.model import app
+from mmcd_model import checkpoint as ck
+from mmcd_model import data, evaluate, message_codec, perturb, reproduce, stress, train
+from mmcd_model.case_folder import open_split
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+FRAMES = 8  # per trial: latency 5 reaches back past the trial's start for the first frames
+BATCH = 5  # crosses trial boundaries, so a batch mixes trials
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("stress")
+    cases = {n: fx.write_case(root, n, scenarios=("overtaking", "red_light"), frames=FRAMES) for n in "ABCD"}
+    preset = fx.tiny_preset(root / "tiny.toml", epochs=1)
+    train.run(train.fit_config(str(cases["C"]), str(root / "teacher"), str(preset)))
+    train.run(train.fit_config(str(cases["D"]), str(root / "student"), str(preset),
+                               teacher=str(root / "teacher" / "best.pt")))
+    train.run(train.fit_config(str(cases["B"]), str(root / "lidar_only"), str(preset)))
+    train.run(train.fit_config(str(cases["A"]), str(root / "baseline"), str(preset)))
+    return root, cases
+
+
+def config(root, cases, out="out", **kw) -> stress.StressConfig:
+    kw.setdefault("student", str(root / "student" / "best.pt"))
+    return stress.StressConfig(ckpt=str(root / "teacher" / "best.pt"), data=str(cases["C"] / "test"),
+                               out=str(root / out), batch_size=BATCH, **kw)
+
+
+@pytest.fixture(scope="module")
+def grid(runs):
+    root, cases = runs
+    cfg = config(root, cases)
+    members, split = stress.load(cfg)
+    for m in members:
+        m.model.eval()
+    return stress.evaluate_grid(cfg, members, split, cfg.perturbations, torch.device("cpu"))
+
+
+def direct_logits(folder, case_folder, change=None) -> torch.Tensor:
+    """Plain forward passes over eval's batches (optionally changed first)."""
+    model, ckpt = ck.load_checkpoint(folder / "best.pt")
+    model.eval()
+    mcfg = ck.model_config_of(ckpt, folder)
+    out = []
+    with torch.no_grad():
+        for batch in data.eval_batches(open_split(case_folder / "test").shards, data.spec_for(mcfg), BATCH, 0):
+            out.append(model(change(batch) if change else batch))
+    return torch.cat(out)
+
+
+ZERO = {"lidar_failure": 0.0, "dropout": 0.0, "pose_translation": 0.0, "pose_yaw": 0.0, "latency": 0,
+        "compression": "float32"}
+
+
+def test_zero_strength_of_every_perturbation_is_plain_eval(runs, grid):
+    root, cases = runs
+    teacher = direct_logits(root / "teacher", cases["C"])
+    student = direct_logits(root / "student", cases["D"])  # the student's own case: same images
+    for name, zero in ZERO.items():
+        assert torch.equal(stress.cell_logits(grid, (name, zero, "model")), teacher), name
+        assert torch.equal(stress.cell_logits(grid, (name, zero, "student")), student), name
+    # and the metrics of stress.json are those of metrics.json
+    result = stress.summary(config(root, cases), *stress.load(config(root, cases)), tuple(ZERO), grid)
+    ev = evaluate.run(evaluate.EvalConfig(ckpt=str(root / "teacher" / "best.pt"), data=str(cases["C"] / "test"),
+                                          out=str(root / "eval.json"), batch_size=BATCH))
+    for name, zero in ZERO.items():
+        point = next(p for p in result["perturbations"][name]["points"] if p["strength"] == zero)
+        cell = point["models"]["model"]
+        assert cell["overall"] == ev["overall"] and cell["scenarios"] == ev["scenarios"], name
+        assert cell["ps_bytes"] == ev["ps_bytes"]
+
+
+def test_the_strongest_point_of_every_perturbation_changes_the_teacher(grid):
+    strongest = {"lidar_failure": 1.0, "dropout": 1.0, "pose_translation": 2.0, "pose_yaw": 5.0, "latency": 5,
+                 "compression": "int8"}
+    clean = stress.cell_logits(grid, ("dropout", 0.0, "model"))
+    for name, strength in strongest.items():
+        assert not torch.equal(stress.cell_logits(grid, (name, strength, "model")), clean), name
+
+
+def test_lidar_failure_everywhere_is_the_teacher_with_lidar_masked(runs, grid):
+    root, cases = runs
+
+    def no_lidar(batch):
+        return {**batch, "lidar_mask": torch.zeros_like(batch["lidar_mask"])}
+
+    masked = direct_logits(root / "teacher", cases["C"], no_lidar)
+    assert torch.equal(stress.cell_logits(grid, ("lidar_failure", 1.0, "model")), masked)
+    assert not torch.equal(masked, direct_logits(root / "teacher", cases["C"]))  # LiDAR mattered
+
+
+def test_switching_is_the_teacher_with_lidar_and_the_student_without(grid):
+    cell = lambda p, role: stress.cell_logits(grid, ("lidar_failure", p, role))  # noqa: E731
+    assert torch.equal(cell(0.0, "switching"), cell(0.0, "model"))
+    assert torch.equal(cell(1.0, "switching"), cell(1.0, "student"))
+    mixed = cell(0.5, "switching")
+    from_teacher = mixed == cell(0.5, "model")
+    assert bool((from_teacher | (mixed == cell(0.5, "student"))).all())
+
+
+def batch_of(cases, n=BATCH):
+    split = open_split(cases["C"] / "test")
+    spec = data.SampleSpec(True, True, True, 5, fx.TINY_MODEL["image_size"], fx.TINY_MODEL["lidar_points"])
+    return next(iter(data.eval_batches(split.shards, spec, n, 0)))
+
+
+def test_pose_noise_zero_is_identity_and_never_moves_the_ego(runs):
+    _, cases = runs
+    batch = batch_of(cases)
+    for fn in (perturb.pose_translation, perturb.pose_yaw):
+        _, same = fn(0.0, {}, batch, seed=3)
+        assert torch.equal(same["lidar_to_ego"], batch["lidar_to_ego"])
+        _, moved = fn(2.0, {}, batch, seed=3)
+        assert torch.equal(moved["lidar_to_ego"][:, 0], batch["lidar_to_ego"][:, 0])
+        assert not torch.allclose(moved["lidar_to_ego"][:, 1:], batch["lidar_to_ego"][:, 1:])
+    # common random numbers: twice the σ, twice the offset
+    shift = lambda s: (perturb.pose_translation(s, {}, batch, 3)[1]["lidar_to_ego"] @  # noqa: E731
+                       torch.linalg.inv(batch["lidar_to_ego"]))[:, 1:, :2, 3]
+    assert torch.allclose(shift(1.0), 2 * shift(0.5), atol=1e-4)
+
+
+def test_draws_depend_on_seed_and_key_only():
+    keys = ["a_000001", "b_000002", "c_000003"]
+    d = perturb.draws(0, "dropout", keys, (5,), normal=False)
+    assert np.array_equal(perturb.draws(0, "dropout", keys[::-1], (5,), normal=False), d[::-1])
+    assert np.array_equal(perturb.draws(0, "dropout", keys[1:], (5,), normal=False), d[1:])
+    assert not np.array_equal(perturb.draws(1, "dropout", keys, (5,), normal=False), d)
+    assert not np.array_equal(perturb.draws(0, "lidar_failure", keys, (5,), normal=False), d)
+
+
+def test_dropout_loses_collaborators_only(runs):
+    _, cases = runs
+    batch = batch_of(cases)
+    _, all_lost = perturb.dropout(1.0, {}, batch, seed=0)
+    assert bool(all_lost["rgb_mask"][:, 0].all()) and not bool(all_lost["rgb_mask"][:, 1:].any())
+    assert not bool(all_lost["lidar_mask"][:, 1:].any())
+    _, none_lost = perturb.dropout(0.0, {}, batch, seed=0)
+    assert torch.equal(none_lost["rgb_mask"], batch["rgb_mask"])
+
+
+def test_latency_uses_frame_t_minus_k_placed_from_the_current_ego_pose(runs):
+    root, cases = runs
+    cfg = config(root, cases, frame_stride=1)
+    split = open_split(cases["C"] / "test")
+    spec = data.spec_for(stress.load(cfg)[0][0].mcfg)
+    chunks = list(stress.frame_chunks(cfg, split, spec, (0, 1, 5)))
+    assert sum(len(c.samples) for c in chunks) == split.n_samples
+    for chunk in chunks:
+        rows = chunk.samples + chunk.extra
+        for i, s in enumerate(chunk.samples):
+            trial, frame = s["key"].rsplit("_", 1)[0], data.frame_of(s["key"])
+            for k in (0, 1, 5):
+                stale = rows[chunk.stale[k][i]]
+                assert stale["key"] == f"{trial}_{max(frame - k, 0):06d}"  # clamped at the trial's start
+    # the stale transform is ego_t⁻¹ · world · collaborator_{t−k}
+    chunk = chunks[1]
+    batch = data.collate(chunk.samples)
+    older = data.collate(chunk.samples + chunk.extra)
+    index = torch.tensor(chunk.stale[1])
+    fields = {k: older[k][index] for k in stress.STALE_KEYS}
+    same = index == torch.arange(len(chunk.samples))
+    messages = {"rgb": torch.arange(len(chunk.samples) * 5.0).view(-1, 5, 1)}
+    stale_messages = {"rgb": torch.arange(len(chunk.samples + chunk.extra) * 5.0).view(-1, 5, 1)[index]}
+    got, b = perturb.latency(messages, batch, stale_messages, fields, same)
+    assert torch.equal(got["rgb"][:, 0], messages["rgb"][:, 0])  # the ego's own data is current
+    assert torch.equal(got["rgb"][:, 1:], stale_messages["rgb"][:, 1:])
+    for i in range(len(chunk.samples)):
+        if same[i]:
+            assert torch.equal(b["lidar_to_ego"][i], batch["lidar_to_ego"][i])
+            continue
+        world_cav_then = fields["ego_to_world"][i] @ fields["lidar_to_ego"][i, 1].double()
+        expected = torch.linalg.inv(batch["ego_to_world"][i]) @ world_cav_then
+        assert torch.allclose(b["lidar_to_ego"][i, 1].double(), expected, atol=1e-4)
+        assert not torch.allclose(b["lidar_to_ego"][i, 1], batch["lidar_to_ego"][i, 1], atol=1e-3)  # things moved
+
+
+@pytest.mark.parametrize("codec", message_codec.CODECS)
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 150.0])
+def test_codec_decodes_within_its_bound_and_ps_is_the_bytes_sent(codec, scale):
+    x = torch.randn(64, 35, generator=torch.Generator().manual_seed(1)) * scale
+    payload = message_codec.encode(x, codec)
+    back = message_codec.decode(payload, codec, tuple(x.shape))
+    assert bool(((back - x).abs() <= message_codec.error_bound(x, codec)).all())
+    assert len(payload) == {"float32": 4 * x.numel(), "float16": 2 * x.numel(), "int8": x.numel() + 8}[codec]
+    if codec == "float32":
+        assert torch.equal(back, x)
+    if codec == "int8":  # the bound is tight: half a step of 256 levels over the range
+        assert float((back - x).abs().max()) > 0.25 * float(x.max() - x.min()) / 255
+    # a LiDAR message is coded as features and xyz, each with its own range
+    decoded, sent = message_codec.roundtrip("lidar", x, codec)
+    assert decoded.shape == x.shape and sent == sum(len(message_codec.encode(p, codec))
+                                                    for p in message_codec.parts("lidar", x))
+
+
+def test_codec_refuses_bad_input():
+    with pytest.raises(ValueError, match="unknown message codec 'int4'"):
+        message_codec.encode(torch.zeros(3), "int4")
+    with pytest.raises(ValueError, match="NaN or inf"):
+        message_codec.encode(torch.tensor([1.0, float("nan")]), "int8")
+    with pytest.raises(ValueError, match="is 11 B, got 10 B"):
+        message_codec.decode(b"\0" * 10, "int8", (3,))
+    assert torch.equal(message_codec.decode(message_codec.encode(torch.full((4,), 2.5), "int8"), "int8", (4,)),
+                       torch.full((4,), 2.5))  # a constant tensor: scale 0, exact
+
+
+def test_outputs_ps_per_form_and_same_seed_same_bytes(runs):
+    root, cases = runs
+    names = ("dropout", "compression")
+    first = stress.run(config(root, cases, "a", perturbations=names))
+    once = (root / "a" / "stress.json").read_bytes()
+    stress.run(config(root, cases, "a", perturbations=names))
+    assert (root / "a" / "stress.json").read_bytes() == once
+    tiny = fx.TINY_MODEL
+    rgb, k, d = tiny["rgb_feature_dim"], tiny["keypoints"][-1], tiny["lidar_feature_dim"]
+    forms = {p["strength"]: p["models"] for p in first["perturbations"]["compression"]["points"]}
+    assert forms["float32"]["model"]["ps_bytes"] == {"rgb": 4 * rgb, "lidar": 4 * k * (d + 3)}
+    assert forms["float16"]["model"]["ps_bytes"] == {"rgb": 2 * rgb, "lidar": 2 * k * (d + 3)}
+    assert forms["int8"]["model"]["ps_bytes"] == {"rgb": rgb + 8, "lidar": k * d + 8 + k * 3 + 8}
+    assert "switching" not in forms["int8"]  # it differs from the model only under LiDAR failure
+    assert sorted(p.name for p in (root / "a").iterdir()) == [
+        "compression.png", "dropout.png", "stress-timing.json", "stress.json", "stress.md"]
+    md = (root / "a" / "stress.md").read_text()
+    assert "## compression" in md and "| int8 | model |" in md and "overtaking ADR" in md
+    other = stress.run(config(root, cases, "c", perturbations=("dropout",), seed=7))
+    assert other["config"]["seed"] == 7
+
+
+def test_bad_arguments_are_one_line_errors(runs):
+    root, cases = runs
+    with pytest.raises(ValueError, match="unknown perturbation 'rain'"):
+        config(root, cases, perturbations=("rain",))
+    with pytest.raises(UserError, match=r"D/test: the model needs lidar .* wrong case"):
+        stress.load(stress.StressConfig(ckpt=str(root / "teacher" / "best.pt"), data=str(cases["D"] / "test"),
+                                        out=str(root / "x")))
+    with pytest.raises(UserError, match="a student must be an RGB-only model"):
+        stress.load(config(root, cases, student=str(root / "teacher" / "best.pt")))
+    with pytest.raises(UserError, match="B/test: case B test shards hold no RGB, which the student needs"):
+        stress.load(stress.StressConfig(ckpt=str(root / "lidar_only" / "best.pt"), data=str(cases["B"] / "test"),
+                                        out=str(root / "x"), student=str(root / "student" / "best.pt")))
+    with pytest.raises(UserError, match="--student needs a LiDAR model as --ckpt"):
+        stress.load(stress.StressConfig(ckpt=str(root / "student" / "best.pt"), data=str(cases["D"] / "test"),
+                                        out=str(root / "x"), student=str(root / "student" / "best.pt")))
+    runner = CliRunner()
+    res = runner.invoke(app, ["stress", "--ckpt", str(root / "teacher" / "best.pt"), "--data", str(cases["C"] / "test"),
+                              "--out", str(root / "x"), "--perturbation", "rain"])
+    assert res.exit_code == 2
+    assert res.output.strip().count("\n") == 0 and "unknown perturbation 'rain'" in res.output
+    assert not (root / "x").exists()
+
+
+def test_solo_model_gets_lidar_failure_only():
+    assert stress.applicable(tuple(perturb.PERTURBATIONS), collaborative=False) == ("lidar_failure",)
+    assert stress.applicable(("dropout", "latency"), collaborative=True) == ("dropout", "latency")
+
+
+def test_reproduce_stresses_teacher_with_student_and_the_baseline_then_reuses(runs, capsys):
+    root, cases = runs
+    out = root / "runs"
+    out.mkdir()
+    for name, folder in (("C", "teacher"), ("D", "student"), ("A", "baseline")):
+        (out / name).symlink_to(root / folder)
+    cfg = reproduce.ReproduceConfig(data=str(root), out=str(out), stress=True, stress_stride=2)
+    done = reproduce.stress_runs(cfg, reproduce.GRIDS["main"], root / "cases", out)
+    assert list(done) == ["C", "A"]  # the student goes with its teacher
+    assert set(done["C"]["models"]) == {"model", "student"} and set(done["A"]["models"]) == {"model"}
+    assert done["C"]["n_frames"] == 4 * FRAMES // 2 and done["A"]["case"] == "A"
+    assert "pose_yaw" in done["A"]["perturbations"]  # collaborative: every perturbation applies
+    stamp = (out / "stress" / "C" / "stress.json").stat().st_mtime_ns
+    capsys.readouterr()
+    again = reproduce.stress_runs(cfg, reproduce.GRIDS["main"], root / "cases", out)
+    assert "stress on" not in capsys.readouterr().out  # fresh: kept, not rerun
+    assert (out / "stress" / "C" / "stress.json").stat().st_mtime_ns == stamp and again == done
