@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import struct
 from collections.abc import Iterator
@@ -32,6 +31,7 @@ from mmcd_data import __version__, schema
 from mmcd_data.errors import DataError
 from mmcd_data.mcap_writer import SourceChunks
 from mmcd_data.quaternion import pose_from, remember, split_pose
+from mmcd_data.strict_json import encode_json  # noqa: F401 (the profile's JSON messages)
 from mmcd_data.trial import CameraIntrinsics
 from mmcd_data.validate import unit_quaternion
 
@@ -109,24 +109,6 @@ def parse_topic(topic: str) -> tuple[str | None, str | None]:
 
 
 # --- JSON ----------------------------------------------------------------------------------------
-def jsonable(value: Any) -> Any:
-    """Plain JSON values: numpy scalars/arrays unwrapped, non-finite floats → null (strict JSON
-    has no NaN or Infinity, and Foxglove's parser rejects them)."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return [jsonable(v) for v in (value.tolist() if isinstance(value, np.ndarray) else value)]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-def encode_json(value: Any) -> bytes:
-    return json.dumps(jsonable(value), sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
-
-
 # --- protobuf encoders ---------------------------------------------------------------------------
 def _stamp(msg, t_ns: int) -> None:
     msg.timestamp.seconds, msg.timestamp.nanos = divmod(int(t_ns), 1_000_000_000)

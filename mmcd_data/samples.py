@@ -8,14 +8,13 @@ little-endian float32 without pickle, `meta.json` with sorted keys and fixed sep
 from __future__ import annotations
 
 import io
-import json
-import math
 from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 
 from mmcd_data import schema
+from mmcd_data.strict_json import encode_json, to_plain  # noqa: F401 (re-exported: the sample encoding)
 from mmcd_data.trial import AgentFrame, CameraIntrinsics, Frame, Trial
 
 
@@ -27,28 +26,6 @@ def encode_npy(points: np.ndarray) -> bytes:
 
 def decode_npy(data: bytes) -> np.ndarray:
     return np.load(io.BytesIO(data), allow_pickle=False)
-
-
-def encode_json(obj: Any) -> bytes:
-    return json.dumps(to_plain(obj), sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
-
-
-def to_plain(obj: Any) -> Any:
-    """numpy scalars and arrays → JSON-ready Python values; non-finite floats (an infinite
-    time-to-collision, say) → null, as strict JSON has no NaN or Infinity."""
-    if isinstance(obj, dict):
-        return {str(k): to_plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind in "iub" or (obj.dtype.kind == "f" and np.isfinite(obj).all()):
-            return obj.tolist()  # nothing to replace: skip the per-element walk
-        return to_plain(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def camera_dict(cam: CameraIntrinsics | None) -> dict[str, float] | None:

@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 
 from mmcd_data.atomic import write_json
+from mmcd_data.strict_json import to_plain
 from mmcd_model import checkpoint as ck
 from mmcd_model import data, distributed
 from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
@@ -62,7 +63,7 @@ def run(cfg: EvalConfig) -> dict:
                 message = collaborator_message(model, batch)
     seconds = time.perf_counter() - started
     result = report(cfg, ckpt, split, mcfg, torch.cat(logits), torch.cat(targets), scenarios, message, seconds, device)
-    write_json(cfg.out_path, _json_safe(result))
+    write_json(cfg.out_path, to_plain(result))
     print(table(result))
     return result
 
@@ -118,16 +119,6 @@ def report(cfg, ckpt, split, mcfg, logits, targets, scenarios, message, seconds,
         "peak_rss_workers_mib": children,
         "device": str(device),
     }
-
-
-def _json_safe(obj):
-    if isinstance(obj, float) and math.isnan(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
 
 
 def _num(v) -> str:

@@ -30,6 +30,7 @@ import torch
 from mmcd_data.errors import UserError
 from mmcd_data import schema
 from mmcd_data.atomic import write_json, write_text
+from mmcd_data.strict_json import to_plain
 from mmcd_model import data, evaluate, stress, stress_report, train
 from mmcd_model.case_folder import open_split
 from mmcd_model.config import ModelConfig
@@ -104,7 +105,7 @@ def run(cfg: ReproduceConfig) -> dict:
                "paper_size_ps_bytes": paper_size_ps(cfg, grid, cases)}
     stressed = stress_runs(cfg, grid, cases, out) if cfg.stress else {}
     summary["stress"] = {name: str(out / STRESS_DIR / name / stress_report.STRESS_JSON) for name in stressed}
-    write_json(out / RESULTS_JSON, _json_safe(summary))
+    write_json(out / RESULTS_JSON, to_plain(summary))
     table = results_table(summary, grid) + "".join("\n" + stress_report.markdown(r, level=2) for r in stressed.values())
     write_text(out / RESULTS_MD, table)
     print(table)
@@ -152,7 +153,7 @@ def stress_runs(cfg: ReproduceConfig, grid, cases: Path, out: Path) -> dict[str,
             done[spec.name] = json.loads(saved.read_text())
             continue
         print(f"== {spec.label}: stress on {scfg.data}" + (f" with student {pupil.name}" if pupil else ""), flush=True)
-        done[spec.name] = _json_safe(stress.run(scfg))
+        done[spec.name] = to_plain(stress.run(scfg))
     return done
 
 
@@ -163,7 +164,7 @@ def _stress_fresh(saved: Path, ckpts: list[Path], scfg) -> bool:
         config = json.loads(saved.read_text()).get("config", {})
     except ValueError:
         return False
-    return config == _json_safe(stress.summary_config(scfg))
+    return config == to_plain(stress.summary_config(scfg))
 
 
 def _fresh(metrics: Path, ckpt: Path, test: Path) -> bool:
@@ -197,10 +198,6 @@ def paper_size_ps(cfg: ReproduceConfig, grid, cases: Path) -> dict[str, int]:
         if message and message["agent"] > 0:
             return {m: message["sizes"][m] for m in sorted(mods)}
     return {}
-
-
-def _json_safe(obj):
-    return evaluate._json_safe(obj)
 
 
 def _cell(v) -> str:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from mmcd_data import schema
 from mmcd_data.atomic import atomic_path, write_json, write_text
-from mmcd_model.evaluate import _json_safe
+from mmcd_data.strict_json import to_plain
 from mmcd_model.metrics import format_size
 
 STRESS_JSON = "stress.json"
@@ -18,7 +18,7 @@ METRICS = (("adr", "ADR (recall of brake frames)"), ("ir", "IR (accuracy)"))
 
 
 def write(out: Path, result: dict, timing: dict) -> list[Path]:
-    write_json(out / STRESS_JSON, _json_safe(result))
+    write_json(out / STRESS_JSON, to_plain(result))
     write_text(out / STRESS_MD, markdown(result))
     write_json(out / TIMING_JSON, timing)
     return [out / STRESS_JSON, out / STRESS_MD, *(plot(out, name, p) for name, p in result["perturbations"].items())]
