@@ -82,7 +82,7 @@ def channel_layout(trial: Trial) -> list[tuple[str | None, str]]:
     if any(f.hazard is not None for f in trial.frames):
         layout.append((None, mp.HAZARD))
     if any(f.actors is not None for f in trial.frames):
-        layout.append((None, mp.ACTORS))
+        layout += [(None, mp.ACTORS), (None, mp.SCENE)]
     return layout
 
 
@@ -115,6 +115,7 @@ def _write_frame(w: _ProfileWriter, trial: Trial, frame: Frame, known: dict[byte
         w.message(None, mp.HAZARD, t, seq, mp.encode_json(frame.hazard))
     if frame.actors is not None:
         w.message(None, mp.ACTORS, t, seq, mp.encode_json(frame.actors))
+        w.message(None, mp.SCENE, t, seq, mp.encode_scene(t, frame.actors))
 
 
 def write_trial(trial: Trial, path: str | os.PathLike, reuse: SourceChunks | None = None) -> None:
@@ -189,7 +190,8 @@ def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int,
         rec.hazard.append(Stamped(t_ns, mp.decode_json(data)))
     elif kind == mp.ACTORS:
         rec.actors.append(Stamped(t_ns, mp.decode_json(data)))
-    # other topics (a viewer's annotations, say) are not part of the profile and are skipped
+    # the scene topic is a view of the actors topic; other topics (a viewer's annotations, say) are
+    # not part of the profile; both are skipped
 
 
 def _action(value: Any) -> dict:

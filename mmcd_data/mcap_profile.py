@@ -23,6 +23,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.records import Chunk
 from mcap.exceptions import EndOfFile, InvalidMagic
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
@@ -38,14 +39,14 @@ from mmcd_data.trial import CameraIntrinsics
 LIBRARY = f"mmcd-data/{__version__}"
 
 # Channel kinds, in the order they are registered and written within a frame.
-CAMERA, CALIBRATION, LIDAR, STATE, TF, ACTION, HAZARD, ACTORS = (
-    "camera", "calibration", "lidar", "state", "tf", "action", "hazard", "actors")
+CAMERA, CALIBRATION, LIDAR, STATE, TF, ACTION, HAZARD, ACTORS, SCENE = (
+    "camera", "calibration", "lidar", "state", "tf", "action", "hazard", "actors", "scene")
 AGENT_TOPICS = {CAMERA: schema.TOPIC_CAMERA, CALIBRATION: schema.TOPIC_CALIBRATION,
                 LIDAR: schema.TOPIC_LIDAR, STATE: schema.TOPIC_STATE}
 GLOBAL_TOPICS = {TF: schema.TOPIC_TF, ACTION: schema.TOPIC_ACTION, HAZARD: schema.TOPIC_HAZARD,
-                 ACTORS: schema.TOPIC_ACTORS}
+                 ACTORS: schema.TOPIC_ACTORS, SCENE: schema.TOPIC_SCENE}
 PROTOBUF_CLASSES = {CAMERA: CompressedImage, CALIBRATION: CameraCalibration,
-                    LIDAR: PointCloud, TF: FrameTransforms}
+                    LIDAR: PointCloud, TF: FrameTransforms, SCENE: SceneUpdate}
 
 _NUMBER = {"type": "number"}
 _NULLABLE_NUMBER = {"type": ["number", "null"]}
@@ -169,6 +170,37 @@ def add_transform(msg: FrameTransforms, t_ns: int, parent: str, child: str, pose
 
 
 # --- decoders (raise ValueError; the reader turns it into DataError naming the file) -------------
+HAZARD_RGBA = (1.0, 0.1, 0.1, 0.6)
+ACTOR_RGBA = (0.6, 0.6, 0.65, 0.25)
+
+
+def encode_scene(t_ns: int, actors: dict) -> bytes:
+    """The ground-truth actors as a foxglove.SceneUpdate in `world`: one cube per actor, the
+    hazard's red and labelled, so Foxglove's 3D panel draws the boxes (a view of TOPIC_ACTORS;
+    readers take the boxes from that topic, not from this one)."""
+    msg = SceneUpdate()
+    entity = msg.entities.add(frame_id=schema.FRAME_WORLD, id="actors")
+    _stamp(entity, t_ns)
+    for a in actors.get("actors", []):
+        hazard = a["id"] == actors.get("hazard")
+        cube = entity.cubes.add()
+        _box_pose(cube.pose, a)
+        cube.size.x, cube.size.y, cube.size.z = (float(v) for v in a["size"])
+        cube.color.r, cube.color.g, cube.color.b, cube.color.a = HAZARD_RGBA if hazard else ACTOR_RGBA
+        if hazard:
+            text = entity.texts.add(billboard=True, font_size=14.0, scale_invariant=True, text=f"hazard {a['id']} ({a['class']})")
+            _box_pose(text.pose, a)
+            text.pose.position.z += float(a["size"][2]) / 2 + 0.5
+            text.color.r, text.color.g, text.color.b, text.color.a = 1.0, 0.1, 0.1, 1.0
+    return msg.SerializeToString(deterministic=True)
+
+
+def _box_pose(pose, box: dict) -> None:
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in box["center"])
+    half = float(box["yaw"]) / 2
+    pose.orientation.z, pose.orientation.w = math.sin(half), math.cos(half)
+
+
 def decode_lidar(data: bytes) -> np.ndarray:
     msg = PointCloud.FromString(data)
     layout = tuple((f.name, f.offset, f.type) for f in msg.fields)

@@ -50,6 +50,9 @@ TOPIC_HAZARD = "/ground_truth/hazard_visibility"
 # [{"id", "class", "center": [x, y, z], "size": [l, w, h], "yaw", "velocity": [vx, vy, vz]}]} in
 # the world frame (centre of the box, yaw about +z). Sources without it omit it.
 TOPIC_ACTORS = "/ground_truth/actors"
+# The same boxes as a foxglove.SceneUpdate, for Foxglove's 3D panel (hazard red); derived, so
+# readers skip it.
+TOPIC_SCENE = "/ground_truth/scene"
 ACTOR_CLASSES = ("car", "van", "truck", "uav")
 
 FRAME_WORLD = "world"

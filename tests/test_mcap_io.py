@@ -358,3 +358,28 @@ def _messages_by_topic(path):
         for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
             out.setdefault(channel.topic, []).append(message.data)
     return out
+
+
+def test_ground_truth_actors_round_trip_and_draw_as_a_scene(tmp_path):
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    trial = make_trial(n_frames=2)
+    for i, f in enumerate(trial.frames):
+        f.actors = {"hazard": 7, "actors": [
+            {"id": 0, "class": "car", "center": [1.0 * i, 0.0, 0.8], "size": [4.5, 1.9, 1.6], "yaw": 0.1, "velocity": [5.0, 0.0, 0.0]},
+            {"id": 7, "class": "van", "center": [20.0, 3.5, 1.1], "size": [5.2, 2.1, 2.3], "yaw": -3.0, "velocity": [-8.0, 0.0, 0.0]}]}
+    path = tmp_path / "t.mcap"
+    write_trial(trial, path)
+    rec = read_recording(path)
+    assert [s.value for s in rec.actors] == [f.actors for f in trial.frames]
+    with open(path, "rb") as fh:
+        scenes = [SceneUpdate.FromString(m.data) for _, ch, m in make_reader(fh).iter_messages(topics=[schema.TOPIC_SCENE])]
+    assert len(scenes) == 2
+    (entity,) = scenes[1].entities
+    assert entity.frame_id == schema.FRAME_WORLD and len(entity.cubes) == 2
+    hazard = entity.cubes[1]
+    assert (hazard.pose.position.x, hazard.size.z) == (20.0, pytest.approx(2.3))
+    assert hazard.color.r == 1.0 and entity.cubes[0].color.r < 1.0
+    assert 2 * np.arctan2(hazard.pose.orientation.z, hazard.pose.orientation.w) == pytest.approx(-3.0)
+    assert "hazard 7" in entity.texts[0].text
+    assert check_mcap(path) == []

@@ -78,3 +78,30 @@ def test_box_corners_project_around_the_centre():
     uv, front = project(np.array([[10.0, 0.0, 0.0], [-5.0, 0.0, 0.0]]), camera, k)
     assert front.tolist() == [True, False] and np.allclose(uv[0], [50, 40])
     assert len(BOX_EDGES) == 12 and all(bin(a ^ b).count("1") == 1 for a, b in BOX_EDGES)
+
+
+def test_foxglove_layout_names_topics_of_the_profile():
+    import json
+    from pathlib import Path
+
+    from mmcd_data import mcap_profile as mp
+    from mmcd_data import schema
+
+    layout = json.loads((Path(__file__).parents[1] / "manifests" / "foxglove" / "mmcd-trial.json").read_text())
+    panels = layout["configById"]
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)  # every panel is placed, none dangles
+    agents = (schema.EGO, *schema.GROUND_COLLABORATORS, schema.AERIAL_COLLABORATORS[0])
+    images = {p["imageMode"]["imageTopic"] for k, p in panels.items() if k.startswith("Image!")}
+    assert images == {schema.topic(schema.TOPIC_CAMERA, a) for a in agents}
+    three_d = panels["3D!world"]
+    assert three_d["followTf"] == schema.FRAME_WORLD
+    assert set(three_d["topics"]) == {schema.topic(schema.TOPIC_LIDAR, a) for a in agents} | {schema.TOPIC_SCENE}
+    plotted = {p["value"] for p in panels["Plot!brake"]["paths"]}
+    assert plotted == {f"{schema.TOPIC_ACTION}.{k}" for k in ("brake", "brake_raw", "ttc_s")}
+    assert panels["RawMessages!hazard"]["topicPath"] == schema.TOPIC_HAZARD
+    for topic in images | set(three_d["topics"]):
+        assert mp.parse_topic(topic)[1] is not None, topic

@@ -19,6 +19,7 @@ from mmcd_data.sim.meshes import cargo_colour, random_paint, random_shape
 from mmcd_data.sim.routes import ROUTE_DS, Route, RouteTable
 from mmcd_data.sim.shading import Lighting, random_lighting
 from mmcd_data.sim.traffic import Actor, OvertakePlan, Traffic
+from mmcd_data.sim.uav import Drift
 
 KMH = 1 / 3.6
 FOURTH_SHARE = 0.25
@@ -28,13 +29,21 @@ WITNESS_HEADWAY_S = 0.3  # a close follower: about 4.5 m at 30 km/h, near enough
 
 @dataclass(frozen=True)
 class Hover:
-    """An aerial collaborator holding position (DESIGN §5: 30–50 m up, camera pitched down)."""
+    """An aerial collaborator holding station (30–50 m up, camera pitched down) with drift."""
 
     x: float
     y: float
     z: float
     yaw: float
     pitch_deg: float
+    drift: Drift | None = None
+
+    def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(x, y, z, yaw) at time t and its rate (vx, vy, vz, yaw rate)."""
+        base = np.array([self.x, self.y, self.z, self.yaw])
+        if self.drift is None:
+            return base, np.zeros(4)
+        return base + self.drift.offset(t), self.drift.rate(t)
 
 
 @dataclass
@@ -304,4 +313,5 @@ def _hover(b: _Builder, ego: int, conflict, rng) -> Hover:
     cx, cy = conflict if conflict is not None else (ex + 25.0, 0.0)
     yaw = float(b.route_list[b.actors[ego].route].yaw[0])
     back = rng.uniform(10.0, 22.0)
-    return Hover(cx - back * np.cos(yaw), cy - back * np.sin(yaw), rng.uniform(30, 50), yaw, rng.uniform(50, 70))
+    return Hover(cx - back * np.cos(yaw), cy - back * np.sin(yaw), rng.uniform(30, 50), yaw, rng.uniform(50, 70),
+                 Drift.draw(rng))

@@ -138,11 +138,13 @@ class FrameGeometry:
         self.emissive = EMISSIVE[self.surface]
         self.scene: o3d.t.geometry.RaycastingScene | None = None
 
-    def place(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> None:
+    def place(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, z: np.ndarray | None = None) -> None:
+        """Pose every mesh: yaw about +z, then (x, y, z); z is 0 for ground vehicles (the UAV flies)."""
         a = self.vertex_actor
         c, s = np.cos(yaw[a]), np.sin(yaw[a])
         lx, ly = self.local[:, 0], self.local[:, 1]
-        world = np.stack([c * lx - s * ly + x[a], s * lx + c * ly + y[a], self.local[:, 2]], 1)
+        lz = self.local[:, 2] if z is None else self.local[:, 2] + z[a]
+        world = np.stack([c * lx - s * ly + x[a], s * lx + c * ly + y[a], lz], 1)
         vertices = np.concatenate([self.static_vertices, world.astype(np.float32)])
         scene = o3d.t.geometry.RaycastingScene(nthreads=1)
         scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(self.triangles))

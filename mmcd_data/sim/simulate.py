@@ -27,6 +27,7 @@ from mmcd_data.sim.meshes import vehicle_mesh
 from mmcd_data.sim.scenarios import Scene, build_scene
 from mmcd_data.sim.sensors import CameraSpec, FrameGeometry, LidarSpec
 from mmcd_data.sim.shading import encode_jpeg, shade
+from mmcd_data.sim.uav import uav_mesh
 from mmcd_data.trial import AgentFrame, Frame, Trial, TrialInfo
 
 START_NS = 1_000_000_000  # a fixed, non-zero origin: recordings never carry wall-clock time
@@ -55,7 +56,7 @@ def trial_rng(seed: int, scenario: str, index: int) -> np.random.Generator:
 @dataclass
 class _Rig:
     name: str
-    actor: int | None  # None for the aerial collaborator, which has no mesh
+    actor: int  # index of its mesh in the frame geometry (the UAV's follows the vehicles')
     lidar_mount: np.ndarray
     camera_mount: np.ndarray
 
@@ -65,7 +66,7 @@ def _rigs(scene: Scene) -> list[_Rig]:
     rigs += [_Rig(name, i, *_vehicle_mounts(scene, i)) for name, i in scene.collaborators.items()]
     if scene.hover is not None:
         h = scene.hover
-        rigs.append(_Rig(schema.AERIAL_COLLABORATORS[0], None, sensors.aerial_lidar_mount(h.pitch_deg),
+        rigs.append(_Rig(schema.AERIAL_COLLABORATORS[0], len(scene.actors), sensors.aerial_lidar_mount(h.pitch_deg),
                          sensors.aerial_camera_mount(h.pitch_deg)))
     return rigs
 
@@ -95,6 +96,7 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
     scene = build_scene(spec.scenario, scene_rng, spec.accident, spec.n_background, dt)
     traffic = scene.traffic()
     meshes = [vehicle_mesh(a.shape, a.paint, a.cargo) for a in scene.actors]
+    meshes += [uav_mesh()] if scene.hover is not None else []
     geometry = FrameGeometry(scene.layout.mesh, meshes)
     boxes = [ground_truth.local_box(m) for m in meshes]
     rigs = _rigs(scene)
@@ -111,8 +113,9 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
         braking = bool(act.brake)
         clock.lap("expert")
         hazard = act.cause if act.brake else scene.threat
-        agents, counts = _sense(spec, scene, geometry, rigs, (x, y, yaw), st, lidar_dirs, cam_dirs, hazard, noise_rng, clock)
-        actors = ground_truth.actors_message(scene, traffic, st, boxes, hazard)
+        placed, speeds, extra = _with_uav(scene, (x, y, yaw), st.v, boxes, i / spec.rate_hz)
+        agents, counts = _sense(spec, scene, geometry, rigs, placed, speeds, lidar_dirs, cam_dirs, hazard, noise_rng, clock)
+        actors = ground_truth.actors_message(scene, traffic, st, boxes, hazard, extra)
         frames.append(Frame(i, START_NS + round(i * 1e9 / spec.rate_hz), agents, act.as_dict(),
                             {"actor": hazard, "agents": counts}, actors))
         st, _ = traffic.step(st, dt, ego_brake=bool(act.brake))
@@ -123,18 +126,25 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
     return Trial(info, frames, cameras, {r.name: r.lidar_mount for r in rigs}, {r.name: r.camera_mount for r in rigs})
 
 
-def _agent_pose(scene: Scene, rig: _Rig, xyyaw) -> np.ndarray:
-    if rig.actor is None:
-        h = scene.hover
-        return sensors.pose_matrix(h.x, h.y, h.yaw, h.z)
+def _with_uav(scene: Scene, xyyaw, v: np.ndarray, boxes, t: float):
+    """Every mesh's (x, y, yaw, z) and speed at time t, the UAV's appended after the vehicles', and
+    the UAV's ground-truth entry (none in ground scenarios)."""
     x, y, yaw = xyyaw
-    return sensors.pose_matrix(x[rig.actor], y[rig.actor], yaw[rig.actor])
+    z = np.zeros(len(x))
+    if scene.hover is None:
+        return (x, y, yaw, z), v, []
+    (hx, hy, hz, hyaw), rate = scene.hover.state(t)
+    i = len(x)
+    entry = ground_truth.entry(i, "uav", boxes[i], hx, hy, hz, hyaw, rate[:3])
+    return ((np.append(x, hx), np.append(y, hy), np.append(yaw, hyaw), np.append(z, hz)),
+            np.append(v, np.linalg.norm(rate[:3])), [entry])
 
 
-def _sense(spec, scene, geometry, rigs, xyyaw, st, lidar_dirs, cam_dirs, hazard, rng, clock):
+def _sense(spec, scene, geometry, rigs, placed, speeds, lidar_dirs, cam_dirs, hazard, rng, clock):
     """Cast every present agent's LiDAR and camera in one batch; shade, encode, count hazard hits."""
-    geometry.place(*xyyaw)
-    poses = {r.name: _agent_pose(scene, r, xyyaw) for r in rigs}
+    x, y, yaw, z = placed
+    geometry.place(x, y, yaw, z)
+    poses = {r.name: sensors.pose_matrix(x[r.actor], y[r.actor], yaw[r.actor], z[r.actor]) for r in rigs}
     ego_xyz = poses[schema.EGO][:3, 3]
     present = [r for r in rigs if np.linalg.norm(poses[r.name][:3, 3] - ego_xyz) <= spec.comm_range_m]
     origins, dirs = [], []
@@ -156,7 +166,7 @@ def _sense(spec, scene, geometry, rigs, xyyaw, st, lidar_dirs, cam_dirs, hazard,
         lo = k * (n_l + n_c)
         sl = slice(lo, lo + n_l)
         points, hit_actor = sensors.lidar_points(spec.lidar, lidar_dirs, t[sl], prim[sl], normals[sl], dirs[sl],
-                                                 geometry, -2 if r.actor is None else r.actor, rng)
+                                                 geometry, r.actor, rng)
         clock.lap("lidar")
         cam = slice(k * n_c, (k + 1) * n_c)
         jpeg, _ = encode_jpeg(colour[cam], spec.camera.width, spec.camera.height, spec.camera.jpeg_quality,
@@ -165,8 +175,7 @@ def _sense(spec, scene, geometry, rigs, xyyaw, st, lidar_dirs, cam_dirs, hazard,
         px_prim = prim[cam_idx][cam]
         px_actor = np.where(px_prim >= 0, geometry.actor[np.maximum(px_prim, 0)], sensors.NO_ACTOR)
         px_actor[px_actor == r.actor] = sensors.NO_ACTOR  # an agent's own hood is not a sighting
-        speed = 0.0 if r.actor is None else float(st.v[r.actor])
-        agents[r.name] = AgentFrame(poses[r.name], round(speed, 6), jpeg, points)
+        agents[r.name] = AgentFrame(poses[r.name], round(float(speeds[r.actor]), 6), jpeg, points)
         counts[r.name] = {"lidar_returns": int(np.sum(hit_actor == hazard)) if hazard is not None else 0,
                           "pixels": int(np.sum(px_actor == hazard)) if hazard is not None else 0}
     return agents, counts
