@@ -80,6 +80,6 @@ def test_collaborators_are_within_range_and_named():
         if scenario.startswith("aerial_"):
             assert names == {schema.EGO, "cav1", "uav1"}
             uav_z = trial.frames[0].agents["uav1"].pose[2, 3]
-            assert 30.0 <= uav_z <= 50.0
+            assert 22.0 - 2.5 <= uav_z <= 30.0 + 2.5  # station height and its drift
         else:
             assert 2 <= len(names) <= 1 + schema.MAX_GROUND_COLLABORATORS

@@ -23,13 +23,14 @@ from mmcd_data.sim.uav import Drift
 
 KMH = 1 / 3.6
 FOURTH_SHARE = 0.25
+HOVER_HEIGHT_M = (22.0, 30.0)
 LATE_S = 10.0  # a normal trial's oncoming platoon meets the ego this long after the start
 WITNESS_HEADWAY_S = 0.3  # a close follower: about 4.5 m at 30 km/h, near enough to fill the camera
 
 
 @dataclass(frozen=True)
 class Hover:
-    """An aerial collaborator holding station (30–50 m up, camera pitched down) with drift."""
+    """An aerial collaborator holding station (22–30 m up, camera pitched down) with drift."""
 
     x: float
     y: float
@@ -248,7 +249,7 @@ def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     b.background(n_background, list(layout.lanes))
     # The truck faces the ego, so the threat is behind it: its LiDAR cannot see it; the cars
     # waiting on the cross street look across the main road.
-    return b, ego, threat, witnesses, None, (1.7, 5.25)
+    return b, ego, threat, witnesses, None, (26.0, 5.25, 0.0)  # the oncoming lane, 20–35 m out
 
 
 def red_light(rng: np.random.Generator, accident: bool, n_background: int, dt: float):
@@ -283,7 +284,7 @@ def red_light(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     b.forbid("north", b.s_at("north", 0, -world.STOP_CROSS_Y - 6), b.s_at("north", 0, 20))
     b.background(n_background, list(layout.lanes))
     witnesses = [turner, south_car, follower, trucks[0]]
-    return b, ego, threat if accident else None, witnesses, None, (-1.75, -5.25)
+    return b, ego, threat if accident else None, witnesses, None, (-1.75, 6.0, -np.pi / 2)  # the cross street's approach
 
 
 BUILDERS = {"overtaking": overtaking, "left_turn": left_turn, "red_light": red_light}
@@ -293,7 +294,7 @@ def build_scene(scenario: str, rng: np.random.Generator, accident: bool, n_backg
                 dt: float, n_collaborators: int | None = None) -> Scene:
     aerial = scenario.startswith("aerial_")
     ground = scenario.removeprefix("aerial_")
-    b, ego, threat, witnesses, plan, conflict = BUILDERS[ground](rng, accident, n_background, dt)
+    b, ego, threat, witnesses, plan, approach = BUILDERS[ground](rng, accident, n_background, dt)
     # ground: the three witnesses, in a quarter of the trials with a fourth vehicle nearby (each
     # agent costs ray casting and disk: four in every trial would put the default set near 2 GB)
     n = 1 if aerial else (n_collaborators or 3 + int(rng.random() < FOURTH_SHARE))
@@ -301,17 +302,22 @@ def build_scene(scenario: str, rng: np.random.Generator, accident: bool, n_backg
     collaborators = {schema.GROUND_COLLABORATORS[k]: i for k, i in enumerate(chosen)}
     hover = None
     if aerial:
-        hover = _hover(b, ego, conflict, rng)
+        hover = _hover(b, ego, approach, rng)
     routes = RouteTable(b.route_list)
     return Scene(scenario, accident, b.layout, routes, b.actors, ego, threat, collaborators, hover,
                  plan, random_lighting(rng))
 
 
-def _hover(b: _Builder, ego: int, conflict, rng) -> Hover:
-    """Above the conflict zone, set back toward the ego, looking the ego's way."""
-    ex, ey = _xy(b, ego)
-    cx, cy = conflict if conflict is not None else (ex + 25.0, 0.0)
-    yaw = float(b.route_list[b.actors[ego].route].yaw[0])
-    back = rng.uniform(10.0, 22.0)
-    return Hover(cx - back * np.cos(yaw), cy - back * np.sin(yaw), rng.uniform(30, 50), yaw, rng.uniform(50, 70),
-                 Drift.draw(rng))
+def _hover(b: _Builder, ego: int, approach, rng) -> Hover:
+    """Above the hazard's approach to the conflict zone, looking steeply down along it.
+
+    `approach` is (x, y, heading the camera looks) over the stretch of lane where the hazards are
+    while the ego waits for them (overtaking: the oncoming lane 20–50 m ahead of the ego). 22–30 m up with a 60° camera, a car below fills
+    300–500 px of a 224×168 image: from the 30–50 m of a wide survey view it would be 50.
+    """
+    if approach is None:
+        ex, _ = _xy(b, ego)
+        approach = (ex + 35.0, world.LANE_W / 2, 0.0)
+    cx, cy, heading = approach
+    return Hover(cx + rng.uniform(-3, 3), cy + rng.uniform(-2, 2), rng.uniform(*HOVER_HEIGHT_M), float(heading),
+                 rng.uniform(70, 85), Drift.draw(rng))

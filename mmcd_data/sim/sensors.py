@@ -93,6 +93,9 @@ def vehicle_camera_mount(shape: VehicleShape) -> np.ndarray:
     return mount(pitch_down(3.0) @ OPTICAL_TO_BODY, (x, 0.0, z))
 
 
+AERIAL_HFOV_DEG = 60.0  # the UAV's camera: narrower than a car's 90°, so cars below are not specks
+
+
 def aerial_camera_mount(pitch_deg: float) -> np.ndarray:
     return mount(pitch_down(pitch_deg) @ OPTICAL_TO_BODY, (0.3, 0.0, -0.2))
 

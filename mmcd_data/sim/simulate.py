@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -71,6 +71,13 @@ def _rigs(scene: Scene) -> list[_Rig]:
     return rigs
 
 
+def camera_of(spec: TrialSpec, rig: _Rig) -> CameraSpec:
+    """The UAV's camera has the vehicles' image size and a narrower field of view."""
+    if rig.name in schema.AERIAL_COLLABORATORS:
+        return replace(spec.camera, hfov_deg=sensors.AERIAL_HFOV_DEG)
+    return spec.camera
+
+
 def _vehicle_mounts(scene: Scene, i: int) -> tuple[np.ndarray, np.ndarray]:
     shape = scene.actors[i].shape
     return sensors.vehicle_lidar_mount(shape), sensors.vehicle_camera_mount(shape)
@@ -100,7 +107,8 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
     geometry = FrameGeometry(scene.layout.mesh, meshes)
     boxes = [ground_truth.local_box(m) for m in meshes]
     rigs = _rigs(scene)
-    lidar_dirs, cam_dirs = spec.lidar.directions(), spec.camera.directions()
+    lidar_dirs = spec.lidar.directions()
+    cam_dirs = {r.name: camera_of(spec, r).directions() for r in rigs}
     st, prev_yaw, braking = traffic.initial_state(), None, False
     frames = []
     clock = _Clock(timings)
@@ -122,7 +130,7 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
         clock.lap("expert")
     info = TrialInfo(spec.scenario, schema.trial_id(spec.scenario, spec.index), spec.seed, SOURCE,
                      f"{SOURCE} {mmcd_data.__version__}", spec.rate_hz, spec.comm_range_m)
-    cameras = {r.name: spec.camera.intrinsics() for r in rigs}
+    cameras = {r.name: camera_of(spec, r).intrinsics() for r in rigs}
     return Trial(info, frames, cameras, {r.name: r.lidar_mount for r in rigs}, {r.name: r.camera_mount for r in rigs})
 
 
@@ -149,7 +157,7 @@ def _sense(spec, scene, geometry, rigs, placed, speeds, lidar_dirs, cam_dirs, ha
     present = [r for r in rigs if np.linalg.norm(poses[r.name][:3, 3] - ego_xyz) <= spec.comm_range_m]
     origins, dirs = [], []
     for r in present:
-        for m, d in ((r.lidar_mount, lidar_dirs), (r.camera_mount, cam_dirs)):
+        for m, d in ((r.lidar_mount, lidar_dirs), (r.camera_mount, cam_dirs[r.name])):
             world = poses[r.name] @ m
             dirs.append(sensors.rotate(d, world[:3, :3]))
             origins.append(np.broadcast_to(world[:3, 3].astype(np.float32), d.shape))
@@ -157,7 +165,7 @@ def _sense(spec, scene, geometry, rigs, placed, speeds, lidar_dirs, cam_dirs, ha
     clock.lap("setup")
     t, prim, normals = geometry.cast(origins, dirs)
     clock.lap("raycast")
-    n_l, n_c = len(lidar_dirs), len(cam_dirs)
+    n_l, n_c = len(lidar_dirs), spec.camera.width * spec.camera.height
     cam_idx = np.concatenate([np.arange(k * (n_l + n_c) + n_l, (k + 1) * (n_l + n_c)) for k in range(len(present))])
     colour = shade(geometry, origins[cam_idx], dirs[cam_idx], t[cam_idx], prim[cam_idx], normals[cam_idx], scene.lighting)
     clock.lap("shading")
