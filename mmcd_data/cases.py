@@ -31,26 +31,9 @@ BUILDING = ".building"  # suffix of a case folder being built; never read by ver
 REPLACED = ".replaced"  # suffix of the previous build while the new one is swapped in
 
 
-def member_modality(name: str) -> tuple[str | None, str | None]:
-    """'cav1.lidar.npy' → ('cav1', 'lidar'); 'meta.json' → (None, None).
-
-    Raises ValueError for a member that is neither a sensor member nor meta.json / brake.cls, so
-    an unexpected member is reported rather than copied or dropped unseen.
-    """
-    agent, _ = schema.parse_member(name)
-    if agent is None:
-        if name in (schema.MEMBER_META, schema.MEMBER_BRAKE):
-            return None, None
-        raise ValueError(f"unexpected sample member {name!r}")
-    for modality, template in schema.MEMBER_BY_MODALITY.items():
-        if schema.member(template, agent) == name:
-            return agent, modality
-    raise ValueError(f"unexpected sample member {name!r}")
-
-
 def member_allowed(name: str, case: schema.Case, split: str) -> bool:
     """Whether `case` keeps member `name` in `split`."""
-    agent, modality = member_modality(name)
+    agent, modality = schema.member_modality(name)
     if agent is None:
         return True
     if case.solo and agent != schema.EGO:

@@ -116,6 +116,35 @@ def parse_member(name: str) -> tuple[str | None, str]:
     return None, name
 
 
+PLAIN_MEMBERS = (MEMBER_META, MEMBER_BRAKE)  # members of every sample, not of one agent
+_MODALITY_BY_REST = {template.partition(".")[2]: m for m, template in MEMBER_BY_MODALITY.items()}
+
+
+def member_modality_problem(name: str) -> tuple[str | None, str | None, str | None]:
+    """The one parser of a sample member name (the part after the key):
+    'cav1.lidar.npy' → ('cav1', 'lidar', None); 'meta.json' → (None, None, None); a name outside
+    the data contract → (None, None, why). Callers that raise, report or filter all use this."""
+    agent, rest = parse_member(name)
+    if agent is None:
+        if name in PLAIN_MEMBERS:
+            return None, None, None
+        return None, None, f"unexpected sample member {name!r}"
+    modality = _MODALITY_BY_REST.get(rest)
+    if modality is None:
+        return None, None, f"unexpected sample member {name!r}"
+    return agent, modality, None
+
+
+def member_modality(name: str) -> tuple[str | None, str | None]:
+    """'cav1.lidar.npy' → ('cav1', 'lidar'); 'meta.json' → (None, None); ValueError for a member
+    that is neither a sensor member nor meta.json / brake.cls, so an unexpected member is reported
+    rather than copied or dropped unseen."""
+    agent, modality, problem = member_modality_problem(name)
+    if problem:
+        raise ValueError(problem)
+    return agent, modality
+
+
 # --- Dataset on disk (DESIGN §4) ---------------------------------------------------------------
 DATASET_CARD = "README.md"
 MANIFEST = "manifest.parquet"

@@ -34,8 +34,6 @@ BLOCK = tarfile.BLOCKSIZE
 RECORD = tarfile.RECORDSIZE
 SAFE_NAME_RE = re.compile(r"^[A-Za-z0-9_.\-/]+$")
 KEY_RE = re.compile(r"^[A-Za-z0-9_-]+_[0-9]{6}$")  # schema.KEY_TEMPLATE over schema.TRIAL_ID_RE
-AGENT_MEMBERS = {schema.RGB_SUFFIX[1:], schema.LIDAR_SUFFIX[1:]}
-PLAIN_MEMBERS = {schema.MEMBER_META, schema.MEMBER_BRAKE}
 PICKLE_SUFFIXES = (".pyd", ".pkl", ".pickle")
 NPY_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
 MAX_NAME = 255  # ustar: 100-byte name + 155-byte prefix
@@ -80,8 +78,7 @@ def member_name_problem(name: str) -> str | None:
     key, _, suffix = name.rpartition("/")[2].partition(".")
     if not KEY_RE.match(key):
         return f"member name {name!r} does not start with a sample key '{{trial_id}}_{{frame:06d}}'"
-    agent, rest = schema.parse_member(suffix)
-    if (agent is None and rest not in PLAIN_MEMBERS) or (agent is not None and rest not in AGENT_MEMBERS):
+    if schema.member_modality_problem(suffix)[2]:
         return f"member name {name!r} is not a member of the data contract"
     return None
 
