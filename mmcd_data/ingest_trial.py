@@ -17,6 +17,7 @@ from typing import Any
 from mmcd_data import sources
 from mmcd_data.canonical import as_recording
 from mmcd_data.card import hazard_counts
+from mmcd_data.digest import hash_stream
 from mmcd_data.errors import DataError
 from mmcd_data.manifest import sample_row
 from mmcd_data.mcap_io import read_recording, write_trial
@@ -88,8 +89,7 @@ def fingerprint(path: str | os.PathLike, source_root: str | os.PathLike | None =
     for p in files:
         h.update(p.relative_to(root).as_posix().encode() + b"\0" if p != root else b"\0")
         with open(regular_file(p, top), "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
+            hash_stream(h, f)
     return h.hexdigest()
 
 

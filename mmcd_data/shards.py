@@ -19,7 +19,7 @@ import io
 import os
 import re
 import tarfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -207,19 +207,23 @@ def npy_problem(data: bytes) -> str | None:
     return None
 
 
-def _members(path: Path) -> Iterator[tuple[tarfile.TarInfo, bytes | None]]:
+def checked_members(path: Path, wanted: Callable[[str], bool] = lambda name: True
+                    ) -> Iterator[tuple[tarfile.TarInfo, bytes | None]]:
+    """The one checked tar reader: each member of the shard at `path` with its bytes when
+    `wanted(name)` holds (else None). A member that is not a regular file or whose name is unsafe
+    or outside the data contract, and a read `.npy` whose header asks for Python objects, raise
+    ValueError naming the member; a tar that cannot be parsed raises tarfile.TarError / EOFError."""
     with tarfile.open(path, "r:") as tar:
         for info in tar:
-            problem = member_name_problem(info.name)
-            if problem:
-                raise DataError(path, problem)
             if not info.isreg():
-                raise DataError(path, f"member {info.name!r} is not a regular file")
+                raise ValueError(f"member {info.name!r} is not a regular file")
+            check_member_name(info.name)
+            if not wanted(info.name):
+                yield info, None
+                continue
             data = tar.extractfile(info).read()
-            if info.name.endswith(schema.LIDAR_SUFFIX):
-                bad = npy_problem(data)
-                if bad:
-                    raise DataError(path, f"member {info.name!r} is {bad}")
+            if info.name.endswith(schema.LIDAR_SUFFIX) and (bad := npy_problem(data)):
+                raise ValueError(f"member {info.name!r} is {bad}")
             yield info, data
 
 
@@ -228,7 +232,7 @@ def _grouped(path: str | os.PathLike) -> Iterator[tuple[SampleEntry, dict[str, b
     seen: set[str] = set()
     key, offset, members = None, 0, {}
     try:
-        for info, data in _members(path):
+        for info, data in checked_members(path):
             k, suffix = split_member(info.name)
             if k != key:
                 if key is not None:
@@ -240,6 +244,8 @@ def _grouped(path: str | os.PathLike) -> Iterator[tuple[SampleEntry, dict[str, b
             if suffix in members:
                 raise DataError(path, f"member {info.name!r} appears twice")
             members[suffix] = data
+    except ValueError as e:
+        raise DataError(path, str(e)) from None
     except (tarfile.TarError, EOFError) as e:
         raise DataError(path, f"not a readable tar ({e})") from None
     if key is not None:
@@ -255,12 +261,3 @@ def iter_shard(path: str | os.PathLike) -> Iterator[dict[str, Any]]:
 def shard_entries(path: str | os.PathLike) -> list[SampleEntry]:
     """Key, offset and member sizes of every sample, checked like `iter_shard`."""
     return [entry for entry, _ in _grouped(path)]
-
-
-def file_digest(path: str | os.PathLike) -> tuple[str, int]:
-    h, size = hashlib.sha256(), 0
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-            size += len(chunk)
-    return h.hexdigest(), size

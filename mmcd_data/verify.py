@@ -20,6 +20,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 from mmcd_data import cases, manifest, schema, shards
+from mmcd_data.digest import file_digest
 from mmcd_data.mcap_check import check_mcap
 from mmcd_data.split import PIN_FILE
 
@@ -33,18 +34,14 @@ def scan_tar(path: Path) -> Iterator[tuple[str, str, int, int, bytes | None]]:
     the manifest and the split rely on) and `.npy` members, whose headers must not ask for
     pickled objects (DESIGN §7).
     """
-    with tarfile.open(path, mode="r:") as tar:
-        for info in tar:
-            if not info.isreg():
-                raise ValueError(f"member {info.name!r} is not a regular file")
-            shards.check_member_name(info.name)
-            key, name = shards.split_member(info.name)
-            data = None
-            if name in KEPT_DATA or name.endswith(schema.LIDAR_SUFFIX):
-                data = tar.extractfile(info).read()
-            if name.endswith(schema.LIDAR_SUFFIX) and (bad := shards.npy_problem(data)):
-                raise ValueError(f"member {info.name!r} is {bad}")
-            yield key, name, info.offset, info.size, data if name in KEPT_DATA else None
+    for info, data in shards.checked_members(path, _needed):
+        key, name = shards.split_member(info.name)
+        yield key, name, info.offset, info.size, data if name in KEPT_DATA else None
+
+
+def _needed(member: str) -> bool:
+    name = shards.split_member(member)[1]
+    return name in KEPT_DATA or name.endswith(schema.LIDAR_SUFFIX)
 
 
 def check_shard(path: Path, rows: list[Mapping], label: str) -> tuple[list[str], dict[str, dict]]:
@@ -53,7 +50,7 @@ def check_shard(path: Path, rows: list[Mapping], label: str) -> tuple[list[str],
     digests = {r["sha256"] for r in rows}
     if len(digests) > 1:
         problems.append(f"{label}: manifest rows disagree on the shard's sha256")
-    if (digest := shards.file_digest(path)[0]) not in digests:
+    if (digest := file_digest(path)[0]) not in digests:
         problems.append(f"{label}: sha256 {digest[:12]}… does not match the manifest's {sorted(digests)[0][:12]}…")
     found: dict[str, dict] = {}
     last = None
