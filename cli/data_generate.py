@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
+from typing import Optional
 
 import typer
 
+from cli.defaults import field_default, given
 from cli.errors import one_line_errors
 
 
@@ -14,32 +17,39 @@ def generate(
     out: Path = typer.Option(Path("trials"), "--out", help="Folder for the trial MCAP files"),
     scenario: str = typer.Option("all", "--scenario",
                                  help="all (the three ground scenarios), aerial, or a comma list of names"),
-    trials: int = typer.Option(24, "--trials", help="Trials per scenario"),
-    seed: int = typer.Option(0, "--seed", help="Base seed; the same seed gives identical files"),
+    trials: Optional[int] = typer.Option(None, "--trials", help="Trials per scenario (default: GenerateConfig's)"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Base seed; the same seed gives identical files (default: GenerateConfig's)"),
     workers: int = typer.Option(min(2, os.cpu_count() or 1), "--workers", help="Worker processes"),
-    frames: int = typer.Option(60, "--frames", help="Frames per trial"),
-    rate: float = typer.Option(10.0, "--rate", help="Frame rate, Hz"),
-    background: int = typer.Option(30, "--background", help="Background vehicles per trial"),
-    image_size: str = typer.Option("224x168", "--image-size", help="Camera WIDTHxHEIGHT"),
-    lidar_channels: int = typer.Option(32, "--lidar-channels"),
-    lidar_azimuths: int = typer.Option(256, "--lidar-azimuths", help="Rays per channel (1024, the design's, takes ≈ 4× the disk)"),
-    lidar_range: float = typer.Option(100.0, "--lidar-range", help="Maximum range, m"),
-    accident_share: float = typer.Option(0.5, "--accident-share", help="Share of accident-prone trials"),
+    frames: Optional[int] = typer.Option(None, "--frames", help="Frames per trial (default: GenerateConfig's)"),
+    rate: Optional[float] = typer.Option(None, "--rate", help="Frame rate, Hz (default: GenerateConfig's)"),
+    background: Optional[int] = typer.Option(None, "--background", help="Background vehicles per trial (default: GenerateConfig's)"),
+    image_size: Optional[str] = typer.Option(None, "--image-size", help="Camera WIDTHxHEIGHT (default: CameraSpec's)"),
+    lidar_channels: Optional[int] = typer.Option(None, "--lidar-channels", help="(default: GenerateConfig's LidarSpec)"),
+    lidar_azimuths: Optional[int] = typer.Option(None, "--lidar-azimuths", help="Rays per channel (1024, the design's, "
+                                                 "takes ≈ 4× the disk; default: GenerateConfig's LidarSpec)"),
+    lidar_range: Optional[float] = typer.Option(None, "--lidar-range", help="Maximum range, m (default: GenerateConfig's LidarSpec)"),
+    accident_share: Optional[float] = typer.Option(None, "--accident-share", help="Share of accident-prone trials (default: GenerateConfig's)"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
-    """Record built-in scenario trials (RGB + LiDAR of every agent, expert brake) as MCAP files."""
+    """Record built-in scenario trials (RGB + LiDAR of every agent, expert brake) as MCAP files.
+
+    Options left out take GenerateConfig's defaults (mmcd_data/sim/generate.py), read when the
+    command runs: importing the generator loads Open3D, which `--help` should not wait for."""
     with one_line_errors():
         from mmcd_data.sim.generate import GenerateConfig, parse_scenarios, run
-        from mmcd_data.sim.sensors import CameraSpec, LidarSpec
 
-        width, height = _size(image_size)
-        if lidar_channels < 1 or lidar_azimuths < 1 or lidar_range <= 0:
+        lidar = field_default(GenerateConfig, "lidar")
+        lidar = replace(lidar, **given(channels=lidar_channels, azimuths=lidar_azimuths, max_range_m=lidar_range))
+        camera = field_default(GenerateConfig, "camera")
+        if image_size is not None:
+            width, height = _size(image_size)
+            camera = replace(camera, width=width, height=height)
+        if lidar.channels < 1 or lidar.azimuths < 1 or lidar.max_range_m <= 0:
             raise ValueError("LiDAR channels and azimuths must be at least 1 and the range positive")
         cfg = GenerateConfig(
-            out=out, scenarios=parse_scenarios(scenario), trials=trials, seed=seed, workers=workers,
-            frames=frames, rate_hz=rate, background=background,
-            lidar=LidarSpec(channels=lidar_channels, azimuths=lidar_azimuths, max_range_m=lidar_range),
-            camera=CameraSpec(width=width, height=height), accident_share=accident_share, progress=progress,
+            out=out, scenarios=parse_scenarios(scenario), workers=workers, lidar=lidar, camera=camera, progress=progress,
+            **given(trials=trials, seed=seed, frames=frames, rate_hz=rate, background=background,
+                    accident_share=accident_share),
         )
         paths = run(cfg)
         print(f"wrote {len(paths)} trials to {out}")

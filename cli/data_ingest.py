@@ -7,9 +7,13 @@ from pathlib import Path
 import typer
 
 from cli.errors import one_line_errors
-from mmcd_data import schema
+from cli.defaults import field_default
 from mmcd_data.ingest import IngestConfig, run
 from mmcd_data.presence import parse_require
+
+
+def _DEFAULT(name: str):  # noqa: N802 — reads like the literal it replaces
+    return field_default(IngestConfig, name)
 
 
 def ingest(
@@ -17,15 +21,15 @@ def ingest(
     out: Path = typer.Option(..., "--out", help="dataset folder (created; rerunning into it resumes)"),
     fmt: str | None = typer.Option(None, "--format", help="force a source format instead of detecting it"),
     topic_map: Path | None = typer.Option(None, "--topic-map", help="TOML overriding the ROS 2 topic map, ego role, brake threshold"),
-    workers: int = typer.Option(1, "--workers", min=1, help="processes for parallel trials"),
-    max_points: int = typer.Option(8192, "--max-points", help="LiDAR budget per scan; 0 keeps every point"),
-    comm_range: float = typer.Option(schema.DEFAULT_COMM_RANGE_M, "--comm-range", help="collaborators beyond this many metres from the ego are dropped"),
-    brake_threshold: float = typer.Option(schema.DEFAULT_BRAKE_THRESHOLD, "--brake-threshold", help="brake_raw ≥ this → label 1"),
+    workers: int = typer.Option(_DEFAULT("workers"), "--workers", min=1, help="processes for parallel trials"),
+    max_points: int = typer.Option(_DEFAULT("max_points"), "--max-points", help="LiDAR budget per scan; 0 keeps every point"),
+    comm_range: float = typer.Option(_DEFAULT("comm_range_m"), "--comm-range", help="collaborators beyond this many metres from the ego are dropped"),
+    brake_threshold: float = typer.Option(_DEFAULT("brake_threshold"), "--brake-threshold", help="brake_raw ≥ this → label 1"),
     require: str = typer.Option("", "--require", help="modalities every trial must have, else it is quarantined: "
                                 "'rgb,lidar' (the ego), 'cav1.lidar', 'all.rgb' (every agent)"),
-    samples_per_shard: int = typer.Option(100, "--samples-per-shard", min=1),
-    min_shards: int = typer.Option(8, "--min-shards", min=1, help="per scenario, so every rank × worker gets a shard"),
-    progress: bool = typer.Option(True, "--progress/--no-progress"),
+    samples_per_shard: int = typer.Option(_DEFAULT("samples_per_shard"), "--samples-per-shard", min=1),
+    min_shards: int = typer.Option(_DEFAULT("min_shards"), "--min-shards", min=1, help="per scenario, so every rank × worker gets a shard"),
+    progress: bool = typer.Option(_DEFAULT("progress"), "--progress/--no-progress"),
 ) -> None:
     """Synchronise recorded trials and write the dataset: trials/, shards/, manifest, quarantine, card."""
     with one_line_errors():

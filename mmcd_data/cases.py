@@ -125,7 +125,7 @@ def read_samples(root: Path, rows: list[Mapping]) -> Iterator[dict]:
         raise DataError(root / schema.MANIFEST, f"{missing} sample(s) are not in their shards; run `mmcd-data verify`")
 
 
-def case_rows(infos: list[shards.ShardInfo], rows: Mapping[str, Mapping], case: schema.Case, split: str) -> list[dict]:
+def case_rows(infos: list[shards.WrittenShard], rows: Mapping[str, Mapping], case: schema.Case, split: str) -> list[dict]:
     """Manifest rows of the written case shards, paths relative to the case folder."""
     out = []
     for info in infos:
@@ -192,7 +192,7 @@ def build_case(dataset: str | os.PathLike, case: schema.Case, rows: list[Mapping
             chosen = [r for r in rows if sides.get(r["trial_id"]) == split]
             written += write_split(root, tmp, case, split, chosen, layout)
         manifest.write_manifest(written, tmp / schema.MANIFEST)
-        write_card(tmp, case, written, pin)
+        write_case_card(tmp, case, written, pin)
         write_json(tmp / schema.RESOLVED_CONFIG, case_config(case, pin, layout, config))
         swap_in(tmp, final)
     finally:
@@ -220,7 +220,7 @@ def remove_stale(final: Path) -> None:
             shutil.rmtree(p)
 
 
-def write_card(folder: Path, case: schema.Case, rows: list[Mapping], pin: Mapping) -> None:
+def write_case_card(folder: Path, case: schema.Case, rows: list[Mapping], pin: Mapping) -> None:
     """The case's dataset card, from its own manifest rows (mmcd_data.card)."""
     kept = {s: " + ".join(sorted(case.modalities(s))) for s in schema.SPLITS}
     creation = {

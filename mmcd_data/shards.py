@@ -47,7 +47,9 @@ class SampleEntry:
 
 
 @dataclass(frozen=True)
-class ShardInfo:
+class WrittenShard:
+    """A shard as `write_shard` wrote it: its file name, digest, size and where each sample sits."""
+
     name: str  # file name inside the shard folder
     sha256: str
     size: int
@@ -144,7 +146,7 @@ class _HashingWriter:
         self.size += len(data)
 
 
-def write_shard(path: Path, samples: list[EncodedSample]) -> ShardInfo:
+def write_shard(path: Path, samples: list[EncodedSample]) -> WrittenShard:
     entries = []
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         w = _HashingWriter(f)
@@ -153,11 +155,11 @@ def write_shard(path: Path, samples: list[EncodedSample]) -> ShardInfo:
             w.write(s.blob)
         end = w.size + 2 * BLOCK  # two zero blocks end the archive; pad to a whole record as tar does
         w.write(b"\0" * (2 * BLOCK + (-end % RECORD)))
-    return ShardInfo(path.name, w.h.hexdigest(), w.size, entries)
+    return WrittenShard(path.name, w.h.hexdigest(), w.size, entries)
 
 
 def write_shards(samples: Iterable[dict[str, Any] | EncodedSample], out_dir: str | os.PathLike, prefix: str,
-                 samples_per_shard: int, start_index: int = 0) -> list[ShardInfo]:
+                 samples_per_shard: int, start_index: int = 0) -> list[WrittenShard]:
     """Shards `{prefix}-{nnnnn}.tar` of `samples_per_shard` samples each; samples must come in
     strictly increasing key order (a ValueError otherwise), so the bytes depend on content only."""
     if samples_per_shard < 1:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -27,12 +26,17 @@ def sample(agents=("ego", "cav1", "cav2")) -> dict:
     return s
 
 
-def test_cases_toml_agrees_with_schema():
-    declared = tomllib.loads((REPO / "manifests" / "cases.toml").read_text())
-    assert set(declared["modalities"]) == set(schema.MODALITIES)
-    assert declared["solo_agents"] == [schema.EGO]
-    got = {n: (frozenset(c["train"]), frozenset(c["test"])) for n, c in declared["cases"].items()}
-    assert got == schema.CASE_MODALITIES
+def test_case_table_of_the_docs_is_the_schemas():
+    """docs/data-contract.md §4.1 prints the masks of paper §IV-A; schema.CASE_MODALITIES is the
+    one declaration the code uses, so the table must say the same."""
+    words = {"RGB": schema.MODALITY_RGB, "LiDAR": schema.MODALITY_LIDAR}
+    text = (REPO / "docs" / "data-contract.md").read_text(encoding="utf-8")
+    table = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 3 and cells[0] in schema.CASE_MODALITIES:
+            table[cells[0]] = tuple(frozenset(words[w.strip().split(" (")[0]] for w in c.split("+")) for c in cells[1:])
+    assert table == schema.CASE_MODALITIES
 
 
 @pytest.mark.parametrize("c", schema.ALL_CASES, ids=lambda c: c.folder)
