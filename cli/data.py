@@ -6,7 +6,7 @@ not wait for Open3D or matplotlib to load; the edges still point down (docs/arch
 
 import typer
 
-from cli import data_generate, data_ingest, data_probe, data_show, data_split
+from cli import data_generate, data_info, data_ingest, data_probe, data_show, data_split, data_verify
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
 app.command("generate")(data_generate.generate)
@@ -14,8 +14,8 @@ app.command("show")(data_show.show)
 app.command("ingest")(data_ingest.ingest)
 app.command("split")(data_split.split)
 app.command("probe")(data_probe.probe)
-app.command("verify")(data_split.verify)
-app.command("info")(data_split.info)
+app.command("verify")(data_verify.verify)
+app.command("info")(data_info.info)
 
 if __name__ == "__main__":
     app()

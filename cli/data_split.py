@@ -1,8 +1,7 @@
-"""`mmcd-data split`, `verify`, `info`: thin wrappers over mmcd_data.split / verify / info."""
+"""`mmcd-data split`: thin wrapper over mmcd_data.split."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import typer
@@ -51,27 +50,3 @@ def split(
             from mmcd_data.probe import ProbeConfig
 
             print(f"probe of case {cfg.probe_case}: {ProbeConfig(dataset=dataset, case=cfg.probe_case).out_path}")
-
-
-def verify(dataset: Path = typer.Argument(..., help="dataset folder to check")) -> None:
-    """Re-hash shards, check tar structure, MCAP CRCs and case masks; exit 1 naming each problem."""
-    from mmcd_data.verify import verify as verify_dataset
-
-    with one_line_errors():
-        if not dataset.is_dir():
-            raise UserError(f"{dataset}: not a folder")
-        problems = verify_dataset(dataset)
-    for p in problems:
-        print(p, file=sys.stderr)
-    if problems:
-        print(f"{dataset}: {len(problems)} problem(s)", file=sys.stderr)
-        raise typer.Exit(1)
-    print(f"{dataset}: ok")
-
-
-def info(dataset: Path = typer.Argument(..., help="dataset folder to describe")) -> None:
-    """Print a table of what the dataset holds: per scenario and per case."""
-    from mmcd_data.info import InfoConfig, run
-
-    with one_line_errors():
-        run(InfoConfig(dataset=dataset))

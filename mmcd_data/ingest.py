@@ -35,7 +35,8 @@ from mmcd_data import __version__, schema, sources
 from mmcd_data.atomic import remove_partials, write_json, write_text
 from mmcd_data.card import merge_hazard, notes_summary, write_card
 from mmcd_data.errors import DataError
-from mmcd_data.ingest_trial import NOTE, Fresh, Job, Outcome, ingest_source, quarantine_entry, trial_shard_samples
+from mmcd_data.ingest_trial import (NOTE, Job, Outcome, StagedSamples, ingest_source, quarantine_entry,
+                                   trial_shard_samples)
 from mmcd_data.manifest import write_manifest
 from mmcd_data.presence import parse_require
 from mmcd_data.shards import EncodedSample, shard_plan, write_shards
@@ -158,10 +159,10 @@ def check_settings(existing: dict[str, dict[str, Any]], sync_id: str, items: lis
 
 
 def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], trials_dir: Path, sync_id: str,
-          report: IngestReport, items: list[sources.SourceItem]) -> dict[str, Fresh]:
+          report: IngestReport, items: list[sources.SourceItem]) -> dict[str, StagedSamples]:
     """Move staged trials into place in discovery order; the first claimant of a trial_id wins."""
     claimed: dict[str, str] = {}
-    fresh: dict[str, Fresh] = {}
+    staged_samples: dict[str, StagedSamples] = {}
     for o in outcomes:
         source = str(Path(items[o.index].path).resolve()) if not o.rejected else ""
         holder = not o.rejected and (claimed.get(o.trial_id) or other_source(existing.get(o.trial_id), source,
@@ -174,7 +175,7 @@ def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], tria
             report.quarantine.append(quarantine_entry(o.path, f"duplicate trial_id {o.trial_id}: already ingested from {holder}", "claim"))
             if o.staged:
                 Path(o.staged).unlink(missing_ok=True)
-                o.fresh.discard()
+                o.staged_samples.discard()
             continue
         claimed[o.trial_id] = source
         if o.staged is None:  # unchanged since it was made: its frame-level problems still hold
@@ -186,9 +187,9 @@ def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], tria
                 "format": items[o.index].fmt, "fingerprint": o.fingerprint, "sync": sync_id, "quarantine": o.problems}
         write_json(trials_dir / SIDECAR.format(trial_id=o.trial_id), side)
         existing[o.trial_id] = side
-        fresh[o.trial_id] = o.fresh
+        staged_samples[o.trial_id] = o.staged_samples
         report.built.append(o.trial_id)
-    return fresh
+    return staged_samples
 
 
 def other_source(side: dict[str, Any] | None, source: str, skipped: bool) -> str | None:
@@ -199,8 +200,8 @@ def other_source(side: dict[str, Any] | None, source: str, skipped: bool) -> str
 
 
 # --- stage 2: canonical trials → shards, manifest --------------------------------------------------
-def build_shards(out_dir: Path, existing: dict[str, dict[str, Any]], fresh: dict[str, Fresh], cfg: IngestConfig,
-                 workers: Workers) -> tuple[list[dict], dict, dict]:
+def build_shards(out_dir: Path, existing: dict[str, dict[str, Any]], staged_samples: dict[str, StagedSamples],
+                 cfg: IngestConfig, workers: Workers) -> tuple[list[dict], dict, dict]:
     by_scenario: dict[str, list[str]] = defaultdict(list)
     for tid, side in existing.items():
         by_scenario[side["scenario"]].append(tid)
@@ -211,7 +212,7 @@ def build_shards(out_dir: Path, existing: dict[str, dict[str, Any]], fresh: dict
         facts: dict[str, dict] = {}
 
         def encoded() -> Iterator[EncodedSample]:
-            for samples, counts in scenario_samples(out_dir, tids, fresh, cfg, workers, scenario):
+            for samples, counts in scenario_samples(out_dir, tids, staged_samples, cfg, workers, scenario):
                 merge_hazard(hazard.setdefault(scenario, {}), counts)
                 for enc, fact in samples:
                     facts[enc.key] = fact
@@ -224,14 +225,14 @@ def build_shards(out_dir: Path, existing: dict[str, dict[str, Any]], fresh: dict
     return rows, {k: v for k, v in hazard.items() if v.get("brake_frames")}, plan
 
 
-def scenario_samples(out_dir: Path, tids: list[str], fresh: dict[str, Fresh], cfg: IngestConfig, workers: Workers,
-                     scenario: str) -> Iterator[tuple[list[tuple[EncodedSample, dict]], dict]]:
+def scenario_samples(out_dir: Path, tids: list[str], staged_samples: dict[str, StagedSamples], cfg: IngestConfig,
+                     workers: Workers, scenario: str) -> Iterator[tuple[list[tuple[EncodedSample, dict]], dict]]:
     """Each trial's samples in order: copied from this run's staging, or read back (resumed trials)."""
     old = [(str(out_dir / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t)), cfg.sync())
-           for t in tids if t not in fresh]
+           for t in tids if t not in staged_samples]
     read_back = workers.map(trial_shard_samples, old)
     for t in tqdm(tids, desc=f"shards {scenario}", unit="trial", disable=not cfg.progress):
-        yield (fresh[t].load(), fresh[t].hazard) if t in fresh else next(read_back)
+        yield (staged_samples[t].load(), staged_samples[t].hazard) if t in staged_samples else next(read_back)
 
 
 def prune_shards(out_dir: Path, rows: list[dict]) -> None:
@@ -278,11 +279,11 @@ def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sourc
     known = {side["fingerprint"]: tid for tid, side in existing.items() if side["sync"] == sync_id}
     jobs = [Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir), cfg.require) for i, item in enumerate(items)]
     with Workers(cfg.workers, cfg.progress) as workers:
-        fresh = claim(workers.map(ingest_source, jobs, "ingest"), existing, trials_dir, sync_id, report, items)
+        staged_samples = claim(workers.map(ingest_source, jobs, "ingest"), existing, trials_dir, sync_id, report, items)
         if not existing:
             first = report.quarantine[0] if report.quarantine else {"path": ", ".join(cfg.sources), "problem": "no source"}
             raise IngestError(f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: {first['problem']}")
-        rows, hazard, plan = build_shards(out_dir, existing, fresh, cfg, workers)
+        rows, hazard, plan = build_shards(out_dir, existing, staged_samples, cfg, workers)
     write_manifest(rows, out_dir / schema.MANIFEST, absent_by_modality(report.quarantine, existing))
     prune_shards(out_dir, rows)
     write_text(out_dir / schema.QUARANTINE, "".join(json.dumps(q, sort_keys=True) + "\n" for q in report.quarantine))

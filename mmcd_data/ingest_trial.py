@@ -56,12 +56,13 @@ class Outcome:
     staged: str | None = None  # the canonical trial, written under a temporary name
     problems: list[dict[str, str]] = field(default_factory=list)  # quarantine entries
     rejected: bool = False
-    fresh: Fresh | None = None  # its encoded samples, for stage 2
+    staged_samples: StagedSamples | None = None  # its encoded samples, for stage 2
 
 
 @dataclass
-class Fresh:
-    """A trial built in this run: its samples' tar blocks in a temporary file, and their facts."""
+class StagedSamples:
+    """The samples of a trial built in this run, staged for stage 2: their tar blocks in a
+    temporary file next to the staged trial, and per sample its key, length, sizes and manifest facts."""
 
     blob: str
     samples: list[tuple[str, int, dict[str, int], dict[str, Any]]]  # key, blob bytes, sizes, manifest facts
@@ -133,7 +134,7 @@ def ingest_source(job: Job) -> Outcome:
         stage = "write"
         staged = Path(job.trials_dir) / f".{trial.info.trial_id}.{job.index}.staged.partial"
         write_trial(trial, staged, reuse)  # an unchanged chunk of our own source is not compressed again
-        out.fresh = stage_samples(trial, staged, job.sync, reuse)
+        out.staged_samples = stage_samples(trial, staged, job.sync, reuse)
     except DataError as e:
         out.problems.append(quarantine_entry(e.path, e.problem, stage))
         out.rejected = True
@@ -148,7 +149,7 @@ def ingest_source(job: Job) -> Outcome:
     return out
 
 
-def stage_samples(trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChunks | None = None) -> Fresh:
+def stage_samples(trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChunks | None = None) -> StagedSamples:
     """Encode the samples of the trial as its canonical file reads back (mmcd_data/canonical.py),
     into a temporary file next to it, so stage 2 copies them instead of re-reading the MCAP."""
     view = synchronise(as_recording(trial, str(staged), reuse.quaternions if reuse is not None else None), sync)
@@ -159,7 +160,7 @@ def stage_samples(trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChu
             enc = encode_sample(s)
             f.write(enc.blob)
             samples.append((enc.key, len(enc.blob), enc.sizes, sample_row(s)))
-    return Fresh(str(blob), samples, hazard_counts(view))
+    return StagedSamples(str(blob), samples, hazard_counts(view))
 
 
 def trial_shard_samples(job: tuple[str, SyncConfig]) -> tuple[list[tuple[EncodedSample, dict]], dict]:
