@@ -1,4 +1,4 @@
-"""Generator throughput, its time split, and the time and disk size of the default set (issue 2).
+"""Generator throughput, its time split, and the time and disk size of the default set (docs/generator.md §8; results in BENCHMARKS.md).
 
     python bench/generate.py [--quick] [--workers N]
 

@@ -1,4 +1,4 @@
-"""Ingest throughput against a bound measured in the same run (issue 3, DESIGN §8).
+"""Ingest throughput against a bound measured in the same run (results in BENCHMARKS.md).
 
     python bench/ingest.py [--quick] [--source DIR] [--workers N]
 

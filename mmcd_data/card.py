@@ -1,4 +1,4 @@
-"""The dataset card `README.md` (DESIGN §4): Hugging Face YAML front matter and the sections
+"""The dataset card `README.md` (docs/data-contract.md §3.5): Hugging Face YAML front matter and the sections
 Structure, Fields, Splits, Creation, Limitations, every figure computed from the manifest rows.
 
 General on purpose: ingest writes the root card, split writes one per case folder. `splits`

@@ -1,4 +1,4 @@
-"""The case masks of paper §IV-A, applied physically (DESIGN §4).
+"""The case masks of paper §IV-A, applied physically (docs/data-contract.md §4.1).
 
 A case folder `cases/{A,B,C,D}[-solo]/{train,test}/*.tar` holds copies of the dataset's samples
 with only the members its case allows: a Case D test shard has no `*.lidar.npy` member at all, so
@@ -166,7 +166,7 @@ def trial_sides(pin: Mapping) -> dict[str, str]:
 
 
 def case_config(case: schema.Case, pin: Mapping, layout: ShardLayout, extra: Mapping | None) -> dict:
-    """The resolved config saved beside the case (DESIGN §8); the trainer reads `case` from it."""
+    """The resolved config saved beside the case (docs/architecture.md §5); the trainer reads `case` from it."""
     return {
         "case": case.folder, "name": case.name, "solo": case.solo,
         "modalities": {s: sorted(case.modalities(s)) for s in schema.SPLITS},

@@ -1,4 +1,4 @@
-"""`mmcd-data ingest SRC... --out DATASET`: recorded trials → the dataset of DESIGN §4.
+"""`mmcd-data ingest SRC... --out DATASET`: recorded trials → the dataset of docs/data-contract.md §3.
 
 Two stages, each over plain functions:
 1. per source (in `workers` processes): fingerprint → load → validate → synchronise → canonical
@@ -56,7 +56,7 @@ class IngestConfig:
     fmt: str | None = None  # force a source format instead of detecting it
     topic_map: str | None = None  # TOML file overriding the ROS 2 topic → (agent, modality) map
     workers: int = 1
-    max_points: int | None = 8192  # LiDAR budget per scan (the model samples 2048 of them, DESIGN §6)
+    max_points: int | None = 8192  # LiDAR budget per scan (the model samples 2048 of them, docs/model.md §2)
     comm_range_m: float = schema.DEFAULT_COMM_RANGE_M
     brake_threshold: float = schema.DEFAULT_BRAKE_THRESHOLD
     tolerance_s: float | None = None  # None: half the measured ego frame period

@@ -1,4 +1,4 @@
-"""Every name of the data contract (DESIGN §2–4), held once.
+"""Every name of the data contract (docs/data-contract.md §1, §2, §3, §4), held once.
 
 Topics, metadata records, WebDataset member names, manifest columns, dataset paths and the
 case masks are defined here and imported everywhere else, so a rename is a one-line change.
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# --- Agents (DESIGN §2) ------------------------------------------------------------------------
+# --- Agents (docs/data-contract.md §1) ------------------------------------------------------------
 EGO = "ego"
 MAX_GROUND_COLLABORATORS = 4
 GROUND_COLLABORATORS = tuple(f"cav{i}" for i in range(1, MAX_GROUND_COLLABORATORS + 1))
@@ -30,12 +30,12 @@ def agent_sort_key(name: str) -> tuple[int, str]:
     return kind, f"{name[3:]:>4}"
 
 
-# --- Units and defaults (DESIGN §2, paper §IV-A) -----------------------------------------------
+# --- Units and defaults (docs/data-contract.md §1, paper §IV-A) -----------------------------------
 DEFAULT_RATE_HZ = 10.0
 DEFAULT_COMM_RANGE_M = 150.0
 DEFAULT_BRAKE_THRESHOLD = 0.5  # continuous brake ≥ threshold → label 1
 
-# --- Trial recording, MCAP profile (DESIGN §3) -------------------------------------------------
+# --- Trial recording, MCAP profile (docs/data-contract.md §2) -------------------------------------
 TOPIC_CAMERA = "/{agent}/camera/front"
 TOPIC_CALIBRATION = "/{agent}/camera/front/calibration"
 TOPIC_LIDAR = "/{agent}/lidar"
@@ -74,12 +74,12 @@ def topic(template: str, agent: str) -> str:
     return template.format(agent=agent)
 
 
-# --- Scenarios (DESIGN §5) ---------------------------------------------------------------------
+# --- Scenarios (docs/generator.md §1) -------------------------------------------------------------
 GROUND_SCENARIOS = ("overtaking", "left_turn", "red_light")
 AERIAL_SCENARIOS = tuple(f"aerial_{s}" for s in GROUND_SCENARIOS)
 SCENARIOS = GROUND_SCENARIOS + AERIAL_SCENARIOS
 
-# --- WebDataset sample (DESIGN §4) -------------------------------------------------------------
+# --- WebDataset sample (docs/data-contract.md §3.2) -----------------------------------------------
 KEY_TEMPLATE = "{trial_id}_{frame:06d}"
 MEMBER_RGB = "{agent}.rgb.jpg"
 MEMBER_LIDAR = "{agent}.lidar.npy"
@@ -145,7 +145,7 @@ def member_modality(name: str) -> tuple[str | None, str | None]:
     return agent, modality
 
 
-# --- Dataset on disk (DESIGN §4) ---------------------------------------------------------------
+# --- Dataset on disk (docs/data-contract.md §3.1) -------------------------------------------------
 DATASET_CARD = "README.md"
 MANIFEST = "manifest.parquet"
 TRIALS_DIR = "trials"
@@ -165,7 +165,7 @@ MANIFEST_COLUMNS = (
 )
 
 
-# --- Cases (paper §IV-A, DESIGN §4) ------------------------------------------------------------
+# --- Cases (paper §IV-A, docs/data-contract.md §4.1) ----------------------------------------------
 @dataclass(frozen=True)
 class Case:
     name: str

@@ -1,4 +1,4 @@
-"""Byte-reproducible WebDataset shards, and a reader that trusts nothing (DESIGN §4, §7).
+"""Byte-reproducible WebDataset shards, and a reader that trusts nothing (docs/data-contract.md §3.2, docs/reliability.md §3).
 
 Writing: every member is a regular file with mtime `schema.SHARD_MTIME`, uid/gid 0, empty
 uname/gname, mode 0644, in POSIX ustar format (no pax or GNU extensions, so no header carries

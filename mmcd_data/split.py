@@ -1,4 +1,4 @@
-"""Trial-level train/test split, per scenario, seeded, stratified by braking, pinned (DESIGN §4).
+"""Trial-level train/test split, per scenario, seeded, stratified by braking, pinned (docs/data-contract.md §4.2).
 
 The paper collects 24 trials per scenario, "12 used for training and 12 for testing" (§IV-A).
 Splitting by trial, never by frame, keeps the near-duplicate neighbouring frames of one trial on

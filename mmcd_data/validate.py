@@ -1,4 +1,4 @@
-"""Checks on a `Recording` before it is synchronised (DESIGN §7), and the one numeric
+"""Checks on a `Recording` before it is synchronised (docs/reliability.md §1), and the one numeric
 validator every source adapter uses while it reads (so a reason names the file and frame).
 
 Each check raises `DataError(path, problem)` with a one-line problem naming the stream and

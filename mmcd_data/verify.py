@@ -1,4 +1,4 @@
-"""`mmcd-data verify DATASET`: every check a trainer needs before trusting a dataset (DESIGN §4, §7).
+"""`mmcd-data verify DATASET`: every check a trainer needs before trusting a dataset (docs/reliability.md §5).
 
 - every shard re-hashed against the sha256 the manifest holds, and its tar structure read
   member by member: regular files only, safe member names, each sample's members contiguous,
@@ -32,7 +32,7 @@ def scan_tar(path: Path) -> Iterator[tuple[str, str, int, int, bytes | None]]:
 
     Data is read only where a check needs it: meta.json (the solo check), brake.cls (the label
     the manifest and the split rely on) and `.npy` members, whose headers must not ask for
-    pickled objects (DESIGN §7).
+    pickled objects (docs/reliability.md §3).
     """
     for info, data in shards.checked_members(path, _needed):
         key, name = shards.split_member(info.name)

@@ -52,3 +52,40 @@ def test_docs_sections_are_numbered_and_cite_nothing_outside_the_repo():
             top = re.findall(r"^## (.*)$", text, re.MULTILINE)
             assert top and all(re.match(r"\d+\. ", t) for t in top), f"{doc.name}: unnumbered section"
         assert "DESIGN" not in text and "../shared" not in text and not re.search(r"\bissue \d", text), doc.name
+
+
+# Outside-the-repo citations: `DESIGN §N` (a design file no clone has) or an issue number.
+OUTSIDE_CITATION_RE = re.compile(r"DESIGN §|\b[Ii]ssue #?\d")
+# Files whose owners were rewriting them while the citations were replaced, so they still carry
+# old ones. Each entry is a debt: cite the docs/ section that states the same rule instead, delete
+# the entry, and the list is meant to end empty.
+NOT_YET_CITING_DOCS = {
+    "mmcd_data/sim/*",
+    "mmcd_data/show.py", "mmcd_data/mcap_io.py", "mmcd_data/mcap_profile.py", "mmcd_data/canonical.py",
+    "mmcd_data/sync.py", "mmcd_data/samples.py", "mmcd_data/trial.py",
+    "mmcd_model/*", "manifests/presets/*", "bench/train.py",
+}
+# Files that must name the pattern to test for it.
+NAMES_THE_PATTERN = {"tests/test_docs.py"}
+
+
+def _excepted(rel: str) -> bool:
+    return rel in NAMES_THE_PATTERN or any(
+        rel.startswith(p[:-1]) if p.endswith("*") else rel == p for p in NOT_YET_CITING_DOCS)
+
+
+def test_outside_citation_pattern():
+    assert OUTSIDE_CITATION_RE.search("as DESIGN §4 says") and OUTSIDE_CITATION_RE.search("(issue 3)")
+    assert not OUTSIDE_CITATION_RE.search("docs/data-contract.md §3.2, paper §IV-A, an issue of taste")
+
+
+def test_no_citation_points_outside_the_repo():
+    bad = []
+    for path in repo_files():
+        rel = path.relative_to(ROOT).as_posix()
+        if _excepted(rel):
+            continue
+        for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            if OUTSIDE_CITATION_RE.search(line):
+                bad.append(f"{rel}:{n}: {line.strip()[:80]}")
+    assert bad == [], "cite docs/<file>.md §N instead:\n" + "\n".join(bad)

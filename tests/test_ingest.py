@@ -1,4 +1,4 @@
-"""`mmcd-data ingest` end to end on small synthetic trials written with the MCAP writer (DESIGN §4, §7)."""
+"""`mmcd-data ingest` end to end on small synthetic trials written with the MCAP writer (docs/data-contract.md §3, docs/reliability.md)."""
 
 import json
 import tarfile

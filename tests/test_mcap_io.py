@@ -1,4 +1,4 @@
-"""Our MCAP profile (DESIGN §3): deterministic bytes, readable by plain mcap + Foxglove
+"""Our MCAP profile (docs/data-contract.md §2.1): deterministic bytes, readable by plain mcap + Foxglove
 schemas, exact round trip, and clear errors for damaged files."""
 
 from __future__ import annotations

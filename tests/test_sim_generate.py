@@ -1,4 +1,4 @@
-"""`mmcd-data generate`: reproducible bytes, bad arguments, interrupted runs (issue 2)."""
+"""`mmcd-data generate`: reproducible bytes, bad arguments, interrupted runs (docs/generator.md §8)."""
 
 from __future__ import annotations
 

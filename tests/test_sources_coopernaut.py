@@ -1,4 +1,4 @@
-"""COOPERNAUT / AutoCast folder layout (DESIGN §3), built here as AutoCastSim's DataLogger writes it."""
+"""COOPERNAUT / AutoCast folder layout (docs/data-contract.md §2.3), built here as AutoCastSim's DataLogger writes it."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Synchronisation onto ego frames, range filtering, downsampling, and validation (DESIGN §2, §7)."""
+"""Synchronisation onto ego frames, range filtering, downsampling, and validation (docs/data-contract.md §1, docs/reliability.md §1)."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""COOPERNAUT / AutoCast episode folders → `Recording` (DESIGN §3).
+"""COOPERNAUT / AutoCast episode folders → `Recording` (docs/data-contract.md §2.3).
 
 Layout (AutoCastSim AVR/DataLogger.py, read by COOPERNAUT utils/point_transformer_loader.py):
 `AutoCast_{6,8,10}/{Train,Val}/<trace>/episode_<n>/` holding

@@ -1,4 +1,4 @@
-"""What a path holds, decided from what it is (DESIGN §3 sources; `--format` forces one kind):
+"""What a path holds, decided from what it is (docs/data-contract.md §2.3; `--format` forces one kind):
 
 - a directory with `metadata.yaml` → one rosbag2 recording (all its split files);
 - a directory with `measurements/` or `<actor id>_LIDAR` / `_RGB` folders → one COOPERNAUT /

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 from mmcd_data import schema
 
-FORMAT_MCAP = "mcap"  # our trial profile (DESIGN §3)
+FORMAT_MCAP = "mcap"  # our trial profile (docs/data-contract.md §2.1)
 FORMAT_ROSBAG2 = "rosbag2"  # rosbag2 directory or bare ROS 2 .mcap (carla-ros-bridge)
 FORMAT_COOPERNAUT = "coopernaut"  # COOPERNAUT / AutoCast episode folder
 FORMATS = (FORMAT_MCAP, FORMAT_ROSBAG2, FORMAT_COOPERNAUT)

@@ -1,4 +1,4 @@
-"""ROS 2 recordings as carla-ros-bridge writes them → `Recording` (DESIGN §3).
+"""ROS 2 recordings as carla-ros-bridge writes them → `Recording` (docs/data-contract.md §2.3).
 
 Streams are found by the topic map (sources/topic_map.py); messages are decoded with
 mcap-ros2-support from the schemas in the file; times are `header.stamp` (the simulation time the

@@ -1,4 +1,4 @@
-"""How a ROS 2 recording maps onto mmcd agents and streams (DESIGN §3, "overridable topic map").
+"""How a ROS 2 recording maps onto mmcd agents and streams (docs/data-contract.md §2.3).
 
 The built-in default follows carla-ros-bridge (ROS 2): every vehicle is a role under
 `/carla/<role>/…` (camera `<sensor>/image` sensor_msgs/Image bgra8 with `<sensor>/camera_info`,
