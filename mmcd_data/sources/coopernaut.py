@@ -41,8 +41,8 @@ from mmcd_data.errors import DataError
 from mmcd_data.sources import handedness
 from mmcd_data.sources.naming import UNKNOWN_SCENARIO, measured_rate_hz, trial_id_for
 from mmcd_data.sources.options import SourceItem, SourceOptions
+from mmcd_data.sources.jpeg import encode_jpeg
 from mmcd_data.sources.paths import folder_inside, read_bytes
-from mmcd_data.sources.ros2_decode import encode_jpeg
 from mmcd_data.trial import CameraIntrinsics, Recording, Stamped, TrialInfo
 from mmcd_data.validate import check_action, check_points, check_pose, check_scalar, decode_image
 

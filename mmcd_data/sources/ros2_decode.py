@@ -2,7 +2,7 @@
 
 Fields read, per type:
 - sensor_msgs/Image: height, width, step, encoding (bgra8, bgr8, rgba8, rgb8, mono8), is_bigendian
-  (irrelevant for 8-bit), data → re-encoded as JPEG (quality JPEG_QUALITY);
+  (irrelevant for 8-bit), data → re-encoded as JPEG (sources/jpeg.py);
 - sensor_msgs/CompressedImage: format, data → kept as is when JPEG, else decoded and re-encoded;
 - sensor_msgs/PointCloud2: fields (name, offset, datatype, count), is_bigendian, point_step,
   row_step, height, width, data, is_dense → (N, 4) float32 x, y, z, intensity; when is_dense is
@@ -26,10 +26,10 @@ import numpy as np
 
 from mmcd_data import schema
 from mmcd_data.quaternion import pose_from
+from mmcd_data.sources.jpeg import encode_jpeg
 from mmcd_data.trial import CameraIntrinsics
 from mmcd_data.validate import decode_image, unit_quaternion
 
-JPEG_QUALITY = 95
 NS_PER_S = 1_000_000_000
 # sensor_msgs/PointField datatype → numpy type
 POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
@@ -40,13 +40,6 @@ _TO_BGR = {"bgra8": cv2.COLOR_BGRA2BGR, "rgba8": cv2.COLOR_RGBA2BGR, "rgb8": cv2
 
 def stamp_ns(header: Any) -> int:
     return int(header.stamp.sec) * NS_PER_S + int(header.stamp.nanosec)
-
-
-def encode_jpeg(bgr: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return buf.tobytes()
 
 
 def image_to_jpeg(msg: Any) -> bytes:
