@@ -1,4 +1,4 @@
-"""The case masks of paper §IV-A, applied physically (DESIGN §4).
+"""The case masks of paper §IV-A, applied physically (docs/data-contract.md §4.1).
 
 A case folder `cases/{A,B,C,D}[-solo]/{train,test}/*.tar` holds copies of the dataset's samples
 with only the members its case allows: a Case D test shard has no `*.lidar.npy` member at all, so
@@ -31,26 +31,9 @@ BUILDING = ".building"  # suffix of a case folder being built; never read by ver
 REPLACED = ".replaced"  # suffix of the previous build while the new one is swapped in
 
 
-def member_modality(name: str) -> tuple[str | None, str | None]:
-    """'cav1.lidar.npy' → ('cav1', 'lidar'); 'meta.json' → (None, None).
-
-    Raises ValueError for a member that is neither a sensor member nor meta.json / brake.cls, so
-    an unexpected member is reported rather than copied or dropped unseen.
-    """
-    agent, _ = schema.parse_member(name)
-    if agent is None:
-        if name in (schema.MEMBER_META, schema.MEMBER_BRAKE):
-            return None, None
-        raise ValueError(f"unexpected sample member {name!r}")
-    for modality, template in schema.MEMBER_BY_MODALITY.items():
-        if schema.member(template, agent) == name:
-            return agent, modality
-    raise ValueError(f"unexpected sample member {name!r}")
-
-
 def member_allowed(name: str, case: schema.Case, split: str) -> bool:
     """Whether `case` keeps member `name` in `split`."""
-    agent, modality = member_modality(name)
+    agent, modality = schema.member_modality(name)
     if agent is None:
         return True
     if case.solo and agent != schema.EGO:
@@ -142,7 +125,7 @@ def read_samples(root: Path, rows: list[Mapping]) -> Iterator[dict]:
         raise DataError(root / schema.MANIFEST, f"{missing} sample(s) are not in their shards; run `mmcd-data verify`")
 
 
-def case_rows(infos: list[shards.ShardInfo], rows: Mapping[str, Mapping], case: schema.Case, split: str) -> list[dict]:
+def case_rows(infos: list[shards.WrittenShard], rows: Mapping[str, Mapping], case: schema.Case, split: str) -> list[dict]:
     """Manifest rows of the written case shards, paths relative to the case folder."""
     out = []
     for info in infos:
@@ -183,7 +166,7 @@ def trial_sides(pin: Mapping) -> dict[str, str]:
 
 
 def case_config(case: schema.Case, pin: Mapping, layout: ShardLayout, extra: Mapping | None) -> dict:
-    """The resolved config saved beside the case (DESIGN §8); the trainer reads `case` from it."""
+    """The resolved config saved beside the case (docs/architecture.md §5); the trainer reads `case` from it."""
     return {
         "case": case.folder, "name": case.name, "solo": case.solo,
         "modalities": {s: sorted(case.modalities(s)) for s in schema.SPLITS},
@@ -209,7 +192,7 @@ def build_case(dataset: str | os.PathLike, case: schema.Case, rows: list[Mapping
             chosen = [r for r in rows if sides.get(r["trial_id"]) == split]
             written += write_split(root, tmp, case, split, chosen, layout)
         manifest.write_manifest(written, tmp / schema.MANIFEST)
-        write_card(tmp, case, written, pin)
+        write_case_card(tmp, case, written, pin)
         write_json(tmp / schema.RESOLVED_CONFIG, case_config(case, pin, layout, config))
         swap_in(tmp, final)
     finally:
@@ -237,7 +220,7 @@ def remove_stale(final: Path) -> None:
             shutil.rmtree(p)
 
 
-def write_card(folder: Path, case: schema.Case, rows: list[Mapping], pin: Mapping) -> None:
+def write_case_card(folder: Path, case: schema.Case, rows: list[Mapping], pin: Mapping) -> None:
     """The case's dataset card, from its own manifest rows (mmcd_data.card)."""
     kept = {s: " + ".join(sorted(case.modalities(s))) for s in schema.SPLITS}
     creation = {

@@ -1,4 +1,4 @@
-"""Every name of the data contract (DESIGN §2–4), held once.
+"""Every name of the data contract (docs/data-contract.md §1, §2, §3, §4), held once.
 
 Topics, metadata records, WebDataset member names, manifest columns, dataset paths and the
 case masks are defined here and imported everywhere else, so a rename is a one-line change.
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# --- Agents (DESIGN §2) ------------------------------------------------------------------------
+# --- Agents (docs/data-contract.md §1) ------------------------------------------------------------
 EGO = "ego"
 MAX_GROUND_COLLABORATORS = 4
 GROUND_COLLABORATORS = tuple(f"cav{i}" for i in range(1, MAX_GROUND_COLLABORATORS + 1))
@@ -30,12 +30,12 @@ def agent_sort_key(name: str) -> tuple[int, str]:
     return kind, f"{name[3:]:>4}"
 
 
-# --- Units and defaults (DESIGN §2, paper §IV-A) -----------------------------------------------
+# --- Units and defaults (docs/data-contract.md §1, paper §IV-A) -----------------------------------
 DEFAULT_RATE_HZ = 10.0
 DEFAULT_COMM_RANGE_M = 150.0
 DEFAULT_BRAKE_THRESHOLD = 0.5  # continuous brake ≥ threshold → label 1
 
-# --- Trial recording, MCAP profile (DESIGN §3) -------------------------------------------------
+# --- Trial recording, MCAP profile (docs/data-contract.md §2) -------------------------------------
 TOPIC_CAMERA = "/{agent}/camera/front"
 TOPIC_CALIBRATION = "/{agent}/camera/front/calibration"
 TOPIC_LIDAR = "/{agent}/lidar"
@@ -77,12 +77,12 @@ def topic(template: str, agent: str) -> str:
     return template.format(agent=agent)
 
 
-# --- Scenarios (DESIGN §5) ---------------------------------------------------------------------
+# --- Scenarios (docs/generator.md §1) -------------------------------------------------------------
 GROUND_SCENARIOS = ("overtaking", "left_turn", "red_light")
 AERIAL_SCENARIOS = tuple(f"aerial_{s}" for s in GROUND_SCENARIOS)
 SCENARIOS = GROUND_SCENARIOS + AERIAL_SCENARIOS
 
-# --- WebDataset sample (DESIGN §4) -------------------------------------------------------------
+# --- WebDataset sample (docs/data-contract.md §3.2) -----------------------------------------------
 KEY_TEMPLATE = "{trial_id}_{frame:06d}"
 MEMBER_RGB = "{agent}.rgb.jpg"
 MEMBER_LIDAR = "{agent}.lidar.npy"
@@ -119,7 +119,36 @@ def parse_member(name: str) -> tuple[str | None, str]:
     return None, name
 
 
-# --- Dataset on disk (DESIGN §4) ---------------------------------------------------------------
+PLAIN_MEMBERS = (MEMBER_META, MEMBER_BRAKE)  # members of every sample, not of one agent
+_MODALITY_BY_REST = {template.partition(".")[2]: m for m, template in MEMBER_BY_MODALITY.items()}
+
+
+def member_modality_problem(name: str) -> tuple[str | None, str | None, str | None]:
+    """The one parser of a sample member name (the part after the key):
+    'cav1.lidar.npy' → ('cav1', 'lidar', None); 'meta.json' → (None, None, None); a name outside
+    the data contract → (None, None, why). Callers that raise, report or filter all use this."""
+    agent, rest = parse_member(name)
+    if agent is None:
+        if name in PLAIN_MEMBERS:
+            return None, None, None
+        return None, None, f"unexpected sample member {name!r}"
+    modality = _MODALITY_BY_REST.get(rest)
+    if modality is None:
+        return None, None, f"unexpected sample member {name!r}"
+    return agent, modality, None
+
+
+def member_modality(name: str) -> tuple[str | None, str | None]:
+    """'cav1.lidar.npy' → ('cav1', 'lidar'); 'meta.json' → (None, None); ValueError for a member
+    that is neither a sensor member nor meta.json / brake.cls, so an unexpected member is reported
+    rather than copied or dropped unseen."""
+    agent, modality, problem = member_modality_problem(name)
+    if problem:
+        raise ValueError(problem)
+    return agent, modality
+
+
+# --- Dataset on disk (docs/data-contract.md §3.1) -------------------------------------------------
 DATASET_CARD = "README.md"
 MANIFEST = "manifest.parquet"
 TRIALS_DIR = "trials"
@@ -139,7 +168,7 @@ MANIFEST_COLUMNS = (
 )
 
 
-# --- Cases (paper §IV-A, DESIGN §4) ------------------------------------------------------------
+# --- Cases (paper §IV-A, docs/data-contract.md §4.1) ----------------------------------------------
 @dataclass(frozen=True)
 class Case:
     name: str

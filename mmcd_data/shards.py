@@ -1,4 +1,4 @@
-"""Byte-reproducible WebDataset shards, and a reader that trusts nothing (DESIGN §4, §7).
+"""Byte-reproducible WebDataset shards, and a reader that trusts nothing (docs/data-contract.md §3.2, docs/reliability.md §3).
 
 Writing: every member is a regular file with mtime `schema.SHARD_MTIME`, uid/gid 0, empty
 uname/gname, mode 0644, in POSIX ustar format (no pax or GNU extensions, so no header carries
@@ -19,7 +19,7 @@ import io
 import os
 import re
 import tarfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,8 +34,6 @@ BLOCK = tarfile.BLOCKSIZE
 RECORD = tarfile.RECORDSIZE
 SAFE_NAME_RE = re.compile(r"^[A-Za-z0-9_.\-/]+$")
 KEY_RE = re.compile(r"^[A-Za-z0-9_-]+_[0-9]{6}$")  # schema.KEY_TEMPLATE over schema.TRIAL_ID_RE
-AGENT_MEMBERS = {schema.RGB_SUFFIX[1:], schema.LIDAR_SUFFIX[1:]}
-PLAIN_MEMBERS = {schema.MEMBER_META, schema.MEMBER_BRAKE}
 PICKLE_SUFFIXES = (".pyd", ".pkl", ".pickle")
 NPY_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
 MAX_NAME = 255  # ustar: 100-byte name + 155-byte prefix
@@ -49,7 +47,9 @@ class SampleEntry:
 
 
 @dataclass(frozen=True)
-class ShardInfo:
+class WrittenShard:
+    """A shard as `write_shard` wrote it: its file name, digest, size and where each sample sits."""
+
     name: str  # file name inside the shard folder
     sha256: str
     size: int
@@ -80,8 +80,7 @@ def member_name_problem(name: str) -> str | None:
     key, _, suffix = name.rpartition("/")[2].partition(".")
     if not KEY_RE.match(key):
         return f"member name {name!r} does not start with a sample key '{{trial_id}}_{{frame:06d}}'"
-    agent, rest = schema.parse_member(suffix)
-    if (agent is None and rest not in PLAIN_MEMBERS) or (agent is not None and rest not in AGENT_MEMBERS):
+    if schema.member_modality_problem(suffix)[2]:
         return f"member name {name!r} is not a member of the data contract"
     return None
 
@@ -147,7 +146,7 @@ class _HashingWriter:
         self.size += len(data)
 
 
-def write_shard(path: Path, samples: list[EncodedSample]) -> ShardInfo:
+def write_shard(path: Path, samples: list[EncodedSample]) -> WrittenShard:
     entries = []
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         w = _HashingWriter(f)
@@ -156,11 +155,11 @@ def write_shard(path: Path, samples: list[EncodedSample]) -> ShardInfo:
             w.write(s.blob)
         end = w.size + 2 * BLOCK  # two zero blocks end the archive; pad to a whole record as tar does
         w.write(b"\0" * (2 * BLOCK + (-end % RECORD)))
-    return ShardInfo(path.name, w.h.hexdigest(), w.size, entries)
+    return WrittenShard(path.name, w.h.hexdigest(), w.size, entries)
 
 
 def write_shards(samples: Iterable[dict[str, Any] | EncodedSample], out_dir: str | os.PathLike, prefix: str,
-                 samples_per_shard: int, start_index: int = 0) -> list[ShardInfo]:
+                 samples_per_shard: int, start_index: int = 0) -> list[WrittenShard]:
     """Shards `{prefix}-{nnnnn}.tar` of `samples_per_shard` samples each; samples must come in
     strictly increasing key order (a ValueError otherwise), so the bytes depend on content only."""
     if samples_per_shard < 1:
@@ -210,19 +209,23 @@ def npy_problem(data: bytes) -> str | None:
     return None
 
 
-def _members(path: Path) -> Iterator[tuple[tarfile.TarInfo, bytes | None]]:
+def checked_members(path: Path, wanted: Callable[[str], bool] = lambda name: True
+                    ) -> Iterator[tuple[tarfile.TarInfo, bytes | None]]:
+    """The one checked tar reader: each member of the shard at `path` with its bytes when
+    `wanted(name)` holds (else None). A member that is not a regular file or whose name is unsafe
+    or outside the data contract, and a read `.npy` whose header asks for Python objects, raise
+    ValueError naming the member; a tar that cannot be parsed raises tarfile.TarError / EOFError."""
     with tarfile.open(path, "r:") as tar:
         for info in tar:
-            problem = member_name_problem(info.name)
-            if problem:
-                raise DataError(path, problem)
             if not info.isreg():
-                raise DataError(path, f"member {info.name!r} is not a regular file")
+                raise ValueError(f"member {info.name!r} is not a regular file")
+            check_member_name(info.name)
+            if not wanted(info.name):
+                yield info, None
+                continue
             data = tar.extractfile(info).read()
-            if info.name.endswith(schema.LIDAR_SUFFIX):
-                bad = npy_problem(data)
-                if bad:
-                    raise DataError(path, f"member {info.name!r} is {bad}")
+            if info.name.endswith(schema.LIDAR_SUFFIX) and (bad := npy_problem(data)):
+                raise ValueError(f"member {info.name!r} is {bad}")
             yield info, data
 
 
@@ -231,7 +234,7 @@ def _grouped(path: str | os.PathLike) -> Iterator[tuple[SampleEntry, dict[str, b
     seen: set[str] = set()
     key, offset, members = None, 0, {}
     try:
-        for info, data in _members(path):
+        for info, data in checked_members(path):
             k, suffix = split_member(info.name)
             if k != key:
                 if key is not None:
@@ -243,6 +246,8 @@ def _grouped(path: str | os.PathLike) -> Iterator[tuple[SampleEntry, dict[str, b
             if suffix in members:
                 raise DataError(path, f"member {info.name!r} appears twice")
             members[suffix] = data
+    except ValueError as e:
+        raise DataError(path, str(e)) from None
     except (tarfile.TarError, EOFError) as e:
         raise DataError(path, f"not a readable tar ({e})") from None
     if key is not None:
@@ -258,12 +263,3 @@ def iter_shard(path: str | os.PathLike) -> Iterator[dict[str, Any]]:
 def shard_entries(path: str | os.PathLike) -> list[SampleEntry]:
     """Key, offset and member sizes of every sample, checked like `iter_shard`."""
     return [entry for entry, _ in _grouped(path)]
-
-
-def file_digest(path: str | os.PathLike) -> tuple[str, int]:
-    h, size = hashlib.sha256(), 0
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-            size += len(chunk)
-    return h.hexdigest(), size
