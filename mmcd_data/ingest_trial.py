@@ -21,7 +21,7 @@ from mmcd_data.digest import hash_stream
 from mmcd_data.errors import DataError
 from mmcd_data.manifest import sample_row
 from mmcd_data.mcap_io import read_recording, write_trial
-from mmcd_data.mcap_writer import SourceChunks
+from mmcd_data.mcap_profile import SourceChunks
 from mmcd_data.presence import absence_problem, absent_modalities, check_required
 from mmcd_data.samples import trial_samples
 from mmcd_data.shards import EncodedSample, encode_sample

@@ -34,7 +34,8 @@ from mmcd_data import mcap_profile as mp
 from mmcd_data import schema
 from mmcd_data.atomic import atomic_path
 from mmcd_data.errors import DataError
-from mmcd_data.mcap_writer import ProfileWriter, SourceChunks
+from mmcd_data.mcap_profile import SourceChunks
+from mmcd_data.mcap_writer import ProfileWriter
 from mmcd_data.trial import Frame, Recording, Stamped, Trial, TrialInfo
 from mmcd_data.validate import normalised_note
 

@@ -31,7 +31,6 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from mmcd_data import __version__, schema
 from mmcd_data.errors import DataError
-from mmcd_data.mcap_writer import SourceChunks
 from mmcd_data.quaternion import pose_from, remember, split_pose
 from mmcd_data.strict_json import encode_json  # noqa: F401 (the profile's JSON messages)
 from mmcd_data.trial import CameraIntrinsics
@@ -236,6 +235,28 @@ def decode_transforms(data: bytes, known: dict[bytes, np.ndarray] | None = None,
 
 def decode_json(data: bytes) -> Any:
     return json.loads(data)
+
+
+class SourceChunks:
+    """What a reader saw of a source MCAP in our profile, for writing its trial again: each chunk's
+    uncompressed content → the chunk (compressed bytes, CRC), and each decoded pose's matrix
+    bytes → the quaternion it came from (mmcd_data/quaternion.py)."""
+
+    def __init__(self) -> None:
+        self._by_size: dict[int, list[tuple[bytes, Chunk]]] = {}
+        self.quaternions: dict[bytes, np.ndarray] = {}
+
+    def add(self, chunk: Chunk, content: bytes) -> None:
+        self._by_size.setdefault(len(content), []).append((content, chunk))
+
+    def find(self, content: bytes) -> Chunk | None:
+        for known, chunk in self._by_size.get(len(content), ()):
+            if known == content:
+                return chunk
+        return None
+
+    def __len__(self) -> int:
+        return sum(len(v) for v in self._by_size.values())
 
 
 # --- record scan -----------------------------------------------------------------------------------

@@ -23,7 +23,6 @@ import struct
 import zlib
 from typing import BinaryIO
 
-import numpy as np
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
@@ -31,34 +30,13 @@ from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, M
                           MetadataIndex, Schema, Statistics, SummaryOffset)
 
 from mmcd_data import schema
+from mmcd_data.mcap_profile import SourceChunks
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 # MCAP spec, Message record: opcode u8, record length u64, channel_id u16, sequence u32,
 # log_time u64, publish_time u64, then the payload.
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 MESSAGE_RECORD_OVERHEAD = _MESSAGE_HEAD.size  # 31
-
-
-class SourceChunks:
-    """What a reader saw of a source MCAP in our profile, for writing its trial again: each chunk's
-    uncompressed content → the chunk (compressed bytes, CRC), and each decoded pose's matrix
-    bytes → the quaternion it came from (mmcd_data/quaternion.py)."""
-
-    def __init__(self) -> None:
-        self._by_size: dict[int, list[tuple[bytes, Chunk]]] = {}
-        self.quaternions: dict[bytes, np.ndarray] = {}
-
-    def add(self, chunk: Chunk, content: bytes) -> None:
-        self._by_size.setdefault(len(content), []).append((content, chunk))
-
-    def find(self, content: bytes) -> Chunk | None:
-        for known, chunk in self._by_size.get(len(content), ()):
-            if known == content:
-                return chunk
-        return None
-
-    def __len__(self) -> int:
-        return sum(len(v) for v in self._by_size.values())
 
 
 class ProfileWriter:

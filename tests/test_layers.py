@@ -41,7 +41,6 @@ CONTRACTS = {
 KNOWN_BACK_EDGES = {
     ("mmcd_model.train", "cli.model_commands"),  # the torchrun entry point reuses the CLI's `fit`
     ("mmcd_model.evaluate", "mmcd_model.train"),  # modalities_of, to_device
-    ("mmcd_data.mcap_profile", "mmcd_data.mcap_writer"),  # SourceChunks
 }
 
 

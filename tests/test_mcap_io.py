@@ -288,7 +288,7 @@ def _synchronised(path, sync, chunks):
 
 
 def _quaternions_only(chunks):
-    from mmcd_data.mcap_writer import SourceChunks
+    from mmcd_data.mcap_profile import SourceChunks
     only = SourceChunks()
     only.quaternions.update(chunks.quaternions)
     return only
@@ -298,7 +298,7 @@ def test_canonical_trial_rewrites_bit_identically(tmp_path):
     """Read a canonical trial, synchronise it (nothing to change), write it again with what the
     reader kept: the source's own bytes, every chunk reused; a fresh compression of the same
     content (quaternions kept, no chunk reuse) gives those bytes too."""
-    from mmcd_data.mcap_writer import SourceChunks
+    from mmcd_data.mcap_profile import SourceChunks
     from mmcd_data.sync import SyncConfig
 
     src = tmp_path / "src.mcap"
@@ -317,7 +317,8 @@ def test_canonical_trial_rewrites_bit_identically(tmp_path):
 def test_any_sync_change_gives_a_freshly_compressed_chunk(tmp_path, monkeypatch):
     """LiDAR downsampled / a narrower comm range: the content differs, so the changed chunks are
     compressed anew and the file equals a write without chunk reuse (and not the source)."""
-    from mmcd_data.mcap_writer import ProfileWriter, SourceChunks
+    from mmcd_data.mcap_profile import SourceChunks
+    from mmcd_data.mcap_writer import ProfileWriter
     from mmcd_data.sync import SyncConfig
 
     src = tmp_path / "src.mcap"
@@ -342,7 +343,7 @@ def test_any_sync_change_gives_a_freshly_compressed_chunk(tmp_path, monkeypatch)
 
 def test_source_chunk_is_reused_only_for_equal_content():
     from mcap.records import Chunk
-    from mmcd_data.mcap_writer import SourceChunks
+    from mmcd_data.mcap_profile import SourceChunks
 
     chunks = SourceChunks()
     chunk = Chunk(compression="zstd", data=b"z", message_start_time=0, message_end_time=0,
