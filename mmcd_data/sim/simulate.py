@@ -112,6 +112,7 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
     st, prev_yaw, braking = traffic.initial_state(), None, False
     frames = []
     clock = _Clock(timings)
+    rig = SensingRig(spec, scene, geometry, rigs, lidar_dirs, cam_dirs, noise_rng, clock)
     for i in range(spec.frames):
         x, y, yaw = traffic.poses(st)
         yaw_rate = 0.0 if prev_yaw is None else float(np.angle(np.exp(1j * (yaw[scene.ego] - prev_yaw)))) / dt
@@ -122,7 +123,7 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
         clock.lap("expert")
         hazard = act.cause if act.brake else scene.threat
         placed, speeds, extra = _with_uav(scene, (x, y, yaw), st.v, boxes, i / spec.rate_hz)
-        agents, counts = _sense(spec, scene, geometry, rigs, placed, speeds, lidar_dirs, cam_dirs, hazard, noise_rng, clock)
+        agents, counts = _sense(rig, placed, speeds, hazard)
         actors = ground_truth.actors_message(scene, traffic, st, boxes, hazard, extra)
         frames.append(Frame(i, START_NS + round(i * 1e9 / spec.rate_hz), agents, act.as_dict(),
                             {"actor": hazard, "agents": counts}, actors))
@@ -148,42 +149,108 @@ def _with_uav(scene: Scene, xyyaw, v: np.ndarray, boxes, t: float):
             np.append(v, np.linalg.norm(rate[:3])), [entry])
 
 
-def _sense(spec, scene, geometry, rigs, placed, speeds, lidar_dirs, cam_dirs, hazard, rng, clock):
+@dataclass(frozen=True)
+class SensingRig:
+    """What sensing needs that stays fixed for a whole trial: the scene and its geometry, every
+    agent's rig, the sensors' ray directions, the noise generator and the stage clock."""
+    spec: TrialSpec
+    scene: Scene
+    geometry: FrameGeometry
+    rigs: list[_Rig]
+    lidar_dirs: np.ndarray
+    cam_dirs: dict[str, np.ndarray]
+    rng: np.random.Generator
+    clock: _Clock
+
+    @property
+    def rays_per_agent(self) -> tuple[int, int]:
+        """(LiDAR rays, camera rays) of one agent in the batch: its LiDAR's rays, then its pixels."""
+        return len(self.lidar_dirs), self.spec.camera.width * self.spec.camera.height
+
+
+@dataclass(frozen=True)
+class _Cast:
+    """One frame's batched ray cast: per ray origin, direction, distance, primitive and normal."""
+    origins: np.ndarray
+    dirs: np.ndarray
+    t: np.ndarray
+    prim: np.ndarray
+    normals: np.ndarray
+
+
+def _sense(rig: SensingRig, placed, speeds: np.ndarray, hazard: int | None):
     """Cast every present agent's LiDAR and camera in one batch; shade, encode, count hazard hits."""
+    poses, present = _place(rig, placed)
+    cast = _cast(rig, poses, present)
+    cam_idx, colour = _shade_cameras(rig, cast, len(present))
+    agents, counts = {}, {}
+    for k, r in enumerate(present):
+        points, lidar_actor = _lidar(rig, cast, k, r)
+        jpeg, pixel_actor = _camera(rig, cast, cam_idx, colour, k, r)
+        agents[r.name] = AgentFrame(poses[r.name], round(float(speeds[r.actor]), 6), jpeg, points)
+        counts[r.name] = {"lidar_returns": _hits(lidar_actor, hazard), "pixels": _hits(pixel_actor, hazard)}
+    return agents, counts
+
+
+def _place(rig: SensingRig, placed) -> tuple[dict[str, np.ndarray], list[_Rig]]:
+    """Move the meshes to this frame's poses; every rig's pose, and the rigs within comm range."""
     x, y, yaw, z = placed
-    geometry.place(x, y, yaw, z)
-    poses = {r.name: sensors.pose_matrix(x[r.actor], y[r.actor], yaw[r.actor], z[r.actor]) for r in rigs}
+    rig.geometry.place(x, y, yaw, z)
+    poses = {r.name: sensors.pose_matrix(x[r.actor], y[r.actor], yaw[r.actor], z[r.actor]) for r in rig.rigs}
     ego_xyz = poses[schema.EGO][:3, 3]
-    present = [r for r in rigs if np.linalg.norm(poses[r.name][:3, 3] - ego_xyz) <= spec.comm_range_m]
+    present = [r for r in rig.rigs if np.linalg.norm(poses[r.name][:3, 3] - ego_xyz) <= rig.spec.comm_range_m]
+    return poses, present
+
+
+def _cast(rig: SensingRig, poses: dict[str, np.ndarray], present: list[_Rig]) -> _Cast:
+    """One batch for all present agents (per agent: its LiDAR rays, then its camera rays)."""
     origins, dirs = [], []
     for r in present:
-        for m, d in ((r.lidar_mount, lidar_dirs), (r.camera_mount, cam_dirs[r.name])):
+        for m, d in ((r.lidar_mount, rig.lidar_dirs), (r.camera_mount, rig.cam_dirs[r.name])):
             world = poses[r.name] @ m
             dirs.append(sensors.rotate(d, world[:3, :3]))
             origins.append(np.broadcast_to(world[:3, 3].astype(np.float32), d.shape))
     origins, dirs = np.concatenate(origins), np.concatenate(dirs)
-    clock.lap("setup")
-    t, prim, normals = geometry.cast(origins, dirs)
-    clock.lap("raycast")
-    n_l, n_c = len(lidar_dirs), spec.camera.width * spec.camera.height
-    cam_idx = np.concatenate([np.arange(k * (n_l + n_c) + n_l, (k + 1) * (n_l + n_c)) for k in range(len(present))])
-    colour = shade(geometry, origins[cam_idx], dirs[cam_idx], t[cam_idx], prim[cam_idx], normals[cam_idx], scene.lighting)
-    clock.lap("shading")
-    agents, counts = {}, {}
-    for k, r in enumerate(present):
-        lo = k * (n_l + n_c)
-        sl = slice(lo, lo + n_l)
-        points, hit_actor = sensors.lidar_points(spec.lidar, lidar_dirs, t[sl], prim[sl], normals[sl], dirs[sl],
-                                                 geometry, r.actor, rng)
-        clock.lap("lidar")
-        cam = slice(k * n_c, (k + 1) * n_c)
-        jpeg, _ = encode_jpeg(colour[cam], spec.camera.width, spec.camera.height, spec.camera.jpeg_quality,
-                              spec.camera.pixel_noise, rng)
-        clock.lap("encode")
-        px_prim = prim[cam_idx][cam]
-        px_actor = np.where(px_prim >= 0, geometry.actor[np.maximum(px_prim, 0)], sensors.NO_ACTOR)
-        px_actor[px_actor == r.actor] = sensors.NO_ACTOR  # an agent's own hood is not a sighting
-        agents[r.name] = AgentFrame(poses[r.name], round(float(speeds[r.actor]), 6), jpeg, points)
-        counts[r.name] = {"lidar_returns": int(np.sum(hit_actor == hazard)) if hazard is not None else 0,
-                          "pixels": int(np.sum(px_actor == hazard)) if hazard is not None else 0}
-    return agents, counts
+    rig.clock.lap("setup")
+    t, prim, normals = rig.geometry.cast(origins, dirs)
+    rig.clock.lap("raycast")
+    return _Cast(origins, dirs, t, prim, normals)
+
+
+def _shade_cameras(rig: SensingRig, cast: _Cast, n_present: int) -> tuple[np.ndarray, np.ndarray]:
+    """The camera rays' indices in the batch and their colours, shaded in one call."""
+    n_l, n_c = rig.rays_per_agent
+    cam_idx = np.concatenate([np.arange(k * (n_l + n_c) + n_l, (k + 1) * (n_l + n_c)) for k in range(n_present)])
+    colour = shade(rig.geometry, cast.origins[cam_idx], cast.dirs[cam_idx], cast.t[cam_idx], cast.prim[cam_idx],
+                   cast.normals[cam_idx], rig.scene.lighting)
+    rig.clock.lap("shading")
+    return cam_idx, colour
+
+
+def _lidar(rig: SensingRig, cast: _Cast, k: int, r: _Rig) -> tuple[np.ndarray, np.ndarray]:
+    """Agent k's LiDAR points and the actor each return hit."""
+    n_l, n_c = rig.rays_per_agent
+    sl = slice(k * (n_l + n_c), k * (n_l + n_c) + n_l)
+    out = sensors.lidar_points(rig.spec.lidar, rig.lidar_dirs, cast.t[sl], cast.prim[sl], cast.normals[sl],
+                               cast.dirs[sl], rig.geometry, r.actor, rig.rng)
+    rig.clock.lap("lidar")
+    return out
+
+
+def _camera(rig: SensingRig, cast: _Cast, cam_idx: np.ndarray, colour: np.ndarray, k: int,
+            r: _Rig) -> tuple[bytes, np.ndarray]:
+    """Agent k's JPEG and the actor each pixel sees (its own body excluded)."""
+    cam_spec = rig.spec.camera
+    cam = slice(k * cam_spec.width * cam_spec.height, (k + 1) * cam_spec.width * cam_spec.height)
+    jpeg, _ = encode_jpeg(colour[cam], cam_spec.width, cam_spec.height, cam_spec.jpeg_quality,
+                          cam_spec.pixel_noise, rig.rng)
+    rig.clock.lap("encode")
+    px_prim = cast.prim[cam_idx][cam]
+    px_actor = np.where(px_prim >= 0, rig.geometry.actor[np.maximum(px_prim, 0)], sensors.NO_ACTOR)
+    px_actor[px_actor == r.actor] = sensors.NO_ACTOR  # an agent's own hood is not a sighting
+    return jpeg, px_actor
+
+
+def _hits(actor_of_each: np.ndarray, hazard: int | None) -> int:
+    """How many returns or pixels landed on the hazard actor (0 when there is none)."""
+    return int(np.sum(actor_of_each == hazard)) if hazard is not None else 0
