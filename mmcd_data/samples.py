@@ -109,10 +109,7 @@ def sample_agents(sample: dict[str, Any]) -> list[str]:
 
 
 def sample_modalities(sample: dict[str, Any]) -> list[str]:
-    found = set()
-    for k in sample:
-        agent, _ = schema.parse_member(k)
-        for modality, template in schema.MEMBER_BY_MODALITY.items():
-            if agent is not None and k == schema.member(template, agent):
-                found.add(modality)
-    return sorted(found)
+    """The modalities of the sample's sensor members, by the contract's one member-name parser
+    (`schema.member_modality_problem`); `__key__`, meta.json and brake.cls hold none."""
+    found = {schema.member_modality_problem(k)[1] for k in sample}
+    return sorted(m for m in found if m is not None)
