@@ -1,4 +1,4 @@
-"""Write a `Trial` as one MCAP in our profile (DESIGN §3) and read it back as a `Recording`.
+"""Write a `Trial` as one MCAP in our profile (docs/data-contract.md §2) and read it back as a `Recording`.
 
 Writer guarantees:
 - byte-deterministic: no wall clock anywhere, a fixed library string, channels registered in a

@@ -1,4 +1,4 @@
-"""The pieces of our MCAP trial profile (DESIGN §3) shared by the writer, reader and check:
+"""The pieces of our MCAP trial profile (docs/data-contract.md §2) shared by the writer, reader and check:
 schemas, channel layout, message encoders/decoders and a CRC-validating record scan.
 
 Camera, calibration, LiDAR and transforms use the Foxglove protobuf schemas so Foxglove Studio

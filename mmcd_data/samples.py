@@ -1,4 +1,4 @@
-"""A synchronised `Trial` as WebDataset sample dicts, one per ego frame (DESIGN §4).
+"""A synchronised `Trial` as WebDataset sample dicts, one per ego frame (docs/data-contract.md §3.2).
 
 A sample maps `__key__` to the key and each member name (`ego.rgb.jpg`, `cav1.lidar.npy`,
 `meta.json`, `brake.cls`) to its bytes. Encoding is deterministic: `.npy` in format 1.0 of

@@ -1,4 +1,4 @@
-"""Synchronise a `Recording` (streams on their own clocks) onto the ego's frames (DESIGN §2).
+"""Synchronise a `Recording` (streams on their own clocks) onto the ego's frames (docs/data-contract.md §1).
 
 - Frames are built at the ego LiDAR times (the paper's 10 Hz decision rate); an ego without a
   LiDAR stream is framed by its camera times.
@@ -109,7 +109,7 @@ class _Matcher:
 
 
 def binarise_action(action: dict[str, Any], threshold: float) -> dict[str, Any]:
-    """`brake` is the 0/1 label and `brake_raw` the continuous value (DESIGN §2). A source that
+    """`brake` is the 0/1 label and `brake_raw` the continuous value (docs/data-contract.md §1). A source that
     gives both has applied its threshold (a topic map may override it per recording, the
     generator's label is the expert's decision): its label is kept. A source that gives one
     continuous `brake` is binarised here with `threshold`."""

@@ -1,7 +1,7 @@
 """The in-memory trial every source produces and every writer consumes.
 
 Two shapes:
-- `Recording`: what a source reads, stream by stream, each on its own clock (DESIGN §2). Adapters
+- `Recording`: what a source reads, stream by stream, each on its own clock (docs/data-contract.md §1). Adapters
   (our MCAP, rosbag2, COOPERNAUT folders) return one; nothing is synchronised yet.
 - `Trial`: synchronised frames at the ego LiDAR rate, what `mcap_io.write_trial` records and what
   the WebDataset writer turns into samples. The generator builds a `Trial` directly.
@@ -22,7 +22,7 @@ from mmcd_data import schema
 
 @dataclass(frozen=True)
 class TrialInfo:
-    """The `mmcd.trial` MCAP metadata record (DESIGN §3)."""
+    """The `mmcd.trial` MCAP metadata record (docs/data-contract.md §2.2)."""
 
     scenario: str
     trial_id: str

@@ -60,9 +60,7 @@ OUTSIDE_CITATION_RE = re.compile(r"DESIGN §|\b[Ii]ssue #?\d")
 # old ones. Each entry is a debt: cite the docs/ section that states the same rule instead, delete
 # the entry, and the list is meant to end empty.
 NOT_YET_CITING_DOCS = {
-    "mmcd_data/sim/*",
-    "mmcd_data/show.py", "mmcd_data/mcap_io.py", "mmcd_data/mcap_profile.py", "mmcd_data/canonical.py",
-    "mmcd_data/sync.py", "mmcd_data/samples.py", "mmcd_data/trial.py",
+    "mmcd_data/show.py",
     "mmcd_model/*", "manifests/presets/*", "bench/train.py",
 }
 # Files that must name the pattern to test for it.

@@ -1,4 +1,4 @@
-"""Built-in scenario generator (DESIGN §5): the stand-in for CARLA.
+"""Built-in scenario generator (docs/generator.md): the stand-in for CARLA.
 
 meshes (triangles with surface classes) → world (static streets) → scenarios (actors, threat,
 witnesses) → traffic (IDM) + expert (TTC brake) → sensors + shading (Open3D ray casting) →

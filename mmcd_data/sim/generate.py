@@ -1,13 +1,15 @@
-"""`mmcd-data generate`: record built-in scenario trials, one MCAP per trial (DESIGN §3, §5).
+"""`mmcd-data generate`: record built-in scenario trials, one MCAP per trial (docs/data-contract.md
+§2, docs/generator.md §8).
 
 Each trial is a pure function of (seed, scenario, index), so the files are byte-identical for the
 same seed whatever the worker count or order; each is written under a temporary name and renamed
 (`mcap_io.write_trial`), so an interrupted run leaves only complete files.
 
-Defaults are sized to the issue's budget (3 ground scenarios × 24 trials in < 10 min on two
+Defaults are sized to the budget of docs/generator.md §8 (3 ground scenarios × 24 trials in < 10 min on two
 cores, < 2 GB): 6 s trials at 10 Hz, a 224×168 camera (JPEG: ≈11 kB a view) and a 32-channel
-LiDAR cast at 256 azimuths (≈5 000 returns of 16 bytes a view, 90 % of the bytes; DESIGN's
-1024 azimuths is one option away but would quadruple the disk). bench/generate.py measures it.
+LiDAR cast at 256 azimuths (≈5 000 returns of 16 bytes a view, 90 % of the bytes; the design's
+1024 azimuths (docs/generator.md §4) is one option away but would quadruple the disk).
+bench/generate.py measures it.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ class GenerateConfig:
     lidar: LidarSpec = field(default_factory=lambda: LidarSpec(azimuths=256))
     camera: CameraSpec = field(default_factory=CameraSpec)
     # Share of accident-prone trials. COOPERNAUT's data has about 3 in 12; we record half so
-    # both classes of the trial-level stratified split have data (issue 2 allows a higher share).
+    # both classes of the trial-level stratified split have data (docs/generator.md §1).
     accident_share: float = 0.5
     accident: bool | None = None  # force every trial accident-prone (True) or normal (False)
     progress: bool = True

@@ -2,7 +2,7 @@
 
 Every triangle carries a surface class (what the camera shades and the LiDAR reflects, see
 `SURFACES`) and an RGB albedo, so a hit's primitive id is enough to shade it. Vehicles are a
-body, a cabin (glass sides, painted roof), four wheels and lamps (DESIGN §5: "vehicles of
+body, a cabin (glass sides, painted roof), four wheels and lamps (docs/generator.md §2: "vehicles of
 several sizes and colours"); trucks are a cab plus a cargo box tall enough to hide a car.
 """
 

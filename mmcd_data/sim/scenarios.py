@@ -1,4 +1,4 @@
-"""The six scenarios of DESIGN §5, after AutoCast scenes 6, 8 and 10 (paper §IV-A).
+"""The six scenarios of docs/generator.md §1, after AutoCast scenes 6, 8 and 10 (paper §IV-A).
 
 Each builder places the ego, the occluder (a truck or a queue of trucks), the threat (in
 accident-prone trials), the witnesses that see the threat (the collaborator candidates) and

@@ -2,7 +2,7 @@
 
 One `RaycastingScene` per frame holds the static world and every vehicle at its pose; all agents'
 LiDAR and camera rays go through it in one batch, so occlusion is exact: a truck between the ego
-and a car stops the ego's rays (DESIGN §5). Each triangle knows its actor, so the hits on the
+and a car stops the ego's rays (docs/generator.md §4). Each triangle knows its actor, so the hits on the
 hazard are counted, not estimated.
 """
 
@@ -21,10 +21,10 @@ NO_ACTOR = -1  # the static world
 
 @dataclass(frozen=True)
 class LidarSpec:
-    """Spinning LiDAR; defaults of DESIGN §5 (32 × 1024, +10°…−30°, 100 m)."""
+    """Spinning LiDAR; defaults of docs/generator.md §4 (32 × 1024, +10°…−30°, 100 m)."""
 
     channels: int = 32
-    azimuths: int = 1024  # DESIGN §5; `mmcd-data generate` records 256 by default to fit its disk budget
+    azimuths: int = 1024  # docs/generator.md §4; `mmcd-data generate` records 256 by default to fit its disk budget
     elevation_max_deg: float = 10.0
     elevation_min_deg: float = -30.0
     max_range_m: float = 100.0

@@ -3,7 +3,7 @@
 Per hit pixel: albedo of the triangle (with procedural detail by surface class: asphalt grain,
 paving seams, facade windows), lit by ambient + sun·cos(normal, sun) where a shadow ray toward
 the sun is free, lamps emissive, glass reflecting the sky; distance fades toward the horizon
-colour; sensor noise is added last (DESIGN §5: shaded by surface class, normal and distance).
+colour; sensor noise is added last (docs/generator.md §4: shaded by surface class, normal and distance).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Static scenes: roads, kerbs, sidewalks, lane markings, buildings, poles, signs, traffic lights.
 
-Two layouts cover the scenarios of DESIGN §5 (after AutoCast scenes 6, 8, 10):
+Two layouts cover the scenarios of docs/generator.md §1 (after AutoCast scenes 6, 8, 10):
 - `two_lane_road`: a straight two-way single-lane road with a dashed centre line (overtaking);
 - `crossroads`: a four-lane main road (a left-turn and a through lane per direction) crossing a
   two-lane street at a signalised intersection; main road green, cross street red (left turn,
