@@ -8,16 +8,25 @@ the FrameTransform quaternion, JSON payloads through the JSON encoder, calibrati
 protobuf message, every stream at the frame time. JPEG and LiDAR bytes are carried unchanged,
 as the profile does. `tests/test_ingest.py` checks the samples are byte-equal to those of the
 read-back file; a resumed run reads the file itself.
+
+`as_trial` goes one step further and gives the read-back file as `synchronise` would frame it,
+without matching streams again: the canonical file holds every stream at the frame times, so
+re-synchronising it is an identity on the frames whenever no two frames are within the matching
+tolerance and every frame has every ego sensor stream the trial has (then it falls back to
+synchronising `as_recording`).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 
 from mmcd_data import mcap_profile as mp
 from mmcd_data import schema
-from mmcd_data.trial import Frame, Recording, Stamped, Trial
+from mmcd_data.sync import SyncConfig, binarise_action, distance_m, downsample, synchronise, tolerance_ns
+from mmcd_data.trial import AgentFrame, Frame, Recording, Stamped, Trial
 
 
 def pose_through_tf(t_ns: int, parent: str, child: str, pose, known=None) -> object:
@@ -63,3 +72,82 @@ def as_recording(trial: Trial, path: str, known=None) -> Recording:
         if frame.actors is not None:
             rec.actors.append(Stamped(frame.t_ns, through_json(frame.actors)))
     return rec
+
+
+def as_trial(trial: Trial, path: str, sync: SyncConfig, known=None) -> Trial:
+    """`synchronise(read_recording(path), sync)` for the file `write_trial(trial, path, reuse)`
+    writes (`known` as in `as_recording`), built frame by frame when re-synchronising is an
+    identity on the frames (`frames_rematch_themselves`), else by synchronising `as_recording`."""
+    if not frames_rematch_themselves(trial, sync):
+        return synchronise(as_recording(trial, path, known), sync)
+    cameras, lidar_mounts, camera_mounts = _calibration_view(trial, known)
+    frames = [_frame_view(trial, i, frame, sync, known) for i, frame in enumerate(trial.frames)]
+    info = dataclasses.replace(trial.info, comm_range_m=sync.comm_range_m)
+    return Trial(info, frames, cameras, lidar_mounts, camera_mounts)
+
+
+def frames_rematch_themselves(trial: Trial, sync: SyncConfig) -> bool:
+    """Whether `synchronise` of the canonical file matches every stream at frame i to frame i's
+    message or to none: frames lie farther apart than the tolerance, and no frame is dropped (each
+    has the ego pose, action and every ego sensor stream that any frame has)."""
+    if not trial.frames:
+        return False
+    t = np.array([f.t_ns for f in trial.frames], dtype=np.int64)
+    egos = [f.agents.get(schema.EGO) for f in trial.frames]
+    if any(e is None or (e.lidar is None and e.rgb_jpeg is None) for e in egos):
+        return False
+    for has in (lambda e: e.lidar is not None, lambda e: e.rgb_jpeg is not None):
+        if any(has(e) for e in egos) and not all(has(e) for e in egos):
+            return False
+    tol = tolerance_ns(trial.info.rate_hz, t, sync)
+    return bool(np.all(np.diff(t) > tol))
+
+
+def _calibration_view(trial: Trial, known) -> tuple[dict, dict, dict]:
+    """Cameras and mounts as read back: one per agent that appears, in order of appearance."""
+    rec = Recording(info=trial.info, path="")
+    for frame in trial.frames:
+        for agent in sorted(frame.agents, key=schema.agent_sort_key):
+            t, base = frame.t_ns, schema.topic(schema.FRAME_BASE, agent)
+            if agent in trial.cameras and agent not in rec.cameras:
+                rec.cameras[agent] = mp.decode_calibration(mp.encode_calibration(agent, t, trial.cameras[agent]))
+            if agent in trial.lidar_mounts and agent not in rec.lidar_mounts:
+                rec.lidar_mounts[agent] = pose_through_tf(t, base, schema.topic(schema.FRAME_LIDAR, agent),
+                                                          trial.lidar_mounts[agent], known)
+            if agent in trial.camera_mounts and agent not in rec.camera_mounts:
+                rec.camera_mounts[agent] = pose_through_tf(t, base, schema.topic(schema.FRAME_CAMERA, agent),
+                                                           trial.camera_mounts[agent], known)
+    return rec.cameras, rec.lidar_mounts, rec.camera_mounts
+
+
+def _frame_view(trial: Trial, index: int, frame: Frame, sync: SyncConfig, known) -> Frame:
+    """One frame as `sync.build_frame` builds it from the read-back streams."""
+    names = sorted(frame.agents, key=schema.agent_sort_key)
+    views = {a: _agent_view(trial, frame, a, sync, known) for a in names}
+    ego = views[schema.EGO]
+    agents = {schema.EGO: ego}
+    for name in names:
+        af = views[name]
+        if name != schema.EGO and af is not None and distance_m(ego.pose, af.pose) <= sync.comm_range_m:
+            agents[name] = af
+    return Frame(index=index, t_ns=frame.t_ns, agents=agents,
+                 action=binarise_action(through_json(frame.action), sync.brake_threshold),
+                 hazard=through_json(frame.hazard) if frame.hazard is not None else None,
+                 actors=through_json(frame.actors) if frame.actors is not None else None)
+
+
+def _agent_view(trial: Trial, frame: Frame, agent: str, sync: SyncConfig, known) -> AgentFrame | None:
+    """As `sync.agent_frame` matches it: every stream at the frame time; None without a sensor."""
+    obs, t = frame.agents[agent], frame.t_ns
+    if obs.rgb_jpeg is None and obs.lidar is None:
+        return None
+    pose = pose_through_tf(t, schema.FRAME_WORLD, schema.topic(schema.FRAME_BASE, agent), obs.pose, known)
+    af = AgentFrame(pose=np.asarray(pose, dtype=np.float64), speed=0.0)
+    af.t_ns["pose"] = t
+    if obs.rgb_jpeg is not None:
+        af.rgb_jpeg, af.t_ns[schema.MODALITY_RGB] = bytes(obs.rgb_jpeg), t
+    if obs.lidar is not None:
+        af.lidar = downsample(obs.lidar, sync.max_points, f"{trial.info.trial_id}/{agent}/{t}")
+        af.t_ns[schema.MODALITY_LIDAR] = t
+    af.speed = float(through_json({"speed": obs.speed})["speed"])
+    return af

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from mmcd_data import sources
-from mmcd_data.canonical import as_recording
+from mmcd_data.canonical import as_trial
 from mmcd_data.card import hazard_counts
 from mmcd_data.digest import hash_stream
 from mmcd_data.errors import DataError
@@ -152,7 +152,7 @@ def ingest_source(job: Job) -> Outcome:
 def stage_samples(trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChunks | None = None) -> StagedSamples:
     """Encode the samples of the trial as its canonical file reads back (mmcd_data/canonical.py),
     into a temporary file next to it, so stage 2 copies them instead of re-reading the MCAP."""
-    view = synchronise(as_recording(trial, str(staged), reuse.quaternions if reuse is not None else None), sync)
+    view = as_trial(trial, str(staged), sync, reuse.quaternions if reuse is not None else None)  # synchronised once
     blob = staged.with_name(staged.name.replace(".staged.partial", ".samples.partial"))
     samples = []
     with open(blob, "wb") as f:

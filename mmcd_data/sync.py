@@ -45,13 +45,15 @@ def reference_times(rec: Recording) -> tuple[str, np.ndarray]:
     raise DataError(rec.path, "ego has neither a LiDAR nor a camera stream")
 
 
-def tolerance_ns(rec: Recording, ref_t: np.ndarray, cfg: SyncConfig) -> int:
+def tolerance_ns(rate_hz: float, ref_t: np.ndarray, cfg: SyncConfig) -> int:
+    """The matching tolerance for frames at `ref_t`; `rate_hz` (the recording's nominal rate)
+    gives the period of a single frame."""
     if cfg.tolerance_s is not None:
         return int(round(cfg.tolerance_s * NS_PER_S))
     if len(ref_t) >= 2:
         period = float(np.median(np.diff(ref_t)))
     else:
-        period = NS_PER_S / rec.info.rate_hz
+        period = NS_PER_S / rate_hz
     return int(period // 2)
 
 
@@ -157,7 +159,7 @@ def synchronise(rec: Recording, cfg: SyncConfig, problems: list[str] | None = No
     Raises DataError when no frame is left."""
     problems = [] if problems is None else problems
     _, ref_t = reference_times(rec)
-    tol = tolerance_ns(rec, ref_t, cfg)
+    tol = tolerance_ns(rec.info.rate_hz, ref_t, cfg)
     m = _Matcher(ref_t, tol)
     frames: list[Frame] = []
     for i, t in enumerate(ref_t):

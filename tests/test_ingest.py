@@ -13,6 +13,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from mmcd_data import schema
+from mmcd_data.canonical import as_trial, frames_rematch_themselves
 from mmcd_data.ingest import IngestConfig, IngestError, run
 from mmcd_data.manifest import read_manifest
 from mmcd_data.mcap_io import write_trial
@@ -315,7 +316,28 @@ def test_staged_samples_equal_the_canonical_file_read_back(tmp_path):
     from_file = list(trial_samples(synchronise(read_recording(tmp_path / "t.mcap"), cfg)))
     in_memory = list(trial_samples(synchronise(as_recording(trial, "t.mcap"), cfg)))
     assert from_file == in_memory
+    assert frames_rematch_themselves(trial, cfg)  # the direct view below is taken, not the fallback
+    assert list(trial_samples(as_trial(trial, "t.mcap", cfg))) == from_file
     assert json.loads(in_memory[1]["meta.json"])["action"]["ttc"] is None
+
+
+def test_canonical_view_falls_back_when_frames_would_rematch(tmp_path):
+    """Frames closer than the tolerance (a forced 0.2 s here) or an ego sensor missing at a frame:
+    re-synchronising the file is not an identity, and `as_trial` synchronises as the file would."""
+    from conftest import make_recording
+
+    from mmcd_data.mcap_io import read_recording
+    from mmcd_data.samples import trial_samples
+    from mmcd_data.sync import SyncConfig, synchronise
+
+    trial = synchronise(make_recording(n_frames=5, agents=("ego", "cav1")), SyncConfig())
+    write_trial(trial, tmp_path / "t.mcap")
+    wide = SyncConfig(tolerance_s=0.2)
+    assert not frames_rematch_themselves(trial, wide)
+    from_file = list(trial_samples(synchronise(read_recording(tmp_path / "t.mcap"), wide)))
+    assert list(trial_samples(as_trial(trial, "t.mcap", wide))) == from_file
+    trial.frames[2].agents["ego"].rgb_jpeg = None
+    assert not frames_rematch_themselves(trial, SyncConfig())
 
 
 def test_interrupted_worker_mid_trial_leaves_no_half_written_file(tmp_path, monkeypatch):
