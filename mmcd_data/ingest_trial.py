@@ -1,6 +1,6 @@
 """Stage 1 of ingest, per source (run in worker processes): one source → one canonical trial.
 
-fingerprint → load → validate → synchronise → `write_trial` under a temporary name, then the
+fingerprint (with the read, for our own MCAP) → load → validate → synchronise → `write_trial` under a temporary name, then the
 trial's samples encoded as the canonical file reads back (mmcd_data/canonical.py) into a
 temporary blob. A DataError at any stage rejects this source only, with a quarantine entry
 naming the stage; the main process decides which staged trial takes which trial_id.
@@ -9,6 +9,7 @@ naming the stage; the main process decides which staged trial takes which trial_
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -94,6 +95,17 @@ def fingerprint(path: str | os.PathLike, source_root: str | os.PathLike | None =
     return h.hexdigest()
 
 
+def read_and_fingerprint(path: str | os.PathLike, source_root: str | os.PathLike | None = None) -> tuple[str, bytes]:
+    """A single-file source's `fingerprint` and its bytes, from one read: the decoder then reads
+    the bytes from memory instead of the file a second time (the file is decoded whole anyway)."""
+    top = source_root if source_root is not None else path
+    with open(regular_file(path, top), "rb") as f:
+        content = f.read()
+    h = hashlib.sha256(b"\0")  # as `fingerprint` hashes a single file: an empty relative name
+    h.update(content)
+    return h.hexdigest(), content
+
+
 def quarantine_entry(path: str, problem: str, stage: str, **extra: str) -> dict[str, str]:
     return {"path": str(path), "problem": problem, "stage": stage, **extra}
 
@@ -112,7 +124,11 @@ def ingest_source(job: Job) -> Outcome:
     out = Outcome(job.index, str(job.item.path))
     stage = "fingerprint"
     try:
-        out.fingerprint = fingerprint(job.item.path, job.item.source_root)
+        own_file = job.item.fmt == sources.FORMAT_MCAP and not Path(job.item.path).is_dir()
+        if own_file:  # our own profile: its bytes are read once, hashed here and decoded below
+            out.fingerprint, content = read_and_fingerprint(job.item.path, job.item.source_root)
+        else:
+            out.fingerprint = fingerprint(job.item.path, job.item.source_root)
         if out.fingerprint in job.known:
             out.trial_id = job.known[out.fingerprint]
             return out
@@ -120,7 +136,7 @@ def ingest_source(job: Job) -> Outcome:
         reuse = SourceChunks() if job.item.fmt == sources.FORMAT_MCAP else None
         if reuse is not None:  # our own profile, read here to keep its chunks (the path rule as in sources.load)
             regular_file(job.item.path, job.item.source_root, allow_empty=False)
-            rec = read_recording(job.item.path, reuse)
+            rec = read_recording(job.item.path, reuse, io.BytesIO(content) if own_file else None)
         else:
             rec = sources.load(job.item, job.options)
         stage = "validate"

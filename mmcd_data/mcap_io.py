@@ -137,10 +137,12 @@ def write_trial(trial: Trial, path: str | os.PathLike, reuse: SourceChunks | Non
 
 
 # --- reader ----------------------------------------------------------------------------------------
-def read_recording(path: str | os.PathLike, chunks: SourceChunks | None = None) -> Recording:
+def read_recording(path: str | os.PathLike, chunks: SourceChunks | None = None,
+                   stream: BinaryIO | None = None) -> Recording:
     """Read a trial in our profile, CRCs validated. Raises DataError(path, problem). `chunks`, if
     given, collects every chunk with its uncompressed content and every pose's quaternion, for
-    `write_trial(reuse=...)`.
+    `write_trial(reuse=...)`. `stream`, if given, holds the file's bytes (already read by the
+    caller, which hashed them); `path` then only names the file in errors.
 
     Every stream keeps the order of the file (the writer's frame order): nothing is re-sorted, so
     a file whose times go backwards reads back that way and validation can refuse it."""
@@ -148,7 +150,7 @@ def read_recording(path: str | os.PathLike, chunks: SourceChunks | None = None) 
     channels: dict[int, Channel] = {}
     metadata: dict[str, str] | None = None
     messages: list[Message] = []
-    for record in mp.iter_records(path, chunks):
+    for record in mp.iter_records(path, chunks, stream):
         if isinstance(record, Channel):
             channels[record.id] = record
         elif isinstance(record, Metadata) and record.name == schema.METADATA_TRIAL:

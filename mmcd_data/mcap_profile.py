@@ -8,13 +8,14 @@ schema (encoding `jsonschema`), which Studio also plots.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
 import struct
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import zstandard
@@ -260,12 +261,14 @@ class SourceChunks:
 
 
 # --- record scan -----------------------------------------------------------------------------------
-def iter_records(path: str | os.PathLike, chunks: SourceChunks | None = None) -> Iterator[Any]:
+def iter_records(path: str | os.PathLike, chunks: SourceChunks | None = None,
+                 stream: BinaryIO | None = None) -> Iterator[Any]:
     """Every record of the file in order, with chunk, data-section CRCs validated; a Chunk record
     is yielded itself and then its contents. Any failure → DataError naming the file. `chunks`,
-    if given, collects each chunk with its (CRC-checked) uncompressed content."""
+    if given, collects each chunk with its (CRC-checked) uncompressed content. `stream`, if
+    given, is read instead of opening `path` (an open file or the bytes already read)."""
     try:
-        with open(path, "rb") as f:
+        with contextlib.nullcontext(stream) if stream is not None else open(path, "rb") as f:
             reader = StreamReader(f, emit_chunks=True, validate_crcs=True)
             for record in reader.records:
                 yield record

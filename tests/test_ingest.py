@@ -370,3 +370,13 @@ def test_dataset_inside_the_source_folder_is_not_read_as_a_source(tmp_path):
     first = ingest([tmp_path / "src"], tmp_path / "src" / "ds")
     again = ingest([tmp_path / "src"], tmp_path / "src" / "ds")
     assert sorted(again.skipped) == sorted(first.built) and quarantine(tmp_path / "src" / "ds") == []
+
+
+def test_one_read_gives_the_fingerprint_of_the_file(tmp_path):
+    """Our own MCAP source is read once: the fingerprint taken with that read is the file's
+    `fingerprint` (so resumed runs recognise trials fingerprinted before), and the bytes are the file's."""
+    from mmcd_data.ingest_trial import fingerprint, read_and_fingerprint
+
+    write_trial(make_trial(), tmp_path / "t.mcap")
+    digest, content = read_and_fingerprint(tmp_path / "t.mcap")
+    assert digest == fingerprint(tmp_path / "t.mcap") and content == (tmp_path / "t.mcap").read_bytes()
