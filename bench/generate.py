@@ -23,7 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from mmcd_data import schema
-from mmcd_data.mcap_io import write_trial
+from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.sim.generate import GenerateConfig, run, trial_specs
 from mmcd_data.sim.simulate import simulate
 

@@ -29,7 +29,7 @@ from mcap.records import Message
 
 from mmcd_data import schema
 from mmcd_data.ingest import IngestConfig, run
-from mmcd_data.mcap_profile import iter_records
+from mmcd_data.mcap.reader import iter_records
 from mmcd_data.shards import tar_header
 
 # (label, functions whose cumulative time it is); listed inner-first where they nest
@@ -37,9 +37,9 @@ STAGES = [
     ("source read + decode", ("/sources/", "load")),
     ("validate (JPEG, points)", ("validate.py", "validate_recording")),
     ("sync (match, downsample)", ("sync.py", "synchronise")),
-    ("canonical MCAP write", ("mcap_io.py", "write_trial")),
-    ("MCAP read (source, resumed)", ("mcap_io.py", "read_recording")),
-    ("canonical view (in memory)", ("canonical.py", "as_recording")),
+    ("canonical MCAP write", ("trial_io.py", "write_trial")),
+    ("MCAP read (source, resumed)", ("trial_io.py", "read_recording")),
+    ("canonical view (in memory)", ("readback.py", "as_trial")),
     ("encode samples (npy, json)", ("samples.py", "trial_samples")),
     ("tar blocks", ("shards.py", "encode_sample")),
     ("shard write + sha256", ("shards.py", "write_shard")),

@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from mmcd_data.mcap_io import read_recording
+from mmcd_data.mcap.trial_io import read_recording
 from mmcd_data.sim.visibility import TrialFrames, goals_met, markdown, scenario_table
 
 

@@ -8,7 +8,7 @@ Two stages, each over plain functions:
 2. from the canonical trials only, in key order: WebDataset shards per scenario, the manifest,
    the quarantine, the card and the resolved config. Same canonical trials → same bytes. A
    trial built in this run is not read back: stage 1 encoded its samples as the file reads back
-   (mmcd_data/canonical.py, byte-equality tested); a resumed trial is read from its file.
+   (mmcd_data/mcap/readback.py, byte-equality tested); a resumed trial is read from its file.
 
 Every file is written to a temporary name and renamed (mmcd_data/atomic.py); leftovers of an
 interrupted run are removed when the next starts, and on the way out of this one.

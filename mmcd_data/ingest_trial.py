@@ -1,7 +1,7 @@
 """Stage 1 of ingest, per source (run in worker processes): one source → one canonical trial.
 
 fingerprint (with the read, for our own MCAP) → load → validate → synchronise → `write_trial` under a temporary name, then the
-trial's samples encoded as the canonical file reads back (mmcd_data/canonical.py) into a
+trial's samples encoded as the canonical file reads back (mmcd_data/mcap/readback.py) into a
 temporary blob. A DataError at any stage rejects this source only, with a quarantine entry
 naming the stage; the main process decides which staged trial takes which trial_id.
 """
@@ -16,13 +16,13 @@ from pathlib import Path
 from typing import Any
 
 from mmcd_data import sources
-from mmcd_data.canonical import as_trial
+from mmcd_data.mcap.readback import as_trial
 from mmcd_data.card import hazard_counts
 from mmcd_data.digest import hash_stream
 from mmcd_data.errors import DataError
 from mmcd_data.manifest import sample_row
-from mmcd_data.mcap_io import read_recording, write_trial
-from mmcd_data.mcap_profile import SourceChunks
+from mmcd_data.mcap.trial_io import read_recording, write_trial
+from mmcd_data.mcap.profile import SourceChunks
 from mmcd_data.presence import absence_problem, absent_modalities, check_required
 from mmcd_data.samples import trial_samples
 from mmcd_data.shards import EncodedSample, encode_sample
@@ -166,7 +166,7 @@ def ingest_source(job: Job) -> Outcome:
 
 
 def stage_samples(trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChunks | None = None) -> StagedSamples:
-    """Encode the samples of the trial as its canonical file reads back (mmcd_data/canonical.py),
+    """Encode the samples of the trial as its canonical file reads back (mmcd_data/mcap/readback.py),
     into a temporary file next to it, so stage 2 copies them instead of re-reading the MCAP."""
     view = as_trial(trial, str(staged), sync, reuse.quaternions if reuse is not None else None)  # synchronised once
     blob = staged.with_name(staged.name.replace(".staged.partial", ".samples.partial"))

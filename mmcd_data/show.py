@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 
 from mmcd_data import schema  # noqa: E402
 from mmcd_data.atomic import write_bytes  # noqa: E402
-from mmcd_data.mcap_io import read_recording  # noqa: E402
+from mmcd_data.mcap.trial_io import read_recording  # noqa: E402
 from mmcd_data.quaternion import yaw_of  # noqa: E402
 from mmcd_data.samples import hazard_box  # noqa: E402
 from mmcd_data.trial import Recording, Stamped  # noqa: E402

@@ -3,7 +3,7 @@
 Two shapes:
 - `Recording`: what a source reads, stream by stream, each on its own clock (docs/data-contract.md §1). Adapters
   (our MCAP, rosbag2, COOPERNAUT folders) return one; nothing is synchronised yet.
-- `Trial`: synchronised frames at the ego LiDAR rate, what `mcap_io.write_trial` records and what
+- `Trial`: synchronised frames at the ego LiDAR rate, what `trial_io.write_trial` records and what
   the WebDataset writer turns into samples. The generator builds a `Trial` directly.
 
 All poses are 4×4 float64 homogeneous transforms in the right-handed ISO 8855 frame (x forward,

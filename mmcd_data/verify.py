@@ -4,7 +4,7 @@
   member by member: regular files only, safe member names, each sample's members contiguous,
   each manifest key present exactly once, sizes and offsets as the manifest says;
 - every trial MCAP read with CRCs on and its summary compared with a full scan
-  (`mcap_check.check_mcap`);
+  (`mcap.check.check_mcap`);
 - every case folder obeys its mask (paper §IV-A): no member of a masked modality, a `-solo` case
   only `ego.*` members and a `meta.json` that lists only the ego, and no trial on both sides.
 
@@ -21,7 +21,7 @@ from pathlib import Path
 
 from mmcd_data import cases, manifest, schema, shards
 from mmcd_data.digest import file_digest
-from mmcd_data.mcap_check import check_mcap
+from mmcd_data.mcap.check import check_mcap
 from mmcd_data.split import PIN_FILE
 
 KEPT_DATA = (schema.MEMBER_META, schema.MEMBER_BRAKE)  # members whose bytes verify looks at

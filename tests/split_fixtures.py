@@ -1,12 +1,13 @@
 """A small dataset laid out as docs/data-contract.md §3.1 (trials/, shards/, manifest.parquet), built from the real
-writers (mcap_io, samples, shards, manifest) so split / verify / info tests do not depend on ingest."""
+writers (mcap.trial_io, samples, shards, manifest) so split / verify / info tests do not depend on ingest."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from conftest import make_trial
-from mmcd_data import manifest, mcap_io, samples, schema, shards
+from mmcd_data import manifest, samples, schema, shards
+from mmcd_data.mcap import trial_io
 
 
 def dataset_trial(scenario: str, index: int, braking: bool, n_frames: int = 3, agents=("ego", "cav1")):
@@ -25,7 +26,7 @@ def build_dataset(root: Path, trials: dict[str, list[bool]], n_frames: int = 3, 
     for scenario, flags in trials.items():
         built = [dataset_trial(scenario, i, b, n_frames, agents) for i, b in enumerate(flags)]
         for t in built:
-            mcap_io.write_trial(t, root / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t.info.trial_id))
+            trial_io.write_trial(t, root / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t.info.trial_id))
         stream = [s for t in built for s in samples.trial_samples(t)]
         by_key = {s["__key__"]: (t, f) for t in built for s, f in zip(samples.trial_samples(t), t.frames)}
         for info in shards.write_shards(stream, root / schema.SHARDS_DIR, scenario, samples_per_shard):

@@ -13,10 +13,10 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from mmcd_data import schema
-from mmcd_data.canonical import as_trial, frames_rematch_themselves
+from mmcd_data.mcap.readback import as_trial, frames_rematch_themselves
 from mmcd_data.ingest import IngestConfig, IngestError, run
 from mmcd_data.manifest import read_manifest
-from mmcd_data.mcap_io import write_trial
+from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.samples import decode_npy
 
 
@@ -295,13 +295,13 @@ def test_frames_dropped_for_missing_ego_action_are_reported(tmp_path):
 
 
 def test_staged_samples_equal_the_canonical_file_read_back(tmp_path):
-    """Stage 2 copies samples encoded in memory (mmcd_data/canonical.py) instead of re-reading the
+    """Stage 2 copies samples encoded in memory (mmcd_data/mcap/readback.py) instead of re-reading the
     MCAP it just wrote: they must be the bytes the file gives, with rotations, late sensors,
     non-finite and numpy values in the action, and a LiDAR budget that bites."""
     from conftest import make_recording
 
-    from mmcd_data.canonical import as_recording
-    from mmcd_data.mcap_io import read_recording
+    from mmcd_data.mcap.readback import as_recording
+    from mmcd_data.mcap.trial_io import read_recording
     from mmcd_data.samples import trial_samples
     from mmcd_data.sync import SyncConfig, synchronise
 
@@ -326,7 +326,7 @@ def test_canonical_view_falls_back_when_frames_would_rematch(tmp_path):
     re-synchronising the file is not an identity, and `as_trial` synchronises as the file would."""
     from conftest import make_recording
 
-    from mmcd_data.mcap_io import read_recording
+    from mmcd_data.mcap.trial_io import read_recording
     from mmcd_data.samples import trial_samples
     from mmcd_data.sync import SyncConfig, synchronise
 

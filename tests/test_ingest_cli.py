@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 
 from cli.data import app
 from mmcd_data import schema
-from mmcd_data.mcap_io import write_trial
+from mmcd_data.mcap.trial_io import write_trial
 
 
 def test_cli_ingest_writes_dataset_and_saves_config(tmp_path):

@@ -12,7 +12,7 @@ from mmcd_data import schema
 from mmcd_data.ingest import IngestConfig
 from mmcd_data.ingest import run as ingest
 from mmcd_data.manifest import read_manifest
-from mmcd_data.mcap_io import read_recording
+from mmcd_data.mcap.trial_io import read_recording
 from mmcd_data.samples import decode_npy
 from mmcd_data.sim.generate import GenerateConfig
 from mmcd_data.sim.generate import run as generate

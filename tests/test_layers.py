@@ -23,11 +23,12 @@ CONTRACTS = {
     # lower modules (config, data, checkpoint), so evaluating never needs the trainer.
     "mmcd_model commands": {"layers": [["mmcd_model.reproduce"], ["mmcd_model.train", "mmcd_model.evaluate"]],
                             "independent": True},
-    # The MCAP trial profile: trial <-> MCAP on top, writer / check / read-back in the middle,
-    # the profile's records and schemas at the bottom.
-    "mcap profile": {"layers": [["mmcd_data.mcap_io"],
-                                ["mmcd_data.mcap_writer", "mmcd_data.mcap_check", "mmcd_data.canonical"],
-                                ["mmcd_data.mcap_profile"]],
+    # The MCAP package (mmcd_data/mcap/): trial <-> MCAP on top; writer, record scan, check and
+    # in-memory read-back in the middle; the profile's schemas, encoders and decoders at the bottom.
+    "mcap package": {"layers": [["mmcd_data.mcap.trial_io"],
+                                ["mmcd_data.mcap.writer", "mmcd_data.mcap.reader", "mmcd_data.mcap.check",
+                                 "mmcd_data.mcap.readback"],
+                                ["mmcd_data.mcap.profile"]],
                      "independent": False},
     # Each source adapter stands alone; what two need lives below both (trial, quaternion, schema).
     "source adapters": {"layers": [["mmcd_data.sources.coopernaut",
@@ -231,11 +232,11 @@ def test_every_known_back_edge_still_exists(graph):
 def test_the_checks_catch_what_they_forbid():
     """Each rule on a small graph that breaks it (the checks are not vacuous)."""
     bad = {"mmcd_data.a": {"mmcd_model.b", "mmcd_data.c._hidden"}, "mmcd_model.b": {"mmcd_data.a"},
-           "mmcd_data.c": set(), "mmcd_data.mcap_profile": {"mmcd_data.mcap_io"}, "mmcd_data.mcap_io": set(),
+           "mmcd_data.c": set(), "mmcd_data.mcap.profile": {"mmcd_data.mcap.trial_io"}, "mmcd_data.mcap.trial_io": set(),
            "mmcd_model.evaluate": {"mmcd_model.train"}, "mmcd_model.train": set()}
     assert layer_violations(bad) == {("mmcd_data.a", "mmcd_model.b")}
     assert private_uses(bad) == {("mmcd_data.a", "mmcd_data.c._hidden")}
-    assert contract_violations(bad) == {("mmcd_data.mcap_profile", "mmcd_data.mcap_io"),
+    assert contract_violations(bad) == {("mmcd_data.mcap.profile", "mmcd_data.mcap.trial_io"),
                                         ("mmcd_model.evaluate", "mmcd_model.train")}
     assert cycles(bad) == [["mmcd_data.a", "mmcd_model.b"]]
 

@@ -18,9 +18,9 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError
-from mmcd_data.mcap_check import check_mcap
-from mmcd_data.mcap_io import read_recording, write_trial
-from mmcd_data import mcap_profile as mp
+from mmcd_data.mcap.check import check_mcap
+from mmcd_data.mcap.trial_io import read_recording, write_trial
+from mmcd_data.mcap import profile as mp
 from synthetic_trial import make_trial
 
 
@@ -238,7 +238,7 @@ def _reference_write(trial, path):
     """The trial written through `mcap.writer.Writer` with the profile's chunk rule (a chunk is
     closed before a message would push it past 1 MiB), as the project wrote it before."""
     from mcap.writer import CompressionType
-    from mmcd_data import mcap_io
+    from mmcd_data.mcap import trial_io
 
     class Reference:
         def __init__(self, stream, layout):
@@ -250,7 +250,7 @@ def _reference_write(trial, path):
                 if kind not in sids:
                     sids[kind] = self.w.register_schema(*mp.schema_record(kind))
                     self.pending += 9 + 2 + sum(4 + len(x) for x in mp.schema_record(kind))
-                topic = mcap_io._topic(agent, kind)
+                topic = trial_io._topic(agent, kind)
                 self.channels[(agent, kind)] = self.w.register_channel(topic, mp.message_encoding(kind), sids[kind])
                 self.pending += 9 + 2 + 2 + 4 + len(topic) + 4 + len(mp.message_encoding(kind)) + 4
 
@@ -266,10 +266,10 @@ def _reference_write(trial, path):
             self.pending = 0 if self.pending + size > schema.MCAP_CHUNK_SIZE else self.pending + size
 
     with open(path, "wb") as f:
-        w = Reference(f, mcap_io.channel_layout(trial))
+        w = Reference(f, trial_io.channel_layout(trial))
         w.metadata(schema.METADATA_TRIAL, trial.info.as_metadata())
         for frame in trial.frames:
-            mcap_io._write_frame(w, trial, frame, None)
+            trial_io._write_frame(w, trial, frame, None)
         w.w.finish()
 
 
@@ -288,7 +288,7 @@ def _synchronised(path, sync, chunks):
 
 
 def _quaternions_only(chunks):
-    from mmcd_data.mcap_profile import SourceChunks
+    from mmcd_data.mcap.profile import SourceChunks
     only = SourceChunks()
     only.quaternions.update(chunks.quaternions)
     return only
@@ -298,7 +298,7 @@ def test_canonical_trial_rewrites_bit_identically(tmp_path):
     """Read a canonical trial, synchronise it (nothing to change), write it again with what the
     reader kept: the source's own bytes, every chunk reused; a fresh compression of the same
     content (quaternions kept, no chunk reuse) gives those bytes too."""
-    from mmcd_data.mcap_profile import SourceChunks
+    from mmcd_data.mcap.profile import SourceChunks
     from mmcd_data.sync import SyncConfig
 
     src = tmp_path / "src.mcap"
@@ -317,8 +317,8 @@ def test_canonical_trial_rewrites_bit_identically(tmp_path):
 def test_any_sync_change_gives_a_freshly_compressed_chunk(tmp_path, monkeypatch):
     """LiDAR downsampled / a narrower comm range: the content differs, so the changed chunks are
     compressed anew and the file equals a write without chunk reuse (and not the source)."""
-    from mmcd_data.mcap_profile import SourceChunks
-    from mmcd_data.mcap_writer import ProfileWriter
+    from mmcd_data.mcap.profile import SourceChunks
+    from mmcd_data.mcap.writer import ProfileWriter
     from mmcd_data.sync import SyncConfig
 
     src = tmp_path / "src.mcap"
@@ -343,7 +343,7 @@ def test_any_sync_change_gives_a_freshly_compressed_chunk(tmp_path, monkeypatch)
 
 def test_source_chunk_is_reused_only_for_equal_content():
     from mcap.records import Chunk
-    from mmcd_data.mcap_profile import SourceChunks
+    from mmcd_data.mcap.profile import SourceChunks
 
     chunks = SourceChunks()
     chunk = Chunk(compression="zstd", data=b"z", message_start_time=0, message_end_time=0,

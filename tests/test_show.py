@@ -9,7 +9,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from cli.data import app
-from mmcd_data.mcap_io import read_recording, write_trial
+from mmcd_data.mcap.trial_io import read_recording, write_trial
 from mmcd_data.show import (BOX_EDGES, SHEET_SIZE_PX, ShowConfig, box_corners, default_frame, frame_times, project,
                             render_sheet, run)
 from synthetic_trial import make_trial
@@ -84,7 +84,7 @@ def test_foxglove_layout_names_topics_of_the_profile():
     import json
     from pathlib import Path
 
-    from mmcd_data import mcap_profile as mp
+    from mmcd_data.mcap import profile as mp
     from mmcd_data import schema
 
     layout = json.loads((Path(__file__).parents[1] / "manifests" / "foxglove" / "mmcd-trial.json").read_text())

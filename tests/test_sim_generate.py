@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from cli.data import app
 from mmcd_data import schema
-from mmcd_data.mcap_io import read_recording
+from mmcd_data.mcap.trial_io import read_recording
 from mmcd_data.sim import generate as gen
 from mmcd_data.sim.generate import GenerateConfig, accident_prone, parse_scenarios, run
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
@@ -103,7 +103,7 @@ def test_interrupted_run_leaves_only_complete_files(tmp_path, monkeypatch, error
 
 
 def _raising_writer(error):
-    from mmcd_data.mcap_io import write_trial
+    from mmcd_data.mcap.trial_io import write_trial
 
     def write(trial, path):
         try:

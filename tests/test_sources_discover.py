@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mmcd_data.errors import DataError
-from mmcd_data.mcap_io import write_trial
+from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.sources import (FORMAT_COOPERNAUT, FORMAT_MCAP, FORMAT_ROSBAG2, SourceOptions, discover,
                                load)
 from ros2_synthetic import write_carla_bag

@@ -167,7 +167,8 @@ def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
     import numpy as np
     import webdataset as wds
 
-    from mmcd_data import ingest, manifest, mcap_io, schema
+    from mmcd_data import ingest, manifest, schema
+    from mmcd_data.mcap import trial_io
     from mmcd_data.verify import verify
     from split_fixtures import dataset_trial
 
@@ -175,7 +176,7 @@ def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
     for scenario, flags in {"overtaking": [True, False, True, False], "left_turn": [True, False]}.items():
         for i, braking in enumerate(flags):
             trial = dataset_trial(scenario, i, braking, n_frames=4, agents=("ego", "cav1", "cav2"))
-            mcap_io.write_trial(trial, tmp_path / "src" / f"{trial.info.trial_id}.mcap")
+            trial_io.write_trial(trial, tmp_path / "src" / f"{trial.info.trial_id}.mcap")
             recorded[trial.info.trial_id] = trial
     ds = tmp_path / "ds"
     ingest.run(ingest.IngestConfig(sources=(str(tmp_path / "src"),), out=str(ds), progress=False))

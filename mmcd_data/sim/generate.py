@@ -3,7 +3,7 @@
 
 Each trial is a pure function of (seed, scenario, index), so the files are byte-identical for the
 same seed whatever the worker count or order; each is written under a temporary name and renamed
-(`mcap_io.write_trial`), so an interrupted run leaves only complete files.
+(`trial_io.write_trial`), so an interrupted run leaves only complete files.
 
 Defaults are sized to the budget of docs/generator.md §8 (3 ground scenarios × 24 trials in < 10 min on two
 cores, < 2 GB): 6 s trials at 10 Hz, a 224×168 camera (JPEG: ≈11 kB a view) and a 32-channel
@@ -21,7 +21,7 @@ from pathlib import Path
 
 from mmcd_data import schema
 from mmcd_data.atomic import remove_partials, write_json
-from mmcd_data.mcap_io import write_trial
+from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
 from mmcd_data.sim.simulate import TrialSpec, simulate
 

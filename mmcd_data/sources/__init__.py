@@ -3,7 +3,7 @@
     items = discover(paths, options)      # what each path holds, one item per recording
     rec = load(item, options)             # picklable arguments: ingest runs it in workers
 
-Formats: "mcap" (our trial profile, mcap_io.read_recording), "rosbag2" (a rosbag2 directory or a
+Formats: "mcap" (our trial profile, trial_io.read_recording), "rosbag2" (a rosbag2 directory or a
 bare ROS 2 .mcap as carla-ros-bridge writes it, sources/ros2.py), "coopernaut" (COOPERNAUT /
 AutoCast episode folders, sources/coopernaut.py). Every problem with the data is a
 `DataError(path, problem)`. No adapter reads outside the path it was given (sources/paths.py).
@@ -20,7 +20,7 @@ from mmcd_data.trial import Recording
 
 def load(item: SourceItem, options: SourceOptions) -> Recording:
     """Read one recording; raises DataError(path, problem)."""
-    from mmcd_data.mcap_io import read_recording
+    from mmcd_data.mcap.trial_io import read_recording
     from mmcd_data.sources.coopernaut import load_coopernaut
     from mmcd_data.sources.ros2 import load_ros2
 

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 
 from mmcd_data.errors import DataError
-from mmcd_data.mcap_profile import describe_read_error
+from mmcd_data.mcap.reader import describe_read_error
 from mmcd_data.sources.paths import read_bytes, regular_file
 
 METADATA_FILE = "metadata.yaml"

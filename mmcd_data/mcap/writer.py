@@ -30,7 +30,7 @@ from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, M
                           MetadataIndex, Schema, Statistics, SummaryOffset)
 
 from mmcd_data import schema
-from mmcd_data.mcap_profile import SourceChunks
+from mmcd_data.mcap.profile import SourceChunks
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 # MCAP spec, Message record: opcode u8, record length u64, channel_id u16, sequence u32,

@@ -1,5 +1,6 @@
-"""The pieces of our MCAP trial profile (docs/data-contract.md §2) shared by the writer, reader and check:
-schemas, channel layout, message encoders/decoders and a CRC-validating record scan.
+"""The bottom of our MCAP trial profile (docs/data-contract.md §2), shared by the writer, the
+reader, the check and the in-memory read-back: schemas, channel layout, message encoders and
+decoders, and `SourceChunks` (what the reader saw of a source, for the writer to reuse).
 
 Camera, calibration, LiDAR and transforms use the Foxglove protobuf schemas so Foxglove Studio
 opens a trial as is; the action, per-agent state and hazard ground truth are JSON with a JSON
@@ -8,17 +9,11 @@ schema (encoding `jsonschema`), which Studio also plots.
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import json
 import math
-import os
-import struct
-from collections.abc import Iterator
-from typing import Any, BinaryIO
+from typing import Any
 
 import numpy as np
-import zstandard
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
@@ -26,12 +21,9 @@ from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.records import Chunk
-from mcap.exceptions import EndOfFile, InvalidMagic
-from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from mmcd_data import __version__, schema
-from mmcd_data.errors import DataError
 from mmcd_data.quaternion import pose_from, remember, split_pose
 from mmcd_data.strict_json import encode_json  # noqa: F401 (the profile's JSON messages)
 from mmcd_data.trial import CameraIntrinsics
@@ -258,45 +250,3 @@ class SourceChunks:
 
     def __len__(self) -> int:
         return sum(len(v) for v in self._by_size.values())
-
-
-# --- record scan -----------------------------------------------------------------------------------
-def iter_records(path: str | os.PathLike, chunks: SourceChunks | None = None,
-                 stream: BinaryIO | None = None) -> Iterator[Any]:
-    """Every record of the file in order, with chunk, data-section CRCs validated; a Chunk record
-    is yielded itself and then its contents. Any failure → DataError naming the file. `chunks`,
-    if given, collects each chunk with its (CRC-checked) uncompressed content. `stream`, if
-    given, is read instead of opening `path` (an open file or the bytes already read)."""
-    try:
-        with contextlib.nullcontext(stream) if stream is not None else open(path, "rb") as f:
-            reader = StreamReader(f, emit_chunks=True, validate_crcs=True)
-            for record in reader.records:
-                yield record
-                if isinstance(record, Chunk):
-                    yield from _chunk_records(record, chunks)
-    except DataError:
-        raise
-    except OSError as e:
-        raise DataError(path, f"cannot read ({e.strerror or e})") from None
-    except Exception as e:  # the mcap library signals corruption with many types
-        raise DataError(path, describe_read_error(e)) from None
-
-
-def _chunk_records(chunk: Chunk, chunks: SourceChunks | None) -> list[Any]:
-    if chunks is None or chunk.compression != "zstd":
-        return breakup_chunk(chunk, validate_crc=True)
-    content = zstandard.decompress(chunk.data, chunk.uncompressed_size)
-    records = breakup_chunk(dataclasses.replace(chunk, compression="", data=content), validate_crc=True)
-    chunks.add(chunk, content)  # after the CRC check passed
-    return records
-
-
-def describe_read_error(e: Exception) -> str:
-    """A reader exception as the one-line problem a person can act on."""
-    if isinstance(e, (EndOfFile, struct.error)):
-        return "truncated MCAP: the file ends inside a record, before its footer (interrupted writer?)"
-    if isinstance(e, InvalidMagic):
-        return f"not an MCAP file (bad magic bytes: {e})"
-    if isinstance(e, CRCValidationError):
-        return f"corrupt MCAP: {e}"
-    return f"not a readable MCAP ({type(e).__name__}: {e})"

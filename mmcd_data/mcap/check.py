@@ -19,7 +19,7 @@ from mcap.records import (Attachment, Channel, Chunk, ChunkIndex, DataEnd, Foote
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError
-from mmcd_data.mcap_profile import iter_records
+from mmcd_data.mcap.reader import iter_records
 
 _MAGIC_LEN = 8
 _FOOTER_CRC_LEN = 4

@@ -8,7 +8,7 @@ Writer guarantees:
   would push it past; a single larger message gets a chunk of its own);
 - every message of a frame has log time = publish time = the frame's `t_ns`;
 - atomic: written to a temporary sibling and renamed (mmcd_data/atomic.py);
-- cheap to re-write (mmcd_data/mcap_writer.py): given what `read_recording` kept of a source in
+- cheap to re-write (mmcd_data/mcap/writer.py): given what `read_recording` kept of a source in
   this profile (`SourceChunks`), poses take back the quaternions they were decoded from and a
   chunk whose content equals a source chunk takes its compressed bytes, so a trial that
   synchronisation left unchanged is written as the source's own bytes without running zstd.
@@ -30,12 +30,13 @@ from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from google.protobuf.message import DecodeError
 from mcap.records import Channel, Message, Metadata
 
-from mmcd_data import mcap_profile as mp
+from mmcd_data.mcap import profile as mp
 from mmcd_data import schema
 from mmcd_data.atomic import atomic_path
 from mmcd_data.errors import DataError
-from mmcd_data.mcap_profile import SourceChunks
-from mmcd_data.mcap_writer import ProfileWriter
+from mmcd_data.mcap.profile import SourceChunks
+from mmcd_data.mcap.reader import iter_records
+from mmcd_data.mcap.writer import ProfileWriter
 from mmcd_data.trial import Frame, Recording, Stamped, Trial, TrialInfo
 from mmcd_data.validate import normalised_note
 
@@ -123,7 +124,7 @@ def _write_frame(w: _ProfileWriter, trial: Trial, frame: Frame, known: dict[byte
 def write_trial(trial: Trial, path: str | os.PathLike, reuse: SourceChunks | None = None) -> None:
     """Record `trial` as one MCAP at `path` (atomic; same Trial → same bytes). `reuse`: the chunks
     of the source it was read from, whose compressed bytes are taken for chunks of equal content
-    (mmcd_data/mcap_writer.py)."""
+    (mmcd_data/mcap/writer.py)."""
     times = [f.t_ns for f in trial.frames]
     if any(b < a for a, b in zip(times, times[1:])):
         raise ValueError(f"trial {trial.info.trial_id}: frame times go backwards")
@@ -150,7 +151,7 @@ def read_recording(path: str | os.PathLike, chunks: SourceChunks | None = None,
     channels: dict[int, Channel] = {}
     metadata: dict[str, str] | None = None
     messages: list[Message] = []
-    for record in mp.iter_records(path, chunks, stream):
+    for record in iter_records(path, chunks, stream):
         if isinstance(record, Channel):
             channels[record.id] = record
         elif isinstance(record, Metadata) and record.name == schema.METADATA_TRIAL:

@@ -3,7 +3,7 @@
 `synchronise(read_recording(path))` of a trial just written by `write_trial` is what the shards
 are built from. Reading the file back costs as much again as reading the source (zstd, CRCs,
 protobuf), so a trial built in this run goes through the same encoders and decoders the MCAP
-writer and reader use (`mcap_profile`), in memory, message by message: poses and mounts through
+writer and reader use (`profile`), in memory, message by message: poses and mounts through
 the FrameTransform quaternion, JSON payloads through the JSON encoder, calibration through the
 protobuf message, every stream at the frame time. JPEG and LiDAR bytes are carried unchanged,
 as the profile does. `tests/test_ingest.py` checks the samples are byte-equal to those of the
@@ -23,7 +23,7 @@ import dataclasses
 import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 
-from mmcd_data import mcap_profile as mp
+from mmcd_data.mcap import profile as mp
 from mmcd_data import schema
 from mmcd_data.sync import SyncConfig, binarise_action, distance_m, downsample, synchronise, tolerance_ns
 from mmcd_data.trial import AgentFrame, Frame, Recording, Stamped, Trial
