@@ -8,7 +8,7 @@ same trials with the same CRC-validating MCAP reader and writes their bytes to o
 work. Ingest runs end to end (workers=1 unless told, as the bound is one process) under cProfile,
 which attributes its time to: source read + decode, validation (JPEG decode, finite checks),
 sync, canonical MCAP write, the in-memory canonical view, sample encoding (npy, JSON), tar
-blocks, shard write + sha256, source fingerprint, manifest, card. Prints a table and ends with one JSON line.
+blocks, shard write + sha256, source fingerprint (with the one read of our own MCAP), manifest, card. Prints a table and ends with one JSON line.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ STAGES = [
     ("tar blocks", ("shards.py", "encode_sample")),
     ("shard write + sha256", ("shards.py", "write_shard")),
     ("source fingerprint", ("ingest_trial.py", "fingerprint")),
+    ("source read + fingerprint", ("ingest_trial.py", "read_and_fingerprint")),
     ("manifest", ("manifest.py", "write_manifest")),
     ("card", ("card.py", "write_card")),
 ]
