@@ -60,7 +60,6 @@ OUTSIDE_CITATION_RE = re.compile(r"DESIGN §|\b[Ii]ssue #?\d")
 # old ones. Each entry is a debt: cite the docs/ section that states the same rule instead, delete
 # the entry, and the list is meant to end empty.
 NOT_YET_CITING_DOCS = {
-    "mmcd_data/show.py",
     "mmcd_model/*", "manifests/presets/*", "bench/train.py",
 }
 # Files that must name the pattern to test for it.
