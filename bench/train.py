@@ -2,9 +2,11 @@
 
     python bench/train.py [--data DATASET/cases/C] [--preset cpu] [--steps 12] [--quick]
 
-Bound, measured in the same run: the identical model and optimiser stepping over the same batches
-held in memory (no reading, decoding or collating). ratio = loader samples/s ÷ in-memory
-samples/s; the loader's cost is 1 − ratio (goal: < 10 %). Also: eval samples/s (forward only,
+The real loader is the trainer's: batches gathered from the decoded cache (mmcd_model.cache,
+built first and timed) and augmented as the preset says. Bound, measured in the same run: the
+identical model and optimiser stepping over the same batches held in memory (no gathering,
+normalising or augmenting). ratio = loader samples/s ÷ in-memory samples/s; the loader's cost is
+1 − ratio (goal: < 10 %). Also: eval samples/s (forward only,
 with the real loader) and peak memory. Without --data it writes a synthetic case C shaped like the
 built-in generator's output (160×120 JPEG, ~6000 points per agent, 5 agents) to a temp folder.
 Ends with one JSON line of the figures.
@@ -27,7 +29,7 @@ import numpy as np
 import torch
 
 from mmcd_data import schema
-from mmcd_model import data, slots, train
+from mmcd_model import augment, cache, data, slots, train
 from mmcd_model.case_folder import open_split
 from mmcd_model.kd import bce_loss
 from mmcd_model.model import build_model
@@ -70,12 +72,11 @@ def _add_sample(tar: tarfile.TarFile, rng, key: str, agents) -> None:
 
 
 def step_all(model, opt, batches) -> float:
-    """Seconds to train on `batches` (lists of chunks, as the trainer gets them)."""
+    """Seconds to train on `batches` (one chunk per step)."""
     started = time.perf_counter()
-    for chunks in batches:
+    for batch in batches:
         opt.zero_grad(set_to_none=True)
-        for chunk in chunks:
-            (bce_loss(model(chunk), chunk["brake"]) / len(chunks)).backward()
+        bce_loss(model(batch), batch["brake"]).backward()
         opt.step()
     return time.perf_counter() - started
 
@@ -102,12 +103,16 @@ def main() -> None:
     cfg = train.fit_config(str(folder), "unused", args.preset, workers=args.workers)
     mcfg = train.model_config(cfg, split.case)
     spec = data.spec_for(mcfg, cfg.frame_stride)
-    plan = slots.make_plan(split.shards, spec, cfg.batch_size, 1, cfg.workers, cfg.seed, cfg.shuffle_buffer)
+    started = time.perf_counter()
+    cached = cache.open_or_build(split, spec, Path(tmp.name) / "cache")
+    build_s = time.perf_counter() - started
+    plan = slots.make_plan(np.arange(len(cached)), cached.frames, cfg.frame_stride, cfg.batch_size, 1, 1, cfg.seed)
+    aug = augment.Augment(**cfg.augment)
     torch.manual_seed(0)
     model = build_model(mcfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
 
-    step_all(model, opt, [[next(slots.train_steps(plan, 0, 0, 0))[0]]])  # warm-up: allocator, kernels
+    step_all(model, opt, [cached.batch(plan.batches(0)[0])])  # warm-up: allocator, kernels
     # Alternate loader and in-memory passes and keep the fastest of each, so a neighbour's burst
     # of CPU on a shared machine does not land on one side only.
     t_loader = t_memory = float("inf")
@@ -115,15 +120,14 @@ def main() -> None:
         loaded = []
 
         def real_steps():
-            for i, chunks in enumerate(slots.train_steps(plan, round_, 0, cfg.workers)):
-                if i == steps:
-                    return
-                loaded.append(chunks)
-                yield chunks
+            for i, rows in enumerate(plan.batches(round_)[:steps]):
+                batch = augment.apply(cached.batch(rows), aug, plan.generator(round_, i, 0))
+                loaded.append(batch)
+                yield batch
 
         t_loader = min(t_loader, step_all(model, opt, real_steps()))
         t_memory = min(t_memory, step_all(model, opt, loaded))
-    n = sum(len(c["key"]) for chunks in loaded for c in chunks)
+    n = sum(len(b["key"]) for b in loaded)
     loader_sps, memory_sps = n / t_loader, n / t_memory
 
     model.eval()
@@ -138,14 +142,15 @@ def main() -> None:
     ratio = loader_sps / memory_sps
     figures = {
         "bench": "train", "data": str(folder), "case": split.case.folder, "preset": args.preset,
-        "image_size": mcfg.image_size, "lidar_points": mcfg.lidar_points, "batch_size": cfg.batch_size,
+        "image_shape": list(mcfg.image_shape), "lidar_points": mcfg.lidar_points, "batch_size": cfg.batch_size,
+        "cache_build_s": round(build_s, 2), "cache_samples": len(cached),
         "workers": cfg.workers, "threads": torch.get_num_threads(), "steps": len(loaded), "rounds": args.rounds, "samples": n,
         "train_samples_per_s_loader": round(loader_sps, 2), "train_samples_per_s_in_memory": round(memory_sps, 2),
         "ratio": round(ratio, 3), "loader_cost": round(1 - ratio, 3), "eval_samples_per_s": round(eval_sps, 2),
         "eval_samples": n_eval, "peak_rss_mib": round(peak, 1),
     }
     print(f"{'measure':<34} {'value':>10}")
-    for k in ("train_samples_per_s_loader", "train_samples_per_s_in_memory", "ratio", "loader_cost",
+    for k in ("cache_build_s", "train_samples_per_s_loader", "train_samples_per_s_in_memory", "ratio", "loader_cost",
               "eval_samples_per_s", "peak_rss_mib"):
         print(f"{k:<34} {figures[k]:>10}")
     print(json.dumps(figures), flush=True)

@@ -24,6 +24,8 @@ def fit(
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
     brake_weight: Optional[str] = typer.Option(
         None, help="weight of brake frames in the BCE term: a number, or 'balanced' (overrides the preset)"),
+    cache: Optional[Path] = typer.Option(None, help="decoded-cache folder (default OUT/cache; shared runs may share it)"),
+    val_pin: Optional[Path] = typer.Option(None, help="validation pin to reuse (overrides the preset's)"),
 ) -> None:
     """Train a teacher / plain model (BCE) or, with --teacher, an RGB student by distillation."""
     from mmcd_model import train
@@ -32,8 +34,9 @@ def fit(
         cfg = train.fit_config(
             data, out, preset, epochs=epochs, workers=workers, teacher=str(teacher) if teacher else None,
             resume=resume, ablation=ablation, rgb_weights=str(rgb_weights) if rgb_weights else None,
-            seed=seed, device=device,
+            seed=seed, device=device, cache=str(cache) if cache else None,
             **({} if brake_weight is None else {"brake_weight": train.parse_brake_weight(brake_weight)}),
+            **({} if val_pin is None else {"val_pin": str(val_pin)}),
         )
         train.run(cfg)
 
@@ -62,10 +65,17 @@ def reproduce(
     epochs: Optional[int] = typer.Option(None, help="override the preset's epochs"),
     workers: Optional[int] = typer.Option(None, help="loader workers (override the preset)"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
+    seeds: str = typer.Option("0", help="comma-separated seeds, e.g. 0,1,2: one grid per seed and mean ± std"),
+    val_pin: Optional[Path] = typer.Option(None, help="validation pin for every run (e.g. manifests/splits/builtin-seed0-val.json)"),
 ) -> None:
     """Train and evaluate the paper's grid on DATASET; write results.md and results.json."""
     from mmcd_model import reproduce as rp
 
     with one_line_errors():
+        try:
+            seed_list = tuple(int(s) for s in seeds.split(","))
+        except ValueError:
+            raise rp.UserError(f"--seeds must be comma-separated integers, not {seeds!r}") from None
         rp.run(rp.ReproduceConfig(data=str(data), out=str(out), preset=preset, grid=grid, epochs=epochs,
-                                  workers=workers, device=device))
+                                  workers=workers, device=device, seeds=seed_list,
+                                  val_pin=str(val_pin) if val_pin else None))

@@ -80,6 +80,9 @@ MEMBER_RGB = "{agent}.rgb.jpg"
 MEMBER_LIDAR = "{agent}.lidar.npy"
 MEMBER_META = "meta.json"
 MEMBER_BRAKE = "brake.cls"
+# meta.json: the ground-truth box of the actor that makes the ego brake, world frame, present
+# only when there is one: {"id", "class", "center": [x, y, z], "size": [l, w, h], "yaw", "velocity"}
+META_HAZARD_ACTOR = "hazard_actor"
 RGB_SUFFIX = ".rgb.jpg"
 LIDAR_SUFFIX = ".lidar.npy"
 LIDAR_DTYPE = np.dtype("<f4")

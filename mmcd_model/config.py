@@ -19,7 +19,8 @@ class ModelConfig:
     collaborative: bool = True  # False: the non-collaborative (-solo) setting, ego only
     max_agents: int = schema.MAX_AGENTS  # V in the batch: ego + up to 4 collaborators
     # RGB model (paper §III-B.1)
-    image_size: int = 224
+    image_size: int = 224  # input width in px
+    image_height: int = 0  # input height in px; 0 = square (the paper's 224 × 224)
     rgb_feature_dim: int = 256
     self_attention: bool = True  # ablation: Table "with / without self-attention"
     attention_heads: int = 4
@@ -27,6 +28,12 @@ class ModelConfig:
     aggregator_dim: int = 256  # d of W^Q, W^K, W^V
     # LiDAR model (COOPERNAUT-style Point Transformer)
     lidar_points: int = 2048
+    # The LiDAR stage (mmcd_model.preprocess, docs/model.md): a box (x_min, x_max, y_min, y_max,
+    # z_min, z_max) in metres in the ego's ground frame (base_link: x forward, z up from the road).
+    # Each agent keeps the returns inside it, which with z_min above the road drops the ground,
+    # and samples lidar_points of those. Empty = the raw cloud (the paper's setting).
+    lidar_roi: tuple[float, ...] = ()
+    lidar_voxel: float = 0.0  # after the ROI, one return per voxel of this side (m); 0 = off
     keypoints: tuple[int, int] = (512, 128)
     lidar_feature_dim: int = 128  # keypoint feature width; f_lidar is their max-pool, same width
     lidar_neighbors: int = 16  # k of the kNN grouping and vector attention (Zhao et al. 2021: 16)
@@ -38,8 +45,12 @@ class ModelConfig:
             raise ValueError("a model needs at least one modality")
         if self.aggregator not in ("cross_attention", "concat"):
             raise ValueError(f"aggregator must be 'cross_attention' or 'concat', not {self.aggregator!r}")
-        if self.image_size < TRUNK_STRIDE:
-            raise ValueError(f"image_size must be at least {TRUNK_STRIDE} (the trunk's stride), got {self.image_size}")
+        if min(self.image_size, self.image_shape[0]) < TRUNK_STRIDE:
+            raise ValueError(f"image_size and image_height must be at least {TRUNK_STRIDE} (the trunk's stride), "
+                             f"got {self.image_size} × {self.image_shape[0]}")
+        roi = self.lidar_roi
+        if roi and (len(roi) != 6 or not all(lo < hi for lo, hi in zip(roi[::2], roi[1::2]))):
+            raise ValueError(f"lidar_roi must be (x_min, x_max, y_min, y_max, z_min, z_max) with min < max, got {roi}")
         if self.max_agents < 1:
             raise ValueError(f"max_agents must be at least 1, got {self.max_agents}")
         if TRUNK_CHANNELS % self.attention_heads:
@@ -47,12 +58,19 @@ class ModelConfig:
         kp = self.keypoints
         if not kp or any(a <= b for a, b in zip(kp, kp[1:])) or kp[-1] < 1:
             raise ValueError(f"keypoints must be a decreasing sequence of counts, got {kp}")
+        if self.lidar_voxel < 0:
+            raise ValueError(f"lidar_voxel must be ≥ 0, got {self.lidar_voxel}")
         if self.lidar_points < kp[-1]:
             raise ValueError(f"lidar_points ({self.lidar_points}) is fewer than the {kp[-1]} keypoints")
         if self.lidar_feature_dim % 2 ** len(kp):
             raise ValueError(f"lidar_feature_dim must be divisible by {2 ** len(kp)}, got {self.lidar_feature_dim}")
         if self.lidar_neighbors < 1:
             raise ValueError(f"lidar_neighbors must be positive, got {self.lidar_neighbors}")
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(height, width) of the RGB input."""
+        return (self.image_height or self.image_size, self.image_size)
 
     @classmethod
     def for_case(cls, case: schema.Case, split: str = "train", **sizes) -> "ModelConfig":
@@ -67,13 +85,15 @@ class ModelConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["keypoints"] = list(self.keypoints)
+        d["lidar_roi"] = list(self.lidar_roi)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
         d = dict(d)
-        if "keypoints" in d:
-            d["keypoints"] = tuple(d["keypoints"])
+        for name in ("keypoints", "lidar_roi"):
+            if name in d:
+                d[name] = tuple(d[name])
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise ValueError(f"unknown model config keys: {', '.join(sorted(unknown))}")

@@ -35,6 +35,7 @@ import webdataset as wds
 
 from mmcd_data.errors import UserError
 from mmcd_data import schema
+from mmcd_model.preprocess import keep_roi, voxel_downsample
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -56,8 +57,10 @@ class SampleSpec:
     use_lidar: bool
     collaborative: bool
     max_agents: int
-    image_size: int
+    image_shape: tuple[int, int]  # (H, W)
     lidar_points: int
+    lidar_roi: tuple[float, ...] = ()  # the LiDAR stage (mmcd_model.preprocess); () = raw cloud
+    lidar_voxel: float = 0.0
     frame_stride: int = 1  # keep every k-th frame (cpu preset) ...
     frame_offset: int = 0  # ... those whose index ≡ offset (mod k); training rotates it per epoch
 
@@ -92,6 +95,14 @@ def frame_of(key: str) -> int:
 # --- decoding one sample -----------------------------------------------------------------------
 def decode_sample(raw: dict, spec: SampleSpec) -> dict:
     """One webdataset sample (member name → bytes) → tensors of the batch contract, no batch dim."""
+    out = decode_sample_uint8(raw, spec)
+    if "rgb" in out:
+        out["rgb"] = normalise(out["rgb"])
+    return out
+
+
+def decode_sample_uint8(raw: dict, spec: SampleSpec) -> dict:
+    """As `decode_sample`, with the images still uint8 RGB (what the decoded cache stores)."""
     where = f"{raw.get('__url__', '?')}:{raw['__key__']}"
     key = raw["__key__"]
     meta = _json(raw, schema.MEMBER_META, where)
@@ -99,24 +110,38 @@ def decode_sample(raw: dict, spec: SampleSpec) -> dict:
     v = spec.views
     out: dict = {"key": key, "scenario": str(meta.get("scenario", "")), "brake": _brake(raw, where)}
     if spec.use_rgb:
-        out["rgb"] = torch.zeros(v, 3, spec.image_size, spec.image_size)
+        out["rgb"] = torch.zeros(v, 3, *spec.image_shape, dtype=torch.uint8)
         out["rgb_mask"] = torch.zeros(v, dtype=torch.bool)
     if spec.use_lidar:
         out["lidar"] = torch.zeros(v, spec.lidar_points, 4)
         out["lidar_mask"] = torch.zeros(v, dtype=torch.bool)
     out["lidar_to_ego"] = torch.eye(4).repeat(v, 1, 1)
+    ego_ground = _ego_ground(meta, spec, where)
     for i, agent in enumerate(agents):
         rgb = raw.get(schema.member(schema.MEMBER_RGB, agent))
         if spec.use_rgb and rgb is not None:
-            out["rgb"][i] = torch.from_numpy(decode_image(rgb, spec.image_size, f"{where}/{agent}"))
+            out["rgb"][i] = torch.from_numpy(decode_image(rgb, spec.image_shape, f"{where}/{agent}"))
             out["rgb_mask"][i] = True
+        to_ego = lidar_to_ego(meta, agent, spec.use_lidar, where)
         lidar = raw.get(schema.member(schema.MEMBER_LIDAR, agent))
         if spec.use_lidar and lidar is not None:
             points = decode_points(lidar, f"{where}/{agent}")
+            points = keep_roi(points, ego_ground @ to_ego.astype(np.float64), spec.lidar_roi)
+            points = voxel_downsample(points, spec.lidar_voxel)
             out["lidar"][i] = torch.from_numpy(sample_points(points, spec.lidar_points, f"{key}/{agent}"))
             out["lidar_mask"][i] = True
-        out["lidar_to_ego"][i] = torch.from_numpy(lidar_to_ego(meta, agent, spec.use_lidar, where))
+        out["lidar_to_ego"][i] = torch.from_numpy(to_ego)
     return out
+
+
+def _ego_ground(meta: dict, spec: SampleSpec, where: str) -> np.ndarray:
+    """Ego LiDAR frame → ego base_link (its mount), for the ROI of the LiDAR stage."""
+    if not (spec.use_lidar and spec.lidar_roi):
+        return np.eye(4)
+    entry = meta.get(META_AGENTS, {}).get(schema.EGO) or {}
+    if entry.get(META_LIDAR_MOUNT) is None:
+        raise UserError(f"{where}: meta.json has no {META_LIDAR_MOUNT} for the ego (the LiDAR ROI needs it)")
+    return _matrix(entry[META_LIDAR_MOUNT], where, schema.EGO, META_LIDAR_MOUNT)
 
 
 def _agents(raw: dict, spec: SampleSpec) -> list[str]:
@@ -147,15 +172,21 @@ def _brake(raw: dict, where: str) -> float:
     return float(value)
 
 
-def decode_image(jpeg: bytes, size: int, where: str) -> np.ndarray:
-    """JPEG → (3, size, size) float32, ImageNet-normalised (OpenCV, not Pillow)."""
+def decode_image(jpeg: bytes, shape: tuple[int, int], where: str) -> np.ndarray:
+    """JPEG → (3, H, W) uint8 RGB at the model's input shape (OpenCV, not Pillow)."""
     bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise UserError(f"{where}: corrupt JPEG")
     # INTER_AREA: the least aliasing when shrinking a camera frame to the model's input size.
-    rgb = cv2.resize(bgr, (size, size), interpolation=cv2.INTER_AREA)[:, :, ::-1]
-    x = (rgb.astype(np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
-    return np.ascontiguousarray(x.transpose(2, 0, 1))  # (H, W, 3) → (3, H, W)
+    rgb = cv2.resize(bgr, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)[:, :, ::-1]
+    return np.ascontiguousarray(rgb.transpose(2, 0, 1))  # (H, W, 3) → (3, H, W)
+
+
+def normalise(rgb: torch.Tensor) -> torch.Tensor:
+    """uint8 (..., 3, H, W) RGB → float32, ImageNet-normalised (the one place it is done)."""
+    mean = torch.from_numpy(IMAGENET_MEAN).view(3, 1, 1)
+    std = torch.from_numpy(IMAGENET_STD).view(3, 1, 1)
+    return (rgb.float() / 255.0 - mean) / std
 
 
 def decode_points(npy: bytes, where: str) -> np.ndarray:
@@ -268,15 +299,17 @@ def shuffled(samples: Iterator[dict], buffer: int, rng: random.Random) -> Iterat
     yield from buf
 
 
-def spec_for(model_cfg, frame_stride: int = 1, extra_modalities: frozenset[str] = frozenset()) -> SampleSpec:
-    """The sample a model (plus, for distillation, its teacher's modalities) needs."""
+def spec_for(model_cfg, frame_stride: int = 1) -> SampleSpec:
+    """The sample a model needs (a KD teacher gets its own, mmcd_model.trainer.teacher_logits)."""
     return SampleSpec(
-        use_rgb=model_cfg.use_rgb or schema.MODALITY_RGB in extra_modalities,
-        use_lidar=model_cfg.use_lidar or schema.MODALITY_LIDAR in extra_modalities,
+        use_rgb=model_cfg.use_rgb,
+        use_lidar=model_cfg.use_lidar,
         collaborative=model_cfg.collaborative,
         max_agents=model_cfg.max_agents,
-        image_size=model_cfg.image_size,
+        image_shape=model_cfg.image_shape,
         lidar_points=model_cfg.lidar_points,
+        lidar_roi=model_cfg.lidar_roi,
+        lidar_voxel=model_cfg.lidar_voxel,
         frame_stride=frame_stride,
     )
 

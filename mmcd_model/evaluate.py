@@ -22,7 +22,8 @@ from mmcd_model import checkpoint as ck
 from mmcd_model import data, distributed
 from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.metrics import OVERALL, format_size, metrics_by_scenario, package_size_bytes
-from mmcd_model.train import modalities_of, to_device
+from mmcd_model.train import modalities_of
+from mmcd_model.trainer import to_device
 
 METRICS_FILE = "metrics.json"
 

@@ -3,7 +3,7 @@
 `build_model(cfg)` is the one place a `ModelConfig` becomes modules; the constructors below take
 sizes and modules only. A batch is a dict (the loader's contract, agent 0 is the ego):
 
-    rgb          (B, V, 3, S, S) float, ImageNet-normalised     iff the model uses RGB
+    rgb          (B, V, 3, H, W) float, ImageNet-normalised     iff the model uses RGB
     rgb_mask     (B, V) bool, True where that agent's image exists
     lidar        (B, V, P, 4) float, x y z intensity in the agent's LiDAR frame   iff LiDAR
     lidar_mask   (B, V) bool
@@ -151,7 +151,7 @@ def build_model(cfg: ModelConfig) -> MMCDModel:
     """The one builder: ModelConfig → MMCDModel with the modules the case needs."""
     rgb = lidar = None
     if cfg.use_rgb:
-        encoder = RGBEncoder(cfg.image_size, cfg.rgb_feature_dim, cfg.self_attention, cfg.attention_heads)
+        encoder = RGBEncoder(cfg.image_shape, cfg.rgb_feature_dim, cfg.self_attention, cfg.attention_heads)
         if cfg.aggregator == "concat":
             slots = cfg.max_agents - 1 if cfg.collaborative else 0
             aggregator = ConcatAggregator(cfg.rgb_feature_dim, slots)

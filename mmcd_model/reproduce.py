@@ -3,7 +3,7 @@ Table II: PS, then ADR and IR per scenario) and `results.json`.
 
 Grids (paper §IV-A, §IV-B):
 - `main`: the Case C teacher (MMCD with RGB + LiDAR), the Case D KD student, the Case A baseline,
-  all collaborative;
+  all collaborative, and the non-collaborative C-solo (what collaboration adds);
 - `full`: cases A–D, collaborative and non-collaborative (`-solo`), plus the two RGB ablations on
   collaborative Case A (no self-attention; concatenation instead of cross-attention).
 
@@ -11,6 +11,11 @@ Finished runs are reused: training resumes from `last.pt` with the same settings
 epochs are all done trains nothing; different settings are an error, never an overwrite), and a
 `metrics.json` newer than its `best.pt` is kept. The table reports what was measured, in the
 grid's order; it asserts no ranking.
+
+`--seeds 0,1,2` trains and evaluates the grid once per seed (initial weights, data order,
+augmentation) into `OUT/seed-N/` and writes `OUT/results.md` with the mean ± std (population
+std over the seeds) of ADR and IR per scenario and overall, the paper's Table II value beside
+each. The runs share one decoded cache (`OUT/cache`).
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from mmcd_model.case_folder import open_split
 from mmcd_model.config import ModelConfig
 from mmcd_model.metrics import format_size
 from mmcd_model.presets import load_preset
+from mmcd_model.seeds import aggregate, seeds_table
 
 RESULTS_MD = "results.md"
 RESULTS_JSON = "results.json"
@@ -56,7 +62,7 @@ def _collaborative(solo: bool) -> tuple[RunSpec, ...]:
 
 GRIDS = {
     "main": (RunSpec("C", "C", "Case C (MMCD teacher)"), RunSpec("D", "D", "Case D (KD student)", teacher="C"),
-             RunSpec("A", "A", "Case A (RGB baseline)")),
+             RunSpec("A", "A", "Case A (RGB baseline)"), RunSpec("C-solo", "C-solo", "Case C solo (no collaboration)")),
     "full": (*_collaborative(True), *_collaborative(False),
              RunSpec("A-no_self_attention", "A", "Case A without self-attention", ablation="no_self_attention"),
              RunSpec("A-concat", "A", "Case A, concatenation aggregator", ablation="concat")),
@@ -72,10 +78,14 @@ class ReproduceConfig:
     epochs: int | None = None
     workers: int | None = None
     device: str = "auto"
+    seeds: tuple[int, ...] = (0,)
+    val_pin: str | None = None  # validation pin for every run (mmcd_model.validation)
 
     def __post_init__(self) -> None:
         if self.grid not in GRIDS:
             raise ValueError(f"grid must be one of {', '.join(GRIDS)}, not {self.grid!r}")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must be distinct and at least one, got {self.seeds}")
 
 
 def run(cfg: ReproduceConfig) -> dict:
@@ -87,10 +97,23 @@ def run(cfg: ReproduceConfig) -> dict:
         flags = " ".join(f"--case {m.removesuffix('-solo')}{' --solo' if m.endswith('-solo') else ''}" for m in missing)
         raise UserError(f"{cases}: no case folder {', '.join(missing)}; run `mmcd-data split {cfg.data} ...` "
                         f"for each ({flags})")
+    if len(cfg.seeds) == 1:
+        return run_seed(cfg, grid, cases, out, cfg.seeds[0])
+    per_seed = {seed: run_seed(cfg, grid, cases, out / f"seed-{seed}", seed, cache=out / "cache") for seed in cfg.seeds}
+    summary = {"preset": cfg.preset, "grid": cfg.grid, "data": cfg.data, "seeds": list(cfg.seeds),
+               "runs": aggregate(per_seed, grid)}
+    write_json(out / RESULTS_JSON, _json_safe(summary))
+    table = seeds_table(summary, grid)
+    write_text(out / RESULTS_MD, table)
+    print(table)
+    return summary
+
+
+def run_seed(cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int, cache: Path | None = None) -> dict:
     results = {}
     for spec in grid:
-        results[spec.name] = run_one(cfg, spec, cases, out)
-    summary = {"preset": cfg.preset, "grid": cfg.grid, "data": cfg.data, "runs": results,
+        results[spec.name] = run_one(cfg, spec, cases, out, seed, cache or out / "cache")
+    summary = {"preset": cfg.preset, "grid": cfg.grid, "data": cfg.data, "seed": seed, "runs": results,
                "paper_size_ps_bytes": paper_size_ps(cfg, grid, cases)}
     write_json(out / RESULTS_JSON, _json_safe(summary))
     table = results_table(summary, grid)
@@ -99,11 +122,13 @@ def run(cfg: ReproduceConfig) -> dict:
     return summary
 
 
-def run_one(cfg: ReproduceConfig, spec: RunSpec, cases: Path, out: Path) -> dict:
+def run_one(cfg: ReproduceConfig, spec: RunSpec, cases: Path, out: Path, seed: int, cache: Path) -> dict:
     folder = out / spec.name
     teacher = str(out / spec.teacher / "best.pt") if spec.teacher else None
+    extra = {"val_pin": cfg.val_pin} if cfg.val_pin else {}
     fit = train.fit_config(str(cases / spec.case), str(folder), cfg.preset, epochs=cfg.epochs, workers=cfg.workers,
-                           teacher=teacher, ablation=spec.ablation, resume=True, device=cfg.device)
+                           teacher=teacher, ablation=spec.ablation, resume=True, device=cfg.device, seed=seed,
+                           cache=str(cache), **extra)
     print(f"== {spec.label}: fit {cases / spec.case} → {folder}", flush=True)
     train.run(fit)
     metrics = folder / evaluate.METRICS_FILE

@@ -82,7 +82,7 @@ class ResNet18Trunk(nn.Module):
 
 
 def trunk_output_size(image_size: int) -> int:
-    """Side of the trunk's feature map for a square input: five stride-2 stages, each ⌈n/2⌉."""
+    """Side of the trunk's feature map for an input side: five stride-2 stages, each ⌈n/2⌉."""
     if image_size < TRUNK_STRIDE:
         raise ValueError(f"image size must be at least {TRUNK_STRIDE} px, got {image_size}")
     side = image_size

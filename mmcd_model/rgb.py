@@ -45,16 +45,16 @@ class SpatialSelfAttention(nn.Module):
 
 
 class RGBEncoder(nn.Module):
-    """(N, 3, S, S) ImageNet-normalised images → (N, feature_dim) per-vehicle features."""
+    """(N, 3, H, W) ImageNet-normalised images → (N, feature_dim) per-vehicle features."""
 
-    def __init__(self, image_size: int, feature_dim: int, self_attention: bool, heads: int) -> None:
+    def __init__(self, image_shape: tuple[int, int], feature_dim: int, self_attention: bool, heads: int) -> None:
         super().__init__()
-        side = trunk_output_size(image_size)
-        self.image_size = image_size
+        positions = trunk_output_size(image_shape[0]) * trunk_output_size(image_shape[1])
+        self.image_shape = tuple(image_shape)
         self.feature_dim = feature_dim
         self.trunk = ResNet18Trunk()
         # Ablation (paper Table "with / without self-attention"): None skips the block.
-        self.attention = SpatialSelfAttention(TRUNK_CHANNELS, side * side, heads) if self_attention else None
+        self.attention = SpatialSelfAttention(TRUNK_CHANNELS, positions, heads) if self_attention else None
         layers: list[nn.Module] = []
         in_channels = TRUNK_CHANNELS
         for out_channels in CONV_CHANNELS:
@@ -62,13 +62,13 @@ class RGBEncoder(nn.Module):
             in_channels = out_channels
         self.convs = nn.Sequential(*layers)
         # Flatten rather than pool: where a hazard is in the image matters for braking.
-        self.fc = nn.Linear(in_channels * side * side, feature_dim)
+        self.fc = nn.Linear(in_channels * positions, feature_dim)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        if images.shape[-2:] != (self.image_size, self.image_size):
+        if tuple(images.shape[-2:]) != self.image_shape:
             raise ValueError(
-                f"images are {tuple(images.shape[-2:])} but the encoder was built for "
-                f"{self.image_size}×{self.image_size}"
+                f"images are {tuple(images.shape[-2:])} (H, W) but the encoder was built for "
+                f"{self.image_shape[0]}×{self.image_shape[1]}"
             )
         fmap = self.trunk(images)  # (N, 512, H', W')
         if self.attention is not None:

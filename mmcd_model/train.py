@@ -2,41 +2,53 @@
 
 Paper §III-C and §IV-A: Adam, lr 1e-3, batch 32, 200 epochs (preset `paper`). The case folder
 decides the modalities (`ModelConfig.for_case` on the case's test modalities: what the model has
-when deployed); Case D trains the RGB student from a frozen teacher that sees the same samples
-with both modalities. One process or `torchrun --nproc_per_node N -m mmcd_model.train ...`.
+when deployed); Case D trains the RGB student from a frozen teacher whose logits for the train
+samples are computed once (mmcd_model.trainer). One process or
+`torchrun --nproc_per_node N -m mmcd_model.train ...`.
 
-Outputs in `--out`: `last.pt` (every epoch), `best.pt`, `config.json`, `log.csv`, `loss.png`,
-`adr.png`, `ir.png`. The paper has no validation split and selecting on the test split would leak,
-so `best.pt` is the epoch with the lowest mean training loss (the objective itself), and the
-train-set ADR / IR of each epoch are logged beside it.
+The train split is decoded once into a cache (mmcd_model.cache; `--cache`, default
+`OUT/cache`); `val_trials` train trials per scenario are held out of training
+(mmcd_model.validation) and scored in eval mode after every epoch.
 
-`--resume` continues from `last.pt` exactly: the data order is a function of (seed, epoch), and
-the optimiser and RNG states are restored, so an interrupted run ends with the same weights as an
-uninterrupted one (a run stopped mid-epoch repeats that epoch from its start).
+Outputs in `--out`: `last.pt` (every epoch), `best.pt` (the epoch with the best validation
+score, or the lowest training loss when val_trials = 0), `validation.json`, `config.json`,
+`log.csv`, `loss.png`, `adr.png`, `ir.png`. The test split is read by `mmcd-model eval` only.
+
+`--resume` continues from `last.pt` exactly: the data order and the augmentation are functions of
+(seed, epoch, step), the learning rate of the step, and the optimiser and RNG states are
+restored, so an interrupted run ends with the same weights as an uninterrupted one (a run stopped
+mid-epoch repeats that epoch from its start).
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
-from tqdm import tqdm
 
 from mmcd_data.errors import UserError
 from mmcd_data import schema
 from mmcd_data.atomic import write_json
+from mmcd_model import cache as decoded_cache
 from mmcd_model import checkpoint as ck
-from mmcd_model import data, distributed, runlog, slots
-from mmcd_model.case_folder import case_root, check_collaboration, check_modalities, open_split
+from mmcd_model import augment, data, distributed, runlog, slots, validation
+from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.config import ModelConfig
 from mmcd_model.presets import load_preset
+from mmcd_model.trainer import Trainer, teacher_logits, validation_row
 
 ABLATIONS = {"no_self_attention": {"self_attention": False}, "concat": {"aggregator": "concat"}}
 # Settings that change the run's result: a resumed run must have the same ones.
-RESUME_KEYS = ("data", "teacher", "ablation", "rgb_weights", "seed", "batch_size", "lr", "workers",
-               "shuffle_buffer", "frame_stride", "kd_temperature", "kd_alpha", "brake_weight", "model")
+RESUME_KEYS = ("data", "teacher", "ablation", "rgb_weights", "seed", "batch_size", "lr", "lr_schedule",
+               "warmup", "grad_clip", "chunks", "frame_stride", "kd_temperature", "kd_alpha", "brake_weight",
+               "val_trials", "val_seed", "val_pin", "augment", "model")
+# [train] keys a preset may set (FitConfig fields of the same name; the KD ones come from [kd]).
+TRAIN_KEYS = ("epochs", "batch_size", "lr", "lr_schedule", "warmup", "grad_clip", "workers", "chunks",
+              "frame_stride", "brake_weight", "val_trials", "val_seed", "val_pin", "augment")
+SCHEDULES = ("constant", "cosine")
+VALIDATION_FILE = "validation.json"
 
 
 @dataclass(frozen=True)
@@ -53,9 +65,17 @@ class FitConfig:
     epochs: int = 200
     batch_size: int = 32
     lr: float = 1e-3
-    workers: int = 0
-    shuffle_buffer: int = 64
+    lr_schedule: str = "constant"  # or "cosine": warm-up then half-cosine (mmcd_model.slots.learning_rate)
+    warmup: float = 0.0  # fraction of all steps spent warming up (cosine)
+    grad_clip: float = 0.0  # clip the gradient's global norm to this; 0 = off
+    workers: int = 0  # eval loader workers (training reads the memory-mapped cache in-process)
+    chunks: int = 1  # forward / backward chunks per rank and step (gradient accumulation)
     frame_stride: int = 1
+    val_trials: int = 0  # train trials per scenario held out for validation; 0 = none
+    val_seed: int = 0
+    val_pin: str | None = None  # a validation pin file to reuse (mmcd_model.validation)
+    augment: dict = field(default_factory=dict)  # mmcd_model.augment.Augment fields; {} = none
+    cache: str | None = None  # decoded-cache folder; default OUT/cache
     kd_temperature: float = 3.0
     kd_alpha: float = 0.5
     # Weight of brake frames in the BCE term: a number, or "balanced" = drive frames / brake
@@ -66,8 +86,16 @@ class FitConfig:
     def __post_init__(self) -> None:
         if self.ablation is not None and self.ablation not in ABLATIONS:
             raise ValueError(f"ablation must be one of {', '.join(ABLATIONS)}, not {self.ablation!r}")
-        if self.epochs < 1 or self.batch_size < 1 or self.frame_stride < 1 or self.workers < 0:
-            raise ValueError("epochs, batch size and frame stride must be ≥ 1 and workers ≥ 0")
+        if min(self.epochs, self.batch_size, self.frame_stride, self.chunks) < 1 or min(self.workers, self.val_trials) < 0:
+            raise ValueError("epochs, batch size, frame stride and chunks must be ≥ 1, workers and val_trials ≥ 0")
+        if self.lr_schedule not in SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {', '.join(SCHEDULES)}, not {self.lr_schedule!r}")
+        if not 0.0 <= self.warmup < 1.0 or self.grad_clip < 0:
+            raise ValueError("warmup must be in [0, 1) and grad_clip ≥ 0")
+        try:
+            augment.Augment(**self.augment)
+        except TypeError as e:
+            raise ValueError(f"bad augment table ({e})") from None
         if self.brake_weight != "balanced" and not (isinstance(self.brake_weight, (int, float)) and self.brake_weight > 0):
             raise ValueError(f"brake_weight must be a positive number or 'balanced', not {self.brake_weight!r}")
 
@@ -77,8 +105,9 @@ def fit_config(data: str, out: str, preset: str = "cpu", epochs: int | None = No
     """A FitConfig from a preset plus the command line (which wins where it is given)."""
     p = load_preset(preset)
     t, kd = p["train"], p["kd"]
-    keys = ("epochs", "batch_size", "lr", "workers", "shuffle_buffer", "frame_stride", "brake_weight")
-    settings = {k: t[k] for k in keys if k in t}
+    if unknown := sorted(set(t) - set(TRAIN_KEYS)):
+        raise UserError(f"preset {preset}: unknown [train] keys {', '.join(unknown)} (known: {', '.join(TRAIN_KEYS)})")
+    settings = {k: t[k] for k in TRAIN_KEYS if k in t}
     if "temperature" in kd:
         settings["kd_temperature"] = kd["temperature"]
     if "alpha" in kd:
@@ -93,8 +122,9 @@ def fit_config(data: str, out: str, preset: str = "cpu", epochs: int | None = No
 
 def model_config(cfg: FitConfig, case: schema.Case) -> ModelConfig:
     sizes = dict(cfg.model)
-    if "keypoints" in sizes:
-        sizes["keypoints"] = tuple(sizes["keypoints"])
+    for name in ("keypoints", "lidar_roi"):
+        if name in sizes:
+            sizes[name] = tuple(sizes[name])
     sizes.update(ABLATIONS.get(cfg.ablation, {}))
     try:
         return ModelConfig.for_case(case, "test", **sizes)
@@ -104,97 +134,20 @@ def model_config(cfg: FitConfig, case: schema.Case) -> ModelConfig:
 
 # --- the teacher -------------------------------------------------------------------------------
 def load_teacher(path: Path, student: ModelConfig, device: torch.device) -> tuple[torch.nn.Module, ModelConfig]:
+    """The frozen teacher. Its input sizes may differ from the student's: its logits are computed
+    once on its own decoded cache of the same train samples (mmcd_model.trainer.teacher_logits)."""
     model, ckpt = ck.load_checkpoint(path)
     tcfg = ck.model_config_of(ckpt, path)
     if not tcfg.use_lidar:
         raise UserError(f"{path}: a teacher must use LiDAR (train it on case C); this one uses RGB only")
-    # The loader builds one batch for both, so the teacher must take the student's sample sizes.
-    for name in ("collaborative", "max_agents", "image_size", "lidar_points"):
+    for name in ("collaborative", "max_agents"):
         if getattr(tcfg, name) != getattr(student, name):
-            raise UserError(f"{path}: teacher {name} = {getattr(tcfg, name)} but the student's preset has "
-                            f"{getattr(student, name)}; train both with the same preset")
+            raise UserError(f"{path}: teacher {name} = {getattr(tcfg, name)} but the student has "
+                            f"{getattr(student, name)}; a student learns from a teacher of its own setting")
     model.to(device).eval()
     for p in model.parameters():
         p.requires_grad_(False)
     return model, tcfg
-
-
-def model_view(batch: dict, mcfg: ModelConfig) -> dict:
-    """The batch as a model sees it: a student never receives the LiDAR its teacher gets."""
-    drop = set()
-    if not mcfg.use_lidar:
-        drop |= {"lidar", "lidar_mask"}
-    if not mcfg.use_rgb:
-        drop |= {"rgb", "rgb_mask"}
-    return {k: v for k, v in batch.items() if k not in drop}
-
-
-def to_device(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-
-
-# --- one epoch ---------------------------------------------------------------------------------
-@dataclass
-class Trainer:
-    cfg: FitConfig
-    mcfg: ModelConfig
-    model: torch.nn.Module  # DDP-wrapped when distributed
-    optimizer: torch.optim.Optimizer
-    plan: slots.TrainPlan
-    ranks: distributed.Ranks
-    teacher: torch.nn.Module | None = None
-    teacher_cfg: ModelConfig | None = None
-    step: int = 0
-    brake_weight: float = 1.0  # resolved from FitConfig.brake_weight
-
-    def loss(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        from mmcd_model.kd import bce_loss, kd_loss
-
-        logits = self.model(model_view(batch, self.mcfg))
-        if self.teacher is None:
-            return bce_loss(logits, batch["brake"], self.brake_weight), logits
-        with torch.no_grad():
-            teacher_logits = self.teacher(model_view(batch, self.teacher_cfg))
-        loss = kd_loss(logits, teacher_logits, batch["brake"], self.cfg.kd_temperature, self.cfg.kd_alpha,
-                       self.brake_weight)
-        return loss, logits
-
-    def epoch(self, epoch: int) -> dict:
-        self.model.train()
-        # sums over this rank: loss × n, n, brake frames, detected brake frames, correct frames
-        stats = torch.zeros(5, dtype=torch.float64)
-        started = time.perf_counter()
-        steps = slots.train_steps(self.plan, epoch, self.ranks.rank, self.cfg.workers)
-        bar = tqdm(steps, total=self.plan.steps, desc=f"epoch {epoch + 1}/{self.cfg.epochs}", unit="step",
-                   disable=not self.ranks.main, leave=False)
-        for chunks in bar:
-            self.optimizer.zero_grad(set_to_none=True)
-            for i, chunk in enumerate(chunks):
-                batch = to_device(chunk, self.ranks.device)
-                # A global batch is one chunk per slot; the mean over slots is the batch mean.
-                with distributed.no_sync(self.model, last=i == len(chunks) - 1):
-                    loss, logits = self.loss(batch)
-                    (loss / len(chunks)).backward()
-                stats += chunk_stats(loss.detach(), logits.detach(), batch["brake"])
-            self.optimizer.step()
-            self.step += 1
-            bar.set_postfix(loss=f"{float(stats[0] / max(stats[1], 1)):.4f}")
-        total = distributed.all_sum(stats, self.ranks)
-        seconds = time.perf_counter() - started
-        n, n_brake = float(total[1]), float(total[2])
-        return {
-            "epoch": epoch + 1, "step": self.step, "loss": float(total[0]) / n,
-            "adr": float(total[3]) / n_brake if n_brake else float("nan"), "ir": float(total[4]) / n,
-            "samples": int(n), "seconds": seconds, "samples_per_s": n / seconds,
-        }
-
-
-def chunk_stats(loss: torch.Tensor, logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    predicted = logits.float().cpu() >= 0  # σ(z) ≥ 0.5, as mmcd_model.metrics
-    brake = targets.cpu() > 0.5
-    n = len(targets)
-    return torch.tensor([float(loss) * n, n, int(brake.sum()), int((predicted & brake).sum()),
-                         int((predicted == brake).sum())], dtype=torch.float64)
 
 
 # --- the run -----------------------------------------------------------------------------------
@@ -222,8 +175,14 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     needed = modalities_of(mcfg) | (modalities_of(tcfg) if tcfg else frozenset())
     check_modalities(split, needed, exact=True)
     check_collaboration(split, mcfg.collaborative)
-    spec = data.spec_for(mcfg, cfg.frame_stride, needed)
-    plan = slots.make_plan(split.shards, spec, cfg.batch_size, ranks.world_size, cfg.workers, cfg.seed, cfg.shuffle_buffer)
+    cache_root = Path(cfg.cache) if cfg.cache else out / "cache"
+    cached = decoded_cache.open_or_build(split, data.spec_for(mcfg, cfg.frame_stride), cache_root)
+    held_out = _validation(cfg, cached, out, ranks)
+    val_rows = np.array([i for i, t in enumerate(cached.trials) if t in held_out], dtype=np.int64)
+    val_rows = val_rows[cached.frames[val_rows] % cfg.frame_stride == 0]  # the same frames every epoch
+    train_rows = np.array([i for i, t in enumerate(cached.trials) if t not in held_out], dtype=np.int64)
+    plan = slots.make_plan(train_rows, cached.frames[train_rows], cfg.frame_stride, cfg.batch_size,
+                           ranks.world_size, cfg.chunks, cfg.seed)
 
     from mmcd_model.model import build_model
 
@@ -238,19 +197,41 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     model.to(ranks.device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     history, start_epoch, step = _resume_or_start(cfg, out, model, optimizer, mcfg)
-    weight = resolve_brake_weight(cfg.brake_weight, Path(cfg.data))
-    trainer = Trainer(cfg, mcfg, distributed.wrap(model, ranks), optimizer, plan, ranks, teacher, tcfg, step, weight)
+    weight = resolve_brake_weight(cfg.brake_weight, cached.brake[train_rows], Path(cfg.data))
+    soft = None
+    if teacher is not None:
+        teacher_cache = decoded_cache.open_or_build(split, data.spec_for(tcfg), cache_root)
+        if teacher_cache.keys != cached.keys:
+            raise UserError(f"{split.folder}: the teacher's and the student's caches list different samples")
+        soft = teacher_logits(teacher, tcfg, Path(cfg.teacher), teacher_cache, ranks.device)
+    trainer = Trainer(cfg, mcfg, distributed.wrap(model, ranks), optimizer, plan, cached, ranks,
+                      augment.Augment(**cfg.augment), soft, step, weight)
     if ranks.main:
         write_json(out / schema.RESOLVED_CONFIG, resolved(cfg, mcfg, case, plan) | {"brake_weight": weight})
     for epoch in range(start_epoch, cfg.epochs):
         row = trainer.epoch(epoch)
-        history.append(row)
         if ranks.main:
+            row |= validation_row(model, cached, val_rows, mcfg, ranks.device, weight)
+            history.append(row)
             _save_epoch(cfg, out, model, optimizer, mcfg, case, plan, history, trainer.step)
+            val = f"  val ADR {row['val_adr']:.3f} IR {row['val_ir']:.3f}" if "val_score" in row else ""
             print(f"epoch {row['epoch']}/{cfg.epochs}  loss {row['loss']:.4f}  ADR {row['adr']:.3f}  "
-                  f"IR {row['ir']:.3f}  {row['samples_per_s']:.1f} samples/s", flush=True)
+                  f"IR {row['ir']:.3f}{val}  lr {row['lr']:.2e}  {row['samples_per_s']:.1f} samples/s", flush=True)
+        else:
+            history.append(row)
         distributed.barrier(ranks)
     return {"history": history, "out": str(out)}
+
+
+def _validation(cfg: FitConfig, cached, out: Path, ranks: distributed.Ranks) -> frozenset[str]:
+    """The held-out validation trials (none when val_trials = 0); the pin goes to OUT/validation.json."""
+    if cfg.val_trials == 0:
+        return frozenset()
+    flags = validation.trial_flags(cached.trials, cached.scenarios, cached.brake)
+    pin = validation.resolve(flags, cfg.val_trials, cfg.val_seed, cfg.val_pin)
+    if ranks.main:
+        write_json(out / VALIDATION_FILE, pin)
+    return validation.held_out(pin)
 
 
 def parse_brake_weight(text: str) -> float | str:
@@ -263,22 +244,15 @@ def parse_brake_weight(text: str) -> float | str:
         raise UserError(f"--brake-weight must be a number or 'balanced', not {text!r}") from None
 
 
-def resolve_brake_weight(setting: float | str, data: Path) -> float:
-    """A number as given; "balanced" = drive frames / brake frames among the train split's rows of
-    the case manifest (the split the model learns from: the test split is never looked at)."""
+def resolve_brake_weight(setting: float | str, labels: np.ndarray, data: Path) -> float:
+    """A number as given; "balanced" = drive frames / brake frames among the samples the model
+    learns from (`labels`: the train split without its validation trials; never the test split)."""
     if setting != "balanced":
         return float(setting)
-    from mmcd_data.manifest import read_manifest
-
-    root, _ = case_root(data)
-    path = root / schema.MANIFEST
-    if not path.is_file():
-        raise UserError(f"{path}: brake_weight = 'balanced' needs the case manifest (run `mmcd-data split`)")
-    train = [r for r in read_manifest(path) if str(r["shard"]).startswith("train/")]
-    brake = sum(int(r["brake"]) for r in train)
-    if not train or brake == 0:
-        raise UserError(f"{path}: brake_weight = 'balanced' needs brake frames in the train split; it has none")
-    return (len(train) - brake) / brake
+    brake = int((np.asarray(labels) > 0.5).sum())
+    if len(labels) == 0 or brake == 0:
+        raise UserError(f"{data}: brake_weight = 'balanced' needs brake frames among the training samples; there are none")
+    return (len(labels) - brake) / brake
 
 
 def modalities_of(mcfg: ModelConfig) -> frozenset[str]:
@@ -301,7 +275,9 @@ def _resume_or_start(cfg: FitConfig, out: Path, model, optimizer, mcfg: ModelCon
     ckpt = ck.read_checkpoint(last)
     saved = ckpt["config"].get("fit", {})
     now = asdict(cfg)
-    differ = [k for k in RESUME_KEYS if saved.get(k) != now.get(k)]
+    # A scheduled rate depends on the total step count: such a run cannot be extended by epochs.
+    keys = RESUME_KEYS + (("epochs",) if cfg.lr_schedule != "constant" else ())
+    differ = [k for k in keys if saved.get(k) != now.get(k)]
     if differ:
         raise UserError(f"{last}: was trained with different {', '.join(differ)}; resume with the same settings")
     if ck.model_config_of(ckpt, last) != mcfg:
@@ -312,14 +288,21 @@ def _resume_or_start(cfg: FitConfig, out: Path, model, optimizer, mcfg: ModelCon
     return list(ckpt["metrics"]["history"]), int(ckpt["epoch"]), int(ckpt["step"])
 
 
+def best_epoch(history: list[dict]) -> tuple[int, str]:
+    """(epoch, how chosen): the highest validation score (the earliest on a tie), else, without
+    validation trials, the lowest mean training loss."""
+    if all("val_score" in r for r in history):
+        return max(history, key=lambda r: (r["val_score"], -r["epoch"]))["epoch"], "highest validation score (ADR + IR) / 2, eval mode"
+    return min(history, key=lambda r: (r["loss"], r["epoch"]))["epoch"], "lowest mean training loss"
+
+
 def _save_epoch(cfg, out: Path, model, optimizer, mcfg, case, plan, history: list[dict], step: int) -> None:
-    best_loss = min(r["loss"] for r in history)
-    is_best = history[-1]["loss"] == best_loss
-    best_epoch = next(r["epoch"] for r in history if r["loss"] == best_loss)
+    best, selection = best_epoch(history)
+    is_best = history[-1]["epoch"] == best
     ckpt = {
         "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
         "epoch": history[-1]["epoch"], "config": resolved(cfg, mcfg, case, plan), "model_config": mcfg.to_dict(),
-        "metrics": {"history": history, "best_epoch": best_epoch, "selection": "lowest mean training loss"},
+        "metrics": {"history": history, "best_epoch": best, "selection": selection},
         "rng": ck.rng_state(),
     }
     ck.save_checkpoint(out / "last.pt", ckpt)

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The main job on the built-in data, from a fresh machine: set up, generate the default set
 # (3 ground scenarios × 24 trials), look at one trial, ingest, split into the paper's cases,
-# verify, train the Case C teacher, the Case D KD student and the Case A baseline, evaluate each
-# on its test split and print the table. Outputs: data/ (trials, dataset) and runs/.
+# verify, train the Case C teacher, the Case D KD student, the Case A baseline and the
+# non-collaborative C-solo, evaluate each on its test split and print the table. Outputs: data/ (trials, dataset) and runs/.
 # Rerunning reuses finished steps (generation and training are skipped when their outputs exist).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -28,14 +28,18 @@ mmcd-data show "$RAW/overtaking-0000.mcap" --out "$RUNS/contact_sheet_overtaking
 step "ingest → $DATASET"
 mmcd-data ingest "$RAW" --out "$DATASET" --workers "$WORKERS"
 
-step "split: Cases A, C, D (collaborative), 12 train / 12 test trials per scenario"
+step "split: Cases A, C, D (collaborative) and C-solo, 12 train / 12 test trials per scenario"
 # The built-in set of seed 0 has its split pinned in the repository: a changed generator that
 # changes which trials brake makes this step fail loudly instead of re-splitting silently.
 PIN=()
 [[ $SEED == 0 ]] && PIN=(--pin manifests/splits/builtin-seed0.json)
 mmcd-data split "$DATASET" --case A --case C --case D "${PIN[@]}"
+mmcd-data split "$DATASET" --case C --solo "${PIN[@]}"
 mmcd-data verify "$DATASET"
 mmcd-data info "$DATASET"
 
-step "train and evaluate: teacher (C), KD student (D), baseline (A); cpu preset"
-mmcd-model reproduce --data "$DATASET" --out "$RUNS" --preset cpu --grid main
+step "train and evaluate: teacher (C), KD student (D), baseline (A), C-solo; cpu preset"
+# The validation trials (2 of the 12 train trials per scenario) of seed 0 are pinned too.
+VAL=()
+[[ $SEED == 0 && -f manifests/splits/builtin-seed0-val.json ]] && VAL=(--val-pin manifests/splits/builtin-seed0-val.json)
+mmcd-model reproduce --data "$DATASET" --out "$RUNS" --preset cpu --grid main "${VAL[@]}"

@@ -32,7 +32,7 @@ TINY_MODEL = {  # sizes small enough for CPU tests in seconds
 
 def tiny_preset(path: Path, epochs: int = 2, batch_size: int = 4, workers: int = 0, **train) -> Path:
     lines = ["[train]", f"epochs = {epochs}", f"batch_size = {batch_size}", "lr = 1e-3", f"workers = {workers}",
-             "shuffle_buffer = 8", "frame_stride = 1"]
+             "frame_stride = 1"]
     lines += [f"{k} = {json.dumps(v)}" for k, v in train.items()]
     lines += ["", "[kd]", "temperature = 3.0", "alpha = 0.5", "", "[model]"]
     lines += [f"{k} = {json.dumps(v)}" for k, v in TINY_MODEL.items()]
@@ -77,7 +77,9 @@ def lidar_mount(z: float = 1.8) -> list[list[float]]:
 
 
 def sample(trial: str, scenario: str, frame: int, agents: tuple[str, ...], case: schema.Case, split: str,
-           corrupt_lidar: bool = False) -> dict[str, bytes]:
+           corrupt_lidar: bool = False, visible_to: tuple[str, ...] | None = None) -> dict[str, bytes]:
+    """One sample; the label shows in the data of the agents in `visible_to` (default: all), the
+    others always look like a drive frame."""
     brake = int(frame % 3 == 0)
     key = schema.sample_key(trial, frame)
     mods = case.modalities(split)
@@ -86,10 +88,11 @@ def sample(trial: str, scenario: str, frame: int, agents: tuple[str, ...], case:
     meta_agents = {}
     for k, agent in enumerate(kept):
         seed = zlib.crc32(f"{trial}/{frame}/{agent}".encode())
+        shown = brake if visible_to is None or agent in visible_to else 0
         if schema.MODALITY_RGB in mods:
-            out[schema.member(schema.MEMBER_RGB, agent)] = jpeg(brake, seed)
+            out[schema.member(schema.MEMBER_RGB, agent)] = jpeg(shown, seed)
         if schema.MODALITY_LIDAR in mods:
-            data = npy(points(brake, seed))
+            data = npy(points(shown, seed))
             out[schema.member(schema.MEMBER_LIDAR, agent)] = b"\x00garbage" if corrupt_lidar else data
         meta_agents[agent] = {"pose": pose(10.0 * k + 0.5 * frame, 2.0 * k, 0.1 * k), "lidar_mount": lidar_mount(),
                               "speed": 5.0, "distance_m": 10.0 * k}
@@ -112,9 +115,11 @@ def write_tar(path: Path, members: dict[str, bytes]) -> None:
 
 def write_case(root: Path, name: str = "C", scenarios: tuple[str, ...] = ("overtaking", "left_turn"),
                trials: int = 2, frames: int = 6, agents: tuple[str, ...] = ("ego", "cav1", "cav2"),
-               per_shard: int = 3, corrupt_lidar: bool = False, config: bool = True) -> Path:
-    """cases/<name>/{train,test}/*.tar (+ config.json naming the case); returns the case folder."""
-    case = schema.case(name)
+               per_shard: int = 3, corrupt_lidar: bool = False, config: bool = True,
+               visible_to: tuple[str, ...] | None = None) -> Path:
+    """cases/<name>/{train,test}/*.tar (+ config.json naming the case); returns the case folder.
+    `name` may end in -solo (ego members only)."""
+    case = schema.case(name.removesuffix("-solo"), solo=name.endswith("-solo"))
     folder = root / "cases" / case.folder
     for split in schema.SPLITS:
         members: list[dict[str, bytes]] = []
@@ -122,7 +127,8 @@ def write_case(root: Path, name: str = "C", scenarios: tuple[str, ...] = ("overt
             for t in range(trials):
                 index = t if split == "train" else t + trials
                 trial = schema.trial_id(scenario, index)
-                members += [sample(trial, scenario, f, agents, case, split, corrupt_lidar) for f in range(frames)]
+                members += [sample(trial, scenario, f, agents, case, split, corrupt_lidar, visible_to)
+                            for f in range(frames)]
         for i in range(0, len(members), per_shard):
             shard = {k: v for m in members[i : i + per_shard] for k, v in m.items()}
             write_tar(folder / split / f"part-{i // per_shard:05d}.tar", shard)

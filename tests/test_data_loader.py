@@ -21,7 +21,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def spec(use_rgb=True, use_lidar=True, collaborative=True, **kw) -> data.SampleSpec:
-    return data.SampleSpec(use_rgb, use_lidar, collaborative, kw.pop("max_agents", 5), kw.pop("image_size", 16),
+    return data.SampleSpec(use_rgb, use_lidar, collaborative, kw.pop("max_agents", 5), kw.pop("image_shape", (16, 16)),
                            kw.pop("lidar_points", 32), **kw)
 
 
@@ -95,32 +95,29 @@ def test_frame_stride_filters_by_name():
     assert not s.keeps_member("left_turn-0001_000003.unknown.txt")
 
 
-def _keys(steps):
-    return [sorted(k for chunk in step for k in chunk["key"]) for step in steps]
+def _plan(n=24, stride=1, batch=4, world=1, chunks=1, seed=3):
+    frames = np.arange(n) % 6
+    return slots.make_plan(np.arange(n), frames, stride, batch, world, chunks, seed)
 
 
-def test_two_slots_in_one_rank_equal_two_ranks_of_one_slot(tmp_path):
-    folder = fx.write_case(tmp_path, "A", per_shard=2)
-    shards = open_split(folder / "train").shards
-    s = spec(use_lidar=False)
-    one = slots.make_plan(shards, s, batch_size=4, world_size=1, workers=2, seed=3, shuffle_buffer=4)
-    two = slots.make_plan(shards, s, batch_size=4, world_size=2, workers=1, seed=3, shuffle_buffer=4)
-    assert one.steps == two.steps == 6 and one.chunk == two.chunk == 2
-    single = _keys(slots.train_steps(one, epoch=1, rank=0, workers=2))
-    r0, r1 = (list(slots.train_steps(two, epoch=1, rank=r, workers=1)) for r in (0, 1))
-    union = [sorted(a[0]["key"] + b[0]["key"]) for a, b in zip(r0, r1)]
-    assert single == union
-    assert _keys(slots.train_steps(one, epoch=1, rank=0, workers=2)) == single  # deterministic
-    assert _keys(slots.train_steps(one, epoch=2, rank=0, workers=2)) != single  # reshuffled per epoch
-    every = {k for step in single for k in step}
-    assert len(every) >= 0.75 * one.n_samples  # about one pass per epoch
+def test_two_chunks_in_one_rank_equal_two_ranks_of_one_chunk():
+    one, two = _plan(chunks=2), _plan(world=2)
+    assert one.steps == two.steps == 6 and one.chunk == two.chunk == 2 and one.slots == two.slots == 2
+    for batch_one, batch_two in zip(one.batches(1), two.batches(1)):
+        single = [rows.tolist() for _, rows in one.rank_chunks(batch_one, 0, 2)]
+        ranks = [rows.tolist() for r in (0, 1) for _, rows in two.rank_chunks(batch_two, r, 1)]
+        assert single == ranks
+    assert np.array_equal(one.batches(1), _plan(chunks=2).batches(1))  # deterministic
+    assert not np.array_equal(one.batches(1), one.batches(2))  # reshuffled per epoch
+    assert sorted(one.batches(1).ravel().tolist()) == list(range(24))  # one pass per epoch
+    g1, g2 = one.generator(1, 2, 0), one.generator(1, 2, 0)
+    assert torch.equal(torch.rand(3, generator=g1), torch.rand(3, generator=g2))
+    assert not torch.equal(torch.rand(3, generator=one.generator(1, 2, 1)), torch.rand(3, generator=one.generator(1, 2, 0)))
 
 
-def test_too_few_shards_for_ranks_and_workers(tmp_path):
-    folder = fx.write_case(tmp_path, "A", per_shard=100)  # one shard per split
-    shards = open_split(folder / "train").shards
-    with pytest.raises(UserError, match=r"1 shards cannot feed 2 ranks × 2 loader workers = 4 slots"):
-        slots.make_plan(shards, spec(), 4, world_size=2, workers=2, seed=0, shuffle_buffer=0)
+def test_batch_must_split_into_slots():
+    with pytest.raises(UserError, match=r"batch size 6 must be a multiple of ranks × chunks = 4"):
+        _plan(batch=6, world=2, chunks=2)
 
 
 def test_case_checks(tmp_path):
@@ -158,11 +155,16 @@ def test_case_folder_errors(tmp_path):
         open_split(d / "train")
 
 
-def test_frame_stride_rotates_per_epoch_so_every_frame_is_used(tmp_path):
-    folder = fx.write_case(tmp_path, "A", per_shard=4)
-    plan = slots.make_plan(open_split(folder / "train").shards, spec(use_lidar=False, frame_stride=2), batch_size=2,
-                          world_size=1, workers=0, seed=0, shuffle_buffer=0)
+def test_frame_stride_rotates_per_epoch_so_every_frame_is_used():
+    plan = _plan(stride=2, batch=2)
     assert plan.n_samples == 12 and plan.steps == 6
-    epochs = [{k for step in slots.train_steps(plan, e, 0, 0) for c in step for k in c["key"]} for e in (0, 1)]
-    assert {data.frame_of(k) % 2 for k in epochs[0]} == {0} and {data.frame_of(k) % 2 for k in epochs[1]} == {1}
+    epochs = [set(plan.batches(e).ravel().tolist()) for e in (0, 1)]
+    assert {i % 6 % 2 for i in epochs[0]} == {0} and {i % 6 % 2 for i in epochs[1]} == {1}
     assert len(epochs[0] | epochs[1]) == 24  # two epochs of stride 2 see all 24 frames once
+
+
+def test_learning_rate_warms_up_then_decays_to_zero():
+    lr = [slots.learning_rate(1e-3, "cosine", 0.1, s, 100) for s in range(100)]
+    assert lr[0] == pytest.approx(1e-4) and lr[9] == pytest.approx(1e-3)
+    assert all(a >= b for a, b in zip(lr[9:], lr[10:])) and lr[-1] < 1e-6
+    assert slots.learning_rate(1e-3, "constant", 0.1, 5, 100) == 1e-3

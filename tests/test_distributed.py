@@ -1,8 +1,8 @@
 """Two gloo processes (torchrun) train the same weights as one process, within float tolerance.
 
-Why they can match: the data order depends only on (seed, epoch, slots) and a global batch is one
-chunk per slot (mmcd_model/data.py). One process with 2 loader workers has 2 slots, and runs the
-forward/backward per chunk and averages the gradients; two ranks with 1 worker each have the same
+Why they can match: the data order depends only on (seed, epoch) and a global batch is one
+chunk per slot (mmcd_model/slots.py). One process with 2 chunks has 2 slots, and runs the
+forward/backward per chunk and averages the gradients; two ranks with 1 chunk each have the same
 2 slots, and DistributedDataParallel averages their gradients. BatchNorm normalises each chunk
 alone in both. What differs is the order of float additions (all-reduce vs accumulation), which
 Adam can amplify where a gradient is near zero; the tolerance is 1e-5 on every parameter after 12
@@ -31,11 +31,11 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def test_two_process_gloo_run_matches_one_process(tmp_path):
     case = fx.write_case(tmp_path, "A", per_shard=2)
     preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=2)
-    train.run(train.fit_config(str(case), str(tmp_path / "one"), str(preset), workers=2))
+    train.run(train.fit_config(str(case), str(tmp_path / "one"), str(preset), chunks=2))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.getcwd()}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            "-m", "mmcd_model.train", "--data", str(case), "--out", str(tmp_path / "two"),
-           "--preset", str(preset), "--workers", "1", "--device", "cpu"]
+           "--preset", str(preset), "--device", "cpu"]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     one = torch.load(tmp_path / "one" / "last.pt", weights_only=True)

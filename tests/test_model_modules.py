@@ -21,16 +21,16 @@ def _seed():
     torch.manual_seed(0)
 
 
-@pytest.mark.parametrize("size,attention", [(32, True), (64, True), (96, False)])
-def test_rgb_encoder_shapes(size, attention):
-    enc = RGBEncoder(size, 256, self_attention=attention, heads=4).eval()
+@pytest.mark.parametrize("shape,attention", [((32, 32), True), ((64, 64), True), ((96, 96), False), ((96, 128), True)])
+def test_rgb_encoder_shapes(shape, attention):
+    enc = RGBEncoder(shape, 256, self_attention=attention, heads=4).eval()
     assert (enc.attention is not None) == attention
     with torch.no_grad():
-        assert enc(torch.randn(3, 3, size, size)).shape == (3, 256)
+        assert enc(torch.randn(3, 3, *shape)).shape == (3, 256)
 
 
 def test_rgb_encoder_refuses_other_image_size():
-    enc = RGBEncoder(64, 256, self_attention=True, heads=4)
+    enc = RGBEncoder((64, 64), 256, self_attention=True, heads=4)
     with pytest.raises(ValueError, match="64×64"):
         enc(torch.randn(1, 3, 96, 96))
 

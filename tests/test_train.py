@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 
+import numpy as np
 import pytest
 import torch
 
@@ -77,6 +78,33 @@ def test_resume_continues_exactly(world):
         train.run(train.fit_config(str(world[1]["A"]), str(root / "stopped"), str(world[2]), resume=True, lr=0.1))
 
 
+def test_resume_is_exact_with_schedule_augmentation_and_validation(world, monkeypatch):
+    """The cpu recipe's parts (cosine rate, augmentation, validation trials) keep --resume exact."""
+    root = world[0]
+    recipe = dict(lr_schedule="cosine", warmup=0.2, grad_clip=1.0, val_trials=1,
+                  augment={"color": 0.2, "shift_px": 2, "point_jitter_m": 0.02, "point_dropout": 0.1})
+    straight = fit(world, "C", "recipe-straight", **recipe)["history"]
+    epoch = train.Trainer.epoch
+
+    def interrupted(self, e):
+        if e == 1:
+            raise KeyboardInterrupt  # the machine went away during the second epoch
+        return epoch(self, e)
+
+    monkeypatch.setattr(train.Trainer, "epoch", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        fit(world, "C", "recipe-stopped", **recipe)
+    monkeypatch.setattr(train.Trainer, "epoch", epoch)
+    resumed = fit(world, "C", "recipe-stopped", resume=True, **recipe)["history"]
+    a = torch.load(root / "recipe-straight" / "last.pt", weights_only=True)
+    b = torch.load(root / "recipe-stopped" / "last.pt", weights_only=True)
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert [r["loss"] for r in straight] == [r["loss"] for r in resumed]
+    assert [r["val_score"] for r in straight] == [r["val_score"] for r in resumed]
+    with pytest.raises(UserError, match="different epochs"):
+        fit(world, "C", "recipe-stopped", resume=True, epochs=3, **recipe)
+
+
 def test_checkpoint_rebuilds_model_and_reports_bad_files(world, tmp_path):
     root = world[0]
     fit(world, "A", "plain", epochs=1)
@@ -109,10 +137,15 @@ def test_student_gets_rgb_only_and_teacher_both(world, monkeypatch):
         return forward(self, batch)
 
     monkeypatch.setattr(MMCDModel, "forward", spy)
-    history = fit(world, "D", "student", epochs=1, teacher=str(root / "teacher" / "best.pt"))["history"]
+    shared = str(root / "shared-cache")
+    history = fit(world, "D", "student", epochs=1, teacher=str(root / "teacher" / "best.pt"), cache=shared)["history"]
     students = [keys for mods, keys in seen if mods == {"rgb"}]
     teachers = [keys for mods, keys in seen if mods == {"rgb", "lidar"}]
-    assert len(students) == len(teachers) == history[0]["step"]
+    # The frozen teacher runs once over the train samples (eval batches of 32), not every step.
+    assert len(students) == history[0]["step"] and len(teachers) == 1
+    seen.clear()
+    fit(world, "D", "student-again", epochs=1, teacher=str(root / "teacher" / "best.pt"), cache=shared)
+    assert [m for m, _ in seen if m == {"rgb", "lidar"}] == []  # its logits were cached
     assert all("lidar" not in k and "lidar_mask" not in k for k in students)
     assert all({"lidar", "rgb"} <= k for k in teachers)
     saved = torch.load(root / "student" / "best.pt", weights_only=True)
@@ -145,19 +178,10 @@ def test_rgb_weights_file_initialises_the_trunk(world, tmp_path):
     assert torch.equal(saved["rgb.encoder.trunk.layer4.1.conv2.weight"], state["layer4.1.conv2.weight"])
 
 
-def test_balanced_brake_weight_counts_the_train_split_only(tmp_path):
-    from mmcd_data.manifest import write_manifest
+def test_balanced_brake_weight_counts_the_training_samples_only(tmp_path):
     from mmcd_model.train import resolve_brake_weight
 
-    def row(i, shard, brake):
-        return {"key": f"t-0000_{i:06d}", "trial_id": "t-0000", "scenario": "overtaking", "frame": i, "t_ns": i,
-                "brake": brake, "agents": ["ego"], "modalities": ["rgb"], "shard": shard, "offset": 0,
-                "sizes": {"ego.rgb.jpg": 1}, "sha256": "0" * 64}
-
-    rows = [row(i, "train/a.tar", int(i < 2)) for i in range(10)] + [row(10 + i, "test/b.tar", 1) for i in range(5)]
-    write_manifest(rows, tmp_path / "manifest.parquet")
-    assert resolve_brake_weight("balanced", tmp_path / "train") == 8 / 2
-    assert resolve_brake_weight(2.5, tmp_path) == 2.5
-    write_manifest([r | {"brake": 0} for r in rows[:10]], tmp_path / "manifest.parquet")
+    assert resolve_brake_weight("balanced", np.array([1, 1] + [0] * 8, np.float32), tmp_path) == 8 / 2
+    assert resolve_brake_weight(2.5, np.zeros(3), tmp_path) == 2.5
     with pytest.raises(UserError, match="no"):
-        resolve_brake_weight("balanced", tmp_path)
+        resolve_brake_weight("balanced", np.zeros(10, np.float32), tmp_path)

@@ -1,0 +1,68 @@
+"""Several seeds of one grid: mean ± std of ADR and IR per run and scenario, the paper's beside.
+
+std is the population standard deviation over the seeds (numpy's default): it describes the
+seeds that ran, not an estimate for others.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mmcd_data import schema
+from mmcd_model.paper_results import paper_value
+
+METRICS = ("adr", "ir")
+OVERALL = "overall"
+
+
+def aggregate(per_seed: dict[int, dict], grid) -> dict:
+    """{run: {"label", "case", scenario | "overall": {metric: {"mean", "std", "values"}}}}."""
+    runs = {}
+    for spec in grid:
+        rows = [summary["runs"][spec.name] for summary in per_seed.values()]
+        scenarios = sorted({sc for r in rows for sc in r["scenarios"]}, key=_order)
+        entry = {"label": rows[0]["label"], "case": spec.case}
+        for sc in [*scenarios, OVERALL]:
+            entry[sc] = {m: _stats([(r["overall"] if sc == OVERALL else r["scenarios"].get(sc, {})).get(m) for r in rows])
+                         for m in METRICS}
+        runs[spec.name] = entry
+    return runs
+
+
+def _stats(values: list) -> dict:
+    finite = [float(v) for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    if not finite:
+        return {"mean": None, "std": None, "values": values}
+    return {"mean": float(np.mean(finite)), "std": float(np.std(finite)), "values": values}
+
+
+def _order(scenario: str):
+    return (schema.SCENARIOS.index(scenario) if scenario in schema.SCENARIOS else 99, scenario)
+
+
+def _cell(stats: dict, paper: float | None) -> str:
+    if stats["mean"] is None:
+        return "–"
+    ours = f"{stats['mean']:.3f} ± {stats['std']:.3f}"
+    return ours if paper is None else f"{ours} ({paper:.3f})"
+
+
+def seeds_table(summary: dict, grid) -> str:
+    runs = summary["runs"]
+    scenarios = sorted({k for r in runs.values() for k in r if k not in ("label", "case", OVERALL)}, key=_order)
+    head = ["Approach", *[f"{s} {m.upper()}" for s in scenarios for m in METRICS], "all ADR", "all IR"]
+    lines = [f"# Results over seeds {', '.join(map(str, summary['seeds']))}: preset `{summary['preset']}`, "
+             f"grid `{summary['grid']}`, data `{summary['data']}`", "",
+             "mean ± std over the seeds (population std); in brackets the paper's Table II value "
+             "(its non-collaborative block for -solo). Per-seed tables: seed-N/results.md.", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for spec in grid:
+        r = runs[spec.name]
+        row = [r["label"]]
+        for sc in scenarios:
+            row += [_cell(r.get(sc, {m: {"mean": None} for m in METRICS})[m], paper_value(spec.name, sc, m)) for m in METRICS]
+        row += [_cell(r[OVERALL][m], None) for m in METRICS]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,165 @@
+"""One epoch of training from the decoded cache, the validation score, and the KD teacher's logits.
+
+The teacher of a KD student is frozen, so its logit for a train sample never changes: it is
+computed once, in eval mode on the un-augmented sample (`teacher_logits`), and cached beside the
+decoded cache, instead of a teacher forward pass every step. The student's input may be augmented
+while the teacher's soft target is that of the clean sample, the usual choice when the teacher is
+fixed (the target says what the clean scene calls for).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from mmcd_data.atomic import atomic_path
+from mmcd_model import augment, distributed, slots
+from mmcd_model.cache import DecodedCache, file_sha256
+from mmcd_model.config import ModelConfig
+from mmcd_model.kd import bce_loss, kd_loss
+from mmcd_model.metrics import OVERALL, metrics_by_scenario
+
+EVAL_BATCH = 32
+
+
+def model_view(batch: dict, mcfg: ModelConfig) -> dict:
+    """The batch as a model sees it: a student never receives the LiDAR its teacher gets."""
+    drop = set()
+    if not mcfg.use_lidar:
+        drop |= {"lidar", "lidar_mask"}
+    if not mcfg.use_rgb:
+        drop |= {"rgb", "rgb_mask"}
+    return {k: v for k, v in batch.items() if k not in drop}
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def predict(model: torch.nn.Module, cache: DecodedCache, rows: np.ndarray, mcfg: ModelConfig,
+            device: torch.device) -> torch.Tensor:
+    """Eval-mode logits (len(rows),) for cache rows; the model's mode is restored afterwards."""
+    was_training = model.training
+    model.eval()
+    out = []
+    try:
+        with torch.no_grad():
+            for start in range(0, len(rows), EVAL_BATCH):
+                batch = to_device(cache.batch(rows[start : start + EVAL_BATCH]), device)
+                out.append(model(model_view(batch, mcfg)).float().cpu())
+    finally:
+        model.train(was_training)
+    return torch.cat(out) if out else torch.zeros(0)
+
+
+def teacher_logits(teacher, tcfg: ModelConfig, teacher_path: Path, cache: DecodedCache,
+                   device: torch.device) -> torch.Tensor:
+    """The frozen teacher's logit for every cache row, computed once and kept in the cache folder
+    under the teacher checkpoint's sha256."""
+    path = cache.folder / f"teacher-{file_sha256(teacher_path)[:16]}.npy"
+    if path.is_file():
+        values = np.load(path, allow_pickle=False)
+        if values.shape == (len(cache),):
+            return torch.from_numpy(values)
+    values = predict(teacher, cache, np.arange(len(cache)), tcfg, device).numpy().astype(np.float32)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.save(f, values, allow_pickle=False)
+    return torch.from_numpy(values)
+
+
+def validation_row(model, cache: DecodedCache, rows: np.ndarray, mcfg: ModelConfig, device: torch.device,
+                   brake_weight: float) -> dict:
+    """Eval-mode ADR, IR, loss and score on the validation rows. Score = (ADR + IR) / 2: both of
+    the paper's measures, so neither "always brake" (IR = brake share) nor "never brake" (ADR = 0)
+    can win."""
+    if len(rows) == 0:
+        return {}
+    logits = predict(model, cache, rows, mcfg, device)
+    targets = torch.from_numpy(cache.brake[rows])
+    overall = metrics_by_scenario(logits, targets, [cache.scenarios[i] for i in rows])[OVERALL]
+    adr = overall["adr"]
+    score = overall["ir"] if math.isnan(adr) else (adr + overall["ir"]) / 2
+    return {"val_loss": float(bce_loss(logits, targets, brake_weight)), "val_adr": adr, "val_ir": overall["ir"],
+            "val_score": score}
+
+
+@dataclass
+class Trainer:
+    cfg: object  # train.FitConfig
+    mcfg: ModelConfig
+    model: torch.nn.Module  # DDP-wrapped when distributed
+    optimizer: torch.optim.Optimizer
+    plan: slots.TrainPlan
+    cache: DecodedCache
+    ranks: distributed.Ranks
+    aug: augment.Augment
+    teacher_logits: torch.Tensor | None = None  # per cache row (KD student)
+    step: int = 0
+    brake_weight: float = 1.0
+
+    @property
+    def total_steps(self) -> int:
+        return self.plan.steps * self.cfg.epochs
+
+    def loss(self, batch: dict, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        logits = self.model(model_view(batch, self.mcfg))
+        if self.teacher_logits is None:
+            return bce_loss(logits, batch["brake"], self.brake_weight), logits
+        teacher = self.teacher_logits[torch.from_numpy(rows)].to(logits.device)
+        loss = kd_loss(logits, teacher, batch["brake"], self.cfg.kd_temperature, self.cfg.kd_alpha, self.brake_weight)
+        return loss, logits
+
+    def epoch(self, epoch: int) -> dict:
+        self.model.train()
+        # sums over this rank: loss × n, n, brake frames, detected brake frames, correct frames
+        stats = torch.zeros(5, dtype=torch.float64)
+        started = time.perf_counter()
+        batches = self.plan.batches(epoch)
+        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{self.cfg.epochs}", unit="step",
+                   disable=not self.ranks.main, leave=False)
+        for i, global_batch in enumerate(bar):
+            self._set_lr()
+            self.optimizer.zero_grad(set_to_none=True)
+            chunks = self.plan.rank_chunks(global_batch, self.ranks.rank, self.cfg.chunks)
+            for j, (slot, rows) in enumerate(chunks):
+                batch = augment.apply(self.cache.batch(rows), self.aug, self.plan.generator(epoch, i, slot))
+                batch = to_device(batch, self.ranks.device)
+                with distributed.no_sync(self.model, last=j == len(chunks) - 1):
+                    loss, logits = self.loss(batch, rows)
+                    (loss / len(chunks)).backward()
+                stats += chunk_stats(loss.detach(), logits.detach(), batch["brake"])
+            if self.cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+            self.optimizer.step()
+            self.step += 1
+            bar.set_postfix(loss=f"{float(stats[0] / max(stats[1], 1)):.4f}")
+        total = distributed.all_sum(stats, self.ranks)
+        seconds = time.perf_counter() - started
+        n, n_brake = float(total[1]), float(total[2])
+        return {
+            "epoch": epoch + 1, "step": self.step, "lr": self._lr(), "loss": float(total[0]) / n,
+            "adr": float(total[3]) / n_brake if n_brake else float("nan"), "ir": float(total[4]) / n,
+            "samples": int(n), "seconds": seconds, "samples_per_s": n / seconds,
+        }
+
+    def _lr(self) -> float:
+        return slots.learning_rate(self.cfg.lr, self.cfg.lr_schedule, self.cfg.warmup, self.step, self.total_steps)
+
+    def _set_lr(self) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = self._lr()
+
+
+def chunk_stats(loss: torch.Tensor, logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    predicted = logits.float().cpu() >= 0  # σ(z) ≥ 0.5, as mmcd_model.metrics
+    brake = targets.cpu() > 0.5
+    n = len(targets)
+    return torch.tensor([float(loss) * n, n, int(brake.sum()), int((predicted & brake).sum()),
+                         int((predicted == brake).sum())], dtype=torch.float64)

@@ -1,0 +1,55 @@
+"""The decoded cache: the same batch as decoding, rebuilt on a changed shard, verified on open."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import model_fixtures as fx
+from cli.errors import UserError
+from mmcd_model import cache, data
+from mmcd_model.case_folder import open_split
+from mmcd_model.config import ModelConfig
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _spec(roi=()):
+    mcfg = ModelConfig(image_size=48, image_height=32, lidar_points=48, keypoints=(32, 16), lidar_roi=roi)
+    return data.spec_for(mcfg)
+
+
+def test_cached_batch_equals_decoded_batch(tmp_path):
+    split = open_split(fx.write_case(tmp_path, "C", agents=("ego", "cav2", "cav1")) / "train")
+    spec = _spec(roi=(-50.0, 50.0, -50.0, 50.0, -5.0, 5.0))
+    c = cache.open_or_build(split, spec, tmp_path / "cache")
+    assert len(c) == split.n_samples == 24 and c.arrays["rgb"].dtype == np.uint8
+    rows = np.array([5, 0, 17, 3])
+    decoded = {s["key"]: s for s in data.decoded([str(s.path) for s in split.shards], spec)}
+    expected = data.collate([decoded[c.keys[i]] for i in rows])
+    got = c.batch(rows)
+    assert got["key"] == expected["key"] and got["scenario"] == expected["scenario"]
+    for name in ("rgb", "rgb_mask", "lidar", "lidar_mask", "lidar_to_ego", "brake"):
+        assert got[name].dtype == expected[name].dtype and torch.equal(got[name], expected[name]), name
+    assert got["rgb"].shape == (4, 5, 3, 32, 48)
+
+
+def test_changed_shard_rebuilds_and_damaged_cache_is_refused(tmp_path):
+    folder = fx.write_case(tmp_path, "A")
+    spec = _spec()
+    first = cache.open_or_build(open_split(folder / "train"), spec, tmp_path / "cache")
+    assert cache.open_or_build(open_split(folder / "train"), spec, tmp_path / "cache").folder == first.folder
+    shard = sorted((folder / "train").glob("*.tar"))[0]
+    members = fx.sample("overtaking-0000", "overtaking", 0, ("ego", "cav1", "cav2"), fx.schema.case("A"), "train")
+    changed = {k: v for k, v in members.items()}
+    fx.write_tar(shard, changed)  # a different shard: one sample instead of three
+    rebuilt = cache.open_or_build(open_split(folder / "train"), spec, tmp_path / "cache")
+    assert rebuilt.folder != first.folder and len(rebuilt) == len(first) - 2
+    rgb = rebuilt.folder / "rgb.npy"
+    damaged = bytearray(rgb.read_bytes())
+    damaged[-1] ^= 0xFF
+    rgb.write_bytes(bytes(damaged))
+    with pytest.raises(UserError, match=r"rgb.npy: cache array is missing or damaged"):
+        cache.open_or_build(open_split(folder / "train"), spec, tmp_path / "cache")
+    assert not list((tmp_path / "cache").glob(".*.partial"))

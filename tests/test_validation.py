@@ -1,0 +1,60 @@
+"""Validation trials: held out of train, never from test, stratified by braking, pinned."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+import model_fixtures as fx
+from cli.errors import UserError
+from mmcd_model import train, validation
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def test_choice_is_stratified_seeded_and_pinned(tmp_path):
+    flags = {"overtaking": {f"overtaking-{i:04d}": i % 3 == 0 for i in range(12)}}
+    pin = validation.make_pin(flags, 2, seed=0)
+    chosen = pin["scenarios"]["overtaking"]
+    assert len(chosen) == 2 and sum(flags["overtaking"][t] for t in chosen) == 1  # one braking, one not
+    assert validation.make_pin(flags, 2, seed=0) == pin and validation.make_pin(flags, 2, seed=1) != pin
+    path = tmp_path / "val.json"
+    path.write_text(json.dumps(pin))
+    assert validation.resolve(flags, 2, 0, str(path)) == pin
+    with pytest.raises(UserError, match="pins seed 0, 2 trials per scenario, but the run asks for seed 1"):
+        validation.resolve(flags, 2, 1, str(path))
+    other = {"overtaking": {f"overtaking-{i:04d}": False for i in range(20, 30)}}
+    with pytest.raises(UserError, match="pinned trials not in the train split"):
+        validation.resolve(other, 2, 0, str(path))
+
+
+def test_validation_trials_never_train_and_never_test(tmp_path, monkeypatch):
+    from mmcd_model import augment, trainer
+
+    case = fx.write_case(tmp_path, "A", trials=4, frames=3)
+    preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=2, val_trials=1)
+    trained, validated = [], []
+    apply, predict = augment.apply, trainer.predict
+
+    def spy_apply(batch, aug, gen):
+        trained.extend(batch["key"])
+        return apply(batch, aug, gen)
+
+    def spy_predict(model, cached, rows, mcfg, device):
+        validated.extend(cached.keys[i] for i in rows)
+        return predict(model, cached, rows, mcfg, device)
+
+    monkeypatch.setattr(augment, "apply", spy_apply)
+    monkeypatch.setattr(trainer, "predict", spy_predict)
+    train.run(train.fit_config(str(case), str(tmp_path / "run"), str(preset)))
+    held = validation.held_out(json.loads((tmp_path / "run" / "validation.json").read_text()))
+    trial = lambda key: key.rsplit("_", 1)[0]  # noqa: E731
+    train_trials = {f"{s}-{i:04d}" for s in ("overtaking", "left_turn") for i in range(4)}  # test: 4..7
+    assert len(held) == 2 and held <= train_trials  # one per scenario, from the train split
+    assert {trial(k) for k in validated} == held
+    assert {trial(k) for k in trained} == train_trials - held  # never a validation or test trial
+    ckpt = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
+    assert ckpt["metrics"]["selection"].startswith("highest validation score")
+    assert all("val_score" in r for r in ckpt["metrics"]["history"])
