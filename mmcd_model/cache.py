@@ -145,9 +145,15 @@ def build(split: CaseSplit, spec: SampleSpec, folder: Path, key: str) -> None:
                  "keys": keys, "scenarios": scenarios, "brake": brake,
                  "arrays": {name: file_sha256(tmp / f"{name}.npy") for name in _shapes(spec, n)}}
         write_json(tmp / INDEX, index)
-        if folder.exists():
-            shutil.rmtree(folder)
-        os.replace(tmp, folder)
+        if folder.exists() and not (folder / INDEX).is_file():
+            shutil.rmtree(folder)  # a leftover without an index is no cache
+        try:
+            os.replace(tmp, folder)
+        except OSError:
+            # Another process (a second rank) finished the same cache first: the bytes are the
+            # same function of the shards and the spec, so its copy is kept and verified on open.
+            if not (folder / INDEX).is_file():
+                raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

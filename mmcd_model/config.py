@@ -28,7 +28,7 @@ class ModelConfig:
     aggregator_dim: int = 256  # d of W^Q, W^K, W^V
     # LiDAR model (COOPERNAUT-style Point Transformer)
     lidar_points: int = 2048
-    # The LiDAR stage (mmcd_model.preprocess, docs/model.md): a box (x_min, x_max, y_min, y_max,
+    # The LiDAR stage (mmcd_model.preprocess): a box (x_min, x_max, y_min, y_max,
     # z_min, z_max) in metres in the ego's ground frame (base_link: x forward, z up from the road).
     # Each agent keeps the returns inside it, which with z_min above the road drops the ground,
     # and samples lidar_points of those. Empty = the raw cloud (the paper's setting).

@@ -1,4 +1,4 @@
-"""The LiDAR stage of the model input (docs/model.md, "Input stage"): what each agent's cloud is
+"""The LiDAR stage of the model input: what each agent's cloud is
 reduced to before the encoder samples its keypoints.
 
 A raw return set is ~5,000 points per view, mostly road. Sampling `lidar_points` of them at
