@@ -7,7 +7,7 @@ LiDAR returns on the hazard as the generator recorded them (`hazard.agents.*.lid
 after ingest's point budget (returns of the stored cloud inside the box), after the loader
 (the model's input cloud: the LiDAR stage, if the preset has one, and the point budget), after
 each keypoint stage (farthest-point keypoints inside the box), and the camera pixels after resizing
-(the recorded pixel count × the area ratio of the resize). Compared: "before" = the cpu preset's
+(the best collaborator's recorded pixel count × the area ratio of the resize). Compared: "before" = the cpu preset's
 model sizes as they were without a LiDAR stage (64 px square, 1024 points → 256 → 64 keypoints),
 "after" = the given preset. Per stage: the median over brake frames of the best collaborator's
 count and of the ego's, and the share of brake frames where some collaborator keeps ≥ 5 returns.
@@ -34,6 +34,7 @@ from mmcd_model.preprocess import keep_roi, voxel_downsample
 BEFORE = dict(image_size=64, image_height=0, lidar_points=1024, keypoints=(256, 64), lidar_roi=(), lidar_voxel=0.0)
 CAMERA = (168, 224)  # the generator's default camera, H × W
 MARGIN_M = 0.2  # box tolerance for returns on the surface
+GROUND_M = 0.15  # returns below this height (world z, a flat road at 0) are road, not hazard
 
 
 def in_box(xyz_world: np.ndarray, box: dict) -> np.ndarray:
@@ -43,7 +44,8 @@ def in_box(xyz_world: np.ndarray, box: dict) -> np.ndarray:
     x, y = cos * d[:, 0] - sin * d[:, 1], sin * d[:, 0] + cos * d[:, 1]
     # the centre may be the box's middle or its base: accept either vertical extent
     z_lo, z_hi = min(-h / 2, 0.0) - MARGIN_M, max(h / 2, h) + MARGIN_M
-    return (np.abs(x) <= l / 2 + MARGIN_M) & (np.abs(y) <= w / 2 + MARGIN_M) & (d[:, 2] >= z_lo) & (d[:, 2] <= z_hi)
+    inside = (np.abs(x) <= l / 2 + MARGIN_M) & (np.abs(y) <= w / 2 + MARGIN_M) & (d[:, 2] >= z_lo) & (d[:, 2] <= z_hi)
+    return inside & (xyz_world[:, 2] > GROUND_M)
 
 
 def world_of(meta: dict, agent: str) -> np.ndarray:
@@ -83,7 +85,7 @@ def survey(split, mcfg: ModelConfig, every: int) -> dict:
         frames += 1
         recorded = meta.get("hazard", {}).get("agents", {})
         ego_ground = np.asarray(meta["agents"][schema.EGO]["lidar_mount"], float)
-        per_agent = {}
+        per_agent, frame_pixels = {}, []
         for agent in meta["agents"]:
             npy = raw.get(schema.member(schema.MEMBER_LIDAR, agent))
             if npy is None:
@@ -93,7 +95,9 @@ def survey(split, mcfg: ModelConfig, every: int) -> dict:
             sensor = int(recorded.get(agent, {}).get("lidar_returns", 0))
             per_agent[agent] = [sensor, *counts(pts, world_of(meta, agent), box, mcfg, ego_ground, to_ego,
                                                 f"{raw['__key__']}/{agent}")]
-            pixels.append((agent, recorded.get(agent, {}).get("pixels", 0) * scale))
+            if agent != schema.EGO:
+                frame_pixels.append(recorded.get(agent, {}).get("pixels", 0) * scale)
+        pixels.append(max(frame_pixels, default=0.0))
         collab = [v for a, v in per_agent.items() if a != schema.EGO] or [[0] * (3 + len(mcfg.keypoints))]
         best.append(np.max(np.asarray(collab), axis=0))
         ego.append(per_agent.get(schema.EGO, [0] * (3 + len(mcfg.keypoints))))
@@ -101,10 +105,9 @@ def survey(split, mcfg: ModelConfig, every: int) -> dict:
         raise SystemExit(f"{split.folder}: no brake frame has a hazard_actor box ({missing} without one): "
                          "this dataset predates the hazard box")
     best, ego = np.asarray(best), np.asarray(ego)
-    px_collab = [p for a, p in pixels if a != schema.EGO]
     return {"frames": frames, "median_best_collaborator": np.median(best, axis=0).tolist(),
             "median_ego": np.median(ego, axis=0).tolist(), "share_collaborator_ge5": (best >= 5).mean(axis=0).tolist(),
-            "median_collaborator_pixels": float(np.median(px_collab)) if px_collab else 0.0}
+            "median_collaborator_pixels": float(np.median(pixels))}
 
 
 def main() -> None:
@@ -128,7 +131,7 @@ def main() -> None:
                  for r in (result["before"], result["after"])]
         print(f"{name:<26} {cells[0]:>22} {cells[1]:>22}")
     px = [result[k]["median_collaborator_pixels"] for k in ("before", "after")]
-    print(f"{'camera px (collaborators)':<26} {px[0]:>22.0f} {px[1]:>22.0f}")
+    print(f"{'camera px (best collab.)':<26} {px[0]:>22.0f} {px[1]:>22.0f}")
     print(json.dumps({"bench": "hazard_survival", "data": str(args.data), "preset": args.preset, **result}))
 
 
