@@ -292,7 +292,7 @@ def best_epoch(history: list[dict]) -> tuple[int, str]:
     """(epoch, how chosen): the highest validation score (the earliest on a tie), else, without
     validation trials, the lowest mean training loss."""
     if all("val_score" in r for r in history):
-        return max(history, key=lambda r: (r["val_score"], -r["epoch"]))["epoch"], "highest validation score (ADR + IR) / 2, eval mode"
+        return max(history, key=lambda r: (r["val_score"], -r["epoch"]))["epoch"], "highest validation score (balanced accuracy), eval mode"
     return min(history, key=lambda r: (r["loss"], r["epoch"]))["epoch"], "lowest mean training loss"
 
 

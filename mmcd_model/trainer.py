@@ -76,18 +76,20 @@ def teacher_logits(teacher, tcfg: ModelConfig, teacher_path: Path, cache: Decode
 
 def validation_row(model, cache: DecodedCache, rows: np.ndarray, mcfg: ModelConfig, device: torch.device,
                    brake_weight: float) -> dict:
-    """Eval-mode ADR, IR, loss and score on the validation rows. Score = (ADR + IR) / 2: both of
-    the paper's measures, so neither "always brake" (IR = brake share) nor "never brake" (ADR = 0)
-    can win."""
+    """Eval-mode ADR, IR, loss and score on the validation rows. Score = balanced accuracy,
+    (ADR + drive-frame recall) / 2: "always brake" and "never brake" both score 0.5, so neither
+    can be chosen over a model that separates the two (measured: (ADR + IR) / 2 chose an
+    always-brake epoch, 0.5 + brake share / 2)."""
     if len(rows) == 0:
         return {}
     logits = predict(model, cache, rows, mcfg, device)
     targets = torch.from_numpy(cache.brake[rows])
     overall = metrics_by_scenario(logits, targets, [cache.scenarios[i] for i in rows])[OVERALL]
-    adr = overall["adr"]
-    score = overall["ir"] if math.isnan(adr) else (adr + overall["ir"]) / 2
-    return {"val_loss": float(bce_loss(logits, targets, brake_weight)), "val_adr": adr, "val_ir": overall["ir"],
-            "val_score": score}
+    drive = targets < 0.5
+    specificity = float((logits[drive] < 0).float().mean()) if bool(drive.any()) else math.nan
+    parts = [v for v in (overall["adr"], specificity) if not math.isnan(v)]
+    return {"val_loss": float(bce_loss(logits, targets, brake_weight)), "val_adr": overall["adr"],
+            "val_ir": overall["ir"], "val_score": sum(parts) / len(parts)}
 
 
 @dataclass
