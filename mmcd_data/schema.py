@@ -88,8 +88,8 @@ MEMBER_RGB = "{agent}.rgb.jpg"
 MEMBER_LIDAR = "{agent}.lidar.npy"
 MEMBER_META = "meta.json"
 MEMBER_BRAKE = "brake.cls"
-# meta.json key of the hazard actor's ground-truth box (an entry of TOPIC_ACTORS), present only
-# in frames that have a hazard actor
+# meta.json: the ground-truth box of the actor that makes the ego brake, world frame, present
+# only when there is one: {"id", "class", "center": [x, y, z], "size": [l, w, h], "yaw", "velocity"}
 META_HAZARD_ACTOR = "hazard_actor"
 RGB_SUFFIX = ".rgb.jpg"
 LIDAR_SUFFIX = ".lidar.npy"

@@ -1,4 +1,4 @@
-"""One process or many: `torchrun --nproc_per_node N -m mmcd_model.train ...` sets WORLD_SIZE,
+"""One process or many: `torchrun --nproc_per_node N -m cli.model fit ...` sets WORLD_SIZE,
 RANK and LOCAL_RANK; without them the same code runs as one process (DESIGN §6).
 
 gloo on CPU, nccl on GPU. Only rank 0 writes files; statistics are summed over ranks.

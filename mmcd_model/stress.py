@@ -18,7 +18,7 @@ elsewhere the ego's LiDAR is always there, so it is reported there only.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -31,7 +31,8 @@ from mmcd_model.case_folder import CaseSplit, check_collaboration, check_modalit
 from mmcd_model.evaluate import message_source
 from mmcd_model.metrics import metrics_by_scenario
 from mmcd_model.model import LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
-from mmcd_model.train import model_view, modalities_of, to_device
+from mmcd_model.config import modalities_of
+from mmcd_model.trainer import model_view, to_device
 
 MODEL, STUDENT, SWITCHING = "model", "student", "switching"
 STALE_KEYS = (RGB_MASK, LIDAR_MASK, LIDAR_TO_EGO, perturb.EGO_TO_WORLD)
@@ -140,7 +141,7 @@ def _student(cfg: StressConfig, teacher: Member, split: CaseSplit) -> Member:
     if schema.MODALITY_RGB not in split.modalities:
         raise UserError(f"{split.folder}: case {split.case.folder} test shards hold no RGB, which the student needs")
     # One decoded batch feeds both models, so they must take the same samples.
-    for name in ("collaborative", "max_agents", "image_size"):
+    for name in ("collaborative", "max_agents", "image_shape"):
         if getattr(student.mcfg, name) != getattr(teacher.mcfg, name):
             raise UserError(f"{cfg.student}: student {name} = {getattr(student.mcfg, name)} but the model's is "
                             f"{getattr(teacher.mcfg, name)}; stress a student with the teacher it was trained with")
@@ -210,11 +211,18 @@ def _chunk(pending: list, lags: tuple[int, ...]) -> Chunk:
     return Chunk(samples, extra, stale)
 
 
+def shared_spec(members: list[Member]) -> data.SampleSpec:
+    """One decoded batch feeds every model of the run (its sizes checked alike by `_student`),
+    carrying every modality any of them reads."""
+    needed = frozenset().union(*(modalities_of(m.mcfg) for m in members))
+    spec = data.spec_for(members[0].mcfg)
+    return replace(spec, use_rgb=schema.MODALITY_RGB in needed, use_lidar=schema.MODALITY_LIDAR in needed)
+
+
 # --- the grid ---------------------------------------------------------------------------------
 def evaluate_grid(cfg: StressConfig, members: list[Member], split: CaseSplit, names, device) -> Grid:
     lags = tuple(perturb.PERTURBATIONS["latency"].strengths) if "latency" in names else ()
-    extra = frozenset().union(*(modalities_of(m.mcfg) for m in members))
-    spec = data.spec_for(members[0].mcfg, extra_modalities=extra)
+    spec = shared_spec(members)
     grid = Grid()
     with torch.no_grad():
         for chunk in frame_chunks(cfg, split, spec, lags):

@@ -37,12 +37,9 @@ CONTRACTS = {
                         "independent": True},
 }
 
-# Edges that break a rule today, in modules being reworked elsewhere. This set must shrink to
-# empty: remove an entry when its edge is gone (the test fails on an entry that no longer exists).
-KNOWN_BACK_EDGES = {
-    ("mmcd_model.train", "cli.model_commands"),  # the torchrun entry point reuses the CLI's `fit`
-    ("mmcd_model.evaluate", "mmcd_model.train"),  # modalities_of, to_device
-}
+# Edges allowed to break a rule: none. Kept as an explicit, empty set so that an exception has to
+# be written down here, with its reason, rather than slip in.
+KNOWN_BACK_EDGES: set[tuple[str, str]] = set()
 
 
 def module_files() -> dict[str, Path]:

@@ -116,7 +116,7 @@ def test_switching_is_the_teacher_with_lidar_and_the_student_without(grid):
 
 def batch_of(cases, n=BATCH):
     split = open_split(cases["C"] / "test")
-    spec = data.SampleSpec(True, True, True, 5, fx.TINY_MODEL["image_size"], fx.TINY_MODEL["lidar_points"])
+    spec = data.SampleSpec(True, True, True, 5, (fx.TINY_MODEL["image_size"],) * 2, fx.TINY_MODEL["lidar_points"])
     return next(iter(data.eval_batches(split.shards, spec, n, 0)))
 
 
@@ -276,13 +276,13 @@ def test_reproduce_stresses_teacher_with_student_and_the_baseline_then_reuses(ru
     for name, folder in (("C", "teacher"), ("D", "student"), ("A", "baseline")):
         (out / name).symlink_to(root / folder)
     cfg = reproduce.ReproduceConfig(data=str(root), out=str(out), stress=True, stress_stride=2)
-    done = reproduce.stress_runs(cfg, reproduce.GRIDS["main"], root / "cases", out)
+    done = reproduce.stress_runs(cfg, reproduce.GRIDS["main"], root / "cases", out, seed=0)
     assert list(done) == ["C", "A"]  # the student goes with its teacher
     assert set(done["C"]["models"]) == {"model", "student"} and set(done["A"]["models"]) == {"model"}
     assert done["C"]["n_frames"] == 4 * FRAMES // 2 and done["A"]["case"] == "A"
     assert "pose_yaw" in done["A"]["perturbations"]  # collaborative: every perturbation applies
     stamp = (out / "stress" / "C" / "stress.json").stat().st_mtime_ns
     capsys.readouterr()
-    again = reproduce.stress_runs(cfg, reproduce.GRIDS["main"], root / "cases", out)
+    again = reproduce.stress_runs(cfg, reproduce.GRIDS["main"], root / "cases", out, seed=0)
     assert "stress on" not in capsys.readouterr().out  # fresh: kept, not rerun
     assert (out / "stress" / "C" / "stress.json").stat().st_mtime_ns == stamp and again == done
