@@ -1,7 +1,7 @@
 """A case folder as the trainer sees it: which case it is, its shards, what they physically hold.
 
 `mmcd-data split` writes `DATASET/cases/{A..D}[-solo]/{train,test}/*.tar` with a resolved
-`config.json` naming the case (DESIGN §4). The trainer never takes the modalities from a flag:
+`config.json` naming the case (docs/data-contract.md §4). The trainer never takes the modalities from a flag:
 it reads the case here, and checks the tar headers (names only, no member bytes) so a shard that
 holds a modality its case masks, or lacks one it needs, is caught before any training step.
 """
@@ -15,6 +15,7 @@ from pathlib import Path
 
 from mmcd_data.errors import UserError
 from mmcd_data import schema
+from mmcd_data.shards import checked_members
 
 
 @dataclass(frozen=True)
@@ -99,40 +100,25 @@ def open_split(path: Path, split: str | None = None) -> CaseSplit:
 
 
 def index_shard(path: Path) -> ShardInfo:
-    """Keys, modalities and agents of a shard from its tar headers alone (no member is read)."""
+    """Keys, modalities and agents of a shard from its tar headers alone (no member is read),
+    through the dataset's one checked tar reader (docs/reliability.md §3: regular files only,
+    safe names inside the data contract)."""
     keys: dict[str, None] = {}
     modalities: set[str] = set()
     agents: set[str] = set()
     try:
-        with tarfile.open(path, "r:") as tar:
-            for info in tar:
-                if not info.isreg():
-                    continue
-                key, member = _split_name(path, info.name)
-                keys.setdefault(key)
-                agent, rest = schema.parse_member(member)
-                if agent is not None:
-                    agents.add(agent)
-                    modalities.update(m for m in schema.MODALITIES if "." + rest == _suffix(m))
-    except (tarfile.TarError, OSError) as e:
+        for info, _ in checked_members(path, lambda name: False):
+            key, _, member = info.name.partition(".")
+            keys.setdefault(key)
+            agent, modality = schema.member_modality(member)
+            if agent is not None:
+                agents.add(agent)
+                modalities.add(modality)
+    except (tarfile.TarError, EOFError, OSError, ValueError) as e:
         raise UserError(f"{path}: not a readable tar shard ({e})") from None
     if not keys:
         raise UserError(f"{path}: shard holds no samples")
     return ShardInfo(path, tuple(keys), frozenset(modalities), frozenset(agents))
-
-
-def _suffix(modality: str) -> str:
-    return schema.RGB_SUFFIX if modality == schema.MODALITY_RGB else schema.LIDAR_SUFFIX
-
-
-def _split_name(shard: Path, name: str) -> tuple[str, str]:
-    # DESIGN §7: member names are checked (no absolute paths, no '..').
-    if name.startswith("/") or ".." in name.split("/") or "/" in name:
-        raise UserError(f"{shard}: unsafe tar member name {name!r}")
-    key, dot, member = name.partition(".")
-    if not dot or not key:
-        raise UserError(f"{shard}: member {name!r} is not '<key>.<member>'")
-    return key, member
 
 
 def check_modalities(data: CaseSplit, needed: frozenset[str], exact: bool) -> None:

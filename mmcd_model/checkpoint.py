@@ -1,4 +1,4 @@
-"""Checkpoints: everything to rebuild a model and continue its run, no pickle (DESIGN §7).
+"""Checkpoints: everything to rebuild a model and continue its run, no pickle (docs/reliability.md §3).
 
 A checkpoint is a plain dict of tensors, numbers, strings, lists and dicts, so it loads with
 `torch.load(weights_only=True)`:

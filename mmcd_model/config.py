@@ -1,6 +1,6 @@
 """Model configuration: the sizes `build_model` needs, resolved from a preset and a case.
 
-The modalities a model uses come from the case (DESIGN §4), never from a separate flag:
+The modalities a model uses come from the case (docs/data-contract.md §4), never from a separate flag:
 `ModelConfig.for_case` is the one place that turns a case into `use_rgb` / `use_lidar`.
 """
 

@@ -1,4 +1,4 @@
-"""Case shards → the model's batch contract (DESIGN §4, §6).
+"""Case shards → the model's batch contract (docs/data-contract.md §3, docs/model.md §4).
 
 ```
 batch = {
@@ -16,7 +16,7 @@ batch = {
 Agent 0 is always the ego; the rest follow `schema.agent_sort_key`, padded to V (1 when solo).
 
 Members the model does not use are filtered by name in the tar reader (`select_files`), before
-their bytes are read: an RGB-only student never reads a `*.lidar.npy` byte (issue 4).
+their bytes are read: an RGB-only student never reads a `*.lidar.npy` byte.
 
 Training batches come from `mmcd_model.slots` (deterministic rank × worker slots).
 """
@@ -78,16 +78,12 @@ class SampleSpec:
         key, _, member = fname.partition(".")
         if not self.keeps_key(key):
             return False
-        agent, rest = schema.parse_member(member)
+        agent, modality, problem = schema.member_modality_problem(member)
         if agent is None:
-            return member in (schema.MEMBER_META, schema.MEMBER_BRAKE)
+            return problem is None  # meta.json and brake.cls; anything else is not read
         if not self.collaborative and agent != schema.EGO:
             return False
-        if "." + rest == schema.RGB_SUFFIX:
-            return self.use_rgb
-        if "." + rest == schema.LIDAR_SUFFIX:
-            return self.use_lidar
-        return False
+        return self.use_rgb if modality == schema.MODALITY_RGB else self.use_lidar
 
 
 def frame_of(key: str) -> int:

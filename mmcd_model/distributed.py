@@ -1,5 +1,5 @@
 """One process or many: `torchrun --nproc_per_node N -m cli.model fit ...` sets WORLD_SIZE,
-RANK and LOCAL_RANK; without them the same code runs as one process (DESIGN §6).
+RANK and LOCAL_RANK; without them the same code runs as one process (docs/model.md §6).
 
 gloo on CPU, nccl on GPU. Only rank 0 writes files; statistics are summed over ranks.
 """

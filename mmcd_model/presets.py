@@ -1,4 +1,4 @@
-"""Trainer presets: committed TOML files in `manifests/presets/` (DESIGN §1, §6).
+"""Trainer presets: committed TOML files in `manifests/presets/` (docs/model.md §5).
 
 A preset has three tables: `[train]` (epochs, batch_size, lr, workers, shuffle_buffer,
 frame_stride), `[kd]` (temperature, alpha) and `[model]` (ModelConfig sizes). `paper` is the

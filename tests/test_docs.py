@@ -56,12 +56,9 @@ def test_docs_sections_are_numbered_and_cite_nothing_outside_the_repo():
 
 # Outside-the-repo citations: `DESIGN §N` (a design file no clone has) or an issue number.
 OUTSIDE_CITATION_RE = re.compile(r"DESIGN §|\b[Ii]ssue #?\d")
-# Files whose owners were rewriting them while the citations were replaced, so they still carry
-# old ones. Each entry is a debt: cite the docs/ section that states the same rule instead, delete
-# the entry, and the list is meant to end empty.
-NOT_YET_CITING_DOCS = {
-    "mmcd_model/*", "manifests/presets/*", "bench/train.py",
-}
+# Files allowed to carry such a citation: none. An entry (a path, or a prefix ending in '*') is a
+# debt, to be paid by citing the docs/ section that states the same rule.
+NOT_YET_CITING_DOCS: set[str] = set()
 # Files that must name the pattern to test for it.
 NAMES_THE_PATTERN = {"tests/test_docs.py"}
 
