@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from mmcd_data import schema
-from mmcd_model import augment, cache, data, slots, train
+from mmcd_model import augment, cache, data, train, train_order
 from mmcd_model.case_folder import open_split
 from mmcd_model.kd import bce_loss
 from mmcd_model.model import build_model
@@ -106,7 +106,7 @@ def main() -> None:
     started = time.perf_counter()
     cached = cache.open_or_build(split, spec, Path(tmp.name) / "cache")
     build_s = time.perf_counter() - started
-    plan = slots.make_plan(np.arange(len(cached)), cached.frames, cfg.frame_stride, cfg.batch_size, 1, 1, cfg.seed)
+    plan = train_order.make_plan(np.arange(len(cached)), cached.frames, cfg.frame_stride, cfg.batch_size, 1, 1, cfg.seed)
     aug = augment.Augment(**cfg.augment)
     torch.manual_seed(0)
     model = build_model(mcfg).train()

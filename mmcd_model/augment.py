@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from mmcd_model import batch_keys as BK
 
 
 @dataclass(frozen=True)
@@ -30,10 +31,10 @@ def apply(batch: dict, aug: Augment, gen: torch.Generator) -> dict:
     if not aug.active:
         return batch
     out = dict(batch)
-    if "rgb" in batch:
-        out["rgb"] = _images(batch["rgb"], aug, gen)
-    if "lidar" in batch:
-        out["lidar"] = _points(batch["lidar"], aug, gen)
+    if BK.RGB in batch:
+        out[BK.RGB] = _images(batch[BK.RGB], aug, gen)
+    if BK.LIDAR in batch:
+        out[BK.LIDAR] = _points(batch[BK.LIDAR], aug, gen)
     return out
 
 

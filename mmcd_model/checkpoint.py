@@ -14,6 +14,7 @@ import torch
 from mmcd_data.errors import UserError
 from mmcd_data.atomic import atomic_path
 from mmcd_model.config import ModelConfig
+from mmcd_model.model import build_model
 
 FORMAT = "mmcd.checkpoint/1"
 REQUIRED = ("model", "model_config", "config", "epoch", "step")
@@ -58,8 +59,6 @@ def load_weights(model: torch.nn.Module, state: dict, path: Path) -> None:
 
 def load_checkpoint(path: Path) -> tuple[torch.nn.Module, dict]:
     """Rebuild the model from the checkpoint alone: its model_config, then its weights."""
-    from mmcd_model.model import build_model
-
     ckpt = read_checkpoint(path)
     model = build_model(model_config_of(ckpt, path))
     load_weights(model, ckpt["model"], path)

@@ -38,6 +38,7 @@ import webdataset as wds
 from mmcd_data.errors import UserError
 from mmcd_data import schema
 from mmcd_model.preprocess import keep_roi, voxel_downsample
+from mmcd_model import batch_keys as BK
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -94,8 +95,8 @@ def frame_of(key: str) -> int:
 def decode_sample(raw: dict, spec: SampleSpec) -> dict:
     """One webdataset sample (member name → bytes) → tensors of the batch contract, no batch dim."""
     out = decode_sample_uint8(raw, spec)
-    if "rgb" in out:
-        out["rgb"] = normalise(out["rgb"])
+    if BK.RGB in out:
+        out[BK.RGB] = normalise(out[BK.RGB])
     return out
 
 
@@ -106,32 +107,32 @@ def decode_sample_uint8(raw: dict, spec: SampleSpec) -> dict:
     meta = _json(raw, schema.MEMBER_META, where)
     agents = _agents(raw, spec)[: spec.views]
     v = spec.views
-    out: dict = {"key": key, "scenario": str(meta.get("scenario", "")), "brake": _brake(raw, where)}
+    out: dict = {BK.KEY: key, BK.SCENARIO: str(meta.get("scenario", "")), BK.BRAKE: _brake(raw, where)}
     if spec.use_rgb:
-        out["rgb"] = torch.zeros(v, 3, *spec.image_shape, dtype=torch.uint8)
-        out["rgb_mask"] = torch.zeros(v, dtype=torch.bool)
+        out[BK.RGB] = torch.zeros(v, 3, *spec.image_shape, dtype=torch.uint8)
+        out[BK.RGB_MASK] = torch.zeros(v, dtype=torch.bool)
     if spec.use_lidar:
-        out["lidar"] = torch.zeros(v, spec.lidar_points, 4)
-        out["lidar_mask"] = torch.zeros(v, dtype=torch.bool)
-    out["lidar_to_ego"] = torch.eye(4).repeat(v, 1, 1)
-    out["ego_to_world"] = torch.eye(4, dtype=torch.float64)
+        out[BK.LIDAR] = torch.zeros(v, spec.lidar_points, 4)
+        out[BK.LIDAR_MASK] = torch.zeros(v, dtype=torch.bool)
+    out[BK.LIDAR_TO_EGO] = torch.eye(4).repeat(v, 1, 1)
+    out[BK.EGO_TO_WORLD] = torch.eye(4, dtype=torch.float64)
     if v > 1:  # the collaborators' transforms need the ego's pose anyway
-        out["ego_to_world"] = torch.from_numpy(_transform(meta, schema.EGO, spec.use_lidar, where))
+        out[BK.EGO_TO_WORLD] = torch.from_numpy(_transform(meta, schema.EGO, spec.use_lidar, where))
     ego_ground = _ego_ground(meta, spec, where)
     for i, agent in enumerate(agents):
         rgb = raw.get(schema.member(schema.MEMBER_RGB, agent))
         if spec.use_rgb and rgb is not None:
-            out["rgb"][i] = torch.from_numpy(decode_image(rgb, spec.image_shape, f"{where}/{agent}"))
-            out["rgb_mask"][i] = True
+            out[BK.RGB][i] = torch.from_numpy(decode_image(rgb, spec.image_shape, f"{where}/{agent}"))
+            out[BK.RGB_MASK][i] = True
         to_ego = lidar_to_ego(meta, agent, spec.use_lidar, where)
         lidar = raw.get(schema.member(schema.MEMBER_LIDAR, agent))
         if spec.use_lidar and lidar is not None:
             points = decode_points(lidar, f"{where}/{agent}")
             points = keep_roi(points, ego_ground @ to_ego.astype(np.float64), spec.lidar_roi)
             points = voxel_downsample(points, spec.lidar_voxel)
-            out["lidar"][i] = torch.from_numpy(sample_points(points, spec.lidar_points, f"{key}/{agent}"))
-            out["lidar_mask"][i] = True
-        out["lidar_to_ego"][i] = torch.from_numpy(to_ego)
+            out[BK.LIDAR][i] = torch.from_numpy(sample_points(points, spec.lidar_points, f"{key}/{agent}"))
+            out[BK.LIDAR_MASK][i] = True
+        out[BK.LIDAR_TO_EGO][i] = torch.from_numpy(to_ego)
     return out
 
 
@@ -246,9 +247,9 @@ def collate(samples: list[dict]) -> dict:
     out = {}
     for k in samples[0]:
         values = [s[k] for s in samples]
-        if k in ("key", "scenario"):
+        if k in BK.STRING_KEYS:
             out[k] = values
-        elif k == "brake":
+        elif k == BK.BRAKE:
             out[k] = torch.tensor(values, dtype=torch.float32)
         else:
             out[k] = torch.stack(values)

@@ -25,6 +25,7 @@ from mmcd_model.case_folder import check_collaboration, check_modalities, open_s
 from mmcd_model.metrics import OVERALL, format_size, metrics_by_scenario, package_size_bytes
 from mmcd_model.config import modalities_of
 from mmcd_model.trainer import to_device
+from mmcd_model import batch_keys as BK
 
 METRICS_FILE = "metrics.json"
 
@@ -58,8 +59,8 @@ def run(cfg: EvalConfig) -> dict:
         for batch in data.eval_batches(split.shards, data.spec_for(mcfg), cfg.batch_size, cfg.workers):
             batch = to_device(batch, device)
             logits.append(model(batch).float().cpu())
-            targets.append(batch["brake"].cpu())
-            scenarios += batch["scenario"]
+            targets.append(batch[BK.BRAKE].cpu())
+            scenarios += batch[BK.SCENARIO]
             if message is None:
                 message = collaborator_message(model, batch)
     seconds = time.perf_counter() - started

@@ -19,20 +19,13 @@ import torch
 from torch import nn
 
 from mmcd_data import schema
+# The batch keys (one spelling for loader, model, trainer, eval and stress), re-exported here for
+# the model's users.
+from mmcd_model.batch_keys import (  # noqa: F401
+    BRAKE, EGO_INDEX, KEY, LIDAR, LIDAR_MASK, LIDAR_TO_EGO, RGB, RGB_MASK, SCENARIO)
 from mmcd_model.config import ModelConfig
 from mmcd_model.lidar import KeypointFusion, LiDARModel, PointEncoder
 from mmcd_model.rgb import ConcatAggregator, CrossAttentionAggregator, RGBEncoder, RGBModel
-
-# Batch keys shared with the loader.
-RGB = schema.MODALITY_RGB
-RGB_MASK = f"{schema.MODALITY_RGB}_mask"
-LIDAR = schema.MODALITY_LIDAR
-LIDAR_MASK = f"{schema.MODALITY_LIDAR}_mask"
-LIDAR_TO_EGO = "lidar_to_ego"
-BRAKE = "brake"
-SCENARIO = "scenario"
-KEY = "key"
-EGO_INDEX = 0
 
 
 class BatchError(ValueError):

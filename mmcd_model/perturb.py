@@ -35,9 +35,10 @@ import numpy as np
 import torch
 
 from mmcd_model import message_codec
-from mmcd_model.model import EGO_INDEX, LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
+from mmcd_model.batch_keys import EGO_INDEX, LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
+from mmcd_model import batch_keys as BK
 
-EGO_TO_WORLD = "ego_to_world"  # the loader's (B, 4, 4) ego LiDAR → world
+EGO_TO_WORLD = BK.EGO_TO_WORLD  # the loader's (B, 4, 4) ego LiDAR → world
 
 
 @dataclass(frozen=True)
@@ -86,13 +87,13 @@ def lidar_failure(p: float, messages: dict, batch: dict, seed: int) -> tuple[dic
     if LIDAR_MASK not in batch:
         return messages, batch  # an RGB-only model has no LiDAR to lose
     mask = batch[LIDAR_MASK]
-    failed = torch.from_numpy(draws(seed, "lidar_failure", batch["key"], (mask.shape[1],), False) < p)
+    failed = torch.from_numpy(draws(seed, "lidar_failure", batch[BK.KEY], (mask.shape[1],), False) < p)
     return messages, _with(batch, **{LIDAR_MASK: mask & ~failed.to(mask.device)})
 
 
 def dropout(p: float, messages: dict, batch: dict, seed: int) -> tuple[dict, dict]:
     v = next(batch[k].shape[1] for k in (RGB_MASK, LIDAR_MASK) if k in batch)
-    lost = torch.from_numpy(draws(seed, "dropout", batch["key"], (v,), False) < p)
+    lost = torch.from_numpy(draws(seed, "dropout", batch[BK.KEY], (v,), False) < p)
     lost[:, EGO_INDEX] = False  # the ego's own sensors are not sent over the link
     changes = {k: batch[k] & ~lost.to(batch[k].device) for k in (RGB_MASK, LIDAR_MASK) if k in batch}
     return messages, _with(batch, **changes)
@@ -108,7 +109,7 @@ def _pose_noise(batch: dict, delta: np.ndarray) -> dict:
 
 def pose_translation(sigma_m: float, messages: dict, batch: dict, seed: int) -> tuple[dict, dict]:
     b, v = batch[LIDAR_TO_EGO].shape[:2]
-    z = draws(seed, "pose_translation", batch["key"], (v, 2), True)
+    z = draws(seed, "pose_translation", batch[BK.KEY], (v, 2), True)
     delta = np.tile(np.eye(4), (b, v, 1, 1))
     delta[..., :2, 3] = sigma_m * z
     return messages, _pose_noise(batch, delta)
@@ -116,7 +117,7 @@ def pose_translation(sigma_m: float, messages: dict, batch: dict, seed: int) -> 
 
 def pose_yaw(sigma_deg: float, messages: dict, batch: dict, seed: int) -> tuple[dict, dict]:
     b, v = batch[LIDAR_TO_EGO].shape[:2]
-    yaw = math.radians(sigma_deg) * draws(seed, "pose_yaw", batch["key"], (v,), True)  # (B, V)
+    yaw = math.radians(sigma_deg) * draws(seed, "pose_yaw", batch[BK.KEY], (v,), True)  # (B, V)
     delta = np.tile(np.eye(4), (b, v, 1, 1))
     c, s = np.cos(yaw), np.sin(yaw)
     delta[..., 0, 0], delta[..., 0, 1], delta[..., 1, 0], delta[..., 1, 1] = c, -s, s, c

@@ -39,6 +39,7 @@ from mmcd_data.strict_json import to_plain
 from mmcd_model import data, evaluate, stress, stress_report, train
 from mmcd_model.case_folder import open_split
 from mmcd_model.config import ModelConfig
+from mmcd_model.model import build_model
 from mmcd_model.metrics import format_size
 from mmcd_model.presets import load_preset
 from mmcd_model.seeds import aggregate, seeds_table
@@ -204,8 +205,6 @@ def paper_size_ps(cfg: ReproduceConfig, grid, cases: Path) -> dict[str, int]:
     """PS of the paper-size models (224 px, 2048 → 512 → 128 keypoints), measured on the real
     `collaborator_message` of one test frame: what the paper's Table II column reports. It
     depends on the sizes only, not on the weights, so an untrained model is enough."""
-    from mmcd_model.model import build_model
-
     sizes = dict(load_preset("paper")["model"])
     sizes["keypoints"] = tuple(sizes["keypoints"])
     collaborative = [s for s in grid if not schema.case(s.case).solo]

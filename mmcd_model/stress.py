@@ -30,9 +30,10 @@ from mmcd_model import data, distributed, message_codec, perturb, stress_report
 from mmcd_model.case_folder import CaseSplit, check_collaboration, check_modalities, open_split
 from mmcd_model.evaluate import message_source
 from mmcd_model.metrics import metrics_by_scenario
-from mmcd_model.model import LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
+from mmcd_model.batch_keys import LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
 from mmcd_model.config import modalities_of
 from mmcd_model.trainer import model_view, to_device
+from mmcd_model import batch_keys as BK
 
 MODEL, STUDENT, SWITCHING = "model", "student", "switching"
 STALE_KEYS = (RGB_MASK, LIDAR_MASK, LIDAR_TO_EGO, perturb.EGO_TO_WORLD)
@@ -164,19 +165,19 @@ def frame_chunks(cfg: StressConfig, split: CaseSplit, spec, lags: tuple[int, ...
     finished: set[str] = set()
     pending: list[tuple[dict, dict[int, dict]]] = []
     for sample in data.decoded(urls, spec):
-        key = sample["key"]
+        key = sample[BK.KEY]
         trial, frame = key.rsplit("_", 1)[0], data.frame_of(key)
         if history and trial != _trial(history[-1]):
             finished.add(_trial(history[-1]))
             history = []
         if trial in finished:
             raise UserError(f"{split.folder}: frames of trial {trial} are not contiguous in the shards ({key})")
-        if history and frame <= data.frame_of(history[-1]["key"]):
+        if history and frame <= data.frame_of(history[-1][BK.KEY]):
             raise UserError(f"{split.folder}: frame {key} comes after {history[-1]['key']}; shards must hold a "
                             "trial's frames in key order")
         history.append(sample)
         # history[0] is never needed again once history[1] is at least `longest` frames old
-        while len(history) > 1 and data.frame_of(history[1]["key"]) <= frame - longest:
+        while len(history) > 1 and data.frame_of(history[1][BK.KEY]) <= frame - longest:
             history.pop(0)
         if frame % cfg.frame_stride == 0:
             pending.append((sample, {k: _at_or_before(history, frame - k) for k in lags}))
@@ -188,26 +189,26 @@ def frame_chunks(cfg: StressConfig, split: CaseSplit, spec, lags: tuple[int, ...
 
 
 def _trial(sample: dict) -> str:
-    return sample["key"].rsplit("_", 1)[0]
+    return sample[BK.KEY].rsplit("_", 1)[0]
 
 
 def _at_or_before(history: list[dict], frame: int) -> dict:
     """The newest frame ≤ `frame`; before the trial's first frame, the first (clamped)."""
-    older = [s for s in history if data.frame_of(s["key"]) <= frame]
+    older = [s for s in history if data.frame_of(s[BK.KEY]) <= frame]
     return older[-1] if older else history[0]
 
 
 def _chunk(pending: list, lags: tuple[int, ...]) -> Chunk:
     samples = [s for s, _ in pending]
-    row = {s["key"]: i for i, s in enumerate(samples)}
+    row = {s[BK.KEY]: i for i, s in enumerate(samples)}
     extra: list[dict] = []
     stale: dict[int, list[int]] = {k: [] for k in lags}
     for _, by_lag in pending:
         for k, s in by_lag.items():
-            if s["key"] not in row:
-                row[s["key"]] = len(samples) + len(extra)
+            if s[BK.KEY] not in row:
+                row[s[BK.KEY]] = len(samples) + len(extra)
                 extra.append(s)
-            stale[k].append(row[s["key"]])
+            stale[k].append(row[s[BK.KEY]])
     return Chunk(samples, extra, stale)
 
 
@@ -228,8 +229,8 @@ def evaluate_grid(cfg: StressConfig, members: list[Member], split: CaseSplit, na
         for chunk in frame_chunks(cfg, split, spec, lags):
             batch = to_device(data.collate(chunk.samples), device)
             older = to_device(data.collate(chunk.extra), device) if chunk.extra else None
-            grid.targets += batch["brake"].cpu().tolist()
-            grid.scenarios += batch["scenario"]
+            grid.targets += batch[BK.BRAKE].cpu().tolist()
+            grid.scenarios += batch[BK.SCENARIO]
             ego_lidar = {}
             for m in members:
                 ego_lidar[m.role] = _member_cells(cfg, m, batch, older, chunk, names, grid)
@@ -269,12 +270,12 @@ def _stale_views(m: Member, view: dict, messages: dict, older: dict | None, chun
     """Per lag k: (messages, batch fields, same-frame flags) of frame t − k, row for row."""
     all_messages, fields = messages, {k: view[k] for k in STALE_KEYS if k in view}
     n = len(chunk.samples)
-    keys = list(view["key"])
+    keys = list(view[BK.KEY])
     if older is not None:
         older_view = model_view(older, m.mcfg)
         _encode_missing(m, older_view, n)
-        keys += older_view["key"]
-        more = {mod: torch.stack([m.recent[k][mod] for k in older_view["key"]]) for mod in messages}
+        keys += older_view[BK.KEY]
+        more = {mod: torch.stack([m.recent[k][mod] for k in older_view[BK.KEY]]) for mod in messages}
         all_messages = {mod: torch.cat((t, more[mod])) for mod, t in messages.items()}
         fields = {k: torch.cat((t, older_view[k])) for k, t in fields.items()}
     m.recent = {k: {mod: t[i] for mod, t in all_messages.items()} for i, k in enumerate(keys)}
@@ -289,13 +290,13 @@ def _stale_views(m: Member, view: dict, messages: dict, older: dict | None, chun
 def _encode_missing(m: Member, view: dict, size: int) -> None:
     """Encode the frames of `view` not in `m.recent`, `size` at a time (the earlier frames of a
     chunk can be 3× as many as the chunk, and the LiDAR encoder's memory grows with the batch)."""
-    missing = [i for i, k in enumerate(view["key"]) if k not in m.recent]
+    missing = [i for i, k in enumerate(view[BK.KEY]) if k not in m.recent]
     for start in range(0, len(missing), size):
         rows = missing[start : start + size]
         piece = {k: (v[rows] if isinstance(v, torch.Tensor) else [v[i] for i in rows]) for k, v in view.items()}
         encoded = m.model.encode(piece)
         for j, i in enumerate(rows):
-            m.recent[view["key"][i]] = {mod: t[j] for mod, t in encoded.items()}
+            m.recent[view[BK.KEY][i]] = {mod: t[j] for mod, t in encoded.items()}
 
 
 def _unchanged(got: dict, messages: dict) -> bool:

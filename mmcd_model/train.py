@@ -33,10 +33,12 @@ from mmcd_data import schema
 from mmcd_data.atomic import write_json
 from mmcd_model import cache as decoded_cache
 from mmcd_model import checkpoint as ck
-from mmcd_model import augment, data, distributed, runlog, slots, validation
+from mmcd_model import augment, data, distributed, runlog, train_order, validation
 from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.config import ModelConfig, modalities_of
+from mmcd_model.model import build_model
 from mmcd_model.presets import load_preset
+from mmcd_model.resnet import load_torchvision_weights
 from mmcd_model.trainer import Trainer, teacher_logits, validation_row
 
 ABLATIONS = {"no_self_attention": {"self_attention": False}, "concat": {"aggregator": "concat"}}
@@ -65,7 +67,7 @@ class FitConfig:
     epochs: int = 200
     batch_size: int = 32
     lr: float = 1e-3
-    lr_schedule: str = "constant"  # or "cosine": warm-up then half-cosine (mmcd_model.slots.learning_rate)
+    lr_schedule: str = "constant"  # or "cosine": warm-up then half-cosine (mmcd_model.train_order.learning_rate)
     warmup: float = 0.0  # fraction of all steps spent warming up (cosine)
     grad_clip: float = 0.0  # clip the gradient's global norm to this; 0 = off
     workers: int = 0  # eval loader workers (training reads the memory-mapped cache in-process)
@@ -181,16 +183,12 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     val_rows = np.array([i for i, t in enumerate(cached.trials) if t in held_out], dtype=np.int64)
     val_rows = val_rows[cached.frames[val_rows] % cfg.frame_stride == 0]  # the same frames every epoch
     train_rows = np.array([i for i, t in enumerate(cached.trials) if t not in held_out], dtype=np.int64)
-    plan = slots.make_plan(train_rows, cached.frames[train_rows], cfg.frame_stride, cfg.batch_size,
+    plan = train_order.make_plan(train_rows, cached.frames[train_rows], cfg.frame_stride, cfg.batch_size,
                            ranks.world_size, cfg.chunks, cfg.seed)
-
-    from mmcd_model.model import build_model
 
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank and every rerun
     model = build_model(mcfg)
     if cfg.rgb_weights:
-        from mmcd_model.resnet import load_torchvision_weights
-
         if model.rgb is None:
             raise UserError(f"{cfg.rgb_weights}: --rgb-weights needs a model that uses RGB (case {case.folder} does not)")
         load_torchvision_weights(model.rgb.encoder.trunk, cfg.rgb_weights)
@@ -255,7 +253,7 @@ def resolve_brake_weight(setting: float | str, labels: np.ndarray, data: Path) -
     return (len(labels) - brake) / brake
 
 
-def resolved(cfg: FitConfig, mcfg: ModelConfig, case: schema.Case, plan: slots.TrainPlan) -> dict:
+def resolved(cfg: FitConfig, mcfg: ModelConfig, case: schema.Case, plan: train_order.TrainPlan) -> dict:
     return {"fit": asdict(cfg), "case": case.folder, "model_config": mcfg.to_dict(),
             "steps_per_epoch": plan.steps, "train_samples": plan.n_samples, "slots": plan.slots}
 

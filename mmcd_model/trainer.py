@@ -19,11 +19,12 @@ import torch
 from tqdm import tqdm
 
 from mmcd_data.atomic import atomic_path
-from mmcd_model import augment, distributed, slots
+from mmcd_model import augment, distributed, train_order
 from mmcd_model.cache import DecodedCache, file_sha256
 from mmcd_model.config import ModelConfig
 from mmcd_model.kd import bce_loss, kd_loss
 from mmcd_model.metrics import OVERALL, metrics_by_scenario
+from mmcd_model import batch_keys as BK
 
 EVAL_BATCH = 32
 
@@ -98,7 +99,7 @@ class Trainer:
     mcfg: ModelConfig
     model: torch.nn.Module  # DDP-wrapped when distributed
     optimizer: torch.optim.Optimizer
-    plan: slots.TrainPlan
+    plan: train_order.TrainPlan
     cache: DecodedCache
     ranks: distributed.Ranks
     aug: augment.Augment
@@ -113,9 +114,9 @@ class Trainer:
     def loss(self, batch: dict, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         logits = self.model(model_view(batch, self.mcfg))
         if self.teacher_logits is None:
-            return bce_loss(logits, batch["brake"], self.brake_weight), logits
+            return bce_loss(logits, batch[BK.BRAKE], self.brake_weight), logits
         teacher = self.teacher_logits[torch.from_numpy(rows)].to(logits.device)
-        loss = kd_loss(logits, teacher, batch["brake"], self.cfg.kd_temperature, self.cfg.kd_alpha, self.brake_weight)
+        loss = kd_loss(logits, teacher, batch[BK.BRAKE], self.cfg.kd_temperature, self.cfg.kd_alpha, self.brake_weight)
         return loss, logits
 
     def epoch(self, epoch: int) -> dict:
@@ -136,7 +137,7 @@ class Trainer:
                 with distributed.no_sync(self.model, last=j == len(chunks) - 1):
                     loss, logits = self.loss(batch, rows)
                     (loss / len(chunks)).backward()
-                stats += chunk_stats(loss.detach(), logits.detach(), batch["brake"])
+                stats += chunk_stats(loss.detach(), logits.detach(), batch[BK.BRAKE])
             if self.cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
             self.optimizer.step()
@@ -152,7 +153,7 @@ class Trainer:
         }
 
     def _lr(self) -> float:
-        return slots.learning_rate(self.cfg.lr, self.cfg.lr_schedule, self.cfg.warmup, self.step, self.total_steps)
+        return train_order.learning_rate(self.cfg.lr, self.cfg.lr_schedule, self.cfg.warmup, self.step, self.total_steps)
 
     def _set_lr(self) -> None:
         for group in self.optimizer.param_groups:

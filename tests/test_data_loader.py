@@ -11,7 +11,7 @@ import torch
 import model_fixtures as fx
 from cli.errors import UserError
 from mmcd_data import schema
-from mmcd_model import data, slots
+from mmcd_model import data, train_order
 from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.config import ModelConfig
 
@@ -97,7 +97,7 @@ def test_frame_stride_filters_by_name():
 
 def _plan(n=24, stride=1, batch=4, world=1, chunks=1, seed=3):
     frames = np.arange(n) % 6
-    return slots.make_plan(np.arange(n), frames, stride, batch, world, chunks, seed)
+    return train_order.make_plan(np.arange(n), frames, stride, batch, world, chunks, seed)
 
 
 def test_two_chunks_in_one_rank_equal_two_ranks_of_one_chunk():
@@ -164,7 +164,7 @@ def test_frame_stride_rotates_per_epoch_so_every_frame_is_used():
 
 
 def test_learning_rate_warms_up_then_decays_to_zero():
-    lr = [slots.learning_rate(1e-3, "cosine", 0.1, s, 100) for s in range(100)]
+    lr = [train_order.learning_rate(1e-3, "cosine", 0.1, s, 100) for s in range(100)]
     assert lr[0] == pytest.approx(1e-4) and lr[9] == pytest.approx(1e-3)
     assert all(a >= b for a, b in zip(lr[9:], lr[10:])) and lr[-1] < 1e-6
-    assert slots.learning_rate(1e-3, "constant", 0.1, 5, 100) == 1e-3
+    assert train_order.learning_rate(1e-3, "constant", 0.1, 5, 100) == 1e-3
