@@ -82,6 +82,11 @@ GROUND_SCENARIOS = ("overtaking", "left_turn", "red_light")
 AERIAL_SCENARIOS = tuple(f"aerial_{s}" for s in GROUND_SCENARIOS)
 SCENARIOS = GROUND_SCENARIOS + AERIAL_SCENARIOS
 
+
+def scenario_sort_key(scenario: str) -> tuple[int, str]:
+    """Built-in scenarios in their declared order, then any other (a source's own) by name."""
+    return (SCENARIOS.index(scenario) if scenario in SCENARIOS else len(SCENARIOS), scenario)
+
 # --- WebDataset sample (docs/data-contract.md §3.2) -----------------------------------------------
 KEY_TEMPLATE = "{trial_id}_{frame:06d}"
 MEMBER_RGB = "{agent}.rgb.jpg"

@@ -230,7 +230,7 @@ def _cell(v) -> str:
 def results_table(summary: dict, grid) -> str:
     runs = summary["runs"]
     scenarios = sorted({sc for r in runs.values() for sc in r["scenarios"]},
-                       key=lambda s: (schema.SCENARIOS.index(s) if s in schema.SCENARIOS else 99, s))
+                       key=schema.scenario_sort_key)
     head = ["Approach", "Collab.", "Train", "Test", "PS", *[f"{s} {m}" for s in scenarios for m in ("ADR", "IR")],
             "all ADR", "all IR"]
     lines = [f"# Results: preset `{summary['preset']}`, grid `{summary['grid']}`, data `{summary['data']}`", "",

@@ -22,7 +22,7 @@ def aggregate(per_seed: dict[int, dict], grid) -> dict:
     runs = {}
     for spec in grid:
         rows = [summary["runs"][spec.name] for summary in per_seed.values()]
-        scenarios = sorted({sc for r in rows for sc in r["scenarios"]}, key=_order)
+        scenarios = sorted({sc for r in rows for sc in r["scenarios"]}, key=schema.scenario_sort_key)
         entry = {"label": rows[0]["label"], "case": spec.case}
         for sc in [*scenarios, OVERALL]:
             entry[sc] = {m: _stats([(r["overall"] if sc == OVERALL else r["scenarios"].get(sc, {})).get(m) for r in rows])
@@ -38,10 +38,6 @@ def _stats(values: list) -> dict:
     return {"mean": float(np.mean(finite)), "std": float(np.std(finite)), "values": values}
 
 
-def _order(scenario: str):
-    return (schema.SCENARIOS.index(scenario) if scenario in schema.SCENARIOS else 99, scenario)
-
-
 def _cell(stats: dict, paper: float | None) -> str:
     if stats["mean"] is None:
         return "–"
@@ -51,7 +47,7 @@ def _cell(stats: dict, paper: float | None) -> str:
 
 def seeds_table(summary: dict, grid) -> str:
     runs = summary["runs"]
-    scenarios = sorted({k for r in runs.values() for k in r if k not in ("label", "case", OVERALL)}, key=_order)
+    scenarios = sorted({k for r in runs.values() for k in r if k not in ("label", "case", OVERALL)}, key=schema.scenario_sort_key)
     head = ["Approach", *[f"{s} {m.upper()}" for s in scenarios for m in METRICS], "all ADR", "all IR"]
     lines = [f"# Results over seeds {', '.join(map(str, summary['seeds']))}: preset `{summary['preset']}`, "
              f"grid `{summary['grid']}`, data `{summary['data']}`", "",

@@ -44,7 +44,7 @@ def _ps(cell: dict) -> str:
 def scenarios_of(result: dict) -> list[str]:
     names = {s for p in result["perturbations"].values() for pt in p["points"]
              for c in pt["models"].values() for s in c["scenarios"]}
-    return sorted(names, key=lambda s: (schema.SCENARIOS.index(s) if s in schema.SCENARIOS else 99, s))
+    return sorted(names, key=schema.scenario_sort_key)
 
 
 def markdown(result: dict, level: int = 1) -> str:
