@@ -36,6 +36,7 @@ import torch
 from mmcd_data.errors import UserError
 from mmcd_data.atomic import write_json
 from mmcd_data.digest import file_digest
+from mmcd_model import batch_keys as BK
 from mmcd_model.case_folder import CaseSplit
 from mmcd_model.data import SampleSpec, decode_sample_uint8, frame_of, normalise, raw_samples
 
@@ -65,11 +66,11 @@ class DecodedCache:
     def batch(self, index: np.ndarray) -> dict:
         """The batch contract (mmcd_model.data) for the samples at `index`, in that order."""
         index = np.asarray(index, dtype=np.int64)
-        out: dict = {"key": [self.keys[i] for i in index], "scenario": [self.scenarios[i] for i in index],
-                     "brake": torch.from_numpy(self.brake[index].copy())}
+        out: dict = {BK.KEY: [self.keys[i] for i in index], BK.SCENARIO: [self.scenarios[i] for i in index],
+                     BK.BRAKE: torch.from_numpy(self.brake[index].copy())}
         for name, array in self.arrays.items():
             values = torch.from_numpy(np.ascontiguousarray(array[index]))
-            out[name] = normalise(values) if name == "rgb" else values
+            out[name] = normalise(values) if name == BK.RGB else values
         return out
 
 
@@ -103,12 +104,12 @@ def _shapes(spec: SampleSpec, n: int) -> dict[str, tuple[tuple[int, ...], np.dty
     v = spec.views
     shapes = {}
     if spec.use_rgb:
-        shapes["rgb"] = ((n, v, 3, *spec.image_shape), np.dtype(np.uint8))
-        shapes["rgb_mask"] = ((n, v), np.dtype(bool))
+        shapes[BK.RGB] = ((n, v, 3, *spec.image_shape), np.dtype(np.uint8))
+        shapes[BK.RGB_MASK] = ((n, v), np.dtype(bool))
     if spec.use_lidar:
-        shapes["lidar"] = ((n, v, spec.lidar_points, 4), np.dtype(np.float32))
-        shapes["lidar_mask"] = ((n, v), np.dtype(bool))
-    shapes["lidar_to_ego"] = ((n, v, 4, 4), np.dtype(np.float32))
+        shapes[BK.LIDAR] = ((n, v, spec.lidar_points, 4), np.dtype(np.float32))
+        shapes[BK.LIDAR_MASK] = ((n, v), np.dtype(bool))
+    shapes[BK.LIDAR_TO_EGO] = ((n, v, 4, 4), np.dtype(np.float32))
     return shapes
 
 
@@ -128,9 +129,9 @@ def build(split: CaseSplit, spec: SampleSpec, folder: Path, key: str) -> None:
             sample = decode_sample_uint8(raw, spec)
             for name, array in arrays.items():
                 array[i] = sample[name].numpy()
-            keys.append(sample["key"])
-            scenarios.append(sample["scenario"])
-            brake.append(sample["brake"])
+            keys.append(sample[BK.KEY])
+            scenarios.append(sample[BK.SCENARIO])
+            brake.append(sample[BK.BRAKE])
         if len(keys) != n:
             raise UserError(f"{split.folder}: read {len(keys)} samples but the shard headers list {n}")
         for array in arrays.values():

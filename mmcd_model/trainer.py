@@ -33,9 +33,9 @@ def model_view(batch: dict, mcfg: ModelConfig) -> dict:
     """The batch as a model sees it: a student never receives the LiDAR its teacher gets."""
     drop = set()
     if not mcfg.use_lidar:
-        drop |= {"lidar", "lidar_mask"}
+        drop |= {BK.LIDAR, BK.LIDAR_MASK}
     if not mcfg.use_rgb:
-        drop |= {"rgb", "rgb_mask"}
+        drop |= {BK.RGB, BK.RGB_MASK}
     return {k: v for k, v in batch.items() if k not in drop}
 
 
