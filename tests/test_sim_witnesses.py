@@ -35,3 +35,14 @@ def test_a_collaborator_sees_what_the_ego_cannot(scenario):
     # the ego stops and waits: between a quarter and four fifths of an accident-prone trial brakes,
     # so with half the trials accident-prone the set's brake share lands in 15–40 %
     assert 0.3 <= row["brake_share"] <= 0.8, row
+
+
+def test_normal_overtaking_keeps_its_collaborators_in_range():
+    """A normal trial's oncoming platoon starts beyond the communication range; its collaborators
+    must be the cars near the ego (truck, lead, follower), or the agent count alone would tell a
+    collaborative model which trials are normal (accident-prone ones always have ego + 3 or 4)."""
+    cfg = GenerateConfig(out="unused", scenarios=("overtaking",), trials=2, background=6, accident=False,
+                         progress=False)
+    for trial in map(simulate, trial_specs(cfg)):
+        counts = {len(f.agents) for f in trial.frames}
+        assert min(counts) >= 4, counts

@@ -203,7 +203,11 @@ def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: 
     else:  # the same oncoming platoon, far enough off to meet the ego only after the trial
         v_h = rng.uniform(30, 40) * KMH
         lead_car = b.add("background", "car", "west", b.s_at("west", _xy(b, ego)[0] + (v_h + 8.0) * LATE_S, 0.0), v_h, v_h)
-        witnesses[:0] = b.add_platoon(lead_car, "west", rng)
+        # It starts ≈ 180 m off, beyond the communication range: listed first, its cars would be
+        # chosen as collaborators and leave the ego with one or two agents for half the trial,
+        # which a collaborative model could read as "a normal trial". The cars near the ego
+        # (truck, lead, follower) come first instead, as an ego picking collaborators in range would.
+        witnesses += b.add_platoon(lead_car, "west", rng)
     # Oncoming background keeps clear of the overtaking window; the own lane ahead of the truck is free.
     ego_x = _xy(b, ego)[0]
     b.forbid("west", b.s_at("west", ego_x + 230, 0), b.s_at("west", ego_x - 40, 0))
