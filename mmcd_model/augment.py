@@ -2,7 +2,8 @@
 
 Only transforms that keep left and right meaningful: no horizontal flip (a left turn is not
 the mirror image of a right one, and the hazard's side decides the brake). Per image: brightness
-and contrast jitter and a small translation (edge pixels repeated); per cloud: Gaussian jitter
+and contrast jitter, a grey version (the channel mean) with a given probability, and a small
+translation (edge pixels repeated); per cloud: Gaussian jitter
 of x, y, z and dropout of a fraction of the points (replaced by copies of others, so the count
 stays `lidar_points`). Masks and transforms are never changed, so absent agents stay absent.
 """
@@ -18,13 +19,17 @@ from mmcd_model import batch_keys as BK
 @dataclass(frozen=True)
 class Augment:
     color: float = 0.0  # brightness / contrast factors drawn from [1 − c, 1 + c]
+    # Probability that an image is replaced by its grey version. The generator paints cars and
+    # lights scenes at random per trial, so colour tells trials apart: grey copies push an RGB
+    # model from "which trial is this" towards shapes and places (BENCHMARKS.md, "RGB recipe").
+    grayscale: float = 0.0
     shift_px: int = 0  # translation drawn from [−s, s] px in x and y
     point_jitter_m: float = 0.0  # σ of the xyz noise in metres
     point_dropout: float = 0.0  # fraction of points replaced
 
     @property
     def active(self) -> bool:
-        return bool(self.color or self.shift_px or self.point_jitter_m or self.point_dropout)
+        return bool(self.color or self.grayscale or self.shift_px or self.point_jitter_m or self.point_dropout)
 
 
 def apply(batch: dict, aug: Augment, gen: torch.Generator) -> dict:
@@ -46,6 +51,9 @@ def _images(rgb: torch.Tensor, aug: Augment, gen: torch.Generator) -> torch.Tens
         contrast = 1 + aug.color * (2 * torch.rand(b * v, 1, 1, 1, generator=gen) - 1)
         mean = x.mean(dim=(1, 2, 3), keepdim=True)
         x = (x - mean) * contrast + mean * gain
+    if aug.grayscale:
+        grey = torch.rand(b * v, 1, 1, 1, generator=gen) < aug.grayscale
+        x = torch.where(grey, x.mean(dim=1, keepdim=True).expand_as(x), x)
     if aug.shift_px:
         s = aug.shift_px
         padded = torch.nn.functional.pad(x, (s, s, s, s), mode="replicate")
