@@ -22,7 +22,7 @@ mid-epoch repeats that epoch from its start).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -43,11 +43,11 @@ from mmcd_model.trainer import Trainer, teacher_logits, validation_row
 
 ABLATIONS = {"no_self_attention": {"self_attention": False}, "concat": {"aggregator": "concat"}}
 # Settings that change the run's result: a resumed run must have the same ones.
-RESUME_KEYS = ("data", "teacher", "ablation", "rgb_weights", "seed", "batch_size", "lr", "lr_schedule",
+RESUME_KEYS = ("data", "teacher", "ablation", "rgb_weights", "seed", "batch_size", "lr", "rgb_lr_scale", "lr_schedule",
                "warmup", "grad_clip", "chunks", "frame_stride", "kd_temperature", "kd_alpha", "brake_weight",
                "val_trials", "val_seed", "val_pin", "augment", "model")
 # [train] keys a preset may set (FitConfig fields of the same name; the KD ones come from [kd]).
-TRAIN_KEYS = ("epochs", "batch_size", "lr", "lr_schedule", "warmup", "grad_clip", "workers", "chunks",
+TRAIN_KEYS = ("epochs", "batch_size", "lr", "rgb_lr_scale", "lr_schedule", "warmup", "grad_clip", "workers", "chunks",
               "frame_stride", "brake_weight", "val_trials", "val_seed", "val_pin", "augment")
 SCHEDULES = ("constant", "cosine")
 VALIDATION_FILE = "validation.json"
@@ -67,6 +67,8 @@ class FitConfig:
     epochs: int = 200
     batch_size: int = 32
     lr: float = 1e-3
+    # The RGB model's (encoder and aggregator) rate is lr × this; 1 = one rate for all, as the paper.
+    rgb_lr_scale: float = 1.0
     lr_schedule: str = "constant"  # or "cosine": warm-up then half-cosine (mmcd_model.train_order.learning_rate)
     warmup: float = 0.0  # fraction of all steps spent warming up (cosine)
     grad_clip: float = 0.0  # clip the gradient's global norm to this; 0 = off
@@ -92,8 +94,8 @@ class FitConfig:
             raise ValueError("epochs, batch size, frame stride and chunks must be ≥ 1, workers and val_trials ≥ 0")
         if self.lr_schedule not in SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {', '.join(SCHEDULES)}, not {self.lr_schedule!r}")
-        if not 0.0 <= self.warmup < 1.0 or self.grad_clip < 0:
-            raise ValueError("warmup must be in [0, 1) and grad_clip ≥ 0")
+        if not 0.0 <= self.warmup < 1.0 or self.grad_clip < 0 or self.rgb_lr_scale <= 0:
+            raise ValueError("warmup must be in [0, 1), grad_clip ≥ 0 and rgb_lr_scale > 0")
         try:
             augment.Augment(**self.augment)
         except TypeError as e:
@@ -193,7 +195,7 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
             raise UserError(f"{cfg.rgb_weights}: --rgb-weights needs a model that uses RGB (case {case.folder} does not)")
         load_torchvision_weights(model.rgb.encoder.trunk, cfg.rgb_weights)
     model.to(ranks.device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    optimizer = make_optimizer(model, cfg.lr, cfg.rgb_lr_scale)
     history, start_epoch, step = _resume_or_start(cfg, out, model, optimizer, mcfg)
     weight = resolve_brake_weight(cfg.brake_weight, cached.brake[train_rows], Path(cfg.data))
     soft = None
@@ -230,6 +232,17 @@ def _validation(cfg: FitConfig, cached, out: Path, ranks: distributed.Ranks) -> 
     if ranks.main:
         write_json(out / VALIDATION_FILE, pin)
     return validation.held_out(pin)
+
+
+def make_optimizer(model: torch.nn.Module, lr: float, rgb_lr_scale: float) -> torch.optim.Adam:
+    """Adam with two parameter groups: the RGB model's at lr × rgb_lr_scale, the rest at lr. Each
+    group keeps its `lr_scale`, which the schedule multiplies (mmcd_model.trainer)."""
+    if rgb_lr_scale == 1.0 or model.rgb is None:
+        return torch.optim.Adam(model.parameters(), lr=lr)  # one group, as runs before the option had
+    rgb = {id(p) for p in model.rgb.parameters()}
+    groups = [{"params": [p for p in model.parameters() if id(p) in rgb], "lr_scale": rgb_lr_scale},
+              {"params": [p for p in model.parameters() if id(p) not in rgb], "lr_scale": 1.0}]
+    return torch.optim.Adam([g for g in groups if g["params"]], lr=lr)
 
 
 def parse_brake_weight(text: str) -> float | str:
@@ -271,7 +284,8 @@ def _resume_or_start(cfg: FitConfig, out: Path, model, optimizer, mcfg: ModelCon
     now = asdict(cfg)
     # A scheduled rate depends on the total step count: such a run cannot be extended by epochs.
     keys = RESUME_KEYS + (("epochs",) if cfg.lr_schedule != "constant" else ())
-    differ = [k for k in keys if saved.get(k) != now.get(k)]
+    defaults = {f.name: f.default for f in fields(FitConfig)}  # a key added since the run had its default
+    differ = [k for k in keys if saved.get(k, defaults.get(k)) != now.get(k)]
     if differ:
         raise UserError(f"{last}: was trained with different {', '.join(differ)}; resume with the same settings")
     if ck.model_config_of(ckpt, last) != mcfg:

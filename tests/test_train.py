@@ -105,6 +105,45 @@ def test_resume_is_exact_with_schedule_augmentation_and_validation(world, monkey
         fit(world, "C", "recipe-stopped", resume=True, epochs=3, **recipe)
 
 
+def test_rgb_rate_scale_applies_to_the_rgb_model_only_and_resumes_exactly(world, monkeypatch):
+    """rgb_lr_scale puts the RGB model in its own Adam group at lr × scale under the schedule;
+    the LiDAR model and the decision MLP keep lr, and --resume restores both groups."""
+    root = world[0]
+    recipe = dict(rgb_lr_scale=0.25, lr_schedule="cosine", warmup=0.2)
+    cfg = train.fit_config(str(world[1]["C"]), "unused", str(world[2]), **recipe)
+    model = build_model(train.model_config(cfg, schema.case("C")))
+    opt = train.make_optimizer(model, cfg.lr, cfg.rgb_lr_scale)
+    rgb, rest = opt.param_groups
+    assert {id(p) for p in rgb["params"]} == {id(p) for p in model.rgb.parameters()}
+    assert not {id(p) for p in rest["params"]} & {id(p) for p in model.rgb.parameters()}
+    seen = []
+    step = train.Trainer._set_lr
+
+    def spy(self):
+        step(self)
+        seen.append([g["lr"] for g in self.optimizer.param_groups])
+
+    monkeypatch.setattr(train.Trainer, "_set_lr", spy)
+    straight = fit(world, "C", "rgb-rate", **recipe)["history"]
+    assert len(seen) == straight[-1]["step"] and any(r > 0 for r, _ in seen)
+    assert all(r == pytest.approx(0.25 * o) for r, o in seen)
+    monkeypatch.setattr(train.Trainer, "_set_lr", step)
+    fit(world, "C", "rgb-rate-stopped", epochs=1, **{**recipe, "lr_schedule": "constant"})
+    with pytest.raises(UserError, match="different rgb_lr_scale"):
+        fit(world, "C", "rgb-rate-stopped", epochs=2, resume=True, lr_schedule="constant")
+    assert len(train.make_optimizer(model, 1e-3, 1.0).param_groups) == 1  # the paper's one rate
+
+
+def test_a_run_saved_before_a_setting_existed_resumes_with_its_default(world):
+    root = world[0]
+    fit(world, "A", "older", epochs=1)
+    ckpt = torch.load(root / "older" / "last.pt", weights_only=True)
+    del ckpt["config"]["fit"]["rgb_lr_scale"]  # as a run of an earlier version saved it
+    torch.save(ckpt, root / "older" / "last.pt")
+    resumed = fit(world, "A", "older", epochs=2, resume=True)["history"]
+    assert [r["epoch"] for r in resumed] == [1, 2]
+
+
 def test_checkpoint_rebuilds_model_and_reports_bad_files(world, tmp_path):
     root = world[0]
     fit(world, "A", "plain", epochs=1)
