@@ -1,0 +1,85 @@
+"""How well trained models separate brake from drive on the frames they learnt from, against the
+held-out validation trials: the gap says whether a model that fails on its test split learnt
+nothing (both low) or learnt its training trials only (train high, validation at chance).
+
+    python bench/generalisation_gap.py RUNS/cpu/C RUNS/cpu/D RUNS/cpu/A RUNS/cpu/C-solo [--ckpt last.pt]
+
+For each fit folder (`mmcd-model fit --out`): its checkpoint, scored in eval mode, as `eval`
+scores, on its train split's decoded cache (the fit's `--cache`, which it reuses): the training
+trials (every `--every`-th frame) and the validation trials of its `validation.json` (the
+frames validation scores, every `frame_stride`-th). Balanced accuracy = (ADR + drive-frame
+recall) / 2: 0.5 for any constant answer. The test split is not read. Ends with one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mmcd_model import cache as decoded_cache
+from mmcd_model import checkpoint as ck
+from mmcd_model import data, validation
+from mmcd_model.case_folder import open_split
+from mmcd_model.metrics import OVERALL, metrics_by_scenario
+from mmcd_model.trainer import predict
+
+
+def balanced(logits: torch.Tensor, targets: torch.Tensor) -> float:
+    brake = targets > 0.5
+    parts = [float((logits[m] >= 0).float().mean()) if ok else float((logits[m] < 0).float().mean())
+             for m, ok in ((brake, True), (~brake, False)) if bool(m.any())]
+    return sum(parts) / len(parts)
+
+
+def score(model, cached, rows: np.ndarray, mcfg) -> dict:
+    logits = predict(model, cached, rows, mcfg, torch.device("cpu"))
+    targets = torch.from_numpy(cached.brake[rows])
+    scenarios = [cached.scenarios[i] for i in rows]
+    by = metrics_by_scenario(logits, targets, scenarios)
+    out = {"frames": int(len(rows)), "balanced": balanced(logits, targets), "adr": by[OVERALL]["adr"], "ir": by[OVERALL]["ir"]}
+    for name in sorted(set(scenarios)):
+        sel = torch.tensor([s == name for s in scenarios])
+        out[name] = balanced(logits[sel], targets[sel])
+    return out
+
+
+def measure(folder: Path, ckpt_name: str, every: int) -> dict:
+    model, ckpt = ck.load_checkpoint(folder / ckpt_name)
+    model.eval()
+    mcfg = ck.model_config_of(ckpt, folder / ckpt_name)
+    fit = ckpt["config"]["fit"]
+    split = open_split(Path(fit["data"]), "train")
+    cache_root = Path(fit["cache"]) if fit.get("cache") else folder / "cache"
+    cached = decoded_cache.open_or_build(split, data.spec_for(mcfg), cache_root)
+    held = validation.held_out(validation.read_pin(folder / "validation.json"))
+    trials, frames = cached.trials, cached.frames
+    in_val = np.array([t in held for t in trials])
+    val_rows = np.flatnonzero(in_val & (frames % int(fit["frame_stride"]) == 0))
+    train_rows = np.flatnonzero(~in_val & (frames % every == 0))
+    return {"run": str(folder), "checkpoint": ckpt_name, "epoch": int(ckpt["epoch"]),
+            "train": score(model, cached, train_rows, mcfg), "validation": score(model, cached, val_rows, mcfg)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", type=Path, help="fit output folders")
+    p.add_argument("--ckpt", default="last.pt", help="checkpoint in each folder (last.pt or best.pt)")
+    p.add_argument("--every", type=int, default=4, help="score every k-th frame of the training trials")
+    a = p.parse_args()
+    torch.set_num_threads(2)
+    results = [measure(folder, a.ckpt, a.every) for folder in a.runs]
+    print("| run | epoch | train frames | train balanced acc | val frames | val balanced acc | val per scenario |")
+    print("|---|---|---|---|---|---|---|")
+    for r in results:
+        t, v = r["train"], r["validation"]
+        per = ", ".join(f"{k} {v[k]:.2f}" for k in sorted(v) if k not in ("frames", "balanced", "adr", "ir"))
+        print(f"| {r['run']} | {r['epoch']} | {t['frames']} | {t['balanced']:.3f} | {v['frames']} | {v['balanced']:.3f} | {per} |")
+    print(json.dumps(results))
+
+
+if __name__ == "__main__":
+    main()
