@@ -174,12 +174,18 @@ def pin_mismatch(pin: Mapping, trials: Mapping[str, Mapping[str, bool]]) -> list
 
 # --- The pin file ------------------------------------------------------------------------------
 def read_pin(path: Path) -> dict:
+    return read_pin_file(path, PIN_FORMAT, "split pin")
+
+
+def read_pin_file(path: Path, fmt: str, what: str) -> dict:
+    """A pin file (JSON whose `format` is fmt, with a `scenarios` table: the split's and the
+    validation trials' pins) or a SplitError naming the file and calling it `what`."""
     try:
         pin = json.loads(Path(path).read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise SplitError(f"{path}: not a valid split pin: {e}") from None
-    if not isinstance(pin, dict) or pin.get("format") != PIN_FORMAT or not isinstance(pin.get("scenarios"), dict):
-        raise SplitError(f"{path}: not a split pin (expected format {PIN_FORMAT!r})")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise SplitError(f"{path}: not a valid {what}: {e}") from None
+    if not isinstance(pin, dict) or pin.get("format") != fmt or not isinstance(pin.get("scenarios"), dict):
+        raise SplitError(f"{path}: not a {what} (expected format {fmt!r})")
     return pin
 
 

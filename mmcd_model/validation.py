@@ -13,11 +13,10 @@ changes silently. Validation trials come from the train split only: the test spl
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from mmcd_data.errors import UserError
-from mmcd_data.split import SplitError, split_scenario
+from mmcd_data.split import SplitError, read_pin_file, split_scenario
 
 PIN_FORMAT = "mmcd.validation/1"
 
@@ -47,12 +46,9 @@ def make_pin(flags: dict[str, dict[str, bool]], per_scenario: int, seed: int) ->
 
 def read_pin(path: Path) -> dict:
     try:
-        pin = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, ValueError) as e:
-        raise UserError(f"{path}: not a readable validation pin ({e})") from None
-    if not isinstance(pin, dict) or pin.get("format") != PIN_FORMAT or not isinstance(pin.get("scenarios"), dict):
-        raise UserError(f"{path}: not a validation pin (expected format {PIN_FORMAT!r})")
-    return pin
+        return read_pin_file(path, PIN_FORMAT, "validation pin")
+    except SplitError as e:
+        raise UserError(str(e)) from None
 
 
 def resolve(flags: dict[str, dict[str, bool]], per_scenario: int, seed: int, pin_path: str | None) -> dict:

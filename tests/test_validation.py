@@ -30,6 +30,19 @@ def test_choice_is_stratified_seeded_and_pinned(tmp_path):
         validation.resolve(other, 2, 0, str(path))
 
 
+def test_a_file_that_is_not_a_validation_pin_is_refused_with_its_name(tmp_path):
+    flags = {"overtaking": {f"overtaking-{i:04d}": i % 3 == 0 for i in range(12)}}
+    split_pin = tmp_path / "split.json"
+    split_pin.write_text(json.dumps({"format": "mmcd.split/1", "scenarios": {}}))
+    with pytest.raises(UserError, match=r"split.json: not a validation pin \(expected format 'mmcd.validation/1'\)"):
+        validation.resolve(flags, 2, 0, str(split_pin))
+    for name, content in (("broken.json", "{not json"), ("missing.json", None)):
+        if content is not None:
+            (tmp_path / name).write_text(content)
+        with pytest.raises(UserError, match=f"{name}: not a valid validation pin"):
+            validation.resolve(flags, 2, 0, str(tmp_path / name))
+
+
 def test_validation_trials_never_train_and_never_test(tmp_path, monkeypatch):
     from mmcd_model import augment, trainer
 
