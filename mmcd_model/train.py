@@ -43,12 +43,12 @@ from mmcd_model.trainer import Trainer, teacher_logits, validation_row
 
 ABLATIONS = {"no_self_attention": {"self_attention": False}, "concat": {"aggregator": "concat"}}
 # Settings that change the run's result: a resumed run must have the same ones.
-RESUME_KEYS = ("data", "teacher", "ablation", "rgb_weights", "seed", "batch_size", "lr", "rgb_lr_scale", "lr_schedule",
-               "warmup", "grad_clip", "chunks", "frame_stride", "kd_temperature", "kd_alpha", "brake_weight",
-               "val_trials", "val_seed", "val_pin", "augment", "model")
+RESUME_KEYS = ("data", "teacher", "ablation", "rgb_weights", "seed", "batch_size", "lr", "rgb_lr_scale",
+               "lr_schedule", "warmup", "grad_clip", "chunks", "frame_stride", "kd_temperature", "kd_alpha",
+               "brake_weight", "val_trials", "val_seed", "val_pin", "augment", "model")
 # [train] keys a preset may set (FitConfig fields of the same name; the KD ones come from [kd]).
-TRAIN_KEYS = ("epochs", "batch_size", "lr", "rgb_lr_scale", "lr_schedule", "warmup", "grad_clip", "workers", "chunks",
-              "frame_stride", "brake_weight", "val_trials", "val_seed", "val_pin", "augment")
+TRAIN_KEYS = ("epochs", "batch_size", "lr", "rgb_lr_scale", "lr_schedule", "warmup", "grad_clip", "workers",
+              "chunks", "frame_stride", "brake_weight", "val_trials", "val_seed", "val_pin", "augment")
 SCHEDULES = ("constant", "cosine")
 VALIDATION_FILE = "validation.json"
 
@@ -235,8 +235,9 @@ def _validation(cfg: FitConfig, cached, out: Path, ranks: distributed.Ranks) -> 
 
 
 def make_optimizer(model: torch.nn.Module, lr: float, rgb_lr_scale: float) -> torch.optim.Adam:
-    """Adam with two parameter groups: the RGB model's at lr × rgb_lr_scale, the rest at lr. Each
-    group keeps its `lr_scale`, which the schedule multiplies (mmcd_model.trainer)."""
+    """Adam over the model. With rgb_lr_scale ≠ 1 in two parameter groups, the RGB model's at
+    lr × rgb_lr_scale and the rest at lr; each group keeps its `lr_scale`, which the schedule
+    multiplies (mmcd_model.trainer)."""
     if rgb_lr_scale == 1.0 or model.rgb is None:
         return torch.optim.Adam(model.parameters(), lr=lr)  # one group, as runs before the option had
     rgb = {id(p) for p in model.rgb.parameters()}
