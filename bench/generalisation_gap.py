@@ -24,15 +24,8 @@ from mmcd_model import cache as decoded_cache
 from mmcd_model import checkpoint as ck
 from mmcd_model import data, validation
 from mmcd_model.case_folder import open_split
-from mmcd_model.metrics import OVERALL, metrics_by_scenario
+from mmcd_model.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
 from mmcd_model.trainer import predict
-
-
-def balanced(logits: torch.Tensor, targets: torch.Tensor) -> float:
-    brake = targets > 0.5
-    parts = [float((logits[m] >= 0).float().mean()) if ok else float((logits[m] < 0).float().mean())
-             for m, ok in ((brake, True), (~brake, False)) if bool(m.any())]
-    return sum(parts) / len(parts)
 
 
 def score(model, cached, rows: np.ndarray, mcfg) -> dict:
@@ -40,10 +33,10 @@ def score(model, cached, rows: np.ndarray, mcfg) -> dict:
     targets = torch.from_numpy(cached.brake[rows])
     scenarios = [cached.scenarios[i] for i in rows]
     by = metrics_by_scenario(logits, targets, scenarios)
-    out = {"frames": int(len(rows)), "balanced": balanced(logits, targets), "adr": by[OVERALL]["adr"], "ir": by[OVERALL]["ir"]}
+    out = {"frames": int(len(rows)), "balanced": balanced_accuracy(logits, targets), "adr": by[OVERALL]["adr"], "ir": by[OVERALL]["ir"]}
     for name in sorted(set(scenarios)):
         sel = torch.tensor([s == name for s in scenarios])
-        out[name] = balanced(logits[sel], targets[sel])
+        out[name] = balanced_accuracy(logits[sel], targets[sel])
     return out
 
 

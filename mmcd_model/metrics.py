@@ -71,3 +71,13 @@ def metrics_by_scenario(
         result[name] = _row(predicted[sel], targets[sel])
     result[OVERALL] = _row(predicted, targets)
     return result
+
+
+def balanced_accuracy(logits: torch.Tensor, targets: torch.Tensor, threshold: float = 0.5) -> float:
+    """(ADR + drive-frame recall) / 2 over frames (B,): 0.5 for any constant answer, so neither
+    "always brake" nor "never brake" beats a model that separates the two. With frames of one
+    kind only, the recall of that kind."""
+    predicted = predictions(logits, threshold).cpu()
+    brake = targets.detach().cpu() > 0.5
+    parts = [float((predicted[m] == want).float().mean()) for m, want in ((brake, True), (~brake, False)) if bool(m.any())]
+    return sum(parts) / len(parts) if parts else float("nan")

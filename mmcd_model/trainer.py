@@ -9,7 +9,6 @@ fixed (the target says what the clean scene calls for).
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ from mmcd_model import augment, distributed, train_order
 from mmcd_model.cache import DecodedCache, file_sha256
 from mmcd_model.config import ModelConfig
 from mmcd_model.kd import bce_loss, kd_loss
-from mmcd_model.metrics import OVERALL, metrics_by_scenario
+from mmcd_model.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
 from mmcd_model import batch_keys as BK
 
 EVAL_BATCH = 32
@@ -86,11 +85,8 @@ def validation_row(model, cache: DecodedCache, rows: np.ndarray, mcfg: ModelConf
     logits = predict(model, cache, rows, mcfg, device)
     targets = torch.from_numpy(cache.brake[rows])
     overall = metrics_by_scenario(logits, targets, [cache.scenarios[i] for i in rows])[OVERALL]
-    drive = targets < 0.5
-    specificity = float((logits[drive] < 0).float().mean()) if bool(drive.any()) else math.nan
-    parts = [v for v in (overall["adr"], specificity) if not math.isnan(v)]
     return {"val_loss": float(bce_loss(logits, targets, brake_weight)), "val_adr": overall["adr"],
-            "val_ir": overall["ir"], "val_score": sum(parts) / len(parts)}
+            "val_ir": overall["ir"], "val_score": balanced_accuracy(logits, targets)}
 
 
 @dataclass
