@@ -121,6 +121,8 @@ def build(split: CaseSplit, spec: SampleSpec, folder: Path, key: str) -> None:
     try:
         arrays = {name: np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
                   for name, (shape, dtype) in _shapes(spec, n).items()}
+        for name in arrays:
+            reserve(tmp / f"{name}.npy", folder)
         keys, scenarios, brake = [], [], []
         urls = [str(s.path) for s in split.shards]
         for i, raw in enumerate(raw_samples(urls, spec)):
@@ -153,6 +155,21 @@ def build(split: CaseSplit, spec: SampleSpec, folder: Path, key: str) -> None:
                 raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def reserve(path: Path, folder: Path) -> None:
+    """Allocate every block of `path`, an array of the cache `folder` being built, now. open_memmap leaves a sparse file, and a write through
+    the memory map into a hole on a full disk kills the process with SIGBUS instead of raising;
+    reserving first turns a full disk into an error that names the folder and the size."""
+    size = path.stat().st_size
+    try:
+        with open(path, "r+b") as f:
+            os.posix_fallocate(f.fileno(), 0, size)
+    except OSError as e:
+        free = shutil.disk_usage(path.parent).free
+        raise UserError(f"{folder}: cannot reserve {size / 2**20:.1f} MiB for the decoded cache array "
+                        f"{path.name} ({e.strerror or e}; {free / 2**20:.1f} MiB free); free space or pass "
+                        "--cache on another disk") from None
 
 
 def open_cache(folder: Path, expected_digest: str | None = None) -> DecodedCache:

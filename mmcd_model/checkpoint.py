@@ -2,11 +2,13 @@
 
 A checkpoint is a plain dict of tensors, numbers, strings, lists and dicts, so it loads with
 `torch.load(weights_only=True)`:
-`{format, model, optimizer, step, epoch, config, model_config, metrics, rng}`.
+`{format, model, optimizer, step, epoch, config, model_config, metrics, rng}`; the optimizer and
+rng entries are in a run's `last.pt` only (mmcd_model.train), as resuming is all they serve.
 """
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import torch
@@ -21,8 +23,15 @@ REQUIRED = ("model", "model_config", "config", "epoch", "step")
 
 
 def save_checkpoint(path: Path, ckpt: dict) -> None:
-    with atomic_path(path) as tmp:
-        torch.save({"format": FORMAT, **ckpt}, tmp)
+    """Write `ckpt` to `path` whole or not at all; a failed write (a full disk: torch reports it as
+    a RuntimeError of its stream writer) is an error naming the file, and the earlier file stays."""
+    try:
+        with atomic_path(path) as tmp:
+            torch.save({"format": FORMAT, **ckpt}, tmp)
+    except (OSError, RuntimeError) as e:
+        free = shutil.disk_usage(Path(path).parent).free
+        raise UserError(f"{path}: could not write the checkpoint ({str(e).splitlines()[0][:160]}; "
+                        f"{free / 2**20:.1f} MiB free)") from None
 
 
 def read_checkpoint(path: Path) -> dict:

@@ -10,8 +10,9 @@ The train split is decoded once into a cache (mmcd_model.cache; `--cache`, defau
 `OUT/cache`); `val_trials` train trials per scenario are held out of training
 (mmcd_model.validation) and scored in eval mode after every epoch.
 
-Outputs in `--out`: `last.pt` (every epoch), `best.pt` (the epoch with the best validation
-score, or the lowest training loss when val_trials = 0), `validation.json`, `config.json`,
+Outputs in `--out`: `last.pt` (every epoch, with the optimiser and RNG states), `best.pt` (the
+weights of the epoch with the best validation score, or the lowest training loss when
+val_trials = 0), `validation.json`, `config.json`,
 `log.csv`, `loss.png`, `adr.png`, `ir.png`. The test split is read by `mmcd-model eval` only.
 
 `--resume` continues from `last.pt` exactly: the data order and the augmentation are functions of
@@ -305,6 +306,9 @@ def best_epoch(history: list[dict]) -> tuple[int, str]:
     return min(history, key=lambda r: (r["loss"], r["epoch"]))["epoch"], "lowest mean training loss"
 
 
+RESUME_ONLY = ("optimizer", "rng")  # checkpoint keys last.pt has and best.pt leaves out
+
+
 def _save_epoch(cfg, out: Path, model, optimizer, mcfg, case, plan, history: list[dict], step: int) -> None:
     best, selection = best_epoch(history)
     is_best = history[-1]["epoch"] == best
@@ -316,6 +320,8 @@ def _save_epoch(cfg, out: Path, model, optimizer, mcfg, case, plan, history: lis
     }
     ck.save_checkpoint(out / "last.pt", ckpt)
     if is_best:
-        ck.save_checkpoint(out / "best.pt", ckpt)
+        # best.pt is what eval, stress and a KD student read: the weights without the optimiser
+        # and RNG states, which only --resume needs (from last.pt) and which triple its size.
+        ck.save_checkpoint(out / "best.pt", {k: v for k, v in ckpt.items() if k not in RESUME_ONLY})
     runlog.write_csv(out / "log.csv", history)
     runlog.write_plots(out, history)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import cv2
@@ -98,6 +99,16 @@ def shared_fixtures() -> Path:
 @pytest.fixture
 def recording() -> Recording:
     return make_recording()
+
+
+@pytest.fixture(scope="module")
+def module_tmp_path(tmp_path_factory, request) -> Path:
+    """A folder for a module's shared fixtures, deleted when the module is done. pytest keeps
+    tmp_path_factory folders for the whole session, and the suite's runs (a tiny model still has a
+    full ResNet-18 and its Adam state) would add up to gigabytes on the runner's disk."""
+    root = tmp_path_factory.mktemp(request.module.__name__.removeprefix("test_"))
+    yield root
+    shutil.rmtree(root, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+
 import numpy as np
 import pytest
 import torch
@@ -53,3 +55,22 @@ def test_changed_shard_rebuilds_and_damaged_cache_is_refused(tmp_path):
     with pytest.raises(UserError, match=r"rgb.npy: cache array is missing or damaged"):
         cache.open_or_build(open_split(folder / "train"), spec, tmp_path / "cache")
     assert not list((tmp_path / "cache").glob(".*.partial"))
+
+
+def test_full_disk_is_an_error_before_any_write(tmp_path, monkeypatch):
+    """A memory-mapped write into a sparse file on a full disk is a SIGBUS, not an exception:
+    the arrays are reserved first, so a full disk is a UserError and leaves no folder behind."""
+    split = open_split(fx.write_case(tmp_path, "A") / "train")
+    written = []
+    decode = cache.decode_sample_uint8
+    monkeypatch.setattr(cache, "decode_sample_uint8", lambda *a: written.append(1) or decode(*a))
+
+    def full(fd, offset, length):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(cache.os, "posix_fallocate", full)
+    with pytest.raises(UserError, match=r"cache/A-train-\w+: cannot reserve .* MiB for the decoded cache array .*No space left"):
+        cache.open_or_build(split, _spec(), tmp_path / "cache")
+    assert written == [] and list((tmp_path / "cache").iterdir()) == []
+    monkeypatch.undo()
+    assert len(cache.open_or_build(split, _spec(), tmp_path / "cache")) == split.n_samples

@@ -20,8 +20,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("eval")
+def runs(module_tmp_path):
+    root = module_tmp_path
     cases = {name: fx.write_case(root, name, scenarios=("overtaking", "red_light", "left_turn")) for name in ("C", "D")}
     preset = fx.tiny_preset(root / "tiny.toml", epochs=1)
     train.run(train.fit_config(str(cases["C"]), str(root / "teacher"), str(preset)))

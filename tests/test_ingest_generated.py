@@ -25,8 +25,8 @@ SCENARIOS = ("overtaking", "aerial_left_turn")
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("gen")
+def dataset(module_tmp_path):
+    root = module_tmp_path
     paths = generate(GenerateConfig(out=root / "src", scenarios=SCENARIOS, trials=2, frames=4, background=2,
                                     workers=1, lidar=LidarSpec(channels=16, azimuths=64),
                                     camera=CameraSpec(width=48, height=32), progress=False))

@@ -20,8 +20,8 @@ SCENARIOS = ("left_turn", "overtaking")
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("probe") / "ds"
+def dataset(module_tmp_path):
+    root = module_tmp_path / "ds"
     build_probe_dataset(root, SCENARIOS)
     split.run(split.SplitConfig(dataset=root, cases=("C", "D"), train=2, test=2, probe=False))
     return root

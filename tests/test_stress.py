@@ -24,8 +24,8 @@ BATCH = 5  # crosses trial boundaries, so a batch mixes trials
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("stress")
+def runs(module_tmp_path):
+    root = module_tmp_path
     cases = {n: fx.write_case(root, n, scenarios=("overtaking", "red_light"), frames=FRAMES) for n in "ABCD"}
     preset = fx.tiny_preset(root / "tiny.toml", epochs=1)
     train.run(train.fit_config(str(cases["C"]), str(root / "teacher"), str(preset)))

@@ -23,15 +23,17 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    root = tmp_path_factory.mktemp("fit")
+def world(module_tmp_path):
+    root = module_tmp_path
     cases = {name: fx.write_case(root, name) for name in ("A", "C", "D")}
     return root, cases, fx.tiny_preset(root / "tiny.toml", epochs=2)
 
 
 def fit(world, case, out, **kw):
-    root, cases, preset = world
-    cfg = train.fit_config(str(cases[case]), str(root / out), str(preset), **kw)
+    """Train `case` of the module's world into the folder `out` (a test's own tmp_path, so
+    pytest deletes the checkpoints once the test passes)."""
+    _, cases, preset = world
+    cfg = train.fit_config(str(cases[case]), str(out), str(preset), **kw)
     return train.run(cfg)
 
 
@@ -57,13 +59,13 @@ def test_model_overfits_one_small_batch(world):
     assert torch.equal(predicted, batch["brake"].bool())
 
 
-def test_resume_continues_exactly(world):
-    root = world[0]
-    straight = fit(world, "A", "straight")["history"]
-    fit(world, "A", "stopped", epochs=1)
+def test_resume_continues_exactly(world, tmp_path):
+    root = tmp_path
+    straight = fit(world, "A", root / "straight")["history"]
+    fit(world, "A", root / "stopped", epochs=1)
     with pytest.raises(UserError, match="already holds a run; pass --resume"):
-        fit(world, "A", "stopped", epochs=2)
-    resumed = fit(world, "A", "stopped", epochs=2, resume=True)["history"]
+        fit(world, "A", root / "stopped", epochs=2)
+    resumed = fit(world, "A", root / "stopped", epochs=2, resume=True)["history"]
     a = torch.load(root / "straight" / "last.pt", weights_only=True)
     b = torch.load(root / "stopped" / "last.pt", weights_only=True)
     assert a["step"] == b["step"] == 12 and a["epoch"] == b["epoch"] == 2
@@ -78,12 +80,12 @@ def test_resume_continues_exactly(world):
         train.run(train.fit_config(str(world[1]["A"]), str(root / "stopped"), str(world[2]), resume=True, lr=0.1))
 
 
-def test_resume_is_exact_with_schedule_augmentation_and_validation(world, monkeypatch):
+def test_resume_is_exact_with_schedule_augmentation_and_validation(world, tmp_path, monkeypatch):
     """The cpu recipe's parts (cosine rate, augmentation, validation trials) keep --resume exact."""
-    root = world[0]
+    root = tmp_path
     recipe = dict(lr_schedule="cosine", warmup=0.2, grad_clip=1.0, val_trials=1,
                   augment={"color": 0.2, "shift_px": 2, "point_jitter_m": 0.02, "point_dropout": 0.1})
-    straight = fit(world, "C", "recipe-straight", **recipe)["history"]
+    straight = fit(world, "C", root / "recipe-straight", **recipe)["history"]
     epoch = train.Trainer.epoch
 
     def interrupted(self, e):
@@ -93,22 +95,22 @@ def test_resume_is_exact_with_schedule_augmentation_and_validation(world, monkey
 
     monkeypatch.setattr(train.Trainer, "epoch", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        fit(world, "C", "recipe-stopped", **recipe)
+        fit(world, "C", root / "recipe-stopped", **recipe)
     monkeypatch.setattr(train.Trainer, "epoch", epoch)
-    resumed = fit(world, "C", "recipe-stopped", resume=True, **recipe)["history"]
+    resumed = fit(world, "C", root / "recipe-stopped", resume=True, **recipe)["history"]
     a = torch.load(root / "recipe-straight" / "last.pt", weights_only=True)
     b = torch.load(root / "recipe-stopped" / "last.pt", weights_only=True)
     assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
     assert [r["loss"] for r in straight] == [r["loss"] for r in resumed]
     assert [r["val_score"] for r in straight] == [r["val_score"] for r in resumed]
     with pytest.raises(UserError, match="different epochs"):
-        fit(world, "C", "recipe-stopped", resume=True, epochs=3, **recipe)
+        fit(world, "C", root / "recipe-stopped", resume=True, epochs=3, **recipe)
 
 
-def test_rgb_rate_scale_applies_to_the_rgb_model_only_and_resumes_exactly(world, monkeypatch):
+def test_rgb_rate_scale_applies_to_the_rgb_model_only_and_resumes_exactly(world, tmp_path, monkeypatch):
     """rgb_lr_scale puts the RGB model in its own Adam group at lr × scale under the schedule;
     the LiDAR model and the decision MLP keep lr, and --resume restores both groups."""
-    root = world[0]
+    root = tmp_path
     recipe = dict(rgb_lr_scale=0.25, lr_schedule="cosine", warmup=0.2)
     cfg = train.fit_config(str(world[1]["C"]), "unused", str(world[2]), **recipe)
     model = build_model(train.model_config(cfg, schema.case("C")))
@@ -124,29 +126,29 @@ def test_rgb_rate_scale_applies_to_the_rgb_model_only_and_resumes_exactly(world,
         seen.append([g["lr"] for g in self.optimizer.param_groups])
 
     monkeypatch.setattr(train.Trainer, "_set_lr", spy)
-    straight = fit(world, "C", "rgb-rate", **recipe)["history"]
+    straight = fit(world, "C", root / "rgb-rate", **recipe)["history"]
     assert len(seen) == straight[-1]["step"] and any(r > 0 for r, _ in seen)
     assert all(r == pytest.approx(0.25 * o) for r, o in seen)
     monkeypatch.setattr(train.Trainer, "_set_lr", step)
-    fit(world, "C", "rgb-rate-stopped", epochs=1, **{**recipe, "lr_schedule": "constant"})
+    fit(world, "C", root / "rgb-rate-stopped", epochs=1, **{**recipe, "lr_schedule": "constant"})
     with pytest.raises(UserError, match="different rgb_lr_scale"):
-        fit(world, "C", "rgb-rate-stopped", epochs=2, resume=True, lr_schedule="constant")
+        fit(world, "C", root / "rgb-rate-stopped", epochs=2, resume=True, lr_schedule="constant")
     assert len(train.make_optimizer(model, 1e-3, 1.0).param_groups) == 1  # the paper's one rate
 
 
-def test_a_run_saved_before_a_setting_existed_resumes_with_its_default(world):
-    root = world[0]
-    fit(world, "A", "older", epochs=1)
+def test_a_run_saved_before_a_setting_existed_resumes_with_its_default(world, tmp_path):
+    root = tmp_path
+    fit(world, "A", root / "older", epochs=1)
     ckpt = torch.load(root / "older" / "last.pt", weights_only=True)
     del ckpt["config"]["fit"]["rgb_lr_scale"]  # as a run of an earlier version saved it
     torch.save(ckpt, root / "older" / "last.pt")
-    resumed = fit(world, "A", "older", epochs=2, resume=True)["history"]
+    resumed = fit(world, "A", root / "older", epochs=2, resume=True)["history"]
     assert [r["epoch"] for r in resumed] == [1, 2]
 
 
 def test_checkpoint_rebuilds_model_and_reports_bad_files(world, tmp_path):
-    root = world[0]
-    fit(world, "A", "plain", epochs=1)
+    root = tmp_path
+    fit(world, "A", root / "plain", epochs=1)
     model, ckpt = ck.load_checkpoint(root / "plain" / "best.pt")
     assert isinstance(model, MMCDModel) and model.modalities == {"rgb"}
     assert ckpt["config"]["case"] == "A" and ckpt["metrics"]["history"][0]["epoch"] == 1
@@ -165,9 +167,24 @@ def test_checkpoint_rebuilds_model_and_reports_bad_files(world, tmp_path):
         ck.load_checkpoint(pickled)
 
 
-def test_student_gets_rgb_only_and_teacher_both(world, monkeypatch):
-    root = world[0]
-    fit(world, "C", "teacher", epochs=1)
+def test_a_failed_checkpoint_write_names_the_file_and_keeps_the_earlier_one(tmp_path, monkeypatch):
+    path = tmp_path / "last.pt"
+    ck.save_checkpoint(path, {"model": {}, "epoch": 1})
+    before = path.read_bytes()
+
+    def disk_full(obj, f):
+        f.write_bytes(b"half a checkpoint")
+        raise RuntimeError("[enforce fail at inline_container.cc:664] . unexpected pos 64 vs 0")
+
+    monkeypatch.setattr(ck.torch, "save", disk_full)
+    with pytest.raises(UserError, match=r"last.pt: could not write the checkpoint \(\[enforce fail.* MiB free\)"):
+        ck.save_checkpoint(path, {"model": {}, "epoch": 2})
+    assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["last.pt"]
+
+
+def test_student_gets_rgb_only_and_teacher_both(world, tmp_path, monkeypatch):
+    root = tmp_path
+    fit(world, "C", root / "teacher", epochs=1)
     seen: list[tuple[frozenset, frozenset]] = []
     forward = MMCDModel.forward
 
@@ -177,13 +194,13 @@ def test_student_gets_rgb_only_and_teacher_both(world, monkeypatch):
 
     monkeypatch.setattr(MMCDModel, "forward", spy)
     shared = str(root / "shared-cache")
-    history = fit(world, "D", "student", epochs=1, teacher=str(root / "teacher" / "best.pt"), cache=shared)["history"]
+    history = fit(world, "D", root / "student", epochs=1, teacher=str(root / "teacher" / "best.pt"), cache=shared)["history"]
     students = [keys for mods, keys in seen if mods == {"rgb"}]
     teachers = [keys for mods, keys in seen if mods == {"rgb", "lidar"}]
     # The frozen teacher runs once over the train samples (eval batches of 32), not every step.
     assert len(students) == history[0]["step"] and len(teachers) == 1
     seen.clear()
-    fit(world, "D", "student-again", epochs=1, teacher=str(root / "teacher" / "best.pt"), cache=shared)
+    fit(world, "D", root / "student-again", epochs=1, teacher=str(root / "teacher" / "best.pt"), cache=shared)
     assert [m for m, _ in seen if m == {"rgb", "lidar"}] == []  # its logits were cached
     assert all("lidar" not in k and "lidar_mask" not in k for k in students)
     assert all({"lidar", "rgb"} <= k for k in teachers)
@@ -191,27 +208,28 @@ def test_student_gets_rgb_only_and_teacher_both(world, monkeypatch):
     assert saved["model_config"]["use_lidar"] is False and saved["config"]["fit"]["kd_alpha"] == 0.5
 
 
-def test_wrong_case_or_teacher_is_refused(world):
-    root = world[0]
+def test_wrong_case_or_teacher_is_refused(world, tmp_path):
+    root = tmp_path
     with pytest.raises(UserError, match="case D trains the RGB student by distillation"):
-        fit(world, "D", "no-teacher")
-    fit(world, "A", "rgb-teacher", epochs=1)
+        fit(world, "D", root / "no-teacher")
+    fit(world, "A", root / "rgb-teacher", epochs=1)
     with pytest.raises(UserError, match="--teacher distils into an RGB student on case D"):
-        fit(world, "C", "x", teacher=str(root / "rgb-teacher" / "best.pt"))
+        fit(world, "C", root / "x", teacher=str(root / "rgb-teacher" / "best.pt"))
     with pytest.raises(UserError, match="rgb-teacher/best.pt: a teacher must use LiDAR"):
-        fit(world, "D", "y", teacher=str(root / "rgb-teacher" / "best.pt"))
+        fit(world, "D", root / "y", teacher=str(root / "rgb-teacher" / "best.pt"))
     with pytest.raises(ValueError, match="ablation must be one of"):
-        fit(world, "A", "z", ablation="dropout")
+        fit(world, "A", root / "z", ablation="dropout")
 
 
 def test_rgb_weights_file_initialises_the_trunk(world, tmp_path):
-    root, cases, preset = world
+    _, cases, preset = world
+    root = tmp_path
     cfg = train.fit_config(str(cases["A"]), "unused", str(preset))
     torch.manual_seed(123)
     trunk = build_model(train.model_config(cfg, schema.case("A"))).rgb.encoder.trunk
     state = {**trunk.state_dict(), "fc.weight": torch.zeros(1000, 512), "fc.bias": torch.zeros(1000)}
     torch.save(state, tmp_path / "resnet18.pth")  # a torchvision resnet18 state dict's layout
-    fit(world, "A", "pretrained", epochs=1, lr=0.0, rgb_weights=str(tmp_path / "resnet18.pth"))
+    fit(world, "A", root / "pretrained", epochs=1, lr=0.0, rgb_weights=str(tmp_path / "resnet18.pth"))
     saved = torch.load(root / "pretrained" / "best.pt", weights_only=True)["model"]
     assert torch.equal(saved["rgb.encoder.trunk.conv1.weight"], state["conv1.weight"])
     assert torch.equal(saved["rgb.encoder.trunk.layer4.1.conv2.weight"], state["layer4.1.conv2.weight"])
