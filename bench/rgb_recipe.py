@@ -67,7 +67,8 @@ def main() -> None:
     torch.manual_seed(cfg.seed)
     model = build_model(mcfg)
     optimizer = train.make_optimizer(model, cfg.lr, cfg.rgb_lr_scale)
-    weight = train.resolve_brake_weight(cfg.brake_weight, cached.brake[train_rows], a.data)
+    weight = train.resolve_brake_weight(cfg.brake_weight, cached.brake[train_rows],
+                                        [cached.scenarios[i] for i in train_rows], a.data)
     trainer = Trainer(cfg, mcfg, model, optimizer, plan, cached, ranks, augment.Augment(**cfg.augment),
                       brake_weight=weight)
     started, rows = time.perf_counter(), []

@@ -23,7 +23,8 @@ def fit(
     seed: int = typer.Option(0, help="seed of the initial weights and the data order"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
     brake_weight: Optional[str] = typer.Option(
-        None, help="weight of brake frames in the BCE term: a number, or 'balanced' (overrides the preset)"),
+        None, help="weight of brake frames in the loss: a number, 'balanced' or 'balanced_per_scenario' "
+              "(overrides the preset)"),
     cache: Optional[Path] = typer.Option(None, help="decoded-cache folder (default OUT/cache; shared runs may share it)"),
     val_pin: Optional[Path] = typer.Option(None, help="validation pin to reuse (overrides the preset's)"),
 ) -> None:

@@ -20,14 +20,24 @@ PAPER_TEMPERATURE = 3.0
 PAPER_ALPHA = 0.5
 
 
-def bce_loss(logits: torch.Tensor, targets: torch.Tensor, brake_weight: float = 1.0) -> torch.Tensor:
+BrakeWeight = float | torch.Tensor  # one weight for every brake frame, or one per frame (B,)
+
+
+def frame_weights(targets: torch.Tensor, brake_weight: BrakeWeight, dtype: torch.dtype) -> torch.Tensor:
+    """(B,) weight of each frame's loss: `brake_weight` on brake frames, 1 on drive frames."""
+    y = targets.to(dtype)
+    return 1.0 + (torch.as_tensor(brake_weight, dtype=dtype, device=y.device) - 1.0) * y
+
+
+def bce_loss(logits: torch.Tensor, targets: torch.Tensor, brake_weight: BrakeWeight = 1.0) -> torch.Tensor:
     """Mean binary cross-entropy of brake logits (B,) against 0/1 targets (B,).
 
-    `brake_weight` scales the loss of brake frames (PyTorch's `pos_weight`); 1.0 is the paper's
-    plain BCE. A short CPU run on data with few brake frames otherwise learns "never brake".
+    `brake_weight` scales the loss of brake frames (for 0/1 targets the same as PyTorch's
+    `pos_weight`); 1.0 is the paper's plain BCE. A short CPU run on data with few brake frames
+    otherwise learns "never brake".
     """
-    weight = torch.tensor(brake_weight, dtype=logits.dtype, device=logits.device)
-    return F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype), pos_weight=weight)
+    weight = frame_weights(targets, brake_weight, logits.dtype)
+    return F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype), weight=weight)
 
 
 def distillation_kl(student_logits: torch.Tensor, teacher_logits: torch.Tensor, t: float) -> torch.Tensor:
@@ -46,11 +56,13 @@ def kd_loss(
     targets: torch.Tensor,
     t: float = PAPER_TEMPERATURE,
     alpha: float = PAPER_ALPHA,
-    brake_weight: float = 1.0,
+    brake_weight: BrakeWeight = 1.0,
 ) -> torch.Tensor:
     """(1 − α)·BCE(y, S) + α·t²·KL(p_T ‖ p_S); the teacher is detached (it is frozen).
 
-    `brake_weight` weighs brake frames in the hard (BCE) term only; the soft term is the paper's.
+    `brake_weight` (one number, or one per frame) weighs brake frames in the hard (BCE) term
+    only; the soft term is the paper's. Weighting it too was measured and not kept (BENCHMARKS.md,
+    "KD student and per-scenario balance").
     """
     if t <= 0:
         raise ValueError(f"KD temperature must be positive, got {t}")

@@ -23,6 +23,7 @@ mid-epoch repeats that epoch from its start).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -51,6 +52,7 @@ RESUME_KEYS = ("data", "teacher", "ablation", "rgb_weights", "seed", "batch_size
 TRAIN_KEYS = ("epochs", "batch_size", "lr", "rgb_lr_scale", "lr_schedule", "warmup", "grad_clip", "workers",
               "chunks", "frame_stride", "brake_weight", "val_trials", "val_seed", "val_pin", "augment")
 SCHEDULES = ("constant", "cosine")
+BALANCED = ("balanced", "balanced_per_scenario")  # brake_weight settings counted on the training samples
 VALIDATION_FILE = "validation.json"
 
 
@@ -83,8 +85,9 @@ class FitConfig:
     cache: str | None = None  # decoded-cache folder; default OUT/cache
     kd_temperature: float = 3.0
     kd_alpha: float = 0.5
-    # Weight of brake frames in the BCE term: a number, or "balanced" = drive frames / brake
-    # frames of the train split's manifest. The paper's plain BCE is 1.0 (preset `paper`).
+    # Weight of brake frames in the loss: a number; "balanced" = drive frames / brake frames of
+    # the training samples; "balanced_per_scenario" = that ratio within each scenario, for the
+    # brake frames of that scenario. The paper's plain BCE is 1.0 (preset `paper`).
     brake_weight: float | str = 1.0
     model: dict = field(default_factory=dict)  # ModelConfig sizes from the preset
 
@@ -101,8 +104,9 @@ class FitConfig:
             augment.Augment(**self.augment)
         except TypeError as e:
             raise ValueError(f"bad augment table ({e})") from None
-        if self.brake_weight != "balanced" and not (isinstance(self.brake_weight, (int, float)) and self.brake_weight > 0):
-            raise ValueError(f"brake_weight must be a positive number or 'balanced', not {self.brake_weight!r}")
+        if self.brake_weight not in BALANCED and not (isinstance(self.brake_weight, (int, float)) and self.brake_weight > 0):
+            raise ValueError(f"brake_weight must be a positive number, {' or '.join(map(repr, BALANCED))}, "
+                             f"not {self.brake_weight!r}")
 
 
 def fit_config(data: str, out: str, preset: str = "cpu", epochs: int | None = None, workers: int | None = None,
@@ -198,7 +202,8 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     model.to(ranks.device)
     optimizer = make_optimizer(model, cfg.lr, cfg.rgb_lr_scale)
     history, start_epoch, step = _resume_or_start(cfg, out, model, optimizer, mcfg)
-    weight = resolve_brake_weight(cfg.brake_weight, cached.brake[train_rows], Path(cfg.data))
+    weight = resolve_brake_weight(cfg.brake_weight, cached.brake[train_rows], [cached.scenarios[i] for i in train_rows],
+                                  Path(cfg.data))
     soft = None
     if teacher is not None:
         teacher_cache = decoded_cache.open_or_build(split, data.spec_for(tcfg), cache_root)
@@ -248,24 +253,36 @@ def make_optimizer(model: torch.nn.Module, lr: float, rgb_lr_scale: float) -> to
 
 
 def parse_brake_weight(text: str) -> float | str:
-    """'balanced' or a number, as the command line gives it."""
-    if text == "balanced":
+    """'balanced', 'balanced_per_scenario' or a number, as the command line gives it."""
+    if text in BALANCED:
         return text
     try:
         return float(text)
     except ValueError:
-        raise UserError(f"--brake-weight must be a number or 'balanced', not {text!r}") from None
+        raise UserError(f"--brake-weight must be a number, {' or '.join(map(repr, BALANCED))}, not {text!r}") from None
 
 
-def resolve_brake_weight(setting: float | str, labels: np.ndarray, data: Path) -> float:
+def resolve_brake_weight(setting: float | str, labels: np.ndarray, scenarios: Sequence[str],
+                         data: Path) -> float | dict[str, float]:
     """A number as given; "balanced" = drive frames / brake frames among the samples the model
-    learns from (`labels`: the train split without its validation trials; never the test split)."""
-    if setting != "balanced":
+    learns from (`labels`, with their `scenarios`: the train split without its validation
+    trials; never the test split); "balanced_per_scenario" = {scenario: that ratio within it}."""
+    if setting not in BALANCED:
         return float(setting)
-    brake = int((np.asarray(labels) > 0.5).sum())
-    if len(labels) == 0 or brake == 0:
-        raise UserError(f"{data}: brake_weight = 'balanced' needs brake frames among the training samples; there are none")
-    return (len(labels) - brake) / brake
+    labels = np.asarray(labels) > 0.5
+    if setting == "balanced":
+        return _drive_per_brake(labels, f"{data}: brake_weight = 'balanced' needs brake frames among the training samples")
+    scenarios = np.asarray(scenarios)
+    return {str(name): _drive_per_brake(labels[scenarios == name], f"{data}: brake_weight = 'balanced_per_scenario' "
+                                        f"needs brake frames of every scenario among the training samples; {name}")
+            for name in sorted(set(scenarios.tolist()))}
+
+
+def _drive_per_brake(brake: np.ndarray, context: str) -> float:
+    n = int(brake.sum())
+    if n == 0:
+        raise UserError(f"{context} has none")
+    return (len(brake) - n) / n
 
 
 def resolved(cfg: FitConfig, mcfg: ModelConfig, case: schema.Case, plan: train_order.TrainPlan) -> dict:

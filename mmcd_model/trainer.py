@@ -21,7 +21,7 @@ from mmcd_data.atomic import atomic_path
 from mmcd_model import augment, distributed, train_order
 from mmcd_model.cache import DecodedCache, file_sha256
 from mmcd_model.config import ModelConfig
-from mmcd_model.kd import bce_loss, kd_loss
+from mmcd_model.kd import BrakeWeight, bce_loss, kd_loss
 from mmcd_model.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
 from mmcd_model import batch_keys as BK
 
@@ -74,8 +74,16 @@ def teacher_logits(teacher, tcfg: ModelConfig, teacher_path: Path, cache: Decode
     return torch.from_numpy(values)
 
 
+def brake_weights(brake_weight: float | dict[str, float], scenarios: list[str]) -> BrakeWeight:
+    """The loss's brake-frame weight for frames of `scenarios`: the one number, or each frame's
+    scenario's number (brake_weight = "balanced_per_scenario", mmcd_model.train)."""
+    if isinstance(brake_weight, dict):
+        return torch.tensor([brake_weight[s] for s in scenarios], dtype=torch.float32)
+    return brake_weight
+
+
 def validation_row(model, cache: DecodedCache, rows: np.ndarray, mcfg: ModelConfig, device: torch.device,
-                   brake_weight: float) -> dict:
+                   brake_weight: float | dict[str, float]) -> dict:
     """Eval-mode ADR, IR, loss and score on the validation rows. Score = balanced accuracy,
     (ADR + drive-frame recall) / 2: "always brake" and "never brake" both score 0.5, so neither
     can be chosen over a model that separates the two (measured: (ADR + IR) / 2 chose an
@@ -85,7 +93,8 @@ def validation_row(model, cache: DecodedCache, rows: np.ndarray, mcfg: ModelConf
     logits = predict(model, cache, rows, mcfg, device)
     targets = torch.from_numpy(cache.brake[rows])
     overall = metrics_by_scenario(logits, targets, [cache.scenarios[i] for i in rows])[OVERALL]
-    return {"val_loss": float(bce_loss(logits, targets, brake_weight)), "val_adr": overall["adr"],
+    weight = brake_weights(brake_weight, [cache.scenarios[i] for i in rows])
+    return {"val_loss": float(bce_loss(logits, targets, weight)), "val_adr": overall["adr"],
             "val_ir": overall["ir"], "val_score": balanced_accuracy(logits, targets)}
 
 
@@ -101,7 +110,7 @@ class Trainer:
     aug: augment.Augment
     teacher_logits: torch.Tensor | None = None  # per cache row (KD student)
     step: int = 0
-    brake_weight: float = 1.0
+    brake_weight: float | dict[str, float] = 1.0  # one number, or one per scenario
 
     @property
     def total_steps(self) -> int:
@@ -109,10 +118,13 @@ class Trainer:
 
     def loss(self, batch: dict, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         logits = self.model(model_view(batch, self.mcfg))
+        weight = brake_weights(self.brake_weight, batch[BK.SCENARIO])
+        if isinstance(weight, torch.Tensor):
+            weight = weight.to(logits.device)
         if self.teacher_logits is None:
-            return bce_loss(logits, batch[BK.BRAKE], self.brake_weight), logits
+            return bce_loss(logits, batch[BK.BRAKE], weight), logits
         teacher = self.teacher_logits[torch.from_numpy(rows)].to(logits.device)
-        loss = kd_loss(logits, teacher, batch[BK.BRAKE], self.cfg.kd_temperature, self.cfg.kd_alpha, self.brake_weight)
+        loss = kd_loss(logits, teacher, batch[BK.BRAKE], self.cfg.kd_temperature, self.cfg.kd_alpha, weight)
         return loss, logits
 
     def epoch(self, epoch: int) -> dict:

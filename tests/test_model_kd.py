@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from mmcd_model.kd import kd_loss
+from mmcd_model.kd import bce_loss, kd_loss
 
 
 def softmax2(z0: float, z1: float) -> tuple[float, float]:
@@ -70,3 +70,14 @@ def test_brake_weight_scales_only_the_hard_term_of_brake_frames():
     expected = (1 - a) * hard + a * t * t * soft
     assert torch.allclose(kd_loss(s, te, y, t, a, brake_weight=w), expected, atol=1e-6)
     assert torch.allclose(kd_loss(s, te, y, t, 1.0, brake_weight=w), kd_loss(s, te, y, t, 1.0), atol=1e-7)
+
+
+def test_a_weight_per_frame_weighs_each_brake_frame_by_its_own():
+    """One weight per frame (brake_weight = "balanced_per_scenario") is each brake frame's own
+    pos_weight: the same loss as weighing frame by frame with that frame's number."""
+    s = torch.tensor([0.3, -1.2, 2.0, -0.4])
+    y = torch.tensor([1.0, 0.0, 1.0, 1.0])
+    w = torch.tensor([4.0, 4.0, 2.0, 1.5])
+    one_by_one = torch.stack([bce_loss(s[i:i + 1], y[i:i + 1], float(w[i])) for i in range(4)]).mean()
+    assert torch.allclose(bce_loss(s, y, w), one_by_one, atol=1e-7)
+    assert torch.allclose(bce_loss(s, y, torch.full((4,), 2.0)), bce_loss(s, y, 2.0), atol=1e-7)

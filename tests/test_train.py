@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -238,7 +239,32 @@ def test_rgb_weights_file_initialises_the_trunk(world, tmp_path):
 def test_balanced_brake_weight_counts_the_training_samples_only(tmp_path):
     from mmcd_model.train import resolve_brake_weight
 
-    assert resolve_brake_weight("balanced", np.array([1, 1] + [0] * 8, np.float32), tmp_path) == 8 / 2
-    assert resolve_brake_weight(2.5, np.zeros(3), tmp_path) == 2.5
-    with pytest.raises(UserError, match="no"):
-        resolve_brake_weight("balanced", np.zeros(10, np.float32), tmp_path)
+    labels = np.array([1, 1] + [0] * 8 + [1] + [0] * 2, np.float32)
+    scenarios = ["overtaking"] * 10 + ["red_light"] * 3
+    assert resolve_brake_weight("balanced", labels, scenarios, tmp_path) == 10 / 3
+    assert resolve_brake_weight("balanced_per_scenario", labels, scenarios, tmp_path) == {"overtaking": 8 / 2,
+                                                                                          "red_light": 2 / 1}
+    assert resolve_brake_weight(2.5, np.zeros(3), ["overtaking"] * 3, tmp_path) == 2.5
+    with pytest.raises(UserError, match="training samples has none"):
+        resolve_brake_weight("balanced", np.zeros(10, np.float32), ["overtaking"] * 10, tmp_path)
+    with pytest.raises(UserError, match="of every scenario among the training samples; red_light has none"):
+        resolve_brake_weight("balanced_per_scenario", np.r_[labels[:10], 0, 0], scenarios[:10] + ["red_light"] * 2, tmp_path)
+
+
+def test_per_scenario_weights_reach_the_loss_of_each_frame(world, tmp_path, monkeypatch):
+    """With "balanced_per_scenario" every training step weighs each brake frame by its own
+    scenario's drive / brake ratio, as the resolved config records it."""
+    seen = []
+    from mmcd_model import trainer as trainer_module
+
+    real = trainer_module.bce_loss
+
+    def spy(logits, targets, brake_weight=1.0):
+        seen.append(brake_weight)
+        return real(logits, targets, brake_weight)
+
+    monkeypatch.setattr(trainer_module, "bce_loss", spy)
+    fit(world, "A", tmp_path / "per-scenario", epochs=1, brake_weight="balanced_per_scenario", val_trials=0)
+    resolved = json.loads((tmp_path / "per-scenario" / schema.RESOLVED_CONFIG).read_text())["brake_weight"]
+    assert set(resolved) == {"overtaking", "left_turn"} and all(w > 0 for w in resolved.values())
+    assert seen and all(isinstance(w, torch.Tensor) and set(w.tolist()) <= set(resolved.values()) for w in seen)
