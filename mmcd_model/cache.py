@@ -158,9 +158,11 @@ def build(split: CaseSplit, spec: SampleSpec, folder: Path, key: str) -> None:
 
 
 def reserve(path: Path, folder: Path) -> None:
-    """Allocate every block of `path`, an array of the cache `folder` being built, now. open_memmap leaves a sparse file, and a write through
-    the memory map into a hole on a full disk kills the process with SIGBUS instead of raising;
-    reserving first turns a full disk into an error that names the folder and the size."""
+    """Allocate every block of `path`, an array of the cache `folder` being built, now.
+
+    open_memmap leaves a sparse file, and a write through the memory map into a hole on a full
+    disk kills the process with SIGBUS instead of raising; reserving first turns a full disk
+    into an error that names the folder and the size."""
     size = path.stat().st_size
     try:
         with open(path, "r+b") as f:
