@@ -23,12 +23,6 @@ PAPER_ALPHA = 0.5
 BrakeWeight = float | torch.Tensor  # one weight for every brake frame, or one per frame (B,)
 
 
-def frame_weights(targets: torch.Tensor, brake_weight: BrakeWeight, dtype: torch.dtype) -> torch.Tensor:
-    """(B,) weight of each frame's loss: `brake_weight` on brake frames, 1 on drive frames."""
-    y = targets.to(dtype)
-    return 1.0 + (torch.as_tensor(brake_weight, dtype=dtype, device=y.device) - 1.0) * y
-
-
 def bce_loss(logits: torch.Tensor, targets: torch.Tensor, brake_weight: BrakeWeight = 1.0) -> torch.Tensor:
     """Mean binary cross-entropy of brake logits (B,) against 0/1 targets (B,).
 
@@ -36,8 +30,10 @@ def bce_loss(logits: torch.Tensor, targets: torch.Tensor, brake_weight: BrakeWei
     `pos_weight`); 1.0 is the paper's plain BCE. A short CPU run on data with few brake frames
     otherwise learns "never brake".
     """
-    weight = frame_weights(targets, brake_weight, logits.dtype)
-    return F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype), weight=weight)
+    y = targets.to(logits.dtype)
+    # each frame's weight: brake_weight on brake frames, 1 on drive frames (on the logits' device)
+    weight = 1.0 + (torch.as_tensor(brake_weight, dtype=logits.dtype, device=logits.device) - 1.0) * y
+    return F.binary_cross_entropy_with_logits(logits, y, weight=weight)
 
 
 def distillation_kl(student_logits: torch.Tensor, teacher_logits: torch.Tensor, t: float) -> torch.Tensor:

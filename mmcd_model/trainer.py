@@ -118,9 +118,7 @@ class Trainer:
 
     def loss(self, batch: dict, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         logits = self.model(model_view(batch, self.mcfg))
-        weight = brake_weights(self.brake_weight, batch[BK.SCENARIO])
-        if isinstance(weight, torch.Tensor):
-            weight = weight.to(logits.device)
+        weight = brake_weights(self.brake_weight, batch[BK.SCENARIO])  # bce_loss moves it to the logits
         if self.teacher_logits is None:
             return bce_loss(logits, batch[BK.BRAKE], weight), logits
         teacher = self.teacher_logits[torch.from_numpy(rows)].to(logits.device)
