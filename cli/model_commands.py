@@ -27,6 +27,9 @@ def fit(
               "(overrides the preset)"),
     cache: Optional[Path] = typer.Option(None, help="decoded-cache folder (default OUT/cache; shared runs may share it)"),
     val_pin: Optional[Path] = typer.Option(None, help="validation pin to reuse (overrides the preset's)"),
+    val_trials: Optional[int] = typer.Option(
+        None, help="train trials per scenario held out for validation (overrides the preset); 0 = none, "
+              "best.pt is then the last epoch"),
 ) -> None:
     """Train a teacher / plain model (BCE) or, with --teacher, an RGB student by distillation."""
     from mmcd_model import train
@@ -38,6 +41,7 @@ def fit(
             seed=seed, device=device, cache=str(cache) if cache else None,
             **({} if brake_weight is None else {"brake_weight": train.parse_brake_weight(brake_weight)}),
             **({} if val_pin is None else {"val_pin": str(val_pin)}),
+            **({} if val_trials is None else {"val_trials": val_trials}),
         )
         train.run(cfg)
 

@@ -29,6 +29,7 @@ from mmcd_data.mcap.trial_io import read_recording  # noqa: E402
 from mmcd_data.quaternion import yaw_of  # noqa: E402
 from mmcd_data.samples import hazard_box  # noqa: E402
 from mmcd_data.trial import Recording, Stamped  # noqa: E402
+from mmcd_data.view_targets import box_corners, project  # noqa: E402,F401 (the one projection)
 
 SHEET_INCHES = (16.0, 10.0)
 SHEET_DPI = 100
@@ -94,25 +95,6 @@ def _draw_camera(ax, rec: Recording, agent: str, t: int, box: dict | None = None
 
 # The 12 edges of a box over corners numbered by bits (0: +x, 1: +y, 2: +z), see box_corners.
 BOX_EDGES = [(a, a | bit) for a in range(8) for bit in (1, 2, 4) if not a & bit]
-
-
-def box_corners(box: dict) -> np.ndarray:
-    """(8, 3) world corners of a ground-truth box {center, size, yaw}; corner k has bit 0 set for
-    +length/2, bit 1 for +width/2, bit 2 for +height/2."""
-    half = np.asarray(box["size"], np.float64) / 2
-    signs = np.array([[1 if k & bit else -1 for bit in (1, 2, 4)] for k in range(8)], np.float64)
-    local = signs * half
-    c, s = np.cos(box["yaw"]), np.sin(box["yaw"])
-    xy = local[:, :2] @ np.array([[c, s], [-s, c]])
-    return np.column_stack([xy, local[:, 2]]) + np.asarray(box["center"], np.float64)
-
-
-def project(world: np.ndarray, world_from_camera: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel (u, v) of world points in an optical camera (z forward), and whether each is in front."""
-    cam = (np.linalg.inv(world_from_camera) @ np.column_stack([world, np.ones(len(world))]).T).T[:, :3]
-    front = cam[:, 2] > 0.1
-    z = np.where(front, cam[:, 2], 1.0)
-    return np.column_stack([k[0, 0] * cam[:, 0] / z + k[0, 2], k[1, 1] * cam[:, 1] / z + k[1, 2]]), front
 
 
 def _to_ego(world_from_x: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:

@@ -15,3 +15,13 @@ KEY = "key"  # list[str], the WebDataset sample keys
 EGO_INDEX = 0  # the ego is view 0 of every sample
 # Keys that are per-sample strings, not tensors (collated as lists).
 STRING_KEYS = (KEY, SCENARIO)
+
+# Auxiliary targets (mmcd_data.view_targets), in training batches only when the trainer asks for
+# them; `mmcd_model.trainer.model_view` removes them before a model sees a batch, and eval never
+# decodes them.
+TARGET_AVAILABLE = "target_available"  # (B,) bool: the sample has the hazard ground truth
+TARGET_IN_VIEW = "target_in_view"  # (B, V) bool: the hazard is in that view's camera
+TARGET_CENTRE = "target_centre"  # (B, V, 2) float32: its box centre (u, v) in [0, 1]
+TARGET_SEEN = "target_seen"  # (B,) bool: some view has it
+TARGET_HAZARD = "target_hazard"  # (B, 4) float32: x, y, vx, vy in the ego's ground frame
+TARGET_KEYS = (TARGET_AVAILABLE, TARGET_IN_VIEW, TARGET_CENTRE, TARGET_SEEN, TARGET_HAZARD)

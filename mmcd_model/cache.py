@@ -13,6 +13,7 @@ CACHE/<split>-<digest>/
   lidar.npy             (N, V, P, 4) float32, after the LiDAR stage (agent LiDAR frame)   iff LiDAR
   lidar_mask.npy        (N, V) bool
   lidar_to_ego.npy      (N, V, 4, 4) float32
+  target_*.npy          the auxiliary targets (mmcd_model.batch_keys)          iff the spec asks
 ```
 The digest covers the sample spec (sizes, LiDAR stage) and the sha256 of every shard, so a
 changed shard or another model size gets a new folder and a rebuild. The folder is written
@@ -110,6 +111,10 @@ def _shapes(spec: SampleSpec, n: int) -> dict[str, tuple[tuple[int, ...], np.dty
         shapes[BK.LIDAR] = ((n, v, spec.lidar_points, 4), np.dtype(np.float32))
         shapes[BK.LIDAR_MASK] = ((n, v), np.dtype(bool))
     shapes[BK.LIDAR_TO_EGO] = ((n, v, 4, 4), np.dtype(np.float32))
+    if spec.targets:
+        shapes |= {BK.TARGET_AVAILABLE: ((n,), np.dtype(bool)), BK.TARGET_IN_VIEW: ((n, v), np.dtype(bool)),
+                   BK.TARGET_CENTRE: ((n, v, 2), np.dtype(np.float32)), BK.TARGET_SEEN: ((n,), np.dtype(bool)),
+                   BK.TARGET_HAZARD: ((n, 4), np.dtype(np.float32))}
     return shapes
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from mmcd_data import schema
-from mmcd_model.resnet import TRUNK_CHANNELS, TRUNK_STRIDE
+from mmcd_model.resnet import TRUNKS, TrunkShape
 
 
 @dataclass(frozen=True)
@@ -22,6 +22,13 @@ class ModelConfig:
     image_size: int = 224  # input width in px
     image_height: int = 0  # input height in px; 0 = square (the paper's 224 × 224)
     rgb_feature_dim: int = 256
+    # The trunk (mmcd_model.resnet.TRUNKS): "resnet18" is the paper's; "small" is a narrower
+    # ResNet whose last stage keeps stride 16, for two CPU cores (docs/model.md §2).
+    rgb_trunk: str = "resnet18"
+    # Each view's pose in the ego frame (x, y, z, yaw: 16 bytes a collaborator sends) embedded and
+    # added to its feature before aggregation; False is the paper's aggregator, which gets
+    # features without poses (docs/model.md §2).
+    view_pose: bool = False
     self_attention: bool = True  # ablation: Table "with / without self-attention"
     attention_heads: int = 4
     aggregator: str = "cross_attention"  # or "concat" (ablation: Table "cross-attention vs concat")
@@ -45,16 +52,19 @@ class ModelConfig:
             raise ValueError("a model needs at least one modality")
         if self.aggregator not in ("cross_attention", "concat"):
             raise ValueError(f"aggregator must be 'cross_attention' or 'concat', not {self.aggregator!r}")
-        if min(self.image_size, self.image_shape[0]) < TRUNK_STRIDE:
-            raise ValueError(f"image_size and image_height must be at least {TRUNK_STRIDE} (the trunk's stride), "
+        if self.rgb_trunk not in TRUNKS:
+            raise ValueError(f"rgb_trunk must be one of {', '.join(TRUNKS)}, not {self.rgb_trunk!r}")
+        stride, channels = self.trunk_shape.stride, self.trunk_shape.channels
+        if min(self.image_size, self.image_shape[0]) < stride:
+            raise ValueError(f"image_size and image_height must be at least {stride} (the trunk's stride), "
                              f"got {self.image_size} × {self.image_shape[0]}")
         roi = self.lidar_roi
         if roi and (len(roi) != 6 or not all(lo < hi for lo, hi in zip(roi[::2], roi[1::2]))):
             raise ValueError(f"lidar_roi must be (x_min, x_max, y_min, y_max, z_min, z_max) with min < max, got {roi}")
         if self.max_agents < 1:
             raise ValueError(f"max_agents must be at least 1, got {self.max_agents}")
-        if TRUNK_CHANNELS % self.attention_heads:
-            raise ValueError(f"attention_heads must divide the trunk's {TRUNK_CHANNELS} channels, got {self.attention_heads}")
+        if channels % self.attention_heads:
+            raise ValueError(f"attention_heads must divide the trunk's {channels} channels, got {self.attention_heads}")
         kp = self.keypoints
         if not kp or any(a <= b for a, b in zip(kp, kp[1:])) or kp[-1] < 1:
             raise ValueError(f"keypoints must be a decreasing sequence of counts, got {kp}")
@@ -66,6 +76,10 @@ class ModelConfig:
             raise ValueError(f"lidar_feature_dim must be divisible by {2 ** len(kp)}, got {self.lidar_feature_dim}")
         if self.lidar_neighbors < 1:
             raise ValueError(f"lidar_neighbors must be positive, got {self.lidar_neighbors}")
+
+    @property
+    def trunk_shape(self) -> TrunkShape:
+        return TRUNKS[self.rgb_trunk]
 
     @property
     def image_shape(self) -> tuple[int, int]:

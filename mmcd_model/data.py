@@ -36,7 +36,7 @@ import torch
 import webdataset as wds
 
 from mmcd_data.errors import UserError
-from mmcd_data import schema
+from mmcd_data import schema, view_targets
 from mmcd_model.preprocess import keep_roi, voxel_downsample
 from mmcd_model import batch_keys as BK
 
@@ -64,6 +64,7 @@ class SampleSpec:
     lidar_points: int
     lidar_roi: tuple[float, ...] = ()  # the LiDAR stage (mmcd_model.preprocess); () = raw cloud
     lidar_voxel: float = 0.0
+    targets: bool = False  # decode the auxiliary targets (mmcd_data.view_targets) too
     frame_stride: int = 1  # keep every k-th frame (cpu preset) ...
     frame_offset: int = 0  # ... those whose index ≡ offset (mod k); training rotates it per epoch
 
@@ -133,7 +134,15 @@ def decode_sample_uint8(raw: dict, spec: SampleSpec) -> dict:
             out[BK.LIDAR][i] = torch.from_numpy(sample_points(points, spec.lidar_points, f"{key}/{agent}"))
             out[BK.LIDAR_MASK][i] = True
         out[BK.LIDAR_TO_EGO][i] = torch.from_numpy(to_ego)
+    if spec.targets:
+        out.update(target_tensors(view_targets.sample_targets(meta, agents, v)))
     return out
+
+
+def target_tensors(t: view_targets.SampleTargets) -> dict:
+    return {BK.TARGET_AVAILABLE: torch.tensor(t.available), BK.TARGET_IN_VIEW: torch.from_numpy(t.in_view),
+            BK.TARGET_CENTRE: torch.from_numpy(t.centre), BK.TARGET_SEEN: torch.tensor(t.hazard_seen),
+            BK.TARGET_HAZARD: torch.from_numpy(t.hazard_ego)}
 
 
 def _ego_ground(meta: dict, spec: SampleSpec, where: str) -> np.ndarray:
@@ -301,8 +310,9 @@ def shuffled(samples: Iterator[dict], buffer: int, rng: random.Random) -> Iterat
     yield from buf
 
 
-def spec_for(model_cfg, frame_stride: int = 1) -> SampleSpec:
-    """The sample a model needs (a KD teacher gets its own, mmcd_model.trainer.teacher_logits)."""
+def spec_for(model_cfg, frame_stride: int = 1, targets: bool = False) -> SampleSpec:
+    """The sample a model needs (a KD teacher gets its own, mmcd_model.trainer.teacher_logits);
+    `targets` adds the auxiliary targets, which only training asks for."""
     return SampleSpec(
         use_rgb=model_cfg.use_rgb,
         use_lidar=model_cfg.use_lidar,
@@ -312,6 +322,7 @@ def spec_for(model_cfg, frame_stride: int = 1) -> SampleSpec:
         lidar_points=model_cfg.lidar_points,
         lidar_roi=model_cfg.lidar_roi,
         lidar_voxel=model_cfg.lidar_voxel,
+        targets=targets,
         frame_stride=frame_stride,
     )
 

@@ -25,7 +25,10 @@ from mmcd_model.batch_keys import (  # noqa: F401
     BRAKE, EGO_INDEX, KEY, LIDAR, LIDAR_MASK, LIDAR_TO_EGO, RGB, RGB_MASK, SCENARIO)
 from mmcd_model.config import ModelConfig
 from mmcd_model.lidar import KeypointFusion, LiDARModel, PointEncoder
-from mmcd_model.rgb import ConcatAggregator, CrossAttentionAggregator, RGBEncoder, RGBModel
+from mmcd_model.rgb import ConcatAggregator, CrossAttentionAggregator, RGBEncoder, RGBModel, ViewPoseEmbedding
+
+POSE = "pose"  # message key: the collaborator's pose in the ego frame, when the RGB model embeds it
+POSE_MESSAGE_FLOATS = 4  # x, y, z, yaw (float32): 16 bytes
 
 
 class BatchError(ValueError):
@@ -68,10 +71,16 @@ class MMCDModel(nn.Module):
         """Each present agent's message per modality the model uses: {"rgb": (B, V, C),
         "lidar": (B, V, K, D + 3)}, zero where absent. `decide` is the ego's side, so a receiver
         can lose, delay or compress messages in between (`mmcd_model.perturb`)."""
+        return self._encode(batch, None)
+
+    def _encode(self, batch: dict, parts: dict | None) -> dict[str, torch.Tensor]:
         messages = {}
         if self.rgb is not None:
-            images = _require(batch, RGB, ndim=5)  # (B, V, 3, S, S)
-            messages[RGB] = self.rgb.encode_present(images, self._mask(batch, RGB_MASK, images))
+            images = _require(batch, RGB, ndim=5)  # (B, V, 3, H, W)
+            mask = self._mask(batch, RGB_MASK, images)
+            messages[RGB], maps = self.rgb.encode_present_with_maps(images, mask)
+            if parts is not None:
+                parts["rgb_maps"] = maps  # (P, C', H', W'), P = present images
         if self.lidar is not None:
             points = _require(batch, LIDAR, ndim=4)  # (B, V, P, 4)
             messages[LIDAR] = self.lidar.encode_present(points, self._mask(batch, LIDAR_MASK, points))
@@ -80,25 +89,46 @@ class MMCDModel(nn.Module):
     # --- ego side: RGB aggregation, LiDAR fusion, §III-B.3 decision -----------------------------
     def decide(self, messages: dict[str, torch.Tensor], batch: dict) -> torch.Tensor:
         """Messages (as `encode` gives them) + the batch's masks and poses → brake logits (B,)."""
+        return self._decide(messages, batch, None)
+
+    def _decide(self, messages: dict[str, torch.Tensor], batch: dict, parts: dict | None) -> torch.Tensor:
         embeddings = []
         if self.rgb is not None:
             features = messages[RGB]  # (B, V, C)
-            embeddings.append(self.rgb.aggregate(features, self._mask(batch, RGB_MASK, features)))  # (B, 256)
+            mask = self._mask(batch, RGB_MASK, features)
+            to_ego = self._to_ego(batch, mask) if self.rgb.pose is not None else None
+            placed = self.rgb.place(features, mask, to_ego)
+            f_rgb = self.rgb.aggregator(placed[:, 0], placed[:, 1:], mask[:, 1:])  # (B, 256)
+            embeddings.append(f_rgb)
+            if parts is not None:
+                parts.update(rgb_views=features, rgb_placed=placed, rgb=f_rgb)
         if self.lidar is not None:
             keypoints = messages[LIDAR]  # (B, V, K, D + 3)
             mask = self._mask(batch, LIDAR_MASK, keypoints)
-            to_ego = _require(batch, LIDAR_TO_EGO, ndim=4)  # (B, V, 4, 4)
-            if to_ego.shape != (*mask.shape, 4, 4):
-                raise BatchError(f"{LIDAR_TO_EGO} is {tuple(to_ego.shape)}, expected {(*mask.shape, 4, 4)}")
-            embeddings.append(self.lidar.fuse(keypoints, mask, to_ego))  # (B, D_lidar)
+            embeddings.append(self.lidar.fuse(keypoints, mask, self._to_ego(batch, mask)))  # (B, D_lidar)
         return self.decision(torch.cat(embeddings, dim=1))  # (B, 256 + D_lidar) → (B,)
 
     def forward(self, batch: dict) -> torch.Tensor:
         return self.decide(self.encode(batch), batch)
 
+    def forward_parts(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The logits and what training-only heads read (mmcd_model.auxiliary): "rgb_maps" (the
+        present images' trunk maps), "rgb_views" (B, V, C) per-view features as sent, "rgb_placed"
+        (the same with their poses embedded) and "rgb" (B, C), the aggregated f_rgb."""
+        parts: dict[str, torch.Tensor] = {}
+        logits = self._decide(self._encode(batch, parts), batch, parts)
+        return logits, parts
+
+    def _to_ego(self, batch: dict, mask: torch.Tensor) -> torch.Tensor:
+        to_ego = _require(batch, LIDAR_TO_EGO, ndim=4)  # (B, V, 4, 4)
+        if to_ego.shape != (*mask.shape, 4, 4):
+            raise BatchError(f"{LIDAR_TO_EGO} is {tuple(to_ego.shape)}, expected {(*mask.shape, 4, 4)}")
+        return to_ego
+
     def collaborator_message(self, batch: dict, agent: int, sample: int = 0) -> dict[str, torch.Tensor]:
         """What `agent` of batch item `sample` sends the ego: {"rgb": (256,)} and/or
-        {"lidar": (K, D + 3)} float32, per the modalities this model uses. Computed as at
+        {"lidar": (K, D + 3)} float32, per the modalities this model uses, and {"pose": (4,)} when
+        the RGB model embeds view poses. Computed as at
         deployment (eval mode, no gradient); the model's mode is restored afterwards."""
         message = {}
         was_training = self.training
@@ -115,6 +145,10 @@ class MMCDModel(nn.Module):
                 images = _require(batch, RGB, ndim=5)
                 self._check_present(batch, RGB_MASK, images, agent, sample)
                 message[RGB] = self.rgb.encoder(images[sample, agent].unsqueeze(0))[0]  # (1, C) → (C,)
+                if self.rgb.pose is not None:  # its pose in the ego frame: x, y, z, yaw
+                    t = _require(batch, LIDAR_TO_EGO, ndim=4)[sample, agent].float()
+                    yaw = torch.atan2(t[1, 0], t[0, 0]).reshape(1)
+                    message[POSE] = torch.cat((t[:3, 3], yaw))  # (POSE_MESSAGE_FLOATS,)
             if self.lidar is not None:
                 points = _require(batch, LIDAR, ndim=4)
                 self._check_present(batch, LIDAR_MASK, points, agent, sample)
@@ -156,13 +190,14 @@ def build_model(cfg: ModelConfig) -> MMCDModel:
     """The one builder: ModelConfig → MMCDModel with the modules the case needs."""
     rgb = lidar = None
     if cfg.use_rgb:
-        encoder = RGBEncoder(cfg.image_shape, cfg.rgb_feature_dim, cfg.self_attention, cfg.attention_heads)
+        encoder = RGBEncoder(cfg.image_shape, cfg.rgb_feature_dim, cfg.self_attention, cfg.attention_heads,
+                             cfg.trunk_shape)
         if cfg.aggregator == "concat":
             slots = cfg.max_agents - 1 if cfg.collaborative else 0
             aggregator = ConcatAggregator(cfg.rgb_feature_dim, slots)
         else:
             aggregator = CrossAttentionAggregator(cfg.rgb_feature_dim, cfg.aggregator_dim)
-        rgb = RGBModel(encoder, aggregator)
+        rgb = RGBModel(encoder, aggregator, ViewPoseEmbedding(cfg.rgb_feature_dim) if cfg.view_pose else None)
     if cfg.use_lidar:
         encoder = PointEncoder(cfg.lidar_feature_dim, cfg.keypoints, cfg.lidar_neighbors)
         lidar = LiDARModel(encoder, KeypointFusion(cfg.lidar_feature_dim, cfg.lidar_neighbors))

@@ -9,6 +9,7 @@ bn2, downsample.0, downsample.1) so that a torchvision state dict loads unchange
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -16,8 +17,6 @@ from torch import nn
 
 RESNET18_LAYERS = (2, 2, 2, 2)  # BasicBlocks per stage
 RESNET18_WIDTHS = (64, 128, 256, 512)
-TRUNK_CHANNELS = RESNET18_WIDTHS[-1]
-TRUNK_STRIDE = 32
 HEAD_PREFIX = "fc."  # torchvision's classifier: present in its state dict, ignored here
 
 
@@ -49,18 +48,60 @@ class BasicBlock(nn.Module):
         return self.relu(out + identity)
 
 
-class ResNet18Trunk(nn.Module):
-    """(N, 3, H, W) → (N, 512, ⌈H/32⌉, ⌈W/32⌉): torchvision resnet18 without avgpool and fc."""
+@dataclass(frozen=True)
+class TrunkShape:
+    """A ResNet of BasicBlocks: stage widths, blocks per stage, and whether the last stage halves
+    the map again. ResNet-18 is (64, 128, 256, 512), (2, 2, 2, 2), stride 32; a narrower one
+    (`SMALL`) costs a fraction of its multiply-adds, and a last stage at stride 1 keeps a map of
+    twice the side, so a 96 × 72 input gives 6 × 5 positions where ResNet-18 gives 3 × 3."""
 
-    def __init__(self) -> None:
+    widths: tuple[int, ...] = RESNET18_WIDTHS
+    blocks: tuple[int, ...] = RESNET18_LAYERS
+    last_stride: int = 2
+
+    def __post_init__(self) -> None:
+        if len(self.widths) != 4 or len(self.blocks) != 4 or min(self.widths + self.blocks) < 1:
+            raise ValueError(f"a trunk has 4 stages of positive widths and blocks, got {self.widths}, {self.blocks}")
+        if self.last_stride not in (1, 2):
+            raise ValueError(f"last_stride must be 1 or 2, got {self.last_stride}")
+
+    @property
+    def channels(self) -> int:
+        return self.widths[-1]
+
+    @property
+    def stride(self) -> int:
+        return 16 * self.last_stride
+
+    def output_size(self, image_size: int) -> int:
+        """Side of the feature map for an input side: stride-2 stages (conv1, maxpool, layer2,
+        layer3 and layer4 when last_stride = 2), each ⌈n/2⌉."""
+        if image_size < self.stride:
+            raise ValueError(f"image size must be at least {self.stride} px, got {image_size}")
+        side = image_size
+        for _ in range(4 + (self.last_stride == 2)):  # k odd, padding k//2
+            side = (side - 1) // 2 + 1
+        return side
+
+
+RESNET18 = TrunkShape()
+TRUNKS = {"resnet18": RESNET18, "small": TrunkShape((24, 48, 96, 128), (1, 1, 1, 1), last_stride=1)}
+
+
+class ResNetTrunk(nn.Module):
+    """(N, 3, H, W) → (N, C, H', W'): a ResNet without avgpool and fc. With the default shape it is
+    torchvision's resnet18 to the parameter name, so its weights load (`load_torchvision_weights`)."""
+
+    def __init__(self, shape: TrunkShape = RESNET18) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(3, RESNET18_WIDTHS[0], 7, stride=2, padding=3, bias=False)
-        self.bn1 = nn.BatchNorm2d(RESNET18_WIDTHS[0])
+        self.shape = shape
+        self.conv1 = nn.Conv2d(3, shape.widths[0], 7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(shape.widths[0])
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
-        in_channels = RESNET18_WIDTHS[0]
-        for i, (blocks, width) in enumerate(zip(RESNET18_LAYERS, RESNET18_WIDTHS)):
-            stride = 1 if i == 0 else 2
+        in_channels = shape.widths[0]
+        for i, (blocks, width) in enumerate(zip(shape.blocks, shape.widths)):
+            stride = 1 if i == 0 else shape.last_stride if i == 3 else 2
             layer = [BasicBlock(in_channels, width, stride)]
             layer += [BasicBlock(width, width) for _ in range(blocks - 1)]
             self.add_module(f"layer{i + 1}", nn.Sequential(*layer))
@@ -81,18 +122,18 @@ class ResNet18Trunk(nn.Module):
         return self.layer4(self.layer3(self.layer2(self.layer1(x))))
 
 
+def ResNet18Trunk() -> ResNetTrunk:  # noqa: N802 (torchvision's name for the default trunk)
+    return ResNetTrunk(RESNET18)
+
+
 def trunk_output_size(image_size: int) -> int:
-    """Side of the trunk's feature map for an input side: five stride-2 stages, each ⌈n/2⌉."""
-    if image_size < TRUNK_STRIDE:
-        raise ValueError(f"image size must be at least {TRUNK_STRIDE} px, got {image_size}")
-    side = image_size
-    for _ in range(5):  # conv1, maxpool, layer2, layer3, layer4 (k odd, padding k//2)
-        side = (side - 1) // 2 + 1
-    return side
+    """Side of ResNet-18's feature map for an input side (five stride-2 stages, each ⌈n/2⌉)."""
+    return RESNET18.output_size(image_size)
 
 
 def load_torchvision_weights(trunk: nn.Module, path: str | Path) -> None:
-    """Load a torchvision `resnet18` state dict file into `trunk`; the `fc.*` head is ignored.
+    """Load a torchvision `resnet18` state dict file into `trunk` (a ResNet-18-shaped one); the
+    `fc.*` head is ignored.
 
     Strict on everything else: a missing, unexpected or mis-shaped tensor is a WeightsError
     naming the file. Loaded with `weights_only=True`: never unpickles arbitrary objects.

@@ -3,7 +3,9 @@
 Encoder: ResNet-18 feature map → multi-head self-attention over its H'×W' positions → three
 conv + ReLU layers → flatten → FC → 256. Aggregator: the ego's feature queries the
 collaborators' features (cross-attention); the concatenation aggregator is the ablation of the
-paper's Table "Cross-attention vs. Concatenation".
+paper's Table "Cross-attention vs. Concatenation". Beyond the paper (both off in its preset): a
+narrower trunk (`ModelConfig.rgb_trunk`) and each view's pose in the ego frame embedded into its
+feature before aggregation (`ViewPoseEmbedding`), so the ego knows where a view comes from.
 """
 
 from __future__ import annotations
@@ -13,9 +15,12 @@ import math
 import torch
 from torch import nn
 
-from mmcd_model.resnet import TRUNK_CHANNELS, ResNet18Trunk, trunk_output_size
+from mmcd_model.resnet import RESNET18, ResNetTrunk, TrunkShape
 
-CONV_CHANNELS = (256, 128, 64)  # the paper gives no widths: halve per layer from the trunk's 512
+# The paper gives no widths for the three conv layers: halve per layer from the trunk's channels
+# (256, 128, 64 after ResNet-18's 512).
+CONV_DIVISORS = (2, 4, 8)
+POSE_SCALE_M = 50.0  # view positions are given to the embedding in units of 50 m
 
 
 class SpatialSelfAttention(nn.Module):
@@ -47,17 +52,19 @@ class SpatialSelfAttention(nn.Module):
 class RGBEncoder(nn.Module):
     """(N, 3, H, W) ImageNet-normalised images → (N, feature_dim) per-vehicle features."""
 
-    def __init__(self, image_shape: tuple[int, int], feature_dim: int, self_attention: bool, heads: int) -> None:
+    def __init__(self, image_shape: tuple[int, int], feature_dim: int, self_attention: bool, heads: int,
+                 trunk: TrunkShape = RESNET18) -> None:
         super().__init__()
-        positions = trunk_output_size(image_shape[0]) * trunk_output_size(image_shape[1])
+        self.map_shape = (trunk.output_size(image_shape[0]), trunk.output_size(image_shape[1]))  # (H', W')
+        positions = self.map_shape[0] * self.map_shape[1]
         self.image_shape = tuple(image_shape)
         self.feature_dim = feature_dim
-        self.trunk = ResNet18Trunk()
+        self.trunk = ResNetTrunk(trunk)
         # Ablation (paper Table "with / without self-attention"): None skips the block.
-        self.attention = SpatialSelfAttention(TRUNK_CHANNELS, positions, heads) if self_attention else None
+        self.attention = SpatialSelfAttention(trunk.channels, positions, heads) if self_attention else None
         layers: list[nn.Module] = []
-        in_channels = TRUNK_CHANNELS
-        for out_channels in CONV_CHANNELS:
+        in_channels = trunk.channels
+        for out_channels in (trunk.channels // d for d in CONV_DIVISORS):
             layers += [nn.Conv2d(in_channels, out_channels, 3, padding=1), nn.ReLU(inplace=True)]
             in_channels = out_channels
         self.convs = nn.Sequential(*layers)
@@ -65,16 +72,44 @@ class RGBEncoder(nn.Module):
         self.fc = nn.Linear(in_channels * positions, feature_dim)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.features_and_map(images)[0]
+
+    def features_and_map(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, feature_dim) features and the attended trunk map (N, C, H', W') they come from
+        (what the training-only auxiliary heads read, mmcd_model.auxiliary)."""
         if tuple(images.shape[-2:]) != self.image_shape:
             raise ValueError(
                 f"images are {tuple(images.shape[-2:])} (H, W) but the encoder was built for "
                 f"{self.image_shape[0]}×{self.image_shape[1]}"
             )
-        fmap = self.trunk(images)  # (N, 512, H', W')
+        fmap = self.trunk(images)  # (N, C, H', W')
         if self.attention is not None:
             fmap = self.attention(fmap)
-        fmap = self.convs(fmap)  # (N, 64, H', W')
-        return self.fc(fmap.flatten(1))  # (N, 64·H'·W') → (N, feature_dim)
+        reduced = self.convs(fmap)  # (N, C/8, H', W')
+        return self.fc(reduced.flatten(1)), fmap  # (N, C/8·H'·W') → (N, feature_dim)
+
+
+def pose_features(to_ego: torch.Tensor) -> torch.Tensor:
+    """(..., 4, 4) view → ego transforms → (..., 5): x, y, z in units of POSE_SCALE_M, cos and sin
+    of the yaw. What a collaborator sends is its x, y, z and yaw: 4 float32, 16 bytes."""
+    t = to_ego[..., :3, 3] / POSE_SCALE_M
+    yaw = torch.atan2(to_ego[..., 1, 0], to_ego[..., 0, 0])
+    return torch.cat((t, torch.cos(yaw).unsqueeze(-1), torch.sin(yaw).unsqueeze(-1)), dim=-1)
+
+
+class ViewPoseEmbedding(nn.Module):
+    """Where a view comes from, added to its feature: f_v + MLP(pose_v in the ego frame). The
+    paper's aggregator gets features without poses, so a collaborator's "car ahead, 20 m" means
+    the same wherever that collaborator stands; with the pose it can be placed (the ego's own pose
+    is the identity, so its embedding is a constant the aggregator can learn around)."""
+
+    def __init__(self, feature_dim: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(5, hidden), nn.ReLU(), nn.Linear(hidden, feature_dim))
+
+    def forward(self, features: torch.Tensor, to_ego: torch.Tensor) -> torch.Tensor:
+        """features (B, V, C), to_ego (B, V, 4, 4) → (B, V, C)."""
+        return features + self.mlp(pose_features(to_ego.to(features.dtype)))
 
 
 class CrossAttentionAggregator(nn.Module):
@@ -137,27 +172,45 @@ class ConcatAggregator(nn.Module):
 class RGBModel(nn.Module):
     """Every present vehicle encodes its own image; the ego aggregates them → f_rgb (B, C)."""
 
-    def __init__(self, encoder: RGBEncoder, aggregator: nn.Module) -> None:
+    def __init__(self, encoder: RGBEncoder, aggregator: nn.Module, pose: ViewPoseEmbedding | None = None) -> None:
         super().__init__()
         self.encoder = encoder
         self.aggregator = aggregator
+        self.pose = pose  # None: the paper's aggregator, without view poses
 
     def encode_present(self, images: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """images (B, V, 3, S, S), mask (B, V) → features (B, V, C), zero where absent.
+        """images (B, V, 3, H, W), mask (B, V) → features (B, V, C), zero where absent."""
+        return self.encode_present_with_maps(images, mask)[0]
+
+    def encode_present_with_maps(self, images: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """As `encode_present`, with the trunk maps of the present images (P, C', H', W') in
+        row-major (sample, agent) order of `mask`.
 
         Only present images go through the encoder: absent slots cost nothing and cannot
         touch the trunk's batch-norm statistics."""
         b, v = mask.shape
-        flat = images.reshape(b * v, *images.shape[2:])  # (B·V, 3, S, S)
+        flat = images.reshape(b * v, *images.shape[2:])  # (B·V, 3, H, W)
         present = mask.reshape(b * v)  # (B·V,)
-        encoded = self.encoder(flat[present])  # (P, C), P = present images
+        encoded, maps = self.encoder.features_and_map(flat[present])  # (P, C), P = present images
         features = encoded.new_zeros(b * v, encoded.shape[1])
         features = features.index_put((present.nonzero().squeeze(1),), encoded)  # (B·V, C)
-        return features.reshape(b, v, -1)  # (B, V, C)
+        return features.reshape(b, v, -1), maps  # (B, V, C)
 
-    def aggregate(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """The ego's side: features (B, V, C) as `encode_present` gives them, mask (B, V) → (B, C)."""
-        return self.aggregator(features[:, 0], features[:, 1:], mask[:, 1:])
+    def place(self, features: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None) -> torch.Tensor:
+        """The ego's side, before aggregation: each present view's pose embedded into its feature
+        (unchanged without a pose embedding); absent views stay zero."""
+        if self.pose is None:
+            return features
+        if to_ego is None:
+            raise ValueError("this RGB model embeds view poses: the batch must carry lidar_to_ego")
+        placed = self.pose(features, to_ego)
+        return torch.where(mask.unsqueeze(-1), placed, torch.zeros_like(placed))
 
-    def forward(self, images: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        return self.aggregate(self.encode_present(images, mask), mask)  # (B, C)
+    def aggregate(self, features: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None = None) -> torch.Tensor:
+        """The ego's side: features (B, V, C) as `encode_present` gives them, mask (B, V), the
+        views' poses (B, V, 4, 4) when the model embeds them → (B, C)."""
+        placed = self.place(features, mask, to_ego)
+        return self.aggregator(placed[:, 0], placed[:, 1:], mask[:, 1:])
+
+    def forward(self, images: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None = None) -> torch.Tensor:
+        return self.aggregate(self.encode_present(images, mask), mask, to_ego)  # (B, C)

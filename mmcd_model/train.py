@@ -11,7 +11,7 @@ The train split is decoded once into a cache (mmcd_model.cache; `--cache`, defau
 (mmcd_model.validation) and scored in eval mode after every epoch.
 
 Outputs in `--out`: `last.pt` (every epoch, with the optimiser and RNG states), `best.pt` (the
-weights of the epoch with the best validation score, or the lowest training loss when
+weights of the epoch with the best validation score, or of the last epoch when
 val_trials = 0), `validation.json`, `config.json`,
 `log.csv`, `loss.png`, `adr.png`, `ir.png`. The test split is read by `mmcd-model eval` only.
 
@@ -33,24 +33,25 @@ import torch
 from mmcd_data.errors import UserError
 from mmcd_data import schema
 from mmcd_data.atomic import write_json
+from mmcd_model import batch_keys as BK
 from mmcd_model import cache as decoded_cache
 from mmcd_model import checkpoint as ck
-from mmcd_model import augment, data, distributed, runlog, train_order, validation
+from mmcd_model import augment, auxiliary, data, distributed, runlog, train_order, validation
 from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.config import ModelConfig, modalities_of
 from mmcd_model.model import build_model
 from mmcd_model.presets import load_preset
 from mmcd_model.resnet import load_torchvision_weights
-from mmcd_model.trainer import Trainer, teacher_logits, validation_row
+from mmcd_model.trainer import Trainer, teacher_features, teacher_logits, validation_row
 
 ABLATIONS = {"no_self_attention": {"self_attention": False}, "concat": {"aggregator": "concat"}}
 # Settings that change the run's result: a resumed run must have the same ones.
 RESUME_KEYS = ("data", "teacher", "ablation", "rgb_weights", "seed", "batch_size", "lr", "rgb_lr_scale",
                "lr_schedule", "warmup", "grad_clip", "chunks", "frame_stride", "kd_temperature", "kd_alpha",
-               "brake_weight", "val_trials", "val_seed", "val_pin", "augment", "model")
+               "brake_weight", "val_trials", "val_seed", "val_pin", "augment", "aux", "model")
 # [train] keys a preset may set (FitConfig fields of the same name; the KD ones come from [kd]).
 TRAIN_KEYS = ("epochs", "batch_size", "lr", "rgb_lr_scale", "lr_schedule", "warmup", "grad_clip", "workers",
-              "chunks", "frame_stride", "brake_weight", "val_trials", "val_seed", "val_pin", "augment")
+              "chunks", "frame_stride", "brake_weight", "val_trials", "val_seed", "val_pin", "augment", "aux")
 SCHEDULES = ("constant", "cosine")
 BALANCED = ("balanced", "balanced_per_scenario")  # brake_weight settings counted on the training samples
 VALIDATION_FILE = "validation.json"
@@ -90,6 +91,8 @@ class FitConfig:
     # brake frames of that scenario. The paper's plain BCE is 1.0 (preset `paper`).
     brake_weight: float | str = 1.0
     model: dict = field(default_factory=dict)  # ModelConfig sizes from the preset
+    # Training-only heads (mmcd_model.auxiliary.AuxWeights fields: cell, state, distill); {} = none
+    aux: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.ablation is not None and self.ablation not in ABLATIONS:
@@ -104,6 +107,10 @@ class FitConfig:
             augment.Augment(**self.augment)
         except TypeError as e:
             raise ValueError(f"bad augment table ({e})") from None
+        try:
+            auxiliary.AuxWeights(**self.aux)
+        except TypeError as e:
+            raise ValueError(f"bad aux table ({e})") from None
         if self.brake_weight not in BALANCED and not (isinstance(self.brake_weight, (int, float)) and self.brake_weight > 0):
             raise ValueError(f"brake_weight must be a positive number, {' or '.join(map(repr, BALANCED))}, "
                              f"not {self.brake_weight!r}")
@@ -184,8 +191,12 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     needed = modalities_of(mcfg) | (modalities_of(tcfg) if tcfg else frozenset())
     check_modalities(split, needed, exact=True)
     check_collaboration(split, mcfg.collaborative)
+    aux = active_aux(cfg, mcfg)
     cache_root = Path(cfg.cache) if cfg.cache else out / "cache"
-    cached = decoded_cache.open_or_build(split, data.spec_for(mcfg, cfg.frame_stride), cache_root)
+    cached = decoded_cache.open_or_build(split, data.spec_for(mcfg, cfg.frame_stride, aux.targets), cache_root)
+    if aux.targets and not cached.arrays[BK.TARGET_AVAILABLE].any():
+        raise UserError(f"{split.folder}: no sample has the hazard ground truth (hazard_actor in meta.json) that the "
+                        "auxiliary targets come from; set the preset's [train] aux cell and state to 0")
     held_out = _validation(cfg, cached, out, ranks)
     val_rows = np.array([i for i, t in enumerate(cached.trials) if t in held_out], dtype=np.int64)
     val_rows = val_rows[cached.frames[val_rows] % cfg.frame_stride == 0]  # the same frames every epoch
@@ -198,28 +209,40 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     if cfg.rgb_weights:
         if model.rgb is None:
             raise UserError(f"{cfg.rgb_weights}: --rgb-weights needs a model that uses RGB (case {case.folder} does not)")
+        if mcfg.rgb_trunk != "resnet18":
+            raise UserError(f"{cfg.rgb_weights}: --rgb-weights loads a resnet18; this model's rgb_trunk is {mcfg.rgb_trunk!r}")
         load_torchvision_weights(model.rgb.encoder.trunk, cfg.rgb_weights)
+    heads = None
+    if aux.active:
+        teacher_dim = tcfg.lidar_feature_dim if (aux.distill and tcfg is not None) else 0
+        heads = auxiliary.AuxiliaryHeads(mcfg.trunk_shape.channels, mcfg.rgb_feature_dim, teacher_dim)
     model.to(ranks.device)
-    optimizer = make_optimizer(model, cfg.lr, cfg.rgb_lr_scale)
-    history, start_epoch, step = _resume_or_start(cfg, out, model, optimizer, mcfg)
+    if heads is not None:
+        heads.to(ranks.device)
+    optimizer = make_optimizer(model, cfg.lr, cfg.rgb_lr_scale, heads)
+    history, start_epoch, step = _resume_or_start(cfg, out, model, optimizer, mcfg, heads)
     weight = resolve_brake_weight(cfg.brake_weight, cached.brake[train_rows], [cached.scenarios[i] for i in train_rows],
                                   Path(cfg.data))
-    soft = None
+    soft = features = None
     if teacher is not None:
         teacher_cache = decoded_cache.open_or_build(split, data.spec_for(tcfg), cache_root)
         if teacher_cache.keys != cached.keys:
             raise UserError(f"{split.folder}: the teacher's and the student's caches list different samples")
         soft = teacher_logits(teacher, tcfg, Path(cfg.teacher), teacher_cache, ranks.device)
-    trainer = Trainer(cfg, mcfg, distributed.wrap(model, ranks), optimizer, plan, cached, ranks,
-                      augment.Augment(**cfg.augment), soft, step, weight)
+        if aux.distill:
+            features = teacher_features(teacher, tcfg, Path(cfg.teacher), teacher_cache, ranks.device)
+    trained = model if heads is None else auxiliary.TrainingModel(model, heads, aux)
+    trainer = Trainer(cfg, mcfg, distributed.wrap(trained, ranks), optimizer, plan, cached, ranks,
+                      augment.Augment(**cfg.augment), soft, step, weight, aux, features)
     if ranks.main:
-        write_json(out / schema.RESOLVED_CONFIG, resolved(cfg, mcfg, case, plan) | {"brake_weight": weight})
+        write_json(out / schema.RESOLVED_CONFIG, resolved(cfg, mcfg, case, plan) | {"brake_weight": weight}
+                   | {"aux_active": asdict(aux)})
     for epoch in range(start_epoch, cfg.epochs):
         row = trainer.epoch(epoch)
         if ranks.main:
             row |= validation_row(model, cached, val_rows, mcfg, ranks.device, weight)
             history.append(row)
-            _save_epoch(cfg, out, model, optimizer, mcfg, case, plan, history, trainer.step)
+            _save_epoch(cfg, out, model, optimizer, mcfg, case, plan, history, trainer.step, heads)
             val = f"  val ADR {row['val_adr']:.3f} IR {row['val_ir']:.3f}" if "val_score" in row else ""
             print(f"epoch {row['epoch']}/{cfg.epochs}  loss {row['loss']:.4f}  ADR {row['adr']:.3f}  "
                   f"IR {row['ir']:.3f}{val}  lr {row['lr']:.2e}  {row['samples_per_s']:.1f} samples/s", flush=True)
@@ -240,16 +263,29 @@ def _validation(cfg: FitConfig, cached, out: Path, ranks: distributed.Ranks) -> 
     return validation.held_out(pin)
 
 
-def make_optimizer(model: torch.nn.Module, lr: float, rgb_lr_scale: float) -> torch.optim.Adam:
-    """Adam over the model. With rgb_lr_scale ≠ 1 in two parameter groups, the RGB model's at
-    lr × rgb_lr_scale and the rest at lr; each group keeps its `lr_scale`, which the schedule
-    multiplies (mmcd_model.trainer)."""
+def make_optimizer(model: torch.nn.Module, lr: float, rgb_lr_scale: float,
+                   heads: torch.nn.Module | None = None) -> torch.optim.Adam:
+    """Adam over the model (and the training-only heads, at lr). With rgb_lr_scale ≠ 1 in two
+    parameter groups, the RGB model's at lr × rgb_lr_scale and the rest at lr; each group keeps
+    its `lr_scale`, which the schedule multiplies (mmcd_model.trainer)."""
+    extra = list(heads.parameters()) if heads is not None else []
     if rgb_lr_scale == 1.0 or model.rgb is None:
-        return torch.optim.Adam(model.parameters(), lr=lr)  # one group, as runs before the option had
+        return torch.optim.Adam(list(model.parameters()) + extra, lr=lr)  # one group, as runs before the option had
     rgb = {id(p) for p in model.rgb.parameters()}
     groups = [{"params": [p for p in model.parameters() if id(p) in rgb], "lr_scale": rgb_lr_scale},
-              {"params": [p for p in model.parameters() if id(p) not in rgb], "lr_scale": 1.0}]
+              {"params": [p for p in model.parameters() if id(p) not in rgb] + extra, "lr_scale": 1.0}]
     return torch.optim.Adam([g for g in groups if g["params"]], lr=lr)
+
+
+def active_aux(cfg: FitConfig, mcfg: ModelConfig) -> auxiliary.AuxWeights:
+    """The preset's auxiliary weights, less the terms this run cannot have: every head reads the
+    RGB model (a LiDAR-only model has none), and the distillation needs a teacher."""
+    aux = auxiliary.AuxWeights(**cfg.aux)
+    if not mcfg.use_rgb:
+        return auxiliary.AuxWeights()
+    if cfg.teacher is None:
+        return auxiliary.AuxWeights(aux.cell, aux.state, 0.0)
+    return aux
 
 
 def parse_brake_weight(text: str) -> float | str:
@@ -290,7 +326,8 @@ def resolved(cfg: FitConfig, mcfg: ModelConfig, case: schema.Case, plan: train_o
             "steps_per_epoch": plan.steps, "train_samples": plan.n_samples, "slots": plan.slots}
 
 
-def _resume_or_start(cfg: FitConfig, out: Path, model, optimizer, mcfg: ModelConfig) -> tuple[list, int, int]:
+def _resume_or_start(cfg: FitConfig, out: Path, model, optimizer, mcfg: ModelConfig,
+                     heads: torch.nn.Module | None = None) -> tuple[list, int, int]:
     last = out / "last.pt"
     if not cfg.resume:
         if last.exists():
@@ -310,6 +347,8 @@ def _resume_or_start(cfg: FitConfig, out: Path, model, optimizer, mcfg: ModelCon
     if ck.model_config_of(ckpt, last) != mcfg:
         raise UserError(f"{last}: checkpoint model shape differs from this run's model config")
     ck.load_weights(model, ckpt["model"], last)
+    if heads is not None:
+        ck.load_weights(heads, ckpt.get("heads", {}), last)
     optimizer.load_state_dict(ckpt["optimizer"])
     ck.restore_rng(ckpt["rng"])
     return list(ckpt["metrics"]["history"]), int(ckpt["epoch"]), int(ckpt["step"])
@@ -317,16 +356,20 @@ def _resume_or_start(cfg: FitConfig, out: Path, model, optimizer, mcfg: ModelCon
 
 def best_epoch(history: list[dict]) -> tuple[int, str]:
     """(epoch, how chosen): the highest validation score (the earliest on a tie), else, without
-    validation trials, the lowest mean training loss."""
+    validation trials, the last epoch: the training loss of augmented batches says nothing of
+    held-out trials, and a scheduled rate ends the run at its smallest step."""
     if all("val_score" in r for r in history):
         return max(history, key=lambda r: (r["val_score"], -r["epoch"]))["epoch"], "highest validation score (balanced accuracy), eval mode"
-    return min(history, key=lambda r: (r["loss"], r["epoch"]))["epoch"], "lowest mean training loss"
+    return history[-1]["epoch"], "the last epoch (no validation trials)"
 
 
-RESUME_ONLY = ("optimizer", "rng")  # checkpoint keys last.pt has and best.pt leaves out
+# Checkpoint keys last.pt has and best.pt leaves out: the optimiser and RNG states and the
+# training-only heads (mmcd_model.auxiliary), which only --resume needs.
+RESUME_ONLY = ("optimizer", "rng", "heads")
 
 
-def _save_epoch(cfg, out: Path, model, optimizer, mcfg, case, plan, history: list[dict], step: int) -> None:
+def _save_epoch(cfg, out: Path, model, optimizer, mcfg, case, plan, history: list[dict], step: int,
+                heads: torch.nn.Module | None = None) -> None:
     best, selection = best_epoch(history)
     is_best = history[-1]["epoch"] == best
     ckpt = {
@@ -335,10 +378,12 @@ def _save_epoch(cfg, out: Path, model, optimizer, mcfg, case, plan, history: lis
         "metrics": {"history": history, "best_epoch": best, "selection": selection},
         "rng": ck.rng_state(),
     }
+    if heads is not None:
+        ckpt["heads"] = heads.state_dict()
     ck.save_checkpoint(out / "last.pt", ckpt)
     if is_best:
-        # best.pt is what eval, stress and a KD student read: the weights without the optimiser
-        # and RNG states, which only --resume needs (from last.pt) and which triple its size.
+        # best.pt is what eval, stress and a KD student read: the model's weights without the
+        # optimiser and RNG states and the heads, which only --resume needs (from last.pt).
         ck.save_checkpoint(out / "best.pt", {k: v for k, v in ckpt.items() if k not in RESUME_ONLY})
     runlog.write_csv(out / "log.csv", history)
     runlog.write_plots(out, history)

@@ -18,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from mmcd_data.atomic import atomic_path
-from mmcd_model import augment, distributed, train_order
+from mmcd_model import augment, auxiliary, distributed, train_order
 from mmcd_model.cache import DecodedCache, file_sha256
 from mmcd_model.config import ModelConfig
 from mmcd_model.kd import BrakeWeight, bce_loss, kd_loss
@@ -29,8 +29,9 @@ EVAL_BATCH = 32
 
 
 def model_view(batch: dict, mcfg: ModelConfig) -> dict:
-    """The batch as a model sees it: a student never receives the LiDAR its teacher gets."""
-    drop = set()
+    """The batch as a model sees it: a student never receives the LiDAR its teacher gets, and no
+    model receives the auxiliary targets (training-only, mmcd_model.auxiliary)."""
+    drop = set(BK.TARGET_KEYS)
     if not mcfg.use_lidar:
         drop |= {BK.LIDAR, BK.LIDAR_MASK}
     if not mcfg.use_rgb:
@@ -63,15 +64,44 @@ def teacher_logits(teacher, tcfg: ModelConfig, teacher_path: Path, cache: Decode
     """The frozen teacher's logit for every cache row, computed once and kept in the cache folder
     under the teacher checkpoint's sha256."""
     path = cache.folder / f"teacher-{file_sha256(teacher_path)[:16]}.npy"
+    values = _cached_array(path, (len(cache),))
+    if values is None:
+        values = predict(teacher, cache, np.arange(len(cache)), tcfg, device).numpy().astype(np.float32)
+        _save_array(path, values)
+    return torch.from_numpy(values)
+
+
+def teacher_features(teacher, tcfg: ModelConfig, teacher_path: Path, cache: DecodedCache,
+                     device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The frozen teacher's per-agent LiDAR feature for every cache row, (N, V, D) and its mask
+    (N, V), computed once (eval mode, clean samples) and kept beside its logits."""
+    n, v = len(cache), cache.arrays[BK.LIDAR_MASK].shape[1]
+    path = cache.folder / f"teacher-features-{file_sha256(teacher_path)[:16]}.npy"
+    values = _cached_array(path, (n, v, tcfg.lidar_feature_dim))
+    if values is None:
+        teacher.eval()
+        out = []
+        with torch.no_grad():
+            for start in range(0, n, EVAL_BATCH):
+                batch = to_device(cache.batch(np.arange(start, min(start + EVAL_BATCH, n))), device)
+                out.append(auxiliary.teacher_agent_features(teacher, batch)[0].float().cpu())
+        values = torch.cat(out).numpy().astype(np.float32)
+        _save_array(path, values)
+    return torch.from_numpy(values), torch.from_numpy(np.asarray(cache.arrays[BK.LIDAR_MASK]).copy())
+
+
+def _cached_array(path: Path, shape: tuple[int, ...]) -> np.ndarray | None:
     if path.is_file():
         values = np.load(path, allow_pickle=False)
-        if values.shape == (len(cache),):
-            return torch.from_numpy(values)
-    values = predict(teacher, cache, np.arange(len(cache)), tcfg, device).numpy().astype(np.float32)
+        if values.shape == shape:
+            return values
+    return None
+
+
+def _save_array(path: Path, values: np.ndarray) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.save(f, values, allow_pickle=False)
-    return torch.from_numpy(values)
 
 
 def brake_weights(brake_weight: float | dict[str, float], scenarios: list[str]) -> BrakeWeight:
@@ -102,7 +132,8 @@ def validation_row(model, cache: DecodedCache, rows: np.ndarray, mcfg: ModelConf
 class Trainer:
     cfg: object  # train.FitConfig
     mcfg: ModelConfig
-    model: torch.nn.Module  # DDP-wrapped when distributed
+    # DDP-wrapped when distributed; an auxiliary.TrainingModel (model + heads) when aux.active
+    model: torch.nn.Module
     optimizer: torch.optim.Optimizer
     plan: train_order.TrainPlan
     cache: DecodedCache
@@ -111,19 +142,32 @@ class Trainer:
     teacher_logits: torch.Tensor | None = None  # per cache row (KD student)
     step: int = 0
     brake_weight: float | dict[str, float] = 1.0  # one number, or one per scenario
+    aux: auxiliary.AuxWeights = auxiliary.AuxWeights()
+    teacher_features: tuple[torch.Tensor, torch.Tensor] | None = None  # per cache row (feature distillation)
 
     @property
     def total_steps(self) -> int:
         return self.plan.steps * self.cfg.epochs
 
     def loss(self, batch: dict, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        logits = self.model(model_view(batch, self.mcfg))
+        view = model_view(batch, self.mcfg)
+        aux_terms: dict[str, torch.Tensor] = {}
+        if self.aux.active:
+            targets = {k: batch[k] for k in BK.TARGET_KEYS if k in batch}
+            features = None
+            if self.teacher_features is not None:
+                index = torch.from_numpy(rows)
+                features = tuple(t[index].to(self.ranks.device) for t in self.teacher_features)
+            logits, aux_terms = self.model(view, targets, features)
+        else:
+            logits = self.model(view)
         weight = brake_weights(self.brake_weight, batch[BK.SCENARIO])  # bce_loss moves it to the logits
         if self.teacher_logits is None:
-            return bce_loss(logits, batch[BK.BRAKE], weight), logits
-        teacher = self.teacher_logits[torch.from_numpy(rows)].to(logits.device)
-        loss = kd_loss(logits, teacher, batch[BK.BRAKE], self.cfg.kd_temperature, self.cfg.kd_alpha, weight)
-        return loss, logits
+            loss = bce_loss(logits, batch[BK.BRAKE], weight)
+        else:
+            teacher = self.teacher_logits[torch.from_numpy(rows)].to(logits.device)
+            loss = kd_loss(logits, teacher, batch[BK.BRAKE], self.cfg.kd_temperature, self.cfg.kd_alpha, weight)
+        return loss + sum(aux_terms.values()), logits
 
     def epoch(self, epoch: int) -> dict:
         self.model.train()

@@ -35,7 +35,7 @@ def make_pin(flags: dict[str, dict[str, bool]], per_scenario: int, seed: int) ->
     for scenario, trials in flags.items():
         if len(trials) <= per_scenario:
             raise UserError(f"scenario {scenario!r} has {len(trials)} train trials: too few to hold out "
-                            f"{per_scenario} for validation (set val_trials lower)")
+                            f"{per_scenario} for validation (pass a lower --val-trials, or 0 for none)")
         try:
             lists = split_scenario(scenario, trials, len(trials) - per_scenario, per_scenario, seed)
         except SplitError as e:

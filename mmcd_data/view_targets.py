@@ -1,0 +1,110 @@
+"""Auxiliary perception targets from a sample's ground truth (docs/data-contract.md §3.3).
+
+The brake bit alone says *whether* to brake, never *what* in a camera calls for it, and a model
+trained on it from scratch learns which trial it sees rather than the scene (BENCHMARKS.md, "Why
+the RGB-side models stay weak"). The simulator knows what each camera sees: the hazard actor's
+box (`hazard_actor` in meta.json), how many of each camera's pixels fall on it
+(`hazard.agents.<agent>.pixels`), every agent's pose, camera mount and intrinsics. From those this
+module derives, per sample, targets that say *where*:
+
+- per view: whether the hazard is in that camera (≥ `MIN_PIXELS` pixels on it, so occlusion is
+  respected), and where: the centre of its projected box in normalised image coordinates;
+- per sample: the hazard's position and velocity in the ego's ground frame (base_link: x forward,
+  y left), when some camera sees it.
+
+They are training targets only: a model is never given them as input, and `mmcd-model eval`
+never computes them. A source without the ground truth (no `hazard_actor` in meta.json) gets
+none (`SampleTargets.available` False), and a trainer that asks for them says so.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from mmcd_data import schema
+
+# A hazard under this many camera pixels (at the recorded resolution) counts as not in view:
+# a few pixels at 224 × 168 are under one pixel of the model's input.
+MIN_PIXELS = 30
+META_HAZARD = "hazard"  # meta.json: {"actor": id or null, "agents": {agent: {"pixels", "lidar_returns"}}}
+
+
+@dataclass(frozen=True)
+class SampleTargets:
+    available: bool  # the sample's meta.json has the hazard ground truth
+    in_view: np.ndarray  # (V,) bool: the hazard is in that agent's camera
+    centre: np.ndarray  # (V, 2) float32: (u, v) of its projected box centre in [0, 1], 0 where not
+    hazard_seen: bool  # some camera has the hazard in view
+    hazard_ego: np.ndarray  # (4,) float32: x, y (m), vx, vy (m/s) in the ego's ground frame; 0 if unseen
+
+
+def box_corners(box: dict) -> np.ndarray:
+    """(8, 3) world corners of a ground-truth box {center, size, yaw}; corner k has bit 0 set for
+    +length/2, bit 1 for +width/2, bit 2 for +height/2."""
+    half = np.asarray(box["size"], np.float64) / 2
+    signs = np.array([[1 if k & bit else -1 for bit in (1, 2, 4)] for k in range(8)], np.float64)
+    local = signs * half
+    c, s = np.cos(box["yaw"]), np.sin(box["yaw"])
+    xy = local[:, :2] @ np.array([[c, s], [-s, c]])
+    return np.column_stack([xy, local[:, 2]]) + np.asarray(box["center"], np.float64)
+
+
+def project(world: np.ndarray, world_from_camera: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel (u, v) of world points in an optical camera (z forward), and whether each is in front."""
+    cam = (np.linalg.inv(world_from_camera) @ np.column_stack([world, np.ones(len(world))]).T).T[:, :3]
+    front = cam[:, 2] > 0.1
+    z = np.where(front, cam[:, 2], 1.0)
+    return np.column_stack([k[0, 0] * cam[:, 0] / z + k[0, 2], k[1, 1] * cam[:, 1] / z + k[1, 2]]), front
+
+
+def intrinsics_matrix(camera: dict) -> np.ndarray:
+    return np.array([[camera["fx"], 0.0, camera["cx"]], [0.0, camera["fy"], camera["cy"]], [0.0, 0.0, 1.0]])
+
+
+def box_centre_in_image(box: dict, world_from_camera: np.ndarray, camera: dict) -> tuple[float, float] | None:
+    """Centre of the box's projection clipped to the image, in [0, 1] × [0, 1]; None when no corner
+    is in front of the camera or the clipped box is empty."""
+    uv, front = project(box_corners(box), world_from_camera, intrinsics_matrix(camera))
+    if not front.any():
+        return None
+    w, h = float(camera["width"]), float(camera["height"])
+    u0, v0 = np.clip(uv[front].min(0), 0, [w, h])
+    u1, v1 = np.clip(uv[front].max(0), 0, [w, h])
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return float((u0 + u1) / 2 / w), float((v0 + v1) / 2 / h)
+
+
+def sample_targets(meta: dict, agents: Sequence[str], views: int) -> SampleTargets:
+    """The targets of one sample for its agents in slot order (agent 0 = the ego), padded to `views`."""
+    in_view = np.zeros(views, bool)
+    centre = np.zeros((views, 2), np.float32)
+    hazard_ego = np.zeros(4, np.float32)
+    box = meta.get(schema.META_HAZARD_ACTOR)
+    visibility = (meta.get(META_HAZARD) or {}).get("agents") or {}
+    if box is None:
+        return SampleTargets(False, in_view, centre, False, hazard_ego)
+    entries = meta.get("agents", {})
+    for i, agent in enumerate(list(agents)[:views]):
+        entry = entries.get(agent) or {}
+        if int((visibility.get(agent) or {}).get("pixels", 0)) < MIN_PIXELS or entry.get("camera") is None:
+            continue
+        mount = np.asarray(entry.get("camera_mount") if entry.get("camera_mount") is not None else np.eye(4))
+        uv = box_centre_in_image(box, np.asarray(entry["pose"], np.float64) @ mount, entry["camera"])
+        if uv is not None:
+            in_view[i] = True
+            centre[i] = uv
+    seen = bool(in_view.any())
+    if seen:
+        hazard_ego[:] = hazard_in_ego_frame(box, np.asarray(entries[schema.EGO]["pose"], np.float64))
+    return SampleTargets(True, in_view, centre, seen, hazard_ego)
+
+
+def hazard_in_ego_frame(box: dict, ego_pose: np.ndarray) -> np.ndarray:
+    """(x, y, vx, vy) of the box's centre and velocity in the ego's base_link (x forward, y left)."""
+    centre = np.linalg.inv(ego_pose) @ np.append(np.asarray(box["center"], np.float64), 1.0)
+    velocity = ego_pose[:3, :3].T @ np.asarray(box.get("velocity", (0.0, 0.0, 0.0)), np.float64)
+    return np.array([centre[0], centre[1], velocity[0], velocity[1]], np.float32)

@@ -1,0 +1,149 @@
+"""Training-only heads (mmcd_model.auxiliary), view poses and `--val-trials`: the heads change the
+loss and nothing a deployed model computes or sends; runs with them resume exactly."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+import model_fixtures as fx
+from cli.errors import UserError
+from cli.model import app
+from mmcd_data import schema
+from mmcd_model import auxiliary, data, evaluate, train
+from mmcd_model import batch_keys as BK
+from mmcd_model.case_folder import open_split
+from mmcd_model.model import build_model
+from mmcd_model.trainer import model_view
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+AUX = {"cell": 1.0, "state": 1.0, "distill": 1.0}
+SMALL = {"rgb_trunk": "small", "view_pose": True}
+
+
+@pytest.fixture(scope="module")
+def world(module_tmp_path):
+    root = module_tmp_path
+    cases = {name: fx.write_case(root / "gt", name, ground_truth=True, visible_to=("cav1",)) for name in ("A", "C", "D")}
+    bare = fx.write_case(root / "bare", "A")
+    preset = fx.tiny_preset(root / "tiny.toml", epochs=2)
+    text = preset.read_text().replace("[model]\n", "[model]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in SMALL.items()))
+    small = root / "small.toml"
+    small.write_text(text)
+    return cases, bare, small
+
+
+def _fit(case, out, preset, **kw):
+    return train.run(train.fit_config(str(case), str(out), str(preset), **kw))
+
+
+def test_targets_reach_training_batches_only(world):
+    cases, _, preset = world
+    cfg = train.fit_config(str(cases["A"]), "unused", str(preset))
+    mcfg = train.model_config(cfg, schema.case("A"))
+    split = open_split(cases["A"] / "train")
+    trained = next(data.eval_batches(split.shards, data.spec_for(mcfg, targets=True), 6, 0))
+    assert set(BK.TARGET_KEYS) <= set(trained)
+    # the label shows to cav1 only, and so does the hazard: in view of cav1 on brake frames
+    brake = trained[BK.BRAKE].bool()
+    assert torch.equal(trained[BK.TARGET_IN_VIEW][:, 1], brake) and not trained[BK.TARGET_IN_VIEW][:, 0].any()
+    assert not set(BK.TARGET_KEYS) & set(model_view(trained, mcfg))
+    evaluated = next(data.eval_batches(split.shards, data.spec_for(mcfg), 6, 0))  # what eval decodes
+    assert not set(BK.TARGET_KEYS) & set(evaluated)
+
+
+def test_heads_change_the_loss_and_not_the_deployed_model(world, tmp_path):
+    cases, _, preset = world
+    cfg = train.fit_config(str(cases["A"]), "unused", str(preset), aux=AUX)
+    mcfg = train.model_config(cfg, schema.case("A"))
+    split = open_split(cases["A"] / "train")
+    batch = next(data.eval_batches(split.shards, data.spec_for(mcfg, targets=True), 6, 0))
+    torch.manual_seed(0)
+    model = build_model(mcfg).eval()
+    heads = auxiliary.AuxiliaryHeads(mcfg.trunk_shape.channels, mcfg.rgb_feature_dim)
+    with_heads = auxiliary.TrainingModel(model, heads, train.active_aux(cfg, mcfg)).eval()
+    targets = {k: batch[k] for k in BK.TARGET_KEYS}
+    with torch.no_grad():
+        logits, terms = with_heads(model_view(batch, mcfg), targets)
+        assert torch.equal(logits, model(model_view(batch, mcfg)))
+    assert set(terms) == {"cell", "state"} and all(float(t) > 0 for t in terms.values())  # no teacher: no distill
+
+    _fit(cases["A"], tmp_path / "aux", preset, aux=AUX)
+    _fit(cases["A"], tmp_path / "plain", preset)
+    best = torch.load(tmp_path / "aux" / "best.pt", weights_only=True)
+    plain = torch.load(tmp_path / "plain" / "best.pt", weights_only=True)
+    assert "heads" not in best and "heads" in torch.load(tmp_path / "aux" / "last.pt", weights_only=True)
+    assert best["model"].keys() == plain["model"].keys() == model.state_dict().keys()
+    assert best["metrics"]["history"][0]["loss"] != plain["metrics"]["history"][0]["loss"]
+    got = [evaluate.run(evaluate.EvalConfig(ckpt=str(tmp_path / r / "best.pt"), data=str(cases["A"] / "test"),
+                                            out=str(tmp_path / f"{r}.json"))) for r in ("aux", "plain")]
+    assert got[0]["ps_bytes"] == got[1]["ps_bytes"]
+
+
+def test_a_view_pose_costs_its_16_bytes_of_package_size(world, tmp_path):
+    cases, _, preset = world
+    for pose in (True, False):
+        cfg = train.fit_config(str(cases["A"]), "unused", str(preset))
+        mcfg = train.model_config(cfg, schema.case("A"))
+        split = open_split(cases["A"] / "test")
+        batch = next(data.eval_batches(split.shards, data.spec_for(mcfg), 4, 0))
+        model = build_model(type(mcfg).from_dict(mcfg.to_dict() | {"view_pose": pose}))
+        sizes = evaluate.collaborator_message(model, batch)["sizes"]
+        assert sizes[BK.RGB] == 4 * mcfg.rgb_feature_dim
+        assert sizes.get("pose") == (16 if pose else None)
+
+
+def test_feature_distillation_resumes_exactly(world, tmp_path, monkeypatch):
+    cases, _, preset = world
+    _fit(cases["C"], tmp_path / "teacher", preset, epochs=1)
+    teacher = str(tmp_path / "teacher" / "best.pt")
+    recipe = dict(aux=AUX, teacher=teacher, lr_schedule="cosine", warmup=0.2, augment={"color": 0.2, "shift_px": 2})
+    straight = _fit(cases["D"], tmp_path / "straight", preset, **recipe)["history"]
+    epoch = train.Trainer.epoch
+
+    def interrupted(self, e):
+        if e == 1:
+            raise KeyboardInterrupt
+        return epoch(self, e)
+
+    monkeypatch.setattr(train.Trainer, "epoch", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _fit(cases["D"], tmp_path / "stopped", preset, **recipe)
+    monkeypatch.setattr(train.Trainer, "epoch", epoch)
+    resumed = _fit(cases["D"], tmp_path / "stopped", preset, resume=True, **recipe)["history"]
+    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "stopped" / "last.pt", weights_only=True)
+    for part in ("model", "heads"):
+        assert all(torch.equal(a[part][k], b[part][k]) for k in a[part]), part
+    assert a["heads"]["distill.weight"].shape[0] == 32  # the tiny teacher's lidar_feature_dim
+    assert [r["loss"] for r in straight] == [r["loss"] for r in resumed]
+    config = json.loads((tmp_path / "straight" / schema.RESOLVED_CONFIG).read_text())
+    assert config["aux_active"] == AUX
+    # the teacher's per-agent features are computed once, beside its logits
+    cache = next((tmp_path / "straight" / "cache").glob("D-train-*/teacher-features-*.npy"))
+    assert np.load(cache).shape[1:] == (schema.MAX_AGENTS, 32)
+
+
+def test_a_source_without_ground_truth_is_refused_by_name(world, tmp_path):
+    _, bare, preset = world
+    with pytest.raises(UserError, match="no sample has the hazard ground truth"):
+        _fit(bare, tmp_path / "run", preset, aux={"cell": 1.0})
+    _fit(bare, tmp_path / "distill-only", preset, aux={"distill": 1.0}, epochs=1)  # no teacher: off, no targets
+
+
+def test_val_trials_on_the_command_line(world, tmp_path):
+    cases, _, preset = world
+    runner = CliRunner()
+    common = ["fit", "--data", str(cases["A"]), "--preset", str(preset), "--epochs", "2"]
+    refused = runner.invoke(app, common + ["--out", str(tmp_path / "many"), "--val-trials", "2"])
+    assert refused.exit_code != 0 and "--val-trials" in refused.output
+    ok = runner.invoke(app, common + ["--out", str(tmp_path / "none"), "--val-trials", "0"])
+    assert ok.exit_code == 0, ok.output
+    best = torch.load(tmp_path / "none" / "best.pt", weights_only=True)
+    assert best["epoch"] == 2 and best["metrics"]["selection"].startswith("the last epoch")
+    assert not (tmp_path / "none" / train.VALIDATION_FILE).exists()
