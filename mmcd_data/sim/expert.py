@@ -42,12 +42,13 @@ def first_conflict(traffic: Traffic, st: State, horizon_s: float = TTC_HORIZON_S
         v[e] = max(v[e], PROCEED_SPEED * traffic.v0[e])
         st = replace(st, v=v)
     for k in range(int(round(horizon_s / dt)) + 1):
-        x, y, yaw = traffic.poses(st)
+        lane = traffic.lane(st)  # one route lookup for both the footprints and the step
+        x, y, yaw = traffic.poses(st, lane)
         hit = footprints_overlap(x, y, yaw, half_len, half_wid, e)
         if hit.any():
             near = np.where(hit, np.hypot(x - x[e], y - y[e]), np.inf)
             return Conflict(round(k * dt, 6), int(np.argmin(near)))
-        st, _ = traffic.step(st, dt, ego_brake=False)
+        st, _ = traffic.step(st, dt, ego_brake=False, lane=lane)
     return None
 
 

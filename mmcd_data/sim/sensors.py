@@ -105,18 +105,34 @@ def aerial_lidar_mount(pitch_deg: float) -> np.ndarray:
     return mount(pitch_down(pitch_deg), (0.0, 0.0, -0.3))
 
 
-def rotate(vectors: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+def rotate(vectors: np.ndarray, rotation: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """vectors @ rotation.T written out per column: a (N, 3) @ (3, 3) product through BLAS spins up
-    its thread pool, which costs CPU for nothing when the workers already use every core."""
+    its thread pool, which costs CPU for nothing when the workers already use every core.
+
+    `out` (N, 3), possibly a strided view such as the direction half of a ray buffer, receives the
+    result in place. Each column is (v0·r0 + v1·r1) + v2·r2, added in that order whatever `out` is."""
     r = rotation.astype(np.float32)
     v = vectors
-    return np.stack([v[:, 0] * r[k, 0] + v[:, 1] * r[k, 1] + v[:, 2] * r[k, 2] for k in range(3)], 1)
+    if out is None:
+        out = np.empty(v.shape, np.result_type(v, r))
+    for k in range(3):
+        column = out[:, k]
+        np.multiply(v[:, 0], r[k, 0], out=column)
+        column += v[:, 1] * r[k, 1]
+        column += v[:, 2] * r[k, 2]
+    return out
 
 
 def dot(vectors: np.ndarray, u: np.ndarray) -> np.ndarray:
     """vectors @ u without BLAS (see `rotate`)."""
     u = u.astype(np.float32)
     return vectors[:, 0] * u[0] + vectors[:, 1] * u[1] + vectors[:, 2] * u[2]
+
+
+def row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of two (N, 3) arrays: the same bits as np.sum(a * b, 1), which adds the
+    three products left to right, without the reduction's per-row overhead (≈ 10× faster)."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 def pose_matrix(x: float, y: float, yaw: float, z: float = 0.0) -> np.ndarray:
@@ -155,7 +171,10 @@ class FrameGeometry:
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t_hit (inf on a miss), primitive id (-1 on a miss), unit normal) per ray."""
-        rays = np.concatenate([origins, directions], 1).astype(np.float32)
+        return self.cast_rays(ray_buffer(origins, directions))
+
+    def cast_rays(self, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`cast` for rays already packed as (N, 6) float32 origin, direction rows."""
         out = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=1)
         t = out["t_hit"].numpy()
         prim = out["primitive_ids"].numpy().astype(np.int64)
@@ -164,9 +183,18 @@ class FrameGeometry:
 
     def occluded(self, origins: np.ndarray, directions: np.ndarray, max_dist: float) -> np.ndarray:
         """Whether anything lies within max_dist along each (unit) ray: shadow rays."""
-        rays = np.concatenate([origins, directions], 1).astype(np.float32)
-        out = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=max_dist, nthreads=1)
+        rays = o3d.core.Tensor(ray_buffer(origins, directions))
+        out = self.scene.test_occlusions(rays, tnear=0.0, tfar=max_dist, nthreads=1)
         return out.numpy().astype(bool)
+
+
+def ray_buffer(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """(N, 6) float32 rows of origin and direction, the layout Open3D casts; `origins` has a row per
+    ray (a broadcast view will do), `directions` too or is one shared (3,) vector. One fill in place
+    of concatenate-then-cast, which copies twice."""
+    rays = np.empty((len(origins), 6), np.float32)
+    rays[:, :3], rays[:, 3:] = origins, directions
+    return rays
 
 
 def lidar_points(spec: LidarSpec, dirs_sensor: np.ndarray, t: np.ndarray, prim: np.ndarray,
@@ -180,9 +208,13 @@ def lidar_points(spec: LidarSpec, dirs_sensor: np.ndarray, t: np.ndarray, prim: 
     actor = np.where(prim >= 0, geometry.actor[np.maximum(prim, 0)], NO_ACTOR)
     keep = (prim >= 0) & (t <= spec.max_range_m) & (actor != self_actor)
     keep &= rng.random(len(t)) >= spec.dropout
-    t_k = t[keep] + rng.normal(0.0, spec.range_noise_m, int(keep.sum()))
-    cos_inc = np.abs(np.sum(normals[keep] * world_dirs[keep], 1))
-    inten = geometry.reflectivity[prim[keep]] * (0.3 + 0.7 * cos_inc)
+    kept = np.flatnonzero(keep)  # row gathers by index (take) are several times faster than by mask
+    t_k = t[kept] + rng.normal(0.0, spec.range_noise_m, len(kept))  # float64 from here, as the noise
+    cos_inc = np.abs(row_dot(normals.take(kept, 0), world_dirs.take(kept, 0)))
+    inten = geometry.reflectivity[prim[kept]] * (0.3 + 0.7 * cos_inc)
     inten = np.clip(inten + rng.normal(0.0, spec.intensity_noise, len(inten)), 0.0, 1.0)
-    xyz = dirs_sensor[keep] * t_k[:, None]
-    return np.concatenate([xyz, inten[:, None]], 1).astype(np.float32), actor[keep]
+    points = np.empty((len(kept), 4), np.float32)
+    # float64 products rounded to float32 once, as concatenating then casting did
+    np.multiply(dirs_sensor.take(kept, 0), t_k[:, None], out=points[:, :3], casting="same_kind")
+    points[:, 3] = inten
+    return points, actor[kept]

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from mmcd_data.sim.meshes import SURFACE
-from mmcd_data.sim.sensors import FrameGeometry, dot
+from mmcd_data.sim.sensors import FrameGeometry, dot, ray_buffer, row_dot
 
 HAZE_M = 450.0  # distance at which 63 % of a surface's colour is replaced by haze
 SHADOW_RANGE_M = 150.0  # beyond this, haze hides shadows: no shadow ray is cast
@@ -71,9 +71,10 @@ def _detail(albedo, surface, points, normals) -> tuple[np.ndarray, np.ndarray]:
     gain[walk[seam]] = 0.78
     out = albedo * gain[:, None]
     facade = np.flatnonzero((surface == SURFACE["building"]) & (np.abs(normals[:, 2]) < 0.5))
-    u = np.where(np.abs(normals[facade, 1]) > np.abs(normals[facade, 0]), x[facade], y[facade])
-    zf, uf = np.mod(z[facade], 3.3), np.mod(u, 3.2)
-    window = facade[(uf > 0.8) & (uf < 2.4) & (zf > 1.0) & (zf < 2.6) & (z[facade] > 2.0)]
+    n_f, p_f = normals.take(facade, 0), points.take(facade, 0)  # one row gather each, not six
+    u = np.where(np.abs(n_f[:, 1]) > np.abs(n_f[:, 0]), p_f[:, 0], p_f[:, 1])
+    zf, uf = np.mod(p_f[:, 2], 3.3), np.mod(u, 3.2)
+    window = facade[(uf > 0.8) & (uf < 2.4) & (zf > 1.0) & (zf < 2.6) & (p_f[:, 2] > 2.0)]
     out[window] = WINDOW
     glazed = surface == SURFACE["glass"]
     glazed[window] = True
@@ -82,34 +83,65 @@ def _detail(albedo, surface, points, normals) -> tuple[np.ndarray, np.ndarray]:
 
 def shade(geometry: FrameGeometry, origins: np.ndarray, directions: np.ndarray, t: np.ndarray,
           prim: np.ndarray, normals: np.ndarray, light: Lighting) -> np.ndarray:
-    """Linear-ish RGB in [0, 1] for every camera ray."""
+    """Linear-ish RGB in [0, 1] for every camera ray (origins and directions taken as float32, the
+    precision Open3D casts them at)."""
+    return shade_rays(geometry, ray_buffer(origins, directions), t, prim, normals, light)
+
+
+def shade_rays(geometry: FrameGeometry, rays: np.ndarray, t: np.ndarray, prim: np.ndarray,
+               normals: np.ndarray, light: Lighting) -> np.ndarray:
+    """`shade` for rays packed as (N, 6) float32 origin, direction rows, as they were cast.
+
+    Rows are gathered by index (`take`) into contiguous arrays and scattered with `_put_rows`:
+    numpy moves (N, 3) rows by boolean mask several times slower, and computes on the strided
+    halves of the ray buffer several times slower; the values are the same either way."""
     hit = prim >= 0
+    hits, misses = np.flatnonzero(hit), np.flatnonzero(~hit)
     colour = np.empty((len(prim), 3), np.float32)
-    colour[~hit] = sky(directions[~hit], light)
-    if not hit.any():
+    _put_rows(colour, misses, sky(_ray_halves(rays, misses)[1], light))
+    if not len(hits):
         return colour
-    p, d = prim[hit], directions[hit]
-    n = normals[hit]
-    n *= np.where(np.sum(n * d, 1) > 0, -1.0, 1.0).astype(np.float32)[:, None]  # face the viewer
-    points = origins[hit] + d * t[hit, None]
+    origins, d = _ray_halves(rays, hits)
+    p, t_hit = prim[hits], t[hits]
+    n = normals.take(hits, 0)
+    np.negative(n, out=n, where=(row_dot(n, d) > 0)[:, None])  # face the viewer
+    points = origins + d * t_hit[:, None]
     surface = geometry.surface[p]
-    albedo, glass = _detail(geometry.albedo[p], surface, points, n)
+    albedo, glass = _detail(geometry.albedo.take(p, 0), surface, points, n)
     sun = light.sun.astype(np.float32)
     cos_sun = np.clip(dot(n, sun), 0.0, 1.0)
-    lit = (cos_sun > 0) & (t[hit] < SHADOW_RANGE_M)
-    shadow_origin = points[lit] + n[lit] * 0.03
+    lit = np.flatnonzero((cos_sun > 0) & (t_hit < SHADOW_RANGE_M))
+    shadow_origin = points.take(lit, 0) + n.take(lit, 0) * 0.03
     in_shadow = np.zeros(len(p), bool)
-    in_shadow[lit] = geometry.occluded(shadow_origin, np.broadcast_to(sun, shadow_origin.shape), SHADOW_RAY_M)
+    in_shadow[lit] = geometry.occluded(shadow_origin, sun, SHADOW_RAY_M)
     sun_term = light.sun_intensity * cos_sun * ~in_shadow
     sky_term = light.ambient * (0.75 + 0.25 * np.clip(n[:, 2], 0, 1))  # more skylight on upward faces
     c = albedo * (sky_term + sun_term)[:, None]
-    dg, ng = d[glass], n[glass]
-    c[glass] += 0.35 * sky(dg - 2 * np.sum(dg * ng, 1, keepdims=True) * ng, light)
-    emissive = geometry.emissive[p]
-    c[emissive] = albedo[emissive] * 1.05
-    fog = 1 - np.exp(-t[hit] / HAZE_M)
-    colour[hit] = c * (1 - fog[:, None]) + light.horizon.astype(np.float32)[None] * fog[:, None]
+    glazed = np.flatnonzero(glass)
+    dg, ng = d.take(glazed, 0), n.take(glazed, 0)
+    c[glazed] += 0.35 * sky(dg - 2 * np.sum(dg * ng, 1, keepdims=True) * ng, light)
+    emissive = np.flatnonzero(geometry.emissive[p])
+    c[emissive] = albedo.take(emissive, 0) * 1.05
+    fog = 1 - np.exp(-t_hit / HAZE_M)
+    c *= 1 - fog[:, None]  # then + haze·fog: the order of the sum as written out in full
+    c += light.horizon.astype(np.float32)[None] * fog[:, None]
+    _put_rows(colour, hits, c)
     return colour
+
+
+def _ray_halves(rays: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Origins and directions of the rays at `index`, each a contiguous (len(index), 3) array: the
+    (N, 6) buffer seen as (2N, 3) rows (origin, direction, origin, ...), so both are row gathers."""
+    halves = rays.reshape(-1, 3)
+    return halves.take(2 * index, 0), halves.take(2 * index + 1, 0)
+
+
+def _put_rows(out: np.ndarray, index: np.ndarray, rows: np.ndarray) -> None:
+    """out[index] = rows for a C-contiguous (N, K) `out`, each row moved as one K·itemsize-byte
+    record: numpy assigns whole records several times faster than it scatters K-wide rows."""
+    record = np.dtype((np.void, out.shape[1] * out.itemsize))
+    rows = np.ascontiguousarray(rows, out.dtype)
+    out.view(record).reshape(len(out))[index] = rows.view(record).reshape(len(rows))
 
 
 _GAMMA = (np.linspace(0, 1, 256) ** (1 / 1.15) * 255).round().astype(np.uint8)  # mild tone curve
@@ -117,11 +149,22 @@ _GAMMA = (np.linspace(0, 1, 256) ** (1 / 1.15) * 255).round().astype(np.uint8)  
 
 def encode_jpeg(rgb: np.ndarray, width: int, height: int, quality: int, noise: float,
                 rng: np.random.Generator) -> tuple[bytes, np.ndarray]:
-    """Tone-map, add sensor noise, JPEG at a fixed quality; returns the bytes and the 8-bit image."""
-    img = _GAMMA[np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)].reshape(height, width, 3)
-    img = img + rng.standard_normal((height, width, 3), dtype=np.float32) * np.float32(noise)
-    img8 = np.clip(img + 0.5, 0, 255).astype(np.uint8)
-    ok, buf = cv2.imencode(".jpg", img8[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+    """Tone-map, add sensor noise, JPEG at a fixed quality; returns the bytes and the 8-bit image.
+
+    Worked in place, in the same operations as tone-map → + noise·σ → round, clip; the tone curve by
+    cv2.LUT (a numpy gather first widens every uint8 index to intp) and RGB → BGR by cvtColor (OpenCV
+    would otherwise copy a reversed-channel view element by element)."""
+    level = rgb * 255.0
+    level += 0.5
+    np.clip(level, 0, 255, out=level)
+    img = cv2.LUT(level.astype(np.uint8), _GAMMA).reshape(height, width, 3)
+    grain = rng.standard_normal((height, width, 3), dtype=np.float32)
+    grain *= np.float32(noise)
+    grain += img  # img + noise·σ (addition commutes exactly)
+    grain += 0.5
+    np.clip(grain, 0, 255, out=grain)
+    img8 = grain.astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img8, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return buf.tobytes(), img8

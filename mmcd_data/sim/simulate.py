@@ -26,7 +26,7 @@ from mmcd_data.sim import expert, ground_truth, sensors
 from mmcd_data.sim.meshes import vehicle_mesh
 from mmcd_data.sim.scenarios import Scene, build_scene
 from mmcd_data.sim.sensors import CameraSpec, FrameGeometry, LidarSpec
-from mmcd_data.sim.shading import encode_jpeg, shade
+from mmcd_data.sim.shading import encode_jpeg, shade_rays
 from mmcd_data.sim.uav import uav_mesh
 from mmcd_data.trial import AgentFrame, Frame, Trial, TrialInfo
 
@@ -170,23 +170,34 @@ class SensingRig:
 
 @dataclass(frozen=True)
 class _Cast:
-    """One frame's batched ray cast: per ray origin, direction, distance, primitive and normal."""
-    origins: np.ndarray
-    dirs: np.ndarray
+    """One frame's batched ray cast: per ray its (origin, direction) row, distance, primitive and normal."""
+    rays: np.ndarray  # (N, 6) float32, as cast
     t: np.ndarray
     prim: np.ndarray
     normals: np.ndarray
+
+    @property
+    def dirs(self) -> np.ndarray:
+        return self.rays[:, 3:]
+
+    def cameras(self, n_agents: int, n_lidar: int) -> _Cast:
+        """The camera rays alone, agent after agent: each agent's block minus its first n_lidar rays
+        (reshape-and-slice copies: far cheaper than gathering by an index array)."""
+        def tail(a: np.ndarray) -> np.ndarray:
+            per_agent = a.reshape(n_agents, -1, *a.shape[1:])
+            return per_agent[:, n_lidar:].reshape(-1, *a.shape[1:])
+        return _Cast(tail(self.rays), tail(self.t), tail(self.prim), tail(self.normals))
 
 
 def _sense(rig: SensingRig, placed, speeds: np.ndarray, hazard: int | None):
     """Cast every present agent's LiDAR and camera in one batch; shade, encode, count hazard hits."""
     poses, present = _place(rig, placed)
     cast = _cast(rig, poses, present)
-    cam_idx, colour = _shade_cameras(rig, cast, len(present))
+    cams, colour = _shade_cameras(rig, cast, len(present))
     agents, counts = {}, {}
     for k, r in enumerate(present):
         points, lidar_actor = _lidar(rig, cast, k, r)
-        jpeg, pixel_actor = _camera(rig, cast, cam_idx, colour, k, r)
+        jpeg, pixel_actor = _camera(rig, cams, colour, k, r)
         agents[r.name] = AgentFrame(poses[r.name], round(float(speeds[r.actor]), 6), jpeg, points)
         counts[r.name] = {"lidar_returns": _hits(lidar_actor, hazard), "pixels": _hits(pixel_actor, hazard)}
     return agents, counts
@@ -203,28 +214,29 @@ def _place(rig: SensingRig, placed) -> tuple[dict[str, np.ndarray], list[_Rig]]:
 
 
 def _cast(rig: SensingRig, poses: dict[str, np.ndarray], present: list[_Rig]) -> _Cast:
-    """One batch for all present agents (per agent: its LiDAR rays, then its camera rays)."""
-    origins, dirs = [], []
-    for r in present:
-        for m, d in ((r.lidar_mount, rig.lidar_dirs), (r.camera_mount, rig.cam_dirs[r.name])):
-            world = poses[r.name] @ m
-            dirs.append(sensors.rotate(d, world[:3, :3]))
-            origins.append(np.broadcast_to(world[:3, 3].astype(np.float32), d.shape))
-    origins, dirs = np.concatenate(origins), np.concatenate(dirs)
+    """One batch for all present agents (per agent: its LiDAR rays, then its camera rays), the
+    rotated directions written straight into the (N, 6) buffer Open3D casts."""
+    blocks = [(poses[r.name] @ m, d) for r in present
+              for m, d in ((r.lidar_mount, rig.lidar_dirs), (r.camera_mount, rig.cam_dirs[r.name]))]
+    rays = np.empty((sum(len(d) for _, d in blocks), 6), np.float32)
+    start = 0
+    for world, d in blocks:
+        block = rays[start:start + len(d)]
+        block[:, :3] = world[:3, 3].astype(np.float32)
+        sensors.rotate(d, world[:3, :3], out=block[:, 3:])
+        start += len(d)
     rig.clock.lap("setup")
-    t, prim, normals = rig.geometry.cast(origins, dirs)
+    t, prim, normals = rig.geometry.cast_rays(rays)
     rig.clock.lap("raycast")
-    return _Cast(origins, dirs, t, prim, normals)
+    return _Cast(rays, t, prim, normals)
 
 
-def _shade_cameras(rig: SensingRig, cast: _Cast, n_present: int) -> tuple[np.ndarray, np.ndarray]:
-    """The camera rays' indices in the batch and their colours, shaded in one call."""
-    n_l, n_c = rig.rays_per_agent
-    cam_idx = np.concatenate([np.arange(k * (n_l + n_c) + n_l, (k + 1) * (n_l + n_c)) for k in range(n_present)])
-    colour = shade(rig.geometry, cast.origins[cam_idx], cast.dirs[cam_idx], cast.t[cam_idx], cast.prim[cam_idx],
-                   cast.normals[cam_idx], rig.scene.lighting)
+def _shade_cameras(rig: SensingRig, cast: _Cast, n_present: int) -> tuple[_Cast, np.ndarray]:
+    """The camera rays of the batch and their colours, shaded in one call."""
+    cams = cast.cameras(n_present, rig.rays_per_agent[0])
+    colour = shade_rays(rig.geometry, cams.rays, cams.t, cams.prim, cams.normals, rig.scene.lighting)
     rig.clock.lap("shading")
-    return cam_idx, colour
+    return cams, colour
 
 
 def _lidar(rig: SensingRig, cast: _Cast, k: int, r: _Rig) -> tuple[np.ndarray, np.ndarray]:
@@ -237,15 +249,14 @@ def _lidar(rig: SensingRig, cast: _Cast, k: int, r: _Rig) -> tuple[np.ndarray, n
     return out
 
 
-def _camera(rig: SensingRig, cast: _Cast, cam_idx: np.ndarray, colour: np.ndarray, k: int,
-            r: _Rig) -> tuple[bytes, np.ndarray]:
+def _camera(rig: SensingRig, cams: _Cast, colour: np.ndarray, k: int, r: _Rig) -> tuple[bytes, np.ndarray]:
     """Agent k's JPEG and the actor each pixel sees (its own body excluded)."""
     cam_spec = rig.spec.camera
     cam = slice(k * cam_spec.width * cam_spec.height, (k + 1) * cam_spec.width * cam_spec.height)
     jpeg, _ = encode_jpeg(colour[cam], cam_spec.width, cam_spec.height, cam_spec.jpeg_quality,
                           cam_spec.pixel_noise, rig.rng)
     rig.clock.lap("encode")
-    px_prim = cast.prim[cam_idx][cam]
+    px_prim = cams.prim[cam]
     px_actor = np.where(px_prim >= 0, rig.geometry.actor[np.maximum(px_prim, 0)], sensors.NO_ACTOR)
     px_actor[px_actor == r.actor] = sensors.NO_ACTOR  # an agent's own hood is not a sighting
     return jpeg, px_actor

@@ -55,6 +55,16 @@ class OvertakePlan:
 
 
 @dataclass(frozen=True)
+class Lane:
+    """Per actor, from its route at its arclength: footprint centre (x, y) in the world (lateral
+    offset applied), the route's heading there, and the curve speed limit."""
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    curve_limit: np.ndarray
+
+
+@dataclass(frozen=True)
 class State:
     s: np.ndarray  # (N,) arclength along each route
     v: np.ndarray  # (N,) speed
@@ -72,20 +82,30 @@ class Traffic:
         self.stop_s = np.array([a.stop_s for a in actors])
         self.headway = np.array([a.headway_s for a in actors])
         self.a_max = np.where([a.shape.kind == "truck" for a in actors], 1.0, 1.6)
+        # Pairwise constants of `leaders` and `idm`, fixed for the trial (the same expressions, once).
+        self._path_half_width = (self.width[:, None] + self.width[None, :]) / 2 + LEADER_MARGIN
+        self._bumper_offset = (self.length[:, None] + self.length[None, :]) / 2
+        self._idm_brake_term = 2 * np.sqrt(self.a_max * IDM_COMFORT_DECEL)
 
     def initial_state(self) -> State:
         n = len(self.actors)
         return State(np.array([a.s for a in self.actors], float), np.array([a.v for a in self.actors], float),
                      np.zeros(n), np.zeros(n))
 
-    def lane_frame(self, st: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """World (x, y) of every footprint centre and the heading of its route there."""
-        x, y, yaw, _ = self.routes.lookup(self.route, st.s)
-        return x - st.d * np.sin(yaw), y + st.d * np.cos(yaw), yaw
+    def lane(self, st: State) -> Lane:
+        """Everything read off the routes at st: one lookup, which `lane_frame`, `poses`, `idm` and
+        `step` share when handed it (the expert's look-ahead would otherwise look up each state thrice)."""
+        x, y, yaw, curve_limit = self.routes.lookup(self.route, st.s)
+        return Lane(x - st.d * np.sin(yaw), y + st.d * np.cos(yaw), yaw, curve_limit)
 
-    def poses(self, st: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def lane_frame(self, st: State, lane: Lane | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World (x, y) of every footprint centre and the heading of its route there."""
+        lane = self.lane(st) if lane is None else lane
+        return lane.x, lane.y, lane.yaw
+
+    def poses(self, st: State, lane: Lane | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World (x, y, yaw) of every actor's footprint centre; yaw turns with a lane change."""
-        x, y, yaw = self.lane_frame(st)
+        x, y, yaw = self.lane_frame(st, lane)
         return x, y, yaw + np.arctan2(st.d_rate, np.maximum(st.v, 0.1))
 
     def leaders(self, st: State, x, y, yaw) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -96,27 +116,31 @@ class Traffic:
         dx_w, dy_w = x[None, :] - x[:, None], y[None, :] - y[:, None]  # (i, j): j seen from i
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         ahead, side = c * dx_w + s * dy_w, -s * dx_w + c * dy_w
-        rel = np.angle(np.exp(1j * (yaw[None, :] - yaw[:, None])))
-        in_path = ((ahead > 0) & (np.abs(side) < (self.width[:, None] + self.width[None, :]) / 2 + LEADER_MARGIN)
-                   & (np.abs(rel) < LEADER_HEADING))
+        in_path = (ahead > 0) & (np.abs(side) < self._path_half_width)
         np.fill_diagonal(in_path, False)
-        gap = np.where(in_path, ahead - (self.length[:, None] + self.length[None, :]) / 2, np.inf)
+        # The relative heading (wrapped by a complex exponential, most of this function's cost) is
+        # needed only for the few pairs ahead and alongside, and for each actor's chosen leader;
+        # it is an elementwise function, so the same values as over the whole (N, N) grid.
+        i_c, j_c = np.nonzero(in_path)
+        in_path[i_c, j_c] = np.abs(_relative_heading(yaw[j_c], yaw[i_c])) < LEADER_HEADING
+        gap = np.where(in_path, ahead - self._bumper_offset, np.inf)
         j = np.argmin(gap, axis=1)
         rows = np.arange(len(x))
-        return gap[rows, j], st.v[j] * np.cos(rel[rows, j]), np.where(np.isfinite(gap[rows, j]), j, -1)
+        rel = _relative_heading(yaw[j], yaw)
+        return gap[rows, j], st.v[j] * np.cos(rel), np.where(np.isfinite(gap[rows, j]), j, -1)
 
-    def idm(self, st: State) -> tuple[np.ndarray, np.ndarray]:
+    def idm(self, st: State, lane: Lane | None = None) -> tuple[np.ndarray, np.ndarray]:
         """IDM acceleration of every actor, and the index of the leader it reacts to (-1: none)."""
-        gap, v_lead, lead = self.leaders(st, *self.lane_frame(st))
+        lane = self.lane(st) if lane is None else lane
+        gap, v_lead, lead = self.leaders(st, lane.x, lane.y, lane.yaw)
         stop_gap = np.where(st.s < self.stop_s - 0.5, self.stop_s - st.s - self.length / 2, np.inf)
         use_stop = stop_gap < gap  # a red light is a stopped leader at the stop line
         gap = np.where(use_stop, stop_gap, gap)
         v_lead = np.where(use_stop, 0.0, v_lead)
         lead = np.where(use_stop, -1, lead)
-        _, _, _, curve_limit = self.routes.lookup(self.route, st.s)
-        v0 = np.maximum(np.minimum(self.v0, curve_limit), 1e-3)
+        v0 = np.maximum(np.minimum(self.v0, lane.curve_limit), 1e-3)
         v = st.v
-        s_star = IDM_MIN_GAP + np.maximum(0.0, v * self.headway + v * (v - v_lead) / (2 * np.sqrt(self.a_max * IDM_COMFORT_DECEL)))
+        s_star = IDM_MIN_GAP + np.maximum(0.0, v * self.headway + v * (v - v_lead) / self._idm_brake_term)
         free = 1.0 - (v / v0) ** IDM_DELTA
         interaction = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
         a = np.clip(self.a_max * (free - interaction), -MAX_DECEL, self.a_max)
@@ -124,9 +148,9 @@ class Traffic:
         a[parked] = np.where(v[parked] > 0, -MAX_DECEL, 0.0)
         return a, lead
 
-    def step(self, st: State, dt: float, ego_brake: bool) -> tuple[State, np.ndarray]:
+    def step(self, st: State, dt: float, ego_brake: bool, lane: Lane | None = None) -> tuple[State, np.ndarray]:
         """Advance every actor by dt; returns the new state and the accelerations applied."""
-        a, _ = self.idm(st)
+        a, _ = self.idm(st, lane)
         if ego_brake:
             a[self.ego] = min(a[self.ego], -EGO_BRAKE_DECEL)
         v = np.maximum(st.v + a * dt, 0.0)
@@ -150,25 +174,32 @@ class Traffic:
         return d + step, step / dt
 
 
+def _relative_heading(yaw_j: np.ndarray, yaw_i: np.ndarray) -> np.ndarray:
+    """yaw_j − yaw_i wrapped to (−π, π]."""
+    return np.angle(np.exp(1j * (yaw_j - yaw_i)))
+
+
 def footprints_overlap(x, y, yaw, half_len, half_wid, i: int, inflate=(0.5, 0.3)) -> np.ndarray:
-    """Separating-axis test of actor i's footprint (inflated by a safety margin) against all others."""
+    """Separating-axis test of actor i's footprint (inflated by a safety margin) against all others.
+
+    The four candidate axes (i's two, then every j's own two) are tested as the rows of one
+    (4, N) array: the same products per element as one axis at a time, in far fewer numpy calls."""
     hl = half_len.copy()
     hw = half_wid.copy()
     hl[i] += inflate[0]
     hw[i] += inflate[1]
-    axes = [(np.cos(yaw[i]), np.sin(yaw[i])), (-np.sin(yaw[i]), np.cos(yaw[i]))]
-    separated = np.zeros(len(x), bool)
     dx, dy = x - x[i], y - y[i]
     c, s = np.cos(yaw), np.sin(yaw)
-    for ux, uy in axes + [(c, s), (-s, c)]:
-        ux, uy = np.broadcast_to(ux, x.shape), np.broadcast_to(uy, x.shape)
+    ci, si = np.cos(yaw[i]), np.sin(yaw[i])
+    ux, uy = np.empty((4, len(x))), np.empty((4, len(x)))  # filled row by row: np.stack/np.full cost more
+    ux[0], ux[1], ux[2], ux[3] = ci, -si, c, -s
+    uy[0], uy[1], uy[2], uy[3] = si, ci, s, c
 
-        def radius(k_c, k_s, hl_k, hw_k):
-            return np.abs(hl_k * (ux * k_c + uy * k_s)) + np.abs(hw_k * (-ux * k_s + uy * k_c))
+    def radius(k_c, k_s, hl_k, hw_k):
+        return np.abs(hl_k * (ux * k_c + uy * k_s)) + np.abs(hw_k * (-ux * k_s + uy * k_c))
 
-        r_i = radius(c[i], s[i], hl[i], hw[i])
-        r_j = radius(c, s, hl, hw)
-        separated |= np.abs(ux * dx + uy * dy) > r_i + r_j
-    overlap = ~separated
+    r_i = radius(c[i], s[i], hl[i], hw[i])
+    r_j = radius(c, s, hl, hw)
+    overlap = ~(np.abs(ux * dx + uy * dy) > r_i + r_j).any(0)
     overlap[i] = False
     return overlap
