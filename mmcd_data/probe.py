@@ -11,6 +11,11 @@ on its `test` split (the split is by trial, so no frame of a test trial is seen 
   ego frame with pose × lidar_mount, as paper §III-C does). The gap is what collaboration carries.
 - `rgb_ego` / `rgb_collab`: the front camera image(s) averaged to a 16 × 12 colour grid, of the
   ego alone / of the ego and every collaborator slot seen in the train split, in a fixed order.
+- `rgb_boxes`: ideal perception in those cameras — per slot, whether the hazard is in view and
+  the centre of its projected box (the auxiliary targets, mmcd_data.view_targets), and the
+  slot's pose in the ego frame: how learnable the label is from single RGB frames for a model
+  that learns to see the hazard and knows where each view comes from (an upper bound: it is told
+  which car is the hazard).
 
 The perception probes get no ego speed: the MMCD decision model sees only sensor features
 (paper §III-D), so neither does its probe. Every probe is reported with ADR (recall of brake
@@ -18,7 +23,7 @@ frames) and IR (accuracy) from `mmcd_data.metrics`, beside the test split's driv
 of never braking), and pooled over scenarios as `all`.
 
 Classifiers (scikit-learn, a well-kept standard library; no tuning on the test split):
-- oracle: `HistGradientBoostingClassifier` — the expert's rule (a predicted path conflict within
+- oracle and rgb_boxes: `HistGradientBoostingClassifier` — the expert's rule (a predicted path conflict within
   a time-to-collision horizon) is a non-linear function of a few features, which shallow boosted
   trees fit without feature engineering; no early stopping, so no random validation split.
 - LiDAR and RGB: L2 `LogisticRegression` (a linear probe, the usual measure of what a
@@ -49,16 +54,18 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.model_selection import GroupKFold
 from threadpoolctl import threadpool_limits
 
-from mmcd_data import cases, manifest, probe_card, schema
+from mmcd_data import cases, manifest, probe_card, schema, view_targets
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import DataError, UserError
 from mmcd_data.metrics import accident_detection_rate, imitation_rate
-from mmcd_data.probe_features import ORACLE_FEATURES, GridSpec, lidar_grids, oracle_features, rgb_slots
+from mmcd_data.probe_features import (ORACLE_FEATURES, GridSpec, lidar_grids, oracle_features, rgb_box_slots,
+                                      rgb_slots)
 
 PROBE_FORMAT = "mmcd.probe/1"
 PROBE_FILE = "probe.json"  # in the case folder by default
 DEFAULT_CASE = "C"
-PROBES = ("oracle", "lidar_ego", "lidar_collab", "rgb_ego", "rgb_collab")
+PROBES = ("oracle", "lidar_ego", "lidar_collab", "rgb_ego", "rgb_collab", "rgb_boxes")
+TREE_PROBES = ("oracle", "rgb_boxes")  # gradient-boosted trees; the others are linear
 C_GRID = (0.001, 0.01, 0.1, 1.0)  # inverse L2 strengths the linear probes choose from, ascending
 LINEAR_C = 0.01  # the choice where the train split is too small to cross-validate
 CV_FOLDS = 3
@@ -157,13 +164,16 @@ def add_features(table: Table, sample: Mapping, meta: Mapping, wanted: frozenset
         table.features["rgb_ego"].append(rgb_slots(sample, [schema.EGO], grid, where))
     if "rgb_collab" in wanted:
         table.features["rgb_collab"].append(rgb_slots(sample, slots, grid, where))
+    if "rgb_boxes" in wanted:
+        table.features["rgb_boxes"].append(rgb_box_slots(sample, meta, slots, where))
 
 
 # --- Which probes a case allows ----------------------------------------------------------------
 def skipped_by_case(case: schema.Case) -> dict[str, str]:
     """probe → why the case cannot run it (a modality masked in train or test, or no collaborators)."""
     out = {}
-    for modality, names in ((schema.MODALITY_LIDAR, ("lidar_ego", "lidar_collab")), (schema.MODALITY_RGB, ("rgb_ego", "rgb_collab"))):
+    for modality, names in ((schema.MODALITY_LIDAR, ("lidar_ego", "lidar_collab")),
+                            (schema.MODALITY_RGB, ("rgb_ego", "rgb_collab", "rgb_boxes"))):
         for split in schema.SPLITS:
             if modality not in case.modalities(split):
                 out.update(dict.fromkeys(names, f"case {case.folder} has no {modality} in its {split} split"))
@@ -210,7 +220,7 @@ def choose_c(x: np.ndarray, brake: np.ndarray, groups: np.ndarray, seed: int) ->
 def skip_reason(probe: str, train: Table, test: Table) -> str | None:
     if not train.keys or not test.keys:
         return f"the {'train' if not train.keys else 'test'} split has no frames of this scenario"
-    if probe == "oracle" and not any(train.hazard):
+    if probe in TREE_PROBES and not any(train.hazard):
         return f"no {schema.META_HAZARD_ACTOR!r} ground truth in the train split's meta.json"
     if len(set(train.brake)) < 2:
         return "the train split has a single class (all frames brake or none does)"
@@ -220,7 +230,7 @@ def skip_reason(probe: str, train: Table, test: Table) -> str | None:
 def fit_predict(probe: str, train: Table, test: Table, seed: int) -> tuple[np.ndarray, dict]:
     """Test predictions of `probe` trained on `train`, and the settings chosen on the train split."""
     x, brake = train.matrix(probe), np.asarray(train.brake)
-    if probe == "oracle":
+    if probe in TREE_PROBES:
         model, chosen = oracle_classifier(seed), {}
     else:
         c = choose_c(x, brake, np.asarray(train.trial_ids), seed)
@@ -299,6 +309,10 @@ def describe(cfg: ProbeConfig) -> dict:
         "rgb": {"classifier": LINEAR_DESCRIPTION,
                 "features": f"front camera area-averaged to {g.image_w}×{g.image_h}×3 in [0, 1], + a presence flag",
                 "agents": {"rgb_ego": "ego", "rgb_collab": "ego + each collaborator slot seen in train, fixed order"}},
+        "rgb_boxes": {"classifier": "as oracle",
+                      "features": "per RGB slot: present, hazard in view (≥ "
+                                  f"{view_targets.MIN_PIXELS} px), its projected box centre (u, v) in [0, 1], "
+                                  "the slot's x, y, cos yaw, sin yaw in the ego frame"},
         "threshold": 0.5,
     }
 

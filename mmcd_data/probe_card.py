@@ -18,7 +18,7 @@ from mmcd_data.card import table
 
 HEADING = "## Probe"
 COLUMNS = {"oracle": "oracle", "lidar_ego": "LiDAR ego", "lidar_collab": "LiDAR collab",
-           "rgb_ego": "RGB ego", "rgb_collab": "RGB collab"}
+           "rgb_ego": "RGB ego", "rgb_collab": "RGB collab", "rgb_boxes": "RGB boxes (ideal)"}
 FIXED = ["scenario", "test frames", "brake frames", "drive share"]
 ALL_ROW = "all"
 MISSING = "—"

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mmcd_data import samples, schema
+from mmcd_data import samples, schema, view_targets
 from mmcd_data.errors import DataError
 
 ORACLE_FEATURES = (
@@ -167,4 +167,26 @@ def rgb_slots(sample: Mapping, slots: Sequence[str], grid: GridSpec, where: str)
             parts.append(np.zeros(grid.rgb_size + 1, dtype=np.float32))
         else:
             parts.append(np.append(rgb_grid(jpeg, grid, where), np.float32(1.0)))
+    return np.concatenate(parts)
+
+
+# --- (d) ideal per-camera perception -------------------------------------------------------------
+def rgb_box_slots(sample: Mapping, meta: Mapping, slots: Sequence[str], where: str) -> np.ndarray:
+    """What a perfect hazard detector in each camera would give, and where each camera is: per slot
+    a presence flag, whether the hazard is in view (mmcd_data.view_targets, occlusion included),
+    the centre (u, v) of its projected box, and the slot's pose in the ego frame (x, y, cos and
+    sin of the yaw). Zeros for an agent the sample lacks. It is told which car is the hazard, so
+    it bounds from above what an RGB model can learn from single frames."""
+    present = [a if sample.get(schema.member(schema.MEMBER_RGB, a)) is not None else None for a in slots]
+    targets = view_targets.sample_targets(meta, [a or "" for a in present], len(slots))
+    ego_inv = ego_from_world(meta, where)
+    parts = []
+    for i, agent in enumerate(present):
+        if agent is None:
+            parts.append(np.zeros(8))
+            continue
+        pose = ego_inv @ _matrix(meta, agent, "pose", where)
+        yaw = math.atan2(pose[1, 0], pose[0, 0])
+        parts.append(np.array([1.0, float(targets.in_view[i]), *targets.centre[i], pose[0, 3], pose[1, 3],
+                               math.cos(yaw), math.sin(yaw)]))
     return np.concatenate(parts)

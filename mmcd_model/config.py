@@ -23,11 +23,11 @@ class ModelConfig:
     image_height: int = 0  # input height in px; 0 = square (the paper's 224 × 224)
     rgb_feature_dim: int = 256
     # The trunk (mmcd_model.resnet.TRUNKS): "resnet18" is the paper's; "small" is a narrower
-    # ResNet whose last stage keeps stride 16, for two CPU cores (docs/model.md §2).
+    # ResNet whose last stage keeps stride 16, for two CPU cores (docs/model.md §1).
     rgb_trunk: str = "resnet18"
     # Each view's pose in the ego frame (x, y, z, yaw: 16 bytes a collaborator sends) embedded and
     # added to its feature before aggregation; False is the paper's aggregator, which gets
-    # features without poses (docs/model.md §2).
+    # features without poses (docs/model.md §1).
     view_pose: bool = False
     self_attention: bool = True  # ablation: Table "with / without self-attention"
     attention_heads: int = 4

@@ -20,6 +20,7 @@ from mmcd_data import schema
 
 TINY_MODEL = {  # sizes small enough for CPU tests in seconds
     "image_size": 32,
+    "rgb_trunk": "small",  # a real, narrower ResNet: a tiny model needs no 11 M-parameter trunk
     "rgb_feature_dim": 32,
     "attention_heads": 2,
     "aggregator_dim": 32,
@@ -30,12 +31,13 @@ TINY_MODEL = {  # sizes small enough for CPU tests in seconds
 }
 
 
-def tiny_preset(path: Path, epochs: int = 2, batch_size: int = 4, workers: int = 0, **train) -> Path:
+def tiny_preset(path: Path, epochs: int = 2, batch_size: int = 4, workers: int = 0, model: dict | None = None,
+                **train) -> Path:
     lines = ["[train]", f"epochs = {epochs}", f"batch_size = {batch_size}", "lr = 1e-3", f"workers = {workers}",
              "frame_stride = 1"]
     lines += [f"{k} = {json.dumps(v)}" for k, v in train.items()]
     lines += ["", "[kd]", "temperature = 3.0", "alpha = 0.5", "", "[model]"]
-    lines += [f"{k} = {json.dumps(v)}" for k, v in TINY_MODEL.items()]
+    lines += [f"{k} = {json.dumps(v)}" for k, v in (TINY_MODEL | (model or {})).items()]
     path.write_text("\n".join(lines) + "\n")
     return path
 

@@ -23,7 +23,6 @@ from mmcd_model.trainer import model_view
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 AUX = {"cell": 1.0, "state": 1.0, "distill": 1.0}
-SMALL = {"rgb_trunk": "small", "view_pose": True}
 
 
 @pytest.fixture(scope="module")
@@ -31,11 +30,7 @@ def world(module_tmp_path):
     root = module_tmp_path
     cases = {name: fx.write_case(root / "gt", name, ground_truth=True, visible_to=("cav1",)) for name in ("A", "C", "D")}
     bare = fx.write_case(root / "bare", "A")
-    preset = fx.tiny_preset(root / "tiny.toml", epochs=2)
-    text = preset.read_text().replace("[model]\n", "[model]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in SMALL.items()))
-    small = root / "small.toml"
-    small.write_text(text)
-    return cases, bare, small
+    return cases, bare, fx.tiny_preset(root / "tiny.toml", epochs=2, model={"view_pose": True})
 
 
 def _fit(case, out, preset, **kw):

@@ -223,14 +223,18 @@ def test_wrong_case_or_teacher_is_refused(world, tmp_path):
 
 
 def test_rgb_weights_file_initialises_the_trunk(world, tmp_path):
-    _, cases, preset = world
+    _, cases, small = world
     root = tmp_path
+    preset = fx.tiny_preset(tmp_path / "resnet18.toml", epochs=2, model={"rgb_trunk": "resnet18"})
+    with pytest.raises(UserError, match="loads a resnet18; this model's rgb_trunk is 'small'"):
+        train.run(train.fit_config(str(cases["A"]), str(root / "small"), str(small), rgb_weights="w.pth"))
     cfg = train.fit_config(str(cases["A"]), "unused", str(preset))
     torch.manual_seed(123)
     trunk = build_model(train.model_config(cfg, schema.case("A"))).rgb.encoder.trunk
     state = {**trunk.state_dict(), "fc.weight": torch.zeros(1000, 512), "fc.bias": torch.zeros(1000)}
     torch.save(state, tmp_path / "resnet18.pth")  # a torchvision resnet18 state dict's layout
-    fit(world, "A", root / "pretrained", epochs=1, lr=0.0, rgb_weights=str(tmp_path / "resnet18.pth"))
+    train.run(train.fit_config(str(cases["A"]), str(root / "pretrained"), str(preset), epochs=1, lr=0.0,
+                               rgb_weights=str(tmp_path / "resnet18.pth")))
     saved = torch.load(root / "pretrained" / "best.pt", weights_only=True)["model"]
     assert torch.equal(saved["rgb.encoder.trunk.conv1.weight"], state["conv1.weight"])
     assert torch.equal(saved["rgb.encoder.trunk.layer4.1.conv2.weight"], state["layer4.1.conv2.weight"])

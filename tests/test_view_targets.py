@@ -68,3 +68,15 @@ def test_an_occluded_hazard_is_not_in_view_even_where_it_projects():
 def test_a_source_without_hazard_ground_truth_has_no_targets():
     t = sample_targets(_meta(None, {"ego": 500}), ["ego", "cav1"], views=2)
     assert not t.available and not t.in_view.any() and not t.hazard_seen
+
+
+def test_the_probe_s_ideal_rgb_features_follow_the_targets_and_the_slots():
+    """`rgb_boxes` of the learnability probe: per slot present, in view, (u, v), x, y, cos, sin."""
+    from mmcd_data.probe_features import rgb_box_slots
+
+    meta = _meta(_box(10.0, 25.0), {"ego": 0, "cav1": 400})
+    sample = {schema.member(schema.MEMBER_RGB, a): b"jpeg" for a in ("ego", "cav1")}
+    x = rgb_box_slots(sample, meta, ["ego", "cav1", "cav2"], "here").reshape(3, 8)
+    assert x[0].tolist() == [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]  # the ego: present, hazard not in view
+    assert x[1] == pytest.approx([1.0, 1.0, 0.5, 0.5, 10.0, 5.0, 0.0, 1.0], abs=1e-5)  # cav1 faces +y
+    assert x[2].tolist() == [0.0] * 8  # no cav2 in this sample
