@@ -93,10 +93,17 @@ def file_sha256(path: Path) -> str:
 
 
 def open_or_build(split: CaseSplit, spec: SampleSpec, root: Path) -> DecodedCache:
-    """The verified cache of `split` under `root`, built first if it is missing."""
+    """The verified cache of `split` under `root`, built first if it is missing.
+
+    The digest covers the spec and the shards' names and bytes, not the case: case C's and case
+    D's train splits hold the same shards (D masks LiDAR in its test split only), so a KD
+    student's teacher reads the cache the teacher's own fit built, under whichever case's name."""
     key = digest(split, spec)
     folder = Path(root) / f"{split.case.folder}-{split.split}-{key[:16]}"
     if not (folder / INDEX).is_file():
+        same = sorted(p for p in Path(root).glob(f"*-{split.split}-{key[:16]}") if (p / INDEX).is_file())
+        if same:
+            return open_cache(same[0], key)
         build(split, cache_spec(spec), folder, key)
     return open_cache(folder, key)
 

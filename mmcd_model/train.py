@@ -193,7 +193,10 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     check_collaboration(split, mcfg.collaborative)
     aux = active_aux(cfg, mcfg)
     cache_root = Path(cfg.cache) if cfg.cache else out / "cache"
-    cached = decoded_cache.open_or_build(split, data.spec_for(mcfg, cfg.frame_stride, aux.targets), cache_root)
+    # Training caches always carry the auxiliary targets (a few bytes a sample, whether or not this
+    # run's heads read them), so a KD student's teacher cache of the same shards is the very cache
+    # the teacher's own fit built (mmcd_model.cache.open_or_build finds it by its digest).
+    cached = decoded_cache.open_or_build(split, data.spec_for(mcfg, cfg.frame_stride, targets=True), cache_root)
     if aux.targets and not cached.arrays[BK.TARGET_AVAILABLE].any():
         raise UserError(f"{split.folder}: no sample has the hazard ground truth (hazard_actor in meta.json) that the "
                         "auxiliary targets come from; set the preset's [train] aux cell and state to 0")
@@ -225,7 +228,7 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
                                   Path(cfg.data))
     soft = features = None
     if teacher is not None:
-        teacher_cache = decoded_cache.open_or_build(split, data.spec_for(tcfg), cache_root)
+        teacher_cache = decoded_cache.open_or_build(split, data.spec_for(tcfg, targets=True), cache_root)
         if teacher_cache.keys != cached.keys:
             raise UserError(f"{split.folder}: the teacher's and the student's caches list different samples")
         soft = teacher_logits(teacher, tcfg, Path(cfg.teacher), teacher_cache, ranks.device)

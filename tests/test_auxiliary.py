@@ -142,3 +142,17 @@ def test_val_trials_on_the_command_line(world, tmp_path):
     best = torch.load(tmp_path / "none" / "best.pt", weights_only=True)
     assert best["epoch"] == 2 and best["metrics"]["selection"].startswith("the last epoch")
     assert not (tmp_path / "none" / train.VALIDATION_FILE).exists()
+
+
+def test_a_student_s_teacher_reads_the_cache_its_own_fit_built(world, tmp_path):
+    """C's and D's train splits hold the same shards: with one --cache, D decodes its RGB only."""
+    cases, _, preset = world
+    cache = tmp_path / "cache"
+    _fit(cases["C"], tmp_path / "teacher", preset, epochs=1, cache=str(cache))
+    before = sorted(p.name for p in cache.iterdir())
+    _fit(cases["D"], tmp_path / "student", preset, epochs=1, cache=str(cache),
+         teacher=str(tmp_path / "teacher" / "best.pt"))
+    added = sorted(set(p.name for p in cache.iterdir()) - set(before))
+    assert len(added) == 1 and added[0].startswith("D-train-")  # the student's RGB-only cache
+    assert not list((cache / added[0]).glob("teacher-*.npy"))
+    assert len(list((cache / before[0]).glob("teacher-*.npy"))) == 1  # the teacher's logits, beside its own cache
