@@ -27,8 +27,9 @@ from mmcd_model.config import ModelConfig
 from mmcd_model.lidar import KeypointFusion, LiDARModel, PointEncoder
 from mmcd_model.rgb import ConcatAggregator, CrossAttentionAggregator, RGBEncoder, RGBModel, ViewPoseEmbedding
 
-POSE = "pose"  # message key: the collaborator's pose in the ego frame, when the RGB model embeds it
-POSE_MESSAGE_FLOATS = 4  # x, y, z, yaw (float32): 16 bytes
+# Message key: the collaborator's pose in the ego frame (x, y, z, yaw as float32: 16 bytes), sent
+# when the RGB model embeds view poses.
+POSE = "pose"
 
 
 class BatchError(ValueError):
@@ -148,7 +149,7 @@ class MMCDModel(nn.Module):
                 if self.rgb.pose is not None:  # its pose in the ego frame: x, y, z, yaw
                     t = _require(batch, LIDAR_TO_EGO, ndim=4)[sample, agent].float()
                     yaw = torch.atan2(t[1, 0], t[0, 0]).reshape(1)
-                    message[POSE] = torch.cat((t[:3, 3], yaw))  # (POSE_MESSAGE_FLOATS,)
+                    message[POSE] = torch.cat((t[:3, 3], yaw))  # (4,)
             if self.lidar is not None:
                 points = _require(batch, LIDAR, ndim=4)
                 self._check_present(batch, LIDAR_MASK, points, agent, sample)
