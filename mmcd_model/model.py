@@ -25,7 +25,8 @@ from mmcd_model.batch_keys import (  # noqa: F401
     BRAKE, EGO_INDEX, KEY, LIDAR, LIDAR_MASK, LIDAR_TO_EGO, RGB, RGB_MASK, SCENARIO)
 from mmcd_model.config import ModelConfig
 from mmcd_model.lidar import KeypointFusion, LiDARModel, PointEncoder
-from mmcd_model.rgb import ConcatAggregator, CrossAttentionAggregator, RGBEncoder, RGBModel, ViewPoseEmbedding
+from mmcd_model.rgb import (ConcatAggregator, CrossAttentionAggregator, RGBEncoder, RGBModel, ViewPoseEmbedding,
+                            pose_message)
 
 # Message key: the collaborator's pose in the ego frame (x, y, z, yaw as float32: 16 bytes), sent
 # when the RGB model embeds view poses.
@@ -98,8 +99,7 @@ class MMCDModel(nn.Module):
             features = messages[RGB]  # (B, V, C)
             mask = self._mask(batch, RGB_MASK, features)
             to_ego = self._to_ego(batch, mask) if self.rgb.pose is not None else None
-            placed = self.rgb.place(features, mask, to_ego)
-            f_rgb = self.rgb.aggregator(placed[:, 0], placed[:, 1:], mask[:, 1:])  # (B, 256)
+            placed, f_rgb = self.rgb.place_and_aggregate(features, mask, to_ego)  # (B, V, C), (B, 256)
             embeddings.append(f_rgb)
             if parts is not None:
                 parts.update(rgb_views=features, rgb_placed=placed, rgb=f_rgb)
@@ -147,9 +147,7 @@ class MMCDModel(nn.Module):
                 self._check_present(batch, RGB_MASK, images, agent, sample)
                 message[RGB] = self.rgb.encoder(images[sample, agent].unsqueeze(0))[0]  # (1, C) → (C,)
                 if self.rgb.pose is not None:  # its pose in the ego frame: x, y, z, yaw
-                    t = _require(batch, LIDAR_TO_EGO, ndim=4)[sample, agent].float()
-                    yaw = torch.atan2(t[1, 0], t[0, 0]).reshape(1)
-                    message[POSE] = torch.cat((t[:3, 3], yaw))  # (4,)
+                    message[POSE] = pose_message(_require(batch, LIDAR_TO_EGO, ndim=4)[sample, agent].float())
             if self.lidar is not None:
                 points = _require(batch, LIDAR, ndim=4)
                 self._check_present(batch, LIDAR_MASK, points, agent, sample)

@@ -92,9 +92,15 @@ class RGBEncoder(nn.Module):
 def pose_features(to_ego: torch.Tensor) -> torch.Tensor:
     """(..., 4, 4) view → ego transforms → (..., 5): x, y, z in units of POSE_SCALE_M, cos and sin
     of the yaw. What a collaborator sends is its x, y, z and yaw: 4 float32, 16 bytes."""
-    t = to_ego[..., :3, 3] / POSE_SCALE_M
-    yaw = torch.atan2(to_ego[..., 1, 0], to_ego[..., 0, 0])
-    return torch.cat((t, torch.cos(yaw).unsqueeze(-1), torch.sin(yaw).unsqueeze(-1)), dim=-1)
+    sent = pose_message(to_ego)
+    t, yaw = sent[..., :3] / POSE_SCALE_M, sent[..., 3:]
+    return torch.cat((t, torch.cos(yaw), torch.sin(yaw)), dim=-1)
+
+
+def pose_message(to_ego: torch.Tensor) -> torch.Tensor:
+    """(..., 4, 4) view → ego transforms → (..., 4): the x, y, z and yaw a collaborator sends."""
+    yaw = torch.atan2(to_ego[..., 1, 0], to_ego[..., 0, 0]).unsqueeze(-1)
+    return torch.cat((to_ego[..., :3, 3], yaw), dim=-1)
 
 
 class ViewPoseEmbedding(nn.Module):
@@ -209,8 +215,13 @@ class RGBModel(nn.Module):
     def aggregate(self, features: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None = None) -> torch.Tensor:
         """The ego's side: features (B, V, C) as `encode_present` gives them, mask (B, V), the
         views' poses (B, V, 4, 4) when the model embeds them → (B, C)."""
+        return self.place_and_aggregate(features, mask, to_ego)[1]
+
+    def place_and_aggregate(self, features: torch.Tensor, mask: torch.Tensor,
+                            to_ego: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """`aggregate`, also returning the placed per-view features (B, V, C) it aggregated."""
         placed = self.place(features, mask, to_ego)
-        return self.aggregator(placed[:, 0], placed[:, 1:], mask[:, 1:])
+        return placed, self.aggregator(placed[:, 0], placed[:, 1:], mask[:, 1:])
 
     def forward(self, images: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None = None) -> torch.Tensor:
         return self.aggregate(self.encode_present(images, mask), mask, to_ego)  # (B, C)
