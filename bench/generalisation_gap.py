@@ -47,7 +47,7 @@ def measure(folder: Path, ckpt_name: str, every: int) -> dict:
     fit = ckpt["config"]["fit"]
     split = open_split(Path(fit["data"]), "train")
     cache_root = Path(fit["cache"]) if fit.get("cache") else folder / "cache"
-    cached = decoded_cache.open_or_build(split, data.spec_for(mcfg), cache_root)
+    cached = decoded_cache.open_or_build(split, data.spec_for(mcfg, targets=True), cache_root)  # the fit's own cache
     held = validation.held_out(validation.read_pin(folder / "validation.json"))
     trials, frames = cached.trials, cached.frames
     in_val = np.array([t in held for t in trials])
