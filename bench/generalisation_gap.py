@@ -51,8 +51,8 @@ def measure(folder: Path, ckpt_name: str, every: int) -> dict:
     held = validation.held_out(validation.read_pin(folder / "validation.json"))
     trials, frames = cached.trials, cached.frames
     in_val = np.array([t in held for t in trials])
-    val_rows = np.flatnonzero(in_val & (frames % int(fit["frame_stride"]) == 0))
-    train_rows = np.flatnonzero(~in_val & (frames % every == 0))
+    val_rows = np.flatnonzero(in_val & data.on_stride(frames, int(fit["frame_stride"])))
+    train_rows = np.flatnonzero(~in_val & data.on_stride(frames, every))
     return {"run": str(folder), "checkpoint": ckpt_name, "epoch": int(ckpt["epoch"]),
             "train": score(model, cached, train_rows, mcfg), "validation": score(model, cached, val_rows, mcfg)}
 

@@ -59,9 +59,9 @@ def main() -> None:
     flags = validation.trial_flags(cached.trials, cached.scenarios, cached.brake)
     held = validation.held_out(validation.make_pin(flags, a.val_trials, 0))
     in_val = np.array([t in held for t in cached.trials])
-    val_rows = np.flatnonzero(in_val & (cached.frames % 2 == 0))
+    val_rows = np.flatnonzero(in_val & data.on_stride(cached.frames, cfg.frame_stride))  # as fit scores them
     train_rows = np.flatnonzero(~in_val)
-    seen_rows = train_rows[cached.frames[train_rows] % 8 == 0]
+    seen_rows = train_rows[data.on_stride(cached.frames[train_rows], 8)]  # a sample of the training frames
     ranks = distributed.start("cpu")
     plan = train_order.make_plan(train_rows, cached.frames[train_rows], cfg.frame_stride, cfg.batch_size, 1, 1, cfg.seed)
     torch.manual_seed(cfg.seed)

@@ -10,7 +10,7 @@ from typing import Optional
 import typer
 
 from cli.defaults import field_default, given
-from cli.errors import one_line_errors
+from cli.errors import UserError, one_line_errors
 
 
 def generate(
@@ -30,6 +30,12 @@ def generate(
     lidar_range: Optional[float] = typer.Option(None, "--lidar-range", help="Maximum range, m (default: GenerateConfig's LidarSpec)"),
     accident_share: Optional[float] = typer.Option(None, "--accident-share", help="Share of accident-prone trials (default: GenerateConfig's)"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
+    engine: Optional[str] = typer.Option(None, "--engine", help="local (worker processes) or ray (one Ray task per "
+                                         "trial; default: GenerateConfig's, local)"),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="with --engine ray: auto or ray://HOST:PORT "
+                                              "joins a cluster (default: a local Ray instance of --workers CPUs)"),
+    depth: bool = typer.Option(False, "--depth/--no-depth",
+                               help="Also record each camera's 16-bit millimetre depth image (off: the files are as without the option)"),
 ) -> None:
     """Record built-in scenario trials (RGB + LiDAR of every agent, expert brake) as MCAP files.
 
@@ -45,11 +51,12 @@ def generate(
             width, height = _size(image_size)
             camera = replace(camera, width=width, height=height)
         if lidar.channels < 1 or lidar.azimuths < 1 or lidar.max_range_m <= 0:
-            raise ValueError("LiDAR channels and azimuths must be at least 1 and the range positive")
+            raise UserError("LiDAR channels and azimuths must be at least 1 and the range positive")
         cfg = GenerateConfig(
             out=out, scenarios=parse_scenarios(scenario), workers=workers, lidar=lidar, camera=camera, progress=progress,
+            depth=depth,
             **given(trials=trials, seed=seed, frames=frames, rate_hz=rate, background=background,
-                    accident_share=accident_share),
+                    accident_share=accident_share, engine=engine, ray_address=ray_address),
         )
         paths = run(cfg)
         print(f"wrote {len(paths)} trials to {out}")
@@ -59,7 +66,7 @@ def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise ValueError(f"--image-size {text!r}: expected WIDTHxHEIGHT, e.g. 224x168") from None
+        raise UserError(f"--image-size {text!r}: expected WIDTHxHEIGHT, e.g. 224x168") from None
     if w < 8 or h < 8:
-        raise ValueError(f"--image-size {text!r}: each side must be at least 8 pixels")
+        raise UserError(f"--image-size {text!r}: each side must be at least 8 pixels")
     return w, h

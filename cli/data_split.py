@@ -11,7 +11,7 @@ from mmcd_data import schema
 
 
 def split(
-    dataset: Path = typer.Argument(..., help="dataset folder made by `mmcd-data ingest`"),
+    dataset: str = typer.Argument(..., help="dataset folder or s3://bucket/prefix made by `mmcd-data ingest`"),
     case: list[str] = typer.Option([], "--case", help="case to build: A, B, C or D (repeatable)"),
     solo: bool = typer.Option(False, "--solo", help="build the non-collaborative -solo variant (ego members only)"),
     all_cases: bool = typer.Option(False, "--all", help="build all eight cases: A-D, collaborative and solo"),
@@ -28,6 +28,8 @@ def split(
                                help="after building case C, run `mmcd-data probe` on it (probe.json, card section)"),
 ) -> None:
     """Split by trial per scenario (seeded, stratified by braking, pinned) and build case folders."""
+    from mmcd_data.object_store import join
+    from mmcd_data.pins import SPLIT_PIN_FILE
     from mmcd_data.split import SplitConfig, run
 
     with one_line_errors():
@@ -45,8 +47,10 @@ def split(
         for scenario, lists in pinned["scenarios"].items():
             counts = ", ".join(f"{len(lists[side])} {side}" for side in ("train", "test", "unused"))
             print(f"{scenario}: {counts} trials")
-        print(f"split pinned in {cfg.pin_path}" + (f"; built {', '.join(folders)}" if folders else ""))
+        pin_shown = cfg.pin_path if pin is not None else join(dataset, SPLIT_PIN_FILE)  # a URL stays a URL
+        print(f"split pinned in {pin_shown}" + (f"; built {', '.join(folders)}" if folders else ""))
         if cfg.probe_case:
-            from mmcd_data.probe import ProbeConfig
+            from mmcd_data.probe import PROBE_FILE
 
-            print(f"probe of case {cfg.probe_case}: {ProbeConfig(dataset=dataset, case=cfg.probe_case).out_path}")
+            probe_file = f"{schema.CASES_DIR}/{schema.case(cfg.probe_case).folder}/{PROBE_FILE}"
+            print(f"probe of case {cfg.probe_case}: {join(dataset, probe_file)}")

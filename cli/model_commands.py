@@ -7,12 +7,12 @@ from typing import Optional
 
 import typer
 
-from cli.errors import one_line_errors
+from cli.errors import UserError, one_line_errors
 
 
 def fit(
-    data: Path = typer.Option(..., help="case folder, e.g. DATASET/cases/C (the case decides the modalities)"),
-    out: Path = typer.Option(..., help="run folder: last.pt, best.pt, log.csv, plots"),
+    data: str = typer.Option(..., help="case folder, e.g. DATASET/cases/C or s3://bucket/ds/cases/C (the case decides the modalities)"),
+    out: str = typer.Option(..., help="run folder (local): last.pt, best.pt, log.csv, plots"),
     preset: str = typer.Option("cpu", help="cpu, paper, or a preset TOML file"),
     teacher: Optional[Path] = typer.Option(None, help="teacher checkpoint: distil an RGB student (case D)"),
     resume: bool = typer.Option(False, help="continue the run in --out from its last.pt"),
@@ -30,11 +30,16 @@ def fit(
     val_trials: Optional[int] = typer.Option(
         None, help="train trials per scenario held out for validation (overrides the preset); 0 = none, "
               "best.pt is then the last epoch"),
+    family: Optional[str] = typer.Option(
+        None, help="model family: mmcd, aml (the AML baseline, on case D-solo) or stg (overrides the preset)"),
 ) -> None:
     """Train a teacher / plain model (BCE) or, with --teacher, an RGB student by distillation."""
-    from mmcd_model import train
+    from mmcd_data.object_store import is_url
+    from mmcd_model import families, train
 
     with one_line_errors():
+        if is_url(out):  # typer would otherwise make s3://b/p the local folder s3:/b/p
+            raise UserError(f"{out}: --out is a local run folder; --data may be an s3:// case folder")
         cfg = train.fit_config(
             data, out, preset, epochs=epochs, workers=workers, teacher=str(teacher) if teacher else None,
             resume=resume, ablation=ablation, rgb_weights=str(rgb_weights) if rgb_weights else None,
@@ -42,31 +47,34 @@ def fit(
             **({} if brake_weight is None else {"brake_weight": train.parse_brake_weight(brake_weight)}),
             **({} if val_pin is None else {"val_pin": str(val_pin)}),
             **({} if val_trials is None else {"val_trials": val_trials}),
+            **({} if family is None else {"family": family}),
         )
-        train.run(cfg)
+        families.fit(cfg)
 
 
 def evaluate(
     ckpt: Path = typer.Option(..., help="checkpoint, e.g. runs/student/best.pt"),
-    data: Path = typer.Option(..., help="test split of a case, e.g. DATASET/cases/D/test"),
+    data: str = typer.Option(..., help="test split of a case, e.g. DATASET/cases/D/test or s3://bucket/ds/cases/D/test"),
     out: Optional[Path] = typer.Option(None, help="metrics file (default: metrics.json beside the checkpoint)"),
     batch_size: int = typer.Option(16, help="frames per forward pass"),
     workers: int = typer.Option(0, help="loader workers"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
 ) -> None:
-    """Evaluate a checkpoint: ADR, IR per scenario and PS per modality → metrics.json."""
+    """Evaluate a checkpoint of any model family: ADR, IR per scenario and PS → metrics.json."""
     from mmcd_model import evaluate as ev
+    from mmcd_model import families
 
     with one_line_errors():
-        ev.run(ev.EvalConfig(ckpt=str(ckpt), data=str(data), out=str(out) if out else None,
-                             batch_size=batch_size, workers=workers, device=device))
+        families.evaluate_checkpoint(ev.EvalConfig(ckpt=str(ckpt), data=str(data), out=str(out) if out else None,
+                                                   batch_size=batch_size, workers=workers, device=device))
 
 
 def reproduce(
     data: Path = typer.Option(..., help="dataset folder holding cases/"),
     out: Path = typer.Option(Path("runs"), help="folder of the runs and results.md"),
     preset: str = typer.Option("cpu", help="cpu, paper, or a preset TOML file"),
-    grid: str = typer.Option("main", help="main (teacher C, student D, baseline A) or full (A–D × collab/solo + ablations)"),
+    grid: str = typer.Option("main", help="main (teacher C, student D, baseline A), full (A–D × collab/solo + "
+                             "ablations) or paper (full + STG and AML, in the layout of the paper's Tables II–V)"),
     epochs: Optional[int] = typer.Option(None, help="override the preset's epochs"),
     workers: Optional[int] = typer.Option(None, help="loader workers (override the preset)"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),

@@ -95,7 +95,7 @@ def by_scenario(rows: list[Mapping]) -> dict[str, list[Mapping]]:
 
 
 def member_bytes(rows: list[Mapping]) -> dict[str, int]:
-    """Bytes per member kind: `rgb.jpg`, `lidar.npy`, `meta.json`, `brake.cls`."""
+    """Bytes per member kind: `rgb.jpg`, `lidar.npy`, `depth.npy` (where recorded), `meta.json`, `brake.cls`."""
     out: Counter = Counter()
     for r in rows:
         for name, size in r["sizes"].items():
@@ -118,6 +118,8 @@ def features(rows: list[Mapping]) -> list[dict[str, Any]]:
             out.append({"name": n, "dtype": "image"})
         elif n.endswith(schema.LIDAR_SUFFIX):
             out.append({"name": n, "sequence": {"sequence": "float32"}})
+        elif n.endswith(schema.DEPTH_SUFFIX):  # (H, W) uint16 mm, registered to the camera
+            out.append({"name": n, "sequence": {"sequence": "uint16"}})
         elif n == schema.MEMBER_BRAKE:
             out.append({"name": n, "dtype": "int64"})
         elif n == schema.MEMBER_META:
@@ -212,6 +214,15 @@ FIELDS = """## Fields
 | `meta.json` | `scenario`, `trial_id`, `frame`, `t_ns`, `brake`, `brake_raw`, `action` (throttle, steer, speed, source extras); per agent `pose` (4×4 base_link → world), `speed` (m/s), `distance_m` to the ego, `lidar_mount` and `camera_mount` (4×4 sensor → base_link), `camera` intrinsics, `modalities`; `hazard` visibility counts where the source has them |
 | `brake.cls` | `0` or `1`: the expert's (or driver's) brake decision at this frame |
 """
+# A row of the Fields table only where the samples carry depth, so a card without it is unchanged.
+DEPTH_FIELD = ("| `{agent}.depth.npy` | uint16 (H, W) depth in millimetres along the front camera's optical axis, "
+               "registered to `{agent}.rgb.jpg` (same mount and intrinsics), 0 = no return; no pickle |\n")
+
+
+def fields_section(rows: list[Mapping]) -> str:
+    if any(n.endswith(schema.DEPTH_SUFFIX) for r in rows for n in r["sizes"]):
+        return FIELDS + DEPTH_FIELD
+    return FIELDS
 
 
 def splits_section(parts: dict[str, list[Mapping]]) -> str:
@@ -273,7 +284,7 @@ def write_card(dataset_dir: str | os.PathLike, rows: list[Mapping], title: str, 
         "collaborators in communication range.\n",
         stats_table(rows) + "\n",
         structure_section(folder, rows, splits),
-        FIELDS,
+        fields_section(rows),
         splits_section(parts),
         creation_section(creation),
         LIMITATIONS,

@@ -23,9 +23,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from mmcd_data import card, manifest, samples, schema, shards
+from mmcd_data import card, manifest, sample_meta, samples, schema, shards
 from mmcd_data.atomic import write_json
-from mmcd_data.errors import DataError
+from mmcd_data.errors import DataError, UserError
 
 BUILDING = ".building"  # suffix of a case folder being built; never read by verify / info / the trainer
 REPLACED = ".replaced"  # suffix of the previous build while the new one is swapped in
@@ -47,17 +47,18 @@ def masked_meta(meta: Mapping, case: schema.Case, split: str) -> dict:
     never promises a member the shard does not carry."""
     out = dict(meta)
     allowed = case.modalities(split)
-    agents = meta.get("agents", {})
-    out["agents"] = {a: _agent_view(v, allowed) for a, v in agents.items() if not case.solo or a == schema.EGO}
-    hazard = meta.get("hazard")
-    if isinstance(hazard, Mapping) and isinstance(hazard.get("agents"), Mapping):
-        out["hazard"] = {**hazard, "agents": {a: v for a, v in hazard["agents"].items() if not case.solo or a == schema.EGO}}
+    agents = sample_meta.agents(meta)
+    out[schema.META_AGENTS] = {a: _agent_view(v, allowed) for a, v in agents.items() if not case.solo or a == schema.EGO}
+    hazard = meta.get(schema.META_HAZARD)
+    if isinstance(hazard, Mapping) and isinstance(seen_by := hazard.get(schema.META_AGENTS), Mapping):
+        out[schema.META_HAZARD] = {**hazard, schema.META_AGENTS: {a: v for a, v in seen_by.items()
+                                                                  if not case.solo or a == schema.EGO}}
     return out
 
 
 def _agent_view(record: object, allowed: frozenset[str]) -> object:
-    if isinstance(record, Mapping) and "modalities" in record:
-        return {**record, "modalities": [m for m in record["modalities"] if m in allowed]}
+    if isinstance(record, Mapping) and schema.META_MODALITIES in record:
+        return {**record, schema.META_MODALITIES: [m for m in record[schema.META_MODALITIES] if m in allowed]}
     return record
 
 
@@ -70,7 +71,7 @@ def mask_sample(sample: Mapping[str, object], case: schema.Case, split: str) -> 
         if member_allowed(name, case, split):
             out[name] = data
     if schema.MEMBER_META in out:
-        meta = json.loads(out[schema.MEMBER_META])
+        meta = sample_meta.decode(out[schema.MEMBER_META], str(sample["__key__"]))
         out[schema.MEMBER_META] = samples.encode_json(masked_meta(meta, case, split))
     return out
 
@@ -100,7 +101,7 @@ class ShardLayout:
         layout = cls(samples_per_shard=_first_set(samples_per_shard, made.get("samples_per_shard"), cls.samples_per_shard),
                      min_shards=_first_set(min_shards, made.get("min_shards"), cls.min_shards))
         if layout.samples_per_shard < 1 or layout.min_shards < 1:
-            raise ValueError(f"samples per shard and min shards must be at least 1, got {layout}")
+            raise UserError(f"samples per shard and min shards must be at least 1, got {layout}")
         return layout
 
 

@@ -7,15 +7,15 @@ then each case folder present with its train / test sizes. Nothing is re-hashed 
 
 from __future__ import annotations
 
-import json
 from collections import defaultdict
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from mmcd_data import manifest, schema
+from mmcd_data import manifest, pins, schema
 from mmcd_data.card import human
-from mmcd_data.split import PIN_FILE
+from mmcd_data.errors import UserError
+from mmcd_data.pins import SPLIT_PIN_FILE as PIN_FILE
 
 
 @dataclass(frozen=True)
@@ -90,9 +90,9 @@ def dataset_notes(root: Path) -> list[str]:
     pin = root / PIN_FILE
     if pin.is_file():
         try:
-            p = json.loads(pin.read_text(encoding="utf-8"))
-            notes.append(f"split pinned in {PIN_FILE}: seed {p['seed']}, {p['train']} train / {p['test']} test trials")
-        except (ValueError, KeyError, TypeError):
+            p = pins.read(pin, pins.SPLIT_FORMAT)
+            notes.append(f"split pinned in {PIN_FILE}: seed {p.get('seed')}, {p.get('train')} train / {p.get('test')} test trials")
+        except UserError:
             notes.append(f"split pin {PIN_FILE} is unreadable")
     return notes
 

@@ -21,20 +21,19 @@ import hashlib
 import json
 import os
 import shutil
-from collections import defaultdict, deque
+from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
-from mmcd_data import __version__, schema, sources
+from mmcd_data import __version__, object_store, schema, sources, writer_lock
 from mmcd_data.atomic import remove_partials, write_json, write_text
 from mmcd_data.card import merge_hazard, notes_summary, write_card
-from mmcd_data.errors import DataError
+from mmcd_data.engine import Done, check_engine, map_ordered
+from mmcd_data.errors import DataError, UserError
 from mmcd_data.ingest_trial import (NOTE, Job, Outcome, StagedSamples, ingest_source, quarantine_entry,
                                    trial_shard_samples)
 from mmcd_data.manifest import write_manifest
@@ -43,10 +42,6 @@ from mmcd_data.shards import EncodedSample, shard_plan, write_shards
 from mmcd_data.sync import SyncConfig
 
 SIDECAR = "{trial_id}.source.json"  # next to the canonical trial: where it came from
-
-
-class IngestError(ValueError):
-    """Nothing could be ingested, or DATASET is inconsistent with this run: one line for the CLI."""
 
 
 @dataclass(frozen=True)
@@ -64,9 +59,12 @@ class IngestConfig:
     samples_per_shard: int = 100
     min_shards: int = 8  # per scenario: one for each rank × worker of e.g. 2 ranks × 4 loader workers
     progress: bool = True
+    engine: str = "local"  # stage 1 in local processes or as Ray tasks (mmcd_data/engine.py)
+    ray_address: str | None = None  # Ray: None starts a local instance; "auto" or "ray://HOST:PORT" joins a cluster
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "require", parse_require(self.require))
+        check_engine(self.engine, self.ray_address)
 
     def sync(self) -> SyncConfig:
         return SyncConfig(comm_range_m=self.comm_range_m, tolerance_s=self.tolerance_s,
@@ -93,44 +91,36 @@ def sync_digest(cfg: IngestConfig) -> str:
 
 
 class Workers:
-    """`map` in order over `n` processes (inline for one), with at most two results per worker in
-    flight (a trial's samples are large: never queue them all). A worker that dies breaks the
-    pool and raises here instead of hanging; leaving the `with` block cancels what has not
-    started and waits for what has, so an interrupted run stops writing before its temporaries
-    are removed."""
+    """`map` in order over `n` processes (inline for one; mmcd_data/engine.py), with at most two
+    results per worker in flight (a trial's samples are large: never queue them all); stage 1
+    may run on Ray instead (`engine`). A job's exception is raised here, in job order; leaving
+    the `with` block cancels what has not started and waits for what has, so an interrupted run
+    stops writing before its temporaries are removed."""
 
-    def __init__(self, n: int, progress: bool):
-        self.n, self.progress, self.pool = max(1, n), progress, None
+    def __init__(self, n: int, progress: bool, engine: str = "local", ray_address: str | None = None):
+        self.n, self.progress, self.engine, self.ray_address = max(1, n), progress, engine, ray_address
+        self.running: list[Iterator[Done]] = []
 
     def __enter__(self) -> "Workers":
-        if self.n > 1:
-            self.pool = ProcessPoolExecutor(self.n, mp_context=get_context("fork"))
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+        for results in self.running:
+            results.close()  # cancels, and waits for the running jobs
 
-    def map(self, fn: Callable[[Any], Any], jobs: list[Any], desc: str | None = None) -> Iterator[Any]:
-        """Results in job order; a progress bar when `desc` is given."""
+    def map(self, fn: Callable[[Any], Any], jobs: list[Any], desc: str | None = None,
+            engine: bool = False) -> Iterator[Any]:
+        """Results in job order; a progress bar when `desc` is given; on this run's engine when
+        `engine` is set, else in local processes."""
         bar = tqdm(total=len(jobs), desc=desc, unit="trial", disable=not self.progress or desc is None)
-        if self.pool is None:
-            results: Iterable[Any] = (fn(job) for job in jobs)
-        else:
-            results = self._parallel(fn, jobs)
-        for r in results:
-            yield r
+        where = (self.engine, self.ray_address) if engine else ("local", None)
+        # fork: the jobs hold no threads, and a forked worker starts at once
+        results = map_ordered(fn, jobs, self.n, *where, start_method="fork")
+        self.running.append(results)
+        for done in results:
+            yield done.get()
             bar.update()
         bar.close()
-
-    def _parallel(self, fn: Callable[[Any], Any], jobs: list[Any]) -> Iterator[Any]:
-        pending: deque[Future] = deque()
-        for job in jobs:
-            pending.append(self.pool.submit(fn, job))
-            if len(pending) >= 2 * self.n:
-                yield pending.popleft().result()
-        while pending:
-            yield pending.popleft().result()
 
 
 def read_sidecars(trials_dir: Path) -> dict[str, dict[str, Any]]:
@@ -154,7 +144,7 @@ def check_settings(existing: dict[str, dict[str, Any]], sync_id: str, items: lis
     given = {str(Path(i.path).resolve()) for i in items}
     stale = [tid for tid, side in existing.items() if side["sync"] != sync_id and side["source"] not in given]
     if stale:
-        raise IngestError(f"DATASET holds {len(stale)} trial(s) made with other sync settings, first {stale[0]}; "
+        raise UserError(f"DATASET holds {len(stale)} trial(s) made with other sync settings, first {stale[0]}; "
                           "pass their sources again or ingest into a new --out")
 
 
@@ -249,24 +239,34 @@ def inside(path: Path, folder: Path) -> bool:
 
 # --- the command -----------------------------------------------------------------------------------
 def run(cfg: IngestConfig) -> IngestReport:
-    out_dir = Path(cfg.out)
+    if object_store.is_url(cfg.out):  # staged locally, then published (docs/data-contract.md §5)
+        return object_store.staged(cfg.out, lambda staging: run_in(cfg, staging), need_complete=False,
+                                   command="mmcd-data ingest")
+    return run_in(cfg, Path(cfg.out))
+
+
+def run_in(cfg: IngestConfig, out_dir: Path) -> IngestReport:
+    """`run` into the local folder `out_dir`: cfg.out itself, or the staging folder of a URL."""
     options = sources.SourceOptions(fmt=cfg.fmt, topic_map=cfg.topic_map, brake_threshold=cfg.brake_threshold)
     try:
         items = sources.discover(list(cfg.sources), options)
     except DataError as e:
-        raise IngestError(str(e)) from None
+        raise UserError(str(e)) from None
     items = [i for i in items if not inside(Path(i.path), out_dir)]  # DATASET's own trials are outputs
     created = not out_dir.exists()
     trials_dir = out_dir / schema.TRIALS_DIR
-    trials_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        return ingest(cfg, out_dir, trials_dir, items, options)
-    except IngestError:
-        if created and not any(p.is_file() for p in out_dir.rglob("*")):
-            shutil.rmtree(out_dir, ignore_errors=True)  # refused input leaves nothing behind
-        raise
-    finally:
-        remove_partials(out_dir)
+    # One writer per dataset (docs/reliability.md §7): a second ingest is refused before it
+    # touches anything, and the clean-up below runs only while this run holds the folder.
+    with writer_lock.held(out_dir, "mmcd-data ingest"):
+        trials_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            return ingest(cfg, out_dir, trials_dir, items, options)
+        except UserError:  # nothing could be ingested, or DATASET is inconsistent with this run
+            if created and not any(p.is_file() and p.name != writer_lock.LOCK_FILE for p in out_dir.rglob("*")):
+                shutil.rmtree(out_dir, ignore_errors=True)  # refused input leaves nothing behind
+            raise
+        finally:
+            remove_partials(out_dir)
 
 
 def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sources.SourceItem],
@@ -277,12 +277,15 @@ def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sourc
     existing = read_sidecars(trials_dir)
     check_settings(existing, sync_id, items)
     known = {side["fingerprint"]: tid for tid, side in existing.items() if side["sync"] == sync_id}
-    jobs = [Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir), cfg.require) for i, item in enumerate(items)]
-    with Workers(cfg.workers, cfg.progress) as workers:
-        staged_samples = claim(workers.map(ingest_source, jobs, "ingest"), existing, trials_dir, sync_id, report, items)
+    # an absolute folder: a Ray worker on another node does not share this process's working directory
+    jobs = [Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir.resolve()), cfg.require)
+            for i, item in enumerate(items)]
+    with Workers(cfg.workers, cfg.progress, cfg.engine, cfg.ray_address) as workers:
+        staged_samples = claim(workers.map(ingest_source, jobs, "ingest", engine=True), existing, trials_dir, sync_id,
+                               report, items)
         if not existing:
             first = report.quarantine[0] if report.quarantine else {"path": ", ".join(cfg.sources), "problem": "no source"}
-            raise IngestError(f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: {first['problem']}")
+            raise UserError(f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: {first['problem']}")
         rows, hazard, plan = build_shards(out_dir, existing, staged_samples, cfg, workers)
     write_manifest(rows, out_dir / schema.MANIFEST, absent_by_modality(report.quarantine, existing))
     prune_shards(out_dir, rows)
@@ -326,5 +329,8 @@ def creation(cfg: IngestConfig, report: IngestReport, hazard: dict, plan: dict, 
 
 
 def resolved_config(cfg: IngestConfig, plan: dict) -> dict[str, Any]:
-    return {"command": "ingest", "version": __version__, "config": dataclasses.asdict(cfg),
+    config = dataclasses.asdict(cfg)
+    if cfg.engine == "local":  # where stage 1 ran changes no output: a default run's config stays as it was
+        del config["engine"], config["ray_address"]
+    return {"command": "ingest", "version": __version__, "config": config,
             "sync": dataclasses.asdict(cfg.sync()), "samples_per_shard_by_scenario": plan}

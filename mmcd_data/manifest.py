@@ -16,7 +16,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from mmcd_data import schema
+from mmcd_data import sample_meta, schema
 from mmcd_data.atomic import atomic_path
 from mmcd_data.samples import sample_agents, sample_modalities
 
@@ -84,7 +84,8 @@ def read_manifest(path: str | os.PathLike) -> list[dict[str, Any]]:
 
 def sample_row(sample: Mapping[str, Any]) -> dict[str, Any]:
     """The manifest facts a sample carries itself; the writer adds shard, offset, sizes, sha256."""
-    meta = json.loads(sample[schema.MEMBER_META])
-    return {"key": sample["__key__"], "trial_id": meta["trial_id"], "scenario": meta["scenario"],
-            "frame": int(meta["frame"]), "t_ns": int(meta["t_ns"]), "brake": int(sample[schema.MEMBER_BRAKE]),
+    meta = sample_meta.decode(sample.get(schema.MEMBER_META), str(sample["__key__"]))
+    return {"key": sample["__key__"], "trial_id": meta[schema.META_TRIAL_ID], "scenario": meta[schema.META_SCENARIO],
+            "frame": int(meta[schema.META_FRAME]), "t_ns": int(meta[schema.META_T_NS]),
+            "brake": int(sample[schema.MEMBER_BRAKE]),
             "agents": sample_agents(sample), "modalities": sample_modalities(sample)}

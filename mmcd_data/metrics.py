@@ -5,6 +5,8 @@ evaluation (`mmcd_model.metrics`) and the dataset's learnability probe (`mmcd_da
   label is brake). With no brake frame in the set it is undefined and reported as NaN (never 0
   or 1, which would read as a measured result); a JSON writer should turn NaN into null.
 - IR, imitation rate: accuracy of the brake decision over all frames; NaN for an empty set.
+- Balanced accuracy (not a paper metric): the mean recall of the two kinds of frame, brake and
+  drive; the validation score of fit and the probes' cross-validation score.
 
 Inputs are anything `numpy.asarray` takes: bool / 0-1 arrays, lists, CPU torch tensors.
 """
@@ -31,3 +33,17 @@ def imitation_rate(predicted, targets) -> float:
     if truth.size == 0:
         return math.nan
     return int((np.asarray(predicted).astype(bool).ravel() == truth).sum()) / truth.size
+
+
+def balanced_accuracy(predicted, targets) -> float:
+    """Mean of ADR and the drive frames' recall: 0.5 for any constant answer, so neither "always
+    brake" nor "never brake" beats a decision that separates the two (what scikit-learn's
+    `class_weight="balanced"` optimises).
+
+    With frames of one kind only (a validation split of a few trials can have no brake frame)
+    it is the recall of the kind present, so a score still ranks epochs; NaN for an empty set.
+    """
+    brake = np.asarray(targets).astype(bool).ravel()
+    hit = np.asarray(predicted).astype(bool).ravel() == brake
+    recalls = [float(hit[kind].mean()) for kind in (brake, ~brake) if kind.any()]
+    return sum(recalls) / len(recalls) if recalls else math.nan

@@ -12,21 +12,21 @@ Requirement tokens: `rgb` or `lidar` (the ego), `AGENT.MODALITY` (`cav1.lidar`),
 from __future__ import annotations
 
 from mmcd_data import schema
-from mmcd_data.errors import DataError
+from mmcd_data.errors import DataError, UserError
 from mmcd_data.trial import Recording
 
 ALL_AGENTS = "all"
 
 
 def parse_require(text: str | tuple[str, ...] | None) -> tuple[str, ...]:
-    """'rgb,lidar' → ('ego.lidar', 'ego.rgb'): normalised, sorted, checked (ValueError)."""
+    """'rgb,lidar' → ('ego.lidar', 'ego.rgb'): normalised, sorted, checked (UserError)."""
     tokens = text.split(",") if isinstance(text, str) else list(text or ())
     out = set()
     for token in (t.strip() for t in tokens if t.strip()):
         agent, _, modality = token.rpartition(".")
         agent = agent or schema.EGO
         if modality not in schema.MODALITIES or not (agent == ALL_AGENTS or schema.is_agent(agent)):
-            raise ValueError(f"--require {token!r}: expected rgb, lidar, AGENT.rgb|lidar or all.rgb|lidar")
+            raise UserError(f"--require {token!r}: expected rgb, lidar, AGENT.rgb|lidar or all.rgb|lidar")
         out.add(f"{agent}.{modality}")
     return tuple(sorted(out))
 

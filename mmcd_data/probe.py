@@ -41,8 +41,6 @@ Deterministic: samples are read in key order, estimators get `random_state=seed`
 
 from __future__ import annotations
 
-import json
-import math
 from collections import defaultdict
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -54,10 +52,11 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.model_selection import GroupKFold
 from threadpoolctl import threadpool_limits
 
-from mmcd_data import cases, manifest, probe_card, schema, view_targets
+from mmcd_data import cases, manifest, probe_card, sample_meta, schema, view_targets
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import DataError, UserError
-from mmcd_data.metrics import accident_detection_rate, imitation_rate
+from mmcd_data.metrics import accident_detection_rate, balanced_accuracy, imitation_rate
+from mmcd_data.missing import is_missing
 from mmcd_data.probe_features import (ORACLE_FEATURES, GridSpec, lidar_grids, oracle_features, rgb_box_slots,
                                       rgb_slots)
 
@@ -117,11 +116,11 @@ def read_case(case_dir: Path) -> list[dict]:
 
 def frame_meta(sample: Mapping, where: str) -> dict:
     """meta.json of a sample, checked for the fields every probe needs."""
+    meta = sample_meta.decode(sample.get(schema.MEMBER_META), where)
     try:
-        meta = json.loads(sample[schema.MEMBER_META])
-        int(meta["brake"]), str(meta["scenario"]), str(meta["trial_id"])
+        int(meta[schema.META_BRAKE]), str(meta[schema.META_SCENARIO]), str(meta[schema.META_TRIAL_ID])
     except (KeyError, TypeError, ValueError) as e:
-        raise DataError(where, f"{schema.MEMBER_META} is missing or lacks brake / scenario / trial_id ({e})") from None
+        raise DataError(where, f"{schema.MEMBER_META} lacks brake / scenario / trial_id ({e})") from None
     return meta
 
 
@@ -139,10 +138,10 @@ def collect(case_dir: Path, rows: list[Mapping], wanted: frozenset[str], grid: G
     for sample in cases.read_samples(case_dir, rows):
         where = f"{case_dir}/{sample['__key__']}"
         meta = frame_meta(sample, where)
-        table = tables[(split_of[sample["__key__"]], str(meta["scenario"]))]
+        table = tables[(split_of[sample["__key__"]], str(meta[schema.META_SCENARIO]))]
         table.keys.append(sample["__key__"])
-        table.brake.append(int(meta["brake"]))
-        table.trial_ids.append(str(meta["trial_id"]))
+        table.brake.append(int(meta[schema.META_BRAKE]))
+        table.trial_ids.append(str(meta[schema.META_TRIAL_ID]))
         table.hazard.append(bool(meta.get(schema.META_HAZARD_ACTOR)))
         add_features(table, sample, meta, wanted, slots, grid, where)
     return dict(tables)
@@ -193,11 +192,6 @@ def linear_classifier(c: float, seed: int) -> LogisticRegression:
     return LogisticRegression(C=c, class_weight="balanced", max_iter=3000, random_state=seed)
 
 
-def balanced_accuracy(predicted: np.ndarray, brake: np.ndarray) -> float:
-    """Mean of ADR and the drive frames' recall: what `class_weight="balanced"` optimises."""
-    return (accident_detection_rate(predicted, brake) + imitation_rate(predicted[brake == 0], brake[brake == 0])) / 2
-
-
 def choose_c(x: np.ndarray, brake: np.ndarray, groups: np.ndarray, seed: int) -> float:
     """The L2 strength of a linear probe, by leave-trials-out cross-validation on the train split
     (GroupKFold by trial, so no trial is on both sides of a fold); LINEAR_C when the train split
@@ -244,7 +238,7 @@ def score(predicted: np.ndarray, brake: list[int]) -> dict:
 
 
 def rounded(x: float) -> float | None:
-    return None if x is None or math.isnan(x) else round(float(x), DIGITS)
+    return None if is_missing(x) else round(float(x), DIGITS)
 
 
 def split_summary(table: Table) -> dict:

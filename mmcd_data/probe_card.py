@@ -15,19 +15,20 @@ from pathlib import Path
 
 from mmcd_data.atomic import write_text
 from mmcd_data.card import table
+from mmcd_data.missing import format_figure
 
 HEADING = "## Probe"
 COLUMNS = {"oracle": "oracle", "lidar_ego": "LiDAR ego", "lidar_collab": "LiDAR collab",
            "rgb_ego": "RGB ego", "rgb_collab": "RGB collab", "rgb_boxes": "RGB boxes (ideal)"}
 FIXED = ["scenario", "test frames", "brake frames", "drive share"]
 ALL_ROW = "all"
-MISSING = "—"
+MISSING = "—"  # the dataset card's dash (card.format_value)
 
 
 def cell(metrics: Mapping) -> str:
     if metrics.get("adr") is None and metrics.get("ir") is None:
         return MISSING
-    return " / ".join(MISSING if metrics.get(k) is None else f"{metrics[k]:.3f}" for k in ("adr", "ir"))
+    return " / ".join(format_figure(metrics.get(k), missing=MISSING) for k in ("adr", "ir"))
 
 
 def render(result: Mapping) -> str:
@@ -36,7 +37,7 @@ def render(result: Mapping) -> str:
     lines = []
     for name, entry in rows:
         test = entry["test"]
-        share = MISSING if test.get("drive_share") is None else f"{test['drive_share']:.3f}"
+        share = format_figure(test.get("drive_share"), missing=MISSING)
         lines.append([name, test["frames"], test["brake_frames"], share, *(cell(entry["probes"][p]) for p in COLUMNS)])
     skipped = sorted({f"`{p}`: {m['skipped']}" for _, e in rows[:-1] for p, m in e["probes"].items() if m.get("skipped")})
     text = [

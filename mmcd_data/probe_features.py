@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mmcd_data import samples, schema, view_targets
+from mmcd_data import sample_meta, samples, schema, view_targets
 from mmcd_data.errors import DataError
 
 ORACLE_FEATURES = (
@@ -62,23 +62,15 @@ class GridSpec:
         return self.image_w * self.image_h * 3
 
 
-def _matrix(meta: Mapping, agent: str, key: str, where: str) -> np.ndarray:
-    value = meta.get("agents", {}).get(agent, {}).get(key)
-    m = np.asarray(value, dtype=np.float64) if value is not None else None
-    if m is None or m.shape != (4, 4) or not np.isfinite(m).all():
-        raise DataError(where, f"meta.json: agent {agent!r} has no valid 4×4 {key!r}")
-    return m
-
-
 def ego_from_world(meta: Mapping, where: str) -> np.ndarray:
-    return np.linalg.inv(_matrix(meta, schema.EGO, "pose", where))
+    return np.linalg.inv(sample_meta.agent_matrix(meta, schema.EGO, schema.META_POSE, where))
 
 
 # --- (a) oracle ----------------------------------------------------------------------------------
 def oracle_features(meta: Mapping, where: str) -> np.ndarray:
     """The `ORACLE_FEATURES` of one frame: hazard box and velocity relative to the ego, ego speed."""
-    ego_pose = _matrix(meta, schema.EGO, "pose", where)
-    ego_speed = float(meta["agents"][schema.EGO].get("speed") or 0.0)
+    ego_pose = sample_meta.agent_matrix(meta, schema.EGO, schema.META_POSE, where)
+    ego_speed = float(sample_meta.agents(meta)[schema.EGO].get(schema.META_SPEED) or 0.0)
     hazard = meta.get(schema.META_HAZARD_ACTOR)
     if not hazard:
         return _no_hazard(ego_speed)
@@ -115,7 +107,8 @@ def _no_hazard(ego_speed: float) -> np.ndarray:
 # --- (b) LiDAR occupancy -------------------------------------------------------------------------
 def points_in_ego(meta: Mapping, agent: str, points: np.ndarray, ego_inv: np.ndarray, where: str) -> np.ndarray:
     """(N, 3) float64: `agent`'s LiDAR points in the ego base_link frame."""
-    t = ego_inv @ _matrix(meta, agent, "pose", where) @ _matrix(meta, agent, "lidar_mount", where)
+    pose = sample_meta.agent_matrix(meta, agent, schema.META_POSE, where)
+    t = ego_inv @ pose @ sample_meta.agent_matrix(meta, agent, schema.META_LIDAR_MOUNT, where)
     return points[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
 
 
@@ -185,7 +178,7 @@ def rgb_box_slots(sample: Mapping, meta: Mapping, slots: Sequence[str], where: s
         if agent is None:
             parts.append(np.zeros(8))
             continue
-        pose = ego_inv @ _matrix(meta, agent, "pose", where)
+        pose = ego_inv @ sample_meta.agent_matrix(meta, agent, schema.META_POSE, where)
         yaw = math.atan2(pose[1, 0], pose[0, 0])
         parts.append(np.array([1.0, float(targets.in_view[i]), *targets.centre[i], pose[0, 3], pose[1, 3],
                                math.cos(yaw), math.sin(yaw)]))

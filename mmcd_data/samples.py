@@ -1,8 +1,8 @@
 """A synchronised `Trial` as WebDataset sample dicts, one per ego frame (docs/data-contract.md §3.2).
 
 A sample maps `__key__` to the key and each member name (`ego.rgb.jpg`, `cav1.lidar.npy`,
-`meta.json`, `brake.cls`) to its bytes. Encoding is deterministic: `.npy` in format 1.0 of
-little-endian float32 without pickle, `meta.json` with sorted keys and fixed separators.
+`meta.json`, `brake.cls`, and `ego.depth.npy` where depth was recorded) to its bytes. Encoding is
+deterministic: `.npy` in format 1.0 of little-endian float32 (LiDAR) or uint16 (depth) without pickle, `meta.json` with sorted keys and fixed separators.
 """
 
 from __future__ import annotations
@@ -24,6 +24,13 @@ def encode_npy(points: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def encode_depth_npy(depth_mm: np.ndarray) -> bytes:
+    """(H, W) uint16 mm → `.npy` format 1.0, little-endian, no pickle (schema.MEMBER_DEPTH)."""
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(depth_mm, dtype=schema.DEPTH_DTYPE), allow_pickle=False)
+    return buf.getvalue()
+
+
 def decode_npy(data: bytes) -> np.ndarray:
     return np.load(io.BytesIO(data), allow_pickle=False)
 
@@ -39,13 +46,13 @@ def agent_meta(trial: Trial, name: str, af: AgentFrame, ego: AgentFrame) -> dict
     LiDAR model move this agent's points into the ego frame (paper §III-C). No per-stream source
     time: the canonical MCAP records every stream at the frame time, and samples are what it holds."""
     return {
-        "pose": af.pose,
-        "speed": float(af.speed),
-        "distance_m": float(np.linalg.norm(af.pose[:3, 3] - ego.pose[:3, 3])),
-        "lidar_mount": trial.lidar_mounts.get(name),
-        "camera_mount": trial.camera_mounts.get(name),
-        "camera": camera_dict(trial.cameras.get(name)),
-        "modalities": agent_modalities(af),
+        schema.META_POSE: af.pose,
+        schema.META_SPEED: float(af.speed),
+        schema.META_DISTANCE: float(np.linalg.norm(af.pose[:3, 3] - ego.pose[:3, 3])),
+        schema.META_LIDAR_MOUNT: trial.lidar_mounts.get(name),
+        schema.META_CAMERA_MOUNT: trial.camera_mounts.get(name),
+        schema.META_CAMERA: camera_dict(trial.cameras.get(name)),
+        schema.META_MODALITIES: agent_modalities(af),
     }
 
 
@@ -58,17 +65,17 @@ def frame_meta(trial: Trial, frame: Frame) -> dict[str, Any]:
     ego = frame.agents[schema.EGO]
     action = {k: v for k, v in frame.action.items() if k not in ("brake", "brake_raw")}
     meta = {
-        "scenario": trial.info.scenario,
-        "trial_id": trial.info.trial_id,
-        "frame": frame.index,
-        "t_ns": frame.t_ns,
-        "brake": int(frame.action["brake"]),
-        "brake_raw": float(frame.action.get("brake_raw", frame.action["brake"])),
-        "action": action,
-        "agents": {name: agent_meta(trial, name, af, ego) for name, af in sorted_agents(frame)},
+        schema.META_SCENARIO: trial.info.scenario,
+        schema.META_TRIAL_ID: trial.info.trial_id,
+        schema.META_FRAME: frame.index,
+        schema.META_T_NS: frame.t_ns,
+        schema.META_BRAKE: int(frame.action["brake"]),
+        schema.META_BRAKE_RAW: float(frame.action.get("brake_raw", frame.action["brake"])),
+        schema.META_ACTION: action,
+        schema.META_AGENTS: {name: agent_meta(trial, name, af, ego) for name, af in sorted_agents(frame)},
     }
     if frame.hazard is not None:
-        meta["hazard"] = frame.hazard
+        meta[schema.META_HAZARD] = frame.hazard
     box = hazard_box(frame.actors)
     if box is not None:
         meta[schema.META_HAZARD_ACTOR] = box
@@ -93,6 +100,8 @@ def frame_sample(trial: Trial, frame: Frame) -> dict[str, Any]:
             sample[schema.member(schema.MEMBER_RGB, name)] = bytes(af.rgb_jpeg)
         if af.lidar is not None:
             sample[schema.member(schema.MEMBER_LIDAR, name)] = encode_npy(af.lidar)
+        if af.depth_mm is not None:
+            sample[schema.member(schema.MEMBER_DEPTH, name)] = encode_depth_npy(af.depth_mm)
     sample[schema.MEMBER_META] = encode_json(frame_meta(trial, frame))
     sample[schema.MEMBER_BRAKE] = b"1" if int(frame.action["brake"]) else b"0"
     return sample

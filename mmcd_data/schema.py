@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mmcd_data.errors import UserError
+
 # --- Agents (docs/data-contract.md §1) ------------------------------------------------------------
 EGO = "ego"
 MAX_GROUND_COLLABORATORS = 4
@@ -38,6 +40,12 @@ DEFAULT_BRAKE_THRESHOLD = 0.5  # continuous brake ≥ threshold → label 1
 # --- Trial recording, MCAP profile (docs/data-contract.md §2) -------------------------------------
 TOPIC_CAMERA = "/{agent}/camera/front"
 TOPIC_CALIBRATION = "/{agent}/camera/front/calibration"
+# Optional (`mmcd-data generate --depth`, or a ROS 2 depth camera): the front camera's depth image,
+# registered to it (same mount and intrinsics), as a foxglove.RawImage of DEPTH_ENCODING.
+TOPIC_DEPTH = "/{agent}/camera/front/depth"
+DEPTH_ENCODING = "16UC1"  # ROS REP 118: uint16 millimetres of optical-axis depth, 0 = no return
+DEPTH_DTYPE = np.dtype("<u2")
+DEPTH_MM_PER_M = 1000.0
 TOPIC_LIDAR = "/{agent}/lidar"
 TOPIC_TF = "/tf"
 TOPIC_ACTION = "/ego/action"
@@ -91,13 +99,39 @@ def scenario_sort_key(scenario: str) -> tuple[int, str]:
 KEY_TEMPLATE = "{trial_id}_{frame:06d}"
 MEMBER_RGB = "{agent}.rgb.jpg"
 MEMBER_LIDAR = "{agent}.lidar.npy"
+# (H, W) uint16 little-endian depth in mm, registered to `{agent}.rgb.jpg`; present only where the
+# source records depth. A channel of the RGB-D front camera: masks, the manifest's `modalities`
+# and the loaders count it as the camera modality (`_MODALITY_BY_REST`).
+MEMBER_DEPTH = "{agent}.depth.npy"
 MEMBER_META = "meta.json"
 MEMBER_BRAKE = "brake.cls"
 # meta.json: the ground-truth box of the actor that makes the ego brake, world frame, present
 # only when there is one: {"id", "class", "center": [x, y, z], "size": [l, w, h], "yaw", "velocity"}
 META_HAZARD_ACTOR = "hazard_actor"
+# The other keys of meta.json (docs/data-contract.md §3.2; written by `samples.frame_meta`, read
+# through `sample_meta`): per frame ...
+META_SCENARIO = "scenario"
+META_TRIAL_ID = "trial_id"
+META_FRAME = "frame"
+META_T_NS = "t_ns"
+META_BRAKE = "brake"
+META_BRAKE_RAW = "brake_raw"
+META_ACTION = "action"
+META_AGENTS = "agents"  # {agent: {the META_AGENT_* keys}}
+# {"actor": id or null, "agents": {agent: {"pixels", "lidar_returns"}}}: the hazard's hit counts,
+# where the source has them
+META_HAZARD = "hazard"
+# ... and per agent
+META_POSE = "pose"  # 4×4 base_link → world
+META_SPEED = "speed"  # m/s
+META_DISTANCE = "distance_m"  # to the ego
+META_LIDAR_MOUNT = "lidar_mount"  # 4×4 LiDAR → base_link
+META_CAMERA_MOUNT = "camera_mount"  # 4×4 camera → base_link
+META_CAMERA = "camera"  # intrinsics {"width", "height", "fx", "fy", "cx", "cy"}
+META_MODALITIES = "modalities"
 RGB_SUFFIX = ".rgb.jpg"
 LIDAR_SUFFIX = ".lidar.npy"
+DEPTH_SUFFIX = ".depth.npy"
 LIDAR_DTYPE = np.dtype("<f4")
 LIDAR_COLUMNS = ("x", "y", "z", "intensity")
 SHARD_MTIME = 0  # fixed tar mtime: shards are byte-reproducible
@@ -110,6 +144,19 @@ MEMBER_BY_MODALITY = {MODALITY_RGB: MEMBER_RGB, MODALITY_LIDAR: MEMBER_LIDAR}
 
 def sample_key(trial: str, frame: int) -> str:
     return KEY_TEMPLATE.format(trial_id=trial, frame=frame)
+
+
+# KEY_TEMPLATE over TRIAL_ID_RE: the trial id may hold "_", so the frame is the last "_" field
+SAMPLE_KEY_RE = re.compile(r"^([A-Za-z0-9_-]+)_([0-9]{6})$")
+
+
+def parse_sample_key(key: str) -> tuple[str, int]:
+    """The inverse of `sample_key`: 'overtaking-0003_000012' → ('overtaking-0003', 12). A key not
+    of KEY_TEMPLATE is a ValueError: the shard reader refuses such names before any caller sees one."""
+    m = SAMPLE_KEY_RE.match(key)
+    if m is None:
+        raise ValueError(f"sample key {key!r} is not '{{trial_id}}_{{frame:06d}}'")
+    return m.group(1), int(m.group(2))
 
 
 def member(template: str, agent: str) -> str:
@@ -126,6 +173,7 @@ def parse_member(name: str) -> tuple[str | None, str]:
 
 PLAIN_MEMBERS = (MEMBER_META, MEMBER_BRAKE)  # members of every sample, not of one agent
 _MODALITY_BY_REST = {template.partition(".")[2]: m for m, template in MEMBER_BY_MODALITY.items()}
+_MODALITY_BY_REST[MEMBER_DEPTH.partition(".")[2]] = MODALITY_RGB  # the depth channel of the camera
 
 
 def member_modality_problem(name: str) -> tuple[str | None, str | None, str | None]:
@@ -195,11 +243,11 @@ CASE_MODALITIES = {"A": (_RGB, _RGB), "B": (_LIDAR, _LIDAR), "C": (_BOTH, _BOTH)
 
 
 def case(name: str, solo: bool = False) -> Case:
-    """'D' or 'D-solo' → the Case; raises ValueError naming the valid ones."""
+    """'D' or 'D-solo' → the Case; a UserError naming the valid ones."""
     if name.endswith("-solo"):
         name, solo = name[: -len("-solo")], True
     if name not in CASE_MODALITIES:
-        raise ValueError(f"unknown case {name!r}; expected one of {', '.join(CASE_MODALITIES)}")
+        raise UserError(f"unknown case {name!r}; expected one of {', '.join(CASE_MODALITIES)}")
     train, test = CASE_MODALITIES[name]
     return Case(name, train, test, solo)
 

@@ -33,7 +33,6 @@ from mmcd_data.errors import DataError
 BLOCK = tarfile.BLOCKSIZE
 RECORD = tarfile.RECORDSIZE
 SAFE_NAME_RE = re.compile(r"^[A-Za-z0-9_.\-/]+$")
-KEY_RE = re.compile(r"^[A-Za-z0-9_-]+_[0-9]{6}$")  # schema.KEY_TEMPLATE over schema.TRIAL_ID_RE
 PICKLE_SUFFIXES = (".pyd", ".pkl", ".pickle")
 NPY_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
 MAX_NAME = 255  # ustar: 100-byte name + 155-byte prefix
@@ -78,7 +77,7 @@ def member_name_problem(name: str) -> str | None:
     if name.lower().endswith(PICKLE_SUFFIXES):
         return f"member {name!r} is a pickle; pickles are never loaded"
     key, _, suffix = name.rpartition("/")[2].partition(".")
-    if not KEY_RE.match(key):
+    if not schema.SAMPLE_KEY_RE.match(key):
         return f"member name {name!r} does not start with a sample key '{{trial_id}}_{{frame:06d}}'"
     if schema.member_modality_problem(suffix)[2]:
         return f"member name {name!r} is not a member of the data contract"
@@ -192,8 +191,9 @@ def shard_plan(n_samples: int, samples_per_shard: int, min_shards: int) -> int:
     return max(1, min(samples_per_shard, n_samples // max(1, min_shards)))
 
 
-def npy_problem(data: bytes) -> str | None:
-    """Read only the .npy header: a pickle or an object array is refused before any load."""
+def npy_problem(data: bytes, depth: bool = False) -> str | None:
+    """Read only the .npy header: a pickle or an object array is refused before any load; with
+    `depth`, anything but a 2-D little-endian uint16 image (schema.MEMBER_DEPTH) too."""
     f = io.BytesIO(data)
     try:
         version = np.lib.format.read_magic(f)
@@ -206,6 +206,8 @@ def npy_problem(data: bytes) -> str | None:
         return "an .npy of Python objects (would need pickle)"
     if int(np.prod(shape)) * dtype.itemsize > len(data) - f.tell():
         return "an .npy shorter than its header says"
+    if depth and (dtype != schema.DEPTH_DTYPE or len(shape) != 2):
+        return f"a depth .npy of {dtype.str} {shape}, not a 2-D {schema.DEPTH_DTYPE.str} image"
     return None
 
 
@@ -224,7 +226,8 @@ def checked_members(path: Path, wanted: Callable[[str], bool] = lambda name: Tru
                 yield info, None
                 continue
             data = tar.extractfile(info).read()
-            if info.name.endswith(schema.LIDAR_SUFFIX) and (bad := npy_problem(data)):
+            npy = info.name.endswith(schema.LIDAR_SUFFIX) or info.name.endswith(schema.DEPTH_SUFFIX)
+            if npy and (bad := npy_problem(data, depth=info.name.endswith(schema.DEPTH_SUFFIX))):
                 raise ValueError(f"member {info.name!r} is {bad}")
             yield info, data
 

@@ -23,6 +23,7 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from mmcd_data.errors import DataError, UserError  # noqa: E402
 from mmcd_data import schema  # noqa: E402
 from mmcd_data.atomic import write_bytes  # noqa: E402
 from mmcd_data.mcap.trial_io import read_recording  # noqa: E402
@@ -207,10 +208,10 @@ def render_sheet(rec: Recording, frame: int | None = None) -> bytes:
     """PNG bytes of the contact sheet, SHEET_SIZE_PX in size."""
     times = frame_times(rec)
     if len(times) == 0:
-        raise ValueError(f"{rec.path}: no ego stream to number frames by")
+        raise DataError(rec.path, "no ego stream to number frames by")
     frame = default_frame(rec, times) if frame is None else frame
     if not 0 <= frame < len(times):
-        raise ValueError(f"{rec.path}: frame {frame} out of range 0..{len(times) - 1}")
+        raise UserError(f"{rec.path}: frame {frame} out of range 0..{len(times) - 1}")
     t = int(times[frame])
     agents = rec.agents
     fig = plt.figure(figsize=SHEET_INCHES, dpi=SHEET_DPI, layout="constrained")

@@ -19,37 +19,30 @@ smaller `train` / `test` to split a small dataset (a 2-trial scenario splits 1/1
 from __future__ import annotations
 
 import hashlib
-import json
 import random
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from mmcd_data import cases, manifest, probe, schema
-from mmcd_data.atomic import write_json
+from mmcd_data import cases, manifest, object_store, pins, probe, schema, writer_lock
+from mmcd_data.errors import UserError
 
-PIN_FORMAT = "mmcd.split/1"
-PIN_FILE = "manifests/split.json"  # relative to the dataset
 DEFAULT_SEED = 0
 DEFAULT_TRAIN = 12  # paper §IV-A
 DEFAULT_TEST = 12
-BINS = ("train", "test", "unused")
-
-
-class SplitError(ValueError):
-    """A split that cannot be made or would change silently; one line naming the file and why."""
+BINS = pins.SPLIT_BINS
 
 
 @dataclass(frozen=True)
 class SplitConfig:
     """`mmcd-data split`. `seed`, `train`, `test` left None follow the pin (or the defaults)."""
 
-    dataset: Path
+    dataset: Path | str  # a folder, or an s3:// URL (docs/data-contract.md §5)
     cases: tuple[str, ...] = ()  # case folders to build, e.g. ("D", "D-solo"); () pins only
     seed: int | None = None
     train: int | None = None
     test: int | None = None
-    pin: Path | None = None  # default: dataset / PIN_FILE
+    pin: Path | None = None  # default: dataset / pins.SPLIT_PIN_FILE
     repin: bool = False
     samples_per_shard: int | None = None  # case shard cap; None: the dataset's (ingest config), else 100
     min_shards: int | None = None  # per split and scenario; None: the dataset's, else 8
@@ -62,7 +55,7 @@ class SplitConfig:
 
     @property
     def pin_path(self) -> Path:
-        return Path(self.pin) if self.pin is not None else Path(self.dataset) / PIN_FILE
+        return Path(self.pin) if self.pin is not None else Path(self.dataset) / pins.SPLIT_PIN_FILE
 
     def as_record(self) -> dict:
         """JSON-ready, for the resolved config saved with each case folder."""
@@ -122,9 +115,9 @@ def _both_sides_brake(shares: list[int], capacities: list[int]) -> list[int]:
 def split_scenario(scenario: str, trials: Mapping[str, bool], n_train: int, n_test: int, seed: int) -> dict[str, list[str]]:
     """Seeded, braking-stratified choice of train / test / unused trial ids for one scenario."""
     if n_train < 1 or n_test < 1:
-        raise SplitError(f"train and test must each be at least 1 trial, got {n_train} / {n_test}")
+        raise UserError(f"train and test must each be at least 1 trial, got {n_train} / {n_test}")
     if len(trials) < n_train + n_test:
-        raise SplitError(
+        raise UserError(
             f"scenario {scenario!r} has {len(trials)} trials, fewer than the {n_train} train + "
             f"{n_test} test asked for; pass --train/--test that fit (e.g. --train {max(1, len(trials) // 2)} "
             f"--test {max(1, len(trials) - len(trials) // 2)})"
@@ -151,80 +144,54 @@ def make_pin(trials: Mapping[str, Mapping[str, bool]], n_train: int, n_test: int
     for scenario, flags in trials.items():
         lists = split_scenario(scenario, flags, n_train, n_test, seed)
         scenarios[scenario] = {**lists, "braking": sorted(t for t, b in flags.items() if b)}
-    return {"format": PIN_FORMAT, "seed": seed, "train": n_train, "test": n_test, "scenarios": scenarios}
-
-
-def pin_mismatch(pin: Mapping, trials: Mapping[str, Mapping[str, bool]]) -> list[str]:
-    """How the dataset's trials differ from the pinned ones; [] when they agree."""
-    problems = []
-    pinned = pin["scenarios"]
-    for scenario in sorted(set(pinned) | set(trials)):
-        have = trials.get(scenario, {})
-        lists = pinned.get(scenario, {})
-        listed = {t for b in BINS for t in lists.get(b, [])}
-        if missing := sorted(listed - set(have)):
-            problems.append(f"{scenario}: pinned trials not in the dataset: {', '.join(missing)}")
-        if new := sorted(set(have) - listed):
-            problems.append(f"{scenario}: trials not in the pin: {', '.join(new)}")
-        flipped = sorted(t for t in listed & set(have) if have[t] != (t in set(lists.get("braking", []))))
-        if flipped:
-            problems.append(f"{scenario}: braking changed since pinning for {', '.join(flipped)}")
-    return problems
-
-
-# --- The pin file ------------------------------------------------------------------------------
-def read_pin(path: Path) -> dict:
-    return read_pin_file(path, PIN_FORMAT, "split pin")
-
-
-def read_pin_file(path: Path, fmt: str, what: str) -> dict:
-    """A pin file (JSON whose `format` is fmt, with a `scenarios` table: the split's and the
-    validation trials' pins) or a SplitError naming the file and calling it `what`."""
-    try:
-        pin = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SplitError(f"{path}: not a valid {what}: {e}") from None
-    if not isinstance(pin, dict) or pin.get("format") != fmt or not isinstance(pin.get("scenarios"), dict):
-        raise SplitError(f"{path}: not a {what} (expected format {fmt!r})")
-    return pin
-
-
-def _conflicts(pin: Mapping, cfg: SplitConfig) -> list[str]:
-    asked = {"seed": cfg.seed, "train": cfg.train, "test": cfg.test}
-    return [f"{k} {v} (pinned {pin[k]})" for k, v in asked.items() if v is not None and v != pin.get(k)]
+    return {"format": pins.SPLIT_FORMAT, "seed": seed, "train": n_train, "test": n_test, "scenarios": scenarios}
 
 
 def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
     """Reuse the pin when there is one and it matches; else make and write it. Never re-split silently."""
     trials = trials_by_scenario(rows)
     if not trials:
-        raise SplitError(f"{cfg.dataset}: the manifest holds no samples to split")
+        raise UserError(f"{cfg.dataset}: the manifest holds no samples to split")
     path = cfg.pin_path
     if path.exists() and not cfg.repin:
-        pin = read_pin(path)
-        if conflicts := _conflicts(pin, cfg):
-            raise SplitError(f"{path} pins a different split than asked: {'; '.join(conflicts)}; pass --repin to replace it")
-        if problems := pin_mismatch(pin, trials):
-            raise SplitError(f"{path} no longer matches the dataset: {'; '.join(problems)}; pass --repin to re-split")
+        pin = pins.read(path, pins.SPLIT_FORMAT)
+        if conflicts := pins.parameter_conflicts(pin, {"seed": cfg.seed, "train": cfg.train, "test": cfg.test}):
+            raise UserError(f"{path} pins a different split than asked: {'; '.join(conflicts)}; pass --repin to replace it")
+        if problems := pins.split_mismatch(pin, trials):
+            raise UserError(f"{path} no longer matches the dataset: {'; '.join(problems)}; pass --repin to re-split")
         return pin
     seed = DEFAULT_SEED if cfg.seed is None else cfg.seed
     n_train = DEFAULT_TRAIN if cfg.train is None else cfg.train
     n_test = DEFAULT_TEST if cfg.test is None else cfg.test
     pin = make_pin(trials, n_train, n_test, seed)
-    write_json(path, pin)
+    pins.write(path, pin)
     return pin
 
 
 def run(cfg: SplitConfig) -> dict:
     """Resolve the pin, build every asked case folder, probe case C if built; returns the pin."""
+    if object_store.is_url(cfg.dataset):  # staged locally, then published (docs/data-contract.md §5)
+        if cfg.pin is not None and object_store.is_url(cfg.pin):
+            raise UserError(f"{cfg.pin}: --pin names a local file; the dataset's own pin is kept in the dataset")
+        record = cfg.as_record()  # the case configs name the dataset as given, not the staging folder
+        return object_store.staged(cfg.dataset, lambda staging: run_in(replace(cfg, dataset=staging), record),
+                                   need_complete=True, command="mmcd-data split")
+    return run_in(cfg, cfg.as_record())
+
+
+def run_in(cfg: SplitConfig, record: dict) -> dict:
+    """`run` on the local dataset folder cfg.dataset; `record` goes into each case's config.json."""
     manifest_path = Path(cfg.dataset) / schema.MANIFEST
     if not manifest_path.exists():
-        raise SplitError(f"{manifest_path}: no manifest; run `mmcd-data ingest` first")
-    rows = manifest.read_manifest(manifest_path)
-    pin = resolve_pin(cfg, rows)
-    layout = cases.ShardLayout.of_dataset(Path(cfg.dataset), cfg.samples_per_shard, cfg.min_shards)
-    for name in cfg.cases:
-        cases.build_case(cfg.dataset, schema.case(name), rows, pin, layout, config=cfg.as_record())
-    if cfg.probe_case:
-        probe.run(probe.ProbeConfig(dataset=Path(cfg.dataset), case=cfg.probe_case, seed=pin["seed"]))
+        raise UserError(f"{manifest_path}: no manifest; run `mmcd-data ingest` first")
+    # The dataset folder's lock, the one ingest takes (docs/reliability.md §7): split reads the
+    # manifest and shards ingest rewrites, and writes the pin into the dataset.
+    with writer_lock.held(cfg.dataset, "mmcd-data split"):
+        rows = manifest.read_manifest(manifest_path)
+        pin = resolve_pin(cfg, rows)
+        layout = cases.ShardLayout.of_dataset(Path(cfg.dataset), cfg.samples_per_shard, cfg.min_shards)
+        for name in cfg.cases:
+            cases.build_case(cfg.dataset, schema.case(name), rows, pin, layout, config=record)
+        if cfg.probe_case:
+            probe.run(probe.ProbeConfig(dataset=Path(cfg.dataset), case=cfg.probe_case, seed=pin["seed"]))
     return pin

@@ -141,6 +141,10 @@ def agent_frame(rec: Recording, m: _Matcher, agent: str, i: int, budget: int | N
         af.lidar, af.t_ns[schema.MODALITY_LIDAR] = downsample(scans[li].value, budget, seed), scans[li].t_ns
     if af.rgb_jpeg is None and af.lidar is None:
         return None
+    depth = rec.depth.get(agent)
+    di = m.index(depth, i)
+    if di >= 0:  # optional: the camera's depth channel, matched like the other streams
+        af.depth_mm = depth[di].value
     si = m.index(rec.speeds.get(agent), i)
     af.speed = float(rec.speeds[agent][si].value) if si >= 0 else speed_from_poses(poses, pi)
     return af

@@ -79,6 +79,8 @@ class AgentFrame:
     speed: float  # m/s
     rgb_jpeg: bytes | None = None  # front camera, JPEG bytes as recorded
     lidar: np.ndarray | None = None  # (N, 4) float32 x, y, z, intensity in the LiDAR frame
+    # (H, W) uint16 depth in mm registered to the front camera (schema.DEPTH_ENCODING), if recorded
+    depth_mm: np.ndarray | None = None
     t_ns: dict[str, int] = field(default_factory=dict)  # source time of each matched stream
 
 
@@ -122,6 +124,7 @@ class Recording:
     path: str  # where it was read from, for error messages and quarantine entries
     images: dict[str, list[Stamped]] = field(default_factory=dict)  # agent → JPEG bytes
     lidar: dict[str, list[Stamped]] = field(default_factory=dict)  # agent → (N, 4) float32
+    depth: dict[str, list[Stamped]] = field(default_factory=dict)  # agent → (H, W) uint16 mm (optional)
     poses: dict[str, list[Stamped]] = field(default_factory=dict)  # agent → (4, 4) base_link → world
     speeds: dict[str, list[Stamped]] = field(default_factory=dict)  # agent → m/s (optional)
     actions: list[Stamped] = field(default_factory=list)  # ego action dicts

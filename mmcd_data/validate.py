@@ -50,8 +50,21 @@ def validate_recording(rec: Recording) -> None:
         size = (rec.cameras[agent].width, rec.cameras[agent].height) if agent in rec.cameras else None
         for i, s in enumerate(stream):
             check_jpeg(rec.path, f"{schema.topic(schema.TOPIC_CAMERA, agent)} message {i} (t={s.t_ns} ns)", s.value, size)
+    for agent, stream in rec.depth.items():
+        size = (rec.cameras[agent].width, rec.cameras[agent].height) if agent in rec.cameras else None
+        for i, s in enumerate(stream):
+            check_depth(rec.path, f"{schema.topic(schema.TOPIC_DEPTH, agent)} message {i} (t={s.t_ns} ns)", s.value, size)
     for agent, stream in rec.poses.items():
         check_poses(rec.path, agent, [s.value for s in stream])
+
+
+def check_depth(path: str, where: str, depth: object, size: tuple[int, int] | None) -> None:
+    """A depth image is (H, W) uint16 mm registered to the camera: the calibration's size."""
+    if not isinstance(depth, np.ndarray) or depth.ndim != 2 or depth.dtype != np.uint16:
+        raise DataError(path, f"{where}: depth is not an (H, W) uint16 image")
+    if size is not None and depth.shape != (size[1], size[0]):
+        raise DataError(path, f"{where}: depth is {depth.shape[1]}x{depth.shape[0]}, not {size[0]}x{size[1]} "
+                              f"as the camera calibration says (depth must be registered to the camera)")
 
 
 def check_numbers(rec: Recording) -> None:
@@ -193,7 +206,8 @@ def check_agents(rec: Recording) -> None:
 
 def named_streams(rec: Recording) -> list[tuple[str, list[Stamped]]]:
     out = [("ego action", rec.actions), ("hazard visibility", rec.hazard)]
-    for kind, streams in (("camera", rec.images), ("lidar", rec.lidar), ("pose", rec.poses), ("speed", rec.speeds)):
+    for kind, streams in (("camera", rec.images), ("lidar", rec.lidar), ("depth", rec.depth), ("pose", rec.poses),
+                          ("speed", rec.speeds)):
         out += [(f"{kind} of {agent}", s) for agent, s in sorted(streams.items())]
     return out
 

@@ -19,10 +19,11 @@ from collections import Counter, defaultdict
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
-from mmcd_data import cases, manifest, schema, shards
+from mmcd_data import cases, manifest, object_store, pins, sample_meta, schema, shards
 from mmcd_data.digest import file_digest
+from mmcd_data.errors import DataError, UserError
 from mmcd_data.mcap.check import check_mcap
-from mmcd_data.split import PIN_FILE
+from mmcd_data.pins import SPLIT_PIN_FILE as PIN_FILE
 
 KEPT_DATA = (schema.MEMBER_META, schema.MEMBER_BRAKE)  # members whose bytes verify looks at
 
@@ -32,7 +33,7 @@ def scan_tar(path: Path) -> Iterator[tuple[str, str, int, int, bytes | None]]:
 
     Data is read only where a check needs it: meta.json (the solo check), brake.cls (the label
     the manifest and the split rely on) and `.npy` members, whose headers must not ask for
-    pickled objects (docs/reliability.md §3).
+    pickled objects (docs/reliability.md §3); a depth member must be a 2-D uint16 image.
     """
     for info, data in shards.checked_members(path, _needed):
         key, name = shards.split_member(info.name)
@@ -41,7 +42,7 @@ def scan_tar(path: Path) -> Iterator[tuple[str, str, int, int, bytes | None]]:
 
 def _needed(member: str) -> bool:
     name = shards.split_member(member)[1]
-    return name in KEPT_DATA or name.endswith(schema.LIDAR_SUFFIX)
+    return name in KEPT_DATA or name.endswith(schema.LIDAR_SUFFIX) or name.endswith(schema.DEPTH_SUFFIX)
 
 
 def check_shard(path: Path, rows: list[Mapping], label: str) -> tuple[list[str], dict[str, dict]]:
@@ -151,7 +152,7 @@ def check_case(folder: Path, dataset_keys: Mapping[str, str]) -> list[str]:
     label = _label(folder)
     try:
         case = schema.case(folder.name)
-    except ValueError as e:
+    except UserError as e:
         return [f"{label}: {e}"]
     rows, problems = _read_rows(folder / schema.MANIFEST)
     if rows is None:
@@ -206,9 +207,9 @@ def _check_against_pin(folder: Path, recorded: Mapping, label: str) -> list[str]
     if not pin_path.is_file() or (config.get("command") or {}).get("pin") is not None:
         return []
     try:
-        pinned = json.loads(pin_path.read_text(encoding="utf-8"))["scenarios"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return [f"{pin_path}: unreadable split pin"]
+        pinned = pins.read(pin_path, pins.SPLIT_FORMAT)["scenarios"]
+    except UserError as e:
+        return [str(e)]
     for scenario in sorted(set(pinned) | set(recorded)):
         for side in schema.SPLITS:
             if sorted(pinned.get(scenario, {}).get(side, [])) != sorted(recorded.get(scenario, {}).get(side, [])):
@@ -230,7 +231,11 @@ def _check_mask(case: schema.Case, split: str, samples: Mapping[str, dict], labe
                 problems.append(f"{label}: sample {key} carries {name}, masked in case {case.folder} {split}")
         meta = sample["data"].get(schema.MEMBER_META)
         if case.solo and meta is not None:
-            agents = json.loads(meta).get("agents", {})
+            try:
+                agents = sample_meta.agents(sample_meta.decode(meta, f"{label}: sample {key}"))
+            except DataError as e:
+                problems.append(str(e))
+                continue
             if others := sorted(a for a in agents if a != schema.EGO):
                 problems.append(f"{label}: sample {key} meta.json lists {', '.join(others)} in a solo case")
     return problems
@@ -238,6 +243,11 @@ def _check_mask(case: schema.Case, split: str, samples: Mapping[str, dict], labe
 
 def verify(dataset_dir: str | Path) -> list[str]:
     """Every problem of the dataset at `dataset_dir`, one line each; [] when it is sound."""
+    if object_store.is_url(dataset_dir):  # a fresh download, never the readers' cache (docs/data-contract.md §5)
+        url = str(dataset_dir).rstrip("/")
+        with object_store.fresh_copy(url) as (copy, problems):
+            problems += verify(copy)
+        return [p.replace(str(copy), url) for p in problems]
     root = Path(dataset_dir)
     rows, problems = _read_rows(root / schema.MANIFEST)
     if rows is None:

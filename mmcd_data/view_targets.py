@@ -24,12 +24,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mmcd_data import schema
+from mmcd_data import sample_meta, schema
 
 # A hazard under this many camera pixels (at the recorded resolution) counts as not in view:
 # a few pixels at 224 × 168 are under one pixel of the model's input.
 MIN_PIXELS = 30
-META_HAZARD = "hazard"  # meta.json: {"actor": id or null, "agents": {agent: {"pixels", "lidar_returns"}}}
 
 
 @dataclass(frozen=True)
@@ -84,22 +83,23 @@ def sample_targets(meta: dict, agents: Sequence[str], views: int) -> SampleTarge
     centre = np.zeros((views, 2), np.float32)
     hazard_ego = np.zeros(4, np.float32)
     box = meta.get(schema.META_HAZARD_ACTOR)
-    visibility = (meta.get(META_HAZARD) or {}).get("agents") or {}
+    visibility = (meta.get(schema.META_HAZARD) or {}).get(schema.META_AGENTS) or {}
     if box is None:
         return SampleTargets(False, in_view, centre, False, hazard_ego)
-    entries = meta.get("agents", {})
+    entries = sample_meta.agents(meta)
     for i, agent in enumerate(list(agents)[:views]):
         entry = entries.get(agent) or {}
-        if int((visibility.get(agent) or {}).get("pixels", 0)) < MIN_PIXELS or entry.get("camera") is None:
+        if int((visibility.get(agent) or {}).get("pixels", 0)) < MIN_PIXELS or entry.get(schema.META_CAMERA) is None:
             continue
-        mount = np.asarray(entry.get("camera_mount") if entry.get("camera_mount") is not None else np.eye(4))
-        uv = box_centre_in_image(box, np.asarray(entry["pose"], np.float64) @ mount, entry["camera"])
+        mount = entry.get(schema.META_CAMERA_MOUNT)
+        mount = np.asarray(mount if mount is not None else np.eye(4))
+        uv = box_centre_in_image(box, np.asarray(entry[schema.META_POSE], np.float64) @ mount, entry[schema.META_CAMERA])
         if uv is not None:
             in_view[i] = True
             centre[i] = uv
     seen = bool(in_view.any())
     if seen:
-        hazard_ego[:] = hazard_in_ego_frame(box, np.asarray(entries[schema.EGO]["pose"], np.float64))
+        hazard_ego[:] = hazard_in_ego_frame(box, np.asarray(entries[schema.EGO][schema.META_POSE], np.float64))
     return SampleTargets(True, in_view, centre, seen, hazard_ego)
 
 

@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mmcd_data.errors import UserError
 from mmcd_model import batch_keys as BK
 
 STATE_SCALE = torch.tensor([30.0, 30.0, 10.0, 10.0])  # x, y (m), vx, vy (m/s) → about unit size
@@ -42,7 +43,7 @@ class AuxWeights:
 
     def __post_init__(self) -> None:
         if min(self.cell, self.state, self.distill) < 0:
-            raise ValueError(f"auxiliary weights must be ≥ 0, got {self}")
+            raise UserError(f"auxiliary weights must be ≥ 0, got {self}")
 
     @property
     def targets(self) -> bool:

@@ -34,12 +34,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mmcd_data import schema
 from mmcd_data.errors import UserError
 from mmcd_data.atomic import write_json
 from mmcd_data.digest import file_digest
 from mmcd_model import batch_keys as BK
 from mmcd_model.case_folder import CaseSplit
-from mmcd_model.data import SampleSpec, decode_sample_uint8, frame_of, normalise, raw_samples
+from mmcd_model.data import SampleSpec, decode_sample_uint8, normalise, raw_samples
 
 FORMAT = "mmcd.decoded-cache/1"
 INDEX = "index.json"
@@ -58,11 +59,11 @@ class DecodedCache:
 
     @property
     def trials(self) -> tuple[str, ...]:
-        return tuple(k.rsplit("_", 1)[0] for k in self.keys)
+        return tuple(schema.parse_sample_key(k)[0] for k in self.keys)
 
     @property
     def frames(self) -> np.ndarray:
-        return np.array([frame_of(k) for k in self.keys], dtype=np.int64)
+        return np.array([schema.parse_sample_key(k)[1] for k in self.keys], dtype=np.int64)
 
     def batch(self, index: np.ndarray) -> dict:
         """The batch contract (mmcd_model.data) for the samples at `index`, in that order."""
@@ -77,7 +78,7 @@ class DecodedCache:
 
 def cache_spec(spec: SampleSpec) -> SampleSpec:
     """Every frame is cached; the frame stride chooses among them at training time."""
-    return replace(spec, frame_stride=1, frame_offset=0)
+    return replace(spec, frame_stride=1)
 
 
 def digest(split: CaseSplit, spec: SampleSpec) -> str:

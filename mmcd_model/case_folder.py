@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mmcd_data.errors import UserError
-from mmcd_data import schema
+from mmcd_data import object_store, schema
 from mmcd_data.shards import checked_members
 
 
@@ -32,6 +32,7 @@ class CaseSplit:
     split: str
     folder: Path  # the split folder holding the shards
     shards: tuple[ShardInfo, ...]
+    named_as: str = ""  # the split folder as outputs name it: `folder`, or its s3:// URL when read from one
 
     @property
     def modalities(self) -> frozenset[str]:
@@ -63,11 +64,11 @@ def read_case(root: Path) -> schema.Case:
         if name is not None:
             try:
                 return schema.case(name, solo=bool(d.get("solo", False)))
-            except ValueError as e:
+            except UserError as e:
                 raise UserError(f"{config}: {e}") from None
     try:
         return schema.case(root.name)
-    except ValueError:
+    except UserError:
         raise UserError(
             f"{root}: not a case folder: no {schema.RESOLVED_CONFIG} naming the case and the folder "
             f"name is not one of {', '.join(c.folder for c in schema.ALL_CASES)}"
@@ -83,9 +84,10 @@ def _case_name_from_config(d: dict) -> str | None:
     return value if isinstance(value, str) else None
 
 
-def open_split(path: Path, split: str | None = None) -> CaseSplit:
-    """Index the shards of one split of a case folder (the split from `path` or `split`)."""
-    root, named = case_root(Path(path))
+def open_split(path: str | Path, split: str | None = None) -> CaseSplit:
+    """Index the shards of one split of a case folder (the split from `path` or `split`); an
+    s3:// case folder is read from its local copy (docs/data-contract.md §5)."""
+    root, named = case_root(object_store.readable_folder(path))
     split = named or split
     if split not in schema.SPLITS:
         raise UserError(f"{path}: name a split folder ({' or '.join(schema.SPLITS)})")
@@ -96,7 +98,8 @@ def open_split(path: Path, split: str | None = None) -> CaseSplit:
     tars = sorted(folder.glob("*.tar"))
     if not tars:
         raise UserError(f"{folder}: no .tar shards (run `mmcd-data split` for case {case.folder})")
-    return CaseSplit(case, split, folder, tuple(index_shard(t) for t in tars))
+    named_as = str(folder) if not object_store.is_url(path) else object_store.join(str(path).removesuffix(f"/{split}"), split)
+    return CaseSplit(case, split, folder, tuple(index_shard(t) for t in tars), named_as)
 
 
 def index_shard(path: Path) -> ShardInfo:

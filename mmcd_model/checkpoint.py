@@ -54,7 +54,7 @@ def read_checkpoint(path: Path) -> dict:
 def model_config_of(ckpt: dict, path: Path) -> ModelConfig:
     try:
         return ModelConfig.from_dict(ckpt["model_config"])
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, UserError) as e:
         raise UserError(f"{path}: bad model_config in checkpoint ({e})") from None
 
 

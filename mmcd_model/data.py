@@ -24,8 +24,6 @@ Training batches come from `mmcd_model.slots` (deterministic rank × worker slot
 from __future__ import annotations
 
 import io
-import json
-import random
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -36,7 +34,7 @@ import torch
 import webdataset as wds
 
 from mmcd_data.errors import UserError
-from mmcd_data import schema, view_targets
+from mmcd_data import sample_meta, schema, view_targets
 from mmcd_model.preprocess import keep_roi, voxel_downsample
 from mmcd_model import batch_keys as BK
 
@@ -46,11 +44,6 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 # resized an image deadlocks in it. The frames are small, so OpenCV runs sequentially (0 = no
 # pool); PyTorch itself gives each worker one thread.
 cv2.setNumThreads(0)
-
-META_AGENTS = "agents"  # meta.json: {"agents": {name: {"pose": 4×4, "lidar_mount": 4×4, ...}}}
-META_POSE = "pose"
-META_LIDAR_MOUNT = "lidar_mount"
-
 
 @dataclass(frozen=True)
 class SampleSpec:
@@ -65,15 +58,14 @@ class SampleSpec:
     lidar_roi: tuple[float, ...] = ()  # the LiDAR stage (mmcd_model.preprocess); () = raw cloud
     lidar_voxel: float = 0.0
     targets: bool = False  # decode the auxiliary targets (mmcd_data.view_targets) too
-    frame_stride: int = 1  # keep every k-th frame (cpu preset) ...
-    frame_offset: int = 0  # ... those whose index ≡ offset (mod k); training rotates it per epoch
+    frame_stride: int = 1  # keep the frames `on_stride` keeps at phase 0
 
     @property
     def views(self) -> int:
         return self.max_agents if self.collaborative else 1
 
     def keeps_key(self, key: str) -> bool:
-        return self.frame_stride <= 1 or frame_of(key) % self.frame_stride == self.frame_offset % self.frame_stride
+        return self.frame_stride <= 1 or on_stride(schema.parse_sample_key(key)[1], self.frame_stride)
 
     def keeps_member(self, fname: str) -> bool:
         """Decide from the tar member name alone, before its bytes are read."""
@@ -85,11 +77,17 @@ class SampleSpec:
             return problem is None  # meta.json and brake.cls; anything else is not read
         if not self.collaborative and agent != schema.EGO:
             return False
+        if member.endswith(schema.DEPTH_SUFFIX):
+            return False  # the camera's depth channel: only the STG baseline reads it (mmcd_model/stg.py)
         return self.use_rgb if modality == schema.MODALITY_RGB else self.use_lidar
 
 
-def frame_of(key: str) -> int:
-    return int(key.rsplit("_", 1)[1])
+def on_stride(frames, stride: int, phase: int = 0):
+    """Whether a frame index (an int or an array of them) is one a frame stride keeps: index ≡
+    phase (mod stride). The one definition: training rotates the phase by epoch
+    (`train_order`), so consecutive epochs see every frame; validation rows, the loader's name
+    filter and stress keep phase 0, the same frames every time."""
+    return frames % stride == phase % stride
 
 
 # --- decoding one sample -----------------------------------------------------------------------
@@ -105,10 +103,10 @@ def decode_sample_uint8(raw: dict, spec: SampleSpec) -> dict:
     """As `decode_sample`, with the images still uint8 RGB (what the decoded cache stores)."""
     where = f"{raw.get('__url__', '?')}:{raw['__key__']}"
     key = raw["__key__"]
-    meta = _json(raw, schema.MEMBER_META, where)
+    meta = sample_meta.decode(raw.get(schema.MEMBER_META), where)
     agents = _agents(raw, spec)[: spec.views]
     v = spec.views
-    out: dict = {BK.KEY: key, BK.SCENARIO: str(meta.get("scenario", "")), BK.BRAKE: _brake(raw, where)}
+    out: dict = {BK.KEY: key, BK.SCENARIO: str(meta.get(schema.META_SCENARIO, "")), BK.BRAKE: _brake(raw, where)}
     if spec.use_rgb:
         out[BK.RGB] = torch.zeros(v, 3, *spec.image_shape, dtype=torch.uint8)
         out[BK.RGB_MASK] = torch.zeros(v, dtype=torch.bool)
@@ -149,10 +147,7 @@ def _ego_ground(meta: dict, spec: SampleSpec, where: str) -> np.ndarray:
     """Ego LiDAR frame → ego base_link (its mount), for the ROI of the LiDAR stage."""
     if not (spec.use_lidar and spec.lidar_roi):
         return np.eye(4)
-    entry = meta.get(META_AGENTS, {}).get(schema.EGO) or {}
-    if entry.get(META_LIDAR_MOUNT) is None:
-        raise UserError(f"{where}: meta.json has no {META_LIDAR_MOUNT} for the ego (the LiDAR ROI needs it)")
-    return _matrix(entry[META_LIDAR_MOUNT], where, schema.EGO, META_LIDAR_MOUNT)
+    return sample_meta.agent_matrix(meta, schema.EGO, schema.META_LIDAR_MOUNT, where)
 
 
 def _agents(raw: dict, spec: SampleSpec) -> list[str]:
@@ -160,15 +155,6 @@ def _agents(raw: dict, spec: SampleSpec) -> list[str]:
     if schema.EGO not in names:
         names.add(schema.EGO)  # the ego slot exists even if a member is masked; its mask says so
     return sorted(names, key=schema.agent_sort_key)
-
-
-def _json(raw: dict, name: str, where: str) -> dict:
-    try:
-        return json.loads(raw[name])
-    except KeyError:
-        raise UserError(f"{where}: sample lacks {name}") from None
-    except ValueError as e:
-        raise UserError(f"{where}: {name} is not JSON ({e})") from None
 
 
 def _brake(raw: dict, where: str) -> float:
@@ -234,22 +220,10 @@ def lidar_to_ego(meta: dict, agent: str, need_mount: bool, where: str) -> np.nda
 
 
 def _transform(meta: dict, agent: str, need_mount: bool, where: str) -> np.ndarray:
-    entry = meta.get(META_AGENTS, {}).get(agent)
-    if entry is None or entry.get(META_POSE) is None:
-        raise UserError(f"{where}: meta.json has no {META_POSE} for agent {agent}")
-    pose = _matrix(entry[META_POSE], where, agent, META_POSE)
-    if entry.get(META_LIDAR_MOUNT) is not None:
-        return pose @ _matrix(entry[META_LIDAR_MOUNT], where, agent, META_LIDAR_MOUNT)
-    if need_mount:
-        raise UserError(f"{where}: meta.json has no {META_LIDAR_MOUNT} for agent {agent}")
-    return pose  # RGB-only: the transform is informational, base_link is close enough
-
-
-def _matrix(value, where: str, agent: str, name: str) -> np.ndarray:
-    m = np.asarray(value, dtype=np.float64)
-    if m.shape != (4, 4) or not np.isfinite(m).all():
-        raise UserError(f"{where}: meta.json {name} of {agent} is not a finite 4×4 matrix")
-    return m
+    pose = sample_meta.agent_matrix(meta, agent, schema.META_POSE, where)
+    mount = sample_meta.agent_matrix(meta, agent, schema.META_LIDAR_MOUNT, where, required=need_mount)
+    # RGB-only without a mount: the transform is informational, base_link is close enough
+    return pose if mount is None else pose @ mount
 
 
 def collate(samples: list[dict]) -> dict:
@@ -291,23 +265,6 @@ def chunks(samples: Iterator[dict], size: int, drop_last: bool) -> Iterator[dict
             buf = []
     if buf and not drop_last:
         yield collate(buf)
-
-
-def shuffled(samples: Iterator[dict], buffer: int, rng: random.Random) -> Iterator[dict]:
-    """A seeded shuffle buffer (the same order for the same seed, on any machine)."""
-    if buffer <= 1:
-        yield from samples
-        return
-    buf: list[dict] = []
-    for s in samples:
-        if len(buf) < buffer:
-            buf.append(s)
-            continue
-        i = rng.randrange(buffer)
-        yield buf[i]
-        buf[i] = s
-    rng.shuffle(buf)
-    yield from buf
 
 
 def spec_for(model_cfg, frame_stride: int = 1, targets: bool = False) -> SampleSpec:

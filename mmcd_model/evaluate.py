@@ -9,7 +9,6 @@ else is the wrong case and a clear error. Also reported: eval samples/s and peak
 
 from __future__ import annotations
 
-import math
 import resource
 import time
 from dataclasses import asdict, dataclass
@@ -18,6 +17,7 @@ from pathlib import Path
 import torch
 
 from mmcd_data.atomic import write_json
+from mmcd_data.missing import format_figure
 from mmcd_data.strict_json import to_plain
 from mmcd_model import checkpoint as ck
 from mmcd_model import data, distributed
@@ -48,7 +48,7 @@ class EvalConfig:
 def run(cfg: EvalConfig) -> dict:
     model, ckpt = ck.load_checkpoint(Path(cfg.ckpt))
     mcfg = ck.model_config_of(ckpt, Path(cfg.ckpt))
-    split = open_split(Path(cfg.data), "test")
+    split = open_split(cfg.data, "test")
     check_modalities(split, modalities_of(mcfg), exact=True)
     check_collaboration(split, mcfg.collaborative)
     device = distributed.pick_device(cfg.device)
@@ -99,11 +99,10 @@ def _sizes(message: dict) -> dict[str, int]:
 def report(cfg, ckpt, split, mcfg, logits, targets, scenarios, message, seconds, device) -> dict:
     by_scenario = metrics_by_scenario(logits, targets, scenarios, cfg.threshold)
     sizes = message["sizes"] if message else {}
-    usage = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB → MiB
-    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    usage, children = peak_memory_mib()
     return {
         "checkpoint": str(cfg.ckpt),
-        "data": str(split.folder),
+        "data": split.named_as,
         "case": split.case.folder,
         "trained_on": ckpt["config"].get("case"),
         "model_config": mcfg.to_dict(),
@@ -123,8 +122,10 @@ def report(cfg, ckpt, split, mcfg, logits, targets, scenarios, message, seconds,
     }
 
 
-def _num(v) -> str:
-    return "  n/a " if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
+def peak_memory_mib() -> tuple[float, float]:
+    """Peak resident memory of this process and of its loader workers, MiB (Linux reports KiB)."""
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
 
 
 def table(result: dict) -> str:
@@ -133,6 +134,6 @@ def table(result: dict) -> str:
              f"{'scenario':<22} {'ADR':>7} {'IR':>7} {'frames':>7} {'brake':>7}"]
     rows = [*sorted(result["scenarios"].items()), ("overall", result["overall"])]
     for name, m in rows:
-        lines.append(f"{name:<22} {_num(m['adr']):>7} {_num(m['ir']):>7} {m['n']:>7} {m['n_brake']:>7}")
+        lines.append(f"{name:<22} {format_figure(m['adr'], '.4f'):>7} {format_figure(m['ir'], '.4f'):>7} {m['n']:>7} {m['n_brake']:>7}")
     lines.append(f"{result['samples_per_s']:.1f} samples/s, peak memory {result['peak_rss_mib']:.0f} MiB")
     return "\n".join(lines)

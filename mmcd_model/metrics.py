@@ -18,6 +18,7 @@ from collections.abc import Sequence
 import torch
 
 from mmcd_data.metrics import accident_detection_rate, imitation_rate
+from mmcd_data.metrics import balanced_accuracy as balanced_accuracy_of_decisions
 
 __all__ = ["OVERALL", "accident_detection_rate", "format_size", "imitation_rate", "metrics_by_scenario",
            "package_size_bytes", "predictions"]
@@ -74,10 +75,7 @@ def metrics_by_scenario(
 
 
 def balanced_accuracy(logits: torch.Tensor, targets: torch.Tensor, threshold: float = 0.5) -> float:
-    """(ADR + drive-frame recall) / 2 over frames (B,): 0.5 for any constant answer, so neither
-    "always brake" nor "never brake" beats a model that separates the two. With frames of one
-    kind only, the recall of that kind."""
-    predicted = predictions(logits, threshold).cpu()
-    brake = targets.detach().cpu() > 0.5
-    parts = [float((predicted[m] == want).float().mean()) for m, want in ((brake, True), (~brake, False)) if bool(m.any())]
-    return sum(parts) / len(parts) if parts else float("nan")
+    """`mmcd_data.metrics.balanced_accuracy` of the logits' decisions over frames (B,); with
+    frames of one kind only, the recall of that kind."""
+    return balanced_accuracy_of_decisions(predictions(logits, threshold).cpu().numpy(),
+                                          targets.detach().cpu().numpy() > 0.5)

@@ -34,7 +34,10 @@ POSE = "pose"
 
 
 class BatchError(ValueError):
-    """A batch that does not fit the model: missing modality, wrong shape, no ego observation."""
+    """A batch that does not fit the model: missing modality, wrong shape, no ego observation.
+    Not a user error: the loader builds batches for the model from a checked case folder
+    (`case_folder.check_modalities`), so one that does not fit is a bug, shown with its
+    traceback (cli/errors.py)."""
 
 
 class DecisionMLP(nn.Module):

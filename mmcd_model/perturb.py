@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from mmcd_data.errors import UserError
 from mmcd_model import message_codec
 from mmcd_model.batch_keys import EGO_INDEX, LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
 from mmcd_model import batch_keys as BK
@@ -65,7 +66,7 @@ PERTURBATIONS = {
 def check_names(names) -> tuple[str, ...]:
     unknown = [n for n in names if n not in PERTURBATIONS]
     if unknown:
-        raise ValueError(f"unknown perturbation {', '.join(map(repr, unknown))}: use {', '.join(PERTURBATIONS)}")
+        raise UserError(f"unknown perturbation {', '.join(map(repr, unknown))}: use {', '.join(PERTURBATIONS)}")
     return tuple(names)
 
 

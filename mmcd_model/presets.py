@@ -1,7 +1,8 @@
 """Trainer presets: committed TOML files in `manifests/presets/` (docs/model.md §5).
 
-A preset has three tables: `[train]` (epochs, batch_size, lr, workers, shuffle_buffer,
-frame_stride), `[kd]` (temperature, alpha) and `[model]` (ModelConfig sizes). `paper` is the
+A preset has up to four tables: `[train]` (epochs, batch_size, lr, workers, shuffle_buffer,
+frame_stride), `[kd]` (temperature, alpha), `[model]` (ModelConfig sizes) and `[aml]` (the AML
+baseline's rounds and feature-matching weight, mmcd_model.aml). `paper` is the
 paper's setting (§IV-A); `cpu` is the smaller one that runs the main job on two cores.
 """
 
@@ -13,7 +14,7 @@ from pathlib import Path
 from mmcd_data.errors import UserError
 
 PRESETS_DIR = Path(__file__).resolve().parents[1] / "manifests" / "presets"
-TABLES = ("train", "kd", "model")
+TABLES = ("train", "kd", "model", "aml")  # [aml]: the AML baseline (mmcd_model.aml)
 
 
 def preset_path(name_or_path: str | Path) -> Path:

@@ -5,7 +5,13 @@ Grids (paper §IV-A, §IV-B):
 - `main`: the Case C teacher (MMCD with RGB + LiDAR), the Case D KD student, the Case A baseline,
   all collaborative, and the non-collaborative C-solo (what collaboration adds);
 - `full`: cases A–D, collaborative and non-collaborative (`-solo`), plus the two RGB ablations on
-  collaborative Case A (no self-attention; concatenation instead of cross-attention).
+  collaborative Case A (no self-attention; concatenation instead of cross-attention);
+- `paper`: `full` plus the baselines STG and AML (mmcd_model.families), written in the layout of
+  the paper's Tables II / III (per setting the data holds: ground or aerial scenarios) and IV, V,
+  with the improvement row w.r.t. STG computed from the rows (mmcd_model.paper_tables). A run
+  whose family is not in the checkout is a "not run" row with the reason.
+
+Every grid also draws `results.png` from `results.json` (mmcd_model.results_figure).
 
 With `stress = True` each collaborative run also goes through `mmcd-model stress` (a teacher
 together with the student it taught, which adds the switching policy) on its case's test split,
@@ -26,7 +32,6 @@ each. The runs share one decoded cache (`OUT/cache`).
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,8 +40,9 @@ import torch
 from mmcd_data.errors import UserError
 from mmcd_data import schema
 from mmcd_data.atomic import write_json, write_text
+from mmcd_data.missing import format_figure
 from mmcd_data.strict_json import to_plain
-from mmcd_model import data, evaluate, stress, stress_report, train
+from mmcd_model import data, evaluate, families, paper_tables, results_figure, stress, stress_report, train
 from mmcd_model.case_folder import open_split
 from mmcd_model.config import ModelConfig
 from mmcd_model.model import build_model
@@ -55,6 +61,7 @@ class RunSpec:
     label: str
     teacher: str | None = None  # name of the run whose best.pt teaches this one
     ablation: str | None = None
+    family: str = "mmcd"  # mmcd_model.families
 
 
 def _collaborative(solo: bool) -> tuple[RunSpec, ...]:
@@ -74,6 +81,11 @@ GRIDS = {
              RunSpec("A-no_self_attention", "A", "Case A without self-attention", ablation="no_self_attention"),
              RunSpec("A-concat", "A", "Case A, concatenation aggregator", ablation="concat")),
 }
+# The paper's Tables II–V: `full` and the two baselines (COOPERNAUT is the collaborative Case B run).
+# STG reads RGB-D of every vehicle (collaborative Case A's cameras); AML trains on D-solo
+# (RGB + LiDAR in training, RGB at test, one vehicle).
+GRIDS["paper"] = (*GRIDS["full"], RunSpec("STG", "A", "STG", family="stg"),
+                  RunSpec("AML", "D-solo", "AML", family="aml"))
 
 
 @dataclass(frozen=True)
@@ -92,11 +104,11 @@ class ReproduceConfig:
 
     def __post_init__(self) -> None:
         if self.grid not in GRIDS:
-            raise ValueError(f"grid must be one of {', '.join(GRIDS)}, not {self.grid!r}")
+            raise UserError(f"grid must be one of {', '.join(GRIDS)}, not {self.grid!r}")
         if self.stress_stride < 1:
-            raise ValueError(f"stress_stride must be ≥ 1, got {self.stress_stride}")
+            raise UserError(f"stress_stride must be ≥ 1, got {self.stress_stride}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
-            raise ValueError(f"seeds must be distinct and at least one, got {self.seeds}")
+            raise UserError(f"seeds must be distinct and at least one, got {self.seeds}")
 
 
 def run(cfg: ReproduceConfig) -> dict:
@@ -112,10 +124,11 @@ def run(cfg: ReproduceConfig) -> dict:
         return run_seed(cfg, grid, cases, out, cfg.seeds[0])
     per_seed = {seed: run_seed(cfg, grid, cases, out / f"seed-{seed}", seed, cache=out / "cache") for seed in cfg.seeds}
     summary = {"preset": cfg.preset, "grid": cfg.grid, "data": cfg.data, "seeds": list(cfg.seeds),
-               "runs": aggregate(per_seed, grid)}
+               "runs": aggregate(per_seed, grid), "run_order": [s.name for s in grid]}
     write_json(out / RESULTS_JSON, to_plain(summary))
-    table = seeds_table(summary, grid)
+    table = paper_tables.markdown(summary, grid) if cfg.grid == "paper" else seeds_table(summary, grid)
     write_text(out / RESULTS_MD, table)
+    results_figure.write(out / RESULTS_JSON, out / results_figure.FIGURE)
     print(table)
     return summary
 
@@ -125,12 +138,17 @@ def run_seed(cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int, cach
     for spec in grid:
         results[spec.name] = run_one(cfg, spec, cases, out, seed, cache or out / "cache")
     summary = {"preset": cfg.preset, "grid": cfg.grid, "data": cfg.data, "seed": seed, "runs": results,
-               "paper_size_ps_bytes": paper_size_ps(cfg, grid, cases)}
+               "run_order": [s.name for s in grid], "paper_size_ps_bytes": paper_size_ps(cfg, grid, cases)}
     stressed = stress_runs(cfg, grid, cases, out, seed) if cfg.stress else {}
     summary["stress"] = {name: str(out / STRESS_DIR / name / stress_report.STRESS_JSON) for name in stressed}
     write_json(out / RESULTS_JSON, to_plain(summary))
-    table = results_table(summary, grid) + "".join("\n" + stress_report.markdown(r, level=2) for r in stressed.values())
+    if cfg.grid == "paper":
+        table = paper_tables.markdown(summary | {"seeds": [seed], "runs": aggregate({seed: summary}, grid)}, grid)
+    else:
+        table = results_table(summary, grid)
+    table += "".join("\n" + stress_report.markdown(r, level=2) for r in stressed.values())
     write_text(out / RESULTS_MD, table)
+    results_figure.write(out / RESULTS_JSON, out / results_figure.FIGURE)
     print(table)
     return summary
 
@@ -141,17 +159,24 @@ def run_one(cfg: ReproduceConfig, spec: RunSpec, cases: Path, out: Path, seed: i
     extra = {"val_pin": cfg.val_pin} if cfg.val_pin else {}
     fit = train.fit_config(str(cases / spec.case), str(folder), cfg.preset, epochs=cfg.epochs, workers=cfg.workers,
                            teacher=teacher, ablation=spec.ablation, resume=True, device=cfg.device, seed=seed,
-                           cache=str(cache), **extra)
-    print(f"== {spec.label}: fit {cases / spec.case} → {folder}", flush=True)
-    train.run(fit)
+                           cache=str(cache), family=spec.family, **extra)
+    identity = {"label": spec.label, "case": spec.case, "teacher": spec.teacher, "ablation": spec.ablation,
+                "family": spec.family}
+    try:
+        family = families.family(spec.family)
+        print(f"== {spec.label}: fit {cases / spec.case} → {folder}", flush=True)
+        family.fit(fit)
+    except families.FamilyUnavailable as e:  # its module or its data is not there: said, never invented
+        print(f"== {spec.label}: not run ({e})", flush=True)
+        return identity | {"not_run": str(e)}
     metrics = folder / evaluate.METRICS_FILE
     test = cases / spec.case / "test"
     if not _fresh(metrics, folder / "best.pt", test):
         print(f"== {spec.label}: eval on {test}", flush=True)
-        evaluate.run(evaluate.EvalConfig(ckpt=str(folder / "best.pt"), data=str(test), out=str(metrics),
-                                         workers=fit.workers, device=cfg.device))
+        family.evaluate(evaluate.EvalConfig(ckpt=str(folder / "best.pt"), data=str(test), out=str(metrics),
+                                            workers=fit.workers, device=cfg.device))
     result = json.loads(metrics.read_text())
-    return {"label": spec.label, "case": spec.case, "teacher": spec.teacher, "ablation": spec.ablation,
+    return identity | {
             "metrics": str(metrics), "overall": result["overall"], "scenarios": result["scenarios"],
             "ps_bytes": result["ps_bytes"], "ps_bytes_total": result["ps_bytes_total"],
             "samples_per_s": result["samples_per_s"]}
@@ -165,7 +190,7 @@ def stress_runs(cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int) -
     its teacher); a stress.json newer than its checkpoints and made with the same settings is kept."""
     done = {}
     for spec in grid:
-        if spec.teacher or schema.case(spec.case).solo:
+        if spec.teacher or schema.case(spec.case).solo or spec.family != "mmcd":  # stress perturbs MMCD's messages
             continue
         pupil = next((s for s in grid if s.teacher == spec.name), None)
         scfg = stress.StressConfig(
@@ -207,7 +232,7 @@ def paper_size_ps(cfg: ReproduceConfig, grid, cases: Path) -> dict[str, int]:
     depends on the sizes only, not on the weights, so an untrained model is enough."""
     sizes = dict(load_preset("paper")["model"])
     sizes["keypoints"] = tuple(sizes["keypoints"])
-    collaborative = [s for s in grid if not schema.case(s.case).solo]
+    collaborative = [s for s in grid if not schema.case(s.case).solo and s.family == "mmcd"]
     if not collaborative:
         return {}
     widest = max(collaborative, key=lambda s: len(schema.case(s.case).test))  # C: both messages
@@ -224,12 +249,12 @@ def paper_size_ps(cfg: ReproduceConfig, grid, cases: Path) -> dict[str, int]:
 
 
 def _cell(v) -> str:
-    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
+    return format_figure(v, ".4f")
 
 
 def results_table(summary: dict, grid) -> str:
     runs = summary["runs"]
-    scenarios = sorted({sc for r in runs.values() for sc in r["scenarios"]},
+    scenarios = sorted({sc for r in runs.values() for sc in r.get("scenarios", {})},
                        key=schema.scenario_sort_key)
     head = ["Approach", "Collab.", "Train", "Test", "PS", *[f"{s} {m}" for s in scenarios for m in ("ADR", "IR")],
             "all ADR", "all IR"]
@@ -240,6 +265,9 @@ def results_table(summary: dict, grid) -> str:
     for spec in grid:
         r = runs[spec.name]
         case = schema.case(spec.case)
+        if r.get("not_run"):
+            lines.append(f"| {r['label']} | not run: {r['not_run']} |")
+            continue
         ps = format_size(r["ps_bytes_total"]) if r["ps_bytes_total"] else "–"
         row = [r["label"], "no" if case.solo else "yes", _mods(case.train), _mods(case.test), ps]
         for sc in scenarios:
@@ -251,7 +279,7 @@ def results_table(summary: dict, grid) -> str:
     if paper:
         sizes = ", ".join(f"{m} {format_size(b)} ({b} B)" for m, b in paper.items())
         lines += ["", f"Message size at the paper's model sizes (measured the same way): {sizes}."]
-    frames = {sc: m["n"] for r in runs.values() for sc, m in r["scenarios"].items()}
+    frames = {sc: m["n"] for r in runs.values() for sc, m in r.get("scenarios", {}).items()}
     lines += ["", "Test frames per scenario: " + ", ".join(f"{k} {v}" for k, v in sorted(frames.items())) + "."]
     return "\n".join(lines) + "\n"
 

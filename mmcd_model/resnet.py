@@ -15,13 +15,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from mmcd_data.errors import UserError
+
 RESNET18_LAYERS = (2, 2, 2, 2)  # BasicBlocks per stage
 RESNET18_WIDTHS = (64, 128, 256, 512)
 HEAD_PREFIX = "fc."  # torchvision's classifier: present in its state dict, ignored here
-
-
-class WeightsError(ValueError):
-    """A weights file that cannot be loaded into the trunk; the message names the file."""
 
 
 class BasicBlock(nn.Module):
@@ -135,7 +133,7 @@ def load_torchvision_weights(trunk: nn.Module, path: str | Path) -> None:
     """Load a torchvision `resnet18` state dict file into `trunk` (a ResNet-18-shaped one); the
     `fc.*` head is ignored.
 
-    Strict on everything else: a missing, unexpected or mis-shaped tensor is a WeightsError
+    Strict on everything else: a missing, unexpected or mis-shaped tensor is a UserError
     naming the file. Loaded with `weights_only=True`: never unpickles arbitrary objects.
     """
     path = Path(path)
@@ -144,22 +142,22 @@ def load_torchvision_weights(trunk: nn.Module, path: str | Path) -> None:
     except FileNotFoundError:
         raise
     except Exception as e:  # corrupt file, pickle of a non-tensor object, ...
-        raise WeightsError(f"{path}: not a loadable state dict ({type(e).__name__}: {e})") from None
+        raise UserError(f"{path}: not a loadable state dict ({type(e).__name__}: {e})") from None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise WeightsError(f"{path}: expected a state dict of tensors (torchvision resnet18)")
+        raise UserError(f"{path}: expected a state dict of tensors (torchvision resnet18)")
     trunk_state = {k: v for k, v in state.items() if not k.startswith(HEAD_PREFIX)}
     expected = trunk.state_dict()
     missing = sorted(set(expected) - set(trunk_state))
     unexpected = sorted(set(trunk_state) - set(expected))
     if missing or unexpected:
-        raise WeightsError(
+        raise UserError(
             f"{path}: not a resnet18 state dict: {len(missing)} missing keys "
             f"{missing[:3]}, {len(unexpected)} unexpected keys {unexpected[:3]}"
         )
     wrong = [k for k, v in trunk_state.items() if v.shape != expected[k].shape]
     if wrong:
         k = wrong[0]
-        raise WeightsError(
+        raise UserError(
             f"{path}: {len(wrong)} tensors have the wrong shape, e.g. {k} "
             f"{tuple(trunk_state[k].shape)} (expected {tuple(expected[k].shape)})"
         )

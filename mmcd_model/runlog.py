@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 from pathlib import Path
 
 from mmcd_data.atomic import atomic_path, write_text
+from mmcd_data.missing import format_figure
 
 COLUMNS = ("epoch", "step", "lr", "loss", "adr", "ir", "val_loss", "val_adr", "val_ir", "val_score", "samples",
            "seconds", "samples_per_s")  # the val_* columns stay empty without validation trials
@@ -25,7 +25,7 @@ def write_csv(path: Path, history: list[dict]) -> None:
 
 def _fmt(v):
     if isinstance(v, float):
-        return "" if math.isnan(v) else f"{v:.6g}"
+        return format_figure(v, ".6g", missing="")
     return v
 
 

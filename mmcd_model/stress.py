@@ -55,9 +55,9 @@ class StressConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "perturbations", perturb.check_names(self.perturbations))
         if not self.perturbations:
-            raise ValueError("name at least one perturbation")
+            raise UserError("name at least one perturbation")
         if self.frame_stride < 1 or self.batch_size < 1:
-            raise ValueError("frame stride and batch size must be ≥ 1")
+            raise UserError("frame stride and batch size must be ≥ 1")
 
 
 @dataclass
@@ -116,7 +116,7 @@ def applicable(names: tuple[str, ...], collaborative: bool) -> tuple[str, ...]:
 
 # --- models and their checks ------------------------------------------------------------------
 def load(cfg: StressConfig) -> tuple[list[Member], CaseSplit]:
-    split = open_split(Path(cfg.data), "test")
+    split = open_split(cfg.data, "test")
     model = _member(MODEL, cfg.ckpt)
     check_modalities(split, modalities_of(model.mcfg), exact=True)
     check_collaboration(split, model.mcfg.collaborative)
@@ -166,20 +166,20 @@ def frame_chunks(cfg: StressConfig, split: CaseSplit, spec, lags: tuple[int, ...
     pending: list[tuple[dict, dict[int, dict]]] = []
     for sample in data.decoded(urls, spec):
         key = sample[BK.KEY]
-        trial, frame = key.rsplit("_", 1)[0], data.frame_of(key)
+        trial, frame = schema.parse_sample_key(key)
         if history and trial != _trial(history[-1]):
             finished.add(_trial(history[-1]))
             history = []
         if trial in finished:
             raise UserError(f"{split.folder}: frames of trial {trial} are not contiguous in the shards ({key})")
-        if history and frame <= data.frame_of(history[-1][BK.KEY]):
+        if history and frame <= _frame(history[-1]):
             raise UserError(f"{split.folder}: frame {key} comes after {history[-1]['key']}; shards must hold a "
                             "trial's frames in key order")
         history.append(sample)
         # history[0] is never needed again once history[1] is at least `longest` frames old
-        while len(history) > 1 and data.frame_of(history[1][BK.KEY]) <= frame - longest:
+        while len(history) > 1 and _frame(history[1]) <= frame - longest:
             history.pop(0)
-        if frame % cfg.frame_stride == 0:
+        if data.on_stride(frame, cfg.frame_stride):
             pending.append((sample, {k: _at_or_before(history, frame - k) for k in lags}))
         if len(pending) == cfg.batch_size:
             yield _chunk(pending, lags)
@@ -189,12 +189,16 @@ def frame_chunks(cfg: StressConfig, split: CaseSplit, spec, lags: tuple[int, ...
 
 
 def _trial(sample: dict) -> str:
-    return sample[BK.KEY].rsplit("_", 1)[0]
+    return schema.parse_sample_key(sample[BK.KEY])[0]
+
+
+def _frame(sample: dict) -> int:
+    return schema.parse_sample_key(sample[BK.KEY])[1]
 
 
 def _at_or_before(history: list[dict], frame: int) -> dict:
     """The newest frame ≤ `frame`; before the trial's first frame, the first (clamped)."""
-    older = [s for s in history if data.frame_of(s[BK.KEY]) <= frame]
+    older = [s for s in history if _frame(s) <= frame]
     return older[-1] if older else history[0]
 
 

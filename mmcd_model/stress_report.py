@@ -8,6 +8,7 @@ from pathlib import Path
 
 from mmcd_data import schema
 from mmcd_data.atomic import atomic_path, write_json, write_text
+from mmcd_data.missing import format_figure
 from mmcd_data.strict_json import to_plain
 from mmcd_model.metrics import format_size
 
@@ -29,7 +30,7 @@ def _every(stride: int) -> str:
 
 
 def _cell(v) -> str:
-    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"
+    return format_figure(v)
 
 
 def _strength(v) -> str:

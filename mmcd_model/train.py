@@ -23,6 +23,7 @@ mid-epoch repeats that epoch from its start).
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -31,13 +32,13 @@ import numpy as np
 import torch
 
 from mmcd_data.errors import UserError
-from mmcd_data import schema
+from mmcd_data import pins, schema, writer_lock
 from mmcd_data.atomic import write_json
 from mmcd_model import batch_keys as BK
 from mmcd_model import cache as decoded_cache
 from mmcd_model import checkpoint as ck
 from mmcd_model import augment, auxiliary, data, distributed, runlog, train_order, validation
-from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
+from mmcd_model.case_folder import case_root, check_collaboration, check_modalities, open_split, read_case
 from mmcd_model.config import ModelConfig, modalities_of
 from mmcd_model.model import build_model
 from mmcd_model.presets import load_preset
@@ -45,13 +46,20 @@ from mmcd_model.resnet import load_torchvision_weights
 from mmcd_model.trainer import Trainer, teacher_features, teacher_logits, validation_row
 
 ABLATIONS = {"no_self_attention": {"self_attention": False}, "concat": {"aggregator": "concat"}}
+# The model families (docs/model.md "Model families"): `mmcd` is trained here; the others by
+# their own procedure, which mmcd_model.families dispatches to.
+FAMILIES = ("mmcd", "aml", "stg")
 # Settings that change the run's result: a resumed run must have the same ones.
 RESUME_KEYS = ("data", "teacher", "ablation", "rgb_weights", "seed", "batch_size", "lr", "rgb_lr_scale",
                "lr_schedule", "warmup", "grad_clip", "chunks", "frame_stride", "kd_temperature", "kd_alpha",
-               "brake_weight", "val_trials", "val_seed", "val_pin", "augment", "aux", "model")
-# [train] keys a preset may set (FitConfig fields of the same name; the KD ones come from [kd]).
+               "brake_weight", "val_trials", "val_seed", "val_pin", "augment", "aux", "model", "family")
+# [train] keys a preset may set (FitConfig fields of the same name; the KD ones come from [kd],
+# the AML baseline's from [aml]).
 TRAIN_KEYS = ("epochs", "batch_size", "lr", "rgb_lr_scale", "lr_schedule", "warmup", "grad_clip", "workers",
-              "chunks", "frame_stride", "brake_weight", "val_trials", "val_seed", "val_pin", "augment", "aux")
+              "chunks", "frame_stride", "brake_weight", "val_trials", "val_seed", "val_pin", "augment", "aux",
+              "family")
+# [train.per_case.X]: settings for case folder X only (e.g. the teacher's epochs), over [train]
+PER_CASE = "per_case"
 SCHEDULES = ("constant", "cosine")
 BALANCED = ("balanced", "balanced_per_scenario")  # brake_weight settings counted on the training samples
 VALIDATION_FILE = "validation.json"
@@ -93,26 +101,30 @@ class FitConfig:
     model: dict = field(default_factory=dict)  # ModelConfig sizes from the preset
     # Training-only heads (mmcd_model.auxiliary.AuxWeights fields: cell, state, distill); {} = none
     aux: dict = field(default_factory=dict)
+    family: str = "mmcd"  # FAMILIES: which model and training procedure (mmcd_model.families)
+    aml: dict = field(default_factory=dict)  # the AML baseline's rounds and weights (mmcd_model.aml.AMLSettings)
 
     def __post_init__(self) -> None:
+        if self.family not in FAMILIES:
+            raise UserError(f"family must be one of {', '.join(FAMILIES)}, not {self.family!r}")
         if self.ablation is not None and self.ablation not in ABLATIONS:
-            raise ValueError(f"ablation must be one of {', '.join(ABLATIONS)}, not {self.ablation!r}")
+            raise UserError(f"ablation must be one of {', '.join(ABLATIONS)}, not {self.ablation!r}")
         if min(self.epochs, self.batch_size, self.frame_stride, self.chunks) < 1 or min(self.workers, self.val_trials) < 0:
-            raise ValueError("epochs, batch size, frame stride and chunks must be ≥ 1, workers and val_trials ≥ 0")
+            raise UserError("epochs, batch size, frame stride and chunks must be ≥ 1, workers and val_trials ≥ 0")
         if self.lr_schedule not in SCHEDULES:
-            raise ValueError(f"lr_schedule must be one of {', '.join(SCHEDULES)}, not {self.lr_schedule!r}")
+            raise UserError(f"lr_schedule must be one of {', '.join(SCHEDULES)}, not {self.lr_schedule!r}")
         if not 0.0 <= self.warmup < 1.0 or self.grad_clip < 0 or self.rgb_lr_scale <= 0:
-            raise ValueError("warmup must be in [0, 1), grad_clip ≥ 0 and rgb_lr_scale > 0")
+            raise UserError("warmup must be in [0, 1), grad_clip ≥ 0 and rgb_lr_scale > 0")
         try:
             augment.Augment(**self.augment)
         except TypeError as e:
-            raise ValueError(f"bad augment table ({e})") from None
+            raise UserError(f"bad augment table ({e})") from None
         try:
             auxiliary.AuxWeights(**self.aux)
         except TypeError as e:
-            raise ValueError(f"bad aux table ({e})") from None
+            raise UserError(f"bad aux table ({e})") from None
         if self.brake_weight not in BALANCED and not (isinstance(self.brake_weight, (int, float)) and self.brake_weight > 0):
-            raise ValueError(f"brake_weight must be a positive number, {' or '.join(map(repr, BALANCED))}, "
+            raise UserError(f"brake_weight must be a positive number, {' or '.join(map(repr, BALANCED))}, "
                              f"not {self.brake_weight!r}")
 
 
@@ -120,7 +132,8 @@ def fit_config(data: str, out: str, preset: str = "cpu", epochs: int | None = No
                **options) -> FitConfig:
     """A FitConfig from a preset plus the command line (which wins where it is given)."""
     p = load_preset(preset)
-    t, kd = p["train"], p["kd"]
+    t, kd = dict(p["train"]), p["kd"]
+    t |= per_case_settings(t.pop(PER_CASE, {}), data, preset)
     if unknown := sorted(set(t) - set(TRAIN_KEYS)):
         raise UserError(f"preset {preset}: unknown [train] keys {', '.join(unknown)} (known: {', '.join(TRAIN_KEYS)})")
     settings = {k: t[k] for k in TRAIN_KEYS if k in t}
@@ -128,12 +141,27 @@ def fit_config(data: str, out: str, preset: str = "cpu", epochs: int | None = No
         settings["kd_temperature"] = kd["temperature"]
     if "alpha" in kd:
         settings["kd_alpha"] = kd["alpha"]
+    if p["aml"]:
+        settings["aml"] = p["aml"]
     if epochs is not None:
         settings["epochs"] = epochs
     if workers is not None:
         settings["workers"] = workers
     settings.update(options)
     return FitConfig(data=str(data), out=str(out), preset=str(preset), model=p["model"], **settings)
+
+
+def per_case_settings(per_case: dict, data: str, preset: str) -> dict:
+    """The [train.per_case.X] settings of the preset for the case folder `data` holds (X = its
+    folder name: `C`, `C-solo`, ...); they replace the [train] values for that case only."""
+    if not per_case:
+        return {}
+    if not isinstance(per_case, dict) or not all(isinstance(v, dict) for v in per_case.values()):
+        raise UserError(f"preset {preset}: [train.{PER_CASE}] must hold one table per case folder, e.g. [train.{PER_CASE}.C]")
+    known = {c.folder for c in schema.ALL_CASES}
+    if unknown := sorted(set(per_case) - known):
+        raise UserError(f"preset {preset}: [train.{PER_CASE}] names unknown case folders {', '.join(unknown)}")
+    return dict(per_case.get(read_case(case_root(Path(data))[0]).folder, {}))
 
 
 def model_config(cfg: FitConfig, case: schema.Case) -> ModelConfig:
@@ -169,16 +197,20 @@ def load_teacher(path: Path, student: ModelConfig, device: torch.device) -> tupl
 # --- the run -----------------------------------------------------------------------------------
 def run(cfg: FitConfig) -> dict:
     """Train; returns the metrics history (per epoch)."""
+    if cfg.family != "mmcd":
+        raise UserError(f"{cfg.out}: family {cfg.family!r} has its own training procedure: mmcd_model.families.fit")
     ranks = distributed.start(cfg.device)
     try:
-        return _run(cfg, ranks)
+        # One writer per run folder (docs/reliability.md §7); rank 0 writes for all ranks.
+        with writer_lock.held(cfg.out, "mmcd-model fit") if ranks.main else contextlib.nullcontext():
+            return _run(cfg, ranks)
     finally:
         distributed.stop(ranks)
 
 
 def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     out = Path(cfg.out)
-    split = open_split(Path(cfg.data), "train")
+    split = open_split(cfg.data, "train")
     case = split.case
     mcfg = model_config(cfg, case)
     if case.name == "D" and cfg.teacher is None:
@@ -200,9 +232,9 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     if aux.targets and not cached.arrays[BK.TARGET_AVAILABLE].any():
         raise UserError(f"{split.folder}: no sample has the hazard ground truth (hazard_actor in meta.json) that the "
                         "auxiliary targets come from; set the preset's [train] aux cell and state to 0")
-    held_out = _validation(cfg, cached, out, ranks)
+    held_out = hold_out_validation(cfg, cached, out, ranks)
     val_rows = np.array([i for i, t in enumerate(cached.trials) if t in held_out], dtype=np.int64)
-    val_rows = val_rows[cached.frames[val_rows] % cfg.frame_stride == 0]  # the same frames every epoch
+    val_rows = val_rows[data.on_stride(cached.frames[val_rows], cfg.frame_stride)]  # the same frames every epoch
     train_rows = np.array([i for i, t in enumerate(cached.trials) if t not in held_out], dtype=np.int64)
     plan = train_order.make_plan(train_rows, cached.frames[train_rows], cfg.frame_stride, cfg.batch_size,
                            ranks.world_size, cfg.chunks, cfg.seed)
@@ -255,14 +287,14 @@ def _run(cfg: FitConfig, ranks: distributed.Ranks) -> dict:
     return {"history": history, "out": str(out)}
 
 
-def _validation(cfg: FitConfig, cached, out: Path, ranks: distributed.Ranks) -> frozenset[str]:
+def hold_out_validation(cfg: FitConfig, cached, out: Path, ranks: distributed.Ranks) -> frozenset[str]:
     """The held-out validation trials (none when val_trials = 0); the pin goes to OUT/validation.json."""
     if cfg.val_trials == 0:
         return frozenset()
     flags = validation.trial_flags(cached.trials, cached.scenarios, cached.brake)
     pin = validation.resolve(flags, cfg.val_trials, cfg.val_seed, cfg.val_pin)
     if ranks.main:
-        write_json(out / VALIDATION_FILE, pin)
+        pins.write(out / VALIDATION_FILE, pin)
     return validation.held_out(pin)
 
 

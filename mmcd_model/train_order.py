@@ -1,7 +1,7 @@
 """Training batches from the decoded cache, in an order that is a pure function of (seed, epoch).
 
-Each epoch takes the train samples whose frame index ≡ epoch (mod frame_stride) (neighbouring
-10 Hz frames are near-duplicates; k epochs see every frame), permutes them with a generator
+Each epoch takes the train samples whose frame index ≡ epoch (mod frame_stride; `data.on_stride`)
+(neighbouring 10 Hz frames are near-duplicates; k epochs see every frame), permutes them with a generator
 seeded by (seed, epoch) and cuts `steps` global batches of `batch_size`. A global batch is split
 into `slots` = ranks × chunks equal chunks, chunk s going to rank s // chunks; each chunk is one
 forward / backward (batch-norm normalises each chunk alone), so one process with 2 chunks and
@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from mmcd_data.errors import UserError
+from mmcd_model.data import on_stride
 
 
 @dataclass(frozen=True)
@@ -34,7 +35,7 @@ class TrainPlan:
         return self.batch_size // self.slots
 
     def kept(self, epoch: int) -> np.ndarray:
-        return self.index[self.frames % self.frame_stride == epoch % self.frame_stride]
+        return self.index[on_stride(self.frames, self.frame_stride, phase=epoch)]
 
     @property
     def n_samples(self) -> int:

@@ -15,10 +15,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mmcd_data import pins
 from mmcd_data.errors import UserError
-from mmcd_data.split import SplitError, read_pin_file, split_scenario
-
-PIN_FORMAT = "mmcd.validation/1"
+from mmcd_data.split import split_scenario
 
 
 def trial_flags(trials: tuple[str, ...], scenarios: tuple[str, ...], brake) -> dict[str, dict[str, bool]]:
@@ -36,19 +35,13 @@ def make_pin(flags: dict[str, dict[str, bool]], per_scenario: int, seed: int) ->
         if len(trials) <= per_scenario:
             raise UserError(f"scenario {scenario!r} has {len(trials)} train trials: too few to hold out "
                             f"{per_scenario} for validation (pass a lower --val-trials, or 0 for none)")
-        try:
-            lists = split_scenario(scenario, trials, len(trials) - per_scenario, per_scenario, seed)
-        except SplitError as e:
-            raise UserError(str(e)) from None
+        lists = split_scenario(scenario, trials, len(trials) - per_scenario, per_scenario, seed)
         scenarios[scenario] = lists["test"]
-    return {"format": PIN_FORMAT, "seed": seed, "per_scenario": per_scenario, "scenarios": scenarios}
+    return {"format": pins.VALIDATION_FORMAT, "seed": seed, "per_scenario": per_scenario, "scenarios": scenarios}
 
 
 def read_pin(path: Path) -> dict:
-    try:
-        return read_pin_file(path, PIN_FORMAT, "validation pin")
-    except SplitError as e:
-        raise UserError(str(e)) from None
+    return pins.read(path, pins.VALIDATION_FORMAT)
 
 
 def resolve(flags: dict[str, dict[str, bool]], per_scenario: int, seed: int, pin_path: str | None) -> dict:
@@ -56,14 +49,11 @@ def resolve(flags: dict[str, dict[str, bool]], per_scenario: int, seed: int, pin
     if not pin_path:
         return make_pin(flags, per_scenario, seed)
     pin = read_pin(Path(pin_path))
-    if (pin.get("seed"), pin.get("per_scenario")) != (seed, per_scenario):
-        raise UserError(f"{pin_path}: pins seed {pin.get('seed')}, {pin.get('per_scenario')} trials per scenario, "
-                        f"but the run asks for seed {seed}, {per_scenario}")
-    for scenario in sorted(set(flags) | set(pin["scenarios"])):
-        missing = sorted(set(pin["scenarios"].get(scenario, [])) - set(flags.get(scenario, {})))
-        if missing or scenario not in pin["scenarios"]:
-            what = f"pinned trials not in the train split: {', '.join(missing)}" if missing else "not pinned"
-            raise UserError(f"{pin_path}: scenario {scenario}: {what}")
+    if conflicts := pins.parameter_conflicts(pin, {"seed": seed, "per_scenario": per_scenario}):
+        raise UserError(f"{pin_path} pins other validation trials than the run asks for: {'; '.join(conflicts)}; "
+                        f"set the preset's val_seed and val_trials (or --val-trials) to the pin's, or leave val_pin out")
+    if problems := pins.validation_mismatch(pin, flags):
+        raise UserError(f"{pin_path}: {'; '.join(problems)}")
     return pin
 
 

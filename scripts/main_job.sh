@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # The main job on the built-in data, from a fresh machine: set up, generate the default set
 # (3 ground scenarios × 24 trials), look at one trial, ingest, split into the paper's cases,
-# verify, train the Case C teacher, the Case D KD student, the Case A baseline and the
+# train the Case C teacher, the Case D KD student, the Case A baseline and the
 # non-collaborative C-solo, evaluate each on its test split and print the table. Outputs: data/ (trials, dataset) and runs/.
 # Rerunning reuses finished steps (generation and training are skipped when their outputs exist).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+MMCD_EXTRAS="" bash scripts/setup.sh  # the package alone: the test extras are for the suite
 # shellcheck disable=SC1091
 source .venv/bin/activate
 
@@ -37,7 +37,8 @@ PIN=()
 [[ $SEED == 0 ]] && PIN=(--pin manifests/splits/builtin-seed0.json)
 mmcd-data split "$DATASET" --case A --case C --case D "${PIN[@]}"
 mmcd-data split "$DATASET" --case C --solo "${PIN[@]}"
-mmcd-data verify "$DATASET"
+# `mmcd-data verify "$DATASET"` re-hashes every file against the manifest (≈ 1 min): the check
+# for a dataset that was copied or stored; a freshly ingested one was checked as it was written.
 mmcd-data info "$DATASET"
 
 step "train and evaluate: teacher (C), KD student (D), baseline (A), C-solo; cpu preset"

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up mmcd on a fresh machine (Python 3.11, pip, gcc): the Debian library open3d needs,
-# a virtual environment in .venv, the CPU build of torch, and the package with its test extras.
+# a virtual environment in .venv, the CPU build of torch, and the package with its extras.
 # Idempotent: a second run only checks. Source it or run it; it leaves .venv ready to activate.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,6 +21,9 @@ python -m pip install -q --upgrade pip
 # Pin the CPU wheel first: a bare `torch` requirement could pull a multi-GB CUDA build; the
 # project's own range (pyproject.toml) is satisfied by it, so nothing else is fetched for torch.
 python -m pip install -q torch==2.13.0
-python -m pip install -q -e '.[test]'
+# The extras: `test` by default (the suite's tools and services); the main job sets
+# MMCD_EXTRAS="" since it needs none of them.
+EXTRAS=${MMCD_EXTRAS-test}
+python -m pip install -q -e ".${EXTRAS:+[$EXTRAS]}"
 python -c "import open3d, torch, mcap, webdataset, cv2" 
 echo "mmcd is set up in .venv (python: $(command -v python))"

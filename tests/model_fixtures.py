@@ -13,8 +13,8 @@ import tarfile
 import zlib
 from pathlib import Path
 
-import cv2
 import numpy as np
+from synthetic_trial import make_jpeg
 
 from mmcd_data import schema
 
@@ -40,15 +40,6 @@ def tiny_preset(path: Path, epochs: int = 2, batch_size: int = 4, workers: int =
     lines += [f"{k} = {json.dumps(v)}" for k, v in (TINY_MODEL | (model or {})).items()]
     path.write_text("\n".join(lines) + "\n")
     return path
-
-
-def jpeg(brake: int, seed: int, size: tuple[int, int] = (40, 30)) -> bytes:
-    rng = np.random.default_rng(seed)
-    img = rng.integers(0, 60, (size[1], size[0], 3), dtype=np.uint8)
-    img[..., 2 if brake else 0] += 150  # BGR: red when braking, blue otherwise
-    ok, buf = cv2.imencode(".jpg", img)
-    assert ok
-    return buf.tobytes()
 
 
 def points(brake: int, seed: int, n: int = 80) -> np.ndarray:
@@ -111,7 +102,7 @@ def sample(trial: str, scenario: str, frame: int, agents: tuple[str, ...], case:
         seed = zlib.crc32(f"{trial}/{frame}/{agent}".encode())
         shown = brake if visible_to is None or agent in visible_to else 0
         if schema.MODALITY_RGB in mods:
-            out[schema.member(schema.MEMBER_RGB, agent)] = jpeg(shown, seed)
+            out[schema.member(schema.MEMBER_RGB, agent)] = make_jpeg(seed, 40, 30, brake=shown)
         if schema.MODALITY_LIDAR in mods:
             data = npy(points(shown, seed))
             out[schema.member(schema.MEMBER_LIDAR, agent)] = b"\x00garbage" if corrupt_lidar else data

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from conftest import make_jpeg, make_pose
+from synthetic_trial import make_jpeg, make_pose
 from mmcd_data import card, manifest, samples, schema, shards
 
 HAZARD_EGO_XY = (30.0, 10.0)  # where the hazard is in the ego frame in brake frames (metres)

@@ -73,6 +73,19 @@ def _image(t_ns: int, frame: str, i: int) -> dict:
             "step": w * 4, "data": bgra.tobytes()}
 
 
+def depth_metres(i: int) -> np.ndarray:
+    """The depth camera's (24, 32) float32 image at frame i, in metres; pixel (0, 0) has no return (NaN)."""
+    y, x = np.mgrid[0:24, 0:32]
+    depth = (2.0 + 0.5 * x + 0.0371 * y + i).astype(np.float32)
+    depth[0, 0] = np.nan
+    return depth
+
+
+def _depth_image(t_ns: int, frame: str, i: int) -> dict:
+    return {"header": _header(t_ns, frame), "height": 24, "width": 32, "encoding": "32FC1", "is_bigendian": 0,
+            "step": 32 * 4, "data": depth_metres(i).astype("<f4").tobytes()}
+
+
 def sensor_points(pose: np.ndarray, mount: np.ndarray) -> np.ndarray:
     """The landmarks in a LiDAR frame, with intensity k/10."""
     world_to_sensor = np.linalg.inv(pose @ mount)
@@ -81,11 +94,13 @@ def sensor_points(pose: np.ndarray, mount: np.ndarray) -> np.ndarray:
 
 
 def write_carla_bag(path: Path, frames: int = 5, left_handed: bool = False, with_status: bool = True,
-                    async_tf: bool = False, ego_mount: np.ndarray | None = None, odom_quat_scale: float = 1.0) -> Path:
+                    async_tf: bool = False, ego_mount: np.ndarray | None = None, odom_quat_scale: float = 1.0,
+                    depth: bool = False) -> Path:
     """Write the bag; with `left_handed`, every position, pose and point is stored CARLA-native.
     `async_tf`: as the bridge in asynchronous mode, sensor transforms are `map` → sensor with the
     sensor's world pose; `ego_mount` replaces the published ego LiDAR mount (a NaN, say);
-    `odom_quat_scale` multiplies the ego odometry quaternion (a norm other than 1)."""
+    `odom_quat_scale` multiplies the ego odometry quaternion (a norm other than 1); `depth` adds the
+    ego's depth camera `depth_front/image` (32FC1 metres, registered to `rgb_front`)."""
     published_mount = EGO_MOUNT if ego_mount is None else ego_mount
     conv_pose = handedness.pose_to_right_handed if left_handed else (lambda p: p)  # S T S is its own inverse
     conv_pts = handedness.points_to_right_handed if left_handed else (lambda p: p)
@@ -120,6 +135,9 @@ def write_carla_bag(path: Path, frames: int = 5, left_handed: bool = False, with
                 ("/carla/ego_vehicle/vehicle_control_cmd", "carla_msgs/CarlaEgoVehicleControl",
                  _control(t, 0.0)),  # the command; the status (what CARLA applied) must win
             ]
+            if depth:
+                msgs.append(("/carla/ego_vehicle/depth_front/image", "sensor_msgs/Image",
+                             _depth_image(t, "ego_vehicle/depth_front", i)))
             if with_status:
                 msgs.append(("/carla/ego_vehicle/vehicle_status", "carla_msgs/CarlaEgoVehicleStatus", {
                     "header": _header(t, "map"), "velocity": 5.0,

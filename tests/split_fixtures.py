@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from conftest import make_trial
+from synthetic_trial import make_trial
 from mmcd_data import manifest, samples, schema, shards
 from mmcd_data.mcap import trial_io
 

@@ -88,6 +88,13 @@ def test_solo_spec_keeps_only_the_ego(tmp_path):
     assert batch["rgb"].shape[1] == 1 and batch["rgb_mask"].all()
 
 
+def test_on_stride_keeps_one_phase_of_the_frames():
+    frames = np.arange(7)
+    assert data.on_stride(frames, 3).tolist() == [True, False, False, True, False, False, True]
+    assert data.on_stride(frames, 3, phase=4).tolist() == data.on_stride(frames - 1, 3).tolist()  # phase mod stride
+    assert data.on_stride(frames, 1).all() and data.on_stride(5, 5) and not data.on_stride(5, 2)
+
+
 def test_frame_stride_filters_by_name():
     s = spec(frame_stride=3)
     assert s.keeps_member("left_turn-0001_000003.ego.rgb.jpg")

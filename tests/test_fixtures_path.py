@@ -31,7 +31,7 @@ def _run_inner(tmp_path: Path, ci: str | None) -> subprocess.CompletedProcess:
     """A one-test session using our conftest, with MMCD_FIXTURES pointing at a missing folder."""
     inner = tmp_path / "inner"
     inner.mkdir(exist_ok=True)
-    for name in ("conftest.py", "fixtures_path.py"):
+    for name in ("conftest.py", "fixtures_path.py", "synthetic_trial.py"):  # conftest imports both
         shutil.copy(TESTS / name, inner / name)
     (inner / "test_needs.py").write_text("def test_needs(shared_fixtures):\n    assert shared_fixtures.is_dir()\n")
     env = {k: v for k, v in os.environ.items() if k != "CI"}

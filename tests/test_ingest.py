@@ -7,14 +7,15 @@ import numpy as np
 import pytest
 import webdataset as wds
 import yaml
-from conftest import make_jpeg, make_trial
+from synthetic_trial import make_jpeg, make_trial
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from mmcd_data import schema
 from mmcd_data.mcap.readback import as_trial, frames_rematch_themselves
-from mmcd_data.ingest import IngestConfig, IngestError, run
+from mmcd_data.errors import UserError
+from mmcd_data.ingest import IngestConfig, run
 from mmcd_data.manifest import read_manifest
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.samples import decode_npy
@@ -127,7 +128,7 @@ def test_rerun_with_other_settings_refuses_stale_trials(tmp_path):
     write_sources(tmp_path / "src", 1)
     write_sources(tmp_path / "other", 1, start=5)
     ingest([tmp_path / "src", tmp_path / "other"], tmp_path / "ds")
-    with pytest.raises(IngestError, match="other sync settings"):
+    with pytest.raises(UserError, match="other sync settings"):
         ingest([tmp_path / "src"], tmp_path / "ds", max_points=16)
     rebuilt = ingest([tmp_path / "src", tmp_path / "other"], tmp_path / "ds", max_points=16)
     assert len(rebuilt.built) == 2
@@ -175,7 +176,7 @@ def test_interrupted_run_leaves_no_half_written_file(tmp_path, monkeypatch):
 def test_nothing_ingestable_leaves_no_output(tmp_path):
     (tmp_path / "src").mkdir()
     (tmp_path / "src" / "junk.mcap").write_bytes(b"\x89MCAP0\r\n" + b"junk" * 10)
-    with pytest.raises(IngestError, match="nothing ingested.*junk.mcap"):
+    with pytest.raises(UserError, match="nothing ingested.*junk.mcap"):
         ingest([tmp_path / "src" / "junk.mcap"], tmp_path / "ds")
     assert not (tmp_path / "ds").exists()
 

@@ -2,7 +2,7 @@
 
 import json
 
-from conftest import make_trial
+from synthetic_trial import make_trial
 from typer.testing import CliRunner
 
 from cli.data import app

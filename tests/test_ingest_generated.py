@@ -85,7 +85,7 @@ def test_split_sides_disjoint_and_case_d_test_has_no_lidar(dataset):
     assert train and test
     train_keys, test_keys = {s["__key__"] for s in train}, {s["__key__"] for s in test}
     assert not train_keys & test_keys
-    trial_of = lambda k: k.rsplit("_", 1)[0]  # noqa: E731
+    trial_of = lambda k: schema.parse_sample_key(k)[0]  # noqa: E731
     assert not {trial_of(k) for k in train_keys} & {trial_of(k) for k in test_keys}
     assert all(not k.endswith(schema.LIDAR_SUFFIX) for s in test for k in s)
     assert any(k.endswith(schema.LIDAR_SUFFIX) for s in train for k in s)

@@ -4,7 +4,7 @@ and a trial that synchronisation leaves unchanged comes out as the source's own 
 import json
 
 import numpy as np
-from conftest import make_trial
+from synthetic_trial import make_trial
 from test_ingest import assert_quarantined, bad_trial, good_and_bad, ingest, rewrite_mcap, write_sources
 
 from mmcd_data import schema

@@ -7,12 +7,13 @@ import pickle
 import numpy as np
 import pytest
 import webdataset as wds
-from conftest import make_trial
+from synthetic_trial import make_trial
 from ros2_synthetic import BRAKE_RAW, CAV_MOUNT, EGO_MOUNT, LANDMARKS, cav_pose, ego_pose, write_carla_bag
 from test_sources_coopernaut import BRAKE, CAV, FRAMES, build_episode
 
 from mmcd_data import schema
-from mmcd_data.ingest import IngestConfig, IngestError, run
+from mmcd_data.errors import UserError
+from mmcd_data.ingest import IngestConfig, run
 from mmcd_data.manifest import read_manifest
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.samples import decode_npy
@@ -58,7 +59,7 @@ def test_ros2_bag_of_two_vehicles_ingests_into_frames(tmp_path):
 
 @pytest.mark.parametrize("name", ["rosbag2-talker", "ros2-compressed-image/lerobot.mcap"])
 def test_real_bags_without_needed_topics_refused_leaving_nothing(tmp_path, name, shared_fixtures):
-    with pytest.raises(IngestError) as err:
+    with pytest.raises(UserError) as err:
         ingest([shared_fixtures / name], tmp_path / "ds")
     msg = str(err.value)
     assert "\n" not in msg and "missing an ego camera or LiDAR" in msg and "found" in msg.lower()

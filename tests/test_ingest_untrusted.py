@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import make_trial
+from synthetic_trial import make_trial
 from ros2_synthetic import CAV_MOUNT, EGO_MOUNT, LANDMARKS, write_carla_bag
 from test_ingest import rewrite_mcap
 from test_sources_coopernaut import CAV, EGO, FRAMES, build_episode
@@ -348,7 +348,7 @@ def test_coopernaut_png_defects_name_the_file_and_capture_decoder_noise(tmp_path
 
 
 def test_jpeg_that_decodes_only_with_libjpeg_warnings_is_corrupt(capfd):
-    from conftest import make_jpeg
+    from synthetic_trial import make_jpeg
 
     from mmcd_data.errors import DataError
     from mmcd_data.validate import check_jpeg

@@ -23,6 +23,12 @@ CONTRACTS = {
     # lower modules (config, data, checkpoint), so evaluating never needs the trainer.
     "mmcd_model commands": {"layers": [["mmcd_model.reproduce"], ["mmcd_model.train", "mmcd_model.evaluate"]],
                             "independent": True},
+    # The model families (docs/model.md §10): reproduce and the CLI dispatch through families;
+    # a family's own procedure (aml, stg_run) builds on fit and eval, which never know of families.
+    "model families": {"layers": [["mmcd_model.reproduce"], ["mmcd_model.families"],
+                                  ["mmcd_model.aml", "mmcd_model.stg_run"],
+                                  ["mmcd_model.train", "mmcd_model.evaluate"]],
+                       "independent": True},
     # The MCAP package (mmcd_data/mcap/): trial <-> MCAP on top; writer, record scan, check and
     # in-memory read-back in the middle; the profile's schemas, encoders and decoders at the bottom.
     "mcap package": {"layers": [["mmcd_data.mcap.trial_io"],
@@ -230,11 +236,14 @@ def test_the_checks_catch_what_they_forbid():
     """Each rule on a small graph that breaks it (the checks are not vacuous)."""
     bad = {"mmcd_data.a": {"mmcd_model.b", "mmcd_data.c._hidden"}, "mmcd_model.b": {"mmcd_data.a"},
            "mmcd_data.c": set(), "mmcd_data.mcap.profile": {"mmcd_data.mcap.trial_io"}, "mmcd_data.mcap.trial_io": set(),
-           "mmcd_model.evaluate": {"mmcd_model.train"}, "mmcd_model.train": set()}
+           "mmcd_model.evaluate": {"mmcd_model.train"}, "mmcd_model.train": {"mmcd_model.families"},
+           "mmcd_model.families": set(), "mmcd_model.aml": {"mmcd_model.stg_run"}, "mmcd_model.stg_run": set()}
     assert layer_violations(bad) == {("mmcd_data.a", "mmcd_model.b")}
     assert private_uses(bad) == {("mmcd_data.a", "mmcd_data.c._hidden")}
     assert contract_violations(bad) == {("mmcd_data.mcap.profile", "mmcd_data.mcap.trial_io"),
-                                        ("mmcd_model.evaluate", "mmcd_model.train")}
+                                        ("mmcd_model.evaluate", "mmcd_model.train"),
+                                        ("mmcd_model.train", "mmcd_model.families"),
+                                        ("mmcd_model.aml", "mmcd_model.stg_run")}
     assert cycles(bad) == [["mmcd_data.a", "mmcd_model.b"]]
 
 

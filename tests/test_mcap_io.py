@@ -32,9 +32,15 @@ class JsonDecoderFactory(McapDecoderFactory):
         return json.loads if message_encoding == "json" else None
 
 
+def general_trial(n_frames: int = 3, **kw):
+    """The synthetic trial with general values (random rotations, a -0.0, an infinite TTC) and
+    the hazard's hit counts: what a round trip must keep exactly."""
+    return make_trial(n_frames, hazard=True, **({"seed": 0} | kw))
+
+
 @pytest.fixture
 def trial_file(tmp_path):
-    trial = make_trial()
+    trial = general_trial()
     path = tmp_path / "t.mcap"
     write_trial(trial, path)
     return trial, path
@@ -42,9 +48,9 @@ def trial_file(tmp_path):
 
 def test_same_trial_gives_same_bytes(tmp_path, trial_file):
     trial, path = trial_file
-    write_trial(make_trial(), tmp_path / "again.mcap")
+    write_trial(general_trial(), tmp_path / "again.mcap")
     assert path.read_bytes() == (tmp_path / "again.mcap").read_bytes()
-    assert path.read_bytes() != _written(tmp_path, make_trial(seed=1))
+    assert path.read_bytes() != _written(tmp_path, general_trial(seed=1))
     assert not list(tmp_path.glob(".*partial"))
 
 
@@ -121,7 +127,7 @@ def test_round_trip_is_exact(trial_file):
 
 
 def test_chunks_stay_under_one_mib(tmp_path):
-    trial = make_trial(n_frames=6, points=30_000)  # 480 KB per cloud: several chunks
+    trial = general_trial(n_frames=6, n_points=30_000)  # 480 KB per cloud: several chunks
     path = tmp_path / "big.mcap"
     write_trial(trial, path)
     with open(path, "rb") as f:
@@ -134,7 +140,7 @@ def test_chunks_stay_under_one_mib(tmp_path):
 
 
 def test_no_hazard_channel_when_trial_has_none(tmp_path):
-    trial = make_trial()
+    trial = general_trial()
     for f in trial.frames:
         f.hazard = None
     write_trial(trial, tmp_path / "t.mcap")
@@ -193,14 +199,14 @@ def test_missing_trial_metadata_and_missing_file(tmp_path):
 def test_wrong_pointcloud_layout_is_refused(tmp_path, monkeypatch):
     bad = tuple((n, o, mp.PackedElementField.FLOAT64 if n == "intensity" else t) for n, o, t in mp.LIDAR_FIELDS)
     monkeypatch.setattr(mp, "LIDAR_FIELDS", bad)
-    write_trial(make_trial(), tmp_path / "t.mcap")
+    write_trial(general_trial(), tmp_path / "t.mcap")
     monkeypatch.undo()
     with pytest.raises(DataError, match="PointCloud layout"):
         read_recording(tmp_path / "t.mcap")
 
 
 def test_writer_refuses_wrong_lidar_dtype(tmp_path):
-    trial = make_trial()
+    trial = general_trial()
     trial.frames[0].agents["ego"].lidar = trial.frames[0].agents["ego"].lidar.astype(np.float64)
     with pytest.raises(ValueError, match="float32"):
         write_trial(trial, tmp_path / "t.mcap")
@@ -214,7 +220,7 @@ def _hand_written(path, topic, kind, payloads):
         w.start()
         name, encoding, data = mp.schema_record(kind)
         cid = w.register_channel(topic, mp.message_encoding(kind), w.register_schema(name, encoding, data))
-        w.add_metadata(schema.METADATA_TRIAL, make_trial().info.as_metadata())
+        w.add_metadata(schema.METADATA_TRIAL, general_trial().info.as_metadata())
         for t, payload in payloads:
             w.add_message(cid, t, payload, t)
         w.finish()
@@ -275,7 +281,7 @@ def _reference_write(trial, path):
 
 @pytest.mark.parametrize("points", [100, 40_000, 70_000])  # 70k points: a LiDAR message over 1 MiB
 def test_writer_bytes_equal_mcap_library_writer(tmp_path, points):
-    trial = make_trial(n_frames=4, points=points)
+    trial = general_trial(n_frames=4, n_points=points)
     write_trial(trial, tmp_path / "ours.mcap")
     _reference_write(trial, tmp_path / "mcap.mcap")
     assert (tmp_path / "ours.mcap").read_bytes() == (tmp_path / "mcap.mcap").read_bytes()
@@ -302,7 +308,7 @@ def test_canonical_trial_rewrites_bit_identically(tmp_path):
     from mmcd_data.sync import SyncConfig
 
     src = tmp_path / "src.mcap"
-    write_trial(make_trial(n_frames=5, points=30_000), src)
+    write_trial(general_trial(n_frames=5, n_points=30_000), src)
     chunks = SourceChunks()
     trial = _synchronised(src, SyncConfig(max_points=None), chunks)
     write_trial(trial, tmp_path / "again.mcap", reuse=chunks)
@@ -322,7 +328,7 @@ def test_any_sync_change_gives_a_freshly_compressed_chunk(tmp_path, monkeypatch)
     from mmcd_data.sync import SyncConfig
 
     src = tmp_path / "src.mcap"
-    write_trial(make_trial(n_frames=5, points=30_000), src)
+    write_trial(general_trial(n_frames=5, n_points=30_000), src)
     for sync in (SyncConfig(max_points=1000), SyncConfig(max_points=None, comm_range_m=1.0)):
         chunks = SourceChunks()
         trial = _synchronised(src, sync, chunks)
@@ -364,7 +370,7 @@ def _messages_by_topic(path):
 def test_ground_truth_actors_round_trip_and_draw_as_a_scene(tmp_path):
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
-    trial = make_trial(n_frames=2)
+    trial = general_trial(n_frames=2)
     for i, f in enumerate(trial.frames):
         f.actors = {"hazard": 7, "actors": [
             {"id": 0, "class": "car", "center": [1.0 * i, 0.0, 0.8], "size": [4.5, 1.9, 1.6], "yaw": 0.1, "velocity": [5.0, 0.0, 0.0]},

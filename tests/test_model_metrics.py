@@ -5,9 +5,11 @@ import math
 import pytest
 import torch
 
+from mmcd_data import metrics as data_metrics
 from mmcd_model.metrics import (
     OVERALL,
     accident_detection_rate,
+    balanced_accuracy,
     format_size,
     imitation_rate,
     metrics_by_scenario,
@@ -24,6 +26,23 @@ def test_adr_is_recall_and_ir_is_accuracy():
 
 def test_adr_without_brake_frames_is_nan():
     assert math.isnan(accident_detection_rate(torch.tensor([True, False]), torch.tensor([0, 0])))
+
+
+def test_balanced_accuracy_is_the_mean_recall_of_brake_and_drive_frames():
+    pred = [True, False, True, True, False]
+    y = [1, 1, 0, 1, 0]  # brake recall 2/3, drive recall 1/2
+    assert data_metrics.balanced_accuracy(pred, y) == pytest.approx((2 / 3 + 1 / 2) / 2)
+    assert data_metrics.balanced_accuracy([True] * 5, y) == 0.5  # a constant answer
+    # the model's version is the same number on the logits' decisions (logit ≥ 0: brake)
+    logits = torch.tensor([2.0, -1.0, 0.5, 3.0, -0.2])
+    assert balanced_accuracy(logits, torch.tensor(y, dtype=torch.float32)) == pytest.approx((2 / 3 + 1 / 2) / 2)
+
+
+def test_balanced_accuracy_of_one_kind_of_frame_is_its_recall():
+    assert data_metrics.balanced_accuracy([False, True, False, False], [0, 0, 0, 0]) == 0.75
+    assert data_metrics.balanced_accuracy([True, False], [1, 1]) == 0.5
+    assert balanced_accuracy(torch.tensor([-1.0, 1.0, -1.0, -1.0]), torch.zeros(4)) == 0.75
+    assert math.isnan(data_metrics.balanced_accuracy([], []))
 
 
 def test_package_sizes_of_the_paper():

@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from mmcd_model.resnet import ResNet18Trunk, WeightsError, load_torchvision_weights, trunk_output_size
+from mmcd_data.errors import UserError
+from mmcd_model.resnet import ResNet18Trunk, load_torchvision_weights, trunk_output_size
 
 BN_TENSORS = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
 
@@ -76,19 +77,19 @@ def test_load_errors_name_the_file(tmp_path):
     del state["layer3.1.bn2.running_var"]
     missing = tmp_path / "missing.pth"
     torch.save(state, missing)
-    with pytest.raises(WeightsError, match=r"missing\.pth.*missing keys.*layer3\.1\.bn2\.running_var"):
+    with pytest.raises(UserError, match=r"missing\.pth.*missing keys.*layer3\.1\.bn2\.running_var"):
         load_torchvision_weights(trunk, missing)
 
     state = fake_torchvision_state()
     state["conv1.weight"] = torch.zeros(64, 4, 7, 7)
     shaped = tmp_path / "shaped.pth"
     torch.save(state, shaped)
-    with pytest.raises(WeightsError, match=r"shaped\.pth.*wrong shape.*conv1\.weight"):
+    with pytest.raises(UserError, match=r"shaped\.pth.*wrong shape.*conv1\.weight"):
         load_torchvision_weights(trunk, shaped)
 
     corrupt = tmp_path / "corrupt.pth"
     corrupt.write_bytes(b"not a checkpoint at all")
-    with pytest.raises(WeightsError, match=r"corrupt\.pth"):
+    with pytest.raises(UserError, match=r"corrupt\.pth"):
         load_torchvision_weights(trunk, corrupt)
 
 

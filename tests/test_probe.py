@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.data import app
-from conftest import make_pose
+from synthetic_trial import make_pose
 from mmcd_data import probe, probe_card, schema, split
 from mmcd_data.metrics import accident_detection_rate, imitation_rate
 from mmcd_data.probe_features import ORACLE_FEATURES, GridSpec, oracle_features, points_in_ego

@@ -9,7 +9,7 @@ import torch
 
 import model_fixtures as fx
 from cli.errors import UserError
-from mmcd_model import reproduce
+from mmcd_model import families, paper_tables, reproduce
 
 
 # One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
@@ -56,7 +56,7 @@ def test_seeds_give_mean_and_std_beside_the_paper(tmp_path):
     assert len(c["values"]) == 2 and c["mean"] == pytest.approx(sum(c["values"]) / 2)
     md = (tmp_path / "runs" / "results.md").read_text()
     assert "overtaking ADR" in md and " ± " in md and "(0.960)" in md  # the paper's MMCD overtaking ADR
-    with pytest.raises(ValueError, match="seeds must be distinct"):
+    with pytest.raises(UserError, match="seeds must be distinct"):
         reproduce.ReproduceConfig(data="x", seeds=(1, 1))
 
 
@@ -64,3 +64,71 @@ def test_missing_case_folder_names_the_split_command(tmp_path):
     fx.write_case(tmp_path / "ds", "C")
     with pytest.raises(UserError, match=r"no case folder A, C-solo, D; run `mmcd-data split"):
         reproduce.run(reproduce.ReproduceConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "runs")))
+
+
+PAPER_GRID_CASES = ("A-solo", "B-solo", "C-solo", "A", "B", "C", "D", "D-solo")
+
+
+def _unavailable_stg():
+    raise families.FamilyUnavailable("STG is left out of this test")
+
+
+def test_paper_grid_writes_both_tables_the_ablations_and_the_figure(tmp_path, monkeypatch):
+    # one ground and one aerial scenario: the set gets Table II and Table III
+    for name in PAPER_GRID_CASES:
+        fx.write_case(tmp_path / "ds", name, scenarios=("overtaking", "aerial_overtaking"), trials=1, frames=3)
+    preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=1)
+    preset.write_text(preset.read_text() + "\n[aml]\nrounds = 1\n")
+    monkeypatch.setattr(families, "_stg", _unavailable_stg)  # the same rows whether or not STG is in the checkout
+    cfg = reproduce.ReproduceConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset),
+                                    grid="paper")
+    summary = reproduce.run(cfg)
+    assert summary["runs"]["STG"]["not_run"] == "STG is left out of this test"
+    assert summary["runs"]["AML"]["family"] == "aml" and summary["runs"]["AML"]["ps_bytes"] == {"rgb": 4 * 32}
+    md = (tmp_path / "runs" / "results.md").read_text()
+    for title in ("## Table II: ground vehicles", "## Table III: aerial-ground collaboration",
+                  "## Table IV: self-attention", "## Table V: cross-attention vs concatenation"):
+        assert title in md
+    assert "| STG | not run: STG is left out of this test |" in md
+    assert "| **Non-collaborative** |" in md and "| MMCD (Case C) | RGB + LiDAR → RGB + LiDAR |" in md
+    assert "Scenario 1 (aerial_overtaking) ADR" in md
+    # ours beside the paper's: COOPERNAUT is our collaborative Case B, the paper's 0.8813 / 0.9033
+    ours_b = summary["runs"]["B"]["scenarios"]["overtaking"]["adr"]
+    assert "| COOPERNAUT | LiDAR → LiDAR | " in md and f"{ours_b:.4f} (0.8813)" in md
+    assert "(0.9033)" in md and "(0.8319)" in md and "(0.8367)" in md  # Tables III, IV, V
+    # the improvement row: STG not run, so ours is "–"; the paper's computed from its own rows
+    assert "| Improvement (w.r.t. STG) | MMCD vs STG | – (4.9×) | – (+3.7 %) |" in md
+    png = tmp_path / "runs" / "results.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_improvement_row_is_the_arithmetic_on_the_rows():
+    def entry(adr, ir, ps):
+        return {"label": "x", "case": "A", "ps_bytes_total": ps,
+                "overtaking": {"adr": {"mean": adr, "std": 0.0, "values": [adr]},
+                               "ir": {"mean": ir, "std": 0.0, "values": [ir]}}}
+
+    runs = {"STG": entry(0.5, 0.8, 5000), "C": entry(0.6, 0.7, 70000), "D": entry(0.55, 0.75, 1000)}
+    got = paper_tables.improvement(runs, ["overtaking"])
+    assert got["ps"] == pytest.approx(5000 / 1000)
+    assert got[("overtaking", "adr")] == pytest.approx((0.6 - 0.5) / 0.5)
+    assert got[("overtaking", "ir")] == pytest.approx((0.7 - 0.8) / 0.8)
+    assert "| Improvement (w.r.t. STG) | MMCD vs STG | 5.0× (4.9×) | +20.0 % (+3.7 %) | -12.5 % (+4.1 %) |" in \
+        paper_tables.markdown({"preset": "p", "data": "d", "seed": 0, "runs": runs}, ())
+    # the paper's own rows give its printed improvements (Tables II and III, bold row)
+    for scenarios, printed in ((("overtaking", "left_turn", "red_light"), (3.7, 4.1, 20.7, 5.9, 6.6, 9.3)),
+                               (("aerial_overtaking", "aerial_left_turn", "aerial_red_light"),
+                                (6.3, 4.7, 7.0, 7.4, 3.9, 4.4))):
+        paper = paper_tables.improvement({}, scenarios, paper=True)
+        assert [round(100 * paper[(s, m)], 1) for s in scenarios for m in ("adr", "ir")] == list(printed)
+        assert round(paper["ps"], 1) == 4.9
+    # a missing row gives no number
+    assert paper_tables.improvement({"C": runs["C"]}, ["overtaking"])[("overtaking", "adr")] is None
+
+
+def test_stg_on_a_set_without_depth_is_unavailable_not_a_failure(tmp_path):
+    case = fx.write_case(tmp_path / "ds", "A", scenarios=("overtaking",), trials=1, frames=3)
+    cfg = reproduce.train.fit_config(case, tmp_path / "run", fx.tiny_preset(tmp_path / "tiny.toml"), family="stg")
+    with pytest.raises(families.FamilyUnavailable, match="holds no depth images"):
+        families.fit(cfg)
+    assert not (tmp_path / "run" / "best.pt").exists()

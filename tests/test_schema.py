@@ -23,3 +23,14 @@ def test_member_modality_names_what_is_wrong(name):
     assert (agent, modality) == (None, None) and name in problem
     with pytest.raises(ValueError, match="unexpected sample member"):
         schema.member_modality(name)
+
+
+@pytest.mark.parametrize("trial, frame", [("overtaking-0003", 12), ("my_source_run_7", 0), ("t", 999_999)])
+def test_parse_sample_key_inverts_sample_key(trial, frame):
+    assert schema.parse_sample_key(schema.sample_key(trial, frame)) == (trial, frame)
+
+
+@pytest.mark.parametrize("key", ["overtaking-0003", "overtaking-0003_12", "overtaking-0003_00001x", "a.b_000001", "_000001"])
+def test_parse_sample_key_refuses_what_sample_key_never_writes(key):
+    with pytest.raises(ValueError, match="is not '{trial_id}_{frame:06d}'"):
+        schema.parse_sample_key(key)

@@ -9,7 +9,7 @@ import tarfile
 import numpy as np
 import pytest
 import webdataset as wds
-from conftest import make_trial
+from synthetic_trial import make_trial
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError

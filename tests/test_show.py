@@ -16,7 +16,7 @@ from synthetic_trial import make_trial
 
 
 def test_sheet_renders_at_the_expected_size(tmp_path):
-    trial = make_trial(n_frames=4, brake_frames=(2,))
+    trial = make_trial(n_frames=4, brake_frames=(2,), hazard=True)
     trial.frames[1].hazard["position"] = [0.0, 0.0, 0.0]
     write_trial(trial, tmp_path / "t.mcap")
     out = run(ShowConfig(str(tmp_path / "t.mcap"), str(tmp_path / "sheet.png")))
@@ -30,7 +30,7 @@ def test_sheet_renders_at_the_expected_size(tmp_path):
 
 
 def test_default_frame_is_the_middle_without_braking(tmp_path):
-    write_trial(make_trial(n_frames=5, brake_frames=()), tmp_path / "t.mcap")
+    write_trial(make_trial(n_frames=5, brake_frames=(), hazard=True), tmp_path / "t.mcap")
     rec = read_recording(tmp_path / "t.mcap")
     assert default_frame(rec, frame_times(rec)) == 2
 
@@ -54,7 +54,7 @@ def _red_pixels(png: bytes) -> int:
 
 
 def test_hazard_box_is_drawn_where_the_camera_sees_it(tmp_path):
-    trial = make_trial(n_frames=2, brake_frames=(0,))
+    trial = make_trial(n_frames=2, brake_frames=(0,), hazard=True)
     for f in trial.frames:
         ego = f.agents["ego"].pose
         ahead = ego @ trial.camera_mounts["ego"] @ np.array([0.0, 0.0, 8.0, 1.0])  # 8 m along the optical axis

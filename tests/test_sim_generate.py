@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from cli.data import app
 from mmcd_data import schema
+from mmcd_data.errors import UserError
 from mmcd_data.mcap.trial_io import read_recording
 from mmcd_data.sim import generate as gen
 from mmcd_data.sim.generate import GenerateConfig, accident_prone, parse_scenarios, run
@@ -53,7 +54,7 @@ def test_scenario_names_and_accident_mix():
     assert parse_scenarios("red_light,all") == ("red_light", "overtaking", "left_turn")
     assert sum(accident_prone(i, 0.5) for i in range(24)) == 12
     assert sum(accident_prone(i, 0.25) for i in range(12)) == 3
-    with pytest.raises(ValueError, match="unknown scenario nope"):
+    with pytest.raises(UserError, match="unknown scenario nope"):
         GenerateConfig(out=Path("x"), scenarios=("nope",))
 
 
@@ -76,13 +77,14 @@ def test_unwritable_output_one_line_error(tmp_path):
     assert result.exit_code == 2
     assert result.output.strip().count("\n") == 0 and "not a folder" in result.output
     # /proc refuses new folders even to root, unlike a chmod-ed folder
-    with pytest.raises(ValueError, match="cannot create output folder"):
+    with pytest.raises(UserError, match="cannot create output folder"):
         run(_cfg(Path("/proc/mmcd-generate-test")))
 
 
 @pytest.mark.parametrize("error", [RuntimeError("boom"), KeyboardInterrupt()])
 def test_interrupted_run_leaves_only_complete_files(tmp_path, monkeypatch, error):
-    """The second trial fails halfway through its write: only the first file exists, whole."""
+    """The second trial fails halfway through its write: no part of it is kept. A failing trial is
+    reported by its id once the others have landed; an interrupt stops the run there."""
     real_simulate = gen.simulate
     calls = []
 
@@ -95,10 +97,14 @@ def test_interrupted_run_leaves_only_complete_files(tmp_path, monkeypatch, error
 
     monkeypatch.setattr(gen, "simulate", simulate_then_break)
     monkeypatch.setattr(gen, "write_trial", _raising_writer(error))
-    with pytest.raises(type(error)):
+    with pytest.raises(KeyboardInterrupt if isinstance(error, KeyboardInterrupt) else UserError) as e:
         run(_cfg(tmp_path, scenarios=("overtaking",), trials=3))
     files = sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(schema.RESOLVED_CONFIG))
-    assert files == ["overtaking-0000.mcap"]
+    if isinstance(error, KeyboardInterrupt):
+        assert files == ["overtaking-0000.mcap"]
+    else:
+        assert str(e.value).startswith("1 of 3 trials failed") and "overtaking-0001 (RuntimeError: boom)" in str(e.value)
+        assert files == ["overtaking-0000.mcap", "overtaking-0002.mcap"]
     assert len(read_recording(tmp_path / files[0]).actions) == 4
 
 

@@ -7,7 +7,7 @@ import pickle
 import numpy as np
 import pytest
 
-from mmcd_data.errors import DataError
+from mmcd_data.errors import DataError, UserError
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.sources import (FORMAT_COOPERNAUT, FORMAT_MCAP, FORMAT_ROSBAG2, SourceOptions, discover,
                                load)
@@ -60,7 +60,7 @@ def test_paths_that_are_nothing_known(tmp_path):
     assert "it holds: notes.txt, x.npy" in str(err.value)
     with pytest.raises(DataError, match="not a recording"):
         discover([str(tmp_path / "notes.txt")], SourceOptions())
-    with pytest.raises(ValueError, match="unknown source format"):
+    with pytest.raises(UserError, match="unknown source format"):
         SourceOptions(fmt="bag")
 
 

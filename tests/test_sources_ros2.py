@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import yaml
 
-from mmcd_data.errors import DataError
+from mmcd_data.errors import DataError, UserError
 from mmcd_data.sources import FORMAT_ROSBAG2, SourceItem, SourceOptions, discover, load
 from mmcd_data.sources.ros2_bag import bag_files, merge_messages
 from mmcd_data.sources.ros2_decode import compressed_to_jpeg, image_to_jpeg, pointcloud_to_xyzi
@@ -145,13 +145,13 @@ def test_default_topic_map_file_matches_the_built_in_one():
     assert load_topic_map(str(ROOT / "manifests" / "topic_map_carla.toml")) == TopicMap()
 
 
-def test_bad_topic_map_is_a_one_line_value_error(tmp_path):
+def test_bad_topic_map_is_a_one_line_user_error(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[topics]\n"/x" = "driver.camera"\n')
-    with pytest.raises(ValueError, match="agent.stream"):
+    with pytest.raises(UserError, match="agent.stream"):
         load_topic_map(str(bad))
     bad.write_text("ego = 'x'\n")
-    with pytest.raises(ValueError, match="unknown keys ego"):
+    with pytest.raises(UserError, match="unknown keys ego"):
         load_topic_map(str(bad))
 
 

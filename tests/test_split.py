@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
-from mmcd_data import split
-from mmcd_data.split import SplitConfig, SplitError
+from mmcd_data import pins, split
+from mmcd_data.errors import UserError
+from mmcd_data.split import SplitConfig
 
 
 def rows_for(trials: dict[str, dict[str, bool]], frames: int = 3) -> list[dict]:
@@ -78,7 +80,7 @@ def test_with_two_braking_trials_both_sides_get_one():
 
 
 def test_fewer_trials_than_asked_is_a_clear_error():
-    with pytest.raises(SplitError, match=r"'overtaking' has 10 trials, fewer than the 12 train \+ 12 test"):
+    with pytest.raises(UserError, match=r"'overtaking' has 10 trials, fewer than the 12 train \+ 12 test"):
         split.split_scenario("overtaking", scenario_trials("overtaking", 10, 2), 12, 12, seed=0)
 
 
@@ -86,7 +88,7 @@ def test_pin_is_written_then_reused(tmp_path):
     rows = rows_for({"overtaking": scenario_trials("overtaking", 8, 2), "left_turn": scenario_trials("left_turn", 6, 3)})
     cfg = SplitConfig(dataset=tmp_path, seed=5, train=3, test=3)
     pin = split.resolve_pin(cfg, rows)
-    path = tmp_path / split.PIN_FILE
+    path = tmp_path / pins.SPLIT_PIN_FILE
     assert json.loads(path.read_text()) == pin
     assert pin["seed"] == 5 and set(pin["scenarios"]) == {"overtaking", "left_turn"}
     before = path.read_bytes()
@@ -98,37 +100,58 @@ def test_pin_is_written_then_reused(tmp_path):
 def test_a_different_seed_with_a_pin_is_refused_not_resplit(tmp_path):
     rows = rows_for({"overtaking": scenario_trials("overtaking", 8, 2)})
     pin = split.resolve_pin(SplitConfig(dataset=tmp_path, seed=0, train=4, test=4), rows)
-    with pytest.raises(SplitError, match=r"seed 9 \(pinned 0\).*--repin"):
+    with pytest.raises(UserError, match=r"seed 9 \(pinned 0\).*--repin"):
         split.resolve_pin(SplitConfig(dataset=tmp_path, seed=9), rows)
-    assert split.read_pin(tmp_path / split.PIN_FILE) == pin
+    assert pins.read(tmp_path / pins.SPLIT_PIN_FILE, pins.SPLIT_FORMAT) == pin
     repinned = split.resolve_pin(SplitConfig(dataset=tmp_path, seed=9, train=3, test=3, repin=True), rows)
-    assert repinned["seed"] == 9 and split.read_pin(tmp_path / split.PIN_FILE) == repinned
+    assert repinned["seed"] == 9 and pins.read(tmp_path / pins.SPLIT_PIN_FILE, pins.SPLIT_FORMAT) == repinned
 
 
 def test_a_pin_that_no_longer_matches_the_dataset_is_refused(tmp_path):
     pin_file = tmp_path / "elsewhere" / "split.json"
     rows = rows_for({"overtaking": scenario_trials("overtaking", 4, 1)})
     split.resolve_pin(SplitConfig(dataset=tmp_path, train=2, test=2, pin=pin_file), rows)
-    assert pin_file.exists() and not (tmp_path / split.PIN_FILE).exists()
+    assert pin_file.exists() and not (tmp_path / pins.SPLIT_PIN_FILE).exists()
     grown = rows + rows_for({"overtaking": {"overtaking-0099": False}})
-    with pytest.raises(SplitError, match="trials not in the pin: overtaking-0099"):
+    with pytest.raises(UserError, match="trials not in the pin: overtaking-0099"):
         split.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), grown)
     relabelled = [{**r, "brake": 0} for r in rows]
-    with pytest.raises(SplitError, match="braking changed since pinning for overtaking-0000"):
+    with pytest.raises(UserError, match="braking changed since pinning for overtaking-0000"):
         split.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), relabelled)
     shrunk = [r for r in rows if r["trial_id"] != "overtaking-0003"]
-    with pytest.raises(SplitError, match="pinned trials not in the dataset: overtaking-0003"):
+    with pytest.raises(UserError, match="pinned trials not in the dataset: overtaking-0003"):
         split.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), shrunk)
 
 
 def test_a_file_that_is_not_a_pin_is_refused(tmp_path):
     bad = tmp_path / "split.json"
     bad.write_text('{"hello": 1}')
-    with pytest.raises(SplitError, match="not a split pin"):
-        split.read_pin(bad)
+    with pytest.raises(UserError, match="not a split pin"):
+        pins.read(bad, pins.SPLIT_FORMAT)
     bad.write_text("{not json")
-    with pytest.raises(SplitError, match="not a valid split pin"):
-        split.read_pin(bad)
+    with pytest.raises(UserError, match="not a valid split pin"):
+        pins.read(bad, pins.SPLIT_FORMAT)
+
+
+def test_the_committed_pins_load_and_a_pin_of_the_other_kind_is_refused():
+    root = Path(__file__).resolve().parents[1] / "manifests" / "splits"
+    split_pin = pins.read(root / "builtin-seed0.json", pins.SPLIT_FORMAT)
+    val_pin = pins.read(root / "builtin-seed0-val.json", pins.VALIDATION_FORMAT)
+    assert set(split_pin["scenarios"]) == set(val_pin["scenarios"]) == {"left_turn", "overtaking", "red_light"}
+    # the validation trials are train trials of the pinned split
+    for scenario, trials in val_pin["scenarios"].items():
+        assert set(trials) <= set(split_pin["scenarios"][scenario]["train"])
+    with pytest.raises(UserError, match=r"builtin-seed0-val.json: not a split pin \(expected format 'mmcd.split/1'\)"):
+        pins.read(root / "builtin-seed0-val.json", pins.SPLIT_FORMAT)
+
+
+def test_a_pin_is_written_whole_and_only_with_a_known_format(tmp_path):
+    pin = {"format": pins.VALIDATION_FORMAT, "seed": 0, "per_scenario": 1, "scenarios": {"overtaking": ["overtaking-0001"]}}
+    pins.write(tmp_path / "validation.json", pin)
+    assert pins.read(tmp_path / "validation.json", pins.VALIDATION_FORMAT) == pin
+    assert [p.name for p in tmp_path.iterdir()] == ["validation.json"]  # no temporary sibling left
+    with pytest.raises(ValueError, match="not a pin"):
+        pins.write(tmp_path / "other.json", {"format": "mmcd.other/1", "scenarios": {}})
 
 
 def test_split_cli_pins_reuses_and_refuses_a_silent_change(tmp_path):
@@ -142,12 +165,12 @@ def test_split_cli_pins_reuses_and_refuses_a_silent_change(tmp_path):
     first = runner.invoke(app, ["split", str(tmp_path), "--case", "A", "--train", "2", "--test", "2", "--seed", "3"])
     assert first.exit_code == 0, first.output
     assert "overtaking: 2 train, 2 test, 0 unused trials" in first.output
-    pinned = (tmp_path / split.PIN_FILE).read_bytes()
+    pinned = (tmp_path / pins.SPLIT_PIN_FILE).read_bytes()
     again = runner.invoke(app, ["split", str(tmp_path), "--case", "B", "--solo"])  # follows the pin
     assert again.exit_code == 0 and (tmp_path / "cases" / "B-solo").is_dir()
     changed = runner.invoke(app, ["split", str(tmp_path), "--case", "A", "--seed", "4"])
     assert changed.exit_code == 2 and "seed 4 (pinned 3)" in changed.output
-    assert (tmp_path / split.PIN_FILE).read_bytes() == pinned
+    assert (tmp_path / pins.SPLIT_PIN_FILE).read_bytes() == pinned
     both = runner.invoke(app, ["split", str(tmp_path), "--case", "A", "--all"])
     assert both.exit_code == 2 and "drop --case/--solo or --all" in both.output
     lone = runner.invoke(app, ["split", str(tmp_path), "--solo"])
@@ -156,7 +179,7 @@ def test_split_cli_pins_reuses_and_refuses_a_silent_change(tmp_path):
     assert unknown.exit_code == 2 and "unknown case 'E'" in unknown.output
     too_many = runner.invoke(app, ["split", str(tmp_path), "--train", "3", "--test", "3", "--repin"])
     assert too_many.exit_code == 2 and "fewer than the 3 train + 3 test" in too_many.output
-    assert (tmp_path / split.PIN_FILE).read_bytes() == pinned
+    assert (tmp_path / pins.SPLIT_PIN_FILE).read_bytes() == pinned
 
 
 def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
@@ -189,8 +212,8 @@ def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
         for sample in wds.WebDataset(urls, shardshuffle=False, empty_check=False):
             key = sample["__key__"]
             seen[side].append(key)
-            trial_id, frame = key.rsplit("_", 1)
-            truth = recorded[trial_id].frames[int(frame)]
+            trial_id, frame = schema.parse_sample_key(key)
+            truth = recorded[trial_id].frames[frame]
             assert int(sample["brake.cls"]) == truth.action["brake"]
             for agent, af in truth.agents.items():
                 assert sample[f"{agent}.rgb.jpg"] == af.rgb_jpeg
@@ -201,7 +224,7 @@ def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
         listed = sorted(r["key"] for r in rows if r["shard"].startswith(f"{side}/"))
         assert sorted(seen[side]) == listed and len(set(seen[side])) == len(seen[side])  # each exactly once
     assert not set(seen["train"]) & set(seen["test"])
-    trials_of = {side: {k.rsplit("_", 1)[0] for k in keys} for side, keys in seen.items()}
+    trials_of = {side: {schema.parse_sample_key(k)[0] for k in keys} for side, keys in seen.items()}
     assert not trials_of["train"] & trials_of["test"]
     for side in schema.SPLITS:
         assert trials_of[side] == {t for lists in pin["scenarios"].values() for t in lists[side]}

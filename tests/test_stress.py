@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 import model_fixtures as fx
 from cli.errors import UserError
 from cli.model import app
+from mmcd_data import schema
 from mmcd_model import checkpoint as ck
 from mmcd_model import data, evaluate, message_codec, perturb, reproduce, stress, train
 from mmcd_model.case_folder import open_split
@@ -164,7 +165,7 @@ def test_latency_uses_frame_t_minus_k_placed_from_the_current_ego_pose(runs):
     for chunk in chunks:
         rows = chunk.samples + chunk.extra
         for i, s in enumerate(chunk.samples):
-            trial, frame = s["key"].rsplit("_", 1)[0], data.frame_of(s["key"])
+            trial, frame = schema.parse_sample_key(s["key"])
             for k in (0, 1, 5):
                 stale = rows[chunk.stale[k][i]]
                 assert stale["key"] == f"{trial}_{max(frame - k, 0):06d}"  # clamped at the trial's start
@@ -243,7 +244,7 @@ def test_outputs_ps_per_form_and_same_seed_same_bytes(runs):
 
 def test_bad_arguments_are_one_line_errors(runs):
     root, cases = runs
-    with pytest.raises(ValueError, match="unknown perturbation 'rain'"):
+    with pytest.raises(UserError, match="unknown perturbation 'rain'"):
         config(root, cases, perturbations=("rain",))
     with pytest.raises(UserError, match=r"D/test: the model needs lidar .* wrong case"):
         stress.load(stress.StressConfig(ckpt=str(root / "teacher" / "best.pt"), data=str(cases["D"] / "test"),

@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from conftest import PERIOD_NS, make_jpeg, make_points, make_recording
+from conftest import make_recording
+from synthetic_trial import PERIOD_NS, make_jpeg, make_points
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError

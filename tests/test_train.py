@@ -218,7 +218,7 @@ def test_wrong_case_or_teacher_is_refused(world, tmp_path):
         fit(world, "C", root / "x", teacher=str(root / "rgb-teacher" / "best.pt"))
     with pytest.raises(UserError, match="rgb-teacher/best.pt: a teacher must use LiDAR"):
         fit(world, "D", root / "y", teacher=str(root / "rgb-teacher" / "best.pt"))
-    with pytest.raises(ValueError, match="ablation must be one of"):
+    with pytest.raises(UserError, match="ablation must be one of"):
         fit(world, "A", root / "z", ablation="dropout")
 
 
@@ -272,3 +272,18 @@ def test_per_scenario_weights_reach_the_loss_of_each_frame(world, tmp_path, monk
     resolved = json.loads((tmp_path / "per-scenario" / schema.RESOLVED_CONFIG).read_text())["brake_weight"]
     assert set(resolved) == {"overtaking", "left_turn"} and all(w > 0 for w in resolved.values())
     assert seen and all(isinstance(w, torch.Tensor) and set(w.tolist()) <= set(resolved.values()) for w in seen)
+
+
+def test_per_case_settings_apply_to_their_case_folder_only(tmp_path):
+    preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=4)
+    preset.write_text(preset.read_text() + "\n[train.per_case.C]\nepochs = 2\nlr = 5e-4\n")
+    teacher = fx.write_case(tmp_path, "C", trials=1, frames=3)
+    solo = fx.write_case(tmp_path, "C-solo", trials=1, frames=3)
+    cfg = train.fit_config(str(teacher), "unused", str(preset))
+    assert (cfg.epochs, cfg.lr) == (2, 5e-4)
+    other = train.fit_config(str(solo), "unused", str(preset))
+    assert (other.epochs, other.lr) == (4, 1e-3)
+    assert train.fit_config(str(teacher), "unused", str(preset), epochs=3).epochs == 3  # the command line wins
+    preset.write_text(preset.read_text().replace("[train.per_case.C]", "[train.per_case.E]"))
+    with pytest.raises(UserError, match="unknown case folders E"):
+        train.fit_config(str(teacher), "unused", str(preset))

@@ -9,6 +9,7 @@ import torch
 
 import model_fixtures as fx
 from cli.errors import UserError
+from mmcd_data import schema
 from mmcd_model import train, validation
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -23,7 +24,7 @@ def test_choice_is_stratified_seeded_and_pinned(tmp_path):
     path = tmp_path / "val.json"
     path.write_text(json.dumps(pin))
     assert validation.resolve(flags, 2, 0, str(path)) == pin
-    with pytest.raises(UserError, match="pins seed 0, 2 trials per scenario, but the run asks for seed 1"):
+    with pytest.raises(UserError, match=r"pins other validation trials than the run asks for: seed 1 \(pinned 0\)"):
         validation.resolve(flags, 2, 1, str(path))
     other = {"overtaking": {f"overtaking-{i:04d}": False for i in range(20, 30)}}
     with pytest.raises(UserError, match="pinned trials not in the train split"):
@@ -63,7 +64,7 @@ def test_validation_trials_never_train_and_never_test(tmp_path, monkeypatch):
     monkeypatch.setattr(trainer, "predict", spy_predict)
     train.run(train.fit_config(str(case), str(tmp_path / "run"), str(preset)))
     held = validation.held_out(json.loads((tmp_path / "run" / "validation.json").read_text()))
-    trial = lambda key: key.rsplit("_", 1)[0]  # noqa: E731
+    trial = lambda key: schema.parse_sample_key(key)[0]  # noqa: E731
     train_trials = {f"{s}-{i:04d}" for s in ("overtaking", "left_turn") for i in range(4)}  # test: 4..7
     assert len(held) == 2 and held <= train_trials  # one per scenario, from the train split
     assert {trial(k) for k in validated} == held

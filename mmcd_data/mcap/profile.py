@@ -19,6 +19,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.records import Chunk
 from mcap_protobuf.schema import build_file_descriptor_set
@@ -35,12 +36,15 @@ LIBRARY = f"mmcd-data/{__version__}"
 # Channel kinds, in the order they are registered and written within a frame.
 CAMERA, CALIBRATION, LIDAR, STATE, TF, ACTION, HAZARD, ACTORS, SCENE = (
     "camera", "calibration", "lidar", "state", "tf", "action", "hazard", "actors", "scene")
+# Optional, written after an agent's LiDAR only when the trial has depth, so a trial without it
+# keeps the channel ids and bytes it had before depth existed.
+DEPTH = "depth"
 AGENT_TOPICS = {CAMERA: schema.TOPIC_CAMERA, CALIBRATION: schema.TOPIC_CALIBRATION,
-                LIDAR: schema.TOPIC_LIDAR, STATE: schema.TOPIC_STATE}
+                LIDAR: schema.TOPIC_LIDAR, STATE: schema.TOPIC_STATE, DEPTH: schema.TOPIC_DEPTH}
 GLOBAL_TOPICS = {TF: schema.TOPIC_TF, ACTION: schema.TOPIC_ACTION, HAZARD: schema.TOPIC_HAZARD,
                  ACTORS: schema.TOPIC_ACTORS, SCENE: schema.TOPIC_SCENE}
 PROTOBUF_CLASSES = {CAMERA: CompressedImage, CALIBRATION: CameraCalibration,
-                    LIDAR: PointCloud, TF: FrameTransforms, SCENE: SceneUpdate}
+                    LIDAR: PointCloud, TF: FrameTransforms, SCENE: SceneUpdate, DEPTH: RawImage}
 
 _NUMBER = {"type": "number"}
 _NULLABLE_NUMBER = {"type": ["number", "null"]}
@@ -134,6 +138,31 @@ def encode_lidar(agent: str, t_ns: int, points: np.ndarray) -> bytes:
     msg.fields.extend(PackedElementField(name=n, offset=o, type=t) for n, o, t in LIDAR_FIELDS)
     _stamp(msg, t_ns)
     return msg.SerializeToString(deterministic=True)
+
+
+def encode_depth(agent: str, t_ns: int, depth_mm: np.ndarray) -> bytes:
+    """(H, W) uint16 mm → foxglove.RawImage 16UC1, little-endian rows (step = 2·W), in the camera's
+    optical frame (the depth is registered to the front camera)."""
+    depth_mm = np.asarray(depth_mm)
+    if depth_mm.ndim != 2 or depth_mm.dtype.kind != "u" or depth_mm.dtype.itemsize != 2:
+        raise ValueError(f"{agent} depth must be (H, W) uint16, got {depth_mm.shape} {depth_mm.dtype}")
+    h, w = depth_mm.shape
+    msg = RawImage(frame_id=schema.topic(schema.FRAME_CAMERA, agent), width=w, height=h,
+                   encoding=schema.DEPTH_ENCODING, step=2 * w,
+                   data=np.ascontiguousarray(depth_mm, dtype=schema.DEPTH_DTYPE).tobytes())
+    _stamp(msg, t_ns)
+    return msg.SerializeToString(deterministic=True)
+
+
+def decode_depth(data: bytes) -> np.ndarray:
+    """foxglove.RawImage 16UC1 → (H, W) uint16 mm (read-only view of the message's bytes)."""
+    msg = RawImage.FromString(data)
+    if msg.encoding != schema.DEPTH_ENCODING:
+        raise ValueError(f"depth RawImage encoding {msg.encoding!r} is not {schema.DEPTH_ENCODING}")
+    h, w, pixels = int(msg.height), int(msg.width), msg.data
+    if h == 0 or w == 0 or msg.step != 2 * w or len(pixels) != h * msg.step:
+        raise ValueError(f"depth RawImage {w}x{h} step {msg.step} does not fit its {len(pixels)} data bytes")
+    return np.frombuffer(pixels, dtype=schema.DEPTH_DTYPE).reshape(h, w)
 
 
 def add_transform(msg: FrameTransforms, t_ns: int, parent: str, child: str, pose: np.ndarray,

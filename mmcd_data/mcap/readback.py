@@ -49,6 +49,8 @@ def add_agent(rec: Recording, trial: Trial, frame: Frame, agent: str, known=None
         rec.images.setdefault(agent, []).append(Stamped(t, bytes(obs.rgb_jpeg)))
     if obs.lidar is not None:
         rec.lidar.setdefault(agent, []).append(Stamped(t, obs.lidar))
+    if obs.depth_mm is not None:
+        rec.depth.setdefault(agent, []).append(Stamped(t, mp.decode_depth(mp.encode_depth(agent, t, obs.depth_mm))))
     if agent in trial.cameras and agent not in rec.cameras:
         rec.cameras[agent] = mp.decode_calibration(mp.encode_calibration(agent, t, trial.cameras[agent]))
     rec.speeds.setdefault(agent, []).append(Stamped(t, float(through_json({"speed": obs.speed})["speed"])))
@@ -149,5 +151,7 @@ def _agent_view(trial: Trial, frame: Frame, agent: str, sync: SyncConfig, known)
     if obs.lidar is not None:
         af.lidar = downsample(obs.lidar, sync.max_points, f"{trial.info.trial_id}/{agent}/{t}")
         af.t_ns[schema.MODALITY_LIDAR] = t
+    if obs.depth_mm is not None:
+        af.depth_mm = mp.decode_depth(mp.encode_depth(agent, t, obs.depth_mm))
     af.speed = float(through_json({"speed": obs.speed})["speed"])
     return af

@@ -2,7 +2,7 @@
 
 Writer guarantees:
 - byte-deterministic: no wall clock anywhere, a fixed library string, channels registered in a
-  fixed order (agents sorted ego, cav*, uav*; per agent camera, calibration, LiDAR, state; then
+  fixed order (agents sorted ego, cav*, uav*; per agent camera, calibration, LiDAR, depth (only where recorded), state; then
   /tf, /ego/action, hazard, actors), deterministic protobuf and JSON (sorted keys) serialisation;
 - zstd chunks whose uncompressed content stays ≤ 1 MiB (a chunk is closed before a message
   would push it past; a single larger message gets a chunk of its own);
@@ -80,6 +80,8 @@ def channel_layout(trial: Trial) -> list[tuple[str | None, str]]:
             layout.append((agent, mp.CALIBRATION))
         if any(a is not None and a.lidar is not None for a in seen):
             layout.append((agent, mp.LIDAR))
+        if any(a is not None and a.depth_mm is not None for a in seen):
+            layout.append((agent, mp.DEPTH))
         layout.append((agent, mp.STATE))
     layout += [(None, mp.TF), (None, mp.ACTION)]
     if any(f.hazard is not None for f in trial.frames):
@@ -111,6 +113,8 @@ def _write_frame(w: _ProfileWriter, trial: Trial, frame: Frame, known: dict[byte
             w.message(agent, mp.CALIBRATION, t, seq, mp.encode_calibration(agent, t, trial.cameras[agent]))
         if obs.lidar is not None:
             w.message(agent, mp.LIDAR, t, seq, mp.encode_lidar(agent, t, obs.lidar))
+        if obs.depth_mm is not None:
+            w.message(agent, mp.DEPTH, t, seq, mp.encode_depth(agent, t, obs.depth_mm))
         w.message(agent, mp.STATE, t, seq, mp.encode_json({"speed": obs.speed}))
     w.message(None, mp.TF, t, seq, _frame_transforms(trial, frame, known))
     w.message(None, mp.ACTION, t, seq, mp.encode_json(frame.action))
@@ -185,6 +189,8 @@ def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int,
         rec.images.setdefault(agent, []).append(Stamped(t_ns, mp.decode_image(data)))
     elif kind == mp.LIDAR:
         rec.lidar.setdefault(agent, []).append(Stamped(t_ns, mp.decode_lidar(data)))
+    elif kind == mp.DEPTH:
+        rec.depth.setdefault(agent, []).append(Stamped(t_ns, mp.decode_depth(data)))
     elif kind == mp.CALIBRATION:
         rec.cameras.setdefault(agent, mp.decode_calibration(data))
     elif kind == mp.STATE:

@@ -14,12 +14,13 @@ bench/generate.py measures it.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from mmcd_data import schema
+from mmcd_data.engine import check_engine, map_unordered
+from mmcd_data.errors import UserError
 from mmcd_data.atomic import remove_partials, write_json
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
@@ -43,20 +44,24 @@ class GenerateConfig:
     accident_share: float = 0.5
     accident: bool | None = None  # force every trial accident-prone (True) or normal (False)
     progress: bool = True
+    depth: bool = False  # also record each camera's 16-bit depth image (docs/generator.md §4)
+    engine: str = "local"  # local processes or Ray tasks (mmcd_data/engine.py)
+    ray_address: str | None = None  # Ray: None starts a local instance; "auto" or "ray://HOST:PORT" joins a cluster
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.scenarios if s not in schema.SCENARIOS]
         if unknown or not self.scenarios:
-            raise ValueError(f"unknown scenario {', '.join(unknown) or '(none)'}; expected all, aerial or "
+            raise UserError(f"unknown scenario {', '.join(unknown) or '(none)'}; expected all, aerial or "
                              f"a comma list of {', '.join(schema.SCENARIOS)}")
         for name in ("trials", "workers", "frames", "background"):
             low = 0 if name == "background" else 1
             if getattr(self, name) < low:
-                raise ValueError(f"--{name} must be at least {low}, got {getattr(self, name)}")
+                raise UserError(f"--{name} must be at least {low}, got {getattr(self, name)}")
         if not 0.0 <= self.accident_share <= 1.0:
-            raise ValueError(f"accident share must lie in [0, 1], got {self.accident_share}")
+            raise UserError(f"accident share must lie in [0, 1], got {self.accident_share}")
         if self.rate_hz <= 0:
-            raise ValueError(f"rate must be positive, got {self.rate_hz}")
+            raise UserError(f"rate must be positive, got {self.rate_hz}")
+        check_engine(self.engine, self.ray_address)
 
 
 def parse_scenarios(text: str) -> tuple[str, ...]:
@@ -76,7 +81,7 @@ def accident_prone(index: int, share: float) -> bool:
 def trial_specs(cfg: GenerateConfig) -> list[TrialSpec]:
     return [TrialSpec(scenario, i, cfg.seed,
                       accident_prone(i, cfg.accident_share) if cfg.accident is None else cfg.accident,
-                      cfg.frames, cfg.rate_hz, cfg.background, cfg.lidar, cfg.camera)
+                      cfg.frames, cfg.rate_hz, cfg.background, cfg.lidar, cfg.camera, depth=cfg.depth)
             for scenario in cfg.scenarios for i in range(cfg.trials)]
 
 
@@ -96,13 +101,13 @@ def _generate_one_star(args: tuple[TrialSpec, Path]) -> Path:
 
 def _check_writable(out: Path) -> None:
     if out.exists() and not out.is_dir():
-        raise ValueError(f"{out}: output exists and is not a folder")
+        raise UserError(f"{out}: output exists and is not a folder")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise ValueError(f"{out}: cannot create output folder ({e.strerror})") from None
+        raise UserError(f"{out}: cannot create output folder ({e.strerror})") from None
     if not os.access(out, os.W_OK | os.X_OK):
-        raise ValueError(f"{out}: output folder is not writable")
+        raise UserError(f"{out}: output folder is not writable")
 
 
 def run(cfg: GenerateConfig) -> list[Path]:
@@ -115,19 +120,21 @@ def run(cfg: GenerateConfig) -> list[Path]:
     specs = trial_specs(cfg)
     write_json(out / schema.RESOLVED_CONFIG, _resolved(cfg))
     bar = tqdm(total=len(specs), desc="generate", unit="trial", disable=not cfg.progress)
+    failed: list[str] = []
     try:
-        if cfg.workers == 1 or len(specs) == 1:
-            for spec in specs:
-                generate_one(spec, out)
-                bar.update()
-        else:
-            # spawn, not fork: Open3D keeps threads that a forked child must not inherit
-            with mp.get_context("spawn").Pool(min(cfg.workers, len(specs))) as pool:
-                for _ in pool.imap_unordered(_generate_one_star, [(s, out) for s in specs]):
-                    bar.update()
+        # one task per trial (mmcd_data/engine.py); spawn, not fork, for local processes: Open3D
+        # keeps threads that a forked child must not inherit
+        for done in map_unordered(_generate_one_star, [(s, out) for s in specs], cfg.workers, cfg.engine,
+                                  cfg.ray_address, start_method="spawn"):
+            if done.error is not None:
+                spec = specs[done.index]
+                failed.append(f"{schema.trial_id(spec.scenario, spec.index)} ({done.describe_error()})")
+            bar.update()
     finally:
         bar.close()
         remove_partials(out)  # a terminated worker cannot clean up after itself
+    if failed:
+        raise UserError(f"{len(failed)} of {len(specs)} trials failed, the others are in {out}: {'; '.join(failed)}")
     return [trial_path(out, s) for s in specs]
 
 
@@ -135,4 +142,8 @@ def _resolved(cfg: GenerateConfig) -> dict:
     d = asdict(cfg)
     d["out"] = str(cfg.out)
     d["scenarios"] = list(cfg.scenarios)
+    if not cfg.depth:
+        del d["depth"]  # an option that is off leaves the config of a default run as it was
+    if cfg.engine == "local":
+        del d["engine"], d["ray_address"]  # likewise: where trials ran does not change them
     return {"command": "generate", **d}

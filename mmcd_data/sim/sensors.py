@@ -61,6 +61,19 @@ class CameraSpec:
         return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
 
 
+DEPTH_MAX_MM = int(np.iinfo(np.uint16).max)  # 65.535 m: farther hits are recorded as 0, no return
+
+
+def depth_image(spec: CameraSpec, dirs_optical: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 depth in mm (schema.DEPTH_ENCODING) from the camera's own ray cast: the hit
+    distance along each unit ray times the ray's optical-axis component gives the z-depth a depth
+    camera reports (CARLA's and ROS's convention, not the distance along the ray). A miss, or a hit
+    beyond DEPTH_MAX_MM, is 0, as REP 118 marks pixels without a return."""
+    z_mm = np.where(np.isfinite(t), t, 0.0) * dirs_optical[:, 2].astype(np.float64) * 1000.0
+    z_mm = np.where((z_mm > 0) & (z_mm <= DEPTH_MAX_MM), np.rint(z_mm), 0.0)
+    return z_mm.astype(np.uint16).reshape(spec.height, spec.width)
+
+
 # Optical frame (z fwd, x right, y down) → ISO 8855 body axes (x fwd, y left, z up).
 OPTICAL_TO_BODY = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=np.float64)
 

@@ -46,6 +46,7 @@ class TrialSpec:
     lidar: LidarSpec
     camera: CameraSpec
     comm_range_m: float = schema.DEFAULT_COMM_RANGE_M
+    depth: bool = False  # record each camera's depth image too (docs/generator.md §4)
 
 
 def trial_rng(seed: int, scenario: str, index: int) -> np.random.Generator:
@@ -198,7 +199,8 @@ def _sense(rig: SensingRig, placed, speeds: np.ndarray, hazard: int | None):
     for k, r in enumerate(present):
         points, lidar_actor = _lidar(rig, cast, k, r)
         jpeg, pixel_actor = _camera(rig, cams, colour, k, r)
-        agents[r.name] = AgentFrame(poses[r.name], round(float(speeds[r.actor]), 6), jpeg, points)
+        agents[r.name] = AgentFrame(poses[r.name], round(float(speeds[r.actor]), 6), jpeg, points,
+                                    _depth(rig, cams, k, r) if rig.spec.depth else None)
         counts[r.name] = {"lidar_returns": _hits(lidar_actor, hazard), "pixels": _hits(pixel_actor, hazard)}
     return agents, counts
 
@@ -260,6 +262,12 @@ def _camera(rig: SensingRig, cams: _Cast, colour: np.ndarray, k: int, r: _Rig) -
     px_actor = np.where(px_prim >= 0, rig.geometry.actor[np.maximum(px_prim, 0)], sensors.NO_ACTOR)
     px_actor[px_actor == r.actor] = sensors.NO_ACTOR  # an agent's own hood is not a sighting
     return jpeg, px_actor
+
+
+def _depth(rig: SensingRig, cams: _Cast, k: int, r: _Rig) -> np.ndarray:
+    """Agent k's depth image from the distances its camera rays already hit (no extra cast)."""
+    n = rig.spec.camera.width * rig.spec.camera.height
+    return sensors.depth_image(rig.spec.camera, rig.cam_dirs[r.name], cams.t[k * n:(k + 1) * n])
 
 
 def _hits(actor_of_each: np.ndarray, hazard: int | None) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from mmcd_data.errors import UserError
 from mmcd_data import schema
 
 FORMAT_MCAP = "mcap"  # our trial profile (docs/data-contract.md §2.1)
@@ -21,7 +22,7 @@ class SourceOptions:
 
     def __post_init__(self) -> None:
         if self.fmt is not None and self.fmt not in FORMATS:
-            raise ValueError(f"unknown source format {self.fmt!r}; expected one of {', '.join(FORMATS)}")
+            raise UserError(f"unknown source format {self.fmt!r}; expected one of {', '.join(FORMATS)}")
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,8 @@
 Streams are found by the topic map (sources/topic_map.py); messages are decoded with
 mcap-ros2-support from the schemas in the file; times are `header.stamp` (the simulation time the
 bridge stamps in synchronous mode; the MCAP log time when a stamp is zero or `time_source="log"`).
+A depth camera (sensor_msgs/Image 32FC1 metres or 16UC1 mm, the topic map's `depth` stream) is
+taken as registered to the front camera and becomes its 16-bit millimetre depth channel.
 Poses come from nav_msgs/Odometry, or from /tf (`map`/`world` → `<role>`) when a role has no
 odometry; sensor mounts from /tf or /tf_static (`<role>` → the sensor's header.frame_id; identity
 when the sensor publishes in the vehicle frame itself; in the bridge's asynchronous mode, where
@@ -31,7 +33,7 @@ from mmcd_data.sources import handedness, ros2_decode as rd
 from mmcd_data.sources.naming import UNKNOWN_SCENARIO, measured_rate_hz, trial_id_for
 from mmcd_data.sources.options import SourceItem, SourceOptions
 from mmcd_data.sources.ros2_bag import BagMessage, bag_files, merge_messages, topic_types
-from mmcd_data.sources.topic_map import (CAMERA, CAMERA_INFO_TYPE, CONTROL, LIDAR, ODOMETRY, STATUS,
+from mmcd_data.sources.topic_map import (CAMERA, CAMERA_INFO_TYPE, CONTROL, DEPTH, LIDAR, ODOMETRY, STATUS,
                                          WORLD_FRAMES, ResolvedTopics, TopicMap, load_topic_map,
                                          resolve_topics)
 from mmcd_data.trial import Recording, Stamped, TrialInfo
@@ -109,6 +111,8 @@ class _Collector:
             jpeg = rd.image_to_jpeg(msg) if hasattr(msg, "encoding") else rd.compressed_to_jpeg(msg)
             self.rec.images.setdefault(agent, []).append(Stamped(t, jpeg))
             self.sensor_frames.setdefault((agent, CAMERA), msg.header.frame_id.lstrip("/"))
+        elif stream == DEPTH:  # registered to the front camera: its mount and intrinsics hold
+            self.rec.depth.setdefault(agent, []).append(Stamped(t, rd.depth_image_mm(msg)))
         elif stream == LIDAR:
             self.rec.lidar.setdefault(agent, []).append(Stamped(t, rd.pointcloud_to_xyzi(msg)))
             self.sensor_frames.setdefault((agent, LIDAR), msg.header.frame_id.lstrip("/"))

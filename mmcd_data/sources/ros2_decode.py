@@ -3,6 +3,8 @@
 Fields read, per type:
 - sensor_msgs/Image: height, width, step, encoding (bgra8, bgr8, rgba8, rgb8, mono8), is_bigendian
   (irrelevant for 8-bit), data → re-encoded as JPEG (sources/jpeg.py);
+- sensor_msgs/Image of a depth camera: encoding 32FC1 (metres) or 16UC1 (mm), is_bigendian,
+  step, data → (H, W) uint16 mm;
 - sensor_msgs/CompressedImage: format, data → kept as is when JPEG, else decoded and re-encoded;
 - sensor_msgs/PointCloud2: fields (name, offset, datatype, count), is_bigendian, point_step,
   row_step, height, width, data, is_dense → (N, 4) float32 x, y, z, intensity; when is_dense is
@@ -54,6 +56,29 @@ def image_to_jpeg(msg: Any) -> bytes:
     pixels = data[: h * step].reshape(h, step)[:, : w * ch].reshape(h, w, ch)
     bgr = pixels if enc == "bgr8" else cv2.cvtColor(pixels, _TO_BGR[enc])
     return encode_jpeg(np.ascontiguousarray(bgr))
+
+
+def depth_image_mm(msg: Any) -> np.ndarray:
+    """sensor_msgs/Image of a depth camera → (H, W) uint16 mm (schema.DEPTH_ENCODING), by REP 118:
+    32FC1 is metres (carla-ros-bridge's depth camera), 16UC1 millimetres; a NaN, infinite,
+    non-positive or out-of-range (> 65.535 m) pixel becomes 0, REP 118's "no return"."""
+    enc, big = msg.encoding.upper(), bool(msg.is_bigendian)
+    dtypes = {"32FC1": np.dtype(">f4" if big else "<f4"), "16UC1": np.dtype(">u2" if big else "<u2")}
+    if enc not in dtypes:
+        raise ValueError(f"depth image encoding {msg.encoding!r} not supported (expected 32FC1 metres or 16UC1 mm)")
+    dtype = dtypes[enc]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = bytes(msg.data)
+    if h == 0 or w == 0 or step < w * dtype.itemsize or len(data) < h * step:
+        raise ValueError(f"depth image {w}x{h} step {step} {enc} does not fit its {len(data)} data bytes")
+    rows = np.frombuffer(data[: h * step], np.uint8).reshape(h, step)[:, : w * dtype.itemsize]
+    values = np.ascontiguousarray(rows).view(dtype).reshape(h, w)
+    if enc == "16UC1":
+        return values.astype(schema.DEPTH_DTYPE)
+    with np.errstate(invalid="ignore"):
+        mm = np.rint(values.astype(np.float64) * schema.DEPTH_MM_PER_M)
+        ok = np.isfinite(mm) & (mm > 0) & (mm <= np.iinfo(np.uint16).max)
+    return np.where(ok, mm, 0).astype(schema.DEPTH_DTYPE)
 
 
 def compressed_to_jpeg(msg: Any) -> bytes:

@@ -16,11 +16,16 @@ import re
 import tomllib
 from dataclasses import dataclass, field, replace
 
+from mmcd_data.errors import UserError
 from mmcd_data import schema
 
 CAMERA, LIDAR, ODOMETRY, STATUS, CONTROL = "camera", "lidar", "odometry", "status", "control"
-STREAMS = (CAMERA, LIDAR, ODOMETRY, STATUS, CONTROL)
+# A depth camera registered to the front camera (same pose and resolution as carla-ros-bridge's
+# `depth_front` placed with `rgb_front`): its image becomes the camera's depth channel.
+DEPTH = "depth"
+STREAMS = (DEPTH, CAMERA, LIDAR, ODOMETRY, STATUS, CONTROL)  # depth first: it claims its topic
 STREAM_TYPES = {
+    DEPTH: ("sensor_msgs/msg/Image",),
     CAMERA: ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"),
     LIDAR: ("sensor_msgs/msg/PointCloud2",),
     ODOMETRY: ("nav_msgs/msg/Odometry",),
@@ -33,6 +38,7 @@ ROLE_TOPIC_RE = re.compile(r"^/carla/([^/]+)/(.+)$")
 WORLD_FRAMES = ("map", "world")
 
 DEFAULT_PATTERNS = {
+    DEPTH: ("depth_front/image", "*depth*/image"),
     CAMERA: ("rgb_front/image", "rgb_front/image/compressed", "*rgb*/image", "*rgb*/image/compressed",
              "*/image", "*/image/compressed"),
     LIDAR: ("lidar", "lidar/point_cloud", "lidar/*/point_cloud", "lidar*"),
@@ -64,7 +70,7 @@ def load_topic_map(path: str | None) -> TopicMap:
         with open(path, "rb") as f:
             data = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError) as e:
-        raise ValueError(f"{path}: cannot read topic map ({e})") from None
+        raise UserError(f"{path}: cannot read topic map ({e})") from None
     return topic_map_from_dict(data, path)
 
 
@@ -73,23 +79,23 @@ def topic_map_from_dict(data: dict, where: str = "topic map") -> TopicMap:
              "topics", "patterns", "tf_topics"}
     unknown = sorted(set(data) - known)
     if unknown:
-        raise ValueError(f"{where}: unknown keys {', '.join(unknown)}; expected {', '.join(sorted(known))}")
+        raise UserError(f"{where}: unknown keys {', '.join(unknown)}; expected {', '.join(sorted(known))}")
     base = TopicMap()
     patterns = dict(base.patterns)
     for stream, pats in data.get("patterns", {}).items():
         if stream not in STREAMS:
-            raise ValueError(f"{where}: [patterns] {stream!r} is not one of {', '.join(STREAMS)}")
+            raise UserError(f"{where}: [patterns] {stream!r} is not one of {', '.join(STREAMS)}")
         patterns[stream] = tuple(pats)
     for topic, target in data.get("topics", {}).items():
         agent, _, stream = str(target).partition(".")
         if not schema.is_agent(agent) or stream not in STREAMS:
-            raise ValueError(f"{where}: [topics] {topic!r} = {target!r} must be 'agent.stream' with agent "
+            raise UserError(f"{where}: [topics] {topic!r} = {target!r} must be 'agent.stream' with agent "
                              f"ego/cavN/uavN and stream one of {', '.join(STREAMS)}")
     for role, agent in data.get("roles", {}).items():
         if not schema.is_agent(agent):
-            raise ValueError(f"{where}: [roles] {role!r} = {agent!r} is not an agent name (ego, cav1…, uav1…)")
+            raise UserError(f"{where}: [roles] {role!r} = {agent!r} is not an agent name (ego, cav1…, uav1…)")
     if data.get("time_source", "header") not in ("header", "log"):
-        raise ValueError(f"{where}: time_source must be 'header' or 'log'")
+        raise UserError(f"{where}: time_source must be 'header' or 'log'")
     simple = {k: data[k] for k in ("ego_role", "left_handed", "time_source", "brake_threshold", "scenario") if k in data}
     return replace(base, **simple, roles=dict(data.get("roles", {})), topics=dict(data.get("topics", {})),
                    patterns=patterns, tf_topics=tuple(data.get("tf_topics", base.tf_topics)))
@@ -111,12 +117,14 @@ class ResolvedTopics:
 
 def _match_role_streams(suffixes: dict[str, str], types: dict[str, str],
                         patterns: dict[str, tuple[str, ...]]) -> dict[str, str]:
-    """For one role: stream → topic, taking the first pattern that matches a topic of the right type."""
+    """For one role: stream → topic, taking the first pattern that matches a topic of the right type
+    that no earlier stream took (so the camera's `*/image` never takes the depth camera's image)."""
     found: dict[str, str] = {}
     for stream in STREAMS:
         for pattern in patterns.get(stream, ()):
             hits = sorted(t for suffix, t in suffixes.items()
-                          if fnmatch.fnmatchcase(suffix, pattern) and types[t] in STREAM_TYPES[stream])
+                          if fnmatch.fnmatchcase(suffix, pattern) and types[t] in STREAM_TYPES[stream]
+                          and t not in found.values())
             if hits:
                 found[stream] = hits[0]
                 break
