@@ -20,12 +20,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mmcd_model import cache as decoded_cache
-from mmcd_model import checkpoint as ck
-from mmcd_model import data, validation
-from mmcd_model.case_folder import open_split
-from mmcd_model.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
-from mmcd_model.trainer import predict
+from mmcd_model.data import cache as decoded_cache
+from mmcd_model.nets import checkpoint as ck
+from mmcd_model.data import loader
+from mmcd_model.training import validation
+from mmcd_model.data.case_folder import open_split
+from mmcd_model.evaluation.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
+from mmcd_model.training.trainer import predict
 
 
 def score(model, cached, rows: np.ndarray, mcfg) -> dict:
@@ -47,12 +48,12 @@ def measure(folder: Path, ckpt_name: str, every: int) -> dict:
     fit = ckpt["config"]["fit"]
     split = open_split(Path(fit["data"]), "train")
     cache_root = Path(fit["cache"]) if fit.get("cache") else folder / "cache"
-    cached = decoded_cache.open_or_build(split, data.spec_for(mcfg, targets=True), cache_root)  # the fit's own cache
+    cached = decoded_cache.open_or_build(split, loader.spec_for(mcfg, targets=True), cache_root)  # the fit's own cache
     held = validation.held_out(validation.read_pin(folder / "validation.json"))
     trials, frames = cached.trials, cached.frames
     in_val = np.array([t in held for t in trials])
-    val_rows = np.flatnonzero(in_val & data.on_stride(frames, int(fit["frame_stride"])))
-    train_rows = np.flatnonzero(~in_val & data.on_stride(frames, every))
+    val_rows = np.flatnonzero(in_val & loader.on_stride(frames, int(fit["frame_stride"])))
+    train_rows = np.flatnonzero(~in_val & loader.on_stride(frames, every))
     return {"run": str(folder), "checkpoint": ckpt_name, "epoch": int(ckpt["epoch"]),
             "train": score(model, cached, train_rows, mcfg), "validation": score(model, cached, val_rows, mcfg)}
 

@@ -25,11 +25,12 @@ import numpy as np
 import torch
 
 from mmcd_data import schema
-from mmcd_model import data, train
-from mmcd_model.case_folder import open_split
-from mmcd_model.config import ModelConfig
-from mmcd_model.lidar import farthest_point_sample
-from mmcd_model.preprocess import keep_roi, voxel_downsample
+from mmcd_model.data import loader
+from mmcd_model.training import train
+from mmcd_model.data.case_folder import open_split
+from mmcd_model.nets.config import ModelConfig
+from mmcd_model.nets.lidar import farthest_point_sample
+from mmcd_model.data.preprocess import keep_roi, voxel_downsample
 
 BEFORE = dict(image_size=64, image_height=0, lidar_points=1024, keypoints=(256, 64), lidar_roi=(), lidar_voxel=0.0)
 CAMERA = (168, 224)  # the generator's default camera, H × W
@@ -61,7 +62,7 @@ def counts(points: np.ndarray, to_world: np.ndarray, box: dict, mcfg: ModelConfi
 
     stored = hits(points)
     staged = voxel_downsample(keep_roi(points, ego_ground @ to_ego, mcfg.lidar_roi), mcfg.lidar_voxel)
-    sampled = data.sample_points(staged, mcfg.lidar_points, key)
+    sampled = loader.sample_points(staged, mcfg.lidar_points, key)
     out = [stored, hits(sampled)]
     xyz = torch.from_numpy(sampled[:, :3]).unsqueeze(0)
     for k in mcfg.keypoints:  # FPS of each stage on the previous stage's keypoints
@@ -71,10 +72,10 @@ def counts(points: np.ndarray, to_world: np.ndarray, box: dict, mcfg: ModelConfi
 
 
 def survey(split, mcfg: ModelConfig, every: int) -> dict:
-    spec = data.spec_for(replace(mcfg, use_rgb=False))
+    spec = loader.spec_for(replace(mcfg, use_rgb=False))
     best, ego, pixels, frames, missing = [], [], [], 0, 0
     scale = (mcfg.image_shape[0] * mcfg.image_shape[1]) / (CAMERA[0] * CAMERA[1])
-    for i, raw in enumerate(data.raw_samples([str(s.path) for s in split.shards], spec)):
+    for i, raw in enumerate(loader.raw_samples([str(s.path) for s in split.shards], spec)):
         if raw[schema.MEMBER_BRAKE].strip() != b"1" or i % every:
             continue
         meta = json.loads(raw[schema.MEMBER_META])
@@ -90,8 +91,8 @@ def survey(split, mcfg: ModelConfig, every: int) -> dict:
             npy = raw.get(schema.member(schema.MEMBER_LIDAR, agent))
             if npy is None:
                 continue
-            pts = data.decode_points(npy, agent)
-            to_ego = data.lidar_to_ego(meta, agent, True, agent).astype(float)
+            pts = loader.decode_points(npy, agent)
+            to_ego = loader.lidar_to_ego(meta, agent, True, agent).astype(float)
             sensor = int(recorded.get(agent, {}).get("lidar_returns", 0))
             per_agent[agent] = [sensor, *counts(pts, world_of(meta, agent), box, mcfg, ego_ground, to_ego,
                                                 f"{raw['__key__']}/{agent}")]

@@ -28,7 +28,7 @@ from pathlib import Path
 from mcap.records import Message
 
 from mmcd_data import schema
-from mmcd_data.ingest import IngestConfig, run
+from mmcd_data.ingest.dataset import IngestConfig, run
 from mmcd_data.mcap.reader import iter_records
 from mmcd_data.shards import tar_header
 

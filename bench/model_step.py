@@ -18,8 +18,8 @@ import time
 
 import torch
 
-from mmcd_model.config import ModelConfig
-from mmcd_model.model import build_model
+from mmcd_model.nets.config import ModelConfig
+from mmcd_model.nets.model import build_model
 
 
 def best_of(fn, repeats: int) -> float:

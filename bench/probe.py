@@ -17,28 +17,29 @@ from pathlib import Path
 
 from threadpoolctl import threadpool_limits
 
-from mmcd_data import cases, probe, schema
+from mmcd_data import cases, schema
+from mmcd_data.probe import learnability
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", type=Path)
-    ap.add_argument("--case", default=probe.DEFAULT_CASE)
+    ap.add_argument("--case", default=learnability.DEFAULT_CASE)
     args = ap.parse_args()
-    cfg = probe.ProbeConfig(dataset=args.dataset, case=args.case, write_cards=False)
-    rows = probe.read_case(cfg.case_dir)
+    cfg = learnability.ProbeConfig(dataset=args.dataset, case=args.case, write_cards=False)
+    rows = learnability.read_case(cfg.case_dir)
     case = schema.case(args.case)
-    wanted = frozenset(p for p in probe.PROBES if p not in probe.skipped_by_case(case))
+    wanted = frozenset(p for p in learnability.PROBES if p not in learnability.skipped_by_case(case))
 
     t0 = time.perf_counter()
     n_bytes = sum(len(v) for s in cases.read_samples(cfg.case_dir, rows) for k, v in s.items() if k != "__key__")
     t_read = time.perf_counter() - t0
     t0 = time.perf_counter()
-    tables = probe.collect(cfg.case_dir, rows, wanted, cfg.grid)
+    tables = learnability.collect(cfg.case_dir, rows, wanted, cfg.grid)
     t_features = time.perf_counter() - t0
     t0 = time.perf_counter()
     with threadpool_limits(limits=1):
-        probe.probe_tables(tables, case, cfg.seed)
+        learnability.probe_tables(tables, case, cfg.seed)
     t_fit = time.perf_counter() - t0
 
     figures = {"samples": len(rows), "mib": round(n_bytes / 2**20, 1), "read_s": round(t_read, 2),

@@ -4,8 +4,8 @@
 
 The main job holds out 2 train trials per scenario (one accident-prone, one normal), so its
 validation score moves by whole trials and cannot rank recipes. This bench holds out
-`--val-trials` per scenario (stratified by braking, seed 0, `mmcd_model.validation`) and
-trains on the rest with the trainer of `mmcd-model fit` (`mmcd_model.trainer.Trainer`: the
+`--val-trials` per scenario (stratified by braking, seed 0, `mmcd_model.training.validation`) and
+trains on the rest with the trainer of `mmcd-model fit` (`mmcd_model.training.trainer.Trainer`: the
 decoded cache, its batch order, the preset's schedule, clipping, balanced brake weight and
 augmentation, with the options below put over the preset). After every epoch it prints, in
 eval mode, the balanced accuracy ((ADR + drive-frame recall) / 2, 0.5 for any constant answer)
@@ -24,12 +24,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mmcd_model import augment, data, distributed, train, train_order, validation
-from mmcd_model import cache as decoded_cache
-from mmcd_model.case_folder import open_split
-from mmcd_model.metrics import balanced_accuracy
-from mmcd_model.model import build_model
-from mmcd_model.trainer import Trainer, predict
+from mmcd_model.data import augment, loader
+from mmcd_model.training import distributed, train, train_order, validation
+from mmcd_model.data import cache as decoded_cache
+from mmcd_model.data.case_folder import open_split
+from mmcd_model.evaluation.metrics import balanced_accuracy
+from mmcd_model.nets.model import build_model
+from mmcd_model.training.trainer import Trainer, predict
 
 
 def main() -> None:
@@ -55,13 +56,13 @@ def main() -> None:
                            augment={"color": a.color, "grayscale": a.grayscale, "shift_px": a.shift_px})
     split = open_split(a.data, "train")
     mcfg = train.model_config(cfg, split.case)
-    cached = decoded_cache.open_or_build(split, data.spec_for(mcfg), a.cache)
+    cached = decoded_cache.open_or_build(split, loader.spec_for(mcfg), a.cache)
     flags = validation.trial_flags(cached.trials, cached.scenarios, cached.brake)
     held = validation.held_out(validation.make_pin(flags, a.val_trials, 0))
     in_val = np.array([t in held for t in cached.trials])
-    val_rows = np.flatnonzero(in_val & data.on_stride(cached.frames, cfg.frame_stride))  # as fit scores them
+    val_rows = np.flatnonzero(in_val & loader.on_stride(cached.frames, cfg.frame_stride))  # as fit scores them
     train_rows = np.flatnonzero(~in_val)
-    seen_rows = train_rows[data.on_stride(cached.frames[train_rows], 8)]  # a sample of the training frames
+    seen_rows = train_rows[loader.on_stride(cached.frames[train_rows], 8)]  # a sample of the training frames
     ranks = distributed.start("cpu")
     plan = train_order.make_plan(train_rows, cached.frames[train_rows], cfg.frame_stride, cfg.batch_size, 1, 1, cfg.seed)
     torch.manual_seed(cfg.seed)

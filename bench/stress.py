@@ -25,7 +25,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mmcd_model import evaluate, stress  # noqa: E402
+from mmcd_model.evaluation import evaluate, stress  # noqa: E402
 
 
 def timed(fn) -> tuple[float, object]:

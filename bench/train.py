@@ -2,7 +2,7 @@
 
     python bench/train.py [--data DATASET/cases/C] [--preset cpu] [--steps 12] [--quick]
 
-The real loader is the trainer's: batches gathered from the decoded cache (mmcd_model.cache,
+The real loader is the trainer's: batches gathered from the decoded cache (mmcd_model.data.cache,
 built first and timed) and augmented as the preset says. Bound, measured in the same run: the
 identical model and optimiser stepping over the same batches held in memory (no gathering,
 normalising or augmenting). ratio = loader samples/s ÷ in-memory samples/s; the loader's cost is
@@ -29,10 +29,11 @@ import numpy as np
 import torch
 
 from mmcd_data import schema
-from mmcd_model import augment, cache, data, train, train_order
-from mmcd_model.case_folder import open_split
-from mmcd_model.kd import bce_loss
-from mmcd_model.model import build_model
+from mmcd_model.data import augment, cache, loader
+from mmcd_model.training import train, train_order
+from mmcd_model.data.case_folder import open_split
+from mmcd_model.nets.kd import bce_loss
+from mmcd_model.nets.model import build_model
 
 
 def synthetic_case(root: Path, samples: int, per_shard: int = 8) -> Path:
@@ -102,7 +103,7 @@ def main() -> None:
     split = open_split(Path(folder) / "train")
     cfg = train.fit_config(str(folder), "unused", args.preset, workers=args.workers)
     mcfg = train.model_config(cfg, split.case)
-    spec = data.spec_for(mcfg, cfg.frame_stride)
+    spec = loader.spec_for(mcfg, cfg.frame_stride)
     started = time.perf_counter()
     cached = cache.open_or_build(split, spec, Path(tmp.name) / "cache")
     build_s = time.perf_counter() - started
@@ -133,7 +134,7 @@ def main() -> None:
     model.eval()
     started, n_eval = time.perf_counter(), 0
     with torch.no_grad():
-        for batch in data.eval_batches(split.shards[: max(1, len(split.shards) // 2)], data.spec_for(mcfg),
+        for batch in loader.eval_batches(split.shards[: max(1, len(split.shards) // 2)], loader.spec_for(mcfg),
                                        cfg.batch_size, cfg.workers):
             model(batch)
             n_eval += len(batch["key"])

@@ -1,4 +1,4 @@
-"""`mmcd-data ingest`: thin wrapper over mmcd_data.ingest.run."""
+"""`mmcd-data ingest`: thin wrapper over mmcd_data.ingest.dataset.run."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import typer
 
 from cli.errors import UserError, one_line_errors
 from cli.defaults import field_default
-from mmcd_data.ingest import IngestConfig, run
-from mmcd_data.presence import parse_require
+from mmcd_data.ingest.dataset import IngestConfig, run
+from mmcd_data.ingest.presence import parse_require
 
 
 def _DEFAULT(name: str):  # noqa: N802 — reads like the literal it replaces

@@ -1,4 +1,4 @@
-"""`mmcd-data probe`: thin wrapper over mmcd_data.probe."""
+"""`mmcd-data probe`: thin wrapper over mmcd_data.probe.learnability."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def probe(
     cards: bool | None = typer.Option(None, "--cards/--no-cards", show_default=False, help="write the Probe section of the case and dataset cards (default: on)"),
 ) -> None:
     """Learnability probe per scenario: oracle, LiDAR and RGB probes, ego-only vs collaborative (ADR / IR)."""
-    from mmcd_data.probe import ProbeConfig, format_result, run
+    from mmcd_data.probe.learnability import ProbeConfig, format_result, run
 
     with one_line_errors():
         cfg = ProbeConfig(dataset=dataset, **given(case=case, seed=seed, out=out, write_cards=cards))

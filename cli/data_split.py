@@ -50,7 +50,7 @@ def split(
         pin_shown = cfg.pin_path if pin is not None else join(dataset, SPLIT_PIN_FILE)  # a URL stays a URL
         print(f"split pinned in {pin_shown}" + (f"; built {', '.join(folders)}" if folders else ""))
         if cfg.probe_case:
-            from mmcd_data.probe import PROBE_FILE
+            from mmcd_data.probe.learnability import PROBE_FILE
 
             probe_file = f"{schema.CASES_DIR}/{schema.case(cfg.probe_case).folder}/{PROBE_FILE}"
             print(f"probe of case {cfg.probe_case}: {join(dataset, probe_file)}")

@@ -35,7 +35,8 @@ def fit(
 ) -> None:
     """Train a teacher / plain model (BCE) or, with --teacher, an RGB student by distillation."""
     from mmcd_data.object_store import is_url
-    from mmcd_model import families, train
+    from mmcd_model.families import dispatch
+    from mmcd_model.training import train
 
     with one_line_errors():
         if is_url(out):  # typer would otherwise make s3://b/p the local folder s3:/b/p
@@ -49,7 +50,7 @@ def fit(
             **({} if val_trials is None else {"val_trials": val_trials}),
             **({} if family is None else {"family": family}),
         )
-        families.fit(cfg)
+        dispatch.fit(cfg)
 
 
 def evaluate(
@@ -61,11 +62,11 @@ def evaluate(
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
 ) -> None:
     """Evaluate a checkpoint of any model family: ADR, IR per scenario and PS → metrics.json."""
-    from mmcd_model import evaluate as ev
-    from mmcd_model import families
+    from mmcd_model.evaluation import evaluate as ev
+    from mmcd_model.families import dispatch
 
     with one_line_errors():
-        families.evaluate_checkpoint(ev.EvalConfig(ckpt=str(ckpt), data=str(data), out=str(out) if out else None,
+        dispatch.evaluate_checkpoint(ev.EvalConfig(ckpt=str(ckpt), data=str(data), out=str(out) if out else None,
                                                    batch_size=batch_size, workers=workers, device=device))
 
 
@@ -84,7 +85,7 @@ def reproduce(
     val_pin: Optional[Path] = typer.Option(None, help="validation pin for every run (e.g. manifests/splits/builtin-seed0-val.json)"),
 ) -> None:
     """Train and evaluate the paper's grid on DATASET; write results.md and results.json."""
-    from mmcd_model import reproduce as rp
+    from mmcd_model.evaluation import reproduce as rp
 
     with one_line_errors():
         try:
@@ -109,8 +110,8 @@ def stress(
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
 ) -> None:
     """A checkpoint under LiDAR failure, collaborator dropout, pose noise, latency and compressed messages."""
-    from mmcd_model import perturb
-    from mmcd_model import stress as st
+    from mmcd_model.evaluation import perturb
+    from mmcd_model.evaluation import stress as st
 
     with one_line_errors():
         names = tuple(perturbation) if perturbation else tuple(perturb.PERTURBATIONS)

@@ -1,5 +1,6 @@
 """The two decision metrics of the paper (§IV-A), on plain arrays, shared by the model's
-evaluation (`mmcd_model.metrics`) and the dataset's learnability probe (`mmcd_data.probe`).
+evaluation (`mmcd_model.evaluation.metrics`) and the dataset's learnability probe
+(`mmcd_data.probe.learnability`).
 
 - ADR, accident detection rate: recall of the brake frames (predicted brake among frames whose
   label is brake). With no brake frame in the set it is undefined and reported as NaN (never 0

@@ -7,8 +7,8 @@ Two kinds, both JSON through the one encoder (`atomic.write_json`), told apart b
   `{"format", "seed", "train", "test", "scenarios": {scenario: {"train", "test", "unused",
   "braking": [trial ids]}}}`;
 - the validation pin (`VALIDATION_FORMAT`, `OUT/validation.json` of a fit;
-  `mmcd_model.validation`): `{"format", "seed", "per_scenario", "scenarios": {scenario: [trial
-  ids]}}`.
+  `mmcd_model.training.validation`): `{"format", "seed", "per_scenario", "scenarios": {scenario:
+  [trial ids]}}`.
 
 Every problem is a `UserError` of one line that names the file.
 """

@@ -24,7 +24,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from mmcd_data import cases, manifest, object_store, pins, probe, schema, writer_lock
+from mmcd_data import cases, manifest, object_store, pins, schema, writer_lock
+from mmcd_data.probe import learnability
 from mmcd_data.errors import UserError
 
 DEFAULT_SEED = 0
@@ -46,12 +47,12 @@ class SplitConfig:
     repin: bool = False
     samples_per_shard: int | None = None  # case shard cap; None: the dataset's (ingest config), else 100
     min_shards: int | None = None  # per split and scenario; None: the dataset's, else 8
-    probe: bool = True  # after building case C: the learnability probe (mmcd_data.probe) and its card section
+    probe: bool = True  # after building case C: the learnability probe (mmcd_data.probe.learnability) and its card section
 
     @property
     def probe_case(self) -> str | None:
         """The case the probe runs on: C (both modalities, collaborators) when it is built here."""
-        return probe.DEFAULT_CASE if self.probe and probe.DEFAULT_CASE in self.cases else None
+        return learnability.DEFAULT_CASE if self.probe and learnability.DEFAULT_CASE in self.cases else None
 
     @property
     def pin_path(self) -> Path:
@@ -193,5 +194,5 @@ def run_in(cfg: SplitConfig, record: dict) -> dict:
         for name in cfg.cases:
             cases.build_case(cfg.dataset, schema.case(name), rows, pin, layout, config=record)
         if cfg.probe_case:
-            probe.run(probe.ProbeConfig(dataset=Path(cfg.dataset), case=cfg.probe_case, seed=pin["seed"]))
+            learnability.run(learnability.ProbeConfig(dataset=Path(cfg.dataset), case=cfg.probe_case, seed=pin["seed"]))
     return pin

@@ -1,4 +1,4 @@
-"""The AML baseline (mmcd_model/aml.py): one round resets, trains, copies and distils as
+"""The AML baseline (mmcd_model/families/aml.py): one round resets, trains, copies and distils as
 docs/model.md "Baselines: AML" says; a fit of family `aml` runs and its student evaluates."""
 
 from __future__ import annotations
@@ -11,9 +11,11 @@ import torch
 import model_fixtures as fx
 from mmcd_data import schema
 from mmcd_data.errors import UserError
-from mmcd_model import aml, evaluate, families, train
-from mmcd_model import checkpoint as ck
-from mmcd_model.model import build_model
+from mmcd_model.families import aml, dispatch
+from mmcd_model.evaluation import evaluate
+from mmcd_model.training import train
+from mmcd_model.nets import checkpoint as ck
+from mmcd_model.nets.model import build_model
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -51,7 +53,7 @@ def test_one_round_resets_the_teacher_copies_the_head_and_trains_the_student(tmp
 
     monkeypatch.setattr(aml, "reset_teacher", reset)
     monkeypatch.setattr(aml, "copy_head", copy)
-    families.fit(cfg)
+    dispatch.fit(cfg)
 
     # the round started from the untrained student (Case A-solo's model of the same seed) ...
     torch.manual_seed(cfg.seed)
@@ -86,9 +88,9 @@ def test_a_fit_of_family_aml_runs_evaluates_and_resumes(tmp_path, capsys):
     case = fx.write_case(ds, "D-solo", trials=1, frames=6)
     preset = _aml_preset(tmp_path / "tiny.toml", rounds=2)
     cfg = train.fit_config(case, tmp_path / "run", preset, epochs=2, family="aml", resume=True)
-    out = families.fit(cfg)
+    out = dispatch.fit(cfg)
     assert [r["epoch"] for r in out["history"]] == [1, 2] and len(out["teacher_history"]) == 2
-    assert families.checkpoint_family(tmp_path / "run" / "best.pt") == "aml"  # `mmcd-model eval` → evaluate.run
+    assert dispatch.checkpoint_family(tmp_path / "run" / "best.pt") == "aml"  # `mmcd-model eval` → evaluate.run
     metrics = evaluate.run(evaluate.EvalConfig(ckpt=str(tmp_path / "run" / "best.pt"), data=str(case / "test")))
     # the student is an RGB-only, one-vehicle model: PS is the RGB feature it would send
     assert metrics["ps_bytes"] == {"rgb": 4 * fx.TINY_MODEL["rgb_feature_dim"]}
@@ -97,23 +99,23 @@ def test_a_fit_of_family_aml_runs_evaluates_and_resumes(tmp_path, capsys):
     assert resolved["aml"]["epochs_per_phase"] == [1, 1]
     stamp = (tmp_path / "run" / "last.pt").stat().st_mtime_ns
     capsys.readouterr()
-    families.fit(cfg)  # every phase done: nothing is trained again
+    dispatch.fit(cfg)  # every phase done: nothing is trained again
     assert "AML round" not in capsys.readouterr().out
     assert (tmp_path / "run" / "last.pt").stat().st_mtime_ns == stamp
     with pytest.raises(UserError, match="different aml"):
-        families.fit(train.fit_config(case, tmp_path / "run", _aml_preset(tmp_path / "t3.toml", rounds=1), epochs=2,
+        dispatch.fit(train.fit_config(case, tmp_path / "run", _aml_preset(tmp_path / "t3.toml", rounds=1), epochs=2,
                                       family="aml", resume=True))
 
 
 def test_aml_needs_the_d_solo_case_and_a_sane_aml_table(tmp_path):
     case = fx.write_case(tmp_path / "ds", "C-solo", trials=1, frames=3)
     with pytest.raises(UserError, match="D-solo"):
-        families.fit(train.fit_config(case, tmp_path / "run", _aml_preset(tmp_path / "tiny.toml"), family="aml"))
+        dispatch.fit(train.fit_config(case, tmp_path / "run", _aml_preset(tmp_path / "tiny.toml"), family="aml"))
     with pytest.raises(UserError, match="family 'aml' has its own training procedure"):
         train.run(train.fit_config(case, tmp_path / "run2", _aml_preset(tmp_path / "tiny.toml"), family="aml"))
     bad = fx.tiny_preset(tmp_path / "bad.toml")
     bad.write_text(bad.read_text() + "\n[aml]\nrounds = 0\n")
     d = fx.write_case(tmp_path / "ds", "D-solo", trials=1, frames=3)
     with pytest.raises(UserError, match=r"bad \[aml\] table"):
-        families.fit(train.fit_config(d, tmp_path / "run3", bad, family="aml"))
+        dispatch.fit(train.fit_config(d, tmp_path / "run3", bad, family="aml"))
     assert aml.phase_epochs(8, 2) == [4, 4] and aml.phase_epochs(5, 2) == [3, 2] and aml.phase_epochs(1, 3) == [1]

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from mmcd_model import augment
-from mmcd_model import batch_keys as BK
+from mmcd_model.data import augment
+from mmcd_model.nets import batch_keys as BK
 
 
 def _batch() -> dict:

@@ -1,4 +1,4 @@
-"""Training-only heads (mmcd_model.auxiliary), view poses and `--val-trials`: the heads change the
+"""Training-only heads (mmcd_model.nets.auxiliary), view poses and `--val-trials`: the heads change the
 loss and nothing a deployed model computes or sends; runs with them resume exactly."""
 
 from __future__ import annotations
@@ -14,11 +14,14 @@ import model_fixtures as fx
 from cli.errors import UserError
 from cli.model import app
 from mmcd_data import schema
-from mmcd_model import auxiliary, data, evaluate, train
-from mmcd_model import batch_keys as BK
-from mmcd_model.case_folder import open_split
-from mmcd_model.model import build_model
-from mmcd_model.trainer import model_view
+from mmcd_model.nets import auxiliary
+from mmcd_model.data import loader
+from mmcd_model.evaluation import evaluate
+from mmcd_model.training import train
+from mmcd_model.nets import batch_keys as BK
+from mmcd_model.data.case_folder import open_split
+from mmcd_model.nets.model import build_model
+from mmcd_model.data.batch import model_view
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -42,13 +45,13 @@ def test_targets_reach_training_batches_only(world):
     cfg = train.fit_config(str(cases["A"]), "unused", str(preset))
     mcfg = train.model_config(cfg, schema.case("A"))
     split = open_split(cases["A"] / "train")
-    trained = next(data.eval_batches(split.shards, data.spec_for(mcfg, targets=True), 6, 0))
+    trained = next(loader.eval_batches(split.shards, loader.spec_for(mcfg, targets=True), 6, 0))
     assert set(BK.TARGET_KEYS) <= set(trained)
     # the label shows to cav1 only, and so does the hazard: in view of cav1 on brake frames
     brake = trained[BK.BRAKE].bool()
     assert torch.equal(trained[BK.TARGET_IN_VIEW][:, 1], brake) and not trained[BK.TARGET_IN_VIEW][:, 0].any()
     assert not set(BK.TARGET_KEYS) & set(model_view(trained, mcfg))
-    evaluated = next(data.eval_batches(split.shards, data.spec_for(mcfg), 6, 0))  # what eval decodes
+    evaluated = next(loader.eval_batches(split.shards, loader.spec_for(mcfg), 6, 0))  # what eval decodes
     assert not set(BK.TARGET_KEYS) & set(evaluated)
 
 
@@ -57,7 +60,7 @@ def test_heads_change_the_loss_and_not_the_deployed_model(world, tmp_path):
     cfg = train.fit_config(str(cases["A"]), "unused", str(preset), aux=AUX)
     mcfg = train.model_config(cfg, schema.case("A"))
     split = open_split(cases["A"] / "train")
-    batch = next(data.eval_batches(split.shards, data.spec_for(mcfg, targets=True), 6, 0))
+    batch = next(loader.eval_batches(split.shards, loader.spec_for(mcfg, targets=True), 6, 0))
     torch.manual_seed(0)
     model = build_model(mcfg).eval()
     heads = auxiliary.AuxiliaryHeads(mcfg.trunk_shape.channels, mcfg.rgb_feature_dim)
@@ -86,7 +89,7 @@ def test_a_view_pose_costs_its_16_bytes_of_package_size(world, tmp_path):
         cfg = train.fit_config(str(cases["A"]), "unused", str(preset))
         mcfg = train.model_config(cfg, schema.case("A"))
         split = open_split(cases["A"] / "test")
-        batch = next(data.eval_batches(split.shards, data.spec_for(mcfg), 4, 0))
+        batch = next(loader.eval_batches(split.shards, loader.spec_for(mcfg), 4, 0))
         model = build_model(type(mcfg).from_dict(mcfg.to_dict() | {"view_pose": pose}))
         sizes = evaluate.collaborator_message(model, batch)["sizes"]
         assert sizes[BK.RGB] == 4 * mcfg.rgb_feature_dim

@@ -10,16 +10,16 @@ import torch
 
 import model_fixtures as fx
 from cli.errors import UserError
-from mmcd_model import cache, data
-from mmcd_model.case_folder import open_split
-from mmcd_model.config import ModelConfig
+from mmcd_model.data import cache, loader
+from mmcd_model.data.case_folder import open_split
+from mmcd_model.nets.config import ModelConfig
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _spec(roi=()):
     mcfg = ModelConfig(image_size=48, image_height=32, lidar_points=48, keypoints=(32, 16), lidar_roi=roi)
-    return data.spec_for(mcfg)
+    return loader.spec_for(mcfg)
 
 
 def test_cached_batch_equals_decoded_batch(tmp_path):
@@ -28,8 +28,8 @@ def test_cached_batch_equals_decoded_batch(tmp_path):
     c = cache.open_or_build(split, spec, tmp_path / "cache")
     assert len(c) == split.n_samples == 24 and c.arrays["rgb"].dtype == np.uint8
     rows = np.array([5, 0, 17, 3])
-    decoded = {s["key"]: s for s in data.decoded([str(s.path) for s in split.shards], spec)}
-    expected = data.collate([decoded[c.keys[i]] for i in rows])
+    decoded = {s["key"]: s for s in loader.decoded([str(s.path) for s in split.shards], spec)}
+    expected = loader.collate([decoded[c.keys[i]] for i in rows])
     got = c.batch(rows)
     assert got["key"] == expected["key"] and got["scenario"] == expected["scenario"]
     for name in ("rgb", "rgb_mask", "lidar", "lidar_mask", "lidar_to_ego", "brake"):

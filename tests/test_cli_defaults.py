@@ -7,8 +7,8 @@ import dataclasses
 from typer.testing import CliRunner
 
 from cli.data import app
-from mmcd_data import probe as probe_module
-from mmcd_data.ingest import IngestConfig
+from mmcd_data.probe import learnability as probe_module
+from mmcd_data.ingest.dataset import IngestConfig
 from mmcd_data.sim import generate as generate_module
 
 runner = CliRunner()

@@ -11,24 +11,25 @@ import torch
 import model_fixtures as fx
 from cli.errors import UserError
 from mmcd_data import schema
-from mmcd_model import data, train_order
-from mmcd_model.case_folder import check_collaboration, check_modalities, open_split
-from mmcd_model.config import ModelConfig
+from mmcd_model.data import loader
+from mmcd_model.training import train_order
+from mmcd_model.data.case_folder import check_collaboration, check_modalities, open_split
+from mmcd_model.nets.config import ModelConfig
 
 # One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 
-def spec(use_rgb=True, use_lidar=True, collaborative=True, **kw) -> data.SampleSpec:
-    return data.SampleSpec(use_rgb, use_lidar, collaborative, kw.pop("max_agents", 5), kw.pop("image_shape", (16, 16)),
+def spec(use_rgb=True, use_lidar=True, collaborative=True, **kw) -> loader.SampleSpec:
+    return loader.SampleSpec(use_rgb, use_lidar, collaborative, kw.pop("max_agents", 5), kw.pop("image_shape", (16, 16)),
                            kw.pop("lidar_points", 32), **kw)
 
 
 def test_batch_contract_shapes_masks_and_order(tmp_path):
     folder = fx.write_case(tmp_path, "C", agents=("ego", "cav2", "cav1"))
     split = open_split(folder / "train")
-    batch = next(data.eval_batches(split.shards, spec(), batch_size=4, workers=0))
+    batch = next(loader.eval_batches(split.shards, spec(), batch_size=4, workers=0))
     assert batch["rgb"].shape == (4, 5, 3, 16, 16) and batch["rgb"].dtype == torch.float32
     assert batch["lidar"].shape == (4, 5, 32, 4)
     assert batch["lidar_to_ego"].shape == (4, 5, 4, 4)
@@ -44,9 +45,9 @@ def test_batch_contract_shapes_masks_and_order(tmp_path):
 
 def test_lidar_to_ego_follows_poses_and_mounts(tmp_path):
     folder = fx.write_case(tmp_path, "C", agents=("ego", "cav1"))
-    raw = next(data.raw_samples([str(next(iter(sorted((folder / "train").glob("*.tar")))))], spec()))
+    raw = next(loader.raw_samples([str(next(iter(sorted((folder / "train").glob("*.tar")))))], spec()))
     meta = json.loads(raw["meta.json"])
-    t = data.lidar_to_ego(meta, "cav1", True, "x")
+    t = loader.lidar_to_ego(meta, "cav1", True, "x")
     ego, cav = meta["agents"]["ego"], meta["agents"]["cav1"]
     # a point at the cav's LiDAR origin lands where the cav's LiDAR is, seen from the ego's LiDAR
     world = np.asarray(cav["pose"]) @ np.asarray(cav["lidar_mount"]) @ [0, 0, 0, 1]
@@ -57,42 +58,42 @@ def test_lidar_to_ego_follows_poses_and_mounts(tmp_path):
 
 def test_point_sampling_is_deterministic_and_pads():
     pts = np.arange(40, dtype=np.float32).reshape(10, 4)
-    a = data.sample_points(pts, 6, "k/ego")
-    assert np.array_equal(a, data.sample_points(pts, 6, "k/ego"))
+    a = loader.sample_points(pts, 6, "k/ego")
+    assert np.array_equal(a, loader.sample_points(pts, 6, "k/ego"))
     assert len({tuple(r) for r in a}) == 6  # no repeats when there are enough points
-    padded = data.sample_points(pts, 25, "k/ego")
+    padded = loader.sample_points(pts, 25, "k/ego")
     assert padded.shape == (25, 4) and {tuple(r) for r in padded} == {tuple(r) for r in pts}
-    assert not np.array_equal(data.sample_points(pts, 6, "k/cav1"), a)
+    assert not np.array_equal(loader.sample_points(pts, 6, "k/cav1"), a)
 
 
 def test_rgb_only_loader_never_reads_lidar_bytes(tmp_path, monkeypatch):
     folder = fx.write_case(tmp_path, "C", corrupt_lidar=True)  # every lidar member is garbage
     split = open_split(folder / "train")
     with pytest.raises(UserError, match="not a plain .npy"):
-        next(data.eval_batches(split.shards, spec(), 4, 0))
+        next(loader.eval_batches(split.shards, spec(), 4, 0))
     seen: list[str] = []
-    keeps = data.SampleSpec.keeps_member
-    monkeypatch.setattr(data.SampleSpec, "keeps_member", lambda self, f: seen.append(f) or keeps(self, f))
-    batches = list(data.eval_batches(split.shards, spec(use_lidar=False), 4, 0))
+    keeps = loader.SampleSpec.keeps_member
+    monkeypatch.setattr(loader.SampleSpec, "keeps_member", lambda self, f: seen.append(f) or keeps(self, f))
+    batches = list(loader.eval_batches(split.shards, spec(use_lidar=False), 4, 0))
     assert sum(len(b["key"]) for b in batches) == split.n_samples
     assert all("lidar" not in b and "lidar_mask" not in b for b in batches)
     assert any(f.endswith(schema.LIDAR_SUFFIX) for f in seen)  # offered by the tar reader ...
-    raws = list(data.raw_samples([str(s.path) for s in split.shards], spec(use_lidar=False)))
+    raws = list(loader.raw_samples([str(s.path) for s in split.shards], spec(use_lidar=False)))
     assert not any(m.endswith(schema.LIDAR_SUFFIX) for r in raws for m in r)  # ... and never read
 
 
 def test_solo_spec_keeps_only_the_ego(tmp_path):
     folder = fx.write_case(tmp_path, "A")
     split = open_split(folder / "test")
-    batch = next(data.eval_batches(split.shards, spec(use_lidar=False, collaborative=False), 2, 0))
+    batch = next(loader.eval_batches(split.shards, spec(use_lidar=False, collaborative=False), 2, 0))
     assert batch["rgb"].shape[1] == 1 and batch["rgb_mask"].all()
 
 
 def test_on_stride_keeps_one_phase_of_the_frames():
     frames = np.arange(7)
-    assert data.on_stride(frames, 3).tolist() == [True, False, False, True, False, False, True]
-    assert data.on_stride(frames, 3, phase=4).tolist() == data.on_stride(frames - 1, 3).tolist()  # phase mod stride
-    assert data.on_stride(frames, 1).all() and data.on_stride(5, 5) and not data.on_stride(5, 2)
+    assert loader.on_stride(frames, 3).tolist() == [True, False, False, True, False, False, True]
+    assert loader.on_stride(frames, 3, phase=4).tolist() == loader.on_stride(frames - 1, 3).tolist()  # phase mod stride
+    assert loader.on_stride(frames, 1).all() and loader.on_stride(5, 5) and not loader.on_stride(5, 2)
 
 
 def test_frame_stride_filters_by_name():

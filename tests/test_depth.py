@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from mmcd_data import schema, shards
-from mmcd_data.ingest import IngestConfig
-from mmcd_data.ingest import run as ingest
+from mmcd_data.ingest.dataset import IngestConfig
+from mmcd_data.ingest.dataset import run as ingest
 from mmcd_data.mcap import profile as mp
 from mmcd_data.mcap.trial_io import channel_layout, read_recording
 from mmcd_data.samples import decode_npy

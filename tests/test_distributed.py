@@ -1,7 +1,7 @@
 """Two gloo processes (torchrun) train the same weights as one process, within float tolerance.
 
 Why they can match: the data order depends only on (seed, epoch) and a global batch is one
-chunk per slot (mmcd_model/train_order.py). One process with 2 chunks has 2 slots, and runs the
+chunk per slot (mmcd_model/training/train_order.py). One process with 2 chunks has 2 slots, and runs the
 forward/backward per chunk and averages the gradients; two ranks with 1 chunk each have the same
 2 slots, and DistributedDataParallel averages their gradients. BatchNorm normalises each chunk
 alone in both. What differs is the order of float additions (all-reduce vs accumulation), which
@@ -19,7 +19,7 @@ import pytest
 import torch
 
 import model_fixtures as fx
-from mmcd_model import train
+from mmcd_model.training import train
 
 TOLERANCE = 1e-5
 

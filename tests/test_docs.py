@@ -83,3 +83,35 @@ def test_no_citation_points_outside_the_repo():
             if OUTSIDE_CITATION_RE.search(line):
                 bad.append(f"{rel}:{n}: {line.strip()[:80]}")
     assert bad == [], "cite docs/<file>.md §N instead:\n" + "\n".join(bad)
+
+
+# The map of docs/architecture.md §3: one row per subpackage, `| `pkg/sub/` | what it owns |`.
+MAP_ROW_RE = re.compile(r"^\| `((?:mmcd_data|mmcd_model|cli)/[a-z0-9_]+/)` \|", re.MULTILINE)
+
+
+def _map_rows(text: str) -> list[str]:
+    """The subpackages the map of docs/architecture.md §3 lists (the section's text before §3.1)."""
+    section = re.search(r"^## 3\. .*?^### 3\.1 ", text, re.MULTILINE | re.DOTALL)
+    assert section, "docs/architecture.md: no section 3 with a 3.1 below it"
+    return MAP_ROW_RE.findall(section.group(0))
+
+
+def subpackage_folders() -> set[str]:
+    """Every folder below a top-level package that holds Python modules."""
+    return {source.parent.relative_to(ROOT).as_posix() + "/" for package in ("mmcd_data", "mmcd_model", "cli")
+            for source in (ROOT / package).rglob("*.py") if source.parent != ROOT / package}
+
+
+def test_map_rows_parser():
+    text = ("## 3. Packages\n\n| subpackage | owns |\n|---|---|\n| `mmcd_model/nets/` | networks |\n"
+            "| `mmcd_data/sim/` | the generator |\n\n### 3.1 `mmcd_data`\n\n| `mmcd_data/x/` | not the map |\n")
+    assert _map_rows(text) == ["mmcd_model/nets/", "mmcd_data/sim/"]
+
+
+def test_the_architecture_map_matches_the_folders():
+    """Each subpackage folder has its row in the map, and each row names a folder that exists."""
+    listed = _map_rows((ROOT / "docs" / "architecture.md").read_text())
+    assert len(listed) == len(set(listed)), "a subpackage listed twice"
+    folders = subpackage_folders()
+    assert folders - set(listed) == set(), "subpackages missing from the map of docs/architecture.md §3"
+    assert set(listed) - folders == set(), "the map of docs/architecture.md §3 lists folders that do not exist"

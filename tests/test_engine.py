@@ -22,7 +22,7 @@ from cli.data import app
 from mmcd_data import engine, schema
 from mmcd_data.digest import file_digest
 from mmcd_data.errors import UserError
-from mmcd_data.ingest import IngestConfig, run as ingest_run
+from mmcd_data.ingest.dataset import IngestConfig, run as ingest_run
 from mmcd_data.mcap.trial_io import write_trial
 
 SMALL = ["--trials", "1", "--frames", "3", "--background", "2", "--image-size", "48x36",

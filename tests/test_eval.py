@@ -9,10 +9,12 @@ import torch
 
 import model_fixtures as fx
 from cli.errors import UserError
-from mmcd_model import checkpoint as ck
-from mmcd_model import data, evaluate, train
-from mmcd_model.case_folder import open_split
-from mmcd_model.metrics import metrics_by_scenario
+from mmcd_model.nets import checkpoint as ck
+from mmcd_model.data import loader
+from mmcd_model.evaluation import evaluate
+from mmcd_model.training import train
+from mmcd_model.data.case_folder import open_split
+from mmcd_model.evaluation.metrics import metrics_by_scenario
 
 # One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -46,7 +48,7 @@ def test_metrics_json_matches_a_direct_computation(runs, capsys):
     split = open_split(cases["C"] / "test")
     logits, targets, scenarios = [], [], []
     with torch.no_grad():
-        for batch in data.eval_batches(split.shards, data.spec_for(model_cfg(model, root / "teacher")), 7, 0):
+        for batch in loader.eval_batches(split.shards, loader.spec_for(model_cfg(model, root / "teacher")), 7, 0):
             logits.append(model(batch))
             targets.append(batch["brake"])
             scenarios += batch["scenario"]

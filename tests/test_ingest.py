@@ -15,7 +15,7 @@ from mcap.writer import Writer
 from mmcd_data import schema
 from mmcd_data.mcap.readback import as_trial, frames_rematch_themselves
 from mmcd_data.errors import UserError
-from mmcd_data.ingest import IngestConfig, run
+from mmcd_data.ingest.dataset import IngestConfig, run
 from mmcd_data.manifest import read_manifest
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.samples import decode_npy
@@ -343,7 +343,7 @@ def test_canonical_view_falls_back_when_frames_would_rematch(tmp_path):
 
 def test_interrupted_worker_mid_trial_leaves_no_half_written_file(tmp_path, monkeypatch):
     """An interrupt inside a worker process while it writes a canonical trial (workers=2)."""
-    import mmcd_data.ingest_trial as stage1
+    import mmcd_data.ingest.per_source as stage1
 
     write_sources(tmp_path / "src", 4)
     real = stage1.write_trial
@@ -376,7 +376,7 @@ def test_dataset_inside_the_source_folder_is_not_read_as_a_source(tmp_path):
 def test_one_read_gives_the_fingerprint_of_the_file(tmp_path):
     """Our own MCAP source is read once: the fingerprint taken with that read is the file's
     `fingerprint` (so resumed runs recognise trials fingerprinted before), and the bytes are the file's."""
-    from mmcd_data.ingest_trial import fingerprint, read_and_fingerprint
+    from mmcd_data.ingest.per_source import fingerprint, read_and_fingerprint
 
     write_trial(make_trial(), tmp_path / "t.mcap")
     digest, content = read_and_fingerprint(tmp_path / "t.mcap")

@@ -9,8 +9,8 @@ import pytest
 import webdataset as wds
 
 from mmcd_data import schema
-from mmcd_data.ingest import IngestConfig
-from mmcd_data.ingest import run as ingest
+from mmcd_data.ingest.dataset import IngestConfig
+from mmcd_data.ingest.dataset import run as ingest
 from mmcd_data.manifest import read_manifest
 from mmcd_data.mcap.trial_io import read_recording
 from mmcd_data.samples import decode_npy

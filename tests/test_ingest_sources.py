@@ -13,7 +13,7 @@ from test_sources_coopernaut import BRAKE, CAV, FRAMES, build_episode
 
 from mmcd_data import schema
 from mmcd_data.errors import UserError
-from mmcd_data.ingest import IngestConfig, run
+from mmcd_data.ingest.dataset import IngestConfig, run
 from mmcd_data.manifest import read_manifest
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.samples import decode_npy

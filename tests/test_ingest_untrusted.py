@@ -17,7 +17,7 @@ from test_ingest import rewrite_mcap
 from test_sources_coopernaut import CAV, EGO, FRAMES, build_episode
 
 from mmcd_data import schema
-from mmcd_data.ingest import IngestConfig, run
+from mmcd_data.ingest.dataset import IngestConfig, run
 from mmcd_data.manifest import read_absent, read_manifest
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.samples import decode_npy

@@ -19,15 +19,32 @@ PACKAGES = ("cli", "mmcd_model", "mmcd_data")  # highest layer first
 # modules of its own layer's group only if `independent` is False, and never a module of a
 # layer above it.
 CONTRACTS = {
+    # The rooms of mmcd_model (docs/architecture.md §3.2): nets ← data ← training / evaluation,
+    # with families above both. `name.*` is every module of a subpackage; a module named on its
+    # own is placed by that entry, not by its folder's. Three are placed apart, on purpose:
+    # - `evaluation.reproduce` drives the whole grid (fit, eval, stress, the families) and writes
+    #   the paper's tables beside the other reports, so it lives in evaluation/ but sits on top;
+    # - `evaluation.metrics` and `training.distributed` serve both rooms (the validation score in
+    #   fit is eval's own score; fit and eval run under the same torchrun ranks), so they sit
+    #   below training and evaluation, and may import neither.
+    "mmcd_model rooms": {"layers": [["mmcd_model.evaluation.reproduce"],
+                                    ["mmcd_model.families.*"],
+                                    ["mmcd_model.training.*", "mmcd_model.evaluation.*"],
+                                    ["mmcd_model.training.distributed|mmcd_model.evaluation.metrics"],
+                                    ["mmcd_model.data.*"],
+                                    ["mmcd_model.nets.*"]],
+                         "independent": True},
     # The commands: reproduce drives fit and eval; fit and eval share helpers only through
-    # lower modules (config, data, checkpoint), so evaluating never needs the trainer.
-    "mmcd_model commands": {"layers": [["mmcd_model.reproduce"], ["mmcd_model.train", "mmcd_model.evaluate"]],
+    # lower modules (nets, data), so evaluating never needs the trainer.
+    "mmcd_model commands": {"layers": [["mmcd_model.evaluation.reproduce"],
+                                       ["mmcd_model.training.train", "mmcd_model.evaluation.evaluate"]],
                             "independent": True},
     # The model families (docs/model.md §10): reproduce and the CLI dispatch through families;
-    # a family's own procedure (aml, stg_run) builds on fit and eval, which never know of families.
-    "model families": {"layers": [["mmcd_model.reproduce"], ["mmcd_model.families"],
-                                  ["mmcd_model.aml", "mmcd_model.stg_run"],
-                                  ["mmcd_model.train", "mmcd_model.evaluate"]],
+    # a family's own procedure (aml, stg_run over stg) builds on fit and eval, which never know of
+    # families.
+    "model families": {"layers": [["mmcd_model.evaluation.reproduce"], ["mmcd_model.families.dispatch"],
+                                  ["mmcd_model.families.aml", "mmcd_model.families.stg_run|mmcd_model.families.stg"],
+                                  ["mmcd_model.training.train", "mmcd_model.evaluation.evaluate"]],
                        "independent": True},
     # The MCAP package (mmcd_data/mcap/): trial <-> MCAP on top; writer, record scan, check and
     # in-memory read-back in the middle; the profile's schemas, encoders and decoders at the bottom.
@@ -127,11 +144,21 @@ def private_uses(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
     return {(a, b) for a, targets in graph.items() for b in targets if b.rpartition(".")[2].startswith("_")}
 
 
+def _in_subpackage(module: str, pattern: str) -> bool:
+    """`pattern` is `pkg.*`: the package `pkg` itself or any module under it."""
+    package = pattern.removesuffix(".*")
+    return module == package or module.startswith(package + ".")
+
+
 def _group_of(module: str, layers: list[list[str]]) -> tuple[int, int] | None:
-    for i, layer in enumerate(layers):
-        for j, group in enumerate(layer):
-            if module in group.split("|"):
-                return i, j
+    """(layer, group) of a module: where it is named, else where its subpackage (`pkg.*`) is."""
+    members = [(i, j, m) for i, layer in enumerate(layers) for j, group in enumerate(layer) for m in group.split("|")]
+    for i, j, member in members:
+        if member == module:
+            return i, j
+    for i, j, member in members:
+        if member.endswith(".*") and _in_subpackage(module, member):
+            return i, j
     return None
 
 
@@ -207,7 +234,7 @@ def graph() -> dict[str, set[str]]:
 def test_the_graph_covers_all_three_packages(graph):
     assert {m.split(".")[0] for m in graph} == set(PACKAGES)
     assert "mmcd_data.schema" in graph["mmcd_data.sync"]  # a module-level import
-    assert "mmcd_model.train" in graph["cli.model_commands"]  # an import inside a function
+    assert "mmcd_model.training.train" in graph["cli.model_commands"]  # an import inside a function
 
 
 def test_no_lower_layer_imports_a_higher_one(graph):
@@ -236,14 +263,25 @@ def test_the_checks_catch_what_they_forbid():
     """Each rule on a small graph that breaks it (the checks are not vacuous)."""
     bad = {"mmcd_data.a": {"mmcd_model.b", "mmcd_data.c._hidden"}, "mmcd_model.b": {"mmcd_data.a"},
            "mmcd_data.c": set(), "mmcd_data.mcap.profile": {"mmcd_data.mcap.trial_io"}, "mmcd_data.mcap.trial_io": set(),
-           "mmcd_model.evaluate": {"mmcd_model.train"}, "mmcd_model.train": {"mmcd_model.families"},
-           "mmcd_model.families": set(), "mmcd_model.aml": {"mmcd_model.stg_run"}, "mmcd_model.stg_run": set()}
+           "mmcd_model.evaluation.evaluate": {"mmcd_model.training.train", "mmcd_model.training.distributed"},
+           "mmcd_model.training.train": {"mmcd_model.families.dispatch"},
+           "mmcd_model.families.dispatch": set(), "mmcd_model.families.aml": {"mmcd_model.families.stg_run"},
+           "mmcd_model.families.stg_run": set(),
+           # the rooms: a net that reads the loader, data that needs the trainer, metrics above eval
+           "mmcd_model.nets": {"mmcd_model.data.loader"}, "mmcd_model.data.loader": {"mmcd_model.training.trainer"},
+           "mmcd_model.evaluation.metrics": {"mmcd_model.evaluation.stress"},
+           "mmcd_model.training.trainer": {"mmcd_model.evaluation.metrics"},
+           "mmcd_model.evaluation.stress": set(), "mmcd_model.training.distributed": set(),
+           "mmcd_model.evaluation.reproduce": {"mmcd_model.training.train", "mmcd_model.families.dispatch"}}
     assert layer_violations(bad) == {("mmcd_data.a", "mmcd_model.b")}
     assert private_uses(bad) == {("mmcd_data.a", "mmcd_data.c._hidden")}
     assert contract_violations(bad) == {("mmcd_data.mcap.profile", "mmcd_data.mcap.trial_io"),
-                                        ("mmcd_model.evaluate", "mmcd_model.train"),
-                                        ("mmcd_model.train", "mmcd_model.families"),
-                                        ("mmcd_model.aml", "mmcd_model.stg_run")}
+                                        ("mmcd_model.evaluation.evaluate", "mmcd_model.training.train"),
+                                        ("mmcd_model.training.train", "mmcd_model.families.dispatch"),
+                                        ("mmcd_model.families.aml", "mmcd_model.families.stg_run"),
+                                        ("mmcd_model.nets", "mmcd_model.data.loader"),
+                                        ("mmcd_model.data.loader", "mmcd_model.training.trainer"),
+                                        ("mmcd_model.evaluation.metrics", "mmcd_model.evaluation.stress")}
     assert cycles(bad) == [["mmcd_data.a", "mmcd_model.b"]]
 
 

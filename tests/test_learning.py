@@ -13,7 +13,8 @@ from __future__ import annotations
 import pytest
 
 import model_fixtures as fx
-from mmcd_model import evaluate, train
+from mmcd_model.evaluation import evaluate
+from mmcd_model.training import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from mmcd_model.kd import bce_loss, kd_loss
+from mmcd_model.nets.kd import bce_loss, kd_loss
 
 
 def softmax2(z0: float, z1: float) -> tuple[float, float]:

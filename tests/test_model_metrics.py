@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from mmcd_data import metrics as data_metrics
-from mmcd_model.metrics import (
+from mmcd_model.evaluation.metrics import (
     OVERALL,
     accident_detection_rate,
     balanced_accuracy,

@@ -3,10 +3,10 @@
 import pytest
 import torch
 
-from mmcd_model.config import ModelConfig
-from mmcd_model.kd import bce_loss
-from mmcd_model.metrics import package_size_bytes
-from mmcd_model.model import BatchError, MMCDModel, build_model
+from mmcd_model.nets.config import ModelConfig
+from mmcd_model.nets.kd import bce_loss
+from mmcd_model.evaluation.metrics import package_size_bytes
+from mmcd_model.nets.model import BatchError, MMCDModel, build_model
 
 SMALL = dict(image_size=32, lidar_points=256, keypoints=(64, 16), lidar_feature_dim=32, lidar_neighbors=8, mlp_hidden=32)
 

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from mmcd_model.lidar import (
+from mmcd_model.nets.lidar import (
     KeypointFusion,
     PointEncoder,
     PointTransformerBlock,
@@ -13,7 +13,7 @@ from mmcd_model.lidar import (
     farthest_point_sample,
     to_ego_frame,
 )
-from mmcd_model.rgb import ConcatAggregator, CrossAttentionAggregator, RGBEncoder, SpatialSelfAttention
+from mmcd_model.nets.rgb import ConcatAggregator, CrossAttentionAggregator, RGBEncoder, SpatialSelfAttention
 
 
 @pytest.fixture(autouse=True)

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from mmcd_data.errors import UserError
-from mmcd_model.resnet import ResNet18Trunk, load_torchvision_weights, trunk_output_size
+from mmcd_model.nets.resnet import ResNet18Trunk, load_torchvision_weights, trunk_output_size
 
 BN_TENSORS = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 import model_fixtures as fx
-from mmcd_model import data
-from mmcd_model.preprocess import keep_roi, voxel_downsample
+from mmcd_model.data import loader
+from mmcd_model.data.preprocess import keep_roi, voxel_downsample
 
 ROI = (-10.0, 60.0, -40.0, 40.0, 0.3, 4.0)
 
@@ -29,21 +29,21 @@ def test_roi_keeps_the_hazard_and_drops_ground_and_far_points():
     kept = keep_roi(points, ego_mount @ to_ego, ROI)
     assert len(kept) == 60 and np.array_equal(kept, points[hazard])  # every hazard return, unchanged
     # after sampling a 512-point budget from the raw cloud, the hazard would keep ~7 of its 60
-    sampled = data.sample_points(points, 512, "k/cav1")
+    sampled = loader.sample_points(points, 512, "k/cav1")
     inside = (sampled[:, 0] > 18.9) & (sampled[:, 0] < 23.1) & (sampled[:, 2] > -1.6)
     assert inside.sum() < 20
     assert len(keep_roi(points, ego_mount @ to_ego, ())) == len(points)  # no ROI: the raw cloud
 
 
 def test_roi_is_applied_in_the_decoder(tmp_path):
-    from mmcd_model.case_folder import open_split
-    from mmcd_model.config import ModelConfig
+    from mmcd_model.data.case_folder import open_split
+    from mmcd_model.nets.config import ModelConfig
 
     split = open_split(fx.write_case(tmp_path, "C") / "train")
     # fixture brake frames have their cluster ~4 m ahead, drive frames ~40 m ahead and 10 m left
     near = (-10.0, 15.0, -5.0, 5.0, -50.0, 50.0)
     mcfg = ModelConfig(image_size=32, lidar_points=64, keypoints=(32, 16), lidar_roi=near)
-    batch = data.collate(list(data.decoded([str(s.path) for s in split.shards], data.spec_for(mcfg))))
+    batch = loader.collate(list(loader.decoded([str(s.path) for s in split.shards], loader.spec_for(mcfg))))
     ego = batch["lidar"][:, 0]
     brake = batch["brake"] > 0.5
     assert (ego[brake][..., 0].abs() < 12).all()  # kept: the near cluster

@@ -11,9 +11,10 @@ from typer.testing import CliRunner
 
 from cli.data import app
 from synthetic_trial import make_pose
-from mmcd_data import probe, probe_card, schema, split
+from mmcd_data.probe import learnability, card_section
+from mmcd_data import schema, split
 from mmcd_data.metrics import accident_detection_rate, imitation_rate
-from mmcd_data.probe_features import ORACLE_FEATURES, GridSpec, oracle_features, points_in_ego
+from mmcd_data.probe.features import ORACLE_FEATURES, GridSpec, oracle_features, points_in_ego
 from probe_fixtures import MOUNT, build_probe_dataset
 
 SCENARIOS = ("left_turn", "overtaking")
@@ -29,7 +30,7 @@ def dataset(module_tmp_path):
 
 @pytest.fixture(scope="module")
 def result(dataset):
-    return probe.run(probe.ProbeConfig(dataset=dataset, case="C", seed=0))
+    return learnability.run(learnability.ProbeConfig(dataset=dataset, case="C", seed=0))
 
 
 def test_oracle_separates_a_synthetic_hazard(result):
@@ -53,13 +54,13 @@ def test_result_reports_splits_drive_share_and_pooled_row(result):
     assert test["drive_share"] == pytest.approx(1 - test["brake_frames"] / test["frames"], abs=1e-4)
     pooled = result["all"]["test"]
     assert pooled["frames"] == sum(result["scenarios"][sc]["test"]["frames"] for sc in SCENARIOS)
-    assert set(result["all"]["probes"]) == set(probe.PROBES)
+    assert set(result["all"]["probes"]) == set(learnability.PROBES)
 
 
 def test_same_seed_same_probe_json(dataset, tmp_path):
     outs = [tmp_path / "a.json", tmp_path / "b.json"]
     for out in outs:
-        probe.run(probe.ProbeConfig(dataset=dataset, case="C", seed=3, out=out, write_cards=False))
+        learnability.run(learnability.ProbeConfig(dataset=dataset, case="C", seed=3, out=out, write_cards=False))
     assert outs[0].read_bytes() == outs[1].read_bytes()
     assert json.loads(outs[0].read_text())["seed"] == 3
 
@@ -67,27 +68,27 @@ def test_same_seed_same_probe_json(dataset, tmp_path):
 def test_card_section_parses_back_to_the_result(dataset, result):
     for card_path in (dataset / schema.CASES_DIR / "C" / schema.DATASET_CARD, dataset / schema.DATASET_CARD):
         text = card_path.read_text()
-        assert text.count(probe_card.HEADING + "\n") == 1
-        parsed = probe_card.parse(text)
+        assert text.count(card_section.HEADING + "\n") == 1
+        parsed = card_section.parse(text)
         for sc, entry in [*result["scenarios"].items(), ("all", result["all"])]:
             assert parsed[sc]["test_frames"] == entry["test"]["frames"]
-            for name in probe.PROBES:
+            for name in learnability.PROBES:
                 got, want = parsed[sc][name], entry["probes"][name]
                 assert (got["adr"], got["ir"]) == (round(want["adr"], 3), round(want["ir"], 3)), (sc, name)
-    assert text.index(probe_card.HEADING) < text.index("## Limitations")
+    assert text.index(card_section.HEADING) < text.index("## Limitations")
 
 
 def test_rewriting_the_section_replaces_it(result):
     card = "# t\n\n## Splits\n\nx\n\n## Limitations\n\n- y\n"
-    once = probe_card.splice(card, probe_card.render(result))
-    twice = probe_card.splice(once, probe_card.render(result))
-    assert once == twice and once.count(probe_card.HEADING) == 1 and once.endswith("- y\n")
+    once = card_section.splice(card, card_section.render(result))
+    twice = card_section.splice(once, card_section.render(result))
+    assert once == twice and once.count(card_section.HEADING) == 1 and once.endswith("- y\n")
     with pytest.raises(ValueError, match="no '## Probe' section"):
-        probe_card.parse(card)
+        card_section.parse(card)
 
 
 def test_case_without_lidar_in_test_skips_lidar_probes(dataset, tmp_path):
-    res = probe.run(probe.ProbeConfig(dataset=dataset, case="D", out=tmp_path / "d.json", write_cards=False))
+    res = learnability.run(learnability.ProbeConfig(dataset=dataset, case="D", out=tmp_path / "d.json", write_cards=False))
     probes = res["scenarios"]["left_turn"]["probes"]
     assert probes["lidar_ego"]["adr"] is None and "no lidar in its test split" in probes["lidar_ego"]["skipped"]
     assert probes["rgb_ego"]["ir"] is not None and probes["oracle"]["adr"] is not None
@@ -97,11 +98,11 @@ def test_oracle_without_ground_truth_is_reported_not_run(tmp_path):
     root = tmp_path / "ds"
     build_probe_dataset(root, ("overtaking",), trials=2, frames=10, hazard_truth=False)
     split.run(split.SplitConfig(dataset=root, cases=("C",), train=1, test=1, probe=False))
-    res = probe.run(probe.ProbeConfig(dataset=root))
+    res = learnability.run(learnability.ProbeConfig(dataset=root))
     oracle = res["scenarios"]["overtaking"]["probes"]["oracle"]
     assert oracle["adr"] is None and oracle["ir"] is None and schema.META_HAZARD_ACTOR in oracle["skipped"]
     assert res["scenarios"]["overtaking"]["probes"]["lidar_collab"]["ir"] is not None
-    parsed = probe_card.parse((root / schema.DATASET_CARD).read_text())
+    parsed = card_section.parse((root / schema.DATASET_CARD).read_text())
     assert parsed["overtaking"]["oracle"] is None
 
 
@@ -109,8 +110,8 @@ def test_split_of_case_c_writes_probe_and_card_section(tmp_path):
     root = tmp_path / "ds"
     build_probe_dataset(root, ("overtaking",), trials=2, frames=10)
     split.run(split.SplitConfig(dataset=root, cases=("C",), train=1, test=1))
-    assert (root / schema.CASES_DIR / "C" / probe.PROBE_FILE).exists()
-    assert "overtaking" in probe_card.parse((root / schema.CASES_DIR / "C" / schema.DATASET_CARD).read_text())
+    assert (root / schema.CASES_DIR / "C" / learnability.PROBE_FILE).exists()
+    assert "overtaking" in card_section.parse((root / schema.CASES_DIR / "C" / schema.DATASET_CARD).read_text())
 
 
 @pytest.mark.parametrize("args, names", [(["nope"], "nope"), (["DS", "--case", "B"], "cases/B")])
@@ -126,7 +127,7 @@ def test_cli_probe_prints_table_and_writes_json(dataset, tmp_path):
     out = tmp_path / "p.json"
     res = CliRunner().invoke(app, ["probe", str(dataset), "--out", str(out), "--no-cards"])
     assert res.exit_code == 0, res.output
-    assert "lidar_collab" in res.output and json.loads(out.read_text())["format"] == probe.PROBE_FORMAT
+    assert "lidar_collab" in res.output and json.loads(out.read_text())["format"] == learnability.PROBE_FORMAT
 
 
 def test_oracle_features_are_relative_to_the_ego():
@@ -169,4 +170,4 @@ def test_cli_missing_shard_is_one_line_error(tmp_path):
     res = CliRunner().invoke(app, ["probe", str(root)])
     lines = [line for line in res.output.splitlines() if line.strip()]
     assert res.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error:") and victim.name in lines[0], res.output
-    assert not (root / schema.CASES_DIR / "C" / probe.PROBE_FILE).exists()
+    assert not (root / schema.CASES_DIR / "C" / learnability.PROBE_FILE).exists()

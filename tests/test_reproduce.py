@@ -9,7 +9,8 @@ import torch
 
 import model_fixtures as fx
 from cli.errors import UserError
-from mmcd_model import families, paper_tables, reproduce
+from mmcd_model.families import dispatch
+from mmcd_model.evaluation import paper_tables, reproduce
 
 
 # One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
@@ -70,7 +71,7 @@ PAPER_GRID_CASES = ("A-solo", "B-solo", "C-solo", "A", "B", "C", "D", "D-solo")
 
 
 def _unavailable_stg():
-    raise families.FamilyUnavailable("STG is left out of this test")
+    raise dispatch.FamilyUnavailable("STG is left out of this test")
 
 
 def test_paper_grid_writes_both_tables_the_ablations_and_the_figure(tmp_path, monkeypatch):
@@ -79,7 +80,7 @@ def test_paper_grid_writes_both_tables_the_ablations_and_the_figure(tmp_path, mo
         fx.write_case(tmp_path / "ds", name, scenarios=("overtaking", "aerial_overtaking"), trials=1, frames=3)
     preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=1)
     preset.write_text(preset.read_text() + "\n[aml]\nrounds = 1\n")
-    monkeypatch.setattr(families, "_stg", _unavailable_stg)  # the same rows whether or not STG is in the checkout
+    monkeypatch.setattr(dispatch, "_stg", _unavailable_stg)  # the same rows whether or not STG is in the checkout
     cfg = reproduce.ReproduceConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset),
                                     grid="paper")
     summary = reproduce.run(cfg)
@@ -129,6 +130,6 @@ def test_improvement_row_is_the_arithmetic_on_the_rows():
 def test_stg_on_a_set_without_depth_is_unavailable_not_a_failure(tmp_path):
     case = fx.write_case(tmp_path / "ds", "A", scenarios=("overtaking",), trials=1, frames=3)
     cfg = reproduce.train.fit_config(case, tmp_path / "run", fx.tiny_preset(tmp_path / "tiny.toml"), family="stg")
-    with pytest.raises(families.FamilyUnavailable, match="holds no depth images"):
-        families.fit(cfg)
+    with pytest.raises(dispatch.FamilyUnavailable, match="holds no depth images"):
+        dispatch.fit(cfg)
     assert not (tmp_path / "run" / "best.pt").exists()

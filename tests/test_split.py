@@ -190,7 +190,8 @@ def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
     import numpy as np
     import webdataset as wds
 
-    from mmcd_data import ingest, manifest, schema
+    from mmcd_data.ingest.dataset import IngestConfig, run as ingest
+    from mmcd_data import manifest, schema
     from mmcd_data.mcap import trial_io
     from mmcd_data.verify import verify
     from split_fixtures import dataset_trial
@@ -202,7 +203,7 @@ def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
             trial_io.write_trial(trial, tmp_path / "src" / f"{trial.info.trial_id}.mcap")
             recorded[trial.info.trial_id] = trial
     ds = tmp_path / "ds"
-    ingest.run(ingest.IngestConfig(sources=(str(tmp_path / "src"),), out=str(ds), progress=False))
+    ingest(IngestConfig(sources=(str(tmp_path / "src"),), out=str(ds), progress=False))
     pin = split.run(SplitConfig(dataset=ds, cases=("C",), train=1, test=1, seed=2))
 
     case_dir = ds / schema.CASES_DIR / "C"

@@ -1,4 +1,4 @@
-"""The STG baseline (mmcd_model/stg.py) on a tiny generated RGB-D set: graphs come from the case
+"""The STG baseline (mmcd_model/families/stg.py) on a tiny generated RGB-D set: graphs come from the case
 folder's depth members, the connected variant reads the collaborators' messages (PS = their bytes),
 a few training steps lower the loss, and a set without depth is refused naming the dataset."""
 
@@ -9,14 +9,14 @@ import pytest
 import torch
 
 from mmcd_data.errors import UserError
-from mmcd_data.ingest import IngestConfig
-from mmcd_data.ingest import run as ingest
+from mmcd_data.ingest.dataset import IngestConfig
+from mmcd_data.ingest.dataset import run as ingest
 from mmcd_data.sim.generate import GenerateConfig
 from mmcd_data.sim.generate import run as generate
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
 from mmcd_data.split import SplitConfig
 from mmcd_data.split import run as split
-from mmcd_model import stg
+from mmcd_model.families import stg
 
 
 def tiny_dataset(root, depth):

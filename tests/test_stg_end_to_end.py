@@ -20,8 +20,9 @@ from mmcd_data import sample_meta, schema
 from mmcd_data.errors import UserError
 from mmcd_data.samples import decode_npy
 from mmcd_data.shards import iter_shard
-from mmcd_model import checkpoint as ck
-from mmcd_model import evaluate, families
+from mmcd_model.nets import checkpoint as ck
+from mmcd_model.evaluation import evaluate
+from mmcd_model.families import dispatch
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -113,8 +114,8 @@ def test_single_vehicle_variant_sends_nothing(world):
 
 def test_eval_dispatches_on_the_checkpoint_s_family(world):
     root, ds = world
-    assert families.checkpoint_family(root / "stg-A" / "best.pt") == "stg"
-    assert families.checkpoint_family(root / "mmcd-A" / "best.pt") == "mmcd"
+    assert dispatch.checkpoint_family(root / "stg-A" / "best.pt") == "stg"
+    assert dispatch.checkpoint_family(root / "mmcd-A" / "best.pt") == "mmcd"
     mmcd = eval_cli(root / "mmcd-A" / "best.pt", ds / schema.CASES_DIR / "A" / "test")
     assert "family" not in mmcd and mmcd["model_config"]["image_size"] == fx.TINY_MODEL["image_size"]
     # the connected STG on the single-vehicle test split: one line naming the mismatch
@@ -126,7 +127,7 @@ def test_eval_dispatches_on_the_checkpoint_s_family(world):
 def test_a_checkpoint_from_before_families_is_mmcd_and_an_unknown_family_is_refused(tmp_path):
     bare = {"model": {}, "model_config": {}, "epoch": 0, "step": 0}
     ck.save_checkpoint(tmp_path / "old.pt", bare | {"config": {"fit": {"data": "x"}}})
-    assert families.checkpoint_family(tmp_path / "old.pt") == "mmcd"
+    assert dispatch.checkpoint_family(tmp_path / "old.pt") == "mmcd"
     ck.save_checkpoint(tmp_path / "odd.pt", bare | {"config": {"fit": {"family": "gnn"}}})
     with pytest.raises(UserError, match="odd.pt.*unknown model family 'gnn'"):
-        families.checkpoint_family(tmp_path / "odd.pt")
+        dispatch.checkpoint_family(tmp_path / "odd.pt")

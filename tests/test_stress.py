@@ -14,9 +14,11 @@ import model_fixtures as fx
 from cli.errors import UserError
 from cli.model import app
 from mmcd_data import schema
-from mmcd_model import checkpoint as ck
-from mmcd_model import data, evaluate, message_codec, perturb, reproduce, stress, train
-from mmcd_model.case_folder import open_split
+from mmcd_model.nets import checkpoint as ck
+from mmcd_model.data import loader
+from mmcd_model.evaluation import evaluate, message_codec, perturb, reproduce, stress
+from mmcd_model.training import train
+from mmcd_model.data.case_folder import open_split
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -60,7 +62,7 @@ def direct_logits(folder, case_folder, change=None) -> torch.Tensor:
     mcfg = ck.model_config_of(ckpt, folder)
     out = []
     with torch.no_grad():
-        for batch in data.eval_batches(open_split(case_folder / "test").shards, data.spec_for(mcfg), BATCH, 0):
+        for batch in loader.eval_batches(open_split(case_folder / "test").shards, loader.spec_for(mcfg), BATCH, 0):
             out.append(model(change(batch) if change else batch))
     return torch.cat(out)
 
@@ -117,8 +119,8 @@ def test_switching_is_the_teacher_with_lidar_and_the_student_without(grid):
 
 def batch_of(cases, n=BATCH):
     split = open_split(cases["C"] / "test")
-    spec = data.SampleSpec(True, True, True, 5, (fx.TINY_MODEL["image_size"],) * 2, fx.TINY_MODEL["lidar_points"])
-    return next(iter(data.eval_batches(split.shards, spec, n, 0)))
+    spec = loader.SampleSpec(True, True, True, 5, (fx.TINY_MODEL["image_size"],) * 2, fx.TINY_MODEL["lidar_points"])
+    return next(iter(loader.eval_batches(split.shards, spec, n, 0)))
 
 
 def test_pose_noise_zero_is_identity_and_never_moves_the_ego(runs):
@@ -159,7 +161,7 @@ def test_latency_uses_frame_t_minus_k_placed_from_the_current_ego_pose(runs):
     root, cases = runs
     cfg = config(root, cases, frame_stride=1)
     split = open_split(cases["C"] / "test")
-    spec = data.spec_for(stress.load(cfg)[0][0].mcfg)
+    spec = loader.spec_for(stress.load(cfg)[0][0].mcfg)
     chunks = list(stress.frame_chunks(cfg, split, spec, (0, 1, 5)))
     assert sum(len(c.samples) for c in chunks) == split.n_samples
     for chunk in chunks:
@@ -171,8 +173,8 @@ def test_latency_uses_frame_t_minus_k_placed_from_the_current_ego_pose(runs):
                 assert stale["key"] == f"{trial}_{max(frame - k, 0):06d}"  # clamped at the trial's start
     # the stale transform is ego_t⁻¹ · world · collaborator_{t−k}
     chunk = chunks[1]
-    batch = data.collate(chunk.samples)
-    older = data.collate(chunk.samples + chunk.extra)
+    batch = loader.collate(chunk.samples)
+    older = loader.collate(chunk.samples + chunk.extra)
     index = torch.tensor(chunk.stale[1])
     fields = {k: older[k][index] for k in stress.STALE_KEYS}
     same = index == torch.arange(len(chunk.samples))

@@ -12,11 +12,12 @@ import torch
 import model_fixtures as fx
 from cli.errors import UserError
 from mmcd_data import schema
-from mmcd_model import checkpoint as ck
-from mmcd_model import data, train
-from mmcd_model.case_folder import open_split
-from mmcd_model.kd import bce_loss
-from mmcd_model.model import MMCDModel, build_model
+from mmcd_model.nets import checkpoint as ck
+from mmcd_model.data import loader
+from mmcd_model.training import train
+from mmcd_model.data.case_folder import open_split
+from mmcd_model.nets.kd import bce_loss
+from mmcd_model.nets.model import MMCDModel, build_model
 
 # One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -43,7 +44,7 @@ def test_model_overfits_one_small_batch(world):
     cfg = train.fit_config(str(cases["A"]), "unused", str(preset))
     mcfg = train.model_config(cfg, schema.case("A"))
     split = open_split(cases["A"] / "train")
-    batch = next(data.eval_batches(split.shards, data.spec_for(mcfg), 8, 0))
+    batch = next(loader.eval_batches(split.shards, loader.spec_for(mcfg), 8, 0))
     assert 0 < batch["brake"].sum() < 8
     torch.manual_seed(0)
     model = build_model(mcfg)
@@ -241,7 +242,7 @@ def test_rgb_weights_file_initialises_the_trunk(world, tmp_path):
 
 
 def test_balanced_brake_weight_counts_the_training_samples_only(tmp_path):
-    from mmcd_model.train import resolve_brake_weight
+    from mmcd_model.training.train import resolve_brake_weight
 
     labels = np.array([1, 1] + [0] * 8 + [1] + [0] * 2, np.float32)
     scenarios = ["overtaking"] * 10 + ["red_light"] * 3
@@ -259,7 +260,7 @@ def test_per_scenario_weights_reach_the_loss_of_each_frame(world, tmp_path, monk
     """With "balanced_per_scenario" every training step weighs each brake frame by its own
     scenario's drive / brake ratio, as the resolved config records it."""
     seen = []
-    from mmcd_model import trainer as trainer_module
+    from mmcd_model.training import trainer as trainer_module
 
     real = trainer_module.bce_loss
 

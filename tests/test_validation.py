@@ -10,7 +10,7 @@ import torch
 import model_fixtures as fx
 from cli.errors import UserError
 from mmcd_data import schema
-from mmcd_model import train, validation
+from mmcd_model.training import train, validation
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -45,7 +45,8 @@ def test_a_file_that_is_not_a_validation_pin_is_refused_with_its_name(tmp_path):
 
 
 def test_validation_trials_never_train_and_never_test(tmp_path, monkeypatch):
-    from mmcd_model import augment, trainer
+    from mmcd_model.data import augment
+    from mmcd_model.training import trainer
 
     case = fx.write_case(tmp_path, "A", trials=4, frames=3)
     preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=2, val_trials=1)

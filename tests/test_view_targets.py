@@ -72,7 +72,7 @@ def test_a_source_without_hazard_ground_truth_has_no_targets():
 
 def test_the_probe_s_ideal_rgb_features_follow_the_targets_and_the_slots():
     """`rgb_boxes` of the learnability probe: per slot present, in view, (u, v), x, y, cos, sin."""
-    from mmcd_data.probe_features import rgb_box_slots
+    from mmcd_data.probe.features import rgb_box_slots
 
     meta = _meta(_box(10.0, 25.0), {"ego": 0, "cav1": 400})
     sample = {schema.member(schema.MEMBER_RGB, a): b"jpeg" for a in ("ego", "cav1")}

@@ -23,11 +23,11 @@ from synthetic_trial import make_trial
 
 import model_fixtures as fx
 from mmcd_data import schema, split, writer_lock
-from mmcd_data.ingest import IngestConfig, run as ingest_run
+from mmcd_data.ingest.dataset import IngestConfig, run as ingest_run
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.verify import verify
 from mmcd_data.writer_lock import LOCK_FILE, Holder, LockHeld
-from mmcd_model import train
+from mmcd_model.training import train
 from split_fixtures import build_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -116,7 +116,7 @@ def leave_lock(folder: Path, pid: int, host: str | None = None) -> None:
 def test_a_second_ingest_is_refused_naming_the_first_which_completes(tmp_path):
     write_sources(tmp_path / "src")
     ds = tmp_path / "ds"
-    proc, gate = start_gated(tmp_path, "mmcd_data.ingest.build_shards", "cli.data",
+    proc, gate = start_gated(tmp_path, "mmcd_data.ingest.dataset.build_shards", "cli.data",
                              "ingest", str(tmp_path / "src"), "--out", str(ds), "--no-progress")
     first = wait_for_lock(ds, proc)
     refused_at_once(lambda: ingest(tmp_path / "src", ds), first, "mmcd-data ingest")
@@ -144,7 +144,7 @@ def test_a_second_fit_into_one_run_folder_is_refused(tmp_path):
     case = fx.write_case(tmp_path, "A", trials=1, frames=4)
     preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=1)
     out = tmp_path / "run"
-    proc, gate = start_gated(tmp_path, "mmcd_model.train.open_split", "cli.model", "fit", "--data", str(case),
+    proc, gate = start_gated(tmp_path, "mmcd_model.training.train.open_split", "cli.model", "fit", "--data", str(case),
                              "--out", str(out), "--preset", str(preset), "--device", "cpu")
     first = wait_for_lock(out, proc)
     cfg = train.fit_config(str(case), str(out), str(preset), device="cpu")
@@ -168,7 +168,7 @@ def test_a_lock_left_by_a_killed_writer_is_taken_over_with_a_note(tmp_path, caps
 def test_a_sigkilled_writer_does_not_block_the_next_run(tmp_path):
     write_sources(tmp_path / "src")
     ds = tmp_path / "ds"
-    proc, _gate = start_gated(tmp_path, "mmcd_data.ingest.build_shards", "cli.data",
+    proc, _gate = start_gated(tmp_path, "mmcd_data.ingest.dataset.build_shards", "cli.data",
                               "ingest", str(tmp_path / "src"), "--out", str(ds), "--no-progress")
     wait_for_lock(ds, proc)
     proc.kill()  # SIGKILL: nothing runs on the way out, the lock file stays
@@ -181,7 +181,7 @@ def test_a_sigkilled_writer_does_not_block_the_next_run(tmp_path):
 def test_sigterm_releases_the_lock_and_leaves_no_partials(tmp_path):
     write_sources(tmp_path / "src")
     ds = tmp_path / "ds"
-    proc, _gate = start_gated(tmp_path, "mmcd_data.ingest.build_shards", "cli.data",
+    proc, _gate = start_gated(tmp_path, "mmcd_data.ingest.dataset.build_shards", "cli.data",
                               "ingest", str(tmp_path / "src"), "--out", str(ds), "--no-progress")
     wait_for_lock(ds, proc)
     proc.send_signal(signal.SIGTERM)

@@ -1,0 +1,292 @@
+"""`mmcd-model reproduce`: the paper's grid on our data → `results.md` (a table like the paper's
+Table II: PS, then ADR and IR per scenario) and `results.json`.
+
+Grids (paper §IV-A, §IV-B):
+- `main`: the Case C teacher (MMCD with RGB + LiDAR), the Case D KD student, the Case A baseline,
+  all collaborative, and the non-collaborative C-solo (what collaboration adds);
+- `full`: cases A–D, collaborative and non-collaborative (`-solo`), plus the two RGB ablations on
+  collaborative Case A (no self-attention; concatenation instead of cross-attention);
+- `paper`: `full` plus the baselines STG and AML (mmcd_model.families.dispatch), written in the
+  layout of the paper's Tables II / III (per setting the data holds: ground or aerial scenarios)
+  and IV, V, with the improvement row w.r.t. STG computed from the rows
+  (mmcd_model.evaluation.paper_tables). A run whose family is not in the checkout is a "not run"
+  row with the reason.
+
+Every grid also draws `results.png` from `results.json` (mmcd_model.evaluation.results_figure).
+
+With `stress = True` each collaborative run also goes through `mmcd-model stress` (a teacher
+together with the student it taught, which adds the switching policy) on its case's test split,
+every `stress_stride`-th frame, into `OUT/stress/NAME/`; the overall tables are appended to
+`results.md` (README "Stress").
+
+Finished runs are reused: training resumes from `last.pt` with the same settings (a run whose
+epochs are all done trains nothing; different settings are an error, never an overwrite), and a
+`metrics.json` newer than its `best.pt` is kept. The table reports what was measured, in the
+grid's order; it asserts no ranking.
+
+`--seeds 0,1,2` trains and evaluates the grid once per seed (initial weights, data order,
+augmentation) into `OUT/seed-N/` and writes `OUT/results.md` with the mean ± std (population
+std over the seeds) of ADR and IR per scenario and overall, the paper's Table II value beside
+each. The runs share one decoded cache (`OUT/cache`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from mmcd_data.errors import UserError
+from mmcd_data import schema
+from mmcd_data.atomic import write_json, write_text
+from mmcd_data.missing import format_figure
+from mmcd_data.strict_json import to_plain
+from mmcd_model.data import loader
+from mmcd_model.evaluation import evaluate, paper_tables, results_figure, stress, stress_report
+from mmcd_model.families import dispatch
+from mmcd_model.training import train
+from mmcd_model.data.case_folder import open_split
+from mmcd_model.nets.config import ModelConfig
+from mmcd_model.nets.model import build_model
+from mmcd_model.evaluation.metrics import format_size
+from mmcd_model.training.presets import load_preset
+from mmcd_model.evaluation.seeds import aggregate, seeds_table
+
+RESULTS_MD = "results.md"
+RESULTS_JSON = "results.json"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    name: str  # folder under --out
+    case: str  # case folder under DATASET/cases
+    label: str
+    teacher: str | None = None  # name of the run whose best.pt teaches this one
+    ablation: str | None = None
+    family: str = "mmcd"  # mmcd_model.families.dispatch
+
+
+def _collaborative(solo: bool) -> tuple[RunSpec, ...]:
+    s = "-solo" if solo else ""
+    return (
+        RunSpec(f"A{s}", f"A{s}", "Case A"),
+        RunSpec(f"B{s}", f"B{s}", "Case B"),
+        RunSpec(f"C{s}", f"C{s}", "Case C (MMCD)"),
+        RunSpec(f"D{s}", f"D{s}", "Case D (KD student)", teacher=f"C{s}"),
+    )
+
+
+GRIDS = {
+    "main": (RunSpec("C", "C", "Case C (MMCD teacher)"), RunSpec("D", "D", "Case D (KD student)", teacher="C"),
+             RunSpec("A", "A", "Case A (RGB baseline)"), RunSpec("C-solo", "C-solo", "Case C solo (no collaboration)")),
+    "full": (*_collaborative(True), *_collaborative(False),
+             RunSpec("A-no_self_attention", "A", "Case A without self-attention", ablation="no_self_attention"),
+             RunSpec("A-concat", "A", "Case A, concatenation aggregator", ablation="concat")),
+}
+# The paper's Tables II–V: `full` and the two baselines (COOPERNAUT is the collaborative Case B run).
+# STG reads RGB-D of every vehicle (collaborative Case A's cameras); AML trains on D-solo
+# (RGB + LiDAR in training, RGB at test, one vehicle).
+GRIDS["paper"] = (*GRIDS["full"], RunSpec("STG", "A", "STG", family="stg"),
+                  RunSpec("AML", "D-solo", "AML", family="aml"))
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    data: str  # the dataset folder (holding cases/)
+    out: str = "runs"
+    preset: str = "cpu"
+    grid: str = "main"
+    epochs: int | None = None
+    workers: int | None = None
+    device: str = "auto"
+    stress: bool = False  # also run `mmcd-model stress` on the runs
+    stress_stride: int = 4  # ... on every k-th test frame (see BENCHMARKS "Stress" for its time)
+    seeds: tuple[int, ...] = (0,)
+    val_pin: str | None = None  # validation pin for every run (mmcd_model.training.validation)
+
+    def __post_init__(self) -> None:
+        if self.grid not in GRIDS:
+            raise UserError(f"grid must be one of {', '.join(GRIDS)}, not {self.grid!r}")
+        if self.stress_stride < 1:
+            raise UserError(f"stress_stride must be ≥ 1, got {self.stress_stride}")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise UserError(f"seeds must be distinct and at least one, got {self.seeds}")
+
+
+def run(cfg: ReproduceConfig) -> dict:
+    out = Path(cfg.out)
+    cases = Path(cfg.data) / schema.CASES_DIR
+    grid = GRIDS[cfg.grid]
+    missing = sorted({s.case for s in grid if not (cases / s.case).is_dir()})
+    if missing:
+        flags = " ".join(f"--case {m.removesuffix('-solo')}{' --solo' if m.endswith('-solo') else ''}" for m in missing)
+        raise UserError(f"{cases}: no case folder {', '.join(missing)}; run `mmcd-data split {cfg.data} ...` "
+                        f"for each ({flags})")
+    if len(cfg.seeds) == 1:
+        return run_seed(cfg, grid, cases, out, cfg.seeds[0])
+    per_seed = {seed: run_seed(cfg, grid, cases, out / f"seed-{seed}", seed, cache=out / "cache") for seed in cfg.seeds}
+    summary = {"preset": cfg.preset, "grid": cfg.grid, "data": cfg.data, "seeds": list(cfg.seeds),
+               "runs": aggregate(per_seed, grid), "run_order": [s.name for s in grid]}
+    write_json(out / RESULTS_JSON, to_plain(summary))
+    table = paper_tables.markdown(summary, grid) if cfg.grid == "paper" else seeds_table(summary, grid)
+    write_text(out / RESULTS_MD, table)
+    results_figure.write(out / RESULTS_JSON, out / results_figure.FIGURE)
+    print(table)
+    return summary
+
+
+def run_seed(cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int, cache: Path | None = None) -> dict:
+    results = {}
+    for spec in grid:
+        results[spec.name] = run_one(cfg, spec, cases, out, seed, cache or out / "cache")
+    summary = {"preset": cfg.preset, "grid": cfg.grid, "data": cfg.data, "seed": seed, "runs": results,
+               "run_order": [s.name for s in grid], "paper_size_ps_bytes": paper_size_ps(cfg, grid, cases)}
+    stressed = stress_runs(cfg, grid, cases, out, seed) if cfg.stress else {}
+    summary["stress"] = {name: str(out / STRESS_DIR / name / stress_report.STRESS_JSON) for name in stressed}
+    write_json(out / RESULTS_JSON, to_plain(summary))
+    if cfg.grid == "paper":
+        table = paper_tables.markdown(summary | {"seeds": [seed], "runs": aggregate({seed: summary}, grid)}, grid)
+    else:
+        table = results_table(summary, grid)
+    table += "".join("\n" + stress_report.markdown(r, level=2) for r in stressed.values())
+    write_text(out / RESULTS_MD, table)
+    results_figure.write(out / RESULTS_JSON, out / results_figure.FIGURE)
+    print(table)
+    return summary
+
+
+def run_one(cfg: ReproduceConfig, spec: RunSpec, cases: Path, out: Path, seed: int, cache: Path) -> dict:
+    folder = out / spec.name
+    teacher = str(out / spec.teacher / "best.pt") if spec.teacher else None
+    extra = {"val_pin": cfg.val_pin} if cfg.val_pin else {}
+    fit = train.fit_config(str(cases / spec.case), str(folder), cfg.preset, epochs=cfg.epochs, workers=cfg.workers,
+                           teacher=teacher, ablation=spec.ablation, resume=True, device=cfg.device, seed=seed,
+                           cache=str(cache), family=spec.family, **extra)
+    identity = {"label": spec.label, "case": spec.case, "teacher": spec.teacher, "ablation": spec.ablation,
+                "family": spec.family}
+    try:
+        family = dispatch.family(spec.family)
+        print(f"== {spec.label}: fit {cases / spec.case} → {folder}", flush=True)
+        family.fit(fit)
+    except dispatch.FamilyUnavailable as e:  # its module or its data is not there: said, never invented
+        print(f"== {spec.label}: not run ({e})", flush=True)
+        return identity | {"not_run": str(e)}
+    metrics = folder / evaluate.METRICS_FILE
+    test = cases / spec.case / "test"
+    if not _fresh(metrics, folder / "best.pt", test):
+        print(f"== {spec.label}: eval on {test}", flush=True)
+        family.evaluate(evaluate.EvalConfig(ckpt=str(folder / "best.pt"), data=str(test), out=str(metrics),
+                                            workers=fit.workers, device=cfg.device))
+    result = json.loads(metrics.read_text())
+    return identity | {
+            "metrics": str(metrics), "overall": result["overall"], "scenarios": result["scenarios"],
+            "ps_bytes": result["ps_bytes"], "ps_bytes_total": result["ps_bytes_total"],
+            "samples_per_s": result["samples_per_s"]}
+
+
+STRESS_DIR = "stress"
+
+
+def stress_runs(cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int) -> dict[str, dict]:
+    """`mmcd-model stress` on each collaborative run that is not a student (a student goes with
+    its teacher); a stress.json newer than its checkpoints and made with the same settings is kept."""
+    done = {}
+    for spec in grid:
+        if spec.teacher or schema.case(spec.case).solo or spec.family != "mmcd":  # stress perturbs MMCD's messages
+            continue
+        pupil = next((s for s in grid if s.teacher == spec.name), None)
+        scfg = stress.StressConfig(
+            ckpt=str(out / spec.name / "best.pt"), data=str(cases / spec.case / "test"),
+            out=str(out / STRESS_DIR / spec.name), student=str(out / pupil.name / "best.pt") if pupil else None,
+            seed=seed, frame_stride=cfg.stress_stride, device=cfg.device)
+        saved = Path(scfg.out) / stress_report.STRESS_JSON
+        ckpts = [Path(scfg.ckpt)] + ([Path(scfg.student)] if scfg.student else [])
+        if _stress_fresh(saved, ckpts, scfg):
+            done[spec.name] = json.loads(saved.read_text())
+            continue
+        print(f"== {spec.label}: stress on {scfg.data}" + (f" with student {pupil.name}" if pupil else ""), flush=True)
+        done[spec.name] = to_plain(stress.run(scfg))
+    return done
+
+
+def _stress_fresh(saved: Path, ckpts: list[Path], scfg) -> bool:
+    if not saved.exists() or any(saved.stat().st_mtime < c.stat().st_mtime for c in ckpts):
+        return False
+    try:
+        config = json.loads(saved.read_text()).get("config", {})
+    except ValueError:
+        return False
+    return config == to_plain(stress.summary_config(scfg))
+
+
+def _fresh(metrics: Path, ckpt: Path, test: Path) -> bool:
+    if not metrics.exists() or metrics.stat().st_mtime < ckpt.stat().st_mtime:
+        return False
+    try:
+        return json.loads(metrics.read_text()).get("data") == str(test)
+    except ValueError:
+        return False
+
+
+def paper_size_ps(cfg: ReproduceConfig, grid, cases: Path) -> dict[str, int]:
+    """PS of the paper-size models (224 px, 2048 → 512 → 128 keypoints), measured on the real
+    `collaborator_message` of one test frame: what the paper's Table II column reports. It
+    depends on the sizes only, not on the weights, so an untrained model is enough."""
+    sizes = dict(load_preset("paper")["model"])
+    sizes["keypoints"] = tuple(sizes["keypoints"])
+    collaborative = [s for s in grid if not schema.case(s.case).solo and s.family == "mmcd"]
+    if not collaborative:
+        return {}
+    widest = max(collaborative, key=lambda s: len(schema.case(s.case).test))  # C: both messages
+    split = open_split(cases / widest.case / "test")
+    mods = split.modalities
+    mcfg = ModelConfig.for_case(split.case, "test", **sizes)
+    model = build_model(mcfg).eval()
+    for batch in loader.eval_batches(split.shards[:1], loader.spec_for(mcfg), 1, 0):
+        with torch.no_grad():
+            message = evaluate.collaborator_message(model, batch)
+        if message and message["agent"] > 0:
+            return {m: message["sizes"][m] for m in sorted(mods)}
+    return {}
+
+
+def _cell(v) -> str:
+    return format_figure(v, ".4f")
+
+
+def results_table(summary: dict, grid) -> str:
+    runs = summary["runs"]
+    scenarios = sorted({sc for r in runs.values() for sc in r.get("scenarios", {})},
+                       key=schema.scenario_sort_key)
+    head = ["Approach", "Collab.", "Train", "Test", "PS", *[f"{s} {m}" for s in scenarios for m in ("ADR", "IR")],
+            "all ADR", "all IR"]
+    lines = [f"# Results: preset `{summary['preset']}`, grid `{summary['grid']}`, data `{summary['data']}`", "",
+             "ADR = recall of brake frames, IR = accuracy over all test frames, PS = bytes of one "
+             "collaborator's message as measured (KiB = 1024 B, the paper's KB).", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for spec in grid:
+        r = runs[spec.name]
+        case = schema.case(spec.case)
+        if r.get("not_run"):
+            lines.append(f"| {r['label']} | not run: {r['not_run']} |")
+            continue
+        ps = format_size(r["ps_bytes_total"]) if r["ps_bytes_total"] else "–"
+        row = [r["label"], "no" if case.solo else "yes", _mods(case.train), _mods(case.test), ps]
+        for sc in scenarios:
+            m = r["scenarios"].get(sc, {})
+            row += [_cell(m.get("adr")), _cell(m.get("ir"))]
+        row += [_cell(r["overall"]["adr"]), _cell(r["overall"]["ir"])]
+        lines.append("| " + " | ".join(row) + " |")
+    paper = summary.get("paper_size_ps_bytes") or {}
+    if paper:
+        sizes = ", ".join(f"{m} {format_size(b)} ({b} B)" for m, b in paper.items())
+        lines += ["", f"Message size at the paper's model sizes (measured the same way): {sizes}."]
+    frames = {sc: m["n"] for r in runs.values() for sc, m in r.get("scenarios", {}).items()}
+    lines += ["", "Test frames per scenario: " + ", ".join(f"{k} {v}" for k, v in sorted(frames.items())) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def _mods(mods: frozenset[str]) -> str:
+    return " + ".join(m.replace("rgb", "RGB").replace("lidar", "LiDAR") for m in sorted(mods, reverse=True))

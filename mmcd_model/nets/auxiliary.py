@@ -1,0 +1,157 @@
+"""Training-only heads: auxiliary perception targets and cross-modal feature distillation.
+
+The brake bit is one bit per frame; a trunk trained from scratch on it and 10 trials per
+scenario learns which trial it sees (BENCHMARKS.md, "Why the RGB-side models stay weak").
+Driving models of this field add dense targets the simulator knows (TransFuser: depth,
+semantics, boxes, bird's-eye maps). These heads give the RGB model targets that say *where*
+(mmcd_data.view_targets):
+
+- `cell`: per present view, which cell of the trunk's H' × W' map holds the hazard's box centre,
+  or "not in this view" (a softmax over H'·W' + 1 classes; the extra logit comes from the
+  pooled map);
+- `state`: the hazard's position and velocity in the ego's ground frame, regressed from each
+  view that sees it (its feature with its pose embedded, so the view must be placed) and from the
+  aggregated f_rgb, with a logit for "some view sees it";
+- `distill` (a KD student only): each agent's RGB feature, through a linear map, towards the
+  frozen teacher's LiDAR feature of the same agent and frame (max-pool of its keypoint
+  features), by cosine distance: LiDAR → RGB at the feature level, the spirit of MMCD's KD.
+
+Each term has a weight (`AuxWeights`, the preset's `[train] aux` table; 0 = off). The heads are
+not part of the deployed model: `best.pt` holds the model alone, so eval, stress and PS are
+those of a model trained without them; `last.pt` keeps the heads for an exact `--resume`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mmcd_data.errors import UserError
+from mmcd_model.nets import batch_keys as BK
+
+STATE_SCALE = torch.tensor([30.0, 30.0, 10.0, 10.0])  # x, y (m), vx, vy (m/s) → about unit size
+
+
+@dataclass(frozen=True)
+class AuxWeights:
+    cell: float = 0.0  # per-view "where is the hazard" over the trunk's map
+    state: float = 0.0  # the hazard's ego-frame position and velocity, per view and per sample
+    distill: float = 0.0  # RGB → teacher LiDAR feature per agent (KD student only)
+
+    def __post_init__(self) -> None:
+        if min(self.cell, self.state, self.distill) < 0:
+            raise UserError(f"auxiliary weights must be ≥ 0, got {self}")
+
+    @property
+    def targets(self) -> bool:
+        """Whether the ground-truth targets are needed (the distillation needs none)."""
+        return bool(self.cell or self.state)
+
+    @property
+    def active(self) -> bool:
+        return bool(self.cell or self.state or self.distill)
+
+
+class AuxiliaryHeads(nn.Module):
+    def __init__(self, map_channels: int, feature_dim: int, teacher_dim: int = 0) -> None:
+        super().__init__()
+        self.cell = nn.Conv2d(map_channels, 1, 1)  # per-cell logit: the hazard's centre is here
+        self.absent = nn.Linear(map_channels, 1)  # logit of "not in this view", from the pooled map
+        self.view_state = nn.Linear(feature_dim, 4)
+        self.sample_state = nn.Linear(feature_dim, 5)  # seen logit + x, y, vx, vy
+        self.distill = nn.Linear(feature_dim, teacher_dim) if teacher_dim else None
+
+
+class TrainingModel(nn.Module):
+    """The model and its training-only heads as one module, so that one DDP wrapper and one
+    optimiser cover both. forward(batch) → (logits, auxiliary loss terms)."""
+
+    def __init__(self, model: nn.Module, heads: AuxiliaryHeads, weights: AuxWeights) -> None:
+        super().__init__()
+        self.model, self.heads, self.weights = model, heads, weights
+
+    def forward(self, batch: dict, targets: dict, teacher_features: tuple | None = None):
+        logits, parts = self.model.forward_parts(batch)
+        return logits, aux_losses(self.heads, self.weights, parts, batch, targets, teacher_features)
+
+
+def aux_losses(heads: AuxiliaryHeads, w: AuxWeights, parts: dict, batch: dict, targets: dict,
+               teacher_features: tuple | None) -> dict[str, torch.Tensor]:
+    """Each active term's weighted loss (a scalar tensor), by name."""
+    losses = {}
+    mask = batch[BK.RGB_MASK]  # (B, V)
+    if w.targets:
+        available = targets[BK.TARGET_AVAILABLE].bool()  # (B,)
+        views = mask & available.unsqueeze(1)  # (B, V): views with an image and ground truth
+        in_view = targets[BK.TARGET_IN_VIEW].bool() & views
+        if w.cell:
+            losses["cell"] = w.cell * cell_loss(heads, parts["rgb_maps"], mask, views, in_view,
+                                                targets[BK.TARGET_CENTRE])
+        if w.state:
+            losses["state"] = w.state * state_loss(heads, parts, available, in_view, targets)
+    if w.distill and teacher_features is not None:
+        losses["distill"] = w.distill * distill_loss(heads, parts["rgb_views"], mask, *teacher_features)
+    return losses
+
+
+def cell_index(centre: torch.Tensor, map_shape: tuple[int, int]) -> torch.Tensor:
+    """(…, 2) (u, v) in [0, 1] → the row-major index of the map cell that holds it."""
+    h, w = map_shape
+    col = (centre[..., 0] * w).long().clamp(0, w - 1)
+    row = (centre[..., 1] * h).long().clamp(0, h - 1)
+    return row * w + col
+
+
+def cell_loss(heads: AuxiliaryHeads, maps: torch.Tensor, mask: torch.Tensor, views: torch.Tensor,
+              in_view: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy over H'·W' cells + "absent", for present views with ground truth. `maps` are
+    the present images' maps (P, C, H', W') in row-major order of `mask`."""
+    p, _, h, w = maps.shape
+    logits = torch.cat((heads.cell(maps).flatten(1), heads.absent(maps.mean(dim=(2, 3)))), dim=1)  # (P, H'W' + 1)
+    target = torch.where(in_view, cell_index(centre, (h, w)), torch.full_like(in_view, h * w, dtype=torch.long))
+    keep = views[mask]  # (P,): of the present images, those with ground truth
+    if not bool(keep.any()):
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits[keep], target[mask][keep])
+
+
+def state_loss(heads: AuxiliaryHeads, parts: dict, available: torch.Tensor, in_view: torch.Tensor,
+               targets: dict) -> torch.Tensor:
+    """Smooth-L1 on the hazard's scaled ego-frame state from every view that sees it and from
+    f_rgb where some view does, plus BCE on "some view sees it" for samples with ground truth."""
+    scale = STATE_SCALE.to(parts["rgb"].device)
+    truth = targets[BK.TARGET_HAZARD] / scale  # (B, 4)
+    seen = targets[BK.TARGET_SEEN].bool() & available
+    zero = parts["rgb"].sum() * 0.0
+    per_view = heads.view_state(parts["rgb_placed"])  # (B, V, 4)
+    loss = zero
+    if bool(in_view.any()):
+        loss = loss + F.smooth_l1_loss(per_view[in_view], truth.unsqueeze(1).expand_as(per_view)[in_view])
+    sample = heads.sample_state(parts["rgb"])  # (B, 5)
+    if bool(available.any()):
+        loss = loss + F.binary_cross_entropy_with_logits(sample[available, 0], seen[available].float())
+    if bool(seen.any()):
+        loss = loss + F.smooth_l1_loss(sample[seen, 1:], truth[seen])
+    return loss
+
+
+def distill_loss(heads: AuxiliaryHeads, views: torch.Tensor, mask: torch.Tensor, teacher: torch.Tensor,
+                 teacher_mask: torch.Tensor) -> torch.Tensor:
+    """Mean cosine distance between each agent's mapped RGB feature and the teacher's LiDAR feature
+    of the same agent, over agents that have both."""
+    both = mask & teacher_mask.bool()
+    if not bool(both.any()):
+        return views.sum() * 0.0
+    mapped = heads.distill(views[both])  # (n, D_lidar)
+    return (1.0 - F.cosine_similarity(mapped, teacher[both].to(mapped.dtype), dim=-1)).mean()
+
+
+def teacher_agent_features(teacher, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """The teacher's per-agent LiDAR feature: the max-pool of that agent's keypoint features
+    (what it would send, before fusion), (B, V, D), and which agents have a cloud (B, V)."""
+    mask = batch[BK.LIDAR_MASK]
+    keypoints = teacher.lidar.encode_present(batch[BK.LIDAR], mask)  # (B, V, K, D + 3)
+    return keypoints[..., :-3].amax(dim=2), mask
