@@ -239,6 +239,7 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
             trained = StudentTraining(student, heads, aux, settings.match_weight)
             trainer = StudentTrainer(phase_cfg, scfg, distributed.wrap(trained, ranks), optimizer, plan, cached, ranks,
                                      augment.Augment(**cfg.augment), brake_weight=weight, match_targets=targets)
+        trainer.first_epoch = first
         for epoch in range(first, first + rounds[r]):
             row = trainer.epoch(epoch) | {"round": r + 1}
             if who == "teacher":

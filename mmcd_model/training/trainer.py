@@ -132,6 +132,9 @@ class Trainer:
     brake_weight: float | dict[str, float] = 1.0  # one number, or one per scenario
     aux: auxiliary.AuxWeights = auxiliary.AuxWeights()
     teacher_features: tuple[torch.Tensor, torch.Tensor] | None = None  # per cache row (feature distillation)
+    # The progress bar counts epochs from here (a phase of a longer run, e.g. an AML round, whose
+    # epoch indices keep the run's data order); the history rows keep the run's own index.
+    first_epoch: int = 0
 
     @property
     def total_steps(self) -> int:
@@ -163,7 +166,7 @@ class Trainer:
         stats = torch.zeros(5, dtype=torch.float64)
         started = time.perf_counter()
         batches = self.plan.batches(epoch)
-        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{self.cfg.epochs}", unit="step",
+        bar = tqdm(batches, desc=f"epoch {epoch + 1 - self.first_epoch}/{self.cfg.epochs}", unit="step",
                    disable=not self.ranks.main, leave=False)
         for i, global_batch in enumerate(bar):
             self._set_lr()
