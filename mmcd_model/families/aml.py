@@ -27,7 +27,6 @@ training-only heads, RNG state); a run stopped inside a phase repeats that phase
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -36,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mmcd_data import schema, writer_lock
+from mmcd_data import schema
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import UserError
 from mmcd_model.data import augment
@@ -51,8 +50,8 @@ from mmcd_model.nets.config import ModelConfig, modalities_of
 from mmcd_model.nets.kd import bce_loss
 from mmcd_model.nets.lidar import KeypointFusion, LiDARModel, PointEncoder
 from mmcd_model.nets.model import MMCDModel, build_model
-from mmcd_model.data.batch import model_view, to_device
-from mmcd_model.training.trainer import EVAL_BATCH, Trainer, brake_weights, validation_row
+from mmcd_model.data.batch import model_view
+from mmcd_model.training.trainer import Trainer, brake_weights, predict, validation_row
 
 TEACHER_LOG = "teacher_log.csv"
 # fit settings an AML run must resume with, beyond MMCD's: the phases depend on epochs and rounds
@@ -159,17 +158,7 @@ class StudentTrainer(Trainer):
 
 def teacher_targets(teacher: AMLTeacher, tcfg: ModelConfig, cache, device: torch.device) -> torch.Tensor:
     """f_T of every cache row, (N, C): eval mode, clean samples."""
-    was_training = teacher.training
-    teacher.eval()
-    out = []
-    try:
-        with torch.no_grad():
-            for start in range(0, len(cache), EVAL_BATCH):
-                batch = to_device(cache.batch(np.arange(start, min(start + EVAL_BATCH, len(cache)))), device)
-                out.append(teacher.fused(model_view(batch, tcfg)).float().cpu())
-    finally:
-        teacher.train(was_training)
-    return torch.cat(out)
+    return predict(teacher, cache, np.arange(len(cache)), tcfg, device, forward=lambda t, view: t.fused(view))
 
 
 # --- the run ---------------------------------------------------------------------------------------
@@ -177,12 +166,7 @@ def run(cfg: train.FitConfig) -> dict:
     """Train the AML student; returns its per-epoch history and the teacher's."""
     if cfg.family != "aml":
         raise UserError(f"{cfg.out}: mmcd_model.families.aml trains family 'aml', not {cfg.family!r}")
-    ranks = distributed.start(cfg.device)
-    try:
-        with writer_lock.held(cfg.out, "mmcd-model fit") if ranks.main else contextlib.nullcontext():
-            return _run(cfg, ranks)
-    finally:
-        distributed.stop(ranks)
+    return train.run_as_writer(cfg, _run)
 
 
 def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:

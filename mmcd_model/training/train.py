@@ -201,11 +201,16 @@ def run(cfg: FitConfig) -> dict:
     """Train; returns the metrics history (per epoch)."""
     if cfg.family != "mmcd":
         raise UserError(f"{cfg.out}: family {cfg.family!r} has its own training procedure: mmcd_model.families.dispatch.fit")
+    return run_as_writer(cfg, _run)
+
+
+def run_as_writer(cfg: FitConfig, body) -> dict:
+    """`body(cfg, ranks)` on the started ranks, holding the run folder: one writer per run folder
+    (docs/reliability.md §7), rank 0 writing for all ranks. Every family's fit runs through it."""
     ranks = distributed.start(cfg.device)
     try:
-        # One writer per run folder (docs/reliability.md §7); rank 0 writes for all ranks.
         with writer_lock.held(cfg.out, "mmcd-model fit") if ranks.main else contextlib.nullcontext():
-            return _run(cfg, ranks)
+            return body(cfg, ranks)
     finally:
         distributed.stop(ranks)
 

@@ -32,8 +32,9 @@ EVAL_BATCH = 32
 
 
 def predict(model: torch.nn.Module, cache: DecodedCache, rows: np.ndarray, mcfg: ModelConfig,
-            device: torch.device) -> torch.Tensor:
-    """Eval-mode logits (len(rows),) for cache rows; the model's mode is restored afterwards."""
+            device: torch.device, forward=None) -> torch.Tensor:
+    """Eval-mode logits (len(rows),) for cache rows; the model's mode is restored afterwards.
+    `forward(model, view)` replaces `model(view)` for another output of the model (e.g. a feature)."""
     was_training = model.training
     model.eval()
     out = []
@@ -41,7 +42,8 @@ def predict(model: torch.nn.Module, cache: DecodedCache, rows: np.ndarray, mcfg:
         with torch.no_grad():
             for start in range(0, len(rows), EVAL_BATCH):
                 batch = to_device(cache.batch(rows[start : start + EVAL_BATCH]), device)
-                out.append(model(model_view(batch, mcfg)).float().cpu())
+                view = model_view(batch, mcfg)
+                out.append((model(view) if forward is None else forward(model, view)).float().cpu())
     finally:
         model.train(was_training)
     return torch.cat(out) if out else torch.zeros(0)
