@@ -69,13 +69,8 @@ def teacher_features(teacher, tcfg: ModelConfig, teacher_path: Path, cache: Deco
     path = cache.folder / f"teacher-features-{file_sha256(teacher_path)[:16]}.npy"
     values = _cached_array(path, (n, v, tcfg.lidar_feature_dim))
     if values is None:
-        teacher.eval()
-        out = []
-        with torch.no_grad():
-            for start in range(0, n, EVAL_BATCH):
-                batch = to_device(cache.batch(np.arange(start, min(start + EVAL_BATCH, n))), device)
-                out.append(auxiliary.teacher_agent_features(teacher, batch)[0].float().cpu())
-        values = torch.cat(out).numpy().astype(np.float32)
+        values = predict(teacher, cache, np.arange(n), tcfg, device,
+                         forward=lambda t, view: auxiliary.teacher_agent_features(t, view)[0]).numpy().astype(np.float32)
         _save_array(path, values)
     return torch.from_numpy(values), torch.from_numpy(np.asarray(cache.arrays[BK.LIDAR_MASK]).copy())
 
