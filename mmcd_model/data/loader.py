@@ -18,7 +18,8 @@ Agent 0 is always the ego; the rest follow `schema.agent_sort_key`, padded to V 
 Members the model does not use are filtered by name in the tar reader (`select_files`), before
 their bytes are read: an RGB-only student never reads a `*.lidar.npy` byte.
 
-Training batches come from `mmcd_model.slots` (deterministic rank × worker slots).
+Training reads the decoded cache (`mmcd_model.data.cache`, built from this decoder) in the order
+of `mmcd_model.training.train_order`; eval streams the test shards through this module.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 # resized an image deadlocks in it. The frames are small, so OpenCV runs sequentially (0 = no
 # pool); PyTorch itself gives each worker one thread.
 cv2.setNumThreads(0)
+
 
 @dataclass(frozen=True)
 class SampleSpec:
