@@ -61,16 +61,37 @@ def sample(trial: str, scenario: str, frame: int, args) -> dict[str, bytes]:
             u = int(CAMERA["cx"] + CAMERA["fx"] * c[0] / c[2])
             v = int(CAMERA["cy"] + CAMERA["fy"] * c[1] / c[2])
             half = args.patch // 2
-            img[max(v - half, 0):v - half + args.patch, max(u - half, 0):u - half + args.patch] += args.amplitude
+            img[
+                max(v - half, 0) : v - half + args.patch, max(u - half, 0) : u - half + args.patch
+            ] += args.amplitude
         out[schema.member(schema.MEMBER_RGB, agent)] = _jpeg(img)
-        agents[agent] = {"pose": POSES[agent], "lidar_mount": fx.lidar_mount(), "speed": 5.0, "distance_m": 5.0,
-                         "camera": CAMERA, "camera_mount": fx.CAMERA_MOUNT}
-    box = {"id": 7, "class": "car", "center": centre.tolist(), "size": [4.0, 1.8, 1.5], "yaw": 0.0,
-           "velocity": [-8.0, 0.0, 0.0]}
+        agents[agent] = {
+            "pose": POSES[agent],
+            "lidar_mount": fx.lidar_mount(),
+            "speed": 5.0,
+            "distance_m": 5.0,
+            "camera": CAMERA,
+            "camera_mount": fx.CAMERA_MOUNT,
+        }
+    box = {
+        "id": 7,
+        "class": "car",
+        "center": centre.tolist(),
+        "size": [4.0, 1.8, 1.5],
+        "yaw": 0.0,
+        "velocity": [-8.0, 0.0, 0.0],
+    }
     pixels = {a: {"pixels": 100 if a == "cav1" and shown else 0, "lidar_returns": 0} for a in POSES}
-    meta = {"scenario": scenario, "trial_id": trial, "frame": frame, "t_ns": frame * 100_000_000,
-            "brake_raw": float(brake), "agents": agents, schema.META_HAZARD_ACTOR: box,
-            "hazard": {"actor": 7, "agents": pixels}}
+    meta = {
+        "scenario": scenario,
+        "trial_id": trial,
+        "frame": frame,
+        "t_ns": frame * 100_000_000,
+        "brake_raw": float(brake),
+        "agents": agents,
+        schema.META_HAZARD_ACTOR: box,
+        "hazard": {"actor": 7, "agents": pixels},
+    }
     out[schema.MEMBER_META] = json.dumps(meta, sort_keys=True).encode()
     out[schema.MEMBER_BRAKE] = str(brake).encode()
     return {f"{schema.sample_key(trial, frame)}.{n}": d for n, d in sorted(out.items())}
@@ -79,11 +100,17 @@ def sample(trial: str, scenario: str, frame: int, args) -> dict[str, bytes]:
 def write_case(root: Path, args, trials: int = 4, frames: int = 16, per_shard: int = 16) -> Path:
     folder = root / "cases" / "A"
     for split in schema.SPLITS:
-        members = [sample(schema.trial_id(sc, t if split == "train" else t + trials), sc, f, args)
-                   for sc in SCENARIOS for t in range(trials) for f in range(frames)]
+        members = [
+            sample(schema.trial_id(sc, t if split == "train" else t + trials), sc, f, args)
+            for sc in SCENARIOS
+            for t in range(trials)
+            for f in range(frames)
+        ]
         for i in range(0, len(members), per_shard):
-            fx.write_tar(folder / split / f"part-{i // per_shard:05d}.tar",
-                         {k: v for m in members[i:i + per_shard] for k, v in m.items()})
+            fx.write_tar(
+                folder / split / f"part-{i // per_shard:05d}.tar",
+                {k: v for m in members[i : i + per_shard] for k, v in m.items()},
+            )
     (folder / schema.RESOLVED_CONFIG).write_text(json.dumps({"case": "A", "solo": False}))
     return folder
 
@@ -98,14 +125,28 @@ def main() -> None:
     root = Path(tempfile.mkdtemp(prefix="aux-learnability-"))
     try:
         case = write_case(root, args)
-        preset = fx.tiny_preset(root / "tiny.toml", epochs=args.epochs, batch_size=8, brake_weight="balanced",
-                                model={"image_size": W, "image_height": H, "view_pose": True})
+        preset = fx.tiny_preset(
+            root / "tiny.toml",
+            epochs=args.epochs,
+            batch_size=8,
+            brake_weight="balanced",
+            model={"image_size": W, "image_height": H, "view_pose": True},
+        )
         rows = []
-        for name, aux in (("brake bit only", {}), ("+ cell", {"cell": 1.0}), ("+ cell + state", {"cell": 1.0, "state": 1.0})):
+        for name, aux in (
+            ("brake bit only", {}),
+            ("+ cell", {"cell": 1.0}),
+            ("+ cell + state", {"cell": 1.0, "state": 1.0}),
+        ):
             out = root / f"run-{len(aux)}"
             train.run(train.fit_config(str(case), str(out), str(preset), aux=aux))
-            m = evaluate.run(evaluate.EvalConfig(ckpt=str(out / "best.pt"), data=str(case / "test"),
-                                                 out=str(out / "metrics.json")))["overall"]
+            m = evaluate.run(
+                evaluate.EvalConfig(
+                    ckpt=str(out / "best.pt"),
+                    data=str(case / "test"),
+                    out=str(out / "metrics.json"),
+                )
+            )["overall"]
             rows.append({"heads": name, "adr": m["adr"], "ir": m["ir"]})
         print(f"\n{'heads':<16} {'ADR':>6} {'IR':>6}   ({vars(args)})")
         for r in rows:

@@ -21,11 +21,11 @@ import numpy as np
 import torch
 
 from mmcd_model.data import cache as decoded_cache
-from mmcd_model.nets import checkpoint as ck
 from mmcd_model.data import loader
-from mmcd_model.training import validation
 from mmcd_model.data.case_folder import open_split
 from mmcd_model.evaluation.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
+from mmcd_model.nets import checkpoint as ck
+from mmcd_model.training import validation
 from mmcd_model.training.trainer import predict
 
 
@@ -34,7 +34,12 @@ def score(model, cached, rows: np.ndarray, mcfg) -> dict:
     targets = torch.from_numpy(cached.brake[rows])
     scenarios = [cached.scenarios[i] for i in rows]
     by = metrics_by_scenario(logits, targets, scenarios)
-    out = {"frames": int(len(rows)), "balanced": balanced_accuracy(logits, targets), "adr": by[OVERALL]["adr"], "ir": by[OVERALL]["ir"]}
+    out = {
+        "frames": int(len(rows)),
+        "balanced": balanced_accuracy(logits, targets),
+        "adr": by[OVERALL]["adr"],
+        "ir": by[OVERALL]["ir"],
+    }
     for name in sorted(set(scenarios)):
         sel = torch.tensor([s == name for s in scenarios])
         out[name] = balanced_accuracy(logits[sel], targets[sel])
@@ -48,30 +53,47 @@ def measure(folder: Path, ckpt_name: str, every: int) -> dict:
     fit = ckpt["config"]["fit"]
     split = open_split(Path(fit["data"]), "train")
     cache_root = Path(fit["cache"]) if fit.get("cache") else folder / "cache"
-    cached = decoded_cache.open_or_build(split, loader.spec_for(mcfg, targets=True), cache_root)  # the fit's own cache
+    cached = decoded_cache.open_or_build(
+        split, loader.spec_for(mcfg, targets=True), cache_root
+    )  # the fit's own cache
     held = validation.held_out(validation.read_pin(folder / "validation.json"))
     trials, frames = cached.trials, cached.frames
     in_val = np.array([t in held for t in trials])
     val_rows = np.flatnonzero(in_val & loader.on_stride(frames, int(fit["frame_stride"])))
     train_rows = np.flatnonzero(~in_val & loader.on_stride(frames, every))
-    return {"run": str(folder), "checkpoint": ckpt_name, "epoch": int(ckpt["epoch"]),
-            "train": score(model, cached, train_rows, mcfg), "validation": score(model, cached, val_rows, mcfg)}
+    return {
+        "run": str(folder),
+        "checkpoint": ckpt_name,
+        "epoch": int(ckpt["epoch"]),
+        "train": score(model, cached, train_rows, mcfg),
+        "validation": score(model, cached, val_rows, mcfg),
+    }
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", type=Path, help="fit output folders")
-    p.add_argument("--ckpt", default="last.pt", help="checkpoint in each folder (last.pt or best.pt)")
-    p.add_argument("--every", type=int, default=4, help="score every k-th frame of the training trials")
+    p.add_argument(
+        "--ckpt", default="last.pt", help="checkpoint in each folder (last.pt or best.pt)"
+    )
+    p.add_argument(
+        "--every", type=int, default=4, help="score every k-th frame of the training trials"
+    )
     a = p.parse_args()
     torch.set_num_threads(2)
     results = [measure(folder, a.ckpt, a.every) for folder in a.runs]
-    print("| run | epoch | train frames | train balanced acc | val frames | val balanced acc | val per scenario |")
+    print(
+        "| run | epoch | train frames | train balanced acc | val frames | val balanced acc | val per scenario |"
+    )
     print("|---|---|---|---|---|---|---|")
     for r in results:
         t, v = r["train"], r["validation"]
-        per = ", ".join(f"{k} {v[k]:.2f}" for k in sorted(v) if k not in ("frames", "balanced", "adr", "ir"))
-        print(f"| {r['run']} | {r['epoch']} | {t['frames']} | {t['balanced']:.3f} | {v['frames']} | {v['balanced']:.3f} | {per} |")
+        per = ", ".join(
+            f"{k} {v[k]:.2f}" for k in sorted(v) if k not in ("frames", "balanced", "adr", "ir")
+        )
+        print(
+            f"| {r['run']} | {r['epoch']} | {t['frames']} | {t['balanced']:.3f} | {v['frames']} | {v['balanced']:.3f} | {per} |"
+        )
     print(json.dumps(results))
 
 

@@ -37,7 +37,9 @@ def sample(cfg: GenerateConfig, out: Path) -> dict:
     size = 0
     start, cpu_start = time.perf_counter(), time.process_time()
     for scenario in schema.GROUND_SCENARIOS:
-        spec = trial_specs(replace(cfg, scenarios=(scenario,), trials=2))[1]  # index 1: accident-prone
+        spec = trial_specs(replace(cfg, scenarios=(scenario,), trials=2))[
+            1
+        ]  # index 1: accident-prone
         trial = simulate(spec, timings)
         t0 = time.perf_counter()
         path = out / f"{trial.info.trial_id}.mcap"
@@ -48,8 +50,14 @@ def sample(cfg: GenerateConfig, out: Path) -> dict:
         agent_frames += sum(len(f.agents) for f in trial.frames)
     total = time.perf_counter() - start
     cpu = time.process_time() - cpu_start
-    return {"frames": frames, "agent_frames": agent_frames, "seconds": total, "cpu_seconds": cpu,
-            "bytes": size, **timings}
+    return {
+        "frames": frames,
+        "agent_frames": agent_frames,
+        "seconds": total,
+        "cpu_seconds": cpu,
+        "bytes": size,
+        **timings,
+    }
 
 
 def folder_bytes(folder: Path) -> int:
@@ -58,7 +66,9 @@ def folder_bytes(folder: Path) -> int:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="sample only (3 trials), skip the default set")
+    ap.add_argument(
+        "--quick", action="store_true", help="sample only (3 trials), skip the default set"
+    )
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     cfg = GenerateConfig(out=Path("unused"), workers=args.workers, progress=False)
@@ -67,39 +77,59 @@ def main() -> None:
     try:
         s = sample(cfg, tmp / "sample")
         fps = s["frames"] / s["seconds"]
-        print(f"sample: {s['frames']} frames ({s['agent_frames']} agent views), "
-              f"camera {cfg.camera.width}x{cfg.camera.height}, LiDAR {cfg.lidar.channels}x{cfg.lidar.azimuths}")
+        print(
+            f"sample: {s['frames']} frames ({s['agent_frames']} agent views), "
+            f"camera {cfg.camera.width}x{cfg.camera.height}, LiDAR {cfg.lidar.channels}x{cfg.lidar.azimuths}"
+        )
         print(f"{'stage':<10} {'seconds':>8} {'share':>7}")
         for st in STAGES:
             print(f"{st:<10} {s[st]:8.2f} {s[st] / s['seconds']:7.1%}")
-        print(f"{'total':<10} {s['seconds']:8.2f}   frames/s {fps:.2f}, "
-              f"ratio total/raycast {s['seconds'] / s['raycast']:.1f}")
+        print(
+            f"{'total':<10} {s['seconds']:8.2f}   frames/s {fps:.2f}, "
+            f"ratio total/raycast {s['seconds'] / s['raycast']:.1f}"
+        )
         cpu_per_trial = s["cpu_seconds"] / 3
-        print(f"CPU time {s['cpu_seconds']:.1f} s ({cpu_per_trial:.1f} s per {cfg.frames}-frame trial; wall time "
-              f"exceeds it when other processes share the cores); budget ≈ 16 CPU-s per trial")
+        print(
+            f"CPU time {s['cpu_seconds']:.1f} s ({cpu_per_trial:.1f} s per {cfg.frames}-frame trial; wall time "
+            f"exceeds it when other processes share the cores); budget ≈ 16 CPU-s per trial"
+        )
         per_trial_mb = s["bytes"] / 3 / 1e6
-        result = {"bench": "generate", "quick": args.quick, "frames_per_s": round(fps, 3),
-                  "agent_views_per_s": round(s["agent_frames"] / s["seconds"], 3),
-                  "ratio_total_to_raycast": round(s["seconds"] / s["raycast"], 2),
-                  "split_s": {st: round(s[st], 3) for st in STAGES},
-                  "sample_mb_per_trial": round(per_trial_mb, 2),
-                  "cpu_s_per_trial": round(cpu_per_trial, 2),
-                  "load_avg_1min_start": round(load_start, 2),
-                  "camera": f"{cfg.camera.width}x{cfg.camera.height}",
-                  "lidar": f"{cfg.lidar.channels}x{cfg.lidar.azimuths}", "frames_per_trial": cfg.frames,
-                  "cpus": os.cpu_count()}
+        result = {
+            "bench": "generate",
+            "quick": args.quick,
+            "frames_per_s": round(fps, 3),
+            "agent_views_per_s": round(s["agent_frames"] / s["seconds"], 3),
+            "ratio_total_to_raycast": round(s["seconds"] / s["raycast"], 2),
+            "split_s": {st: round(s[st], 3) for st in STAGES},
+            "sample_mb_per_trial": round(per_trial_mb, 2),
+            "cpu_s_per_trial": round(cpu_per_trial, 2),
+            "load_avg_1min_start": round(load_start, 2),
+            "camera": f"{cfg.camera.width}x{cfg.camera.height}",
+            "lidar": f"{cfg.lidar.channels}x{cfg.lidar.azimuths}",
+            "frames_per_trial": cfg.frames,
+            "cpus": os.cpu_count(),
+        }
         if not args.quick:
             out = tmp / "set"
             t0 = time.perf_counter()
             paths = run(replace(cfg, out=out))
             elapsed = time.perf_counter() - t0
             size = folder_bytes(out)
-            print(f"default set: {len(paths)} trials in {elapsed:.0f} s with {args.workers} workers "
-                  f"(goal < 600 s), {size / 1e9:.2f} GB (goal < 2 GB)")
+            print(
+                f"default set: {len(paths)} trials in {elapsed:.0f} s with {args.workers} workers "
+                f"(goal < 600 s), {size / 1e9:.2f} GB (goal < 2 GB)"
+            )
             result["load_avg_1min_end"] = round(os.getloadavg()[0], 2)
-            result.update({"set_trials": len(paths), "set_seconds": round(elapsed, 1), "set_gb": round(size / 1e9, 3),
-                           "set_workers": args.workers, "goal_ratio_time": round(elapsed / 600, 3),
-                           "goal_ratio_disk": round(size / 2e9, 3)})
+            result.update(
+                {
+                    "set_trials": len(paths),
+                    "set_seconds": round(elapsed, 1),
+                    "set_gb": round(size / 1e9, 3),
+                    "set_workers": args.workers,
+                    "goal_ratio_time": round(elapsed / 600, 3),
+                    "goal_ratio_disk": round(size / 2e9, 3),
+                }
+            )
         print(json.dumps(result, sort_keys=True))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -52,9 +52,31 @@ STAGES = [
 
 def generate(out: Path, quick: bool) -> None:
     if quick:
-        cmd = ["mmcd-data", "generate", "--scenario", "overtaking", "--trials", "2", "--seed", "0", "--out", str(out)]
+        cmd = [
+            "mmcd-data",
+            "generate",
+            "--scenario",
+            "overtaking",
+            "--trials",
+            "2",
+            "--seed",
+            "0",
+            "--out",
+            str(out),
+        ]
     else:
-        cmd = ["mmcd-data", "generate", "--scenario", "all", "--trials", "24", "--seed", "0", "--out", str(out)]
+        cmd = [
+            "mmcd-data",
+            "generate",
+            "--scenario",
+            "all",
+            "--trials",
+            "24",
+            "--seed",
+            "0",
+            "--out",
+            str(out),
+        ]
     subprocess.run(cmd, check=True)
 
 
@@ -95,9 +117,16 @@ def stage_times(stats: pstats.Stats) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--source", type=Path, help="existing folder of MCAP trials instead of generating")
+    ap.add_argument(
+        "--source", type=Path, help="existing folder of MCAP trials instead of generating"
+    )
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--repeat", type=int, default=3, help="best of N for bound and ingest (a shared machine is noisy)")
+    ap.add_argument(
+        "--repeat",
+        type=int,
+        default=3,
+        help="best of N for bound and ingest (a shared machine is noisy)",
+    )
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-ingest-"))
     try:
@@ -106,38 +135,72 @@ def main() -> None:
             generate(src, args.quick)
         trials = sorted(src.glob("*.mcap"))
         source_bytes = sum(p.stat().st_size for p in trials)
-        t_bound, msg_bytes, n_msgs = min(bound(trials, tmp / "bound.tar") for _ in range(args.repeat))
+        t_bound, msg_bytes, n_msgs = min(
+            bound(trials, tmp / "bound.tar") for _ in range(args.repeat)
+        )
         prof = cProfile.Profile()
         start = time.perf_counter()
         prof.enable()
-        report = run(IngestConfig(sources=(str(src),), out=str(tmp / "ds"), workers=args.workers, progress=False))
+        report = run(
+            IngestConfig(
+                sources=(str(src),), out=str(tmp / "ds"), workers=args.workers, progress=False
+            )
+        )
         prof.disable()
         t_ingest = time.perf_counter() - start
         stages = stage_times(pstats.Stats(prof)) if args.workers == 1 else {}
         shard_bytes = sum(p.stat().st_size for p in (tmp / "ds" / schema.SHARDS_DIR).glob("*.tar"))
         t_plain = min(plain_ingest(src, tmp / "ds", args.workers) for _ in range(args.repeat))
-        print_table(len(trials), report.samples, source_bytes, t_bound, n_msgs, t_plain, t_ingest, stages, shard_bytes)
+        print_table(
+            len(trials),
+            report.samples,
+            source_bytes,
+            t_bound,
+            n_msgs,
+            t_plain,
+            t_ingest,
+            stages,
+            shard_bytes,
+        )
         figures = {
-            "trials": len(trials), "samples": report.samples, "source_mb": source_bytes / 1e6, "message_mb": msg_bytes / 1e6,
-            "bound_s": t_bound, "bound_samples_per_s": report.samples / t_bound, "bound_mb_per_s": source_bytes / 1e6 / t_bound,
-            "ingest_s": t_plain, "ingest_samples_per_s": report.samples / t_plain,
-            "ingest_mb_per_s": source_bytes / 1e6 / t_plain, "ratio": t_bound / t_plain, "workers": args.workers,
-            "shard_mb": shard_bytes / 1e6, "repeat": args.repeat, "stages_s": {k: round(v, 3) for k, v in stages.items()},
+            "trials": len(trials),
+            "samples": report.samples,
+            "source_mb": source_bytes / 1e6,
+            "message_mb": msg_bytes / 1e6,
+            "bound_s": t_bound,
+            "bound_samples_per_s": report.samples / t_bound,
+            "bound_mb_per_s": source_bytes / 1e6 / t_bound,
+            "ingest_s": t_plain,
+            "ingest_samples_per_s": report.samples / t_plain,
+            "ingest_mb_per_s": source_bytes / 1e6 / t_plain,
+            "ratio": t_bound / t_plain,
+            "workers": args.workers,
+            "shard_mb": shard_bytes / 1e6,
+            "repeat": args.repeat,
+            "stages_s": {k: round(v, 3) for k, v in stages.items()},
         }
         print(json.dumps(figures, sort_keys=True))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def print_table(n_trials, n_samples, source_bytes, t_bound, n_msgs, t_plain, t_prof, stages, shard_bytes) -> None:
+def print_table(
+    n_trials, n_samples, source_bytes, t_bound, n_msgs, t_plain, t_prof, stages, shard_bytes
+) -> None:
     mb = source_bytes / 1e6
     print(f"{n_trials} trials, {n_samples} samples, {mb:.1f} MB of MCAP source, {n_msgs} messages")
     print(f"{'':28} {'seconds':>8} {'samples/s':>10} {'MB/s':>8}")
-    print(f"{'bound (read + tar)':28} {t_bound:8.2f} {n_samples / t_bound:10.1f} {mb / t_bound:8.1f}")
+    print(
+        f"{'bound (read + tar)':28} {t_bound:8.2f} {n_samples / t_bound:10.1f} {mb / t_bound:8.1f}"
+    )
     print(f"{'ingest':28} {t_plain:8.2f} {n_samples / t_plain:10.1f} {mb / t_plain:8.1f}")
-    print(f"ratio ingest / bound throughput: {t_bound / t_plain:.2f}   (shards {shard_bytes / 1e6:.1f} MB)")
+    print(
+        f"ratio ingest / bound throughput: {t_bound / t_plain:.2f}   (shards {shard_bytes / 1e6:.1f} MB)"
+    )
     if stages:
-        print(f"\nwhere ingest's time goes (cProfile, {t_prof:.2f} s with profiler on; stages overlap where")
+        print(
+            f"\nwhere ingest's time goes (cProfile, {t_prof:.2f} s with profiler on; stages overlap where"
+        )
         print("they nest: 'source read' includes the MCAP read of an MCAP source):")
         for label, _ in STAGES:
             if label in stages:

@@ -84,31 +84,57 @@ def main() -> None:
     rows = []
 
     def record(name, seconds, samples=b):
-        rows.append({"part": name, "ms": round(seconds * 1000, 1), "samples_per_s": round(samples / seconds, 2)})
+        rows.append(
+            {
+                "part": name,
+                "ms": round(seconds * 1000, 1),
+                "samples_per_s": round(samples / seconds, 2),
+            }
+        )
 
     keypoints = tuple(int(n) for n in args.keypoints.split(","))
     neighbours = [int(k) for k in args.neighbors.split(",")]
     for k in neighbours[:1] if args.quick else neighbours:
-        cfg = ModelConfig(image_size=args.image, lidar_points=args.points, keypoints=keypoints, lidar_neighbors=k)
+        cfg = ModelConfig(
+            image_size=args.image, lidar_points=args.points, keypoints=keypoints, lidar_neighbors=k
+        )
         model = build_model(cfg).train()
         opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-        record(f"full step RGB+LiDAR, k={k}", best_of(lambda: train_step(model, batch, opt), repeats))
-        record(f"  LiDAR encoder fwd+bwd ({b * v} clouds), k={k}", best_of(fwd_bwd(model.lidar.encoder, clouds), repeats))
+        record(
+            f"full step RGB+LiDAR, k={k}", best_of(lambda: train_step(model, batch, opt), repeats)
+        )
+        record(
+            f"  LiDAR encoder fwd+bwd ({b * v} clouds), k={k}",
+            best_of(fwd_bwd(model.lidar.encoder, clouds), repeats),
+        )
         messages = model.lidar.encode_present(batch["lidar"], batch["lidar_mask"]).detach()
         fusion_inputs = (messages, batch["lidar_mask"], batch["lidar_to_ego"])
-        record(f"  LiDAR fusion fwd+bwd, k={k}", best_of(fwd_bwd(model.lidar.fusion, *fusion_inputs), repeats))
-    record(f"  RGB encoder fwd+bwd ({b * v} images)", best_of(fwd_bwd(model.rgb.encoder, images), repeats))
-    record("  bound: bare ResNet-18 trunk fwd+bwd", best_of(fwd_bwd(model.rgb.encoder.trunk, images), repeats))
+        record(
+            f"  LiDAR fusion fwd+bwd, k={k}",
+            best_of(fwd_bwd(model.lidar.fusion, *fusion_inputs), repeats),
+        )
+    record(
+        f"  RGB encoder fwd+bwd ({b * v} images)",
+        best_of(fwd_bwd(model.rgb.encoder, images), repeats),
+    )
+    record(
+        "  bound: bare ResNet-18 trunk fwd+bwd",
+        best_of(fwd_bwd(model.rgb.encoder.trunk, images), repeats),
+    )
     rgb_only = build_model(ModelConfig(image_size=args.image, use_lidar=False)).train()
     opt = torch.optim.Adam(rgb_only.parameters(), lr=1e-3)
-    record("full step RGB only (student)", best_of(lambda: train_step(rgb_only, batch, opt), repeats))
+    record(
+        "full step RGB only (student)", best_of(lambda: train_step(rgb_only, batch, opt), repeats)
+    )
     model.eval()
     with torch.no_grad():
         record("eval forward RGB+LiDAR, no grad", best_of(lambda: model(batch), repeats))
 
     width = max(len(r["part"]) for r in rows)
-    print(f"batch {b} × {v} agents, {args.image} px, {args.points} points, keypoints {keypoints}, "
-          f"{args.threads} threads")
+    print(
+        f"batch {b} × {v} agents, {args.image} px, {args.points} points, keypoints {keypoints}, "
+        f"{args.threads} threads"
+    )
     print(f"{'part':<{width}}  {'ms':>9}  {'samples/s':>9}")
     for r in rows:
         print(f"{r['part']:<{width}}  {r['ms']:>9.1f}  {r['samples_per_s']:>9.2f}")
@@ -117,11 +143,22 @@ def main() -> None:
     trunk_ms = by_part["bound: bare ResNet-18 trunk fwd+bwd"]
     print(f"RGB encoder / bare trunk: {rgb_ms / trunk_ms:.2f}×")
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps({
-        "bench": "model_step", "batch": b, "agents": v, "image": args.image, "points": args.points,
-        "keypoints": list(keypoints), "threads": args.threads, "ms": by_part, "rgb_encoder_over_trunk": round(rgb_ms / trunk_ms, 3),
-        "peak_rss_mib": round(peak_mib, 1),
-    }))
+    print(
+        json.dumps(
+            {
+                "bench": "model_step",
+                "batch": b,
+                "agents": v,
+                "image": args.image,
+                "points": args.points,
+                "keypoints": list(keypoints),
+                "threads": args.threads,
+                "ms": by_part,
+                "rgb_encoder_over_trunk": round(rgb_ms / trunk_ms, 3),
+                "peak_rss_mib": round(peak_mib, 1),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

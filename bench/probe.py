@@ -29,10 +29,17 @@ def main() -> None:
     cfg = learnability.ProbeConfig(dataset=args.dataset, case=args.case, write_cards=False)
     rows = learnability.read_case(cfg.case_dir)
     case = schema.case(args.case)
-    wanted = frozenset(p for p in learnability.PROBES if p not in learnability.skipped_by_case(case))
+    wanted = frozenset(
+        p for p in learnability.PROBES if p not in learnability.skipped_by_case(case)
+    )
 
     t0 = time.perf_counter()
-    n_bytes = sum(len(v) for s in cases.read_samples(cfg.case_dir, rows) for k, v in s.items() if k != "__key__")
+    n_bytes = sum(
+        len(v)
+        for s in cases.read_samples(cfg.case_dir, rows)
+        for k, v in s.items()
+        if k != "__key__"
+    )
     t_read = time.perf_counter() - t0
     t0 = time.perf_counter()
     tables = learnability.collect(cfg.case_dir, rows, wanted, cfg.grid)
@@ -42,14 +49,26 @@ def main() -> None:
         learnability.probe_tables(tables, case, cfg.seed)
     t_fit = time.perf_counter() - t0
 
-    figures = {"samples": len(rows), "mib": round(n_bytes / 2**20, 1), "read_s": round(t_read, 2),
-               "features_s": round(t_features, 2), "fit_s": round(t_fit, 2),
-               "total_s": round(t_features + t_fit, 2), "ratio": round((t_features + t_fit) / t_read, 2)}
+    figures = {
+        "samples": len(rows),
+        "mib": round(n_bytes / 2**20, 1),
+        "read_s": round(t_read, 2),
+        "features_s": round(t_features, 2),
+        "fit_s": round(t_fit, 2),
+        "total_s": round(t_features + t_fit, 2),
+        "ratio": round((t_features + t_fit) / t_read, 2),
+    }
     print(f"{'stage':<22}{'seconds':>9}")
-    for label, key in (("read shards (bound)", "read_s"), ("read + features", "features_s"),
-                       ("fit + score", "fit_s"), ("probe total", "total_s")):
+    for label, key in (
+        ("read shards (bound)", "read_s"),
+        ("read + features", "features_s"),
+        ("fit + score", "fit_s"),
+        ("probe total", "total_s"),
+    ):
         print(f"{label:<22}{figures[key]:>9.2f}")
-    print(f"{figures['samples']} samples, {figures['mib']} MiB of members; ratio total / read {figures['ratio']}")
+    print(
+        f"{figures['samples']} samples, {figures['mib']} MiB of members; ratio total / read {figures['ratio']}"
+    )
     print(json.dumps(figures, sort_keys=True))
 
 

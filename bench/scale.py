@@ -55,10 +55,12 @@ def overhead_s(name: str, workers: int, address: str | None) -> float:
     """Worker-seconds per task that does nothing: what the engine adds to each trial (scheduling,
     (de)serialising, the round trip). The difference of a call of 2n and one of n tasks, so the
     fixed cost of a call (a local pool's start) cancels out."""
+
     def timed(n: int) -> float:
         t0 = time.perf_counter()
-        for done in engine.map_unordered(noop, [str(i) for i in range(n)], workers, name, address,
-                                         start_method="fork"):
+        for done in engine.map_unordered(
+            noop, [str(i) for i in range(n)], workers, name, address, start_method="fork"
+        ):
             done.get()
         return time.perf_counter() - t0
 
@@ -66,20 +68,38 @@ def overhead_s(name: str, workers: int, address: str | None) -> float:
     return max(0.0, timed(2 * OVERHEAD_TASKS) - timed(OVERHEAD_TASKS)) / OVERHEAD_TASKS * workers
 
 
-def one_run(label: str, name: str, workers: int, address: str | None, cfg: GenerateConfig, tmp: Path) -> dict:
+def one_run(
+    label: str, name: str, workers: int, address: str | None, cfg: GenerateConfig, tmp: Path
+) -> dict:
     out, ds = tmp / label / "trials", tmp / label / "ds"
     t0 = time.perf_counter()
     trials = generate_run(replace(cfg, out=out, workers=workers, engine=name, ray_address=address))
     gen_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    ingest_run(IngestConfig(sources=(str(out),), out=str(ds), workers=workers, engine=name, ray_address=address,
-                            progress=False))
+    ingest_run(
+        IngestConfig(
+            sources=(str(out),),
+            out=str(ds),
+            workers=workers,
+            engine=name,
+            ray_address=address,
+            progress=False,
+        )
+    )
     ing_s = time.perf_counter() - t0
-    row = {"run": label, "engine": name, "workers": workers, "trials": len(trials),
-           "generate_s": round(gen_s, 2), "generate_trials_per_s": round(len(trials) / gen_s, 3),
-           "ingest_s": round(ing_s, 2), "ingest_trials_per_s": round(len(trials) / ing_s, 3),
-           "overhead_ms_per_task": round(1000 * overhead_s(name, workers, address), 2),
-           "trials_digest": digest(out, "*.mcap"), "shards_digest": digest(ds / "shards", "*.tar")}
+    row = {
+        "run": label,
+        "engine": name,
+        "workers": workers,
+        "trials": len(trials),
+        "generate_s": round(gen_s, 2),
+        "generate_trials_per_s": round(len(trials) / gen_s, 3),
+        "ingest_s": round(ing_s, 2),
+        "ingest_trials_per_s": round(len(trials) / ing_s, 3),
+        "overhead_ms_per_task": round(1000 * overhead_s(name, workers, address), 2),
+        "trials_digest": digest(out, "*.mcap"),
+        "shards_digest": digest(ds / "shards", "*.tar"),
+    }
     shutil.rmtree(tmp / label, ignore_errors=True)
     return row
 
@@ -104,12 +124,30 @@ def start_two_nodes(tmp: Path) -> tuple[list[subprocess.Popen], str]:
     address = f"127.0.0.1:{port}"
     common = ["--num-cpus", "1", "--block", "--disable-usage-stats"]
     logs = open(tmp / "ray-nodes.log", "w")
-    head = subprocess.Popen([ray_cli, "start", "--head", "--port", str(port), "--include-dashboard=false",
-                             "--node-ip-address", "127.0.0.1", *common], stdout=logs, stderr=subprocess.STDOUT)
+    head = subprocess.Popen(
+        [
+            ray_cli,
+            "start",
+            "--head",
+            "--port",
+            str(port),
+            "--include-dashboard=false",
+            "--node-ip-address",
+            "127.0.0.1",
+            *common,
+        ],
+        stdout=logs,
+        stderr=subprocess.STDOUT,
+    )
     procs = [head]
     wait_for_port(port, head)
-    procs.append(subprocess.Popen([ray_cli, "start", "--address", address, "--node-ip-address", "127.0.0.1", *common],
-                                  stdout=logs, stderr=subprocess.STDOUT))
+    procs.append(
+        subprocess.Popen(
+            [ray_cli, "start", "--address", address, "--node-ip-address", "127.0.0.1", *common],
+            stdout=logs,
+            stderr=subprocess.STDOUT,
+        )
+    )
     return procs, address
 
 
@@ -135,7 +173,9 @@ def wait_for_nodes(n: int, timeout_s: float = 120) -> None:
 
 
 def stop(procs: list[subprocess.Popen], address: str) -> None:
-    for p in reversed(procs):  # `ray start --block` stops the node's processes when it is terminated
+    for p in reversed(
+        procs
+    ):  # `ray start --block` stops the node's processes when it is terminated
         p.terminate()
     for p in procs:
         try:
@@ -151,20 +191,31 @@ def stop(procs: list[subprocess.Popen], address: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="2 trials per scenario of 8 frames (a smoke run)")
+    ap.add_argument(
+        "--quick", action="store_true", help="2 trials per scenario of 8 frames (a smoke run)"
+    )
     ap.add_argument("--trials", type=int, help="trials per scenario (default 2 quick, 8 full)")
-    ap.add_argument("--frames", type=int, help="frames per trial (default 8 quick, the generator's full)")
+    ap.add_argument(
+        "--frames", type=int, help="frames per trial (default 8 quick, the generator's full)"
+    )
     args = ap.parse_args()
     base = GenerateConfig(out=Path("unused"), progress=False)
-    cfg = replace(base, trials=args.trials or (2 if args.quick else 8),
-                  frames=args.frames or (8 if args.quick else base.frames))
+    cfg = replace(
+        base,
+        trials=args.trials or (2 if args.quick else 8),
+        frames=args.frames or (8 if args.quick else base.frames),
+    )
     ray = engine.import_ray()
     tmp = Path(tempfile.mkdtemp(prefix="mmcd-bench-scale-"))
     rows, startup = [], {}
     load_start = os.getloadavg()[0]
     try:
         # imports and first-use caches of this process, so the first timed run does not pay them
-        generate_run(replace(cfg, out=tmp / "warm-up", trials=1, frames=2, scenarios=cfg.scenarios[:1], workers=1))
+        generate_run(
+            replace(
+                cfg, out=tmp / "warm-up", trials=1, frames=2, scenarios=cfg.scenarios[:1], workers=1
+            )
+        )
         for workers in (1, 2):
             rows.append(one_run(f"local-{workers}", "local", workers, None, cfg, tmp))
         for workers in (1, 2):
@@ -186,25 +237,42 @@ def main() -> None:
     report(rows, startup, cfg, args.quick, load_start)
 
 
-def report(rows: list[dict], startup: dict, cfg: GenerateConfig, quick: bool, load_start: float) -> None:
+def report(
+    rows: list[dict], startup: dict, cfg: GenerateConfig, quick: bool, load_start: float
+) -> None:
     base_gen, base_ing = rows[0]["generate_trials_per_s"], rows[0]["ingest_trials_per_s"]
-    print(f"{len(cfg.scenarios)} scenarios × {cfg.trials} trials × {cfg.frames} frames, camera "
-          f"{cfg.camera.width}x{cfg.camera.height}, LiDAR {cfg.lidar.channels}x{cfg.lidar.azimuths}, {os.cpu_count()} CPUs")
-    print(f"{'run':<12} {'gen trials/s':>12} {'speed-up':>8} {'ingest trials/s':>15} {'speed-up':>8} "
-          f"{'overhead ms/task':>16} {'start-up s':>10}")
+    print(
+        f"{len(cfg.scenarios)} scenarios × {cfg.trials} trials × {cfg.frames} frames, camera "
+        f"{cfg.camera.width}x{cfg.camera.height}, LiDAR {cfg.lidar.channels}x{cfg.lidar.azimuths}, {os.cpu_count()} CPUs"
+    )
+    print(
+        f"{'run':<12} {'gen trials/s':>12} {'speed-up':>8} {'ingest trials/s':>15} {'speed-up':>8} "
+        f"{'overhead ms/task':>16} {'start-up s':>10}"
+    )
     for r in rows:
         r["generate_speedup"] = round(r["generate_trials_per_s"] / base_gen, 2)
         r["ingest_speedup"] = round(r["ingest_trials_per_s"] / base_ing, 2)
-        print(f"{r['run']:<12} {r['generate_trials_per_s']:12.3f} {r['generate_speedup']:8.2f} "
-              f"{r['ingest_trials_per_s']:15.3f} {r['ingest_speedup']:8.2f} {r['overhead_ms_per_task']:16.2f} "
-              f"{startup.get(r['run'], 0.0):10.1f}")
+        print(
+            f"{r['run']:<12} {r['generate_trials_per_s']:12.3f} {r['generate_speedup']:8.2f} "
+            f"{r['ingest_trials_per_s']:15.3f} {r['ingest_speedup']:8.2f} {r['overhead_ms_per_task']:16.2f} "
+            f"{startup.get(r['run'], 0.0):10.1f}"
+        )
     same = len({(r["trials_digest"], r["shards_digest"]) for r in rows}) == 1
     print(f"same bytes on every run: {same}")
     cost_s = 1 / base_gen  # one worker's seconds per trial, overhead included
-    result = {"bench": "scale", "quick": quick, "trials": rows[0]["trials"], "frames_per_trial": cfg.frames,
-              "runs": rows, "ray_startup_s": startup, "same_bytes": same,
-              "generate_s_per_trial_1_worker": round(cost_s, 3), "cpus": os.cpu_count(),
-              "load_avg_1min_start": round(load_start, 2), "load_avg_1min_end": round(os.getloadavg()[0], 2)}
+    result = {
+        "bench": "scale",
+        "quick": quick,
+        "trials": rows[0]["trials"],
+        "frames_per_trial": cfg.frames,
+        "runs": rows,
+        "ray_startup_s": startup,
+        "same_bytes": same,
+        "generate_s_per_trial_1_worker": round(cost_s, 3),
+        "cpus": os.cpu_count(),
+        "load_avg_1min_start": round(load_start, 2),
+        "load_avg_1min_end": round(os.getloadavg()[0], 2),
+    }
     print(json.dumps(result, sort_keys=True))
     if not same:
         sys.exit("the engines wrote different bytes")

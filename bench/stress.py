@@ -46,28 +46,60 @@ def main() -> None:
     ckpt = {n: str(args.runs / n / "best.pt") for n in "CDA"}
     figures = {}
     for name, case in (("C", "C"), ("D", "D"), ("A", "A")):
-        seconds, result = timed(lambda: evaluate.run(evaluate.EvalConfig(
-            ckpt=ckpt[name], data=str(args.cases / case / "test"), out=str(out / f"eval-{name}.json"))))
+        seconds, result = timed(
+            lambda: evaluate.run(
+                evaluate.EvalConfig(
+                    ckpt=ckpt[name],
+                    data=str(args.cases / case / "test"),
+                    out=str(out / f"eval-{name}.json"),
+                )
+            )
+        )
         figures[f"eval_{name}_s"] = seconds
         figures["test_frames"] = result["n_frames"]
-    jobs = (("C+D", stress.StressConfig(ckpt=ckpt["C"], student=ckpt["D"], data=str(args.cases / "C" / "test"),
-                                         out=str(out / "stress-C"), frame_stride=args.stride)),
-            ("A", stress.StressConfig(ckpt=ckpt["A"], data=str(args.cases / "A" / "test"), out=str(out / "stress-A"),
-                                      frame_stride=args.stride)))
+    jobs = (
+        (
+            "C+D",
+            stress.StressConfig(
+                ckpt=ckpt["C"],
+                student=ckpt["D"],
+                data=str(args.cases / "C" / "test"),
+                out=str(out / "stress-C"),
+                frame_stride=args.stride,
+            ),
+        ),
+        (
+            "A",
+            stress.StressConfig(
+                ckpt=ckpt["A"],
+                data=str(args.cases / "A" / "test"),
+                out=str(out / "stress-A"),
+                frame_stride=args.stride,
+            ),
+        ),
+    )
     for name, cfg in jobs:
         seconds, result = timed(lambda: stress.run(cfg))
         figures[f"stress_{name}_s"] = seconds
         figures[f"stress_{name}_frames"] = result["n_frames"]
     evals = sum(figures[f"eval_{n}_s"] for n in "CDA")
     stresses = figures["stress_C+D_s"] + figures["stress_A_s"]
-    figures.update(stride=args.stride, threads=args.threads, eval_total_s=evals, stress_total_s=stresses,
-                   ratio=stresses / evals, load_avg=os.getloadavg()[0],
-                   peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    figures.update(
+        stride=args.stride,
+        threads=args.threads,
+        eval_total_s=evals,
+        stress_total_s=stresses,
+        ratio=stresses / evals,
+        load_avg=os.getloadavg()[0],
+        peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    )
     print(f"\n{'what':<34} {'seconds':>8}")
     for n in "CDA":
         print(f"{'eval ' + n + ' (every frame)':<34} {figures[f'eval_{n}_s']:>8.1f}")
     for name, _ in jobs:
-        print(f"{'stress ' + name + f' (1 frame in {args.stride})':<34} {figures[f'stress_{name}_s']:>8.1f}")
+        print(
+            f"{'stress ' + name + f' (1 frame in {args.stride})':<34} {figures[f'stress_{name}_s']:>8.1f}"
+        )
     print(f"{'stress total / eval total':<34} {figures['ratio']:>8.2f}")
     print(json.dumps(figures, sort_keys=True))
 

@@ -30,10 +30,10 @@ import torch
 
 from mmcd_data import schema
 from mmcd_model.data import augment, cache, loader
-from mmcd_model.training import train, train_order
 from mmcd_model.data.case_folder import open_split
 from mmcd_model.nets.kd import bce_loss
 from mmcd_model.nets.model import build_model
+from mmcd_model.training import train, train_order
 
 
 def synthetic_case(root: Path, samples: int, per_shard: int = 8) -> Path:
@@ -87,8 +87,12 @@ def main() -> None:
     ap.add_argument("--data", type=Path, help="a case folder (default: a synthetic case C)")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=12)
-    ap.add_argument("--workers", type=int, default=None, help="loader workers (default: the preset's)")
-    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    ap.add_argument(
+        "--workers", type=int, default=None, help="loader workers (default: the preset's)"
+    )
+    ap.add_argument(
+        "--threads", type=int, default=None, help="torch intra-op threads (default: torch's)"
+    )
     ap.add_argument("--rounds", type=int, default=2, help="alternating loader / in-memory rounds")
     ap.add_argument("--quick", action="store_true", help="4 steps, 1 round")
     args = ap.parse_args()
@@ -99,7 +103,9 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     tmp = tempfile.TemporaryDirectory()
     cfg0 = train.fit_config(str(args.data or "unused"), "unused", args.preset, workers=args.workers)
-    folder = args.data or synthetic_case(Path(tmp.name), samples=(steps + 2) * cfg0.batch_size * cfg0.frame_stride)
+    folder = args.data or synthetic_case(
+        Path(tmp.name), samples=(steps + 2) * cfg0.batch_size * cfg0.frame_stride
+    )
     split = open_split(Path(folder) / "train")
     cfg = train.fit_config(str(folder), "unused", args.preset, workers=args.workers)
     mcfg = train.model_config(cfg, split.case)
@@ -107,7 +113,9 @@ def main() -> None:
     started = time.perf_counter()
     cached = cache.open_or_build(split, spec, Path(tmp.name) / "cache")
     build_s = time.perf_counter() - started
-    plan = train_order.make_plan(np.arange(len(cached)), cached.frames, cfg.frame_stride, cfg.batch_size, 1, 1, cfg.seed)
+    plan = train_order.make_plan(
+        np.arange(len(cached)), cached.frames, cfg.frame_stride, cfg.batch_size, 1, 1, cfg.seed
+    )
     aug = augment.Augment(**cfg.augment)
     torch.manual_seed(0)
     model = build_model(mcfg).train()
@@ -134,25 +142,50 @@ def main() -> None:
     model.eval()
     started, n_eval = time.perf_counter(), 0
     with torch.no_grad():
-        for batch in loader.eval_batches(split.shards[: max(1, len(split.shards) // 2)], loader.spec_for(mcfg),
-                                       cfg.batch_size, cfg.workers):
+        for batch in loader.eval_batches(
+            split.shards[: max(1, len(split.shards) // 2)],
+            loader.spec_for(mcfg),
+            cfg.batch_size,
+            cfg.workers,
+        ):
             model(batch)
             n_eval += len(batch["key"])
     eval_sps = n_eval / (time.perf_counter() - started)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     ratio = loader_sps / memory_sps
     figures = {
-        "bench": "train", "data": str(folder), "case": split.case.folder, "preset": args.preset,
-        "image_shape": list(mcfg.image_shape), "lidar_points": mcfg.lidar_points, "batch_size": cfg.batch_size,
-        "cache_build_s": round(build_s, 2), "cache_samples": len(cached),
-        "workers": cfg.workers, "threads": torch.get_num_threads(), "steps": len(loaded), "rounds": args.rounds, "samples": n,
-        "train_samples_per_s_loader": round(loader_sps, 2), "train_samples_per_s_in_memory": round(memory_sps, 2),
-        "ratio": round(ratio, 3), "loader_cost": round(1 - ratio, 3), "eval_samples_per_s": round(eval_sps, 2),
-        "eval_samples": n_eval, "peak_rss_mib": round(peak, 1),
+        "bench": "train",
+        "data": str(folder),
+        "case": split.case.folder,
+        "preset": args.preset,
+        "image_shape": list(mcfg.image_shape),
+        "lidar_points": mcfg.lidar_points,
+        "batch_size": cfg.batch_size,
+        "cache_build_s": round(build_s, 2),
+        "cache_samples": len(cached),
+        "workers": cfg.workers,
+        "threads": torch.get_num_threads(),
+        "steps": len(loaded),
+        "rounds": args.rounds,
+        "samples": n,
+        "train_samples_per_s_loader": round(loader_sps, 2),
+        "train_samples_per_s_in_memory": round(memory_sps, 2),
+        "ratio": round(ratio, 3),
+        "loader_cost": round(1 - ratio, 3),
+        "eval_samples_per_s": round(eval_sps, 2),
+        "eval_samples": n_eval,
+        "peak_rss_mib": round(peak, 1),
     }
     print(f"{'measure':<34} {'value':>10}")
-    for k in ("cache_build_s", "train_samples_per_s_loader", "train_samples_per_s_in_memory", "ratio", "loader_cost",
-              "eval_samples_per_s", "peak_rss_mib"):
+    for k in (
+        "cache_build_s",
+        "train_samples_per_s_loader",
+        "train_samples_per_s_in_memory",
+        "ratio",
+        "loader_cost",
+        "eval_samples_per_s",
+        "peak_rss_mib",
+    ):
         print(f"{k:<34} {figures[k]:>10}")
     print(json.dumps(figures), flush=True)
     sys.stdout.flush()

@@ -21,7 +21,9 @@ from mmcd_data.sim.visibility import TrialFrames, goals_met, markdown, scenario_
 def trial_frames(path: Path) -> TrialFrames:
     rec = read_recording(path)
     hazard = {s.t_ns: s.value for s in rec.hazard}
-    return TrialFrames(rec.info.scenario, [s.value for s in rec.actions], [hazard.get(s.t_ns) for s in rec.actions])
+    return TrialFrames(
+        rec.info.scenario, [s.value for s in rec.actions], [hazard.get(s.t_ns) for s in rec.actions]
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,7 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = scenario_table(trial_frames(p) for p in paths)
     print(markdown(rows))
     for r in rows:
-        print(f"{r['scenario']}: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in goals_met(r).items()))
+        print(
+            f"{r['scenario']}: "
+            + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in goals_met(r).items())
+        )
     if args.json:
         print(json.dumps(rows))
     return 0

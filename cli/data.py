@@ -6,7 +6,15 @@ not wait for Open3D or matplotlib to load; the edges still point down (docs/arch
 
 import typer
 
-from cli import data_generate, data_info, data_ingest, data_probe, data_show, data_split, data_verify
+from cli import (
+    data_generate,
+    data_info,
+    data_ingest,
+    data_probe,
+    data_show,
+    data_split,
+    data_verify,
+)
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
 app.command("generate")(data_generate.generate)

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import typer
 
-from cli.errors import UserError, one_line_errors
 from cli.defaults import field_default
+from cli.errors import UserError, one_line_errors
 from mmcd_data.ingest.dataset import IngestConfig, run
 from mmcd_data.ingest.presence import parse_require
 
@@ -17,37 +17,85 @@ def _DEFAULT(name: str):  # noqa: N802 — reads like the literal it replaces
 
 
 def ingest(
-    src: list[Path] = typer.Argument(..., help="MCAP trials, rosbag2 folders, ROS 2 .mcap files or COOPERNAUT folders"),
-    out: str = typer.Option(..., "--out", help="dataset folder or s3://bucket/prefix (created; rerunning into it resumes)"),
-    fmt: str | None = typer.Option(None, "--format", help="force a source format instead of detecting it"),
-    topic_map: Path | None = typer.Option(None, "--topic-map", help="TOML overriding the ROS 2 topic map, ego role, brake threshold"),
-    workers: int = typer.Option(_DEFAULT("workers"), "--workers", min=1, help="processes for parallel trials"),
-    max_points: int = typer.Option(_DEFAULT("max_points"), "--max-points", help="LiDAR budget per scan; 0 keeps every point"),
-    comm_range: float = typer.Option(_DEFAULT("comm_range_m"), "--comm-range", help="collaborators beyond this many metres from the ego are dropped"),
-    brake_threshold: float = typer.Option(_DEFAULT("brake_threshold"), "--brake-threshold", help="brake_raw ≥ this → label 1"),
-    require: str = typer.Option("", "--require", help="modalities every trial must have, else it is quarantined: "
-                                "'rgb,lidar' (the ego), 'cav1.lidar', 'all.rgb' (every agent)"),
-    samples_per_shard: int = typer.Option(_DEFAULT("samples_per_shard"), "--samples-per-shard", min=1),
-    min_shards: int = typer.Option(_DEFAULT("min_shards"), "--min-shards", min=1, help="per scenario, so every rank × worker gets a shard"),
+    src: list[Path] = typer.Argument(
+        ..., help="MCAP trials, rosbag2 folders, ROS 2 .mcap files or COOPERNAUT folders"
+    ),
+    out: str = typer.Option(
+        ...,
+        "--out",
+        help="dataset folder or s3://bucket/prefix (created; rerunning into it resumes)",
+    ),
+    fmt: str | None = typer.Option(
+        None, "--format", help="force a source format instead of detecting it"
+    ),
+    topic_map: Path | None = typer.Option(
+        None, "--topic-map", help="TOML overriding the ROS 2 topic map, ego role, brake threshold"
+    ),
+    workers: int = typer.Option(
+        _DEFAULT("workers"), "--workers", min=1, help="processes for parallel trials"
+    ),
+    max_points: int = typer.Option(
+        _DEFAULT("max_points"), "--max-points", help="LiDAR budget per scan; 0 keeps every point"
+    ),
+    comm_range: float = typer.Option(
+        _DEFAULT("comm_range_m"),
+        "--comm-range",
+        help="collaborators beyond this many metres from the ego are dropped",
+    ),
+    brake_threshold: float = typer.Option(
+        _DEFAULT("brake_threshold"), "--brake-threshold", help="brake_raw ≥ this → label 1"
+    ),
+    require: str = typer.Option(
+        "",
+        "--require",
+        help="modalities every trial must have, else it is quarantined: "
+        "'rgb,lidar' (the ego), 'cav1.lidar', 'all.rgb' (every agent)",
+    ),
+    samples_per_shard: int = typer.Option(
+        _DEFAULT("samples_per_shard"), "--samples-per-shard", min=1
+    ),
+    min_shards: int = typer.Option(
+        _DEFAULT("min_shards"),
+        "--min-shards",
+        min=1,
+        help="per scenario, so every rank × worker gets a shard",
+    ),
     progress: bool = typer.Option(_DEFAULT("progress"), "--progress/--no-progress"),
-    engine: str = typer.Option(_DEFAULT("engine"), "--engine", help="stage 1 per source: local (worker processes) "
-                               "or ray (one Ray task per source)"),
-    ray_address: str | None = typer.Option(_DEFAULT("ray_address"), "--ray-address",
-                                           help="with --engine ray: auto or ray://HOST:PORT joins a cluster "
-                                           "(default: a local Ray instance of --workers CPUs)"),
+    engine: str = typer.Option(
+        _DEFAULT("engine"),
+        "--engine",
+        help="stage 1 per source: local (worker processes) or ray (one Ray task per source)",
+    ),
+    ray_address: str | None = typer.Option(
+        _DEFAULT("ray_address"),
+        "--ray-address",
+        help="with --engine ray: auto or ray://HOST:PORT joins a cluster "
+        "(default: a local Ray instance of --workers CPUs)",
+    ),
 ) -> None:
     """Synchronise recorded trials and write the dataset: trials/, shards/, manifest, quarantine, card."""
     with one_line_errors():
         if max_points < 0 or comm_range <= 0:
             raise UserError("--max-points must be ≥ 0 and --comm-range > 0")
         cfg = IngestConfig(
-            sources=tuple(str(p) for p in src), out=str(out), fmt=fmt,
-            topic_map=str(topic_map) if topic_map else None, workers=workers,
-            max_points=max_points or None, comm_range_m=comm_range, brake_threshold=brake_threshold,
-            require=parse_require(require), samples_per_shard=samples_per_shard, min_shards=min_shards, progress=progress,
-            engine=engine, ray_address=ray_address,
+            sources=tuple(str(p) for p in src),
+            out=str(out),
+            fmt=fmt,
+            topic_map=str(topic_map) if topic_map else None,
+            workers=workers,
+            max_points=max_points or None,
+            comm_range_m=comm_range,
+            brake_threshold=brake_threshold,
+            require=parse_require(require),
+            samples_per_shard=samples_per_shard,
+            min_shards=min_shards,
+            progress=progress,
+            engine=engine,
+            ray_address=ray_address,
         )
         report = run(cfg)
-        print(f"{out}: {len(report.trials)} trials ({len(report.built)} built, {len(report.skipped)} unchanged), "
-              f"{report.samples} samples in {report.shards} shards, {len(report.quarantine)} quarantine entries "
-              f"({sum(q.get('severity') == 'note' for q in report.quarantine)} notes on kept trials)")
+        print(
+            f"{out}: {len(report.trials)} trials ({len(report.built)} built, {len(report.skipped)} unchanged), "
+            f"{report.samples} samples in {report.shards} shards, {len(report.quarantine)} quarantine entries "
+            f"({sum(q.get('severity') == 'note' for q in report.quarantine)} notes on kept trials)"
+        )

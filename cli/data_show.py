@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -13,7 +13,10 @@ from mmcd_data.errors import DataError
 def show(
     trial: Annotated[str, typer.Argument(help="trial .mcap in the mmcd profile")],
     out: Annotated[str, typer.Option("--out", help="PNG to write")],
-    frame: Annotated[Optional[int], typer.Option("--frame", help="frame index (default: first brake frame, else middle)")] = None,
+    frame: Annotated[
+        int | None,
+        typer.Option("--frame", help="frame index (default: first brake frame, else middle)"),
+    ] = None,
 ) -> None:
     """Contact sheet: every agent's camera, a bird's-eye view of all LiDAR in the ego frame, the brake timeline."""
     from mmcd_data.show import ShowConfig, run

@@ -10,7 +10,9 @@ import typer
 from cli.errors import UserError, one_line_errors
 
 
-def verify(dataset: str = typer.Argument(..., help="dataset folder or s3://bucket/prefix to check")) -> None:
+def verify(
+    dataset: str = typer.Argument(..., help="dataset folder or s3://bucket/prefix to check"),
+) -> None:
     """Re-hash shards, check tar structure, MCAP CRCs and case masks; exit 1 naming each problem."""
     from mmcd_data.object_store import is_url
     from mmcd_data.verify import verify as verify_dataset

@@ -18,7 +18,10 @@ from collections.abc import Iterator
 
 import typer
 
-from mmcd_data.errors import DataError, UserError  # UserError re-exported: the CLI reports it, the library raises it
+from mmcd_data.errors import (
+    DataError,
+    UserError,
+)  # UserError re-exported: the CLI reports it, the library raises it
 
 __all__ = ["DEBUG_ENV", "UserError", "one_line_errors"]
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -11,27 +10,48 @@ from cli.errors import UserError, one_line_errors
 
 
 def fit(
-    data: str = typer.Option(..., help="case folder, e.g. DATASET/cases/C or s3://bucket/ds/cases/C (the case decides the modalities)"),
+    data: str = typer.Option(
+        ...,
+        help="case folder, e.g. DATASET/cases/C or s3://bucket/ds/cases/C (the case decides the modalities)",
+    ),
     out: str = typer.Option(..., help="run folder (local): last.pt, best.pt, log.csv, plots"),
     preset: str = typer.Option("cpu", help="cpu, paper, or a preset TOML file"),
-    teacher: Optional[Path] = typer.Option(None, help="teacher checkpoint: distil an RGB student (case D)"),
+    teacher: Path | None = typer.Option(
+        None, help="teacher checkpoint: distil an RGB student (case D)"
+    ),
     resume: bool = typer.Option(False, help="continue the run in --out from its last.pt"),
-    epochs: Optional[int] = typer.Option(None, help="override the preset's epochs"),
-    workers: Optional[int] = typer.Option(None, help="loader workers per rank (override the preset)"),
-    ablation: Optional[str] = typer.Option(None, help="no_self_attention or concat (paper ablations)"),
-    rgb_weights: Optional[Path] = typer.Option(None, help="torchvision resnet18 state dict for the RGB trunk"),
+    epochs: int | None = typer.Option(None, help="override the preset's epochs"),
+    workers: int | None = typer.Option(
+        None, help="loader workers per rank (override the preset)"
+    ),
+    ablation: str | None = typer.Option(
+        None, help="no_self_attention or concat (paper ablations)"
+    ),
+    rgb_weights: Path | None = typer.Option(
+        None, help="torchvision resnet18 state dict for the RGB trunk"
+    ),
     seed: int = typer.Option(0, help="seed of the initial weights and the data order"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
-    brake_weight: Optional[str] = typer.Option(
-        None, help="weight of brake frames in the loss: a number, 'balanced' or 'balanced_per_scenario' "
-              "(overrides the preset)"),
-    cache: Optional[Path] = typer.Option(None, help="decoded-cache folder (default OUT/cache; shared runs may share it)"),
-    val_pin: Optional[Path] = typer.Option(None, help="validation pin to reuse (overrides the preset's)"),
-    val_trials: Optional[int] = typer.Option(
-        None, help="train trials per scenario held out for validation (overrides the preset); 0 = none, "
-              "best.pt is then the last epoch"),
-    family: Optional[str] = typer.Option(
-        None, help="model family: mmcd, aml (the AML baseline, on case D-solo) or stg (overrides the preset)"),
+    brake_weight: str | None = typer.Option(
+        None,
+        help="weight of brake frames in the loss: a number, 'balanced' or 'balanced_per_scenario' "
+        "(overrides the preset)",
+    ),
+    cache: Path | None = typer.Option(
+        None, help="decoded-cache folder (default OUT/cache; shared runs may share it)"
+    ),
+    val_pin: Path | None = typer.Option(
+        None, help="validation pin to reuse (overrides the preset's)"
+    ),
+    val_trials: int | None = typer.Option(
+        None,
+        help="train trials per scenario held out for validation (overrides the preset); 0 = none, "
+        "best.pt is then the last epoch",
+    ),
+    family: str | None = typer.Option(
+        None,
+        help="model family: mmcd, aml (the AML baseline, on case D-solo) or stg (overrides the preset)",
+    ),
 ) -> None:
     """Train a teacher / plain model (BCE) or, with --teacher, an RGB student by distillation."""
     from mmcd_data.object_store import is_url
@@ -40,12 +60,27 @@ def fit(
 
     with one_line_errors():
         if is_url(out):  # typer would otherwise make s3://b/p the local folder s3:/b/p
-            raise UserError(f"{out}: --out is a local run folder; --data may be an s3:// case folder")
+            raise UserError(
+                f"{out}: --out is a local run folder; --data may be an s3:// case folder"
+            )
         cfg = train.fit_config(
-            data, out, preset, epochs=epochs, workers=workers, teacher=str(teacher) if teacher else None,
-            resume=resume, ablation=ablation, rgb_weights=str(rgb_weights) if rgb_weights else None,
-            seed=seed, device=device, cache=str(cache) if cache else None,
-            **({} if brake_weight is None else {"brake_weight": train.parse_brake_weight(brake_weight)}),
+            data,
+            out,
+            preset,
+            epochs=epochs,
+            workers=workers,
+            teacher=str(teacher) if teacher else None,
+            resume=resume,
+            ablation=ablation,
+            rgb_weights=str(rgb_weights) if rgb_weights else None,
+            seed=seed,
+            device=device,
+            cache=str(cache) if cache else None,
+            **(
+                {}
+                if brake_weight is None
+                else {"brake_weight": train.parse_brake_weight(brake_weight)}
+            ),
             **({} if val_pin is None else {"val_pin": str(val_pin)}),
             **({} if val_trials is None else {"val_trials": val_trials}),
             **({} if family is None else {"family": family}),
@@ -55,8 +90,12 @@ def fit(
 
 def evaluate(
     ckpt: Path = typer.Option(..., help="checkpoint, e.g. runs/student/best.pt"),
-    data: str = typer.Option(..., help="test split of a case, e.g. DATASET/cases/D/test or s3://bucket/ds/cases/D/test"),
-    out: Optional[Path] = typer.Option(None, help="metrics file (default: metrics.json beside the checkpoint)"),
+    data: str = typer.Option(
+        ..., help="test split of a case, e.g. DATASET/cases/D/test or s3://bucket/ds/cases/D/test"
+    ),
+    out: Path | None = typer.Option(
+        None, help="metrics file (default: metrics.json beside the checkpoint)"
+    ),
     batch_size: int = typer.Option(16, help="frames per forward pass"),
     workers: int = typer.Option(0, help="loader workers"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
@@ -66,23 +105,40 @@ def evaluate(
     from mmcd_model.families import dispatch
 
     with one_line_errors():
-        dispatch.evaluate_checkpoint(ev.EvalConfig(ckpt=str(ckpt), data=str(data), out=str(out) if out else None,
-                                                   batch_size=batch_size, workers=workers, device=device))
+        dispatch.evaluate_checkpoint(
+            ev.EvalConfig(
+                ckpt=str(ckpt),
+                data=str(data),
+                out=str(out) if out else None,
+                batch_size=batch_size,
+                workers=workers,
+                device=device,
+            )
+        )
 
 
 def reproduce(
     data: Path = typer.Option(..., help="dataset folder holding cases/"),
     out: Path = typer.Option(Path("runs"), help="folder of the runs and results.md"),
     preset: str = typer.Option("cpu", help="cpu, paper, or a preset TOML file"),
-    grid: str = typer.Option("main", help="main (teacher C, student D, baseline A), full (A–D × collab/solo + "
-                             "ablations) or paper (full + STG and AML, in the layout of the paper's Tables II–V)"),
-    epochs: Optional[int] = typer.Option(None, help="override the preset's epochs"),
-    workers: Optional[int] = typer.Option(None, help="loader workers (override the preset)"),
+    grid: str = typer.Option(
+        "main",
+        help="main (teacher C, student D, baseline A), full (A–D × collab/solo + "
+        "ablations) or paper (full + STG and AML, in the layout of the paper's Tables II–V)",
+    ),
+    epochs: int | None = typer.Option(None, help="override the preset's epochs"),
+    workers: int | None = typer.Option(None, help="loader workers (override the preset)"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
-    stress: bool = typer.Option(False, help="also run `mmcd-model stress` on the runs; tables go into results.md"),
+    stress: bool = typer.Option(
+        False, help="also run `mmcd-model stress` on the runs; tables go into results.md"
+    ),
     stress_stride: int = typer.Option(4, help="stress on every k-th test frame of each trial"),
-    seeds: str = typer.Option("0", help="comma-separated seeds, e.g. 0,1,2: one grid per seed and mean ± std"),
-    val_pin: Optional[Path] = typer.Option(None, help="validation pin for every run (e.g. manifests/splits/builtin-seed0-val.json)"),
+    seeds: str = typer.Option(
+        "0", help="comma-separated seeds, e.g. 0,1,2: one grid per seed and mean ± std"
+    ),
+    val_pin: Path | None = typer.Option(
+        None, help="validation pin for every run (e.g. manifests/splits/builtin-seed0-val.json)"
+    ),
 ) -> None:
     """Train and evaluate the paper's grid on DATASET; write results.md and results.json."""
     from mmcd_model.evaluation import reproduce as rp
@@ -92,19 +148,39 @@ def reproduce(
             seed_list = tuple(int(s) for s in seeds.split(","))
         except ValueError:
             raise rp.UserError(f"--seeds must be comma-separated integers, not {seeds!r}") from None
-        rp.run(rp.ReproduceConfig(data=str(data), out=str(out), preset=preset, grid=grid, epochs=epochs,
-                                  workers=workers, device=device, stress=stress, stress_stride=stress_stride,
-                                  seeds=seed_list, val_pin=str(val_pin) if val_pin else None))
+        rp.run(
+            rp.ReproduceConfig(
+                data=str(data),
+                out=str(out),
+                preset=preset,
+                grid=grid,
+                epochs=epochs,
+                workers=workers,
+                device=device,
+                stress=stress,
+                stress_stride=stress_stride,
+                seeds=seed_list,
+                val_pin=str(val_pin) if val_pin else None,
+            )
+        )
 
 
 def stress(
     ckpt: Path = typer.Option(..., help="checkpoint, e.g. runs/C/best.pt (the teacher)"),
-    data: Path = typer.Option(..., help="test split of the checkpoint's case, e.g. DATASET/cases/C/test"),
-    out: Path = typer.Option(..., help="folder for stress.json, stress.md and one PNG per perturbation"),
-    student: Optional[Path] = typer.Option(None, help="an RGB-only KD student: adds its rows and the switching policy"),
+    data: Path = typer.Option(
+        ..., help="test split of the checkpoint's case, e.g. DATASET/cases/C/test"
+    ),
+    out: Path = typer.Option(
+        ..., help="folder for stress.json, stress.md and one PNG per perturbation"
+    ),
+    student: Path | None = typer.Option(
+        None, help="an RGB-only KD student: adds its rows and the switching policy"
+    ),
     seed: int = typer.Option(0, help="seed of the perturbation draws"),
-    perturbation: Optional[list[str]] = typer.Option(
-        None, help="lidar_failure, dropout, pose_translation, pose_yaw, latency, compression (repeatable; default all)"),
+    perturbation: list[str] | None = typer.Option(
+        None,
+        help="lidar_failure, dropout, pose_translation, pose_yaw, latency, compression (repeatable; default all)",
+    ),
     frame_stride: int = typer.Option(1, help="evaluate every k-th frame of each trial (faster)"),
     batch_size: int = typer.Option(16, help="frames per forward pass"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
@@ -115,6 +191,16 @@ def stress(
 
     with one_line_errors():
         names = tuple(perturbation) if perturbation else tuple(perturb.PERTURBATIONS)
-        st.run(st.StressConfig(ckpt=str(ckpt), data=str(data), out=str(out), student=str(student) if student else None,
-                               seed=seed, perturbations=names, frame_stride=frame_stride, batch_size=batch_size,
-                               device=device))
+        st.run(
+            st.StressConfig(
+                ckpt=str(ckpt),
+                data=str(data),
+                out=str(out),
+                student=str(student) if student else None,
+                seed=seed,
+                perturbations=names,
+                frame_stride=frame_stride,
+                batch_size=batch_size,
+                device=device,
+            )
+        )

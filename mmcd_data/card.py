@@ -38,8 +38,13 @@ def hazard_counts(trial: Trial) -> dict[str, int]:
         ego = seen[schema.EGO]
         out["brake_frames"] += 1
         out["ego_blind"] += int(not ego.get("lidar_returns") and not ego.get("pixels"))
-        out["collab_sees_more"] += int(any(seen[a].get("lidar_returns", 0) > ego.get("lidar_returns", 0)
-                                           for a in f.agents if a != schema.EGO and a in seen))
+        out["collab_sees_more"] += int(
+            any(
+                seen[a].get("lidar_returns", 0) > ego.get("lidar_returns", 0)
+                for a in f.agents
+                if a != schema.EGO and a in seen
+            )
+        )
     return out
 
 
@@ -67,8 +72,10 @@ def merge_hazard(total: dict[str, int], counts: Mapping[str, int]) -> None:
 
 
 def split_rows(rows: list[Mapping], splits: Mapping[str, list[str]]) -> dict[str, list[Mapping]]:
-    return {name: [r for r in rows if any(fnmatch.fnmatch(r["shard"], p) for p in patterns)]
-            for name, patterns in splits.items()}
+    return {
+        name: [r for r in rows if any(fnmatch.fnmatch(r["shard"], p) for p in patterns)]
+        for name, patterns in splits.items()
+    }
 
 
 def scenario_stats(rows: list[Mapping]) -> dict[str, Any]:
@@ -110,8 +117,14 @@ def shard_bytes(folder: Path, rows: list[Mapping]) -> int:
 
 def features(rows: list[Mapping]) -> list[dict[str, Any]]:
     """One feature per member name seen, typed as the Hugging Face WebDataset loader decodes them."""
-    names = sorted({n for r in rows for n in r["sizes"]}, key=lambda n: (schema.parse_member(n)[0] is None,
-                   schema.agent_sort_key(schema.parse_member(n)[0] or schema.EGO), n))
+    names = sorted(
+        {n for r in rows for n in r["sizes"]},
+        key=lambda n: (
+            schema.parse_member(n)[0] is None,
+            schema.agent_sort_key(schema.parse_member(n)[0] or schema.EGO),
+            n,
+        ),
+    )
     out = []
     for n in names:
         if n.endswith(schema.RGB_SUFFIX):
@@ -123,37 +136,73 @@ def features(rows: list[Mapping]) -> list[dict[str, Any]]:
         elif n == schema.MEMBER_BRAKE:
             out.append({"name": n, "dtype": "int64"})
         elif n == schema.MEMBER_META:
-            out.append({"name": n, "struct": [{"name": "scenario", "dtype": "string"},
-                                              {"name": "trial_id", "dtype": "string"},
-                                              {"name": "frame", "dtype": "int64"},
-                                              {"name": "t_ns", "dtype": "int64"},
-                                              {"name": "brake", "dtype": "int64"},
-                                              {"name": "brake_raw", "dtype": "float64"}]})
+            out.append(
+                {
+                    "name": n,
+                    "struct": [
+                        {"name": "scenario", "dtype": "string"},
+                        {"name": "trial_id", "dtype": "string"},
+                        {"name": "frame", "dtype": "int64"},
+                        {"name": "t_ns", "dtype": "int64"},
+                        {"name": "brake", "dtype": "int64"},
+                        {"name": "brake_raw", "dtype": "float64"},
+                    ],
+                }
+            )
     return out
 
 
-def front_matter(title: str, rows: list[Mapping], parts: dict[str, list[Mapping]], splits: Mapping[str, list[str]],
-                 license_id: str) -> str:
-    configs = [{"config_name": "default", "default": True,
-                "data_files": [{"split": name, "path": list(patterns)} for name, patterns in splits.items()]}]
+def front_matter(
+    title: str,
+    rows: list[Mapping],
+    parts: dict[str, list[Mapping]],
+    splits: Mapping[str, list[str]],
+    license_id: str,
+) -> str:
+    configs = [
+        {
+            "config_name": "default",
+            "default": True,
+            "data_files": [
+                {"split": name, "path": list(patterns)} for name, patterns in splits.items()
+            ],
+        }
+    ]
     meta = {
         "pretty_name": title,
         "license": license_id,
         "task_categories": ["robotics", "image-classification"],
-        "tags": ["autonomous-driving", "connected-autonomy", "collaborative-perception", "lidar", "webdataset"],
+        "tags": [
+            "autonomous-driving",
+            "connected-autonomy",
+            "collaborative-perception",
+            "lidar",
+            "webdataset",
+        ],
         "size_categories": [size_category(len(rows))],
         "configs": configs,
         "dataset_info": {
             "features": features(rows),
-            "splits": [{"name": name, "num_bytes": scenario_stats(part)["bytes"], "num_examples": len(part)}
-                       for name, part in parts.items()],
+            "splits": [
+                {
+                    "name": name,
+                    "num_bytes": scenario_stats(part)["bytes"],
+                    "num_examples": len(part),
+                }
+                for name, part in parts.items()
+            ],
         },
     }
     return "---\n" + yaml.safe_dump(meta, sort_keys=False, allow_unicode=True, width=120) + "---\n"
 
 
 def size_category(n: int) -> str:
-    for limit, label in ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_000_000, "100K<n<1M")):
+    for limit, label in (
+        (1_000, "n<1K"),
+        (10_000, "1K<n<10K"),
+        (100_000, "10K<n<100K"),
+        (1_000_000, "100K<n<1M"),
+    ):
         if n < limit:
             return label
     return "1M<n<10M"
@@ -170,10 +219,33 @@ def stats_table(rows: list[Mapping]) -> str:
     for scenario, part in [*by_scenario(rows).items(), ("**all**", rows)]:
         s = scenario_stats(part)
         hist = ", ".join(f"{k}: {v}" for k, v in s["agents_hist"].items())
-        lines.append([scenario, s["trials"], s["trials_with_braking"], s["frames"], s["brake_frames"],
-                      f"{100 * s['brake_share']:.1f} %", f"{s['agents_mean']:.2f}", hist, human(s["bytes"])])
-    return table(["scenario", "trials", "trials with braking", "frames", "brake frames", "brake share",
-                  "agents / frame", "agents per frame (count: frames)", "bytes"], lines)
+        lines.append(
+            [
+                scenario,
+                s["trials"],
+                s["trials_with_braking"],
+                s["frames"],
+                s["brake_frames"],
+                f"{100 * s['brake_share']:.1f} %",
+                f"{s['agents_mean']:.2f}",
+                hist,
+                human(s["bytes"]),
+            ]
+        )
+    return table(
+        [
+            "scenario",
+            "trials",
+            "trials with braking",
+            "frames",
+            "brake frames",
+            "brake share",
+            "agents / frame",
+            "agents per frame (count: frames)",
+            "bytes",
+        ],
+        lines,
+    )
 
 
 def human(n: float) -> str:
@@ -188,20 +260,27 @@ def structure_section(folder: Path, rows: list[Mapping], splits: Mapping[str, li
     shards = sorted({r["shard"] for r in rows})
     kinds = member_bytes(rows)
     lines = [
-        "## Structure", "",
+        "## Structure",
+        "",
         "WebDataset tar shards, one sample per ego frame, key `{trial_id}_{frame:06d}`; `manifest.parquet` "
         "has one row per sample (key, trial_id, scenario, frame, t_ns, brake, agents, modalities, shard, "
         "offset, sizes, sha256). Shards are byte-reproducible: fixed mtime, uid/gid 0, sorted members, "
-        "ustar format.", "",
+        "ustar format.",
+        "",
         f"- shards: {len(shards)} ({', '.join('`' + p + '`' for ps in splits.values() for p in ps)}), "
         f"{human(shard_bytes(folder, rows))} on disk",
-        f"- samples: {len(rows)}; member bytes: " + ", ".join(f"`{k}` {human(v)}" for k, v in kinds.items()),
+        f"- samples: {len(rows)}; member bytes: "
+        + ", ".join(f"`{k}` {human(v)}" for k, v in kinds.items()),
     ]
     if (folder / schema.TRIALS_DIR).is_dir():
         n = len(list((folder / schema.TRIALS_DIR).glob("*.mcap")))
-        lines.append(f"- `{schema.TRIALS_DIR}/`: {n} canonical synchronised trials as MCAP (Foxglove protobuf schemas)")
+        lines.append(
+            f"- `{schema.TRIALS_DIR}/`: {n} canonical synchronised trials as MCAP (Foxglove protobuf schemas)"
+        )
     if (folder / schema.QUARANTINE).exists():
-        lines.append(f"- `{schema.QUARANTINE}`: what was rejected and why, one JSON object per line")
+        lines.append(
+            f"- `{schema.QUARANTINE}`: what was rejected and why, one JSON object per line"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -215,8 +294,10 @@ FIELDS = """## Fields
 | `brake.cls` | `0` or `1`: the expert's (or driver's) brake decision at this frame |
 """
 # A row of the Fields table only where the samples carry depth, so a card without it is unchanged.
-DEPTH_FIELD = ("| `{agent}.depth.npy` | uint16 (H, W) depth in millimetres along the front camera's optical axis, "
-               "registered to `{agent}.rgb.jpg` (same mount and intrinsics), 0 = no return; no pickle |\n")
+DEPTH_FIELD = (
+    "| `{agent}.depth.npy` | uint16 (H, W) depth in millimetres along the front camera's optical axis, "
+    "registered to `{agent}.rgb.jpg` (same mount and intrinsics), 0 = no return; no pickle |\n"
+)
 
 
 def fields_section(rows: list[Mapping]) -> str:
@@ -229,24 +310,46 @@ def splits_section(parts: dict[str, list[Mapping]]) -> str:
     lines = ["## Splits", ""]
     for name, part in parts.items():
         s = scenario_stats(part)
-        lines.append(f"- `{name}`: {s['trials']} trials, {s['frames']} frames, brake share {100 * s['brake_share']:.1f} %")
+        lines.append(
+            f"- `{name}`: {s['trials']} trials, {s['frames']} frames, brake share {100 * s['brake_share']:.1f} %"
+        )
     if list(parts) == [UNSPLIT]:
-        lines.append("\nThis folder holds every ingested trial, unsplit. `mmcd-data split DATASET --case A|B|C|D` "
-                     "writes trial-level train/test case folders under `cases/` (split per scenario, seeded, "
-                     "stratified by braking, pinned in `manifests/`).")
+        lines.append(
+            "\nThis folder holds every ingested trial, unsplit. `mmcd-data split DATASET --case A|B|C|D` "
+            "writes trial-level train/test case folders under `cases/` (split per scenario, seeded, "
+            "stratified by braking, pinned in `manifests/`)."
+        )
     return "\n".join(lines) + "\n"
 
 
 def creation_section(creation: Mapping[str, Any]) -> str:
-    plain = [[f"`{k}`", format_value(v)] for k, v in creation.items() if k not in ("hazard_visibility", "license")]
+    plain = [
+        [f"`{k}`", format_value(v)]
+        for k, v in creation.items()
+        if k not in ("hazard_visibility", "license")
+    ]
     out = "## Creation\n\n" + table(["setting", "value"], plain) + "\n"
     hazard = creation.get("hazard_visibility")
     if hazard:
-        lines = [[sc, h["brake_frames"], h["ego_blind"], h["collab_sees_more"]] for sc, h in sorted(hazard.items())]
-        out += ("\nHazard visibility (ground truth from the source, over brake frames that carry it): frames where "
-                "the ego's sensors see the hazard actor not at all, and frames where a collaborator has more LiDAR "
-                "returns on it than the ego.\n\n"
-                + table(["scenario", "brake frames with counts", "ego sees none", "a collaborator sees more"], lines) + "\n")
+        lines = [
+            [sc, h["brake_frames"], h["ego_blind"], h["collab_sees_more"]]
+            for sc, h in sorted(hazard.items())
+        ]
+        out += (
+            "\nHazard visibility (ground truth from the source, over brake frames that carry it): frames where "
+            "the ego's sensors see the hazard actor not at all, and frames where a collaborator has more LiDAR "
+            "returns on it than the ego.\n\n"
+            + table(
+                [
+                    "scenario",
+                    "brake frames with counts",
+                    "ego sees none",
+                    "a collaborator sees more",
+                ],
+                lines,
+            )
+            + "\n"
+        )
     return out
 
 
@@ -269,25 +372,32 @@ LIMITATIONS = """## Limitations
 """
 
 
-def write_card(dataset_dir: str | os.PathLike, rows: list[Mapping], title: str, creation: Mapping[str, Any],
-               splits: Mapping[str, list[str]] | None = None) -> str:
+def write_card(
+    dataset_dir: str | os.PathLike,
+    rows: list[Mapping],
+    title: str,
+    creation: Mapping[str, Any],
+    splits: Mapping[str, list[str]] | None = None,
+) -> str:
     """Write `dataset_dir/README.md` and return its text."""
     folder = Path(dataset_dir)
     rows = sorted(rows, key=lambda r: r["key"])
     splits = splits or {UNSPLIT: [f"{schema.SHARDS_DIR}/*.tar"]}
     parts = split_rows(rows, splits)
-    text = "\n".join([
-        front_matter(title, rows, parts, splits, str(creation.get("license", DEFAULT_LICENSE))),
-        f"# {title}\n",
-        "Multi-vehicle RGB + LiDAR driving frames with a binary brake label, for collaborative decision "
-        "making (MMCD, Section IV). Each sample is one ego frame with the synchronised observations of the "
-        "collaborators in communication range.\n",
-        stats_table(rows) + "\n",
-        structure_section(folder, rows, splits),
-        fields_section(rows),
-        splits_section(parts),
-        creation_section(creation),
-        LIMITATIONS,
-    ])
+    text = "\n".join(
+        [
+            front_matter(title, rows, parts, splits, str(creation.get("license", DEFAULT_LICENSE))),
+            f"# {title}\n",
+            "Multi-vehicle RGB + LiDAR driving frames with a binary brake label, for collaborative decision "
+            "making (MMCD, Section IV). Each sample is one ego frame with the synchronised observations of the "
+            "collaborators in communication range.\n",
+            stats_table(rows) + "\n",
+            structure_section(folder, rows, splits),
+            fields_section(rows),
+            splits_section(parts),
+            creation_section(creation),
+            LIMITATIONS,
+        ]
+    )
     write_text(folder / schema.DATASET_CARD, text)
     return text

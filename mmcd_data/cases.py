@@ -27,7 +27,9 @@ from mmcd_data import card, manifest, sample_meta, samples, schema, shards
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import DataError, UserError
 
-BUILDING = ".building"  # suffix of a case folder being built; never read by verify / info / the trainer
+BUILDING = (
+    ".building"  # suffix of a case folder being built; never read by verify / info / the trainer
+)
 REPLACED = ".replaced"  # suffix of the previous build while the new one is swapped in
 
 
@@ -48,17 +50,28 @@ def masked_meta(meta: Mapping, case: schema.Case, split: str) -> dict:
     out = dict(meta)
     allowed = case.modalities(split)
     agents = sample_meta.agents(meta)
-    out[schema.META_AGENTS] = {a: _agent_view(v, allowed) for a, v in agents.items() if not case.solo or a == schema.EGO}
+    out[schema.META_AGENTS] = {
+        a: _agent_view(v, allowed) for a, v in agents.items() if not case.solo or a == schema.EGO
+    }
     hazard = meta.get(schema.META_HAZARD)
-    if isinstance(hazard, Mapping) and isinstance(seen_by := hazard.get(schema.META_AGENTS), Mapping):
-        out[schema.META_HAZARD] = {**hazard, schema.META_AGENTS: {a: v for a, v in seen_by.items()
-                                                                  if not case.solo or a == schema.EGO}}
+    if isinstance(hazard, Mapping) and isinstance(
+        seen_by := hazard.get(schema.META_AGENTS), Mapping
+    ):
+        out[schema.META_HAZARD] = {
+            **hazard,
+            schema.META_AGENTS: {
+                a: v for a, v in seen_by.items() if not case.solo or a == schema.EGO
+            },
+        }
     return out
 
 
 def _agent_view(record: object, allowed: frozenset[str]) -> object:
     if isinstance(record, Mapping) and schema.META_MODALITIES in record:
-        return {**record, schema.META_MODALITIES: [m for m in record[schema.META_MODALITIES] if m in allowed]}
+        return {
+            **record,
+            schema.META_MODALITIES: [m for m in record[schema.META_MODALITIES] if m in allowed],
+        }
     return record
 
 
@@ -91,15 +104,23 @@ class ShardLayout:
     min_shards: int = 8
 
     @classmethod
-    def of_dataset(cls, root: Path, samples_per_shard: int | None, min_shards: int | None) -> "ShardLayout":
+    def of_dataset(
+        cls, root: Path, samples_per_shard: int | None, min_shards: int | None
+    ) -> ShardLayout:
         """Unset values follow the dataset's own resolved config (written by ingest), else the defaults."""
         try:
-            made = json.loads((root / schema.RESOLVED_CONFIG).read_text(encoding="utf-8")).get("config", {})
+            made = json.loads((root / schema.RESOLVED_CONFIG).read_text(encoding="utf-8")).get(
+                "config", {}
+            )
         except (OSError, ValueError, AttributeError):
             made = {}
         made = made if isinstance(made, dict) else {}
-        layout = cls(samples_per_shard=_first_set(samples_per_shard, made.get("samples_per_shard"), cls.samples_per_shard),
-                     min_shards=_first_set(min_shards, made.get("min_shards"), cls.min_shards))
+        layout = cls(
+            samples_per_shard=_first_set(
+                samples_per_shard, made.get("samples_per_shard"), cls.samples_per_shard
+            ),
+            min_shards=_first_set(min_shards, made.get("min_shards"), cls.min_shards),
+        )
         if layout.samples_per_shard < 1 or layout.min_shards < 1:
             raise UserError(f"samples per shard and min shards must be at least 1, got {layout}")
         return layout
@@ -123,27 +144,37 @@ def read_samples(root: Path, rows: list[Mapping]) -> Iterator[dict]:
                 yield sample
     if seen != len(wanted):
         missing = len(wanted) - seen
-        raise DataError(root / schema.MANIFEST, f"{missing} sample(s) are not in their shards; run `mmcd-data verify`")
+        raise DataError(
+            root / schema.MANIFEST,
+            f"{missing} sample(s) are not in their shards; run `mmcd-data verify`",
+        )
 
 
-def case_rows(infos: list[shards.WrittenShard], rows: Mapping[str, Mapping], case: schema.Case, split: str) -> list[dict]:
+def case_rows(
+    infos: list[shards.WrittenShard], rows: Mapping[str, Mapping], case: schema.Case, split: str
+) -> list[dict]:
     """Manifest rows of the written case shards, paths relative to the case folder."""
     out = []
     for info in infos:
         for entry in info.samples:
             row = rows[entry.key]
-            out.append({
-                **row,
-                "agents": [a for a in row["agents"] if not case.solo or a == schema.EGO],
-                "modalities": samples.sample_modalities(dict.fromkeys(entry.sizes)),
-                "shard": f"{split}/{info.name}", "offset": entry.offset, "sizes": dict(entry.sizes),
-                "sha256": info.sha256,
-            })
+            out.append(
+                {
+                    **row,
+                    "agents": [a for a in row["agents"] if not case.solo or a == schema.EGO],
+                    "modalities": samples.sample_modalities(dict.fromkeys(entry.sizes)),
+                    "shard": f"{split}/{info.name}",
+                    "offset": entry.offset,
+                    "sizes": dict(entry.sizes),
+                    "sha256": info.sha256,
+                }
+            )
     return out
 
 
-def write_split(root: Path, out: Path, case: schema.Case, split: str, rows: list[Mapping],
-                layout: ShardLayout) -> list[dict]:
+def write_split(
+    root: Path, out: Path, case: schema.Case, split: str, rows: list[Mapping], layout: ShardLayout
+) -> list[dict]:
     """One split of a case: per scenario, the masked samples into `{scenario}-{nnnnn}.tar`, as many
     per shard as lets each split of a scenario have `min_shards` shards (one per rank × worker)."""
     by_scenario: dict[str, list[Mapping]] = defaultdict(list)
@@ -152,8 +183,14 @@ def write_split(root: Path, out: Path, case: schema.Case, split: str, rows: list
     written = []
     for scenario, group in sorted(by_scenario.items()):
         size = shards.shard_plan(len(group), layout.samples_per_shard, layout.min_shards)
-        stream = tqdm(mask_samples(read_samples(root, group), case, split), total=len(group),
-                      desc=f"{case.folder} {split} {scenario}", unit="sample", disable=None, leave=False)
+        stream = tqdm(
+            mask_samples(read_samples(root, group), case, split),
+            total=len(group),
+            desc=f"{case.folder} {split} {scenario}",
+            unit="sample",
+            disable=None,
+            leave=False,
+        )
         infos = shards.write_shards(stream, out / split, scenario, size)
         written += case_rows(infos, {r["key"]: r for r in group}, case, split)
     (out / split).mkdir(parents=True, exist_ok=True)
@@ -162,24 +199,46 @@ def write_split(root: Path, out: Path, case: schema.Case, split: str, rows: list
 
 def trial_sides(pin: Mapping) -> dict[str, str]:
     """trial_id → 'train' / 'test' / 'unused', from a split pin (mmcd_data.split)."""
-    return {t: side for lists in pin["scenarios"].values() for side, trials in lists.items()
-            if side in (*schema.SPLITS, "unused") for t in trials}
+    return {
+        t: side
+        for lists in pin["scenarios"].values()
+        for side, trials in lists.items()
+        if side in (*schema.SPLITS, "unused")
+        for t in trials
+    }
 
 
-def case_config(case: schema.Case, pin: Mapping, layout: ShardLayout, extra: Mapping | None) -> dict:
+def case_config(
+    case: schema.Case, pin: Mapping, layout: ShardLayout, extra: Mapping | None
+) -> dict:
     """The resolved config saved beside the case (docs/architecture.md §5); the trainer reads `case` from it."""
     return {
-        "case": case.folder, "name": case.name, "solo": case.solo,
+        "case": case.folder,
+        "name": case.name,
+        "solo": case.solo,
         "modalities": {s: sorted(case.modalities(s)) for s in schema.SPLITS},
-        "samples_per_shard": layout.samples_per_shard, "min_shards": layout.min_shards,
-        "split": {"seed": pin["seed"], "train": pin["train"], "test": pin["test"],
-                  "scenarios": {sc: {s: lists[s] for s in schema.SPLITS} for sc, lists in pin["scenarios"].items()}},
+        "samples_per_shard": layout.samples_per_shard,
+        "min_shards": layout.min_shards,
+        "split": {
+            "seed": pin["seed"],
+            "train": pin["train"],
+            "test": pin["test"],
+            "scenarios": {
+                sc: {s: lists[s] for s in schema.SPLITS} for sc, lists in pin["scenarios"].items()
+            },
+        },
         **({"command": dict(extra)} if extra else {}),
     }
 
 
-def build_case(dataset: str | os.PathLike, case: schema.Case, rows: list[Mapping], pin: Mapping,
-               layout: ShardLayout = ShardLayout(), config: Mapping | None = None) -> Path:
+def build_case(
+    dataset: str | os.PathLike,
+    case: schema.Case,
+    rows: list[Mapping],
+    pin: Mapping,
+    layout: ShardLayout = ShardLayout(),
+    config: Mapping | None = None,
+) -> Path:
     """Build `DATASET/cases/{case.folder}` from scratch in a hidden sibling, then swap it in, so a
     rerun never mixes old and new shards and an interrupted one leaves the old folder intact."""
     root = Path(dataset)
@@ -227,9 +286,12 @@ def write_case_card(folder: Path, case: schema.Case, rows: list[Mapping], pin: M
     creation = {
         "case": case.folder,
         "source": "the parent dataset's shards, copied with the case mask applied (paper §IV-A)",
-        "modalities": f"train {kept['train']}, test {kept['test']}" + ("; ego members only (solo)" if case.solo else ""),
+        "modalities": f"train {kept['train']}, test {kept['test']}"
+        + ("; ego members only (solo)" if case.solo else ""),
         "split": f"by trial per scenario, seed {pin['seed']}, {pin['train']} train / {pin['test']} test trials, "
-                 "stratified by whether a trial contains braking",
+        "stratified by whether a trial contains braking",
     }
     splits = {s: [f"{s}/*.tar"] for s in schema.SPLITS}
-    card.write_card(folder, rows, title=f"mmcd case {case.folder}", creation=creation, splits=splits)
+    card.write_card(
+        folder, rows, title=f"mmcd case {case.folder}", creation=creation, splits=splits
+    )

@@ -10,7 +10,7 @@ from typing import BinaryIO
 CHUNK = 1 << 20
 
 
-def hash_stream(h: "hashlib._Hash", f: BinaryIO) -> int:
+def hash_stream(h: hashlib._Hash, f: BinaryIO) -> int:
     """Feed every byte of `f` to `h`; the number of bytes read."""
     size = 0
     for chunk in iter(lambda: f.read(CHUNK), b""):

@@ -52,7 +52,9 @@ class Done:
 
     def describe_error(self) -> str:
         e = self.error
-        return f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}".rstrip(": ")
+        return f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}".rstrip(
+            ": "
+        )
 
 
 def check_engine(engine: str, address: str | None) -> None:
@@ -65,22 +67,41 @@ def check_engine(engine: str, address: str | None) -> None:
         import_ray()
 
 
-def map_unordered(fn: Callable[[Any], Any], items: Iterable[Any], workers: int, engine: str = "local",
-                  address: str | None = None, start_method: str = "spawn") -> Iterator[Done]:
+def map_unordered(
+    fn: Callable[[Any], Any],
+    items: Iterable[Any],
+    workers: int,
+    engine: str = "local",
+    address: str | None = None,
+    start_method: str = "spawn",
+) -> Iterator[Done]:
     """`fn` over `items`, each result as soon as it is ready. `start_method` is for local
     processes: spawn for code that holds threads a forked child must not inherit (Open3D)."""
     return _schedule(fn, list(items), workers, engine, address, start_method, ordered=False)
 
 
-def map_ordered(fn: Callable[[Any], Any], items: Iterable[Any], workers: int, engine: str = "local",
-                address: str | None = None, start_method: str = "spawn") -> Iterator[Done]:
+def map_ordered(
+    fn: Callable[[Any], Any],
+    items: Iterable[Any],
+    workers: int,
+    engine: str = "local",
+    address: str | None = None,
+    start_method: str = "spawn",
+) -> Iterator[Done]:
     """As `map_unordered`, but the results in item order (held back until the earlier ones are
     in; locally at most two per worker ahead, for results too large to queue)."""
     return _schedule(fn, list(items), workers, engine, address, start_method, ordered=True)
 
 
-def _schedule(fn, items: list, workers: int, engine: str, address: str | None, start_method: str,
-              ordered: bool) -> Iterator[Done]:
+def _schedule(
+    fn,
+    items: list,
+    workers: int,
+    engine: str,
+    address: str | None,
+    start_method: str,
+    ordered: bool,
+) -> Iterator[Done]:
     check_engine(engine, address)
     if not items:
         return
@@ -88,7 +109,11 @@ def _schedule(fn, items: list, workers: int, engine: str, address: str | None, s
         for i, item in enumerate(items):
             yield _inline(fn, i, item)
         return
-    backend = _Local(min(workers, len(items)), start_method) if engine == "local" else _Ray(workers, address)
+    backend = (
+        _Local(min(workers, len(items)), start_method)
+        if engine == "local"
+        else _Ray(workers, address)
+    )
     # Ray queues on the cluster, which may have more CPUs than `workers`: hand it everything.
     window = 2 * max(1, workers) if engine == "local" else len(items)
     pending: dict[Any, int] = {}
@@ -125,9 +150,11 @@ def _inline(fn, index: int, item) -> Done:
 
 class _Local:
     def __init__(self, workers: int, start_method: str):
-        self.pool = futures.ProcessPoolExecutor(max(1, workers), mp_context=get_context(start_method))
+        self.pool = futures.ProcessPoolExecutor(
+            max(1, workers), mp_context=get_context(start_method)
+        )
 
-    def __enter__(self) -> "_Local":
+    def __enter__(self) -> _Local:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -158,7 +185,9 @@ def import_ray():
     try:
         import ray
     except ImportError:
-        raise UserError("--engine ray needs Ray, an optional extra: pip install -e .[ray]") from None
+        raise UserError(
+            "--engine ray needs Ray, an optional extra: pip install -e .[ray]"
+        ) from None
     return ray
 
 
@@ -186,7 +215,7 @@ class _Ray:
         self.started = start_ray(workers, address)
         self.tasks: dict[Callable, Any] = {}
 
-    def __enter__(self) -> "_Ray":
+    def __enter__(self) -> _Ray:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -195,7 +224,9 @@ class _Ray:
 
     def submit(self, fn, item):
         if fn not in self.tasks:
-            self.tasks[fn] = self.ray.remote(num_cpus=1, max_retries=RAY_RETRIES_ON_CRASH, retry_exceptions=False)(fn)
+            self.tasks[fn] = self.ray.remote(
+                num_cpus=1, max_retries=RAY_RETRIES_ON_CRASH, retry_exceptions=False
+            )(fn)
         return self.tasks[fn].remote(item)
 
     def wait_any(self, handles: list) -> list:
@@ -206,7 +237,9 @@ class _Ray:
         try:
             return Done(index, self.ray.get(handle))
         except self.ray.exceptions.RayTaskError as e:  # the task raised: report its own exception
-            return Done(index, error=e.cause if isinstance(getattr(e, "cause", None), BaseException) else e)
+            return Done(
+                index, error=e.cause if isinstance(getattr(e, "cause", None), BaseException) else e
+            )
         except self.ray.exceptions.RayError as e:  # its worker died, the object was lost, ...
             return Done(index, error=e)
 

@@ -50,7 +50,11 @@ def case_rows(root: Path) -> list[dict]:
     """Per case folder under cases/: trials, frames and bytes of each split."""
     folder = root / schema.CASES_DIR
     out = []
-    found = sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")) if folder.is_dir() else []
+    found = (
+        sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
+        if folder.is_dir()
+        else []
+    )
     for case_dir in found:
         path = case_dir / schema.MANIFEST
         if not path.is_file():
@@ -72,10 +76,14 @@ def case_rows(root: Path) -> list[dict]:
 
 
 def _table(header: list[str], lines: list[list[str]]) -> str:
-    widths = [max(len(h), *(len(l[i]) for l in lines)) if lines else len(h) for i, h in enumerate(header)]
+    widths = [
+        max(len(h), *(len(l[i]) for l in lines)) if lines else len(h) for i, h in enumerate(header)
+    ]
 
     def fmt(cells: list[str]) -> str:  # first column left-aligned, numbers right-aligned
-        return "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+        return "  ".join(
+            c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths))
+        )
 
     return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *(fmt(l) for l in lines)])
 
@@ -91,7 +99,9 @@ def dataset_notes(root: Path) -> list[str]:
     if pin.is_file():
         try:
             p = pins.read(pin, pins.SPLIT_FORMAT)
-            notes.append(f"split pinned in {PIN_FILE}: seed {p.get('seed')}, {p.get('train')} train / {p.get('test')} test trials")
+            notes.append(
+                f"split pinned in {PIN_FILE}: seed {p.get('seed')}, {p.get('train')} train / {p.get('test')} test trials"
+            )
         except UserError:
             notes.append(f"split pin {PIN_FILE} is unreadable")
     return notes
@@ -99,11 +109,22 @@ def dataset_notes(root: Path) -> list[str]:
 
 def format_info(root: Path, scenarios: list[dict], case_lines: list[dict]) -> str:
     text = [f"dataset {root}", *dataset_notes(root), ""]
-    text.append(_table(
-        ["scenario", "trials", "frames", "brake", "agents/frame", "bytes"],
-        [[s["scenario"], str(s["trials"]), str(s["frames"]), f"{s['brake_share']:.1%}",
-          f"{s['agents_per_frame']:.2f}", human(s["bytes"])] for s in scenarios],
-    ))
+    text.append(
+        _table(
+            ["scenario", "trials", "frames", "brake", "agents/frame", "bytes"],
+            [
+                [
+                    s["scenario"],
+                    str(s["trials"]),
+                    str(s["frames"]),
+                    f"{s['brake_share']:.1%}",
+                    f"{s['agents_per_frame']:.2f}",
+                    human(s["bytes"]),
+                ]
+                for s in scenarios
+            ],
+        )
+    )
     text.append("")
     if not case_lines:
         text.append("cases: none built (mmcd-data split DATASET --case A|B|C|D [--solo] | --all)")
@@ -114,9 +135,20 @@ def format_info(root: Path, scenarios: list[dict], case_lines: list[dict]) -> st
             lines.append([c["case"], "no manifest", "", "", ""])
             continue
         tr, te = c["train"], c["test"]
-        lines.append([c["case"], f"{tr['trials']} / {te['trials']}", f"{tr['frames']} / {te['frames']}",
-                      human(tr["bytes"]), human(te["bytes"])])
-    text.append(_table(["case", "trials train/test", "frames train/test", "train bytes", "test bytes"], lines))
+        lines.append(
+            [
+                c["case"],
+                f"{tr['trials']} / {te['trials']}",
+                f"{tr['frames']} / {te['frames']}",
+                human(tr["bytes"]),
+                human(te["bytes"]),
+            ]
+        )
+    text.append(
+        _table(
+            ["case", "trials train/test", "frames train/test", "train bytes", "test bytes"], lines
+        )
+    )
     return "\n".join(text)
 
 
@@ -124,7 +156,9 @@ def run(cfg: InfoConfig) -> str:
     root = Path(cfg.dataset)
     path = root / schema.MANIFEST
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no manifest; is {root} a dataset made by `mmcd-data ingest`?")
+        raise FileNotFoundError(
+            f"{path}: no manifest; is {root} a dataset made by `mmcd-data ingest`?"
+        )
     text = format_info(root, scenario_rows(manifest.read_manifest(path)), case_rows(root))
     print(text)
     return text

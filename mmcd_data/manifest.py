@@ -20,20 +20,22 @@ from mmcd_data import sample_meta, schema
 from mmcd_data.atomic import atomic_path
 from mmcd_data.samples import sample_agents, sample_modalities
 
-MANIFEST_SCHEMA = pa.schema([
-    ("key", pa.string()),
-    ("trial_id", pa.string()),
-    ("scenario", pa.string()),
-    ("frame", pa.int32()),
-    ("t_ns", pa.int64()),
-    ("brake", pa.int8()),
-    ("agents", pa.list_(pa.string())),
-    ("modalities", pa.list_(pa.string())),
-    ("shard", pa.string()),
-    ("offset", pa.int64()),
-    ("sizes", pa.map_(pa.string(), pa.int64())),
-    ("sha256", pa.string()),
-])
+MANIFEST_SCHEMA = pa.schema(
+    [
+        ("key", pa.string()),
+        ("trial_id", pa.string()),
+        ("scenario", pa.string()),
+        ("frame", pa.int32()),
+        ("t_ns", pa.int64()),
+        ("brake", pa.int8()),
+        ("agents", pa.list_(pa.string())),
+        ("modalities", pa.list_(pa.string())),
+        ("shard", pa.string()),
+        ("offset", pa.int64()),
+        ("sizes", pa.map_(pa.string(), pa.int64())),
+        ("sha256", pa.string()),
+    ]
+)
 assert tuple(MANIFEST_SCHEMA.names) == schema.MANIFEST_COLUMNS
 
 
@@ -52,15 +54,20 @@ def to_table(rows: Iterable[dict[str, Any]]) -> pa.Table:
 ABSENT_KEY = b"mmcd.absent_modalities"  # file metadata: "agent.modality" → trial_ids lacking it
 
 
-def write_manifest(rows: Iterable[dict[str, Any]], path: str | os.PathLike,
-                   absent: Mapping[str, list[str]] | None = None) -> None:
+def write_manifest(
+    rows: Iterable[dict[str, Any]],
+    path: str | os.PathLike,
+    absent: Mapping[str, list[str]] | None = None,
+) -> None:
     """`absent`: which trials lack a modality for an agent; stored as the file's key-value
     metadata (per sample, the `sizes` column already shows which members a sample has), and only
     when there is any, so a dataset without absences is the same file as before."""
     table = to_table(rows)
     if absent:
         doc = json.dumps({k: sorted(v) for k, v in sorted(absent.items())}, sort_keys=True)
-        table = table.replace_schema_metadata({**(table.schema.metadata or {}), ABSENT_KEY: doc.encode()})
+        table = table.replace_schema_metadata(
+            {**(table.schema.metadata or {}), ABSENT_KEY: doc.encode()}
+        )
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", write_statistics=True, store_schema=True)
 
@@ -85,7 +92,13 @@ def read_manifest(path: str | os.PathLike) -> list[dict[str, Any]]:
 def sample_row(sample: Mapping[str, Any]) -> dict[str, Any]:
     """The manifest facts a sample carries itself; the writer adds shard, offset, sizes, sha256."""
     meta = sample_meta.decode(sample.get(schema.MEMBER_META), str(sample["__key__"]))
-    return {"key": sample["__key__"], "trial_id": meta[schema.META_TRIAL_ID], "scenario": meta[schema.META_SCENARIO],
-            "frame": int(meta[schema.META_FRAME]), "t_ns": int(meta[schema.META_T_NS]),
-            "brake": int(sample[schema.MEMBER_BRAKE]),
-            "agents": sample_agents(sample), "modalities": sample_modalities(sample)}
+    return {
+        "key": sample["__key__"],
+        "trial_id": meta[schema.META_TRIAL_ID],
+        "scenario": meta[schema.META_SCENARIO],
+        "frame": int(meta[schema.META_FRAME]),
+        "t_ns": int(meta[schema.META_T_NS]),
+        "brake": int(sample[schema.MEMBER_BRAKE]),
+        "agents": sample_agents(sample),
+        "modalities": sample_modalities(sample),
+    }

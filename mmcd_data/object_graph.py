@@ -41,12 +41,27 @@ from mmcd_data.view_targets import intrinsics_matrix
 CLASS_CODES = {name: i for i, name in enumerate(schema.ACTOR_CLASSES)}  # uint8 in the message
 SPATIAL, TEMPORAL = 0, 1  # edge types; `merge` adds cross-vehicle edges as SPATIAL
 MAGIC = b"STG1"
-HEADER = struct.Struct("<4sBBHHffff")  # magic, sender, window, nodes, edges, x, y, z, yaw of the sender
-NODE_DTYPE = np.dtype([("track", "<i2"), ("frame", "i1"), ("cls", "u1"), ("position", "<f2", 3),
-                       ("size", "<f2", 3), ("yaw", "<f2"), ("velocity", "<f2", 2)])
+HEADER = struct.Struct(
+    "<4sBBHHffff"
+)  # magic, sender, window, nodes, edges, x, y, z, yaw of the sender
+NODE_DTYPE = np.dtype(
+    [
+        ("track", "<i2"),
+        ("frame", "i1"),
+        ("cls", "u1"),
+        ("position", "<f2", 3),
+        ("size", "<f2", 3),
+        ("yaw", "<f2"),
+        ("velocity", "<f2", 2),
+    ]
+)
 EDGE_DTYPE = np.dtype([("src", "<u2"), ("dst", "<u2"), ("type", "u1")])
-AGENT_CODES = {name: i for i, name in enumerate((schema.EGO, *schema.GROUND_COLLABORATORS,
-                                                 *schema.AERIAL_COLLABORATORS))}
+AGENT_CODES = {
+    name: i
+    for i, name in enumerate(
+        (schema.EGO, *schema.GROUND_COLLABORATORS, *schema.AERIAL_COLLABORATORS)
+    )
+}
 
 
 @dataclass(frozen=True)
@@ -92,23 +107,29 @@ class ObjectGraph:
     edges: np.ndarray  # (E,) EDGE_DTYPE
 
     def __eq__(self, other: object) -> bool:
-        return (isinstance(other, ObjectGraph) and (self.sender, self.window) == (other.sender, other.window)
-                and np.array_equal(self.sender_pose, other.sender_pose)
-                and self.nodes.tobytes() == other.nodes.tobytes() and self.edges.tobytes() == other.edges.tobytes())
+        return (
+            isinstance(other, ObjectGraph)
+            and (self.sender, self.window) == (other.sender, other.window)
+            and np.array_equal(self.sender_pose, other.sender_pose)
+            and self.nodes.tobytes() == other.nodes.tobytes()
+            and self.edges.tobytes() == other.edges.tobytes()
+        )
 
 
 # --- detection -------------------------------------------------------------------------------------
 def back_project(view: View, stride: int) -> np.ndarray:
     """(N, 3) world points of the view's valid depth pixels (every `stride`-th in each direction)."""
     depth = view.depth_mm[::stride, ::stride].astype(np.float64) / schema.DEPTH_MM_PER_M
-    v, u = np.mgrid[0:view.depth_mm.shape[0]:stride, 0:view.depth_mm.shape[1]:stride]
+    v, u = np.mgrid[0 : view.depth_mm.shape[0] : stride, 0 : view.depth_mm.shape[1] : stride]
     k = intrinsics_matrix(view.camera)
     ok = depth > 0
     z = depth[ok]
     # pixel centres, as the camera's rays are cast (mmcd_data/sim/sensors.py CameraSpec.directions)
     x = (u[ok] + 0.5 - k[0, 2]) / k[0, 0] * z
     y = (v[ok] + 0.5 - k[1, 2]) / k[1, 1] * z
-    world_from_camera = np.asarray(view.pose, np.float64) @ np.asarray(view.camera_mount, np.float64)
+    world_from_camera = np.asarray(view.pose, np.float64) @ np.asarray(
+        view.camera_mount, np.float64
+    )
     return np.column_stack([x, y, z]) @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
 
 
@@ -119,11 +140,16 @@ def in_boxes(points: np.ndarray, boxes: Sequence[Mapping]) -> np.ndarray:
     yaw = np.array([b["yaw"] for b in boxes], np.float64)
     d = points[:, None, :] - centre[None]  # (P, M, 3)
     c, s = np.cos(yaw)[None], np.sin(yaw)[None]
-    return ((np.abs(c * d[..., 0] + s * d[..., 1]) <= half[None, :, 0])
-            & (np.abs(-s * d[..., 0] + c * d[..., 1]) <= half[None, :, 1]) & (np.abs(d[..., 2]) <= half[None, :, 2]))
+    return (
+        (np.abs(c * d[..., 0] + s * d[..., 1]) <= half[None, :, 0])
+        & (np.abs(-s * d[..., 0] + c * d[..., 1]) <= half[None, :, 1])
+        & (np.abs(d[..., 2]) <= half[None, :, 2])
+    )
 
 
-def detect(view: View, actors: Sequence[Mapping], spec: GraphSpec, rng: np.random.Generator) -> list[Detection]:
+def detect(
+    view: View, actors: Sequence[Mapping], spec: GraphSpec, rng: np.random.Generator
+) -> list[Detection]:
     """The actors this view's depth pixels agree with, nearest first, at most `spec.max_objects`."""
     if not actors:
         return []
@@ -136,14 +162,21 @@ def detect(view: View, actors: Sequence[Mapping], spec: GraphSpec, rng: np.rando
     found = []
     for m in np.flatnonzero(counts >= spec.min_pixels):
         centroid = points[inside[:, m]].mean(0)
-        found.append((float(np.linalg.norm(centroid - origin)), int(actors[m]["id"]), actors[m], centroid))
+        found.append(
+            (float(np.linalg.norm(centroid - origin)), int(actors[m]["id"]), actors[m], centroid)
+        )
     found.sort(key=lambda f: f[:2])
     out = []
     for _, _, box, centroid in found[: spec.max_objects]:
-        out.append(Detection(int(box["id"]), CLASS_CODES.get(box["class"], len(CLASS_CODES)),
-                             centroid + rng.normal(0.0, spec.position_noise_m, 3),
-                             np.asarray(box["size"], np.float64) + rng.normal(0.0, spec.size_noise_m, 3),
-                             float(box["yaw"]) + float(rng.normal(0.0, spec.yaw_noise_rad))))
+        out.append(
+            Detection(
+                int(box["id"]),
+                CLASS_CODES.get(box["class"], len(CLASS_CODES)),
+                centroid + rng.normal(0.0, spec.position_noise_m, 3),
+                np.asarray(box["size"], np.float64) + rng.normal(0.0, spec.size_noise_m, 3),
+                float(box["yaw"]) + float(rng.normal(0.0, spec.yaw_noise_rad)),
+            )
+        )
     return out
 
 
@@ -165,12 +198,19 @@ def planar_pose(xyz_yaw: np.ndarray) -> np.ndarray:
     return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, z], [0, 0, 0, 1]], np.float64)
 
 
-def vehicle_graph(agent: str, detections: Sequence[Sequence[Detection] | None], pose: np.ndarray,
-                  rate_hz: float, spec: GraphSpec) -> ObjectGraph:
+def vehicle_graph(
+    agent: str,
+    detections: Sequence[Sequence[Detection] | None],
+    pose: np.ndarray,
+    rate_hz: float,
+    spec: GraphSpec,
+) -> ObjectGraph:
     """The graph one vehicle sends at a frame: `detections` per frame of the window, oldest first
     (None where it has no view), `pose` its base_link → world now."""
     sender_pose = pose_xyz_yaw(pose)
-    to_local = np.linalg.inv(planar_pose(sender_pose))  # the pose as it travels, so a receiver agrees
+    to_local = np.linalg.inv(
+        planar_pose(sender_pose)
+    )  # the pose as it travels, so a receiver agrees
     heading = float(sender_pose[3])
     rows, last = [], {}  # last: track → (frame offset, world position) of its previous node
     window = len(detections)
@@ -186,7 +226,9 @@ def vehicle_graph(agent: str, detections: Sequence[Sequence[Detection] | None], 
     nodes = np.zeros(len(rows), NODE_DTYPE)
     for i, (track, offset, cls, local, size, yaw, velocity) in enumerate(rows):
         nodes[i] = (track, offset, cls, local, size, yaw, velocity)
-    return ObjectGraph(AGENT_CODES[agent], window, sender_pose, nodes, graph_edges(nodes, spec.spatial_radius_m))
+    return ObjectGraph(
+        AGENT_CODES[agent], window, sender_pose, nodes, graph_edges(nodes, spec.spatial_radius_m)
+    )
 
 
 def graph_edges(nodes: np.ndarray, radius: float) -> np.ndarray:
@@ -198,7 +240,10 @@ def graph_edges(nodes: np.ndarray, radius: float) -> np.ndarray:
             if nodes["frame"][i] == nodes["frame"][j]:
                 if np.linalg.norm(pos[i] - pos[j]) <= radius:
                     edges.append((i, j, SPATIAL))
-            elif nodes["track"][i] == nodes["track"][j] and nodes["frame"][j] == nodes["frame"][i] + 1:
+            elif (
+                nodes["track"][i] == nodes["track"][j]
+                and nodes["frame"][j] == nodes["frame"][i] + 1
+            ):
                 edges.append((i, j, TEMPORAL))
     return np.array(edges, EDGE_DTYPE) if edges else np.zeros(0, EDGE_DTYPE)
 
@@ -210,14 +255,18 @@ def _wrap(angle: float) -> float:
 # --- the message -----------------------------------------------------------------------------------
 def serialize(g: ObjectGraph) -> bytes:
     """The bytes a collaborator sends: a 26-byte header, 22 bytes per node, 5 per edge."""
-    head = HEADER.pack(MAGIC, g.sender, g.window, len(g.nodes), len(g.edges), *(float(v) for v in g.sender_pose))
+    head = HEADER.pack(
+        MAGIC, g.sender, g.window, len(g.nodes), len(g.edges), *(float(v) for v in g.sender_pose)
+    )
     return head + g.nodes.astype(NODE_DTYPE).tobytes() + g.edges.astype(EDGE_DTYPE).tobytes()
 
 
 def deserialize(data: bytes) -> ObjectGraph:
     """Inverse of `serialize`; ValueError on a message that does not fit its header."""
     if len(data) < HEADER.size:
-        raise ValueError(f"graph message of {len(data)} bytes is shorter than its {HEADER.size}-byte header")
+        raise ValueError(
+            f"graph message of {len(data)} bytes is shorter than its {HEADER.size}-byte header"
+        )
     magic, sender, window, n, e, *pose = HEADER.unpack_from(data)
     if magic != MAGIC:
         raise ValueError(f"graph message starts with {magic!r}, not {MAGIC!r}")
@@ -256,28 +305,66 @@ def merge(graphs: Sequence[ObjectGraph], ego_pose: np.ndarray, radius: float) ->
     for g in graphs:
         to_ego = ego @ planar_pose(g.sender_pose)
         pos = g.nodes["position"].astype(np.float64) @ to_ego[:3, :3].T + to_ego[:3, 3]
-        vel = np.column_stack([g.nodes["velocity"].astype(np.float64), np.zeros(len(g.nodes))]) @ to_ego[:3, :3].T
-        yaw = np.array([_wrap(float(y) + float(g.sender_pose[3]) - ego_heading) for y in g.nodes["yaw"]])
-        parts.append((np.full(len(g.nodes), g.sender), g.nodes["frame"], g.nodes["cls"], pos, g.nodes["size"], yaw, vel[:, :2]))
+        vel = (
+            np.column_stack([g.nodes["velocity"].astype(np.float64), np.zeros(len(g.nodes))])
+            @ to_ego[:3, :3].T
+        )
+        yaw = np.array(
+            [_wrap(float(y) + float(g.sender_pose[3]) - ego_heading) for y in g.nodes["yaw"]]
+        )
+        parts.append(
+            (
+                np.full(len(g.nodes), g.sender),
+                g.nodes["frame"],
+                g.nodes["cls"],
+                pos,
+                g.nodes["size"],
+                yaw,
+                vel[:, :2],
+            )
+        )
         edges.append(np.column_stack([g.edges["src"], g.edges["dst"]]).astype(np.int64) + base)
         types.append(g.edges["type"].astype(np.int64))
         base += len(g.nodes)
     if not parts:
         return _empty_merged()
     owner, frame, cls, pos, size, yaw, vel = (np.concatenate(p) for p in zip(*parts))
-    cross = [(i, j) for i in range(len(owner)) for j in range(i + 1, len(owner))
-             if owner[i] != owner[j] and frame[i] == frame[j] and np.linalg.norm(pos[i] - pos[j]) <= radius]
+    cross = [
+        (i, j)
+        for i in range(len(owner))
+        for j in range(i + 1, len(owner))
+        if owner[i] != owner[j]
+        and frame[i] == frame[j]
+        and np.linalg.norm(pos[i] - pos[j]) <= radius
+    ]
     edges.append(np.array(cross, np.int64).reshape(-1, 2))
     types.append(np.full(len(cross), SPATIAL, np.int64))
-    return MergedGraph(owner.astype(np.int64), frame.astype(np.int64), cls.astype(np.int64), pos.astype(np.float32),
-                       size.astype(np.float32), yaw.astype(np.float32), vel.astype(np.float32),
-                       np.concatenate(edges), np.concatenate(types))
+    return MergedGraph(
+        owner.astype(np.int64),
+        frame.astype(np.int64),
+        cls.astype(np.int64),
+        pos.astype(np.float32),
+        size.astype(np.float32),
+        yaw.astype(np.float32),
+        vel.astype(np.float32),
+        np.concatenate(edges),
+        np.concatenate(types),
+    )
 
 
 def _empty_merged() -> MergedGraph:
     z = np.zeros(0, np.int64)
-    return MergedGraph(z, z, z, np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, np.float32),
-                       np.zeros((0, 2), np.float32), np.zeros((0, 2), np.int64), z)
+    return MergedGraph(
+        z,
+        z,
+        z,
+        np.zeros((0, 3), np.float32),
+        np.zeros((0, 3), np.float32),
+        np.zeros(0, np.float32),
+        np.zeros((0, 2), np.float32),
+        np.zeros((0, 2), np.int64),
+        z,
+    )
 
 
 def actors_by_time(trial_path) -> dict[int, list[dict]]:

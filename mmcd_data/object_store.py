@@ -48,7 +48,11 @@ SCHEME = "s3"
 MARKER = schema.MANIFEST  # a folder holding this object is complete (see the module docstring)
 LEASE = ".mmcd-writer.lease"  # hidden: no reader sees it, no publish touches it (see `lease`)
 CACHE_ENV = "MMCD_OBJECT_CACHE"  # where local copies of remote folders live
-SECRET_ENV = ("AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_ACCESS_KEY_ID")  # blanked in messages
+SECRET_ENV = (
+    "AWS_SECRET_ACCESS_KEY",
+    "AWS_SESSION_TOKEN",
+    "AWS_ACCESS_KEY_ID",
+)  # blanked in messages
 URL_RE = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://(.*)$")
 
 T = TypeVar("T")
@@ -67,7 +71,11 @@ def is_url(path: object) -> bool:
 
 def join(location: str | os.PathLike, relative: str) -> str:
     """`location/relative` for a URL or a local path, as a message shows it."""
-    return f"{str(location).rstrip('/')}/{relative}" if is_url(location) else str(Path(location) / relative)
+    return (
+        f"{str(location).rstrip('/')}/{relative}"
+        if is_url(location)
+        else str(Path(location) / relative)
+    )
 
 
 @dataclass(frozen=True)
@@ -78,7 +86,7 @@ class Remote:
     key: str
 
     @classmethod
-    def of(cls, url: str | os.PathLike) -> "Remote":
+    def of(cls, url: str | os.PathLike) -> Remote:
         m = URL_RE.match(str(url))
         key = m.group(2).strip("/") if m else ""
         if not key or ".." in key.split("/"):
@@ -90,7 +98,9 @@ class Remote:
 
 
 # --- the client, and what its errors may show --------------------------------------------------------
-_CLIENTS: dict[tuple, Any] = {}  # one client per environment: building one costs a few tenths of a second
+_CLIENTS: dict[
+    tuple, Any
+] = {}  # one client per environment: building one costs a few tenths of a second
 
 
 def filesystem() -> Any:
@@ -104,7 +114,9 @@ def filesystem() -> Any:
     env = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith(("AWS_", "FSSPEC_"))))
     if env not in _CLIENTS:
         _CLIENTS.clear()
-        _CLIENTS[env] = fsspec.filesystem(SCHEME, skip_instance_cache=True, use_listings_cache=False)
+        _CLIENTS[env] = fsspec.filesystem(
+            SCHEME, skip_instance_cache=True, use_listings_cache=False
+        )
     return _CLIENTS[env]
 
 
@@ -129,7 +141,9 @@ def storage_errors(url: str) -> Iterator[None]:
         if not is_client_error(e):
             raise
         detail = " ".join(str(e).split()) or e.__class__.__name__
-        raise UserError(redact(f"{url}: object storage: {e.__class__.__name__}: {detail}")) from None
+        raise UserError(
+            redact(f"{url}: object storage: {e.__class__.__name__}: {detail}")
+        ) from None
 
 
 def is_client_error(e: BaseException) -> bool:
@@ -157,8 +171,11 @@ def listing(fs: Any, remote: Remote) -> dict[str, dict[str, Any]]:
         rel = name[len(remote.key) + 1 :]
         if info.get("type") == "directory" or not name.startswith(remote.key + "/") or hidden(rel):
             continue
-        out[rel] = {"size": int(info["size"]), "etag": str(info.get("ETag", "")).strip('"'),
-                    "modified": str(info.get("LastModified", ""))}
+        out[rel] = {
+            "size": int(info["size"]),
+            "etag": str(info.get("ETag", "")).strip('"'),
+            "modified": str(info.get("LastModified", "")),
+        }
     return out
 
 
@@ -166,8 +183,10 @@ def require_complete(remote: Remote, objects: Mapping[str, Any]) -> None:
     if not objects:
         raise UserError(f"{remote.url}: no such dataset: no object under this prefix")
     if MARKER not in objects:
-        raise UserError(f"{remote.url}: incomplete dataset: no {MARKER} object (an upload was interrupted or is "
-                        "still running; rerun the command that writes it)")
+        raise UserError(
+            f"{remote.url}: incomplete dataset: no {MARKER} object (an upload was interrupted or is "
+            "still running; rerun the command that writes it)"
+        )
 
 
 def md5_hex(path: Path) -> str:
@@ -201,8 +220,12 @@ def check_unchanged(fs: Any, remote: Remote, objects: Mapping[str, dict]) -> Non
     a manifest still as we listed it means every object we read belongs to one complete state."""
     now = listing(fs, remote).get(MARKER)
     then = objects.get(MARKER)
-    if then is not None and (now is None or (now["etag"], now["modified"]) != (then["etag"], then["modified"])):
-        raise UserError(f"{remote.url}: the dataset changed while it was read; run the command again")
+    if then is not None and (
+        now is None or (now["etag"], now["modified"]) != (then["etag"], then["modified"])
+    ):
+        raise UserError(
+            f"{remote.url}: the dataset changed while it was read; run the command again"
+        )
 
 
 # --- readers: the cache, and a fresh copy for verify ---------------------------------------------------
@@ -236,9 +259,16 @@ def sync_cache(fs: Any, remote: Remote, objects: Mapping[str, dict], folder: Pat
     folder.mkdir(parents=True, exist_ok=True)
     remove_partials(folder)
     index = read_index(folder)
-    stale = [rel for rel, obj in sorted(objects.items())
-             if index.get(rel) != obj or not (folder / rel).is_file() or (folder / rel).stat().st_size != obj["size"]]
-    index_path(folder).unlink(missing_ok=True)  # a crash from here on must not leave a trusted index
+    stale = [
+        rel
+        for rel, obj in sorted(objects.items())
+        if index.get(rel) != obj
+        or not (folder / rel).is_file()
+        or (folder / rel).stat().st_size != obj["size"]
+    ]
+    index_path(folder).unlink(
+        missing_ok=True
+    )  # a crash from here on must not leave a trusted index
     download(fs, remote, stale, folder)
     for p in sorted(folder.rglob("*"), reverse=True):
         rel = p.relative_to(folder).as_posix()
@@ -289,9 +319,12 @@ def fresh_copy(url: str | os.PathLike) -> Iterator[tuple[Path, list[str]]]:
             require_complete(remote, objects)
             download(fs, remote, sorted(objects), Path(tmp))
             check_unchanged(fs, remote, objects)
-        problems = [f"{remote.url}/{rel}: bytes read differ from the object's ETag (MD5)"
-                    for rel, obj in sorted(objects.items())
-                    if re.fullmatch(r"[0-9a-f]{32}", obj["etag"]) and md5_hex(Path(tmp) / rel) != obj["etag"]]
+        problems = [
+            f"{remote.url}/{rel}: bytes read differ from the object's ETag (MD5)"
+            for rel, obj in sorted(objects.items())
+            if re.fullmatch(r"[0-9a-f]{32}", obj["etag"])
+            and md5_hex(Path(tmp) / rel) != obj["etag"]
+        ]
         yield Path(tmp), problems
 
 
@@ -317,8 +350,13 @@ def publish(fs: Any, folder: Path, remote: Remote, before: Mapping[str, dict]) -
     """Make the prefix hold exactly the files of `folder` (see the module docstring for the
     order); `before` is its listing. Returns whether anything changed."""
     files = local_files(folder)
-    changed = [rel for rel, p in files.items() if rel not in before or before[rel]["size"] != p.stat().st_size
-               or before[rel]["etag"] != md5_hex(p)]
+    changed = [
+        rel
+        for rel, p in files.items()
+        if rel not in before
+        or before[rel]["size"] != p.stat().st_size
+        or before[rel]["etag"] != md5_hex(p)
+    ]
     gone = sorted(set(before) - set(files))
     touched = changed + gone
     if not touched:
@@ -349,12 +387,17 @@ def lease(fs: Any, remote: Remote, command: str) -> Iterator[None]:
             current = writer_lock.Holder.decode(fs.cat_file(path))
             if current is None or not current.gone():
                 who = current.describe() if current else "a writer whose lease is unreadable"
-                raise writer_lock.LockHeld(f"{remote.url} is being written by {who}; wait for it to finish, or "
-                                           f"delete {remote.url}/{LEASE} if that process is gone") from None
+                raise writer_lock.LockHeld(
+                    f"{remote.url} is being written by {who}; wait for it to finish, or "
+                    f"delete {remote.url}/{LEASE} if that process is gone"
+                ) from None
             fs.rm_file(path)
             fs.pipe_file(path, me.encode(), mode="create")  # of two takers, one wins here too
-            print(f"note: took over the writer lease of {remote.url} from {current.describe()}, which is no "
-                  "longer running", file=sys.stderr)
+            print(
+                f"note: took over the writer lease of {remote.url} from {current.describe()}, which is no "
+                "longer running",
+                file=sys.stderr,
+            )
     try:
         yield
     finally:
@@ -363,7 +406,9 @@ def lease(fs: Any, remote: Remote, command: str) -> Iterator[None]:
                 fs.rm_file(path)
 
 
-def staged(url: str | os.PathLike, write: Callable[[Path], T], need_complete: bool, command: str) -> T:
+def staged(
+    url: str | os.PathLike, write: Callable[[Path], T], need_complete: bool, command: str
+) -> T:
     """Run `write` on a local folder holding what the prefix holds now, then publish the folder
     to the prefix, holding the prefix's writer lease throughout; the published folder becomes
     the cache's copy. `need_complete`: refuse a prefix without its manifest object (split reads
@@ -376,7 +421,9 @@ def staged(url: str | os.PathLike, write: Callable[[Path], T], need_complete: bo
         return publish_staged(fs, remote, root, write, need_complete)
 
 
-def publish_staged(fs: Any, remote: Remote, root: Path, write: Callable[[Path], T], need_complete: bool) -> T:
+def publish_staged(
+    fs: Any, remote: Remote, root: Path, write: Callable[[Path], T], need_complete: bool
+) -> T:
     staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=root))
     try:
         with storage_errors(remote.url):
@@ -399,7 +446,9 @@ def adopt(fs: Any, remote: Remote, staging: Path, folder: Path) -> None:
     """The published staging folder becomes the cache's copy, so the next reader downloads nothing."""
     index_path(folder).unlink(missing_ok=True)
     shutil.rmtree(folder, ignore_errors=True)
-    os.replace(staging, folder)  # hidden leftovers in it are not objects: the next sync removes them
+    os.replace(
+        staging, folder
+    )  # hidden leftovers in it are not objects: the next sync removes them
     objects = listing(fs, remote)
     if set(objects) == set(local_files(folder)):
         write_json(index_path(folder), objects)

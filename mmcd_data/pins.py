@@ -36,7 +36,11 @@ def read(path: str | Path, fmt: str) -> dict:
         pin = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise UserError(f"{path}: not a valid {what}: {e}") from None
-    if not isinstance(pin, dict) or pin.get("format") != fmt or not isinstance(pin.get("scenarios"), dict):
+    if (
+        not isinstance(pin, dict)
+        or pin.get("format") != fmt
+        or not isinstance(pin.get("scenarios"), dict)
+    ):
         raise UserError(f"{path}: not a {what} (expected format {fmt!r})")
     return pin
 
@@ -50,7 +54,11 @@ def write(path: str | Path, pin: Mapping) -> None:
 
 def parameter_conflicts(pin: Mapping, asked: Mapping[str, object]) -> list[str]:
     """'seed 9 (pinned 0)' for each parameter asked for (not None) that differs from the pin's."""
-    return [f"{k} {v} (pinned {pin.get(k)})" for k, v in asked.items() if v is not None and v != pin.get(k)]
+    return [
+        f"{k} {v} (pinned {pin.get(k)})"
+        for k, v in asked.items()
+        if v is not None and v != pin.get(k)
+    ]
 
 
 def split_mismatch(pin: Mapping, trials: Mapping[str, Mapping[str, bool]]) -> list[str]:
@@ -66,7 +74,9 @@ def split_mismatch(pin: Mapping, trials: Mapping[str, Mapping[str, bool]]) -> li
             problems.append(f"{scenario}: pinned trials not in the dataset: {', '.join(missing)}")
         if new := sorted(set(have) - listed):
             problems.append(f"{scenario}: trials not in the pin: {', '.join(new)}")
-        flipped = sorted(t for t in listed & set(have) if have[t] != (t in set(lists.get("braking", []))))
+        flipped = sorted(
+            t for t in listed & set(have) if have[t] != (t in set(lists.get("braking", [])))
+        )
         if flipped:
             problems.append(f"{scenario}: braking changed since pinning for {', '.join(flipped)}")
     return problems
@@ -81,6 +91,7 @@ def validation_mismatch(pin: Mapping, trials: Mapping[str, Mapping[str, bool]]) 
         if scenario not in pinned:
             problems.append(f"scenario {scenario}: not pinned")
         elif missing := sorted(set(pinned[scenario]) - set(trials.get(scenario, {}))):
-            problems.append(f"scenario {scenario}: pinned trials not in the train split: {', '.join(missing)}")
+            problems.append(
+                f"scenario {scenario}: pinned trials not in the train split: {', '.join(missing)}"
+            )
     return problems
-

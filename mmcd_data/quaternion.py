@@ -52,11 +52,15 @@ def matrix_from_quaternion(quat: np.ndarray) -> np.ndarray:
     )
 
 
-def split_pose(pose: np.ndarray, known: dict[bytes, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def split_pose(
+    pose: np.ndarray, known: dict[bytes, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(4, 4) pose → translation (3,), quaternion (4,) x, y, z, w."""
     pose = np.asarray(pose, dtype=np.float64)
     quat = known.get(pose.tobytes()) if known else None
-    return pose[:3, 3].copy(), (quat.copy() if quat is not None else quaternion_from_matrix(pose[:3, :3]))
+    return pose[:3, 3].copy(), (
+        quat.copy() if quat is not None else quaternion_from_matrix(pose[:3, :3])
+    )
 
 
 def remember(known: dict[bytes, np.ndarray], pose: np.ndarray, quat) -> None:

@@ -34,7 +34,9 @@ def agents(meta: Mapping) -> dict:
     return entries if isinstance(entries, dict) else {}
 
 
-def agent_matrix(meta: Mapping, agent: str, key: str, where: str, required: bool = True) -> np.ndarray | None:
+def agent_matrix(
+    meta: Mapping, agent: str, key: str, where: str, required: bool = True
+) -> np.ndarray | None:
     """A 4×4 of one agent's entry (`schema.META_POSE`, `META_LIDAR_MOUNT`, `META_CAMERA_MOUNT`)
     as float64; an absent one is an error, or None when not `required`; a malformed one is always
     an error."""
@@ -49,5 +51,7 @@ def agent_matrix(meta: Mapping, agent: str, key: str, where: str, required: bool
     except (TypeError, ValueError):
         m = None
     if m is None or m.shape != (4, 4) or not np.isfinite(m).all():
-        raise DataError(where, f"{schema.MEMBER_META}: {key!r} of agent {agent!r} is not a finite 4×4 matrix")
+        raise DataError(
+            where, f"{schema.MEMBER_META}: {key!r} of agent {agent!r} is not a finite 4×4 matrix"
+        )
     return m

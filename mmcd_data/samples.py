@@ -38,7 +38,14 @@ def decode_npy(data: bytes) -> np.ndarray:
 def camera_dict(cam: CameraIntrinsics | None) -> dict[str, float] | None:
     if cam is None:
         return None
-    return {"width": cam.width, "height": cam.height, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}
+    return {
+        "width": cam.width,
+        "height": cam.height,
+        "fx": cam.fx,
+        "fy": cam.fy,
+        "cx": cam.cx,
+        "cy": cam.cy,
+    }
 
 
 def agent_meta(trial: Trial, name: str, af: AgentFrame, ego: AgentFrame) -> dict[str, Any]:
@@ -57,8 +64,14 @@ def agent_meta(trial: Trial, name: str, af: AgentFrame, ego: AgentFrame) -> dict
 
 
 def agent_modalities(af: AgentFrame) -> list[str]:
-    return [m for m, present in ((schema.MODALITY_LIDAR, af.lidar is not None),
-                                 (schema.MODALITY_RGB, af.rgb_jpeg is not None)) if present]
+    return [
+        m
+        for m, present in (
+            (schema.MODALITY_LIDAR, af.lidar is not None),
+            (schema.MODALITY_RGB, af.rgb_jpeg is not None),
+        )
+        if present
+    ]
 
 
 def frame_meta(trial: Trial, frame: Frame) -> dict[str, Any]:
@@ -72,7 +85,9 @@ def frame_meta(trial: Trial, frame: Frame) -> dict[str, Any]:
         schema.META_BRAKE: int(frame.action["brake"]),
         schema.META_BRAKE_RAW: float(frame.action.get("brake_raw", frame.action["brake"])),
         schema.META_ACTION: action,
-        schema.META_AGENTS: {name: agent_meta(trial, name, af, ego) for name, af in sorted_agents(frame)},
+        schema.META_AGENTS: {
+            name: agent_meta(trial, name, af, ego) for name, af in sorted_agents(frame)
+        },
     }
     if frame.hazard is not None:
         meta[schema.META_HAZARD] = frame.hazard

@@ -69,7 +69,15 @@ FRAME_LIDAR = "{agent}/lidar"
 FRAME_CAMERA = "{agent}/camera_front"
 
 METADATA_TRIAL = "mmcd.trial"
-TRIAL_METADATA_KEYS = ("scenario", "trial_id", "seed", "source", "origin", "rate_hz", "comm_range_m")
+TRIAL_METADATA_KEYS = (
+    "scenario",
+    "trial_id",
+    "seed",
+    "source",
+    "origin",
+    "rate_hz",
+    "comm_range_m",
+)
 MCAP_CHUNK_SIZE = 1024 * 1024  # zstd chunks ≤ 1 MiB
 MCAP_PROFILE = ""  # Foxglove protobuf profile: empty string per the MCAP spec
 
@@ -94,6 +102,7 @@ SCENARIOS = GROUND_SCENARIOS + AERIAL_SCENARIOS
 def scenario_sort_key(scenario: str) -> tuple[int, str]:
     """Built-in scenarios in their declared order, then any other (a source's own) by name."""
     return (SCENARIOS.index(scenario) if scenario in SCENARIOS else len(SCENARIOS), scenario)
+
 
 # --- WebDataset sample (docs/data-contract.md §3.2) -----------------------------------------------
 KEY_TEMPLATE = "{trial_id}_{frame:06d}"
@@ -216,8 +225,18 @@ RESOLVED_CONFIG = "config.json"  # the resolved config saved next to every outpu
 # One row per sample. `agents` and `modalities` are sorted lists of strings ("ego", "rgb"...),
 # `sizes` maps member name → bytes, `sha256` is the shard's digest for that row's shard.
 MANIFEST_COLUMNS = (
-    "key", "trial_id", "scenario", "frame", "t_ns", "brake", "agents", "modalities",
-    "shard", "offset", "sizes", "sha256",
+    "key",
+    "trial_id",
+    "scenario",
+    "frame",
+    "t_ns",
+    "brake",
+    "agents",
+    "modalities",
+    "shard",
+    "offset",
+    "sizes",
+    "sha256",
 )
 
 
@@ -239,7 +258,12 @@ class Case:
 
 _RGB, _LIDAR = frozenset({MODALITY_RGB}), frozenset({MODALITY_LIDAR})
 _BOTH = _RGB | _LIDAR
-CASE_MODALITIES = {"A": (_RGB, _RGB), "B": (_LIDAR, _LIDAR), "C": (_BOTH, _BOTH), "D": (_BOTH, _RGB)}
+CASE_MODALITIES = {
+    "A": (_RGB, _RGB),
+    "B": (_LIDAR, _LIDAR),
+    "C": (_BOTH, _BOTH),
+    "D": (_BOTH, _RGB),
+}
 
 
 def case(name: str, solo: bool = False) -> Case:

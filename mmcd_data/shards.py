@@ -34,7 +34,10 @@ BLOCK = tarfile.BLOCKSIZE
 RECORD = tarfile.RECORDSIZE
 SAFE_NAME_RE = re.compile(r"^[A-Za-z0-9_.\-/]+$")
 PICKLE_SUFFIXES = (".pyd", ".pkl", ".pickle")
-NPY_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+NPY_HEADER_READERS = {
+    (1, 0): np.lib.format.read_array_header_1_0,
+    (2, 0): np.lib.format.read_array_header_2_0,
+}
 MAX_NAME = 255  # ustar: 100-byte name + 155-byte prefix
 
 
@@ -102,10 +105,10 @@ def tar_header(name: str, size: int) -> bytes:
     (a quarter of the time; tests check the bytes equal tarfile's). Long or non-ASCII names go
     through tarfile, which splits them into prefix and name."""
     raw = name.encode("utf-8")
-    if len(raw) > 100 or not name.isascii() or size >= 8 ** 11:
+    if len(raw) > 100 or not name.isascii() or size >= 8**11:
         return _tarfile_header(name, size)
     h = bytearray(BLOCK)
-    h[0:len(raw)] = raw
+    h[0 : len(raw)] = raw
     h[100:124] = b"0000644\x000000000\x000000000\x00"  # mode, uid, gid
     h[124:148] = b"%011o\x00%011o\x00" % (size, schema.SHARD_MTIME)
     h[148:157] = b"        0"  # checksum placeholder (8 spaces), type regular file
@@ -152,13 +155,20 @@ def write_shard(path: Path, samples: list[EncodedSample]) -> WrittenShard:
         for s in samples:
             entries.append(SampleEntry(s.key, w.size, s.sizes))
             w.write(s.blob)
-        end = w.size + 2 * BLOCK  # two zero blocks end the archive; pad to a whole record as tar does
+        end = (
+            w.size + 2 * BLOCK
+        )  # two zero blocks end the archive; pad to a whole record as tar does
         w.write(b"\0" * (2 * BLOCK + (-end % RECORD)))
     return WrittenShard(path.name, w.h.hexdigest(), w.size, entries)
 
 
-def write_shards(samples: Iterable[dict[str, Any] | EncodedSample], out_dir: str | os.PathLike, prefix: str,
-                 samples_per_shard: int, start_index: int = 0) -> list[WrittenShard]:
+def write_shards(
+    samples: Iterable[dict[str, Any] | EncodedSample],
+    out_dir: str | os.PathLike,
+    prefix: str,
+    samples_per_shard: int,
+    start_index: int = 0,
+) -> list[WrittenShard]:
     """Shards `{prefix}-{nnnnn}.tar` of `samples_per_shard` samples each; samples must come in
     strictly increasing key order (a ValueError otherwise), so the bytes depend on content only."""
     if samples_per_shard < 1:
@@ -211,8 +221,9 @@ def npy_problem(data: bytes, depth: bool = False) -> str | None:
     return None
 
 
-def checked_members(path: Path, wanted: Callable[[str], bool] = lambda name: True
-                    ) -> Iterator[tuple[tarfile.TarInfo, bytes | None]]:
+def checked_members(
+    path: Path, wanted: Callable[[str], bool] = lambda name: True
+) -> Iterator[tuple[tarfile.TarInfo, bytes | None]]:
     """The one checked tar reader: each member of the shard at `path` with its bytes when
     `wanted(name)` holds (else None). A member that is not a regular file or whose name is unsafe
     or outside the data contract, and a read `.npy` whose header asks for Python objects, raise

@@ -23,9 +23,9 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mmcd_data.errors import DataError, UserError  # noqa: E402
 from mmcd_data import schema  # noqa: E402
 from mmcd_data.atomic import write_bytes  # noqa: E402
+from mmcd_data.errors import DataError, UserError  # noqa: E402
 from mmcd_data.mcap.trial_io import read_recording  # noqa: E402
 from mmcd_data.quaternion import yaw_of  # noqa: E402
 from mmcd_data.samples import hazard_box  # noqa: E402
@@ -34,10 +34,20 @@ from mmcd_data.view_targets import box_corners, project  # noqa: E402,F401 (the 
 
 SHEET_INCHES = (16.0, 10.0)
 SHEET_DPI = 100
-SHEET_SIZE_PX = (int(SHEET_INCHES[0] * SHEET_DPI), int(SHEET_INCHES[1] * SHEET_DPI))  # (width, height)
+SHEET_SIZE_PX = (
+    int(SHEET_INCHES[0] * SHEET_DPI),
+    int(SHEET_INCHES[1] * SHEET_DPI),
+)  # (width, height)
 BEV_RANGE_M = 60.0
-AGENT_COLOURS = {"ego": "#1f77b4", "cav1": "#2ca02c", "cav2": "#9467bd", "cav3": "#8c564b", "cav4": "#e377c2",
-                 "uav1": "#ff7f0e", "uav2": "#17becf"}
+AGENT_COLOURS = {
+    "ego": "#1f77b4",
+    "cav1": "#2ca02c",
+    "cav2": "#9467bd",
+    "cav3": "#8c564b",
+    "cav4": "#e377c2",
+    "uav1": "#ff7f0e",
+    "uav2": "#17becf",
+}
 
 
 @dataclass(frozen=True)
@@ -49,7 +59,9 @@ class ShowConfig:
 
 def frame_times(rec: Recording) -> np.ndarray:
     """The ego reference times the frames are numbered by (LiDAR, else camera)."""
-    stream = rec.lidar.get(schema.EGO) or rec.images.get(schema.EGO) or rec.poses.get(schema.EGO) or []
+    stream = (
+        rec.lidar.get(schema.EGO) or rec.images.get(schema.EGO) or rec.poses.get(schema.EGO) or []
+    )
     return np.array([s.t_ns for s in stream], dtype=np.int64)
 
 
@@ -67,7 +79,9 @@ def default_frame(rec: Recording, times: np.ndarray) -> int:
     return len(times) // 2
 
 
-def _draw_camera(ax, rec: Recording, agent: str, t: int, box: dict | None = None, sees: bool | None = None) -> None:
+def _draw_camera(
+    ax, rec: Recording, agent: str, t: int, box: dict | None = None, sees: bool | None = None
+) -> None:
     img = nearest(rec.images.get(agent), t)
     ax.set_axis_off()
     ax.set_title(agent, color=AGENT_COLOURS.get(agent, "k"), fontsize=12, fontweight="bold")
@@ -84,7 +98,9 @@ def _draw_camera(ax, rec: Recording, agent: str, t: int, box: dict | None = None
         return
     mount = rec.camera_mounts.get(agent, np.eye(4))
     uv, front = project(box_corners(box), pose.value @ mount, cam.matrix())
-    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+    inside = (
+        front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+    )
     if not inside.any() and not sees:
         return
     for a, b in BOX_EDGES:
@@ -170,8 +186,16 @@ def _draw_hazard(ax, hazard: dict | None, ego_pose: np.ndarray) -> None:
     world = np.append(np.asarray(hazard["position"], dtype=np.float64)[:3], 1.0)
     p = np.linalg.inv(ego_pose) @ world
     x, y = _bev_xy(p[None, :3])
-    ax.plot(x, y, "o", markersize=22, markerfacecolor="none", markeredgecolor="red", markeredgewidth=2.5,
-            label=f"hazard {hazard.get('actor', '')}")
+    ax.plot(
+        x,
+        y,
+        "o",
+        markersize=22,
+        markerfacecolor="none",
+        markeredgecolor="red",
+        markeredgewidth=2.5,
+        label=f"hazard {hazard.get('actor', '')}",
+    )
 
 
 def _draw_box(ax, box: dict, ego_pose: np.ndarray) -> None:
@@ -189,7 +213,13 @@ def _draw_timeline(ax, rec: Recording, times: np.ndarray, frame: int) -> None:
     raw = [a.value.get("brake_raw") if a else None for a in actions]
     ax.step(idx, brake, where="mid", color="crimson", label="brake label")
     if any(r is not None for r in raw):
-        ax.plot(idx, [np.nan if r is None else float(r) for r in raw], color="orange", lw=1, label="brake raw")
+        ax.plot(
+            idx,
+            [np.nan if r is None else float(r) for r in raw],
+            color="orange",
+            lw=1,
+            label="brake raw",
+        )
     ax.set_ylim(-0.05, 1.15)
     ax.set_xlabel("frame")
     ax.set_ylabel("brake")
@@ -197,7 +227,13 @@ def _draw_timeline(ax, rec: Recording, times: np.ndarray, frame: int) -> None:
     ttc = [a.value.get("ttc_s") if a else None for a in actions]
     if any(v is not None for v in ttc):
         ax2 = ax.twinx()
-        ax2.plot(idx, [np.nan if v is None else float(v) for v in ttc], color="steelblue", lw=1, label="TTC (s)")
+        ax2.plot(
+            idx,
+            [np.nan if v is None else float(v) for v in ttc],
+            color="steelblue",
+            lw=1,
+            label="TTC (s)",
+        )
         ax2.set_ylabel("TTC (s)")
         ax2.legend(loc="upper right", fontsize=8)
     ax.legend(loc="upper left", fontsize=8)
@@ -227,8 +263,11 @@ def render_sheet(rec: Recording, frame: int | None = None) -> bytes:
     half = max(len(agents), 2) // 2
     _draw_bev(fig.add_subplot(grid[1, :half]), rec, t, hazard, box)
     _draw_timeline(fig.add_subplot(grid[1, half:]), rec, times, frame)
-    fig.suptitle(f"{rec.info.trial_id} ({rec.info.scenario}, {rec.info.source}) — frame {frame} of {len(times)}, "
-                 f"t = {t / 1e9:.3f} s", fontsize=14)
+    fig.suptitle(
+        f"{rec.info.trial_id} ({rec.info.scenario}, {rec.info.source}) — frame {frame} of {len(times)}, "
+        f"t = {t / 1e9:.3f} s",
+        fontsize=14,
+    )
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=SHEET_DPI)
     plt.close(fig)

@@ -25,8 +25,8 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from mmcd_data import cases, manifest, object_store, pins, schema, writer_lock
-from mmcd_data.probe import learnability
 from mmcd_data.errors import UserError
+from mmcd_data.probe import learnability
 
 DEFAULT_SEED = 0
 DEFAULT_TRAIN = 12  # paper §IV-A
@@ -45,14 +45,20 @@ class SplitConfig:
     test: int | None = None
     pin: Path | None = None  # default: dataset / pins.SPLIT_PIN_FILE
     repin: bool = False
-    samples_per_shard: int | None = None  # case shard cap; None: the dataset's (ingest config), else 100
+    samples_per_shard: int | None = (
+        None  # case shard cap; None: the dataset's (ingest config), else 100
+    )
     min_shards: int | None = None  # per split and scenario; None: the dataset's, else 8
     probe: bool = True  # after building case C: the learnability probe (mmcd_data.probe.learnability) and its card section
 
     @property
     def probe_case(self) -> str | None:
         """The case the probe runs on: C (both modalities, collaborators) when it is built here."""
-        return learnability.DEFAULT_CASE if self.probe and learnability.DEFAULT_CASE in self.cases else None
+        return (
+            learnability.DEFAULT_CASE
+            if self.probe and learnability.DEFAULT_CASE in self.cases
+            else None
+        )
 
     @property
     def pin_path(self) -> Path:
@@ -60,8 +66,10 @@ class SplitConfig:
 
     def as_record(self) -> dict:
         """JSON-ready, for the resolved config saved with each case folder."""
-        return {k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
-                for k, v in asdict(self).items()}
+        return {
+            k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
+            for k, v in asdict(self).items()
+        }
 
 
 # --- Pure logic over manifest rows ---------------------------------------------------------------
@@ -113,7 +121,9 @@ def _both_sides_brake(shares: list[int], capacities: list[int]) -> list[int]:
     return shares
 
 
-def split_scenario(scenario: str, trials: Mapping[str, bool], n_train: int, n_test: int, seed: int) -> dict[str, list[str]]:
+def split_scenario(
+    scenario: str, trials: Mapping[str, bool], n_train: int, n_test: int, seed: int
+) -> dict[str, list[str]]:
     """Seeded, braking-stratified choice of train / test / unused trial ids for one scenario."""
     if n_train < 1 or n_test < 1:
         raise UserError(f"train and test must each be at least 1 trial, got {n_train} / {n_test}")
@@ -130,7 +140,10 @@ def split_scenario(scenario: str, trials: Mapping[str, bool], n_train: int, n_te
     shares_braking = _both_sides_brake(proportional, capacities)
     shares_steady = [c - s for c, s in zip(capacities, shares_braking)]
     chosen: dict[str, list[str]] = {b: [] for b in BINS}
-    for name, stratum, shares in (("braking", braking, shares_braking), ("steady", steady, shares_steady)):
+    for name, stratum, shares in (
+        ("braking", braking, shares_braking),
+        ("steady", steady, shares_steady),
+    ):
         pool = sorted(stratum)
         _rng(seed, scenario, name).shuffle(pool)
         start = 0
@@ -140,12 +153,20 @@ def split_scenario(scenario: str, trials: Mapping[str, bool], n_train: int, n_te
     return {b: sorted(v) for b, v in chosen.items()}
 
 
-def make_pin(trials: Mapping[str, Mapping[str, bool]], n_train: int, n_test: int, seed: int) -> dict:
+def make_pin(
+    trials: Mapping[str, Mapping[str, bool]], n_train: int, n_test: int, seed: int
+) -> dict:
     scenarios = {}
     for scenario, flags in trials.items():
         lists = split_scenario(scenario, flags, n_train, n_test, seed)
         scenarios[scenario] = {**lists, "braking": sorted(t for t, b in flags.items() if b)}
-    return {"format": pins.SPLIT_FORMAT, "seed": seed, "train": n_train, "test": n_test, "scenarios": scenarios}
+    return {
+        "format": pins.SPLIT_FORMAT,
+        "seed": seed,
+        "train": n_train,
+        "test": n_test,
+        "scenarios": scenarios,
+    }
 
 
 def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
@@ -156,10 +177,16 @@ def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
     path = cfg.pin_path
     if path.exists() and not cfg.repin:
         pin = pins.read(path, pins.SPLIT_FORMAT)
-        if conflicts := pins.parameter_conflicts(pin, {"seed": cfg.seed, "train": cfg.train, "test": cfg.test}):
-            raise UserError(f"{path} pins a different split than asked: {'; '.join(conflicts)}; pass --repin to replace it")
+        if conflicts := pins.parameter_conflicts(
+            pin, {"seed": cfg.seed, "train": cfg.train, "test": cfg.test}
+        ):
+            raise UserError(
+                f"{path} pins a different split than asked: {'; '.join(conflicts)}; pass --repin to replace it"
+            )
         if problems := pins.split_mismatch(pin, trials):
-            raise UserError(f"{path} no longer matches the dataset: {'; '.join(problems)}; pass --repin to re-split")
+            raise UserError(
+                f"{path} no longer matches the dataset: {'; '.join(problems)}; pass --repin to re-split"
+            )
         return pin
     seed = DEFAULT_SEED if cfg.seed is None else cfg.seed
     n_train = DEFAULT_TRAIN if cfg.train is None else cfg.train
@@ -171,12 +198,22 @@ def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
 
 def run(cfg: SplitConfig) -> dict:
     """Resolve the pin, build every asked case folder, probe case C if built; returns the pin."""
-    if object_store.is_url(cfg.dataset):  # staged locally, then published (docs/data-contract.md §5)
+    if object_store.is_url(
+        cfg.dataset
+    ):  # staged locally, then published (docs/data-contract.md §5)
         if cfg.pin is not None and object_store.is_url(cfg.pin):
-            raise UserError(f"{cfg.pin}: --pin names a local file; the dataset's own pin is kept in the dataset")
-        record = cfg.as_record()  # the case configs name the dataset as given, not the staging folder
-        return object_store.staged(cfg.dataset, lambda staging: run_in(replace(cfg, dataset=staging), record),
-                                   need_complete=True, command="mmcd-data split")
+            raise UserError(
+                f"{cfg.pin}: --pin names a local file; the dataset's own pin is kept in the dataset"
+            )
+        record = (
+            cfg.as_record()
+        )  # the case configs name the dataset as given, not the staging folder
+        return object_store.staged(
+            cfg.dataset,
+            lambda staging: run_in(replace(cfg, dataset=staging), record),
+            need_complete=True,
+            command="mmcd-data split",
+        )
     return run_in(cfg, cfg.as_record())
 
 
@@ -190,9 +227,15 @@ def run_in(cfg: SplitConfig, record: dict) -> dict:
     with writer_lock.held(cfg.dataset, "mmcd-data split"):
         rows = manifest.read_manifest(manifest_path)
         pin = resolve_pin(cfg, rows)
-        layout = cases.ShardLayout.of_dataset(Path(cfg.dataset), cfg.samples_per_shard, cfg.min_shards)
+        layout = cases.ShardLayout.of_dataset(
+            Path(cfg.dataset), cfg.samples_per_shard, cfg.min_shards
+        )
         for name in cfg.cases:
             cases.build_case(cfg.dataset, schema.case(name), rows, pin, layout, config=record)
         if cfg.probe_case:
-            learnability.run(learnability.ProbeConfig(dataset=Path(cfg.dataset), case=cfg.probe_case, seed=pin["seed"]))
+            learnability.run(
+                learnability.ProbeConfig(
+                    dataset=Path(cfg.dataset), case=cfg.probe_case, seed=pin["seed"]
+                )
+            )
     return pin

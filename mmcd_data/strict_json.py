@@ -29,4 +29,6 @@ def to_plain(obj: Any) -> Any:
 
 
 def encode_json(obj: Any) -> bytes:
-    return json.dumps(to_plain(obj), sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+    return json.dumps(
+        to_plain(obj), sort_keys=True, separators=(",", ":"), allow_nan=False
+    ).encode()

@@ -39,7 +39,10 @@ class SyncConfig:
 
 def reference_times(rec: Recording) -> tuple[str, np.ndarray]:
     """The ego stream frames are built on, and its times."""
-    for modality, streams in ((schema.MODALITY_LIDAR, rec.lidar), (schema.MODALITY_RGB, rec.images)):
+    for modality, streams in (
+        (schema.MODALITY_LIDAR, rec.lidar),
+        (schema.MODALITY_RGB, rec.images),
+    ):
         if streams.get(schema.EGO):
             return modality, np.array([s.t_ns for s in streams[schema.EGO]], dtype=np.int64)
     raise DataError(rec.path, "ego has neither a LiDAR nor a camera stream")
@@ -80,7 +83,9 @@ def downsample(points: np.ndarray, budget: int | None, seed_text: str) -> np.nda
     if budget is None or len(points) <= budget:
         return points
     seed = int.from_bytes(hashlib.sha256(seed_text.encode()).digest()[:8], "little")
-    keep = np.sort(np.random.default_rng(seed).choice(len(points), size=budget, replace=False, shuffle=False))
+    keep = np.sort(
+        np.random.default_rng(seed).choice(len(points), size=budget, replace=False, shuffle=False)
+    )
     return points[keep]
 
 
@@ -124,7 +129,9 @@ def binarise_action(action: dict[str, Any], threshold: float) -> dict[str, Any]:
     return out
 
 
-def agent_frame(rec: Recording, m: _Matcher, agent: str, i: int, budget: int | None) -> AgentFrame | None:
+def agent_frame(
+    rec: Recording, m: _Matcher, agent: str, i: int, budget: int | None
+) -> AgentFrame | None:
     """The agent's matched streams at reference frame `i`; None without pose or any sensor."""
     poses = rec.poses.get(agent)
     pi = m.index(poses, i)
@@ -138,7 +145,10 @@ def agent_frame(rec: Recording, m: _Matcher, agent: str, i: int, budget: int | N
         af.rgb_jpeg, af.t_ns[schema.MODALITY_RGB] = images[ii].value, images[ii].t_ns
     if li >= 0:
         seed = f"{rec.info.trial_id}/{agent}/{scans[li].t_ns}"
-        af.lidar, af.t_ns[schema.MODALITY_LIDAR] = downsample(scans[li].value, budget, seed), scans[li].t_ns
+        af.lidar, af.t_ns[schema.MODALITY_LIDAR] = (
+            downsample(scans[li].value, budget, seed),
+            scans[li].t_ns,
+        )
     if af.rgb_jpeg is None and af.lidar is None:
         return None
     depth = rec.depth.get(agent)
@@ -151,8 +161,12 @@ def agent_frame(rec: Recording, m: _Matcher, agent: str, i: int, budget: int | N
 
 
 def missing_ego_streams(rec: Recording, m: _Matcher, i: int) -> list[str]:
-    required = {"pose": rec.poses.get(schema.EGO), "action": rec.actions,
-                schema.MODALITY_RGB: rec.images.get(schema.EGO), schema.MODALITY_LIDAR: rec.lidar.get(schema.EGO)}
+    required = {
+        "pose": rec.poses.get(schema.EGO),
+        "action": rec.actions,
+        schema.MODALITY_RGB: rec.images.get(schema.EGO),
+        schema.MODALITY_LIDAR: rec.lidar.get(schema.EGO),
+    }
     missing = [name for name, s in required.items() if name in ("pose", "action") and not s]
     missing += [name for name, s in required.items() if s and m.index(s, i) < 0]
     return missing
@@ -169,7 +183,9 @@ def synchronise(rec: Recording, cfg: SyncConfig, problems: list[str] | None = No
     for i, t in enumerate(ref_t):
         missing = missing_ego_streams(rec, m, i)
         if missing:
-            problems.append(f"frame at t={int(t)} ns: no ego {', '.join(missing)} within {tol / 1e6:g} ms; frame dropped")
+            problems.append(
+                f"frame at t={int(t)} ns: no ego {', '.join(missing)} within {tol / 1e6:g} ms; frame dropped"
+            )
             continue
         frame = build_frame(rec, m, i, int(t), cfg)
         frame.index = len(frames)
@@ -177,9 +193,16 @@ def synchronise(rec: Recording, cfg: SyncConfig, problems: list[str] | None = No
     if not frames:
         detail = f" ({problems[0]})" if problems else ""
         raise DataError(rec.path, f"no synchronised frame left{detail}")
-    info = dataclasses.replace(rec.info, comm_range_m=cfg.comm_range_m)  # the range this trial was cut to
-    return Trial(info=info, frames=frames, cameras=dict(rec.cameras),
-                 lidar_mounts=dict(rec.lidar_mounts), camera_mounts=dict(rec.camera_mounts))
+    info = dataclasses.replace(
+        rec.info, comm_range_m=cfg.comm_range_m
+    )  # the range this trial was cut to
+    return Trial(
+        info=info,
+        frames=frames,
+        cameras=dict(rec.cameras),
+        lidar_mounts=dict(rec.lidar_mounts),
+        camera_mounts=dict(rec.camera_mounts),
+    )
 
 
 def build_frame(rec: Recording, m: _Matcher, i: int, t: int, cfg: SyncConfig) -> Frame:
@@ -196,8 +219,14 @@ def build_frame(rec: Recording, m: _Matcher, i: int, t: int, cfg: SyncConfig) ->
         if af is not None and distance_m(ego.pose, af.pose) <= cfg.comm_range_m:
             agents[name] = af
     hi, ai = m.index(rec.hazard, i), m.index(rec.actors, i)
-    return Frame(index=i, t_ns=t, agents=agents, action=action, hazard=rec.hazard[hi].value if hi >= 0 else None,
-                 actors=rec.actors[ai].value if ai >= 0 else None)
+    return Frame(
+        index=i,
+        t_ns=t,
+        agents=agents,
+        action=action,
+        hazard=rec.hazard[hi].value if hi >= 0 else None,
+        actors=rec.actors[ai].value if ai >= 0 else None,
+    )
 
 
 def distance_m(a: np.ndarray, b: np.ndarray) -> float:

@@ -34,14 +34,19 @@ class TrialInfo:
 
     def __post_init__(self) -> None:
         if not schema.TRIAL_ID_RE.match(self.trial_id):
-            raise ValueError(f"trial_id {self.trial_id!r} must use letters, digits, '-' and '_' only")
+            raise ValueError(
+                f"trial_id {self.trial_id!r} must use letters, digits, '-' and '_' only"
+            )
 
     def as_metadata(self) -> dict[str, str]:
         """MCAP metadata values are strings."""
-        return {k: "" if getattr(self, k) is None else str(getattr(self, k)) for k in schema.TRIAL_METADATA_KEYS}
+        return {
+            k: "" if getattr(self, k) is None else str(getattr(self, k))
+            for k in schema.TRIAL_METADATA_KEYS
+        }
 
     @classmethod
-    def from_metadata(cls, md: dict[str, str]) -> "TrialInfo":
+    def from_metadata(cls, md: dict[str, str]) -> TrialInfo:
         missing = [k for k in ("scenario", "trial_id") if not md.get(k)]
         if missing:
             raise ValueError(f"mmcd.trial metadata lacks {', '.join(missing)}")
@@ -90,7 +95,9 @@ class Frame:
     t_ns: int  # ego LiDAR time
     agents: dict[str, AgentFrame]  # always holds schema.EGO
     action: dict[str, Any]  # brake (0/1), throttle, steer, speed, brake_raw, + source extras
-    hazard: dict[str, Any] | None = None  # {"actor": id, "agents": {agent: {"lidar_returns", "pixels"}}}
+    hazard: dict[str, Any] | None = (
+        None  # {"actor": id, "agents": {agent: {"lidar_returns", "pixels"}}}
+    )
     actors: dict[str, Any] | None = None  # ground-truth boxes, schema.TOPIC_ACTORS
 
 
@@ -100,7 +107,9 @@ class Trial:
     frames: list[Frame]
     cameras: dict[str, CameraIntrinsics]  # per agent
     lidar_mounts: dict[str, np.ndarray]  # per agent, (4, 4) LiDAR → base_link
-    camera_mounts: dict[str, np.ndarray]  # per agent, (4, 4) camera (optical: z fwd, x right, y down) → base_link
+    camera_mounts: dict[
+        str, np.ndarray
+    ]  # per agent, (4, 4) camera (optical: z fwd, x right, y down) → base_link
 
     @property
     def agents(self) -> list[str]:
@@ -124,8 +133,12 @@ class Recording:
     path: str  # where it was read from, for error messages and quarantine entries
     images: dict[str, list[Stamped]] = field(default_factory=dict)  # agent → JPEG bytes
     lidar: dict[str, list[Stamped]] = field(default_factory=dict)  # agent → (N, 4) float32
-    depth: dict[str, list[Stamped]] = field(default_factory=dict)  # agent → (H, W) uint16 mm (optional)
-    poses: dict[str, list[Stamped]] = field(default_factory=dict)  # agent → (4, 4) base_link → world
+    depth: dict[str, list[Stamped]] = field(
+        default_factory=dict
+    )  # agent → (H, W) uint16 mm (optional)
+    poses: dict[str, list[Stamped]] = field(
+        default_factory=dict
+    )  # agent → (4, 4) base_link → world
     speeds: dict[str, list[Stamped]] = field(default_factory=dict)  # agent → m/s (optional)
     actions: list[Stamped] = field(default_factory=list)  # ego action dicts
     hazard: list[Stamped] = field(default_factory=list)  # hazard visibility dicts (optional)

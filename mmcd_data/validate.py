@@ -28,8 +28,12 @@ JPEG_SOI, JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
 # Ranges of the action fields (CARLA's VehicleControl: brake and throttle 0…1, steer −1…1); speed
 # is bounded by what a road vehicle reaches (100 m/s = 360 km/h), so a unit mix-up is caught.
 MAX_SPEED_MS = 100.0
-ACTION_RANGES = {"brake_raw": (0.0, 1.0), "throttle": (0.0, 1.0), "steer": (-1.0, 1.0),
-                 "speed": (-MAX_SPEED_MS, MAX_SPEED_MS)}
+ACTION_RANGES = {
+    "brake_raw": (0.0, 1.0),
+    "throttle": (0.0, 1.0),
+    "steer": (-1.0, 1.0),
+    "speed": (-MAX_SPEED_MS, MAX_SPEED_MS),
+}
 ROTATION_TOL = 1e-6  # |R Rᵀ − I| and |det R − 1| of a pose or mount
 QUATERNION_UNIT_TOL = 1e-6  # |‖q‖ − 1| within this is float rounding: taken as unit
 QUATERNION_NORMALISE_TOL = 1e-3  # within this it is normalised and noted; beyond, refused
@@ -45,15 +49,33 @@ def validate_recording(rec: Recording) -> None:
     check_numbers(rec)  # before the images: their size is checked against the intrinsics
     for agent, stream in rec.lidar.items():
         for i, s in enumerate(stream):
-            check_points(rec.path, f"{schema.topic(schema.TOPIC_LIDAR, agent)} message {i} (t={s.t_ns} ns)", s.value)
+            check_points(
+                rec.path,
+                f"{schema.topic(schema.TOPIC_LIDAR, agent)} message {i} (t={s.t_ns} ns)",
+                s.value,
+            )
     for agent, stream in rec.images.items():
-        size = (rec.cameras[agent].width, rec.cameras[agent].height) if agent in rec.cameras else None
+        size = (
+            (rec.cameras[agent].width, rec.cameras[agent].height) if agent in rec.cameras else None
+        )
         for i, s in enumerate(stream):
-            check_jpeg(rec.path, f"{schema.topic(schema.TOPIC_CAMERA, agent)} message {i} (t={s.t_ns} ns)", s.value, size)
+            check_jpeg(
+                rec.path,
+                f"{schema.topic(schema.TOPIC_CAMERA, agent)} message {i} (t={s.t_ns} ns)",
+                s.value,
+                size,
+            )
     for agent, stream in rec.depth.items():
-        size = (rec.cameras[agent].width, rec.cameras[agent].height) if agent in rec.cameras else None
+        size = (
+            (rec.cameras[agent].width, rec.cameras[agent].height) if agent in rec.cameras else None
+        )
         for i, s in enumerate(stream):
-            check_depth(rec.path, f"{schema.topic(schema.TOPIC_DEPTH, agent)} message {i} (t={s.t_ns} ns)", s.value, size)
+            check_depth(
+                rec.path,
+                f"{schema.topic(schema.TOPIC_DEPTH, agent)} message {i} (t={s.t_ns} ns)",
+                s.value,
+                size,
+            )
     for agent, stream in rec.poses.items():
         check_poses(rec.path, agent, [s.value for s in stream])
 
@@ -63,8 +85,11 @@ def check_depth(path: str, where: str, depth: object, size: tuple[int, int] | No
     if not isinstance(depth, np.ndarray) or depth.ndim != 2 or depth.dtype != np.uint16:
         raise DataError(path, f"{where}: depth is not an (H, W) uint16 image")
     if size is not None and depth.shape != (size[1], size[0]):
-        raise DataError(path, f"{where}: depth is {depth.shape[1]}x{depth.shape[0]}, not {size[0]}x{size[1]} "
-                              f"as the camera calibration says (depth must be registered to the camera)")
+        raise DataError(
+            path,
+            f"{where}: depth is {depth.shape[1]}x{depth.shape[0]}, not {size[0]}x{size[1]} "
+            f"as the camera calibration says (depth must be registered to the camera)",
+        )
 
 
 def check_numbers(rec: Recording) -> None:
@@ -73,7 +98,13 @@ def check_numbers(rec: Recording) -> None:
         check_action(rec.path, f"ego action message {i} (t={s.t_ns} ns)", s.value)
     for agent, stream in rec.speeds.items():
         for i, s in enumerate(stream):
-            check_scalar(rec.path, f"speed of {agent} message {i} (t={s.t_ns} ns)", s.value, -MAX_SPEED_MS, MAX_SPEED_MS)
+            check_scalar(
+                rec.path,
+                f"speed of {agent} message {i} (t={s.t_ns} ns)",
+                s.value,
+                -MAX_SPEED_MS,
+                MAX_SPEED_MS,
+            )
     for kind, mounts in (("LiDAR", rec.lidar_mounts), ("camera", rec.camera_mounts)):
         for agent, m in mounts.items():
             check_pose(rec.path, f"{kind} mount of {agent}", m)
@@ -81,7 +112,9 @@ def check_numbers(rec: Recording) -> None:
         check_intrinsics(rec.path, f"camera calibration of {agent}", cam)
 
 
-def check_scalar(path: str, where: str, value: object, lo: float | None = None, hi: float | None = None) -> float:
+def check_scalar(
+    path: str, where: str, value: object, lo: float | None = None, hi: float | None = None
+) -> float:
     """A finite number within [lo, hi]; returns it as float."""
     try:
         x = float(value)  # type: ignore[arg-type]
@@ -98,7 +131,9 @@ def check_action(path: str, where: str, action: object) -> None:
     """brake 0/1; brake_raw, throttle, steer, speed (those present) finite and in range."""
     if not isinstance(action, Mapping) or "brake" not in action:
         raise DataError(path, f"{where}: has no brake value")
-    if action["brake"] is None or float(check_scalar(path, f"{where}: brake", action["brake"])) not in (0.0, 1.0):
+    if action["brake"] is None or float(
+        check_scalar(path, f"{where}: brake", action["brake"])
+    ) not in (0.0, 1.0):
         raise DataError(path, f"{where}: brake {action['brake']!r} is not 0 or 1")
     for key, (lo, hi) in ACTION_RANGES.items():
         if key in action:
@@ -126,8 +161,10 @@ def unit_quaternion(quat: Any) -> tuple[tuple[float, float, float, float], float
         raise ValueError(f"quaternion {(x, y, z, w)} is not four finite numbers")
     off = abs(norm - 1.0)
     if off > QUATERNION_NORMALISE_TOL:
-        raise ValueError(f"quaternion {tuple(round(v, 6) for v in (x, y, z, w))} has norm {norm:.6g}, "
-                         f"not 1 (more than {QUATERNION_NORMALISE_TOL} off): not a rotation")
+        raise ValueError(
+            f"quaternion {tuple(round(v, 6) for v in (x, y, z, w))} has norm {norm:.6g}, "
+            f"not 1 (more than {QUATERNION_NORMALISE_TOL} off): not a rotation"
+        )
     return (x / norm, y / norm, z / norm, w / norm), (off if off > QUATERNION_UNIT_TOL else 0.0)
 
 
@@ -139,7 +176,8 @@ def normalised_note(rec: Recording, offsets: list[float]) -> None:
     if offsets:
         rec.notes[QUATERNIONS_NORMALISED] = (
             f"{len(offsets)} quaternion(s) off unit norm by up to {max(offsets):.1e} were normalised "
-            f"(tolerance {QUATERNION_NORMALISE_TOL})")
+            f"(tolerance {QUATERNION_NORMALISE_TOL})"
+        )
 
 
 class DecoderNoise:
@@ -149,7 +187,7 @@ class DecoderNoise:
 
     _sink: int | None = None
 
-    def __enter__(self) -> "DecoderNoise":
+    def __enter__(self) -> DecoderNoise:
         if DecoderNoise._sink is None:
             fd, name = tempfile.mkstemp(prefix="mmcd-decoder-noise-")
             os.unlink(name)
@@ -180,17 +218,29 @@ def decode_image(data: bytes, flags: int = cv2.IMREAD_COLOR) -> tuple[np.ndarray
 
 def check_info(rec: Recording) -> None:
     if not schema.TRIAL_ID_RE.match(rec.info.trial_id or ""):
-        raise DataError(rec.path, f"bad trial_id {rec.info.trial_id!r}: letters, digits, '-' and '_' only")
+        raise DataError(
+            rec.path, f"bad trial_id {rec.info.trial_id!r}: letters, digits, '-' and '_' only"
+        )
     if not schema.TRIAL_ID_RE.match(rec.info.scenario or ""):
-        raise DataError(rec.path, f"bad scenario {rec.info.scenario!r}: letters, digits, '-' and '_' only (it names shards)")
+        raise DataError(
+            rec.path,
+            f"bad scenario {rec.info.scenario!r}: letters, digits, '-' and '_' only (it names shards)",
+        )
 
 
 def check_ego(rec: Recording) -> None:
-    missing = [name for name, ok in (
-        ("pose", bool(rec.poses.get(schema.EGO))),
-        ("action", bool(rec.actions)),
-        ("sensor (camera or LiDAR)", bool(rec.images.get(schema.EGO) or rec.lidar.get(schema.EGO))),
-    ) if not ok]
+    missing = [
+        name
+        for name, ok in (
+            ("pose", bool(rec.poses.get(schema.EGO))),
+            ("action", bool(rec.actions)),
+            (
+                "sensor (camera or LiDAR)",
+                bool(rec.images.get(schema.EGO) or rec.lidar.get(schema.EGO)),
+            ),
+        )
+        if not ok
+    ]
     if missing:
         raise DataError(rec.path, f"missing ego stream: {', '.join(missing)}")
 
@@ -206,8 +256,13 @@ def check_agents(rec: Recording) -> None:
 
 def named_streams(rec: Recording) -> list[tuple[str, list[Stamped]]]:
     out = [("ego action", rec.actions), ("hazard visibility", rec.hazard)]
-    for kind, streams in (("camera", rec.images), ("lidar", rec.lidar), ("depth", rec.depth), ("pose", rec.poses),
-                          ("speed", rec.speeds)):
+    for kind, streams in (
+        ("camera", rec.images),
+        ("lidar", rec.lidar),
+        ("depth", rec.depth),
+        ("pose", rec.poses),
+        ("speed", rec.speeds),
+    ):
         out += [(f"{kind} of {agent}", s) for agent, s in sorted(streams.items())]
     return out
 
@@ -217,23 +272,35 @@ def check_time_order(path: str, name: str, stream: list[Stamped]) -> None:
     back = np.flatnonzero(np.diff(t) < 0)
     if len(back):
         i = int(back[0]) + 1
-        raise DataError(path, f"time goes backwards in {name} at message {i}: {t[i]} ns after {t[i - 1]} ns")
+        raise DataError(
+            path, f"time goes backwards in {name} at message {i}: {t[i]} ns after {t[i - 1]} ns"
+        )
 
 
 def check_reference_unique(rec: Recording) -> None:
     """Frames are built at the ego LiDAR (else camera) times: two scans at one time would make
     two frames of one instant."""
-    kind, stream = ("LiDAR", rec.lidar[schema.EGO]) if rec.lidar.get(schema.EGO) else ("camera", rec.images[schema.EGO])
+    kind, stream = (
+        ("LiDAR", rec.lidar[schema.EGO])
+        if rec.lidar.get(schema.EGO)
+        else ("camera", rec.images[schema.EGO])
+    )
     t = np.array([s.t_ns for s in stream], dtype=np.int64)
     same = np.flatnonzero(np.diff(t) == 0)
     if len(same):
-        raise DataError(rec.path, f"ego {kind} messages {int(same[0])} and {int(same[0]) + 1} share the time {t[same[0]]} ns")
+        raise DataError(
+            rec.path,
+            f"ego {kind} messages {int(same[0])} and {int(same[0]) + 1} share the time {t[same[0]]} ns",
+        )
 
 
 def check_points(path: str, where: str, points: object) -> None:
     arr = np.asarray(points)
     if arr.ndim != 2 or arr.shape[1] != len(schema.LIDAR_COLUMNS):
-        raise DataError(path, f"{where}: points have shape {arr.shape}, expected (N, {len(schema.LIDAR_COLUMNS)})")
+        raise DataError(
+            path,
+            f"{where}: points have shape {arr.shape}, expected (N, {len(schema.LIDAR_COLUMNS)})",
+        )
     if arr.dtype.kind != "f":
         raise DataError(path, f"{where}: points have dtype {arr.dtype}, expected float32")
     if np.isfinite(arr).all():  # one flat pass; the per-row count below only for the message
@@ -257,15 +324,21 @@ def check_jpeg(path: str, where: str, data: object, size: tuple[int, int] | None
     if size is not None:
         expected = (-(-size[1] // 8), -(-size[0] // 8))
         if img.shape[:2] != expected:
-            raise DataError(path, f"{where}: JPEG is not {size[0]}x{size[1]} as the camera calibration says")
+            raise DataError(
+                path, f"{where}: JPEG is not {size[0]}x{size[1]} as the camera calibration says"
+            )
 
 
 def check_poses(path: str, agent: str, poses: list[object]) -> None:
     """All of an agent's poses in one array pass; on a failure the per-pose check names the first."""
     try:
         arr = np.asarray(poses, dtype=np.float64)
-        if arr.shape[1:] == (4, 4) and np.isfinite(arr).all() and np.allclose(arr[:, 3], (0, 0, 0, 1)) \
-                and _proper_rotations(arr[:, :3, :3]):
+        if (
+            arr.shape[1:] == (4, 4)
+            and np.isfinite(arr).all()
+            and np.allclose(arr[:, 3], (0, 0, 0, 1))
+            and _proper_rotations(arr[:, :3, :3])
+        ):
             return
     except (ValueError, TypeError):
         pass  # ragged or not numbers: the per-pose check says which
@@ -280,11 +353,15 @@ def check_pose(path: str, where: str, pose: object) -> None:
     if not np.allclose(arr[3], (0, 0, 0, 1)):
         raise DataError(path, f"{where}: last row is not (0, 0, 0, 1)")
     if not _proper_rotations(arr[None, :3, :3]):
-        raise DataError(path, f"{where}: rotation part is not a rotation (not orthonormal with det 1)")
+        raise DataError(
+            path, f"{where}: rotation part is not a rotation (not orthonormal with det 1)"
+        )
 
 
 def _proper_rotations(r: np.ndarray) -> bool:
     """Every (3, 3) of `r` orthonormal with determinant 1, within ROTATION_TOL."""
     gram = r @ np.swapaxes(r, 1, 2)
-    return bool(np.abs(gram - np.eye(3)).max(initial=0.0) <= ROTATION_TOL
-                and np.abs(np.linalg.det(r) - 1.0).max(initial=0.0) <= ROTATION_TOL)
+    return bool(
+        np.abs(gram - np.eye(3)).max(initial=0.0) <= ROTATION_TOL
+        and np.abs(np.linalg.det(r) - 1.0).max(initial=0.0) <= ROTATION_TOL
+    )

@@ -42,7 +42,11 @@ def scan_tar(path: Path) -> Iterator[tuple[str, str, int, int, bytes | None]]:
 
 def _needed(member: str) -> bool:
     name = shards.split_member(member)[1]
-    return name in KEPT_DATA or name.endswith(schema.LIDAR_SUFFIX) or name.endswith(schema.DEPTH_SUFFIX)
+    return (
+        name in KEPT_DATA
+        or name.endswith(schema.LIDAR_SUFFIX)
+        or name.endswith(schema.DEPTH_SUFFIX)
+    )
 
 
 def check_shard(path: Path, rows: list[Mapping], label: str) -> tuple[list[str], dict[str, dict]]:
@@ -52,7 +56,9 @@ def check_shard(path: Path, rows: list[Mapping], label: str) -> tuple[list[str],
     if len(digests) > 1:
         problems.append(f"{label}: manifest rows disagree on the shard's sha256")
     if (digest := file_digest(path)[0]) not in digests:
-        problems.append(f"{label}: sha256 {digest[:12]}… does not match the manifest's {sorted(digests)[0][:12]}…")
+        problems.append(
+            f"{label}: sha256 {digest[:12]}… does not match the manifest's {sorted(digests)[0][:12]}…"
+        )
     found: dict[str, dict] = {}
     last = None
     try:
@@ -84,20 +90,28 @@ def _compare_rows(found: Mapping[str, dict], rows: list[Mapping], label: str) ->
         if dict(row["sizes"]) != got["members"]:
             problems.append(f"{label}: sample {key} members/sizes differ from the manifest")
         if int(row["offset"]) != got["offset"]:
-            problems.append(f"{label}: sample {key} at offset {got['offset']}, manifest says {row['offset']}")
+            problems.append(
+                f"{label}: sample {key} at offset {got['offset']}, manifest says {row['offset']}"
+            )
         brake = got["data"].get(schema.MEMBER_BRAKE)
         if brake is not None and brake.strip() != str(int(row["brake"])).encode():
-            problems.append(f"{label}: sample {key} brake.cls is {brake[:8]!r}, manifest says {row['brake']}")
+            problems.append(
+                f"{label}: sample {key} brake.cls is {brake[:8]!r}, manifest says {row['brake']}"
+            )
     return problems
 
 
-def check_shards(folder: Path, rows: list[Mapping], shard_dirs: tuple[str, ...]) -> tuple[list[str], dict[str, dict]]:
+def check_shards(
+    folder: Path, rows: list[Mapping], shard_dirs: tuple[str, ...]
+) -> tuple[list[str], dict[str, dict]]:
     """All shards a manifest names (paths relative to `folder`, which holds the manifest), plus
     any `.tar` in `shard_dirs` that it does not name. Returns problems and, per shard, what was found."""
     problems: list[str] = []
     label = _label(folder)
     if dup := sorted(k for k, n in Counter(r["key"] for r in rows).items() if n > 1):
-        problems.append(f"{label}/{schema.MANIFEST}: lists {len(dup)} key(s) more than once, first {dup[0]}")
+        problems.append(
+            f"{label}/{schema.MANIFEST}: lists {len(dup)} key(s) more than once, first {dup[0]}"
+        )
     by_shard: dict[str, list[Mapping]] = defaultdict(list)
     for r in rows:
         by_shard[r["shard"]].append(r)
@@ -112,7 +126,9 @@ def check_shards(folder: Path, rows: list[Mapping], shard_dirs: tuple[str, ...])
             continue
         shard_problems, found[shard] = check_shard(path, shard_rows, f"{label}/{shard}")
         problems += shard_problems
-    on_disk = {p.relative_to(folder).as_posix() for d in shard_dirs for p in (folder / d).glob("*.tar")}
+    on_disk = {
+        p.relative_to(folder).as_posix() for d in shard_dirs for p in (folder / d).glob("*.tar")
+    }
     for stray in sorted(on_disk - set(by_shard)):
         problems.append(f"{label}/{stray}: shard not in the manifest")
     return problems, found
@@ -120,7 +136,11 @@ def check_shards(folder: Path, rows: list[Mapping], shard_dirs: tuple[str, ...])
 
 def _label(folder: Path) -> str:
     """How problems name a folder: the dataset as given, a case as cases/NAME."""
-    return f"{schema.CASES_DIR}/{folder.name}" if folder.parent.name == schema.CASES_DIR else str(folder)
+    return (
+        f"{schema.CASES_DIR}/{folder.name}"
+        if folder.parent.name == schema.CASES_DIR
+        else str(folder)
+    )
 
 
 def check_trials(root: Path, rows: list[Mapping]) -> list[str]:
@@ -129,7 +149,9 @@ def check_trials(root: Path, rows: list[Mapping]) -> list[str]:
     named = {r["trial_id"] for r in rows}
     on_disk = {p.stem: p for p in sorted(folder.glob("*.mcap"))} if folder.is_dir() else {}
     for tid in sorted(named - set(on_disk)):
-        problems.append(f"{folder / schema.TRIAL_FILE.format(trial_id=tid)}: trial of the manifest is missing")
+        problems.append(
+            f"{folder / schema.TRIAL_FILE.format(trial_id=tid)}: trial of the manifest is missing"
+        )
     for tid, path in on_disk.items():
         problems += check_mcap(path)
         if tid not in named:
@@ -166,16 +188,24 @@ def check_case(folder: Path, dataset_keys: Mapping[str, str]) -> list[str]:
             continue
         problems += _check_mask(case, split, samples, f"{label}/{shard}")
     if stray := sorted({r["key"] for r in rows} - dataset_keys.keys()):
-        problems.append(f"{label}: {len(stray)} sample(s) not in the dataset's manifest, first {stray[0]}")
+        problems.append(
+            f"{label}: {len(stray)} sample(s) not in the dataset's manifest, first {stray[0]}"
+        )
     sides: dict[str, set[str]] = defaultdict(set)
     for r in rows:
         sides[r["trial_id"]].add(r["shard"].split("/", 1)[0])
     if both := sorted(t for t, s in sides.items() if len(s) > 1):
         problems.append(f"{label}: trial(s) in both train and test: {', '.join(both)}")
-    return problems + _check_whole_trials(rows, dataset_keys, label) + _check_recorded_split(folder, rows, label)
+    return (
+        problems
+        + _check_whole_trials(rows, dataset_keys, label)
+        + _check_recorded_split(folder, rows, label)
+    )
 
 
-def _check_whole_trials(rows: list[Mapping], dataset_keys: Mapping[str, str], label: str) -> list[str]:
+def _check_whole_trials(
+    rows: list[Mapping], dataset_keys: Mapping[str, str], label: str
+) -> list[str]:
     have = {r["key"] for r in rows}
     trials = {r["trial_id"] for r in rows}
     partial = sorted({t for k, t in dataset_keys.items() if t in trials and k not in have})
@@ -188,14 +218,18 @@ def _check_recorded_split(folder: Path, rows: list[Mapping], label: str) -> list
     try:
         recorded = json.loads(path.read_text(encoding="utf-8"))["split"]["scenarios"]
     except (OSError, ValueError, KeyError, TypeError) as e:
-        return [f"{label}/{schema.RESOLVED_CONFIG}: no readable split record ({e.__class__.__name__}: {e})"]
+        return [
+            f"{label}/{schema.RESOLVED_CONFIG}: no readable split record ({e.__class__.__name__}: {e})"
+        ]
     problems = []
     for side in schema.SPLITS:
         expected = {t for lists in recorded.values() for t in lists.get(side, [])}
         got = {r["trial_id"] for r in rows if r["shard"].startswith(f"{side}/")}
         if got != expected:
             diff = sorted(got ^ expected)
-            problems.append(f"{label}: {side} trials differ from {schema.RESOLVED_CONFIG}: {', '.join(diff)}")
+            problems.append(
+                f"{label}: {side} trials differ from {schema.RESOLVED_CONFIG}: {', '.join(diff)}"
+            )
     return problems + _check_against_pin(folder, recorded, label)
 
 
@@ -212,13 +246,19 @@ def _check_against_pin(folder: Path, recorded: Mapping, label: str) -> list[str]
         return [str(e)]
     for scenario in sorted(set(pinned) | set(recorded)):
         for side in schema.SPLITS:
-            if sorted(pinned.get(scenario, {}).get(side, [])) != sorted(recorded.get(scenario, {}).get(side, [])):
-                return [f"{label}: built from another split than {PIN_FILE} ({scenario} {side} differs); "
-                        f"rerun `mmcd-data split` for this case"]
+            if sorted(pinned.get(scenario, {}).get(side, [])) != sorted(
+                recorded.get(scenario, {}).get(side, [])
+            ):
+                return [
+                    f"{label}: built from another split than {PIN_FILE} ({scenario} {side} differs); "
+                    f"rerun `mmcd-data split` for this case"
+                ]
     return []
 
 
-def _check_mask(case: schema.Case, split: str, samples: Mapping[str, dict], label: str) -> list[str]:
+def _check_mask(
+    case: schema.Case, split: str, samples: Mapping[str, dict], label: str
+) -> list[str]:
     problems = []
     for key, sample in samples.items():
         for name in sample["members"]:
@@ -228,7 +268,9 @@ def _check_mask(case: schema.Case, split: str, samples: Mapping[str, dict], labe
                 problems.append(f"{label}: sample {key}: {e}")
                 continue
             if not allowed:
-                problems.append(f"{label}: sample {key} carries {name}, masked in case {case.folder} {split}")
+                problems.append(
+                    f"{label}: sample {key} carries {name}, masked in case {case.folder} {split}"
+                )
         meta = sample["data"].get(schema.MEMBER_META)
         if case.solo and meta is not None:
             try:
@@ -237,13 +279,17 @@ def _check_mask(case: schema.Case, split: str, samples: Mapping[str, dict], labe
                 problems.append(str(e))
                 continue
             if others := sorted(a for a in agents if a != schema.EGO):
-                problems.append(f"{label}: sample {key} meta.json lists {', '.join(others)} in a solo case")
+                problems.append(
+                    f"{label}: sample {key} meta.json lists {', '.join(others)} in a solo case"
+                )
     return problems
 
 
 def verify(dataset_dir: str | Path) -> list[str]:
     """Every problem of the dataset at `dataset_dir`, one line each; [] when it is sound."""
-    if object_store.is_url(dataset_dir):  # a fresh download, never the readers' cache (docs/data-contract.md §5)
+    if object_store.is_url(
+        dataset_dir
+    ):  # a fresh download, never the readers' cache (docs/data-contract.md §5)
         url = str(dataset_dir).rstrip("/")
         with object_store.fresh_copy(url) as (copy, problems):
             problems += verify(copy)
@@ -257,6 +303,8 @@ def verify(dataset_dir: str | Path) -> list[str]:
     keys = {r["key"]: r["trial_id"] for r in rows}
     cases_dir = root / schema.CASES_DIR
     if cases_dir.is_dir():
-        for folder in sorted(p for p in cases_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        for folder in sorted(
+            p for p in cases_dir.iterdir() if p.is_dir() and not p.name.startswith(".")
+        ):
             problems += check_case(folder, keys)
     return problems

@@ -37,7 +37,9 @@ class SampleTargets:
     in_view: np.ndarray  # (V,) bool: the hazard is in that agent's camera
     centre: np.ndarray  # (V, 2) float32: (u, v) of its projected box centre in [0, 1], 0 where not
     hazard_seen: bool  # some camera has the hazard in view
-    hazard_ego: np.ndarray  # (4,) float32: x, y (m), vx, vy (m/s) in the ego's ground frame; 0 if unseen
+    hazard_ego: (
+        np.ndarray
+    )  # (4,) float32: x, y (m), vx, vy (m/s) in the ego's ground frame; 0 if unseen
 
 
 def box_corners(box: dict) -> np.ndarray:
@@ -51,19 +53,29 @@ def box_corners(box: dict) -> np.ndarray:
     return np.column_stack([xy, local[:, 2]]) + np.asarray(box["center"], np.float64)
 
 
-def project(world: np.ndarray, world_from_camera: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project(
+    world: np.ndarray, world_from_camera: np.ndarray, k: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixel (u, v) of world points in an optical camera (z forward), and whether each is in front."""
-    cam = (np.linalg.inv(world_from_camera) @ np.column_stack([world, np.ones(len(world))]).T).T[:, :3]
+    cam = (np.linalg.inv(world_from_camera) @ np.column_stack([world, np.ones(len(world))]).T).T[
+        :, :3
+    ]
     front = cam[:, 2] > 0.1
     z = np.where(front, cam[:, 2], 1.0)
-    return np.column_stack([k[0, 0] * cam[:, 0] / z + k[0, 2], k[1, 1] * cam[:, 1] / z + k[1, 2]]), front
+    return np.column_stack(
+        [k[0, 0] * cam[:, 0] / z + k[0, 2], k[1, 1] * cam[:, 1] / z + k[1, 2]]
+    ), front
 
 
 def intrinsics_matrix(camera: dict) -> np.ndarray:
-    return np.array([[camera["fx"], 0.0, camera["cx"]], [0.0, camera["fy"], camera["cy"]], [0.0, 0.0, 1.0]])
+    return np.array(
+        [[camera["fx"], 0.0, camera["cx"]], [0.0, camera["fy"], camera["cy"]], [0.0, 0.0, 1.0]]
+    )
 
 
-def box_centre_in_image(box: dict, world_from_camera: np.ndarray, camera: dict) -> tuple[float, float] | None:
+def box_centre_in_image(
+    box: dict, world_from_camera: np.ndarray, camera: dict
+) -> tuple[float, float] | None:
     """Centre of the box's projection clipped to the image, in [0, 1] × [0, 1]; None when no corner
     is in front of the camera or the clipped box is empty."""
     uv, front = project(box_corners(box), world_from_camera, intrinsics_matrix(camera))
@@ -89,17 +101,24 @@ def sample_targets(meta: dict, agents: Sequence[str], views: int) -> SampleTarge
     entries = sample_meta.agents(meta)
     for i, agent in enumerate(list(agents)[:views]):
         entry = entries.get(agent) or {}
-        if int((visibility.get(agent) or {}).get("pixels", 0)) < MIN_PIXELS or entry.get(schema.META_CAMERA) is None:
+        if (
+            int((visibility.get(agent) or {}).get("pixels", 0)) < MIN_PIXELS
+            or entry.get(schema.META_CAMERA) is None
+        ):
             continue
         mount = entry.get(schema.META_CAMERA_MOUNT)
         mount = np.asarray(mount if mount is not None else np.eye(4))
-        uv = box_centre_in_image(box, np.asarray(entry[schema.META_POSE], np.float64) @ mount, entry[schema.META_CAMERA])
+        uv = box_centre_in_image(
+            box, np.asarray(entry[schema.META_POSE], np.float64) @ mount, entry[schema.META_CAMERA]
+        )
         if uv is not None:
             in_view[i] = True
             centre[i] = uv
     seen = bool(in_view.any())
     if seen:
-        hazard_ego[:] = hazard_in_ego_frame(box, np.asarray(entries[schema.EGO][schema.META_POSE], np.float64))
+        hazard_ego[:] = hazard_in_ego_frame(
+            box, np.asarray(entries[schema.EGO][schema.META_POSE], np.float64)
+        )
     return SampleTargets(True, in_view, centre, seen, hazard_ego)
 
 

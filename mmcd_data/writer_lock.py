@@ -55,13 +55,17 @@ class Holder:
     host: str
     pid: int
     since: str  # UTC, ISO 8601
-    token: str = field(default_factory=lambda: uuid.uuid4().hex)  # this hold, so a release never removes another's lock
+    token: str = field(
+        default_factory=lambda: uuid.uuid4().hex
+    )  # this hold, so a release never removes another's lock
     format: str = LOCK_FORMAT
 
     @classmethod
-    def me(cls, command: str) -> "Holder":
-        now = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
-        return cls(command, socket.gethostname(), os.getpid(), now.isoformat().replace("+00:00", "Z"))
+    def me(cls, command: str) -> Holder:
+        now = dt.datetime.now(dt.UTC).replace(microsecond=0)
+        return cls(
+            command, socket.gethostname(), os.getpid(), now.isoformat().replace("+00:00", "Z")
+        )
 
     def describe(self) -> str:
         return f"`{self.command}` (pid {self.pid} on {self.host}, since {self.since})"
@@ -70,13 +74,15 @@ class Holder:
         return encode_json(asdict(self)) + b"\n"
 
     @classmethod
-    def decode(cls, data: bytes) -> "Holder | None":
+    def decode(cls, data: bytes) -> Holder | None:
         """The record, or None for an empty, half-written or foreign file."""
         try:
             d = json.loads(data)
             if not isinstance(d, dict) or d.get("format") != LOCK_FORMAT:
                 return None
-            return cls(str(d["command"]), str(d["host"]), int(d["pid"]), str(d["since"]), str(d["token"]))
+            return cls(
+                str(d["command"]), str(d["host"]), int(d["pid"]), str(d["since"]), str(d["token"])
+            )
         except (ValueError, KeyError, TypeError):
             return None
 
@@ -124,11 +130,15 @@ class LocalLock:
             return None
         current = self._read(self.path)
         if current is None:
-            raise LockHeld(f"{self.path}: a writer lock without a readable holder; if no mmcd command is "
-                           "writing this folder, remove the file and run again")
+            raise LockHeld(
+                f"{self.path}: a writer lock without a readable holder; if no mmcd command is "
+                "writing this folder, remove the file and run again"
+            )
         if not current.gone():
-            raise LockHeld(f"{self.where} is being written by {current.describe()}; wait for it to finish, "
-                           f"or remove {self.path} if that process is gone")
+            raise LockHeld(
+                f"{self.where} is being written by {current.describe()}; wait for it to finish, "
+                f"or remove {self.path} if that process is gone"
+            )
         self._take_over(current, holder)
         self.holder = holder
         return current
@@ -149,11 +159,15 @@ class LocalLock:
         if not self._create(guard, holder):
             stuck = self._read(guard)
             if stuck is None or not stuck.gone():
-                raise LockHeld(f"{self.where}: another writer is taking over the lock of gone {gone.describe()}; "
-                               "run again in a moment")
+                raise LockHeld(
+                    f"{self.where}: another writer is taking over the lock of gone {gone.describe()}; "
+                    "run again in a moment"
+                )
             guard.unlink(missing_ok=True)
             if not self._create(guard, holder):
-                raise LockHeld(f"{self.where}: another writer is taking over the lock of gone {gone.describe()}")
+                raise LockHeld(
+                    f"{self.where}: another writer is taking over the lock of gone {gone.describe()}"
+                )
         try:
             if self._read(self.path, patience_s=0) not in (gone, None):
                 self._refuse_newer()
@@ -166,7 +180,9 @@ class LocalLock:
     def _refuse_newer(self) -> None:
         """Another newcomer replaced the gone holder's lock first."""
         newer = self._read(self.path)
-        raise LockHeld(f"{self.where} is being written by {newer.describe() if newer else 'another writer'}")
+        raise LockHeld(
+            f"{self.where} is being written by {newer.describe() if newer else 'another writer'}"
+        )
 
     @staticmethod
     def _create(path: Path, holder: Holder) -> bool:
@@ -213,8 +229,11 @@ def held(folder: str | os.PathLike, command: str) -> Iterator[WriterLock]:
     try:
         gone = lock.acquire(Holder.me(command))
         if gone is not None:
-            print(f"note: took over the writer lock of {lock.where} from {gone.describe()}, which is no longer "
-                  "running", file=sys.stderr)
+            print(
+                f"note: took over the writer lock of {lock.where} from {gone.describe()}, which is no longer "
+                "running",
+                file=sys.stderr,
+            )
         try:
             yield lock
         finally:

@@ -14,9 +14,17 @@ from mmcd_data import schema
 from mmcd_data.trial import Recording, Stamped
 
 
-def make_recording(n_frames: int = 5, agents: tuple[str, ...] = ("ego", "cav1"), trial_id: str = "overtaking-0000",
-                   scenario: str = "overtaking", n_points: int = 64, offsets_m: dict[str, float] | None = None,
-                   jitter_ns: int = 0, brake_every: int = 2, path: str = "synthetic.mcap") -> Recording:
+def make_recording(
+    n_frames: int = 5,
+    agents: tuple[str, ...] = ("ego", "cav1"),
+    trial_id: str = "overtaking-0000",
+    scenario: str = "overtaking",
+    n_points: int = 64,
+    offsets_m: dict[str, float] | None = None,
+    jitter_ns: int = 0,
+    brake_every: int = 2,
+    path: str = "synthetic.mcap",
+) -> Recording:
     """Every agent drives along x at 5 m/s; collaborator k starts `offsets_m[agent]` (default 10·k m)
     ahead. Sensors of collaborators are `jitter_ns` late; actions brake on every `brake_every` frame."""
     offsets_m = offsets_m or {}
@@ -28,12 +36,19 @@ def make_recording(n_frames: int = 5, agents: tuple[str, ...] = ("ego", "cav1"),
         rec.poses[agent] = [Stamped(t, make_pose(dx + 0.5 * i)) for i, t in enumerate(ts)]
         rec.speeds[agent] = [Stamped(t, 5.0) for t in ts]
         rec.images[agent] = [Stamped(t + late, make_jpeg(k * 1000 + i)) for i, t in enumerate(ts)]
-        rec.lidar[agent] = [Stamped(t + late, make_points(k * 1000 + i, n_points)) for i, t in enumerate(ts)]
+        rec.lidar[agent] = [
+            Stamped(t + late, make_points(k * 1000 + i, n_points)) for i, t in enumerate(ts)
+        ]
         rec.cameras[agent] = CAM
         rec.lidar_mounts[agent] = mount(1.8)
         rec.camera_mounts[agent] = mount(1.5)
-    rec.actions = [Stamped(i * PERIOD_NS, {"brake": float(i % brake_every == 0), "throttle": 0.3, "steer": 0.0,
-                                           "speed": 5.0}) for i in range(n_frames)]
+    rec.actions = [
+        Stamped(
+            i * PERIOD_NS,
+            {"brake": float(i % brake_every == 0), "throttle": 0.3, "steer": 0.0, "speed": 5.0},
+        )
+        for i in range(n_frames)
+    ]
     return rec
 
 
@@ -44,7 +59,10 @@ def shared_fixtures() -> Path:
     if reason is None:
         return FIXTURES
     if in_ci():
-        pytest.fail(f"{reason}; CI is set, so the tests that need it fail instead of skipping", pytrace=False)
+        pytest.fail(
+            f"{reason}; CI is set, so the tests that need it fail instead of skipping",
+            pytrace=False,
+        )
     pytest.skip(reason)
 
 

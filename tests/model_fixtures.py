@@ -31,10 +31,22 @@ TINY_MODEL = {  # sizes small enough for CPU tests in seconds
 }
 
 
-def tiny_preset(path: Path, epochs: int = 2, batch_size: int = 4, workers: int = 0, model: dict | None = None,
-                **train) -> Path:
-    lines = ["[train]", f"epochs = {epochs}", f"batch_size = {batch_size}", "lr = 1e-3", f"workers = {workers}",
-             "frame_stride = 1"]
+def tiny_preset(
+    path: Path,
+    epochs: int = 2,
+    batch_size: int = 4,
+    workers: int = 0,
+    model: dict | None = None,
+    **train,
+) -> Path:
+    lines = [
+        "[train]",
+        f"epochs = {epochs}",
+        f"batch_size = {batch_size}",
+        "lr = 1e-3",
+        f"workers = {workers}",
+        "frame_stride = 1",
+    ]
     lines += [f"{k} = {json.dumps(v)}" for k, v in train.items()]
     lines += ["", "[kd]", "temperature = 3.0", "alpha = 0.5", "", "[model]"]
     lines += [f"{k} = {json.dumps(v)}" for k, v in (TINY_MODEL | (model or {})).items()]
@@ -71,24 +83,50 @@ def lidar_mount(z: float = 1.8) -> list[list[float]]:
 
 CAMERA = {"width": 40, "height": 30, "fx": 20.0, "fy": 20.0, "cx": 20.0, "cy": 15.0}
 # base_link → camera (optical: z forward, x right, y down), 1.5 m up at the front of the roof
-CAMERA_MOUNT = [[0.0, 0.0, 1.0, 1.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 1.5], [0.0, 0.0, 0.0, 1.0]]
+CAMERA_MOUNT = [
+    [0.0, 0.0, 1.0, 1.0],
+    [-1.0, 0.0, 0.0, 0.0],
+    [0.0, -1.0, 0.0, 1.5],
+    [0.0, 0.0, 0.0, 1.0],
+]
 
 
 def hazard_ground_truth(agent_poses: dict[str, list], brake: int, visible_to) -> dict:
     """meta.json's hazard records: a car 20 m ahead of the first agent in `visible_to`, seen by
     those agents (100 px) on brake frames, by nobody otherwise."""
-    witness = next((a for a in agent_poses if visible_to is None or a in visible_to), next(iter(agent_poses)))
+    witness = next(
+        (a for a in agent_poses if visible_to is None or a in visible_to), next(iter(agent_poses))
+    )
     centre = (np.asarray(agent_poses[witness]) @ np.array([20.0, 0.0, 0.75, 1.0]))[:3]
-    box = {"id": 7, "class": "car", "center": centre.tolist(), "size": [4.0, 1.8, 1.5], "yaw": 0.0,
-           "velocity": [-8.0, 0.0, 0.0]}
-    pixels = {a: {"pixels": 100 if brake and (visible_to is None or a in visible_to) else 0, "lidar_returns": 0}
-              for a in agent_poses}
+    box = {
+        "id": 7,
+        "class": "car",
+        "center": centre.tolist(),
+        "size": [4.0, 1.8, 1.5],
+        "yaw": 0.0,
+        "velocity": [-8.0, 0.0, 0.0],
+    }
+    pixels = {
+        a: {
+            "pixels": 100 if brake and (visible_to is None or a in visible_to) else 0,
+            "lidar_returns": 0,
+        }
+        for a in agent_poses
+    }
     return {schema.META_HAZARD_ACTOR: box, "hazard": {"actor": 7, "agents": pixels}}
 
 
-def sample(trial: str, scenario: str, frame: int, agents: tuple[str, ...], case: schema.Case, split: str,
-           corrupt_lidar: bool = False, visible_to: tuple[str, ...] | None = None,
-           ground_truth: bool = False) -> dict[str, bytes]:
+def sample(
+    trial: str,
+    scenario: str,
+    frame: int,
+    agents: tuple[str, ...],
+    case: schema.Case,
+    split: str,
+    corrupt_lidar: bool = False,
+    visible_to: tuple[str, ...] | None = None,
+    ground_truth: bool = False,
+) -> dict[str, bytes]:
     """One sample; the label shows in the data of the agents in `visible_to` (default: all), the
     others always look like a drive frame. `ground_truth` adds cameras and the hazard records
     the auxiliary targets come from (mmcd_data.view_targets)."""
@@ -105,15 +143,29 @@ def sample(trial: str, scenario: str, frame: int, agents: tuple[str, ...], case:
             out[schema.member(schema.MEMBER_RGB, agent)] = make_jpeg(seed, 40, 30, brake=shown)
         if schema.MODALITY_LIDAR in mods:
             data = npy(points(shown, seed))
-            out[schema.member(schema.MEMBER_LIDAR, agent)] = b"\x00garbage" if corrupt_lidar else data
-        meta_agents[agent] = {"pose": pose(10.0 * k + 0.5 * frame, 2.0 * k, 0.1 * k), "lidar_mount": lidar_mount(),
-                              "speed": 5.0, "distance_m": 10.0 * k}
+            out[schema.member(schema.MEMBER_LIDAR, agent)] = (
+                b"\x00garbage" if corrupt_lidar else data
+            )
+        meta_agents[agent] = {
+            "pose": pose(10.0 * k + 0.5 * frame, 2.0 * k, 0.1 * k),
+            "lidar_mount": lidar_mount(),
+            "speed": 5.0,
+            "distance_m": 10.0 * k,
+        }
         if ground_truth:
             meta_agents[agent] |= {"camera": CAMERA, "camera_mount": CAMERA_MOUNT}
-    meta = {"scenario": scenario, "trial_id": trial, "frame": frame, "t_ns": frame * 100_000_000,
-            "brake_raw": float(brake), "agents": meta_agents}
+    meta = {
+        "scenario": scenario,
+        "trial_id": trial,
+        "frame": frame,
+        "t_ns": frame * 100_000_000,
+        "brake_raw": float(brake),
+        "agents": meta_agents,
+    }
     if ground_truth:
-        meta |= hazard_ground_truth({a: e["pose"] for a, e in meta_agents.items()}, brake, visible_to)
+        meta |= hazard_ground_truth(
+            {a: e["pose"] for a, e in meta_agents.items()}, brake, visible_to
+        )
     out[schema.MEMBER_META] = json.dumps(meta, sort_keys=True).encode()
     out[schema.MEMBER_BRAKE] = str(brake).encode()
     return {f"{key}.{name}": data for name, data in sorted(out.items())}
@@ -129,10 +181,19 @@ def write_tar(path: Path, members: dict[str, bytes]) -> None:
             tar.addfile(info, io.BytesIO(data))
 
 
-def write_case(root: Path, name: str = "C", scenarios: tuple[str, ...] = ("overtaking", "left_turn"),
-               trials: int = 2, frames: int = 6, agents: tuple[str, ...] = ("ego", "cav1", "cav2"),
-               per_shard: int = 3, corrupt_lidar: bool = False, config: bool = True,
-               visible_to: tuple[str, ...] | None = None, ground_truth: bool = False) -> Path:
+def write_case(
+    root: Path,
+    name: str = "C",
+    scenarios: tuple[str, ...] = ("overtaking", "left_turn"),
+    trials: int = 2,
+    frames: int = 6,
+    agents: tuple[str, ...] = ("ego", "cav1", "cav2"),
+    per_shard: int = 3,
+    corrupt_lidar: bool = False,
+    config: bool = True,
+    visible_to: tuple[str, ...] | None = None,
+    ground_truth: bool = False,
+) -> Path:
     """cases/<name>/{train,test}/*.tar (+ config.json naming the case); returns the case folder.
     `name` may end in -solo (ego members only)."""
     case = schema.case(name.removesuffix("-solo"), solo=name.endswith("-solo"))
@@ -143,11 +204,25 @@ def write_case(root: Path, name: str = "C", scenarios: tuple[str, ...] = ("overt
             for t in range(trials):
                 index = t if split == "train" else t + trials
                 trial = schema.trial_id(scenario, index)
-                members += [sample(trial, scenario, f, agents, case, split, corrupt_lidar, visible_to, ground_truth)
-                            for f in range(frames)]
+                members += [
+                    sample(
+                        trial,
+                        scenario,
+                        f,
+                        agents,
+                        case,
+                        split,
+                        corrupt_lidar,
+                        visible_to,
+                        ground_truth,
+                    )
+                    for f in range(frames)
+                ]
         for i in range(0, len(members), per_shard):
             shard = {k: v for m in members[i : i + per_shard] for k, v in m.items()}
             write_tar(folder / split / f"part-{i // per_shard:05d}.tar", shard)
     if config:
-        (folder / schema.RESOLVED_CONFIG).write_text(json.dumps({"case": case.name, "solo": case.solo}))
+        (folder / schema.RESOLVED_CONFIG).write_text(
+            json.dumps({"case": case.name, "solo": case.solo})
+        )
     return folder

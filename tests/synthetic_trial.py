@@ -13,7 +13,9 @@ PERIOD_NS = 100_000_000  # 10 Hz
 CAM = CameraIntrinsics(width=32, height=24, fx=20.0, fy=20.0, cx=16.0, cy=12.0)
 
 
-def make_jpeg(seed: int, width: int = CAM.width, height: int = CAM.height, brake: int | None = None) -> bytes:
+def make_jpeg(
+    seed: int, width: int = CAM.width, height: int = CAM.height, brake: int | None = None
+) -> bytes:
     """Seeded noise as a JPEG; with `brake`, dark noise tinted red (brake) or blue (drive), so a
     model can learn the label from the image (tests/model_fixtures.py)."""
     rng = np.random.default_rng(seed)
@@ -54,7 +56,9 @@ def camera_mount() -> np.ndarray:
 
 
 def make_info(trial_id: str = "overtaking-0000", scenario: str = "overtaking") -> TrialInfo:
-    return TrialInfo(scenario=scenario, trial_id=trial_id, seed=0, source="test", origin="synthetic_trial")
+    return TrialInfo(
+        scenario=scenario, trial_id=trial_id, seed=0, source="test", origin="synthetic_trial"
+    )
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -63,9 +67,16 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     return q if np.linalg.det(q) > 0 else -q
 
 
-def make_trial(n_frames: int = 4, agents: tuple[str, ...] = ("ego", "cav1"), trial_id: str = "overtaking-0000",
-               scenario: str = "overtaking", n_points: int = 64, hazard: bool = False,
-               brake_frames: Iterable[int] | None = None, seed: int | None = None) -> Trial:
+def make_trial(
+    n_frames: int = 4,
+    agents: tuple[str, ...] = ("ego", "cav1"),
+    trial_id: str = "overtaking-0000",
+    scenario: str = "overtaking",
+    n_points: int = 64,
+    hazard: bool = False,
+    brake_frames: Iterable[int] | None = None,
+    seed: int | None = None,
+) -> Trial:
     """A synchronised trial built directly, as the generator builds one: collaborator k drives
     10·k m ahead of the ego along x at 5 m/s; the ego brakes on `brake_frames` (default: the odd
     frames); `hazard` adds the hazard's hit counts to every frame.
@@ -86,13 +97,39 @@ def make_trial(n_frames: int = 4, agents: tuple[str, ...] = ("ego", "cav1"), tri
                 pose[:3, 3] += rng.normal(scale=50, size=3)
                 points = rng.normal(scale=20, size=(n_points, 4)).astype(np.float32)
                 points[0, 0] = -0.0
-            afs[agent] = AgentFrame(pose=pose, speed=5.0, rgb_jpeg=make_jpeg(k * 1000 + i), lidar=points,
-                                    t_ns={"pose": t, "rgb": t, "lidar": t})
+            afs[agent] = AgentFrame(
+                pose=pose,
+                speed=5.0,
+                rgb_jpeg=make_jpeg(k * 1000 + i),
+                lidar=points,
+                t_ns={"pose": t, "rgb": t, "lidar": t},
+            )
         brake = int(i in brakes)
-        action = {"brake": brake, "brake_raw": float(brake), "throttle": 0.3, "steer": 0.0, "speed": 5.0}
+        action = {
+            "brake": brake,
+            "brake_raw": float(brake),
+            "throttle": 0.3,
+            "steer": 0.0,
+            "speed": 5.0,
+        }
         if rng is not None:
-            action |= {"ttc_s": 1.5 if brake else float("inf"), "cause": "actor_7" if brake else None}
-        hz = {"actor": 7, "agents": {a: {"lidar_returns": k * i, "pixels": 3 * k * i} for k, a in enumerate(agents)}}
-        frames.append(Frame(index=i, t_ns=t, agents=afs, action=action, hazard=hz if hazard else None))
-    return Trial(info=make_info(trial_id, scenario), frames=frames, cameras={a: CAM for a in agents},
-                 lidar_mounts={a: mount(1.8) for a in agents}, camera_mounts={a: camera_mount() for a in agents})
+            action |= {
+                "ttc_s": 1.5 if brake else float("inf"),
+                "cause": "actor_7" if brake else None,
+            }
+        hz = {
+            "actor": 7,
+            "agents": {
+                a: {"lidar_returns": k * i, "pixels": 3 * k * i} for k, a in enumerate(agents)
+            },
+        }
+        frames.append(
+            Frame(index=i, t_ns=t, agents=afs, action=action, hazard=hz if hazard else None)
+        )
+    return Trial(
+        info=make_info(trial_id, scenario),
+        frames=frames,
+        cameras={a: CAM for a in agents},
+        lidar_mounts={a: mount(1.8) for a in agents},
+        camera_mounts={a: camera_mount() for a in agents},
+    )

@@ -5,23 +5,23 @@ from __future__ import annotations
 
 import json
 
+import model_fixtures as fx
 import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
 
-import model_fixtures as fx
 from cli.errors import UserError
 from cli.model import app
 from mmcd_data import schema
-from mmcd_model.nets import auxiliary
 from mmcd_model.data import loader
-from mmcd_model.evaluation import evaluate
-from mmcd_model.training import train
-from mmcd_model.nets import batch_keys as BK
-from mmcd_model.data.case_folder import open_split
-from mmcd_model.nets.model import build_model
 from mmcd_model.data.batch import model_view
+from mmcd_model.data.case_folder import open_split
+from mmcd_model.evaluation import evaluate
+from mmcd_model.nets import auxiliary
+from mmcd_model.nets import batch_keys as BK
+from mmcd_model.nets.model import build_model
+from mmcd_model.training import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -31,7 +31,10 @@ AUX = {"cell": 1.0, "state": 1.0, "distill": 1.0}
 @pytest.fixture(scope="module")
 def world(module_tmp_path):
     root = module_tmp_path
-    cases = {name: fx.write_case(root / "gt", name, ground_truth=True, visible_to=("cav1",)) for name in ("A", "C", "D")}
+    cases = {
+        name: fx.write_case(root / "gt", name, ground_truth=True, visible_to=("cav1",))
+        for name in ("A", "C", "D")
+    }
     bare = fx.write_case(root / "bare", "A")
     return cases, bare, fx.tiny_preset(root / "tiny.toml", epochs=2, model={"view_pose": True})
 
@@ -49,9 +52,14 @@ def test_targets_reach_training_batches_only(world):
     assert set(BK.TARGET_KEYS) <= set(trained)
     # the label shows to cav1 only, and so does the hazard: in view of cav1 on brake frames
     brake = trained[BK.BRAKE].bool()
-    assert torch.equal(trained[BK.TARGET_IN_VIEW][:, 1], brake) and not trained[BK.TARGET_IN_VIEW][:, 0].any()
+    assert (
+        torch.equal(trained[BK.TARGET_IN_VIEW][:, 1], brake)
+        and not trained[BK.TARGET_IN_VIEW][:, 0].any()
+    )
     assert not set(BK.TARGET_KEYS) & set(model_view(trained, mcfg))
-    evaluated = next(loader.eval_batches(split.shards, loader.spec_for(mcfg), 6, 0))  # what eval decodes
+    evaluated = next(
+        loader.eval_batches(split.shards, loader.spec_for(mcfg), 6, 0)
+    )  # what eval decodes
     assert not set(BK.TARGET_KEYS) & set(evaluated)
 
 
@@ -69,17 +77,29 @@ def test_heads_change_the_loss_and_not_the_deployed_model(world, tmp_path):
     with torch.no_grad():
         logits, terms = with_heads(model_view(batch, mcfg), targets)
         assert torch.equal(logits, model(model_view(batch, mcfg)))
-    assert set(terms) == {"cell", "state"} and all(float(t) > 0 for t in terms.values())  # no teacher: no distill
+    assert set(terms) == {"cell", "state"} and all(
+        float(t) > 0 for t in terms.values()
+    )  # no teacher: no distill
 
     _fit(cases["A"], tmp_path / "aux", preset, aux=AUX)
     _fit(cases["A"], tmp_path / "plain", preset)
     best = torch.load(tmp_path / "aux" / "best.pt", weights_only=True)
     plain = torch.load(tmp_path / "plain" / "best.pt", weights_only=True)
-    assert "heads" not in best and "heads" in torch.load(tmp_path / "aux" / "last.pt", weights_only=True)
+    assert "heads" not in best and "heads" in torch.load(
+        tmp_path / "aux" / "last.pt", weights_only=True
+    )
     assert best["model"].keys() == plain["model"].keys() == model.state_dict().keys()
     assert best["metrics"]["history"][0]["loss"] != plain["metrics"]["history"][0]["loss"]
-    got = [evaluate.run(evaluate.EvalConfig(ckpt=str(tmp_path / r / "best.pt"), data=str(cases["A"] / "test"),
-                                            out=str(tmp_path / f"{r}.json"))) for r in ("aux", "plain")]
+    got = [
+        evaluate.run(
+            evaluate.EvalConfig(
+                ckpt=str(tmp_path / r / "best.pt"),
+                data=str(cases["A"] / "test"),
+                out=str(tmp_path / f"{r}.json"),
+            )
+        )
+        for r in ("aux", "plain")
+    ]
     assert got[0]["ps_bytes"] == got[1]["ps_bytes"]
 
 
@@ -100,7 +120,13 @@ def test_feature_distillation_resumes_exactly(world, tmp_path, monkeypatch):
     cases, _, preset = world
     _fit(cases["C"], tmp_path / "teacher", preset, epochs=1)
     teacher = str(tmp_path / "teacher" / "best.pt")
-    recipe = dict(aux=AUX, teacher=teacher, lr_schedule="cosine", warmup=0.2, augment={"color": 0.2, "shift_px": 2})
+    recipe = dict(
+        aux=AUX,
+        teacher=teacher,
+        lr_schedule="cosine",
+        warmup=0.2,
+        augment={"color": 0.2, "shift_px": 2},
+    )
     straight = _fit(cases["D"], tmp_path / "straight", preset, **recipe)["history"]
     epoch = train.Trainer.epoch
 
@@ -131,7 +157,9 @@ def test_a_source_without_ground_truth_is_refused_by_name(world, tmp_path):
     _, bare, preset = world
     with pytest.raises(UserError, match="no sample has the hazard ground truth"):
         _fit(bare, tmp_path / "run", preset, aux={"cell": 1.0})
-    _fit(bare, tmp_path / "distill-only", preset, aux={"distill": 1.0}, epochs=1)  # no teacher: off, no targets
+    _fit(
+        bare, tmp_path / "distill-only", preset, aux={"distill": 1.0}, epochs=1
+    )  # no teacher: off, no targets
 
 
 def test_val_trials_on_the_command_line(world, tmp_path):
@@ -153,9 +181,17 @@ def test_a_student_s_teacher_reads_the_cache_its_own_fit_built(world, tmp_path):
     cache = tmp_path / "cache"
     _fit(cases["C"], tmp_path / "teacher", preset, epochs=1, cache=str(cache))
     before = sorted(p.name for p in cache.iterdir())
-    _fit(cases["D"], tmp_path / "student", preset, epochs=1, cache=str(cache),
-         teacher=str(tmp_path / "teacher" / "best.pt"))
+    _fit(
+        cases["D"],
+        tmp_path / "student",
+        preset,
+        epochs=1,
+        cache=str(cache),
+        teacher=str(tmp_path / "teacher" / "best.pt"),
+    )
     added = sorted(set(p.name for p in cache.iterdir()) - set(before))
     assert len(added) == 1 and added[0].startswith("D-train-")  # the student's RGB-only cache
     assert not list((cache / added[0]).glob("teacher-*.npy"))
-    assert len(list((cache / before[0]).glob("teacher-*.npy"))) == 1  # the teacher's logits, beside its own cache
+    assert (
+        len(list((cache / before[0]).glob("teacher-*.npy"))) == 1
+    )  # the teacher's logits, beside its own cache

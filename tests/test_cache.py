@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import errno
 
+import model_fixtures as fx
 import numpy as np
 import pytest
 import torch
 
-import model_fixtures as fx
 from cli.errors import UserError
 from mmcd_model.data import cache, loader
 from mmcd_model.data.case_folder import open_split
@@ -18,7 +18,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _spec(roi=()):
-    mcfg = ModelConfig(image_size=48, image_height=32, lidar_points=48, keypoints=(32, 16), lidar_roi=roi)
+    mcfg = ModelConfig(
+        image_size=48, image_height=32, lidar_points=48, keypoints=(32, 16), lidar_roi=roi
+    )
     return loader.spec_for(mcfg)
 
 
@@ -33,7 +35,9 @@ def test_cached_batch_equals_decoded_batch(tmp_path):
     got = c.batch(rows)
     assert got["key"] == expected["key"] and got["scenario"] == expected["scenario"]
     for name in ("rgb", "rgb_mask", "lidar", "lidar_mask", "lidar_to_ego", "brake"):
-        assert got[name].dtype == expected[name].dtype and torch.equal(got[name], expected[name]), name
+        assert got[name].dtype == expected[name].dtype and torch.equal(got[name], expected[name]), (
+            name
+        )
     assert got["rgb"].shape == (4, 5, 3, 32, 48)
 
 
@@ -41,9 +45,14 @@ def test_changed_shard_rebuilds_and_damaged_cache_is_refused(tmp_path):
     folder = fx.write_case(tmp_path, "A")
     spec = _spec()
     first = cache.open_or_build(open_split(folder / "train"), spec, tmp_path / "cache")
-    assert cache.open_or_build(open_split(folder / "train"), spec, tmp_path / "cache").folder == first.folder
+    assert (
+        cache.open_or_build(open_split(folder / "train"), spec, tmp_path / "cache").folder
+        == first.folder
+    )
     shard = sorted((folder / "train").glob("*.tar"))[0]
-    members = fx.sample("overtaking-0000", "overtaking", 0, ("ego", "cav1", "cav2"), fx.schema.case("A"), "train")
+    members = fx.sample(
+        "overtaking-0000", "overtaking", 0, ("ego", "cav1", "cav2"), fx.schema.case("A"), "train"
+    )
     changed = {k: v for k, v in members.items()}
     fx.write_tar(shard, changed)  # a different shard: one sample instead of three
     rebuilt = cache.open_or_build(open_split(folder / "train"), spec, tmp_path / "cache")
@@ -69,7 +78,10 @@ def test_full_disk_is_an_error_before_any_write(tmp_path, monkeypatch):
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(cache.os, "posix_fallocate", full)
-    with pytest.raises(UserError, match=r"cache/A-train-\w+: cannot reserve .* MiB for the decoded cache array .*No space left"):
+    with pytest.raises(
+        UserError,
+        match=r"cache/A-train-\w+: cannot reserve .* MiB for the decoded cache array .*No space left",
+    ):
         cache.open_or_build(split, _spec(), tmp_path / "cache")
     assert written == [] and list((tmp_path / "cache").iterdir()) == []
     monkeypatch.undo()

@@ -7,8 +7,8 @@ import dataclasses
 from typer.testing import CliRunner
 
 from cli.data import app
-from mmcd_data.probe import learnability as probe_module
 from mmcd_data.ingest.dataset import IngestConfig
+from mmcd_data.probe import learnability as probe_module
 from mmcd_data.sim import generate as generate_module
 
 runner = CliRunner()
@@ -29,18 +29,35 @@ def _captured(monkeypatch, module, args):
 def test_ingest_without_options_is_ingest_configs_defaults(monkeypatch, tmp_path):
     import cli.data_ingest
 
-    cfg = _captured(monkeypatch, cli.data_ingest, ["ingest", str(tmp_path), "--out", str(tmp_path / "ds")])
+    cfg = _captured(
+        monkeypatch, cli.data_ingest, ["ingest", str(tmp_path), "--out", str(tmp_path / "ds")]
+    )
     assert cfg == IngestConfig(sources=(str(tmp_path),), out=str(tmp_path / "ds"))
 
 
 def test_generate_without_options_is_generate_configs_defaults(monkeypatch, tmp_path):
-    cfg = _captured(monkeypatch, generate_module, ["generate", "--out", str(tmp_path), "--workers", "2"])
+    cfg = _captured(
+        monkeypatch, generate_module, ["generate", "--out", str(tmp_path), "--workers", "2"]
+    )
     assert cfg == generate_module.GenerateConfig(out=tmp_path)
 
 
 def test_generate_options_reach_the_config(monkeypatch, tmp_path):
-    cfg = _captured(monkeypatch, generate_module, ["generate", "--out", str(tmp_path), "--trials", "3",
-                                                   "--lidar-azimuths", "64", "--image-size", "64x48"])
+    cfg = _captured(
+        monkeypatch,
+        generate_module,
+        [
+            "generate",
+            "--out",
+            str(tmp_path),
+            "--trials",
+            "3",
+            "--lidar-azimuths",
+            "64",
+            "--image-size",
+            "64x48",
+        ],
+    )
     assert (cfg.trials, cfg.lidar.azimuths, cfg.camera.width, cfg.camera.height) == (3, 64, 64, 48)
     default = generate_module.GenerateConfig(out=tmp_path)
     assert cfg.lidar == dataclasses.replace(default.lidar, azimuths=64)

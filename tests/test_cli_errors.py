@@ -36,9 +36,14 @@ def lines(result) -> list[str]:
     return [ln for ln in result.output.splitlines() if ln.strip()]
 
 
-@pytest.mark.parametrize("kind, text", [("user", "--trials must be at least 1, got 0"),
-                                        ("data", "trials/t.mcap: frame times go backwards"),
-                                        ("missing", "[Errno 2] No such file or directory: 'nope.pt'")])
+@pytest.mark.parametrize(
+    "kind, text",
+    [
+        ("user", "--trials must be at least 1, got 0"),
+        ("data", "trials/t.mcap: frame times go backwards"),
+        ("missing", "[Errno 2] No such file or directory: 'nope.pt'"),
+    ],
+)
 def test_bad_input_is_one_line_and_exit_code_2(kind, text):
     for debug in (None, "0", ""):
         result = invoke(kind, debug)
@@ -54,7 +59,10 @@ def test_a_bug_is_not_hidden_behind_one_line():
 def test_mmcd_debug_shows_the_traceback_of_bad_input_too():
     result = invoke("user", debug="1")
     assert result.exit_code == 2
-    assert "Traceback (most recent call last)" in result.output and "raise RAISED[kind]" in result.output
+    assert (
+        "Traceback (most recent call last)" in result.output
+        and "raise RAISED[kind]" in result.output
+    )
     assert lines(result)[-1] == "error: --trials must be at least 1, got 0"
 
 
@@ -65,5 +73,9 @@ def test_an_interrupt_says_no_partial_output_was_kept():
 
 def test_a_bad_setting_of_a_real_command_is_a_user_error_of_one_line(tmp_path):
     """Config validation (`__post_init__`) raises UserError, so the user gets one line."""
-    result = CliRunner().invoke(data_app, ["generate", "--out", str(tmp_path / "o"), "--accident-share", "2"])
-    assert result.exit_code == 2 and lines(result) == ["error: accident share must lie in [0, 1], got 2.0"], result.output
+    result = CliRunner().invoke(
+        data_app, ["generate", "--out", str(tmp_path / "o"), "--accident-share", "2"]
+    )
+    assert result.exit_code == 2 and lines(result) == [
+        "error: accident share must lie in [0, 1], got 2.0"
+    ], result.output

@@ -4,26 +4,32 @@ from __future__ import annotations
 
 import json
 
+import model_fixtures as fx
 import numpy as np
 import pytest
 import torch
 
-import model_fixtures as fx
 from cli.errors import UserError
 from mmcd_data import schema
 from mmcd_model.data import loader
-from mmcd_model.training import train_order
 from mmcd_model.data.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.nets.config import ModelConfig
+from mmcd_model.training import train_order
 
 # One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-
 def spec(use_rgb=True, use_lidar=True, collaborative=True, **kw) -> loader.SampleSpec:
-    return loader.SampleSpec(use_rgb, use_lidar, collaborative, kw.pop("max_agents", 5), kw.pop("image_shape", (16, 16)),
-                           kw.pop("lidar_points", 32), **kw)
+    return loader.SampleSpec(
+        use_rgb,
+        use_lidar,
+        collaborative,
+        kw.pop("max_agents", 5),
+        kw.pop("image_shape", (16, 16)),
+        kw.pop("lidar_points", 32),
+        **kw,
+    )
 
 
 def test_batch_contract_shapes_masks_and_order(tmp_path):
@@ -45,7 +51,9 @@ def test_batch_contract_shapes_masks_and_order(tmp_path):
 
 def test_lidar_to_ego_follows_poses_and_mounts(tmp_path):
     folder = fx.write_case(tmp_path, "C", agents=("ego", "cav1"))
-    raw = next(loader.raw_samples([str(next(iter(sorted((folder / "train").glob("*.tar")))))], spec()))
+    raw = next(
+        loader.raw_samples([str(next(iter(sorted((folder / "train").glob("*.tar")))))], spec())
+    )
     meta = json.loads(raw["meta.json"])
     t = loader.lidar_to_ego(meta, "cav1", True, "x")
     ego, cav = meta["agents"]["ego"], meta["agents"]["cav1"]
@@ -73,7 +81,9 @@ def test_rgb_only_loader_never_reads_lidar_bytes(tmp_path, monkeypatch):
         next(loader.eval_batches(split.shards, spec(), 4, 0))
     seen: list[str] = []
     keeps = loader.SampleSpec.keeps_member
-    monkeypatch.setattr(loader.SampleSpec, "keeps_member", lambda self, f: seen.append(f) or keeps(self, f))
+    monkeypatch.setattr(
+        loader.SampleSpec, "keeps_member", lambda self, f: seen.append(f) or keeps(self, f)
+    )
     batches = list(loader.eval_batches(split.shards, spec(use_lidar=False), 4, 0))
     assert sum(len(b["key"]) for b in batches) == split.n_samples
     assert all("lidar" not in b and "lidar_mask" not in b for b in batches)
@@ -85,15 +95,21 @@ def test_rgb_only_loader_never_reads_lidar_bytes(tmp_path, monkeypatch):
 def test_solo_spec_keeps_only_the_ego(tmp_path):
     folder = fx.write_case(tmp_path, "A")
     split = open_split(folder / "test")
-    batch = next(loader.eval_batches(split.shards, spec(use_lidar=False, collaborative=False), 2, 0))
+    batch = next(
+        loader.eval_batches(split.shards, spec(use_lidar=False, collaborative=False), 2, 0)
+    )
     assert batch["rgb"].shape[1] == 1 and batch["rgb_mask"].all()
 
 
 def test_on_stride_keeps_one_phase_of_the_frames():
     frames = np.arange(7)
     assert loader.on_stride(frames, 3).tolist() == [True, False, False, True, False, False, True]
-    assert loader.on_stride(frames, 3, phase=4).tolist() == loader.on_stride(frames - 1, 3).tolist()  # phase mod stride
-    assert loader.on_stride(frames, 1).all() and loader.on_stride(5, 5) and not loader.on_stride(5, 2)
+    assert (
+        loader.on_stride(frames, 3, phase=4).tolist() == loader.on_stride(frames - 1, 3).tolist()
+    )  # phase mod stride
+    assert (
+        loader.on_stride(frames, 1).all() and loader.on_stride(5, 5) and not loader.on_stride(5, 2)
+    )
 
 
 def test_frame_stride_filters_by_name():
@@ -110,7 +126,9 @@ def _plan(n=24, stride=1, batch=4, world=1, chunks=1, seed=3):
 
 def test_two_chunks_in_one_rank_equal_two_ranks_of_one_chunk():
     one, two = _plan(chunks=2), _plan(world=2)
-    assert one.steps == two.steps == 6 and one.chunk == two.chunk == 2 and one.slots == two.slots == 2
+    assert (
+        one.steps == two.steps == 6 and one.chunk == two.chunk == 2 and one.slots == two.slots == 2
+    )
     for batch_one, batch_two in zip(one.batches(1), two.batches(1)):
         single = [rows.tolist() for _, rows in one.rank_chunks(batch_one, 0, 2)]
         ranks = [rows.tolist() for r in (0, 1) for _, rows in two.rank_chunks(batch_two, r, 1)]
@@ -120,7 +138,10 @@ def test_two_chunks_in_one_rank_equal_two_ranks_of_one_chunk():
     assert sorted(one.batches(1).ravel().tolist()) == list(range(24))  # one pass per epoch
     g1, g2 = one.generator(1, 2, 0), one.generator(1, 2, 0)
     assert torch.equal(torch.rand(3, generator=g1), torch.rand(3, generator=g2))
-    assert not torch.equal(torch.rand(3, generator=one.generator(1, 2, 1)), torch.rand(3, generator=one.generator(1, 2, 0)))
+    assert not torch.equal(
+        torch.rand(3, generator=one.generator(1, 2, 1)),
+        torch.rand(3, generator=one.generator(1, 2, 0)),
+    )
 
 
 def test_batch_must_split_into_slots():

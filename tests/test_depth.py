@@ -10,6 +10,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from ros2_synthetic import depth_metres, write_carla_bag
 
 from mmcd_data import schema, shards
 from mmcd_data.ingest.dataset import IngestConfig
@@ -18,17 +19,20 @@ from mmcd_data.mcap import profile as mp
 from mmcd_data.mcap.trial_io import channel_layout, read_recording
 from mmcd_data.samples import decode_npy
 from mmcd_data.sim import sensors
-from mmcd_data.sim.generate import GenerateConfig
+from mmcd_data.sim.generate import GenerateConfig, trial_specs
 from mmcd_data.sim.generate import run as generate
-from mmcd_data.sim.generate import trial_specs
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
 from mmcd_data.sim.simulate import TrialSpec, simulate
 from mmcd_data.sources.ros2_decode import depth_image_mm
 from mmcd_data.verify import verify
-from ros2_synthetic import depth_metres, write_carla_bag
 
-SMALL = dict(frames=3, rate_hz=10.0, n_background=1, lidar=LidarSpec(channels=8, azimuths=32),
-             camera=CameraSpec(width=40, height=30))
+SMALL = dict(
+    frames=3,
+    rate_hz=10.0,
+    n_background=1,
+    lidar=LidarSpec(channels=8, azimuths=32),
+    camera=CameraSpec(width=40, height=30),
+)
 
 
 def shard_members(root, suffix):
@@ -36,17 +40,33 @@ def shard_members(root, suffix):
     out = {}
     for path in sorted((root / schema.SHARDS_DIR).glob("*.tar")):
         for sample in shards.iter_shard(path):
-            out.update({f"{sample['__key__']}/{k}": v for k, v in sample.items() if k.endswith(suffix)})
+            out.update(
+                {f"{sample['__key__']}/{k}": v for k, v in sample.items() if k.endswith(suffix)}
+            )
     return out
 
 
 @pytest.fixture(scope="module")
 def depth_dataset(module_tmp_path):
     root = module_tmp_path
-    cfg = GenerateConfig(out=root / "src", scenarios=("red_light",), trials=1, frames=3, background=1,
-                         workers=1, lidar=SMALL["lidar"], camera=SMALL["camera"], progress=False, depth=True)
+    cfg = GenerateConfig(
+        out=root / "src",
+        scenarios=("red_light",),
+        trials=1,
+        frames=3,
+        background=1,
+        workers=1,
+        lidar=SMALL["lidar"],
+        camera=SMALL["camera"],
+        progress=False,
+        depth=True,
+    )
     generate(cfg)
-    ingest(IngestConfig(sources=(str(root / "src"),), out=str(root / "ds"), progress=False, min_shards=1))
+    ingest(
+        IngestConfig(
+            sources=(str(root / "src"),), out=str(root / "ds"), progress=False, min_shards=1
+        )
+    )
     return root, trial_specs(cfg)[0]
 
 
@@ -73,13 +93,18 @@ def test_generated_depth_round_trips_through_mcap_ingest_and_shards(depth_datase
         for agent, obs in frame.agents.items():
             got = decode_npy(members[f"{key}/{schema.member(schema.MEMBER_DEPTH, agent)}"])
             assert got.dtype == schema.DEPTH_DTYPE and got.shape == (30, 40)
-            assert np.abs(got.astype(np.int64) - obs.depth_mm.astype(np.int64)).max() <= 1  # within 1 mm
+            assert (
+                np.abs(got.astype(np.int64) - obs.depth_mm.astype(np.int64)).max() <= 1
+            )  # within 1 mm
             assert (got > 0).mean() > 0.3  # the road and the scene, not an empty image
     assert verify(root / "ds") == []
 
 
 def test_depth_rides_with_the_camera_in_case_masks():
-    assert schema.member_modality(schema.member(schema.MEMBER_DEPTH, "cav1")) == ("cav1", schema.MODALITY_RGB)
+    assert schema.member_modality(schema.member(schema.MEMBER_DEPTH, "cav1")) == (
+        "cav1",
+        schema.MODALITY_RGB,
+    )
 
 
 def test_without_depth_the_trial_has_no_depth_channel():
@@ -90,8 +115,14 @@ def test_without_depth_the_trial_has_no_depth_channel():
 
 def test_ros2_depth_camera_is_read_as_millimetres_and_ingested(tmp_path):
     write_carla_bag(tmp_path / "bag.mcap", frames=3, depth=True)
-    ingest(IngestConfig(sources=(str(tmp_path / "bag.mcap"),), out=str(tmp_path / "ds"), progress=False,
-                        min_shards=1))
+    ingest(
+        IngestConfig(
+            sources=(str(tmp_path / "bag.mcap"),),
+            out=str(tmp_path / "ds"),
+            progress=False,
+            min_shards=1,
+        )
+    )
     members = shard_members(tmp_path / "ds", schema.DEPTH_SUFFIX)
     assert len(members) == 3 and all(k.endswith("/ego.depth.npy") for k in members)
     for i, (_, data) in enumerate(sorted(members.items())):
@@ -102,8 +133,14 @@ def test_ros2_depth_camera_is_read_as_millimetres_and_ingested(tmp_path):
 
 def _image_msg(values: np.ndarray, encoding: str, big: bool = False) -> SimpleNamespace:
     h, w = values.shape
-    return SimpleNamespace(encoding=encoding, is_bigendian=big, height=h, width=w,
-                           step=w * values.dtype.itemsize, data=values.tobytes())
+    return SimpleNamespace(
+        encoding=encoding,
+        is_bigendian=big,
+        height=h,
+        width=w,
+        step=w * values.dtype.itemsize,
+        data=values.tobytes(),
+    )
 
 
 def test_ros2_depth_encodings():

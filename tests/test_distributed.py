@@ -15,10 +15,10 @@ import os
 import subprocess
 import sys
 
+import model_fixtures as fx
 import pytest
 import torch
 
-import model_fixtures as fx
 from mmcd_model.training import train
 
 TOLERANCE = 1e-5
@@ -33,19 +33,41 @@ def test_two_process_gloo_run_matches_one_process(tmp_path):
     preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=2)
     train.run(train.fit_config(str(case), str(tmp_path / "one"), str(preset), chunks=2))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.getcwd()}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "cli.model", "fit", "--data", str(case), "--out", str(tmp_path / "two"),
-           "--preset", str(preset), "--device", "cpu"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "cli.model",
+        "fit",
+        "--data",
+        str(case),
+        "--out",
+        str(tmp_path / "two"),
+        "--preset",
+        str(preset),
+        "--device",
+        "cpu",
+    ]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     one = torch.load(tmp_path / "one" / "last.pt", weights_only=True)
     two = torch.load(tmp_path / "two" / "last.pt", weights_only=True)
     assert one["step"] == two["step"] == 12
     assert one["config"]["slots"] == two["config"]["slots"] == 2
-    params = [k for k in one["model"] if "running" not in k and "num_batches" not in k]  # BN buffers differ
+    params = [
+        k for k in one["model"] if "running" not in k and "num_batches" not in k
+    ]  # BN buffers differ
     worst = max(float((one["model"][k] - two["model"][k]).abs().max()) for k in params)
     assert worst < TOLERANCE
     moved = torch.load(tmp_path / "one" / "best.pt", weights_only=True)["metrics"]["history"]
-    assert [r["samples"] for r in moved] == [r["samples"] for r in two["metrics"]["history"]] == [24, 24]
+    assert (
+        [r["samples"] for r in moved]
+        == [r["samples"] for r in two["metrics"]["history"]]
+        == [24, 24]
+    )
     h1, h2 = one["metrics"]["history"], two["metrics"]["history"]
     assert abs(h1[-1]["loss"] - h2[-1]["loss"]) < 1e-4

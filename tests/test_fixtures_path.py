@@ -14,8 +14,10 @@ from fixtures_path import in_ci, missing_reason
 TESTS = Path(__file__).resolve().parent
 
 
-@pytest.mark.parametrize("value, expected", [("", False), ("0", False), ("false", False), ("true", True),
-                                             ("1", True), ("yes", True)])
+@pytest.mark.parametrize(
+    "value, expected",
+    [("", False), ("0", False), ("false", False), ("true", True), ("1", True), ("yes", True)],
+)
 def test_ci_is_read_from_the_environment(monkeypatch, value, expected):
     monkeypatch.setenv("CI", value)
     assert in_ci() is expected
@@ -33,19 +35,33 @@ def _run_inner(tmp_path: Path, ci: str | None) -> subprocess.CompletedProcess:
     inner.mkdir(exist_ok=True)
     for name in ("conftest.py", "fixtures_path.py", "synthetic_trial.py"):  # conftest imports both
         shutil.copy(TESTS / name, inner / name)
-    (inner / "test_needs.py").write_text("def test_needs(shared_fixtures):\n    assert shared_fixtures.is_dir()\n")
+    (inner / "test_needs.py").write_text(
+        "def test_needs(shared_fixtures):\n    assert shared_fixtures.is_dir()\n"
+    )
     env = {k: v for k, v in os.environ.items() if k != "CI"}
-    env.update(MMCD_FIXTURES=str(tmp_path / "absent"), PYTHONPATH=os.pathsep.join([str(TESTS.parent), str(inner)]))
+    env.update(
+        MMCD_FIXTURES=str(tmp_path / "absent"),
+        PYTHONPATH=os.pathsep.join([str(TESTS.parent), str(inner)]),
+    )
     if ci is not None:
         env["CI"] = ci
-    return subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", str(inner)],
-                          cwd=inner, env=env, capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", str(inner)],
+        cwd=inner,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def test_without_the_folder_the_test_is_skipped_saying_why(tmp_path):
     run = _run_inner(tmp_path, ci=None)
     assert run.returncode == 0, run.stdout + run.stderr
-    assert "1 skipped" in run.stdout and f"shared fixtures folder {tmp_path / 'absent'} is absent" in run.stdout
+    assert (
+        "1 skipped" in run.stdout
+        and f"shared fixtures folder {tmp_path / 'absent'} is absent" in run.stdout
+    )
 
 
 def test_in_ci_without_the_folder_the_test_fails_naming_it(tmp_path):

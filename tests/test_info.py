@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+from split_fixtures import build_dataset
 from typer.testing import CliRunner
 
 from cli.data import app
 from mmcd_data import info, manifest, schema
 from mmcd_data.split import SplitConfig, run
-from split_fixtures import build_dataset
 
 
 def test_scenario_summary_counts_trials_frames_brakes_agents_and_bytes(tmp_path):
-    rows = build_dataset(tmp_path, {"overtaking": [True, False, True, False], "left_turn": [False, False]})
+    rows = build_dataset(
+        tmp_path, {"overtaking": [True, False, True, False], "left_turn": [False, False]}
+    )
     lines = {s["scenario"]: s for s in info.scenario_rows(rows)}
     assert lines["overtaking"]["trials"] == 4 and lines["overtaking"]["frames"] == 12
     assert lines["overtaking"]["brake_share"] == 2 / 12  # braking trials brake on frame 1 of 3
@@ -36,7 +38,8 @@ def test_info_cli_prints_scenarios_and_cases(tmp_path):
     assert table["A-solo"][1:7] == ["2", "/", "2", "6", "/", "6"]
     rows = manifest.read_manifest(tmp_path / schema.CASES_DIR / "A-solo" / schema.MANIFEST)
     assert info.case_rows(tmp_path)[0]["test"]["bytes"] == sum(
-        sum(r["sizes"].values()) for r in rows if r["shard"].startswith("test/"))
+        sum(r["sizes"].values()) for r in rows if r["shard"].startswith("test/")
+    )
 
 
 def test_info_on_a_folder_without_manifest_is_a_one_line_error(tmp_path):

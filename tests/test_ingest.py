@@ -7,23 +7,31 @@ import numpy as np
 import pytest
 import webdataset as wds
 import yaml
-from synthetic_trial import make_jpeg, make_trial
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from mcap.reader import make_reader
 from mcap.writer import Writer
+from synthetic_trial import make_jpeg, make_trial
 
 from mmcd_data import schema
-from mmcd_data.mcap.readback import as_trial, frames_rematch_themselves
 from mmcd_data.errors import UserError
 from mmcd_data.ingest.dataset import IngestConfig, run
 from mmcd_data.manifest import read_manifest
+from mmcd_data.mcap.readback import as_trial, frames_rematch_themselves
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.samples import decode_npy
 
 
 def write_sources(folder, n=3, scenario="overtaking", agents=("ego", "cav1"), frames=4, start=0):
-    trials = [make_trial(n_frames=frames, agents=agents, trial_id=schema.trial_id(scenario, start + i),
-                         scenario=scenario, hazard=True) for i in range(n)]
+    trials = [
+        make_trial(
+            n_frames=frames,
+            agents=agents,
+            trial_id=schema.trial_id(scenario, start + i),
+            scenario=scenario,
+            hazard=True,
+        )
+        for i in range(n)
+    ]
     for t in trials:
         write_trial(t, folder / f"{t.info.trial_id}.mcap")
     return trials
@@ -42,12 +50,16 @@ def leftovers(folder):
 
 
 def test_round_trip_read_back_with_webdataset(tmp_path):
-    trials = write_sources(tmp_path / "src", 2) + write_sources(tmp_path / "src", 1, scenario="left_turn", frames=3)
+    trials = write_sources(tmp_path / "src", 2) + write_sources(
+        tmp_path / "src", 1, scenario="left_turn", frames=3
+    )
     report = ingest([tmp_path / "src"], tmp_path / "ds")
     ds = tmp_path / "ds"
     rows = read_manifest(ds / schema.MANIFEST)
     assert report.samples == len(rows) == 2 * 4 + 3
-    assert sorted(p.stem for p in (ds / schema.TRIALS_DIR).glob("*.mcap")) == sorted(t.info.trial_id for t in trials)
+    assert sorted(p.stem for p in (ds / schema.TRIALS_DIR).glob("*.mcap")) == sorted(
+        t.info.trial_id for t in trials
+    )
     urls = sorted(str(p) for p in (ds / schema.SHARDS_DIR).glob("*.tar"))
     got = list(wds.WebDataset(urls, shardshuffle=False))
     keys = [g["__key__"] for g in got]
@@ -66,7 +78,9 @@ def test_round_trip_read_back_with_webdataset(tmp_path):
     assert row["agents"] == ["ego", "cav1"] and row["modalities"] == ["lidar", "rgb"]
     with open(ds / row["shard"], "rb") as fh:
         fh.seek(row["offset"])
-        assert tarfile.TarInfo.frombuf(fh.read(512), "utf-8", "strict").name.startswith(row["key"] + ".")
+        assert tarfile.TarInfo.frombuf(fh.read(512), "utf-8", "strict").name.startswith(
+            row["key"] + "."
+        )
 
 
 def test_card_front_matter_and_statistics(tmp_path):
@@ -77,12 +91,19 @@ def test_card_front_matter_and_statistics(tmp_path):
     assert front["license"] and front["task_categories"]
     assert front["configs"][0]["data_files"][0]["path"] == ["shards/*.tar"]
     assert front["dataset_info"]["splits"][0]["num_examples"] == 8
-    assert {f["name"] for f in front["dataset_info"]["features"]} >= {"ego.rgb.jpg", "ego.lidar.npy", "meta.json", "brake.cls"}
+    assert {f["name"] for f in front["dataset_info"]["features"]} >= {
+        "ego.rgb.jpg",
+        "ego.lidar.npy",
+        "meta.json",
+        "brake.cls",
+    }
     for section in ("## Structure", "## Fields", "## Splits", "## Creation", "## Limitations"):
         assert section in text
     assert "| overtaking | 2 | 2 | 8 | 4 | 50.0 % | 2.00 |" in text
     assert "4096" in text and "120.0" in text and "brake_raw ≥ 0.5" in text
-    assert "| overtaking | 4 | 4 | 4 |" in text  # hazard: 4 brake frames, ego blind in all, cav1 sees more
+    assert (
+        "| overtaking | 4 | 4 | 4 |" in text
+    )  # hazard: 4 brake frames, ego blind in all, cav1 sees more
     config = json.loads((tmp_path / "ds" / schema.RESOLVED_CONFIG).read_text())
     assert config["sync"]["max_points"] == 4096
 
@@ -91,8 +112,12 @@ def test_same_sources_same_bytes_and_workers_agree(tmp_path):
     write_sources(tmp_path / "src", 3)
     ingest([tmp_path / "src"], tmp_path / "a")
     ingest([tmp_path / "src"], tmp_path / "b", workers=2)
-    for rel in [schema.MANIFEST, schema.DATASET_CARD, *(f"shards/{p.name}" for p in (tmp_path / "a/shards").glob("*.tar")),
-                *(f"trials/{p.name}" for p in (tmp_path / "a/trials").glob("*.mcap"))]:
+    for rel in [
+        schema.MANIFEST,
+        schema.DATASET_CARD,
+        *(f"shards/{p.name}" for p in (tmp_path / "a/shards").glob("*.tar")),
+        *(f"trials/{p.name}" for p in (tmp_path / "a/trials").glob("*.mcap")),
+    ]:
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
 
 
@@ -115,7 +140,9 @@ def test_rerun_resumes_without_duplicates(tmp_path):
     assert more.built == ["overtaking-0002"] and len(more.trials) == 3
     rows = read_manifest(tmp_path / "ds" / schema.MANIFEST)
     assert len(rows) == 12 and len({r["key"] for r in rows}) == 12
-    changed = make_trial(n_frames=2, trial_id="overtaking-0000")  # a source whose content changed is rebuilt
+    changed = make_trial(
+        n_frames=2, trial_id="overtaking-0000"
+    )  # a source whose content changed is rebuilt
     write_trial(changed, tmp_path / "src" / "overtaking-0000.mcap")
     rebuilt = ingest([tmp_path / "src", tmp_path / "more"], tmp_path / "ds")
     assert rebuilt.built == ["overtaking-0000"]
@@ -170,7 +197,9 @@ def test_interrupted_run_leaves_no_half_written_file(tmp_path, monkeypatch):
     report = ingest([tmp_path / "src"], ds, samples_per_shard=2, min_shards=1)
     assert report.skipped and report.samples == 12
     ingest([tmp_path / "src"], tmp_path / "clean", samples_per_shard=2, min_shards=1)
-    assert (ds / schema.MANIFEST).read_bytes() == (tmp_path / "clean" / schema.MANIFEST).read_bytes()
+    assert (ds / schema.MANIFEST).read_bytes() == (
+        tmp_path / "clean" / schema.MANIFEST
+    ).read_bytes()
 
 
 def test_nothing_ingestable_leaves_no_output(tmp_path):
@@ -193,7 +222,9 @@ def good_and_bad(tmp_path, bad_trial=None):
 def assert_quarantined(tmp_path, bad, words, stage=None):
     report = ingest([tmp_path / "src"], tmp_path / "ds")
     assert report.trials == ["overtaking-0000"]
-    assert {r["trial_id"] for r in read_manifest(tmp_path / "ds" / schema.MANIFEST)} == {"overtaking-0000"}
+    assert {r["trial_id"] for r in read_manifest(tmp_path / "ds" / schema.MANIFEST)} == {
+        "overtaking-0000"
+    }
     entries = [q for q in quarantine(tmp_path / "ds") if q["path"] == str(bad)]
     assert len(entries) == 1, quarantine(tmp_path / "ds")
     assert words in entries[0]["problem"]
@@ -230,12 +261,20 @@ def rewrite_mcap(src, dst, change):
     with open(src, "rb") as f:
         reader = make_reader(f)
         summary, metadata = reader.get_summary(), list(reader.iter_metadata())
-        messages = [(c.topic, m.log_time, m.data, m.channel_id) for _, c, m in reader.iter_messages(log_time_order=False)]
+        messages = [
+            (c.topic, m.log_time, m.data, m.channel_id)
+            for _, c, m in reader.iter_messages(log_time_order=False)
+        ]
     with open(dst, "wb") as f:
         w = Writer(f)
         w.start()
-        sids = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in summary.schemas.values()}
-        cids = {c.id: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id]) for c in summary.channels.values()}
+        sids = {
+            s.id: w.register_schema(s.name, s.encoding, s.data) for s in summary.schemas.values()
+        }
+        cids = {
+            c.id: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
+            for c in summary.channels.values()
+        }
         for md in metadata:
             w.add_metadata(md.name, md.metadata)
         for topic, t, data, cid in messages:
@@ -250,7 +289,11 @@ def test_bad_time_going_backwards(tmp_path):
     orig = tmp_path / "orig.mcap"
     bad.rename(orig)
     swap = {100_000_000: 200_000_000, 200_000_000: 100_000_000}
-    rewrite_mcap(orig, bad, lambda topic, t, d: (swap.get(t, t), d) if topic == schema.TOPIC_ACTION else (t, d))
+    rewrite_mcap(
+        orig,
+        bad,
+        lambda topic, t, d: (swap.get(t, t), d) if topic == schema.TOPIC_ACTION else (t, d),
+    )
     assert_quarantined(tmp_path, bad, "time goes backwards in ego action", stage="validate")
 
 
@@ -277,21 +320,37 @@ def test_bad_collaborator_without_pose(tmp_path):
         return t, msg.SerializeToString()
 
     rewrite_mcap(orig, bad, drop_cav1_pose)
-    assert_quarantined(tmp_path, bad, "collaborator cav1 has sensor data but no pose", stage="validate")
+    assert_quarantined(
+        tmp_path, bad, "collaborator cav1 has sensor data but no pose", stage="validate"
+    )
 
 
 def test_frames_dropped_for_missing_ego_action_are_reported(tmp_path):
     bad = good_and_bad(tmp_path, bad_trial())
     orig = tmp_path / "orig.mcap"
     bad.rename(orig)
-    rewrite_mcap(orig, bad, lambda topic, t, d: None if topic == schema.TOPIC_ACTION and t == 100_000_000 else (t, d))
+    rewrite_mcap(
+        orig,
+        bad,
+        lambda topic, t, d: None if topic == schema.TOPIC_ACTION and t == 100_000_000 else (t, d),
+    )
     report = ingest([tmp_path / "src"], tmp_path / "ds")
     assert report.trials == ["overtaking-0000", "overtaking-0009"]
-    rows = [r for r in read_manifest(tmp_path / "ds" / schema.MANIFEST) if r["trial_id"] == "overtaking-0009"]
+    rows = [
+        r
+        for r in read_manifest(tmp_path / "ds" / schema.MANIFEST)
+        if r["trial_id"] == "overtaking-0009"
+    ]
     assert [r["t_ns"] for r in rows] == [0, 200_000_000] and [r["frame"] for r in rows] == [0, 1]
     (q,) = quarantine(tmp_path / "ds")
-    assert q["stage"] == "sync" and "no ego action" in q["problem"] and q["trial_id"] == "overtaking-0009"
-    again = ingest([tmp_path / "src"], tmp_path / "ds")  # resumed: the dropped frame is still reported
+    assert (
+        q["stage"] == "sync"
+        and "no ego action" in q["problem"]
+        and q["trial_id"] == "overtaking-0009"
+    )
+    again = ingest(
+        [tmp_path / "src"], tmp_path / "ds"
+    )  # resumed: the dropped frame is still reported
     assert again.skipped and quarantine(tmp_path / "ds") == [q]
 
 
@@ -306,11 +365,15 @@ def test_staged_samples_equal_the_canonical_file_read_back(tmp_path):
     from mmcd_data.samples import trial_samples
     from mmcd_data.sync import SyncConfig, synchronise
 
-    rec = make_recording(n_frames=5, agents=("ego", "cav1", "uav1"), jitter_ns=20_000_000, n_points=300)
+    rec = make_recording(
+        n_frames=5, agents=("ego", "cav1", "uav1"), jitter_ns=20_000_000, n_points=300
+    )
     for i, s in enumerate(rec.poses["cav1"]):
         c, si = np.cos(0.3 * i + 0.1), np.sin(0.3 * i + 0.1)
         s.value[:3, :3] = [[c, -si, 0], [si, c, 0], [0, 0, 1]]
-    rec.actions[1].value.update(ttc=float("inf"), actor=np.int64(3), hazard_xy=np.array([1.5, -2.25]))
+    rec.actions[1].value.update(
+        ttc=float("inf"), actor=np.int64(3), hazard_xy=np.array([1.5, -2.25])
+    )
     cfg = SyncConfig(max_points=100)
     trial = synchronise(rec, cfg)
     write_trial(trial, tmp_path / "t.mcap")
@@ -370,7 +433,9 @@ def test_dataset_inside_the_source_folder_is_not_read_as_a_source(tmp_path):
     write_sources(tmp_path / "src", 2)
     first = ingest([tmp_path / "src"], tmp_path / "src" / "ds")
     again = ingest([tmp_path / "src"], tmp_path / "src" / "ds")
-    assert sorted(again.skipped) == sorted(first.built) and quarantine(tmp_path / "src" / "ds") == []
+    assert (
+        sorted(again.skipped) == sorted(first.built) and quarantine(tmp_path / "src" / "ds") == []
+    )
 
 
 def test_one_read_gives_the_fingerprint_of_the_file(tmp_path):
@@ -380,4 +445,6 @@ def test_one_read_gives_the_fingerprint_of_the_file(tmp_path):
 
     write_trial(make_trial(), tmp_path / "t.mcap")
     digest, content = read_and_fingerprint(tmp_path / "t.mcap")
-    assert digest == fingerprint(tmp_path / "t.mcap") and content == (tmp_path / "t.mcap").read_bytes()
+    assert (
+        digest == fingerprint(tmp_path / "t.mcap") and content == (tmp_path / "t.mcap").read_bytes()
+    )

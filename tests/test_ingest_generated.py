@@ -27,10 +27,24 @@ SCENARIOS = ("overtaking", "aerial_left_turn")
 @pytest.fixture(scope="module")
 def dataset(module_tmp_path):
     root = module_tmp_path
-    paths = generate(GenerateConfig(out=root / "src", scenarios=SCENARIOS, trials=2, frames=4, background=2,
-                                    workers=1, lidar=LidarSpec(channels=16, azimuths=64),
-                                    camera=CameraSpec(width=48, height=32), progress=False))
-    ingest(IngestConfig(sources=(str(root / "src"),), out=str(root / "ds"), progress=False, min_shards=2))
+    paths = generate(
+        GenerateConfig(
+            out=root / "src",
+            scenarios=SCENARIOS,
+            trials=2,
+            frames=4,
+            background=2,
+            workers=1,
+            lidar=LidarSpec(channels=16, azimuths=64),
+            camera=CameraSpec(width=48, height=32),
+            progress=False,
+        )
+    )
+    ingest(
+        IngestConfig(
+            sources=(str(root / "src"),), out=str(root / "ds"), progress=False, min_shards=2
+        )
+    )
     return root, paths
 
 
@@ -70,7 +84,10 @@ def test_every_manifest_sample_once_and_arrays_as_recorded(dataset):
             else:
                 box = meta[schema.META_HAZARD_ACTOR]
                 assert box == next(a for a in actors["actors"] if a["id"] == actors["hazard"])
-                assert box["class"] in schema.ACTOR_CLASSES and len(box["center"]) == len(box["size"]) == 3
+                assert (
+                    box["class"] in schema.ACTOR_CLASSES
+                    and len(box["center"]) == len(box["size"]) == 3
+                )
     assert any(schema.META_HAZARD_ACTOR in json.loads(s["meta.json"]) for s in got)
     assert verify(ds) == []
 

@@ -1,15 +1,18 @@
 """Ingest of our own MCAP trials as sources: file order kept (time going backwards is refused),
 and a trial that synchronisation leaves unchanged comes out as the source's own bytes."""
 
-import json
 
-import numpy as np
-from synthetic_trial import make_trial
-from test_ingest import assert_quarantined, bad_trial, good_and_bad, ingest, rewrite_mcap, write_sources
+from test_ingest import (
+    assert_quarantined,
+    bad_trial,
+    good_and_bad,
+    ingest,
+    rewrite_mcap,
+    write_sources,
+)
 
 from mmcd_data import schema
 from mmcd_data.manifest import read_manifest
-from mmcd_data.samples import decode_npy
 
 
 def test_lidar_time_going_backwards_in_an_mcap_source_is_quarantined(tmp_path):
@@ -19,7 +22,9 @@ def test_lidar_time_going_backwards_in_an_mcap_source_is_quarantined(tmp_path):
     swap = {100_000_000: 200_000_000, 200_000_000: 100_000_000}
     lidar = schema.topic(schema.TOPIC_LIDAR, schema.EGO)
     rewrite_mcap(orig, bad, lambda topic, t, d: (swap.get(t, t), d) if topic == lidar else (t, d))
-    assert_quarantined(tmp_path, bad, "time goes backwards in lidar of ego at message 2", stage="validate")
+    assert_quarantined(
+        tmp_path, bad, "time goes backwards in lidar of ego at message 2", stage="validate"
+    )
 
 
 def test_unchanged_trial_is_the_source_bytes_and_a_sync_change_is_not(tmp_path):
@@ -27,11 +32,15 @@ def test_unchanged_trial_is_the_source_bytes_and_a_sync_change_is_not(tmp_path):
     ingest([tmp_path / "src"], tmp_path / "ds")
     for t in sources:
         name = f"{t.info.trial_id}.mcap"
-        assert (tmp_path / "ds" / schema.TRIALS_DIR / name).read_bytes() == (tmp_path / "src" / name).read_bytes()
+        assert (tmp_path / "ds" / schema.TRIALS_DIR / name).read_bytes() == (
+            tmp_path / "src" / name
+        ).read_bytes()
     ingest([tmp_path / "src"], tmp_path / "cut", max_points=16)  # 64-point scans downsampled
     for t in sources:
         name = f"{t.info.trial_id}.mcap"
-        assert (tmp_path / "cut" / schema.TRIALS_DIR / name).read_bytes() != (tmp_path / "src" / name).read_bytes()
+        assert (tmp_path / "cut" / schema.TRIALS_DIR / name).read_bytes() != (
+            tmp_path / "src" / name
+        ).read_bytes()
     rows = read_manifest(tmp_path / "cut" / schema.MANIFEST)
     assert len(rows) == 10
 
@@ -46,5 +55,9 @@ def test_shards_from_a_reused_source_equal_a_resumed_read_back(tmp_path):
     for p in shards:
         p.unlink()
     (tmp_path / "ds" / schema.MANIFEST).unlink()
-    ingest([tmp_path / "src"], tmp_path / "ds")  # trials known: samples come from the canonical files
-    assert {p.name: p.read_bytes() for p in sorted((tmp_path / "ds" / schema.SHARDS_DIR).glob("*.tar"))} == first
+    ingest(
+        [tmp_path / "src"], tmp_path / "ds"
+    )  # trials known: samples come from the canonical files
+    assert {
+        p.name: p.read_bytes() for p in sorted((tmp_path / "ds" / schema.SHARDS_DIR).glob("*.tar"))
+    } == first

@@ -7,8 +7,16 @@ import pickle
 import numpy as np
 import pytest
 import webdataset as wds
+from ros2_synthetic import (
+    BRAKE_RAW,
+    CAV_MOUNT,
+    EGO_MOUNT,
+    LANDMARKS,
+    cav_pose,
+    ego_pose,
+    write_carla_bag,
+)
 from synthetic_trial import make_trial
-from ros2_synthetic import BRAKE_RAW, CAV_MOUNT, EGO_MOUNT, LANDMARKS, cav_pose, ego_pose, write_carla_bag
 from test_sources_coopernaut import BRAKE, CAV, FRAMES, build_episode
 
 from mmcd_data import schema
@@ -39,8 +47,12 @@ def test_ros2_bag_of_two_vehicles_ingests_into_frames(tmp_path):
     (tmp_path / "map.toml").write_text("left_handed = true\n")
     report = ingest([bag], tmp_path / "ds", topic_map=str(tmp_path / "map.toml"))
     rows = read_manifest(tmp_path / "ds" / schema.MANIFEST)
-    assert report.samples == len(rows) == 5 and {tuple(r["agents"]) for r in rows} == {("ego", "cav1")}
-    assert [r["brake"] for r in rows] == [int(b >= 0.5) for b in BRAKE_RAW]  # from the status message
+    assert report.samples == len(rows) == 5 and {tuple(r["agents"]) for r in rows} == {
+        ("ego", "cav1")
+    }
+    assert [r["brake"] for r in rows] == [
+        int(b >= 0.5) for b in BRAKE_RAW
+    ]  # from the status message
     got = samples(tmp_path / "ds")
     for i, r in enumerate(rows):
         s = got[r["key"]]
@@ -51,9 +63,14 @@ def test_ros2_bag_of_two_vehicles_ingests_into_frames(tmp_path):
         assert np.allclose(meta["agents"]["cav1"]["lidar_mount"], CAV_MOUNT, atol=1e-6)
         # handedness converted and poses applied: both vehicles' points land on the same world landmarks
         for agent in ("ego", "cav1"):
-            assert np.allclose(to_world(meta["agents"][agent], decode_npy(s[f"{agent}.lidar.npy"])), LANDMARKS, atol=1e-4)
+            assert np.allclose(
+                to_world(meta["agents"][agent], decode_npy(s[f"{agent}.lidar.npy"])),
+                LANDMARKS,
+                atol=1e-4,
+            )
         assert meta["agents"]["cav1"]["distance_m"] == pytest.approx(
-            np.linalg.norm(cav_pose(i)[:3, 3] - ego_pose(i)[:3, 3]), abs=1e-6)
+            np.linalg.norm(cav_pose(i)[:3, 3] - ego_pose(i)[:3, 3]), abs=1e-6
+        )
         assert s["ego.rgb.jpg"][:2] == b"\xff\xd8"
 
 
@@ -70,8 +87,14 @@ def test_real_bag_refused_beside_a_good_trial_is_quarantined(tmp_path, shared_fi
     write_trial(make_trial(n_frames=3), tmp_path / "good.mcap")
     report = ingest([tmp_path / "good.mcap", shared_fixtures / "rosbag2-split"], tmp_path / "ds")
     assert report.trials == ["overtaking-0000"]
-    (q,) = [json.loads(line) for line in (tmp_path / "ds" / schema.QUARANTINE).read_text().splitlines()]
-    assert q["stage"] == "load" and "rosbag2-split" in q["path"] and "AAA (std_msgs/msg/String)" in q["problem"]
+    (q,) = [
+        json.loads(line) for line in (tmp_path / "ds" / schema.QUARANTINE).read_text().splitlines()
+    ]
+    assert (
+        q["stage"] == "load"
+        and "rosbag2-split" in q["path"]
+        and "AAA (std_msgs/msg/String)" in q["problem"]
+    )
 
 
 def test_coopernaut_episode_ingests(tmp_path):
@@ -80,13 +103,20 @@ def test_coopernaut_episode_ingests(tmp_path):
     rows = read_manifest(tmp_path / "ds" / schema.MANIFEST)
     assert len(report.trials) == 1 and rows[0]["scenario"] == "overtaking"  # AutoCast_6
     assert len(rows) == len(FRAMES) and [r["brake"] for r in rows] == [int(b >= 0.5) for b in BRAKE]
-    assert [r["t_ns"] - rows[0]["t_ns"] for r in rows] == [i * 50_000_000 for i in range(len(FRAMES))]  # 20 Hz
+    assert [r["t_ns"] - rows[0]["t_ns"] for r in rows] == [
+        i * 50_000_000 for i in range(len(FRAMES))
+    ]  # 20 Hz
     got = samples(tmp_path / "ds")
     for r in rows:
         meta = json.loads(got[r["key"]]["meta.json"])
         assert set(meta["agents"]) == {"ego", "cav1"}
-        worlds = [to_world(meta["agents"][a], decode_npy(got[r["key"]][f"{a}.lidar.npy"])) for a in ("ego", "cav1")]
-        assert np.allclose(worlds[0], worlds[1], atol=1e-4)  # both see the same landmarks once converted
+        worlds = [
+            to_world(meta["agents"][a], decode_npy(got[r["key"]][f"{a}.lidar.npy"]))
+            for a in ("ego", "cav1")
+        ]
+        assert np.allclose(
+            worlds[0], worlds[1], atol=1e-4
+        )  # both see the same landmarks once converted
 
 
 def test_coopernaut_pickle_where_npy_should_be_is_quarantined(tmp_path):
@@ -96,5 +126,7 @@ def test_coopernaut_pickle_where_npy_should_be_is_quarantined(tmp_path):
     write_trial(make_trial(n_frames=3), tmp_path / "good.mcap")
     report = ingest([tmp_path / "good.mcap", ep], tmp_path / "ds")
     assert report.trials == ["overtaking-0000"]
-    (q,) = [json.loads(line) for line in (tmp_path / "ds" / schema.QUARANTINE).read_text().splitlines()]
+    (q,) = [
+        json.loads(line) for line in (tmp_path / "ds" / schema.QUARANTINE).read_text().splitlines()
+    ]
     assert q["path"] == str(bad) and "unpickle" in q["problem"] and q["stage"] == "load"

@@ -11,8 +11,8 @@ import time
 
 import numpy as np
 import pytest
-from synthetic_trial import make_trial
 from ros2_synthetic import CAV_MOUNT, EGO_MOUNT, LANDMARKS, write_carla_bag
+from synthetic_trial import make_trial
 from test_ingest import rewrite_mcap
 from test_sources_coopernaut import CAV, EGO, FRAMES, build_episode
 
@@ -95,13 +95,16 @@ def test_coopernaut_symlink_to_a_valid_array_outside_is_refused(tmp_path):
         return link
 
     src, link = good_and(tmp_path, build)
-    assert_refused(tmp_path, src, link, "a symlink to", str(outside), "outside the source", stage="fingerprint")
+    assert_refused(
+        tmp_path, src, link, "a symlink to", str(outside), "outside the source", stage="fingerprint"
+    )
 
 
 @pytest.mark.parametrize("where", ["coopernaut", "mcap", "bag_file"])
 def test_no_file_outside_the_source_root_is_opened(tmp_path, where):
     spy = FifoSpy(tmp_path / "outside.fifo")
     try:
+
         def build(src):
             if where == "coopernaut":
                 link = build_episode(src / "cn") / f"{EGO}_RGB" / f"{FRAMES[0]:05d}.png"
@@ -111,7 +114,8 @@ def test_no_file_outside_the_source_root_is_opened(tmp_path, where):
             else:  # a rosbag2 folder whose file is a symlink out
                 (src / "bag").mkdir()
                 (src / "bag" / "metadata.yaml").write_text(
-                    "rosbag2_bagfile_information:\n  storage_identifier: mcap\n  relative_file_paths: [d.mcap]\n")
+                    "rosbag2_bagfile_information:\n  storage_identifier: mcap\n  relative_file_paths: [d.mcap]\n"
+                )
                 link = src / "bag" / "d.mcap"
             link.symlink_to(spy.path)
             return link
@@ -132,7 +136,8 @@ def test_bag_listing_a_file_outside_its_root_is_refused(tmp_path):
     def build(src):
         (src / "bag").mkdir()
         (src / "bag" / "metadata.yaml").write_text(
-            "rosbag2_bagfile_information:\n  storage_identifier: mcap\n  relative_file_paths: [../../outside.mcap]\n")
+            "rosbag2_bagfile_information:\n  storage_identifier: mcap\n  relative_file_paths: [../../outside.mcap]\n"
+        )
         return src / "bag" / "../../outside.mcap"
 
     src, path = good_and(tmp_path, build)
@@ -150,12 +155,15 @@ def test_symlink_inside_the_source_is_followed(tmp_path):
 
 
 # --- 2. non-finite or out-of-range numbers --------------------------------------------------------
-@pytest.mark.parametrize("field,value,words", [
-    ("throttle", float("nan"), "throttle: nan is not finite"),
-    ("brake", float("nan"), "brake_raw: nan is not finite"),
-    ("steer", 3.0, "steer: 3.0 is outside [-1.0, 1.0]"),
-    ("ego_vehicle_can_speed", float("inf"), "not finite"),
-])
+@pytest.mark.parametrize(
+    "field,value,words",
+    [
+        ("throttle", float("nan"), "throttle: nan is not finite"),
+        ("brake", float("nan"), "brake_raw: nan is not finite"),
+        ("steer", 3.0, "steer: 3.0 is outside [-1.0, 1.0]"),
+        ("ego_vehicle_can_speed", float("inf"), "not finite"),
+    ],
+)
 def test_coopernaut_bad_number_in_measurements_is_refused(tmp_path, field, value, words):
     def build(src):
         ep = build_episode(src / "cn")
@@ -186,19 +194,30 @@ def test_coopernaut_nan_pose_names_the_file(tmp_path):
 def test_ros2_nan_sensor_mount_is_refused(tmp_path):
     mount = EGO_MOUNT.copy()
     mount[0, 3] = np.nan
-    src, path = good_and(tmp_path, lambda src: write_carla_bag(src / "nanmount.mcap", ego_mount=mount))
-    assert_refused(tmp_path, src, path, "/tf", "ego_vehicle → ego_vehicle/lidar", "not finite", stage="load")
+    src, path = good_and(
+        tmp_path, lambda src: write_carla_bag(src / "nanmount.mcap", ego_mount=mount)
+    )
+    assert_refused(
+        tmp_path, src, path, "/tf", "ego_vehicle → ego_vehicle/lidar", "not finite", stage="load"
+    )
 
 
 def test_ros2_quaternion_of_norm_three_is_refused_and_a_small_offset_noted(tmp_path):
-    src, path = good_and(tmp_path, lambda src: write_carla_bag(src / "norm3.mcap", odom_quat_scale=3.0))
-    assert_refused(tmp_path, src, path, "/carla/ego_vehicle/odometry", "has norm 3", "not a rotation")
+    src, path = good_and(
+        tmp_path, lambda src: write_carla_bag(src / "norm3.mcap", odom_quat_scale=3.0)
+    )
+    assert_refused(
+        tmp_path, src, path, "/carla/ego_vehicle/odometry", "has norm 3", "not a rotation"
+    )
     write_carla_bag(tmp_path / "src" / "norm3.mcap", odom_quat_scale=1.0 + 2e-4)
     ingest([tmp_path / "src"], tmp_path / "ds2")
     notes = [e for e in entries(tmp_path / "ds2") if e.get("note") == "quaternions_normalised"]
     assert len(notes) == 1 and notes[0]["severity"] == "note" and notes[0]["path"] == str(path)
     assert "5 quaternion(s) off unit norm by up to 2.0e-04 were normalised" in notes[0]["problem"]
-    assert "| `quaternions normalised` | in 1 trial(s) |" in (tmp_path / "ds2" / schema.DATASET_CARD).read_text()
+    assert (
+        "| `quaternions normalised` | in 1 trial(s) |"
+        in (tmp_path / "ds2" / schema.DATASET_CARD).read_text()
+    )
 
 
 def test_mcap_quaternion_far_from_unit_is_refused(tmp_path):
@@ -234,7 +253,12 @@ def test_episode_without_frames_gets_an_entry(tmp_path, how):
         return ep / "measurements"
 
     src, path = good_and(tmp_path, build)
-    assert_refused(tmp_path, src, path, "no <frame>.json" if how == "empty_measurements" else "no measurements/")
+    assert_refused(
+        tmp_path,
+        src,
+        path,
+        "no <frame>.json" if how == "empty_measurements" else "no measurements/",
+    )
 
 
 # --- 4. a missing modality is said, and refused when required -------------------------------------
@@ -254,8 +278,10 @@ def _mcap_without_ego_lidar(src):
     return src / "overtaking-0009.mcap"
 
 
-@pytest.mark.parametrize("build,absent,require", [(_without_ego_rgb, "ego.rgb", "rgb"),
-                                                   (_mcap_without_ego_lidar, "ego.lidar", "lidar,rgb")])
+@pytest.mark.parametrize(
+    "build,absent,require",
+    [(_without_ego_rgb, "ego.rgb", "rgb"), (_mcap_without_ego_lidar, "ego.lidar", "lidar,rgb")],
+)
 def test_missing_modality_is_noted_and_refused_when_required(tmp_path, build, absent, require):
     src, path = good_and(tmp_path, build)
     report = ingest([src], tmp_path / "ds")
@@ -263,14 +289,21 @@ def test_missing_modality_is_noted_and_refused_when_required(tmp_path, build, ab
     (note,) = [e for e in entries(tmp_path / "ds") if e.get("absent") == absent]
     assert note["severity"] == "note" and note["path"] == str(path)
     agent, _, modality = absent.partition(".")
-    assert f"| `{agent} {modality} absent` | in 1 trial(s) |" in (tmp_path / "ds" / schema.DATASET_CARD).read_text()
+    assert (
+        f"| `{agent} {modality} absent` | in 1 trial(s) |"
+        in (tmp_path / "ds" / schema.DATASET_CARD).read_text()
+    )
     (tid,) = read_absent(tmp_path / "ds" / schema.MANIFEST)[absent]
     rows = [r for r in read_manifest(tmp_path / "ds" / schema.MANIFEST) if r["trial_id"] == tid]
-    assert rows and all(f"{absent}.{'jpg' if modality == 'rgb' else 'npy'}" not in r["sizes"] for r in rows)
+    assert rows and all(
+        f"{absent}.{'jpg' if modality == 'rgb' else 'npy'}" not in r["sizes"] for r in rows
+    )
     report = ingest([src], tmp_path / "req", require=require)
     assert report.trials == [GOOD]
     (refused,) = [e for e in entries(tmp_path / "req") if e.get("severity") != "note"]
-    assert refused["path"] == str(path) and refused["problem"].startswith(f"{agent} has no {modality} messages")
+    assert refused["path"] == str(path) and refused["problem"].startswith(
+        f"{agent} has no {modality} messages"
+    )
     assert f"--require names {absent}" in refused["problem"]
 
 
@@ -278,7 +311,10 @@ def test_missing_modality_is_noted_and_refused_when_required(tmp_path, build, ab
 def test_async_bridge_mounts_are_composed_with_the_vehicle_pose(tmp_path):
     from mmcd_data.sources import FORMAT_ROSBAG2, SourceItem, SourceOptions, load
 
-    rec = load(SourceItem(str(write_carla_bag(tmp_path / "async.mcap", async_tf=True)), FORMAT_ROSBAG2), SourceOptions())
+    rec = load(
+        SourceItem(str(write_carla_bag(tmp_path / "async.mcap", async_tf=True)), FORMAT_ROSBAG2),
+        SourceOptions(),
+    )
     assert np.allclose(rec.lidar_mounts["ego"], EGO_MOUNT, atol=1e-9)
     assert np.allclose(rec.lidar_mounts["cav1"], CAV_MOUNT, atol=1e-9)
     report = ingest([tmp_path / "async.mcap"], tmp_path / "ds")
@@ -289,20 +325,28 @@ def test_async_bridge_mounts_are_composed_with_the_vehicle_pose(tmp_path):
     for s in wds.WebDataset(urls, shardshuffle=False):
         meta = json.loads(s["meta.json"])
         for agent in ("ego", "cav1"):
-            m = np.array(meta["agents"][agent]["pose"]) @ np.array(meta["agents"][agent]["lidar_mount"])
+            m = np.array(meta["agents"][agent]["pose"]) @ np.array(
+                meta["agents"][agent]["lidar_mount"]
+            )
             pts = decode_npy(s[f"{agent}.lidar.npy"])
             assert np.abs((m[:3, :3] @ pts[:, :3].T).T + m[:3, 3] - LANDMARKS).max() < 1e-5
 
 
 # --- 6. reasons that name the file, frame and real cause ------------------------------------------
-@pytest.mark.parametrize("defect,words", [
-    ("truncated", "truncated .npy: its header says (3, 3) float32 (36 bytes), the file holds 20"),
-    ("empty", "empty file (0 bytes)"),
-    ("text", "not a .npy array: no NumPy header"),
-    ("wrong_shape", "wrong shape (3, 5)"),
-    ("wrong_dtype", "wrong dtype int32"),
-    ("nan_point", "points: 1 of 3 points are NaN or infinite"),
-])
+@pytest.mark.parametrize(
+    "defect,words",
+    [
+        (
+            "truncated",
+            "truncated .npy: its header says (3, 3) float32 (36 bytes), the file holds 20",
+        ),
+        ("empty", "empty file (0 bytes)"),
+        ("text", "not a .npy array: no NumPy header"),
+        ("wrong_shape", "wrong shape (3, 5)"),
+        ("wrong_dtype", "wrong dtype int32"),
+        ("nan_point", "points: 1 of 3 points are NaN or infinite"),
+    ],
+)
 def test_coopernaut_npy_reason_names_file_and_cause(tmp_path, defect, words):
     def build(src):
         path = build_episode(src / "cn") / f"{CAV}_LIDAR" / f"{FRAMES[2]:05d}.npy"
@@ -356,7 +400,9 @@ def test_jpeg_that_decodes_only_with_libjpeg_warnings_is_corrupt(capfd):
     data = make_jpeg(1)
     check_jpeg("t.mcap", "/ego/camera message 0", data, (32, 24))
     with pytest.raises(DataError, match="Corrupt JPEG data: premature end of data segment"):
-        check_jpeg("t.mcap", "/ego/camera message 0", data[: len(data) // 2] + b"\xff\xd9", (32, 24))
+        check_jpeg(
+            "t.mcap", "/ego/camera message 0", data[: len(data) // 2] + b"\xff\xd9", (32, 24)
+        )
     assert "Corrupt JPEG" not in capfd.readouterr().err
 
 
@@ -366,7 +412,9 @@ def test_notes_of_a_kept_trial_survive_a_resumed_run(tmp_path):
     first = entries(tmp_path / "ds")
     again = ingest([src], tmp_path / "ds")
     assert len(again.skipped) == 2 and entries(tmp_path / "ds") == first
-    assert read_absent(tmp_path / "ds" / schema.MANIFEST)["ego.rgb"] == ["overtaking-Train-3-episode_00003"]
+    assert read_absent(tmp_path / "ds" / schema.MANIFEST)["ego.rgb"] == [
+        "overtaking-Train-3-episode_00003"
+    ]
 
 
 @pytest.mark.parametrize("name", ["overtaking-0009.mcap", "bag/d.mcap"])
@@ -377,7 +425,8 @@ def test_zero_byte_recording_is_called_empty(tmp_path, name):
         path.write_bytes(b"")
         if name.startswith("bag/"):
             (src / "bag" / "metadata.yaml").write_text(
-                "rosbag2_bagfile_information:\n  storage_identifier: mcap\n  relative_file_paths: [d.mcap]\n")
+                "rosbag2_bagfile_information:\n  storage_identifier: mcap\n  relative_file_paths: [d.mcap]\n"
+            )
         return path
 
     src, path = good_and(tmp_path, build)
@@ -400,4 +449,7 @@ def test_a_duplicate_that_is_not_kept_leaves_no_note(tmp_path):
     ingest([src, tmp_path / "zz-duplicate.mcap"], tmp_path / "ds")
     got = entries(tmp_path / "ds")
     assert [e["path"] for e in got if e.get("severity") == "note"] == [str(path)]
-    assert any("duplicate trial_id" in e["problem"] and e["path"] == str(tmp_path / "zz-duplicate.mcap") for e in got)
+    assert any(
+        "duplicate trial_id" in e["problem"] and e["path"] == str(tmp_path / "zz-duplicate.mcap")
+        for e in got
+    )

@@ -27,37 +27,64 @@ CONTRACTS = {
     # - `evaluation.metrics` and `training.distributed` serve both rooms (the validation score in
     #   fit is eval's own score; fit and eval run under the same torchrun ranks), so they sit
     #   below training and evaluation, and may import neither.
-    "mmcd_model rooms": {"layers": [["mmcd_model.evaluation.reproduce"],
-                                    ["mmcd_model.families.*"],
-                                    ["mmcd_model.training.*", "mmcd_model.evaluation.*"],
-                                    ["mmcd_model.training.distributed|mmcd_model.evaluation.metrics"],
-                                    ["mmcd_model.data.*"],
-                                    ["mmcd_model.nets.*"]],
-                         "independent": True},
+    "mmcd_model rooms": {
+        "layers": [
+            ["mmcd_model.evaluation.reproduce"],
+            ["mmcd_model.families.*"],
+            ["mmcd_model.training.*", "mmcd_model.evaluation.*"],
+            ["mmcd_model.training.distributed|mmcd_model.evaluation.metrics"],
+            ["mmcd_model.data.*"],
+            ["mmcd_model.nets.*"],
+        ],
+        "independent": True,
+    },
     # The commands: reproduce drives fit and eval; fit and eval share helpers only through
     # lower modules (nets, data), so evaluating never needs the trainer.
-    "mmcd_model commands": {"layers": [["mmcd_model.evaluation.reproduce"],
-                                       ["mmcd_model.training.train", "mmcd_model.evaluation.evaluate"]],
-                            "independent": True},
+    "mmcd_model commands": {
+        "layers": [
+            ["mmcd_model.evaluation.reproduce"],
+            ["mmcd_model.training.train", "mmcd_model.evaluation.evaluate"],
+        ],
+        "independent": True,
+    },
     # The model families (docs/model.md §10): reproduce and the CLI dispatch through families;
     # a family's own procedure (aml, stg_run over stg) builds on fit and eval, which never know of
     # families.
-    "model families": {"layers": [["mmcd_model.evaluation.reproduce"], ["mmcd_model.families.dispatch"],
-                                  ["mmcd_model.families.aml", "mmcd_model.families.stg_run|mmcd_model.families.stg"],
-                                  ["mmcd_model.training.train", "mmcd_model.evaluation.evaluate"]],
-                       "independent": True},
+    "model families": {
+        "layers": [
+            ["mmcd_model.evaluation.reproduce"],
+            ["mmcd_model.families.dispatch"],
+            ["mmcd_model.families.aml", "mmcd_model.families.stg_run|mmcd_model.families.stg"],
+            ["mmcd_model.training.train", "mmcd_model.evaluation.evaluate"],
+        ],
+        "independent": True,
+    },
     # The MCAP package (mmcd_data/mcap/): trial <-> MCAP on top; writer, record scan, check and
     # in-memory read-back in the middle; the profile's schemas, encoders and decoders at the bottom.
-    "mcap package": {"layers": [["mmcd_data.mcap.trial_io"],
-                                ["mmcd_data.mcap.writer", "mmcd_data.mcap.reader", "mmcd_data.mcap.check",
-                                 "mmcd_data.mcap.readback"],
-                                ["mmcd_data.mcap.profile"]],
-                     "independent": False},
+    "mcap package": {
+        "layers": [
+            ["mmcd_data.mcap.trial_io"],
+            [
+                "mmcd_data.mcap.writer",
+                "mmcd_data.mcap.reader",
+                "mmcd_data.mcap.check",
+                "mmcd_data.mcap.readback",
+            ],
+            ["mmcd_data.mcap.profile"],
+        ],
+        "independent": False,
+    },
     # Each source adapter stands alone; what two need lives below both (trial, quaternion, schema).
-    "source adapters": {"layers": [["mmcd_data.sources.coopernaut",
-                                    "mmcd_data.sources.ros2|mmcd_data.sources.ros2_bag|mmcd_data.sources.ros2_decode"
-                                    "|mmcd_data.sources.topic_map|mmcd_data.sources.ros_msgdefs"]],
-                        "independent": True},
+    "source adapters": {
+        "layers": [
+            [
+                "mmcd_data.sources.coopernaut",
+                "mmcd_data.sources.ros2|mmcd_data.sources.ros2_bag|mmcd_data.sources.ros2_decode"
+                "|mmcd_data.sources.topic_map|mmcd_data.sources.ros_msgdefs",
+            ]
+        ],
+        "independent": True,
+    },
 }
 
 # Edges allowed to break a rule: none. Kept as an explicit, empty set so that an exception has to
@@ -118,8 +145,13 @@ def imports_of(module: str, modules: dict[str, Path]) -> set[str]:
                     if a.name.startswith("_") and not a.name.startswith("__"):
                         edges.add(f"{target}.{a.name}")
     for node in ast.walk(tree):  # `module._private(...)` through an alias bound above
-        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
-                and node.attr.startswith("_") and not node.attr.startswith("__")):
+        if (
+            isinstance(node, ast.Attribute)
+            and isinstance(node.value, ast.Name)
+            and node.value.id in aliases
+            and node.attr.startswith("_")
+            and not node.attr.startswith("__")
+        ):
             edges.add(f"{aliases[node.value.id]}.{node.attr}")
     edges.discard(module)
     return edges
@@ -141,7 +173,12 @@ def layer_violations(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
 
 def private_uses(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
     """Uses of another module's `_private` name."""
-    return {(a, b) for a, targets in graph.items() for b in targets if b.rpartition(".")[2].startswith("_")}
+    return {
+        (a, b)
+        for a, targets in graph.items()
+        for b in targets
+        if b.rpartition(".")[2].startswith("_")
+    }
 
 
 def _in_subpackage(module: str, pattern: str) -> bool:
@@ -152,7 +189,12 @@ def _in_subpackage(module: str, pattern: str) -> bool:
 
 def _group_of(module: str, layers: list[list[str]]) -> tuple[int, int] | None:
     """(layer, group) of a module: where it is named, else where its subpackage (`pkg.*`) is."""
-    members = [(i, j, m) for i, layer in enumerate(layers) for j, group in enumerate(layer) for m in group.split("|")]
+    members = [
+        (i, j, m)
+        for i, layer in enumerate(layers)
+        for j, group in enumerate(layer)
+        for m in group.split("|")
+    ]
     for i, j, member in members:
         if member == module:
             return i, j
@@ -223,7 +265,9 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 
 def _without_known(graph: dict[str, set[str]]) -> dict[str, set[str]]:
-    return {a: {b for b in targets if (a, b) not in KNOWN_BACK_EDGES} for a, targets in graph.items()}
+    return {
+        a: {b for b in targets if (a, b) not in KNOWN_BACK_EDGES} for a, targets in graph.items()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -261,27 +305,43 @@ def test_every_known_back_edge_still_exists(graph):
 
 def test_the_checks_catch_what_they_forbid():
     """Each rule on a small graph that breaks it (the checks are not vacuous)."""
-    bad = {"mmcd_data.a": {"mmcd_model.b", "mmcd_data.c._hidden"}, "mmcd_model.b": {"mmcd_data.a"},
-           "mmcd_data.c": set(), "mmcd_data.mcap.profile": {"mmcd_data.mcap.trial_io"}, "mmcd_data.mcap.trial_io": set(),
-           "mmcd_model.evaluation.evaluate": {"mmcd_model.training.train", "mmcd_model.training.distributed"},
-           "mmcd_model.training.train": {"mmcd_model.families.dispatch"},
-           "mmcd_model.families.dispatch": set(), "mmcd_model.families.aml": {"mmcd_model.families.stg_run"},
-           "mmcd_model.families.stg_run": set(),
-           # the rooms: a net that reads the loader, data that needs the trainer, metrics above eval
-           "mmcd_model.nets": {"mmcd_model.data.loader"}, "mmcd_model.data.loader": {"mmcd_model.training.trainer"},
-           "mmcd_model.evaluation.metrics": {"mmcd_model.evaluation.stress"},
-           "mmcd_model.training.trainer": {"mmcd_model.evaluation.metrics"},
-           "mmcd_model.evaluation.stress": set(), "mmcd_model.training.distributed": set(),
-           "mmcd_model.evaluation.reproduce": {"mmcd_model.training.train", "mmcd_model.families.dispatch"}}
+    bad = {
+        "mmcd_data.a": {"mmcd_model.b", "mmcd_data.c._hidden"},
+        "mmcd_model.b": {"mmcd_data.a"},
+        "mmcd_data.c": set(),
+        "mmcd_data.mcap.profile": {"mmcd_data.mcap.trial_io"},
+        "mmcd_data.mcap.trial_io": set(),
+        "mmcd_model.evaluation.evaluate": {
+            "mmcd_model.training.train",
+            "mmcd_model.training.distributed",
+        },
+        "mmcd_model.training.train": {"mmcd_model.families.dispatch"},
+        "mmcd_model.families.dispatch": set(),
+        "mmcd_model.families.aml": {"mmcd_model.families.stg_run"},
+        "mmcd_model.families.stg_run": set(),
+        # the rooms: a net that reads the loader, data that needs the trainer, metrics above eval
+        "mmcd_model.nets": {"mmcd_model.data.loader"},
+        "mmcd_model.data.loader": {"mmcd_model.training.trainer"},
+        "mmcd_model.evaluation.metrics": {"mmcd_model.evaluation.stress"},
+        "mmcd_model.training.trainer": {"mmcd_model.evaluation.metrics"},
+        "mmcd_model.evaluation.stress": set(),
+        "mmcd_model.training.distributed": set(),
+        "mmcd_model.evaluation.reproduce": {
+            "mmcd_model.training.train",
+            "mmcd_model.families.dispatch",
+        },
+    }
     assert layer_violations(bad) == {("mmcd_data.a", "mmcd_model.b")}
     assert private_uses(bad) == {("mmcd_data.a", "mmcd_data.c._hidden")}
-    assert contract_violations(bad) == {("mmcd_data.mcap.profile", "mmcd_data.mcap.trial_io"),
-                                        ("mmcd_model.evaluation.evaluate", "mmcd_model.training.train"),
-                                        ("mmcd_model.training.train", "mmcd_model.families.dispatch"),
-                                        ("mmcd_model.families.aml", "mmcd_model.families.stg_run"),
-                                        ("mmcd_model.nets", "mmcd_model.data.loader"),
-                                        ("mmcd_model.data.loader", "mmcd_model.training.trainer"),
-                                        ("mmcd_model.evaluation.metrics", "mmcd_model.evaluation.stress")}
+    assert contract_violations(bad) == {
+        ("mmcd_data.mcap.profile", "mmcd_data.mcap.trial_io"),
+        ("mmcd_model.evaluation.evaluate", "mmcd_model.training.train"),
+        ("mmcd_model.training.train", "mmcd_model.families.dispatch"),
+        ("mmcd_model.families.aml", "mmcd_model.families.stg_run"),
+        ("mmcd_model.nets", "mmcd_model.data.loader"),
+        ("mmcd_model.data.loader", "mmcd_model.training.trainer"),
+        ("mmcd_model.evaluation.metrics", "mmcd_model.evaluation.stress"),
+    }
     assert cycles(bad) == [["mmcd_data.a", "mmcd_model.b"]]
 
 
@@ -291,6 +351,10 @@ def test_lazy_and_relative_imports_are_read(tmp_path):
     (pkg / "__init__.py").write_text("")
     (pkg / "low.py").write_text("def f():\n    from . import high\n    return high._secret\n")
     (pkg / "high.py").write_text("from mmcd_data.low import f\n")
-    modules = {"mmcd_data": pkg / "__init__.py", "mmcd_data.low": pkg / "low.py", "mmcd_data.high": pkg / "high.py"}
+    modules = {
+        "mmcd_data": pkg / "__init__.py",
+        "mmcd_data.low": pkg / "low.py",
+        "mmcd_data.high": pkg / "high.py",
+    }
     assert imports_of("mmcd_data.low", modules) == {"mmcd_data.high", "mmcd_data.high._secret"}
     assert imports_of("mmcd_data.high", modules) == {"mmcd_data.low"}

@@ -10,9 +10,9 @@ choice work together.
 
 from __future__ import annotations
 
+import model_fixtures as fx
 import pytest
 
-import model_fixtures as fx
 from mmcd_model.evaluation import evaluate
 from mmcd_model.training import train
 
@@ -22,17 +22,36 @@ SCENARIOS = ("overtaking", "left_turn")
 
 
 def _fit_and_eval(root, name, preset):
-    case = fx.write_case(root, name, scenarios=SCENARIOS, trials=4, frames=9, agents=("ego", "cav1"),
-                         per_shard=9, visible_to=("cav1",))
+    case = fx.write_case(
+        root,
+        name,
+        scenarios=SCENARIOS,
+        trials=4,
+        frames=9,
+        agents=("ego", "cav1"),
+        per_shard=9,
+        visible_to=("cav1",),
+    )
     out = root / f"run-{name}"
     train.run(train.fit_config(str(case), str(out), str(preset)))
-    return evaluate.run(evaluate.EvalConfig(ckpt=str(out / "best.pt"), data=str(case / "test"),
-                                            out=str(out / "metrics.json")))
+    return evaluate.run(
+        evaluate.EvalConfig(
+            ckpt=str(out / "best.pt"), data=str(case / "test"), out=str(out / "metrics.json")
+        )
+    )
 
 
 def test_collaborative_teacher_learns_what_only_a_collaborator_sees(tmp_path):
-    preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=6, batch_size=8, lr_schedule="cosine", warmup=0.1,
-                            grad_clip=5.0, brake_weight="balanced", val_trials=1)
+    preset = fx.tiny_preset(
+        tmp_path / "tiny.toml",
+        epochs=6,
+        batch_size=8,
+        lr_schedule="cosine",
+        warmup=0.1,
+        grad_clip=5.0,
+        brake_weight="balanced",
+        val_trials=1,
+    )
     collaborative = _fit_and_eval(tmp_path, "C", preset)["overall"]
     solo = _fit_and_eval(tmp_path, "C-solo", preset)["overall"]
     assert collaborative["n"] == 2 * 4 * 9 and collaborative["n_brake"] == 2 * 4 * 3

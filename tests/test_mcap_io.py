@@ -11,20 +11,22 @@ from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap.writer import Writer
-from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap_protobuf.decoder import DecoderFactory
+from synthetic_trial import make_trial
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError
+from mmcd_data.mcap import profile as mp
 from mmcd_data.mcap.check import check_mcap
 from mmcd_data.mcap.trial_io import read_recording, write_trial
-from mmcd_data.mcap import profile as mp
-from synthetic_trial import make_trial
 
-
-FOXGLOVE = {c.DESCRIPTOR.full_name: c for c in (CompressedImage, FrameTransforms, PointCloud, CameraCalibration)}
+FOXGLOVE = {
+    c.DESCRIPTOR.full_name: c
+    for c in (CompressedImage, FrameTransforms, PointCloud, CameraCalibration)
+}
 
 
 class JsonDecoderFactory(McapDecoderFactory):
@@ -63,7 +65,9 @@ def _written(tmp_path, trial) -> bytes:
 def test_plain_mcap_reader_crcs_summary_and_foxglove_decoding(trial_file):
     trial, path = trial_file
     with open(path, "rb") as f:
-        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
+        reader = make_reader(
+            f, validate_crcs=True, decoder_factories=[DecoderFactory(), JsonDecoderFactory()]
+        )
         summary = reader.get_summary()
         counts: dict[str, int] = {}
         times = []
@@ -85,7 +89,10 @@ def test_plain_mcap_reader_crcs_summary_and_foxglove_decoding(trial_file):
     assert (stats.message_start_time, stats.message_end_time) == (min(times), max(times))
     by_topic = {summary.channels[c].topic: n for c, n in stats.channel_message_counts.items()}
     assert by_topic == counts
-    assert all(c.compression == "zstd" and c.uncompressed_size <= schema.MCAP_CHUNK_SIZE for c in summary.chunk_indexes)
+    assert all(
+        c.compression == "zstd" and c.uncompressed_size <= schema.MCAP_CHUNK_SIZE
+        for c in summary.chunk_indexes
+    )
     assert md[schema.METADATA_TRIAL] == trial.info.as_metadata()
     assert isinstance(decoded["/ego/camera/front"], CompressedImage)
     assert decoded["/ego/camera/front"].format == "jpeg"
@@ -96,8 +103,14 @@ def test_plain_mcap_reader_crcs_summary_and_foxglove_decoding(trial_file):
     tf = decoded["/tf"]
     assert isinstance(tf, FrameTransforms)
     pairs = {(t.parent_frame_id, t.child_frame_id) for t in tf.transforms}
-    assert {("world", "ego/base_link"), ("ego/base_link", "ego/lidar"), ("cav1/base_link", "cav1/camera_front")} <= pairs
-    action_schema = json.loads(next(s for s in summary.schemas.values() if s.name == "mmcd.Action").data)
+    assert {
+        ("world", "ego/base_link"),
+        ("ego/base_link", "ego/lidar"),
+        ("cav1/base_link", "cav1/camera_front"),
+    } <= pairs
+    action_schema = json.loads(
+        next(s for s in summary.schemas.values() if s.name == "mmcd.Action").data
+    )
     assert set(schema.ACTION_KEYS) <= set(action_schema["properties"])
     assert decoded["/ego/state"]["speed"] == trial.frames[0].agents["ego"].speed
     assert check_mcap(path) == []
@@ -110,8 +123,9 @@ def test_round_trip_is_exact(trial_file):
     assert rec.agents == ["ego", "cav1"]
     for agent in rec.agents:
         assert [s.t_ns for s in rec.lidar[agent]] == [f.t_ns for f in trial.frames]
-        for frame, img, pts, pose, speed in zip(trial.frames, rec.images[agent], rec.lidar[agent],
-                                                rec.poses[agent], rec.speeds[agent]):
+        for frame, img, pts, pose, speed in zip(
+            trial.frames, rec.images[agent], rec.lidar[agent], rec.poses[agent], rec.speeds[agent]
+        ):
             obs = frame.agents[agent]
             assert img.value == obs.rgb_jpeg
             assert pts.value.dtype == np.float32 and pts.value.tobytes() == obs.lidar.tobytes()
@@ -154,7 +168,11 @@ def test_truncated_file_names_the_path(trial_file):
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(DataError) as err:
         read_recording(path)
-    assert err.value.path == str(path) and str(path) in str(err.value) and "truncated" in err.value.problem
+    assert (
+        err.value.path == str(path)
+        and str(path) in str(err.value)
+        and "truncated" in err.value.problem
+    )
     problems = check_mcap(path)
     assert len(problems) == 1 and str(path) in problems[0]
 
@@ -197,7 +215,10 @@ def test_missing_trial_metadata_and_missing_file(tmp_path):
 
 
 def test_wrong_pointcloud_layout_is_refused(tmp_path, monkeypatch):
-    bad = tuple((n, o, mp.PackedElementField.FLOAT64 if n == "intensity" else t) for n, o, t in mp.LIDAR_FIELDS)
+    bad = tuple(
+        (n, o, mp.PackedElementField.FLOAT64 if n == "intensity" else t)
+        for n, o, t in mp.LIDAR_FIELDS
+    )
     monkeypatch.setattr(mp, "LIDAR_FIELDS", bad)
     write_trial(general_trial(), tmp_path / "t.mcap")
     monkeypatch.undo()
@@ -219,7 +240,9 @@ def _hand_written(path, topic, kind, payloads):
         w = Writer(f)
         w.start()
         name, encoding, data = mp.schema_record(kind)
-        cid = w.register_channel(topic, mp.message_encoding(kind), w.register_schema(name, encoding, data))
+        cid = w.register_channel(
+            topic, mp.message_encoding(kind), w.register_schema(name, encoding, data)
+        )
         w.add_metadata(schema.METADATA_TRIAL, general_trial().info.as_metadata())
         for t, payload in payloads:
             w.add_message(cid, t, payload, t)
@@ -234,7 +257,9 @@ def test_undecodable_message_names_topic_and_time(tmp_path):
 
 
 def test_streams_keep_file_order(tmp_path):
-    _hand_written(tmp_path / "back.mcap", "/ego/state", mp.STATE, [(20, b'{"speed":1}'), (10, b'{"speed":2}')])
+    _hand_written(
+        tmp_path / "back.mcap", "/ego/state", mp.STATE, [(20, b'{"speed":1}'), (10, b'{"speed":2}')]
+    )
     rec = read_recording(tmp_path / "back.mcap")
     assert [s.t_ns for s in rec.speeds["ego"]] == [20, 10]  # left for validation to refuse
 
@@ -244,12 +269,18 @@ def _reference_write(trial, path):
     """The trial written through `mcap.writer.Writer` with the profile's chunk rule (a chunk is
     closed before a message would push it past 1 MiB), as the project wrote it before."""
     from mcap.writer import CompressionType
+
     from mmcd_data.mcap import trial_io
 
     class Reference:
         def __init__(self, stream, layout):
-            self.w = Writer(stream, chunk_size=schema.MCAP_CHUNK_SIZE, compression=CompressionType.ZSTD,
-                            enable_crcs=True, enable_data_crcs=True)
+            self.w = Writer(
+                stream,
+                chunk_size=schema.MCAP_CHUNK_SIZE,
+                compression=CompressionType.ZSTD,
+                enable_crcs=True,
+                enable_data_crcs=True,
+            )
             self.w.start(profile=schema.MCAP_PROFILE, library=mp.LIBRARY)
             self.pending, self.channels, sids = 0, {}, {}
             for agent, kind in layout:
@@ -257,7 +288,9 @@ def _reference_write(trial, path):
                     sids[kind] = self.w.register_schema(*mp.schema_record(kind))
                     self.pending += 9 + 2 + sum(4 + len(x) for x in mp.schema_record(kind))
                 topic = trial_io._topic(agent, kind)
-                self.channels[(agent, kind)] = self.w.register_channel(topic, mp.message_encoding(kind), sids[kind])
+                self.channels[(agent, kind)] = self.w.register_channel(
+                    topic, mp.message_encoding(kind), sids[kind]
+                )
                 self.pending += 9 + 2 + 2 + 4 + len(topic) + 4 + len(mp.message_encoding(kind)) + 4
 
         def metadata(self, name, values):
@@ -269,7 +302,9 @@ def _reference_write(trial, path):
                 self.w.flush()
                 self.pending = 0
             self.w.add_message(self.channels[(agent, kind)], t, data, t, seq)
-            self.pending = 0 if self.pending + size > schema.MCAP_CHUNK_SIZE else self.pending + size
+            self.pending = (
+                0 if self.pending + size > schema.MCAP_CHUNK_SIZE else self.pending + size
+            )
 
     with open(path, "wb") as f:
         w = Reference(f, trial_io.channel_layout(trial))
@@ -290,11 +325,13 @@ def test_writer_bytes_equal_mcap_library_writer(tmp_path, points):
 
 def _synchronised(path, sync, chunks):
     from mmcd_data.sync import synchronise
+
     return synchronise(read_recording(path, chunks), sync)
 
 
 def _quaternions_only(chunks):
     from mmcd_data.mcap.profile import SourceChunks
+
     only = SourceChunks()
     only.quaternions.update(chunks.quaternions)
     return only
@@ -314,10 +351,17 @@ def test_canonical_trial_rewrites_bit_identically(tmp_path):
     write_trial(trial, tmp_path / "again.mcap", reuse=chunks)
     write_trial(trial, tmp_path / "fresh.mcap", reuse=_quaternions_only(chunks))
     assert len(chunks) > 1
-    assert (tmp_path / "again.mcap").read_bytes() == src.read_bytes() == (tmp_path / "fresh.mcap").read_bytes()
+    assert (
+        (tmp_path / "again.mcap").read_bytes()
+        == src.read_bytes()
+        == (tmp_path / "fresh.mcap").read_bytes()
+    )
     # without the source's quaternions the /tf payloads re-round in the last bits
     write_trial(trial, tmp_path / "plain.mcap")
-    assert _messages_by_topic(tmp_path / "plain.mcap")[schema.TOPIC_TF] != _messages_by_topic(src)[schema.TOPIC_TF]
+    assert (
+        _messages_by_topic(tmp_path / "plain.mcap")[schema.TOPIC_TF]
+        != _messages_by_topic(src)[schema.TOPIC_TF]
+    )
 
 
 def test_any_sync_change_gives_a_freshly_compressed_chunk(tmp_path, monkeypatch):
@@ -349,11 +393,18 @@ def test_any_sync_change_gives_a_freshly_compressed_chunk(tmp_path, monkeypatch)
 
 def test_source_chunk_is_reused_only_for_equal_content():
     from mcap.records import Chunk
+
     from mmcd_data.mcap.profile import SourceChunks
 
     chunks = SourceChunks()
-    chunk = Chunk(compression="zstd", data=b"z", message_start_time=0, message_end_time=0,
-                  uncompressed_crc=1, uncompressed_size=4)
+    chunk = Chunk(
+        compression="zstd",
+        data=b"z",
+        message_start_time=0,
+        message_end_time=0,
+        uncompressed_crc=1,
+        uncompressed_size=4,
+    )
     chunks.add(chunk, b"abcd")
     assert chunks.find(b"abcd") is chunk
     assert chunks.find(b"abce") is None and chunks.find(b"abc") is None
@@ -372,21 +423,44 @@ def test_ground_truth_actors_round_trip_and_draw_as_a_scene(tmp_path):
 
     trial = general_trial(n_frames=2)
     for i, f in enumerate(trial.frames):
-        f.actors = {"hazard": 7, "actors": [
-            {"id": 0, "class": "car", "center": [1.0 * i, 0.0, 0.8], "size": [4.5, 1.9, 1.6], "yaw": 0.1, "velocity": [5.0, 0.0, 0.0]},
-            {"id": 7, "class": "van", "center": [20.0, 3.5, 1.1], "size": [5.2, 2.1, 2.3], "yaw": -3.0, "velocity": [-8.0, 0.0, 0.0]}]}
+        f.actors = {
+            "hazard": 7,
+            "actors": [
+                {
+                    "id": 0,
+                    "class": "car",
+                    "center": [1.0 * i, 0.0, 0.8],
+                    "size": [4.5, 1.9, 1.6],
+                    "yaw": 0.1,
+                    "velocity": [5.0, 0.0, 0.0],
+                },
+                {
+                    "id": 7,
+                    "class": "van",
+                    "center": [20.0, 3.5, 1.1],
+                    "size": [5.2, 2.1, 2.3],
+                    "yaw": -3.0,
+                    "velocity": [-8.0, 0.0, 0.0],
+                },
+            ],
+        }
     path = tmp_path / "t.mcap"
     write_trial(trial, path)
     rec = read_recording(path)
     assert [s.value for s in rec.actors] == [f.actors for f in trial.frames]
     with open(path, "rb") as fh:
-        scenes = [SceneUpdate.FromString(m.data) for _, ch, m in make_reader(fh).iter_messages(topics=[schema.TOPIC_SCENE])]
+        scenes = [
+            SceneUpdate.FromString(m.data)
+            for _, ch, m in make_reader(fh).iter_messages(topics=[schema.TOPIC_SCENE])
+        ]
     assert len(scenes) == 2
     (entity,) = scenes[1].entities
     assert entity.frame_id == schema.FRAME_WORLD and len(entity.cubes) == 2
     hazard = entity.cubes[1]
     assert (hazard.pose.position.x, hazard.size.z) == (20.0, pytest.approx(2.3))
     assert hazard.color.r == 1.0 and entity.cubes[0].color.r < 1.0
-    assert 2 * np.arctan2(hazard.pose.orientation.z, hazard.pose.orientation.w) == pytest.approx(-3.0)
+    assert 2 * np.arctan2(hazard.pose.orientation.z, hazard.pose.orientation.w) == pytest.approx(
+        -3.0
+    )
     assert "hazard 7" in entity.texts[0].text
     assert check_mcap(path) == []

@@ -14,7 +14,9 @@ def test_none_and_every_kind_of_nan_are_missing(value):
     assert format_figure(value) == MISSING and format_figure(value, ".4f", missing="") == ""
 
 
-@pytest.mark.parametrize("value, text", [(0.0, "0.000"), (1, "1.000"), (np.float32(0.25), "0.250"), (math.inf, "inf")])
+@pytest.mark.parametrize(
+    "value, text", [(0.0, "0.000"), (1, "1.000"), (np.float32(0.25), "0.250"), (math.inf, "inf")]
+)
 def test_a_measured_figure_is_formatted_even_zero(value, text):
     assert not is_missing(value)
     assert format_figure(value) == text

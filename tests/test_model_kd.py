@@ -69,7 +69,9 @@ def test_brake_weight_scales_only_the_hard_term_of_brake_frames():
     soft = kd_loss(s, te, y, t, alpha=1.0) / (t * t)  # α = 1 isolates the (unweighted) soft term
     expected = (1 - a) * hard + a * t * t * soft
     assert torch.allclose(kd_loss(s, te, y, t, a, brake_weight=w), expected, atol=1e-6)
-    assert torch.allclose(kd_loss(s, te, y, t, 1.0, brake_weight=w), kd_loss(s, te, y, t, 1.0), atol=1e-7)
+    assert torch.allclose(
+        kd_loss(s, te, y, t, 1.0, brake_weight=w), kd_loss(s, te, y, t, 1.0), atol=1e-7
+    )
 
 
 def test_a_weight_per_frame_weighs_each_brake_frame_by_its_own():
@@ -78,6 +80,8 @@ def test_a_weight_per_frame_weighs_each_brake_frame_by_its_own():
     s = torch.tensor([0.3, -1.2, 2.0, -0.4])
     y = torch.tensor([1.0, 0.0, 1.0, 1.0])
     w = torch.tensor([4.0, 4.0, 2.0, 1.5])
-    one_by_one = torch.stack([bce_loss(s[i:i + 1], y[i:i + 1], float(w[i])) for i in range(4)]).mean()
+    one_by_one = torch.stack(
+        [bce_loss(s[i : i + 1], y[i : i + 1], float(w[i])) for i in range(4)]
+    ).mean()
     assert torch.allclose(bce_loss(s, y, w), one_by_one, atol=1e-7)
     assert torch.allclose(bce_loss(s, y, torch.full((4,), 2.0)), bce_loss(s, y, 2.0), atol=1e-7)

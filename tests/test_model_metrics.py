@@ -35,7 +35,9 @@ def test_balanced_accuracy_is_the_mean_recall_of_brake_and_drive_frames():
     assert data_metrics.balanced_accuracy([True] * 5, y) == 0.5  # a constant answer
     # the model's version is the same number on the logits' decisions (logit ≥ 0: brake)
     logits = torch.tensor([2.0, -1.0, 0.5, 3.0, -0.2])
-    assert balanced_accuracy(logits, torch.tensor(y, dtype=torch.float32)) == pytest.approx((2 / 3 + 1 / 2) / 2)
+    assert balanced_accuracy(logits, torch.tensor(y, dtype=torch.float32)) == pytest.approx(
+        (2 / 3 + 1 / 2) / 2
+    )
 
 
 def test_balanced_accuracy_of_one_kind_of_frame_is_its_recall():

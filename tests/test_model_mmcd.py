@@ -3,17 +3,28 @@
 import pytest
 import torch
 
+from mmcd_model.evaluation.metrics import package_size_bytes
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.kd import bce_loss
-from mmcd_model.evaluation.metrics import package_size_bytes
 from mmcd_model.nets.model import BatchError, MMCDModel, build_model
 
-SMALL = dict(image_size=32, lidar_points=256, keypoints=(64, 16), lidar_feature_dim=32, lidar_neighbors=8, mlp_hidden=32)
+SMALL = dict(
+    image_size=32,
+    lidar_points=256,
+    keypoints=(64, 16),
+    lidar_feature_dim=32,
+    lidar_neighbors=8,
+    mlp_hidden=32,
+)
 
 
 def make_batch(b=2, v=5, size=32, points=256, seed=0, rgb=True, lidar=True):
     g = torch.Generator().manual_seed(seed)
-    batch = {"brake": (torch.rand(b, generator=g) > 0.5).float(), "scenario": ["overtaking"] * b, "key": [f"k{i}" for i in range(b)]}
+    batch = {
+        "brake": (torch.rand(b, generator=g) > 0.5).float(),
+        "scenario": ["overtaking"] * b,
+        "key": [f"k{i}" for i in range(b)],
+    }
     if rgb:
         batch["rgb"] = torch.randn(b, v, 3, size, size, generator=g)
         batch["rgb_mask"] = torch.ones(b, v, dtype=torch.bool)
@@ -28,7 +39,11 @@ def make_batch(b=2, v=5, size=32, points=256, seed=0, rgb=True, lidar=True):
 
 def drop_agent(batch, agent):
     """The same batch with `agent` left out entirely (V − 1 agents)."""
-    keep = [i for i in range(next(t for k, t in batch.items() if k.endswith("_mask")).shape[1]) if i != agent]
+    keep = [
+        i
+        for i in range(next(t for k, t in batch.items() if k.endswith("_mask")).shape[1])
+        if i != agent
+    ]
     out = dict(batch)
     for k in ("rgb", "rgb_mask", "lidar", "lidar_mask", "lidar_to_ego"):
         if k in batch:
@@ -84,7 +99,11 @@ def test_masked_in_one_sample_only_changes_that_sample():
     batch = make_batch(b=3)
     with torch.no_grad():
         full, one = model(batch), model(mask_agent(batch, 3, sample=1))
-        alone = model(drop_agent({k: (v[1:2] if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}, 3))
+        alone = model(
+            drop_agent(
+                {k: (v[1:2] if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}, 3
+            )
+        )
     assert torch.allclose(full[[0, 2]], one[[0, 2]], atol=1e-5)
     assert torch.allclose(one[1], alone[0], atol=1e-5)
 
@@ -103,7 +122,11 @@ def test_no_collaborator_and_non_collaborative_paths():
     for agent in range(1, 5):
         nobody = mask_agent(nobody, agent)
     with torch.no_grad():
-        assert torch.allclose(collab(nobody), collab(drop_agent(drop_agent(drop_agent(drop_agent(batch, 4), 3), 2), 1)), atol=1e-5)
+        assert torch.allclose(
+            collab(nobody),
+            collab(drop_agent(drop_agent(drop_agent(drop_agent(batch, 4), 3), 2), 1)),
+            atol=1e-5,
+        )
     solo = build_model(ModelConfig(collaborative=False, **SMALL)).eval()
     ego_only = drop_agent(drop_agent(drop_agent(drop_agent(batch, 4), 3), 2), 1)
     with torch.no_grad():
@@ -174,14 +197,19 @@ def test_collaborator_message_sizes_and_content():
 def test_ablation_switches_build_different_modules():
     plain = build_model(ModelConfig(self_attention=False, aggregator="concat", **SMALL))
     assert plain.rgb.encoder.attention is None
-    assert type(plain.rgb.aggregator).__name__ == "ConcatAggregator" and plain.rgb.aggregator.slots == 4
+    assert (
+        type(plain.rgb.aggregator).__name__ == "ConcatAggregator"
+        and plain.rgb.aggregator.slots == 4
+    )
     solo = build_model(ModelConfig(collaborative=False, aggregator="concat", **SMALL))
     assert solo.rgb.aggregator.slots == 0
     full = build_model(ModelConfig(**SMALL))
     assert type(full.rgb.aggregator).__name__ == "CrossAttentionAggregator"
     # a model is rebuilt from its saved config: same parameter names and shapes
     again = build_model(ModelConfig.from_dict(ModelConfig(**SMALL).to_dict()))
-    assert {k: v.shape for k, v in again.state_dict().items()} == {k: v.shape for k, v in full.state_dict().items()}
+    assert {k: v.shape for k, v in again.state_dict().items()} == {
+        k: v.shape for k, v in full.state_dict().items()
+    }
     assert isinstance(full, MMCDModel)
 
 

@@ -13,7 +13,12 @@ from mmcd_model.nets.lidar import (
     farthest_point_sample,
     to_ego_frame,
 )
-from mmcd_model.nets.rgb import ConcatAggregator, CrossAttentionAggregator, RGBEncoder, SpatialSelfAttention
+from mmcd_model.nets.rgb import (
+    ConcatAggregator,
+    CrossAttentionAggregator,
+    RGBEncoder,
+    SpatialSelfAttention,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -21,7 +26,9 @@ def _seed():
     torch.manual_seed(0)
 
 
-@pytest.mark.parametrize("shape,attention", [((32, 32), True), ((64, 64), True), ((96, 96), False), ((96, 128), True)])
+@pytest.mark.parametrize(
+    "shape,attention", [((32, 32), True), ((64, 64), True), ((96, 96), False), ((96, 128), True)]
+)
 def test_rgb_encoder_shapes(shape, attention):
     enc = RGBEncoder(shape, 256, self_attention=attention, heads=4).eval()
     assert (enc.attention is not None) == attention
@@ -62,7 +69,9 @@ def test_cross_attention_is_the_papers_formula():
 @pytest.mark.parametrize("aggregator", [CrossAttentionAggregator(8, 8), ConcatAggregator(8, 3)])
 def test_no_collaborator_is_the_ego_path(aggregator):
     f_ego = torch.randn(2, 8)
-    nobody = aggregator(f_ego, torch.randn(2, 3, 8) * float("nan"), torch.zeros(2, 3, dtype=torch.bool))
+    nobody = aggregator(
+        f_ego, torch.randn(2, 3, 8) * float("nan"), torch.zeros(2, 3, dtype=torch.bool)
+    )
     empty = aggregator(f_ego, torch.zeros(2, 0, 8), torch.zeros(2, 0, dtype=torch.bool))
     assert torch.isfinite(nobody).all()
     assert torch.allclose(nobody, empty, atol=1e-6)
@@ -119,7 +128,9 @@ def test_point_transformer_ignores_invalid_points():
     assert torch.allclose(masked, alone, atol=1e-5)
     few = valid.clone()
     few[0, 3:] = False  # 3 valid points, fewer than k = 4: still only valid neighbours
-    assert torch.allclose(block(xyz, feats, few)[0, :3], block(xyz[:, :3], feats[:, :3])[0], atol=1e-5)
+    assert torch.allclose(
+        block(xyz, feats, few)[0, :3], block(xyz[:, :3], feats[:, :3])[0], atol=1e-5
+    )
 
 
 def test_to_ego_frame():

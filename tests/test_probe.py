@@ -7,15 +7,15 @@ import math
 
 import numpy as np
 import pytest
+from probe_fixtures import MOUNT, build_probe_dataset
+from synthetic_trial import make_pose
 from typer.testing import CliRunner
 
 from cli.data import app
-from synthetic_trial import make_pose
-from mmcd_data.probe import learnability, card_section
 from mmcd_data import schema, split
 from mmcd_data.metrics import accident_detection_rate, imitation_rate
+from mmcd_data.probe import card_section, learnability
 from mmcd_data.probe.features import ORACLE_FEATURES, GridSpec, oracle_features, points_in_ego
-from probe_fixtures import MOUNT, build_probe_dataset
 
 SCENARIOS = ("left_turn", "overtaking")
 
@@ -60,13 +60,18 @@ def test_result_reports_splits_drive_share_and_pooled_row(result):
 def test_same_seed_same_probe_json(dataset, tmp_path):
     outs = [tmp_path / "a.json", tmp_path / "b.json"]
     for out in outs:
-        learnability.run(learnability.ProbeConfig(dataset=dataset, case="C", seed=3, out=out, write_cards=False))
+        learnability.run(
+            learnability.ProbeConfig(dataset=dataset, case="C", seed=3, out=out, write_cards=False)
+        )
     assert outs[0].read_bytes() == outs[1].read_bytes()
     assert json.loads(outs[0].read_text())["seed"] == 3
 
 
 def test_card_section_parses_back_to_the_result(dataset, result):
-    for card_path in (dataset / schema.CASES_DIR / "C" / schema.DATASET_CARD, dataset / schema.DATASET_CARD):
+    for card_path in (
+        dataset / schema.CASES_DIR / "C" / schema.DATASET_CARD,
+        dataset / schema.DATASET_CARD,
+    ):
         text = card_path.read_text()
         assert text.count(card_section.HEADING + "\n") == 1
         parsed = card_section.parse(text)
@@ -74,7 +79,10 @@ def test_card_section_parses_back_to_the_result(dataset, result):
             assert parsed[sc]["test_frames"] == entry["test"]["frames"]
             for name in learnability.PROBES:
                 got, want = parsed[sc][name], entry["probes"][name]
-                assert (got["adr"], got["ir"]) == (round(want["adr"], 3), round(want["ir"], 3)), (sc, name)
+                assert (got["adr"], got["ir"]) == (round(want["adr"], 3), round(want["ir"], 3)), (
+                    sc,
+                    name,
+                )
     assert text.index(card_section.HEADING) < text.index("## Limitations")
 
 
@@ -88,9 +96,16 @@ def test_rewriting_the_section_replaces_it(result):
 
 
 def test_case_without_lidar_in_test_skips_lidar_probes(dataset, tmp_path):
-    res = learnability.run(learnability.ProbeConfig(dataset=dataset, case="D", out=tmp_path / "d.json", write_cards=False))
+    res = learnability.run(
+        learnability.ProbeConfig(
+            dataset=dataset, case="D", out=tmp_path / "d.json", write_cards=False
+        )
+    )
     probes = res["scenarios"]["left_turn"]["probes"]
-    assert probes["lidar_ego"]["adr"] is None and "no lidar in its test split" in probes["lidar_ego"]["skipped"]
+    assert (
+        probes["lidar_ego"]["adr"] is None
+        and "no lidar in its test split" in probes["lidar_ego"]["skipped"]
+    )
     assert probes["rgb_ego"]["ir"] is not None and probes["oracle"]["adr"] is not None
 
 
@@ -100,7 +115,11 @@ def test_oracle_without_ground_truth_is_reported_not_run(tmp_path):
     split.run(split.SplitConfig(dataset=root, cases=("C",), train=1, test=1, probe=False))
     res = learnability.run(learnability.ProbeConfig(dataset=root))
     oracle = res["scenarios"]["overtaking"]["probes"]["oracle"]
-    assert oracle["adr"] is None and oracle["ir"] is None and schema.META_HAZARD_ACTOR in oracle["skipped"]
+    assert (
+        oracle["adr"] is None
+        and oracle["ir"] is None
+        and schema.META_HAZARD_ACTOR in oracle["skipped"]
+    )
     assert res["scenarios"]["overtaking"]["probes"]["lidar_collab"]["ir"] is not None
     parsed = card_section.parse((root / schema.DATASET_CARD).read_text())
     assert parsed["overtaking"]["oracle"] is None
@@ -111,7 +130,9 @@ def test_split_of_case_c_writes_probe_and_card_section(tmp_path):
     build_probe_dataset(root, ("overtaking",), trials=2, frames=10)
     split.run(split.SplitConfig(dataset=root, cases=("C",), train=1, test=1))
     assert (root / schema.CASES_DIR / "C" / learnability.PROBE_FILE).exists()
-    assert "overtaking" in card_section.parse((root / schema.CASES_DIR / "C" / schema.DATASET_CARD).read_text())
+    assert "overtaking" in card_section.parse(
+        (root / schema.CASES_DIR / "C" / schema.DATASET_CARD).read_text()
+    )
 
 
 @pytest.mark.parametrize("args, names", [(["nope"], "nope"), (["DS", "--case", "B"], "cases/B")])
@@ -127,14 +148,23 @@ def test_cli_probe_prints_table_and_writes_json(dataset, tmp_path):
     out = tmp_path / "p.json"
     res = CliRunner().invoke(app, ["probe", str(dataset), "--out", str(out), "--no-cards"])
     assert res.exit_code == 0, res.output
-    assert "lidar_collab" in res.output and json.loads(out.read_text())["format"] == learnability.PROBE_FORMAT
+    assert (
+        "lidar_collab" in res.output
+        and json.loads(out.read_text())["format"] == learnability.PROBE_FORMAT
+    )
 
 
 def test_oracle_features_are_relative_to_the_ego():
     ego = make_pose(10.0, 5.0, 0.0, np.pi / 2)  # facing +y in the world
-    meta = {"agents": {"ego": {"pose": ego.tolist(), "speed": 2.0}},
-            schema.META_HAZARD_ACTOR: {"center": [10.0, 25.0, 0.7], "velocity": [0.0, -6.0, 0.0], "size": [4, 2, 1.5],
-                                       "yaw": -np.pi / 2}}
+    meta = {
+        "agents": {"ego": {"pose": ego.tolist(), "speed": 2.0}},
+        schema.META_HAZARD_ACTOR: {
+            "center": [10.0, 25.0, 0.7],
+            "velocity": [0.0, -6.0, 0.0],
+            "size": [4, 2, 1.5],
+            "yaw": -np.pi / 2,
+        },
+    }
     f = dict(zip(ORACLE_FEATURES, oracle_features(meta, "m")))
     assert f["rel_x"] == pytest.approx(20.0) and f["rel_y"] == pytest.approx(0.0, abs=1e-9)
     assert f["rel_vx"] == pytest.approx(-8.0) and f["closing_speed"] == pytest.approx(8.0)
@@ -145,7 +175,12 @@ def test_oracle_features_are_relative_to_the_ego():
 
 def test_points_move_into_the_ego_frame():
     ego, cav = make_pose(3.0, 0.0, 0.0, 0.2), make_pose(-7.0, 4.0, 0.0, -1.0)
-    meta = {"agents": {a: {"pose": p.tolist(), "lidar_mount": MOUNT.tolist()} for a, p in (("ego", ego), ("cav1", cav))}}
+    meta = {
+        "agents": {
+            a: {"pose": p.tolist(), "lidar_mount": MOUNT.tolist()}
+            for a, p in (("ego", ego), ("cav1", cav))
+        }
+    }
     target = np.array([[12.0, -3.0, 1.0]])  # ego frame
     world = target @ ego[:3, :3].T + ego[:3, 3]
     t = np.linalg.inv(cav @ MOUNT)
@@ -169,5 +204,10 @@ def test_cli_missing_shard_is_one_line_error(tmp_path):
     victim.unlink()
     res = CliRunner().invoke(app, ["probe", str(root)])
     lines = [line for line in res.output.splitlines() if line.strip()]
-    assert res.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error:") and victim.name in lines[0], res.output
+    assert (
+        res.exit_code == 2
+        and len(lines) == 1
+        and lines[0].startswith("error:")
+        and victim.name in lines[0]
+    ), res.output
     assert not (root / schema.CASES_DIR / "C" / learnability.PROBE_FILE).exists()

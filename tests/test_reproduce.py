@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import json
 
-import pytest
-import torch
-
 import model_fixtures as fx
-from cli.errors import UserError
-from mmcd_model.families import dispatch
-from mmcd_model.evaluation import paper_tables, reproduce
+import pytest
 
+from cli.errors import UserError
+from mmcd_model.evaluation import paper_tables, reproduce
+from mmcd_model.families import dispatch
 
 # One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -21,13 +19,16 @@ def test_main_grid_table_and_reuse(tmp_path, capsys):
     for name in ("A", "C", "D", "C-solo"):
         fx.write_case(tmp_path / "ds", name, trials=1, frames=8)
     preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=1)
-    cfg = reproduce.ReproduceConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset))
+    cfg = reproduce.ReproduceConfig(
+        data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset)
+    )
     summary = reproduce.run(cfg)
     assert list(summary["runs"]) == ["C", "D", "A", "C-solo"]
     tiny = fx.TINY_MODEL
     assert summary["runs"]["D"]["ps_bytes"] == {"rgb": 4 * tiny["rgb_feature_dim"]}
-    assert summary["runs"]["C"]["ps_bytes_total"] == 4 * tiny["rgb_feature_dim"] + 4 * tiny["keypoints"][-1] * (
-        tiny["lidar_feature_dim"] + 3)
+    assert summary["runs"]["C"]["ps_bytes_total"] == 4 * tiny["rgb_feature_dim"] + 4 * tiny[
+        "keypoints"
+    ][-1] * (tiny["lidar_feature_dim"] + 3)
     # the paper-size message, measured on a real frame: 256 float32 and 128 × (128 + 3) float32
     assert summary["paper_size_ps_bytes"] == {"lidar": 128 * 131 * 4, "rgb": 1024}
     md = (tmp_path / "runs" / "results.md").read_text()
@@ -35,7 +36,9 @@ def test_main_grid_table_and_reuse(tmp_path, capsys):
     assert "overtaking ADR" in md and "65.5 KiB" in md
     saved = json.loads((tmp_path / "runs" / "results.json").read_text())
     assert saved["runs"]["A"]["overall"] == summary["runs"]["A"]["overall"]
-    stamps = {n: (tmp_path / "runs" / n / "best.pt").stat().st_mtime_ns for n in ("A", "C", "D", "C-solo")}
+    stamps = {
+        n: (tmp_path / "runs" / n / "best.pt").stat().st_mtime_ns for n in ("A", "C", "D", "C-solo")
+    }
     capsys.readouterr()
     again = reproduce.run(cfg)  # everything is finished: nothing is trained or evaluated again
     assert "eval on" not in capsys.readouterr().out
@@ -47,8 +50,9 @@ def test_seeds_give_mean_and_std_beside_the_paper(tmp_path):
     for name in ("A", "C", "D", "C-solo"):
         fx.write_case(tmp_path / "ds", name, scenarios=("overtaking",), trials=1, frames=4)
     preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=1)
-    cfg = reproduce.ReproduceConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset),
-                                    seeds=(0, 1))
+    cfg = reproduce.ReproduceConfig(
+        data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset), seeds=(0, 1)
+    )
     summary = reproduce.run(cfg)
     for seed in (0, 1):
         per_seed = json.loads((tmp_path / "runs" / f"seed-{seed}" / "results.json").read_text())
@@ -56,7 +60,9 @@ def test_seeds_give_mean_and_std_beside_the_paper(tmp_path):
     c = summary["runs"]["C"]["overall"]["ir"]
     assert len(c["values"]) == 2 and c["mean"] == pytest.approx(sum(c["values"]) / 2)
     md = (tmp_path / "runs" / "results.md").read_text()
-    assert "overtaking ADR" in md and " ± " in md and "(0.960)" in md  # the paper's MMCD overtaking ADR
+    assert (
+        "overtaking ADR" in md and " ± " in md and "(0.960)" in md
+    )  # the paper's MMCD overtaking ADR
     with pytest.raises(UserError, match="seeds must be distinct"):
         reproduce.ReproduceConfig(data="x", seeds=(1, 1))
 
@@ -64,7 +70,9 @@ def test_seeds_give_mean_and_std_beside_the_paper(tmp_path):
 def test_missing_case_folder_names_the_split_command(tmp_path):
     fx.write_case(tmp_path / "ds", "C")
     with pytest.raises(UserError, match=r"no case folder A, C-solo, D; run `mmcd-data split"):
-        reproduce.run(reproduce.ReproduceConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "runs")))
+        reproduce.run(
+            reproduce.ReproduceConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "runs"))
+        )
 
 
 PAPER_GRID_CASES = ("A-solo", "B-solo", "C-solo", "A", "B", "C", "D", "D-solo")
@@ -77,21 +85,34 @@ def _unavailable_stg():
 def test_paper_grid_writes_both_tables_the_ablations_and_the_figure(tmp_path, monkeypatch):
     # one ground and one aerial scenario: the set gets Table II and Table III
     for name in PAPER_GRID_CASES:
-        fx.write_case(tmp_path / "ds", name, scenarios=("overtaking", "aerial_overtaking"), trials=1, frames=3)
+        fx.write_case(
+            tmp_path / "ds", name, scenarios=("overtaking", "aerial_overtaking"), trials=1, frames=3
+        )
     preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=1)
     preset.write_text(preset.read_text() + "\n[aml]\nrounds = 1\n")
-    monkeypatch.setattr(dispatch, "_stg", _unavailable_stg)  # the same rows whether or not STG is in the checkout
-    cfg = reproduce.ReproduceConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset),
-                                    grid="paper")
+    monkeypatch.setattr(
+        dispatch, "_stg", _unavailable_stg
+    )  # the same rows whether or not STG is in the checkout
+    cfg = reproduce.ReproduceConfig(
+        data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset), grid="paper"
+    )
     summary = reproduce.run(cfg)
     assert summary["runs"]["STG"]["not_run"] == "STG is left out of this test"
-    assert summary["runs"]["AML"]["family"] == "aml" and summary["runs"]["AML"]["ps_bytes"] == {"rgb": 4 * 32}
+    assert summary["runs"]["AML"]["family"] == "aml" and summary["runs"]["AML"]["ps_bytes"] == {
+        "rgb": 4 * 32
+    }
     md = (tmp_path / "runs" / "results.md").read_text()
-    for title in ("## Table II: ground vehicles", "## Table III: aerial-ground collaboration",
-                  "## Table IV: self-attention", "## Table V: cross-attention vs concatenation"):
+    for title in (
+        "## Table II: ground vehicles",
+        "## Table III: aerial-ground collaboration",
+        "## Table IV: self-attention",
+        "## Table V: cross-attention vs concatenation",
+    ):
         assert title in md
     assert "| STG | not run: STG is left out of this test |" in md
-    assert "| **Non-collaborative** |" in md and "| MMCD (Case C) | RGB + LiDAR → RGB + LiDAR |" in md
+    assert (
+        "| **Non-collaborative** |" in md and "| MMCD (Case C) | RGB + LiDAR → RGB + LiDAR |" in md
+    )
     assert "Scenario 1 (aerial_overtaking) ADR" in md
     # ours beside the paper's: COOPERNAUT is our collaborative Case B, the paper's 0.8813 / 0.9033
     ours_b = summary["runs"]["B"]["scenarios"]["overtaking"]["adr"]
@@ -105,23 +126,37 @@ def test_paper_grid_writes_both_tables_the_ablations_and_the_figure(tmp_path, mo
 
 def test_improvement_row_is_the_arithmetic_on_the_rows():
     def entry(adr, ir, ps):
-        return {"label": "x", "case": "A", "ps_bytes_total": ps,
-                "overtaking": {"adr": {"mean": adr, "std": 0.0, "values": [adr]},
-                               "ir": {"mean": ir, "std": 0.0, "values": [ir]}}}
+        return {
+            "label": "x",
+            "case": "A",
+            "ps_bytes_total": ps,
+            "overtaking": {
+                "adr": {"mean": adr, "std": 0.0, "values": [adr]},
+                "ir": {"mean": ir, "std": 0.0, "values": [ir]},
+            },
+        }
 
     runs = {"STG": entry(0.5, 0.8, 5000), "C": entry(0.6, 0.7, 70000), "D": entry(0.55, 0.75, 1000)}
     got = paper_tables.improvement(runs, ["overtaking"])
     assert got["ps"] == pytest.approx(5000 / 1000)
     assert got[("overtaking", "adr")] == pytest.approx((0.6 - 0.5) / 0.5)
     assert got[("overtaking", "ir")] == pytest.approx((0.7 - 0.8) / 0.8)
-    assert "| Improvement (w.r.t. STG) | MMCD vs STG | 5.0× (4.9×) | +20.0 % (+3.7 %) | -12.5 % (+4.1 %) |" in \
-        paper_tables.markdown({"preset": "p", "data": "d", "seed": 0, "runs": runs}, ())
+    assert (
+        "| Improvement (w.r.t. STG) | MMCD vs STG | 5.0× (4.9×) | +20.0 % (+3.7 %) | -12.5 % (+4.1 %) |"
+        in paper_tables.markdown({"preset": "p", "data": "d", "seed": 0, "runs": runs}, ())
+    )
     # the paper's own rows give its printed improvements (Tables II and III, bold row)
-    for scenarios, printed in ((("overtaking", "left_turn", "red_light"), (3.7, 4.1, 20.7, 5.9, 6.6, 9.3)),
-                               (("aerial_overtaking", "aerial_left_turn", "aerial_red_light"),
-                                (6.3, 4.7, 7.0, 7.4, 3.9, 4.4))):
+    for scenarios, printed in (
+        (("overtaking", "left_turn", "red_light"), (3.7, 4.1, 20.7, 5.9, 6.6, 9.3)),
+        (
+            ("aerial_overtaking", "aerial_left_turn", "aerial_red_light"),
+            (6.3, 4.7, 7.0, 7.4, 3.9, 4.4),
+        ),
+    ):
         paper = paper_tables.improvement({}, scenarios, paper=True)
-        assert [round(100 * paper[(s, m)], 1) for s in scenarios for m in ("adr", "ir")] == list(printed)
+        assert [round(100 * paper[(s, m)], 1) for s in scenarios for m in ("adr", "ir")] == list(
+            printed
+        )
         assert round(paper["ps"], 1) == 4.9
     # a missing row gives no number
     assert paper_tables.improvement({"C": runs["C"]}, ["overtaking"])[("overtaking", "adr")] is None
@@ -129,7 +164,9 @@ def test_improvement_row_is_the_arithmetic_on_the_rows():
 
 def test_stg_on_a_set_without_depth_is_unavailable_not_a_failure(tmp_path):
     case = fx.write_case(tmp_path / "ds", "A", scenarios=("overtaking",), trials=1, frames=3)
-    cfg = reproduce.train.fit_config(case, tmp_path / "run", fx.tiny_preset(tmp_path / "tiny.toml"), family="stg")
+    cfg = reproduce.train.fit_config(
+        case, tmp_path / "run", fx.tiny_preset(tmp_path / "tiny.toml"), family="stg"
+    )
     with pytest.raises(dispatch.FamilyUnavailable, match="holds no depth images"):
         dispatch.fit(cfg)
     assert not (tmp_path / "run" / "best.pt").exists()

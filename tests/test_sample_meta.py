@@ -24,14 +24,19 @@ def test_the_reader_gives_the_poses_as_written():
     meta = sample_meta.decode(next(trial_samples(trial))[schema.MEMBER_META], "s")
     pose = sample_meta.agent_matrix(meta, "cav1", schema.META_POSE, "s")
     assert pose.dtype == np.float64 and np.array_equal(pose, trial.frames[0].agents["cav1"].pose)
-    assert sample_meta.agent_matrix(meta, "cav2", schema.META_LIDAR_MOUNT, "s", required=False) is None
+    assert (
+        sample_meta.agent_matrix(meta, "cav2", schema.META_LIDAR_MOUNT, "s", required=False) is None
+    )
 
 
-@pytest.mark.parametrize("data, problem", [
-    (None, "sample lacks meta.json"),
-    (b"{not json", "meta.json is not JSON"),
-    (b"[1, 2]", "meta.json is not a JSON object"),
-])
+@pytest.mark.parametrize(
+    "data, problem",
+    [
+        (None, "sample lacks meta.json"),
+        (b"{not json", "meta.json is not JSON"),
+        (b"[1, 2]", "meta.json is not a JSON object"),
+    ],
+)
 def test_a_missing_or_malformed_meta_json_names_the_sample(data, problem):
     with pytest.raises(DataError, match=f"^shard.tar:t_000001: {problem}"):
         sample_meta.decode(data, "shard.tar:t_000001")
@@ -39,7 +44,9 @@ def test_a_missing_or_malformed_meta_json_names_the_sample(data, problem):
 
 def test_a_missing_or_malformed_matrix_names_the_agent_and_key():
     meta = {schema.META_AGENTS: {"ego": {schema.META_POSE: [[1, 0], [0, 1]]}, "cav1": {}}}
-    with pytest.raises(DataError, match=r"s: meta.json: 'pose' of agent 'ego' is not a finite 4×4 matrix"):
+    with pytest.raises(
+        DataError, match=r"s: meta.json: 'pose' of agent 'ego' is not a finite 4×4 matrix"
+    ):
         sample_meta.agent_matrix(meta, "ego", schema.META_POSE, "s")
     with pytest.raises(DataError, match=r"s: meta.json has no 'pose' for agent 'cav1'"):
         sample_meta.agent_matrix(meta, "cav1", schema.META_POSE, "s")

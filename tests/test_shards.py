@@ -15,8 +15,15 @@ from mmcd_data import schema
 from mmcd_data.errors import DataError
 from mmcd_data.manifest import read_manifest, write_manifest
 from mmcd_data.samples import decode_npy, trial_samples
-from mmcd_data.shards import (check_member_name, encode_sample, iter_shard, member_name_problem, shard_entries,
-                              shard_plan, write_shards)
+from mmcd_data.shards import (
+    check_member_name,
+    encode_sample,
+    iter_shard,
+    member_name_problem,
+    shard_entries,
+    shard_plan,
+    write_shards,
+)
 
 
 def samples(n=5, agents=("ego", "cav1")):
@@ -27,12 +34,26 @@ def test_sample_members_and_meta():
     trial = make_trial(n_frames=2, agents=("ego", "cav1"), hazard=True)
     s = next(trial_samples(trial))
     assert s["__key__"] == "overtaking-0000_000000"
-    assert set(s) == {"__key__", "ego.rgb.jpg", "ego.lidar.npy", "cav1.rgb.jpg", "cav1.lidar.npy", "meta.json", "brake.cls"}
+    assert set(s) == {
+        "__key__",
+        "ego.rgb.jpg",
+        "ego.lidar.npy",
+        "cav1.rgb.jpg",
+        "cav1.lidar.npy",
+        "meta.json",
+        "brake.cls",
+    }
     assert np.array_equal(decode_npy(s["ego.lidar.npy"]), trial.frames[0].agents["ego"].lidar)
     meta = json.loads(s["meta.json"])
-    assert meta["trial_id"] == "overtaking-0000" and meta["frame"] == 0 and meta["scenario"] == "overtaking"
+    assert (
+        meta["trial_id"] == "overtaking-0000"
+        and meta["frame"] == 0
+        and meta["scenario"] == "overtaking"
+    )
     assert meta["agents"]["cav1"]["distance_m"] == pytest.approx(10.0)
-    assert np.array_equal(np.array(meta["agents"]["cav1"]["pose"]), trial.frames[0].agents["cav1"].pose)
+    assert np.array_equal(
+        np.array(meta["agents"]["cav1"]["pose"]), trial.frames[0].agents["cav1"].pose
+    )
     assert np.array(meta["agents"]["ego"]["lidar_mount"]).shape == (4, 4)
     assert meta["hazard"]["actor"] == 7
     assert list(json.loads(s["meta.json"])) == sorted(meta)
@@ -43,18 +64,27 @@ def test_sample_members_and_meta():
 def test_shards_byte_reproducible_and_readable_by_webdataset(tmp_path):
     a = write_shards(samples(), tmp_path / "a", "overtaking", 2)
     b = write_shards(samples(), tmp_path / "b", "overtaking", 2)
-    assert [s.name for s in a] == ["overtaking-00000.tar", "overtaking-00001.tar", "overtaking-00002.tar"]
+    assert [s.name for s in a] == [
+        "overtaking-00000.tar",
+        "overtaking-00001.tar",
+        "overtaking-00002.tar",
+    ]
     for sa, sb in zip(a, b):
         da, db = (tmp_path / "a" / sa.name).read_bytes(), (tmp_path / "b" / sb.name).read_bytes()
         assert da == db and hashlib.sha256(da).hexdigest() == sa.sha256 and len(da) == sa.size
     with tarfile.open(tmp_path / "a" / a[0].name) as tar:
         infos = tar.getmembers()
-        assert {(i.mtime, i.uid, i.gid, i.uname, i.gname) for i in infos} == {(schema.SHARD_MTIME, 0, 0, "", "")}
+        assert {(i.mtime, i.uid, i.gid, i.uname, i.gname) for i in infos} == {
+            (schema.SHARD_MTIME, 0, 0, "", "")
+        }
         names = [i.name for i in infos]
         first = [n for n in names if n.startswith("overtaking-0000_000000.")]
         assert first == sorted(first)
         assert infos[0].offset == a[0].samples[0].offset == 0
-        assert next(i.offset for i in infos if i.name.startswith("overtaking-0000_000001.")) == a[0].samples[1].offset
+        assert (
+            next(i.offset for i in infos if i.name.startswith("overtaking-0000_000001."))
+            == a[0].samples[1].offset
+        )
     urls = [str(tmp_path / "a" / s.name) for s in a]
     got = list(wds.WebDataset(urls, shardshuffle=False))
     assert [g["__key__"] for g in got] == [s["__key__"] for s in samples()]
@@ -73,16 +103,19 @@ def test_write_shards_refuses_out_of_order(tmp_path):
         write_shards(list(reversed(samples(2))), tmp_path, "x", 10)
 
 
-@pytest.mark.parametrize("name, problem", [
-    ("/etc/overtaking-0000_000000.meta.json", "absolute path"),
-    ("../overtaking-0000_000000.meta.json", "'..'"),
-    ("a/../overtaking-0000_000000.meta.json", "'..'"),
-    ("overtaking-0000_000000.meta json", "characters"),
-    ("overtaking-0000_000000.ego.lidar.pkl", "pickle"),
-    ("overtaking-0000.meta.json", "sample key"),
-    ("overtaking-0000_000000.ego.depth.png", "data contract"),
-    ("overtaking-0000_000000.notes.txt", "data contract"),
-])
+@pytest.mark.parametrize(
+    "name, problem",
+    [
+        ("/etc/overtaking-0000_000000.meta.json", "absolute path"),
+        ("../overtaking-0000_000000.meta.json", "'..'"),
+        ("a/../overtaking-0000_000000.meta.json", "'..'"),
+        ("overtaking-0000_000000.meta json", "characters"),
+        ("overtaking-0000_000000.ego.lidar.pkl", "pickle"),
+        ("overtaking-0000.meta.json", "sample key"),
+        ("overtaking-0000_000000.ego.depth.png", "data contract"),
+        ("overtaking-0000_000000.notes.txt", "data contract"),
+    ],
+)
 def test_member_name_problems(name, problem):
     assert problem in member_name_problem(name)
     with pytest.raises(ValueError):
@@ -90,7 +123,11 @@ def test_member_name_problems(name, problem):
 
 
 def test_good_member_names():
-    for name in ("overtaking-0000_000000.meta.json", "left_turn-0001_000003.cav2.lidar.npy", "d/x_000001.uav1.rgb.jpg"):
+    for name in (
+        "overtaking-0000_000000.meta.json",
+        "left_turn-0001_000003.cav2.lidar.npy",
+        "d/x_000001.uav1.rgb.jpg",
+    ):
         assert member_name_problem(name) is None
 
 
@@ -102,7 +139,9 @@ def raw_tar(path, members):
             tar.addfile(ti, io.BytesIO(data))
 
 
-@pytest.mark.parametrize("name", ["../overtaking-0000_000000.meta.json", "/overtaking-0000_000000.meta.json"])
+@pytest.mark.parametrize(
+    "name", ["../overtaking-0000_000000.meta.json", "/overtaking-0000_000000.meta.json"]
+)
 def test_iter_shard_refuses_unsafe_names(tmp_path, name):
     raw_tar(tmp_path / "bad.tar", [("overtaking-0000_000000.brake.cls", b"0"), (name, b"{}")])
     with pytest.raises(DataError, match="absolute path|'..'") as e:
@@ -129,7 +168,10 @@ def test_iter_shard_refuses_links_and_repeats(tmp_path):
         tar.addfile(ti)
     with pytest.raises(DataError, match="not a regular file"):
         list(iter_shard(tmp_path / "l.tar"))
-    raw_tar(tmp_path / "r.tar", [("k_000000.brake.cls", b"0"), ("k_000001.brake.cls", b"0"), ("k_000000.meta.json", b"{}")])
+    raw_tar(
+        tmp_path / "r.tar",
+        [("k_000000.brake.cls", b"0"), ("k_000001.brake.cls", b"0"), ("k_000000.meta.json", b"{}")],
+    )
     with pytest.raises(DataError, match="appears twice"):
         list(iter_shard(tmp_path / "r.tar"))
 
@@ -157,9 +199,23 @@ def test_encode_sample_sizes():
 
 
 def test_manifest_round_trip_deterministic(tmp_path):
-    rows = [{"key": f"t-0000_{i:06d}", "trial_id": "t-0000", "scenario": "t", "frame": i, "t_ns": i * 10, "brake": i % 2,
-             "agents": ["cav1", "ego"], "modalities": ["rgb", "lidar"], "shard": "shards/t-00000.tar", "offset": 512 * i,
-             "sizes": {"meta.json": 10, "brake.cls": 1}, "sha256": "ab" * 32} for i in range(3)]
+    rows = [
+        {
+            "key": f"t-0000_{i:06d}",
+            "trial_id": "t-0000",
+            "scenario": "t",
+            "frame": i,
+            "t_ns": i * 10,
+            "brake": i % 2,
+            "agents": ["cav1", "ego"],
+            "modalities": ["rgb", "lidar"],
+            "shard": "shards/t-00000.tar",
+            "offset": 512 * i,
+            "sizes": {"meta.json": 10, "brake.cls": 1},
+            "sha256": "ab" * 32,
+        }
+        for i in range(3)
+    ]
     write_manifest(list(reversed(rows)), tmp_path / "a.parquet")
     write_manifest(rows, tmp_path / "b.parquet")
     assert (tmp_path / "a.parquet").read_bytes() == (tmp_path / "b.parquet").read_bytes()
@@ -171,10 +227,18 @@ def test_manifest_round_trip_deterministic(tmp_path):
         write_manifest(rows + rows[:1], tmp_path / "c.parquet")
 
 
-@pytest.mark.parametrize("name, size", [("overtaking-0000_000001.ego.rgb.jpg", 12345), ("x_000000.meta.json", 0),
-                                        ("k_000000." + "a" * 91, 8 ** 11 - 1), ("d/" * 60 + "k_000000.meta.json", 7)])
+@pytest.mark.parametrize(
+    "name, size",
+    [
+        ("overtaking-0000_000001.ego.rgb.jpg", 12345),
+        ("x_000000.meta.json", 0),
+        ("k_000000." + "a" * 91, 8**11 - 1),
+        ("d/" * 60 + "k_000000.meta.json", 7),
+    ],
+)
 def test_packed_tar_header_equals_tarfile(name, size):
     from mmcd_data.shards import _tarfile_header, tar_header
+
     assert tar_header(name, size) == _tarfile_header(name, size)
 
 
@@ -184,23 +248,44 @@ def test_card_with_splits_counts_rows_per_split(tmp_path):
     from mmcd_data.card import write_card
 
     def row(i, side):
-        return {"key": f"t-{i:04d}_000000", "trial_id": f"t-{i:04d}", "scenario": "t", "frame": 0, "t_ns": 0,
-                "brake": i % 2, "agents": ["ego"], "modalities": ["rgb"], "shard": f"{side}/t-00000.tar",
-                "offset": 0, "sizes": {"ego.rgb.jpg": 100, "meta.json": 10, "brake.cls": 1}, "sha256": "0" * 64}
+        return {
+            "key": f"t-{i:04d}_000000",
+            "trial_id": f"t-{i:04d}",
+            "scenario": "t",
+            "frame": 0,
+            "t_ns": 0,
+            "brake": i % 2,
+            "agents": ["ego"],
+            "modalities": ["rgb"],
+            "shard": f"{side}/t-00000.tar",
+            "offset": 0,
+            "sizes": {"ego.rgb.jpg": 100, "meta.json": 10, "brake.cls": 1},
+            "sha256": "0" * 64,
+        }
 
     rows = [row(0, "train"), row(1, "train"), row(2, "test")]
-    text = write_card(tmp_path, rows, "case A", {"case": "A", "seed": 3},
-                      splits={"train": ["train/*.tar"], "test": ["test/*.tar"]})
+    text = write_card(
+        tmp_path,
+        rows,
+        "case A",
+        {"case": "A", "seed": 3},
+        splits={"train": ["train/*.tar"], "test": ["test/*.tar"]},
+    )
     front = yaml.safe_load(text.split("---\n")[1])
-    assert [(s["name"], s["num_examples"], s["num_bytes"]) for s in front["dataset_info"]["splits"]] == [
-        ("train", 2, 222), ("test", 1, 111)]
-    assert front["configs"][0]["data_files"] == [{"split": "train", "path": ["train/*.tar"]},
-                                                 {"split": "test", "path": ["test/*.tar"]}]
+    assert [
+        (s["name"], s["num_examples"], s["num_bytes"]) for s in front["dataset_info"]["splits"]
+    ] == [("train", 2, 222), ("test", 1, 111)]
+    assert front["configs"][0]["data_files"] == [
+        {"split": "train", "path": ["train/*.tar"]},
+        {"split": "test", "path": ["test/*.tar"]},
+    ]
     assert "- `train`: 2 trials, 2 frames, brake share 50.0 %" in text and "| `seed` | 3 |" in text
     assert (tmp_path / "README.md").read_text() == text
 
 
 def test_meta_json_turns_non_finite_values_into_null():
     from mmcd_data.samples import encode_json
-    assert json.loads(encode_json({"ttc": float("inf"), "v": np.array([1.5, np.nan]), "n": np.int64(3)})) == {
-        "ttc": None, "v": [1.5, None], "n": 3}
+
+    assert json.loads(
+        encode_json({"ttc": float("inf"), "v": np.array([1.5, np.nan]), "n": np.int64(3)})
+    ) == {"ttc": None, "v": [1.5, None], "n": 3}

@@ -6,13 +6,22 @@ import io
 
 import numpy as np
 from PIL import Image
+from synthetic_trial import make_trial
 from typer.testing import CliRunner
 
 from cli.data import app
 from mmcd_data.mcap.trial_io import read_recording, write_trial
-from mmcd_data.show import (BOX_EDGES, SHEET_SIZE_PX, ShowConfig, box_corners, default_frame, frame_times, project,
-                            render_sheet, run)
-from synthetic_trial import make_trial
+from mmcd_data.show import (
+    BOX_EDGES,
+    SHEET_SIZE_PX,
+    ShowConfig,
+    box_corners,
+    default_frame,
+    frame_times,
+    project,
+    render_sheet,
+    run,
+)
 
 
 def test_sheet_renders_at_the_expected_size(tmp_path):
@@ -38,13 +47,22 @@ def test_default_frame_is_the_middle_without_braking(tmp_path):
 def test_cli_writes_the_sheet_and_refuses_bad_input(tmp_path):
     write_trial(make_trial(), tmp_path / "t.mcap")
     runner = CliRunner()
-    ok = runner.invoke(app, ["show", str(tmp_path / "t.mcap"), "--out", str(tmp_path / "s.png"), "--frame", "0"])
+    ok = runner.invoke(
+        app, ["show", str(tmp_path / "t.mcap"), "--out", str(tmp_path / "s.png"), "--frame", "0"]
+    )
     assert ok.exit_code == 0 and (tmp_path / "s.png").exists()
-    for args, needle in (([str(tmp_path / "absent.mcap")], "absent.mcap"),
-                         ([str(tmp_path / "t.mcap"), "--frame", "9"], "out of range")):
+    for args, needle in (
+        ([str(tmp_path / "absent.mcap")], "absent.mcap"),
+        ([str(tmp_path / "t.mcap"), "--frame", "9"], "out of range"),
+    ):
         res = runner.invoke(app, ["show", *args, "--out", str(tmp_path / "x.png")])
         lines = [ln for ln in res.output.splitlines() if ln.strip()]
-        assert res.exit_code == 2 and len(lines) == 1 and needle in lines[0] and lines[0].startswith("error:")
+        assert (
+            res.exit_code == 2
+            and len(lines) == 1
+            and needle in lines[0]
+            and lines[0].startswith("error:")
+        )
     assert not (tmp_path / "x.png").exists()
 
 
@@ -57,9 +75,22 @@ def test_hazard_box_is_drawn_where_the_camera_sees_it(tmp_path):
     trial = make_trial(n_frames=2, brake_frames=(0,), hazard=True)
     for f in trial.frames:
         ego = f.agents["ego"].pose
-        ahead = ego @ trial.camera_mounts["ego"] @ np.array([0.0, 0.0, 8.0, 1.0])  # 8 m along the optical axis
-        f.actors = {"hazard": 7, "actors": [{"id": 7, "class": "car", "center": ahead[:3].tolist(),
-                                             "size": [4.5, 1.8, 1.5], "yaw": 0.0, "velocity": [0.0, 0.0, 0.0]}]}
+        ahead = (
+            ego @ trial.camera_mounts["ego"] @ np.array([0.0, 0.0, 8.0, 1.0])
+        )  # 8 m along the optical axis
+        f.actors = {
+            "hazard": 7,
+            "actors": [
+                {
+                    "id": 7,
+                    "class": "car",
+                    "center": ahead[:3].tolist(),
+                    "size": [4.5, 1.8, 1.5],
+                    "yaw": 0.0,
+                    "velocity": [0.0, 0.0, 0.0],
+                }
+            ],
+        }
     write_trial(trial, tmp_path / "t.mcap")
     rec = read_recording(tmp_path / "t.mcap")
     with_box = render_sheet(rec, 0)
@@ -84,10 +115,12 @@ def test_foxglove_layout_names_topics_of_the_profile():
     import json
     from pathlib import Path
 
-    from mmcd_data.mcap import profile as mp
     from mmcd_data import schema
+    from mmcd_data.mcap import profile as mp
 
-    layout = json.loads((Path(__file__).parents[1] / "manifests" / "foxglove" / "mmcd-trial.json").read_text())
+    layout = json.loads(
+        (Path(__file__).parents[1] / "manifests" / "foxglove" / "mmcd-trial.json").read_text()
+    )
     panels = layout["configById"]
 
     def leaves(node):
@@ -99,7 +132,9 @@ def test_foxglove_layout_names_topics_of_the_profile():
     assert images == {schema.topic(schema.TOPIC_CAMERA, a) for a in agents}
     three_d = panels["3D!world"]
     assert three_d["followTf"] == schema.FRAME_WORLD
-    assert set(three_d["topics"]) == {schema.topic(schema.TOPIC_LIDAR, a) for a in agents} | {schema.TOPIC_SCENE}
+    assert set(three_d["topics"]) == {schema.topic(schema.TOPIC_LIDAR, a) for a in agents} | {
+        schema.TOPIC_SCENE
+    }
     plotted = {p["value"] for p in panels["Plot!brake"]["paths"]}
     assert plotted == {f"{schema.TOPIC_ACTION}.{k}" for k in ("brake", "brake_raw", "ttc_s")}
     assert panels["RawMessages!hazard"]["topicPath"] == schema.TOPIC_HAZARD

@@ -19,13 +19,24 @@ from mmcd_data.sim.sensors import CameraSpec, LidarSpec
 
 
 def _cfg(out: Path, **kw) -> GenerateConfig:
-    base = dict(out=out, scenarios=("red_light", "aerial_overtaking"), trials=2, frames=4, background=4,
-                lidar=LidarSpec(channels=16, azimuths=64), camera=CameraSpec(48, 36), workers=1, progress=False)
+    base = dict(
+        out=out,
+        scenarios=("red_light", "aerial_overtaking"),
+        trials=2,
+        frames=4,
+        background=4,
+        lidar=LidarSpec(channels=16, azimuths=64),
+        camera=CameraSpec(48, 36),
+        workers=1,
+        progress=False,
+    )
     return GenerateConfig(**{**base, **kw})
 
 
 def _digests(folder: Path) -> dict[str, str]:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.glob("*.mcap"))}
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.glob("*.mcap"))
+    }
 
 
 def test_same_seed_same_bytes_whatever_the_workers(tmp_path):
@@ -58,11 +69,14 @@ def test_scenario_names_and_accident_mix():
         GenerateConfig(out=Path("x"), scenarios=("nope",))
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--scenario", "nope"], "unknown scenario"),
-    (["--trials", "0"], "--trials must be at least 1"),
-    (["--image-size", "big"], "--image-size"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--scenario", "nope"], "unknown scenario"),
+        (["--trials", "0"], "--trials must be at least 1"),
+        (["--image-size", "big"], "--image-size"),
+    ],
+)
 def test_bad_arguments_one_line_error(tmp_path, args, message):
     result = CliRunner().invoke(app, ["generate", "--out", str(tmp_path / "o"), *args])
     assert result.exit_code == 2
@@ -73,7 +87,9 @@ def test_bad_arguments_one_line_error(tmp_path, args, message):
 def test_unwritable_output_one_line_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    result = CliRunner().invoke(app, ["generate", "--out", str(blocker), "--trials", "1", "--frames", "1"])
+    result = CliRunner().invoke(
+        app, ["generate", "--out", str(blocker), "--trials", "1", "--frames", "1"]
+    )
     assert result.exit_code == 2
     assert result.output.strip().count("\n") == 0 and "not a folder" in result.output
     # /proc refuses new folders even to root, unlike a chmod-ed folder
@@ -97,13 +113,19 @@ def test_interrupted_run_leaves_only_complete_files(tmp_path, monkeypatch, error
 
     monkeypatch.setattr(gen, "simulate", simulate_then_break)
     monkeypatch.setattr(gen, "write_trial", _raising_writer(error))
-    with pytest.raises(KeyboardInterrupt if isinstance(error, KeyboardInterrupt) else UserError) as e:
+    with pytest.raises(
+        KeyboardInterrupt if isinstance(error, KeyboardInterrupt) else UserError
+    ) as e:
         run(_cfg(tmp_path, scenarios=("overtaking",), trials=3))
-    files = sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(schema.RESOLVED_CONFIG))
+    files = sorted(
+        p.name for p in tmp_path.iterdir() if not p.name.startswith(schema.RESOLVED_CONFIG)
+    )
     if isinstance(error, KeyboardInterrupt):
         assert files == ["overtaking-0000.mcap"]
     else:
-        assert str(e.value).startswith("1 of 3 trials failed") and "overtaking-0001 (RuntimeError: boom)" in str(e.value)
+        assert str(e.value).startswith(
+            "1 of 3 trials failed"
+        ) and "overtaking-0001 (RuntimeError: boom)" in str(e.value)
         assert files == ["overtaking-0000.mcap", "overtaking-0002.mcap"]
     assert len(read_recording(tmp_path / files[0]).actions) == 4
 
@@ -116,4 +138,5 @@ def _raising_writer(error):
             write_trial(trial, path)
         except Exception:
             raise error from None
+
     return write

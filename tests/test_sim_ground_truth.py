@@ -31,8 +31,16 @@ def test_hazard_box_contains_every_hazard_return(monkeypatch, scenario):
         return points, actor
 
     monkeypatch.setattr(sensors, "lidar_points", recording)
-    cfg = GenerateConfig(out="unused", scenarios=(scenario,), trials=1, frames=30, background=4,
-                         camera=CameraSpec(48, 36), accident=True, progress=False)
+    cfg = GenerateConfig(
+        out="unused",
+        scenarios=(scenario,),
+        trials=1,
+        frames=30,
+        background=4,
+        camera=CameraSpec(48, 36),
+        accident=True,
+        progress=False,
+    )
     trial = sim.simulate(trial_specs(cfg)[0])
     calls = iter(casts)
     checked = 0
@@ -47,16 +55,29 @@ def test_hazard_box_contains_every_hazard_return(monkeypatch, scenario):
                 continue
             on_hazard = actor == f.actors["hazard"]
             assert int(on_hazard.sum()) == f.hazard["agents"][name]["lidar_returns"]
-            world = (f.agents[name].pose @ trial.lidar_mounts[name]
-                     @ np.c_[points[on_hazard, :3], np.ones(int(on_hazard.sum()))].T).T
-            assert _in_box(world, box).all(), f"frame {f.index}, {name}: a hazard return outside its box"
+            world = (
+                f.agents[name].pose
+                @ trial.lidar_mounts[name]
+                @ np.c_[points[on_hazard, :3], np.ones(int(on_hazard.sum()))].T
+            ).T
+            assert _in_box(world, box).all(), (
+                f"frame {f.index}, {name}: a hazard return outside its box"
+            )
             checked += int(on_hazard.sum())
     assert checked > 200  # the test saw real hits, not an empty trial
 
 
 def test_boxes_follow_the_actors():
-    cfg = GenerateConfig(out="unused", scenarios=("overtaking",), trials=2, frames=6, background=3,
-                         camera=CameraSpec(32, 24), accident=True, progress=False)
+    cfg = GenerateConfig(
+        out="unused",
+        scenarios=("overtaking",),
+        trials=2,
+        frames=6,
+        background=3,
+        camera=CameraSpec(32, 24),
+        accident=True,
+        progress=False,
+    )
     trial = sim.simulate(trial_specs(cfg)[1])
     dt = 1 / trial.info.rate_hz
     for a, b in zip(trial.frames, trial.frames[1:]):

@@ -16,8 +16,16 @@ from mmcd_data.sim.simulate import simulate
 
 
 def _trials(scenario: str, accident: bool, n: int = 2):
-    cfg = GenerateConfig(out="unused", scenarios=(scenario,), trials=n, frames=30, background=6,
-                         camera=CameraSpec(64, 48), accident=accident, progress=False)
+    cfg = GenerateConfig(
+        out="unused",
+        scenarios=(scenario,),
+        trials=n,
+        frames=30,
+        background=6,
+        camera=CameraSpec(64, 48),
+        accident=accident,
+        progress=False,
+    )
     return [simulate(spec) for spec in trial_specs(cfg)]
 
 
@@ -42,7 +50,9 @@ def test_collaborators_see_the_hazard_the_ego_cannot(accident_trials):
         best_other = max(c["lidar_returns"] for a, c in counts.items() if a != schema.EGO)
         outseen += best_other > ego
         unseen += ego == 0 and counts[schema.EGO]["pixels"] == 0
-    assert outseen / len(brakes) > 0.6, f"{scenario}: a collaborator sees more in only {outseen}/{len(brakes)}"
+    assert outseen / len(brakes) > 0.6, (
+        f"{scenario}: a collaborator sees more in only {outseen}/{len(brakes)}"
+    )
     assert unseen / len(brakes) >= 0.3, f"{scenario}: ego blind in only {unseen}/{len(brakes)}"
 
 
@@ -56,7 +66,9 @@ def test_label_is_the_recorded_action_and_the_motion(accident_trials):
             assert a["speed"] == pytest.approx(f.agents[schema.EGO].speed)
             if a["brake"]:  # braking: the ego slows (or stays stopped), never speeds up
                 assert v_next <= a["speed"] + 1e-9 and a["throttle"] == 0.0
-        assert any(f.action["brake"] for f in t.frames), f"{t.info.trial_id}: accident-prone without a brake"
+        assert any(f.action["brake"] for f in t.frames), (
+            f"{t.info.trial_id}: accident-prone without a brake"
+        )
 
 
 @pytest.mark.parametrize("scenario", schema.GROUND_SCENARIOS)

@@ -18,14 +18,20 @@ CAMERA = CameraSpec(96, 72)
 
 
 def _spec(scenario="red_light", frames=3, **kw) -> TrialSpec:
-    return TrialSpec(scenario, 0, 7, True, frames, 10.0, 8, kw.get("lidar", LIDAR), kw.get("camera", CAMERA))
+    return TrialSpec(
+        scenario, 0, 7, True, frames, 10.0, 8, kw.get("lidar", LIDAR), kw.get("camera", CAMERA)
+    )
 
 
 def _frame0_geometry(spec: TrialSpec):
     """The world of frame 0, rebuilt from the trial's seed exactly as the generator builds it."""
     scene_rng, _ = trial_rng(spec.seed, spec.scenario, spec.index).spawn(2)
-    scene = build_scene(spec.scenario, scene_rng, spec.accident, spec.n_background, 1 / spec.rate_hz)
-    geometry = FrameGeometry(scene.layout.mesh, [vehicle_mesh(a.shape, a.paint, a.cargo) for a in scene.actors])
+    scene = build_scene(
+        spec.scenario, scene_rng, spec.accident, spec.n_background, 1 / spec.rate_hz
+    )
+    geometry = FrameGeometry(
+        scene.layout.mesh, [vehicle_mesh(a.shape, a.paint, a.cargo) for a in scene.actors]
+    )
     traffic = scene.traffic()
     geometry.place(*traffic.poses(traffic.initial_state()))
     return scene, geometry
@@ -57,7 +63,11 @@ def test_ground_returns_at_mount_height(trial):
         if name.startswith("uav"):
             continue
         mount_z = trial.lidar_mounts[name][2, 3]
-        world_z = (agent.pose @ trial.lidar_mounts[name] @ np.c_[agent.lidar[:, :3], np.ones(len(agent.lidar))].T)[2]
+        world_z = (
+            agent.pose
+            @ trial.lidar_mounts[name]
+            @ np.c_[agent.lidar[:, :3], np.ones(len(agent.lidar))].T
+        )[2]
         assert world_z.min() > -0.15, name  # nothing below the ground
         z = agent.lidar[:, 2]
         ground = np.abs(z + mount_z) < 0.08  # road at z = 0, seen from the mount
@@ -77,8 +87,13 @@ def test_images_are_streets_not_noise(trial):
         img = cv2.imdecode(np.frombuffer(agent.rgb_jpeg, np.uint8), cv2.IMREAD_COLOR)
         assert img.shape == (CAMERA.height, CAMERA.width, 3)
         assert img.std() > 20  # not a flat fill
-        top, bottom = img[: CAMERA.height // 5].mean(axis=(0, 1)), img[-CAMERA.height // 5:].mean(axis=(0, 1))
-        if agent.pose[2, 3] < 5:  # ground vehicles: sky above (blue > red), road below (grey, darker)
+        top, bottom = (
+            img[: CAMERA.height // 5].mean(axis=(0, 1)),
+            img[-CAMERA.height // 5 :].mean(axis=(0, 1)),
+        )
+        if (
+            agent.pose[2, 3] < 5
+        ):  # ground vehicles: sky above (blue > red), road below (grey, darker)
             assert top[0] > top[2] or top.mean() > bottom.mean()
 
 
@@ -88,8 +103,11 @@ def test_vehicles_are_visible_and_shaded_by_part():
     traffic = scene.traffic()
     x, y, yaw = traffic.poses(traffic.initial_state())
     from mmcd_data.sim.sensors import pose_matrix, vehicle_camera_mount
+
     cam = CameraSpec(160, 120)
-    world = pose_matrix(x[scene.ego], y[scene.ego], yaw[scene.ego]) @ vehicle_camera_mount(scene.actors[scene.ego].shape)
+    world = pose_matrix(x[scene.ego], y[scene.ego], yaw[scene.ego]) @ vehicle_camera_mount(
+        scene.actors[scene.ego].shape
+    )
     dirs = cam.directions() @ world[:3, :3].T.astype(np.float32)
     origins = np.broadcast_to(world[:3, 3].astype(np.float32), dirs.shape)
     t, prim, normals = geometry.cast(origins, dirs)
@@ -116,8 +134,14 @@ def test_shadows_darken_the_ground():
     down = np.broadcast_to(np.array([0, 0, -1], np.float32), pts.shape)
     t, prim, normals = geometry.cast(above, down)
     colour = shade(geometry, above, down, t, prim, normals, light)
-    road = (prim >= 0) & (geometry.surface[np.maximum(prim, 0)] == SURFACE["road"]) & (np.abs(t - 50) < 0.01)
+    road = (
+        (prim >= 0)
+        & (geometry.surface[np.maximum(prim, 0)] == SURFACE["road"])
+        & (np.abs(t - 50) < 0.01)
+    )
     hit_pts = above + down * t[:, None]
-    shadowed = geometry.occluded(hit_pts + [0, 0, 0.03], np.broadcast_to(light.sun, pts.shape).astype(np.float32), 120.0)
+    shadowed = geometry.occluded(
+        hit_pts + [0, 0, 0.03], np.broadcast_to(light.sun, pts.shape).astype(np.float32), 120.0
+    )
     assert (road & shadowed).sum() > 10 and (road & ~shadowed).sum() > 10
     assert colour[road & shadowed].mean() < 0.8 * colour[road & ~shadowed].mean()

@@ -48,7 +48,9 @@ def test_follower_keeps_its_distance():
 def test_red_light_stops_those_who_obey_only():
     routes = RouteTable([build_route(0, 0, 0, [("line", 300)])])
     stop = 60.0
-    traffic = Traffic(routes, [_actor(0, 10, 9, 9, stop_s=stop), _actor(0, 0, 9, 9, role="ego")], ego=1)
+    traffic = Traffic(
+        routes, [_actor(0, 10, 9, 9, stop_s=stop), _actor(0, 0, 9, 9, role="ego")], ego=1
+    )
     st = _run(traffic, 20)[-1]
     assert st.v[0] == pytest.approx(0, abs=0.05) and st.s[0] + CAR.length / 2 <= stop + 0.1
     runner = Traffic(routes, [_actor(0, 10, 9, 9)], ego=0)
@@ -79,7 +81,9 @@ def test_expert_sees_a_crossing_conflict_and_brakes_in_time():
             assert act.cause == 1 and act.ttc_s <= expert.RELEASE_HORIZON_S
         st, _ = traffic.step(st, 0.1, braking)
         x, y, yaw = traffic.poses(st)
-        collided |= bool(footprints_overlap(x, y, yaw, traffic.length / 2, traffic.width / 2, 0, (0, 0))[1])
+        collided |= bool(
+            footprints_overlap(x, y, yaw, traffic.length / 2, traffic.width / 2, 0, (0, 0))[1]
+        )
     assert not collided
 
 

@@ -25,15 +25,26 @@ def test_a_ray_from_below_hits_the_uav_mesh():
     geometry = sensors.FrameGeometry(ground, [uav_mesh()])
     geometry.place(np.array([5.0]), np.array([-2.0]), np.array([0.4]), np.array([25.0]))
     up = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], np.float32)
-    t, prim, _ = geometry.cast(np.array([[5.0, -2.0, 1.0], [5.0 + SPAN_M, -2.0, 1.0]], np.float32), up)
-    assert geometry.actor[prim[0]] == 0 and abs(t[0] - (25.0 - 0.25 - 1.0)) < 1e-3  # the pod's underside
+    t, prim, _ = geometry.cast(
+        np.array([[5.0, -2.0, 1.0], [5.0 + SPAN_M, -2.0, 1.0]], np.float32), up
+    )
+    assert (
+        geometry.actor[prim[0]] == 0 and abs(t[0] - (25.0 - 0.25 - 1.0)) < 1e-3
+    )  # the pod's underside
     assert prim[1] == -1  # beside it: open sky
 
 
 def test_uav_holds_station_with_drift_and_is_in_the_ground_truth():
-    cfg = GenerateConfig(out="unused", scenarios=("aerial_left_turn",), trials=1, frames=20, background=2,
-                         camera=CameraSpec(48, 36),
-                         accident=True, progress=False)
+    cfg = GenerateConfig(
+        out="unused",
+        scenarios=("aerial_left_turn",),
+        trials=1,
+        frames=20,
+        background=2,
+        camera=CameraSpec(48, 36),
+        accident=True,
+        progress=False,
+    )
     trial = simulate(trial_specs(cfg)[0])
     xyz = np.array([f.agents["uav1"].pose[:3, 3] for f in trial.frames])
     moved = np.linalg.norm(xyz - xyz[0], axis=1)
@@ -45,4 +56,7 @@ def test_uav_holds_station_with_drift_and_is_in_the_ground_truth():
         assert np.allclose(uav["center"][:2], pose[:2, 3], atol=0.01)
         assert abs(np.linalg.norm(uav["velocity"]) - f.agents["uav1"].speed) < 1e-3
         assert f.hazard["agents"]["uav1"]["lidar_returns"] >= 0
-    assert trial.cameras["uav1"].fx < trial.cameras["ego"].fx * 2 and trial.cameras["uav1"].fx > trial.cameras["ego"].fx
+    assert (
+        trial.cameras["uav1"].fx < trial.cameras["ego"].fx * 2
+        and trial.cameras["uav1"].fx > trial.cameras["ego"].fx
+    )

@@ -18,10 +18,18 @@ WITNESS_FLOOR = {"overtaking": 0.7, "left_turn": 0.6, "red_light": 0.8}
 
 
 def _row(scenario: str, accident: bool | None, trials: int):
-    cfg = GenerateConfig(out="unused", scenarios=(scenario,), trials=trials, background=6,
-                         accident=accident, progress=False)
-    frames = [TrialFrames(scenario, [f.action for f in t.frames], [f.hazard for f in t.frames])
-              for t in map(simulate, trial_specs(cfg))]
+    cfg = GenerateConfig(
+        out="unused",
+        scenarios=(scenario,),
+        trials=trials,
+        background=6,
+        accident=accident,
+        progress=False,
+    )
+    frames = [
+        TrialFrames(scenario, [f.action for f in t.frames], [f.hazard for f in t.frames])
+        for t in map(simulate, trial_specs(cfg))
+    ]
     (row,) = scenario_table(frames)
     return row
 
@@ -41,8 +49,14 @@ def test_normal_overtaking_keeps_its_collaborators_in_range():
     """A normal trial's oncoming platoon starts beyond the communication range; its collaborators
     must be the cars near the ego (truck, lead, follower), or the agent count alone would tell a
     collaborative model which trials are normal (accident-prone ones always have ego + 3 or 4)."""
-    cfg = GenerateConfig(out="unused", scenarios=("overtaking",), trials=2, background=6, accident=False,
-                         progress=False)
+    cfg = GenerateConfig(
+        out="unused",
+        scenarios=("overtaking",),
+        trials=2,
+        background=6,
+        accident=False,
+        progress=False,
+    )
     for trial in map(simulate, trial_specs(cfg)):
         counts = {len(f.agents) for f in trial.frames}
         assert min(counts) >= 4, counts

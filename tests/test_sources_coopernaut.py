@@ -16,7 +16,9 @@ EGO, CAV = 259, 260
 FRAMES = (100, 101, 102, 103)
 BRAKE = (0.0, 0.2, 0.7, 1.0)
 EXTENT_Z = {EGO: 0.75, CAV: 1.5}
-LANDMARKS_RH = np.array([[20.0, 3.0, 0.5], [12.0, -6.0, 1.5], [30.0, 1.0, 0.0]])  # ours: y to the left
+LANDMARKS_RH = np.array(
+    [[20.0, 3.0, 0.5], [12.0, -6.0, 1.5], [30.0, 1.0, 0.0]]
+)  # ours: y to the left
 
 
 def _yaw(deg):
@@ -41,9 +43,19 @@ def _npy_points(actor, i):
 
 def _actor(actor, i):
     (x, y, z), yaw = _carla_state(actor, i)
-    return {"type": "vehicle.tesla.model3", "velocity": 4.0 + actor - EGO,
-            "transform": {"x": x, "y": y, "z": z, "roll": 0.0, "pitch": 0.0, "yaw": yaw},
-            "bounding_box": {"loc_x": 0, "loc_y": 0, "loc_z": 0, "extent_x": 2, "extent_y": 1, "extent_z": EXTENT_Z[actor]}}
+    return {
+        "type": "vehicle.tesla.model3",
+        "velocity": 4.0 + actor - EGO,
+        "transform": {"x": x, "y": y, "z": z, "roll": 0.0, "pitch": 0.0, "yaw": yaw},
+        "bounding_box": {
+            "loc_x": 0,
+            "loc_y": 0,
+            "loc_z": 0,
+            "extent_x": 2,
+            "extent_y": 1,
+            "extent_z": EXTENT_Z[actor],
+        },
+    }
 
 
 def build_episode(root):
@@ -53,11 +65,26 @@ def build_episode(root):
     (ep / "config.json").write_text("{}")
     for i, frame in enumerate(FRAMES):
         (x, y, z), yaw = _carla_state(EGO, i)
-        m = {"ego_vehicle_id": EGO, "brake": BRAKE[i], "throttle": 0.4, "steer": -0.1,
-             "ego_vehicle_can_speed": 4.0, "ego_velocity": {"vx": 4.0, "vy": 0.0, "vz": 0.0},
-             "ego_vehicle_transform": {"x": x, "y": y, "z": z, "roll": 0.0, "pitch": 0.0, "yaw": yaw},
-             "other_actors": {str(a): _actor(a, i) for a in (EGO, CAV)}}
-        (ep / "measurements" / f"{frame:05d}.json").write_text(json.dumps(m, sort_keys=True, indent=4))
+        m = {
+            "ego_vehicle_id": EGO,
+            "brake": BRAKE[i],
+            "throttle": 0.4,
+            "steer": -0.1,
+            "ego_vehicle_can_speed": 4.0,
+            "ego_velocity": {"vx": 4.0, "vy": 0.0, "vz": 0.0},
+            "ego_vehicle_transform": {
+                "x": x,
+                "y": y,
+                "z": z,
+                "roll": 0.0,
+                "pitch": 0.0,
+                "yaw": yaw,
+            },
+            "other_actors": {str(a): _actor(a, i) for a in (EGO, CAV)},
+        }
+        (ep / "measurements" / f"{frame:05d}.json").write_text(
+            json.dumps(m, sort_keys=True, indent=4)
+        )
         for a in (EGO, CAV):
             np.save(ep / f"{a}_LIDAR" / f"{frame:05d}.npy", _npy_points(a, i))
         np.save(ep / f"{EGO}_LIDARFused" / f"{frame:05d}.npy", np.zeros((2, 3), np.float32))
@@ -79,7 +106,11 @@ def test_episode_loads_with_poses_mounts_and_handedness(tmp_path):
         for k in range(len(FRAMES)):
             pts = rec.lidar[agent][k].value
             assert pts.dtype == np.float32 and pts.shape == (3, 4) and not pts[:, 3].any()
-            world = (rec.poses[agent][k].value @ rec.lidar_mounts[agent] @ np.c_[pts[:, :3], np.ones(3)].T).T
+            world = (
+                rec.poses[agent][k].value
+                @ rec.lidar_mounts[agent]
+                @ np.c_[pts[:, :3], np.ones(3)].T
+            ).T
             assert np.allclose(world[:, :3], LANDMARKS_RH, atol=1e-4)
     assert rec.poses["ego"][0].value[1, 3] == 2.0  # CARLA y = −2 (right) → ours +2 (left)
     assert [a.value["brake"] for a in rec.actions] == [0, 0, 1, 1]
@@ -93,8 +124,16 @@ def test_episode_loads_with_poses_mounts_and_handedness(tmp_path):
 
 def test_threshold_and_scenario_options(tmp_path):
     ep = build_episode(tmp_path)
-    rec = load(discover([str(ep)], SourceOptions())[0], SourceOptions(brake_threshold=0.15, scenario="left_turn"))
-    assert [a.value["brake"] for a in rec.actions] == [0, 1, 1, 1] and rec.info.scenario == "left_turn"
+    rec = load(
+        discover([str(ep)], SourceOptions())[0],
+        SourceOptions(brake_threshold=0.15, scenario="left_turn"),
+    )
+    assert [a.value["brake"] for a in rec.actions] == [
+        0,
+        1,
+        1,
+        1,
+    ] and rec.info.scenario == "left_turn"
 
 
 @pytest.mark.parametrize("payload", ["raw_pickle", "object_array"])

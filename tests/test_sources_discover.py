@@ -6,14 +6,20 @@ import pickle
 
 import numpy as np
 import pytest
-
-from mmcd_data.errors import DataError, UserError
-from mmcd_data.mcap.trial_io import write_trial
-from mmcd_data.sources import (FORMAT_COOPERNAUT, FORMAT_MCAP, FORMAT_ROSBAG2, SourceOptions, discover,
-                               load)
 from ros2_synthetic import write_carla_bag
 from synthetic_trial import make_trial
 from test_sources_coopernaut import build_episode
+
+from mmcd_data.errors import DataError, UserError
+from mmcd_data.mcap.trial_io import write_trial
+from mmcd_data.sources import (
+    FORMAT_COOPERNAUT,
+    FORMAT_MCAP,
+    FORMAT_ROSBAG2,
+    SourceOptions,
+    discover,
+    load,
+)
 
 
 def test_mixed_folder_finds_each_recording_once(tmp_path):
@@ -23,9 +29,13 @@ def test_mixed_folder_finds_each_recording_once(tmp_path):
     ep = build_episode(tmp_path / "coop")
     (tmp_path / "trials" / ".a.mcap.123.partial").write_bytes(b"half")
     items = discover([str(tmp_path), str(tmp_path / "trials" / "a.mcap")], SourceOptions())
-    assert [(i.path, i.fmt) for i in items] == sorted([
-        (str(tmp_path / "bags" / "drive.mcap"), FORMAT_ROSBAG2), (str(ep), FORMAT_COOPERNAUT),
-        (str(tmp_path / "trials" / "a.mcap"), FORMAT_MCAP)])
+    assert [(i.path, i.fmt) for i in items] == sorted(
+        [
+            (str(tmp_path / "bags" / "drive.mcap"), FORMAT_ROSBAG2),
+            (str(ep), FORMAT_COOPERNAUT),
+            (str(tmp_path / "trials" / "a.mcap"), FORMAT_MCAP),
+        ]
+    )
     forced = discover([str(tmp_path)], SourceOptions(fmt=FORMAT_COOPERNAUT))
     assert [i.fmt for i in forced] == [FORMAT_COOPERNAUT]
 
@@ -35,7 +45,10 @@ def test_our_trial_loads_through_the_interface(tmp_path):
     write_trial(trial, tmp_path / "a.mcap")
     (item,) = discover([str(tmp_path / "a.mcap")], SourceOptions())
     rec = load(item, SourceOptions())
-    assert rec.info == trial.info and rec.lidar["cav1"][2].value.tobytes() == trial.frames[2].agents["cav1"].lidar.tobytes()
+    assert (
+        rec.info == trial.info
+        and rec.lidar["cav1"][2].value.tobytes() == trial.frames[2].agents["cav1"].lidar.tobytes()
+    )
     pickle.dumps((item, SourceOptions()))  # ingest sends these to worker processes
 
 
@@ -69,10 +82,14 @@ def test_episode_like_folders_are_listed_even_when_unusable(tmp_path):
     ep = build_episode(tmp_path / "coop")
     for f in (ep / "measurements").iterdir():
         f.unlink()
-    (tmp_path / "coop" / "lonely" / "261_LIDAR").mkdir(parents=True)  # a sensor folder, no measurements/
+    (tmp_path / "coop" / "lonely" / "261_LIDAR").mkdir(
+        parents=True
+    )  # a sensor folder, no measurements/
     items = discover([str(tmp_path)], SourceOptions())
-    assert [(i.path, i.fmt) for i in items] == [(str(ep), FORMAT_COOPERNAUT),
-                                                (str(tmp_path / "coop" / "lonely"), FORMAT_COOPERNAUT)]
+    assert [(i.path, i.fmt) for i in items] == [
+        (str(ep), FORMAT_COOPERNAUT),
+        (str(tmp_path / "coop" / "lonely"), FORMAT_COOPERNAUT),
+    ]
     assert all(i.root == str(tmp_path.resolve()) for i in items)
     with pytest.raises(DataError, match="empty: no <frame>.json files"):
         load(items[0], SourceOptions())

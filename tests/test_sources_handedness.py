@@ -3,8 +3,13 @@
 import numpy as np
 
 from mmcd_data.quaternion import quaternion_from_matrix
-from mmcd_data.sources.handedness import (carla_rotation_matrix, carla_transform_to_pose, points_to_right_handed,
-                                          pose_to_right_handed, quaternion_to_right_handed)
+from mmcd_data.sources.handedness import (
+    carla_rotation_matrix,
+    carla_transform_to_pose,
+    points_to_right_handed,
+    pose_to_right_handed,
+    quaternion_to_right_handed,
+)
 
 
 def _zyx(roll, pitch, yaw):
@@ -23,7 +28,9 @@ def test_points_negate_y_only():
 
 
 def test_carla_yaw_right_becomes_negative_yaw():
-    pose = carla_transform_to_pose(10.0, 4.0, 1.0, yaw=90.0)  # CARLA: facing +y, which is to the right
+    pose = carla_transform_to_pose(
+        10.0, 4.0, 1.0, yaw=90.0
+    )  # CARLA: facing +y, which is to the right
     assert np.allclose(pose[:3, 3], [10.0, -4.0, 1.0])
     assert np.allclose(pose[:3, 0], [0.0, -1.0, 0.0], atol=1e-12)  # forward axis points right = −y
 

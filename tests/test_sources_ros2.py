@@ -12,15 +12,24 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from mcap_ros2.decoder import DecoderFactory
+from ros2_synthetic import (
+    BRAKE_RAW,
+    CAV_MOUNT,
+    EGO_MOUNT,
+    LANDMARKS,
+    PERIOD_NS,
+    SIM_T0_NS,
+    cav_pose,
+    ego_pose,
+    write_carla_bag,
+)
 
 from mmcd_data.errors import DataError, UserError
 from mmcd_data.sources import FORMAT_ROSBAG2, SourceItem, SourceOptions, discover, load
 from mmcd_data.sources.ros2_bag import bag_files, merge_messages
 from mmcd_data.sources.ros2_decode import compressed_to_jpeg, image_to_jpeg, pointcloud_to_xyzi
 from mmcd_data.sources.topic_map import TopicMap, load_topic_map
-from mcap_ros2.decoder import DecoderFactory
-from ros2_synthetic import (BRAKE_RAW, CAV_MOUNT, EGO_MOUNT, LANDMARKS, PERIOD_NS, SIM_T0_NS, cav_pose,
-                            ego_pose, write_carla_bag)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,7 +43,9 @@ def _world(rec, agent, k):
 def _check_scene(rec):
     assert rec.agents == ["ego", "cav1"]  # ego_vehicle → ego, hero2 → cav1
     for agent, truth_pose in (("ego", ego_pose), ("cav1", cav_pose)):
-        assert [s.t_ns for s in rec.lidar[agent]] == [SIM_T0_NS + i * PERIOD_NS for i in range(5)]  # header stamps
+        assert [s.t_ns for s in rec.lidar[agent]] == [
+            SIM_T0_NS + i * PERIOD_NS for i in range(5)
+        ]  # header stamps
         for k in range(5):
             assert np.allclose(rec.poses[agent][k].value, truth_pose(k), atol=1e-9)
             # points placed with pose and mount land on the world landmarks
@@ -50,7 +61,11 @@ def test_bridge_bag_reads_into_agents_frames_poses_and_brake(tmp_path):
     assert items == [SourceItem(str(path), FORMAT_ROSBAG2)]
     rec = load(items[0], SourceOptions(scenario="left_turn"))
     _check_scene(rec)
-    assert rec.info.scenario == "left_turn" and rec.info.trial_id == "left_turn-drive" and rec.info.rate_hz == 10.0
+    assert (
+        rec.info.scenario == "left_turn"
+        and rec.info.trial_id == "left_turn-drive"
+        and rec.info.rate_hz == 10.0
+    )
     # brake from CarlaEgoVehicleStatus.control (the command topic says 0 throughout)
     assert [a.value["brake"] for a in rec.actions] == [int(b >= 0.5) for b in BRAKE_RAW]
     assert np.allclose([a.value["brake_raw"] for a in rec.actions], BRAKE_RAW, atol=1e-6)
@@ -64,12 +79,19 @@ def test_bridge_bag_reads_into_agents_frames_poses_and_brake(tmp_path):
 def test_left_handed_bag_is_converted_at_the_edge(tmp_path):
     write_carla_bag(tmp_path / "native.mcap", left_handed=True)
     raw = load(SourceItem(str(tmp_path / "native.mcap"), FORMAT_ROSBAG2), SourceOptions())
-    assert not np.allclose(_world(raw, "ego", 0), LANDMARKS, atol=1e-2)  # read as is, the geometry is mirrored
+    assert not np.allclose(
+        _world(raw, "ego", 0), LANDMARKS, atol=1e-2
+    )  # read as is, the geometry is mirrored
     toml = tmp_path / "map.toml"
     toml.write_text("left_handed = true\nbrake_threshold = 0.9\n")
-    rec = load(SourceItem(str(tmp_path / "native.mcap"), FORMAT_ROSBAG2), SourceOptions(topic_map=str(toml)))
+    rec = load(
+        SourceItem(str(tmp_path / "native.mcap"), FORMAT_ROSBAG2),
+        SourceOptions(topic_map=str(toml)),
+    )
     _check_scene(rec)
-    assert [a.value["brake"] for a in rec.actions] == [int(b >= 0.9) for b in BRAKE_RAW]  # TOML threshold
+    assert [a.value["brake"] for a in rec.actions] == [
+        int(b >= 0.9) for b in BRAKE_RAW
+    ]  # TOML threshold
 
 
 def test_action_falls_back_to_the_control_command(tmp_path):
@@ -84,8 +106,16 @@ def test_rosbag2_directory_split_over_files_reads_as_one(tmp_path):
     bag.mkdir()
     write_carla_bag(bag / "bag_0.mcap", frames=5)
     shutil.copy(bag / "bag_0.mcap", bag / "bag_1.mcap")
-    (bag / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": {
-        "storage_identifier": "mcap", "relative_file_paths": ["bag_0.mcap", "bag_1.mcap"]}}))
+    (bag / "metadata.yaml").write_text(
+        yaml.safe_dump(
+            {
+                "rosbag2_bagfile_information": {
+                    "storage_identifier": "mcap",
+                    "relative_file_paths": ["bag_0.mcap", "bag_1.mcap"],
+                }
+            }
+        )
+    )
     items = discover([str(tmp_path)], SourceOptions())
     assert items == [SourceItem(str(bag), FORMAT_ROSBAG2)]
     rec = load(items[0], SourceOptions())
@@ -96,7 +126,9 @@ def test_split_fixture_merges_in_time_order(shared_fixtures):
     bag = shared_fixtures / "rosbag2-split"
     files = bag_files(bag)
     assert [Path(f).name for f in files] == [f"wbag_{i}.mcap" for i in range(5)]
-    total = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["message_count"]
+    total = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"][
+        "message_count"
+    ]
     for order in (files, files[::-1]):  # the merge orders by time, not by the order files are given
         times = [m.message.log_time for m in merge_messages(order)]
         assert len(times) == total == 6074
@@ -104,20 +136,29 @@ def test_split_fixture_merges_in_time_order(shared_fixtures):
     assert {m.file_index for m in merge_messages(files, topics=["AAA"])} == set(range(5))
 
 
-@pytest.mark.parametrize("name", ["rosbag2-talker", "rosbag2-split", "ros2-compressed-image/lerobot.mcap"])
+@pytest.mark.parametrize(
+    "name", ["rosbag2-talker", "rosbag2-split", "ros2-compressed-image/lerobot.mcap"]
+)
 def test_bags_without_the_needed_topics_are_refused(name, shared_fixtures):
     items = discover([str(shared_fixtures / name)], SourceOptions())
     assert [i.fmt for i in items] == [FORMAT_ROSBAG2]
     with pytest.raises(DataError) as err:
         load(items[0], SourceOptions())
     msg = str(err.value)
-    assert "missing an ego camera or LiDAR" in msg and "an ego pose" in msg and "an ego action" in msg
-    expected = {"rosbag2-talker": "/topic (std_msgs/msg/String)", "rosbag2-split": "AAA (std_msgs/msg/String)",
-                "ros2-compressed-image/lerobot.mcap": "vid1/episode_000000/CompressedImage (sensor_msgs/msg/CompressedImage)"}
+    assert (
+        "missing an ego camera or LiDAR" in msg and "an ego pose" in msg and "an ego action" in msg
+    )
+    expected = {
+        "rosbag2-talker": "/topic (std_msgs/msg/String)",
+        "rosbag2-split": "AAA (std_msgs/msg/String)",
+        "ros2-compressed-image/lerobot.mcap": "vid1/episode_000000/CompressedImage (sensor_msgs/msg/CompressedImage)",
+    }
     assert expected[name] in msg
 
 
-def test_mapped_camera_of_a_real_bag_decodes_and_the_rest_is_named_missing(tmp_path, shared_fixtures):
+def test_mapped_camera_of_a_real_bag_decodes_and_the_rest_is_named_missing(
+    tmp_path, shared_fixtures
+):
     path = shared_fixtures / "ros2-compressed-image" / "lerobot.mcap"
     toml = tmp_path / "map.toml"
     toml.write_text('[topics]\n"vid1/episode_000000/CompressedImage" = "ego.camera"\n')
@@ -165,25 +206,46 @@ def test_pointcloud2_by_offset_datatype_padding_and_density():
     rows = np.zeros((1, width * step + 8), np.uint8)  # row_step with 8 bytes of row padding
     for i, p in enumerate(pts):
         base = i * step
-        rows[0, base + 8: base + 32] = np.frombuffer(np.array(p[:3], ">f8").tobytes(), np.uint8)
-        rows[0, base + 2: base + 4] = np.frombuffer(np.array([p[3]], ">u2").tobytes(), np.uint8)
-    msg = SimpleNamespace(fields=[_field("intensity", 2, 4), _field("x", 8, 8), _field("y", 16, 8), _field("z", 24, 8)],
-                          is_bigendian=True, point_step=step, row_step=width * step + 8, height=1, width=width,
-                          data=rows.tobytes(), is_dense=False)
+        rows[0, base + 8 : base + 32] = np.frombuffer(np.array(p[:3], ">f8").tobytes(), np.uint8)
+        rows[0, base + 2 : base + 4] = np.frombuffer(np.array([p[3]], ">u2").tobytes(), np.uint8)
+    msg = SimpleNamespace(
+        fields=[
+            _field("intensity", 2, 4),
+            _field("x", 8, 8),
+            _field("y", 16, 8),
+            _field("z", 24, 8),
+        ],
+        is_bigendian=True,
+        point_step=step,
+        row_step=width * step + 8,
+        height=1,
+        width=width,
+        data=rows.tobytes(),
+        is_dense=False,
+    )
     out = pointcloud_to_xyzi(msg)
-    assert out.dtype == np.float32 and out.tolist() == [[1, 2, 3, 9], [4, 5, 6, 7]]  # invalid point dropped
+    assert out.dtype == np.float32 and out.tolist() == [
+        [1, 2, 3, 9],
+        [4, 5, 6, 7],
+    ]  # invalid point dropped
     msg.is_dense = True
-    assert len(pointcloud_to_xyzi(msg)) == 3  # a dense cloud keeps what it says is valid (validation judges NaN)
+    assert (
+        len(pointcloud_to_xyzi(msg)) == 3
+    )  # a dense cloud keeps what it says is valid (validation judges NaN)
     msg.fields = msg.fields[1:]
     with pytest.raises(ValueError, match="lacks field"):
         pointcloud_to_xyzi(msg)
 
 
-@pytest.mark.parametrize("encoding,channels", [("rgb8", 3), ("bgr8", 3), ("rgba8", 4), ("mono8", 1)])
+@pytest.mark.parametrize(
+    "encoding,channels", [("rgb8", 3), ("bgr8", 3), ("rgba8", 4), ("mono8", 1)]
+)
 def test_image_encodings_become_jpeg(encoding, channels):
     h, w = 8, 6
     data = np.full((h, w * channels + 2), 200, np.uint8)  # step with 2 bytes of padding per row
-    msg = SimpleNamespace(encoding=encoding, height=h, width=w, step=w * channels + 2, data=data.tobytes())
+    msg = SimpleNamespace(
+        encoding=encoding, height=h, width=w, step=w * channels + 2, data=data.tobytes()
+    )
     img = cv2.imdecode(np.frombuffer(image_to_jpeg(msg), np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (h, w, 3) and abs(int(img.mean()) - 200) <= 2
     msg.encoding = "32FC1"
@@ -200,21 +262,28 @@ def test_corrupt_cdr_message_is_a_data_error(tmp_path):
     with open(path, "wb") as f:
         w = McapWriter(f)
         w.start(profile="ros2")
-        for topic, name, payload in (("/carla/ego_vehicle/lidar", "sensor_msgs/PointCloud2", b"\x00\x01\x00\x00\xff"),
-                                     ("/carla/ego_vehicle/odometry", "nav_msgs/Odometry", b"\x00\x01"),
-                                     ("/carla/ego_vehicle/vehicle_status", "carla_msgs/CarlaEgoVehicleStatus", b"")):
+        for topic, name, payload in (
+            ("/carla/ego_vehicle/lidar", "sensor_msgs/PointCloud2", b"\x00\x01\x00\x00\xff"),
+            ("/carla/ego_vehicle/odometry", "nav_msgs/Odometry", b"\x00\x01"),
+            ("/carla/ego_vehicle/vehicle_status", "carla_msgs/CarlaEgoVehicleStatus", b""),
+        ):
             sid = w.register_schema(ros_type(name), "ros2msg", full_definition(name).encode())
             cid = w.register_channel(topic, "cdr", sid)
             w.add_message(cid, 10, payload, 10)
         w.finish()
     with pytest.raises(DataError) as err:
         load(SourceItem(str(path), FORMAT_ROSBAG2), SourceOptions())
-    assert err.value.path == str(path) and "undecodable message on /carla/ego_vehicle/" in err.value.problem
+    assert (
+        err.value.path == str(path)
+        and "undecodable message on /carla/ego_vehicle/" in err.value.problem
+    )
 
 
 def test_roles_can_be_named_in_the_topic_map(tmp_path):
     write_carla_bag(tmp_path / "drive.mcap")
     toml = tmp_path / "map.toml"
     toml.write_text('[roles]\nhero2 = "uav1"\n')
-    rec = load(SourceItem(str(tmp_path / "drive.mcap"), FORMAT_ROSBAG2), SourceOptions(topic_map=str(toml)))
+    rec = load(
+        SourceItem(str(tmp_path / "drive.mcap"), FORMAT_ROSBAG2), SourceOptions(topic_map=str(toml))
+    )
     assert rec.agents == ["ego", "uav1"]

@@ -18,7 +18,14 @@ def rows_for(trials: dict[str, dict[str, bool]], frames: int = 3) -> list[dict]:
     for scenario, flags in trials.items():
         for tid, braking in flags.items():
             for f in range(frames):
-                rows.append({"scenario": scenario, "trial_id": tid, "frame": f, "brake": int(braking and f == frames - 1)})
+                rows.append(
+                    {
+                        "scenario": scenario,
+                        "trial_id": tid,
+                        "frame": f,
+                        "brake": int(braking and f == frames - 1),
+                    }
+                )
     return rows
 
 
@@ -28,7 +35,9 @@ def scenario_trials(scenario: str, n: int, n_braking: int) -> dict[str, bool]:
 
 def test_trials_by_scenario_marks_a_trial_braking_if_any_row_brakes():
     rows = rows_for({"left_turn": {"left_turn-0000": True, "left_turn-0001": False}})
-    assert split.trials_by_scenario(rows) == {"left_turn": {"left_turn-0000": True, "left_turn-0001": False}}
+    assert split.trials_by_scenario(rows) == {
+        "left_turn": {"left_turn-0000": True, "left_turn-0001": False}
+    }
 
 
 def test_default_split_is_12_12_disjoint_and_stratified():
@@ -66,7 +75,10 @@ def test_two_trials_split_one_one():
 
 def test_ties_do_not_always_favour_train():
     # One braking and one steady trial split 1/1: which side brakes is a seeded coin, not fixed.
-    sides = {tuple(split.split_scenario(f"s{i}", {"a": True, "b": False}, 1, 1, seed=0)["test"]) for i in range(20)}
+    sides = {
+        tuple(split.split_scenario(f"s{i}", {"a": True, "b": False}, 1, 1, seed=0)["test"])
+        for i in range(20)
+    }
     assert sides == {("a",), ("b",)}
 
 
@@ -80,12 +92,19 @@ def test_with_two_braking_trials_both_sides_get_one():
 
 
 def test_fewer_trials_than_asked_is_a_clear_error():
-    with pytest.raises(UserError, match=r"'overtaking' has 10 trials, fewer than the 12 train \+ 12 test"):
+    with pytest.raises(
+        UserError, match=r"'overtaking' has 10 trials, fewer than the 12 train \+ 12 test"
+    ):
         split.split_scenario("overtaking", scenario_trials("overtaking", 10, 2), 12, 12, seed=0)
 
 
 def test_pin_is_written_then_reused(tmp_path):
-    rows = rows_for({"overtaking": scenario_trials("overtaking", 8, 2), "left_turn": scenario_trials("left_turn", 6, 3)})
+    rows = rows_for(
+        {
+            "overtaking": scenario_trials("overtaking", 8, 2),
+            "left_turn": scenario_trials("left_turn", 6, 3),
+        }
+    )
     cfg = SplitConfig(dataset=tmp_path, seed=5, train=3, test=3)
     pin = split.resolve_pin(cfg, rows)
     path = tmp_path / pins.SPLIT_PIN_FILE
@@ -103,8 +122,13 @@ def test_a_different_seed_with_a_pin_is_refused_not_resplit(tmp_path):
     with pytest.raises(UserError, match=r"seed 9 \(pinned 0\).*--repin"):
         split.resolve_pin(SplitConfig(dataset=tmp_path, seed=9), rows)
     assert pins.read(tmp_path / pins.SPLIT_PIN_FILE, pins.SPLIT_FORMAT) == pin
-    repinned = split.resolve_pin(SplitConfig(dataset=tmp_path, seed=9, train=3, test=3, repin=True), rows)
-    assert repinned["seed"] == 9 and pins.read(tmp_path / pins.SPLIT_PIN_FILE, pins.SPLIT_FORMAT) == repinned
+    repinned = split.resolve_pin(
+        SplitConfig(dataset=tmp_path, seed=9, train=3, test=3, repin=True), rows
+    )
+    assert (
+        repinned["seed"] == 9
+        and pins.read(tmp_path / pins.SPLIT_PIN_FILE, pins.SPLIT_FORMAT) == repinned
+    )
 
 
 def test_a_pin_that_no_longer_matches_the_dataset_is_refused(tmp_path):
@@ -137,16 +161,28 @@ def test_the_committed_pins_load_and_a_pin_of_the_other_kind_is_refused():
     root = Path(__file__).resolve().parents[1] / "manifests" / "splits"
     split_pin = pins.read(root / "builtin-seed0.json", pins.SPLIT_FORMAT)
     val_pin = pins.read(root / "builtin-seed0-val.json", pins.VALIDATION_FORMAT)
-    assert set(split_pin["scenarios"]) == set(val_pin["scenarios"]) == {"left_turn", "overtaking", "red_light"}
+    assert (
+        set(split_pin["scenarios"])
+        == set(val_pin["scenarios"])
+        == {"left_turn", "overtaking", "red_light"}
+    )
     # the validation trials are train trials of the pinned split
     for scenario, trials in val_pin["scenarios"].items():
         assert set(trials) <= set(split_pin["scenarios"][scenario]["train"])
-    with pytest.raises(UserError, match=r"builtin-seed0-val.json: not a split pin \(expected format 'mmcd.split/1'\)"):
+    with pytest.raises(
+        UserError,
+        match=r"builtin-seed0-val.json: not a split pin \(expected format 'mmcd.split/1'\)",
+    ):
         pins.read(root / "builtin-seed0-val.json", pins.SPLIT_FORMAT)
 
 
 def test_a_pin_is_written_whole_and_only_with_a_known_format(tmp_path):
-    pin = {"format": pins.VALIDATION_FORMAT, "seed": 0, "per_scenario": 1, "scenarios": {"overtaking": ["overtaking-0001"]}}
+    pin = {
+        "format": pins.VALIDATION_FORMAT,
+        "seed": 0,
+        "per_scenario": 1,
+        "scenarios": {"overtaking": ["overtaking-0001"]},
+    }
     pins.write(tmp_path / "validation.json", pin)
     assert pins.read(tmp_path / "validation.json", pins.VALIDATION_FORMAT) == pin
     assert [p.name for p in tmp_path.iterdir()] == ["validation.json"]  # no temporary sibling left
@@ -155,14 +191,16 @@ def test_a_pin_is_written_whole_and_only_with_a_known_format(tmp_path):
 
 
 def test_split_cli_pins_reuses_and_refuses_a_silent_change(tmp_path):
+    from split_fixtures import build_dataset
     from typer.testing import CliRunner
 
     from cli.data import app
-    from split_fixtures import build_dataset
 
     build_dataset(tmp_path, {"overtaking": [True, False, True, False]})
     runner = CliRunner()
-    first = runner.invoke(app, ["split", str(tmp_path), "--case", "A", "--train", "2", "--test", "2", "--seed", "3"])
+    first = runner.invoke(
+        app, ["split", str(tmp_path), "--case", "A", "--train", "2", "--test", "2", "--seed", "3"]
+    )
     assert first.exit_code == 0, first.output
     assert "overtaking: 2 train, 2 test, 0 unused trials" in first.output
     pinned = (tmp_path / pins.SPLIT_PIN_FILE).read_bytes()
@@ -177,7 +215,9 @@ def test_split_cli_pins_reuses_and_refuses_a_silent_change(tmp_path):
     assert lone.exit_code == 2 and "--solo needs --case" in lone.output
     unknown = runner.invoke(app, ["split", str(tmp_path), "--case", "E"])
     assert unknown.exit_code == 2 and "unknown case 'E'" in unknown.output
-    too_many = runner.invoke(app, ["split", str(tmp_path), "--train", "3", "--test", "3", "--repin"])
+    too_many = runner.invoke(
+        app, ["split", str(tmp_path), "--train", "3", "--test", "3", "--repin"]
+    )
     assert too_many.exit_code == 2 and "fewer than the 3 train + 3 test" in too_many.output
     assert (tmp_path / pins.SPLIT_PIN_FILE).read_bytes() == pinned
 
@@ -189,15 +229,19 @@ def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
 
     import numpy as np
     import webdataset as wds
-
-    from mmcd_data.ingest.dataset import IngestConfig, run as ingest
-    from mmcd_data import manifest, schema
-    from mmcd_data.mcap import trial_io
-    from mmcd_data.verify import verify
     from split_fixtures import dataset_trial
 
+    from mmcd_data import manifest, schema
+    from mmcd_data.ingest.dataset import IngestConfig
+    from mmcd_data.ingest.dataset import run as ingest
+    from mmcd_data.mcap import trial_io
+    from mmcd_data.verify import verify
+
     recorded = {}
-    for scenario, flags in {"overtaking": [True, False, True, False], "left_turn": [True, False]}.items():
+    for scenario, flags in {
+        "overtaking": [True, False, True, False],
+        "left_turn": [True, False],
+    }.items():
         for i, braking in enumerate(flags):
             trial = dataset_trial(scenario, i, braking, n_frames=4, agents=("ego", "cav1", "cav2"))
             trial_io.write_trial(trial, tmp_path / "src" / f"{trial.info.trial_id}.mcap")
@@ -223,7 +267,9 @@ def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
     rows = manifest.read_manifest(case_dir / schema.MANIFEST)
     for side in schema.SPLITS:
         listed = sorted(r["key"] for r in rows if r["shard"].startswith(f"{side}/"))
-        assert sorted(seen[side]) == listed and len(set(seen[side])) == len(seen[side])  # each exactly once
+        assert sorted(seen[side]) == listed and len(set(seen[side])) == len(
+            seen[side]
+        )  # each exactly once
     assert not set(seen["train"]) & set(seen["test"])
     trials_of = {side: {schema.parse_sample_key(k)[0] for k in keys} for side, keys in seen.items()}
     assert not trials_of["train"] & trials_of["test"]
@@ -234,6 +280,8 @@ def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
     # The dataset's own shards, read the same way: every manifest sample exactly once.
     urls = sorted(str(p) for p in (ds / schema.SHARDS_DIR).glob("*.tar"))
     all_keys = [s["__key__"] for s in wds.WebDataset(urls, shardshuffle=False, empty_check=False)]
-    assert sorted(all_keys) == sorted(r["key"] for r in manifest.read_manifest(ds / schema.MANIFEST))
+    assert sorted(all_keys) == sorted(
+        r["key"] for r in manifest.read_manifest(ds / schema.MANIFEST)
+    )
     assert len(all_keys) == 4 * len(recorded) and len(set(all_keys)) == len(all_keys)
     assert verify(ds) == []

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import json
 
+import model_fixtures as fx
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-import model_fixtures as fx
 from cli.data import app as data_app
 from cli.model import app as model_app
 from mmcd_data import object_graph as og
@@ -20,9 +20,9 @@ from mmcd_data import sample_meta, schema
 from mmcd_data.errors import UserError
 from mmcd_data.samples import decode_npy
 from mmcd_data.shards import iter_shard
-from mmcd_model.nets import checkpoint as ck
 from mmcd_model.evaluation import evaluate
 from mmcd_model.families import dispatch
+from mmcd_model.nets import checkpoint as ck
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -41,18 +41,74 @@ def world(module_tmp_path, one_torch_thread):
     frame 5, so the test split has brake and drive frames), one for train and one for test;
     STG fitted on A and A-solo, a tiny MMCD model on A."""
     root = module_tmp_path
-    invoke(data_app, ["generate", "--out", root / "src", "--scenario", "red_light", "--trials", 2, "--frames", 10,
-                      "--background", 2, "--workers", 1, "--image-size", "64x48", "--lidar-azimuths", 16,
-                      "--lidar-channels", 4, "--accident-share", 1, "--depth", "--no-progress"])
+    invoke(
+        data_app,
+        [
+            "generate",
+            "--out",
+            root / "src",
+            "--scenario",
+            "red_light",
+            "--trials",
+            2,
+            "--frames",
+            10,
+            "--background",
+            2,
+            "--workers",
+            1,
+            "--image-size",
+            "64x48",
+            "--lidar-azimuths",
+            16,
+            "--lidar-channels",
+            4,
+            "--accident-share",
+            1,
+            "--depth",
+            "--no-progress",
+        ],
+    )
     ds = root / "ds"
     invoke(data_app, ["ingest", root / "src", "--out", ds, "--min-shards", 1, "--no-progress"])
-    invoke(data_app, ["split", ds, "--case", "A", "--case", "A-solo", "--train", 1, "--test", 1, "--min-shards", 1])
+    invoke(
+        data_app,
+        [
+            "split",
+            ds,
+            "--case",
+            "A",
+            "--case",
+            "A-solo",
+            "--train",
+            1,
+            "--test",
+            1,
+            "--min-shards",
+            1,
+        ],
+    )
     cases = ds / schema.CASES_DIR
     for case in ("A", "A-solo"):
-        invoke(model_app, ["fit", "--data", cases / case, "--out", root / f"stg-{case}", "--family", "stg"])
+        invoke(
+            model_app,
+            ["fit", "--data", cases / case, "--out", root / f"stg-{case}", "--family", "stg"],
+        )
     preset = fx.tiny_preset(root / "tiny.toml", epochs=1)
-    invoke(model_app, ["fit", "--data", cases / "A", "--out", root / "mmcd-A", "--preset", preset,
-                       "--val-trials", 0])
+    invoke(
+        model_app,
+        [
+            "fit",
+            "--data",
+            cases / "A",
+            "--out",
+            root / "mmcd-A",
+            "--preset",
+            preset,
+            "--val-trials",
+            0,
+        ],
+    )
     return root, ds
 
 
@@ -73,13 +129,20 @@ def collaborator_message_lengths(ds, split_folder, spec: og.GraphSpec) -> list[i
             for agent, entry in sample_meta.agents(meta).items():
                 depth = sample.get(schema.member(schema.MEMBER_DEPTH, agent))
                 if agent != schema.EGO and depth is not None:
-                    views[key + (agent,)] = og.View(np.asarray(entry[schema.META_POSE]),
-                                                    np.asarray(entry[schema.META_CAMERA_MOUNT]),
-                                                    entry[schema.META_CAMERA], decode_npy(depth))
-    actors = {t: og.actors_by_time(ds / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t))
-              for t, _ in times}
-    detections = {(t, f, a): og.detect(v, actors[t].get(times[(t, f)], []), spec, og.noise_rng(t, f, a))
-                  for (t, f, a), v in views.items()}
+                    views[key + (agent,)] = og.View(
+                        np.asarray(entry[schema.META_POSE]),
+                        np.asarray(entry[schema.META_CAMERA_MOUNT]),
+                        entry[schema.META_CAMERA],
+                        decode_npy(depth),
+                    )
+    actors = {
+        t: og.actors_by_time(ds / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t))
+        for t, _ in times
+    }
+    detections = {
+        (t, f, a): og.detect(v, actors[t].get(times[(t, f)], []), spec, og.noise_rng(t, f, a))
+        for (t, f, a), v in views.items()
+    }
     lengths = []
     for (t, f, a), view in sorted(views.items()):
         window = [detections.get((t, k, a)) for k in range(f - spec.window + 1, f + 1)]
@@ -101,7 +164,11 @@ def test_stg_run_folder_and_metrics(world):
         assert isinstance(m["ir"], float) and 0.0 <= m["ir"] <= 1.0
     lengths = collaborator_message_lengths(ds, ds / schema.CASES_DIR / "A" / "test", og.GraphSpec())
     assert lengths and min(lengths) >= og.HEADER.size
-    assert metrics["ps_bytes"] == {"graph": round(np.mean(lengths))} == {"graph": metrics["ps_bytes_total"]}
+    assert (
+        metrics["ps_bytes"]
+        == {"graph": round(np.mean(lengths))}
+        == {"graph": metrics["ps_bytes_total"]}
+    )
     assert metrics["ps_source"] == "mean serialized graph message of a collaborator"
 
 
@@ -109,7 +176,10 @@ def test_single_vehicle_variant_sends_nothing(world):
     root, ds = world
     metrics = eval_cli(root / "stg-A-solo" / "best.pt", ds / schema.CASES_DIR / "A-solo" / "test")
     assert metrics["ps_bytes"] == {} and metrics["ps_bytes_total"] is None
-    assert metrics["ps_source"] == "nothing sent (one vehicle)" and 0.0 <= metrics["overall"]["ir"] <= 1.0
+    assert (
+        metrics["ps_source"] == "nothing sent (one vehicle)"
+        and 0.0 <= metrics["overall"]["ir"] <= 1.0
+    )
 
 
 def test_eval_dispatches_on_the_checkpoint_s_family(world):
@@ -117,10 +187,20 @@ def test_eval_dispatches_on_the_checkpoint_s_family(world):
     assert dispatch.checkpoint_family(root / "stg-A" / "best.pt") == "stg"
     assert dispatch.checkpoint_family(root / "mmcd-A" / "best.pt") == "mmcd"
     mmcd = eval_cli(root / "mmcd-A" / "best.pt", ds / schema.CASES_DIR / "A" / "test")
-    assert "family" not in mmcd and mmcd["model_config"]["image_size"] == fx.TINY_MODEL["image_size"]
+    assert (
+        "family" not in mmcd and mmcd["model_config"]["image_size"] == fx.TINY_MODEL["image_size"]
+    )
     # the connected STG on the single-vehicle test split: one line naming the mismatch
-    wrong = RUNNER.invoke(model_app, ["eval", "--ckpt", str(root / "stg-A" / "best.pt"),
-                                      "--data", str(ds / schema.CASES_DIR / "A-solo" / "test")])
+    wrong = RUNNER.invoke(
+        model_app,
+        [
+            "eval",
+            "--ckpt",
+            str(root / "stg-A" / "best.pt"),
+            "--data",
+            str(ds / schema.CASES_DIR / "A-solo" / "test"),
+        ],
+    )
     assert wrong.exit_code == 2 and "solo" in wrong.output and "Traceback" not in wrong.output
 
 

@@ -3,22 +3,20 @@ determinism, one-line errors."""
 
 from __future__ import annotations
 
-import json
-
+import model_fixtures as fx
 import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
 
-import model_fixtures as fx
 from cli.errors import UserError
 from cli.model import app
 from mmcd_data import schema
-from mmcd_model.nets import checkpoint as ck
 from mmcd_model.data import loader
-from mmcd_model.evaluation import evaluate, message_codec, perturb, reproduce, stress
-from mmcd_model.training import train
 from mmcd_model.data.case_folder import open_split
+from mmcd_model.evaluation import evaluate, message_codec, perturb, reproduce, stress
+from mmcd_model.nets import checkpoint as ck
+from mmcd_model.training import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -29,11 +27,20 @@ BATCH = 5  # crosses trial boundaries, so a batch mixes trials
 @pytest.fixture(scope="module")
 def runs(module_tmp_path):
     root = module_tmp_path
-    cases = {n: fx.write_case(root, n, scenarios=("overtaking", "red_light"), frames=FRAMES) for n in "ABCD"}
+    cases = {
+        n: fx.write_case(root, n, scenarios=("overtaking", "red_light"), frames=FRAMES)
+        for n in "ABCD"
+    }
     preset = fx.tiny_preset(root / "tiny.toml", epochs=1)
     train.run(train.fit_config(str(cases["C"]), str(root / "teacher"), str(preset)))
-    train.run(train.fit_config(str(cases["D"]), str(root / "student"), str(preset),
-                               teacher=str(root / "teacher" / "best.pt")))
+    train.run(
+        train.fit_config(
+            str(cases["D"]),
+            str(root / "student"),
+            str(preset),
+            teacher=str(root / "teacher" / "best.pt"),
+        )
+    )
     train.run(train.fit_config(str(cases["B"]), str(root / "lidar_only"), str(preset)))
     train.run(train.fit_config(str(cases["A"]), str(root / "baseline"), str(preset)))
     return root, cases
@@ -41,8 +48,13 @@ def runs(module_tmp_path):
 
 def config(root, cases, out="out", **kw) -> stress.StressConfig:
     kw.setdefault("student", str(root / "student" / "best.pt"))
-    return stress.StressConfig(ckpt=str(root / "teacher" / "best.pt"), data=str(cases["C"] / "test"),
-                               out=str(root / out), batch_size=BATCH, **kw)
+    return stress.StressConfig(
+        ckpt=str(root / "teacher" / "best.pt"),
+        data=str(cases["C"] / "test"),
+        out=str(root / out),
+        batch_size=BATCH,
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -62,13 +74,21 @@ def direct_logits(folder, case_folder, change=None) -> torch.Tensor:
     mcfg = ck.model_config_of(ckpt, folder)
     out = []
     with torch.no_grad():
-        for batch in loader.eval_batches(open_split(case_folder / "test").shards, loader.spec_for(mcfg), BATCH, 0):
+        for batch in loader.eval_batches(
+            open_split(case_folder / "test").shards, loader.spec_for(mcfg), BATCH, 0
+        ):
             out.append(model(change(batch) if change else batch))
     return torch.cat(out)
 
 
-ZERO = {"lidar_failure": 0.0, "dropout": 0.0, "pose_translation": 0.0, "pose_yaw": 0.0, "latency": 0,
-        "compression": "float32"}
+ZERO = {
+    "lidar_failure": 0.0,
+    "dropout": 0.0,
+    "pose_translation": 0.0,
+    "pose_yaw": 0.0,
+    "latency": 0,
+    "compression": "float32",
+}
 
 
 def test_zero_strength_of_every_perturbation_is_plain_eval(runs, grid):
@@ -79,9 +99,17 @@ def test_zero_strength_of_every_perturbation_is_plain_eval(runs, grid):
         assert torch.equal(stress.cell_logits(grid, (name, zero, "model")), teacher), name
         assert torch.equal(stress.cell_logits(grid, (name, zero, "student")), student), name
     # and the metrics of stress.json are those of metrics.json
-    result = stress.summary(config(root, cases), *stress.load(config(root, cases)), tuple(ZERO), grid)
-    ev = evaluate.run(evaluate.EvalConfig(ckpt=str(root / "teacher" / "best.pt"), data=str(cases["C"] / "test"),
-                                          out=str(root / "eval.json"), batch_size=BATCH))
+    result = stress.summary(
+        config(root, cases), *stress.load(config(root, cases)), tuple(ZERO), grid
+    )
+    ev = evaluate.run(
+        evaluate.EvalConfig(
+            ckpt=str(root / "teacher" / "best.pt"),
+            data=str(cases["C"] / "test"),
+            out=str(root / "eval.json"),
+            batch_size=BATCH,
+        )
+    )
     for name, zero in ZERO.items():
         point = next(p for p in result["perturbations"][name]["points"] if p["strength"] == zero)
         cell = point["models"]["model"]
@@ -90,8 +118,14 @@ def test_zero_strength_of_every_perturbation_is_plain_eval(runs, grid):
 
 
 def test_the_strongest_point_of_every_perturbation_changes_the_teacher(grid):
-    strongest = {"lidar_failure": 1.0, "dropout": 1.0, "pose_translation": 2.0, "pose_yaw": 5.0, "latency": 5,
-                 "compression": "int8"}
+    strongest = {
+        "lidar_failure": 1.0,
+        "dropout": 1.0,
+        "pose_translation": 2.0,
+        "pose_yaw": 5.0,
+        "latency": 5,
+        "compression": "int8",
+    }
     clean = stress.cell_logits(grid, ("dropout", 0.0, "model"))
     for name, strength in strongest.items():
         assert not torch.equal(stress.cell_logits(grid, (name, strength, "model")), clean), name
@@ -119,7 +153,9 @@ def test_switching_is_the_teacher_with_lidar_and_the_student_without(grid):
 
 def batch_of(cases, n=BATCH):
     split = open_split(cases["C"] / "test")
-    spec = loader.SampleSpec(True, True, True, 5, (fx.TINY_MODEL["image_size"],) * 2, fx.TINY_MODEL["lidar_points"])
+    spec = loader.SampleSpec(
+        True, True, True, 5, (fx.TINY_MODEL["image_size"],) * 2, fx.TINY_MODEL["lidar_points"]
+    )
     return next(iter(loader.eval_batches(split.shards, spec, n, 0)))
 
 
@@ -133,8 +169,12 @@ def test_pose_noise_zero_is_identity_and_never_moves_the_ego(runs):
         assert torch.equal(moved["lidar_to_ego"][:, 0], batch["lidar_to_ego"][:, 0])
         assert not torch.allclose(moved["lidar_to_ego"][:, 1:], batch["lidar_to_ego"][:, 1:])
     # common random numbers: twice the σ, twice the offset
-    shift = lambda s: (perturb.pose_translation(s, {}, batch, 3)[1]["lidar_to_ego"] @  # noqa: E731
-                       torch.linalg.inv(batch["lidar_to_ego"]))[:, 1:, :2, 3]
+    shift = (
+        lambda s: (
+            perturb.pose_translation(s, {}, batch, 3)[1]["lidar_to_ego"]  # noqa: E731
+            @ torch.linalg.inv(batch["lidar_to_ego"])
+        )[:, 1:, :2, 3]
+    )
     assert torch.allclose(shift(1.0), 2 * shift(0.5), atol=1e-4)
 
 
@@ -170,7 +210,9 @@ def test_latency_uses_frame_t_minus_k_placed_from_the_current_ego_pose(runs):
             trial, frame = schema.parse_sample_key(s["key"])
             for k in (0, 1, 5):
                 stale = rows[chunk.stale[k][i]]
-                assert stale["key"] == f"{trial}_{max(frame - k, 0):06d}"  # clamped at the trial's start
+                assert (
+                    stale["key"] == f"{trial}_{max(frame - k, 0):06d}"
+                )  # clamped at the trial's start
     # the stale transform is ego_t⁻¹ · world · collaborator_{t−k}
     chunk = chunks[1]
     batch = loader.collate(chunk.samples)
@@ -179,7 +221,9 @@ def test_latency_uses_frame_t_minus_k_placed_from_the_current_ego_pose(runs):
     fields = {k: older[k][index] for k in stress.STALE_KEYS}
     same = index == torch.arange(len(chunk.samples))
     messages = {"rgb": torch.arange(len(chunk.samples) * 5.0).view(-1, 5, 1)}
-    stale_messages = {"rgb": torch.arange(len(chunk.samples + chunk.extra) * 5.0).view(-1, 5, 1)[index]}
+    stale_messages = {
+        "rgb": torch.arange(len(chunk.samples + chunk.extra) * 5.0).view(-1, 5, 1)[index]
+    }
     got, b = perturb.latency(messages, batch, stale_messages, fields, same)
     assert torch.equal(got["rgb"][:, 0], messages["rgb"][:, 0])  # the ego's own data is current
     assert torch.equal(got["rgb"][:, 1:], stale_messages["rgb"][:, 1:])
@@ -190,7 +234,9 @@ def test_latency_uses_frame_t_minus_k_placed_from_the_current_ego_pose(runs):
         world_cav_then = fields["ego_to_world"][i] @ fields["lidar_to_ego"][i, 1].double()
         expected = torch.linalg.inv(batch["ego_to_world"][i]) @ world_cav_then
         assert torch.allclose(b["lidar_to_ego"][i, 1].double(), expected, atol=1e-4)
-        assert not torch.allclose(b["lidar_to_ego"][i, 1], batch["lidar_to_ego"][i, 1], atol=1e-3)  # things moved
+        assert not torch.allclose(
+            b["lidar_to_ego"][i, 1], batch["lidar_to_ego"][i, 1], atol=1e-3
+        )  # things moved
 
 
 @pytest.mark.parametrize("codec", message_codec.CODECS)
@@ -200,15 +246,19 @@ def test_codec_decodes_within_its_bound_and_ps_is_the_bytes_sent(codec, scale):
     payload = message_codec.encode(x, codec)
     back = message_codec.decode(payload, codec, tuple(x.shape))
     assert bool(((back - x).abs() <= message_codec.error_bound(x, codec)).all())
-    assert len(payload) == {"float32": 4 * x.numel(), "float16": 2 * x.numel(), "int8": x.numel() + 8}[codec]
+    assert (
+        len(payload)
+        == {"float32": 4 * x.numel(), "float16": 2 * x.numel(), "int8": x.numel() + 8}[codec]
+    )
     if codec == "float32":
         assert torch.equal(back, x)
     if codec == "int8":  # the bound is tight: half a step of 256 levels over the range
         assert float((back - x).abs().max()) > 0.25 * float(x.max() - x.min()) / 255
     # a LiDAR message is coded as features and xyz, each with its own range
     decoded, sent = message_codec.roundtrip("lidar", x, codec)
-    assert decoded.shape == x.shape and sent == sum(len(message_codec.encode(p, codec))
-                                                    for p in message_codec.parts("lidar", x))
+    assert decoded.shape == x.shape and sent == sum(
+        len(message_codec.encode(p, codec)) for p in message_codec.parts("lidar", x)
+    )
 
 
 def test_codec_refuses_bad_input():
@@ -218,8 +268,10 @@ def test_codec_refuses_bad_input():
         message_codec.encode(torch.tensor([1.0, float("nan")]), "int8")
     with pytest.raises(ValueError, match="is 11 B, got 10 B"):
         message_codec.decode(b"\0" * 10, "int8", (3,))
-    assert torch.equal(message_codec.decode(message_codec.encode(torch.full((4,), 2.5), "int8"), "int8", (4,)),
-                       torch.full((4,), 2.5))  # a constant tensor: scale 0, exact
+    assert torch.equal(
+        message_codec.decode(message_codec.encode(torch.full((4,), 2.5), "int8"), "int8", (4,)),
+        torch.full((4,), 2.5),
+    )  # a constant tensor: scale 0, exact
 
 
 def test_outputs_ps_per_form_and_same_seed_same_bytes(runs):
@@ -237,7 +289,12 @@ def test_outputs_ps_per_form_and_same_seed_same_bytes(runs):
     assert forms["int8"]["model"]["ps_bytes"] == {"rgb": rgb + 8, "lidar": k * d + 8 + k * 3 + 8}
     assert "switching" not in forms["int8"]  # it differs from the model only under LiDAR failure
     assert sorted(p.name for p in (root / "a").iterdir()) == [
-        "compression.png", "dropout.png", "stress-timing.json", "stress.json", "stress.md"]
+        "compression.png",
+        "dropout.png",
+        "stress-timing.json",
+        "stress.json",
+        "stress.md",
+    ]
     md = (root / "a" / "stress.md").read_text()
     assert "## compression" in md and "| int8 | model |" in md and "overtaking ADR" in md
     other = stress.run(config(root, cases, "c", perturbations=("dropout",), seed=7))
@@ -249,26 +306,59 @@ def test_bad_arguments_are_one_line_errors(runs):
     with pytest.raises(UserError, match="unknown perturbation 'rain'"):
         config(root, cases, perturbations=("rain",))
     with pytest.raises(UserError, match=r"D/test: the model needs lidar .* wrong case"):
-        stress.load(stress.StressConfig(ckpt=str(root / "teacher" / "best.pt"), data=str(cases["D"] / "test"),
-                                        out=str(root / "x")))
+        stress.load(
+            stress.StressConfig(
+                ckpt=str(root / "teacher" / "best.pt"),
+                data=str(cases["D"] / "test"),
+                out=str(root / "x"),
+            )
+        )
     with pytest.raises(UserError, match="a student must be an RGB-only model"):
         stress.load(config(root, cases, student=str(root / "teacher" / "best.pt")))
-    with pytest.raises(UserError, match="B/test: case B test shards hold no RGB, which the student needs"):
-        stress.load(stress.StressConfig(ckpt=str(root / "lidar_only" / "best.pt"), data=str(cases["B"] / "test"),
-                                        out=str(root / "x"), student=str(root / "student" / "best.pt")))
+    with pytest.raises(
+        UserError, match="B/test: case B test shards hold no RGB, which the student needs"
+    ):
+        stress.load(
+            stress.StressConfig(
+                ckpt=str(root / "lidar_only" / "best.pt"),
+                data=str(cases["B"] / "test"),
+                out=str(root / "x"),
+                student=str(root / "student" / "best.pt"),
+            )
+        )
     with pytest.raises(UserError, match="--student needs a LiDAR model as --ckpt"):
-        stress.load(stress.StressConfig(ckpt=str(root / "student" / "best.pt"), data=str(cases["D"] / "test"),
-                                        out=str(root / "x"), student=str(root / "student" / "best.pt")))
+        stress.load(
+            stress.StressConfig(
+                ckpt=str(root / "student" / "best.pt"),
+                data=str(cases["D"] / "test"),
+                out=str(root / "x"),
+                student=str(root / "student" / "best.pt"),
+            )
+        )
     runner = CliRunner()
-    res = runner.invoke(app, ["stress", "--ckpt", str(root / "teacher" / "best.pt"), "--data", str(cases["C"] / "test"),
-                              "--out", str(root / "x"), "--perturbation", "rain"])
+    res = runner.invoke(
+        app,
+        [
+            "stress",
+            "--ckpt",
+            str(root / "teacher" / "best.pt"),
+            "--data",
+            str(cases["C"] / "test"),
+            "--out",
+            str(root / "x"),
+            "--perturbation",
+            "rain",
+        ],
+    )
     assert res.exit_code == 2
     assert res.output.strip().count("\n") == 0 and "unknown perturbation 'rain'" in res.output
     assert not (root / "x").exists()
 
 
 def test_solo_model_gets_lidar_failure_only():
-    assert stress.applicable(tuple(perturb.PERTURBATIONS), collaborative=False) == ("lidar_failure",)
+    assert stress.applicable(tuple(perturb.PERTURBATIONS), collaborative=False) == (
+        "lidar_failure",
+    )
     assert stress.applicable(("dropout", "latency"), collaborative=True) == ("dropout", "latency")
 
 
@@ -281,7 +371,9 @@ def test_reproduce_stresses_teacher_with_student_and_the_baseline_then_reuses(ru
     cfg = reproduce.ReproduceConfig(data=str(root), out=str(out), stress=True, stress_stride=2)
     done = reproduce.stress_runs(cfg, reproduce.GRIDS["main"], root / "cases", out, seed=0)
     assert list(done) == ["C", "A"]  # the student goes with its teacher
-    assert set(done["C"]["models"]) == {"model", "student"} and set(done["A"]["models"]) == {"model"}
+    assert set(done["C"]["models"]) == {"model", "student"} and set(done["A"]["models"]) == {
+        "model"
+    }
     assert done["C"]["n_frames"] == 4 * FRAMES // 2 and done["A"]["case"] == "A"
     assert "pose_yaw" in done["A"]["perturbations"]  # collaborative: every perturbation applies
     stamp = (out / "stress" / "C" / "stress.json").stat().st_mtime_ns

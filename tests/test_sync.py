@@ -39,7 +39,9 @@ def test_collaborator_beyond_tolerance_is_absent_not_filled():
 
 
 def test_collaborator_out_of_comm_range_dropped_per_frame():
-    rec = make_recording(n_frames=3, agents=("ego", "cav1", "cav2"), offsets_m={"cav1": 20.0, "cav2": 200.0})
+    rec = make_recording(
+        n_frames=3, agents=("ego", "cav1", "cav2"), offsets_m={"cav1": 20.0, "cav2": 200.0}
+    )
     trial = synchronise(rec, SyncConfig(comm_range_m=150.0))
     for f in trial.frames:
         assert set(f.agents) == {"ego", "cav1"}
@@ -55,7 +57,9 @@ def test_frame_without_ego_action_dropped_and_reported():
     assert len(trial.frames) == 4
     assert [f.index for f in trial.frames] == [0, 1, 2, 3]
     assert 2 * PERIOD_NS not in [f.t_ns for f in trial.frames]
-    assert len(problems) == 1 and "no ego action" in problems[0] and str(2 * PERIOD_NS) in problems[0]
+    assert (
+        len(problems) == 1 and "no ego action" in problems[0] and str(2 * PERIOD_NS) in problems[0]
+    )
 
 
 def test_nothing_left_raises():
@@ -109,23 +113,29 @@ def test_speed_from_poses_when_no_speed_stream():
     assert trial.frames[1].agents["cav1"].speed == pytest.approx(5.0)
 
 
-@pytest.mark.parametrize("breakage, message", [
-    (lambda r: r.lidar["cav1"][1].value.__setitem__((3, 0), np.nan), "NaN or infinite"),
-    (lambda r: r.lidar["ego"][0].value.__setitem__((0, 2), np.inf), "NaN or infinite"),
-    (lambda r: setattr(r.lidar["ego"][2], "t_ns", 0), "time goes backwards"),
-    (lambda r: setattr(r.lidar["ego"][2], "t_ns", r.lidar["ego"][1].t_ns), "share the time"),
-    (lambda r: r.poses.pop("ego"), "missing ego stream: pose"),
-    (lambda r: setattr(r, "actions", []), "missing ego stream: action"),
-    (lambda r: (r.lidar.pop("ego"), r.images.pop("ego")), "missing ego stream: sensor"),
-    (lambda r: r.poses.pop("cav1"), "collaborator cav1 has sensor data but no pose"),
-    (lambda r: setattr(r.images["cav1"][0], "value", make_jpeg(3)[:-200]), "corrupt JPEG"),
-    (lambda r: setattr(r.images["cav1"][0], "value", b"\xff\xd8" + bytes(300) + b"\xff\xd9"), "corrupt JPEG"),
-    (lambda r: setattr(r.images["ego"][0], "value", make_jpeg(3, 64, 48)), "not 32x24"),
-    (lambda r: r.poses["ego"][0].value.__setitem__((0, 3), np.nan), "not a finite 4x4"),
-    (lambda r: r.lidar.__setitem__("truck", r.lidar["cav1"]), "unknown agent name"),
-    (lambda r: object.__setattr__(r.info, "trial_id", "bad.id"), "bad trial_id"),
-    (lambda r: object.__setattr__(r.info, "scenario", "over/taking"), "bad scenario"),
-])
+@pytest.mark.parametrize(
+    "breakage, message",
+    [
+        (lambda r: r.lidar["cav1"][1].value.__setitem__((3, 0), np.nan), "NaN or infinite"),
+        (lambda r: r.lidar["ego"][0].value.__setitem__((0, 2), np.inf), "NaN or infinite"),
+        (lambda r: setattr(r.lidar["ego"][2], "t_ns", 0), "time goes backwards"),
+        (lambda r: setattr(r.lidar["ego"][2], "t_ns", r.lidar["ego"][1].t_ns), "share the time"),
+        (lambda r: r.poses.pop("ego"), "missing ego stream: pose"),
+        (lambda r: setattr(r, "actions", []), "missing ego stream: action"),
+        (lambda r: (r.lidar.pop("ego"), r.images.pop("ego")), "missing ego stream: sensor"),
+        (lambda r: r.poses.pop("cav1"), "collaborator cav1 has sensor data but no pose"),
+        (lambda r: setattr(r.images["cav1"][0], "value", make_jpeg(3)[:-200]), "corrupt JPEG"),
+        (
+            lambda r: setattr(r.images["cav1"][0], "value", b"\xff\xd8" + bytes(300) + b"\xff\xd9"),
+            "corrupt JPEG",
+        ),
+        (lambda r: setattr(r.images["ego"][0], "value", make_jpeg(3, 64, 48)), "not 32x24"),
+        (lambda r: r.poses["ego"][0].value.__setitem__((0, 3), np.nan), "not a finite 4x4"),
+        (lambda r: r.lidar.__setitem__("truck", r.lidar["cav1"]), "unknown agent name"),
+        (lambda r: object.__setattr__(r.info, "trial_id", "bad.id"), "bad trial_id"),
+        (lambda r: object.__setattr__(r.info, "scenario", "over/taking"), "bad scenario"),
+    ],
+)
 def test_validate_rejects(breakage, message):
     rec = make_recording(n_frames=3)
     validate_recording(rec)
@@ -145,8 +155,14 @@ def test_source_label_kept_when_source_gave_raw_and_label():
     rec.actions[0].value.update(brake=1, brake_raw=0.3)  # e.g. a topic map's threshold of 0.25
     rec.actions[1].value.update(brake=0, brake_raw=0.6)
     trial = synchronise(rec, SyncConfig(brake_threshold=0.5))
-    assert [(f.action["brake"], f.action["brake_raw"]) for f in trial.frames] == [(1, 0.3), (0, 0.6)]
+    assert [(f.action["brake"], f.action["brake_raw"]) for f in trial.frames] == [
+        (1, 0.3),
+        (0, 0.6),
+    ]
 
 
 def test_trial_records_the_comm_range_it_was_cut_to():
-    assert synchronise(make_recording(n_frames=2), SyncConfig(comm_range_m=80.0)).info.comm_range_m == 80.0
+    assert (
+        synchronise(make_recording(n_frames=2), SyncConfig(comm_range_m=80.0)).info.comm_range_m
+        == 80.0
+    )

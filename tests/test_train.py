@@ -5,23 +5,22 @@ from __future__ import annotations
 import csv
 import json
 
+import model_fixtures as fx
 import numpy as np
 import pytest
 import torch
 
-import model_fixtures as fx
 from cli.errors import UserError
 from mmcd_data import schema
-from mmcd_model.nets import checkpoint as ck
 from mmcd_model.data import loader
-from mmcd_model.training import train
 from mmcd_model.data.case_folder import open_split
+from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.kd import bce_loss
 from mmcd_model.nets.model import MMCDModel, build_model
+from mmcd_model.training import train
 
 # One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 
 @pytest.fixture(scope="module")
@@ -79,14 +78,23 @@ def test_resume_continues_exactly(world, tmp_path):
     for plot in ("loss.png", "adr.png", "ir.png"):
         assert (root / "stopped" / plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(UserError, match=r"last.pt: was trained with different lr"):
-        train.run(train.fit_config(str(world[1]["A"]), str(root / "stopped"), str(world[2]), resume=True, lr=0.1))
+        train.run(
+            train.fit_config(
+                str(world[1]["A"]), str(root / "stopped"), str(world[2]), resume=True, lr=0.1
+            )
+        )
 
 
 def test_resume_is_exact_with_schedule_augmentation_and_validation(world, tmp_path, monkeypatch):
     """The cpu recipe's parts (cosine rate, augmentation, validation trials) keep --resume exact."""
     root = tmp_path
-    recipe = dict(lr_schedule="cosine", warmup=0.2, grad_clip=1.0, val_trials=1,
-                  augment={"color": 0.2, "shift_px": 2, "point_jitter_m": 0.02, "point_dropout": 0.1})
+    recipe = dict(
+        lr_schedule="cosine",
+        warmup=0.2,
+        grad_clip=1.0,
+        val_trials=1,
+        augment={"color": 0.2, "shift_px": 2, "point_jitter_m": 0.02, "point_dropout": 0.1},
+    )
     straight = fit(world, "C", root / "recipe-straight", **recipe)["history"]
     epoch = train.Trainer.epoch
 
@@ -109,7 +117,9 @@ def test_resume_is_exact_with_schedule_augmentation_and_validation(world, tmp_pa
         fit(world, "C", root / "recipe-stopped", resume=True, epochs=3, **recipe)
 
 
-def test_rgb_rate_scale_applies_to_the_rgb_model_only_and_resumes_exactly(world, tmp_path, monkeypatch):
+def test_rgb_rate_scale_applies_to_the_rgb_model_only_and_resumes_exactly(
+    world, tmp_path, monkeypatch
+):
     """rgb_lr_scale puts the RGB model in its own Adam group at lr × scale under the schedule;
     the LiDAR model and the decision MLP keep lr, and --resume restores both groups."""
     root = tmp_path
@@ -161,7 +171,9 @@ def test_checkpoint_rebuilds_model_and_reports_bad_files(world, tmp_path):
     shape = tmp_path / "shape.pt"
     ckpt["model_config"] = {**ckpt["model_config"], "rgb_feature_dim": 48}
     torch.save(ckpt, shape)
-    with pytest.raises(UserError, match=r"shape.pt: checkpoint weights do not fit this model shape"):
+    with pytest.raises(
+        UserError, match=r"shape.pt: checkpoint weights do not fit this model shape"
+    ):
         ck.load_checkpoint(shape)
     pickled = tmp_path / "pickled.pt"
     torch.save({"format": ck.FORMAT, "model": object()}, pickled)
@@ -179,7 +191,9 @@ def test_a_failed_checkpoint_write_names_the_file_and_keeps_the_earlier_one(tmp_
         raise RuntimeError("[enforce fail at inline_container.cc:664] . unexpected pos 64 vs 0")
 
     monkeypatch.setattr(ck.torch, "save", disk_full)
-    with pytest.raises(UserError, match=r"last.pt: could not write the checkpoint \(\[enforce fail.* MiB free\)"):
+    with pytest.raises(
+        UserError, match=r"last.pt: could not write the checkpoint \(\[enforce fail.* MiB free\)"
+    ):
         ck.save_checkpoint(path, {"model": {}, "epoch": 2})
     assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["last.pt"]
 
@@ -191,18 +205,34 @@ def test_student_gets_rgb_only_and_teacher_both(world, tmp_path, monkeypatch):
     forward = MMCDModel.forward
 
     def spy(self, batch):
-        seen.append((self.modalities, frozenset(k for k in batch if isinstance(batch[k], torch.Tensor))))
+        seen.append(
+            (self.modalities, frozenset(k for k in batch if isinstance(batch[k], torch.Tensor)))
+        )
         return forward(self, batch)
 
     monkeypatch.setattr(MMCDModel, "forward", spy)
     shared = str(root / "shared-cache")
-    history = fit(world, "D", root / "student", epochs=1, teacher=str(root / "teacher" / "best.pt"), cache=shared)["history"]
+    history = fit(
+        world,
+        "D",
+        root / "student",
+        epochs=1,
+        teacher=str(root / "teacher" / "best.pt"),
+        cache=shared,
+    )["history"]
     students = [keys for mods, keys in seen if mods == {"rgb"}]
     teachers = [keys for mods, keys in seen if mods == {"rgb", "lidar"}]
     # The frozen teacher runs once over the train samples (eval batches of 32), not every step.
     assert len(students) == history[0]["step"] and len(teachers) == 1
     seen.clear()
-    fit(world, "D", root / "student-again", epochs=1, teacher=str(root / "teacher" / "best.pt"), cache=shared)
+    fit(
+        world,
+        "D",
+        root / "student-again",
+        epochs=1,
+        teacher=str(root / "teacher" / "best.pt"),
+        cache=shared,
+    )
     assert [m for m, _ in seen if m == {"rgb", "lidar"}] == []  # its logits were cached
     assert all("lidar" not in k and "lidar_mask" not in k for k in students)
     assert all({"lidar", "rgb"} <= k for k in teachers)
@@ -228,17 +258,33 @@ def test_rgb_weights_file_initialises_the_trunk(world, tmp_path):
     root = tmp_path
     preset = fx.tiny_preset(tmp_path / "resnet18.toml", epochs=2, model={"rgb_trunk": "resnet18"})
     with pytest.raises(UserError, match="loads a resnet18; this model's rgb_trunk is 'small'"):
-        train.run(train.fit_config(str(cases["A"]), str(root / "small"), str(small), rgb_weights="w.pth"))
+        train.run(
+            train.fit_config(str(cases["A"]), str(root / "small"), str(small), rgb_weights="w.pth")
+        )
     cfg = train.fit_config(str(cases["A"]), "unused", str(preset))
     torch.manual_seed(123)
     trunk = build_model(train.model_config(cfg, schema.case("A"))).rgb.encoder.trunk
-    state = {**trunk.state_dict(), "fc.weight": torch.zeros(1000, 512), "fc.bias": torch.zeros(1000)}
+    state = {
+        **trunk.state_dict(),
+        "fc.weight": torch.zeros(1000, 512),
+        "fc.bias": torch.zeros(1000),
+    }
     torch.save(state, tmp_path / "resnet18.pth")  # a torchvision resnet18 state dict's layout
-    train.run(train.fit_config(str(cases["A"]), str(root / "pretrained"), str(preset), epochs=1, lr=0.0,
-                               rgb_weights=str(tmp_path / "resnet18.pth")))
+    train.run(
+        train.fit_config(
+            str(cases["A"]),
+            str(root / "pretrained"),
+            str(preset),
+            epochs=1,
+            lr=0.0,
+            rgb_weights=str(tmp_path / "resnet18.pth"),
+        )
+    )
     saved = torch.load(root / "pretrained" / "best.pt", weights_only=True)["model"]
     assert torch.equal(saved["rgb.encoder.trunk.conv1.weight"], state["conv1.weight"])
-    assert torch.equal(saved["rgb.encoder.trunk.layer4.1.conv2.weight"], state["layer4.1.conv2.weight"])
+    assert torch.equal(
+        saved["rgb.encoder.trunk.layer4.1.conv2.weight"], state["layer4.1.conv2.weight"]
+    )
 
 
 def test_balanced_brake_weight_counts_the_training_samples_only(tmp_path):
@@ -247,13 +293,22 @@ def test_balanced_brake_weight_counts_the_training_samples_only(tmp_path):
     labels = np.array([1, 1] + [0] * 8 + [1] + [0] * 2, np.float32)
     scenarios = ["overtaking"] * 10 + ["red_light"] * 3
     assert resolve_brake_weight("balanced", labels, scenarios, tmp_path) == 10 / 3
-    assert resolve_brake_weight("balanced_per_scenario", labels, scenarios, tmp_path) == {"overtaking": 8 / 2,
-                                                                                          "red_light": 2 / 1}
+    assert resolve_brake_weight("balanced_per_scenario", labels, scenarios, tmp_path) == {
+        "overtaking": 8 / 2,
+        "red_light": 2 / 1,
+    }
     assert resolve_brake_weight(2.5, np.zeros(3), ["overtaking"] * 3, tmp_path) == 2.5
     with pytest.raises(UserError, match="training samples has none"):
         resolve_brake_weight("balanced", np.zeros(10, np.float32), ["overtaking"] * 10, tmp_path)
-    with pytest.raises(UserError, match="of every scenario among the training samples; red_light has none"):
-        resolve_brake_weight("balanced_per_scenario", np.r_[labels[:10], 0, 0], scenarios[:10] + ["red_light"] * 2, tmp_path)
+    with pytest.raises(
+        UserError, match="of every scenario among the training samples; red_light has none"
+    ):
+        resolve_brake_weight(
+            "balanced_per_scenario",
+            np.r_[labels[:10], 0, 0],
+            scenarios[:10] + ["red_light"] * 2,
+            tmp_path,
+        )
 
 
 def test_per_scenario_weights_reach_the_loss_of_each_frame(world, tmp_path, monkeypatch):
@@ -269,10 +324,21 @@ def test_per_scenario_weights_reach_the_loss_of_each_frame(world, tmp_path, monk
         return real(logits, targets, brake_weight)
 
     monkeypatch.setattr(trainer_module, "bce_loss", spy)
-    fit(world, "A", tmp_path / "per-scenario", epochs=1, brake_weight="balanced_per_scenario", val_trials=0)
-    resolved = json.loads((tmp_path / "per-scenario" / schema.RESOLVED_CONFIG).read_text())["brake_weight"]
+    fit(
+        world,
+        "A",
+        tmp_path / "per-scenario",
+        epochs=1,
+        brake_weight="balanced_per_scenario",
+        val_trials=0,
+    )
+    resolved = json.loads((tmp_path / "per-scenario" / schema.RESOLVED_CONFIG).read_text())[
+        "brake_weight"
+    ]
     assert set(resolved) == {"overtaking", "left_turn"} and all(w > 0 for w in resolved.values())
-    assert seen and all(isinstance(w, torch.Tensor) and set(w.tolist()) <= set(resolved.values()) for w in seen)
+    assert seen and all(
+        isinstance(w, torch.Tensor) and set(w.tolist()) <= set(resolved.values()) for w in seen
+    )
 
 
 def test_per_case_settings_apply_to_their_case_folder_only(tmp_path):
@@ -284,7 +350,9 @@ def test_per_case_settings_apply_to_their_case_folder_only(tmp_path):
     assert (cfg.epochs, cfg.lr) == (2, 5e-4)
     other = train.fit_config(str(solo), "unused", str(preset))
     assert (other.epochs, other.lr) == (4, 1e-3)
-    assert train.fit_config(str(teacher), "unused", str(preset), epochs=3).epochs == 3  # the command line wins
+    assert (
+        train.fit_config(str(teacher), "unused", str(preset), epochs=3).epochs == 3
+    )  # the command line wins
     preset.write_text(preset.read_text().replace("[train.per_case.C]", "[train.per_case.E]"))
     with pytest.raises(UserError, match="unknown case folders E"):
         train.fit_config(str(teacher), "unused", str(preset))

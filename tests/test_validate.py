@@ -14,20 +14,45 @@ def _rotate_bad(r):
     r.lidar_mounts["cav1"] = r.lidar_mounts["cav1"] @ np.diag([2.0, 1.0, 1.0, 1.0])
 
 
-@pytest.mark.parametrize("breakage, message", [
-    (lambda r: r.actions[1].value.update(throttle=float("nan")), "ego action message 1 (t=100000000 ns): throttle: nan is not finite"),
-    (lambda r: r.actions[0].value.update(steer=-1.5), "steer: -1.5 is outside [-1.0, 1.0]"),
-    (lambda r: r.actions[2].value.update(brake_raw=None), "brake_raw: None is not a number"),
-    (lambda r: r.actions[2].value.update(brake=0.5), "brake 0.5 is not 0 or 1"),
-    (lambda r: r.actions[0].value.pop("brake"), "has no brake value"),
-    (lambda r: r.speeds["cav1"][1].__setattr__("value", float("inf")), "speed of cav1 message 1"),
-    (lambda r: r.speeds["ego"][0].__setattr__("value", 400.0), "outside [-100.0, 100.0]"),
-    (lambda r: r.lidar_mounts["ego"].__setitem__((2, 3), np.nan), "LiDAR mount of ego: not a finite 4x4"),
-    (_rotate_bad, "LiDAR mount of cav1: rotation part is not a rotation"),
-    (lambda r: r.poses["cav1"][2].value.__setitem__((0, 0), 3.0), "pose of cav1 message 2: rotation part"),
-    (lambda r: r.cameras.__setitem__("ego", CameraIntrinsics(32, 24, float("nan"), 20.0, 16.0, 12.0)), "fx: nan"),
-    (lambda r: r.cameras.__setitem__("cav1", CameraIntrinsics(0, 24, 20.0, 20.0, 16.0, 12.0)), "width: 0.0 is outside"),
-])
+@pytest.mark.parametrize(
+    "breakage, message",
+    [
+        (
+            lambda r: r.actions[1].value.update(throttle=float("nan")),
+            "ego action message 1 (t=100000000 ns): throttle: nan is not finite",
+        ),
+        (lambda r: r.actions[0].value.update(steer=-1.5), "steer: -1.5 is outside [-1.0, 1.0]"),
+        (lambda r: r.actions[2].value.update(brake_raw=None), "brake_raw: None is not a number"),
+        (lambda r: r.actions[2].value.update(brake=0.5), "brake 0.5 is not 0 or 1"),
+        (lambda r: r.actions[0].value.pop("brake"), "has no brake value"),
+        (
+            lambda r: r.speeds["cav1"][1].__setattr__("value", float("inf")),
+            "speed of cav1 message 1",
+        ),
+        (lambda r: r.speeds["ego"][0].__setattr__("value", 400.0), "outside [-100.0, 100.0]"),
+        (
+            lambda r: r.lidar_mounts["ego"].__setitem__((2, 3), np.nan),
+            "LiDAR mount of ego: not a finite 4x4",
+        ),
+        (_rotate_bad, "LiDAR mount of cav1: rotation part is not a rotation"),
+        (
+            lambda r: r.poses["cav1"][2].value.__setitem__((0, 0), 3.0),
+            "pose of cav1 message 2: rotation part",
+        ),
+        (
+            lambda r: r.cameras.__setitem__(
+                "ego", CameraIntrinsics(32, 24, float("nan"), 20.0, 16.0, 12.0)
+            ),
+            "fx: nan",
+        ),
+        (
+            lambda r: r.cameras.__setitem__(
+                "cav1", CameraIntrinsics(0, 24, 20.0, 20.0, 16.0, 12.0)
+            ),
+            "width: 0.0 is outside",
+        ),
+    ],
+)
 def test_every_number_is_checked(breakage, message):
     rec = make_recording(n_frames=3)
     validate_recording(rec)
@@ -41,7 +66,14 @@ def test_quaternion_tolerance():
     q, off = unit_quaternion((0.0, 0.0, 0.0, 1.0 + 1e-9))
     assert off == 0.0 and np.isclose(np.linalg.norm(q), 1.0)  # rounding: taken as unit, not noted
     q, off = unit_quaternion((0.0, 0.6, 0.0, 0.8 * (1 + 5e-4)))
-    assert off == pytest.approx(np.linalg.norm([0.6, 0.8 * (1 + 5e-4)]) - 1) and np.isclose(np.linalg.norm(q), 1.0)
-    for bad in ((0.0, 0.0, 0.0, 1.0 + 2 * QUATERNION_NORMALISE_TOL), (0.0, 0.0, 0.0, 3.0), (np.nan, 0, 0, 1), (0, 0, 0, 0)):
+    assert off == pytest.approx(np.linalg.norm([0.6, 0.8 * (1 + 5e-4)]) - 1) and np.isclose(
+        np.linalg.norm(q), 1.0
+    )
+    for bad in (
+        (0.0, 0.0, 0.0, 1.0 + 2 * QUATERNION_NORMALISE_TOL),
+        (0.0, 0.0, 0.0, 3.0),
+        (np.nan, 0, 0, 1),
+        (0, 0, 0, 0),
+    ):
         with pytest.raises(ValueError):
             unit_quaternion(bad)

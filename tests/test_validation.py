@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 
+import model_fixtures as fx
 import pytest
 import torch
 
-import model_fixtures as fx
 from cli.errors import UserError
 from mmcd_data import schema
 from mmcd_model.training import train, validation
@@ -19,12 +19,19 @@ def test_choice_is_stratified_seeded_and_pinned(tmp_path):
     flags = {"overtaking": {f"overtaking-{i:04d}": i % 3 == 0 for i in range(12)}}
     pin = validation.make_pin(flags, 2, seed=0)
     chosen = pin["scenarios"]["overtaking"]
-    assert len(chosen) == 2 and sum(flags["overtaking"][t] for t in chosen) == 1  # one braking, one not
-    assert validation.make_pin(flags, 2, seed=0) == pin and validation.make_pin(flags, 2, seed=1) != pin
+    assert (
+        len(chosen) == 2 and sum(flags["overtaking"][t] for t in chosen) == 1
+    )  # one braking, one not
+    assert (
+        validation.make_pin(flags, 2, seed=0) == pin
+        and validation.make_pin(flags, 2, seed=1) != pin
+    )
     path = tmp_path / "val.json"
     path.write_text(json.dumps(pin))
     assert validation.resolve(flags, 2, 0, str(path)) == pin
-    with pytest.raises(UserError, match=r"pins other validation trials than the run asks for: seed 1 \(pinned 0\)"):
+    with pytest.raises(
+        UserError, match=r"pins other validation trials than the run asks for: seed 1 \(pinned 0\)"
+    ):
         validation.resolve(flags, 2, 1, str(path))
     other = {"overtaking": {f"overtaking-{i:04d}": False for i in range(20, 30)}}
     with pytest.raises(UserError, match="pinned trials not in the train split"):
@@ -35,7 +42,9 @@ def test_a_file_that_is_not_a_validation_pin_is_refused_with_its_name(tmp_path):
     flags = {"overtaking": {f"overtaking-{i:04d}": i % 3 == 0 for i in range(12)}}
     split_pin = tmp_path / "split.json"
     split_pin.write_text(json.dumps({"format": "mmcd.split/1", "scenarios": {}}))
-    with pytest.raises(UserError, match=r"split.json: not a validation pin \(expected format 'mmcd.validation/1'\)"):
+    with pytest.raises(
+        UserError, match=r"split.json: not a validation pin \(expected format 'mmcd.validation/1'\)"
+    ):
         validation.resolve(flags, 2, 0, str(split_pin))
     for name, content in (("broken.json", "{not json"), ("missing.json", None)):
         if content is not None:
@@ -66,7 +75,9 @@ def test_validation_trials_never_train_and_never_test(tmp_path, monkeypatch):
     train.run(train.fit_config(str(case), str(tmp_path / "run"), str(preset)))
     held = validation.held_out(json.loads((tmp_path / "run" / "validation.json").read_text()))
     trial = lambda key: schema.parse_sample_key(key)[0]  # noqa: E731
-    train_trials = {f"{s}-{i:04d}" for s in ("overtaking", "left_turn") for i in range(4)}  # test: 4..7
+    train_trials = {
+        f"{s}-{i:04d}" for s in ("overtaking", "left_turn") for i in range(4)
+    }  # test: 4..7
     assert len(held) == 2 and held <= train_trials  # one per scenario, from the train split
     assert {trial(k) for k in validated} == held
     assert {trial(k) for k in trained} == train_trials - held  # never a validation or test trial

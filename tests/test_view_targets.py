@@ -23,16 +23,30 @@ def _pose(x: float, y: float, yaw: float = 0.0) -> list:
 
 def _meta(box: dict | None, pixels: dict[str, int]) -> dict:
     agents = {"ego": _pose(0.0, 0.0), "cav1": _pose(10.0, 5.0, np.pi / 2)}
-    meta = {"agents": {a: {"pose": p, "camera": CAMERA, "camera_mount": CAMERA_MOUNT.tolist()} for a, p in agents.items()},
-            "hazard": {"actor": 3, "agents": {a: {"pixels": n, "lidar_returns": 0} for a, n in pixels.items()}}}
+    meta = {
+        "agents": {
+            a: {"pose": p, "camera": CAMERA, "camera_mount": CAMERA_MOUNT.tolist()}
+            for a, p in agents.items()
+        },
+        "hazard": {
+            "actor": 3,
+            "agents": {a: {"pixels": n, "lidar_returns": 0} for a, n in pixels.items()},
+        },
+    }
     if box is not None:
         meta[schema.META_HAZARD_ACTOR] = box
     return meta
 
 
 def _box(x: float, y: float, z: float = 1.5) -> dict:
-    return {"id": 3, "class": "car", "center": [x, y, z], "size": [0.2, 0.2, 0.2], "yaw": 0.0,
-            "velocity": [0.0, -5.0, 0.0]}
+    return {
+        "id": 3,
+        "class": "car",
+        "center": [x, y, z],
+        "size": [0.2, 0.2, 0.2],
+        "yaw": 0.0,
+        "velocity": [0.0, -5.0, 0.0],
+    }
 
 
 def test_a_box_straight_ahead_lands_at_the_image_centre_and_one_to_the_right_right_of_it():
@@ -43,8 +57,12 @@ def test_a_box_straight_ahead_lands_at_the_image_centre_and_one_to_the_right_rig
     u, v = box_centre_in_image(_box(20.0, -5.0), world_from_camera, CAMERA)
     assert (u, v) == pytest.approx((0.625, 0.5), abs=1e-4)  # the box has depth: ±0.1 m
     # 1 m above the camera: v = cy − fy · 1 / 20 = 45 px of 100
-    assert box_centre_in_image(_box(20.0, 0.0, 2.5), world_from_camera, CAMERA)[1] == pytest.approx(0.45, abs=1e-4)
-    assert box_centre_in_image(_box(-20.0, 0.0), world_from_camera, CAMERA) is None  # behind the camera
+    assert box_centre_in_image(_box(20.0, 0.0, 2.5), world_from_camera, CAMERA)[1] == pytest.approx(
+        0.45, abs=1e-4
+    )
+    assert (
+        box_centre_in_image(_box(-20.0, 0.0), world_from_camera, CAMERA) is None
+    )  # behind the camera
 
 
 def test_sample_targets_per_view_follow_pixels_and_pose():
@@ -60,7 +78,9 @@ def test_sample_targets_per_view_follow_pixels_and_pose():
 
 def test_an_occluded_hazard_is_not_in_view_even_where_it_projects():
     """Straight ahead of the ego, but the recorded pixels say it is hidden (a truck in between)."""
-    t = sample_targets(_meta(_box(20.0, 0.0), {"ego": MIN_PIXELS - 1, "cav1": 0}), ["ego", "cav1"], views=2)
+    t = sample_targets(
+        _meta(_box(20.0, 0.0), {"ego": MIN_PIXELS - 1, "cav1": 0}), ["ego", "cav1"], views=2
+    )
     assert t.available and not t.hazard_seen and not t.in_view.any()
     assert t.hazard_ego.tolist() == [0.0, 0.0, 0.0, 0.0]  # no view sees it: nothing to regress
 
@@ -77,6 +97,17 @@ def test_the_probe_s_ideal_rgb_features_follow_the_targets_and_the_slots():
     meta = _meta(_box(10.0, 25.0), {"ego": 0, "cav1": 400})
     sample = {schema.member(schema.MEMBER_RGB, a): b"jpeg" for a in ("ego", "cav1")}
     x = rgb_box_slots(sample, meta, ["ego", "cav1", "cav2"], "here").reshape(3, 8)
-    assert x[0].tolist() == [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]  # the ego: present, hazard not in view
-    assert x[1] == pytest.approx([1.0, 1.0, 0.5, 0.5, 10.0, 5.0, 0.0, 1.0], abs=1e-5)  # cav1 faces +y
+    assert x[0].tolist() == [
+        1.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+        0.0,
+    ]  # the ego: present, hazard not in view
+    assert x[1] == pytest.approx(
+        [1.0, 1.0, 0.5, 0.5, 10.0, 5.0, 0.0, 1.0], abs=1e-5
+    )  # cav1 faces +y
     assert x[2].tolist() == [0.0] * 8  # no cav2 in this sample

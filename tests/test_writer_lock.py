@@ -18,17 +18,18 @@ import sys
 import time
 from pathlib import Path
 
+import model_fixtures as fx
 import pytest
+from split_fixtures import build_dataset
 from synthetic_trial import make_trial
 
-import model_fixtures as fx
 from mmcd_data import schema, split, writer_lock
-from mmcd_data.ingest.dataset import IngestConfig, run as ingest_run
+from mmcd_data.ingest.dataset import IngestConfig
+from mmcd_data.ingest.dataset import run as ingest_run
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.verify import verify
 from mmcd_data.writer_lock import LOCK_FILE, Holder, LockHeld
 from mmcd_model.training import train
-from split_fixtures import build_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 # Runs a CLI app with one library function made to wait for the gate file first:
@@ -49,11 +50,18 @@ importlib.import_module(app_module).app()
 """
 
 
-def start_gated(tmp_path: Path, target: str, app_module: str, *args: str) -> tuple[subprocess.Popen, Path]:
+def start_gated(
+    tmp_path: Path, target: str, app_module: str, *args: str
+) -> tuple[subprocess.Popen, Path]:
     module, name = target.rsplit(".", 1)
     gate = tmp_path / "gate"
-    proc = subprocess.Popen([sys.executable, "-c", GATED, module, name, str(gate), app_module, *args],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", GATED, module, name, str(gate), app_module, *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     return proc, gate
 
 
@@ -92,8 +100,13 @@ def finish(proc: subprocess.Popen, gate: Path) -> str:
 
 def write_sources(folder: Path, n: int = 2) -> None:
     for i in range(n):
-        t = make_trial(n_frames=3, agents=("ego", "cav1"), trial_id=schema.trial_id("overtaking", i),
-                       scenario="overtaking", hazard=True)
+        t = make_trial(
+            n_frames=3,
+            agents=("ego", "cav1"),
+            trial_id=schema.trial_id("overtaking", i),
+            scenario="overtaking",
+            hazard=True,
+        )
         write_trial(t, folder / f"{t.info.trial_id}.mcap")
 
 
@@ -116,8 +129,16 @@ def leave_lock(folder: Path, pid: int, host: str | None = None) -> None:
 def test_a_second_ingest_is_refused_naming_the_first_which_completes(tmp_path):
     write_sources(tmp_path / "src")
     ds = tmp_path / "ds"
-    proc, gate = start_gated(tmp_path, "mmcd_data.ingest.dataset.build_shards", "cli.data",
-                             "ingest", str(tmp_path / "src"), "--out", str(ds), "--no-progress")
+    proc, gate = start_gated(
+        tmp_path,
+        "mmcd_data.ingest.dataset.build_shards",
+        "cli.data",
+        "ingest",
+        str(tmp_path / "src"),
+        "--out",
+        str(ds),
+        "--no-progress",
+    )
     first = wait_for_lock(ds, proc)
     refused_at_once(lambda: ingest(tmp_path / "src", ds), first, "mmcd-data ingest")
     assert "2 trials" in finish(proc, gate)
@@ -128,8 +149,20 @@ def test_a_second_ingest_is_refused_naming_the_first_which_completes(tmp_path):
 def test_a_second_split_is_refused_and_so_is_an_ingest_during_a_split(tmp_path):
     ds = tmp_path / "ds"
     build_dataset(ds, {"overtaking": [True, False, True, False]})
-    proc, gate = start_gated(tmp_path, "mmcd_data.cases.build_case", "cli.data",
-                             "split", str(ds), "--case", "A", "--train", "2", "--test", "2", "--no-probe")
+    proc, gate = start_gated(
+        tmp_path,
+        "mmcd_data.cases.build_case",
+        "cli.data",
+        "split",
+        str(ds),
+        "--case",
+        "A",
+        "--train",
+        "2",
+        "--test",
+        "2",
+        "--no-probe",
+    )
     first = wait_for_lock(ds, proc)
     cfg = split.SplitConfig(dataset=ds, cases=("A",), train=2, test=2, probe=False)
     refused_at_once(lambda: split.run(cfg), first, "mmcd-data split")
@@ -144,8 +177,20 @@ def test_a_second_fit_into_one_run_folder_is_refused(tmp_path):
     case = fx.write_case(tmp_path, "A", trials=1, frames=4)
     preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=1)
     out = tmp_path / "run"
-    proc, gate = start_gated(tmp_path, "mmcd_model.training.train.open_split", "cli.model", "fit", "--data", str(case),
-                             "--out", str(out), "--preset", str(preset), "--device", "cpu")
+    proc, gate = start_gated(
+        tmp_path,
+        "mmcd_model.training.train.open_split",
+        "cli.model",
+        "fit",
+        "--data",
+        str(case),
+        "--out",
+        str(out),
+        "--preset",
+        str(preset),
+        "--device",
+        "cpu",
+    )
     first = wait_for_lock(out, proc)
     cfg = train.fit_config(str(case), str(out), str(preset), device="cpu")
     refused_at_once(lambda: train.run(cfg), first, "mmcd-model fit")
@@ -168,8 +213,16 @@ def test_a_lock_left_by_a_killed_writer_is_taken_over_with_a_note(tmp_path, caps
 def test_a_sigkilled_writer_does_not_block_the_next_run(tmp_path):
     write_sources(tmp_path / "src")
     ds = tmp_path / "ds"
-    proc, _gate = start_gated(tmp_path, "mmcd_data.ingest.dataset.build_shards", "cli.data",
-                              "ingest", str(tmp_path / "src"), "--out", str(ds), "--no-progress")
+    proc, _gate = start_gated(
+        tmp_path,
+        "mmcd_data.ingest.dataset.build_shards",
+        "cli.data",
+        "ingest",
+        str(tmp_path / "src"),
+        "--out",
+        str(ds),
+        "--no-progress",
+    )
     wait_for_lock(ds, proc)
     proc.kill()  # SIGKILL: nothing runs on the way out, the lock file stays
     proc.communicate()
@@ -181,8 +234,16 @@ def test_a_sigkilled_writer_does_not_block_the_next_run(tmp_path):
 def test_sigterm_releases_the_lock_and_leaves_no_partials(tmp_path):
     write_sources(tmp_path / "src")
     ds = tmp_path / "ds"
-    proc, _gate = start_gated(tmp_path, "mmcd_data.ingest.dataset.build_shards", "cli.data",
-                              "ingest", str(tmp_path / "src"), "--out", str(ds), "--no-progress")
+    proc, _gate = start_gated(
+        tmp_path,
+        "mmcd_data.ingest.dataset.build_shards",
+        "cli.data",
+        "ingest",
+        str(tmp_path / "src"),
+        "--out",
+        str(ds),
+        "--no-progress",
+    )
     wait_for_lock(ds, proc)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)

@@ -34,10 +34,17 @@ from mmcd_data.atomic import remove_partials, write_json, write_text
 from mmcd_data.card import merge_hazard, notes_summary, write_card
 from mmcd_data.engine import Done, check_engine, map_ordered
 from mmcd_data.errors import DataError, UserError
-from mmcd_data.ingest.per_source import (NOTE, Job, Outcome, StagedSamples, ingest_source, quarantine_entry,
-                                   trial_shard_samples)
-from mmcd_data.manifest import write_manifest
+from mmcd_data.ingest.per_source import (
+    NOTE,
+    Job,
+    Outcome,
+    StagedSamples,
+    ingest_source,
+    quarantine_entry,
+    trial_shard_samples,
+)
 from mmcd_data.ingest.presence import parse_require
+from mmcd_data.manifest import write_manifest
 from mmcd_data.shards import EncodedSample, shard_plan, write_shards
 from mmcd_data.sync import SyncConfig
 
@@ -51,24 +58,36 @@ class IngestConfig:
     fmt: str | None = None  # force a source format instead of detecting it
     topic_map: str | None = None  # TOML file overriding the ROS 2 topic → (agent, modality) map
     workers: int = 1
-    max_points: int | None = 8192  # LiDAR budget per scan (the model samples 2048 of them, docs/model.md §2)
+    max_points: int | None = (
+        8192  # LiDAR budget per scan (the model samples 2048 of them, docs/model.md §2)
+    )
     comm_range_m: float = schema.DEFAULT_COMM_RANGE_M
     brake_threshold: float = schema.DEFAULT_BRAKE_THRESHOLD
     tolerance_s: float | None = None  # None: half the measured ego frame period
-    require: tuple[str, ...] = ()  # "agent.modality" every trial must have (mmcd_data/ingest/presence.py)
+    require: tuple[
+        str, ...
+    ] = ()  # "agent.modality" every trial must have (mmcd_data/ingest/presence.py)
     samples_per_shard: int = 100
-    min_shards: int = 8  # per scenario: one for each rank × worker of e.g. 2 ranks × 4 loader workers
+    min_shards: int = (
+        8  # per scenario: one for each rank × worker of e.g. 2 ranks × 4 loader workers
+    )
     progress: bool = True
     engine: str = "local"  # stage 1 in local processes or as Ray tasks (mmcd_data/engine.py)
-    ray_address: str | None = None  # Ray: None starts a local instance; "auto" or "ray://HOST:PORT" joins a cluster
+    ray_address: str | None = (
+        None  # Ray: None starts a local instance; "auto" or "ray://HOST:PORT" joins a cluster
+    )
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "require", parse_require(self.require))
         check_engine(self.engine, self.ray_address)
 
     def sync(self) -> SyncConfig:
-        return SyncConfig(comm_range_m=self.comm_range_m, tolerance_s=self.tolerance_s,
-                          max_points=self.max_points, brake_threshold=self.brake_threshold)
+        return SyncConfig(
+            comm_range_m=self.comm_range_m,
+            tolerance_s=self.tolerance_s,
+            max_points=self.max_points,
+            brake_threshold=self.brake_threshold,
+        )
 
 
 @dataclass
@@ -83,7 +102,9 @@ class IngestReport:
 
 def sync_digest(cfg: IngestConfig) -> str:
     """What makes a canonical trial: the sync settings and how the source was read."""
-    topic_map = Path(cfg.topic_map).read_bytes().decode("utf-8", "replace") if cfg.topic_map else None
+    topic_map = (
+        Path(cfg.topic_map).read_bytes().decode("utf-8", "replace") if cfg.topic_map else None
+    )
     settings = {"sync": dataclasses.asdict(cfg.sync()), "fmt": cfg.fmt, "topic_map": topic_map}
     if cfg.require:  # only when given, so datasets made before the option keep their digest
         settings["require"] = list(cfg.require)
@@ -97,22 +118,36 @@ class Workers:
     the `with` block cancels what has not started and waits for what has, so an interrupted run
     stops writing before its temporaries are removed."""
 
-    def __init__(self, n: int, progress: bool, engine: str = "local", ray_address: str | None = None):
-        self.n, self.progress, self.engine, self.ray_address = max(1, n), progress, engine, ray_address
+    def __init__(
+        self, n: int, progress: bool, engine: str = "local", ray_address: str | None = None
+    ):
+        self.n, self.progress, self.engine, self.ray_address = (
+            max(1, n),
+            progress,
+            engine,
+            ray_address,
+        )
         self.running: list[Iterator[Done]] = []
 
-    def __enter__(self) -> "Workers":
+    def __enter__(self) -> Workers:
         return self
 
     def __exit__(self, *exc: object) -> None:
         for results in self.running:
             results.close()  # cancels, and waits for the running jobs
 
-    def map(self, fn: Callable[[Any], Any], jobs: list[Any], desc: str | None = None,
-            engine: bool = False) -> Iterator[Any]:
+    def map(
+        self,
+        fn: Callable[[Any], Any],
+        jobs: list[Any],
+        desc: str | None = None,
+        engine: bool = False,
+    ) -> Iterator[Any]:
         """Results in job order; a progress bar when `desc` is given; on this run's engine when
         `engine` is set, else in local processes."""
-        bar = tqdm(total=len(jobs), desc=desc, unit="trial", disable=not self.progress or desc is None)
+        bar = tqdm(
+            total=len(jobs), desc=desc, unit="trial", disable=not self.progress or desc is None
+        )
         where = (self.engine, self.ray_address) if engine else ("local", None)
         # fork: the jobs hold no threads, and a forked worker starts at once
         results = map_ordered(fn, jobs, self.n, *where, start_method="fork")
@@ -140,29 +175,51 @@ def read_sidecars(trials_dir: Path) -> dict[str, dict[str, Any]]:
     return found
 
 
-def check_settings(existing: dict[str, dict[str, Any]], sync_id: str, items: list[sources.SourceItem]) -> None:
+def check_settings(
+    existing: dict[str, dict[str, Any]], sync_id: str, items: list[sources.SourceItem]
+) -> None:
     given = {str(Path(i.path).resolve()) for i in items}
-    stale = [tid for tid, side in existing.items() if side["sync"] != sync_id and side["source"] not in given]
+    stale = [
+        tid
+        for tid, side in existing.items()
+        if side["sync"] != sync_id and side["source"] not in given
+    ]
     if stale:
-        raise UserError(f"DATASET holds {len(stale)} trial(s) made with other sync settings, first {stale[0]}; "
-                          "pass their sources again or ingest into a new --out")
+        raise UserError(
+            f"DATASET holds {len(stale)} trial(s) made with other sync settings, first {stale[0]}; "
+            "pass their sources again or ingest into a new --out"
+        )
 
 
-def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], trials_dir: Path, sync_id: str,
-          report: IngestReport, items: list[sources.SourceItem]) -> dict[str, StagedSamples]:
+def claim(
+    outcomes: Iterable[Outcome],
+    existing: dict[str, dict[str, Any]],
+    trials_dir: Path,
+    sync_id: str,
+    report: IngestReport,
+    items: list[sources.SourceItem],
+) -> dict[str, StagedSamples]:
     """Move staged trials into place in discovery order; the first claimant of a trial_id wins."""
     claimed: dict[str, str] = {}
     staged_samples: dict[str, StagedSamples] = {}
     for o in outcomes:
         source = str(Path(items[o.index].path).resolve()) if not o.rejected else ""
-        holder = not o.rejected and (claimed.get(o.trial_id) or other_source(existing.get(o.trial_id), source,
-                                                                             o.staged is None))
+        holder = not o.rejected and (
+            claimed.get(o.trial_id)
+            or other_source(existing.get(o.trial_id), source, o.staged is None)
+        )
         # a source not kept has no notes: "… absent (trial kept)" would not hold
         report.quarantine += [q for q in o.problems if not holder or q.get("severity") != NOTE]
         if o.rejected:
             continue
         if holder:
-            report.quarantine.append(quarantine_entry(o.path, f"duplicate trial_id {o.trial_id}: already ingested from {holder}", "claim"))
+            report.quarantine.append(
+                quarantine_entry(
+                    o.path,
+                    f"duplicate trial_id {o.trial_id}: already ingested from {holder}",
+                    "claim",
+                )
+            )
             if o.staged:
                 Path(o.staged).unlink(missing_ok=True)
                 o.staged_samples.discard()
@@ -173,8 +230,16 @@ def claim(outcomes: Iterable[Outcome], existing: dict[str, dict[str, Any]], tria
             report.skipped.append(o.trial_id)
             continue
         os.replace(o.staged, trials_dir / schema.TRIAL_FILE.format(trial_id=o.trial_id))
-        side = {"trial_id": o.trial_id, "scenario": o.scenario, "frames": o.frames, "source": source,
-                "format": items[o.index].fmt, "fingerprint": o.fingerprint, "sync": sync_id, "quarantine": o.problems}
+        side = {
+            "trial_id": o.trial_id,
+            "scenario": o.scenario,
+            "frames": o.frames,
+            "source": source,
+            "format": items[o.index].fmt,
+            "fingerprint": o.fingerprint,
+            "sync": sync_id,
+            "quarantine": o.problems,
+        }
         write_json(trials_dir / SIDECAR.format(trial_id=o.trial_id), side)
         existing[o.trial_id] = side
         staged_samples[o.trial_id] = o.staged_samples
@@ -190,19 +255,30 @@ def other_source(side: dict[str, Any] | None, source: str, skipped: bool) -> str
 
 
 # --- stage 2: canonical trials → shards, manifest --------------------------------------------------
-def build_shards(out_dir: Path, existing: dict[str, dict[str, Any]], staged_samples: dict[str, StagedSamples],
-                 cfg: IngestConfig, workers: Workers) -> tuple[list[dict], dict, dict]:
+def build_shards(
+    out_dir: Path,
+    existing: dict[str, dict[str, Any]],
+    staged_samples: dict[str, StagedSamples],
+    cfg: IngestConfig,
+    workers: Workers,
+) -> tuple[list[dict], dict, dict]:
     by_scenario: dict[str, list[str]] = defaultdict(list)
     for tid, side in existing.items():
         by_scenario[side["scenario"]].append(tid)
     rows, hazard, plan = [], {}, {}
     for scenario, tids in sorted(by_scenario.items()):
-        tids.sort(key=lambda t: schema.sample_key(t, 0))  # key order across trials, not trial_id order
-        plan[scenario] = shard_plan(sum(existing[t]["frames"] for t in tids), cfg.samples_per_shard, cfg.min_shards)
+        tids.sort(
+            key=lambda t: schema.sample_key(t, 0)
+        )  # key order across trials, not trial_id order
+        plan[scenario] = shard_plan(
+            sum(existing[t]["frames"] for t in tids), cfg.samples_per_shard, cfg.min_shards
+        )
         facts: dict[str, dict] = {}
 
         def encoded() -> Iterator[EncodedSample]:
-            for samples, counts in scenario_samples(out_dir, tids, staged_samples, cfg, workers, scenario):
+            for samples, counts in scenario_samples(
+                out_dir, tids, staged_samples, cfg, workers, scenario
+            ):
                 merge_hazard(hazard.setdefault(scenario, {}), counts)
                 for enc, fact in samples:
                     facts[enc.key] = fact
@@ -210,19 +286,40 @@ def build_shards(out_dir: Path, existing: dict[str, dict[str, Any]], staged_samp
 
         for info in write_shards(encoded(), out_dir / schema.SHARDS_DIR, scenario, plan[scenario]):
             shard = f"{schema.SHARDS_DIR}/{info.name}"
-            rows += [{**facts[e.key], "shard": shard, "offset": e.offset, "sizes": e.sizes, "sha256": info.sha256}
-                     for e in info.samples]
+            rows += [
+                {
+                    **facts[e.key],
+                    "shard": shard,
+                    "offset": e.offset,
+                    "sizes": e.sizes,
+                    "sha256": info.sha256,
+                }
+                for e in info.samples
+            ]
     return rows, {k: v for k, v in hazard.items() if v.get("brake_frames")}, plan
 
 
-def scenario_samples(out_dir: Path, tids: list[str], staged_samples: dict[str, StagedSamples], cfg: IngestConfig,
-                     workers: Workers, scenario: str) -> Iterator[tuple[list[tuple[EncodedSample, dict]], dict]]:
+def scenario_samples(
+    out_dir: Path,
+    tids: list[str],
+    staged_samples: dict[str, StagedSamples],
+    cfg: IngestConfig,
+    workers: Workers,
+    scenario: str,
+) -> Iterator[tuple[list[tuple[EncodedSample, dict]], dict]]:
     """Each trial's samples in order: copied from this run's staging, or read back (resumed trials)."""
-    old = [(str(out_dir / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t)), cfg.sync())
-           for t in tids if t not in staged_samples]
+    old = [
+        (str(out_dir / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t)), cfg.sync())
+        for t in tids
+        if t not in staged_samples
+    ]
     read_back = workers.map(trial_shard_samples, old)
     for t in tqdm(tids, desc=f"shards {scenario}", unit="trial", disable=not cfg.progress):
-        yield (staged_samples[t].load(), staged_samples[t].hazard) if t in staged_samples else next(read_back)
+        yield (
+            (staged_samples[t].load(), staged_samples[t].hazard)
+            if t in staged_samples
+            else next(read_back)
+        )
 
 
 def prune_shards(out_dir: Path, rows: list[dict]) -> None:
@@ -240,19 +337,27 @@ def inside(path: Path, folder: Path) -> bool:
 # --- the command -----------------------------------------------------------------------------------
 def run(cfg: IngestConfig) -> IngestReport:
     if object_store.is_url(cfg.out):  # staged locally, then published (docs/data-contract.md §5)
-        return object_store.staged(cfg.out, lambda staging: run_in(cfg, staging), need_complete=False,
-                                   command="mmcd-data ingest")
+        return object_store.staged(
+            cfg.out,
+            lambda staging: run_in(cfg, staging),
+            need_complete=False,
+            command="mmcd-data ingest",
+        )
     return run_in(cfg, Path(cfg.out))
 
 
 def run_in(cfg: IngestConfig, out_dir: Path) -> IngestReport:
     """`run` into the local folder `out_dir`: cfg.out itself, or the staging folder of a URL."""
-    options = sources.SourceOptions(fmt=cfg.fmt, topic_map=cfg.topic_map, brake_threshold=cfg.brake_threshold)
+    options = sources.SourceOptions(
+        fmt=cfg.fmt, topic_map=cfg.topic_map, brake_threshold=cfg.brake_threshold
+    )
     try:
         items = sources.discover(list(cfg.sources), options)
     except DataError as e:
         raise UserError(str(e)) from None
-    items = [i for i in items if not inside(Path(i.path), out_dir)]  # DATASET's own trials are outputs
+    items = [
+        i for i in items if not inside(Path(i.path), out_dir)
+    ]  # DATASET's own trials are outputs
     created = not out_dir.exists()
     trials_dir = out_dir / schema.TRIALS_DIR
     # One writer per dataset (docs/reliability.md §7): a second ingest is refused before it
@@ -262,15 +367,22 @@ def run_in(cfg: IngestConfig, out_dir: Path) -> IngestReport:
         try:
             return ingest(cfg, out_dir, trials_dir, items, options)
         except UserError:  # nothing could be ingested, or DATASET is inconsistent with this run
-            if created and not any(p.is_file() and p.name != writer_lock.LOCK_FILE for p in out_dir.rglob("*")):
+            if created and not any(
+                p.is_file() and p.name != writer_lock.LOCK_FILE for p in out_dir.rglob("*")
+            ):
                 shutil.rmtree(out_dir, ignore_errors=True)  # refused input leaves nothing behind
             raise
         finally:
             remove_partials(out_dir)
 
 
-def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sources.SourceItem],
-           options: sources.SourceOptions) -> IngestReport:
+def ingest(
+    cfg: IngestConfig,
+    out_dir: Path,
+    trials_dir: Path,
+    items: list[sources.SourceItem],
+    options: sources.SourceOptions,
+) -> IngestReport:
     remove_partials(out_dir)
     report = IngestReport()
     sync_id = sync_digest(cfg)
@@ -278,19 +390,41 @@ def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sourc
     check_settings(existing, sync_id, items)
     known = {side["fingerprint"]: tid for tid, side in existing.items() if side["sync"] == sync_id}
     # an absolute folder: a Ray worker on another node does not share this process's working directory
-    jobs = [Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir.resolve()), cfg.require)
-            for i, item in enumerate(items)]
+    jobs = [
+        Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir.resolve()), cfg.require)
+        for i, item in enumerate(items)
+    ]
     with Workers(cfg.workers, cfg.progress, cfg.engine, cfg.ray_address) as workers:
-        staged_samples = claim(workers.map(ingest_source, jobs, "ingest", engine=True), existing, trials_dir, sync_id,
-                               report, items)
+        staged_samples = claim(
+            workers.map(ingest_source, jobs, "ingest", engine=True),
+            existing,
+            trials_dir,
+            sync_id,
+            report,
+            items,
+        )
         if not existing:
-            first = report.quarantine[0] if report.quarantine else {"path": ", ".join(cfg.sources), "problem": "no source"}
-            raise UserError(f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: {first['problem']}")
+            first = (
+                report.quarantine[0]
+                if report.quarantine
+                else {"path": ", ".join(cfg.sources), "problem": "no source"}
+            )
+            raise UserError(
+                f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: {first['problem']}"
+            )
         rows, hazard, plan = build_shards(out_dir, existing, staged_samples, cfg, workers)
     write_manifest(rows, out_dir / schema.MANIFEST, absent_by_modality(report.quarantine, existing))
     prune_shards(out_dir, rows)
-    write_text(out_dir / schema.QUARANTINE, "".join(json.dumps(q, sort_keys=True) + "\n" for q in report.quarantine))
-    write_card(out_dir, rows, "MMCD collaborative driving dataset", creation(cfg, report, hazard, plan, items))
+    write_text(
+        out_dir / schema.QUARANTINE,
+        "".join(json.dumps(q, sort_keys=True) + "\n" for q in report.quarantine),
+    )
+    write_card(
+        out_dir,
+        rows,
+        "MMCD collaborative driving dataset",
+        creation(cfg, report, hazard, plan, items),
+    )
     write_json(out_dir / schema.RESOLVED_CONFIG, resolved_config(cfg, plan))
     report.trials = sorted(existing)
     report.samples, report.shards = len(rows), len({r["shard"] for r in rows})
@@ -298,7 +432,7 @@ def ingest(cfg: IngestConfig, out_dir: Path, trials_dir: Path, items: list[sourc
 
 
 def absent_by_modality(entries: list[dict[str, Any]], kept: dict[str, Any]) -> dict[str, list[str]]:
-    """"agent.modality" → the kept trials that lack it, from their notes."""
+    """ "agent.modality" → the kept trials that lack it, from their notes."""
     out: dict[str, set[str]] = defaultdict(set)
     for e in entries:
         if e.get("absent") and e.get("trial_id") in kept:
@@ -306,20 +440,29 @@ def absent_by_modality(entries: list[dict[str, Any]], kept: dict[str, Any]) -> d
     return {k: sorted(v) for k, v in out.items()}
 
 
-def creation(cfg: IngestConfig, report: IngestReport, hazard: dict, plan: dict, items: list) -> dict[str, Any]:
+def creation(
+    cfg: IngestConfig, report: IngestReport, hazard: dict, plan: dict, items: list
+) -> dict[str, Any]:
     return {
         "tool": f"mmcd-data ingest (mmcd {__version__})",
         "source formats": sorted({i.fmt for i in items}),
         "sources in this run": len(items),
         "quarantined entries (this run)": sum(q.get("severity") != NOTE for q in report.quarantine),
         "frames": "built at the ego LiDAR times (camera times when the ego has no LiDAR)",
-        "sync tolerance": "half the measured ego frame period" if cfg.tolerance_s is None else f"{cfg.tolerance_s} s",
+        "sync tolerance": "half the measured ego frame period"
+        if cfg.tolerance_s is None
+        else f"{cfg.tolerance_s} s",
         "comm range (m)": cfg.comm_range_m,
-        "LiDAR budget (points per scan)": ("all points" if cfg.max_points is None else
-                                           f"{cfg.max_points}: larger scans keep a random subset seeded by trial, agent and scan time"),
-        "brake threshold": (f"brake_raw ≥ {cfg.brake_threshold} → brake = 1, applied by the source adapters to "
-                            "continuous brake (a ROS 2 topic map may set its own); generated trials carry "
-                            "the expert's decision"),
+        "LiDAR budget (points per scan)": (
+            "all points"
+            if cfg.max_points is None
+            else f"{cfg.max_points}: larger scans keep a random subset seeded by trial, agent and scan time"
+        ),
+        "brake threshold": (
+            f"brake_raw ≥ {cfg.brake_threshold} → brake = 1, applied by the source adapters to "
+            "continuous brake (a ROS 2 topic map may set its own); generated trials carry "
+            "the expert's decision"
+        ),
         "samples per shard": ", ".join(f"{s}: {n}" for s, n in sorted(plan.items())),
         "min shards per scenario": cfg.min_shards,
         **({"required modalities": ", ".join(cfg.require)} if cfg.require else {}),
@@ -330,7 +473,14 @@ def creation(cfg: IngestConfig, report: IngestReport, hazard: dict, plan: dict, 
 
 def resolved_config(cfg: IngestConfig, plan: dict) -> dict[str, Any]:
     config = dataclasses.asdict(cfg)
-    if cfg.engine == "local":  # where stage 1 ran changes no output: a default run's config stays as it was
+    if (
+        cfg.engine == "local"
+    ):  # where stage 1 ran changes no output: a default run's config stays as it was
         del config["engine"], config["ray_address"]
-    return {"command": "ingest", "version": __version__, "config": config,
-            "sync": dataclasses.asdict(cfg.sync()), "samples_per_shard_by_scenario": plan}
+    return {
+        "command": "ingest",
+        "version": __version__,
+        "config": config,
+        "sync": dataclasses.asdict(cfg.sync()),
+        "samples_per_shard_by_scenario": plan,
+    }

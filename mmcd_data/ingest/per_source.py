@@ -16,14 +16,14 @@ from pathlib import Path
 from typing import Any
 
 from mmcd_data import sources
-from mmcd_data.mcap.readback import as_trial
 from mmcd_data.card import hazard_counts
 from mmcd_data.digest import hash_stream
 from mmcd_data.errors import DataError
-from mmcd_data.manifest import sample_row
-from mmcd_data.mcap.trial_io import read_recording, write_trial
-from mmcd_data.mcap.profile import SourceChunks
 from mmcd_data.ingest.presence import absence_problem, absent_modalities, check_required
+from mmcd_data.manifest import sample_row
+from mmcd_data.mcap.profile import SourceChunks
+from mmcd_data.mcap.readback import as_trial
+from mmcd_data.mcap.trial_io import read_recording, write_trial
 from mmcd_data.samples import trial_samples
 from mmcd_data.shards import EncodedSample, encode_sample
 from mmcd_data.sources.paths import files_under, regular_file
@@ -43,7 +43,9 @@ class Job:
     sync_id: str
     known: dict[str, str]  # fingerprint → trial_id of canonical trials made with this sync_id
     trials_dir: str
-    require: tuple[str, ...] = ()  # "agent.modality" a trial must have (mmcd_data/ingest/presence.py)
+    require: tuple[
+        str, ...
+    ] = ()  # "agent.modality" a trial must have (mmcd_data/ingest/presence.py)
 
 
 @dataclass
@@ -66,13 +68,15 @@ class StagedSamples:
     temporary file next to the staged trial, and per sample its key, length, sizes and manifest facts."""
 
     blob: str
-    samples: list[tuple[str, int, dict[str, int], dict[str, Any]]]  # key, blob bytes, sizes, manifest facts
+    samples: list[
+        tuple[str, int, dict[str, int], dict[str, Any]]
+    ]  # key, blob bytes, sizes, manifest facts
     hazard: dict[str, int]
 
     def load(self) -> list[tuple[EncodedSample, dict[str, Any]]]:
         data, at, out = Path(self.blob).read_bytes(), 0, []
         for key, n, sizes, facts in self.samples:
-            out.append((EncodedSample(key, data[at:at + n], sizes), facts))
+            out.append((EncodedSample(key, data[at : at + n], sizes), facts))
             at += n
         Path(self.blob).unlink()
         return out
@@ -95,7 +99,9 @@ def fingerprint(path: str | os.PathLike, source_root: str | os.PathLike | None =
     return h.hexdigest()
 
 
-def read_and_fingerprint(path: str | os.PathLike, source_root: str | os.PathLike | None = None) -> tuple[str, bytes]:
+def read_and_fingerprint(
+    path: str | os.PathLike, source_root: str | os.PathLike | None = None
+) -> tuple[str, bytes]:
     """A single-file source's `fingerprint` and its bytes, from one read: the decoder then reads
     the bytes from memory instead of the file a second time (the file is decoded whole anyway)."""
     top = source_root if source_root is not None else path
@@ -113,10 +119,21 @@ def quarantine_entry(path: str, problem: str, stage: str, **extra: str) -> dict[
 def note_entries(rec: Recording, trial_id: str) -> list[dict[str, str]]:
     """What a kept trial lacks or had repaired, as quarantine entries of severity `note`
     (`absent: agent.modality`, or the adapter's `note: kind`); the card counts them."""
-    out = [quarantine_entry(rec.path, absence_problem(a, m), "load", trial_id=trial_id, severity=NOTE,
-                            absent=f"{a}.{m}") for a, m in absent_modalities(rec)]
-    out += [quarantine_entry(rec.path, text, "load", trial_id=trial_id, severity=NOTE, note=kind)
-            for kind, text in sorted(rec.notes.items())]
+    out = [
+        quarantine_entry(
+            rec.path,
+            absence_problem(a, m),
+            "load",
+            trial_id=trial_id,
+            severity=NOTE,
+            absent=f"{a}.{m}",
+        )
+        for a, m in absent_modalities(rec)
+    ]
+    out += [
+        quarantine_entry(rec.path, text, "load", trial_id=trial_id, severity=NOTE, note=kind)
+        for kind, text in sorted(rec.notes.items())
+    ]
     return out
 
 
@@ -134,7 +151,9 @@ def ingest_source(job: Job) -> Outcome:
             return out
         stage = "load"
         reuse = SourceChunks() if job.item.fmt == sources.FORMAT_MCAP else None
-        if reuse is not None:  # our own profile, read here to keep its chunks (the path rule as in sources.load)
+        if (
+            reuse is not None
+        ):  # our own profile, read here to keep its chunks (the path rule as in sources.load)
             regular_file(job.item.path, job.item.source_root, allow_empty=False)
             rec = read_recording(job.item.path, reuse, io.BytesIO(content) if own_file else None)
         else:
@@ -146,10 +165,14 @@ def ingest_source(job: Job) -> Outcome:
         problems: list[str] = []
         trial = synchronise(rec, job.sync, problems)
         out.problems = note_entries(rec, trial.info.trial_id)
-        out.problems += [quarantine_entry(out.path, p, "sync", trial_id=trial.info.trial_id) for p in problems]
+        out.problems += [
+            quarantine_entry(out.path, p, "sync", trial_id=trial.info.trial_id) for p in problems
+        ]
         stage = "write"
         staged = Path(job.trials_dir) / f".{trial.info.trial_id}.{job.index}.staged.partial"
-        write_trial(trial, staged, reuse)  # an unchanged chunk of our own source is not compressed again
+        write_trial(
+            trial, staged, reuse
+        )  # an unchanged chunk of our own source is not compressed again
         out.staged_samples = stage_samples(trial, staged, job.sync, reuse)
     except DataError as e:
         out.problems.append(quarantine_entry(e.path, e.problem, stage))
@@ -161,14 +184,23 @@ def ingest_source(job: Job) -> Outcome:
         out.problems.append(quarantine_entry(out.path, f"{type(e).__name__}: {e}", stage))
         out.rejected = True
         return out
-    out.trial_id, out.scenario, out.frames, out.staged = trial.info.trial_id, trial.info.scenario, len(trial.frames), str(staged)
+    out.trial_id, out.scenario, out.frames, out.staged = (
+        trial.info.trial_id,
+        trial.info.scenario,
+        len(trial.frames),
+        str(staged),
+    )
     return out
 
 
-def stage_samples(trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChunks | None = None) -> StagedSamples:
+def stage_samples(
+    trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChunks | None = None
+) -> StagedSamples:
     """Encode the samples of the trial as its canonical file reads back (mmcd_data/mcap/readback.py),
     into a temporary file next to it, so stage 2 copies them instead of re-reading the MCAP."""
-    view = as_trial(trial, str(staged), sync, reuse.quaternions if reuse is not None else None)  # synchronised once
+    view = as_trial(
+        trial, str(staged), sync, reuse.quaternions if reuse is not None else None
+    )  # synchronised once
     blob = staged.with_name(staged.name.replace(".staged.partial", ".samples.partial"))
     samples = []
     with open(blob, "wb") as f:
@@ -179,7 +211,9 @@ def stage_samples(trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChu
     return StagedSamples(str(blob), samples, hazard_counts(view))
 
 
-def trial_shard_samples(job: tuple[str, SyncConfig]) -> tuple[list[tuple[EncodedSample, dict]], dict]:
+def trial_shard_samples(
+    job: tuple[str, SyncConfig],
+) -> tuple[list[tuple[EncodedSample, dict]], dict]:
     """A canonical trial read back and re-synchronised (an identity: its streams already sit on
     the frame times and within the budget), as encoded samples with their manifest facts."""
     path, sync = job

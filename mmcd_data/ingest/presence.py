@@ -26,7 +26,9 @@ def parse_require(text: str | tuple[str, ...] | None) -> tuple[str, ...]:
         agent, _, modality = token.rpartition(".")
         agent = agent or schema.EGO
         if modality not in schema.MODALITIES or not (agent == ALL_AGENTS or schema.is_agent(agent)):
-            raise UserError(f"--require {token!r}: expected rgb, lidar, AGENT.rgb|lidar or all.rgb|lidar")
+            raise UserError(
+                f"--require {token!r}: expected rgb, lidar, AGENT.rgb|lidar or all.rgb|lidar"
+            )
         out.add(f"{agent}.{modality}")
     return tuple(sorted(out))
 
@@ -34,7 +36,9 @@ def parse_require(text: str | tuple[str, ...] | None) -> tuple[str, ...]:
 def absent_modalities(rec: Recording) -> list[tuple[str, str]]:
     """(agent, modality) for every agent of the recording without any message of that modality."""
     streams = {schema.MODALITY_RGB: rec.images, schema.MODALITY_LIDAR: rec.lidar}
-    return [(agent, m) for agent in rec.agents for m in schema.MODALITIES if not streams[m].get(agent)]
+    return [
+        (agent, m) for agent in rec.agents for m in schema.MODALITIES if not streams[m].get(agent)
+    ]
 
 
 def check_required(rec: Recording, require: tuple[str, ...]) -> None:
@@ -46,7 +50,9 @@ def check_required(rec: Recording, require: tuple[str, ...]) -> None:
         if agent not in (ALL_AGENTS, *rec.agents):
             missing = [agent]
         if missing:
-            raise DataError(rec.path, f"{missing[0]} has no {modality} messages, and --require names {token}")
+            raise DataError(
+                rec.path, f"{missing[0]} has no {modality} messages, and --require names {token}"
+            )
 
 
 def absence_problem(agent: str, modality: str) -> str:

@@ -14,8 +14,18 @@ import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 
-from mcap.records import (Attachment, Channel, Chunk, ChunkIndex, DataEnd, Footer, Message,
-                          Metadata, Schema, Statistics)
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Message,
+    Metadata,
+    Schema,
+    Statistics,
+)
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError
@@ -89,12 +99,18 @@ def _compare_statistics(scan: _Scan) -> list[str]:
         ("attachment_count", st.attachment_count, scan.attachments),
     ]
     if scan.messages:
-        pairs += [("message_start_time", st.message_start_time, scan.start),
-                  ("message_end_time", st.message_end_time, scan.end)]
-    problems = [f"statistics {name} = {a} but the data section has {b}" for name, a, b in pairs if a != b]
+        pairs += [
+            ("message_start_time", st.message_start_time, scan.start),
+            ("message_end_time", st.message_end_time, scan.end),
+        ]
+    problems = [
+        f"statistics {name} = {a} but the data section has {b}" for name, a, b in pairs if a != b
+    ]
     recorded = {cid: n for cid, n in st.channel_message_counts.items() if n}
     if recorded != dict(scan.messages):
-        problems.append(f"statistics per-channel message counts {recorded} != scanned {dict(scan.messages)}")
+        problems.append(
+            f"statistics per-channel message counts {recorded} != scanned {dict(scan.messages)}"
+        )
     return problems
 
 
@@ -102,9 +118,13 @@ def _chunk_problems(scan: _Scan) -> list[str]:
     problems = []
     for i, (chunk, count) in enumerate(zip(scan.chunks, scan.chunk_messages)):
         if chunk.compression != "zstd":
-            problems.append(f"chunk {i} is compressed with {chunk.compression or 'nothing'!r}, expected zstd")
+            problems.append(
+                f"chunk {i} is compressed with {chunk.compression or 'nothing'!r}, expected zstd"
+            )
         if chunk.uncompressed_size > schema.MCAP_CHUNK_SIZE and count > 1:
-            problems.append(f"chunk {i} holds {chunk.uncompressed_size} bytes (> {schema.MCAP_CHUNK_SIZE}) in {count} messages")
+            problems.append(
+                f"chunk {i} holds {chunk.uncompressed_size} bytes (> {schema.MCAP_CHUNK_SIZE}) in {count} messages"
+            )
     return problems
 
 
@@ -117,9 +137,13 @@ def _summary_crc_problem(path: str, footer: Footer) -> list[str]:
         f.seek(footer.summary_start)
         data = f.read()
     covered = data[: len(data) - _MAGIC_LEN - _FOOTER_CRC_LEN]
-    stored = struct.unpack("<I", data[len(covered): len(covered) + _FOOTER_CRC_LEN])[0]
+    stored = struct.unpack("<I", data[len(covered) : len(covered) + _FOOTER_CRC_LEN])[0]
     actual = zlib.crc32(covered)
-    return [] if actual == stored == footer.summary_crc else [f"summary CRC {stored:#010x} != computed {actual:#010x}"]
+    return (
+        []
+        if actual == stored == footer.summary_crc
+        else [f"summary CRC {stored:#010x} != computed {actual:#010x}"]
+    )
 
 
 def check_mcap(path: str | os.PathLike) -> list[str]:
@@ -133,5 +157,7 @@ def check_mcap(path: str | os.PathLike) -> list[str]:
         return [str(e)]
     if scan.footer is None:
         return [f"{path}: no footer"]
-    problems = _compare_statistics(scan) + _chunk_problems(scan) + _summary_crc_problem(path, scan.footer)
+    problems = (
+        _compare_statistics(scan) + _chunk_problems(scan) + _summary_crc_problem(path, scan.footer)
+    )
     return [f"{path}: {p}" for p in problems]

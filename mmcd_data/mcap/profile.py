@@ -35,47 +35,116 @@ LIBRARY = f"mmcd-data/{__version__}"
 
 # Channel kinds, in the order they are registered and written within a frame.
 CAMERA, CALIBRATION, LIDAR, STATE, TF, ACTION, HAZARD, ACTORS, SCENE = (
-    "camera", "calibration", "lidar", "state", "tf", "action", "hazard", "actors", "scene")
+    "camera",
+    "calibration",
+    "lidar",
+    "state",
+    "tf",
+    "action",
+    "hazard",
+    "actors",
+    "scene",
+)
 # Optional, written after an agent's LiDAR only when the trial has depth, so a trial without it
 # keeps the channel ids and bytes it had before depth existed.
 DEPTH = "depth"
-AGENT_TOPICS = {CAMERA: schema.TOPIC_CAMERA, CALIBRATION: schema.TOPIC_CALIBRATION,
-                LIDAR: schema.TOPIC_LIDAR, STATE: schema.TOPIC_STATE, DEPTH: schema.TOPIC_DEPTH}
-GLOBAL_TOPICS = {TF: schema.TOPIC_TF, ACTION: schema.TOPIC_ACTION, HAZARD: schema.TOPIC_HAZARD,
-                 ACTORS: schema.TOPIC_ACTORS, SCENE: schema.TOPIC_SCENE}
-PROTOBUF_CLASSES = {CAMERA: CompressedImage, CALIBRATION: CameraCalibration,
-                    LIDAR: PointCloud, TF: FrameTransforms, SCENE: SceneUpdate, DEPTH: RawImage}
+AGENT_TOPICS = {
+    CAMERA: schema.TOPIC_CAMERA,
+    CALIBRATION: schema.TOPIC_CALIBRATION,
+    LIDAR: schema.TOPIC_LIDAR,
+    STATE: schema.TOPIC_STATE,
+    DEPTH: schema.TOPIC_DEPTH,
+}
+GLOBAL_TOPICS = {
+    TF: schema.TOPIC_TF,
+    ACTION: schema.TOPIC_ACTION,
+    HAZARD: schema.TOPIC_HAZARD,
+    ACTORS: schema.TOPIC_ACTORS,
+    SCENE: schema.TOPIC_SCENE,
+}
+PROTOBUF_CLASSES = {
+    CAMERA: CompressedImage,
+    CALIBRATION: CameraCalibration,
+    LIDAR: PointCloud,
+    TF: FrameTransforms,
+    SCENE: SceneUpdate,
+    DEPTH: RawImage,
+}
 
 _NUMBER = {"type": "number"}
 _NULLABLE_NUMBER = {"type": ["number", "null"]}
 JSON_SCHEMAS: dict[str, tuple[str, dict]] = {
-    ACTION: ("mmcd.Action", {
-        "title": "mmcd.Action", "type": "object",
-        "description": "The ego's action at a frame; brake is the 0/1 label, brake_raw the "
-                       "continuous value it came from; ttc_s and cause are the expert's inputs.",
-        "properties": {"brake": {"type": "integer"}, "throttle": _NUMBER, "steer": _NUMBER,
-                       "speed": _NUMBER, "brake_raw": _NULLABLE_NUMBER, "ttc_s": _NULLABLE_NUMBER,
-                       "cause": {"type": ["string", "integer", "null"]}},
-        "required": list(schema.ACTION_KEYS), "additionalProperties": True}),
-    STATE: ("mmcd.AgentState", {
-        "title": "mmcd.AgentState", "type": "object",
-        "properties": {"speed": _NUMBER}, "required": ["speed"]}),
-    HAZARD: ("mmcd.HazardVisibility", {
-        "title": "mmcd.HazardVisibility", "type": "object",
-        "description": "Per agent, LiDAR returns and camera pixels on the hazard actor.",
-        "properties": {"actor": {}, "agents": {"type": "object"}}, "additionalProperties": True}),
-    ACTORS: ("mmcd.GroundTruthActors", {
-        "title": "mmcd.GroundTruthActors", "type": "object",
-        "description": "Every actor's box in the world frame (centre, size l/w/h, yaw about +z) and "
-                       "velocity; hazard is the id of the hazard actor or null.",
-        "properties": {"hazard": {"type": ["integer", "null"]}, "actors": {"type": "array", "items": {
-            "type": "object", "required": ["id", "class", "center", "size", "yaw", "velocity"],
-            "properties": {"id": {"type": "integer"}, "class": {"type": "string"},
-                           "center": {"type": "array", "items": _NUMBER}, "size": {"type": "array", "items": _NUMBER},
-                           "yaw": _NUMBER, "velocity": {"type": "array", "items": _NUMBER}}}}},
-        "required": ["hazard", "actors"]}),
+    ACTION: (
+        "mmcd.Action",
+        {
+            "title": "mmcd.Action",
+            "type": "object",
+            "description": "The ego's action at a frame; brake is the 0/1 label, brake_raw the "
+            "continuous value it came from; ttc_s and cause are the expert's inputs.",
+            "properties": {
+                "brake": {"type": "integer"},
+                "throttle": _NUMBER,
+                "steer": _NUMBER,
+                "speed": _NUMBER,
+                "brake_raw": _NULLABLE_NUMBER,
+                "ttc_s": _NULLABLE_NUMBER,
+                "cause": {"type": ["string", "integer", "null"]},
+            },
+            "required": list(schema.ACTION_KEYS),
+            "additionalProperties": True,
+        },
+    ),
+    STATE: (
+        "mmcd.AgentState",
+        {
+            "title": "mmcd.AgentState",
+            "type": "object",
+            "properties": {"speed": _NUMBER},
+            "required": ["speed"],
+        },
+    ),
+    HAZARD: (
+        "mmcd.HazardVisibility",
+        {
+            "title": "mmcd.HazardVisibility",
+            "type": "object",
+            "description": "Per agent, LiDAR returns and camera pixels on the hazard actor.",
+            "properties": {"actor": {}, "agents": {"type": "object"}},
+            "additionalProperties": True,
+        },
+    ),
+    ACTORS: (
+        "mmcd.GroundTruthActors",
+        {
+            "title": "mmcd.GroundTruthActors",
+            "type": "object",
+            "description": "Every actor's box in the world frame (centre, size l/w/h, yaw about +z) and "
+            "velocity; hazard is the id of the hazard actor or null.",
+            "properties": {
+                "hazard": {"type": ["integer", "null"]},
+                "actors": {
+                    "type": "array",
+                    "items": {
+                        "type": "object",
+                        "required": ["id", "class", "center", "size", "yaw", "velocity"],
+                        "properties": {
+                            "id": {"type": "integer"},
+                            "class": {"type": "string"},
+                            "center": {"type": "array", "items": _NUMBER},
+                            "size": {"type": "array", "items": _NUMBER},
+                            "yaw": _NUMBER,
+                            "velocity": {"type": "array", "items": _NUMBER},
+                        },
+                    },
+                },
+            },
+            "required": ["hazard", "actors"],
+        },
+    ),
 }
-LIDAR_FIELDS = tuple((name, 4 * i, PackedElementField.FLOAT32) for i, name in enumerate(schema.LIDAR_COLUMNS))
+LIDAR_FIELDS = tuple(
+    (name, 4 * i, PackedElementField.FLOAT32) for i, name in enumerate(schema.LIDAR_COLUMNS)
+)
 LIDAR_STRIDE = 4 * len(schema.LIDAR_COLUMNS)
 
 
@@ -113,27 +182,41 @@ def _stamp(msg, t_ns: int) -> None:
 
 
 def encode_image(agent: str, t_ns: int, jpeg: bytes) -> bytes:
-    msg = CompressedImage(frame_id=schema.topic(schema.FRAME_CAMERA, agent), data=bytes(jpeg), format="jpeg")
+    msg = CompressedImage(
+        frame_id=schema.topic(schema.FRAME_CAMERA, agent), data=bytes(jpeg), format="jpeg"
+    )
     _stamp(msg, t_ns)
     return msg.SerializeToString(deterministic=True)
 
 
 def encode_calibration(agent: str, t_ns: int, cam: CameraIntrinsics) -> bytes:
     msg = CameraCalibration(
-        frame_id=schema.topic(schema.FRAME_CAMERA, agent), width=cam.width, height=cam.height,
-        distortion_model="plumb_bob", D=[0.0] * 5,
-        K=[cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1], R=[1, 0, 0, 0, 1, 0, 0, 0, 1],
-        P=[cam.fx, 0, cam.cx, 0, 0, cam.fy, cam.cy, 0, 0, 0, 1, 0])
+        frame_id=schema.topic(schema.FRAME_CAMERA, agent),
+        width=cam.width,
+        height=cam.height,
+        distortion_model="plumb_bob",
+        D=[0.0] * 5,
+        K=[cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1],
+        R=[1, 0, 0, 0, 1, 0, 0, 0, 1],
+        P=[cam.fx, 0, cam.cx, 0, 0, cam.fy, cam.cy, 0, 0, 0, 1, 0],
+    )
     _stamp(msg, t_ns)
     return msg.SerializeToString(deterministic=True)
 
 
 def encode_lidar(agent: str, t_ns: int, points: np.ndarray) -> bytes:
     points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != LIDAR_STRIDE // 4 or points.dtype != schema.LIDAR_DTYPE:
+    if (
+        points.ndim != 2
+        or points.shape[1] != LIDAR_STRIDE // 4
+        or points.dtype != schema.LIDAR_DTYPE
+    ):
         raise ValueError(f"{agent} LiDAR must be (N, 4) float32, got {points.shape} {points.dtype}")
-    msg = PointCloud(frame_id=schema.topic(schema.FRAME_LIDAR, agent), point_stride=LIDAR_STRIDE,
-                     data=np.ascontiguousarray(points, dtype=schema.LIDAR_DTYPE).tobytes())
+    msg = PointCloud(
+        frame_id=schema.topic(schema.FRAME_LIDAR, agent),
+        point_stride=LIDAR_STRIDE,
+        data=np.ascontiguousarray(points, dtype=schema.LIDAR_DTYPE).tobytes(),
+    )
     msg.pose.orientation.w = 1.0
     msg.fields.extend(PackedElementField(name=n, offset=o, type=t) for n, o, t in LIDAR_FIELDS)
     _stamp(msg, t_ns)
@@ -145,11 +228,18 @@ def encode_depth(agent: str, t_ns: int, depth_mm: np.ndarray) -> bytes:
     optical frame (the depth is registered to the front camera)."""
     depth_mm = np.asarray(depth_mm)
     if depth_mm.ndim != 2 or depth_mm.dtype.kind != "u" or depth_mm.dtype.itemsize != 2:
-        raise ValueError(f"{agent} depth must be (H, W) uint16, got {depth_mm.shape} {depth_mm.dtype}")
+        raise ValueError(
+            f"{agent} depth must be (H, W) uint16, got {depth_mm.shape} {depth_mm.dtype}"
+        )
     h, w = depth_mm.shape
-    msg = RawImage(frame_id=schema.topic(schema.FRAME_CAMERA, agent), width=w, height=h,
-                   encoding=schema.DEPTH_ENCODING, step=2 * w,
-                   data=np.ascontiguousarray(depth_mm, dtype=schema.DEPTH_DTYPE).tobytes())
+    msg = RawImage(
+        frame_id=schema.topic(schema.FRAME_CAMERA, agent),
+        width=w,
+        height=h,
+        encoding=schema.DEPTH_ENCODING,
+        step=2 * w,
+        data=np.ascontiguousarray(depth_mm, dtype=schema.DEPTH_DTYPE).tobytes(),
+    )
     _stamp(msg, t_ns)
     return msg.SerializeToString(deterministic=True)
 
@@ -161,12 +251,20 @@ def decode_depth(data: bytes) -> np.ndarray:
         raise ValueError(f"depth RawImage encoding {msg.encoding!r} is not {schema.DEPTH_ENCODING}")
     h, w, pixels = int(msg.height), int(msg.width), msg.data
     if h == 0 or w == 0 or msg.step != 2 * w or len(pixels) != h * msg.step:
-        raise ValueError(f"depth RawImage {w}x{h} step {msg.step} does not fit its {len(pixels)} data bytes")
+        raise ValueError(
+            f"depth RawImage {w}x{h} step {msg.step} does not fit its {len(pixels)} data bytes"
+        )
     return np.frombuffer(pixels, dtype=schema.DEPTH_DTYPE).reshape(h, w)
 
 
-def add_transform(msg: FrameTransforms, t_ns: int, parent: str, child: str, pose: np.ndarray,
-                  known: dict[bytes, np.ndarray] | None = None) -> None:
+def add_transform(
+    msg: FrameTransforms,
+    t_ns: int,
+    parent: str,
+    child: str,
+    pose: np.ndarray,
+    known: dict[bytes, np.ndarray] | None = None,
+) -> None:
     translation, quat = split_pose(pose, known)
     tf = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
     _stamp(tf, t_ns)
@@ -191,9 +289,16 @@ def encode_scene(t_ns: int, actors: dict) -> bytes:
         cube = entity.cubes.add()
         _box_pose(cube.pose, a)
         cube.size.x, cube.size.y, cube.size.z = (float(v) for v in a["size"])
-        cube.color.r, cube.color.g, cube.color.b, cube.color.a = HAZARD_RGBA if hazard else ACTOR_RGBA
+        cube.color.r, cube.color.g, cube.color.b, cube.color.a = (
+            HAZARD_RGBA if hazard else ACTOR_RGBA
+        )
         if hazard:
-            text = entity.texts.add(billboard=True, font_size=14.0, scale_invariant=True, text=f"hazard {a['id']} ({a['class']})")
+            text = entity.texts.add(
+                billboard=True,
+                font_size=14.0,
+                scale_invariant=True,
+                text=f"hazard {a['id']} ({a['class']})",
+            )
             _box_pose(text.pose, a)
             text.pose.position.z += float(a["size"][2]) / 2 + 0.5
             text.color.r, text.color.g, text.color.b, text.color.a = 1.0, 0.1, 0.1, 1.0
@@ -210,7 +315,9 @@ def decode_lidar(data: bytes) -> np.ndarray:
     msg = PointCloud.FromString(data)
     layout = tuple((f.name, f.offset, f.type) for f in msg.fields)
     if layout != LIDAR_FIELDS or msg.point_stride != LIDAR_STRIDE:
-        raise ValueError(f"PointCloud layout {layout} stride {msg.point_stride} is not x,y,z,intensity float32 stride 16")
+        raise ValueError(
+            f"PointCloud layout {layout} stride {msg.point_stride} is not x,y,z,intensity float32 stride 16"
+        )
     points = msg.data  # each attribute read copies the payload out of the message: read it once
     if len(points) % LIDAR_STRIDE:
         raise ValueError(f"PointCloud data of {len(points)} bytes is not a multiple of the stride")
@@ -233,8 +340,9 @@ def decode_calibration(data: bytes) -> CameraIntrinsics:
     return CameraIntrinsics(int(msg.width), int(msg.height), k[0], k[4], k[2], k[5])
 
 
-def decode_transforms(data: bytes, known: dict[bytes, np.ndarray] | None = None,
-                      normalised: list[float] | None = None) -> list[tuple[str, str, np.ndarray]]:
+def decode_transforms(
+    data: bytes, known: dict[bytes, np.ndarray] | None = None, normalised: list[float] | None = None
+) -> list[tuple[str, str, np.ndarray]]:
     """(parent, child, pose) of each transform; `known` collects pose bytes → quaternion. A
     quaternion far from unit norm raises ValueError; one a little off is normalised and its offset
     appended to `normalised` (mmcd_data/validate.py `unit_quaternion`)."""

@@ -23,9 +23,16 @@ import dataclasses
 import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 
-from mmcd_data.mcap import profile as mp
 from mmcd_data import schema
-from mmcd_data.sync import SyncConfig, binarise_action, distance_m, downsample, synchronise, tolerance_ns
+from mmcd_data.mcap import profile as mp
+from mmcd_data.sync import (
+    SyncConfig,
+    binarise_action,
+    distance_m,
+    downsample,
+    synchronise,
+    tolerance_ns,
+)
 from mmcd_data.trial import AgentFrame, Frame, Recording, Stamped, Trial
 
 
@@ -50,15 +57,27 @@ def add_agent(rec: Recording, trial: Trial, frame: Frame, agent: str, known=None
     if obs.lidar is not None:
         rec.lidar.setdefault(agent, []).append(Stamped(t, obs.lidar))
     if obs.depth_mm is not None:
-        rec.depth.setdefault(agent, []).append(Stamped(t, mp.decode_depth(mp.encode_depth(agent, t, obs.depth_mm))))
+        rec.depth.setdefault(agent, []).append(
+            Stamped(t, mp.decode_depth(mp.encode_depth(agent, t, obs.depth_mm)))
+        )
     if agent in trial.cameras and agent not in rec.cameras:
-        rec.cameras[agent] = mp.decode_calibration(mp.encode_calibration(agent, t, trial.cameras[agent]))
-    rec.speeds.setdefault(agent, []).append(Stamped(t, float(through_json({"speed": obs.speed})["speed"])))
-    rec.poses.setdefault(agent, []).append(Stamped(t, pose_through_tf(t, schema.FRAME_WORLD, base, obs.pose, known)))
+        rec.cameras[agent] = mp.decode_calibration(
+            mp.encode_calibration(agent, t, trial.cameras[agent])
+        )
+    rec.speeds.setdefault(agent, []).append(
+        Stamped(t, float(through_json({"speed": obs.speed})["speed"]))
+    )
+    rec.poses.setdefault(agent, []).append(
+        Stamped(t, pose_through_tf(t, schema.FRAME_WORLD, base, obs.pose, known))
+    )
     if agent in trial.lidar_mounts and agent not in rec.lidar_mounts:
-        rec.lidar_mounts[agent] = pose_through_tf(t, base, schema.topic(schema.FRAME_LIDAR, agent), trial.lidar_mounts[agent], known)
+        rec.lidar_mounts[agent] = pose_through_tf(
+            t, base, schema.topic(schema.FRAME_LIDAR, agent), trial.lidar_mounts[agent], known
+        )
     if agent in trial.camera_mounts and agent not in rec.camera_mounts:
-        rec.camera_mounts[agent] = pose_through_tf(t, base, schema.topic(schema.FRAME_CAMERA, agent), trial.camera_mounts[agent], known)
+        rec.camera_mounts[agent] = pose_through_tf(
+            t, base, schema.topic(schema.FRAME_CAMERA, agent), trial.camera_mounts[agent], known
+        )
 
 
 def as_recording(trial: Trial, path: str, known=None) -> Recording:
@@ -112,13 +131,25 @@ def _calibration_view(trial: Trial, known) -> tuple[dict, dict, dict]:
         for agent in sorted(frame.agents, key=schema.agent_sort_key):
             t, base = frame.t_ns, schema.topic(schema.FRAME_BASE, agent)
             if agent in trial.cameras and agent not in rec.cameras:
-                rec.cameras[agent] = mp.decode_calibration(mp.encode_calibration(agent, t, trial.cameras[agent]))
+                rec.cameras[agent] = mp.decode_calibration(
+                    mp.encode_calibration(agent, t, trial.cameras[agent])
+                )
             if agent in trial.lidar_mounts and agent not in rec.lidar_mounts:
-                rec.lidar_mounts[agent] = pose_through_tf(t, base, schema.topic(schema.FRAME_LIDAR, agent),
-                                                          trial.lidar_mounts[agent], known)
+                rec.lidar_mounts[agent] = pose_through_tf(
+                    t,
+                    base,
+                    schema.topic(schema.FRAME_LIDAR, agent),
+                    trial.lidar_mounts[agent],
+                    known,
+                )
             if agent in trial.camera_mounts and agent not in rec.camera_mounts:
-                rec.camera_mounts[agent] = pose_through_tf(t, base, schema.topic(schema.FRAME_CAMERA, agent),
-                                                           trial.camera_mounts[agent], known)
+                rec.camera_mounts[agent] = pose_through_tf(
+                    t,
+                    base,
+                    schema.topic(schema.FRAME_CAMERA, agent),
+                    trial.camera_mounts[agent],
+                    known,
+                )
     return rec.cameras, rec.lidar_mounts, rec.camera_mounts
 
 
@@ -130,20 +161,32 @@ def _frame_view(trial: Trial, index: int, frame: Frame, sync: SyncConfig, known)
     agents = {schema.EGO: ego}
     for name in names:
         af = views[name]
-        if name != schema.EGO and af is not None and distance_m(ego.pose, af.pose) <= sync.comm_range_m:
+        if (
+            name != schema.EGO
+            and af is not None
+            and distance_m(ego.pose, af.pose) <= sync.comm_range_m
+        ):
             agents[name] = af
-    return Frame(index=index, t_ns=frame.t_ns, agents=agents,
-                 action=binarise_action(through_json(frame.action), sync.brake_threshold),
-                 hazard=through_json(frame.hazard) if frame.hazard is not None else None,
-                 actors=through_json(frame.actors) if frame.actors is not None else None)
+    return Frame(
+        index=index,
+        t_ns=frame.t_ns,
+        agents=agents,
+        action=binarise_action(through_json(frame.action), sync.brake_threshold),
+        hazard=through_json(frame.hazard) if frame.hazard is not None else None,
+        actors=through_json(frame.actors) if frame.actors is not None else None,
+    )
 
 
-def _agent_view(trial: Trial, frame: Frame, agent: str, sync: SyncConfig, known) -> AgentFrame | None:
+def _agent_view(
+    trial: Trial, frame: Frame, agent: str, sync: SyncConfig, known
+) -> AgentFrame | None:
     """As `sync.agent_frame` matches it: every stream at the frame time; None without a sensor."""
     obs, t = frame.agents[agent], frame.t_ns
     if obs.rgb_jpeg is None and obs.lidar is None:
         return None
-    pose = pose_through_tf(t, schema.FRAME_WORLD, schema.topic(schema.FRAME_BASE, agent), obs.pose, known)
+    pose = pose_through_tf(
+        t, schema.FRAME_WORLD, schema.topic(schema.FRAME_BASE, agent), obs.pose, known
+    )
     af = AgentFrame(pose=np.asarray(pose, dtype=np.float64), speed=0.0)
     af.t_ns["pose"] = t
     if obs.rgb_jpeg is not None:

@@ -20,8 +20,9 @@ from mmcd_data.errors import DataError
 from mmcd_data.mcap.profile import SourceChunks
 
 
-def iter_records(path: str | os.PathLike, chunks: SourceChunks | None = None,
-                 stream: BinaryIO | None = None) -> Iterator[Any]:
+def iter_records(
+    path: str | os.PathLike, chunks: SourceChunks | None = None, stream: BinaryIO | None = None
+) -> Iterator[Any]:
     """Every record of the file in order, with chunk, data-section CRCs validated; a Chunk record
     is yielded itself and then its contents. Any failure → DataError naming the file. `chunks`,
     if given, collects each chunk with its (CRC-checked) uncompressed content. `stream`, if
@@ -45,7 +46,9 @@ def _chunk_records(chunk: Chunk, chunks: SourceChunks | None) -> list[Any]:
     if chunks is None or chunk.compression != "zstd":
         return breakup_chunk(chunk, validate_crc=True)
     content = zstandard.decompress(chunk.data, chunk.uncompressed_size)
-    records = breakup_chunk(dataclasses.replace(chunk, compression="", data=content), validate_crc=True)
+    records = breakup_chunk(
+        dataclasses.replace(chunk, compression="", data=content), validate_crc=True
+    )
     chunks.add(chunk, content)  # after the CRC check passed
     return records
 
@@ -53,7 +56,9 @@ def _chunk_records(chunk: Chunk, chunks: SourceChunks | None) -> list[Any]:
 def describe_read_error(e: Exception) -> str:
     """A reader exception as the one-line problem a person can act on."""
     if isinstance(e, (EndOfFile, struct.error)):
-        return "truncated MCAP: the file ends inside a record, before its footer (interrupted writer?)"
+        return (
+            "truncated MCAP: the file ends inside a record, before its footer (interrupted writer?)"
+        )
     if isinstance(e, InvalidMagic):
         return f"not an MCAP file (bad magic bytes: {e})"
     if isinstance(e, CRCValidationError):

@@ -30,10 +30,10 @@ from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from google.protobuf.message import DecodeError
 from mcap.records import Channel, Message, Metadata
 
-from mmcd_data.mcap import profile as mp
 from mmcd_data import schema
 from mmcd_data.atomic import atomic_path
 from mmcd_data.errors import DataError
+from mmcd_data.mcap import profile as mp
 from mmcd_data.mcap.profile import SourceChunks
 from mmcd_data.mcap.reader import iter_records
 from mmcd_data.mcap.writer import ProfileWriter
@@ -45,7 +45,9 @@ from mmcd_data.validate import normalised_note
 class _ProfileWriter:
     """Channels registered in layout order on a `ProfileWriter`, messages addressed by (agent, kind)."""
 
-    def __init__(self, stream: BinaryIO, layout: list[tuple[str | None, str]], reuse: SourceChunks | None):
+    def __init__(
+        self, stream: BinaryIO, layout: list[tuple[str | None, str]], reuse: SourceChunks | None
+    ):
         self._writer = ProfileWriter(stream, schema.MCAP_PROFILE, mp.LIBRARY, reuse)
         self.channels: dict[tuple[str | None, str], int] = {}
         schema_ids: dict[str, int] = {}
@@ -53,7 +55,8 @@ class _ProfileWriter:
             if kind not in schema_ids:
                 schema_ids[kind] = self._writer.register_schema(*mp.schema_record(kind))
             self.channels[(agent, kind)] = self._writer.register_channel(
-                _topic(agent, kind), mp.message_encoding(kind), schema_ids[kind])
+                _topic(agent, kind), mp.message_encoding(kind), schema_ids[kind]
+            )
 
     def metadata(self, name: str, values: dict[str, str]) -> None:
         self._writer.add_metadata(name, values)
@@ -97,20 +100,38 @@ def _frame_transforms(trial: Trial, frame: Frame, known: dict[bytes, np.ndarray]
         base = schema.topic(schema.FRAME_BASE, agent)
         mp.add_transform(msg, frame.t_ns, schema.FRAME_WORLD, base, frame.agents[agent].pose, known)
         if agent in trial.lidar_mounts:
-            mp.add_transform(msg, frame.t_ns, base, schema.topic(schema.FRAME_LIDAR, agent), trial.lidar_mounts[agent], known)
+            mp.add_transform(
+                msg,
+                frame.t_ns,
+                base,
+                schema.topic(schema.FRAME_LIDAR, agent),
+                trial.lidar_mounts[agent],
+                known,
+            )
         if agent in trial.camera_mounts:
-            mp.add_transform(msg, frame.t_ns, base, schema.topic(schema.FRAME_CAMERA, agent), trial.camera_mounts[agent], known)
+            mp.add_transform(
+                msg,
+                frame.t_ns,
+                base,
+                schema.topic(schema.FRAME_CAMERA, agent),
+                trial.camera_mounts[agent],
+                known,
+            )
     return msg.SerializeToString(deterministic=True)
 
 
-def _write_frame(w: _ProfileWriter, trial: Trial, frame: Frame, known: dict[bytes, np.ndarray] | None) -> None:
+def _write_frame(
+    w: _ProfileWriter, trial: Trial, frame: Frame, known: dict[bytes, np.ndarray] | None
+) -> None:
     t, seq = frame.t_ns, frame.index
     for agent in sorted(frame.agents, key=schema.agent_sort_key):
         obs = frame.agents[agent]
         if obs.rgb_jpeg is not None:
             w.message(agent, mp.CAMERA, t, seq, mp.encode_image(agent, t, obs.rgb_jpeg))
         if agent in trial.cameras:
-            w.message(agent, mp.CALIBRATION, t, seq, mp.encode_calibration(agent, t, trial.cameras[agent]))
+            w.message(
+                agent, mp.CALIBRATION, t, seq, mp.encode_calibration(agent, t, trial.cameras[agent])
+            )
         if obs.lidar is not None:
             w.message(agent, mp.LIDAR, t, seq, mp.encode_lidar(agent, t, obs.lidar))
         if obs.depth_mm is not None:
@@ -142,8 +163,9 @@ def write_trial(trial: Trial, path: str | os.PathLike, reuse: SourceChunks | Non
 
 
 # --- reader ----------------------------------------------------------------------------------------
-def read_recording(path: str | os.PathLike, chunks: SourceChunks | None = None,
-                   stream: BinaryIO | None = None) -> Recording:
+def read_recording(
+    path: str | os.PathLike, chunks: SourceChunks | None = None, stream: BinaryIO | None = None
+) -> Recording:
     """Read a trial in our profile, CRCs validated. Raises DataError(path, problem). `chunks`, if
     given, collects every chunk with its uncompressed content and every pose's quaternion, for
     `write_trial(reuse=...)`. `stream`, if given, holds the file's bytes (already read by the
@@ -178,13 +200,22 @@ def read_recording(path: str | os.PathLike, chunks: SourceChunks | None = None,
         try:
             _add_message(rec, agent, kind, msg.log_time, msg.data, chunks, normalised)
         except (ValueError, KeyError, TypeError, DecodeError) as e:
-            raise DataError(path, f"undecodable message on {channel.topic} at t={msg.log_time}: {e}") from None
+            raise DataError(
+                path, f"undecodable message on {channel.topic} at t={msg.log_time}: {e}"
+            ) from None
     normalised_note(rec, normalised)
     return rec  # streams in file order, unsorted, so validation can see time going backwards
 
 
-def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int, data: bytes,
-                 chunks: SourceChunks | None, normalised: list[float] | None = None) -> None:
+def _add_message(
+    rec: Recording,
+    agent: str | None,
+    kind: str | None,
+    t_ns: int,
+    data: bytes,
+    chunks: SourceChunks | None,
+    normalised: list[float] | None = None,
+) -> None:
     if kind == mp.CAMERA:
         rec.images.setdefault(agent, []).append(Stamped(t_ns, mp.decode_image(data)))
     elif kind == mp.LIDAR:
@@ -196,8 +227,13 @@ def _add_message(rec: Recording, agent: str | None, kind: str | None, t_ns: int,
     elif kind == mp.STATE:
         rec.speeds.setdefault(agent, []).append(Stamped(t_ns, float(mp.decode_json(data)["speed"])))
     elif kind == mp.TF:
-        _add_transforms(rec, t_ns, mp.decode_transforms(data, chunks.quaternions if chunks is not None else None,
-                                                        normalised))
+        _add_transforms(
+            rec,
+            t_ns,
+            mp.decode_transforms(
+                data, chunks.quaternions if chunks is not None else None, normalised
+            ),
+        )
     elif kind == mp.ACTION:
         rec.actions.append(Stamped(t_ns, _action(mp.decode_json(data))))
     elif kind == mp.HAZARD:
@@ -214,7 +250,9 @@ def _action(value: Any) -> dict:
     return value
 
 
-def _add_transforms(rec: Recording, t_ns: int, transforms: list[tuple[str, str, np.ndarray]]) -> None:
+def _add_transforms(
+    rec: Recording, t_ns: int, transforms: list[tuple[str, str, np.ndarray]]
+) -> None:
     for parent, child, pose in transforms:
         head, _, frame = child.partition("/")
         if not schema.is_agent(head):

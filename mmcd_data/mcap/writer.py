@@ -26,8 +26,19 @@ from typing import BinaryIO
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Metadata,
-                          MetadataIndex, Schema, Statistics, SummaryOffset)
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 
 from mmcd_data import schema
 from mmcd_data.mcap.profile import SourceChunks
@@ -42,7 +53,9 @@ MESSAGE_RECORD_OVERHEAD = _MESSAGE_HEAD.size  # 31
 class ProfileWriter:
     """Writes one trial MCAP to `stream`: header, metadata, chunked messages, summary."""
 
-    def __init__(self, stream: BinaryIO, profile: str, library: str, reuse: SourceChunks | None = None):
+    def __init__(
+        self, stream: BinaryIO, profile: str, library: str, reuse: SourceChunks | None = None
+    ):
         self._stream, self._reuse = stream, reuse
         self._offset = 0
         self._crc = 0  # data-section CRC
@@ -65,15 +78,22 @@ class ProfileWriter:
         return record.id
 
     def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
-        record = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=message_encoding,
-                         schema_id=schema_id, metadata={})
+        record = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata={},
+        )
         self._channels.append(record)
         self._chunk_record(record)
         return record.id
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         data = _serialised(Metadata(name=name, metadata=values))
-        self._metadata_indexes.append(MetadataIndex(offset=self._offset, length=len(data), name=name))
+        self._metadata_indexes.append(
+            MetadataIndex(offset=self._offset, length=len(data), name=name)
+        )
         self._emit(data)
 
     def add_message(self, channel_id: int, t_ns: int, data: bytes, sequence: int) -> None:
@@ -90,7 +110,9 @@ class ProfileWriter:
             self._chunk_t = [t_ns, t_ns]
         self._chunk_t = [min(self._chunk_t[0], t_ns), max(self._chunk_t[1], t_ns)]
         self._chunk_index.setdefault(channel_id, []).append((t_ns, self._chunk_size))
-        self._chunk_parts.append(_MESSAGE_HEAD.pack(Opcode.MESSAGE, size - 9, channel_id, sequence, t_ns, t_ns))
+        self._chunk_parts.append(
+            _MESSAGE_HEAD.pack(Opcode.MESSAGE, size - 9, channel_id, sequence, t_ns, t_ns)
+        )
         self._chunk_parts.append(data)
         self._chunk_size += size
         self._chunk_messages += 1
@@ -118,14 +140,27 @@ class ProfileWriter:
             self.chunks_reused += 1
         else:
             compressed, crc = zstandard.compress(content), zlib.crc32(content)
-        chunk = Chunk(compression="zstd", data=compressed, message_start_time=self._chunk_t[0],
-                      message_end_time=self._chunk_t[1], uncompressed_crc=crc, uncompressed_size=len(content))
+        chunk = Chunk(
+            compression="zstd",
+            data=compressed,
+            message_start_time=self._chunk_t[0],
+            message_end_time=self._chunk_t[1],
+            uncompressed_crc=crc,
+            uncompressed_size=len(content),
+        )
         start = self._offset
         self._emit(_serialised(chunk))
-        index = ChunkIndex(message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time,
-                           chunk_start_offset=start, chunk_length=self._offset - start, message_index_offsets={},
-                           message_index_length=0, compression="zstd", compressed_size=len(compressed),
-                           uncompressed_size=len(content))
+        index = ChunkIndex(
+            message_start_time=chunk.message_start_time,
+            message_end_time=chunk.message_end_time,
+            chunk_start_offset=start,
+            chunk_length=self._offset - start,
+            message_index_offsets={},
+            message_index_length=0,
+            compression="zstd",
+            compressed_size=len(compressed),
+            uncompressed_size=len(content),
+        )
         parts, at = [], self._offset
         for channel_id, records in self._chunk_index.items():
             index.message_index_offsets[channel_id] = at
@@ -141,27 +176,48 @@ class ProfileWriter:
         self._finish_chunk()
         self._emit_record(DataEnd(data_section_crc=self._crc))
         summary_start, builder, offsets = self._offset, RecordBuilder(), []
-        stats = Statistics(message_count=self._n_messages, schema_count=len(self._schemas),
-                           channel_count=len(self._channels), attachment_count=0,
-                           metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
-                           message_start_time=self._t_min, message_end_time=self._t_max,
-                           channel_message_counts=dict(self._counts))
-        for opcode, records in ((Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels),
-                                (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
-                                (Opcode.ATTACHMENT_INDEX, []), (Opcode.METADATA_INDEX, self._metadata_indexes)):
+        stats = Statistics(
+            message_count=self._n_messages,
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=0,
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._t_min,
+            message_end_time=self._t_max,
+            channel_message_counts=dict(self._counts),
+        )
+        for opcode, records in (
+            (Opcode.SCHEMA, self._schemas),
+            (Opcode.CHANNEL, self._channels),
+            (Opcode.STATISTICS, [stats]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.ATTACHMENT_INDEX, []),
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        ):
             group_start = builder.count
             for record in records:
                 record.write(builder)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + group_start,
-                                         group_length=builder.count - group_start))
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + group_start,
+                    group_length=builder.count - group_start,
+                )
+            )
         summary_offset_start = summary_start + builder.count
         for offset in offsets:
             offset.write(builder)
         summary = builder.end()
-        footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start)
+        footer_head = struct.pack(
+            "<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start
+        )
         self._stream.write(summary)
-        footer = Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
-                        summary_crc=zlib.crc32(footer_head, zlib.crc32(summary)))
+        footer = Footer(
+            summary_start=summary_start,
+            summary_offset_start=summary_offset_start,
+            summary_crc=zlib.crc32(footer_head, zlib.crc32(summary)),
+        )
         self._stream.write(_serialised(footer))
         self._stream.write(MCAP_MAGIC)
 

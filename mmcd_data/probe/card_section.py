@@ -19,8 +19,14 @@ from mmcd_data.card import table
 from mmcd_data.missing import format_figure
 
 HEADING = "## Probe"
-COLUMNS = {"oracle": "oracle", "lidar_ego": "LiDAR ego", "lidar_collab": "LiDAR collab",
-           "rgb_ego": "RGB ego", "rgb_collab": "RGB collab", "rgb_boxes": "RGB boxes (ideal)"}
+COLUMNS = {
+    "oracle": "oracle",
+    "lidar_ego": "LiDAR ego",
+    "lidar_collab": "LiDAR collab",
+    "rgb_ego": "RGB ego",
+    "rgb_collab": "RGB collab",
+    "rgb_boxes": "RGB boxes (ideal)",
+}
 FIXED = ["scenario", "test frames", "brake frames", "drive share"]
 ALL_ROW = "all"
 MISSING = "—"  # the dataset card's dash (card.format_value)
@@ -39,17 +45,34 @@ def render(result: Mapping) -> str:
     for name, entry in rows:
         test = entry["test"]
         share = format_figure(test.get("drive_share"), missing=MISSING)
-        lines.append([name, test["frames"], test["brake_frames"], share, *(cell(entry["probes"][p]) for p in COLUMNS)])
-    skipped = sorted({f"`{p}`: {m['skipped']}" for _, e in rows[:-1] for p, m in e["probes"].items() if m.get("skipped")})
+        lines.append(
+            [
+                name,
+                test["frames"],
+                test["brake_frames"],
+                share,
+                *(cell(entry["probes"][p]) for p in COLUMNS),
+            ]
+        )
+    skipped = sorted(
+        {
+            f"`{p}`: {m['skipped']}"
+            for _, e in rows[:-1]
+            for p, m in e["probes"].items()
+            if m.get("skipped")
+        }
+    )
     text = [
-        HEADING, "",
+        HEADING,
+        "",
         f"How learnable the brake label is from each input (`mmcd-data probe`, seed {result['seed']}; figures in "
         f"`probe.json`): small standard classifiers trained per scenario on the `train` split of case "
         f"`{result['case']}` and scored on its `test` split (split by trial). Each cell is ADR / IR: recall of "
         "brake frames / accuracy. The drive share is the IR of never braking. `oracle` sees the hazard actor's "
         "true state relative to the ego (perfect perception); `LiDAR` a bird's-eye occupancy grid of above-ground "
         "returns in the ego frame, `RGB` coarse front-camera grids, each of the ego alone or of the ego and its "
-        "collaborators: the gap between the two is what collaboration carries.", "",
+        "collaborators: the gap between the two is what collaboration carries.",
+        "",
         table(FIXED + [f"{label} ADR / IR" for label in COLUMNS.values()], lines),
     ]
     if skipped:
@@ -75,8 +98,12 @@ def parse(card_text: str) -> dict[str, dict]:
         cells = _cells(line)
         if len(cells) != len(expected):
             raise ValueError(f"the {HEADING!r} table has a row of {len(cells)} cells: {line!r}")
-        out[cells[0]] = {"test_frames": int(cells[1]), "brake_frames": int(cells[2]), "drive_share": _number(cells[3]),
-                         **{p: _pair(c) for p, c in zip(COLUMNS, cells[4:])}}
+        out[cells[0]] = {
+            "test_frames": int(cells[1]),
+            "brake_frames": int(cells[2]),
+            "drive_share": _number(cells[3]),
+            **{p: _pair(c) for p, c in zip(COLUMNS, cells[4:])},
+        }
     return out
 
 
@@ -104,7 +131,7 @@ def _section(text: str) -> str | None:
         return None
     start += 1
     nxt = _HEADING_RE.search(text, start + len(HEADING))
-    return text[start: nxt.start() if nxt else len(text)]
+    return text[start : nxt.start() if nxt else len(text)]
 
 
 def splice(card_text: str, section: str) -> str:
@@ -112,11 +139,11 @@ def splice(card_text: str, section: str) -> str:
     old = _section(card_text)
     if old is not None:
         at = card_text.index(old)
-        rest = card_text[at + len(old):]
+        rest = card_text[at + len(old) :]
         return card_text[:at] + section + ("\n" + rest if rest else "")
     at = card_text.find("\n## Limitations\n")
     if at >= 0:
-        return card_text[: at + 1] + section + "\n" + card_text[at + 1:]
+        return card_text[: at + 1] + section + "\n" + card_text[at + 1 :]
     return card_text.rstrip("\n") + "\n\n" + section
 
 

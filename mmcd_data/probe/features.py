@@ -29,9 +29,22 @@ from mmcd_data import sample_meta, samples, schema, view_targets
 from mmcd_data.errors import DataError
 
 ORACLE_FEATURES = (
-    "no_hazard", "rel_x", "rel_y", "rel_z", "distance", "rel_vx", "rel_vy", "closing_speed",
-    "time_to_closest_s", "closest_distance", "rel_yaw_cos", "rel_yaw_sin", "hazard_speed", "ego_speed",
-    "length", "width",
+    "no_hazard",
+    "rel_x",
+    "rel_y",
+    "rel_z",
+    "distance",
+    "rel_vx",
+    "rel_vy",
+    "closing_speed",
+    "time_to_closest_s",
+    "closest_distance",
+    "rel_yaw_cos",
+    "rel_yaw_sin",
+    "hazard_speed",
+    "ego_speed",
+    "length",
+    "width",
 )
 HORIZON_S = 20.0  # cap of time_to_closest_s: beyond it the actor is no threat at this frame
 
@@ -56,7 +69,10 @@ class GridSpec:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return (math.ceil((self.x_max - self.x_min) / self.cell_m), math.ceil((self.y_max - self.y_min) / self.cell_m))
+        return (
+            math.ceil((self.x_max - self.x_min) / self.cell_m),
+            math.ceil((self.y_max - self.y_min) / self.cell_m),
+        )
 
     @property
     def rgb_size(self) -> int:
@@ -90,11 +106,28 @@ def oracle_features(meta: Mapping, where: str) -> np.ndarray:
     closing = -float(rel[:2] @ rel_v[:2]) / distance if distance > 1e-6 else 0.0
     # Constant-velocity closest approach: when and how near the actor passes the ego.
     v2 = float(rel_v[:2] @ rel_v[:2])
-    t_close = float(np.clip(-(rel[:2] @ rel_v[:2]) / v2, 0.0, HORIZON_S)) if v2 > 1e-9 else HORIZON_S
+    t_close = (
+        float(np.clip(-(rel[:2] @ rel_v[:2]) / v2, 0.0, HORIZON_S)) if v2 > 1e-9 else HORIZON_S
+    )
     closest = float(np.linalg.norm(rel[:2] + t_close * rel_v[:2]))
     ego_yaw = math.atan2(ego_pose[1, 0], ego_pose[0, 0])
-    return np.array([0.0, *rel, distance, *rel_v[:2], closing, t_close, closest, math.cos(yaw - ego_yaw),
-                     math.sin(yaw - ego_yaw), float(np.linalg.norm(velocity[:2])), ego_speed, size[0], size[1]])
+    return np.array(
+        [
+            0.0,
+            *rel,
+            distance,
+            *rel_v[:2],
+            closing,
+            t_close,
+            closest,
+            math.cos(yaw - ego_yaw),
+            math.sin(yaw - ego_yaw),
+            float(np.linalg.norm(velocity[:2])),
+            ego_speed,
+            size[0],
+            size[1],
+        ]
+    )
 
 
 def _no_hazard(ego_speed: float) -> np.ndarray:
@@ -106,7 +139,9 @@ def _no_hazard(ego_speed: float) -> np.ndarray:
 
 
 # --- (b) LiDAR occupancy -------------------------------------------------------------------------
-def points_in_ego(meta: Mapping, agent: str, points: np.ndarray, ego_inv: np.ndarray, where: str) -> np.ndarray:
+def points_in_ego(
+    meta: Mapping, agent: str, points: np.ndarray, ego_inv: np.ndarray, where: str
+) -> np.ndarray:
     """(N, 3) float64: `agent`'s LiDAR points in the ego base_link frame."""
     pose = sample_meta.agent_matrix(meta, agent, schema.META_POSE, where)
     t = ego_inv @ pose @ sample_meta.agent_matrix(meta, agent, schema.META_LIDAR_MOUNT, where)
@@ -118,12 +153,20 @@ def occupancy_counts(points_ego: np.ndarray, grid: GridSpec) -> np.ndarray:
     nx, ny = grid.shape
     ix = np.floor((points_ego[:, 0] - grid.x_min) / grid.cell_m)
     iy = np.floor((points_ego[:, 1] - grid.y_min) / grid.cell_m)
-    keep = ((points_ego[:, 2] > grid.z_min) & (points_ego[:, 2] < grid.z_max)
-            & (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny))
+    keep = (
+        (points_ego[:, 2] > grid.z_min)
+        & (points_ego[:, 2] < grid.z_max)
+        & (ix >= 0)
+        & (ix < nx)
+        & (iy >= 0)
+        & (iy < ny)
+    )
     return np.bincount((ix[keep] * ny + iy[keep]).astype(np.int64), minlength=nx * ny)
 
 
-def lidar_grids(sample: Mapping, meta: Mapping, grid: GridSpec, where: str) -> tuple[np.ndarray, np.ndarray]:
+def lidar_grids(
+    sample: Mapping, meta: Mapping, grid: GridSpec, where: str
+) -> tuple[np.ndarray, np.ndarray]:
     """(ego-only grid, collaborative grid), each (H·W,) float32 log(1 + count): the collaborative
     one adds every collaborator's returns that the sample carries to the ego's."""
     ego_inv = ego_from_world(meta, where)
@@ -133,7 +176,9 @@ def lidar_grids(sample: Mapping, meta: Mapping, grid: GridSpec, where: str) -> t
         name = schema.member(schema.MEMBER_LIDAR, agent)
         if name not in sample:
             continue
-        counts = occupancy_counts(points_in_ego(meta, agent, samples.decode_npy(sample[name]), ego_inv, where), grid)
+        counts = occupancy_counts(
+            points_in_ego(meta, agent, samples.decode_npy(sample[name]), ego_inv, where), grid
+        )
         collab += counts
         if agent == schema.EGO:
             ego += counts
@@ -171,7 +216,9 @@ def rgb_box_slots(sample: Mapping, meta: Mapping, slots: Sequence[str], where: s
     the centre (u, v) of its projected box, and the slot's pose in the ego frame (x, y, cos and
     sin of the yaw). Zeros for an agent the sample lacks. It is told which car is the hazard, so
     it bounds from above what an RGB model can learn from single frames."""
-    present = [a if sample.get(schema.member(schema.MEMBER_RGB, a)) is not None else None for a in slots]
+    present = [
+        a if sample.get(schema.member(schema.MEMBER_RGB, a)) is not None else None for a in slots
+    ]
     targets = view_targets.sample_targets(meta, [a or "" for a in present], len(slots))
     ego_inv = ego_from_world(meta, where)
     parts = []
@@ -181,6 +228,17 @@ def rgb_box_slots(sample: Mapping, meta: Mapping, slots: Sequence[str], where: s
             continue
         pose = ego_inv @ sample_meta.agent_matrix(meta, agent, schema.META_POSE, where)
         yaw = math.atan2(pose[1, 0], pose[0, 0])
-        parts.append(np.array([1.0, float(targets.in_view[i]), *targets.centre[i], pose[0, 3], pose[1, 3],
-                               math.cos(yaw), math.sin(yaw)]))
+        parts.append(
+            np.array(
+                [
+                    1.0,
+                    float(targets.in_view[i]),
+                    *targets.centre[i],
+                    pose[0, 3],
+                    pose[1, 3],
+                    math.cos(yaw),
+                    math.sin(yaw),
+                ]
+            )
+        )
     return np.concatenate(parts)

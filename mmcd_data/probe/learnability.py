@@ -53,13 +53,19 @@ from sklearn.model_selection import GroupKFold
 from threadpoolctl import threadpool_limits
 
 from mmcd_data import cases, manifest, sample_meta, schema, view_targets
-from mmcd_data.probe import card_section
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import DataError, UserError
 from mmcd_data.metrics import accident_detection_rate, balanced_accuracy, imitation_rate
 from mmcd_data.missing import is_missing
-from mmcd_data.probe.features import (ORACLE_FEATURES, GridSpec, lidar_grids, oracle_features, rgb_box_slots,
-                                      rgb_slots)
+from mmcd_data.probe import card_section
+from mmcd_data.probe.features import (
+    ORACLE_FEATURES,
+    GridSpec,
+    lidar_grids,
+    oracle_features,
+    rgb_box_slots,
+    rgb_slots,
+)
 
 PROBE_FORMAT = "mmcd.probe/1"
 PROBE_FILE = "probe.json"  # in the case folder by default
@@ -99,7 +105,9 @@ class Table:
 
     keys: list[str] = field(default_factory=list)
     brake: list[int] = field(default_factory=list)
-    trial_ids: list[str] = field(default_factory=list)  # per frame, the groups of the cross-validation
+    trial_ids: list[str] = field(
+        default_factory=list
+    )  # per frame, the groups of the cross-validation
     hazard: list[bool] = field(default_factory=list)
     features: dict[str, list[np.ndarray]] = field(default_factory=lambda: defaultdict(list))
 
@@ -111,7 +119,9 @@ def read_case(case_dir: Path) -> list[dict]:
     """The case folder's manifest rows; a one-line error if there is no case folder."""
     manifest_path = case_dir / schema.MANIFEST
     if not manifest_path.exists():
-        raise UserError(f"{case_dir}: no case folder (no {schema.MANIFEST}); run `mmcd-data split DATASET --case ...` first")
+        raise UserError(
+            f"{case_dir}: no case folder (no {schema.MANIFEST}); run `mmcd-data split DATASET --case ...` first"
+        )
     return manifest.read_manifest(manifest_path)
 
 
@@ -119,9 +129,15 @@ def frame_meta(sample: Mapping, where: str) -> dict:
     """meta.json of a sample, checked for the fields every probe needs."""
     meta = sample_meta.decode(sample.get(schema.MEMBER_META), where)
     try:
-        int(meta[schema.META_BRAKE]), str(meta[schema.META_SCENARIO]), str(meta[schema.META_TRIAL_ID])
+        (
+            int(meta[schema.META_BRAKE]),
+            str(meta[schema.META_SCENARIO]),
+            str(meta[schema.META_TRIAL_ID]),
+        )
     except (KeyError, TypeError, ValueError) as e:
-        raise DataError(where, f"{schema.MEMBER_META} lacks brake / scenario / trial_id ({e})") from None
+        raise DataError(
+            where, f"{schema.MEMBER_META} lacks brake / scenario / trial_id ({e})"
+        ) from None
     return meta
 
 
@@ -131,7 +147,9 @@ def rgb_agent_slots(rows: list[Mapping]) -> list[str]:
     return sorted(seen | {schema.EGO}, key=schema.agent_sort_key)
 
 
-def collect(case_dir: Path, rows: list[Mapping], wanted: frozenset[str], grid: GridSpec) -> dict[tuple[str, str], Table]:
+def collect(
+    case_dir: Path, rows: list[Mapping], wanted: frozenset[str], grid: GridSpec
+) -> dict[tuple[str, str], Table]:
     """(split, scenario) → Table of every wanted probe's features, from one pass over the shards."""
     slots = rgb_agent_slots(rows)
     split_of = {r["key"]: row_split(r) for r in rows}
@@ -152,8 +170,15 @@ def row_split(row: Mapping) -> str:
     return str(row["shard"]).split("/", 1)[0]
 
 
-def add_features(table: Table, sample: Mapping, meta: Mapping, wanted: frozenset[str], slots: list[str],
-                 grid: GridSpec, where: str) -> None:
+def add_features(
+    table: Table,
+    sample: Mapping,
+    meta: Mapping,
+    wanted: frozenset[str],
+    slots: list[str],
+    grid: GridSpec,
+    where: str,
+) -> None:
     if "oracle" in wanted:
         table.features["oracle"].append(oracle_features(meta, where))
     if wanted & {"lidar_ego", "lidar_collab"}:
@@ -172,11 +197,17 @@ def add_features(table: Table, sample: Mapping, meta: Mapping, wanted: frozenset
 def skipped_by_case(case: schema.Case) -> dict[str, str]:
     """probe → why the case cannot run it (a modality masked in train or test, or no collaborators)."""
     out = {}
-    for modality, names in ((schema.MODALITY_LIDAR, ("lidar_ego", "lidar_collab")),
-                            (schema.MODALITY_RGB, ("rgb_ego", "rgb_collab", "rgb_boxes"))):
+    for modality, names in (
+        (schema.MODALITY_LIDAR, ("lidar_ego", "lidar_collab")),
+        (schema.MODALITY_RGB, ("rgb_ego", "rgb_collab", "rgb_boxes")),
+    ):
         for split in schema.SPLITS:
             if modality not in case.modalities(split):
-                out.update(dict.fromkeys(names, f"case {case.folder} has no {modality} in its {split} split"))
+                out.update(
+                    dict.fromkeys(
+                        names, f"case {case.folder} has no {modality} in its {split} split"
+                    )
+                )
     if case.solo:
         out.setdefault("lidar_collab", f"case {case.folder} keeps the ego only")
         out.setdefault("rgb_collab", f"case {case.folder} keeps the ego only")
@@ -185,8 +216,14 @@ def skipped_by_case(case: schema.Case) -> dict[str, str]:
 
 # --- Fitting and scoring -----------------------------------------------------------------------
 def oracle_classifier(seed: int) -> HistGradientBoostingClassifier:
-    return HistGradientBoostingClassifier(max_iter=200, learning_rate=0.1, max_leaf_nodes=15, early_stopping=False,
-                                          class_weight="balanced", random_state=seed)
+    return HistGradientBoostingClassifier(
+        max_iter=200,
+        learning_rate=0.1,
+        max_leaf_nodes=15,
+        early_stopping=False,
+        class_weight="balanced",
+        random_state=seed,
+    )
 
 
 def linear_classifier(c: float, seed: int) -> LogisticRegression:
@@ -207,9 +244,14 @@ def choose_c(x: np.ndarray, brake: np.ndarray, groups: np.ndarray, seed: int) ->
     for c in C_GRID:
         predicted = np.zeros(len(brake), dtype=bool)
         for fit, held in folds:
-            predicted[held] = linear_classifier(c, seed).fit(x[fit], brake[fit]).predict_proba(x[held])[:, 1] >= 0.5
+            predicted[held] = (
+                linear_classifier(c, seed).fit(x[fit], brake[fit]).predict_proba(x[held])[:, 1]
+                >= 0.5
+            )
         scores.append(balanced_accuracy(predicted, brake))
-    return C_GRID[int(np.argmax(scores))]  # ties: the strongest regularisation (C_GRID is ascending)
+    return C_GRID[
+        int(np.argmax(scores))
+    ]  # ties: the strongest regularisation (C_GRID is ascending)
 
 
 def skip_reason(probe: str, train: Table, test: Table) -> str | None:
@@ -235,7 +277,10 @@ def fit_predict(probe: str, train: Table, test: Table, seed: int) -> tuple[np.nd
 
 
 def score(predicted: np.ndarray, brake: list[int]) -> dict:
-    return {"adr": rounded(accident_detection_rate(predicted, brake)), "ir": rounded(imitation_rate(predicted, brake))}
+    return {
+        "adr": rounded(accident_detection_rate(predicted, brake)),
+        "ir": rounded(imitation_rate(predicted, brake)),
+    }
 
 
 def rounded(x: float) -> float | None:
@@ -244,12 +289,18 @@ def rounded(x: float) -> float | None:
 
 def split_summary(table: Table) -> dict:
     n = len(table.brake)
-    return {"frames": n, "brake_frames": int(sum(table.brake)), "trials": len(set(table.trial_ids)),
-            "frames_with_hazard_actor": int(sum(table.hazard)),
-            "drive_share": rounded(1 - sum(table.brake) / n) if n else None}
+    return {
+        "frames": n,
+        "brake_frames": int(sum(table.brake)),
+        "trials": len(set(table.trial_ids)),
+        "frames_with_hazard_actor": int(sum(table.hazard)),
+        "drive_share": rounded(1 - sum(table.brake) / n) if n else None,
+    }
 
 
-def probe_scenario(train: Table, test: Table, skipped: Mapping[str, str], seed: int) -> tuple[dict, dict]:
+def probe_scenario(
+    train: Table, test: Table, skipped: Mapping[str, str], seed: int
+) -> tuple[dict, dict]:
     """(result entry of the scenario, probe → test predictions of the probes that ran)."""
     results, predictions = {}, {}
     for probe in PROBES:
@@ -263,7 +314,9 @@ def probe_scenario(train: Table, test: Table, skipped: Mapping[str, str], seed: 
     return entry, predictions
 
 
-def pooled(entries: Mapping[str, dict], predictions: Mapping[str, dict], tests: Mapping[str, Table]) -> dict:
+def pooled(
+    entries: Mapping[str, dict], predictions: Mapping[str, dict], tests: Mapping[str, Table]
+) -> dict:
     """The `all` row: every scenario's test predictions together (probes that ran everywhere)."""
     brake = [b for sc in entries for b in tests[sc].brake]
     out = {}
@@ -272,8 +325,11 @@ def pooled(entries: Mapping[str, dict], predictions: Mapping[str, dict], tests: 
             out[probe] = score(np.concatenate([predictions[sc][probe] for sc in entries]), brake)
         else:
             out[probe] = {"adr": None, "ir": None, "skipped": "not run in every scenario"}
-    summary = {"frames": len(brake), "brake_frames": int(sum(brake)),
-               "drive_share": rounded(1 - sum(brake) / len(brake)) if brake else None}
+    summary = {
+        "frames": len(brake),
+        "brake_frames": int(sum(brake)),
+        "drive_share": rounded(1 - sum(brake) / len(brake)) if brake else None,
+    }
     return {"test": summary, "probes": out}
 
 
@@ -288,26 +344,43 @@ def probe_tables(tables: Mapping[tuple[str, str], Table], case: schema.Case, see
     return {"scenarios": entries, "all": pooled(entries, predictions, tests)}
 
 
-LINEAR_DESCRIPTION = (f"sklearn LogisticRegression(class_weight=balanced), C in {list(C_GRID)} chosen by "
-                      f"{CV_FOLDS}-fold leave-trials-out cross-validation on the train split (balanced accuracy)")
+LINEAR_DESCRIPTION = (
+    f"sklearn LogisticRegression(class_weight=balanced), C in {list(C_GRID)} chosen by "
+    f"{CV_FOLDS}-fold leave-trials-out cross-validation on the train split (balanced accuracy)"
+)
 
 
 def describe(cfg: ProbeConfig) -> dict:
     g = cfg.grid
     return {
-        "oracle": {"classifier": "sklearn HistGradientBoostingClassifier(max_iter=200, max_leaf_nodes=15, "
-                                 "class_weight=balanced)", "features": list(ORACLE_FEATURES)},
-        "lidar": {"classifier": LINEAR_DESCRIPTION,
-                  "features": f"log(1 + above-ground returns) per {g.cell_m:g} m cell, ego base_link, x {g.x_min:g}…"
-                              f"{g.x_max:g} m, y {g.y_min:g}…{g.y_max:g} m, z {g.z_min:g}…{g.z_max:g} m",
-                  "agents": {"lidar_ego": "ego", "lidar_collab": "ego + every collaborator in the sample"}},
-        "rgb": {"classifier": LINEAR_DESCRIPTION,
-                "features": f"front camera area-averaged to {g.image_w}×{g.image_h}×3 in [0, 1], + a presence flag",
-                "agents": {"rgb_ego": "ego", "rgb_collab": "ego + each collaborator slot seen in train, fixed order"}},
-        "rgb_boxes": {"classifier": "as oracle",
-                      "features": "per RGB slot: present, hazard in view (≥ "
-                                  f"{view_targets.MIN_PIXELS} px), its projected box centre (u, v) in [0, 1], "
-                                  "the slot's x, y, cos yaw, sin yaw in the ego frame"},
+        "oracle": {
+            "classifier": "sklearn HistGradientBoostingClassifier(max_iter=200, max_leaf_nodes=15, "
+            "class_weight=balanced)",
+            "features": list(ORACLE_FEATURES),
+        },
+        "lidar": {
+            "classifier": LINEAR_DESCRIPTION,
+            "features": f"log(1 + above-ground returns) per {g.cell_m:g} m cell, ego base_link, x {g.x_min:g}…"
+            f"{g.x_max:g} m, y {g.y_min:g}…{g.y_max:g} m, z {g.z_min:g}…{g.z_max:g} m",
+            "agents": {
+                "lidar_ego": "ego",
+                "lidar_collab": "ego + every collaborator in the sample",
+            },
+        },
+        "rgb": {
+            "classifier": LINEAR_DESCRIPTION,
+            "features": f"front camera area-averaged to {g.image_w}×{g.image_h}×3 in [0, 1], + a presence flag",
+            "agents": {
+                "rgb_ego": "ego",
+                "rgb_collab": "ego + each collaborator slot seen in train, fixed order",
+            },
+        },
+        "rgb_boxes": {
+            "classifier": "as oracle",
+            "features": "per RGB slot: present, hazard in view (≥ "
+            f"{view_targets.MIN_PIXELS} px), its projected box centre (u, v) in [0, 1], "
+            "the slot's x, y, cos yaw, sin yaw in the ego frame",
+        },
         "threshold": 0.5,
     }
 
@@ -325,7 +398,13 @@ def run(cfg: ProbeConfig) -> dict:
     # were measured 10× slower than one (BENCHMARKS.md); one thread also fixes the summation order.
     with threadpool_limits(limits=1):
         measured = probe_tables(tables, case, cfg.seed)
-    result = {"format": PROBE_FORMAT, "case": case.folder, "seed": cfg.seed, "probes": describe(cfg), **measured}
+    result = {
+        "format": PROBE_FORMAT,
+        "case": case.folder,
+        "seed": cfg.seed,
+        "probes": describe(cfg),
+        **measured,
+    }
     write_json(cfg.out_path, result)
     if cfg.write_cards:
         for folder in (cfg.case_dir, Path(cfg.dataset)):
@@ -340,5 +419,7 @@ def format_result(result: Mapping) -> str:
     for name, entry in [*result["scenarios"].items(), ("all", result["all"])]:
         share = entry["test"]["drive_share"]
         cells = "  ".join(f"{card_section.cell(entry['probes'][p]):>13}" for p in PROBES)
-        lines.append(f"{name:<20} {entry['test']['frames']:>5} {'—' if share is None else f'{share:.3f}':>6}  {cells}")
+        lines.append(
+            f"{name:<20} {entry['test']['frames']:>5} {'—' if share is None else f'{share:.3f}':>6}  {cells}"
+        )
     return "\n".join(lines)

@@ -31,8 +31,9 @@ class Conflict:
     actor: int  # index of the actor the ego would hit first
 
 
-def first_conflict(traffic: Traffic, st: State, horizon_s: float = TTC_HORIZON_S,
-                   dt: float = LOOKAHEAD_DT) -> Conflict | None:
+def first_conflict(
+    traffic: Traffic, st: State, horizon_s: float = TTC_HORIZON_S, dt: float = LOOKAHEAD_DT
+) -> Conflict | None:
     """Roll the scene forward with the ego proceeding; the earliest predicted overlap, if any."""
     half_len, half_wid = traffic.length / 2, traffic.width / 2
     e = traffic.ego
@@ -63,12 +64,25 @@ class Action:
     cause: int | None  # actor index that made the ego brake
 
     def as_dict(self) -> dict:
-        return {"brake": self.brake, "brake_raw": self.brake_raw, "throttle": self.throttle,
-                "steer": self.steer, "speed": self.speed, "ttc_s": self.ttc_s, "cause": self.cause}
+        return {
+            "brake": self.brake,
+            "brake_raw": self.brake_raw,
+            "throttle": self.throttle,
+            "steer": self.steer,
+            "speed": self.speed,
+            "ttc_s": self.ttc_s,
+            "cause": self.cause,
+        }
 
 
-def action(traffic: Traffic, st: State, conflict: Conflict | None, accel: float,
-           yaw_rate: float, braking: bool) -> Action:
+def action(
+    traffic: Traffic,
+    st: State,
+    conflict: Conflict | None,
+    accel: float,
+    yaw_rate: float,
+    braking: bool,
+) -> Action:
     """The ego's recorded action: the expert's brake, or IDM's own braking when it is hard.
 
     brake_raw is 1 for an expert brake, otherwise IDM's deceleration as a fraction of the
@@ -87,10 +101,19 @@ def action(traffic: Traffic, st: State, conflict: Conflict | None, accel: float,
     wheelbase = 0.6 * traffic.length[e]
     steer = float(np.clip(np.arctan(wheelbase * yaw_rate / max(v, 1.0)) / 0.6, -1, 1))
     throttle = 0.0 if brake else float(np.clip(accel / traffic.a_max[e], 0.0, 1.0))
-    return Action(brake, round(raw, 6), round(throttle, 6), round(steer, 6), round(v, 6),
-                  None if conflict is None else conflict.ttc_s, cause)
+    return Action(
+        brake,
+        round(raw, 6),
+        round(throttle, 6),
+        round(steer, 6),
+        round(v, 6),
+        None if conflict is None else conflict.ttc_s,
+        cause,
+    )
 
 
 def decide(traffic: Traffic, st: State, accel: float, yaw_rate: float, braking: bool) -> Action:
     """The expert's action at this state, given whether it was braking a frame ago."""
-    return action(traffic, st, first_conflict(traffic, st, RELEASE_HORIZON_S), accel, yaw_rate, braking)
+    return action(
+        traffic, st, first_conflict(traffic, st, RELEASE_HORIZON_S), accel, yaw_rate, braking
+    )

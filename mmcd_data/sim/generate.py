@@ -19,9 +19,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from mmcd_data import schema
+from mmcd_data.atomic import remove_partials, write_json
 from mmcd_data.engine import check_engine, map_unordered
 from mmcd_data.errors import UserError
-from mmcd_data.atomic import remove_partials, write_json
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
 from mmcd_data.sim.simulate import TrialSpec, simulate
@@ -46,13 +46,17 @@ class GenerateConfig:
     progress: bool = True
     depth: bool = False  # also record each camera's 16-bit depth image (docs/generator.md §4)
     engine: str = "local"  # local processes or Ray tasks (mmcd_data/engine.py)
-    ray_address: str | None = None  # Ray: None starts a local instance; "auto" or "ray://HOST:PORT" joins a cluster
+    ray_address: str | None = (
+        None  # Ray: None starts a local instance; "auto" or "ray://HOST:PORT" joins a cluster
+    )
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.scenarios if s not in schema.SCENARIOS]
         if unknown or not self.scenarios:
-            raise UserError(f"unknown scenario {', '.join(unknown) or '(none)'}; expected all, aerial or "
-                             f"a comma list of {', '.join(schema.SCENARIOS)}")
+            raise UserError(
+                f"unknown scenario {', '.join(unknown) or '(none)'}; expected all, aerial or "
+                f"a comma list of {', '.join(schema.SCENARIOS)}"
+            )
         for name in ("trials", "workers", "frames", "background"):
             low = 0 if name == "background" else 1
             if getattr(self, name) < low:
@@ -68,7 +72,9 @@ def parse_scenarios(text: str) -> tuple[str, ...]:
     """'all' → the ground scenarios, 'aerial' → the aerial ones, else a comma list of names."""
     out: list[str] = []
     for name in (part.strip() for part in text.split(",")):
-        expanded = {"all": schema.GROUND_SCENARIOS, "aerial": schema.AERIAL_SCENARIOS}.get(name, (name,))
+        expanded = {"all": schema.GROUND_SCENARIOS, "aerial": schema.AERIAL_SCENARIOS}.get(
+            name, (name,)
+        )
         out += [s for s in expanded if s not in out]
     return tuple(out)
 
@@ -79,10 +85,22 @@ def accident_prone(index: int, share: float) -> bool:
 
 
 def trial_specs(cfg: GenerateConfig) -> list[TrialSpec]:
-    return [TrialSpec(scenario, i, cfg.seed,
-                      accident_prone(i, cfg.accident_share) if cfg.accident is None else cfg.accident,
-                      cfg.frames, cfg.rate_hz, cfg.background, cfg.lidar, cfg.camera, depth=cfg.depth)
-            for scenario in cfg.scenarios for i in range(cfg.trials)]
+    return [
+        TrialSpec(
+            scenario,
+            i,
+            cfg.seed,
+            accident_prone(i, cfg.accident_share) if cfg.accident is None else cfg.accident,
+            cfg.frames,
+            cfg.rate_hz,
+            cfg.background,
+            cfg.lidar,
+            cfg.camera,
+            depth=cfg.depth,
+        )
+        for scenario in cfg.scenarios
+        for i in range(cfg.trials)
+    ]
 
 
 def trial_path(out: Path, spec: TrialSpec) -> Path:
@@ -124,17 +142,27 @@ def run(cfg: GenerateConfig) -> list[Path]:
     try:
         # one task per trial (mmcd_data/engine.py); spawn, not fork, for local processes: Open3D
         # keeps threads that a forked child must not inherit
-        for done in map_unordered(_generate_one_star, [(s, out) for s in specs], cfg.workers, cfg.engine,
-                                  cfg.ray_address, start_method="spawn"):
+        for done in map_unordered(
+            _generate_one_star,
+            [(s, out) for s in specs],
+            cfg.workers,
+            cfg.engine,
+            cfg.ray_address,
+            start_method="spawn",
+        ):
             if done.error is not None:
                 spec = specs[done.index]
-                failed.append(f"{schema.trial_id(spec.scenario, spec.index)} ({done.describe_error()})")
+                failed.append(
+                    f"{schema.trial_id(spec.scenario, spec.index)} ({done.describe_error()})"
+                )
             bar.update()
     finally:
         bar.close()
         remove_partials(out)  # a terminated worker cannot clean up after itself
     if failed:
-        raise UserError(f"{len(failed)} of {len(specs)} trials failed, the others are in {out}: {'; '.join(failed)}")
+        raise UserError(
+            f"{len(failed)} of {len(specs)} trials failed, the others are in {out}: {'; '.join(failed)}"
+        )
     return [trial_path(out, s) for s in specs]
 
 

@@ -32,15 +32,21 @@ def local_box(mesh: Mesh, margin: float = BOX_MARGIN_M) -> LocalBox:
     return LocalBox((lo + hi) / 2, hi - lo + 2 * margin)
 
 
-def entry(actor_id: int, kind: str, box: LocalBox, x: float, y: float, z: float, yaw: float,
-          velocity) -> dict:
+def entry(
+    actor_id: int, kind: str, box: LocalBox, x: float, y: float, z: float, yaw: float, velocity
+) -> dict:
     """One actor's record: its box centre in the world, size, yaw about +z and velocity."""
     c, s = np.cos(yaw), np.sin(yaw)
     cx, cy, cz = box.centre
     centre = (x + c * cx - s * cy, y + s * cx + c * cy, z + cz)
-    return {"id": int(actor_id), "class": kind, "center": [round(float(v), DIGITS) for v in centre],
-            "size": [round(float(v), DIGITS) for v in box.size], "yaw": round(float(yaw), DIGITS),
-            "velocity": [round(float(v), DIGITS) for v in velocity]}
+    return {
+        "id": int(actor_id),
+        "class": kind,
+        "center": [round(float(v), DIGITS) for v in centre],
+        "size": [round(float(v), DIGITS) for v in box.size],
+        "yaw": round(float(yaw), DIGITS),
+        "velocity": [round(float(v), DIGITS) for v in velocity],
+    }
 
 
 def vehicle_entries(traffic: Traffic, st: State, boxes: list[LocalBox]) -> list[dict]:
@@ -48,12 +54,22 @@ def vehicle_entries(traffic: Traffic, st: State, boxes: list[LocalBox]) -> list[
     _, _, lane_yaw = traffic.lane_frame(st)
     vx = st.v * np.cos(lane_yaw) - st.d_rate * np.sin(lane_yaw)
     vy = st.v * np.sin(lane_yaw) + st.d_rate * np.cos(lane_yaw)
-    return [entry(i, a.shape.kind, boxes[i], x[i], y[i], 0.0, yaw[i], (vx[i], vy[i], 0.0))
-            for i, a in enumerate(traffic.actors)]
+    return [
+        entry(i, a.shape.kind, boxes[i], x[i], y[i], 0.0, yaw[i], (vx[i], vy[i], 0.0))
+        for i, a in enumerate(traffic.actors)
+    ]
 
 
-def actors_message(scene, traffic: Traffic, st: State, boxes: list[LocalBox], hazard: int | None,
-                   extra: list[dict] | None = None) -> dict:
+def actors_message(
+    scene,
+    traffic: Traffic,
+    st: State,
+    boxes: list[LocalBox],
+    hazard: int | None,
+    extra: list[dict] | None = None,
+) -> dict:
     """The frame's TOPIC_ACTORS message: every vehicle (and `extra` actors, e.g. a UAV)."""
-    return {"hazard": None if hazard is None else int(hazard),
-            "actors": vehicle_entries(traffic, st, boxes) + list(extra or [])}
+    return {
+        "hazard": None if hazard is None else int(hazard),
+        "actors": vehicle_entries(traffic, st, boxes) + list(extra or []),
+    }

@@ -70,13 +70,23 @@ def _uniform(vertices, triangles, surface: str, colour) -> Mesh:
 
 # Box faces as quads over the 8 corners (bit 0: x, bit 1: y, bit 2: z), outward winding.
 _BOX_FACES = {
-    "-x": (0, 4, 6, 2), "+x": (1, 3, 7, 5), "-y": (0, 1, 5, 4),
-    "+y": (2, 6, 7, 3), "-z": (0, 2, 3, 1), "+z": (4, 5, 7, 6),
+    "-x": (0, 4, 6, 2),
+    "+x": (1, 3, 7, 5),
+    "-y": (0, 1, 5, 4),
+    "+y": (2, 6, 7, 3),
+    "-z": (0, 2, 3, 1),
+    "+z": (4, 5, 7, 6),
 }
 
 
-def box(lo, hi, surface: str, colour, faces: dict[str, tuple[str, tuple]] | None = None,
-        skip: tuple[str, ...] = ()) -> Mesh:
+def box(
+    lo,
+    hi,
+    surface: str,
+    colour,
+    faces: dict[str, tuple[str, tuple]] | None = None,
+    skip: tuple[str, ...] = (),
+) -> Mesh:
     """Axis-aligned box from corner `lo` to `hi`; `faces` overrides (surface, colour) per face."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     corners = np.array([[(hi if (i >> k) & 1 else lo)[k] for k in range(3)] for i in range(8)])
@@ -100,7 +110,9 @@ def cylinder_y(radius: float, width: float, centre, surface: str, colour, sides:
     a = np.linspace(0, 2 * np.pi, sides, endpoint=False)
     ring = np.stack([radius * np.cos(a), np.zeros(sides), radius * np.sin(a)], 1)
     left, right = ring + [0, width / 2, 0], ring - [0, width / 2, 0]
-    v = np.concatenate([left, right, [[0, width / 2, 0], [0, -width / 2, 0]]]) + np.asarray(centre, float)
+    v = np.concatenate([left, right, [[0, width / 2, 0], [0, -width / 2, 0]]]) + np.asarray(
+        centre, float
+    )
     tris = []
     for i in range(sides):
         j = (i + 1) % sides
@@ -131,11 +143,23 @@ _KIND_SIZES = {
 }
 
 # Car paints: common colours (white, silver, black, grey dominate real fleets) plus vivid ones.
-PAINTS = np.array([
-    (0.92, 0.92, 0.90), (0.70, 0.72, 0.74), (0.10, 0.10, 0.11), (0.42, 0.43, 0.45),
-    (0.75, 0.08, 0.08), (0.10, 0.22, 0.62), (0.05, 0.45, 0.75), (0.10, 0.45, 0.18),
-    (0.92, 0.72, 0.05), (0.90, 0.40, 0.05), (0.45, 0.10, 0.45), (0.55, 0.35, 0.20),
-], dtype=np.float32)
+PAINTS = np.array(
+    [
+        (0.92, 0.92, 0.90),
+        (0.70, 0.72, 0.74),
+        (0.10, 0.10, 0.11),
+        (0.42, 0.43, 0.45),
+        (0.75, 0.08, 0.08),
+        (0.10, 0.22, 0.62),
+        (0.05, 0.45, 0.75),
+        (0.10, 0.45, 0.18),
+        (0.92, 0.72, 0.05),
+        (0.90, 0.40, 0.05),
+        (0.45, 0.10, 0.45),
+        (0.55, 0.35, 0.20),
+    ],
+    dtype=np.float32,
+)
 GLASS = (0.10, 0.13, 0.17)
 TYRE = (0.05, 0.05, 0.05)
 HEADLAMP = (1.0, 0.95, 0.80)
@@ -154,8 +178,11 @@ def random_paint(rng: np.random.Generator) -> np.ndarray:
 
 def _wheels(shape: VehicleShape, radius: float, axles: list[float]) -> list[Mesh]:
     y = shape.width / 2 - 0.14
-    return [cylinder_y(radius, 0.26, (x, side * y, radius), "wheel", TYRE)
-            for x in axles for side in (1, -1)]
+    return [
+        cylinder_y(radius, 0.26, (x, side * y, radius), "wheel", TYRE)
+        for x in axles
+        for side in (1, -1)
+    ]
 
 
 def _lamps(shape: VehicleShape, z: float) -> list[Mesh]:
@@ -178,11 +205,22 @@ def _car_like(shape: VehicleShape, paint) -> Mesh:
     cab_rear = -0.33 * L if shape.kind == "car" else -L / 2
     inset = 0.08
     glass = ("glass", GLASS)
-    cabin = box((cab_rear, -W / 2 + inset, belt), (cab_front, W / 2 - inset, H), *glass,
-                faces={"+z": ("body", paint)}, skip=("-z",))
+    cabin = box(
+        (cab_rear, -W / 2 + inset, belt),
+        (cab_front, W / 2 - inset, H),
+        *glass,
+        faces={"+z": ("body", paint)},
+        skip=("-z",),
+    )
     if shape.kind == "van":  # a van's rear and sides are panels, only the front is glazed
-        cabin = box((cab_rear, -W / 2 + inset, belt), (cab_front, W / 2 - inset, H), "body", paint,
-                    faces={"+x": glass}, skip=("-z",))
+        cabin = box(
+            (cab_rear, -W / 2 + inset, belt),
+            (cab_front, W / 2 - inset, H),
+            "body",
+            paint,
+            faces={"+x": glass},
+            skip=("-z",),
+        )
     axles = [0.33 * L, -0.33 * L]
     return concat([body, cabin, *_wheels(shape, wheel_r, axles), *_lamps(shape, belt - 0.22)])
 
@@ -192,11 +230,15 @@ def _truck(shape: VehicleShape, paint, cargo_colour) -> Mesh:
     L, W, H = shape.length, shape.width, shape.height
     cab_len, wheel_r = 2.1, 0.5
     cab = box((L / 2 - cab_len, -W / 2, 0.55), (L / 2, W / 2, 2.9), "body", paint)
-    windscreen = box((L / 2, -W / 2 + 0.15, 1.75), (L / 2 + 0.02, W / 2 - 0.15, 2.7), "glass", GLASS)
+    windscreen = box(
+        (L / 2, -W / 2 + 0.15, 1.75), (L / 2 + 0.02, W / 2 - 0.15, 2.7), "glass", GLASS
+    )
     cargo = box((-L / 2, -W / 2, 0.9), (L / 2 - cab_len - 0.15, W / 2, H), "body", cargo_colour)
     chassis = box((-L / 2 + 0.3, -W / 2 + 0.3, 0.5), (L / 2 - 0.3, W / 2 - 0.3, 0.9), "wheel", TYRE)
     axles = [L / 2 - 1.3, -L / 2 + 1.4, -L / 2 + 2.6]
-    return concat([cab, windscreen, cargo, chassis, *_wheels(shape, wheel_r, axles), *_lamps(shape, 0.7)])
+    return concat(
+        [cab, windscreen, cargo, chassis, *_wheels(shape, wheel_r, axles), *_lamps(shape, 0.7)]
+    )
 
 
 def vehicle_mesh(shape: VehicleShape, paint, cargo_colour=None) -> Mesh:

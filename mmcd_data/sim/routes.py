@@ -41,7 +41,11 @@ def build_route(x: float, y: float, yaw: float, segments: list[tuple]) -> Route:
             turn_per_step = angle / max(n, 1)
         for _ in range(n):
             mid = yaw + turn_per_step / 2  # chord of the arc step: exact for circles
-            chord = ROUTE_DS if turn_per_step == 0 else 2 * abs(np.sin(turn_per_step / 2)) * abs(ROUTE_DS / turn_per_step)
+            chord = (
+                ROUTE_DS
+                if turn_per_step == 0
+                else 2 * abs(np.sin(turn_per_step / 2)) * abs(ROUTE_DS / turn_per_step)
+            )
             x, y, yaw = x + chord * np.cos(mid), y + chord * np.sin(mid), yaw + turn_per_step
             xs.append(x), ys.append(y), yaws.append(yaw)
     return Route(np.stack([xs, ys], 1), np.asarray(yaws))
@@ -69,7 +73,9 @@ class RouteTable:
             self.table[i, :n, 3] = speed_profile(r, cruise)
             self.table[i, n:] = self.table[i, n - 1]  # beyond the end: extrapolated below
 
-    def lookup(self, route: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def lookup(
+        self, route: np.ndarray, s: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(x, y, yaw, curve speed limit) at arclength s on each route; straight on past the end."""
         length = self.lengths[route]
         sc = np.clip(s, 0.0, length)

@@ -68,7 +68,9 @@ class Scene:
 class _Builder:
     """Accumulates actors on a layout's lanes (plus extra routes) and their no-spawn zones."""
 
-    def __init__(self, layout: world.Layout, rng: np.random.Generator, extra: dict[str, Route] | None = None):
+    def __init__(
+        self, layout: world.Layout, rng: np.random.Generator, extra: dict[str, Route] | None = None
+    ):
         self.layout, self.rng = layout, rng
         self.route_list = list(layout.lanes.values()) + list((extra or {}).values())
         self.route_index = {n: i for i, n in enumerate(list(layout.lanes) + list(extra or {}))}
@@ -80,11 +82,17 @@ class _Builder:
         h = np.array([np.cos(r.yaw[0]), np.sin(r.yaw[0])])
         return float((np.array([x, y]) - r.xy[0]) @ h)
 
-    def add(self, role: str, kind: str, lane: str, s: float, v: float, v0: float, obeys_red: bool = True) -> int:
+    def add(
+        self, role: str, kind: str, lane: str, s: float, v: float, v0: float, obeys_red: bool = True
+    ) -> int:
         shape = random_shape(kind, self.rng)
         cargo = cargo_colour(self.rng) if kind == "truck" else None
         stop = self.layout.red_stop_s.get(lane, np.inf) if obeys_red else np.inf
-        self.actors.append(Actor(role, shape, random_paint(self.rng), self.route_index[lane], s, v, v0, stop, cargo))
+        self.actors.append(
+            Actor(
+                role, shape, random_paint(self.rng), self.route_index[lane], s, v, v0, stop, cargo
+            )
+        )
         return len(self.actors) - 1
 
     def add_platoon(self, threat: int, lane: str, rng: np.random.Generator) -> list[int]:
@@ -102,7 +110,9 @@ class _Builder:
         w.s, w.headway_s = a.s - (a.shape.length + w.shape.length) / 2 - gap, WITNESS_HEADWAY_S
         return i
 
-    def add_front(self, role: str, kind: str, lane: str, x: float, y: float, v: float, v0: float) -> int:
+    def add_front(
+        self, role: str, kind: str, lane: str, x: float, y: float, v: float, v0: float
+    ) -> int:
         """A vehicle whose front bumper is at (x, y), e.g. waiting at a stop line."""
         i = self.add(role, kind, lane, 0.0, v, v0)
         self.actors[i].s = self.s_at(lane, x, y) - self.actors[i].shape.length / 2
@@ -130,7 +140,9 @@ class _Builder:
             lane = lanes[k]
             stop = self.layout.red_stop_s.get(lane, np.inf)
             queued = s < stop < s + 45.0  # close to a red light: already waiting
-            self.add("background", str(kind), lane, s, 0.0 if queued else v0 * rng.uniform(0.8, 1.0), v0)
+            self.add(
+                "background", str(kind), lane, s, 0.0 if queued else v0 * rng.uniform(0.8, 1.0), v0
+            )
             placed += 1
 
 
@@ -157,7 +169,11 @@ def _witnesses_then_nearby(b: _Builder, ego: int, witnesses: list[int], n: int, 
     view while the ego brakes), then the other witnesses and vehicles nearby in random order."""
     chosen = witnesses[:3]
     ex, ey = _xy(b, ego)
-    near = [i for i, a in enumerate(b.actors) if i != ego and i not in witnesses and np.hypot(*(np.subtract(_xy(b, i), (ex, ey)))) < 100]
+    near = [
+        i
+        for i, a in enumerate(b.actors)
+        if i != ego and i not in witnesses and np.hypot(*(np.subtract(_xy(b, i), (ex, ey)))) < 100
+    ]
     rest = list(witnesses[3:])
     rng.shuffle(rest)
     rng.shuffle(near)
@@ -177,14 +193,27 @@ def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: 
     layout = world.two_lane_road(rng)
     b = _Builder(layout, rng)
     ego_s = 200.0 + rng.uniform(-5, 5)
-    ego = b.add("ego", "car", "east", ego_s, 20 * KMH * rng.uniform(0.9, 1.1), 30 * KMH * rng.uniform(0.95, 1.1))
+    ego = b.add(
+        "ego",
+        "car",
+        "east",
+        ego_s,
+        20 * KMH * rng.uniform(0.9, 1.1),
+        30 * KMH * rng.uniform(0.95, 1.1),
+    )
     gap = rng.uniform(7.0, 11.0)
     truck_v = rng.uniform(10, 14) * KMH
     truck = b.add("truck", "truck", "east", 0.0, truck_v, truck_v)
-    b.actors[truck].s = ego_s + b.actors[ego].shape.length / 2 + gap + b.actors[truck].shape.length / 2
+    b.actors[truck].s = (
+        ego_s + b.actors[ego].shape.length / 2 + gap + b.actors[truck].shape.length / 2
+    )
     plan = OvertakePlan(start_s=ego_s + rng.uniform(7.0, 13.0), truck=truck)
-    lead = b.add("witness", "car", "east", b.actors[truck].s + rng.uniform(20, 32), 9.0, rng.uniform(8, 10))
-    follower = b.add("witness", "car", "east", ego_s - rng.uniform(11, 18), 5.5, 7.0)  # behind the ego
+    lead = b.add(
+        "witness", "car", "east", b.actors[truck].s + rng.uniform(20, 32), 9.0, rng.uniform(8, 10)
+    )
+    follower = b.add(
+        "witness", "car", "east", ego_s - rng.uniform(11, 18), 5.5, 7.0
+    )  # behind the ego
     witnesses = [truck, lead, follower]
     threat = None
     if accident:
@@ -196,13 +225,22 @@ def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: 
             st, _ = alone.step(st, dt, ego_brake=False)
         v_h = rng.uniform(30, 40) * KMH
         x_meet = alone.poses(st)[0][alone.ego]
-        threat = b.add("threat", "car", "west", b.s_at("west", x_meet + v_h * t_meet, 0.0), v_h, v_h)
+        threat = b.add(
+            "threat", "car", "west", b.s_at("west", x_meet + v_h * t_meet, 0.0), v_h, v_h
+        )
         # the oncoming cars close behind it see it all the way; the gaps are too short to overtake
         # in, so the ego waits for them too (then the truck: it sees them pass its front)
         witnesses[:0] = b.add_platoon(threat, "west", rng)
     else:  # the same oncoming platoon, far enough off to meet the ego only after the trial
         v_h = rng.uniform(30, 40) * KMH
-        lead_car = b.add("background", "car", "west", b.s_at("west", _xy(b, ego)[0] + (v_h + 8.0) * LATE_S, 0.0), v_h, v_h)
+        lead_car = b.add(
+            "background",
+            "car",
+            "west",
+            b.s_at("west", _xy(b, ego)[0] + (v_h + 8.0) * LATE_S, 0.0),
+            v_h,
+            v_h,
+        )
         # It starts ≈ 180 m off, beyond the communication range: listed first, its cars would be
         # chosen as collaborators and leave the ego with one or two agents for half the trial,
         # which a collaborative model could read as "a normal trial". The cars near the ego
@@ -224,7 +262,14 @@ def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     truck = b.add_front("truck", "truck", "west_left", world.STOP_MAIN_X + 0.5, 1.75, 0.0, 0.0)
     north_car = b.add_front("witness", "car", "south", -1.75, world.STOP_CROSS_Y + 0.8, 0.0, 8.0)
     south_car = b.add_front("witness", "car", "north", 1.75, -world.STOP_CROSS_Y - 0.8, 0.0, 8.0)
-    b.add("background", "car", "east_left", b.s_at("east_left", start_x - rng.uniform(10, 16), -1.75), 5.0, 8.0)
+    b.add(
+        "background",
+        "car",
+        "east_left",
+        b.s_at("east_left", start_x - rng.uniform(10, 16), -1.75),
+        5.0,
+        8.0,
+    )
     witnesses = [north_car, south_car]
     threat = None
     if accident:
@@ -240,7 +285,9 @@ def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: f
         t_arr = _arrival(alone, 9.0, dt, lambda x, y, st: y > 3.2)
         v_h = rng.uniform(34, 40) * KMH
         x0 = 1.7 + v_h * (t_arr + rng.uniform(3.5, 5.0))
-        lead_car = b.add("background", "car", "west_through", b.s_at("west_through", x0, 5.25), v_h, v_h)
+        lead_car = b.add(
+            "background", "car", "west_through", b.s_at("west_through", x0, 5.25), v_h, v_h
+        )
         platoon = b.add_platoon(lead_car, "west_through", rng)
     # the car waiting on the north side street sees each of them cross in front of it
     witnesses[:] = platoon + [north_car, truck, south_car]
@@ -270,16 +317,33 @@ def red_light(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     south_car = b.add_front("witness", "car", "north", 1.75, -world.STOP_CROSS_Y - 0.8, 0.0, 8.0)
     # Across the intersection a car waits to turn left (yielding to the ego): it faces the cross
     # street from 9–11 m, so it has the red-light runner in view from its approach to its exit.
-    turner = b.add_front("witness", "car", "west_left", world.STOP_MAIN_X + rng.uniform(0.3, 2.0), 1.75, 0.0, 0.0)
+    turner = b.add_front(
+        "witness", "car", "west_left", world.STOP_MAIN_X + rng.uniform(0.3, 2.0), 1.75, 0.0, 0.0
+    )
     alone = _alone(b, [ego], ego)
     t_arr = _arrival(alone, 9.0, dt, lambda x, y, st: x > -1.75 - 3.0)
     v_r = rng.uniform(6, 9) * KMH  # slow: it crawls through on red, so the ego waits
     y0 = -5.25 + v_r * (t_arr + rng.uniform(-0.4, 0.7))
     if not accident:  # the same cross car, but it stops for its red light
         y0 = max(y0, world.STOP_CROSS_Y + 14.0)
-    threat = b.add("threat" if accident else "witness", "car", "south", b.s_at("south", 0, y0), v_r, v_r, obeys_red=not accident)
+    threat = b.add(
+        "threat" if accident else "witness",
+        "car",
+        "south",
+        b.s_at("south", 0, y0),
+        v_r,
+        v_r,
+        obeys_red=not accident,
+    )
     follower = b.add("witness", "car", "south", b.actors[threat].s - rng.uniform(14, 22), v_r, v_r)
-    oncoming = b.add("witness", "car", "west_through", b.s_at("west_through", rng.uniform(38, 60), 5.25), 8.5, 9.0)
+    oncoming = b.add(
+        "witness",
+        "car",
+        "west_through",
+        b.s_at("west_through", rng.uniform(38, 60), 5.25),
+        8.5,
+        9.0,
+    )
     b.forbid("east_through", b.s_at("east_through", start_x - 14, 0), b.s_at("east_through", 25, 0))
     b.forbid("east_left", b.s_at("east_left", front - 3, 0), b.s_at("east_left", 250, 0))
     b.forbid("west_through", b.s_at("west_through", 100, 0), b.s_at("west_through", -30, 0))
@@ -288,14 +352,27 @@ def red_light(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     b.forbid("north", b.s_at("north", 0, -world.STOP_CROSS_Y - 6), b.s_at("north", 0, 20))
     b.background(n_background, list(layout.lanes))
     witnesses = [turner, south_car, follower, trucks[0]]
-    return b, ego, threat if accident else None, witnesses, None, (-1.75, 6.0, -np.pi / 2)  # the cross street's approach
+    return (
+        b,
+        ego,
+        threat if accident else None,
+        witnesses,
+        None,
+        (-1.75, 6.0, -np.pi / 2),
+    )  # the cross street's approach
 
 
 BUILDERS = {"overtaking": overtaking, "left_turn": left_turn, "red_light": red_light}
 
 
-def build_scene(scenario: str, rng: np.random.Generator, accident: bool, n_background: int,
-                dt: float, n_collaborators: int | None = None) -> Scene:
+def build_scene(
+    scenario: str,
+    rng: np.random.Generator,
+    accident: bool,
+    n_background: int,
+    dt: float,
+    n_collaborators: int | None = None,
+) -> Scene:
     aerial = scenario.startswith("aerial_")
     ground = scenario.removeprefix("aerial_")
     b, ego, threat, witnesses, plan, approach = BUILDERS[ground](rng, accident, n_background, dt)
@@ -308,8 +385,19 @@ def build_scene(scenario: str, rng: np.random.Generator, accident: bool, n_backg
     if aerial:
         hover = _hover(b, ego, approach, rng)
     routes = RouteTable(b.route_list)
-    return Scene(scenario, accident, b.layout, routes, b.actors, ego, threat, collaborators, hover,
-                 plan, random_lighting(rng))
+    return Scene(
+        scenario,
+        accident,
+        b.layout,
+        routes,
+        b.actors,
+        ego,
+        threat,
+        collaborators,
+        hover,
+        plan,
+        random_lighting(rng),
+    )
 
 
 def _hover(b: _Builder, ego: int, approach, rng) -> Hover:
@@ -323,5 +411,11 @@ def _hover(b: _Builder, ego: int, approach, rng) -> Hover:
         ex, _ = _xy(b, ego)
         approach = (ex + 35.0, world.LANE_W / 2, 0.0)
     cx, cy, heading = approach
-    return Hover(cx + rng.uniform(-3, 3), cy + rng.uniform(-2, 2), rng.uniform(*HOVER_HEIGHT_M), float(heading),
-                 rng.uniform(70, 85), Drift.draw(rng))
+    return Hover(
+        cx + rng.uniform(-3, 3),
+        cy + rng.uniform(-2, 2),
+        rng.uniform(*HOVER_HEIGHT_M),
+        float(heading),
+        rng.uniform(70, 85),
+        Drift.draw(rng),
+    )

@@ -37,7 +37,9 @@ class LidarSpec:
         el = np.deg2rad(np.linspace(self.elevation_max_deg, self.elevation_min_deg, self.channels))
         az = np.linspace(0.0, 2 * np.pi, self.azimuths, endpoint=False)
         el, az = np.meshgrid(el, az, indexing="ij")
-        d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
+        d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(
+            -1, 3
+        )
         return d.astype(np.float32)
 
 
@@ -51,7 +53,9 @@ class CameraSpec:
 
     def intrinsics(self) -> CameraIntrinsics:
         f = (self.width / 2) / np.tan(np.deg2rad(self.hfov_deg) / 2)
-        return CameraIntrinsics(self.width, self.height, float(f), float(f), self.width / 2, self.height / 2)
+        return CameraIntrinsics(
+            self.width, self.height, float(f), float(f), self.width / 2, self.height / 2
+        )
 
     def directions(self) -> np.ndarray:
         """(H·W, 3) rays in the optical frame (z forward, x right, y down), row-major."""
@@ -159,18 +163,26 @@ class FrameGeometry:
     def __init__(self, static: Mesh, vehicles: list[Mesh]):
         self.static_vertices = static.vertices
         self.local = np.concatenate([m.vertices for m in vehicles]).astype(np.float32)
-        self.vertex_actor = np.concatenate([np.full(len(m.vertices), i) for i, m in enumerate(vehicles)])
+        self.vertex_actor = np.concatenate(
+            [np.full(len(m.vertices), i) for i, m in enumerate(vehicles)]
+        )
         offsets = np.cumsum([len(static.vertices)] + [len(m.vertices) for m in vehicles[:-1]])
-        self.triangles = np.concatenate([static.triangles] + [m.triangles + o for m, o in zip(vehicles, offsets)]).astype(np.uint32)
+        self.triangles = np.concatenate(
+            [static.triangles] + [m.triangles + o for m, o in zip(vehicles, offsets)]
+        ).astype(np.uint32)
         self.surface = np.concatenate([static.surface] + [m.surface for m in vehicles])
         self.albedo = np.concatenate([static.albedo] + [m.albedo for m in vehicles])
-        self.actor = np.concatenate([np.full(static.n_triangles, NO_ACTOR)]
-                                    + [np.full(m.n_triangles, i) for i, m in enumerate(vehicles)])
+        self.actor = np.concatenate(
+            [np.full(static.n_triangles, NO_ACTOR)]
+            + [np.full(m.n_triangles, i) for i, m in enumerate(vehicles)]
+        )
         self.reflectivity = REFLECTIVITY[self.surface]
         self.emissive = EMISSIVE[self.surface]
         self.scene: o3d.t.geometry.RaycastingScene | None = None
 
-    def place(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, z: np.ndarray | None = None) -> None:
+    def place(
+        self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, z: np.ndarray | None = None
+    ) -> None:
         """Pose every mesh: yaw about +z, then (x, y, z); z is 0 for ground vehicles (the UAV flies)."""
         a = self.vertex_actor
         c, s = np.cos(yaw[a]), np.sin(yaw[a])
@@ -182,7 +194,9 @@ class FrameGeometry:
         scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(self.triangles))
         self.scene = scene
 
-    def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def cast(
+        self, origins: np.ndarray, directions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t_hit (inf on a miss), primitive id (-1 on a miss), unit normal) per ray."""
         return self.cast_rays(ray_buffer(origins, directions))
 
@@ -210,9 +224,17 @@ def ray_buffer(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
     return rays
 
 
-def lidar_points(spec: LidarSpec, dirs_sensor: np.ndarray, t: np.ndarray, prim: np.ndarray,
-                 normals: np.ndarray, world_dirs: np.ndarray, geometry: FrameGeometry, self_actor: int,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def lidar_points(
+    spec: LidarSpec,
+    dirs_sensor: np.ndarray,
+    t: np.ndarray,
+    prim: np.ndarray,
+    normals: np.ndarray,
+    world_dirs: np.ndarray,
+    geometry: FrameGeometry,
+    self_actor: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4) float32 x, y, z, intensity in the sensor frame, and the actor of each return.
 
     Intensity: reflectivity of the material × Lambert cosine of the incidence angle, with noise;
@@ -222,7 +244,9 @@ def lidar_points(spec: LidarSpec, dirs_sensor: np.ndarray, t: np.ndarray, prim: 
     keep = (prim >= 0) & (t <= spec.max_range_m) & (actor != self_actor)
     keep &= rng.random(len(t)) >= spec.dropout
     kept = np.flatnonzero(keep)  # row gathers by index (take) are several times faster than by mask
-    t_k = t[kept] + rng.normal(0.0, spec.range_noise_m, len(kept))  # float64 from here, as the noise
+    t_k = t[kept] + rng.normal(
+        0.0, spec.range_noise_m, len(kept)
+    )  # float64 from here, as the noise
     cos_inc = np.abs(row_dot(normals.take(kept, 0), world_dirs.take(kept, 0)))
     inten = geometry.reflectivity[prim[kept]] * (0.3 + 0.7 * cos_inc)
     inten = np.clip(inten + rng.normal(0.0, spec.intensity_noise, len(inten)), 0.0, 1.0)

@@ -37,7 +37,13 @@ def random_lighting(rng: np.random.Generator) -> Lighting:
     warmth = 1.0 - (el - np.deg2rad(22)) / np.deg2rad(46)  # low sun: warmer light, paler sky
     zenith = np.array([0.30, 0.50, 0.85]) + rng.uniform(-0.05, 0.05, 3)
     horizon = np.array([0.80, 0.85, 0.92]) + warmth * np.array([0.08, 0.02, -0.06])
-    return Lighting(sun, rng.uniform(0.75, 1.05), rng.uniform(0.30, 0.42), np.clip(zenith, 0, 1), np.clip(horizon, 0, 1))
+    return Lighting(
+        sun,
+        rng.uniform(0.75, 1.05),
+        rng.uniform(0.30, 0.42),
+        np.clip(zenith, 0, 1),
+        np.clip(horizon, 0, 1),
+    )
 
 
 def sky(directions: np.ndarray, light: Lighting) -> np.ndarray:
@@ -53,7 +59,7 @@ def sky(directions: np.ndarray, light: Lighting) -> np.ndarray:
 def _grain(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Deterministic value noise in [-1, 1] on integer lattice points (an integer hash)."""
     h = (a.astype(np.int64) * 73856093) ^ (b.astype(np.int64) * 19349663)
-    return ((h & 1023).astype(np.float32) / 511.5 - 1.0)
+    return (h & 1023).astype(np.float32) / 511.5 - 1.0
 
 
 def _detail(albedo, surface, points, normals) -> tuple[np.ndarray, np.ndarray]:
@@ -81,15 +87,28 @@ def _detail(albedo, surface, points, normals) -> tuple[np.ndarray, np.ndarray]:
     return out, glazed
 
 
-def shade(geometry: FrameGeometry, origins: np.ndarray, directions: np.ndarray, t: np.ndarray,
-          prim: np.ndarray, normals: np.ndarray, light: Lighting) -> np.ndarray:
+def shade(
+    geometry: FrameGeometry,
+    origins: np.ndarray,
+    directions: np.ndarray,
+    t: np.ndarray,
+    prim: np.ndarray,
+    normals: np.ndarray,
+    light: Lighting,
+) -> np.ndarray:
     """Linear-ish RGB in [0, 1] for every camera ray (origins and directions taken as float32, the
     precision Open3D casts them at)."""
     return shade_rays(geometry, ray_buffer(origins, directions), t, prim, normals, light)
 
 
-def shade_rays(geometry: FrameGeometry, rays: np.ndarray, t: np.ndarray, prim: np.ndarray,
-               normals: np.ndarray, light: Lighting) -> np.ndarray:
+def shade_rays(
+    geometry: FrameGeometry,
+    rays: np.ndarray,
+    t: np.ndarray,
+    prim: np.ndarray,
+    normals: np.ndarray,
+    light: Lighting,
+) -> np.ndarray:
     """`shade` for rays packed as (N, 6) float32 origin, direction rows, as they were cast.
 
     Rows are gathered by index (`take`) into contiguous arrays and scattered with `_put_rows`:
@@ -115,7 +134,9 @@ def shade_rays(geometry: FrameGeometry, rays: np.ndarray, t: np.ndarray, prim: n
     in_shadow = np.zeros(len(p), bool)
     in_shadow[lit] = geometry.occluded(shadow_origin, sun, SHADOW_RAY_M)
     sun_term = light.sun_intensity * cos_sun * ~in_shadow
-    sky_term = light.ambient * (0.75 + 0.25 * np.clip(n[:, 2], 0, 1))  # more skylight on upward faces
+    sky_term = light.ambient * (
+        0.75 + 0.25 * np.clip(n[:, 2], 0, 1)
+    )  # more skylight on upward faces
     c = albedo * (sky_term + sun_term)[:, None]
     glazed = np.flatnonzero(glass)
     dg, ng = d.take(glazed, 0), n.take(glazed, 0)
@@ -147,8 +168,9 @@ def _put_rows(out: np.ndarray, index: np.ndarray, rows: np.ndarray) -> None:
 _GAMMA = (np.linspace(0, 1, 256) ** (1 / 1.15) * 255).round().astype(np.uint8)  # mild tone curve
 
 
-def encode_jpeg(rgb: np.ndarray, width: int, height: int, quality: int, noise: float,
-                rng: np.random.Generator) -> tuple[bytes, np.ndarray]:
+def encode_jpeg(
+    rgb: np.ndarray, width: int, height: int, quality: int, noise: float, rng: np.random.Generator
+) -> tuple[bytes, np.ndarray]:
     """Tone-map, add sensor noise, JPEG at a fixed quality; returns the bytes and the 8-bit image.
 
     Worked in place, in the same operations as tone-map → + noise·σ → round, clip; the tone curve by
@@ -164,7 +186,9 @@ def encode_jpeg(rgb: np.ndarray, width: int, height: int, quality: int, noise: f
     grain += 0.5
     np.clip(grain, 0, 255, out=grain)
     img8 = grain.astype(np.uint8)
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img8, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    ok, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(img8, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
+    )
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return buf.tobytes(), img8

@@ -51,7 +51,9 @@ class TrialSpec:
 
 def trial_rng(seed: int, scenario: str, index: int) -> np.random.Generator:
     """Independent of worker count and order: a function of (seed, scenario, index) only."""
-    return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(scenario.encode()), index]))
+    return np.random.default_rng(
+        np.random.SeedSequence([seed, zlib.crc32(scenario.encode()), index])
+    )
 
 
 @dataclass
@@ -67,8 +69,14 @@ def _rigs(scene: Scene) -> list[_Rig]:
     rigs += [_Rig(name, i, *_vehicle_mounts(scene, i)) for name, i in scene.collaborators.items()]
     if scene.hover is not None:
         h = scene.hover
-        rigs.append(_Rig(schema.AERIAL_COLLABORATORS[0], len(scene.actors), sensors.aerial_lidar_mount(h.pitch_deg),
-                         sensors.aerial_camera_mount(h.pitch_deg)))
+        rigs.append(
+            _Rig(
+                schema.AERIAL_COLLABORATORS[0],
+                len(scene.actors),
+                sensors.aerial_lidar_mount(h.pitch_deg),
+                sensors.aerial_camera_mount(h.pitch_deg),
+            )
+        )
     return rigs
 
 
@@ -116,7 +124,11 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
     rig = SensingRig(spec, scene, geometry, rigs, lidar_dirs, cam_dirs, noise_rng, clock)
     for i in range(spec.frames):
         x, y, yaw = traffic.poses(st)
-        yaw_rate = 0.0 if prev_yaw is None else float(np.angle(np.exp(1j * (yaw[scene.ego] - prev_yaw)))) / dt
+        yaw_rate = (
+            0.0
+            if prev_yaw is None
+            else float(np.angle(np.exp(1j * (yaw[scene.ego] - prev_yaw)))) / dt
+        )
         prev_yaw = yaw[scene.ego]
         accel = float(traffic.idm(st)[0][scene.ego])
         act = expert.decide(traffic, st, accel, yaw_rate, braking)
@@ -126,14 +138,35 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
         placed, speeds, extra = _with_uav(scene, (x, y, yaw), st.v, boxes, i / spec.rate_hz)
         agents, counts = _sense(rig, placed, speeds, hazard)
         actors = ground_truth.actors_message(scene, traffic, st, boxes, hazard, extra)
-        frames.append(Frame(i, START_NS + round(i * 1e9 / spec.rate_hz), agents, act.as_dict(),
-                            {"actor": hazard, "agents": counts}, actors))
+        frames.append(
+            Frame(
+                i,
+                START_NS + round(i * 1e9 / spec.rate_hz),
+                agents,
+                act.as_dict(),
+                {"actor": hazard, "agents": counts},
+                actors,
+            )
+        )
         st, _ = traffic.step(st, dt, ego_brake=bool(act.brake))
         clock.lap("expert")
-    info = TrialInfo(spec.scenario, schema.trial_id(spec.scenario, spec.index), spec.seed, SOURCE,
-                     f"{SOURCE} {mmcd_data.__version__}", spec.rate_hz, spec.comm_range_m)
+    info = TrialInfo(
+        spec.scenario,
+        schema.trial_id(spec.scenario, spec.index),
+        spec.seed,
+        SOURCE,
+        f"{SOURCE} {mmcd_data.__version__}",
+        spec.rate_hz,
+        spec.comm_range_m,
+    )
     cameras = {r.name: camera_of(spec, r).intrinsics() for r in rigs}
-    return Trial(info, frames, cameras, {r.name: r.lidar_mount for r in rigs}, {r.name: r.camera_mount for r in rigs})
+    return Trial(
+        info,
+        frames,
+        cameras,
+        {r.name: r.lidar_mount for r in rigs},
+        {r.name: r.camera_mount for r in rigs},
+    )
 
 
 def _with_uav(scene: Scene, xyyaw, v: np.ndarray, boxes, t: float):
@@ -146,14 +179,18 @@ def _with_uav(scene: Scene, xyyaw, v: np.ndarray, boxes, t: float):
     (hx, hy, hz, hyaw), rate = scene.hover.state(t)
     i = len(x)
     entry = ground_truth.entry(i, "uav", boxes[i], hx, hy, hz, hyaw, rate[:3])
-    return ((np.append(x, hx), np.append(y, hy), np.append(yaw, hyaw), np.append(z, hz)),
-            np.append(v, np.linalg.norm(rate[:3])), [entry])
+    return (
+        (np.append(x, hx), np.append(y, hy), np.append(yaw, hyaw), np.append(z, hz)),
+        np.append(v, np.linalg.norm(rate[:3])),
+        [entry],
+    )
 
 
 @dataclass(frozen=True)
 class SensingRig:
     """What sensing needs that stays fixed for a whole trial: the scene and its geometry, every
     agent's rig, the sensors' ray directions, the noise generator and the stage clock."""
+
     spec: TrialSpec
     scene: Scene
     geometry: FrameGeometry
@@ -172,6 +209,7 @@ class SensingRig:
 @dataclass(frozen=True)
 class _Cast:
     """One frame's batched ray cast: per ray its (origin, direction) row, distance, primitive and normal."""
+
     rays: np.ndarray  # (N, 6) float32, as cast
     t: np.ndarray
     prim: np.ndarray
@@ -184,9 +222,11 @@ class _Cast:
     def cameras(self, n_agents: int, n_lidar: int) -> _Cast:
         """The camera rays alone, agent after agent: each agent's block minus its first n_lidar rays
         (reshape-and-slice copies: far cheaper than gathering by an index array)."""
+
         def tail(a: np.ndarray) -> np.ndarray:
             per_agent = a.reshape(n_agents, -1, *a.shape[1:])
             return per_agent[:, n_lidar:].reshape(-1, *a.shape[1:])
+
         return _Cast(tail(self.rays), tail(self.t), tail(self.prim), tail(self.normals))
 
 
@@ -199,9 +239,17 @@ def _sense(rig: SensingRig, placed, speeds: np.ndarray, hazard: int | None):
     for k, r in enumerate(present):
         points, lidar_actor = _lidar(rig, cast, k, r)
         jpeg, pixel_actor = _camera(rig, cams, colour, k, r)
-        agents[r.name] = AgentFrame(poses[r.name], round(float(speeds[r.actor]), 6), jpeg, points,
-                                    _depth(rig, cams, k, r) if rig.spec.depth else None)
-        counts[r.name] = {"lidar_returns": _hits(lidar_actor, hazard), "pixels": _hits(pixel_actor, hazard)}
+        agents[r.name] = AgentFrame(
+            poses[r.name],
+            round(float(speeds[r.actor]), 6),
+            jpeg,
+            points,
+            _depth(rig, cams, k, r) if rig.spec.depth else None,
+        )
+        counts[r.name] = {
+            "lidar_returns": _hits(lidar_actor, hazard),
+            "pixels": _hits(pixel_actor, hazard),
+        }
     return agents, counts
 
 
@@ -209,21 +257,31 @@ def _place(rig: SensingRig, placed) -> tuple[dict[str, np.ndarray], list[_Rig]]:
     """Move the meshes to this frame's poses; every rig's pose, and the rigs within comm range."""
     x, y, yaw, z = placed
     rig.geometry.place(x, y, yaw, z)
-    poses = {r.name: sensors.pose_matrix(x[r.actor], y[r.actor], yaw[r.actor], z[r.actor]) for r in rig.rigs}
+    poses = {
+        r.name: sensors.pose_matrix(x[r.actor], y[r.actor], yaw[r.actor], z[r.actor])
+        for r in rig.rigs
+    }
     ego_xyz = poses[schema.EGO][:3, 3]
-    present = [r for r in rig.rigs if np.linalg.norm(poses[r.name][:3, 3] - ego_xyz) <= rig.spec.comm_range_m]
+    present = [
+        r
+        for r in rig.rigs
+        if np.linalg.norm(poses[r.name][:3, 3] - ego_xyz) <= rig.spec.comm_range_m
+    ]
     return poses, present
 
 
 def _cast(rig: SensingRig, poses: dict[str, np.ndarray], present: list[_Rig]) -> _Cast:
     """One batch for all present agents (per agent: its LiDAR rays, then its camera rays), the
     rotated directions written straight into the (N, 6) buffer Open3D casts."""
-    blocks = [(poses[r.name] @ m, d) for r in present
-              for m, d in ((r.lidar_mount, rig.lidar_dirs), (r.camera_mount, rig.cam_dirs[r.name]))]
+    blocks = [
+        (poses[r.name] @ m, d)
+        for r in present
+        for m, d in ((r.lidar_mount, rig.lidar_dirs), (r.camera_mount, rig.cam_dirs[r.name]))
+    ]
     rays = np.empty((sum(len(d) for _, d in blocks), 6), np.float32)
     start = 0
     for world, d in blocks:
-        block = rays[start:start + len(d)]
+        block = rays[start : start + len(d)]
         block[:, :3] = world[:3, 3].astype(np.float32)
         sensors.rotate(d, world[:3, :3], out=block[:, 3:])
         start += len(d)
@@ -236,7 +294,9 @@ def _cast(rig: SensingRig, poses: dict[str, np.ndarray], present: list[_Rig]) ->
 def _shade_cameras(rig: SensingRig, cast: _Cast, n_present: int) -> tuple[_Cast, np.ndarray]:
     """The camera rays of the batch and their colours, shaded in one call."""
     cams = cast.cameras(n_present, rig.rays_per_agent[0])
-    colour = shade_rays(rig.geometry, cams.rays, cams.t, cams.prim, cams.normals, rig.scene.lighting)
+    colour = shade_rays(
+        rig.geometry, cams.rays, cams.t, cams.prim, cams.normals, rig.scene.lighting
+    )
     rig.clock.lap("shading")
     return cams, colour
 
@@ -245,18 +305,35 @@ def _lidar(rig: SensingRig, cast: _Cast, k: int, r: _Rig) -> tuple[np.ndarray, n
     """Agent k's LiDAR points and the actor each return hit."""
     n_l, n_c = rig.rays_per_agent
     sl = slice(k * (n_l + n_c), k * (n_l + n_c) + n_l)
-    out = sensors.lidar_points(rig.spec.lidar, rig.lidar_dirs, cast.t[sl], cast.prim[sl], cast.normals[sl],
-                               cast.dirs[sl], rig.geometry, r.actor, rig.rng)
+    out = sensors.lidar_points(
+        rig.spec.lidar,
+        rig.lidar_dirs,
+        cast.t[sl],
+        cast.prim[sl],
+        cast.normals[sl],
+        cast.dirs[sl],
+        rig.geometry,
+        r.actor,
+        rig.rng,
+    )
     rig.clock.lap("lidar")
     return out
 
 
-def _camera(rig: SensingRig, cams: _Cast, colour: np.ndarray, k: int, r: _Rig) -> tuple[bytes, np.ndarray]:
+def _camera(
+    rig: SensingRig, cams: _Cast, colour: np.ndarray, k: int, r: _Rig
+) -> tuple[bytes, np.ndarray]:
     """Agent k's JPEG and the actor each pixel sees (its own body excluded)."""
     cam_spec = rig.spec.camera
     cam = slice(k * cam_spec.width * cam_spec.height, (k + 1) * cam_spec.width * cam_spec.height)
-    jpeg, _ = encode_jpeg(colour[cam], cam_spec.width, cam_spec.height, cam_spec.jpeg_quality,
-                          cam_spec.pixel_noise, rig.rng)
+    jpeg, _ = encode_jpeg(
+        colour[cam],
+        cam_spec.width,
+        cam_spec.height,
+        cam_spec.jpeg_quality,
+        cam_spec.pixel_noise,
+        rig.rng,
+    )
     rig.clock.lap("encode")
     px_prim = cams.prim[cam]
     px_actor = np.where(px_prim >= 0, rig.geometry.actor[np.maximum(px_prim, 0)], sensors.NO_ACTOR)
@@ -267,7 +344,7 @@ def _camera(rig: SensingRig, cams: _Cast, colour: np.ndarray, k: int, r: _Rig) -
 def _depth(rig: SensingRig, cams: _Cast, k: int, r: _Rig) -> np.ndarray:
     """Agent k's depth image from the distances its camera rays already hit (no extra cast)."""
     n = rig.spec.camera.width * rig.spec.camera.height
-    return sensors.depth_image(rig.spec.camera, rig.cam_dirs[r.name], cams.t[k * n:(k + 1) * n])
+    return sensors.depth_image(rig.spec.camera, rig.cam_dirs[r.name], cams.t[k * n : (k + 1) * n])
 
 
 def _hits(actor_of_each: np.ndarray, hazard: int | None) -> int:

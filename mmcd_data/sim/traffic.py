@@ -41,7 +41,9 @@ class Actor:
     v0: float  # desired speed, m/s
     stop_s: float = np.inf  # arclength of a red stop line on its route that it obeys
     cargo: np.ndarray | None = None
-    headway_s: float = IDM_HEADWAY_S  # IDM time headway; a witness following the threat keeps a short one
+    headway_s: float = (
+        IDM_HEADWAY_S  # IDM time headway; a witness following the threat keeps a short one
+    )
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,7 @@ class OvertakePlan:
 class Lane:
     """Per actor, from its route at its arclength: footprint centre (x, y) in the world (lateral
     offset applied), the route's heading there, and the curve speed limit."""
+
     x: np.ndarray
     y: np.ndarray
     yaw: np.ndarray
@@ -73,7 +76,13 @@ class State:
 
 
 class Traffic:
-    def __init__(self, routes: RouteTable, actors: list[Actor], ego: int, overtake: OvertakePlan | None = None):
+    def __init__(
+        self,
+        routes: RouteTable,
+        actors: list[Actor],
+        ego: int,
+        overtake: OvertakePlan | None = None,
+    ):
         self.routes, self.actors, self.ego, self.overtake = routes, actors, ego, overtake
         self.route = np.array([a.route for a in actors])
         self.length = np.array([a.shape.length for a in actors])
@@ -89,8 +98,12 @@ class Traffic:
 
     def initial_state(self) -> State:
         n = len(self.actors)
-        return State(np.array([a.s for a in self.actors], float), np.array([a.v for a in self.actors], float),
-                     np.zeros(n), np.zeros(n))
+        return State(
+            np.array([a.s for a in self.actors], float),
+            np.array([a.v for a in self.actors], float),
+            np.zeros(n),
+            np.zeros(n),
+        )
 
     def lane(self, st: State) -> Lane:
         """Everything read off the routes at st: one lookup, which `lane_frame`, `poses`, `idm` and
@@ -98,12 +111,16 @@ class Traffic:
         x, y, yaw, curve_limit = self.routes.lookup(self.route, st.s)
         return Lane(x - st.d * np.sin(yaw), y + st.d * np.cos(yaw), yaw, curve_limit)
 
-    def lane_frame(self, st: State, lane: Lane | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def lane_frame(
+        self, st: State, lane: Lane | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World (x, y) of every footprint centre and the heading of its route there."""
         lane = self.lane(st) if lane is None else lane
         return lane.x, lane.y, lane.yaw
 
-    def poses(self, st: State, lane: Lane | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def poses(
+        self, st: State, lane: Lane | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World (x, y, yaw) of every actor's footprint centre; yaw turns with a lane change."""
         x, y, yaw = self.lane_frame(st, lane)
         return x, y, yaw + np.arctan2(st.d_rate, np.maximum(st.v, 0.1))
@@ -140,7 +157,9 @@ class Traffic:
         lead = np.where(use_stop, -1, lead)
         v0 = np.maximum(np.minimum(self.v0, lane.curve_limit), 1e-3)
         v = st.v
-        s_star = IDM_MIN_GAP + np.maximum(0.0, v * self.headway + v * (v - v_lead) / self._idm_brake_term)
+        s_star = IDM_MIN_GAP + np.maximum(
+            0.0, v * self.headway + v * (v - v_lead) / self._idm_brake_term
+        )
         free = 1.0 - (v / v0) ** IDM_DELTA
         interaction = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
         a = np.clip(self.a_max * (free - interaction), -MAX_DECEL, self.a_max)
@@ -148,7 +167,9 @@ class Traffic:
         a[parked] = np.where(v[parked] > 0, -MAX_DECEL, 0.0)
         return a, lead
 
-    def step(self, st: State, dt: float, ego_brake: bool, lane: Lane | None = None) -> tuple[State, np.ndarray]:
+    def step(
+        self, st: State, dt: float, ego_brake: bool, lane: Lane | None = None
+    ) -> tuple[State, np.ndarray]:
         """Advance every actor by dt; returns the new state and the accelerations applied."""
         a, _ = self.idm(st, lane)
         if ego_brake:
@@ -191,7 +212,10 @@ def footprints_overlap(x, y, yaw, half_len, half_wid, i: int, inflate=(0.5, 0.3)
     dx, dy = x - x[i], y - y[i]
     c, s = np.cos(yaw), np.sin(yaw)
     ci, si = np.cos(yaw[i]), np.sin(yaw[i])
-    ux, uy = np.empty((4, len(x))), np.empty((4, len(x)))  # filled row by row: np.stack/np.full cost more
+    ux, uy = (
+        np.empty((4, len(x))),
+        np.empty((4, len(x))),
+    )  # filled row by row: np.stack/np.full cost more
     ux[0], ux[1], ux[2], ux[3] = ci, -si, c, -s
     uy[0], uy[1], uy[2], uy[3] = si, ci, s, c
 

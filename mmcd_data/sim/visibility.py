@@ -42,8 +42,10 @@ class TrialFrames:
 
     @property
     def accident_prone(self) -> bool:
-        return any(h is not None and h.get("actor") is not None and not int(a["brake"])
-                   for a, h in zip(self.actions, self.hazards))
+        return any(
+            h is not None and h.get("actor") is not None and not int(a["brake"])
+            for a, h in zip(self.actions, self.hazards)
+        )
 
 
 def _best(counts: Mapping[str, Mapping], prefix: str) -> tuple[int, int, bool]:
@@ -51,8 +53,11 @@ def _best(counts: Mapping[str, Mapping], prefix: str) -> tuple[int, int, bool]:
     others = [c for a, c in counts.items() if a.startswith(prefix)]
     px = max((int(c.get("pixels", 0)) for c in others), default=0)
     pts = max((int(c.get("lidar_returns", 0)) for c in others), default=0)
-    both = any(int(c.get("pixels", 0)) >= WITNESS_PIXELS and int(c.get("lidar_returns", 0)) >= WITNESS_RETURNS
-               for c in others)
+    both = any(
+        int(c.get("pixels", 0)) >= WITNESS_PIXELS
+        and int(c.get("lidar_returns", 0)) >= WITNESS_RETURNS
+        for c in others
+    )
     return px, pts, both
 
 
@@ -90,8 +95,12 @@ def _row(scenario: str, trials: list[TrialFrames]) -> dict:
         return float(np.mean(values)) if n else None
 
     return {
-        "scenario": scenario, "trials": len(trials), "accident_trials": sum(t.accident_prone for t in trials),
-        "frames": frames, "brake_share": brakes / frames if frames else 0.0, "brake_frames_judged": n,
+        "scenario": scenario,
+        "trials": len(trials),
+        "accident_trials": sum(t.accident_prone for t in trials),
+        "frames": frames,
+        "brake_share": brakes / frames if frames else 0.0,
+        "brake_frames_judged": n,
         "ego_sees": share(np.add(ego_px, ego_pts) > 0),
         "ego_blind": share(np.less_equal(ego_pts, EGO_BLIND_RETURNS)),
         "collab_median_px": float(np.median(px)) if n else None,
@@ -105,9 +114,11 @@ def _row(scenario: str, trials: list[TrialFrames]) -> dict:
 def goals_met(row: Mapping) -> dict[str, bool]:
     """Which goals the row meets (aerial only where it has an aerial collaborator)."""
     lo, hi = BRAKE_SHARE_GOAL
-    out = {"brake_share": lo <= row["brake_share"] <= hi,
-           "witness": (row["witness"] or 0.0) >= WITNESS_GOAL,
-           "ego_blind": (row["ego_blind"] or 0.0) >= EGO_BLIND_GOAL}
+    out = {
+        "brake_share": lo <= row["brake_share"] <= hi,
+        "witness": (row["witness"] or 0.0) >= WITNESS_GOAL,
+        "ego_blind": (row["ego_blind"] or 0.0) >= EGO_BLIND_GOAL,
+    }
     if row.get("aerial") is not None:
         out["aerial"] = row["aerial"] >= AERIAL_GOAL
     return out
@@ -115,19 +126,24 @@ def goals_met(row: Mapping) -> dict[str, bool]:
 
 def markdown(rows: Sequence[Mapping]) -> str:
     """The table BENCHMARKS.md records."""
+
     def pct(v):
         return "–" if v is None else f"{100 * v:.0f} %"
 
     def num(v):
         return "–" if v is None else f"{v:.0f}"
 
-    head = ("| scenario | trials (accident) | brake share | brake frames judged | ego sees hazard | ego ≤ 5 returns "
-            "| best collaborator: median px | median returns | ≥ 100 px | witness (≥ 40 returns & ≥ 300 px) "
-            "| UAV ≥ 300 px |\n|" + "---|" * 11)
+    head = (
+        "| scenario | trials (accident) | brake share | brake frames judged | ego sees hazard | ego ≤ 5 returns "
+        "| best collaborator: median px | median returns | ≥ 100 px | witness (≥ 40 returns & ≥ 300 px) "
+        "| UAV ≥ 300 px |\n|" + "---|" * 11
+    )
     lines = [head]
     for r in rows:
-        lines.append(f"| {r['scenario']} | {r['trials']} ({r['accident_trials']}) | {100 * r['brake_share']:.1f} % "
-                     f"| {r['brake_frames_judged']} | {pct(r['ego_sees'])} | {pct(r['ego_blind'])} "
-                     f"| {num(r['collab_median_px'])} | {num(r['collab_median_returns'])} | {pct(r['collab_100px'])} "
-                     f"| {pct(r['witness'])} | {pct(r['aerial'])} |")
+        lines.append(
+            f"| {r['scenario']} | {r['trials']} ({r['accident_trials']}) | {100 * r['brake_share']:.1f} % "
+            f"| {r['brake_frames_judged']} | {pct(r['ego_sees'])} | {pct(r['ego_blind'])} "
+            f"| {num(r['collab_median_px'])} | {num(r['collab_median_returns'])} | {pct(r['collab_100px'])} "
+            f"| {pct(r['witness'])} | {pct(r['aerial'])} |"
+        )
     return "\n".join(lines)

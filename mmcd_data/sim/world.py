@@ -28,10 +28,19 @@ SIDEWALK = (0.62, 0.60, 0.56)
 KERB = (0.72, 0.72, 0.70)
 GROUND = (0.36, 0.42, 0.26)  # verges and lots: dry grass
 POLE = (0.40, 0.41, 0.43)
-FACADES = np.array([
-    (0.80, 0.72, 0.60), (0.62, 0.33, 0.25), (0.70, 0.70, 0.68), (0.88, 0.86, 0.80),
-    (0.55, 0.57, 0.60), (0.76, 0.60, 0.45), (0.45, 0.50, 0.55), (0.85, 0.80, 0.68),
-], dtype=np.float32)
+FACADES = np.array(
+    [
+        (0.80, 0.72, 0.60),
+        (0.62, 0.33, 0.25),
+        (0.70, 0.70, 0.68),
+        (0.88, 0.86, 0.80),
+        (0.55, 0.57, 0.60),
+        (0.76, 0.60, 0.45),
+        (0.45, 0.50, 0.55),
+        (0.85, 0.80, 0.68),
+    ],
+    dtype=np.float32,
+)
 LIGHT_ON = {"red": (1.0, 0.12, 0.08), "amber": (1.0, 0.65, 0.05), "green": (0.15, 1.0, 0.35)}
 LIGHT_OFF = (0.12, 0.12, 0.12)
 
@@ -48,8 +57,17 @@ def _ground(extent: float) -> Mesh:
     return quad_z(-extent, extent, -extent, extent, -0.02, "ground", GROUND)
 
 
-def _dashes(axis: int, offset: float, lo: float, hi: float, colour, dash=3.0, gap=6.0,
-            width=0.15, skip: tuple[float, float] | None = None) -> list[Mesh]:
+def _dashes(
+    axis: int,
+    offset: float,
+    lo: float,
+    hi: float,
+    colour,
+    dash=3.0,
+    gap=6.0,
+    width=0.15,
+    skip: tuple[float, float] | None = None,
+) -> list[Mesh]:
     """Dashed line along `axis` (0: x, 1: y) at `offset`; `dash=None` draws it solid."""
     out, step = [], (hi - lo) if dash is None else dash + gap
     for a in np.arange(lo, hi, step):
@@ -57,30 +75,42 @@ def _dashes(axis: int, offset: float, lo: float, hi: float, colour, dash=3.0, ga
         if skip and not (b <= skip[0] or a >= skip[1]):
             continue
         x0, x1, y0, y1 = (a, b, offset - width / 2, offset + width / 2)
-        out.append(quad_z(x0, x1, y0, y1, MARK_Z, "marking", colour) if axis == 0
-                   else quad_z(y0, y1, x0, x1, MARK_Z, "marking", colour))
+        out.append(
+            quad_z(x0, x1, y0, y1, MARK_Z, "marking", colour)
+            if axis == 0
+            else quad_z(y0, y1, x0, x1, MARK_Z, "marking", colour)
+        )
     return out
 
 
 def _solid(axis, offset, lo, hi, colour, width=0.15, skip=None) -> list[Mesh]:
     if skip:  # two pieces either side of the intersection box
-        return (_dashes(axis, offset, lo, skip[0], colour, None, width=width)
-                + _dashes(axis, offset, skip[1], hi, colour, None, width=width))
+        return _dashes(axis, offset, lo, skip[0], colour, None, width=width) + _dashes(
+            axis, offset, skip[1], hi, colour, None, width=width
+        )
     return _dashes(axis, offset, lo, hi, colour, None, width=width)
 
 
 def _sidewalk(x0, x1, y0, y1) -> Mesh:
     """A raised slab: walkable top, kerb-coloured sides."""
     side = ("kerb", KERB)
-    return box((x0, y0, 0.0), (x1, y1, KERB_H), "sidewalk", SIDEWALK,
-               faces={f: side for f in ("-x", "+x", "-y", "+y")}, skip=("-z",))
+    return box(
+        (x0, y0, 0.0),
+        (x1, y1, KERB_H),
+        "sidewalk",
+        SIDEWALK,
+        faces={f: side for f in ("-x", "+x", "-y", "+y")},
+        skip=("-z",),
+    )
 
 
 def _building(x0, x1, y0, y1, rng) -> Mesh:
     height = rng.uniform(6.0, 28.0)
     colour = np.clip(FACADES[rng.integers(len(FACADES))] * rng.uniform(0.9, 1.08), 0, 1)
     roof = ("building", colour * 0.7)
-    return box((x0, y0, 0.0), (x1, y1, height), "building", colour, faces={"+z": roof}, skip=("-z",))
+    return box(
+        (x0, y0, 0.0), (x1, y1, height), "building", colour, faces={"+z": roof}, skip=("-z",)
+    )
 
 
 def _building_row(axis: int, side: float, lo: float, hi: float, setback: float, rng) -> list[Mesh]:
@@ -90,7 +120,9 @@ def _building_row(axis: int, side: float, lo: float, hi: float, setback: float, 
         width, depth = rng.uniform(10, 28), rng.uniform(9, 20)
         b = min(a + width, hi)
         near, far = sorted((side * setback, side * (setback + depth)))
-        out.append(_building(a, b, near, far, rng) if axis == 0 else _building(near, far, a, b, rng))
+        out.append(
+            _building(a, b, near, far, rng) if axis == 0 else _building(near, far, a, b, rng)
+        )
         a = b + rng.uniform(1.5, 8.0)
     return out
 
@@ -101,7 +133,12 @@ def _street_lamp(x, y, arm_dir: tuple[float, float]) -> list[Mesh]:
     tip = (x + 1.6 * ax, y + 1.6 * ay)
     lo = (min(x, tip[0]) - 0.06, min(y, tip[1]) - 0.06, 6.85)
     hi = (max(x, tip[0]) + 0.06, max(y, tip[1]) + 0.06, 7.0)
-    head = box((tip[0] - 0.3, tip[1] - 0.3, 6.7), (tip[0] + 0.3, tip[1] + 0.3, 6.85), "pole", (0.25, 0.25, 0.27))
+    head = box(
+        (tip[0] - 0.3, tip[1] - 0.3, 6.7),
+        (tip[0] + 0.3, tip[1] + 0.3, 6.85),
+        "pole",
+        (0.25, 0.25, 0.27),
+    )
     return [post, box(lo, hi, "pole", POLE), head]
 
 
@@ -110,8 +147,21 @@ def _sign(x, y, facing_x: bool) -> list[Mesh]:
     post = box((x - 0.05, y - 0.05, KERB_H), (x + 0.05, y + 0.05, 2.4), "pole", POLE)
     dx, dy = (0.04, 0.35) if facing_x else (0.35, 0.04)
     rim = box((x - dx, y - dy, 2.2), (x + dx, y + dy, 2.9), "sign", (0.80, 0.08, 0.08))
-    face = box((x - dx - 0.01, y - dy + 0.08, 2.28), (x + dx + 0.01, y + dy - 0.08, 2.82), "sign", (0.95, 0.95, 0.95)) \
-        if facing_x else box((x - dx + 0.08, y - dy - 0.01, 2.28), (x + dx - 0.08, y + dy + 0.01, 2.82), "sign", (0.95, 0.95, 0.95))
+    face = (
+        box(
+            (x - dx - 0.01, y - dy + 0.08, 2.28),
+            (x + dx + 0.01, y + dy - 0.08, 2.82),
+            "sign",
+            (0.95, 0.95, 0.95),
+        )
+        if facing_x
+        else box(
+            (x - dx + 0.08, y - dy - 0.01, 2.28),
+            (x + dx - 0.08, y + dy + 0.01, 2.82),
+            "sign",
+            (0.95, 0.95, 0.95),
+        )
+    )
     return [post, rim, face]
 
 
@@ -127,7 +177,14 @@ def _traffic_light(x, y, facing: tuple[float, float], state: str) -> list[Mesh]:
         half = (0.02 if fx else 0.12, 0.02 if fy else 0.12)
         c = LIGHT_ON[colour] if colour == state else LIGHT_OFF
         surf = "lamp" if colour == state else "pole"
-        lamps.append(box((cx - half[0], cy - half[1], z - 0.12), (cx + half[0], cy + half[1], z + 0.12), surf, c))
+        lamps.append(
+            box(
+                (cx - half[0], cy - half[1], z - 0.12),
+                (cx + half[0], cy + half[1], z + 0.12),
+                surf,
+                c,
+            )
+        )
     return [post, head, *lamps]
 
 
@@ -135,7 +192,9 @@ def two_lane_road(rng: np.random.Generator, x0: float = -200.0, x1: float = 400.
     half = LANE_W
     parts = [_ground(700.0), quad_z(x0, x1, -half, half, 0.0, "road", ROAD_GREY)]
     parts += _dashes(0, 0.0, x0, x1, MARK_WHITE)
-    parts += _solid(0, half - 0.25, x0, x1, MARK_WHITE) + _solid(0, -half + 0.25, x0, x1, MARK_WHITE)
+    parts += _solid(0, half - 0.25, x0, x1, MARK_WHITE) + _solid(
+        0, -half + 0.25, x0, x1, MARK_WHITE
+    )
     for side in (1, -1):
         inner = side * half
         parts.append(_sidewalk(x0, x1, *sorted((inner, inner + side * SIDEWALK_W))))
@@ -162,7 +221,9 @@ def _crossroads_markings() -> list[Mesh]:
     box_x, box_y = (-STOP_MAIN_X, STOP_MAIN_X), (-STOP_CROSS_Y, STOP_CROSS_Y)
     e = EXTENT
     out = []
-    out += _solid(0, 0.12, -e, e, MARK_YELLOW, skip=box_x) + _solid(0, -0.12, -e, e, MARK_YELLOW, skip=box_x)
+    out += _solid(0, 0.12, -e, e, MARK_YELLOW, skip=box_x) + _solid(
+        0, -0.12, -e, e, MARK_YELLOW, skip=box_x
+    )
     for y in (LANE_W, -LANE_W):
         out += _dashes(0, y, -e, e, MARK_WHITE, skip=box_x)
     for y in (MAIN_HALF - 0.25, -MAIN_HALF + 0.25):
@@ -173,14 +234,24 @@ def _crossroads_markings() -> list[Mesh]:
     w = 0.4  # stop lines across the approach lanes
     out.append(quad_z(-STOP_MAIN_X - w, -STOP_MAIN_X, -MAIN_HALF, 0, MARK_Z, "marking", MARK_WHITE))
     out.append(quad_z(STOP_MAIN_X, STOP_MAIN_X + w, 0, MAIN_HALF, MARK_Z, "marking", MARK_WHITE))
-    out.append(quad_z(0, CROSS_HALF, -STOP_CROSS_Y - w, -STOP_CROSS_Y, MARK_Z, "marking", MARK_WHITE))
-    out.append(quad_z(-CROSS_HALF, 0, STOP_CROSS_Y, STOP_CROSS_Y + w, MARK_Z, "marking", MARK_WHITE))
+    out.append(
+        quad_z(0, CROSS_HALF, -STOP_CROSS_Y - w, -STOP_CROSS_Y, MARK_Z, "marking", MARK_WHITE)
+    )
+    out.append(
+        quad_z(-CROSS_HALF, 0, STOP_CROSS_Y, STOP_CROSS_Y + w, MARK_Z, "marking", MARK_WHITE)
+    )
     for sy in (1, -1):  # zebra crossings over the cross street, stripes along its traffic
         y0, y1 = sorted((sy * (MAIN_HALF + 0.4), sy * (STOP_CROSS_Y - 0.5)))
-        out += [quad_z(x, x + 0.5, y0, y1, MARK_Z, "marking", MARK_WHITE) for x in np.arange(-3.1, 3.0, 1.0)]
+        out += [
+            quad_z(x, x + 0.5, y0, y1, MARK_Z, "marking", MARK_WHITE)
+            for x in np.arange(-3.1, 3.0, 1.0)
+        ]
     for sx in (1, -1):  # and over the main road
         x0, x1 = sorted((sx * (CROSS_HALF + 0.4), sx * (STOP_MAIN_X - 0.5)))
-        out += [quad_z(x0, x1, y, y + 0.5, MARK_Z, "marking", MARK_WHITE) for y in np.arange(-6.6, 6.5, 1.0)]
+        out += [
+            quad_z(x0, x1, y, y + 0.5, MARK_Z, "marking", MARK_WHITE)
+            for y in np.arange(-6.6, 6.5, 1.0)
+        ]
     return out
 
 
@@ -198,7 +269,9 @@ def _crossroads_corners(rng) -> list[Mesh]:
             row = _building_row(0, sy, CROSS_HALF + SIDEWALK_W + 1.5, EXTENT, setback, rng)
             out += [_mirror(b, sx, 1) for b in row]
             start = setback + 22.0  # the cross-street row begins behind the main-road corner block
-            row = _building_row(0, sx, start, EXTENT, CROSS_HALF + SIDEWALK_W + rng.uniform(1.5, 3.0), rng)
+            row = _building_row(
+                0, sx, start, EXTENT, CROSS_HALF + SIDEWALK_W + rng.uniform(1.5, 3.0), rng
+            )
             out += [_mirror(_swap_xy(b), 1, sy) for b in row]
             for d in np.arange(20 + rng.uniform(0, 10), EXTENT, 32.0):
                 out += _street_lamp(sx * d, sy * (MAIN_HALF + 0.6), (0.0, -sy))
@@ -217,8 +290,10 @@ def _swap_xy(mesh: Mesh) -> Mesh:
 def crossroads(rng: np.random.Generator) -> Layout:
     e = EXTENT
     parts = [_ground(700.0), quad_z(-e, e, -MAIN_HALF, MAIN_HALF, 0.0, "road", ROAD_GREY)]
-    parts += [quad_z(-CROSS_HALF, CROSS_HALF, MAIN_HALF, e, 0.0, "road", ROAD_GREY),
-              quad_z(-CROSS_HALF, CROSS_HALF, -e, -MAIN_HALF, 0.0, "road", ROAD_GREY)]
+    parts += [
+        quad_z(-CROSS_HALF, CROSS_HALF, MAIN_HALF, e, 0.0, "road", ROAD_GREY),
+        quad_z(-CROSS_HALF, CROSS_HALF, -e, -MAIN_HALF, 0.0, "road", ROAD_GREY),
+    ]
     parts += _crossroads_markings() + _crossroads_corners(rng)
     # Main road green, cross street red; each head stands at the near-right corner of its approach.
     parts += _traffic_light(-STOP_MAIN_X - 0.5, -MAIN_HALF - 1.0, (-1, 0), "green")
@@ -244,6 +319,13 @@ def left_turn_route(start_x: float, radius: float = 8.0) -> Route:
     """From the eastbound left-turn lane into the northbound lane of the cross street."""
     lw = LANE_W
     arc_start_x = lw / 2 - radius  # the arc ends heading north at x = +lw/2
-    return build_route(start_x, -lw / 2, 0.0, [
-        ("line", arc_start_x - start_x), ("arc", radius, np.pi / 2), ("line", EXTENT),
-    ])
+    return build_route(
+        start_x,
+        -lw / 2,
+        0.0,
+        [
+            ("line", arc_start_x - start_x),
+            ("arc", radius, np.pi / 2),
+            ("line", EXTENT),
+        ],
+    )

@@ -12,8 +12,14 @@ AutoCast episode folders, sources/coopernaut.py). Every problem with the data is
 from __future__ import annotations
 
 from mmcd_data.sources.discover import discover
-from mmcd_data.sources.options import (FORMAT_COOPERNAUT, FORMAT_MCAP, FORMAT_ROSBAG2, FORMATS, SourceItem,
-                                       SourceOptions)
+from mmcd_data.sources.options import (
+    FORMAT_COOPERNAUT,
+    FORMAT_MCAP,
+    FORMAT_ROSBAG2,
+    FORMATS,
+    SourceItem,
+    SourceOptions,
+)
 from mmcd_data.sources.paths import regular_file
 from mmcd_data.trial import Recording
 
@@ -25,7 +31,9 @@ def load(item: SourceItem, options: SourceOptions) -> Recording:
     from mmcd_data.sources.ros2 import load_ros2
 
     if item.fmt == FORMAT_MCAP:
-        regular_file(item.path, item.source_root, allow_empty=False)  # the path rule: sources/paths.py
+        regular_file(
+            item.path, item.source_root, allow_empty=False
+        )  # the path rule: sources/paths.py
         return read_recording(item.path)
     if item.fmt == FORMAT_ROSBAG2:
         return load_ros2(item, options)
@@ -34,5 +42,13 @@ def load(item: SourceItem, options: SourceOptions) -> Recording:
     raise ValueError(f"unknown source format {item.fmt!r}; expected one of {', '.join(FORMATS)}")
 
 
-__all__ = ["FORMATS", "FORMAT_COOPERNAUT", "FORMAT_MCAP", "FORMAT_ROSBAG2", "SourceItem", "SourceOptions",
-           "discover", "load"]
+__all__ = [
+    "FORMATS",
+    "FORMAT_COOPERNAUT",
+    "FORMAT_MCAP",
+    "FORMAT_ROSBAG2",
+    "SourceItem",
+    "SourceOptions",
+    "discover",
+    "load",
+]

@@ -39,9 +39,9 @@ import numpy as np
 from mmcd_data import schema
 from mmcd_data.errors import DataError
 from mmcd_data.sources import handedness
+from mmcd_data.sources.jpeg import encode_jpeg
 from mmcd_data.sources.naming import UNKNOWN_SCENARIO, measured_rate_hz, trial_id_for
 from mmcd_data.sources.options import SourceItem, SourceOptions
-from mmcd_data.sources.jpeg import encode_jpeg
 from mmcd_data.sources.paths import folder_inside, read_bytes
 from mmcd_data.trial import CameraIntrinsics, Recording, Stamped, TrialInfo
 from mmcd_data.validate import check_action, check_points, check_pose, check_scalar, decode_image
@@ -56,7 +56,9 @@ CAMERA_HEIGHT_M = 50.0  # Utils.LidarRange: the BEV camera sits this far above t
 CAMERA_FOV_DEG = 90.0
 MEASUREMENTS = "measurements"
 NPY_MAGIC = b"\x93NUMPY"
-_OPTICAL_TO_BODY = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
+_OPTICAL_TO_BODY = np.array(
+    [[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64
+)
 
 
 def is_episode(path: Path) -> bool:
@@ -73,7 +75,7 @@ def scenario_of(path: Path, options: SourceOptions) -> tuple[str, list[str]]:
     for i in range(len(parts) - 1, -1, -1):
         m = AUTOCAST_DIR_RE.match(parts[i])
         if m and int(m.group(1)) in AUTOCAST_SCENARIOS:
-            return options.scenario or AUTOCAST_SCENARIOS[int(m.group(1))], list(parts[i + 1:])
+            return options.scenario or AUTOCAST_SCENARIOS[int(m.group(1))], list(parts[i + 1 :])
     return options.scenario or UNKNOWN_SCENARIO, list(parts[-2:])
 
 
@@ -86,7 +88,11 @@ def _npy_header(path: Path, data: bytes) -> tuple[tuple[int, ...], np.dtype, int
     f = io.BytesIO(data)
     try:
         major, _ = np.lib.format.read_magic(f)
-        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        read = (
+            np.lib.format.read_array_header_1_0
+            if major == 1
+            else np.lib.format.read_array_header_2_0
+        )
         shape, _, dtype = read(f)
     except ValueError as e:
         raise DataError(path, f"not a .npy array: bad header ({e})") from None
@@ -99,11 +105,16 @@ def load_npy(path: Path, root: str | Path) -> np.ndarray:
     data = read_bytes(path, root)
     shape, dtype, start = _npy_header(path, data)
     if dtype.hasobject:
-        raise DataError(path, "holds Python objects (dtype object, stored pickled): refused to unpickle")
+        raise DataError(
+            path, "holds Python objects (dtype object, stored pickled): refused to unpickle"
+        )
     expected, held = int(np.prod(shape)) * dtype.itemsize, len(data) - start
     if held < expected:
-        raise DataError(path, f"truncated .npy: its header says {shape} {dtype} ({expected} bytes), "
-                              f"the file holds {held}")
+        raise DataError(
+            path,
+            f"truncated .npy: its header says {shape} {dtype} ({expected} bytes), "
+            f"the file holds {held}",
+        )
     if len(shape) != 2 or shape[1] not in (3, 4):
         raise DataError(path, f"wrong shape {shape}: expected (N, 3) or (N, 4) points")
     if dtype.kind != "f":
@@ -129,7 +140,10 @@ def png_to_jpeg(path: Path, root: str | Path, size: tuple[int, int] | None) -> b
     if img is None:
         raise DataError(path, f"not a readable PNG image ({noise or 'OpenCV cannot decode it'})")
     if size is not None and (img.shape[1], img.shape[0]) != size:
-        raise DataError(path, f"image is {img.shape[1]}x{img.shape[0]}, the episode's first is {size[0]}x{size[1]}")
+        raise DataError(
+            path,
+            f"image is {img.shape[1]}x{img.shape[0]}, the episode's first is {size[0]}x{size[1]}",
+        )
     return encode_jpeg(img)
 
 
@@ -155,15 +169,23 @@ def _sensor_dirs(episode: Path, sensor: str, root: str | Path) -> dict[str, Path
 
 
 def _transform_pose(path: Path, where: str, transform: dict) -> np.ndarray:
-    values = {k: check_scalar(str(path), f"{where} {k}", transform.get(k, 0.0 if k in ("roll", "pitch") else None))
-              for k in ("x", "y", "z", "roll", "pitch", "yaw")}
+    values = {
+        k: check_scalar(
+            str(path), f"{where} {k}", transform.get(k, 0.0 if k in ("roll", "pitch") else None)
+        )
+        for k in ("x", "y", "z", "roll", "pitch", "yaw")
+    }
     pose = handedness.carla_transform_to_pose(*values.values())
     check_pose(str(path), where, pose)
     return pose
 
 
 def _lidar_mount(path: Path, actor_id: str, actor: dict) -> np.ndarray:
-    extent = check_scalar(str(path), f"other_actors.{actor_id}.bounding_box.extent_z", actor["bounding_box"]["extent_z"])
+    extent = check_scalar(
+        str(path),
+        f"other_actors.{actor_id}.bounding_box.extent_z",
+        actor["bounding_box"]["extent_z"],
+    )
     height = 2 * abs(extent) + LIDAR_ROOF_TOP_M
     return handedness.carla_transform_to_pose(0.0, 0.0, height, 0.0, 0.0, LIDAR_YAW_CORRECTION_DEG)
 
@@ -180,10 +202,16 @@ class _Episode:
         self.episode, self.root, self.rec, self.threshold = episode, root, rec, threshold
         self.lidar_dirs = _sensor_dirs(episode, "LIDAR", root)
         if ego_id not in self.lidar_dirs:
-            raise DataError(episode, f"no {ego_id}_LIDAR folder for the ego (actor {ego_id}); LiDAR folders: "
-                                     f"{', '.join(sorted(d.name for d in self.lidar_dirs.values())) or 'none'}")
+            raise DataError(
+                episode,
+                f"no {ego_id}_LIDAR folder for the ego (actor {ego_id}); LiDAR folders: "
+                f"{', '.join(sorted(d.name for d in self.lidar_dirs.values())) or 'none'}",
+            )
         others = sorted((a for a in self.lidar_dirs if a != ego_id), key=int)
-        self.agents = {ego_id: schema.EGO, **{a: f"cav{i}" for i, a in enumerate(others, start=1) if i <= 9}}
+        self.agents = {
+            ego_id: schema.EGO,
+            **{a: f"cav{i}" for i, a in enumerate(others, start=1) if i <= 9},
+        }
         self.rgb = _sensor_dirs(episode, "RGB", root).get(ego_id)
         self.image_size: tuple[int, int] | None = None
 
@@ -196,15 +224,27 @@ class _Episode:
         for actor_id, agent in self.agents.items():
             actor = actors.get(actor_id)
             if agent == schema.EGO:
-                rec.poses.setdefault(agent, []).append(Stamped(t, _transform_pose(path, "ego_vehicle_transform",
-                                                                                  m["ego_vehicle_transform"])))
+                rec.poses.setdefault(agent, []).append(
+                    Stamped(
+                        t,
+                        _transform_pose(path, "ego_vehicle_transform", m["ego_vehicle_transform"]),
+                    )
+                )
                 speed = actor["velocity"] if actor else m["ego_vehicle_can_speed"]
             elif actor is not None:
-                rec.poses.setdefault(agent, []).append(Stamped(t, _transform_pose(
-                    path, f"other_actors.{actor_id}.transform", actor["transform"])))
+                rec.poses.setdefault(agent, []).append(
+                    Stamped(
+                        t,
+                        _transform_pose(
+                            path, f"other_actors.{actor_id}.transform", actor["transform"]
+                        ),
+                    )
+                )
                 speed = actor["velocity"]
             if agent == schema.EGO or actor is not None:
-                rec.speeds.setdefault(agent, []).append(Stamped(t, check_scalar(where, f"speed of actor {actor_id}", speed)))
+                rec.speeds.setdefault(agent, []).append(
+                    Stamped(t, check_scalar(where, f"speed of actor {actor_id}", speed))
+                )
             if actor is not None and agent not in rec.lidar_mounts:
                 rec.lidar_mounts[agent] = _lidar_mount(path, actor_id, actor)
             npy = self.lidar_dirs[actor_id] / f"{path.stem}.npy"
@@ -212,13 +252,22 @@ class _Episode:
                 rec.lidar.setdefault(agent, []).append(Stamped(t, lidar_points(npy, self.root)))
         png = self.rgb / f"{path.stem}.png" if self.rgb is not None else None
         if png is not None and (png.exists() or png.is_symlink()):
-            rec.images.setdefault(schema.EGO, []).append(Stamped(t, png_to_jpeg(png, self.root, self.image_size)))
+            rec.images.setdefault(schema.EGO, []).append(
+                Stamped(t, png_to_jpeg(png, self.root, self.image_size))
+            )
             if self.image_size is None:
-                img = cv2.imdecode(np.frombuffer(rec.images[schema.EGO][0].value, np.uint8), cv2.IMREAD_COLOR)
+                img = cv2.imdecode(
+                    np.frombuffer(rec.images[schema.EGO][0].value, np.uint8), cv2.IMREAD_COLOR
+                )
                 self.image_size = (img.shape[1], img.shape[0])
         raw = float(m["brake"])
-        action = {"brake": int(raw >= self.threshold) if np.isfinite(raw) else 0, "brake_raw": raw,
-                  "throttle": m["throttle"], "steer": m["steer"], "speed": rec.speeds[schema.EGO][-1].value}
+        action = {
+            "brake": int(raw >= self.threshold) if np.isfinite(raw) else 0,
+            "brake_raw": raw,
+            "throttle": m["throttle"],
+            "steer": m["steer"],
+            "speed": rec.speeds[schema.EGO][-1].value,
+        }
         check_action(where, "action", action)
         action["throttle"], action["steer"] = float(action["throttle"]), float(action["steer"])
         rec.actions.append(Stamped(t, action))
@@ -227,7 +276,10 @@ class _Episode:
 def _frame_files(episode: Path, root: str) -> list[Path]:
     folder = episode / MEASUREMENTS
     if not folder.is_dir():
-        raise DataError(episode, f"no {MEASUREMENTS}/ folder: sensor folders without measurements cannot make frames")
+        raise DataError(
+            episode,
+            f"no {MEASUREMENTS}/ folder: sensor folders without measurements cannot make frames",
+        )
     folder_inside(folder, root)
     files = sorted(folder.glob("*.json"), key=lambda p: int(p.stem) if p.stem.isdigit() else -1)
     if not files:
@@ -258,6 +310,12 @@ def load_coopernaut(item: SourceItem, options: SourceOptions) -> Recording:
         rec.cameras[schema.EGO] = CameraIntrinsics(w, h, f, f, w / 2, h / 2)
         rec.camera_mounts[schema.EGO] = _camera_mount()
     ref = rec.lidar.get(schema.EGO, [])
-    rec.info = TrialInfo(info.scenario, info.trial_id, None, info.source, info.origin,
-                         measured_rate_hz([s.t_ns for s in ref], CARLA_FPS))
+    rec.info = TrialInfo(
+        info.scenario,
+        info.trial_id,
+        None,
+        info.source,
+        info.origin,
+        measured_rate_hz([s.t_ns for s in ref], CARLA_FPS),
+    )
     return rec

@@ -21,7 +21,13 @@ from pathlib import Path
 
 from mmcd_data.errors import DataError
 from mmcd_data.sources.coopernaut import MEASUREMENTS, SENSOR_DIR_RE, is_episode
-from mmcd_data.sources.options import FORMAT_COOPERNAUT, FORMAT_MCAP, FORMAT_ROSBAG2, SourceItem, SourceOptions
+from mmcd_data.sources.options import (
+    FORMAT_COOPERNAUT,
+    FORMAT_MCAP,
+    FORMAT_ROSBAG2,
+    SourceItem,
+    SourceOptions,
+)
 from mmcd_data.sources.paths import regular_file
 from mmcd_data.sources.ros2_bag import METADATA_FILE, ROS2_PROFILE, read_header_profile
 
@@ -55,7 +61,11 @@ def _search(folder: Path, forced: str | None, root: Path) -> list[SourceItem]:
     if forced in (None, FORMAT_ROSBAG2):
         items += [SourceItem(str(b), FORMAT_ROSBAG2, str(root)) for b in bags]
     if forced in (None, FORMAT_COOPERNAUT):
-        items += [SourceItem(str(e), FORMAT_COOPERNAUT, str(root)) for e in _episodes(folder) if e not in bags]
+        items += [
+            SourceItem(str(e), FORMAT_COOPERNAUT, str(root))
+            for e in _episodes(folder)
+            if e not in bags
+        ]
     if forced != FORMAT_COOPERNAUT:
         for f in sorted(folder.rglob("*.mcap")):
             if f.name.startswith(".") or any(b in f.parents for b in bags):
@@ -68,7 +78,9 @@ def _search(folder: Path, forced: str | None, root: Path) -> list[SourceItem]:
 
 def _listing(folder: Path) -> str:
     names = sorted(os.listdir(folder))
-    shown = ", ".join(names[:_LISTING_LIMIT]) + (f", … ({len(names)} entries)" if len(names) > _LISTING_LIMIT else "")
+    shown = ", ".join(names[:_LISTING_LIMIT]) + (
+        f", … ({len(names)} entries)" if len(names) > _LISTING_LIMIT else ""
+    )
     return shown or "nothing (empty folder)"
 
 
@@ -83,7 +95,10 @@ def discover_one(path: str, options: SourceOptions) -> list[SourceItem]:
             return [SourceItem(str(p.parent), FORMAT_ROSBAG2, str(root.parent))]
         if p.suffix == ".mcap":
             return [SourceItem(str(p), _mcap_format(p, forced, root), str(root))]
-        raise DataError(path, "not a recording: expected a .mcap file, a rosbag2 directory or a COOPERNAUT episode folder")
+        raise DataError(
+            path,
+            "not a recording: expected a .mcap file, a rosbag2 directory or a COOPERNAUT episode folder",
+        )
     if not p.is_dir():
         raise DataError(path, "not a regular file or folder (a FIFO or device?)")
     if _is_bag(p) and forced in (None, FORMAT_ROSBAG2):
@@ -92,9 +107,12 @@ def discover_one(path: str, options: SourceOptions) -> list[SourceItem]:
         return [SourceItem(str(p), FORMAT_COOPERNAUT, str(root))]
     items = _search(p, forced, root)
     if not items:
-        kinds = {None: "MCAP trial, rosbag2 directory (metadata.yaml) or COOPERNAUT episode (measurements/)",
-                 FORMAT_MCAP: "MCAP trial", FORMAT_ROSBAG2: "rosbag2 directory or ROS 2 .mcap",
-                 FORMAT_COOPERNAUT: "COOPERNAUT episode (measurements/ or <actor>_LIDAR folders)"}
+        kinds = {
+            None: "MCAP trial, rosbag2 directory (metadata.yaml) or COOPERNAUT episode (measurements/)",
+            FORMAT_MCAP: "MCAP trial",
+            FORMAT_ROSBAG2: "rosbag2 directory or ROS 2 .mcap",
+            FORMAT_COOPERNAUT: "COOPERNAUT episode (measurements/ or <actor>_LIDAR folders)",
+        }
         raise DataError(path, f"no {kinds[forced]} found; it holds: {_listing(p)}")
     return items
 

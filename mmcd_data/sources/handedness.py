@@ -47,15 +47,18 @@ def carla_rotation_matrix(roll_deg: float, pitch_deg: float, yaw_deg: float) -> 
     cy, sy = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
     cr, sr = np.cos(np.radians(roll_deg)), np.sin(np.radians(roll_deg))
     cp, sp = np.cos(np.radians(pitch_deg)), np.sin(np.radians(pitch_deg))
-    return np.array([
-        [cp * cy, cy * sp * sr - sy * cr, -(cy * sp * cr + sy * sr)],
-        [sy * cp, sy * sp * sr + cy * cr, cy * sr - sy * sp * cr],
-        [sp, -(cp * sr), cp * cr],
-    ])
+    return np.array(
+        [
+            [cp * cy, cy * sp * sr - sy * cr, -(cy * sp * cr + sy * sr)],
+            [sy * cp, sy * sp * sr + cy * cr, cy * sr - sy * sp * cr],
+            [sp, -(cp * sr), cp * cr],
+        ]
+    )
 
 
-def carla_transform_to_pose(x: float, y: float, z: float, roll: float = 0.0, pitch: float = 0.0,
-                            yaw: float = 0.0) -> np.ndarray:
+def carla_transform_to_pose(
+    x: float, y: float, z: float, roll: float = 0.0, pitch: float = 0.0, yaw: float = 0.0
+) -> np.ndarray:
     """A CARLA transform (metres, degrees, left-handed) → our right-handed 4×4 pose."""
     pose = np.eye(4)
     pose[:3, :3] = carla_rotation_matrix(roll, pitch, yaw)

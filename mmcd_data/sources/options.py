@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from mmcd_data.errors import UserError
 from mmcd_data import schema
+from mmcd_data.errors import UserError
 
 FORMAT_MCAP = "mcap"  # our trial profile (docs/data-contract.md §2.1)
 FORMAT_ROSBAG2 = "rosbag2"  # rosbag2 directory or bare ROS 2 .mcap (carla-ros-bridge)
@@ -16,13 +16,17 @@ FORMATS = (FORMAT_MCAP, FORMAT_ROSBAG2, FORMAT_COOPERNAUT)
 @dataclass(frozen=True)
 class SourceOptions:
     fmt: str | None = None  # force "mcap" | "rosbag2" | "coopernaut"
-    topic_map: str | None = None  # TOML overriding ego role, topic → (agent, modality), brake threshold
+    topic_map: str | None = (
+        None  # TOML overriding ego role, topic → (agent, modality), brake threshold
+    )
     brake_threshold: float = schema.DEFAULT_BRAKE_THRESHOLD
     scenario: str | None = None  # scenario name for sources that lack one
 
     def __post_init__(self) -> None:
         if self.fmt is not None and self.fmt not in FORMATS:
-            raise UserError(f"unknown source format {self.fmt!r}; expected one of {', '.join(FORMATS)}")
+            raise UserError(
+                f"unknown source format {self.fmt!r}; expected one of {', '.join(FORMATS)}"
+            )
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,9 @@ def resolve_inside(path: str | os.PathLike, root: str | os.PathLike) -> Path:
     raise DataError(path, f"{what} {resolved}, outside the source {top}: not read")
 
 
-def regular_file(path: str | os.PathLike, root: str | os.PathLike, allow_empty: bool = True) -> Path:
+def regular_file(
+    path: str | os.PathLike, root: str | os.PathLike, allow_empty: bool = True
+) -> Path:
     """The resolved path of a regular file inside `root`, else DataError (nothing is opened)."""
     resolved = resolve_inside(path, root)
     try:
@@ -35,7 +37,13 @@ def regular_file(path: str | os.PathLike, root: str | os.PathLike, allow_empty: 
     except OSError as e:
         raise DataError(path, f"cannot read ({e.strerror or e})") from None
     if not stat.S_ISREG(st.st_mode):
-        kind = "a folder" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode) else "not a regular file"
+        kind = (
+            "a folder"
+            if stat.S_ISDIR(st.st_mode)
+            else "a FIFO"
+            if stat.S_ISFIFO(st.st_mode)
+            else "not a regular file"
+        )
         raise DataError(path, f"{kind} where a file should be: not read")
     if not allow_empty and st.st_size == 0:
         raise DataError(path, "empty file (0 bytes)")

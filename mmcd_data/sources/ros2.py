@@ -29,13 +29,25 @@ from mcap_ros2.decoder import DecoderFactory
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError
-from mmcd_data.sources import handedness, ros2_decode as rd
+from mmcd_data.sources import handedness
+from mmcd_data.sources import ros2_decode as rd
 from mmcd_data.sources.naming import UNKNOWN_SCENARIO, measured_rate_hz, trial_id_for
 from mmcd_data.sources.options import SourceItem, SourceOptions
 from mmcd_data.sources.ros2_bag import BagMessage, bag_files, merge_messages, topic_types
-from mmcd_data.sources.topic_map import (CAMERA, CAMERA_INFO_TYPE, CONTROL, DEPTH, LIDAR, ODOMETRY, STATUS,
-                                         WORLD_FRAMES, ResolvedTopics, TopicMap, load_topic_map,
-                                         resolve_topics)
+from mmcd_data.sources.topic_map import (
+    CAMERA,
+    CAMERA_INFO_TYPE,
+    CONTROL,
+    DEPTH,
+    LIDAR,
+    ODOMETRY,
+    STATUS,
+    WORLD_FRAMES,
+    ResolvedTopics,
+    TopicMap,
+    load_topic_map,
+    resolve_topics,
+)
 from mmcd_data.trial import Recording, Stamped, TrialInfo
 from mmcd_data.validate import normalised_note
 
@@ -49,25 +61,38 @@ def missing_requirements(resolved: ResolvedTopics) -> list[str]:
     ego = schema.EGO
     missing = []
     if not (resolved.topic(ego, CAMERA) or resolved.topic(ego, LIDAR)):
-        missing.append("an ego camera or LiDAR (sensor_msgs/msg/Image, CompressedImage or PointCloud2)")
+        missing.append(
+            "an ego camera or LiDAR (sensor_msgs/msg/Image, CompressedImage or PointCloud2)"
+        )
     if not (resolved.topic(ego, ODOMETRY) or resolved.tf_topics):
         missing.append("an ego pose (nav_msgs/msg/Odometry or /tf)")
     if not (resolved.topic(ego, STATUS) or resolved.topic(ego, CONTROL)):
-        missing.append("an ego action (carla_msgs/msg/CarlaEgoVehicleStatus or CarlaEgoVehicleControl)")
+        missing.append(
+            "an ego action (carla_msgs/msg/CarlaEgoVehicleStatus or CarlaEgoVehicleControl)"
+        )
     return missing
 
 
 def _refuse(path: str, types: dict[str, str], tmap: TopicMap, missing: list[str]) -> DataError:
     found = ", ".join(f"{t} ({ty})" for t, ty in sorted(types.items())) or "no topics"
-    return DataError(path, f"cannot make ego frames (ego role {tmap.ego_role!r}): missing {'; '.join(missing)}; "
-                           f"found topics: {found}")
+    return DataError(
+        path,
+        f"cannot make ego frames (ego role {tmap.ego_role!r}): missing {'; '.join(missing)}; "
+        f"found topics: {found}",
+    )
 
 
 class _Collector:
     """Decodes the messages of one recording into Recording streams."""
 
-    def __init__(self, rec: Recording, resolved: ResolvedTopics, types: dict[str, str], tmap: TopicMap,
-                 threshold: float):
+    def __init__(
+        self,
+        rec: Recording,
+        resolved: ResolvedTopics,
+        types: dict[str, str],
+        tmap: TopicMap,
+        threshold: float,
+    ):
         self.rec, self.tmap, self.threshold = rec, tmap, threshold
         self.role_of = {topic: key for key, topic in resolved.streams.items()}
         info = {_camera_info_topic(t): a for (a, s), t in resolved.streams.items() if s == CAMERA}
@@ -136,7 +161,11 @@ def _poses_from_tf(c: _Collector, frames: dict[str, str]) -> None:
     for agent, frame in frames.items():
         if agent in c.rec.poses:
             continue
-        poses = [Stamped(t, T) for t, parent, child, T in c.transforms if parent in WORLD_FRAMES and child == frame]
+        poses = [
+            Stamped(t, T)
+            for t, parent, child, T in c.transforms
+            if parent in WORLD_FRAMES and child == frame
+        ]
         if poses:
             c.rec.poses[agent] = poses
 
@@ -148,15 +177,21 @@ def _mounts_from_tf(c: _Collector, frames: dict[str, str]) -> None:
         if sensor_frame in ("", base):
             targets[stream][agent] = np.eye(4)
             continue
-        found = next((T for _, parent, child, T in c.transforms if parent == base and child == sensor_frame), None)
+        found = next(
+            (T for _, parent, child, T in c.transforms if parent == base and child == sensor_frame),
+            None,
+        )
         if found is None:
             found = _mount_from_world(c, agent, sensor_frame)
         if found is not None:
             targets[stream][agent] = found
         elif stream == LIDAR:
-            raise DataError(c.rec.path, f"{agent} LiDAR frame {sensor_frame!r} has no transform from {base!r} "
-                                        f"(nor from {' or '.join(WORLD_FRAMES)} at a time the vehicle has a pose) "
-                                        f"in {', '.join(c.tf_topics) or 'any /tf topic'}: its points cannot be placed")
+            raise DataError(
+                c.rec.path,
+                f"{agent} LiDAR frame {sensor_frame!r} has no transform from {base!r} "
+                f"(nor from {' or '.join(WORLD_FRAMES)} at a time the vehicle has a pose) "
+                f"in {', '.join(c.tf_topics) or 'any /tf topic'}: its points cannot be placed",
+            )
 
 
 def _mount_from_world(c: _Collector, agent: str, sensor_frame: str) -> np.ndarray | None:
@@ -164,23 +199,33 @@ def _mount_from_world(c: _Collector, agent: str, sensor_frame: str) -> np.ndarra
     its mount is the vehicle's pose inverted times the sensor's world pose, at the same stamp.
     Every such pair must give the same mount (a sensor is rigid on its vehicle)."""
     poses = {s.t_ns: s.value for s in c.rec.poses.get(agent, [])}
-    mounts = [np.linalg.inv(poses[t]) @ T for t, parent, child, T in c.transforms
-              if parent in WORLD_FRAMES and child == sensor_frame and t in poses]
+    mounts = [
+        np.linalg.inv(poses[t]) @ T
+        for t, parent, child, T in c.transforms
+        if parent in WORLD_FRAMES and child == sensor_frame and t in poses
+    ]
     if not mounts:
         return None
     spread = max(float(np.abs(m - mounts[0]).max()) for m in mounts)
     if spread > MOUNT_RIGID_TOL:
-        raise DataError(c.rec.path, f"{agent} sensor frame {sensor_frame!r}: the mount composed from its world pose "
-                                    f"and the vehicle's moves by {spread:.3g} between stamps (more than "
-                                    f"{MOUNT_RIGID_TOL}): not rigid on the vehicle")
+        raise DataError(
+            c.rec.path,
+            f"{agent} sensor frame {sensor_frame!r}: the mount composed from its world pose "
+            f"and the vehicle's moves by {spread:.3g} between stamps (more than "
+            f"{MOUNT_RIGID_TOL}): not rigid on the vehicle",
+        )
     return mounts[0]
 
 
 def _to_right_handed(rec: Recording) -> None:
     for agent, scans in rec.lidar.items():
-        rec.lidar[agent] = [Stamped(s.t_ns, handedness.points_to_right_handed(s.value)) for s in scans]
+        rec.lidar[agent] = [
+            Stamped(s.t_ns, handedness.points_to_right_handed(s.value)) for s in scans
+        ]
     for agent, poses in rec.poses.items():
-        rec.poses[agent] = [Stamped(s.t_ns, handedness.pose_to_right_handed(s.value)) for s in poses]
+        rec.poses[agent] = [
+            Stamped(s.t_ns, handedness.pose_to_right_handed(s.value)) for s in poses
+        ]
     for mounts in (rec.lidar_mounts, rec.camera_mounts):
         for agent in mounts:
             mounts[agent] = handedness.pose_to_right_handed(mounts[agent])
@@ -215,19 +260,38 @@ def load_ros2(item: SourceItem, options: SourceOptions) -> Recording:
     for m in merge_messages(files, c.topics()):
         try:
             c.add(m)
-        except (ValueError, AttributeError, KeyError, TypeError, IndexError, struct.error, McapError) as e:
-            raise DataError(files[m.file_index], f"undecodable message on {m.topic} at "
-                                                 f"log time {m.message.log_time}: {e}") from None
+        except (
+            ValueError,
+            AttributeError,
+            KeyError,
+            TypeError,
+            IndexError,
+            struct.error,
+            McapError,
+        ) as e:
+            raise DataError(
+                files[m.file_index],
+                f"undecodable message on {m.topic} at log time {m.message.log_time}: {e}",
+            ) from None
     _poses_from_tf(c, resolved.frames)
     _mounts_from_tf(c, resolved.frames)
     _finish_actions(c)
     normalised_note(rec, c.normalised)
     if schema.EGO not in rec.poses:
-        raise DataError(item.path, f"no ego pose: no odometry for {tmap.ego_role!r} and no "
-                                   f"map→{tmap.ego_role} transform in {', '.join(resolved.tf_topics) or '/tf'}")
+        raise DataError(
+            item.path,
+            f"no ego pose: no odometry for {tmap.ego_role!r} and no "
+            f"map→{tmap.ego_role} transform in {', '.join(resolved.tf_topics) or '/tf'}",
+        )
     if tmap.left_handed:
         _to_right_handed(rec)
     ref = rec.lidar.get(schema.EGO) or rec.images.get(schema.EGO) or []
-    rec.info = TrialInfo(info.scenario, info.trial_id, None, info.source, info.origin,
-                         measured_rate_hz([s.t_ns for s in ref]))
+    rec.info = TrialInfo(
+        info.scenario,
+        info.trial_id,
+        None,
+        info.source,
+        info.origin,
+        measured_rate_hz([s.t_ns for s in ref]),
+    )
     return rec

@@ -46,7 +46,9 @@ def bag_files(path: str | os.PathLike, root: str | os.PathLike | None = None) ->
     try:
         info = yaml.safe_load(read_bytes(meta_path, root))["rosbag2_bagfile_information"]
     except (UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError) as e:
-        raise DataError(meta_path, f"not a readable rosbag2 metadata file ({type(e).__name__}: {e})") from None
+        raise DataError(
+            meta_path, f"not a readable rosbag2 metadata file ({type(e).__name__}: {e})"
+        ) from None
     storage = info.get("storage_identifier", "")
     if storage != "mcap":
         raise DataError(meta_path, f"rosbag2 storage {storage!r} is not supported (only 'mcap')")
@@ -54,7 +56,9 @@ def bag_files(path: str | os.PathLike, root: str | os.PathLike | None = None) ->
     files = [path / n for n in names]
     missing = [str(f) for f in files if not f.exists() and not f.is_symlink()]
     if not files or missing:
-        raise DataError(meta_path, f"bag lists files that are not there: {', '.join(missing) or 'none listed'}")
+        raise DataError(
+            meta_path, f"bag lists files that are not there: {', '.join(missing) or 'none listed'}"
+        )
     for f in files:
         regular_file(f, root, allow_empty=False)
     return [str(f) for f in files]
@@ -97,7 +101,8 @@ def _iter_file(path: str, index: int, topics: set[str] | None) -> Iterator[BagMe
         with open(path, "rb") as f:
             reader = make_reader(f, validate_crcs=True)
             for schema, channel, message in reader.iter_messages(
-                    topics=sorted(topics) if topics is not None else None, log_time_order=True):
+                topics=sorted(topics) if topics is not None else None, log_time_order=True
+            ):
                 yield BagMessage(channel.topic, schema, channel, message, index)
     except DataError:
         raise

@@ -36,8 +36,12 @@ NS_PER_S = 1_000_000_000
 # sensor_msgs/PointField datatype → numpy type
 POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 _CHANNELS = {"bgra8": 4, "rgba8": 4, "bgr8": 3, "rgb8": 3, "mono8": 1}
-_TO_BGR = {"bgra8": cv2.COLOR_BGRA2BGR, "rgba8": cv2.COLOR_RGBA2BGR, "rgb8": cv2.COLOR_RGB2BGR,
-           "mono8": cv2.COLOR_GRAY2BGR}
+_TO_BGR = {
+    "bgra8": cv2.COLOR_BGRA2BGR,
+    "rgba8": cv2.COLOR_RGBA2BGR,
+    "rgb8": cv2.COLOR_RGB2BGR,
+    "mono8": cv2.COLOR_GRAY2BGR,
+}
 
 
 def stamp_ns(header: Any) -> int:
@@ -48,7 +52,9 @@ def image_to_jpeg(msg: Any) -> bytes:
     """sensor_msgs/Image (carla-ros-bridge publishes bgra8) → JPEG bytes."""
     enc = msg.encoding.lower()
     if enc not in _CHANNELS:
-        raise ValueError(f"image encoding {msg.encoding!r} not supported (expected one of {', '.join(_CHANNELS)})")
+        raise ValueError(
+            f"image encoding {msg.encoding!r} not supported (expected one of {', '.join(_CHANNELS)})"
+        )
     h, w, step, ch = int(msg.height), int(msg.width), int(msg.step), _CHANNELS[enc]
     data = np.frombuffer(bytes(msg.data), dtype=np.uint8)
     if h == 0 or w == 0 or step < w * ch or len(data) < h * step:
@@ -63,14 +69,21 @@ def depth_image_mm(msg: Any) -> np.ndarray:
     32FC1 is metres (carla-ros-bridge's depth camera), 16UC1 millimetres; a NaN, infinite,
     non-positive or out-of-range (> 65.535 m) pixel becomes 0, REP 118's "no return"."""
     enc, big = msg.encoding.upper(), bool(msg.is_bigendian)
-    dtypes = {"32FC1": np.dtype(">f4" if big else "<f4"), "16UC1": np.dtype(">u2" if big else "<u2")}
+    dtypes = {
+        "32FC1": np.dtype(">f4" if big else "<f4"),
+        "16UC1": np.dtype(">u2" if big else "<u2"),
+    }
     if enc not in dtypes:
-        raise ValueError(f"depth image encoding {msg.encoding!r} not supported (expected 32FC1 metres or 16UC1 mm)")
+        raise ValueError(
+            f"depth image encoding {msg.encoding!r} not supported (expected 32FC1 metres or 16UC1 mm)"
+        )
     dtype = dtypes[enc]
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     data = bytes(msg.data)
     if h == 0 or w == 0 or step < w * dtype.itemsize or len(data) < h * step:
-        raise ValueError(f"depth image {w}x{h} step {step} {enc} does not fit its {len(data)} data bytes")
+        raise ValueError(
+            f"depth image {w}x{h} step {step} {enc} does not fit its {len(data)} data bytes"
+        )
     rows = np.frombuffer(data[: h * step], np.uint8).reshape(h, step)[:, : w * dtype.itemsize]
     values = np.ascontiguousarray(rows).view(dtype).reshape(h, w)
     if enc == "16UC1":
@@ -90,7 +103,9 @@ def compressed_to_jpeg(msg: Any) -> bytes:
         return data
     img, noise = decode_image(data)
     if img is None:
-        raise ValueError(f"CompressedImage of format {msg.format!r} cannot be decoded ({noise or 'OpenCV returned nothing'})")
+        raise ValueError(
+            f"CompressedImage of format {msg.format!r} cannot be decoded ({noise or 'OpenCV returned nothing'})"
+        )
     return encode_jpeg(img)
 
 
@@ -99,7 +114,9 @@ def pointcloud_to_xyzi(msg: Any) -> np.ndarray:
     fields = {f.name: f for f in msg.fields}
     missing = [n for n in schema.LIDAR_COLUMNS if n not in fields]
     if missing:
-        raise ValueError(f"PointCloud2 lacks field(s) {', '.join(missing)} (has {', '.join(fields) or 'none'})")
+        raise ValueError(
+            f"PointCloud2 lacks field(s) {', '.join(missing)} (has {', '.join(fields) or 'none'})"
+        )
     order = ">" if msg.is_bigendian else "<"
     names, formats, offsets = [], [], []
     for n in schema.LIDAR_COLUMNS:
@@ -114,9 +131,13 @@ def pointcloud_to_xyzi(msg: Any) -> np.ndarray:
     data = bytes(msg.data)
     row_step = int(msg.row_step) or width * step
     if step <= 0 or row_step < width * step or len(data) < height * row_step:
-        raise ValueError(f"PointCloud2 {width}x{height} point_step {step} row_step {row_step} "
-                         f"does not fit its {len(data)} data bytes")
-    rows = np.frombuffer(data[: height * row_step], dtype=np.uint8).reshape(height, row_step)[:, : width * step]
+        raise ValueError(
+            f"PointCloud2 {width}x{height} point_step {step} row_step {row_step} "
+            f"does not fit its {len(data)} data bytes"
+        )
+    rows = np.frombuffer(data[: height * row_step], dtype=np.uint8).reshape(height, row_step)[
+        :, : width * step
+    ]
     structured = np.ascontiguousarray(rows).view(dtype).reshape(-1)
     points = np.stack([structured[n].astype(np.float32) for n in names], axis=1)
     if not msg.is_dense:
@@ -128,7 +149,9 @@ def camera_info(msg: Any) -> CameraIntrinsics:
     k = list(msg.k)
     if len(k) != 9 or k[0] <= 0 or k[4] <= 0:
         raise ValueError(f"CameraInfo k = {k} is not a pinhole matrix")
-    return CameraIntrinsics(int(msg.width), int(msg.height), float(k[0]), float(k[4]), float(k[2]), float(k[5]))
+    return CameraIntrinsics(
+        int(msg.width), int(msg.height), float(k[0]), float(k[4]), float(k[2]), float(k[5])
+    )
 
 
 def checked_pose(translation: tuple, quat: tuple, what: str, normalised: list[float]) -> np.ndarray:
@@ -154,7 +177,9 @@ def ros_pose(pose: Any, what: str, normalised: list[float]) -> np.ndarray:
 def odometry(msg: Any, normalised: list[float]) -> tuple[np.ndarray, float]:
     """nav_msgs/Odometry → (pose base → world, speed m/s)."""
     v = msg.twist.twist.linear
-    return ros_pose(msg.pose.pose, "odometry pose", normalised), float(np.linalg.norm([v.x, v.y, v.z]))
+    return ros_pose(msg.pose.pose, "odometry pose", normalised), float(
+        np.linalg.norm([v.x, v.y, v.z])
+    )
 
 
 def tf_transforms(msg: Any, normalised: list[float]) -> list[tuple[int, str, str, np.ndarray]]:
@@ -163,15 +188,30 @@ def tf_transforms(msg: Any, normalised: list[float]) -> list[tuple[int, str, str
     for tf in msg.transforms:
         t, q = tf.transform.translation, tf.transform.rotation
         parent, child = tf.header.frame_id.lstrip("/"), tf.child_frame_id.lstrip("/")
-        out.append((stamp_ns(tf.header), parent, child, checked_pose(
-            (t.x, t.y, t.z), (q.x, q.y, q.z, q.w), f"transform {parent} → {child}", normalised)))
+        out.append(
+            (
+                stamp_ns(tf.header),
+                parent,
+                child,
+                checked_pose(
+                    (t.x, t.y, t.z),
+                    (q.x, q.y, q.z, q.w),
+                    f"transform {parent} → {child}",
+                    normalised,
+                ),
+            )
+        )
     return out
 
 
 def action_from_control(control: Any, threshold: float) -> dict[str, Any]:
     raw = float(control.brake)
-    return {"brake": int(raw >= threshold), "brake_raw": raw, "throttle": float(control.throttle),
-            "steer": float(control.steer)}
+    return {
+        "brake": int(raw >= threshold),
+        "brake_raw": raw,
+        "throttle": float(control.throttle),
+        "steer": float(control.steer),
+    }
 
 
 def action_from_status(msg: Any, threshold: float) -> dict[str, Any]:

@@ -32,34 +32,57 @@ MSG_DEFS: dict[str, str] = {
     "tf2_msgs/TFMessage": "geometry_msgs/TransformStamped[] transforms\n",
     "nav_msgs/Odometry": (
         "std_msgs/Header header\nstring child_frame_id\n"
-        "geometry_msgs/PoseWithCovariance pose\ngeometry_msgs/TwistWithCovariance twist\n"),
+        "geometry_msgs/PoseWithCovariance pose\ngeometry_msgs/TwistWithCovariance twist\n"
+    ),
     "sensor_msgs/Image": (
         "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n"
-        "uint8 is_bigendian\nuint32 step\nuint8[] data\n"),
+        "uint8 is_bigendian\nuint32 step\nuint8[] data\n"
+    ),
     "sensor_msgs/CompressedImage": "std_msgs/Header header\nstring format\nuint8[] data\n",
     "sensor_msgs/RegionOfInterest": (
-        "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n"),
+        "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n"
+    ),
     "sensor_msgs/CameraInfo": (
         "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\n"
         "float64[] d\nfloat64[9] k\nfloat64[9] r\nfloat64[12] p\nuint32 binning_x\n"
-        "uint32 binning_y\nRegionOfInterest roi\n"),
+        "uint32 binning_y\nRegionOfInterest roi\n"
+    ),
     "sensor_msgs/PointField": (
         "uint8 INT8    = 1\nuint8 UINT8   = 2\nuint8 INT16   = 3\nuint8 UINT16  = 4\n"
         "uint8 INT32   = 5\nuint8 UINT32  = 6\nuint8 FLOAT32 = 7\nuint8 FLOAT64 = 8\n"
-        "string name\nuint32 offset\nuint8 datatype\nuint32 count\n"),
+        "string name\nuint32 offset\nuint8 datatype\nuint32 count\n"
+    ),
     "sensor_msgs/PointCloud2": (
         "std_msgs/Header header\nuint32 height\nuint32 width\nPointField[] fields\n"
-        "bool is_bigendian\nuint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense\n"),
+        "bool is_bigendian\nuint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense\n"
+    ),
     "carla_msgs/CarlaEgoVehicleControl": (
         "std_msgs/Header header\nfloat32 throttle\nfloat32 steer\nfloat32 brake\n"
-        "bool hand_brake\nbool reverse\nint32 gear\nbool manual_gear_shift\n"),
+        "bool hand_brake\nbool reverse\nint32 gear\nbool manual_gear_shift\n"
+    ),
     "carla_msgs/CarlaEgoVehicleStatus": (
         "std_msgs/Header header\nfloat32 velocity\ngeometry_msgs/Accel acceleration\n"
-        "geometry_msgs/Quaternion orientation\nCarlaEgoVehicleControl control\n"),
+        "geometry_msgs/Quaternion orientation\nCarlaEgoVehicleControl control\n"
+    ),
 }
 
-_PRIMITIVES = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
-               "int32", "uint32", "int64", "uint64", "string", "wstring"}
+_PRIMITIVES = {
+    "bool",
+    "byte",
+    "char",
+    "float32",
+    "float64",
+    "int8",
+    "uint8",
+    "int16",
+    "uint16",
+    "int32",
+    "uint32",
+    "int64",
+    "uint64",
+    "string",
+    "wstring",
+}
 
 
 def short_name(type_name: str) -> str:

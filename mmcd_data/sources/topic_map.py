@@ -16,8 +16,8 @@ import re
 import tomllib
 from dataclasses import dataclass, field, replace
 
-from mmcd_data.errors import UserError
 from mmcd_data import schema
+from mmcd_data.errors import UserError
 
 CAMERA, LIDAR, ODOMETRY, STATUS, CONTROL = "camera", "lidar", "odometry", "status", "control"
 # A depth camera registered to the front camera (same pose and resolution as carla-ros-bridge's
@@ -39,8 +39,14 @@ WORLD_FRAMES = ("map", "world")
 
 DEFAULT_PATTERNS = {
     DEPTH: ("depth_front/image", "*depth*/image"),
-    CAMERA: ("rgb_front/image", "rgb_front/image/compressed", "*rgb*/image", "*rgb*/image/compressed",
-             "*/image", "*/image/compressed"),
+    CAMERA: (
+        "rgb_front/image",
+        "rgb_front/image/compressed",
+        "*rgb*/image",
+        "*rgb*/image/compressed",
+        "*/image",
+        "*/image/compressed",
+    ),
     LIDAR: ("lidar", "lidar/point_cloud", "lidar/*/point_cloud", "lidar*"),
     ODOMETRY: ("odometry", "odom"),
     STATUS: ("vehicle_status",),
@@ -57,7 +63,9 @@ class TopicMap:
     brake_threshold: float | None = None  # set: overrides SourceOptions.brake_threshold
     scenario: str | None = None
     roles: dict[str, str] = field(default_factory=dict)  # role → agent ("cav2", "uav1")
-    topics: dict[str, str] = field(default_factory=dict)  # topic → "agent.stream", wins over patterns
+    topics: dict[str, str] = field(
+        default_factory=dict
+    )  # topic → "agent.stream", wins over patterns
     patterns: dict[str, tuple[str, ...]] = field(default_factory=lambda: dict(DEFAULT_PATTERNS))
     tf_topics: tuple[str, ...] = ("/tf", "/tf_static")
 
@@ -75,11 +83,22 @@ def load_topic_map(path: str | None) -> TopicMap:
 
 
 def topic_map_from_dict(data: dict, where: str = "topic map") -> TopicMap:
-    known = {"ego_role", "left_handed", "time_source", "brake_threshold", "scenario", "roles",
-             "topics", "patterns", "tf_topics"}
+    known = {
+        "ego_role",
+        "left_handed",
+        "time_source",
+        "brake_threshold",
+        "scenario",
+        "roles",
+        "topics",
+        "patterns",
+        "tf_topics",
+    }
     unknown = sorted(set(data) - known)
     if unknown:
-        raise UserError(f"{where}: unknown keys {', '.join(unknown)}; expected {', '.join(sorted(known))}")
+        raise UserError(
+            f"{where}: unknown keys {', '.join(unknown)}; expected {', '.join(sorted(known))}"
+        )
     base = TopicMap()
     patterns = dict(base.patterns)
     for stream, pats in data.get("patterns", {}).items():
@@ -89,16 +108,30 @@ def topic_map_from_dict(data: dict, where: str = "topic map") -> TopicMap:
     for topic, target in data.get("topics", {}).items():
         agent, _, stream = str(target).partition(".")
         if not schema.is_agent(agent) or stream not in STREAMS:
-            raise UserError(f"{where}: [topics] {topic!r} = {target!r} must be 'agent.stream' with agent "
-                             f"ego/cavN/uavN and stream one of {', '.join(STREAMS)}")
+            raise UserError(
+                f"{where}: [topics] {topic!r} = {target!r} must be 'agent.stream' with agent "
+                f"ego/cavN/uavN and stream one of {', '.join(STREAMS)}"
+            )
     for role, agent in data.get("roles", {}).items():
         if not schema.is_agent(agent):
-            raise UserError(f"{where}: [roles] {role!r} = {agent!r} is not an agent name (ego, cav1…, uav1…)")
+            raise UserError(
+                f"{where}: [roles] {role!r} = {agent!r} is not an agent name (ego, cav1…, uav1…)"
+            )
     if data.get("time_source", "header") not in ("header", "log"):
         raise UserError(f"{where}: time_source must be 'header' or 'log'")
-    simple = {k: data[k] for k in ("ego_role", "left_handed", "time_source", "brake_threshold", "scenario") if k in data}
-    return replace(base, **simple, roles=dict(data.get("roles", {})), topics=dict(data.get("topics", {})),
-                   patterns=patterns, tf_topics=tuple(data.get("tf_topics", base.tf_topics)))
+    simple = {
+        k: data[k]
+        for k in ("ego_role", "left_handed", "time_source", "brake_threshold", "scenario")
+        if k in data
+    }
+    return replace(
+        base,
+        **simple,
+        roles=dict(data.get("roles", {})),
+        topics=dict(data.get("topics", {})),
+        patterns=patterns,
+        tf_topics=tuple(data.get("tf_topics", base.tf_topics)),
+    )
 
 
 @dataclass(frozen=True)
@@ -115,16 +148,21 @@ class ResolvedTopics:
         return sorted({a for a, _ in self.streams}, key=schema.agent_sort_key)
 
 
-def _match_role_streams(suffixes: dict[str, str], types: dict[str, str],
-                        patterns: dict[str, tuple[str, ...]]) -> dict[str, str]:
+def _match_role_streams(
+    suffixes: dict[str, str], types: dict[str, str], patterns: dict[str, tuple[str, ...]]
+) -> dict[str, str]:
     """For one role: stream → topic, taking the first pattern that matches a topic of the right type
     that no earlier stream took (so the camera's `*/image` never takes the depth camera's image)."""
     found: dict[str, str] = {}
     for stream in STREAMS:
         for pattern in patterns.get(stream, ()):
-            hits = sorted(t for suffix, t in suffixes.items()
-                          if fnmatch.fnmatchcase(suffix, pattern) and types[t] in STREAM_TYPES[stream]
-                          and t not in found.values())
+            hits = sorted(
+                t
+                for suffix, t in suffixes.items()
+                if fnmatch.fnmatchcase(suffix, pattern)
+                and types[t] in STREAM_TYPES[stream]
+                and t not in found.values()
+            )
             if hits:
                 found[stream] = hits[0]
                 break
@@ -141,13 +179,19 @@ def resolve_topics(types: dict[str, str], tmap: TopicMap) -> ResolvedTopics:
     matched = {role: _match_role_streams(s, types, tmap.patterns) for role, s in per_role.items()}
     matched = {role: s for role, s in matched.items() if s}
     agent_of = _name_roles(sorted(matched), tmap)
-    streams = {(agent_of[role], stream): topic for role, s in matched.items() for stream, topic in s.items()}
+    streams = {
+        (agent_of[role], stream): topic
+        for role, s in matched.items()
+        for stream, topic in s.items()
+    }
     for topic, target in tmap.topics.items():
         if topic in types:
             agent, _, stream = target.partition(".")
             streams[(agent, stream)] = topic
     frames = {agent: role for role, agent in agent_of.items()}
-    return ResolvedTopics(streams, frames, tuple(t for t in tmap.tf_topics if types.get(t) == TF_TYPE))
+    return ResolvedTopics(
+        streams, frames, tuple(t for t in tmap.tf_topics if types.get(t) == TF_TYPE)
+    )
 
 
 def _name_roles(roles: list[str], tmap: TopicMap) -> dict[str, str]:

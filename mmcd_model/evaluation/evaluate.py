@@ -19,14 +19,19 @@ import torch
 from mmcd_data.atomic import write_json
 from mmcd_data.missing import format_figure
 from mmcd_data.strict_json import to_plain
-from mmcd_model.nets import checkpoint as ck
 from mmcd_model.data import loader
-from mmcd_model.training import distributed
-from mmcd_model.data.case_folder import check_collaboration, check_modalities, open_split
-from mmcd_model.evaluation.metrics import OVERALL, format_size, metrics_by_scenario, package_size_bytes
-from mmcd_model.nets.config import modalities_of
 from mmcd_model.data.batch import to_device
+from mmcd_model.data.case_folder import check_collaboration, check_modalities, open_split
+from mmcd_model.evaluation.metrics import (
+    OVERALL,
+    format_size,
+    metrics_by_scenario,
+    package_size_bytes,
+)
 from mmcd_model.nets import batch_keys as BK
+from mmcd_model.nets import checkpoint as ck
+from mmcd_model.nets.config import modalities_of
+from mmcd_model.training import distributed
 
 METRICS_FILE = "metrics.json"
 
@@ -57,7 +62,9 @@ def run(cfg: EvalConfig) -> dict:
     logits, targets, scenarios, message = [], [], [], None
     started = time.perf_counter()
     with torch.no_grad():
-        for batch in loader.eval_batches(split.shards, loader.spec_for(mcfg), cfg.batch_size, cfg.workers):
+        for batch in loader.eval_batches(
+            split.shards, loader.spec_for(mcfg), cfg.batch_size, cfg.workers
+        ):
             batch = to_device(batch, device)
             logits.append(model(batch).float().cpu())
             targets.append(batch[BK.BRAKE].cpu())
@@ -65,7 +72,18 @@ def run(cfg: EvalConfig) -> dict:
             if message is None:
                 message = collaborator_message(model, batch)
     seconds = time.perf_counter() - started
-    result = report(cfg, ckpt, split, mcfg, torch.cat(logits), torch.cat(targets), scenarios, message, seconds, device)
+    result = report(
+        cfg,
+        ckpt,
+        split,
+        mcfg,
+        torch.cat(logits),
+        torch.cat(targets),
+        scenarios,
+        message,
+        seconds,
+        device,
+    )
     write_json(cfg.out_path, to_plain(result))
     print(table(result))
     return result
@@ -125,16 +143,24 @@ def report(cfg, ckpt, split, mcfg, logits, targets, scenarios, message, seconds,
 
 def peak_memory_mib() -> tuple[float, float]:
     """Peak resident memory of this process and of its loader workers, MiB (Linux reports KiB)."""
-    return (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
+    return (
+        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+    )
 
 
 def table(result: dict) -> str:
     ps = " + ".join(f"{k} {format_size(v)}" for k, v in sorted(result["ps_bytes"].items())) or "n/a"
-    lines = [f"{result['checkpoint']} on {result['data']} (case {result['case']}), PS {ps}",
-             f"{'scenario':<22} {'ADR':>7} {'IR':>7} {'frames':>7} {'brake':>7}"]
+    lines = [
+        f"{result['checkpoint']} on {result['data']} (case {result['case']}), PS {ps}",
+        f"{'scenario':<22} {'ADR':>7} {'IR':>7} {'frames':>7} {'brake':>7}",
+    ]
     rows = [*sorted(result["scenarios"].items()), ("overall", result["overall"])]
     for name, m in rows:
-        lines.append(f"{name:<22} {format_figure(m['adr'], '.4f'):>7} {format_figure(m['ir'], '.4f'):>7} {m['n']:>7} {m['n_brake']:>7}")
-    lines.append(f"{result['samples_per_s']:.1f} samples/s, peak memory {result['peak_rss_mib']:.0f} MiB")
+        lines.append(
+            f"{name:<22} {format_figure(m['adr'], '.4f'):>7} {format_figure(m['ir'], '.4f'):>7} {m['n']:>7} {m['n_brake']:>7}"
+        )
+    lines.append(
+        f"{result['samples_per_s']:.1f} samples/s, peak memory {result['peak_rss_mib']:.0f} MiB"
+    )
     return "\n".join(lines)

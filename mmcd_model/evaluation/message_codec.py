@@ -46,7 +46,11 @@ def encode(tensor: torch.Tensor, codec: str) -> bytes:
     if codec == "float16":
         return np.clip(x, -FLOAT16_MAX, FLOAT16_MAX).astype("<f2").tobytes()
     lo, scale = _affine(x)
-    codes = np.zeros(x.shape, np.uint8) if scale == 0 else np.clip(np.rint((x - lo) / scale), 0, _LEVELS)
+    codes = (
+        np.zeros(x.shape, np.uint8)
+        if scale == 0
+        else np.clip(np.rint((x - lo) / scale), 0, _LEVELS)
+    )
     return np.array([lo, scale], _HEADER).tobytes() + codes.astype(np.uint8).tobytes()
 
 
@@ -61,9 +65,13 @@ def decode(payload: bytes, codec: str, shape: tuple[int, ...]) -> torch.Tensor:
     """The bytes received → a float32 tensor of `shape`."""
     _check(codec)
     n = int(np.prod(shape))
-    expected = n * {"float32": 4, "float16": 2, "int8": 1}[codec] + (2 * _HEADER.itemsize if codec == "int8" else 0)
+    expected = n * {"float32": 4, "float16": 2, "int8": 1}[codec] + (
+        2 * _HEADER.itemsize if codec == "int8" else 0
+    )
     if len(payload) != expected:
-        raise ValueError(f"a {codec} message of shape {tuple(shape)} is {expected} B, got {len(payload)} B")
+        raise ValueError(
+            f"a {codec} message of shape {tuple(shape)} is {expected} B, got {len(payload)} B"
+        )
     if codec == "float32":
         x = np.frombuffer(payload, "<f4")
     elif codec == "float16":
@@ -108,4 +116,6 @@ def roundtrip(modality: str, message: torch.Tensor, codec: str) -> tuple[torch.T
 
 def message_bytes(message: dict[str, torch.Tensor], codec: str) -> dict[str, int]:
     """PS per modality of one agent's message {modality: tensor} sent as `codec`."""
-    return {m: sum(len(encode(part, codec)) for part in parts(m, t)) for m, t in sorted(message.items())}
+    return {
+        m: sum(len(encode(part, codec)) for part in parts(m, t)) for m, t in sorted(message.items())
+    }

@@ -20,8 +20,15 @@ import torch
 from mmcd_data.metrics import accident_detection_rate, imitation_rate
 from mmcd_data.metrics import balanced_accuracy as balanced_accuracy_of_decisions
 
-__all__ = ["OVERALL", "accident_detection_rate", "format_size", "imitation_rate", "metrics_by_scenario",
-           "package_size_bytes", "predictions"]
+__all__ = [
+    "OVERALL",
+    "accident_detection_rate",
+    "format_size",
+    "imitation_rate",
+    "metrics_by_scenario",
+    "package_size_bytes",
+    "predictions",
+]
 
 OVERALL = "all"  # key of the all-scenarios row in metrics_by_scenario
 
@@ -77,5 +84,6 @@ def metrics_by_scenario(
 def balanced_accuracy(logits: torch.Tensor, targets: torch.Tensor, threshold: float = 0.5) -> float:
     """`mmcd_data.metrics.balanced_accuracy` of the logits' decisions over frames (B,); with
     frames of one kind only, the recall of that kind."""
-    return balanced_accuracy_of_decisions(predictions(logits, threshold).cpu().numpy(),
-                                          targets.detach().cpu().numpy() > 0.5)
+    return balanced_accuracy_of_decisions(
+        predictions(logits, threshold).cpu().numpy(), targets.detach().cpu().numpy() > 0.5
+    )

@@ -24,14 +24,25 @@ from mmcd_model.evaluation.seeds import METRICS
 MAIN_BLOCKS = (
     ("Baselines", (("COOPERNAUT", "B"), ("STG", "STG"), ("AML", "AML"))),
     ("Non-collaborative", (("Case A", "A-solo"), ("Case B", "B-solo"), ("Case C", "C-solo"))),
-    ("Collaborative", (("Case A", "A"), ("Case B (COOPERNAUT)", "B"), ("MMCD (Case C)", "C"), ("Case D", "D"))),
+    (
+        "Collaborative",
+        (("Case A", "A"), ("Case B (COOPERNAUT)", "B"), ("MMCD (Case C)", "C"), ("Case D", "D")),
+    ),
 )
 ABLATION_TABLES = (
-    ("Table IV: self-attention in the RGB encoder, collaborative Case A", (("With", "A"), ("Without", "A-no_self_attention"))),
-    ("Table V: cross-attention vs concatenation, collaborative Case A", (("Cross-attention", "A"), ("Concatenation", "A-concat"))),
+    (
+        "Table IV: self-attention in the RGB encoder, collaborative Case A",
+        (("With", "A"), ("Without", "A-no_self_attention")),
+    ),
+    (
+        "Table V: cross-attention vs concatenation, collaborative Case A",
+        (("Cross-attention", "A"), ("Concatenation", "A-concat")),
+    ),
 )
-SETTINGS = (("Table II: ground vehicles", schema.GROUND_SCENARIOS),
-            ("Table III: aerial-ground collaboration", schema.AERIAL_SCENARIOS))
+SETTINGS = (
+    ("Table II: ground vehicles", schema.GROUND_SCENARIOS),
+    ("Table III: aerial-ground collaboration", schema.AERIAL_SCENARIOS),
+)
 STG, MMCD, STUDENT = "STG", "C", "D"  # the runs the improvement row compares
 
 
@@ -42,13 +53,16 @@ def _finite(v) -> bool:
 def measured(runs: dict, run: str, scenario: str, metric: str) -> float | None:
     """Our mean of a metric for a run and scenario; None where it was not measured."""
     entry = runs.get(run, {})
-    value = entry.get(scenario, {}).get(metric, {}).get("mean") if not entry.get("not_run") else None
+    value = (
+        entry.get(scenario, {}).get(metric, {}).get("mean") if not entry.get("not_run") else None
+    )
     return value if _finite(value) else None
 
 
 def improvement(runs: dict, scenarios, paper: bool = False) -> dict:
     """{"ps": STG's PS / Case D's, (scenario, metric): (MMCD − STG) / STG}; None where a row is
     missing. `paper` computes the same from the paper's transcribed rows."""
+
     def value(run, sc, m):
         return paper_value(run, sc, m) if paper else measured(runs, run, sc, m)
 
@@ -71,7 +85,9 @@ def _ours(runs: dict, run: str, sc: str, m: str) -> str:
     if not _finite(stats.get("mean")):
         return "–"
     seeds = [v for v in stats.get("values", []) if _finite(v)]
-    return f"{stats['mean']:.4f}" if len(seeds) <= 1 else f"{stats['mean']:.3f} ± {stats['std']:.3f}"
+    return (
+        f"{stats['mean']:.4f}" if len(seeds) <= 1 else f"{stats['mean']:.3f} ± {stats['std']:.3f}"
+    )
 
 
 def _cell(runs: dict, run: str, sc: str, m: str, with_paper: bool = True) -> str:
@@ -87,17 +103,24 @@ def _ps_cell(runs: dict, run: str) -> str:
 
 def _mods(case: schema.Case) -> str:
     def names(mods):
-        return " + ".join(m.replace("rgb", "RGB").replace("lidar", "LiDAR") for m in sorted(mods, reverse=True))
+        return " + ".join(
+            m.replace("rgb", "RGB").replace("lidar", "LiDAR") for m in sorted(mods, reverse=True)
+        )
+
     return f"{names(case.train)} → {names(case.test)}"
 
 
-def _row(runs: dict, label: str, run: str, scenarios, ps: bool = True, with_paper: bool = True) -> str:
+def _row(
+    runs: dict, label: str, run: str, scenarios, ps: bool = True, with_paper: bool = True
+) -> str:
     width = 2 * len(scenarios) + (2 if ps else 0)
     if run not in runs:
         return "| " + " | ".join([label, "not in this grid"] + ["–"] * (width - 1)) + " |"
     entry = runs[run]
     if entry.get("not_run"):
-        return "| " + " | ".join([label, f"not run: {entry['not_run']}"] + ["–"] * (width - 1)) + " |"
+        return (
+            "| " + " | ".join([label, f"not run: {entry['not_run']}"] + ["–"] * (width - 1)) + " |"
+        )
     cells = [_mods(schema.case(entry["case"])), _ps_cell(runs, run)] if ps else []
     cells += [_cell(runs, run, sc, m, with_paper) for sc in scenarios for m in METRICS]
     return "| " + " | ".join([label, *cells]) + " |"
@@ -109,18 +132,24 @@ def _percent(v: float | None) -> str:
 
 def _improvement_row(runs: dict, scenarios) -> str:
     ours, paper = improvement(runs, scenarios), improvement(runs, scenarios, paper=True)
-    ps = ("–" if ours["ps"] is None else f"{ours['ps']:.1f}×") + (f" ({paper['ps']:.1f}×)" if paper["ps"] else "")
+    ps = ("–" if ours["ps"] is None else f"{ours['ps']:.1f}×") + (
+        f" ({paper['ps']:.1f}×)" if paper["ps"] else ""
+    )
     cells = []
     for sc in scenarios:
         for m in METRICS:
             cell = _percent(ours[(sc, m)])
-            cells.append(cell + (f" ({_percent(paper[(sc, m)])})" if paper[(sc, m)] is not None else ""))
+            cells.append(
+                cell + (f" ({_percent(paper[(sc, m)])})" if paper[(sc, m)] is not None else "")
+            )
     return "| " + " | ".join(["Improvement (w.r.t. STG)", "MMCD vs STG", ps, *cells]) + " |"
 
 
 def _scenario_names(scenarios, aerial: bool) -> list[str]:
     # The paper's Table III calls the aerial scenarios "Scenario 1–3", in the ground order.
-    return [f"Scenario {schema.AERIAL_SCENARIOS.index(s) + 1} ({s})" if aerial else s for s in scenarios]
+    return [
+        f"Scenario {schema.AERIAL_SCENARIOS.index(s) + 1} ({s})" if aerial else s for s in scenarios
+    ]
 
 
 def main_table(runs: dict, title: str, scenarios, aerial: bool) -> list[str]:
@@ -137,14 +166,27 @@ def main_table(runs: dict, title: str, scenarios, aerial: bool) -> list[str]:
 def ablation_table(runs: dict, title: str, rows, scenarios, aerial: bool) -> list[str]:
     names = _scenario_names(scenarios, aerial)
     head = ["", *[f"{n} {m.upper()}" for n in names for m in METRICS]]
-    return [f"## {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head),
-            # the paper's ablations are on ground vehicles: an aerial table has no paper values
-            *[_row(runs, label, run, scenarios, ps=False, with_paper=not aerial) for label, run in rows]]
+    return [
+        f"## {title}",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+        # the paper's ablations are on ground vehicles: an aerial table has no paper values
+        *[
+            _row(runs, label, run, scenarios, ps=False, with_paper=not aerial)
+            for label, run in rows
+        ],
+    ]
 
 
 def data_scenarios(runs: dict) -> list[str]:
-    found = {k for r in runs.values() if not r.get("not_run") for k, v in r.items() if isinstance(v, dict)
-             and "adr" in v and k != "overall"}
+    found = {
+        k
+        for r in runs.values()
+        if not r.get("not_run")
+        for k, v in r.items()
+        if isinstance(v, dict) and "adr" in v and k != "overall"
+    }
     return sorted(found, key=schema.scenario_sort_key)
 
 
@@ -154,23 +196,34 @@ def markdown(summary: dict, grid) -> str:
     runs = summary["runs"]
     present = data_scenarios(runs)
     seeds = summary.get("seeds", [summary.get("seed")])
-    lines = [f"# The paper's tables on our data: preset `{summary['preset']}`, data `{summary['data']}`, "
-             f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}", "",
-             "Ours, the paper's value in brackets. ADR = recall of brake frames, IR = accuracy over all test "
-             "frames, PS = bytes of one collaborator's message as measured (KiB = 1024 B; the paper's KB); for the "
-             "non-collaborative rows and AML nothing is sent, PS is the message the model would send. "
-             + ("Several seeds: mean ± population std. " if len(seeds) > 1 else "")
-             + "Improvement: MMCD (collaborative Case C) against STG, (MMCD − STG) / STG, and PS as STG's "
-             "message over Case D's, computed from the rows above (the paper's, in brackets, from its rows).", ""]
+    lines = [
+        f"# The paper's tables on our data: preset `{summary['preset']}`, data `{summary['data']}`, "
+        f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}",
+        "",
+        "Ours, the paper's value in brackets. ADR = recall of brake frames, IR = accuracy over all test "
+        "frames, PS = bytes of one collaborator's message as measured (KiB = 1024 B; the paper's KB); for the "
+        "non-collaborative rows and AML nothing is sent, PS is the message the model would send. "
+        + ("Several seeds: mean ± population std. " if len(seeds) > 1 else "")
+        + "Improvement: MMCD (collaborative Case C) against STG, (MMCD − STG) / STG, and PS as STG's "
+        "message over Case D's, computed from the rows above (the paper's, in brackets, from its rows).",
+        "",
+    ]
     ground = [s for s in present if s not in schema.AERIAL_SCENARIOS]
     aerial = [s for s in present if s in schema.AERIAL_SCENARIOS]
-    for (title, _), scenarios, is_aerial in ((SETTINGS[0], ground, False), (SETTINGS[1], aerial, True)):
+    for (title, _), scenarios, is_aerial in (
+        (SETTINGS[0], ground, False),
+        (SETTINGS[1], aerial, True),
+    ):
         if not scenarios:
             continue
         lines += main_table(runs, title, scenarios, is_aerial) + [""]
         for ablation_title, rows in ABLATION_TABLES:
-            suffix = " (aerial data; the paper's ablations are on ground vehicles)" if is_aerial else ""
-            lines += ablation_table(runs, ablation_title + suffix, rows, scenarios, is_aerial) + [""]
+            suffix = (
+                " (aerial data; the paper's ablations are on ground vehicles)" if is_aerial else ""
+            )
+            lines += ablation_table(runs, ablation_title + suffix, rows, scenarios, is_aerial) + [
+                ""
+            ]
     paper_ps = summary.get("paper_size_ps_bytes") or {}
     if paper_ps:
         sizes = ", ".join(f"{m} {format_size(b)} ({b} B)" for m, b in paper_ps.items())

@@ -36,8 +36,8 @@ import torch
 
 from mmcd_data.errors import UserError
 from mmcd_model.evaluation import message_codec
-from mmcd_model.nets.batch_keys import EGO_INDEX, LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
 from mmcd_model.nets import batch_keys as BK
+from mmcd_model.nets.batch_keys import EGO_INDEX, LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
 
 EGO_TO_WORLD = BK.EGO_TO_WORLD  # the loader's (B, 4, 4) ego LiDAR → world
 
@@ -54,7 +54,9 @@ PERTURBATIONS = {
     p.name: p
     for p in (
         Perturbation("lidar_failure", "p (each LiDAR missing)", (0.0, 0.25, 0.5, 0.75, 1.0), False),
-        Perturbation("dropout", "p (each collaborator's message lost)", (0.0, 0.25, 0.5, 0.75, 1.0), True),
+        Perturbation(
+            "dropout", "p (each collaborator's message lost)", (0.0, 0.25, 0.5, 0.75, 1.0), True
+        ),
         Perturbation("pose_translation", "σ_t (m, x and y)", (0.0, 0.2, 0.5, 1.0, 2.0), True),
         Perturbation("pose_yaw", "σ_yaw (degrees)", (0.0, 1.0, 2.0, 5.0), True),
         Perturbation("latency", "k (frames stale, 10 Hz)", (0, 1, 2, 5), True),
@@ -66,11 +68,15 @@ PERTURBATIONS = {
 def check_names(names) -> tuple[str, ...]:
     unknown = [n for n in names if n not in PERTURBATIONS]
     if unknown:
-        raise UserError(f"unknown perturbation {', '.join(map(repr, unknown))}: use {', '.join(PERTURBATIONS)}")
+        raise UserError(
+            f"unknown perturbation {', '.join(map(repr, unknown))}: use {', '.join(PERTURBATIONS)}"
+        )
     return tuple(names)
 
 
-def draws(seed: int, name: str, keys: list[str], shape: tuple[int, ...], normal: bool) -> np.ndarray:
+def draws(
+    seed: int, name: str, keys: list[str], shape: tuple[int, ...], normal: bool
+) -> np.ndarray:
     """(B, *shape) uniform [0, 1) or standard normal draws, one generator per sample key."""
     out = np.empty((len(keys), *shape))
     for i, key in enumerate(keys):
@@ -88,7 +94,9 @@ def lidar_failure(p: float, messages: dict, batch: dict, seed: int) -> tuple[dic
     if LIDAR_MASK not in batch:
         return messages, batch  # an RGB-only model has no LiDAR to lose
     mask = batch[LIDAR_MASK]
-    failed = torch.from_numpy(draws(seed, "lidar_failure", batch[BK.KEY], (mask.shape[1],), False) < p)
+    failed = torch.from_numpy(
+        draws(seed, "lidar_failure", batch[BK.KEY], (mask.shape[1],), False) < p
+    )
     return messages, _with(batch, **{LIDAR_MASK: mask & ~failed.to(mask.device)})
 
 
@@ -96,7 +104,9 @@ def dropout(p: float, messages: dict, batch: dict, seed: int) -> tuple[dict, dic
     v = next(batch[k].shape[1] for k in (RGB_MASK, LIDAR_MASK) if k in batch)
     lost = torch.from_numpy(draws(seed, "dropout", batch[BK.KEY], (v,), False) < p)
     lost[:, EGO_INDEX] = False  # the ego's own sensors are not sent over the link
-    changes = {k: batch[k] & ~lost.to(batch[k].device) for k in (RGB_MASK, LIDAR_MASK) if k in batch}
+    changes = {
+        k: batch[k] & ~lost.to(batch[k].device) for k in (RGB_MASK, LIDAR_MASK) if k in batch
+    }
     return messages, _with(batch, **changes)
 
 
@@ -125,14 +135,24 @@ def pose_yaw(sigma_deg: float, messages: dict, batch: dict, seed: int) -> tuple[
     return messages, _pose_noise(batch, delta)
 
 
-def latency(messages: dict, batch: dict, stale_messages: dict, stale: dict, same: torch.Tensor) -> tuple[dict, dict]:
+def latency(
+    messages: dict, batch: dict, stale_messages: dict, stale: dict, same: torch.Tensor
+) -> tuple[dict, dict]:
     """Collaborator slots from `stale` (the batch of frame t − k, row for row); `same` (B,) is
     True where that is frame t itself (k = 0 or the trial's first frame): nothing changes there."""
-    out_messages = {m: torch.cat((t[:, :1], stale_messages[m][:, 1:]), dim=1) for m, t in messages.items()}
-    changes = {k: torch.cat((batch[k][:, :1], stale[k][:, 1:]), dim=1) for k in (RGB_MASK, LIDAR_MASK) if k in batch}
+    out_messages = {
+        m: torch.cat((t[:, :1], stale_messages[m][:, 1:]), dim=1) for m, t in messages.items()
+    }
+    changes = {
+        k: torch.cat((batch[k][:, :1], stale[k][:, 1:]), dim=1)
+        for k in (RGB_MASK, LIDAR_MASK)
+        if k in batch
+    }
     now, then = batch[EGO_TO_WORLD].double(), stale[EGO_TO_WORLD].double()  # (B, 4, 4)
     motion = torch.linalg.inv(now) @ then  # ego LiDAR frame at t − k → at t
-    placed = (motion.unsqueeze(1) @ stale[LIDAR_TO_EGO].double()).to(batch[LIDAR_TO_EGO].dtype)  # (B, V, 4, 4)
+    placed = (motion.unsqueeze(1) @ stale[LIDAR_TO_EGO].double()).to(
+        batch[LIDAR_TO_EGO].dtype
+    )  # (B, V, 4, 4)
     placed = torch.where(same.view(-1, 1, 1, 1).to(placed.device), stale[LIDAR_TO_EGO], placed)
     changes[LIDAR_TO_EGO] = torch.cat((batch[LIDAR_TO_EGO][:, :1], placed[:, 1:]), dim=1)
     return out_messages, _with(batch, **changes)
@@ -150,5 +170,9 @@ def compression(codec: str, messages: dict, batch: dict) -> tuple[dict, dict]:
     return out, batch
 
 
-RANDOM = {"lidar_failure": lidar_failure, "dropout": dropout, "pose_translation": pose_translation,
-          "pose_yaw": pose_yaw}
+RANDOM = {
+    "lidar_failure": lidar_failure,
+    "dropout": dropout,
+    "pose_translation": pose_translation,
+    "pose_yaw": pose_yaw,
+}

@@ -38,21 +38,21 @@ from pathlib import Path
 
 import torch
 
-from mmcd_data.errors import UserError
 from mmcd_data import schema
 from mmcd_data.atomic import write_json, write_text
+from mmcd_data.errors import UserError
 from mmcd_data.missing import format_figure
 from mmcd_data.strict_json import to_plain
 from mmcd_model.data import loader
-from mmcd_model.evaluation import evaluate, paper_tables, results_figure, stress, stress_report
-from mmcd_model.families import dispatch
-from mmcd_model.training import train
 from mmcd_model.data.case_folder import open_split
+from mmcd_model.evaluation import evaluate, paper_tables, results_figure, stress, stress_report
+from mmcd_model.evaluation.metrics import format_size
+from mmcd_model.evaluation.seeds import aggregate, seeds_table
+from mmcd_model.families import dispatch
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.model import build_model
-from mmcd_model.evaluation.metrics import format_size
+from mmcd_model.training import train
 from mmcd_model.training.presets import load_preset
-from mmcd_model.evaluation.seeds import aggregate, seeds_table
 
 RESULTS_MD = "results.md"
 RESULTS_JSON = "results.json"
@@ -79,17 +79,32 @@ def _collaborative(solo: bool) -> tuple[RunSpec, ...]:
 
 
 GRIDS = {
-    "main": (RunSpec("C", "C", "Case C (MMCD teacher)"), RunSpec("D", "D", "Case D (KD student)", teacher="C"),
-             RunSpec("A", "A", "Case A (RGB baseline)"), RunSpec("C-solo", "C-solo", "Case C solo (no collaboration)")),
-    "full": (*_collaborative(True), *_collaborative(False),
-             RunSpec("A-no_self_attention", "A", "Case A without self-attention", ablation="no_self_attention"),
-             RunSpec("A-concat", "A", "Case A, concatenation aggregator", ablation="concat")),
+    "main": (
+        RunSpec("C", "C", "Case C (MMCD teacher)"),
+        RunSpec("D", "D", "Case D (KD student)", teacher="C"),
+        RunSpec("A", "A", "Case A (RGB baseline)"),
+        RunSpec("C-solo", "C-solo", "Case C solo (no collaboration)"),
+    ),
+    "full": (
+        *_collaborative(True),
+        *_collaborative(False),
+        RunSpec(
+            "A-no_self_attention",
+            "A",
+            "Case A without self-attention",
+            ablation="no_self_attention",
+        ),
+        RunSpec("A-concat", "A", "Case A, concatenation aggregator", ablation="concat"),
+    ),
 }
 # The paper's Tables II–V: `full` and the two baselines (COOPERNAUT is the collaborative Case B run).
 # STG reads RGB-D of every vehicle (collaborative Case A's cameras); AML trains on D-solo
 # (RGB + LiDAR in training, RGB at test, one vehicle).
-GRIDS["paper"] = (*GRIDS["full"], RunSpec("STG", "A", "STG", family="stg"),
-                  RunSpec("AML", "D-solo", "AML", family="aml"))
+GRIDS["paper"] = (
+    *GRIDS["full"],
+    RunSpec("STG", "A", "STG", family="stg"),
+    RunSpec("AML", "D-solo", "AML", family="aml"),
+)
 
 
 @dataclass(frozen=True)
@@ -121,33 +136,62 @@ def run(cfg: ReproduceConfig) -> dict:
     grid = GRIDS[cfg.grid]
     missing = sorted({s.case for s in grid if not (cases / s.case).is_dir()})
     if missing:
-        flags = " ".join(f"--case {m.removesuffix('-solo')}{' --solo' if m.endswith('-solo') else ''}" for m in missing)
-        raise UserError(f"{cases}: no case folder {', '.join(missing)}; run `mmcd-data split {cfg.data} ...` "
-                        f"for each ({flags})")
+        flags = " ".join(
+            f"--case {m.removesuffix('-solo')}{' --solo' if m.endswith('-solo') else ''}"
+            for m in missing
+        )
+        raise UserError(
+            f"{cases}: no case folder {', '.join(missing)}; run `mmcd-data split {cfg.data} ...` "
+            f"for each ({flags})"
+        )
     if len(cfg.seeds) == 1:
         return run_seed(cfg, grid, cases, out, cfg.seeds[0])
-    per_seed = {seed: run_seed(cfg, grid, cases, out / f"seed-{seed}", seed, cache=out / "cache") for seed in cfg.seeds}
-    summary = {"preset": cfg.preset, "grid": cfg.grid, "data": cfg.data, "seeds": list(cfg.seeds),
-               "runs": aggregate(per_seed, grid), "run_order": [s.name for s in grid]}
+    per_seed = {
+        seed: run_seed(cfg, grid, cases, out / f"seed-{seed}", seed, cache=out / "cache")
+        for seed in cfg.seeds
+    }
+    summary = {
+        "preset": cfg.preset,
+        "grid": cfg.grid,
+        "data": cfg.data,
+        "seeds": list(cfg.seeds),
+        "runs": aggregate(per_seed, grid),
+        "run_order": [s.name for s in grid],
+    }
     write_json(out / RESULTS_JSON, to_plain(summary))
-    table = paper_tables.markdown(summary, grid) if cfg.grid == "paper" else seeds_table(summary, grid)
+    table = (
+        paper_tables.markdown(summary, grid) if cfg.grid == "paper" else seeds_table(summary, grid)
+    )
     write_text(out / RESULTS_MD, table)
     results_figure.write(out / RESULTS_JSON, out / results_figure.FIGURE)
     print(table)
     return summary
 
 
-def run_seed(cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int, cache: Path | None = None) -> dict:
+def run_seed(
+    cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int, cache: Path | None = None
+) -> dict:
     results = {}
     for spec in grid:
         results[spec.name] = run_one(cfg, spec, cases, out, seed, cache or out / "cache")
-    summary = {"preset": cfg.preset, "grid": cfg.grid, "data": cfg.data, "seed": seed, "runs": results,
-               "run_order": [s.name for s in grid], "paper_size_ps_bytes": paper_size_ps(cfg, grid, cases)}
+    summary = {
+        "preset": cfg.preset,
+        "grid": cfg.grid,
+        "data": cfg.data,
+        "seed": seed,
+        "runs": results,
+        "run_order": [s.name for s in grid],
+        "paper_size_ps_bytes": paper_size_ps(cfg, grid, cases),
+    }
     stressed = stress_runs(cfg, grid, cases, out, seed) if cfg.stress else {}
-    summary["stress"] = {name: str(out / STRESS_DIR / name / stress_report.STRESS_JSON) for name in stressed}
+    summary["stress"] = {
+        name: str(out / STRESS_DIR / name / stress_report.STRESS_JSON) for name in stressed
+    }
     write_json(out / RESULTS_JSON, to_plain(summary))
     if cfg.grid == "paper":
-        table = paper_tables.markdown(summary | {"seeds": [seed], "runs": aggregate({seed: summary}, grid)}, grid)
+        table = paper_tables.markdown(
+            summary | {"seeds": [seed], "runs": aggregate({seed: summary}, grid)}, grid
+        )
     else:
         table = results_table(summary, grid)
     table += "".join("\n" + stress_report.markdown(r, level=2) for r in stressed.values())
@@ -157,33 +201,65 @@ def run_seed(cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int, cach
     return summary
 
 
-def run_one(cfg: ReproduceConfig, spec: RunSpec, cases: Path, out: Path, seed: int, cache: Path) -> dict:
+def run_one(
+    cfg: ReproduceConfig, spec: RunSpec, cases: Path, out: Path, seed: int, cache: Path
+) -> dict:
     folder = out / spec.name
     teacher = str(out / spec.teacher / "best.pt") if spec.teacher else None
     extra = {"val_pin": cfg.val_pin} if cfg.val_pin else {}
-    fit = train.fit_config(str(cases / spec.case), str(folder), cfg.preset, epochs=cfg.epochs, workers=cfg.workers,
-                           teacher=teacher, ablation=spec.ablation, resume=True, device=cfg.device, seed=seed,
-                           cache=str(cache), family=spec.family, **extra)
-    identity = {"label": spec.label, "case": spec.case, "teacher": spec.teacher, "ablation": spec.ablation,
-                "family": spec.family}
+    fit = train.fit_config(
+        str(cases / spec.case),
+        str(folder),
+        cfg.preset,
+        epochs=cfg.epochs,
+        workers=cfg.workers,
+        teacher=teacher,
+        ablation=spec.ablation,
+        resume=True,
+        device=cfg.device,
+        seed=seed,
+        cache=str(cache),
+        family=spec.family,
+        **extra,
+    )
+    identity = {
+        "label": spec.label,
+        "case": spec.case,
+        "teacher": spec.teacher,
+        "ablation": spec.ablation,
+        "family": spec.family,
+    }
     try:
         family = dispatch.family(spec.family)
         print(f"== {spec.label}: fit {cases / spec.case} → {folder}", flush=True)
         family.fit(fit)
-    except dispatch.FamilyUnavailable as e:  # its module or its data is not there: said, never invented
+    except (
+        dispatch.FamilyUnavailable
+    ) as e:  # its module or its data is not there: said, never invented
         print(f"== {spec.label}: not run ({e})", flush=True)
         return identity | {"not_run": str(e)}
     metrics = folder / evaluate.METRICS_FILE
     test = cases / spec.case / "test"
     if not _fresh(metrics, folder / "best.pt", test):
         print(f"== {spec.label}: eval on {test}", flush=True)
-        family.evaluate(evaluate.EvalConfig(ckpt=str(folder / "best.pt"), data=str(test), out=str(metrics),
-                                            workers=fit.workers, device=cfg.device))
+        family.evaluate(
+            evaluate.EvalConfig(
+                ckpt=str(folder / "best.pt"),
+                data=str(test),
+                out=str(metrics),
+                workers=fit.workers,
+                device=cfg.device,
+            )
+        )
     result = json.loads(metrics.read_text())
     return identity | {
-            "metrics": str(metrics), "overall": result["overall"], "scenarios": result["scenarios"],
-            "ps_bytes": result["ps_bytes"], "ps_bytes_total": result["ps_bytes_total"],
-            "samples_per_s": result["samples_per_s"]}
+        "metrics": str(metrics),
+        "overall": result["overall"],
+        "scenarios": result["scenarios"],
+        "ps_bytes": result["ps_bytes"],
+        "ps_bytes_total": result["ps_bytes_total"],
+        "samples_per_s": result["samples_per_s"],
+    }
 
 
 STRESS_DIR = "stress"
@@ -194,19 +270,30 @@ def stress_runs(cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int) -
     its teacher); a stress.json newer than its checkpoints and made with the same settings is kept."""
     done = {}
     for spec in grid:
-        if spec.teacher or schema.case(spec.case).solo or spec.family != "mmcd":  # stress perturbs MMCD's messages
+        if (
+            spec.teacher or schema.case(spec.case).solo or spec.family != "mmcd"
+        ):  # stress perturbs MMCD's messages
             continue
         pupil = next((s for s in grid if s.teacher == spec.name), None)
         scfg = stress.StressConfig(
-            ckpt=str(out / spec.name / "best.pt"), data=str(cases / spec.case / "test"),
-            out=str(out / STRESS_DIR / spec.name), student=str(out / pupil.name / "best.pt") if pupil else None,
-            seed=seed, frame_stride=cfg.stress_stride, device=cfg.device)
+            ckpt=str(out / spec.name / "best.pt"),
+            data=str(cases / spec.case / "test"),
+            out=str(out / STRESS_DIR / spec.name),
+            student=str(out / pupil.name / "best.pt") if pupil else None,
+            seed=seed,
+            frame_stride=cfg.stress_stride,
+            device=cfg.device,
+        )
         saved = Path(scfg.out) / stress_report.STRESS_JSON
         ckpts = [Path(scfg.ckpt)] + ([Path(scfg.student)] if scfg.student else [])
         if _stress_fresh(saved, ckpts, scfg):
             done[spec.name] = json.loads(saved.read_text())
             continue
-        print(f"== {spec.label}: stress on {scfg.data}" + (f" with student {pupil.name}" if pupil else ""), flush=True)
+        print(
+            f"== {spec.label}: stress on {scfg.data}"
+            + (f" with student {pupil.name}" if pupil else ""),
+            flush=True,
+        )
         done[spec.name] = to_plain(stress.run(scfg))
     return done
 
@@ -258,14 +345,28 @@ def _cell(v) -> str:
 
 def results_table(summary: dict, grid) -> str:
     runs = summary["runs"]
-    scenarios = sorted({sc for r in runs.values() for sc in r.get("scenarios", {})},
-                       key=schema.scenario_sort_key)
-    head = ["Approach", "Collab.", "Train", "Test", "PS", *[f"{s} {m}" for s in scenarios for m in ("ADR", "IR")],
-            "all ADR", "all IR"]
-    lines = [f"# Results: preset `{summary['preset']}`, grid `{summary['grid']}`, data `{summary['data']}`", "",
-             "ADR = recall of brake frames, IR = accuracy over all test frames, PS = bytes of one "
-             "collaborator's message as measured (KiB = 1024 B, the paper's KB).", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    scenarios = sorted(
+        {sc for r in runs.values() for sc in r.get("scenarios", {})}, key=schema.scenario_sort_key
+    )
+    head = [
+        "Approach",
+        "Collab.",
+        "Train",
+        "Test",
+        "PS",
+        *[f"{s} {m}" for s in scenarios for m in ("ADR", "IR")],
+        "all ADR",
+        "all IR",
+    ]
+    lines = [
+        f"# Results: preset `{summary['preset']}`, grid `{summary['grid']}`, data `{summary['data']}`",
+        "",
+        "ADR = recall of brake frames, IR = accuracy over all test frames, PS = bytes of one "
+        "collaborator's message as measured (KiB = 1024 B, the paper's KB).",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for spec in grid:
         r = runs[spec.name]
         case = schema.case(spec.case)
@@ -284,9 +385,16 @@ def results_table(summary: dict, grid) -> str:
         sizes = ", ".join(f"{m} {format_size(b)} ({b} B)" for m, b in paper.items())
         lines += ["", f"Message size at the paper's model sizes (measured the same way): {sizes}."]
     frames = {sc: m["n"] for r in runs.values() for sc, m in r.get("scenarios", {}).items()}
-    lines += ["", "Test frames per scenario: " + ", ".join(f"{k} {v}" for k, v in sorted(frames.items())) + "."]
+    lines += [
+        "",
+        "Test frames per scenario: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(frames.items()))
+        + ".",
+    ]
     return "\n".join(lines) + "\n"
 
 
 def _mods(mods: frozenset[str]) -> str:
-    return " + ".join(m.replace("rgb", "RGB").replace("lidar", "LiDAR") for m in sorted(mods, reverse=True))
+    return " + ".join(
+        m.replace("rgb", "RGB").replace("lidar", "LiDAR") for m in sorted(mods, reverse=True)
+    )

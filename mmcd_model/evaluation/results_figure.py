@@ -42,7 +42,10 @@ def series(summary: dict) -> dict[str, dict]:
                     for metric in METRICS:
                         stats = m[metric]
                         seeds = [v for v in stats.get("values", []) if _finite(v)]
-                        entry[(sc, metric)] = (stats.get("mean"), stats.get("std") if len(seeds) > 1 else None)
+                        entry[(sc, metric)] = (
+                            stats.get("mean"),
+                            stats.get("std") if len(seeds) > 1 else None,
+                        )
         out[name] = entry
     return out
 
@@ -55,12 +58,21 @@ def write(results_json: Path, png: Path) -> Path:
 
     summary = json.loads(Path(results_json).read_text())
     runs = series(summary)
-    scenarios = sorted({sc for r in runs.values() for sc, _ in (k for k in r if isinstance(k, tuple))},
-                       key=schema.scenario_sort_key)
-    names = [n for n in summary.get("run_order", sorted(runs)) if n in runs]  # the grid's order (JSON keys are sorted)
+    scenarios = sorted(
+        {sc for r in runs.values() for sc, _ in (k for k in r if isinstance(k, tuple))},
+        key=schema.scenario_sort_key,
+    )
+    names = [
+        n for n in summary.get("run_order", sorted(runs)) if n in runs
+    ]  # the grid's order (JSON keys are sorted)
     cols = max(1, len(scenarios))
-    fig, axes = plt.subplots(len(METRICS), cols, figsize=(max(6.0, 0.55 * len(names) * cols + 2), 6.5),
-                             dpi=100, squeeze=False)
+    fig, axes = plt.subplots(
+        len(METRICS),
+        cols,
+        figsize=(max(6.0, 0.55 * len(names) * cols + 2), 6.5),
+        dpi=100,
+        squeeze=False,
+    )
     x = list(range(len(names)))
     for i, metric in enumerate(METRICS):
         for j, sc in enumerate(scenarios):
@@ -69,18 +81,38 @@ def write(results_json: Path, png: Path) -> Path:
             mean = [v if _finite(v) else float("nan") for v, _ in ours]
             err = [s if _finite(s) else 0.0 for _, s in ours]
             paper = [paper_value(n, sc, metric) for n in names]
-            ax.bar([k - 0.2 for k in x], mean, 0.4, yerr=err if any(err) else None, capsize=2, label="ours")
-            ax.bar([k + 0.2 for k in x], [p if p is not None else float("nan") for p in paper], 0.4,
-                   color="0.65", label="paper")
+            ax.bar(
+                [k - 0.2 for k in x],
+                mean,
+                0.4,
+                yerr=err if any(err) else None,
+                capsize=2,
+                label="ours",
+            )
+            ax.bar(
+                [k + 0.2 for k in x],
+                [p if p is not None else float("nan") for p in paper],
+                0.4,
+                color="0.65",
+                label="paper",
+            )
             ax.set_ylim(0, 1)
             ax.set_title(f"{sc} {metric.upper()}", fontsize=9)
-            ax.set_xticks(x, [runs[n]["label"] if len(names) < 5 else n for n in names], rotation=60,
-                          ha="right", fontsize=7)
+            ax.set_xticks(
+                x,
+                [runs[n]["label"] if len(names) < 5 else n for n in names],
+                rotation=60,
+                ha="right",
+                fontsize=7,
+            )
             ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(fontsize=7)
     seeds = summary.get("seeds", [summary.get("seed")])
-    fig.suptitle(f"ADR and IR: ours (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}) "
-                 f"and the paper's; grid {summary.get('grid')}", fontsize=10)
+    fig.suptitle(
+        f"ADR and IR: ours (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}) "
+        f"and the paper's; grid {summary.get('grid')}",
+        fontsize=10,
+    )
     fig.tight_layout()
     with atomic_path(png) as tmp:
         fig.savefig(tmp, format="png")

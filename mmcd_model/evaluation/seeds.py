@@ -6,7 +6,6 @@ seeds that ran, not an estimate for others.
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from mmcd_data import schema
@@ -15,7 +14,13 @@ from mmcd_model.evaluation.paper_results import paper_value
 
 METRICS = ("adr", "ir")
 OVERALL = "overall"
-ENTRY_KEYS = ("label", "case", "family", "ps_bytes_total", "not_run")  # an entry's keys that are no scenario
+ENTRY_KEYS = (
+    "label",
+    "case",
+    "family",
+    "ps_bytes_total",
+    "not_run",
+)  # an entry's keys that are no scenario
 
 
 def aggregate(per_seed: dict[int, dict], grid) -> dict:
@@ -30,10 +35,19 @@ def aggregate(per_seed: dict[int, dict], grid) -> dict:
             runs[spec.name] = entry | {"not_run": reasons[0]}
             continue
         entry["ps_bytes_total"] = rows[0].get("ps_bytes_total")
-        scenarios = sorted({sc for r in rows for sc in r["scenarios"]}, key=schema.scenario_sort_key)
+        scenarios = sorted(
+            {sc for r in rows for sc in r["scenarios"]}, key=schema.scenario_sort_key
+        )
         for sc in [*scenarios, OVERALL]:
-            entry[sc] = {m: _stats([(r["overall"] if sc == OVERALL else r["scenarios"].get(sc, {})).get(m) for r in rows])
-                         for m in METRICS}
+            entry[sc] = {
+                m: _stats(
+                    [
+                        (r["overall"] if sc == OVERALL else r["scenarios"].get(sc, {})).get(m)
+                        for r in rows
+                    ]
+                )
+                for m in METRICS
+            }
         runs[spec.name] = entry
     return runs
 
@@ -54,22 +68,44 @@ def _cell(stats: dict, paper: float | None) -> str:
 
 def seeds_table(summary: dict, grid) -> str:
     runs = summary["runs"]
-    scenarios = sorted({k for r in runs.values() for k in r if k not in (*ENTRY_KEYS, OVERALL)},
-                       key=schema.scenario_sort_key)
-    head = ["Approach", *[f"{s} {m.upper()}" for s in scenarios for m in METRICS], "all ADR", "all IR"]
-    lines = [f"# Results over seeds {', '.join(map(str, summary['seeds']))}: preset `{summary['preset']}`, "
-             f"grid `{summary['grid']}`, data `{summary['data']}`", "",
-             "mean ± std over the seeds (population std); in brackets the paper's Table II value "
-             "(its non-collaborative block for -solo). Per-seed tables: seed-N/results.md.", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    scenarios = sorted(
+        {k for r in runs.values() for k in r if k not in (*ENTRY_KEYS, OVERALL)},
+        key=schema.scenario_sort_key,
+    )
+    head = [
+        "Approach",
+        *[f"{s} {m.upper()}" for s in scenarios for m in METRICS],
+        "all ADR",
+        "all IR",
+    ]
+    lines = [
+        f"# Results over seeds {', '.join(map(str, summary['seeds']))}: preset `{summary['preset']}`, "
+        f"grid `{summary['grid']}`, data `{summary['data']}`",
+        "",
+        "mean ± std over the seeds (population std); in brackets the paper's Table II value "
+        "(its non-collaborative block for -solo). Per-seed tables: seed-N/results.md.",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for spec in grid:
         r = runs[spec.name]
         row = [r["label"]]
         if r.get("not_run"):
-            lines.append("| " + " | ".join(row + [f"not run: {r['not_run']}"] + ["–"] * (2 * len(scenarios) + 1)) + " |")
+            lines.append(
+                "| "
+                + " | ".join(row + [f"not run: {r['not_run']}"] + ["–"] * (2 * len(scenarios) + 1))
+                + " |"
+            )
             continue
         for sc in scenarios:
-            row += [_cell(r.get(sc, {m: {"mean": None} for m in METRICS})[m], paper_value(spec.name, sc, m)) for m in METRICS]
+            row += [
+                _cell(
+                    r.get(sc, {m: {"mean": None} for m in METRICS})[m],
+                    paper_value(spec.name, sc, m),
+                )
+                for m in METRICS
+            ]
         row += [_cell(r[OVERALL][m], None) for m in METRICS]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"

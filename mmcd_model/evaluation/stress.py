@@ -24,19 +24,19 @@ from pathlib import Path
 
 import torch
 
-from mmcd_data.errors import UserError
 from mmcd_data import schema
-from mmcd_model.nets import checkpoint as ck
+from mmcd_data.errors import UserError
 from mmcd_model.data import loader
-from mmcd_model.training import distributed
-from mmcd_model.evaluation import message_codec, perturb, stress_report
+from mmcd_model.data.batch import model_view, to_device
 from mmcd_model.data.case_folder import CaseSplit, check_collaboration, check_modalities, open_split
+from mmcd_model.evaluation import message_codec, perturb, stress_report
 from mmcd_model.evaluation.evaluate import message_source
 from mmcd_model.evaluation.metrics import metrics_by_scenario
+from mmcd_model.nets import batch_keys as BK
+from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.batch_keys import LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
 from mmcd_model.nets.config import modalities_of
-from mmcd_model.data.batch import model_view, to_device
-from mmcd_model.nets import batch_keys as BK
+from mmcd_model.training import distributed
 
 MODEL, STUDENT, SWITCHING = "model", "student", "switching"
 STALE_KEYS = (RGB_MASK, LIDAR_MASK, LIDAR_TO_EGO, perturb.EGO_TO_WORLD)
@@ -76,8 +76,15 @@ class Member:
 
     def reads(self) -> tuple[str, ...]:
         """The batch fields `decide` reads besides the messages."""
-        return tuple(k for k, on in ((RGB_MASK, self.mcfg.use_rgb), (LIDAR_MASK, self.mcfg.use_lidar),
-                                     (LIDAR_TO_EGO, self.mcfg.use_lidar)) if on)
+        return tuple(
+            k
+            for k, on in (
+                (RGB_MASK, self.mcfg.use_rgb),
+                (LIDAR_MASK, self.mcfg.use_lidar),
+                (LIDAR_TO_EGO, self.mcfg.use_lidar),
+            )
+            if on
+        )
 
 
 @dataclass
@@ -103,18 +110,27 @@ def run(cfg: StressConfig) -> dict:
     grid = evaluate_grid(cfg, members, split, names, device)
     seconds = time.perf_counter() - started
     result = summary(cfg, members, split, names, grid)
-    timing = {"seconds": seconds, "frames": len(grid.targets), "frames_per_s": len(grid.targets) / seconds,
-              "cells": len(grid.logits), "device": str(device)}
+    timing = {
+        "seconds": seconds,
+        "frames": len(grid.targets),
+        "frames_per_s": len(grid.targets) / seconds,
+        "cells": len(grid.logits),
+        "device": str(device),
+    }
     stress_report.write(Path(cfg.out), result, timing)
     print(stress_report.markdown(result))
-    print(f"{timing['frames']} frames × {timing['cells']} cells in {seconds:.1f} s "
-          f"({timing['frames_per_s']:.1f} frames/s) on {device}")
+    print(
+        f"{timing['frames']} frames × {timing['cells']} cells in {seconds:.1f} s "
+        f"({timing['frames_per_s']:.1f} frames/s) on {device}"
+    )
     return result
 
 
 def applicable(names: tuple[str, ...], collaborative: bool) -> tuple[str, ...]:
     """Perturbations of collaborators mean nothing for a solo model: they are left out."""
-    return tuple(n for n in names if collaborative or not perturb.PERTURBATIONS[n].collaborators_only)
+    return tuple(
+        n for n in names if collaborative or not perturb.PERTURBATIONS[n].collaborators_only
+    )
 
 
 # --- models and their checks ------------------------------------------------------------------
@@ -131,24 +147,34 @@ def load(cfg: StressConfig) -> tuple[list[Member], CaseSplit]:
 
 def _member(role: str, path: str) -> Member:
     model, ckpt = ck.load_checkpoint(Path(path))
-    return Member(role, path, model, ck.model_config_of(ckpt, Path(path)), ckpt["config"].get("case"))
+    return Member(
+        role, path, model, ck.model_config_of(ckpt, Path(path)), ckpt["config"].get("case")
+    )
 
 
 def _student(cfg: StressConfig, teacher: Member, split: CaseSplit) -> Member:
     if not teacher.mcfg.use_lidar:
-        raise UserError(f"{cfg.ckpt}: --student needs a LiDAR model as --ckpt (the switching policy uses it "
-                        "while the ego's LiDAR works); this one uses RGB only")
+        raise UserError(
+            f"{cfg.ckpt}: --student needs a LiDAR model as --ckpt (the switching policy uses it "
+            "while the ego's LiDAR works); this one uses RGB only"
+        )
     student = _member(STUDENT, cfg.student)
     if student.mcfg.use_lidar or not student.mcfg.use_rgb:
-        raise UserError(f"{cfg.student}: a student must be an RGB-only model (case D); this one uses "
-                        f"{'+'.join(sorted(modalities_of(student.mcfg)))}")
+        raise UserError(
+            f"{cfg.student}: a student must be an RGB-only model (case D); this one uses "
+            f"{'+'.join(sorted(modalities_of(student.mcfg)))}"
+        )
     if schema.MODALITY_RGB not in split.modalities:
-        raise UserError(f"{split.folder}: case {split.case.folder} test shards hold no RGB, which the student needs")
+        raise UserError(
+            f"{split.folder}: case {split.case.folder} test shards hold no RGB, which the student needs"
+        )
     # One decoded batch feeds both models, so they must take the same samples.
     for name in ("collaborative", "max_agents", "image_shape"):
         if getattr(student.mcfg, name) != getattr(teacher.mcfg, name):
-            raise UserError(f"{cfg.student}: student {name} = {getattr(student.mcfg, name)} but the model's is "
-                            f"{getattr(teacher.mcfg, name)}; stress a student with the teacher it was trained with")
+            raise UserError(
+                f"{cfg.student}: student {name} = {getattr(student.mcfg, name)} but the model's is "
+                f"{getattr(teacher.mcfg, name)}; stress a student with the teacher it was trained with"
+            )
     return student
 
 
@@ -157,7 +183,9 @@ def _student(cfg: StressConfig, teacher: Member, split: CaseSplit) -> Member:
 class Chunk:
     samples: list[dict]  # the frames evaluated
     extra: list[dict]  # earlier frames latency needs that are not among them
-    stale: dict[int, list[int]]  # lag k → per evaluated frame, its frame t − k's row in samples + extra
+    stale: dict[
+        int, list[int]
+    ]  # lag k → per evaluated frame, its frame t − k's row in samples + extra
 
 
 def frame_chunks(cfg: StressConfig, split: CaseSplit, spec, lags: tuple[int, ...]):
@@ -174,10 +202,14 @@ def frame_chunks(cfg: StressConfig, split: CaseSplit, spec, lags: tuple[int, ...
             finished.add(_trial(history[-1]))
             history = []
         if trial in finished:
-            raise UserError(f"{split.folder}: frames of trial {trial} are not contiguous in the shards ({key})")
+            raise UserError(
+                f"{split.folder}: frames of trial {trial} are not contiguous in the shards ({key})"
+            )
         if history and frame <= _frame(history[-1]):
-            raise UserError(f"{split.folder}: frame {key} comes after {history[-1]['key']}; shards must hold a "
-                            "trial's frames in key order")
+            raise UserError(
+                f"{split.folder}: frame {key} comes after {history[-1]['key']}; shards must hold a "
+                "trial's frames in key order"
+            )
         history.append(sample)
         # history[0] is never needed again once history[1] is at least `longest` frames old
         while len(history) > 1 and _frame(history[1]) <= frame - longest:
@@ -224,11 +256,15 @@ def shared_spec(members: list[Member]) -> loader.SampleSpec:
     carrying every modality any of them reads."""
     needed = frozenset().union(*(modalities_of(m.mcfg) for m in members))
     spec = loader.spec_for(members[0].mcfg)
-    return replace(spec, use_rgb=schema.MODALITY_RGB in needed, use_lidar=schema.MODALITY_LIDAR in needed)
+    return replace(
+        spec, use_rgb=schema.MODALITY_RGB in needed, use_lidar=schema.MODALITY_LIDAR in needed
+    )
 
 
 # --- the grid ---------------------------------------------------------------------------------
-def evaluate_grid(cfg: StressConfig, members: list[Member], split: CaseSplit, names, device) -> Grid:
+def evaluate_grid(
+    cfg: StressConfig, members: list[Member], split: CaseSplit, names, device
+) -> Grid:
     lags = tuple(perturb.PERTURBATIONS["latency"].strengths) if "latency" in names else ()
     spec = shared_spec(members)
     grid = Grid()
@@ -246,7 +282,9 @@ def evaluate_grid(cfg: StressConfig, members: list[Member], split: CaseSplit, na
     return grid
 
 
-def _member_cells(cfg, m: Member, batch: dict, older: dict | None, chunk: Chunk, names, grid: Grid) -> dict:
+def _member_cells(
+    cfg, m: Member, batch: dict, older: dict | None, chunk: Chunk, names, grid: Grid
+) -> dict:
     """Every cell of one model on one chunk; returns, per LiDAR failure strength, where the
     ego's LiDAR was still there (the switching policy's rule)."""
     view = model_view(batch, m.mcfg)
@@ -282,7 +320,9 @@ def _stale_views(m: Member, view: dict, messages: dict, older: dict | None, chun
         older_view = model_view(older, m.mcfg)
         _encode_missing(m, older_view, n)
         keys += older_view[BK.KEY]
-        more = {mod: torch.stack([m.recent[k][mod] for k in older_view[BK.KEY]]) for mod in messages}
+        more = {
+            mod: torch.stack([m.recent[k][mod] for k in older_view[BK.KEY]]) for mod in messages
+        }
         all_messages = {mod: torch.cat((t, more[mod])) for mod, t in messages.items()}
         fields = {k: torch.cat((t, older_view[k])) for k, t in fields.items()}
     m.recent = {k: {mod: t[i] for mod, t in all_messages.items()} for i, k in enumerate(keys)}
@@ -290,7 +330,11 @@ def _stale_views(m: Member, view: dict, messages: dict, older: dict | None, chun
     for k, rows in chunk.stale.items():
         index = torch.tensor(rows, device=next(iter(messages.values())).device)
         same = index == torch.arange(n, device=index.device)
-        out[k] = ({mod: t[index] for mod, t in all_messages.items()}, {f: t[index] for f, t in fields.items()}, same)
+        out[k] = (
+            {mod: t[index] for mod, t in all_messages.items()},
+            {f: t[index] for f, t in fields.items()},
+            same,
+        )
     return out
 
 
@@ -300,7 +344,10 @@ def _encode_missing(m: Member, view: dict, size: int) -> None:
     missing = [i for i, k in enumerate(view[BK.KEY]) if k not in m.recent]
     for start in range(0, len(missing), size):
         rows = missing[start : start + size]
-        piece = {k: (v[rows] if isinstance(v, torch.Tensor) else [v[i] for i in rows]) for k, v in view.items()}
+        piece = {
+            k: (v[rows] if isinstance(v, torch.Tensor) else [v[i] for i in rows])
+            for k, v in view.items()
+        }
         encoded = m.model.encode(piece)
         for j, i in enumerate(rows):
             m.recent[view[BK.KEY][i]] = {mod: t[j] for mod, t in encoded.items()}
@@ -317,7 +364,9 @@ def _measure_ps(grid: Grid, m: Member, view: dict, messages: dict) -> None:
         return  # no collaborator in this chunk: try the next
     sample, agent = source
     message = {mod: t[sample, agent] for mod, t in messages.items()}
-    grid.ps[m.role] = {codec: message_codec.message_bytes(message, codec) for codec in message_codec.CODECS}
+    grid.ps[m.role] = {
+        codec: message_codec.message_bytes(message, codec) for codec in message_codec.CODECS
+    }
 
 
 def _switching(grid: Grid, ego_lidar: dict) -> None:
@@ -344,22 +393,40 @@ def summary(cfg: StressConfig, members: list[Member], split: CaseSplit, names, g
             for role in roles:
                 if (name, strength, role) not in grid.logits:
                     continue
-                by = metrics_by_scenario(cell_logits(grid, (name, strength, role)), targets, grid.scenarios,
-                                         cfg.threshold)
+                by = metrics_by_scenario(
+                    cell_logits(grid, (name, strength, role)),
+                    targets,
+                    grid.scenarios,
+                    cfg.threshold,
+                )
                 ps = _cell_ps(grid, role, strength if name == "compression" else "float32")
-                cells[role] = {"overall": by["all"], "scenarios": {k: v for k, v in by.items() if k != "all"},
-                               "ps_bytes": ps, "ps_bytes_total": sum(ps.values()) if ps else None}
+                cells[role] = {
+                    "overall": by["all"],
+                    "scenarios": {k: v for k, v in by.items() if k != "all"},
+                    "ps_bytes": ps,
+                    "ps_bytes_total": sum(ps.values()) if ps else None,
+                }
             points.append({"strength": strength, "models": cells})
         perturbations[name] = {"parameter": p.parameter, "points": points}
     skipped = [n for n in cfg.perturbations if n not in names]
     return {
         "format": "mmcd.stress/1",
         "config": summary_config(cfg),
-        "data": str(split.folder), "case": split.case.folder,
-        "models": {m.role: {"checkpoint": m.path, "trained_on": m.trained_on,
-                            "modalities": sorted(modalities_of(m.mcfg))} for m in members},
-        "switching": "model where the ego's LiDAR is present, else student" if len(members) > 1 else None,
-        "n_frames": len(grid.targets), "n_brake_frames": int(targets.sum()),
+        "data": str(split.folder),
+        "case": split.case.folder,
+        "models": {
+            m.role: {
+                "checkpoint": m.path,
+                "trained_on": m.trained_on,
+                "modalities": sorted(modalities_of(m.mcfg)),
+            }
+            for m in members
+        },
+        "switching": "model where the ego's LiDAR is present, else student"
+        if len(members) > 1
+        else None,
+        "n_frames": len(grid.targets),
+        "n_brake_frames": int(targets.sum()),
         "perturbations": perturbations,
         "skipped": {n: "a solo model has no collaborators" for n in skipped},
     }

@@ -22,7 +22,11 @@ def write(out: Path, result: dict, timing: dict) -> list[Path]:
     write_json(out / STRESS_JSON, to_plain(result))
     write_text(out / STRESS_MD, markdown(result))
     write_json(out / TIMING_JSON, timing)
-    return [out / STRESS_JSON, out / STRESS_MD, *(plot(out, name, p) for name, p in result["perturbations"].items())]
+    return [
+        out / STRESS_JSON,
+        out / STRESS_MD,
+        *(plot(out, name, p) for name, p in result["perturbations"].items()),
+    ]
 
 
 def _every(stride: int) -> str:
@@ -43,28 +47,53 @@ def _ps(cell: dict) -> str:
 
 
 def scenarios_of(result: dict) -> list[str]:
-    names = {s for p in result["perturbations"].values() for pt in p["points"]
-             for c in pt["models"].values() for s in c["scenarios"]}
+    names = {
+        s
+        for p in result["perturbations"].values()
+        for pt in p["points"]
+        for c in pt["models"].values()
+        for s in c["scenarios"]
+    }
     return sorted(names, key=schema.scenario_sort_key)
 
 
 def markdown(result: dict, level: int = 1) -> str:
     h = "#" * level
-    models = ", ".join(f"`{role}` = {m['checkpoint']} ({'+'.join(m['modalities'])}, trained on {m['trained_on']})"
-                       for role, m in result["models"].items())
+    models = ", ".join(
+        f"`{role}` = {m['checkpoint']} ({'+'.join(m['modalities'])}, trained on {m['trained_on']})"
+        for role, m in result["models"].items()
+    )
     cfg = result["config"]
-    lines = [f"{h} Stress: {result['data']} (case {result['case']})", "",
-             f"Models: {models}." + (f" `switching` = {result['switching']}." if result["switching"] else ""),
-             f"{result['n_frames']} frames ({result['n_brake_frames']} brake), {_every(cfg['frame_stride'])} of each "
-             f"trial; seed {cfg['seed']}. ADR = recall of brake frames, IR = accuracy, PS = bytes of one "
-             "collaborator's message as sent.", ""]
+    lines = [
+        f"{h} Stress: {result['data']} (case {result['case']})",
+        "",
+        f"Models: {models}."
+        + (f" `switching` = {result['switching']}." if result["switching"] else ""),
+        f"{result['n_frames']} frames ({result['n_brake_frames']} brake), {_every(cfg['frame_stride'])} of each "
+        f"trial; seed {cfg['seed']}. ADR = recall of brake frames, IR = accuracy, PS = bytes of one "
+        "collaborator's message as sent.",
+        "",
+    ]
     scenarios = scenarios_of(result)
     for name, p in result["perturbations"].items():
-        head = [p["parameter"], "row", "PS", "all ADR", "all IR", *[f"{s} {m}" for s in scenarios for m in ("ADR", "IR")]]
+        head = [
+            p["parameter"],
+            "row",
+            "PS",
+            "all ADR",
+            "all IR",
+            *[f"{s} {m}" for s in scenarios for m in ("ADR", "IR")],
+        ]
         lines += [f"{h}# {name}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for point in p["points"]:
             for role, c in point["models"].items():
-                row = [_strength(point["strength"]), role, _ps(c), _cell(c["overall"]["adr"]), _cell(c["overall"]["ir"])]
+                row = [
+                    _strength(point["strength"]),
+                    role,
+                    _ps(c),
+                    _cell(c["overall"]["adr"]),
+                    _cell(c["overall"]["ir"]),
+                ]
                 for s in scenarios:
                     m = c["scenarios"].get(s, {})
                     row += [_cell(m.get("adr")), _cell(m.get("ir"))]

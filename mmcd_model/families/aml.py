@@ -38,19 +38,18 @@ from torch import nn
 from mmcd_data import schema
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import UserError
-from mmcd_model.data import augment
-from mmcd_model.nets import auxiliary
-from mmcd_model.training import distributed, runlog, train, train_order
-from mmcd_model.nets import batch_keys as BK
+from mmcd_model.data import augment, loader
 from mmcd_model.data import cache as decoded_cache
-from mmcd_model.nets import checkpoint as ck
-from mmcd_model.data import loader
+from mmcd_model.data.batch import model_view
 from mmcd_model.data.case_folder import check_collaboration, check_modalities, open_split
+from mmcd_model.nets import auxiliary
+from mmcd_model.nets import batch_keys as BK
+from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.config import ModelConfig, modalities_of
 from mmcd_model.nets.kd import bce_loss
 from mmcd_model.nets.lidar import KeypointFusion, LiDARModel, PointEncoder
 from mmcd_model.nets.model import MMCDModel, build_model
-from mmcd_model.data.batch import model_view
+from mmcd_model.training import distributed, runlog, train, train_order
 from mmcd_model.training.trainer import Trainer, brake_weights, predict, validation_row
 
 TEACHER_LOG = "teacher_log.csv"
@@ -89,7 +88,9 @@ def phase_epochs(epochs: int, rounds: int) -> list[int]:
 class AMLTeacher(nn.Module):
     """The student's twin (`shared`) plus the auxiliary LiDAR branch: forward(batch) → logits (B,)."""
 
-    def __init__(self, shared: MMCDModel, lidar: LiDARModel, lidar_dim: int, feature_dim: int) -> None:
+    def __init__(
+        self, shared: MMCDModel, lidar: LiDARModel, lidar_dim: int, feature_dim: int
+    ) -> None:
         super().__init__()
         if shared.lidar is not None or shared.rgb is None:
             raise ValueError("the teacher's shared part is the RGB-only student's twin")
@@ -97,13 +98,17 @@ class AMLTeacher(nn.Module):
         self.project = nn.Linear(lidar_dim, feature_dim)  # f_lidar → the head's input width
 
     @property
-    def rgb(self) -> nn.Module:  # train.make_optimizer puts it in its own group when rgb_lr_scale ≠ 1
+    def rgb(
+        self,
+    ) -> nn.Module:  # train.make_optimizer puts it in its own group when rgb_lr_scale ≠ 1
         return self.shared.rgb
 
     def fused(self, batch: dict) -> torch.Tensor:
         """f_T = f_rgb + W f_lidar (B, C): the head's input."""
         f_rgb = self.shared.forward_parts(batch)[1]["rgb"]  # (B, C)
-        f_lidar = self.lidar(batch[BK.LIDAR], batch[BK.LIDAR_MASK], batch[BK.LIDAR_TO_EGO])  # (B, D)
+        f_lidar = self.lidar(
+            batch[BK.LIDAR], batch[BK.LIDAR_MASK], batch[BK.LIDAR_TO_EGO]
+        )  # (B, D)
         return f_rgb + self.project(f_lidar)
 
     def forward(self, batch: dict) -> torch.Tensor:
@@ -111,9 +116,15 @@ class AMLTeacher(nn.Module):
 
 
 def build_teacher(student_cfg: ModelConfig) -> AMLTeacher:
-    lidar = LiDARModel(PointEncoder(student_cfg.lidar_feature_dim, student_cfg.keypoints, student_cfg.lidar_neighbors),
-                       KeypointFusion(student_cfg.lidar_feature_dim, student_cfg.lidar_neighbors))
-    return AMLTeacher(build_model(student_cfg), lidar, student_cfg.lidar_feature_dim, student_cfg.rgb_feature_dim)
+    lidar = LiDARModel(
+        PointEncoder(
+            student_cfg.lidar_feature_dim, student_cfg.keypoints, student_cfg.lidar_neighbors
+        ),
+        KeypointFusion(student_cfg.lidar_feature_dim, student_cfg.lidar_neighbors),
+    )
+    return AMLTeacher(
+        build_model(student_cfg), lidar, student_cfg.lidar_feature_dim, student_cfg.rgb_feature_dim
+    )
 
 
 def reset_teacher(teacher: AMLTeacher, student: MMCDModel) -> None:
@@ -130,15 +141,26 @@ class StudentTraining(nn.Module):
     """The student with its training-only heads and the feature-matching term, as one module for
     one optimiser and one DDP wrapper: forward(batch, targets, f_T) → (logits, loss terms)."""
 
-    def __init__(self, student: MMCDModel, heads: auxiliary.AuxiliaryHeads | None, aux: auxiliary.AuxWeights,
-                 match_weight: float) -> None:
+    def __init__(
+        self,
+        student: MMCDModel,
+        heads: auxiliary.AuxiliaryHeads | None,
+        aux: auxiliary.AuxWeights,
+        match_weight: float,
+    ) -> None:
         super().__init__()
         self.student, self.heads, self.aux, self.match_weight = student, heads, aux, match_weight
 
     def forward(self, batch: dict, targets: dict, teacher_feature: torch.Tensor):
         logits, parts = self.student.forward_parts(batch)
-        terms = auxiliary.aux_losses(self.heads, self.aux, parts, batch, targets, None) if self.heads is not None else {}
-        terms["match"] = self.match_weight * F.mse_loss(parts["rgb"], teacher_feature.to(parts["rgb"].dtype))
+        terms = (
+            auxiliary.aux_losses(self.heads, self.aux, parts, batch, targets, None)
+            if self.heads is not None
+            else {}
+        )
+        terms["match"] = self.match_weight * F.mse_loss(
+            parts["rgb"], teacher_feature.to(parts["rgb"].dtype)
+        )
         return logits, terms
 
 
@@ -156,16 +178,22 @@ class StudentTrainer(Trainer):
         return bce_loss(logits, batch[BK.BRAKE], weight) + sum(terms.values()), logits
 
 
-def teacher_targets(teacher: AMLTeacher, tcfg: ModelConfig, cache, device: torch.device) -> torch.Tensor:
+def teacher_targets(
+    teacher: AMLTeacher, tcfg: ModelConfig, cache, device: torch.device
+) -> torch.Tensor:
     """f_T of every cache row, (N, C): eval mode, clean samples."""
-    return predict(teacher, cache, np.arange(len(cache)), tcfg, device, forward=lambda t, view: t.fused(view))
+    return predict(
+        teacher, cache, np.arange(len(cache)), tcfg, device, forward=lambda t, view: t.fused(view)
+    )
 
 
 # --- the run ---------------------------------------------------------------------------------------
 def run(cfg: train.FitConfig) -> dict:
     """Train the AML student; returns its per-epoch history and the teacher's."""
     if cfg.family != "aml":
-        raise UserError(f"{cfg.out}: mmcd_model.families.aml trains family 'aml', not {cfg.family!r}")
+        raise UserError(
+            f"{cfg.out}: mmcd_model.families.aml trains family 'aml', not {cfg.family!r}"
+        )
     return train.run_as_writer(cfg, _run)
 
 
@@ -175,32 +203,56 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
     split = open_split(Path(cfg.data), "train")
     case = split.case
     if case.name != "D" or not case.solo or cfg.teacher is not None:
-        raise UserError(f"{cfg.data}: AML trains one vehicle on RGB + LiDAR and tests it on RGB: the case folder "
-                        f"is D-solo (`mmcd-data split --case D --solo`) and takes no --teacher; this is {case.folder}")
-    scfg = train.model_config(cfg, case)  # the student: RGB, one vehicle (the case's test modalities)
+        raise UserError(
+            f"{cfg.data}: AML trains one vehicle on RGB + LiDAR and tests it on RGB: the case folder "
+            f"is D-solo (`mmcd-data split --case D --solo`) and takes no --teacher; this is {case.folder}"
+        )
+    scfg = train.model_config(
+        cfg, case
+    )  # the student: RGB, one vehicle (the case's test modalities)
     tcfg = replace(scfg, use_lidar=True)  # the teacher's input: RGB + LiDAR
     check_modalities(split, modalities_of(tcfg), exact=True)
     check_collaboration(split, False)
     cache_root = Path(cfg.cache) if cfg.cache else out / "cache"
-    cached = decoded_cache.open_or_build(split, loader.spec_for(tcfg, cfg.frame_stride, targets=True), cache_root)
+    cached = decoded_cache.open_or_build(
+        split, loader.spec_for(tcfg, cfg.frame_stride, targets=True), cache_root
+    )
     aux = train.active_aux(cfg, scfg)
     if aux.targets and not cached.arrays[BK.TARGET_AVAILABLE].any():
-        raise UserError(f"{split.folder}: no sample has the hazard ground truth the auxiliary targets come from; "
-                        "set the preset's [train] aux cell and state to 0")
+        raise UserError(
+            f"{split.folder}: no sample has the hazard ground truth the auxiliary targets come from; "
+            "set the preset's [train] aux cell and state to 0"
+        )
     held_out = train.hold_out_validation(cfg, cached, out, ranks)
     val_rows = np.array([i for i, t in enumerate(cached.trials) if t in held_out], dtype=np.int64)
     val_rows = val_rows[loader.on_stride(cached.frames[val_rows], cfg.frame_stride)]
-    train_rows = np.array([i for i, t in enumerate(cached.trials) if t not in held_out], dtype=np.int64)
-    plan = train_order.make_plan(train_rows, cached.frames[train_rows], cfg.frame_stride, cfg.batch_size,
-                                 ranks.world_size, cfg.chunks, cfg.seed)
-    weight = train.resolve_brake_weight(cfg.brake_weight, cached.brake[train_rows],
-                                        [cached.scenarios[i] for i in train_rows], Path(cfg.data))
+    train_rows = np.array(
+        [i for i, t in enumerate(cached.trials) if t not in held_out], dtype=np.int64
+    )
+    plan = train_order.make_plan(
+        train_rows,
+        cached.frames[train_rows],
+        cfg.frame_stride,
+        cfg.batch_size,
+        ranks.world_size,
+        cfg.chunks,
+        cfg.seed,
+    )
+    weight = train.resolve_brake_weight(
+        cfg.brake_weight,
+        cached.brake[train_rows],
+        [cached.scenarios[i] for i in train_rows],
+        Path(cfg.data),
+    )
 
     torch.manual_seed(cfg.seed)  # the student starts as Case A-solo's model of the same seed
     student = build_model(scfg).to(ranks.device)
     teacher = build_teacher(scfg).to(ranks.device)
-    heads = (auxiliary.AuxiliaryHeads(scfg.trunk_shape.channels, scfg.rgb_feature_dim).to(ranks.device)
-             if aux.active else None)
+    heads = (
+        auxiliary.AuxiliaryHeads(scfg.trunk_shape.channels, scfg.rgb_feature_dim).to(ranks.device)
+        if aux.active
+        else None
+    )
     rounds = phase_epochs(cfg.epochs, settings.rounds)
     state = _resume_or_start(cfg, out, student, teacher, heads, scfg)
     meta = resolved(cfg, scfg, tcfg, case, plan, settings, rounds) | {"brake_weight": weight}
@@ -210,19 +262,40 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
     for index in range(state["phase"], len(phases)):
         r, who = phases[index]
         phase_cfg = replace(cfg, epochs=rounds[r])
-        first = sum(rounds[:r])  # this phase's epochs take the data order of epochs first … first + n − 1
+        first = sum(
+            rounds[:r]
+        )  # this phase's epochs take the data order of epochs first … first + n − 1
         if who == "teacher":
             reset_teacher(teacher, student)
             optimizer = train.make_optimizer(teacher, cfg.lr, cfg.rgb_lr_scale)
-            trainer = Trainer(phase_cfg, tcfg, distributed.wrap(teacher, ranks), optimizer, plan, cached, ranks,
-                              augment.Augment(**cfg.augment), brake_weight=weight)
+            trainer = Trainer(
+                phase_cfg,
+                tcfg,
+                distributed.wrap(teacher, ranks),
+                optimizer,
+                plan,
+                cached,
+                ranks,
+                augment.Augment(**cfg.augment),
+                brake_weight=weight,
+            )
         else:
             copy_head(teacher, student)
             targets = teacher_targets(teacher, tcfg, cached, ranks.device)
             optimizer = train.make_optimizer(student, cfg.lr, cfg.rgb_lr_scale, heads)
             trained = StudentTraining(student, heads, aux, settings.match_weight)
-            trainer = StudentTrainer(phase_cfg, scfg, distributed.wrap(trained, ranks), optimizer, plan, cached, ranks,
-                                     augment.Augment(**cfg.augment), brake_weight=weight, match_targets=targets)
+            trainer = StudentTrainer(
+                phase_cfg,
+                scfg,
+                distributed.wrap(trained, ranks),
+                optimizer,
+                plan,
+                cached,
+                ranks,
+                augment.Augment(**cfg.augment),
+                brake_weight=weight,
+                match_targets=targets,
+            )
         trainer.first_epoch = first
         for epoch in range(first, first + rounds[r]):
             row = trainer.epoch(epoch) | {"round": r + 1}
@@ -235,53 +308,99 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
                 if ranks.main:
                     _save_student_epoch(out, student, scfg, meta, state, trainer.step)
             if ranks.main:
-                print(f"AML round {r + 1}/{len(rounds)} {who} epoch {epoch + 1 - first}/{rounds[r]}  "
-                      f"loss {row['loss']:.4f}  ADR {row['adr']:.3f}  IR {row['ir']:.3f}", flush=True)
+                print(
+                    f"AML round {r + 1}/{len(rounds)} {who} epoch {epoch + 1 - first}/{rounds[r]}  "
+                    f"loss {row['loss']:.4f}  ADR {row['adr']:.3f}  IR {row['ir']:.3f}",
+                    flush=True,
+                )
         state["phase"] = index + 1
         if ranks.main:
             _save_last(out, student, teacher, heads, scfg, meta, state, trainer.step)
         distributed.barrier(ranks)
-    return {"history": state["history"], "teacher_history": state["teacher_history"], "out": str(out)}
+    return {
+        "history": state["history"],
+        "teacher_history": state["teacher_history"],
+        "out": str(out),
+    }
 
 
-def resolved(cfg, scfg: ModelConfig, tcfg: ModelConfig, case: schema.Case, plan, settings: AMLSettings,
-             rounds: list[int]) -> dict:
+def resolved(
+    cfg,
+    scfg: ModelConfig,
+    tcfg: ModelConfig,
+    case: schema.Case,
+    plan,
+    settings: AMLSettings,
+    rounds: list[int],
+) -> dict:
     return train.resolved(cfg, scfg, case, plan) | {
-        "aml": {"settings": asdict(settings), "rounds": len(rounds), "epochs_per_phase": rounds,
-                "teacher_input": tcfg.to_dict()}}
+        "aml": {
+            "settings": asdict(settings),
+            "rounds": len(rounds),
+            "epochs_per_phase": rounds,
+            "teacher_input": tcfg.to_dict(),
+        }
+    }
 
 
-def _save_student_epoch(out: Path, student, scfg: ModelConfig, meta: dict, state: dict, step: int) -> None:
+def _save_student_epoch(
+    out: Path, student, scfg: ModelConfig, meta: dict, state: dict, step: int
+) -> None:
     history = state["history"]
     best, selection = train.best_epoch(history)
     if history[-1]["epoch"] == best:
-        ck.save_checkpoint(out / "best.pt", {
-            "model": student.state_dict(), "step": step, "epoch": best, "config": meta,
-            "model_config": scfg.to_dict(), "metrics": {"history": history, "best_epoch": best, "selection": selection}})
+        ck.save_checkpoint(
+            out / "best.pt",
+            {
+                "model": student.state_dict(),
+                "step": step,
+                "epoch": best,
+                "config": meta,
+                "model_config": scfg.to_dict(),
+                "metrics": {"history": history, "best_epoch": best, "selection": selection},
+            },
+        )
     runlog.write_csv(out / "log.csv", history)
     runlog.write_plots(out, history)
 
 
-def _save_last(out: Path, student, teacher, heads, scfg: ModelConfig, meta: dict, state: dict, step: int) -> None:
+def _save_last(
+    out: Path, student, teacher, heads, scfg: ModelConfig, meta: dict, state: dict, step: int
+) -> None:
     history = state["history"]
     best, selection = train.best_epoch(history) if history else (0, "no student epoch yet")
-    ckpt = {"model": student.state_dict(), "teacher": teacher.state_dict(), "step": step,
-            "epoch": history[-1]["epoch"] if history else 0, "phase": state["phase"], "config": meta,
-            "model_config": scfg.to_dict(), "rng": ck.rng_state(),
-            "metrics": {"history": history, "teacher_history": state["teacher_history"], "best_epoch": best,
-                        "selection": selection}}
+    ckpt = {
+        "model": student.state_dict(),
+        "teacher": teacher.state_dict(),
+        "step": step,
+        "epoch": history[-1]["epoch"] if history else 0,
+        "phase": state["phase"],
+        "config": meta,
+        "model_config": scfg.to_dict(),
+        "rng": ck.rng_state(),
+        "metrics": {
+            "history": history,
+            "teacher_history": state["teacher_history"],
+            "best_epoch": best,
+            "selection": selection,
+        },
+    }
     if heads is not None:
         ckpt["heads"] = heads.state_dict()
     ck.save_checkpoint(out / "last.pt", ckpt)
     runlog.write_csv(out / TEACHER_LOG, state["teacher_history"])
 
 
-def _resume_or_start(cfg: train.FitConfig, out: Path, student, teacher, heads, scfg: ModelConfig) -> dict:
+def _resume_or_start(
+    cfg: train.FitConfig, out: Path, student, teacher, heads, scfg: ModelConfig
+) -> dict:
     fresh = {"phase": 0, "history": [], "teacher_history": []}
     last = out / "last.pt"
     if not cfg.resume:
         if last.exists():
-            raise UserError(f"{last}: the output folder already holds a run; pass --resume to continue it or use another --out")
+            raise UserError(
+                f"{last}: the output folder already holds a run; pass --resume to continue it or use another --out"
+            )
         return fresh
     if not last.exists():
         return fresh
@@ -292,7 +411,9 @@ def _resume_or_start(cfg: train.FitConfig, out: Path, student, teacher, heads, s
     defaults = {f.name: f.default for f in fields(train.FitConfig)}
     differ = [k for k in RESUME_KEYS if saved.get(k, defaults.get(k)) != now.get(k)]
     if differ:
-        raise UserError(f"{last}: was trained with different {', '.join(differ)}; resume with the same settings")
+        raise UserError(
+            f"{last}: was trained with different {', '.join(differ)}; resume with the same settings"
+        )
     if ck.model_config_of(ckpt, last) != scfg:
         raise UserError(f"{last}: checkpoint model shape differs from this run's model config")
     ck.load_weights(student, ckpt["model"], last)
@@ -301,5 +422,8 @@ def _resume_or_start(cfg: train.FitConfig, out: Path, student, teacher, heads, s
         ck.load_weights(heads, ckpt.get("heads", {}), last)
     ck.restore_rng(ckpt["rng"])
     metrics = ckpt["metrics"]
-    return {"phase": int(ckpt["phase"]), "history": list(metrics["history"]),
-            "teacher_history": list(metrics["teacher_history"])}
+    return {
+        "phase": int(ckpt["phase"]),
+        "history": list(metrics["history"]),
+        "teacher_history": list(metrics["teacher_history"]),
+    }

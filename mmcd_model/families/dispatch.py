@@ -22,10 +22,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mmcd_data.errors import UserError
-from mmcd_model.families import aml
 from mmcd_model.evaluation import evaluate
-from mmcd_model.training import train
+from mmcd_model.families import aml
 from mmcd_model.nets import checkpoint as ck
+from mmcd_model.training import train
 
 
 class FamilyUnavailable(UserError):
@@ -41,12 +41,22 @@ class Family:
     evaluate: Callable[[evaluate.EvalConfig], dict]
 
 
-MMCD = Family("mmcd", "MMCD (model.build_model) in the case's modalities",
-              "the bytes of one collaborator's message, measured on a test frame; in a solo case the ego's own, "
-              "which it would send", train.run, evaluate.run)
-AML = Family("aml", "AML student: Case A-solo's RGB model, trained in rounds with an RGB + LiDAR teacher",
-             "nothing is sent (one vehicle): the bytes of the RGB feature it would send, as the paper's "
-             "non-collaborative rows", aml.run, evaluate.run)
+MMCD = Family(
+    "mmcd",
+    "MMCD (model.build_model) in the case's modalities",
+    "the bytes of one collaborator's message, measured on a test frame; in a solo case the ego's own, "
+    "which it would send",
+    train.run,
+    evaluate.run,
+)
+AML = Family(
+    "aml",
+    "AML student: Case A-solo's RGB model, trained in rounds with an RGB + LiDAR teacher",
+    "nothing is sent (one vehicle): the bytes of the RGB feature it would send, as the paper's "
+    "non-collaborative rows",
+    aml.run,
+    evaluate.run,
+)
 STG_PS = "the mean bytes of the serialized object graph one collaborator sends, measured on the test split"
 
 
@@ -66,15 +76,24 @@ def _stg() -> Family:
     try:
         from mmcd_model.families import stg_run
     except ImportError as e:
-        raise FamilyUnavailable(f"the STG baseline (mmcd_model/families/stg.py) cannot be imported here ({e})") from None
+        raise FamilyUnavailable(
+            f"the STG baseline (mmcd_model/families/stg.py) cannot be imported here ({e})"
+        ) from None
 
     def fit_stg(cfg: train.FitConfig) -> dict:
-        if reason := stg_run.missing_depth(cfg.data):  # a set without depth: a "not run" row, not a failure
+        if reason := stg_run.missing_depth(
+            cfg.data
+        ):  # a set without depth: a "not run" row, not a failure
             raise FamilyUnavailable(reason)
         return stg_run.fit_stg(cfg)
 
-    return Family("stg", "STG: per-vehicle spatio-temporal object graphs and a heterogeneous graph network",
-                  STG_PS, fit_stg, stg_run.evaluate_stg)
+    return Family(
+        "stg",
+        "STG: per-vehicle spatio-temporal object graphs and a heterogeneous graph network",
+        STG_PS,
+        fit_stg,
+        stg_run.evaluate_stg,
+    )
 
 
 def fit(cfg: train.FitConfig) -> dict:
@@ -94,7 +113,9 @@ def checkpoint_family(path: Path) -> str:
     fit_config = config.get("fit") if isinstance(config, dict) else None
     name = fit_config.get("family", MMCD.name) if isinstance(fit_config, dict) else MMCD.name
     if name not in train.FAMILIES:
-        raise UserError(f"{path}: checkpoint of an unknown model family {name!r} (known: {', '.join(train.FAMILIES)})")
+        raise UserError(
+            f"{path}: checkpoint of an unknown model family {name!r} (known: {', '.join(train.FAMILIES)})"
+        )
     return name
 
 

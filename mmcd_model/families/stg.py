@@ -77,8 +77,17 @@ class GraphSet:
 def node_features(g: og.MergedGraph, window: int) -> torch.Tensor:
     cls = np.zeros((len(g.cls), N_CLASSES), np.float32)
     cls[np.arange(len(g.cls)), np.minimum(g.cls, N_CLASSES - 1)] = 1.0
-    x = np.column_stack([g.position / POSITION_SCALE_M, g.size / SIZE_SCALE_M, np.cos(g.yaw), np.sin(g.yaw),
-                         g.velocity / VELOCITY_SCALE, g.frame[:, None] / max(window - 1, 1), cls])
+    x = np.column_stack(
+        [
+            g.position / POSITION_SCALE_M,
+            g.size / SIZE_SCALE_M,
+            np.cos(g.yaw),
+            np.sin(g.yaw),
+            g.velocity / VELOCITY_SCALE,
+            g.frame[:, None] / max(window - 1, 1),
+            cls,
+        ]
+    )
     return torch.from_numpy(x.astype(np.float32).reshape(-1, NODE_FEATURES))
 
 
@@ -92,8 +101,11 @@ def _views(split_folder: Path) -> Iterator[tuple[dict, dict[str, np.ndarray], st
     for tar in sorted(Path(split_folder).glob("*.tar")):
         for sample in iter_shard(tar):
             where = f"{tar}:{sample['__key__']}"
-            depth = {schema.parse_member(k)[0]: decode_npy(v) for k, v in sample.items()
-                     if k.endswith(schema.DEPTH_SUFFIX)}
+            depth = {
+                schema.parse_member(k)[0]: decode_npy(v)
+                for k, v in sample.items()
+                if k.endswith(schema.DEPTH_SUFFIX)
+            }
             yield sample_meta.decode(sample.get(schema.MEMBER_META), where), depth, where
 
 
@@ -117,14 +129,22 @@ def load_graph_set(split_folder: Path, cfg: STGConfig) -> GraphSet:
         per_agent = {}
         for agent, entry in sample_meta.agents(meta).items():
             if agent in depth and entry.get(schema.META_CAMERA) is not None:
-                view = og.View(sample_meta.agent_matrix(meta, agent, schema.META_POSE, where),
-                               sample_meta.agent_matrix(meta, agent, schema.META_CAMERA_MOUNT, where),
-                               entry[schema.META_CAMERA], depth[agent])
-                per_agent[agent] = (og.detect(view, actors, cfg.graph, og.noise_rng(trial, frame, agent)), view.pose)
+                view = og.View(
+                    sample_meta.agent_matrix(meta, agent, schema.META_POSE, where),
+                    sample_meta.agent_matrix(meta, agent, schema.META_CAMERA_MOUNT, where),
+                    entry[schema.META_CAMERA],
+                    depth[agent],
+                )
+                per_agent[agent] = (
+                    og.detect(view, actors, cfg.graph, og.noise_rng(trial, frame, agent)),
+                    view.pose,
+                )
         detections[(trial, frame)], metas[(trial, frame)] = per_agent, meta
     if not any_depth:
-        raise UserError(f"{root}: the dataset has no depth images ({schema.MEMBER_DEPTH.format(agent='*')}); "
-                        f"generate it with `mmcd-data generate --depth` (or ingest a source with depth cameras)")
+        raise UserError(
+            f"{root}: the dataset has no depth images ({schema.MEMBER_DEPTH.format(agent='*')}); "
+            f"generate it with `mmcd-data generate --depth` (or ingest a source with depth cameras)"
+        )
     items, brake, keys, scenarios = [], [], [], []
     for (trial, frame), meta in sorted(metas.items()):
         before = metas.get((trial, frame - 1))
@@ -140,15 +160,22 @@ def load_graph_set(split_folder: Path, cfg: STGConfig) -> GraphSet:
 def _trial_actors(root: Path, trial: str) -> dict[int, list[dict]]:
     path = root / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=trial)
     if not path.is_file():
-        raise UserError(f"{path}: no canonical trial; the STG detector reads the actors' ground truth from it")
+        raise UserError(
+            f"{path}: no canonical trial; the STG detector reads the actors' ground truth from it"
+        )
     return og.actors_by_time(path)
 
 
-def _sample_graph(detections, trial: str, frame: int, meta: dict, rate: float, cfg: STGConfig) -> GraphItem:
+def _sample_graph(
+    detections, trial: str, frame: int, meta: dict, rate: float, cfg: STGConfig
+) -> GraphItem:
     window = range(frame - cfg.graph.window + 1, frame + 1)
     graphs, sizes = [], []
-    agents = [a for a in sorted(sample_meta.agents(meta), key=schema.agent_sort_key)
-              if cfg.collaborative or a == schema.EGO]
+    agents = [
+        a
+        for a in sorted(sample_meta.agents(meta), key=schema.agent_sort_key)
+        if cfg.collaborative or a == schema.EGO
+    ]
     for agent in agents:
         now = detections[(trial, frame)].get(agent)
         if now is None:
@@ -160,10 +187,18 @@ def _sample_graph(detections, trial: str, frame: int, meta: dict, rate: float, c
             sizes.append(len(message))
             g = og.deserialize(message)  # what the ego receives
         graphs.append(g)
-    merged = og.merge(graphs, np.asarray(sample_meta.agents(meta)[schema.EGO][schema.META_POSE]),
-                      cfg.graph.spatial_radius_m)
-    return GraphItem(node_features(merged, cfg.graph.window), torch.from_numpy(merged.owner != 0),
-                     torch.from_numpy(merged.edges), torch.from_numpy(merged.edge_type), tuple(sizes))
+    merged = og.merge(
+        graphs,
+        np.asarray(sample_meta.agents(meta)[schema.EGO][schema.META_POSE]),
+        cfg.graph.spatial_radius_m,
+    )
+    return GraphItem(
+        node_features(merged, cfg.graph.window),
+        torch.from_numpy(merged.owner != 0),
+        torch.from_numpy(merged.edges),
+        torch.from_numpy(merged.edge_type),
+        tuple(sizes),
+    )
 
 
 # --- the network -----------------------------------------------------------------------------------
@@ -175,7 +210,9 @@ def collate(items: Sequence[GraphItem]) -> dict[str, torch.Tensor]:
         "collaborator": torch.cat([it.collaborator for it in items]),
         "edges": torch.cat([it.edges + int(o) for it, o in zip(items, offsets)]).reshape(-1, 2),
         "edge_type": torch.cat([it.edge_type for it in items]),
-        "graph": torch.cat([torch.full((len(it.x),), i, dtype=torch.int64) for i, it in enumerate(items)]),
+        "graph": torch.cat(
+            [torch.full((len(it.x),), i, dtype=torch.int64) for i, it in enumerate(items)]
+        ),
         "n_graphs": torch.tensor(len(items)),
     }
 
@@ -190,7 +227,9 @@ class HeteroRound(nn.Module):
         self.self_weight = nn.ModuleList([nn.Linear(hidden, hidden) for _ in range(2)])
         self.norm = nn.LayerNorm(hidden)
 
-    def forward(self, h: torch.Tensor, edges: torch.Tensor, edge_type: torch.Tensor, node_type: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, h: torch.Tensor, edges: torch.Tensor, edge_type: torch.Tensor, node_type: torch.Tensor
+    ) -> torch.Tensor:
         out = torch.where(node_type[:, None] == 1, self.self_weight[1](h), self.self_weight[0](h))
         src = torch.cat([edges[:, 0], edges[:, 1]])
         dst = torch.cat([edges[:, 1], edges[:, 0]])
@@ -198,7 +237,9 @@ class HeteroRound(nn.Module):
         for t, lin in enumerate(self.message):
             sel = kind == t
             agg = torch.zeros_like(h).index_add_(0, dst[sel], lin(h[src[sel]]))
-            count = torch.zeros(len(h), device=h.device).index_add_(0, dst[sel], torch.ones(int(sel.sum()), device=h.device))
+            count = torch.zeros(len(h), device=h.device).index_add_(
+                0, dst[sel], torch.ones(int(sel.sum()), device=h.device)
+            )
             out = out + agg / count.clamp(min=1)[:, None]
         return h + torch.relu(self.norm(out))
 
@@ -209,20 +250,30 @@ class STGNet(nn.Module):
 
     def __init__(self, hidden: int = 64, rounds: int = 2):
         super().__init__()
-        self.encode = nn.ModuleList([nn.Sequential(nn.Linear(NODE_FEATURES, hidden), nn.ReLU()) for _ in range(2)])
+        self.encode = nn.ModuleList(
+            [nn.Sequential(nn.Linear(NODE_FEATURES, hidden), nn.ReLU()) for _ in range(2)]
+        )
         self.rounds = nn.ModuleList([HeteroRound(hidden) for _ in range(rounds)])
         self.head = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
     def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         x, node_type = batch["x"], batch["collaborator"].long()
-        h = torch.where(node_type[:, None] == 1, self.encode[1](x), self.encode[0](x))  # (N, hidden)
+        h = torch.where(
+            node_type[:, None] == 1, self.encode[1](x), self.encode[0](x)
+        )  # (N, hidden)
         for r in self.rounds:
             h = r(h, batch["edges"], batch["edge_type"], node_type)
         b, graph = int(batch["n_graphs"]), batch["graph"]
-        count = torch.zeros(b, device=h.device).index_add_(0, graph, torch.ones(len(h), device=h.device))
-        mean = torch.zeros(b, h.shape[1], device=h.device).index_add_(0, graph, h) / count.clamp(min=1)[:, None]
+        count = torch.zeros(b, device=h.device).index_add_(
+            0, graph, torch.ones(len(h), device=h.device)
+        )
+        mean = (
+            torch.zeros(b, h.shape[1], device=h.device).index_add_(0, graph, h)
+            / count.clamp(min=1)[:, None]
+        )
         top = torch.zeros(b, h.shape[1], device=h.device).scatter_reduce(
-            0, graph[:, None].expand_as(h), h, "amax", include_self=False)
+            0, graph[:, None].expand_as(h), h, "amax", include_self=False
+        )
         return self.head(torch.cat([mean, top], 1)).squeeze(1)  # (B,) logits
 
 
@@ -231,10 +282,14 @@ def build_stg(cfg: STGConfig) -> STGNet:
 
 
 def stg_loss(logits: torch.Tensor, brake: torch.Tensor, pos_weight: float = 1.0) -> torch.Tensor:
-    return nn.functional.binary_cross_entropy_with_logits(logits, brake, pos_weight=torch.tensor(pos_weight))
+    return nn.functional.binary_cross_entropy_with_logits(
+        logits, brake, pos_weight=torch.tensor(pos_weight)
+    )
 
 
-def fit_stg(train: GraphSet, cfg: STGConfig, model: STGNet | None = None) -> tuple[STGNet, list[float]]:
+def fit_stg(
+    train: GraphSet, cfg: STGConfig, model: STGNet | None = None
+) -> tuple[STGNet, list[float]]:
     """AdamW on the BCE, classes weighted by their train frequency (as the probes are), seeded."""
     torch.manual_seed(cfg.seed)
     model = model or build_stg(cfg)
@@ -246,7 +301,9 @@ def fit_stg(train: GraphSet, cfg: STGConfig, model: STGNet | None = None) -> tup
     for _ in range(cfg.epochs):
         model.train()
         losses = []
-        for idx in np.array_split(order_rng.permutation(len(train.items)), max(1, -(-len(train.items) // cfg.batch_size))):
+        for idx in np.array_split(
+            order_rng.permutation(len(train.items)), max(1, -(-len(train.items) // cfg.batch_size))
+        ):
             batch = collate([train.items[i] for i in idx])
             loss = stg_loss(model(batch), torch.from_numpy(train.brake[idx]), pos_weight)
             opt.zero_grad()
@@ -260,8 +317,10 @@ def fit_stg(train: GraphSet, cfg: STGConfig, model: STGNet | None = None) -> tup
 @torch.no_grad()
 def predict_stg(model: STGNet, data: GraphSet, batch_size: int = 256) -> np.ndarray:
     model.eval()
-    out = [torch.sigmoid(model(collate(data.items[i:i + batch_size]))).numpy()
-           for i in range(0, len(data.items), batch_size)]
+    out = [
+        torch.sigmoid(model(collate(data.items[i : i + batch_size]))).numpy()
+        for i in range(0, len(data.items), batch_size)
+    ]
     return np.concatenate(out) if out else np.zeros(0, np.float32)
 
 

@@ -25,11 +25,11 @@ from mmcd_data import schema, writer_lock
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import UserError
 from mmcd_data.strict_json import to_plain
-from mmcd_model.nets import checkpoint as ck
-from mmcd_model.evaluation import evaluate
-from mmcd_model.families import stg
 from mmcd_model.data.case_folder import open_split
+from mmcd_model.evaluation import evaluate
 from mmcd_model.evaluation.metrics import OVERALL, metrics_by_scenario
+from mmcd_model.families import stg
+from mmcd_model.nets import checkpoint as ck
 
 CKPT = "best.pt"
 FAMILY = "stg"  # the checkpoint's model_config["family"]: what `evaluate_stg` rebuilds
@@ -42,7 +42,9 @@ def stg_config(case, seed: int) -> stg.STGConfig:
 
 def check_case(case) -> None:
     if case.name != "A":
-        raise UserError(f"case {case.folder}: STG reads RGB-D, an RGB case folder (A, or A-solo for one vehicle)")
+        raise UserError(
+            f"case {case.folder}: STG reads RGB-D, an RGB case folder (A, or A-solo for one vehicle)"
+        )
 
 
 def missing_depth(case_folder: str | Path) -> str | None:
@@ -52,8 +54,10 @@ def missing_depth(case_folder: str | Path) -> str | None:
     with tarfile.open(split.shards[0].path) as tar:
         if any(name.endswith(schema.DEPTH_SUFFIX) for name in tar.getnames()):
             return None
-    return (f"{split.folder} holds no depth images; STG needs a set generated with `mmcd-data generate --depth` "
-            "(or ingested with depth cameras)")
+    return (
+        f"{split.folder} holds no depth images; STG needs a set generated with `mmcd-data generate --depth` "
+        "(or ingested with depth cameras)"
+    )
 
 
 def fit_stg(cfg) -> dict:
@@ -73,19 +77,35 @@ def _fit(cfg) -> dict:
     if path.exists():
         saved = ck.read_checkpoint(path)["config"]
         if not cfg.resume:
-            raise UserError(f"{path}: the output folder already holds a run; pass --resume or use another --out")
+            raise UserError(
+                f"{path}: the output folder already holds a run; pass --resume or use another --out"
+            )
         if saved.get("settings") != settings:
             raise UserError(f"{path}: was trained with other settings; use another --out")
         return {"out": str(out), "history": saved.get("history", [])}
     started = time.perf_counter()
     model, history = stg.fit_stg(stg.load_graph_set(split.folder, scfg), scfg)
-    print(f"STG: {scfg.epochs} epochs in {time.perf_counter() - started:.1f} s, last loss {history[-1]:.4f}", flush=True)
+    print(
+        f"STG: {scfg.epochs} epochs in {time.perf_counter() - started:.1f} s, last loss {history[-1]:.4f}",
+        flush=True,
+    )
     # config["fit"] is the FitConfig, as train.run saves it: its `family` is what `mmcd-model eval`
     # dispatches on (families.checkpoint_family).
-    ck.save_checkpoint(path, {"model": model.state_dict(), "model_config": {"family": FAMILY, "stg": settings["stg"]},
-                              "config": {"fit": to_plain(asdict(cfg)), "case": split.case.folder,
-                                         "settings": settings, "history": history},
-                              "epoch": scfg.epochs, "step": 0})
+    ck.save_checkpoint(
+        path,
+        {
+            "model": model.state_dict(),
+            "model_config": {"family": FAMILY, "stg": settings["stg"]},
+            "config": {
+                "fit": to_plain(asdict(cfg)),
+                "case": split.case.folder,
+                "settings": settings,
+                "history": history,
+            },
+            "epoch": scfg.epochs,
+            "step": 0,
+        },
+    )
     return {"out": str(out), "history": history}
 
 
@@ -98,7 +118,9 @@ def saved_stg_config(model_config: dict, path: Path) -> stg.STGConfig:
     graph_known = {f.name for f in fields(og.GraphSpec)}
     unknown = sorted(set(saved) - known) + sorted(set(saved.get("graph", {})) - graph_known)
     if unknown:
-        raise UserError(f"{path}: STG checkpoint has settings this STG does not know ({', '.join(unknown)})")
+        raise UserError(
+            f"{path}: STG checkpoint has settings this STG does not know ({', '.join(unknown)})"
+        )
     return stg.STGConfig(**{**saved, "graph": og.GraphSpec(**saved.get("graph", {}))})
 
 
@@ -112,22 +134,38 @@ def evaluate_stg(cfg: evaluate.EvalConfig) -> dict:
     model = stg.build_stg(scfg)
     ck.load_weights(model, saved["model"], path)
     started = time.perf_counter()
-    test = stg.load_graph_set(split.folder, scfg)  # refuses a folder of the other variant (solo / connected)
-    p = torch.from_numpy(np.asarray(stg.predict_stg(model, test), dtype=np.float32)).clamp(1e-7, 1 - 1e-7)
+    test = stg.load_graph_set(
+        split.folder, scfg
+    )  # refuses a folder of the other variant (solo / connected)
+    p = torch.from_numpy(np.asarray(stg.predict_stg(model, test), dtype=np.float32)).clamp(
+        1e-7, 1 - 1e-7
+    )
     seconds = time.perf_counter() - started
     brake = torch.from_numpy(test.brake)
     by_scenario = metrics_by_scenario(torch.logit(p), brake, list(test.scenarios), cfg.threshold)
     ps = int(round(stg.ps_bytes(test)))
     usage, children = evaluate.peak_memory_mib()
-    result = {"checkpoint": str(cfg.ckpt), "data": split.named_as, "case": split.case.folder,
-              "trained_on": saved["config"].get("case"), "family": FAMILY, "model_config": saved["model_config"],
-              "config": asdict(cfg),
-              "scenarios": {k: v for k, v in by_scenario.items() if k != OVERALL}, "overall": by_scenario[OVERALL],
-              "ps_bytes": {"graph": ps} if ps else {}, "ps_bytes_total": ps or None,
-              "ps_source": ps_source(scfg, ps),
-              "n_frames": len(test.brake), "n_brake_frames": int(brake.sum()), "seconds": seconds,
-              "samples_per_s": len(test.brake) / max(seconds, 1e-9), "peak_rss_mib": usage,
-              "peak_rss_workers_mib": children, "device": "cpu"}  # graphs this small: CPU always
+    result = {
+        "checkpoint": str(cfg.ckpt),
+        "data": split.named_as,
+        "case": split.case.folder,
+        "trained_on": saved["config"].get("case"),
+        "family": FAMILY,
+        "model_config": saved["model_config"],
+        "config": asdict(cfg),
+        "scenarios": {k: v for k, v in by_scenario.items() if k != OVERALL},
+        "overall": by_scenario[OVERALL],
+        "ps_bytes": {"graph": ps} if ps else {},
+        "ps_bytes_total": ps or None,
+        "ps_source": ps_source(scfg, ps),
+        "n_frames": len(test.brake),
+        "n_brake_frames": int(brake.sum()),
+        "seconds": seconds,
+        "samples_per_s": len(test.brake) / max(seconds, 1e-9),
+        "peak_rss_mib": usage,
+        "peak_rss_workers_mib": children,
+        "device": "cpu",
+    }  # graphs this small: CPU always
     write_json(cfg.out_path, to_plain(result))
     print(evaluate.table(result))
     return result

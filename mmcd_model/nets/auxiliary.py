@@ -78,8 +78,14 @@ class TrainingModel(nn.Module):
         return logits, aux_losses(self.heads, self.weights, parts, batch, targets, teacher_features)
 
 
-def aux_losses(heads: AuxiliaryHeads, w: AuxWeights, parts: dict, batch: dict, targets: dict,
-               teacher_features: tuple | None) -> dict[str, torch.Tensor]:
+def aux_losses(
+    heads: AuxiliaryHeads,
+    w: AuxWeights,
+    parts: dict,
+    batch: dict,
+    targets: dict,
+    teacher_features: tuple | None,
+) -> dict[str, torch.Tensor]:
     """Each active term's weighted loss (a scalar tensor), by name."""
     losses = {}
     mask = batch[BK.RGB_MASK]  # (B, V)
@@ -88,12 +94,15 @@ def aux_losses(heads: AuxiliaryHeads, w: AuxWeights, parts: dict, batch: dict, t
         views = mask & available.unsqueeze(1)  # (B, V): views with an image and ground truth
         in_view = targets[BK.TARGET_IN_VIEW].bool() & views
         if w.cell:
-            losses["cell"] = w.cell * cell_loss(heads, parts["rgb_maps"], mask, views, in_view,
-                                                targets[BK.TARGET_CENTRE])
+            losses["cell"] = w.cell * cell_loss(
+                heads, parts["rgb_maps"], mask, views, in_view, targets[BK.TARGET_CENTRE]
+            )
         if w.state:
             losses["state"] = w.state * state_loss(heads, parts, available, in_view, targets)
     if w.distill and teacher_features is not None:
-        losses["distill"] = w.distill * distill_loss(heads, parts["rgb_views"], mask, *teacher_features)
+        losses["distill"] = w.distill * distill_loss(
+            heads, parts["rgb_views"], mask, *teacher_features
+        )
     return losses
 
 
@@ -105,21 +114,36 @@ def cell_index(centre: torch.Tensor, map_shape: tuple[int, int]) -> torch.Tensor
     return row * w + col
 
 
-def cell_loss(heads: AuxiliaryHeads, maps: torch.Tensor, mask: torch.Tensor, views: torch.Tensor,
-              in_view: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+def cell_loss(
+    heads: AuxiliaryHeads,
+    maps: torch.Tensor,
+    mask: torch.Tensor,
+    views: torch.Tensor,
+    in_view: torch.Tensor,
+    centre: torch.Tensor,
+) -> torch.Tensor:
     """Cross-entropy over H'·W' cells + "absent", for present views with ground truth. `maps` are
     the present images' maps (P, C, H', W') in row-major order of `mask`."""
     p, _, h, w = maps.shape
-    logits = torch.cat((heads.cell(maps).flatten(1), heads.absent(maps.mean(dim=(2, 3)))), dim=1)  # (P, H'W' + 1)
-    target = torch.where(in_view, cell_index(centre, (h, w)), torch.full_like(in_view, h * w, dtype=torch.long))
+    logits = torch.cat(
+        (heads.cell(maps).flatten(1), heads.absent(maps.mean(dim=(2, 3)))), dim=1
+    )  # (P, H'W' + 1)
+    target = torch.where(
+        in_view, cell_index(centre, (h, w)), torch.full_like(in_view, h * w, dtype=torch.long)
+    )
     keep = views[mask]  # (P,): of the present images, those with ground truth
     if not bool(keep.any()):
         return logits.sum() * 0.0
     return F.cross_entropy(logits[keep], target[mask][keep])
 
 
-def state_loss(heads: AuxiliaryHeads, parts: dict, available: torch.Tensor, in_view: torch.Tensor,
-               targets: dict) -> torch.Tensor:
+def state_loss(
+    heads: AuxiliaryHeads,
+    parts: dict,
+    available: torch.Tensor,
+    in_view: torch.Tensor,
+    targets: dict,
+) -> torch.Tensor:
     """Smooth-L1 on the hazard's scaled ego-frame state from every view that sees it and from
     f_rgb where some view does, plus BCE on "some view sees it" for samples with ground truth."""
     scale = STATE_SCALE.to(parts["rgb"].device)
@@ -129,17 +153,26 @@ def state_loss(heads: AuxiliaryHeads, parts: dict, available: torch.Tensor, in_v
     per_view = heads.view_state(parts["rgb_placed"])  # (B, V, 4)
     loss = zero
     if bool(in_view.any()):
-        loss = loss + F.smooth_l1_loss(per_view[in_view], truth.unsqueeze(1).expand_as(per_view)[in_view])
+        loss = loss + F.smooth_l1_loss(
+            per_view[in_view], truth.unsqueeze(1).expand_as(per_view)[in_view]
+        )
     sample = heads.sample_state(parts["rgb"])  # (B, 5)
     if bool(available.any()):
-        loss = loss + F.binary_cross_entropy_with_logits(sample[available, 0], seen[available].float())
+        loss = loss + F.binary_cross_entropy_with_logits(
+            sample[available, 0], seen[available].float()
+        )
     if bool(seen.any()):
         loss = loss + F.smooth_l1_loss(sample[seen, 1:], truth[seen])
     return loss
 
 
-def distill_loss(heads: AuxiliaryHeads, views: torch.Tensor, mask: torch.Tensor, teacher: torch.Tensor,
-                 teacher_mask: torch.Tensor) -> torch.Tensor:
+def distill_loss(
+    heads: AuxiliaryHeads,
+    views: torch.Tensor,
+    mask: torch.Tensor,
+    teacher: torch.Tensor,
+    teacher_mask: torch.Tensor,
+) -> torch.Tensor:
     """Mean cosine distance between each agent's mapped RGB feature and the teacher's LiDAR feature
     of the same agent, over agents that have both."""
     both = mask & teacher_mask.bool()

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import torch
 
-from mmcd_data.errors import UserError
 from mmcd_data.atomic import atomic_path
+from mmcd_data.errors import UserError
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.model import build_model
 
@@ -31,8 +31,10 @@ def save_checkpoint(path: Path, ckpt: dict) -> None:
             torch.save({"format": FORMAT, **ckpt}, tmp)
     except (OSError, RuntimeError) as e:
         free = shutil.disk_usage(Path(path).parent).free
-        raise UserError(f"{path}: could not write the checkpoint ({str(e).splitlines()[0][:160]}; "
-                        f"{free / 2**20:.1f} MiB free)") from None
+        raise UserError(
+            f"{path}: could not write the checkpoint ({str(e).splitlines()[0][:160]}; "
+            f"{free / 2**20:.1f} MiB free)"
+        ) from None
 
 
 def read_checkpoint(path: Path) -> dict:
@@ -43,7 +45,9 @@ def read_checkpoint(path: Path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for a damaged or foreign file
-        raise UserError(f"{path}: not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:160]})") from None
+        raise UserError(
+            f"{path}: not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:160]})"
+        ) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise UserError(f"{path}: not an mmcd checkpoint (expected format {FORMAT!r})")
     missing = [k for k in REQUIRED if k not in ckpt]
@@ -64,7 +68,9 @@ def load_weights(model: torch.nn.Module, state: dict, path: Path) -> None:
         model.load_state_dict(state)
     except RuntimeError as e:
         first = str(e).replace("\n", " ")[:300]
-        raise UserError(f"{path}: checkpoint weights do not fit this model shape ({first})") from None
+        raise UserError(
+            f"{path}: checkpoint weights do not fit this model shape ({first})"
+        ) from None
 
 
 def load_checkpoint(path: Path) -> tuple[torch.nn.Module, dict]:

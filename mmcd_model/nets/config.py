@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from mmcd_data.errors import UserError
 from mmcd_data import schema
+from mmcd_data.errors import UserError
 from mmcd_model.nets.resnet import TRUNKS, TrunkShape
 
 
@@ -52,29 +52,41 @@ class ModelConfig:
         if not (self.use_rgb or self.use_lidar):
             raise UserError("a model needs at least one modality")
         if self.aggregator not in ("cross_attention", "concat"):
-            raise UserError(f"aggregator must be 'cross_attention' or 'concat', not {self.aggregator!r}")
+            raise UserError(
+                f"aggregator must be 'cross_attention' or 'concat', not {self.aggregator!r}"
+            )
         if self.rgb_trunk not in TRUNKS:
             raise UserError(f"rgb_trunk must be one of {', '.join(TRUNKS)}, not {self.rgb_trunk!r}")
         stride, channels = self.trunk_shape.stride, self.trunk_shape.channels
         if min(self.image_size, self.image_shape[0]) < stride:
-            raise UserError(f"image_size and image_height must be at least {stride} (the trunk's stride), "
-                             f"got {self.image_size} × {self.image_shape[0]}")
+            raise UserError(
+                f"image_size and image_height must be at least {stride} (the trunk's stride), "
+                f"got {self.image_size} × {self.image_shape[0]}"
+            )
         roi = self.lidar_roi
         if roi and (len(roi) != 6 or not all(lo < hi for lo, hi in zip(roi[::2], roi[1::2]))):
-            raise UserError(f"lidar_roi must be (x_min, x_max, y_min, y_max, z_min, z_max) with min < max, got {roi}")
+            raise UserError(
+                f"lidar_roi must be (x_min, x_max, y_min, y_max, z_min, z_max) with min < max, got {roi}"
+            )
         if self.max_agents < 1:
             raise UserError(f"max_agents must be at least 1, got {self.max_agents}")
         if channels % self.attention_heads:
-            raise UserError(f"attention_heads must divide the trunk's {channels} channels, got {self.attention_heads}")
+            raise UserError(
+                f"attention_heads must divide the trunk's {channels} channels, got {self.attention_heads}"
+            )
         kp = self.keypoints
         if not kp or any(a <= b for a, b in zip(kp, kp[1:])) or kp[-1] < 1:
             raise UserError(f"keypoints must be a decreasing sequence of counts, got {kp}")
         if self.lidar_voxel < 0:
             raise UserError(f"lidar_voxel must be ≥ 0, got {self.lidar_voxel}")
         if self.lidar_points < kp[-1]:
-            raise UserError(f"lidar_points ({self.lidar_points}) is fewer than the {kp[-1]} keypoints")
+            raise UserError(
+                f"lidar_points ({self.lidar_points}) is fewer than the {kp[-1]} keypoints"
+            )
         if self.lidar_feature_dim % 2 ** len(kp):
-            raise UserError(f"lidar_feature_dim must be divisible by {2 ** len(kp)}, got {self.lidar_feature_dim}")
+            raise UserError(
+                f"lidar_feature_dim must be divisible by {2 ** len(kp)}, got {self.lidar_feature_dim}"
+            )
         if self.lidar_neighbors < 1:
             raise UserError(f"lidar_neighbors must be positive, got {self.lidar_neighbors}")
 
@@ -88,7 +100,7 @@ class ModelConfig:
         return (self.image_height or self.image_size, self.image_size)
 
     @classmethod
-    def for_case(cls, case: schema.Case, split: str = "train", **sizes) -> "ModelConfig":
+    def for_case(cls, case: schema.Case, split: str = "train", **sizes) -> ModelConfig:
         mods = case.modalities(split)
         return cls(
             use_rgb=schema.MODALITY_RGB in mods,
@@ -104,7 +116,7 @@ class ModelConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         d = dict(d)
         for name in ("keypoints", "lidar_roi"):
             if name in d:
@@ -117,4 +129,8 @@ class ModelConfig:
 
 def modalities_of(mcfg: ModelConfig) -> frozenset[str]:
     """The modalities a model reads, as the case folders name them."""
-    return frozenset(m for m, on in ((schema.MODALITY_RGB, mcfg.use_rgb), (schema.MODALITY_LIDAR, mcfg.use_lidar)) if on)
+    return frozenset(
+        m
+        for m, on in ((schema.MODALITY_RGB, mcfg.use_rgb), (schema.MODALITY_LIDAR, mcfg.use_lidar))
+        if on
+    )

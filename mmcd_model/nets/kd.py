@@ -23,7 +23,9 @@ PAPER_ALPHA = 0.5
 BrakeWeight = float | torch.Tensor  # one weight for every brake frame, or one per frame (B,)
 
 
-def bce_loss(logits: torch.Tensor, targets: torch.Tensor, brake_weight: BrakeWeight = 1.0) -> torch.Tensor:
+def bce_loss(
+    logits: torch.Tensor, targets: torch.Tensor, brake_weight: BrakeWeight = 1.0
+) -> torch.Tensor:
     """Mean binary cross-entropy of brake logits (B,) against 0/1 targets (B,).
 
     `brake_weight` scales the loss of brake frames (for 0/1 targets the same as PyTorch's
@@ -32,11 +34,15 @@ def bce_loss(logits: torch.Tensor, targets: torch.Tensor, brake_weight: BrakeWei
     """
     y = targets.to(logits.dtype)
     # each frame's weight: brake_weight on brake frames, 1 on drive frames (on the logits' device)
-    weight = 1.0 + (torch.as_tensor(brake_weight, dtype=logits.dtype, device=logits.device) - 1.0) * y
+    weight = (
+        1.0 + (torch.as_tensor(brake_weight, dtype=logits.dtype, device=logits.device) - 1.0) * y
+    )
     return F.binary_cross_entropy_with_logits(logits, y, weight=weight)
 
 
-def distillation_kl(student_logits: torch.Tensor, teacher_logits: torch.Tensor, t: float) -> torch.Tensor:
+def distillation_kl(
+    student_logits: torch.Tensor, teacher_logits: torch.Tensor, t: float
+) -> torch.Tensor:
     """Mean over the batch of KL(softmax([0, z_T]/t) ‖ softmax([0, z_S]/t)) for one-logit models."""
     zs, zt = student_logits / t, teacher_logits.detach() / t
     # log-probabilities of (brake, drive) via logsigmoid: finite for any logit

@@ -79,12 +79,16 @@ class TransitionDown(nn.Module):
         self.norm = nn.LayerNorm(out_dim)
         self.relu = nn.ReLU()
 
-    def forward(self, xyz: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, xyz: torch.Tensor, features: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         n = xyz.shape[1]
         centres = gather(xyz, farthest_point_sample(xyz, min(self.samples, n)))  # (M, S, 3)
         group = nearest_neighbours(centres, xyz, min(self.neighbours, n))  # (M, S, k)
         per_point = self.from_xyz(xyz) + self.from_features(features)  # (M, N, D)
-        h = self.relu(gather(per_point, group) - self.from_xyz(centres).unsqueeze(2))  # (M, S, k, D)
+        h = self.relu(
+            gather(per_point, group) - self.from_xyz(centres).unsqueeze(2)
+        )  # (M, S, k, D)
         pooled = self.linear2(h).max(dim=2).values  # (M, S, D)
         # LayerNorm after the pool, not per neighbour as PointNet++'s BN: k times fewer to normalise.
         return centres, self.relu(self.norm(pooled))  # (M, S, 3), (M, S, D)
@@ -109,7 +113,9 @@ class PointTransformerBlock(nn.Module):
         self.relu = nn.ReLU()
         self.scale = 1.0 / math.sqrt(dim)
 
-    def forward(self, xyz: torch.Tensor, features: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, xyz: torch.Tensor, features: torch.Tensor, valid: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """xyz (M, S, 3), features (M, S, D), valid (M, S) or None → (M, S, D).
 
         Invalid points are never anyone's neighbour; their own outputs are meaningless."""
@@ -124,7 +130,9 @@ class PointTransformerBlock(nn.Module):
         delta = self.delta2(delta)
         hidden = self.gamma[1](self.gamma[0](q - keys + delta))  # (M, S, k, D)
         # γ's last layer with the 1/√d scale folded into its weights: no pass over (M, S, k, D)
-        logits = nn.functional.linear(hidden, self.gamma[2].weight * self.scale, self.gamma[2].bias * self.scale)
+        logits = nn.functional.linear(
+            hidden, self.gamma[2].weight * self.scale, self.gamma[2].bias * self.scale
+        )
         weights = torch.softmax(logits, dim=2)  # over the k neighbours, per channel
         out = (weights * (values + delta)).sum(dim=2)  # (M, S, D)
         return self.fc2(out) + features
@@ -136,18 +144,26 @@ class PointEncoder(nn.Module):
     def __init__(self, feature_dim: int, keypoints: tuple[int, int], neighbours: int) -> None:
         super().__init__()
         stages = len(keypoints)
-        dims = [feature_dim // 2 ** (stages - i) for i in range(stages + 1)]  # COOPERNAUT: 32, 64, 128
+        dims = [
+            feature_dim // 2 ** (stages - i) for i in range(stages + 1)
+        ]  # COOPERNAUT: 32, 64, 128
         self.keypoints = keypoints[-1]
         self.feature_dim = feature_dim
-        self.embed = nn.Sequential(nn.Linear(POINT_CHANNELS, dims[0]), nn.ReLU(), nn.Linear(dims[0], dims[0]))
+        self.embed = nn.Sequential(
+            nn.Linear(POINT_CHANNELS, dims[0]), nn.ReLU(), nn.Linear(dims[0], dims[0])
+        )
         self.down = nn.ModuleList(
             TransitionDown(dims[i], dims[i + 1], keypoints[i], neighbours) for i in range(stages)
         )
-        self.blocks = nn.ModuleList(PointTransformerBlock(dims[i + 1], neighbours) for i in range(stages))
+        self.blocks = nn.ModuleList(
+            PointTransformerBlock(dims[i + 1], neighbours) for i in range(stages)
+        )
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         if points.shape[1] < self.keypoints:
-            raise ValueError(f"a cloud of {points.shape[1]} points cannot give {self.keypoints} keypoints")
+            raise ValueError(
+                f"a cloud of {points.shape[1]} points cannot give {self.keypoints} keypoints"
+            )
         xyz, features = points[..., :XYZ].contiguous(), self.embed(points)  # (M, N, 3), (M, N, D0)
         for down, block in zip(self.down, self.blocks):
             xyz, features = down(xyz, features)  # (M, S_i, 3), (M, S_i, D_i)
@@ -170,7 +186,9 @@ class KeypointFusion(nn.Module):
         self.feature_dim = feature_dim
         self.block = PointTransformerBlock(feature_dim, neighbours)
 
-    def forward(self, messages: torch.Tensor, mask: torch.Tensor, lidar_to_ego: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, messages: torch.Tensor, mask: torch.Tensor, lidar_to_ego: torch.Tensor
+    ) -> torch.Tensor:
         b, v, k, _ = messages.shape  # (B, V, K, D + 3)
         features, xyz = messages[..., : self.feature_dim], messages[..., self.feature_dim :]
         xyz = to_ego_frame(xyz, lidar_to_ego)  # (B, V, K, 3)
@@ -178,7 +196,9 @@ class KeypointFusion(nn.Module):
         # nothing non-finite can reach the gradients through the rows masked out below.
         xyz = torch.where(mask.view(b, v, 1, 1), xyz, torch.zeros_like(xyz))
         valid = mask.unsqueeze(2).expand(b, v, k).reshape(b, v * k)  # (B, V·K)
-        merged = self.block(xyz.reshape(b, v * k, XYZ), features.reshape(b, v * k, -1), valid)  # (B, V·K, D)
+        merged = self.block(
+            xyz.reshape(b, v * k, XYZ), features.reshape(b, v * k, -1), valid
+        )  # (B, V·K, D)
         merged = merged.masked_fill(~valid.unsqueeze(-1), float("-inf"))
         return merged.max(dim=1).values  # (B, D)
 
@@ -204,7 +224,9 @@ class LiDARModel(nn.Module):
         messages = messages.index_put((present.nonzero().squeeze(1),), encoded)  # (B·V, K, D + 3)
         return messages.reshape(b, v, *encoded.shape[1:])  # (B, V, K, D + 3)
 
-    def fuse(self, messages: torch.Tensor, mask: torch.Tensor, lidar_to_ego: torch.Tensor) -> torch.Tensor:
+    def fuse(
+        self, messages: torch.Tensor, mask: torch.Tensor, lidar_to_ego: torch.Tensor
+    ) -> torch.Tensor:
         """The ego's side: messages (B, V, K, D + 3), mask (B, V), transforms → f_lidar (B, D).
 
         A sample in which no vehicle has LiDAR (the ego's failed, no collaborator's arrived)
@@ -217,5 +239,7 @@ class LiDARModel(nn.Module):
             out[anyone] = self.fusion(messages[anyone], mask[anyone], lidar_to_ego[anyone])
         return out
 
-    def forward(self, points: torch.Tensor, mask: torch.Tensor, lidar_to_ego: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, points: torch.Tensor, mask: torch.Tensor, lidar_to_ego: torch.Tensor
+    ) -> torch.Tensor:
         return self.fuse(self.encode_present(points, mask), mask, lidar_to_ego)  # (B, D)

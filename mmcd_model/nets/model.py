@@ -18,15 +18,29 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mmcd_data import schema
 # The batch keys (one spelling for loader, model, trainer, eval and stress), re-exported here for
 # the model's users.
 from mmcd_model.nets.batch_keys import (  # noqa: F401
-    BRAKE, EGO_INDEX, KEY, LIDAR, LIDAR_MASK, LIDAR_TO_EGO, RGB, RGB_MASK, SCENARIO)
+    BRAKE,
+    EGO_INDEX,
+    KEY,
+    LIDAR,
+    LIDAR_MASK,
+    LIDAR_TO_EGO,
+    RGB,
+    RGB_MASK,
+    SCENARIO,
+)
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.lidar import KeypointFusion, LiDARModel, PointEncoder
-from mmcd_model.nets.rgb import (ConcatAggregator, CrossAttentionAggregator, RGBEncoder, RGBModel, ViewPoseEmbedding,
-                            pose_message)
+from mmcd_model.nets.rgb import (
+    ConcatAggregator,
+    CrossAttentionAggregator,
+    RGBEncoder,
+    RGBModel,
+    ViewPoseEmbedding,
+    pose_message,
+)
 
 # Message key: the collaborator's pose in the ego frame (x, y, z, yaw as float32: 16 bytes), sent
 # when the RGB model embeds view poses.
@@ -47,7 +61,11 @@ class DecisionMLP(nn.Module):
     def __init__(self, in_dim: int, hidden: int) -> None:
         super().__init__()
         self.layers = nn.Sequential(
-            nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1)
+            nn.Linear(in_dim, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, 1),
         )
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
@@ -58,7 +76,12 @@ class MMCDModel(nn.Module):
     """forward(batch) → brake logits (B,). `rgb` / `lidar` is None when that modality is unused."""
 
     def __init__(
-        self, rgb: RGBModel | None, lidar: LiDARModel | None, decision: DecisionMLP, max_agents: int, collaborative: bool
+        self,
+        rgb: RGBModel | None,
+        lidar: LiDARModel | None,
+        decision: DecisionMLP,
+        max_agents: int,
+        collaborative: bool,
     ) -> None:
         super().__init__()
         if rgb is None and lidar is None:
@@ -69,7 +92,9 @@ class MMCDModel(nn.Module):
 
     @property
     def modalities(self) -> frozenset[str]:
-        return frozenset(m for m, part in ((RGB, self.rgb), (LIDAR, self.lidar)) if part is not None)
+        return frozenset(
+            m for m, part in ((RGB, self.rgb), (LIDAR, self.lidar)) if part is not None
+        )
 
     # --- §III-B.1 and §III-B.2, vehicle side: what every present agent sends ------------------
     def encode(self, batch: dict) -> dict[str, torch.Tensor]:
@@ -88,7 +113,9 @@ class MMCDModel(nn.Module):
                 parts["rgb_maps"] = maps  # (P, C', H', W'), P = present images
         if self.lidar is not None:
             points = _require(batch, LIDAR, ndim=4)  # (B, V, P, 4)
-            messages[LIDAR] = self.lidar.encode_present(points, self._mask(batch, LIDAR_MASK, points))
+            messages[LIDAR] = self.lidar.encode_present(
+                points, self._mask(batch, LIDAR_MASK, points)
+            )
         return messages
 
     # --- ego side: RGB aggregation, LiDAR fusion, §III-B.3 decision -----------------------------
@@ -96,20 +123,26 @@ class MMCDModel(nn.Module):
         """Messages (as `encode` gives them) + the batch's masks and poses → brake logits (B,)."""
         return self._decide(messages, batch, None)
 
-    def _decide(self, messages: dict[str, torch.Tensor], batch: dict, parts: dict | None) -> torch.Tensor:
+    def _decide(
+        self, messages: dict[str, torch.Tensor], batch: dict, parts: dict | None
+    ) -> torch.Tensor:
         embeddings = []
         if self.rgb is not None:
             features = messages[RGB]  # (B, V, C)
             mask = self._mask(batch, RGB_MASK, features)
             to_ego = self._to_ego(batch, mask) if self.rgb.pose is not None else None
-            placed, f_rgb = self.rgb.place_and_aggregate(features, mask, to_ego)  # (B, V, C), (B, 256)
+            placed, f_rgb = self.rgb.place_and_aggregate(
+                features, mask, to_ego
+            )  # (B, V, C), (B, 256)
             embeddings.append(f_rgb)
             if parts is not None:
                 parts.update(rgb_views=features, rgb_placed=placed, rgb=f_rgb)
         if self.lidar is not None:
             keypoints = messages[LIDAR]  # (B, V, K, D + 3)
             mask = self._mask(batch, LIDAR_MASK, keypoints)
-            embeddings.append(self.lidar.fuse(keypoints, mask, self._to_ego(batch, mask)))  # (B, D_lidar)
+            embeddings.append(
+                self.lidar.fuse(keypoints, mask, self._to_ego(batch, mask))
+            )  # (B, D_lidar)
         return self.decision(torch.cat(embeddings, dim=1))  # (B, 256 + D_lidar) → (B,)
 
     def forward(self, batch: dict) -> torch.Tensor:
@@ -126,10 +159,14 @@ class MMCDModel(nn.Module):
     def _to_ego(self, batch: dict, mask: torch.Tensor) -> torch.Tensor:
         to_ego = _require(batch, LIDAR_TO_EGO, ndim=4)  # (B, V, 4, 4)
         if to_ego.shape != (*mask.shape, 4, 4):
-            raise BatchError(f"{LIDAR_TO_EGO} is {tuple(to_ego.shape)}, expected {(*mask.shape, 4, 4)}")
+            raise BatchError(
+                f"{LIDAR_TO_EGO} is {tuple(to_ego.shape)}, expected {(*mask.shape, 4, 4)}"
+            )
         return to_ego
 
-    def collaborator_message(self, batch: dict, agent: int, sample: int = 0) -> dict[str, torch.Tensor]:
+    def collaborator_message(
+        self, batch: dict, agent: int, sample: int = 0
+    ) -> dict[str, torch.Tensor]:
         """What `agent` of batch item `sample` sends the ego: {"rgb": (256,)} and/or
         {"lidar": (K, D + 3)} float32, per the modalities this model uses, and {"pose": (4,)} when
         the RGB model embeds view poses. Computed as at
@@ -148,34 +185,50 @@ class MMCDModel(nn.Module):
             if self.rgb is not None:
                 images = _require(batch, RGB, ndim=5)
                 self._check_present(batch, RGB_MASK, images, agent, sample)
-                message[RGB] = self.rgb.encoder(images[sample, agent].unsqueeze(0))[0]  # (1, C) → (C,)
+                message[RGB] = self.rgb.encoder(images[sample, agent].unsqueeze(0))[
+                    0
+                ]  # (1, C) → (C,)
                 if self.rgb.pose is not None:  # its pose in the ego frame: x, y, z, yaw
-                    message[POSE] = pose_message(_require(batch, LIDAR_TO_EGO, ndim=4)[sample, agent].float())
+                    message[POSE] = pose_message(
+                        _require(batch, LIDAR_TO_EGO, ndim=4)[sample, agent].float()
+                    )
             if self.lidar is not None:
                 points = _require(batch, LIDAR, ndim=4)
                 self._check_present(batch, LIDAR_MASK, points, agent, sample)
-                message[LIDAR] = self.lidar.encoder(points[sample, agent].unsqueeze(0))[0]  # (K, D + 3)
+                message[LIDAR] = self.lidar.encoder(points[sample, agent].unsqueeze(0))[
+                    0
+                ]  # (K, D + 3)
 
     def _mask(self, batch: dict, key: str, data: torch.Tensor) -> torch.Tensor:
         mask = _require(batch, key, ndim=2)
         if mask.dtype != torch.bool or mask.shape != data.shape[:2]:
-            raise BatchError(f"{key} must be a bool tensor of shape {tuple(data.shape[:2])}, got {mask.dtype} {tuple(mask.shape)}")
+            raise BatchError(
+                f"{key} must be a bool tensor of shape {tuple(data.shape[:2])}, got {mask.dtype} {tuple(mask.shape)}"
+            )
         v = mask.shape[1]
         if v > self.max_agents:
             setting = "collaborative" if self.collaborative else "non-collaborative (ego only)"
-            raise BatchError(f"batch has {v} agents but this {setting} model takes at most {self.max_agents}")
+            raise BatchError(
+                f"batch has {v} agents but this {setting} model takes at most {self.max_agents}"
+            )
         # The ego's LiDAR may fail (a sample without any LiDAR gets f_lidar = 0, see
         # LiDARModel.fuse); its camera is the one input every model here relies on.
         if key != LIDAR_MASK and not bool(mask[:, EGO_INDEX].all()):
-            raise BatchError(f"{key}: the ego (agent {EGO_INDEX}) observation is missing in some samples")
+            raise BatchError(
+                f"{key}: the ego (agent {EGO_INDEX}) observation is missing in some samples"
+            )
         return mask
 
-    def _check_present(self, batch: dict, key: str, data: torch.Tensor, agent: int, sample: int) -> None:
+    def _check_present(
+        self, batch: dict, key: str, data: torch.Tensor, agent: int, sample: int
+    ) -> None:
         mask = self._mask(batch, key, data)
         if not (0 <= sample < mask.shape[0] and 0 <= agent < mask.shape[1]):
             raise BatchError(f"no agent {agent} in sample {sample}: batch is {tuple(mask.shape)}")
         if not bool(mask[sample, agent]):
-            raise BatchError(f"agent {agent} of sample {sample} has no {key.removesuffix('_mask')} observation")
+            raise BatchError(
+                f"agent {agent} of sample {sample} has no {key.removesuffix('_mask')} observation"
+            )
 
 
 def _require(batch: dict, key: str, ndim: int) -> torch.Tensor:
@@ -192,16 +245,25 @@ def build_model(cfg: ModelConfig) -> MMCDModel:
     """The one builder: ModelConfig → MMCDModel with the modules the case needs."""
     rgb = lidar = None
     if cfg.use_rgb:
-        encoder = RGBEncoder(cfg.image_shape, cfg.rgb_feature_dim, cfg.self_attention, cfg.attention_heads,
-                             cfg.trunk_shape)
+        encoder = RGBEncoder(
+            cfg.image_shape,
+            cfg.rgb_feature_dim,
+            cfg.self_attention,
+            cfg.attention_heads,
+            cfg.trunk_shape,
+        )
         if cfg.aggregator == "concat":
             slots = cfg.max_agents - 1 if cfg.collaborative else 0
             aggregator = ConcatAggregator(cfg.rgb_feature_dim, slots)
         else:
             aggregator = CrossAttentionAggregator(cfg.rgb_feature_dim, cfg.aggregator_dim)
-        rgb = RGBModel(encoder, aggregator, ViewPoseEmbedding(cfg.rgb_feature_dim) if cfg.view_pose else None)
+        rgb = RGBModel(
+            encoder, aggregator, ViewPoseEmbedding(cfg.rgb_feature_dim) if cfg.view_pose else None
+        )
     if cfg.use_lidar:
         encoder = PointEncoder(cfg.lidar_feature_dim, cfg.keypoints, cfg.lidar_neighbors)
         lidar = LiDARModel(encoder, KeypointFusion(cfg.lidar_feature_dim, cfg.lidar_neighbors))
     in_dim = cfg.rgb_feature_dim * cfg.use_rgb + cfg.lidar_feature_dim * cfg.use_lidar
-    return MMCDModel(rgb, lidar, DecisionMLP(in_dim, cfg.mlp_hidden), cfg.max_agents, cfg.collaborative)
+    return MMCDModel(
+        rgb, lidar, DecisionMLP(in_dim, cfg.mlp_hidden), cfg.max_agents, cfg.collaborative
+    )

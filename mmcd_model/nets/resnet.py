@@ -59,7 +59,9 @@ class TrunkShape:
 
     def __post_init__(self) -> None:
         if len(self.widths) != 4 or len(self.blocks) != 4 or min(self.widths + self.blocks) < 1:
-            raise ValueError(f"a trunk has 4 stages of positive widths and blocks, got {self.widths}, {self.blocks}")
+            raise ValueError(
+                f"a trunk has 4 stages of positive widths and blocks, got {self.widths}, {self.blocks}"
+            )
         if self.last_stride not in (1, 2):
             raise ValueError(f"last_stride must be 1 or 2, got {self.last_stride}")
 

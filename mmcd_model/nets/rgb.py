@@ -52,16 +52,27 @@ class SpatialSelfAttention(nn.Module):
 class RGBEncoder(nn.Module):
     """(N, 3, H, W) ImageNet-normalised images → (N, feature_dim) per-vehicle features."""
 
-    def __init__(self, image_shape: tuple[int, int], feature_dim: int, self_attention: bool, heads: int,
-                 trunk: TrunkShape = RESNET18) -> None:
+    def __init__(
+        self,
+        image_shape: tuple[int, int],
+        feature_dim: int,
+        self_attention: bool,
+        heads: int,
+        trunk: TrunkShape = RESNET18,
+    ) -> None:
         super().__init__()
-        self.map_shape = (trunk.output_size(image_shape[0]), trunk.output_size(image_shape[1]))  # (H', W')
+        self.map_shape = (
+            trunk.output_size(image_shape[0]),
+            trunk.output_size(image_shape[1]),
+        )  # (H', W')
         positions = self.map_shape[0] * self.map_shape[1]
         self.image_shape = tuple(image_shape)
         self.feature_dim = feature_dim
         self.trunk = ResNetTrunk(trunk)
         # Ablation (paper Table "with / without self-attention"): None skips the block.
-        self.attention = SpatialSelfAttention(trunk.channels, positions, heads) if self_attention else None
+        self.attention = (
+            SpatialSelfAttention(trunk.channels, positions, heads) if self_attention else None
+        )
         layers: list[nn.Module] = []
         in_channels = trunk.channels
         for out_channels in (trunk.channels // d for d in CONV_DIVISORS):
@@ -137,7 +148,9 @@ class CrossAttentionAggregator(nn.Module):
         self.w_agg = nn.Linear(attention_dim, feature_dim, bias=False)
         self.scale = 1.0 / math.sqrt(attention_dim)
 
-    def forward(self, f_ego: torch.Tensor, f_collab: torch.Tensor, collab_mask: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, f_ego: torch.Tensor, f_collab: torch.Tensor, collab_mask: torch.Tensor
+    ) -> torch.Tensor:
         """f_ego (B, C), f_collab (B, N, C), collab_mask (B, N) True where present → (B, C)."""
         # Absent rows are replaced, not multiplied, by zero: 0 · NaN would still be NaN.
         f_collab = torch.where(collab_mask.unsqueeze(-1), f_collab, torch.zeros_like(f_collab))
@@ -165,11 +178,15 @@ class ConcatAggregator(nn.Module):
         self.slots = collaborator_slots
         self.project = nn.Linear((1 + collaborator_slots) * feature_dim, feature_dim)
 
-    def forward(self, f_ego: torch.Tensor, f_collab: torch.Tensor, collab_mask: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, f_ego: torch.Tensor, f_collab: torch.Tensor, collab_mask: torch.Tensor
+    ) -> torch.Tensor:
         b, n, c = f_collab.shape
         if n > self.slots:
             raise ValueError(f"{n} collaborators but the concat aggregator has {self.slots} slots")
-        filled = torch.where(collab_mask.unsqueeze(-1), f_collab, torch.zeros_like(f_collab))  # (B, N, C)
+        filled = torch.where(
+            collab_mask.unsqueeze(-1), f_collab, torch.zeros_like(f_collab)
+        )  # (B, N, C)
         padding = f_collab.new_zeros(b, self.slots - n, c)  # (B, slots − N, C)
         slots = torch.cat((filled, padding), dim=1).reshape(b, self.slots * c)  # (B, slots·C)
         return self.project(torch.cat((f_ego, slots), dim=1))  # (B, (1 + slots)·C) → (B, C)
@@ -178,7 +195,9 @@ class ConcatAggregator(nn.Module):
 class RGBModel(nn.Module):
     """Every present vehicle encodes its own image; the ego aggregates them → f_rgb (B, C)."""
 
-    def __init__(self, encoder: RGBEncoder, aggregator: nn.Module, pose: ViewPoseEmbedding | None = None) -> None:
+    def __init__(
+        self, encoder: RGBEncoder, aggregator: nn.Module, pose: ViewPoseEmbedding | None = None
+    ) -> None:
         super().__init__()
         self.encoder = encoder
         self.aggregator = aggregator
@@ -188,7 +207,9 @@ class RGBModel(nn.Module):
         """images (B, V, 3, H, W), mask (B, V) → features (B, V, C), zero where absent."""
         return self.encode_present_with_maps(images, mask)[0]
 
-    def encode_present_with_maps(self, images: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode_present_with_maps(
+        self, images: torch.Tensor, mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """As `encode_present`, with the trunk maps of the present images (P, C', H', W') in
         row-major (sample, agent) order of `mask`.
 
@@ -202,7 +223,9 @@ class RGBModel(nn.Module):
         features = features.index_put((present.nonzero().squeeze(1),), encoded)  # (B·V, C)
         return features.reshape(b, v, -1), maps  # (B, V, C)
 
-    def place(self, features: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None) -> torch.Tensor:
+    def place(
+        self, features: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None
+    ) -> torch.Tensor:
         """The ego's side, before aggregation: each present view's pose embedded into its feature
         (unchanged without a pose embedding); absent views stay zero."""
         if self.pose is None:
@@ -212,16 +235,21 @@ class RGBModel(nn.Module):
         placed = self.pose(features, to_ego)
         return torch.where(mask.unsqueeze(-1), placed, torch.zeros_like(placed))
 
-    def aggregate(self, features: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None = None) -> torch.Tensor:
+    def aggregate(
+        self, features: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The ego's side: features (B, V, C) as `encode_present` gives them, mask (B, V), the
         views' poses (B, V, 4, 4) when the model embeds them → (B, C)."""
         return self.place_and_aggregate(features, mask, to_ego)[1]
 
-    def place_and_aggregate(self, features: torch.Tensor, mask: torch.Tensor,
-                            to_ego: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def place_and_aggregate(
+        self, features: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """`aggregate`, also returning the placed per-view features (B, V, C) it aggregated."""
         placed = self.place(features, mask, to_ego)
         return placed, self.aggregator(placed[:, 0], placed[:, 1:], mask[:, 1:])
 
-    def forward(self, images: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, images: torch.Tensor, mask: torch.Tensor, to_ego: torch.Tensor | None = None
+    ) -> torch.Tensor:
         return self.aggregate(self.encode_present(images, mask), mask, to_ego)  # (B, C)

@@ -68,7 +68,9 @@ def wrap(model: torch.nn.Module, ranks: Ranks) -> torch.nn.Module:
         return model
     ids = [ranks.device.index] if ranks.device.type == "cuda" else None
     # Unused parameters happen legitimately (e.g. the aggregator on a batch with no collaborator).
-    return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=True)
+    return torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=ids, find_unused_parameters=True
+    )
 
 
 def no_sync(model: torch.nn.Module, last: bool):

@@ -36,5 +36,7 @@ def load_preset(name_or_path: str | Path) -> dict:
         raise UserError(f"{path}: not valid TOML ({e})") from None
     unknown = set(d) - set(TABLES)
     if unknown:
-        raise UserError(f"{path}: unknown preset tables {', '.join(sorted(unknown))} (expected {', '.join(TABLES)})")
+        raise UserError(
+            f"{path}: unknown preset tables {', '.join(sorted(unknown))} (expected {', '.join(TABLES)})"
+        )
     return {t: dict(d.get(t, {})) for t in TABLES}

@@ -9,8 +9,21 @@ from pathlib import Path
 from mmcd_data.atomic import atomic_path, write_text
 from mmcd_data.missing import format_figure
 
-COLUMNS = ("epoch", "step", "lr", "loss", "adr", "ir", "val_loss", "val_adr", "val_ir", "val_score", "samples",
-           "seconds", "samples_per_s")  # the val_* columns stay empty without validation trials
+COLUMNS = (
+    "epoch",
+    "step",
+    "lr",
+    "loss",
+    "adr",
+    "ir",
+    "val_loss",
+    "val_adr",
+    "val_ir",
+    "val_score",
+    "samples",
+    "seconds",
+    "samples_per_s",
+)  # the val_* columns stay empty without validation trials
 PLOTS = (("loss", "training loss"), ("adr", "ADR (train)"), ("ir", "IR (train)"))
 
 

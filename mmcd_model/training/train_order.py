@@ -56,22 +56,38 @@ class TrainPlan:
             order = np.resize(order, need)
         return order[:need].reshape(self.steps, self.batch_size)
 
-    def rank_chunks(self, batch: np.ndarray, rank: int, chunks: int) -> list[tuple[int, np.ndarray]]:
+    def rank_chunks(
+        self, batch: np.ndarray, rank: int, chunks: int
+    ) -> list[tuple[int, np.ndarray]]:
         """(slot, rows) of the chunks this rank computes for one global batch."""
-        return [(s, batch[s * self.chunk : (s + 1) * self.chunk]) for s in range(rank * chunks, (rank + 1) * chunks)]
+        return [
+            (s, batch[s * self.chunk : (s + 1) * self.chunk])
+            for s in range(rank * chunks, (rank + 1) * chunks)
+        ]
 
     def generator(self, epoch: int, step: int, slot: int) -> torch.Generator:
-        return torch.Generator().manual_seed(int(np.random.SeedSequence([self.seed, epoch, step, slot]).generate_state(1)[0]))
+        return torch.Generator().manual_seed(
+            int(np.random.SeedSequence([self.seed, epoch, step, slot]).generate_state(1)[0])
+        )
 
 
-def make_plan(index: np.ndarray, frames: np.ndarray, frame_stride: int, batch_size: int, world_size: int,
-              chunks: int, seed: int) -> TrainPlan:
+def make_plan(
+    index: np.ndarray,
+    frames: np.ndarray,
+    frame_stride: int,
+    batch_size: int,
+    world_size: int,
+    chunks: int,
+    seed: int,
+) -> TrainPlan:
     slots = world_size * max(1, chunks)
     if batch_size % slots:
         raise UserError(f"batch size {batch_size} must be a multiple of ranks × chunks = {slots}")
     plan = TrainPlan(np.asarray(index), np.asarray(frames), frame_stride, batch_size, slots, seed)
     if plan.n_samples == 0:
-        raise UserError(f"no training frames kept ({len(index)} samples, frame stride {frame_stride})")
+        raise UserError(
+            f"no training frames kept ({len(index)} samples, frame stride {frame_stride})"
+        )
     return plan
 
 

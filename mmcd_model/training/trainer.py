@@ -19,20 +19,26 @@ from tqdm import tqdm
 
 from mmcd_data.atomic import atomic_path
 from mmcd_model.data import augment
-from mmcd_model.nets import auxiliary
-from mmcd_model.training import distributed, train_order
 from mmcd_model.data.batch import model_view, to_device
 from mmcd_model.data.cache import DecodedCache, file_sha256
+from mmcd_model.evaluation.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
+from mmcd_model.nets import auxiliary
+from mmcd_model.nets import batch_keys as BK
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.kd import BrakeWeight, bce_loss, kd_loss
-from mmcd_model.evaluation.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
-from mmcd_model.nets import batch_keys as BK
+from mmcd_model.training import distributed, train_order
 
 EVAL_BATCH = 32
 
 
-def predict(model: torch.nn.Module, cache: DecodedCache, rows: np.ndarray, mcfg: ModelConfig,
-            device: torch.device, forward=None) -> torch.Tensor:
+def predict(
+    model: torch.nn.Module,
+    cache: DecodedCache,
+    rows: np.ndarray,
+    mcfg: ModelConfig,
+    device: torch.device,
+    forward=None,
+) -> torch.Tensor:
     """Eval-mode logits (len(rows),) for cache rows; the model's mode is restored afterwards.
     `forward(model, view)` replaces `model(view)` for another output of the model (e.g. a feature)."""
     was_training = model.training
@@ -49,30 +55,46 @@ def predict(model: torch.nn.Module, cache: DecodedCache, rows: np.ndarray, mcfg:
     return torch.cat(out) if out else torch.zeros(0)
 
 
-def teacher_logits(teacher, tcfg: ModelConfig, teacher_path: Path, cache: DecodedCache,
-                   device: torch.device) -> torch.Tensor:
+def teacher_logits(
+    teacher, tcfg: ModelConfig, teacher_path: Path, cache: DecodedCache, device: torch.device
+) -> torch.Tensor:
     """The frozen teacher's logit for every cache row, computed once and kept in the cache folder
     under the teacher checkpoint's sha256."""
     path = cache.folder / f"teacher-{file_sha256(teacher_path)[:16]}.npy"
     values = _cached_array(path, (len(cache),))
     if values is None:
-        values = predict(teacher, cache, np.arange(len(cache)), tcfg, device).numpy().astype(np.float32)
+        values = (
+            predict(teacher, cache, np.arange(len(cache)), tcfg, device).numpy().astype(np.float32)
+        )
         _save_array(path, values)
     return torch.from_numpy(values)
 
 
-def teacher_features(teacher, tcfg: ModelConfig, teacher_path: Path, cache: DecodedCache,
-                     device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+def teacher_features(
+    teacher, tcfg: ModelConfig, teacher_path: Path, cache: DecodedCache, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The frozen teacher's per-agent LiDAR feature for every cache row, (N, V, D) and its mask
     (N, V), computed once (eval mode, clean samples) and kept beside its logits."""
     n, v = len(cache), cache.arrays[BK.LIDAR_MASK].shape[1]
     path = cache.folder / f"teacher-features-{file_sha256(teacher_path)[:16]}.npy"
     values = _cached_array(path, (n, v, tcfg.lidar_feature_dim))
     if values is None:
-        values = predict(teacher, cache, np.arange(n), tcfg, device,
-                         forward=lambda t, view: auxiliary.teacher_agent_features(t, view)[0]).numpy().astype(np.float32)
+        values = (
+            predict(
+                teacher,
+                cache,
+                np.arange(n),
+                tcfg,
+                device,
+                forward=lambda t, view: auxiliary.teacher_agent_features(t, view)[0],
+            )
+            .numpy()
+            .astype(np.float32)
+        )
         _save_array(path, values)
-    return torch.from_numpy(values), torch.from_numpy(np.asarray(cache.arrays[BK.LIDAR_MASK]).copy())
+    return torch.from_numpy(values), torch.from_numpy(
+        np.asarray(cache.arrays[BK.LIDAR_MASK]).copy()
+    )
 
 
 def _cached_array(path: Path, shape: tuple[int, ...]) -> np.ndarray | None:
@@ -97,8 +119,14 @@ def brake_weights(brake_weight: float | dict[str, float], scenarios: list[str]) 
     return brake_weight
 
 
-def validation_row(model, cache: DecodedCache, rows: np.ndarray, mcfg: ModelConfig, device: torch.device,
-                   brake_weight: float | dict[str, float]) -> dict:
+def validation_row(
+    model,
+    cache: DecodedCache,
+    rows: np.ndarray,
+    mcfg: ModelConfig,
+    device: torch.device,
+    brake_weight: float | dict[str, float],
+) -> dict:
     """Eval-mode ADR, IR, loss and score on the validation rows. Score = balanced accuracy,
     (ADR + drive-frame recall) / 2: "always brake" and "never brake" both score 0.5, so neither
     can be chosen over a model that separates the two (measured: (ADR + IR) / 2 chose an
@@ -109,8 +137,12 @@ def validation_row(model, cache: DecodedCache, rows: np.ndarray, mcfg: ModelConf
     targets = torch.from_numpy(cache.brake[rows])
     overall = metrics_by_scenario(logits, targets, [cache.scenarios[i] for i in rows])[OVERALL]
     weight = brake_weights(brake_weight, [cache.scenarios[i] for i in rows])
-    return {"val_loss": float(bce_loss(logits, targets, weight)), "val_adr": overall["adr"],
-            "val_ir": overall["ir"], "val_score": balanced_accuracy(logits, targets)}
+    return {
+        "val_loss": float(bce_loss(logits, targets, weight)),
+        "val_adr": overall["adr"],
+        "val_ir": overall["ir"],
+        "val_score": balanced_accuracy(logits, targets),
+    }
 
 
 @dataclass
@@ -128,7 +160,9 @@ class Trainer:
     step: int = 0
     brake_weight: float | dict[str, float] = 1.0  # one number, or one per scenario
     aux: auxiliary.AuxWeights = auxiliary.AuxWeights()
-    teacher_features: tuple[torch.Tensor, torch.Tensor] | None = None  # per cache row (feature distillation)
+    teacher_features: tuple[torch.Tensor, torch.Tensor] | None = (
+        None  # per cache row (feature distillation)
+    )
     # The progress bar counts epochs from here (a phase of a longer run, e.g. an AML round, whose
     # epoch indices keep the run's data order); the history rows keep the run's own index.
     first_epoch: int = 0
@@ -149,12 +183,16 @@ class Trainer:
             logits, aux_terms = self.model(view, targets, features)
         else:
             logits = self.model(view)
-        weight = brake_weights(self.brake_weight, batch[BK.SCENARIO])  # bce_loss moves it to the logits
+        weight = brake_weights(
+            self.brake_weight, batch[BK.SCENARIO]
+        )  # bce_loss moves it to the logits
         if self.teacher_logits is None:
             loss = bce_loss(logits, batch[BK.BRAKE], weight)
         else:
             teacher = self.teacher_logits[torch.from_numpy(rows)].to(logits.device)
-            loss = kd_loss(logits, teacher, batch[BK.BRAKE], self.cfg.kd_temperature, self.cfg.kd_alpha, weight)
+            loss = kd_loss(
+                logits, teacher, batch[BK.BRAKE], self.cfg.kd_temperature, self.cfg.kd_alpha, weight
+            )
         return loss + sum(aux_terms.values()), logits
 
     def epoch(self, epoch: int) -> dict:
@@ -163,14 +201,21 @@ class Trainer:
         stats = torch.zeros(5, dtype=torch.float64)
         started = time.perf_counter()
         batches = self.plan.batches(epoch)
-        bar = tqdm(batches, desc=f"epoch {epoch + 1 - self.first_epoch}/{self.cfg.epochs}", unit="step",
-                   disable=not self.ranks.main, leave=False)
+        bar = tqdm(
+            batches,
+            desc=f"epoch {epoch + 1 - self.first_epoch}/{self.cfg.epochs}",
+            unit="step",
+            disable=not self.ranks.main,
+            leave=False,
+        )
         for i, global_batch in enumerate(bar):
             self._set_lr()
             self.optimizer.zero_grad(set_to_none=True)
             chunks = self.plan.rank_chunks(global_batch, self.ranks.rank, self.cfg.chunks)
             for j, (slot, rows) in enumerate(chunks):
-                batch = augment.apply(self.cache.batch(rows), self.aug, self.plan.generator(epoch, i, slot))
+                batch = augment.apply(
+                    self.cache.batch(rows), self.aug, self.plan.generator(epoch, i, slot)
+                )
                 batch = to_device(batch, self.ranks.device)
                 with distributed.no_sync(self.model, last=j == len(chunks) - 1):
                     loss, logits = self.loss(batch, rows)
@@ -185,13 +230,21 @@ class Trainer:
         seconds = time.perf_counter() - started
         n, n_brake = float(total[1]), float(total[2])
         return {
-            "epoch": epoch + 1, "step": self.step, "lr": self._lr(), "loss": float(total[0]) / n,
-            "adr": float(total[3]) / n_brake if n_brake else float("nan"), "ir": float(total[4]) / n,
-            "samples": int(n), "seconds": seconds, "samples_per_s": n / seconds,
+            "epoch": epoch + 1,
+            "step": self.step,
+            "lr": self._lr(),
+            "loss": float(total[0]) / n,
+            "adr": float(total[3]) / n_brake if n_brake else float("nan"),
+            "ir": float(total[4]) / n,
+            "samples": int(n),
+            "seconds": seconds,
+            "samples_per_s": n / seconds,
         }
 
     def _lr(self) -> float:
-        return train_order.learning_rate(self.cfg.lr, self.cfg.lr_schedule, self.cfg.warmup, self.step, self.total_steps)
+        return train_order.learning_rate(
+            self.cfg.lr, self.cfg.lr_schedule, self.cfg.warmup, self.step, self.total_steps
+        )
 
     def _set_lr(self) -> None:
         for group in self.optimizer.param_groups:
@@ -202,5 +255,13 @@ def chunk_stats(loss: torch.Tensor, logits: torch.Tensor, targets: torch.Tensor)
     predicted = logits.float().cpu() >= 0  # σ(z) ≥ 0.5, as mmcd_model.evaluation.metrics
     brake = targets.cpu() > 0.5
     n = len(targets)
-    return torch.tensor([float(loss) * n, n, int(brake.sum()), int((predicted & brake).sum()),
-                         int((predicted == brake).sum())], dtype=torch.float64)
+    return torch.tensor(
+        [
+            float(loss) * n,
+            n,
+            int(brake.sum()),
+            int((predicted & brake).sum()),
+            int((predicted == brake).sum()),
+        ],
+        dtype=torch.float64,
+    )

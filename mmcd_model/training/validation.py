@@ -20,7 +20,9 @@ from mmcd_data.errors import UserError
 from mmcd_data.split import split_scenario
 
 
-def trial_flags(trials: tuple[str, ...], scenarios: tuple[str, ...], brake) -> dict[str, dict[str, bool]]:
+def trial_flags(
+    trials: tuple[str, ...], scenarios: tuple[str, ...], brake
+) -> dict[str, dict[str, bool]]:
     """Per-sample trial ids, scenarios and brake labels → scenario → trial → has braking."""
     out: dict[str, dict[str, bool]] = {}
     for trial, scenario, b in zip(trials, scenarios, brake):
@@ -33,25 +35,36 @@ def make_pin(flags: dict[str, dict[str, bool]], per_scenario: int, seed: int) ->
     scenarios = {}
     for scenario, trials in flags.items():
         if len(trials) <= per_scenario:
-            raise UserError(f"scenario {scenario!r} has {len(trials)} train trials: too few to hold out "
-                            f"{per_scenario} for validation (pass a lower --val-trials, or 0 for none)")
+            raise UserError(
+                f"scenario {scenario!r} has {len(trials)} train trials: too few to hold out "
+                f"{per_scenario} for validation (pass a lower --val-trials, or 0 for none)"
+            )
         lists = split_scenario(scenario, trials, len(trials) - per_scenario, per_scenario, seed)
         scenarios[scenario] = lists["test"]
-    return {"format": pins.VALIDATION_FORMAT, "seed": seed, "per_scenario": per_scenario, "scenarios": scenarios}
+    return {
+        "format": pins.VALIDATION_FORMAT,
+        "seed": seed,
+        "per_scenario": per_scenario,
+        "scenarios": scenarios,
+    }
 
 
 def read_pin(path: Path) -> dict:
     return pins.read(path, pins.VALIDATION_FORMAT)
 
 
-def resolve(flags: dict[str, dict[str, bool]], per_scenario: int, seed: int, pin_path: str | None) -> dict:
+def resolve(
+    flags: dict[str, dict[str, bool]], per_scenario: int, seed: int, pin_path: str | None
+) -> dict:
     """The pinned lists when a pin is given (checked against the train trials), else a fresh choice."""
     if not pin_path:
         return make_pin(flags, per_scenario, seed)
     pin = read_pin(Path(pin_path))
     if conflicts := pins.parameter_conflicts(pin, {"seed": seed, "per_scenario": per_scenario}):
-        raise UserError(f"{pin_path} pins other validation trials than the run asks for: {'; '.join(conflicts)}; "
-                        f"set the preset's val_seed and val_trials (or --val-trials) to the pin's, or leave val_pin out")
+        raise UserError(
+            f"{pin_path} pins other validation trials than the run asks for: {'; '.join(conflicts)}; "
+            f"set the preset's val_seed and val_trials (or --val-trials) to the pin's, or leave val_pin out"
+        )
     if problems := pins.validation_mismatch(pin, flags):
         raise UserError(f"{pin_path}: {'; '.join(problems)}")
     return pin
