@@ -1,6 +1,7 @@
 """Do the auxiliary heads make an RGB-only signal learnable that the brake bit alone does not?
 
-    python bench/aux_learnability.py [--patch 3] [--amplitude 40] [--epochs 6] [--mode presence|side]
+    python bench/aux_learnability.py [--patch 3] [--amplitude 40] [--epochs 6]
+        [--mode presence|side]
 
 A synthetic Case A set (2 scenarios, 4 train / 4 test trials of 16 frames, ego + cav1, 64 × 48
 cameras with the intrinsics and mounts of tests/model_fixtures.py): the hazard is a car 20 m ahead

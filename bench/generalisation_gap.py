@@ -2,7 +2,8 @@
 held-out validation trials: the gap says whether a model that fails on its test split learnt
 nothing (both low) or learnt its training trials only (train high, validation at chance).
 
-    python bench/generalisation_gap.py RUNS/cpu/C RUNS/cpu/D RUNS/cpu/A RUNS/cpu/C-solo [--ckpt last.pt]
+    python bench/generalisation_gap.py RUNS/cpu/C RUNS/cpu/D RUNS/cpu/A RUNS/cpu/C-solo
+        [--ckpt last.pt]
 
 For each fit folder (`mmcd-model fit --out`): its checkpoint, scored in eval mode, as `eval`
 scores, on its train split's decoded cache (the fit's `--cache`, which it reuses): the training
@@ -83,7 +84,8 @@ def main() -> None:
     torch.set_num_threads(2)
     results = [measure(folder, a.ckpt, a.every) for folder in a.runs]
     print(
-        "| run | epoch | train frames | train balanced acc | val frames | val balanced acc | val per scenario |"
+        "| run | epoch | train frames | train balanced acc | val frames | val balanced acc "
+        "| val per scenario |"
     )
     print("|---|---|---|---|---|---|---|")
     for r in results:
@@ -92,7 +94,8 @@ def main() -> None:
             f"{k} {v[k]:.2f}" for k in sorted(v) if k not in ("frames", "balanced", "adr", "ir")
         )
         print(
-            f"| {r['run']} | {r['epoch']} | {t['frames']} | {t['balanced']:.3f} | {v['frames']} | {v['balanced']:.3f} | {per} |"
+            f"| {r['run']} | {r['epoch']} | {t['frames']} | {t['balanced']:.3f} | {v['frames']} "
+            f"| {v['balanced']:.3f} | {per} |"
         )
     print(json.dumps(results))
 

@@ -1,4 +1,5 @@
-"""Generator throughput, its time split, and the time and disk size of the default set (docs/generator.md §8; results in BENCHMARKS.md).
+"""Generator throughput, its time split, and the time and disk size of the default set
+(docs/generator.md §8; results in BENCHMARKS.md).
 
     python bench/generate.py [--quick] [--workers N]
 
@@ -79,7 +80,8 @@ def main() -> None:
         fps = s["frames"] / s["seconds"]
         print(
             f"sample: {s['frames']} frames ({s['agent_frames']} agent views), "
-            f"camera {cfg.camera.width}x{cfg.camera.height}, LiDAR {cfg.lidar.channels}x{cfg.lidar.azimuths}"
+            f"camera {cfg.camera.width}x{cfg.camera.height}, "
+            f"LiDAR {cfg.lidar.channels}x{cfg.lidar.azimuths}"
         )
         print(f"{'stage':<10} {'seconds':>8} {'share':>7}")
         for st in STAGES:
@@ -90,7 +92,8 @@ def main() -> None:
         )
         cpu_per_trial = s["cpu_seconds"] / 3
         print(
-            f"CPU time {s['cpu_seconds']:.1f} s ({cpu_per_trial:.1f} s per {cfg.frames}-frame trial; wall time "
+            f"CPU time {s['cpu_seconds']:.1f} s "
+            f"({cpu_per_trial:.1f} s per {cfg.frames}-frame trial; wall time "
             f"exceeds it when other processes share the cores); budget ≈ 16 CPU-s per trial"
         )
         per_trial_mb = s["bytes"] / 3 / 1e6

@@ -7,8 +7,9 @@ LiDAR returns on the hazard as the generator recorded them (`hazard.agents.*.lid
 after ingest's point budget (returns of the stored cloud inside the box), after the loader
 (the model's input cloud: the LiDAR stage, if the preset has one, and the point budget), after
 each keypoint stage (farthest-point keypoints inside the box), and the camera pixels after resizing
-(the best collaborator's recorded pixel count × the area ratio of the resize). Compared: "before" = the cpu preset's
-model sizes as they were without a LiDAR stage (64 px square, 1024 points → 256 → 64 keypoints),
+(the best collaborator's recorded pixel count × the area ratio of the resize). Compared:
+"before" = the cpu preset's model sizes as they were without a LiDAR stage (64 px square,
+1024 points → 256 → 64 keypoints),
 "after" = the given preset. Per stage: the median over brake frames of the best collaborator's
 count and of the ego's, and the share of brake frames where some collaborator keeps ≥ 5 returns.
 Ends with one JSON line.
@@ -46,14 +47,14 @@ GROUND_M = 0.15  # returns below this height (world z, a flat road at 0) are roa
 
 
 def in_box(xyz_world: np.ndarray, box: dict) -> np.ndarray:
-    c, (l, w, h), yaw = np.asarray(box["center"], float), box["size"], float(box["yaw"])
+    c, (length, w, h), yaw = np.asarray(box["center"], float), box["size"], float(box["yaw"])
     d = xyz_world - c
     cos, sin = np.cos(-yaw), np.sin(-yaw)
     x, y = cos * d[:, 0] - sin * d[:, 1], sin * d[:, 0] + cos * d[:, 1]
     # the centre may be the box's middle or its base: accept either vertical extent
     z_lo, z_hi = min(-h / 2, 0.0) - MARGIN_M, max(h / 2, h) + MARGIN_M
     inside = (
-        (np.abs(x) <= l / 2 + MARGIN_M)
+        (np.abs(x) <= length / 2 + MARGIN_M)
         & (np.abs(y) <= w / 2 + MARGIN_M)
         & (d[:, 2] >= z_lo)
         & (d[:, 2] <= z_hi)
@@ -176,13 +177,15 @@ def main() -> None:
         "after": survey(split, after, args.every),
     }
     print(
-        f"brake frames: {result['after']['frames']}; hazard LiDAR returns, median of the best collaborator "
+        f"brake frames: {result['after']['frames']}; hazard LiDAR returns, "
+        f"median of the best collaborator "
         f"(ego), share of frames with a collaborator ≥ 5"
     )
     print(f"{'stage':<26} {'before':>22} {'after':>22}")
     for i, name in enumerate(stages):
         cells = [
-            f"{r['median_best_collaborator'][i]:.0f} ({r['median_ego'][i]:.0f}) {r['share_collaborator_ge5'][i]:.2f}"
+            f"{r['median_best_collaborator'][i]:.0f} ({r['median_ego'][i]:.0f}) "
+            f"{r['share_collaborator_ge5'][i]:.2f}"
             for r in (result["before"], result["after"])
         ]
         print(f"{name:<26} {cells[0]:>22} {cells[1]:>22}")

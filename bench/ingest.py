@@ -8,7 +8,8 @@ same trials with the same CRC-validating MCAP reader and writes their bytes to o
 work. Ingest runs end to end (workers=1 unless told, as the bound is one process) under cProfile,
 which attributes its time to: source read + decode, validation (JPEG decode, finite checks),
 sync, canonical MCAP write, the in-memory canonical view, sample encoding (npy, JSON), tar
-blocks, shard write + sha256, source fingerprint (with the one read of our own MCAP), manifest, card. Prints a table and ends with one JSON line.
+blocks, shard write + sha256, source fingerprint (with the one read of our own MCAP), manifest,
+card. Prints a table and ends with one JSON line.
 """
 
 from __future__ import annotations
@@ -195,11 +196,13 @@ def print_table(
     )
     print(f"{'ingest':28} {t_plain:8.2f} {n_samples / t_plain:10.1f} {mb / t_plain:8.1f}")
     print(
-        f"ratio ingest / bound throughput: {t_bound / t_plain:.2f}   (shards {shard_bytes / 1e6:.1f} MB)"
+        f"ratio ingest / bound throughput: {t_bound / t_plain:.2f}   "
+        f"(shards {shard_bytes / 1e6:.1f} MB)"
     )
     if stages:
         print(
-            f"\nwhere ingest's time goes (cProfile, {t_prof:.2f} s with profiler on; stages overlap where"
+            f"\nwhere ingest's time goes (cProfile, {t_prof:.2f} s with profiler on; "
+            "stages overlap where"
         )
         print("they nest: 'source read' includes the MCAP read of an MCAP source):")
         for label, _ in STAGES:

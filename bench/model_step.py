@@ -101,7 +101,8 @@ def main() -> None:
         model = build_model(cfg).train()
         opt = torch.optim.Adam(model.parameters(), lr=1e-3)
         record(
-            f"full step RGB+LiDAR, k={k}", best_of(lambda: train_step(model, batch, opt), repeats)
+            f"full step RGB+LiDAR, k={k}",
+            best_of(lambda model=model, opt=opt: train_step(model, batch, opt), repeats),
         )
         record(
             f"  LiDAR encoder fwd+bwd ({b * v} clouds), k={k}",

@@ -67,7 +67,8 @@ def main() -> None:
     ):
         print(f"{label:<22}{figures[key]:>9.2f}")
     print(
-        f"{figures['samples']} samples, {figures['mib']} MiB of members; ratio total / read {figures['ratio']}"
+        f"{figures['samples']} samples, {figures['mib']} MiB of members; "
+        f"ratio total / read {figures['ratio']}"
     )
     print(json.dumps(figures, sort_keys=True))
 

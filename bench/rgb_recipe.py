@@ -1,36 +1,34 @@
 """Compare training recipes of an RGB model on a larger validation set than the main job's.
 
-    python bench/rgb_recipe.py --data DATASET/cases/A --val-trials 4 --epochs 6 --lr 3e-4 --grayscale 0.5 --color 0.4
+    python bench/rgb_recipe.py --data DATASET/cases/A --val-trials 4 --epochs 6 --lr 3e-4
+        --grayscale 0.5 --color 0.4
 
 The main job holds out 2 train trials per scenario (one accident-prone, one normal), so its
-validation score moves by whole trials and cannot rank recipes. This bench holds out
-`--val-trials` per scenario (stratified by braking, seed 0, `mmcd_model.training.validation`) and
-trains on the rest with the trainer of `mmcd-model fit` (`mmcd_model.training.trainer.Trainer`: the
-decoded cache, its batch order, the preset's schedule, clipping, balanced brake weight and
-augmentation, with the options below put over the preset). After every epoch it prints, in
-eval mode, the balanced accuracy ((ADR + drive-frame recall) / 2, 0.5 for any constant answer)
-of the validation trials and of every 8th frame of the training trials, and the spread of the
-validation logits (≈ 0 when the model gives one answer for everything). The test split is not
-read. Ends with one JSON line.
+validation score moves by whole trials and cannot rank recipes. This bench holds out `--val-
+trials` per scenario (stratified by braking, seed 0, `mmcd_model.training.validation`) and trains
+on the rest, set up by `mmcd_model.training.prepare.prepare` as `mmcd-model fit` is (the decoded
+cache, its batch order, the preset's schedule, clipping, balanced brake weight, augmentation and
+auxiliary heads, with the options below put over the preset). After every epoch it prints, in eval
+mode, the balanced accuracy ((ADR + drive-frame recall) / 2, 0.5 for any constant answer) of the
+validation trials and of every 8th frame of the training trials, and the spread of the validation
+logits (≈ 0 when the model gives one answer for everything). The test split is not read. Ends with
+one JSON line.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from mmcd_model.data import augment, loader
-from mmcd_model.data import cache as decoded_cache
-from mmcd_model.data.case_folder import open_split
+from mmcd_model.data import loader
 from mmcd_model.evaluation.metrics import balanced_accuracy
-from mmcd_model.nets.model import build_model
-from mmcd_model.training import distributed, train, train_order, validation
-from mmcd_model.training.trainer import Trainer, predict
+from mmcd_model.training import train, validation
+from mmcd_model.training.trainer import predict
 
 
 def main() -> None:
@@ -53,60 +51,38 @@ def main() -> None:
     a = p.parse_args()
     torch.set_num_threads(a.threads)
 
-    cfg = train.fit_config(
-        str(a.data),
-        "unused",
-        a.preset,
-        epochs=a.epochs,
-        frame_stride=a.frame_stride,
-        lr=a.lr,
-        rgb_lr_scale=a.rgb_lr_scale,
-        seed=a.seed,
-        device="cpu",
-        augment={"color": a.color, "grayscale": a.grayscale, "shift_px": a.shift_px},
-    )
-    split = open_split(a.data, "train")
-    mcfg = train.model_config(cfg, split.case)
-    cached = decoded_cache.open_or_build(split, loader.spec_for(mcfg), a.cache)
-    flags = validation.trial_flags(cached.trials, cached.scenarios, cached.brake)
-    held = validation.held_out(validation.make_pin(flags, a.val_trials, 0))
-    in_val = np.array([t in held for t in cached.trials])
-    val_rows = np.flatnonzero(
-        in_val & loader.on_stride(cached.frames, cfg.frame_stride)
-    )  # as fit scores them
-    train_rows = np.flatnonzero(~in_val)
-    seen_rows = train_rows[
-        loader.on_stride(cached.frames[train_rows], 8)
-    ]  # a sample of the training frames
-    ranks = distributed.start("cpu")
-    plan = train_order.make_plan(
-        train_rows, cached.frames[train_rows], cfg.frame_stride, cfg.batch_size, 1, 1, cfg.seed
-    )
-    torch.manual_seed(cfg.seed)
-    model = build_model(mcfg)
-    optimizer = train.make_optimizer(model, cfg.lr, cfg.rgb_lr_scale)
-    weight = train.resolve_brake_weight(
-        cfg.brake_weight,
-        cached.brake[train_rows],
-        [cached.scenarios[i] for i in train_rows],
-        a.data,
-    )
-    trainer = Trainer(
-        cfg,
-        mcfg,
-        model,
-        optimizer,
-        plan,
-        cached,
-        ranks,
-        augment.Augment(**cfg.augment),
-        brake_weight=weight,
-    )
+    with tempfile.TemporaryDirectory(prefix="mmcd-rgb-recipe-") as out:
+        cfg = train.fit_config(
+            str(a.data),
+            out,
+            a.preset,
+            epochs=a.epochs,
+            frame_stride=a.frame_stride,
+            lr=a.lr,
+            rgb_lr_scale=a.rgb_lr_scale,
+            seed=a.seed,
+            device="cpu",
+            val_trials=a.val_trials,
+            val_pin=None,
+            cache=str(a.cache),
+            augment={"color": a.color, "grayscale": a.grayscale, "shift_px": a.shift_px},
+        )
+        run = train.prepare(cfg)  # as `mmcd-model fit` sets up, without writing a run folder
+        measure(a, run)
+
+
+def measure(a, run: train.Run) -> None:
+    cfg, model, mcfg, data = run.cfg, run.model, run.mcfg, run.data
+    cached, val_rows, device = data.cached, data.val_rows, run.ranks.device
+    held = validation.held_out(data.validation_pin)
+    # a sample of the training frames
+    seen_rows = data.train_rows[loader.on_stride(cached.frames[data.train_rows], 8)]
+    trainer = run.trainer
     started, rows = time.perf_counter(), []
     for epoch in range(cfg.epochs):
         loss = trainer.epoch(epoch)["loss"]
-        val_logits = predict(model, cached, val_rows, mcfg, ranks.device)
-        seen_logits = predict(model, cached, seen_rows, mcfg, ranks.device)
+        val_logits = predict(model, cached, val_rows, mcfg, device)
+        seen_logits = predict(model, cached, seen_rows, mcfg, device)
         row = {
             "epoch": epoch + 1,
             "loss": loss,

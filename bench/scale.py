@@ -1,4 +1,5 @@
-"""Scaling of `generate` and `ingest` over engines and workers (docs/generator.md §10; results in BENCHMARKS.md).
+"""Scaling of `generate` and `ingest` over engines and workers (docs/generator.md §10; results
+in BENCHMARKS.md).
 
     python bench/scale.py [--quick] [--trials N] [--frames N]
 
@@ -243,7 +244,8 @@ def report(
     base_gen, base_ing = rows[0]["generate_trials_per_s"], rows[0]["ingest_trials_per_s"]
     print(
         f"{len(cfg.scenarios)} scenarios × {cfg.trials} trials × {cfg.frames} frames, camera "
-        f"{cfg.camera.width}x{cfg.camera.height}, LiDAR {cfg.lidar.channels}x{cfg.lidar.azimuths}, {os.cpu_count()} CPUs"
+        f"{cfg.camera.width}x{cfg.camera.height}, LiDAR {cfg.lidar.channels}x{cfg.lidar.azimuths}, "
+        f"{os.cpu_count()} CPUs"
     )
     print(
         f"{'run':<12} {'gen trials/s':>12} {'speed-up':>8} {'ingest trials/s':>15} {'speed-up':>8} "
@@ -254,7 +256,8 @@ def report(
         r["ingest_speedup"] = round(r["ingest_trials_per_s"] / base_ing, 2)
         print(
             f"{r['run']:<12} {r['generate_trials_per_s']:12.3f} {r['generate_speedup']:8.2f} "
-            f"{r['ingest_trials_per_s']:15.3f} {r['ingest_speedup']:8.2f} {r['overhead_ms_per_task']:16.2f} "
+            f"{r['ingest_trials_per_s']:15.3f} {r['ingest_speedup']:8.2f} "
+            f"{r['overhead_ms_per_task']:16.2f} "
             f"{startup.get(r['run'], 0.0):10.1f}"
         )
     same = len({(r["trials_digest"], r["shards_digest"]) for r in rows}) == 1

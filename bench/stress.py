@@ -47,7 +47,7 @@ def main() -> None:
     figures = {}
     for name, case in (("C", "C"), ("D", "D"), ("A", "A")):
         seconds, result = timed(
-            lambda: evaluate.run(
+            lambda name=name, case=case: evaluate.run(
                 evaluate.EvalConfig(
                     ckpt=ckpt[name],
                     data=str(args.cases / case / "test"),
@@ -79,7 +79,7 @@ def main() -> None:
         ),
     )
     for name, cfg in jobs:
-        seconds, result = timed(lambda: stress.run(cfg))
+        seconds, result = timed(lambda cfg=cfg: stress.run(cfg))
         figures[f"stress_{name}_s"] = seconds
         figures[f"stress_{name}_frames"] = result["n_frames"]
     evals = sum(figures[f"eval_{n}_s"] for n in "CDA")
@@ -98,7 +98,8 @@ def main() -> None:
         print(f"{'eval ' + n + ' (every frame)':<34} {figures[f'eval_{n}_s']:>8.1f}")
     for name, _ in jobs:
         print(
-            f"{'stress ' + name + f' (1 frame in {args.stride})':<34} {figures[f'stress_{name}_s']:>8.1f}"
+            f"{'stress ' + name + f' (1 frame in {args.stride})':<34} "
+            f"{figures[f'stress_{name}_s']:>8.1f}"
         )
     print(f"{'stress total / eval total':<34} {figures['ratio']:>8.2f}")
     print(json.dumps(figures, sort_keys=True))

@@ -34,6 +34,7 @@ from mmcd_model.data.case_folder import open_split
 from mmcd_model.nets.kd import bce_loss
 from mmcd_model.nets.model import build_model
 from mmcd_model.training import train, train_order
+from mmcd_model.training.presets import load_preset
 
 
 def synthetic_case(root: Path, samples: int, per_shard: int = 8) -> Path:
@@ -102,7 +103,8 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     tmp = tempfile.TemporaryDirectory()
-    cfg0 = train.fit_config(str(args.data or "unused"), "unused", args.preset, workers=args.workers)
+    # the preset's batch size and frame stride size the synthetic case (no case folder yet)
+    cfg0 = train.FitConfig(data="unused", out="unused", **load_preset(args.preset).train)
     folder = args.data or synthetic_case(
         Path(tmp.name), samples=(steps + 2) * cfg0.batch_size * cfg0.frame_stride
     )
@@ -116,7 +118,7 @@ def main() -> None:
     plan = train_order.make_plan(
         np.arange(len(cached)), cached.frames, cfg.frame_stride, cfg.batch_size, 1, 1, cfg.seed
     )
-    aug = augment.Augment(**cfg.augment)
+    aug = cfg.augment
     torch.manual_seed(0)
     model = build_model(mcfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -128,7 +130,7 @@ def main() -> None:
     for round_ in range(args.rounds):
         loaded = []
 
-        def real_steps():
+        def real_steps(round_=round_, loaded=loaded):
             for i, rows in enumerate(plan.batches(round_)[:steps]):
                 batch = augment.apply(cached.batch(rows), aug, plan.generator(round_, i, 0))
                 loaded.append(batch)

@@ -71,7 +71,8 @@ def generate(
     depth: bool = typer.Option(
         False,
         "--depth/--no-depth",
-        help="Also record each camera's 16-bit millimetre depth image (off: the files are as without the option)",
+        help="Also record each camera's 16-bit millimetre depth image "
+        "(off: the files are as without the option)",
     ),
 ) -> None:
     """Record built-in scenario trials (RGB + LiDAR of every agent, expert brake) as MCAP files.

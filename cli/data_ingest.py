@@ -16,6 +16,7 @@ def _DEFAULT(name: str):  # noqa: N802 — reads like the literal it replaces
     return field_default(IngestConfig, name)
 
 
+# One docstring line, continued by the backslash: typer's command list keeps its line breaks.
 def ingest(
     src: list[Path] = typer.Argument(
         ..., help="MCAP trials, rosbag2 folders, ROS 2 .mcap files or COOPERNAUT folders"
@@ -73,7 +74,8 @@ def ingest(
         "(default: a local Ray instance of --workers CPUs)",
     ),
 ) -> None:
-    """Synchronise recorded trials and write the dataset: trials/, shards/, manifest, quarantine, card."""
+    """Synchronise recorded trials and write the dataset: trials/, shards/, manifest, quarantine, \
+card."""
     with one_line_errors():
         if max_points < 0 or comm_range <= 0:
             raise UserError("--max-points must be ≥ 0 and --comm-range > 0")
@@ -95,7 +97,9 @@ def ingest(
         )
         report = run(cfg)
         print(
-            f"{out}: {len(report.trials)} trials ({len(report.built)} built, {len(report.skipped)} unchanged), "
-            f"{report.samples} samples in {report.shards} shards, {len(report.quarantine)} quarantine entries "
+            f"{out}: {len(report.trials)} trials "
+            f"({len(report.built)} built, {len(report.skipped)} unchanged), "
+            f"{report.samples} samples in {report.shards} shards, "
+            f"{len(report.quarantine)} quarantine entries "
             f"({sum(q.get('severity') == 'note' for q in report.quarantine)} notes on kept trials)"
         )

@@ -10,6 +10,7 @@ from cli.defaults import given
 from cli.errors import one_line_errors
 
 
+# One docstring line, continued by the backslash: typer's command list keeps its line breaks.
 def probe(
     dataset: Path = typer.Argument(
         ..., help="dataset folder made by `mmcd-data ingest` and `split`"
@@ -17,7 +18,8 @@ def probe(
     case: str | None = typer.Option(
         None,
         "--case",
-        help="case folder to probe (train on its train split, score on test) (default: ProbeConfig.case)",
+        help="case folder to probe (train on its train split, score on test) "
+        "(default: ProbeConfig.case)",
     ),
     seed: int | None = typer.Option(
         None, "--seed", help="seed of the classifiers (default: ProbeConfig.seed)"
@@ -32,7 +34,8 @@ def probe(
         help="write the Probe section of the case and dataset cards (default: on)",
     ),
 ) -> None:
-    """Learnability probe per scenario: oracle, LiDAR and RGB probes, ego-only vs collaborative (ADR / IR)."""
+    """Learnability probe per scenario: oracle, LiDAR and RGB probes, ego-only vs collaborative \
+(ADR / IR)."""
     from mmcd_data.probe.learnability import ProbeConfig, format_result, run
 
     with one_line_errors():

@@ -1,4 +1,5 @@
-"""Errors on the command line: bad input is one line, a bug keeps its traceback (docs/reliability.md §1).
+"""Errors on the command line: bad input is one line, a bug keeps its traceback
+(docs/reliability.md §1).
 
 - `UserError` (a bad request: a setting, a folder, a checkpoint) and `DataError` (bad input data,
   naming the file) print `error: ...` as one line on stderr and exit with code 2; so do

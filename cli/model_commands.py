@@ -12,7 +12,8 @@ from cli.errors import UserError, one_line_errors
 def fit(
     data: str = typer.Option(
         ...,
-        help="case folder, e.g. DATASET/cases/C or s3://bucket/ds/cases/C (the case decides the modalities)",
+        help="case folder, e.g. DATASET/cases/C or s3://bucket/ds/cases/C "
+        "(the case decides the modalities)",
     ),
     out: str = typer.Option(..., help="run folder (local): last.pt, best.pt, log.csv, plots"),
     preset: str = typer.Option("cpu", help="cpu, paper, or a preset TOML file"),
@@ -21,12 +22,8 @@ def fit(
     ),
     resume: bool = typer.Option(False, help="continue the run in --out from its last.pt"),
     epochs: int | None = typer.Option(None, help="override the preset's epochs"),
-    workers: int | None = typer.Option(
-        None, help="loader workers per rank (override the preset)"
-    ),
-    ablation: str | None = typer.Option(
-        None, help="no_self_attention or concat (paper ablations)"
-    ),
+    workers: int | None = typer.Option(None, help="loader workers per rank (override the preset)"),
+    ablation: str | None = typer.Option(None, help="no_self_attention or concat (paper ablations)"),
     rgb_weights: Path | None = typer.Option(
         None, help="torchvision resnet18 state dict for the RGB trunk"
     ),
@@ -50,7 +47,8 @@ def fit(
     ),
     family: str | None = typer.Option(
         None,
-        help="model family: mmcd, aml (the AML baseline, on case D-solo) or stg (overrides the preset)",
+        help="model family: mmcd, aml (the AML baseline, on case D-solo) or stg "
+        "(overrides the preset)",
     ),
 ) -> None:
     """Train a teacher / plain model (BCE) or, with --teacher, an RGB student by distillation."""
@@ -165,6 +163,7 @@ def reproduce(
         )
 
 
+# One docstring line, continued by the backslash: typer's command list keeps its line breaks.
 def stress(
     ckpt: Path = typer.Option(..., help="checkpoint, e.g. runs/C/best.pt (the teacher)"),
     data: Path = typer.Option(
@@ -179,13 +178,15 @@ def stress(
     seed: int = typer.Option(0, help="seed of the perturbation draws"),
     perturbation: list[str] | None = typer.Option(
         None,
-        help="lidar_failure, dropout, pose_translation, pose_yaw, latency, compression (repeatable; default all)",
+        help="lidar_failure, dropout, pose_translation, pose_yaw, latency, compression "
+        "(repeatable; default all)",
     ),
     frame_stride: int = typer.Option(1, help="evaluate every k-th frame of each trial (faster)"),
     batch_size: int = typer.Option(16, help="frames per forward pass"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
 ) -> None:
-    """A checkpoint under LiDAR failure, collaborator dropout, pose noise, latency and compressed messages."""
+    """A checkpoint under LiDAR failure, collaborator dropout, pose noise, latency and compressed \
+messages."""
     from mmcd_model.evaluation import perturb
     from mmcd_model.evaluation import stress as st
 

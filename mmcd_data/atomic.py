@@ -1,4 +1,5 @@
-"""Write-then-rename, so an interrupted run never leaves a half-written output (docs/reliability.md §2)."""
+"""Write-then-rename, so an interrupted run never leaves a half-written output
+(docs/reliability.md §2)."""
 
 from __future__ import annotations
 

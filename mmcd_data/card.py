@@ -1,5 +1,6 @@
-"""The dataset card `README.md` (docs/data-contract.md §3.5): Hugging Face YAML front matter and the sections
-Structure, Fields, Splits, Creation, Limitations, every figure computed from the manifest rows.
+"""The dataset card `README.md` (docs/data-contract.md §3.5): Hugging Face YAML front matter and the
+sections Structure, Fields, Splits, Creation, Limitations, every figure computed from the manifest
+rows.
 
 General on purpose: ingest writes the root card, split writes one per case folder. `splits`
 maps a split name to shard path globs relative to the card's folder; rows fall in a split by
@@ -102,7 +103,8 @@ def by_scenario(rows: list[Mapping]) -> dict[str, list[Mapping]]:
 
 
 def member_bytes(rows: list[Mapping]) -> dict[str, int]:
-    """Bytes per member kind: `rgb.jpg`, `lidar.npy`, `depth.npy` (where recorded), `meta.json`, `brake.cls`."""
+    """Bytes per member kind: `rgb.jpg`, `lidar.npy`, `depth.npy` (where recorded), `meta.json`,
+    `brake.cls`."""
     out: Counter = Counter()
     for r in rows:
         for name, size in r["sizes"].items():
@@ -116,7 +118,8 @@ def shard_bytes(folder: Path, rows: list[Mapping]) -> int:
 
 
 def features(rows: list[Mapping]) -> list[dict[str, Any]]:
-    """One feature per member name seen, typed as the Hugging Face WebDataset loader decodes them."""
+    """One feature per member name seen, typed as the Hugging Face WebDataset loader decodes
+    them."""
     names = sorted(
         {n for r in rows for n in r["sizes"]},
         key=lambda n: (
@@ -262,12 +265,13 @@ def structure_section(folder: Path, rows: list[Mapping], splits: Mapping[str, li
     lines = [
         "## Structure",
         "",
-        "WebDataset tar shards, one sample per ego frame, key `{trial_id}_{frame:06d}`; `manifest.parquet` "
-        "has one row per sample (key, trial_id, scenario, frame, t_ns, brake, agents, modalities, shard, "
-        "offset, sizes, sha256). Shards are byte-reproducible: fixed mtime, uid/gid 0, sorted members, "
-        "ustar format.",
+        "WebDataset tar shards, one sample per ego frame, key `{trial_id}_{frame:06d}`; "
+        "`manifest.parquet` has one row per sample (key, trial_id, scenario, frame, t_ns, brake, "
+        "agents, modalities, shard, offset, sizes, sha256). Shards are byte-reproducible: fixed "
+        "mtime, uid/gid 0, sorted members, ustar format.",
         "",
-        f"- shards: {len(shards)} ({', '.join('`' + p + '`' for ps in splits.values() for p in ps)}), "
+        f"- shards: {len(shards)} "
+        f"({', '.join('`' + p + '`' for ps in splits.values() for p in ps)}), "
         f"{human(shard_bytes(folder, rows))} on disk",
         f"- samples: {len(rows)}; member bytes: "
         + ", ".join(f"`{k}` {human(v)}" for k, v in kinds.items()),
@@ -275,7 +279,8 @@ def structure_section(folder: Path, rows: list[Mapping], splits: Mapping[str, li
     if (folder / schema.TRIALS_DIR).is_dir():
         n = len(list((folder / schema.TRIALS_DIR).glob("*.mcap")))
         lines.append(
-            f"- `{schema.TRIALS_DIR}/`: {n} canonical synchronised trials as MCAP (Foxglove protobuf schemas)"
+            f"- `{schema.TRIALS_DIR}/`: {n} canonical synchronised trials as MCAP "
+            "(Foxglove protobuf schemas)"
         )
     if (folder / schema.QUARANTINE).exists():
         lines.append(
@@ -284,19 +289,26 @@ def structure_section(folder: Path, rows: list[Mapping], splits: Mapping[str, li
     return "\n".join(lines) + "\n"
 
 
-FIELDS = """## Fields
-
-| member | content |
-|---|---|
-| `{agent}.rgb.jpg` | front camera, JPEG as recorded (agents: `ego`, `cav1`…`cav4`, `uav1`…) |
-| `{agent}.lidar.npy` | float32 (N, 4) x, y, z, intensity in the agent's LiDAR frame (right-handed, x forward, z up); no pickle |
-| `meta.json` | `scenario`, `trial_id`, `frame`, `t_ns`, `brake`, `brake_raw`, `action` (throttle, steer, speed, source extras); per agent `pose` (4×4 base_link → world), `speed` (m/s), `distance_m` to the ego, `lidar_mount` and `camera_mount` (4×4 sensor → base_link), `camera` intrinsics, `modalities`; `hazard` visibility counts where the source has them |
-| `brake.cls` | `0` or `1`: the expert's (or driver's) brake decision at this frame |
-"""
+FIELDS = (
+    "## Fields\n"
+    "\n"
+    "| member | content |\n"
+    "|---|---|\n"
+    "| `{agent}.rgb.jpg` | front camera, JPEG as recorded "
+    "(agents: `ego`, `cav1`…`cav4`, `uav1`…) |\n"
+    "| `{agent}.lidar.npy` | float32 (N, 4) x, y, z, intensity in the agent's LiDAR frame "
+    "(right-handed, x forward, z up); no pickle |\n"
+    "| `meta.json` | `scenario`, `trial_id`, `frame`, `t_ns`, `brake`, `brake_raw`, `action` "
+    "(throttle, steer, speed, source extras); per agent `pose` (4×4 base_link → world), `speed` "
+    "(m/s), `distance_m` to the ego, `lidar_mount` and `camera_mount` (4×4 sensor → base_link), "
+    "`camera` intrinsics, `modalities`; `hazard` visibility counts where the source has them |\n"
+    "| `brake.cls` | `0` or `1`: the expert's (or driver's) brake decision at this frame |\n"
+)
 # A row of the Fields table only where the samples carry depth, so a card without it is unchanged.
 DEPTH_FIELD = (
-    "| `{agent}.depth.npy` | uint16 (H, W) depth in millimetres along the front camera's optical axis, "
-    "registered to `{agent}.rgb.jpg` (same mount and intrinsics), 0 = no return; no pickle |\n"
+    "| `{agent}.depth.npy` | uint16 (H, W) depth in millimetres along the front camera's optical "
+    "axis, registered to `{agent}.rgb.jpg` (same mount and intrinsics), 0 = no return; "
+    "no pickle |\n"
 )
 
 
@@ -311,13 +323,15 @@ def splits_section(parts: dict[str, list[Mapping]]) -> str:
     for name, part in parts.items():
         s = scenario_stats(part)
         lines.append(
-            f"- `{name}`: {s['trials']} trials, {s['frames']} frames, brake share {100 * s['brake_share']:.1f} %"
+            f"- `{name}`: {s['trials']} trials, {s['frames']} frames, brake share "
+            f"{100 * s['brake_share']:.1f} %"
         )
     if list(parts) == [UNSPLIT]:
         lines.append(
-            "\nThis folder holds every ingested trial, unsplit. `mmcd-data split DATASET --case A|B|C|D` "
-            "writes trial-level train/test case folders under `cases/` (split per scenario, seeded, "
-            "stratified by braking, pinned in `manifests/`)."
+            "\nThis folder holds every ingested trial, unsplit. "
+            "`mmcd-data split DATASET --case A|B|C|D` writes trial-level train/test case folders "
+            "under `cases/` (split per scenario, seeded, stratified by braking, pinned in "
+            "`manifests/`)."
         )
     return "\n".join(lines) + "\n"
 
@@ -336,9 +350,9 @@ def creation_section(creation: Mapping[str, Any]) -> str:
             for sc, h in sorted(hazard.items())
         ]
         out += (
-            "\nHazard visibility (ground truth from the source, over brake frames that carry it): frames where "
-            "the ego's sensors see the hazard actor not at all, and frames where a collaborator has more LiDAR "
-            "returns on it than the ego.\n\n"
+            "\nHazard visibility (ground truth from the source, over brake frames that carry it): "
+            "frames where the ego's sensors see the hazard actor not at all, and frames where a "
+            "collaborator has more LiDAR returns on it than the ego.\n\n"
             + table(
                 [
                     "scenario",
@@ -359,17 +373,25 @@ def format_value(v: Any) -> str:
     return "—" if v is None else str(v)
 
 
-LIMITATIONS = """## Limitations
-
-- Frames whose ego pose, action or a sensor of the ego has no message within the sync tolerance are
-  dropped and listed in the quarantine, never filled; collaborators are dropped per frame when out of
-  communication range or without a pose there, so the number of agents varies per frame.
-- LiDAR scans above the point budget are randomly subsampled (seeded by trial, agent and scan time).
-- Matched streams are recorded at the frame time: how far each source message was from it (at most
-  the sync tolerance) is not kept.
-- Labels are binary brake decisions thresholded from the recorded brake value; built-in scenarios are
-  synthetic (ray cast geometry, not photorealistic) and cover three accident-prone situations only.
-"""
+# Line for line the card's section: each "\n" ends a line of the README.md it writes.
+LIMITATIONS = (
+    "## Limitations\n"
+    "\n"
+    "- Frames whose ego pose, action or a sensor of the ego has no message within the sync "
+    "tolerance are\n"
+    "  dropped and listed in the quarantine, never filled; collaborators are dropped per frame "
+    "when out of\n"
+    "  communication range or without a pose there, so the number of agents varies per frame.\n"
+    "- LiDAR scans above the point budget are randomly subsampled "
+    "(seeded by trial, agent and scan time).\n"
+    "- Matched streams are recorded at the frame time: how far each source message was from it "
+    "(at most\n"
+    "  the sync tolerance) is not kept.\n"
+    "- Labels are binary brake decisions thresholded from the recorded brake value; built-in "
+    "scenarios are\n"
+    "  synthetic (ray cast geometry, not photorealistic) and cover three accident-prone situations "
+    "only.\n"
+)
 
 
 def write_card(
@@ -388,9 +410,9 @@ def write_card(
         [
             front_matter(title, rows, parts, splits, str(creation.get("license", DEFAULT_LICENSE))),
             f"# {title}\n",
-            "Multi-vehicle RGB + LiDAR driving frames with a binary brake label, for collaborative decision "
-            "making (MMCD, Section IV). Each sample is one ego frame with the synchronised observations of the "
-            "collaborators in communication range.\n",
+            "Multi-vehicle RGB + LiDAR driving frames with a binary brake label, for collaborative "
+            "decision making (MMCD, Section IV). Each sample is one ego frame with the "
+            "synchronised observations of the collaborators in communication range.\n",
             stats_table(rows) + "\n",
             structure_section(folder, rows, splits),
             fields_section(rows),

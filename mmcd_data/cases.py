@@ -107,7 +107,8 @@ class ShardLayout:
     def of_dataset(
         cls, root: Path, samples_per_shard: int | None, min_shards: int | None
     ) -> ShardLayout:
-        """Unset values follow the dataset's own resolved config (written by ingest), else the defaults."""
+        """Unset values follow the dataset's own resolved config (written by ingest), else the
+        defaults."""
         try:
             made = json.loads((root / schema.RESOLVED_CONFIG).read_text(encoding="utf-8")).get(
                 "config", {}
@@ -211,7 +212,8 @@ def trial_sides(pin: Mapping) -> dict[str, str]:
 def case_config(
     case: schema.Case, pin: Mapping, layout: ShardLayout, extra: Mapping | None
 ) -> dict:
-    """The resolved config saved beside the case (docs/architecture.md §5); the trainer reads `case` from it."""
+    """The resolved config saved beside the case (docs/architecture.md §5); the trainer reads `case`
+    from it."""
     return {
         "case": case.folder,
         "name": case.name,
@@ -288,7 +290,8 @@ def write_case_card(folder: Path, case: schema.Case, rows: list[Mapping], pin: M
         "source": "the parent dataset's shards, copied with the case mask applied (paper §IV-A)",
         "modalities": f"train {kept['train']}, test {kept['test']}"
         + ("; ego members only (solo)" if case.solo else ""),
-        "split": f"by trial per scenario, seed {pin['seed']}, {pin['train']} train / {pin['test']} test trials, "
+        "split": f"by trial per scenario, seed {pin['seed']}, "
+        f"{pin['train']} train / {pin['test']} test trials, "
         "stratified by whether a trial contains braking",
     }
     splits = {s: [f"{s}/*.tar"] for s in schema.SPLITS}

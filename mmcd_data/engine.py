@@ -52,13 +52,14 @@ class Done:
 
     def describe_error(self) -> str:
         e = self.error
-        return f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}".rstrip(
-            ": "
-        )
+        return (
+            f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
+        ).rstrip(": ")
 
 
 def check_engine(engine: str, address: str | None) -> None:
-    """For a command's config: a bad choice, or Ray missing, is refused before anything is written."""
+    """For a command's config: a bad choice, or Ray missing, is refused before anything is
+    written."""
     if engine not in ENGINES:
         raise UserError(f"--engine {engine!r}: expected one of {', '.join(ENGINES)}")
     if address is not None and engine != "ray":

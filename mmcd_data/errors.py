@@ -1,4 +1,5 @@
-"""The one error type for bad input data: it names the file and the problem (docs/reliability.md §1).
+"""The one error type for bad input data: it names the file and the problem
+(docs/reliability.md §1).
 
 Sources, sync and validation raise `DataError`; ingest catches it per trial, writes a quarantine
 entry with `path` and `problem`, and goes on with the other trials.

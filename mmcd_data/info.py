@@ -77,7 +77,8 @@ def case_rows(root: Path) -> list[dict]:
 
 def _table(header: list[str], lines: list[list[str]]) -> str:
     widths = [
-        max(len(h), *(len(l[i]) for l in lines)) if lines else len(h) for i, h in enumerate(header)
+        max(len(h), *(len(row[i]) for row in lines)) if lines else len(h)
+        for i, h in enumerate(header)
     ]
 
     def fmt(cells: list[str]) -> str:  # first column left-aligned, numbers right-aligned
@@ -85,7 +86,7 @@ def _table(header: list[str], lines: list[list[str]]) -> str:
             c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths))
         )
 
-    return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *(fmt(l) for l in lines)])
+    return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *(fmt(row) for row in lines)])
 
 
 def dataset_notes(root: Path) -> list[str]:
@@ -100,7 +101,8 @@ def dataset_notes(root: Path) -> list[str]:
         try:
             p = pins.read(pin, pins.SPLIT_FORMAT)
             notes.append(
-                f"split pinned in {PIN_FILE}: seed {p.get('seed')}, {p.get('train')} train / {p.get('test')} test trials"
+                f"split pinned in {PIN_FILE}: seed {p.get('seed')}, {p.get('train')} train / "
+                f"{p.get('test')} test trials"
             )
         except UserError:
             notes.append(f"split pin {PIN_FILE} is unreadable")

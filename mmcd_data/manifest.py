@@ -1,4 +1,5 @@
-"""The Parquet manifest: one row per sample (docs/data-contract.md §3.4, columns in `schema.MANIFEST_COLUMNS`).
+"""The Parquet manifest: one row per sample (docs/data-contract.md §3.4, columns in
+`schema.MANIFEST_COLUMNS`).
 
 `shard` is the shard's path relative to the folder holding the manifest (`shards/x.tar` at the
 dataset root, `train/x.tar` in a case folder), `offset` the byte offset of the sample's first

@@ -79,7 +79,8 @@ class GraphSpec:
 
 @dataclass(frozen=True)
 class View:
-    """One vehicle's RGB-D observation at one frame, as a sample's meta.json and depth member give it."""
+    """One vehicle's RGB-D observation at one frame, as a sample's meta.json and depth member give
+    it."""
 
     pose: np.ndarray  # (4, 4) base_link → world
     camera_mount: np.ndarray  # (4, 4) optical camera → base_link
@@ -98,7 +99,8 @@ class Detection:
 
 @dataclass(eq=False)
 class ObjectGraph:
-    """A graph as it travels: quantised to the message's types, so `deserialize(serialize(g)) == g`."""
+    """A graph as it travels: quantised to the message's types, so
+    `deserialize(serialize(g)) == g`."""
 
     sender: int  # AGENT_CODES
     window: int
@@ -116,9 +118,10 @@ class ObjectGraph:
         )
 
 
-# --- detection -------------------------------------------------------------------------------------
+# --- detection -----------------------------------------------------------------------------------
 def back_project(view: View, stride: int) -> np.ndarray:
-    """(N, 3) world points of the view's valid depth pixels (every `stride`-th in each direction)."""
+    """(N, 3) world points of the view's valid depth pixels (every `stride`-th in each
+    direction)."""
     depth = view.depth_mm[::stride, ::stride].astype(np.float64) / schema.DEPTH_MM_PER_M
     v, u = np.mgrid[0 : view.depth_mm.shape[0] : stride, 0 : view.depth_mm.shape[1] : stride]
     k = intrinsics_matrix(view.camera)
@@ -185,14 +188,15 @@ def noise_rng(trial_id: str, frame: int, agent: str) -> np.random.Generator:
     return np.random.default_rng(int.from_bytes(seed, "little"))
 
 
-# --- one vehicle's graph ---------------------------------------------------------------------------
+# --- one vehicle's graph -------------------------------------------------------------------------
 def pose_xyz_yaw(pose: np.ndarray) -> np.ndarray:
     pose = np.asarray(pose, np.float64)
     return np.array([*pose[:3, 3], np.arctan2(pose[1, 0], pose[0, 0])], np.float32)
 
 
 def planar_pose(xyz_yaw: np.ndarray) -> np.ndarray:
-    """4×4 base_link → world from (x, y, z, yaw): vehicles and the UAV fly level (docs/generator.md §6)."""
+    """4×4 base_link → world from (x, y, z, yaw): vehicles and the UAV fly level
+    (docs/generator.md §6)."""
     x, y, z, yaw = (float(v) for v in xyz_yaw)
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, z], [0, 0, 0, 1]], np.float64)
@@ -232,7 +236,8 @@ def vehicle_graph(
 
 
 def graph_edges(nodes: np.ndarray, radius: float) -> np.ndarray:
-    """Spatial edges (same frame, within `radius`, i < j) and temporal ones (a track's consecutive frames)."""
+    """Spatial edges (same frame, within `radius`, i < j) and temporal ones (a track's consecutive
+    frames)."""
     pos = nodes["position"].astype(np.float64)
     edges = []
     for i in range(len(nodes)):
@@ -252,7 +257,7 @@ def _wrap(angle: float) -> float:
     return float((angle + np.pi) % (2 * np.pi) - np.pi)
 
 
-# --- the message -----------------------------------------------------------------------------------
+# --- the message ---------------------------------------------------------------------------------
 def serialize(g: ObjectGraph) -> bytes:
     """The bytes a collaborator sends: a 26-byte header, 22 bytes per node, 5 per edge."""
     head = HEADER.pack(
@@ -280,7 +285,7 @@ def deserialize(data: bytes) -> ObjectGraph:
     return ObjectGraph(sender, window, np.array(pose, np.float32), nodes, edges)
 
 
-# --- merge in the ego frame ------------------------------------------------------------------------
+# --- merge in the ego frame ----------------------------------------------------------------------
 @dataclass(frozen=True)
 class MergedGraph:
     """Every vehicle's nodes in the ego's base_link; `owner` 0 for the ego's own nodes."""

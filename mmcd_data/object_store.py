@@ -97,7 +97,7 @@ class Remote:
         return f"{self.key}/{relative}"
 
 
-# --- the client, and what its errors may show --------------------------------------------------------
+# --- the client, and what its errors may show ----------------------------------------------------
 _CLIENTS: dict[
     tuple, Any
 ] = {}  # one client per environment: building one costs a few tenths of a second
@@ -156,7 +156,7 @@ def is_client_error(e: BaseException) -> bool:
     return isinstance(e, (BotoCoreError, ClientError))
 
 
-# --- what a prefix holds ---------------------------------------------------------------------------
+# --- what a prefix holds -------------------------------------------------------------------------
 def hidden(relative: str) -> bool:
     """A name no reader sees and no publish touches, as locally: temporaries, a case being
     built, a writer's lock or lease."""
@@ -184,8 +184,8 @@ def require_complete(remote: Remote, objects: Mapping[str, Any]) -> None:
         raise UserError(f"{remote.url}: no such dataset: no object under this prefix")
     if MARKER not in objects:
         raise UserError(
-            f"{remote.url}: incomplete dataset: no {MARKER} object (an upload was interrupted or is "
-            "still running; rerun the command that writes it)"
+            f"{remote.url}: incomplete dataset: no {MARKER} object (an upload was interrupted or "
+            "is still running; rerun the command that writes it)"
         )
 
 
@@ -228,7 +228,7 @@ def check_unchanged(fs: Any, remote: Remote, objects: Mapping[str, dict]) -> Non
         )
 
 
-# --- readers: the cache, and a fresh copy for verify ---------------------------------------------------
+# --- readers: the cache, and a fresh copy for verify ---------------------------------------------
 def cache_root() -> Path:
     if os.environ.get(CACHE_ENV):
         return Path(os.environ[CACHE_ENV])
@@ -328,7 +328,7 @@ def fresh_copy(url: str | os.PathLike) -> Iterator[tuple[Path, list[str]]]:
         yield Path(tmp), problems
 
 
-# --- writers: stage locally, then publish --------------------------------------------------------------
+# --- writers: stage locally, then publish --------------------------------------------------------
 def local_files(folder: Path) -> dict[str, Path]:
     """relative path → file of everything a publish uploads: hidden names (temporaries, a case
     being built) are left out, as the local readers leave them out."""
@@ -394,8 +394,8 @@ def lease(fs: Any, remote: Remote, command: str) -> Iterator[None]:
             fs.rm_file(path)
             fs.pipe_file(path, me.encode(), mode="create")  # of two takers, one wins here too
             print(
-                f"note: took over the writer lease of {remote.url} from {current.describe()}, which is no "
-                "longer running",
+                f"note: took over the writer lease of {remote.url} from {current.describe()}, "
+                "which is no longer running",
                 file=sys.stderr,
             )
     try:
@@ -443,7 +443,8 @@ def publish_staged(
 
 
 def adopt(fs: Any, remote: Remote, staging: Path, folder: Path) -> None:
-    """The published staging folder becomes the cache's copy, so the next reader downloads nothing."""
+    """The published staging folder becomes the cache's copy, so the next reader downloads
+    nothing."""
     index_path(folder).unlink(missing_ok=True)
     shutil.rmtree(folder, ignore_errors=True)
     os.replace(

@@ -1,8 +1,10 @@
-"""A synchronised `Trial` as WebDataset sample dicts, one per ego frame (docs/data-contract.md §3.2).
+"""A synchronised `Trial` as WebDataset sample dicts, one per ego frame
+(docs/data-contract.md §3.2).
 
 A sample maps `__key__` to the key and each member name (`ego.rgb.jpg`, `cav1.lidar.npy`,
 `meta.json`, `brake.cls`, and `ego.depth.npy` where depth was recorded) to its bytes. Encoding is
-deterministic: `.npy` in format 1.0 of little-endian float32 (LiDAR) or uint16 (depth) without pickle, `meta.json` with sorted keys and fixed separators.
+deterministic: `.npy` in format 1.0 of little-endian float32 (LiDAR) or uint16 (depth) without
+pickle, `meta.json` with sorted keys and fixed separators.
 """
 
 from __future__ import annotations
@@ -51,7 +53,8 @@ def camera_dict(cam: CameraIntrinsics | None) -> dict[str, float] | None:
 def agent_meta(trial: Trial, name: str, af: AgentFrame, ego: AgentFrame) -> dict[str, Any]:
     """Pose (base_link → world), speed, distance to the ego, and the sensor mounts that let a
     LiDAR model move this agent's points into the ego frame (paper §III-C). No per-stream source
-    time: the canonical MCAP records every stream at the frame time, and samples are what it holds."""
+    time: the canonical MCAP records every stream at the frame time, and samples are what it
+    holds."""
     return {
         schema.META_POSE: af.pose,
         schema.META_SPEED: float(af.speed),

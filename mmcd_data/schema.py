@@ -161,7 +161,8 @@ SAMPLE_KEY_RE = re.compile(r"^([A-Za-z0-9_-]+)_([0-9]{6})$")
 
 def parse_sample_key(key: str) -> tuple[str, int]:
     """The inverse of `sample_key`: 'overtaking-0003_000012' → ('overtaking-0003', 12). A key not
-    of KEY_TEMPLATE is a ValueError: the shard reader refuses such names before any caller sees one."""
+    of KEY_TEMPLATE is a ValueError: the shard reader refuses such names before any caller sees
+    one."""
     m = SAMPLE_KEY_RE.match(key)
     if m is None:
         raise ValueError(f"sample key {key!r} is not '{{trial_id}}_{{frame:06d}}'")

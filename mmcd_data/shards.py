@@ -1,4 +1,5 @@
-"""Byte-reproducible WebDataset shards, and a reader that trusts nothing (docs/data-contract.md §3.2, docs/reliability.md §3).
+"""Byte-reproducible WebDataset shards, and a reader that trusts nothing
+(docs/data-contract.md §3.2, docs/reliability.md §3).
 
 Writing: every member is a regular file with mtime `schema.SHARD_MTIME`, uid/gid 0, empty
 uname/gname, mode 0644, in POSIX ustar format (no pax or GNU extensions, so no header carries
@@ -269,7 +270,8 @@ def _grouped(path: str | os.PathLike) -> Iterator[tuple[SampleEntry, dict[str, b
 
 
 def iter_shard(path: str | os.PathLike) -> Iterator[dict[str, Any]]:
-    """Samples of a shard as dicts {'__key__': key, member suffix: bytes}; DataError on anything unsafe."""
+    """Samples of a shard as dicts {'__key__': key, member suffix: bytes}; DataError on anything
+    unsafe."""
     for entry, members in _grouped(path):
         yield {"__key__": entry.key, **members}
 

@@ -148,7 +148,10 @@ def _draw_bev(ax, rec: Recording, t: int, hazard: dict | None, box: dict | None 
             ax.scatter(px, py, s=0.3, c=colour, alpha=0.5, linewidths=0)
         label = agent
         if agent in counts:
-            label += f" (hazard: {counts[agent].get('lidar_returns', 0)} pts, {counts[agent].get('pixels', 0)} px)"
+            label += (
+                f" (hazard: {counts[agent].get('lidar_returns', 0)} pts, "
+                f"{counts[agent].get('pixels', 0)} px)"
+            )
         _draw_agent(ax, base_in_ego, colour, label)
     if box is not None:
         _draw_box(ax, box, ego_pose.value)
@@ -264,8 +267,8 @@ def render_sheet(rec: Recording, frame: int | None = None) -> bytes:
     _draw_bev(fig.add_subplot(grid[1, :half]), rec, t, hazard, box)
     _draw_timeline(fig.add_subplot(grid[1, half:]), rec, times, frame)
     fig.suptitle(
-        f"{rec.info.trial_id} ({rec.info.scenario}, {rec.info.source}) — frame {frame} of {len(times)}, "
-        f"t = {t / 1e9:.3f} s",
+        f"{rec.info.trial_id} ({rec.info.scenario}, {rec.info.source}) — frame {frame} of "
+        f"{len(times)}, t = {t / 1e9:.3f} s",
         fontsize=14,
     )
     buf = io.BytesIO()

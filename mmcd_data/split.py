@@ -1,4 +1,5 @@
-"""Trial-level train/test split, per scenario, seeded, stratified by braking, pinned (docs/data-contract.md §4.2).
+"""Trial-level train/test split, per scenario, seeded, stratified by braking, pinned
+(docs/data-contract.md §4.2).
 
 The paper collects 24 trials per scenario, "12 used for training and 12 for testing" (§IV-A).
 Splitting by trial, never by frame, keeps the near-duplicate neighbouring frames of one trial on
@@ -49,7 +50,9 @@ class SplitConfig:
         None  # case shard cap; None: the dataset's (ingest config), else 100
     )
     min_shards: int | None = None  # per split and scenario; None: the dataset's, else 8
-    probe: bool = True  # after building case C: the learnability probe (mmcd_data.probe.learnability) and its card section
+    # after building case C: the learnability probe (mmcd_data.probe.learnability) and its
+    # card section
+    probe: bool = True
 
     @property
     def probe_case(self) -> str | None:
@@ -130,7 +133,8 @@ def split_scenario(
     if len(trials) < n_train + n_test:
         raise UserError(
             f"scenario {scenario!r} has {len(trials)} trials, fewer than the {n_train} train + "
-            f"{n_test} test asked for; pass --train/--test that fit (e.g. --train {max(1, len(trials) // 2)} "
+            f"{n_test} test asked for; pass --train/--test that fit "
+            f"(e.g. --train {max(1, len(trials) // 2)} "
             f"--test {max(1, len(trials) - len(trials) // 2)})"
         )
     capacities = [n_train, n_test, len(trials) - n_train - n_test]
@@ -170,7 +174,8 @@ def make_pin(
 
 
 def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
-    """Reuse the pin when there is one and it matches; else make and write it. Never re-split silently."""
+    """Reuse the pin when there is one and it matches; else make and write it. Never re-split
+    silently."""
     trials = trials_by_scenario(rows)
     if not trials:
         raise UserError(f"{cfg.dataset}: the manifest holds no samples to split")
@@ -181,11 +186,13 @@ def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
             pin, {"seed": cfg.seed, "train": cfg.train, "test": cfg.test}
         ):
             raise UserError(
-                f"{path} pins a different split than asked: {'; '.join(conflicts)}; pass --repin to replace it"
+                f"{path} pins a different split than asked: {'; '.join(conflicts)}; "
+                "pass --repin to replace it"
             )
         if problems := pins.split_mismatch(pin, trials):
             raise UserError(
-                f"{path} no longer matches the dataset: {'; '.join(problems)}; pass --repin to re-split"
+                f"{path} no longer matches the dataset: {'; '.join(problems)}; "
+                "pass --repin to re-split"
             )
         return pin
     seed = DEFAULT_SEED if cfg.seed is None else cfg.seed

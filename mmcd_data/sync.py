@@ -1,4 +1,5 @@
-"""Synchronise a `Recording` (streams on their own clocks) onto the ego's frames (docs/data-contract.md §1).
+"""Synchronise a `Recording` (streams on their own clocks) onto the ego's frames
+(docs/data-contract.md §1).
 
 - Frames are built at the ego LiDAR times (the paper's 10 Hz decision rate); an ego without a
   LiDAR stream is framed by its camera times.
@@ -116,8 +117,8 @@ class _Matcher:
 
 
 def binarise_action(action: dict[str, Any], threshold: float) -> dict[str, Any]:
-    """`brake` is the 0/1 label and `brake_raw` the continuous value (docs/data-contract.md §1). A source that
-    gives both has applied its threshold (a topic map may override it per recording, the
+    """`brake` is the 0/1 label and `brake_raw` the continuous value (docs/data-contract.md §1). A
+    source that gives both has applied its threshold (a topic map may override it per recording, the
     generator's label is the expert's decision): its label is kept. A source that gives one
     continuous `brake` is binarised here with `threshold`."""
     out = dict(action)
@@ -184,7 +185,8 @@ def synchronise(rec: Recording, cfg: SyncConfig, problems: list[str] | None = No
         missing = missing_ego_streams(rec, m, i)
         if missing:
             problems.append(
-                f"frame at t={int(t)} ns: no ego {', '.join(missing)} within {tol / 1e6:g} ms; frame dropped"
+                f"frame at t={int(t)} ns: no ego {', '.join(missing)} "
+                f"within {tol / 1e6:g} ms; frame dropped"
             )
             continue
         frame = build_frame(rec, m, i, int(t), cfg)

@@ -1,8 +1,9 @@
 """The in-memory trial every source produces and every writer consumes.
 
 Two shapes:
-- `Recording`: what a source reads, stream by stream, each on its own clock (docs/data-contract.md §1). Adapters
-  (our MCAP, rosbag2, COOPERNAUT folders) return one; nothing is synchronised yet.
+- `Recording`: what a source reads, stream by stream, each on its own clock
+  (docs/data-contract.md §1). Adapters (our MCAP, rosbag2, COOPERNAUT folders) return one; nothing
+  is synchronised yet.
 - `Trial`: synchronised frames at the ego LiDAR rate, what `trial_io.write_trial` records and what
   the WebDataset writer turns into samples. The generator builds a `Trial` directly.
 

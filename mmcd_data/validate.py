@@ -172,11 +172,12 @@ QUATERNIONS_NORMALISED = "quaternions_normalised"  # the kind of note `normalise
 
 
 def normalised_note(rec: Recording, offsets: list[float]) -> None:
-    """Note on `rec` that quaternions off unit norm by `offsets` (within tolerance) were normalised."""
+    """Note on `rec` that quaternions off unit norm by `offsets` (within tolerance) were
+    normalised."""
     if offsets:
         rec.notes[QUATERNIONS_NORMALISED] = (
-            f"{len(offsets)} quaternion(s) off unit norm by up to {max(offsets):.1e} were normalised "
-            f"(tolerance {QUATERNION_NORMALISE_TOL})"
+            f"{len(offsets)} quaternion(s) off unit norm by up to {max(offsets):.1e} were "
+            f"normalised (tolerance {QUATERNION_NORMALISE_TOL})"
         )
 
 
@@ -224,7 +225,8 @@ def check_info(rec: Recording) -> None:
     if not schema.TRIAL_ID_RE.match(rec.info.scenario or ""):
         raise DataError(
             rec.path,
-            f"bad scenario {rec.info.scenario!r}: letters, digits, '-' and '_' only (it names shards)",
+            f"bad scenario {rec.info.scenario!r}: letters, digits, '-' and '_' only "
+            "(it names shards)",
         )
 
 
@@ -290,7 +292,8 @@ def check_reference_unique(rec: Recording) -> None:
     if len(same):
         raise DataError(
             rec.path,
-            f"ego {kind} messages {int(same[0])} and {int(same[0]) + 1} share the time {t[same[0]]} ns",
+            f"ego {kind} messages {int(same[0])} and {int(same[0]) + 1} share the time "
+            f"{t[same[0]]} ns",
         )
 
 
@@ -330,7 +333,8 @@ def check_jpeg(path: str, where: str, data: object, size: tuple[int, int] | None
 
 
 def check_poses(path: str, agent: str, poses: list[object]) -> None:
-    """All of an agent's poses in one array pass; on a failure the per-pose check names the first."""
+    """All of an agent's poses in one array pass; on a failure the per-pose check names the
+    first."""
     try:
         arr = np.asarray(poses, dtype=np.float64)
         if (

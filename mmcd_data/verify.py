@@ -1,4 +1,5 @@
-"""`mmcd-data verify DATASET`: every check a trainer needs before trusting a dataset (docs/reliability.md §5).
+"""`mmcd-data verify DATASET`: every check a trainer needs before trusting a dataset
+(docs/reliability.md §5).
 
 - every shard re-hashed against the sha256 the manifest holds, and its tar structure read
   member by member: regular files only, safe member names, each sample's members contiguous,
@@ -50,14 +51,16 @@ def _needed(member: str) -> bool:
 
 
 def check_shard(path: Path, rows: list[Mapping], label: str) -> tuple[list[str], dict[str, dict]]:
-    """Problems of one shard against its manifest rows, and what was found: key → {members, offset, data}."""
+    """Problems of one shard against its manifest rows, and what was found:
+    key → {members, offset, data}."""
     problems: list[str] = []
     digests = {r["sha256"] for r in rows}
     if len(digests) > 1:
         problems.append(f"{label}: manifest rows disagree on the shard's sha256")
     if (digest := file_digest(path)[0]) not in digests:
         problems.append(
-            f"{label}: sha256 {digest[:12]}… does not match the manifest's {sorted(digests)[0][:12]}…"
+            f"{label}: sha256 {digest[:12]}… does not match the manifest's "
+            f"{sorted(digests)[0][:12]}…"
         )
     found: dict[str, dict] = {}
     last = None
@@ -105,7 +108,8 @@ def check_shards(
     folder: Path, rows: list[Mapping], shard_dirs: tuple[str, ...]
 ) -> tuple[list[str], dict[str, dict]]:
     """All shards a manifest names (paths relative to `folder`, which holds the manifest), plus
-    any `.tar` in `shard_dirs` that it does not name. Returns problems and, per shard, what was found."""
+    any `.tar` in `shard_dirs` that it does not name. Returns problems and, per shard, what was
+    found."""
     problems: list[str] = []
     label = _label(folder)
     if dup := sorted(k for k, n in Counter(r["key"] for r in rows).items() if n > 1):
@@ -219,7 +223,8 @@ def _check_recorded_split(folder: Path, rows: list[Mapping], label: str) -> list
         recorded = json.loads(path.read_text(encoding="utf-8"))["split"]["scenarios"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         return [
-            f"{label}/{schema.RESOLVED_CONFIG}: no readable split record ({e.__class__.__name__}: {e})"
+            f"{label}/{schema.RESOLVED_CONFIG}: no readable split record "
+            f"({e.__class__.__name__}: {e})"
         ]
     problems = []
     for side in schema.SPLITS:
@@ -250,8 +255,8 @@ def _check_against_pin(folder: Path, recorded: Mapping, label: str) -> list[str]
                 recorded.get(scenario, {}).get(side, [])
             ):
                 return [
-                    f"{label}: built from another split than {PIN_FILE} ({scenario} {side} differs); "
-                    f"rerun `mmcd-data split` for this case"
+                    f"{label}: built from another split than {PIN_FILE} "
+                    f"({scenario} {side} differs); rerun `mmcd-data split` for this case"
                 ]
     return []
 

@@ -56,7 +56,8 @@ def box_corners(box: dict) -> np.ndarray:
 def project(
     world: np.ndarray, world_from_camera: np.ndarray, k: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel (u, v) of world points in an optical camera (z forward), and whether each is in front."""
+    """Pixel (u, v) of world points in an optical camera (z forward), and whether each is in
+    front."""
     cam = (np.linalg.inv(world_from_camera) @ np.column_stack([world, np.ones(len(world))]).T).T[
         :, :3
     ]
@@ -90,7 +91,8 @@ def box_centre_in_image(
 
 
 def sample_targets(meta: dict, agents: Sequence[str], views: int) -> SampleTargets:
-    """The targets of one sample for its agents in slot order (agent 0 = the ego), padded to `views`."""
+    """The targets of one sample for its agents in slot order (agent 0 = the ego), padded to
+    `views`."""
     in_view = np.zeros(views, bool)
     centre = np.zeros((views, 2), np.float32)
     hazard_ego = np.zeros(4, np.float32)
@@ -123,7 +125,8 @@ def sample_targets(meta: dict, agents: Sequence[str], views: int) -> SampleTarge
 
 
 def hazard_in_ego_frame(box: dict, ego_pose: np.ndarray) -> np.ndarray:
-    """(x, y, vx, vy) of the box's centre and velocity in the ego's base_link (x forward, y left)."""
+    """(x, y, vx, vy) of the box's centre and velocity in the ego's base_link (x forward, y
+    left)."""
     centre = np.linalg.inv(ego_pose) @ np.append(np.asarray(box["center"], np.float64), 1.0)
     velocity = ego_pose[:3, :3].T @ np.asarray(box.get("velocity", (0.0, 0.0, 0.0)), np.float64)
     return np.array([centre[0], centre[1], velocity[0], velocity[1]], np.float32)

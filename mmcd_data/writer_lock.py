@@ -160,13 +160,14 @@ class LocalLock:
             stuck = self._read(guard)
             if stuck is None or not stuck.gone():
                 raise LockHeld(
-                    f"{self.where}: another writer is taking over the lock of gone {gone.describe()}; "
-                    "run again in a moment"
+                    f"{self.where}: another writer is taking over the lock of gone "
+                    f"{gone.describe()}; run again in a moment"
                 )
             guard.unlink(missing_ok=True)
             if not self._create(guard, holder):
                 raise LockHeld(
-                    f"{self.where}: another writer is taking over the lock of gone {gone.describe()}"
+                    f"{self.where}: another writer is taking over the lock of gone "
+                    f"{gone.describe()}"
                 )
         try:
             if self._read(self.path, patience_s=0) not in (gone, None):
@@ -230,8 +231,8 @@ def held(folder: str | os.PathLike, command: str) -> Iterator[WriterLock]:
         gone = lock.acquire(Holder.me(command))
         if gone is not None:
             print(
-                f"note: took over the writer lock of {lock.where} from {gone.describe()}, which is no longer "
-                "running",
+                f"note: took over the writer lock of {lock.where} from {gone.describe()}, which is "
+                "no longer running",
                 file=sys.stderr,
             )
         try:

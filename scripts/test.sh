@@ -5,4 +5,7 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 # shellcheck disable=SC1091
 source .venv/bin/activate
+# Lint and format first (pyproject.toml [tool.ruff]): a second or two, and a failure names the line.
+ruff check .
+ruff format --check .
 python -m pytest "$@"

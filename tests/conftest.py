@@ -25,8 +25,9 @@ def make_recording(
     brake_every: int = 2,
     path: str = "synthetic.mcap",
 ) -> Recording:
-    """Every agent drives along x at 5 m/s; collaborator k starts `offsets_m[agent]` (default 10·k m)
-    ahead. Sensors of collaborators are `jitter_ns` late; actions brake on every `brake_every` frame."""
+    """Every agent drives along x at 5 m/s; collaborator k starts `offsets_m[agent]` (default
+    10·k m) ahead. Sensors of collaborators are `jitter_ns` late; actions brake on every
+    `brake_every` frame."""
     offsets_m = offsets_m or {}
     rec = Recording(info=make_info(trial_id, scenario), path=path)
     for k, agent in enumerate(agents):

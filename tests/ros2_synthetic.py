@@ -56,7 +56,8 @@ def _transform(t_ns: int, parent: str, child: str, pose: np.ndarray) -> dict:
 
 
 def _cloud(t_ns: int, frame: str, points: np.ndarray, layout: str) -> dict:
-    """layout 'xyzi': x,y,z,intensity at 0,4,8,12, step 16; 'ixyz': intensity first, step 20 (padding)."""
+    """layout 'xyzi': x,y,z,intensity at 0,4,8,12, step 16; 'ixyz': intensity first, step 20
+    (padding)."""
     n = len(points)
     if layout == "xyzi":
         names, offsets, step = ("x", "y", "z", "intensity"), (0, 4, 8, 12), 16
@@ -100,7 +101,8 @@ def _image(t_ns: int, frame: str, i: int) -> dict:
 
 
 def depth_metres(i: int) -> np.ndarray:
-    """The depth camera's (24, 32) float32 image at frame i, in metres; pixel (0, 0) has no return (NaN)."""
+    """The depth camera's (24, 32) float32 image at frame i, in metres; pixel (0, 0) has no return
+    (NaN)."""
     y, x = np.mgrid[0:24, 0:32]
     depth = (2.0 + 0.5 * x + 0.0371 * y + i).astype(np.float32)
     depth[0, 0] = np.nan

@@ -1,5 +1,6 @@
-"""A small dataset laid out as docs/data-contract.md §3.1 (trials/, shards/, manifest.parquet), built from the real
-writers (mcap.trial_io, samples, shards, manifest) so split / verify / info tests do not depend on ingest."""
+"""A small dataset laid out as docs/data-contract.md §3.1 (trials/, shards/, manifest.parquet),
+built from the real writers (mcap.trial_io, samples, shards, manifest) so split / verify / info
+tests do not depend on ingest."""
 
 from __future__ import annotations
 

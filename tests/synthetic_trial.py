@@ -1,4 +1,5 @@
-"""The tests' one synthetic trial and one JPEG maker (shared: keep the builders small and general)."""
+"""The tests' one synthetic trial and one JPEG maker (shared: keep the builders small and
+general)."""
 
 from __future__ import annotations
 
@@ -48,7 +49,8 @@ def mount(z: float) -> np.ndarray:
 
 
 def camera_mount() -> np.ndarray:
-    """The front camera's optical frame (z forward, x right, y down) → base_link, 1.5 m ahead, 1.4 m up."""
+    """The front camera's optical frame (z forward, x right, y down) → base_link, 1.5 m ahead,
+    1.4 m up."""
     m = np.eye(4)
     m[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
     m[:3, 3] = (1.5, 0.0, 1.4)

@@ -70,7 +70,8 @@ def test_one_round_resets_the_teacher_copies_the_head_and_trains_the_student(tmp
         if k.startswith("shared.rgb.")
     }
     assert not _same(teacher_rgb, seen["student_rgb_before_copy"])
-    # the head was copied: the student's decision head equals the trained teacher's, tensor for tensor
+    # the head was copied: the student's decision head equals the trained teacher's, tensor for
+    # tensor
     head = {
         k.removeprefix("decision."): v
         for k, v in seen["student_after_copy"].items()

@@ -1,5 +1,5 @@
-"""Training-only heads (mmcd_model.nets.auxiliary), view poses and `--val-trials`: the heads change the
-loss and nothing a deployed model computes or sends; runs with them resume exactly."""
+"""Training-only heads (mmcd_model.nets.auxiliary), view poses and `--val-trials`: the heads change
+the loss and nothing a deployed model computes or sends; runs with them resume exactly."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ from mmcd_model.nets import auxiliary
 from mmcd_model.nets import batch_keys as BK
 from mmcd_model.nets.model import build_model
 from mmcd_model.training import train
+from mmcd_model.training.trainer import Trainer
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -128,17 +129,17 @@ def test_feature_distillation_resumes_exactly(world, tmp_path, monkeypatch):
         augment={"color": 0.2, "shift_px": 2},
     )
     straight = _fit(cases["D"], tmp_path / "straight", preset, **recipe)["history"]
-    epoch = train.Trainer.epoch
+    epoch = Trainer.epoch
 
     def interrupted(self, e):
         if e == 1:
             raise KeyboardInterrupt
         return epoch(self, e)
 
-    monkeypatch.setattr(train.Trainer, "epoch", interrupted)
+    monkeypatch.setattr(Trainer, "epoch", interrupted)
     with pytest.raises(KeyboardInterrupt):
         _fit(cases["D"], tmp_path / "stopped", preset, **recipe)
-    monkeypatch.setattr(train.Trainer, "epoch", epoch)
+    monkeypatch.setattr(Trainer, "epoch", epoch)
     resumed = _fit(cases["D"], tmp_path / "stopped", preset, resume=True, **recipe)["history"]
     a = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)
     b = torch.load(tmp_path / "stopped" / "last.pt", weights_only=True)

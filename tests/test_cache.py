@@ -80,7 +80,8 @@ def test_full_disk_is_an_error_before_any_write(tmp_path, monkeypatch):
     monkeypatch.setattr(cache.os, "posix_fallocate", full)
     with pytest.raises(
         UserError,
-        match=r"cache/A-train-\w+: cannot reserve .* MiB for the decoded cache array .*No space left",
+        match=r"cache/A-train-\w+: cannot reserve .* MiB for the decoded cache array "
+        r".*No space left",
     ):
         cache.open_or_build(split, _spec(), tmp_path / "cache")
     assert written == [] and list((tmp_path / "cache").iterdir()) == []

@@ -245,7 +245,8 @@ def test_case_shards_follow_the_dataset_layout_or_the_options(dataset):
     def shard_counts(folder):
         return {s: len(list((folder / s).glob("*.tar"))) for s in schema.SPLITS}
 
-    # 2 train trials (1 per scenario) of 3 frames: at least 8 shards per split and scenario if possible.
+    # 2 train trials (1 per scenario) of 3 frames: at least 8 shards per split and scenario if
+    # possible.
     run(SplitConfig(dataset=dataset, cases=("A",), train=1, test=1))
     assert shard_counts(dataset / schema.CASES_DIR / "A") == {"train": 6, "test": 6}
     run(SplitConfig(dataset=dataset, cases=("A",), samples_per_shard=2, min_shards=1))

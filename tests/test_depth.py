@@ -36,7 +36,8 @@ SMALL = dict(
 
 
 def shard_members(root, suffix):
-    """{key/member: bytes} of every shard member ending in `suffix`, read with the checked reader."""
+    """{key/member: bytes} of every shard member ending in `suffix`, read with the checked
+    reader."""
     out = {}
     for path in sorted((root / schema.SHARDS_DIR).glob("*.tar")):
         for sample in shards.iter_shard(path):

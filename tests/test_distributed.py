@@ -1,12 +1,12 @@
 """Two gloo processes (torchrun) train the same weights as one process, within float tolerance.
 
-Why they can match: the data order depends only on (seed, epoch) and a global batch is one
-chunk per slot (mmcd_model/training/train_order.py). One process with 2 chunks has 2 slots, and runs the
-forward/backward per chunk and averages the gradients; two ranks with 1 chunk each have the same
-2 slots, and DistributedDataParallel averages their gradients. BatchNorm normalises each chunk
-alone in both. What differs is the order of float additions (all-reduce vs accumulation), which
-Adam can amplify where a gradient is near zero; the tolerance is 1e-5 on every parameter after 12
-steps (measured here: 0.0, the two runs end bitwise equal on CPU).
+Why they can match: the data order depends only on (seed, epoch) and a global batch is one chunk per
+slot (mmcd_model/training/train_order.py). One process with 2 chunks has 2 slots, and runs the
+forward/backward per chunk and averages the gradients; two ranks with 1 chunk each have the same 2
+slots, and DistributedDataParallel averages their gradients. BatchNorm normalises each chunk alone
+in both. What differs is the order of float additions (all-reduce vs accumulation), which Adam can
+amplify where a gradient is near zero; the tolerance is 1e-5 on every parameter after 12 steps
+(measured here: 0.0, the two runs end bitwise equal on CPU).
 """
 
 from __future__ import annotations

@@ -133,7 +133,8 @@ def subpackage_folders() -> set[str]:
 def test_map_rows_parser():
     text = (
         "## 3. Packages\n\n| subpackage | owns |\n|---|---|\n| `mmcd_model/nets/` | networks |\n"
-        "| `mmcd_data/sim/` | the generator |\n\n### 3.1 `mmcd_data`\n\n| `mmcd_data/x/` | not the map |\n"
+        "| `mmcd_data/sim/` | the generator |\n\n### 3.1 `mmcd_data`\n\n"
+        "| `mmcd_data/x/` | not the map |\n"
     )
     assert _map_rows(text) == ["mmcd_model/nets/", "mmcd_data/sim/"]
 

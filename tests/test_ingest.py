@@ -1,4 +1,5 @@
-"""`mmcd-data ingest` end to end on small synthetic trials written with the MCAP writer (docs/data-contract.md §3, docs/reliability.md)."""
+"""`mmcd-data ingest` end to end on small synthetic trials written with the MCAP writer
+(docs/data-contract.md §3, docs/reliability.md)."""
 
 import json
 import tarfile
@@ -257,7 +258,8 @@ def test_bad_non_finite_points(tmp_path, value):
 
 
 def rewrite_mcap(src, dst, change):
-    """Copy an MCAP message by message; `change(topic, log_time, data)` → (log_time, data) or None to drop."""
+    """Copy an MCAP message by message; `change(topic, log_time, data)` → (log_time, data) or None
+    to drop."""
     with open(src, "rb") as f:
         reader = make_reader(f)
         summary, metadata = reader.get_summary(), list(reader.iter_metadata())
@@ -355,8 +357,8 @@ def test_frames_dropped_for_missing_ego_action_are_reported(tmp_path):
 
 
 def test_staged_samples_equal_the_canonical_file_read_back(tmp_path):
-    """Stage 2 copies samples encoded in memory (mmcd_data/mcap/readback.py) instead of re-reading the
-    MCAP it just wrote: they must be the bytes the file gives, with rotations, late sensors,
+    """Stage 2 copies samples encoded in memory (mmcd_data/mcap/readback.py) instead of re-reading
+    the MCAP it just wrote: they must be the bytes the file gives, with rotations, late sensors,
     non-finite and numpy values in the action, and a LiDAR budget that bites."""
     from conftest import make_recording
 
@@ -440,7 +442,8 @@ def test_dataset_inside_the_source_folder_is_not_read_as_a_source(tmp_path):
 
 def test_one_read_gives_the_fingerprint_of_the_file(tmp_path):
     """Our own MCAP source is read once: the fingerprint taken with that read is the file's
-    `fingerprint` (so resumed runs recognise trials fingerprinted before), and the bytes are the file's."""
+    `fingerprint` (so resumed runs recognise trials fingerprinted before), and the bytes are the
+    file's."""
     from mmcd_data.ingest.per_source import fingerprint, read_and_fingerprint
 
     write_trial(make_trial(), tmp_path / "t.mcap")

@@ -1,6 +1,6 @@
-"""Round trip (docs/architecture.md §4): generated trials → ingest → split → read back with the plain webdataset
-library. Every manifest sample is there once, arrays equal what the generator recorded, no key
-or trial is on both sides of a split, and a Case D test shard carries no LiDAR."""
+"""Round trip (docs/architecture.md §4): generated trials → ingest → split → read back with the
+plain webdataset library. Every manifest sample is there once, arrays equal what the generator
+recorded, no key or trial is on both sides of a split, and a Case D test shard carries no LiDAR."""
 
 import json
 

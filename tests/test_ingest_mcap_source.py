@@ -1,7 +1,6 @@
 """Ingest of our own MCAP trials as sources: file order kept (time going backwards is refused),
 and a trial that synchronisation leaves unchanged comes out as the source's own bytes."""
 
-
 from test_ingest import (
     assert_quarantined,
     bad_trial,

@@ -61,7 +61,8 @@ def test_ros2_bag_of_two_vehicles_ingests_into_frames(tmp_path):
         assert np.allclose(meta["agents"]["cav1"]["pose"], cav_pose(i), atol=1e-6)
         assert np.allclose(meta["agents"]["ego"]["lidar_mount"], EGO_MOUNT, atol=1e-6)
         assert np.allclose(meta["agents"]["cav1"]["lidar_mount"], CAV_MOUNT, atol=1e-6)
-        # handedness converted and poses applied: both vehicles' points land on the same world landmarks
+        # handedness converted and poses applied: both vehicles' points land on the same world
+        # landmarks
         for agent in ("ego", "cav1"):
             assert np.allclose(
                 to_world(meta["agents"][agent], decode_npy(s[f"{agent}.lidar.npy"])),

@@ -34,7 +34,8 @@ def entries(ds):
 
 
 def good_and(tmp_path, build):
-    """A source folder with one valid MCAP trial and whatever `build(src)` adds; → (src, bad path)."""
+    """A source folder with one valid MCAP trial and whatever `build(src)` adds; → (src,
+    bad path)."""
     src = tmp_path / "src"
     src.mkdir(exist_ok=True)
     write_trial(make_trial(n_frames=3), src / f"{GOOD}.mcap")
@@ -114,7 +115,8 @@ def test_no_file_outside_the_source_root_is_opened(tmp_path, where):
             else:  # a rosbag2 folder whose file is a symlink out
                 (src / "bag").mkdir()
                 (src / "bag" / "metadata.yaml").write_text(
-                    "rosbag2_bagfile_information:\n  storage_identifier: mcap\n  relative_file_paths: [d.mcap]\n"
+                    "rosbag2_bagfile_information:\n  storage_identifier: mcap\n"
+                    "  relative_file_paths: [d.mcap]\n"
                 )
                 link = src / "bag" / "d.mcap"
             link.symlink_to(spy.path)
@@ -136,7 +138,8 @@ def test_bag_listing_a_file_outside_its_root_is_refused(tmp_path):
     def build(src):
         (src / "bag").mkdir()
         (src / "bag" / "metadata.yaml").write_text(
-            "rosbag2_bagfile_information:\n  storage_identifier: mcap\n  relative_file_paths: [../../outside.mcap]\n"
+            "rosbag2_bagfile_information:\n  storage_identifier: mcap\n"
+            "  relative_file_paths: [../../outside.mcap]\n"
         )
         return src / "bag" / "../../outside.mcap"
 
@@ -425,7 +428,8 @@ def test_zero_byte_recording_is_called_empty(tmp_path, name):
         path.write_bytes(b"")
         if name.startswith("bag/"):
             (src / "bag" / "metadata.yaml").write_text(
-                "rosbag2_bagfile_information:\n  storage_identifier: mcap\n  relative_file_paths: [d.mcap]\n"
+                "rosbag2_bagfile_information:\n  storage_identifier: mcap\n"
+                "  relative_file_paths: [d.mcap]\n"
             )
         return path
 

@@ -1,5 +1,5 @@
-"""Our MCAP profile (docs/data-contract.md §2.1): deterministic bytes, readable by plain mcap + Foxglove
-schemas, exact round trip, and clear errors for damaged files."""
+"""Our MCAP profile (docs/data-contract.md §2.1): deterministic bytes, readable by plain mcap +
+Foxglove schemas, exact round trip, and clear errors for damaged files."""
 
 from __future__ import annotations
 
@@ -378,7 +378,7 @@ def test_any_sync_change_gives_a_freshly_compressed_chunk(tmp_path, monkeypatch)
         trial = _synchronised(src, sync, chunks)
         reused, real_finish = [], ProfileWriter._finish_chunk
 
-        def counting(self):
+        def counting(self, real_finish=real_finish, reused=reused):
             real_finish(self)
             reused.append(self.chunks_reused)
 

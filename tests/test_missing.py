@@ -1,4 +1,5 @@
-"""A figure that was not measured (None or NaN): one test, one way to print it (mmcd_data.missing)."""
+"""A figure that was not measured (None or NaN): one test, one way to print it
+(mmcd_data.missing)."""
 
 import math
 

@@ -36,7 +36,8 @@ def box(i, x, y, size=(4.0, 2.0, 1.5), cls="car"):
 
 
 def render(pose, boxes):
-    """Depth (mm) of a pinhole camera at `pose` · CAMERA_MOUNT: ray against the boxes (slabs) and the ground."""
+    """Depth (mm) of a pinhole camera at `pose` · CAMERA_MOUNT: ray against the boxes (slabs) and
+    the ground."""
     world = pose @ CAMERA_MOUNT
     dirs = CAMERA.directions().astype(np.float64)
     d = dirs @ world[:3, :3].T
@@ -118,10 +119,13 @@ def test_noise_is_seeded_and_stated():
 
 def test_collaborator_graph_merges_into_the_ego_frame():
     ego_pose = pose_matrix(100.0, 50.0, 0.0)  # the ego somewhere in the world, facing +x
-    shift = lambda b: {
-        **b,
-        "center": [b["center"][0] + 100.0, b["center"][1] + 50.0, b["center"][2]],
-    }
+
+    def shift(b):
+        return {
+            **b,
+            "center": [b["center"][0] + 100.0, b["center"][1] + 50.0, b["center"][2]],
+        }
+
     world = [shift(b) for b in (OWN, A, B)]
     cav_pose = pose_matrix(130.0, 54.0, np.pi)  # ahead of both, facing the ego
     cav_own = {**box(9, 130.0, 54.0)}

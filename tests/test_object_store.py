@@ -82,7 +82,8 @@ def sha(data: bytes) -> str:
 
 @pytest.fixture(scope="module")
 def world(s3, module_tmp_path):
-    """The same sources ingested into s3://BUCKET/ds and into a local folder, both split into case A."""
+    """The same sources ingested into s3://BUCKET/ds and into a local folder, both split into case
+    A."""
     src = module_tmp_path / "src"
     for scenario in SCENARIOS:
         for i in range(2):

@@ -12,7 +12,8 @@ ROI = (-10.0, 60.0, -40.0, 40.0, 0.3, 4.0)
 
 
 def _scene(rng):
-    """A collaborator's cloud in its LiDAR frame (mounted 1.8 m up): road, a car ahead, far clutter."""
+    """A collaborator's cloud in its LiDAR frame (mounted 1.8 m up): road, a car ahead, far
+    clutter."""
     road = np.c_[rng.uniform(-30, 80, (4000, 2)), np.full(4000, -1.8) + rng.normal(0, 0.02, 4000)]
     hazard = np.c_[
         rng.uniform(19, 23, (60, 1)), rng.uniform(-1, 1, (60, 1)), rng.uniform(-1.5, -0.3, (60, 1))

@@ -1,4 +1,5 @@
-"""The learnability probe: oracle, LiDAR ego vs collaborative, reproducibility, card section, errors."""
+"""The learnability probe: oracle, LiDAR ego vs collaborative, reproducibility, card section,
+errors."""
 
 from __future__ import annotations
 

@@ -142,7 +142,8 @@ def test_improvement_row_is_the_arithmetic_on_the_rows():
     assert got[("overtaking", "adr")] == pytest.approx((0.6 - 0.5) / 0.5)
     assert got[("overtaking", "ir")] == pytest.approx((0.7 - 0.8) / 0.8)
     assert (
-        "| Improvement (w.r.t. STG) | MMCD vs STG | 5.0× (4.9×) | +20.0 % (+3.7 %) | -12.5 % (+4.1 %) |"
+        "| Improvement (w.r.t. STG) | MMCD vs STG | 5.0× (4.9×) | +20.0 % (+3.7 %) "
+        "| -12.5 % (+4.1 %) |"
         in paper_tables.markdown({"preset": "p", "data": "d", "seed": 0, "runs": runs}, ())
     )
     # the paper's own rows give its printed improvements (Tables II and III, bold row)

@@ -1,4 +1,5 @@
-"""Byte-reproducible shards, the safe reader, and the manifest (docs/data-contract.md §3.2, docs/reliability.md §3)."""
+"""Byte-reproducible shards, the safe reader, and the manifest (docs/data-contract.md §3.2,
+docs/reliability.md §3)."""
 
 import hashlib
 import io

@@ -1,4 +1,5 @@
-"""`mmcd-data generate`: reproducible bytes, bad arguments, interrupted runs (docs/generator.md §8)."""
+"""`mmcd-data generate`: reproducible bytes, bad arguments, interrupted runs (docs/generator.md
+§8)."""
 
 from __future__ import annotations
 

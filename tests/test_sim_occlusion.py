@@ -1,4 +1,5 @@
-"""Occlusion is real and labels are sane, measured from what the generator records (docs/generator.md §7).
+"""Occlusion is real and labels are sane, measured from what the generator records
+(docs/generator.md §7).
 
 Small trials (30 frames, coarse camera, few background cars) so the file runs in seconds; the
 LiDAR keeps the generator's default 32 × 256 rays since hit counts are what is measured.

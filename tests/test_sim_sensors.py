@@ -1,4 +1,5 @@
-"""The sensors: LiDAR points lie on the cast geometry, images look like something (docs/generator.md §4)."""
+"""The sensors: LiDAR points lie on the cast geometry, images look like something (docs/generator.md
+§4)."""
 
 from __future__ import annotations
 

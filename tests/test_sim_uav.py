@@ -1,4 +1,5 @@
-"""The aerial collaborator exists (a mesh others' rays hit) and moves (station keeping with drift)."""
+"""The aerial collaborator exists (a mesh others' rays hit) and moves (station keeping with
+drift)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""COOPERNAUT / AutoCast folder layout (docs/data-contract.md §2.3), built here as AutoCastSim's DataLogger writes it."""
+"""COOPERNAUT / AutoCast folder layout (docs/data-contract.md §2.3), built here as AutoCastSim's
+DataLogger writes it."""
 
 from __future__ import annotations
 
@@ -32,7 +33,8 @@ def _carla_state(actor, i):
 
 
 def _npy_points(actor, i):
-    """What AutoCast stores: landmarks in the LiDAR's CARLA frame (yawed +90°, on the roof), z negated."""
+    """What AutoCast stores: landmarks in the LiDAR's CARLA frame (yawed +90°, on the roof), z
+    negated."""
     (loc, yaw) = _carla_state(actor, i)
     landmarks_lh = LANDMARKS_RH * [1, -1, 1]
     vehicle = (_yaw(yaw).T @ (landmarks_lh - loc).T).T

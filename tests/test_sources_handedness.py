@@ -1,4 +1,5 @@
-"""CARLA's left-handed frames → ours (docs/data-contract.md §1), the conversion every adapter applies at the edge."""
+"""CARLA's left-handed frames → ours (docs/data-contract.md §1), the conversion every adapter
+applies at the edge."""
 
 import numpy as np
 

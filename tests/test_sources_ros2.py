@@ -151,7 +151,9 @@ def test_bags_without_the_needed_topics_are_refused(name, shared_fixtures):
     expected = {
         "rosbag2-talker": "/topic (std_msgs/msg/String)",
         "rosbag2-split": "AAA (std_msgs/msg/String)",
-        "ros2-compressed-image/lerobot.mcap": "vid1/episode_000000/CompressedImage (sensor_msgs/msg/CompressedImage)",
+        "ros2-compressed-image/lerobot.mcap": (
+            "vid1/episode_000000/CompressedImage (sensor_msgs/msg/CompressedImage)"
+        ),
     }
     assert expected[name] in msg
 

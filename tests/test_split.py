@@ -223,8 +223,8 @@ def test_split_cli_pins_reuses_and_refuses_a_silent_change(tmp_path):
 
 
 def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
-    """Trials → ingest → split → the plain `webdataset` reader: every sample once, the recorded bytes
-    and arrays, no key or trial on both sides."""
+    """Trials → ingest → split → the plain `webdataset` reader: every sample once, the recorded
+    bytes and arrays, no key or trial on both sides."""
     import io
 
     import numpy as np

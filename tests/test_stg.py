@@ -1,6 +1,7 @@
-"""The STG baseline (mmcd_model/families/stg.py) on a tiny generated RGB-D set: graphs come from the case
-folder's depth members, the connected variant reads the collaborators' messages (PS = their bytes),
-a few training steps lower the loss, and a set without depth is refused naming the dataset."""
+"""The STG baseline (mmcd_model/families/stg.py) on a tiny generated RGB-D set: graphs come from the
+case folder's depth members, the connected variant reads the collaborators' messages (PS = their
+bytes), a few training steps lower the loss, and a set without depth is refused naming the
+dataset."""
 
 from __future__ import annotations
 

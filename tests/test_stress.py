@@ -168,13 +168,14 @@ def test_pose_noise_zero_is_identity_and_never_moves_the_ego(runs):
         _, moved = fn(2.0, {}, batch, seed=3)
         assert torch.equal(moved["lidar_to_ego"][:, 0], batch["lidar_to_ego"][:, 0])
         assert not torch.allclose(moved["lidar_to_ego"][:, 1:], batch["lidar_to_ego"][:, 1:])
+
     # common random numbers: twice the σ, twice the offset
-    shift = (
-        lambda s: (
-            perturb.pose_translation(s, {}, batch, 3)[1]["lidar_to_ego"]  # noqa: E731
+    def shift(s):
+        return (
+            perturb.pose_translation(s, {}, batch, 3)[1]["lidar_to_ego"]
             @ torch.linalg.inv(batch["lidar_to_ego"])
         )[:, 1:, :2, 3]
-    )
+
     assert torch.allclose(shift(1.0), 2 * shift(0.5), atol=1e-4)
 
 

@@ -1,4 +1,5 @@
-"""Synchronisation onto ego frames, range filtering, downsampling, and validation (docs/data-contract.md §1, docs/reliability.md §1)."""
+"""Synchronisation onto ego frames, range filtering, downsampling, and validation
+(docs/data-contract.md §1, docs/reliability.md §1)."""
 
 import numpy as np
 import pytest
@@ -33,7 +34,8 @@ def test_frames_at_ego_lidar_times_and_jittered_collaborator_matched():
 def test_collaborator_beyond_tolerance_is_absent_not_filled():
     rec = make_recording(n_frames=4, jitter_ns=60_000_000)  # 60 ms: beyond half a period
     trial = synchronise(rec, SyncConfig())
-    # frame 0's nearest cav1 scan is 60 ms away: not matched; later frames match the previous scan (40 ms)
+    # frame 0's nearest cav1 scan is 60 ms away: not matched; later frames match the previous scan
+    # (40 ms)
     assert "cav1" not in trial.frames[0].agents
     assert trial.frames[1].agents["cav1"].t_ns["lidar"] == 60_000_000
 
@@ -72,7 +74,7 @@ def test_nothing_left_raises():
 def test_camera_frames_when_ego_has_no_lidar():
     rec = make_recording(n_frames=3)
     del rec.lidar["ego"]
-    for i, s in enumerate(rec.images["ego"]):
+    for _i, s in enumerate(rec.images["ego"]):
         s.t_ns += 5_000_000
     trial = synchronise(rec, SyncConfig())
     assert [f.t_ns for f in trial.frames] == [i * PERIOD_NS + 5_000_000 for i in range(3)]

@@ -1,4 +1,5 @@
-"""`mmcd-model fit`: learning, exact resume, the KD student's inputs, checkpoints and clear errors."""
+"""`mmcd-model fit`: learning, exact resume, the KD student's inputs, checkpoints and clear
+errors."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.kd import bce_loss
 from mmcd_model.nets.model import MMCDModel, build_model
 from mmcd_model.training import train
+from mmcd_model.training.trainer import Trainer
 
 # One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -96,17 +98,17 @@ def test_resume_is_exact_with_schedule_augmentation_and_validation(world, tmp_pa
         augment={"color": 0.2, "shift_px": 2, "point_jitter_m": 0.02, "point_dropout": 0.1},
     )
     straight = fit(world, "C", root / "recipe-straight", **recipe)["history"]
-    epoch = train.Trainer.epoch
+    epoch = Trainer.epoch
 
     def interrupted(self, e):
         if e == 1:
             raise KeyboardInterrupt  # the machine went away during the second epoch
         return epoch(self, e)
 
-    monkeypatch.setattr(train.Trainer, "epoch", interrupted)
+    monkeypatch.setattr(Trainer, "epoch", interrupted)
     with pytest.raises(KeyboardInterrupt):
         fit(world, "C", root / "recipe-stopped", **recipe)
-    monkeypatch.setattr(train.Trainer, "epoch", epoch)
+    monkeypatch.setattr(Trainer, "epoch", epoch)
     resumed = fit(world, "C", root / "recipe-stopped", resume=True, **recipe)["history"]
     a = torch.load(root / "recipe-straight" / "last.pt", weights_only=True)
     b = torch.load(root / "recipe-stopped" / "last.pt", weights_only=True)
@@ -131,17 +133,17 @@ def test_rgb_rate_scale_applies_to_the_rgb_model_only_and_resumes_exactly(
     assert {id(p) for p in rgb["params"]} == {id(p) for p in model.rgb.parameters()}
     assert not {id(p) for p in rest["params"]} & {id(p) for p in model.rgb.parameters()}
     seen = []
-    step = train.Trainer._set_lr
+    step = Trainer._set_lr
 
     def spy(self):
         step(self)
         seen.append([g["lr"] for g in self.optimizer.param_groups])
 
-    monkeypatch.setattr(train.Trainer, "_set_lr", spy)
+    monkeypatch.setattr(Trainer, "_set_lr", spy)
     straight = fit(world, "C", root / "rgb-rate", **recipe)["history"]
     assert len(seen) == straight[-1]["step"] and any(r > 0 for r, _ in seen)
     assert all(r == pytest.approx(0.25 * o) for r, o in seen)
-    monkeypatch.setattr(train.Trainer, "_set_lr", step)
+    monkeypatch.setattr(Trainer, "_set_lr", step)
     fit(world, "C", root / "rgb-rate-stopped", epochs=1, **{**recipe, "lr_schedule": "constant"})
     with pytest.raises(UserError, match="different rgb_lr_scale"):
         fit(world, "C", root / "rgb-rate-stopped", epochs=2, resume=True, lr_schedule="constant")

@@ -179,7 +179,7 @@ def test_a_second_fit_into_one_run_folder_is_refused(tmp_path):
     out = tmp_path / "run"
     proc, gate = start_gated(
         tmp_path,
-        "mmcd_model.training.train.open_split",
+        "mmcd_model.training.prepare.open_split",
         "cli.model",
         "fit",
         "--data",

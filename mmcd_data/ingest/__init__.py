@@ -1,2 +1,3 @@
 """`mmcd-data ingest` (docs/architecture.md §4): stage 1 per source, in worker processes
-(`per_source`), stage 2 the dataset (`dataset`), and which modalities a recording lacks (`presence`)."""
+(`per_source`), stage 2 the dataset (`dataset`), and which modalities a recording lacks
+(`presence`)."""

@@ -1,4 +1,5 @@
-"""`mmcd-data ingest SRC... --out DATASET`: recorded trials → the dataset of docs/data-contract.md §3.
+"""`mmcd-data ingest SRC... --out DATASET`: recorded trials → the dataset of
+docs/data-contract.md §3.
 
 Two stages, each over plain functions:
 1. per source (in `workers` processes): fingerprint → load → validate → synchronise → canonical
@@ -254,7 +255,7 @@ def other_source(side: dict[str, Any] | None, source: str, skipped: bool) -> str
     return side["source"]
 
 
-# --- stage 2: canonical trials → shards, manifest --------------------------------------------------
+# --- stage 2: canonical trials → shards, manifest ------------------------------------------------
 def build_shards(
     out_dir: Path,
     existing: dict[str, dict[str, Any]],
@@ -267,15 +268,18 @@ def build_shards(
         by_scenario[side["scenario"]].append(tid)
     rows, hazard, plan = [], {}, {}
     for scenario, tids in sorted(by_scenario.items()):
-        tids.sort(
-            key=lambda t: schema.sample_key(t, 0)
-        )  # key order across trials, not trial_id order
+        # key order across trials, not trial_id order
+        tids.sort(key=lambda t: schema.sample_key(t, 0))
         plan[scenario] = shard_plan(
             sum(existing[t]["frames"] for t in tids), cfg.samples_per_shard, cfg.min_shards
         )
         facts: dict[str, dict] = {}
 
-        def encoded() -> Iterator[EncodedSample]:
+        # The loop's values are passed in, not closed over; write_shards consumes the generator
+        # within this iteration.
+        def encoded(
+            tids: list[str], scenario: str, facts: dict[str, dict]
+        ) -> Iterator[EncodedSample]:
             for samples, counts in scenario_samples(
                 out_dir, tids, staged_samples, cfg, workers, scenario
             ):
@@ -284,7 +288,9 @@ def build_shards(
                     facts[enc.key] = fact
                     yield enc
 
-        for info in write_shards(encoded(), out_dir / schema.SHARDS_DIR, scenario, plan[scenario]):
+        for info in write_shards(
+            encoded(tids, scenario, facts), out_dir / schema.SHARDS_DIR, scenario, plan[scenario]
+        ):
             shard = f"{schema.SHARDS_DIR}/{info.name}"
             rows += [
                 {
@@ -307,7 +313,8 @@ def scenario_samples(
     workers: Workers,
     scenario: str,
 ) -> Iterator[tuple[list[tuple[EncodedSample, dict]], dict]]:
-    """Each trial's samples in order: copied from this run's staging, or read back (resumed trials)."""
+    """Each trial's samples in order: copied from this run's staging, or read back (resumed
+    trials)."""
     old = [
         (str(out_dir / schema.TRIALS_DIR / schema.TRIAL_FILE.format(trial_id=t)), cfg.sync())
         for t in tids
@@ -334,7 +341,7 @@ def inside(path: Path, folder: Path) -> bool:
     return path.resolve().is_relative_to(folder.resolve())
 
 
-# --- the command -----------------------------------------------------------------------------------
+# --- the command ---------------------------------------------------------------------------------
 def run(cfg: IngestConfig) -> IngestReport:
     if object_store.is_url(cfg.out):  # staged locally, then published (docs/data-contract.md §5)
         return object_store.staged(
@@ -389,7 +396,8 @@ def ingest(
     existing = read_sidecars(trials_dir)
     check_settings(existing, sync_id, items)
     known = {side["fingerprint"]: tid for tid, side in existing.items() if side["sync"] == sync_id}
-    # an absolute folder: a Ray worker on another node does not share this process's working directory
+    # an absolute folder: a Ray worker on another node does not share this process's
+    # working directory
     jobs = [
         Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir.resolve()), cfg.require)
         for i, item in enumerate(items)
@@ -410,7 +418,8 @@ def ingest(
                 else {"path": ", ".join(cfg.sources), "problem": "no source"}
             )
             raise UserError(
-                f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: {first['problem']}"
+                f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: "
+                f"{first['problem']}"
             )
         rows, hazard, plan = build_shards(out_dir, existing, staged_samples, cfg, workers)
     write_manifest(rows, out_dir / schema.MANIFEST, absent_by_modality(report.quarantine, existing))
@@ -456,7 +465,8 @@ def creation(
         "LiDAR budget (points per scan)": (
             "all points"
             if cfg.max_points is None
-            else f"{cfg.max_points}: larger scans keep a random subset seeded by trial, agent and scan time"
+            else f"{cfg.max_points}: larger scans keep a random subset "
+            "seeded by trial, agent and scan time"
         ),
         "brake threshold": (
             f"brake_raw ≥ {cfg.brake_threshold} → brake = 1, applied by the source adapters to "

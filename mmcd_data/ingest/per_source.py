@@ -1,9 +1,10 @@
 """Stage 1 of ingest, per source (run in worker processes): one source → one canonical trial.
 
-fingerprint (with the read, for our own MCAP) → load → validate → synchronise → `write_trial` under a temporary name, then the
-trial's samples encoded as the canonical file reads back (mmcd_data/mcap/readback.py) into a
-temporary blob. A DataError at any stage rejects this source only, with a quarantine entry
-naming the stage; the main process decides which staged trial takes which trial_id.
+fingerprint (with the read, for our own MCAP) → load → validate → synchronise → `write_trial` under
+a temporary name, then the trial's samples encoded as the canonical file reads back
+(mmcd_data/mcap/readback.py) into a temporary blob. A DataError at any stage rejects this source
+only, with a quarantine entry naming the stage; the main process decides which staged trial takes
+which trial_id.
 """
 
 from __future__ import annotations
@@ -65,7 +66,8 @@ class Outcome:
 @dataclass
 class StagedSamples:
     """The samples of a trial built in this run, staged for stage 2: their tar blocks in a
-    temporary file next to the staged trial, and per sample its key, length, sizes and manifest facts."""
+    temporary file next to the staged trial, and per sample its key, length, sizes and manifest
+    facts."""
 
     blob: str
     samples: list[
@@ -196,8 +198,9 @@ def ingest_source(job: Job) -> Outcome:
 def stage_samples(
     trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChunks | None = None
 ) -> StagedSamples:
-    """Encode the samples of the trial as its canonical file reads back (mmcd_data/mcap/readback.py),
-    into a temporary file next to it, so stage 2 copies them instead of re-reading the MCAP."""
+    """Encode the samples of the trial as its canonical file reads back
+    (mmcd_data/mcap/readback.py), into a temporary file next to it, so stage 2 copies them instead
+    of re-reading the MCAP."""
     view = as_trial(
         trial, str(staged), sync, reuse.quaternions if reuse is not None else None
     )  # synchronised once

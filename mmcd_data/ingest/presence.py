@@ -56,4 +56,7 @@ def check_required(rec: Recording, require: tuple[str, ...]) -> None:
 
 
 def absence_problem(agent: str, modality: str) -> str:
-    return f"{agent} {modality} absent: no {modality} messages for {agent} in this recording (trial kept)"
+    return (
+        f"{agent} {modality} absent: no {modality} messages for {agent} in this recording "
+        "(trial kept)"
+    )

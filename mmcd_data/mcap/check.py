@@ -123,7 +123,8 @@ def _chunk_problems(scan: _Scan) -> list[str]:
             )
         if chunk.uncompressed_size > schema.MCAP_CHUNK_SIZE and count > 1:
             problems.append(
-                f"chunk {i} holds {chunk.uncompressed_size} bytes (> {schema.MCAP_CHUNK_SIZE}) in {count} messages"
+                f"chunk {i} holds {chunk.uncompressed_size} bytes (> {schema.MCAP_CHUNK_SIZE}) in "
+                f"{count} messages"
             )
     return problems
 

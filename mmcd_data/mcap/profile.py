@@ -118,8 +118,8 @@ JSON_SCHEMAS: dict[str, tuple[str, dict]] = {
         {
             "title": "mmcd.GroundTruthActors",
             "type": "object",
-            "description": "Every actor's box in the world frame (centre, size l/w/h, yaw about +z) and "
-            "velocity; hazard is the id of the hazard actor or null.",
+            "description": "Every actor's box in the world frame (centre, size l/w/h, "
+            "yaw about +z) and velocity; hazard is the id of the hazard actor or null.",
             "properties": {
                 "hazard": {"type": ["integer", "null"]},
                 "actors": {
@@ -316,12 +316,14 @@ def decode_lidar(data: bytes) -> np.ndarray:
     layout = tuple((f.name, f.offset, f.type) for f in msg.fields)
     if layout != LIDAR_FIELDS or msg.point_stride != LIDAR_STRIDE:
         raise ValueError(
-            f"PointCloud layout {layout} stride {msg.point_stride} is not x,y,z,intensity float32 stride 16"
+            f"PointCloud layout {layout} stride {msg.point_stride} "
+            "is not x,y,z,intensity float32 stride 16"
         )
     points = msg.data  # each attribute read copies the payload out of the message: read it once
     if len(points) % LIDAR_STRIDE:
         raise ValueError(f"PointCloud data of {len(points)} bytes is not a multiple of the stride")
-    # a read-only view of those bytes, no further copy: a stage that changes points makes a new array
+    # a read-only view of those bytes, no further copy: a stage that changes points makes
+    # a new array
     return np.frombuffer(points, dtype=schema.LIDAR_DTYPE).reshape(-1, 4)
 
 

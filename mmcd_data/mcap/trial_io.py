@@ -1,9 +1,11 @@
-"""Write a `Trial` as one MCAP in our profile (docs/data-contract.md §2) and read it back as a `Recording`.
+"""Write a `Trial` as one MCAP in our profile (docs/data-contract.md §2) and read it back as a
+`Recording`.
 
 Writer guarantees:
 - byte-deterministic: no wall clock anywhere, a fixed library string, channels registered in a
-  fixed order (agents sorted ego, cav*, uav*; per agent camera, calibration, LiDAR, depth (only where recorded), state; then
-  /tf, /ego/action, hazard, actors), deterministic protobuf and JSON (sorted keys) serialisation;
+  fixed order (agents sorted ego, cav*, uav*; per agent camera, calibration, LiDAR, depth (only
+  where recorded), state; then /tf, /ego/action, hazard, actors), deterministic protobuf and JSON
+  (sorted keys) serialisation;
 - zstd chunks whose uncompressed content stays ≤ 1 MiB (a chunk is closed before a message
   would push it past; a single larger message gets a chunk of its own);
 - every message of a frame has log time = publish time = the frame's `t_ns`;
@@ -41,9 +43,10 @@ from mmcd_data.trial import Frame, Recording, Stamped, Trial, TrialInfo
 from mmcd_data.validate import normalised_note
 
 
-# --- writer ----------------------------------------------------------------------------------------
+# --- writer --------------------------------------------------------------------------------------
 class _ProfileWriter:
-    """Channels registered in layout order on a `ProfileWriter`, messages addressed by (agent, kind)."""
+    """Channels registered in layout order on a `ProfileWriter`, messages addressed by
+    (agent, kind)."""
 
     def __init__(
         self, stream: BinaryIO, layout: list[tuple[str | None, str]], reuse: SourceChunks | None
@@ -162,7 +165,7 @@ def write_trial(trial: Trial, path: str | os.PathLike, reuse: SourceChunks | Non
             w.finish()
 
 
-# --- reader ----------------------------------------------------------------------------------------
+# --- reader --------------------------------------------------------------------------------------
 def read_recording(
     path: str | os.PathLike, chunks: SourceChunks | None = None, stream: BinaryIO | None = None
 ) -> Recording:

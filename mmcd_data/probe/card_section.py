@@ -65,13 +65,14 @@ def render(result: Mapping) -> str:
     text = [
         HEADING,
         "",
-        f"How learnable the brake label is from each input (`mmcd-data probe`, seed {result['seed']}; figures in "
-        f"`probe.json`): small standard classifiers trained per scenario on the `train` split of case "
-        f"`{result['case']}` and scored on its `test` split (split by trial). Each cell is ADR / IR: recall of "
-        "brake frames / accuracy. The drive share is the IR of never braking. `oracle` sees the hazard actor's "
-        "true state relative to the ego (perfect perception); `LiDAR` a bird's-eye occupancy grid of above-ground "
-        "returns in the ego frame, `RGB` coarse front-camera grids, each of the ego alone or of the ego and its "
-        "collaborators: the gap between the two is what collaboration carries.",
+        "How learnable the brake label is from each input (`mmcd-data probe`, seed "
+        f"{result['seed']}; figures in `probe.json`): small standard classifiers trained per "
+        f"scenario on the `train` split of case `{result['case']}` and scored on its `test` split "
+        "(split by trial). Each cell is ADR / IR: recall of brake frames / accuracy. The drive "
+        "share is the IR of never braking. `oracle` sees the hazard actor's true state relative to "
+        "the ego (perfect perception); `LiDAR` a bird's-eye occupancy grid of above-ground returns "
+        "in the ego frame, `RGB` coarse front-camera grids, each of the ego alone or of the ego "
+        "and its collaborators: the gap between the two is what collaboration carries.",
         "",
         table(FIXED + [f"{label} ADR / IR" for label in COLUMNS.values()], lines),
     ]
@@ -135,7 +136,8 @@ def _section(text: str) -> str | None:
 
 
 def splice(card_text: str, section: str) -> str:
-    """`card_text` with `section` in place of its Probe section, else before Limitations, else appended."""
+    """`card_text` with `section` in place of its Probe section, else before Limitations, else
+    appended."""
     old = _section(card_text)
     if old is not None:
         at = card_text.index(old)
@@ -148,7 +150,8 @@ def splice(card_text: str, section: str) -> str:
 
 
 def write_probe_section(card_path: str | os.PathLike, result: Mapping) -> None:
-    """Splice the probe section into the card at `card_path` (atomically); a missing card is left missing."""
+    """Splice the probe section into the card at `card_path` (atomically); a missing card is left
+    missing."""
     path = Path(card_path)
     if not path.exists():
         return

@@ -54,7 +54,8 @@ class GridSpec:
     """The bird's-eye grid (metres, ego base_link) and the coarse image size of the probe.
 
     4 m cells over 100 m × 100 m, 20 m behind to 80 m ahead: wide enough for the oncoming car of
-    `overtaking` 40–60 m ahead and the cross traffic of `red_light` (README, "The built-in generator").
+    `overtaking` 40–60 m ahead and the cross traffic of `red_light` (README, "The built-in
+    generator").
     """
 
     x_min: float = -20.0
@@ -85,7 +86,8 @@ def ego_from_world(meta: Mapping, where: str) -> np.ndarray:
 
 # --- (a) oracle ----------------------------------------------------------------------------------
 def oracle_features(meta: Mapping, where: str) -> np.ndarray:
-    """The `ORACLE_FEATURES` of one frame: hazard box and velocity relative to the ego, ego speed."""
+    """The `ORACLE_FEATURES` of one frame: hazard box and velocity relative to the ego, ego
+    speed."""
     ego_pose = sample_meta.agent_matrix(meta, schema.EGO, schema.META_POSE, where)
     ego_speed = float(sample_meta.agents(meta)[schema.EGO].get(schema.META_SPEED) or 0.0)
     hazard = meta.get(schema.META_HAZARD_ACTOR)

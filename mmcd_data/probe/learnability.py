@@ -4,8 +4,9 @@ from each input, and how much collaboration adds (README, "Learnability probe").
 For each scenario, small standard classifiers are trained on the case's `train` split and scored
 on its `test` split (the split is by trial, so no frame of a test trial is seen in training):
 
-- `oracle`: the hazard actor's privileged state relative to the ego (`probe_features.ORACLE_FEATURES`)
-  plus the ego's speed: how predictable the label is with perfect perception.
+- `oracle`: the hazard actor's privileged state relative to the ego
+  (`probe_features.ORACLE_FEATURES`) plus the ego's speed: how predictable the label is with perfect
+  perception.
 - `lidar_ego` / `lidar_collab`: a bird's-eye occupancy grid of above-ground LiDAR returns in the
   ego frame, of the ego alone / of the ego and every collaborator in the sample (moved into the
   ego frame with pose × lidar_mount, as paper §III-C does). The gap is what collaboration carries.
@@ -23,9 +24,10 @@ frames) and IR (accuracy) from `mmcd_data.metrics`, beside the test split's driv
 of never braking), and pooled over scenarios as `all`.
 
 Classifiers (scikit-learn, a well-kept standard library; no tuning on the test split):
-- oracle and rgb_boxes: `HistGradientBoostingClassifier` — the expert's rule (a predicted path conflict within
-  a time-to-collision horizon) is a non-linear function of a few features, which shallow boosted
-  trees fit without feature engineering; no early stopping, so no random validation split.
+- oracle and rgb_boxes: `HistGradientBoostingClassifier` — the expert's rule (a predicted path
+  conflict within a time-to-collision horizon) is a non-linear function of a few features, which
+  shallow boosted trees fit without feature engineering; no early stopping, so no random validation
+  split.
 - LiDAR and RGB: L2 `LogisticRegression` (a linear probe, the usual measure of what a
   representation makes linearly decodable) on the raw features, which share one unit per probe
   (log counts, intensities): standardising would blow up rarely hit far cells into noise as
@@ -120,7 +122,8 @@ def read_case(case_dir: Path) -> list[dict]:
     manifest_path = case_dir / schema.MANIFEST
     if not manifest_path.exists():
         raise UserError(
-            f"{case_dir}: no case folder (no {schema.MANIFEST}); run `mmcd-data split DATASET --case ...` first"
+            f"{case_dir}: no case folder (no {schema.MANIFEST}); "
+            "run `mmcd-data split DATASET --case ...` first"
         )
     return manifest.read_manifest(manifest_path)
 
@@ -195,7 +198,8 @@ def add_features(
 
 # --- Which probes a case allows ----------------------------------------------------------------
 def skipped_by_case(case: schema.Case) -> dict[str, str]:
-    """probe → why the case cannot run it (a modality masked in train or test, or no collaborators)."""
+    """probe → why the case cannot run it (a modality masked in train or test, or no
+    collaborators)."""
     out = {}
     for modality, names in (
         (schema.MODALITY_LIDAR, ("lidar_ego", "lidar_collab")),
@@ -265,7 +269,8 @@ def skip_reason(probe: str, train: Table, test: Table) -> str | None:
 
 
 def fit_predict(probe: str, train: Table, test: Table, seed: int) -> tuple[np.ndarray, dict]:
-    """Test predictions of `probe` trained on `train`, and the settings chosen on the train split."""
+    """Test predictions of `probe` trained on `train`, and the settings chosen on the train
+    split."""
     x, brake = train.matrix(probe), np.asarray(train.brake)
     if probe in TREE_PROBES:
         model, chosen = oracle_classifier(seed), {}
@@ -360,8 +365,9 @@ def describe(cfg: ProbeConfig) -> dict:
         },
         "lidar": {
             "classifier": LINEAR_DESCRIPTION,
-            "features": f"log(1 + above-ground returns) per {g.cell_m:g} m cell, ego base_link, x {g.x_min:g}…"
-            f"{g.x_max:g} m, y {g.y_min:g}…{g.y_max:g} m, z {g.z_min:g}…{g.z_max:g} m",
+            "features": f"log(1 + above-ground returns) per {g.cell_m:g} m cell, ego base_link, "
+            f"x {g.x_min:g}…{g.x_max:g} m, y {g.y_min:g}…{g.y_max:g} m, "
+            f"z {g.z_min:g}…{g.z_max:g} m",
             "agents": {
                 "lidar_ego": "ego",
                 "lidar_collab": "ego + every collaborator in the sample",
@@ -369,7 +375,8 @@ def describe(cfg: ProbeConfig) -> dict:
         },
         "rgb": {
             "classifier": LINEAR_DESCRIPTION,
-            "features": f"front camera area-averaged to {g.image_w}×{g.image_h}×3 in [0, 1], + a presence flag",
+            "features": f"front camera area-averaged to {g.image_w}×{g.image_h}×3 in [0, 1], "
+            "+ a presence flag",
             "agents": {
                 "rgb_ego": "ego",
                 "rgb_collab": "ego + each collaborator slot seen in train, fixed order",
@@ -420,6 +427,7 @@ def format_result(result: Mapping) -> str:
         share = entry["test"]["drive_share"]
         cells = "  ".join(f"{card_section.cell(entry['probes'][p]):>13}" for p in PROBES)
         lines.append(
-            f"{name:<20} {entry['test']['frames']:>5} {'—' if share is None else f'{share:.3f}':>6}  {cells}"
+            f"{name:<20} {entry['test']['frames']:>5} "
+            f"{'—' if share is None else f'{share:.3f}':>6}  {cells}"
         )
     return "\n".join(lines)

@@ -1,4 +1,5 @@
-"""The privileged time-to-collision expert (docs/generator.md §5; COOPERNAUT / AutoCast's rule-based expert).
+"""The privileged time-to-collision expert (docs/generator.md §5; COOPERNAUT / AutoCast's rule-based
+expert).
 
 It knows every actor's route and intent, visible or not, and asks: if the ego went on as planned
 (IDM along its route, overtaking manoeuvre included), when would its footprint first overlap

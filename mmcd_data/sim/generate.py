@@ -5,8 +5,8 @@ Each trial is a pure function of (seed, scenario, index), so the files are byte-
 same seed whatever the worker count or order; each is written under a temporary name and renamed
 (`trial_io.write_trial`), so an interrupted run leaves only complete files.
 
-Defaults are sized to the budget of docs/generator.md §8 (3 ground scenarios × 24 trials in < 10 min on two
-cores, < 2 GB): 6 s trials at 10 Hz, a 224×168 camera (JPEG: ≈11 kB a view) and a 32-channel
+Defaults are sized to the budget of docs/generator.md §8 (3 ground scenarios × 24 trials in < 10 min
+on two cores, < 2 GB): 6 s trials at 10 Hz, a 224×168 camera (JPEG: ≈11 kB a view) and a 32-channel
 LiDAR cast at 256 azimuths (≈5 000 returns of 16 bytes a view, 90 % of the bytes; the design's
 1024 azimuths (docs/generator.md §4) is one option away but would quadruple the disk).
 bench/generate.py measures it.
@@ -161,7 +161,8 @@ def run(cfg: GenerateConfig) -> list[Path]:
         remove_partials(out)  # a terminated worker cannot clean up after itself
     if failed:
         raise UserError(
-            f"{len(failed)} of {len(specs)} trials failed, the others are in {out}: {'; '.join(failed)}"
+            f"{len(failed)} of {len(specs)} trials failed, the others are in {out}: "
+            f"{'; '.join(failed)}"
         )
     return [trial_path(out, s) for s in specs]
 

@@ -244,9 +244,11 @@ def overtaking(rng: np.random.Generator, accident: bool, n_background: int, dt: 
         # It starts ≈ 180 m off, beyond the communication range: listed first, its cars would be
         # chosen as collaborators and leave the ego with one or two agents for half the trial,
         # which a collaborative model could read as "a normal trial". The cars near the ego
-        # (truck, lead, follower) come first instead, as an ego picking collaborators in range would.
+        # (truck, lead, follower) come first instead, as an ego picking collaborators in
+        # range would.
         witnesses += b.add_platoon(lead_car, "west", rng)
-    # Oncoming background keeps clear of the overtaking window; the own lane ahead of the truck is free.
+    # Oncoming background keeps clear of the overtaking window; the own lane ahead of the
+    # truck is free.
     ego_x = _xy(b, ego)[0]
     b.forbid("west", b.s_at("west", ego_x + 230, 0), b.s_at("west", ego_x - 40, 0))
     b.forbid("east", ego_s - 30, b.actors[lead].s + 15)
@@ -336,7 +338,7 @@ def red_light(rng: np.random.Generator, accident: bool, n_background: int, dt: f
         obeys_red=not accident,
     )
     follower = b.add("witness", "car", "south", b.actors[threat].s - rng.uniform(14, 22), v_r, v_r)
-    oncoming = b.add(
+    b.add(  # the oncoming car
         "witness",
         "car",
         "west_through",
@@ -404,8 +406,9 @@ def _hover(b: _Builder, ego: int, approach, rng) -> Hover:
     """Above the hazard's approach to the conflict zone, looking steeply down along it.
 
     `approach` is (x, y, heading the camera looks) over the stretch of lane where the hazards are
-    while the ego waits for them (overtaking: the oncoming lane 20–50 m ahead of the ego). 22–30 m up with a 60° camera, a car below fills
-    300–500 px of a 224×168 image: from the 30–50 m of a wide survey view it would be 50.
+    while the ego waits for them (overtaking: the oncoming lane 20–50 m ahead of the ego). 22–30 m
+    up with a 60° camera, a car below fills 300–500 px of a 224×168 image: from the 30–50 m of a
+    wide survey view it would be 50.
     """
     if approach is None:
         ex, _ = _xy(b, ego)

@@ -2,8 +2,8 @@
 
 One `RaycastingScene` per frame holds the static world and every vehicle at its pose; all agents'
 LiDAR and camera rays go through it in one batch, so occlusion is exact: a truck between the ego
-and a car stops the ego's rays (docs/generator.md §4). Each triangle knows its actor, so the hits on the
-hazard are counted, not estimated.
+and a car stops the ego's rays (docs/generator.md §4). Each triangle knows its actor, so the hits on
+the hazard are counted, not estimated.
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ class LidarSpec:
     """Spinning LiDAR; defaults of docs/generator.md §4 (32 × 1024, +10°…−30°, 100 m)."""
 
     channels: int = 32
-    azimuths: int = 1024  # docs/generator.md §4; `mmcd-data generate` records 256 by default to fit its disk budget
+    # docs/generator.md §4; `mmcd-data generate` records 256 by default to fit its disk budget
+    azimuths: int = 1024
     elevation_max_deg: float = 10.0
     elevation_min_deg: float = -30.0
     max_range_m: float = 100.0
@@ -33,7 +34,8 @@ class LidarSpec:
     intensity_noise: float = 0.02
 
     def directions(self) -> np.ndarray:
-        """(channels·azimuths, 3) unit rays in the sensor frame, channel-major, top channel first."""
+        """(channels·azimuths, 3) unit rays in the sensor frame, channel-major, top channel
+        first."""
         el = np.deg2rad(np.linspace(self.elevation_max_deg, self.elevation_min_deg, self.channels))
         az = np.linspace(0.0, 2 * np.pi, self.azimuths, endpoint=False)
         el, az = np.meshgrid(el, az, indexing="ij")
@@ -95,8 +97,8 @@ def mount(rotation: np.ndarray, xyz) -> np.ndarray:
 
 
 def vehicle_lidar_mount(shape: VehicleShape) -> np.ndarray:
-    """On a 0.35 m riser: cars at the roof centre; trucks above the cab front, clear of the cargo box
-    ahead (a roof-centre LiDAR on a 10 m box would see mostly its own roof)."""
+    """On a 0.35 m riser: cars at the roof centre; trucks above the cab front, clear of the cargo
+    box ahead (a roof-centre LiDAR on a 10 m box would see mostly its own roof)."""
     x = shape.length / 2 - 0.4 if shape.kind == "truck" else 0.0
     return mount(np.eye(3), (x, 0.0, shape.height + 0.35))
 
@@ -127,7 +129,8 @@ def rotate(vectors: np.ndarray, rotation: np.ndarray, out: np.ndarray | None = N
     its thread pool, which costs CPU for nothing when the workers already use every core.
 
     `out` (N, 3), possibly a strided view such as the direction half of a ray buffer, receives the
-    result in place. Each column is (v0·r0 + v1·r1) + v2·r2, added in that order whatever `out` is."""
+    result in place. Each column is (v0·r0 + v1·r1) + v2·r2, added in that order whatever `out`
+    is."""
     r = rotation.astype(np.float32)
     v = vectors
     if out is None:
@@ -183,7 +186,8 @@ class FrameGeometry:
     def place(
         self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, z: np.ndarray | None = None
     ) -> None:
-        """Pose every mesh: yaw about +z, then (x, y, z); z is 0 for ground vehicles (the UAV flies)."""
+        """Pose every mesh: yaw about +z, then (x, y, z); z is 0 for ground vehicles (the UAV
+        flies)."""
         a = self.vertex_actor
         c, s = np.cos(yaw[a]), np.sin(yaw[a])
         lx, ly = self.local[:, 0], self.local[:, 1]

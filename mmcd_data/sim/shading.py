@@ -3,7 +3,8 @@
 Per hit pixel: albedo of the triangle (with procedural detail by surface class: asphalt grain,
 paving seams, facade windows), lit by ambient + sun·cos(normal, sun) where a shadow ray toward
 the sun is free, lamps emissive, glass reflecting the sky; distance fades toward the horizon
-colour; sensor noise is added last (docs/generator.md §4: shaded by surface class, normal and distance).
+colour; sensor noise is added last (docs/generator.md §4: shaded by surface class, normal and
+distance).
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ def _detail(albedo, surface, points, normals) -> tuple[np.ndarray, np.ndarray]:
     """Procedural texture by surface class, so surfaces are not flat single colours.
 
     Returns the albedo and which hits are glazed (vehicle glass, facade windows)."""
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    x, y = points[:, 0], points[:, 1]
     gain = np.ones(len(surface), np.float32)  # one brightness factor per hit, applied once
     road = surface == SURFACE["road"]
     gain[road] += 0.05 * _grain(np.floor(x[road] * 4), np.floor(y[road] * 4))
@@ -174,8 +175,8 @@ def encode_jpeg(
     """Tone-map, add sensor noise, JPEG at a fixed quality; returns the bytes and the 8-bit image.
 
     Worked in place, in the same operations as tone-map → + noise·σ → round, clip; the tone curve by
-    cv2.LUT (a numpy gather first widens every uint8 index to intp) and RGB → BGR by cvtColor (OpenCV
-    would otherwise copy a reversed-channel view element by element)."""
+    cv2.LUT (a numpy gather first widens every uint8 index to intp) and RGB → BGR by cvtColor
+    (OpenCV would otherwise copy a reversed-channel view element by element)."""
     level = rgb * 255.0
     level += 0.5
     np.clip(level, 0, 255, out=level)

@@ -202,13 +202,15 @@ class SensingRig:
 
     @property
     def rays_per_agent(self) -> tuple[int, int]:
-        """(LiDAR rays, camera rays) of one agent in the batch: its LiDAR's rays, then its pixels."""
+        """(LiDAR rays, camera rays) of one agent in the batch: its LiDAR's rays, then its
+        pixels."""
         return len(self.lidar_dirs), self.spec.camera.width * self.spec.camera.height
 
 
 @dataclass(frozen=True)
 class _Cast:
-    """One frame's batched ray cast: per ray its (origin, direction) row, distance, primitive and normal."""
+    """One frame's batched ray cast: per ray its (origin, direction) row, distance, primitive and
+    normal."""
 
     rays: np.ndarray  # (N, 6) float32, as cast
     t: np.ndarray
@@ -231,7 +233,8 @@ class _Cast:
 
 
 def _sense(rig: SensingRig, placed, speeds: np.ndarray, hazard: int | None):
-    """Cast every present agent's LiDAR and camera in one batch; shade, encode, count hazard hits."""
+    """Cast every present agent's LiDAR and camera in one batch; shade, encode, count hazard
+    hits."""
     poses, present = _place(rig, placed)
     cast = _cast(rig, poses, present)
     cams, colour = _shade_cameras(rig, cast, len(present))

@@ -91,7 +91,8 @@ class Traffic:
         self.stop_s = np.array([a.stop_s for a in actors])
         self.headway = np.array([a.headway_s for a in actors])
         self.a_max = np.where([a.shape.kind == "truck" for a in actors], 1.0, 1.6)
-        # Pairwise constants of `leaders` and `idm`, fixed for the trial (the same expressions, once).
+        # Pairwise constants of `leaders` and `idm`, fixed for the trial (the same
+        # expressions, once).
         self._path_half_width = (self.width[:, None] + self.width[None, :]) / 2 + LEADER_MARGIN
         self._bumper_offset = (self.length[:, None] + self.length[None, :]) / 2
         self._idm_brake_term = 2 * np.sqrt(self.a_max * IDM_COMFORT_DECEL)
@@ -107,7 +108,8 @@ class Traffic:
 
     def lane(self, st: State) -> Lane:
         """Everything read off the routes at st: one lookup, which `lane_frame`, `poses`, `idm` and
-        `step` share when handed it (the expert's look-ahead would otherwise look up each state thrice)."""
+        `step` share when handed it (the expert's look-ahead would otherwise look up each state
+        thrice)."""
         x, y, yaw, curve_limit = self.routes.lookup(self.route, st.s)
         return Lane(x - st.d * np.sin(yaw), y + st.d * np.cos(yaw), yaw, curve_limit)
 
@@ -126,7 +128,8 @@ class Traffic:
         return x, y, yaw + np.arctan2(st.d_rate, np.maximum(st.v, 0.1))
 
     def leaders(self, st: State, x, y, yaw) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per actor: bumper gap to the vehicle ahead in its path, that vehicle's speed along it, its index.
+        """Per actor: bumper gap to the vehicle ahead in its path, that vehicle's speed along it,
+        its index.
 
         Judged in the lane frame (route heading), so a car starting a lane change still sees the
         vehicle it follows until it is clear of it sideways."""

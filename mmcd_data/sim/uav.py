@@ -1,8 +1,8 @@
 """The aerial collaborator: a quadcopter mesh others' sensors see, holding station with drift.
 
 It hovers over the hazard's approach to the conflict zone (scenarios.Hover: 22–30 m up, camera
-pitched steeply down) the way a station-keeping multirotor does in light wind: its position wanders on
-slow sinusoids of a metre or two and its height by a few decimetres, and its heading sways a few
+pitched steeply down) the way a station-keeping multirotor does in light wind: its position wanders
+on slow sinusoids of a metre or two and its height by a few decimetres, and its heading sways a few
 degrees. The motion is a pure function of the trial's draw and the time, so trials stay
 reproducible; the recorded pose, speed and ground-truth velocity all come from it.
 """

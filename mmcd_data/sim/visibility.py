@@ -49,7 +49,8 @@ class TrialFrames:
 
 
 def _best(counts: Mapping[str, Mapping], prefix: str) -> tuple[int, int, bool]:
-    """Most pixels, most returns, and whether one agent has both goals, over agents named prefix*."""
+    """Most pixels, most returns, and whether one agent has both goals, over agents named
+    prefix*."""
     others = [c for a, c in counts.items() if a.startswith(prefix)]
     px = max((int(c.get("pixels", 0)) for c in others), default=0)
     pts = max((int(c.get("lidar_returns", 0)) for c in others), default=0)
@@ -62,7 +63,8 @@ def _best(counts: Mapping[str, Mapping], prefix: str) -> tuple[int, int, bool]:
 
 
 def scenario_table(trials: Iterable[TrialFrames]) -> list[dict]:
-    """One row per scenario (sorted): brake share, and the visibility figures of its brake frames."""
+    """One row per scenario (sorted): brake share, and the visibility figures of its brake
+    frames."""
     groups: dict[str, list[TrialFrames]] = defaultdict(list)
     for t in trials:
         groups[t.scenario].append(t)
@@ -134,16 +136,18 @@ def markdown(rows: Sequence[Mapping]) -> str:
         return "–" if v is None else f"{v:.0f}"
 
     head = (
-        "| scenario | trials (accident) | brake share | brake frames judged | ego sees hazard | ego ≤ 5 returns "
-        "| best collaborator: median px | median returns | ≥ 100 px | witness (≥ 40 returns & ≥ 300 px) "
-        "| UAV ≥ 300 px |\n|" + "---|" * 11
+        "| scenario | trials (accident) | brake share | brake frames judged | ego sees hazard "
+        "| ego ≤ 5 returns | best collaborator: median px | median returns | ≥ 100 px "
+        "| witness (≥ 40 returns & ≥ 300 px) | UAV ≥ 300 px |\n|" + "---|" * 11
     )
     lines = [head]
     for r in rows:
         lines.append(
-            f"| {r['scenario']} | {r['trials']} ({r['accident_trials']}) | {100 * r['brake_share']:.1f} % "
+            f"| {r['scenario']} | {r['trials']} ({r['accident_trials']}) "
+            f"| {100 * r['brake_share']:.1f} % "
             f"| {r['brake_frames_judged']} | {pct(r['ego_sees'])} | {pct(r['ego_blind'])} "
-            f"| {num(r['collab_median_px'])} | {num(r['collab_median_returns'])} | {pct(r['collab_100px'])} "
+            f"| {num(r['collab_median_px'])} | {num(r['collab_median_returns'])} "
+            f"| {pct(r['collab_100px'])} "
             f"| {pct(r['witness'])} | {pct(r['aerial'])} |"
         )
     return "\n".join(lines)

@@ -1,4 +1,5 @@
-"""Source adapters: every kind of recording becomes the same in-memory `Recording` (docs/data-contract.md §2.3).
+"""Source adapters: every kind of recording becomes the same in-memory `Recording`
+(docs/data-contract.md §2.3).
 
     items = discover(paths, options)      # what each path holds, one item per recording
     rec = load(item, options)             # picklable arguments: ingest runs it in workers

@@ -1,4 +1,5 @@
-"""What a path holds, decided from what it is (docs/data-contract.md §2.3; `--format` forces one kind):
+"""What a path holds, decided from what it is (docs/data-contract.md §2.3; `--format` forces one
+kind):
 
 - a directory with `metadata.yaml` → one rosbag2 recording (all its split files);
 - a directory with `measurements/` or `<actor id>_LIDAR` / `_RGB` folders → one COOPERNAUT /
@@ -69,7 +70,8 @@ def _search(folder: Path, forced: str | None, root: Path) -> list[SourceItem]:
     if forced != FORMAT_COOPERNAUT:
         for f in sorted(folder.rglob("*.mcap")):
             if f.name.startswith(".") or any(b in f.parents for b in bags):
-                continue  # partial outputs of interrupted runs, and the files of a bag already listed
+                # partial outputs of interrupted runs, and the files of a bag already listed
+                continue
             fmt = _mcap_format(f, forced, root)
             if forced in (None, fmt):
                 items.append(SourceItem(str(f), fmt, str(root)))
@@ -97,7 +99,8 @@ def discover_one(path: str, options: SourceOptions) -> list[SourceItem]:
             return [SourceItem(str(p), _mcap_format(p, forced, root), str(root))]
         raise DataError(
             path,
-            "not a recording: expected a .mcap file, a rosbag2 directory or a COOPERNAUT episode folder",
+            "not a recording: expected a .mcap file, a rosbag2 directory "
+            "or a COOPERNAUT episode folder",
         )
     if not p.is_dir():
         raise DataError(path, "not a regular file or folder (a FIFO or device?)")
@@ -108,7 +111,8 @@ def discover_one(path: str, options: SourceOptions) -> list[SourceItem]:
     items = _search(p, forced, root)
     if not items:
         kinds = {
-            None: "MCAP trial, rosbag2 directory (metadata.yaml) or COOPERNAUT episode (measurements/)",
+            None: "MCAP trial, rosbag2 directory (metadata.yaml) "
+            "or COOPERNAUT episode (measurements/)",
             FORMAT_MCAP: "MCAP trial",
             FORMAT_ROSBAG2: "rosbag2 directory or ROS 2 .mcap",
             FORMAT_COOPERNAUT: "COOPERNAUT episode (measurements/ or <actor>_LIDAR folders)",

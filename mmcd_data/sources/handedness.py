@@ -1,5 +1,6 @@
 """CARLA / Unreal Engine 4 frames are left-handed (x forward, y right, z up); ours are right-handed
-ISO 8855 (x forward, y left, z up), docs/data-contract.md §1. The conversion is the reflection S = diag(1, −1, 1):
+ISO 8855 (x forward, y left, z up), docs/data-contract.md §1. The conversion is the reflection
+S = diag(1, −1, 1):
 
 - a point or position p ↦ S p (negate y);
 - a pose T (4×4, child → parent) ↦ S T S, so that S (T p) = (S T S)(S p): converting the points

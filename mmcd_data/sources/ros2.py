@@ -8,9 +8,9 @@ taken as registered to the front camera and becomes its 16-bit millimetre depth 
 Poses come from nav_msgs/Odometry, or from /tf (`map`/`world` → `<role>`) when a role has no
 odometry; sensor mounts from /tf or /tf_static (`<role>` → the sensor's header.frame_id; identity
 when the sensor publishes in the vehicle frame itself; in the bridge's asynchronous mode, where
-only `map` → sensor is published, the vehicle's pose inverted times that at the same stamp). The ego action is
-CarlaEgoVehicleStatus.control (the control CARLA applied), else CarlaEgoVehicleControl (the
-command); brake = raw ≥ threshold, raw kept as `brake_raw`. With `left_handed = true` the map
+only `map` → sensor is published, the vehicle's pose inverted times that at the same stamp). The ego
+action is CarlaEgoVehicleStatus.control (the control CARLA applied), else CarlaEgoVehicleControl
+(the command); brake = raw ≥ threshold, raw kept as `brake_raw`. With `left_handed = true` the map
 declares CARLA-native frames, converted here (sources/handedness.py). Streams keep the
 recording's log-time order with their own stamps, never re-sorted: stamps that go backwards are
 left for validation to refuse.

@@ -53,7 +53,8 @@ def image_to_jpeg(msg: Any) -> bytes:
     enc = msg.encoding.lower()
     if enc not in _CHANNELS:
         raise ValueError(
-            f"image encoding {msg.encoding!r} not supported (expected one of {', '.join(_CHANNELS)})"
+            f"image encoding {msg.encoding!r} not supported (expected one of "
+            f"{', '.join(_CHANNELS)})"
         )
     h, w, step, ch = int(msg.height), int(msg.width), int(msg.step), _CHANNELS[enc]
     data = np.frombuffer(bytes(msg.data), dtype=np.uint8)
@@ -75,7 +76,8 @@ def depth_image_mm(msg: Any) -> np.ndarray:
     }
     if enc not in dtypes:
         raise ValueError(
-            f"depth image encoding {msg.encoding!r} not supported (expected 32FC1 metres or 16UC1 mm)"
+            f"depth image encoding {msg.encoding!r} not supported "
+            "(expected 32FC1 metres or 16UC1 mm)"
         )
     dtype = dtypes[enc]
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
@@ -104,7 +106,8 @@ def compressed_to_jpeg(msg: Any) -> bytes:
     img, noise = decode_image(data)
     if img is None:
         raise ValueError(
-            f"CompressedImage of format {msg.format!r} cannot be decoded ({noise or 'OpenCV returned nothing'})"
+            f"CompressedImage of format {msg.format!r} cannot be decoded "
+            f"({noise or 'OpenCV returned nothing'})"
         )
     return encode_jpeg(img)
 

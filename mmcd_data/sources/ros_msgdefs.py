@@ -28,7 +28,9 @@ MSG_DEFS: dict[str, str] = {
     "geometry_msgs/TwistWithCovariance": "Twist twist\nfloat64[36] covariance\n",
     "geometry_msgs/Accel": "Vector3 linear\nVector3 angular\n",
     "geometry_msgs/Transform": "Vector3 translation\nQuaternion rotation\n",
-    "geometry_msgs/TransformStamped": "std_msgs/Header header\nstring child_frame_id\nTransform transform\n",
+    "geometry_msgs/TransformStamped": (
+        "std_msgs/Header header\nstring child_frame_id\nTransform transform\n"
+    ),
     "tf2_msgs/TFMessage": "geometry_msgs/TransformStamped[] transforms\n",
     "nav_msgs/Odometry": (
         "std_msgs/Header header\nstring child_frame_id\n"

@@ -195,7 +195,8 @@ def resolve_topics(types: dict[str, str], tmap: TopicMap) -> ResolvedTopics:
 
 
 def _name_roles(roles: list[str], tmap: TopicMap) -> dict[str, str]:
-    """Ego role → ego, roles named in the map → their agent, the rest → cav1, cav2… in sorted order."""
+    """Ego role → ego, roles named in the map → their agent, the rest → cav1, cav2… in sorted
+    order."""
     agent_of = {r: schema.EGO for r in roles if r == tmap.ego_role}
     agent_of.update({r: tmap.roles[r] for r in roles if r in tmap.roles})
     taken = set(agent_of.values())

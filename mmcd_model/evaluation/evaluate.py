@@ -158,7 +158,8 @@ def table(result: dict) -> str:
     rows = [*sorted(result["scenarios"].items()), ("overall", result["overall"])]
     for name, m in rows:
         lines.append(
-            f"{name:<22} {format_figure(m['adr'], '.4f'):>7} {format_figure(m['ir'], '.4f'):>7} {m['n']:>7} {m['n_brake']:>7}"
+            f"{name:<22} {format_figure(m['adr'], '.4f'):>7} {format_figure(m['ir'], '.4f'):>7} "
+            f"{m['n']:>7} {m['n_brake']:>7}"
         )
     lines.append(
         f"{result['samples_per_s']:.1f} samples/s, peak memory {result['peak_rss_mib']:.0f} MiB"

@@ -20,7 +20,8 @@ from mmcd_model.evaluation.metrics import format_size
 from mmcd_model.evaluation.paper_results import PAPER_PS_KB, paper_value
 from mmcd_model.evaluation.seeds import METRICS
 
-# (block, ((row label, run name), ...)) in the paper's order; COOPERNAUT is our collaborative Case B.
+# (block, ((row label, run name), ...)) in the paper's order; COOPERNAUT is our collaborative
+# Case B.
 MAIN_BLOCKS = (
     ("Baselines", (("COOPERNAUT", "B"), ("STG", "STG"), ("AML", "AML"))),
     ("Non-collaborative", (("Case A", "A-solo"), ("Case B", "B-solo"), ("Case C", "C-solo"))),
@@ -197,15 +198,18 @@ def markdown(summary: dict, grid) -> str:
     present = data_scenarios(runs)
     seeds = summary.get("seeds", [summary.get("seed")])
     lines = [
-        f"# The paper's tables on our data: preset `{summary['preset']}`, data `{summary['data']}`, "
+        f"# The paper's tables on our data: preset `{summary['preset']}`, "
+        f"data `{summary['data']}`, "
         f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}",
         "",
-        "Ours, the paper's value in brackets. ADR = recall of brake frames, IR = accuracy over all test "
-        "frames, PS = bytes of one collaborator's message as measured (KiB = 1024 B; the paper's KB); for the "
-        "non-collaborative rows and AML nothing is sent, PS is the message the model would send. "
+        "Ours, the paper's value in brackets. ADR = recall of brake frames, IR = accuracy over all "
+        "test frames, PS = bytes of one collaborator's message as measured (KiB = 1024 B; the "
+        "paper's KB); for the non-collaborative rows and AML nothing is sent, PS is the message "
+        "the model would send. "
         + ("Several seeds: mean ± population std. " if len(seeds) > 1 else "")
-        + "Improvement: MMCD (collaborative Case C) against STG, (MMCD − STG) / STG, and PS as STG's "
-        "message over Case D's, computed from the rows above (the paper's, in brackets, from its rows).",
+        + "Improvement: MMCD (collaborative Case C) against STG, (MMCD − STG) / STG, and PS as "
+        "STG's message over Case D's, computed from the rows above (the paper's, in brackets, "
+        "from its rows).",
         "",
     ]
     ground = [s for s in present if s not in schema.AERIAL_SCENARIOS]

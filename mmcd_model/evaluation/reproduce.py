@@ -52,7 +52,7 @@ from mmcd_model.families import dispatch
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.model import build_model
 from mmcd_model.training import train
-from mmcd_model.training.presets import load_preset
+from mmcd_model.training.presets import load_preset, sizes_of
 
 RESULTS_MD = "results.md"
 RESULTS_JSON = "results.json"
@@ -97,8 +97,8 @@ GRIDS = {
         RunSpec("A-concat", "A", "Case A, concatenation aggregator", ablation="concat"),
     ),
 }
-# The paper's Tables II–V: `full` and the two baselines (COOPERNAUT is the collaborative Case B run).
-# STG reads RGB-D of every vehicle (collaborative Case A's cameras); AML trains on D-solo
+# The paper's Tables II–V: `full` and the two baselines (COOPERNAUT is the collaborative Case B
+# run). STG reads RGB-D of every vehicle (collaborative Case A's cameras); AML trains on D-solo
 # (RGB + LiDAR in training, RGB at test, one vehicle).
 GRIDS["paper"] = (
     *GRIDS["full"],
@@ -267,7 +267,8 @@ STRESS_DIR = "stress"
 
 def stress_runs(cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int) -> dict[str, dict]:
     """`mmcd-model stress` on each collaborative run that is not a student (a student goes with
-    its teacher); a stress.json newer than its checkpoints and made with the same settings is kept."""
+    its teacher); a stress.json newer than its checkpoints and made with the same settings is
+    kept."""
     done = {}
     for spec in grid:
         if (
@@ -321,8 +322,7 @@ def paper_size_ps(cfg: ReproduceConfig, grid, cases: Path) -> dict[str, int]:
     """PS of the paper-size models (224 px, 2048 → 512 → 128 keypoints), measured on the real
     `collaborator_message` of one test frame: what the paper's Table II column reports. It
     depends on the sizes only, not on the weights, so an untrained model is enough."""
-    sizes = dict(load_preset("paper")["model"])
-    sizes["keypoints"] = tuple(sizes["keypoints"])
+    sizes = sizes_of(load_preset("paper").model)
     collaborative = [s for s in grid if not schema.case(s.case).solo and s.family == "mmcd"]
     if not collaborative:
         return {}
@@ -359,7 +359,8 @@ def results_table(summary: dict, grid) -> str:
         "all IR",
     ]
     lines = [
-        f"# Results: preset `{summary['preset']}`, grid `{summary['grid']}`, data `{summary['data']}`",
+        f"# Results: preset `{summary['preset']}`, grid `{summary['grid']}`, "
+        f"data `{summary['data']}`",
         "",
         "ADR = recall of brake frames, IR = accuracy over all test frames, PS = bytes of one "
         "collaborator's message as measured (KiB = 1024 B, the paper's KB).",

@@ -79,7 +79,8 @@ def seeds_table(summary: dict, grid) -> str:
         "all IR",
     ]
     lines = [
-        f"# Results over seeds {', '.join(map(str, summary['seeds']))}: preset `{summary['preset']}`, "
+        f"# Results over seeds {', '.join(map(str, summary['seeds']))}: "
+        f"preset `{summary['preset']}`, "
         f"grid `{summary['grid']}`, data `{summary['data']}`",
         "",
         "mean ± std over the seeds (population std); in brackets the paper's Table II value "

@@ -5,10 +5,10 @@
 Every test frame is encoded once per model (`MMCDModel.encode`, each vehicle's own sensors);
 each grid cell then perturbs what reaches the ego and runs only the ego's side
 (`MMCDModel.decide`), so a cell costs the fusion, not the encoders; a cell whose inputs come out
-bit-identical to the clean ones (zero strength; pose noise on an RGB model) reuses the clean pass. Latency needs earlier frames
-of the same trial: the shards hold a trial's frames in key order, so a short per-trial history
-gives frame t − k. `--frame-stride k` evaluates every k-th frame of a trial (earlier frames
-are still decoded for latency).
+bit-identical to the clean ones (zero strength; pose noise on an RGB model) reuses the clean
+pass. Latency needs earlier frames of the same trial: the shards hold a trial's frames in key
+order, so a short per-trial history gives frame t − k. `--frame-stride k` evaluates every k-th
+frame of a trial (earlier frames are still decoded for latency).
 
 Rows: `model` (--ckpt), `student` (--student, an RGB-only KD student) and `switching`, a policy
 that uses the model while the ego's LiDAR works and the student otherwise (the paper's premise:
@@ -166,14 +166,16 @@ def _student(cfg: StressConfig, teacher: Member, split: CaseSplit) -> Member:
         )
     if schema.MODALITY_RGB not in split.modalities:
         raise UserError(
-            f"{split.folder}: case {split.case.folder} test shards hold no RGB, which the student needs"
+            f"{split.folder}: case {split.case.folder} test shards hold no RGB, "
+            "which the student needs"
         )
     # One decoded batch feeds both models, so they must take the same samples.
     for name in ("collaborative", "max_agents", "image_shape"):
         if getattr(student.mcfg, name) != getattr(teacher.mcfg, name):
             raise UserError(
                 f"{cfg.student}: student {name} = {getattr(student.mcfg, name)} but the model's is "
-                f"{getattr(teacher.mcfg, name)}; stress a student with the teacher it was trained with"
+                f"{getattr(teacher.mcfg, name)}; "
+                "stress a student with the teacher it was trained with"
             )
     return student
 

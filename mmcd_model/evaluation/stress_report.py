@@ -69,8 +69,10 @@ def markdown(result: dict, level: int = 1) -> str:
         "",
         f"Models: {models}."
         + (f" `switching` = {result['switching']}." if result["switching"] else ""),
-        f"{result['n_frames']} frames ({result['n_brake_frames']} brake), {_every(cfg['frame_stride'])} of each "
-        f"trial; seed {cfg['seed']}. ADR = recall of brake frames, IR = accuracy, PS = bytes of one "
+        f"{result['n_frames']} frames ({result['n_brake_frames']} brake), "
+        f"{_every(cfg['frame_stride'])} of each "
+        f"trial; seed {cfg['seed']}. ADR = recall of brake frames, IR = accuracy, "
+        "PS = bytes of one "
         "collaborator's message as sent.",
         "",
     ]

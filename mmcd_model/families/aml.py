@@ -16,10 +16,10 @@ head takes the same input in both networks. Each round:
 
 The fit's `epochs` is each network's budget: a round gives epochs / rounds to the teacher, then
 as many to the student, so the student trains as long as Case A-solo and the teacher as long
-as the student; each phase has its own optimiser and learning-rate schedule. The student's epochs take
-the data order of epochs 0 … epochs − 1 of a plain fit. `best.pt` is the student epoch with the
-best validation score (the last student epoch without validation trials). What is simplified
-against the paper is in docs/model.md, "Baselines: AML".
+as the student; each phase has its own optimiser and learning-rate schedule. The student's
+epochs take the data order of epochs 0 … epochs − 1 of a plain fit. `best.pt` is the student
+epoch with the best validation score (the last student epoch without validation trials). What
+is simplified against the paper is in docs/model.md, "Baselines: AML".
 
 Resume is per phase: `last.pt` is written after each phase (student, teacher, the student's
 training-only heads, RNG state); a run stopped inside a phase repeats that phase.
@@ -27,7 +27,7 @@ training-only heads, RNG state); a run stopped inside a phase repeats that phase
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,8 +38,6 @@ from torch import nn
 from mmcd_data import schema
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import UserError
-from mmcd_model.data import augment, loader
-from mmcd_model.data import cache as decoded_cache
 from mmcd_model.data.batch import model_view
 from mmcd_model.data.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.nets import auxiliary
@@ -49,31 +47,13 @@ from mmcd_model.nets.config import ModelConfig, modalities_of
 from mmcd_model.nets.kd import bce_loss
 from mmcd_model.nets.lidar import KeypointFusion, LiDARModel, PointEncoder
 from mmcd_model.nets.model import MMCDModel, build_model
-from mmcd_model.training import distributed, runlog, train, train_order
+from mmcd_model.training import distributed, prepare, runlog, train
+from mmcd_model.training.presets import AMLSettings
 from mmcd_model.training.trainer import Trainer, brake_weights, predict, validation_row
 
 TEACHER_LOG = "teacher_log.csv"
 # fit settings an AML run must resume with, beyond MMCD's: the phases depend on epochs and rounds
 RESUME_KEYS = (*train.RESUME_KEYS, "aml", "epochs")
-
-
-@dataclass(frozen=True)
-class AMLSettings:
-    """The preset's `[aml]` table."""
-
-    rounds: int = 2  # reset → teacher → copy → student, this many times
-    match_weight: float = 1.0  # β of the student's feature-matching term
-
-    def __post_init__(self) -> None:
-        if self.rounds < 1 or self.match_weight < 0:
-            raise ValueError(f"[aml] rounds must be ≥ 1 and match_weight ≥ 0, got {self}")
-
-
-def settings_of(cfg: train.FitConfig) -> AMLSettings:
-    try:
-        return AMLSettings(**cfg.aml)
-    except (TypeError, ValueError) as e:
-        raise UserError(f"preset {cfg.preset}: bad [aml] table ({e})") from None
 
 
 def phase_epochs(epochs: int, rounds: int) -> list[int]:
@@ -86,7 +66,8 @@ def phase_epochs(epochs: int, rounds: int) -> list[int]:
 
 # --- the two networks ----------------------------------------------------------------------------
 class AMLTeacher(nn.Module):
-    """The student's twin (`shared`) plus the auxiliary LiDAR branch: forward(batch) → logits (B,)."""
+    """The student's twin (`shared`) plus the auxiliary LiDAR branch: forward(batch) → logits
+    (B,)."""
 
     def __init__(
         self, shared: MMCDModel, lidar: LiDARModel, lidar_dim: int, feature_dim: int
@@ -187,7 +168,7 @@ def teacher_targets(
     )
 
 
-# --- the run ---------------------------------------------------------------------------------------
+# --- the run -------------------------------------------------------------------------------------
 def run(cfg: train.FitConfig) -> dict:
     """Train the AML student; returns its per-epoch history and the teacher's."""
     if cfg.family != "aml":
@@ -199,13 +180,14 @@ def run(cfg: train.FitConfig) -> dict:
 
 def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
     out = Path(cfg.out)
-    settings = settings_of(cfg)
+    settings = cfg.aml  # AMLSettings, the preset's [aml] table
     split = open_split(Path(cfg.data), "train")
     case = split.case
     if case.name != "D" or not case.solo or cfg.teacher is not None:
         raise UserError(
-            f"{cfg.data}: AML trains one vehicle on RGB + LiDAR and tests it on RGB: the case folder "
-            f"is D-solo (`mmcd-data split --case D --solo`) and takes no --teacher; this is {case.folder}"
+            f"{cfg.data}: AML trains one vehicle on RGB + LiDAR and tests it on RGB: "
+            "the case folder is D-solo (`mmcd-data split --case D --solo`) and takes no --teacher; "
+            f"this is {case.folder}"
         )
     scfg = train.model_config(
         cfg, case
@@ -213,37 +195,15 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
     tcfg = replace(scfg, use_lidar=True)  # the teacher's input: RGB + LiDAR
     check_modalities(split, modalities_of(tcfg), exact=True)
     check_collaboration(split, False)
-    cache_root = Path(cfg.cache) if cfg.cache else out / "cache"
-    cached = decoded_cache.open_or_build(
-        split, loader.spec_for(tcfg, cfg.frame_stride, targets=True), cache_root
-    )
-    aux = train.active_aux(cfg, scfg)
+    data = prepare.train_data(cfg, split, tcfg, ranks)
+    cached, val_rows, plan, weight = data.cached, data.val_rows, data.plan, data.brake_weight
+    aux = prepare.active_aux(cfg, scfg)
     if aux.targets and not cached.arrays[BK.TARGET_AVAILABLE].any():
         raise UserError(
-            f"{split.folder}: no sample has the hazard ground truth the auxiliary targets come from; "
+            f"{split.folder}: no sample has the hazard ground truth "
+            "the auxiliary targets come from; "
             "set the preset's [train] aux cell and state to 0"
         )
-    held_out = train.hold_out_validation(cfg, cached, out, ranks)
-    val_rows = np.array([i for i, t in enumerate(cached.trials) if t in held_out], dtype=np.int64)
-    val_rows = val_rows[loader.on_stride(cached.frames[val_rows], cfg.frame_stride)]
-    train_rows = np.array(
-        [i for i, t in enumerate(cached.trials) if t not in held_out], dtype=np.int64
-    )
-    plan = train_order.make_plan(
-        train_rows,
-        cached.frames[train_rows],
-        cfg.frame_stride,
-        cfg.batch_size,
-        ranks.world_size,
-        cfg.chunks,
-        cfg.seed,
-    )
-    weight = train.resolve_brake_weight(
-        cfg.brake_weight,
-        cached.brake[train_rows],
-        [cached.scenarios[i] for i in train_rows],
-        Path(cfg.data),
-    )
 
     torch.manual_seed(cfg.seed)  # the student starts as Case A-solo's model of the same seed
     student = build_model(scfg).to(ranks.device)
@@ -257,6 +217,7 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
     state = _resume_or_start(cfg, out, student, teacher, heads, scfg)
     meta = resolved(cfg, scfg, tcfg, case, plan, settings, rounds) | {"brake_weight": weight}
     if ranks.main:
+        train.write_validation_pin(out, data.validation_pin)
         write_json(out / schema.RESOLVED_CONFIG, meta)
     phases = [(r, who) for r in range(len(rounds)) for who in ("teacher", "student")]
     for index in range(state["phase"], len(phases)):
@@ -267,7 +228,7 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
         )  # this phase's epochs take the data order of epochs first … first + n − 1
         if who == "teacher":
             reset_teacher(teacher, student)
-            optimizer = train.make_optimizer(teacher, cfg.lr, cfg.rgb_lr_scale)
+            optimizer = prepare.make_optimizer(teacher, cfg.lr, cfg.rgb_lr_scale)
             trainer = Trainer(
                 phase_cfg,
                 tcfg,
@@ -276,13 +237,13 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
                 plan,
                 cached,
                 ranks,
-                augment.Augment(**cfg.augment),
+                cfg.augment,
                 brake_weight=weight,
             )
         else:
             copy_head(teacher, student)
             targets = teacher_targets(teacher, tcfg, cached, ranks.device)
-            optimizer = train.make_optimizer(student, cfg.lr, cfg.rgb_lr_scale, heads)
+            optimizer = prepare.make_optimizer(student, cfg.lr, cfg.rgb_lr_scale, heads)
             trained = StudentTraining(student, heads, aux, settings.match_weight)
             trainer = StudentTrainer(
                 phase_cfg,
@@ -292,7 +253,7 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
                 plan,
                 cached,
                 ranks,
-                augment.Augment(**cfg.augment),
+                cfg.augment,
                 brake_weight=weight,
                 match_targets=targets,
             )
@@ -399,7 +360,8 @@ def _resume_or_start(
     if not cfg.resume:
         if last.exists():
             raise UserError(
-                f"{last}: the output folder already holds a run; pass --resume to continue it or use another --out"
+                f"{last}: the output folder already holds a run; "
+                "pass --resume to continue it or use another --out"
             )
         return fresh
     if not last.exists():
@@ -407,13 +369,7 @@ def _resume_or_start(
     ckpt = ck.read_checkpoint(last)
     if "teacher" not in ckpt:
         raise UserError(f"{last}: not an AML run (no teacher in the checkpoint); use another --out")
-    saved, now = ckpt["config"].get("fit", {}), asdict(cfg)
-    defaults = {f.name: f.default for f in fields(train.FitConfig)}
-    differ = [k for k in RESUME_KEYS if saved.get(k, defaults.get(k)) != now.get(k)]
-    if differ:
-        raise UserError(
-            f"{last}: was trained with different {', '.join(differ)}; resume with the same settings"
-        )
+    prepare.check_resumable(last, ckpt["config"].get("fit", {}), cfg, RESUME_KEYS)
     if ck.model_config_of(ckpt, last) != scfg:
         raise UserError(f"{last}: checkpoint model shape differs from this run's model config")
     ck.load_weights(student, ckpt["model"], last)

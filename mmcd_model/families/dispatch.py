@@ -2,11 +2,18 @@
 means, in one place (docs/model.md "Model families"). `FitConfig.family` (a preset's
 `[train] family`, `mmcd-model fit --family`, a grid's `RunSpec.family`) names one:
 
-| family | model | training | PS |
-|---|---|---|---|
-| `mmcd` | `model.build_model`: MMCD in the case's modalities | `train.run` (BCE, or KD on case D) | a collaborator's message, measured by `eval` |
-| `aml` | the student is Case A-solo's model (`build_model`), its teacher `aml.build_teacher` | `aml.run`: rounds of reset, teacher, head copy, student | nothing is sent (one vehicle): the RGB feature it would share |
-| `stg` | `stg.build_stg` (mmcd_model/families/stg.py), imported when asked for | `stg_run.fit_stg` over `stg.fit_stg`, its own recipe | the serialized object graph a collaborator sends |
+family `mmcd`
+    model: `model.build_model`: MMCD in the case's modalities
+    training: `train.run` (BCE, or KD on case D)
+    PS: a collaborator's message, measured by `eval`
+family `aml`
+    model: the student is Case A-solo's model (`build_model`), its teacher `aml.build_teacher`
+    training: `aml.run`: rounds of reset, teacher, head copy, student
+    PS: nothing is sent (one vehicle): the RGB feature it would share
+family `stg`
+    model: `stg.build_stg` (mmcd_model/families/stg.py), imported when asked for
+    training: `stg_run.fit_stg` over `stg.fit_stg`, its own recipe
+    PS: the serialized object graph a collaborator sends
 
 An AML student is an MMCD model, so `evaluate.run` reads its checkpoint unchanged; STG brings its
 own evaluation (`stg_run.evaluate_stg`, the same metrics.json keys). `mmcd-model eval` finds a
@@ -44,8 +51,8 @@ class Family:
 MMCD = Family(
     "mmcd",
     "MMCD (model.build_model) in the case's modalities",
-    "the bytes of one collaborator's message, measured on a test frame; in a solo case the ego's own, "
-    "which it would send",
+    "the bytes of one collaborator's message, measured on a test frame; "
+    "in a solo case the ego's own, which it would send",
     train.run,
     evaluate.run,
 )
@@ -57,7 +64,10 @@ AML = Family(
     aml.run,
     evaluate.run,
 )
-STG_PS = "the mean bytes of the serialized object graph one collaborator sends, measured on the test split"
+STG_PS = (
+    "the mean bytes of the serialized object graph one collaborator sends, "
+    "measured on the test split"
+)
 
 
 def family(name: str) -> Family:
@@ -114,11 +124,13 @@ def checkpoint_family(path: Path) -> str:
     name = fit_config.get("family", MMCD.name) if isinstance(fit_config, dict) else MMCD.name
     if name not in train.FAMILIES:
         raise UserError(
-            f"{path}: checkpoint of an unknown model family {name!r} (known: {', '.join(train.FAMILIES)})"
+            f"{path}: checkpoint of an unknown model family {name!r} "
+            f"(known: {', '.join(train.FAMILIES)})"
         )
     return name
 
 
 def evaluate_checkpoint(cfg: evaluate.EvalConfig) -> dict:
-    """`mmcd-model eval`: a checkpoint of any family on a test split, by the family that trained it."""
+    """`mmcd-model eval`: a checkpoint of any family on a test split, by the family that trained
+    it."""
     return evaluate_run(checkpoint_family(Path(cfg.ckpt)), cfg)

@@ -54,7 +54,7 @@ class STGConfig:
     seed: int = 0
 
 
-# --- graphs from a case folder ---------------------------------------------------------------------
+# --- graphs from a case folder -------------------------------------------------------------------
 @dataclass(frozen=True)
 class GraphItem:
     """One sample's merged graph as tensors, and the bytes its collaborators sent."""
@@ -201,7 +201,7 @@ def _sample_graph(
     )
 
 
-# --- the network -----------------------------------------------------------------------------------
+# --- the network ---------------------------------------------------------------------------------
 def collate(items: Sequence[GraphItem]) -> dict[str, torch.Tensor]:
     """Graphs → one disjoint union: node features, node type, edges offset, graph index per node."""
     offsets = np.cumsum([0] + [len(it.x) for it in items[:-1]])

@@ -43,7 +43,8 @@ def stg_config(case, seed: int) -> stg.STGConfig:
 def check_case(case) -> None:
     if case.name != "A":
         raise UserError(
-            f"case {case.folder}: STG reads RGB-D, an RGB case folder (A, or A-solo for one vehicle)"
+            f"case {case.folder}: STG reads RGB-D, "
+            "an RGB case folder (A, or A-solo for one vehicle)"
         )
 
 
@@ -55,7 +56,8 @@ def missing_depth(case_folder: str | Path) -> str | None:
         if any(name.endswith(schema.DEPTH_SUFFIX) for name in tar.getnames()):
             return None
     return (
-        f"{split.folder} holds no depth images; STG needs a set generated with `mmcd-data generate --depth` "
+        f"{split.folder} holds no depth images; "
+        "STG needs a set generated with `mmcd-data generate --depth` "
         "(or ingested with depth cameras)"
     )
 
@@ -86,7 +88,8 @@ def _fit(cfg) -> dict:
     started = time.perf_counter()
     model, history = stg.fit_stg(stg.load_graph_set(split.folder, scfg), scfg)
     print(
-        f"STG: {scfg.epochs} epochs in {time.perf_counter() - started:.1f} s, last loss {history[-1]:.4f}",
+        f"STG: {scfg.epochs} epochs in {time.perf_counter() - started:.1f} s, "
+        f"last loss {history[-1]:.4f}",
         flush=True,
     )
     # config["fit"] is the FitConfig, as train.run saves it: its `family` is what `mmcd-model eval`

@@ -1,4 +1,5 @@
-"""Checkpoints: everything to rebuild a model and continue its run, no pickle (docs/reliability.md §3).
+"""Checkpoints: everything to rebuild a model and continue its run, no pickle
+(docs/reliability.md §3).
 
 A checkpoint is a plain dict of tensors, numbers, strings, lists and dicts, so it loads with
 `torch.load(weights_only=True)`:
@@ -46,7 +47,8 @@ def read_checkpoint(path: Path) -> dict:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for a damaged or foreign file
         raise UserError(
-            f"{path}: not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:160]})"
+            f"{path}: not a readable checkpoint "
+            f"({type(e).__name__}: {str(e).splitlines()[0][:160]})"
         ) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise UserError(f"{path}: not an mmcd checkpoint (expected format {FORMAT!r})")

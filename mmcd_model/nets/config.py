@@ -1,7 +1,7 @@
 """Model configuration: the sizes `build_model` needs, resolved from a preset and a case.
 
-The modalities a model uses come from the case (docs/data-contract.md §4), never from a separate flag:
-`ModelConfig.for_case` is the one place that turns a case into `use_rgb` / `use_lidar`.
+The modalities a model uses come from the case (docs/data-contract.md §4), never from a separate
+flag: `ModelConfig.for_case` is the one place that turns a case into `use_rgb` / `use_lidar`.
 """
 
 from __future__ import annotations
@@ -66,13 +66,15 @@ class ModelConfig:
         roi = self.lidar_roi
         if roi and (len(roi) != 6 or not all(lo < hi for lo, hi in zip(roi[::2], roi[1::2]))):
             raise UserError(
-                f"lidar_roi must be (x_min, x_max, y_min, y_max, z_min, z_max) with min < max, got {roi}"
+                "lidar_roi must be (x_min, x_max, y_min, y_max, z_min, z_max) with min < max, "
+                f"got {roi}"
             )
         if self.max_agents < 1:
             raise UserError(f"max_agents must be at least 1, got {self.max_agents}")
         if channels % self.attention_heads:
             raise UserError(
-                f"attention_heads must divide the trunk's {channels} channels, got {self.attention_heads}"
+                f"attention_heads must divide the trunk's {channels} channels, "
+                f"got {self.attention_heads}"
             )
         kp = self.keypoints
         if not kp or any(a <= b for a, b in zip(kp, kp[1:])) or kp[-1] < 1:
@@ -85,7 +87,8 @@ class ModelConfig:
             )
         if self.lidar_feature_dim % 2 ** len(kp):
             raise UserError(
-                f"lidar_feature_dim must be divisible by {2 ** len(kp)}, got {self.lidar_feature_dim}"
+                f"lidar_feature_dim must be divisible by {2 ** len(kp)}, "
+                f"got {self.lidar_feature_dim}"
             )
         if self.lidar_neighbors < 1:
             raise UserError(f"lidar_neighbors must be positive, got {self.lidar_neighbors}")

@@ -90,7 +90,8 @@ class TransitionDown(nn.Module):
             gather(per_point, group) - self.from_xyz(centres).unsqueeze(2)
         )  # (M, S, k, D)
         pooled = self.linear2(h).max(dim=2).values  # (M, S, D)
-        # LayerNorm after the pool, not per neighbour as PointNet++'s BN: k times fewer to normalise.
+        # LayerNorm after the pool, not per neighbour as PointNet++'s BN: k times fewer to
+        # normalise.
         return centres, self.relu(self.norm(pooled))  # (M, S, 3), (M, S, D)
 
 

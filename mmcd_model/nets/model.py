@@ -203,7 +203,8 @@ class MMCDModel(nn.Module):
         mask = _require(batch, key, ndim=2)
         if mask.dtype != torch.bool or mask.shape != data.shape[:2]:
             raise BatchError(
-                f"{key} must be a bool tensor of shape {tuple(data.shape[:2])}, got {mask.dtype} {tuple(mask.shape)}"
+                f"{key} must be a bool tensor of shape {tuple(data.shape[:2])}, "
+                f"got {mask.dtype} {tuple(mask.shape)}"
             )
         v = mask.shape[1]
         if v > self.max_agents:

@@ -60,7 +60,8 @@ class TrunkShape:
     def __post_init__(self) -> None:
         if len(self.widths) != 4 or len(self.blocks) != 4 or min(self.widths + self.blocks) < 1:
             raise ValueError(
-                f"a trunk has 4 stages of positive widths and blocks, got {self.widths}, {self.blocks}"
+                "a trunk has 4 stages of positive widths and blocks, "
+                f"got {self.widths}, {self.blocks}"
             )
         if self.last_stride not in (1, 2):
             raise ValueError(f"last_stride must be 1 or 2, got {self.last_stride}")
@@ -89,8 +90,9 @@ TRUNKS = {"resnet18": RESNET18, "small": TrunkShape((24, 48, 96, 128), (1, 1, 1,
 
 
 class ResNetTrunk(nn.Module):
-    """(N, 3, H, W) → (N, C, H', W'): a ResNet without avgpool and fc. With the default shape it is
-    torchvision's resnet18 to the parameter name, so its weights load (`load_torchvision_weights`)."""
+    """(N, 3, H, W) → (N, C, H', W'): a ResNet without avgpool and fc. With the default shape it
+    is torchvision's resnet18 to the parameter name, so its weights load
+    (`load_torchvision_weights`)."""
 
     def __init__(self, shape: TrunkShape = RESNET18) -> None:
         super().__init__()

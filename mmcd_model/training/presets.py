@@ -1,20 +1,100 @@
 """Trainer presets: committed TOML files in `manifests/presets/` (docs/model.md §5).
 
-A preset has up to four tables: `[train]` (epochs, batch_size, lr, workers, shuffle_buffer,
-frame_stride), `[kd]` (temperature, alpha), `[model]` (ModelConfig sizes) and `[aml]` (the AML
-baseline's rounds and feature-matching weight, mmcd_model.families.aml). `paper` is the
-paper's setting (§IV-A); `cpu` is the smaller one that runs the main job on two cores.
+A preset has up to four tables: `[train]` (FitConfig settings: epochs, batch_size, lr, ...,
+with `[train.per_case.X]` for case folder X only), `[kd]` (temperature, alpha), `[model]`
+(ModelConfig sizes) and `[aml]` (the AML baseline's rounds and feature-matching weight,
+mmcd_model.families.aml). `paper` is the paper's setting (§IV-A); `cpu` is the smaller one that
+runs the main job on two cores.
+
+`load_preset` reads a file in one step into a typed `Preset`: every key of every table is checked
+against the setting it sets, the nested tables (`augment`, `aux`) and `[kd]` / `[aml]` become
+their dataclasses, the `[model]` sizes are checked by building a ModelConfig from them, and a
+wrong key, type or value is an error that names the key and the file.
 """
 
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from types import MappingProxyType
 
+from mmcd_data import schema
 from mmcd_data.errors import UserError
+from mmcd_model.data.augment import Augment
+from mmcd_model.nets.auxiliary import AuxWeights
+from mmcd_model.nets.config import ModelConfig
 
 PRESETS_DIR = Path(__file__).resolve().parents[2] / "manifests" / "presets"
-TABLES = ("train", "kd", "model", "aml")  # [aml]: the AML baseline (mmcd_model.families.aml)
+TABLES = ("train", "kd", "model", "aml")
+PER_CASE = "per_case"  # [train.per_case.X]: settings for case folder X only, over [train]
+
+_NUMBER = (int, float)
+# [train] keys and the TOML types each accepts; the values land in FitConfig fields of the
+# same name (mmcd_model.training.config), which check their ranges.
+TRAIN_TYPES: dict[str, tuple[type, ...]] = {
+    "epochs": (int,),
+    "batch_size": (int,),
+    "lr": _NUMBER,
+    "rgb_lr_scale": _NUMBER,
+    "lr_schedule": (str,),
+    "warmup": _NUMBER,
+    "grad_clip": _NUMBER,
+    "workers": (int,),
+    "chunks": (int,),
+    "frame_stride": (int,),
+    "brake_weight": (*_NUMBER, str),
+    "val_trials": (int,),
+    "val_seed": (int,),
+    "val_pin": (str,),
+    "augment": (dict,),
+    "aux": (dict,),
+    "family": (str,),
+}
+# Tables inside [train] that become dataclasses
+NESTED = {"augment": Augment, "aux": AuxWeights}
+# ModelConfig fields a preset may not set: the case folder decides them (ModelConfig.for_case)
+CASE_DECIDED = ("use_rgb", "use_lidar", "collaborative")
+
+
+@dataclass(frozen=True)
+class KDSettings:
+    """The preset's `[kd]` table (paper §III-C: t = 3, α = 0.5)."""
+
+    temperature: float = 3.0
+    alpha: float = 0.5  # weight of the soft (teacher) term; 1 − α on the hard label
+
+    def __post_init__(self) -> None:
+        if self.temperature <= 0 or not 0.0 <= self.alpha <= 1.0:
+            raise ValueError(f"temperature must be > 0 and alpha in [0, 1], got {self}")
+
+
+@dataclass(frozen=True)
+class AMLSettings:
+    """The preset's `[aml]` table (mmcd_model.families.aml)."""
+
+    rounds: int = 2  # reset → teacher → copy → student, this many times
+    match_weight: float = 1.0  # β of the student's feature-matching term
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1 or self.match_weight < 0:
+            raise ValueError(f"rounds must be ≥ 1 and match_weight ≥ 0, got {self}")
+
+
+@dataclass(frozen=True)
+class Preset:
+    path: Path
+    # [train]: FitConfig settings (augment and aux as their dataclasses); only the keys it sets
+    train: Mapping[str, object] = field(default_factory=dict)
+    per_case: Mapping[str, Mapping[str, object]] = field(default_factory=dict)  # folder → [train]
+    kd: KDSettings = field(default_factory=KDSettings)
+    model: Mapping[str, object] = field(default_factory=dict)  # ModelConfig sizes it sets
+    aml: AMLSettings = field(default_factory=AMLSettings)
+
+    def train_for(self, case_folder: str) -> dict[str, object]:
+        """The [train] settings for one case folder: [train] with its per-case table over it."""
+        return dict(self.train) | dict(self.per_case.get(case_folder, {}))
 
 
 def preset_path(name_or_path: str | Path) -> Path:
@@ -25,7 +105,7 @@ def preset_path(name_or_path: str | Path) -> Path:
     return PRESETS_DIR / f"{name_or_path}.toml"
 
 
-def load_preset(name_or_path: str | Path) -> dict:
+def load_preset(name_or_path: str | Path) -> Preset:
     path = preset_path(name_or_path)
     if not path.is_file():
         known = ", ".join(sorted(p.stem for p in PRESETS_DIR.glob("*.toml")))
@@ -34,9 +114,114 @@ def load_preset(name_or_path: str | Path) -> dict:
         d = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise UserError(f"{path}: not valid TOML ({e})") from None
-    unknown = set(d) - set(TABLES)
-    if unknown:
+    _known_keys(path, "", d, TABLES)
+    tables = {t: _table(path, t, d.get(t, {})) for t in TABLES}
+    train = dict(tables["train"])
+    per_case = train.pop(PER_CASE, {})
+    return Preset(
+        path=path,
+        train=MappingProxyType(_train_table(path, "train", train)),
+        per_case=MappingProxyType(_per_case(path, per_case)),
+        kd=_dataclass(path, "kd", KDSettings, tables["kd"]),
+        model=MappingProxyType(_model_table(path, tables["model"])),
+        aml=_dataclass(path, "aml", AMLSettings, tables["aml"]),
+    )
+
+
+def _table(path: Path, name: str, value) -> dict:
+    if not isinstance(value, dict):
+        raise UserError(f"{path}: [{name}] must be a table, not {_kind(value)}")
+    return value
+
+
+def _known_keys(path: Path, where: str, table: dict, known, noun: str = "key") -> None:
+    if unknown := sorted(set(table) - set(known)):
+        place = f"[{where}] " if where else ""
         raise UserError(
-            f"{path}: unknown preset tables {', '.join(sorted(unknown))} (expected {', '.join(TABLES)})"
+            f"{path}: {place}unknown {noun} {', '.join(unknown)} (known: {', '.join(known)})"
         )
-    return {t: dict(d.get(t, {})) for t in TABLES}
+
+
+def _train_table(path: Path, where: str, table: dict) -> dict[str, object]:
+    _known_keys(path, where, table, TRAIN_TYPES)
+    out: dict[str, object] = {}
+    for key, value in table.items():
+        _check_type(path, f"[{where}] {key}", value, TRAIN_TYPES[key])
+        out[key] = (
+            _dataclass(path, f"{where}.{key}", NESTED[key], value) if key in NESTED else value
+        )
+    return out
+
+
+def _per_case(path: Path, per_case: dict) -> dict[str, Mapping[str, object]]:
+    where = f"train.{PER_CASE}"
+    _table(path, where, per_case)
+    _known_keys(path, where, per_case, [c.folder for c in schema.ALL_CASES], "case folders")
+    return {
+        folder: MappingProxyType(
+            _train_table(path, f"{where}.{folder}", _table(path, f"{where}.{folder}", table))
+        )
+        for folder, table in per_case.items()
+    }
+
+
+def _model_table(path: Path, table: dict) -> dict[str, object]:
+    """ModelConfig sizes as the file gives them (arrays stay lists, as a run's saved settings
+    compare them on --resume), checked by building a ModelConfig from them."""
+    settable = [f.name for f in fields(ModelConfig) if f.name not in CASE_DECIDED]
+    _known_keys(path, "model", table, settable)
+    defaults = ModelConfig()
+    for key, value in table.items():
+        default = getattr(defaults, key)
+        _check_type(path, f"[model] {key}", value, _setting_types(default))
+    try:
+        ModelConfig(**sizes_of(table))
+    except UserError as e:
+        raise UserError(f"{path}: bad [model] table ({e})") from None
+    return dict(table)
+
+
+def sizes_of(model: Mapping[str, object]) -> dict[str, object]:
+    """A preset's [model] sizes as ModelConfig takes them: arrays as tuples."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in model.items()}
+
+
+def _setting_types(default) -> tuple[type, ...]:
+    """The TOML types a setting with this default accepts: a float one takes integers too."""
+    if isinstance(default, tuple):
+        return (list,)
+    return _NUMBER if type(default) is float else (type(default),)
+
+
+def _dataclass(path: Path, where: str, cls, table: dict):
+    _table(path, where, table)
+    known = {f.name: f for f in fields(cls)}
+    _known_keys(path, where, table, list(known))
+    for key, value in table.items():
+        _check_type(path, f"[{where}] {key}", value, _setting_types(known[key].default))
+    try:
+        return cls(**table)
+    except (ValueError, UserError) as e:
+        raise UserError(f"{path}: bad [{where}] table ({e})") from None
+
+
+def _check_type(path: Path, key: str, value, types: tuple[type, ...]) -> None:
+    # TOML's true / false are Python bools, which are also ints: an int setting refuses them
+    ok = isinstance(value, types) and (bool in types or not isinstance(value, bool))
+    if not ok:
+        expected = " or ".join(_TYPE_NAMES.get(t, t.__name__) for t in types)
+        raise UserError(f"{path}: {key} must be {expected}, not {_kind(value)} {value!r}")
+
+
+_TYPE_NAMES = {
+    int: "an integer",
+    float: "a number",
+    str: "a string",
+    dict: "a table",
+    list: "an array",
+    bool: "true or false",
+}
+
+
+def _kind(value) -> str:
+    return _TYPE_NAMES.get(type(value), type(value).__name__)

@@ -1,12 +1,13 @@
 """Training batches from the decoded cache, in an order that is a pure function of (seed, epoch).
 
-Each epoch takes the train samples whose frame index ≡ epoch (mod frame_stride; `data.on_stride`)
-(neighbouring 10 Hz frames are near-duplicates; k epochs see every frame), permutes them with a generator
-seeded by (seed, epoch) and cuts `steps` global batches of `batch_size`. A global batch is split
-into `slots` = ranks × chunks equal chunks, chunk s going to rank s // chunks; each chunk is one
-forward / backward (batch-norm normalises each chunk alone), so one process with 2 chunks and
-two ranks with 1 chunk each compute the same gradients. Augmentation draws from a generator
-seeded by (seed, epoch, step, slot), so it too is the same in both and on `--resume`.
+Each epoch takes the train samples whose frame index ≡ epoch (mod frame_stride;
+`data.on_stride`) (neighbouring 10 Hz frames are near-duplicates; k epochs see every frame),
+permutes them with a generator seeded by (seed, epoch) and cuts `steps` global batches of
+`batch_size`. A global batch is split into `slots` = ranks × chunks equal chunks, chunk s going
+to rank s // chunks; each chunk is one forward / backward (batch-norm normalises each chunk
+alone), so one process with 2 chunks and two ranks with 1 chunk each compute the same gradients.
+Augmentation draws from a generator seeded by (seed, epoch, step, slot), so it too is the same
+in both and on `--resume`.
 """
 
 from __future__ import annotations
@@ -39,12 +40,14 @@ class TrainPlan:
 
     @property
     def n_samples(self) -> int:
-        """Frames one epoch draws (the fewest of any frame offset, so every epoch has as many steps)."""
+        """Frames one epoch draws (the fewest of any frame offset, so every epoch has as many
+        steps)."""
         return min(len(self.kept(e)) for e in range(self.frame_stride))
 
     @property
     def steps(self) -> int:
-        """Optimiser steps per epoch: one pass over this epoch's frames, the last partial batch dropped."""
+        """Optimiser steps per epoch: one pass over this epoch's frames, the last partial batch
+        dropped."""
         return max(1, self.n_samples // self.batch_size)
 
     def batches(self, epoch: int) -> np.ndarray:

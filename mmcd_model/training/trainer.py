@@ -40,7 +40,8 @@ def predict(
     forward=None,
 ) -> torch.Tensor:
     """Eval-mode logits (len(rows),) for cache rows; the model's mode is restored afterwards.
-    `forward(model, view)` replaces `model(view)` for another output of the model (e.g. a feature)."""
+    `forward(model, view)` replaces `model(view)` for another output of the model (e.g. a
+    feature)."""
     was_training = model.training
     model.eval()
     out = []

@@ -56,14 +56,16 @@ def read_pin(path: Path) -> dict:
 def resolve(
     flags: dict[str, dict[str, bool]], per_scenario: int, seed: int, pin_path: str | None
 ) -> dict:
-    """The pinned lists when a pin is given (checked against the train trials), else a fresh choice."""
+    """The pinned lists when a pin is given (checked against the train trials), else a fresh
+    choice."""
     if not pin_path:
         return make_pin(flags, per_scenario, seed)
     pin = read_pin(Path(pin_path))
     if conflicts := pins.parameter_conflicts(pin, {"seed": seed, "per_scenario": per_scenario}):
         raise UserError(
-            f"{pin_path} pins other validation trials than the run asks for: {'; '.join(conflicts)}; "
-            f"set the preset's val_seed and val_trials (or --val-trials) to the pin's, or leave val_pin out"
+            f"{pin_path} pins other validation trials than the run asks for: "
+            f"{'; '.join(conflicts)}; set the preset's val_seed and val_trials (or --val-trials) "
+            "to the pin's, or leave val_pin out"
         )
     if problems := pins.validation_mismatch(pin, flags):
         raise UserError(f"{pin_path}: {'; '.join(problems)}")

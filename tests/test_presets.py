@@ -1,0 +1,84 @@
+"""Presets load in one step into typed settings; a wrong key, type or value names the key and
+the file (mmcd_model/training/presets.py)."""
+
+from __future__ import annotations
+
+import pytest
+
+from mmcd_data.errors import UserError
+from mmcd_model.data.augment import Augment
+from mmcd_model.nets.auxiliary import AuxWeights
+from mmcd_model.training import presets
+from mmcd_model.training.config import FitConfig
+from mmcd_model.training.presets import AMLSettings, KDSettings, load_preset
+
+
+@pytest.mark.parametrize("name", ["cpu", "paper"])
+def test_committed_presets_load_into_their_dataclasses(name):
+    p = load_preset(name)
+    assert isinstance(p.kd, KDSettings) and isinstance(p.aml, AMLSettings)
+    for table in (p.train, *p.per_case.values()):
+        assert set(table) <= set(presets.TRAIN_TYPES)
+        for key, cls in presets.NESTED.items():
+            if key in table:
+                assert isinstance(table[key], cls)
+    # every setting reaches a FitConfig of the same shape
+    cfg = FitConfig(data="d", out="o", model=dict(p.model), **p.train)
+    assert isinstance(cfg.augment, Augment) and isinstance(cfg.aux, AuxWeights)
+
+
+def test_cpu_preset_values_are_typed():
+    p = load_preset("cpu")
+    assert p.train["augment"] == Augment(
+        color=0.4, grayscale=0.5, shift_px=4, point_jitter_m=0.02, point_dropout=0.1
+    )
+    assert p.train["aux"] == AuxWeights(cell=1.0, state=1.0, distill=0.0)
+    assert p.train_for("C")["epochs"] == 6 and p.train_for("A")["epochs"] == p.train["epochs"]
+    assert p.kd == KDSettings(3.0, 0.5) and p.aml == AMLSettings(2, 1.0)
+    assert p.model["keypoints"] == [128, 32]  # as the file gives it: a list
+
+
+def write(tmp_path, text: str):
+    path = tmp_path / "p.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[trian]\nepochs = 1\n", r"p\.toml: unknown key trian"),
+        ("[train]\nepoch = 1\n", r"p\.toml: \[train\] unknown key epoch"),
+        ("[train]\nepochs = '8'\n", r"p\.toml: \[train\] epochs must be an integer, not a string"),
+        ("[train]\nepochs = true\n", r"\[train\] epochs must be an integer"),
+        ("[train]\nlr = 'fast'\n", r"\[train\] lr must be an integer or a number"),
+        ("[train]\naugment = { colour = 0.4 }\n", r"\[train.augment\] unknown key colour"),
+        ("[train]\naux = { cell = -1.0 }\n", r"p\.toml: bad \[train.aux\] table"),
+        ("[train.per_case.E]\nepochs = 2\n", r"\[train.per_case\] unknown case folders E"),
+        ("[train.per_case.C]\nepoch = 2\n", r"\[train.per_case.C\] unknown key epoch"),
+        ("[kd]\ntemp = 3.0\n", r"\[kd\] unknown key temp"),
+        ("[kd]\nalpha = 2.0\n", r"p\.toml: bad \[kd\] table"),
+        ("[aml]\nrounds = 0\n", r"p\.toml: bad \[aml\] table"),
+        ("[model]\nuse_lidar = false\n", r"\[model\] unknown key use_lidar"),
+        ("[model]\nkeypoints = 128\n", r"\[model\] keypoints must be an array"),
+        ("[model]\nkeypoints = [32, 128]\n", r"p\.toml: bad \[model\] table .*decreasing"),
+        ("[model]\nimage_size = 96.5\n", r"\[model\] image_size must be an integer"),
+        ("train = 3\n", r"p\.toml: \[train\] must be a table"),
+    ],
+)
+def test_a_wrong_setting_names_the_key_and_the_file(tmp_path, text, message):
+    with pytest.raises(UserError, match=message):
+        load_preset(write(tmp_path, text))
+
+
+def test_integers_are_accepted_where_a_number_is_expected(tmp_path):
+    p = load_preset(write(tmp_path, "[train]\nlr = 1\nwarmup = 0\n[kd]\ntemperature = 2\n"))
+    assert p.train["lr"] == 1 and p.kd.temperature == 2
+
+
+def test_fit_config_turns_tables_into_dataclasses_and_refuses_bad_ones():
+    cfg = FitConfig(data="d", out="o", augment={"color": 0.2}, aux={"cell": 1.0}, aml={"rounds": 3})
+    assert cfg.augment == Augment(color=0.2) and cfg.aux == AuxWeights(cell=1.0)
+    assert cfg.aml == AMLSettings(rounds=3)
+    with pytest.raises(UserError, match="bad augment table"):
+        FitConfig(data="d", out="o", augment={"colour": 0.2})
