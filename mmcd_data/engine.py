@@ -21,6 +21,7 @@ the caller's clean-up.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable, Iterable, Iterator
 from concurrent import futures
@@ -68,30 +69,25 @@ def check_engine(engine: str, address: str | None) -> None:
         import_ray()
 
 
-def map_unordered(
+def map_results(
     fn: Callable[[Any], Any],
     items: Iterable[Any],
     workers: int,
     engine: str = "local",
     address: str | None = None,
     start_method: str = "spawn",
+    *,
+    ordered: bool = False,
 ) -> Iterator[Done]:
-    """`fn` over `items`, each result as soon as it is ready. `start_method` is for local
-    processes: spawn for code that holds threads a forked child must not inherit (Open3D)."""
-    return _schedule(fn, list(items), workers, engine, address, start_method, ordered=False)
+    """`fn` over `items`, each result as soon as it is ready, or with `ordered` in item order
+    (held back until the earlier ones are in; locally at most two per worker ahead, for results
+    too large to queue). `start_method` is for local processes: spawn for code that holds
+    threads a forked child must not inherit (Open3D)."""
+    return _schedule(fn, list(items), workers, engine, address, start_method, ordered=ordered)
 
 
-def map_ordered(
-    fn: Callable[[Any], Any],
-    items: Iterable[Any],
-    workers: int,
-    engine: str = "local",
-    address: str | None = None,
-    start_method: str = "spawn",
-) -> Iterator[Done]:
-    """As `map_unordered`, but the results in item order (held back until the earlier ones are
-    in; locally at most two per worker ahead, for results too large to queue)."""
-    return _schedule(fn, list(items), workers, engine, address, start_method, ordered=True)
+map_unordered = map_results  # generate: trials land as they finish
+map_ordered = functools.partial(map_results, ordered=True)  # ingest: datasets in source order
 
 
 def _schedule(

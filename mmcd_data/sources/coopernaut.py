@@ -31,6 +31,7 @@ from __future__ import annotations
 import io
 import json
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -310,12 +311,5 @@ def load_coopernaut(item: SourceItem, options: SourceOptions) -> Recording:
         rec.cameras[schema.EGO] = CameraIntrinsics(w, h, f, f, w / 2, h / 2)
         rec.camera_mounts[schema.EGO] = _camera_mount()
     ref = rec.lidar.get(schema.EGO, [])
-    rec.info = TrialInfo(
-        info.scenario,
-        info.trial_id,
-        None,
-        info.source,
-        info.origin,
-        measured_rate_hz([s.t_ns for s in ref], CARLA_FPS),
-    )
+    rec.info = replace(info, rate_hz=measured_rate_hz([s.t_ns for s in ref], CARLA_FPS))
     return rec

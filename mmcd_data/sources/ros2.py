@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -286,12 +287,5 @@ def load_ros2(item: SourceItem, options: SourceOptions) -> Recording:
     if tmap.left_handed:
         _to_right_handed(rec)
     ref = rec.lidar.get(schema.EGO) or rec.images.get(schema.EGO) or []
-    rec.info = TrialInfo(
-        info.scenario,
-        info.trial_id,
-        None,
-        info.source,
-        info.origin,
-        measured_rate_hz([s.t_ns for s in ref]),
-    )
+    rec.info = replace(info, rate_hz=measured_rate_hz([s.t_ns for s in ref]))
     return rec

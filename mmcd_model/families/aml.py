@@ -229,34 +229,16 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
         if who == "teacher":
             reset_teacher(teacher, student)
             optimizer = prepare.make_optimizer(teacher, cfg.lr, cfg.rgb_lr_scale)
-            trainer = Trainer(
-                phase_cfg,
-                tcfg,
-                distributed.wrap(teacher, ranks),
-                optimizer,
-                plan,
-                cached,
-                ranks,
-                cfg.augment,
-                brake_weight=weight,
-            )
+            trainer = prepare.trainer_for(phase_cfg, tcfg, teacher, optimizer, data, ranks)
         else:
             copy_head(teacher, student)
             targets = teacher_targets(teacher, tcfg, cached, ranks.device)
             optimizer = prepare.make_optimizer(student, cfg.lr, cfg.rgb_lr_scale, heads)
             trained = StudentTraining(student, heads, aux, settings.match_weight)
-            trainer = StudentTrainer(
-                phase_cfg,
-                scfg,
-                distributed.wrap(trained, ranks),
-                optimizer,
-                plan,
-                cached,
-                ranks,
-                cfg.augment,
-                brake_weight=weight,
+            trainer = prepare.trainer_for(
+                phase_cfg, scfg, trained, optimizer, data, ranks, StudentTrainer,
                 match_targets=targets,
-            )
+            )  # fmt: skip
         trainer.first_epoch = first
         for epoch in range(first, first + rounds[r]):
             row = trainer.epoch(epoch) | {"round": r + 1}

@@ -133,24 +133,25 @@ def prepare(cfg: FitConfig, ranks: distributed.Ranks | None = None) -> Run:
                 teacher, tcfg, Path(cfg.teacher), teacher_cache, ranks.device
             )
     trained = model if heads is None else auxiliary.TrainingModel(model, heads, aux)
-    trainer = Trainer(
-        cfg,
-        mcfg,
-        distributed.wrap(trained, ranks),
-        optimizer,
-        data.plan,
-        data.cached,
-        ranks,
-        cfg.augment,
-        soft,
-        step,
-        data.brake_weight,
-        aux,
-        features,
-    )
+    trainer = trainer_for(
+        cfg, mcfg, trained, optimizer, data, ranks,
+        teacher_logits=soft, step=step, aux=aux, teacher_features=features,
+    )  # fmt: skip
     return Run(
         cfg, ranks, case, mcfg, data, model, heads, optimizer, trainer, aux, history, start_epoch
     )
+
+
+def trainer_for(
+    cfg: FitConfig, mcfg: ModelConfig, trained, optimizer, data: TrainData, ranks,
+    cls: type[Trainer] = Trainer, **fields,
+) -> Trainer:  # fmt: skip
+    """A Trainer (or a subclass, `cls`) of `trained` over the run's data, its order, the
+    settings' augmentation and the brake weight; `fields` are the Trainer's other fields."""
+    return cls(
+        cfg, mcfg, distributed.wrap(trained, ranks), optimizer, data.plan, data.cached, ranks,
+        cfg.augment, brake_weight=data.brake_weight, **fields,
+    )  # fmt: skip
 
 
 def cache_root(cfg: FitConfig) -> Path:
