@@ -171,3 +171,25 @@ def test_stg_on_a_set_without_depth_is_unavailable_not_a_failure(tmp_path):
     with pytest.raises(dispatch.FamilyUnavailable, match="holds no depth images"):
         dispatch.fit(cfg)
     assert not (tmp_path / "run" / "best.pt").exists()
+
+
+def test_the_paper_orderings_are_marked_from_the_measured_rows():
+    def entry(adr, ir):
+        row = {"adr": {"mean": adr, "std": 0.0, "values": [adr]}}
+        return {"label": "x", "case": "A", "all": row | {"ir": {"mean": ir, "values": [ir]}}}
+
+    runs = {
+        "C": entry(0.9, 0.9),
+        "STG": entry(0.8, 0.85),
+        "B": entry(0.9, 0.95),
+        "D": entry(0.9, 0.9),
+    }
+    marks = {claim: (mark, detail) for claim, mark, detail in paper_tables.orderings(runs)}
+    assert marks["MMCD (Case C) > STG"] == ("✔", "C vs STG: ADR 0.900 vs 0.800, IR 0.900 vs 0.850")
+    assert marks["MMCD (Case C) > COOPERNAUT (Case B)"][0] == "✘"  # IR lower
+    assert (
+        marks["Case C > Case D (the teacher above its RGB student)"][0] == "✘"
+    )  # a tie is no gain
+    assert marks["MMCD (Case C) > AML"] == ("–", "not measured")
+    section = paper_tables.orderings_section(runs, "Table II")
+    assert section[0].startswith("## Table II: the paper's orderings") and len(section) == 13

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 
 from mmcd_data import schema
-from mmcd_model.evaluation.metrics import format_size
+from mmcd_model.evaluation.metrics import OVERALL, format_size
 from mmcd_model.evaluation.paper_results import PAPER_PS_KB, paper_value
 from mmcd_model.evaluation.seeds import METRICS
 
@@ -180,6 +180,45 @@ def ablation_table(runs: dict, title: str, rows, scenarios, aerial: bool) -> lis
     ]
 
 
+# The orderings the paper claims (§IV-B, Tables II–V): (claim, better run, worse run).
+ORDERINGS = (
+    *(
+        (f"collaborative > non-collaborative, Case {x}", x, f"{x}-solo")
+        for x in ("A", "B", "C", "D")
+    ),
+    ("MMCD (Case C) > STG", "C", "STG"),
+    ("MMCD (Case C) > AML", "C", "AML"),
+    ("MMCD (Case C) > COOPERNAUT (Case B)", "C", "B"),
+    ("Case C > Case D (the teacher above its RGB student)", "C", "D"),
+    ("Case D > Case A (distillation helps the RGB model)", "D", "A"),
+    ("self-attention helps (Case A with > without)", "A", "A-no_self_attention"),
+    ("cross-attention > concatenation (Case A)", "A", "A-concat"),
+)
+
+
+def orderings(runs: dict, scenario: str = OVERALL) -> list[tuple[str, str, str]]:
+    """(claim, mark, what was measured) for each of ORDERINGS on one scenario's ADR and IR: ✔
+    where the better run is at least as good on both and better on one, ✘ where it is worse on
+    one, "–" where a run was not measured. Computed from the runs, never typed."""
+    out = []
+    for claim, better, worse in ORDERINGS:
+        a = [measured(runs, better, scenario, m) for m in METRICS]
+        b = [measured(runs, worse, scenario, m) for m in METRICS]
+        if None in a or None in b:
+            out.append((claim, "–", "not measured"))
+            continue
+        ok = all(x >= y for x, y in zip(a, b)) and any(x > y for x, y in zip(a, b))
+        detail = ", ".join(f"{m.upper()} {x:.3f} vs {y:.3f}" for m, x, y in zip(METRICS, a, b))
+        out.append((claim, "✔" if ok else "✘", f"{better} vs {worse}: {detail}"))
+    return out
+
+
+def orderings_section(runs: dict, title: str) -> list[str]:
+    lines = [f"## {title}: the paper's orderings as measured (all test frames)", ""]
+    lines += [f"- {mark} {claim} — {detail}" for claim, mark, detail in orderings(runs)]
+    return lines
+
+
 def data_scenarios(runs: dict) -> list[str]:
     found = {
         k
@@ -221,6 +260,7 @@ def markdown(summary: dict, grid) -> str:
         if not scenarios:
             continue
         lines += main_table(runs, title, scenarios, is_aerial) + [""]
+        lines += orderings_section(runs, title.split(":")[0]) + [""]
         for ablation_title, rows in ABLATION_TABLES:
             suffix = (
                 " (aerial data; the paper's ablations are on ground vehicles)" if is_aerial else ""
