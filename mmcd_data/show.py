@@ -209,6 +209,11 @@ def _draw_box(ax, box: dict, ego_pose: np.ndarray) -> None:
     ax.plot(x, y, color="red", lw=2.5, label=f"hazard {box['id']} ({box['class']})")
 
 
+def _gaps(values: list) -> list[float]:
+    """A series to plot, NaN (a gap in the line) where a frame has no value."""
+    return [np.nan if v is None else float(v) for v in values]
+
+
 def _draw_timeline(ax, rec: Recording, times: np.ndarray, frame: int) -> None:
     idx = np.arange(len(times))
     actions = [nearest(rec.actions, int(t)) for t in times]
@@ -216,13 +221,7 @@ def _draw_timeline(ax, rec: Recording, times: np.ndarray, frame: int) -> None:
     raw = [a.value.get("brake_raw") if a else None for a in actions]
     ax.step(idx, brake, where="mid", color="crimson", label="brake label")
     if any(r is not None for r in raw):
-        ax.plot(
-            idx,
-            [np.nan if r is None else float(r) for r in raw],
-            color="orange",
-            lw=1,
-            label="brake raw",
-        )
+        ax.plot(idx, _gaps(raw), color="orange", lw=1, label="brake raw")
     ax.set_ylim(-0.05, 1.15)
     ax.set_xlabel("frame")
     ax.set_ylabel("brake")
@@ -230,13 +229,7 @@ def _draw_timeline(ax, rec: Recording, times: np.ndarray, frame: int) -> None:
     ttc = [a.value.get("ttc_s") if a else None for a in actions]
     if any(v is not None for v in ttc):
         ax2 = ax.twinx()
-        ax2.plot(
-            idx,
-            [np.nan if v is None else float(v) for v in ttc],
-            color="steelblue",
-            lw=1,
-            label="TTC (s)",
-        )
+        ax2.plot(idx, _gaps(ttc), color="steelblue", lw=1, label="TTC (s)")
         ax2.set_ylabel("TTC (s)")
         ax2.legend(loc="upper right", fontsize=8)
     ax.legend(loc="upper left", fontsize=8)

@@ -54,28 +54,17 @@ def validate_recording(rec: Recording) -> None:
                 f"{schema.topic(schema.TOPIC_LIDAR, agent)} message {i} (t={s.t_ns} ns)",
                 s.value,
             )
-    for agent, stream in rec.images.items():
-        size = (
-            (rec.cameras[agent].width, rec.cameras[agent].height) if agent in rec.cameras else None
-        )
-        for i, s in enumerate(stream):
-            check_jpeg(
-                rec.path,
-                f"{schema.topic(schema.TOPIC_CAMERA, agent)} message {i} (t={s.t_ns} ns)",
-                s.value,
-                size,
-            )
-    for agent, stream in rec.depth.items():
-        size = (
-            (rec.cameras[agent].width, rec.cameras[agent].height) if agent in rec.cameras else None
-        )
-        for i, s in enumerate(stream):
-            check_depth(
-                rec.path,
-                f"{schema.topic(schema.TOPIC_DEPTH, agent)} message {i} (t={s.t_ns} ns)",
-                s.value,
-                size,
-            )
+    # every image, then every depth image, at the size of its camera's calibration where known
+    for topic, streams, check in (
+        (schema.TOPIC_CAMERA, rec.images, check_jpeg),
+        (schema.TOPIC_DEPTH, rec.depth, check_depth),
+    ):
+        for agent, stream in streams.items():
+            camera = rec.cameras.get(agent)
+            size = (camera.width, camera.height) if camera is not None else None
+            for i, s in enumerate(stream):
+                where = f"{schema.topic(topic, agent)} message {i} (t={s.t_ns} ns)"
+                check(rec.path, where, s.value, size)
     for agent, stream in rec.poses.items():
         check_poses(rec.path, agent, [s.value for s in stream])
 

@@ -134,22 +134,13 @@ def _calibration_view(trial: Trial, known) -> tuple[dict, dict, dict]:
                 rec.cameras[agent] = mp.decode_calibration(
                     mp.encode_calibration(agent, t, trial.cameras[agent])
                 )
-            if agent in trial.lidar_mounts and agent not in rec.lidar_mounts:
-                rec.lidar_mounts[agent] = pose_through_tf(
-                    t,
-                    base,
-                    schema.topic(schema.FRAME_LIDAR, agent),
-                    trial.lidar_mounts[agent],
-                    known,
-                )
-            if agent in trial.camera_mounts and agent not in rec.camera_mounts:
-                rec.camera_mounts[agent] = pose_through_tf(
-                    t,
-                    base,
-                    schema.topic(schema.FRAME_CAMERA, agent),
-                    trial.camera_mounts[agent],
-                    known,
-                )
+            for sensor, mounts, found in (
+                (schema.FRAME_LIDAR, trial.lidar_mounts, rec.lidar_mounts),
+                (schema.FRAME_CAMERA, trial.camera_mounts, rec.camera_mounts),
+            ):
+                if agent in mounts and agent not in found:
+                    child = schema.topic(sensor, agent)
+                    found[agent] = pose_through_tf(t, base, child, mounts[agent], known)
     return rec.cameras, rec.lidar_mounts, rec.camera_mounts
 
 

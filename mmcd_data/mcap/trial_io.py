@@ -102,24 +102,14 @@ def _frame_transforms(trial: Trial, frame: Frame, known: dict[bytes, np.ndarray]
     for agent in sorted(frame.agents, key=schema.agent_sort_key):
         base = schema.topic(schema.FRAME_BASE, agent)
         mp.add_transform(msg, frame.t_ns, schema.FRAME_WORLD, base, frame.agents[agent].pose, known)
-        if agent in trial.lidar_mounts:
-            mp.add_transform(
-                msg,
-                frame.t_ns,
-                base,
-                schema.topic(schema.FRAME_LIDAR, agent),
-                trial.lidar_mounts[agent],
-                known,
-            )
-        if agent in trial.camera_mounts:
-            mp.add_transform(
-                msg,
-                frame.t_ns,
-                base,
-                schema.topic(schema.FRAME_CAMERA, agent),
-                trial.camera_mounts[agent],
-                known,
-            )
+        # the LiDAR's mount, then the camera's: the order of the transforms in the message
+        for sensor, mounts in (
+            (schema.FRAME_LIDAR, trial.lidar_mounts),
+            (schema.FRAME_CAMERA, trial.camera_mounts),
+        ):
+            if agent in mounts:
+                child = schema.topic(sensor, agent)
+                mp.add_transform(msg, frame.t_ns, base, child, mounts[agent], known)
     return msg.SerializeToString(deterministic=True)
 
 
