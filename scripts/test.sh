@@ -8,4 +8,7 @@ source .venv/bin/activate
 # Lint and format first (pyproject.toml [tool.ruff]): a second or two, and a failure names the line.
 ruff check .
 ruff format --check .
-python -m pytest "$@"
+# One worker per core (pytest-xdist), a test file's tests on one worker (their module fixtures,
+# e.g. the Ray instance and the S3 server, start once); tests/conftest.py gives each worker one
+# thread. Arguments go to pytest (e.g. `-n 0` for one process, `tests/test_train.py`).
+python -m pytest -n auto --dist loadfile "$@"

@@ -3,8 +3,16 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
+
+# Under pytest-xdist (`-n 2`, scripts/test.sh) each worker process is one of the two cores: one
+# thread each for torch / OpenMP / BLAS, in the worker and in the processes its tests start, set
+# before anything imports them (two workers of two threads each would spin against each other).
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
 
 import pytest
 from fixtures_path import FIXTURES, in_ci, missing_reason
