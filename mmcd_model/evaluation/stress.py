@@ -35,7 +35,7 @@ from mmcd_model.evaluation.metrics import metrics_by_scenario
 from mmcd_model.nets import batch_keys as BK
 from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.batch_keys import LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
-from mmcd_model.nets.config import modalities_of
+from mmcd_model.nets.config import ModelConfig, modalities_of
 from mmcd_model.training import distributed
 
 MODEL, STUDENT, SWITCHING = "model", "student", "switching"
@@ -68,7 +68,7 @@ class Member:
     role: str
     path: str
     model: torch.nn.Module
-    mcfg: object
+    mcfg: ModelConfig
     trained_on: str | None
     # sample key → its messages {modality: (V, ...)}, for the frames of the last chunk: the
     # next chunk's frames t − k are often among them (latency)

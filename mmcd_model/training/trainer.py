@@ -27,6 +27,7 @@ from mmcd_model.nets import batch_keys as BK
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.kd import BrakeWeight, bce_loss, kd_loss
 from mmcd_model.training import distributed, train_order
+from mmcd_model.training.config import FitConfig
 
 EVAL_BATCH = 32
 
@@ -148,7 +149,7 @@ def validation_row(
 
 @dataclass
 class Trainer:
-    cfg: object  # train.FitConfig
+    cfg: FitConfig
     mcfg: ModelConfig
     # DDP-wrapped when distributed; an auxiliary.TrainingModel (model + heads) when aux.active
     model: torch.nn.Module
