@@ -154,10 +154,17 @@ def test_a_run_saved_before_a_setting_existed_resumes_with_its_default(world, tm
     root = tmp_path
     fit(world, "A", root / "older", epochs=1)
     ckpt = torch.load(root / "older" / "last.pt", weights_only=True)
-    del ckpt["config"]["fit"]["rgb_lr_scale"]  # as a run of an earlier version saved it
+    fit_saved = ckpt["config"]["fit"]
+    del fit_saved["rgb_lr_scale"]  # as a run of an earlier version saved it
+    # and its nested tables as the preset gave them, only the keys set: the defaults fill in
+    fit_saved["augment"], fit_saved["aux"] = {}, {}
     torch.save(ckpt, root / "older" / "last.pt")
     resumed = fit(world, "A", root / "older", epochs=2, resume=True)["history"]
     assert [r["epoch"] for r in resumed] == [1, 2]
+    fit_saved["augment"] = {"color": 0.5}  # a setting it did change is a different run
+    torch.save(ckpt, root / "older" / "last.pt")
+    with pytest.raises(UserError, match="different augment"):
+        fit(world, "A", root / "older", epochs=3, resume=True)
 
 
 def test_checkpoint_rebuilds_model_and_reports_bad_files(world, tmp_path):
