@@ -114,6 +114,8 @@ def test_paper_grid_writes_both_tables_the_ablations_and_the_figure(tmp_path, mo
         "| **Non-collaborative** |" in md and "| MMCD (Case C) | RGB + LiDAR → RGB + LiDAR |" in md
     )
     assert "Scenario 1 (aerial_overtaking) ADR" in md
+    # a set of both settings: each setting's orderings from the mean over its own scenarios
+    assert "## Table III: the paper's orderings as measured (the mean over its scenarios)" in md
     # ours beside the paper's: COOPERNAUT is our collaborative Case B, the paper's 0.8813 / 0.9033
     ours_b = summary["runs"]["B"]["scenarios"]["overtaking"]["adr"]
     assert "| COOPERNAUT | LiDAR → LiDAR | " in md and f"{ours_b:.4f} (0.8813)" in md
@@ -176,7 +178,8 @@ def test_stg_on_a_set_without_depth_is_unavailable_not_a_failure(tmp_path):
 def test_the_paper_orderings_are_marked_from_the_measured_rows():
     def entry(adr, ir):
         row = {"adr": {"mean": adr, "std": 0.0, "values": [adr]}}
-        return {"label": "x", "case": "A", "all": row | {"ir": {"mean": ir, "values": [ir]}}}
+        row |= {"ir": {"mean": ir, "values": [ir]}}
+        return {"label": "x", "case": "A", "overall": row, "overtaking": row}
 
     runs = {
         "C": entry(0.9, 0.9),
@@ -191,5 +194,6 @@ def test_the_paper_orderings_are_marked_from_the_measured_rows():
         marks["Case C > Case D (the teacher above its RGB student)"][0] == "✘"
     )  # a tie is no gain
     assert marks["MMCD (Case C) > AML"] == ("–", "not measured")
-    section = paper_tables.orderings_section(runs, "Table II")
-    assert section[0].startswith("## Table II: the paper's orderings") and len(section) == 13
+    section = paper_tables.orderings_section(runs, "Table II", ["overtaking"])
+    assert section[0] == "## Table II: the paper's orderings as measured (all test frames)"
+    assert len(section) == 13

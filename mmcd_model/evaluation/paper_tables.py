@@ -16,9 +16,9 @@ from __future__ import annotations
 import math
 
 from mmcd_data import schema
-from mmcd_model.evaluation.metrics import OVERALL, format_size
+from mmcd_model.evaluation.metrics import format_size
 from mmcd_model.evaluation.paper_results import PAPER_PS_KB, paper_value
-from mmcd_model.evaluation.seeds import METRICS
+from mmcd_model.evaluation.seeds import METRICS, OVERALL
 
 # (block, ((row label, run name), ...)) in the paper's order; COOPERNAUT is our collaborative
 # Case B.
@@ -196,14 +196,25 @@ ORDERINGS = (
 )
 
 
-def orderings(runs: dict, scenario: str = OVERALL) -> list[tuple[str, str, str]]:
-    """(claim, mark, what was measured) for each of ORDERINGS on one scenario's ADR and IR: ✔
-    where the better run is at least as good on both and better on one, ✘ where it is worse on
-    one, "–" where a run was not measured. Computed from the runs, never typed."""
+def setting_value(runs: dict, run: str, scenarios, metric: str) -> float | None:
+    """A run's metric over a setting: over all its test frames where the data holds that setting
+    alone, else the mean of the setting's per-scenario values (None if one is missing)."""
+    if set(scenarios) == set(data_scenarios(runs)):
+        return measured(runs, run, OVERALL, metric)
+    values = [measured(runs, run, sc, metric) for sc in scenarios]
+    return None if not values or None in values else sum(values) / len(values)
+
+
+def orderings(runs: dict, scenarios=None) -> list[tuple[str, str, str]]:
+    """(claim, mark, what was measured) for each of ORDERINGS on ADR and IR over a setting's
+    `scenarios` (default: all the data holds): ✔ where the better run is at least as good on
+    both and better on one, ✘ where it is worse on one, "–" where a run was not measured.
+    Computed from the runs, never typed."""
+    scenarios = data_scenarios(runs) if scenarios is None else list(scenarios)
     out = []
     for claim, better, worse in ORDERINGS:
-        a = [measured(runs, better, scenario, m) for m in METRICS]
-        b = [measured(runs, worse, scenario, m) for m in METRICS]
+        a = [setting_value(runs, better, scenarios, m) for m in METRICS]
+        b = [setting_value(runs, worse, scenarios, m) for m in METRICS]
         if None in a or None in b:
             out.append((claim, "–", "not measured"))
             continue
@@ -213,9 +224,11 @@ def orderings(runs: dict, scenario: str = OVERALL) -> list[tuple[str, str, str]]
     return out
 
 
-def orderings_section(runs: dict, title: str) -> list[str]:
-    lines = [f"## {title}: the paper's orderings as measured (all test frames)", ""]
-    lines += [f"- {mark} {claim} — {detail}" for claim, mark, detail in orderings(runs)]
+def orderings_section(runs: dict, title: str, scenarios) -> list[str]:
+    alone = set(scenarios) == set(data_scenarios(runs))
+    over = "all test frames" if alone else "the mean over its scenarios"
+    lines = [f"## {title}: the paper's orderings as measured ({over})", ""]
+    lines += [f"- {mark} {claim} — {detail}" for claim, mark, detail in orderings(runs, scenarios)]
     return lines
 
 
@@ -225,7 +238,7 @@ def data_scenarios(runs: dict) -> list[str]:
         for r in runs.values()
         if not r.get("not_run")
         for k, v in r.items()
-        if isinstance(v, dict) and "adr" in v and k != "overall"
+        if isinstance(v, dict) and "adr" in v and k != OVERALL
     }
     return sorted(found, key=schema.scenario_sort_key)
 
@@ -260,7 +273,7 @@ def markdown(summary: dict, grid) -> str:
         if not scenarios:
             continue
         lines += main_table(runs, title, scenarios, is_aerial) + [""]
-        lines += orderings_section(runs, title.split(":")[0]) + [""]
+        lines += orderings_section(runs, title.split(":")[0], scenarios) + [""]
         for ablation_title, rows in ABLATION_TABLES:
             suffix = (
                 " (aerial data; the paper's ablations are on ground vehicles)" if is_aerial else ""
