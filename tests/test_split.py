@@ -161,6 +161,8 @@ def test_the_committed_pins_load_and_a_pin_of_the_other_kind_is_refused():
     root = Path(__file__).resolve().parents[1] / "manifests" / "splits"
     split_pin = pins.read(root / "builtin-seed0.json", pins.SPLIT_FORMAT)
     val_pin = pins.read(root / "builtin-seed0-val.json", pins.VALIDATION_FORMAT)
+    aerial_pin = pins.read(root / "builtin-aerial-seed0.json", pins.SPLIT_FORMAT)
+    assert set(aerial_pin["scenarios"]) == {f"aerial_{s}" for s in split_pin["scenarios"]}
     assert (
         set(split_pin["scenarios"])
         == set(val_pin["scenarios"])
