@@ -16,7 +16,7 @@ def _DEFAULT(name: str):  # noqa: N802 — reads like the literal it replaces
     return field_default(IngestConfig, name)
 
 
-# One docstring line, continued by the backslash: typer's command list keeps its line breaks.
+# One docstring line: typer's command list shows its line breaks as they are.
 def ingest(
     src: list[Path] = typer.Argument(
         ..., help="MCAP trials, rosbag2 folders, ROS 2 .mcap files or COOPERNAUT folders"
@@ -74,8 +74,7 @@ def ingest(
         "(default: a local Ray instance of --workers CPUs)",
     ),
 ) -> None:
-    """Synchronise recorded trials and write the dataset: trials/, shards/, manifest, quarantine, \
-card."""
+    """Synchronise recorded trials into a dataset: trials/, shards/, manifest, quarantine, card."""
     with one_line_errors():
         if max_points < 0 or comm_range <= 0:
             raise UserError("--max-points must be ≥ 0 and --comm-range > 0")

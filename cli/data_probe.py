@@ -10,7 +10,7 @@ from cli.defaults import given
 from cli.errors import one_line_errors
 
 
-# One docstring line, continued by the backslash: typer's command list keeps its line breaks.
+# One docstring line: typer's command list shows its line breaks as they are.
 def probe(
     dataset: Path = typer.Argument(
         ..., help="dataset folder made by `mmcd-data ingest` and `split`"
@@ -34,8 +34,7 @@ def probe(
         help="write the Probe section of the case and dataset cards (default: on)",
     ),
 ) -> None:
-    """Learnability probe per scenario: oracle, LiDAR and RGB probes, ego-only vs collaborative \
-(ADR / IR)."""
+    """Learnability probe per scenario: oracle, LiDAR and RGB, ego-only vs collaborative."""
     from mmcd_data.probe.learnability import ProbeConfig, format_result, run
 
     with one_line_errors():

@@ -10,7 +10,7 @@ from cli.errors import UserError, one_line_errors
 from mmcd_data.errors import DataError
 
 
-# One docstring line, continued by the backslash: typer's command list keeps its line breaks.
+# One docstring line: typer's command list shows its line breaks as they are.
 def show(
     trial: Annotated[str, typer.Argument(help="trial .mcap in the mmcd profile")],
     out: Annotated[str, typer.Option("--out", help="PNG to write")],
@@ -19,8 +19,7 @@ def show(
         typer.Option("--frame", help="frame index (default: first brake frame, else middle)"),
     ] = None,
 ) -> None:
-    """Contact sheet: every agent's camera, a bird's-eye view of all LiDAR in the ego frame, the \
-brake timeline."""
+    """Contact sheet: every agent's camera, all LiDAR from above, the brake timeline."""
     from mmcd_data.show import ShowConfig, run
 
     with one_line_errors():

@@ -10,7 +10,7 @@ from cli.errors import UserError, one_line_errors
 from mmcd_data import schema
 
 
-# One docstring line, continued by the backslash: typer's command list keeps its line breaks.
+# One docstring line: typer's command list shows its line breaks as they are.
 def split(
     dataset: str = typer.Argument(
         ..., help="dataset folder or s3://bucket/prefix made by `mmcd-data ingest`"
@@ -49,8 +49,7 @@ def split(
         help="after building case C, run `mmcd-data probe` on it (probe.json, card section)",
     ),
 ) -> None:
-    """Split by trial per scenario (seeded, stratified by braking, pinned) and build case \
-folders."""
+    """Split by trial per scenario (seeded, stratified, pinned) and build the case folders."""
     from mmcd_data.object_store import join
     from mmcd_data.pins import SPLIT_PIN_FILE
     from mmcd_data.split import SplitConfig, run

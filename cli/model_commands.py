@@ -163,7 +163,7 @@ def reproduce(
         )
 
 
-# One docstring line, continued by the backslash: typer's command list keeps its line breaks.
+# One docstring line: typer's command list shows its line breaks as they are.
 def stress(
     ckpt: Path = typer.Option(..., help="checkpoint, e.g. runs/C/best.pt (the teacher)"),
     data: Path = typer.Option(
@@ -185,8 +185,7 @@ def stress(
     batch_size: int = typer.Option(16, help="frames per forward pass"),
     device: str = typer.Option("auto", help="auto, cpu, cuda"),
 ) -> None:
-    """A checkpoint under LiDAR failure, collaborator dropout, pose noise, latency and compressed \
-messages."""
+    """A checkpoint under LiDAR failure, dropout, pose noise, latency, compressed messages."""
     from mmcd_model.evaluation import perturb
     from mmcd_model.evaluation import stress as st
 
