@@ -2,8 +2,9 @@
 
 In the manner of torchvision's reference scripts, a run is set up in one place and trained in
 another (mmcd_model.training.train.train): the benches and the AML baseline build on the same
-pieces instead of copying them. Nothing here writes to the run folder; `train` writes the
-validation pin and the resolved config as it starts.
+pieces instead of copying them. Nothing here writes the run's own files: `train` writes the
+validation pin and the resolved config as it starts, then the checkpoints and the log. (The
+decoded cache and the teacher's logits are built here, under `--cache`, default OUT/cache.)
 
 Order matters for reproducibility: the decoded cache and the teacher come first, then
 `torch.manual_seed(cfg.seed)` and the model, so the initial weights are a function of the seed
