@@ -19,6 +19,7 @@ from mmcd_model.data.augment import Augment
 from mmcd_model.data.case_folder import case_root, read_case
 from mmcd_model.nets.auxiliary import AuxWeights
 from mmcd_model.nets.config import ModelConfig
+from mmcd_model.training import presets
 from mmcd_model.training.presets import AMLSettings, load_preset, sizes_of
 
 ABLATIONS = {"no_self_attention": {"self_attention": False}, "concat": {"aggregator": "concat"}}
@@ -34,8 +35,9 @@ RESUME_KEYS = (
 SCHEDULES = ("constant", "cosine")
 # brake_weight settings counted on the training samples (mmcd_model.training.prepare)
 BALANCED = ("balanced", "balanced_per_scenario")
-# FitConfig fields held as dataclasses, and the dataclass of each
-NESTED = {"augment": Augment, "aux": AuxWeights, "aml": AMLSettings}
+# FitConfig fields held as dataclasses, and the dataclass of each: [train]'s nested tables and
+# the [aml] table
+NESTED = presets.NESTED | {"aml": AMLSettings}
 
 
 @dataclass(frozen=True)
