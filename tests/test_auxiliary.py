@@ -20,6 +20,7 @@ from mmcd_model.data.case_folder import open_split
 from mmcd_model.evaluation import evaluate
 from mmcd_model.nets import auxiliary
 from mmcd_model.nets import batch_keys as BK
+from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.model import build_model
 from mmcd_model.training import train
 from mmcd_model.training.trainer import Trainer
@@ -84,11 +85,9 @@ def test_heads_change_the_loss_and_not_the_deployed_model(world, tmp_path):
 
     _fit(cases["A"], tmp_path / "aux", preset, aux=AUX)
     _fit(cases["A"], tmp_path / "plain", preset)
-    best = torch.load(tmp_path / "aux" / "best.pt", weights_only=True)
-    plain = torch.load(tmp_path / "plain" / "best.pt", weights_only=True)
-    assert "heads" not in best and "heads" in torch.load(
-        tmp_path / "aux" / "last.pt", weights_only=True
-    )
+    best = ck.read_checkpoint(tmp_path / "aux" / "best.pt")
+    plain = ck.read_checkpoint(tmp_path / "plain" / "best.pt")
+    assert "heads" not in best and "heads" in ck.read_checkpoint(tmp_path / "aux" / "last.pt")
     assert best["model"].keys() == plain["model"].keys() == model.state_dict().keys()
     assert best["metrics"]["history"][0]["loss"] != plain["metrics"]["history"][0]["loss"]
     got = [
@@ -141,8 +140,8 @@ def test_feature_distillation_resumes_exactly(world, tmp_path, monkeypatch):
         _fit(cases["D"], tmp_path / "stopped", preset, **recipe)
     monkeypatch.setattr(Trainer, "epoch", epoch)
     resumed = _fit(cases["D"], tmp_path / "stopped", preset, resume=True, **recipe)["history"]
-    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)
-    b = torch.load(tmp_path / "stopped" / "last.pt", weights_only=True)
+    a = ck.read_checkpoint(tmp_path / "straight" / "last.pt")
+    b = ck.read_checkpoint(tmp_path / "stopped" / "last.pt")
     for part in ("model", "heads"):
         assert all(torch.equal(a[part][k], b[part][k]) for k in a[part]), part
     assert a["heads"]["distill.weight"].shape[0] == 32  # the tiny teacher's lidar_feature_dim
@@ -171,7 +170,7 @@ def test_val_trials_on_the_command_line(world, tmp_path):
     assert refused.exit_code != 0 and "--val-trials" in refused.output
     ok = runner.invoke(app, common + ["--out", str(tmp_path / "none"), "--val-trials", "0"])
     assert ok.exit_code == 0, ok.output
-    best = torch.load(tmp_path / "none" / "best.pt", weights_only=True)
+    best = ck.read_checkpoint(tmp_path / "none" / "best.pt")
     assert best["epoch"] == 2 and best["metrics"]["selection"].startswith("the last epoch")
     assert not (tmp_path / "none" / train.VALIDATION_FILE).exists()
 

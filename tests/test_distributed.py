@@ -17,8 +17,8 @@ import sys
 
 import model_fixtures as fx
 import pytest
-import torch
 
+from mmcd_model.nets import checkpoint as ck
 from mmcd_model.training import train
 
 TOLERANCE = 1e-5
@@ -54,8 +54,8 @@ def test_two_process_gloo_run_matches_one_process(tmp_path):
     ]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
-    one = torch.load(tmp_path / "one" / "last.pt", weights_only=True)
-    two = torch.load(tmp_path / "two" / "last.pt", weights_only=True)
+    one = ck.read_checkpoint(tmp_path / "one" / "last.pt")
+    two = ck.read_checkpoint(tmp_path / "two" / "last.pt")
     assert one["step"] == two["step"] == 12
     assert one["config"]["slots"] == two["config"]["slots"] == 2
     params = [
@@ -63,7 +63,7 @@ def test_two_process_gloo_run_matches_one_process(tmp_path):
     ]  # BN buffers differ
     worst = max(float((one["model"][k] - two["model"][k]).abs().max()) for k in params)
     assert worst < TOLERANCE
-    moved = torch.load(tmp_path / "one" / "best.pt", weights_only=True)["metrics"]["history"]
+    moved = ck.read_checkpoint(tmp_path / "one" / "best.pt")["metrics"]["history"]
     assert (
         [r["samples"] for r in moved]
         == [r["samples"] for r in two["metrics"]["history"]]

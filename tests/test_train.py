@@ -69,8 +69,8 @@ def test_resume_continues_exactly(world, tmp_path):
     with pytest.raises(UserError, match="already holds a run; pass --resume"):
         fit(world, "A", root / "stopped", epochs=2)
     resumed = fit(world, "A", root / "stopped", epochs=2, resume=True)["history"]
-    a = torch.load(root / "straight" / "last.pt", weights_only=True)
-    b = torch.load(root / "stopped" / "last.pt", weights_only=True)
+    a = ck.read_checkpoint(root / "straight" / "last.pt")
+    b = ck.read_checkpoint(root / "stopped" / "last.pt")
     assert a["step"] == b["step"] == 12 and a["epoch"] == b["epoch"] == 2
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
@@ -110,8 +110,8 @@ def test_resume_is_exact_with_schedule_augmentation_and_validation(world, tmp_pa
         fit(world, "C", root / "recipe-stopped", **recipe)
     monkeypatch.setattr(Trainer, "epoch", epoch)
     resumed = fit(world, "C", root / "recipe-stopped", resume=True, **recipe)["history"]
-    a = torch.load(root / "recipe-straight" / "last.pt", weights_only=True)
-    b = torch.load(root / "recipe-stopped" / "last.pt", weights_only=True)
+    a = ck.read_checkpoint(root / "recipe-straight" / "last.pt")
+    b = ck.read_checkpoint(root / "recipe-stopped" / "last.pt")
     assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
     assert [r["loss"] for r in straight] == [r["loss"] for r in resumed]
     assert [r["val_score"] for r in straight] == [r["val_score"] for r in resumed]
@@ -153,7 +153,7 @@ def test_rgb_rate_scale_applies_to_the_rgb_model_only_and_resumes_exactly(
 def test_a_run_saved_before_a_setting_existed_resumes_with_its_default(world, tmp_path):
     root = tmp_path
     fit(world, "A", root / "older", epochs=1)
-    ckpt = torch.load(root / "older" / "last.pt", weights_only=True)
+    ckpt = ck.read_checkpoint(root / "older" / "last.pt")
     fit_saved = ckpt["config"]["fit"]
     del fit_saved["rgb_lr_scale"]  # as a run of an earlier version saved it
     # and its nested tables as the preset gave them, only the keys set: the defaults fill in
@@ -245,7 +245,7 @@ def test_student_gets_rgb_only_and_teacher_both(world, tmp_path, monkeypatch):
     assert [m for m, _ in seen if m == {"rgb", "lidar"}] == []  # its logits were cached
     assert all("lidar" not in k and "lidar_mask" not in k for k in students)
     assert all({"lidar", "rgb"} <= k for k in teachers)
-    saved = torch.load(root / "student" / "best.pt", weights_only=True)
+    saved = ck.read_checkpoint(root / "student" / "best.pt")
     assert saved["model_config"]["use_lidar"] is False and saved["config"]["fit"]["kd_alpha"] == 0.5
 
 
@@ -289,7 +289,7 @@ def test_rgb_weights_file_initialises_the_trunk(world, tmp_path):
             rgb_weights=str(tmp_path / "resnet18.pth"),
         )
     )
-    saved = torch.load(root / "pretrained" / "best.pt", weights_only=True)["model"]
+    saved = ck.read_checkpoint(root / "pretrained" / "best.pt")["model"]
     assert torch.equal(saved["rgb.encoder.trunk.conv1.weight"], state["conv1.weight"])
     assert torch.equal(
         saved["rgb.encoder.trunk.layer4.1.conv2.weight"], state["layer4.1.conv2.weight"]

@@ -6,10 +6,10 @@ import json
 
 import model_fixtures as fx
 import pytest
-import torch
 
 from cli.errors import UserError
 from mmcd_data import schema
+from mmcd_model.nets import checkpoint as ck
 from mmcd_model.training import train, validation
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -81,6 +81,6 @@ def test_validation_trials_never_train_and_never_test(tmp_path, monkeypatch):
     assert len(held) == 2 and held <= train_trials  # one per scenario, from the train split
     assert {trial(k) for k in validated} == held
     assert {trial(k) for k in trained} == train_trials - held  # never a validation or test trial
-    ckpt = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
+    ckpt = ck.read_checkpoint(tmp_path / "run" / "best.pt")
     assert ckpt["metrics"]["selection"].startswith("highest validation score")
     assert all("val_score" in r for r in ckpt["metrics"]["history"])
