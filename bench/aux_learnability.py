@@ -53,7 +53,8 @@ def sample(trial: str, scenario: str, frame: int, args) -> dict[str, bytes]:
     brake = int(lateral > 0) if args.mode == "side" else int(rng.random() < 0.4)
     shown = 1 if args.mode == "side" else brake
     witness = np.asarray(POSES["cav1"])
-    centre = (witness @ np.array([20.0, lateral, 0.75, 1.0]))[:3]
+    hazard = fx.hazard_ground_truth(POSES, shown, ("cav1",), lateral)  # seen by cav1 when shown
+    centre = np.asarray(hazard[schema.META_HAZARD_ACTOR]["center"])
     out, agents = {}, {}
     for agent in POSES:
         img = rng.integers(0, 90, (H, W, 3), dtype=np.uint8)
@@ -74,15 +75,6 @@ def sample(trial: str, scenario: str, frame: int, args) -> dict[str, bytes]:
             "camera": CAMERA,
             "camera_mount": fx.CAMERA_MOUNT,
         }
-    box = {
-        "id": 7,
-        "class": "car",
-        "center": centre.tolist(),
-        "size": [4.0, 1.8, 1.5],
-        "yaw": 0.0,
-        "velocity": [-8.0, 0.0, 0.0],
-    }
-    pixels = {a: {"pixels": 100 if a == "cav1" and shown else 0, "lidar_returns": 0} for a in POSES}
     meta = {
         "scenario": scenario,
         "trial_id": trial,
@@ -90,8 +82,7 @@ def sample(trial: str, scenario: str, frame: int, args) -> dict[str, bytes]:
         "t_ns": frame * 100_000_000,
         "brake_raw": float(brake),
         "agents": agents,
-        schema.META_HAZARD_ACTOR: box,
-        "hazard": {"actor": 7, "agents": pixels},
+        **hazard,
     }
     out[schema.MEMBER_META] = json.dumps(meta, sort_keys=True).encode()
     out[schema.MEMBER_BRAKE] = str(brake).encode()

@@ -91,13 +91,16 @@ CAMERA_MOUNT = [
 ]
 
 
-def hazard_ground_truth(agent_poses: dict[str, list], brake: int, visible_to) -> dict:
-    """meta.json's hazard records: a car 20 m ahead of the first agent in `visible_to`, seen by
-    those agents (100 px) on brake frames, by nobody otherwise."""
+def hazard_ground_truth(
+    agent_poses: dict[str, list], brake: int, visible_to, lateral: float = 0.0
+) -> dict:
+    """meta.json's hazard records: a car 20 m ahead of the first agent in `visible_to` (and
+    `lateral` m to its left), seen by those agents (100 px) on brake frames, by nobody
+    otherwise."""
     witness = next(
         (a for a in agent_poses if visible_to is None or a in visible_to), next(iter(agent_poses))
     )
-    centre = (np.asarray(agent_poses[witness]) @ np.array([20.0, 0.0, 0.75, 1.0]))[:3]
+    centre = (np.asarray(agent_poses[witness]) @ np.array([20.0, lateral, 0.75, 1.0]))[:3]
     box = {
         "id": 7,
         "class": "car",

@@ -65,6 +65,13 @@ def start_gated(
     return proc, gate
 
 
+def start_gated_ingest(tmp_path: Path, ds: Path) -> tuple[subprocess.Popen, Path]:
+    """`mmcd-data ingest SRC --out DS` in a child held at its shard stage (SRC = tmp_path/src)."""
+    target = "mmcd_data.ingest.dataset.build_shards"
+    args = ("ingest", str(tmp_path / "src"), "--out", str(ds), "--no-progress")
+    return start_gated(tmp_path, target, "cli.data", *args)
+
+
 def wait_for_lock(folder: Path, proc: subprocess.Popen) -> Holder:
     """The first writer's holder record, once its lock is taken."""
     deadline = time.monotonic() + 90
@@ -129,16 +136,7 @@ def leave_lock(folder: Path, pid: int, host: str | None = None) -> None:
 def test_a_second_ingest_is_refused_naming_the_first_which_completes(tmp_path):
     write_sources(tmp_path / "src")
     ds = tmp_path / "ds"
-    proc, gate = start_gated(
-        tmp_path,
-        "mmcd_data.ingest.dataset.build_shards",
-        "cli.data",
-        "ingest",
-        str(tmp_path / "src"),
-        "--out",
-        str(ds),
-        "--no-progress",
-    )
+    proc, gate = start_gated_ingest(tmp_path, ds)
     first = wait_for_lock(ds, proc)
     refused_at_once(lambda: ingest(tmp_path / "src", ds), first, "mmcd-data ingest")
     assert "2 trials" in finish(proc, gate)
@@ -213,16 +211,7 @@ def test_a_lock_left_by_a_killed_writer_is_taken_over_with_a_note(tmp_path, caps
 def test_a_sigkilled_writer_does_not_block_the_next_run(tmp_path):
     write_sources(tmp_path / "src")
     ds = tmp_path / "ds"
-    proc, _gate = start_gated(
-        tmp_path,
-        "mmcd_data.ingest.dataset.build_shards",
-        "cli.data",
-        "ingest",
-        str(tmp_path / "src"),
-        "--out",
-        str(ds),
-        "--no-progress",
-    )
+    proc, _gate = start_gated_ingest(tmp_path, ds)
     wait_for_lock(ds, proc)
     proc.kill()  # SIGKILL: nothing runs on the way out, the lock file stays
     proc.communicate()
@@ -234,16 +223,7 @@ def test_a_sigkilled_writer_does_not_block_the_next_run(tmp_path):
 def test_sigterm_releases_the_lock_and_leaves_no_partials(tmp_path):
     write_sources(tmp_path / "src")
     ds = tmp_path / "ds"
-    proc, _gate = start_gated(
-        tmp_path,
-        "mmcd_data.ingest.dataset.build_shards",
-        "cli.data",
-        "ingest",
-        str(tmp_path / "src"),
-        "--out",
-        str(ds),
-        "--no-progress",
-    )
+    proc, _gate = start_gated_ingest(tmp_path, ds)
     wait_for_lock(ds, proc)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)

@@ -196,10 +196,15 @@ ORDERINGS = (
 )
 
 
-def setting_value(runs: dict, run: str, scenarios, metric: str) -> float | None:
+def holds_alone(runs: dict, scenarios) -> bool:
+    """Whether the data holds these scenarios and no others (one setting alone)."""
+    return set(scenarios) == set(data_scenarios(runs))
+
+
+def setting_value(runs: dict, run: str, scenarios, metric: str, alone: bool) -> float | None:
     """A run's metric over a setting: over all its test frames where the data holds that setting
-    alone, else the mean of the setting's per-scenario values (None if one is missing)."""
-    if set(scenarios) == set(data_scenarios(runs)):
+    `alone`, else the mean of the setting's per-scenario values (None if one is missing)."""
+    if alone:
         return measured(runs, run, OVERALL, metric)
     values = [measured(runs, run, sc, metric) for sc in scenarios]
     return None if not values or None in values else sum(values) / len(values)
@@ -211,10 +216,11 @@ def orderings(runs: dict, scenarios=None) -> list[tuple[str, str, str]]:
     both and better on one, ✘ where it is worse on one, "–" where a run was not measured.
     Computed from the runs, never typed."""
     scenarios = data_scenarios(runs) if scenarios is None else list(scenarios)
+    alone = holds_alone(runs, scenarios)
     out = []
     for claim, better, worse in ORDERINGS:
-        a = [setting_value(runs, better, scenarios, m) for m in METRICS]
-        b = [setting_value(runs, worse, scenarios, m) for m in METRICS]
+        a = [setting_value(runs, better, scenarios, m, alone) for m in METRICS]
+        b = [setting_value(runs, worse, scenarios, m, alone) for m in METRICS]
         if None in a or None in b:
             out.append((claim, "–", "not measured"))
             continue
@@ -225,8 +231,7 @@ def orderings(runs: dict, scenarios=None) -> list[tuple[str, str, str]]:
 
 
 def orderings_section(runs: dict, title: str, scenarios) -> list[str]:
-    alone = set(scenarios) == set(data_scenarios(runs))
-    over = "all test frames" if alone else "the mean over its scenarios"
+    over = "all test frames" if holds_alone(runs, scenarios) else "the mean over its scenarios"
     lines = [f"## {title}: the paper's orderings as measured ({over})", ""]
     lines += [f"- {mark} {claim} — {detail}" for claim, mark, detail in orderings(runs, scenarios)]
     return lines

@@ -63,8 +63,7 @@ class Run:
     model: torch.nn.Module
     heads: torch.nn.Module | None  # the training-only auxiliary heads, if any
     optimizer: torch.optim.Optimizer
-    trainer: Trainer
-    aux: auxiliary.AuxWeights  # the heads' weights this run can have (active_aux)
+    trainer: Trainer  # its aux: the heads' weights this run can have (active_aux)
     history: list[dict]  # per epoch; a resumed run's earlier epochs included
     start_epoch: int
 
@@ -138,9 +137,7 @@ def prepare(cfg: FitConfig, ranks: distributed.Ranks | None = None) -> Run:
         cfg, mcfg, trained, optimizer, data, ranks,
         teacher_logits=soft, step=step, aux=aux, teacher_features=features,
     )  # fmt: skip
-    return Run(
-        cfg, ranks, case, mcfg, data, model, heads, optimizer, trainer, aux, history, start_epoch
-    )
+    return Run(cfg, ranks, case, mcfg, data, model, heads, optimizer, trainer, history, start_epoch)
 
 
 def trainer_for(

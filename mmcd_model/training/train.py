@@ -120,7 +120,7 @@ def train(run: Run) -> dict:
             out / schema.RESOLVED_CONFIG,
             resolved(cfg, mcfg, run.case, data.plan)
             | {"brake_weight": data.brake_weight}
-            | {"aux_active": asdict(run.aux)},
+            | {"aux_active": asdict(run.trainer.aux)},
         )
     history = run.history
     for epoch in range(run.start_epoch, cfg.epochs):
