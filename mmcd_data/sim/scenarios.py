@@ -302,7 +302,13 @@ def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     b.background(n_background, list(layout.lanes))
     # The truck faces the ego, so the threat is behind it: its LiDAR cannot see it; the cars
     # waiting on the cross street look across the main road.
-    return b, ego, threat, witnesses, None, (26.0, 5.25, 0.0)  # the oncoming lane, 20–35 m out
+    # The UAV: the oncoming platoon is 10–37 m out (east of the junction) while the ego brakes
+    # for it, longer than a camera looking down the lane covers from 22–30 m up (its 46° side
+    # does). Its camera therefore looks across the lane (north), the 60° side along it: ±13–18 m
+    # of lane around x = 22.5 from that height. The station is 6 m south of the lane: 26 m up, a
+    # 77° pitch (the middle of the draws) puts the optical axis on it, and every draw keeps it
+    # in view.
+    return b, ego, threat, witnesses, None, (22.5, 5.25 - 6.0, np.pi / 2)
 
 
 def red_light(rng: np.random.Generator, accident: bool, n_background: int, dt: float):
@@ -405,10 +411,11 @@ def build_scene(
 def _hover(b: _Builder, ego: int, approach, rng) -> Hover:
     """Above the hazard's approach to the conflict zone, looking steeply down along it.
 
-    `approach` is (x, y, heading the camera looks) over the stretch of lane where the hazards are
-    while the ego waits for them (overtaking: the oncoming lane 20–50 m ahead of the ego). 22–30 m
-    up with a 60° camera, a car below fills 300–500 px of a 224×168 image: from the 30–50 m of a
-    wide survey view it would be 50.
+    `approach` is the station's ground point (x, y) and the heading its camera looks, chosen by
+    each scenario so that the stretch of lane where the hazards are while the ego waits for them
+    is in view (overtaking: the oncoming lane 20–50 m ahead of the ego; the left turn looks
+    across its lane, see `left_turn`). 22–30 m up with a 60° camera, a car below fills
+    300–500 px of a 224×168 image: from the 30–50 m of a wide survey view it would be 50.
     """
     if approach is None:
         ex, _ = _xy(b, ego)
