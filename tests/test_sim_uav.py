@@ -61,3 +61,31 @@ def test_uav_holds_station_with_drift_and_is_in_the_ground_truth():
         trial.cameras["uav1"].fx < trial.cameras["ego"].fx * 2
         and trial.cameras["uav1"].fx > trial.cameras["ego"].fx
     )
+
+
+def test_the_left_turn_uav_sees_the_whole_stretch_where_the_platoon_waits_for_the_ego():
+    """While the ego waits to turn, the oncoming platoon is 10–37 m east of the junction on the
+    lane at y = 5.25 m (BENCHMARKS.md, "Witnesses and braking"). For every draw of the station
+    (position, height, pitch; drift left out, it moves the UAV by at most 2 m), at least 12.5–32 m
+    of that stretch, at a car's mid-height, projects inside the UAV camera's image (the station's
+    ±3 m and its height move the ends; most draws cover all of it)."""
+    from mmcd_data.sim.scenarios import build_scene
+    from mmcd_data.view_targets import project
+
+    cam = CameraSpec(hfov_deg=sensors.AERIAL_HFOV_DEG).intrinsics()
+    k = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]])
+    lane = np.column_stack([np.linspace(12.5, 32, 40), np.full(40, 5.25), np.full(40, 0.75)])
+    for seed in range(24):
+        scene = build_scene(
+            "aerial_left_turn", np.random.default_rng(seed), True, n_background=0, dt=0.1
+        )
+        h = scene.hover
+        world_from_camera = sensors.pose_matrix(h.x, h.y, h.yaw, h.z) @ (
+            sensors.aerial_camera_mount(h.pitch_deg)
+        )
+        uv, front = project(lane, world_from_camera, k)
+        assert front.all(), (seed, h)
+        inside = (
+            (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        )
+        assert inside.all(), (seed, h, uv[~inside])
