@@ -409,7 +409,7 @@ def build_scene(
 
 
 def _hover(b: _Builder, ego: int, approach, rng) -> Hover:
-    """Above the hazard's approach to the conflict zone, looking steeply down along it.
+    """Above the hazard's approach to the conflict zone, looking steeply down at it.
 
     `approach` is the station's ground point (x, y) and the heading its camera looks, chosen by
     each scenario so that the stretch of lane where the hazards are while the ego waits for them
