@@ -24,36 +24,32 @@ from pathlib import Path
 import numpy as np
 
 from mmcd_data.mcap.trial_io import read_recording
-from mmcd_data.probe.learnability import oracle_classifier
+from mmcd_data.metrics import balanced_accuracy
+from mmcd_data.probe.features import GridSpec, occupancy_counts
+from mmcd_data.probe.learnability import oracle_classifier, score
 
-X_RANGE, Y_RANGE, CELL_M = (-10.0, 50.0), (-20.0, 20.0), 4.0
-NX = int((X_RANGE[1] - X_RANGE[0]) / CELL_M)
-NY = int((Y_RANGE[1] - Y_RANGE[0]) / CELL_M)
+# ego base_link: 10 m behind to 50 m ahead, 20 m to either side, the probe's 4 m cells
+GRID = GridSpec(x_min=-10.0, x_max=50.0, y_min=-20.0, y_max=20.0)
 
 
-def frame_grid(actors: dict, ego_from_world: np.ndarray, mark_hazard: bool) -> np.ndarray:
-    """(channels · NX · NY,) grid of one frame: count, mean vx, mean vy [, hazard here]."""
-    grid = np.zeros((4 if mark_hazard else 3, NX, NY), np.float32)
+def frame_grids(actors: dict, ego_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's grids, plain (count, mean vx, mean vy per cell) and with a fourth channel
+    (the hazard's cell), from every vehicle but the ego (the one whose centre is nearest its
+    pose) and the UAV."""
+    vehicles = [b for b in actors["actors"] if b["class"] != "uav"]
+    centres = np.array([b["center"] for b in vehicles], np.float64)
+    others = np.arange(len(vehicles)) != np.argmin(
+        np.linalg.norm(centres[:, :2] - ego_pose[:2, 3], axis=1)
+    )
+    ego_from_world = np.linalg.inv(ego_pose)
     rot = ego_from_world[:3, :3]
-    ego_id = actors.get("ego_id")
-    for box in actors["actors"]:
-        if box["class"] == "uav" or box["id"] == ego_id:
-            continue
-        c = ego_from_world @ np.append(np.asarray(box["center"], np.float64), 1.0)
-        i = int((c[0] - X_RANGE[0]) // CELL_M)
-        j = int((c[1] - Y_RANGE[0]) // CELL_M)
-        if not (0 <= i < NX and 0 <= j < NY):
-            continue
-        v = rot @ np.asarray(box.get("velocity", (0.0, 0.0, 0.0)), np.float64)
-        grid[0, i, j] += 1
-        grid[1, i, j] += v[0]
-        grid[2, i, j] += v[1]
-        if mark_hazard and box["id"] == actors.get("hazard"):
-            grid[3, i, j] = 1
-    occupied = grid[0] > 0
-    grid[1][occupied] /= grid[0][occupied]
-    grid[2][occupied] /= grid[0][occupied]
-    return grid.ravel()
+    at = (centres @ rot.T + ego_from_world[:3, 3])[others]
+    velocity = np.array([b.get("velocity", (0.0, 0.0, 0.0)) for b in vehicles])[others] @ rot.T
+    count = occupancy_counts(at, GRID)
+    mean = [occupancy_counts(at, GRID, velocity[:, k]) / np.maximum(count, 1) for k in (0, 1)]
+    plain = np.concatenate([count, *mean]).astype(np.float32)
+    hazard = np.array([b["id"] == actors.get("hazard") for b in vehicles])[others]
+    return plain, np.concatenate([plain, (occupancy_counts(at[hazard], GRID) > 0)])
 
 
 def trial_rows(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -65,32 +61,16 @@ def trial_rows(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for a in rec.actions:
         if a.t_ns not in actors or a.t_ns not in ego:
             continue
-        pose = np.asarray(ego[a.t_ns], np.float64)
-        boxes = actors[a.t_ns]
-        # the ego's own box: the vehicle whose centre is nearest its pose
-        ego_id = min(
-            (b for b in boxes["actors"] if b["class"] != "uav"),
-            key=lambda b: np.linalg.norm(np.asarray(b["center"][:2]) - pose[:2, 3]),
-        )["id"]
-        frame = boxes | {"ego_id": ego_id}
-        plain.append(frame_grid(frame, np.linalg.inv(pose), False))
-        marked.append(frame_grid(frame, np.linalg.inv(pose), True))
+        grids = frame_grids(actors[a.t_ns], np.asarray(ego[a.t_ns], np.float64))
+        plain.append(grids[0])
+        marked.append(grids[1])
         brake.append(int(a.value["brake"]))
     return np.array(plain), np.array(marked), np.array(brake, bool)
 
 
 def scores(train: tuple, test: tuple, seed: int) -> dict:
-    clf = oracle_classifier(seed).fit(train[0], train[1])
-    said = clf.predict(test[0]).astype(bool)
-    truth = test[1]
-    adr = float(said[truth].mean()) if truth.any() else float("nan")
-    drive_recall = float((~said[~truth]).mean())
-    ir = float((said == truth).mean())
-    return {
-        "adr": round(adr, 4),
-        "ir": round(ir, 4),
-        "balanced": round((adr + drive_recall) / 2, 4),
-    }
+    said = oracle_classifier(seed).fit(*train).predict(test[0]).astype(bool)
+    return score(said, test[1]) | {"balanced": round(balanced_accuracy(said, test[1]), 4)}
 
 
 def main() -> None:

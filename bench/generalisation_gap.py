@@ -47,16 +47,25 @@ def score(model, cached, rows: np.ndarray, mcfg) -> dict:
     return out
 
 
-def measure(folder: Path, ckpt_name: str, every: int) -> dict:
+def open_run(folder: Path, ckpt_name: str):
+    """A fit folder's checkpoint in eval mode (as `eval` scores it), its model config and the
+    fit settings it was trained with."""
     model, ckpt = ck.load_checkpoint(folder / ckpt_name)
     model.eval()
-    mcfg = ck.model_config_of(ckpt, folder / ckpt_name)
-    fit = ckpt["config"]["fit"]
+    return model, ckpt, ck.model_config_of(ckpt, folder / ckpt_name), ckpt["config"]["fit"]
+
+
+def train_cache(folder: Path, fit: dict, mcfg):
+    """The fit's own decoded cache of its train split (its `--cache`, default FOLDER/cache),
+    which carries the auxiliary targets as every training cache does."""
     split = open_split(Path(fit["data"]), "train")
-    cache_root = Path(fit["cache"]) if fit.get("cache") else folder / "cache"
-    cached = decoded_cache.open_or_build(
-        split, loader.spec_for(mcfg, targets=True), cache_root
-    )  # the fit's own cache
+    root = Path(fit["cache"]) if fit.get("cache") else folder / "cache"
+    return decoded_cache.open_or_build(split, loader.spec_for(mcfg, targets=True), root)
+
+
+def measure(folder: Path, ckpt_name: str, every: int) -> dict:
+    model, ckpt, mcfg, fit = open_run(folder, ckpt_name)
+    cached = train_cache(folder, fit, mcfg)
     held = validation.held_out(validation.read_pin(folder / "validation.json"))
     trials, frames = cached.trials, cached.frames
     in_val = np.array([t in held for t in trials])

@@ -20,28 +20,21 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from generalisation_gap import open_run, train_cache  # a sibling in bench/
 
 from mmcd_model.data import cache as decoded_cache
 from mmcd_model.data import loader
 from mmcd_model.data.case_folder import open_split
-from mmcd_model.nets import checkpoint as ck
 from mmcd_model.training.trainer import predict
 
 
 def per_trial(folder: Path, split_name: str, scenario: str, test_cache: Path) -> dict:
-    model, ckpt = ck.load_checkpoint(folder / "best.pt")
-    model.eval()
-    mcfg = ck.model_config_of(ckpt, folder / "best.pt")
-    fit = ckpt["config"]["fit"]
-    split = open_split(Path(fit["data"]), split_name)
-    if split_name == "train":  # the fit's own decoded cache
-        root = Path(fit["cache"]) if fit.get("cache") else folder / "cache"
-    else:
-        root = test_cache
-    # the train split's cache holds the auxiliary targets (its digest covers them); the test
-    # split is decoded without, as eval decodes it
-    spec = loader.spec_for(mcfg, targets=split_name == "train")
-    cached = decoded_cache.open_or_build(split, spec, root)
+    model, _, mcfg, fit = open_run(folder, "best.pt")
+    if split_name == "train":
+        cached = train_cache(folder, fit, mcfg)
+    else:  # decoded without the auxiliary targets, as eval decodes a test split
+        split = open_split(Path(fit["data"]), split_name)
+        cached = decoded_cache.open_or_build(split, loader.spec_for(mcfg), test_cache)
     rows = np.array([i for i, s in enumerate(cached.scenarios) if s == scenario], dtype=np.int64)
     if rows.size == 0:
         raise SystemExit(f"{folder}: no {scenario!r} frames in its {split_name} split")

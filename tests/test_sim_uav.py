@@ -73,7 +73,7 @@ def test_the_left_turn_uav_sees_the_whole_stretch_where_the_platoon_waits_for_th
     from mmcd_data.view_targets import project
 
     cam = CameraSpec(hfov_deg=sensors.AERIAL_HFOV_DEG).intrinsics()
-    k = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]])
+    k = cam.matrix()
     lane = np.column_stack([np.linspace(12.5, 32, 40), np.full(40, 5.25), np.full(40, 0.75)])
     for seed in range(24):
         scene = build_scene(

@@ -150,8 +150,11 @@ def points_in_ego(
     return points[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
 
 
-def occupancy_counts(points_ego: np.ndarray, grid: GridSpec) -> np.ndarray:
-    """(H·W,) int64 above-ground return counts per cell; points outside the grid are dropped."""
+def occupancy_counts(
+    points_ego: np.ndarray, grid: GridSpec, weights: np.ndarray | None = None
+) -> np.ndarray:
+    """(H·W,) int64 above-ground return counts per cell; points outside the grid are dropped.
+    With `weights` (one per point), the float64 sum of the kept points' weights per cell."""
     nx, ny = grid.shape
     ix = np.floor((points_ego[:, 0] - grid.x_min) / grid.cell_m)
     iy = np.floor((points_ego[:, 1] - grid.y_min) / grid.cell_m)
@@ -163,7 +166,9 @@ def occupancy_counts(points_ego: np.ndarray, grid: GridSpec) -> np.ndarray:
         & (iy >= 0)
         & (iy < ny)
     )
-    return np.bincount((ix[keep] * ny + iy[keep]).astype(np.int64), minlength=nx * ny)
+    cells = (ix[keep] * ny + iy[keep]).astype(np.int64)
+    kept = None if weights is None else np.asarray(weights, np.float64)[keep]
+    return np.bincount(cells, weights=kept, minlength=nx * ny)
 
 
 def lidar_grids(
