@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mmcd_data import pins
 from mmcd_data.mcap.trial_io import read_recording
 from mmcd_data.metrics import balanced_accuracy
 from mmcd_data.probe.features import GridSpec, occupancy_counts
@@ -81,7 +82,7 @@ def main() -> None:
     p.add_argument("--pin", type=Path, required=True, help="split pin (train / test trials)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
-    pin = json.loads(a.pin.read_text())
+    pin = pins.read(a.pin, pins.SPLIT_FORMAT)  # a clear error for a file that is not a split pin
     out = {}
     print("| scenario | every vehicle, hazard not marked | hazard's cell marked |")
     print("|---|---|---|")
