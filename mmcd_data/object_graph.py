@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmcd_data import schema
-from mmcd_data.view_targets import intrinsics_matrix
+from mmcd_data.view_targets import in_boxes, intrinsics_matrix
 
 CLASS_CODES = {name: i for i, name in enumerate(schema.ACTOR_CLASSES)}  # uint8 in the message
 SPATIAL, TEMPORAL = 0, 1  # edge types; `merge` adds cross-vehicle edges as SPATIAL
@@ -134,20 +134,6 @@ def back_project(view: View, stride: int) -> np.ndarray:
         view.camera_mount, np.float64
     )
     return np.column_stack([x, y, z]) @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
-
-
-def in_boxes(points: np.ndarray, boxes: Sequence[Mapping]) -> np.ndarray:
-    """(P, M) bool: whether point p lies inside ground-truth box m {center, size, yaw}."""
-    centre = np.array([b["center"] for b in boxes], np.float64).reshape(-1, 3)
-    half = np.array([b["size"] for b in boxes], np.float64).reshape(-1, 3) / 2
-    yaw = np.array([b["yaw"] for b in boxes], np.float64)
-    d = points[:, None, :] - centre[None]  # (P, M, 3)
-    c, s = np.cos(yaw)[None], np.sin(yaw)[None]
-    return (
-        (np.abs(c * d[..., 0] + s * d[..., 1]) <= half[None, :, 0])
-        & (np.abs(-s * d[..., 0] + c * d[..., 1]) <= half[None, :, 1])
-        & (np.abs(d[..., 2]) <= half[None, :, 2])
-    )
 
 
 def detect(

@@ -18,6 +18,7 @@ import numpy as np
 from mmcd_data import schema
 from mmcd_data.strict_json import encode_json, to_plain  # noqa: F401 (re-exported: the sample encoding)
 from mmcd_data.trial import AgentFrame, CameraIntrinsics, Frame, Trial
+from mmcd_data.view_targets import in_boxes
 
 
 def encode_npy(points: np.ndarray) -> bytes:
@@ -97,7 +98,41 @@ def frame_meta(trial: Trial, frame: Frame) -> dict[str, Any]:
     box = hazard_box(frame.actors)
     if box is not None:
         meta[schema.META_HAZARD_ACTOR] = box
+    actors = actor_entries(trial, frame)
+    if actors is not None:
+        meta[schema.META_ACTORS] = actors
     return meta
+
+
+def actor_entries(trial: Trial, frame: Frame) -> list[dict[str, Any]] | None:
+    """The frame's ground-truth actors within `schema.ACTOR_RANGE_M` of the ego, each with the
+    count of every agent's LiDAR returns inside its box (docs/data-contract.md §3.3); None when the
+    source has no actors' ground truth.
+
+    The counts are the occlusion test of the auxiliary targets (`view_targets.vehicle_targets`):
+    a LiDAR ray stops at the first surface, so a car hidden behind a building or a truck gets no
+    returns from that agent, and any source with LiDAR and boxes has them."""
+    listed = (frame.actors or {}).get("actors")
+    if listed is None:
+        return None
+    ego_xy = frame.agents[schema.EGO].pose[:2, 3]
+    near = [
+        a
+        for a in listed
+        if np.hypot(*(np.asarray(a["center"][:2], np.float64) - ego_xy)) <= schema.ACTOR_RANGE_M
+    ]
+    returns: dict[str, np.ndarray] = {}
+    for name, af in sorted_agents(frame):
+        mount = trial.lidar_mounts.get(name)
+        if af.lidar is None or mount is None or not near:
+            continue
+        world_from_lidar = af.pose @ mount
+        points = af.lidar[:, :3].astype(np.float64) @ world_from_lidar[:3, :3].T
+        returns[name] = in_boxes(points + world_from_lidar[:3, 3], near).sum(0)
+    return [
+        {**a, schema.META_LIDAR_RETURNS: {n: int(c[i]) for n, c in returns.items()}}
+        for i, a in enumerate(near)
+    ]
 
 
 def hazard_box(actors: dict[str, Any] | None) -> dict[str, Any] | None:

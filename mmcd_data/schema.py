@@ -117,6 +117,15 @@ MEMBER_BRAKE = "brake.cls"
 # meta.json: the ground-truth box of the actor that makes the ego brake, world frame, present
 # only when there is one: {"id", "class", "center": [x, y, z], "size": [l, w, h], "yaw", "velocity"}
 META_HAZARD_ACTOR = "hazard_actor"
+# meta.json: every vehicle of `/ground_truth/actors` within ACTOR_RANGE_M of the ego, world frame,
+# each with how many of each agent's LiDAR returns fall inside its box (an occlusion-aware "who
+# sees it"), present only when the source has the actors' ground truth: [{"id", "class",
+# "center", "size", "yaw", "velocity", "lidar_returns": {agent: n}}]
+META_ACTORS = "actors"
+META_LIDAR_RETURNS = "lidar_returns"
+# Farther from the ego, a car is under a pixel of the model's input in every camera near the ego
+# and outside every ego-frame grid the toolkit draws (the LiDAR stage's box ends at 60 m).
+ACTOR_RANGE_M = 100.0
 # The other keys of meta.json (docs/data-contract.md §3.2; written by `samples.frame_meta`, read
 # through `sample_meta`): per frame ...
 META_SCENARIO = "scenario"

@@ -19,7 +19,7 @@ none (`SampleTargets.available` False), and a trainer that asks for them says so
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,6 +51,20 @@ def box_corners(box: dict) -> np.ndarray:
     c, s = np.cos(box["yaw"]), np.sin(box["yaw"])
     xy = local[:, :2] @ np.array([[c, s], [-s, c]])
     return np.column_stack([xy, local[:, 2]]) + np.asarray(box["center"], np.float64)
+
+
+def in_boxes(points: np.ndarray, boxes: Sequence[Mapping]) -> np.ndarray:
+    """(P, M) bool: whether point p lies inside ground-truth box m {center, size, yaw}."""
+    centre = np.array([b["center"] for b in boxes], np.float64).reshape(-1, 3)
+    half = np.array([b["size"] for b in boxes], np.float64).reshape(-1, 3) / 2
+    yaw = np.array([b["yaw"] for b in boxes], np.float64)
+    d = points[:, None, :] - centre[None]  # (P, M, 3)
+    c, s = np.cos(yaw)[None], np.sin(yaw)[None]
+    return (
+        (np.abs(c * d[..., 0] + s * d[..., 1]) <= half[None, :, 0])
+        & (np.abs(-s * d[..., 0] + c * d[..., 1]) <= half[None, :, 1])
+        & (np.abs(d[..., 2]) <= half[None, :, 2])
+    )
 
 
 def project(
@@ -118,15 +132,101 @@ def sample_targets(meta: dict, agents: Sequence[str], views: int) -> SampleTarge
             centre[i] = uv
     seen = bool(in_view.any())
     if seen:
-        hazard_ego[:] = hazard_in_ego_frame(
+        hazard_ego[:] = box_in_ego_frame(
             box, np.asarray(entries[schema.EGO][schema.META_POSE], np.float64)
         )
     return SampleTargets(True, in_view, centre, seen, hazard_ego)
 
 
-def hazard_in_ego_frame(box: dict, ego_pose: np.ndarray) -> np.ndarray:
+def box_in_ego_frame(box: dict, ego_pose: np.ndarray) -> np.ndarray:
     """(x, y, vx, vy) of the box's centre and velocity in the ego's base_link (x forward, y
     left)."""
     centre = np.linalg.inv(ego_pose) @ np.append(np.asarray(box["center"], np.float64), 1.0)
     velocity = ego_pose[:3, :3].T @ np.asarray(box.get("velocity", (0.0, 0.0, 0.0)), np.float64)
     return np.array([centre[0], centre[1], velocity[0], velocity[1]], np.float32)
+
+
+# A vehicle with fewer of an agent's LiDAR returns inside its box counts as hidden from that
+# agent's camera: the LiDAR sits on the same roof, and at the downsampled 8192 points a car at
+# 60 m in the open still gets 5–10 returns.
+MIN_RETURNS = 3
+# The nearest vehicles kept per view and per sample; the default set's views see 2–8.
+MAX_VEHICLES = 12
+
+
+@dataclass(frozen=True)
+class VehicleTargets:
+    """Targets about every vehicle, not only the hazard (docs/data-contract.md §3.3): what a view
+    sees, so the RGB trunk learns to find cars, and where they stand around the ego, so the
+    aggregator learns to place them. Slots are nearest first; unused slots are 0 and not valid."""
+
+    available: bool  # the sample's meta.json lists the actors
+    known: np.ndarray  # (V,) bool: the view has an image and its agent a LiDAR count
+    centre: np.ndarray  # (V, K, 2) float32: (u, v) in [0, 1] of each vehicle the view sees
+    valid: np.ndarray  # (V, K) bool
+    ego_state: np.ndarray  # (K, 4) float32: x, y, vx, vy in the ego's ground frame
+    ego_valid: np.ndarray  # (K,) bool: seen by some view of the sample
+
+
+def own_body(pose: np.ndarray, actors: Sequence[Mapping]) -> np.ndarray:
+    """(M,) bool: which boxes hold the agent whose base_link → world is `pose` (its footprint
+    holds the agent's origin; the origin is on the ground, which a box may start just above)."""
+    return np.array(
+        [in_boxes(np.array([[*pose[:2, 3], box["center"][2]]]), [box])[0, 0] for box in actors],
+        bool,
+    )
+
+
+def vehicle_targets(
+    meta: dict, agents: Sequence[str], views: int, k: int = MAX_VEHICLES
+) -> VehicleTargets:
+    """Every vehicle of `actors` that a view sees (≥ MIN_RETURNS of its agent's LiDAR returns in
+    the box and the box projected into its image; the agent's own body left out), per view as
+    image centres and per sample in the ego's ground frame."""
+    known = np.zeros(views, bool)
+    centre = np.zeros((views, k, 2), np.float32)
+    valid = np.zeros((views, k), bool)
+    ego_state = np.zeros((k, 4), np.float32)
+    ego_valid = np.zeros(k, bool)
+    actors = meta.get(schema.META_ACTORS)
+    if not isinstance(actors, list):
+        return VehicleTargets(False, known, centre, valid, ego_state, ego_valid)
+    entries = sample_meta.agents(meta)
+    seen_by_any: dict[int, float] = {}  # actor index → its distance to the nearest viewer
+    for i, agent in enumerate(list(agents)[:views]):
+        entry = entries.get(agent) or {}
+        if entry.get(schema.META_CAMERA) is None or not actors:
+            continue
+        if agent not in (actors[0].get(schema.META_LIDAR_RETURNS) or {}):
+            continue
+        known[i] = True
+        pose = np.asarray(entry[schema.META_POSE], np.float64)
+        mount = entry.get(schema.META_CAMERA_MOUNT)
+        world_from_camera = pose @ np.asarray(mount if mount is not None else np.eye(4))
+        own = own_body(pose, actors)
+        found = []
+        for m, box in enumerate(actors):
+            returns = int((box.get(schema.META_LIDAR_RETURNS) or {}).get(agent, 0))
+            if own[m] or returns < MIN_RETURNS:
+                continue
+            uv = box_centre_in_image(box, world_from_camera, entry[schema.META_CAMERA])
+            if uv is None:
+                continue
+            distance = float(np.linalg.norm(np.asarray(box["center"], np.float64) - pose[:3, 3]))
+            found.append((distance, m, uv))
+            seen_by_any[m] = min(distance, seen_by_any.get(m, np.inf))
+        for slot, (_, _, uv) in enumerate(sorted(found)[:k]):
+            centre[i, slot], valid[i, slot] = uv, True
+    ego = entries.get(schema.EGO) or {}
+    if seen_by_any and ego.get(schema.META_POSE) is not None:
+        ego_pose = np.asarray(ego[schema.META_POSE], np.float64)
+        ego_own = own_body(ego_pose, actors)
+        placed = sorted(
+            (float(np.hypot(*s[:2])), m, s)
+            for m in seen_by_any
+            if not ego_own[m]
+            for s in [box_in_ego_frame(actors[m], ego_pose)]
+        )
+        for slot, (_, _, state) in enumerate(placed[:k]):
+            ego_state[slot], ego_valid[slot] = state, True
+    return VehicleTargets(True, known, centre, valid, ego_state, ego_valid)

@@ -116,7 +116,14 @@ def hazard_ground_truth(
         }
         for a in agent_poses
     }
-    return {schema.META_HAZARD_ACTOR: box, "hazard": {"actor": 7, "agents": pixels}}
+    # every vehicle's records: here the hazard alone, with its LiDAR returns as its pixels
+    returns = {a: 50 if c["pixels"] else 0 for a, c in pixels.items()}
+    actors = [{**box, schema.META_LIDAR_RETURNS: returns}]
+    return {
+        schema.META_HAZARD_ACTOR: box,
+        "hazard": {"actor": 7, "agents": pixels},
+        schema.META_ACTORS: actors,
+    }
 
 
 def sample(

@@ -27,7 +27,7 @@ from mmcd_model.training.trainer import Trainer
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-AUX = {"cell": 1.0, "state": 1.0, "distill": 1.0}
+AUX = {"cell": 1.0, "state": 1.0, "distill": 1.0, "vehicles": 1.0, "bev": 1.0}
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +79,7 @@ def test_heads_change_the_loss_and_not_the_deployed_model(world, tmp_path):
     with torch.no_grad():
         logits, terms = with_heads(model_view(batch, mcfg), targets)
         assert torch.equal(logits, model(model_view(batch, mcfg)))
-    assert set(terms) == {"cell", "state"} and all(
+    assert set(terms) == {"cell", "state", "vehicles", "bev"} and all(
         float(t) > 0 for t in terms.values()
     )  # no teacher: no distill
 
@@ -155,8 +155,10 @@ def test_feature_distillation_resumes_exactly(world, tmp_path, monkeypatch):
 
 def test_a_source_without_ground_truth_is_refused_by_name(world, tmp_path):
     _, bare, preset = world
-    with pytest.raises(UserError, match="no sample has the hazard ground truth"):
+    with pytest.raises(UserError, match="no sample has the hazard's .hazard_actor. ground truth"):
         _fit(bare, tmp_path / "run", preset, aux={"cell": 1.0})
+    with pytest.raises(UserError, match="every vehicle's .actors. ground truth.*vehicles and bev"):
+        _fit(bare, tmp_path / "run", preset, aux={"bev": 1.0})
     _fit(
         bare, tmp_path / "distill-only", preset, aux={"distill": 1.0}, epochs=1
     )  # no teacher: off, no targets
@@ -195,3 +197,24 @@ def test_a_student_s_teacher_reads_the_cache_its_own_fit_built(world, tmp_path):
     assert (
         len(list((cache / before[0]).glob("teacher-*.npy"))) == 1
     )  # the teacher's logits, beside its own cache
+
+
+def test_the_vehicle_targets_are_rasterised_to_the_cells_that_hold_them():
+    k = 3
+    targets = {
+        BK.TARGET_VEHICLE_CENTRE: torch.tensor([[[[0.1, 0.1], [0.9, 0.9], [0.5, 0.5]]]]),
+        BK.TARGET_VEHICLE_VALID: torch.tensor([[[True, True, False]]]),
+        # x, y, vx, vy: two cars in one 5 m cell, one off the grid (70 m ahead), one slot unused
+        BK.TARGET_BEV_STATE: torch.tensor(
+            [[[12.0, 3.0, 10.0, 0.0], [13.0, 4.0, 0.0, 0.0], [70.0, 0.0, 5.0, 0.0]]]
+        ),
+        BK.TARGET_BEV_VALID: torch.tensor([[True, True, True]]),
+    }
+    assert targets[BK.TARGET_BEV_STATE].shape[1] == k
+    truth = auxiliary.vehicle_map_truth(targets, torch.tensor([[True]]), (2, 4))
+    assert truth.int().tolist() == [[1, 0, 0, 0, 0, 0, 0, 1]]  # (0.1, 0.1) → cell 0, (0.9, 0.9) → 7
+    occupied, velocity = auxiliary.bev_truth(targets)
+    nx, ny = auxiliary.BEV.shape
+    cell = 3 * ny + 4  # x 12–13 m: row (12 + 5) // 5 = 3; y 3–4 m: column (3 + 20) // 5 = 4
+    assert occupied.sum() == 1 and occupied[0, cell]
+    assert velocity[0, :, cell].tolist() == pytest.approx([0.5, 0.0])  # (10 + 0) / 2 / 10 m/s

@@ -92,6 +92,32 @@ def test_every_manifest_sample_once_and_arrays_as_recorded(dataset):
     assert verify(ds) == []
 
 
+def test_meta_lists_the_vehicles_near_the_ego_with_each_agent_s_lidar_returns_on_them(dataset):
+    """The counts are the points of each agent's (here whole) scan inside the box: for the hazard
+    they hold the generator's own hit count from geometry ids, and a few more where the box
+    reaches the road."""
+    root, paths = dataset
+    compared = 0
+    for sample in read_all((root / "ds" / schema.SHARDS_DIR).glob("*.tar")):
+        meta = json.loads(sample["meta.json"])
+        actors = meta[schema.META_ACTORS]
+        ego_xy = np.asarray(meta["agents"]["ego"]["pose"])[:2, 3]
+        assert actors and all(
+            np.hypot(*(np.asarray(a["center"][:2]) - ego_xy)) <= schema.ACTOR_RANGE_M
+            and set(a[schema.META_LIDAR_RETURNS]) == set(meta["agents"])
+            for a in actors
+        )
+        hazard = meta.get(schema.META_HAZARD_ACTOR)
+        if hazard is None:
+            continue
+        listed = next(a for a in actors if a["id"] == hazard["id"])
+        for agent, counts in meta["hazard"]["agents"].items():
+            in_box, hits = listed[schema.META_LIDAR_RETURNS][agent], counts["lidar_returns"]
+            assert hits <= in_box <= hits + 4  # every hit, and the odd return off the road under it
+            compared += counts["lidar_returns"] > 0
+    assert compared  # some agent's LiDAR hit some hazard
+
+
 def test_split_sides_disjoint_and_case_d_test_has_no_lidar(dataset):
     root, _ = dataset
     ds = root / "ds"

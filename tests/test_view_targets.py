@@ -111,3 +111,68 @@ def test_the_probe_s_ideal_rgb_features_follow_the_targets_and_the_slots():
         [1.0, 1.0, 0.5, 0.5, 10.0, 5.0, 0.0, 1.0], abs=1e-5
     )  # cav1 faces +y
     assert x[2].tolist() == [0.0] * 8  # no cav2 in this sample
+
+
+def _actors_meta(returns: dict[int, dict[str, int]]) -> dict:
+    """The ego at the origin facing +x and cav1 at (10, 5) facing +y, with cameras; actors: the
+    ego's own body (id 0), a car 20 m ahead of the ego (1), one 20 m ahead of cav1 (2) and one
+    behind the ego (3), each with the LiDAR returns given per agent."""
+    meta = _meta(None, {})
+    del meta["hazard"]
+    centres = {0: (0.0, 0.0), 1: (20.0, 0.0), 2: (10.0, 25.0), 3: (-20.0, 0.0)}
+    meta[schema.META_ACTORS] = [
+        {
+            **_box(*centres[i], z=1.5),
+            "id": i,
+            "size": [4.0, 2.0, 1.5],
+            "velocity": [float(i), 0.0, 0.0],
+            schema.META_LIDAR_RETURNS: {"ego": 0, "cav1": 0} | returns.get(i, {}),
+        }
+        for i in centres
+    ]
+    return meta
+
+
+def test_vehicle_targets_keep_what_each_view_sees_nearest_first_and_place_it_around_the_ego():
+    from mmcd_data.view_targets import MIN_RETURNS, vehicle_targets
+
+    meta = _actors_meta(
+        {
+            0: {
+                "ego": 500,
+                "cav1": 50,
+            },  # the ego's own body (its hood in its camera); cav1 has it behind
+            1: {"ego": 40, "cav1": 10},  # 20 m ahead of the ego; behind cav1, which faces +y
+            2: {
+                "cav1": 80,
+                "ego": 60,
+            },  # 20 m ahead of cav1; 25 m left of the ego, out of its image
+            3: {"ego": 90},  # behind the ego's camera
+        }
+    )
+    t = vehicle_targets(meta, ["ego", "cav1"], views=3)
+    assert t.available and t.known.tolist() == [True, True, False]
+    assert t.valid.sum(1).tolist() == [1, 1, 0]  # the ego sees car 1, cav1 car 2
+    assert t.centre[0, 0] == pytest.approx((0.5, 0.5), abs=1e-5)
+    assert t.centre[1, 0] == pytest.approx((0.5, 0.5), abs=1e-5)
+    # around the ego: the cars some view sees, the ego's own body left out, nearest first
+    placed = t.ego_state[t.ego_valid]
+    assert placed[:, 0].tolist() == pytest.approx([20.0, 10.0], abs=1e-4)
+    assert placed[0, 2] == pytest.approx(1.0) and placed[1, 2] == pytest.approx(2.0)
+
+    hidden = _actors_meta({1: {"ego": MIN_RETURNS - 1}})  # straight ahead, but behind a truck
+    t = vehicle_targets(hidden, ["ego", "cav1"], views=2)
+    assert t.known.all() and not t.valid.any() and not t.ego_valid.any()
+
+
+def test_vehicle_targets_need_the_actors_and_the_agent_s_lidar_count():
+    from mmcd_data.view_targets import vehicle_targets
+
+    bare = _meta(None, {})
+    t = vehicle_targets(bare, ["ego", "cav1"], views=2)
+    assert not t.available and not t.known.any() and not t.valid.any()
+    meta = _actors_meta({1: {"ego": 40}})
+    for actor in meta[schema.META_ACTORS]:
+        del actor[schema.META_LIDAR_RETURNS]["cav1"]  # cav1 has no LiDAR: its view is unknown
+    t = vehicle_targets(meta, ["ego", "cav1"], views=2)
+    assert t.available and t.known.tolist() == [True, False] and t.valid.sum() == 1

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mmcd_data import schema
+from mmcd_data import schema, view_targets
 from mmcd_data.errors import UserError
 from mmcd_data.atomic import write_json
 from mmcd_data.digest import file_digest
@@ -42,7 +42,7 @@ from mmcd_model.nets import batch_keys as BK
 from mmcd_model.data.case_folder import CaseSplit
 from mmcd_model.data.loader import SampleSpec, decode_sample_uint8, normalise, raw_samples
 
-FORMAT = "mmcd.decoded-cache/1"
+FORMAT = "mmcd.decoded-cache/2"  # /2: the targets about every vehicle
 INDEX = "index.json"
 
 
@@ -110,7 +110,7 @@ def open_or_build(split: CaseSplit, spec: SampleSpec, root: Path) -> DecodedCach
 
 
 def _shapes(spec: SampleSpec, n: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-    v = spec.views
+    v, k = spec.views, view_targets.MAX_VEHICLES
     shapes = {}
     if spec.use_rgb:
         shapes[BK.RGB] = ((n, v, 3, *spec.image_shape), np.dtype(np.uint8))
@@ -122,7 +122,11 @@ def _shapes(spec: SampleSpec, n: int) -> dict[str, tuple[tuple[int, ...], np.dty
     if spec.targets:
         shapes |= {BK.TARGET_AVAILABLE: ((n,), np.dtype(bool)), BK.TARGET_IN_VIEW: ((n, v), np.dtype(bool)),
                    BK.TARGET_CENTRE: ((n, v, 2), np.dtype(np.float32)), BK.TARGET_SEEN: ((n,), np.dtype(bool)),
-                   BK.TARGET_HAZARD: ((n, 4), np.dtype(np.float32))}
+                   BK.TARGET_HAZARD: ((n, 4), np.dtype(np.float32)), BK.TARGET_ACTORS: ((n,), np.dtype(bool)),
+                   BK.TARGET_VEHICLE_KNOWN: ((n, v), np.dtype(bool)),
+                   BK.TARGET_VEHICLE_CENTRE: ((n, v, k, 2), np.dtype(np.float32)),
+                   BK.TARGET_VEHICLE_VALID: ((n, v, k), np.dtype(bool)),
+                   BK.TARGET_BEV_STATE: ((n, k, 4), np.dtype(np.float32)), BK.TARGET_BEV_VALID: ((n, k), np.dtype(bool))}
     return shapes
 
 

@@ -136,6 +136,7 @@ def decode_sample_uint8(raw: dict, spec: SampleSpec) -> dict:
         out[BK.LIDAR_TO_EGO][i] = torch.from_numpy(to_ego)
     if spec.targets:
         out.update(target_tensors(view_targets.sample_targets(meta, agents, v)))
+        out.update(vehicle_tensors(view_targets.vehicle_targets(meta, agents, v)))
     return out
 
 
@@ -143,6 +144,12 @@ def target_tensors(t: view_targets.SampleTargets) -> dict:
     return {BK.TARGET_AVAILABLE: torch.tensor(t.available), BK.TARGET_IN_VIEW: torch.from_numpy(t.in_view),
             BK.TARGET_CENTRE: torch.from_numpy(t.centre), BK.TARGET_SEEN: torch.tensor(t.hazard_seen),
             BK.TARGET_HAZARD: torch.from_numpy(t.hazard_ego)}
+
+
+def vehicle_tensors(t: view_targets.VehicleTargets) -> dict:
+    return {BK.TARGET_ACTORS: torch.tensor(t.available), BK.TARGET_VEHICLE_KNOWN: torch.from_numpy(t.known),
+            BK.TARGET_VEHICLE_CENTRE: torch.from_numpy(t.centre), BK.TARGET_VEHICLE_VALID: torch.from_numpy(t.valid),
+            BK.TARGET_BEV_STATE: torch.from_numpy(t.ego_state), BK.TARGET_BEV_VALID: torch.from_numpy(t.ego_valid)}
 
 
 def _ego_ground(meta: dict, spec: SampleSpec, where: str) -> np.ndarray:

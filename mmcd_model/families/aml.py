@@ -198,12 +198,7 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
     data = prepare.train_data(cfg, split, tcfg, ranks)
     cached, val_rows, plan, weight = data.cached, data.val_rows, data.plan, data.brake_weight
     aux = prepare.active_aux(cfg, scfg)
-    if aux.targets and not cached.arrays[BK.TARGET_AVAILABLE].any():
-        raise UserError(
-            f"{split.folder}: no sample has the hazard ground truth "
-            "the auxiliary targets come from; "
-            "set the preset's [train] aux cell and state to 0"
-        )
+    auxiliary.check_targets(aux, cached.arrays, split.folder)
 
     torch.manual_seed(cfg.seed)  # the student starts as Case A-solo's model of the same seed
     student = build_model(scfg).to(ranks.device)

@@ -12,6 +12,13 @@ semantics, boxes, bird's-eye maps). These heads give the RGB model targets that 
 - `state`: the hazard's position and velocity in the ego's ground frame, regressed from each
   view that sees it (its feature with its pose embedded, so the view must be placed) and from the
   aggregated f_rgb, with a logit for "some view sees it";
+- `vehicles`: per present view, which cells of the trunk's map hold the box centre of some
+  vehicle that view sees (any vehicle, not only the hazard: a per-cell logit, BCE), so the trunk
+  learns what a car looks like everywhere, in every trial;
+- `bev`: from the aggregated f_rgb, a bird's-eye grid of the ego's ground frame (`BEV`), per
+  cell whether a vehicle that some view sees stands there (BCE) and its velocity (smooth-L1), so
+  the aggregator learns to place what the views see — the input of the bird's-eye oracle that
+  decides the default set's red light at 0.94 balanced accuracy (BENCHMARKS.md);
 - `distill` (a KD student only): each agent's RGB feature, through a linear map, towards the
   frozen teacher's LiDAR feature of the same agent and frame (max-pool of its keypoint
   features), by cosine distance: LiDAR → RGB at the feature level, the spirit of MMCD's KD.
@@ -36,23 +43,82 @@ STATE_SCALE = torch.tensor([30.0, 30.0, 10.0, 10.0])  # x, y (m), vx, vy (m/s) �
 
 
 @dataclass(frozen=True)
+class BevGrid:
+    """The `bev` head's grid in the ego's ground frame: the LiDAR stage's box of the cpu preset
+    (5 m behind to 60 m ahead, ±20 m to the side, where the scenarios' hazards are), 5 m cells."""
+
+    x: tuple[float, float] = (-5.0, 60.0)
+    y: tuple[float, float] = (-20.0, 20.0)
+    cell_m: float = 5.0
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (
+            round((self.x[1] - self.x[0]) / self.cell_m),
+            round((self.y[1] - self.y[0]) / self.cell_m),
+        )
+
+    @property
+    def cells(self) -> int:
+        return self.shape[0] * self.shape[1]
+
+    def index(self, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(…, 2) x, y (m) → the row-major cell index and whether the point is on the grid."""
+        nx, ny = self.shape
+        ix = torch.floor((xy[..., 0] - self.x[0]) / self.cell_m).long()
+        iy = torch.floor((xy[..., 1] - self.y[0]) / self.cell_m).long()
+        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        return ix.clamp(0, nx - 1) * ny + iy.clamp(0, ny - 1), inside
+
+
+BEV = BevGrid()
+
+
+@dataclass(frozen=True)
 class AuxWeights:
     cell: float = 0.0  # per-view "where is the hazard" over the trunk's map
     state: float = 0.0  # the hazard's ego-frame position and velocity, per view and per sample
     distill: float = 0.0  # RGB → teacher LiDAR feature per agent (KD student only)
+    vehicles: float = 0.0  # per-view "where are the vehicles" over the trunk's map
+    bev: float = 0.0  # the seen vehicles on an ego-frame grid, from f_rgb
 
     def __post_init__(self) -> None:
-        if min(self.cell, self.state, self.distill) < 0:
+        if min(self.cell, self.state, self.distill, self.vehicles, self.bev) < 0:
             raise UserError(f"auxiliary weights must be ≥ 0, got {self}")
+
+    @property
+    def hazard_targets(self) -> bool:
+        """Whether the hazard's ground truth (hazard_actor in meta.json) is needed."""
+        return bool(self.cell or self.state)
+
+    @property
+    def vehicle_targets(self) -> bool:
+        """Whether every vehicle's ground truth (actors in meta.json) is needed."""
+        return bool(self.vehicles or self.bev)
 
     @property
     def targets(self) -> bool:
         """Whether the ground-truth targets are needed (the distillation needs none)."""
-        return bool(self.cell or self.state)
+        return self.hazard_targets or self.vehicle_targets
 
     @property
     def active(self) -> bool:
-        return bool(self.cell or self.state or self.distill)
+        return bool(self.targets or self.distill)
+
+
+def check_targets(w: AuxWeights, arrays: dict, folder) -> None:
+    """A clear error when a weight asks for ground truth that no sample of the split has (a
+    source without it, docs/data-contract.md §3.3); `arrays` are the decoded cache's."""
+    wanted = (
+        (w.hazard_targets, BK.TARGET_AVAILABLE, "the hazard's (hazard_actor)", "cell and state"),
+        (w.vehicle_targets, BK.TARGET_ACTORS, "every vehicle's (actors)", "vehicles and bev"),
+    )
+    for needed, key, what, weights in wanted:
+        if needed and not arrays[key].any():
+            raise UserError(
+                f"{folder}: no sample has {what} ground truth in meta.json that the auxiliary "
+                f"targets come from; set the preset's [train] aux {weights} to 0"
+            )
 
 
 class AuxiliaryHeads(nn.Module):
@@ -63,6 +129,8 @@ class AuxiliaryHeads(nn.Module):
         self.view_state = nn.Linear(feature_dim, 4)
         self.sample_state = nn.Linear(feature_dim, 5)  # seen logit + x, y, vx, vy
         self.distill = nn.Linear(feature_dim, teacher_dim) if teacher_dim else None
+        self.vehicles = nn.Conv2d(map_channels, 1, 1)  # per-cell logit: some vehicle's centre
+        self.bev = nn.Linear(feature_dim, 3 * BEV.cells)  # per cell: occupied logit, vx, vy
 
 
 class TrainingModel(nn.Module):
@@ -99,6 +167,15 @@ def aux_losses(
             )
         if w.state:
             losses["state"] = w.state * state_loss(heads, parts, available, in_view, targets)
+    if w.vehicle_targets:
+        actors = targets[BK.TARGET_ACTORS].bool()  # (B,)
+        if w.vehicles:
+            known = targets[BK.TARGET_VEHICLE_KNOWN].bool() & mask & actors.unsqueeze(1)
+            losses["vehicles"] = w.vehicles * vehicle_map_loss(
+                heads, parts["rgb_maps"], mask, known, targets
+            )
+        if w.bev:
+            losses["bev"] = w.bev * bev_loss(heads, parts["rgb"], actors, targets)
     if w.distill and teacher_features is not None:
         losses["distill"] = w.distill * distill_loss(
             heads, parts["rgb_views"], mask, *teacher_features
@@ -163,6 +240,78 @@ def state_loss(
         )
     if bool(seen.any()):
         loss = loss + F.smooth_l1_loss(sample[seen, 1:], truth[seen])
+    return loss
+
+
+def vehicle_map_loss(
+    heads: AuxiliaryHeads,
+    maps: torch.Tensor,
+    mask: torch.Tensor,
+    known: torch.Tensor,
+    targets: dict,
+) -> torch.Tensor:
+    """BCE per cell of the trunk's map: 1 where some vehicle the view sees has its box centre,
+    over the present views whose visibility is known (`sparse_bce`)."""
+    p, _, h, w = maps.shape
+    logits = heads.vehicles(maps).flatten(1)  # (P, H'W')
+    keep = known[mask]  # (P,)
+    if not bool(keep.any()):
+        return logits.sum() * 0.0
+    truth = vehicle_map_truth(targets, mask, (h, w)).to(logits.dtype)[keep]
+    return sparse_bce(logits[keep], truth)
+
+
+def sparse_bce(logits: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """BCE over cells of which few are positive: positives weighted by the negative / positive
+    ratio (at most 20), so that an all-empty map is no answer."""
+    positives = truth.sum().clamp(min=1.0)
+    pos_weight = ((truth.numel() - positives) / positives).clamp(max=20.0)
+    return F.binary_cross_entropy_with_logits(logits, truth, pos_weight=pos_weight)
+
+
+def vehicle_map_truth(
+    targets: dict, mask: torch.Tensor, map_shape: tuple[int, int]
+) -> torch.Tensor:
+    """(P, H'W') bool for the present views: the cells holding a seen vehicle's box centre."""
+    cells = cell_index(targets[BK.TARGET_VEHICLE_CENTRE][mask], map_shape)  # (P, K)
+    valid = targets[BK.TARGET_VEHICLE_VALID][mask].bool()
+    count = torch.zeros(len(cells), map_shape[0] * map_shape[1], device=cells.device)
+    count.scatter_add_(1, torch.where(valid, cells, 0), valid.to(count.dtype))
+    return count > 0
+
+
+def bev_truth(targets: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, cells) bool, the `BEV` cells a seen vehicle stands in, and (B, 2, cells) the mean of
+    their scaled velocities (0 elsewhere)."""
+    state = targets[BK.TARGET_BEV_STATE]  # (B, K, 4)
+    cells, inside = BEV.index(state[..., :2])
+    valid = targets[BK.TARGET_BEV_VALID].bool() & inside  # (B, K)
+    index = torch.where(valid, cells, 0)
+    count = torch.zeros(len(state), BEV.cells, device=state.device)
+    count.scatter_add_(1, index, valid.to(count.dtype))
+    velocity = torch.zeros(len(state), 2, BEV.cells, device=state.device)
+    scaled = state[..., 2:] / STATE_SCALE[2:].to(state.device) * valid.unsqueeze(-1)
+    velocity.scatter_add_(2, index.unsqueeze(1).expand(-1, 2, -1), scaled.transpose(1, 2))
+    return count > 0, velocity / count.clamp(min=1.0).unsqueeze(1)
+
+
+def bev_loss(
+    heads: AuxiliaryHeads, feature: torch.Tensor, actors: torch.Tensor, targets: dict
+) -> torch.Tensor:
+    """BCE per cell of the ego-frame grid (occupied by a vehicle some view sees, `sparse_bce`)
+    and smooth-L1 on the scaled velocity of occupied cells, for samples with the actors' ground
+    truth."""
+    out = heads.bev(feature).view(len(feature), 3, BEV.cells)  # (B, 3, cells)
+    if not bool(actors.any()):
+        return out.sum() * 0.0
+    occupied, mean_velocity = bev_truth(targets)
+    truth = occupied.to(out.dtype)[actors]
+    loss = sparse_bce(out[actors, 0], truth)
+    where = occupied & actors.unsqueeze(1)  # (B, cells)
+    if bool(where.any()):
+        loss = loss + F.smooth_l1_loss(
+            out[:, 1:].transpose(1, 2)[where], mean_velocity.transpose(1, 2)[where]
+        )
     return loss
 
 

@@ -24,4 +24,15 @@ TARGET_IN_VIEW = "target_in_view"  # (B, V) bool: the hazard is in that view's c
 TARGET_CENTRE = "target_centre"  # (B, V, 2) float32: its box centre (u, v) in [0, 1]
 TARGET_SEEN = "target_seen"  # (B,) bool: some view has it
 TARGET_HAZARD = "target_hazard"  # (B, 4) float32: x, y, vx, vy in the ego's ground frame
-TARGET_KEYS = (TARGET_AVAILABLE, TARGET_IN_VIEW, TARGET_CENTRE, TARGET_SEEN, TARGET_HAZARD)
+# ... and about every vehicle (view_targets.vehicle_targets), K = view_targets.MAX_VEHICLES slots
+TARGET_ACTORS = "target_actors"  # (B,) bool: the sample has the actors' ground truth
+TARGET_VEHICLE_KNOWN = "target_vehicle_known"  # (B, V) bool: the view's visibility is known
+TARGET_VEHICLE_CENTRE = "target_vehicle_centre"  # (B, V, K, 2) float32: (u, v) of each seen vehicle
+TARGET_VEHICLE_VALID = "target_vehicle_valid"  # (B, V, K) bool
+TARGET_BEV_STATE = "target_bev_state"  # (B, K, 4) float32: x, y, vx, vy in the ego's ground frame
+TARGET_BEV_VALID = "target_bev_valid"  # (B, K) bool: seen by some view
+TARGET_KEYS = (
+    TARGET_AVAILABLE, TARGET_IN_VIEW, TARGET_CENTRE, TARGET_SEEN, TARGET_HAZARD,
+    TARGET_ACTORS, TARGET_VEHICLE_KNOWN, TARGET_VEHICLE_CENTRE, TARGET_VEHICLE_VALID,
+    TARGET_BEV_STATE, TARGET_BEV_VALID,
+)  # fmt: skip

@@ -14,7 +14,7 @@ alone; `--resume` then restores the weights, the optimiser and the RNG states fr
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +27,6 @@ from mmcd_model.data import loader
 from mmcd_model.data.cache import DecodedCache
 from mmcd_model.data.case_folder import CaseSplit, check_collaboration, check_modalities, open_split
 from mmcd_model.nets import auxiliary
-from mmcd_model.nets import batch_keys as BK
 from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.config import ModelConfig, modalities_of
 from mmcd_model.nets.model import build_model
@@ -97,11 +96,7 @@ def prepare(cfg: FitConfig, ranks: distributed.Ranks | None = None) -> Run:
     check_collaboration(split, mcfg.collaborative)
     aux = active_aux(cfg, mcfg)
     data = train_data(cfg, split, mcfg, ranks)
-    if aux.targets and not data.cached.arrays[BK.TARGET_AVAILABLE].any():
-        raise UserError(
-            f"{split.folder}: no sample has the hazard ground truth (hazard_actor in meta.json) "
-            "that the auxiliary targets come from; set the preset's [train] aux cell and state to 0"
-        )
+    auxiliary.check_targets(aux, data.cached.arrays, split.folder)
 
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank and every rerun
     model = build_model(mcfg)
@@ -264,7 +259,7 @@ def active_aux(cfg: FitConfig, mcfg: ModelConfig) -> auxiliary.AuxWeights:
     if not mcfg.use_rgb:
         return auxiliary.AuxWeights()
     if cfg.teacher is None:
-        return auxiliary.AuxWeights(aux.cell, aux.state, 0.0)
+        return replace(aux, distill=0.0)
     return aux
 
 
