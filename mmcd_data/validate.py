@@ -246,7 +246,11 @@ def check_agents(rec: Recording) -> None:
 
 
 def named_streams(rec: Recording) -> list[tuple[str, list[Stamped]]]:
-    out = [("ego action", rec.actions), ("hazard visibility", rec.hazard)]
+    out = [
+        ("ego action", rec.actions),
+        ("hazard visibility", rec.hazard),
+        ("ground-truth actors", rec.actors),
+    ]
     for kind, streams in (
         ("camera", rec.images),
         ("lidar", rec.lidar),

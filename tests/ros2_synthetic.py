@@ -1,9 +1,11 @@
 """A carla-ros-bridge-like ROS 2 bag written with mcap_ros2.writer and the real message
 definitions (mmcd_data/sources/ros_msgdefs.py): two vehicles, known world landmarks seen by both
-LiDARs, so a reader can check poses, mounts and handedness against ground truth."""
+LiDARs, so a reader can check poses, mounts and handedness against ground truth; optionally the
+bridge's `/carla/objects` (derived_object_msgs/ObjectArray) with the boxes of `object_truth`."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +22,21 @@ LANDMARKS = np.array([[25.0, 3.0, 0.5], [18.0, -2.0, 1.0], [40.0, 8.0, 0.2]])  #
 EGO_MOUNT = pose_from_xyz_yaw(0.2, 0.0, 2.4, 0.0)
 CAV_MOUNT = pose_from_xyz_yaw(0.0, 0.0, 2.0, np.radians(-90.0))
 BRAKE_RAW = (0.0, 0.1, 0.8, 1.0, 0.3)
+OBJECTS_TOPIC = "/carla/objects"
+CAR_SIZE = (4.6, 2.0, 1.5)
+TRUCK_SIZE = (8.0, 2.6, 3.2)
+# A truck parked on a slope (yaw 20°, nose 4° down) whose box holds the landmark (25, 3, 0.5):
+# one return of each LiDAR falls inside it.
+PARKED_TRUCK = pose_from_xyz_yaw(25.0, 3.0, 0.0, np.radians(20.0)) @ np.array(
+    [
+        [np.cos(np.radians(4.0)), 0, np.sin(np.radians(4.0)), 0],
+        [0, 1, 0, 0],
+        [-np.sin(np.radians(4.0)), 0, np.cos(np.radians(4.0)), 0],
+        [0, 0, 0, 1],
+    ]
+)
+# derived_object_msgs/Object.classification codes
+CLASS_PEDESTRIAN, CLASS_CAR, CLASS_TRUCK, CLASS_OTHER_VEHICLE = 4, 6, 7, 9
 
 
 def ego_pose(i: int) -> np.ndarray:
@@ -28,6 +45,62 @@ def ego_pose(i: int) -> np.ndarray:
 
 def cav_pose(i: int) -> np.ndarray:
     return pose_from_xyz_yaw(30.0, -4.0 + 0.5 * i, 0.0, np.radians(190.0))
+
+
+def scene_objects(i: int) -> list[tuple[int, int, np.ndarray, tuple, tuple]]:
+    """Frame i's objects as the bridge publishes them (right-handed): (id, classification, pose of
+    the box's bottom centre, size x/y/z, world velocity). The ego (100, its box at its pose),
+    hero2 (101), the parked truck (102), a pedestrian (103, not a vehicle: skipped) and a car of
+    no listed type (104, OTHER_VEHICLE) 240 m away, beyond meta.json's 100 m."""
+    return [
+        (100, CLASS_CAR, ego_pose(i), CAR_SIZE, (10.0, 0.0, 0.0)),
+        (101, CLASS_CAR, cav_pose(i), CAR_SIZE, (0.0, 5.0, 0.0)),
+        (102, CLASS_TRUCK, PARKED_TRUCK, TRUCK_SIZE, (0.0, 0.0, 0.0)),
+        (103, CLASS_PEDESTRIAN, pose_from_xyz_yaw(20.0, 0.0, 0.0, 0.0), (0.5, 0.5, 1.8), (1, 0, 0)),
+        (104, CLASS_OTHER_VEHICLE, pose_from_xyz_yaw(250.0, 5.0, 0.0, 0.0), CAR_SIZE, (0, 0, 0)),
+    ]
+
+
+def object_truth(i: int) -> list[dict]:
+    """The actors a reader must make of frame i's objects: the vehicles, each box's centre half
+    its height up its own z axis from the published (bottom) pose."""
+    classes = {CLASS_CAR: "car", CLASS_TRUCK: "truck", CLASS_OTHER_VEHICLE: "car"}
+    return [
+        {
+            "id": oid,
+            "class": classes[cls],
+            "center": (pose[:3, 3] + pose[:3, 2] * size[2] / 2).tolist(),
+            "size": list(size),
+            "yaw": float(np.arctan2(pose[1, 0], pose[0, 0])),
+            "velocity": [float(v) for v in velocity],
+        }
+        for oid, cls, pose, size, velocity in scene_objects(i)
+        if cls in classes
+    ]
+
+
+def _objects(t_ns: int, i: int, conv_pose, conv_vec) -> dict:
+    zero = {"x": 0.0, "y": 0.0, "z": 0.0}
+    return {
+        "header": _header(t_ns, "map"),
+        "objects": [
+            {
+                "header": _header(t_ns, "map"),
+                "id": oid,
+                "detection_level": 1,
+                "object_classified": True,
+                "pose": _pose_msg(conv_pose(pose)),
+                "twist": {"linear": dict(zip("xyz", conv_vec(velocity))), "angular": zero},
+                "accel": {"linear": zero, "angular": zero},
+                "polygon": {"points": []},
+                "shape": {"type": 1, "dimensions": list(size), "polygon": {"points": []}},
+                "classification": cls,
+                "classification_certainty": 255,
+                "classification_age": i + 1,
+            }
+            for oid, cls, pose, size, velocity in scene_objects(i)
+        ],
+    }
 
 
 def _stamp(t_ns: int) -> dict:
@@ -137,17 +210,26 @@ def write_carla_bag(
     ego_mount: np.ndarray | None = None,
     odom_quat_scale: float = 1.0,
     depth: bool = False,
+    objects: bool = False,
+    objects_topic: str = OBJECTS_TOPIC,
+    edit_objects: Callable[[int, dict], None] | None = None,
 ) -> Path:
     """Write the bag; with `left_handed`, every position, pose and point is stored CARLA-native.
     `async_tf`: as the bridge in asynchronous mode, sensor transforms are `map` → sensor with the
     sensor's world pose; `ego_mount` replaces the published ego LiDAR mount (a NaN, say);
     `odom_quat_scale` multiplies the ego odometry quaternion (a norm other than 1); `depth` adds the
-    ego's depth camera `depth_front/image` (32FC1 metres, registered to `rgb_front`)."""
+    ego's depth camera `depth_front/image` (32FC1 metres, registered to `rgb_front`); `objects`
+    adds the ObjectArray of `scene_objects` on `objects_topic`, after `edit_objects(i, message)`
+    changed frame i's message as it likes (a malformed field, say)."""
     published_mount = EGO_MOUNT if ego_mount is None else ego_mount
     conv_pose = (
         handedness.pose_to_right_handed if left_handed else (lambda p: p)
     )  # S T S is its own inverse
     conv_pts = handedness.points_to_right_handed if left_handed else (lambda p: p)
+
+    def conv_vec(v):
+        return conv_pts(np.array([v], dtype=np.float64))[0].tolist()
+
     with open(path, "wb") as f:
         w = Writer(f)
         sch = {
@@ -160,6 +242,7 @@ def write_carla_bag(
                 "carla_msgs/CarlaEgoVehicleStatus",
                 "carla_msgs/CarlaEgoVehicleControl",
                 "tf2_msgs/TFMessage",
+                "derived_object_msgs/ObjectArray",
             )
         }
         for i in range(frames):
@@ -264,6 +347,11 @@ def write_carla_bag(
                         },
                     )
                 )
+            if objects:
+                array = _objects(t, i, conv_pose, conv_vec)
+                if edit_objects is not None:
+                    edit_objects(i, array)
+                msgs.append((objects_topic, "derived_object_msgs/ObjectArray", array))
             for topic, name, msg in msgs:
                 w.write_message(topic, sch[name], msg, log_time=log, publish_time=log)
         w.finish()

@@ -14,9 +14,19 @@ from mmcd_data.errors import DataError
 from mmcd_data.sources import FORMAT_COOPERNAUT, SourceOptions, discover, load
 
 EGO, CAV = 259, 260
+TRUCK, WALKER, BARRIER = 261, 262, 263  # in other_actors only: no sensors
 FRAMES = (100, 101, 102, 103)
 BRAKE = (0.0, 0.2, 0.7, 1.0)
-EXTENT_Z = {EGO: 0.75, CAV: 1.5}
+EXTENT_Z = {EGO: 0.75, CAV: 1.5, TRUCK: 1.9}
+EXTENT_XY = {EGO: (2.0, 1.0), CAV: (2.0, 1.0), TRUCK: (3.2, 1.3)}
+BOX_LOC = {EGO: (0.25, 0.0, 0.75), CAV: (0.1, 0.2, 1.5), TRUCK: (0.0, 0.0, 1.9)}  # CARLA, local
+BLUEPRINT = {
+    EGO: "vehicle.tesla.model3",
+    CAV: "vehicle.audi.tt",
+    TRUCK: "vehicle.carlamotors.carlacola",
+    WALKER: "walker.pedestrian.0001",
+    BARRIER: "static.prop.streetbarrier",
+}
 LANDMARKS_RH = np.array(
     [[20.0, 3.0, 0.5], [12.0, -6.0, 1.5], [30.0, 1.0, 0.0]]
 )  # ours: y to the left
@@ -29,7 +39,17 @@ def _yaw(deg):
 
 def _carla_state(actor, i):
     """CARLA (left-handed) location and yaw in degrees of each actor at frame i."""
-    return {EGO: ((5.0 + i, -2.0, 0.0), 25.0), CAV: ((28.0, 6.0 - i, 0.0), 200.0)}[actor]
+    return {
+        EGO: ((5.0 + i, -2.0, 0.0), 25.0),
+        CAV: ((28.0, 6.0 - i, 0.0), 200.0),
+        TRUCK: ((40.0, 3.0, 0.1), -90.0),
+        WALKER: ((15.0, 9.0, 0.0), 0.0),
+        BARRIER: ((18.0, 9.0, 0.0), 0.0),
+    }[actor]
+
+
+def _speed(actor):
+    return 4.0 + actor - EGO
 
 
 def _npy_points(actor, i):
@@ -44,20 +64,36 @@ def _npy_points(actor, i):
 
 
 def _actor(actor, i):
+    """One `other_actors` entry as AutoCastSim's DataLogger.compile_other_actors_state writes it:
+    the bounding box only for vehicles and walkers, velocity along the heading."""
     (x, y, z), yaw = _carla_state(actor, i)
-    return {
-        "type": "vehicle.tesla.model3",
-        "velocity": 4.0 + actor - EGO,
+    c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+    entry = {
+        "type": BLUEPRINT[actor],
+        "velocity": _speed(actor),
+        "velocity_vec": {"vx": _speed(actor) * c, "vy": _speed(actor) * s, "vz": 0.0},
         "transform": {"x": x, "y": y, "z": z, "roll": 0.0, "pitch": 0.0, "yaw": yaw},
-        "bounding_box": {
+    }
+    if actor in BOX_LOC:
+        (lx, ly, lz), (ex, ey) = BOX_LOC[actor], EXTENT_XY[actor]
+        entry["bounding_box"] = {
+            "loc_x": lx,
+            "loc_y": ly,
+            "loc_z": lz,
+            "extent_x": ex,
+            "extent_y": ey,
+            "extent_z": EXTENT_Z[actor],
+        }
+    elif actor == WALKER:
+        entry["bounding_box"] = {
             "loc_x": 0,
             "loc_y": 0,
             "loc_z": 0,
-            "extent_x": 2,
-            "extent_y": 1,
-            "extent_z": EXTENT_Z[actor],
-        },
-    }
+            "extent_x": 0.2,
+            "extent_y": 0.2,
+            "extent_z": 0.9,
+        }
+    return entry
 
 
 def build_episode(root):
@@ -82,7 +118,7 @@ def build_episode(root):
                 "pitch": 0.0,
                 "yaw": yaw,
             },
-            "other_actors": {str(a): _actor(a, i) for a in (EGO, CAV)},
+            "other_actors": {str(a): _actor(a, i) for a in BLUEPRINT},
         }
         (ep / "measurements" / f"{frame:05d}.json").write_text(
             json.dumps(m, sort_keys=True, indent=4)
@@ -170,3 +206,144 @@ def test_autocast_scene_numbers_name_the_scenario(tmp_path, scene, name):
     ep = tmp_path / f"AutoCast_{scene}" / "Val" / "7" / "episode_00001"
     ep.mkdir(parents=True)
     assert scenario_of(ep, SourceOptions()) == (name, ["Val", "7", "episode_00001"])
+
+
+def _wrap(rad):
+    return (rad + np.pi) % (2 * np.pi) - np.pi
+
+
+def _expected_box(actor, i):
+    """The ground-truth box of `actor` at frame i, worked out in CARLA's frame, then y negated."""
+    (x, y, z), yaw = _carla_state(actor, i)
+    (lx, ly, lz), (ex, ey) = BOX_LOC[actor], EXTENT_XY[actor]
+    c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+    centre_lh = (x + c * lx - s * ly, y + s * lx + c * ly, z + lz)
+    yaw_rh = _wrap(-np.radians(yaw))
+    return {
+        "center": [centre_lh[0], -centre_lh[1], centre_lh[2]],
+        "size": [2 * ex, 2 * ey, 2 * EXTENT_Z[actor]],
+        "yaw": yaw_rh,
+        "velocity": [_speed(actor) * np.cos(yaw_rh), _speed(actor) * np.sin(yaw_rh), 0.0],
+    }
+
+
+def test_ingested_episode_lists_the_actors_right_handed(tmp_path):
+    import webdataset as wds
+
+    from mmcd_data import schema
+    from mmcd_data.ingest.dataset import IngestConfig, run
+
+    ep = build_episode(tmp_path / "cn")
+    run(IngestConfig(sources=(str(ep),), out=str(tmp_path / "ds"), progress=False))
+    urls = sorted(str(p) for p in (tmp_path / "ds" / schema.SHARDS_DIR).glob("*.tar"))
+    metas = sorted(
+        (json.loads(s["meta.json"]) for s in wds.WebDataset(urls, shardshuffle=False)),
+        key=lambda meta: meta["t_ns"],
+    )
+    assert len(metas) == len(FRAMES)
+    for i, meta in enumerate(metas):
+        actors = meta[schema.META_ACTORS]
+        # the walker and the street barrier are not vehicles; the ego is listed
+        assert [a["id"] for a in actors] == [EGO, CAV, TRUCK]
+        assert [a["class"] for a in actors] == ["car", "car", "truck"]
+        for a, actor in zip(actors, (EGO, CAV, TRUCK), strict=True):
+            want = _expected_box(actor, i)
+            assert np.allclose(a["center"], want["center"], atol=1e-4), (i, actor)
+            assert np.allclose(a["size"], want["size"]) and a["yaw"] == pytest.approx(
+                want["yaw"], abs=1e-4
+            )
+            assert np.allclose(a["velocity"], want["velocity"], atol=1e-4), (i, actor)
+            assert set(a[schema.META_LIDAR_RETURNS]) == {"ego", "cav1"}
+        # the ego's box is its converted transform applied to the box offset (y negated)
+        pose = np.array(meta["agents"]["ego"]["pose"])
+        assert np.allclose(pose @ [0.25, -0.0, 0.75, 1.0], [*actors[0]["center"], 1.0], atol=1e-4)
+    first = {a["id"]: a for a in metas[0][schema.META_ACTORS]}
+    # CARLA (5, −2, 0), yaw 25°, box offset (0.25, 0, 0.75) → ours, y to the left, yaw −25°
+    assert first[EGO]["center"] == pytest.approx([5.2266, 1.8943, 0.75], abs=1e-4)
+    assert first[EGO]["yaw"] == pytest.approx(-0.4363, abs=1e-4)
+    # CARLA (28, 6, 0), yaw 200°, offset (0.1, 0.2, 1.5) → (27.9744, −5.7779, 1.5), yaw −200° = 160°
+    assert first[CAV]["center"] == pytest.approx([27.9744, -5.7779, 1.5], abs=1e-4)
+    assert first[CAV]["yaw"] == pytest.approx(2.7925, abs=1e-4)
+    # CARLA yaw −90° (facing −y, to the right) → +90°, along our +y; velocity likewise
+    assert first[TRUCK]["center"] == pytest.approx([40.0, -3.0, 2.0], abs=1e-4)
+    assert first[TRUCK]["velocity"] == pytest.approx([0.0, 6.0, 0.0], abs=1e-4)
+
+
+def _edit_frame(ep, frame, edit):
+    f = ep / "measurements" / f"{frame:05d}.json"
+    m = json.loads(f.read_text())
+    edit(m["other_actors"])
+    f.write_text(json.dumps(m, sort_keys=True, indent=4))
+    return f
+
+
+def test_box_without_offset_or_velocity_vector(tmp_path):
+    """Without `loc_*` the box stands on the actor's origin (centre at z + extent_z); without
+    `velocity_vec` the planar speed is along the heading; without a type a vehicle is a car."""
+    ep = build_episode(tmp_path)
+
+    def edit(actors):
+        cav = actors[str(CAV)]
+        del cav["velocity_vec"]
+        for k in ("loc_x", "loc_y", "loc_z"):
+            del cav["bounding_box"][k]
+        del actors[str(TRUCK)]["type"]
+
+    _edit_frame(ep, FRAMES[0], edit)
+    rec = load(discover([str(ep)], SourceOptions())[0], SourceOptions())
+    assert [s.t_ns for s in rec.actors] == [s.t_ns for s in rec.lidar["ego"]]
+    msg = rec.actors[0].value
+    assert msg["hazard"] is None
+    boxes = {a["id"]: a for a in msg["actors"]}
+    assert sorted(boxes) == [EGO, CAV, TRUCK] and boxes[TRUCK]["class"] == "car"
+    yaw = np.radians(160.0)
+    assert boxes[CAV]["center"] == pytest.approx([28.0, -6.0, 1.5], abs=1e-4)
+    assert boxes[CAV]["velocity"] == pytest.approx(
+        [5 * np.cos(yaw), 5 * np.sin(yaw), 0.0], abs=1e-4
+    )
+    assert rec.actors[1].value["actors"][1] == {
+        "id": CAV,
+        "class": "car",
+        **{k: pytest.approx(v, abs=1e-4) for k, v in _expected_box(CAV, 1).items()},
+    }
+
+
+def _set(actor, key, value):
+    def edit(actors):
+        box = actors[str(actor)]["bounding_box"]
+        if value is None:
+            del box[key]
+        else:
+            box[key] = value
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    "actor,edit,field,reason",
+    [
+        (CAV, lambda a: a[str(CAV)].pop("bounding_box"), "bounding_box", "missing"),
+        (TRUCK, lambda a: a[str(TRUCK)].pop("bounding_box"), "bounding_box", "missing"),
+        (
+            TRUCK,
+            lambda a: a[str(TRUCK)].update(bounding_box=[1, 2]),
+            "bounding_box",
+            "is a list, not an object",
+        ),
+        (TRUCK, _set(TRUCK, "extent_z", None), "bounding_box.extent_z", "missing"),
+        (TRUCK, _set(TRUCK, "extent_x", "wide"), "bounding_box.extent_x", "'wide' is not a number"),
+        (TRUCK, _set(TRUCK, "extent_y", -1.3), "bounding_box.extent_y", "is outside [0.01, 50.0]"),
+        (TRUCK, _set(TRUCK, "loc_z", float("nan")), "bounding_box.loc_z", "nan is not finite"),
+        (TRUCK, _set(TRUCK, "loc_y", None), "bounding_box.loc_y", "missing"),
+    ],
+)
+def test_malformed_bounding_box_is_refused_naming_file_and_field(
+    tmp_path, actor, edit, field, reason
+):
+    ep = build_episode(tmp_path)
+    bad = _edit_frame(ep, FRAMES[2], edit)
+    with pytest.raises(DataError) as err:
+        load(discover([str(ep)], SourceOptions())[0], SourceOptions())
+    assert err.value.path == str(bad)
+    assert err.value.problem.startswith(f"other_actors.{actor}.{field}: ")
+    assert reason in err.value.problem

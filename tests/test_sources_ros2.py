@@ -4,6 +4,7 @@ definitions, and the real bags of the shared fixtures folder written by other to
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 from types import SimpleNamespace
@@ -11,6 +12,7 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 import pytest
+import webdataset as wds
 import yaml
 from mcap_ros2.decoder import DecoderFactory
 from ros2_synthetic import (
@@ -18,14 +20,18 @@ from ros2_synthetic import (
     CAV_MOUNT,
     EGO_MOUNT,
     LANDMARKS,
+    OBJECTS_TOPIC,
     PERIOD_NS,
     SIM_T0_NS,
     cav_pose,
     ego_pose,
+    object_truth,
     write_carla_bag,
 )
 
+from mmcd_data import schema
 from mmcd_data.errors import DataError, UserError
+from mmcd_data.ingest.dataset import IngestConfig, run
 from mmcd_data.sources import FORMAT_ROSBAG2, SourceItem, SourceOptions, discover, load
 from mmcd_data.sources.ros2_bag import bag_files, merge_messages
 from mmcd_data.sources.ros2_decode import compressed_to_jpeg, image_to_jpeg, pointcloud_to_xyzi
@@ -289,3 +295,155 @@ def test_roles_can_be_named_in_the_topic_map(tmp_path):
         SourceItem(str(tmp_path / "drive.mcap"), FORMAT_ROSBAG2), SourceOptions(topic_map=str(toml))
     )
     assert rec.agents == ["ego", "uav1"]
+
+
+def _same_actors(got, truth, atol=1e-9):
+    assert got["hazard"] is None
+    assert [(a["id"], a["class"]) for a in got["actors"]] == [(a["id"], a["class"]) for a in truth]
+    for a, b in zip(got["actors"], truth):
+        for key in ("center", "size", "velocity"):
+            assert np.allclose(a[key], b[key], atol=atol), (a["id"], key, a[key], b[key])
+        assert a["yaw"] == pytest.approx(b["yaw"], abs=atol), a["id"]
+
+
+def test_objects_become_the_actors_of_meta_json_and_a_bag_without_them_has_none(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    write_carla_bag(src / "boxes.mcap", frames=3, objects=True)
+    write_carla_bag(src / "plain.mcap", frames=3)
+    rec = load(SourceItem(str(src / "boxes.mcap"), FORMAT_ROSBAG2), SourceOptions())
+    assert [s.t_ns for s in rec.actors] == [SIM_T0_NS + i * PERIOD_NS for i in range(3)]
+    for i, s in enumerate(rec.actors):  # the pedestrian (103) skipped, the far car (104) kept
+        _same_actors(s.value, object_truth(i))
+    assert load(SourceItem(str(src / "plain.mcap"), FORMAT_ROSBAG2), SourceOptions()).actors == []
+
+    run(IngestConfig(sources=(str(src),), out=str(tmp_path / "ds"), progress=False))
+    urls = sorted(str(p) for p in (tmp_path / "ds" / schema.SHARDS_DIR).glob("*.tar"))
+    metas = {
+        s["__key__"]: json.loads(s["meta.json"]) for s in wds.WebDataset(urls, shardshuffle=False)
+    }
+    assert len(metas) == 6
+    for i in range(3):
+        meta = metas[schema.sample_key("unknown-boxes", i)]
+        near = [a for a in object_truth(i) if a["id"] != 104]  # 240 m from the ego
+        _same_actors({"hazard": None, "actors": meta[schema.META_ACTORS]}, near, atol=1e-6)
+        returns = {a["id"]: a[schema.META_LIDAR_RETURNS] for a in meta[schema.META_ACTORS]}
+        # the landmark under the parked truck is one return of each LiDAR; nothing else is boxed
+        assert returns == {
+            100: {"ego": 0, "cav1": 0},
+            101: {"ego": 0, "cav1": 0},
+            102: {"ego": 1, "cav1": 1},
+        }
+        assert schema.META_HAZARD_ACTOR not in meta
+        plain = metas[schema.sample_key("unknown-plain", i)]
+        assert schema.META_ACTORS not in plain and schema.META_HAZARD_ACTOR not in plain
+
+
+def test_left_handed_objects_are_converted_with_the_poses(tmp_path):
+    path = write_carla_bag(tmp_path / "native.mcap", left_handed=True, objects=True)
+    raw = load(SourceItem(str(path), FORMAT_ROSBAG2), SourceOptions())
+    cav = raw.actors[0].value["actors"][1]
+    assert cav["center"][1] == pytest.approx(4.0) and cav["velocity"][1] == pytest.approx(-5.0)
+    toml = tmp_path / "map.toml"
+    toml.write_text("left_handed = true\n")
+    rec = load(SourceItem(str(path), FORMAT_ROSBAG2), SourceOptions(topic_map=str(toml)))
+    _check_scene(rec)
+    for i, s in enumerate(rec.actors):
+        _same_actors(s.value, object_truth(i))
+
+
+def test_the_objects_topic_comes_from_the_topic_map(tmp_path):
+    path = write_carla_bag(
+        tmp_path / "attached.mcap",
+        frames=3,
+        objects=True,
+        objects_topic="/carla/ego_vehicle/objects",
+    )
+    item = SourceItem(str(path), FORMAT_ROSBAG2)
+    assert load(item, SourceOptions()).actors == []  # not the default topic
+    toml = tmp_path / "map.toml"
+    toml.write_text('objects_topic = "/carla/ego_vehicle/objects"\n')
+    rec = load(item, SourceOptions(topic_map=str(toml)))
+    _same_actors(rec.actors[2].value, object_truth(2))
+    toml.write_text('objects_pose = "center"\nobjects_topic = "/carla/ego_vehicle/objects"\n')
+    centred = load(item, SourceOptions(topic_map=str(toml))).actors[0].value["actors"][0]
+    assert centred["center"] == pytest.approx(ego_pose(0)[:3, 3].tolist())  # the pose as is
+    toml.write_text('objects_topic = ""\n')
+    default_bag = write_carla_bag(tmp_path / "boxes.mcap", frames=3, objects=True)
+    item = SourceItem(str(default_bag), FORMAT_ROSBAG2)
+    assert load(item, SourceOptions(topic_map=str(toml))).actors == []  # "" reads none
+    toml.write_text('objects_topic = "/carla/ego_vehicle/odometry"\n')
+    with pytest.raises(DataError, match="is nav_msgs/msg/Odometry, not derived_object_msgs"):
+        load(item, SourceOptions(topic_map=str(toml)))
+    toml.write_text('objects_pose = "top"\n')
+    with pytest.raises(UserError, match="objects_pose must be one of bottom, center"):
+        load_topic_map(str(toml))
+
+
+def _set(path, value):
+    def edit(i, msg):
+        if i == 1:
+            *head, last = path
+            node = msg
+            for key in head:
+                node = node[key]
+            node[last] = value
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    "edit,words",
+    [
+        (
+            _set(("objects", 1, "shape", "dimensions"), [4.6, float("nan"), 1.5]),
+            "objects[1] (id 101) shape.dimensions (4.6, nan, 1.5) is not finite",
+        ),
+        (
+            _set(("objects", 2, "shape"), {"type": 3, "dimensions": [3.2, 1.3]}),
+            "objects[2] (id 102) shape.type 3 is not BOX (1)",
+        ),
+        (
+            _set(("objects", 2, "shape", "dimensions"), [8.0, 2.6]),
+            "objects[2] (id 102) shape.dimensions (8.0, 2.6) has 2 value(s); a BOX has 3",
+        ),
+        (
+            _set(("objects", 0, "shape", "dimensions"), [460.0, 200.0, 150.0]),
+            "objects[0] (id 100) shape.dimensions (460.0, 200.0, 150.0): a side is outside",
+        ),
+        (
+            _set(("objects", 0, "twist", "linear", "y"), float("inf")),
+            "objects[0] (id 100) twist.linear (10.0, inf, 0.0) is not finite",
+        ),
+        (
+            _set(("objects", 1, "pose", "orientation"), {"x": 0, "y": 0, "z": 0, "w": 2.0}),
+            "objects[1] (id 101) pose: quaternion (0.0, 0.0, 0.0, 2.0) has norm 2",
+        ),
+        (_set(("objects", 1, "id"), 100), "objects[1] (id 100): id 100 is listed twice"),
+        (
+            _set(("header", "frame_id"), "ego_vehicle"),
+            "header.frame_id 'ego_vehicle' is not a world frame (map or world)",
+        ),
+        (
+            _set(("header", "stamp"), {"sec": 0, "nanosec": 500}),
+            "time goes backwards in actors of /carla/objects at message 1: 500 ns",
+        ),
+    ],
+)
+def test_malformed_objects_are_refused_naming_the_field(tmp_path, edit, words):
+    path = write_carla_bag(tmp_path / "bad.mcap", frames=3, objects=True, edit_objects=edit)
+    with pytest.raises(DataError) as err:
+        load(SourceItem(str(path), FORMAT_ROSBAG2), SourceOptions())
+    assert err.value.path == str(path) and OBJECTS_TOPIC in err.value.problem
+    assert words in err.value.problem, err.value.problem
+
+
+def test_objects_of_no_vehicle_class_are_skipped_unread(tmp_path):
+    def walker_without_box(i, msg):
+        msg["objects"][3]["shape"] = {"type": 0, "dimensions": []}  # the pedestrian
+
+    path = write_carla_bag(
+        tmp_path / "w.mcap", frames=3, objects=True, edit_objects=walker_without_box
+    )
+    rec = load(SourceItem(str(path), FORMAT_ROSBAG2), SourceOptions())
+    _same_actors(rec.actors[1].value, object_truth(1))

@@ -5,8 +5,12 @@ Layout (AutoCastSim AVR/DataLogger.py, read by COOPERNAUT utils/point_transforme
 - `measurements/<frame:05d>.json`, one per recorded CARLA frame, of which we read
   `ego_vehicle_id`; `ego_vehicle_transform` {x, y, z, roll, pitch, yaw} (CARLA: metres, degrees,
   left-handed); `brake` (continuous, 0…1), `throttle`, `steer`; `ego_vehicle_can_speed` (m/s);
-  `other_actors` {actor id: {transform, velocity (m/s, planar), bounding_box {extent_z, …}}}
-  (it lists the ego too);
+  `other_actors` {actor id: {`type` (the CARLA blueprint id, `vehicle.audi.tt`), `transform`
+  (as the ego's), `velocity` (planar speed, m/s), `velocity_vec` {vx, vy, vz} (m/s, CARLA world
+  frame), `bounding_box` {loc_x, loc_y, loc_z, extent_x, extent_y, extent_z} (CARLA's
+  `actor.bounding_box`: the box centre in the actor's frame and its half sizes, metres; recorded
+  for vehicles and walkers only)}}: every actor of scenario runner's actor pool alive at the
+  frame, the ego too (DataLogger.compile_other_actors_state);
 - `<actorid>_LIDAR/<frame:05d>.npy`: float32 (N, 3) x, y, z in the LiDAR's CARLA frame with z
   negated (AVR Utils.lidar_obj_2_xyz_numpy; COOPERNAUT negates it back on loading);
 - `<egoid>_RGB/<frame:05d>.png`: the ego's RGB camera (AutoCast's human_agent: 720×720, fov 90°,
@@ -20,6 +24,17 @@ carry no intensity: it is recorded as 0 (the dataset card says so). Time: AutoCa
 synchronously at `Utils.CarlaFPS` = 20 Hz and names files by frame number, so
 t = frame / 20 Hz. Scenario from the `AutoCast_N` folder: 6 overtaking, 8 left_turn,
 10 red_light (COOPERNAUT README, "Scene number").
+
+Ground truth (schema.TOPIC_ACTORS): one message per measurements file, `hazard` null (AutoCast
+does not say which actor makes the ego brake), `actors` every vehicle of `other_actors` (type
+`vehicle.*`, or no type; walkers, props and traffic lights are left out: the contract's classes
+are vehicles) sorted by id: centre = the actor's transform applied to the box's `loc_*` (or, with
+no `loc_*`, to (0, 0, extent_z): the box standing on the actor's origin), size = 2 × extents,
+yaw = the right-handed heading of the converted transform, velocity = `velocity_vec` with y
+negated (or, with none, the planar `velocity` along the heading); class from the blueprint
+(`BLUEPRINT_CLASSES`, else "car"). A vehicle without a well-formed box is refused, the reason
+naming `other_actors.<id>.bounding_box.<field>`. Actors that scenario runner spawns outside its
+pool (scenario 10's row of parked trucks) are not in `other_actors`, so not in the ground truth.
 
 Every file is read through the path rule of sources/paths.py (nothing outside the source root,
 no FIFO) and every number through the shared validator (mmcd_data/validate.py) as it is read, so
@@ -45,7 +60,14 @@ from mmcd_data.sources.naming import UNKNOWN_SCENARIO, measured_rate_hz, trial_i
 from mmcd_data.sources.options import SourceItem, SourceOptions
 from mmcd_data.sources.paths import folder_inside, read_bytes
 from mmcd_data.trial import CameraIntrinsics, Recording, Stamped, TrialInfo
-from mmcd_data.validate import check_action, check_points, check_pose, check_scalar, decode_image
+from mmcd_data.validate import (
+    MAX_SPEED_MS,
+    check_action,
+    check_points,
+    check_pose,
+    check_scalar,
+    decode_image,
+)
 
 AUTOCAST_SCENARIOS = {6: "overtaking", 8: "left_turn", 10: "red_light"}
 AUTOCAST_DIR_RE = re.compile(r"^AutoCast_(\d+)")
@@ -60,6 +82,24 @@ NPY_MAGIC = b"\x93NUMPY"
 _OPTICAL_TO_BODY = np.array(
     [[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64
 )
+# AutoCast's `type` (CARLA blueprint id) → schema.ACTOR_CLASSES; any other `vehicle.*` is a "car"
+# (two-wheelers too: the classes have none). The carlacola is AutoCast's occluding truck.
+VEHICLE_BLUEPRINT = "vehicle."
+BLUEPRINT_CLASSES = {
+    "vehicle.carlamotors.carlacola": "truck",
+    "vehicle.carlamotors.european_hgv": "truck",
+    "vehicle.carlamotors.firetruck": "truck",
+    "vehicle.mitsubishi.fusorosa": "truck",  # a bus: the nearest class
+    "vehicle.ford.ambulance": "van",
+    "vehicle.mercedes.sprinter": "van",
+    "vehicle.volkswagen.t2": "van",
+    "vehicle.volkswagen.t2_2021": "van",
+}
+# A box's half size (and its centre's offset from the actor) in metres: above 50 m it is a unit
+# mix-up (centimetres), below 1 cm not a vehicle's box.
+MIN_EXTENT_M, MAX_EXTENT_M = 0.01, 50.0
+# boxes rounded to 0.1 mm (0.1 mrad, 0.1 mm/s), as the generator's are (sim/ground_truth.py)
+BOX_DIGITS = 4
 
 
 def is_episode(path: Path) -> bool:
@@ -181,6 +221,97 @@ def _transform_pose(path: Path, where: str, transform: dict) -> np.ndarray:
     return pose
 
 
+def _kind(value: object) -> str:
+    return "null" if value is None else f"a {type(value).__name__}"
+
+
+def _object(path: Path, where: str, parent: dict, key: str) -> dict:
+    """`parent[key]`, which must be a JSON object."""
+    if key not in parent:
+        raise DataError(path, f"{where}.{key}: missing")
+    value = parent[key]
+    if not isinstance(value, dict):
+        raise DataError(path, f"{where}.{key}: is {_kind(value)}, not an object")
+    return value
+
+
+def _number(path: Path, where: str, parent: dict, key: str, lo: float, hi: float) -> float:
+    """`parent[key]`, a finite number in [lo, hi] (validate.check_scalar)."""
+    if key not in parent:
+        raise DataError(path, f"{where}.{key}: missing")
+    return check_scalar(str(path), f"{where}.{key}", parent[key], lo, hi)
+
+
+def actor_class(path: Path, actor_id: str, actor: dict) -> str | None:
+    """The schema.ACTOR_CLASSES entry of an `other_actors` entry; None for one that is not a
+    vehicle (a walker, a prop, a traffic light). Without a `type` it is taken as a car."""
+    if "type" not in actor:
+        return "car"
+    blueprint = actor["type"]
+    if not isinstance(blueprint, str):
+        raise DataError(
+            path, f"other_actors.{actor_id}.type: {blueprint!r} is not a CARLA blueprint id"
+        )
+    if not blueprint.startswith(VEHICLE_BLUEPRINT):
+        return None
+    return BLUEPRINT_CLASSES.get(blueprint, "car")
+
+
+def actor_box(path: Path, actor_id: str, actor: dict, kind: str) -> dict:
+    """One vehicle of `other_actors` as a TOPIC_ACTORS entry, right-handed (see the module
+    docstring); every number through the shared validator, the reason naming the field."""
+    where = f"other_actors.{actor_id}"
+    try:
+        actor_no = int(actor_id)
+    except ValueError:
+        raise DataError(path, f"{where}: the actor id {actor_id!r} is not an integer") from None
+    pose = _transform_pose(path, f"{where}.transform", _object(path, where, actor, "transform"))
+    box_where = f"{where}.bounding_box"
+    box = _object(path, where, actor, "bounding_box")
+    extent = [
+        _number(path, box_where, box, f"extent_{a}", MIN_EXTENT_M, MAX_EXTENT_M) for a in "xyz"
+    ]
+    if any(f"loc_{a}" in box for a in "xyz"):
+        loc = [
+            _number(path, box_where, box, f"loc_{a}", -MAX_EXTENT_M, MAX_EXTENT_M) for a in "xyz"
+        ]
+    else:
+        loc = [0.0, 0.0, extent[2]]
+    # the box centre, in the actor's CARLA frame, into ours (y negated), then into the world
+    centre = pose @ np.array([loc[0], -loc[1], loc[2], 1.0])
+    yaw = float(np.arctan2(pose[1, 0], pose[0, 0]))
+    if "velocity_vec" in actor:
+        vec = _object(path, where, actor, "velocity_vec")
+        vx, vy, vz = (
+            _number(path, f"{where}.velocity_vec", vec, k, -MAX_SPEED_MS, MAX_SPEED_MS)
+            for k in ("vx", "vy", "vz")
+        )
+        velocity = (vx, -vy, vz)
+    else:  # the planar speed alone: along the heading
+        speed = _number(path, where, actor, "velocity", -MAX_SPEED_MS, MAX_SPEED_MS)
+        velocity = (speed * np.cos(yaw), speed * np.sin(yaw), 0.0)
+    return {
+        "id": actor_no,
+        "class": kind,
+        "center": [round(float(v), BOX_DIGITS) for v in centre[:3]],
+        "size": [round(2 * e, BOX_DIGITS) for e in extent],
+        "yaw": round(yaw, BOX_DIGITS),
+        "velocity": [round(float(v), BOX_DIGITS) for v in velocity],
+    }
+
+
+def actors_message(path: Path, other_actors: dict) -> dict:
+    """The frame's TOPIC_ACTORS message from its `other_actors`: every vehicle, by id."""
+    entries = []
+    for actor_id, actor in other_actors.items():
+        if not isinstance(actor, dict):
+            raise DataError(path, f"other_actors.{actor_id}: is {_kind(actor)}, not an object")
+        kind = actor_class(path, actor_id, actor)
+        if kind is not None:
+            entries.append(actor_box(path, actor_id, actor, kind))
+    return {"hazard": None, "actors": sorted(entries, key=lambda e: e["id"])}
+
+
 def _lidar_mount(path: Path, actor_id: str, actor: dict) -> np.ndarray:
     extent = check_scalar(
         str(path),
@@ -221,6 +352,9 @@ class _Episode:
         ego_id = str(m["ego_vehicle_id"])
         if self.agents.get(ego_id) != schema.EGO:
             raise ValueError(f"ego_vehicle_id {ego_id} differs from the episode's first frame")
+        if not isinstance(m["other_actors"], dict):
+            raise DataError(path, f"other_actors: is {_kind(m['other_actors'])}, not an object")
+        rec.actors.append(Stamped(t, actors_message(path, m["other_actors"])))
         actors = {str(k): v for k, v in m["other_actors"].items()}
         for actor_id, agent in self.agents.items():
             actor = actors.get(actor_id)

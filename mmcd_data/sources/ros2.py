@@ -10,10 +10,14 @@ odometry; sensor mounts from /tf or /tf_static (`<role>` → the sensor's header
 when the sensor publishes in the vehicle frame itself; in the bridge's asynchronous mode, where
 only `map` → sensor is published, the vehicle's pose inverted times that at the same stamp). The ego
 action is CarlaEgoVehicleStatus.control (the control CARLA applied), else CarlaEgoVehicleControl
-(the command); brake = raw ≥ threshold, raw kept as `brake_raw`. With `left_handed = true` the map
+(the command); brake = raw ≥ threshold, raw kept as `brake_raw`. The ground-truth actors come
+from the topic map's `objects_topic` (derived_object_msgs/ObjectArray, `/carla/objects` by
+default; a bag without it has none): one schema.TOPIC_ACTORS dict per message, its cars and trucks
+with no hazard (ros2_decode.object_boxes). With `left_handed = true` the map
 declares CARLA-native frames, converted here (sources/handedness.py). Streams keep the
 recording's log-time order with their own stamps, never re-sorted: stamps that go backwards are
-left for validation to refuse.
+left for validation to refuse, except the actors', refused here so that the reason names the
+topic.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from mmcd_data.sources.topic_map import (
     CONTROL,
     DEPTH,
     LIDAR,
+    OBJECTS_TYPE,
     ODOMETRY,
     STATUS,
     WORLD_FRAMES,
@@ -50,7 +55,7 @@ from mmcd_data.sources.topic_map import (
     resolve_topics,
 )
 from mmcd_data.trial import Recording, Stamped, TrialInfo
-from mmcd_data.validate import normalised_note
+from mmcd_data.validate import check_time_order, normalised_note
 
 # A mount composed from world poses differs between stamps by float rounding of the poses only;
 # more than this (metres, or rotation matrix entries) means the sensor moves on the vehicle.
@@ -99,6 +104,8 @@ class _Collector:
         info = {_camera_info_topic(t): a for (a, s), t in resolved.streams.items() if s == CAMERA}
         self.info_topics = {t: a for t, a in info.items() if types.get(t) == CAMERA_INFO_TYPE}
         self.tf_topics = set(resolved.tf_topics)
+        self.objects_topic = resolved.objects
+        self.objects: list[Stamped] = []  # per ObjectArray message, its [rd.ObjectBox]
         self.transforms: list[tuple[int, str, str, np.ndarray]] = []
         self.sensor_frames: dict[tuple[str, str], str] = {}
         self.normalised: list[float] = []  # how far each normalised quaternion was off unit norm
@@ -108,7 +115,8 @@ class _Collector:
         self._factory = DecoderFactory()
 
     def topics(self) -> set[str]:
-        return set(self.role_of) | set(self.info_topics) | self.tf_topics
+        objects = {self.objects_topic} if self.objects_topic else set()
+        return set(self.role_of) | set(self.info_topics) | self.tf_topics | objects
 
     def decode(self, m: BagMessage) -> Any:
         key = (m.file_index, m.channel.schema_id)
@@ -130,6 +138,9 @@ class _Collector:
             return
         if m.topic in self.info_topics:
             self.rec.cameras.setdefault(self.info_topics[m.topic], rd.camera_info(msg))
+            return
+        if m.topic == self.objects_topic:
+            self.objects.append(Stamped(self.time(msg, m), rd.object_boxes(msg, self.normalised)))
             return
         agent, stream = self.role_of[m.topic]
         t = self.time(msg, m)
@@ -232,6 +243,32 @@ def _to_right_handed(rec: Recording) -> None:
             mounts[agent] = handedness.pose_to_right_handed(mounts[agent])
 
 
+def _boxes_to_right_handed(objects: list[Stamped]) -> list[Stamped]:
+    """Each box's pose as every pose (S T S), its velocity as a point (y negated)."""
+    return [
+        Stamped(
+            s.t_ns,
+            [
+                replace(
+                    b,
+                    pose=handedness.pose_to_right_handed(b.pose),
+                    velocity=handedness.points_to_right_handed(b.velocity[None])[0],
+                )
+                for b in s.value
+            ],
+        )
+        for s in objects
+    ]
+
+
+def _finish_actors(c: _Collector, path: str) -> None:
+    objects = _boxes_to_right_handed(c.objects) if c.tmap.left_handed else c.objects
+    c.rec.actors = [
+        Stamped(s.t_ns, rd.actors_message(s.value, c.tmap.objects_pose)) for s in objects
+    ]
+    check_time_order(path, f"actors of {c.objects_topic}", c.rec.actors)
+
+
 def _finish_actions(c: _Collector) -> None:
     actions = c.status_actions or c.control_actions
     speeds = c.rec.speeds.get(schema.EGO, [])
@@ -252,6 +289,14 @@ def load_ros2(item: SourceItem, options: SourceOptions) -> Recording:
     missing = missing_requirements(resolved)
     if missing:
         raise _refuse(item.path, types, tmap, missing)
+    objects_type = types.get(tmap.objects_topic)
+    if tmap.objects_topic and objects_type is not None and resolved.objects is None:
+        raise DataError(
+            item.path,
+            f"{tmap.objects_topic} is {objects_type or 'of no schema'}, not {OBJECTS_TYPE}: "
+            f"set the topic map's objects_topic to the bag's ObjectArray topic, or \"\" to read "
+            "no ground-truth boxes",
+        )
     threshold = options.brake_threshold if tmap.brake_threshold is None else tmap.brake_threshold
     scenario = options.scenario or tmap.scenario or UNKNOWN_SCENARIO
     name = Path(item.path).name.removesuffix(".mcap")
@@ -286,6 +331,7 @@ def load_ros2(item: SourceItem, options: SourceOptions) -> Recording:
         )
     if tmap.left_handed:
         _to_right_handed(rec)
+    _finish_actors(c, item.path)
     ref = rec.lidar.get(schema.EGO) or rec.images.get(schema.EGO) or []
     rec.info = replace(info, rate_hz=measured_rate_hz([s.t_ns for s in ref]))
     return rec

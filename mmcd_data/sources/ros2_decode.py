@@ -14,13 +14,19 @@ Fields read, per type:
   (every position and quaternion through `checked_pose`: finite, quaternion of unit norm);
 - tf2_msgs/TFMessage: transforms[].header.frame_id, child_frame_id, header.stamp, transform;
 - carla_msgs/CarlaEgoVehicleStatus: velocity, control.{brake, throttle, steer};
-- carla_msgs/CarlaEgoVehicleControl: brake, throttle, steer.
+- carla_msgs/CarlaEgoVehicleControl: brake, throttle, steer;
+- derived_object_msgs/ObjectArray: header.frame_id (map or world), objects[].{header.frame_id,
+  id, classification, pose, twist.linear, shape.type, shape.dimensions} → `ObjectBox` per car or
+  truck (OBJECT_CLASSES; other classes are skipped unread), then `actors_message`: the
+  schema.TOPIC_ACTORS dict (box centre, size l/w/h, yaw about +z, velocity, in the world frame).
 Each decoder raises ValueError with the reason; the adapter turns it into DataError naming file
 and topic.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -29,13 +35,22 @@ import numpy as np
 from mmcd_data import schema
 from mmcd_data.quaternion import pose_from
 from mmcd_data.sources.jpeg import encode_jpeg
+from mmcd_data.sources.topic_map import WORLD_FRAMES
 from mmcd_data.trial import CameraIntrinsics
-from mmcd_data.validate import decode_image, unit_quaternion
+from mmcd_data.validate import MAX_SPEED_MS, decode_image, unit_quaternion
 
 NS_PER_S = 1_000_000_000
 # sensor_msgs/PointField datatype → numpy type
 POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 _CHANNELS = {"bgra8": 4, "rgba8": 4, "bgr8": 3, "rgb8": 3, "mono8": 1}
+# derived_object_msgs/Object.classification (astuff_sensor_msgs) → schema.ACTOR_CLASSES. The
+# contract's actors are vehicles of those classes: CAR (6) is a car, TRUCK (7) a truck, and
+# OTHER_VEHICLE (9), a vehicle of no listed type, a car. PEDESTRIAN (4), BIKE (5), MOTORCYCLE (8),
+# the UNKNOWN codes (0–3), BARRIER (10) and SIGN (11) have no class there and are skipped.
+OBJECT_CLASSES = {6: "car", 7: "truck", 9: "car"}
+SOLID_PRIMITIVE_BOX = 1  # shape_msgs/SolidPrimitive.BOX: dimensions are the x, y, z sides
+# No road vehicle's side is longer: a box beyond it is a unit mix-up (centimetres), not a vehicle.
+MAX_BOX_SIDE_M = 50.0
 _TO_BGR = {
     "bgra8": cv2.COLOR_BGRA2BGR,
     "rgba8": cv2.COLOR_RGBA2BGR,
@@ -222,3 +237,101 @@ def action_from_status(msg: Any, threshold: float) -> dict[str, Any]:
     action = action_from_control(msg.control, threshold)
     action["speed"] = float(msg.velocity)
     return action
+
+
+@dataclass(frozen=True)
+class ObjectBox:
+    """One vehicle of a derived_object_msgs/ObjectArray, as published (the adapter converts
+    `pose` and `velocity` of a left-handed bag before `actors_message`)."""
+
+    id: int
+    cls: str  # one of schema.ACTOR_CLASSES
+    pose: np.ndarray  # 4×4 object → world, at the place `objects_pose` says (bottom or centre)
+    size: tuple[float, float, float]  # the box's x, y, z sides: length, width, height
+    velocity: np.ndarray  # (3,) world-frame linear velocity, m/s
+
+
+def _finite(values: Any, what: str) -> list[float]:
+    try:
+        out = [float(v) for v in values]
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} {values!r} is not numbers") from None
+    if not all(math.isfinite(v) for v in out):
+        raise ValueError(f"{what} {tuple(out)} is not finite")
+    return out
+
+
+def _world_frame(frame_id: str, what: str, allow_empty: bool = False) -> None:
+    frame = frame_id.lstrip("/")
+    if frame not in WORLD_FRAMES and not (allow_empty and frame == ""):
+        raise ValueError(
+            f"{what} {frame_id!r} is not a world frame ({' or '.join(WORLD_FRAMES)}): "
+            "the boxes cannot be placed"
+        )
+
+
+def object_boxes(msg: Any, normalised: list[float]) -> list[ObjectBox]:
+    """derived_object_msgs/ObjectArray → its cars and trucks. Every number read is checked: a
+    pose through `checked_pose`, the velocity finite and within ±MAX_SPEED_MS, the shape a BOX of
+    three finite sides in (0, MAX_BOX_SIDE_M]; ids unique. Raises ValueError naming the field."""
+    _world_frame(msg.header.frame_id, "header.frame_id")
+    out: list[ObjectBox] = []
+    seen: set[int] = set()
+    for k, obj in enumerate(msg.objects):
+        cls = OBJECT_CLASSES.get(int(obj.classification))
+        if cls is None:
+            continue
+        oid = int(obj.id)
+        what = f"objects[{k}] (id {oid})"
+        if oid in seen:
+            raise ValueError(f"{what}: id {oid} is listed twice")
+        seen.add(oid)
+        _world_frame(obj.header.frame_id, f"{what} header.frame_id", allow_empty=True)
+        pose = ros_pose(obj.pose, f"{what} pose", normalised)
+        velocity = _finite(
+            (obj.twist.linear.x, obj.twist.linear.y, obj.twist.linear.z), f"{what} twist.linear"
+        )
+        if math.hypot(*velocity) > MAX_SPEED_MS:
+            raise ValueError(
+                f"{what} twist.linear {tuple(velocity)}: faster than {MAX_SPEED_MS} m/s"
+            )
+        if int(obj.shape.type) != SOLID_PRIMITIVE_BOX:
+            raise ValueError(
+                f"{what} shape.type {int(obj.shape.type)} is not BOX ({SOLID_PRIMITIVE_BOX}): "
+                "a vehicle needs a box"
+            )
+        dims = _finite(obj.shape.dimensions, f"{what} shape.dimensions")
+        if len(dims) != 3:
+            raise ValueError(
+                f"{what} shape.dimensions {tuple(dims)} has {len(dims)} value(s); a BOX has 3 "
+                "(x, y, z sides)"
+            )
+        if not all(0.0 < d <= MAX_BOX_SIDE_M for d in dims):
+            raise ValueError(
+                f"{what} shape.dimensions {tuple(dims)}: a side is outside (0, {MAX_BOX_SIDE_M}] m"
+            )
+        out.append(ObjectBox(oid, cls, pose, (dims[0], dims[1], dims[2]), np.array(velocity)))
+    return out
+
+
+def actors_message(boxes: list[ObjectBox], objects_pose: str) -> dict[str, Any]:
+    """The schema.TOPIC_ACTORS dict of one ObjectArray: no hazard (the bridge knows none), per
+    vehicle the box centre (the pose, or with `objects_pose` "bottom" half the height up the
+    object's z axis, as carla-ros-bridge's own markers place it), size, yaw about +z from the
+    orientation and velocity, in the world frame, right-handed."""
+    actors = []
+    for b in boxes:
+        rotation, position = b.pose[:3, :3], b.pose[:3, 3]
+        lift = b.size[2] / 2 if objects_pose == "bottom" else 0.0
+        centre = position + rotation[:, 2] * lift
+        actors.append(
+            {
+                "id": b.id,
+                "class": b.cls,
+                "center": [float(v) for v in centre],
+                "size": [float(v) for v in b.size],
+                "yaw": float(math.atan2(rotation[1, 0], rotation[0, 0])),
+                "velocity": [float(v) for v in b.velocity],
+            }
+        )
+    return {"hazard": None, "actors": actors}

@@ -3,8 +3,11 @@ the concatenated form ROS 2 MCAP schemas use (the top-level definition, then eve
 after a line of 80 '=' and a `MSG: pkg/Type` line, as rosbag2 writes them).
 
 Field lists follow the ROS 2 (Humble) interfaces: builtin_interfaces, std_msgs, geometry_msgs,
-sensor_msgs, nav_msgs, tf2_msgs, and carla_msgs from carla-simulator/ros-carla-msgs (the
-CarlaEgoVehicle* types of the ROS 2 bridge releases). Comments are trimmed; fields, types,
+sensor_msgs, nav_msgs, tf2_msgs, shape_msgs, carla_msgs from carla-simulator/ros-carla-msgs (the
+CarlaEgoVehicle* types of the ROS 2 bridge releases), and derived_object_msgs from
+astuff/astuff_sensor_msgs (4.0, the ROS 2 release; the bridge's `/carla/objects`). Foxy's
+shape_msgs/SolidPrimitive has no PRISM and no `polygon`; the adapter decodes with the schema a bag
+embeds, so either reads. Comments are trimmed; fields, types,
 constants and defaults are as upstream. The adapter documents which fields it reads; the tests
 write bags with these definitions.
 """
@@ -22,6 +25,8 @@ MSG_DEFS: dict[str, str] = {
     "geometry_msgs/Point": "float64 x\nfloat64 y\nfloat64 z\n",
     "geometry_msgs/Vector3": "float64 x\nfloat64 y\nfloat64 z\n",
     "geometry_msgs/Quaternion": "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n",
+    "geometry_msgs/Point32": "float32 x\nfloat32 y\nfloat32 z\n",
+    "geometry_msgs/Polygon": "Point32[] points\n",
     "geometry_msgs/Pose": "Point position\nQuaternion orientation\n",
     "geometry_msgs/PoseWithCovariance": "Pose pose\nfloat64[36] covariance\n",
     "geometry_msgs/Twist": "Vector3 linear\nVector3 angular\n",
@@ -57,6 +62,29 @@ MSG_DEFS: dict[str, str] = {
     "sensor_msgs/PointCloud2": (
         "std_msgs/Header header\nuint32 height\nuint32 width\nPointField[] fields\n"
         "bool is_bigendian\nuint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense\n"
+    ),
+    "shape_msgs/SolidPrimitive": (
+        "uint8 BOX=1\nuint8 SPHERE=2\nuint8 CYLINDER=3\nuint8 CONE=4\nuint8 PRISM=5\n"
+        "uint8 type\nfloat64[<=3] dimensions\n"
+        "uint8 BOX_X=0\nuint8 BOX_Y=1\nuint8 BOX_Z=2\nuint8 SPHERE_RADIUS=0\n"
+        "uint8 CYLINDER_HEIGHT=0\nuint8 CYLINDER_RADIUS=1\nuint8 CONE_HEIGHT=0\n"
+        "uint8 CONE_RADIUS=1\nuint8 PRISM_HEIGHT=0\ngeometry_msgs/Polygon polygon\n"
+    ),
+    "derived_object_msgs/Object": (
+        "std_msgs/Header header\nuint32 id\nuint8 detection_level\n"
+        "uint8 OBJECT_DETECTED=0\nuint8 OBJECT_TRACKED=1\nbool object_classified\n"
+        "geometry_msgs/Pose pose\ngeometry_msgs/Twist twist\ngeometry_msgs/Accel accel\n"
+        "geometry_msgs/Polygon polygon\nshape_msgs/SolidPrimitive shape\nuint8 classification\n"
+        "uint8 CLASSIFICATION_UNKNOWN=0\nuint8 CLASSIFICATION_UNKNOWN_SMALL=1\n"
+        "uint8 CLASSIFICATION_UNKNOWN_MEDIUM=2\nuint8 CLASSIFICATION_UNKNOWN_BIG=3\n"
+        "uint8 CLASSIFICATION_PEDESTRIAN=4\nuint8 CLASSIFICATION_BIKE=5\n"
+        "uint8 CLASSIFICATION_CAR=6\nuint8 CLASSIFICATION_TRUCK=7\n"
+        "uint8 CLASSIFICATION_MOTORCYCLE=8\nuint8 CLASSIFICATION_OTHER_VEHICLE=9\n"
+        "uint8 CLASSIFICATION_BARRIER=10\nuint8 CLASSIFICATION_SIGN=11\n"
+        "uint8 classification_certainty\nuint32 classification_age\n"
+    ),
+    "derived_object_msgs/ObjectArray": (
+        "std_msgs/Header header\nderived_object_msgs/Object[] objects\n"
     ),
     "carla_msgs/CarlaEgoVehicleControl": (
         "std_msgs/Header header\nfloat32 throttle\nfloat32 steer\nfloat32 brake\n"

@@ -4,7 +4,9 @@ The built-in default follows carla-ros-bridge (ROS 2): every vehicle is a role u
 `/carla/<role>/…` (camera `<sensor>/image` sensor_msgs/Image bgra8 with `<sensor>/camera_info`,
 LiDAR `lidar` sensor_msgs/PointCloud2, `odometry` nav_msgs/Odometry, `vehicle_status`
 carla_msgs/CarlaEgoVehicleStatus, `vehicle_control_cmd` carla_msgs/CarlaEgoVehicleControl) and
-`/tf` carries `map` → `<role>` and `<role>` → `<role>/<sensor>`. `manifests/topic_map_carla.toml`
+`/tf` carries `map` → `<role>` and `<role>` → `<role>/<sensor>`; `/carla/objects`
+(derived_object_msgs/ObjectArray, in `map`) holds every vehicle's box, read as the ground-truth
+actors (`objects_topic`, `objects_pose`). `manifests/topic_map_carla.toml`
 is the same default written out (a test keeps the two equal); a TOML file given with
 `--topic-map` overrides any of its keys.
 """
@@ -33,6 +35,11 @@ STREAM_TYPES = {
     CONTROL: ("carla_msgs/msg/CarlaEgoVehicleControl",),
 }
 TF_TYPE = "tf2_msgs/msg/TFMessage"
+OBJECTS_TYPE = "derived_object_msgs/msg/ObjectArray"
+# Where an Object's pose sits on its box: carla-ros-bridge publishes the CARLA actor's transform,
+# whose origin is under the box at the bottom ("bottom"); derived_object_msgs (a SolidPrimitive
+# is centred on 0, 0, 0) puts it at the box centre ("center").
+OBJECTS_POSES = ("bottom", "center")
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 ROLE_TOPIC_RE = re.compile(r"^/carla/([^/]+)/(.+)$")
 WORLD_FRAMES = ("map", "world")
@@ -68,6 +75,9 @@ class TopicMap:
     )  # topic → "agent.stream", wins over patterns
     patterns: dict[str, tuple[str, ...]] = field(default_factory=lambda: dict(DEFAULT_PATTERNS))
     tf_topics: tuple[str, ...] = ("/tf", "/tf_static")
+    # ground-truth boxes (OBJECTS_TYPE) read into Recording.actors; "" reads none
+    objects_topic: str = "/carla/objects"
+    objects_pose: str = "bottom"  # one of OBJECTS_POSES
 
 
 def load_topic_map(path: str | None) -> TopicMap:
@@ -93,6 +103,8 @@ def topic_map_from_dict(data: dict, where: str = "topic map") -> TopicMap:
         "topics",
         "patterns",
         "tf_topics",
+        "objects_topic",
+        "objects_pose",
     }
     unknown = sorted(set(data) - known)
     if unknown:
@@ -119,9 +131,21 @@ def topic_map_from_dict(data: dict, where: str = "topic map") -> TopicMap:
             )
     if data.get("time_source", "header") not in ("header", "log"):
         raise UserError(f"{where}: time_source must be 'header' or 'log'")
+    if not isinstance(data.get("objects_topic", ""), str):
+        raise UserError(f'{where}: objects_topic must be a topic name ("" reads none)')
+    if data.get("objects_pose", "bottom") not in OBJECTS_POSES:
+        raise UserError(f"{where}: objects_pose must be one of {', '.join(OBJECTS_POSES)}")
     simple = {
         k: data[k]
-        for k in ("ego_role", "left_handed", "time_source", "brake_threshold", "scenario")
+        for k in (
+            "ego_role",
+            "left_handed",
+            "time_source",
+            "brake_threshold",
+            "scenario",
+            "objects_topic",
+            "objects_pose",
+        )
         if k in data
     }
     return replace(
@@ -139,6 +163,7 @@ class ResolvedTopics:
     streams: dict[tuple[str, str], str]  # (agent, stream) → topic
     frames: dict[str, str]  # agent → its base frame in /tf (the role name)
     tf_topics: tuple[str, ...]
+    objects: str | None = None  # the topic of ground-truth boxes (OBJECTS_TYPE), if the bag has it
 
     def topic(self, agent: str, stream: str) -> str | None:
         return self.streams.get((agent, stream))
@@ -190,7 +215,10 @@ def resolve_topics(types: dict[str, str], tmap: TopicMap) -> ResolvedTopics:
             streams[(agent, stream)] = topic
     frames = {agent: role for role, agent in agent_of.items()}
     return ResolvedTopics(
-        streams, frames, tuple(t for t in tmap.tf_topics if types.get(t) == TF_TYPE)
+        streams,
+        frames,
+        tuple(t for t in tmap.tf_topics if types.get(t) == TF_TYPE),
+        tmap.objects_topic if types.get(tmap.objects_topic) == OBJECTS_TYPE else None,
     )
 
 
