@@ -22,17 +22,28 @@ import yaml
 
 from mmcd_data import schema
 from mmcd_data.atomic import write_text
+from mmcd_data.samples import hazard_box
 from mmcd_data.trial import Trial
 
 DEFAULT_LICENSE = "apache-2.0"
 UNSPLIT = "full"  # the root dataset is not split; `mmcd-data split` writes train/test case folders
 
 
+# The per-scenario counts of frames carrying the auxiliary targets' ground truth (the card's
+# "Ground truth" table)
+GROUND_TRUTH_COUNTS = ("frames", "hazard_box_frames", "actors_frames")
+
+
 def hazard_counts(trial: Trial) -> dict[str, int]:
     """Over brake frames with ground-truth visibility: how often the ego sees the hazard actor not
-    at all, and how often a collaborator in range has more LiDAR returns on it than the ego."""
+    at all, and how often a collaborator in range has more LiDAR returns on it than the ego; and
+    over all frames, how many carry the ground truth the auxiliary targets come from (the
+    hazard's box, every vehicle's boxes: docs/data-contract.md §3.3)."""
     out = {"brake_frames": 0, "ego_blind": 0, "collab_sees_more": 0}
+    out |= {"frames": len(trial.frames)} | dict.fromkeys(GROUND_TRUTH_COUNTS[1:], 0)
     for f in trial.frames:
+        out["actors_frames"] += int((f.actors or {}).get("actors") is not None)
+        out["hazard_box_frames"] += int(hazard_box(f.actors) is not None)
         seen = (f.hazard or {}).get("agents") or {}
         if not f.action["brake"] or schema.EGO not in seen:
             continue
@@ -301,7 +312,9 @@ FIELDS = (
     "| `meta.json` | `scenario`, `trial_id`, `frame`, `t_ns`, `brake`, `brake_raw`, `action` "
     "(throttle, steer, speed, source extras); per agent `pose` (4×4 base_link → world), `speed` "
     "(m/s), `distance_m` to the ego, `lidar_mount` and `camera_mount` (4×4 sensor → base_link), "
-    "`camera` intrinsics, `modalities`; `hazard` visibility counts where the source has them |\n"
+    "`camera` intrinsics, `modalities`; `hazard` visibility counts, the hazard's box "
+    "(`hazard_actor`) and every vehicle's boxes near the ego with each agent's LiDAR returns on "
+    "them (`actors`) where the source has them |\n"
     "| `brake.cls` | `0` or `1`: the expert's (or driver's) brake decision at this frame |\n"
 )
 # A row of the Fields table only where the samples carry depth, so a card without it is unchanged.
@@ -340,7 +353,7 @@ def creation_section(creation: Mapping[str, Any]) -> str:
     plain = [
         [f"`{k}`", format_value(v)]
         for k, v in creation.items()
-        if k not in ("hazard_visibility", "license")
+        if k not in ("hazard_visibility", "ground_truth", "license")
     ]
     out = "## Creation\n\n" + table(["setting", "value"], plain) + "\n"
     hazard = creation.get("hazard_visibility")
@@ -361,6 +374,20 @@ def creation_section(creation: Mapping[str, Any]) -> str:
                     "a collaborator sees more",
                 ],
                 lines,
+            )
+            + "\n"
+        )
+    truth = creation.get("ground_truth")
+    if truth:
+        lines = [[sc, *(h[k] for k in GROUND_TRUTH_COUNTS)] for sc, h in sorted(truth.items())]
+        out += (
+            "\nGround truth for the auxiliary perception targets (training only, "
+            "docs/data-contract.md §3.3): frames whose `meta.json` carries the hazard's box "
+            "(`hazard_actor`: the hazard targets) and every vehicle's boxes with each agent's "
+            "LiDAR returns (`actors`: the vehicle targets). A source without them trains without "
+            "those heads.\n\n"
+            + table(
+                ["scenario", "frames", "with the hazard's box", "with every vehicle's boxes"], lines
             )
             + "\n"
         )

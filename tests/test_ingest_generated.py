@@ -134,3 +134,18 @@ def test_split_sides_disjoint_and_case_d_test_has_no_lidar(dataset):
     assert any(k.endswith(schema.LIDAR_SUFFIX) for s in train for k in s)
     assert train_keys | test_keys == {r["key"] for r in read_manifest(ds / schema.MANIFEST)}
     assert verify(ds) == []
+
+
+def test_the_card_counts_the_frames_that_carry_the_auxiliary_targets_ground_truth(dataset):
+    root, _ = dataset
+    card = (root / "ds" / schema.DATASET_CARD).read_text()
+    metas = [
+        json.loads(s["meta.json"])
+        for s in read_all((root / "ds" / schema.SHARDS_DIR).glob("*.tar"))
+    ]
+    assert "Ground truth for the auxiliary perception targets" in card
+    for scenario in SCENARIOS:
+        mine = [m for m in metas if m["scenario"] == scenario]
+        boxes = sum(schema.META_HAZARD_ACTOR in m for m in mine)
+        row = f"| {scenario} | {len(mine)} | {boxes} | {len(mine)} |"
+        assert row in card, row

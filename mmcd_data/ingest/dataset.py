@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from mmcd_data import __version__, object_store, schema, sources, writer_lock
 from mmcd_data.atomic import remove_partials, write_json, write_text
-from mmcd_data.card import merge_hazard, notes_summary, write_card
+from mmcd_data.card import GROUND_TRUTH_COUNTS, merge_hazard, notes_summary, write_card
 from mmcd_data.engine import Done, check_engine, map_ordered
 from mmcd_data.errors import DataError, UserError
 from mmcd_data.ingest.per_source import (
@@ -302,7 +302,7 @@ def build_shards(
                 }
                 for e in info.samples
             ]
-    return rows, {k: v for k, v in hazard.items() if v.get("brake_frames")}, plan
+    return rows, hazard, plan
 
 
 def scenario_samples(
@@ -477,7 +477,10 @@ def creation(
         "min shards per scenario": cfg.min_shards,
         **({"required modalities": ", ".join(cfg.require)} if cfg.require else {}),
         **notes_summary(report.quarantine),
-        "hazard_visibility": hazard,
+        "hazard_visibility": {k: v for k, v in hazard.items() if v.get("brake_frames")},
+        "ground_truth": {
+            k: {g: v.get(g, 0) for g in GROUND_TRUTH_COUNTS} for k, v in hazard.items()
+        },
     }
 
 
