@@ -84,8 +84,8 @@ def main() -> None:
     a = p.parse_args()
     pin = pins.read(a.pin, pins.SPLIT_FORMAT)  # a clear error for a file that is not a split pin
     out = {}
-    print("| scenario | every vehicle, hazard not marked | hazard's cell marked |")
-    print("|---|---|---|")
+    print("| scenario | every vehicle, hazard not marked | hazard's cell marked | positions only |")
+    print("|---|---|---|---|")
     for scenario in sorted(pin["scenarios"]):
         parts = {}
         for part in ("train", "test"):
@@ -94,8 +94,12 @@ def main() -> None:
         train, test = parts["train"], parts["test"]
         plain = scores((train[0], train[2]), (test[0], test[2]), a.seed)
         marked = scores((train[1], train[2]), (test[1], test[2]), a.seed)
-        out[scenario] = {"plain": plain, "marked": marked}
-        cells = [f"{r['adr']:.3f} / {r['ir']:.3f} ({r['balanced']:.3f})" for r in (plain, marked)]
+        n = train[0].shape[1] // 3  # the count channel of (count, mean vx, mean vy)
+        still = scores((train[0][:, :n], train[2]), (test[0][:, :n], test[2]), a.seed)
+        out[scenario] = {"plain": plain, "marked": marked, "positions": still}
+        cells = [
+            f"{r['adr']:.3f} / {r['ir']:.3f} ({r['balanced']:.3f})" for r in (plain, marked, still)
+        ]
         print(f"| {scenario} | " + " | ".join(cells) + " |", flush=True)
     print(json.dumps(out))
 
