@@ -2,6 +2,7 @@
 hazard? An upper bound for auxiliary targets that place every vehicle (not only the hazard).
 
     python bench/bev_oracle.py TRIALS_DIR --pin manifests/splits/builtin-seed0.json
+        [--holdout RUN/validation.json]
 
 Reads each trial's ground truth (`/ground_truth/actors`: every vehicle's box and velocity) and
 the ego's pose, and turns each frame into a bird's-eye grid in the ego's ground frame
@@ -10,7 +11,10 @@ velocity (vx, vy) in that frame — perfect perception of every vehicle, the haz
 no ego speed (as the learnability probe's perception probes, docs/generator.md §7). The probe's
 boosted trees (`mmcd_data.probe.learnability.oracle_classifier`, balanced classes, no tuning) are
 fitted on the pin's train trials of each scenario and scored on its test trials: ADR / IR and
-balanced accuracy (the mean of ADR and drive-frame recall). Beside it, the same with the
+balanced accuracy (the mean of ADR and drive-frame recall). With `--holdout` (a fit's
+validation pin) it fits on the train trials the pin does not hold out and scores the held-out
+ones instead: what perfect perception gets from the trials a fit with those validation trials
+learns from. The test trials are then not read. Beside it, the same with the
 hazard's own cell marked (a fourth channel), the probe's "told which car" case. Ends with one
 JSON line.
 """
@@ -74,6 +78,17 @@ def scores(train: tuple, test: tuple, seed: int) -> dict:
     return score(said, test[1]) | {"balanced": round(balanced_accuracy(said, test[1]), 4)}
 
 
+def split_trials(scenario: dict, held: frozenset | None) -> dict[str, list[str]]:
+    """{"train": fitted on, "test": scored on}: the pin's own, or with `held` (validation trials)
+    the train trials outside it and those in it."""
+    if held is None:
+        return {"train": scenario["train"], "test": scenario["test"]}
+    return {
+        "train": [t for t in scenario["train"] if t not in held],
+        "test": [t for t in scenario["train"] if t in held],
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument(
@@ -81,15 +96,22 @@ def main() -> None:
     )
     p.add_argument("--pin", type=Path, required=True, help="split pin (train / test trials)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--holdout", type=Path, help="a fit's validation.json: score its held-out train trials"
+    )
     a = p.parse_args()
     pin = pins.read(a.pin, pins.SPLIT_FORMAT)  # a clear error for a file that is not a split pin
+    held = None
+    if a.holdout:
+        scenarios = pins.read(a.holdout, pins.VALIDATION_FORMAT)["scenarios"]
+        held = frozenset(t for trials in scenarios.values() for t in trials)
     out = {}
     print("| scenario | every vehicle, hazard not marked | hazard's cell marked | positions only |")
     print("|---|---|---|---|")
     for scenario in sorted(pin["scenarios"]):
         parts = {}
-        for part in ("train", "test"):
-            rows = [trial_rows(a.trials / f"{t}.mcap") for t in pin["scenarios"][scenario][part]]
+        for part, trials in split_trials(pin["scenarios"][scenario], held).items():
+            rows = [trial_rows(a.trials / f"{t}.mcap") for t in trials]
             parts[part] = [np.concatenate([r[k] for r in rows]) for k in range(3)]
         train, test = parts["train"], parts["test"]
         plain = scores((train[0], train[2]), (test[0], test[2]), a.seed)

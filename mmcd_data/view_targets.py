@@ -10,11 +10,14 @@ module derives, per sample, targets that say *where*:
 - per view: whether the hazard is in that camera (≥ `MIN_PIXELS` pixels on it, so occlusion is
   respected), and where: the centre of its projected box in normalised image coordinates;
 - per sample: the hazard's position and velocity in the ego's ground frame (base_link: x forward,
-  y left), when some camera sees it.
+  y left), when some camera sees it;
+- and the same about every vehicle (`actors` in meta.json, `vehicle_targets`): per view the box
+  centres of the vehicles it sees, an occluded one left out by its LiDAR returns, and per sample
+  their positions and velocities in the ego's ground frame.
 
 They are training targets only: a model is never given them as input, and `mmcd-model eval`
-never computes them. A source without the ground truth (no `hazard_actor` in meta.json) gets
-none (`SampleTargets.available` False), and a trainer that asks for them says so.
+never computes them. A source without the ground truth (no `hazard_actor`, no `actors` in
+meta.json) gets none (`available` False), and a trainer that asks for them says so.
 """
 
 from __future__ import annotations
@@ -147,8 +150,8 @@ def box_in_ego_frame(box: dict, ego_pose: np.ndarray) -> np.ndarray:
 
 
 # A vehicle with fewer of an agent's LiDAR returns inside its box counts as hidden from that
-# agent's camera: the LiDAR sits on the same roof, and at the downsampled 8192 points a car at
-# 60 m in the open still gets 5–10 returns.
+# agent's camera: the LiDAR sits on the same roof, and at the downsampled 8192 points vehicles
+# 40–55 m from an agent in the default set keep 4–5 of its returns, nearer ones tens to hundreds.
 MIN_RETURNS = 3
 # The nearest vehicles kept per view and per sample; the default set's views see 2–8.
 MAX_VEHICLES = 12
