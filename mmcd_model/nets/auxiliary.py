@@ -117,7 +117,9 @@ def check_targets(w: AuxWeights, arrays: dict, folder) -> None:
         if needed and not arrays[key].any():
             raise UserError(
                 f"{folder}: no sample has {what} ground truth in meta.json that the auxiliary "
-                f"targets come from; set the preset's [train] aux {weights} to 0"
+                f"targets come from; set the preset's [train] aux {weights} to 0 (a source "
+                "without it), or rerun `mmcd-data ingest` (its sources) and `split` on a dataset "
+                "ingested before mmcd wrote it (ingest rewrites the shards of the trials it has)"
             )
 
 
