@@ -32,6 +32,7 @@ from mmcd_data.mcap.trial_io import read_recording
 from mmcd_data.metrics import balanced_accuracy
 from mmcd_data.probe.features import GridSpec, occupancy_counts
 from mmcd_data.probe.learnability import oracle_classifier, score
+from mmcd_model.training import validation
 
 # ego base_link: 10 m behind to 50 m ahead, 20 m to either side, the probe's 4 m cells
 GRID = GridSpec(x_min=-10.0, x_max=50.0, y_min=-20.0, y_max=20.0)
@@ -101,10 +102,7 @@ def main() -> None:
     )
     a = p.parse_args()
     pin = pins.read(a.pin, pins.SPLIT_FORMAT)  # a clear error for a file that is not a split pin
-    held = None
-    if a.holdout:
-        scenarios = pins.read(a.holdout, pins.VALIDATION_FORMAT)["scenarios"]
-        held = frozenset(t for trials in scenarios.values() for t in trials)
+    held = validation.held_out(validation.read_pin(a.holdout)) if a.holdout else None
     out = {}
     print("| scenario | every vehicle, hazard not marked | hazard's cell marked | positions only |")
     print("|---|---|---|---|")

@@ -33,8 +33,9 @@ from generalisation_gap import open_run, train_cache
 
 from mmcd_data import pins, schema
 from mmcd_data.atomic import write_json
+from mmcd_model.data import loader
 from mmcd_model.evaluation.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
-from mmcd_model.training import train
+from mmcd_model.training import train, validation
 from mmcd_model.training.trainer import predict
 
 
@@ -43,15 +44,14 @@ def train_trials(case: Path) -> dict[str, tuple[list[str], list[str]]]:
     table = pq.read_table(
         case / schema.MANIFEST, columns=["trial_id", "scenario", "brake", "shard"]
     )
-    braking: dict[str, dict[str, bool]] = {}
-    for row in table.to_pylist():
-        if row["shard"].split("/")[0] != "train":
-            continue
-        flags = braking.setdefault(row["scenario"], {})
-        flags[row["trial_id"]] = flags.get(row["trial_id"], False) or bool(row["brake"])
+    rows = [r for r in table.to_pylist() if r["shard"].split("/")[0] == "train"]
+    flags = validation.trial_flags(
+        tuple(r["trial_id"] for r in rows), tuple(r["scenario"] for r in rows),
+        [r["brake"] for r in rows],
+    )  # fmt: skip
     return {
         s: (sorted(t for t, b in f.items() if b), sorted(t for t, b in f.items() if not b))
-        for s, f in sorted(braking.items())
+        for s, f in flags.items()
     }
 
 
@@ -71,9 +71,9 @@ def held_out_logits(
     """The fold's checkpoint on its held-out trials: logits, labels and scenarios per frame."""
     model, _, mcfg, fit = open_run(folder, ckpt)
     cached = train_cache(folder, fit, mcfg)
-    stride = int(fit["frame_stride"])
     rows = np.flatnonzero(
-        np.array([t in held for t in cached.trials]) & (cached.frames % stride == 0)
+        np.array([t in held for t in cached.trials])
+        & loader.on_stride(cached.frames, int(fit["frame_stride"]))
     )
     logits = predict(model, cached, rows, mcfg, torch.device("cpu"))
     return logits, torch.from_numpy(cached.brake[rows]), [cached.scenarios[i] for i in rows]
@@ -113,8 +113,7 @@ def main() -> None:
                 val_pin=str(a.out / f"fold-{k}-pin.json"), cache=str(cache), **options,
             )  # fmt: skip
             train.run(cfg)
-        held = frozenset(t for ts in pin["scenarios"].values() for t in ts)
-        got = held_out_logits(folder, held, a.ckpt)
+        got = held_out_logits(folder, validation.held_out(pin), a.ckpt)
         logits.append(got[0])
         labels.append(got[1])
         scenarios += got[2]

@@ -277,9 +277,13 @@ def vehicle_map_truth(
     """(P, H'W') bool for the present views: the cells holding a seen vehicle's box centre."""
     cells = cell_index(targets[BK.TARGET_VEHICLE_CENTRE][mask], map_shape)  # (P, K)
     valid = targets[BK.TARGET_VEHICLE_VALID][mask].bool()
-    count = torch.zeros(len(cells), map_shape[0] * map_shape[1], device=cells.device)
-    count.scatter_add_(1, torch.where(valid, cells, 0), valid.to(count.dtype))
-    return count > 0
+    return cell_counts(cells, valid, map_shape[0] * map_shape[1]) > 0
+
+
+def cell_counts(cells: torch.Tensor, valid: torch.Tensor, n_cells: int) -> torch.Tensor:
+    """(B, n_cells) float: per row, how many of its valid slots (B, K) fall in each cell."""
+    count = torch.zeros(len(cells), n_cells, device=cells.device)
+    return count.scatter_add_(1, torch.where(valid, cells, 0), valid.to(count.dtype))
 
 
 def bev_truth(targets: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -289,8 +293,7 @@ def bev_truth(targets: dict) -> tuple[torch.Tensor, torch.Tensor]:
     cells, inside = BEV.index(state[..., :2])
     valid = targets[BK.TARGET_BEV_VALID].bool() & inside  # (B, K)
     index = torch.where(valid, cells, 0)
-    count = torch.zeros(len(state), BEV.cells, device=state.device)
-    count.scatter_add_(1, index, valid.to(count.dtype))
+    count = cell_counts(cells, valid, BEV.cells)
     velocity = torch.zeros(len(state), 2, BEV.cells, device=state.device)
     scaled = state[..., 2:] / STATE_SCALE[2:].to(state.device) * valid.unsqueeze(-1)
     velocity.scatter_add_(2, index.unsqueeze(1).expand(-1, 2, -1), scaled.transpose(1, 2))
