@@ -8,7 +8,8 @@ nothing (both low) or learnt its training trials only (train high, validation at
 For each fit folder (`mmcd-model fit --out`): its checkpoint, scored in eval mode, as `eval`
 scores, on its train split's decoded cache (the fit's `--cache`, which it reuses): the training
 trials (every `--every`-th frame) and the validation trials of its `validation.json` (the
-frames validation scores, every `frame_stride`-th). Balanced accuracy = (ADR + drive-frame
+frames validation scores, every `frame_stride`-th; a fit without validation trials,
+`val_trials = 0`, has no such file and no validation column). Balanced accuracy = (ADR + drive-frame
 recall) / 2: 0.5 for any constant answer. The test split is not read. Ends with one JSON line.
 """
 
@@ -66,7 +67,8 @@ def train_cache(folder: Path, fit: dict, mcfg):
 def measure(folder: Path, ckpt_name: str, every: int) -> dict:
     model, ckpt, mcfg, fit = open_run(folder, ckpt_name)
     cached = train_cache(folder, fit, mcfg)
-    held = validation.held_out(validation.read_pin(folder / "validation.json"))
+    pin = folder / "validation.json"
+    held = validation.held_out(validation.read_pin(pin)) if pin.is_file() else frozenset()
     trials, frames = cached.trials, cached.frames
     in_val = np.array([t in held for t in trials])
     val_rows = np.flatnonzero(in_val & loader.on_stride(frames, int(fit["frame_stride"])))
@@ -76,7 +78,7 @@ def measure(folder: Path, ckpt_name: str, every: int) -> dict:
         "checkpoint": ckpt_name,
         "epoch": int(ckpt["epoch"]),
         "train": score(model, cached, train_rows, mcfg),
-        "validation": score(model, cached, val_rows, mcfg),
+        "validation": score(model, cached, val_rows, mcfg) if held else None,
     }
 
 
@@ -99,6 +101,11 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for r in results:
         t, v = r["train"], r["validation"]
+        if v is None:  # no validation trials
+            print(
+                f"| {r['run']} | {r['epoch']} | {t['frames']} | {t['balanced']:.3f} | 0 | — | — |"
+            )
+            continue
         per = ", ".join(
             f"{k} {v[k]:.2f}" for k in sorted(v) if k not in ("frames", "balanced", "adr", "ir")
         )

@@ -1,7 +1,7 @@
 """Choose a recipe on every training trial: K-fold validation over the train split's trials.
 
     python bench/kfold.py --data DATASET/cases/D --out runs/kfold/NAME --preset cpu
-        [--teacher C/best.pt] [--seed 0] [--folds 6] [--cache DIR] [--ckpt last.pt]
+        [--teacher C/best.pt] [--seed 0] [--folds 6] [--cache DIR] [--ckpt last.pt] [--nested]
 
 The main job's validation holds out 2 train trials per scenario, one accident-prone and one
 normal, so at the red light its score rests on one runner; holding out 4 leaves too few runners
@@ -15,7 +15,16 @@ on every `frame_stride`-th frame. The test split is not read. `best.pt` is the e
 fit chose on those same trials, so its score is optimistic (the same for every recipe);
 `--ckpt last.pt` scores the last epoch instead. K = the number of accident-prone
 train trials per scenario (6 in the built-in set) scores each once; fewer folds leave some
-unscored. A KD student's teacher was fitted on all train trials, the held-out ones too: the
+unscored.
+
+`--nested` scores the recipe itself, its epoch choice included: fold k's trials are left out of
+the fit entirely (`prepare(..., exclude=...)`), and the fit validates on fold k + 1's pair, so it
+trains on 2 trials per scenario fewer than the main job and its `best.pt` is chosen without the
+scored trials: the honest score of "hold out 2, keep the best epoch", to set against a recipe
+without validation trials (`val_trials = 0`, whose out-of-fold score is `--ckpt last.pt` without
+`--nested`). `--ckpt last.pt --nested` on the same fits gives the last epoch of 2 trials fewer.
+
+A KD student's teacher was fitted on all train trials, the held-out ones too: the
 student never sees their labels, but its soft targets come from a model that did. Ends with one
 JSON line.
 """
@@ -93,6 +102,10 @@ def main() -> None:
         default="best.pt",
         help="best.pt (its epoch chosen on the fold's own held-out trials: optimistic) or last.pt",
     )
+    p.add_argument(
+        "--nested", action="store_true",
+        help="leave fold k out of its fit and validate on fold k + 1 (see above)",
+    )  # fmt: skip
     a = p.parse_args()
     cache = a.cache or a.out / "cache"
     trials = train_trials(a.data)
@@ -104,23 +117,27 @@ def main() -> None:
     logits, labels, scenarios = [], [], []
     for k in range(a.folds):
         folder = a.out / f"fold-{k}"
-        pin = fold_pin(trials, k, a.seed)
+        scored = fold_pin(trials, k, a.seed)
+        pin = fold_pin(trials, (k + 1) % a.folds, a.seed) if a.nested else scored
         write_json(a.out / f"fold-{k}-pin.json", pin)
         if not (folder / "best.pt").is_file():
             options = {"teacher": a.teacher} if a.teacher else {}
             cfg = train.fit_config(
-                str(a.data), str(folder), a.preset, seed=a.seed,
+                str(a.data), str(folder), a.preset, seed=a.seed, val_trials=2,
                 val_pin=str(a.out / f"fold-{k}-pin.json"), cache=str(cache), **options,
             )  # fmt: skip
-            train.run(cfg)
-        got = held_out_logits(folder, validation.held_out(pin), a.ckpt)
+            exclude = validation.held_out(scored) if a.nested else frozenset()
+            train.run_as_writer(
+                cfg, lambda cfg, ranks, ex=exclude: train.train(train.prepare(cfg, ranks, ex))
+            )
+        got = held_out_logits(folder, validation.held_out(scored), a.ckpt)
         logits.append(got[0])
         labels.append(got[1])
         scenarios += got[2]
     z, y = torch.cat(logits), torch.cat(labels)
     by = metrics_by_scenario(z, y, scenarios)
     out = {"data": str(a.data), "preset": a.preset, "seed": a.seed, "folds": a.folds}
-    out["checkpoint"] = a.ckpt
+    out["checkpoint"], out["nested"] = a.ckpt, a.nested
     out["overall"] = {"balanced": balanced_accuracy(z, y), **by[OVERALL]}
     print("| scenario | out-of-fold ADR / IR | balanced |")
     print("|---|---|---|")

@@ -84,3 +84,22 @@ def test_validation_trials_never_train_and_never_test(tmp_path, monkeypatch):
     ckpt = ck.read_checkpoint(tmp_path / "run" / "best.pt")
     assert ckpt["metrics"]["selection"].startswith("highest validation score")
     assert all("val_score" in r for r in ckpt["metrics"]["history"])
+
+
+def test_excluded_trials_neither_train_nor_validate(tmp_path):
+    """The outer fold of a nested cross-validation (bench/kfold.py --nested): left out of the
+    fit entirely, and refused where it is also a validation trial."""
+    case = fx.write_case(tmp_path, "A", trials=4, frames=3)
+    preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=1, val_trials=1)
+    cfg = train.fit_config(str(case), str(tmp_path / "run"), str(preset))
+    run = train.prepare(cfg, exclude=frozenset({"overtaking-0001"}))
+    data = run.data
+    trials = lambda rows: {data.cached.trials[i] for i in rows}  # noqa: E731
+    held = validation.held_out(data.validation_pin)
+    assert "overtaking-0001" not in trials(data.train_rows) | trials(data.val_rows)
+    assert trials(data.val_rows) == held and "overtaking-0001" not in held
+    assert trials(data.train_rows) == {
+        f"{s}-{i:04d}" for s in ("overtaking", "left_turn") for i in range(4)
+    } - held - {"overtaking-0001"}
+    with pytest.raises(UserError, match=f"both validated on and excluded: {sorted(held)[0]}"):
+        train.prepare(cfg, exclude=frozenset({sorted(held)[0]}))

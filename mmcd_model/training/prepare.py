@@ -71,9 +71,13 @@ class Run:
         return Path(self.cfg.out)
 
 
-def prepare(cfg: FitConfig, ranks: distributed.Ranks | None = None) -> Run:
+def prepare(
+    cfg: FitConfig, ranks: distributed.Ranks | None = None, exclude: frozenset[str] = frozenset()
+) -> Run:
     """Open the case, build (or reuse) the decoded cache, load the teacher, build the model, its
-    heads and optimiser, and resume from `last.pt` when asked; `ranks` default to one process."""
+    heads and optimiser, and resume from `last.pt` when asked; `ranks` default to one process.
+    `exclude`: train trials the run neither trains on nor validates on (the outer fold of a
+    nested cross-validation, bench/kfold.py --nested)."""
     ranks = ranks or distributed.start(cfg.device)
     split = open_split(cfg.data, "train")
     case = split.case
@@ -95,7 +99,7 @@ def prepare(cfg: FitConfig, ranks: distributed.Ranks | None = None) -> Run:
     check_modalities(split, needed, exact=True)
     check_collaboration(split, mcfg.collaborative)
     aux = active_aux(cfg, mcfg)
-    data = train_data(cfg, split, mcfg, ranks)
+    data = train_data(cfg, split, mcfg, ranks, exclude)
     auxiliary.check_targets(aux, data.cached.arrays, split.folder)
 
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank and every rerun
@@ -152,7 +156,11 @@ def cache_root(cfg: FitConfig) -> Path:
 
 
 def train_data(
-    cfg: FitConfig, split: CaseSplit, mcfg: ModelConfig, ranks: distributed.Ranks
+    cfg: FitConfig,
+    split: CaseSplit,
+    mcfg: ModelConfig,
+    ranks: distributed.Ranks,
+    exclude: frozenset[str] = frozenset(),
 ) -> TrainData:
     """The decoded cache of the train split for `mcfg` and the rows of it a run trains on and
     scores. Training caches always carry the auxiliary targets (a few bytes a sample, whether or
@@ -164,10 +172,13 @@ def train_data(
     )
     pin = validation_pin(cfg, cached)
     held_out = validation.held_out(pin) if pin is not None else frozenset()
+    if both := sorted(held_out & exclude):
+        raise UserError(f"{cfg.out}: trials both validated on and excluded: {', '.join(both)}")
     val_rows = np.array([i for i, t in enumerate(cached.trials) if t in held_out], dtype=np.int64)
     val_rows = val_rows[loader.on_stride(cached.frames[val_rows], cfg.frame_stride)]
+    unused = held_out | exclude
     train_rows = np.array(
-        [i for i, t in enumerate(cached.trials) if t not in held_out], dtype=np.int64
+        [i for i, t in enumerate(cached.trials) if t not in unused], dtype=np.int64
     )
     plan = train_order.make_plan(
         train_rows,
