@@ -85,3 +85,25 @@ def test_a_weight_per_frame_weighs_each_brake_frame_by_its_own():
     ).mean()
     assert torch.allclose(bce_loss(s, y, w), one_by_one, atol=1e-7)
     assert torch.allclose(bce_loss(s, y, torch.full((4,), 2.0)), bce_loss(s, y, 2.0), atol=1e-7)
+
+
+def test_soft_term_only_where_the_teacher_agrees_with_the_label():
+    """soft_on="agree": a frame whose teacher decides against its label is trained on the hard
+    label alone, with the frame's whole weight; the others as the paper's loss, frame by frame."""
+    zs = [2.0, -1.5, 0.3, 4.0]
+    zt = [1.0, 3.0, -2.5, -0.5]  # agrees, disagrees, disagrees, agrees
+    y = [1.0, 0.0, 1.0, 0.0]
+    t, a = 3.0, 0.5
+    got = kd_loss(torch.tensor(zs), torch.tensor(zt), torch.tensor(y), t, a, soft_on="agree")
+    agreeing = [hand_kd([zs[i]], [zt[i]], [y[i]], t, a) for i in (0, 3)]
+    against = [hand_kd([zs[i]], [zt[i]], [y[i]], t, 0.0) for i in (1, 2)]
+    assert got.item() == pytest.approx(sum(agreeing + against) / 4, rel=1e-5)
+    # where every frame agrees it is the paper's loss
+    agree = torch.tensor([1.0, -3.0, 2.5, -0.5])
+    assert torch.allclose(
+        kd_loss(torch.tensor(zs), agree, torch.tensor(y), t, a, soft_on="agree"),
+        kd_loss(torch.tensor(zs), agree, torch.tensor(y), t, a),
+        atol=1e-7,
+    )
+    with pytest.raises(ValueError, match="soft_on"):
+        kd_loss(torch.tensor(zs), agree, torch.tensor(y), soft_on="some")

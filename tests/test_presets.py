@@ -58,6 +58,7 @@ def write(tmp_path, text: str):
         ("[train.per_case.C]\nepoch = 2\n", r"\[train.per_case.C\] unknown key epoch"),
         ("[kd]\ntemp = 3.0\n", r"\[kd\] unknown key temp"),
         ("[kd]\nalpha = 2.0\n", r"p\.toml: bad \[kd\] table"),
+        ('[kd]\nsoft_on = "some"\n', r"p\.toml: bad \[kd\] table"),
         ("[aml]\nrounds = 0\n", r"p\.toml: bad \[aml\] table"),
         ("[model]\nuse_lidar = false\n", r"\[model\] unknown key use_lidar"),
         ("[model]\nkeypoints = 128\n", r"\[model\] keypoints must be an array"),

@@ -9,6 +9,13 @@ BCE on σ(z) is exactly the two-class cross-entropy. The paper writes the distil
 the cross-entropy −Σ p_T log p_S; the KL divergence used here differs from it only by the
 teacher's entropy, a constant for the student, so the gradients are the same and the loss is 0
 when the student matches the teacher. t = 3 and α = 0.5 are the paper's values.
+
+`soft_on = "agree"` (beyond the paper) keeps the soft term only on frames where the teacher's
+decision (z_T > 0) is the label's; on the others the frame's whole weight goes to the hard
+label. A teacher that sees a hazard through LiDAR brakes for it before and after the expert's
+brake window, and on those frames the paper's soft term pulls the student against the label it
+is scored on (BENCHMARKS.md, "Why the student stays below Case A"); on the frames where the two
+agree the soft term still carries the teacher's confidence.
 """
 
 from __future__ import annotations
@@ -18,15 +25,20 @@ import torch.nn.functional as F
 
 PAPER_TEMPERATURE = 3.0
 PAPER_ALPHA = 0.5
+SOFT_ON = ("all", "agree")  # the paper's soft term on every frame, or where teacher and label agree
 
 
 BrakeWeight = float | torch.Tensor  # one weight for every brake frame, or one per frame (B,)
 
 
 def bce_loss(
-    logits: torch.Tensor, targets: torch.Tensor, brake_weight: BrakeWeight = 1.0
+    logits: torch.Tensor,
+    targets: torch.Tensor,
+    brake_weight: BrakeWeight = 1.0,
+    reduction: str = "mean",
 ) -> torch.Tensor:
-    """Mean binary cross-entropy of brake logits (B,) against 0/1 targets (B,).
+    """Binary cross-entropy of brake logits (B,) against 0/1 targets (B,): the batch mean, or
+    per frame (`reduction="none"`).
 
     `brake_weight` scales the loss of brake frames (for 0/1 targets the same as PyTorch's
     `pos_weight`); 1.0 is the paper's plain BCE. A short CPU run on data with few brake frames
@@ -37,19 +49,20 @@ def bce_loss(
     weight = (
         1.0 + (torch.as_tensor(brake_weight, dtype=logits.dtype, device=logits.device) - 1.0) * y
     )
-    return F.binary_cross_entropy_with_logits(logits, y, weight=weight)
+    return F.binary_cross_entropy_with_logits(logits, y, weight=weight, reduction=reduction)
 
 
 def distillation_kl(
-    student_logits: torch.Tensor, teacher_logits: torch.Tensor, t: float
+    student_logits: torch.Tensor, teacher_logits: torch.Tensor, t: float, reduction: str = "mean"
 ) -> torch.Tensor:
-    """Mean over the batch of KL(softmax([0, z_T]/t) ‖ softmax([0, z_S]/t)) for one-logit models."""
+    """KL(softmax([0, z_T]/t) ‖ softmax([0, z_S]/t)) for one-logit models: the batch mean, or
+    per frame (`reduction="none"`)."""
     zs, zt = student_logits / t, teacher_logits.detach() / t
     # log-probabilities of (brake, drive) via logsigmoid: finite for any logit
     log_ps = torch.stack((F.logsigmoid(zs), F.logsigmoid(-zs)), dim=-1)
     log_pt = torch.stack((F.logsigmoid(zt), F.logsigmoid(-zt)), dim=-1)
     kl = (log_pt.exp() * (log_pt - log_ps)).sum(dim=-1)
-    return kl.mean()
+    return kl.mean() if reduction == "mean" else kl
 
 
 def kd_loss(
@@ -59,8 +72,12 @@ def kd_loss(
     t: float = PAPER_TEMPERATURE,
     alpha: float = PAPER_ALPHA,
     brake_weight: BrakeWeight = 1.0,
+    soft_on: str = "all",
 ) -> torch.Tensor:
     """(1 − α)·BCE(y, S) + α·t²·KL(p_T ‖ p_S); the teacher is detached (it is frozen).
+
+    `soft_on="agree"`: per frame, (1 − α·m)·BCE + α·m·t²·KL with m = 1 where the teacher's
+    decision is the label's and 0 elsewhere, averaged over the batch (module docstring).
 
     `brake_weight` (one number, or one per frame) weighs brake frames in the hard (BCE) term
     only; the soft term is the paper's. Weighting it too was measured and not kept (BENCHMARKS.md,
@@ -75,6 +92,13 @@ def kd_loss(
             f"KD loss shapes differ: student {tuple(student_logits.shape)}, "
             f"teacher {tuple(teacher_logits.shape)}, targets {tuple(targets.shape)}"
         )
-    hard = bce_loss(student_logits, targets, brake_weight)
-    soft = distillation_kl(student_logits, teacher_logits, t)
-    return (1.0 - alpha) * hard + alpha * t * t * soft
+    if soft_on not in SOFT_ON:
+        raise ValueError(f"KD soft_on must be one of {', '.join(SOFT_ON)}, got {soft_on!r}")
+    if soft_on == "all":
+        hard = bce_loss(student_logits, targets, brake_weight)
+        soft = distillation_kl(student_logits, teacher_logits, t)
+        return (1.0 - alpha) * hard + alpha * t * t * soft
+    agree = ((teacher_logits.detach() > 0) == (targets > 0.5)).to(student_logits.dtype)
+    hard = bce_loss(student_logits, targets, brake_weight, reduction="none")
+    soft = distillation_kl(student_logits, teacher_logits, t, reduction="none")
+    return ((1.0 - alpha * agree) * hard + alpha * agree * t * t * soft).mean()

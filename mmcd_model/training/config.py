@@ -30,7 +30,8 @@ FAMILIES = ("mmcd", "aml", "stg")
 RESUME_KEYS = (
     "data", "teacher", "ablation", "rgb_weights", "seed", "batch_size", "lr", "rgb_lr_scale",
     "lr_schedule", "warmup", "grad_clip", "chunks", "frame_stride", "kd_temperature", "kd_alpha",
-    "brake_weight", "val_trials", "val_seed", "val_pin", "augment", "aux", "model", "family",
+    "kd_soft_on", "brake_weight", "val_trials", "val_seed", "val_pin", "augment", "aux", "model",
+    "family",
 )  # fmt: skip
 SCHEDULES = ("constant", "cosine")
 # brake_weight settings counted on the training samples (mmcd_model.training.prepare)
@@ -70,6 +71,7 @@ class FitConfig:
     cache: str | None = None  # decoded-cache folder; default OUT/cache
     kd_temperature: float = 3.0
     kd_alpha: float = 0.5
+    kd_soft_on: str = "all"  # mmcd_model.nets.kd.SOFT_ON
     # Weight of brake frames in the loss: a number; "balanced" = drive frames / brake frames of
     # the training samples; "balanced_per_scenario" = that ratio within each scenario, for the
     # brake frames of that scenario. The paper's plain BCE is 1.0 (preset `paper`).
@@ -133,7 +135,12 @@ def fit_config(
     """A FitConfig from a preset plus the command line (which wins where it is given)."""
     p = load_preset(preset)
     settings = dict(p.train_for(_case_folder(data)) if p.per_case else p.train)
-    settings |= {"kd_temperature": p.kd.temperature, "kd_alpha": p.kd.alpha, "aml": p.aml}
+    settings |= {
+        "kd_temperature": p.kd.temperature,
+        "kd_alpha": p.kd.alpha,
+        "kd_soft_on": p.kd.soft_on,
+        "aml": p.aml,
+    }
     if epochs is not None:
         settings["epochs"] = epochs
     if workers is not None:

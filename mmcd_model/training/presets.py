@@ -1,7 +1,7 @@
 """Trainer presets: committed TOML files in `manifests/presets/` (docs/model.md §5).
 
 A preset has up to four tables: `[train]` (FitConfig settings: epochs, batch_size, lr, ...,
-with `[train.per_case.X]` for case folder X only), `[kd]` (temperature, alpha), `[model]`
+with `[train.per_case.X]` for case folder X only), `[kd]` (temperature, alpha, soft_on), `[model]`
 (ModelConfig sizes) and `[aml]` (the AML baseline's rounds and feature-matching weight,
 mmcd_model.families.aml). `paper` is the paper's setting (§IV-A); `cpu` is the smaller one that
 runs the main job on two cores.
@@ -25,6 +25,7 @@ from mmcd_data.errors import UserError
 from mmcd_model.data.augment import Augment
 from mmcd_model.nets.auxiliary import AuxWeights
 from mmcd_model.nets.config import ModelConfig
+from mmcd_model.nets.kd import SOFT_ON
 
 PRESETS_DIR = Path(__file__).resolve().parents[2] / "manifests" / "presets"
 TABLES = ("train", "kd", "model", "aml")
@@ -60,14 +61,17 @@ CASE_DECIDED = ("use_rgb", "use_lidar", "collaborative")
 
 @dataclass(frozen=True)
 class KDSettings:
-    """The preset's `[kd]` table (paper §III-C: t = 3, α = 0.5)."""
+    """The preset's `[kd]` table (paper §III-C: t = 3, α = 0.5, the soft term on every frame)."""
 
     temperature: float = 3.0
     alpha: float = 0.5  # weight of the soft (teacher) term; 1 − α on the hard label
+    soft_on: str = "all"  # or "agree": only where the teacher's decision is the label's (nets.kd)
 
     def __post_init__(self) -> None:
         if self.temperature <= 0 or not 0.0 <= self.alpha <= 1.0:
             raise ValueError(f"temperature must be > 0 and alpha in [0, 1], got {self}")
+        if self.soft_on not in SOFT_ON:
+            raise ValueError(f"soft_on must be one of {', '.join(SOFT_ON)}, got {self.soft_on!r}")
 
 
 @dataclass(frozen=True)

@@ -193,7 +193,13 @@ class Trainer:
         else:
             teacher = self.teacher_logits[torch.from_numpy(rows)].to(logits.device)
             loss = kd_loss(
-                logits, teacher, batch[BK.BRAKE], self.cfg.kd_temperature, self.cfg.kd_alpha, weight
+                logits,
+                teacher,
+                batch[BK.BRAKE],
+                self.cfg.kd_temperature,
+                self.cfg.kd_alpha,
+                weight,
+                soft_on=self.cfg.kd_soft_on,
             )
         return loss + sum(aux_terms.values()), logits
 
