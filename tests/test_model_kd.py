@@ -74,6 +74,26 @@ def test_brake_weight_scales_only_the_hard_term_of_brake_frames():
     )
 
 
+def test_weigh_soft_weighs_a_brake_frames_soft_term_as_its_hard_term():
+    s = torch.tensor([0.3, -1.2, 2.0])
+    te = torch.tensor([1.0, -0.5, 0.7])
+    y = torch.tensor([1.0, 0.0, 1.0])
+    w, t, a = 4.0, 3.0, 0.5
+    frame = torch.tensor([w, 1.0, w])  # brake, drive, brake
+    hard = bce_loss(s, y, w, reduction="none")
+    soft = torch.stack(
+        [kd_loss(s[i : i + 1], te[i : i + 1], y[i : i + 1], t, 1.0) for i in range(3)]
+    )
+    expected = ((1 - a) * hard + a * frame * soft).mean()  # soft already holds t² · KL
+    got = kd_loss(s, te, y, t, a, brake_weight=w, weigh_soft=True)
+    assert torch.allclose(got, expected, atol=1e-6)
+    assert not torch.allclose(got, kd_loss(s, te, y, t, a, brake_weight=w), atol=1e-3)
+    # with weight 1 it is the paper's loss
+    assert torch.allclose(
+        kd_loss(s, te, y, t, a, weigh_soft=True), kd_loss(s, te, y, t, a), atol=1e-7
+    )
+
+
 def test_a_weight_per_frame_weighs_each_brake_frame_by_its_own():
     """One weight per frame (brake_weight = "balanced_per_scenario") is each brake frame's own
     pos_weight: the same loss as weighing frame by frame with that frame's number."""

@@ -16,6 +16,11 @@ label. A teacher that sees a hazard through LiDAR brakes for it before and after
 brake window, and on those frames the paper's soft term pulls the student against the label it
 is scored on (BENCHMARKS.md, "Why the student stays below Case A"); on the frames where the two
 agree the soft term still carries the teacher's confidence.
+
+`weigh_soft = true` (beyond the paper) weighs a brake frame's soft term as its hard term. With
+the brake weight on the hard term alone, the soft term (t² = 9 times its scale) counts a brake
+frame as much as a drive frame, so that α moves the student's balance of the two classes away
+from that of the baseline trained on the hard label alone.
 """
 
 from __future__ import annotations
@@ -45,11 +50,17 @@ def bce_loss(
     otherwise learns "never brake".
     """
     y = targets.to(logits.dtype)
-    # each frame's weight: brake_weight on brake frames, 1 on drive frames (on the logits' device)
-    weight = (
-        1.0 + (torch.as_tensor(brake_weight, dtype=logits.dtype, device=logits.device) - 1.0) * y
-    )
+    weight = frame_weight(targets, brake_weight, logits)
     return F.binary_cross_entropy_with_logits(logits, y, weight=weight, reduction=reduction)
+
+
+def frame_weight(
+    targets: torch.Tensor, brake_weight: BrakeWeight, like: torch.Tensor
+) -> torch.Tensor:
+    """Each frame's weight: brake_weight on brake frames, 1 on drive frames (dtype and device of
+    `like`)."""
+    y = targets.to(like.dtype)
+    return 1.0 + (torch.as_tensor(brake_weight, dtype=like.dtype, device=like.device) - 1.0) * y
 
 
 def distillation_kl(
@@ -73,15 +84,17 @@ def kd_loss(
     alpha: float = PAPER_ALPHA,
     brake_weight: BrakeWeight = 1.0,
     soft_on: str = "all",
+    weigh_soft: bool = False,
 ) -> torch.Tensor:
     """(1 − α)·BCE(y, S) + α·t²·KL(p_T ‖ p_S); the teacher is detached (it is frozen).
 
     `soft_on="agree"`: per frame, (1 − α·m)·BCE + α·m·t²·KL with m = 1 where the teacher's
     decision is the label's and 0 elsewhere, averaged over the batch (module docstring).
 
-    `brake_weight` (one number, or one per frame) weighs brake frames in the hard (BCE) term
-    only; the soft term is the paper's. Weighting it too was measured and not kept (BENCHMARKS.md,
-    "KD student and per-scenario balance").
+    `brake_weight` (one number, or one per frame) weighs brake frames in the hard (BCE) term;
+    the soft term is the paper's unless `weigh_soft`, which weighs a brake frame's soft term by
+    the same number, so that a frame, not one of its two terms, carries the weight (module
+    docstring).
     """
     if t <= 0:
         raise ValueError(f"KD temperature must be positive, got {t}")
@@ -94,11 +107,15 @@ def kd_loss(
         )
     if soft_on not in SOFT_ON:
         raise ValueError(f"KD soft_on must be one of {', '.join(SOFT_ON)}, got {soft_on!r}")
-    if soft_on == "all":
+    if soft_on == "all" and not weigh_soft:  # the paper's loss, as the batch means it writes
         hard = bce_loss(student_logits, targets, brake_weight)
         soft = distillation_kl(student_logits, teacher_logits, t)
         return (1.0 - alpha) * hard + alpha * t * t * soft
-    agree = ((teacher_logits.detach() > 0) == (targets > 0.5)).to(student_logits.dtype)
     hard = bce_loss(student_logits, targets, brake_weight, reduction="none")
     soft = distillation_kl(student_logits, teacher_logits, t, reduction="none")
-    return ((1.0 - alpha * agree) * hard + alpha * agree * t * t * soft).mean()
+    if weigh_soft:
+        soft = soft * frame_weight(targets, brake_weight, soft)
+    m = torch.ones_like(hard)
+    if soft_on == "agree":
+        m = ((teacher_logits.detach() > 0) == (targets > 0.5)).to(hard.dtype)
+    return ((1.0 - alpha * m) * hard + alpha * m * t * t * soft).mean()

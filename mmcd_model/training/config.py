@@ -30,8 +30,8 @@ FAMILIES = ("mmcd", "aml", "stg")
 RESUME_KEYS = (
     "data", "teacher", "ablation", "rgb_weights", "seed", "batch_size", "lr", "rgb_lr_scale",
     "lr_schedule", "warmup", "grad_clip", "chunks", "frame_stride", "kd_temperature", "kd_alpha",
-    "kd_soft_on", "brake_weight", "val_trials", "val_seed", "val_pin", "augment", "aux", "model",
-    "family",
+    "kd_soft_on", "kd_weigh_soft", "brake_weight", "val_trials", "val_seed", "val_pin", "augment",
+    "aux", "model", "family",
 )  # fmt: skip
 SCHEDULES = ("constant", "cosine")
 # brake_weight settings counted on the training samples (mmcd_model.training.prepare)
@@ -72,6 +72,7 @@ class FitConfig:
     kd_temperature: float = 3.0
     kd_alpha: float = 0.5
     kd_soft_on: str = "all"  # mmcd_model.nets.kd.SOFT_ON
+    kd_weigh_soft: bool = False  # mmcd_model.nets.kd.kd_loss
     # Weight of brake frames in the loss: a number; "balanced" = drive frames / brake frames of
     # the training samples; "balanced_per_scenario" = that ratio within each scenario, for the
     # brake frames of that scenario. The paper's plain BCE is 1.0 (preset `paper`).
@@ -139,6 +140,7 @@ def fit_config(
         "kd_temperature": p.kd.temperature,
         "kd_alpha": p.kd.alpha,
         "kd_soft_on": p.kd.soft_on,
+        "kd_weigh_soft": p.kd.weigh_soft,
         "aml": p.aml,
     }
     if epochs is not None:

@@ -1,10 +1,10 @@
 """Trainer presets: committed TOML files in `manifests/presets/` (docs/model.md §5).
 
 A preset has up to four tables: `[train]` (FitConfig settings: epochs, batch_size, lr, ...,
-with `[train.per_case.X]` for case folder X only), `[kd]` (temperature, alpha, soft_on), `[model]`
-(ModelConfig sizes) and `[aml]` (the AML baseline's rounds and feature-matching weight,
-mmcd_model.families.aml). `paper` is the paper's setting (§IV-A); `cpu` is the smaller one that
-runs the main job on two cores.
+with `[train.per_case.X]` for case folder X only), `[kd]` (temperature, alpha, soft_on,
+weigh_soft), `[model]` (ModelConfig sizes) and `[aml]` (the AML baseline's rounds and
+feature-matching weight, mmcd_model.families.aml). `paper` is the paper's setting (§IV-A); `cpu`
+is the smaller one that runs the main job on two cores.
 
 `load_preset` reads a file in one step into a typed `Preset`: every key of every table is checked
 against the setting it sets, the nested tables (`augment`, `aux`) and `[kd]` / `[aml]` become
@@ -66,6 +66,7 @@ class KDSettings:
     temperature: float = 3.0
     alpha: float = 0.5  # weight of the soft (teacher) term; 1 − α on the hard label
     soft_on: str = "all"  # or "agree": only where the teacher's decision is the label's (nets.kd)
+    weigh_soft: bool = False  # a brake frame's soft term weighted as its hard term (nets.kd)
 
     def __post_init__(self) -> None:
         if self.temperature <= 0 or not 0.0 <= self.alpha <= 1.0:

@@ -200,6 +200,7 @@ class Trainer:
                 self.cfg.kd_alpha,
                 weight,
                 soft_on=self.cfg.kd_soft_on,
+                weigh_soft=self.cfg.kd_weigh_soft,
             )
         return loss + sum(aux_terms.values()), logits
 
