@@ -21,6 +21,9 @@ agree the soft term still carries the teacher's confidence.
 the brake weight on the hard term alone, the soft term (t² = 9 times its scale) counts a brake
 frame as much as a drive frame, so that α moves the student's balance of the two classes away
 from that of the baseline trained on the hard label alone.
+
+Both switches were scored out of fold and are off in both presets: neither scored above the
+paper's loss (BENCHMARKS.md, "Three more ways to distil, out of fold").
 """
 
 from __future__ import annotations
@@ -107,7 +110,7 @@ def kd_loss(
         )
     if soft_on not in SOFT_ON:
         raise ValueError(f"KD soft_on must be one of {', '.join(SOFT_ON)}, got {soft_on!r}")
-    if soft_on == "all" and not weigh_soft:  # the paper's loss, as the batch means it writes
+    if soft_on == "all" and not weigh_soft:  # the paper's loss: each term's batch mean
         hard = bce_loss(student_logits, targets, brake_weight)
         soft = distillation_kl(student_logits, teacher_logits, t)
         return (1.0 - alpha) * hard + alpha * t * t * soft
