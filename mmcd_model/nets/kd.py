@@ -110,7 +110,9 @@ def kd_loss(
         )
     if soft_on not in SOFT_ON:
         raise ValueError(f"KD soft_on must be one of {', '.join(SOFT_ON)}, got {soft_on!r}")
-    if soft_on == "all" and not weigh_soft:  # the paper's loss: each term's batch mean
+    # The paper's loss as each term's batch mean, not through the per-frame path below: the same
+    # value, but summed in another order, and this order keeps earlier runs bit-identical.
+    if soft_on == "all" and not weigh_soft:
         hard = bce_loss(student_logits, targets, brake_weight)
         soft = distillation_kl(student_logits, teacher_logits, t)
         return (1.0 - alpha) * hard + alpha * t * t * soft
