@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from mmcd_data import schema
-from mmcd_data.sim.traffic import MAX_DECEL, State, Traffic, footprints_overlap
+from mmcd_data.sim.traffic import MAX_DECEL, State, Traffic, clip_scalar
 
 TTC_HORIZON_S = 3.0  # AutoCast's expert brakes for conflicts about 3 s ahead
 RELEASE_HORIZON_S = 4.0  # once braking, hold the brake until no conflict within 4 s (hysteresis:
@@ -35,22 +35,24 @@ class Conflict:
 def first_conflict(
     traffic: Traffic, st: State, horizon_s: float = TTC_HORIZON_S, dt: float = LOOKAHEAD_DT
 ) -> Conflict | None:
-    """Roll the scene forward with the ego proceeding; the earliest predicted overlap, if any."""
-    half_len, half_wid = traffic.length / 2, traffic.width / 2
+    """Roll the scene forward with the ego proceeding; the earliest predicted overlap, if any.
+
+    Through the traffic's memo (`Traffic.leader_gap`, `lookahead`): the same values as `leaders`,
+    `footprints_overlap` at `poses` and `step`, and while the ego goes on as predicted, the next
+    frame's look-ahead is this one's shifted by a step, already computed.
+    """
     e = traffic.ego
-    gap, _, _ = traffic.leaders(st, *traffic.lane_frame(st))
+    gap = traffic.leader_gap(st)
     if gap[e] > FOLLOWING_GAP_M:  # not when following a vehicle: that would be a phantom conflict
         v = st.v.copy()
         v[e] = max(v[e], PROCEED_SPEED * traffic.v0[e])
         st = replace(st, v=v)
     for k in range(int(round(horizon_s / dt)) + 1):
-        lane = traffic.lane(st)  # one route lookup for both the footprints and the step
-        x, y, yaw = traffic.poses(st, lane)
-        hit = footprints_overlap(x, y, yaw, half_len, half_wid, e)
-        if hit.any():
+        overlap, st = traffic.lookahead(st, dt)
+        if overlap is not None:
+            hit, x, y = overlap
             near = np.where(hit, np.hypot(x - x[e], y - y[e]), np.inf)
             return Conflict(round(k * dt, 6), int(np.argmin(near)))
-        st, _ = traffic.step(st, dt, ego_brake=False, lane=lane)
     return None
 
 
@@ -92,7 +94,8 @@ def action(
     e = traffic.ego
     horizon = RELEASE_HORIZON_S if braking else TTC_HORIZON_S
     expert = conflict is not None and conflict.ttc_s <= horizon
-    raw = 1.0 if expert else float(np.clip(-accel / MAX_DECEL, 0.0, 1.0))
+    # clip_scalar: np.clip's result on one number, without its overhead
+    raw = 1.0 if expert else float(clip_scalar(-accel / MAX_DECEL, 0.0, 1.0))
     brake = int(raw >= schema.DEFAULT_BRAKE_THRESHOLD)
     cause = conflict.actor if expert else None
     if brake and cause is None:
@@ -100,8 +103,8 @@ def action(
         cause = int(lead[e]) if lead[e] >= 0 else None
     v = float(st.v[e])
     wheelbase = 0.6 * traffic.length[e]
-    steer = float(np.clip(np.arctan(wheelbase * yaw_rate / max(v, 1.0)) / 0.6, -1, 1))
-    throttle = 0.0 if brake else float(np.clip(accel / traffic.a_max[e], 0.0, 1.0))
+    steer = float(clip_scalar(np.arctan(wheelbase * yaw_rate / max(v, 1.0)) / 0.6, -1, 1))
+    throttle = 0.0 if brake else float(clip_scalar(accel / traffic.a_max[e], 0.0, 1.0))
     return Action(
         brake,
         round(raw, 6),

@@ -39,6 +39,10 @@ def entry(
     c, s = np.cos(yaw), np.sin(yaw)
     cx, cy, cz = box.centre
     centre = (x + c * cx - s * cy, y + s * cx + c * cy, z + cz)
+    return _record(actor_id, kind, centre, box, yaw, velocity)
+
+
+def _record(actor_id: int, kind: str, centre, box: LocalBox, yaw: float, velocity) -> dict:
     return {
         "id": int(actor_id),
         "class": kind,
@@ -50,13 +54,24 @@ def entry(
 
 
 def vehicle_entries(traffic: Traffic, st: State, boxes: list[LocalBox]) -> list[dict]:
-    x, y, yaw = traffic.poses(st)
-    _, _, lane_yaw = traffic.lane_frame(st)
-    vx = st.v * np.cos(lane_yaw) - st.d_rate * np.sin(lane_yaw)
-    vy = st.v * np.sin(lane_yaw) + st.d_rate * np.cos(lane_yaw)
+    """`entry` of every vehicle, its box centres placed by one vectorised expression (the same
+    operations per element as `entry`'s), from the traffic's memoised lane and pose."""
+    lane, lane_cos, lane_sin, yaw = traffic.lane_trig(st)
+    vx = (st.v * lane_cos - st.d_rate * lane_sin).tolist()
+    vy = (st.v * lane_sin + st.d_rate * lane_cos).tolist()
+    n = len(traffic.actors)
+    cx, cy, cz = np.array([b.centre for b in boxes[:n]]).T
+    c, s = np.cos(yaw), np.sin(yaw)
+    centres = zip(
+        (lane.x + c * cx - s * cy).tolist(),
+        (lane.y + s * cx + c * cy).tolist(),
+        (0.0 + cz).tolist(),
+    )
     return [
-        entry(i, a.shape.kind, boxes[i], x[i], y[i], 0.0, yaw[i], (vx[i], vy[i], 0.0))
-        for i, a in enumerate(traffic.actors)
+        _record(i, a.shape.kind, centre, boxes[i], yaw_i, (vx_i, vy_i, 0.0))
+        for i, (a, centre, yaw_i, vx_i, vy_i) in enumerate(
+            zip(traffic.actors, centres, yaw.tolist(), vx, vy)
+        )
     ]
 
 

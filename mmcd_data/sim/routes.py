@@ -72,19 +72,47 @@ class RouteTable:
             self.table[i, :n, :2], self.table[i, :n, 2] = r.xy, np.unwrap(r.yaw)
             self.table[i, :n, 3] = speed_profile(r, cruise)
             self.table[i, n:] = self.table[i, n - 1]  # beyond the end: extrapolated below
+        # No sample's x or y is -0.0, so no interpolated one is either (a sum is -0.0 only if both
+        # terms are): adding a ±0 offset to one then leaves it as it is, and `interp` and the
+        # traffic's lateral offset skip additions of all-zero offsets.
+        xy = self.table[..., :2]
+        self.no_negative_zero = not bool((np.signbit(xy) & (xy == 0)).any())
+        # Samples k and k + 1 of every route as the columns of one (8, routes × (K - 1)) array:
+        # one `take` per lookup gathers both ends of every actor's segment (a 3-D fancy index costs
+        # several times more).
+        self._pairs = np.ascontiguousarray(
+            np.concatenate([self.table[:, :-1], self.table[:, 1:]], axis=2).reshape(-1, 8).T
+        )
 
     def lookup(
         self, route: np.ndarray, s: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(x, y, yaw, curve speed limit) at arclength s on each route; straight on past the end."""
-        length = self.lengths[route]
-        sc = np.clip(s, 0.0, length)
+        return self.interp(*self.segments(np.asarray(route)), np.asarray(s))[:4]
+
+    def segments(self, route: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What `interp` needs of the routes: each one's first column in the pair table, and its
+        length (fixed per actor: the traffic computes them once)."""
+        return route * (self.table.shape[1] - 1), self.lengths[route]
+
+    def interp(
+        self, first: np.ndarray, length: np.ndarray, s: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`lookup` for `segments(route)`, plus the cos and sin of the yaw it returns: the traffic
+        needs them again for the lateral offset and the leader search, so they are computed once.
+        """
+        sc = s.clip(0.0, length)  # what np.clip calls, without its dispatch
         f = sc / ROUTE_DS
-        i0 = np.minimum(np.floor(f).astype(int), self.table.shape[1] - 2)
-        w = (f - i0)[:, None]
-        a, b = self.table[route, i0], self.table[route, i0 + 1]
-        p = a * (1 - w) + b * w
+        # f >= 0 (clipped), so truncation is floor
+        i0 = np.minimum(f.astype(int), self.table.shape[1] - 2)
+        w = f - i0
+        ab = self._pairs.take(first + i0, axis=1)
+        p = ab[:4] * (1 - w) + ab[4:] * w
         over = s - sc  # metres past either end
-        x = p[:, 0] + over * np.cos(p[:, 2])
-        y = p[:, 1] + over * np.sin(p[:, 2])
-        return x, y, p[:, 2], p[:, 3]
+        yaw = p[2]
+        cos, sin = np.cos(yaw), np.sin(yaw)
+        if self.no_negative_zero and not np.count_nonzero(over):
+            return p[0], p[1], yaw, p[3], cos, sin  # p + (±0 · cos) = p, see __init__
+        x = p[0] + over * cos
+        y = p[1] + over * sin
+        return x, y, yaw, p[3], cos, sin
