@@ -111,11 +111,11 @@ def test_vehicles_are_visible_and_shaded_by_part():
     )
     dirs = cam.directions() @ world[:3, :3].T.astype(np.float32)
     origins = np.broadcast_to(world[:3, 3].astype(np.float32), dirs.shape)
-    t, prim, normals = geometry.cast(origins, dirs)
+    t, prim, _ = geometry.cast(origins, dirs)
     actor = np.where(prim >= 0, geometry.actor[np.maximum(prim, 0)], NO_ACTOR)
     truck = scene.overtake.truck
     assert np.mean(actor == truck) > 0.01  # the truck ahead, 8–12 m away in a 90° view
-    colour = shade(geometry, origins, dirs, t, prim, normals, scene.lighting)
+    colour = shade(geometry, origins, dirs, t, prim, scene.lighting)
     surface = np.where(prim >= 0, geometry.surface[np.maximum(prim, 0)], -1)
     body = (actor >= 0) & (surface == SURFACE["body"])
     wheel = (actor >= 0) & (surface == SURFACE["wheel"])
@@ -133,8 +133,8 @@ def test_shadows_darken_the_ground():
     pts = np.c_[rng.uniform(-30, 30, (4000, 2)), np.zeros(4000)].astype(np.float32)
     above = pts + np.array([0, 0, 50], np.float32)
     down = np.broadcast_to(np.array([0, 0, -1], np.float32), pts.shape)
-    t, prim, normals = geometry.cast(above, down)
-    colour = shade(geometry, above, down, t, prim, normals, light)
+    t, prim, _ = geometry.cast(above, down)
+    colour = shade(geometry, above, down, t, prim, light)
     road = (
         (prim >= 0)
         & (geometry.surface[np.maximum(prim, 0)] == SURFACE["road"])

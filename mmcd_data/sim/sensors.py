@@ -8,15 +8,19 @@ the hazard are counted, not estimated.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import open3d as o3d
 
+from mmcd_data.sim import raster, shadow_rays
 from mmcd_data.sim.meshes import EMISSIVE, REFLECTIVITY, Mesh, VehicleShape
 from mmcd_data.trial import CameraIntrinsics
 
 NO_ACTOR = -1  # the static world
+STATIC_CHUNK_M = 40.0  # side of the squares the static world is cut into for culling
 
 
 @dataclass(frozen=True)
@@ -33,12 +37,15 @@ class LidarSpec:
     dropout: float = 0.03  # fraction of returns lost (dark or specular spots, weather)
     intensity_noise: float = 0.02
 
+    def angles(self) -> tuple[np.ndarray, np.ndarray]:
+        """(elevation of each channel, top first; azimuth of each step from +x toward +y), rad."""
+        el = np.deg2rad(np.linspace(self.elevation_max_deg, self.elevation_min_deg, self.channels))
+        return el, np.linspace(0.0, 2 * np.pi, self.azimuths, endpoint=False)
+
     def directions(self) -> np.ndarray:
         """(channels·azimuths, 3) unit rays in the sensor frame, channel-major, top channel
         first."""
-        el = np.deg2rad(np.linspace(self.elevation_max_deg, self.elevation_min_deg, self.channels))
-        az = np.linspace(0.0, 2 * np.pi, self.azimuths, endpoint=False)
-        el, az = np.meshgrid(el, az, indexing="ij")
+        el, az = np.meshgrid(*self.angles(), indexing="ij")
         d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(
             -1, 3
         )
@@ -125,22 +132,23 @@ def aerial_lidar_mount(pitch_deg: float) -> np.ndarray:
 
 
 def rotate(vectors: np.ndarray, rotation: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """vectors @ rotation.T written out per column: a (N, 3) @ (3, 3) product through BLAS spins up
-    its thread pool, which costs CPU for nothing when the workers already use every core.
+    """vectors @ rotation.T, in the precision of `vectors` with the rotation rounded to float32,
+    each column (v0·r0 + v1·r1) + v2·r2 added in that order (compiled: no BLAS thread pool, which
+    costs CPU for nothing when the workers already use every core).
 
     `out` (N, 3), possibly a strided view such as the direction half of a ray buffer, receives the
-    result in place. Each column is (v0·r0 + v1·r1) + v2·r2, added in that order whatever `out`
-    is."""
-    r = rotation.astype(np.float32)
-    v = vectors
+    result in place."""
     if out is None:
-        out = np.empty(v.shape, np.result_type(v, r))
-    for k in range(3):
-        column = out[:, k]
-        np.multiply(v[:, 0], r[k, 0], out=column)
-        column += v[:, 1] * r[k, 1]
-        column += v[:, 2] * r[k, 2]
+        out = np.empty(vectors.shape, np.result_type(vectors, np.float32))
+    _rotate(vectors, rotation.astype(np.float32), out)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _rotate(v, r, out):
+    for i in range(v.shape[0]):
+        for k in range(3):
+            out[i, k] = (v[i, 0] * r[k, 0] + v[i, 1] * r[k, 1]) + v[i, 2] * r[k, 2]
 
 
 def dot(vectors: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -164,24 +172,40 @@ class FrameGeometry:
     """The static world plus every vehicle's mesh, re-posed each frame and cast against."""
 
     def __init__(self, static: Mesh, vehicles: list[Mesh]):
-        self.static_vertices = static.vertices
+        # The static world in chunks of STATIC_CHUNK_M squares, so a view culls what lies outside
+        # it (raster.py): its triangles reordered, each chunk with its own vertices.
+        order, static_vertices, static_triangles, sv, st, static_spheres = raster.split_by_place(
+            static.vertices, static.triangles, STATIC_CHUNK_M
+        )
+        self.static_vertices = static_vertices.astype(np.float32)
         self.local = np.concatenate([m.vertices for m in vehicles]).astype(np.float32)
         self.vertex_actor = np.concatenate(
             [np.full(len(m.vertices), i) for i, m in enumerate(vehicles)]
         )
-        offsets = np.cumsum([len(static.vertices)] + [len(m.vertices) for m in vehicles[:-1]])
+        offsets = np.cumsum([len(static_vertices)] + [len(m.vertices) for m in vehicles[:-1]])
         self.triangles = np.concatenate(
-            [static.triangles] + [m.triangles + o for m, o in zip(vehicles, offsets)]
+            [static_triangles] + [m.triangles + o for m, o in zip(vehicles, offsets)]
         ).astype(np.uint32)
-        self.surface = np.concatenate([static.surface] + [m.surface for m in vehicles])
-        self.albedo = np.concatenate([static.albedo] + [m.albedo for m in vehicles])
+        self.triangles_i64 = self.triangles.astype(np.int64)  # the rasteriser's index type
+        self.surface = np.concatenate([static.surface[order]] + [m.surface for m in vehicles])
+        self.albedo = np.concatenate([static.albedo[order]] + [m.albedo for m in vehicles])
         self.actor = np.concatenate(
             [np.full(static.n_triangles, NO_ACTOR)]
             + [np.full(m.n_triangles, i) for i, m in enumerate(vehicles)]
         )
+        # chunks for the rasteriser: the static world's, then each vehicle (its sphere, around its
+        # bounding box in its own frame, moves with it)
+        self.chunk_vertices = np.r_[sv, sv[-1] + np.cumsum([len(m.vertices) for m in vehicles])]
+        self.chunk_triangles = np.r_[st, st[-1] + np.cumsum([m.n_triangles for m in vehicles])]
+        self.static_spheres = static_spheres
+        local = np.array([raster.bounding_sphere(m.vertices) for m in vehicles]).reshape(-1, 4)
+        self.local_centres, self.radii = local[:, :3], local[:, 3]
         self.reflectivity = REFLECTIVITY[self.surface]
         self.emissive = EMISSIVE[self.surface]
-        self.scene: o3d.t.geometry.RaycastingScene | None = None
+        self._scene: o3d.t.geometry.RaycastingScene | None = None
+        self.vertices: np.ndarray | None = None  # (V, 3) float32, posed by `place`
+        self.face_normals: np.ndarray | None = None  # (T, 3) float32, posed by `place`
+        self.chunks: raster.Chunks | None = None  # posed by `place`
 
     def place(
         self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, z: np.ndarray | None = None
@@ -194,9 +218,29 @@ class FrameGeometry:
         lz = self.local[:, 2] if z is None else self.local[:, 2] + z[a]
         world = np.stack([c * lx - s * ly + x[a], s * lx + c * ly + y[a], lz], 1)
         vertices = np.concatenate([self.static_vertices, world.astype(np.float32)])
-        scene = o3d.t.geometry.RaycastingScene(nthreads=1)
-        scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(self.triangles))
-        self.scene = scene
+        self.vertices = vertices
+        self.face_normals = face_normals(vertices, self.triangles_i64)
+        lc, n_static = self.local_centres, len(self.static_spheres)
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        spheres = np.empty((n_static + len(lc), 4))
+        spheres[:n_static] = self.static_spheres
+        spheres[n_static:, 0] = cy * lc[:, 0] - sy * lc[:, 1] + x
+        spheres[n_static:, 1] = sy * lc[:, 0] + cy * lc[:, 1] + y
+        spheres[n_static:, 2] = lc[:, 2] + (0.0 if z is None else z)
+        spheres[n_static:, 3] = self.radii
+        self.chunks = raster.Chunks(self.chunk_vertices, self.chunk_triangles, spheres)
+        self._scene = None  # built on first use by `cast` or `occluded`
+
+    @property
+    def scene(self) -> o3d.t.geometry.RaycastingScene:
+        """Open3D's ray caster over the posed meshes, for rays from anywhere to anywhere. The
+        generator's own rays do not need it (`cast_from`, `occluded_parallel`); it answers the
+        general queries and is what those are checked against."""
+        if self._scene is None:
+            scene = o3d.t.geometry.RaycastingScene(nthreads=1)
+            scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.triangles))
+            self._scene = scene
+        return self._scene
 
     def cast(
         self, origins: np.ndarray, directions: np.ndarray
@@ -212,11 +256,59 @@ class FrameGeometry:
         hit = np.isfinite(t)
         return t, np.where(hit, prim, -1), out["primitive_normals"].numpy()
 
+    def cast_from(
+        self, world: np.ndarray, grids: list[raster.RayGrid], dirs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(t_hit, primitive id) per ray of a sensor at pose `world` (sensor frame to world) whose
+        rays, all from its centre, are laid out by `grids` and point along `dirs` (world frame):
+        the hits a cast of those rays gives, found by rasterising (`raster.py`)."""
+        return raster.cast(
+            self.vertices,
+            self.triangles_i64,
+            self.chunks,
+            world[:3, 3].astype(np.float32),
+            world[:3, :3],
+            grids,
+            dirs,
+        )
+
     def occluded(self, origins: np.ndarray, directions: np.ndarray, max_dist: float) -> np.ndarray:
         """Whether anything lies within max_dist along each (unit) ray: shadow rays."""
-        rays = o3d.core.Tensor(ray_buffer(origins, directions))
-        out = self.scene.test_occlusions(rays, tnear=0.0, tfar=max_dist, nthreads=1)
+        return self.occluded_rays(ray_buffer(origins, directions), max_dist)
+
+    def occluded_rays(self, rays: np.ndarray, max_dist: float) -> np.ndarray:
+        """`occluded` for rays packed as (N, 6) float32 origin, direction rows."""
+        out = self.scene.test_occlusions(
+            o3d.core.Tensor(rays), tnear=0.0, tfar=max_dist, nthreads=1
+        )
         return out.numpy().astype(bool)
+
+    def occluded_parallel(self, rays: np.ndarray, max_dist: float) -> np.ndarray:
+        """`occluded_rays` for rays that share one direction, such as shadow rays toward the
+        sun, answered by binning them (`shadow_rays.py`)."""
+        return shadow_rays.occluded(self.vertices, self.triangles_i64, rays, max_dist)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def face_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(T, 3) float32 unit normal of each triangle, (v1 − v0) × (v2 − v0): the geometric normal a
+    ray caster reports, up to its sign, which every user turns toward the viewer."""
+    out = np.empty((triangles.shape[0], 3), np.float32)
+    for f in range(triangles.shape[0]):
+        a, b, c = triangles[f, 0], triangles[f, 1], triangles[f, 2]
+        e1 = np.empty(3)
+        e2 = np.empty(3)
+        for k in range(3):
+            e1[k] = float(vertices[b, k]) - float(vertices[a, k])
+            e2[k] = float(vertices[c, k]) - float(vertices[a, k])
+        nx = e1[1] * e2[2] - e1[2] * e2[1]
+        ny = e1[2] * e2[0] - e1[0] * e2[2]
+        nz = e1[0] * e2[1] - e1[1] * e2[0]
+        length = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if length == 0.0:
+            length = 1.0  # a degenerate triangle: no ray hits it
+        out[f, 0], out[f, 1], out[f, 2] = nx / length, ny / length, nz / length
+    return out
 
 
 def ray_buffer(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
@@ -233,7 +325,6 @@ def lidar_points(
     dirs_sensor: np.ndarray,
     t: np.ndarray,
     prim: np.ndarray,
-    normals: np.ndarray,
     world_dirs: np.ndarray,
     geometry: FrameGeometry,
     self_actor: int,
@@ -251,7 +342,7 @@ def lidar_points(
     t_k = t[kept] + rng.normal(
         0.0, spec.range_noise_m, len(kept)
     )  # float64 from here, as the noise
-    cos_inc = np.abs(row_dot(normals.take(kept, 0), world_dirs.take(kept, 0)))
+    cos_inc = np.abs(row_dot(geometry.face_normals.take(prim[kept], 0), world_dirs.take(kept, 0)))
     inten = geometry.reflectivity[prim[kept]] * (0.3 + 0.7 * cos_inc)
     inten = np.clip(inten + rng.normal(0.0, spec.intensity_noise, len(inten)), 0.0, 1.0)
     points = np.empty((len(kept), 4), np.float32)

@@ -9,17 +9,20 @@ distance).
 
 from __future__ import annotations
 
+import math
+import statistics
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from mmcd_data.sim.meshes import SURFACE
-from mmcd_data.sim.sensors import FrameGeometry, dot, ray_buffer, row_dot
+from mmcd_data.sim.sensors import FrameGeometry, ray_buffer
 
 HAZE_M = 450.0  # distance at which 63 % of a surface's colour is replaced by haze
 SHADOW_RANGE_M = 150.0  # beyond this, haze hides shadows: no shadow ray is cast
-WINDOW = np.array([0.16, 0.20, 0.26], np.float32)
+WINDOW = (0.16, 0.20, 0.26)  # facade window glass, RGB
 SHADOW_RAY_M = 120.0  # the tallest building (28 m) at the lowest sun (22°) casts ≈70 m
 
 
@@ -47,45 +50,125 @@ def random_lighting(rng: np.random.Generator) -> Lighting:
     )
 
 
-def sky(directions: np.ndarray, light: Lighting) -> np.ndarray:
-    up = np.sqrt(np.clip(directions[:, 2], 0.0, 1.0))
-    horizon, zenith = light.horizon.astype(np.float32), light.zenith.astype(np.float32)
-    c = horizon[None] + (zenith - horizon)[None] * up[:, None]
-    glow = np.clip(dot(directions, light.sun), 0.0, 1.0)
-    for _ in range(6):  # glow**64 by squaring: the sun's halo
+# Surface classes the shading treats apart, as plain ints for the compiled kernels.
+_ROAD, _GROUND, _SIDEWALK = SURFACE["road"], SURFACE["ground"], SURFACE["sidewalk"]
+_BUILDING, _GLASS = SURFACE["building"], SURFACE["glass"]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _sky(dx, dy, dz, zenith, horizon, sun, out, row):
+    """Sky colour seen along unit direction d, into out[row]: a horizon-to-zenith gradient and the
+    sun's halo (cos^64 of the angle to the sun)."""
+    up = math.sqrt(min(max(dz, 0.0), 1.0))
+    glow = min(max(dx * sun[0] + dy * sun[1] + dz * sun[2], 0.0), 1.0)
+    for _ in range(6):  # glow**64 by squaring
         glow = glow * glow
-    return np.clip(c + glow[:, None] * 0.6, 0, 1)
+    for k in range(3):
+        out[row, k] = min(max(horizon[k] + (zenith[k] - horizon[k]) * up + glow * 0.6, 0.0), 1.0)
 
 
-def _grain(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _grain(a, b):
     """Deterministic value noise in [-1, 1] on integer lattice points (an integer hash)."""
-    h = (a.astype(np.int64) * 73856093) ^ (b.astype(np.int64) * 19349663)
-    return (h & 1023).astype(np.float32) / 511.5 - 1.0
+    h = (np.int64(a) * 73856093) ^ (np.int64(b) * 19349663)
+    return (h & 1023) / 511.5 - 1.0
 
 
-def _detail(albedo, surface, points, normals) -> tuple[np.ndarray, np.ndarray]:
-    """Procedural texture by surface class, so surfaces are not flat single colours.
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _surface_pass(
+    rays, t, prim, face_normals, surface, albedo, sun, base, normal, glazed, shadow_rays, lit
+):
+    """Per hit ray: the albedo with procedural detail by surface class (asphalt grain, ground
+    patches, paving seams, facade windows) into base, the normal facing the viewer into normal,
+    glazed (vehicle glass, windows); and a shadow ray toward the sun from each sunlit hit within
+    SHADOW_RANGE_M (nudged 3 cm off the surface). Returns the number of shadow rays; lit[k] is the
+    ray each belongs to."""
+    m = 0
+    for i in range(len(prim)):
+        p = prim[i]
+        if p < 0:
+            continue
+        dx, dy, dz = rays[i, 3], rays[i, 4], rays[i, 5]
+        nx, ny, nz = face_normals[p, 0], face_normals[p, 1], face_normals[p, 2]
+        if nx * dx + ny * dy + nz * dz > 0.0:  # face the viewer
+            nx, ny, nz = -nx, -ny, -nz
+        normal[i, 0], normal[i, 1], normal[i, 2] = nx, ny, nz
+        x = rays[i, 0] + dx * t[i]
+        y = rays[i, 1] + dy * t[i]
+        z = rays[i, 2] + dz * t[i]
+        s = surface[p]
+        gain = 1.0
+        if s == _ROAD:
+            gain += 0.05 * _grain(math.floor(x * 4), math.floor(y * 4))
+        elif s == _GROUND:
+            gain += 0.12 * _grain(math.floor(x / 2), math.floor(y / 2))
+        elif s == _SIDEWALK and (x % 1.5 < 0.06 or y % 1.5 < 0.06):
+            gain = 0.78
+        for k in range(3):
+            base[i, k] = albedo[p, k] * gain
+        glazed[i] = s == _GLASS
+        if s == _BUILDING and abs(nz) < 0.5:  # a facade: a grid of windows above the ground floor
+            u = x if abs(ny) > abs(nx) else y
+            zf, uf = z % 3.3, u % 3.2
+            if 0.8 < uf < 2.4 and 1.0 < zf < 2.6 and z > 2.0:
+                for k in range(3):
+                    base[i, k] = WINDOW[k]
+                glazed[i] = True
+        cos_sun = nx * sun[0] + ny * sun[1] + nz * sun[2]
+        if cos_sun > 0.0 and t[i] < SHADOW_RANGE_M:
+            shadow_rays[m, 0] = x + nx * 0.03
+            shadow_rays[m, 1] = y + ny * 0.03
+            shadow_rays[m, 2] = z + nz * 0.03
+            shadow_rays[m, 3], shadow_rays[m, 4], shadow_rays[m, 5] = sun[0], sun[1], sun[2]
+            lit[m] = i
+            m += 1
+    return m
 
-    Returns the albedo and which hits are glazed (vehicle glass, facade windows)."""
-    x, y = points[:, 0], points[:, 1]
-    gain = np.ones(len(surface), np.float32)  # one brightness factor per hit, applied once
-    road = surface == SURFACE["road"]
-    gain[road] += 0.05 * _grain(np.floor(x[road] * 4), np.floor(y[road] * 4))
-    ground = surface == SURFACE["ground"]
-    gain[ground] += 0.12 * _grain(np.floor(x[ground] / 2), np.floor(y[ground] / 2))
-    walk = np.flatnonzero(surface == SURFACE["sidewalk"])
-    seam = (np.mod(x[walk], 1.5) < 0.06) | (np.mod(y[walk], 1.5) < 0.06)
-    gain[walk[seam]] = 0.78
-    out = albedo * gain[:, None]
-    facade = np.flatnonzero((surface == SURFACE["building"]) & (np.abs(normals[:, 2]) < 0.5))
-    n_f, p_f = normals.take(facade, 0), points.take(facade, 0)  # one row gather each, not six
-    u = np.where(np.abs(n_f[:, 1]) > np.abs(n_f[:, 0]), p_f[:, 0], p_f[:, 1])
-    zf, uf = np.mod(p_f[:, 2], 3.3), np.mod(u, 3.2)
-    window = facade[(uf > 0.8) & (uf < 2.4) & (zf > 1.0) & (zf < 2.6) & (p_f[:, 2] > 2.0)]
-    out[window] = WINDOW
-    glazed = surface == SURFACE["glass"]
-    glazed[window] = True
-    return out, glazed
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _light_pass(
+    rays,
+    t,
+    prim,
+    emissive,
+    base,
+    normal,
+    glazed,
+    in_shadow,
+    sun,
+    sun_intensity,
+    ambient,
+    zenith,
+    horizon,
+    colour,
+):
+    """Colour per ray: the sky where it misses; else the detailed albedo lit by ambient sky light
+    (more on upward faces) plus the sun where its shadow ray is free, glass reflecting the sky,
+    lamps emissive; distance fades toward the horizon colour (haze)."""
+    reflected = np.empty((1, 3))
+    for i in range(len(prim)):
+        p = prim[i]
+        dx, dy, dz = rays[i, 3], rays[i, 4], rays[i, 5]
+        if p < 0:
+            _sky(dx, dy, dz, zenith, horizon, sun, colour, i)
+            continue
+        nx, ny, nz = normal[i, 0], normal[i, 1], normal[i, 2]
+        cos_sun = min(max(nx * sun[0] + ny * sun[1] + nz * sun[2], 0.0), 1.0)
+        sun_term = 0.0 if in_shadow[i] else sun_intensity * cos_sun
+        sky_term = ambient * (0.75 + 0.25 * min(max(nz, 0.0), 1.0))
+        fog = 1.0 - math.exp(-t[i] / HAZE_M)
+        if emissive[p]:
+            for k in range(3):
+                colour[i, k] = (base[i, k] * 1.05) * (1.0 - fog) + horizon[k] * fog
+            continue
+        if glazed[i]:
+            dn = 2.0 * (dx * nx + dy * ny + dz * nz)
+            _sky(dx - dn * nx, dy - dn * ny, dz - dn * nz, zenith, horizon, sun, reflected, 0)
+        for k in range(3):
+            c = base[i, k] * (sky_term + sun_term)
+            if glazed[i]:
+                c += 0.35 * reflected[0, k]
+            colour[i, k] = c * (1.0 - fog) + horizon[k] * fog
 
 
 def shade(
@@ -94,102 +177,109 @@ def shade(
     directions: np.ndarray,
     t: np.ndarray,
     prim: np.ndarray,
-    normals: np.ndarray,
     light: Lighting,
 ) -> np.ndarray:
-    """Linear-ish RGB in [0, 1] for every camera ray (origins and directions taken as float32, the
-    precision Open3D casts them at)."""
-    return shade_rays(geometry, ray_buffer(origins, directions), t, prim, normals, light)
+    """Linear-ish RGB in [0, 1] (the sun may push it past 1) for every camera ray (origins and
+    directions taken as float32, the precision rays are cast at)."""
+    return shade_rays(geometry, ray_buffer(origins, directions), t, prim, light)
 
 
 def shade_rays(
-    geometry: FrameGeometry,
-    rays: np.ndarray,
-    t: np.ndarray,
-    prim: np.ndarray,
-    normals: np.ndarray,
-    light: Lighting,
+    geometry: FrameGeometry, rays: np.ndarray, t: np.ndarray, prim: np.ndarray, light: Lighting
 ) -> np.ndarray:
     """`shade` for rays packed as (N, 6) float32 origin, direction rows, as they were cast.
 
-    Rows are gathered by index (`take`) into contiguous arrays and scattered with `_put_rows`:
-    numpy moves (N, 3) rows by boolean mask several times slower, and computes on the strided
-    halves of the ray buffer several times slower; the values are the same either way."""
-    hit = prim >= 0
-    hits, misses = np.flatnonzero(hit), np.flatnonzero(~hit)
-    colour = np.empty((len(prim), 3), np.float32)
-    _put_rows(colour, misses, sky(_ray_halves(rays, misses)[1], light))
-    if not len(hits):
-        return colour
-    origins, d = _ray_halves(rays, hits)
-    p, t_hit = prim[hits], t[hits]
-    n = normals.take(hits, 0)
-    np.negative(n, out=n, where=(row_dot(n, d) > 0)[:, None])  # face the viewer
-    points = origins + d * t_hit[:, None]
-    surface = geometry.surface[p]
-    albedo, glass = _detail(geometry.albedo.take(p, 0), surface, points, n)
-    sun = light.sun.astype(np.float32)
-    cos_sun = np.clip(dot(n, sun), 0.0, 1.0)
-    lit = np.flatnonzero((cos_sun > 0) & (t_hit < SHADOW_RANGE_M))
-    shadow_origin = points.take(lit, 0) + n.take(lit, 0) * 0.03
-    in_shadow = np.zeros(len(p), bool)
-    in_shadow[lit] = geometry.occluded(shadow_origin, sun, SHADOW_RAY_M)
-    sun_term = light.sun_intensity * cos_sun * ~in_shadow
-    sky_term = light.ambient * (
-        0.75 + 0.25 * np.clip(n[:, 2], 0, 1)
-    )  # more skylight on upward faces
-    c = albedo * (sky_term + sun_term)[:, None]
-    glazed = np.flatnonzero(glass)
-    dg, ng = d.take(glazed, 0), n.take(glazed, 0)
-    c[glazed] += 0.35 * sky(dg - 2 * np.sum(dg * ng, 1, keepdims=True) * ng, light)
-    emissive = np.flatnonzero(geometry.emissive[p])
-    c[emissive] = albedo.take(emissive, 0) * 1.05
-    fog = 1 - np.exp(-t_hit / HAZE_M)
-    c *= 1 - fog[:, None]  # then + haze·fog: the order of the sum as written out in full
-    c += light.horizon.astype(np.float32)[None] * fog[:, None]
-    _put_rows(colour, hits, c)
+    Two compiled passes around one batch of shadow rays: the surface pass finds every sunlit
+    hit's shadow ray, the light pass colours with the answer."""
+    n = len(prim)
+    t = np.ascontiguousarray(t, np.float32)
+    prim = np.ascontiguousarray(prim, np.int64)
+    base = np.empty((n, 3), np.float32)
+    normal = np.empty((n, 3), np.float32)
+    glazed = np.zeros(n, np.bool_)
+    sun_rays = np.empty((n, 6), np.float32)
+    lit = np.empty(n, np.int64)
+    sun = light.sun.astype(np.float64)
+    m = _surface_pass(
+        rays,
+        t,
+        prim,
+        geometry.face_normals,
+        geometry.surface,
+        geometry.albedo,
+        sun,
+        base,
+        normal,
+        glazed,
+        sun_rays,
+        lit,
+    )
+    in_shadow = np.zeros(n, np.bool_)
+    in_shadow[lit[:m]] = geometry.occluded_parallel(sun_rays[:m], SHADOW_RAY_M)
+    colour = np.empty((n, 3), np.float32)
+    _light_pass(
+        rays,
+        t,
+        prim,
+        geometry.emissive,
+        base,
+        normal,
+        glazed,
+        in_shadow,
+        sun,
+        float(light.sun_intensity),
+        float(light.ambient),
+        light.zenith.astype(np.float64),
+        light.horizon.astype(np.float64),
+        colour,
+    )
     return colour
-
-
-def _ray_halves(rays: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Origins and directions of the rays at `index`, each a contiguous (len(index), 3) array: the
-    (N, 6) buffer seen as (2N, 3) rows (origin, direction, origin, ...), so both are row gathers."""
-    halves = rays.reshape(-1, 3)
-    return halves.take(2 * index, 0), halves.take(2 * index + 1, 0)
-
-
-def _put_rows(out: np.ndarray, index: np.ndarray, rows: np.ndarray) -> None:
-    """out[index] = rows for a C-contiguous (N, K) `out`, each row moved as one K·itemsize-byte
-    record: numpy assigns whole records several times faster than it scatters K-wide rows."""
-    record = np.dtype((np.void, out.shape[1] * out.itemsize))
-    rows = np.ascontiguousarray(rows, out.dtype)
-    out.view(record).reshape(len(out))[index] = rows.view(record).reshape(len(rows))
 
 
 _GAMMA = (np.linspace(0, 1, 256) ** (1 / 1.15) * 255).round().astype(np.uint8)  # mild tone curve
 
 
+# Sensor noise: standard normal values by inverse CDF at the midpoints of 65 536 equal-probability
+# bins, drawn by a 16-bit uniform index. Four times cheaper than numpy's normal sampler for an
+# image's 113 000 values; the difference from an exact normal (bins 1/65 536 of probability wide,
+# tails beyond 4.3 σ folded to ±4.3 σ) is far below the one level to which each pixel is rounded.
+_NORMAL_LEVELS = 1 << 16
+_normal_table: np.ndarray | None = None
+
+
+def normal_table() -> np.ndarray:
+    """(65 536,) float32 standard normal quantiles at (k + ½) / 65 536, ascending."""
+    global _normal_table
+    if _normal_table is None:
+        inv_cdf = statistics.NormalDist().inv_cdf
+        p = (np.arange(_NORMAL_LEVELS) + 0.5) / _NORMAL_LEVELS
+        _normal_table = np.array([inv_cdf(x) for x in p], np.float32)
+    return _normal_table
+
+
 def encode_jpeg(
     rgb: np.ndarray, width: int, height: int, quality: int, noise: float, rng: np.random.Generator
-) -> tuple[bytes, np.ndarray]:
-    """Tone-map, add sensor noise, JPEG at a fixed quality; returns the bytes and the 8-bit image.
-
-    Worked in place, in the same operations as tone-map → + noise·σ → round, clip; the tone curve by
-    cv2.LUT (a numpy gather first widens every uint8 index to intp) and RGB → BGR by cvtColor
-    (OpenCV would otherwise copy a reversed-channel view element by element)."""
-    level = rgb * 255.0
-    level += 0.5
-    np.clip(level, 0, 255, out=level)
-    img = cv2.LUT(level.astype(np.uint8), _GAMMA).reshape(height, width, 3)
-    grain = rng.standard_normal((height, width, 3), dtype=np.float32)
-    grain *= np.float32(noise)
-    grain += img  # img + noise·σ (addition commutes exactly)
-    grain += 0.5
-    np.clip(grain, 0, 255, out=grain)
-    img8 = grain.astype(np.uint8)
-    ok, buf = cv2.imencode(
-        ".jpg", cv2.cvtColor(img8, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
-    )
+) -> bytes:
+    """Tone-map, add sensor noise (normal, σ = `noise` levels), JPEG at a fixed quality: tone
+    curve → + noise → round, clip, in one compiled pass that writes the BGR image OpenCV encodes."""
+    draws = rng.integers(0, _NORMAL_LEVELS, (height * width, 3), dtype=np.uint16)
+    bgr = np.empty((height, width, 3), np.uint8)
+    _tone_and_grain(rgb, draws, normal_table(), np.float32(noise), _GAMMA, bgr.reshape(-1, 3))
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise RuntimeError("JPEG encoding failed")
-    return buf.tobytes(), img8
+    return buf.tobytes()
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _tone_and_grain(rgb, draws, normal, sigma, gamma, bgr):
+    """Per pixel and channel, in float32: level = clip(rgb·255 + 0.5, 0, 255) truncated to 8 bits,
+    through the tone curve, + normal[draw]·σ + 0.5, clipped and truncated again; channels
+    reversed."""
+    zero, top, half = np.float32(0.0), np.float32(255.0), np.float32(0.5)
+    for i in range(rgb.shape[0]):
+        for k in range(3):
+            level = min(max(rgb[i, k] * top + half, zero), top)
+            toned = np.float32(gamma[np.uint8(level)])
+            grain = normal[draws[i, k]] * sigma
+            bgr[i, 2 - k] = np.uint8(min(max(grain + toned + half, zero), top))

@@ -22,13 +22,13 @@ import numpy as np
 
 import mmcd_data
 from mmcd_data import schema
-from mmcd_data.sim import expert, ground_truth, sensors
+from mmcd_data.sim import expert, ground_truth, memory, raster, sensors
 from mmcd_data.sim.meshes import vehicle_mesh
 from mmcd_data.sim.scenarios import Scene, build_scene
 from mmcd_data.sim.sensors import CameraSpec, FrameGeometry, LidarSpec
 from mmcd_data.sim.shading import encode_jpeg, shade_rays
 from mmcd_data.sim.uav import uav_mesh
-from mmcd_data.trial import AgentFrame, Frame, Trial, TrialInfo
+from mmcd_data.trial import AgentFrame, CameraIntrinsics, Frame, Trial, TrialInfo
 
 START_NS = 1_000_000_000  # a fixed, non-zero origin: recordings never carry wall-clock time
 SOURCE = "mmcd-sim"
@@ -106,6 +106,7 @@ class _Clock:
 
 
 def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
+    memory.keep_freed_memory()  # the frame loop frees and reallocates the same arrays
     rng = trial_rng(spec.seed, spec.scenario, spec.index)
     scene_rng, noise_rng = rng.spawn(2)
     dt = 1.0 / spec.rate_hz
@@ -118,10 +119,25 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
     rigs = _rigs(scene)
     lidar_dirs = spec.lidar.directions()
     cam_dirs = {r.name: camera_of(spec, r).directions() for r in rigs}
+    cam_intrinsics = {r.name: camera_of(spec, r).intrinsics() for r in rigs}
     st, prev_yaw, braking = traffic.initial_state(), None, False
     frames = []
     clock = _Clock(timings)
-    rig = SensingRig(spec, scene, geometry, rigs, lidar_dirs, cam_dirs, noise_rng, clock)
+    lidar_grids = raster.lidar_grids(*spec.lidar.angles())
+    cam_grids = {name: [raster.camera_grid(k)] for name, k in cam_intrinsics.items()}
+    rig = SensingRig(
+        spec,
+        scene,
+        geometry,
+        rigs,
+        lidar_dirs,
+        cam_dirs,
+        cam_intrinsics,
+        lidar_grids,
+        cam_grids,
+        noise_rng,
+        clock,
+    )
     for i in range(spec.frames):
         x, y, yaw = traffic.poses(st)
         yaw_rate = (
@@ -159,11 +175,10 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
         spec.rate_hz,
         spec.comm_range_m,
     )
-    cameras = {r.name: camera_of(spec, r).intrinsics() for r in rigs}
     return Trial(
         info,
         frames,
-        cameras,
+        cam_intrinsics,
         {r.name: r.lidar_mount for r in rigs},
         {r.name: r.camera_mount for r in rigs},
     )
@@ -197,50 +212,41 @@ class SensingRig:
     rigs: list[_Rig]
     lidar_dirs: np.ndarray
     cam_dirs: dict[str, np.ndarray]
+    cam_intrinsics: dict[str, CameraIntrinsics]
+    lidar_grids: list[raster.RayGrid]
+    cam_grids: dict[str, list[raster.RayGrid]]
     rng: np.random.Generator
     clock: _Clock
 
     @property
     def rays_per_agent(self) -> tuple[int, int]:
-        """(LiDAR rays, camera rays) of one agent in the batch: its LiDAR's rays, then its
-        pixels."""
+        """(LiDAR rays, camera rays) of one agent: its LiDAR's rays, and its pixels."""
         return len(self.lidar_dirs), self.spec.camera.width * self.spec.camera.height
 
 
 @dataclass(frozen=True)
 class _Cast:
-    """One frame's batched ray cast: per ray its (origin, direction) row, distance, primitive and
-    normal."""
+    """One frame's rays of one kind for all present agents, agent after agent: per ray its
+    (origin, direction) row, distance and primitive (the face's normal is the geometry's)."""
 
-    rays: np.ndarray  # (N, 6) float32, as cast
+    rays: np.ndarray  # (N, 6) float32
     t: np.ndarray
     prim: np.ndarray
-    normals: np.ndarray
 
     @property
     def dirs(self) -> np.ndarray:
         return self.rays[:, 3:]
 
-    def cameras(self, n_agents: int, n_lidar: int) -> _Cast:
-        """The camera rays alone, agent after agent: each agent's block minus its first n_lidar rays
-        (reshape-and-slice copies: far cheaper than gathering by an index array)."""
-
-        def tail(a: np.ndarray) -> np.ndarray:
-            per_agent = a.reshape(n_agents, -1, *a.shape[1:])
-            return per_agent[:, n_lidar:].reshape(-1, *a.shape[1:])
-
-        return _Cast(tail(self.rays), tail(self.t), tail(self.prim), tail(self.normals))
-
 
 def _sense(rig: SensingRig, placed, speeds: np.ndarray, hazard: int | None):
-    """Cast every present agent's LiDAR and camera in one batch; shade, encode, count hazard
-    hits."""
+    """Cast every present agent's LiDAR in one batch and find its camera's hits; shade, encode,
+    count hazard hits."""
     poses, present = _place(rig, placed)
-    cast = _cast(rig, poses, present)
-    cams, colour = _shade_cameras(rig, cast, len(present))
+    lidar, cams = _cast(rig, poses, present)
+    colour = _shade_cameras(rig, cams)
     agents, counts = {}, {}
     for k, r in enumerate(present):
-        points, lidar_actor = _lidar(rig, cast, k, r)
+        points, lidar_actor = _lidar(rig, lidar, k, r)
         jpeg, pixel_actor = _camera(rig, cams, colour, k, r)
         agents[r.name] = AgentFrame(
             poses[r.name],
@@ -273,14 +279,9 @@ def _place(rig: SensingRig, placed) -> tuple[dict[str, np.ndarray], list[_Rig]]:
     return poses, present
 
 
-def _cast(rig: SensingRig, poses: dict[str, np.ndarray], present: list[_Rig]) -> _Cast:
-    """One batch for all present agents (per agent: its LiDAR rays, then its camera rays), the
-    rotated directions written straight into the (N, 6) buffer Open3D casts."""
-    blocks = [
-        (poses[r.name] @ m, d)
-        for r in present
-        for m, d in ((r.lidar_mount, rig.lidar_dirs), (r.camera_mount, rig.cam_dirs[r.name]))
-    ]
+def _rays(blocks: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """The (N, 6) float32 buffer of every (sensor pose, sensor-frame directions) block in turn,
+    the directions rotated straight into it."""
     rays = np.empty((sum(len(d) for _, d in blocks), 6), np.float32)
     start = 0
     for world, d in blocks:
@@ -288,33 +289,53 @@ def _cast(rig: SensingRig, poses: dict[str, np.ndarray], present: list[_Rig]) ->
         block[:, :3] = world[:3, 3].astype(np.float32)
         sensors.rotate(d, world[:3, :3], out=block[:, 3:])
         start += len(d)
+    return rays
+
+
+def _cast(
+    rig: SensingRig, poses: dict[str, np.ndarray], present: list[_Rig]
+) -> tuple[_Cast, _Cast]:
+    """Every present agent's LiDAR and camera rays, and their hits, found by rasterising the
+    frame from each sensor's centre (`raster.py`): the hits a ray cast of the same rays gives."""
+    lidar_worlds = [poses[r.name] @ r.lidar_mount for r in present]
+    cam_worlds = [poses[r.name] @ r.camera_mount for r in present]
+    lidar_rays = _rays([(w, rig.lidar_dirs) for w in lidar_worlds])
+    cam_rays = _rays([(w, rig.cam_dirs[r.name]) for w, r in zip(cam_worlds, present)])
     rig.clock.lap("setup")
-    t, prim, normals = rig.geometry.cast_rays(rays)
+    lidar = _hits_of(rig, lidar_rays, lidar_worlds, [rig.lidar_grids] * len(present))
+    cams = _hits_of(rig, cam_rays, cam_worlds, [rig.cam_grids[r.name] for r in present])
     rig.clock.lap("raycast")
-    return _Cast(rays, t, prim, normals)
+    return lidar, cams
 
 
-def _shade_cameras(rig: SensingRig, cast: _Cast, n_present: int) -> tuple[_Cast, np.ndarray]:
-    """The camera rays of the batch and their colours, shaded in one call."""
-    cams = cast.cameras(n_present, rig.rays_per_agent[0])
-    colour = shade_rays(
-        rig.geometry, cams.rays, cams.t, cams.prim, cams.normals, rig.scene.lighting
-    )
+def _hits_of(rig: SensingRig, rays: np.ndarray, worlds, grids) -> _Cast:
+    """The hits of each sensor's block of `rays` (equal blocks, sensor after sensor)."""
+    t = np.empty(len(rays), np.float32)
+    prim = np.empty(len(rays), np.int64)
+    n = len(rays) // max(len(worlds), 1)
+    for k, (world, g) in enumerate(zip(worlds, grids)):
+        block = slice(k * n, (k + 1) * n)
+        t[block], prim[block] = rig.geometry.cast_from(world, g, rays[block, 3:])
+    return _Cast(rays, t, prim)
+
+
+def _shade_cameras(rig: SensingRig, cams: _Cast) -> np.ndarray:
+    """The colours of every camera ray of the frame, shaded in one call."""
+    colour = shade_rays(rig.geometry, cams.rays, cams.t, cams.prim, rig.scene.lighting)
     rig.clock.lap("shading")
-    return cams, colour
+    return colour
 
 
-def _lidar(rig: SensingRig, cast: _Cast, k: int, r: _Rig) -> tuple[np.ndarray, np.ndarray]:
+def _lidar(rig: SensingRig, lidar: _Cast, k: int, r: _Rig) -> tuple[np.ndarray, np.ndarray]:
     """Agent k's LiDAR points and the actor each return hit."""
-    n_l, n_c = rig.rays_per_agent
-    sl = slice(k * (n_l + n_c), k * (n_l + n_c) + n_l)
+    n_l = rig.rays_per_agent[0]
+    sl = slice(k * n_l, (k + 1) * n_l)
     out = sensors.lidar_points(
         rig.spec.lidar,
         rig.lidar_dirs,
-        cast.t[sl],
-        cast.prim[sl],
-        cast.normals[sl],
-        cast.dirs[sl],
+        lidar.t[sl],
+        lidar.prim[sl],
+        lidar.dirs[sl],
         rig.geometry,
         r.actor,
         rig.rng,
@@ -329,7 +350,7 @@ def _camera(
     """Agent k's JPEG and the actor each pixel sees (its own body excluded)."""
     cam_spec = rig.spec.camera
     cam = slice(k * cam_spec.width * cam_spec.height, (k + 1) * cam_spec.width * cam_spec.height)
-    jpeg, _ = encode_jpeg(
+    jpeg = encode_jpeg(
         colour[cam],
         cam_spec.width,
         cam_spec.height,
