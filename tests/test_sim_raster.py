@@ -10,7 +10,8 @@ import pytest
 from mmcd_data.sim import raster, sensors, shadow_rays
 from mmcd_data.sim.meshes import Mesh, VehicleShape, vehicle_mesh
 from mmcd_data.sim.scenarios import build_scene
-from mmcd_data.sim.shading import _tone_and_grain, encode_jpeg, normal_table
+from mmcd_data.sim.sensors import ray_buffer
+from mmcd_data.sim.shading import Noise, encode_jpeg, normal_table, shade_rays
 from mmcd_data.sim.simulate import TrialSpec, _rigs, trial_rng
 
 LIDAR = sensors.LidarSpec(azimuths=256)
@@ -200,16 +201,48 @@ def test_sensor_noise_is_a_standard_normal_by_table():
     assert np.allclose(table, -table[::-1], atol=1e-6)  # symmetric
 
 
-def test_tone_and_grain_is_the_tone_curve_plus_noise_reversed_to_bgr():
-    rng = np.random.default_rng(2)
-    rgb = rng.uniform(-0.2, 1.3, (500, 3)).astype(np.float32)
-    draws = rng.integers(0, 65536, (500, 3), dtype=np.uint16)
+def test_the_image_is_the_shaded_colour_toned_with_noise_in_bgr(frame):
+    scene, geometry, rigs, poses = frame
+    world = poses[rigs[0].name] @ rigs[0].camera_mount
+    rays = ray_buffer(
+        np.broadcast_to(world[:3, 3].astype(np.float32), (CAMERA.width * CAMERA.height, 3)),
+        sensors.rotate(CAMERA.directions(), world[:3, :3]),
+    )
+    t, prim = geometry.cast_from(world, [raster.camera_grid(CAMERA.intrinsics())], rays[:, 3:])
+    colour = shade_rays(geometry, rays, t, prim, scene.lighting)
+    noise = Noise.draw(len(prim), 2.0, np.random.default_rng(2))
+    bgr = shade_rays(geometry, rays, t, prim, scene.lighting, noise)
     gamma = (np.linspace(0, 1, 256) ** (1 / 1.15) * 255).round().astype(np.uint8)
-    out = np.empty((500, 3), np.uint8)
-    _tone_and_grain(rgb, draws, normal_table(), np.float32(2.0), gamma, out)
-    level = np.clip(rgb * np.float32(255) + np.float32(0.5), 0, 255).astype(np.uint8)
-    grain = normal_table()[draws] * np.float32(2.0) + gamma[level].astype(np.float32)
+    level = np.clip(colour * np.float32(255) + np.float32(0.5), 0, 255).astype(np.uint8)
+    grain = normal_table()[noise.draws] * np.float32(2.0) + gamma[level].astype(np.float32)
     expected = np.clip(grain + np.float32(0.5), 0, 255).astype(np.uint8)[:, ::-1]
-    assert np.array_equal(out, expected)
-    jpeg = encode_jpeg(rgb[:480].reshape(-1, 3), 24, 20, 90, 2.0, rng)
+    # the colour rounded to float32 first, as the colour pass stores it: equal but for a pixel or
+    # two where that rounding crosses a level
+    assert np.mean(bgr == expected) > 0.9999
+    jpeg = encode_jpeg(bgr.reshape(CAMERA.height, CAMERA.width, 3), 90)
     assert jpeg[:2] == b"\xff\xd8"  # a JPEG
+
+
+def test_lidar_returns_are_the_spec_formula(frame):
+    """The compiled returns against the formula written out in numpy, bit for bit."""
+    _, geometry, rigs, poses = frame
+    r = rigs[1]
+    world = poses[r.name] @ r.lidar_mount
+    dirs = sensors.rotate(LIDAR.directions(), world[:3, :3])
+    t, prim = geometry.cast_from(world, raster.lidar_grids(*LIDAR.angles()), dirs)
+    points, actor = sensors.lidar_points(
+        LIDAR, LIDAR.directions(), t, prim, dirs, geometry, r.actor, np.random.default_rng(5)
+    )
+    rng = np.random.default_rng(5)
+    hit_actor = np.where(prim >= 0, geometry.actor[np.maximum(prim, 0)], sensors.NO_ACTOR)
+    keep = (prim >= 0) & (t <= LIDAR.max_range_m) & (hit_actor != r.actor)
+    kept = np.flatnonzero(keep & (rng.random(len(t)) >= LIDAR.dropout))
+    t_k = t[kept] + rng.normal(0.0, LIDAR.range_noise_m, len(kept))
+    normals = geometry.face_normals[prim[kept]]
+    cos_inc = np.abs(np.sum(normals * dirs[kept], 1, dtype=np.float32))
+    inten = geometry.reflectivity[prim[kept]] * (np.float32(0.3) + np.float32(0.7) * cos_inc)
+    inten = np.clip(inten + rng.normal(0.0, LIDAR.intensity_noise, len(kept)), 0.0, 1.0)
+    expected = np.c_[LIDAR.directions()[kept] * t_k[:, None], inten].astype(np.float32)
+    assert len(kept) > 1000 and np.array_equal(actor, hit_actor[kept])
+    assert np.allclose(points, expected, rtol=0, atol=1e-6)
+    assert np.array_equal(points[:, :3], expected[:, :3])  # the geometry to the bit

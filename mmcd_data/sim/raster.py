@@ -29,6 +29,7 @@ NEAR_M = 1e-3
 # so the rays just outside it are tested too (the test decides): those within BAND image units
 # (about a twentieth of the spacing of rays) in either direction.
 BAND = 0.05
+LIDAR_SECTORS = 4  # 90° views of a spinning LiDAR (any number from 3 up serves; 4 measured fastest)
 
 
 @dataclass(frozen=True)
@@ -82,9 +83,10 @@ def lidar_grids(elevations_rad: np.ndarray, azimuths_rad: np.ndarray) -> list[Ra
     if np.any(np.diff(-tan_el) <= 0):
         raise ValueError("LiDAR channels must run from the top down")
     grids = []
-    sector = np.round(azimuths_rad / (np.pi / 2)).astype(np.int64) % 4  # each azimuth once
-    for k in range(4):
-        mid = k * np.pi / 2
+    width = 2 * np.pi / LIDAR_SECTORS
+    sector = np.round(azimuths_rad / width).astype(np.int64) % LIDAR_SECTORS  # each azimuth once
+    for k in range(LIDAR_SECTORS):
+        mid = k * width
         off = np.angle(np.exp(1j * (azimuths_rad - mid)))  # in (−π, π]
         cols = np.flatnonzero(sector == k)
         # view frame: x right, y down, z toward the sector's middle, in sensor axes

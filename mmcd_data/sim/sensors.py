@@ -335,18 +335,73 @@ def lidar_points(
     Intensity: reflectivity of the material × Lambert cosine of the incidence angle, with noise;
     returns on the agent's own body are removed as real drivers' self-filters do.
     """
-    actor = np.where(prim >= 0, geometry.actor[np.maximum(prim, 0)], NO_ACTOR)
-    keep = (prim >= 0) & (t <= spec.max_range_m) & (actor != self_actor)
-    keep &= rng.random(len(t)) >= spec.dropout
-    kept = np.flatnonzero(keep)  # row gathers by index (take) are several times faster than by mask
-    t_k = t[kept] + rng.normal(
-        0.0, spec.range_noise_m, len(kept)
-    )  # float64 from here, as the noise
-    cos_inc = np.abs(row_dot(geometry.face_normals.take(prim[kept], 0), world_dirs.take(kept, 0)))
-    inten = geometry.reflectivity[prim[kept]] * (0.3 + 0.7 * cos_inc)
-    inten = np.clip(inten + rng.normal(0.0, spec.intensity_noise, len(inten)), 0.0, 1.0)
+    kept = _kept_returns(
+        prim, t, geometry.actor, self_actor, spec.max_range_m, rng.random(len(t)), spec.dropout
+    )
+    range_noise = rng.normal(0.0, spec.range_noise_m, len(kept))
+    intensity_noise = rng.normal(0.0, spec.intensity_noise, len(kept))
     points = np.empty((len(kept), 4), np.float32)
-    # float64 products rounded to float32 once, as concatenating then casting did
-    np.multiply(dirs_sensor.take(kept, 0), t_k[:, None], out=points[:, :3], casting="same_kind")
-    points[:, 3] = inten
-    return points, actor[kept]
+    actor = np.empty(len(kept), np.int64)
+    _returns(
+        kept,
+        prim,
+        t,
+        dirs_sensor,
+        world_dirs,
+        geometry.face_normals,
+        geometry.reflectivity,
+        geometry.actor,
+        range_noise,
+        intensity_noise,
+        points,
+        actor,
+    )
+    return points, actor
+
+
+@numba.njit(cache=True, nogil=True)
+def _kept_returns(prim, t, actor_of, self_actor, max_range, draw, dropout):
+    """The rays that make a return: a hit within range, not on the agent's own body, and not
+    dropped (its uniform draw at least `dropout`)."""
+    kept = np.empty(len(prim), np.int64)
+    n = 0
+    for i in range(len(prim)):
+        p = prim[i]
+        if p >= 0 and t[i] <= max_range and actor_of[p] != self_actor and draw[i] >= dropout:
+            kept[n] = i
+            n += 1
+    return kept[:n]
+
+
+@numba.njit(cache=True, nogil=True)
+def _returns(
+    kept,
+    prim,
+    t,
+    dirs_sensor,
+    world_dirs,
+    normals,
+    reflectivity,
+    actor_of,
+    range_noise,
+    intensity_noise,
+    points,
+    actor,
+):
+    """Each kept ray's point (its sensor-frame direction × the noisy range, float64 rounded to
+    float32 once) and intensity (reflectivity × (0.3 + 0.7 |cos incidence|) in float32, + noise,
+    clipped to [0, 1]), and the actor it hit."""
+    f3, f7 = np.float32(0.3), np.float32(0.7)
+    for k in range(len(kept)):
+        i, p = kept[k], prim[kept[k]]
+        r = np.float64(t[i]) + range_noise[k]
+        for c in range(3):
+            points[k, c] = dirs_sensor[i, c] * r
+        cos_inc = abs(
+            normals[p, 0] * world_dirs[i, 0]
+            + normals[p, 1] * world_dirs[i, 1]
+            + normals[p, 2] * world_dirs[i, 2]
+        )
+        inten = reflectivity[p] * (f3 + f7 * cos_inc) + intensity_noise[k]
+        points[k, 3] = min(max(inten, 0.0), 1.0)
+        actor[k] = actor_of[p]

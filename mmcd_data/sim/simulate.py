@@ -26,7 +26,7 @@ from mmcd_data.sim import expert, ground_truth, memory, raster, sensors
 from mmcd_data.sim.meshes import vehicle_mesh
 from mmcd_data.sim.scenarios import Scene, build_scene
 from mmcd_data.sim.sensors import CameraSpec, FrameGeometry, LidarSpec
-from mmcd_data.sim.shading import encode_jpeg, shade_rays
+from mmcd_data.sim.shading import Noise, encode_jpeg, shade_rays
 from mmcd_data.sim.uav import uav_mesh
 from mmcd_data.trial import AgentFrame, CameraIntrinsics, Frame, Trial, TrialInfo
 
@@ -243,11 +243,11 @@ def _sense(rig: SensingRig, placed, speeds: np.ndarray, hazard: int | None):
     count hazard hits."""
     poses, present = _place(rig, placed)
     lidar, cams = _cast(rig, poses, present)
-    colour = _shade_cameras(rig, cams)
+    images = _shade_cameras(rig, cams)
     agents, counts = {}, {}
     for k, r in enumerate(present):
         points, lidar_actor = _lidar(rig, lidar, k, r)
-        jpeg, pixel_actor = _camera(rig, cams, colour, k, r)
+        jpeg, pixel_actor = _camera(rig, cams, images, k, r)
         agents[r.name] = AgentFrame(
             poses[r.name],
             round(float(speeds[r.actor]), 6),
@@ -320,10 +320,12 @@ def _hits_of(rig: SensingRig, rays: np.ndarray, worlds, grids) -> _Cast:
 
 
 def _shade_cameras(rig: SensingRig, cams: _Cast) -> np.ndarray:
-    """The colours of every camera ray of the frame, shaded in one call."""
-    colour = shade_rays(rig.geometry, cams.rays, cams.t, cams.prim, rig.scene.lighting)
+    """Every camera's 8-bit BGR image of the frame, (N, 3) rows agent after agent: shaded, toned
+    and given sensor noise (drawn here, for all cameras at once) in one call."""
+    noise = Noise.draw(len(cams.prim), rig.spec.camera.pixel_noise, rig.rng)
+    images = shade_rays(rig.geometry, cams.rays, cams.t, cams.prim, rig.scene.lighting, noise)
     rig.clock.lap("shading")
-    return colour
+    return images
 
 
 def _lidar(rig: SensingRig, lidar: _Cast, k: int, r: _Rig) -> tuple[np.ndarray, np.ndarray]:
@@ -345,18 +347,14 @@ def _lidar(rig: SensingRig, lidar: _Cast, k: int, r: _Rig) -> tuple[np.ndarray, 
 
 
 def _camera(
-    rig: SensingRig, cams: _Cast, colour: np.ndarray, k: int, r: _Rig
+    rig: SensingRig, cams: _Cast, images: np.ndarray, k: int, r: _Rig
 ) -> tuple[bytes, np.ndarray]:
     """Agent k's JPEG and the actor each pixel sees (its own body excluded)."""
     cam_spec = rig.spec.camera
-    cam = slice(k * cam_spec.width * cam_spec.height, (k + 1) * cam_spec.width * cam_spec.height)
+    n = cam_spec.width * cam_spec.height
+    cam = slice(k * n, (k + 1) * n)
     jpeg = encode_jpeg(
-        colour[cam],
-        cam_spec.width,
-        cam_spec.height,
-        cam_spec.jpeg_quality,
-        cam_spec.pixel_noise,
-        rig.rng,
+        images[cam].reshape(cam_spec.height, cam_spec.width, 3), cam_spec.jpeg_quality
     )
     rig.clock.lap("encode")
     px_prim = cams.prim[cam]
