@@ -159,12 +159,12 @@ def test_a_triangle_is_hit_where_its_outline_covers_the_pixel_centres():
 def test_every_ray_belongs_to_exactly_one_view():
     for azimuths in (256, 1024, 90):
         spec = sensors.LidarSpec(azimuths=azimuths)
-        rays = np.concatenate([g.ray_of.ravel() for g in raster.lidar_grids(*spec.angles())])
+        rays = np.concatenate([g.ray_at.ravel() for g in raster.lidar_grids(*spec.angles())])
         assert np.array_equal(np.sort(rays), np.arange(spec.channels * azimuths))
         for g in raster.lidar_grids(*spec.angles()):
             assert np.all(np.diff(g.u) > 0) and np.all(np.diff(g.w) > 0) and np.all(g.c > 0)
     g = raster.camera_grid(CAMERA.intrinsics())
-    assert np.array_equal(np.sort(g.ray_of.ravel()), np.arange(CAMERA.width * CAMERA.height))
+    assert np.array_equal(np.sort(g.ray_at.ravel()), np.arange(CAMERA.width * CAMERA.height))
 
 
 def test_shadow_rays_must_share_a_direction():

@@ -40,18 +40,39 @@ class RayGrid:
     u: np.ndarray  # (Q,) float64, ascending: each column's abscissa
     c: np.ndarray  # (Q,) float64 > 0: each column's scale of w
     w: np.ndarray  # (R,) float64, ascending
-    ray_of: np.ndarray  # (R, Q) int64: index of the ray at row r, column q in the sensor's rays
+    # (Q, R) int64: index of the ray at column q, row r in the sensor's rays (column-major, as
+    # the rasteriser walks a column's rows)
+    ray_at: np.ndarray
     fx: float
     fy: float
     cx: float
     cy: float
     rotation: np.ndarray  # (3, 3) view frame → sensor frame
 
-    @property
-    def v_bounds(self) -> tuple[float, float]:
-        """The range of ordinates its rays take."""
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "u_index", Index.of(self.u))
+        object.__setattr__(self, "w_index", Index.of(self.w))
         ends = (self.w[0] * self.c, self.w[-1] * self.c)  # v is linear in w at each column
-        return float(min(e.min() for e in ends)), float(max(e.max() for e in ends))
+        bounds = (float(min(e.min() for e in ends)), float(max(e.max() for e in ends)))
+        object.__setattr__(self, "v_bounds", bounds)  # the range of ordinates its rays take
+
+
+@dataclass(frozen=True)
+class Index:
+    """A lookup table for np.searchsorted(a, x) on an ascending array: `first[b]` is the first
+    index whose value is at least the start of bin b (bins of half the smallest step of `a`,
+    from `lo`), so from there at most one step is left to walk."""
+
+    first: np.ndarray  # (B,) int64
+    lo: float
+    inv_width: float
+
+    @staticmethod
+    def of(a: np.ndarray) -> Index:
+        width = (np.diff(a).min() if len(a) > 1 else 1.0) / 2
+        lo = float(a[0] - width)
+        edges = lo + width * np.arange(int(np.ceil((a[-1] - lo) / width)) + 2)
+        return Index(np.searchsorted(a, edges).astype(np.int64), lo, 1.0 / width)
 
 
 def camera_grid(intrinsics) -> RayGrid:
@@ -64,7 +85,7 @@ def camera_grid(intrinsics) -> RayGrid:
         np.arange(h) + 0.5,
         np.ones(h),
         np.arange(w) + 0.5,
-        np.arange(w * h, dtype=np.int64).reshape(h, w).T.copy(),
+        np.arange(w * h, dtype=np.int64).reshape(h, w),  # column (image row) q, row r: q·w + r
         float(intrinsics.fy),
         float(intrinsics.fx),
         float(intrinsics.cy),
@@ -101,7 +122,7 @@ def lidar_grids(elevations_rad: np.ndarray, azimuths_rad: np.ndarray) -> list[Ra
                 u,
                 f / np.cos(off[cols]),  # y/z of a ray is −tan(el)/cos δ
                 -tan_el,
-                (np.arange(len(tan_el))[:, None] * n_az + cols[None, :]).astype(np.int64),
+                (cols[:, None] + n_az * np.arange(len(tan_el))[None, :]).astype(np.int64),
                 f,
                 f,
                 0.0,
@@ -230,15 +251,15 @@ def _span(n, e_u, e_v, e_du, e_slope, uc):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _lower_bound(a, x, a0, inv_step):
-    """np.searchsorted(a, x) for ascending `a` that is nearly evenly spaced (first value a0,
-    1 / mean step inv_step): a guess from the spacing, then a walk of a step or two."""
-    n = len(a)
-    g = (x - a0) * inv_step
-    i = 0 if g <= 0.0 else (n if g >= n else int(math.ceil(g)))
-    while i > 0 and a[i - 1] >= x:
-        i -= 1
-    while i < n and a[i] < x:
+def _lower_bound(a, x, first, lo, inv_width):
+    """np.searchsorted(a, x) through the table of `Index`."""
+    g = (x - lo) * inv_width
+    if not g >= 0.0:
+        return 0
+    if g >= len(first):
+        return len(a)
+    i = first[int(g)]
+    while i < len(a) and a[i] < x:
         i += 1
     return i
 
@@ -257,23 +278,27 @@ def _cast_grid(
     cx,
     cy,
     u,
+    u_first,
+    u_lo,
+    u_inv,
     c,
     w,
-    ray_of,
+    w_first,
+    w_lo,
+    w_inv,
+    ray_at,
     v_min,
     v_max,
     dirs,
     t_out,
     prim_out,
 ):
-    """Nearest hit of every ray of the grid into t_out, prim_out (indexed by ray_of), where it
+    """Nearest hit of every ray of the grid into t_out, prim_out (indexed by ray_at), where it
     is nearer than what they hold. rotation: view frame → world. The meshes come in chunks:
     chunk k is vertices chunk_v[k]:chunk_v[k+1] and triangles chunk_t[k]:chunk_t[k+1] (which use
     only its own vertices), inside the sphere spheres[k] = (centre, radius)."""
     n_v = vertices.shape[0]
-    n_q, n_r = len(u), len(w)
-    u_step = 1.0 / ((u[n_q - 1] - u[0]) / max(n_q - 1, 1))
-    w_step = 1.0 / ((w[n_r - 1] - w[0]) / max(n_r - 1, 1))
+    n_q = len(u)
     cam = np.empty((n_v, 3))
     image = np.empty((n_v, 2))
     outside = np.empty(n_v, np.int64)
@@ -340,8 +365,8 @@ def _cast_grid(
             for k in range(1, n):
                 tu_lo, tu_hi = min(tu_lo, pu[k]), max(tu_hi, pu[k])
             # the columns within BAND of the outline
-            q0 = _lower_bound(u, tu_lo - BAND, u[0], u_step)
-            q1 = _lower_bound(u, tu_hi + BAND, u[0], u_step) - 1
+            q0 = _lower_bound(u, tu_lo - BAND, u_first, u_lo, u_inv)
+            q1 = _lower_bound(u, tu_hi + BAND, u_first, u_lo, u_inv) - 1
             if q0 > q1:
                 continue
             _edges(pu, pv, n, e_u, e_v, e_du, e_slope)
@@ -361,10 +386,10 @@ def _cast_grid(
                 lo, hi = _span(n, e_u, e_v, e_du, e_slope, min(max(u[q], tu_lo), tu_hi))
                 if lo > hi:
                     continue
-                r0 = _lower_bound(w, (lo - BAND) / c[q], w[0], w_step)
-                r1 = _lower_bound(w, (hi + BAND) / c[q], w[0], w_step) - 1
+                r0 = _lower_bound(w, (lo - BAND) / c[q], w_first, w_lo, w_inv)
+                r1 = _lower_bound(w, (hi + BAND) / c[q], w_first, w_lo, w_inv) - 1
                 for r in range(r0, r1 + 1):
-                    ray = ray_of[r, q]
+                    ray = ray_at[q, r]
                     dx, dy, dz = float(dirs[ray, 0]), float(dirs[ray, 1]), float(dirs[ray, 2])
                     # det, u, v, t as above with det's sign folded in: no division until a hit
                     det = -(dx * nx + dy * ny + dz * nz)
@@ -416,9 +441,15 @@ def cast(
             g.cx,
             g.cy,
             g.u,
+            g.u_index.first,
+            g.u_index.lo,
+            g.u_index.inv_width,
             g.c,
             g.w,
-            g.ray_of,
+            g.w_index.first,
+            g.w_index.lo,
+            g.w_index.inv_width,
+            g.ray_at,
             v_min,
             v_max,
             dirs,

@@ -212,22 +212,22 @@ class FrameGeometry:
     ) -> None:
         """Pose every mesh: yaw about +z, then (x, y, z); z is 0 for ground vehicles (the UAV
         flies)."""
-        a = self.vertex_actor
-        c, s = np.cos(yaw[a]), np.sin(yaw[a])
-        lx, ly = self.local[:, 0], self.local[:, 1]
-        lz = self.local[:, 2] if z is None else self.local[:, 2] + z[a]
-        world = np.stack([c * lx - s * ly + x[a], s * lx + c * ly + y[a], lz], 1)
-        vertices = np.concatenate([self.static_vertices, world.astype(np.float32)])
+        z = np.zeros(len(x)) if z is None else np.asarray(z, np.float64)
+        n_static = len(self.static_vertices)
+        vertices = np.empty((n_static + len(self.local), 3), np.float32)
+        vertices[:n_static] = self.static_vertices
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        _pose(self.local, self.vertex_actor, x, y, np.cos(yaw), np.sin(yaw), z, vertices[n_static:])
         self.vertices = vertices
         self.face_normals = face_normals(vertices, self.triangles_i64)
-        lc, n_static = self.local_centres, len(self.static_spheres)
+        lc, n_chunks = self.local_centres, len(self.static_spheres)
         cy, sy = np.cos(yaw), np.sin(yaw)
-        spheres = np.empty((n_static + len(lc), 4))
-        spheres[:n_static] = self.static_spheres
-        spheres[n_static:, 0] = cy * lc[:, 0] - sy * lc[:, 1] + x
-        spheres[n_static:, 1] = sy * lc[:, 0] + cy * lc[:, 1] + y
-        spheres[n_static:, 2] = lc[:, 2] + (0.0 if z is None else z)
-        spheres[n_static:, 3] = self.radii
+        spheres = np.empty((n_chunks + len(lc), 4))
+        spheres[:n_chunks] = self.static_spheres
+        spheres[n_chunks:, 0] = cy * lc[:, 0] - sy * lc[:, 1] + x
+        spheres[n_chunks:, 1] = sy * lc[:, 0] + cy * lc[:, 1] + y
+        spheres[n_chunks:, 2] = lc[:, 2] + z
+        spheres[n_chunks:, 3] = self.radii
         self.chunks = raster.Chunks(self.chunk_vertices, self.chunk_triangles, spheres)
         self._scene = None  # built on first use by `cast` or `occluded`
 
@@ -287,6 +287,18 @@ class FrameGeometry:
         """`occluded_rays` for rays that share one direction, such as shadow rays toward the
         sun, answered by binning them (`shadow_rays.py`)."""
         return shadow_rays.occluded(self.vertices, self.triangles_i64, rays, max_dist)
+
+
+@numba.njit(cache=True, nogil=True)
+def _pose(local, actor, x, y, cos_yaw, sin_yaw, z, out):
+    """Each vehicle vertex in the world: its actor's yaw about +z, then (x, y, z), in float64
+    and rounded to float32 once."""
+    for i in range(local.shape[0]):
+        a = actor[i]
+        lx, ly = np.float64(local[i, 0]), np.float64(local[i, 1])
+        out[i, 0] = cos_yaw[a] * lx - sin_yaw[a] * ly + x[a]
+        out[i, 1] = sin_yaw[a] * lx + cos_yaw[a] * ly + y[a]
+        out[i, 2] = np.float64(local[i, 2]) + z[a]
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")

@@ -19,7 +19,7 @@ import numpy as np
 # Bins are squares of side BIN_M on the plane facing the sun (more when the rays spread so far that
 # there would be more than MAX_BINS); within a bin the rays are sorted along one axis, so a small
 # triangle over a dense bin (the road in front of a camera) reads only the slab of rays under it.
-BIN_M = 2.0
+BIN_M = 1.4
 MAX_BINS = 1 << 16
 # Outlines are widened by this much before binning, so a ray's point on a bin edge is still tested
 # (the test decides): float64 outlines, float32 rays.
