@@ -11,8 +11,19 @@ from typing import Any
 
 import numpy as np
 
+_LEAVES = frozenset((str, int, bool, type(None)))  # exact types returned as they are
+
 
 def to_plain(obj: Any) -> Any:
+    # exact-type fast paths first (the generator writes thousands of such values per frame);
+    # subclasses and numpy values take the general checks below, with the same result
+    kind = type(obj)
+    if kind is float:
+        return obj if math.isfinite(obj) else None
+    if kind in _LEAVES:
+        return obj
+    if kind is list:
+        return [to_plain(v) for v in obj]
     if isinstance(obj, dict):
         return {str(k): to_plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

@@ -369,10 +369,18 @@ def _cast_grid(
             q1 = _lower_bound(u, tu_hi + BAND, u_first, u_lo, u_inv) - 1
             if q0 > q1:
                 continue
-            _edges(pu, pv, n, e_u, e_v, e_du, e_slope)
+            # a triangle over one or two columns: its rows from the outline's extent, without
+            # tracing its edges (most of what a LiDAR sees at its resolution)
+            narrow = q1 - q0 < 2
+            if narrow:
+                tv_lo, tv_hi = pv[0], pv[0]
+                for k in range(1, n):
+                    tv_lo, tv_hi = min(tv_lo, pv[k]), max(tv_hi, pv[k])
+            else:
+                _edges(pu, pv, n, e_u, e_v, e_du, e_slope)
             # Möller–Trumbore with one shared origin: everything but the ray direction d is per
             # triangle. det = −d·(e1 × e2), u = d·(e2 × s), v = d·(s × e1), t = e2·(s × e1) / det.
-            v0x, v0y, v0z = vertices[a, 0], vertices[a, 1], vertices[a, 2]
+            v0x, v0y, v0z = float(vertices[a, 0]), float(vertices[a, 1]), float(vertices[a, 2])
             e1x, e1y, e1z = vertices[b, 0] - v0x, vertices[b, 1] - v0y, vertices[b, 2] - v0z
             e2x, e2y, e2z = vertices[cc, 0] - v0x, vertices[cc, 1] - v0y, vertices[cc, 2] - v0z
             sx, sy, sz = origin[0] - v0x, origin[1] - v0y, origin[2] - v0z
@@ -383,7 +391,10 @@ def _cast_grid(
             for q in range(q0, q1 + 1):
                 # the rows this column can hit: where the outline crosses the column's line (taken
                 # within the outline's extent, for the columns within BAND of it), ± BAND
-                lo, hi = _span(n, e_u, e_v, e_du, e_slope, min(max(u[q], tu_lo), tu_hi))
+                if narrow:
+                    lo, hi = tv_lo, tv_hi
+                else:
+                    lo, hi = _span(n, e_u, e_v, e_du, e_slope, min(max(u[q], tu_lo), tu_hi))
                 if lo > hi:
                     continue
                 r0 = _lower_bound(w, (lo - BAND) / c[q], w_first, w_lo, w_inv)

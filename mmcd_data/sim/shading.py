@@ -113,6 +113,13 @@ def _grain(a, b):
 
 
 @numba.njit(**_INLINE)
+def _wrap(x, period):
+    """x modulo period, in [0, period]: x − period·⌊x / period⌋ (compiled `%` on floats costs a
+    library call per pixel)."""
+    return x - period * math.floor(x / period)
+
+
+@numba.njit(**_INLINE)
 def _hit(rays, t, face_normals, i, p):
     """Ray i's hit on triangle p: the point, and the face's normal turned toward the viewer."""
     dx, dy, dz = rays[i, 3], rays[i, 4], rays[i, 5]
@@ -175,13 +182,13 @@ def _colour_rows(
             gain += 0.05 * _grain(math.floor(x * 4), math.floor(y * 4))
         elif s == _GROUND:
             gain += 0.12 * _grain(math.floor(x / 2), math.floor(y / 2))
-        elif s == _SIDEWALK and (x % 1.5 < 0.06 or y % 1.5 < 0.06):
+        elif s == _SIDEWALK and (_wrap(x, 1.5) < 0.06 or _wrap(y, 1.5) < 0.06):
             gain = 0.78
         r, g, b = albedo[p, 0] * gain, albedo[p, 1] * gain, albedo[p, 2] * gain
         glazed = s == _GLASS
         if s == _BUILDING and abs(nz) < 0.5:  # a facade: windows above the ground floor
             u = x if abs(ny) > abs(nx) else y
-            zf, uf = z % 3.3, u % 3.2
+            zf, uf = _wrap(z, 3.3), _wrap(u, 3.2)
             if 0.8 < uf < 2.4 and 1.0 < zf < 2.6 and z > 2.0:
                 r, g, b = WINDOW
                 glazed = True
