@@ -32,6 +32,7 @@ def build_route(x: float, y: float, yaw: float, segments: list[tuple]) -> Route:
     `angle` > 0 turns left (counter-clockwise, ISO 8855).
     """
     xs, ys, yaws = [x], [y], [yaw]
+    runs = []  # (xs, ys, yaws) pieces before the last: lists of samples and straight-run arrays
     for seg in segments:
         if seg[0] == "line":
             n, turn_per_step = int(round(seg[1] / ROUTE_DS)), 0.0
@@ -39,6 +40,19 @@ def build_route(x: float, y: float, yaw: float, segments: list[tuple]) -> Route:
             _, radius, angle = seg
             n = int(round(abs(angle) * radius / ROUTE_DS))
             turn_per_step = angle / max(n, 1)
+        if n > 0 and turn_per_step == 0 and all(isinstance(a, (int, float)) for a in (x, y, yaw)):
+            # A straight run (the long lanes) without a Python loop: every step adds the same
+            # (chord cos(mid), chord sin(mid)) and leaves the heading at yaw + 0 (signed zeros
+            # included), so `cumsum`, which adds in order like the loop, gives its sums exactly.
+            mid = yaw + turn_per_step / 2
+            x_run = np.full(n + 1, ROUTE_DS * np.cos(mid))
+            y_run = np.full(n + 1, ROUTE_DS * np.sin(mid))
+            x_run[0], y_run[0] = x, y
+            x_run, y_run = x_run.cumsum()[1:], y_run.cumsum()[1:]
+            x, y, yaw = x_run[-1], y_run[-1], yaw + turn_per_step
+            runs += [(xs, ys, yaws), (x_run, y_run, np.full(n, yaw))]
+            xs, ys, yaws = [], [], []
+            continue
         for _ in range(n):
             mid = yaw + turn_per_step / 2  # chord of the arc step: exact for circles
             chord = (
@@ -48,15 +62,50 @@ def build_route(x: float, y: float, yaw: float, segments: list[tuple]) -> Route:
             )
             x, y, yaw = x + chord * np.cos(mid), y + chord * np.sin(mid), yaw + turn_per_step
             xs.append(x), ys.append(y), yaws.append(yaw)
-    return Route(np.stack([xs, ys], 1), np.asarray(yaws))
+    if not runs:
+        return Route(np.stack([xs, ys], 1), np.asarray(yaws))
+    # with a straight run there are float64 samples, so the whole route is float64, as before
+    runs.append((xs, ys, yaws))
+    x_all, y_all, yaw = (np.concatenate([np.asarray(r[i], float) for r in runs]) for i in range(3))
+    return Route(np.stack([x_all, y_all], 1), yaw)
+
+
+def _unwrap(yaw: np.ndarray) -> np.ndarray:
+    """`np.unwrap(yaw)`; when no step reaches ±π (every route here) its corrections are all +0.0,
+    so it is yaw with +0.0 added after the first sample, without unwrap's other passes."""
+    if yaw.dtype == np.float64 and yaw.ndim == 1 and len(yaw) > 1:
+        if (np.abs(yaw[1:] - yaw[:-1]) < np.pi).all():  # np.diff, and unwrap's discont = π
+            out = yaw.copy()
+            out[1:] = yaw[1:] + 0.0
+            return out
+    return np.unwrap(yaw)
 
 
 def speed_profile(route: Route, cruise: float) -> np.ndarray:
     """Highest comfortable speed at each sample: curvature limit, reached by braking gently."""
-    kappa = np.abs(np.gradient(np.unwrap(route.yaw), ROUTE_DS))
+    return _speed_profile(_unwrap(route.yaw), cruise)
+
+
+def _speed_profile(unwrapped_yaw: np.ndarray, cruise: float) -> np.ndarray:
+    kappa = np.abs(np.gradient(unwrapped_yaw, ROUTE_DS))
     v = np.minimum(cruise, np.sqrt(LATERAL_ACCEL / np.maximum(kappa, 1e-6)))
-    for k in range(len(v) - 2, -1, -1):  # backward pass: v[k]² ≤ v[k+1]² + 2 b ds
-        v[k] = min(v[k], np.sqrt(v[k + 1] ** 2 + 2 * COMFORT_DECEL * ROUTE_DS))
+    # Backward pass: v[k]² ≤ v[k+1]² + 2 b ds. The bound sqrt(v[k+1]² + 1) is above v[k+1] (v is at
+    # most sqrt(2.5e6), far from where + 1 is lost), so it can only lower v[k] where v[k] > v[k+1]:
+    # nothing changes after the last such sample, and before it only those samples need the bound
+    # (computed there as before, on numpy scalars).
+    drops = np.flatnonzero(v[:-1] > v[1:])
+    if not len(drops):
+        return v
+    vl = v.tolist()
+    nxt = vl[drops[-1] + 1]
+    for k in range(drops[-1], -1, -1):
+        cur = vl[k]
+        if cur > nxt:
+            bound = np.sqrt(v[k + 1] ** 2 + 2 * COMFORT_DECEL * ROUTE_DS)
+            if bound < cur:  # min(v[k], bound)
+                v[k] = bound
+                cur = float(bound)
+        nxt = cur
     return v
 
 
@@ -69,8 +118,9 @@ class RouteTable:
         self.table = np.zeros((len(routes), k, 4))  # x, y, yaw, curve speed limit
         for i, r in enumerate(routes):
             n = len(r.xy)
-            self.table[i, :n, :2], self.table[i, :n, 2] = r.xy, np.unwrap(r.yaw)
-            self.table[i, :n, 3] = speed_profile(r, cruise)
+            yaw = _unwrap(r.yaw)  # once, for the table and the speed profile
+            self.table[i, :n, :2], self.table[i, :n, 2] = r.xy, yaw
+            self.table[i, :n, 3] = _speed_profile(yaw, cruise)
             self.table[i, n:] = self.table[i, n - 1]  # beyond the end: extrapolated below
         # No sample's x or y is -0.0, so no interpolated one is either (a sum is -0.0 only if both
         # terms are): adding a ±0 offset to one then leaves it as it is, and `interp` and the
@@ -80,9 +130,11 @@ class RouteTable:
         # Samples k and k + 1 of every route as the columns of one (8, routes × (K - 1)) array:
         # one `take` per lookup gathers both ends of every actor's segment (a 3-D fancy index costs
         # several times more).
-        self._pairs = np.ascontiguousarray(
-            np.concatenate([self.table[:, :-1], self.table[:, 1:]], axis=2).reshape(-1, 8).T
-        )
+        # (filled column by column: transposing the (routes × (K - 1), 8) stack costs more)
+        columns = self.table.transpose(2, 0, 1)
+        pairs = np.empty((8, len(routes), k - 1))
+        pairs[:4], pairs[4:] = columns[:, :, :-1], columns[:, :, 1:]
+        self._pairs = pairs.reshape(8, -1)
 
     def lookup(
         self, route: np.ndarray, s: np.ndarray

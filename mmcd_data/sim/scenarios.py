@@ -76,6 +76,14 @@ class _Builder:
         self.route_index = {n: i for i, n in enumerate(list(layout.lanes) + list(extra or {}))}
         self.actors: list[Actor] = []
         self.keep_out: list[tuple[int, float, float]] = []  # (route, s_lo, s_hi)
+        self._table: RouteTable | None = None
+
+    def table(self) -> RouteTable:
+        """The routes' table, built once: the look-ahead (`_alone`) and the scene share it (the
+        route list never changes, and traffic only reads the table)."""
+        if self._table is None:
+            self._table = RouteTable(self.route_list)
+        return self._table
 
     def s_at(self, lane: str, x: float, y: float) -> float:
         r = self.route_list[self.route_index[lane]]
@@ -161,7 +169,7 @@ def _alone(b: _Builder, keep: list[int], ego: int, overtake: OvertakePlan | None
     """A traffic of only some actors (the ego and what it follows), to time the threat against."""
     actors = [b.actors[i] for i in keep]
     plan = None if overtake is None else OvertakePlan(overtake.start_s, keep.index(overtake.truck))
-    return Traffic(RouteTable(b.route_list), actors, keep.index(ego), plan)
+    return Traffic(b.table(), actors, keep.index(ego), plan)
 
 
 def _witnesses_then_nearby(b: _Builder, ego: int, witnesses: list[int], n: int, rng) -> list[int]:
@@ -392,7 +400,7 @@ def build_scene(
     hover = None
     if aerial:
         hover = _hover(b, ego, approach, rng)
-    routes = RouteTable(b.route_list)
+    routes = b.table()
     return Scene(
         scenario,
         accident,

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mmcd_data.sim.meshes import Mesh, box, concat, quad_z
+from mmcd_data.sim.meshes import SURFACE, Mesh, _boxes, _kept_faces, _quads_z, box, concat, quad_z
 from mmcd_data.sim.routes import Route, build_route
 
 LANE_W = 3.5
@@ -69,18 +69,20 @@ def _dashes(
     skip: tuple[float, float] | None = None,
 ) -> list[Mesh]:
     """Dashed line along `axis` (0: x, 1: y) at `offset`; `dash=None` draws it solid."""
-    out, step = [], (hi - lo) if dash is None else dash + gap
+    # All dashes as one mesh (`concat` of their quads, the same arrays): hundreds per layout.
+    along, step = [], (hi - lo) if dash is None else dash + gap
     for a in np.arange(lo, hi, step):
         b = min(a + (step if dash is None else dash), hi)
         if skip and not (b <= skip[0] or a >= skip[1]):
             continue
-        x0, x1, y0, y1 = (a, b, offset - width / 2, offset + width / 2)
-        out.append(
-            quad_z(x0, x1, y0, y1, MARK_Z, "marking", colour)
-            if axis == 0
-            else quad_z(y0, y1, x0, x1, MARK_Z, "marking", colour)
-        )
-    return out
+        along.append((a, b))
+    if not along:
+        return []
+    a, b = zip(*along)
+    n = len(along)
+    y0, y1 = (offset - width / 2,) * n, (offset + width / 2,) * n
+    quads = (a, b, y0, y1) if axis == 0 else (y0, y1, a, b)
+    return [_quads_z(*quads, MARK_Z, "marking", colour)]
 
 
 def _solid(axis, offset, lo, hi, colour, width=0.15, skip=None) -> list[Mesh]:
@@ -104,88 +106,90 @@ def _sidewalk(x0, x1, y0, y1) -> Mesh:
     )
 
 
-def _building(x0, x1, y0, y1, rng) -> Mesh:
+def _building(x0, x1, y0, y1, rng) -> tuple[tuple, tuple, list]:
+    """A building's box (lo, hi) and its face colours (walls, then the darker roof)."""
     height = rng.uniform(6.0, 28.0)
     colour = np.clip(FACADES[rng.integers(len(FACADES))] * rng.uniform(0.9, 1.08), 0, 1)
-    roof = ("building", colour * 0.7)
-    return box(
-        (x0, y0, 0.0), (x1, y1, height), "building", colour, faces={"+z": roof}, skip=("-z",)
-    )
+    return (x0, y0, 0.0), (x1, y1, height), [colour] * 4 + [colour * 0.7]
+
+
+_BUILDING_FACES = _kept_faces(("-z",))
 
 
 def _building_row(axis: int, side: float, lo: float, hi: float, setback: float, rng) -> list[Mesh]:
     """Buildings of random width, depth and height along one side of a road."""
-    out, a = [], lo + rng.uniform(0, 4)
+    boxes, a = [], lo + rng.uniform(0, 4)
     while a < hi:
         width, depth = rng.uniform(10, 28), rng.uniform(9, 20)
         b = min(a + width, hi)
         near, far = sorted((side * setback, side * (setback + depth)))
-        out.append(
+        boxes.append(
             _building(a, b, near, far, rng) if axis == 0 else _building(near, far, a, b, rng)
         )
         a = b + rng.uniform(1.5, 8.0)
-    return out
+    if not boxes:
+        return []
+    # one mesh for the row: `concat` of the buildings' boxes (roofs "building" too), bit for bit
+    lo_, hi_, colours = zip(*boxes)
+    return [_boxes(lo_, hi_, SURFACE["building"], colours, _BUILDING_FACES)]
+
+
+# Poles, signs and traffic lights are a few boxes each, meshed together (`_boxes`: the arrays of
+# `concat` of one `box` per part).
+_ALL_FACES = _kept_faces(())
+
+
+def _parts(lo, hi, surfaces, colours) -> list[Mesh]:
+    """Boxes with all faces, one surface and colour each."""
+    codes = [[SURFACE[s]] for s in surfaces]
+    return [_boxes(lo, hi, codes, [[np.asarray(c, np.float32)] for c in colours], _ALL_FACES)]
 
 
 def _street_lamp(x, y, arm_dir: tuple[float, float]) -> list[Mesh]:
-    post = box((x - 0.1, y - 0.1, KERB_H), (x + 0.1, y + 0.1, 7.0), "pole", POLE)
     ax, ay = arm_dir
     tip = (x + 1.6 * ax, y + 1.6 * ay)
-    lo = (min(x, tip[0]) - 0.06, min(y, tip[1]) - 0.06, 6.85)
-    hi = (max(x, tip[0]) + 0.06, max(y, tip[1]) + 0.06, 7.0)
-    head = box(
+    lo = [  # post, arm, head
+        (x - 0.1, y - 0.1, KERB_H),
+        (min(x, tip[0]) - 0.06, min(y, tip[1]) - 0.06, 6.85),
         (tip[0] - 0.3, tip[1] - 0.3, 6.7),
+    ]
+    hi = [
+        (x + 0.1, y + 0.1, 7.0),
+        (max(x, tip[0]) + 0.06, max(y, tip[1]) + 0.06, 7.0),
         (tip[0] + 0.3, tip[1] + 0.3, 6.85),
-        "pole",
-        (0.25, 0.25, 0.27),
-    )
-    return [post, box(lo, hi, "pole", POLE), head]
+    ]
+    return _parts(lo, hi, ("pole",) * 3, (POLE, POLE, (0.25, 0.25, 0.27)))
 
 
 def _sign(x, y, facing_x: bool) -> list[Mesh]:
     """A speed-limit style panel: red rim, white face, on a post."""
-    post = box((x - 0.05, y - 0.05, KERB_H), (x + 0.05, y + 0.05, 2.4), "pole", POLE)
     dx, dy = (0.04, 0.35) if facing_x else (0.35, 0.04)
-    rim = box((x - dx, y - dy, 2.2), (x + dx, y + dy, 2.9), "sign", (0.80, 0.08, 0.08))
-    face = (
-        box(
-            (x - dx - 0.01, y - dy + 0.08, 2.28),
-            (x + dx + 0.01, y + dy - 0.08, 2.82),
-            "sign",
-            (0.95, 0.95, 0.95),
-        )
-        if facing_x
-        else box(
-            (x - dx + 0.08, y - dy - 0.01, 2.28),
-            (x + dx - 0.08, y + dy + 0.01, 2.82),
-            "sign",
-            (0.95, 0.95, 0.95),
-        )
-    )
-    return [post, rim, face]
+    lo = [(x - 0.05, y - 0.05, KERB_H), (x - dx, y - dy, 2.2)]  # post, rim, then the face
+    hi = [(x + 0.05, y + 0.05, 2.4), (x + dx, y + dy, 2.9)]
+    if facing_x:
+        lo.append((x - dx - 0.01, y - dy + 0.08, 2.28))
+        hi.append((x + dx + 0.01, y + dy - 0.08, 2.82))
+    else:
+        lo.append((x - dx + 0.08, y - dy - 0.01, 2.28))
+        hi.append((x + dx - 0.08, y + dy + 0.01, 2.82))
+    return _parts(lo, hi, ("pole", "sign", "sign"), (POLE, (0.80, 0.08, 0.08), (0.95, 0.95, 0.95)))
 
 
 def _traffic_light(x, y, facing: tuple[float, float], state: str) -> list[Mesh]:
     """Post with a three-lamp head facing the approach (unit vector `facing`)."""
-    post = box((x - 0.09, y - 0.09, KERB_H), (x + 0.09, y + 0.09, 3.0), "pole", POLE)
-    head = box((x - 0.22, y - 0.22, 3.0), (x + 0.22, y + 0.22, 4.05), "pole", (0.08, 0.08, 0.09))
+    lo = [(x - 0.09, y - 0.09, KERB_H), (x - 0.22, y - 0.22, 3.0)]  # post, head
+    hi = [(x + 0.09, y + 0.09, 3.0), (x + 0.22, y + 0.22, 4.05)]
+    surfaces, colours = ["pole", "pole"], [POLE, (0.08, 0.08, 0.09)]
     fx, fy = facing
-    lamps = []
     for k, colour in enumerate(("green", "amber", "red")):
         z = 3.18 + 0.32 * k
         cx, cy = x + 0.23 * fx, y + 0.23 * fy
         half = (0.02 if fx else 0.12, 0.02 if fy else 0.12)
-        c = LIGHT_ON[colour] if colour == state else LIGHT_OFF
-        surf = "lamp" if colour == state else "pole"
-        lamps.append(
-            box(
-                (cx - half[0], cy - half[1], z - 0.12),
-                (cx + half[0], cy + half[1], z + 0.12),
-                surf,
-                c,
-            )
-        )
-    return [post, head, *lamps]
+        lo.append((cx - half[0], cy - half[1], z - 0.12))
+        hi.append((cx + half[0], cy + half[1], z + 0.12))
+        colours.append(LIGHT_ON[colour] if colour == state else LIGHT_OFF)
+        surfaces.append("lamp" if colour == state else "pole")
+    return _parts(lo, hi, surfaces, colours)
 
 
 def two_lane_road(rng: np.random.Generator, x0: float = -200.0, x1: float = 400.0) -> Layout:
@@ -242,16 +246,14 @@ def _crossroads_markings() -> list[Mesh]:
     )
     for sy in (1, -1):  # zebra crossings over the cross street, stripes along its traffic
         y0, y1 = sorted((sy * (MAIN_HALF + 0.4), sy * (STOP_CROSS_Y - 0.5)))
-        out += [
-            quad_z(x, x + 0.5, y0, y1, MARK_Z, "marking", MARK_WHITE)
-            for x in np.arange(-3.1, 3.0, 1.0)
-        ]
+        xs = np.arange(-3.1, 3.0, 1.0)
+        y0s, y1s = [y0] * len(xs), [y1] * len(xs)
+        out.append(_quads_z(xs, xs + 0.5, y0s, y1s, MARK_Z, "marking", MARK_WHITE))
     for sx in (1, -1):  # and over the main road
         x0, x1 = sorted((sx * (CROSS_HALF + 0.4), sx * (STOP_MAIN_X - 0.5)))
-        out += [
-            quad_z(x0, x1, y, y + 0.5, MARK_Z, "marking", MARK_WHITE)
-            for y in np.arange(-6.6, 6.5, 1.0)
-        ]
+        ys = np.arange(-6.6, 6.5, 1.0)
+        x0s, x1s = [x0] * len(ys), [x1] * len(ys)
+        out.append(_quads_z(x0s, x1s, ys, ys + 0.5, MARK_Z, "marking", MARK_WHITE))
     return out
 
 
