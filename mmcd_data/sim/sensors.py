@@ -144,6 +144,20 @@ def rotate(vectors: np.ndarray, rotation: np.ndarray, out: np.ndarray | None = N
     return out
 
 
+def fill_rays(world: np.ndarray, directions: np.ndarray, out: np.ndarray) -> None:
+    """(N, 6) float32 rows of a sensor's rays into `out`: its centre (world[:3, 3]) and each
+    sensor-frame direction rotated by world[:3, :3] as `rotate` does."""
+    _fill_rays(directions, world[:3, :3].astype(np.float32), world[:3, 3].astype(np.float32), out)
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_rays(v, r, origin, out):
+    for i in range(v.shape[0]):
+        for k in range(3):
+            out[i, k] = origin[k]
+            out[i, 3 + k] = (v[i, 0] * r[k, 0] + v[i, 1] * r[k, 1]) + v[i, 2] * r[k, 2]
+
+
 @numba.njit(cache=True, nogil=True)
 def _rotate(v, r, out):
     for i in range(v.shape[0]):

@@ -285,9 +285,7 @@ def _rays(blocks: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     rays = np.empty((sum(len(d) for _, d in blocks), 6), np.float32)
     start = 0
     for world, d in blocks:
-        block = rays[start : start + len(d)]
-        block[:, :3] = world[:3, 3].astype(np.float32)
-        sensors.rotate(d, world[:3, :3], out=block[:, 3:])
+        sensors.fill_rays(world, d, rays[start : start + len(d)])
         start += len(d)
     return rays
 
