@@ -144,6 +144,16 @@ def rotate(vectors: np.ndarray, rotation: np.ndarray, out: np.ndarray | None = N
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def hits_on(prim: np.ndarray, actor_of: np.ndarray, actor: int) -> int:
+    """How many of the rays (their primitive ids, −1 for a miss) hit a triangle of `actor`."""
+    n = 0
+    for p in prim:
+        if p >= 0 and actor_of[p] == actor:
+            n += 1
+    return n
+
+
 def fill_rays(world: np.ndarray, directions: np.ndarray, out: np.ndarray) -> None:
     """(N, 6) float32 rows of a sensor's rays into `out`: its centre (world[:3, 3]) and each
     sensor-frame direction rotated by world[:3, :3] as `rotate` does."""

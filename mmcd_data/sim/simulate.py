@@ -247,7 +247,7 @@ def _sense(rig: SensingRig, placed, speeds: np.ndarray, hazard: int | None):
     agents, counts = {}, {}
     for k, r in enumerate(present):
         points, lidar_actor = _lidar(rig, lidar, k, r)
-        jpeg, pixel_actor = _camera(rig, cams, images, k, r)
+        jpeg, pixels = _camera(rig, cams, images, k, r, hazard)
         agents[r.name] = AgentFrame(
             poses[r.name],
             round(float(speeds[r.actor]), 6),
@@ -257,7 +257,7 @@ def _sense(rig: SensingRig, placed, speeds: np.ndarray, hazard: int | None):
         )
         counts[r.name] = {
             "lidar_returns": _hits(lidar_actor, hazard),
-            "pixels": _hits(pixel_actor, hazard),
+            "pixels": pixels,
         }
     return agents, counts
 
@@ -345,9 +345,9 @@ def _lidar(rig: SensingRig, lidar: _Cast, k: int, r: _Rig) -> tuple[np.ndarray, 
 
 
 def _camera(
-    rig: SensingRig, cams: _Cast, images: np.ndarray, k: int, r: _Rig
-) -> tuple[bytes, np.ndarray]:
-    """Agent k's JPEG and the actor each pixel sees (its own body excluded)."""
+    rig: SensingRig, cams: _Cast, images: np.ndarray, k: int, r: _Rig, hazard: int | None
+) -> tuple[bytes, int]:
+    """Agent k's JPEG, and how many of its pixels see the hazard (its own body never counts)."""
     cam_spec = rig.spec.camera
     n = cam_spec.width * cam_spec.height
     cam = slice(k * n, (k + 1) * n)
@@ -355,10 +355,9 @@ def _camera(
         images[cam].reshape(cam_spec.height, cam_spec.width, 3), cam_spec.jpeg_quality
     )
     rig.clock.lap("encode")
-    px_prim = cams.prim[cam]
-    px_actor = np.where(px_prim >= 0, rig.geometry.actor[np.maximum(px_prim, 0)], sensors.NO_ACTOR)
-    px_actor[px_actor == r.actor] = sensors.NO_ACTOR  # an agent's own hood is not a sighting
-    return jpeg, px_actor
+    if hazard is None or hazard == r.actor:
+        return jpeg, 0
+    return jpeg, sensors.hits_on(cams.prim[cam], rig.geometry.actor, hazard)
 
 
 def _depth(rig: SensingRig, cams: _Cast, k: int, r: _Rig) -> np.ndarray:
