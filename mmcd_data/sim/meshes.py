@@ -113,11 +113,11 @@ def _box_triangles(kept: tuple[str, ...]) -> np.ndarray:
     return tris
 
 
-def _kept_faces(skip) -> tuple[str, ...]:
+def kept_faces(skip) -> tuple[str, ...]:
     return tuple(name for name in _BOX_FACES if name not in skip)
 
 
-def _boxes(lo, hi, codes, colours, kept: tuple[str, ...]) -> Mesh:
+def boxes(lo, hi, codes, colours, kept: tuple[str, ...]) -> Mesh:
     """B boxes with the same faces in one go: the mesh `concat` of one `box` per box gives.
 
     lo, hi: B corners each; codes: surface class per face, broadcast to (B, faces); colours:
@@ -154,10 +154,10 @@ def box(
     skip: tuple[str, ...] = (),
 ) -> Mesh:
     """Axis-aligned box from corner `lo` to `hi`; `faces` overrides (surface, colour) per face."""
-    # `_boxes` for one box, with fewer numpy calls (the world has hundreds of single boxes)
+    # `boxes` for one box, with fewer numpy calls (the world has hundreds of single boxes)
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     corners = np.where(_CORNER_HI, hi, lo)
-    kept = _kept_faces(skip)
+    kept = kept_faces(skip)
     if not kept:
         return concat([])
     vertices = np.empty((len(kept), 8, 3), np.float32)
@@ -185,7 +185,7 @@ def quad_z(x0, x1, y0, y1, z, surface: str, colour) -> Mesh:
 _QUAD_TRIANGLES = np.array([(0, 1, 2), (0, 2, 3)], np.uint32)
 
 
-def _quads_z(x0, x1, y0, y1, z, surface: str, colour) -> Mesh:
+def quads_z(x0, x1, y0, y1, z, surface: str, colour) -> Mesh:
     """Q horizontal rectangles (x0..y1: Q values each) in one go: `concat` of their `quad_z`s."""
     x0, x1, y0, y1 = (np.asarray(c, float) for c in (x0, x1, y0, y1))
     v = np.empty((len(x0), 4, 3))
@@ -294,7 +294,7 @@ def random_paint(rng: np.random.Generator) -> np.ndarray:
     return np.clip(base * rng.uniform(0.9, 1.1, 3), 0.0, 1.0).astype(np.float32)
 
 
-# A vehicle is meshed in a few batches (`_boxes`, `_cylinders`) rather than part by part: the
+# A vehicle is meshed in a few batches (`boxes`, `_cylinders`) rather than part by part: the
 # arrays are those of concatenating the parts' `box` and `cylinder_y` meshes in the same order.
 def _wheels(shape: VehicleShape, radius: float, axles: list[float]) -> Mesh:
     y = shape.width / 2 - 0.14
@@ -302,7 +302,7 @@ def _wheels(shape: VehicleShape, radius: float, axles: list[float]) -> Mesh:
     return _cylinders(radius, 0.26, centres, "wheel", TYRE)
 
 
-_ALL_FACES = _kept_faces(())
+_ALL_FACES = kept_faces(())
 _HEAD_TAIL = [[SURFACE["headlight"]], [SURFACE["taillight"]]] * 2
 _HEAD_TAIL_COLOURS = [[HEADLAMP], [TAILLAMP]] * 2
 
@@ -314,7 +314,7 @@ def _lamps(shape: VehicleShape, z: float) -> Mesh:
         y0, y1 = sorted((side * (hw - 0.15), side * (hw - 0.45)))
         lo += [(hl - 0.02, y0, z), (-hl - 0.03, y0, z)]
         hi += [(hl + 0.03, y1, z + 0.14), (-hl + 0.02, y1, z + 0.16)]
-    return _boxes(lo, hi, _HEAD_TAIL, _HEAD_TAIL_COLOURS, _ALL_FACES)
+    return boxes(lo, hi, _HEAD_TAIL, _HEAD_TAIL_COLOURS, _ALL_FACES)
 
 
 def _car_like(shape: VehicleShape, paint) -> Mesh:
@@ -369,9 +369,9 @@ def _truck(shape: VehicleShape, paint, cargo_colour) -> Mesh:
         (L / 2 - 0.3, W / 2 - 0.3, 0.9),
     ]
     colours = [[np.asarray(c, np.float32)] for c in (paint, GLASS, cargo_colour, TYRE)]
-    boxes = _boxes(lo, hi, _TRUCK_SURFACES, colours, _ALL_FACES)
+    body = boxes(lo, hi, _TRUCK_SURFACES, colours, _ALL_FACES)
     axles = [L / 2 - 1.3, -L / 2 + 1.4, -L / 2 + 2.6]
-    return concat([boxes, _wheels(shape, wheel_r, axles), _lamps(shape, 0.7)])
+    return concat([body, _wheels(shape, wheel_r, axles), _lamps(shape, 0.7)])
 
 
 def vehicle_mesh(shape: VehicleShape, paint, cargo_colour=None) -> Mesh:

@@ -1,9 +1,10 @@
-"""LiDAR and pinhole camera, ray cast against the frame's triangle meshes with Open3D.
+"""LiDAR and pinhole camera, and the frame's triangle meshes their rays meet.
 
-One `RaycastingScene` per frame holds the static world and every vehicle at its pose; all agents'
-LiDAR and camera rays go through it in one batch, so occlusion is exact: a truck between the ego
-and a car stops the ego's rays (docs/generator.md §4). Each triangle knows its actor, so the hits on
-the hazard are counted, not estimated.
+`FrameGeometry` holds the static world and every vehicle at its pose each frame; every agent's
+rays meet all of it, so occlusion is exact: a truck between the ego and a car stops the ego's
+rays (docs/generator.md §4). A sensor's rays are answered by rasterising from its centre
+(`raster.py`), shadow rays by binning (`shadow_rays.py`), any other ray by Open3D's ray caster.
+Each triangle knows its actor, so the hits on the hazard are counted, not estimated.
 """
 
 from __future__ import annotations
@@ -165,7 +166,7 @@ def _fill_rays(v, r, origin, out):
     for i in range(v.shape[0]):
         for k in range(3):
             out[i, k] = origin[k]
-            out[i, 3 + k] = (v[i, 0] * r[k, 0] + v[i, 1] * r[k, 1]) + v[i, 2] * r[k, 2]
+    _rotate(v, r, out[:, 3:])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -173,18 +174,6 @@ def _rotate(v, r, out):
     for i in range(v.shape[0]):
         for k in range(3):
             out[i, k] = (v[i, 0] * r[k, 0] + v[i, 1] * r[k, 1]) + v[i, 2] * r[k, 2]
-
-
-def dot(vectors: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """vectors @ u without BLAS (see `rotate`)."""
-    u = u.astype(np.float32)
-    return vectors[:, 0] * u[0] + vectors[:, 1] * u[1] + vectors[:, 2] * u[2]
-
-
-def row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise dot product of two (N, 3) arrays: the same bits as np.sum(a * b, 1), which adds the
-    three products left to right, without the reduction's per-row overhead (≈ 10× faster)."""
-    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 def pose_matrix(x: float, y: float, yaw: float, z: float = 0.0) -> np.ndarray:

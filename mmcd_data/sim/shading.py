@@ -3,8 +3,9 @@
 Per hit pixel: albedo of the triangle (with procedural detail by surface class: asphalt grain,
 paving seams, facade windows), lit by ambient + sun·cos(normal, sun) where a shadow ray toward
 the sun is free, lamps emissive, glass reflecting the sky; distance fades toward the horizon
-colour; sensor noise is added last (docs/generator.md §4: shaded by surface class, normal and
-distance).
+colour; the tone curve and sensor noise are applied last (docs/generator.md §4: shaded by
+surface class, normal and distance). The per-pixel work is compiled (numba): one pass finds the
+shadow rays, one colours each pixel, tones it and adds its noise.
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ rays are binned by their point on a plane facing the sun; each triangle then tes
 in the bins under its outline, and only those that start below its top (a ray climbs toward the
 sun, so nothing lower can block it). The test is the ray-triangle intersection itself
 (Möller–Trumbore, float64) with the distance limits of a ray caster's occlusion query, so the
-answer is the one a ray caster gives (`tests/test_sim_raster.py` holds it to Open3D's).
+answer is the one a ray caster gives, but for rays that graze a triangle's edge or start right on
+one, where rounding decides (about 1 in 10⁶; `tests/test_sim_raster.py` holds it to Open3D's).
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ import math
 import numba
 import numpy as np
 
-# Bins are squares of side BIN_M on the plane facing the sun (more when the rays spread so far that
-# there would be more than MAX_BINS); within a bin the rays are sorted along one axis, so a small
-# triangle over a dense bin (the road in front of a camera) reads only the slab of rays under it.
+# Bins are squares of side BIN_M on the plane facing the sun (larger when the rays spread so far
+# that there would be more than MAX_BINS); within a bin the rays are sorted along one axis, so a
+# small triangle over a dense bin (the road in front of a camera) reads only the slab under it.
 BIN_M = 1.4
 MAX_BINS = 1 << 16
 # Outlines are widened by this much before binning, so a ray's point on a bin edge is still tested

@@ -239,8 +239,8 @@ class _Cast:
 
 
 def _sense(rig: SensingRig, placed, speeds: np.ndarray, hazard: int | None):
-    """Cast every present agent's LiDAR in one batch and find its camera's hits; shade, encode,
-    count hazard hits."""
+    """Every present agent's LiDAR and camera hits; every camera's image shaded, toned and given
+    noise at once; then per agent its LiDAR returns, its JPEG and its hazard hits."""
     poses, present = _place(rig, placed)
     lidar, cams = _cast(rig, poses, present)
     images = _shade_cameras(rig, cams)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mmcd_data.sim.meshes import SURFACE, Mesh, _boxes, _kept_faces, _quads_z, box, concat, quad_z
+from mmcd_data.sim.meshes import SURFACE, Mesh, box, boxes, concat, kept_faces, quad_z, quads_z
 from mmcd_data.sim.routes import Route, build_route
 
 LANE_W = 3.5
@@ -82,7 +82,7 @@ def _dashes(
     n = len(along)
     y0, y1 = (offset - width / 2,) * n, (offset + width / 2,) * n
     quads = (a, b, y0, y1) if axis == 0 else (y0, y1, a, b)
-    return [_quads_z(*quads, MARK_Z, "marking", colour)]
+    return [quads_z(*quads, MARK_Z, "marking", colour)]
 
 
 def _solid(axis, offset, lo, hi, colour, width=0.15, skip=None) -> list[Mesh]:
@@ -113,36 +113,36 @@ def _building(x0, x1, y0, y1, rng) -> tuple[tuple, tuple, list]:
     return (x0, y0, 0.0), (x1, y1, height), [colour] * 4 + [colour * 0.7]
 
 
-_BUILDING_FACES = _kept_faces(("-z",))
+_BUILDING_FACES = kept_faces(("-z",))
 
 
 def _building_row(axis: int, side: float, lo: float, hi: float, setback: float, rng) -> list[Mesh]:
     """Buildings of random width, depth and height along one side of a road."""
-    boxes, a = [], lo + rng.uniform(0, 4)
+    buildings, a = [], lo + rng.uniform(0, 4)
     while a < hi:
         width, depth = rng.uniform(10, 28), rng.uniform(9, 20)
         b = min(a + width, hi)
         near, far = sorted((side * setback, side * (setback + depth)))
-        boxes.append(
+        buildings.append(
             _building(a, b, near, far, rng) if axis == 0 else _building(near, far, a, b, rng)
         )
         a = b + rng.uniform(1.5, 8.0)
-    if not boxes:
+    if not buildings:
         return []
     # one mesh for the row: `concat` of the buildings' boxes (roofs "building" too), bit for bit
-    lo_, hi_, colours = zip(*boxes)
-    return [_boxes(lo_, hi_, SURFACE["building"], colours, _BUILDING_FACES)]
+    lo_, hi_, colours = zip(*buildings)
+    return [boxes(lo_, hi_, SURFACE["building"], colours, _BUILDING_FACES)]
 
 
-# Poles, signs and traffic lights are a few boxes each, meshed together (`_boxes`: the arrays of
+# Poles, signs and traffic lights are a few boxes each, meshed together (`boxes`: the arrays of
 # `concat` of one `box` per part).
-_ALL_FACES = _kept_faces(())
+_ALL_FACES = kept_faces(())
 
 
 def _parts(lo, hi, surfaces, colours) -> list[Mesh]:
     """Boxes with all faces, one surface and colour each."""
     codes = [[SURFACE[s]] for s in surfaces]
-    return [_boxes(lo, hi, codes, [[np.asarray(c, np.float32)] for c in colours], _ALL_FACES)]
+    return [boxes(lo, hi, codes, [[np.asarray(c, np.float32)] for c in colours], _ALL_FACES)]
 
 
 def _street_lamp(x, y, arm_dir: tuple[float, float]) -> list[Mesh]:
@@ -248,12 +248,12 @@ def _crossroads_markings() -> list[Mesh]:
         y0, y1 = sorted((sy * (MAIN_HALF + 0.4), sy * (STOP_CROSS_Y - 0.5)))
         xs = np.arange(-3.1, 3.0, 1.0)
         y0s, y1s = [y0] * len(xs), [y1] * len(xs)
-        out.append(_quads_z(xs, xs + 0.5, y0s, y1s, MARK_Z, "marking", MARK_WHITE))
+        out.append(quads_z(xs, xs + 0.5, y0s, y1s, MARK_Z, "marking", MARK_WHITE))
     for sx in (1, -1):  # and over the main road
         x0, x1 = sorted((sx * (CROSS_HALF + 0.4), sx * (STOP_MAIN_X - 0.5)))
         ys = np.arange(-6.6, 6.5, 1.0)
         x0s, x1s = [x0] * len(ys), [x1] * len(ys)
-        out.append(_quads_z(x0s, x1s, ys, ys + 0.5, MARK_Z, "marking", MARK_WHITE))
+        out.append(quads_z(x0s, x1s, ys, ys + 0.5, MARK_Z, "marking", MARK_WHITE))
     return out
 
 
