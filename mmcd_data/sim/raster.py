@@ -437,6 +437,7 @@ def cast(
     t = np.full(len(dirs), np.inf)
     prim = np.full(len(dirs), -1, np.int64)
     origin = np.asarray(origin, np.float64)
+    rotation = np.asarray(rotation, np.float64)
     for g in grids:
         v_min, v_max = g.v_bounds
         _cast_grid(
@@ -446,7 +447,7 @@ def cast(
             chunks.triangles,
             chunks.spheres,
             origin,
-            np.asarray(rotation, np.float64) @ g.rotation,
+            rotation @ g.rotation,
             g.fx,
             g.fy,
             g.cx,

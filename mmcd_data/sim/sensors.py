@@ -230,11 +230,11 @@ class FrameGeometry:
         vertices = np.empty((n_static + len(self.local), 3), np.float32)
         vertices[:n_static] = self.static_vertices
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-        _pose(self.local, self.vertex_actor, x, y, np.cos(yaw), np.sin(yaw), z, vertices[n_static:])
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        _pose(self.local, self.vertex_actor, x, y, cy, sy, z, vertices[n_static:])
         self.vertices = vertices
         self.face_normals = face_normals(vertices, self.triangles_i64)
         lc, n_chunks = self.local_centres, len(self.static_spheres)
-        cy, sy = np.cos(yaw), np.sin(yaw)
         spheres = np.empty((n_chunks + len(lc), 4))
         spheres[:n_chunks] = self.static_spheres
         spheres[n_chunks:, 0] = cy * lc[:, 0] - sy * lc[:, 1] + x

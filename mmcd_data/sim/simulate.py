@@ -28,7 +28,7 @@ from mmcd_data.sim.scenarios import Scene, build_scene
 from mmcd_data.sim.sensors import CameraSpec, FrameGeometry, LidarSpec
 from mmcd_data.sim.shading import Noise, encode_jpeg, shade_rays
 from mmcd_data.sim.uav import uav_mesh
-from mmcd_data.trial import AgentFrame, CameraIntrinsics, Frame, Trial, TrialInfo
+from mmcd_data.trial import AgentFrame, Frame, Trial, TrialInfo
 
 START_NS = 1_000_000_000  # a fixed, non-zero origin: recordings never carry wall-clock time
 SOURCE = "mmcd-sim"
@@ -132,7 +132,6 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
         rigs,
         lidar_dirs,
         cam_dirs,
-        cam_intrinsics,
         lidar_grids,
         cam_grids,
         noise_rng,
@@ -212,7 +211,6 @@ class SensingRig:
     rigs: list[_Rig]
     lidar_dirs: np.ndarray
     cam_dirs: dict[str, np.ndarray]
-    cam_intrinsics: dict[str, CameraIntrinsics]
     lidar_grids: list[raster.RayGrid]
     cam_grids: dict[str, list[raster.RayGrid]]
     rng: np.random.Generator
