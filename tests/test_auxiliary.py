@@ -11,7 +11,6 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from cli.errors import UserError
 from cli.model import app
 from mmcd_data import schema
 from mmcd_model.data import loader
@@ -153,15 +152,58 @@ def test_feature_distillation_resumes_exactly(world, tmp_path, monkeypatch):
     assert np.load(cache).shape[1:] == (schema.MAX_AGENTS, 32)
 
 
-def test_a_source_without_ground_truth_is_refused_by_name(world, tmp_path):
+def test_heads_without_targets_switch_off_say_why_and_train_the_plain_model(
+    world, tmp_path, capsys
+):
+    """A split without ground truth (a ROS 2 bag without /carla/objects, an AutoCast trace) trains
+    with the preset's heads: those it has no targets for are off, said once on stderr and recorded
+    in config.json, and the run is the run without them, weight for weight."""
     _, bare, preset = world
-    with pytest.raises(UserError, match="no sample has the hazard's .hazard_actor. ground truth"):
-        _fit(bare, tmp_path / "run", preset, aux={"cell": 1.0})
-    with pytest.raises(UserError, match="every vehicle's .actors. ground truth.*vehicles and bev"):
-        _fit(bare, tmp_path / "run", preset, aux={"bev": 1.0})
-    _fit(
-        bare, tmp_path / "distill-only", preset, aux={"distill": 1.0}, epochs=1
-    )  # no teacher: off, no targets
+    asked = {"cell": 1.0, "state": 0.5, "bev": 1.0, "distill": 1.0}
+    _fit(bare, tmp_path / "asked", preset, aux=asked, epochs=1)
+    said = capsys.readouterr().err
+    assert said.count("auxiliary heads cell, state off: no sample of") == 1
+    assert said.count("auxiliary heads bev off: no sample of") == 1
+    assert "hazard_actor" in said and "(actors)" in said
+    config = json.loads((tmp_path / "asked" / schema.RESOLVED_CONFIG).read_text())
+    assert sorted(config["aux_off"]) == ["bev", "cell", "state"]
+    assert "hazard_actor" in config["aux_off"]["cell"]
+    assert not any(config["aux_active"].values())  # distill: no teacher; the rest: no targets
+    assert config["fit"]["aux"]["cell"] == 1.0  # the preset's setting, as asked
+    _fit(bare, tmp_path / "plain", preset, epochs=1)
+    assert "aux_off" not in json.loads((tmp_path / "plain" / schema.RESOLVED_CONFIG).read_text())
+    a = ck.read_checkpoint(tmp_path / "asked" / "last.pt")
+    b = ck.read_checkpoint(tmp_path / "plain" / "last.pt")
+    assert "heads" not in a and all(torch.equal(a["model"][k], b["model"][k]) for k in b["model"])
+
+
+def test_a_head_trains_on_the_samples_that_have_its_targets(world):
+    """Where only some samples have ground truth, a head's loss is the loss over those alone."""
+    cases, _, preset = world
+    cfg = train.fit_config(str(cases["A"]), "unused", str(preset), aux=AUX)
+    mcfg = train.model_config(cfg, schema.case("A"))
+    split = open_split(cases["A"] / "train")
+    batch = next(loader.eval_batches(split.shards, loader.spec_for(mcfg, targets=True), 8, 0))
+    torch.manual_seed(0)
+    model = build_model(mcfg).eval()  # eval: batch statistics do not depend on the batch
+    heads = auxiliary.AuxiliaryHeads(mcfg.trunk_shape.channels, mcfg.rgb_feature_dim)
+    weights = auxiliary.AuxWeights(cell=1.0, state=1.0)
+    have = torch.tensor([1, 0, 1, 1, 0, 0, 1, 0], dtype=torch.bool)
+    targets = {k: batch[k].clone() for k in BK.TARGET_KEYS}
+    targets[BK.TARGET_AVAILABLE] = targets[BK.TARGET_AVAILABLE] * have.to(
+        targets[BK.TARGET_AVAILABLE].dtype
+    )
+    sub = {
+        k: v[have] if torch.is_tensor(v) and len(v) == len(have) else v for k, v in batch.items()
+    }
+    with torch.no_grad():
+        _, parts = model.forward_parts(model_view(batch, mcfg))
+        mixed = auxiliary.aux_losses(heads, weights, parts, batch, targets, None)
+        _, sub_parts = model.forward_parts(model_view(sub, mcfg))
+        sub_targets = {k: v[have] for k, v in targets.items()}
+        alone = auxiliary.aux_losses(heads, weights, sub_parts, sub, sub_targets, None)
+    for name in ("cell", "state"):
+        assert torch.allclose(mixed[name], alone[name], atol=1e-6), name
 
 
 def test_val_trials_on_the_command_line(world, tmp_path):

@@ -3,13 +3,14 @@ the file (mmcd_model/training/presets.py)."""
 
 from __future__ import annotations
 
+import model_fixtures as fx
 import pytest
 
 from mmcd_data.errors import UserError
 from mmcd_model.data.augment import Augment
 from mmcd_model.nets.auxiliary import AuxWeights
 from mmcd_model.training import presets
-from mmcd_model.training.config import FitConfig
+from mmcd_model.training.config import FitConfig, fit_config, fit_record
 from mmcd_model.training.presets import AMLSettings, KDSettings, load_preset
 
 
@@ -83,3 +84,60 @@ def test_fit_config_turns_tables_into_dataclasses_and_refuses_bad_ones():
     assert cfg.aml == AMLSettings(rounds=3)
     with pytest.raises(UserError, match="bad augment table"):
         FitConfig(data="d", out="o", augment={"colour": 0.2})
+
+
+def test_settings_over_a_preset_are_typed_as_the_file_is():
+    """`fit --set KEY=VALUE`: one setting without copying the preset file."""
+    base = load_preset("cpu")
+    p = load_preset(
+        "cpu",
+        [
+            "aux.cell=0",  # a [train] key needs no `train.`
+            "train.aux.state=0.5",
+            "kd.alpha=0.25",
+            "model.image_size=128",
+            "train.per_case.C.epochs=3",
+            "lr_schedule=constant",  # a bare word is a string
+            'train.brake_weight="balanced"',
+        ],
+    )
+    assert p.train["aux"] == AuxWeights(cell=0.0, state=0.5, distill=0.0)
+    assert p.kd.alpha == 0.25 and p.kd.temperature == base.kd.temperature
+    assert p.model["image_size"] == 128 and p.model["keypoints"] == base.model["keypoints"]
+    assert p.train_for("C")["epochs"] == 3 and p.train_for("A")["epochs"] == 8
+    assert p.train["lr_schedule"] == "constant" and p.train["brake_weight"] == "balanced"
+    assert p.path == base.path  # the file it came from; the settings are the caller's to record
+    assert load_preset("cpu") == base  # the file itself is untouched
+
+
+@pytest.mark.parametrize(
+    "setting, message",
+    [
+        ("aux.cel=0", r"--set aux.cel=0: \[train.aux\] unknown key cel"),
+        ("kd.alpha=2", r"--set kd.alpha=2: bad \[kd\] table"),
+        ("epochs=many", r"--set epochs=many: \[train\] epochs must be an integer, not a string"),
+        ("model.use_lidar=true", r"\[model\] unknown key use_lidar"),  # the case decides it
+        ("epochs.x=1", r"--set epochs.x=1: train.epochs is a setting, not a table"),
+        ("nonsense", r"--set nonsense: expected KEY=VALUE"),
+        ("optimizer=sgd", r"--set optimizer=sgd: unknown key optimizer"),
+    ],
+)
+def test_a_wrong_setting_over_a_preset_names_it(setting, message):
+    with pytest.raises(UserError, match=message):
+        load_preset("cpu", [setting])
+
+
+def test_a_fit_config_records_its_settings_and_uses_their_values(tmp_path):
+    case = fx.write_case(tmp_path, "A")
+    cfg = presets_fit_config(case, ["aux.cell=0", "train.epochs=2"])
+    assert cfg.aux.cell == 0.0 and cfg.epochs == 2
+    assert cfg.preset_set == ("aux.cell=0", "train.epochs=2")
+    assert "preset_set" in fit_record(cfg)
+    plain = presets_fit_config(case, [])
+    assert plain.aux.cell == 1.0 and "preset_set" not in fit_record(plain)
+    # the command line's own options still win over the preset and its settings
+    assert presets_fit_config(case, ["train.epochs=2"], epochs=5).epochs == 5
+
+
+def presets_fit_config(case, settings, **kw):
+    return fit_config(str(case), "unused", "cpu", preset_set=tuple(settings), **kw)

@@ -197,8 +197,7 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
     check_collaboration(split, False)
     data = prepare.train_data(cfg, split, tcfg, ranks)
     cached, val_rows, plan, weight = data.cached, data.val_rows, data.plan, data.brake_weight
-    aux = prepare.active_aux(cfg, scfg)
-    auxiliary.check_targets(aux, cached.arrays, split.folder)
+    aux, aux_off = prepare.usable_aux(cfg, scfg, cached.arrays, split.folder, ranks.main)
 
     torch.manual_seed(cfg.seed)  # the student starts as Case A-solo's model of the same seed
     student = build_model(scfg).to(ranks.device)
@@ -211,6 +210,7 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
     rounds = phase_epochs(cfg.epochs, settings.rounds)
     state = _resume_or_start(cfg, out, student, teacher, heads, scfg)
     meta = resolved(cfg, scfg, tcfg, case, plan, settings, rounds) | {"brake_weight": weight}
+    meta |= {"aux_off": aux_off} if aux_off else {}  # only when some are: configs stay as they were
     if ranks.main:
         train.write_validation_pin(out, data.validation_pin)
         write_json(out / schema.RESOLVED_CONFIG, meta)

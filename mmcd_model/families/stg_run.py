@@ -30,6 +30,7 @@ from mmcd_model.evaluation import evaluate
 from mmcd_model.evaluation.metrics import OVERALL, metrics_by_scenario
 from mmcd_model.families import stg
 from mmcd_model.nets import checkpoint as ck
+from mmcd_model.training.config import fit_record
 
 CKPT = "best.pt"
 FAMILY = "stg"  # the checkpoint's model_config["family"]: what `evaluate_stg` rebuilds
@@ -100,7 +101,7 @@ def _fit(cfg) -> dict:
             "model": model.state_dict(),
             "model_config": {"family": FAMILY, "stg": settings["stg"]},
             "config": {
-                "fit": to_plain(asdict(cfg)),
+                "fit": to_plain(fit_record(cfg)),
                 "case": split.case.folder,
                 "settings": settings,
                 "history": history,

@@ -30,7 +30,7 @@ those of a model trained without them; `last.pt` keeps the heads for an exact `-
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -106,21 +106,30 @@ class AuxWeights:
         return bool(self.targets or self.distill)
 
 
-def check_targets(w: AuxWeights, arrays: dict, folder) -> None:
-    """A clear error when a weight asks for ground truth that no sample of the split has (a
-    source without it, docs/data-contract.md §3.3); `arrays` are the decoded cache's."""
-    wanted = (
-        (w.hazard_targets, BK.TARGET_AVAILABLE, "the hazard's (hazard_actor)", "cell and state"),
-        (w.vehicle_targets, BK.TARGET_ACTORS, "every vehicle's (actors)", "vehicles and bev"),
-    )
-    for needed, key, what, weights in wanted:
-        if needed and not arrays[key].any():
-            raise UserError(
-                f"{folder}: no sample has {what} ground truth in meta.json that the auxiliary "
-                f"targets come from; set the preset's [train] aux {weights} to 0 (a source "
-                "without it), or rerun `mmcd-data ingest` (its sources) and `split` on a dataset "
-                "ingested before mmcd wrote it (ingest rewrites the shards of the trials it has)"
+# The ground truth each group of heads reads, and the weights it switches off where a split has
+# none of it: a ROS 2 bag without `/carla/objects` or an AutoCast trace never has it
+# (docs/data-contract.md §3.3), and a dataset without it is the normal case, not an error.
+TARGET_GROUPS = (
+    (BK.TARGET_AVAILABLE, "the hazard's (hazard_actor)", ("cell", "state")),
+    (BK.TARGET_ACTORS, "every vehicle's (actors)", ("vehicles", "bev")),
+)
+
+
+def usable_weights(w: AuxWeights, arrays: dict, folder) -> tuple[AuxWeights, dict[str, str]]:
+    """The weights a split's targets can train, and why each other one is off: a head whose
+    ground truth no sample of the split has is switched off (weight 0) with its reason; a head
+    whose targets some samples have trains on those only (the losses mask by availability).
+    `arrays` are the decoded cache's."""
+    off: dict[str, str] = {}
+    for key, what, names in TARGET_GROUPS:
+        asked = [n for n in names if getattr(w, n)]
+        if asked and not arrays[key].any():
+            reason = (
+                f"no sample of {folder} has {what} ground truth in meta.json, which its "
+                "targets come from (a recording without the simulator's objects)"
             )
+            off |= dict.fromkeys(asked, reason)
+    return replace(w, **dict.fromkeys(off, 0.0)), off
 
 
 class AuxiliaryHeads(nn.Module):

@@ -81,6 +81,9 @@ class FitConfig:
     aux: AuxWeights = field(default_factory=AuxWeights)  # training-only heads; default none
     family: str = "mmcd"  # FAMILIES: the model and training procedure
     aml: AMLSettings = field(default_factory=AMLSettings)  # the AML baseline's rounds, weights
+    # `fit --set KEY=VALUE` settings over the preset, as given: their values are in the fields
+    # above (so --resume compares those); kept to say how the run was asked for
+    preset_set: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         for name, cls in NESTED.items():
@@ -118,6 +121,15 @@ class FitConfig:
             )
 
 
+def fit_record(cfg: FitConfig) -> dict:
+    """The FitConfig as a run's config.json and checkpoints save it: `preset_set` only when
+    given, so a run without `--set` saves what runs saved before the option."""
+    record = asdict(cfg)
+    if not cfg.preset_set:
+        del record["preset_set"]
+    return record
+
+
 def _nested(name: str, cls, table: Mapping):
     try:
         return cls(**table)
@@ -131,10 +143,12 @@ def fit_config(
     preset: str = "cpu",
     epochs: int | None = None,
     workers: int | None = None,
+    preset_set: tuple[str, ...] = (),
     **options,
 ) -> FitConfig:
-    """A FitConfig from a preset plus the command line (which wins where it is given)."""
-    p = load_preset(preset)
+    """A FitConfig from a preset, `preset_set` over it (`fit --set KEY=VALUE`, checked as the
+    file is), plus the command line's options (which win where they are given)."""
+    p = load_preset(preset, preset_set)
     settings = dict(p.train_for(_case_folder(data)) if p.per_case else p.train)
     settings |= {
         "kd_temperature": p.kd.temperature,
@@ -149,7 +163,12 @@ def fit_config(
         settings["workers"] = workers
     settings.update(options)
     return FitConfig(
-        data=str(data), out=str(out), preset=str(preset), model=dict(p.model), **settings
+        data=str(data),
+        out=str(out),
+        preset=str(preset),
+        model=dict(p.model),
+        preset_set=tuple(preset_set),
+        **settings,
     )
 
 

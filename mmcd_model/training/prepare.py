@@ -13,8 +13,9 @@ alone; `--resume` then restores the weights, the optimiser and the RNG states fr
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +66,8 @@ class Run:
     trainer: Trainer  # its aux: the heads' weights this run can have (active_aux)
     history: list[dict]  # per epoch; a resumed run's earlier epochs included
     start_epoch: int
+    # heads the preset asks for that this split has no targets for → why (usable_aux)
+    aux_off: dict[str, str] = field(default_factory=dict)
 
     @property
     def out(self) -> Path:
@@ -98,9 +101,8 @@ def prepare(
     needed = modalities_of(mcfg) | (modalities_of(tcfg) if tcfg else frozenset())
     check_modalities(split, needed, exact=True)
     check_collaboration(split, mcfg.collaborative)
-    aux = active_aux(cfg, mcfg)
     data = train_data(cfg, split, mcfg, ranks, exclude)
-    auxiliary.check_targets(aux, data.cached.arrays, split.folder)
+    aux, aux_off = usable_aux(cfg, mcfg, data.cached.arrays, split.folder, ranks.main)
 
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank and every rerun
     model = build_model(mcfg)
@@ -136,7 +138,10 @@ def prepare(
         cfg, mcfg, trained, optimizer, data, ranks,
         teacher_logits=soft, step=step, aux=aux, teacher_features=features,
     )  # fmt: skip
-    return Run(cfg, ranks, case, mcfg, data, model, heads, optimizer, trainer, history, start_epoch)
+    return Run(
+        cfg, ranks, case, mcfg, data, model, heads, optimizer, trainer, history, start_epoch,
+        aux_off,
+    )  # fmt: skip
 
 
 def trainer_for(
@@ -272,6 +277,20 @@ def active_aux(cfg: FitConfig, mcfg: ModelConfig) -> auxiliary.AuxWeights:
     if cfg.teacher is None:
         return replace(aux, distill=0.0)
     return aux
+
+
+def usable_aux(
+    cfg: FitConfig, mcfg: ModelConfig, arrays: dict, folder, say: bool
+) -> tuple[auxiliary.AuxWeights, dict[str, str]]:
+    """`active_aux` less the heads whose ground truth the split lacks, and why each is off; said
+    once on stderr when `say` (rank 0), so a default preset trains on any dataset and the user
+    knows which heads it trained without. `train` records the reasons in config.json."""
+    aux, off = auxiliary.usable_weights(active_aux(cfg, mcfg), arrays, folder)
+    if say:
+        for reason in sorted(set(off.values())):
+            heads = ", ".join(n for n, r in off.items() if r == reason)
+            print(f"fit: auxiliary heads {heads} off: {reason}", file=sys.stderr, flush=True)
+    return aux, off
 
 
 def parse_brake_weight(text: str) -> float | str:

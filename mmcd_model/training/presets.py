@@ -15,7 +15,7 @@ wrong key, type or value is an error that names the key and the file.
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from types import MappingProxyType
@@ -110,7 +110,9 @@ def preset_path(name_or_path: str | Path) -> Path:
     return PRESETS_DIR / f"{name_or_path}.toml"
 
 
-def load_preset(name_or_path: str | Path) -> Preset:
+def load_preset(name_or_path: str | Path, settings: Sequence[str] = ()) -> Preset:
+    """The preset, with `settings` ("KEY=VALUE", `fit --set`) over its file: each is checked
+    like a line of the file, so a wrong key, type or value is an error that names it."""
     path = preset_path(name_or_path)
     if not path.is_file():
         known = ", ".join(sorted(p.stem for p in PRESETS_DIR.glob("*.toml")))
@@ -119,12 +121,22 @@ def load_preset(name_or_path: str | Path) -> Preset:
         d = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise UserError(f"{path}: not valid TOML ({e})") from None
+    for text in settings:
+        keys, value = parse_setting(text)
+        set_key(d, keys, value, f"--set {text}")
+    # the errors below name the file, and the settings over it when there are some
+    shown = f"{path} with --set {' '.join(settings)}" if settings else path
+    return _typed(path, shown, d)
+
+
+def _typed(file: Path, path: Path | str, d: dict) -> Preset:
+    """The preset file `file`, parsed into `d`, as its typed `Preset`; errors name `path`."""
     _known_keys(path, "", d, TABLES)
     tables = {t: _table(path, t, d.get(t, {})) for t in TABLES}
     train = dict(tables["train"])
     per_case = train.pop(PER_CASE, {})
     return Preset(
-        path=path,
+        path=file,
         train=MappingProxyType(_train_table(path, "train", train)),
         per_case=MappingProxyType(_per_case(path, per_case)),
         kd=_dataclass(path, "kd", KDSettings, tables["kd"]),
@@ -133,13 +145,48 @@ def load_preset(name_or_path: str | Path) -> Preset:
     )
 
 
-def _table(path: Path, name: str, value) -> dict:
+def parse_setting(text: str) -> tuple[tuple[str, ...], object]:
+    """`KEY=VALUE` of `fit --set` → (the key's path in the preset's tables, the value). KEY is
+    dotted as the TOML nests it (`train.aux.cell`, `kd.alpha`, `model.image_size`,
+    `train.per_case.C.epochs`); a [train] key may leave out `train.` (`aux.cell`, `epochs`), as no
+    [train] key is also a table's name. VALUE is a TOML value (`0`, `1e-3`, `true`, `[1, 2]`,
+    `"cosine"`); a bare word that is not one is a string (`cosine`)."""
+    key, sep, raw = text.partition("=")
+    keys = tuple(k.strip() for k in key.split("."))
+    if not sep or not all(keys) or not raw.strip():
+        raise UserError(f"--set {text}: expected KEY=VALUE, e.g. train.aux.cell=0 or kd.alpha=0.25")
+    if keys[0] not in TABLES:
+        if keys[0] not in TRAIN_TYPES and keys[0] != PER_CASE:
+            raise UserError(
+                f"--set {text}: unknown key {keys[0]} (a table: {', '.join(TABLES)}; "
+                f"or a [train] key: {', '.join(TRAIN_TYPES)})"
+            )
+        keys = ("train", *keys)
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return keys, value
+
+
+def set_key(d: dict, keys: tuple[str, ...], value, shown: str) -> None:
+    """d[k0][k1]... = value, making the tables on the way; a key on the way that holds a value,
+    not a table, is an error naming `shown`."""
+    for i, k in enumerate(keys[:-1]):
+        table = d.setdefault(k, {})
+        if not isinstance(table, dict):
+            raise UserError(f"{shown}: {'.'.join(keys[: i + 1])} is a setting, not a table")
+        d = table
+    d[keys[-1]] = value
+
+
+def _table(path: Path | str, name: str, value) -> dict:
     if not isinstance(value, dict):
         raise UserError(f"{path}: [{name}] must be a table, not {_kind(value)}")
     return value
 
 
-def _known_keys(path: Path, where: str, table: dict, known, noun: str = "key") -> None:
+def _known_keys(path: Path | str, where: str, table: dict, known, noun: str = "key") -> None:
     if unknown := sorted(set(table) - set(known)):
         place = f"[{where}] " if where else ""
         raise UserError(
@@ -147,7 +194,7 @@ def _known_keys(path: Path, where: str, table: dict, known, noun: str = "key") -
         )
 
 
-def _train_table(path: Path, where: str, table: dict) -> dict[str, object]:
+def _train_table(path: Path | str, where: str, table: dict) -> dict[str, object]:
     _known_keys(path, where, table, TRAIN_TYPES)
     out: dict[str, object] = {}
     for key, value in table.items():
@@ -158,7 +205,7 @@ def _train_table(path: Path, where: str, table: dict) -> dict[str, object]:
     return out
 
 
-def _per_case(path: Path, per_case: dict) -> dict[str, Mapping[str, object]]:
+def _per_case(path: Path | str, per_case: dict) -> dict[str, Mapping[str, object]]:
     where = f"train.{PER_CASE}"
     _table(path, where, per_case)
     _known_keys(path, where, per_case, [c.folder for c in schema.ALL_CASES], "case folders")
@@ -170,7 +217,7 @@ def _per_case(path: Path, per_case: dict) -> dict[str, Mapping[str, object]]:
     }
 
 
-def _model_table(path: Path, table: dict) -> dict[str, object]:
+def _model_table(path: Path | str, table: dict) -> dict[str, object]:
     """ModelConfig sizes as the file gives them (arrays stay lists, as a run's saved settings
     compare them on --resume), checked by building a ModelConfig from them."""
     settable = [f.name for f in fields(ModelConfig) if f.name not in CASE_DECIDED]
@@ -198,7 +245,7 @@ def _setting_types(default) -> tuple[type, ...]:
     return _NUMBER if type(default) is float else (type(default),)
 
 
-def _dataclass(path: Path, where: str, cls, table: dict):
+def _dataclass(path: Path | str, where: str, cls, table: dict):
     _table(path, where, table)
     known = {f.name: f for f in fields(cls)}
     _known_keys(path, where, table, list(known))
@@ -210,7 +257,7 @@ def _dataclass(path: Path, where: str, cls, table: dict):
         raise UserError(f"{path}: bad [{where}] table ({e})") from None
 
 
-def _check_type(path: Path, key: str, value, types: tuple[type, ...]) -> None:
+def _check_type(path: Path | str, key: str, value, types: tuple[type, ...]) -> None:
     # TOML's true / false are Python bools, which are also ints: an int setting refuses them
     ok = isinstance(value, types) and (bool in types or not isinstance(value, bool))
     if not ok:

@@ -43,6 +43,7 @@ from mmcd_model.training.config import (
     RESUME_KEYS,
     FitConfig,
     fit_config,
+    fit_record,
     model_config,
 )
 from mmcd_model.training.prepare import (
@@ -66,6 +67,7 @@ __all__ = [
     "active_aux",
     "best_epoch",
     "fit_config",
+    "fit_record",
     "load_teacher",
     "make_optimizer",
     "model_config",
@@ -120,7 +122,10 @@ def train(run: Run) -> dict:
             out / schema.RESOLVED_CONFIG,
             resolved(cfg, mcfg, run.case, data.plan)
             | {"brake_weight": data.brake_weight}
-            | {"aux_active": asdict(run.trainer.aux)},
+            | {"aux_active": asdict(run.trainer.aux)}
+            # the heads switched off for want of targets, and why; only when some are, so a
+            # run with every target keeps the config it had
+            | ({"aux_off": run.aux_off} if run.aux_off else {}),
         )
     history = run.history
     for epoch in range(run.start_epoch, cfg.epochs):
@@ -152,7 +157,7 @@ def resolved(
     cfg: FitConfig, mcfg: ModelConfig, case: schema.Case, plan: train_order.TrainPlan
 ) -> dict:
     return {
-        "fit": asdict(cfg),
+        "fit": fit_record(cfg),
         "case": case.folder,
         "model_config": mcfg.to_dict(),
         "steps_per_epoch": plan.steps,
