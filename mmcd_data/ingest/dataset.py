@@ -22,9 +22,10 @@ import hashlib
 import json
 import os
 import shutil
+import tomllib
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +46,7 @@ from mmcd_data.ingest.per_source import (
     trial_shard_samples,
 )
 from mmcd_data.ingest.presence import parse_require
+from mmcd_data.ingest.scenarios import ScenarioNames, scenario_names
 from mmcd_data.manifest import write_manifest
 from mmcd_data.shards import EncodedSample, shard_plan, write_shards
 from mmcd_data.sync import SyncConfig
@@ -77,10 +79,18 @@ class IngestConfig:
     ray_address: str | None = (
         None  # Ray: None starts a local instance; "auto" or "ray://HOST:PORT" joins a cluster
     )
+    # the scenario of every source of this call, and a TOML of source path → scenario
+    # (mmcd_data/ingest/scenarios.py); labels, not sync settings
+    scenario: str | None = None
+    scenario_map: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "require", parse_require(self.require))
         check_engine(self.engine, self.ray_address)
+        self.scenario_names()  # a bad name or map file is refused before anything is read
+
+    def scenario_names(self) -> ScenarioNames:
+        return scenario_names(self.scenario, self.scenario_map)
 
     def sync(self) -> SyncConfig:
         return SyncConfig(
@@ -96,20 +106,34 @@ class IngestReport:
     trials: list[str] = field(default_factory=list)
     built: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
+    renamed: list[str] = field(default_factory=list)  # "old → new": a source under a new scenario
     samples: int = 0
     shards: int = 0
     quarantine: list[dict[str, Any]] = field(default_factory=list)
 
 
 def sync_digest(cfg: IngestConfig) -> str:
-    """What makes a canonical trial: the sync settings and how the source was read."""
-    topic_map = (
-        Path(cfg.topic_map).read_bytes().decode("utf-8", "replace") if cfg.topic_map else None
-    )
+    """What makes a canonical trial: the sync settings and how the source was read. A topic map
+    counts by its settings, less its `scenario`: a label (mmcd_data/ingest/scenarios.py), so two
+    maps that differ only in it read their bags alike."""
+    topic_map = topic_map_settings(cfg.topic_map) if cfg.topic_map else None
     settings = {"sync": dataclasses.asdict(cfg.sync()), "fmt": cfg.fmt, "topic_map": topic_map}
     if cfg.require:  # only when given, so datasets made before the option keep their digest
         settings["require"] = list(cfg.require)
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
+
+
+def topic_map_settings(path: str) -> str:
+    """A topic-map file's settings as the sync digest counts them: its TOML without `scenario`,
+    in a canonical form (a file that is not valid TOML counts by its text: the ROS 2 adapter
+    refuses it, naming the file)."""
+    text = Path(path).read_bytes().decode("utf-8", "replace")
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        return text
+    table.pop("scenario", None)
+    return json.dumps(table, sort_keys=True, default=str)
 
 
 class Workers:
@@ -230,6 +254,12 @@ def claim(
             report.quarantine += existing[o.trial_id].get("quarantine", [])
             report.skipped.append(o.trial_id)
             continue
+        # the same source under another trial id: ingested before under another scenario name
+        for old in sorted(t for t, side in existing.items() if side["source"] == source):
+            if old != o.trial_id:
+                remove_trial(trials_dir, old)
+                del existing[old]
+                report.renamed.append(f"{old} → {o.trial_id}")
         os.replace(o.staged, trials_dir / schema.TRIAL_FILE.format(trial_id=o.trial_id))
         side = {
             "trial_id": o.trial_id,
@@ -246,6 +276,13 @@ def claim(
         staged_samples[o.trial_id] = o.staged_samples
         report.built.append(o.trial_id)
     return staged_samples
+
+
+def remove_trial(trials_dir: Path, trial_id: str) -> None:
+    """A canonical trial and its sidecar; the sidecar first, so an interruption leaves an orphan
+    trial that `read_sidecars` removes, never a sidecar without its trial."""
+    (trials_dir / SIDECAR.format(trial_id=trial_id)).unlink(missing_ok=True)
+    (trials_dir / schema.TRIAL_FILE.format(trial_id=trial_id)).unlink(missing_ok=True)
 
 
 def other_source(side: dict[str, Any] | None, source: str, skipped: bool) -> str | None:
@@ -395,11 +432,30 @@ def ingest(
     sync_id = sync_digest(cfg)
     existing = read_sidecars(trials_dir)
     check_settings(existing, sync_id, items)
-    known = {side["fingerprint"]: tid for tid, side in existing.items() if side["sync"] == sync_id}
+    known = {
+        side["fingerprint"]: (tid, side["scenario"])
+        for tid, side in existing.items()
+        if side["sync"] == sync_id
+    }
+    names = cfg.scenario_names()
+    if unused := names.unused([i.path for i in items]):
+        raise UserError(
+            f"{names.map_file}: [scenarios] names {unused[0]}, which holds no source of this call"
+            + (f" (and {len(unused) - 1} more)" if len(unused) > 1 else "")
+        )
     # an absolute folder: a Ray worker on another node does not share this process's
     # working directory
     jobs = [
-        Job(i, item, options, cfg.sync(), sync_id, known, str(trials_dir.resolve()), cfg.require)
+        Job(
+            i,
+            item,
+            replace(options, scenario=names.of(item.path)),  # None: what the source says
+            cfg.sync(),
+            sync_id,
+            known,
+            str(trials_dir.resolve()),
+            cfg.require,
+        )
         for i, item in enumerate(items)
     ]
     with Workers(cfg.workers, cfg.progress, cfg.engine, cfg.ray_address) as workers:
@@ -476,6 +532,7 @@ def creation(
         "samples per shard": ", ".join(f"{s}: {n}" for s, n in sorted(plan.items())),
         "min shards per scenario": cfg.min_shards,
         **({"required modalities": ", ".join(cfg.require)} if cfg.require else {}),
+        **scenarios_named(cfg),
         **notes_summary(report.quarantine),
         "hazard_visibility": {k: v for k, v in hazard.items() if v.get("brake_frames")},
         "ground_truth": {
@@ -484,8 +541,18 @@ def creation(
     }
 
 
+def scenarios_named(cfg: IngestConfig) -> dict[str, str]:
+    """The card's line on how this run named its sources' scenarios (only when it did)."""
+    named = [f"--scenario {cfg.scenario}"] if cfg.scenario else []
+    named += [f"--scenario-map {cfg.scenario_map}"] if cfg.scenario_map else []
+    return {"scenarios named by (this run)": ", ".join(named)} if named else {}
+
+
 def resolved_config(cfg: IngestConfig, plan: dict) -> dict[str, Any]:
     config = dataclasses.asdict(cfg)
+    for key in ("scenario", "scenario_map"):  # only when given: a default run's config stays
+        if config[key] is None:
+            del config[key]
     if (
         cfg.engine == "local"
     ):  # where stage 1 ran changes no output: a default run's config stays as it was

@@ -42,7 +42,8 @@ class Job:
     options: sources.SourceOptions
     sync: SyncConfig
     sync_id: str
-    known: dict[str, str]  # fingerprint → trial_id of canonical trials made with this sync_id
+    # fingerprint → (trial_id, scenario) of canonical trials made with this sync_id
+    known: dict[str, tuple[str, str]]
     trials_dir: str
     require: tuple[
         str, ...
@@ -149,8 +150,10 @@ def ingest_source(job: Job) -> Outcome:
         else:
             out.fingerprint = fingerprint(job.item.path, job.item.source_root)
         if out.fingerprint in job.known:
-            out.trial_id = job.known[out.fingerprint]
-            return out
+            trial_id, scenario = job.known[out.fingerprint]
+            if job.options.scenario in (None, scenario):  # else: renamed, so built again
+                out.trial_id = trial_id
+                return out
         stage = "load"
         reuse = SourceChunks() if job.item.fmt == sources.FORMAT_MCAP else None
         if (
@@ -158,6 +161,7 @@ def ingest_source(job: Job) -> Outcome:
         ):  # our own profile, read here to keep its chunks (the path rule as in sources.load)
             regular_file(job.item.path, job.item.source_root, allow_empty=False)
             rec = read_recording(job.item.path, reuse, io.BytesIO(content) if own_file else None)
+            check_own_scenario(job, rec)
         else:
             rec = sources.load(job.item, job.options)
         stage = "validate"
@@ -193,6 +197,17 @@ def ingest_source(job: Job) -> Outcome:
         str(staged),
     )
     return out
+
+
+def check_own_scenario(job: Job, rec: Recording) -> None:
+    """Our own trials keep the scenario they were made in: it is what their traffic is, so a
+    `--scenario` naming another is refused for that source, not applied."""
+    if job.options.scenario not in (None, rec.info.scenario):
+        raise DataError(
+            job.item.path,
+            f"an mmcd trial of scenario {rec.info.scenario!r}; --scenario "
+            f"{job.options.scenario!r} names recordings that carry no scenario of their own",
+        )
 
 
 def stage_samples(
