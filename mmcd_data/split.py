@@ -13,13 +13,16 @@ error that says so, unless `repin` is set.
 
 Fewer trials than `train + test` in a scenario is an error that names the scenario and the
 counts: silently training on fewer trials than the paper would skew every comparison. Pass
-smaller `train` / `test` to split a small dataset (a 2-trial scenario splits 1/1). Trials beyond
+smaller `train` / `test` to split a small dataset (a 2-trial scenario splits 1/1), or a
+`test_share` for scenarios of different sizes (`--test-share 0.5`: half of each scenario's trials,
+rounded half up, at least one on each side, so every scenario needs two). Trials beyond
 `train + test` are listed as `unused` in the pin.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 import random
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, replace
@@ -44,6 +47,8 @@ class SplitConfig:
     seed: int | None = None
     train: int | None = None
     test: int | None = None
+    # instead of train / test: this share of each scenario's trials tested, the rest trained
+    test_share: float | None = None
     pin: Path | None = None  # default: dataset / pins.SPLIT_PIN_FILE
     repin: bool = False
     samples_per_shard: int | None = (
@@ -53,6 +58,13 @@ class SplitConfig:
     # after building case C: the learnability probe (mmcd_data.probe.learnability) and its
     # card section
     probe: bool = True
+
+    def __post_init__(self) -> None:
+        if self.test_share is not None:
+            if not 0.0 < self.test_share < 1.0:
+                raise UserError(f"--test-share must be between 0 and 1, not {self.test_share}")
+            if self.train is not None or self.test is not None:
+                raise UserError("--test-share sizes both sides: pass it or --train/--test")
 
     @property
     def probe_case(self) -> str | None:
@@ -69,10 +81,13 @@ class SplitConfig:
 
     def as_record(self) -> dict:
         """JSON-ready, for the resolved config saved with each case folder."""
-        return {
+        record = {
             k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
             for k, v in asdict(self).items()
         }
+        if self.test_share is None:  # only when given: a case made without it keeps its config
+            del record["test_share"]
+        return record
 
 
 # --- Pure logic over manifest rows ---------------------------------------------------------------
@@ -135,7 +150,8 @@ def split_scenario(
             f"scenario {scenario!r} has {len(trials)} trials, fewer than the {n_train} train + "
             f"{n_test} test asked for; pass --train/--test that fit "
             f"(e.g. --train {max(1, len(trials) // 2)} "
-            f"--test {max(1, len(trials) - len(trials) // 2)})"
+            f"--test {max(1, len(trials) - len(trials) // 2)}), or --test-share 0.5 for "
+            "scenarios of different sizes"
         )
     capacities = [n_train, n_test, len(trials) - n_train - n_test]
     braking = [t for t, b in trials.items() if b]
@@ -157,20 +173,42 @@ def split_scenario(
     return {b: sorted(v) for b, v in chosen.items()}
 
 
+def shared_sizes(scenario: str, n: int, test_share: float) -> tuple[int, int]:
+    """(train, test) for `n` trials with `test_share` of them tested: rounded half up (not to
+    even, so 0.5 of 5 tests 3 as 0.5 of 3 tests 2), at least one on each side."""
+    if n < 2:
+        raise UserError(
+            f"scenario {scenario!r} has {n} trial(s); --test-share needs at least 2 per "
+            "scenario (one to train on, one to test)"
+        )
+    n_test = min(n - 1, max(1, math.floor(test_share * n + 0.5)))
+    return n - n_test, n_test
+
+
 def make_pin(
-    trials: Mapping[str, Mapping[str, bool]], n_train: int, n_test: int, seed: int
+    trials: Mapping[str, Mapping[str, bool]],
+    n_train: int,
+    n_test: int,
+    seed: int,
+    test_share: float | None = None,
 ) -> dict:
+    """The pin of a fresh split: `n_train` / `n_test` trials per scenario, or with `test_share`
+    that share of each scenario tested (the pin then records the share, not the sizes)."""
     scenarios = {}
     for scenario, flags in trials.items():
-        lists = split_scenario(scenario, flags, n_train, n_test, seed)
+        sizes = (
+            (n_train, n_test)
+            if test_share is None
+            else shared_sizes(scenario, len(flags), test_share)
+        )
+        lists = split_scenario(scenario, flags, *sizes, seed)
         scenarios[scenario] = {**lists, "braking": sorted(t for t, b in flags.items() if b)}
-    return {
-        "format": pins.SPLIT_FORMAT,
-        "seed": seed,
-        "train": n_train,
-        "test": n_test,
-        "scenarios": scenarios,
-    }
+    sizes_pinned = (
+        {"train": n_train, "test": n_test}
+        if test_share is None
+        else {"train": None, "test": None, "test_share": test_share}
+    )
+    return {"format": pins.SPLIT_FORMAT, "seed": seed, **sizes_pinned, "scenarios": scenarios}
 
 
 def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
@@ -183,7 +221,8 @@ def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
     if path.exists() and not cfg.repin:
         pin = pins.read(path, pins.SPLIT_FORMAT)
         if conflicts := pins.parameter_conflicts(
-            pin, {"seed": cfg.seed, "train": cfg.train, "test": cfg.test}
+            pin,
+            {"seed": cfg.seed, "train": cfg.train, "test": cfg.test, "test_share": cfg.test_share},
         ):
             raise UserError(
                 f"{path} pins a different split than asked: {'; '.join(conflicts)}; "
@@ -198,7 +237,7 @@ def resolve_pin(cfg: SplitConfig, rows: Iterable[Mapping]) -> dict:
     seed = DEFAULT_SEED if cfg.seed is None else cfg.seed
     n_train = DEFAULT_TRAIN if cfg.train is None else cfg.train
     n_test = DEFAULT_TEST if cfg.test is None else cfg.test
-    pin = make_pin(trials, n_train, n_test, seed)
+    pin = make_pin(trials, n_train, n_test, seed, cfg.test_share)
     pins.write(path, pin)
     return pin
 

@@ -98,6 +98,51 @@ def test_fewer_trials_than_asked_is_a_clear_error():
         split.split_scenario("overtaking", scenario_trials("overtaking", 10, 2), 12, 12, seed=0)
 
 
+@pytest.mark.parametrize("n, share, sizes", [(5, 0.5, (2, 3)), (3, 0.5, (1, 2)), (2, 0.9, (1, 1)),
+                                              (24, 0.5, (12, 12)), (10, 0.25, (7, 3))])  # fmt: skip
+def test_a_test_share_sizes_each_scenario_rounding_half_up(n, share, sizes):
+    assert split.shared_sizes("s", n, share) == sizes
+
+
+def test_a_test_share_splits_scenarios_of_different_sizes_and_is_pinned(tmp_path):
+    rows = rows_for(
+        {
+            "overtaking": scenario_trials("overtaking", 7, 2),
+            "unknown": scenario_trials("unknown", 4, 2),
+        }
+    )
+    pin = split.resolve_pin(SplitConfig(dataset=tmp_path, test_share=0.5), rows)
+    sizes = {s: (len(v["train"]), len(v["test"])) for s, v in pin["scenarios"].items()}
+    assert sizes == {"overtaking": (3, 4), "unknown": (2, 2)}
+    assert pin["test_share"] == 0.5 and pin["train"] is None and pin["test"] is None
+    assert all(v["unused"] == [] for v in pin["scenarios"].values())
+    # both sides of a scenario with two braking trials have one
+    assert all(
+        set(v["braking"]) & set(v["train"]) and set(v["braking"]) & set(v["test"])
+        for v in pin["scenarios"].values()
+    )
+    assert split.resolve_pin(SplitConfig(dataset=tmp_path), rows) == pin  # reused
+    with pytest.raises(UserError, match=r"test_share 0.25 \(pinned 0.5\)"):
+        split.resolve_pin(SplitConfig(dataset=tmp_path, test_share=0.25), rows)
+    with pytest.raises(UserError, match=r"train 2 \(pinned None\)"):
+        split.resolve_pin(SplitConfig(dataset=tmp_path, train=2, test=2), rows)
+
+
+def test_a_test_share_needs_two_trials_and_no_sizes():
+    rows = rows_for({"tiny": scenario_trials("tiny", 1, 0)})
+    with pytest.raises(UserError, match="'tiny' has 1 trial.*at least 2 per scenario"):
+        split.make_pin(split.trials_by_scenario(rows), 12, 12, 0, test_share=0.5)
+    with pytest.raises(UserError, match="--test-share sizes both sides"):
+        SplitConfig(dataset="d", test_share=0.5, train=3)
+    with pytest.raises(UserError, match="between 0 and 1"):
+        SplitConfig(dataset="d", test_share=1.0)
+
+
+def test_the_size_error_offers_a_share():
+    with pytest.raises(UserError, match="--train 3 --test 3.*--test-share 0.5"):
+        split.split_scenario("unknown", scenario_trials("unknown", 6, 2), 12, 12, seed=0)
+
+
 def test_pin_is_written_then_reused(tmp_path):
     rows = rows_for(
         {
