@@ -8,6 +8,7 @@ import model_fixtures as fx
 import pytest
 
 from cli.errors import UserError
+from mmcd_data import schema
 from mmcd_model.evaluation import paper_tables, reproduce
 from mmcd_model.families import dispatch
 
@@ -197,3 +198,27 @@ def test_the_paper_orderings_are_marked_from_the_measured_rows():
     section = paper_tables.orderings_section(runs, "Table II", ["overtaking"])
     assert section[0] == "## Table II: the paper's orderings as measured (all test frames)"
     assert len(section) == 13
+
+
+def test_runs_without_some_heads_are_said_in_the_results(tmp_path):
+    (tmp_path / "C").mkdir()
+    (tmp_path / "C" / schema.RESOLVED_CONFIG).write_text(
+        json.dumps({"aux_off": {"cell": "no hazard", "state": "no hazard", "bev": "no actors"}})
+    )
+    (tmp_path / "A").mkdir()
+    (tmp_path / "A" / schema.RESOLVED_CONFIG).write_text(json.dumps({"fit": {}}))
+    assert (
+        reproduce.heads_off(tmp_path / "A") == {} and reproduce.heads_off(tmp_path / "none") == {}
+    )
+    runs = {
+        "C": {"label": "Case C"} | reproduce.heads_off(tmp_path / "C"),
+        "A": {"label": "Case A"} | reproduce.heads_off(tmp_path / "A"),
+    }
+    grid = [reproduce.RunSpec("C", "C", "Case C"), reproduce.RunSpec("A", "A", "Case A")]
+    assert reproduce.heads_off_lines(runs, grid) == [
+        "",
+        "Trained without some of the preset's heads:",
+        "- Case C: auxiliary heads bev off: no actors",
+        "- Case C: auxiliary heads cell, state off: no hazard",
+    ]
+    assert reproduce.heads_off_lines({"A": runs["A"]}, grid[1:]) == []

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import torch
 
-from mmcd_data import schema
+from mmcd_data import object_store, schema
 from mmcd_data.atomic import write_json, write_text
 from mmcd_data.errors import UserError
 from mmcd_data.missing import format_figure
@@ -120,6 +120,7 @@ class ReproduceConfig:
     stress_stride: int = 4  # ... on every k-th test frame (see BENCHMARKS "Stress" for its time)
     seeds: tuple[int, ...] = (0,)
     val_pin: str | None = None  # validation pin for every run (mmcd_model.training.validation)
+    preset_set: tuple[str, ...] = ()  # KEY=VALUE settings over the preset, for every run
 
     def __post_init__(self) -> None:
         if self.grid not in GRIDS:
@@ -132,9 +133,11 @@ class ReproduceConfig:
 
 def run(cfg: ReproduceConfig) -> dict:
     out = Path(cfg.out)
-    cases = Path(cfg.data) / schema.CASES_DIR
+    # DATASET/cases, a folder or an s3:// prefix: every run reads its case through object_store
+    # (docs/data-contract.md §5), and outputs name it as the user gave it
+    cases = object_store.join(cfg.data, schema.CASES_DIR)
     grid = GRIDS[cfg.grid]
-    missing = sorted({s.case for s in grid if not (cases / s.case).is_dir()})
+    missing = sorted({s.case for s in grid if not object_store.exists(case_path(cases, s.case))})
     if missing:
         flags = " ".join(
             f"--case {m.removesuffix('-solo')}{' --solo' if m.endswith('-solo') else ''}"
@@ -152,6 +155,7 @@ def run(cfg: ReproduceConfig) -> dict:
     }
     summary = {
         "preset": cfg.preset,
+        **({"preset_set": list(cfg.preset_set)} if cfg.preset_set else {}),
         "grid": cfg.grid,
         "data": cfg.data,
         "seeds": list(cfg.seeds),
@@ -169,13 +173,14 @@ def run(cfg: ReproduceConfig) -> dict:
 
 
 def run_seed(
-    cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int, cache: Path | None = None
+    cfg: ReproduceConfig, grid, cases: str, out: Path, seed: int, cache: Path | None = None
 ) -> dict:
     results = {}
     for spec in grid:
         results[spec.name] = run_one(cfg, spec, cases, out, seed, cache or out / "cache")
     summary = {
         "preset": cfg.preset,
+        **({"preset_set": list(cfg.preset_set)} if cfg.preset_set else {}),
         "grid": cfg.grid,
         "data": cfg.data,
         "seed": seed,
@@ -192,6 +197,7 @@ def run_seed(
         table = paper_tables.markdown(
             summary | {"seeds": [seed], "runs": aggregate({seed: summary}, grid)}, grid
         )
+        table += "".join(line + "\n" for line in heads_off_lines(results, grid))
     else:
         table = results_table(summary, grid)
     table += "".join("\n" + stress_report.markdown(r, level=2) for r in stressed.values())
@@ -202,13 +208,13 @@ def run_seed(
 
 
 def run_one(
-    cfg: ReproduceConfig, spec: RunSpec, cases: Path, out: Path, seed: int, cache: Path
+    cfg: ReproduceConfig, spec: RunSpec, cases: str, out: Path, seed: int, cache: Path
 ) -> dict:
     folder = out / spec.name
     teacher = str(out / spec.teacher / "best.pt") if spec.teacher else None
     extra = {"val_pin": cfg.val_pin} if cfg.val_pin else {}
     fit = train.fit_config(
-        str(cases / spec.case),
+        case_path(cases, spec.case),
         str(folder),
         cfg.preset,
         epochs=cfg.epochs,
@@ -220,6 +226,7 @@ def run_one(
         seed=seed,
         cache=str(cache),
         family=spec.family,
+        preset_set=cfg.preset_set,
         **extra,
     )
     identity = {
@@ -231,7 +238,7 @@ def run_one(
     }
     try:
         family = dispatch.family(spec.family)
-        print(f"== {spec.label}: fit {cases / spec.case} → {folder}", flush=True)
+        print(f"== {spec.label}: fit {case_path(cases, spec.case)} → {folder}", flush=True)
         family.fit(fit)
     except (
         dispatch.FamilyUnavailable
@@ -239,7 +246,7 @@ def run_one(
         print(f"== {spec.label}: not run ({e})", flush=True)
         return identity | {"not_run": str(e)}
     metrics = folder / evaluate.METRICS_FILE
-    test = cases / spec.case / "test"
+    test = case_path(cases, spec.case, "test")
     if not _fresh(metrics, folder / "best.pt", test):
         print(f"== {spec.label}: eval on {test}", flush=True)
         family.evaluate(
@@ -252,20 +259,50 @@ def run_one(
             )
         )
     result = json.loads(metrics.read_text())
-    return identity | {
-        "metrics": str(metrics),
-        "overall": result["overall"],
-        "scenarios": result["scenarios"],
-        "ps_bytes": result["ps_bytes"],
-        "ps_bytes_total": result["ps_bytes_total"],
-        "samples_per_s": result["samples_per_s"],
-    }
+    return (
+        identity
+        | heads_off(folder)
+        | {
+            "metrics": str(metrics),
+            "overall": result["overall"],
+            "scenarios": result["scenarios"],
+            "ps_bytes": result["ps_bytes"],
+            "ps_bytes_total": result["ps_bytes_total"],
+            "samples_per_s": result["samples_per_s"],
+        }
+    )
+
+
+def heads_off(folder: Path) -> dict:
+    """{"aux_off": head → why} when the run switched heads off for want of their targets (its
+    config.json says so, mmcd_model.training.prepare.usable_aux); else {}, as runs had before."""
+    try:
+        off = json.loads((folder / schema.RESOLVED_CONFIG).read_text()).get("aux_off")
+    except (OSError, ValueError):
+        return {}
+    return {"aux_off": off} if off else {}
+
+
+def heads_off_lines(runs: dict, grid) -> list[str]:
+    """The results' note on the runs that trained without some of the preset's heads."""
+    lines = []
+    for spec in grid:
+        off = runs.get(spec.name, {}).get("aux_off") or {}
+        for reason in sorted(set(off.values())):
+            heads = ", ".join(h for h, r in off.items() if r == reason)
+            lines.append(f"- {runs[spec.name]['label']}: auxiliary heads {heads} off: {reason}")
+    return ["", "Trained without some of the preset's heads:", *lines] if lines else []
+
+
+def case_path(cases: str, case: str, split: str | None = None) -> str:
+    """DATASET/cases/CASE[/SPLIT]: a local path, or a URL under an s3:// dataset."""
+    return object_store.join(cases, f"{case}/{split}" if split else case)
 
 
 STRESS_DIR = "stress"
 
 
-def stress_runs(cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int) -> dict[str, dict]:
+def stress_runs(cfg: ReproduceConfig, grid, cases: str, out: Path, seed: int) -> dict[str, dict]:
     """`mmcd-model stress` on each collaborative run that is not a student (a student goes with
     its teacher); a stress.json newer than its checkpoints and made with the same settings is
     kept."""
@@ -278,7 +315,7 @@ def stress_runs(cfg: ReproduceConfig, grid, cases: Path, out: Path, seed: int) -
         pupil = next((s for s in grid if s.teacher == spec.name), None)
         scfg = stress.StressConfig(
             ckpt=str(out / spec.name / "best.pt"),
-            data=str(cases / spec.case / "test"),
+            data=case_path(cases, spec.case, "test"),
             out=str(out / STRESS_DIR / spec.name),
             student=str(out / pupil.name / "best.pt") if pupil else None,
             seed=seed,
@@ -309,7 +346,7 @@ def _stress_fresh(saved: Path, ckpts: list[Path], scfg) -> bool:
     return config == to_plain(stress.summary_config(scfg))
 
 
-def _fresh(metrics: Path, ckpt: Path, test: Path) -> bool:
+def _fresh(metrics: Path, ckpt: Path, test: str) -> bool:
     if not metrics.exists() or metrics.stat().st_mtime < ckpt.stat().st_mtime:
         return False
     try:
@@ -318,7 +355,7 @@ def _fresh(metrics: Path, ckpt: Path, test: Path) -> bool:
         return False
 
 
-def paper_size_ps(cfg: ReproduceConfig, grid, cases: Path) -> dict[str, int]:
+def paper_size_ps(cfg: ReproduceConfig, grid, cases: str) -> dict[str, int]:
     """PS of the paper-size models (224 px, 2048 → 512 → 128 keypoints), measured on the real
     `collaborator_message` of one test frame: what the paper's Table II column reports. It
     depends on the sizes only, not on the weights, so an untrained model is enough."""
@@ -327,7 +364,7 @@ def paper_size_ps(cfg: ReproduceConfig, grid, cases: Path) -> dict[str, int]:
     if not collaborative:
         return {}
     widest = max(collaborative, key=lambda s: len(schema.case(s.case).test))  # C: both messages
-    split = open_split(cases / widest.case / "test")
+    split = open_split(case_path(cases, widest.case, "test"))
     mods = split.modalities
     mcfg = ModelConfig.for_case(split.case, "test", **sizes)
     model = build_model(mcfg).eval()
@@ -359,8 +396,9 @@ def results_table(summary: dict, grid) -> str:
         "all IR",
     ]
     lines = [
-        f"# Results: preset `{summary['preset']}`, grid `{summary['grid']}`, "
-        f"data `{summary['data']}`",
+        f"# Results: preset `{summary['preset']}`"
+        + "".join(f" `--set {t}`" for t in summary.get("preset_set", []))
+        + f", grid `{summary['grid']}`, data `{summary['data']}`",
         "",
         "ADR = recall of brake frames, IR = accuracy over all test frames, PS = bytes of one "
         "collaborator's message as measured (KiB = 1024 B, the paper's KB).",
@@ -392,6 +430,7 @@ def results_table(summary: dict, grid) -> str:
         + ", ".join(f"{k} {v}" for k, v in sorted(frames.items()))
         + ".",
     ]
+    lines += heads_off_lines(runs, grid)
     return "\n".join(lines) + "\n"
 
 
