@@ -24,6 +24,7 @@ from mmcd_data import schema
 from mmcd_data.atomic import write_text
 from mmcd_data.samples import hazard_box
 from mmcd_data.trial import Trial
+from mmcd_data.validate import OPTIONAL_NOTE_TAILS
 
 DEFAULT_LICENSE = "apache-2.0"
 UNSPLIT = "full"  # the root dataset is not split; `mmcd-data split` writes train/test case folders
@@ -32,6 +33,9 @@ UNSPLIT = "full"  # the root dataset is not split; `mmcd-data split` writes trai
 # The per-scenario counts of frames carrying the auxiliary targets' ground truth (the card's
 # "Ground truth" table)
 GROUND_TRUTH_COUNTS = ("frames", "hazard_box_frames", "actors_frames")
+# The per-scenario counts of trials carrying the optional streams (the card's "Optional streams"
+# table): a trial has depth where a frame has a depth image, boxes where a frame has actors.
+OPTIONAL_COUNTS = ("trials", "depth_trials", "actors_trials")
 
 
 def hazard_counts(trial: Trial) -> dict[str, int]:
@@ -41,6 +45,13 @@ def hazard_counts(trial: Trial) -> dict[str, int]:
     hazard's box, every vehicle's boxes: docs/data-contract.md §3.3)."""
     out = {"brake_frames": 0, "ego_blind": 0, "collab_sees_more": 0}
     out |= {"frames": len(trial.frames)} | dict.fromkeys(GROUND_TRUTH_COUNTS[1:], 0)
+    out |= {
+        "trials": 1,
+        "depth_trials": int(
+            any(obs.depth_mm is not None for f in trial.frames for obs in f.agents.values())
+        ),
+        "actors_trials": int(any((f.actors or {}).get("actors") is not None for f in trial.frames)),
+    }
     for f in trial.frames:
         out["actors_frames"] += int((f.actors or {}).get("actors") is not None)
         out["hazard_box_frames"] += int(hazard_box(f.actors) is not None)
@@ -76,6 +87,23 @@ def notes_summary(entries: list[Mapping[str, Any]]) -> dict[str, str]:
     lines = {k: f"in {len(v)} trial(s)" for k, v in sorted(absent.items()) + sorted(noted.items())}
     notes = sum(e.get("severity") == "note" for e in entries)
     return {"notes on kept trials (this run)": notes, **lines} if notes else {}
+
+
+def optional_streams(
+    hazard: Mapping[str, Mapping[str, int]], entries: list[Mapping[str, Any]]
+) -> dict[str, Any]:
+    """The card's "Optional streams" table, per scenario the trials with depth and with
+    ground-truth boxes (`hazard`: the merged `hazard_counts`), where there is something to say:
+    some trial has depth or lacks boxes, or an optional stream was left out, ignored or
+    registered (a note in `entries`). Nothing otherwise, so a card of generated trials without
+    depth reads as before."""
+    counts = {sc: {k: h.get(k, 0) for k in OPTIONAL_COUNTS} for sc, h in sorted(hazard.items())}
+    noted = any(
+        e.get("severity") == "note" and str(e.get("note", "")).endswith(OPTIONAL_NOTE_TAILS)
+        for e in entries
+    )
+    mixed = any(c["depth_trials"] or c["actors_trials"] < c["trials"] for c in counts.values())
+    return {"optional_streams": counts} if noted or mixed else {}
 
 
 def merge_hazard(total: dict[str, int], counts: Mapping[str, int]) -> None:
@@ -353,7 +381,7 @@ def creation_section(creation: Mapping[str, Any]) -> str:
     plain = [
         [f"`{k}`", format_value(v)]
         for k, v in creation.items()
-        if k not in ("hazard_visibility", "ground_truth", "license")
+        if k not in ("hazard_visibility", "ground_truth", "optional_streams", "license")
     ]
     out = "## Creation\n\n" + table(["setting", "value"], plain) + "\n"
     hazard = creation.get("hazard_visibility")
@@ -389,6 +417,19 @@ def creation_section(creation: Mapping[str, Any]) -> str:
             + table(
                 ["scenario", "frames", "with the hazard's box", "with every vehicle's boxes"], lines
             )
+            + "\n"
+        )
+    optional = creation.get("optional_streams")
+    if optional:
+        lines = [[sc, *(c[k] for k in OPTIONAL_COUNTS)] for sc, c in sorted(optional.items())]
+        out += (
+            "\nOptional streams (docs/data-contract.md §3.6): per scenario, the trials whose "
+            "samples carry depth (`{agent}.depth.npy`, registered to the camera) and the "
+            "ground-truth boxes (`actors` in `meta.json`). A trial is kept or refused by its "
+            "cameras or LiDARs, poses and action only; an optional stream that did not fit was "
+            "left out of its trial, with a note in `quarantine.jsonl` naming the file, the topic "
+            "and the reason (counted above).\n\n"
+            + table(["scenario", "trials", "with depth", "with ground-truth boxes"], lines)
             + "\n"
         )
     return out

@@ -7,6 +7,12 @@ message at fault; ingest turns it into a quarantine entry and goes on with the o
 dataset (action, speed, pose, sensor mounts, intrinsics, points) must be finite and in range.
 Nothing is repaired here; the only tolerated repair is a quaternion a little off unit norm
 (`unit_quaternion`), which the adapter records as a note on the recording (the card counts them).
+
+Only the required streams (a camera or LiDAR per agent, the poses, the ego action) decide whether a
+recording is kept. An optional one that does not fit (depth, ground-truth actors, hazard
+visibility; in a ROS 2 bag also a semantic LiDAR or an objects topic of another type) is left out
+of the recording with a note instead (`leave_out`, `leave_out_unfit_optional`): docs/reliability.md
+§1, "nothing valid is lost".
 """
 
 from __future__ import annotations
@@ -40,6 +46,9 @@ QUATERNION_NORMALISE_TOL = 1e-3  # within this it is normalised and noted; beyon
 
 
 def validate_recording(rec: Recording) -> None:
+    """Refuse a recording whose required streams do not hold (DataError), after leaving out the
+    optional streams that do not fit, each with a note (`leave_out_unfit_optional`)."""
+    leave_out_unfit_optional(rec)
     check_info(rec)
     check_ego(rec)
     check_agents(rec)
@@ -54,17 +63,14 @@ def validate_recording(rec: Recording) -> None:
                 f"{schema.topic(schema.TOPIC_LIDAR, agent)} message {i} (t={s.t_ns} ns)",
                 s.value,
             )
-    # every image, then every depth image, at the size of its camera's calibration where known
-    for topic, streams, check in (
-        (schema.TOPIC_CAMERA, rec.images, check_jpeg),
-        (schema.TOPIC_DEPTH, rec.depth, check_depth),
-    ):
-        for agent, stream in streams.items():
-            camera = rec.cameras.get(agent)
-            size = (camera.width, camera.height) if camera is not None else None
-            for i, s in enumerate(stream):
-                where = f"{schema.topic(topic, agent)} message {i} (t={s.t_ns} ns)"
-                check(rec.path, where, s.value, size)
+    # every image at the size of its camera's calibration where known (the depth images were
+    # checked against it by `leave_out_unfit_optional`)
+    for agent, stream in rec.images.items():
+        camera = rec.cameras.get(agent)
+        size = (camera.width, camera.height) if camera is not None else None
+        for i, s in enumerate(stream):
+            where = f"{schema.topic(schema.TOPIC_CAMERA, agent)} message {i} (t={s.t_ns} ns)"
+            check_jpeg(rec.path, where, s.value, size)
     for agent, stream in rec.poses.items():
         check_poses(rec.path, agent, [s.value for s in stream])
 
@@ -158,6 +164,50 @@ def unit_quaternion(quat: Any) -> tuple[tuple[float, float, float, float], float
 
 
 QUATERNIONS_NORMALISED = "quaternions_normalised"  # the kind of note `normalised_note` makes
+# The tails of the note kinds for an optional stream (`{agent}_depth_left_out`, `objects_left_out`,
+# `semantic_lidar_ignored`, `{agent}_depth_registered`): the dataset card says which trials have
+# depth and ground-truth objects where any such note, or any depth, is there (mmcd_data/card.py).
+LEFT_OUT, IGNORED, REGISTERED = "left_out", "ignored", "registered"
+OPTIONAL_NOTE_TAILS = (LEFT_OUT, IGNORED, REGISTERED)
+
+
+def leave_out(rec: Recording, kind: str, what: str, where: str, reason: str) -> None:
+    """Note on `rec` that the optional stream `what` (at `where`: its topic and file) was left
+    out for `reason`. Only optional streams are left out (docs/data-contract.md §3.6): the
+    required ones (a camera or LiDAR per agent, the poses, the ego action) refuse the recording,
+    so a trial is kept or lost by what it is for, never by an extra it carries."""
+    rec.notes[kind] = f"{what} left out: {where}: {reason} (trial kept: {what} is optional)"
+
+
+def leave_out_unfit_optional(rec: Recording) -> None:
+    """Drop, with a note each, the optional streams a recording carries that do not fit the
+    contract, whichever adapter read them: a depth image that is not the (H, W) uint16 of its
+    camera's calibration, depth of an agent without a camera, and depth, ground-truth actors or
+    hazard visibility whose times go backwards. The ROS 2 adapter registers a depth camera of its
+    own calibration and mount before this (sources/registration.py)."""
+    for agent in sorted(rec.depth):
+        stream, what = rec.depth[agent], f"{agent} depth"
+        where = schema.topic(schema.TOPIC_DEPTH, agent)
+        camera = rec.cameras.get(agent)
+        size = (camera.width, camera.height) if camera is not None else None
+        try:
+            if not rec.images.get(agent):
+                raise DataError(rec.path, f"{agent} has no camera images to register it to")
+            check_time_order(rec.path, f"depth of {agent}", stream)
+            for i, s in enumerate(stream):
+                check_depth(rec.path, f"message {i} (t={s.t_ns} ns)", s.value, size)
+        except DataError as e:
+            del rec.depth[agent]
+            leave_out(rec, f"{agent}_depth_{LEFT_OUT}", what, f"{where} in {rec.path}", e.problem)
+    for what, name, topic in (
+        ("ground-truth actors", "actors", schema.TOPIC_ACTORS),
+        ("hazard visibility", "hazard", schema.TOPIC_HAZARD),
+    ):
+        try:
+            check_time_order(rec.path, what, getattr(rec, name))
+        except DataError as e:
+            setattr(rec, name, [])
+            leave_out(rec, f"{name}_{LEFT_OUT}", what, f"{topic} in {rec.path}", e.problem)
 
 
 def normalised_note(rec: Recording, offsets: list[float]) -> None:
@@ -246,15 +296,11 @@ def check_agents(rec: Recording) -> None:
 
 
 def named_streams(rec: Recording) -> list[tuple[str, list[Stamped]]]:
-    out = [
-        ("ego action", rec.actions),
-        ("hazard visibility", rec.hazard),
-        ("ground-truth actors", rec.actors),
-    ]
+    # the optional streams' order is checked by `leave_out_unfit_optional`, which drops them
+    out = [("ego action", rec.actions)]
     for kind, streams in (
         ("camera", rec.images),
         ("lidar", rec.lidar),
-        ("depth", rec.depth),
         ("pose", rec.poses),
         ("speed", rec.speeds),
     ):

@@ -1,7 +1,10 @@
 """A carla-ros-bridge-like ROS 2 bag written with mcap_ros2.writer and the real message
 definitions (mmcd_data/sources/ros_msgdefs.py): two vehicles, known world landmarks seen by both
 LiDARs, so a reader can check poses, mounts and handedness against ground truth; optionally the
-bridge's `/carla/objects` (derived_object_msgs/ObjectArray) with the boxes of `object_truth`."""
+bridge's `/carla/objects` (derived_object_msgs/ObjectArray) with the boxes of `object_truth`, a
+depth camera of the camera's size (registered) or of its own size, calibration and mount (a
+fronto-parallel plane at `DEPTH_PLANE_M` + frame metres, so its registration is known), and a
+semantic LiDAR (CARLA's fields, no intensity)."""
 
 from __future__ import annotations
 
@@ -37,6 +40,16 @@ PARKED_TRUCK = pose_from_xyz_yaw(25.0, 3.0, 0.0, np.radians(20.0)) @ np.array(
 )
 # derived_object_msgs/Object.classification codes
 CLASS_PEDESTRIAN, CLASS_CAR, CLASS_TRUCK, CLASS_OTHER_VEHICLE = 4, 6, 7, 9
+CAMERA_SIZE = (32, 24)  # the default camera's width, height
+# A camera's optical frame (z forward, x right, y down) → its body frame (x forward, y left, z up):
+# carla-ros-bridge publishes a camera's transform already turned to the optical frame.
+OPTICAL_TO_BODY = np.array(
+    [[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64
+)
+CAMERA_MOUNT = pose_from_xyz_yaw(1.0, 0.0, 1.8, 0.0) @ OPTICAL_TO_BODY  # rgb_front, optical
+DEPTH_BEHIND_MOUNT = pose_from_xyz_yaw(0.5, 0.0, 1.8, 0.0) @ OPTICAL_TO_BODY  # 0.5 m behind it
+DEPTH_PLANE_M = 8.0  # a depth camera of its own size sees a wall this far (+ the frame index)
+DEPTH_TOPIC = "/carla/ego_vehicle/depth_front/image"
 
 
 def ego_pose(i: int) -> np.ndarray:
@@ -156,8 +169,8 @@ def _cloud(t_ns: int, frame: str, points: np.ndarray, layout: str) -> dict:
     }
 
 
-def _image(t_ns: int, frame: str, i: int) -> dict:
-    h, w = 24, 32
+def _image(t_ns: int, frame: str, i: int, size: tuple[int, int] = CAMERA_SIZE) -> dict:
+    w, h = size
     y, x = np.mgrid[0:h, 0:w]
     bgra = np.stack(
         [(x * 8) % 256, (y * 10) % 256, np.full_like(x, 40 * i), np.full_like(x, 255)], -1
@@ -182,15 +195,80 @@ def depth_metres(i: int) -> np.ndarray:
     return depth
 
 
-def _depth_image(t_ns: int, frame: str, i: int) -> dict:
+def depth_plane(i: int, size: tuple[int, int]) -> np.ndarray:
+    """A depth camera of its own `size` (w, h) facing a wall DEPTH_PLANE_M + i metres ahead (the
+    same optical-axis depth at every pixel); pixel (0, 0) has no return (NaN)."""
+    depth = np.full(size[::-1], DEPTH_PLANE_M + i, dtype=np.float32)
+    depth[0, 0] = np.nan
+    return depth
+
+
+def _depth_image(t_ns: int, frame: str, i: int, size: tuple[int, int] | None = None) -> dict:
+    depth = depth_metres(i) if size is None else depth_plane(i, size)
+    h, w = depth.shape
     return {
         "header": _header(t_ns, frame),
-        "height": 24,
-        "width": 32,
+        "height": h,
+        "width": w,
         "encoding": "32FC1",
         "is_bigendian": 0,
-        "step": 32 * 4,
-        "data": depth_metres(i).astype("<f4").tobytes(),
+        "step": w * 4,
+        "data": depth.astype("<f4").tobytes(),
+    }
+
+
+def intrinsics(size: tuple[int, int]) -> tuple[float, float, float]:
+    """(f, cx, cy) of a 90° field of view, as CARLA's cameras default to."""
+    w, h = size
+    return w / 2, w / 2, h / 2
+
+
+def _camera_info(t_ns: int, frame: str, size: tuple[int, int]) -> dict:
+    f, cx, cy = intrinsics(size)
+    return {
+        "header": _header(t_ns, frame),
+        "height": size[1],
+        "width": size[0],
+        "distortion_model": "plumb_bob",
+        "d": [0.0] * 5,
+        "k": [f, 0, cx, 0, f, cy, 0, 0, 1],
+        "r": [1.0, 0, 0, 0, 1, 0, 0, 0, 1],
+        "p": [f, 0, cx, 0, 0, f, cy, 0, 0, 0, 1, 0],
+        "binning_x": 0,
+        "binning_y": 0,
+        "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
+    }
+
+
+def _semantic_cloud(t_ns: int, frame: str) -> dict:
+    """CARLA's semantic LiDAR as carla_ros_bridge/semantic_lidar.py publishes it: x, y, z,
+    CosAngle float32, ObjIdx, ObjTag uint32; no intensity."""
+    dtype = np.dtype(
+        [
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("z", "<f4"),
+            ("CosAngle", "<f4"),
+            ("ObjIdx", "<u4"),
+            ("ObjTag", "<u4"),
+        ]
+    )
+    points = np.zeros(3, dtype)
+    points["x"], points["ObjTag"] = (5.0, 6.0, 7.0), (10, 14, 14)
+    fields = [
+        {"name": n, "offset": o, "datatype": 6 if n.startswith("Obj") else 7, "count": 1}
+        for n, o in zip(dtype.names, (0, 4, 8, 12, 16, 20))
+    ]
+    return {
+        "header": _header(t_ns, frame),
+        "height": 1,
+        "width": len(points),
+        "fields": fields,
+        "is_bigendian": False,
+        "point_step": dtype.itemsize,
+        "row_step": dtype.itemsize * len(points),
+        "data": points.tobytes(),
+        "is_dense": True,
     }
 
 
@@ -213,6 +291,13 @@ def write_carla_bag(
     objects: bool = False,
     objects_topic: str = OBJECTS_TOPIC,
     edit_objects: Callable[[int, dict], None] | None = None,
+    camera_size: tuple[int, int] = CAMERA_SIZE,
+    camera_mount: np.ndarray | None = None,
+    depth_size: tuple[int, int] | None = None,
+    depth_info: bool = False,
+    depth_mount: np.ndarray | None = None,
+    semantic_lidar: str | None = None,
+    edit_message: Callable[[str, int, dict], None] | None = None,
 ) -> Path:
     """Write the bag; with `left_handed`, every position, pose and point is stored CARLA-native.
     `async_tf`: as the bridge in asynchronous mode, sensor transforms are `map` → sensor with the
@@ -220,7 +305,13 @@ def write_carla_bag(
     `odom_quat_scale` multiplies the ego odometry quaternion (a norm other than 1); `depth` adds the
     ego's depth camera `depth_front/image` (32FC1 metres, registered to `rgb_front`); `objects`
     adds the ObjectArray of `scene_objects` on `objects_topic`, after `edit_objects(i, message)`
-    changed frame i's message as it likes (a malformed field, say)."""
+    changed frame i's message as it likes (a malformed field, say). `camera_size` (w, h) sizes
+    `rgb_front` (a 90° view: `intrinsics`); `camera_mount` publishes its /tf mount (optical, as the
+    bridge does; none by default). `depth_size` makes the depth camera a `depth_plane` of that
+    size instead; `depth_info` publishes its own `depth_front/camera_info` (90° view) and
+    `depth_mount` its /tf mount. `semantic_lidar` publishes CARLA's semantic LiDAR on that topic
+    (replacing the cloud of that topic, if the bag has one). `edit_message(topic, i, message)`
+    may change any message of frame i before it is written (a broken field, say)."""
     published_mount = EGO_MOUNT if ego_mount is None else ego_mount
     conv_pose = (
         handedness.pose_to_right_handed if left_handed else (lambda p: p)
@@ -248,53 +339,31 @@ def write_carla_bag(
         for i in range(frames):
             t, log = SIM_T0_NS + i * PERIOD_NS, LOG_T0_NS + i * PERIOD_NS + 3_000_000
             ego, cav = ego_pose(i), cav_pose(i)
+            # the sensors' transforms: <role> → sensor, or in asynchronous mode map → sensor
+            mounts = [
+                ("ego_vehicle", "ego_vehicle/lidar", ego, published_mount),
+                ("hero2", "hero2/lidar", cav, CAV_MOUNT),
+                ("ego_vehicle", "ego_vehicle/rgb_front", ego, camera_mount),
+                ("ego_vehicle", "ego_vehicle/depth_front", ego, depth_mount),
+            ]
+            transforms = [
+                _transform(t, "map", child, conv_pose(pose @ mount))
+                if async_tf
+                else _transform(t, role, child, conv_pose(mount))
+                for role, child, pose, mount in mounts
+                if mount is not None
+            ]
             msgs = [
-                (
-                    "/tf",
-                    "tf2_msgs/TFMessage",
-                    {
-                        "transforms": [
-                            _transform(
-                                t, "map", "ego_vehicle/lidar", conv_pose(ego @ published_mount)
-                            ),
-                            _transform(t, "map", "hero2/lidar", conv_pose(cav @ CAV_MOUNT)),
-                        ]
-                        if async_tf
-                        else [
-                            _transform(
-                                t, "ego_vehicle", "ego_vehicle/lidar", conv_pose(published_mount)
-                            ),
-                            _transform(t, "hero2", "hero2/lidar", conv_pose(CAV_MOUNT)),
-                        ]
-                    },
-                ),
+                ("/tf", "tf2_msgs/TFMessage", {"transforms": transforms}),
                 (
                     "/carla/ego_vehicle/rgb_front/image",
                     "sensor_msgs/Image",
-                    _image(t, "ego_vehicle/rgb_front", i),
+                    _image(t, "ego_vehicle/rgb_front", i, camera_size),
                 ),
                 (
                     "/carla/ego_vehicle/rgb_front/camera_info",
                     "sensor_msgs/CameraInfo",
-                    {
-                        "header": _header(t, "ego_vehicle/rgb_front"),
-                        "height": 24,
-                        "width": 32,
-                        "distortion_model": "plumb_bob",
-                        "d": [0.0] * 5,
-                        "k": [16.0, 0, 16.0, 0, 16.0, 12.0, 0, 0, 1],
-                        "r": [1.0, 0, 0, 0, 1, 0, 0, 0, 1],
-                        "p": [16.0, 0, 16, 0, 0, 16, 12, 0, 0, 0, 1, 0],
-                        "binning_x": 0,
-                        "binning_y": 0,
-                        "roi": {
-                            "x_offset": 0,
-                            "y_offset": 0,
-                            "height": 0,
-                            "width": 0,
-                            "do_rectify": False,
-                        },
-                    },
+                    _camera_info(t, "ego_vehicle/rgb_front", camera_size),
                 ),
                 (
                     "/carla/ego_vehicle/lidar",
@@ -325,11 +394,24 @@ def write_carla_bag(
             if depth:
                 msgs.append(
                     (
-                        "/carla/ego_vehicle/depth_front/image",
+                        DEPTH_TOPIC,
                         "sensor_msgs/Image",
-                        _depth_image(t, "ego_vehicle/depth_front", i),
+                        _depth_image(t, "ego_vehicle/depth_front", i, depth_size),
                     )
                 )
+                if depth_info:
+                    size = depth_size or CAMERA_SIZE
+                    msgs.append(
+                        (
+                            "/carla/ego_vehicle/depth_front/camera_info",
+                            "sensor_msgs/CameraInfo",
+                            _camera_info(t, "ego_vehicle/depth_front", size),
+                        )
+                    )
+            if semantic_lidar is not None:
+                frame = semantic_lidar.removeprefix("/carla/")
+                msgs = [m for m in msgs if m[0] != semantic_lidar]
+                msgs.append((semantic_lidar, "sensor_msgs/PointCloud2", _semantic_cloud(t, frame)))
             if with_status:
                 msgs.append(
                     (
@@ -353,6 +435,8 @@ def write_carla_bag(
                     edit_objects(i, array)
                 msgs.append((objects_topic, "derived_object_msgs/ObjectArray", array))
             for topic, name, msg in msgs:
+                if edit_message is not None:
+                    edit_message(topic, i, msg)
                 w.write_message(topic, sch[name], msg, log_time=log, publish_time=log)
         w.finish()
     return path

@@ -337,13 +337,29 @@ def _set(actor, key, value):
         (TRUCK, _set(TRUCK, "loc_y", None), "bounding_box.loc_y", "missing"),
     ],
 )
-def test_malformed_bounding_box_is_refused_naming_file_and_field(
+def test_malformed_bounding_box_leaves_out_the_ground_truth_with_a_note(
     tmp_path, actor, edit, field, reason
 ):
+    """The boxes are optional: one malformed vehicle (frame 2 of 4) leaves out every frame's
+    boxes, the note naming the file and field; the LiDAR, camera, poses and action stay."""
     ep = build_episode(tmp_path)
     bad = _edit_frame(ep, FRAMES[2], edit)
+    rec = load(discover([str(ep)], SourceOptions())[0], SourceOptions())
+    assert rec.actors == []
+    assert [len(rec.lidar[a]) for a in ("ego", "cav1")] == [4, 4] and len(rec.images["ego"]) == 4
+    assert len(rec.poses["cav1"]) == 4 and len(rec.actions) == 4
+    note = rec.notes["objects_left_out"]
+    assert note.startswith(
+        f"ground-truth objects left out: other_actors of {bad}: other_actors.{actor}.{field}: "
+    )
+    assert reason in note and note.endswith("(trial kept: ground-truth objects is optional)")
+
+
+def test_a_box_that_places_a_lidar_is_required(tmp_path):
+    """The first box of an agent's vehicle places its LiDAR (`extent_z`): without it the episode
+    is refused, as any required stream's fault is."""
+    ep = build_episode(tmp_path)
+    bad = _edit_frame(ep, FRAMES[0], lambda a: a[str(CAV)].pop("bounding_box"))
     with pytest.raises(DataError) as err:
         load(discover([str(ep)], SourceOptions())[0], SourceOptions())
-    assert err.value.path == str(bad)
-    assert err.value.problem.startswith(f"other_actors.{actor}.{field}: ")
-    assert reason in err.value.problem
+    assert err.value.path == str(bad) and "bounding_box" in err.value.problem

@@ -373,8 +373,14 @@ def test_the_objects_topic_comes_from_the_topic_map(tmp_path):
     item = SourceItem(str(default_bag), FORMAT_ROSBAG2)
     assert load(item, SourceOptions(topic_map=str(toml))).actors == []  # "" reads none
     toml.write_text('objects_topic = "/carla/ego_vehicle/odometry"\n')
-    with pytest.raises(DataError, match="is nav_msgs/msg/Odometry, not derived_object_msgs"):
-        load(item, SourceOptions(topic_map=str(toml)))
+    rec = load(item, SourceOptions(topic_map=str(toml)))  # an optional stream: kept, noted
+    assert rec.actors == [] and len(rec.lidar["ego"]) == 3
+    assert rec.notes["objects_left_out"] == (
+        f"ground-truth objects left out: /carla/ego_vehicle/odometry in {default_bag}: it is "
+        "nav_msgs/msg/Odometry, not derived_object_msgs/msg/ObjectArray; set the topic map's "
+        'objects_topic to the bag\'s ObjectArray topic, or "" to read no ground-truth boxes '
+        "(trial kept: ground-truth objects is optional)"
+    )
     toml.write_text('objects_pose = "top"\n')
     with pytest.raises(UserError, match="objects_pose must be one of bottom, center"):
         load_topic_map(str(toml))
@@ -430,12 +436,17 @@ def _set(path, value):
         ),
     ],
 )
-def test_malformed_objects_are_refused_naming_the_field(tmp_path, edit, words):
+def test_malformed_objects_are_left_out_with_a_note_naming_the_field(tmp_path, edit, words):
+    """The objects are optional: one malformed message leaves out every frame's boxes (not only
+    its own: a trial's ground truth is whole or absent), and the trial is kept with its sensors."""
     path = write_carla_bag(tmp_path / "bad.mcap", frames=3, objects=True, edit_objects=edit)
-    with pytest.raises(DataError) as err:
-        load(SourceItem(str(path), FORMAT_ROSBAG2), SourceOptions())
-    assert err.value.path == str(path) and OBJECTS_TOPIC in err.value.problem
-    assert words in err.value.problem, err.value.problem
+    rec = load(SourceItem(str(path), FORMAT_ROSBAG2), SourceOptions())
+    assert rec.actors == [] and len(rec.lidar["ego"]) == 3 and len(rec.images["ego"]) == 3
+    note = rec.notes["objects_left_out"]
+    assert note.startswith(f"ground-truth objects left out: {OBJECTS_TOPIC} in {path}: ")
+    assert words in note and note.endswith("(trial kept: ground-truth objects is optional)")
+    # the quaternion normalised in the boxes is not noted: the boxes were not kept
+    assert "quaternions_normalised" not in rec.notes
 
 
 def test_objects_of_no_vehicle_class_are_skipped_unread(tmp_path):

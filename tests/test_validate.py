@@ -3,10 +3,10 @@ is finite and in range, whichever adapter read it; quaternions are refused far f
 
 import numpy as np
 import pytest
-from conftest import make_recording
+from conftest import CAM, make_recording
 
 from mmcd_data.errors import DataError
-from mmcd_data.trial import CameraIntrinsics
+from mmcd_data.trial import CameraIntrinsics, Stamped
 from mmcd_data.validate import QUATERNION_NORMALISE_TOL, unit_quaternion, validate_recording
 
 
@@ -77,3 +77,47 @@ def test_quaternion_tolerance():
     ):
         with pytest.raises(ValueError):
             unit_quaternion(bad)
+
+
+def _depth(rec, agent, shape):
+    rec.depth[agent] = [Stamped(s.t_ns, np.full(shape, 5000, np.uint16)) for s in rec.images[agent]]
+
+
+def test_an_optional_stream_that_does_not_fit_is_left_out_with_a_note():
+    """Whichever adapter read it (our own MCAP too): depth of another size than the camera's
+    calibration, depth of an agent without a camera, actors whose times go backwards are left
+    out, each with a note naming the topic and file; the required streams are untouched."""
+    rec = make_recording(n_frames=3)
+    _depth(rec, "ego", (CAM.height, CAM.width))  # fits: kept
+    _depth(rec, "cav1", (CAM.height // 2, CAM.width // 2))
+    rec.actors = [Stamped(t, {"hazard": None, "actors": []}) for t in (200, 100, 300)]
+    validate_recording(rec)
+    assert list(rec.depth) == ["ego"] and rec.actors == []
+    assert len(rec.images["cav1"]) == len(rec.lidar["cav1"]) == 3
+    assert rec.notes == {
+        "cav1_depth_left_out": (
+            f"cav1 depth left out: /cav1/camera/front/depth in {rec.path}: message 0 (t=0 ns): "
+            f"depth is {CAM.width // 2}x{CAM.height // 2}, not {CAM.width}x{CAM.height} as the "
+            "camera calibration says (depth must be registered to the camera) (trial kept: cav1 "
+            "depth is optional)"
+        ),
+        "actors_left_out": (
+            f"ground-truth actors left out: /ground_truth/actors in {rec.path}: time goes "
+            "backwards in ground-truth actors at message 1: 100 ns after 200 ns (trial kept: "
+            "ground-truth actors is optional)"
+        ),
+    }
+    camera_less = make_recording(n_frames=3)
+    _depth(camera_less, "cav1", (CAM.height, CAM.width))
+    del camera_less.images["cav1"]
+    validate_recording(camera_less)
+    assert camera_less.depth == {}
+    assert "cav1 has no camera images to register it to" in camera_less.notes["cav1_depth_left_out"]
+
+
+def test_a_required_stream_that_does_not_fit_still_refuses():
+    rec = make_recording(n_frames=3)
+    _depth(rec, "cav1", (CAM.height // 2, CAM.width // 2))  # would be a note
+    rec.lidar["ego"][1] = Stamped(rec.lidar["ego"][1].t_ns, np.full((4, 4), np.nan, np.float32))
+    with pytest.raises(DataError, match="/ego/lidar message 1 .*: 4 of 4 points are NaN"):
+        validate_recording(rec)

@@ -33,7 +33,13 @@ from tqdm import tqdm
 
 from mmcd_data import __version__, object_store, schema, sources, writer_lock
 from mmcd_data.atomic import remove_partials, write_json, write_text
-from mmcd_data.card import GROUND_TRUTH_COUNTS, merge_hazard, notes_summary, write_card
+from mmcd_data.card import (
+    GROUND_TRUTH_COUNTS,
+    merge_hazard,
+    notes_summary,
+    optional_streams,
+    write_card,
+)
 from mmcd_data.engine import Done, check_engine, map_ordered
 from mmcd_data.errors import DataError, UserError
 from mmcd_data.ingest.per_source import (
@@ -538,6 +544,7 @@ def creation(
         "ground_truth": {
             k: {g: v.get(g, 0) for g in GROUND_TRUTH_COUNTS} for k, v in hazard.items()
         },
+        **optional_streams(hazard, report.quarantine),
     }
 
 

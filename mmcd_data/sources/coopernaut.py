@@ -32,9 +32,12 @@ are vehicles) sorted by id: centre = the actor's transform applied to the box's 
 no `loc_*`, to (0, 0, extent_z): the box standing on the actor's origin), size = 2 × extents,
 yaw = the right-handed heading of the converted transform, velocity = `velocity_vec` with y
 negated (or, with none, the planar `velocity` along the heading); class from the blueprint
-(`BLUEPRINT_CLASSES`, else "car"). A vehicle without a well-formed box is refused, the reason
-naming `other_actors.<id>.bounding_box.<field>`. Actors that scenario runner spawns outside its
-pool (scenario 10's row of parked trucks) are not in `other_actors`, so not in the ground truth.
+(`BLUEPRINT_CLASSES`, else "car"). The ground truth is optional (validate.leave_out): a vehicle
+without a well-formed box leaves out the episode's ground truth, every frame's (a trial's boxes are
+whole or absent), with a note naming the file and `other_actors.<id>.bounding_box.<field>`; the
+episode is kept. The box's `extent_z` of an agent's own vehicle also places its LiDAR (below), so
+there it is required. Actors that scenario runner spawns outside its pool (scenario 10's row of
+parked trucks) are not in `other_actors`, so not in the ground truth.
 
 Every file is read through the path rule of sources/paths.py (nothing outside the source root,
 no FIFO) and every number through the shared validator (mmcd_data/validate.py) as it is read, so
@@ -67,6 +70,7 @@ from mmcd_data.validate import (
     check_pose,
     check_scalar,
     decode_image,
+    leave_out,
 )
 
 AUTOCAST_SCENARIOS = {6: "overtaking", 8: "left_turn", 10: "red_light"}
@@ -100,6 +104,7 @@ BLUEPRINT_CLASSES = {
 MIN_EXTENT_M, MAX_EXTENT_M = 0.01, 50.0
 # boxes rounded to 0.1 mm (0.1 mrad, 0.1 mm/s), as the generator's are (sim/ground_truth.py)
 BOX_DIGITS = 4
+ACTORS_KIND = "objects_left_out"  # the note kind, as a ROS 2 bag's invalid objects topic makes
 
 
 def is_episode(path: Path) -> bool:
@@ -346,6 +351,18 @@ class _Episode:
         }
         self.rgb = _sensor_dirs(episode, "RGB", root).get(ego_id)
         self.image_size: tuple[int, int] | None = None
+        self.actors_problem: DataError | None = None  # why the ground truth was left out
+
+    def add_actors(self, path: Path, other_actors: dict, t: int) -> None:
+        """The frame's ground truth, unless an earlier frame's left it out; a malformed vehicle
+        leaves it out for the episode (optional: the frame's sensors, poses and action stay)."""
+        if self.actors_problem is not None:
+            return
+        try:
+            self.rec.actors.append(Stamped(t, actors_message(path, other_actors)))
+        except DataError as e:
+            self.actors_problem = e
+            self.rec.actors = []
 
     def add_frame(self, path: Path, m: dict, t: int) -> None:
         rec, where = self.rec, str(path)
@@ -354,7 +371,7 @@ class _Episode:
             raise ValueError(f"ego_vehicle_id {ego_id} differs from the episode's first frame")
         if not isinstance(m["other_actors"], dict):
             raise DataError(path, f"other_actors: is {_kind(m['other_actors'])}, not an object")
-        rec.actors.append(Stamped(t, actors_message(path, m["other_actors"])))
+        self.add_actors(path, m["other_actors"], t)
         actors = {str(k): v for k, v in m["other_actors"].items()}
         for actor_id, agent in self.agents.items():
             actor = actors.get(actor_id)
@@ -444,6 +461,10 @@ def load_coopernaut(item: SourceItem, options: SourceOptions) -> Recording:
         f = float(w / (2 * np.tan(np.radians(CAMERA_FOV_DEG) / 2)))
         rec.cameras[schema.EGO] = CameraIntrinsics(w, h, f, f, w / 2, h / 2)
         rec.camera_mounts[schema.EGO] = _camera_mount()
+    if ep.actors_problem is not None:
+        e = ep.actors_problem
+        where = f"other_actors of {e.path}"
+        leave_out(rec, ACTORS_KIND, "ground-truth objects", where, e.problem)
     ref = rec.lidar.get(schema.EGO, [])
     rec.info = replace(info, rate_hz=measured_rate_hz([s.t_ns for s in ref], CARLA_FPS))
     return rec

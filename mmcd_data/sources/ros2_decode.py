@@ -9,6 +9,8 @@ Fields read, per type:
 - sensor_msgs/PointCloud2: fields (name, offset, datatype, count), is_bigendian, point_step,
   row_step, height, width, data, is_dense → (N, 4) float32 x, y, z, intensity; when is_dense is
   false the message declares invalid points may be present, and non-finite points are dropped;
+  a cloud of CARLA's semantic LiDAR (SEMANTIC_LIDAR_FIELDS, no intensity) is told apart
+  (`is_semantic_cloud`) so the adapter can ignore it;
 - sensor_msgs/CameraInfo: width, height, k → CameraIntrinsics;
 - nav_msgs/Odometry: pose.pose (position, orientation) → pose; twist.twist.linear → speed;
   (every position and quaternion through `checked_pose`: finite, quaternion of unit norm);
@@ -20,7 +22,8 @@ Fields read, per type:
   truck (OBJECT_CLASSES; other classes are skipped unread), then `actors_message`: the
   schema.TOPIC_ACTORS dict (box centre, size l/w/h, yaw about +z, velocity, in the world frame).
 Each decoder raises ValueError with the reason; the adapter turns it into DataError naming file
-and topic.
+and topic, or, for an optional topic (a depth camera, the objects), into a note leaving that topic
+out of the trial (sources/ros2_optional.py).
 """
 
 from __future__ import annotations
@@ -125,6 +128,18 @@ def compressed_to_jpeg(msg: Any) -> bytes:
             f"({noise or 'OpenCV returned nothing'})"
         )
     return encode_jpeg(img)
+
+
+# CARLA's semantic LiDAR (sensor.lidar.ray_cast_semantic) as carla-ros-bridge publishes it
+# (carla_ros_bridge/semantic_lidar.py): x, y, z, CosAngle, ObjIdx, ObjTag, and no intensity.
+SEMANTIC_LIDAR_FIELDS = ("CosAngle", "ObjIdx", "ObjTag")
+
+
+def is_semantic_cloud(msg: Any) -> bool:
+    """A PointCloud2 of CARLA's semantic LiDAR: a semantic field and no intensity. It is not a
+    LiDAR of the contract (x, y, z, intensity), so the adapter ignores it with a note."""
+    names = {f.name for f in msg.fields}
+    return "intensity" not in names and bool(names & set(SEMANTIC_LIDAR_FIELDS))
 
 
 def pointcloud_to_xyzi(msg: Any) -> np.ndarray:

@@ -22,8 +22,9 @@ from mmcd_data import schema
 from mmcd_data.errors import UserError
 
 CAMERA, LIDAR, ODOMETRY, STATUS, CONTROL = "camera", "lidar", "odometry", "status", "control"
-# A depth camera registered to the front camera (same pose and resolution as carla-ros-bridge's
-# `depth_front` placed with `rgb_front`): its image becomes the camera's depth channel.
+# A depth camera: its image becomes the front camera's depth channel, as it is when it has the
+# camera's pose and size (carla-ros-bridge's `depth_front` placed with `rgb_front`), registered by
+# reprojection when its own camera_info and /tf mount say otherwise (sources/ros2_optional.py).
 DEPTH = "depth"
 STREAMS = (DEPTH, CAMERA, LIDAR, ODOMETRY, STATUS, CONTROL)  # depth first: it claims its topic
 STREAM_TYPES = {
@@ -41,6 +42,12 @@ OBJECTS_TYPE = "derived_object_msgs/msg/ObjectArray"
 # is centred on 0, 0, 0) puts it at the box centre ("center").
 OBJECTS_POSES = ("bottom", "center")
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+POINTCLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
+# A PointCloud2 topic whose name says semantic (carla-ros-bridge names the sensor by its id, e.g.
+# /carla/<role>/semantic_lidar) is CARLA's semantic LiDAR: x, y, z, CosAngle, ObjIdx, ObjTag, no
+# intensity. No LiDAR pattern takes it (a `lidar*` would take `lidar_semantic`); the adapter notes
+# it as ignored. A semantic cloud under another name is told by its fields when it is read.
+SEMANTIC_LIDAR_GLOB = "*semantic*"
 ROLE_TOPIC_RE = re.compile(r"^/carla/([^/]+)/(.+)$")
 WORLD_FRAMES = ("map", "world")
 
@@ -164,6 +171,7 @@ class ResolvedTopics:
     frames: dict[str, str]  # agent → its base frame in /tf (the role name)
     tf_topics: tuple[str, ...]
     objects: str | None = None  # the topic of ground-truth boxes (OBJECTS_TYPE), if the bag has it
+    semantic_lidar: tuple[str, ...] = ()  # semantic LiDAR topics no stream took (noted, not read)
 
     def topic(self, agent: str, stream: str) -> str | None:
         return self.streams.get((agent, stream))
@@ -187,11 +195,16 @@ def _match_role_streams(
                 if fnmatch.fnmatchcase(suffix, pattern)
                 and types[t] in STREAM_TYPES[stream]
                 and t not in found.values()
+                and not (stream == LIDAR and is_semantic_lidar_topic(suffix, types[t]))
             )
             if hits:
                 found[stream] = hits[0]
                 break
     return found
+
+
+def is_semantic_lidar_topic(topic: str, ros_type: str) -> bool:
+    return ros_type == POINTCLOUD_TYPE and fnmatch.fnmatchcase(topic.lower(), SEMANTIC_LIDAR_GLOB)
 
 
 def resolve_topics(types: dict[str, str], tmap: TopicMap) -> ResolvedTopics:
@@ -214,11 +227,17 @@ def resolve_topics(types: dict[str, str], tmap: TopicMap) -> ResolvedTopics:
             agent, _, stream = target.partition(".")
             streams[(agent, stream)] = topic
     frames = {agent: role for role, agent in agent_of.items()}
+    taken = set(streams.values())
     return ResolvedTopics(
         streams,
         frames,
         tuple(t for t in tmap.tf_topics if types.get(t) == TF_TYPE),
         tmap.objects_topic if types.get(tmap.objects_topic) == OBJECTS_TYPE else None,
+        tuple(
+            sorted(
+                t for t, ty in types.items() if is_semantic_lidar_topic(t, ty) and t not in taken
+            )
+        ),
     )
 
 

@@ -7,6 +7,7 @@ Interface (for the model-family dispatch of fit / eval / reproduce):
 
     cfg = STGConfig(collaborative=True)           # False: the single-vehicle variant (a -solo case)
     train = load_graph_set(Path("DATASET/cases/A/train"), cfg)   # UserError without depth
+    train.used_trials, train.skipped_trials       # trials with the ego's depth, and without
     model, history = fit_stg(train, cfg)          # history: per-epoch mean BCE
     test = load_graph_set(Path("DATASET/cases/A/test"), cfg)
     p = predict_stg(model, test)                  # (N,) brake probabilities, in test.keys order
@@ -72,6 +73,18 @@ class GraphSet:
     brake: np.ndarray  # (N,) float32
     keys: list[str]
     scenarios: list[str]
+    # STG reads RGB-D: the trials whose samples carry the ego's depth are used, the others (a
+    # depth camera left out at ingest, or none recorded: docs/data-contract.md §3.6) are not
+    used_trials: tuple[str, ...] = ()
+    skipped_trials: tuple[str, ...] = ()
+
+    def usage(self, folder: str | Path) -> str:
+        """One line: which trials of `folder` STG uses, and which it cannot (no depth)."""
+        n = len(self.used_trials) + len(self.skipped_trials)
+        line = f"STG: {folder}: {len(self.used_trials)} of {n} trial(s) have depth and are used"
+        if self.skipped_trials:
+            line += f"; without depth, not used: {', '.join(self.skipped_trials)}"
+        return line
 
 
 def node_features(g: og.MergedGraph, window: int) -> torch.Tensor:
@@ -119,13 +132,15 @@ def load_graph_set(split_folder: Path, cfg: STGConfig) -> GraphSet:
     detections: dict[tuple[str, int], dict[str, tuple[list[og.Detection], np.ndarray]]] = {}
     metas: dict[tuple[str, int], dict] = {}
     actors_of: tuple[str, dict] = ("", {})
-    any_depth = False
+    trials: dict[str, bool] = {}  # trial → whether a sample of it has the ego's depth
     for meta, depth, where in _views(data.folder):
         trial, frame = meta[schema.META_TRIAL_ID], int(meta[schema.META_FRAME])
         if actors_of[0] != trial:
             actors_of = (trial, _trial_actors(root, trial))
         actors = actors_of[1].get(int(meta[schema.META_T_NS]), [])
-        any_depth |= bool(depth)
+        # the ego builds its own graph from its RGB-D (docs/model.md §9): without its depth a
+        # trial's graphs would be empty or a collaborator's only, labels without an input
+        trials[trial] = trials.get(trial, False) or schema.EGO in depth
         per_agent = {}
         for agent, entry in sample_meta.agents(meta).items():
             if agent in depth and entry.get(schema.META_CAMERA) is not None:
@@ -140,13 +155,17 @@ def load_graph_set(split_folder: Path, cfg: STGConfig) -> GraphSet:
                     view.pose,
                 )
         detections[(trial, frame)], metas[(trial, frame)] = per_agent, meta
-    if not any_depth:
+    used = tuple(sorted(t for t, has in trials.items() if has))
+    if not used:
         raise UserError(
-            f"{root}: the dataset has no depth images ({schema.MEMBER_DEPTH.format(agent='*')}); "
-            f"generate it with `mmcd-data generate --depth` (or ingest a source with depth cameras)"
+            f"{root}: no depth images ({schema.MEMBER_DEPTH.format(agent=schema.EGO)}) in any of "
+            f"the {len(trials)} trial(s) of {data.folder}; STG reads RGB-D: generate the set with "
+            "`mmcd-data generate --depth` (or ingest a source with depth cameras)"
         )
     items, brake, keys, scenarios = [], [], [], []
     for (trial, frame), meta in sorted(metas.items()):
+        if trial not in used:
+            continue
         before = metas.get((trial, frame - 1))
         period_ns = int(meta[schema.META_T_NS]) - int(before[schema.META_T_NS]) if before else 0
         rate = 1e9 / period_ns if period_ns > 0 else schema.DEFAULT_RATE_HZ
@@ -154,7 +173,8 @@ def load_graph_set(split_folder: Path, cfg: STGConfig) -> GraphSet:
         brake.append(float(meta[schema.META_BRAKE]))
         keys.append(schema.sample_key(trial, frame))
         scenarios.append(str(meta[schema.META_SCENARIO]))
-    return GraphSet(items, np.array(brake, np.float32), keys, scenarios)
+    skipped = tuple(sorted(t for t in trials if t not in used))
+    return GraphSet(items, np.array(brake, np.float32), keys, scenarios, used, skipped)
 
 
 def _trial_actors(root: Path, trial: str) -> dict[int, list[dict]]:

@@ -51,11 +51,13 @@ def check_case(case) -> None:
 
 def missing_depth(case_folder: str | Path) -> str | None:
     """Why STG cannot run on this case folder (its train shards hold no depth image), or None;
-    read from the first shard's tar headers only."""
+    read from the shards' tar headers only, shard by shard until one holds depth (a set may have
+    depth in some trials only: the others are left out, `stg.GraphSet.usage`)."""
     split = open_split(case_folder, "train")
-    with tarfile.open(split.shards[0].path) as tar:
-        if any(name.endswith(schema.DEPTH_SUFFIX) for name in tar.getnames()):
-            return None
+    for shard in split.shards:
+        with tarfile.open(shard.path) as tar:
+            if any(name.endswith(schema.DEPTH_SUFFIX) for name in tar.getnames()):
+                return None
     return (
         f"{split.folder} holds no depth images; "
         "STG needs a set generated with `mmcd-data generate --depth` "
@@ -87,7 +89,9 @@ def _fit(cfg) -> dict:
             raise UserError(f"{path}: was trained with other settings; use another --out")
         return {"out": str(out), "history": saved.get("history", [])}
     started = time.perf_counter()
-    model, history = stg.fit_stg(stg.load_graph_set(split.folder, scfg), scfg)
+    train = stg.load_graph_set(split.folder, scfg)
+    print(train.usage(split.folder), flush=True)
+    model, history = stg.fit_stg(train, scfg)
     print(
         f"STG: {scfg.epochs} epochs in {time.perf_counter() - started:.1f} s, "
         f"last loss {history[-1]:.4f}",
@@ -105,6 +109,8 @@ def _fit(cfg) -> dict:
                 "case": split.case.folder,
                 "settings": settings,
                 "history": history,
+                "trials_used": list(train.used_trials),
+                "trials_without_depth": list(train.skipped_trials),
             },
             "epoch": scfg.epochs,
             "step": 0,
@@ -141,6 +147,7 @@ def evaluate_stg(cfg: evaluate.EvalConfig) -> dict:
     test = stg.load_graph_set(
         split.folder, scfg
     )  # refuses a folder of the other variant (solo / connected)
+    print(test.usage(split.folder), flush=True)
     p = torch.from_numpy(np.asarray(stg.predict_stg(model, test), dtype=np.float32)).clamp(
         1e-7, 1 - 1e-7
     )
@@ -162,6 +169,8 @@ def evaluate_stg(cfg: evaluate.EvalConfig) -> dict:
         "ps_bytes": {"graph": ps} if ps else {},
         "ps_bytes_total": ps or None,
         "ps_source": ps_source(scfg, ps),
+        "trials_used": list(test.used_trials),  # STG scores the trials with depth only
+        "trials_without_depth": list(test.skipped_trials),
         "n_frames": len(test.brake),
         "n_brake_frames": int(brake.sum()),
         "seconds": seconds,
