@@ -296,7 +296,7 @@ def test_rgb_weights_file_initialises_the_trunk(world, tmp_path):
     )
 
 
-def test_balanced_brake_weight_counts_the_training_samples_only(tmp_path):
+def test_balanced_brake_weight_counts_the_training_samples_only(tmp_path, capsys):
     from mmcd_model.training.train import resolve_brake_weight
 
     labels = np.array([1, 1] + [0] * 8 + [1] + [0] * 2, np.float32)
@@ -307,17 +307,24 @@ def test_balanced_brake_weight_counts_the_training_samples_only(tmp_path):
         "red_light": 2 / 1,
     }
     assert resolve_brake_weight(2.5, np.zeros(3), ["overtaking"] * 3, tmp_path) == 2.5
-    with pytest.raises(UserError, match="training samples has none"):
-        resolve_brake_weight("balanced", np.zeros(10, np.float32), ["overtaking"] * 10, tmp_path)
     with pytest.raises(
-        UserError, match="of every scenario among the training samples; red_light has none"
+        UserError, match="'balanced' needs brake frames, and the training samples have none"
     ):
-        resolve_brake_weight(
-            "balanced_per_scenario",
-            np.r_[labels[:10], 0, 0],
-            scenarios[:10] + ["red_light"] * 2,
-            tmp_path,
-        )
+        resolve_brake_weight("balanced", np.zeros(10, np.float32), ["overtaking"] * 10, tmp_path)
+    # a scenario without brake frames has none to weigh: 1, said; none at all is an error
+    assert resolve_brake_weight(
+        "balanced_per_scenario",
+        np.r_[labels[:10], 0, 0],
+        scenarios[:10] + ["red_light"] * 2,
+        tmp_path,
+        say=True,
+    ) == {"overtaking": 8 / 2, "red_light": 1.0}
+    assert "no brake frame among the training samples of red_light" in capsys.readouterr().err
+    with pytest.raises(
+        UserError,
+        match="'balanced_per_scenario' needs brake frames, and the training samples have none",
+    ):
+        resolve_brake_weight("balanced_per_scenario", np.zeros(4), ["overtaking"] * 4, tmp_path)
 
 
 def test_per_scenario_weights_reach_the_loss_of_each_frame(world, tmp_path, monkeypatch):

@@ -199,6 +199,7 @@ def train_data(
         cached.brake[train_rows],
         [cached.scenarios[i] for i in train_rows],
         Path(cfg.data),
+        say=ranks.main,
     )
     return TrainData(split, cached, pin, val_rows, train_rows, plan, weight)
 
@@ -306,34 +307,49 @@ def parse_brake_weight(text: str) -> float | str:
 
 
 def resolve_brake_weight(
-    setting: float | str, labels: np.ndarray, scenarios: Sequence[str], data: Path
+    setting: float | str,
+    labels: np.ndarray,
+    scenarios: Sequence[str],
+    data: Path,
+    say: bool = False,
 ) -> float | dict[str, float]:
     """A number as given; "balanced" = drive frames / brake frames among the samples the model
     learns from (`labels`, with their `scenarios`: the train split without its validation
-    trials; never the test split); "balanced_per_scenario" = {scenario: that ratio within it}."""
+    trials; never the test split); "balanced_per_scenario" = {scenario: that ratio within it}.
+
+    A scenario whose training samples hold no brake frame has no brake frame to weigh: its
+    weight is 1 (said on stderr when `say`), so a small dataset of one's own, where a scenario's
+    few training trials happen not to brake, trains with the default preset. Training samples
+    without any brake frame at all are an error: there is no decision to learn."""
     if setting not in BALANCED:
         return float(setting)
     labels = np.asarray(labels) > 0.5
-    if setting == "balanced":
+    if setting == "balanced" or not labels.any():
         return _drive_per_brake(
             labels,
-            f"{data}: brake_weight = 'balanced' needs brake frames among the training samples",
+            f"{data}: brake_weight = {setting!r} needs brake frames, and the training samples "
+            "have none",
         )
     scenarios = np.asarray(scenarios)
-    return {
-        str(name): _drive_per_brake(
-            labels[scenarios == name],
-            f"{data}: brake_weight = 'balanced_per_scenario' "
-            f"needs brake frames of every scenario among the training samples; {name}",
+    names = sorted(set(scenarios.tolist()))
+    without = [name for name in names if not labels[scenarios == name].any()]
+    if say and without:
+        print(
+            f"fit: brake_weight = 'balanced_per_scenario': no brake frame among the training "
+            f"samples of {', '.join(without)}; weight 1 there",
+            file=sys.stderr,
+            flush=True,
         )
-        for name in sorted(set(scenarios.tolist()))
+    return {
+        str(name): 1.0 if name in without else _drive_per_brake(labels[scenarios == name], "")
+        for name in names
     }
 
 
 def _drive_per_brake(brake: np.ndarray, context: str) -> float:
     n = int(brake.sum())
     if n == 0:
-        raise UserError(f"{context} has none")
+        raise UserError(context)
     return (len(brake) - n) / n
 
 
