@@ -89,7 +89,10 @@ def main() -> None:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument(
-        "--workers", type=int, default=None, help="loader workers (default: the preset's)"
+        "--loader-workers",  # as `mmcd-model fit` names them (docs/cli.md §1)
+        type=int,
+        default=None,
+        help="loader worker processes (default: the preset's)",
     )
     ap.add_argument(
         "--threads", type=int, default=None, help="torch intra-op threads (default: torch's)"
@@ -109,7 +112,7 @@ def main() -> None:
         Path(tmp.name), samples=(steps + 2) * cfg0.batch_size * cfg0.frame_stride
     )
     split = open_split(Path(folder) / "train")
-    cfg = train.fit_config(str(folder), "unused", args.preset, workers=args.workers)
+    cfg = train.fit_config(str(folder), "unused", args.preset, workers=args.loader_workers)
     mcfg = train.model_config(cfg, split.case)
     spec = loader.spec_for(mcfg, cfg.frame_stride)
     started = time.perf_counter()

@@ -2,7 +2,8 @@
 arguments into its module's frozen config and calls that module's `run(cfg)`.
 
 Commands import their library module when they run, not here, so `--help` and a bad option do
-not wait for Open3D or matplotlib to load; the edges still point down (docs/architecture.md §2)."""
+not wait for Open3D or matplotlib to load; the edges still point down (docs/architecture.md §2).
+Each joins the app through cli/command.py, under the conventions of docs/cli.md."""
 
 import typer
 
@@ -15,15 +16,16 @@ from cli import (
     data_split,
     data_verify,
 )
+from cli.command import register
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
-app.command("generate")(data_generate.generate)
-app.command("show")(data_show.show)
-app.command("ingest")(data_ingest.ingest)
-app.command("split")(data_split.split)
-app.command("probe")(data_probe.probe)
-app.command("verify")(data_verify.verify)
-app.command("info")(data_info.info)
+register(app, "generate", data_generate.generate)
+register(app, "show", data_show.show)
+register(app, "ingest", data_ingest.ingest)
+register(app, "split", data_split.split)
+register(app, "probe", data_probe.probe)
+register(app, "verify", data_verify.verify)
+register(app, "info", data_info.info)
 
 if __name__ == "__main__":
     app()

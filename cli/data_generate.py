@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import replace
 from pathlib import Path
 
 import typer
 
-from cli.defaults import field_default, given
-from cli.errors import UserError, one_line_errors
+from cli.command import progress_option
+from cli.defaults import declared, field_default
+from cli.errors import UserError
+
+GENERATE = "mmcd_data.sim.generate"  # read from its source: importing it loads Open3D
+
+
+def _default(field: str):
+    return declared(GENERATE, f"GenerateConfig.{field}")
 
 
 def generate(
@@ -19,101 +25,89 @@ def generate(
         "--scenario",
         help="all (the three ground scenarios), aerial, or a comma list of names",
     ),
-    trials: int | None = typer.Option(
-        None, "--trials", help="Trials per scenario (default: GenerateConfig's)"
+    trials: int = typer.Option(_default("trials"), "--trials", help="Trials per scenario"),
+    seed: int = typer.Option(
+        _default("seed"), "--seed", help="Base seed; the same seed gives identical files"
     ),
-    seed: int | None = typer.Option(
-        None,
-        "--seed",
-        help="Base seed; the same seed gives identical files (default: GenerateConfig's)",
+    workers: int = typer.Option(_default("workers"), "--workers", help="Worker processes"),
+    frames: int = typer.Option(_default("frames"), "--frames", help="Frames per trial"),
+    rate: float = typer.Option(_default("rate_hz"), "--rate", help="Frame rate, Hz"),
+    background: int = typer.Option(
+        _default("background"), "--background", help="Background vehicles per trial"
     ),
-    workers: int = typer.Option(min(2, os.cpu_count() or 1), "--workers", help="Worker processes"),
-    frames: int | None = typer.Option(
-        None, "--frames", help="Frames per trial (default: GenerateConfig's)"
+    image_size: str = typer.Option(
+        f"{_default('camera.width')}x{_default('camera.height')}",
+        "--image-size",
+        help="Camera WIDTHxHEIGHT",
     ),
-    rate: float | None = typer.Option(
-        None, "--rate", help="Frame rate, Hz (default: GenerateConfig's)"
+    lidar_channels: int = typer.Option(
+        _default("lidar.channels"), "--lidar-channels", help="LiDAR channels (rows)"
     ),
-    background: int | None = typer.Option(
-        None, "--background", help="Background vehicles per trial (default: GenerateConfig's)"
-    ),
-    image_size: str | None = typer.Option(
-        None, "--image-size", help="Camera WIDTHxHEIGHT (default: CameraSpec's)"
-    ),
-    lidar_channels: int | None = typer.Option(
-        None, "--lidar-channels", help="(default: GenerateConfig's LidarSpec)"
-    ),
-    lidar_azimuths: int | None = typer.Option(
-        None,
+    lidar_azimuths: int = typer.Option(
+        _default("lidar.azimuths"),
         "--lidar-azimuths",
-        help="Rays per channel (1024, the design's, "
-        "takes ≈ 4× the disk; default: GenerateConfig's LidarSpec)",
+        help="Rays per channel (1024, the design's, takes ≈ 4× the disk)",
     ),
-    lidar_range: float | None = typer.Option(
-        None, "--lidar-range", help="Maximum range, m (default: GenerateConfig's LidarSpec)"
+    lidar_range: float = typer.Option(
+        _default("lidar.max_range_m"), "--lidar-range", help="Maximum range, m"
     ),
-    accident_share: float | None = typer.Option(
-        None, "--accident-share", help="Share of accident-prone trials (default: GenerateConfig's)"
+    accident_share: float = typer.Option(
+        _default("accident_share"), "--accident-share", help="Share of accident-prone trials"
     ),
-    progress: bool = typer.Option(True, "--progress/--no-progress"),
-    engine: str | None = typer.Option(
-        None,
+    progress: bool | None = progress_option(),
+    engine: str = typer.Option(
+        _default("engine"),
         "--engine",
-        help="local (worker processes) or ray (one Ray task per "
-        "trial; default: GenerateConfig's, local)",
+        help="local (worker processes) or ray (one Ray task per trial)",
     ),
     ray_address: str | None = typer.Option(
-        None,
+        _default("ray_address"),
         "--ray-address",
-        help="with --engine ray: auto or ray://HOST:PORT "
-        "joins a cluster (default: a local Ray instance of --workers CPUs)",
+        show_default="a local Ray instance of --workers CPUs",
+        help="with --engine ray: auto or ray://HOST:PORT joins a cluster",
     ),
     depth: bool = typer.Option(
-        False,
+        _default("depth"),
         "--depth/--no-depth",
         help="Also record each camera's 16-bit millimetre depth image "
         "(off: the files are as without the option)",
     ),
 ) -> None:
-    """Record built-in scenario trials (RGB + LiDAR of every agent, expert brake) as MCAP files.
+    """Record built-in scenario trials (RGB + LiDAR of every agent, expert brake) as MCAP files."""
+    # The defaults above are GenerateConfig's (mmcd_data/sim/generate.py), read from its source
+    # by cli/defaults.py: importing the generator loads Open3D, which `--help` should not wait for.
+    from mmcd_data import progress as bars
+    from mmcd_data.sim.generate import GenerateConfig, parse_scenarios, run
 
-    Options left out take GenerateConfig's defaults (mmcd_data/sim/generate.py), read when the
-    command runs: importing the generator loads Open3D, which `--help` should not wait for."""
-    with one_line_errors():
-        from mmcd_data.sim.generate import GenerateConfig, parse_scenarios, run
-
-        lidar = field_default(GenerateConfig, "lidar")
-        lidar = replace(
-            lidar,
-            **given(channels=lidar_channels, azimuths=lidar_azimuths, max_range_m=lidar_range),
-        )
-        camera = field_default(GenerateConfig, "camera")
-        if image_size is not None:
-            width, height = _size(image_size)
-            camera = replace(camera, width=width, height=height)
-        if lidar.channels < 1 or lidar.azimuths < 1 or lidar.max_range_m <= 0:
-            raise UserError("LiDAR channels and azimuths must be at least 1 and the range positive")
-        cfg = GenerateConfig(
-            out=out,
-            scenarios=parse_scenarios(scenario),
-            workers=workers,
-            lidar=lidar,
-            camera=camera,
-            progress=progress,
-            depth=depth,
-            **given(
-                trials=trials,
-                seed=seed,
-                frames=frames,
-                rate_hz=rate,
-                background=background,
-                accident_share=accident_share,
-                engine=engine,
-                ray_address=ray_address,
-            ),
-        )
-        paths = run(cfg)
-        print(f"wrote {len(paths)} trials to {out}")
+    lidar = replace(
+        field_default(GenerateConfig, "lidar"),
+        channels=lidar_channels,
+        azimuths=lidar_azimuths,
+        max_range_m=lidar_range,
+    )
+    width, height = _size(image_size)
+    camera = replace(field_default(GenerateConfig, "camera"), width=width, height=height)
+    if lidar.channels < 1 or lidar.azimuths < 1 or lidar.max_range_m <= 0:
+        raise UserError("LiDAR channels and azimuths must be at least 1 and the range positive")
+    cfg = GenerateConfig(
+        out=out,
+        scenarios=parse_scenarios(scenario),
+        trials=trials,
+        seed=seed,
+        workers=workers,
+        frames=frames,
+        rate_hz=rate,
+        background=background,
+        lidar=lidar,
+        camera=camera,
+        accident_share=accident_share,
+        progress=bars.enabled(),
+        depth=depth,
+        engine=engine,
+        ray_address=ray_address,
+    )
+    paths = run(cfg)
+    print(f"wrote {len(paths)} trials to {out}")
 
 
 def _size(text: str) -> tuple[int, int]:

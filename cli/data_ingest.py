@@ -6,10 +6,14 @@ from pathlib import Path
 
 import typer
 
+from cli.command import progress_option
+from cli.dataset_paths import dataset_option
 from cli.defaults import field_default
-from cli.errors import UserError, one_line_errors
+from cli.errors import UserError
+from mmcd_data import progress as bars
 from mmcd_data.ingest.dataset import IngestConfig, run
 from mmcd_data.ingest.presence import parse_require
+from mmcd_data.sources.options import FORMATS  # what discovery can tell apart, and --format forces
 
 
 def _DEFAULT(name: str):  # noqa: N802 — reads like the literal it replaces
@@ -21,16 +25,28 @@ def ingest(
     src: list[Path] = typer.Argument(
         ..., help="MCAP trials, rosbag2 folders, ROS 2 .mcap files or COOPERNAUT folders"
     ),
-    out: str = typer.Option(
-        ...,
-        "--out",
-        help="dataset folder or s3://bucket/prefix (created; rerunning into it resumes)",
+    out: str = dataset_option(
+        "dataset to write (created; rerunning into it resumes)", "DATASET", created=True
     ),
     fmt: str | None = typer.Option(
-        None, "--format", help="force a source format instead of detecting it"
+        _DEFAULT("fmt"),
+        "--format",
+        show_default="detected per source",
+        help=f"force a source format: {', '.join(FORMATS)}",
     ),
     topic_map: Path | None = typer.Option(
         None, "--topic-map", help="TOML overriding the ROS 2 topic map, ego role, brake threshold"
+    ),
+    scenario: str | None = typer.Option(
+        _DEFAULT("scenario"),
+        "--scenario",
+        show_default="the source's own, else unknown",
+        help="scenario of every source of this call that --scenario-map does not name",
+    ),
+    scenario_map: Path | None = typer.Option(
+        None,
+        "--scenario-map",
+        help="TOML whose [scenarios] table maps source paths (relative to it) to scenario names",
     ),
     workers: int = typer.Option(
         _DEFAULT("workers"), "--workers", min=1, help="processes for parallel trials"
@@ -61,7 +77,7 @@ def ingest(
         min=1,
         help="per scenario, so every rank × worker gets a shard",
     ),
-    progress: bool = typer.Option(_DEFAULT("progress"), "--progress/--no-progress"),
+    progress: bool | None = progress_option(),
     engine: str = typer.Option(
         _DEFAULT("engine"),
         "--engine",
@@ -70,35 +86,40 @@ def ingest(
     ray_address: str | None = typer.Option(
         _DEFAULT("ray_address"),
         "--ray-address",
-        help="with --engine ray: auto or ray://HOST:PORT joins a cluster "
-        "(default: a local Ray instance of --workers CPUs)",
+        show_default="a local Ray instance of --workers CPUs",
+        help="with --engine ray: auto or ray://HOST:PORT joins a cluster",
     ),
 ) -> None:
     """Synchronise recorded trials into a dataset: trials/, shards/, manifest, quarantine, card."""
-    with one_line_errors():
-        if max_points < 0 or comm_range <= 0:
-            raise UserError("--max-points must be ≥ 0 and --comm-range > 0")
-        cfg = IngestConfig(
-            sources=tuple(str(p) for p in src),
-            out=str(out),
-            fmt=fmt,
-            topic_map=str(topic_map) if topic_map else None,
-            workers=workers,
-            max_points=max_points or None,
-            comm_range_m=comm_range,
-            brake_threshold=brake_threshold,
-            require=parse_require(require),
-            samples_per_shard=samples_per_shard,
-            min_shards=min_shards,
-            progress=progress,
-            engine=engine,
-            ray_address=ray_address,
-        )
-        report = run(cfg)
-        print(
-            f"{out}: {len(report.trials)} trials "
-            f"({len(report.built)} built, {len(report.skipped)} unchanged), "
-            f"{report.samples} samples in {report.shards} shards, "
-            f"{len(report.quarantine)} quarantine entries "
-            f"({sum(q.get('severity') == 'note' for q in report.quarantine)} notes on kept trials)"
-        )
+    if max_points < 0 or comm_range <= 0:
+        raise UserError("--max-points must be ≥ 0 and --comm-range > 0")
+    if fmt is not None and fmt not in FORMATS:
+        raise UserError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
+    cfg = IngestConfig(
+        sources=tuple(str(p) for p in src),
+        out=out,
+        fmt=fmt,
+        topic_map=str(topic_map) if topic_map else None,
+        scenario=scenario,
+        scenario_map=str(scenario_map) if scenario_map else None,
+        workers=workers,
+        max_points=max_points or None,
+        comm_range_m=comm_range,
+        brake_threshold=brake_threshold,
+        require=parse_require(require),
+        samples_per_shard=samples_per_shard,
+        min_shards=min_shards,
+        progress=bars.enabled(),  # the switch cli/command.py set from --progress/--no-progress
+        engine=engine,
+        ray_address=ray_address,
+    )
+    report = run(cfg)
+    print(
+        f"{out}: {len(report.trials)} trials "
+        f"({len(report.built)} built, {len(report.skipped)} unchanged"
+        + (f", {len(report.renamed)} renamed" if report.renamed else "")
+        + "), "
+        f"{report.samples} samples in {report.shards} shards, "
+        f"{len(report.quarantine)} quarantine entries "
+        f"({sum(q.get('severity') == 'note' for q in report.quarantine)} notes on kept trials)"
+    )

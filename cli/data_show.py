@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from cli.errors import UserError, one_line_errors
-from mmcd_data.errors import DataError
+from cli.errors import UserError
 
 
 # One docstring line: typer's command list shows its line breaks as they are.
@@ -16,15 +16,19 @@ def show(
     out: Annotated[str, typer.Option("--out", help="PNG to write")],
     frame: Annotated[
         int | None,
-        typer.Option("--frame", help="frame index (default: first brake frame, else middle)"),
+        typer.Option(
+            "--frame",
+            show_default="the first brake frame, else the middle one",
+            help="frame index",
+        ),
     ] = None,
 ) -> None:
     """Contact sheet: every agent's camera, all LiDAR from above, the brake timeline."""
     from mmcd_data.show import ShowConfig, run
 
-    with one_line_errors():
-        try:
-            path = run(ShowConfig(trial=trial, out=out, frame=frame))
-        except DataError as e:
-            raise UserError(str(e)) from None
-        typer.echo(f"wrote {path}")
+    # a trial file, not a dataset: no s3:// here. A file that is not there is bad usage (exit 2);
+    # a file that is there but is not a readable trial is a DataError, an input refused (exit 1).
+    if not Path(trial).is_file():
+        raise UserError(f"{trial}: no such trial file")
+    path = run(ShowConfig(trial=trial, out=out, frame=frame))
+    typer.echo(f"wrote {path}")

@@ -21,9 +21,7 @@ from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from tqdm import tqdm
-
-from mmcd_data import card, manifest, sample_meta, samples, schema, shards
+from mmcd_data import card, manifest, progress, sample_meta, samples, schema, shards
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import DataError, UserError
 
@@ -184,13 +182,11 @@ def write_split(
     written = []
     for scenario, group in sorted(by_scenario.items()):
         size = shards.shard_plan(len(group), layout.samples_per_shard, layout.min_shards)
-        stream = tqdm(
+        stream = progress.bar(
             mask_samples(read_samples(root, group), case, split),
             total=len(group),
             desc=f"{case.folder} {split} {scenario}",
             unit="sample",
-            disable=None,
-            leave=False,
         )
         infos = shards.write_shards(stream, out / split, scenario, size)
         written += case_rows(infos, {r["key"]: r for r in group}, case, split)

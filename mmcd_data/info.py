@@ -2,7 +2,8 @@
 
 Per scenario: trials, frames, share of brake frames, mean agents per frame and sample bytes;
 then each case folder present with its train / test sizes. Nothing is re-hashed here: that is
-`mmcd-data verify`.
+`mmcd-data verify`. An s3:// dataset is read from its local copy (docs/data-contract.md §5) and
+named by its URL.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from mmcd_data import manifest, pins, schema
+from mmcd_data import manifest, object_store, pins, schema
 from mmcd_data.card import human
 from mmcd_data.errors import UserError
 from mmcd_data.pins import SPLIT_PIN_FILE as PIN_FILE
@@ -20,7 +21,7 @@ from mmcd_data.pins import SPLIT_PIN_FILE as PIN_FILE
 
 @dataclass(frozen=True)
 class InfoConfig:
-    dataset: Path
+    dataset: Path | str  # a folder, or an s3:// URL
 
 
 def scenario_rows(rows: Iterable[Mapping]) -> list[dict]:
@@ -109,8 +110,11 @@ def dataset_notes(root: Path) -> list[str]:
     return notes
 
 
-def format_info(root: Path, scenarios: list[dict], case_lines: list[dict]) -> str:
-    text = [f"dataset {root}", *dataset_notes(root), ""]
+def format_info(
+    root: Path, scenarios: list[dict], case_lines: list[dict], named: str | None = None
+) -> str:
+    """The report of the local folder `root`, headed by `named` (the URL it was read from)."""
+    text = [f"dataset {named or root}", *dataset_notes(root), ""]
     text.append(
         _table(
             ["scenario", "trials", "frames", "brake", "agents/frame", "bytes"],
@@ -155,12 +159,14 @@ def format_info(root: Path, scenarios: list[dict], case_lines: list[dict]) -> st
 
 
 def run(cfg: InfoConfig) -> str:
-    root = Path(cfg.dataset)
+    # a URL: the cache's copy, which `materialise` has checked is complete (its manifest object)
+    root = object_store.readable_folder(cfg.dataset)
     path = root / schema.MANIFEST
     if not path.is_file():
         raise FileNotFoundError(
             f"{path}: no manifest; is {root} a dataset made by `mmcd-data ingest`?"
         )
-    text = format_info(root, scenario_rows(manifest.read_manifest(path)), case_rows(root))
+    rows = manifest.read_manifest(path)
+    text = format_info(root, scenario_rows(rows), case_rows(root), str(cfg.dataset))
     print(text)
     return text

@@ -189,6 +189,16 @@ def require_complete(remote: Remote, objects: Mapping[str, Any]) -> None:
         )
 
 
+def exists(location: str | os.PathLike) -> bool:
+    """Whether the folder at `location` is there: a local folder, or a prefix holding at least
+    one object that is not hidden. Whether it is complete is each reader's own check."""
+    if not is_url(location):
+        return Path(location).is_dir()
+    remote = Remote.of(location)
+    with storage_errors(remote.url):
+        return bool(listing(filesystem(), remote))
+
+
 def md5_hex(path: Path) -> str:
     h = hashlib.md5(usedforsecurity=False)
     with open(path, "rb") as f:

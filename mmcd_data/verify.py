@@ -20,7 +20,7 @@ from collections import Counter, defaultdict
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
-from mmcd_data import cases, manifest, object_store, pins, sample_meta, schema, shards
+from mmcd_data import cases, manifest, object_store, pins, progress, sample_meta, schema, shards
 from mmcd_data.digest import file_digest
 from mmcd_data.errors import DataError, UserError
 from mmcd_data.mcap.check import check_mcap
@@ -120,7 +120,10 @@ def check_shards(
     for r in rows:
         by_shard[r["shard"]].append(r)
     found: dict[str, dict] = {}
-    for shard, shard_rows in sorted(by_shard.items()):
+    shard_bar = progress.bar(
+        sorted(by_shard.items()), desc=f"verify {folder.name} shards", unit="shard"
+    )
+    for shard, shard_rows in shard_bar:
         path = folder / shard
         if shard.startswith("/") or ".." in shard.split("/"):
             problems.append(f"{label}/{schema.MANIFEST}: shard path {shard!r} leaves the folder")
@@ -156,7 +159,7 @@ def check_trials(root: Path, rows: list[Mapping]) -> list[str]:
         problems.append(
             f"{folder / schema.TRIAL_FILE.format(trial_id=tid)}: trial of the manifest is missing"
         )
-    for tid, path in on_disk.items():
+    for tid, path in progress.bar(on_disk.items(), desc="verify trials", unit="trial"):
         problems += check_mcap(path)
         if tid not in named:
             problems.append(f"{path}: trial has no sample in the manifest")

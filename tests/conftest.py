@@ -16,6 +16,7 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
 import pytest
 from fixtures_path import FIXTURES, in_ci, missing_reason
+from s3_server import s3  # noqa: F401 — the S3 server fixture, for any module that asks
 from synthetic_trial import CAM, PERIOD_NS, make_info, make_jpeg, make_points, make_pose, mount
 
 from mmcd_data import schema

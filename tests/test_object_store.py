@@ -1,6 +1,6 @@
 """Datasets in object storage (docs/data-contract.md §5), against a real S3 server: moto's
-standalone server on 127.0.0.1, started and stopped by this module, reached over HTTP by s3fs as
-any S3 endpoint would be. Nothing here mocks the client.
+standalone server on 127.0.0.1 (tests/s3_server.py), started and stopped for this module, reached
+over HTTP by s3fs as any S3 endpoint would be. Nothing here mocks the client.
 
 A dataset written to s3:// ingests, splits, verifies and trains one epoch from there, with the
 same manifest and shard bytes as the same sources ingested into a local folder; no credential
@@ -12,16 +12,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import logging
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 from model_fixtures import tiny_preset
-from moto.server import ThreadedMotoServer
+from s3_server import BUCKET, KEY_ID, SECRET  # the `s3` fixture itself: tests/conftest.py
 from synthetic_trial import make_trial
 from typer.testing import CliRunner
 
@@ -33,41 +31,8 @@ from mmcd_data.mcap.trial_io import write_trial
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-BUCKET = "mmcd-test"
-KEY_ID = "MMCDTESTKEYID0000000"
-SECRET = "mmcd-test-secret-3c1f7e9a2b"  # grepped for in every output below
 SCENARIOS = ("left_turn", "overtaking")
 OUTPUTS: list[str] = []  # every command's stdout + stderr in this module, for the credential check
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def s3(module_tmp_path):
-    """A running S3 server with one bucket; dummy credentials in this module's environment only."""
-    port = free_port()
-    logging.getLogger("werkzeug").setLevel(
-        logging.ERROR
-    )  # one access-log line per request otherwise
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    with pytest.MonkeyPatch.context() as mp:
-        for name in ("AWS_PROFILE", "AWS_SESSION_TOKEN", "AWS_ENDPOINT_URL", "AWS_CONFIG_FILE"):
-            mp.delenv(name, raising=False)
-        mp.setenv("AWS_ACCESS_KEY_ID", KEY_ID)
-        mp.setenv("AWS_SECRET_ACCESS_KEY", SECRET)
-        mp.setenv("AWS_DEFAULT_REGION", "us-east-1")
-        mp.setenv("AWS_ENDPOINT_URL_S3", f"http://127.0.0.1:{port}")
-        mp.setenv("AWS_SHARED_CREDENTIALS_FILE", str(module_tmp_path / "no-credentials-file"))
-        mp.setenv(object_store.CACHE_ENV, str(module_tmp_path / "cache"))
-        fs = object_store.filesystem()
-        fs.mkdir(BUCKET)
-        yield fs
-    server.stop()
 
 
 def invoke(app, args: list[str]):

@@ -41,7 +41,7 @@ from mmcd_data.card import (
     write_card,
 )
 from mmcd_data.engine import Done, check_engine, map_ordered
-from mmcd_data.errors import DataError, UserError
+from mmcd_data.errors import DataError, InputRefused, UserError
 from mmcd_data.ingest.per_source import (
     NOTE,
     Job,
@@ -479,7 +479,7 @@ def ingest(
                 if report.quarantine
                 else {"path": ", ".join(cfg.sources), "problem": "no source"}
             )
-            raise UserError(
+            raise InputRefused(
                 f"nothing ingested: {len(report.quarantine)} problem(s), first {first['path']}: "
                 f"{first['problem']}"
             )

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +54,7 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.model_selection import GroupKFold
 from threadpoolctl import threadpool_limits
 
-from mmcd_data import cases, manifest, sample_meta, schema, view_targets
+from mmcd_data import cases, manifest, object_store, progress, sample_meta, schema, view_targets
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import DataError, UserError
 from mmcd_data.metrics import accident_detection_rate, balanced_accuracy, imitation_rate
@@ -84,7 +84,7 @@ DIGITS = 4
 class ProbeConfig:
     """`mmcd-data probe DATASET [--case C] [--seed S] [--out FILE]`."""
 
-    dataset: Path
+    dataset: Path | str  # a folder, or an s3:// URL (docs/data-contract.md §5)
     case: str = DEFAULT_CASE
     seed: int = 0
     out: Path | None = None  # default: DATASET/cases/CASE/probe.json
@@ -98,6 +98,19 @@ class ProbeConfig:
     @property
     def out_path(self) -> Path:
         return Path(self.out) if self.out is not None else self.case_dir / PROBE_FILE
+
+    @property
+    def out_named(self) -> str:
+        """probe.json as messages name it: `out_path`, or its URL in an s3:// dataset."""
+        if self.out is not None or not object_store.is_url(self.dataset):
+            return str(self.out_path)
+        folder = schema.case(self.case).folder
+        return object_store.join(self.dataset, f"{schema.CASES_DIR}/{folder}/{PROBE_FILE}")
+
+    @property
+    def writes_dataset(self) -> bool:
+        """Whether the run writes into the dataset: probe.json in the case folder, the cards."""
+        return self.out is None or self.write_cards
 
 
 # --- Reading: one pass over the case's shards, every probe's features at once ------------------
@@ -157,7 +170,13 @@ def collect(
     slots = rgb_agent_slots(rows)
     split_of = {r["key"]: row_split(r) for r in rows}
     tables: dict[tuple[str, str], Table] = defaultdict(Table)
-    for sample in cases.read_samples(case_dir, rows):
+    samples = progress.bar(
+        cases.read_samples(case_dir, rows),
+        total=len(rows),
+        desc=f"probe {case_dir.name}",
+        unit="sample",
+    )
+    for sample in samples:
         where = f"{case_dir}/{sample['__key__']}"
         meta = frame_meta(sample, where)
         table = tables[(split_of[sample["__key__"]], str(meta[schema.META_SCENARIO]))]
@@ -393,7 +412,27 @@ def describe(cfg: ProbeConfig) -> dict:
 
 
 def run(cfg: ProbeConfig) -> dict:
-    """Probe the case folder, write probe.json (atomically) and the cards' Probe section."""
+    """Probe the case folder, write probe.json (atomically) and the cards' Probe section. An
+    s3:// dataset is probed in a local copy: staged and published under the prefix's writer
+    lease when the run writes into it (probe.json, the cards), else read from the cache."""
+    if not object_store.is_url(cfg.dataset):
+        return run_local(cfg)
+    if cfg.out is not None and object_store.is_url(cfg.out):
+        raise UserError(
+            f"{cfg.out}: --out names a local file; without it probe.json goes into the dataset"
+        )
+    if not cfg.writes_dataset:
+        return run_local(replace(cfg, dataset=object_store.readable_folder(cfg.dataset)))
+    return object_store.staged(
+        cfg.dataset,
+        lambda staging: run_local(replace(cfg, dataset=staging)),
+        need_complete=True,
+        command="mmcd-data probe",
+    )
+
+
+def run_local(cfg: ProbeConfig) -> dict:
+    """`run` on the local dataset folder cfg.dataset."""
     if not Path(cfg.dataset).is_dir():
         raise UserError(f"{cfg.dataset}: not a dataset folder")
     case = schema.case(cfg.case)

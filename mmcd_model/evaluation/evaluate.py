@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from mmcd_data import progress
 from mmcd_data.atomic import write_json
 from mmcd_data.missing import format_figure
 from mmcd_data.strict_json import to_plain
@@ -62,9 +63,10 @@ def run(cfg: EvalConfig) -> dict:
     logits, targets, scenarios, message = [], [], [], None
     started = time.perf_counter()
     with torch.no_grad():
-        for batch in loader.eval_batches(
+        batches = loader.eval_batches(
             split.shards, loader.spec_for(mcfg), cfg.batch_size, cfg.workers
-        ):
+        )
+        for batch in progress.bar(batches, desc=f"eval {split.case.folder}", unit="batch"):
             batch = to_device(batch, device)
             logits.append(model(batch).float().cpu())
             targets.append(batch[BK.BRAKE].cpu())

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from mmcd_data import schema
+from mmcd_data import progress, schema
 from mmcd_data.errors import UserError
 from mmcd_model.data import loader
 from mmcd_model.data.batch import model_view, to_device
@@ -45,7 +45,7 @@ STALE_KEYS = (RGB_MASK, LIDAR_MASK, LIDAR_TO_EGO, perturb.EGO_TO_WORLD)
 @dataclass(frozen=True)
 class StressConfig:
     ckpt: str
-    data: str  # DATASET/cases/X/test
+    data: str  # DATASET/cases/X/test, or its s3:// URL (read from a local copy)
     out: str
     student: str | None = None
     seed: int = 0
@@ -271,7 +271,10 @@ def evaluate_grid(
     spec = shared_spec(members)
     grid = Grid()
     with torch.no_grad():
-        for chunk in frame_chunks(cfg, split, spec, lags):
+        chunks = progress.bar(
+            frame_chunks(cfg, split, spec, lags), desc=f"stress {split.case.folder}", unit="batch"
+        )
+        for chunk in chunks:
             batch = to_device(loader.collate(chunk.samples), device)
             older = to_device(loader.collate(chunk.extra), device) if chunk.extra else None
             grid.targets += batch[BK.BRAKE].cpu().tolist()
@@ -414,7 +417,7 @@ def summary(cfg: StressConfig, members: list[Member], split: CaseSplit, names, g
     return {
         "format": "mmcd.stress/1",
         "config": summary_config(cfg),
-        "data": str(split.folder),
+        "data": split.named_as,  # as given: an s3:// split is named by its URL, not its copy
         "case": split.case.folder,
         "models": {
             m.role: {

@@ -11,9 +11,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
 
-from mmcd_data import schema
+from mmcd_data import object_store, schema
 from mmcd_data.errors import UserError
 from mmcd_model.data.augment import Augment
 from mmcd_model.data.case_folder import case_root, read_case
@@ -174,8 +173,9 @@ def fit_config(
 
 def _case_folder(data: str) -> str:
     """The case folder name (`C`, `C-solo`, ...) of the folder `data`, which the preset's
-    [train.per_case.X] tables are chosen by."""
-    return read_case(case_root(Path(data))[0]).folder
+    [train.per_case.X] tables are chosen by; an s3:// case folder is read from its local copy
+    (`Path` would make s3://b/p the local s3:/b/p)."""
+    return read_case(case_root(object_store.readable_folder(data))[0]).folder
 
 
 def model_config(cfg: FitConfig, case: schema.Case) -> ModelConfig:

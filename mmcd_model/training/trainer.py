@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from mmcd_data import progress
 from mmcd_data.atomic import atomic_path
 from mmcd_model.data import augment
 from mmcd_model.data.batch import model_view, to_device
@@ -210,12 +210,11 @@ class Trainer:
         stats = torch.zeros(5, dtype=torch.float64)
         started = time.perf_counter()
         batches = self.plan.batches(epoch)
-        bar = tqdm(
+        bar = progress.bar(
             batches,
             desc=f"epoch {epoch + 1 - self.first_epoch}/{self.cfg.epochs}",
             unit="step",
-            disable=not self.ranks.main,
-            leave=False,
+            here=self.ranks.main,
         )
         for i, global_batch in enumerate(bar):
             self._set_lr()
