@@ -91,13 +91,39 @@ def action(
     brake_raw is 1 for an expert brake, otherwise IDM's deceleration as a fraction of the
     physical maximum, so gentle car-following stays below the label threshold.
     """
-    e = traffic.ego
     horizon = RELEASE_HORIZON_S if braking else TTC_HORIZON_S
     expert = conflict is not None and conflict.ttc_s <= horizon
+    return _action(traffic, st, conflict, expert, accel, yaw_rate)
+
+
+def driven(
+    traffic: Traffic,
+    st: State,
+    conflict: Conflict | None,
+    accel: float,
+    yaw_rate: float,
+    brake: bool,
+) -> Action:
+    """The recorded action of an ego whose brake another policy decided (`policies.py`): `action`
+    with that brake in place of the expert's, so the label is still the motion recorded (IDM's
+    own hard braking counts too); ttc_s is the expert's predicted conflict, and its actor is the
+    cause of a brake when there is one."""
+    return _action(traffic, st, conflict, brake, accel, yaw_rate)
+
+
+def _action(
+    traffic: Traffic,
+    st: State,
+    conflict: Conflict | None,
+    expert: bool,
+    accel: float,
+    yaw_rate: float,
+) -> Action:
+    e = traffic.ego
     # clip_scalar: np.clip's result on one number, without its overhead
     raw = 1.0 if expert else float(clip_scalar(-accel / MAX_DECEL, 0.0, 1.0))
     brake = int(raw >= schema.DEFAULT_BRAKE_THRESHOLD)
-    cause = conflict.actor if expert else None
+    cause = conflict.actor if expert and conflict is not None else None
     if brake and cause is None:
         _, lead = traffic.idm(st)
         cause = int(lead[e]) if lead[e] >= 0 else None

@@ -60,6 +60,9 @@ class Scene:
     hover: Hover | None
     overtake: OvertakePlan | None
     lighting: Lighting
+    # the threat and the cars close behind it (`_Builder.add_platoon`), which the ego must let
+    # pass too; empty in a normal trial
+    hazards: tuple[int, ...] = ()
 
     def traffic(self) -> Traffic:
         return Traffic(self.routes, self.actors, self.ego, self.overtake)
@@ -76,6 +79,7 @@ class _Builder:
         self.route_index = {n: i for i, n in enumerate(list(layout.lanes) + list(extra or {}))}
         self.actors: list[Actor] = []
         self.keep_out: list[tuple[int, float, float]] = []  # (route, s_lo, s_hi)
+        self.platoons: dict[int, list[int]] = {}  # lead actor → the cars close behind it
         self._table: RouteTable | None = None
 
     def table(self) -> RouteTable:
@@ -107,7 +111,8 @@ class _Builder:
         """Two cars close behind the threat: the first sees the threat; the ego must wait for it
         too (the gap is too short to go in), and while it does the second one sees the first."""
         first = self.add_behind(threat, lane, rng.uniform(4.0, 5.5))
-        return [first, self.add_behind(first, lane, rng.uniform(4.0, 5.5))]
+        self.platoons[threat] = [first, self.add_behind(first, lane, rng.uniform(4.0, 5.5))]
+        return list(self.platoons[threat])
 
     def add_behind(self, lead: int, lane: str, gap: float) -> int:
         """A witness car following `lead` closely (bumper gap `gap` m, short headway): it keeps the
@@ -413,6 +418,7 @@ def build_scene(
         hover,
         plan,
         random_lighting(rng),
+        () if threat is None else (threat, *b.platoons.get(threat, ())),
     )
 
 

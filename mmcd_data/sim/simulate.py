@@ -1,6 +1,7 @@
-"""One trial: build the scene, then per frame sense (all agents), decide (expert), move (traffic).
+"""One trial: build the scene, then per frame sense (all agents), decide (a policy, the expert by
+default: `policies.py`), move (traffic; the loop's core is `drive.py`).
 
-Frame i is observed at t = START_NS + i/rate; its action is the expert's decision on that
+Frame i is observed at t = START_NS + i/rate; its action is the policy's decision on that
 observation, and the world then advances by one period with the ego driving by that decision.
 
 Recorded per frame: action = {brake, brake_raw, throttle, steer, speed, ttc_s (first predicted
@@ -22,8 +23,10 @@ import numpy as np
 
 import mmcd_data
 from mmcd_data import schema
-from mmcd_data.sim import expert, ground_truth, memory, raster, sensors
+from mmcd_data.sim import ground_truth, memory, raster, sensors
+from mmcd_data.sim.drive import Drive
 from mmcd_data.sim.meshes import vehicle_mesh
+from mmcd_data.sim.policies import Expert, Policy, recorded_action
 from mmcd_data.sim.scenarios import Scene, build_scene
 from mmcd_data.sim.sensors import CameraSpec, FrameGeometry, LidarSpec
 from mmcd_data.sim.shading import Noise, encode_jpeg, shade_rays
@@ -105,66 +108,78 @@ class _Clock:
         self.t = now
 
 
-def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
-    memory.keep_freed_memory()  # the frame loop frees and reallocates the same arrays
+def trial_scene(spec: TrialSpec) -> tuple[Scene, np.random.Generator]:
+    """The trial's scene and the generator of its sensor noise, drawn as every trial draws them."""
     rng = trial_rng(spec.seed, spec.scenario, spec.index)
     scene_rng, noise_rng = rng.spawn(2)
-    dt = 1.0 / spec.rate_hz
-    scene = build_scene(spec.scenario, scene_rng, spec.accident, spec.n_background, dt)
-    traffic = scene.traffic()
+    scene = build_scene(
+        spec.scenario, scene_rng, spec.accident, spec.n_background, 1.0 / spec.rate_hz
+    )
+    return scene, noise_rng
+
+
+def sensing_rig(
+    spec: TrialSpec,
+    scene: Scene,
+    rng: np.random.Generator,
+    timings: dict[str, float] | None = None,
+) -> SensingRig:
+    """Everything sensing needs for the whole trial, built once (`rng`: the sensor noise)."""
     meshes = [vehicle_mesh(a.shape, a.paint, a.cargo) for a in scene.actors]
     meshes += [uav_mesh()] if scene.hover is not None else []
-    geometry = FrameGeometry(scene.layout.mesh, meshes)
-    boxes = [ground_truth.local_box(m) for m in meshes]
     rigs = _rigs(scene)
-    lidar_dirs = spec.lidar.directions()
-    cam_dirs = {r.name: camera_of(spec, r).directions() for r in rigs}
-    cam_intrinsics = {r.name: camera_of(spec, r).intrinsics() for r in rigs}
-    st, prev_yaw, braking = traffic.initial_state(), None, False
-    frames = []
-    clock = _Clock(timings)
-    lidar_grids = raster.lidar_grids(*spec.lidar.angles())
-    cam_grids = {name: [raster.camera_grid(k)] for name, k in cam_intrinsics.items()}
-    rig = SensingRig(
+    intrinsics = {r.name: camera_of(spec, r).intrinsics() for r in rigs}
+    return SensingRig(
         spec,
         scene,
-        geometry,
+        FrameGeometry(scene.layout.mesh, meshes),
         rigs,
-        lidar_dirs,
-        cam_dirs,
-        lidar_grids,
-        cam_grids,
-        noise_rng,
-        clock,
+        spec.lidar.directions(),
+        {r.name: camera_of(spec, r).directions() for r in rigs},
+        raster.lidar_grids(*spec.lidar.angles()),
+        {name: [raster.camera_grid(k)] for name, k in intrinsics.items()},
+        rng,
+        _Clock(timings),
+        intrinsics,
+        [ground_truth.local_box(m) for m in meshes],
     )
+
+
+def simulate(
+    spec: TrialSpec, timings: dict[str, float] | None = None, policy: Policy | None = None
+) -> Trial:
+    """The trial of `spec`, its ego braking by `policy` (the expert by default), frame by frame:
+    sense (every agent's sensors), decide (the policy), move (the traffic, `drive.py`)."""
+    memory.keep_freed_memory()  # the frame loop frees and reallocates the same arrays
+    scene, noise_rng = trial_scene(spec)
+    rig = sensing_rig(spec, scene, noise_rng, timings)
+    drive = Drive(scene, spec.rate_hz)
+    policy = Expert() if policy is None else policy
+    policy.reset()
+    frames = []
     for i in range(spec.frames):
-        x, y, yaw = traffic.poses(st)
-        yaw_rate = (
-            0.0
-            if prev_yaw is None
-            else float(np.angle(np.exp(1j * (yaw[scene.ego] - prev_yaw)))) / dt
-        )
-        prev_yaw = yaw[scene.ego]
-        accel = float(traffic.idm(st)[0][scene.ego])
-        act = expert.decide(traffic, st, accel, yaw_rate, braking)
-        braking = bool(act.brake)
-        clock.lap("expert")
+        seen = drive.observe()
+        rig.clock.lap("expert")
+        placed, speeds, extra = with_uav(scene, seen.poses, seen.state.v, rig.boxes, seen.t_s)
+        sight = sense(rig, placed, speeds)
+        brake = policy.decide(replace(seen, agents=sight.agents) if policy.needs_sensors else seen)
+        act = recorded_action(policy, seen, brake)
         hazard = act.cause if act.brake else scene.threat
-        placed, speeds, extra = _with_uav(scene, (x, y, yaw), st.v, boxes, i / spec.rate_hz)
-        agents, counts = _sense(rig, placed, speeds, hazard)
-        actors = ground_truth.actors_message(scene, traffic, st, boxes, hazard, extra)
+        actors = ground_truth.actors_message(
+            scene, drive.traffic, seen.state, rig.boxes, hazard, extra
+        )
         frames.append(
             Frame(
                 i,
                 START_NS + round(i * 1e9 / spec.rate_hz),
-                agents,
+                sight.agents,
                 act.as_dict(),
-                {"actor": hazard, "agents": counts},
+                {"actor": hazard, "agents": sight.counts(hazard)},
                 actors,
             )
         )
-        st, _ = traffic.step(st, dt, ego_brake=bool(act.brake))
-        clock.lap("expert")
+        drive.move(brake)
+        rig.clock.lap("expert")
     info = TrialInfo(
         spec.scenario,
         schema.trial_id(spec.scenario, spec.index),
@@ -177,13 +192,13 @@ def simulate(spec: TrialSpec, timings: dict[str, float] | None = None) -> Trial:
     return Trial(
         info,
         frames,
-        cam_intrinsics,
-        {r.name: r.lidar_mount for r in rigs},
-        {r.name: r.camera_mount for r in rigs},
+        rig.intrinsics,
+        {r.name: r.lidar_mount for r in rig.rigs},
+        {r.name: r.camera_mount for r in rig.rigs},
     )
 
 
-def _with_uav(scene: Scene, xyyaw, v: np.ndarray, boxes, t: float):
+def with_uav(scene: Scene, xyyaw, v: np.ndarray, boxes, t: float):
     """Every mesh's (x, y, yaw, z) and speed at time t, the UAV's appended after the vehicles', and
     the UAV's ground-truth entry (none in ground scenarios)."""
     x, y, yaw = xyyaw
@@ -215,6 +230,8 @@ class SensingRig:
     cam_grids: dict[str, list[raster.RayGrid]]
     rng: np.random.Generator
     clock: _Clock
+    intrinsics: dict[str, np.ndarray]  # every agent's camera matrix
+    boxes: list[ground_truth.LocalBox]  # every mesh's ground-truth box, the UAV's last
 
     @property
     def rays_per_agent(self) -> tuple[int, int]:
@@ -236,28 +253,51 @@ class _Cast:
         return self.rays[:, 3:]
 
 
-def _sense(rig: SensingRig, placed, speeds: np.ndarray, hazard: int | None):
+@dataclass(frozen=True)
+class Sight:
+    """One frame's sensor views: every present agent's `AgentFrame` (what a recording holds and
+    a policy that needs sensors sees), and what each agent's LiDAR returns and camera pixels hit,
+    for the hazard's hit counts once the hazard is known (it depends on the decision)."""
+
+    agents: dict[str, AgentFrame]
+    lidar_actor: dict[str, np.ndarray]  # per agent, the actor each LiDAR return hit
+    camera_prim: dict[str, np.ndarray]  # per agent, the primitive each pixel hit (−1: none)
+    own: dict[str, int]  # per agent, its own actor index (its body never counts)
+    actor_of: np.ndarray  # per primitive, its actor
+
+    def counts(self, hazard: int | None) -> dict[str, dict[str, int]]:
+        """Per agent, the LiDAR returns and camera pixels on the hazard actor."""
+        return {
+            name: {
+                "lidar_returns": _hits(self.lidar_actor[name], hazard),
+                "pixels": 0
+                if hazard is None or hazard == self.own[name]
+                else sensors.hits_on(self.camera_prim[name], self.actor_of, hazard),
+            }
+            for name in self.agents
+        }
+
+
+def sense(rig: SensingRig, placed, speeds: np.ndarray) -> Sight:
     """Every present agent's LiDAR and camera hits; every camera's image shaded, toned and given
-    noise at once; then per agent its LiDAR returns, its JPEG and its hazard hits."""
+    noise at once; then per agent its LiDAR returns and its JPEG (the noise drawn in that order)."""
     poses, present = _place(rig, placed)
     lidar, cams = _cast(rig, poses, present)
     images = _shade_cameras(rig, cams)
-    agents, counts = {}, {}
+    agents, lidar_actor, camera_prim = {}, {}, {}
+    n = rig.rays_per_agent[1]
     for k, r in enumerate(present):
-        points, lidar_actor = _lidar(rig, lidar, k, r)
-        jpeg, pixels = _camera(rig, cams, images, k, r, hazard)
+        points, lidar_actor[r.name] = _lidar(rig, lidar, k, r)
         agents[r.name] = AgentFrame(
             poses[r.name],
             round(float(speeds[r.actor]), 6),
-            jpeg,
+            _camera(rig, images, k),
             points,
             _depth(rig, cams, k, r) if rig.spec.depth else None,
         )
-        counts[r.name] = {
-            "lidar_returns": _hits(lidar_actor, hazard),
-            "pixels": pixels,
-        }
-    return agents, counts
+        camera_prim[r.name] = cams.prim[k * n : (k + 1) * n]
+    own = {r.name: r.actor for r in present}
+    return Sight(agents, lidar_actor, camera_prim, own, rig.geometry.actor)
 
 
 def _place(rig: SensingRig, placed) -> tuple[dict[str, np.ndarray], list[_Rig]]:
@@ -342,20 +382,16 @@ def _lidar(rig: SensingRig, lidar: _Cast, k: int, r: _Rig) -> tuple[np.ndarray, 
     return out
 
 
-def _camera(
-    rig: SensingRig, cams: _Cast, images: np.ndarray, k: int, r: _Rig, hazard: int | None
-) -> tuple[bytes, int]:
-    """Agent k's JPEG, and how many of its pixels see the hazard (its own body never counts)."""
+def _camera(rig: SensingRig, images: np.ndarray, k: int) -> bytes:
+    """Agent k's JPEG."""
     cam_spec = rig.spec.camera
     n = cam_spec.width * cam_spec.height
-    cam = slice(k * n, (k + 1) * n)
     jpeg = encode_jpeg(
-        images[cam].reshape(cam_spec.height, cam_spec.width, 3), cam_spec.jpeg_quality
+        images[k * n : (k + 1) * n].reshape(cam_spec.height, cam_spec.width, 3),
+        cam_spec.jpeg_quality,
     )
     rig.clock.lap("encode")
-    if hazard is None or hazard == r.actor:
-        return jpeg, 0
-    return jpeg, sensors.hits_on(cams.prim[cam], rig.geometry.actor, hazard)
+    return jpeg
 
 
 def _depth(rig: SensingRig, cams: _Cast, k: int, r: _Rig) -> np.ndarray:
