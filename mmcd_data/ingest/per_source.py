@@ -17,13 +17,13 @@ from pathlib import Path
 from typing import Any
 
 from mmcd_data import sources
+from mmcd_data.canonical import canonical_samples
 from mmcd_data.card import hazard_counts
 from mmcd_data.digest import hash_stream
 from mmcd_data.errors import DataError
 from mmcd_data.ingest.presence import absence_problem, absent_modalities, check_required
 from mmcd_data.manifest import sample_row
 from mmcd_data.mcap.profile import SourceChunks
-from mmcd_data.mcap.readback import as_trial
 from mmcd_data.mcap.trial_io import read_recording, write_trial
 from mmcd_data.samples import trial_samples
 from mmcd_data.shards import EncodedSample, encode_sample
@@ -213,16 +213,16 @@ def check_own_scenario(job: Job, rec: Recording) -> None:
 def stage_samples(
     trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChunks | None = None
 ) -> StagedSamples:
-    """Encode the samples of the trial as its canonical file reads back
-    (mmcd_data/mcap/readback.py), into a temporary file next to it, so stage 2 copies them instead
-    of re-reading the MCAP."""
-    view = as_trial(
+    """Encode the samples of the trial as its canonical file reads back (mmcd_data/canonical.py,
+    which the closed loop's live frames go through too), into a temporary file next to it, so
+    stage 2 copies them instead of re-reading the MCAP."""
+    view, stream = canonical_samples(
         trial, str(staged), sync, reuse.quaternions if reuse is not None else None
     )  # synchronised once
     blob = staged.with_name(staged.name.replace(".staged.partial", ".samples.partial"))
     samples = []
     with open(blob, "wb") as f:
-        for s in trial_samples(view):
+        for s in stream:
             enc = encode_sample(s)
             f.write(enc.blob)
             samples.append((enc.key, len(enc.blob), enc.sizes, sample_row(s)))

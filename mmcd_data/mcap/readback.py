@@ -102,7 +102,7 @@ def as_trial(trial: Trial, path: str, sync: SyncConfig, known=None) -> Trial:
     if not frames_rematch_themselves(trial, sync):
         return synchronise(as_recording(trial, path, known), sync)
     cameras, lidar_mounts, camera_mounts = _calibration_view(trial, known)
-    frames = [_frame_view(trial, i, frame, sync, known) for i, frame in enumerate(trial.frames)]
+    frames = [_frame_view(trial, frame, sync, known) for frame in trial.frames]
     info = dataclasses.replace(trial.info, comm_range_m=sync.comm_range_m)
     return Trial(info, frames, cameras, lidar_mounts, camera_mounts)
 
@@ -144,8 +144,10 @@ def _calibration_view(trial: Trial, known) -> tuple[dict, dict, dict]:
     return rec.cameras, rec.lidar_mounts, rec.camera_mounts
 
 
-def _frame_view(trial: Trial, index: int, frame: Frame, sync: SyncConfig, known) -> Frame:
-    """One frame as `sync.build_frame` builds it from the read-back streams."""
+def _frame_view(trial: Trial, frame: Frame, sync: SyncConfig, known) -> Frame:
+    """One frame as `sync.build_frame` builds it from the read-back streams. It keeps its own
+    index: a synchronised trial numbers its frames in order, so that is its position, and a trial
+    of one live frame (mmcd_data/canonical.py) keeps the frame's number in its episode."""
     names = sorted(frame.agents, key=schema.agent_sort_key)
     views = {a: _agent_view(trial, frame, a, sync, known) for a in names}
     ego = views[schema.EGO]
@@ -159,7 +161,7 @@ def _frame_view(trial: Trial, index: int, frame: Frame, sync: SyncConfig, known)
         ):
             agents[name] = af
     return Frame(
-        index=index,
+        index=frame.index,
         t_ns=frame.t_ns,
         agents=agents,
         action=binarise_action(through_json(frame.action), sync.brake_threshold),

@@ -3,18 +3,29 @@
 The frame loop of a recorded trial (`simulate.py`) and of a closed-loop episode (`episode.py`)
 is the same three moves: sense (what frame i shows: `Drive.observe`, plus the sensors' views
 when the policy asks for them), decide (the policy's brake, `policies.py`), move (`Drive.move`:
-the traffic advances one period with the ego braking or not). Frame i is at t = i / rate.
+the traffic advances one period with the ego braking or not). Frame i is at t = i / rate, and a
+recording stamps it START_NS + i / rate (`frame_t_ns`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from mmcd_data.sim.scenarios import Scene
 from mmcd_data.sim.traffic import State, Traffic
-from mmcd_data.trial import AgentFrame
+from mmcd_data.trial import AgentFrame, Frame, Trial
+
+START_NS = 1_000_000_000  # a fixed, non-zero origin: recordings never carry wall-clock time
+# The action of a frame not yet decided: a live frame's recording has no label (its brake is what
+# the policy is about to decide), so it carries brake 0, which no model reads.
+UNDECIDED = {"brake": 0, "brake_raw": 0.0}
+
+
+def frame_t_ns(index: int, rate_hz: float) -> int:
+    """The time a recording stamps frame `index` with."""
+    return START_NS + round(index * 1e9 / rate_hz)
 
 
 @dataclass(frozen=True)
@@ -24,7 +35,9 @@ class Observation:
     The privileged part (the traffic and its state: every actor's route, pose and intent) is
     what the expert reads; `agents` are the sensors' views of every agent within communication
     range (the `AgentFrame`s a recording holds), present only for a policy that declares
-    `needs_sensors` (rendering them is most of a frame's cost)."""
+    `needs_sensors` (rendering them is most of a frame's cost); `trial`, with them, is the trial
+    they belong to without its frames: its id, rate and communication range, and every agent's
+    camera intrinsics and sensor mounts, what a recording holds beside the frames."""
 
     frame: int
     t_s: float
@@ -35,10 +48,21 @@ class Observation:
     accel: float  # the ego's IDM acceleration at this state (before any brake)
     yaw_rate: float  # the ego's, over the last period (0 at the first frame)
     agents: dict[str, AgentFrame] | None = None
+    trial: Trial | None = None
 
     @property
     def speed(self) -> float:
         return float(self.state.v[self.scene.ego])
+
+    def live_trial(self) -> Trial:
+        """This frame as a trial of that one frame: what a recording of it holds before the
+        decision, every present agent's view at the frame's recorded time with the trial's
+        calibration. The action, the hazard's hit counts and the actors' boxes come with the
+        decision, so the frame has none of them and its action is `UNDECIDED`."""
+        if self.agents is None or self.trial is None:
+            raise ValueError(f"frame {self.frame} was observed without the sensors")
+        t_ns = frame_t_ns(self.frame, self.trial.info.rate_hz)
+        return replace(self.trial, frames=[Frame(self.frame, t_ns, self.agents, dict(UNDECIDED))])
 
 
 class Drive:

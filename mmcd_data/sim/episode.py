@@ -16,36 +16,46 @@ that holds ends it:
 
 The scene is the trial's (`simulate.trial_scene`: the same draws as `mmcd-data generate`), so
 for a policy that decides like the expert the first frames are the recorded ones. Sensors are
-rendered only for a policy that declares `needs_sensors`, with the trial's own noise generator.
-Nothing reads a clock or a global random generator: the same trial and policy give the same
-`Episode`.
+rendered only for a policy that declares `needs_sensors`, or for a recorded episode
+(`record_episode`, a `Trial` of every decided frame as `simulate` records one), with the trial's
+own noise generator; rendering draws nothing the decisions depend on, so a recorded episode is
+the same `Episode`. Nothing reads a clock or a global random generator: the same trial and policy
+give the same `Episode`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
+import mmcd_data
 from mmcd_data.errors import UserError
 from mmcd_data.sim import conflict_zone, memory
 from mmcd_data.sim.drive import Drive
 from mmcd_data.sim.generate import GenerateConfig, trial_specs
-from mmcd_data.sim.policies import Expert, Policy
+from mmcd_data.sim.policies import Expert, Policy, recorded_action
 from mmcd_data.sim.scenarios import Scene
 from mmcd_data.sim.simulate import (
+    SOURCE,
     TrialSpec,
-    sense,
+    recorded_frame,
+    sense_frame,
+    sensed,
     sensing_rig,
+    trial_of,
     trial_rng,
     trial_scene,
-    with_uav,
 )
+from mmcd_data.trial import Frame, Trial
 
 SUCCESS, COLLISION, TIMEOUT = "success", "collision", "timeout"
 CLEAR_MARGIN_M = 2.0  # beyond the conflict zone's far edge: about half a car length
 LIMIT_FACTOR = 2.0  # the default time limit, in multiples of the expert's time to clear
 EXPERT_CAP_S = 60.0  # ten times the recorded 6 s: the expert clears every trial well within it
+# The key a recorded episode adds to each frame's action: the expert's own brake (0/1) on that
+# frame, beside the policy's, so a recording of any policy still carries the label.
+EXPERT_BRAKE = "expert_brake"
 
 
 @dataclass(frozen=True)
@@ -127,10 +137,25 @@ def run_episode(
     does not bound it: the outcome does). `scene` replaces the trial's scene with one built
     elsewhere (a test's); `spec` then gives only the rate, the sensors and their noise."""
     options = EpisodeOptions() if options is None else options
-    limit = options.time_limit_s
-    if limit is None:
-        limit = expert_time_limit(spec, options, scene)
-    return _run(spec, policy, limit, options.clear_margin_m, scene)
+    return _run(spec, policy, _limit(spec, options, scene), options.clear_margin_m, scene)[0]
+
+
+def record_episode(
+    spec: TrialSpec,
+    policy: Policy,
+    options: EpisodeOptions | None = None,
+    scene: Scene | None = None,
+) -> tuple[Episode, Trial]:
+    """`run_episode`, and the episode as a recording: every decided frame (not the outcome frame,
+    where nothing is decided) rendered through every agent's sensors whether the policy reads them
+    or not, and recorded as `simulate` records a frame, the action being the policy's
+    (`policies.recorded_action`) with `EXPERT_BRAKE` beside it: the decision of an expert that
+    watches the same drive (its hysteresis following its own decisions) and never steers."""
+    options = EpisodeOptions() if options is None else options
+    limit = _limit(spec, options, scene)
+    episode, frames, rig = _run(spec, policy, limit, options.clear_margin_m, scene, record=True)
+    origin = f"{SOURCE} {mmcd_data.__version__} episode of {policy.name}"
+    return episode, trial_of(rig, frames, origin)
 
 
 def expert_time_limit(
@@ -138,22 +163,44 @@ def expert_time_limit(
 ) -> float:
     """The default time limit: LIMIT_FACTOR × the expert's time to clear `spec`'s trial."""
     options = EpisodeOptions() if options is None else options
-    ref = _run(spec, Expert(), options.expert_cap_s, options.clear_margin_m, scene)
-    return LIMIT_FACTOR * ref.time_s if ref.outcome == SUCCESS else options.expert_cap_s
+    ref = _run(spec, Expert(), options.expert_cap_s, options.clear_margin_m, scene)[0]
+    return time_limit_after(ref, options)
+
+
+def time_limit_after(expert: Episode, options: EpisodeOptions | None = None) -> float:
+    """The default time limit given the expert's own episode of the trial, run to
+    `options.expert_cap_s` (a caller that needs that episode anyway, to compare against, then
+    runs it once)."""
+    options = EpisodeOptions() if options is None else options
+    return LIMIT_FACTOR * expert.time_s if expert.outcome == SUCCESS else options.expert_cap_s
+
+
+def _limit(spec: TrialSpec, options: EpisodeOptions, scene: Scene | None) -> float:
+    if options.time_limit_s is not None:
+        return options.time_limit_s
+    return expert_time_limit(spec, options, scene)
 
 
 def _run(
-    spec: TrialSpec, policy: Policy, limit_s: float, margin_m: float, scene: Scene | None
-) -> Episode:
+    spec: TrialSpec,
+    policy: Policy,
+    limit_s: float,
+    margin_m: float,
+    scene: Scene | None,
+    record: bool = False,
+):
+    """The episode, and with `record` its recorded frames and the sensing rig that made them."""
     if scene is None:
         scene, noise_rng = trial_scene(spec)
     else:
         noise_rng = trial_rng(spec.seed, spec.scenario, spec.index).spawn(2)[1]
     drive = Drive(scene, spec.rate_hz)
     rig = None
-    if policy.needs_sensors:
+    if policy.needs_sensors or record:
         memory.keep_freed_memory()  # as in `simulate`: each frame reallocates the same arrays
         rig = sensing_rig(spec, scene, noise_rng)
+    beside = Expert() if record else None  # watches, never steers: the recording's label
+    frames: list[Frame] = []
     # the first frame at or past the limit (rounded, so a limit of k periods is frame k)
     last = math.ceil(round(limit_s * spec.rate_hz, 6))
     hazard, traffic = scene.threat, drive.traffic
@@ -179,12 +226,17 @@ def _run(
             break
         obs = seen
         if rig is not None:
-            placed, speeds, _ = with_uav(scene, seen.poses, seen.state.v, rig.boxes, seen.t_s)
-            obs = replace(seen, agents=sense(rig, placed, speeds).agents)
+            sight, extra = sense_frame(rig, seen)
+            obs = sensed(rig, seen, sight) if policy.needs_sensors else seen
         brake.append(bool(policy.decide(obs)))
+        if beside is not None:
+            act = recorded_action(policy, seen, brake[-1])
+            frame = recorded_frame(rig, seen, sight, extra, act)
+            frame.action[EXPERT_BRAKE] = int(beside.decide(seen))
+            frames.append(frame)
         drive.move(brake[-1])
     ttcs = [t for t in ttcs if t is not None]
-    return Episode(
+    episode = Episode(
         scene.scenario,
         spec.index,
         spec.seed,
@@ -202,3 +254,4 @@ def _run(
         sum(brake) / len(brake) if brake else 0.0,
         Trace(tuple(t_s), tuple(speed), tuple(brake), tuple(gaps) if hazard is not None else None),
     )
+    return episode, frames, rig

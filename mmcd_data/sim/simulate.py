@@ -1,8 +1,9 @@
 """One trial: build the scene, then per frame sense (all agents), decide (a policy, the expert by
 default: `policies.py`), move (traffic; the loop's core is `drive.py`).
 
-Frame i is observed at t = START_NS + i/rate; its action is the policy's decision on that
-observation, and the world then advances by one period with the ego driving by that decision.
+Frame i is observed at t = START_NS + i/rate (`drive.frame_t_ns`); its action is the policy's
+decision on that observation, and the world then advances by one period with the ego driving by
+that decision.
 
 Recorded per frame: action = {brake, brake_raw, throttle, steer, speed, ttc_s (first predicted
 overlap within the look-ahead, or None), cause (actor index that made it brake, or None)};
@@ -24,7 +25,8 @@ import numpy as np
 import mmcd_data
 from mmcd_data import schema
 from mmcd_data.sim import ground_truth, memory, raster, sensors
-from mmcd_data.sim.drive import Drive
+from mmcd_data.sim.drive import Drive, Observation, frame_t_ns
+from mmcd_data.sim.expert import Action
 from mmcd_data.sim.meshes import vehicle_mesh
 from mmcd_data.sim.policies import Expert, Policy, recorded_action
 from mmcd_data.sim.scenarios import Scene, build_scene
@@ -33,7 +35,6 @@ from mmcd_data.sim.shading import Noise, encode_jpeg, shade_rays
 from mmcd_data.sim.uav import uav_mesh
 from mmcd_data.trial import AgentFrame, Frame, Trial, TrialInfo
 
-START_NS = 1_000_000_000  # a fixed, non-zero origin: recordings never carry wall-clock time
 SOURCE = "mmcd-sim"
 
 
@@ -157,35 +158,58 @@ def simulate(
     policy = Expert() if policy is None else policy
     policy.reset()
     frames = []
-    for i in range(spec.frames):
+    for _ in range(spec.frames):
         seen = drive.observe()
         rig.clock.lap("expert")
-        placed, speeds, extra = with_uav(scene, seen.poses, seen.state.v, rig.boxes, seen.t_s)
-        sight = sense(rig, placed, speeds)
-        brake = policy.decide(replace(seen, agents=sight.agents) if policy.needs_sensors else seen)
-        act = recorded_action(policy, seen, brake)
-        hazard = act.cause if act.brake else scene.threat
-        actors = ground_truth.actors_message(
-            scene, drive.traffic, seen.state, rig.boxes, hazard, extra
-        )
-        frames.append(
-            Frame(
-                i,
-                START_NS + round(i * 1e9 / spec.rate_hz),
-                sight.agents,
-                act.as_dict(),
-                {"actor": hazard, "agents": sight.counts(hazard)},
-                actors,
-            )
-        )
+        sight, extra = sense_frame(rig, seen)
+        brake = policy.decide(sensed(rig, seen, sight) if policy.needs_sensors else seen)
+        frames.append(recorded_frame(rig, seen, sight, extra, recorded_action(policy, seen, brake)))
         drive.move(brake)
         rig.clock.lap("expert")
+    return trial_of(rig, frames)
+
+
+def sense_frame(rig: SensingRig, seen: Observation) -> tuple[Sight, list]:
+    """Frame `seen` through every agent's sensors, and the UAV's ground-truth entry (if any)."""
+    placed, speeds, extra = with_uav(rig.scene, seen.poses, seen.state.v, rig.boxes, seen.t_s)
+    return sense(rig, placed, speeds), extra
+
+
+def sensed(rig: SensingRig, seen: Observation, sight: Sight) -> Observation:
+    """Frame `seen` as a policy that reads the sensors gets it: every present agent's view, and
+    the trial they belong to without its frames (`trial_of`), so that a model can build the sample
+    a recording of this frame would be (`Observation.live_trial`)."""
+    return replace(seen, agents=sight.agents, trial=trial_of(rig, []))
+
+
+def recorded_frame(
+    rig: SensingRig, seen: Observation, sight: Sight, extra: list, act: Action
+) -> Frame:
+    """What a recording holds of frame `seen`: the sensors' views, the action, the hazard's hit
+    counts (the hazard: the cause while braking, else the scenario's threat) and the actors."""
+    scene, i = rig.scene, seen.frame
+    hazard = act.cause if act.brake else scene.threat
+    actors = ground_truth.actors_message(scene, seen.traffic, seen.state, rig.boxes, hazard, extra)
+    return Frame(
+        i,
+        frame_t_ns(i, rig.spec.rate_hz),
+        sight.agents,
+        act.as_dict(),
+        {"actor": hazard, "agents": sight.counts(hazard)},
+        actors,
+    )
+
+
+def trial_of(rig: SensingRig, frames: list[Frame], origin: str | None = None) -> Trial:
+    """The recorded frames of `rig`'s trial as a `Trial`; `origin` names what made it (the
+    generator and its version by default)."""
+    spec = rig.spec
     info = TrialInfo(
         spec.scenario,
         schema.trial_id(spec.scenario, spec.index),
         spec.seed,
         SOURCE,
-        f"{SOURCE} {mmcd_data.__version__}",
+        f"{SOURCE} {mmcd_data.__version__}" if origin is None else origin,
         spec.rate_hz,
         spec.comm_range_m,
     )

@@ -119,9 +119,7 @@ def evaluate_run(name: str, cfg: evaluate.EvalConfig) -> dict:
 def checkpoint_family(path: Path) -> str:
     """The family that trained a checkpoint: the `family` of the FitConfig its fit saved in
     config["fit"] (every family's fit does); a checkpoint from before families is an MMCD one."""
-    config = ck.read_checkpoint(path)["config"]
-    fit_config = config.get("fit") if isinstance(config, dict) else None
-    name = fit_config.get("family", MMCD.name) if isinstance(fit_config, dict) else MMCD.name
+    name = ck.family_of(ck.read_checkpoint(path))
     if name not in train.FAMILIES:
         raise UserError(
             f"{path}: checkpoint of an unknown model family {name!r} "

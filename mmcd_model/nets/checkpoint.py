@@ -22,6 +22,7 @@ from mmcd_model.nets.model import build_model
 
 FORMAT = "mmcd.checkpoint/1"
 REQUIRED = ("model", "model_config", "config", "epoch", "step")
+MMCD_FAMILY = "mmcd"  # the family of a checkpoint that names none
 
 
 def save_checkpoint(path: Path, ckpt: dict) -> None:
@@ -56,6 +57,16 @@ def read_checkpoint(path: Path) -> dict:
     if missing:
         raise UserError(f"{path}: checkpoint lacks {', '.join(missing)}")
     return ckpt
+
+
+def family_of(ckpt: dict) -> str:
+    """The name of the model family that trained a checkpoint: the `family` of the FitConfig every
+    family's fit saves in config["fit"]; a checkpoint from before families is an MMCD one. Here,
+    below eval and the families, so that what reads a checkpoint without dispatching on it (the
+    closed loop, mmcd_model/evaluation/online.py) reads the same name the dispatch does."""
+    config = ckpt.get("config")
+    fit_config = config.get("fit") if isinstance(config, dict) else None
+    return fit_config.get("family", MMCD_FAMILY) if isinstance(fit_config, dict) else MMCD_FAMILY
 
 
 def model_config_of(ckpt: dict, path: Path) -> ModelConfig:
