@@ -85,7 +85,7 @@ def generate(
         azimuths=lidar_azimuths,
         max_range_m=lidar_range,
     )
-    width, height = _size(image_size)
+    width, height = parse_image_size(image_size)
     camera = replace(field_default(GenerateConfig, "camera"), width=width, height=height)
     if lidar.channels < 1 or lidar.azimuths < 1 or lidar.max_range_m <= 0:
         raise UserError("LiDAR channels and azimuths must be at least 1 and the range positive")
@@ -110,7 +110,8 @@ def generate(
     print(f"wrote {len(paths)} trials to {out}")
 
 
-def _size(text: str) -> tuple[int, int]:
+def parse_image_size(text: str) -> tuple[int, int]:
+    """`--image-size WIDTHxHEIGHT` (generate, drive)."""
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:

@@ -8,6 +8,8 @@ evaluation (`mmcd_model.evaluation.metrics`) and the dataset's learnability prob
 - IR, imitation rate: accuracy of the brake decision over all frames; NaN for an empty set.
 - Balanced accuracy (not a paper metric): the mean recall of the two kinds of frame, brake and
   drive; the validation score of fit and the probes' cross-validation score.
+- The Wilson score interval of a rate (k of n): how far a rate measured on few trials may be
+  from the true one, for `mmcd-model drive`'s success, collision and timeout rates.
 
 Inputs are anything `numpy.asarray` takes: bool / 0-1 arrays, lists, CPU torch tensors.
 """
@@ -48,3 +50,20 @@ def balanced_accuracy(predicted, targets) -> float:
     hit = np.asarray(predicted).astype(bool).ravel() == brake
     recalls = [float(hit[kind].mean()) for kind in (brake, ~brake) if kind.any()]
     return sum(recalls) / len(recalls) if recalls else math.nan
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval (Wilson 1927) of the rate k / n, 95 % at the default z.
+
+    Unlike the normal approximation p ± z·√(p(1−p)/n) it stays within [0, 1] and is not empty at
+    k = 0 or k = n: 0 of 10 gives (0, 0.278), not (0, 0). NaN for both ends when n = 0 (no rate
+    was measured)."""
+    if not 0 <= k <= n:
+        raise ValueError(f"a rate needs 0 ≤ k ≤ n, got k = {k}, n = {n}")
+    if n == 0:
+        return math.nan, math.nan
+    p, z2 = k / n, z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    # at k = 0 (k = n) the lower (upper) end is 0 (1) exactly; rounding would leave ±1e-17
+    return (0.0 if k == 0 else centre - half), (1.0 if k == n else centre + half)

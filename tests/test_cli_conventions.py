@@ -26,7 +26,10 @@ from mmcd_data import progress
 from mmcd_data.sources.options import FORMATS
 
 APPS = {"mmcd-data": data_app, "mmcd-model": model_app}
-LONG = {"generate", "ingest", "split", "probe", "verify", "fit", "eval", "reproduce", "stress"}
+LONG = {
+    *("generate", "ingest", "split", "probe", "verify"),
+    *("fit", "eval", "reproduce", "stress", "drive"),
+}
 SHORT = {"show", "info"}  # a table or one picture: nothing to follow
 WIDE = {"COLUMNS": "250"}  # rich wraps help to the terminal; wide, a phrase stays on one line
 
@@ -65,7 +68,7 @@ def test_every_command_joins_through_register():
 def test_workers_are_processes_and_the_loaders_are_loader_workers():
     with_workers = {cmd.name for _, _, cmd in commands() if "--workers" in flags(cmd)}
     with_loader = {cmd.name for _, _, cmd in commands() if "--loader-workers" in flags(cmd)}
-    assert with_workers == {"generate", "ingest"}
+    assert with_workers == {"generate", "ingest", "drive"}  # drive: episodes in processes
     assert with_loader == {"fit", "eval", "reproduce"}
 
 
@@ -95,6 +98,7 @@ def test_each_default_shown_is_the_dataclass_default():
         "mmcd_model.evaluation.evaluate",
         "mmcd_model.evaluation.reproduce",
         "mmcd_model.evaluation.stress",
+        "mmcd_model.evaluation.drive",
     } <= modules
     for (module, path), value in defaults.DECLARED.items():
         assert defaults.actual(module, path) == value, f"{module}.{path}"
