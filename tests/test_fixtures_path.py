@@ -33,7 +33,7 @@ def _run_inner(tmp_path: Path, ci: str | None) -> subprocess.CompletedProcess:
     """A one-test session using our conftest, with MMCD_FIXTURES pointing at a missing folder."""
     inner = tmp_path / "inner"
     inner.mkdir(exist_ok=True)
-    for name in ("conftest.py", "fixtures_path.py", "synthetic_trial.py"):  # conftest imports both
+    for name in ("conftest.py", "fixtures_path.py", "synthetic_trial.py", "s3_server.py"):
         shutil.copy(TESTS / name, inner / name)
     (inner / "test_needs.py").write_text(
         "def test_needs(shared_fixtures):\n    assert shared_fixtures.is_dir()\n"
