@@ -24,6 +24,7 @@ from mmcd_data.sim.episode import EXPERT_BRAKE
 from mmcd_data.sim.policies import Expert
 from mmcd_model.evaluation import drive as drive_module
 from mmcd_model.evaluation.drive import DRIVE_SEED, DriveConfig
+from mmcd_model.evaluation.drive_policies import short_labels
 from mmcd_model.evaluation.drive_report import DRIVE_JSON, DRIVE_MD, DRIVE_PNG
 
 REFERENCE = ("--policy", "expert", "--policy", "never-brake", "--policy", "always-brake")
@@ -55,6 +56,16 @@ def test_wilson_interval_known_values():
     assert all(math.isnan(v) for v in wilson_interval(0, 0))  # no rate measured
     with pytest.raises(ValueError, match="0 ≤ k ≤ n"):
         wilson_interval(3, 2)
+
+
+def test_checkpoints_are_labelled_by_the_parts_that_tell_them_apart():
+    runs = ("/w/runs/cpu/C/best.pt", "/w/runs/cpu/D/best.pt", "/w/other/C/best.pt")
+    assert short_labels(runs) == {
+        "/w/runs/cpu/C/best.pt": "cpu/C/best.pt",
+        "/w/runs/cpu/D/best.pt": "D/best.pt",
+        "/w/other/C/best.pt": "other/C/best.pt",
+    }
+    assert short_labels(("best.pt",)) == {"best.pt": "best.pt"}
 
 
 def test_reference_policies_through_the_cli(tmp_path):
@@ -190,7 +201,8 @@ def test_a_checkpoint_policy_gets_its_options_and_the_sensors(tmp_path, monkeypa
     )
     assert calls == [(ckpt, "cpu", ("ego", 1.5, None, DRIVE_SEED), fallback)]  # loaded once
     model = result["policies"][1]
-    assert model["label"] == model["ckpt"] == str(ckpt) and model["device"] == "cpu"
+    assert model["ckpt"] == str(ckpt) and model["device"] == "cpu"
+    assert model["label"] == f"{ckpt.parent.name}/{ckpt.name}"  # the parts that tell it apart
     assert model["ckpt_sha256"] == hashlib.sha256(b"weights").hexdigest()
     assert model["lidar_failure"] == {
         "agents": "ego",
@@ -198,8 +210,10 @@ def test_a_checkpoint_policy_gets_its_options_and_the_sensors(tmp_path, monkeypa
         "probability": None,
         "seed": DRIVE_SEED,
     }
-    by_policy = {p: [e["outcome"] for e in episodes_of(result, p)] for p in ("expert", str(ckpt))}
-    assert by_policy["expert"] == by_policy[str(ckpt)] == ["success", "success"]
+    by_policy = {
+        p: [e["outcome"] for e in episodes_of(result, p)] for p in ("expert", model["label"])
+    }
+    assert by_policy["expert"] == by_policy[model["label"]] == ["success", "success"]
 
 
 @pytest.mark.parametrize(
@@ -269,7 +283,7 @@ def test_an_untrained_checkpoint_drives_through_the_real_online_policy(tmp_path)
     args = ("--ckpt", str(ckpt), "--device", "cpu", "--scenario", "red_light", "--trials", "1")
     _, result, _ = drive(tmp_path, *args, *TINY)
     (episode,) = result["episodes"]
-    assert episode["policy"] == str(ckpt) and episode["outcome"] in (
+    assert episode["policy"] == f"{ckpt.parent.name}/{ckpt.name}" and episode["outcome"] in (
         "success",
         "collision",
         "timeout",

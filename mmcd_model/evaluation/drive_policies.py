@@ -76,11 +76,14 @@ def policy_specs(
     fallback: str | None = None,
 ) -> list[PolicySpec]:
     """The run's policies, reference policies first, each in the order given. A label is the
-    name or the checkpoint's path as given, `+latencyK` with a latency (as `Latency` names it)."""
+    name, or the checkpoint's path shortened to the last parts that tell it from the others
+    (`runs/cpu/C/best.pt` beside `runs/cpu/D/best.pt` → `C/best.pt`; `drive.json` keeps the
+    path as given), `+latencyK` with a latency (as `Latency` names it)."""
     suffix = f"+latency{latency_frames}" if latency_frames else ""
+    short = short_labels(ckpts)
     out, folders = [], set()
     for name in references + ckpts:
-        label = name + suffix
+        label = (short[name] if name in short else name) + suffix
         folder = re.sub(r"[^A-Za-z0-9._+-]+", "_", label).strip("._") or "policy"
         while folder in folders:  # two checkpoints whose paths differ only in odd characters
             folder += "_"
@@ -99,4 +102,19 @@ def policy_specs(
                     fallback=fallback,
                 )
             )
+    return out
+
+
+def short_labels(paths: tuple[str, ...]) -> dict[str, str]:
+    """Per path, its last parts, as few as tell it from the other paths, and at least the folder
+    above the file (`best.pt` alone says nothing). A reference policy's name has no `/`, so no
+    label of two parts or more is one."""
+    parts = {p: Path(p).parts for p in paths}
+    out = {}
+    for p, mine in parts.items():
+        out[p] = p
+        for k in range(min(2, len(mine)), len(mine) + 1):
+            if not any(q != p and other[-k:] == mine[-k:] for q, other in parts.items()):
+                out[p] = "/".join(mine[-k:])
+                break
     return out
