@@ -14,12 +14,11 @@ bench/generate.py measures it.
 
 from __future__ import annotations
 
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from mmcd_data import schema
-from mmcd_data.atomic import remove_partials, write_json
+from mmcd_data.atomic import output_folder, remove_partials, write_json
 from mmcd_data.engine import check_engine, map_unordered
 from mmcd_data.errors import UserError
 from mmcd_data.mcap.trial_io import write_trial
@@ -117,23 +116,12 @@ def _generate_one_star(args: tuple[TrialSpec, Path]) -> Path:
     return generate_one(*args)
 
 
-def _check_writable(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: output exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"{out}: cannot create output folder ({e.strerror})") from None
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise UserError(f"{out}: output folder is not writable")
-
-
 def run(cfg: GenerateConfig) -> list[Path]:
     """Generate every trial of `cfg` into cfg.out; returns the paths written, in spec order."""
     from tqdm import tqdm
 
     out = Path(cfg.out)
-    _check_writable(out)
+    output_folder(out)
     remove_partials(out)
     specs = trial_specs(cfg)
     write_json(out / schema.RESOLVED_CONFIG, _resolved(cfg))

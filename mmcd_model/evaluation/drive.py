@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from mmcd_data import progress, schema
-from mmcd_data.atomic import remove_partials
+from mmcd_data.atomic import output_folder, remove_partials
 from mmcd_data.engine import map_unordered
 from mmcd_data.errors import UserError
 from mmcd_data.mcap.trial_io import write_trial
@@ -213,7 +213,7 @@ def drive_trial(task: Task) -> TrialResult:
 # --- the run -----------------------------------------------------------------------------------
 def run(cfg: DriveConfig) -> dict:
     out = Path(cfg.out)
-    _check_writable(out)
+    output_folder(out)
     remove_partials(out)
     device = _device(cfg) if cfg.ckpts else "cpu"
     policies = policy_specs(cfg, device)
@@ -249,15 +249,6 @@ def _device(cfg: DriveConfig) -> str:
     from mmcd_model.training import distributed  # torch: only for a model policy
 
     return str(distributed.pick_device(cfg.device))
-
-
-def _check_writable(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: output exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"{out}: cannot create output folder ({e.strerror})") from None
 
 
 def _timing(results: list[TrialResult], seconds: float, device: str | None) -> str:
