@@ -24,7 +24,7 @@ from mmcd_data.sim.episode import EXPERT_BRAKE
 from mmcd_data.sim.policies import Expert
 from mmcd_model.evaluation import drive as drive_module
 from mmcd_model.evaluation.drive import DRIVE_SEED, DriveConfig
-from mmcd_model.evaluation.drive_policies import short_labels
+from mmcd_model.evaluation.drive_policies import failure_label, short_labels
 from mmcd_model.evaluation.drive_report import DRIVE_JSON, DRIVE_MD, DRIVE_PNG
 
 REFERENCE = ("--policy", "expert", "--policy", "never-brake", "--policy", "always-brake")
@@ -66,6 +66,14 @@ def test_checkpoints_are_labelled_by_the_parts_that_tell_them_apart():
         "/w/other/C/best.pt": "other/C/best.pt",
     }
     assert short_labels(("best.pt",)) == {"best.pt": "best.pt"}
+
+
+def test_a_failure_and_a_fallback_are_in_the_label():
+    assert failure_label(None, None) == ""
+    assert failure_label(("all", None, None, 0), None) == "+lidar-off(all)"
+    assert failure_label(("ego", 1.0, 0.25, 0), "r/D/best.pt") == (
+        "+lidar-off(ego from 1 s p 0.25)+fallback(D/best.pt)"
+    )
 
 
 def test_reference_policies_through_the_cli(tmp_path):
@@ -202,7 +210,11 @@ def test_a_checkpoint_policy_gets_its_options_and_the_sensors(tmp_path, monkeypa
     assert calls == [(ckpt, "cpu", ("ego", 1.5, None, DRIVE_SEED), fallback)]  # loaded once
     model = result["policies"][1]
     assert model["ckpt"] == str(ckpt) and model["device"] == "cpu"
-    assert model["label"] == f"{ckpt.parent.name}/{ckpt.name}"  # the parts that tell it apart
+    # the parts of the path that tell it apart, and what it drove with
+    fell_back = f"{fallback.parent.name}/{fallback.name}"
+    assert model["label"] == (
+        f"{ckpt.parent.name}/{ckpt.name}+lidar-off(ego from 1.5 s)+fallback({fell_back})"
+    )
     assert model["ckpt_sha256"] == hashlib.sha256(b"weights").hexdigest()
     assert model["lidar_failure"] == {
         "agents": "ego",

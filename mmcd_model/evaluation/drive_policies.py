@@ -78,12 +78,14 @@ def policy_specs(
     """The run's policies, reference policies first, each in the order given. A label is the
     name, or the checkpoint's path shortened to the last parts that tell it from the others
     (`runs/cpu/C/best.pt` beside `runs/cpu/D/best.pt` → `C/best.pt`; `drive.json` keeps the
-    path as given), `+latencyK` with a latency (as `Latency` names it)."""
+    path as given) and its LiDAR failure and fallback (`failure_label`), `+latencyK` with a
+    latency (as `Latency` names it)."""
     suffix = f"+latency{latency_frames}" if latency_frames else ""
     short = short_labels(ckpts)
+    model_suffix = failure_label(lidar_failure, fallback) + suffix
     out, folders = [], set()
     for name in references + ckpts:
-        label = (short[name] if name in short else name) + suffix
+        label = short[name] + model_suffix if name in short else name + suffix
         folder = re.sub(r"[^A-Za-z0-9._+-]+", "_", label).strip("._") or "policy"
         while folder in folders:  # two checkpoints whose paths differ only in odd characters
             folder += "_"
@@ -117,4 +119,19 @@ def short_labels(paths: tuple[str, ...]) -> dict[str, str]:
             if not any(q != p and other[-k:] == mine[-k:] for q, other in parts.items()):
                 out[p] = "/".join(mine[-k:])
                 break
+    return out
+
+
+def failure_label(lidar_failure: tuple | None, fallback: str | None) -> str:
+    """What a model policy's rows add to its name for a LiDAR failure and a fallback, so runs of
+    one checkpoint with and without them can share a table: `+lidar-off(all from 1 s)`,
+    `+lidar-off(ego p 0.1)`, `+fallback(D/best.pt)`."""
+    if lidar_failure is None:
+        return ""
+    agents, from_s, probability, _ = lidar_failure
+    when = f" from {from_s:g} s" if from_s is not None else ""
+    when += f" p {probability:g}" if probability is not None else ""
+    out = f"+lidar-off({agents}{when})"
+    if fallback is not None:
+        out += f"+fallback({short_labels((fallback,))[fallback]})"
     return out
