@@ -79,16 +79,7 @@ def generate(
     from mmcd_data import progress as bars
     from mmcd_data.sim.generate import GenerateConfig, parse_scenarios, run
 
-    lidar = replace(
-        field_default(GenerateConfig, "lidar"),
-        channels=lidar_channels,
-        azimuths=lidar_azimuths,
-        max_range_m=lidar_range,
-    )
-    width, height = parse_image_size(image_size)
-    camera = replace(field_default(GenerateConfig, "camera"), width=width, height=height)
-    if lidar.channels < 1 or lidar.azimuths < 1 or lidar.max_range_m <= 0:
-        raise UserError("LiDAR channels and azimuths must be at least 1 and the range positive")
+    lidar, camera = sensor_specs(image_size, lidar_channels, lidar_azimuths, lidar_range)
     cfg = GenerateConfig(
         out=out,
         scenarios=parse_scenarios(scenario),
@@ -108,6 +99,27 @@ def generate(
     )
     paths = run(cfg)
     print(f"wrote {len(paths)} trials to {out}")
+
+
+def sensor_specs(
+    image_size: str, lidar_channels: int, lidar_azimuths: int, lidar_range: float | None = None
+):
+    """The LiDAR and camera of `--image-size`, `--lidar-channels`, `--lidar-azimuths` and
+    `--lidar-range` (None: generate's), over GenerateConfig's own specs (generate, drive)."""
+    from mmcd_data.sim.generate import GenerateConfig
+
+    lidar = field_default(GenerateConfig, "lidar")
+    lidar = replace(
+        lidar,
+        channels=lidar_channels,
+        azimuths=lidar_azimuths,
+        max_range_m=lidar.max_range_m if lidar_range is None else lidar_range,
+    )
+    width, height = parse_image_size(image_size)
+    camera = replace(field_default(GenerateConfig, "camera"), width=width, height=height)
+    if lidar.channels < 1 or lidar.azimuths < 1 or lidar.max_range_m <= 0:
+        raise UserError("LiDAR channels and azimuths must be at least 1 and the range positive")
+    return lidar, camera
 
 
 def parse_image_size(text: str) -> tuple[int, int]:

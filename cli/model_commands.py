@@ -26,6 +26,17 @@ STRESS = "mmcd_model.evaluation.stress"
 PRESETS = "the preset's"  # shown for an option the preset sets unless it is given
 
 
+def preset_set_option():
+    """`--set KEY=VALUE` (fit, reproduce): settings over the preset file, checked as its lines."""
+    return typer.Option(
+        [],
+        "--set",
+        metavar="KEY=VALUE",
+        help="a setting over the preset, dotted as its TOML nests it, e.g. epochs=3, aux.cell=0 or "
+        "kd.alpha=0.25 (repeatable)",
+    )
+
+
 def fit(
     data: str = dataset_option(
         "case folder, e.g. DATASET/cases/C (the case decides the modalities)", "CASE"
@@ -34,13 +45,7 @@ def fit(
     preset: str = typer.Option(
         declared(FIT, "FitConfig.preset"), help="cpu, paper, or a preset TOML file"
     ),
-    preset_set: list[str] = typer.Option(
-        [],
-        "--set",
-        metavar="KEY=VALUE",
-        help="a setting over the preset, dotted as its TOML nests it, e.g. epochs=3, aux.cell=0 or "
-        "kd.alpha=0.25 (repeatable)",
-    ),
+    preset_set: list[str] = preset_set_option(),
     teacher: Path | None = typer.Option(
         None, help="teacher checkpoint: distil an RGB student (case D)"
     ),
@@ -155,13 +160,7 @@ def reproduce(
     preset: str = typer.Option(
         declared(REPRODUCE, "ReproduceConfig.preset"), help="cpu, paper, or a preset TOML file"
     ),
-    preset_set: list[str] = typer.Option(
-        [],
-        "--set",
-        metavar="KEY=VALUE",
-        help="a setting over the preset, dotted as its TOML nests it, e.g. epochs=3, aux.cell=0 or "
-        "kd.alpha=0.25 (repeatable)",
-    ),
+    preset_set: list[str] = preset_set_option(),
     grid: str = typer.Option(
         declared(REPRODUCE, "ReproduceConfig.grid"),
         help="main (teacher C, student D, baseline A), full (A–D × collab/solo + "

@@ -8,15 +8,13 @@ as in generate (docs/cli.md §1).
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import typer
 
 from cli.command import progress_option
-from cli.data_generate import parse_image_size
+from cli.data_generate import sensor_specs
 from cli.defaults import declared
-from cli.errors import UserError
 
 DRIVE = "mmcd_model.evaluation.drive"
 GENERATE = "mmcd_data.sim.generate"
@@ -104,13 +102,10 @@ def drive(
     progress: bool | None = progress_option(),
 ) -> None:
     """Closed loop: policies drive fresh simulator episodes; success, collision, timeout rates."""
-    from mmcd_data.sim.generate import GenerateConfig, parse_scenarios
+    from mmcd_data.sim.generate import parse_scenarios
     from mmcd_model.evaluation import drive as dr
 
-    if lidar_channels < 1 or lidar_azimuths < 1:
-        raise UserError("LiDAR channels and azimuths must be at least 1")
-    width, height = parse_image_size(image_size)
-    generate = GenerateConfig(out)
+    lidar, camera = sensor_specs(image_size, lidar_channels, lidar_azimuths)
     scenarios: list[str] = []
     for text in scenario:
         scenarios += [s for s in parse_scenarios(text) if s not in scenarios]
@@ -130,7 +125,7 @@ def drive(
         device=device,
         workers=workers,
         background=background,
-        lidar=replace(generate.lidar, channels=lidar_channels, azimuths=lidar_azimuths),
-        camera=replace(generate.camera, width=width, height=height),
+        lidar=lidar,
+        camera=camera,
     )
     dr.run(cfg)
