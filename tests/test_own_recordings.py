@@ -108,12 +108,11 @@ def test_carla_bags_ingest_split_fit_and_eval_with_the_defaults(recorded, tmp_pa
     assert kept == {
         (s, rec.info.trial_id) for s, recs in recorded.items() for rec in recs
     }  # every valid trial, under its scenario and its own id
-    rejected = [
-        q
-        for q in map(json.loads, (ds / schema.QUARANTINE).read_text().splitlines())
-        if q.get("severity") != "note"
-    ]
-    assert rejected == []
+    entries = list(map(json.loads, (ds / schema.QUARANTINE).read_text().splitlines()))
+    assert [q for q in entries if q.get("severity") != "note"] == []
+    # every kept trial's notes (its depth registered), those of the earlier calls' scenarios too
+    noted = {q["trial_id"] for q in entries if "depth" in q["note"]}
+    assert noted == {trial_id for _, trial_id in kept}
     # the depth camera of its own size is registered to the RGB camera by reprojection and kept;
     # the card counts, per scenario, the trials with depth and those with ground-truth boxes
     card = (ds / schema.DATASET_CARD).read_text()

@@ -281,6 +281,11 @@ def claim(
         existing[o.trial_id] = side
         staged_samples[o.trial_id] = o.staged_samples
         report.built.append(o.trial_id)
+    # a trial no source of this call holds (ingested by an earlier call: another scenario's
+    # folder) keeps its notes in the dataset's quarantine, as an unchanged source's do, so the
+    # manifest's absent modalities and the card's notes cover every kept trial
+    for trial_id in sorted(set(existing) - set(claimed)):
+        report.quarantine += existing[trial_id].get("quarantine", [])
     return staged_samples
 
 
