@@ -76,6 +76,12 @@ def split(
         "--probe/--no-probe",
         help="after building case C, run `mmcd-data probe` on it (probe.json, card section)",
     ),
+    lidar_targets: bool = typer.Option(
+        declared(SPLIT, "SplitConfig.lidar_targets"),
+        "--lidar-targets/--no-lidar-targets",
+        help="derive training targets from each sample's LiDAR (per-camera depth, a bird's-eye "
+        "occupancy grid) into the train split of every case with RGB",
+    ),
     progress: bool | None = progress_option(),
 ) -> None:
     """Split by trial per scenario (seeded, stratified, pinned) and build the case folders."""
@@ -104,6 +110,7 @@ def split(
         samples_per_shard=samples_per_shard,
         min_shards=min_shards,
         probe=probe,
+        lidar_targets=lidar_targets,
     )
     pinned = run(cfg)
     for scenario, lists in pinned["scenarios"].items():

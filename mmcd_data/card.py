@@ -173,8 +173,10 @@ def features(rows: list[Mapping]) -> list[dict[str, Any]]:
             out.append({"name": n, "dtype": "image"})
         elif n.endswith(schema.LIDAR_SUFFIX):
             out.append({"name": n, "sequence": {"sequence": "float32"}})
-        elif n.endswith(schema.DEPTH_SUFFIX):  # (H, W) uint16 mm, registered to the camera
+        elif n.endswith((schema.DEPTH_SUFFIX, schema.TARGET_DEPTH_SUFFIX)):  # (H, W) uint16 mm
             out.append({"name": n, "sequence": {"sequence": "uint16"}})
+        elif n == schema.MEMBER_TARGET_OCCUPANCY:
+            out.append({"name": n, "sequence": {"sequence": {"sequence": "uint8"}}})
         elif n == schema.MEMBER_BRAKE:
             out.append({"name": n, "dtype": "int64"})
         elif n == schema.MEMBER_META:
@@ -353,10 +355,25 @@ DEPTH_FIELD = (
 )
 
 
+TARGET_FIELDS = (
+    "| `{agent}.target_depth.npy` | train split only: uint16 (48, 64) depth in millimetres, the "
+    "agent's LiDAR returns projected into its front camera, the nearest per cell of a grid over "
+    "the image, 0 = no return; a training target, no model input; no pickle |\n"
+    "| `target_occupancy.npy` | train split only: uint8 (2, 26, 16) counts of LiDAR returns of "
+    "every agent the case keeps per 2.5 m cell of the ego's ground frame (x −5…60 m forward, "
+    "y −20…20 m left), 0.3–2.5 m above that agent's ground (channel 0) and below (channel 1); "
+    "a training target; no pickle |\n"
+)
+
+
 def fields_section(rows: list[Mapping]) -> str:
-    if any(n.endswith(schema.DEPTH_SUFFIX) for r in rows for n in r["sizes"]):
-        return FIELDS + DEPTH_FIELD
-    return FIELDS
+    names = {n for r in rows for n in r["sizes"]}
+    out = FIELDS
+    if any(n.endswith(schema.DEPTH_SUFFIX) for n in names):
+        out += DEPTH_FIELD
+    if any(schema.member_modality_problem(n)[1] == schema.MODALITY_TARGET for n in names):
+        out += TARGET_FIELDS
+    return out
 
 
 def splits_section(parts: dict[str, list[Mapping]]) -> str:
@@ -381,7 +398,8 @@ def creation_section(creation: Mapping[str, Any]) -> str:
     plain = [
         [f"`{k}`", format_value(v)]
         for k, v in creation.items()
-        if k not in ("hazard_visibility", "ground_truth", "optional_streams", "license")
+        if k
+        not in ("hazard_visibility", "ground_truth", "optional_streams", "lidar_targets", "license")
     ]
     out = "## Creation\n\n" + table(["setting", "value"], plain) + "\n"
     hazard = creation.get("hazard_visibility")
@@ -432,6 +450,47 @@ def creation_section(creation: Mapping[str, Any]) -> str:
             + table(["scenario", "trials", "with depth", "with ground-truth boxes"], lines)
             + "\n"
         )
+    targets = creation.get("lidar_targets")
+    if targets:
+        lines = [[sc, *(c[k] for k in LIDAR_TARGET_COUNTS)] for sc, c in sorted(targets.items())]
+        out += (
+            "\nTraining targets from the LiDAR (docs/data-contract.md §4.3, train split only): "
+            "per scenario, the train trials whose samples carry a camera's depth map "
+            "(`{agent}.target_depth.npy`) and the bird's-eye occupancy grid "
+            "(`target_occupancy.npy`), and the share of the train split's camera images that "
+            "have a depth map. A camera without a LiDAR on its agent, or without its mount or "
+            "intrinsics, gets none; a sample without any agent's LiDAR no grid.\n\n"
+            + table(
+                ["scenario", "train trials", "with depth", "with occupancy", "images with depth"],
+                lines,
+            )
+            + "\n"
+        )
+    return out
+
+
+LIDAR_TARGET_COUNTS = ("trials", "depth_trials", "occupancy_trials", "images_with_depth")
+
+
+def lidar_target_counts(rows: list[Mapping]) -> dict[str, dict[str, Any]]:
+    """Per scenario the `creation_section` counts of the LiDAR-derived targets in `rows`."""
+    out = {}
+    for scenario, part in by_scenario(rows).items():
+        depth_trials, grid_trials, images, depths = set(), set(), 0, 0
+        for r in part:
+            depth = sum(n.endswith(schema.TARGET_DEPTH_SUFFIX) for n in r["sizes"])
+            images += sum(n.endswith(schema.RGB_SUFFIX) for n in r["sizes"])
+            depths += depth
+            if depth:
+                depth_trials.add(r["trial_id"])
+            if schema.MEMBER_TARGET_OCCUPANCY in r["sizes"]:
+                grid_trials.add(r["trial_id"])
+        out[scenario] = {
+            "trials": len({r["trial_id"] for r in part}),
+            "depth_trials": len(depth_trials),
+            "occupancy_trials": len(grid_trials),
+            "images_with_depth": f"{100 * depths / images:.0f} %" if images else "—",
+        }
     return out
 
 

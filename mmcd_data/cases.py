@@ -21,7 +21,7 @@ from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from mmcd_data import card, manifest, progress, sample_meta, samples, schema, shards
+from mmcd_data import card, lidar_targets, manifest, progress, sample_meta, samples, schema, shards
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import DataError, UserError
 
@@ -34,11 +34,19 @@ REPLACED = ".replaced"  # suffix of the previous build while the new one is swap
 def member_allowed(name: str, case: schema.Case, split: str) -> bool:
     """Whether `case` keeps member `name` in `split`."""
     agent, modality = schema.member_modality(name)
+    if modality == schema.MODALITY_TARGET:
+        return trains_rgb(case, split) and (not case.solo or agent in (None, schema.EGO))
     if agent is None:
         return True
     if case.solo and agent != schema.EGO:
         return False
     return modality in case.modalities(split)
+
+
+def trains_rgb(case: schema.Case, split: str) -> bool:
+    """Whether `split` of `case` is one an RGB model trains on: where the training targets from
+    the LiDAR (mmcd_data.lidar_targets) belong. Never a test split: a target is no input."""
+    return split == "train" and schema.MODALITY_RGB in case.train
 
 
 def masked_meta(meta: Mapping, case: schema.Case, split: str) -> dict:
@@ -73,23 +81,47 @@ def _agent_view(record: object, allowed: frozenset[str]) -> object:
     return record
 
 
-def mask_sample(sample: Mapping[str, object], case: schema.Case, split: str) -> dict:
-    """A copy of `sample` ({"__key__", member: bytes}) with only the members `case` allows."""
+def mask_sample(
+    sample: Mapping[str, object], case: schema.Case, split: str, targets: bool = False
+) -> dict:
+    """A copy of `sample` ({"__key__", member: bytes}) with only the members `case` allows; with
+    `targets`, in a split an RGB model trains on, plus the targets derived from the sample's
+    LiDAR (`lidar_targets`)."""
     out = {"__key__": sample["__key__"]}
     for name, data in sample.items():
-        if name.startswith("__"):
-            continue
+        if name.startswith("__") or schema.member_modality(name)[1] == schema.MODALITY_TARGET:
+            continue  # a target is derived here from what the case keeps, never copied
         if member_allowed(name, case, split):
             out[name] = data
     if schema.MEMBER_META in out:
         meta = sample_meta.decode(out[schema.MEMBER_META], str(sample["__key__"]))
+        if targets and trains_rgb(case, split):
+            out |= derived_targets(sample, meta, case)
         out[schema.MEMBER_META] = samples.encode_json(masked_meta(meta, case, split))
     return out
 
 
-def mask_samples(stream: Iterable[Mapping], case: schema.Case, split: str) -> Iterator[dict]:
+def derived_targets(sample: Mapping[str, object], meta: Mapping, case: schema.Case) -> dict:
+    """The LiDAR-derived target members of `sample` (encoded), from the LiDAR of the agents the
+    case keeps (the ego alone in a solo case), for the cameras it keeps: the geometry comes from
+    the parent sample, the case's train split may keep no LiDAR (Case A)."""
+    where = str(sample["__key__"])
+    agents = [a for a in samples.sample_agents(dict(sample)) if not case.solo or a == schema.EGO]
+    clouds = {
+        a: samples.decode_npy(data)
+        for a in agents
+        if (data := sample.get(schema.member(schema.MEMBER_LIDAR, a))) is not None
+    }
+    cameras = [a for a in agents if schema.member(schema.MEMBER_RGB, a) in sample]
+    derived = lidar_targets.sample_lidar_targets(clouds, meta, cameras, where)
+    return {name: samples.encode_array(array) for name, array in derived.items()}
+
+
+def mask_samples(
+    stream: Iterable[Mapping], case: schema.Case, split: str, targets: bool = False
+) -> Iterator[dict]:
     for s in stream:
-        yield mask_sample(s, case, split)
+        yield mask_sample(s, case, split, targets)
 
 
 # --- Physical build: cases/{case}/{train,test}/*.tar + manifest + card + config ----------------
@@ -172,7 +204,13 @@ def case_rows(
 
 
 def write_split(
-    root: Path, out: Path, case: schema.Case, split: str, rows: list[Mapping], layout: ShardLayout
+    root: Path,
+    out: Path,
+    case: schema.Case,
+    split: str,
+    rows: list[Mapping],
+    layout: ShardLayout,
+    targets: bool = False,
 ) -> list[dict]:
     """One split of a case: per scenario, the masked samples into `{scenario}-{nnnnn}.tar`, as many
     per shard as lets each split of a scenario have `min_shards` shards (one per rank × worker)."""
@@ -183,7 +221,7 @@ def write_split(
     for scenario, group in sorted(by_scenario.items()):
         size = shards.shard_plan(len(group), layout.samples_per_shard, layout.min_shards)
         stream = progress.bar(
-            mask_samples(read_samples(root, group), case, split),
+            mask_samples(read_samples(root, group), case, split, targets),
             total=len(group),
             desc=f"{case.folder} {split} {scenario}",
             unit="sample",
@@ -236,9 +274,12 @@ def build_case(
     pin: Mapping,
     layout: ShardLayout = ShardLayout(),
     config: Mapping | None = None,
+    targets: bool = False,
 ) -> Path:
     """Build `DATASET/cases/{case.folder}` from scratch in a hidden sibling, then swap it in, so a
-    rerun never mixes old and new shards and an interrupted one leaves the old folder intact."""
+    rerun never mixes old and new shards and an interrupted one leaves the old folder intact.
+    `targets`: derive the training targets from the LiDAR (`derived_targets`) into its train
+    split, where an RGB model trains."""
     root = Path(dataset)
     final = root / schema.CASES_DIR / case.folder
     remove_stale(final)
@@ -248,9 +289,9 @@ def build_case(
         written = []
         for split in schema.SPLITS:
             chosen = [r for r in rows if sides.get(r["trial_id"]) == split]
-            written += write_split(root, tmp, case, split, chosen, layout)
+            written += write_split(root, tmp, case, split, chosen, layout, targets)
         manifest.write_manifest(written, tmp / schema.MANIFEST)
-        write_case_card(tmp, case, written, pin)
+        write_case_card(tmp, case, written, pin, targets and trains_rgb(case, "train"))
         write_json(tmp / schema.RESOLVED_CONFIG, case_config(case, pin, layout, config))
         swap_in(tmp, final)
     finally:
@@ -278,8 +319,11 @@ def remove_stale(final: Path) -> None:
             shutil.rmtree(p)
 
 
-def write_case_card(folder: Path, case: schema.Case, rows: list[Mapping], pin: Mapping) -> None:
-    """The case's dataset card, from its own manifest rows (mmcd_data.card)."""
+def write_case_card(
+    folder: Path, case: schema.Case, rows: list[Mapping], pin: Mapping, targets: bool = False
+) -> None:
+    """The case's dataset card, from its own manifest rows (mmcd_data.card); `targets`: its train
+    split was given the LiDAR-derived targets, whose counts the card shows."""
     kept = {s: " + ".join(sorted(case.modalities(s))) for s in schema.SPLITS}
     creation = {
         "case": case.folder,
@@ -290,6 +334,9 @@ def write_case_card(folder: Path, case: schema.Case, rows: list[Mapping], pin: M
         f"{pin['train']} train / {pin['test']} test trials, "
         "stratified by whether a trial contains braking",
     }
+    if targets:
+        train = [r for r in rows if str(r["shard"]).startswith("train/")]
+        creation["lidar_targets"] = card.lidar_target_counts(train)
     splits = {s: [f"{s}/*.tar"] for s in schema.SPLITS}
     card.write_card(
         folder, rows, title=f"mmcd case {case.folder}", creation=creation, splits=splits

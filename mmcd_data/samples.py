@@ -22,15 +22,18 @@ from mmcd_data.view_targets import in_boxes
 
 
 def encode_npy(points: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(points, dtype=schema.LIDAR_DTYPE), allow_pickle=False)
-    return buf.getvalue()
+    return encode_array(np.asarray(points, dtype=schema.LIDAR_DTYPE))
 
 
 def encode_depth_npy(depth_mm: np.ndarray) -> bytes:
     """(H, W) uint16 mm → `.npy` format 1.0, little-endian, no pickle (schema.MEMBER_DEPTH)."""
+    return encode_array(np.asarray(depth_mm, dtype=schema.DEPTH_DTYPE))
+
+
+def encode_array(array: np.ndarray) -> bytes:
+    """An array of a fixed dtype → `.npy` format 1.0, no pickle: the same array, the same bytes."""
     buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(depth_mm, dtype=schema.DEPTH_DTYPE), allow_pickle=False)
+    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
     return buf.getvalue()
 
 
@@ -174,4 +177,4 @@ def sample_modalities(sample: dict[str, Any]) -> list[str]:
     """The modalities of the sample's sensor members, by the contract's one member-name parser
     (`schema.member_modality_problem`); `__key__`, meta.json and brake.cls hold none."""
     found = {schema.member_modality_problem(k)[1] for k in sample}
-    return sorted(m for m in found if m is not None)
+    return sorted(m for m in found if m in schema.MODALITIES)

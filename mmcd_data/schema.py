@@ -159,6 +159,26 @@ MODALITY_LIDAR = "lidar"
 MODALITIES = (MODALITY_RGB, MODALITY_LIDAR)
 MEMBER_BY_MODALITY = {MODALITY_RGB: MEMBER_RGB, MODALITY_LIDAR: MEMBER_LIDAR}
 
+# --- Training targets derived from the recording (docs/data-contract.md §4.3) -------------------
+# Written by `mmcd-data split` into the train split of a case that trains an RGB model, from the
+# sample's own LiDAR, mounts and poses (mmcd_data.lidar_targets): every recording with a camera and
+# a LiDAR has them, simulator or not. Not a sensor: no model input, never in a test split.
+MODALITY_TARGET = "target"
+# (TARGET_DEPTH_SHAPE) uint16 mm, as MEMBER_DEPTH: the agent's LiDAR returns projected into its
+# front camera, the nearest per cell of a grid over the whole image, 0 = no return there.
+MEMBER_TARGET_DEPTH = "{agent}.target_depth.npy"
+TARGET_DEPTH_SUFFIX = ".target_depth.npy"
+TARGET_DEPTH_SHAPE = (48, 64)  # rows × columns over the image, in normalised image coordinates
+# (2, X, Y) uint8, counts clipped at 255: per cell of OCCUPANCY_GRID in the ego's ground frame
+# (base_link: x forward, y left), the LiDAR returns of every agent the case keeps that lie
+# OCCUPANCY_ABOVE_M above that agent's own ground (channel 0) and below it (channel 1, the road).
+MEMBER_TARGET_OCCUPANCY = "target_occupancy.npy"
+# The LiDAR stage's box of the cpu preset (5 m behind to 60 m ahead, ±20 m), 2.5 m cells.
+OCCUPANCY_GRID = {"x": (-5.0, 60.0), "y": (-20.0, 20.0), "cell_m": 2.5}
+OCCUPANCY_SHAPE = (2, 26, 16)
+OCCUPANCY_ABOVE_M = (0.3, 2.5)
+OCCUPANCY_DTYPE = np.dtype("u1")
+
 
 def sample_key(trial: str, frame: int) -> str:
     return KEY_TEMPLATE.format(trial_id=trial, frame=frame)
@@ -193,16 +213,31 @@ def parse_member(name: str) -> tuple[str | None, str]:
 PLAIN_MEMBERS = (MEMBER_META, MEMBER_BRAKE)  # members of every sample, not of one agent
 _MODALITY_BY_REST = {template.partition(".")[2]: m for m, template in MEMBER_BY_MODALITY.items()}
 _MODALITY_BY_REST[MEMBER_DEPTH.partition(".")[2]] = MODALITY_RGB  # the depth channel of the camera
+_MODALITY_BY_REST[MEMBER_TARGET_DEPTH.partition(".")[2]] = MODALITY_TARGET
+# The .npy members whose layout is fixed: suffix → (dtype, shape; an int = only the rank).
+NPY_LAYOUTS = {
+    DEPTH_SUFFIX: (DEPTH_DTYPE, 2),
+    TARGET_DEPTH_SUFFIX: (DEPTH_DTYPE, TARGET_DEPTH_SHAPE),
+    MEMBER_TARGET_OCCUPANCY: (OCCUPANCY_DTYPE, OCCUPANCY_SHAPE),
+}
+
+
+def npy_layout(name: str) -> tuple[np.dtype, tuple[int, ...] | int] | None:
+    """The fixed layout of an .npy member (by its name's end), None for one without (LiDAR)."""
+    return next((v for k, v in NPY_LAYOUTS.items() if name.endswith(k)), None)
 
 
 def member_modality_problem(name: str) -> tuple[str | None, str | None, str | None]:
     """The one parser of a sample member name (the part after the key):
-    'cav1.lidar.npy' → ('cav1', 'lidar', None); 'meta.json' → (None, None, None); a name outside
-    the data contract → (None, None, why). Callers that raise, report or filter all use this."""
+    'cav1.lidar.npy' → ('cav1', 'lidar', None); 'meta.json' → (None, None, None); a training
+    target → (agent or None, MODALITY_TARGET, None); a name outside the data contract →
+    (None, None, why). Callers that raise, report or filter all use this."""
     agent, rest = parse_member(name)
     if agent is None:
         if name in PLAIN_MEMBERS:
             return None, None, None
+        if name == MEMBER_TARGET_OCCUPANCY:
+            return None, MODALITY_TARGET, None
         return None, None, f"unexpected sample member {name!r}"
     modality = _MODALITY_BY_REST.get(rest)
     if modality is None:

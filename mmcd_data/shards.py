@@ -202,9 +202,11 @@ def shard_plan(n_samples: int, samples_per_shard: int, min_shards: int) -> int:
     return max(1, min(samples_per_shard, n_samples // max(1, min_shards)))
 
 
-def npy_problem(data: bytes, depth: bool = False) -> str | None:
-    """Read only the .npy header: a pickle or an object array is refused before any load; with
-    `depth`, anything but a 2-D little-endian uint16 image (schema.MEMBER_DEPTH) too."""
+def npy_problem(
+    data: bytes, layout: tuple[np.dtype, tuple[int, ...] | int] | None = None
+) -> str | None:
+    """Read only the .npy header: a pickle or an object array is refused before any load; with a
+    `layout` (`schema.npy_layout`: dtype and shape, or only the rank), any other array too."""
     f = io.BytesIO(data)
     try:
         version = np.lib.format.read_magic(f)
@@ -217,8 +219,12 @@ def npy_problem(data: bytes, depth: bool = False) -> str | None:
         return "an .npy of Python objects (would need pickle)"
     if int(np.prod(shape)) * dtype.itemsize > len(data) - f.tell():
         return "an .npy shorter than its header says"
-    if depth and (dtype != schema.DEPTH_DTYPE or len(shape) != 2):
-        return f"a depth .npy of {dtype.str} {shape}, not a 2-D {schema.DEPTH_DTYPE.str} image"
+    if layout is not None:
+        want_dtype, want_shape = layout
+        fits = len(shape) == want_shape if isinstance(want_shape, int) else shape == want_shape
+        if dtype != want_dtype or not fits:
+            wanted = f"{want_shape}-D" if isinstance(want_shape, int) else str(want_shape)
+            return f"an .npy of {dtype.str} {shape}, not a {wanted} {want_dtype.str} array"
     return None
 
 
@@ -238,8 +244,8 @@ def checked_members(
                 yield info, None
                 continue
             data = tar.extractfile(info).read()
-            npy = info.name.endswith(schema.LIDAR_SUFFIX) or info.name.endswith(schema.DEPTH_SUFFIX)
-            if npy and (bad := npy_problem(data, depth=info.name.endswith(schema.DEPTH_SUFFIX))):
+            npy = info.name.endswith(".npy")
+            if npy and (bad := npy_problem(data, schema.npy_layout(info.name))):
                 raise ValueError(f"member {info.name!r} is {bad}")
             yield info, data
 

@@ -58,6 +58,9 @@ class SplitConfig:
     # after building case C: the learnability probe (mmcd_data.probe.learnability) and its
     # card section
     probe: bool = True
+    # derive the training targets from each sample's LiDAR into the train split of every case
+    # that trains an RGB model (mmcd_data.lidar_targets, docs/data-contract.md §4.3)
+    lidar_targets: bool = True
 
     def __post_init__(self) -> None:
         if self.test_share is not None:
@@ -277,7 +280,15 @@ def run_in(cfg: SplitConfig, record: dict) -> dict:
             Path(cfg.dataset), cfg.samples_per_shard, cfg.min_shards
         )
         for name in cfg.cases:
-            cases.build_case(cfg.dataset, schema.case(name), rows, pin, layout, config=record)
+            cases.build_case(
+                cfg.dataset,
+                schema.case(name),
+                rows,
+                pin,
+                layout,
+                config=record,
+                targets=cfg.lidar_targets,
+            )
         if cfg.probe_case:
             learnability.run(
                 learnability.ProbeConfig(

@@ -34,7 +34,8 @@ def scan_tar(path: Path) -> Iterator[tuple[str, str, int, int, bytes | None]]:
 
     Data is read only where a check needs it: meta.json (the solo check), brake.cls (the label
     the manifest and the split rely on) and `.npy` members, whose headers must not ask for
-    pickled objects (docs/reliability.md §3); a depth member must be a 2-D uint16 image.
+    pickled objects (docs/reliability.md §3) and, where the contract fixes one, must have its
+    layout (`schema.npy_layout`: a depth image, the LiDAR-derived training targets).
     """
     for info, data in shards.checked_members(path, _needed):
         key, name = shards.split_member(info.name)
@@ -43,11 +44,7 @@ def scan_tar(path: Path) -> Iterator[tuple[str, str, int, int, bytes | None]]:
 
 def _needed(member: str) -> bool:
     name = shards.split_member(member)[1]
-    return (
-        name in KEPT_DATA
-        or name.endswith(schema.LIDAR_SUFFIX)
-        or name.endswith(schema.DEPTH_SUFFIX)
-    )
+    return name in KEPT_DATA or name.endswith(".npy")
 
 
 def check_shard(path: Path, rows: list[Mapping], label: str) -> tuple[list[str], dict[str, dict]]:

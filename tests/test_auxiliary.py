@@ -146,7 +146,7 @@ def test_feature_distillation_resumes_exactly(world, tmp_path, monkeypatch):
     assert a["heads"]["distill.weight"].shape[0] == 32  # the tiny teacher's lidar_feature_dim
     assert [r["loss"] for r in straight] == [r["loss"] for r in resumed]
     config = json.loads((tmp_path / "straight" / schema.RESOLVED_CONFIG).read_text())
-    assert config["aux_active"] == AUX
+    assert config["aux_active"] == AUX | {"depth": 0.0, "occupancy": 0.0}
     # the teacher's per-agent features are computed once, beside its logits
     cache = next((tmp_path / "straight" / "cache").glob("D-train-*/teacher-features-*.npy"))
     assert np.load(cache).shape[1:] == (schema.MAX_AGENTS, 32)

@@ -182,11 +182,13 @@ def test_solo_cases_hold_only_ego_members_and_meta(dataset):
         for t in (folder / split).glob("*.tar"):
             for s in shards.iter_shard(t):
                 names = {n for n in s if not n.startswith("__")}
+                targets = {"ego.target_depth.npy", schema.MEMBER_TARGET_OCCUPANCY}
                 assert names == {
                     "ego.rgb.jpg",
                     "ego.lidar.npy",
                     schema.MEMBER_META,
                     schema.MEMBER_BRAKE,
+                    *(targets if split == "train" else ()),
                 }
                 assert list(json.loads(s[schema.MEMBER_META])["agents"]) == ["ego"]
     rows = manifest.read_manifest(folder / schema.MANIFEST)

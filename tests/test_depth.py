@@ -156,7 +156,7 @@ def test_ros2_depth_encodings():
 def test_verify_refuses_a_depth_member_that_is_not_uint16(tmp_path):
     bad = io.BytesIO()
     np.save(bad, np.zeros((3, 4), np.float32), allow_pickle=False)
-    assert "not a 2-D" in shards.npy_problem(bad.getvalue(), depth=True)
+    assert "not a 2-D" in shards.npy_problem(bad.getvalue(), schema.npy_layout("ego.depth.npy"))
     tar_path = tmp_path / "x.tar"
     with tarfile.open(tar_path, "w") as tar:
         info = tarfile.TarInfo("t-0000_000000.ego.depth.npy")

@@ -42,7 +42,7 @@ from mmcd_model.nets import batch_keys as BK
 from mmcd_model.data.case_folder import CaseSplit
 from mmcd_model.data.loader import SampleSpec, decode_sample_uint8, normalise, raw_samples
 
-FORMAT = "mmcd.decoded-cache/2"  # /2: the targets about every vehicle
+FORMAT = "mmcd.decoded-cache/3"  # /2: the targets about every vehicle; /3: from the LiDAR
 INDEX = "index.json"
 
 
@@ -126,7 +126,11 @@ def _shapes(spec: SampleSpec, n: int) -> dict[str, tuple[tuple[int, ...], np.dty
                    BK.TARGET_VEHICLE_KNOWN: ((n, v), np.dtype(bool)),
                    BK.TARGET_VEHICLE_CENTRE: ((n, v, k, 2), np.dtype(np.float32)),
                    BK.TARGET_VEHICLE_VALID: ((n, v, k), np.dtype(bool)),
-                   BK.TARGET_BEV_STATE: ((n, k, 4), np.dtype(np.float32)), BK.TARGET_BEV_VALID: ((n, k), np.dtype(bool))}
+                   BK.TARGET_BEV_STATE: ((n, k, 4), np.dtype(np.float32)), BK.TARGET_BEV_VALID: ((n, k), np.dtype(bool)),
+                   BK.TARGET_DEPTH: ((n, v, *schema.TARGET_DEPTH_SHAPE), np.dtype(np.int32)),
+                   BK.TARGET_DEPTH_KNOWN: ((n, v), np.dtype(bool)),
+                   BK.TARGET_OCCUPANCY: ((n, *schema.OCCUPANCY_SHAPE), np.dtype(np.uint8)),
+                   BK.TARGET_OCCUPANCY_KNOWN: ((n,), np.dtype(bool))}
     return shapes
 
 

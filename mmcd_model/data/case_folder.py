@@ -114,7 +114,7 @@ def index_shard(path: Path) -> ShardInfo:
             key, _, member = info.name.partition(".")
             keys.setdefault(key)
             agent, modality = schema.member_modality(member)
-            if agent is not None:
+            if agent is not None and modality != schema.MODALITY_TARGET:
                 agents.add(agent)
                 modalities.add(modality)
     except (tarfile.TarError, EOFError, OSError, ValueError) as e:

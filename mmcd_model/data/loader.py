@@ -75,6 +75,8 @@ class SampleSpec:
         if not self.keeps_key(key):
             return False
         agent, modality, problem = schema.member_modality_problem(member)
+        if modality == schema.MODALITY_TARGET:
+            return self.targets and (self.collaborative or agent in (None, schema.EGO))
         if agent is None:
             return problem is None  # meta.json and brake.cls; anything else is not read
         if not self.collaborative and agent != schema.EGO:
@@ -137,7 +139,38 @@ def decode_sample_uint8(raw: dict, spec: SampleSpec) -> dict:
     if spec.targets:
         out.update(target_tensors(view_targets.sample_targets(meta, agents, v)))
         out.update(vehicle_tensors(view_targets.vehicle_targets(meta, agents, v)))
+        out.update(lidar_target_tensors(raw, agents, v, where))
     return out
+
+
+def lidar_target_tensors(raw: dict, agents: list[str], views: int, where: str) -> dict:
+    """The split's LiDAR-derived targets (mmcd_data.lidar_targets) in slot order; a view or a
+    sample without its member is zero and not known."""
+    depth = torch.zeros(views, *schema.TARGET_DEPTH_SHAPE, dtype=torch.int32)
+    known = torch.zeros(views, dtype=torch.bool)
+    for i, agent in enumerate(agents):
+        data = raw.get(schema.member(schema.MEMBER_TARGET_DEPTH, agent))
+        if data is not None:
+            depth[i] = torch.from_numpy(target_array(data, schema.TARGET_DEPTH_SUFFIX, f"{where}/{agent}").astype(np.int32))
+            known[i] = True
+    grid = torch.zeros(schema.OCCUPANCY_SHAPE, dtype=torch.uint8)
+    data = raw.get(schema.MEMBER_TARGET_OCCUPANCY)
+    if data is not None:
+        grid = torch.from_numpy(target_array(data, schema.MEMBER_TARGET_OCCUPANCY, where))
+    return {BK.TARGET_DEPTH: depth, BK.TARGET_DEPTH_KNOWN: known,
+            BK.TARGET_OCCUPANCY: grid, BK.TARGET_OCCUPANCY_KNOWN: torch.tensor(data is not None)}
+
+
+def target_array(data: bytes, name: str, where: str) -> np.ndarray:
+    """A target member's array, of the layout the contract fixes (`schema.npy_layout`)."""
+    try:
+        array = np.load(io.BytesIO(data), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise UserError(f"{where}: {name} is not a plain .npy ({e})") from None
+    dtype, shape = schema.npy_layout(name)
+    if array.dtype != dtype or array.shape != shape:
+        raise UserError(f"{where}: {name} is {array.dtype} {array.shape}, expected {dtype} {shape}")
+    return array
 
 
 def target_tensors(t: view_targets.SampleTargets) -> dict:

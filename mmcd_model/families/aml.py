@@ -203,7 +203,9 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
     student = build_model(scfg).to(ranks.device)
     teacher = build_teacher(scfg).to(ranks.device)
     heads = (
-        auxiliary.AuxiliaryHeads(scfg.trunk_shape.channels, scfg.rgb_feature_dim).to(ranks.device)
+        auxiliary.AuxiliaryHeads(
+            scfg.trunk_shape.channels, scfg.rgb_feature_dim, lidar=aux.lidar_targets
+        ).to(ranks.device)
         if aux.active
         else None
     )

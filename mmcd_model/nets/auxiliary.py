@@ -19,6 +19,13 @@ semantics, boxes, bird's-eye maps). These heads give the RGB model targets that 
   cell whether a vehicle that some view sees stands there (BCE) and its velocity (smooth-L1), so
   the aggregator learns to place what the views see — the input of the bird's-eye oracle that
   decides the default set's red light at 0.94 balanced accuracy (BENCHMARKS.md);
+- `depth` (from the recording's own LiDAR, mmcd_data.lidar_targets, so a dataset without the
+  simulator's ground truth has it too): per present view, each cell of the trunk's map regresses
+  the log of the mean and of the nearest depth of the LiDAR returns projected into it, so the
+  trunk learns the scene's geometry (TransFuser's depth head, at the map's resolution);
+- `occupancy` (idem): from the aggregated f_rgb, per cell of the split's bird's-eye grid
+  (schema.OCCUPANCY_GRID) whether any agent's LiDAR has returns above the ground there (BCE over
+  the cells some return fell in), so the aggregator learns where things stand around the ego;
 - `distill` (a KD student only): each agent's RGB feature, through a linear map, towards the
   frozen teacher's LiDAR feature of the same agent and frame (max-pool of its keypoint
   features), by cosine distance: LiDAR → RGB at the feature level, the spirit of MMCD's KD.
@@ -36,6 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mmcd_data import schema
 from mmcd_data.errors import UserError
 from mmcd_model.nets import batch_keys as BK
 
@@ -81,9 +89,12 @@ class AuxWeights:
     distill: float = 0.0  # RGB → teacher LiDAR feature per agent (KD student only)
     vehicles: float = 0.0  # per-view "where are the vehicles" over the trunk's map
     bev: float = 0.0  # the seen vehicles on an ego-frame grid, from f_rgb
+    depth: float = 0.0  # per-view depth over the trunk's map, from the view's own LiDAR
+    occupancy: float = 0.0  # the LiDAR's above-ground returns on an ego-frame grid, from f_rgb
 
     def __post_init__(self) -> None:
-        if min(self.cell, self.state, self.distill, self.vehicles, self.bev) < 0:
+        weights = (self.cell, self.state, self.distill, self.vehicles, self.bev, self.depth)
+        if min(*weights, self.occupancy) < 0:
             raise UserError(f"auxiliary weights must be ≥ 0, got {self}")
 
     @property
@@ -97,43 +108,58 @@ class AuxWeights:
         return bool(self.vehicles or self.bev)
 
     @property
+    def lidar_targets(self) -> bool:
+        """Whether the split's LiDAR-derived targets are needed."""
+        return bool(self.depth or self.occupancy)
+
+    @property
     def targets(self) -> bool:
-        """Whether the ground-truth targets are needed (the distillation needs none)."""
-        return self.hazard_targets or self.vehicle_targets
+        """Whether any targets are needed (the distillation needs none)."""
+        return self.hazard_targets or self.vehicle_targets or self.lidar_targets
 
     @property
     def active(self) -> bool:
         return bool(self.targets or self.distill)
 
 
-# The ground truth each group of heads reads, and the weights it switches off where a split has
-# none of it: a ROS 2 bag without `/carla/objects` or an AutoCast trace never has it
-# (docs/data-contract.md §3.3), and a dataset without it is the normal case, not an error.
-TARGET_GROUPS = (
-    (BK.TARGET_AVAILABLE, "the hazard's (hazard_actor)", ("cell", "state")),
-    (BK.TARGET_ACTORS, "every vehicle's (actors)", ("vehicles", "bev")),
+# What each group of heads reads, and the weights it switches off where a split has none of it: a
+# ROS 2 bag without `/carla/objects` or an AutoCast trace never has the simulator's ground truth
+# (docs/data-contract.md §3.3), a split built with `--no-lidar-targets` or from a dataset without
+# LiDAR no LiDAR-derived targets (§4.3); a dataset without them is the normal case, not an error.
+GROUND_TRUTH = (
+    "ground truth in meta.json, which its targets come from (a recording without the "
+    "simulator's objects)"
 )
+LIDAR_DERIVED = (
+    "in its train shards, which `mmcd-data split` derives from each sample's LiDAR and "
+    "mounts (none without a LiDAR, or with --no-lidar-targets)"
+)
+TARGET_GROUPS = (
+    (BK.TARGET_AVAILABLE, f"the hazard's (hazard_actor) {GROUND_TRUTH}", ("cell", "state")),
+    (BK.TARGET_ACTORS, f"every vehicle's (actors) {GROUND_TRUTH}", ("vehicles", "bev")),
+    (BK.TARGET_DEPTH_KNOWN, f"a camera depth map (target_depth.npy) {LIDAR_DERIVED}", ("depth",)),
+    (BK.TARGET_OCCUPANCY_KNOWN, f"the occupancy grid (target_occupancy.npy) {LIDAR_DERIVED}",
+     ("occupancy",)),
+)  # fmt: skip
 
 
 def usable_weights(w: AuxWeights, arrays: dict, folder) -> tuple[AuxWeights, dict[str, str]]:
     """The weights a split's targets can train, and why each other one is off: a head whose
-    ground truth no sample of the split has is switched off (weight 0) with its reason; a head
-    whose targets some samples have trains on those only (the losses mask by availability).
+    targets no sample of the split has is switched off (weight 0) with its reason; a head whose
+    targets some samples have trains on those only (the losses mask by availability).
     `arrays` are the decoded cache's."""
     off: dict[str, str] = {}
     for key, what, names in TARGET_GROUPS:
         asked = [n for n in names if getattr(w, n)]
         if asked and not arrays[key].any():
-            reason = (
-                f"no sample of {folder} has {what} ground truth in meta.json, which its "
-                "targets come from (a recording without the simulator's objects)"
-            )
-            off |= dict.fromkeys(asked, reason)
+            off |= dict.fromkeys(asked, f"no sample of {folder} has {what}")
     return replace(w, **dict.fromkeys(off, 0.0)), off
 
 
 class AuxiliaryHeads(nn.Module):
-    def __init__(self, map_channels: int, feature_dim: int, teacher_dim: int = 0) -> None:
+    def __init__(
+        self, map_channels: int, feature_dim: int, teacher_dim: int = 0, lidar: bool = False
+    ) -> None:
         super().__init__()
         self.cell = nn.Conv2d(map_channels, 1, 1)  # per-cell logit: the hazard's centre is here
         self.absent = nn.Linear(map_channels, 1)  # logit of "not in this view", from the pooled map
@@ -142,6 +168,9 @@ class AuxiliaryHeads(nn.Module):
         self.distill = nn.Linear(feature_dim, teacher_dim) if teacher_dim else None
         self.vehicles = nn.Conv2d(map_channels, 1, 1)  # per-cell logit: some vehicle's centre
         self.bev = nn.Linear(feature_dim, 3 * BEV.cells)  # per cell: occupied logit, vx, vy
+        if lidar:  # only when asked: a run without them draws the same initial weights as before
+            self.depth = nn.Conv2d(map_channels, 2, 1)  # per cell: log mean and nearest depth
+            self.occupancy = nn.Linear(feature_dim, OCCUPANCY_CELLS)  # per cell: above ground
 
 
 class TrainingModel(nn.Module):
@@ -187,6 +216,10 @@ def aux_losses(
             )
         if w.bev:
             losses["bev"] = w.bev * bev_loss(heads, parts["rgb"], actors, targets)
+    if w.depth:
+        losses["depth"] = w.depth * depth_loss(heads, parts["rgb_maps"], mask, targets)
+    if w.occupancy:
+        losses["occupancy"] = w.occupancy * occupancy_loss(heads, parts["rgb"], targets)
     if w.distill and teacher_features is not None:
         losses["distill"] = w.distill * distill_loss(
             heads, parts["rgb_views"], mask, *teacher_features
@@ -327,6 +360,60 @@ def bev_loss(
             out[:, 1:].transpose(1, 2)[where], mean_velocity.transpose(1, 2)[where]
         )
     return loss
+
+
+def depth_truth(depth_mm: torch.Tensor, map_shape: tuple[int, int]) -> tuple[torch.Tensor, ...]:
+    """(P, 2, H', W') log of the mean and of the nearest depth (m) of the returns in each cell of
+    the trunk's map, and (P, H', W') whether any return fell in it, from (P, rows, cols) mm maps
+    (0 = none) on a finer grid over the same image."""
+    metres = depth_mm.float() / 1000.0
+    valid = (metres > 0).float().unsqueeze(1)  # (P, 1, rows, cols)
+    count = F.adaptive_avg_pool2d(valid, map_shape)
+    log_m = torch.log(metres.clamp(min=1e-3)).unsqueeze(1) * valid
+    mean = F.adaptive_avg_pool2d(log_m, map_shape) / count.clamp(min=1e-6)
+    far = torch.where(valid.bool(), metres.unsqueeze(1), torch.full_like(valid, 1e4))
+    nearest = torch.log(-F.adaptive_max_pool2d(-far, map_shape))
+    return torch.cat((mean, nearest), dim=1), count.squeeze(1) > 0
+
+
+def depth_loss(
+    heads: AuxiliaryHeads, maps: torch.Tensor, mask: torch.Tensor, targets: dict
+) -> torch.Tensor:
+    """Smooth-L1 on each map cell's log mean and log nearest depth, over the cells of present
+    views with a depth map that some LiDAR return fell in."""
+    out = heads.depth(maps)  # (P, 2, H', W')
+    known = targets[BK.TARGET_DEPTH_KNOWN][mask].bool()  # (P,)
+    if not bool(known.any()):
+        return out.sum() * 0.0
+    truth, hit = depth_truth(targets[BK.TARGET_DEPTH][mask][known], tuple(out.shape[2:]))
+    if not bool(hit.any()):
+        return out.sum() * 0.0
+    pred = out[known].permute(0, 2, 3, 1)[hit]  # (cells, 2)
+    return F.smooth_l1_loss(pred, truth.permute(0, 2, 3, 1)[hit])
+
+
+# A cell holds something above the ground with at least this many returns: one is often a stray
+# beam (a kerb, a slope), and at the LiDARs' 8192 points a car 50 m away keeps a handful.
+OCCUPIED_MIN_RETURNS = 2
+OCCUPANCY_CELLS = schema.OCCUPANCY_SHAPE[1] * schema.OCCUPANCY_SHAPE[2]
+
+
+def occupancy_truth(grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, cells) whether something stands in each cell, and whether the cell was seen at all
+    (some return, above the ground or on it), from (B, 2, X, Y) counts."""
+    counts = grid.flatten(2).float()  # (B, 2, cells)
+    return counts[:, 0] >= OCCUPIED_MIN_RETURNS, counts.sum(1) > 0
+
+
+def occupancy_loss(heads: AuxiliaryHeads, feature: torch.Tensor, targets: dict) -> torch.Tensor:
+    """BCE per seen cell of the ego-frame grid (`sparse_bce`), for samples with the grid."""
+    out = heads.occupancy(feature)  # (B, cells)
+    known = targets[BK.TARGET_OCCUPANCY_KNOWN].bool()
+    occupied, seen = occupancy_truth(targets[BK.TARGET_OCCUPANCY])
+    where = seen & known.unsqueeze(1)
+    if not bool(where.any()):
+        return out.sum() * 0.0
+    return sparse_bce(out[where], occupied[where].to(out.dtype))
 
 
 def distill_loss(

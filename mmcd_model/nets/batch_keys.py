@@ -31,8 +31,15 @@ TARGET_VEHICLE_CENTRE = "target_vehicle_centre"  # (B, V, K, 2) float32: (u, v) 
 TARGET_VEHICLE_VALID = "target_vehicle_valid"  # (B, V, K) bool
 TARGET_BEV_STATE = "target_bev_state"  # (B, K, 4) float32: x, y, vx, vy in the ego's ground frame
 TARGET_BEV_VALID = "target_bev_valid"  # (B, K) bool: seen by some view
+# ... and derived from the sample's own LiDAR at split time (mmcd_data.lidar_targets), which every
+# recording with a camera and a LiDAR has: schema.TARGET_DEPTH_SHAPE, schema.OCCUPANCY_SHAPE
+TARGET_DEPTH = "target_depth"  # (B, V, 48, 64) uint16 mm, 0 = no return in that cell
+TARGET_DEPTH_KNOWN = "target_depth_known"  # (B, V) bool: the view has a depth map
+TARGET_OCCUPANCY = "target_occupancy"  # (B, 2, 26, 16) uint8: above-ground / ground returns
+TARGET_OCCUPANCY_KNOWN = "target_occupancy_known"  # (B,) bool: the sample has the grid
 TARGET_KEYS = (
     TARGET_AVAILABLE, TARGET_IN_VIEW, TARGET_CENTRE, TARGET_SEEN, TARGET_HAZARD,
     TARGET_ACTORS, TARGET_VEHICLE_KNOWN, TARGET_VEHICLE_CENTRE, TARGET_VEHICLE_VALID,
     TARGET_BEV_STATE, TARGET_BEV_VALID,
+    TARGET_DEPTH, TARGET_DEPTH_KNOWN, TARGET_OCCUPANCY, TARGET_OCCUPANCY_KNOWN,
 )  # fmt: skip

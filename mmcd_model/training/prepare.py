@@ -112,7 +112,7 @@ def prepare(
     if aux.active:
         teacher_dim = tcfg.lidar_feature_dim if (aux.distill and tcfg is not None) else 0
         heads = auxiliary.AuxiliaryHeads(
-            mcfg.trunk_shape.channels, mcfg.rgb_feature_dim, teacher_dim
+            mcfg.trunk_shape.channels, mcfg.rgb_feature_dim, teacher_dim, aux.lidar_targets
         )
     model.to(ranks.device)
     if heads is not None:
