@@ -26,7 +26,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 
 from mmcd_data import sample_meta, schema
-from mmcd_data.view_targets import intrinsics_matrix
+from mmcd_data.view_targets import intrinsics_matrix, pinhole
 
 MIN_DEPTH_M = 0.5  # nearer returns are the agent's own body or noise
 MAX_DEPTH_MM = np.iinfo(schema.DEPTH_DTYPE).max  # 65.535 m: farther returns are left out
@@ -46,9 +46,8 @@ def camera_depth(
     mm = np.round(z * schema.DEPTH_MM_PER_M)
     keep = (z >= MIN_DEPTH_M) & (mm <= MAX_DEPTH_MM)
     cam, z, mm = cam[keep], z[keep], mm[keep]
-    k = intrinsics_matrix(camera)
-    u = (k[0, 0] * cam[:, 0] / z + k[0, 2]) / float(camera["width"])
-    v = (k[1, 1] * cam[:, 1] / z + k[1, 2]) / float(camera["height"])
+    uv = pinhole(cam, intrinsics_matrix(camera), np.ones(len(cam), bool))
+    u, v = uv[:, 0] / float(camera["width"]), uv[:, 1] / float(camera["height"])
     rows, cols = shape
     inside = (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
     r = np.minimum((v[inside] * rows).astype(np.int64), rows - 1)

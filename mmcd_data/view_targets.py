@@ -79,10 +79,14 @@ def project(
         :, :3
     ]
     front = cam[:, 2] > 0.1
+    return pinhole(cam, k, front), front
+
+
+def pinhole(cam: np.ndarray, k: np.ndarray, front: np.ndarray) -> np.ndarray:
+    """(N, 2) pixel (u, v) of points in the optical frame (N, 3) through intrinsics `k`; a point
+    not `front` gets the pixel of depth 1 (a number, never a division by zero)."""
     z = np.where(front, cam[:, 2], 1.0)
-    return np.column_stack(
-        [k[0, 0] * cam[:, 0] / z + k[0, 2], k[1, 1] * cam[:, 1] / z + k[1, 2]]
-    ), front
+    return np.column_stack([k[0, 0] * cam[:, 0] / z + k[0, 2], k[1, 1] * cam[:, 1] / z + k[1, 2]])
 
 
 def intrinsics_matrix(camera: dict) -> np.ndarray:

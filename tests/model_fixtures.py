@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from synthetic_trial import make_jpeg
 
-from mmcd_data import schema
+from mmcd_data import cases, schema
 
 TINY_MODEL = {  # sizes small enough for CPU tests in seconds
     "image_size": 32,
@@ -136,10 +136,13 @@ def sample(
     corrupt_lidar: bool = False,
     visible_to: tuple[str, ...] | None = None,
     ground_truth: bool = False,
+    lidar_targets: bool = False,
 ) -> dict[str, bytes]:
     """One sample; the label shows in the data of the agents in `visible_to` (default: all), the
     others always look like a drive frame. `ground_truth` adds cameras and the hazard records
-    the auxiliary targets come from (mmcd_data.view_targets)."""
+    the auxiliary targets come from (mmcd_data.view_targets); `lidar_targets` adds cameras and,
+    in a split an RGB model trains on, the targets `mmcd-data split` derives from the LiDAR
+    (mmcd_data.lidar_targets), from every agent's cloud whether the case keeps it or not."""
     brake = int(frame % 3 == 0)
     key = schema.sample_key(trial, frame)
     mods = case.modalities(split)
@@ -162,7 +165,7 @@ def sample(
             "speed": 5.0,
             "distance_m": 10.0 * k,
         }
-        if ground_truth:
+        if ground_truth or lidar_targets:
             meta_agents[agent] |= {"camera": CAMERA, "camera_mount": CAMERA_MOUNT}
     meta = {
         "scenario": scenario,
@@ -176,6 +179,16 @@ def sample(
         meta |= hazard_ground_truth(
             {a: e["pose"] for a, e in meta_agents.items()}, brake, visible_to
         )
+    if lidar_targets and cases.trains_rgb(case, split):
+        clouds = {
+            schema.member(schema.MEMBER_LIDAR, a): npy(points(
+                brake if visible_to is None or a in visible_to else 0,
+                zlib.crc32(f"{trial}/{frame}/{a}".encode()),
+            ))
+            for a in kept
+        }  # fmt: skip
+        full = {"__key__": key, **out, **clouds}
+        out |= cases.derived_targets(full, meta, case)
     out[schema.MEMBER_META] = json.dumps(meta, sort_keys=True).encode()
     out[schema.MEMBER_BRAKE] = str(brake).encode()
     return {f"{key}.{name}": data for name, data in sorted(out.items())}
@@ -203,6 +216,7 @@ def write_case(
     config: bool = True,
     visible_to: tuple[str, ...] | None = None,
     ground_truth: bool = False,
+    lidar_targets: bool = False,
 ) -> Path:
     """cases/<name>/{train,test}/*.tar (+ config.json naming the case); returns the case folder.
     `name` may end in -solo (ego members only)."""
@@ -225,6 +239,7 @@ def write_case(
                         corrupt_lidar,
                         visible_to,
                         ground_truth,
+                        lidar_targets,
                     )
                     for f in range(frames)
                 ]

@@ -82,6 +82,9 @@ class BevGrid:
 BEV = BevGrid()
 
 
+LIDAR_HEADS = ("always", "without_ground_truth")
+
+
 @dataclass(frozen=True)
 class AuxWeights:
     cell: float = 0.0  # per-view "where is the hazard" over the trunk's map
@@ -91,11 +94,20 @@ class AuxWeights:
     bev: float = 0.0  # the seen vehicles on an ego-frame grid, from f_rgb
     depth: float = 0.0  # per-view depth over the trunk's map, from the view's own LiDAR
     occupancy: float = 0.0  # the LiDAR's above-ground returns on an ego-frame grid, from f_rgb
+    # When the LiDAR-derived heads (depth, occupancy) train: "always", or "without_ground_truth":
+    # only where no head of the simulator's ground truth (cell, state, vehicles, bev) trains, for
+    # want of its targets in the split or because its weight is 0
+    lidar_heads: str = "always"
 
     def __post_init__(self) -> None:
         weights = (self.cell, self.state, self.distill, self.vehicles, self.bev, self.depth)
         if min(*weights, self.occupancy) < 0:
             raise UserError(f"auxiliary weights must be ≥ 0, got {self}")
+        if self.lidar_heads not in LIDAR_HEADS:
+            raise UserError(
+                f"aux lidar_heads must be one of {', '.join(map(repr, LIDAR_HEADS))}, "
+                f"not {self.lidar_heads!r}"
+            )
 
     @property
     def hazard_targets(self) -> bool:
@@ -106,6 +118,11 @@ class AuxWeights:
     def vehicle_targets(self) -> bool:
         """Whether every vehicle's ground truth (actors in meta.json) is needed."""
         return bool(self.vehicles or self.bev)
+
+    @property
+    def ground_truth_heads(self) -> bool:
+        """Whether a head of the simulator's ground truth trains."""
+        return self.hazard_targets or self.vehicle_targets
 
     @property
     def lidar_targets(self) -> bool:
@@ -153,7 +170,11 @@ def usable_weights(w: AuxWeights, arrays: dict, folder) -> tuple[AuxWeights, dic
         asked = [n for n in names if getattr(w, n)]
         if asked and not arrays[key].any():
             off |= dict.fromkeys(asked, f"no sample of {folder} has {what}")
-    return replace(w, **dict.fromkeys(off, 0.0)), off
+    usable = replace(w, **dict.fromkeys(off, 0.0))
+    if usable.lidar_heads == "without_ground_truth" and usable.ground_truth_heads:
+        # not a lack of targets, the preset's choice: the ground-truth heads train instead
+        usable = replace(usable, depth=0.0, occupancy=0.0)
+    return usable, off
 
 
 class AuxiliaryHeads(nn.Module):
