@@ -359,10 +359,10 @@ TARGET_FIELDS = (
     "| `{agent}.target_depth.npy` | train split only: uint16 (48, 64) depth in millimetres, the "
     "agent's LiDAR returns projected into its front camera, the nearest per cell of a grid over "
     "the image, 0 = no return; a training target, no model input; no pickle |\n"
-    "| `target_occupancy.npy` | train split only: uint8 (2, 26, 16) counts of LiDAR returns of "
+    "| `target_occupancy.npy` | train split only: uint8 (3, 26, 16) counts of LiDAR returns of "
     "every agent the case keeps per 2.5 m cell of the ego's ground frame (x −5…60 m forward, "
-    "y −20…20 m left), 0.3–2.5 m above that agent's ground (channel 0) and below (channel 1); "
-    "a training target; no pickle |\n"
+    "y −20…20 m left), by height above that agent's ground: below 0.3 m (the road), 0.3–2.5 m "
+    "(a vehicle's height), 2.5–8 m (walls, trees); a training target; no pickle |\n"
 )
 
 

@@ -11,9 +11,11 @@ this module derives:
   front camera (pinhole, the recorded intrinsics), on a TARGET_DEPTH_SHAPE grid over the image,
   the nearest return per cell (a z-buffer), uint16 mm, 0 where no return falls;
 - per sample, a bird's-eye grid around the ego (OCCUPANCY_GRID, the ego's base_link): how many
-  returns of every agent's LiDAR lie in each cell above that agent's own ground (OCCUPANCY_ABOVE_M:
-  cars, walls, poles) and how many on it (the road: the cell is seen and free). Each agent's
-  ground is its own base_link, so a collaborator on a slope keeps its road as road.
+  returns of every agent's LiDAR lie in each cell on that agent's own ground (the road: the cell
+  is seen and free), at a vehicle's height above it and higher (OCCUPANCY_BANDS_M): a cell with
+  returns at a vehicle's height and none higher holds something of a vehicle's size, a wall or a
+  tree has returns higher up. Each agent's ground is its own base_link, so a collaborator on a
+  slope keeps its road as road.
 
 Only geometry the recording holds is used; a sample without a LiDAR, a camera or its mounts gets
 no such target, and the card says how many trials have each (mmcd_data.cases).
@@ -64,9 +66,9 @@ def occupancy(clouds: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np
     """OCCUPANCY_SHAPE uint8 counts from `clouds` of (points (N, ≥3) in an agent's LiDAR frame,
     that LiDAR → the agent's base_link, the agent's base_link → the ego's base_link)."""
     grid = schema.OCCUPANCY_GRID
-    _, nx, ny = schema.OCCUPANCY_SHAPE
-    low, high = schema.OCCUPANCY_ABOVE_M
-    counts = np.zeros((2, nx * ny), np.int64)
+    bands, nx, ny = schema.OCCUPANCY_SHAPE
+    edges = (-np.inf, *schema.OCCUPANCY_BANDS_M)
+    counts = np.zeros((bands, nx * ny), np.int64)
     for points, base_from_lidar, ego_from_base in clouds:
         xyz = np.asarray(points, np.float64)[:, :3]
         base = xyz @ base_from_lidar[:3, :3].T + base_from_lidar[:3, 3]
@@ -76,8 +78,9 @@ def occupancy(clouds: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np
         on_grid = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
         cell = ix * ny + iy
         height = base[:, 2]
-        for channel, which in enumerate(((height >= low) & (height <= high), height < low)):
-            counts[channel] += np.bincount(cell[on_grid & which], minlength=nx * ny)
+        for band in range(bands):
+            which = on_grid & (height >= edges[band]) & (height < edges[band + 1])
+            counts[band] += np.bincount(cell[which], minlength=nx * ny)
     clipped = np.minimum(counts, np.iinfo(schema.OCCUPANCY_DTYPE).max)
     return clipped.astype(schema.OCCUPANCY_DTYPE).reshape(schema.OCCUPANCY_SHAPE)
 

@@ -169,14 +169,15 @@ MODALITY_TARGET = "target"
 MEMBER_TARGET_DEPTH = "{agent}.target_depth.npy"
 TARGET_DEPTH_SUFFIX = ".target_depth.npy"
 TARGET_DEPTH_SHAPE = (48, 64)  # rows × columns over the image, in normalised image coordinates
-# (2, X, Y) uint8, counts clipped at 255: per cell of OCCUPANCY_GRID in the ego's ground frame
-# (base_link: x forward, y left), the LiDAR returns of every agent the case keeps that lie
-# OCCUPANCY_ABOVE_M above that agent's own ground (channel 0) and below it (channel 1, the road).
+# (3, X, Y) uint8, counts clipped at 255: per cell of OCCUPANCY_GRID in the ego's ground frame
+# (base_link: x forward, y left), the LiDAR returns of every agent the case keeps by their height
+# above that agent's own ground (OCCUPANCY_BANDS_M): on it (0, the road: seen and free), at a
+# vehicle's height (1) and above one (2: walls, trees, poles: what stands still).
 MEMBER_TARGET_OCCUPANCY = "target_occupancy.npy"
 # The LiDAR stage's box of the cpu preset (5 m behind to 60 m ahead, ±20 m), 2.5 m cells.
 OCCUPANCY_GRID = {"x": (-5.0, 60.0), "y": (-20.0, 20.0), "cell_m": 2.5}
-OCCUPANCY_SHAPE = (2, 26, 16)
-OCCUPANCY_ABOVE_M = (0.3, 2.5)
+OCCUPANCY_SHAPE = (3, 26, 16)
+OCCUPANCY_BANDS_M = (0.3, 2.5, 8.0)  # the edges between the channels' height bands, and the top
 OCCUPANCY_DTYPE = np.dtype("u1")
 
 

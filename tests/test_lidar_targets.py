@@ -75,15 +75,28 @@ def test_a_point_lands_at_its_pixel_and_depth_the_nearest_one_wins():
 def test_every_agents_returns_land_in_their_cell_of_the_ego_frame():
     yaw = np.pi / 2
     cav = np.array(fx.pose(20.0, 5.0, yaw))  # 20 m ahead, 5 m left, facing left
-    # 3 m ahead of cav1 at 1 m and at 0 m above its ground: world (20, 8) → cell (10, 11)
-    cloud = np.array([[3.0, 0.0, -1.0, 0.0], [3.0, 0.0, -2.0, 0.0], [100, 0, -1, 0]], np.float32)
+    # 3 m ahead of cav1 at 1 m, 0 m and 4 m above its ground: world (20, 8) → cell (10, 11)
+    cloud = np.array(
+        [[3, 0, -1, 0], [3, 0, -2, 0], [3, 0, 2, 0], [3, 0, 2, 0], [100, 0, -1, 0]], np.float32
+    )
     meta = _meta({"ego": np.eye(4), "cav1": cav})
     grid = lidar_targets.sample_lidar_targets({"cav1": cloud}, meta, [], "t")[
         schema.MEMBER_TARGET_OCCUPANCY
     ]
     assert grid.shape == schema.OCCUPANCY_SHAPE and grid.dtype == schema.OCCUPANCY_DTYPE
-    assert grid[0, 10, 11] == 1 and grid[1, 10, 11] == 1  # above the ground, and on it
-    assert grid.sum() == 2  # 100 m ahead is off the grid
+    assert grid[:, 10, 11].tolist() == [1, 1, 2]  # the road, a vehicle's height, above
+    assert grid.sum() == 4  # 100 m ahead is off the grid
+
+
+def test_only_a_vehicle_high_thing_is_occupied_a_wall_is_seen_and_not():
+    grid = torch.zeros(1, *schema.OCCUPANCY_SHAPE, dtype=torch.uint8)
+    grid[0, :, 0, 0] = torch.tensor([3, 5, 0])  # road and a car's side
+    grid[0, :, 0, 1] = torch.tensor([2, 9, 4])  # a wall: returns above a vehicle's height
+    grid[0, :, 0, 2] = torch.tensor([0, 1, 0])  # one stray return
+    grid[0, :, 0, 3] = torch.tensor([6, 0, 0])  # free road
+    occupied, seen = auxiliary.occupancy_truth(grid)
+    assert occupied[0, :5].tolist() == [True, False, False, False, False]
+    assert seen[0, :5].tolist() == [True, True, True, True, False]
 
 
 def test_a_sample_without_lidar_or_mounts_gets_no_targets():

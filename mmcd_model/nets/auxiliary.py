@@ -24,8 +24,9 @@ semantics, boxes, bird's-eye maps). These heads give the RGB model targets that 
   the log of the mean and of the nearest depth of the LiDAR returns projected into it, so the
   trunk learns the scene's geometry (TransFuser's depth head, at the map's resolution);
 - `occupancy` (idem): from the aggregated f_rgb, per cell of the split's bird's-eye grid
-  (schema.OCCUPANCY_GRID) whether any agent's LiDAR has returns above the ground there (BCE over
-  the cells some return fell in), so the aggregator learns where things stand around the ego;
+  (schema.OCCUPANCY_GRID) whether something of a vehicle's height stands there: some agent's
+  LiDAR has returns at a vehicle's height and none higher (a wall or a tree has), BCE over the
+  cells some return fell in, so the aggregator learns where the vehicles are around the ego;
 - `distill` (a KD student only): each agent's RGB feature, through a linear map, towards the
   frozen teacher's LiDAR feature of the same agent and frame (max-pool of its keypoint
   features), by cosine distance: LiDAR → RGB at the feature level, the spirit of MMCD's KD.
@@ -413,17 +414,22 @@ def depth_loss(
     return F.smooth_l1_loss(pred, truth.permute(0, 2, 3, 1)[hit])
 
 
-# A cell holds something above the ground with at least this many returns: one is often a stray
-# beam (a kerb, a slope), and at the LiDARs' 8192 points a car 50 m away keeps a handful.
+# A cell holds something of a vehicle's height with at least this many returns in that band and
+# none above it: one is often a stray beam (a kerb, a slope), and at the LiDARs' 8192 points a car
+# 50 m away keeps a handful. Anything above the ground counted as occupied, walls included, was
+# measured first and taught the aggregator where the buildings stand (BENCHMARKS.md, "Targets
+# from the recording's own LiDAR").
 OCCUPIED_MIN_RETURNS = 2
 OCCUPANCY_CELLS = schema.OCCUPANCY_SHAPE[1] * schema.OCCUPANCY_SHAPE[2]
 
 
 def occupancy_truth(grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, cells) whether something stands in each cell, and whether the cell was seen at all
-    (some return, above the ground or on it), from (B, 2, X, Y) counts."""
-    counts = grid.flatten(2).float()  # (B, 2, cells)
-    return counts[:, 0] >= OCCUPIED_MIN_RETURNS, counts.sum(1) > 0
+    """(B, cells) whether something of a vehicle's height stands in each cell, and whether the
+    cell was seen at all (some return in any band), from (B, 3, X, Y) counts by height band
+    (schema.OCCUPANCY_BANDS_M: the road, a vehicle's height, higher)."""
+    counts = grid.flatten(2).float()  # (B, 3, cells)
+    vehicle = (counts[:, 1] >= OCCUPIED_MIN_RETURNS) & (counts[:, 2] == 0)
+    return vehicle, counts.sum(1) > 0
 
 
 def occupancy_loss(heads: AuxiliaryHeads, feature: torch.Tensor, targets: dict) -> torch.Tensor:

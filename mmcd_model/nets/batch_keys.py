@@ -35,7 +35,7 @@ TARGET_BEV_VALID = "target_bev_valid"  # (B, K) bool: seen by some view
 # recording with a camera and a LiDAR has: schema.TARGET_DEPTH_SHAPE, schema.OCCUPANCY_SHAPE
 TARGET_DEPTH = "target_depth"  # (B, V, 48, 64) uint16 mm, 0 = no return in that cell
 TARGET_DEPTH_KNOWN = "target_depth_known"  # (B, V) bool: the view has a depth map
-TARGET_OCCUPANCY = "target_occupancy"  # (B, 2, 26, 16) uint8: above-ground / ground returns
+TARGET_OCCUPANCY = "target_occupancy"  # (B, 3, 26, 16) uint8: returns by height band
 TARGET_OCCUPANCY_KNOWN = "target_occupancy_known"  # (B,) bool: the sample has the grid
 TARGET_KEYS = (
     TARGET_AVAILABLE, TARGET_IN_VIEW, TARGET_CENTRE, TARGET_SEEN, TARGET_HAZARD,
