@@ -3,6 +3,8 @@ the file (mmcd_model/training/presets.py)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import model_fixtures as fx
 import pytest
 
@@ -33,7 +35,9 @@ def test_cpu_preset_values_are_typed():
     assert p.train["augment"] == Augment(
         color=0.4, grayscale=0.5, shift_px=4, point_jitter_m=0.02, point_dropout=0.1
     )
-    assert p.train["aux"] == AuxWeights(cell=1.0, state=1.0, distill=0.0)
+    assert p.train["aux"] == AuxWeights(
+        cell=1.0, state=1.0, distill=0.0, depth=1.0, lidar_heads="without_ground_truth"
+    )
     assert p.train_for("C")["epochs"] == 6 and p.train_for("A")["epochs"] == p.train["epochs"]
     assert p.kd == KDSettings(3.0, 0.5) and p.aml == AMLSettings(2, 1.0)
     assert p.model["keypoints"] == [128, 32]  # as the file gives it: a list
@@ -101,7 +105,7 @@ def test_settings_over_a_preset_are_typed_as_the_file_is():
             'train.brake_weight="balanced"',
         ],
     )
-    assert p.train["aux"] == AuxWeights(cell=0.0, state=0.5, distill=0.0)
+    assert p.train["aux"] == replace(base.train["aux"], cell=0.0, state=0.5)
     assert p.kd.alpha == 0.25 and p.kd.temperature == base.kd.temperature
     assert p.model["image_size"] == 128 and p.model["keypoints"] == base.model["keypoints"]
     assert p.train_for("C")["epochs"] == 3 and p.train_for("A")["epochs"] == 8
