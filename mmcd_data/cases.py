@@ -6,6 +6,8 @@ a test can prove that no LiDAR byte reaches a Case D test run; a `-solo` case (t
 non-collaborative setting) keeps only `ego.*` members, and its `meta.json` lists only the ego.
 `meta.json` and `brake.cls` are kept in every case: they carry the label and the poses; each
 agent's `modalities` in meta.json is cut to what the case keeps, so it never names a missing member.
+The train split of a case with RGB also gets the training targets derived from each parent
+sample's LiDAR (`derived_targets`, docs/data-contract.md §4.3); no test split ever does.
 
 A case folder is built whole in a hidden sibling and renamed into place: a rerun replaces it
 without mixing old and new shards, an interrupted build leaves the previous folder as it was.

@@ -203,7 +203,12 @@ def test_the_paper_orderings_are_marked_from_the_measured_rows():
 def test_runs_without_some_heads_are_said_in_the_results(tmp_path):
     (tmp_path / "C").mkdir()
     (tmp_path / "C" / schema.RESOLVED_CONFIG).write_text(
-        json.dumps({"aux_off": {"cell": "no hazard", "state": "no hazard", "bev": "no actors"}})
+        json.dumps(
+            {
+                "aux_off": {"cell": "no hazard", "state": "no hazard", "bev": "no actors"},
+                "aux_active": {"cell": 0.0, "depth": 1.0, "lidar_heads": "without_ground_truth"},
+            }
+        )
     )
     (tmp_path / "A").mkdir()
     (tmp_path / "A" / schema.RESOLVED_CONFIG).write_text(json.dumps({"fit": {}}))
@@ -220,5 +225,6 @@ def test_runs_without_some_heads_are_said_in_the_results(tmp_path):
         "Trained without some of the preset's heads:",
         "- Case C: auxiliary heads bev off: no actors",
         "- Case C: auxiliary heads cell, state off: no hazard",
+        "- Case C: auxiliary heads trained: depth",
     ]
     assert reproduce.heads_off_lines({"A": runs["A"]}, grid[1:]) == []

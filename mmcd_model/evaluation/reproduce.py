@@ -274,23 +274,34 @@ def run_one(
 
 
 def heads_off(folder: Path) -> dict:
-    """{"aux_off": head → why} when the run switched heads off for want of their targets (its
-    config.json says so, mmcd_model.training.prepare.usable_aux); else {}, as runs had before."""
+    """{"aux_off": head → why, "aux_trained": the heads it trained} when the run switched heads
+    off for want of their targets (its config.json says so,
+    mmcd_model.training.prepare.usable_aux); else {}, as runs had before."""
     try:
-        off = json.loads((folder / schema.RESOLVED_CONFIG).read_text()).get("aux_off")
+        config = json.loads((folder / schema.RESOLVED_CONFIG).read_text())
     except (OSError, ValueError):
         return {}
-    return {"aux_off": off} if off else {}
+    off = config.get("aux_off")
+    if not off:
+        return {}
+    active = config.get("aux_active") or {}
+    trained = [h for h, w in active.items() if isinstance(w, (int, float)) and w > 0]
+    return {"aux_off": off, "aux_trained": trained}
 
 
 def heads_off_lines(runs: dict, grid) -> list[str]:
-    """The results' note on the runs that trained without some of the preset's heads."""
+    """The results' note on the runs that trained without some of the preset's heads, and with
+    which heads they trained instead (the LiDAR's depth head, where the preset says so)."""
     lines = []
     for spec in grid:
-        off = runs.get(spec.name, {}).get("aux_off") or {}
+        run = runs.get(spec.name, {})
+        off = run.get("aux_off") or {}
         for reason in sorted(set(off.values())):
             heads = ", ".join(h for h, r in off.items() if r == reason)
-            lines.append(f"- {runs[spec.name]['label']}: auxiliary heads {heads} off: {reason}")
+            lines.append(f"- {run['label']}: auxiliary heads {heads} off: {reason}")
+        if off:
+            trained = ", ".join(run.get("aux_trained") or []) or "none"
+            lines.append(f"- {run['label']}: auxiliary heads trained: {trained}")
     return ["", "Trained without some of the preset's heads:", *lines] if lines else []
 
 
