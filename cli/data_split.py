@@ -80,7 +80,7 @@ def split(
         declared(SPLIT, "SplitConfig.lidar_targets"),
         "--lidar-targets/--no-lidar-targets",
         help="derive training targets from each sample's LiDAR (per-camera depth, a bird's-eye "
-        "occupancy grid) into the train split of every case with RGB",
+        "occupancy grid) into the train shards of every case with RGB",
     ),
     progress: bool | None = progress_option(),
 ) -> None:

@@ -146,7 +146,7 @@ def test_feature_distillation_resumes_exactly(world, tmp_path, monkeypatch):
     assert a["heads"]["distill.weight"].shape[0] == 32  # the tiny teacher's lidar_feature_dim
     assert [r["loss"] for r in straight] == [r["loss"] for r in resumed]
     config = json.loads((tmp_path / "straight" / schema.RESOLVED_CONFIG).read_text())
-    assert config["aux_active"] == AUX | {"depth": 0.0, "occupancy": 0.0}
+    assert config["aux_active"] == AUX | {"depth": 0.0, "occupancy": 0.0, "lidar_heads": "always"}
     # the teacher's per-agent features are computed once, beside its logits
     cache = next((tmp_path / "straight" / "cache").glob("D-train-*/teacher-features-*.npy"))
     assert np.load(cache).shape[1:] == (schema.MAX_AGENTS, 32)
@@ -168,7 +168,8 @@ def test_heads_without_targets_switch_off_say_why_and_train_the_plain_model(
     config = json.loads((tmp_path / "asked" / schema.RESOLVED_CONFIG).read_text())
     assert sorted(config["aux_off"]) == ["bev", "cell", "state"]
     assert "hazard_actor" in config["aux_off"]["cell"]
-    assert not any(config["aux_active"].values())  # distill: no teacher; the rest: no targets
+    weights = {k: v for k, v in config["aux_active"].items() if k != "lidar_heads"}
+    assert not any(weights.values())  # distill: no teacher; the rest: no targets
     assert config["fit"]["aux"]["cell"] == 1.0  # the preset's setting, as asked
     _fit(bare, tmp_path / "plain", preset, epochs=1)
     assert "aux_off" not in json.loads((tmp_path / "plain" / schema.RESOLVED_CONFIG).read_text())
