@@ -94,7 +94,7 @@ class AuxWeights:
     vehicles: float = 0.0  # per-view "where are the vehicles" over the trunk's map
     bev: float = 0.0  # the seen vehicles on an ego-frame grid, from f_rgb
     depth: float = 0.0  # per-view depth over the trunk's map, from the view's own LiDAR
-    occupancy: float = 0.0  # the LiDAR's above-ground returns on an ego-frame grid, from f_rgb
+    occupancy: float = 0.0  # vehicle-high LiDAR returns on an ego-frame grid, from f_rgb
     # When the LiDAR-derived heads (depth, occupancy) train: "always", or "without_ground_truth":
     # only where no head of the simulator's ground truth (cell, state, vehicles, bev) trains, for
     # want of its targets in the split or because its weight is 0
