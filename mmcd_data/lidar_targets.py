@@ -54,12 +54,12 @@ def camera_depth(
     inside = (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
     r = np.minimum((v[inside] * rows).astype(np.int64), rows - 1)
     c = np.minimum((u[inside] * cols).astype(np.int64), cols - 1)
-    out = np.zeros(shape, schema.DEPTH_DTYPE)
-    # Farthest first, so the nearest return of a cell is written last (a z-buffer); the stable
-    # sort keeps equal depths in point order, so the bytes depend on the points alone.
-    order = np.argsort(-mm[inside], kind="stable")
-    out[r[order], c[order]] = mm[inside][order]
-    return out
+    # A z-buffer: the nearest return of each cell. ufunc.at, not an indexed assignment, whose
+    # order NumPy leaves open where a cell is written twice; so the bytes depend on the points.
+    none = MAX_DEPTH_MM + 1
+    nearest = np.full(shape, none, np.int64)
+    np.minimum.at(nearest, (r, c), mm[inside].astype(np.int64))
+    return np.where(nearest == none, 0, nearest).astype(schema.DEPTH_DTYPE)
 
 
 def occupancy(clouds: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
