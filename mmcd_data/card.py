@@ -394,82 +394,64 @@ def splits_section(parts: dict[str, list[Mapping]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+LIDAR_TARGET_COUNTS = ("trials", "depth_trials", "occupancy_trials", "images_with_depth")
+HAZARD_COUNTS = ("brake_frames", "ego_blind", "collab_sees_more")
+HAZARD_INTRO = (
+    "Hazard visibility (ground truth from the source, over brake frames that carry it): "
+    "frames where the ego's sensors see the hazard actor not at all, and frames where a "
+    "collaborator has more LiDAR returns on it than the ego."
+)
+GROUND_TRUTH_INTRO = (
+    "Ground truth for the auxiliary perception targets (training only, "
+    "docs/data-contract.md §3.3): frames whose `meta.json` carries the hazard's box "
+    "(`hazard_actor`: the hazard targets) and every vehicle's boxes with each agent's "
+    "LiDAR returns (`actors`: the vehicle targets). A source without them trains without "
+    "those heads."
+)
+OPTIONAL_INTRO = (
+    "Optional streams (docs/data-contract.md §3.6): per scenario, the trials whose "
+    "samples carry depth (`{agent}.depth.npy`, registered to the camera) and the "
+    "ground-truth boxes (`actors` in `meta.json`). A trial is kept or refused by its "
+    "cameras or LiDARs, poses and action only; an optional stream that did not fit was "
+    "left out of its trial, with a note in `quarantine.jsonl` naming the file, the topic "
+    "and the reason (counted above)."
+)
+LIDAR_TARGET_INTRO = (
+    "Training targets from the LiDAR (docs/data-contract.md §4.3, train split only): "
+    "per scenario, the train trials whose samples carry a camera's depth map "
+    "(`{agent}.target_depth.npy`) and the bird's-eye occupancy grid "
+    "(`target_occupancy.npy`), and the share of the train split's camera images that "
+    "have a depth map. A camera without a LiDAR on its agent, or without its mount or "
+    "intrinsics, gets none; a sample without any agent's LiDAR no grid."
+)
+
+
+# The per-scenario count tables of the Creation section: the creation key, its counts, the
+# paragraph before the table and the table's header.
+COUNT_TABLES = (
+    ("hazard_visibility", HAZARD_COUNTS, HAZARD_INTRO,
+     ["scenario", "brake frames with counts", "ego sees none", "a collaborator sees more"]),
+    ("ground_truth", GROUND_TRUTH_COUNTS, GROUND_TRUTH_INTRO,
+     ["scenario", "frames", "with the hazard's box", "with every vehicle's boxes"]),
+    ("optional_streams", OPTIONAL_COUNTS, OPTIONAL_INTRO,
+     ["scenario", "trials", "with depth", "with ground-truth boxes"]),
+    ("lidar_targets", LIDAR_TARGET_COUNTS, LIDAR_TARGET_INTRO,
+     ["scenario", "train trials", "with depth", "with occupancy", "images with depth"]),
+)  # fmt: skip
+
+
 def creation_section(creation: Mapping[str, Any]) -> str:
     plain = [
         [f"`{k}`", format_value(v)]
         for k, v in creation.items()
-        if k
-        not in ("hazard_visibility", "ground_truth", "optional_streams", "lidar_targets", "license")
+        if k != "license" and k not in {key for key, *_ in COUNT_TABLES}
     ]
     out = "## Creation\n\n" + table(["setting", "value"], plain) + "\n"
-    hazard = creation.get("hazard_visibility")
-    if hazard:
-        lines = [
-            [sc, h["brake_frames"], h["ego_blind"], h["collab_sees_more"]]
-            for sc, h in sorted(hazard.items())
-        ]
-        out += (
-            "\nHazard visibility (ground truth from the source, over brake frames that carry it): "
-            "frames where the ego's sensors see the hazard actor not at all, and frames where a "
-            "collaborator has more LiDAR returns on it than the ego.\n\n"
-            + table(
-                [
-                    "scenario",
-                    "brake frames with counts",
-                    "ego sees none",
-                    "a collaborator sees more",
-                ],
-                lines,
-            )
-            + "\n"
-        )
-    truth = creation.get("ground_truth")
-    if truth:
-        lines = [[sc, *(h[k] for k in GROUND_TRUTH_COUNTS)] for sc, h in sorted(truth.items())]
-        out += (
-            "\nGround truth for the auxiliary perception targets (training only, "
-            "docs/data-contract.md §3.3): frames whose `meta.json` carries the hazard's box "
-            "(`hazard_actor`: the hazard targets) and every vehicle's boxes with each agent's "
-            "LiDAR returns (`actors`: the vehicle targets). A source without them trains without "
-            "those heads.\n\n"
-            + table(
-                ["scenario", "frames", "with the hazard's box", "with every vehicle's boxes"], lines
-            )
-            + "\n"
-        )
-    optional = creation.get("optional_streams")
-    if optional:
-        lines = [[sc, *(c[k] for k in OPTIONAL_COUNTS)] for sc, c in sorted(optional.items())]
-        out += (
-            "\nOptional streams (docs/data-contract.md §3.6): per scenario, the trials whose "
-            "samples carry depth (`{agent}.depth.npy`, registered to the camera) and the "
-            "ground-truth boxes (`actors` in `meta.json`). A trial is kept or refused by its "
-            "cameras or LiDARs, poses and action only; an optional stream that did not fit was "
-            "left out of its trial, with a note in `quarantine.jsonl` naming the file, the topic "
-            "and the reason (counted above).\n\n"
-            + table(["scenario", "trials", "with depth", "with ground-truth boxes"], lines)
-            + "\n"
-        )
-    targets = creation.get("lidar_targets")
-    if targets:
-        lines = [[sc, *(c[k] for k in LIDAR_TARGET_COUNTS)] for sc, c in sorted(targets.items())]
-        out += (
-            "\nTraining targets from the LiDAR (docs/data-contract.md §4.3, train split only): "
-            "per scenario, the train trials whose samples carry a camera's depth map "
-            "(`{agent}.target_depth.npy`) and the bird's-eye occupancy grid "
-            "(`target_occupancy.npy`), and the share of the train split's camera images that "
-            "have a depth map. A camera without a LiDAR on its agent, or without its mount or "
-            "intrinsics, gets none; a sample without any agent's LiDAR no grid.\n\n"
-            + table(
-                ["scenario", "train trials", "with depth", "with occupancy", "images with depth"],
-                lines,
-            )
-            + "\n"
-        )
+    for key, counts, intro, header in COUNT_TABLES:
+        if per_scenario := creation.get(key):
+            lines = [[sc, *(c[k] for k in counts)] for sc, c in sorted(per_scenario.items())]
+            out += f"\n{intro}\n\n" + table(header, lines) + "\n"
     return out
-
-
-LIDAR_TARGET_COUNTS = ("trials", "depth_trials", "occupancy_trials", "images_with_depth")
 
 
 def lidar_target_counts(rows: list[Mapping]) -> dict[str, dict[str, Any]]:

@@ -36,6 +36,7 @@ import webdataset as wds
 
 from mmcd_data.errors import UserError
 from mmcd_data import sample_meta, schema, view_targets
+from mmcd_data.shards import npy_problem
 from mmcd_model.data.preprocess import keep_roi, voxel_downsample
 from mmcd_model.nets import batch_keys as BK
 
@@ -162,15 +163,11 @@ def lidar_target_tensors(raw: dict, agents: list[str], views: int, where: str) -
 
 
 def target_array(data: bytes, name: str, where: str) -> np.ndarray:
-    """A target member's array, of the layout the contract fixes (`schema.npy_layout`)."""
-    try:
-        array = np.load(io.BytesIO(data), allow_pickle=False)
-    except (ValueError, OSError, EOFError) as e:
-        raise UserError(f"{where}: {name} is not a plain .npy ({e})") from None
-    dtype, shape = schema.npy_layout(name)
-    if array.dtype != dtype or array.shape != shape:
-        raise UserError(f"{where}: {name} is {array.dtype} {array.shape}, expected {dtype} {shape}")
-    return array
+    """A target member's array, of the layout the contract fixes (the tar reader's one header
+    check, `shards.npy_problem` with `schema.npy_layout`)."""
+    if problem := npy_problem(data, schema.npy_layout(name)):
+        raise UserError(f"{where}: {name} is {problem}")
+    return np.load(io.BytesIO(data), allow_pickle=False)
 
 
 def target_tensors(t: view_targets.SampleTargets) -> dict:
