@@ -11,9 +11,11 @@ import io
 import json
 import tarfile
 import zlib
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 from synthetic_trial import make_jpeg
 
 from mmcd_data import cases, schema
@@ -251,3 +253,22 @@ def write_case(
             json.dumps({"case": case.name, "solo": case.solo})
         )
     return folder
+
+
+def interrupted_then_resumed(run: Callable[[bool], dict], monkeypatch, at_epoch: int = 1) -> dict:
+    """`run(resume=False)` stopped by a KeyboardInterrupt as its epoch `at_epoch` (0-based) starts,
+    as when the machine goes away during it, then `run(resume=True)`: the resumed run's result."""
+    from mmcd_model.training.trainer import Trainer
+
+    epoch = Trainer.epoch
+
+    def interrupted(self, e):
+        if e == at_epoch:
+            raise KeyboardInterrupt
+        return epoch(self, e)
+
+    monkeypatch.setattr(Trainer, "epoch", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run(False)
+    monkeypatch.setattr(Trainer, "epoch", epoch)
+    return run(True)

@@ -22,7 +22,6 @@ from mmcd_model.nets import batch_keys as BK
 from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.model import build_model
 from mmcd_model.training import train
-from mmcd_model.training.trainer import Trainer
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -127,18 +126,10 @@ def test_feature_distillation_resumes_exactly(world, tmp_path, monkeypatch):
         augment={"color": 0.2, "shift_px": 2},
     )
     straight = _fit(cases["D"], tmp_path / "straight", preset, **recipe)["history"]
-    epoch = Trainer.epoch
-
-    def interrupted(self, e):
-        if e == 1:
-            raise KeyboardInterrupt
-        return epoch(self, e)
-
-    monkeypatch.setattr(Trainer, "epoch", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        _fit(cases["D"], tmp_path / "stopped", preset, **recipe)
-    monkeypatch.setattr(Trainer, "epoch", epoch)
-    resumed = _fit(cases["D"], tmp_path / "stopped", preset, resume=True, **recipe)["history"]
+    resumed = fx.interrupted_then_resumed(
+        lambda resume: _fit(cases["D"], tmp_path / "stopped", preset, resume=resume, **recipe),
+        monkeypatch,
+    )["history"]
     a = ck.read_checkpoint(tmp_path / "straight" / "last.pt")
     b = ck.read_checkpoint(tmp_path / "stopped" / "last.pt")
     for part in ("model", "heads"):

@@ -26,7 +26,6 @@ from mmcd_model.nets import batch_keys as BK
 from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.model import build_model
 from mmcd_model.training import train
-from mmcd_model.training.trainer import Trainer
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -242,18 +241,10 @@ def test_a_run_with_the_lidar_heads_resumes_exactly(world, tmp_path, monkeypatch
     made, _, _, preset = world
     recipe = dict(aux=LIDAR, lr_schedule="cosine", warmup=0.2)
     _fit(made["C"], tmp_path / "straight", preset, **recipe)
-    epoch = Trainer.epoch
-
-    def interrupted(self, e):
-        if e == 1:
-            raise KeyboardInterrupt
-        return epoch(self, e)
-
-    monkeypatch.setattr(Trainer, "epoch", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        _fit(made["C"], tmp_path / "stopped", preset, **recipe)
-    monkeypatch.setattr(Trainer, "epoch", epoch)
-    _fit(made["C"], tmp_path / "stopped", preset, resume=True, **recipe)
+    fx.interrupted_then_resumed(
+        lambda resume: _fit(made["C"], tmp_path / "stopped", preset, resume=resume, **recipe),
+        monkeypatch,
+    )
     a = ck.read_checkpoint(tmp_path / "straight" / "last.pt")
     b = ck.read_checkpoint(tmp_path / "stopped" / "last.pt")
     for part in ("model", "heads"):

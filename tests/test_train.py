@@ -98,18 +98,10 @@ def test_resume_is_exact_with_schedule_augmentation_and_validation(world, tmp_pa
         augment={"color": 0.2, "shift_px": 2, "point_jitter_m": 0.02, "point_dropout": 0.1},
     )
     straight = fit(world, "C", root / "recipe-straight", **recipe)["history"]
-    epoch = Trainer.epoch
-
-    def interrupted(self, e):
-        if e == 1:
-            raise KeyboardInterrupt  # the machine went away during the second epoch
-        return epoch(self, e)
-
-    monkeypatch.setattr(Trainer, "epoch", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        fit(world, "C", root / "recipe-stopped", **recipe)
-    monkeypatch.setattr(Trainer, "epoch", epoch)
-    resumed = fit(world, "C", root / "recipe-stopped", resume=True, **recipe)["history"]
+    resumed = fx.interrupted_then_resumed(  # the machine went away during the second epoch
+        lambda resume: fit(world, "C", root / "recipe-stopped", resume=resume, **recipe),
+        monkeypatch,
+    )["history"]
     a = ck.read_checkpoint(root / "recipe-straight" / "last.pt")
     b = ck.read_checkpoint(root / "recipe-stopped" / "last.pt")
     assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
