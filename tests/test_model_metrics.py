@@ -13,7 +13,6 @@ from mmcd_model.evaluation.metrics import (
     format_size,
     imitation_rate,
     metrics_by_scenario,
-    package_size_bytes,
 )
 
 
@@ -48,9 +47,6 @@ def test_balanced_accuracy_of_one_kind_of_frame_is_its_recall():
 
 
 def test_package_sizes_of_the_paper():
-    assert package_size_bytes(torch.zeros(256)) == 1024
-    assert package_size_bytes(torch.zeros(128, 131)) == 128 * 131 * 4 == 67072
-    assert package_size_bytes(torch.zeros(128, 131, dtype=torch.float16)) == 128 * 131 * 2
     assert format_size(1024) == "1.0 KiB"
     assert format_size(67072) == "65.5 KiB"
 

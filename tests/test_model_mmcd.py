@@ -3,7 +3,6 @@
 import pytest
 import torch
 
-from mmcd_model.evaluation.metrics import package_size_bytes
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.kd import bce_loss
 from mmcd_model.nets.model import BatchError, MMCDModel, build_model
@@ -185,8 +184,12 @@ def test_collaborator_message_sizes_and_content():
     assert set(msg) == {"rgb", "lidar"}
     assert msg["rgb"].shape == (256,) and msg["rgb"].dtype == torch.float32
     assert msg["lidar"].shape == (128, 131) and msg["lidar"].dtype == torch.float32
-    assert package_size_bytes(msg["rgb"]) == 1024
-    assert package_size_bytes(msg["lidar"]) == 128 * 131 * 4
+    # the paper's message, float32: RGB 1.0 KiB, LiDAR 128 × 131 values; exactly the raw buffers
+    assert model.message.layout.encoded_sizes(msg) == {"rgb": 1024, "lidar": 128 * 131 * 4}
+    payload = model.message_bytes(msg)
+    assert payload == msg["rgb"].numpy().tobytes() + msg["lidar"][:, :128].numpy().tobytes() + (
+        msg["lidar"][:, 128:].contiguous().numpy().tobytes()
+    )
     with torch.no_grad():  # the message is what the model itself encodes for that agent
         sent = model.lidar.encode_present(batch["lidar"], batch["lidar_mask"])[1, 2]
     assert torch.allclose(msg["lidar"], sent, atol=1e-5)

@@ -14,7 +14,7 @@ from cli.model import app
 from mmcd_data import schema
 from mmcd_model.data import loader
 from mmcd_model.data.case_folder import open_split
-from mmcd_model.evaluation import evaluate, message_codec, perturb, reproduce, stress
+from mmcd_model.evaluation import evaluate, perturb, reproduce, stress
 from mmcd_model.nets import checkpoint as ck
 from mmcd_model.training import train
 
@@ -198,6 +198,31 @@ def test_dropout_loses_collaborators_only(runs):
     assert torch.equal(none_lost["rgb_mask"], batch["rgb_mask"])
 
 
+def test_a_link_carries_what_fits_in_a_frame_loses_by_packets_and_delivers_late_ones_stale():
+    keys = ["overtaking-0000/000010", "overtaking-0001/000010"]
+    present = torch.tensor([[1, 1, 1, 1], [1, 0, 1, 1]], dtype=torch.bool)
+    to_ego = torch.eye(4).repeat(2, 4, 1, 1)
+    batch = {"key": keys, "rgb_mask": present, "lidar_mask": present, "lidar_to_ego": to_ego}
+    now = {"rgb": torch.zeros(2, 4, 3)}
+    old_to_ego = to_ego.clone()
+    old_to_ego[..., 0, 3] = 1.0
+    old = ({"rgb": torch.ones(2, 4, 3)}, {**batch, "lidar_to_ego": old_to_ego})
+    # 1500 B at 0.3 Mbit/s: 40 ms a message, 2 a frame; 2 packets of 1400 B
+    channel = perturb.Link(0.3, packet_loss=0.0, delay_s=0.03)
+    assert channel.capacity(1500) == 2 and channel.packets(1500) == 2
+    got, b = perturb.link(channel, 1500, now, batch, 0, old)
+    # row 0: collaborators 1, 2 heard (2 arrives at 30 + 80 ms: one frame late), 3 over capacity
+    assert b["rgb_mask"].tolist() == [[True, True, True, False], [True, False, True, True]]
+    assert got["rgb"][:, :, 0].tolist() == [[0, 0, 1, 0], [0, 0, 0, 1]]  # late: frame t − 1's
+    assert b["lidar_to_ego"][0, 2, 0, 3] == 1.0 and b["lidar_to_ego"][0, 1, 0, 3] == 0.0
+    lossy = perturb.Link(100.0, packet_loss=0.5)
+    assert lossy.message_loss(1500) == 0.75 and lossy.message_loss(400) == 0.5
+    _, b = perturb.link(perturb.Link(100.0, packet_loss=1.0), 1500, now, batch, 0, old)
+    assert b["rgb_mask"][:, 1:].sum() == 0 and bool(b["rgb_mask"][:, 0].all())  # the ego stays
+    dsrc = perturb.LINKS["6 Mbit/s"].facts(9616)  # the float32 message of the cpu sizes
+    assert dsrc["collaborators_per_frame"] == 7 and dsrc["packets"] == 7
+
+
 def test_latency_uses_frame_t_minus_k_placed_from_the_current_ego_pose(runs):
     root, cases = runs
     cfg = config(root, cases, frame_stride=1)
@@ -240,41 +265,6 @@ def test_latency_uses_frame_t_minus_k_placed_from_the_current_ego_pose(runs):
         )  # things moved
 
 
-@pytest.mark.parametrize("codec", message_codec.CODECS)
-@pytest.mark.parametrize("scale", [1e-3, 1.0, 150.0])
-def test_codec_decodes_within_its_bound_and_ps_is_the_bytes_sent(codec, scale):
-    x = torch.randn(64, 35, generator=torch.Generator().manual_seed(1)) * scale
-    payload = message_codec.encode(x, codec)
-    back = message_codec.decode(payload, codec, tuple(x.shape))
-    assert bool(((back - x).abs() <= message_codec.error_bound(x, codec)).all())
-    assert (
-        len(payload)
-        == {"float32": 4 * x.numel(), "float16": 2 * x.numel(), "int8": x.numel() + 8}[codec]
-    )
-    if codec == "float32":
-        assert torch.equal(back, x)
-    if codec == "int8":  # the bound is tight: half a step of 256 levels over the range
-        assert float((back - x).abs().max()) > 0.25 * float(x.max() - x.min()) / 255
-    # a LiDAR message is coded as features and xyz, each with its own range
-    decoded, sent = message_codec.roundtrip("lidar", x, codec)
-    assert decoded.shape == x.shape and sent == sum(
-        len(message_codec.encode(p, codec)) for p in message_codec.parts("lidar", x)
-    )
-
-
-def test_codec_refuses_bad_input():
-    with pytest.raises(ValueError, match="unknown message codec 'int4'"):
-        message_codec.encode(torch.zeros(3), "int4")
-    with pytest.raises(ValueError, match="NaN or inf"):
-        message_codec.encode(torch.tensor([1.0, float("nan")]), "int8")
-    with pytest.raises(ValueError, match="is 11 B, got 10 B"):
-        message_codec.decode(b"\0" * 10, "int8", (3,))
-    assert torch.equal(
-        message_codec.decode(message_codec.encode(torch.full((4,), 2.5), "int8"), "int8", (4,)),
-        torch.full((4,), 2.5),
-    )  # a constant tensor: scale 0, exact
-
-
 def test_outputs_ps_per_form_and_same_seed_same_bytes(runs):
     root, cases = runs
     names = ("dropout", "compression")
@@ -288,6 +278,10 @@ def test_outputs_ps_per_form_and_same_seed_same_bytes(runs):
     assert forms["float32"]["model"]["ps_bytes"] == {"rgb": 4 * rgb, "lidar": 4 * k * (d + 3)}
     assert forms["float16"]["model"]["ps_bytes"] == {"rgb": 2 * rgb, "lidar": 2 * k * (d + 3)}
     assert forms["int8"]["model"]["ps_bytes"] == {"rgb": rgb + 8, "lidar": k * d + 8 + k * 3 + 8}
+    assert forms["int4"]["model"]["ps_bytes"] == {
+        "rgb": -(-rgb // 2) + 8,
+        "lidar": -(-k * d // 2) + 8 + k * 3 + 8,  # xyz never coarser than int8
+    }
     assert "switching" not in forms["int8"]  # it differs from the model only under LiDAR failure
     assert sorted(p.name for p in (root / "a").iterdir()) == [
         "compression.png",
@@ -298,6 +292,12 @@ def test_outputs_ps_per_form_and_same_seed_same_bytes(runs):
     ]
     md = (root / "a" / "stress.md").read_text()
     assert "## compression" in md and "| int8 | model |" in md and "overtaking ADR" in md
+    linked = stress.run(config(root, cases, "l", perturbations=("link",)))
+    six = linked["perturbations"]["link"]["points"][0]
+    assert six["strength"] == "6 Mbit/s"
+    size = six["models"]["model"]["ps_bytes_total"]
+    assert six["models"]["model"]["link"] == perturb.LINKS["6 Mbit/s"].facts(size)
+    assert "| 6 Mbit/s | model | " in (root / "l" / "stress.md").read_text()
     other = stress.run(config(root, cases, "c", perturbations=("dropout",), seed=7))
     assert other["config"]["seed"] == 7
 

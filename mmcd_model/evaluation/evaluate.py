@@ -1,10 +1,12 @@
 """`mmcd-model eval`: a checkpoint on a case's test split → `metrics.json` and a table.
 
 Paper §IV-A metrics, per scenario and overall: ADR (recall of brake frames), IR (accuracy) and PS
-(bytes of one collaborator's message, measured on the real `collaborator_message` of a test
-frame: 1.0 KiB for RGB, 65.5 KiB for LiDAR). The test data must hold exactly the modalities the
-model uses (a Case D student on Case D test shards; a teacher on Case C test shards): anything
-else is the wrong case and a clear error. Also reported: eval samples/s and peak memory.
+(the bytes one collaborator sends: the real `collaborator_message` of a test frame coded as it
+crosses the link, `MMCDModel.message_bytes`; the paper's sizes give 1.0 KiB for RGB, 65.5 KiB for
+LiDAR). A model whose link is lossy is scored on what the ego decoded from those bytes. The test
+data must hold exactly the modalities the model uses (a Case D student on Case D test shards; a
+teacher on Case C test shards): anything else is the wrong case and a clear error. Also reported:
+eval samples/s and peak memory.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ from mmcd_model.evaluation.metrics import (
     OVERALL,
     format_size,
     metrics_by_scenario,
-    package_size_bytes,
 )
 from mmcd_model.nets import batch_keys as BK
 from mmcd_model.nets import checkpoint as ck
@@ -97,7 +98,12 @@ def collaborator_message(model, batch: dict) -> dict | None:
     if source is None:
         return None
     sample, agent = source
-    return {"agent": agent, "sizes": _sizes(model.collaborator_message(batch, agent, sample))}
+    message = model.collaborator_message(batch, agent, sample)
+    sizes = model.message.layout.encoded_sizes(message)
+    sent = len(model.message_bytes(message))
+    if sent != sum(sizes.values()):  # the parts' lengths are the message's: a bug otherwise
+        raise AssertionError(f"message of {sent} B, its parts add up to {sum(sizes.values())} B")
+    return {"agent": agent, "sizes": sizes}
 
 
 def message_source(model, batch: dict) -> tuple[int, int] | None:
@@ -111,10 +117,6 @@ def message_source(model, batch: dict) -> tuple[int, int] | None:
     if len(found):
         return int(found[0][0]), int(found[0][1])
     return (0, 0) if not model.collaborative else None
-
-
-def _sizes(message: dict) -> dict[str, int]:
-    return {k: package_size_bytes(v) for k, v in message.items()}
 
 
 def report(cfg, ckpt, split, mcfg, logits, targets, scenarios, message, seconds, device) -> dict:

@@ -3,10 +3,10 @@
 - ADR, accident detection rate: recall of the brake frames; NaN without a brake frame.
 - IR, imitation rate: accuracy of the brake decision over all frames. Both live in
   `mmcd_data.metrics` (the dataset's learnability probe uses them too) and are re-exported here.
-- PS, package size: bytes of the message one collaborator sends, measured from the serialised
-  tensor as its raw little-endian buffer (`numpy().tobytes()`), i.e. payload only, no container
-  header: RGB 256 float32 = 1024 B = 1.0 KiB; LiDAR 128 × (128 + 3) float32 = 67072 B = 65.5 KiB.
-  The paper's "KB" are these 1024-byte units (65.5 KB = 67072 B).
+- PS, package size: bytes of the message one collaborator sends, as the link's codec writes them
+  (`MMCDModel.message_bytes`, `mmcd_model.nets.message`): payload only, no container header.
+  The paper's message is float32: RGB 256 values = 1024 B = 1.0 KiB; LiDAR 128 × (128 + 3) =
+  67072 B = 65.5 KiB. The paper's "KB" are these 1024-byte units (65.5 KB = 67072 B).
 
 A frame is predicted "brake" when σ(logit) ≥ threshold (0.5: logit ≥ 0).
 """
@@ -26,7 +26,6 @@ __all__ = [
     "format_size",
     "imitation_rate",
     "metrics_by_scenario",
-    "package_size_bytes",
     "predictions",
 ]
 
@@ -38,11 +37,6 @@ def predictions(logits: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
     if not 0.0 < threshold < 1.0:
         raise ValueError(f"threshold must be in (0, 1), got {threshold}")
     return torch.sigmoid(logits.detach().float()) >= threshold
-
-
-def package_size_bytes(message: torch.Tensor) -> int:
-    """Bytes of one collaborator message: the tensor's raw buffer (dtype × elements)."""
-    return len(message.detach().cpu().contiguous().numpy().tobytes())
 
 
 def format_size(n_bytes: int) -> str:

@@ -16,7 +16,15 @@ transforms that move collaborator keypoints into the ego frame. Agent 0 is the e
   current pose: T = (ego_t → world)⁻¹ · (ego_{t−k} → world) · lidar_to_ego_{t−k}. The ego's own
   data is current.
 - `compression` (form): every collaborator message goes through
-  `mmcd_model.evaluation.message_codec` (float32, float16, int8) and is decoded before aggregation.
+  `mmcd_model.nets.message_codec` (float32, float16, int8, int4) and is decoded before aggregation
+  (then through the model's own link, which leaves a message the model sends as float32 as it is).
+- `link` (a channel, `Link`): the collaborators of a frame broadcast their messages one after
+  another on one channel of R Mbit/s at 10 Hz. A message of S bytes takes 8·S/R seconds, so a
+  frame period carries ⌊0.1 s · R / (8·S)⌋ of them (the link's capacity; the rest of that frame's
+  collaborators are not heard). A message travels as ⌈S / 1400⌉ packets and is lost when any of
+  them is (broadcast has no retransmission): 1 − (1 − p)^packets. The i-th message arrives
+  d + (i + 1)·8·S/R after the frame; one that misses the frame period (0.1 s) is used at the next
+  frame, i.e. one frame stale, as `latency` places it.
 
 Draws are seeded by (seed, perturbation, sample key) alone, so results depend neither on the
 batch size nor on the order. The same draws serve every strength of a perturbation (common
@@ -35,9 +43,10 @@ import numpy as np
 import torch
 
 from mmcd_data.errors import UserError
-from mmcd_model.evaluation import message_codec
 from mmcd_model.nets import batch_keys as BK
+from mmcd_model.nets import message_codec
 from mmcd_model.nets.batch_keys import EGO_INDEX, LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
+from mmcd_model.nets.message import MessageLayout, through_link
 
 EGO_TO_WORLD = BK.EGO_TO_WORLD  # the loader's (B, 4, 4) ego LiDAR → world
 
@@ -61,8 +70,53 @@ PERTURBATIONS = {
         Perturbation("pose_yaw", "σ_yaw (degrees)", (0.0, 1.0, 2.0, 5.0), True),
         Perturbation("latency", "k (frames stale, 10 Hz)", (0, 1, 2, 5), True),
         Perturbation("compression", "message form", message_codec.CODECS, True),
+        Perturbation(
+            "link", "channel (5 % packet loss, 10 ms delay, 10 Hz)", ("6 Mbit/s", "27 Mbit/s"), True
+        ),
     )
 }
+
+
+@dataclass(frozen=True)
+class Link:
+    """A broadcast V2X channel shared by a frame's collaborators (see the module doc). 6 Mbit/s
+    is DSRC / IEEE 802.11p's default data rate on a 10 MHz channel, 27 Mbit/s its highest."""
+
+    mbit_s: float
+    packet_loss: float = 0.05
+    delay_s: float = 0.010  # access and processing, before the first message's airtime
+    packet_bytes: int = 1400  # payload per packet
+    period_s: float = 0.1  # 10 Hz frames
+
+    def airtime_s(self, message_bytes: int) -> float:
+        return 8 * message_bytes / (self.mbit_s * 1e6)
+
+    def capacity(self, message_bytes: int) -> int:
+        """Collaborators whose messages fit in one frame period."""
+        return int(self.period_s // self.airtime_s(message_bytes))
+
+    def packets(self, message_bytes: int) -> int:
+        return -(-message_bytes // self.packet_bytes)
+
+    def message_loss(self, message_bytes: int) -> float:
+        return 1 - (1 - self.packet_loss) ** self.packets(message_bytes)
+
+    def late(self, message_bytes: int, order: torch.Tensor) -> torch.Tensor:
+        """Bool: the `order`-th message of a frame (0-based) arrives after the frame period."""
+        arrival = self.delay_s + (order + 1).double() * self.airtime_s(message_bytes)
+        return arrival > self.period_s
+
+    def facts(self, message_bytes: int) -> dict:
+        return {
+            "message_bytes": message_bytes,
+            "packets": self.packets(message_bytes),
+            "message_loss": self.message_loss(message_bytes),
+            "airtime_ms": 1e3 * self.airtime_s(message_bytes),
+            "collaborators_per_frame": self.capacity(message_bytes),
+        }
+
+
+LINKS = {"6 Mbit/s": Link(6.0), "27 Mbit/s": Link(27.0)}
 
 
 def check_names(names) -> tuple[str, ...]:
@@ -158,16 +212,46 @@ def latency(
     return out_messages, _with(batch, **changes)
 
 
-def compression(codec: str, messages: dict, batch: dict) -> tuple[dict, dict]:
-    """Every present collaborator's message through the codec and back."""
-    out = {}
-    for modality, tensor in messages.items():
-        mask = batch[f"{modality}_mask"]
-        coded = tensor.clone()
-        for b, v in mask[:, 1:].nonzero().tolist():
-            coded[b, v + 1] = message_codec.roundtrip(modality, tensor[b, v + 1], codec)[0]
-        out[modality] = coded
-    return out, batch
+def compression(
+    codec: str, messages: dict, batch: dict, layout: MessageLayout
+) -> tuple[dict, dict]:
+    """Every present collaborator's message through `layout` sent as `codec`, and back (then
+    through the model's own link, which leaves a float32 model's message as it is)."""
+    masks = {m: batch[f"{m}_mask"] for m in messages}
+    return through_link(layout.with_codec(codec), messages, masks), batch
+
+
+def link(
+    channel: Link,
+    message_bytes: int,
+    messages: dict,
+    batch: dict,
+    seed: int,
+    one_frame_old: tuple[dict, dict],
+) -> tuple[dict, dict]:
+    """What reaches the ego over `channel` when every collaborator sends `message_bytes`;
+    `one_frame_old` is `latency`'s output for k = 1 (each collaborator's message of frame t − 1,
+    placed from the ego's current pose), used where a message arrived too late."""
+    masks = [batch[k] for k in (RGB_MASK, LIDAR_MASK) if k in batch]
+    sending = torch.stack(masks).any(dim=0)[:, 1:]  # (B, V − 1): who has something to send
+    order = sending.long().cumsum(dim=1) - 1  # its place in the frame's queue
+    heard = sending & (order < channel.capacity(message_bytes))
+    u = torch.from_numpy(draws(seed, "link", batch[BK.KEY], (sending.shape[1],), False))
+    heard &= (u >= channel.message_loss(message_bytes)).to(heard.device)
+    late = heard & channel.late(message_bytes, order).to(heard.device)
+    ego = torch.zeros_like(heard[:, :1])
+    late, heard = torch.cat((ego, late), dim=1), torch.cat((~ego, heard), dim=1)  # (B, V)
+    old_messages, old = one_frame_old
+
+    def pick(now: torch.Tensor, then: torch.Tensor) -> torch.Tensor:
+        where = late.view(*late.shape, *([1] * (now.ndim - 2)))
+        return torch.where(where, then, now)
+
+    out = {m: pick(t, old_messages[m]) for m, t in messages.items()}
+    changes = {k: pick(batch[k], old[k]) & heard for k in (RGB_MASK, LIDAR_MASK) if k in batch}
+    if LIDAR_TO_EGO in batch:
+        changes[LIDAR_TO_EGO] = pick(batch[LIDAR_TO_EGO], old[LIDAR_TO_EGO])
+    return out, _with(batch, **changes)
 
 
 RANDOM = {

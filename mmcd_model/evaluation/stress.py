@@ -29,16 +29,19 @@ from mmcd_data.errors import UserError
 from mmcd_model.data import loader
 from mmcd_model.data.batch import model_view, to_device
 from mmcd_model.data.case_folder import CaseSplit, check_collaboration, check_modalities, open_split
-from mmcd_model.evaluation import message_codec, perturb, stress_report
+from mmcd_model.evaluation import perturb, stress_report
 from mmcd_model.evaluation.evaluate import message_source
 from mmcd_model.evaluation.metrics import metrics_by_scenario
 from mmcd_model.nets import batch_keys as BK
 from mmcd_model.nets import checkpoint as ck
+from mmcd_model.nets import message_codec
 from mmcd_model.nets.batch_keys import LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
 from mmcd_model.nets.config import ModelConfig, modalities_of
 from mmcd_model.training import distributed
 
 MODEL, STUDENT, SWITCHING = "model", "student", "switching"
+# PS of the rows that do not recode the message: as the model's own link sends it.
+OWN_CODEC = "own"
 STALE_KEYS = (RGB_MASK, LIDAR_MASK, LIDAR_TO_EGO, perturb.EGO_TO_WORLD)
 
 
@@ -268,6 +271,8 @@ def evaluate_grid(
     cfg: StressConfig, members: list[Member], split: CaseSplit, names, device
 ) -> Grid:
     lags = tuple(perturb.PERTURBATIONS["latency"].strengths) if "latency" in names else ()
+    if "link" in names:  # a message that misses its frame is used one frame late
+        lags = tuple(sorted({*lags, 1}))
     spec = shared_spec(members)
     grid = Grid()
     with torch.no_grad():
@@ -297,7 +302,8 @@ def _member_cells(
     clean = m.model.decide(messages, view)
     if m.role not in grid.ps:
         _measure_ps(grid, m, view, messages)
-    stale = _stale_views(m, view, messages, older, chunk) if "latency" in names else {}
+    needs_stale = "latency" in names or "link" in names
+    stale = _stale_views(m, view, messages, older, chunk) if needs_stale else {}
     ego_lidar = {}
     for name in names:
         for strength in perturb.PERTURBATIONS[name].strengths:
@@ -305,8 +311,12 @@ def _member_cells(
                 got, b = perturb.RANDOM[name](strength, messages, view, cfg.seed)
             elif name == "latency":
                 got, b = perturb.latency(messages, view, *stale[strength])
+            elif name == "link":
+                channel, size = perturb.LINKS[strength], m.model.message.layout.bytes
+                one_frame_old = perturb.latency(messages, view, *stale[1])
+                got, b = perturb.link(channel, size, messages, view, cfg.seed, one_frame_old)
             else:
-                got, b = perturb.compression(strength, messages, view)
+                got, b = perturb.compression(strength, messages, view, m.model.message.layout)
             # the same inputs give the same logits: a cell that changed nothing the model reads
             # (zero strength, or a LiDAR perturbation on an RGB model) reuses the clean pass
             same = _unchanged(got, messages) and all(torch.equal(b[k], view[k]) for k in m.reads())
@@ -369,9 +379,11 @@ def _measure_ps(grid: Grid, m: Member, view: dict, messages: dict) -> None:
         return  # no collaborator in this chunk: try the next
     sample, agent = source
     message = {mod: t[sample, agent] for mod, t in messages.items()}
+    layout = m.model.message.layout
     grid.ps[m.role] = {
-        codec: message_codec.message_bytes(message, codec) for codec in message_codec.CODECS
+        codec: layout.with_codec(codec).encoded_sizes(message) for codec in message_codec.CODECS
     }
+    grid.ps[m.role][OWN_CODEC] = layout.encoded_sizes(message)
 
 
 def _switching(grid: Grid, ego_lidar: dict) -> None:
@@ -404,13 +416,16 @@ def summary(cfg: StressConfig, members: list[Member], split: CaseSplit, names, g
                     grid.scenarios,
                     cfg.threshold,
                 )
-                ps = _cell_ps(grid, role, strength if name == "compression" else "float32")
+                ps = _cell_ps(grid, role, strength if name == "compression" else OWN_CODEC)
                 cells[role] = {
                     "overall": by["all"],
                     "scenarios": {k: v for k, v in by.items() if k != "all"},
                     "ps_bytes": ps,
                     "ps_bytes_total": sum(ps.values()) if ps else None,
                 }
+                if name == "link":
+                    size = next(x for x in members if x.role == role).model.message.layout.bytes
+                    cells[role]["link"] = perturb.LINKS[strength].facts(size)
             points.append({"strength": strength, "models": cells})
         perturbations[name] = {"parameter": p.parameter, "points": points}
     skipped = [n for n in cfg.perturbations if n not in names]

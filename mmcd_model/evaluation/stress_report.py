@@ -46,6 +46,23 @@ def _ps(cell: dict) -> str:
     return f"{format_size(n)} ({n} B)" if n else "–"
 
 
+def _link_table(p: dict) -> list[str]:
+    """What each channel does to each row's message (perturb.Link)."""
+    lines = [
+        "| channel | row | message | packets | message lost | airtime | collaborators per frame |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for point in p["points"]:
+        for role, c in point["models"].items():
+            f = c["link"]
+            lines.append(
+                f"| {point['strength']} | {role} | {f['message_bytes']} B | {f['packets']} | "
+                f"{f['message_loss']:.1%} | {f['airtime_ms']:.2f} ms | "
+                f"{f['collaborators_per_frame']} |"
+            )
+    return [*lines, ""]
+
+
 def scenarios_of(result: dict) -> list[str]:
     names = {
         s
@@ -101,6 +118,8 @@ def markdown(result: dict, level: int = 1) -> str:
                     row += [_cell(m.get("adr")), _cell(m.get("ir"))]
                 lines.append("| " + " | ".join(row) + " |")
         lines.append("")
+        if name == "link":
+            lines += _link_table(p)
     for name, why in result["skipped"].items():
         lines.append(f"`{name}` left out: {why}.")
     return "\n".join(lines).rstrip() + "\n"

@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass
 
 from mmcd_data import schema
 from mmcd_data.errors import UserError
+from mmcd_model.nets import message, message_codec
 from mmcd_model.nets.resnet import TRUNKS, TrunkShape
 
 
@@ -47,6 +48,14 @@ class ModelConfig:
     lidar_neighbors: int = 16  # k of the kNN grouping and vector attention (Zhao et al. 2021: 16)
     # Decision model
     mlp_hidden: int = 256
+    # The collaborator message (mmcd_model.nets.message, docs/model.md §2.4); the defaults are
+    # the paper's message: every keypoint, the full widths, float32.
+    message_tokens: int = 0  # LiDAR keypoints sent: the top-k by a learnt score; 0 = all
+    message_lidar_dim: int = 0  # keypoint feature values sent (the ego expands); 0 = all
+    message_rgb_dim: int = 0  # RGB feature values sent (the ego expands); 0 = all
+    message_codec: str = "float32"  # float32 | float16 | int8 | int4; lossy ones train in the loop
+    message_pose: str = "float32"  # the view pose's 4 values: float32 (16 B) or float16 (8 B)
+    message_budget: int = 0  # bytes per collaborator a message may take; 0 = no limit
 
     def __post_init__(self) -> None:
         if not (self.use_rgb or self.use_lidar):
@@ -92,6 +101,35 @@ class ModelConfig:
             )
         if self.lidar_neighbors < 1:
             raise UserError(f"lidar_neighbors must be positive, got {self.lidar_neighbors}")
+        self._check_message()
+
+    def _check_message(self) -> None:
+        for name, limit in (
+            ("message_tokens", self.keypoints[-1]),
+            ("message_lidar_dim", self.lidar_feature_dim),
+            ("message_rgb_dim", self.rgb_feature_dim),
+        ):
+            value = getattr(self, name)
+            if not 0 <= value <= limit:
+                raise UserError(f"{name} must be between 0 (all) and {limit}, got {value}")
+        if self.message_codec not in message_codec.CODECS:
+            raise UserError(
+                f"message_codec must be one of {', '.join(message_codec.CODECS)}, "
+                f"not {self.message_codec!r}"
+            )
+        if self.message_pose not in message.POSE_CODECS:
+            raise UserError(
+                f"message_pose must be one of {', '.join(message.POSE_CODECS)}, "
+                f"not {self.message_pose!r}"
+            )
+        size = message.layout_of(self).bytes
+        if self.message_budget < 0 or (self.message_budget and size > self.message_budget):
+            parts = ", ".join(f"{k} {v} B" for k, v in message.layout_of(self).sizes().items())
+            raise UserError(
+                f"a collaborator's message is {size} B ({parts}), over message_budget = "
+                f"{self.message_budget} B: lower message_tokens, message_lidar_dim, "
+                "message_rgb_dim or choose a smaller message_codec"
+            )
 
     @property
     def trunk_shape(self) -> TrunkShape:

@@ -18,6 +18,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from mmcd_model.nets import message
+
 # The batch keys (one spelling for loader, model, trainer, eval and stress), re-exported here for
 # the model's users.
 from mmcd_model.nets.batch_keys import (  # noqa: F401
@@ -42,9 +44,9 @@ from mmcd_model.nets.rgb import (
     pose_message,
 )
 
-# Message key: the collaborator's pose in the ego frame (x, y, z, yaw as float32: 16 bytes), sent
-# when the RGB model embeds view poses.
-POSE = "pose"
+# Message key: the collaborator's pose in the ego frame (x, y, z, yaw), sent when the RGB model
+# embeds view poses (mmcd_model.nets.message).
+POSE = message.POSE
 
 
 class BatchError(ValueError):
@@ -82,11 +84,13 @@ class MMCDModel(nn.Module):
         decision: DecisionMLP,
         max_agents: int,
         collaborative: bool,
+        compression: message.MessageCompression,
     ) -> None:
         super().__init__()
         if rgb is None and lidar is None:
             raise ValueError("an MMCD model needs an RGB or a LiDAR model")
         self.rgb, self.lidar, self.decision = rgb, lidar, decision
+        self.message = compression  # what crosses the link (no parameters: the paper's message)
         self.max_agents = max_agents if collaborative else 1
         self.collaborative = collaborative
 
@@ -99,8 +103,9 @@ class MMCDModel(nn.Module):
     # --- §III-B.1 and §III-B.2, vehicle side: what every present agent sends ------------------
     def encode(self, batch: dict) -> dict[str, torch.Tensor]:
         """Each present agent's message per modality the model uses: {"rgb": (B, V, C),
-        "lidar": (B, V, K, D + 3)}, zero where absent. `decide` is the ego's side, so a receiver
-        can lose, delay or compress messages in between (`mmcd_model.evaluation.perturb`)."""
+        "lidar": (B, V, K, D + 3)} as sent (`message`: r ≤ C values, k ≤ K keypoints of d ≤ D
+        features), zero where absent. `decide` is the ego's side, so a receiver can lose, delay
+        or compress messages in between (`mmcd_model.evaluation.perturb`)."""
         return self._encode(batch, None)
 
     def _encode(self, batch: dict, parts: dict | None) -> dict[str, torch.Tensor]:
@@ -108,24 +113,28 @@ class MMCDModel(nn.Module):
         if self.rgb is not None:
             images = _require(batch, RGB, ndim=5)  # (B, V, 3, H, W)
             mask = self._mask(batch, RGB_MASK, images)
-            messages[RGB], maps = self.rgb.encode_present_with_maps(images, mask)
+            features, maps = self.rgb.encode_present_with_maps(images, mask)
+            messages[RGB] = _zero_absent(self.message.send_rgb(features), mask)
             if parts is not None:
                 parts["rgb_maps"] = maps  # (P, C', H', W'), P = present images
         if self.lidar is not None:
             points = _require(batch, LIDAR, ndim=4)  # (B, V, P, 4)
-            messages[LIDAR] = self.lidar.encode_present(
-                points, self._mask(batch, LIDAR_MASK, points)
-            )
+            mask = self._mask(batch, LIDAR_MASK, points)
+            keypoints = self.lidar.encode_present(points, mask)
+            messages[LIDAR] = _zero_absent(self.message.send_lidar(keypoints), mask)
         return messages
 
     # --- ego side: RGB aggregation, LiDAR fusion, §III-B.3 decision -----------------------------
     def decide(self, messages: dict[str, torch.Tensor], batch: dict) -> torch.Tensor:
-        """Messages (as `encode` gives them) + the batch's masks and poses → brake logits (B,)."""
+        """Messages (as `encode` gives them) + the batch's masks and poses → brake logits (B,).
+        The collaborators' messages cross the link first (`message.MessageCompression.link`)."""
         return self._decide(messages, batch, None)
 
     def _decide(
         self, messages: dict[str, torch.Tensor], batch: dict, parts: dict | None
     ) -> torch.Tensor:
+        masks = {m: batch[f"{m}_mask"] for m in messages if f"{m}_mask" in batch}
+        messages = self.message.receive(self.message.link(messages, masks))
         embeddings = []
         if self.rgb is not None:
             features = messages[RGB]  # (B, V, C)
@@ -167,10 +176,11 @@ class MMCDModel(nn.Module):
     def collaborator_message(
         self, batch: dict, agent: int, sample: int = 0
     ) -> dict[str, torch.Tensor]:
-        """What `agent` of batch item `sample` sends the ego: {"rgb": (256,)} and/or
-        {"lidar": (K, D + 3)} float32, per the modalities this model uses, and {"pose": (4,)} when
-        the RGB model embeds view poses. Computed as at
-        deployment (eval mode, no gradient); the model's mode is restored afterwards."""
+        """What `agent` of batch item `sample` sends the ego before coding: {"rgb": (r,)} and/or
+        {"lidar": (k, d + 3)} float32, per the modalities this model uses, and {"pose": (4,)} when
+        the RGB model embeds view poses; `message_bytes` codes it as it crosses the link.
+        Computed as at deployment (eval mode, no gradient); the model's mode is restored
+        afterwards."""
         message = {}
         was_training = self.training
         self.eval()
@@ -185,9 +195,9 @@ class MMCDModel(nn.Module):
             if self.rgb is not None:
                 images = _require(batch, RGB, ndim=5)
                 self._check_present(batch, RGB_MASK, images, agent, sample)
-                message[RGB] = self.rgb.encoder(images[sample, agent].unsqueeze(0))[
-                    0
-                ]  # (1, C) → (C,)
+                message[RGB] = self.message.send_rgb(
+                    self.rgb.encoder(images[sample, agent].unsqueeze(0))
+                )[0]  # (1, C) → (r,)
                 if self.rgb.pose is not None:  # its pose in the ego frame: x, y, z, yaw
                     message[POSE] = pose_message(
                         _require(batch, LIDAR_TO_EGO, ndim=4)[sample, agent].float()
@@ -195,9 +205,13 @@ class MMCDModel(nn.Module):
             if self.lidar is not None:
                 points = _require(batch, LIDAR, ndim=4)
                 self._check_present(batch, LIDAR_MASK, points, agent, sample)
-                message[LIDAR] = self.lidar.encoder(points[sample, agent].unsqueeze(0))[
-                    0
-                ]  # (K, D + 3)
+                message[LIDAR] = self.message.send_lidar(
+                    self.lidar.encoder(points[sample, agent].unsqueeze(0))
+                )[0]  # (k, d + 3)
+
+    def message_bytes(self, message: dict[str, torch.Tensor]) -> bytes:
+        """A `collaborator_message` as the bytes that cross the link (its PS is their length)."""
+        return self.message.layout.encode(message)
 
     def _mask(self, batch: dict, key: str, data: torch.Tensor) -> torch.Tensor:
         mask = _require(batch, key, ndim=2)
@@ -232,6 +246,12 @@ class MMCDModel(nn.Module):
             )
 
 
+def _zero_absent(messages: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, V, …) messages with the slots of absent agents (mask (B, V) False) set to 0."""
+    shape = (*mask.shape, *([1] * (messages.ndim - mask.ndim)))
+    return torch.where(mask.view(shape), messages, torch.zeros_like(messages))
+
+
 def _require(batch: dict, key: str, ndim: int) -> torch.Tensor:
     if key not in batch:
         raise BatchError(f"batch has no {key!r}, which this model needs")
@@ -258,13 +278,17 @@ def build_model(cfg: ModelConfig) -> MMCDModel:
             aggregator = ConcatAggregator(cfg.rgb_feature_dim, slots)
         else:
             aggregator = CrossAttentionAggregator(cfg.rgb_feature_dim, cfg.aggregator_dim)
-        rgb = RGBModel(
-            encoder, aggregator, ViewPoseEmbedding(cfg.rgb_feature_dim) if cfg.view_pose else None
+        pose = (
+            ViewPoseEmbedding(cfg.rgb_feature_dim, pose_codec=cfg.message_pose)
+            if cfg.view_pose
+            else None
         )
+        rgb = RGBModel(encoder, aggregator, pose)
     if cfg.use_lidar:
         encoder = PointEncoder(cfg.lidar_feature_dim, cfg.keypoints, cfg.lidar_neighbors)
         lidar = LiDARModel(encoder, KeypointFusion(cfg.lidar_feature_dim, cfg.lidar_neighbors))
     in_dim = cfg.rgb_feature_dim * cfg.use_rgb + cfg.lidar_feature_dim * cfg.use_lidar
-    return MMCDModel(
-        rgb, lidar, DecisionMLP(in_dim, cfg.mlp_hidden), cfg.max_agents, cfg.collaborative
-    )
+    decision = DecisionMLP(in_dim, cfg.mlp_hidden)
+    # Built last, so a model without them draws the same initial weights as before they existed.
+    compression = message.build_compression(cfg)
+    return MMCDModel(rgb, lidar, decision, cfg.max_agents, cfg.collaborative, compression)

@@ -15,6 +15,7 @@ import math
 import torch
 from torch import nn
 
+from mmcd_model.nets.message import quantize_pose
 from mmcd_model.nets.resnet import RESNET18, ResNetTrunk, TrunkShape
 
 # The paper gives no widths for the three conv layers: halve per layer from the trunk's channels
@@ -100,10 +101,11 @@ class RGBEncoder(nn.Module):
         return self.fc(reduced.flatten(1)), fmap  # (N, C/8·H'·W') → (N, feature_dim)
 
 
-def pose_features(to_ego: torch.Tensor) -> torch.Tensor:
+def pose_features(to_ego: torch.Tensor, codec: str = "float32") -> torch.Tensor:
     """(..., 4, 4) view → ego transforms → (..., 5): x, y, z in units of POSE_SCALE_M, cos and sin
-    of the yaw. What a collaborator sends is its x, y, z and yaw: 4 float32, 16 bytes."""
-    sent = pose_message(to_ego)
+    of the yaw. What a collaborator sends is its x, y, z and yaw: 4 values as `codec` (float32,
+    16 bytes, or float16, 8), which the ego uses as decoded."""
+    sent = quantize_pose(pose_message(to_ego), codec)
     t, yaw = sent[..., :3] / POSE_SCALE_M, sent[..., 3:]
     return torch.cat((t, torch.cos(yaw), torch.sin(yaw)), dim=-1)
 
@@ -120,13 +122,14 @@ class ViewPoseEmbedding(nn.Module):
     the same wherever that collaborator stands; with the pose it can be placed (the ego's own pose
     is the identity, so its embedding is a constant the aggregator can learn around)."""
 
-    def __init__(self, feature_dim: int, hidden: int = 64) -> None:
+    def __init__(self, feature_dim: int, hidden: int = 64, pose_codec: str = "float32") -> None:
         super().__init__()
         self.mlp = nn.Sequential(nn.Linear(5, hidden), nn.ReLU(), nn.Linear(hidden, feature_dim))
+        self.pose_codec = pose_codec
 
     def forward(self, features: torch.Tensor, to_ego: torch.Tensor) -> torch.Tensor:
         """features (B, V, C), to_ego (B, V, 4, 4) → (B, V, C)."""
-        return features + self.mlp(pose_features(to_ego.to(features.dtype)))
+        return features + self.mlp(pose_features(to_ego.to(features.dtype), self.pose_codec))
 
 
 class CrossAttentionAggregator(nn.Module):

@@ -1,0 +1,279 @@
+"""The collaborator message (docs/model.md §2.4): what a vehicle sends, how it is made small, and
+what the ego does with it.
+
+Sender side, per vehicle, each step a switch of `ModelConfig` (all off is the paper's message):
+- `message_tokens` k: of the LiDAR encoder's K keypoints, the k with the highest learnt score
+  (a linear score of each keypoint's feature). The kept features are multiplied by σ(score),
+  so the score learns through what it keeps.
+- `message_lidar_dim` d and `message_rgb_dim` r: a linear map to d (keypoint features) or r
+  (the RGB feature) values; the ego maps them back to the model's width (`Squeeze.receive`), so
+  only the sender's side is narrow.
+- `message_codec`: how the features cross the link (`message_codec`: float32, float16, int8,
+  int4); keypoint xyz never coarser than int8. `message_pose`: the pose's four values as float32
+  or float16.
+The link: every collaborator's message goes through the codec. In training, its rounding in the
+forward pass with the identity as gradient (quantisation-aware training); in eval, the real bytes,
+`MessageLayout.encode` then `decode`, so a model is scored on what was decoded. The ego's own
+message never crosses the link and is used as computed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from mmcd_model.nets import message_codec
+
+XYZ = 3
+POSE = "pose"  # the collaborator's pose in the ego frame: x, y, z, yaw
+POSE_VALUES = 4
+LIDAR_FEATURES, LIDAR_XYZ = "lidar_features", "lidar_xyz"
+POSE_CODECS = ("float32", "float16")
+
+
+@dataclass(frozen=True)
+class Part:
+    """One tensor of the message: its name, shape and codec."""
+
+    name: str
+    shape: tuple[int, ...]
+    codec: str
+
+    @property
+    def count(self) -> int:
+        n = 1
+        for s in self.shape:
+            n *= s
+        return n
+
+    @property
+    def bytes(self) -> int:
+        return message_codec.size(self.codec, self.count)
+
+
+def xyz_codec(codec: str) -> str:
+    """Keypoint positions are never coded coarser than int8: 16 levels over a 65 m box are 4 m."""
+    return "int8" if codec == "int4" else codec
+
+
+@dataclass(frozen=True)
+class MessageLayout:
+    """The parts one collaborator sends, in the order they are sent."""
+
+    parts: tuple[Part, ...]
+
+    @property
+    def bytes(self) -> int:
+        return sum(p.bytes for p in self.parts)
+
+    def sizes(self) -> dict[str, int]:
+        """PS per message key ("pose", "rgb", "lidar"), the LiDAR's two parts together."""
+        out: dict[str, int] = {}
+        for p in self.parts:
+            key = "lidar" if p.name in (LIDAR_FEATURES, LIDAR_XYZ) else p.name
+            out[key] = out.get(key, 0) + p.bytes
+        return out
+
+    def encoded_sizes(self, message: dict[str, torch.Tensor]) -> dict[str, int]:
+        """As `sizes`, measured: the length of each part's bytes as `encode` writes them."""
+        tensors, out = self.tensors(message), {}
+        for p in self.parts:
+            key = "lidar" if p.name in (LIDAR_FEATURES, LIDAR_XYZ) else p.name
+            out[key] = out.get(key, 0) + len(message_codec.encode(tensors[p.name], p.codec))
+        return out
+
+    def roundtrip(self, message: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """What the ego holds after `message` crossed the link: decode(encode(message))."""
+        return self.decode(self.encode(message))
+
+    def carrying(self, modality: str) -> MessageLayout:
+        """The parts that carry `modality` ("pose", "rgb" or "lidar")."""
+        names = (LIDAR_FEATURES, LIDAR_XYZ) if modality == "lidar" else (modality,)
+        return MessageLayout(tuple(p for p in self.parts if p.name in names))
+
+    def with_codec(self, codec: str) -> MessageLayout:
+        """The same parts with the features (and xyz) sent as `codec`; the pose as it was."""
+        return MessageLayout(
+            tuple(
+                p
+                if p.name == POSE
+                else Part(p.name, p.shape, xyz_codec(codec) if p.name == LIDAR_XYZ else codec)
+                for p in self.parts
+            )
+        )
+
+    def tensors(self, message: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """{"pose", "rgb", "lidar"} → one tensor per part."""
+        out = {}
+        for p in self.parts:
+            if p.name == LIDAR_FEATURES:
+                out[p.name] = message["lidar"][..., :-XYZ]
+            elif p.name == LIDAR_XYZ:
+                out[p.name] = message["lidar"][..., -XYZ:]
+            else:
+                out[p.name] = message[p.name]
+            if tuple(out[p.name].shape) != p.shape:
+                raise ValueError(
+                    f"message part {p.name} is {tuple(out[p.name].shape)}, the layout says "
+                    f"{p.shape}"
+                )
+        return out
+
+    def encode(self, message: dict[str, torch.Tensor]) -> bytes:
+        """One collaborator's message → the bytes it sends."""
+        tensors = self.tensors(message)
+        return b"".join(message_codec.encode(tensors[p.name], p.codec) for p in self.parts)
+
+    def decode(self, payload: bytes) -> dict[str, torch.Tensor]:
+        """The bytes the ego received → {"pose", "rgb", "lidar"} float32 tensors."""
+        if len(payload) != self.bytes:
+            raise ValueError(f"a message of this layout is {self.bytes} B, got {len(payload)} B")
+        parts, at = {}, 0
+        for p in self.parts:
+            parts[p.name] = message_codec.decode(payload[at : at + p.bytes], p.codec, p.shape)
+            at += p.bytes
+        out = {k: v for k, v in parts.items() if k not in (LIDAR_FEATURES, LIDAR_XYZ)}
+        if LIDAR_FEATURES in parts:
+            out["lidar"] = torch.cat((parts[LIDAR_FEATURES], parts[LIDAR_XYZ]), dim=-1)
+        return out
+
+
+def layout_of(cfg) -> MessageLayout:
+    """The message a `ModelConfig`'s collaborator sends."""
+    parts = []
+    if cfg.use_rgb and cfg.view_pose:
+        parts.append(Part(POSE, (POSE_VALUES,), cfg.message_pose))
+    if cfg.use_rgb:
+        parts.append(Part("rgb", (cfg.message_rgb_dim or cfg.rgb_feature_dim,), cfg.message_codec))
+    if cfg.use_lidar:
+        k = cfg.message_tokens or cfg.keypoints[-1]
+        d = cfg.message_lidar_dim or cfg.lidar_feature_dim
+        parts.append(Part(LIDAR_FEATURES, (k, d), cfg.message_codec))
+        parts.append(Part(LIDAR_XYZ, (k, XYZ), xyz_codec(cfg.message_codec)))
+    return MessageLayout(tuple(parts))
+
+
+class Squeeze(nn.Module):
+    """A feature of `width` values sent as `sent` values: a linear map on the sender, its
+    expansion back to `width` on the ego."""
+
+    def __init__(self, width: int, sent: int) -> None:
+        super().__init__()
+        self.send = nn.Linear(width, sent)
+        self.receive = nn.Linear(sent, width)
+
+
+class TokenSelector(nn.Module):
+    """(M, K, D + 3) keypoints → the `keep` with the highest learnt score, features × σ(score)."""
+
+    def __init__(self, feature_dim: int, keep: int) -> None:
+        super().__init__()
+        self.keep = keep
+        self.score = nn.Linear(feature_dim, 1)
+
+    def forward(self, keypoints: torch.Tensor) -> torch.Tensor:
+        features, xyz = keypoints[..., :-XYZ], keypoints[..., -XYZ:]
+        score = self.score(features).squeeze(-1)  # (..., K)
+        top = score.topk(self.keep, dim=-1).indices  # (..., k), highest first
+        kept = torch.gather(score, -1, top)
+        pick = top.unsqueeze(-1)
+        features = torch.gather(features, -2, pick.expand(*top.shape, features.shape[-1]))
+        xyz = torch.gather(xyz, -2, pick.expand(*top.shape, XYZ))
+        return torch.cat((features * torch.sigmoid(kept).unsqueeze(-1), xyz), dim=-1)
+
+
+class MessageCompression(nn.Module):
+    """The sender's steps (`send`) and the ego's (`receive`), and the link between (`link`)."""
+
+    def __init__(
+        self,
+        layout: MessageLayout,
+        rgb: Squeeze | None,
+        tokens: TokenSelector | None,
+        lidar: Squeeze | None,
+    ) -> None:
+        super().__init__()
+        self.layout = layout
+        self.rgb, self.tokens, self.lidar = rgb, tokens, lidar
+        self.lossy = any(p.codec != "float32" for p in layout.parts if p.name != POSE)
+
+    def send_rgb(self, features: torch.Tensor) -> torch.Tensor:
+        return features if self.rgb is None else self.rgb.send(features)
+
+    def send_lidar(self, keypoints: torch.Tensor) -> torch.Tensor:
+        if self.tokens is not None:
+            keypoints = self.tokens(keypoints)
+        if self.lidar is None:
+            return keypoints
+        return torch.cat((self.lidar.send(keypoints[..., :-XYZ]), keypoints[..., -XYZ:]), dim=-1)
+
+    def receive(self, messages: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        out = dict(messages)
+        if self.rgb is not None and "rgb" in out:
+            out["rgb"] = self.rgb.receive(out["rgb"])
+        if self.lidar is not None and "lidar" in out:
+            keypoints = out["lidar"]
+            out["lidar"] = torch.cat(
+                (self.lidar.receive(keypoints[..., :-XYZ]), keypoints[..., -XYZ:]), dim=-1
+            )
+        return out
+
+    def link(self, messages: dict[str, torch.Tensor], masks: dict[str, torch.Tensor]) -> dict:
+        """messages {"rgb": (B, V, r), "lidar": (B, V, k, d + 3)} as sent → as the ego holds them.
+        `masks` {"rgb": (B, V) bool, …}: who sent that part."""
+        if not self.lossy:
+            return messages  # float32 is lossless: decode(encode(x)) == x
+        if self.training:
+            return {m: self._fake(m, t) for m, t in messages.items()}
+        return self._through_bytes(messages, masks)
+
+    def _fake(self, modality: str, t: torch.Tensor) -> torch.Tensor:
+        parts = {p.name: p for p in self.layout.parts}
+        if modality == "rgb":
+            coded = message_codec.fake_quantize(t[:, 1:], parts["rgb"].codec, dims=1)
+        else:
+            f, xyz = t[:, 1:, ..., :-XYZ], t[:, 1:, ..., -XYZ:]
+            coded = torch.cat(
+                (
+                    message_codec.fake_quantize(f, parts[LIDAR_FEATURES].codec, dims=2),
+                    message_codec.fake_quantize(xyz, parts[LIDAR_XYZ].codec, dims=2),
+                ),
+                dim=-1,
+            )
+        return torch.cat((t[:, :1], coded), dim=1)  # the ego's own part as computed
+
+    def _through_bytes(self, messages: dict, masks: dict) -> dict:
+        return through_link(self.layout, messages, masks)
+
+
+def through_link(layout: MessageLayout, messages: dict, masks: dict) -> dict:
+    """messages {"rgb": (B, V, …), "lidar": …} as sent → as decoded from the bytes of `layout`,
+    for every collaborator whose mask (B, V) is set; the ego's slot (agent 0) as it was."""
+    out = {}
+    for m, t in messages.items():
+        carrying = layout.carrying(m)
+        coded = t.clone()
+        for b, v in masks[m][:, 1:].nonzero().tolist():
+            coded[b, v + 1] = carrying.roundtrip({m: t[b, v + 1]})[m].to(t)
+        out[m] = coded
+    return out
+
+
+def build_compression(cfg) -> MessageCompression:
+    """The message steps a `ModelConfig` asks for (none: the paper's message)."""
+    rgb = tokens = lidar = None
+    if cfg.use_rgb and cfg.message_rgb_dim:
+        rgb = Squeeze(cfg.rgb_feature_dim, cfg.message_rgb_dim)
+    if cfg.use_lidar and cfg.message_tokens:
+        tokens = TokenSelector(cfg.lidar_feature_dim, cfg.message_tokens)
+    if cfg.use_lidar and cfg.message_lidar_dim:
+        lidar = Squeeze(cfg.lidar_feature_dim, cfg.message_lidar_dim)
+    return MessageCompression(layout_of(cfg), rgb, tokens, lidar)
+
+
+def quantize_pose(pose: torch.Tensor, codec: str) -> torch.Tensor:
+    """The pose values (..., 4) as the ego decodes them (float16 rounds to nearest even in torch
+    and in NumPy alike, so this equals `message_codec.decode(encode(pose))`)."""
+    return pose if codec == "float32" else pose.half().float().to(pose.dtype)
