@@ -1,5 +1,6 @@
 """The collaborator message: the codec's bytes, the layout a model sends, training with the codec in
-the loop, and a model scored on what the ego decoded (mmcd_model.nets.message, docs/model.md §2.4).
+the loop, and a model scored on what the ego decoded (mmcd_model.nets.message; docs/model.md §2,
+"The collaborator message").
 """
 
 import hashlib

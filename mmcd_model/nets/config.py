@@ -48,8 +48,8 @@ class ModelConfig:
     lidar_neighbors: int = 16  # k of the kNN grouping and vector attention (Zhao et al. 2021: 16)
     # Decision model
     mlp_hidden: int = 256
-    # The collaborator message (mmcd_model.nets.message, docs/model.md §2.4); the defaults are
-    # the paper's message: every keypoint, the full widths, float32.
+    # The collaborator message (mmcd_model.nets.message, docs/model.md §2, "The collaborator
+    # message"); the defaults are the paper's message: every keypoint, the full widths, float32.
     message_tokens: int = 0  # LiDAR keypoints sent: the top-k by a learnt score; 0 = all
     message_lidar_dim: int = 0  # keypoint feature values sent (the ego expands); 0 = all
     message_rgb_dim: int = 0  # RGB feature values sent (the ego expands); 0 = all

@@ -1,5 +1,5 @@
-"""The collaborator message (docs/model.md §2.4): what a vehicle sends, how it is made small, and
-what the ego does with it.
+"""The collaborator message (docs/model.md §2, "The collaborator message"): what a vehicle
+sends, how it is made small, and what the ego does with it.
 
 Sender side, per vehicle, each step a switch of `ModelConfig` (all off is the paper's message):
 - `message_tokens` k: of the LiDAR encoder's K keypoints, the k with the highest learnt score
