@@ -160,12 +160,46 @@ def test_ps_is_the_length_of_the_bytes_and_they_decode_to_what_the_ego_was_score
         model(batch)
         as_sent = model.encode(batch)
     # what the ego's side got from agent 1 of sample 1 is exactly what its bytes decode to
-    one = {"pose": sent["pose"], "rgb": as_sent["rgb"][1, 1], "lidar": as_sent["lidar"][1, 1]}
-    decoded = model.message.layout.decode(model.message_bytes(one))
-    assert torch.equal(received["rgb"][1, 1], decoded["rgb"])
-    assert torch.equal(received["lidar"][1, 1], decoded["lidar"])
-    assert not torch.equal(received["rgb"][1, 1], as_sent["rgb"][1, 1])  # int8 rounded it
-    assert torch.equal(received["lidar"][0, 0], as_sent["lidar"][0, 0])  # the ego's own: as is
+    layout = model.message.layout
+
+    def sent_by(messages, m, b, v):  # the message a slot holds, as sent: (r,) or (k, d + 3)
+        carrying = layout.carrying(m)
+        return carrying.join(m, carrying.cut(m, messages[m][b, v]))
+
+    one = {"pose": sent["pose"], **{m: sent_by(as_sent, m, 1, 1) for m in ("rgb", "lidar")}}
+    decoded = layout.decode(model.message_bytes(one))
+    for m in ("rgb", "lidar"):
+        assert torch.equal(sent_by(received, m, 1, 1), decoded[m]), m
+        assert not torch.equal(sent_by(received, m, 1, 1), one[m]), m  # int8 rounded it
+    assert not bool(received["rgb"][1, 1, 16:].any())  # a slot beyond the sent values: zeros
+    assert not bool(received["lidar"][1, 1, 8:].any())  # beyond the sent keypoints: zeros
+    # the ego's own features never cross the link and are never narrowed
+    assert torch.equal(received["lidar"][0, 0], as_sent["lidar"][0, 0])
+    assert bool(received["lidar"][0, 0, 8:, :-3].any()) and bool(received["rgb"][0, 0, 16:].any())
+
+
+def test_a_collaborators_keypoints_beyond_the_message_are_never_anyones_neighbour():
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(**SMALL, **COMPACT)).eval()
+    batch = batch_of()
+    with torch.no_grad():
+        messages = model.encode(batch)
+        base = model.decide(messages, batch)
+        junk = {**messages, "lidar": messages["lidar"].clone()}
+        junk["lidar"][:, 1:, 8:] = 1e3  # rows a collaborator never sent
+        assert torch.equal(model.decide(junk, batch), base)
+
+
+def test_a_solo_model_narrows_nothing_of_its_own():
+    torch.manual_seed(0)
+    cfg = ModelConfig(**SMALL, **COMPACT, collaborative=False)
+    model = build_model(cfg).eval()
+    batch = {k: v[:, :1] for k, v in batch_of().items()}
+    with torch.no_grad():
+        messages = model.encode(batch)
+        full_rgb = model.rgb.encode_present(batch["rgb"], batch["rgb_mask"])
+    assert torch.equal(messages["rgb"], full_rgb)
+    assert model(batch).shape == (2,)
 
 
 def test_the_switches_learn_through_the_link():

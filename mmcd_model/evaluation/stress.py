@@ -378,7 +378,7 @@ def _measure_ps(grid: Grid, m: Member, view: dict, messages: dict) -> None:
     if source is None:
         return  # no collaborator in this chunk: try the next
     sample, agent = source
-    message = {mod: t[sample, agent] for mod, t in messages.items()}
+    message = m.model.collaborator_message(view, agent, sample)
     layout = m.model.message.layout
     grid.ps[m.role] = {
         codec: layout.with_codec(codec).encoded_sizes(message) for codec in message_codec.CODECS

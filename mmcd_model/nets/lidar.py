@@ -188,15 +188,26 @@ class KeypointFusion(nn.Module):
         self.block = PointTransformerBlock(feature_dim, neighbours)
 
     def forward(
-        self, messages: torch.Tensor, mask: torch.Tensor, lidar_to_ego: torch.Tensor
+        self,
+        messages: torch.Tensor,
+        mask: torch.Tensor,
+        lidar_to_ego: torch.Tensor,
+        collaborator_keypoints: int | None = None,
     ) -> torch.Tensor:
+        """`collaborator_keypoints` k: a collaborator's slot holds keypoints in its first k rows
+        only (a message of k keypoints, mmcd_model.nets.message); None: all K."""
         b, v, k, _ = messages.shape  # (B, V, K, D + 3)
         features, xyz = messages[..., : self.feature_dim], messages[..., self.feature_dim :]
         xyz = to_ego_frame(xyz, lidar_to_ego)  # (B, V, K, 3)
+        present = mask.unsqueeze(2).expand(b, v, k)  # (B, V, K)
+        if collaborator_keypoints is not None:
+            held = torch.arange(k, device=mask.device) < collaborator_keypoints  # (K,)
+            held = torch.cat((torch.ones_like(held).unsqueeze(0), held.expand(v - 1, k)))
+            present = present & held  # (B, V, K): the ego's all, a collaborator's first k
         # An absent agent's transform may be anything (even NaN): pin its keypoints to 0 so
         # nothing non-finite can reach the gradients through the rows masked out below.
-        xyz = torch.where(mask.view(b, v, 1, 1), xyz, torch.zeros_like(xyz))
-        valid = mask.unsqueeze(2).expand(b, v, k).reshape(b, v * k)  # (B, V·K)
+        xyz = torch.where(present.unsqueeze(-1), xyz, torch.zeros_like(xyz))
+        valid = present.reshape(b, v * k)  # (B, V·K)
         merged = self.block(
             xyz.reshape(b, v * k, XYZ), features.reshape(b, v * k, -1), valid
         )  # (B, V·K, D)
@@ -226,18 +237,23 @@ class LiDARModel(nn.Module):
         return messages.reshape(b, v, *encoded.shape[1:])  # (B, V, K, D + 3)
 
     def fuse(
-        self, messages: torch.Tensor, mask: torch.Tensor, lidar_to_ego: torch.Tensor
+        self,
+        messages: torch.Tensor,
+        mask: torch.Tensor,
+        lidar_to_ego: torch.Tensor,
+        collaborator_keypoints: int | None = None,
     ) -> torch.Tensor:
         """The ego's side: messages (B, V, K, D + 3), mask (B, V), transforms → f_lidar (B, D).
 
         A sample in which no vehicle has LiDAR (the ego's failed, no collaborator's arrived)
         gets f_lidar = 0, as an absent collaborator contributes nothing to the RGB aggregator."""
         anyone = mask.any(dim=1)  # (B,)
+        k = collaborator_keypoints
         if bool(anyone.all()):
-            return self.fusion(messages, mask, lidar_to_ego)
+            return self.fusion(messages, mask, lidar_to_ego, k)
         out = messages.new_zeros(mask.shape[0], self.fusion.feature_dim)  # (B, D)
         if bool(anyone.any()):
-            out[anyone] = self.fusion(messages[anyone], mask[anyone], lidar_to_ego[anyone])
+            out[anyone] = self.fusion(messages[anyone], mask[anyone], lidar_to_ego[anyone], k)
         return out
 
     def forward(

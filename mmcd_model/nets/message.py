@@ -88,6 +88,27 @@ class MessageLayout:
         """What the ego holds after `message` crossed the link: decode(encode(message))."""
         return self.decode(self.encode(message))
 
+    def cut(self, modality: str, slot: torch.Tensor) -> list[torch.Tensor]:
+        """A slot (..., C) or (..., K, D + 3) → the tensors of this layout's parts it holds:
+        RGB its first r values; LiDAR the first k keypoints' first d features and their xyz."""
+        if modality != "lidar":
+            return [slot[..., : self.parts[0].shape[0]]]
+        k, d = self.parts[0].shape
+        return [slot[..., :k, :d], slot[..., :k, -XYZ:]]
+
+    def join(self, modality: str, pieces: list[torch.Tensor]) -> torch.Tensor:
+        """The parts' tensors → the message of `modality` as sent: (..., r) or (..., k, d + 3)."""
+        return pieces[0] if modality != "lidar" else torch.cat(pieces, dim=-1)
+
+    def lay(self, modality: str, sent: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+        """A message as sent → laid into the shape of `slot`, zeros elsewhere (differentiable)."""
+        pad = torch.nn.functional.pad
+        if modality != "lidar":
+            return pad(sent, (0, slot.shape[-1] - sent.shape[-1]))
+        features = pad(sent[..., :-XYZ], (0, slot.shape[-1] - sent.shape[-1]))
+        keypoints = torch.cat((features, sent[..., -XYZ:]), dim=-1)  # (..., k, D + 3)
+        return pad(keypoints, (0, 0, 0, slot.shape[-2] - sent.shape[-2]))
+
     def carrying(self, modality: str) -> MessageLayout:
         """The parts that carry `modality` ("pose", "rgb" or "lidar")."""
         names = (LIDAR_FEATURES, LIDAR_XYZ) if modality == "lidar" else (modality,)
@@ -185,7 +206,13 @@ class TokenSelector(nn.Module):
 
 
 class MessageCompression(nn.Module):
-    """The sender's steps (`send`) and the ego's (`receive`), and the link between (`link`)."""
+    """The sender's steps, the link and the ego's steps for the collaborators' slots (agent 1 on)
+    of a batch's messages; the ego's slot (agent 0) is its own full feature throughout.
+
+    Between `outgoing` and `receive` (what `MMCDModel.encode` gives and `decide` takes, so
+    stress can lose, delay or recode messages there) a collaborator's slot holds what it sent,
+    laid into the slot's full shape: RGB in its first r values, LiDAR in its first k keypoints
+    (features in their first d values, xyz in the last 3), zeros elsewhere."""
 
     def __init__(
         self,
@@ -198,54 +225,73 @@ class MessageCompression(nn.Module):
         self.layout = layout
         self.rgb, self.tokens, self.lidar = rgb, tokens, lidar
         self.lossy = any(p.codec != "float32" for p in layout.parts if p.name != POSE)
+        self.narrowed = any(m is not None for m in (rgb, tokens, lidar))
+
+    @property
+    def collaborator_keypoints(self) -> int | None:
+        """How many of a collaborator's keypoint slots hold keypoints (None: all)."""
+        return None if self.tokens is None else self.tokens.keep
 
     def send_rgb(self, features: torch.Tensor) -> torch.Tensor:
+        """(..., C) → what a vehicle sends, (..., r)."""
         return features if self.rgb is None else self.rgb.send(features)
 
     def send_lidar(self, keypoints: torch.Tensor) -> torch.Tensor:
+        """(..., K, D + 3) → what a vehicle sends, (..., k, d + 3)."""
         if self.tokens is not None:
             keypoints = self.tokens(keypoints)
         if self.lidar is None:
             return keypoints
         return torch.cat((self.lidar.send(keypoints[..., :-XYZ]), keypoints[..., -XYZ:]), dim=-1)
 
+    def outgoing(self, messages: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Every vehicle's full features {"rgb": (B, V, C), "lidar": (B, V, K, D + 3)} → the
+        collaborators' slots as they sent them (laid into the full shape), the ego's as it is."""
+        if not self.narrowed:
+            return messages
+        out = dict(messages)
+        for m, t in messages.items():
+            send = self.send_rgb if m == "rgb" else self.send_lidar
+            sent = self.layout.carrying(m).lay(m, send(t[:, 1:]), t[:, 1:])
+            out[m] = torch.cat((t[:, :1], sent), dim=1)
+        return out
+
     def receive(self, messages: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The collaborators' slots as received → the model's full width, for the ego's side."""
+        if not self.narrowed:
+            return messages
         out = dict(messages)
         if self.rgb is not None and "rgb" in out:
-            out["rgb"] = self.rgb.receive(out["rgb"])
+            t = out["rgb"]
+            r = self.layout.carrying("rgb").parts[0].shape[0]
+            out["rgb"] = torch.cat((t[:, :1], self.rgb.receive(t[:, 1:, :r])), dim=1)
         if self.lidar is not None and "lidar" in out:
-            keypoints = out["lidar"]
+            t = out["lidar"]
+            d = self.lidar.send.out_features
+            features = self.lidar.receive(t[:, 1:, :, :d])  # zero slots beyond k: masked later
             out["lidar"] = torch.cat(
-                (self.lidar.receive(keypoints[..., :-XYZ]), keypoints[..., -XYZ:]), dim=-1
+                (t[:, :1], torch.cat((features, t[:, 1:, :, -XYZ:]), dim=-1)), dim=1
             )
         return out
 
     def link(self, messages: dict[str, torch.Tensor], masks: dict[str, torch.Tensor]) -> dict:
-        """messages {"rgb": (B, V, r), "lidar": (B, V, k, d + 3)} as sent → as the ego holds them.
-        `masks` {"rgb": (B, V) bool, …}: who sent that part."""
+        """The collaborators' slots as sent → as the ego holds them. `masks` {"rgb": (B, V) bool,
+        …}: who sent that part."""
         if not self.lossy:
             return messages  # float32 is lossless: decode(encode(x)) == x
         if self.training:
             return {m: self._fake(m, t) for m, t in messages.items()}
-        return self._through_bytes(messages, masks)
+        return through_link(self.layout, messages, masks)
 
     def _fake(self, modality: str, t: torch.Tensor) -> torch.Tensor:
-        parts = {p.name: p for p in self.layout.parts}
-        if modality == "rgb":
-            coded = message_codec.fake_quantize(t[:, 1:], parts["rgb"].codec, dims=1)
-        else:
-            f, xyz = t[:, 1:, ..., :-XYZ], t[:, 1:, ..., -XYZ:]
-            coded = torch.cat(
-                (
-                    message_codec.fake_quantize(f, parts[LIDAR_FEATURES].codec, dims=2),
-                    message_codec.fake_quantize(xyz, parts[LIDAR_XYZ].codec, dims=2),
-                ),
-                dim=-1,
-            )
-        return torch.cat((t[:, :1], coded), dim=1)  # the ego's own part as computed
-
-    def _through_bytes(self, messages: dict, masks: dict) -> dict:
-        return through_link(self.layout, messages, masks)
+        carrying = self.layout.carrying(modality)
+        slots = t[:, 1:]
+        coded = {
+            p.name: message_codec.fake_quantize(piece, p.codec, dims=len(p.shape))
+            for p, piece in zip(carrying.parts, carrying.cut(modality, slots))
+        }
+        joined = carrying.join(modality, [coded[p.name] for p in carrying.parts])
+        return torch.cat((t[:, :1], carrying.lay(modality, joined, slots)), dim=1)
 
 
 def through_link(layout: MessageLayout, messages: dict, masks: dict) -> dict:
@@ -256,7 +302,10 @@ def through_link(layout: MessageLayout, messages: dict, masks: dict) -> dict:
         carrying = layout.carrying(m)
         coded = t.clone()
         for b, v in masks[m][:, 1:].nonzero().tolist():
-            coded[b, v + 1] = carrying.roundtrip({m: t[b, v + 1]})[m].to(t)
+            slot = t[b, v + 1]
+            sent = carrying.join(m, carrying.cut(m, slot))
+            decoded = carrying.roundtrip({m: sent})[m].to(t)
+            coded[b, v + 1] = carrying.lay(m, decoded, slot)
         out[m] = coded
     return out
 

@@ -103,9 +103,10 @@ class MMCDModel(nn.Module):
     # --- §III-B.1 and §III-B.2, vehicle side: what every present agent sends ------------------
     def encode(self, batch: dict) -> dict[str, torch.Tensor]:
         """Each present agent's message per modality the model uses: {"rgb": (B, V, C),
-        "lidar": (B, V, K, D + 3)} as sent (`message`: r ≤ C values, k ≤ K keypoints of d ≤ D
-        features), zero where absent. `decide` is the ego's side, so a receiver can lose, delay
-        or compress messages in between (`mmcd_model.evaluation.perturb`)."""
+        "lidar": (B, V, K, D + 3)}, zero where absent; a collaborator's slot holds what it sends
+        (`message.MessageCompression`: r ≤ C values, k ≤ K keypoints of d ≤ D features).
+        `decide` is the ego's side, so a receiver can lose, delay or compress messages in between
+        (`mmcd_model.evaluation.perturb`)."""
         return self._encode(batch, None)
 
     def _encode(self, batch: dict, parts: dict | None) -> dict[str, torch.Tensor]:
@@ -113,16 +114,21 @@ class MMCDModel(nn.Module):
         if self.rgb is not None:
             images = _require(batch, RGB, ndim=5)  # (B, V, 3, H, W)
             mask = self._mask(batch, RGB_MASK, images)
-            features, maps = self.rgb.encode_present_with_maps(images, mask)
-            messages[RGB] = _zero_absent(self.message.send_rgb(features), mask)
+            messages[RGB], maps = self.rgb.encode_present_with_maps(images, mask)
             if parts is not None:
                 parts["rgb_maps"] = maps  # (P, C', H', W'), P = present images
         if self.lidar is not None:
             points = _require(batch, LIDAR, ndim=4)  # (B, V, P, 4)
-            mask = self._mask(batch, LIDAR_MASK, points)
-            keypoints = self.lidar.encode_present(points, mask)
-            messages[LIDAR] = _zero_absent(self.message.send_lidar(keypoints), mask)
-        return messages
+            messages[LIDAR] = self.lidar.encode_present(
+                points, self._mask(batch, LIDAR_MASK, points)
+            )
+        return self._present(self.message.outgoing(messages), batch)
+
+    def _present(self, messages: dict[str, torch.Tensor], batch: dict) -> dict:
+        """The slots of absent agents at 0 again, after a step with biases (message.py)."""
+        if not self.message.narrowed:
+            return messages
+        return {m: _zero_absent(t, batch[f"{m}_mask"]) for m, t in messages.items()}
 
     # --- ego side: RGB aggregation, LiDAR fusion, §III-B.3 decision -----------------------------
     def decide(self, messages: dict[str, torch.Tensor], batch: dict) -> torch.Tensor:
@@ -133,8 +139,8 @@ class MMCDModel(nn.Module):
     def _decide(
         self, messages: dict[str, torch.Tensor], batch: dict, parts: dict | None
     ) -> torch.Tensor:
-        masks = {m: batch[f"{m}_mask"] for m in messages if f"{m}_mask" in batch}
-        messages = self.message.receive(self.message.link(messages, masks))
+        masks = {m: batch[f"{m}_mask"] for m in messages}
+        messages = self._present(self.message.receive(self.message.link(messages, masks)), batch)
         embeddings = []
         if self.rgb is not None:
             features = messages[RGB]  # (B, V, C)
@@ -150,7 +156,12 @@ class MMCDModel(nn.Module):
             keypoints = messages[LIDAR]  # (B, V, K, D + 3)
             mask = self._mask(batch, LIDAR_MASK, keypoints)
             embeddings.append(
-                self.lidar.fuse(keypoints, mask, self._to_ego(batch, mask))
+                self.lidar.fuse(
+                    keypoints,
+                    mask,
+                    self._to_ego(batch, mask),
+                    self.message.collaborator_keypoints,
+                )
             )  # (B, D_lidar)
         return self.decision(torch.cat(embeddings, dim=1))  # (B, 256 + D_lidar) → (B,)
 
