@@ -108,9 +108,11 @@ def test_the_papers_message_is_its_raw_float32_buffers():
 )
 def test_the_default_message_builds_the_same_model_as_before_it_had_switches(preset, case, digest):
     """Initial weights at seed 0, hashed (names and bytes) from the code before the message's
-    switches existed: with them off nothing is built and no random number is drawn."""
+    switches existed: with them off nothing is built and no random number is drawn (the cpu
+    preset's sizes with its message switches at their defaults)."""
     torch.manual_seed(0)
     sizes = sizes_of(load_preset(preset).model)
+    sizes = {k: v for k, v in sizes.items() if not k.startswith("message_")}
     model = build_model(ModelConfig.for_case(schema.case(case), **sizes))
     h = hashlib.sha256()
     for name, tensor in model.state_dict().items():

@@ -14,11 +14,12 @@ Sender side, per vehicle, each step a switch of `ModelConfig` (all off is the pa
 The link: every collaborator's message goes through the codec. In training, its rounding in the
 forward pass with the identity as gradient (quantisation-aware training); in eval, the real bytes,
 `MessageLayout.encode` then `decode`, so a model is scored on what was decoded. The ego's own
-message never crosses the link and is used as computed.
+features never cross the link and are never narrowed: the ego's side gets them whole.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -43,10 +44,7 @@ class Part:
 
     @property
     def count(self) -> int:
-        n = 1
-        for s in self.shape:
-            n *= s
-        return n
+        return math.prod(self.shape)
 
     @property
     def bytes(self) -> int:
