@@ -240,3 +240,29 @@ def test_a_compact_teacher_trains_evaluates_and_resumes_exactly(world, tmp_path,
         result["ps_bytes_total"]
         == message.layout_of(ModelConfig.from_dict(result["model_config"])).bytes
     )
+
+
+def test_the_cpu_presets_collaborators_send_what_its_budget_allows():
+    sizes = sizes_of(load_preset("cpu").model)
+    sent = {
+        c: message.layout_of(ModelConfig.for_case(schema.case(c), "test", **sizes)).bytes
+        for c in ("C", "D", "A")
+    }
+    assert sizes["message_budget"] == 400 and sent["C"] <= 383  # within STG's 383 B mean too
+    assert sent == {"C": 240, "D": 48, "A": 48}
+
+
+def test_the_message_steps_leave_the_other_weights_and_the_data_order_as_without_them():
+    torch.manual_seed(3)
+    plain = build_model(ModelConfig(**SMALL))
+    after_plain = torch.rand(4)
+    torch.manual_seed(3)
+    compact = build_model(ModelConfig(**SMALL, **COMPACT))
+    after_compact = torch.rand(4)
+    assert torch.equal(after_plain, after_compact)  # the trainer's next draws: the same
+    theirs = compact.state_dict()
+    assert all(torch.equal(v, theirs[k]) for k, v in plain.state_dict().items())
+    assert set(theirs) - set(plain.state_dict()) == {k for k in theirs if k.startswith("message.")}
+    torch.manual_seed(4)  # another seed: other message weights
+    other = build_model(ModelConfig(**SMALL, **COMPACT)).state_dict()
+    assert not torch.equal(other["message.rgb.send.weight"], theirs["message.rgb.send.weight"])

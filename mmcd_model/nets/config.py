@@ -122,8 +122,10 @@ class ModelConfig:
                 f"message_pose must be one of {', '.join(message.POSE_CODECS)}, "
                 f"not {self.message_pose!r}"
             )
+        if self.message_budget < 0:
+            raise UserError(f"message_budget must be ≥ 0 (0: no limit), got {self.message_budget}")
         size = message.layout_of(self).bytes
-        if self.message_budget < 0 or (self.message_budget and size > self.message_budget):
+        if self.message_budget and size > self.message_budget:
             parts = ", ".join(f"{k} {v} B" for k, v in message.layout_of(self).sizes().items())
             raise UserError(
                 f"a collaborator's message is {size} B ({parts}), over message_budget = "

@@ -309,15 +309,25 @@ def through_link(layout: MessageLayout, messages: dict, masks: dict) -> dict:
 
 
 def build_compression(cfg) -> MessageCompression:
-    """The message steps a `ModelConfig` asks for (none: the paper's message)."""
+    """The message steps a `ModelConfig` asks for (none: the paper's message).
+
+    Their weights are drawn from a generator of their own, seeded from the run's seed, and the
+    global one is left as it was: a run with them draws the same initial weights elsewhere and
+    the same data order as a run without them, so two messages compare on the message alone, and
+    a solo model, which sends nothing, trains as without them."""
     rgb = tokens = lidar = None
-    if cfg.use_rgb and cfg.message_rgb_dim:
-        rgb = Squeeze(cfg.rgb_feature_dim, cfg.message_rgb_dim)
-    if cfg.use_lidar and cfg.message_tokens:
-        tokens = TokenSelector(cfg.lidar_feature_dim, cfg.message_tokens)
-    if cfg.use_lidar and cfg.message_lidar_dim:
-        lidar = Squeeze(cfg.lidar_feature_dim, cfg.message_lidar_dim)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(torch.initial_seed() + MESSAGE_SEED_OFFSET)
+        if cfg.use_rgb and cfg.message_rgb_dim:
+            rgb = Squeeze(cfg.rgb_feature_dim, cfg.message_rgb_dim)
+        if cfg.use_lidar and cfg.message_tokens:
+            tokens = TokenSelector(cfg.lidar_feature_dim, cfg.message_tokens)
+        if cfg.use_lidar and cfg.message_lidar_dim:
+            lidar = Squeeze(cfg.lidar_feature_dim, cfg.message_lidar_dim)
     return MessageCompression(layout_of(cfg), rgb, tokens, lidar)
+
+
+MESSAGE_SEED_OFFSET = 7919  # the message steps' generator: the run's seed + this
 
 
 def quantize_pose(pose: torch.Tensor, codec: str) -> torch.Tensor:

@@ -300,6 +300,6 @@ def build_model(cfg: ModelConfig) -> MMCDModel:
         lidar = LiDARModel(encoder, KeypointFusion(cfg.lidar_feature_dim, cfg.lidar_neighbors))
     in_dim = cfg.rgb_feature_dim * cfg.use_rgb + cfg.lidar_feature_dim * cfg.use_lidar
     decision = DecisionMLP(in_dim, cfg.mlp_hidden)
-    # Built last, so a model without them draws the same initial weights as before they existed.
+    # Drawn from their own generator (message.build_compression): the rest as without them.
     compression = message.build_compression(cfg)
     return MMCDModel(rgb, lidar, decision, cfg.max_agents, cfg.collaborative, compression)
