@@ -192,16 +192,20 @@ def test_a_collaborators_keypoints_beyond_the_message_are_never_anyones_neighbou
         assert torch.equal(model.decide(junk, batch), base)
 
 
-def test_a_solo_model_narrows_nothing_of_its_own():
-    torch.manual_seed(0)
-    cfg = ModelConfig(**SMALL, **COMPACT, collaborative=False)
-    model = build_model(cfg).eval()
+def test_a_solo_model_computes_as_without_the_message_steps_which_say_what_it_would_send():
     batch = {k: v[:, :1] for k, v in batch_of().items()}
-    with torch.no_grad():
-        messages = model.encode(batch)
-        full_rgb = model.rgb.encode_present(batch["rgb"], batch["rgb_mask"])
-    assert torch.equal(messages["rgb"], full_rgb)
-    assert model(batch).shape == (2,)
+    out = {}
+    for name, switches in (("plain", {}), ("compact", COMPACT)):
+        torch.manual_seed(0)
+        model = build_model(ModelConfig(**SMALL, **switches, collaborative=False)).train()
+        logits = model(batch)
+        logits.sum().backward()
+        out[name] = (logits, {k: p.grad for k, p in model.named_parameters() if p.grad is not None})
+        if name == "compact":  # the message it would send: the compact one
+            assert len(model.message_bytes(model.collaborator_message(batch, 0, 0))) == 136
+    assert torch.equal(out["plain"][0], out["compact"][0])
+    assert out["plain"][1].keys() == out["compact"][1].keys()  # the steps get no gradient
+    assert all(torch.equal(g, out["compact"][1][k]) for k, g in out["plain"][1].items())
 
 
 def test_the_switches_learn_through_the_link():

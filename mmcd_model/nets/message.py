@@ -51,6 +51,11 @@ class Part:
         return message_codec.size(self.codec, self.count)
 
 
+def modality_of(part: str) -> str:
+    """The message key a part belongs to: the LiDAR's features and xyz are both "lidar"."""
+    return "lidar" if part in (LIDAR_FEATURES, LIDAR_XYZ) else part
+
+
 def xyz_codec(codec: str) -> str:
     """Keypoint positions are never coded coarser than int8: 16 levels over a 65 m box are 4 m."""
     return "int8" if codec == "int4" else codec
@@ -70,16 +75,15 @@ class MessageLayout:
         """PS per message key ("pose", "rgb", "lidar"), the LiDAR's two parts together."""
         out: dict[str, int] = {}
         for p in self.parts:
-            key = "lidar" if p.name in (LIDAR_FEATURES, LIDAR_XYZ) else p.name
-            out[key] = out.get(key, 0) + p.bytes
+            out[modality_of(p.name)] = out.get(modality_of(p.name), 0) + p.bytes
         return out
 
     def encoded_sizes(self, message: dict[str, torch.Tensor]) -> dict[str, int]:
         """As `sizes`, measured: the length of each part's bytes as `encode` writes them."""
         tensors, out = self.tensors(message), {}
         for p in self.parts:
-            key = "lidar" if p.name in (LIDAR_FEATURES, LIDAR_XYZ) else p.name
-            out[key] = out.get(key, 0) + len(message_codec.encode(tensors[p.name], p.codec))
+            sent = len(message_codec.encode(tensors[p.name], p.codec))
+            out[modality_of(p.name)] = out.get(modality_of(p.name), 0) + sent
         return out
 
     def roundtrip(self, message: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -109,8 +113,7 @@ class MessageLayout:
 
     def carrying(self, modality: str) -> MessageLayout:
         """The parts that carry `modality` ("pose", "rgb" or "lidar")."""
-        names = (LIDAR_FEATURES, LIDAR_XYZ) if modality == "lidar" else (modality,)
-        return MessageLayout(tuple(p for p in self.parts if p.name in names))
+        return MessageLayout(tuple(p for p in self.parts if modality_of(p.name) == modality))
 
     def with_codec(self, codec: str) -> MessageLayout:
         """The same parts with the features (and xyz) sent as `codec`; the pose as it was."""
