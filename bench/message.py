@@ -30,6 +30,16 @@ from mmcd_model.evaluation import evaluate
 from mmcd_model.evaluation.paper_results import PAPER_PS_KB, paper_value
 from mmcd_model.training import train
 
+# Every point sets every message switch, so a point is the same whatever the preset's own
+# message lines say: the paper's message (ModelConfig's defaults) with the point's changes.
+PAPERS = {
+    "message_tokens": 0,
+    "message_lidar_dim": 0,
+    "message_rgb_dim": 0,
+    "message_codec": "float32",
+    "message_pose": "float32",
+    "message_budget": 0,
+}
 COMPACT = {"message_codec": "int8", "message_pose": "float16"}
 POINTS = {  # name → the [model] message switches over the cpu preset
     "float32": {},
@@ -56,7 +66,7 @@ def fit_and_score(data: Path, out: Path, name: str, seed: int, validation: bool)
     run = out / name
     if not (run / "best.pt").exists():
         options = {"val_trials": 2, "val_pin": str(VALIDATION_PIN)} if validation else {}
-        sets = tuple(f"model.{k}={json.dumps(v)}" for k, v in POINTS[name].items())
+        sets = tuple(f"model.{k}={json.dumps(v)}" for k, v in (PAPERS | POINTS[name]).items())
         cfg = train.fit_config(
             str(data / "cases" / "C"), str(run), "cpu", preset_set=sets, seed=seed, **options
         )
