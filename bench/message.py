@@ -50,6 +50,13 @@ POINTS = {  # name → the [model] message switches over the cpu preset
     | {"message_tokens": 16, "message_lidar_dim": 16, "message_rgb_dim": 64},
     "int8-16x8-rgb32": COMPACT
     | {"message_tokens": 16, "message_lidar_dim": 8, "message_rgb_dim": 32},
+    "int4-24x16-rgb64": COMPACT
+    | {
+        "message_codec": "int4",
+        "message_tokens": 24,
+        "message_lidar_dim": 16,
+        "message_rgb_dim": 64,
+    },
     "int4-16x16-rgb64": COMPACT
     | {
         "message_codec": "int4",
