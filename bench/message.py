@@ -28,6 +28,8 @@ from mmcd_data import schema
 from mmcd_data.atomic import write_json, write_text
 from mmcd_model.evaluation import evaluate
 from mmcd_model.evaluation.paper_results import PAPER_PS_KB, paper_value
+from mmcd_model.nets import checkpoint as ck
+from mmcd_model.nets.message import layout_of
 from mmcd_model.training import train
 
 # Every point sets every message switch, so a point is the same whatever the preset's own
@@ -102,9 +104,6 @@ def fit_and_score(data: Path, out: Path, name: str, seed: int, validation: bool)
 
 
 def _ps(run: Path) -> int:
-    from mmcd_model.nets import checkpoint as ck
-    from mmcd_model.nets.message import layout_of
-
     _, ckpt = ck.load_checkpoint(run / "best.pt")
     return layout_of(ck.model_config_of(ckpt, run / "best.pt")).bytes
 

@@ -124,11 +124,11 @@ class ModelConfig:
             )
         if self.message_budget < 0:
             raise UserError(f"message_budget must be ≥ 0 (0: no limit), got {self.message_budget}")
-        size = message.layout_of(self).bytes
-        if self.message_budget and size > self.message_budget:
-            parts = ", ".join(f"{k} {v} B" for k, v in message.layout_of(self).sizes().items())
+        layout = message.layout_of(self)
+        if self.message_budget and layout.bytes > self.message_budget:
+            parts = ", ".join(f"{k} {v} B" for k, v in layout.sizes().items())
             raise UserError(
-                f"a collaborator's message is {size} B ({parts}), over message_budget = "
+                f"a collaborator's message is {layout.bytes} B ({parts}), over message_budget = "
                 f"{self.message_budget} B: lower message_tokens, message_lidar_dim, "
                 "message_rgb_dim or choose a smaller message_codec"
             )

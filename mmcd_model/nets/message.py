@@ -263,8 +263,7 @@ class MessageCompression(nn.Module):
             return messages
         out = dict(messages)
         if self.rgb is not None and "rgb" in out:
-            t = out["rgb"]
-            r = self.layout.carrying("rgb").parts[0].shape[0]
+            t, r = out["rgb"], self.rgb.send.out_features
             out["rgb"] = torch.cat((t[:, :1], self.rgb.receive(t[:, 1:, :r])), dim=1)
         if self.lidar is not None and "lidar" in out:
             t = out["lidar"]

@@ -122,19 +122,17 @@ class MMCDModel(nn.Module):
             messages[LIDAR] = self.lidar.encode_present(
                 points, self._mask(batch, LIDAR_MASK, points)
             )
-        return self._present(self.message.outgoing(messages), batch) if self._links else messages
+        # A solo model's own features never cross a link: it computes exactly as a model without
+        # the message steps, which only say what it would send.
+        if not self.collaborative:
+            return messages
+        return self._present(self.message.outgoing(messages), batch)
 
     def _present(self, messages: dict[str, torch.Tensor], batch: dict) -> dict:
         """The slots of absent agents at 0 again, after a step with biases (message.py)."""
         if not self.message.narrowed:
             return messages
         return {m: _zero_absent(t, batch[f"{m}_mask"]) for m, t in messages.items()}
-
-    @property
-    def _links(self) -> bool:
-        """Whether messages cross a link: a solo model's own features never do, so it computes
-        exactly as a model without the message steps (which only say what it would send)."""
-        return self.collaborative
 
     # --- ego side: RGB aggregation, LiDAR fusion, §III-B.3 decision -----------------------------
     def decide(self, messages: dict[str, torch.Tensor], batch: dict) -> torch.Tensor:
@@ -145,7 +143,7 @@ class MMCDModel(nn.Module):
     def _decide(
         self, messages: dict[str, torch.Tensor], batch: dict, parts: dict | None
     ) -> torch.Tensor:
-        if self._links:
+        if self.collaborative:  # a solo model's messages cross no link (_encode)
             masks = {m: batch[f"{m}_mask"] for m in messages}
             received = self.message.receive(self.message.link(messages, masks))
             messages = self._present(received, batch)
@@ -168,7 +166,7 @@ class MMCDModel(nn.Module):
                     keypoints,
                     mask,
                     self._to_ego(batch, mask),
-                    self.message.collaborator_keypoints if self._links else None,
+                    self.message.collaborator_keypoints if self.collaborative else None,
                 )
             )  # (B, D_lidar)
         return self.decision(torch.cat(embeddings, dim=1))  # (B, 256 + D_lidar) → (B,)
