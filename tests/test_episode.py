@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 
@@ -16,7 +18,10 @@ from mmcd_data.sim.episode import (
     TIMEOUT,
     EpisodeOptions,
     episode_spec,
+    record_episode,
+    record_episodes,
     run_episode,
+    run_episodes,
 )
 from mmcd_data.sim.generate import GenerateConfig, generate_one, trial_specs
 from mmcd_data.sim.meshes import random_paint, random_shape
@@ -71,6 +76,74 @@ class Scripted:
 
     def decide(self, obs: Observation) -> bool:
         return obs.frame in self.frames
+
+
+class ByPixels:
+    """Reads the sensors and brakes when a checksum of the ego's JPEG (salted) is odd: decisions
+    that follow the rendered noise, so a frame rendered from a wrong noise state, or a wrong
+    traffic state, would be decided otherwise."""
+
+    needs_sensors = True
+
+    def __init__(self, salt: int):
+        self.salt, self.name = salt, f"pixels{salt}"
+
+    def reset(self) -> None:
+        pass
+
+    def decide(self, obs: Observation) -> bool:
+        digest = hashlib.blake2b(obs.agents[schema.EGO].rgb_jpeg, salt=bytes([self.salt])).digest()
+        return bool(digest[0] % 2)
+
+
+def _lockstep_policies():
+    return [
+        Expert(),
+        Constant(False),
+        Constant(True),
+        Scripted({2, 3}),
+        Latency(Expert(), 2),
+        ByPixels(1),
+        ByPixels(2),
+        Logged(ByPixels(3)),
+    ]
+
+
+def test_policies_in_lockstep_drive_as_each_alone():
+    """One lockstep run of policies that part at different frames (rendering or not) gives every
+    policy the episode, and the very sensor views, it gets driving alone."""
+    spec = episode_spec("red_light", ACCIDENT, **TINY)
+    options = EpisodeOptions(time_limit_s=2.0)
+    together = _lockstep_policies()
+    episodes = run_episodes(spec, together, options)
+    alone = _lockstep_policies()
+    assert episodes == [run_episode(spec, p, options) for p in alone]
+    assert together[-1].views and len(together[-1].views) == len(alone[-1].views)
+    for mine, its in zip(together[-1].views, alone[-1].views, strict=True):
+        assert mine[schema.EGO].rgb_jpeg == its[schema.EGO].rgb_jpeg
+        np.testing.assert_array_equal(mine[schema.EGO].lidar, its[schema.EGO].lidar)
+    pixels = [e.trace.brake for e in episodes[5:]]
+    assert len(set(pixels)) == 3 and any(pixels[0]) and not all(pixels[0])  # they do part
+    with pytest.raises(ValueError, match="its own object"):
+        expert = Expert()
+        run_episodes(spec, [expert, expert], options)
+
+
+def test_recorded_lockstep_episodes_are_each_recorded_alone():
+    spec = episode_spec("left_turn", ACCIDENT, **TINY)
+    options = EpisodeOptions(time_limit_s=1.0)
+    together = record_episodes(spec, [ByPixels(1), Constant(True), ByPixels(2)], options)
+    for (episode, trial), policy in zip(together, [ByPixels(1), Constant(True), ByPixels(2)]):
+        own, own_trial = record_episode(spec, policy, options)
+        assert episode == own and trial.info == own_trial.info
+        assert len(trial.frames) == len(own_trial.frames) == len(episode.trace.brake)
+        for frame, theirs in zip(trial.frames, own_trial.frames, strict=True):
+            assert frame.action == theirs.action and frame.hazard == theirs.hazard
+            assert frame.actors == theirs.actors
+            for name, view in frame.agents.items():
+                assert view.rgb_jpeg == theirs.agents[name].rgb_jpeg
+                np.testing.assert_array_equal(view.lidar, theirs.agents[name].lidar)
+    assert together[0][0].trace.brake != together[2][0].trace.brake
 
 
 def test_accident_prone_trials_are_the_odd_indices_and_bad_options_are_refused():

@@ -9,6 +9,7 @@ recording stamps it START_NS + i / rate (`frame_t_ns`).
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -93,6 +94,12 @@ class Drive:
                 self.frame, t, self.scene, traffic, st, (x, y, yaw), accel, yaw_rate
             )
         return self._seen
+
+    def fork(self) -> Drive:
+        """A drive that goes on from this frame on its own: it shares the scene and the traffic
+        (whose memo is keyed by a state's values), and the state, which `move` replaces and never
+        modifies."""
+        return copy.copy(self)
 
     def move(self, brake: bool) -> None:
         """One period on, the ego braking (`traffic.EGO_BRAKE_DECEL`) or driving by IDM."""

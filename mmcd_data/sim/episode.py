@@ -21,12 +21,20 @@ rendered only for a policy that declares `needs_sensors`, or for a recorded epis
 own noise generator; rendering draws nothing the decisions depend on, so a recorded episode is
 the same `Episode`. Nothing reads a clock or a global random generator: the same trial and policy
 give the same `Episode`.
+
+Several policies of one trial run in lockstep (`run_episodes`, `record_episodes`): while they
+decide alike they share one drive, so a frame's traffic step and rendering are made once for all
+of them; at their first different decision they part, each part with its own copy of the state
+and of the noise generator. Each policy's `Episode` (and recording) is the one it gets alone
+(tests/test_episode.py), at the cost of the renderings its decisions make different.
 """
 
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import mmcd_data
@@ -38,6 +46,7 @@ from mmcd_data.sim.policies import Expert, Policy, recorded_action
 from mmcd_data.sim.scenarios import Scene
 from mmcd_data.sim.simulate import (
     SOURCE,
+    SensingRig,
     TrialSpec,
     recorded_frame,
     sense_frame,
@@ -136,8 +145,21 @@ def run_episode(
     """One episode of `spec`'s trial driven by `policy` (`spec.frames`, the recording's length,
     does not bound it: the outcome does). `scene` replaces the trial's scene with one built
     elsewhere (a test's); `spec` then gives only the rate, the sensors and their noise."""
+    return run_episodes(spec, [policy], options, scene)[0]
+
+
+def run_episodes(
+    spec: TrialSpec,
+    policies: Sequence[Policy],
+    options: EpisodeOptions | None = None,
+    scene: Scene | None = None,
+) -> list[Episode]:
+    """`run_episode` of every policy (distinct objects), in their order: each episode the one
+    its policy drives alone, run in lockstep (`_together`) so that policies which decide alike
+    share the frames' traffic steps and renderings until their first different decision."""
     options = EpisodeOptions() if options is None else options
-    return _run(spec, policy, _limit(spec, options, scene), options.clear_margin_m, scene)[0]
+    limit = _limit(spec, options, scene)
+    return [e for e, _ in _together(spec, policies, limit, options.clear_margin_m, scene)[0]]
 
 
 def record_episode(
@@ -151,11 +173,23 @@ def record_episode(
     or not, and recorded as `simulate` records a frame, the action being the policy's
     (`policies.recorded_action`) with `EXPERT_BRAKE` beside it: the decision of an expert that
     watches the same drive (its hysteresis following its own decisions) and never steers."""
+    return record_episodes(spec, [policy], options, scene)[0]
+
+
+def record_episodes(
+    spec: TrialSpec,
+    policies: Sequence[Policy],
+    options: EpisodeOptions | None = None,
+    scene: Scene | None = None,
+) -> list[tuple[Episode, Trial]]:
+    """`record_episode` of every policy, in lockstep as `run_episodes`."""
     options = EpisodeOptions() if options is None else options
     limit = _limit(spec, options, scene)
-    episode, frames, rig = _run(spec, policy, limit, options.clear_margin_m, scene, record=True)
-    origin = f"{SOURCE} {mmcd_data.__version__} episode of {policy.name}"
-    return episode, trial_of(rig, frames, origin)
+    ran, rig = _together(spec, policies, limit, options.clear_margin_m, scene, record=True)
+    return [
+        (episode, trial_of(rig, frames, f"{SOURCE} {mmcd_data.__version__} episode of {p.name}"))
+        for p, (episode, frames) in zip(policies, ran, strict=True)
+    ]
 
 
 def expert_time_limit(
@@ -163,8 +197,8 @@ def expert_time_limit(
 ) -> float:
     """The default time limit: LIMIT_FACTOR × the expert's time to clear `spec`'s trial."""
     options = EpisodeOptions() if options is None else options
-    ref = _run(spec, Expert(), options.expert_cap_s, options.clear_margin_m, scene)[0]
-    return time_limit_after(ref, options)
+    ref = run_episodes(spec, [Expert()], replace(options, time_limit_s=options.expert_cap_s), scene)
+    return time_limit_after(ref[0], options)
 
 
 def time_limit_after(expert: Episode, options: EpisodeOptions | None = None) -> float:
@@ -181,67 +215,170 @@ def _limit(spec: TrialSpec, options: EpisodeOptions, scene: Scene | None) -> flo
     return expert_time_limit(spec, options, scene)
 
 
-def _run(
+@dataclass
+class _Branch:
+    """The policies (by index) that have decided alike on every frame so far, and the drive they
+    share: its state, the rendering's noise generator, the watching expert and the trace are the
+    same for each of them as for that policy driving alone."""
+
+    drive: Drive
+    rig: SensingRig | None
+    members: list[int]
+    beside: Expert | None  # with a recording: the expert that watches and never steers
+    t_s: list[float] = field(default_factory=list)
+    speed: list[float] = field(default_factory=list)
+    brake: list[bool] = field(default_factory=list)
+    gaps: list[float] = field(default_factory=list)
+    ttcs: list[float | None] = field(default_factory=list)
+    frames: dict[int, list[Frame]] = field(default_factory=dict)  # per member, with a recording
+
+    def part(self, members: list[int]) -> _Branch:
+        """The branch of `members`, which decide otherwise than the rest from here on: a copy of
+        everything that changes (the traffic's state, the noise generator's state, the watching
+        expert's hysteresis, the trace); the scene, its traffic and its geometry are shared."""
+        rig = self.rig
+        if rig is not None:
+            rig = replace(rig, rng=copy.deepcopy(rig.rng))
+        return _Branch(
+            self.drive.fork(),
+            rig,
+            members,
+            copy.deepcopy(self.beside),
+            list(self.t_s),
+            list(self.speed),
+            list(self.brake),
+            list(self.gaps),
+            list(self.ttcs),
+            {m: list(self.frames[m]) for m in members if m in self.frames},
+        )
+
+
+def _together(
     spec: TrialSpec,
-    policy: Policy,
+    policies: Sequence[Policy],
     limit_s: float,
     margin_m: float,
     scene: Scene | None,
     record: bool = False,
-):
-    """The episode, and with `record` its recorded frames and the sensing rig that made them."""
+) -> tuple[list[tuple[Episode, list[Frame]]], SensingRig | None]:
+    """Every policy's episode (and with `record` its recorded frames), and the sensing rig.
+
+    Lockstep: all policies start in one branch. Each frame a branch is observed once and, if any
+    of its policies reads the sensors (or the episode is recorded), rendered once; each of its
+    policies then decides on that same observation, and the branch moves by the shared decision.
+    Where its policies decide differently, those that brake and those that do not go on as two
+    branches (`_Branch.part`). A policy's episode is therefore the one it drives alone, frame for
+    frame and draw for draw: its state depends only on the frames it has seen, and a branch's
+    state only on the decisions its policies have all made."""
+    if len({id(p) for p in policies}) != len(policies):
+        raise ValueError("each policy of a lockstep run must be its own object")
     if scene is None:
         scene, noise_rng = trial_scene(spec)
     else:
         noise_rng = trial_rng(spec.seed, spec.scenario, spec.index).spawn(2)[1]
-    drive = Drive(scene, spec.rate_hz)
     rig = None
-    if policy.needs_sensors or record:
+    if record or any(p.needs_sensors for p in policies):
         memory.keep_freed_memory()  # as in `simulate`: each frame reallocates the same arrays
         rig = sensing_rig(spec, scene, noise_rng)
-    beside = Expert() if record else None  # watches, never steers: the recording's label
-    frames: list[Frame] = []
+    members = list(range(len(policies)))
+    root = _Branch(Drive(scene, spec.rate_hz), rig, members, Expert() if record else None)
+    root.frames = {m: [] for m in members} if record else {}
+    for p in policies:
+        p.reset()
     # the first frame at or past the limit (rounded, so a limit of k periods is frame k)
     last = math.ceil(round(limit_s * spec.rate_hz, 6))
-    hazard, traffic = scene.threat, drive.traffic
-    policy.reset()
-    t_s, speed, brake, gaps, ttcs = [], [], [], [], []
-    while True:
-        seen = drive.observe()
-        t_s.append(seen.t_s)
-        speed.append(seen.speed)
-        if hazard is not None:
-            gaps.append(conflict_zone.gap(traffic, seen.poses, hazard))
-            ttcs.append(conflict_zone.ttc(traffic, seen.state, seen.poses, hazard))
-        hit = conflict_zone.collided(traffic, seen.poses)
-        if hit is not None:
-            outcome = COLLISION
-        elif conflict_zone.cleared(scene, traffic, seen.state, seen.poses, margin_m):
-            outcome = SUCCESS
-        elif seen.frame >= last:
-            outcome = TIMEOUT
-        else:
-            outcome = None
-        if outcome is not None:
-            break
-        obs = seen
-        if rig is not None:
-            sight, extra = sense_frame(rig, seen)
-            obs = sensed(rig, seen, sight) if policy.needs_sensors else seen
-        brake.append(bool(policy.decide(obs)))
-        if beside is not None:
-            act = recorded_action(policy, seen, brake[-1])
-            frame = recorded_frame(rig, seen, sight, extra, act)
-            frame.action[EXPERT_BRAKE] = int(beside.decide(seen))
-            frames.append(frame)
-        drive.move(brake[-1])
-    ttcs = [t for t in ttcs if t is not None]
-    episode = Episode(
+    ended: dict[int, tuple[Episode, list[Frame]]] = {}
+    branches = [root]
+    while branches:
+        going = []
+        for branch in branches:
+            outcome = _outcome(branch, scene, last, margin_m)
+            if outcome is None:
+                going += _decide(branch, policies, record)
+                continue
+            for m in branch.members:
+                episode = _episode(branch, spec, scene, policies[m].name, outcome, limit_s)
+                ended[m] = (episode, branch.frames.get(m, []))
+        branches = going
+    return [ended[m] for m in members], rig
+
+
+def _outcome(
+    branch: _Branch, scene: Scene, last: int, margin_m: float
+) -> tuple[str, int | None] | None:
+    """Observe the branch's frame and add it to the trace; the outcome it ends the episode with
+    (and the actor hit), or None."""
+    seen = branch.drive.observe()
+    traffic, hazard = branch.drive.traffic, scene.threat
+    branch.t_s.append(seen.t_s)
+    branch.speed.append(seen.speed)
+    if hazard is not None:
+        branch.gaps.append(conflict_zone.gap(traffic, seen.poses, hazard))
+        branch.ttcs.append(conflict_zone.ttc(traffic, seen.state, seen.poses, hazard))
+    hit = conflict_zone.collided(traffic, seen.poses)
+    if hit is not None:
+        return COLLISION, hit
+    if conflict_zone.cleared(scene, traffic, seen.state, seen.poses, margin_m):
+        return SUCCESS, None
+    if seen.frame >= last:
+        return TIMEOUT, None
+    return None
+
+
+def _decide(branch: _Branch, policies: Sequence[Policy], record: bool) -> list[_Branch]:
+    """Every member's decision on the branch's frame (rendered once, if any member reads the
+    sensors or the episode is recorded); the branch moved by it, or parted where they differ."""
+    seen = branch.drive.observe()
+    rig, obs = branch.rig, seen
+    members = [policies[m] for m in branch.members]
+    if rig is not None and (record or any(p.needs_sensors for p in members)):
+        sight, extra = sense_frame(rig, seen)
+        obs = sensed(rig, seen, sight)
+    decided = {
+        m: bool(policies[m].decide(obs if policies[m].needs_sensors else seen))
+        for m in branch.members
+    }
+    if record:
+        watched = int(branch.beside.decide(seen))
+        for m, brake in decided.items():
+            frame = recorded_frame(
+                rig, seen, sight, extra, recorded_action(policies[m], seen, brake)
+            )
+            frame.action[EXPERT_BRAKE] = watched
+            branch.frames[m].append(frame)
+    braking = [m for m in branch.members if decided[m]]
+    driving = [m for m in branch.members if not decided[m]]
+    out = [branch]
+    if braking and driving:  # the drivers part; the brakers keep the branch
+        out = [branch.part(driving), branch]
+        branch.members = braking
+        branch.frames = {m: branch.frames[m] for m in braking if m in branch.frames}
+    for b in out:
+        b.brake.append(decided[b.members[0]])
+        b.drive.move(b.brake[-1])
+    return out
+
+
+def _episode(
+    branch: _Branch,
+    spec: TrialSpec,
+    scene: Scene,
+    policy: str,
+    ended: tuple[str, int | None],
+    limit_s: float,
+) -> Episode:
+    """The episode of the branch's member `policy`, ended at the branch's current frame."""
+    seen = branch.drive.observe()
+    outcome, hit = ended
+    hazard = scene.threat
+    ttcs = [t for t in branch.ttcs if t is not None]
+    brake = branch.brake
+    return Episode(
         scene.scenario,
         spec.index,
         spec.seed,
         scene.accident,
-        policy.name,
+        policy,
         outcome,
         seen.frame,
         seen.t_s,
@@ -249,9 +386,13 @@ def _run(
         seen.t_s if outcome == SUCCESS else None,
         float(limit_s),
         hazard,
-        min(gaps) if gaps else None,
+        min(branch.gaps) if branch.gaps else None,
         min(ttcs) if ttcs else None,
         sum(brake) / len(brake) if brake else 0.0,
-        Trace(tuple(t_s), tuple(speed), tuple(brake), tuple(gaps) if hazard is not None else None),
+        Trace(
+            tuple(branch.t_s),
+            tuple(branch.speed),
+            tuple(brake),
+            tuple(branch.gaps) if hazard is not None else None,
+        ),
     )
-    return episode, frames, rig

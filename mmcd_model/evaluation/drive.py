@@ -12,7 +12,8 @@ or runs out of time.
   built-in training set's (seed 0), so a model is never driven through a scene it was fit on.
 - Per trial the expert's own episode runs first, without a policy in the way: it sets the time
   limit (twice its time to clear, `episode.time_limit_after`) and the time to clear each
-  policy's is compared with. Every policy then drives the same trial under the same limit.
+  policy's is compared with. Every policy then drives the same trial under the same limit, all
+  of them in lockstep (`episode.run_episodes`): the frames they agree on are rendered once.
 - A policy is a reference policy by name (`policies.REFERENCE_POLICIES`) or a checkpoint
   (`mmcd_model.evaluation.online.load_model_policy`, imported only when one is given, with the
   LiDAR failure and fallback of the config); `latency_frames` wraps each in `policies.Latency`.
@@ -44,8 +45,9 @@ from mmcd_data.sim.episode import (
     LIMIT_FACTOR,
     Episode,
     EpisodeOptions,
-    record_episode,
+    record_episodes,
     run_episode,
+    run_episodes,
     time_limit_after,
 )
 from mmcd_data.sim.generate import GenerateConfig, trial_specs
@@ -192,22 +194,23 @@ def drive_trial(task: Task) -> TrialResult:
     spec, options = task.spec, task.options
     expert = run_episode(spec, Expert(), replace(options, time_limit_s=options.expert_cap_s))
     options = replace(options, time_limit_s=time_limit_after(expert, options))
-    episodes, recordings = [], []
     for p in task.policies:
         if p not in _BUILT:
             _BUILT[p] = p.build()
-        if task.record_in is None:
-            episodes.append(run_episode(spec, _BUILT[p], options))
-            recordings.append(None)
-            continue
-        episode, trial = record_episode(spec, _BUILT[p], options)
+    # in lockstep (`episode.run_episodes`): the policies share the frames they agree on
+    policies = [_BUILT[p] for p in task.policies]
+    if task.record_in is None:
+        episodes = run_episodes(spec, policies, options)
+        return TrialResult(spec, expert, tuple(episodes), (None,) * len(episodes))
+    recordings = []
+    recorded = record_episodes(spec, policies, options)
+    for p, (_, trial) in zip(task.policies, recorded, strict=True):
         relative = Path(
             TRIALS_DIR, p.folder, schema.TRIAL_FILE.format(trial_id=trial.info.trial_id)
         )
         write_trial(trial, Path(task.record_in) / relative)
-        episodes.append(episode)
         recordings.append(relative.as_posix())
-    return TrialResult(spec, expert, tuple(episodes), tuple(recordings))
+    return TrialResult(spec, expert, tuple(e for e, _ in recorded), tuple(recordings))
 
 
 # --- the run -----------------------------------------------------------------------------------

@@ -153,10 +153,22 @@ def case_batch(sample: dict, case: schema.Case, spec: loader.SampleSpec) -> dict
 
 
 def live_sample(obs: Observation, sync: SyncConfig = SYNC) -> dict:
-    """The dataset sample a recording of the frame `obs` shows would be (label aside)."""
+    """The dataset sample a recording of the frame `obs` shows would be (label aside).
+
+    The last one made is kept for the same observation object: the model policies of a lockstep
+    run (`mmcd_data.sim.episode.run_episodes`) decide on one observation of each shared frame,
+    and its sample is theirs alike. A sample's members are bytes, and `case_batch` copies what it
+    keeps, so no policy changes another's."""
     if obs.agents is None or obs.trial is None:
         raise UserError(f"frame {obs.frame}: a model policy needs the sensors' views")
-    return frame_sample(obs.live_trial(), LIVE, sync)
+    seen, made_with, sample = _LAST_SAMPLE.get("entry", (None, None, None))
+    if seen is not obs or made_with != sync:
+        sample = frame_sample(obs.live_trial(), LIVE, sync)
+        _LAST_SAMPLE["entry"] = (obs, sync, sample)  # holds obs, so its id is never reused
+    return sample
+
+
+_LAST_SAMPLE: dict[str, tuple] = {}
 
 
 def load_online_model(ckpt: Path, device: str = "cpu") -> OnlineModel:
