@@ -23,6 +23,7 @@ FIT = "mmcd_model.training.config"
 EVALUATE = "mmcd_model.evaluation.evaluate"
 REPRODUCE = "mmcd_model.evaluation.reproduce"
 STRESS = "mmcd_model.evaluation.stress"
+DRIVE = "mmcd_model.evaluation.drive"
 PRESETS = "the preset's"  # shown for an option the preset sets unless it is given
 
 
@@ -190,6 +191,18 @@ def reproduce(
         show_default=PRESETS,
         help="validation pin for every run (e.g. manifests/splits/builtin-seed0-val.json)",
     ),
+    drive_trials: int = typer.Option(
+        declared(REPRODUCE, "ReproduceConfig.drive_trials"),
+        help="closed-loop episodes per scenario for every row that drives, beside the reference "
+        "policies (mmcd-model drive, generate's default sensors); 0 = no closed loop",
+    ),
+    drive_seed: int = typer.Option(
+        declared(DRIVE, "DRIVE_SEED"), help="seed of the closed loop's trials (as generate's)"
+    ),
+    drive_workers: int = typer.Option(
+        declared(REPRODUCE, "ReproduceConfig.drive_workers"),
+        help="closed-loop worker processes, one trial each",
+    ),
     progress: bool | None = progress_option(),
 ) -> None:
     """Train and evaluate the paper's grid on DATASET; write results.md and results.json."""
@@ -213,6 +226,9 @@ def reproduce(
             stress_stride=stress_stride,
             seeds=seed_list,
             val_pin=str(val_pin) if val_pin else None,
+            drive_trials=drive_trials,
+            drive_seed=drive_seed,
+            drive_workers=drive_workers,
         )
     )
 

@@ -2,7 +2,9 @@
 # The main job on the built-in data, from a fresh machine: set up, generate the default set
 # (3 ground scenarios × 24 trials), look at one trial, ingest, split into the paper's cases,
 # train the Case C teacher, the Case D KD student, the Case A baseline and the
-# non-collaborative C-solo, evaluate each on its test split and print the table. Outputs: data/ (trials, dataset) and runs/.
+# non-collaborative C-solo, evaluate each on its test split, let each drive 8 fresh episodes per
+# scenario in the closed loop beside the reference policies, and print the tables. Outputs: data/
+# (trials, dataset) and runs/.
 # Rerunning reuses finished steps (generation and training are skipped when their outputs exist).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -41,8 +43,11 @@ mmcd-data split "$DATASET" --case C --solo "${PIN[@]}"
 # for a dataset that was copied or stored; a freshly ingested one was checked as it was written.
 mmcd-data info "$DATASET"
 
-step "train and evaluate: teacher (C), KD student (D), baseline (A), C-solo; cpu preset"
+step "train and evaluate: teacher (C), KD student (D), baseline (A), C-solo; cpu preset; closed loop"
 # The validation trials (2 of the 12 train trials per scenario) of seed 0 are pinned too.
 VAL=()
 [[ $SEED == 0 && -f manifests/splits/builtin-seed0-val.json ]] && VAL=(--val-pin manifests/splits/builtin-seed0-val.json)
-mmcd-model reproduce --data "$DATASET" --out "$RUNS" --preset cpu --grid main "${VAL[@]}"
+# Then every model drives 8 fresh episodes per scenario (seed 1000, half accident-prone) beside
+# the expert, never-brake and always-brake: runs/cpu/drive/ and results.md's "Closed loop".
+mmcd-model reproduce --data "$DATASET" --out "$RUNS" --preset cpu --grid main "${VAL[@]}" \
+  --drive-trials 8 --drive-workers "$WORKERS"

@@ -245,6 +245,7 @@ S3_RUNS: dict[str, tuple[typer.Typer, Callable, Callable]] = {
         lambda root: [
             ["reproduce", "--data", URL, "--out", str(root / "runs")]
             + ["--preset", str(root / "tiny.toml"), "--epochs", "1", "--device", "cpu"]
+            + ["--drive-trials", "0"]  # the closed loop reads no dataset (tests/test_reproduce.py)
         ],
         _check_reproduce,
     ),

@@ -9,11 +9,19 @@ import pytest
 
 from cli.errors import UserError
 from mmcd_data import schema
-from mmcd_model.evaluation import paper_tables, reproduce
+from mmcd_data.sim.sensors import CameraSpec, LidarSpec
+from mmcd_model.evaluation import drive_report, paper_tables, reproduce
 from mmcd_model.families import dispatch
 
 # One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
+# the closed loop's episodes with small sensors and little traffic, as tests/test_episode.py
+TINY_DRIVE = dict(
+    drive_trials=2,
+    drive_background=4,
+    drive_lidar=LidarSpec(channels=8, azimuths=32),
+    drive_camera=CameraSpec(32, 24),
+)
 
 
 def test_main_grid_table_and_reuse(tmp_path, capsys):
@@ -21,7 +29,10 @@ def test_main_grid_table_and_reuse(tmp_path, capsys):
         fx.write_case(tmp_path / "ds", name, trials=1, frames=8)
     preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=1)
     cfg = reproduce.ReproduceConfig(
-        data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset)
+        data=str(tmp_path / "ds"),
+        out=str(tmp_path / "runs"),
+        preset=str(preset),
+        **TINY_DRIVE | {"drive_trials": 1},
     )
     summary = reproduce.run(cfg)
     assert list(summary["runs"]) == ["C", "D", "A", "C-solo"]
@@ -40,9 +51,28 @@ def test_main_grid_table_and_reuse(tmp_path, capsys):
     stamps = {
         n: (tmp_path / "runs" / n / "best.pt").stat().st_mtime_ns for n in ("A", "C", "D", "C-solo")
     }
+    # the closed loop: the reference policies and every row, one episode per scenario
+    assert "All figures: `drive/drive.md`" in md
+    driven = json.loads((tmp_path / "runs" / "drive" / drive_report.DRIVE_JSON).read_text())
+    assert [p["label"] for p in driven["policies"]][:3] == ["expert", "never-brake", "always-brake"]
+    assert len(driven["episodes"]) == 7 * 2 and driven["config"]["trials"] == 1
+    assert set(summary["drive"]["labels"].values()) == {
+        "expert",
+        "never-brake",
+        "always-brake",
+        "C",
+        "D",
+        "A",
+        "C-solo",
+    }
+    assert "## Closed loop" in md and "| Case C solo (no collaboration) |" in md.split("Closed")[-1]
+    assert "| `always-brake` | 0/0/0 | 0/0/0 | 0/0/0 | 0/0/2 |" in md  # trial 0 is normal
+    drive_stamp = (tmp_path / "runs" / "drive" / drive_report.DRIVE_JSON).stat().st_mtime_ns
     capsys.readouterr()
     again = reproduce.run(cfg)  # everything is finished: nothing is trained or evaluated again
-    assert "eval on" not in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "eval on" not in out and "closed loop:" not in out
+    assert (tmp_path / "runs" / "drive" / drive_report.DRIVE_JSON).stat().st_mtime_ns == drive_stamp
     assert {n: (tmp_path / "runs" / n / "best.pt").stat().st_mtime_ns for n in stamps} == stamps
     assert again["runs"]["C"]["overall"] == summary["runs"]["C"]["overall"]
 
@@ -52,7 +82,11 @@ def test_seeds_give_mean_and_std_beside_the_paper(tmp_path):
         fx.write_case(tmp_path / "ds", name, scenarios=("overtaking",), trials=1, frames=4)
     preset = fx.tiny_preset(tmp_path / "tiny.toml", epochs=1)
     cfg = reproduce.ReproduceConfig(
-        data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset), seeds=(0, 1)
+        data=str(tmp_path / "ds"),
+        out=str(tmp_path / "runs"),
+        preset=str(preset),
+        seeds=(0, 1),
+        **TINY_DRIVE,
     )
     summary = reproduce.run(cfg)
     for seed in (0, 1):
@@ -64,6 +98,11 @@ def test_seeds_give_mean_and_std_beside_the_paper(tmp_path):
     assert (
         "overtaking ADR" in md and " ± " in md and "(0.960)" in md
     )  # the paper's MMCD overtaking ADR
+    # the closed loop of each seed's models, pooled: 2 episodes of each policy per seed
+    closed = md.split("## Closed loop")[1]
+    assert "over 2 training seeds, pooled" in closed and "collision rate over seeds" in closed
+    assert "| `never-brake` | 0/2/0 | 0/2/0 | 2/0/0 |" in closed  # 1 accident-prone trial a seed
+    assert set(summary["drive"]) == {"0", "1"}
     with pytest.raises(UserError, match="seeds must be distinct"):
         reproduce.ReproduceConfig(data="x", seeds=(1, 1))
 
@@ -95,7 +134,11 @@ def test_paper_grid_writes_both_tables_the_ablations_and_the_figure(tmp_path, mo
         dispatch, "_stg", _unavailable_stg
     )  # the same rows whether or not STG is in the checkout
     cfg = reproduce.ReproduceConfig(
-        data=str(tmp_path / "ds"), out=str(tmp_path / "runs"), preset=str(preset), grid="paper"
+        data=str(tmp_path / "ds"),
+        out=str(tmp_path / "runs"),
+        preset=str(preset),
+        grid="paper",
+        drive_trials=0,
     )
     summary = reproduce.run(cfg)
     assert summary["runs"]["STG"]["not_run"] == "STG is left out of this test"

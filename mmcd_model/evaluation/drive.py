@@ -29,6 +29,7 @@ time taken is printed only.
 
 from __future__ import annotations
 
+import json
 import resource
 import time
 from dataclasses import asdict, dataclass, replace
@@ -54,6 +55,7 @@ from mmcd_data.sim.generate import GenerateConfig, trial_specs
 from mmcd_data.sim.policies import REFERENCE_POLICIES, Expert, Policy
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
 from mmcd_data.sim.simulate import TrialSpec
+from mmcd_data.strict_json import to_plain
 from mmcd_model.evaluation import drive_policies, drive_report, drive_stats
 from mmcd_model.evaluation.drive_policies import PolicySpec
 
@@ -246,6 +248,22 @@ def run(cfg: DriveConfig) -> dict:
     print(_timing(results, seconds, device if cfg.ckpts else None))
     print(f"wrote {', '.join(str(p) for p in paths)}")
     return result
+
+
+def saved_result(cfg: DriveConfig) -> dict | None:
+    """The `drive.json` already in `cfg.out` if it is the one `run(cfg)` would write: the same
+    settings and policies (a checkpoint's weights by digest), else None."""
+    path = Path(cfg.out) / drive_report.DRIVE_JSON
+    if not path.is_file():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+    except ValueError:
+        return None
+    policies = policy_specs(cfg, _device(cfg) if cfg.ckpts else "cpu")
+    wanted = to_plain({"config": resolved(cfg), "policies": [p.describe() for p in policies]})
+    mine = {k: saved.get(k) for k in wanted}
+    return saved if mine == wanted else None
 
 
 def _device(cfg: DriveConfig) -> str:

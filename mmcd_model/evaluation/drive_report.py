@@ -89,6 +89,17 @@ def markdown(result: dict) -> str:
         *(["", *_settings(result)] if _settings(result) else []),
         "",
     ]
+    scenarios = [s for s in next(iter(result["aggregates"].values()), {}) if s != OVERALL]
+    rows = [(f"`{label}`", by) for label, by in result["aggregates"].items()]
+    lines += [
+        "## Summary",
+        "",
+        "Success / collision / timeout counts: per scenario of its accident-prone episodes, then "
+        "of all accident-prone and all normal ones.",
+        "",
+        *summary_table(rows, scenarios),
+        "",
+    ]
     for kind, title in SECTIONS:
         hazard = kind == "accident"
         head = ["policy", "scenario", "n", *OUTCOMES, "time to clear ÷ expert's"]
@@ -107,6 +118,40 @@ def markdown(result: dict) -> str:
                 lines.append("| " + " | ".join(row) + " |")
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def outcome_counts(g: dict) -> str:
+    """A group's episodes as `success/collision/timeout` counts (of its n)."""
+    return "/".join(str(g[o]["k"]) for o in OUTCOMES)
+
+
+def summary_table(
+    rows: list[tuple[str, dict]], scenarios: list[str], spread: dict[str, str] | None = None
+) -> list[str]:
+    """One line per policy (its name, its `aggregates` entry): per scenario the success /
+    collision / timeout counts of its accident-prone episodes, then of all accident-prone and
+    all normal ones, the accident-prone collision rate with its Wilson interval, and the time to
+    clear over the expert's; with `spread`, a last column of it per name (e.g. over seeds)."""
+    head = [
+        "policy",
+        *scenarios,
+        "accident-prone",
+        "normal",
+        "collision rate, accident-prone",
+        "time to clear ÷ expert's",
+        *(["collision rate over seeds"] if spread is not None else []),
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, by_scenario in rows:
+        every = by_scenario[OVERALL]
+        row = [name, *(outcome_counts(by_scenario[s]["accident"]) for s in scenarios)]
+        row += [outcome_counts(every["accident"]), outcome_counts(every["normal"])]
+        row += [_rate(every["accident"]["collision"])]
+        row.append(format_figure(every["all"]["time_to_clear"]["ratio"], ".2f"))
+        if spread is not None:
+            row.append(spread.get(name, "–"))
+        lines.append("| " + " | ".join(row) + " |")
+    return lines
 
 
 # --- figure ------------------------------------------------------------------------------------

@@ -14,6 +14,13 @@ Grids (paper §IV-A, §IV-B):
 
 Every grid also draws `results.png` from `results.json` (mmcd_model.evaluation.results_figure).
 
+With `drive_trials` > 0 (8 by default) the rows then drive: `mmcd-model drive` of every trained
+row's `best.pt` that the loop can feed (MMCD of every case, AML; not STG, whose detector reads
+ground-truth objects an episode does not carry) beside the reference policies, `drive_trials`
+fresh episodes per scenario of the data the simulator has (seed `drive_seed`, generate's default
+sensors), all in one lockstep run into `OUT/drive/` (docs/model.md §12); its summary table is
+appended to `results.md`. A `drive.json` of the same settings and weights is kept.
+
 With `stress = True` each collaborative run also goes through `mmcd-model stress` (a teacher
 together with the student it taught, which adds the switching policy) on its case's test split,
 every `stress_stride`-th frame, into `OUT/stress/NAME/`; the overall tables are appended to
@@ -42,12 +49,23 @@ from mmcd_data import object_store, schema
 from mmcd_data.atomic import write_json, write_text
 from mmcd_data.errors import UserError
 from mmcd_data.missing import format_figure
+from mmcd_data.sim.policies import REFERENCE_POLICIES
+from mmcd_data.sim.sensors import CameraSpec, LidarSpec
 from mmcd_data.strict_json import to_plain
 from mmcd_model.data import loader
 from mmcd_model.data.case_folder import open_split
-from mmcd_model.evaluation import evaluate, paper_tables, results_figure, stress, stress_report
+from mmcd_model.evaluation import (
+    drive,
+    drive_report,
+    drive_stats,
+    evaluate,
+    paper_tables,
+    results_figure,
+    stress,
+    stress_report,
+)
 from mmcd_model.evaluation.metrics import format_size
-from mmcd_model.evaluation.seeds import aggregate, seeds_table
+from mmcd_model.evaluation.seeds import aggregate, mean_std, seeds_table
 from mmcd_model.families import dispatch
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.model import build_model
@@ -121,6 +139,13 @@ class ReproduceConfig:
     seeds: tuple[int, ...] = (0,)
     val_pin: str | None = None  # validation pin for every run (mmcd_model.training.validation)
     preset_set: tuple[str, ...] = ()  # KEY=VALUE settings over the preset, for every run
+    drive_trials: int = 8  # closed-loop episodes per scenario for the rows that drive; 0: none
+    drive_seed: int = drive.DRIVE_SEED  # the episodes' trials: a seed no training set uses
+    drive_workers: int = 1  # processes of the closed loop, one trial each
+    # the episodes' traffic and sensors; None: `mmcd-data generate`'s (drive.DriveConfig's)
+    drive_background: int | None = None
+    drive_lidar: LidarSpec | None = None
+    drive_camera: CameraSpec | None = None
 
     def __post_init__(self) -> None:
         if self.grid not in GRIDS:
@@ -129,6 +154,11 @@ class ReproduceConfig:
             raise UserError(f"stress_stride must be ≥ 1, got {self.stress_stride}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise UserError(f"seeds must be distinct and at least one, got {self.seeds}")
+        if self.drive_trials < 0 or self.drive_workers < 1:
+            raise UserError(
+                f"drive_trials must be ≥ 0 and drive_workers ≥ 1, got {self.drive_trials} and "
+                f"{self.drive_workers}"
+            )
 
 
 def run(cfg: ReproduceConfig) -> dict:
@@ -162,10 +192,13 @@ def run(cfg: ReproduceConfig) -> dict:
         "runs": aggregate(per_seed, grid),
         "run_order": [s.name for s in grid],
     }
+    drives = [per_seed[seed]["drive"] for seed in cfg.seeds]
+    summary["drive"] = {str(seed): per_seed[seed]["drive"] for seed in cfg.seeds}
     write_json(out / RESULTS_JSON, to_plain(summary))
     table = (
         paper_tables.markdown(summary, grid) if cfg.grid == "paper" else seeds_table(summary, grid)
     )
+    table += drive_section(drives, summary["runs"], out)
     write_text(out / RESULTS_MD, table)
     results_figure.write(out / RESULTS_JSON, out / results_figure.FIGURE)
     print(table)
@@ -188,6 +221,7 @@ def run_seed(
         "run_order": [s.name for s in grid],
         "paper_size_ps_bytes": paper_size_ps(cfg, grid, cases),
     }
+    summary["drive"] = drive_runs(cfg, grid, results, out)
     stressed = stress_runs(cfg, grid, cases, out, seed) if cfg.stress else {}
     summary["stress"] = {
         name: str(out / STRESS_DIR / name / stress_report.STRESS_JSON) for name in stressed
@@ -200,6 +234,7 @@ def run_seed(
         table += "".join(line + "\n" for line in heads_off_lines(results, grid))
     else:
         table = results_table(summary, grid)
+    table += drive_section([summary["drive"]], results, out)
     table += "".join("\n" + stress_report.markdown(r, level=2) for r in stressed.values())
     write_text(out / RESULTS_MD, table)
     results_figure.write(out / RESULTS_JSON, out / results_figure.FIGURE)
@@ -345,6 +380,116 @@ def stress_runs(cfg: ReproduceConfig, grid, cases: str, out: Path, seed: int) ->
         )
         done[spec.name] = to_plain(stress.run(scfg))
     return done
+
+
+DRIVE_DIR = "drive"
+STG_NOT_DRIVEN = (
+    "its detector reads the ground-truth objects, which an episode's observation does not carry"
+)
+
+
+def drive_runs(cfg: ReproduceConfig, grid, results: dict, out: Path) -> dict:
+    """The closed loop of the rows that drive, beside the reference policies, into OUT/drive/:
+    what `results.json` keeps of it ({"json", "labels": drive label → run name, "not_driven":
+    run name → why}, or {"skipped": why} when nothing drives)."""
+    if cfg.drive_trials == 0:
+        return {"skipped": "drive_trials = 0"}
+    known = set(schema.SCENARIOS)
+    held = {sc for r in results.values() for sc in r.get("scenarios", {})}
+    scenarios = tuple(sorted(held & known, key=schema.scenario_sort_key))
+    if not scenarios:
+        why = f"the built-in simulator has none of the data's scenarios ({', '.join(sorted(held))})"
+        print(f"== closed loop: not driven: {why}", flush=True)
+        return {"skipped": why}
+    ckpts, names, not_driven = [], {}, {}
+    for spec in grid:
+        if results[spec.name].get("not_run"):
+            continue
+        if spec.family == "stg":
+            not_driven[spec.name] = STG_NOT_DRIVEN
+            continue
+        path = str(out / spec.name / "best.pt")
+        ckpts.append(path)
+        names[path] = spec.name
+    dcfg = drive.DriveConfig(
+        out=str(out / DRIVE_DIR),
+        policies=REFERENCE_POLICIES,
+        ckpts=tuple(ckpts),
+        scenarios=scenarios,
+        trials=cfg.drive_trials,
+        seed=cfg.drive_seed,
+        device=cfg.device,
+        workers=cfg.drive_workers,
+        background=cfg.drive_background,
+        lidar=cfg.drive_lidar,
+        camera=cfg.drive_camera,
+    )
+    result = drive.saved_result(dcfg)
+    if result is None:
+        print(f"== closed loop: {len(ckpts)} models and the reference policies → {dcfg.out}")
+        result = to_plain(drive.run(dcfg))
+    labels = {
+        p["label"]: names.get(p["ckpt"], p["label"]) for p in result["policies"]
+    }  # a reference policy keeps its name
+    return {
+        "json": str(Path(dcfg.out) / drive_report.DRIVE_JSON),
+        "labels": labels,
+        "not_driven": not_driven,
+    }
+
+
+def drive_section(drives: list[dict], runs: dict, out: Path) -> str:
+    """The closed-loop table of `out`/results.md: the reference policies, then every row that
+    drove, its episodes pooled over the seeds of `drives` (one entry per seed, as `drive_runs`
+    returns), with the spread of its accident-prone collision rate when there are several."""
+    driven = [d for d in drives if "json" in d]
+    if not driven:
+        skipped = drives[0].get("skipped", "") if drives else ""
+        return f"\n## Closed loop\n\nNot driven: {skipped}.\n" if skipped else ""
+    episodes, per_seed = [], []
+    for d in driven:
+        saved = json.loads(Path(d["json"]).read_text())
+        rows = [{**e, "policy": d["labels"][e["policy"]]} for e in saved["episodes"]]
+        episodes += rows
+        per_seed.append(drive_stats.aggregate(rows, list(d["labels"].values())))
+    names = list(driven[0]["labels"].values())
+    pooled = drive_stats.aggregate(episodes, names)
+    display = {n: runs[n]["label"] if n in runs else f"`{n}`" for n in names}
+    spread = None
+    if len(driven) > 1:
+        spread = {}
+        for n in names:
+            rates = [a[n][drive_stats.OVERALL]["accident"]["collision"]["rate"] for a in per_seed]
+            st = mean_std(rates)
+            spread[display[n]] = (
+                "–" if st["mean"] is None else f"{st['mean']:.2f} ± {st['std']:.2f}"
+            )
+    scenarios = [s for s in pooled[names[0]] if s != drive_stats.OVERALL]
+    saved = json.loads(Path(driven[0]["json"]).read_text())
+    trials, seed = saved["config"]["trials"], saved["seed"]
+    which = "trial 0" if trials == 1 else f"trials 0–{trials - 1}"
+    tables = [
+        Path(d["json"]).with_name(drive_report.DRIVE_MD).relative_to(out).as_posix() for d in driven
+    ]
+    lines = [
+        "",
+        "## Closed loop",
+        "",
+        f"`mmcd-model drive` on {which} of every scenario at seed {seed} (the odd "
+        "ones accident-prone), each policy driving until it collides, clears the conflict zone "
+        "or times out (docs/generator.md §11)"
+        + (f", over {len(driven)} training seeds, pooled" if len(driven) > 1 else "")
+        + ". Success / collision / timeout counts: per scenario of its accident-prone episodes, "
+        "then of all accident-prone and all normal ones. All figures: "
+        + ", ".join(f"`{t}`" for t in tables)
+        + ".",
+        "",
+        *drive_report.summary_table([(display[n], pooled[n]) for n in names], scenarios, spread),
+    ]
+    for d in driven[:1]:
+        for name, why in d["not_driven"].items():
+            lines.append(f"\n{runs[name]['label']}: not driven: {why}.")
+    return "\n".join(lines) + "\n"
 
 
 def _stress_fresh(saved: Path, ckpts: list[Path], scfg) -> bool:

@@ -40,7 +40,7 @@ def aggregate(per_seed: dict[int, dict], grid) -> dict:
         )
         for sc in [*scenarios, OVERALL]:
             entry[sc] = {
-                m: _stats(
+                m: mean_std(
                     [
                         (r["overall"] if sc == OVERALL else r["scenarios"].get(sc, {})).get(m)
                         for r in rows
@@ -52,7 +52,8 @@ def aggregate(per_seed: dict[int, dict], grid) -> dict:
     return runs
 
 
-def _stats(values: list) -> dict:
+def mean_std(values: list) -> dict:
+    """{"mean", "std", "values"} of the measured values (None when none is)."""
     finite = [float(v) for v in values if not is_missing(v)]
     if not finite:
         return {"mean": None, "std": None, "values": values}
