@@ -23,7 +23,8 @@ or runs out of time.
 
 One task per trial (the expert's episode, then every policy's), on `workers` processes
 (`mmcd_data.engine`): an episode is a pure function of its trial and policy, so `drive.json` is
-byte-identical for the same config whatever the worker count. It holds no clock reading; the
+byte-identical for the same config whatever the worker count (the models decide on one torch
+thread, `MODEL_THREADS`). It holds no clock reading; the
 time taken is printed only.
 """
 
@@ -181,6 +182,14 @@ class Task:
     record_in: str | None  # OUT, with --record: the MCAPs go to OUT/trials/POLICY/
 
 
+# torch's intra-op threads while a trial's models decide. One: the same bits whatever the worker
+# count and the machine's cores (a kernel may split a sum differently over more threads, and a
+# logit near the threshold would then decide otherwise), and workers, not threads, use the cores
+# (at batch 1 a second thread gains little, and torch's thread per core in every worker would
+# have them contend for the same cores).
+MODEL_THREADS = 1
+
+
 @dataclass(frozen=True)
 class TrialResult:
     spec: TrialSpec
@@ -193,6 +202,19 @@ _BUILT: dict[PolicySpec, Policy] = {}  # per process: a model is loaded once, no
 
 
 def drive_trial(task: Task) -> TrialResult:
+    if not any(p.ckpt for p in task.policies):
+        return _drive_trial(task)
+    import torch  # a model policy's: a run of reference policies loads no torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(MODEL_THREADS)
+    try:
+        return _drive_trial(task)
+    finally:
+        torch.set_num_threads(before)  # one worker runs in the caller's process
+
+
+def _drive_trial(task: Task) -> TrialResult:
     spec, options = task.spec, task.options
     expert = run_episode(spec, Expert(), replace(options, time_limit_s=options.expert_cap_s))
     options = replace(options, time_limit_s=time_limit_after(expert, options))
