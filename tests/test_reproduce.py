@@ -138,7 +138,7 @@ def test_paper_grid_writes_both_tables_the_ablations_and_the_figure(tmp_path, mo
         out=str(tmp_path / "runs"),
         preset=str(preset),
         grid="paper",
-        drive_trials=0,
+        **TINY_DRIVE | {"drive_trials": 1},  # a ground and an aerial episode per row
     )
     summary = reproduce.run(cfg)
     assert summary["runs"]["STG"]["not_run"] == "STG is left out of this test"
@@ -168,6 +168,12 @@ def test_paper_grid_writes_both_tables_the_ablations_and_the_figure(tmp_path, mo
     assert "| Improvement (w.r.t. STG) | MMCD vs STG | – (4.9×) | – (+3.7 %) |" in md
     png = tmp_path / "runs" / "results.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # every row it trained drives, the aerial scenario with its UAV too; STG did not run
+    closed = md.split("## Closed loop")[1]
+    assert "| policy | overtaking | aerial_overtaking |" in closed
+    for label in ("AML", "Case A, concatenation aggregator", "Case D (KD student) (`D-solo`)"):
+        assert f"| {label} |" in closed
+    assert "| AML | 0/0/0 | 0/0/0 | 0/0/0 |" in closed and "STG" not in closed
 
 
 def test_improvement_row_is_the_arithmetic_on_the_rows():

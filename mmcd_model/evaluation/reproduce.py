@@ -455,6 +455,10 @@ def drive_section(drives: list[dict], runs: dict, out: Path) -> str:
     names = list(driven[0]["labels"].values())
     pooled = drive_stats.aggregate(episodes, names)
     display = {n: runs[n]["label"] if n in runs else f"`{n}`" for n in names}
+    labels = list(display.values())
+    for n in names:  # the full grid labels a case and its solo run alike: the run's name tells
+        if labels.count(display[n]) > 1:
+            display[n] += f" (`{n}`)"
     spread = None
     if len(driven) > 1:
         spread = {}
