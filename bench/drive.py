@@ -1,7 +1,7 @@
 """The closed loop's cost per agent view against generate's, and its peak memory
 (docs/model.md §12; its figures belong in BENCHMARKS.md beside generate's).
 
-    python bench/drive.py [--quick] [--tiny] [--ckpt CKPT]
+    python bench/drive.py [--quick] [--tiny] [--ckpt CKPT ...]
 
 Trials: the accident-prone trial (index 1) of each ground scenario, seed 1000 (`drive`'s), with
 generate's default sensors (`--tiny`: 32×24 camera, 8×32 LiDAR, 4 background vehicles, for a
@@ -16,7 +16,10 @@ loads the compiled kernels (reported apart):
   (the expert still decides: what is timed is the loop, not a network);
 - `drive-record`: `record_episode` of the expert's episode and writing its MCAP
   (`drive --record`);
-- `drive-model` (with `--ckpt`): the checkpoint's policy (`online.load_model_policy`, on the CPU).
+- `drive-model` (with `--ckpt`): the checkpoint's policy (`online.load_model_policy`, on the CPU,
+  on `drive.MODEL_THREADS` torch threads as `mmcd-model drive` runs it); with several `--ckpt`,
+  all of them in lockstep (`episode.run_episodes`, as `drive` runs them), an agent view being
+  one policy's: the rendering of the frames they agree on is shared.
 
 Every episode runs to its outcome under the expert's default time limit, found beforehand (not
 timed). `--quick` takes one scenario (red_light) and caps the recording and every episode at 20
@@ -81,21 +84,30 @@ def specs(args) -> list:
     return out
 
 
-def phase(name: str, specs: list, quick: bool, ckpt: str | None) -> dict:
+def phase(name: str, specs: list, quick: bool, ckpts: list[str]) -> dict:
     """One phase in this (fresh) process: seconds, frames, agent views, peak memory."""
     from mmcd_data.mcap.trial_io import write_trial
-    from mmcd_data.sim.episode import EpisodeOptions, expert_time_limit, record_episode, run_episode
+    from mmcd_data.sim.episode import (
+        EpisodeOptions,
+        expert_time_limit,
+        record_episode,
+        run_episodes,
+    )
     from mmcd_data.sim.policies import Expert
     from mmcd_data.sim.simulate import simulate
 
     warm = time.perf_counter()
     simulate(replace(specs[0], frames=1))  # load the compiled kernels
     warm = time.perf_counter() - warm
-    policy = None
+    models = []
     if name == "drive-model":
+        import torch
+
+        from mmcd_model.evaluation.drive import MODEL_THREADS
         from mmcd_model.evaluation.online import load_model_policy
 
-        policy = load_model_policy(Path(ckpt), device="cpu")
+        torch.set_num_threads(MODEL_THREADS)
+        models = [load_model_policy(Path(c), device="cpu") for c in ckpts]
     limits = [
         QUICK_FRAMES / s.rate_hz if quick else expert_time_limit(s, EpisodeOptions()) for s in specs
     ]
@@ -114,9 +126,12 @@ def phase(name: str, specs: list, quick: bool, ckpt: str | None) -> dict:
             frames += episode.frame + 1
             views += sum(len(f.agents) for f in trial.frames)
         else:
-            counting = Counting(policy or Expert(), sensors=name != "drive-blind")
-            episode = run_episode(spec, counting, options)
-            frames, views = frames + episode.frame + 1, views + counting.views
+            counting = [Counting(m, sensors=True) for m in models] or [
+                Counting(Expert(), sensors=name != "drive-blind")
+            ]
+            episodes = run_episodes(spec, counting, options)
+            frames += sum(e.frame + 1 for e in episodes)
+            views += sum(c.views for c in counting)
     seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
     for p in tmp.glob("*.mcap"):
         p.unlink()
@@ -141,7 +156,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="one scenario, 20 frames")
     ap.add_argument("--tiny", action="store_true", help="tiny sensors (a smoke run)")
-    ap.add_argument("--ckpt", help="also time this checkpoint's policy in the loop")
+    ap.add_argument(
+        "--ckpt",
+        action="append",
+        default=[],
+        help="also time this checkpoint's policy in the loop (repeatable: in lockstep)",
+    )
     args = ap.parse_args()
     load_start = os.getloadavg()[0]  # other processes on the cores inflate wall time, not CPU
     trials = specs(args)
@@ -174,7 +194,7 @@ def main() -> None:
         "bench": "drive",
         "quick": args.quick,
         "tiny": args.tiny,
-        "model": bool(args.ckpt),
+        "models": len(args.ckpt),
         "camera": f"{cam.width}x{cam.height}",
         "lidar": f"{lidar.channels}x{lidar.azimuths}",
         "load_avg_1min_start": round(load_start, 2),
