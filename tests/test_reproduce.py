@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import model_fixtures as fx
 import pytest
@@ -277,3 +278,21 @@ def test_runs_without_some_heads_are_said_in_the_results(tmp_path):
         "- Case C: auxiliary heads trained: depth",
     ]
     assert reproduce.heads_off_lines({"A": runs["A"]}, grid[1:]) == []
+
+
+def test_a_set_of_scenarios_the_simulator_lacks_is_not_driven(tmp_path, capsys):
+    cfg = reproduce.ReproduceConfig(data="x", out=str(tmp_path))
+    results = {"C": {"scenarios": {"town05_route3": {}}}, "D": {"not_run": "no"}}
+    driven = reproduce.drive_runs(cfg, reproduce.GRIDS["main"][:2], results, tmp_path)
+    assert driven == {
+        "skipped": "the built-in simulator has none of the data's scenarios (town05_route3)"
+    }
+    assert "closed loop: not driven" in capsys.readouterr().out
+    section = reproduce.drive_section([driven], results, tmp_path)
+    assert "## Closed loop" in section and "Not driven: the built-in simulator" in section
+    off = reproduce.drive_runs(replace(cfg, drive_trials=0), (), results, tmp_path)
+    assert reproduce.drive_section([off], results, tmp_path).endswith(
+        "Not driven: drive_trials = 0.\n"
+    )
+    with pytest.raises(UserError, match="drive_trials must be ≥ 0"):
+        reproduce.ReproduceConfig(data="x", drive_trials=-1)

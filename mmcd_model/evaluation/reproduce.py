@@ -393,7 +393,7 @@ def drive_runs(cfg: ReproduceConfig, grid, results: dict, out: Path) -> dict:
     what `results.json` keeps of it ({"json", "labels": drive label → run name, "not_driven":
     run name → why}, or {"skipped": why} when nothing drives)."""
     if cfg.drive_trials == 0:
-        return {"skipped": "drive_trials = 0"}
+        return {"skipped": "--drive-trials 0"}
     known = set(schema.SCENARIOS)
     held = {sc for r in results.values() for sc in r.get("scenarios", {})}
     scenarios = tuple(sorted(held & known, key=schema.scenario_sort_key))
