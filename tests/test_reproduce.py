@@ -292,7 +292,7 @@ def test_a_set_of_scenarios_the_simulator_lacks_is_not_driven(tmp_path, capsys):
     assert "## Closed loop" in section and "Not driven: the built-in simulator" in section
     off = reproduce.drive_runs(replace(cfg, drive_trials=0), (), results, tmp_path)
     assert reproduce.drive_section([off], results, tmp_path).endswith(
-        "Not driven: drive_trials = 0.\n"
+        "Not driven: --drive-trials 0.\n"
     )
     with pytest.raises(UserError, match="drive_trials must be ≥ 0"):
         reproduce.ReproduceConfig(data="x", drive_trials=-1)
