@@ -47,7 +47,7 @@ def test_balanced_accuracy_of_one_kind_of_frame_is_its_recall():
 
 
 def test_package_sizes_of_the_paper():
-    assert format_size(1024) == "1.0 KiB"
+    assert format_size(1024) == "1.0 KiB" and format_size(48) == "48 B"
     assert format_size(67072) == "65.5 KiB"
 
 

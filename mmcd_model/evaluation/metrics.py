@@ -40,7 +40,10 @@ def predictions(logits: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
 
 
 def format_size(n_bytes: int) -> str:
-    """1024 → '1.0 KiB', 67072 → '65.5 KiB' (the paper's KB)."""
+    """48 → '48 B', 1024 → '1.0 KiB', 67072 → '65.5 KiB' (the paper's KB): a compact message
+    below 1 KiB keeps its bytes, where one decimal of KiB would read 0.0."""
+    if n_bytes < 1024:
+        return f"{n_bytes} B"
     return f"{n_bytes / 1024:.1f} KiB"
 
 
