@@ -27,6 +27,8 @@ import json
 import sys
 from pathlib import Path
 
+from mmcd_data import schema
+
 OPEN = ("adr", "ir", "balanced")
 ALL = "all"
 
@@ -133,7 +135,8 @@ def main() -> None:
     ap.add_argument("runs", type=Path)
     args = ap.parse_args()
     open_loop, episodes, order = collect(args.runs)
-    scenarios = [s for s in next(iter(open_loop.values())) if s != ALL] + [ALL]
+    held = [s for s in next(iter(open_loop.values())) if s != ALL]
+    scenarios = [*sorted(held, key=schema.scenario_sort_key), ALL]
     out: dict = {"bench": "open_vs_closed", "runs": str(args.runs), "scenarios": {}}
     for scenario in scenarios:
         rows = {}
