@@ -24,8 +24,7 @@ or runs out of time.
 One task per trial (the expert's episode, then every policy's), on `workers` processes
 (`mmcd_data.engine`): an episode is a pure function of its trial and policy, so `drive.json` is
 byte-identical for the same config whatever the worker count (the models decide on one torch
-thread, `MODEL_THREADS`). It holds no clock reading; the
-time taken is printed only.
+thread, `MODEL_THREADS`). It holds no clock reading; the time taken is printed only.
 """
 
 from __future__ import annotations
