@@ -99,6 +99,11 @@ def drive(
     ),
     lidar_channels: int = typer.Option(_generated("lidar.channels"), help="LiDAR channels"),
     lidar_azimuths: int = typer.Option(_generated("lidar.azimuths"), help="rays per channel"),
+    depth: bool = typer.Option(
+        _default("depth"),
+        "--depth/--no-depth",
+        help="render every camera's depth image too (as generate --depth): what STG reads",
+    ),
     progress: bool | None = progress_option(),
 ) -> None:
     """Closed loop: policies drive fresh simulator episodes; success, collision, timeout rates."""
@@ -127,5 +132,6 @@ def drive(
         background=background,
         lidar=lidar,
         camera=camera,
+        depth=depth,
     )
     dr.run(cfg)

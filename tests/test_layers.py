@@ -26,13 +26,19 @@ CONTRACTS = {
     #   the paper's tables beside the other reports, so it lives in evaluation/ but sits on top;
     # - `evaluation.metrics` and `training.distributed` serve both rooms (the validation score in
     #   fit is eval's own score; fit and eval run under the same torchrun ranks), so they sit
-    #   below training and evaluation, and may import neither.
+    #   below training and evaluation, and may import neither;
+    # - `families.stg` is the STG baseline's network and graphs, without a procedure (fit and
+    #   eval are `families.stg_run`'s): the closed loop (`evaluation.online`) drives with it as
+    #   it drives with `nets`, so it sits below evaluation too.
     "mmcd_model rooms": {
         "layers": [
             ["mmcd_model.evaluation.reproduce"],
             ["mmcd_model.families.*"],
             ["mmcd_model.training.*", "mmcd_model.evaluation.*"],
-            ["mmcd_model.training.distributed|mmcd_model.evaluation.metrics"],
+            [
+                "mmcd_model.training.distributed|mmcd_model.evaluation.metrics"
+                "|mmcd_model.families.stg"
+            ],
             ["mmcd_model.data.*"],
             ["mmcd_model.nets.*"],
         ],

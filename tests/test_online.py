@@ -29,7 +29,7 @@ from mmcd_data import schema
 from mmcd_data.errors import UserError
 from mmcd_data.ingest.dataset import IngestConfig
 from mmcd_data.shards import iter_shard
-from mmcd_data.sim.episode import EpisodeOptions, run_episode
+from mmcd_data.sim.episode import EpisodeOptions, run_episode, run_episodes
 from mmcd_data.sim.generate import GenerateConfig, trial_specs
 from mmcd_data.sim.generate import run as generate
 from mmcd_data.sim.policies import Expert
@@ -39,6 +39,7 @@ from mmcd_model.data import loader
 from mmcd_model.evaluation import online, perturb
 from mmcd_model.evaluation.metrics import predictions
 from mmcd_model.evaluation.online import LidarFailure, load_model_policy
+from mmcd_model.families import stg
 from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.batch_keys import BRAKE, KEY, LIDAR_MASK
 from mmcd_model.nets.config import ModelConfig
@@ -316,30 +317,38 @@ def test_a_model_policy_drives_an_episode_deterministically(world):
     assert same.logits != other.logits  # the seed chooses which LiDARs fail
 
 
-def test_stg_in_the_loop_names_what_it_lacks(world, tmp_path):
-    """An STG checkpoint (as its fit saves one) needs depth and the ground-truth objects: without
-    depth both are named, in one line; with depth, the objects."""
-    path = tmp_path / "stg.pt"
-    ck.save_checkpoint(
-        path,
-        {
-            "model": {},
-            "model_config": {"family": "stg", "stg": {}},
-            "config": {"fit": {"family": "stg"}, "case": "A"},
-            "epoch": 0,
-            "step": 0,
-        },
-    )
+def test_stg_in_the_loop_reads_the_graphs_eval_reads(world, tmp_path):
+    """An STG checkpoint fitted on case A drives: each live frame's merged graph is the one eval
+    builds for the same recorded frame (every agent's detections from its depth and the frame's
+    ground-truth boxes, over the window), tensor for tensor, and it decides as eval scores. An
+    episode without depth is refused on its first frame, in one line."""
+    root = world["root"]
+    invoke(model_app, "fit", "--data", root / "ds" / "cases" / "A", "--out", tmp_path / "stg",
+           "--family", "stg")  # fmt: skip
+    path = tmp_path / "stg" / "best.pt"
     policy = load_model_policy(path)
+    offline = stg.load_graph_set(root / "ds" / "cases" / "A" / "test", policy.cfg)
+    policy.reset()
+    decisions = [policy.decide(obs) for obs in world["seen"]]
+    assert len(policy.items) == len(offline.items) == FRAMES
+    assert any(len(item.x) for item in offline.items)  # something is detected
+    for live, recorded in zip(policy.items, offline.items, strict=True):
+        for name in ("x", "collaborator", "edges", "edge_type"):
+            assert torch.equal(getattr(live, name), getattr(recorded, name)), name
+        assert live.message_bytes == recorded.message_bytes
+    p = stg.predict_stg(policy.model, offline)
+    assert decisions == [bool(v >= 0.5) for v in p]
+    # in lockstep with an MMCD model, each drives as it does alone
+    options = EpisodeOptions(time_limit_s=1.0)
+    both = [path, world["ckpts"]["C"]]
+    together = run_episodes(world["spec"], [load_model_policy(c) for c in both], options)
+    assert together == [run_episode(world["spec"], load_model_policy(c), options) for c in both]
     no_depth = dataclasses.replace(world["spec"], depth=False)
     with pytest.raises(UserError) as e:
-        run_episode(no_depth, policy, EpisodeOptions(time_limit_s=0.2))
+        run_episode(no_depth, load_model_policy(path), EpisodeOptions(time_limit_s=0.2))
     assert "\n" not in str(e.value)
-    assert "ego.depth.npy" in str(e.value) and schema.TOPIC_ACTORS in str(e.value)
-    with pytest.raises(UserError) as e:
-        policy.decide(world["seen"][0])
-    assert "depth" not in str(e.value) and schema.TOPIC_ACTORS in str(e.value)
-    with pytest.raises(UserError, match="STG cannot drive"):
+    assert "ego.depth.npy" in str(e.value) and "--depth" in str(e.value)
+    with pytest.raises(UserError, match="an STG fallback"):
         load_model_policy(world["ckpts"]["C"], lidar_failure=LidarFailure("ego"), fallback=path)
 
 

@@ -38,7 +38,10 @@ class Observation:
     range (the `AgentFrame`s a recording holds), present only for a policy that declares
     `needs_sensors` (rendering them is most of a frame's cost); `trial`, with them, is the trial
     they belong to without its frames: its id, rate and communication range, and every agent's
-    camera intrinsics and sensor mounts, what a recording holds beside the frames."""
+    camera intrinsics and sensor mounts, what a recording holds beside the frames; `actors`,
+    with them too, every actor's ground-truth box as a recording of the frame lists them
+    (`schema.TOPIC_ACTORS`): privileged like the traffic, what the STG baseline's detector
+    reads."""
 
     frame: int
     t_s: float
@@ -50,6 +53,7 @@ class Observation:
     yaw_rate: float  # the ego's, over the last period (0 at the first frame)
     agents: dict[str, AgentFrame] | None = None
     trial: Trial | None = None
+    actors: tuple[dict, ...] | None = None
 
     @property
     def speed(self) -> float:

@@ -333,7 +333,7 @@ def _decide(branch: _Branch, policies: Sequence[Policy], record: bool) -> list[_
     members = [policies[m] for m in branch.members]
     if rig is not None and (record or any(p.needs_sensors for p in members)):
         sight, extra = sense_frame(rig, seen)
-        obs = sensed(rig, seen, sight)
+        obs = sensed(rig, seen, sight, extra)
     decided = {
         m: bool(policies[m].decide(obs if policies[m].needs_sensors else seen))
         for m in branch.members

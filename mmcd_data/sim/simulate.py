@@ -162,7 +162,7 @@ def simulate(
         seen = drive.observe()
         rig.clock.lap("expert")
         sight, extra = sense_frame(rig, seen)
-        brake = policy.decide(sensed(rig, seen, sight) if policy.needs_sensors else seen)
+        brake = policy.decide(sensed(rig, seen, sight, extra) if policy.needs_sensors else seen)
         frames.append(recorded_frame(rig, seen, sight, extra, recorded_action(policy, seen, brake)))
         drive.move(brake)
         rig.clock.lap("expert")
@@ -175,11 +175,15 @@ def sense_frame(rig: SensingRig, seen: Observation) -> tuple[Sight, list]:
     return sense(rig, placed, speeds), extra
 
 
-def sensed(rig: SensingRig, seen: Observation, sight: Sight) -> Observation:
+def sensed(rig: SensingRig, seen: Observation, sight: Sight, extra: list) -> Observation:
     """Frame `seen` as a policy that reads the sensors gets it: every present agent's view, and
     the trial they belong to without its frames (`trial_of`), so that a model can build the sample
-    a recording of this frame would be (`Observation.live_trial`)."""
-    return replace(seen, agents=sight.agents, trial=trial_of(rig, []))
+    a recording of this frame would be (`Observation.live_trial`); and the actors' ground-truth
+    boxes a recording of it lists (`recorded_frame`'s, without the decision's hazard)."""
+    actors = ground_truth.actors_message(
+        rig.scene, seen.traffic, seen.state, rig.boxes, None, extra
+    )["actors"]
+    return replace(seen, agents=sight.agents, trial=trial_of(rig, []), actors=tuple(actors))
 
 
 def recorded_frame(

@@ -86,6 +86,7 @@ class DriveConfig:
     background: int | None = None
     lidar: LidarSpec | None = None
     camera: CameraSpec | None = None
+    depth: bool = False  # render every camera's depth too (as generate --depth): STG reads it
 
     def __post_init__(self) -> None:
         generate = GenerateConfig(Path(self.out))
@@ -144,6 +145,7 @@ class DriveConfig:
                 background=self.background,
                 lidar=self.lidar,
                 camera=self.camera,
+                depth=self.depth,
                 progress=False,
             )
         )
@@ -351,6 +353,8 @@ def resolved(cfg: DriveConfig) -> dict:
         del d[name]
     if not cfg.ckpts:
         del d["device"]
+    if not cfg.depth:
+        del d["depth"]  # as generate's config: a run without it reads as it always has
     d["scenarios"] = list(cfg.scenarios)
     d["episode"] = {
         "limit_factor": LIMIT_FACTOR,

@@ -27,9 +27,10 @@ from a given time on or with a per-frame probability drawn from (seed, sample ke
 checkpoint takes over from the first frame the ego's LiDAR is missing, for the rest of the
 episode (stress's switching rule, made permanent).
 
-STG reads the ground-truth objects its detector works from (`/ground_truth/actors`), which an
-episode's observation does not carry, and the ego's depth: its policy refuses the first frame
-with one line naming what is missing.
+STG (`STGPolicy`) reads what its detector works from in a recording: every agent's depth image
+(an episode rendered with depth: `mmcd-model drive --depth`) and the frame's ground-truth boxes,
+which the loop gives as a recording lists them (`Observation.actors`); without the ego's depth
+its first frame is refused in one line.
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ from mmcd_model.data.batch import model_view, to_device
 from mmcd_model.evaluation import perturb
 from mmcd_model.evaluation.evaluate import EvalConfig
 from mmcd_model.evaluation.metrics import predictions
+from mmcd_model.families import stg
 from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.batch_keys import LIDAR_MASK
 from mmcd_model.nets.config import ModelConfig, modalities_of
@@ -60,7 +62,6 @@ SYNC = SyncConfig()  # ingest's defaults (`IngestConfig.sync()` of a default ing
 LIVE = "closed loop"  # where a live sample comes from, in error messages
 THRESHOLD = EvalConfig.threshold  # eval's: brake where σ(logit) ≥ 0.5
 FAILED_AGENTS = ("ego", "collaborators", "all")
-STG_FAMILY = "stg"
 
 
 @dataclass(frozen=True)
@@ -243,33 +244,57 @@ class ModelPolicy:
 
 
 class STGPolicy:
-    """An STG checkpoint in the loop: it cannot drive an episode, whose observation carries no
-    ground-truth objects for its detector; the first frame says so in one line, naming the ego's
-    depth too when the episode has none."""
+    """An STG checkpoint in the loop: per frame, every agent's detections from its depth image
+    and the frame's ground-truth boxes (`Observation.actors`, what a recording lists), its graph
+    over the window of its own past detections, the collaborators' graphs serialized and read
+    back, merged in the ego frame, and the brake where σ(logit) ≥ 0.5. The sample is the live
+    one (`live_sample`) masked by the checkpoint's case (A, or A-solo) as its test split is, and
+    the graph is made by the calls `load_graph_set` makes for a recorded frame
+    (`stg.view_detections`, `stg.sample_graph`). An episode without the ego's depth is refused
+    on its first frame, in one line."""
 
     needs_sensors = True
 
     def __init__(self, path: Path):
+        saved = ck.read_checkpoint(path)
         self.path, self.name = path, f"stg:{path}"
+        self.cfg = stg.saved_config(saved["model_config"], path)
+        self.case = checkpoint_case(saved, path)
+        stg.check_case(self.case)
+        self.model = stg.build_stg(self.cfg)
+        ck.load_weights(self.model, saved["model"], path)
+        self.model.eval()
+        self.reset()
 
     def reset(self) -> None:
-        pass
+        self.detections: dict[tuple[str, int], dict] = {}
+        self.metas: dict[tuple[str, int], dict] = {}
+        self.items: list = []  # per decided frame, the graph the model read
+        self.logits: list[float] = []
 
     def decide(self, obs: Observation) -> bool:
         ego = (obs.agents or {}).get(schema.EGO)
-        missing = []
         if ego is None or ego.depth_mm is None:
-            missing.append(
-                f"the ego's depth ({schema.member(schema.MEMBER_DEPTH, schema.EGO)}; generate the "
-                "trial with `mmcd-data generate --depth`)"
+            raise UserError(
+                f"{self.path}: STG cannot drive in the loop without the ego's depth "
+                f"({schema.member(schema.MEMBER_DEPTH, schema.EGO)}): drive with "
+                "`mmcd-model drive --depth`"
             )
-        missing.append(
-            f"the ground-truth objects its detector reads ({schema.TOPIC_ACTORS}), which an "
-            "episode's observation does not carry"
-        )
-        raise UserError(
-            f"{self.path}: STG cannot drive in the loop: it needs {' and '.join(missing)}"
-        )
+        sample = cases.mask_sample(live_sample(obs), self.case, schema.SPLITS[1])
+        meta, depth, where = stg.sample_view(sample, f"{LIVE}:{sample['__key__']}")
+        at = (meta[schema.META_TRIAL_ID], int(meta[schema.META_FRAME]))
+        actors = list(obs.actors or ())
+        self.detections[at] = stg.view_detections(meta, depth, actors, where, self.cfg)
+        self.metas[at] = meta
+        for old in [k for k in self.detections if k[1] <= at[1] - self.cfg.graph.window]:
+            del self.detections[old], self.metas[old]  # out of the window, never read again
+        rate = stg.frame_rate(meta, self.metas.get((at[0], at[1] - 1)))
+        item = stg.sample_graph(self.detections, *at, meta, rate, self.cfg)
+        with torch.no_grad():
+            logit = self.model(stg.collate([item])).float()
+        self.items.append(item)
+        self.logits.append(float(logit[0]))
+        return bool(predictions(logit, THRESHOLD)[0])
 
 
 def load_model_policy(
@@ -279,14 +304,14 @@ def load_model_policy(
     lidar_failure: LidarFailure | None = None,
     fallback: Path | None = None,
 ) -> Policy:
-    """The policy of a checkpoint of any family `eval` reads (MMCD of every case, AML; STG
-    refuses its first frame, `STGPolicy`), with `lidar_failure`'s LiDARs removed and, with a
+    """The policy of a checkpoint of any family `eval` reads (MMCD of every case, AML, STG:
+    `STGPolicy`), with `lidar_failure`'s LiDARs removed and, with a
     `fallback` checkpoint, that model from the first frame the ego's LiDAR is missing on."""
     ckpt = Path(ckpt)
-    if ck.family_of(ck.read_checkpoint(ckpt)) == STG_FAMILY:
+    if ck.family_of(ck.read_checkpoint(ckpt)) == stg.FAMILY:
         if fallback is not None:
             raise UserError(f"{ckpt}: an STG model has no LiDAR to fail over from")
-        return STGPolicy(ckpt)
+        return STGPolicy(ckpt)  # no LiDAR: a LiDAR failure leaves it as it is
     primary = load_online_model(ckpt, device)
     if fallback is None:
         return ModelPolicy(primary, lidar_failure)
@@ -304,9 +329,9 @@ def load_model_policy(
             f"{fallback}: a fallback takes over when the ego's LiDAR fails, which a failure of "
             "the collaborators' LiDARs never makes it do"
         )
-    if ck.family_of(ck.read_checkpoint(Path(fallback))) == STG_FAMILY:
+    if ck.family_of(ck.read_checkpoint(Path(fallback))) == stg.FAMILY:
         raise UserError(
-            f"{fallback}: STG cannot drive in the loop: its detector reads the ground-truth "
-            "objects, which an episode's observation does not carry"
+            f"{fallback}: an STG fallback would not read the RGB the paper's student falls back "
+            "on; give an RGB model (the KD student)"
         )
     return ModelPolicy(primary, lidar_failure, load_online_model(Path(fallback), device))

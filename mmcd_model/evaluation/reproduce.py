@@ -15,11 +15,11 @@ Grids (paper §IV-A, §IV-B):
 Every grid also draws `results.png` from `results.json` (mmcd_model.evaluation.results_figure).
 
 With `drive_trials` > 0 (8 by default) the rows then drive: `mmcd-model drive` of every trained
-row's `best.pt` that the loop can feed (MMCD of every case, AML; not STG, whose detector reads
-ground-truth objects an episode does not carry) beside the reference policies, `drive_trials`
+row's `best.pt` (MMCD of every case, AML, STG) beside the reference policies, `drive_trials`
 fresh episodes per scenario of the data the simulator has (seed `drive_seed`, generate's default
-sensors), all in one lockstep run into `OUT/drive/` (docs/model.md §12); its summary table is
-appended to `results.md`. A `drive.json` of the same settings and weights is kept.
+sensors, with depth when STG drives), all in one lockstep run into `OUT/drive/` (docs/model.md
+§12); its summary table is appended to `results.md`. A `drive.json` of the same settings and
+weights is kept.
 
 With `stress = True` each collaborative run also goes through `mmcd-model stress` (a teacher
 together with the student it taught, which adds the switching policy) on its case's test split,
@@ -383,15 +383,12 @@ def stress_runs(cfg: ReproduceConfig, grid, cases: str, out: Path, seed: int) ->
 
 
 DRIVE_DIR = "drive"
-STG_NOT_DRIVEN = (
-    "its detector reads the ground-truth objects, which an episode's observation does not carry"
-)
 
 
 def drive_runs(cfg: ReproduceConfig, grid, results: dict, out: Path) -> dict:
     """The closed loop of the rows that drive, beside the reference policies, into OUT/drive/:
-    what `results.json` keeps of it ({"json", "labels": drive label → run name, "not_driven":
-    run name → why}, or {"skipped": why} when nothing drives)."""
+    what `results.json` keeps of it ({"json", "labels": drive label → run name}, or
+    {"skipped": why} when nothing drives)."""
     if cfg.drive_trials == 0:
         return {"skipped": "--drive-trials 0"}
     known = set(schema.SCENARIOS)
@@ -401,12 +398,9 @@ def drive_runs(cfg: ReproduceConfig, grid, results: dict, out: Path) -> dict:
         why = f"the built-in simulator has none of the data's scenarios ({', '.join(sorted(held))})"
         print(f"== closed loop: not driven: {why}", flush=True)
         return {"skipped": why}
-    ckpts, names, not_driven = [], {}, {}
+    ckpts, names = [], {}
     for spec in grid:
         if results[spec.name].get("not_run"):
-            continue
-        if spec.family == "stg":
-            not_driven[spec.name] = STG_NOT_DRIVEN
             continue
         path = str(out / spec.name / "best.pt")
         ckpts.append(path)
@@ -423,6 +417,8 @@ def drive_runs(cfg: ReproduceConfig, grid, results: dict, out: Path) -> dict:
         background=cfg.drive_background,
         lidar=cfg.drive_lidar,
         camera=cfg.drive_camera,
+        # STG's detector reads every camera's depth; rendering it draws nothing else
+        depth=any(s.family == "stg" and s.name in names.values() for s in grid),
     )
     result = drive.saved_result(dcfg)
     if result is None:
@@ -431,11 +427,7 @@ def drive_runs(cfg: ReproduceConfig, grid, results: dict, out: Path) -> dict:
     labels = {
         p["label"]: names.get(p["ckpt"], p["label"]) for p in result["policies"]
     }  # a reference policy keeps its name
-    return {
-        "json": str(Path(dcfg.out) / drive_report.DRIVE_JSON),
-        "labels": labels,
-        "not_driven": not_driven,
-    }
+    return {"json": str(Path(dcfg.out) / drive_report.DRIVE_JSON), "labels": labels}
 
 
 def drive_section(drives: list[dict], runs: dict, out: Path) -> str:
@@ -490,9 +482,6 @@ def drive_section(drives: list[dict], runs: dict, out: Path) -> str:
         "",
         *drive_report.summary_table([(display[n], pooled[n]) for n in names], scenarios, spread),
     ]
-    for d in driven[:1]:
-        for name, why in d["not_driven"].items():
-            lines.append(f"\n{runs[name]['label']}: not driven: {why}.")
     return "\n".join(lines) + "\n"
 
 

@@ -23,7 +23,7 @@ detector needs comes from the dataset's canonical trials (`DATASET/trials/*.mcap
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +53,32 @@ class STGConfig:
     lr: float = 3e-3
     weight_decay: float = 1e-4
     seed: int = 0
+
+
+FAMILY = "stg"  # a checkpoint's model_config["family"]: what `saved_config` rebuilds
+
+
+def check_case(case) -> None:
+    if case.name != "A":
+        raise UserError(
+            f"case {case.folder}: STG reads RGB-D, "
+            "an RGB case folder (A, or A-solo for one vehicle)"
+        )
+
+
+def saved_config(model_config: dict, path: Path) -> STGConfig:
+    """The `STGConfig` a checkpoint was trained with (its model_config["stg"])."""
+    if model_config.get("family") != FAMILY or not isinstance(model_config.get("stg"), dict):
+        raise UserError(f"{path}: not an STG checkpoint (its model_config has no STG settings)")
+    saved = dict(model_config["stg"])
+    known = {f.name for f in fields(STGConfig)}
+    graph_known = {f.name for f in fields(og.GraphSpec)}
+    unknown = sorted(set(saved) - known) + sorted(set(saved.get("graph", {})) - graph_known)
+    if unknown:
+        raise UserError(
+            f"{path}: STG checkpoint has settings this STG does not know ({', '.join(unknown)})"
+        )
+    return STGConfig(**{**saved, "graph": og.GraphSpec(**saved.get("graph", {}))})
 
 
 # --- graphs from a case folder -------------------------------------------------------------------
@@ -113,13 +139,46 @@ def _views(split_folder: Path) -> Iterator[tuple[dict, dict[str, np.ndarray], st
     """(meta.json, agent → depth image, where) of every sample of the split, in shard order."""
     for tar in sorted(Path(split_folder).glob("*.tar")):
         for sample in iter_shard(tar):
-            where = f"{tar}:{sample['__key__']}"
-            depth = {
-                schema.parse_member(k)[0]: decode_npy(v)
-                for k, v in sample.items()
-                if k.endswith(schema.DEPTH_SUFFIX)
-            }
-            yield sample_meta.decode(sample.get(schema.MEMBER_META), where), depth, where
+            yield sample_view(sample, f"{tar}:{sample['__key__']}")
+
+
+def sample_view(sample: dict, where: str) -> tuple[dict, dict[str, np.ndarray], str]:
+    """(meta.json, agent → depth image, where) of one sample ({"__key__", member: bytes})."""
+    depth = {
+        schema.parse_member(k)[0]: decode_npy(v)
+        for k, v in sample.items()
+        if k.endswith(schema.DEPTH_SUFFIX)
+    }
+    return sample_meta.decode(sample.get(schema.MEMBER_META), where), depth, where
+
+
+def view_detections(
+    meta: dict, depth: dict[str, np.ndarray], actors: Sequence[dict], where: str, cfg: STGConfig
+) -> dict[str, tuple[list[og.Detection], np.ndarray]]:
+    """Per agent with a camera and a depth image, its detections of `actors` (the frame's
+    ground-truth boxes) and its pose: what it builds its own graph from."""
+    trial, frame = meta[schema.META_TRIAL_ID], int(meta[schema.META_FRAME])
+    per_agent = {}
+    for agent, entry in sample_meta.agents(meta).items():
+        if agent in depth and entry.get(schema.META_CAMERA) is not None:
+            view = og.View(
+                sample_meta.agent_matrix(meta, agent, schema.META_POSE, where),
+                sample_meta.agent_matrix(meta, agent, schema.META_CAMERA_MOUNT, where),
+                entry[schema.META_CAMERA],
+                depth[agent],
+            )
+            per_agent[agent] = (
+                og.detect(view, actors, cfg.graph, og.noise_rng(trial, frame, agent)),
+                view.pose,
+            )
+    return per_agent
+
+
+def frame_rate(meta: dict, before: dict | None) -> float:
+    """The rate the graph's velocities use: from the previous frame's time, or the default for
+    a trial's first frame."""
+    period_ns = int(meta[schema.META_T_NS]) - int(before[schema.META_T_NS]) if before else 0
+    return 1e9 / period_ns if period_ns > 0 else schema.DEFAULT_RATE_HZ
 
 
 def load_graph_set(split_folder: Path, cfg: STGConfig) -> GraphSet:
@@ -141,20 +200,8 @@ def load_graph_set(split_folder: Path, cfg: STGConfig) -> GraphSet:
         # the ego builds its own graph from its RGB-D (docs/model.md §9): without its depth a
         # trial's graphs would be empty or a collaborator's only, labels without an input
         trials[trial] = trials.get(trial, False) or schema.EGO in depth
-        per_agent = {}
-        for agent, entry in sample_meta.agents(meta).items():
-            if agent in depth and entry.get(schema.META_CAMERA) is not None:
-                view = og.View(
-                    sample_meta.agent_matrix(meta, agent, schema.META_POSE, where),
-                    sample_meta.agent_matrix(meta, agent, schema.META_CAMERA_MOUNT, where),
-                    entry[schema.META_CAMERA],
-                    depth[agent],
-                )
-                per_agent[agent] = (
-                    og.detect(view, actors, cfg.graph, og.noise_rng(trial, frame, agent)),
-                    view.pose,
-                )
-        detections[(trial, frame)], metas[(trial, frame)] = per_agent, meta
+        detections[(trial, frame)] = view_detections(meta, depth, actors, where, cfg)
+        metas[(trial, frame)] = meta
     used = tuple(sorted(t for t, has in trials.items() if has))
     if not used:
         raise UserError(
@@ -166,10 +213,8 @@ def load_graph_set(split_folder: Path, cfg: STGConfig) -> GraphSet:
     for (trial, frame), meta in sorted(metas.items()):
         if trial not in used:
             continue
-        before = metas.get((trial, frame - 1))
-        period_ns = int(meta[schema.META_T_NS]) - int(before[schema.META_T_NS]) if before else 0
-        rate = 1e9 / period_ns if period_ns > 0 else schema.DEFAULT_RATE_HZ
-        items.append(_sample_graph(detections, trial, frame, meta, rate, cfg))
+        rate = frame_rate(meta, metas.get((trial, frame - 1)))
+        items.append(sample_graph(detections, trial, frame, meta, rate, cfg))
         brake.append(float(meta[schema.META_BRAKE]))
         keys.append(schema.sample_key(trial, frame))
         scenarios.append(str(meta[schema.META_SCENARIO]))
@@ -186,9 +231,12 @@ def _trial_actors(root: Path, trial: str) -> dict[int, list[dict]]:
     return og.actors_by_time(path)
 
 
-def _sample_graph(
+def sample_graph(
     detections, trial: str, frame: int, meta: dict, rate: float, cfg: STGConfig
 ) -> GraphItem:
+    """The merged graph of (trial, frame) from every agent's detections over the window
+    (`detections[(trial, f)]` as `view_detections` gives them): each collaborator's graph
+    serialized and read back, as it reaches the ego."""
     window = range(frame - cfg.graph.window + 1, frame + 1)
     graphs, sizes = [], []
     agents = [

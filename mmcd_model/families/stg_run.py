@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import tarfile
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from mmcd_data import object_graph as og
 from mmcd_data import schema, writer_lock
 from mmcd_data.atomic import write_json
 from mmcd_data.errors import UserError
@@ -33,20 +32,11 @@ from mmcd_model.nets import checkpoint as ck
 from mmcd_model.training.config import fit_record
 
 CKPT = "best.pt"
-FAMILY = "stg"  # the checkpoint's model_config["family"]: what `evaluate_stg` rebuilds
 
 
 def stg_config(case, seed: int) -> stg.STGConfig:
-    check_case(case)
+    stg.check_case(case)
     return stg.STGConfig(collaborative=not case.solo, seed=seed)
-
-
-def check_case(case) -> None:
-    if case.name != "A":
-        raise UserError(
-            f"case {case.folder}: STG reads RGB-D, "
-            "an RGB case folder (A, or A-solo for one vehicle)"
-        )
 
 
 def missing_depth(case_folder: str | Path) -> str | None:
@@ -103,7 +93,7 @@ def _fit(cfg) -> dict:
         path,
         {
             "model": model.state_dict(),
-            "model_config": {"family": FAMILY, "stg": settings["stg"]},
+            "model_config": {"family": stg.FAMILY, "stg": settings["stg"]},
             "config": {
                 "fit": to_plain(fit_record(cfg)),
                 "case": split.case.folder,
@@ -119,28 +109,13 @@ def _fit(cfg) -> dict:
     return {"out": str(out), "history": history}
 
 
-def saved_stg_config(model_config: dict, path: Path) -> stg.STGConfig:
-    """The `STGConfig` a checkpoint was trained with (its model_config["stg"])."""
-    if model_config.get("family") != FAMILY or not isinstance(model_config.get("stg"), dict):
-        raise UserError(f"{path}: not an STG checkpoint (its model_config has no STG settings)")
-    saved = dict(model_config["stg"])
-    known = {f.name for f in fields(stg.STGConfig)}
-    graph_known = {f.name for f in fields(og.GraphSpec)}
-    unknown = sorted(set(saved) - known) + sorted(set(saved.get("graph", {})) - graph_known)
-    if unknown:
-        raise UserError(
-            f"{path}: STG checkpoint has settings this STG does not know ({', '.join(unknown)})"
-        )
-    return stg.STGConfig(**{**saved, "graph": og.GraphSpec(**saved.get("graph", {}))})
-
-
 def evaluate_stg(cfg: evaluate.EvalConfig) -> dict:
     """An STG checkpoint on a test split → metrics.json in `evaluate`'s layout, and its table."""
     path = Path(cfg.ckpt)
     saved = ck.read_checkpoint(path)
-    scfg = saved_stg_config(saved["model_config"], path)
+    scfg = stg.saved_config(saved["model_config"], path)
     split = open_split(cfg.data, "test")
-    check_case(split.case)
+    stg.check_case(split.case)
     model = stg.build_stg(scfg)
     ck.load_weights(model, saved["model"], path)
     started = time.perf_counter()
@@ -161,7 +136,7 @@ def evaluate_stg(cfg: evaluate.EvalConfig) -> dict:
         "data": split.named_as,
         "case": split.case.folder,
         "trained_on": saved["config"].get("case"),
-        "family": FAMILY,
+        "family": stg.FAMILY,
         "model_config": saved["model_config"],
         "config": asdict(cfg),
         "scenarios": {k: v for k, v in by_scenario.items() if k != OVERALL},
