@@ -296,3 +296,25 @@ def test_a_set_of_scenarios_the_simulator_lacks_is_not_driven(tmp_path, capsys):
     )
     with pytest.raises(UserError, match="drive_trials must be ≥ 0"):
         reproduce.ReproduceConfig(data="x", drive_trials=-1)
+
+
+def test_the_closed_loop_renders_depth_when_stg_drives(tmp_path, monkeypatch):
+    """STG's detector reads depth: the grid's drive renders it when an STG row ran, not else."""
+    seen = []
+
+    def saved(dcfg):
+        seen.append(dcfg)
+        return {"policies": []}
+
+    monkeypatch.setattr(reproduce.drive, "saved_result", saved)
+    stg_row = reproduce.RunSpec("STG", "A", "STG", family="stg")
+    a_row = reproduce.RunSpec("A", "A", "Case A")
+    for name in ("STG", "A"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "best.pt").write_bytes(b"")
+    cfg = reproduce.ReproduceConfig(data="x", out=str(tmp_path))
+    ran = {"scenarios": {"overtaking": {}}}
+    reproduce.drive_runs(cfg, (stg_row, a_row), {"STG": ran, "A": ran}, tmp_path)
+    reproduce.drive_runs(cfg, (stg_row, a_row), {"STG": {"not_run": "no"}, "A": ran}, tmp_path)
+    assert [d.depth for d in seen] == [True, False]
+    assert [len(d.ckpts) for d in seen] == [2, 1]
