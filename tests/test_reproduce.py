@@ -101,7 +101,7 @@ def test_seeds_give_mean_and_std_beside_the_paper(tmp_path):
     )  # the paper's MMCD overtaking ADR
     # the closed loop of each seed's models, pooled: 2 episodes of each policy per seed
     closed = md.split("## Closed loop")[1]
-    assert "over 2 training seeds, pooled" in closed and "collision rate over seeds" in closed
+    assert "over 2 training seeds, pooled" in closed and "failure rate over seeds" in closed
     assert "| `never-brake` | 0/2/0 | 0/2/0 | 2/0/0 |" in closed  # 1 accident-prone trial a seed
     assert set(summary["drive"]) == {"0", "1"}
     with pytest.raises(UserError, match="seeds must be distinct"):

@@ -10,7 +10,7 @@ from pathlib import Path
 from mmcd_data.atomic import atomic_path, write_json, write_text
 from mmcd_data.missing import format_figure, is_missing
 from mmcd_data.strict_json import to_plain
-from mmcd_model.evaluation.drive_stats import OUTCOMES, OVERALL
+from mmcd_model.evaluation.drive_stats import OUTCOMES, OVERALL, rate
 
 DRIVE_JSON = "drive.json"
 DRIVE_MD = "drive.md"
@@ -125,28 +125,37 @@ def outcome_counts(g: dict) -> str:
     return "/".join(str(g[o]["k"]) for o in OUTCOMES)
 
 
+def failure_rate(g: dict) -> dict:
+    """The share of a group's episodes that did not succeed (a collision or a timeout), as
+    `drive_stats.rate`: the closed-loop figure to rank policies by, since a policy that never
+    goes never collides (its collision rate alone would flatter it)."""
+    return rate(g["collision"]["k"] + g["timeout"]["k"], g["n"])
+
+
 def summary_table(
     rows: list[tuple[str, dict]], scenarios: list[str], spread: dict[str, str] | None = None
 ) -> list[str]:
     """One line per policy (its name, its `aggregates` entry): per scenario the success /
     collision / timeout counts of its accident-prone episodes, then of all accident-prone and
-    all normal ones, the accident-prone collision rate with its Wilson interval, and the time to
-    clear over the expert's; with `spread`, a last column of it per name (e.g. over seeds)."""
+    all normal ones, the accident-prone collision rate and the failure rate over all episodes
+    (`failure_rate`), each with its Wilson interval, and the time to clear over the expert's;
+    with `spread`, a last column of it per name (the failure rate over seeds, say)."""
     head = [
         "policy",
         *scenarios,
         "accident-prone",
         "normal",
         "collision rate, accident-prone",
+        "failure rate, all",
         "time to clear ÷ expert's",
-        *(["collision rate over seeds"] if spread is not None else []),
+        *(["failure rate over seeds"] if spread is not None else []),
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, by_scenario in rows:
         every = by_scenario[OVERALL]
         row = [name, *(outcome_counts(by_scenario[s]["accident"]) for s in scenarios)]
         row += [outcome_counts(every["accident"]), outcome_counts(every["normal"])]
-        row += [_rate(every["accident"]["collision"])]
+        row += [_rate(every["accident"]["collision"]), _rate(failure_rate(every["all"]))]
         row.append(format_figure(every["all"]["time_to_clear"]["ratio"], ".2f"))
         if spread is not None:
             row.append(spread.get(name, "–"))

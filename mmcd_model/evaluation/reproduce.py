@@ -433,7 +433,7 @@ def drive_runs(cfg: ReproduceConfig, grid, results: dict, out: Path) -> dict:
 def drive_section(drives: list[dict], runs: dict, out: Path) -> str:
     """The closed-loop table of `out`/results.md: the reference policies, then every row that
     drove, its episodes pooled over the seeds of `drives` (one entry per seed, as `drive_runs`
-    returns), with the spread of its accident-prone collision rate when there are several."""
+    returns), with the spread of its failure rate over the seeds when there are several."""
     driven = [d for d in drives if "json" in d]
     if not driven:
         skipped = drives[0].get("skipped", "") if drives else ""
@@ -455,8 +455,10 @@ def drive_section(drives: list[dict], runs: dict, out: Path) -> str:
     if len(driven) > 1:
         spread = {}
         for n in names:
-            rates = [a[n][drive_stats.OVERALL]["accident"]["collision"]["rate"] for a in per_seed]
-            st = mean_std(rates)
+            failures = [
+                drive_report.failure_rate(a[n][drive_stats.OVERALL]["all"]) for a in per_seed
+            ]
+            st = mean_std([f["rate"] for f in failures])
             spread[display[n]] = (
                 "–" if st["mean"] is None else f"{st['mean']:.2f} ± {st['std']:.2f}"
             )
@@ -476,9 +478,8 @@ def drive_section(drives: list[dict], runs: dict, out: Path) -> str:
         "or times out (docs/generator.md §11)"
         + (f", over {len(driven)} training seeds, pooled" if len(driven) > 1 else "")
         + ". Success / collision / timeout counts: per scenario of its accident-prone episodes, "
-        "then of all accident-prone and all normal ones. All figures: "
-        + ", ".join(f"`{t}`" for t in tables)
-        + ".",
+        "then of all accident-prone and all normal ones; failure = collision or timeout. All "
+        "figures: " + ", ".join(f"`{t}`" for t in tables) + ".",
         "",
         *drive_report.summary_table([(display[n], pooled[n]) for n in names], scenarios, spread),
     ]
