@@ -348,7 +348,7 @@ def test_stg_in_the_loop_reads_the_graphs_eval_reads(world, tmp_path):
         run_episode(no_depth, load_model_policy(path), EpisodeOptions(time_limit_s=0.2))
     assert "\n" not in str(e.value)
     assert "ego.depth.npy" in str(e.value) and "--depth" in str(e.value)
-    with pytest.raises(UserError, match="an STG fallback"):
+    with pytest.raises(UserError, match="STG cannot be the fallback"):
         load_model_policy(world["ckpts"]["C"], lidar_failure=LidarFailure("ego"), fallback=path)
 
 

@@ -286,8 +286,8 @@ class STGPolicy:
         actors = list(obs.actors or ())
         self.detections[at] = stg.view_detections(meta, depth, actors, where, self.cfg)
         self.metas[at] = meta
-        for old in [k for k in self.detections if k[1] <= at[1] - self.cfg.graph.window]:
-            del self.detections[old], self.metas[old]  # out of the window, never read again
+        for old in [k for k in self.detections if k[1] < at[1] - self.cfg.graph.window]:
+            del self.detections[old], self.metas[old]  # behind the window: never read again
         rate = stg.frame_rate(meta, self.metas.get((at[0], at[1] - 1)))
         item = stg.sample_graph(self.detections, *at, meta, rate, self.cfg)
         with torch.no_grad():
@@ -331,7 +331,7 @@ def load_model_policy(
         )
     if ck.family_of(ck.read_checkpoint(Path(fallback))) == stg.FAMILY:
         raise UserError(
-            f"{fallback}: an STG fallback would not read the RGB the paper's student falls back "
-            "on; give an RGB model (the KD student)"
+            f"{fallback}: STG cannot be the fallback: the fallback decides on an MMCD or AML "
+            "model's batch of the frame; give an RGB model (the KD student)"
         )
     return ModelPolicy(primary, lidar_failure, load_online_model(Path(fallback), device))
