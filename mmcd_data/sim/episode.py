@@ -281,8 +281,13 @@ def _together(
         memory.keep_freed_memory()  # as in `simulate`: each frame reallocates the same arrays
         rig = sensing_rig(spec, scene, noise_rng)
     members = list(range(len(policies)))
-    root = _Branch(Drive(scene, spec.rate_hz), rig, members, Expert() if record else None)
-    root.frames = {m: [] for m in members} if record else {}
+    root = _Branch(
+        Drive(scene, spec.rate_hz),
+        rig,
+        members,
+        Expert() if record else None,
+        frames={m: [] for m in members} if record else {},
+    )
     for p in policies:
         p.reset()
     # the first frame at or past the limit (rounded, so a limit of k periods is frame k)
@@ -296,9 +301,9 @@ def _together(
             if outcome is None:
                 going += _decide(branch, policies, record)
                 continue
+            episode = _episode(branch, spec, scene, outcome, limit_s)  # one per branch
             for m in branch.members:
-                episode = _episode(branch, spec, scene, policies[m].name, outcome, limit_s)
-                ended[m] = (episode, branch.frames.get(m, []))
+                ended[m] = (replace(episode, policy=policies[m].name), branch.frames.get(m, []))
         branches = going
     return [ended[m] for m in members], rig
 
@@ -331,9 +336,11 @@ def _decide(branch: _Branch, policies: Sequence[Policy], record: bool) -> list[_
     seen = branch.drive.observe()
     rig, obs = branch.rig, seen
     members = [policies[m] for m in branch.members]
-    if rig is not None and (record or any(p.needs_sensors for p in members)):
+    reads = any(p.needs_sensors for p in members)
+    if rig is not None and (record or reads):
         sight, extra = sense_frame(rig, seen)
-        obs = sensed(rig, seen, sight, extra)
+        if reads:  # a recording alone needs the views, not a policy's observation of them
+            obs = sensed(rig, seen, sight, extra)
     decided = {
         m: bool(policies[m].decide(obs if policies[m].needs_sensors else seen))
         for m in branch.members
@@ -363,11 +370,11 @@ def _episode(
     branch: _Branch,
     spec: TrialSpec,
     scene: Scene,
-    policy: str,
     ended: tuple[str, int | None],
     limit_s: float,
 ) -> Episode:
-    """The episode of the branch's member `policy`, ended at the branch's current frame."""
+    """The branch's episode, ended at its current frame (its `policy` left empty: each member's
+    is the same but for its name)."""
     seen = branch.drive.observe()
     outcome, hit = ended
     hazard = scene.threat
@@ -378,7 +385,7 @@ def _episode(
         spec.index,
         spec.seed,
         scene.accident,
-        policy,
+        "",
         outcome,
         seen.frame,
         seen.t_s,

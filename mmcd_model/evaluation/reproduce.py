@@ -439,9 +439,9 @@ def drive_section(drives: list[dict], runs: dict, out: Path) -> str:
         skipped = drives[0].get("skipped", "") if drives else ""
         return f"\n## Closed loop\n\nNot driven: {skipped}.\n" if skipped else ""
     episodes, per_seed = [], []
-    for d in driven:
-        saved = json.loads(Path(d["json"]).read_text())
-        rows = [{**e, "policy": d["labels"][e["policy"]]} for e in saved["episodes"]]
+    saved = [json.loads(Path(d["json"]).read_text()) for d in driven]
+    for d, run in zip(driven, saved, strict=True):
+        rows = [{**e, "policy": d["labels"][e["policy"]]} for e in run["episodes"]]
         episodes += rows
         per_seed.append(drive_stats.aggregate(rows, list(d["labels"].values())))
     names = list(driven[0]["labels"].values())
@@ -463,8 +463,7 @@ def drive_section(drives: list[dict], runs: dict, out: Path) -> str:
                 "–" if st["mean"] is None else f"{st['mean']:.2f} ± {st['std']:.2f}"
             )
     scenarios = [s for s in pooled[names[0]] if s != drive_stats.OVERALL]
-    saved = json.loads(Path(driven[0]["json"]).read_text())
-    trials, seed = saved["config"]["trials"], saved["seed"]
+    trials, seed = saved[0]["config"]["trials"], saved[0]["seed"]
     which = "trial 0" if trials == 1 else f"trials 0–{trials - 1}"
     tables = [
         Path(d["json"]).with_name(drive_report.DRIVE_MD).relative_to(out).as_posix() for d in driven
