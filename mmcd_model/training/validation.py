@@ -37,7 +37,8 @@ def make_pin(flags: dict[str, dict[str, bool]], per_scenario: int, seed: int) ->
         if len(trials) <= per_scenario:
             raise UserError(
                 f"scenario {scenario!r} has {len(trials)} train trials: too few to hold out "
-                f"{per_scenario} for validation (pass a lower --val-trials, or 0 for none)"
+                f"{per_scenario} for validation (pass a lower --val-trials, or 0 for none; in "
+                "`mmcd-model reproduce`, `--set val_trials=0`)"
             )
         lists = split_scenario(scenario, trials, len(trials) - per_scenario, per_scenario, seed)
         scenarios[scenario] = lists["test"]
