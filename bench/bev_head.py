@@ -24,8 +24,8 @@ import numpy as np
 import torch
 from generalisation_gap import open_run, train_cache
 
-from mmcd_data.metrics import balanced_accuracy
 from mmcd_data.probe.learnability import oracle_classifier
+from mmcd_data.report.metrics import balanced_accuracy
 from mmcd_model.data import loader
 from mmcd_model.nets import auxiliary
 from mmcd_model.nets import batch_keys as BK

@@ -27,11 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mmcd_data import pins
 from mmcd_data.mcap.trial_io import read_recording
-from mmcd_data.metrics import balanced_accuracy
 from mmcd_data.probe.features import GridSpec, occupancy_counts
 from mmcd_data.probe.learnability import oracle_classifier, score
+from mmcd_data.report.metrics import balanced_accuracy
+from mmcd_data.split import pins
 from mmcd_model.training import validation
 
 # ego base_link: 10 m behind to 50 m ahead, 20 m to either side, the probe's 4 m cells

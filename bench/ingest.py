@@ -29,9 +29,9 @@ from pathlib import Path
 from mcap.records import Message
 
 from mmcd_data import schema
+from mmcd_data.dataset.shards import tar_header
 from mmcd_data.ingest.dataset import IngestConfig, run
 from mmcd_data.mcap.reader import iter_records
-from mmcd_data.shards import tar_header
 
 # (label, functions whose cumulative time it is); listed inner-first where they nest
 STAGES = [

@@ -40,8 +40,9 @@ import pyarrow.parquet as pq
 import torch
 from generalisation_gap import open_run, train_cache
 
-from mmcd_data import pins, schema
-from mmcd_data.atomic import write_json
+from mmcd_data import schema
+from mmcd_data.io.atomic import write_json
+from mmcd_data.split import pins
 from mmcd_model.data import loader
 from mmcd_model.evaluation.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
 from mmcd_model.training import train, validation

@@ -25,7 +25,7 @@ import math
 from pathlib import Path
 
 from mmcd_data import schema
-from mmcd_data.atomic import write_json, write_text
+from mmcd_data.io.atomic import write_json, write_text
 from mmcd_model.evaluation import evaluate
 from mmcd_model.evaluation.paper_results import PAPER_PS_KB, paper_value
 from mmcd_model.nets import checkpoint as ck

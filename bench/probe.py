@@ -17,8 +17,9 @@ from pathlib import Path
 
 from threadpoolctl import threadpool_limits
 
-from mmcd_data import cases, schema
+from mmcd_data import schema
 from mmcd_data.probe import learnability
+from mmcd_data.split import cases
 
 
 def main() -> None:

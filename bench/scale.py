@@ -32,9 +32,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from mmcd_data import engine
 from mmcd_data.ingest.dataset import IngestConfig
 from mmcd_data.ingest.dataset import run as ingest_run
+from mmcd_data.io import engine
 from mmcd_data.sim.generate import GenerateConfig
 from mmcd_data.sim.generate import run as generate_run
 

@@ -5,7 +5,7 @@
   for a bug;
 - every argument of the dataset type (cli/dataset_paths.py) is resolved before `fn` runs, so an
   s3:// URL arrives as a URL and a local folder that is not there is one line;
-- `--progress/--no-progress` (`progress_option`) sets the one switch of mmcd_data/progress.py
+- `--progress/--no-progress` (`progress_option`) sets the one switch of mmcd_data/io/progress.py
   while `fn` runs, which every progress bar of the libraries obeys.
 
 tests/test_cli_conventions.py checks that every command of both apps went through here.
@@ -25,7 +25,7 @@ from cli.dataset_paths import is_dataset_parameter, must_exist, resolve
 from cli.errors import one_line_errors
 
 PROGRESS = "progress"  # the parameter name of `progress_option`
-PROGRESS_DEFAULT = "when stderr is a terminal"  # tqdm's own rule, mmcd_data.progress.enabled
+PROGRESS_DEFAULT = "when stderr is a terminal"  # tqdm's own rule, mmcd_data.io.progress.enabled
 
 
 def progress_option() -> Any:
@@ -47,7 +47,7 @@ def register(app: typer.Typer, name: str, fn: Callable[..., Any]) -> None:
 
     @functools.wraps(fn)  # typer reads the options from fn's signature through __wrapped__
     def command(**kwargs: Any) -> Any:
-        from mmcd_data import progress
+        from mmcd_data.io import progress
 
         with one_line_errors():
             for n, needed in locations.items():

@@ -76,7 +76,7 @@ def generate(
     """Record built-in scenario trials (RGB + LiDAR of every agent, expert brake) as MCAP files."""
     # The defaults above are GenerateConfig's (mmcd_data/sim/generate.py), read from its source
     # by cli/defaults.py: importing the generator loads Open3D, which `--help` should not wait for.
-    from mmcd_data import progress as bars
+    from mmcd_data.io import progress as bars
     from mmcd_data.sim.generate import GenerateConfig, parse_scenarios, run
 
     lidar, camera = sensor_specs(image_size, lidar_channels, lidar_azimuths, lidar_range)

@@ -1,4 +1,4 @@
-"""`mmcd-data info`: thin wrapper over mmcd_data.info."""
+"""`mmcd-data info`: thin wrapper over mmcd_data.inspect.info."""
 
 from __future__ import annotations
 
@@ -7,6 +7,6 @@ from cli.dataset_paths import dataset_argument
 
 def info(dataset: str = dataset_argument("dataset to describe")) -> None:
     """Print a table of what the dataset holds: per scenario and per case."""
-    from mmcd_data.info import InfoConfig, run
+    from mmcd_data.inspect.info import InfoConfig, run
 
     run(InfoConfig(dataset=dataset))

@@ -10,9 +10,9 @@ from cli.command import progress_option
 from cli.dataset_paths import dataset_option
 from cli.defaults import field_default
 from cli.errors import UserError
-from mmcd_data import progress as bars
 from mmcd_data.ingest.dataset import IngestConfig, run
 from mmcd_data.ingest.presence import parse_require
+from mmcd_data.io import progress as bars
 from mmcd_data.sources.options import FORMATS  # what discovery can tell apart, and --format forces
 
 

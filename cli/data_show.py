@@ -24,7 +24,7 @@ def show(
     ] = None,
 ) -> None:
     """Contact sheet: every agent's camera, all LiDAR from above, the brake timeline."""
-    from mmcd_data.show import ShowConfig, run
+    from mmcd_data.inspect.show import ShowConfig, run
 
     # a trial file, not a dataset: no s3:// here. A file that is not there is bad usage (exit 2);
     # a file that is there but is not a readable trial is a DataError, an input refused (exit 1).

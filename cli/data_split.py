@@ -1,4 +1,4 @@
-"""`mmcd-data split`: thin wrapper over mmcd_data.split."""
+"""`mmcd-data split`: thin wrapper over mmcd_data.split.trials."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from cli.defaults import declared
 from cli.errors import UserError
 from mmcd_data import schema
 
-SPLIT = "mmcd_data.split"  # read from their sources: importing split loads scikit-learn
-CASES = "mmcd_data.cases"
+SPLIT = "mmcd_data.split.trials"  # read from their sources: importing split loads scikit-learn
+CASES = "mmcd_data.split.cases"
 PINNED = "the pinned one, else {}"  # a pin, when the dataset has one, decides
 DATASETS = "the dataset's, else {}"  # the dataset's own (its ingest config) decides
 
@@ -85,9 +85,9 @@ def split(
     progress: bool | None = progress_option(),
 ) -> None:
     """Split by trial per scenario (seeded, stratified, pinned) and build the case folders."""
-    from mmcd_data.object_store import join
-    from mmcd_data.pins import SPLIT_PIN_FILE
-    from mmcd_data.split import SplitConfig, run
+    from mmcd_data.io.object_store import join
+    from mmcd_data.split.pins import SPLIT_PIN_FILE
+    from mmcd_data.split.trials import SplitConfig, run
 
     if all_cases and (case or solo):
         raise UserError("--all builds every case, solo ones included; drop --case/--solo or --all")

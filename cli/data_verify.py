@@ -1,4 +1,4 @@
-"""`mmcd-data verify`: thin wrapper over mmcd_data.verify."""
+"""`mmcd-data verify`: thin wrapper over mmcd_data.inspect.verify."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ def verify(
     progress: bool | None = progress_option(),
 ) -> None:
     """Re-hash shards, check tar structure, MCAP CRCs and case masks; exit 1 naming each problem."""
-    from mmcd_data.verify import verify as verify_dataset
+    from mmcd_data.inspect.verify import verify as verify_dataset
 
     problems = verify_dataset(dataset)
     for p in problems:

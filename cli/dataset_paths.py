@@ -7,12 +7,12 @@ is a `str` that keeps the text as given, and `resolve` checks it before the comm
 commands are registered through cli/command.py, which calls it for each such argument):
 
 - `s3://bucket/prefix` stays a URL (trailing `/` dropped); a URL of another scheme or without a
-  bucket and prefix is refused (mmcd_data/object_store.py). Whether the prefix holds a complete
+  bucket and prefix is refused (mmcd_data/io/object_store.py). Whether the prefix holds a complete
   dataset is the library's check, made when it reads (the manifest object last, docs/data-
   contract.md §5), so no request is sent before the command runs.
 - a local path stays as given; one the command reads must be an existing folder.
 
-The library behind each command then reads a URL through mmcd_data/object_store.py (a local
+The library behind each command then reads a URL through mmcd_data/io/object_store.py (a local
 copy kept by ETag, or a staged copy published back for a command that writes), so every option
 built here works on a local folder and on an s3:// prefix alike. tests/test_cli_dataset_paths.py
 finds every such option by introspection and runs each command on an s3:// dataset.
@@ -67,7 +67,7 @@ def must_exist(info: Any) -> bool:
 def resolve(text: str, must_exist: bool) -> str:
     """The location as the library takes it: a URL checked and without a trailing `/`, or the
     local path as given; a local folder to read that is not there is a one-line UserError."""
-    from mmcd_data import object_store  # light, but only a command that runs needs it
+    from mmcd_data.io import object_store  # light, but only a command that runs needs it
 
     if object_store.is_url(text):  # refuses gs://, az://, ...: never taken for a folder `gs:`
         return object_store.Remote.of(text).url

@@ -92,7 +92,7 @@ def fit(
     progress: bool | None = progress_option(),
 ) -> None:
     """Train a teacher / plain model (BCE) or, with --teacher, an RGB student by distillation."""
-    from mmcd_data.object_store import is_url
+    from mmcd_data.io.object_store import is_url
     from mmcd_model.families import dispatch
     from mmcd_model.training import train
 

@@ -161,7 +161,8 @@ MEMBER_BY_MODALITY = {MODALITY_RGB: MEMBER_RGB, MODALITY_LIDAR: MEMBER_LIDAR}
 
 # --- Training targets derived from the recording (docs/data-contract.md §4.3) -------------------
 # Written by `mmcd-data split` into the train split of a case that trains an RGB model, from the
-# sample's own LiDAR, mounts and poses (mmcd_data.lidar_targets): every recording with a camera and
+# sample's own LiDAR, mounts and poses (mmcd_data.dataset.lidar_targets): every recording with a
+# camera and
 # a LiDAR has them, simulator or not. Not a sensor: no model input, never in a test split.
 MODALITY_TARGET = "target"
 # (TARGET_DEPTH_SHAPE) uint16 mm, as MEMBER_DEPTH: the agent's LiDAR returns projected into its
@@ -264,6 +265,11 @@ TRIAL_FILE = "{trial_id}.mcap"
 SHARDS_DIR = "shards"
 SHARD_TEMPLATE = "{scenario}-{index:05d}.tar"
 QUARANTINE = "quarantine.jsonl"
+# The tails of a quarantine note's kind for an optional stream (`{agent}_depth_left_out`,
+# `objects_left_out`, `semantic_lidar_ignored`, `{agent}_depth_registered`): the dataset card says
+# which trials have depth and ground-truth objects where any such note, or any depth, is there.
+NOTE_LEFT_OUT, NOTE_IGNORED, NOTE_REGISTERED = "left_out", "ignored", "registered"
+OPTIONAL_NOTE_TAILS = (NOTE_LEFT_OUT, NOTE_IGNORED, NOTE_REGISTERED)
 CASES_DIR = "cases"
 SPLITS = ("train", "test")
 RESOLVED_CONFIG = "config.json"  # the resolved config saved next to every output

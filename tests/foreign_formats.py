@@ -82,7 +82,7 @@ import yaml
 from mcap_ros2.writer import Writer
 
 from mmcd_data import schema
-from mmcd_data.quaternion import split_pose
+from mmcd_data.geometry.quaternion import split_pose
 from mmcd_data.sources import coopernaut, handedness
 from mmcd_data.sources.ros_msgdefs import MSG_DEFS, SEPARATOR, full_definition, ros_type
 from mmcd_data.trial import CameraIntrinsics, Recording, Stamped

@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 from synthetic_trial import make_jpeg
 
-from mmcd_data import cases, schema
+from mmcd_data import schema
+from mmcd_data.split import cases
 
 TINY_MODEL = {  # sizes small enough for CPU tests in seconds
     "image_size": 32,
@@ -142,9 +143,10 @@ def sample(
 ) -> dict[str, bytes]:
     """One sample; the label shows in the data of the agents in `visible_to` (default: all), the
     others always look like a drive frame. `ground_truth` adds cameras and the hazard records
-    the auxiliary targets come from (mmcd_data.view_targets); `lidar_targets` adds cameras and,
+    the auxiliary targets come from (mmcd_data.dataset.view_targets); `lidar_targets` adds cameras
+    and,
     in a split an RGB model trains on, the targets `mmcd-data split` derives from the LiDAR
-    (mmcd_data.lidar_targets), from every agent's cloud whether the case keeps it or not."""
+    (mmcd_data.dataset.lidar_targets), from every agent's cloud whether the case keeps it or not."""
     brake = int(frame % 3 == 0)
     key = schema.sample_key(trial, frame)
     mods = case.modalities(split)

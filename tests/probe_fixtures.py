@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 from synthetic_trial import make_jpeg, make_pose
 
-from mmcd_data import card, manifest, samples, schema, shards
+from mmcd_data import schema
+from mmcd_data.dataset import card, manifest, samples, shards
 
 HAZARD_EGO_XY = (30.0, 10.0)  # where the hazard is in the ego frame in brake frames (metres)
 CLUTTER, CLUSTER = (

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from mcap_ros2.writer import Writer
 
-from mmcd_data.quaternion import pose_from_xyz_yaw, split_pose
+from mmcd_data.geometry.quaternion import pose_from_xyz_yaw, split_pose
 from mmcd_data.sources import handedness
 from mmcd_data.sources.ros_msgdefs import full_definition, ros_type
 

@@ -15,7 +15,7 @@ import urllib.request
 
 import pytest
 
-from mmcd_data import object_store
+from mmcd_data.io import object_store
 
 BUCKET = "mmcd-test"
 KEY_ID = "MMCDTESTKEYID0000000"

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from synthetic_trial import make_trial
 
-from mmcd_data import manifest, samples, schema, shards
+from mmcd_data import schema
+from mmcd_data.dataset import manifest, samples, shards
 from mmcd_data.mcap import trial_io
 
 

@@ -7,7 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from mmcd_data import cases, samples, schema
+from mmcd_data import schema
+from mmcd_data.dataset import samples
+from mmcd_data.split import cases
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -102,9 +104,9 @@ def test_an_unknown_member_is_an_error_not_a_silent_drop():
 # --- Physical case folders built from a dataset --------------------------------------------------
 from split_fixtures import build_dataset  # noqa: E402
 
-from mmcd_data import manifest, shards  # noqa: E402
-from mmcd_data.split import SplitConfig, run  # noqa: E402
-from mmcd_data.verify import verify  # noqa: E402
+from mmcd_data.dataset import manifest, shards  # noqa: E402
+from mmcd_data.inspect.verify import verify  # noqa: E402
+from mmcd_data.split.trials import SplitConfig, run  # noqa: E402
 
 TRIALS = {"overtaking": [True, False, True, False], "left_turn": [True, False]}
 

@@ -22,7 +22,7 @@ from cli.command import PROGRESS, progress_option
 from cli.data import app as data_app
 from cli.errors import USAGE
 from cli.model import app as model_app
-from mmcd_data import progress
+from mmcd_data.io import progress
 from mmcd_data.sources.options import FORMATS
 
 APPS = {"mmcd-data": data_app, "mmcd-model": model_app}
@@ -93,7 +93,7 @@ def test_each_default_shown_is_the_dataclass_default():
     assert {
         "mmcd_data.sim.generate",
         "mmcd_data.probe.learnability",
-        "mmcd_data.split",
+        "mmcd_data.split.trials",
         "mmcd_model.training.config",
         "mmcd_model.evaluation.evaluate",
         "mmcd_model.evaluation.reproduce",

@@ -8,7 +8,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-import mmcd_data.info
+import mmcd_data.inspect.info
 from cli.data import app as data_app
 from cli.errors import BUG, DEBUG_ENV, REFUSED, USAGE, one_line_errors
 from cli.model import app as model_app
@@ -137,7 +137,7 @@ def test_a_bug_in_a_real_command_exits_70_with_its_traceback(tmp_path, monkeypat
     def broken(cfg):
         raise ZeroDivisionError("division by zero")
 
-    monkeypatch.setattr(mmcd_data.info, "run", broken)
+    monkeypatch.setattr(mmcd_data.inspect.info, "run", broken)
     res = CliRunner().invoke(data_app, ["info", str(tmp_path)])
     assert res.exit_code == BUG and "ZeroDivisionError: division by zero" in res.output
 

@@ -12,19 +12,20 @@ import numpy as np
 import pytest
 from ros2_synthetic import depth_metres, write_carla_bag
 
-from mmcd_data import schema, shards
+from mmcd_data import schema
+from mmcd_data.dataset import shards
+from mmcd_data.dataset.samples import decode_npy
 from mmcd_data.ingest.dataset import IngestConfig
 from mmcd_data.ingest.dataset import run as ingest
+from mmcd_data.inspect.verify import verify
 from mmcd_data.mcap import profile as mp
 from mmcd_data.mcap.trial_io import channel_layout, read_recording
-from mmcd_data.samples import decode_npy
 from mmcd_data.sim import sensors
 from mmcd_data.sim.generate import GenerateConfig, trial_specs
 from mmcd_data.sim.generate import run as generate
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
 from mmcd_data.sim.simulate import TrialSpec, simulate
 from mmcd_data.sources.ros2_decode import depth_image_mm
-from mmcd_data.verify import verify
 
 SMALL = dict(
     frames=3,

@@ -1,8 +1,8 @@
-"""The one file digest (mmcd_data/digest.py)."""
+"""The one file digest (mmcd_data/io/digest.py)."""
 
 import hashlib
 
-from mmcd_data.digest import CHUNK, file_digest
+from mmcd_data.io.digest import CHUNK, file_digest
 
 
 def test_file_digest_streams_over_chunks(tmp_path):

@@ -19,7 +19,7 @@ from cli.errors import USAGE
 from cli.model import app
 from mmcd_data import schema
 from mmcd_data.mcap.trial_io import read_recording
-from mmcd_data.metrics import wilson_interval
+from mmcd_data.report.metrics import wilson_interval
 from mmcd_data.sim.episode import EXPERT_BRAKE
 from mmcd_data.sim.policies import Expert
 from mmcd_model.evaluation import drive as drive_module

@@ -1,4 +1,5 @@
-"""The engines of per-trial work (mmcd_data/engine.py, docs/generator.md §10): local processes and
+"""The engines of per-trial work (mmcd_data/io/engine.py, docs/generator.md §10): local processes
+and
 Ray tasks give the same bytes, a failing or crashed task is reported by its item while the others
 land, and a missing Ray is one line saying how to install it.
 
@@ -19,11 +20,12 @@ from synthetic_trial import make_trial
 from typer.testing import CliRunner
 
 from cli.data import app
-from mmcd_data import engine, schema
-from mmcd_data.digest import file_digest
+from mmcd_data import schema
 from mmcd_data.errors import UserError
 from mmcd_data.ingest.dataset import IngestConfig
 from mmcd_data.ingest.dataset import run as ingest_run
+from mmcd_data.io import engine
+from mmcd_data.io.digest import file_digest
 from mmcd_data.mcap.trial_io import write_trial
 
 SMALL = [

@@ -28,11 +28,12 @@ from foreign_formats import (
 )
 from mcap.reader import make_reader
 
-from mmcd_data import schema, shards
+from mmcd_data import schema
+from mmcd_data.dataset import shards
+from mmcd_data.dataset.samples import decode_npy
 from mmcd_data.ingest.dataset import IngestConfig
 from mmcd_data.ingest.dataset import run as ingest
 from mmcd_data.mcap.trial_io import read_recording
-from mmcd_data.samples import decode_npy
 from mmcd_data.sim.generate import GenerateConfig
 from mmcd_data.sim.generate import run as generate
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec

@@ -6,8 +6,10 @@ from split_fixtures import build_dataset
 from typer.testing import CliRunner
 
 from cli.data import app
-from mmcd_data import info, manifest, schema
-from mmcd_data.split import SplitConfig, run
+from mmcd_data import schema
+from mmcd_data.dataset import manifest
+from mmcd_data.inspect import info
+from mmcd_data.split.trials import SplitConfig, run
 
 
 def test_scenario_summary_counts_trials_frames_brakes_agents_and_bytes(tmp_path):

@@ -14,12 +14,12 @@ from mcap.writer import Writer
 from synthetic_trial import make_jpeg, make_trial
 
 from mmcd_data import schema
+from mmcd_data.dataset.manifest import read_manifest
+from mmcd_data.dataset.samples import decode_npy
 from mmcd_data.errors import UserError
 from mmcd_data.ingest.dataset import IngestConfig, run
-from mmcd_data.manifest import read_manifest
 from mmcd_data.mcap.readback import as_trial, frames_rematch_themselves
 from mmcd_data.mcap.trial_io import write_trial
-from mmcd_data.samples import decode_npy
 
 
 def write_sources(folder, n=3, scenario="overtaking", agents=("ego", "cav1"), frames=4, start=0):
@@ -174,7 +174,7 @@ def test_duplicate_trial_id_second_is_quarantined(tmp_path):
 
 def test_interrupted_run_leaves_no_half_written_file(tmp_path, monkeypatch):
     write_sources(tmp_path / "src", 3)
-    import mmcd_data.shards as shards
+    import mmcd_data.dataset.shards as shards
 
     calls = {"n": 0}
     real_write = shards._HashingWriter.write
@@ -362,10 +362,10 @@ def test_staged_samples_equal_the_canonical_file_read_back(tmp_path):
     non-finite and numpy values in the action, and a LiDAR budget that bites."""
     from conftest import make_recording
 
+    from mmcd_data.dataset.samples import trial_samples
     from mmcd_data.mcap.readback import as_recording
     from mmcd_data.mcap.trial_io import read_recording
-    from mmcd_data.samples import trial_samples
-    from mmcd_data.sync import SyncConfig, synchronise
+    from mmcd_data.recording.sync import SyncConfig, synchronise
 
     rec = make_recording(
         n_frames=5, agents=("ego", "cav1", "uav1"), jitter_ns=20_000_000, n_points=300
@@ -392,9 +392,9 @@ def test_canonical_view_falls_back_when_frames_would_rematch(tmp_path):
     re-synchronising the file is not an identity, and `as_trial` synchronises as the file would."""
     from conftest import make_recording
 
+    from mmcd_data.dataset.samples import trial_samples
     from mmcd_data.mcap.trial_io import read_recording
-    from mmcd_data.samples import trial_samples
-    from mmcd_data.sync import SyncConfig, synchronise
+    from mmcd_data.recording.sync import SyncConfig, synchronise
 
     trial = synchronise(make_recording(n_frames=5, agents=("ego", "cav1")), SyncConfig())
     write_trial(trial, tmp_path / "t.mcap")

@@ -9,17 +9,17 @@ import pytest
 import webdataset as wds
 
 from mmcd_data import schema
+from mmcd_data.dataset.manifest import read_manifest
+from mmcd_data.dataset.samples import decode_npy
 from mmcd_data.ingest.dataset import IngestConfig
 from mmcd_data.ingest.dataset import run as ingest
-from mmcd_data.manifest import read_manifest
+from mmcd_data.inspect.verify import verify
 from mmcd_data.mcap.trial_io import read_recording
-from mmcd_data.samples import decode_npy
 from mmcd_data.sim.generate import GenerateConfig
 from mmcd_data.sim.generate import run as generate
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
-from mmcd_data.split import SplitConfig
-from mmcd_data.split import run as split
-from mmcd_data.verify import verify
+from mmcd_data.split.trials import SplitConfig
+from mmcd_data.split.trials import run as split
 
 SCENARIOS = ("overtaking", "aerial_left_turn")
 

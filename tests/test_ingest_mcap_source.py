@@ -11,7 +11,7 @@ from test_ingest import (
 )
 
 from mmcd_data import schema
-from mmcd_data.manifest import read_manifest
+from mmcd_data.dataset.manifest import read_manifest
 
 
 def test_lidar_time_going_backwards_in_an_mcap_source_is_quarantined(tmp_path):

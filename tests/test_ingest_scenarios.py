@@ -11,7 +11,8 @@ import pytest
 from ros2_synthetic import write_carla_bag
 from synthetic_trial import make_trial
 
-from mmcd_data import manifest, schema
+from mmcd_data import schema
+from mmcd_data.dataset import manifest
 from mmcd_data.errors import UserError
 from mmcd_data.ingest.dataset import IngestConfig, run, sync_digest
 from mmcd_data.mcap.trial_io import write_trial

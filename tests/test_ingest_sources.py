@@ -20,11 +20,11 @@ from synthetic_trial import make_trial
 from test_sources_coopernaut import BRAKE, CAV, FRAMES, build_episode
 
 from mmcd_data import schema
+from mmcd_data.dataset.manifest import read_manifest
+from mmcd_data.dataset.samples import decode_npy
 from mmcd_data.errors import UserError
 from mmcd_data.ingest.dataset import IngestConfig, run
-from mmcd_data.manifest import read_manifest
 from mmcd_data.mcap.trial_io import write_trial
-from mmcd_data.samples import decode_npy
 
 
 def ingest(src, out, **kw):

@@ -17,10 +17,10 @@ from test_ingest import rewrite_mcap
 from test_sources_coopernaut import CAV, EGO, FRAMES, build_episode
 
 from mmcd_data import schema
+from mmcd_data.dataset.manifest import read_absent, read_manifest
+from mmcd_data.dataset.samples import decode_npy
 from mmcd_data.ingest.dataset import IngestConfig, run
-from mmcd_data.manifest import read_absent, read_manifest
 from mmcd_data.mcap.trial_io import write_trial
-from mmcd_data.samples import decode_npy
 
 GOOD = "overtaking-0000"
 
@@ -398,7 +398,7 @@ def test_jpeg_that_decodes_only_with_libjpeg_warnings_is_corrupt(capfd):
     from synthetic_trial import make_jpeg
 
     from mmcd_data.errors import DataError
-    from mmcd_data.validate import check_jpeg
+    from mmcd_data.recording.validate import check_jpeg
 
     data = make_jpeg(1)
     check_jpeg("t.mcap", "/ego/camera message 0", data, (32, 24))

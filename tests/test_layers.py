@@ -29,7 +29,8 @@ CONTRACTS = {
     #   below training and evaluation, and may import neither;
     # - `families.stg` is the STG baseline's network and graphs, without a procedure (fit and
     #   eval are `families.stg_run`'s): the closed loop (`evaluation.online`) drives with it as
-    #   it drives with `nets`, so it sits below evaluation too.
+    #   it drives with `nets`, so it sits below evaluation too, with its input, the object graphs
+    #   (`families.object_graph`).
     "mmcd_model rooms": {
         "layers": [
             ["mmcd_model.evaluation.reproduce"],
@@ -37,7 +38,7 @@ CONTRACTS = {
             ["mmcd_model.training.*", "mmcd_model.evaluation.*"],
             [
                 "mmcd_model.training.distributed|mmcd_model.evaluation.metrics"
-                "|mmcd_model.families.stg"
+                "|mmcd_model.families.stg|mmcd_model.families.object_graph"
             ],
             ["mmcd_model.data.*"],
             ["mmcd_model.nets.*"],
@@ -62,6 +63,25 @@ CONTRACTS = {
             ["mmcd_model.families.dispatch"],
             ["mmcd_model.families.aml", "mmcd_model.families.stg_run|mmcd_model.families.stg"],
             ["mmcd_model.training.train", "mmcd_model.evaluation.evaluate"],
+        ],
+        "independent": True,
+    },
+    # The rooms of mmcd_data (docs/architecture.md §3.1): the commands on a dataset (inspect, the
+    # split) over the probe, which split runs when it builds case C and which reads case folders;
+    # the case folders, ingest and the generator over the source adapters, over our MCAP profile,
+    # over the checks and synchronisation of a recording, over the dataset's members, over file
+    # plumbing, the figures' helpers and geometry. `schema`, `errors` and `trial` stand at the top
+    # of the package and below every room.
+    "mmcd_data rooms": {
+        "layers": [
+            ["mmcd_data.inspect.*", "mmcd_data.split.trials"],
+            ["mmcd_data.probe.*"],
+            ["mmcd_data.split.*", "mmcd_data.ingest.*", "mmcd_data.sim.*"],
+            ["mmcd_data.sources.*"],
+            ["mmcd_data.mcap.*"],
+            ["mmcd_data.recording.*"],
+            ["mmcd_data.dataset.*"],
+            ["mmcd_data.io.*", "mmcd_data.report.*", "mmcd_data.geometry.*"],
         ],
         "independent": True,
     },
@@ -92,11 +112,6 @@ CONTRACTS = {
         "independent": True,
     },
 }
-
-# Edges allowed to break a rule: none. Kept as an explicit, empty set so that an exception has to
-# be written down here, with its reason, rather than slip in.
-KNOWN_BACK_EDGES: set[tuple[str, str]] = set()
-
 
 def module_files() -> dict[str, Path]:
     """Dotted module name → source file, for every module of the three packages."""
@@ -270,12 +285,6 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
-def _without_known(graph: dict[str, set[str]]) -> dict[str, set[str]]:
-    return {
-        a: {b for b in targets if (a, b) not in KNOWN_BACK_EDGES} for a, targets in graph.items()
-    }
-
-
 @pytest.fixture(scope="module")
 def graph() -> dict[str, set[str]]:
     return import_graph()
@@ -283,30 +292,24 @@ def graph() -> dict[str, set[str]]:
 
 def test_the_graph_covers_all_three_packages(graph):
     assert {m.split(".")[0] for m in graph} == set(PACKAGES)
-    assert "mmcd_data.schema" in graph["mmcd_data.sync"]  # a module-level import
+    assert "mmcd_data.schema" in graph["mmcd_data.recording.sync"]  # a module-level import
     assert "mmcd_model.training.train" in graph["cli.model_commands"]  # an import inside a function
 
 
 def test_no_lower_layer_imports_a_higher_one(graph):
-    assert layer_violations(graph) - KNOWN_BACK_EDGES == set()
+    assert layer_violations(graph) == set()
 
 
 def test_no_private_name_of_another_module_is_used(graph):
-    assert private_uses(graph) - KNOWN_BACK_EDGES == set()
+    assert private_uses(graph) == set()
 
 
 def test_package_contracts_hold(graph):
-    assert contract_violations(graph) - KNOWN_BACK_EDGES == set()
+    assert contract_violations(graph) == set()
 
 
 def test_no_import_cycle(graph):
-    assert cycles(_without_known(graph)) == []
-
-
-def test_every_known_back_edge_still_exists(graph):
-    """An allow-list entry whose edge is gone must be deleted, so the list only shrinks."""
-    edges = {(a, b) for a, targets in graph.items() for b in targets}
-    assert KNOWN_BACK_EDGES - edges == set()
+    assert cycles(graph) == []
 
 
 def test_the_checks_catch_what_they_forbid():
@@ -336,6 +339,14 @@ def test_the_checks_catch_what_they_forbid():
             "mmcd_model.training.train",
             "mmcd_model.families.dispatch",
         },
+        # the rooms of mmcd_data: file plumbing that reads a dataset member, two generator-level
+        # rooms that know each other, the split command above the probe (allowed)
+        "mmcd_data.io.atomic": {"mmcd_data.dataset.card"},
+        "mmcd_data.dataset.card": set(),
+        "mmcd_data.sim.generate": {"mmcd_data.ingest.dataset"},
+        "mmcd_data.ingest.dataset": set(),
+        "mmcd_data.split.trials": {"mmcd_data.probe.learnability"},
+        "mmcd_data.probe.learnability": set(),
     }
     assert layer_violations(bad) == {("mmcd_data.a", "mmcd_model.b")}
     assert private_uses(bad) == {("mmcd_data.a", "mmcd_data.c._hidden")}
@@ -347,8 +358,17 @@ def test_the_checks_catch_what_they_forbid():
         ("mmcd_model.nets", "mmcd_model.data.loader"),
         ("mmcd_model.data.loader", "mmcd_model.training.trainer"),
         ("mmcd_model.evaluation.metrics", "mmcd_model.evaluation.stress"),
+        ("mmcd_data.io.atomic", "mmcd_data.dataset.card"),
+        ("mmcd_data.sim.generate", "mmcd_data.ingest.dataset"),
     }
     assert cycles(bad) == [["mmcd_data.a", "mmcd_model.b"]]
+
+
+def test_mmcd_data_keeps_only_the_contract_at_its_top():
+    """Every module of mmcd_data lives in a room (docs/architecture.md §3.1) but the contract's
+    names (`schema`), its errors and its in-memory shapes (`trial`)."""
+    top = {p.stem for p in (ROOT / "mmcd_data").glob("*.py")}
+    assert top == {"__init__", "schema", "errors", "trial"}
 
 
 def test_lazy_and_relative_imports_are_read(tmp_path):

@@ -1,4 +1,5 @@
-"""Training targets from the recording's own LiDAR (mmcd_data.lidar_targets, docs/data-contract.md
+"""Training targets from the recording's own LiDAR (mmcd_data.dataset.lidar_targets,
+docs/data-contract.md
 §4.3): a known point lands at its pixel and depth and in its bird's-eye cell; `split` writes them
 into the train split of every case with RGB and nowhere else; a sample without a LiDAR gets none
 and the card and `fit` say so; the heads change the loss, not the deployed model, and resume
@@ -14,9 +15,11 @@ import pytest
 import torch
 from split_fixtures import build_dataset
 
-from mmcd_data import card, cases, lidar_targets, manifest, samples, schema, shards
-from mmcd_data.split import SplitConfig, run
-from mmcd_data.verify import verify
+from mmcd_data import schema
+from mmcd_data.dataset import card, lidar_targets, manifest, samples, shards
+from mmcd_data.inspect.verify import verify
+from mmcd_data.split import cases
+from mmcd_data.split.trials import SplitConfig, run
 from mmcd_model.data import loader
 from mmcd_model.data.batch import model_view
 from mmcd_model.data.case_folder import open_split

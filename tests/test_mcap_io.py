@@ -324,7 +324,7 @@ def test_writer_bytes_equal_mcap_library_writer(tmp_path, points):
 
 
 def _synchronised(path, sync, chunks):
-    from mmcd_data.sync import synchronise
+    from mmcd_data.recording.sync import synchronise
 
     return synchronise(read_recording(path, chunks), sync)
 
@@ -342,7 +342,7 @@ def test_canonical_trial_rewrites_bit_identically(tmp_path):
     reader kept: the source's own bytes, every chunk reused; a fresh compression of the same
     content (quaternions kept, no chunk reuse) gives those bytes too."""
     from mmcd_data.mcap.profile import SourceChunks
-    from mmcd_data.sync import SyncConfig
+    from mmcd_data.recording.sync import SyncConfig
 
     src = tmp_path / "src.mcap"
     write_trial(general_trial(n_frames=5, n_points=30_000), src)
@@ -369,7 +369,7 @@ def test_any_sync_change_gives_a_freshly_compressed_chunk(tmp_path, monkeypatch)
     compressed anew and the file equals a write without chunk reuse (and not the source)."""
     from mmcd_data.mcap.profile import SourceChunks
     from mmcd_data.mcap.writer import ProfileWriter
-    from mmcd_data.sync import SyncConfig
+    from mmcd_data.recording.sync import SyncConfig
 
     src = tmp_path / "src.mcap"
     write_trial(general_trial(n_frames=5, n_points=30_000), src)

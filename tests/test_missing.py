@@ -1,12 +1,12 @@
 """A figure that was not measured (None or NaN): one test, one way to print it
-(mmcd_data.missing)."""
+(mmcd_data.report.missing)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from mmcd_data.missing import MISSING, format_figure, is_missing
+from mmcd_data.report.missing import MISSING, format_figure, is_missing
 
 
 @pytest.mark.parametrize("value", [None, math.nan, np.float32("nan"), np.float64("nan")])

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from mmcd_data import metrics as data_metrics
+from mmcd_data.report import metrics as data_metrics
 from mmcd_model.evaluation.metrics import (
     OVERALL,
     accident_detection_rate,

@@ -1,4 +1,5 @@
-"""Object graphs of the STG baseline (mmcd_data/object_graph.py): a synthetic scene with known boxes
+"""Object graphs of the STG baseline (mmcd_model/families/object_graph.py): a synthetic scene with
+known boxes
 gives the right nodes, edges and ego-frame positions; PS is the serialized message's length."""
 
 from __future__ import annotations
@@ -6,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mmcd_data import object_graph as og
 from mmcd_data.sim.sensors import OPTICAL_TO_BODY, CameraSpec, mount, pose_matrix
+from mmcd_model.families import object_graph as og
 
 CAMERA = CameraSpec(width=192, height=128, hfov_deg=90.0)
 CAMERA_DICT = {

@@ -25,8 +25,9 @@ from typer.testing import CliRunner
 
 from cli.data import app as data_app
 from cli.model import app as model_app
-from mmcd_data import object_store, schema, writer_lock
+from mmcd_data import schema
 from mmcd_data.errors import UserError
+from mmcd_data.io import object_store, writer_lock
 from mmcd_data.mcap.trial_io import write_trial
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

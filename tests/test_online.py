@@ -1,7 +1,7 @@
 """A trained model in the loop (mmcd_model/evaluation/online.py, docs/model.md §13): the batch a
 model gets for a live frame of an episode is the batch eval's loader gives for the same frame of
 the recorded trial, tensor for tensor (`torch.equal`), because both are made by the same calls
-(mmcd_data/canonical.py, the case mask, the loader's decoder).
+(mmcd_data/ingest/canonical.py, the case mask, the loader's decoder).
 
 The world: two tiny red_light trials with depth, generated, ingested twice (the defaults, and a
 LiDAR budget and a communication range that bite), split into cases A–D and the solo ones; a
@@ -26,15 +26,15 @@ from typer.testing import CliRunner
 from cli.data import app as data_app
 from cli.model import app as model_app
 from mmcd_data import schema
+from mmcd_data.dataset.shards import iter_shard
 from mmcd_data.errors import UserError
 from mmcd_data.ingest.dataset import IngestConfig
-from mmcd_data.shards import iter_shard
+from mmcd_data.recording.sync import SyncConfig
 from mmcd_data.sim.episode import EpisodeOptions, run_episode, run_episodes
 from mmcd_data.sim.generate import GenerateConfig, trial_specs
 from mmcd_data.sim.generate import run as generate
 from mmcd_data.sim.policies import Expert
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
-from mmcd_data.sync import SyncConfig
 from mmcd_model.data import loader
 from mmcd_model.evaluation import online, perturb
 from mmcd_model.evaluation.metrics import predictions

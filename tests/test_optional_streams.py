@@ -19,12 +19,13 @@ from ros2_synthetic import (
     write_carla_bag,
 )
 
-from mmcd_data import schema, shards
-from mmcd_data.card import optional_streams
+from mmcd_data import schema
+from mmcd_data.dataset import shards
+from mmcd_data.dataset.card import optional_streams
+from mmcd_data.dataset.samples import decode_npy
 from mmcd_data.errors import DataError
 from mmcd_data.ingest.dataset import IngestConfig
 from mmcd_data.ingest.dataset import run as ingest
-from mmcd_data.samples import decode_npy
 from mmcd_data.sources import FORMAT_ROSBAG2, SourceItem, SourceOptions, load
 
 # the measured case: an 80 × 60 depth camera beside a 160 × 120 rgb_front

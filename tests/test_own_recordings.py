@@ -23,7 +23,8 @@ from typer.testing import CliRunner
 
 from cli.data import app as data_app
 from cli.model import app as model_app
-from mmcd_data import manifest, schema
+from mmcd_data import schema
+from mmcd_data.dataset import manifest
 from mmcd_data.mcap.trial_io import read_recording
 from mmcd_data.sim.generate import GenerateConfig
 from mmcd_data.sim.generate import run as generate

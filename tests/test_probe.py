@@ -13,10 +13,11 @@ from synthetic_trial import make_pose
 from typer.testing import CliRunner
 
 from cli.data import app
-from mmcd_data import schema, split
-from mmcd_data.metrics import accident_detection_rate, imitation_rate
+from mmcd_data import schema
 from mmcd_data.probe import card_section, learnability
 from mmcd_data.probe.features import ORACLE_FEATURES, GridSpec, oracle_features, points_in_ego
+from mmcd_data.report.metrics import accident_detection_rate, imitation_rate
+from mmcd_data.split import trials
 
 SCENARIOS = ("left_turn", "overtaking")
 
@@ -25,7 +26,7 @@ SCENARIOS = ("left_turn", "overtaking")
 def dataset(module_tmp_path):
     root = module_tmp_path / "ds"
     build_probe_dataset(root, SCENARIOS)
-    split.run(split.SplitConfig(dataset=root, cases=("C", "D"), train=2, test=2, probe=False))
+    trials.run(trials.SplitConfig(dataset=root, cases=("C", "D"), train=2, test=2, probe=False))
     return root
 
 
@@ -113,7 +114,7 @@ def test_case_without_lidar_in_test_skips_lidar_probes(dataset, tmp_path):
 def test_oracle_without_ground_truth_is_reported_not_run(tmp_path):
     root = tmp_path / "ds"
     build_probe_dataset(root, ("overtaking",), trials=2, frames=10, hazard_truth=False)
-    split.run(split.SplitConfig(dataset=root, cases=("C",), train=1, test=1, probe=False))
+    trials.run(trials.SplitConfig(dataset=root, cases=("C",), train=1, test=1, probe=False))
     res = learnability.run(learnability.ProbeConfig(dataset=root))
     oracle = res["scenarios"]["overtaking"]["probes"]["oracle"]
     assert (
@@ -129,7 +130,7 @@ def test_oracle_without_ground_truth_is_reported_not_run(tmp_path):
 def test_split_of_case_c_writes_probe_and_card_section(tmp_path):
     root = tmp_path / "ds"
     build_probe_dataset(root, ("overtaking",), trials=2, frames=10)
-    split.run(split.SplitConfig(dataset=root, cases=("C",), train=1, test=1))
+    trials.run(trials.SplitConfig(dataset=root, cases=("C",), train=1, test=1))
     assert (root / schema.CASES_DIR / "C" / learnability.PROBE_FILE).exists()
     assert "overtaking" in card_section.parse(
         (root / schema.CASES_DIR / "C" / schema.DATASET_CARD).read_text()
@@ -200,7 +201,7 @@ def test_metrics_on_plain_arrays():
 def test_cli_missing_shard_is_one_line_error(tmp_path):
     root = tmp_path / "ds"
     build_probe_dataset(root, ("overtaking",), trials=2, frames=6)
-    split.run(split.SplitConfig(dataset=root, cases=("C",), train=1, test=1, probe=False))
+    trials.run(trials.SplitConfig(dataset=root, cases=("C",), train=1, test=1, probe=False))
     victim = sorted((root / schema.CASES_DIR / "C" / "test").glob("*.tar"))[0]
     victim.unlink()
     res = CliRunner().invoke(app, ["probe", str(root)])

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mmcd_data.quaternion import pose_from_xyz_yaw
+from mmcd_data.geometry.quaternion import pose_from_xyz_yaw
 from mmcd_data.sources.registration import register_depth
 from mmcd_data.trial import CameraIntrinsics
 

@@ -1,12 +1,14 @@
-"""meta.json: its keys declared once in schema, and the one reader (mmcd_data.sample_meta)."""
+"""meta.json: its keys declared once in schema, and the one reader
+(mmcd_data.dataset.sample_meta)."""
 
 import numpy as np
 import pytest
 from synthetic_trial import make_trial
 
-from mmcd_data import sample_meta, schema
+from mmcd_data import schema
+from mmcd_data.dataset import sample_meta
+from mmcd_data.dataset.samples import trial_samples
 from mmcd_data.errors import DataError
-from mmcd_data.samples import trial_samples
 
 META_KEYS = {v for k, v in vars(schema).items() if k.startswith("META_")}
 

@@ -13,10 +13,9 @@ import webdataset as wds
 from synthetic_trial import make_trial
 
 from mmcd_data import schema
-from mmcd_data.errors import DataError
-from mmcd_data.manifest import read_manifest, write_manifest
-from mmcd_data.samples import decode_npy, trial_samples
-from mmcd_data.shards import (
+from mmcd_data.dataset.manifest import read_manifest, write_manifest
+from mmcd_data.dataset.samples import decode_npy, trial_samples
+from mmcd_data.dataset.shards import (
     check_member_name,
     encode_sample,
     iter_shard,
@@ -25,6 +24,7 @@ from mmcd_data.shards import (
     shard_plan,
     write_shards,
 )
+from mmcd_data.errors import DataError
 
 
 def samples(n=5, agents=("ego", "cav1")):
@@ -238,7 +238,7 @@ def test_manifest_round_trip_deterministic(tmp_path):
     ],
 )
 def test_packed_tar_header_equals_tarfile(name, size):
-    from mmcd_data.shards import _tarfile_header, tar_header
+    from mmcd_data.dataset.shards import _tarfile_header, tar_header
 
     assert tar_header(name, size) == _tarfile_header(name, size)
 
@@ -246,7 +246,7 @@ def test_packed_tar_header_equals_tarfile(name, size):
 def test_card_with_splits_counts_rows_per_split(tmp_path):
     import yaml
 
-    from mmcd_data.card import write_card
+    from mmcd_data.dataset.card import write_card
 
     def row(i, side):
         return {
@@ -285,7 +285,7 @@ def test_card_with_splits_counts_rows_per_split(tmp_path):
 
 
 def test_meta_json_turns_non_finite_values_into_null():
-    from mmcd_data.samples import encode_json
+    from mmcd_data.dataset.samples import encode_json
 
     assert json.loads(
         encode_json({"ttc": float("inf"), "v": np.array([1.5, np.nan]), "n": np.int64(3)})

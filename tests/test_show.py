@@ -10,8 +10,7 @@ from synthetic_trial import make_trial
 from typer.testing import CliRunner
 
 from cli.data import app
-from mmcd_data.mcap.trial_io import read_recording, write_trial
-from mmcd_data.show import (
+from mmcd_data.inspect.show import (
     BOX_EDGES,
     SHEET_SIZE_PX,
     ShowConfig,
@@ -22,6 +21,7 @@ from mmcd_data.show import (
     render_sheet,
     run,
 )
+from mmcd_data.mcap.trial_io import read_recording, write_trial
 
 
 def test_sheet_renders_at_the_expected_size(tmp_path):

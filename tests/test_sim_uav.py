@@ -69,8 +69,8 @@ def test_the_left_turn_uav_sees_the_whole_stretch_where_the_platoon_waits_for_th
     (position, height, pitch; drift left out, it moves the UAV by at most 2 m), at least 12.5–32 m
     of that stretch, at a car's mid-height, projects inside the UAV camera's image (the station's
     ±3 m and its height move the ends; most draws cover all of it)."""
+    from mmcd_data.dataset.view_targets import project
     from mmcd_data.sim.scenarios import build_scene
-    from mmcd_data.view_targets import project
 
     cam = CameraSpec(hfov_deg=sensors.AERIAL_HFOV_DEG).intrinsics()
     k = cam.matrix()

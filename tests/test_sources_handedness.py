@@ -3,7 +3,7 @@ applies at the edge."""
 
 import numpy as np
 
-from mmcd_data.quaternion import quaternion_from_matrix
+from mmcd_data.geometry.quaternion import quaternion_from_matrix
 from mmcd_data.sources.handedness import (
     carla_rotation_matrix,
     carla_transform_to_pose,

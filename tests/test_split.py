@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from mmcd_data import pins, split
 from mmcd_data.errors import UserError
-from mmcd_data.split import SplitConfig
+from mmcd_data.split import pins, trials
+from mmcd_data.split.trials import SplitConfig
 
 
 def rows_for(trials: dict[str, dict[str, bool]], frames: int = 3) -> list[dict]:
@@ -35,14 +35,14 @@ def scenario_trials(scenario: str, n: int, n_braking: int) -> dict[str, bool]:
 
 def test_trials_by_scenario_marks_a_trial_braking_if_any_row_brakes():
     rows = rows_for({"left_turn": {"left_turn-0000": True, "left_turn-0001": False}})
-    assert split.trials_by_scenario(rows) == {
+    assert trials.trials_by_scenario(rows) == {
         "left_turn": {"left_turn-0000": True, "left_turn-0001": False}
     }
 
 
 def test_default_split_is_12_12_disjoint_and_stratified():
     flags = scenario_trials("overtaking", 24, 6)
-    lists = split.split_scenario("overtaking", flags, 12, 12, seed=0)
+    lists = trials.split_scenario("overtaking", flags, 12, 12, seed=0)
     train, test = set(lists["train"]), set(lists["test"])
     assert len(train) == len(test) == 12 and not train & test and lists["unused"] == []
     assert train | test == set(flags)
@@ -52,15 +52,15 @@ def test_default_split_is_12_12_disjoint_and_stratified():
 
 def test_split_is_seeded():
     flags = scenario_trials("red_light", 24, 5)
-    a = split.split_scenario("red_light", flags, 12, 12, seed=1)
-    assert a == split.split_scenario("red_light", flags, 12, 12, seed=1)
-    others = [split.split_scenario("red_light", flags, 12, 12, seed=s) for s in range(2, 6)]
+    a = trials.split_scenario("red_light", flags, 12, 12, seed=1)
+    assert a == trials.split_scenario("red_light", flags, 12, 12, seed=1)
+    others = [trials.split_scenario("red_light", flags, 12, 12, seed=s) for s in range(2, 6)]
     assert any(o != a for o in others)
 
 
 def test_extra_trials_are_listed_unused_and_stratification_holds():
     flags = scenario_trials("overtaking", 30, 10)
-    lists = split.split_scenario("overtaking", flags, 12, 12, seed=3)
+    lists = trials.split_scenario("overtaking", flags, 12, 12, seed=3)
     assert len(lists["unused"]) == 6
     assert sorted(lists["train"] + lists["test"] + lists["unused"]) == sorted(flags)
     assert [sum(flags[t] for t in lists[b]) for b in ("train", "test", "unused")] == [4, 4, 2]
@@ -68,7 +68,7 @@ def test_extra_trials_are_listed_unused_and_stratification_holds():
 
 def test_two_trials_split_one_one():
     flags = {"t-0000": True, "t-0001": False}
-    lists = split.split_scenario("s", flags, 1, 1, seed=0)
+    lists = trials.split_scenario("s", flags, 1, 1, seed=0)
     assert sorted(lists["train"] + lists["test"]) == ["t-0000", "t-0001"]
     assert len(lists["train"]) == len(lists["test"]) == 1
 
@@ -76,7 +76,7 @@ def test_two_trials_split_one_one():
 def test_ties_do_not_always_favour_train():
     # One braking and one steady trial split 1/1: which side brakes is a seeded coin, not fixed.
     sides = {
-        tuple(split.split_scenario(f"s{i}", {"a": True, "b": False}, 1, 1, seed=0)["test"])
+        tuple(trials.split_scenario(f"s{i}", {"a": True, "b": False}, 1, 1, seed=0)["test"])
         for i in range(20)
     }
     assert sides == {("a",), ("b",)}
@@ -86,7 +86,7 @@ def test_with_two_braking_trials_both_sides_get_one():
     # 2 braking of 8, 1/1 split: the proportional share would leave a side (or both) without any.
     for seed in range(10):
         flags = scenario_trials("left_turn", 8, 2)
-        lists = split.split_scenario("left_turn", flags, 1, 1, seed=seed)
+        lists = trials.split_scenario("left_turn", flags, 1, 1, seed=seed)
         assert [sum(flags[t] for t in lists[b]) for b in ("train", "test")] == [1, 1]
         assert len(lists["unused"]) == 6
 
@@ -95,13 +95,13 @@ def test_fewer_trials_than_asked_is_a_clear_error():
     with pytest.raises(
         UserError, match=r"'overtaking' has 10 trials, fewer than the 12 train \+ 12 test"
     ):
-        split.split_scenario("overtaking", scenario_trials("overtaking", 10, 2), 12, 12, seed=0)
+        trials.split_scenario("overtaking", scenario_trials("overtaking", 10, 2), 12, 12, seed=0)
 
 
 @pytest.mark.parametrize("n, share, sizes", [(5, 0.5, (2, 3)), (3, 0.5, (1, 2)), (2, 0.9, (1, 1)),
                                               (24, 0.5, (12, 12)), (10, 0.25, (7, 3))])  # fmt: skip
 def test_a_test_share_sizes_each_scenario_rounding_half_up(n, share, sizes):
-    assert split.shared_sizes("s", n, share) == sizes
+    assert trials.shared_sizes("s", n, share) == sizes
 
 
 def test_a_test_share_splits_scenarios_of_different_sizes_and_is_pinned(tmp_path):
@@ -111,7 +111,7 @@ def test_a_test_share_splits_scenarios_of_different_sizes_and_is_pinned(tmp_path
             "unknown": scenario_trials("unknown", 4, 2),
         }
     )
-    pin = split.resolve_pin(SplitConfig(dataset=tmp_path, test_share=0.5), rows)
+    pin = trials.resolve_pin(SplitConfig(dataset=tmp_path, test_share=0.5), rows)
     sizes = {s: (len(v["train"]), len(v["test"])) for s, v in pin["scenarios"].items()}
     assert sizes == {"overtaking": (3, 4), "unknown": (2, 2)}
     assert pin["test_share"] == 0.5 and pin["train"] is None and pin["test"] is None
@@ -121,17 +121,17 @@ def test_a_test_share_splits_scenarios_of_different_sizes_and_is_pinned(tmp_path
         set(v["braking"]) & set(v["train"]) and set(v["braking"]) & set(v["test"])
         for v in pin["scenarios"].values()
     )
-    assert split.resolve_pin(SplitConfig(dataset=tmp_path), rows) == pin  # reused
+    assert trials.resolve_pin(SplitConfig(dataset=tmp_path), rows) == pin  # reused
     with pytest.raises(UserError, match=r"test_share 0.25 \(pinned 0.5\)"):
-        split.resolve_pin(SplitConfig(dataset=tmp_path, test_share=0.25), rows)
+        trials.resolve_pin(SplitConfig(dataset=tmp_path, test_share=0.25), rows)
     with pytest.raises(UserError, match=r"train 2 \(pinned None\)"):
-        split.resolve_pin(SplitConfig(dataset=tmp_path, train=2, test=2), rows)
+        trials.resolve_pin(SplitConfig(dataset=tmp_path, train=2, test=2), rows)
 
 
 def test_a_test_share_needs_two_trials_and_no_sizes():
     rows = rows_for({"tiny": scenario_trials("tiny", 1, 0)})
     with pytest.raises(UserError, match="'tiny' has 1 trial.*at least 2 per scenario"):
-        split.make_pin(split.trials_by_scenario(rows), 12, 12, 0, test_share=0.5)
+        trials.make_pin(trials.trials_by_scenario(rows), 12, 12, 0, test_share=0.5)
     with pytest.raises(UserError, match="--test-share sizes both sides"):
         SplitConfig(dataset="d", test_share=0.5, train=3)
     with pytest.raises(UserError, match="between 0 and 1"):
@@ -140,7 +140,7 @@ def test_a_test_share_needs_two_trials_and_no_sizes():
 
 def test_the_size_error_offers_a_share():
     with pytest.raises(UserError, match="--train 3 --test 3.*--test-share 0.5"):
-        split.split_scenario("unknown", scenario_trials("unknown", 6, 2), 12, 12, seed=0)
+        trials.split_scenario("unknown", scenario_trials("unknown", 6, 2), 12, 12, seed=0)
 
 
 def test_pin_is_written_then_reused(tmp_path):
@@ -151,23 +151,23 @@ def test_pin_is_written_then_reused(tmp_path):
         }
     )
     cfg = SplitConfig(dataset=tmp_path, seed=5, train=3, test=3)
-    pin = split.resolve_pin(cfg, rows)
+    pin = trials.resolve_pin(cfg, rows)
     path = tmp_path / pins.SPLIT_PIN_FILE
     assert json.loads(path.read_text()) == pin
     assert pin["seed"] == 5 and set(pin["scenarios"]) == {"overtaking", "left_turn"}
     before = path.read_bytes()
     # Seed and sizes left out follow the pin; the file is reused as is.
-    assert split.resolve_pin(SplitConfig(dataset=tmp_path), rows) == pin
+    assert trials.resolve_pin(SplitConfig(dataset=tmp_path), rows) == pin
     assert path.read_bytes() == before
 
 
 def test_a_different_seed_with_a_pin_is_refused_not_resplit(tmp_path):
     rows = rows_for({"overtaking": scenario_trials("overtaking", 8, 2)})
-    pin = split.resolve_pin(SplitConfig(dataset=tmp_path, seed=0, train=4, test=4), rows)
+    pin = trials.resolve_pin(SplitConfig(dataset=tmp_path, seed=0, train=4, test=4), rows)
     with pytest.raises(UserError, match=r"seed 9 \(pinned 0\).*--repin"):
-        split.resolve_pin(SplitConfig(dataset=tmp_path, seed=9), rows)
+        trials.resolve_pin(SplitConfig(dataset=tmp_path, seed=9), rows)
     assert pins.read(tmp_path / pins.SPLIT_PIN_FILE, pins.SPLIT_FORMAT) == pin
-    repinned = split.resolve_pin(
+    repinned = trials.resolve_pin(
         SplitConfig(dataset=tmp_path, seed=9, train=3, test=3, repin=True), rows
     )
     assert (
@@ -179,17 +179,17 @@ def test_a_different_seed_with_a_pin_is_refused_not_resplit(tmp_path):
 def test_a_pin_that_no_longer_matches_the_dataset_is_refused(tmp_path):
     pin_file = tmp_path / "elsewhere" / "split.json"
     rows = rows_for({"overtaking": scenario_trials("overtaking", 4, 1)})
-    split.resolve_pin(SplitConfig(dataset=tmp_path, train=2, test=2, pin=pin_file), rows)
+    trials.resolve_pin(SplitConfig(dataset=tmp_path, train=2, test=2, pin=pin_file), rows)
     assert pin_file.exists() and not (tmp_path / pins.SPLIT_PIN_FILE).exists()
     grown = rows + rows_for({"overtaking": {"overtaking-0099": False}})
     with pytest.raises(UserError, match="trials not in the pin: overtaking-0099"):
-        split.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), grown)
+        trials.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), grown)
     relabelled = [{**r, "brake": 0} for r in rows]
     with pytest.raises(UserError, match="braking changed since pinning for overtaking-0000"):
-        split.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), relabelled)
+        trials.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), relabelled)
     shrunk = [r for r in rows if r["trial_id"] != "overtaking-0003"]
     with pytest.raises(UserError, match="pinned trials not in the dataset: overtaking-0003"):
-        split.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), shrunk)
+        trials.resolve_pin(SplitConfig(dataset=tmp_path, pin=pin_file), shrunk)
 
 
 def test_a_file_that_is_not_a_pin_is_refused(tmp_path):
@@ -214,8 +214,8 @@ def test_the_committed_pins_load_and_a_pin_of_the_other_kind_is_refused():
         == {"left_turn", "overtaking", "red_light"}
     )
     # the validation trials are train trials of the pinned split
-    for scenario, trials in val_pin["scenarios"].items():
-        assert set(trials) <= set(split_pin["scenarios"][scenario]["train"])
+    for scenario, val_trials in val_pin["scenarios"].items():
+        assert set(val_trials) <= set(split_pin["scenarios"][scenario]["train"])
     with pytest.raises(
         UserError,
         match=r"builtin-seed0-val.json: not a split pin \(expected format 'mmcd.split/1'\)",
@@ -278,11 +278,12 @@ def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
     import webdataset as wds
     from split_fixtures import dataset_trial
 
-    from mmcd_data import manifest, schema
+    from mmcd_data import schema
+    from mmcd_data.dataset import manifest
     from mmcd_data.ingest.dataset import IngestConfig
     from mmcd_data.ingest.dataset import run as ingest
+    from mmcd_data.inspect.verify import verify
     from mmcd_data.mcap import trial_io
-    from mmcd_data.verify import verify
 
     recorded = {}
     for scenario, flags in {
@@ -295,7 +296,7 @@ def test_round_trip_trials_ingest_split_read_back_with_webdataset(tmp_path):
             recorded[trial.info.trial_id] = trial
     ds = tmp_path / "ds"
     ingest(IngestConfig(sources=(str(tmp_path / "src"),), out=str(ds), progress=False))
-    pin = split.run(SplitConfig(dataset=ds, cases=("C",), train=1, test=1, seed=2))
+    pin = trials.run(SplitConfig(dataset=ds, cases=("C",), train=1, test=1, seed=2))
 
     case_dir = ds / schema.CASES_DIR / "C"
     seen: dict[str, list[str]] = {s: [] for s in schema.SPLITS}

@@ -13,8 +13,8 @@ from mmcd_data.ingest.dataset import run as ingest
 from mmcd_data.sim.generate import GenerateConfig
 from mmcd_data.sim.generate import run as generate
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
-from mmcd_data.split import SplitConfig
-from mmcd_data.split import run as split
+from mmcd_data.split.trials import SplitConfig
+from mmcd_data.split.trials import run as split
 from mmcd_model.families import stg, stg_run
 
 

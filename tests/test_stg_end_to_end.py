@@ -2,7 +2,8 @@
 set, ingest, split case A and A-solo, `mmcd-model fit --family stg`, and `mmcd-model eval`, which
 finds each checkpoint's family itself (an MMCD checkpoint of the same case beside it). The run
 folder holds `best.pt` and a metrics.json with every key an MMCD eval writes; PS is the mean
-length of the collaborators' messages, rebuilt here from mmcd_data/object_graph.py alone."""
+length of the collaborators' messages, rebuilt here from mmcd_model/families/object_graph.py
+alone."""
 
 from __future__ import annotations
 
@@ -15,13 +16,14 @@ from typer.testing import CliRunner
 
 from cli.data import app as data_app
 from cli.model import app as model_app
-from mmcd_data import object_graph as og
-from mmcd_data import sample_meta, schema
+from mmcd_data import schema
+from mmcd_data.dataset import sample_meta
+from mmcd_data.dataset.samples import decode_npy
+from mmcd_data.dataset.shards import iter_shard
 from mmcd_data.errors import UserError
-from mmcd_data.samples import decode_npy
-from mmcd_data.shards import iter_shard
 from mmcd_model.evaluation import evaluate
 from mmcd_model.families import dispatch
+from mmcd_model.families import object_graph as og
 from mmcd_model.nets import checkpoint as ck
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -8,9 +8,9 @@ from synthetic_trial import PERIOD_NS, make_jpeg, make_points
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError
-from mmcd_data.sync import SyncConfig, downsample, match_nearest, synchronise
+from mmcd_data.recording.sync import SyncConfig, downsample, match_nearest, synchronise
+from mmcd_data.recording.validate import validate_recording
 from mmcd_data.trial import Stamped
-from mmcd_data.validate import validate_recording
 
 
 def test_match_nearest_within_tolerance():

@@ -1,4 +1,5 @@
-"""The shared numeric validator (mmcd_data/validate.py): every number that reaches the dataset
+"""The shared numeric validator (mmcd_data/recording/validate.py): every number that reaches the
+dataset
 is finite and in range, whichever adapter read it; quaternions are refused far from unit norm."""
 
 import numpy as np
@@ -6,8 +7,12 @@ import pytest
 from conftest import CAM, make_recording
 
 from mmcd_data.errors import DataError
+from mmcd_data.recording.validate import (
+    QUATERNION_NORMALISE_TOL,
+    unit_quaternion,
+    validate_recording,
+)
 from mmcd_data.trial import CameraIntrinsics, Stamped
-from mmcd_data.validate import QUATERNION_NORMALISE_TOL, unit_quaternion, validate_recording
 
 
 def _rotate_bad(r):

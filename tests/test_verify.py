@@ -10,8 +10,9 @@ from split_fixtures import build_dataset
 from typer.testing import CliRunner
 
 from cli.data import app
-from mmcd_data import manifest, schema, shards
-from mmcd_data.verify import verify
+from mmcd_data import schema
+from mmcd_data.dataset import manifest, shards
+from mmcd_data.inspect.verify import verify
 
 TRIALS = {"overtaking": [True, False, True, False], "left_turn": [True, False]}
 
@@ -94,7 +95,7 @@ def test_a_case_shard_carrying_a_masked_modality_is_caught(dataset):
 
 
 def test_a_properly_masked_hand_built_case_passes_and_a_solo_leak_is_caught(dataset):
-    from mmcd_data import cases
+    from mmcd_data.split import cases
 
     split_of = {"overtaking-0000": "train", "overtaking-0001": "test"}
     hand_built_case(
@@ -131,7 +132,7 @@ def test_a_trial_on_both_sides_of_a_case_is_caught(dataset):
 
 
 def test_a_case_missing_frames_of_a_trial_or_off_its_recorded_split_is_caught(dataset):
-    from mmcd_data import cases
+    from mmcd_data.split import cases
 
     hand_built_case(
         dataset,

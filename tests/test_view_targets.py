@@ -1,4 +1,4 @@
-"""Auxiliary perception targets (mmcd_data.view_targets) from a sample's ground truth."""
+"""Auxiliary perception targets (mmcd_data.dataset.view_targets) from a sample's ground truth."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from mmcd_data import schema
+from mmcd_data.dataset.view_targets import MIN_PIXELS, box_centre_in_image, sample_targets
 from mmcd_data.sim.sensors import OPTICAL_TO_BODY, mount
-from mmcd_data.view_targets import MIN_PIXELS, box_centre_in_image, sample_targets
 
 CAMERA = {"width": 200, "height": 100, "fx": 100.0, "fy": 100.0, "cx": 100.0, "cy": 50.0}
 CAMERA_MOUNT = mount(OPTICAL_TO_BODY, (0.0, 0.0, 1.5))  # level, 1.5 m up
@@ -134,7 +134,7 @@ def _actors_meta(returns: dict[int, dict[str, int]]) -> dict:
 
 
 def test_vehicle_targets_keep_what_each_view_sees_nearest_first_and_place_it_around_the_ego():
-    from mmcd_data.view_targets import MIN_RETURNS, vehicle_targets
+    from mmcd_data.dataset.view_targets import MIN_RETURNS, vehicle_targets
 
     meta = _actors_meta(
         {
@@ -166,7 +166,7 @@ def test_vehicle_targets_keep_what_each_view_sees_nearest_first_and_place_it_aro
 
 
 def test_vehicle_targets_need_the_actors_and_the_agent_s_lidar_count():
-    from mmcd_data.view_targets import vehicle_targets
+    from mmcd_data.dataset.view_targets import vehicle_targets
 
     bare = _meta(None, {})
     t = vehicle_targets(bare, ["ego", "cav1"], views=2)

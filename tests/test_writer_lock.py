@@ -23,12 +23,14 @@ import pytest
 from split_fixtures import build_dataset
 from synthetic_trial import make_trial
 
-from mmcd_data import schema, split, writer_lock
+from mmcd_data import schema
 from mmcd_data.ingest.dataset import IngestConfig
 from mmcd_data.ingest.dataset import run as ingest_run
+from mmcd_data.inspect.verify import verify
+from mmcd_data.io import writer_lock
+from mmcd_data.io.writer_lock import LOCK_FILE, Holder, LockHeld
 from mmcd_data.mcap.trial_io import write_trial
-from mmcd_data.verify import verify
-from mmcd_data.writer_lock import LOCK_FILE, Holder, LockHeld
+from mmcd_data.split import trials
 from mmcd_model.training import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -149,7 +151,7 @@ def test_a_second_split_is_refused_and_so_is_an_ingest_during_a_split(tmp_path):
     build_dataset(ds, {"overtaking": [True, False, True, False]})
     proc, gate = start_gated(
         tmp_path,
-        "mmcd_data.cases.build_case",
+        "mmcd_data.split.cases.build_case",
         "cli.data",
         "split",
         str(ds),
@@ -162,8 +164,8 @@ def test_a_second_split_is_refused_and_so_is_an_ingest_during_a_split(tmp_path):
         "--no-probe",
     )
     first = wait_for_lock(ds, proc)
-    cfg = split.SplitConfig(dataset=ds, cases=("A",), train=2, test=2, probe=False)
-    refused_at_once(lambda: split.run(cfg), first, "mmcd-data split")
+    cfg = trials.SplitConfig(dataset=ds, cases=("A",), train=2, test=2, probe=False)
+    refused_at_once(lambda: trials.run(cfg), first, "mmcd-data split")
     write_sources(tmp_path / "src")
     refused_at_once(lambda: ingest(tmp_path / "src", ds), first, "mmcd-data split")
     finish(proc, gate)

@@ -11,7 +11,7 @@ Two stages, each over plain functions:
    trial built in this run is not read back: stage 1 encoded its samples as the file reads back
    (mmcd_data/mcap/readback.py, byte-equality tested); a resumed trial is read from its file.
 
-Every file is written to a temporary name and renamed (mmcd_data/atomic.py); leftovers of an
+Every file is written to a temporary name and renamed (mmcd_data/io/atomic.py); leftovers of an
 interrupted run are removed when the next starts, and on the way out of this one.
 """
 
@@ -31,16 +31,16 @@ from typing import Any
 
 from tqdm import tqdm
 
-from mmcd_data import __version__, object_store, schema, sources, writer_lock
-from mmcd_data.atomic import remove_partials, write_json, write_text
-from mmcd_data.card import (
+from mmcd_data import __version__, schema, sources
+from mmcd_data.dataset.card import (
     GROUND_TRUTH_COUNTS,
     merge_hazard,
     notes_summary,
     optional_streams,
     write_card,
 )
-from mmcd_data.engine import Done, check_engine, map_ordered
+from mmcd_data.dataset.manifest import write_manifest
+from mmcd_data.dataset.shards import EncodedSample, shard_plan, write_shards
 from mmcd_data.errors import DataError, InputRefused, UserError
 from mmcd_data.ingest.per_source import (
     NOTE,
@@ -53,9 +53,10 @@ from mmcd_data.ingest.per_source import (
 )
 from mmcd_data.ingest.presence import parse_require
 from mmcd_data.ingest.scenarios import ScenarioNames, scenario_names
-from mmcd_data.manifest import write_manifest
-from mmcd_data.shards import EncodedSample, shard_plan, write_shards
-from mmcd_data.sync import SyncConfig
+from mmcd_data.io import object_store, writer_lock
+from mmcd_data.io.atomic import remove_partials, write_json, write_text
+from mmcd_data.io.engine import Done, check_engine, map_ordered
+from mmcd_data.recording.sync import SyncConfig
 
 SIDECAR = "{trial_id}.source.json"  # next to the canonical trial: where it came from
 
@@ -81,7 +82,7 @@ class IngestConfig:
         8  # per scenario: one for each rank × worker of e.g. 2 ranks × 4 loader workers
     )
     progress: bool = True
-    engine: str = "local"  # stage 1 in local processes or as Ray tasks (mmcd_data/engine.py)
+    engine: str = "local"  # stage 1 in local processes or as Ray tasks (mmcd_data/io/engine.py)
     ray_address: str | None = (
         None  # Ray: None starts a local instance; "auto" or "ray://HOST:PORT" joins a cluster
     )
@@ -143,7 +144,7 @@ def topic_map_settings(path: str) -> str:
 
 
 class Workers:
-    """`map` in order over `n` processes (inline for one; mmcd_data/engine.py), with at most two
+    """`map` in order over `n` processes (inline for one; mmcd_data/io/engine.py), with at most two
     results per worker in flight (a trial's samples are large: never queue them all); stage 1
     may run on Ray instead (`engine`). A job's exception is raised here, in job order; leaving
     the `with` block cancels what has not started and waits for what has, so an interrupted run

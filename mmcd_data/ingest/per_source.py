@@ -17,20 +17,20 @@ from pathlib import Path
 from typing import Any
 
 from mmcd_data import sources
-from mmcd_data.canonical import canonical_samples
-from mmcd_data.card import hazard_counts
-from mmcd_data.digest import hash_stream
+from mmcd_data.dataset.card import hazard_counts
+from mmcd_data.dataset.manifest import sample_row
+from mmcd_data.dataset.samples import trial_samples
+from mmcd_data.dataset.shards import EncodedSample, encode_sample
 from mmcd_data.errors import DataError
+from mmcd_data.ingest.canonical import canonical_samples
 from mmcd_data.ingest.presence import absence_problem, absent_modalities, check_required
-from mmcd_data.manifest import sample_row
+from mmcd_data.io.digest import hash_stream
 from mmcd_data.mcap.profile import SourceChunks
 from mmcd_data.mcap.trial_io import read_recording, write_trial
-from mmcd_data.samples import trial_samples
-from mmcd_data.shards import EncodedSample, encode_sample
+from mmcd_data.recording.sync import SyncConfig, synchronise
+from mmcd_data.recording.validate import validate_recording
 from mmcd_data.sources.paths import files_under, regular_file
-from mmcd_data.sync import SyncConfig, synchronise
 from mmcd_data.trial import Recording, Trial
-from mmcd_data.validate import validate_recording
 
 NOTE = "note"  # severity of an entry for a trial that was kept
 
@@ -213,7 +213,8 @@ def check_own_scenario(job: Job, rec: Recording) -> None:
 def stage_samples(
     trial: Trial, staged: Path, sync: SyncConfig, reuse: SourceChunks | None = None
 ) -> StagedSamples:
-    """Encode the samples of the trial as its canonical file reads back (mmcd_data/canonical.py,
+    """Encode the samples of the trial as its canonical file reads back
+    (mmcd_data/ingest/canonical.py,
     which the closed loop's live frames go through too), into a temporary file next to it, so
     stage 2 copies them instead of re-reading the MCAP."""
     view, stream = canonical_samples(

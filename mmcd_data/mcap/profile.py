@@ -25,10 +25,10 @@ from mcap.records import Chunk
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from mmcd_data import __version__, schema
-from mmcd_data.quaternion import pose_from, remember, split_pose
-from mmcd_data.strict_json import encode_json  # noqa: F401 (the profile's JSON messages)
+from mmcd_data.geometry.quaternion import pose_from, remember, split_pose
+from mmcd_data.io.strict_json import encode_json  # noqa: F401 (the profile's JSON messages)
+from mmcd_data.recording.validate import unit_quaternion
 from mmcd_data.trial import CameraIntrinsics
-from mmcd_data.validate import unit_quaternion
 
 # A fixed library string (no per-machine or per-run text) keeps files byte-identical.
 LIBRARY = f"mmcd-data/{__version__}"
@@ -347,7 +347,7 @@ def decode_transforms(
 ) -> list[tuple[str, str, np.ndarray]]:
     """(parent, child, pose) of each transform; `known` collects pose bytes → quaternion. A
     quaternion far from unit norm raises ValueError; one a little off is normalised and its offset
-    appended to `normalised` (mmcd_data/validate.py `unit_quaternion`)."""
+    appended to `normalised` (mmcd_data/recording/validate.py `unit_quaternion`)."""
     out = []
     for tf in FrameTransforms.FromString(data).transforms:
         t, q = tf.translation, tf.rotation
@@ -372,7 +372,7 @@ def decode_json(data: bytes) -> Any:
 class SourceChunks:
     """What a reader saw of a source MCAP in our profile, for writing its trial again: each chunk's
     uncompressed content → the chunk (compressed bytes, CRC), and each decoded pose's matrix
-    bytes → the quaternion it came from (mmcd_data/quaternion.py)."""
+    bytes → the quaternion it came from (mmcd_data/geometry/quaternion.py)."""
 
     def __init__(self) -> None:
         self._by_size: dict[int, list[tuple[bytes, Chunk]]] = {}

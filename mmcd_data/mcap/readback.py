@@ -25,7 +25,7 @@ from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 
 from mmcd_data import schema
 from mmcd_data.mcap import profile as mp
-from mmcd_data.sync import (
+from mmcd_data.recording.sync import (
     SyncConfig,
     binarise_action,
     distance_m,
@@ -82,7 +82,8 @@ def add_agent(rec: Recording, trial: Trial, frame: Frame, agent: str, known=None
 
 def as_recording(trial: Trial, path: str, known=None) -> Recording:
     """What `read_recording` returns for the file `write_trial(trial, path, reuse)` writes, with
-    `known` = `reuse.quaternions` (the source poses' quaternions, mmcd_data/quaternion.py)."""
+    `known` = `reuse.quaternions` (the source poses' quaternions,
+    mmcd_data/geometry/quaternion.py)."""
     rec = Recording(info=trial.info, path=str(path))
     for frame in trial.frames:
         for agent in sorted(frame.agents, key=schema.agent_sort_key):
@@ -147,7 +148,7 @@ def _calibration_view(trial: Trial, known) -> tuple[dict, dict, dict]:
 def _frame_view(trial: Trial, frame: Frame, sync: SyncConfig, known) -> Frame:
     """One frame as `sync.build_frame` builds it from the read-back streams. It keeps its own
     index: a synchronised trial numbers its frames in order, so that is its position, and a trial
-    of one live frame (mmcd_data/canonical.py) keeps the frame's number in its episode."""
+    of one live frame (mmcd_data/ingest/canonical.py) keeps the frame's number in its episode."""
     names = sorted(frame.agents, key=schema.agent_sort_key)
     views = {a: _agent_view(trial, frame, a, sync, known) for a in names}
     ego = views[schema.EGO]

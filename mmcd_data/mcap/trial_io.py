@@ -9,7 +9,7 @@ Writer guarantees:
 - zstd chunks whose uncompressed content stays ≤ 1 MiB (a chunk is closed before a message
   would push it past; a single larger message gets a chunk of its own);
 - every message of a frame has log time = publish time = the frame's `t_ns`;
-- atomic: written to a temporary sibling and renamed (mmcd_data/atomic.py);
+- atomic: written to a temporary sibling and renamed (mmcd_data/io/atomic.py);
 - cheap to re-write (mmcd_data/mcap/writer.py): given what `read_recording` kept of a source in
   this profile (`SourceChunks`), poses take back the quaternions they were decoded from and a
   chunk whose content equals a source chunk takes its compressed bytes, so a trial that
@@ -33,14 +33,14 @@ from google.protobuf.message import DecodeError
 from mcap.records import Channel, Message, Metadata
 
 from mmcd_data import schema
-from mmcd_data.atomic import atomic_path
 from mmcd_data.errors import DataError
+from mmcd_data.io.atomic import atomic_path
 from mmcd_data.mcap import profile as mp
 from mmcd_data.mcap.profile import SourceChunks
 from mmcd_data.mcap.reader import iter_records
 from mmcd_data.mcap.writer import ProfileWriter
+from mmcd_data.recording.validate import normalised_note
 from mmcd_data.trial import Frame, Recording, Stamped, Trial, TrialInfo
-from mmcd_data.validate import normalised_note
 
 
 # --- writer --------------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ with two changes that make a trial cheap to write (ingest throughput, BENCHMARKS
   bytes and CRC instead of running zstd again. The equality is checked byte for byte, so the
   chunk holds exactly the content this writer would compress; with the same zstd build the file
   is bit-identical to a fresh write (tested). Poses are written with the quaternions the reader
-  decoded them from (`SourceChunks.quaternions`, mmcd_data/quaternion.py), so a trial that
+  decoded them from (`SourceChunks.quaternions`, mmcd_data/geometry/quaternion.py), so a trial that
   synchronisation left unchanged reproduces every chunk, and the file is the source's own bytes.
 
 Chunks close before their uncompressed content would pass `schema.MCAP_CHUNK_SIZE` (a single

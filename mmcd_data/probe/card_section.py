@@ -1,4 +1,5 @@
-"""The `## Probe` section of a dataset card (mmcd_data.card): the learnability probe's ADR / IR
+"""The `## Probe` section of a dataset card (mmcd_data.dataset.card): the learnability probe's ADR
+/ IR
 per scenario (mmcd_data.probe.learnability), rendered from `probe.json` and parsed back from the
 card.
 
@@ -14,9 +15,9 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
-from mmcd_data.atomic import write_text
-from mmcd_data.card import table
-from mmcd_data.missing import format_figure
+from mmcd_data.dataset.card import table
+from mmcd_data.io.atomic import write_text
+from mmcd_data.report.missing import format_figure
 
 HEADING = "## Probe"
 COLUMNS = {

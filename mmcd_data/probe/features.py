@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mmcd_data import sample_meta, samples, schema, view_targets
+from mmcd_data import schema
+from mmcd_data.dataset import sample_meta, samples, view_targets
 from mmcd_data.errors import DataError
 
 ORACLE_FEATURES = (
@@ -219,7 +220,8 @@ def rgb_slots(sample: Mapping, slots: Sequence[str], grid: GridSpec, where: str)
 # --- (d) ideal per-camera perception -------------------------------------------------------------
 def rgb_box_slots(sample: Mapping, meta: Mapping, slots: Sequence[str], where: str) -> np.ndarray:
     """What a perfect hazard detector in each camera would give, and where each camera is: per slot
-    a presence flag, whether the hazard is in view (mmcd_data.view_targets, occlusion included),
+    a presence flag, whether the hazard is in view (mmcd_data.dataset.view_targets, occlusion
+    included),
     the centre (u, v) of its projected box, and the slot's pose in the ego frame (x, y, cos and
     sin of the yaw). Zeros for an agent the sample lacks. It is told which car is the hazard, so
     it bounds from above what an RGB model can learn from single frames."""

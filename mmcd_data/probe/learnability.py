@@ -13,14 +13,15 @@ on its `test` split (the split is by trial, so no frame of a test trial is seen 
 - `rgb_ego` / `rgb_collab`: the front camera image(s) averaged to a 16 × 12 colour grid, of the
   ego alone / of the ego and every collaborator slot seen in the train split, in a fixed order.
 - `rgb_boxes`: ideal perception in those cameras — per slot, whether the hazard is in view and
-  the centre of its projected box (the auxiliary targets, mmcd_data.view_targets), and the
+  the centre of its projected box (the auxiliary targets, mmcd_data.dataset.view_targets), and the
   slot's pose in the ego frame: how learnable the label is from single RGB frames for a model
   that learns to see the hazard and knows where each view comes from (an upper bound: it is told
   which car is the hazard).
 
 The perception probes get no ego speed: the MMCD decision model sees only sensor features
 (paper §III-D), so neither does its probe. Every probe is reported with ADR (recall of brake
-frames) and IR (accuracy) from `mmcd_data.metrics`, beside the test split's drive share (the IR
+frames) and IR (accuracy) from `mmcd_data.report.metrics`, beside the test split's drive share (the
+IR
 of never braking), and pooled over scenarios as `all`.
 
 Classifiers (scikit-learn, a well-kept standard library; no tuning on the test split):
@@ -54,11 +55,11 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.model_selection import GroupKFold
 from threadpoolctl import threadpool_limits
 
-from mmcd_data import cases, manifest, object_store, progress, sample_meta, schema, view_targets
-from mmcd_data.atomic import write_json
+from mmcd_data import schema
+from mmcd_data.dataset import manifest, sample_meta, view_targets
 from mmcd_data.errors import DataError, UserError
-from mmcd_data.metrics import accident_detection_rate, balanced_accuracy, imitation_rate
-from mmcd_data.missing import is_missing
+from mmcd_data.io import object_store, progress
+from mmcd_data.io.atomic import write_json
 from mmcd_data.probe import card_section
 from mmcd_data.probe.features import (
     ORACLE_FEATURES,
@@ -68,6 +69,9 @@ from mmcd_data.probe.features import (
     rgb_box_slots,
     rgb_slots,
 )
+from mmcd_data.report.metrics import accident_detection_rate, balanced_accuracy, imitation_rate
+from mmcd_data.report.missing import is_missing
+from mmcd_data.split import cases
 
 PROBE_FORMAT = "mmcd.probe/1"
 PROBE_FILE = "probe.json"  # in the case folder by default

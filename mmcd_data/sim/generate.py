@@ -18,9 +18,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from mmcd_data import schema
-from mmcd_data.atomic import output_folder, remove_partials, write_json
-from mmcd_data.engine import check_engine, map_unordered
 from mmcd_data.errors import UserError
+from mmcd_data.io.atomic import output_folder, remove_partials, write_json
+from mmcd_data.io.engine import check_engine, map_unordered
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
 from mmcd_data.sim.simulate import TrialSpec, simulate
@@ -44,7 +44,7 @@ class GenerateConfig:
     accident: bool | None = None  # force every trial accident-prone (True) or normal (False)
     progress: bool = True
     depth: bool = False  # also record each camera's 16-bit depth image (docs/generator.md §4)
-    engine: str = "local"  # local processes or Ray tasks (mmcd_data/engine.py)
+    engine: str = "local"  # local processes or Ray tasks (mmcd_data/io/engine.py)
     ray_address: str | None = (
         None  # Ray: None starts a local instance; "auto" or "ray://HOST:PORT" joins a cluster
     )
@@ -128,7 +128,7 @@ def run(cfg: GenerateConfig) -> list[Path]:
     bar = tqdm(total=len(specs), desc="generate", unit="trial", disable=not cfg.progress)
     failed: list[str] = []
     try:
-        # one task per trial (mmcd_data/engine.py); spawn, not fork, for local processes: Open3D
+        # one task per trial (mmcd_data/io/engine.py); spawn, not fork, for local processes: Open3D
         # keeps threads that a forked child must not inherit
         for done in map_unordered(
             _generate_one_star,

@@ -40,7 +40,8 @@ there it is required. Actors that scenario runner spawns outside its pool (scena
 parked trucks) are not in `other_actors`, so not in the ground truth.
 
 Every file is read through the path rule of sources/paths.py (nothing outside the source root,
-no FIFO) and every number through the shared validator (mmcd_data/validate.py) as it is read, so
+no FIFO) and every number through the shared validator (mmcd_data/recording/validate.py) as it is
+read, so
 a reason names the file of the frame at fault: `…/260_LIDAR/00104.npy: truncated .npy …`.
 """
 
@@ -57,13 +58,7 @@ import numpy as np
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError
-from mmcd_data.sources import handedness
-from mmcd_data.sources.jpeg import encode_jpeg
-from mmcd_data.sources.naming import UNKNOWN_SCENARIO, measured_rate_hz, trial_id_for
-from mmcd_data.sources.options import SourceItem, SourceOptions
-from mmcd_data.sources.paths import folder_inside, read_bytes
-from mmcd_data.trial import CameraIntrinsics, Recording, Stamped, TrialInfo
-from mmcd_data.validate import (
+from mmcd_data.recording.validate import (
     MAX_SPEED_MS,
     check_action,
     check_points,
@@ -72,6 +67,12 @@ from mmcd_data.validate import (
     decode_image,
     leave_out,
 )
+from mmcd_data.sources import handedness
+from mmcd_data.sources.jpeg import encode_jpeg
+from mmcd_data.sources.naming import UNKNOWN_SCENARIO, measured_rate_hz, trial_id_for
+from mmcd_data.sources.options import SourceItem, SourceOptions
+from mmcd_data.sources.paths import folder_inside, read_bytes
+from mmcd_data.trial import CameraIntrinsics, Recording, Stamped, TrialInfo
 
 AUTOCAST_SCENARIOS = {6: "overtaking", 8: "left_turn", 10: "red_light"}
 AUTOCAST_DIR_RE = re.compile(r"^AutoCast_(\d+)")

@@ -8,7 +8,7 @@ camera optical frame) and projected into the camera; where several land on one c
 nearest is kept (the surface the camera sees), and a camera pixel that none lands on stays 0, the
 contract's "no return". Pixel (u, v) spans [u, u+1) × [v, v+1) with its centre at u + 0.5, as the
 generator casts its rays (mmcd_data/sim/sensors.py) and the STG detector back-projects them
-(mmcd_data/object_graph.py).
+(mmcd_model/families/object_graph.py).
 
 A depth camera coarser than the camera (80 × 60 beside 160 × 120) would leave three of every four
 camera pixels empty if each depth pixel landed on one point, so each depth pixel is splatted over

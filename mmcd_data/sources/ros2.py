@@ -42,6 +42,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError
+from mmcd_data.recording.validate import LEFT_OUT, leave_out, normalised_note
 from mmcd_data.sources import handedness
 from mmcd_data.sources import ros2_decode as rd
 from mmcd_data.sources.naming import UNKNOWN_SCENARIO, measured_rate_hz, trial_id_for
@@ -70,7 +71,6 @@ from mmcd_data.sources.topic_map import (
     resolve_topics,
 )
 from mmcd_data.trial import Recording, Stamped, TrialInfo
-from mmcd_data.validate import LEFT_OUT, leave_out, normalised_note
 
 # A mount composed from world poses differs between stamps by float rounding of the poses only;
 # more than this (metres, or rotation matrix entries) means the sensor moves on the vehicle.

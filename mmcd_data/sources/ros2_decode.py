@@ -36,11 +36,11 @@ import cv2
 import numpy as np
 
 from mmcd_data import schema
-from mmcd_data.quaternion import pose_from
+from mmcd_data.geometry.quaternion import pose_from
+from mmcd_data.recording.validate import MAX_SPEED_MS, decode_image, unit_quaternion
 from mmcd_data.sources.jpeg import encode_jpeg
 from mmcd_data.sources.topic_map import WORLD_FRAMES
 from mmcd_data.trial import CameraIntrinsics
-from mmcd_data.validate import MAX_SPEED_MS, decode_image, unit_quaternion
 
 NS_PER_S = 1_000_000_000
 # sensor_msgs/PointField datatype → numpy type
@@ -188,7 +188,8 @@ def camera_info(msg: Any) -> CameraIntrinsics:
 
 
 def checked_pose(translation: tuple, quat: tuple, what: str, normalised: list[float]) -> np.ndarray:
-    """A pose from ROS translation + quaternion after the shared checks (mmcd_data/validate.py):
+    """A pose from ROS translation + quaternion after the shared checks
+    (mmcd_data/recording/validate.py):
     a non-finite value or a quaternion far from unit norm raises ValueError naming `what`; one a
     little off is normalised and its offset appended to `normalised` (the adapter notes it)."""
     if not np.isfinite(np.asarray(translation, dtype=np.float64)).all():

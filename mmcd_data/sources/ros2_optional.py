@@ -25,12 +25,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from mmcd_data.errors import DataError
+from mmcd_data.recording.validate import IGNORED, LEFT_OUT, REGISTERED, check_time_order, leave_out
 from mmcd_data.sources import handedness
 from mmcd_data.sources import ros2_decode as rd
 from mmcd_data.sources.registration import register_depth, same_geometry
 from mmcd_data.sources.topic_map import TopicMap
 from mmcd_data.trial import CameraIntrinsics, Recording, Stamped
-from mmcd_data.validate import IGNORED, LEFT_OUT, REGISTERED, check_time_order, leave_out
 
 # the tolerance of mounts read from /tf: the one of sources/ros2.py (float rounding of the poses)
 MOUNT_TOL = 1e-4

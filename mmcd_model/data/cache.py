@@ -34,10 +34,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mmcd_data import schema, view_targets
+from mmcd_data import schema
+from mmcd_data.dataset import view_targets
 from mmcd_data.errors import UserError
-from mmcd_data.atomic import write_json
-from mmcd_data.digest import file_digest
+from mmcd_data.io.atomic import write_json
+from mmcd_data.io.digest import file_digest
 from mmcd_model.nets import batch_keys as BK
 from mmcd_model.data.case_folder import CaseSplit
 from mmcd_model.data.loader import SampleSpec, decode_sample_uint8, normalise, raw_samples

@@ -14,8 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mmcd_data.errors import UserError
-from mmcd_data import object_store, schema
-from mmcd_data.shards import checked_members
+from mmcd_data.io import object_store
+from mmcd_data import schema
+from mmcd_data.dataset.shards import checked_members
 
 
 @dataclass(frozen=True)

@@ -35,8 +35,9 @@ import torch
 import webdataset as wds
 
 from mmcd_data.errors import UserError
-from mmcd_data import sample_meta, schema, view_targets
-from mmcd_data.shards import npy_problem
+from mmcd_data.dataset import sample_meta, view_targets
+from mmcd_data import schema
+from mmcd_data.dataset.shards import npy_problem
 from mmcd_model.data.preprocess import keep_roi, voxel_downsample
 from mmcd_model.nets import batch_keys as BK
 
@@ -60,7 +61,7 @@ class SampleSpec:
     lidar_points: int
     lidar_roi: tuple[float, ...] = ()  # the LiDAR stage (mmcd_model.data.preprocess); () = raw cloud
     lidar_voxel: float = 0.0
-    targets: bool = False  # decode the auxiliary targets (mmcd_data.view_targets) too
+    targets: bool = False  # decode the auxiliary targets (mmcd_data.dataset.view_targets) too
     frame_stride: int = 1  # keep the frames `on_stride` keeps at phase 0
 
     @property
@@ -145,7 +146,7 @@ def decode_sample_uint8(raw: dict, spec: SampleSpec) -> dict:
 
 
 def lidar_target_tensors(raw: dict, agents: list[str], views: int, where: str) -> dict:
-    """The split's LiDAR-derived targets (mmcd_data.lidar_targets) in slot order; a view or a
+    """The split's LiDAR-derived targets (mmcd_data.dataset.lidar_targets) in slot order; a view or a
     sample without its member is zero and not known."""
     depth = torch.zeros(views, *schema.TARGET_DEPTH_SHAPE, dtype=torch.int32)
     known = torch.zeros(views, dtype=torch.bool)

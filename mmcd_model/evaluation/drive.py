@@ -22,7 +22,7 @@ or runs out of time.
   action and the expert's beside it.
 
 One task per trial (the expert's episode, then every policy's), on `workers` processes
-(`mmcd_data.engine`): an episode is a pure function of its trial and policy, so `drive.json` is
+(`mmcd_data.io.engine`): an episode is a pure function of its trial and policy, so `drive.json` is
 byte-identical for the same config whatever the worker count (the models decide on one torch
 thread, `MODEL_THREADS`). It holds no clock reading; the time taken is printed only.
 """
@@ -35,10 +35,12 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from mmcd_data import progress, schema
-from mmcd_data.atomic import output_folder, remove_partials
-from mmcd_data.engine import map_unordered
+from mmcd_data import schema
 from mmcd_data.errors import UserError
+from mmcd_data.io import progress
+from mmcd_data.io.atomic import output_folder, remove_partials
+from mmcd_data.io.engine import map_unordered
+from mmcd_data.io.strict_json import to_plain
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.sim.episode import (
     CLEAR_MARGIN_M,
@@ -55,7 +57,6 @@ from mmcd_data.sim.generate import GenerateConfig, trial_specs
 from mmcd_data.sim.policies import REFERENCE_POLICIES, Expert, Policy
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
 from mmcd_data.sim.simulate import TrialSpec
-from mmcd_data.strict_json import to_plain
 from mmcd_model.evaluation import drive_policies, drive_report, drive_stats
 from mmcd_model.evaluation.drive_policies import PolicySpec
 

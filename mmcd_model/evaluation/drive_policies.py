@@ -10,7 +10,7 @@ import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from mmcd_data.digest import file_digest
+from mmcd_data.io.digest import file_digest
 from mmcd_data.sim.policies import Latency, Policy, reference_policy
 
 

@@ -1,15 +1,15 @@
 """`mmcd-model drive` outputs: `drive.json` (`drive.summary`), `drive.md` (its tables) and
 `drive.png` (the rates per policy, and a few accident-prone episodes' traces against the
-expert's), each written under a temporary name and renamed (`mmcd_data.atomic`)."""
+expert's), each written under a temporary name and renamed (`mmcd_data.io.atomic`)."""
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
 
-from mmcd_data.atomic import atomic_path, write_json, write_text
-from mmcd_data.missing import format_figure, is_missing
-from mmcd_data.strict_json import to_plain
+from mmcd_data.io.atomic import atomic_path, write_json, write_text
+from mmcd_data.io.strict_json import to_plain
+from mmcd_data.report.missing import format_figure, is_missing
 from mmcd_model.evaluation.drive_stats import OUTCOMES, OVERALL, rate
 
 DRIVE_JSON = "drive.json"

@@ -3,7 +3,8 @@ accident-prone and normal episodes apart (and together), from the episodes' summ
 
 Per group:
 - `success`, `collision`, `timeout`: k of n episodes, the rate and its Wilson 95 % interval
-  (`mmcd_data.metrics.wilson_interval`): with a few dozen episodes a rate is uncertain by tens of
+  (`mmcd_data.report.metrics.wilson_interval`): with a few dozen episodes a rate is uncertain by
+  tens of
   points, and the interval says by how much;
 - `time_to_clear`: over the episodes the policy and the expert both cleared, the mean time of
   each and their ratio (the policy's total over the expert's: 1 is as fast, 1.3 took 30 % longer);
@@ -21,7 +22,7 @@ from __future__ import annotations
 import math
 
 from mmcd_data import schema
-from mmcd_data.metrics import wilson_interval
+from mmcd_data.report.metrics import wilson_interval
 
 OUTCOMES = ("success", "collision", "timeout")  # mmcd_data.sim.episode's outcomes, in this order
 KINDS = ("accident", "normal", "all")  # accident-prone episodes, normal ones, both

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import torch
 
-from mmcd_data import progress
-from mmcd_data.atomic import write_json
-from mmcd_data.missing import format_figure
-from mmcd_data.strict_json import to_plain
+from mmcd_data.io import progress
+from mmcd_data.io.atomic import write_json
+from mmcd_data.io.strict_json import to_plain
+from mmcd_data.report.missing import format_figure
 from mmcd_model.data import loader
 from mmcd_model.data.batch import to_device
 from mmcd_model.data.case_folder import check_collaboration, check_modalities, open_split

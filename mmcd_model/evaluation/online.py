@@ -6,7 +6,8 @@ frame, made by the code that makes the recorded ones, step for step:
 
 1. the frame as a trial of one frame (`Observation.live_trial`: every present agent's view at
    the frame's recorded time, with the trial's camera intrinsics, mounts, rate and range);
-2. its sample as ingest makes it (`mmcd_data.canonical.frame_sample`, ingest's own call): read
+2. its sample as ingest makes it (`mmcd_data.ingest.canonical.frame_sample`, ingest's own call):
+read
    back as the canonical MCAP holds it, synchronised with ingest's default settings (`SYNC`:
    communication range, LiDAR budget), encoded with `meta.json`'s ego-frame poses and mounts;
 3. the mask of the checkpoint's case on its test split, as `mmcd-data split` writes the case
@@ -16,7 +17,8 @@ frame, made by the code that makes the recorded ones, step for step:
    LiDAR ROI, voxel grid and point sampling seeded by the sample key), batched by `collate`.
 
 The model then runs in eval mode under `torch.no_grad`, and brakes where σ(logit) ≥ 0.5, eval's
-threshold (`metrics.predictions`). A frame's sample reads no other frame (mmcd_data/canonical.py
+threshold (`metrics.predictions`). A frame's sample reads no other frame
+(mmcd_data/ingest/canonical.py
 says where a recorded one could), so a live frame's batch equals the loader's for the same frame
 of the recorded trial, label aside: a live frame has none (`drive.UNDECIDED`), and its
 `meta.json` has no action, hazard or actors, which no model reads (tests/test_online.py).
@@ -41,12 +43,13 @@ from pathlib import Path
 
 import torch
 
-from mmcd_data import cases, schema
-from mmcd_data.canonical import frame_sample
+from mmcd_data import schema
 from mmcd_data.errors import UserError
+from mmcd_data.ingest.canonical import frame_sample
+from mmcd_data.recording.sync import SyncConfig
 from mmcd_data.sim.drive import Observation
 from mmcd_data.sim.policies import Policy
-from mmcd_data.sync import SyncConfig
+from mmcd_data.split import cases
 from mmcd_model.data import loader
 from mmcd_model.data.batch import model_view, to_device
 from mmcd_model.evaluation import perturb

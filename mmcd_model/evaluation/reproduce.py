@@ -45,13 +45,14 @@ from pathlib import Path
 
 import torch
 
-from mmcd_data import object_store, schema
-from mmcd_data.atomic import write_json, write_text
+from mmcd_data import schema
 from mmcd_data.errors import UserError
-from mmcd_data.missing import format_figure
+from mmcd_data.io import object_store
+from mmcd_data.io.atomic import write_json, write_text
+from mmcd_data.io.strict_json import to_plain
+from mmcd_data.report.missing import format_figure
 from mmcd_data.sim.policies import REFERENCE_POLICIES
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
-from mmcd_data.strict_json import to_plain
 from mmcd_model.data import loader
 from mmcd_model.data.case_folder import open_split
 from mmcd_model.evaluation import (

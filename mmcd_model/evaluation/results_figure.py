@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 
 from mmcd_data import schema
-from mmcd_data.atomic import atomic_path
+from mmcd_data.io.atomic import atomic_path
 from mmcd_model.evaluation.paper_results import paper_value
 from mmcd_model.evaluation.seeds import METRICS
 

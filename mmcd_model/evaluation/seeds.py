@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from mmcd_data import schema
-from mmcd_data.missing import is_missing
+from mmcd_data.report.missing import is_missing
 from mmcd_model.evaluation.paper_results import paper_value
 
 METRICS = ("adr", "ir")

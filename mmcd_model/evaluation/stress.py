@@ -24,8 +24,9 @@ from pathlib import Path
 
 import torch
 
-from mmcd_data import progress, schema
+from mmcd_data import schema
 from mmcd_data.errors import UserError
+from mmcd_data.io import progress
 from mmcd_model.data import loader
 from mmcd_model.data.batch import model_view, to_device
 from mmcd_model.data.case_folder import CaseSplit, check_collaboration, check_modalities, open_split

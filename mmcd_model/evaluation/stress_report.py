@@ -7,9 +7,9 @@ import math
 from pathlib import Path
 
 from mmcd_data import schema
-from mmcd_data.atomic import atomic_path, write_json, write_text
-from mmcd_data.missing import format_figure
-from mmcd_data.strict_json import to_plain
+from mmcd_data.io.atomic import atomic_path, write_json, write_text
+from mmcd_data.io.strict_json import to_plain
+from mmcd_data.report.missing import format_figure
 from mmcd_model.evaluation.metrics import format_size
 
 STRESS_JSON = "stress.json"

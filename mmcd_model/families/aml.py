@@ -36,8 +36,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from mmcd_data import schema
-from mmcd_data.atomic import write_json
 from mmcd_data.errors import UserError
+from mmcd_data.io.atomic import write_json
 from mmcd_model.data.batch import model_view
 from mmcd_model.data.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.nets import auxiliary

@@ -1,5 +1,6 @@
 """The STG baseline (Gao et al., ICRA 2024; the MMCD paper's Table I / II row "STG"): per-vehicle
-spatio-temporal object graphs from RGB-D (mmcd_data/object_graph.py), merged in the ego frame, read
+spatio-temporal object graphs from RGB-D (mmcd_model/families/object_graph.py), merged in the ego
+frame, read
 by a small heterogeneous graph network with a brake / drive head. docs/model.md "Baselines: STG"
 says what is faithful and what is simplified. Plain PyTorch: no graph library.
 
@@ -30,12 +31,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from mmcd_data import object_graph as og
-from mmcd_data import sample_meta, schema
+from mmcd_data import schema
+from mmcd_data.dataset import sample_meta
+from mmcd_data.dataset.samples import decode_npy
+from mmcd_data.dataset.shards import iter_shard
 from mmcd_data.errors import UserError
-from mmcd_data.samples import decode_npy
-from mmcd_data.shards import iter_shard
 from mmcd_model.data.case_folder import check_collaboration, open_split
+from mmcd_model.families import object_graph as og
 
 N_CLASSES = len(og.CLASS_CODES) + 1  # + "other"
 NODE_FEATURES = 3 + 3 + 2 + 2 + 1 + N_CLASSES  # position, size, cos/sin yaw, velocity, frame, class

@@ -20,10 +20,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mmcd_data import schema, writer_lock
-from mmcd_data.atomic import write_json
+from mmcd_data import schema
 from mmcd_data.errors import UserError
-from mmcd_data.strict_json import to_plain
+from mmcd_data.io import writer_lock
+from mmcd_data.io.atomic import write_json
+from mmcd_data.io.strict_json import to_plain
 from mmcd_model.data.case_folder import open_split
 from mmcd_model.evaluation import evaluate
 from mmcd_model.evaluation.metrics import OVERALL, metrics_by_scenario

@@ -4,7 +4,7 @@ The brake bit is one bit per frame; a trunk trained from scratch on it and 10 tr
 scenario learns which trial it sees (BENCHMARKS.md, "Why the RGB-side models stay weak").
 Driving models of this field add dense targets the simulator knows (TransFuser: depth,
 semantics, boxes, bird's-eye maps). These heads give the RGB model targets that say *where*
-(mmcd_data.view_targets):
+(mmcd_data.dataset.view_targets):
 
 - `cell`: per present view, which cell of the trunk's H' × W' map holds the hazard's box centre,
   or "not in this view" (a softmax over H'·W' + 1 classes; the extra logit comes from the
@@ -19,7 +19,7 @@ semantics, boxes, bird's-eye maps). These heads give the RGB model targets that 
   cell whether a vehicle that some view sees stands there (BCE) and its velocity (smooth-L1), so
   the aggregator learns to place what the views see — the input of the bird's-eye oracle that
   decides the default set's red light at 0.94 balanced accuracy (BENCHMARKS.md);
-- `depth` (from the recording's own LiDAR, mmcd_data.lidar_targets, so a dataset without the
+- `depth` (from the recording's own LiDAR, mmcd_data.dataset.lidar_targets, so a dataset without the
   simulator's ground truth has it too): per present view, each cell of the trunk's map regresses
   the log of the mean and of the nearest depth of the LiDAR returns projected into it, so the
   trunk learns the scene's geometry (TransFuser's depth head, at the map's resolution);

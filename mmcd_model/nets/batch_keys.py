@@ -16,7 +16,8 @@ EGO_INDEX = 0  # the ego is view 0 of every sample
 # Keys that are per-sample strings, not tensors (collated as lists).
 STRING_KEYS = (KEY, SCENARIO)
 
-# Auxiliary targets (mmcd_data.view_targets), in training batches only when the trainer asks for
+# Auxiliary targets (mmcd_data.dataset.view_targets), in training batches only when the trainer
+# asks for
 # them; `mmcd_model.data.batch.model_view` removes them before a model sees a batch, and eval never
 # decodes them.
 TARGET_AVAILABLE = "target_available"  # (B,) bool: the sample has the hazard ground truth
@@ -31,7 +32,8 @@ TARGET_VEHICLE_CENTRE = "target_vehicle_centre"  # (B, V, K, 2) float32: (u, v) 
 TARGET_VEHICLE_VALID = "target_vehicle_valid"  # (B, V, K) bool
 TARGET_BEV_STATE = "target_bev_state"  # (B, K, 4) float32: x, y, vx, vy in the ego's ground frame
 TARGET_BEV_VALID = "target_bev_valid"  # (B, K) bool: seen by some view
-# ... and derived from the sample's own LiDAR at split time (mmcd_data.lidar_targets), which every
+# ... and derived from the sample's own LiDAR at split time (mmcd_data.dataset.lidar_targets),
+# which every
 # recording with a camera and a LiDAR has: schema.TARGET_DEPTH_SHAPE, schema.OCCUPANCY_SHAPE
 TARGET_DEPTH = "target_depth"  # (B, V, 48, 64) uint16 mm, 0 = no return in that cell
 TARGET_DEPTH_KNOWN = "target_depth_known"  # (B, V) bool: the view has a depth map

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import torch
 
-from mmcd_data.atomic import atomic_path
 from mmcd_data.errors import UserError
+from mmcd_data.io.atomic import atomic_path
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.model import build_model
 

@@ -12,8 +12,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 
-from mmcd_data import object_store, schema
+from mmcd_data import schema
 from mmcd_data.errors import UserError
+from mmcd_data.io import object_store
 from mmcd_model.data.augment import Augment
 from mmcd_model.data.case_folder import case_root, read_case
 from mmcd_model.nets.auxiliary import AuxWeights

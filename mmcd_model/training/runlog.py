@@ -6,8 +6,8 @@ import csv
 import io
 from pathlib import Path
 
-from mmcd_data.atomic import atomic_path, write_text
-from mmcd_data.missing import format_figure
+from mmcd_data.io.atomic import atomic_path, write_text
+from mmcd_data.report.missing import format_figure
 
 COLUMNS = (
     "epoch",

@@ -31,9 +31,11 @@ import contextlib
 from dataclasses import asdict
 from pathlib import Path
 
-from mmcd_data import pins, schema, writer_lock
-from mmcd_data.atomic import write_json
+from mmcd_data import schema
 from mmcd_data.errors import UserError
+from mmcd_data.io import writer_lock
+from mmcd_data.io.atomic import write_json
+from mmcd_data.split import pins
 from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.training import distributed, runlog, train_order

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mmcd_data import progress
-from mmcd_data.atomic import atomic_path
+from mmcd_data.io import progress
+from mmcd_data.io.atomic import atomic_path
 from mmcd_model.data import augment
 from mmcd_model.data.batch import model_view, to_device
 from mmcd_model.data.cache import DecodedCache, file_sha256

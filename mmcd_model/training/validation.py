@@ -3,7 +3,7 @@
 The paper has no validation split; choosing a checkpoint on the test split would leak, and
 choosing it by training loss picks whichever epoch sat on the right side of the threshold by
 chance. So `val_trials` train trials per scenario are held out, chosen like the train / test
-split itself (`mmcd_data.split.split_scenario`: seeded, by trial, stratified by "the trial
+split itself (`mmcd_data.split.trials.split_scenario`: seeded, by trial, stratified by "the trial
 contains braking", so both sides see brake frames), and pinned: the chosen lists are written to
 the run folder, and a pin file given with `val_pin` (the built-in set's is
 `manifests/splits/builtin-seed0-val.json`) is reused and checked, so the validation set never
@@ -15,9 +15,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mmcd_data import pins
 from mmcd_data.errors import UserError
-from mmcd_data.split import split_scenario
+from mmcd_data.split import pins
+from mmcd_data.split.trials import split_scenario
 
 
 def trial_flags(

@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 
 from mmcd_data import schema
-from mmcd_data.atomic import atomic_path
 from mmcd_data.errors import DataError
+from mmcd_data.io.atomic import atomic_path
 
 BLOCK = tarfile.BLOCKSIZE
 RECORD = tarfile.RECORDSIZE

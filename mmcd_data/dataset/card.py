@@ -21,10 +21,9 @@ from typing import Any
 import yaml
 
 from mmcd_data import schema
-from mmcd_data.atomic import write_text
-from mmcd_data.samples import hazard_box
+from mmcd_data.dataset.samples import hazard_box
+from mmcd_data.io.atomic import write_text
 from mmcd_data.trial import Trial
-from mmcd_data.validate import OPTIONAL_NOTE_TAILS
 
 DEFAULT_LICENSE = "apache-2.0"
 UNSPLIT = "full"  # the root dataset is not split; `mmcd-data split` writes train/test case folders
@@ -99,7 +98,7 @@ def optional_streams(
     depth reads as before."""
     counts = {sc: {k: h.get(k, 0) for k in OPTIONAL_COUNTS} for sc, h in sorted(hazard.items())}
     noted = any(
-        e.get("severity") == "note" and str(e.get("note", "")).endswith(OPTIONAL_NOTE_TAILS)
+        e.get("severity") == "note" and str(e.get("note", "")).endswith(schema.OPTIONAL_NOTE_TAILS)
         for e in entries
     )
     mixed = any(c["depth_trials"] or c["actors_trials"] < c["trials"] for c in counts.values())

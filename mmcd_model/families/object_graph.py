@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmcd_data import schema
-from mmcd_data.view_targets import in_boxes, intrinsics_matrix
+from mmcd_data.dataset.view_targets import in_boxes, intrinsics_matrix
 
 CLASS_CODES = {name: i for i, name in enumerate(schema.ACTOR_CLASSES)}  # uint8 in the message
 SPATIAL, TEMPORAL = 0, 1  # edge types; `merge` adds cross-vehicle edges as SPATIAL

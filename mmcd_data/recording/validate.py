@@ -164,11 +164,8 @@ def unit_quaternion(quat: Any) -> tuple[tuple[float, float, float, float], float
 
 
 QUATERNIONS_NORMALISED = "quaternions_normalised"  # the kind of note `normalised_note` makes
-# The tails of the note kinds for an optional stream (`{agent}_depth_left_out`, `objects_left_out`,
-# `semantic_lidar_ignored`, `{agent}_depth_registered`): the dataset card says which trials have
-# depth and ground-truth objects where any such note, or any depth, is there (mmcd_data/card.py).
-LEFT_OUT, IGNORED, REGISTERED = "left_out", "ignored", "registered"
-OPTIONAL_NOTE_TAILS = (LEFT_OUT, IGNORED, REGISTERED)
+# The tails of an optional stream's note kinds (schema.OPTIONAL_NOTE_TAILS: the card reads them).
+LEFT_OUT, IGNORED, REGISTERED = schema.NOTE_LEFT_OUT, schema.NOTE_IGNORED, schema.NOTE_REGISTERED
 
 
 def leave_out(rec: Recording, kind: str, what: str, where: str, reason: str) -> None:

@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 
 from mmcd_data import schema
-from mmcd_data.strict_json import encode_json, to_plain  # noqa: F401 (re-exported: the sample encoding)
+from mmcd_data.dataset.view_targets import in_boxes
+from mmcd_data.io.strict_json import encode_json, to_plain  # noqa: F401 (re-exported: the sample encoding)
 from mmcd_data.trial import AgentFrame, CameraIntrinsics, Frame, Trial
-from mmcd_data.view_targets import in_boxes
 
 
 def encode_npy(points: np.ndarray) -> bytes:

@@ -13,10 +13,13 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from mmcd_data import manifest, object_store, pins, schema
-from mmcd_data.card import human
+from mmcd_data import schema
+from mmcd_data.dataset import manifest
+from mmcd_data.dataset.card import human
 from mmcd_data.errors import UserError
-from mmcd_data.pins import SPLIT_PIN_FILE as PIN_FILE
+from mmcd_data.io import object_store
+from mmcd_data.split import pins
+from mmcd_data.split.pins import SPLIT_PIN_FILE as PIN_FILE
 
 
 @dataclass(frozen=True)

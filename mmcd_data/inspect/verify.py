@@ -20,11 +20,14 @@ from collections import Counter, defaultdict
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
-from mmcd_data import cases, manifest, object_store, pins, progress, sample_meta, schema, shards
-from mmcd_data.digest import file_digest
+from mmcd_data import schema
+from mmcd_data.dataset import manifest, sample_meta, shards
 from mmcd_data.errors import DataError, UserError
+from mmcd_data.io import object_store, progress
+from mmcd_data.io.digest import file_digest
 from mmcd_data.mcap.check import check_mcap
-from mmcd_data.pins import SPLIT_PIN_FILE as PIN_FILE
+from mmcd_data.split import cases, pins
+from mmcd_data.split.pins import SPLIT_PIN_FILE as PIN_FILE
 
 KEPT_DATA = (schema.MEMBER_META, schema.MEMBER_BRAKE)  # members whose bytes verify looks at
 

@@ -1,7 +1,8 @@
 """Training targets every recording with a camera and a LiDAR has (docs/data-contract.md §4.3).
 
 The auxiliary heads that help the RGB models most read the simulator's ground truth
-(mmcd_data.view_targets): a user's CARLA bag without `/carla/objects`, or an AutoCast trace, has
+(mmcd_data.dataset.view_targets): a user's CARLA bag without `/carla/objects`, or an AutoCast
+trace, has
 none. But each of its samples holds dense geometry for every camera: the agent's own LiDAR, the
 camera and LiDAR mounts, and every agent's pose. Driving models of this field learn much from
 targets of this kind (TransFuser: depth and bird's-eye maps from the sensors). From one sample
@@ -18,7 +19,7 @@ this module derives:
   slope keeps its road as road.
 
 Only geometry the recording holds is used; a sample without a LiDAR, a camera or its mounts gets
-no such target, and the card says how many trials have each (mmcd_data.cases).
+no such target, and the card says how many trials have each (mmcd_data.split.cases).
 """
 
 from __future__ import annotations
@@ -27,8 +28,9 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from mmcd_data import sample_meta, schema
-from mmcd_data.view_targets import intrinsics_matrix, pinhole
+from mmcd_data import schema
+from mmcd_data.dataset import sample_meta
+from mmcd_data.dataset.view_targets import intrinsics_matrix, pinhole
 
 MIN_DEPTH_M = 0.5  # nearer returns are the agent's own body or noise
 MAX_DEPTH_MM = np.iinfo(schema.DEPTH_DTYPE).max  # 65.535 m: farther returns are left out

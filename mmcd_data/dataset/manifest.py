@@ -17,9 +17,10 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from mmcd_data import sample_meta, schema
-from mmcd_data.atomic import atomic_path
-from mmcd_data.samples import sample_agents, sample_modalities
+from mmcd_data import schema
+from mmcd_data.dataset import sample_meta
+from mmcd_data.dataset.samples import sample_agents, sample_modalities
+from mmcd_data.io.atomic import atomic_path
 
 MANIFEST_SCHEMA = pa.schema(
     [

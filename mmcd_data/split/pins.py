@@ -3,7 +3,8 @@ validation trials never changes silently (docs/data-contract.md §4.2).
 
 Two kinds, both JSON through the one encoder (`atomic.write_json`), told apart by `format`:
 
-- the split pin (`SPLIT_FORMAT`, `DATASET/manifests/split.json` by default; `mmcd_data.split`):
+- the split pin (`SPLIT_FORMAT`, `DATASET/manifests/split.json` by default;
+`mmcd_data.split.trials`):
   `{"format", "seed", "train", "test", "scenarios": {scenario: {"train", "test", "unused",
   "braking": [trial ids]}}}`;
 - the validation pin (`VALIDATION_FORMAT`, `OUT/validation.json` of a fit;
@@ -19,8 +20,8 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
-from mmcd_data.atomic import write_json
 from mmcd_data.errors import UserError
+from mmcd_data.io.atomic import write_json
 
 SPLIT_FORMAT = "mmcd.split/1"
 VALIDATION_FORMAT = "mmcd.validation/1"

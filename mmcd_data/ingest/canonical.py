@@ -22,9 +22,9 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Any
 
+from mmcd_data.dataset.samples import trial_samples
 from mmcd_data.mcap.readback import as_trial
-from mmcd_data.samples import trial_samples
-from mmcd_data.sync import SyncConfig
+from mmcd_data.recording.sync import SyncConfig
 from mmcd_data.trial import Trial
 
 

@@ -39,10 +39,11 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any, TypeVar
 
-from mmcd_data import schema, writer_lock
-from mmcd_data.atomic import remove_partials, write_json
-from mmcd_data.digest import CHUNK
+from mmcd_data import schema
 from mmcd_data.errors import UserError
+from mmcd_data.io import writer_lock
+from mmcd_data.io.atomic import remove_partials, write_json
+from mmcd_data.io.digest import CHUNK
 
 SCHEME = "s3"
 MARKER = schema.MANIFEST  # a folder holding this object is complete (see the module docstring)
@@ -384,7 +385,8 @@ def publish(fs: Any, folder: Path, remote: Remote, before: Mapping[str, dict]) -
 
 @contextlib.contextmanager
 def lease(fs: Any, remote: Remote, command: str) -> Iterator[None]:
-    """One writer per prefix, as the lock file is one writer per folder (mmcd_data/writer_lock.py):
+    """One writer per prefix, as the lock file is one writer per folder
+    (mmcd_data/io/writer_lock.py):
     a hidden lease object created with a conditional put (If-None-Match: *), which the store
     makes atomic, so of two writers exactly one creates it; a second is refused at once, naming
     the holder. A lease whose holder is gone (this host, its pid not running) is taken over with

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mmcd_data import sample_meta, schema
+from mmcd_data import schema
+from mmcd_data.dataset import sample_meta
 
 # A hazard under this many camera pixels (at the recorded resolution) counts as not in view:
 # a few pixels at 224 × 168 are under one pixel of the model's input.

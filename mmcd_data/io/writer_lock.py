@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Protocol
 
 from mmcd_data.errors import UserError
-from mmcd_data.strict_json import encode_json
+from mmcd_data.io.strict_json import encode_json
 
 LOCK_FILE = ".mmcd-writer.lock"
 LOCK_FORMAT = "mmcd.writer-lock/1"

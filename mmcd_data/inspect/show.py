@@ -24,13 +24,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mmcd_data import schema  # noqa: E402
-from mmcd_data.atomic import write_bytes  # noqa: E402
+from mmcd_data.dataset.samples import hazard_box  # noqa: E402
+from mmcd_data.dataset.view_targets import box_corners, project  # noqa: E402,F401 (the one projection)
 from mmcd_data.errors import DataError, UserError  # noqa: E402
+from mmcd_data.geometry.quaternion import yaw_of  # noqa: E402
+from mmcd_data.io.atomic import write_bytes  # noqa: E402
 from mmcd_data.mcap.trial_io import read_recording  # noqa: E402
-from mmcd_data.quaternion import yaw_of  # noqa: E402
-from mmcd_data.samples import hazard_box  # noqa: E402
 from mmcd_data.trial import Recording, Stamped  # noqa: E402
-from mmcd_data.view_targets import box_corners, project  # noqa: E402,F401 (the one projection)
 
 SHEET_INCHES = (16.0, 10.0)
 SHEET_DPI = 100

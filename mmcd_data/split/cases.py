@@ -23,9 +23,11 @@ from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from mmcd_data import card, lidar_targets, manifest, progress, sample_meta, samples, schema, shards
-from mmcd_data.atomic import write_json
+from mmcd_data import schema
+from mmcd_data.dataset import card, lidar_targets, manifest, sample_meta, samples, shards
 from mmcd_data.errors import DataError, UserError
+from mmcd_data.io import progress
+from mmcd_data.io.atomic import write_json
 
 BUILDING = (
     ".building"  # suffix of a case folder being built; never read by verify / info / the trainer
@@ -47,7 +49,7 @@ def member_allowed(name: str, case: schema.Case, split: str) -> bool:
 
 def trains_rgb(case: schema.Case, split: str) -> bool:
     """Whether `split` of `case` is one an RGB model trains on: where the training targets from
-    the LiDAR (mmcd_data.lidar_targets) belong. Never a test split: a target is no input."""
+    the LiDAR (mmcd_data.dataset.lidar_targets) belong. Never a test split: a target is no input."""
     return split == "train" and schema.MODALITY_RGB in case.train
 
 
@@ -130,7 +132,8 @@ def mask_samples(
 @dataclass(frozen=True)
 class ShardLayout:
     """Shard sizing of a case: at most `samples_per_shard`, and at least `min_shards` per split and
-    scenario where there are that many samples (mmcd_data.shards.shard_plan, as ingest does)."""
+    scenario where there are that many samples (mmcd_data.dataset.shards.shard_plan, as ingest
+    does)."""
 
     samples_per_shard: int = 100
     min_shards: int = 8
@@ -235,7 +238,7 @@ def write_split(
 
 
 def trial_sides(pin: Mapping) -> dict[str, str]:
-    """trial_id → 'train' / 'test' / 'unused', from a split pin (mmcd_data.split)."""
+    """trial_id → 'train' / 'test' / 'unused', from a split pin (mmcd_data.split.trials)."""
     return {
         t: side
         for lists in pin["scenarios"].values()
@@ -324,7 +327,8 @@ def remove_stale(final: Path) -> None:
 def write_case_card(
     folder: Path, case: schema.Case, rows: list[Mapping], pin: Mapping, targets: bool = False
 ) -> None:
-    """The case's dataset card, from its own manifest rows (mmcd_data.card); `targets`: its train
+    """The case's dataset card, from its own manifest rows (mmcd_data.dataset.card); `targets`: its
+    train
     split was given the LiDAR-derived targets, whose counts the card shows."""
     kept = {s: " + ".join(sorted(case.modalities(s))) for s in schema.SPLITS}
     creation = {

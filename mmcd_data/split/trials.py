@@ -28,9 +28,12 @@ from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from mmcd_data import cases, manifest, object_store, pins, schema, writer_lock
+from mmcd_data import schema
+from mmcd_data.dataset import manifest
 from mmcd_data.errors import UserError
+from mmcd_data.io import object_store, writer_lock
 from mmcd_data.probe import learnability
+from mmcd_data.split import cases, pins
 
 DEFAULT_SEED = 0
 DEFAULT_TRAIN = 12  # paper §IV-A
@@ -59,7 +62,7 @@ class SplitConfig:
     # card section
     probe: bool = True
     # derive the training targets from each sample's LiDAR into the train split of every case
-    # that trains an RGB model (mmcd_data.lidar_targets, docs/data-contract.md §4.3)
+    # that trains an RGB model (mmcd_data.dataset.lidar_targets, docs/data-contract.md §4.3)
     lidar_targets: bool = True
 
     def __post_init__(self) -> None:
