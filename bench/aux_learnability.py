@@ -4,7 +4,8 @@
         [--mode presence|side]
 
 A synthetic Case A set (2 scenarios, 4 train / 4 test trials of 16 frames, ego + cav1, 64 × 48
-cameras with the intrinsics and mounts of tests/model_fixtures.py): the hazard is a car 20 m ahead
+cameras with the intrinsics and mounts of tests/support/model_fixtures.py): the hazard is a car 20
+m ahead
 of cav1 at a random lateral offset in [-10, 10] m, drawn into cav1's camera as a `--patch`-pixel
 square `--amplitude` brighter than the noise (0–89) at its projected centre, and recorded in
 meta.json as `hazard_actor` with its visible pixels, so `mmcd_data.dataset.view_targets` derives the
@@ -29,7 +30,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-import model_fixtures as fx  # noqa: E402  (the suite's tiny model and camera)
+from support import model_fixtures as fx  # noqa: E402  (the suite's tiny model and camera)
 
 from mmcd_data import schema  # noqa: E402
 from mmcd_model.evaluation import evaluate  # noqa: E402

@@ -4,7 +4,7 @@
                                  [--workers N]
 
 Every `*.mcap` trial of SRC_DIR (our profile, docs/data-contract.md §2) is re-recorded by
-tests/foreign_formats.py into one folder per scenario, the scenario read from the trial's
+tests/support/foreign_formats.py into one folder per scenario, the scenario read from the trial's
 `mmcd.trial` metadata (the recordings themselves do not carry it):
 
 - `carla` (default): OUT_DIR/<scenario>/<name>/ a rosbag2 folder (metadata.yaml + <name>_0.mcap)
@@ -30,7 +30,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-import foreign_formats as ff  # noqa: E402  (the converters live with the tests that check them)
+from support import foreign_formats as ff  # noqa: E402  (the converters live with the tests that check them)
 
 from mmcd_data.mcap.trial_io import read_recording  # noqa: E402
 

@@ -8,7 +8,7 @@
 - `--progress/--no-progress` (`progress_option`) sets the one switch of mmcd_data/io/progress.py
   while `fn` runs, which every progress bar of the libraries obeys.
 
-tests/test_cli_conventions.py checks that every command of both apps went through here.
+tests/commands/test_cli_conventions.py checks that every command of both apps went through here.
 """
 
 from __future__ import annotations

@@ -14,7 +14,8 @@ commands are registered through cli/command.py, which calls it for each such arg
 
 The library behind each command then reads a URL through mmcd_data/io/object_store.py (a local
 copy kept by ETag, or a staged copy published back for a command that writes), so every option
-built here works on a local folder and on an s3:// prefix alike. tests/test_cli_dataset_paths.py
+built here works on a local folder and on an s3:// prefix alike.
+tests/commands/test_cli_dataset_paths.py
 finds every such option by introspection and runs each command on an s3:// dataset.
 """
 

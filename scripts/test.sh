@@ -10,5 +10,5 @@ ruff check .
 ruff format --check .
 # One worker per core (pytest-xdist), a test file's tests on one worker (their module fixtures,
 # e.g. the Ray instance and the S3 server, start once); tests/conftest.py gives each worker one
-# thread. Arguments go to pytest (e.g. `-n 0` for one process, `tests/test_train.py`).
+# thread. Arguments go to pytest (e.g. `-n 0` for one process, `tests/model/training/test_train.py`).
 python -m pytest -n auto --dist loadfile "$@"

@@ -1,5 +1,5 @@
 """Shared fixtures, and a synthetic recording built from the pieces of the one synthetic trial
-(tests/synthetic_trial.py)."""
+(tests/support/synthetic_trial.py)."""
 
 from __future__ import annotations
 
@@ -15,56 +15,17 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
         os.environ.setdefault(_var, "1")
 
 import pytest
-from fixtures_path import FIXTURES, in_ci, missing_reason
-from s3_server import s3  # noqa: F401 — the S3 server fixture, for any module that asks
-from synthetic_trial import CAM, PERIOD_NS, make_info, make_jpeg, make_points, make_pose, mount
+from support.fixtures_path import FIXTURES, in_ci, missing_reason
+from support.s3_server import s3  # noqa: F401 — the S3 server fixture, for any module that asks
+from support.synthetic_trial import make_recording
 
-from mmcd_data import schema
-from mmcd_data.trial import Recording, Stamped
-
-
-def make_recording(
-    n_frames: int = 5,
-    agents: tuple[str, ...] = ("ego", "cav1"),
-    trial_id: str = "overtaking-0000",
-    scenario: str = "overtaking",
-    n_points: int = 64,
-    offsets_m: dict[str, float] | None = None,
-    jitter_ns: int = 0,
-    brake_every: int = 2,
-    path: str = "synthetic.mcap",
-) -> Recording:
-    """Every agent drives along x at 5 m/s; collaborator k starts `offsets_m[agent]` (default
-    10·k m) ahead. Sensors of collaborators are `jitter_ns` late; actions brake on every
-    `brake_every` frame."""
-    offsets_m = offsets_m or {}
-    rec = Recording(info=make_info(trial_id, scenario), path=path)
-    for k, agent in enumerate(agents):
-        dx = offsets_m.get(agent, 10.0 * k)
-        late = 0 if agent == schema.EGO else jitter_ns
-        ts = [i * PERIOD_NS for i in range(n_frames)]
-        rec.poses[agent] = [Stamped(t, make_pose(dx + 0.5 * i)) for i, t in enumerate(ts)]
-        rec.speeds[agent] = [Stamped(t, 5.0) for t in ts]
-        rec.images[agent] = [Stamped(t + late, make_jpeg(k * 1000 + i)) for i, t in enumerate(ts)]
-        rec.lidar[agent] = [
-            Stamped(t + late, make_points(k * 1000 + i, n_points)) for i, t in enumerate(ts)
-        ]
-        rec.cameras[agent] = CAM
-        rec.lidar_mounts[agent] = mount(1.8)
-        rec.camera_mounts[agent] = mount(1.5)
-    rec.actions = [
-        Stamped(
-            i * PERIOD_NS,
-            {"brake": float(i % brake_every == 0), "throttle": 0.3, "steer": 0.0, "speed": 5.0},
-        )
-        for i in range(n_frames)
-    ]
-    return rec
+from mmcd_data.trial import Recording
 
 
 @pytest.fixture
 def shared_fixtures() -> Path:
-    """The shared fixtures folder (tests/fixtures_path.py); skips without it, fails in CI."""
+    """The shared fixtures folder (tests/support/fixtures_path.py); skips without it, fails in
+    CI."""
     reason = missing_reason(FIXTURES)
     if reason is None:
         return FIXTURES

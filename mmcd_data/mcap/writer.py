@@ -4,7 +4,7 @@ with two changes that make a trial cheap to write (ingest throughput, BENCHMARKS
 
 - messages are packed into the chunk with one `struct.pack` each instead of mcap's per-field
   `RecordBuilder` calls (the record layout is the MCAP spec's, the same bytes:
-  `tests/test_mcap_io.py` compares the whole file with `mcap.writer.Writer`'s);
+  `tests/data/mcap/test_mcap_io.py` compares the whole file with `mcap.writer.Writer`'s);
 - a chunk whose uncompressed content equals a chunk of the source trial (`SourceChunks`, filled
   by the reader from the same bytes it decoded, CRC-validated) takes that chunk's compressed
   bytes and CRC instead of running zstd again. The equality is checked byte for byte, so the

@@ -26,7 +26,7 @@ Several policies of one trial run in lockstep (`run_episodes`, `record_episodes`
 decide alike they share one drive, so a frame's traffic step and rendering are made once for all
 of them; at their first different decision they part, each part with its own copy of the state
 and of the noise generator. Each policy's `Episode` (and recording) is the one it gets alone
-(tests/test_episode.py), at the cost of the renderings its decisions make different.
+(tests/data/sim/test_episode.py), at the cost of the renderings its decisions make different.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ a BVH, each triangle is projected onto an image plane and only the rays under it
 tested. The test is the ray-triangle intersection itself (Möller–Trumbore, float64) on the very
 rays a ray caster would be given, so each ray gets the nearest triangle it hits and the distance
 along it, as a ray cast does; only which of two triangles a ray grazing their shared edge gets can
-differ (`tests/test_sim_raster.py` holds it to Open3D's cast).
+differ (`tests/data/sim/test_sim_raster.py` holds it to Open3D's cast).
 
 A `RayGrid` says where each ray meets the image plane of its view: rays form columns at image
 abscissa u[q] (ascending), and the ray of row r in column q meets it at ordinate w[r]·c[q]

@@ -320,7 +320,7 @@ def left_turn(rng: np.random.Generator, accident: bool, n_background: int, dt: f
     # does). Its camera therefore looks across the lane (north), the 60° side along it: ±13–18 m
     # of lane around the station (x = 22.5 ± 3) from that height. The station is 6 m south of
     # the lane: 26 m up, a 77° pitch (the middle of the draws) puts the optical axis on it, and
-    # every draw keeps it in view (tests/test_sim_uav.py).
+    # every draw keeps it in view (tests/data/sim/test_sim_uav.py).
     return b, ego, threat, witnesses, None, (22.5, 5.25 - 6.0, np.pi / 2)
 
 

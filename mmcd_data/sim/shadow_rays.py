@@ -7,7 +7,8 @@ in the bins under its outline, and only those that start below its top (a ray cl
 sun, so nothing lower can block it). The test is the ray-triangle intersection itself
 (Möller–Trumbore, float64) with the distance limits of a ray caster's occlusion query, so the
 answer is the one a ray caster gives, but for rays that graze a triangle's edge or start right on
-one, where rounding decides (about 1 in 10⁶; `tests/test_sim_raster.py` holds it to Open3D's).
+one, where rounding decides (about 1 in 10⁶; `tests/data/sim/test_sim_raster.py` holds it to
+Open3D's).
 """
 
 from __future__ import annotations

@@ -21,7 +21,8 @@ threshold (`metrics.predictions`). A frame's sample reads no other frame
 (mmcd_data/ingest/canonical.py
 says where a recorded one could), so a live frame's batch equals the loader's for the same frame
 of the recorded trial, label aside: a live frame has none (`drive.UNDECIDED`), and its
-`meta.json` has no action, hazard or actors, which no model reads (tests/test_online.py).
+`meta.json` has no action, hazard or actors, which no model reads
+(tests/model/evaluation/test_online.py).
 
 `LidarFailure` removes LiDARs as `mmcd-model stress` does (`perturb.lidar_failure`, which clears
 their presence masks at the ego's receiver), for the ego's, the collaborators' or every agent's,
