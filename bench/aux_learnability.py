@@ -5,8 +5,8 @@
 
 A synthetic Case A set (2 scenarios, 4 train / 4 test trials of 16 frames, ego + cav1, 64 × 48
 cameras with the intrinsics and mounts of tests/support/model_fixtures.py): the hazard is a car 20
-m ahead
-of cav1 at a random lateral offset in [-10, 10] m, drawn into cav1's camera as a `--patch`-pixel
+m ahead of cav1 at a random lateral offset in [-10, 10] m, drawn into cav1's camera as a
+`--patch`-pixel
 square `--amplitude` brighter than the noise (0–89) at its projected centre, and recorded in
 meta.json as `hazard_actor` with its visible pixels, so `mmcd_data.dataset.view_targets` derives the
 `cell` and `state` targets from it. `--mode presence`: brake (40 % of frames) = the hazard is

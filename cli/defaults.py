@@ -9,8 +9,7 @@
   `default_factory` that builds a dataclass (`lambda: LidarSpec(azimuths=256)`). Anything else
   is refused with the expression named, never guessed. Every value read is kept in `DECLARED`,
   and tests/commands/test_cli_conventions.py compares each with the imported dataclass's own
-  default, so
-  the two cannot drift apart.
+  default, so the two cannot drift apart.
 - `given` keeps only the options the user set, where leaving one out means "the preset's" or
   "the pin's" rather than a dataclass default.
 """

@@ -162,8 +162,8 @@ MEMBER_BY_MODALITY = {MODALITY_RGB: MEMBER_RGB, MODALITY_LIDAR: MEMBER_LIDAR}
 # --- Training targets derived from the recording (docs/data-contract.md §4.3) -------------------
 # Written by `mmcd-data split` into the train split of a case that trains an RGB model, from the
 # sample's own LiDAR, mounts and poses (mmcd_data.dataset.lidar_targets): every recording with a
-# camera and
-# a LiDAR has them, simulator or not. Not a sensor: no model input, never in a test split.
+# camera and a LiDAR has them, simulator or not. Not a sensor: no model input, never in a test
+# split.
 MODALITY_TARGET = "target"
 # (TARGET_DEPTH_SHAPE) uint16 mm, as MEMBER_DEPTH: the agent's LiDAR returns projected into its
 # front camera, the nearest per cell of a grid over the whole image, 0 = no return there.

@@ -2,8 +2,8 @@
 
 The auxiliary heads that help the RGB models most read the simulator's ground truth
 (mmcd_data.dataset.view_targets): a user's CARLA bag without `/carla/objects`, or an AutoCast
-trace, has
-none. But each of its samples holds dense geometry for every camera: the agent's own LiDAR, the
+trace, has none. But each of its samples holds dense geometry for every camera: the agent's own
+LiDAR, the
 camera and LiDAR mounts, and every agent's pose. Driving models of this field learn much from
 targets of this kind (TransFuser: depth and bird's-eye maps from the sensors). From one sample
 this module derives:

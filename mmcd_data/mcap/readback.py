@@ -7,8 +7,7 @@ writer and reader use (`profile`), in memory, message by message: poses and moun
 the FrameTransform quaternion, JSON payloads through the JSON encoder, calibration through the
 protobuf message, every stream at the frame time. JPEG and LiDAR bytes are carried unchanged,
 as the profile does. `tests/data/ingest/test_ingest.py` checks the samples are byte-equal to those
-of the
-read-back file; a resumed run reads the file itself.
+of the read-back file; a resumed run reads the file itself.
 
 `as_trial` goes one step further and gives the read-back file as `synchronise` would frame it,
 without matching streams again: the canonical file holds every stream at the frame times, so

@@ -1,6 +1,6 @@
 """The `## Probe` section of a dataset card (mmcd_data.dataset.card): the learnability probe's ADR
-/ IR
-per scenario (mmcd_data.probe.learnability), rendered from `probe.json` and parsed back from the
+/ IR per scenario (mmcd_data.probe.learnability), rendered from `probe.json` and parsed back from
+the
 card.
 
 The section is spliced into an existing card: it replaces an earlier `## Probe` section, else it

@@ -221,8 +221,8 @@ def rgb_slots(sample: Mapping, slots: Sequence[str], grid: GridSpec, where: str)
 def rgb_box_slots(sample: Mapping, meta: Mapping, slots: Sequence[str], where: str) -> np.ndarray:
     """What a perfect hazard detector in each camera would give, and where each camera is: per slot
     a presence flag, whether the hazard is in view (mmcd_data.dataset.view_targets, occlusion
-    included),
-    the centre (u, v) of its projected box, and the slot's pose in the ego frame (x, y, cos and
+    included), the centre (u, v) of its projected box, and the slot's pose in the ego frame (x, y,
+    cos and
     sin of the yaw). Zeros for an agent the sample lacks. It is told which car is the hazard, so
     it bounds from above what an RGB model can learn from single frames."""
     present = [

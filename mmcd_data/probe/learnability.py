@@ -21,8 +21,7 @@ on its `test` split (the split is by trial, so no frame of a test trial is seen 
 The perception probes get no ego speed: the MMCD decision model sees only sensor features
 (paper §III-D), so neither does its probe. Every probe is reported with ADR (recall of brake
 frames) and IR (accuracy) from `mmcd_data.report.metrics`, beside the test split's drive share (the
-IR
-of never braking), and pooled over scenarios as `all`.
+IR of never braking), and pooled over scenarios as `all`.
 
 Classifiers (scikit-learn, a well-kept standard library; no tuning on the test split):
 - oracle and rgb_boxes: `HistGradientBoostingClassifier` — the expert's rule (a predicted path

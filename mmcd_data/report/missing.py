@@ -1,7 +1,6 @@
 """A figure that was not measured: None (JSON's null, what `strict_json` writes for NaN) or NaN
 (ADR of a set without brake frames, `mmcd_data.report.metrics`). One test for it and one way to
-print
-it, for the probe, the dataset card and the model's reports.
+print it, for the probe, the dataset card and the model's reports.
 """
 
 from __future__ import annotations

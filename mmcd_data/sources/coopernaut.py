@@ -41,8 +41,7 @@ parked trucks) are not in `other_actors`, so not in the ground truth.
 
 Every file is read through the path rule of sources/paths.py (nothing outside the source root,
 no FIFO) and every number through the shared validator (mmcd_data/recording/validate.py) as it is
-read, so
-a reason names the file of the frame at fault: `…/260_LIDAR/00104.npy: truncated .npy …`.
+read, so a reason names the file of the frame at fault: `…/260_LIDAR/00104.npy: truncated .npy …`.
 """
 
 from __future__ import annotations

@@ -328,8 +328,7 @@ def write_case_card(
     folder: Path, case: schema.Case, rows: list[Mapping], pin: Mapping, targets: bool = False
 ) -> None:
     """The case's dataset card, from its own manifest rows (mmcd_data.dataset.card); `targets`: its
-    train
-    split was given the LiDAR-derived targets, whose counts the card shows."""
+    train split was given the LiDAR-derived targets, whose counts the card shows."""
     kept = {s: " + ".join(sorted(case.modalities(s))) for s in schema.SPLITS}
     creation = {
         "case": case.folder,

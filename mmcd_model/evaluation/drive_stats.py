@@ -4,8 +4,7 @@ accident-prone and normal episodes apart (and together), from the episodes' summ
 Per group:
 - `success`, `collision`, `timeout`: k of n episodes, the rate and its Wilson 95 % interval
   (`mmcd_data.report.metrics.wilson_interval`): with a few dozen episodes a rate is uncertain by
-  tens of
-  points, and the interval says by how much;
+  tens of points, and the interval says by how much;
 - `time_to_clear`: over the episodes the policy and the expert both cleared, the mean time of
   each and their ratio (the policy's total over the expert's: 1 is as fast, 1.3 took 30 % longer);
 - `min_gap_m`, `min_ttc_s`: over episodes with a hazard (the accident-prone ones), the mean and

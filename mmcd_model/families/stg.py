@@ -1,7 +1,7 @@
 """The STG baseline (Gao et al., ICRA 2024; the MMCD paper's Table I / II row "STG"): per-vehicle
 spatio-temporal object graphs from RGB-D (mmcd_model/families/object_graph.py), merged in the ego
-frame, read
-by a small heterogeneous graph network with a brake / drive head. docs/model.md "Baselines: STG"
+frame, read by a small heterogeneous graph network with a brake / drive head. docs/model.md
+"Baselines: STG"
 says what is faithful and what is simplified. Plain PyTorch: no graph library.
 
 Interface (for the model-family dispatch of fit / eval / reproduce):

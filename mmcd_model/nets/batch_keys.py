@@ -17,8 +17,8 @@ EGO_INDEX = 0  # the ego is view 0 of every sample
 STRING_KEYS = (KEY, SCENARIO)
 
 # Auxiliary targets (mmcd_data.dataset.view_targets), in training batches only when the trainer
-# asks for
-# them; `mmcd_model.data.batch.model_view` removes them before a model sees a batch, and eval never
+# asks for them; `mmcd_model.data.batch.model_view` removes them before a model sees a batch, and
+# eval never
 # decodes them.
 TARGET_AVAILABLE = "target_available"  # (B,) bool: the sample has the hazard ground truth
 TARGET_IN_VIEW = "target_in_view"  # (B, V) bool: the hazard is in that view's camera
@@ -33,8 +33,8 @@ TARGET_VEHICLE_VALID = "target_vehicle_valid"  # (B, V, K) bool
 TARGET_BEV_STATE = "target_bev_state"  # (B, K, 4) float32: x, y, vx, vy in the ego's ground frame
 TARGET_BEV_VALID = "target_bev_valid"  # (B, K) bool: seen by some view
 # ... and derived from the sample's own LiDAR at split time (mmcd_data.dataset.lidar_targets),
-# which every
-# recording with a camera and a LiDAR has: schema.TARGET_DEPTH_SHAPE, schema.OCCUPANCY_SHAPE
+# which every recording with a camera and a LiDAR has: schema.TARGET_DEPTH_SHAPE,
+# schema.OCCUPANCY_SHAPE
 TARGET_DEPTH = "target_depth"  # (B, V, 48, 64) uint16 mm, 0 = no return in that cell
 TARGET_DEPTH_KNOWN = "target_depth_known"  # (B, V) bool: the view has a depth map
 TARGET_OCCUPANCY = "target_occupancy"  # (B, 3, 26, 16) uint8: returns by height band

@@ -144,8 +144,7 @@ def sample(
     """One sample; the label shows in the data of the agents in `visible_to` (default: all), the
     others always look like a drive frame. `ground_truth` adds cameras and the hazard records
     the auxiliary targets come from (mmcd_data.dataset.view_targets); `lidar_targets` adds cameras
-    and,
-    in a split an RGB model trains on, the targets `mmcd-data split` derives from the LiDAR
+    and, in a split an RGB model trains on, the targets `mmcd-data split` derives from the LiDAR
     (mmcd_data.dataset.lidar_targets), from every agent's cloud whether the case keeps it or not."""
     brake = int(frame % 3 == 0)
     key = schema.sample_key(trial, frame)

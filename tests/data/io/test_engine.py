@@ -1,6 +1,6 @@
 """The engines of per-trial work (mmcd_data/io/engine.py, docs/generator.md §10): local processes
-and
-Ray tasks give the same bytes, a failing or crashed task is reported by its item while the others
+and Ray tasks give the same bytes, a failing or crashed task is reported by its item while the
+others
 land, and a missing Ray is one line saying how to install it.
 
 One Ray instance serves the module (2 CPUs, no dashboard), started by the engine's own

@@ -1,6 +1,6 @@
 """The shared numeric validator (mmcd_data/recording/validate.py): every number that reaches the
-dataset
-is finite and in range, whichever adapter read it; quaternions are refused far from unit norm."""
+dataset is finite and in range, whichever adapter read it; quaternions are refused far from unit
+norm."""
 
 import numpy as np
 import pytest

@@ -1,6 +1,6 @@
 """Object graphs of the STG baseline (mmcd_model/families/object_graph.py): a synthetic scene with
-known boxes
-gives the right nodes, edges and ego-frame positions; PS is the serialized message's length."""
+known boxes gives the right nodes, edges and ego-frame positions; PS is the serialized message's
+length."""
 
 from __future__ import annotations
 
