@@ -1,11 +1,11 @@
 """Auxiliary perception targets from a sample's ground truth (docs/data-contract.md §3.3).
 
 The brake bit alone says *whether* to brake, never *what* in a camera calls for it, and a model
-trained on it from scratch learns which trial it sees rather than the scene (BENCHMARKS.md, "Why
-the RGB-side models stay weak"). The simulator knows what each camera sees: the hazard actor's
-box (`hazard_actor` in meta.json), how many of each camera's pixels fall on it
-(`hazard.agents.<agent>.pixels`), every agent's pose, camera mount and intrinsics. From those this
-module derives, per sample, targets that say *where*:
+trained on it from scratch learns which trial it sees rather than the scene
+(docs/benchmarks-history.md, f05672a, "Why the RGB-side models stay weak"). The simulator knows
+what each camera sees: the hazard actor's box (`hazard_actor` in meta.json), how many of each
+camera's pixels fall on it (`hazard.agents.<agent>.pixels`), every agent's pose, camera mount and
+intrinsics. From those this module derives, per sample, targets that say *where*:
 
 - per view: whether the hazard is in that camera (≥ `MIN_PIXELS` pixels on it, so occlusion is
   respected), and where: the centre of its projected box in normalised image coordinates;

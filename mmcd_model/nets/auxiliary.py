@@ -1,7 +1,8 @@
 """Training-only heads: auxiliary perception targets and cross-modal feature distillation.
 
 The brake bit is one bit per frame; a trunk trained from scratch on it and 10 trials per
-scenario learns which trial it sees (BENCHMARKS.md, "Why the RGB-side models stay weak").
+scenario learns which trial it sees (docs/benchmarks-history.md, f05672a, "Why the RGB-side
+models stay weak").
 Driving models of this field add dense targets the simulator knows (TransFuser: depth,
 semantics, boxes, bird's-eye maps). These heads give the RGB model targets that say *where*
 (mmcd_data.dataset.view_targets):

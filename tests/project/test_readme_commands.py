@@ -1,7 +1,7 @@
-"""Every `mmcd-data …` / `mmcd-model …` command the README shows (in code blocks and in inline
-code) names a subcommand that exists and only options of that subcommand, read from the typer
-apps themselves (`cli.data:app`, `cli.model:app`), so a renamed or removed option cannot linger
-in the instructions."""
+"""Every `mmcd-data …` / `mmcd-model …` command the README and the guide it points to
+(docs/guide.md) show (in code blocks and in inline code) names a subcommand that exists and only
+options of that subcommand, read from the typer apps themselves (`cli.data:app`,
+`cli.model:app`), so a renamed or removed option cannot linger in the instructions."""
 
 from __future__ import annotations
 
@@ -17,6 +17,8 @@ from cli.model import app as model_app
 
 ROOT = REPO
 README = ROOT / "README.md"
+# the README's long sections, moved out of it whole
+GUIDE = ROOT / "docs" / "guide.md"
 APPS = {"mmcd-data": data_app, "mmcd-model": model_app}
 PROGRAM_RE = re.compile(r"(?<![\w./-])(mmcd-data|mmcd-model)(?![\w-])")
 FENCE_RE = re.compile(r"^```[^\n]*\n(.*?)^```", re.DOTALL | re.MULTILINE)
@@ -135,12 +137,13 @@ def test_the_readme_shows_commands():
     assert programs == set(APPS) and len(shown) > 20
 
 
+@pytest.mark.parametrize("doc", [README, GUIDE], ids=["README.md", "docs/guide.md"])
 @pytest.mark.parametrize("program", sorted(APPS))
-def test_every_readme_command_and_option_exists(program):
+def test_every_readme_command_and_option_exists(program, doc):
     known = commands()
     bad = [
-        f"README.md:{line}: {problem}  ({command.strip()})"
-        for line, command in shown_commands(README.read_text())
+        f"{doc.relative_to(ROOT)}:{line}: {problem}  ({command.strip()})"
+        for line, command in shown_commands(doc.read_text())
         if command.startswith(program)
         for problem in problems_of(command, known)
     ]
