@@ -21,20 +21,25 @@ from mmcd_data.io.strict_json import encode_json, to_plain  # noqa: F401 (re-exp
 from mmcd_data.trial import AgentFrame, CameraIntrinsics, Frame, Trial
 
 
+def encode_array(array: np.ndarray) -> bytes:
+    """The one `.npy` encoder: an array → format 1.0, C order, no pickle, so the same array gives
+    the same bytes whatever its memory layout (the shards are byte-reproducible,
+    docs/reliability.md §4). The dtype is kept as given: a member's fixed dtype is the caller's
+    (`encode_npy`, `encode_depth_npy`, the split's targets); a file written elsewhere (a cache
+    of the trainer's) writes these bytes too."""
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
+    return buf.getvalue()
+
+
 def encode_npy(points: np.ndarray) -> bytes:
+    """(N, 4) LiDAR points → `.npy` of little-endian float32 (schema.MEMBER_LIDAR)."""
     return encode_array(np.asarray(points, dtype=schema.LIDAR_DTYPE))
 
 
 def encode_depth_npy(depth_mm: np.ndarray) -> bytes:
-    """(H, W) uint16 mm → `.npy` format 1.0, little-endian, no pickle (schema.MEMBER_DEPTH)."""
+    """(H, W) uint16 mm → `.npy` of little-endian uint16 (schema.MEMBER_DEPTH)."""
     return encode_array(np.asarray(depth_mm, dtype=schema.DEPTH_DTYPE))
-
-
-def encode_array(array: np.ndarray) -> bytes:
-    """An array of a fixed dtype → `.npy` format 1.0, no pickle: the same array, the same bytes."""
-    buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
-    return buf.getvalue()
 
 
 def decode_npy(data: bytes) -> np.ndarray:

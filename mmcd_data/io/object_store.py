@@ -15,13 +15,15 @@ without its manifest, which every reader refuses as an incomplete dataset, namin
 rerun of the same command completes it. A manifest whose bytes do not change stays: it pins the
 sha256 of every shard it lists, so the shards it vouches for have not changed either (a split
 adds cases and the pin beside an unchanged dataset manifest). A writer holds the prefix's lease
-object while it reads and publishes (`lease`), so a second writer is refused at once.
+object while it reads and publishes (`staged`, through `writer_lock.held`: the lock of a folder
+and the lease of a prefix are one rule there), so a second writer is refused at once.
 
 Endpoint, credentials and region come from the environment as boto reads them
 (`AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`, `AWS_SESSION_TOKEN`, `AWS_DEFAULT_REGION`,
 `AWS_ENDPOINT_URL` / `AWS_ENDPOINT_URL_S3`, `~/.aws/`) or from an fsspec configuration
 (`FSSPEC_S3_*`, `~/.config/fsspec/`); none is ever written into an output, and error messages
-have their values blanked. s3fs is imported only when a URL is used: `pip install -e .[s3]`.
+have their values blanked (`object_client`, which holds the URL rule and the client). s3fs is
+imported only when a URL is used: `pip install -e .[s3]`.
 """
 
 from __future__ import annotations
@@ -32,10 +34,8 @@ import json
 import os
 import re
 import shutil
-import sys
 import tempfile
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any, TypeVar
 
@@ -45,116 +45,21 @@ from mmcd_data.io import writer_lock
 from mmcd_data.io.atomic import remove_partials, write_json
 from mmcd_data.io.digest import CHUNK
 
-SCHEME = "s3"
+# The URL rule and the client live below this module and the writer lock (object_client); the
+# commands name them here, with the rest of object storage.
+from mmcd_data.io.object_client import (  # noqa: F401 (join, redact: re-exported)
+    Remote,
+    filesystem,
+    is_url,
+    join,
+    redact,
+    storage_errors,
+)
+
 MARKER = schema.MANIFEST  # a folder holding this object is complete (see the module docstring)
-LEASE = ".mmcd-writer.lease"  # hidden: no reader sees it, no publish touches it (see `lease`)
 CACHE_ENV = "MMCD_OBJECT_CACHE"  # where local copies of remote folders live
-SECRET_ENV = (
-    "AWS_SECRET_ACCESS_KEY",
-    "AWS_SESSION_TOKEN",
-    "AWS_ACCESS_KEY_ID",
-)  # blanked in messages
-URL_RE = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://(.*)$")
 
 T = TypeVar("T")
-
-
-def is_url(path: object) -> bool:
-    """Whether `path` names a remote location (`scheme://…`) rather than a local path. A scheme
-    other than s3 is refused here, so it can never be taken for a local folder named `gs:`."""
-    m = URL_RE.match(str(path))
-    if m is None:
-        return False
-    if m.group(1).lower() != SCHEME:
-        raise UserError(f"{path}: only {SCHEME}:// URLs are supported for object storage")
-    return True
-
-
-def join(location: str | os.PathLike, relative: str) -> str:
-    """`location/relative` for a URL or a local path, as a message shows it."""
-    return (
-        f"{str(location).rstrip('/')}/{relative}"
-        if is_url(location)
-        else str(Path(location) / relative)
-    )
-
-
-@dataclass(frozen=True)
-class Remote:
-    """One s3:// prefix: the URL as the user gave it and the fsspec path (`bucket/prefix`)."""
-
-    url: str
-    key: str
-
-    @classmethod
-    def of(cls, url: str | os.PathLike) -> Remote:
-        m = URL_RE.match(str(url))
-        key = m.group(2).strip("/") if m else ""
-        if not key or ".." in key.split("/"):
-            raise UserError(f"{url}: name a bucket and a prefix, e.g. s3://bucket/datasets/mmcd")
-        return cls(str(url).rstrip("/"), key)
-
-    def path(self, relative: str) -> str:
-        return f"{self.key}/{relative}"
-
-
-# --- the client, and what its errors may show ----------------------------------------------------
-_CLIENTS: dict[
-    tuple, Any
-] = {}  # one client per environment: building one costs a few tenths of a second
-
-
-def filesystem() -> Any:
-    """The s3fs filesystem for the current environment. Listings are never cached, so a command
-    sees the objects as they are now; a changed endpoint or credential gets a new client."""
-    try:
-        import fsspec
-        import s3fs  # noqa: F401 — imported for its error: fsspec would say less
-    except ImportError:
-        raise UserError("s3:// paths need s3fs and fsspec: pip install -e .[s3]") from None
-    env = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith(("AWS_", "FSSPEC_"))))
-    if env not in _CLIENTS:
-        _CLIENTS.clear()
-        _CLIENTS[env] = fsspec.filesystem(
-            SCHEME, skip_instance_cache=True, use_listings_cache=False
-        )
-    return _CLIENTS[env]
-
-
-def redact(text: str) -> str:
-    """`text` with the value of every credential variable blanked out."""
-    for name in SECRET_ENV:
-        value = os.environ.get(name)
-        if value and len(value) >= 4:
-            text = text.replace(value, "***")
-    return text
-
-
-@contextlib.contextmanager
-def storage_errors(url: str) -> Iterator[None]:
-    """A failure of the object store (no credentials, no bucket, refused, unreachable) as one
-    UserError naming the URL, with no credential in it."""
-    try:
-        yield
-    except (UserError, KeyboardInterrupt):
-        raise
-    except Exception as e:  # noqa: BLE001 — botocore's errors share no base with OSError
-        if not is_client_error(e):
-            raise
-        detail = " ".join(str(e).split()) or e.__class__.__name__
-        raise UserError(
-            redact(f"{url}: object storage: {e.__class__.__name__}: {detail}")
-        ) from None
-
-
-def is_client_error(e: BaseException) -> bool:
-    if isinstance(e, OSError):  # s3fs turns most S3 errors into OSError subclasses
-        return True
-    try:
-        from botocore.exceptions import BotoCoreError, ClientError
-    except ImportError:
-        return False
-    return isinstance(e, (BotoCoreError, ClientError))
 
 
 # --- what a prefix holds -------------------------------------------------------------------------
@@ -240,7 +145,9 @@ def check_unchanged(fs: Any, remote: Remote, objects: Mapping[str, dict]) -> Non
 
 
 # --- readers: the cache, and a fresh copy for verify ---------------------------------------------
-def cache_root() -> Path:
+def object_cache_root() -> Path:
+    """Where the local copies of remote folders live (docs/data-contract.md §5); the trainer's
+    decoded cache has its own root (`mmcd_model.data.cache.cache_root`)."""
     if os.environ.get(CACHE_ENV):
         return Path(os.environ[CACHE_ENV])
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
@@ -251,7 +158,7 @@ def cache_folder(remote: Remote) -> Path:
     """The local copy of one prefix: readable by name, unique by the URL's digest."""
     tag = hashlib.sha256(remote.url.encode()).hexdigest()[:16]
     name = re.sub(r"[^A-Za-z0-9._-]+", "-", remote.key)[-60:].strip("-.")
-    return cache_root() / f"{name}-{tag}"
+    return object_cache_root() / f"{name}-{tag}"
 
 
 def index_path(folder: Path) -> Path:
@@ -321,7 +228,7 @@ def fresh_copy(url: str | os.PathLike) -> Iterator[tuple[Path, list[str]]]:
     and a problem line for each object whose bytes do not match the MD5 its ETag states (single-
     part uploads only: a multipart ETag is not a digest of the bytes)."""
     remote = Remote.of(url)
-    root = cache_root()
+    root = object_cache_root()
     root.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=".fresh-", dir=root) as tmp:
         with storage_errors(remote.url):
@@ -383,41 +290,6 @@ def publish(fs: Any, folder: Path, remote: Remote, before: Mapping[str, dict]) -
     return True
 
 
-@contextlib.contextmanager
-def lease(fs: Any, remote: Remote, command: str) -> Iterator[None]:
-    """One writer per prefix, as the lock file is one writer per folder
-    (mmcd_data/io/writer_lock.py):
-    a hidden lease object created with a conditional put (If-None-Match: *), which the store
-    makes atomic, so of two writers exactly one creates it; a second is refused at once, naming
-    the holder. A lease whose holder is gone (this host, its pid not running) is taken over with
-    a note; the lease is deleted when the writer leaves, unless another has taken it since."""
-    path, me = remote.path(LEASE), writer_lock.Holder.me(command)
-    with storage_errors(remote.url):
-        try:
-            fs.pipe_file(path, me.encode(), mode="create")
-        except FileExistsError:
-            current = writer_lock.Holder.decode(fs.cat_file(path))
-            if current is None or not current.gone():
-                who = current.describe() if current else "a writer whose lease is unreadable"
-                raise writer_lock.LockHeld(
-                    f"{remote.url} is being written by {who}; wait for it to finish, or "
-                    f"delete {remote.url}/{LEASE} if that process is gone"
-                ) from None
-            fs.rm_file(path)
-            fs.pipe_file(path, me.encode(), mode="create")  # of two takers, one wins here too
-            print(
-                f"note: took over the writer lease of {remote.url} from {current.describe()}, "
-                "which is no longer running",
-                file=sys.stderr,
-            )
-    try:
-        yield
-    finally:
-        with storage_errors(remote.url), contextlib.suppress(FileNotFoundError):
-            if writer_lock.Holder.decode(fs.cat_file(path)) == me:
-                fs.rm_file(path)
-
-
 def staged(
     url: str | os.PathLike, write: Callable[[Path], T], need_complete: bool, command: str
 ) -> T:
@@ -426,10 +298,10 @@ def staged(
     the cache's copy. `need_complete`: refuse a prefix without its manifest object (split reads
     the dataset; ingest may resume into one)."""
     remote = Remote.of(url)
-    root = cache_root()
+    root = object_cache_root()
     root.mkdir(parents=True, exist_ok=True)
     fs = filesystem()
-    with lease(fs, remote, command):
+    with writer_lock.held(remote.url, command):  # the prefix's lease object (writer_lock.lock_for)
         return publish_staged(fs, remote, root, write, need_complete)
 
 

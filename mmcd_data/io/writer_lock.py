@@ -1,23 +1,25 @@
-"""One writer per dataset: a lock file in the folder a command writes (docs/reliability.md §7).
+"""One writer per dataset: a lock in the folder a command writes (docs/reliability.md §7), a
+lock file locally and a lease object under an `s3://` prefix (docs/data-contract.md §5).
 
-`mmcd-data ingest` and `split` (the dataset folder) and `mmcd-model fit` (its run folder) take
-the lock for as long as they write; a second writer is refused at once with one line naming the
-holder, before it touches anything (two ingests into one folder would remove each other's
-temporaries and leave a dataset without a manifest). Readers (`verify`, `info`, `eval`, a fit
-reading a case folder) never take it.
+`mmcd-data ingest` and `split` (the dataset folder or prefix) and `mmcd-model fit` (its run
+folder) take the lock for as long as they write; a second writer is refused at once with one
+line naming the holder, before it touches anything (two ingests into one folder would remove
+each other's temporaries and leave a dataset without a manifest). Readers (`verify`, `info`,
+`eval`, a fit reading a case folder) never take it.
 
-The lock is a small strict-JSON file, `.mmcd-writer.lock`, holding who writes (command, host,
-pid, start time). It is created with O_CREAT | O_EXCL, which the kernel makes atomic: of two
-writers exactly one creates it. It is removed when the writer leaves, also on an exception, on
-Ctrl-C and on SIGTERM (turned into an interrupt here, so the usual clean-up runs). A lock whose
-holder is gone (same host, the pid no longer alive, e.g. after `kill -9` or a power cut) is
-taken over with a note on stderr; one from another host, or whose pid is alive, is not: it names
-the file to remove by hand if that writer is known to be gone.
+The lock is one strict-JSON record of who writes (`Holder`: command, host, pid, start time, a
+token of this hold), in a file `.mmcd-writer.lock` or an object `.mmcd-writer.lease`. It is
+created only if absent, which the kernel (O_CREAT | O_EXCL) or the store (a conditional put)
+makes atomic: of two writers exactly one creates it. It is removed when the writer leaves, also
+on an exception, on Ctrl-C and on SIGTERM (turned into an interrupt here, so the usual clean-up
+runs). A record whose holder is gone (same host, the pid no longer alive, e.g. after `kill -9`
+or a power cut) is taken over with a note on stderr; one from another host, or whose pid is
+alive, is not: the message names the file or object to remove by hand if that writer is known
+to be gone. `RecordLock` is that rule, once; `LocalLock` and `ObjectLease` say only where the
+record lives.
 
-`held(folder, command)` is what the commands call. A lock is anything with `acquire(holder)` and
-`release()` (`WriterLock`); `lock_for` picks one for a folder, so an object-store lease (a
-conditional put) can take the place of the file for an `s3://` folder without the commands
-changing.
+`held(folder, command)` is what the commands call, and `lock_for` is the one place a folder gets
+its lock, so a local folder and an `s3://` prefix are held the same way.
 """
 
 from __future__ import annotations
@@ -35,16 +37,15 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Protocol
 
 from mmcd_data.errors import UserError
+from mmcd_data.io import object_client
 from mmcd_data.io.strict_json import encode_json
 
 LOCK_FILE = ".mmcd-writer.lock"
-LOCK_FORMAT = "mmcd.writer-lock/1"
-# A lock file is created empty and written a moment later; a reader that finds it empty or
-# half-written waits this long for the record before calling it unreadable.
-READ_PATIENCE_S = 0.5
+LEASE_OBJECT = ".mmcd-writer.lease"  # hidden: no reader sees it, no publish touches it
+LOCK_FORMAT = "mmcd.writer-lock/1"  # the holder record, in a lock file and a lease object alike
+READ_PATIENCE_S = 0.5  # how long a lock file may be empty or half-written (see LocalLock)
 
 
 @dataclass(frozen=True)
@@ -103,117 +104,192 @@ class LockHeld(UserError):
     """Another writer holds the folder: one line naming it."""
 
 
-class WriterLock(Protocol):
-    where: str  # what is locked, for messages
+class RecordLock:
+    """The one lock rule, for a lock file and a lease object alike: the holder's record created
+    only if absent (which the file system or the store makes atomic), a gone holder's record
+    taken over, and only this hold's own record removed on release. A subclass says where the
+    records live: `_create` (only if absent; False when it exists), `_read_bytes` (None when
+    absent) and `_remove`."""
 
+    kind: str  # "lock" or "lease", for messages
+    where: str  # what is locked: the folder or the URL
+    record: str  # the record, as the user would name it to remove it by hand
+    remove_word: str  # how the user removes it: "remove" (a file) or "delete" (an object)
+    record_word: str  # "file" or "object"
+    folder_word: str  # "folder" or "prefix"
+    read_patience_s: float  # how long an unreadable record may still be being written
+    name: str  # the record's name in the folder or under the prefix
+
+    def __init__(self) -> None:
+        self.holder: Holder | None = None
+
+    # --- where the records live: a subclass's three operations ---------------------------------
+    def _create(self, name: str, data: bytes) -> bool:
+        raise NotImplementedError
+
+    def _read_bytes(self, name: str) -> bytes | None:
+        raise NotImplementedError
+
+    def _remove(self, name: str) -> None:
+        raise NotImplementedError
+
+    # --- the rule --------------------------------------------------------------------------------
     def acquire(self, holder: Holder) -> Holder | None:
         """Take the lock for `holder`; return the gone holder taken over (None if it was free).
         Raise LockHeld naming the holder when another live writer has it."""
-
-    def release(self) -> None:
-        """Give the lock back if this hold still has it; never remove another writer's."""
-
-
-class LocalLock:
-    """A lock file in a local (or shared POSIX) folder."""
-
-    def __init__(self, folder: str | os.PathLike):
-        self.folder = Path(folder)
-        self.path = self.folder / LOCK_FILE
-        self.where = str(self.folder)
-        self.holder: Holder | None = None
-
-    def acquire(self, holder: Holder) -> Holder | None:
-        self.folder.mkdir(parents=True, exist_ok=True)
-        if self._create(self.path, holder):
+        if self._create(self.name, holder.encode()):
             self.holder = holder
             return None
-        current = self._read(self.path)
+        current = self._read(self.name)
         if current is None:
             raise LockHeld(
-                f"{self.path}: a writer lock without a readable holder; if no mmcd command is "
-                "writing this folder, remove the file and run again"
+                f"{self.record}: a writer {self.kind} without a readable holder; if no mmcd "
+                f"command is writing this {self.folder_word}, {self.remove_word} the "
+                f"{self.record_word} and run again"
             )
         if not current.gone():
             raise LockHeld(
                 f"{self.where} is being written by {current.describe()}; wait for it to finish, "
-                f"or remove {self.path} if that process is gone"
+                f"or {self.remove_word} {self.record} if that process is gone"
             )
         self._take_over(current, holder)
         self.holder = holder
         return current
 
     def release(self) -> None:
+        """Give the lock back if this hold still has it; never remove another writer's."""
         if self.holder is None:
             return
-        with contextlib.suppress(FileNotFoundError):
-            if self._read(self.path, patience_s=0) == self.holder:
-                self.path.unlink()
+        if self._read(self.name, patience_s=0) == self.holder:
+            self._remove(self.name)
         self.holder = None
 
     def _take_over(self, gone: Holder, holder: Holder) -> None:
-        """Replace the lock of a gone holder. Two newcomers may both find it gone: a guard file,
-        itself taken with O_EXCL, lets one of them replace it; the other then finds the new,
-        live holder and is refused. A guard whose own holder is gone is cleared first."""
-        guard = self.path.with_name(self.path.name + ".takeover")
-        if not self._create(guard, holder):
+        """Replace the record of a gone holder. Two newcomers may both find it gone: a guard
+        record, itself created only if absent, lets one of them replace it; the other then finds
+        the new, live holder and is refused. A guard whose own holder is gone is cleared first."""
+        guard = self.name + ".takeover"
+        if not self._create(guard, holder.encode()):
             stuck = self._read(guard)
             if stuck is None or not stuck.gone():
                 raise LockHeld(
-                    f"{self.where}: another writer is taking over the lock of gone "
+                    f"{self.where}: another writer is taking over the {self.kind} of gone "
                     f"{gone.describe()}; run again in a moment"
                 )
-            guard.unlink(missing_ok=True)
-            if not self._create(guard, holder):
+            self._remove(guard)
+            if not self._create(guard, holder.encode()):
                 raise LockHeld(
-                    f"{self.where}: another writer is taking over the lock of gone "
+                    f"{self.where}: another writer is taking over the {self.kind} of gone "
                     f"{gone.describe()}"
                 )
         try:
-            if self._read(self.path, patience_s=0) not in (gone, None):
+            if self._read(self.name, patience_s=0) not in (gone, None):
                 self._refuse_newer()
-            self.path.unlink(missing_ok=True)
-            if not self._create(self.path, holder):
+            self._remove(self.name)
+            if not self._create(self.name, holder.encode()):
                 self._refuse_newer()
         finally:
-            guard.unlink(missing_ok=True)
+            self._remove(guard)
 
     def _refuse_newer(self) -> None:
-        """Another newcomer replaced the gone holder's lock first."""
-        newer = self._read(self.path)
+        """Another newcomer replaced the gone holder's record first."""
+        newer = self._read(self.name)
         raise LockHeld(
             f"{self.where} is being written by {newer.describe() if newer else 'another writer'}"
         )
 
-    @staticmethod
-    def _create(path: Path, holder: Holder) -> bool:
+    def _read(self, name: str, patience_s: float | None = None) -> Holder | None:
+        """The holder a record names, or None when there is none or it stays unreadable."""
+        patience = self.read_patience_s if patience_s is None else patience_s
+        deadline = time.monotonic() + patience
+        while True:
+            data = self._read_bytes(name)
+            found = Holder.decode(data) if data is not None else None
+            if data is None or found is not None or time.monotonic() >= deadline:
+                return found
+            time.sleep(0.02)
+
+
+class LocalLock(RecordLock):
+    """A lock file in a local (or shared POSIX) folder, created with O_CREAT | O_EXCL."""
+
+    kind, name = "lock", LOCK_FILE
+    remove_word, record_word, folder_word = "remove", "file", "folder"
+    # A lock file is created empty and written a moment later: a reader that finds it empty or
+    # half-written waits for the record before calling it unreadable.
+    read_patience_s = READ_PATIENCE_S
+
+    def __init__(self, folder: str | os.PathLike):
+        super().__init__()
+        self.folder = Path(folder)
+        self.path = self.folder / LOCK_FILE
+        self.where, self.record = str(self.folder), str(self.path)
+
+    def acquire(self, holder: Holder) -> Holder | None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        return super().acquire(holder)
+
+    def _create(self, name: str, data: bytes) -> bool:
         try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            fd = os.open(self.folder / name, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
             return False
         try:
-            os.write(fd, holder.encode())
+            os.write(fd, data)
             os.fsync(fd)
         finally:
             os.close(fd)
         return True
 
-    @staticmethod
-    def _read(path: Path, patience_s: float = READ_PATIENCE_S) -> Holder | None:
-        deadline = time.monotonic() + patience_s
-        while True:
+    def _read_bytes(self, name: str) -> bytes | None:
+        try:
+            return (self.folder / name).read_bytes()
+        except (FileNotFoundError, IsADirectoryError):
+            return None
+
+    def _remove(self, name: str) -> None:
+        (self.folder / name).unlink(missing_ok=True)
+
+
+class ObjectLease(RecordLock):
+    """A lease object under an `s3://` prefix, created with a conditional put
+    (If-None-Match: *), which the store makes atomic (docs/data-contract.md §5)."""
+
+    kind, name = "lease", LEASE_OBJECT
+    remove_word, record_word, folder_word = "delete", "object", "prefix"
+    read_patience_s = 0.0  # a put is atomic: an object is whole or absent, never half-written
+
+    def __init__(self, url: str | os.PathLike):
+        super().__init__()
+        self.remote = object_client.Remote.of(url)
+        self.fs = object_client.filesystem()
+        self.where, self.record = self.remote.url, f"{self.remote.url}/{LEASE_OBJECT}"
+
+    def _create(self, name: str, data: bytes) -> bool:
+        with object_client.storage_errors(self.where):
             try:
-                found = Holder.decode(path.read_bytes())
-            except (FileNotFoundError, IsADirectoryError):
+                self.fs.pipe_file(self.remote.path(name), data, mode="create")
+            except FileExistsError:
+                return False
+        return True
+
+    def _read_bytes(self, name: str) -> bytes | None:
+        with object_client.storage_errors(self.where):
+            try:
+                return self.fs.cat_file(self.remote.path(name))
+            except FileNotFoundError:
                 return None
-            if found is not None or time.monotonic() >= deadline:
-                return found
-            time.sleep(0.02)
+
+    def _remove(self, name: str) -> None:
+        with object_client.storage_errors(self.where), contextlib.suppress(FileNotFoundError):
+            self.fs.rm_file(self.remote.path(name))
 
 
-def lock_for(folder: str | os.PathLike) -> WriterLock:
-    """The lock that guards `folder`: a lock file for a local folder (an `s3://` folder would get a
-    lease object here)."""
+def lock_for(folder: str | os.PathLike) -> RecordLock:
+    """The lock that guards `folder`: a lock file in a local folder, a lease object under an
+    `s3://` prefix. Every writer takes its lock here (through `held`)."""
+    if object_client.is_url(folder):
+        return ObjectLease(folder)
     return LocalLock(folder)
 
 
@@ -222,7 +298,7 @@ class Terminated(KeyboardInterrupt):
 
 
 @contextlib.contextmanager
-def held(folder: str | os.PathLike, command: str) -> Iterator[WriterLock]:
+def held(folder: str | os.PathLike, command: str) -> Iterator[RecordLock]:
     """Hold the writer lock of `folder` for the block; refuse at once (LockHeld) if another
     writer has it. The folder is created if it does not exist."""
     lock = lock_for(folder)
@@ -231,8 +307,8 @@ def held(folder: str | os.PathLike, command: str) -> Iterator[WriterLock]:
         gone = lock.acquire(Holder.me(command))
         if gone is not None:
             print(
-                f"note: took over the writer lock of {lock.where} from {gone.describe()}, which is "
-                "no longer running",
+                f"note: took over the writer {lock.kind} of {lock.where} from {gone.describe()}, "
+                "which is no longer running",
                 file=sys.stderr,
             )
         try:

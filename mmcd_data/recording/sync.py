@@ -17,7 +17,6 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,6 +24,7 @@ import numpy as np
 
 from mmcd_data import schema
 from mmcd_data.errors import DataError
+from mmcd_data.io.text_seed import seed_from_text
 from mmcd_data.trial import AgentFrame, Frame, Recording, Stamped, Trial
 
 NS_PER_S = 1_000_000_000
@@ -83,9 +83,10 @@ def downsample(points: np.ndarray, budget: int | None, seed_text: str) -> np.nda
     points = np.ascontiguousarray(points, dtype=schema.LIDAR_DTYPE)
     if budget is None or len(points) <= budget:
         return points
-    seed = int.from_bytes(hashlib.sha256(seed_text.encode()).digest()[:8], "little")
     keep = np.sort(
-        np.random.default_rng(seed).choice(len(points), size=budget, replace=False, shuffle=False)
+        np.random.default_rng(seed_from_text(seed_text)).choice(
+            len(points), size=budget, replace=False, shuffle=False
+        )
     )
     return points[keep]
 

@@ -17,13 +17,13 @@ and velocity in the world frame (`ground_truth.py`, schema.TOPIC_ACTORS).
 from __future__ import annotations
 
 import time
-import zlib
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 import mmcd_data
 from mmcd_data import schema
+from mmcd_data.io.text_seed import CRC32, seed_from_text
 from mmcd_data.sim import ground_truth, memory, raster, sensors
 from mmcd_data.sim.drive import Drive, Observation, frame_t_ns
 from mmcd_data.sim.expert import Action
@@ -56,7 +56,7 @@ class TrialSpec:
 def trial_rng(seed: int, scenario: str, index: int) -> np.random.Generator:
     """Independent of worker count and order: a function of (seed, scenario, index) only."""
     return np.random.default_rng(
-        np.random.SeedSequence([seed, zlib.crc32(scenario.encode()), index])
+        np.random.SeedSequence([seed, seed_from_text(scenario, digest=CRC32), index])
     )
 
 

@@ -21,7 +21,6 @@ rounded half up, at least one on each side, so every scenario needs two). Trials
 
 from __future__ import annotations
 
-import hashlib
 import math
 import random
 from collections.abc import Iterable, Mapping
@@ -32,6 +31,7 @@ from mmcd_data import schema
 from mmcd_data.dataset import manifest
 from mmcd_data.errors import UserError
 from mmcd_data.io import object_store, writer_lock
+from mmcd_data.io.text_seed import seed_from_text
 from mmcd_data.probe import learnability
 from mmcd_data.split import cases, pins
 
@@ -109,8 +109,7 @@ def trials_by_scenario(rows: Iterable[Mapping]) -> dict[str, dict[str, bool]]:
 
 def _rng(seed: int, scenario: str, stratum: str) -> random.Random:
     # A digest, not hash(): Python's str hash is salted per process and would break reproducibility.
-    digest = hashlib.sha256(f"{seed}/{scenario}/{stratum}".encode()).digest()
-    return random.Random(int.from_bytes(digest[:8], "little"))
+    return random.Random(seed_from_text(seed, scenario, stratum))
 
 
 def _largest_remainder(count: int, capacities: list[int], rng: random.Random) -> list[int]:

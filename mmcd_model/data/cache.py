@@ -6,7 +6,7 @@ buys passes (`bench/train.py`). Random access also gives a true shuffle over eve
 lets the validation trials be held out by index.
 
 ```
-CACHE/<split>-<digest>/
+CACHE/<case>-<split>-<digest16>/     CACHE: `cache_root` (`--cache`, default RUN/cache)
   index.json            keys, scenarios, brake labels, the spec, the shards' sha256, the arrays' sha256
   rgb.npy               (N, V, 3, H, W) uint8 RGB at the model's input shape    iff RGB
   rgb_mask.npy          (N, V) bool
@@ -45,6 +45,14 @@ from mmcd_model.data.loader import SampleSpec, decode_sample_uint8, normalise, r
 
 FORMAT = "mmcd.decoded-cache/3"  # /2: the targets about every vehicle; /3: from the LiDAR
 INDEX = "index.json"
+CACHE_DIR = "cache"  # a run folder's own cache root, when no --cache names one
+
+
+def cache_root(given: str | os.PathLike | None, run_folder: str | os.PathLike) -> Path:
+    """Where a run keeps its decoded caches: the folder `given` (`fit --cache`, a bench's
+    `--cache`), else `cache/` in `run_folder` (a fit's `--out`, the folder of a reproduce or a
+    bench). A KD student finds its teacher's cache there by the cache's digest."""
+    return Path(given) if given else Path(run_folder) / CACHE_DIR
 
 
 @dataclass(frozen=True)

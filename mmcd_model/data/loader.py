@@ -25,7 +25,6 @@ of `mmcd_model.training.train_order`; eval streams the test shards through this 
 from __future__ import annotations
 
 import io
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -38,6 +37,7 @@ from mmcd_data.errors import UserError
 from mmcd_data.dataset import sample_meta, view_targets
 from mmcd_data import schema
 from mmcd_data.dataset.shards import npy_problem
+from mmcd_data.io.text_seed import CRC32, seed_from_text
 from mmcd_model.data.preprocess import keep_roi, voxel_downsample
 from mmcd_model.nets import batch_keys as BK
 
@@ -239,7 +239,7 @@ def decode_points(npy: bytes, where: str) -> np.ndarray:
 def sample_points(points: np.ndarray, n: int, seed_key: str) -> np.ndarray:
     """Exactly n points, the same ones for the same sample key: a subset without replacement when
     there are enough, else every point plus repeats (repeats change neither max-pool nor FPS)."""
-    rng = np.random.default_rng(zlib.crc32(seed_key.encode()))
+    rng = np.random.default_rng(seed_from_text(seed_key, digest=CRC32))
     have = len(points)
     if have == 0:
         return np.zeros((n, 4), np.float32)

@@ -35,7 +35,6 @@ fresh noise.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import dataclass
 
@@ -43,6 +42,7 @@ import numpy as np
 import torch
 
 from mmcd_data.errors import UserError
+from mmcd_data.io.text_seed import BLAKE2B_128, seed_from_text
 from mmcd_model.nets import batch_keys as BK
 from mmcd_model.nets import message_codec
 from mmcd_model.nets.batch_keys import EGO_INDEX, LIDAR_MASK, LIDAR_TO_EGO, RGB_MASK
@@ -134,8 +134,8 @@ def draws(
     """(B, *shape) uniform [0, 1) or standard normal draws, one generator per sample key."""
     out = np.empty((len(keys), *shape))
     for i, key in enumerate(keys):
-        digest = hashlib.blake2b(f"{seed}\0{name}\0{key}".encode(), digest_size=16).digest()
-        rng = np.random.default_rng(np.random.SeedSequence(int.from_bytes(digest, "little")))
+        entropy = seed_from_text(seed, name, key, sep="\0", digest=BLAKE2B_128)
+        rng = np.random.default_rng(np.random.SeedSequence(entropy))
         out[i] = rng.standard_normal(shape) if normal else rng.random(shape)
     return out
 

@@ -28,7 +28,6 @@ graphs it receives with its own in its base_link frame.
 
 from __future__ import annotations
 
-import hashlib
 import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -37,6 +36,7 @@ import numpy as np
 
 from mmcd_data import schema
 from mmcd_data.dataset.view_targets import in_boxes, intrinsics_matrix
+from mmcd_data.io.text_seed import seed_from_text
 
 CLASS_CODES = {name: i for i, name in enumerate(schema.ACTOR_CLASSES)}  # uint8 in the message
 SPATIAL, TEMPORAL = 0, 1  # edge types; `merge` adds cross-vehicle edges as SPATIAL
@@ -170,8 +170,7 @@ def detect(
 
 
 def noise_rng(trial_id: str, frame: int, agent: str) -> np.random.Generator:
-    seed = hashlib.sha256(f"stg/{trial_id}/{frame}/{agent}".encode()).digest()[:8]
-    return np.random.default_rng(int.from_bytes(seed, "little"))
+    return np.random.default_rng(seed_from_text("stg", trial_id, frame, agent))
 
 
 # --- one vehicle's graph -------------------------------------------------------------------------

@@ -290,3 +290,17 @@ def test_meta_json_turns_non_finite_values_into_null():
     assert json.loads(
         encode_json({"ttc": float("inf"), "v": np.array([1.5, np.nan]), "n": np.int64(3)})
     ) == {"ttc": None, "v": [1.5, None], "n": 3}
+
+
+def test_the_npy_encoder_is_format_1_0_in_c_order_whatever_the_layout():
+    from mmcd_data.dataset.samples import encode_array, encode_depth_npy, encode_npy
+
+    a = np.arange(24, dtype="<f4").reshape(4, 6)
+    buf = io.BytesIO()
+    np.save(buf, a, allow_pickle=False)
+    assert encode_array(a) == buf.getvalue()  # the bytes np.save gives a C-ordered array
+    assert encode_array(a).startswith(b"\x93NUMPY\x01\x00")
+    assert encode_array(np.asfortranarray(a)) == encode_array(a)  # layout does not leak in
+    assert encode_array(a[:, ::2]) == encode_array(a[:, ::2].copy())
+    assert encode_npy(a.astype(np.float64)[:, :4]) == encode_array(a[:, :4])
+    assert decode_npy(encode_depth_npy(np.full((2, 3), 7))).dtype == schema.DEPTH_DTYPE

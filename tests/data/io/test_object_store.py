@@ -13,6 +13,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -111,7 +112,8 @@ def test_verify_rehashes_the_objects_and_names_a_damaged_one(s3, world):
     res = invoke(data_app, ["verify", bad])
     assert res.exit_code == 1
     assert (
-        f"{bad}/{shard}: sha256" in res.output and str(object_store.cache_root()) not in res.output
+        f"{bad}/{shard}: sha256" in res.output
+        and str(object_store.object_cache_root()) not in res.output
     )
 
 
@@ -235,7 +237,7 @@ def test_an_interrupted_publish_is_an_incomplete_dataset_until_rerun(
 def test_a_second_writer_is_refused_and_a_gone_writers_lease_taken_over(s3, world):
     _, _, src = world
     url = f"s3://{BUCKET}/leased"
-    lease = f"{BUCKET}/leased/{object_store.LEASE}"
+    lease = f"{BUCKET}/leased/{writer_lock.LEASE_OBJECT}"
     s3.pipe_file(
         lease, writer_lock.Holder.me("mmcd-data split").encode()
     )  # a live writer: this process
@@ -255,6 +257,37 @@ def test_a_second_writer_is_refused_and_a_gone_writers_lease_taken_over(s3, worl
     res = invoke(data_app, ["ingest", str(src), "--out", url, "--no-progress"])
     assert res.exit_code == 0 and "took over the writer lease" in res.output, res.output
     assert not s3.exists(lease) and invoke(data_app, ["verify", url]).exit_code == 0
+
+
+def test_a_lease_is_the_lock_rule_behind_lock_for_with_sigterm_released(s3):
+    """The lease of a prefix is held as a lock file is (writer_lock.lock_for): SIGTERM while it
+    is held releases it, an unreadable one is refused naming the object, and of two takers of a
+    gone holder's lease the one that finds the other's take-over guard is refused."""
+    url = f"s3://{BUCKET}/sigterm"
+    lease = f"{BUCKET}/sigterm/{writer_lock.LEASE_OBJECT}"
+    assert isinstance(writer_lock.lock_for(url), writer_lock.ObjectLease)
+    with pytest.raises(writer_lock.Terminated):
+        with writer_lock.held(url, "mmcd-data ingest"):
+            assert writer_lock.Holder.decode(s3.cat_file(lease)).pid == os.getpid()
+            os.kill(os.getpid(), signal.SIGTERM)
+    assert not s3.exists(lease)
+
+    s3.pipe_file(lease, b"")
+    with pytest.raises(writer_lock.LockHeld, match=f"{url}/{writer_lock.LEASE_OBJECT}: .*delete"):
+        writer_lock.lock_for(url).acquire(writer_lock.Holder.me("mmcd-data split"))
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    dead = dataclasses.replace(writer_lock.Holder.me("mmcd-data ingest"), pid=gone.pid)
+    s3.pipe_file(lease, dead.encode())
+    s3.pipe_file(lease + ".takeover", writer_lock.Holder.me("mmcd-data split").encode())  # live
+    with pytest.raises(writer_lock.LockHeld, match="another writer is taking over the lease"):
+        writer_lock.lock_for(url).acquire(writer_lock.Holder.me("mmcd-data split"))
+    s3.pipe_file(lease + ".takeover", dead.encode())  # a guard left by a gone taker is cleared
+    lock = writer_lock.lock_for(url)
+    assert lock.acquire(writer_lock.Holder.me("mmcd-data split")) == dead
+    assert not s3.exists(lease + ".takeover")
+    lock.release()
+    assert not s3.exists(lease)
 
 
 def test_storage_errors_are_one_line_without_credentials(s3, world):

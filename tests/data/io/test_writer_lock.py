@@ -272,3 +272,20 @@ def test_the_record_is_strict_json_naming_the_holder(tmp_path):
     assert record["command"] == "mmcd-data ingest" and record["pid"] == os.getpid()
     assert record["host"] == socket.gethostname() and record["since"].endswith("Z")
     assert record["format"] == writer_lock.LOCK_FORMAT
+
+
+def test_of_two_takers_of_a_gone_holders_lock_the_one_without_the_guard_is_refused(tmp_path):
+    folder = tmp_path / "ds"
+    dead = dead_pid()
+    leave_lock(folder, dead)
+    guard = folder / (LOCK_FILE + ".takeover")
+    guard.write_bytes(Holder.me("mmcd-data split").encode())  # a live taker holds the guard
+    with pytest.raises(LockHeld, match="another writer is taking over the lock"):
+        writer_lock.lock_for(folder).acquire(Holder.me("mmcd-data ingest"))
+    gone = Holder("mmcd-data split", socket.gethostname(), dead, "2020-01-01T00:00:00Z")
+    guard.write_bytes(gone.encode())  # a guard left by a gone taker is cleared
+    lock = writer_lock.lock_for(folder)
+    assert isinstance(lock, writer_lock.LocalLock)
+    assert lock.acquire(Holder.me("mmcd-data ingest")).pid == dead and not guard.exists()
+    lock.release()
+    assert not (folder / LOCK_FILE).exists()

@@ -87,3 +87,11 @@ def test_full_disk_is_an_error_before_any_write(tmp_path, monkeypatch):
     assert written == [] and list((tmp_path / "cache").iterdir()) == []
     monkeypatch.undo()
     assert len(cache.open_or_build(split, _spec(), tmp_path / "cache")) == split.n_samples
+
+
+def test_the_cache_root_is_the_given_folder_else_the_run_folders_own(tmp_path):
+    run = tmp_path / "run"
+    assert cache.cache_root(None, run) == run / "cache"
+    assert cache.cache_root("", str(run)) == run / "cache"  # a preset's unset `cache`
+    assert cache.cache_root(tmp_path / "shared", run) == tmp_path / "shared"
+    assert cache.cache_root(str(tmp_path / "shared"), run) == tmp_path / "shared"
