@@ -18,21 +18,21 @@ each. Results in BENCHMARKS.md ("RGB side: what each part buys").
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import sys
 import tempfile
-import zlib
 from pathlib import Path
 
 import cv2
+import harness  # a sibling in bench/
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from support import model_fixtures as fx  # noqa: E402  (the suite's tiny model and camera)
 
 from mmcd_data import schema  # noqa: E402
+from mmcd_data.io.text_seed import CRC32, seed_from_text  # noqa: E402
 from mmcd_model.evaluation import evaluate  # noqa: E402
 from mmcd_model.training import train  # noqa: E402
 
@@ -49,7 +49,7 @@ def _jpeg(img: np.ndarray) -> bytes:
 
 
 def sample(trial: str, scenario: str, frame: int, args) -> dict[str, bytes]:
-    rng = np.random.default_rng(zlib.crc32(f"{trial}/{frame}".encode()))
+    rng = np.random.default_rng(seed_from_text(trial, frame, digest=CRC32))
     lateral = rng.uniform(-10, 10)
     brake = int(lateral > 0) if args.mode == "side" else int(rng.random() < 0.4)
     shown = 1 if args.mode == "side" else brake
@@ -69,20 +69,20 @@ def sample(trial: str, scenario: str, frame: int, args) -> dict[str, bytes]:
             ] += args.amplitude
         out[schema.member(schema.MEMBER_RGB, agent)] = _jpeg(img)
         agents[agent] = {
-            "pose": POSES[agent],
-            "lidar_mount": fx.lidar_mount(),
-            "speed": 5.0,
-            "distance_m": 5.0,
-            "camera": CAMERA,
-            "camera_mount": fx.CAMERA_MOUNT,
+            schema.META_POSE: POSES[agent],
+            schema.META_LIDAR_MOUNT: fx.lidar_mount(),
+            schema.META_SPEED: 5.0,
+            schema.META_DISTANCE: 5.0,
+            schema.META_CAMERA: CAMERA,
+            schema.META_CAMERA_MOUNT: fx.CAMERA_MOUNT,
         }
     meta = {
-        "scenario": scenario,
-        "trial_id": trial,
-        "frame": frame,
-        "t_ns": frame * 100_000_000,
-        "brake_raw": float(brake),
-        "agents": agents,
+        schema.META_SCENARIO: scenario,
+        schema.META_TRIAL_ID: trial,
+        schema.META_FRAME: frame,
+        schema.META_T_NS: frame * 100_000_000,
+        schema.META_BRAKE_RAW: float(brake),
+        schema.META_AGENTS: agents,
         **hazard,
     }
     out[schema.MEMBER_META] = json.dumps(meta, sort_keys=True).encode()
@@ -109,7 +109,7 @@ def write_case(root: Path, args, trials: int = 4, frames: int = 16, per_shard: i
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__)
     ap.add_argument("--patch", type=int, default=3, help="side of the hazard's square in pixels")
     ap.add_argument("--amplitude", type=int, default=40, help="how much brighter than the noise")
     ap.add_argument("--epochs", type=int, default=6)
@@ -144,7 +144,7 @@ def main() -> None:
         print(f"\n{'heads':<16} {'ADR':>6} {'IR':>6}   ({vars(args)})")
         for r in rows:
             print(f"{r['heads']:<16} {r['adr']:6.3f} {r['ir']:6.3f}")
-        print(json.dumps({"bench": "aux_learnability", **vars(args), "rows": rows}))
+        harness.finish({"bench": "aux_learnability", **vars(args), "rows": rows})
     finally:
         shutil.rmtree(root, ignore_errors=True)
 

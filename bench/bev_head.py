@@ -16,10 +16,9 @@ Ends with one JSON line.
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 
+import harness  # a sibling in bench/
 import numpy as np
 import torch
 from generalisation_gap import open_run, train_cache
@@ -84,29 +83,34 @@ def measure(folder: Path) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = harness.parser(__doc__)
     p.add_argument("runs", nargs="+", type=Path, help="fit output folders with a bev head")
     a = p.parse_args()
     torch.set_num_threads(2)
     results = [measure(r) for r in a.runs]
-    header = (
-        "| run | train recall / precision | validation recall / precision "
-        "| trees on the predicted grid → validation | on the true grid |"
+    harness.print_header(
+        [
+            "run",
+            "train recall / precision",
+            "validation recall / precision",
+            "trees on the predicted grid → validation",
+            "on the true grid",
+        ]
     )
-    print(header)
-    print("|---|---|---|---|---|")
     for r in results:
         names = [k for k in r if k not in ("run", "train", "validation")]
         cells = [
             ", ".join(f"{n} {r[n][kind]:.2f}" for n in names) for kind in ("predicted", "true")
         ]
-        print(
-            f"| {r['run']} | {r['train']['recall']:.2f} / {r['train']['precision']:.2f} | "
-            f"{r['validation']['recall']:.2f} / {r['validation']['precision']:.2f} | "
-            + " | ".join(cells)
-            + " |"
+        harness.print_row(
+            [
+                r["run"],
+                f"{r['train']['recall']:.2f} / {r['train']['precision']:.2f}",
+                f"{r['validation']['recall']:.2f} / {r['validation']['precision']:.2f}",
+                *cells,
+            ]
         )
-    print(json.dumps(results))
+    harness.finish(results)
 
 
 if __name__ == "__main__":

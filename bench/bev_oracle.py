@@ -21,10 +21,9 @@ JSON line.
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 
+import harness  # a sibling in bench/
 import numpy as np
 
 from mmcd_data.mcap.trial_io import read_recording
@@ -91,7 +90,7 @@ def split_trials(scenario: dict, held: frozenset | None) -> dict[str, list[str]]
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = harness.parser(__doc__)
     p.add_argument(
         "trials", type=Path, help="folder of trial MCAPs (generated, or a dataset's trials/)"
     )
@@ -104,8 +103,9 @@ def main() -> None:
     pin = pins.read(a.pin, pins.SPLIT_FORMAT)  # a clear error for a file that is not a split pin
     held = validation.held_out(validation.read_pin(a.holdout)) if a.holdout else None
     out = {}
-    print("| scenario | every vehicle, hazard not marked | hazard's cell marked | positions only |")
-    print("|---|---|---|---|")
+    harness.print_header(
+        ["scenario", "every vehicle, hazard not marked", "hazard's cell marked", "positions only"]
+    )
     for scenario in sorted(pin["scenarios"]):
         parts = {}
         for part, trials in split_trials(pin["scenarios"][scenario], held).items():
@@ -120,8 +120,8 @@ def main() -> None:
         cells = [
             f"{r['adr']:.3f} / {r['ir']:.3f} ({r['balanced']:.3f})" for r in (plain, marked, still)
         ]
-        print(f"| {scenario} | " + " | ".join(cells) + " |", flush=True)
-    print(json.dumps(out))
+        harness.print_row([scenario, *cells])
+    harness.finish(out)
 
 
 if __name__ == "__main__":

@@ -12,11 +12,11 @@ the actors differ.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
+import harness  # a sibling in bench/
 from mcap.reader import make_reader
 
 LABELS, ACTORS, HAZARD = "/ego/action", "/ground_truth/actors", "/ground_truth/hazard_visibility"
@@ -61,7 +61,7 @@ def compare(old: Path, new: Path) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = harness.parser(__doc__)
     ap.add_argument("old", type=Path)
     ap.add_argument("new", type=Path)
     args = ap.parse_args()
@@ -76,7 +76,7 @@ def main() -> None:
         f"frames (sum of |differences| {r['hazard_pixels_abs_diff']}); LiDAR return counts equal "
         f"in {r['hazard_returns_equal']}"
     )
-    print(json.dumps({"bench": "compare_sets", **r}, sort_keys=True))
+    harness.finish({"bench": "compare_sets", **r})
     sys.exit(0 if r["labels_identical"] == n and r["actors_identical"] == n else 1)
 
 

@@ -29,8 +29,6 @@ JSON line.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import resource
 import sys
@@ -40,6 +38,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from multiprocessing import get_context
 from pathlib import Path
+
+import harness  # a sibling in bench/
 
 from mmcd_data import schema
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
@@ -153,8 +153,7 @@ def in_fresh_process(*args) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="one scenario, 20 frames")
+    ap = harness.parser(__doc__, quick="one scenario, 20 frames")
     ap.add_argument("--tiny", action="store_true", help="tiny sensors (a smoke run)")
     ap.add_argument(
         "--ckpt",
@@ -212,7 +211,7 @@ def main() -> None:
             if v is not None and per_view["generate"] and n != "generate"
         },
     }
-    print(json.dumps(result, sort_keys=True))
+    harness.finish(result)
 
 
 if __name__ == "__main__":

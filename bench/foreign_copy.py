@@ -29,6 +29,8 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import harness  # a sibling in bench/
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from support import foreign_formats as ff  # noqa: E402  (the converters live with the tests that check them)
 
@@ -76,7 +78,7 @@ def convert(src: str, out: str, fmt: str, depth: tuple[int, int] | None) -> dict
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = harness.parser(__doc__)
     ap.add_argument("src", type=Path, help="folder of our *.mcap trials")
     ap.add_argument("out", type=Path, help="where the copy goes (must not hold a copy yet)")
     ap.add_argument("--format", choices=("carla", "autocast"), default="carla")
@@ -120,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         "bytes": sum(d["bytes"] for d in done),
         "workers": args.workers,
     }
-    print(json.dumps(summary, sort_keys=True))
+    harness.finish(summary)
     return 0
 
 

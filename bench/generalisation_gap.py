@@ -15,20 +15,26 @@ recall) / 2: 0.5 for any constant answer. The test split is not read. Ends with 
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 
+import harness  # a sibling in bench/
 import numpy as np
 import torch
 
+from mmcd_data.report.metrics import balanced_accuracy
+from mmcd_data.report.missing import MISSING
 from mmcd_model.data import cache as decoded_cache
 from mmcd_model.data import loader
 from mmcd_model.data.case_folder import open_split
-from mmcd_model.evaluation.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
+from mmcd_model.evaluation.metrics import OVERALL, metrics_by_scenario, predictions
 from mmcd_model.nets import checkpoint as ck
 from mmcd_model.training import validation
 from mmcd_model.training.trainer import predict
+
+
+def balanced(logits: torch.Tensor, targets: torch.Tensor) -> float:
+    """The balanced accuracy of the logits' decisions (`mmcd_data.report.metrics`)."""
+    return balanced_accuracy(predictions(logits).cpu().numpy(), targets.cpu().numpy() > 0.5)
 
 
 def score(model, cached, rows: np.ndarray, mcfg) -> dict:
@@ -38,13 +44,13 @@ def score(model, cached, rows: np.ndarray, mcfg) -> dict:
     by = metrics_by_scenario(logits, targets, scenarios)
     out = {
         "frames": int(len(rows)),
-        "balanced": balanced_accuracy(logits, targets),
+        "balanced": balanced(logits, targets),
         "adr": by[OVERALL]["adr"],
         "ir": by[OVERALL]["ir"],
     }
     for name in sorted(set(scenarios)):
         sel = torch.tensor([s == name for s in scenarios])
-        out[name] = balanced_accuracy(logits[sel], targets[sel])
+        out[name] = balanced(logits[sel], targets[sel])
     return out
 
 
@@ -60,7 +66,7 @@ def train_cache(folder: Path, fit: dict, mcfg):
     """The fit's own decoded cache of its train split (its `--cache`, default FOLDER/cache),
     which carries the auxiliary targets as every training cache does."""
     split = open_split(Path(fit["data"]), "train")
-    root = Path(fit["cache"]) if fit.get("cache") else folder / "cache"
+    root = decoded_cache.cache_root(fit.get("cache"), folder)
     return decoded_cache.open_or_build(split, loader.spec_for(mcfg, targets=True), root)
 
 
@@ -83,7 +89,7 @@ def measure(folder: Path, ckpt_name: str, every: int) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = harness.parser(__doc__)
     p.add_argument("runs", nargs="+", type=Path, help="fit output folders")
     p.add_argument(
         "--ckpt", default="last.pt", help="checkpoint in each folder (last.pt or best.pt)"
@@ -94,26 +100,28 @@ def main() -> None:
     a = p.parse_args()
     torch.set_num_threads(2)
     results = [measure(folder, a.ckpt, a.every) for folder in a.runs]
-    print(
-        "| run | epoch | train frames | train balanced acc | val frames | val balanced acc "
-        "| val per scenario |"
+    harness.print_header(
+        [
+            "run",
+            "epoch",
+            "train frames",
+            "train balanced acc",
+            "val frames",
+            "val balanced acc",
+            "val per scenario",
+        ]
     )
-    print("|---|---|---|---|---|---|---|")
     for r in results:
         t, v = r["train"], r["validation"]
+        row = [r["run"], r["epoch"], t["frames"], f"{t['balanced']:.3f}"]
         if v is None:  # no validation trials
-            print(
-                f"| {r['run']} | {r['epoch']} | {t['frames']} | {t['balanced']:.3f} | 0 | — | — |"
-            )
+            harness.print_row([*row, 0, MISSING, MISSING])
             continue
         per = ", ".join(
             f"{k} {v[k]:.2f}" for k in sorted(v) if k not in ("frames", "balanced", "adr", "ir")
         )
-        print(
-            f"| {r['run']} | {r['epoch']} | {t['frames']} | {t['balanced']:.3f} | {v['frames']} "
-            f"| {v['balanced']:.3f} | {per} |"
-        )
-    print(json.dumps(results))
+        harness.print_row([*row, v["frames"], f"{v['balanced']:.3f}", per])
+    harness.finish(results)
 
 
 if __name__ == "__main__":

@@ -16,8 +16,6 @@ and ends with one JSON line.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import shutil
 import sys
@@ -25,6 +23,8 @@ import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
+
+import harness  # a sibling in bench/
 
 from mmcd_data import schema
 from mmcd_data.mcap.trial_io import write_trial
@@ -98,10 +98,7 @@ def agent_views(folder: Path) -> int:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument(
-        "--quick", action="store_true", help="sample only (3 trials), skip the default set"
-    )
+    ap = harness.parser(__doc__, quick="sample only (3 trials), skip the default set")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     cfg = GenerateConfig(out=Path("unused"), workers=args.workers, progress=False)
@@ -173,7 +170,7 @@ def main() -> None:
                     "goal_ratio_disk": round(size / 2e9, 3),
                 }
             )
-        print(json.dumps(result, sort_keys=True))
+        harness.finish(result)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -17,15 +17,15 @@ Ends with one JSON line.
 
 from __future__ import annotations
 
-import argparse
-import json
 from dataclasses import replace
 from pathlib import Path
 
+import harness  # a sibling in bench/
 import numpy as np
 import torch
 
 from mmcd_data import schema
+from mmcd_data.dataset import sample_meta
 from mmcd_model.data import loader
 from mmcd_model.data.case_folder import open_split
 from mmcd_model.data.preprocess import keep_roi, voxel_downsample
@@ -62,9 +62,9 @@ def in_box(xyz_world: np.ndarray, box: dict) -> np.ndarray:
     return inside & (xyz_world[:, 2] > GROUND_M)
 
 
-def world_of(meta: dict, agent: str) -> np.ndarray:
-    entry = meta["agents"][agent]
-    return np.asarray(entry["pose"], float) @ np.asarray(entry["lidar_mount"], float)
+def world_of(meta: dict, agent: str, where: str) -> np.ndarray:
+    pose = sample_meta.agent_matrix(meta, agent, schema.META_POSE, where)
+    return pose @ sample_meta.agent_matrix(meta, agent, schema.META_LIDAR_MOUNT, where)
 
 
 def counts(
@@ -103,16 +103,17 @@ def survey(split, mcfg: ModelConfig, every: int) -> dict:
     for i, raw in enumerate(loader.raw_samples([str(s.path) for s in split.shards], spec)):
         if raw[schema.MEMBER_BRAKE].strip() != b"1" or i % every:
             continue
-        meta = json.loads(raw[schema.MEMBER_META])
+        where = raw["__key__"]
+        meta = sample_meta.decode(raw[schema.MEMBER_META], where)
         box = meta.get(schema.META_HAZARD_ACTOR)
         if box is None:
             missing += 1
             continue
         frames += 1
-        recorded = meta.get("hazard", {}).get("agents", {})
-        ego_ground = np.asarray(meta["agents"][schema.EGO]["lidar_mount"], float)
+        recorded = meta.get(schema.META_HAZARD, {}).get("agents", {})
+        ego_ground = sample_meta.agent_matrix(meta, schema.EGO, schema.META_LIDAR_MOUNT, where)
         per_agent, frame_pixels = {}, []
-        for agent in meta["agents"]:
+        for agent in sample_meta.agents(meta):
             npy = raw.get(schema.member(schema.MEMBER_LIDAR, agent))
             if npy is None:
                 continue
@@ -123,12 +124,12 @@ def survey(split, mcfg: ModelConfig, every: int) -> dict:
                 sensor,
                 *counts(
                     pts,
-                    world_of(meta, agent),
+                    world_of(meta, agent, where),
                     box,
                     mcfg,
                     ego_ground,
                     to_ego,
-                    f"{raw['__key__']}/{agent}",
+                    f"{where}/{agent}",
                 ),
             ]
             if agent != schema.EGO:
@@ -155,7 +156,7 @@ def survey(split, mcfg: ModelConfig, every: int) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__)
     ap.add_argument(
         "--data", type=Path, required=True, help="a case C split folder, e.g. DATASET/cases/C/train"
     )
@@ -191,10 +192,8 @@ def main() -> None:
         print(f"{name:<26} {cells[0]:>22} {cells[1]:>22}")
     px = [result[k]["median_collaborator_pixels"] for k in ("before", "after")]
     print(f"{'camera px (best collab.)':<26} {px[0]:>22.0f} {px[1]:>22.0f}")
-    print(
-        json.dumps(
-            {"bench": "hazard_survival", "data": str(args.data), "preset": args.preset, **result}
-        )
+    harness.finish(
+        {"bench": "hazard_survival", "data": str(args.data), "preset": args.preset, **result}
     )
 
 

@@ -14,9 +14,7 @@ card. Prints a table and ends with one JSON line.
 
 from __future__ import annotations
 
-import argparse
 import cProfile
-import json
 import pstats
 import shutil
 import subprocess
@@ -26,6 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import harness  # a sibling in bench/
 from mcap.records import Message
 
 from mmcd_data import schema
@@ -116,8 +115,7 @@ def stage_times(stats: pstats.Stats) -> dict[str, float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
+    ap = harness.parser(__doc__, quick="2 overtaking trials instead of the default set")
     ap.add_argument(
         "--source", type=Path, help="existing folder of MCAP trials instead of generating"
     )
@@ -180,7 +178,7 @@ def main() -> None:
             "repeat": args.repeat,
             "stages_s": {k: round(v, 3) for k, v in stages.items()},
         }
-        print(json.dumps(figures, sort_keys=True))
+        harness.finish(figures)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -31,20 +31,20 @@ JSON line.
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 
+import harness  # a sibling in bench/
 import numpy as np
 import pyarrow.parquet as pq
 import torch
-from generalisation_gap import open_run, train_cache
+from generalisation_gap import balanced, open_run, train_cache
 
 from mmcd_data import schema
 from mmcd_data.io.atomic import write_json
 from mmcd_data.split import pins
+from mmcd_model.data import cache as decoded_cache
 from mmcd_model.data import loader
-from mmcd_model.evaluation.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
+from mmcd_model.evaluation.metrics import OVERALL, metrics_by_scenario
 from mmcd_model.training import train, validation
 from mmcd_model.training.trainer import predict
 
@@ -90,9 +90,8 @@ def held_out_logits(
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = harness.parser(__doc__, out="one fit folder per fold goes here")
     p.add_argument("--data", type=Path, required=True, help="a case folder (…/cases/D)")
-    p.add_argument("--out", type=Path, required=True, help="one fit folder per fold goes here")
     p.add_argument("--preset", default="cpu")
     p.add_argument("--teacher", help="the KD student's teacher (case D)")
     p.add_argument("--seed", type=int, default=0)
@@ -108,7 +107,7 @@ def main() -> None:
         help="leave fold k out of its fit and validate on fold k + 1 (see above)",
     )  # fmt: skip
     a = p.parse_args()
-    cache = a.cache or a.out / "cache"
+    cache = decoded_cache.cache_root(a.cache, a.out)
     trials = train_trials(a.data)
     short = {s: min(map(len, t)) for s, t in trials.items() if min(map(len, t)) < a.folds}
     if short:
@@ -139,16 +138,15 @@ def main() -> None:
     by = metrics_by_scenario(z, y, scenarios)
     out = {"data": str(a.data), "preset": a.preset, "seed": a.seed, "folds": a.folds}
     out["checkpoint"], out["nested"] = a.ckpt, a.nested
-    out["overall"] = {"balanced": balanced_accuracy(z, y), **by[OVERALL]}
-    print("| scenario | out-of-fold ADR / IR | balanced |")
-    print("|---|---|---|")
+    out["overall"] = {"balanced": balanced(z, y), **by[OVERALL]}
+    harness.print_header(["scenario", "out-of-fold ADR / IR", "balanced"])
     for name in sorted(set(scenarios)):
         sel = torch.tensor([s == name for s in scenarios])
-        out[name] = {"balanced": balanced_accuracy(z[sel], y[sel]), **by[name]}
+        out[name] = {"balanced": balanced(z[sel], y[sel]), **by[name]}
     for name in [*sorted(set(scenarios)), OVERALL]:
         r = out[name if name != OVERALL else "overall"]
-        print(f"| {name} | {r['adr']:.3f} / {r['ir']:.3f} | {r['balanced']:.3f} |")
-    print(json.dumps(out))
+        harness.print_row([name, f"{r['adr']:.3f} / {r['ir']:.3f}", f"{r['balanced']:.3f}"])
+    harness.finish(out)
 
 
 if __name__ == "__main__":

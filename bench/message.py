@@ -18,14 +18,16 @@ JSON line.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
-import math
 from pathlib import Path
+
+import harness  # a sibling in bench/
 
 from mmcd_data import schema
 from mmcd_data.io.atomic import write_json, write_text
+from mmcd_data.report import markdown as md
+from mmcd_data.report.missing import format_figure
 from mmcd_model.evaluation import evaluate
 from mmcd_model.evaluation.paper_results import PAPER_PS_KB, paper_value
 from mmcd_model.nets import checkpoint as ck
@@ -139,17 +141,13 @@ def reference_points(results: Path | None) -> dict:
 
 
 def markdown(points: dict, references: dict, paper: dict, scored_on: str) -> str:
-    head = "| point | bytes per collaborator | ADR | IR |"
-    lines = [f"Scored on {scored_on}.", "", head, "|---|---|---|---|"]
-    for name, p in sorted(points.items(), key=lambda kv: -kv[1]["ps_bytes_total"]):
-        lines.append(f"| {name} | {p['ps_bytes_total']} | {_f(p['adr'])} | {_f(p['ir'])} |")
-    for name, p in {**references, **paper}.items():
-        lines.append(f"| {name} | {p['ps_bytes_total']} | {_f(p['adr'])} | {_f(p['ir'])} |")
-    return "\n".join(lines) + "\n"
-
-
-def _f(v) -> str:
-    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"
+    head = ["point", "bytes per collaborator", "ADR", "IR"]
+    ours = sorted(points.items(), key=lambda kv: -kv[1]["ps_bytes_total"])
+    rows = [
+        [name, p["ps_bytes_total"], format_figure(p["adr"]), format_figure(p["ir"])]
+        for name, p in [*ours, *{**references, **paper}.items()]
+    ]
+    return "\n".join([f"Scored on {scored_on}.", "", *md.table(head, rows)]) + "\n"
 
 
 def figure(path: Path, points: dict, references: dict, paper: dict, scored_on: str) -> None:
@@ -181,9 +179,8 @@ def figure(path: Path, points: dict, references: dict, paper: dict, scored_on: s
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__, out="the fits, message.json, message.md and the figure")
     ap.add_argument("--data", type=Path, required=True, help="dataset holding cases/C")
-    ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--points", nargs="+", default=["all"], choices=["all", *POINTS])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--validation", action="store_true", help="score the choice on validation")
@@ -202,7 +199,7 @@ def main() -> None:
     write_text(args.out / "message.md", markdown(points, references, paper, scored_on))
     figure(args.figure or args.out / "message.png", points, references, paper, scored_on)
     print(markdown(points, references, paper, scored_on))
-    print(json.dumps({n: [p["ps_bytes_total"], p["adr"], p["ir"]] for n, p in points.items()}))
+    harness.finish({n: [p["ps_bytes_total"], p["adr"], p["ir"]] for n, p in points.items()})
 
 
 if __name__ == "__main__":

@@ -11,11 +11,10 @@ and ends with one JSON line.
 
 from __future__ import annotations
 
-import argparse
-import json
 import resource
 import time
 
+import harness  # a sibling in bench/
 import torch
 
 from mmcd_model.nets.config import ModelConfig
@@ -64,8 +63,7 @@ def fwd_bwd(module, *inputs):
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="one repeat, fewer variants")
+    p = harness.parser(__doc__, quick="one repeat, fewer variants")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--agents", type=int, default=5)
     p.add_argument("--image", type=int, default=64)
@@ -144,21 +142,19 @@ def main() -> None:
     trunk_ms = by_part["bound: bare ResNet-18 trunk fwd+bwd"]
     print(f"RGB encoder / bare trunk: {rgb_ms / trunk_ms:.2f}×")
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(
-        json.dumps(
-            {
-                "bench": "model_step",
-                "batch": b,
-                "agents": v,
-                "image": args.image,
-                "points": args.points,
-                "keypoints": list(keypoints),
-                "threads": args.threads,
-                "ms": by_part,
-                "rgb_encoder_over_trunk": round(rgb_ms / trunk_ms, 3),
-                "peak_rss_mib": round(peak_mib, 1),
-            }
-        )
+    harness.finish(
+        {
+            "bench": "model_step",
+            "batch": b,
+            "agents": v,
+            "image": args.image,
+            "points": args.points,
+            "keypoints": list(keypoints),
+            "threads": args.threads,
+            "ms": by_part,
+            "rgb_encoder_over_trunk": round(rgb_ms / trunk_ms, 3),
+            "peak_rss_mib": round(peak_mib, 1),
+        }
     )
 
 

@@ -21,13 +21,15 @@ orders the models exactly as driving does, −1 when exactly the reverse; ties c
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import sys
 from pathlib import Path
 
+import harness  # a sibling in bench/
+
 from mmcd_data import schema
+from mmcd_data.report.missing import format_figure
 
 OPEN = ("adr", "ir", "balanced")
 ALL = "all"
@@ -126,12 +128,8 @@ def closed(episodes: list[dict], scenario: str) -> dict:
     }
 
 
-def _f(v) -> str:
-    return "–" if v is None else f"{v:.3f}"
-
-
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = harness.parser(__doc__)
     ap.add_argument("runs", type=Path)
     args = ap.parse_args()
     open_loop, episodes, order = collect(args.runs)
@@ -146,11 +144,12 @@ def main() -> None:
         print(f"\n## {scenario}\n")
         head = ["run", *OPEN, "accident collision", "accident timeout", "normal failure"]
         head += ["failure, all episodes", "time to clear ÷ expert's"]
-        print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+        table = []
         for name, r in rows.items():
             cells = [r[k] for k in (*OPEN, "collision", "timeout", "normal_failure")]
             cells += [r["all_failure"], r["time_to_clear"]]
-            print(f"| {name} | " + " | ".join(_f(c) for c in cells) + " |")
+            table.append([name, *(format_figure(c) for c in cells)])
+        harness.print_table(head, table)
         usable = [n for n in order if rows[n]["all_failure"] is not None]
         taus = {}
         for k in OPEN:
@@ -160,10 +159,10 @@ def main() -> None:
             )
         print(
             "\nKendall τ against the failure rate over all episodes: "
-            + ", ".join(f"{k} {_f(t)}" for k, t in taus.items())
+            + ", ".join(f"{k} {format_figure(t)}" for k, t in taus.items())
         )
         out["scenarios"][scenario] = {"rows": rows, "kendall_tau": taus}
-    print(json.dumps(out, sort_keys=True))
+    harness.finish(out)
 
 
 if __name__ == "__main__":

@@ -14,10 +14,9 @@ frames  mean brake-frame logit`. Ends with one JSON line.
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 
+import harness  # a sibling in bench/
 import numpy as np
 import torch
 from generalisation_gap import open_run, train_cache  # a sibling in bench/
@@ -56,7 +55,7 @@ def per_trial(folder: Path, split_name: str, scenario: str, test_cache: Path) ->
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = harness.parser(__doc__)
     p.add_argument("runs", nargs="+", type=Path, help="fit output folders")
     p.add_argument("--split", choices=("train", "test"), default="test")
     p.add_argument("--scenario", required=True, help="e.g. red_light")
@@ -66,8 +65,7 @@ def main() -> None:
     test_cache = a.cache or a.runs[0].parent / "per-trial-cache"
     results = {str(f): per_trial(f, a.split, a.scenario, test_cache) for f in a.runs}
     names = list(results)
-    print("| trial | " + " | ".join(Path(n).name for n in names) + " |")
-    print("|---|" + "---|" * len(names))
+    harness.print_header(["trial", *(Path(n).name for n in names)])
     for trial in results[names[0]]:
         cells = []
         for n in names:
@@ -76,8 +74,8 @@ def main() -> None:
             cells.append(
                 f"{r['hits']}/{r['brake_frames']}  {r['false_brakes']}/{r['drive_frames']}{logit}"
             )
-        print(f"| {trial} | " + " | ".join(cells) + " |")
-    print(json.dumps(results))
+        harness.print_row([trial, *cells])
+    harness.finish(results)
 
 
 if __name__ == "__main__":

@@ -10,11 +10,10 @@ and ends with one JSON line. Writes nothing into the dataset.
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 from pathlib import Path
 
+import harness  # a sibling in bench/
 from threadpoolctl import threadpool_limits
 
 from mmcd_data import schema
@@ -23,7 +22,7 @@ from mmcd_data.split import cases
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__)
     ap.add_argument("dataset", type=Path)
     ap.add_argument("--case", default=learnability.DEFAULT_CASE)
     args = ap.parse_args()
@@ -71,7 +70,7 @@ def main() -> None:
         f"{figures['samples']} samples, {figures['mib']} MiB of members; "
         f"ratio total / read {figures['ratio']}"
     )
-    print(json.dumps(figures, sort_keys=True))
+    harness.finish(figures)
 
 
 if __name__ == "__main__":

@@ -17,22 +17,21 @@ one JSON line.
 
 from __future__ import annotations
 
-import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
 
+import harness  # a sibling in bench/
 import torch
+from generalisation_gap import balanced  # a sibling in bench/
 
 from mmcd_model.data import loader
-from mmcd_model.evaluation.metrics import balanced_accuracy
 from mmcd_model.training import train, validation
 from mmcd_model.training.trainer import predict
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = harness.parser(__doc__)
     p.add_argument(
         "--data", type=Path, required=True, help="a case folder (its train split is read)"
     )
@@ -79,7 +78,7 @@ def measure(a, run: train.Run) -> None:
     seen_rows = data.train_rows[loader.on_stride(cached.frames[data.train_rows], 8)]
     trainer = run.trainer
     started, rows = time.perf_counter(), []
-    for epoch in range(cfg.epochs):
+    for epoch in range(cfg.train.epochs):
         loss = trainer.epoch(epoch)["loss"]
         val_logits = predict(model, cached, val_rows, mcfg, device)
         seen_logits = predict(model, cached, seen_rows, mcfg, device)
@@ -87,11 +86,9 @@ def measure(a, run: train.Run) -> None:
             "epoch": epoch + 1,
             "loss": loss,
             "seconds": time.perf_counter() - started,
-            "val_balanced": balanced_accuracy(val_logits, torch.from_numpy(cached.brake[val_rows])),
+            "val_balanced": balanced(val_logits, torch.from_numpy(cached.brake[val_rows])),
             "val_logit_std": float(val_logits.std()),
-            "train_balanced": balanced_accuracy(
-                seen_logits, torch.from_numpy(cached.brake[seen_rows])
-            ),
+            "train_balanced": balanced(seen_logits, torch.from_numpy(cached.brake[seen_rows])),
         }
         rows.append(row)
         print(
@@ -100,14 +97,12 @@ def measure(a, run: train.Run) -> None:
             f"{row['seconds']:.0f} s",
             flush=True,
         )
-    print(
-        json.dumps(
-            {
-                "args": {k: str(v) for k, v in vars(a).items()},
-                "val_trials": sorted(held),
-                "epochs": rows,
-            }
-        )
+    harness.finish(
+        {
+            "args": {k: str(v) for k, v in vars(a).items()},
+            "val_trials": sorted(held),
+            "epochs": rows,
+        }
     )
 
 

@@ -19,9 +19,7 @@ one JSON line.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
-import json
 import os
 import shutil
 import socket
@@ -31,6 +29,8 @@ import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
+
+import harness  # a sibling in bench/
 
 from mmcd_data.ingest.dataset import IngestConfig
 from mmcd_data.ingest.dataset import run as ingest_run
@@ -191,10 +191,7 @@ def stop(procs: list[subprocess.Popen], address: str) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument(
-        "--quick", action="store_true", help="2 trials per scenario of 8 frames (a smoke run)"
-    )
+    ap = harness.parser(__doc__, quick="2 trials per scenario of 8 frames (a smoke run)")
     ap.add_argument("--trials", type=int, help="trials per scenario (default 2 quick, 8 full)")
     ap.add_argument(
         "--frames", type=int, help="frames per trial (default 8 quick, the generator's full)"
@@ -276,7 +273,7 @@ def report(
         "load_avg_1min_start": round(load_start, 2),
         "load_avg_1min_end": round(os.getloadavg()[0], 2),
     }
-    print(json.dumps(result, sort_keys=True))
+    harness.finish(result)
     if not same:
         sys.exit("the engines wrote different bytes")
 

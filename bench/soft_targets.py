@@ -15,10 +15,9 @@ the hazard. The test split is not read. Ends with one JSON line.
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 
+import harness  # a sibling in bench/
 import numpy as np
 import torch
 from generalisation_gap import open_run, train_cache  # a sibling in bench/
@@ -58,23 +57,29 @@ def measure(folder: Path, ckpt: str) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = harness.parser(__doc__)
     p.add_argument("run", type=Path, help="the teacher's fit folder (mmcd-model fit --out)")
     p.add_argument("--ckpt", default="best.pt", help="its checkpoint (what a student reads)")
     a = p.parse_args()
     torch.set_num_threads(2)
     r = measure(a.run, a.ckpt)
-    print("| scenario | frames | teacher brakes | mean soft target | hazard in some camera |")
-    print("|---|---|---|---|---|")
+    harness.print_header(
+        ["scenario", "frames", "teacher brakes", "mean soft target", "hazard in some camera"]
+    )
     for name in (k for k in r if isinstance(r[k], dict)):
         for kind in KINDS:
             c = r[name][kind]
             if c["frames"]:
-                print(
-                    f"| {name}, {kind} | {c['frames']} | {c['teacher_brakes']:.2f} "
-                    f"| {c['mean_soft_target']:.2f} | {c['hazard_in_view']:.2f} |"
+                harness.print_row(
+                    [
+                        f"{name}, {kind}",
+                        c["frames"],
+                        f"{c['teacher_brakes']:.2f}",
+                        f"{c['mean_soft_target']:.2f}",
+                        f"{c['hazard_in_view']:.2f}",
+                    ]
                 )
-    print(json.dumps(r))
+    harness.finish(r)
 
 
 if __name__ == "__main__":

@@ -12,8 +12,6 @@ means the cells cost little beside the encoders. Ends with one JSON line of the 
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import resource
 import sys
@@ -21,6 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import harness  # a sibling in bench/
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -35,7 +34,7 @@ def timed(fn) -> tuple[float, object]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__)
     ap.add_argument("--runs", type=Path, required=True)
     ap.add_argument("--cases", type=Path, required=True)
     ap.add_argument("--stride", type=int, default=4)
@@ -102,7 +101,7 @@ def main() -> None:
             f"{figures[f'stress_{name}_s']:>8.1f}"
         )
     print(f"{'stress total / eval total':<34} {figures['ratio']:>8.2f}")
-    print(json.dumps(figures, sort_keys=True))
+    harness.finish(figures)
 
 
 if __name__ == "__main__":

@@ -14,21 +14,21 @@ Ends with one JSON line of the figures.
 
 from __future__ import annotations
 
-import argparse
 import io
 import json
 import resource
-import sys
 import tarfile
 import tempfile
 import time
 from pathlib import Path
 
 import cv2
+import harness  # a sibling in bench/
 import numpy as np
 import torch
 
 from mmcd_data import schema
+from mmcd_data.dataset.samples import encode_array
 from mmcd_model.data import augment, cache, loader
 from mmcd_model.data.case_folder import open_split
 from mmcd_model.nets.kd import bce_loss
@@ -53,20 +53,22 @@ def synthetic_case(root: Path, samples: int, per_shard: int = 8) -> Path:
 
 
 def _add_sample(tar: tarfile.TarFile, rng, key: str, agents) -> None:
-    meta = {"scenario": "overtaking", "agents": {}}
+    meta = {schema.META_SCENARIO: "overtaking", schema.META_AGENTS: {}}
     members = {}
     for k, a in enumerate(agents):
         img = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
         img = cv2.GaussianBlur(img, (9, 9), 3)  # compresses like a rendered frame, not like noise
-        members[f"{a}.rgb.jpg"] = cv2.imencode(".jpg", img)[1].tobytes()
-        buf = io.BytesIO()
-        np.save(buf, rng.normal(0, 20, (6000, 4)).astype(np.float32), allow_pickle=False)
-        members[f"{a}.lidar.npy"] = buf.getvalue()
+        members[schema.member(schema.MEMBER_RGB, a)] = cv2.imencode(".jpg", img)[1].tobytes()
+        points = rng.normal(0, 20, (6000, 4)).astype(np.float32)
+        members[schema.member(schema.MEMBER_LIDAR, a)] = encode_array(points)
         pose = np.eye(4)
         pose[0, 3] = 10.0 * k
-        meta["agents"][a] = {"pose": pose.tolist(), "lidar_mount": np.eye(4).tolist()}
-    members["meta.json"] = json.dumps(meta).encode()
-    members["brake.cls"] = str(int(rng.integers(0, 2))).encode()
+        meta[schema.META_AGENTS][a] = {
+            schema.META_POSE: pose.tolist(),
+            schema.META_LIDAR_MOUNT: np.eye(4).tolist(),
+        }
+    members[schema.MEMBER_META] = json.dumps(meta).encode()
+    members[schema.MEMBER_BRAKE] = str(int(rng.integers(0, 2))).encode()
     for name, payload in sorted(members.items()):
         info = tarfile.TarInfo(f"{key}.{name}")
         info.size = len(payload)
@@ -84,7 +86,7 @@ def step_all(model, opt, batches) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__, quick="4 steps, 1 round")
     ap.add_argument("--data", type=Path, help="a case folder (default: a synthetic case C)")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=12)
@@ -98,7 +100,6 @@ def main() -> None:
         "--threads", type=int, default=None, help="torch intra-op threads (default: torch's)"
     )
     ap.add_argument("--rounds", type=int, default=2, help="alternating loader / in-memory rounds")
-    ap.add_argument("--quick", action="store_true", help="4 steps, 1 round")
     args = ap.parse_args()
     steps = 4 if args.quick else args.steps
     if args.quick:
@@ -107,24 +108,30 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     tmp = tempfile.TemporaryDirectory()
     # the preset's batch size and frame stride size the synthetic case (no case folder yet)
-    cfg0 = train.FitConfig(data="unused", out="unused", **load_preset(args.preset).train)
+    preset = load_preset(args.preset).train
     folder = args.data or synthetic_case(
-        Path(tmp.name), samples=(steps + 2) * cfg0.batch_size * cfg0.frame_stride
+        Path(tmp.name), samples=(steps + 2) * preset.batch_size * preset.frame_stride
     )
     split = open_split(Path(folder) / "train")
     cfg = train.fit_config(str(folder), "unused", args.preset, workers=args.loader_workers)
     mcfg = train.model_config(cfg, split.case)
-    spec = loader.spec_for(mcfg, cfg.frame_stride)
+    spec = loader.spec_for(mcfg, cfg.train.frame_stride)
     started = time.perf_counter()
     cached = cache.open_or_build(split, spec, Path(tmp.name) / "cache")
     build_s = time.perf_counter() - started
     plan = train_order.make_plan(
-        np.arange(len(cached)), cached.frames, cfg.frame_stride, cfg.batch_size, 1, 1, cfg.seed
+        np.arange(len(cached)),
+        cached.frames,
+        cfg.train.frame_stride,
+        cfg.train.batch_size,
+        1,
+        1,
+        cfg.seed,
     )
-    aug = cfg.augment
+    aug = cfg.train.augment
     torch.manual_seed(0)
     model = build_model(mcfg).train()
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
 
     step_all(model, opt, [cached.batch(plan.batches(0)[0])])  # warm-up: allocator, kernels
     # Alternate loader and in-memory passes and keep the fastest of each, so a neighbour's burst
@@ -150,8 +157,8 @@ def main() -> None:
         for batch in loader.eval_batches(
             split.shards[: max(1, len(split.shards) // 2)],
             loader.spec_for(mcfg),
-            cfg.batch_size,
-            cfg.workers,
+            cfg.train.batch_size,
+            cfg.train.workers,
         ):
             model(batch)
             n_eval += len(batch["key"])
@@ -165,10 +172,10 @@ def main() -> None:
         "preset": args.preset,
         "image_shape": list(mcfg.image_shape),
         "lidar_points": mcfg.lidar_points,
-        "batch_size": cfg.batch_size,
+        "batch_size": cfg.train.batch_size,
         "cache_build_s": round(build_s, 2),
         "cache_samples": len(cached),
-        "workers": cfg.workers,
+        "workers": cfg.train.workers,
         "threads": torch.get_num_threads(),
         "steps": len(loaded),
         "rounds": args.rounds,
@@ -192,8 +199,7 @@ def main() -> None:
         "peak_rss_mib",
     ):
         print(f"{k:<34} {figures[k]:>10}")
-    print(json.dumps(figures), flush=True)
-    sys.stdout.flush()
+    harness.finish(figures)
 
 
 if __name__ == "__main__":

@@ -9,10 +9,10 @@ topics of every trial and prints the table of `mmcd_data.sim.visibility` with th
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 from pathlib import Path
+
+import harness  # a sibling in bench/
 
 from mmcd_data.mcap.trial_io import read_recording
 from mmcd_data.sim.visibility import TrialFrames, goals_met, markdown, scenario_table
@@ -27,7 +27,7 @@ def trial_frames(path: Path) -> TrialFrames:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = harness.parser(__doc__)
     ap.add_argument("folder", type=Path)
     ap.add_argument("--json", action="store_true", help="end with one JSON line of the rows")
     args = ap.parse_args(argv)
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
             + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in goals_met(r).items())
         )
     if args.json:
-        print(json.dumps(rows))
+        harness.finish(rows)
     return 0
 
 

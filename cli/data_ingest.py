@@ -8,16 +8,17 @@ import typer
 
 from cli.command import progress_option
 from cli.dataset_paths import dataset_option
-from cli.defaults import field_default
+from cli.defaults import declared
 from cli.errors import UserError
-from mmcd_data.ingest.dataset import IngestConfig, run
-from mmcd_data.ingest.presence import parse_require
 from mmcd_data.io import progress as bars
-from mmcd_data.sources.options import FORMATS  # what discovery can tell apart, and --format forces
+
+# Read from their sources, so that `mmcd-data --help` does not load ingest (cv2, pyarrow, mcap).
+INGEST = "mmcd_data.ingest.dataset"
+FORMATS = declared("mmcd_data.sources.options", "FORMATS")  # what discovery tells apart
 
 
 def _DEFAULT(name: str):  # noqa: N802 — reads like the literal it replaces
-    return field_default(IngestConfig, name)
+    return declared(INGEST, f"IngestConfig.{name}")
 
 
 # One docstring line: typer's command list shows its line breaks as they are.
@@ -93,6 +94,9 @@ def ingest(
     """Synchronise recorded trials into a dataset: trials/, shards/, manifest, quarantine, card."""
     if max_points < 0 or comm_range <= 0:
         raise UserError("--max-points must be ≥ 0 and --comm-range > 0")
+    from mmcd_data.ingest.dataset import IngestConfig, run
+    from mmcd_data.ingest.presence import parse_require
+
     if fmt is not None and fmt not in FORMATS:
         raise UserError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
     cfg = IngestConfig(

@@ -20,6 +20,7 @@ import ast
 import dataclasses
 import functools
 import importlib.util
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -92,13 +93,34 @@ class _Source:
     imports: dict[str, tuple[str, str | None]]  # local name → (module, name in it or None)
 
 
+def _located(name: str) -> tuple[str, bool] | None:
+    """(source file, whether it is a package) of the module `name`, importing nothing: the top
+    package's spec gives its folder, and the rest of the name is a path below it. `find_spec`
+    of a dotted name would import its parent packages, and a package's `__init__` may import
+    what `--help` must not load (e.g. `mmcd_data.sources`, its adapters)."""
+    top, *rest = name.split(".")
+    spec = importlib.util.find_spec(top)
+    if spec is None:
+        return None
+    if not rest:
+        return (spec.origin, spec.submodule_search_locations is not None) if spec.origin else None
+    for folder in spec.submodule_search_locations or ():
+        path = os.path.join(folder, *rest)
+        if os.path.isfile(os.path.join(path, "__init__.py")):
+            return os.path.join(path, "__init__.py"), True
+        if os.path.isfile(path + ".py"):
+            return path + ".py", False
+    return None
+
+
 @functools.cache
 def _source(module: str) -> _Source:
-    spec = importlib.util.find_spec(module)  # imports the parent packages only, which are empty
-    if spec is None or not spec.origin or not spec.origin.endswith(".py"):
+    found = _located(module)
+    if found is None or not found[0].endswith(".py"):
         raise ValueError(f"{module}: no Python source to read defaults from")
-    with open(spec.origin, encoding="utf-8") as f:
-        tree = ast.parse(f.read(), spec.origin)
+    origin = found[0]
+    with open(origin, encoding="utf-8") as f:
+        tree = ast.parse(f.read(), origin)
     assigns: dict[str, ast.expr] = {}
     classes: dict[str, ast.ClassDef] = {}
     imports: dict[str, tuple[str, str | None]] = {}
@@ -121,17 +143,8 @@ def _source(module: str) -> _Source:
 
 
 def _is_module(name: str) -> bool:
-    """Whether `name` is a module, importing no module to tell: `find_spec("a.b.C")` would import
-    `a.b`, so a name under a plain module (not a package) is known not to be one beforehand."""
-    parent = name.rpartition(".")[0]
-    try:
-        if parent:
-            spec = importlib.util.find_spec(parent)
-            if spec is None or spec.submodule_search_locations is None:
-                return False
-        return importlib.util.find_spec(name) is not None
-    except ModuleNotFoundError:
-        return False
+    """Whether `name` is a module (`a.b.C`, a class in module `a.b`, is not), importing none."""
+    return _located(name) is not None
 
 
 def _name(module: str, name: str) -> Any:

@@ -3,9 +3,10 @@
 
 Defaults are the config dataclasses' (FitConfig, EvalConfig, ReproduceConfig, StressConfig), read
 from their modules' sources by cli/defaults.py: importing those modules loads torch, which
-`--help` should not wait for. An option a preset sets shows "the preset's" and is passed only
-when given, so the preset decides. `--loader-workers` is the loader's worker processes; `--workers`
-means processes of `mmcd-data generate / ingest` only (docs/cli.md §1).
+`--help` should not wait for. An option a preset sets (a field of FitConfig's [train] settings,
+`TrainSettings`) shows "the preset's" and is passed only when given, so the preset decides.
+`--loader-workers` is the loader's worker processes; `--workers` means processes of
+`mmcd-data generate / ingest` only (docs/cli.md §1).
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ def fit(
     ),
     preset_set: list[str] = preset_set_option(),
     teacher: Path | None = typer.Option(
-        None, help="teacher checkpoint: distil an RGB student (case D)"
+        declared(FIT, "FitConfig.teacher"),
+        help="teacher checkpoint: distil an RGB student (case D)",
     ),
     resume: bool = typer.Option(
         declared(FIT, "FitConfig.resume"), help="continue the run in --out from its last.pt"
@@ -59,9 +61,12 @@ def fit(
         show_default=PRESETS,
         help="loader worker processes per rank, for evaluation (training reads the cache)",
     ),
-    ablation: str | None = typer.Option(None, help="no_self_attention or concat (paper ablations)"),
+    ablation: str | None = typer.Option(
+        declared(FIT, "FitConfig.ablation"), help="no_self_attention or concat (paper ablations)"
+    ),
     rgb_weights: Path | None = typer.Option(
-        None, help="torchvision resnet18 state dict for the RGB trunk"
+        declared(FIT, "FitConfig.rgb_weights"),
+        help="torchvision resnet18 state dict for the RGB trunk",
     ),
     seed: int = typer.Option(
         declared(FIT, "FitConfig.seed"), help="seed of the initial weights and the data order"
@@ -73,7 +78,7 @@ def fit(
         help="weight of brake frames in the loss: a number, 'balanced' or 'balanced_per_scenario'",
     ),
     cache: Path | None = typer.Option(
-        None,
+        declared(FIT, "FitConfig.cache"),
         show_default="OUT/cache",
         help="decoded-cache folder (shared runs may share it)",
     ),

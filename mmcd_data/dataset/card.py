@@ -23,6 +23,8 @@ import yaml
 from mmcd_data import schema
 from mmcd_data.dataset.samples import hazard_box
 from mmcd_data.io.atomic import write_text
+from mmcd_data.report import markdown as md
+from mmcd_data.report.missing import MISSING
 from mmcd_data.trial import Trial
 
 DEFAULT_LICENSE = "apache-2.0"
@@ -251,12 +253,6 @@ def size_category(n: int) -> str:
     return "1M<n<10M"
 
 
-def table(header: list[str], lines: list[list[Any]]) -> str:
-    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    out += ["| " + " | ".join(str(c) for c in line) + " |" for line in lines]
-    return "\n".join(out)
-
-
 def stats_table(rows: list[Mapping]) -> str:
     lines = []
     for scenario, part in [*by_scenario(rows).items(), ("**all**", rows)]:
@@ -275,7 +271,7 @@ def stats_table(rows: list[Mapping]) -> str:
                 human(s["bytes"]),
             ]
         )
-    return table(
+    return md.text(
         [
             "scenario",
             "trials",
@@ -329,50 +325,66 @@ def structure_section(folder: Path, rows: list[Mapping], splits: Mapping[str, li
     return "\n".join(lines) + "\n"
 
 
+# The Fields table: (member, what it holds), one row each.
 FIELDS = (
-    "## Fields\n"
-    "\n"
-    "| member | content |\n"
-    "|---|---|\n"
-    "| `{agent}.rgb.jpg` | front camera, JPEG as recorded "
-    "(agents: `ego`, `cav1`…`cav4`, `uav1`…) |\n"
-    "| `{agent}.lidar.npy` | float32 (N, 4) x, y, z, intensity in the agent's LiDAR frame "
-    "(right-handed, x forward, z up); no pickle |\n"
-    "| `meta.json` | `scenario`, `trial_id`, `frame`, `t_ns`, `brake`, `brake_raw`, `action` "
-    "(throttle, steer, speed, source extras); per agent `pose` (4×4 base_link → world), `speed` "
-    "(m/s), `distance_m` to the ego, `lidar_mount` and `camera_mount` (4×4 sensor → base_link), "
-    "`camera` intrinsics, `modalities`; `hazard` visibility counts, the hazard's box "
-    "(`hazard_actor`) and every vehicle's boxes near the ego with each agent's LiDAR returns on "
-    "them (`actors`) where the source has them |\n"
-    "| `brake.cls` | `0` or `1`: the expert's (or driver's) brake decision at this frame |\n"
+    (
+        schema.MEMBER_RGB,
+        "front camera, JPEG as recorded (agents: `ego`, `cav1`…`cav4`, `uav1`…)",
+    ),
+    (
+        schema.MEMBER_LIDAR,
+        "float32 (N, 4) x, y, z, intensity in the agent's LiDAR frame "
+        "(right-handed, x forward, z up); no pickle",
+    ),
+    (
+        schema.MEMBER_META,
+        "`scenario`, `trial_id`, `frame`, `t_ns`, `brake`, `brake_raw`, `action` "
+        "(throttle, steer, speed, source extras); per agent `pose` (4×4 base_link → world), "
+        "`speed` (m/s), `distance_m` to the ego, `lidar_mount` and `camera_mount` "
+        "(4×4 sensor → base_link), `camera` intrinsics, `modalities`; `hazard` visibility "
+        "counts, the hazard's box (`hazard_actor`) and every vehicle's boxes near the ego with "
+        "each agent's LiDAR returns on them (`actors`) where the source has them",
+    ),
+    (
+        schema.MEMBER_BRAKE,
+        "`0` or `1`: the expert's (or driver's) brake decision at this frame",
+    ),
 )
 # A row of the Fields table only where the samples carry depth, so a card without it is unchanged.
 DEPTH_FIELD = (
-    "| `{agent}.depth.npy` | uint16 (H, W) depth in millimetres along the front camera's optical "
-    "axis, registered to `{agent}.rgb.jpg` (same mount and intrinsics), 0 = no return; "
-    "no pickle |\n"
+    schema.MEMBER_DEPTH,
+    "uint16 (H, W) depth in millimetres along the front camera's optical "
+    f"axis, registered to `{schema.MEMBER_RGB}` (same mount and intrinsics), 0 = no return; "
+    "no pickle",
 )
 
 
 TARGET_FIELDS = (
-    "| `{agent}.target_depth.npy` | train split only: uint16 (48, 64) depth in millimetres, the "
-    "agent's LiDAR returns projected into its front camera, the nearest per cell of a grid over "
-    "the image, 0 = no return; a training target, no model input; no pickle |\n"
-    "| `target_occupancy.npy` | train split only: uint8 (3, 26, 16) counts of LiDAR returns of "
-    "every agent the case keeps per 2.5 m cell of the ego's ground frame (x −5…60 m forward, "
-    "y −20…20 m left), by height above that agent's ground: below 0.3 m (the road), 0.3–2.5 m "
-    "(a vehicle's height), 2.5–8 m (walls, trees); a training target; no pickle |\n"
+    (
+        schema.MEMBER_TARGET_DEPTH,
+        "train split only: uint16 (48, 64) depth in millimetres, the "
+        "agent's LiDAR returns projected into its front camera, the nearest per cell of a grid "
+        "over the image, 0 = no return; a training target, no model input; no pickle",
+    ),
+    (
+        schema.MEMBER_TARGET_OCCUPANCY,
+        "train split only: uint8 (3, 26, 16) counts of LiDAR returns of "
+        "every agent the case keeps per 2.5 m cell of the ego's ground frame (x −5…60 m forward, "
+        "y −20…20 m left), by height above that agent's ground: below 0.3 m (the road), 0.3–2.5 m "
+        "(a vehicle's height), 2.5–8 m (walls, trees); a training target; no pickle",
+    ),
 )
 
 
 def fields_section(rows: list[Mapping]) -> str:
     names = {n for r in rows for n in r["sizes"]}
-    out = FIELDS
+    fields = list(FIELDS)
     if any(n.endswith(schema.DEPTH_SUFFIX) for n in names):
-        out += DEPTH_FIELD
+        fields.append(DEPTH_FIELD)
     if any(schema.member_modality_problem(n)[1] == schema.MODALITY_TARGET for n in names):
-        out += TARGET_FIELDS
-    return out
+        fields += TARGET_FIELDS
+    body = [[f"`{member}`", content] for member, content in fields]
+    return "## Fields\n\n" + md.text(["member", "content"], body) + "\n"
 
 
 def splits_section(parts: dict[str, list[Mapping]]) -> str:
@@ -445,11 +457,11 @@ def creation_section(creation: Mapping[str, Any]) -> str:
         for k, v in creation.items()
         if k != "license" and k not in {key for key, *_ in COUNT_TABLES}
     ]
-    out = "## Creation\n\n" + table(["setting", "value"], plain) + "\n"
+    out = "## Creation\n\n" + md.text(["setting", "value"], plain) + "\n"
     for key, counts, intro, header in COUNT_TABLES:
         if per_scenario := creation.get(key):
             lines = [[sc, *(c[k] for k in counts)] for sc, c in sorted(per_scenario.items())]
-            out += f"\n{intro}\n\n" + table(header, lines) + "\n"
+            out += f"\n{intro}\n\n" + md.text(header, lines) + "\n"
     return out
 
 
@@ -470,15 +482,15 @@ def lidar_target_counts(rows: list[Mapping]) -> dict[str, dict[str, Any]]:
             "trials": len({r["trial_id"] for r in part}),
             "depth_trials": len(depth_trials),
             "occupancy_trials": len(grid_trials),
-            "images_with_depth": f"{100 * depths / images:.0f} %" if images else "—",
+            "images_with_depth": f"{100 * depths / images:.0f} %" if images else MISSING,
         }
     return out
 
 
 def format_value(v: Any) -> str:
     if isinstance(v, (list, tuple)):
-        return ", ".join(str(x) for x in v) if v else "—"
-    return "—" if v is None else str(v)
+        return ", ".join(str(x) for x in v) if v else MISSING
+    return MISSING if v is None else str(v)
 
 
 # Line for line the card's section: each "\n" ends a line of the README.md it writes.

@@ -29,9 +29,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from mmcd_data import __version__, schema, sources
+from mmcd_data.dataset import folder_configs
 from mmcd_data.dataset.card import (
     GROUND_TRUTH_COUNTS,
     merge_hazard,
@@ -53,7 +52,7 @@ from mmcd_data.ingest.per_source import (
 )
 from mmcd_data.ingest.presence import parse_require
 from mmcd_data.ingest.scenarios import ScenarioNames, scenario_names
-from mmcd_data.io import object_store, writer_lock
+from mmcd_data.io import object_store, progress, writer_lock
 from mmcd_data.io.atomic import remove_partials, write_json, write_text
 from mmcd_data.io.engine import Done, check_engine, map_ordered
 from mmcd_data.recording.sync import SyncConfig
@@ -177,17 +176,15 @@ class Workers:
     ) -> Iterator[Any]:
         """Results in job order; a progress bar when `desc` is given; on this run's engine when
         `engine` is set, else in local processes."""
-        bar = tqdm(
-            total=len(jobs), desc=desc, unit="trial", disable=not self.progress or desc is None
-        )
         where = (self.engine, self.ray_address) if engine else ("local", None)
         # fork: the jobs hold no threads, and a forked worker starts at once
         results = map_ordered(fn, jobs, self.n, *where, start_method="fork")
         self.running.append(results)
-        for done in results:
+        on = self.progress and desc is not None
+        for done in progress.bar(
+            results, total=len(jobs), desc=desc, unit="trial", leave=True, on=on
+        ):
             yield done.get()
-            bar.update()
-        bar.close()
 
 
 def read_sidecars(trials_dir: Path) -> dict[str, dict[str, Any]]:
@@ -370,7 +367,9 @@ def scenario_samples(
         if t not in staged_samples
     ]
     read_back = workers.map(trial_shard_samples, old)
-    for t in tqdm(tids, desc=f"shards {scenario}", unit="trial", disable=not cfg.progress):
+    for t in progress.bar(
+        tids, desc=f"shards {scenario}", unit="trial", leave=True, on=cfg.progress
+    ):
         yield (
             (staged_samples[t].load(), staged_samples[t].hazard)
             if t in staged_samples
@@ -502,7 +501,7 @@ def ingest(
         "MMCD collaborative driving dataset",
         creation(cfg, report, hazard, plan, items),
     )
-    write_json(out_dir / schema.RESOLVED_CONFIG, resolved_config(cfg, plan))
+    folder_configs.DATASET.write(out_dir, resolved_config(cfg, plan))
     report.trials = sorted(existing)
     report.samples, report.shards = len(rows), len({r["shard"] for r in rows})
     return report

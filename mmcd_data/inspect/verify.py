@@ -14,14 +14,13 @@ Problems are returned as one line each, naming the file; an empty list means the
 
 from __future__ import annotations
 
-import json
 import tarfile
 from collections import Counter, defaultdict
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 from mmcd_data import schema
-from mmcd_data.dataset import manifest, sample_meta, shards
+from mmcd_data.dataset import folder_configs, manifest, sample_meta, shards
 from mmcd_data.errors import DataError, UserError
 from mmcd_data.io import object_store, progress
 from mmcd_data.io.digest import file_digest
@@ -221,14 +220,11 @@ def _check_whole_trials(
 
 def _check_recorded_split(folder: Path, rows: list[Mapping], label: str) -> list[str]:
     """The trials on each side are the ones the case's config.json says the split chose."""
-    path = folder / schema.RESOLVED_CONFIG
     try:
-        recorded = json.loads(path.read_text(encoding="utf-8"))["split"]["scenarios"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        return [
-            f"{label}/{schema.RESOLVED_CONFIG}: no readable split record "
-            f"({e.__class__.__name__}: {e})"
-        ]
+        config = folder_configs.CASE.read(folder, need=("split",))
+    except DataError as e:
+        return [f"{label}/{schema.RESOLVED_CONFIG}: no readable split record ({e.problem})"]
+    recorded = config["split"]["scenarios"]
     problems = []
     for side in schema.SPLITS:
         expected = {t for lists in recorded.values() for t in lists.get(side, [])}
@@ -238,14 +234,14 @@ def _check_recorded_split(folder: Path, rows: list[Mapping], label: str) -> list
             problems.append(
                 f"{label}: {side} trials differ from {schema.RESOLVED_CONFIG}: {', '.join(diff)}"
             )
-    return problems + _check_against_pin(folder, recorded, label)
+    return problems + _check_against_pin(folder, config, label)
 
 
-def _check_against_pin(folder: Path, recorded: Mapping, label: str) -> list[str]:
+def _check_against_pin(folder: Path, config: Mapping, label: str) -> list[str]:
     """A case built from the dataset's default pin must still agree with it: after a `--repin`,
     a case folder that was not rebuilt is stale."""
     pin_path = folder.parent.parent / PIN_FILE
-    config = json.loads((folder / schema.RESOLVED_CONFIG).read_text(encoding="utf-8"))
+    recorded = config["split"]["scenarios"]
     if not pin_path.is_file() or (config.get("command") or {}).get("pin") is not None:
         return []
     try:

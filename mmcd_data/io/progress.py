@@ -42,15 +42,23 @@ def enabled() -> bool:
 def bar(
     iterable: Iterable[Any] | None = None,
     *,
-    desc: str,
+    desc: str | None,
     unit: str,
     total: int | None = None,
     leave: bool = False,
     here: bool = True,
+    on: bool | None = None,
 ) -> tqdm:
-    """A tqdm bar on stderr that obeys the switch. `here=False` draws none (e.g. on a rank that
-    is not the main one); `leave=False` clears it when done, so the command's result lines are
-    what stays on the screen."""
+    """A tqdm bar on stderr, the one every long command draws. Around an iterable it ticks once
+    per item, after the loop's body has handled it, and closes however the loop ends; that is
+    also the bar around an engine map (`mmcd_data.io.engine`), whose results are a generator:
+    `bar(map_unordered(...), total=len(items), ...)`. Without one, `update()` it and close it.
+
+    It obeys the switch, or `on` where a command's config carries its own (generate and ingest
+    take `progress` into their configs for their worker pools); `here=False` draws none (e.g. on
+    a rank that is not the main one); `leave=False` clears it when done, so the command's result
+    lines are what stays on the screen."""
+    shown_now = enabled() if on is None else on
     return tqdm(
-        iterable, total=total, desc=desc, unit=unit, leave=leave, disable=not (here and enabled())
+        iterable, total=total, desc=desc, unit=unit, leave=leave, disable=not (here and shown_now)
     )

@@ -15,9 +15,9 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
-from mmcd_data.dataset.card import table
 from mmcd_data.io.atomic import write_text
-from mmcd_data.report.missing import format_figure
+from mmcd_data.report import markdown as md
+from mmcd_data.report.missing import MISSING, format_figure
 
 HEADING = "## Probe"
 COLUMNS = {
@@ -30,13 +30,15 @@ COLUMNS = {
 }
 FIXED = ["scenario", "test frames", "brake frames", "drive share"]
 ALL_ROW = "all"
-MISSING = "—"  # the dataset card's dash (card.format_value)
+# What `parse` reads as not measured: the one mark, and the em dash of cards written before the
+# toolkit printed one mark in every report.
+READ_AS_MISSING = (MISSING, "—")
 
 
 def cell(metrics: Mapping) -> str:
     if metrics.get("adr") is None and metrics.get("ir") is None:
         return MISSING
-    return " / ".join(format_figure(metrics.get(k), missing=MISSING) for k in ("adr", "ir"))
+    return " / ".join(format_figure(metrics.get(k)) for k in ("adr", "ir"))
 
 
 def render(result: Mapping) -> str:
@@ -45,7 +47,7 @@ def render(result: Mapping) -> str:
     lines = []
     for name, entry in rows:
         test = entry["test"]
-        share = format_figure(test.get("drive_share"), missing=MISSING)
+        share = format_figure(test.get("drive_share"))
         lines.append(
             [
                 name,
@@ -75,7 +77,7 @@ def render(result: Mapping) -> str:
         "in the ego frame, `RGB` coarse front-camera grids, each of the ego alone or of the ego "
         "and its collaborators: the gap between the two is what collaboration carries.",
         "",
-        table(FIXED + [f"{label} ADR / IR" for label in COLUMNS.values()], lines),
+        md.text(FIXED + [f"{label} ADR / IR" for label in COLUMNS.values()], lines),
     ]
     if skipped:
         text += ["", "Not run: " + "; ".join(skipped) + "."]
@@ -114,11 +116,11 @@ def _cells(line: str) -> list[str]:
 
 
 def _number(text: str) -> float | None:
-    return None if text == MISSING else float(text)
+    return None if text in READ_AS_MISSING else float(text)
 
 
 def _pair(text: str) -> dict | None:
-    if text == MISSING:
+    if text in READ_AS_MISSING:
         return None
     adr, ir = (part.strip() for part in text.split("/"))
     return {"adr": _number(adr), "ir": _number(ir)}

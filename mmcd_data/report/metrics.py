@@ -8,6 +8,8 @@ evaluation (`mmcd_model.evaluation.metrics`) and the dataset's learnability prob
 - IR, imitation rate: accuracy of the brake decision over all frames; NaN for an empty set.
 - Balanced accuracy (not a paper metric): the mean recall of the two kinds of frame, brake and
   drive; the validation score of fit and the probes' cross-validation score.
+- The same rates from counts (`adr_of_counts`, `ir_of_counts`), for a caller that sums the counts
+  of its batches, as fit's epoch does over its processes (`decision_counts` gives a batch's).
 - The Wilson score interval of a rate (k of n): how far a rate measured on few trials may be
   from the true one, for `mmcd-model drive`'s success, collision and timeout rates.
 
@@ -21,21 +23,34 @@ import math
 import numpy as np
 
 
+def decision_counts(predicted, targets) -> tuple[int, int, int, int]:
+    """(frames, brake frames, brake frames predicted brake, frames predicted right): what ADR and
+    IR are made of, so that counts summed over batches give the rates of the whole set."""
+    brake = np.asarray(targets).astype(bool).ravel()
+    said = np.asarray(predicted).astype(bool).ravel()
+    return brake.size, int(brake.sum()), int((said & brake).sum()), int((said == brake).sum())
+
+
+def adr_of_counts(detected, n_brake) -> float:
+    """ADR from counts: detected brake frames over brake frames; NaN when there is none."""
+    return detected / n_brake if n_brake else math.nan
+
+
+def ir_of_counts(correct, n) -> float:
+    """IR from counts: frames predicted right over frames; NaN for an empty set."""
+    return correct / n if n else math.nan
+
+
 def accident_detection_rate(predicted, targets) -> float:
     """ADR: recall of brake frames; NaN when there is no brake frame."""
-    brake = np.asarray(targets).astype(bool).ravel()
-    n_brake = int(brake.sum())
-    if n_brake == 0:
-        return math.nan
-    return int((np.asarray(predicted).astype(bool).ravel() & brake).sum()) / n_brake
+    _, n_brake, detected, _ = decision_counts(predicted, targets)
+    return adr_of_counts(detected, n_brake)
 
 
 def imitation_rate(predicted, targets) -> float:
     """IR: accuracy of the brake decision; NaN for an empty set."""
-    truth = np.asarray(targets).astype(bool).ravel()
-    if truth.size == 0:
-        return math.nan
-    return int((np.asarray(predicted).astype(bool).ravel() == truth).sum()) / truth.size
+    n, _, _, correct = decision_counts(predicted, targets)
+    return ir_of_counts(correct, n)
 
 
 def balanced_accuracy(predicted, targets) -> float:

@@ -1,6 +1,7 @@
 """A figure that was not measured: None (JSON's null, what `strict_json` writes for NaN) or NaN
-(ADR of a set without brake frames, `mmcd_data.report.metrics`). One test for it and one way to
-print it, for the probe, the dataset card and the model's reports.
+(ADR of a set without brake frames, `mmcd_data.report.metrics`). One test for it and one mark
+for it in print, for every report: the dataset cards and their probe section, the model's
+results, stress and drive tables, and the benches.
 """
 
 from __future__ import annotations
@@ -8,7 +9,7 @@ from __future__ import annotations
 import math
 from numbers import Real
 
-MISSING = "–"  # the model's reports; the dataset cards keep their own em dash (`card.table`)
+MISSING = "–"  # an en dash, in every table the toolkit writes
 
 
 def is_missing(value: object) -> bool:

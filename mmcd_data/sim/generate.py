@@ -18,8 +18,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from mmcd_data import schema
+from mmcd_data.dataset import folder_configs
 from mmcd_data.errors import UserError
-from mmcd_data.io.atomic import output_folder, remove_partials, write_json
+from mmcd_data.io import progress
+from mmcd_data.io.atomic import output_folder, remove_partials
 from mmcd_data.io.engine import check_engine, map_unordered
 from mmcd_data.mcap.trial_io import write_trial
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
@@ -118,34 +120,36 @@ def _generate_one_star(args: tuple[TrialSpec, Path]) -> Path:
 
 def run(cfg: GenerateConfig) -> list[Path]:
     """Generate every trial of `cfg` into cfg.out; returns the paths written, in spec order."""
-    from tqdm import tqdm
-
     out = Path(cfg.out)
     output_folder(out)
     remove_partials(out)
     specs = trial_specs(cfg)
-    write_json(out / schema.RESOLVED_CONFIG, _resolved(cfg))
-    bar = tqdm(total=len(specs), desc="generate", unit="trial", disable=not cfg.progress)
+    folder_configs.GENERATED.write(out, _resolved(cfg))
     failed: list[str] = []
     try:
         # one task per trial (mmcd_data/io/engine.py); spawn, not fork, for local processes: Open3D
         # keeps threads that a forked child must not inherit
-        for done in map_unordered(
-            _generate_one_star,
-            [(s, out) for s in specs],
-            cfg.workers,
-            cfg.engine,
-            cfg.ray_address,
-            start_method="spawn",
+        for done in progress.bar(
+            map_unordered(
+                _generate_one_star,
+                [(s, out) for s in specs],
+                cfg.workers,
+                cfg.engine,
+                cfg.ray_address,
+                start_method="spawn",
+            ),
+            total=len(specs),
+            desc="generate",
+            unit="trial",
+            leave=True,
+            on=cfg.progress,
         ):
             if done.error is not None:
                 spec = specs[done.index]
                 failed.append(
                     f"{schema.trial_id(spec.scenario, spec.index)} ({done.describe_error()})"
                 )
-            bar.update()
     finally:
-        bar.close()
         remove_partials(out)  # a terminated worker cannot clean up after itself
     if failed:
         raise UserError(

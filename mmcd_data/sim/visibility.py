@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmcd_data import schema
+from mmcd_data.report import markdown as md
+from mmcd_data.report.missing import MISSING, format_figure, is_missing
 
 WITNESS_RETURNS = 40
 WITNESS_PIXELS = 300
@@ -130,24 +132,29 @@ def markdown(rows: Sequence[Mapping]) -> str:
     """The table BENCHMARKS.md records."""
 
     def pct(v):
-        return "–" if v is None else f"{100 * v:.0f} %"
+        return MISSING if is_missing(v) else f"{100 * v:.0f} %"
 
-    def num(v):
-        return "–" if v is None else f"{v:.0f}"
-
-    head = (
-        "| scenario | trials (accident) | brake share | brake frames judged | ego sees hazard "
-        "| ego ≤ 5 returns | best collaborator: median px | median returns | ≥ 100 px "
-        "| witness (≥ 40 returns & ≥ 300 px) | UAV ≥ 300 px |\n|" + "---|" * 11
+    head = [
+        "scenario", "trials (accident)", "brake share", "brake frames judged", "ego sees hazard",
+        "ego ≤ 5 returns", "best collaborator: median px", "median returns", "≥ 100 px",
+        "witness (≥ 40 returns & ≥ 300 px)", "UAV ≥ 300 px",
+    ]  # fmt: skip
+    return md.text(
+        head,
+        (
+            [
+                r["scenario"],
+                f"{r['trials']} ({r['accident_trials']})",
+                f"{100 * r['brake_share']:.1f} %",
+                r["brake_frames_judged"],
+                pct(r["ego_sees"]),
+                pct(r["ego_blind"]),
+                format_figure(r["collab_median_px"], ".0f"),
+                format_figure(r["collab_median_returns"], ".0f"),
+                pct(r["collab_100px"]),
+                pct(r["witness"]),
+                pct(r["aerial"]),
+            ]
+            for r in rows
+        ),
     )
-    lines = [head]
-    for r in rows:
-        lines.append(
-            f"| {r['scenario']} | {r['trials']} ({r['accident_trials']}) "
-            f"| {100 * r['brake_share']:.1f} % "
-            f"| {r['brake_frames_judged']} | {pct(r['ego_sees'])} | {pct(r['ego_blind'])} "
-            f"| {num(r['collab_median_px'])} | {num(r['collab_median_returns'])} "
-            f"| {pct(r['collab_100px'])} "
-            f"| {pct(r['witness'])} | {pct(r['aerial'])} |"
-        )
-    return "\n".join(lines)

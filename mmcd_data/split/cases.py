@@ -15,7 +15,6 @@ without mixing old and new shards, an interrupted build leaves the previous fold
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from collections import defaultdict
@@ -24,10 +23,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mmcd_data import schema
-from mmcd_data.dataset import card, lidar_targets, manifest, sample_meta, samples, shards
+from mmcd_data.dataset import (
+    card,
+    folder_configs,
+    lidar_targets,
+    manifest,
+    sample_meta,
+    samples,
+    shards,
+)
 from mmcd_data.errors import DataError, UserError
 from mmcd_data.io import progress
-from mmcd_data.io.atomic import write_json
 
 BUILDING = (
     ".building"  # suffix of a case folder being built; never read by verify / info / the trainer
@@ -142,15 +148,11 @@ class ShardLayout:
     def of_dataset(
         cls, root: Path, samples_per_shard: int | None, min_shards: int | None
     ) -> ShardLayout:
-        """Unset values follow the dataset's own resolved config (written by ingest), else the
+        """Unset values follow the dataset's own resolved config (written by ingest; a bad one is
+        refused, `folder_configs.DATASET`), else, for a dataset folder without one, the
         defaults."""
-        try:
-            made = json.loads((root / schema.RESOLVED_CONFIG).read_text(encoding="utf-8")).get(
-                "config", {}
-            )
-        except (OSError, ValueError, AttributeError):
-            made = {}
-        made = made if isinstance(made, dict) else {}
+        dataset_config = folder_configs.DATASET.read(root, missing_ok=True)
+        made = dataset_config["config"] if dataset_config is not None else {}
         layout = cls(
             samples_per_shard=_first_set(
                 samples_per_shard, made.get("samples_per_shard"), cls.samples_per_shard
@@ -297,7 +299,7 @@ def build_case(
             written += write_split(root, tmp, case, split, chosen, layout, targets)
         manifest.write_manifest(written, tmp / schema.MANIFEST)
         write_case_card(tmp, case, written, pin, targets and trains_rgb(case, "train"))
-        write_json(tmp / schema.RESOLVED_CONFIG, case_config(case, pin, layout, config))
+        folder_configs.CASE.write(tmp, case_config(case, pin, layout, config))
         swap_in(tmp, final)
     finally:
         if tmp.exists():

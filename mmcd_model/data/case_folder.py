@@ -1,22 +1,23 @@
 """A case folder as the trainer sees it: which case it is, its shards, what they physically hold.
 
 `mmcd-data split` writes `DATASET/cases/{A..D}[-solo]/{train,test}/*.tar` with a resolved
-`config.json` naming the case (docs/data-contract.md §4). The trainer never takes the modalities from a flag:
-it reads the case here, and checks the tar headers (names only, no member bytes) so a shard that
-holds a modality its case masks, or lacks one it needs, is caught before any training step.
+`config.json` naming the case (docs/data-contract.md §4). The trainer never takes the modalities
+from a flag: it reads the case here, and checks the tar headers (names only, no member bytes) so
+a shard that holds a modality its case masks, or lacks one it needs, is caught before any
+training step.
 """
 
 from __future__ import annotations
 
-import json
 import tarfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from mmcd_data.errors import UserError
-from mmcd_data.io import object_store
 from mmcd_data import schema
+from mmcd_data.dataset import folder_configs
 from mmcd_data.dataset.shards import checked_members
+from mmcd_data.errors import DataError, UserError
+from mmcd_data.io import object_store
 
 
 @dataclass(frozen=True)
@@ -33,7 +34,9 @@ class CaseSplit:
     split: str
     folder: Path  # the split folder holding the shards
     shards: tuple[ShardInfo, ...]
-    named_as: str = ""  # the split folder as outputs name it: `folder`, or its s3:// URL when read from one
+    named_as: str = (
+        ""  # the split folder as outputs name it: `folder`, or its s3:// URL when read from one
+    )
 
     @property
     def modalities(self) -> frozenset[str]:
@@ -53,36 +56,22 @@ def case_root(path: Path) -> tuple[Path, str | None]:
 
 
 def read_case(root: Path) -> schema.Case:
-    """The case a folder holds: from its resolved config (as `mmcd-data split` writes it), else
-    from the folder name (`D`, `D-solo`)."""
-    config = root / schema.RESOLVED_CONFIG
-    if config.is_file():
+    """The case a folder holds: from its resolved config (`folder_configs.CASE`, as `mmcd-data
+    split` writes it; a bad one, or one naming no known case, is refused), else from the folder
+    name (`D`, `D-solo`)."""
+    config = folder_configs.CASE.read(root, missing_ok=True)
+    if config is not None:
         try:
-            d = json.loads(config.read_text())
-        except (OSError, ValueError) as e:
-            raise UserError(f"{config}: unreadable case config ({e})") from None
-        name = _case_name_from_config(d)
-        if name is not None:
-            try:
-                return schema.case(name, solo=bool(d.get("solo", False)))
-            except UserError as e:
-                raise UserError(f"{config}: {e}") from None
+            return schema.case(config["case"], solo=config.get("solo", False))
+        except UserError as e:
+            raise DataError(root / schema.RESOLVED_CONFIG, str(e)) from None
     try:
         return schema.case(root.name)
     except UserError:
         raise UserError(
-            f"{root}: not a case folder: no {schema.RESOLVED_CONFIG} naming the case and the folder "
-            f"name is not one of {', '.join(c.folder for c in schema.ALL_CASES)}"
+            f"{root}: not a case folder: no {schema.RESOLVED_CONFIG} naming the case and the "
+            f"folder name is not one of {', '.join(c.folder for c in schema.ALL_CASES)}"
         ) from None
-
-
-def _case_name_from_config(d: dict) -> str | None:
-    value = d.get("case")
-    if isinstance(value, dict):  # {"case": {"name": "D", "solo": true}}
-        solo = bool(value.get("solo", False))
-        name = value.get("name")
-        return f"{name}-solo" if solo and name and not str(name).endswith("-solo") else name
-    return value if isinstance(value, str) else None
 
 
 def open_split(path: str | Path, split: str | None = None) -> CaseSplit:
@@ -99,7 +88,11 @@ def open_split(path: str | Path, split: str | None = None) -> CaseSplit:
     tars = sorted(folder.glob("*.tar"))
     if not tars:
         raise UserError(f"{folder}: no .tar shards (run `mmcd-data split` for case {case.folder})")
-    named_as = str(folder) if not object_store.is_url(path) else object_store.join(str(path).removesuffix(f"/{split}"), split)
+    named_as = (
+        str(folder)
+        if not object_store.is_url(path)
+        else object_store.join(str(path).removesuffix(f"/{split}"), split)
+    )
     return CaseSplit(case, split, folder, tuple(index_shard(t) for t in tars), named_as)
 
 
@@ -131,8 +124,8 @@ def check_modalities(data: CaseSplit, needed: frozenset[str], exact: bool) -> No
     present = data.modalities
     if present - declared:
         raise UserError(
-            f"{data.folder}: shards hold {_names(present - declared)} which case {data.case.folder} "
-            f"masks in its {data.split} split"
+            f"{data.folder}: shards hold {_names(present - declared)} which case "
+            f"{data.case.folder} masks in its {data.split} split"
         )
     missing = needed - present
     if missing:

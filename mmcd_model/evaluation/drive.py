@@ -251,18 +251,22 @@ def run(cfg: DriveConfig) -> dict:
     tasks = [Task(s, tuple(policies), cfg.episode_options(), record_in) for s in specs]
     started = time.perf_counter()
     results: list[TrialResult] = [None] * len(tasks)  # type: ignore[list-item] — filled below
-    bar = progress.bar(total=len(tasks), desc="drive", unit="trial")
     try:
         for p in policies:  # here first, so a checkpoint that does not load is one line at once
             _BUILT[p] = p.build()
         # spawn, not fork, as in generate: Open3D and torch keep threads a fork must not inherit
-        for done in map_unordered(drive_trial, tasks, cfg.workers, start_method="spawn"):
+        # the map inside the loop's head, so that an early exit closes it (cancelling the work
+        # left) before the `finally` below runs
+        for done in progress.bar(
+            map_unordered(drive_trial, tasks, cfg.workers, start_method="spawn"),
+            total=len(tasks),
+            desc="drive",
+            unit="trial",
+        ):
             # an episode that fails is a bug (its inputs were all checked): it ends the run, as
             # tables over the trials that did not fail would read as a complete result
             results[done.index] = done.get()
-            bar.update()
     finally:
-        bar.close()
         remove_partials(out)  # a terminated worker cannot clean up after itself
         _BUILT.clear()
     seconds = time.perf_counter() - started

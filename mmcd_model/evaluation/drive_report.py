@@ -9,7 +9,8 @@ from pathlib import Path
 
 from mmcd_data.io.atomic import atomic_path, write_json, write_text
 from mmcd_data.io.strict_json import to_plain
-from mmcd_data.report.missing import format_figure, is_missing
+from mmcd_data.report import markdown as md
+from mmcd_data.report.missing import MISSING, format_figure, is_missing
 from mmcd_model.evaluation.drive_stats import OUTCOMES, OVERALL, rate
 
 DRIVE_JSON = "drive.json"
@@ -34,13 +35,13 @@ def write(out: Path, result: dict, traces: list[dict]) -> list[Path]:
 # --- tables ------------------------------------------------------------------------------------
 def _rate(r: dict) -> str:
     if is_missing(r["rate"]):
-        return "–"
+        return MISSING
     return f"{r['rate']:.2f} [{r['low']:.2f}, {r['high']:.2f}]"
 
 
 def _spread(s: dict, spec: str) -> str:
     if not s["n"]:
-        return "–"
+        return MISSING
     return f"{format(s['mean'], spec)} / {format(s['min'], spec)}"
 
 
@@ -105,7 +106,7 @@ def markdown(result: dict) -> str:
         head = ["policy", "scenario", "n", *OUTCOMES, "time to clear ÷ expert's"]
         head += ["min gap m", "min TTC s"] if hazard else []
         head += ["brake share"]
-        lines += [f"## {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        body = []
         for label, by_scenario in result["aggregates"].items():
             for scenario, kinds in by_scenario.items():
                 g = kinds[kind]
@@ -115,8 +116,8 @@ def markdown(result: dict) -> str:
                 if hazard:
                     row += [_spread(g["min_gap_m"], ".2f"), _spread(g["min_ttc_s"], ".2f")]
                 row.append(format_figure(g["brake_share"], ".2f"))
-                lines.append("| " + " | ".join(row) + " |")
-        lines.append("")
+                body.append(row)
+        lines += [f"## {title}", "", *md.table(head, body), ""]
     return "\n".join(lines).rstrip() + "\n"
 
 
@@ -150,7 +151,7 @@ def summary_table(
         "time to clear ÷ expert's",
         *(["failure rate over seeds"] if spread is not None else []),
     ]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    body = []
     for name, by_scenario in rows:
         every = by_scenario[OVERALL]
         row = [name, *(outcome_counts(by_scenario[s]["accident"]) for s in scenarios)]
@@ -158,9 +159,9 @@ def summary_table(
         row += [_rate(every["accident"]["collision"]), _rate(failure_rate(every["all"]))]
         row.append(format_figure(every["all"]["time_to_clear"]["ratio"], ".2f"))
         if spread is not None:
-            row.append(spread.get(name, "–"))
-        lines.append("| " + " | ".join(row) + " |")
-    return lines
+            row.append(spread.get(name, MISSING))
+        body.append(row)
+    return md.table(head, body)
 
 
 # --- figure ------------------------------------------------------------------------------------

@@ -23,8 +23,8 @@ from mmcd_data.io.atomic import write_json
 from mmcd_data.io.strict_json import to_plain
 from mmcd_data.report.missing import format_figure
 from mmcd_model.data import loader
-from mmcd_model.data.batch import to_device
 from mmcd_model.data.case_folder import check_collaboration, check_modalities, open_split
+from mmcd_model.data.inference import predict_batches
 from mmcd_model.evaluation.metrics import (
     OVERALL,
     format_size,
@@ -60,27 +60,31 @@ def run(cfg: EvalConfig) -> dict:
     check_modalities(split, modalities_of(mcfg), exact=True)
     check_collaboration(split, mcfg.collaborative)
     device = distributed.pick_device(cfg.device)
-    model.to(device).eval()
-    logits, targets, scenarios, message = [], [], [], None
+    model.to(device)
+    targets, scenarios, message = [], [], None
+
+    def keep(batch: dict, _logits) -> None:
+        nonlocal message
+        targets.append(batch[BK.BRAKE].cpu())
+        scenarios.extend(batch[BK.SCENARIO])
+        if message is None:
+            message = collaborator_message(model, batch)
+
     started = time.perf_counter()
-    with torch.no_grad():
-        batches = loader.eval_batches(
-            split.shards, loader.spec_for(mcfg), cfg.batch_size, cfg.workers
-        )
-        for batch in progress.bar(batches, desc=f"eval {split.case.folder}", unit="batch"):
-            batch = to_device(batch, device)
-            logits.append(model(batch).float().cpu())
-            targets.append(batch[BK.BRAKE].cpu())
-            scenarios += batch[BK.SCENARIO]
-            if message is None:
-                message = collaborator_message(model, batch)
+    batches = loader.eval_batches(split.shards, loader.spec_for(mcfg), cfg.batch_size, cfg.workers)
+    logits = predict_batches(
+        model,
+        progress.bar(batches, desc=f"eval {split.case.folder}", unit="batch"),
+        device,
+        each=keep,
+    )
     seconds = time.perf_counter() - started
     result = report(
         cfg,
         ckpt,
         split,
         mcfg,
-        torch.cat(logits),
+        logits,
         torch.cat(targets),
         scenarios,
         message,

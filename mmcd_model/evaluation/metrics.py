@@ -3,7 +3,8 @@
 - ADR, accident detection rate: recall of the brake frames; NaN without a brake frame.
 - IR, imitation rate: accuracy of the brake decision over all frames. Both live in
   `mmcd_data.report.metrics` (the dataset's learnability probe uses them too) and are re-exported
-  here.
+  here. The balanced accuracy of fit's validation score lives there too and is not re-exported:
+  like them it takes decisions, so a caller with logits decides first (`predictions`).
 - PS, package size: bytes of the message one collaborator sends, as the link's codec writes them
   (`MMCDModel.message_bytes`, `mmcd_model.nets.message`): payload only, no container header.
   The paper's message is float32: RGB 256 values = 1024 B = 1.0 KiB; LiDAR 128 × (128 + 3) =
@@ -19,7 +20,6 @@ from collections.abc import Sequence
 import torch
 
 from mmcd_data.report.metrics import accident_detection_rate, imitation_rate
-from mmcd_data.report.metrics import balanced_accuracy as balanced_accuracy_of_decisions
 
 __all__ = [
     "OVERALL",
@@ -77,11 +77,3 @@ def metrics_by_scenario(
         result[name] = _row(predicted[sel], targets[sel])
     result[OVERALL] = _row(predicted, targets)
     return result
-
-
-def balanced_accuracy(logits: torch.Tensor, targets: torch.Tensor, threshold: float = 0.5) -> float:
-    """`mmcd_data.report.metrics.balanced_accuracy` of the logits' decisions over frames (B,); with
-    frames of one kind only, the recall of that kind."""
-    return balanced_accuracy_of_decisions(
-        predictions(logits, threshold).cpu().numpy(), targets.detach().cpu().numpy() > 0.5
-    )

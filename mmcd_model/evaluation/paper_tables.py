@@ -13,9 +13,9 @@ the MMCD variant that sends RGB features only).
 
 from __future__ import annotations
 
-import math
-
 from mmcd_data import schema
+from mmcd_data.report import markdown as md
+from mmcd_data.report.missing import MISSING, is_missing
 from mmcd_model.evaluation.metrics import format_size
 from mmcd_model.evaluation.paper_results import PAPER_PS_KB, paper_value
 from mmcd_model.evaluation.seeds import METRICS, OVERALL
@@ -47,17 +47,13 @@ SETTINGS = (
 STG, MMCD, STUDENT = "STG", "C", "D"  # the runs the improvement row compares
 
 
-def _finite(v) -> bool:
-    return v is not None and not (isinstance(v, float) and math.isnan(v))
-
-
 def measured(runs: dict, run: str, scenario: str, metric: str) -> float | None:
     """Our mean of a metric for a run and scenario; None where it was not measured."""
     entry = runs.get(run, {})
     value = (
         entry.get(scenario, {}).get(metric, {}).get("mean") if not entry.get("not_run") else None
     )
-    return value if _finite(value) else None
+    return None if is_missing(value) else value
 
 
 def improvement(runs: dict, scenarios, paper: bool = False) -> dict:
@@ -77,15 +73,16 @@ def improvement(runs: dict, scenarios, paper: bool = False) -> dict:
     for sc in scenarios:
         for m in METRICS:
             stg, mmcd = value(STG, sc, m), value(MMCD, sc, m)
-            out[(sc, m)] = (mmcd - stg) / stg if _finite(stg) and _finite(mmcd) and stg else None
+            both = not (is_missing(stg) or is_missing(mmcd))
+            out[(sc, m)] = (mmcd - stg) / stg if both and stg else None
     return out
 
 
 def _ours(runs: dict, run: str, sc: str, m: str) -> str:
     stats = runs[run].get(sc, {}).get(m, {})
-    if not _finite(stats.get("mean")):
-        return "–"
-    seeds = [v for v in stats.get("values", []) if _finite(v)]
+    if is_missing(stats.get("mean")):
+        return MISSING
+    seeds = [v for v in stats.get("values", []) if not is_missing(v)]
     return (
         f"{stats['mean']:.4f}" if len(seeds) <= 1 else f"{stats['mean']:.3f} ± {stats['std']:.3f}"
     )
@@ -99,7 +96,7 @@ def _cell(runs: dict, run: str, sc: str, m: str, with_paper: bool = True) -> str
 def _ps_cell(runs: dict, run: str) -> str:
     ours = runs[run].get("ps_bytes_total")
     paper = PAPER_PS_KB.get(run)
-    return (format_size(ours) if ours else "–") + ("" if paper is None else f" ({paper} KB)")
+    return (format_size(ours) if ours else MISSING) + ("" if paper is None else f" ({paper} KB)")
 
 
 def _mods(case: schema.Case) -> str:
@@ -113,27 +110,25 @@ def _mods(case: schema.Case) -> str:
 
 def _row(
     runs: dict, label: str, run: str, scenarios, ps: bool = True, with_paper: bool = True
-) -> str:
+) -> list[str]:
     width = 2 * len(scenarios) + (2 if ps else 0)
     if run not in runs:
-        return "| " + " | ".join([label, "not in this grid"] + ["–"] * (width - 1)) + " |"
+        return [label, "not in this grid"] + [MISSING] * (width - 1)
     entry = runs[run]
     if entry.get("not_run"):
-        return (
-            "| " + " | ".join([label, f"not run: {entry['not_run']}"] + ["–"] * (width - 1)) + " |"
-        )
+        return [label, f"not run: {entry['not_run']}"] + [MISSING] * (width - 1)
     cells = [_mods(schema.case(entry["case"])), _ps_cell(runs, run)] if ps else []
     cells += [_cell(runs, run, sc, m, with_paper) for sc in scenarios for m in METRICS]
-    return "| " + " | ".join([label, *cells]) + " |"
+    return [label, *cells]
 
 
 def _percent(v: float | None) -> str:
-    return "–" if v is None else f"{100 * v:+.1f} %"
+    return MISSING if v is None else f"{100 * v:+.1f} %"
 
 
-def _improvement_row(runs: dict, scenarios) -> str:
+def _improvement_row(runs: dict, scenarios) -> list[str]:
     ours, paper = improvement(runs, scenarios), improvement(runs, scenarios, paper=True)
-    ps = ("–" if ours["ps"] is None else f"{ours['ps']:.1f}×") + (
+    ps = (MISSING if ours["ps"] is None else f"{ours['ps']:.1f}×") + (
         f" ({paper['ps']:.1f}×)" if paper["ps"] else ""
     )
     cells = []
@@ -143,7 +138,7 @@ def _improvement_row(runs: dict, scenarios) -> str:
             cells.append(
                 cell + (f" ({_percent(paper[(sc, m)])})" if paper[(sc, m)] is not None else "")
             )
-    return "| " + " | ".join(["Improvement (w.r.t. STG)", "MMCD vs STG", ps, *cells]) + " |"
+    return ["Improvement (w.r.t. STG)", "MMCD vs STG", ps, *cells]
 
 
 def _scenario_names(scenarios, aerial: bool) -> list[str]:
@@ -156,28 +151,22 @@ def _scenario_names(scenarios, aerial: bool) -> list[str]:
 def main_table(runs: dict, title: str, scenarios, aerial: bool) -> list[str]:
     names = _scenario_names(scenarios, aerial)
     head = ["Approach", "Train → Test", "PS", *[f"{n} {m.upper()}" for n in names for m in METRICS]]
-    lines = [f"## {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for block, rows in MAIN_BLOCKS:
-        lines.append(f"| **{block}** |" + " |" * (len(head) - 1))
-        lines += [_row(runs, label, run, scenarios) for label, run in rows]
-    lines.append(_improvement_row(runs, scenarios))
-    return lines
+    rows: list = []
+    for block, members in MAIN_BLOCKS:
+        rows.append(md.label_row(f"**{block}**", len(head)))
+        rows += [_row(runs, label, run, scenarios) for label, run in members]
+    rows.append(_improvement_row(runs, scenarios))
+    return [f"## {title}", "", *md.table(head, rows)]
 
 
 def ablation_table(runs: dict, title: str, rows, scenarios, aerial: bool) -> list[str]:
     names = _scenario_names(scenarios, aerial)
     head = ["", *[f"{n} {m.upper()}" for n in names for m in METRICS]]
-    return [
-        f"## {title}",
-        "",
-        "| " + " | ".join(head) + " |",
-        "|" + "---|" * len(head),
-        # the paper's ablations are on ground vehicles: an aerial table has no paper values
-        *[
-            _row(runs, label, run, scenarios, ps=False, with_paper=not aerial)
-            for label, run in rows
-        ],
+    # the paper's ablations are on ground vehicles: an aerial table has no paper values
+    body = [
+        _row(runs, label, run, scenarios, ps=False, with_paper=not aerial) for label, run in rows
     ]
+    return [f"## {title}", "", *md.table(head, body)]
 
 
 # The orderings the paper claims (§IV-B, Tables II–V): (claim, better run, worse run).
@@ -213,7 +202,7 @@ def setting_value(runs: dict, run: str, scenarios, metric: str, alone: bool) -> 
 def orderings(runs: dict, scenarios=None) -> list[tuple[str, str, str]]:
     """(claim, mark, what was measured) for each of ORDERINGS on ADR and IR over a setting's
     `scenarios` (default: all the data holds): ✔ where the better run is at least as good on
-    both and better on one, ✘ where it is worse on one, "–" where a run was not measured.
+    both and better on one, ✘ where it is worse on one, `MISSING` where a run was not measured.
     Computed from the runs, never typed."""
     scenarios = data_scenarios(runs) if scenarios is None else list(scenarios)
     alone = holds_alone(runs, scenarios)
@@ -222,7 +211,7 @@ def orderings(runs: dict, scenarios=None) -> list[tuple[str, str, str]]:
         a = [setting_value(runs, better, scenarios, m, alone) for m in METRICS]
         b = [setting_value(runs, worse, scenarios, m, alone) for m in METRICS]
         if None in a or None in b:
-            out.append((claim, "–", "not measured"))
+            out.append((claim, MISSING, "not measured"))
             continue
         ok = all(x >= y for x, y in zip(a, b)) and any(x > y for x, y in zip(a, b))
         detail = ", ".join(f"{m.upper()} {x:.3f} vs {y:.3f}" for m, x, y in zip(METRICS, a, b))

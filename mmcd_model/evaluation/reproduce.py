@@ -50,9 +50,11 @@ from mmcd_data.errors import UserError
 from mmcd_data.io import object_store
 from mmcd_data.io.atomic import write_json, write_text
 from mmcd_data.io.strict_json import to_plain
-from mmcd_data.report.missing import format_figure
+from mmcd_data.report import markdown
+from mmcd_data.report.missing import MISSING, format_figure
 from mmcd_data.sim.policies import REFERENCE_POLICIES
 from mmcd_data.sim.sensors import CameraSpec, LidarSpec
+from mmcd_model.data import cache as decoded_cache
 from mmcd_model.data import loader
 from mmcd_model.data.case_folder import open_split
 from mmcd_model.evaluation import (
@@ -71,7 +73,9 @@ from mmcd_model.families import dispatch
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.model import build_model
 from mmcd_model.training import train
+from mmcd_model.training.config import DEFAULT_PRESET
 from mmcd_model.training.presets import load_preset, sizes_of
+from mmcd_model.training.run_config import RUN
 
 RESULTS_MD = "results.md"
 RESULTS_JSON = "results.json"
@@ -130,7 +134,7 @@ GRIDS["paper"] = (
 class ReproduceConfig:
     data: str  # the dataset folder (holding cases/)
     out: str = "runs"
-    preset: str = "cpu"
+    preset: str = DEFAULT_PRESET
     grid: str = "main"
     epochs: int | None = None
     workers: int | None = None
@@ -181,7 +185,9 @@ def run(cfg: ReproduceConfig) -> dict:
     if len(cfg.seeds) == 1:
         return run_seed(cfg, grid, cases, out, cfg.seeds[0])
     per_seed = {
-        seed: run_seed(cfg, grid, cases, out / f"seed-{seed}", seed, cache=out / "cache")
+        seed: run_seed(
+            cfg, grid, cases, out / f"seed-{seed}", seed, cache=decoded_cache.cache_root(None, out)
+        )
         for seed in cfg.seeds
     }
     summary = {
@@ -211,7 +217,9 @@ def run_seed(
 ) -> dict:
     results = {}
     for spec in grid:
-        results[spec.name] = run_one(cfg, spec, cases, out, seed, cache or out / "cache")
+        results[spec.name] = run_one(
+            cfg, spec, cases, out, seed, decoded_cache.cache_root(cache, out)
+        )
     summary = {
         "preset": cfg.preset,
         **({"preset_set": list(cfg.preset_set)} if cfg.preset_set else {}),
@@ -290,7 +298,7 @@ def run_one(
                 ckpt=str(folder / "best.pt"),
                 data=str(test),
                 out=str(metrics),
-                workers=fit.workers,
+                workers=fit.train.workers,
                 device=cfg.device,
             )
         )
@@ -313,10 +321,7 @@ def heads_off(folder: Path) -> dict:
     """{"aux_off": head → why, "aux_trained": the heads it trained} when the run switched heads
     off for want of their targets (its config.json says so,
     mmcd_model.training.prepare.usable_aux); else {}, as runs had before."""
-    try:
-        config = json.loads((folder / schema.RESOLVED_CONFIG).read_text())
-    except (OSError, ValueError):
-        return {}
+    config = RUN.read(folder, missing_ok=True) or {}
     off = config.get("aux_off")
     if not off:
         return {}
@@ -461,7 +466,7 @@ def drive_section(drives: list[dict], runs: dict, out: Path) -> str:
             ]
             st = mean_std([f["rate"] for f in failures])
             spread[display[n]] = (
-                "–" if st["mean"] is None else f"{st['mean']:.2f} ± {st['std']:.2f}"
+                MISSING if st["mean"] is None else f"{st['mean']:.2f} ± {st['std']:.2f}"
             )
     scenarios = [s for s in pooled[names[0]] if s != drive_stats.OVERALL]
     trials, seed = saved[0]["config"]["trials"], saved[0]["seed"]
@@ -553,22 +558,22 @@ def results_table(summary: dict, grid) -> str:
         "ADR = recall of brake frames, IR = accuracy over all test frames, PS = bytes of one "
         "collaborator's message as measured (KiB = 1024 B, the paper's KB).",
         "",
-        "| " + " | ".join(head) + " |",
-        "|" + "---|" * len(head),
     ]
+    rows = []
     for spec in grid:
         r = runs[spec.name]
         case = schema.case(spec.case)
         if r.get("not_run"):
-            lines.append(f"| {r['label']} | not run: {r['not_run']} |")
+            rows.append([r["label"], f"not run: {r['not_run']}"])
             continue
-        ps = format_size(r["ps_bytes_total"]) if r["ps_bytes_total"] else "–"
+        ps = format_size(r["ps_bytes_total"]) if r["ps_bytes_total"] else MISSING
         row = [r["label"], "no" if case.solo else "yes", _mods(case.train), _mods(case.test), ps]
         for sc in scenarios:
             m = r["scenarios"].get(sc, {})
             row += [_cell(m.get("adr")), _cell(m.get("ir"))]
         row += [_cell(r["overall"]["adr"]), _cell(r["overall"]["ir"])]
-        lines.append("| " + " | ".join(row) + " |")
+        rows.append(row)
+    lines += markdown.table(head, rows)
     paper = summary.get("paper_size_ps_bytes") or {}
     if paper:
         sizes = ", ".join(f"{m} {format_size(b)} ({b} B)" for m, b in paper.items())

@@ -9,19 +9,15 @@ A run that was not run, or a value not measured (ADR of a set without brake fram
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 from mmcd_data import schema
 from mmcd_data.io.atomic import atomic_path
+from mmcd_data.report.missing import is_missing
 from mmcd_model.evaluation.paper_results import paper_value
 from mmcd_model.evaluation.seeds import METRICS
 
 FIGURE = "results.png"
-
-
-def _finite(v) -> bool:
-    return v is not None and not (isinstance(v, float) and math.isnan(v))
 
 
 def series(summary: dict) -> dict[str, dict]:
@@ -41,7 +37,7 @@ def series(summary: dict) -> dict[str, dict]:
                 if isinstance(m, dict) and "adr" in m and sc != "overall":
                     for metric in METRICS:
                         stats = m[metric]
-                        seeds = [v for v in stats.get("values", []) if _finite(v)]
+                        seeds = [v for v in stats.get("values", []) if not is_missing(v)]
                         entry[(sc, metric)] = (
                             stats.get("mean"),
                             stats.get("std") if len(seeds) > 1 else None,
@@ -78,8 +74,8 @@ def write(results_json: Path, png: Path) -> Path:
         for j, sc in enumerate(scenarios):
             ax = axes[i][j]
             ours = [runs[n].get((sc, metric), (None, None)) for n in names]
-            mean = [v if _finite(v) else float("nan") for v, _ in ours]
-            err = [s if _finite(s) else 0.0 for _, s in ours]
+            mean = [v if not is_missing(v) else float("nan") for v, _ in ours]
+            err = [s if not is_missing(s) else 0.0 for _, s in ours]
             paper = [paper_value(n, sc, metric) for n in names]
             ax.bar(
                 [k - 0.2 for k in x],

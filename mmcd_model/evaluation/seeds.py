@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 from mmcd_data import schema
-from mmcd_data.report.missing import is_missing
+from mmcd_data.report import markdown as md
+from mmcd_data.report.missing import MISSING, is_missing
 from mmcd_model.evaluation.paper_results import paper_value
 
 METRICS = ("adr", "ir")
@@ -62,7 +63,7 @@ def mean_std(values: list) -> dict:
 
 def _cell(stats: dict, paper: float | None) -> str:
     if stats["mean"] is None:
-        return "–"
+        return MISSING
     ours = f"{stats['mean']:.3f} ± {stats['std']:.3f}"
     return ours if paper is None else f"{ours} ({paper:.3f})"
 
@@ -87,18 +88,13 @@ def seeds_table(summary: dict, grid) -> str:
         "mean ± std over the seeds (population std); in brackets the paper's Table II value "
         "(its non-collaborative block for -solo). Per-seed tables: seed-N/results.md.",
         "",
-        "| " + " | ".join(head) + " |",
-        "|" + "---|" * len(head),
     ]
+    rows = []
     for spec in grid:
         r = runs[spec.name]
         row = [r["label"]]
         if r.get("not_run"):
-            lines.append(
-                "| "
-                + " | ".join(row + [f"not run: {r['not_run']}"] + ["–"] * (2 * len(scenarios) + 1))
-                + " |"
-            )
+            rows.append(row + [f"not run: {r['not_run']}"] + [MISSING] * (2 * len(scenarios) + 1))
             continue
         for sc in scenarios:
             row += [
@@ -109,5 +105,5 @@ def seeds_table(summary: dict, grid) -> str:
                 for m in METRICS
             ]
         row += [_cell(r[OVERALL][m], None) for m in METRICS]
-        lines.append("| " + " | ".join(row) + " |")
-    return "\n".join(lines) + "\n"
+        rows.append(row)
+    return "\n".join(lines + md.table(head, rows)) + "\n"

@@ -27,7 +27,7 @@ import torch
 from mmcd_data import schema
 from mmcd_data.errors import UserError
 from mmcd_data.io import progress
-from mmcd_model.data import loader
+from mmcd_model.data import inference, loader
 from mmcd_model.data.batch import model_view, to_device
 from mmcd_model.data.case_folder import CaseSplit, check_collaboration, check_modalities, open_split
 from mmcd_model.evaluation import perturb, stress_report
@@ -108,7 +108,7 @@ def run(cfg: StressConfig) -> dict:
     members, split = load(cfg)
     device = distributed.pick_device(cfg.device)
     for m in members:
-        m.model.to(device).eval()
+        m.model.to(device)
     names = applicable(cfg.perturbations, members[0].mcfg.collaborative)
     started = time.perf_counter()
     grid = evaluate_grid(cfg, members, split, names, device)
@@ -276,20 +276,23 @@ def evaluate_grid(
         lags = tuple(sorted({*lags, 1}))
     spec = shared_spec(members)
     grid = Grid()
-    with torch.no_grad():
-        chunks = progress.bar(
-            frame_chunks(cfg, split, spec, lags), desc=f"stress {split.case.folder}", unit="batch"
-        )
-        for chunk in chunks:
-            batch = to_device(loader.collate(chunk.samples), device)
-            older = to_device(loader.collate(chunk.extra), device) if chunk.extra else None
-            grid.targets += batch[BK.BRAKE].cpu().tolist()
-            grid.scenarios += batch[BK.SCENARIO]
-            ego_lidar = {}
-            for m in members:
-                ego_lidar[m.role] = _member_cells(cfg, m, batch, older, chunk, names, grid)
-            if len(members) > 1 and "lidar_failure" in names:
-                _switching(grid, ego_lidar[MODEL])
+
+    def cells(chunk: Chunk) -> None:
+        batch = to_device(loader.collate(chunk.samples), device)
+        older = to_device(loader.collate(chunk.extra), device) if chunk.extra else None
+        grid.targets += batch[BK.BRAKE].cpu().tolist()
+        grid.scenarios += batch[BK.SCENARIO]
+        ego_lidar = {}
+        for m in members:
+            ego_lidar[m.role] = _member_cells(cfg, m, batch, older, chunk, names, grid)
+        if len(members) > 1 and "lidar_failure" in names:
+            _switching(grid, ego_lidar[MODEL])
+
+    chunks = progress.bar(
+        frame_chunks(cfg, split, spec, lags), desc=f"stress {split.case.folder}", unit="batch"
+    )
+    # the one eval loop (mmcd_model.data.inference); a chunk is a grid of passes, not one
+    inference.eval_loop([m.model for m in members], chunks, cells)
     return grid
 
 

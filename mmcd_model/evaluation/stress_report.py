@@ -9,7 +9,8 @@ from pathlib import Path
 from mmcd_data import schema
 from mmcd_data.io.atomic import atomic_path, write_json, write_text
 from mmcd_data.io.strict_json import to_plain
-from mmcd_data.report.missing import format_figure
+from mmcd_data.report import markdown as md
+from mmcd_data.report.missing import MISSING, format_figure
 from mmcd_model.evaluation.metrics import format_size
 
 STRESS_JSON = "stress.json"
@@ -43,24 +44,34 @@ def _strength(v) -> str:
 
 def _ps(cell: dict) -> str:
     n = cell.get("ps_bytes_total")
-    return f"{format_size(n)} ({n} B)" if n else "–"
+    return f"{format_size(n)} ({n} B)" if n else MISSING
 
 
 def _link_table(p: dict) -> list[str]:
     """What each channel does to each row's message (perturb.Link)."""
-    lines = [
-        "| channel | row | message | packets | message lost | airtime | collaborators per frame |",
-        "|---|---|---|---|---|---|---|",
+    head = [
+        "channel",
+        "row",
+        "message",
+        "packets",
+        "message lost",
+        "airtime",
+        "collaborators per frame",
     ]
-    for point in p["points"]:
-        for role, c in point["models"].items():
-            f = c["link"]
-            lines.append(
-                f"| {point['strength']} | {role} | {f['message_bytes']} B | {f['packets']} | "
-                f"{f['message_loss']:.1%} | {f['airtime_ms']:.2f} ms | "
-                f"{f['collaborators_per_frame']} |"
-            )
-    return [*lines, ""]
+    rows = [
+        [
+            point["strength"],
+            role,
+            f"{c['link']['message_bytes']} B",
+            c["link"]["packets"],
+            f"{c['link']['message_loss']:.1%}",
+            f"{c['link']['airtime_ms']:.2f} ms",
+            c["link"]["collaborators_per_frame"],
+        ]
+        for point in p["points"]
+        for role, c in point["models"].items()
+    ]
+    return [*md.table(head, rows), ""]
 
 
 def scenarios_of(result: dict) -> list[str]:
@@ -103,7 +114,7 @@ def markdown(result: dict, level: int = 1) -> str:
             "all IR",
             *[f"{s} {m}" for s in scenarios for m in ("ADR", "IR")],
         ]
-        lines += [f"{h}# {name}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        rows = []
         for point in p["points"]:
             for role, c in point["models"].items():
                 row = [
@@ -116,8 +127,8 @@ def markdown(result: dict, level: int = 1) -> str:
                 for s in scenarios:
                     m = c["scenarios"].get(s, {})
                     row += [_cell(m.get("adr")), _cell(m.get("ir"))]
-                lines.append("| " + " | ".join(row) + " |")
-        lines.append("")
+                rows.append(row)
+        lines += [f"{h}# {name}", "", *md.table(head, rows), ""]
         if name == "link":
             lines += _link_table(p)
     for name, why in result["skipped"].items():

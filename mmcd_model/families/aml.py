@@ -37,7 +37,6 @@ from torch import nn
 
 from mmcd_data import schema
 from mmcd_data.errors import UserError
-from mmcd_data.io.atomic import write_json
 from mmcd_model.data.batch import model_view
 from mmcd_model.data.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.nets import auxiliary
@@ -48,7 +47,8 @@ from mmcd_model.nets.kd import bce_loss
 from mmcd_model.nets.lidar import KeypointFusion, LiDARModel, PointEncoder
 from mmcd_model.nets.model import MMCDModel, build_model
 from mmcd_model.training import distributed, prepare, runlog, train
-from mmcd_model.training.presets import AMLSettings
+from mmcd_model.training.config import AMLSettings
+from mmcd_model.training.run_config import RUN
 from mmcd_model.training.trainer import Trainer, brake_weights, predict, validation_row
 
 TEACHER_LOG = "teacher_log.csv"
@@ -180,7 +180,7 @@ def run(cfg: train.FitConfig) -> dict:
 
 def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
     out = Path(cfg.out)
-    settings = cfg.aml  # AMLSettings, the preset's [aml] table
+    settings = cfg.aml  # the preset's [aml] table
     split = open_split(Path(cfg.data), "train")
     case = split.case
     if case.name != "D" or not case.solo or cfg.teacher is not None:
@@ -209,28 +209,28 @@ def _run(cfg: train.FitConfig, ranks: distributed.Ranks) -> dict:
         if aux.active
         else None
     )
-    rounds = phase_epochs(cfg.epochs, settings.rounds)
+    rounds = phase_epochs(cfg.train.epochs, settings.rounds)
     state = _resume_or_start(cfg, out, student, teacher, heads, scfg)
     meta = resolved(cfg, scfg, tcfg, case, plan, settings, rounds) | {"brake_weight": weight}
     meta |= {"aux_off": aux_off} if aux_off else {}  # only when some are: configs stay as they were
     if ranks.main:
         train.write_validation_pin(out, data.validation_pin)
-        write_json(out / schema.RESOLVED_CONFIG, meta)
+        RUN.write(out, meta)
     phases = [(r, who) for r in range(len(rounds)) for who in ("teacher", "student")]
     for index in range(state["phase"], len(phases)):
         r, who = phases[index]
-        phase_cfg = replace(cfg, epochs=rounds[r])
+        phase_cfg = replace(cfg, train=replace(cfg.train, epochs=rounds[r]))
         first = sum(
             rounds[:r]
         )  # this phase's epochs take the data order of epochs first … first + n − 1
         if who == "teacher":
             reset_teacher(teacher, student)
-            optimizer = prepare.make_optimizer(teacher, cfg.lr, cfg.rgb_lr_scale)
+            optimizer = prepare.make_optimizer(teacher, cfg.train.lr, cfg.train.rgb_lr_scale)
             trainer = prepare.trainer_for(phase_cfg, tcfg, teacher, optimizer, data, ranks)
         else:
             copy_head(teacher, student)
             targets = teacher_targets(teacher, tcfg, cached, ranks.device)
-            optimizer = prepare.make_optimizer(student, cfg.lr, cfg.rgb_lr_scale, heads)
+            optimizer = prepare.make_optimizer(student, cfg.train.lr, cfg.train.rgb_lr_scale, heads)
             trained = StudentTraining(student, heads, aux, settings.match_weight)
             trainer = prepare.trainer_for(
                 phase_cfg, scfg, trained, optimizer, data, ranks, StudentTrainer,

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +33,14 @@ from mmcd_model.nets.config import ModelConfig, modalities_of
 from mmcd_model.nets.model import build_model
 from mmcd_model.nets.resnet import load_torchvision_weights
 from mmcd_model.training import distributed, train_order, validation
-from mmcd_model.training.config import BALANCED, RESUME_KEYS, FitConfig, model_config, saved_setting
+from mmcd_model.training.config import (
+    BALANCED,
+    RESUME_KEYS,
+    FitConfig,
+    fit_record,
+    model_config,
+    saved_setting,
+)
 from mmcd_model.training.trainer import Trainer, teacher_features, teacher_logits
 
 
@@ -117,12 +124,12 @@ def prepare(
     model.to(ranks.device)
     if heads is not None:
         heads.to(ranks.device)
-    optimizer = make_optimizer(model, cfg.lr, cfg.rgb_lr_scale, heads)
+    optimizer = make_optimizer(model, cfg.train.lr, cfg.train.rgb_lr_scale, heads)
     history, start_epoch, step = resume_or_start(cfg, model, optimizer, mcfg, heads)
     soft = features = None
     if teacher is not None:
         teacher_cache = decoded_cache.open_or_build(
-            split, loader.spec_for(tcfg, targets=True), cache_root(cfg)
+            split, loader.spec_for(tcfg, targets=True), decoded_cache.cache_root(cfg.cache, cfg.out)
         )
         if teacher_cache.keys != data.cached.keys:
             raise UserError(
@@ -148,16 +155,13 @@ def trainer_for(
     cfg: FitConfig, mcfg: ModelConfig, trained, optimizer, data: TrainData, ranks,
     cls: type[Trainer] = Trainer, **fields,
 ) -> Trainer:  # fmt: skip
-    """A Trainer (or a subclass, `cls`) of `trained` over the run's data, its order, the
-    settings' augmentation and the brake weight; `fields` are the Trainer's other fields."""
+    """A Trainer (or a subclass, `cls`) of `trained` over the run's data and its order, with the
+    run's [train] and [kd] settings and the brake weight; `fields` are the Trainer's other
+    fields."""
     return cls(
-        cfg, mcfg, distributed.wrap(trained, ranks), optimizer, data.plan, data.cached, ranks,
-        cfg.augment, brake_weight=data.brake_weight, **fields,
+        cfg.train, mcfg, distributed.wrap(trained, ranks), optimizer, data.plan, data.cached,
+        ranks, kd=cfg.kd, brake_weight=data.brake_weight, **fields,
     )  # fmt: skip
-
-
-def cache_root(cfg: FitConfig) -> Path:
-    return Path(cfg.cache) if cfg.cache else Path(cfg.out) / "cache"
 
 
 def train_data(
@@ -173,14 +177,16 @@ def train_data(
     very cache the teacher's own fit built (mmcd_model.data.cache.open_or_build finds it by its
     digest)."""
     cached = decoded_cache.open_or_build(
-        split, loader.spec_for(mcfg, cfg.frame_stride, targets=True), cache_root(cfg)
+        split,
+        loader.spec_for(mcfg, cfg.train.frame_stride, targets=True),
+        decoded_cache.cache_root(cfg.cache, cfg.out),
     )
     pin = validation_pin(cfg, cached)
     held_out = validation.held_out(pin) if pin is not None else frozenset()
     if both := sorted(held_out & exclude):
         raise UserError(f"{cfg.out}: trials both validated on and excluded: {', '.join(both)}")
     val_rows = np.array([i for i, t in enumerate(cached.trials) if t in held_out], dtype=np.int64)
-    val_rows = val_rows[loader.on_stride(cached.frames[val_rows], cfg.frame_stride)]
+    val_rows = val_rows[loader.on_stride(cached.frames[val_rows], cfg.train.frame_stride)]
     unused = held_out | exclude
     train_rows = np.array(
         [i for i, t in enumerate(cached.trials) if t not in unused], dtype=np.int64
@@ -188,14 +194,14 @@ def train_data(
     plan = train_order.make_plan(
         train_rows,
         cached.frames[train_rows],
-        cfg.frame_stride,
-        cfg.batch_size,
+        cfg.train.frame_stride,
+        cfg.train.batch_size,
         ranks.world_size,
-        cfg.chunks,
+        cfg.train.chunks,
         cfg.seed,
     )
     weight = resolve_brake_weight(
-        cfg.brake_weight,
+        cfg.train.brake_weight,
         cached.brake[train_rows],
         [cached.scenarios[i] for i in train_rows],
         Path(cfg.data),
@@ -207,10 +213,10 @@ def train_data(
 def validation_pin(cfg: FitConfig, cached: DecodedCache) -> dict | None:
     """The held-out validation trials' pin (mmcd_model.training.validation); None when
     val_trials = 0."""
-    if cfg.val_trials == 0:
+    if cfg.train.val_trials == 0:
         return None
     flags = validation.trial_flags(cached.trials, cached.scenarios, cached.brake)
-    return validation.resolve(flags, cfg.val_trials, cfg.val_seed, cfg.val_pin)
+    return validation.resolve(flags, cfg.train.val_trials, cfg.train.val_seed, cfg.train.val_pin)
 
 
 def load_teacher(
@@ -272,7 +278,7 @@ def make_optimizer(
 def active_aux(cfg: FitConfig, mcfg: ModelConfig) -> auxiliary.AuxWeights:
     """The preset's auxiliary weights, less the terms this run cannot have: every head reads the
     RGB model (a LiDAR-only model has none), and the distillation needs a teacher."""
-    aux = cfg.aux
+    aux = cfg.train.aux
     if not mcfg.use_rgb:
         return auxiliary.AuxWeights()
     if cfg.teacher is None:
@@ -355,8 +361,8 @@ def _drive_per_brake(brake: np.ndarray, context: str) -> float:
 
 def check_resumable(last: Path, saved: dict, cfg: FitConfig, keys: Sequence[str]) -> None:
     """A resumed run must have the settings `keys` it was trained with (`saved`: the FitConfig its
-    checkpoint holds); a key added since the run has its default."""
-    now = asdict(cfg)
+    checkpoint holds, as `fit_record` saves it); a key added since the run has its default."""
+    now = fit_record(cfg)
     differ = [k for k in keys if saved_setting(saved, k) != now.get(k)]
     if differ:
         raise UserError(
@@ -384,7 +390,7 @@ def resume_or_start(
         return [], 0, 0  # nothing to resume yet: a fresh start, so a rerun command is idempotent
     ckpt = ck.read_checkpoint(last)
     # A scheduled rate depends on the total step count: such a run cannot be extended by epochs.
-    keys = RESUME_KEYS + (("epochs",) if cfg.lr_schedule != "constant" else ())
+    keys = RESUME_KEYS + (("epochs",) if cfg.train.lr_schedule != "constant" else ())
     check_resumable(last, ckpt["config"].get("fit", {}), cfg, keys)
     if ck.model_config_of(ckpt, last) != mcfg:
         raise UserError(f"{last}: checkpoint model shape differs from this run's model config")

@@ -1,105 +1,106 @@
-"""Trainer presets: committed TOML files in `manifests/presets/` (docs/model.md §5).
+"""Trainer presets: committed TOML files in `manifests/presets/` (docs/model.md §5), and a run's
+FitConfig from a preset and the command line (`fit_config`).
 
-A preset has up to four tables: `[train]` (FitConfig settings: epochs, batch_size, lr, ...,
-with `[train.per_case.X]` for case folder X only), `[kd]` (temperature, alpha, soft_on,
-weigh_soft), `[model]` (ModelConfig sizes) and `[aml]` (the AML baseline's rounds and
-feature-matching weight, mmcd_model.families.aml). `paper` is the paper's setting (§IV-A); `cpu`
-is the smaller one that runs the main job on two cores.
+A preset has up to four tables, each one of the settings tree's dataclasses
+(mmcd_model.training.config): `[train]` (`TrainSettings`: epochs, batch_size, lr, ..., with
+`[train.per_case.X]` over it for case folder X only), `[kd]` (`KDSettings`), `[model]`
+(ModelConfig sizes) and `[aml]` (`AMLSettings`, the AML baseline, mmcd_model.families.aml).
+`paper` is the paper's setting (§IV-A); `cpu` is the smaller one that runs the main job on two
+cores.
 
 `load_preset` reads a file in one step into a typed `Preset`: every key of every table is checked
-against the setting it sets, the nested tables (`augment`, `aux`) and `[kd]` / `[aml]` become
-their dataclasses, the `[model]` sizes are checked by building a ModelConfig from them, and a
-wrong key, type or value is an error that names the key and the file.
+against the field it sets, its TOML type against the field's type (a number field takes an
+integer too; an array is a tuple field), a nested table (`augment`, `aux`) becomes its
+dataclass, the `[model]` sizes are checked by building a ModelConfig from them, and a wrong key,
+type or value is an error that names the key and the file.
 """
 
 from __future__ import annotations
 
 import tomllib
+import types
+import typing
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from types import MappingProxyType
 
 from mmcd_data import schema
 from mmcd_data.errors import UserError
-from mmcd_model.data.augment import Augment
-from mmcd_model.nets.auxiliary import AuxWeights
+from mmcd_data.io import object_store
+from mmcd_model.data.case_folder import case_root, read_case
 from mmcd_model.nets.config import ModelConfig
-from mmcd_model.nets.kd import SOFT_ON
+from mmcd_model.training.config import (
+    DEFAULT_PRESET,
+    AMLSettings,
+    FitConfig,
+    KDSettings,
+    TrainSettings,
+    field_types,
+    nested_dataclasses,
+    sizes_of,
+)
 
 PRESETS_DIR = Path(__file__).resolve().parents[2] / "manifests" / "presets"
+# The preset's tables: the FitConfig fields of the same names
 TABLES = ("train", "kd", "model", "aml")
 PER_CASE = "per_case"  # [train.per_case.X]: settings for case folder X only, over [train]
-
-_NUMBER = (int, float)
-# [train] keys and the TOML types each accepts; the values land in FitConfig fields of the
-# same name (mmcd_model.training.config), which check their ranges.
-TRAIN_TYPES: dict[str, tuple[type, ...]] = {
-    "epochs": (int,),
-    "batch_size": (int,),
-    "lr": _NUMBER,
-    "rgb_lr_scale": _NUMBER,
-    "lr_schedule": (str,),
-    "warmup": _NUMBER,
-    "grad_clip": _NUMBER,
-    "workers": (int,),
-    "chunks": (int,),
-    "frame_stride": (int,),
-    "brake_weight": (*_NUMBER, str),
-    "val_trials": (int,),
-    "val_seed": (int,),
-    "val_pin": (str,),
-    "augment": (dict,),
-    "aux": (dict,),
-    "family": (str,),
-}
-# Tables inside [train] that become dataclasses
-NESTED = {"augment": Augment, "aux": AuxWeights}
 # ModelConfig fields a preset may not set: the case folder decides them (ModelConfig.for_case)
 CASE_DECIDED = ("use_rgb", "use_lidar", "collaborative")
 
 
 @dataclass(frozen=True)
-class KDSettings:
-    """The preset's `[kd]` table (paper §III-C: t = 3, α = 0.5, the soft term on every frame)."""
-
-    temperature: float = 3.0
-    alpha: float = 0.5  # weight of the soft (teacher) term; 1 − α on the hard label
-    soft_on: str = "all"  # or "agree": only where the teacher's decision is the label's (nets.kd)
-    weigh_soft: bool = False  # a brake frame's soft term weighted as its hard term (nets.kd)
-
-    def __post_init__(self) -> None:
-        if self.temperature <= 0 or not 0.0 <= self.alpha <= 1.0:
-            raise ValueError(f"temperature must be > 0 and alpha in [0, 1], got {self}")
-        if self.soft_on not in SOFT_ON:
-            raise ValueError(f"soft_on must be one of {', '.join(SOFT_ON)}, got {self.soft_on!r}")
-
-
-@dataclass(frozen=True)
-class AMLSettings:
-    """The preset's `[aml]` table (mmcd_model.families.aml)."""
-
-    rounds: int = 2  # reset → teacher → copy → student, this many times
-    match_weight: float = 1.0  # β of the student's feature-matching term
-
-    def __post_init__(self) -> None:
-        if self.rounds < 1 or self.match_weight < 0:
-            raise ValueError(f"rounds must be ≥ 1 and match_weight ≥ 0, got {self}")
-
-
-@dataclass(frozen=True)
 class Preset:
     path: Path
-    # [train]: FitConfig settings (augment and aux as their dataclasses); only the keys it sets
-    train: Mapping[str, object] = field(default_factory=dict)
-    per_case: Mapping[str, Mapping[str, object]] = field(default_factory=dict)  # folder → [train]
+    train: TrainSettings = field(default_factory=TrainSettings)  # [train]
+    # case folder → [train] with its [train.per_case.X] table over it
+    per_case: Mapping[str, TrainSettings] = field(default_factory=dict)
     kd: KDSettings = field(default_factory=KDSettings)
     model: Mapping[str, object] = field(default_factory=dict)  # ModelConfig sizes it sets
     aml: AMLSettings = field(default_factory=AMLSettings)
 
-    def train_for(self, case_folder: str) -> dict[str, object]:
+    def train_for(self, case_folder: str) -> TrainSettings:
         """The [train] settings for one case folder: [train] with its per-case table over it."""
-        return dict(self.train) | dict(self.per_case.get(case_folder, {}))
+        return self.per_case.get(case_folder, self.train)
+
+
+def fit_config(
+    data: str,
+    out: str,
+    preset: str = DEFAULT_PRESET,
+    epochs: int | None = None,
+    workers: int | None = None,
+    preset_set: tuple[str, ...] = (),
+    **options,
+) -> FitConfig:
+    """A FitConfig from a preset, `preset_set` over it (`fit --set KEY=VALUE`, checked as the
+    file is), plus the command line's options (which win where they are given): each a field of
+    FitConfig or of its [train] settings, by name; `epochs` and `workers` None = the preset's."""
+    p = load_preset(preset, preset_set)
+    options |= {k: v for k, v in (("epochs", epochs), ("workers", workers)) if v is not None}
+    trained = {f.name for f in fields(TrainSettings)}
+    own = {f.name for f in fields(FitConfig)} - set(TABLES) - {"data", "out", "preset_set"}
+    if unknown := sorted(set(options) - trained - own):
+        raise TypeError(f"fit_config() got unexpected settings {', '.join(unknown)}")
+    train = p.train_for(_case_folder(data)) if p.per_case else p.train
+    return FitConfig(
+        data=str(data),
+        out=str(out),
+        preset=str(preset),
+        train=replace(train, **{k: v for k, v in options.items() if k in trained}),
+        kd=p.kd,
+        model=dict(p.model),
+        aml=p.aml,
+        preset_set=tuple(preset_set),
+        **{k: v for k, v in options.items() if k in own},
+    )
+
+
+def _case_folder(data: str) -> str:
+    """The case folder name (`C`, `C-solo`, ...) of the folder `data`, which the preset's
+    [train.per_case.X] tables are chosen by; an s3:// case folder is read from its local copy
+    (`Path` would make s3://b/p the local s3:/b/p)."""
+    return read_case(case_root(object_store.readable_folder(data))[0]).folder
 
 
 def preset_path(name_or_path: str | Path) -> Path:
@@ -134,11 +135,25 @@ def _typed(file: Path, path: Path | str, d: dict) -> Preset:
     _known_keys(path, "", d, TABLES)
     tables = {t: _table(path, t, d.get(t, {})) for t in TABLES}
     train = dict(tables["train"])
-    per_case = train.pop(PER_CASE, {})
+    per_case = _table(path, f"train.{PER_CASE}", train.pop(PER_CASE, {}))
+    _known_keys(
+        path, f"train.{PER_CASE}", per_case, [c.folder for c in schema.ALL_CASES], "case folders"
+    )
+    given = _settings(path, "train", TrainSettings, train)
+    by_case = {}
+    for folder, table in per_case.items():
+        where = f"train.{PER_CASE}.{folder}"
+        over = _settings(path, where, TrainSettings, _table(path, where, table))
+        by_case[folder] = given | over
     return Preset(
         path=file,
-        train=MappingProxyType(_train_table(path, "train", train)),
-        per_case=MappingProxyType(_per_case(path, per_case)),
+        train=_build(path, "train", TrainSettings, given),
+        per_case=MappingProxyType(
+            {
+                folder: _build(path, f"train.{PER_CASE}.{folder}", TrainSettings, settings)
+                for folder, settings in by_case.items()
+            }
+        ),
         kd=_dataclass(path, "kd", KDSettings, tables["kd"]),
         model=MappingProxyType(_model_table(path, tables["model"])),
         aml=_dataclass(path, "aml", AMLSettings, tables["aml"]),
@@ -156,10 +171,11 @@ def parse_setting(text: str) -> tuple[tuple[str, ...], object]:
     if not sep or not all(keys) or not raw.strip():
         raise UserError(f"--set {text}: expected KEY=VALUE, e.g. train.aux.cell=0 or kd.alpha=0.25")
     if keys[0] not in TABLES:
-        if keys[0] not in TRAIN_TYPES and keys[0] != PER_CASE:
+        train_keys = [f.name for f in fields(TrainSettings)]
+        if keys[0] not in train_keys and keys[0] != PER_CASE:
             raise UserError(
                 f"--set {text}: unknown key {keys[0]} (a table: {', '.join(TABLES)}; "
-                f"or a [train] key: {', '.join(TRAIN_TYPES)})"
+                f"or a [train] key: {', '.join(train_keys)})"
             )
         keys = ("train", *keys)
     try:
@@ -194,27 +210,31 @@ def _known_keys(path: Path | str, where: str, table: dict, known, noun: str = "k
         )
 
 
-def _train_table(path: Path | str, where: str, table: dict) -> dict[str, object]:
-    _known_keys(path, where, table, TRAIN_TYPES)
+def _settings(path: Path | str, where: str, cls: type, table: dict) -> dict[str, object]:
+    """The table [where] as keyword arguments of the dataclass `cls`: each key a field of it, of
+    the field's TOML type, a nested table built into its dataclass."""
+    accepted = {name: toml_types(t) for name, t in field_types(cls).items()}
+    _known_keys(path, where, table, list(accepted))
+    nested = nested_dataclasses(cls)
     out: dict[str, object] = {}
     for key, value in table.items():
-        _check_type(path, f"[{where}] {key}", value, TRAIN_TYPES[key])
+        _check_type(path, f"[{where}] {key}", value, accepted[key])
         out[key] = (
-            _dataclass(path, f"{where}.{key}", NESTED[key], value) if key in NESTED else value
+            _dataclass(path, f"{where}.{key}", nested[key], value) if key in nested else value
         )
     return out
 
 
-def _per_case(path: Path | str, per_case: dict) -> dict[str, Mapping[str, object]]:
-    where = f"train.{PER_CASE}"
-    _table(path, where, per_case)
-    _known_keys(path, where, per_case, [c.folder for c in schema.ALL_CASES], "case folders")
-    return {
-        folder: MappingProxyType(
-            _train_table(path, f"{where}.{folder}", _table(path, f"{where}.{folder}", table))
-        )
-        for folder, table in per_case.items()
-    }
+def _build(path: Path | str, where: str, cls: type, settings: dict[str, object]):
+    """cls(**settings); a value it refuses is an error naming the table and the file."""
+    try:
+        return cls(**settings)
+    except (ValueError, UserError) as e:
+        raise UserError(f"{path}: bad [{where}] table ({e})") from None
+
+
+def _dataclass(path: Path | str, where: str, cls: type, table):
+    return _build(path, where, cls, _settings(path, where, cls, _table(path, where, table)))
 
 
 def _model_table(path: Path | str, table: dict) -> dict[str, object]:
@@ -222,10 +242,8 @@ def _model_table(path: Path | str, table: dict) -> dict[str, object]:
     compare them on --resume), checked by building a ModelConfig from them."""
     settable = [f.name for f in fields(ModelConfig) if f.name not in CASE_DECIDED]
     _known_keys(path, "model", table, settable)
-    defaults = ModelConfig()
     for key, value in table.items():
-        default = getattr(defaults, key)
-        _check_type(path, f"[model] {key}", value, _setting_types(default))
+        _check_type(path, f"[model] {key}", value, toml_types(field_types(ModelConfig)[key]))
     try:
         ModelConfig(**sizes_of(table))
     except UserError as e:
@@ -233,35 +251,31 @@ def _model_table(path: Path | str, table: dict) -> dict[str, object]:
     return dict(table)
 
 
-def sizes_of(model: Mapping[str, object]) -> dict[str, object]:
-    """A preset's [model] sizes as ModelConfig takes them: arrays as tuples."""
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in model.items()}
+_NUMBER = (int, float)
 
 
-def _setting_types(default) -> tuple[type, ...]:
-    """The TOML types a setting with this default accepts: a float one takes integers too."""
-    if isinstance(default, tuple):
+def toml_types(annotation) -> tuple[type, ...]:
+    """The TOML value types a field of this type accepts: a float one takes an integer too, a
+    tuple one an array, a dataclass one a table; TOML has no null, so `X | None` takes X's."""
+    if isinstance(annotation, types.UnionType):
+        members = [toml_types(a) for a in typing.get_args(annotation) if a is not type(None)]
+        return tuple(t for ts in members for t in ts)
+    if annotation is float:
+        return _NUMBER
+    if annotation in (int, str, bool):
+        return (annotation,)
+    if typing.get_origin(annotation) is tuple:
         return (list,)
-    return _NUMBER if type(default) is float else (type(default),)
+    if isinstance(annotation, type) and is_dataclass(annotation):
+        return (dict,)
+    raise TypeError(f"no TOML type for a setting of type {annotation!r}")
 
 
-def _dataclass(path: Path | str, where: str, cls, table: dict):
-    _table(path, where, table)
-    known = {f.name: f for f in fields(cls)}
-    _known_keys(path, where, table, list(known))
-    for key, value in table.items():
-        _check_type(path, f"[{where}] {key}", value, _setting_types(known[key].default))
-    try:
-        return cls(**table)
-    except (ValueError, UserError) as e:
-        raise UserError(f"{path}: bad [{where}] table ({e})") from None
-
-
-def _check_type(path: Path | str, key: str, value, types: tuple[type, ...]) -> None:
+def _check_type(path: Path | str, key: str, value, accepted: tuple[type, ...]) -> None:
     # TOML's true / false are Python bools, which are also ints: an int setting refuses them
-    ok = isinstance(value, types) and (bool in types or not isinstance(value, bool))
+    ok = isinstance(value, accepted) and (bool in accepted or not isinstance(value, bool))
     if not ok:
-        expected = " or ".join(_TYPE_NAMES.get(t, t.__name__) for t in types)
+        expected = " or ".join(_TYPE_NAMES.get(t, t.__name__) for t in accepted)
         raise UserError(f"{path}: {key} must be {expected}, not {_kind(value)} {value!r}")
 
 

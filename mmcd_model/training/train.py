@@ -8,7 +8,8 @@ samples are computed once (mmcd_model.training.trainer). One process or
 
 A fit is `prepare(cfg) -> Run` (mmcd_model.training.prepare: the case, the decoded cache, the
 teacher, the model and optimiser) and then `train(run)`, here; `run(cfg)` does both while holding
-the run folder. The settings are a typed FitConfig (mmcd_model.training.config) from a preset.
+the run folder. The settings are a typed FitConfig (mmcd_model.training.config) from a preset
+(mmcd_model.training.presets.fit_config).
 
 The train split is decoded once into a cache (mmcd_model.data.cache; `--cache`, default
 `OUT/cache`); `val_trials` train trials per scenario are held out of training
@@ -34,7 +35,6 @@ from pathlib import Path
 from mmcd_data import schema
 from mmcd_data.errors import UserError
 from mmcd_data.io import writer_lock
-from mmcd_data.io.atomic import write_json
 from mmcd_data.split import pins
 from mmcd_model.nets import checkpoint as ck
 from mmcd_model.nets.config import ModelConfig
@@ -44,7 +44,6 @@ from mmcd_model.training.config import (
     FAMILIES,
     RESUME_KEYS,
     FitConfig,
-    fit_config,
     fit_record,
     model_config,
 )
@@ -57,6 +56,8 @@ from mmcd_model.training.prepare import (
     prepare,
     resolve_brake_weight,
 )
+from mmcd_model.training.presets import fit_config
+from mmcd_model.training.run_config import RUN
 from mmcd_model.training.trainer import validation_row
 
 # The fit API: what callers import from here (the settings and the set-up live in their modules)
@@ -114,14 +115,14 @@ def write_validation_pin(out: Path, pin: dict | None) -> None:
 
 
 def train(run: Run) -> dict:
-    """The epochs of a prepared run, from its first (or resumed) epoch to cfg.epochs: after each,
+    """The epochs of a prepared run, from its first (or resumed) epoch to its epochs: after each,
     the validation score, `last.pt` (and `best.pt` when it is the best epoch so far), the log and
     its plots. Returns {"history": per-epoch rows, "out": the run folder}."""
     cfg, ranks, mcfg, data, out = run.cfg, run.ranks, run.mcfg, run.data, run.out
     if ranks.main:
         write_validation_pin(out, data.validation_pin)
-        write_json(
-            out / schema.RESOLVED_CONFIG,
+        RUN.write(
+            out,
             resolved(cfg, mcfg, run.case, data.plan)
             | {"brake_weight": data.brake_weight}
             | {"aux_active": asdict(run.trainer.aux)}
@@ -130,7 +131,7 @@ def train(run: Run) -> dict:
             | ({"aux_off": run.aux_off} if run.aux_off else {}),
         )
     history = run.history
-    for epoch in range(run.start_epoch, cfg.epochs):
+    for epoch in range(run.start_epoch, cfg.train.epochs):
         row = run.trainer.epoch(epoch)
         if ranks.main:
             row |= validation_row(
@@ -144,7 +145,7 @@ def train(run: Run) -> dict:
                 else ""
             )
             print(
-                f"epoch {row['epoch']}/{cfg.epochs}  loss {row['loss']:.4f}  "
+                f"epoch {row['epoch']}/{cfg.train.epochs}  loss {row['loss']:.4f}  "
                 f"ADR {row['adr']:.3f}  IR {row['ir']:.3f}{val}  lr {row['lr']:.2e}  "
                 f"{row['samples_per_s']:.1f} samples/s",
                 flush=True,

@@ -16,18 +16,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mmcd_data.dataset.samples import encode_array
 from mmcd_data.io import progress
 from mmcd_data.io.atomic import atomic_path
-from mmcd_model.data import augment
+from mmcd_data.report.metrics import adr_of_counts, balanced_accuracy, decision_counts, ir_of_counts
+from mmcd_model.data import augment, inference
 from mmcd_model.data.batch import model_view, to_device
 from mmcd_model.data.cache import DecodedCache, file_sha256
-from mmcd_model.evaluation.metrics import OVERALL, balanced_accuracy, metrics_by_scenario
+from mmcd_model.evaluation.metrics import OVERALL, metrics_by_scenario, predictions
 from mmcd_model.nets import auxiliary
 from mmcd_model.nets import batch_keys as BK
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.kd import BrakeWeight, bce_loss, kd_loss
 from mmcd_model.training import distributed, train_order
-from mmcd_model.training.config import FitConfig
+from mmcd_model.training.config import KDSettings, TrainSettings
 
 EVAL_BATCH = 32
 
@@ -40,21 +42,16 @@ def predict(
     device: torch.device,
     forward=None,
 ) -> torch.Tensor:
-    """Eval-mode logits (len(rows),) for cache rows; the model's mode is restored afterwards.
-    `forward(model, view)` replaces `model(view)` for another output of the model (e.g. a
-    feature)."""
-    was_training = model.training
-    model.eval()
-    out = []
-    try:
-        with torch.no_grad():
-            for start in range(0, len(rows), EVAL_BATCH):
-                batch = to_device(cache.batch(rows[start : start + EVAL_BATCH]), device)
-                view = model_view(batch, mcfg)
-                out.append((model(view) if forward is None else forward(model, view)).float().cpu())
-    finally:
-        model.train(was_training)
-    return torch.cat(out) if out else torch.zeros(0)
+    """Eval-mode logits (len(rows),) for cache rows, through the one eval loop
+    (`mmcd_model.data.inference`); the model's mode is restored afterwards. `forward(model, view)`
+    replaces `model(view)` for another output of the model (e.g. a feature)."""
+
+    def view_forward(m: torch.nn.Module, batch: dict) -> torch.Tensor:
+        view = model_view(batch, mcfg)
+        return m(view) if forward is None else forward(m, view)
+
+    batches = (cache.batch(rows[i : i + EVAL_BATCH]) for i in range(0, len(rows), EVAL_BATCH))
+    return inference.predict_batches(model, batches, device, view_forward)
 
 
 def teacher_logits(
@@ -109,8 +106,7 @@ def _cached_array(path: Path, shape: tuple[int, ...]) -> np.ndarray | None:
 
 def _save_array(path: Path, values: np.ndarray) -> None:
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.save(f, values, allow_pickle=False)
+        tmp.write_bytes(encode_array(values))  # the dataset's one .npy encoder
 
 
 def brake_weights(brake_weight: float | dict[str, float], scenarios: list[str]) -> BrakeWeight:
@@ -143,13 +139,15 @@ def validation_row(
         "val_loss": float(bce_loss(logits, targets, weight)),
         "val_adr": overall["adr"],
         "val_ir": overall["ir"],
-        "val_score": balanced_accuracy(logits, targets),
+        "val_score": balanced_accuracy(predictions(logits), targets > 0.5),
     }
 
 
 @dataclass
 class Trainer:
-    cfg: FitConfig
+    # the run's [train] settings as they are: epochs, chunks, the rate and its schedule, the
+    # gradient clip and the augmentation
+    train: TrainSettings
     mcfg: ModelConfig
     # DDP-wrapped when distributed; an auxiliary.TrainingModel (model + heads) when aux.active
     model: torch.nn.Module
@@ -157,8 +155,8 @@ class Trainer:
     plan: train_order.TrainPlan
     cache: DecodedCache
     ranks: distributed.Ranks
-    aug: augment.Augment
     teacher_logits: torch.Tensor | None = None  # per cache row (KD student)
+    kd: KDSettings = KDSettings()  # the soft term's settings, with teacher_logits
     step: int = 0
     brake_weight: float | dict[str, float] = 1.0  # one number, or one per scenario
     aux: auxiliary.AuxWeights = auxiliary.AuxWeights()
@@ -171,7 +169,7 @@ class Trainer:
 
     @property
     def total_steps(self) -> int:
-        return self.plan.steps * self.cfg.epochs
+        return self.plan.steps * self.train.epochs
 
     def loss(self, batch: dict, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         view = model_view(batch, self.mcfg)
@@ -196,11 +194,11 @@ class Trainer:
                 logits,
                 teacher,
                 batch[BK.BRAKE],
-                self.cfg.kd_temperature,
-                self.cfg.kd_alpha,
+                self.kd.temperature,
+                self.kd.alpha,
                 weight,
-                soft_on=self.cfg.kd_soft_on,
-                weigh_soft=self.cfg.kd_weigh_soft,
+                soft_on=self.kd.soft_on,
+                weigh_soft=self.kd.weigh_soft,
             )
         return loss + sum(aux_terms.values()), logits
 
@@ -212,25 +210,25 @@ class Trainer:
         batches = self.plan.batches(epoch)
         bar = progress.bar(
             batches,
-            desc=f"epoch {epoch + 1 - self.first_epoch}/{self.cfg.epochs}",
+            desc=f"epoch {epoch + 1 - self.first_epoch}/{self.train.epochs}",
             unit="step",
             here=self.ranks.main,
         )
         for i, global_batch in enumerate(bar):
             self._set_lr()
             self.optimizer.zero_grad(set_to_none=True)
-            chunks = self.plan.rank_chunks(global_batch, self.ranks.rank, self.cfg.chunks)
+            chunks = self.plan.rank_chunks(global_batch, self.ranks.rank, self.train.chunks)
             for j, (slot, rows) in enumerate(chunks):
                 batch = augment.apply(
-                    self.cache.batch(rows), self.aug, self.plan.generator(epoch, i, slot)
+                    self.cache.batch(rows), self.train.augment, self.plan.generator(epoch, i, slot)
                 )
                 batch = to_device(batch, self.ranks.device)
                 with distributed.no_sync(self.model, last=j == len(chunks) - 1):
                     loss, logits = self.loss(batch, rows)
                     (loss / len(chunks)).backward()
                 stats += chunk_stats(loss.detach(), logits.detach(), batch[BK.BRAKE])
-            if self.cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+            if self.train.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.train.grad_clip)
             self.optimizer.step()
             self.step += 1
             bar.set_postfix(loss=f"{float(stats[0] / max(stats[1], 1)):.4f}")
@@ -242,8 +240,8 @@ class Trainer:
             "step": self.step,
             "lr": self._lr(),
             "loss": float(total[0]) / n,
-            "adr": float(total[3]) / n_brake if n_brake else float("nan"),
-            "ir": float(total[4]) / n,
+            "adr": adr_of_counts(float(total[3]), n_brake),
+            "ir": ir_of_counts(float(total[4]), n),
             "samples": int(n),
             "seconds": seconds,
             "samples_per_s": n / seconds,
@@ -251,7 +249,7 @@ class Trainer:
 
     def _lr(self) -> float:
         return train_order.learning_rate(
-            self.cfg.lr, self.cfg.lr_schedule, self.cfg.warmup, self.step, self.total_steps
+            self.train.lr, self.train.lr_schedule, self.train.warmup, self.step, self.total_steps
         )
 
     def _set_lr(self) -> None:
@@ -260,16 +258,10 @@ class Trainer:
 
 
 def chunk_stats(loss: torch.Tensor, logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    predicted = logits.float().cpu() >= 0  # σ(z) ≥ 0.5, as mmcd_model.evaluation.metrics
-    brake = targets.cpu() > 0.5
-    n = len(targets)
-    return torch.tensor(
-        [
-            float(loss) * n,
-            n,
-            int(brake.sum()),
-            int((predicted & brake).sum()),
-            int((predicted == brake).sum()),
-        ],
-        dtype=torch.float64,
-    )
+    """loss × n and `decision_counts` of one chunk, summed over the epoch (and its processes) into
+    the epoch's ADR and IR. The decision is logit ≥ 0: σ(logit) ≥ 0.5 as eval decides
+    (`mmcd_model.evaluation.metrics.predictions`) but for a logit just below 0 (above about
+    −1.3e-7), whose float32 σ rounds to 0.5; kept so that log.csv's train columns stay as they
+    were."""
+    n, n_brake, detected, correct = decision_counts(logits.float().cpu() >= 0, targets.cpu() > 0.5)
+    return torch.tensor([float(loss) * n, n, n_brake, detected, correct], dtype=torch.float64)

@@ -106,9 +106,28 @@ def test_each_default_shown_is_the_dataclass_default():
 
 def test_help_shows_the_model_defaults_it_used_to_write_twice():
     assert "[default: 16]" in help_text(model_app, "eval")  # EvalConfig.batch_size
+    fit = help_text(model_app, "fit")
+    assert "--preset <str> cpu, paper, or a preset TOML file [default: cpu]" in fit  # FitConfig
+    assert "--seed <int> seed of the initial weights and the data order [default: 0]" in fit
     assert "[default: 4]" in help_text(model_app, "reproduce")  # ReproduceConfig.stress_stride
     assert "[default: auto]" in help_text(model_app, "stress")  # StressConfig.device
     assert "[default: 256]" in help_text(data_app, "generate")  # GenerateConfig's LiDAR azimuths
+
+
+def test_every_fit_option_is_a_setting_of_the_fit_config_tree():
+    """`fit`'s options are FitConfig's own fields and its [train] settings, by name (the loader's
+    workers are [train] workers); an option a preset sets is passed only when given."""
+    from dataclasses import fields
+
+    from mmcd_model.training.config import FitConfig, TrainSettings
+
+    fit = next(cmd for cmd in model_app.registered_commands if cmd.name == "fit")
+    names = set(options(fit)) - {PROGRESS, "loader_workers"}
+    own = {f.name for f in fields(FitConfig)}
+    trained = {f.name for f in fields(TrainSettings)}
+    assert names <= own | trained and "workers" in trained
+    for name in names & trained:
+        assert options(fit)[name].default is None, name  # the preset decides unless given
 
 
 def test_a_default_the_source_does_not_state_is_refused_not_guessed():

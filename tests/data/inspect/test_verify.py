@@ -155,6 +155,20 @@ def test_a_case_missing_frames_of_a_trial_or_off_its_recorded_split_is_caught(da
         "cases/A: train trials differ from config.json: overtaking-0000, overtaking-0002"
         in problems
     )
+    # a config.json that breaks the case config's keys is named with the key, not read around
+    for record, problem in [
+        ({"case": "A"}, "no 'split' (case folder config)"),
+        ({"case": "A", "split": {"scenarios": []}}, "'split.scenarios' is a list, not an object"),
+        ({"case": "A", "split": {}}, "no 'split.scenarios' (split record)"),
+        (["A"], "the file is a list, not an object"),
+    ]:
+        config.write_text(json.dumps(record))
+        assert f"cases/A/config.json: no readable split record ({problem})" in verify(dataset)
+    config.write_text("{")
+    assert any(
+        p.startswith("cases/A/config.json: no readable split record (not a JSON case folder")
+        for p in verify(dataset)
+    )
 
 
 def test_missing_stray_and_unlisted_shards_are_named(dataset):

@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from support import REPO
 import json
 from pathlib import Path
 
 import pytest
+from support import REPO
 
 from mmcd_data import schema
 from mmcd_data.dataset import samples
+from mmcd_data.errors import DataError
 from mmcd_data.split import cases
 
 REPO = REPO
@@ -105,7 +106,8 @@ def test_an_unknown_member_is_an_error_not_a_silent_drop():
 # --- Physical case folders built from a dataset --------------------------------------------------
 from support.split_fixtures import build_dataset  # noqa: E402
 
-from mmcd_data.dataset import manifest, shards  # noqa: E402
+from mmcd_data.dataset import folder_configs, manifest, shards  # noqa: E402
+from mmcd_data.ingest.dataset import IngestConfig, resolved_config  # noqa: E402
 from mmcd_data.inspect.verify import verify  # noqa: E402
 from mmcd_data.split.trials import SplitConfig, run  # noqa: E402
 
@@ -246,6 +248,12 @@ def test_an_interrupted_build_keeps_the_previous_case_folder(dataset, monkeypatc
     assert [p.name for p in (dataset / schema.CASES_DIR).iterdir()] == ["A"]
 
 
+def write_dataset_config(dataset: Path, **settings) -> Path:
+    """The config.json ingest would have written for this dataset, with these settings."""
+    cfg = IngestConfig(sources=("recordings",), out=str(dataset), **settings)
+    return folder_configs.DATASET.write(dataset, resolved_config(cfg, {}))
+
+
 def test_case_shards_follow_the_dataset_layout_or_the_options(dataset):
     def shard_counts(folder):
         return {s: len(list((folder / s).glob("*.tar"))) for s in schema.SPLITS}
@@ -259,14 +267,39 @@ def test_case_shards_follow_the_dataset_layout_or_the_options(dataset):
         "train": 4,
         "test": 4,
     }  # 2 + 1 per scenario
-    (dataset / schema.RESOLVED_CONFIG).write_text(
-        json.dumps({"config": {"samples_per_shard": 100, "min_shards": 1}})
-    )
+    write_dataset_config(dataset, samples_per_shard=100, min_shards=1)
     run(SplitConfig(dataset=dataset, cases=("A",)))
     assert shard_counts(dataset / schema.CASES_DIR / "A") == {"train": 2, "test": 2}
     config = json.loads((dataset / schema.CASES_DIR / "A" / schema.RESOLVED_CONFIG).read_text())
     assert (config["samples_per_shard"], config["min_shards"]) == (100, 1)
     assert verify(dataset) == []
+
+
+@pytest.mark.parametrize(
+    "change, problem",
+    [
+        (lambda c: c["config"].pop("min_shards"), "no 'config.min_shards' (ingest settings)"),
+        (lambda c: c["config"].update(min_shards="8"), "'config.min_shards' is a string, not an"),
+        (lambda c: c["config"].update(min_shards=True), "'config.min_shards' is true or false"),
+        (lambda c: c.update(config=[]), "'config' is a list, not an object"),
+        (lambda c: c.update(extra=1), "unknown key 'extra' (dataset config"),
+    ],
+)
+def test_a_bad_dataset_config_is_refused_not_replaced_by_defaults(dataset, change, problem):
+    """split takes the dataset's shard layout from its config.json: a file that breaks the
+    dataset config's keys is an error naming it and the key, never the default layout."""
+    path = write_dataset_config(dataset)
+    config = json.loads(path.read_text())
+    change(config)
+    path.write_text(json.dumps(config))
+    with pytest.raises(DataError) as refused:
+        run(SplitConfig(dataset=dataset, cases=("A",), train=1, test=1))
+    assert str(refused.value).startswith(f"{path}: {problem}")
+    assert "\n" not in str(refused.value)
+    path.write_text("{not json")
+    with pytest.raises(DataError, match="config.json: not a JSON dataset config"):
+        run(SplitConfig(dataset=dataset, cases=("A",), train=1, test=1))
+    assert not (dataset / schema.CASES_DIR / "A").exists()
 
 
 def test_a_case_left_over_from_an_older_pin_is_reported_stale(dataset):
@@ -284,3 +317,12 @@ def test_a_case_left_over_from_an_older_pin_is_reported_stale(dataset):
     assert len(problems) == 1 and problems[0].startswith(
         "cases/B: built from another split than manifests/split.json"
     )
+
+
+def test_a_case_config_missing_a_key_is_not_written(tmp_path):
+    """The writer checks its record against the case folder config's keys (a hand-made folder
+    may name only its case; split's own config names everything)."""
+    with pytest.raises(ValueError, match="case folder config not written: no 'min_shards'"):
+        folder_configs.CASE.write(tmp_path, {"case": "A", "solo": False})
+    assert not (tmp_path / schema.RESOLVED_CONFIG).exists()
+    assert folder_configs.CASE.read(tmp_path, missing_ok=True) is None

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 
-from support import model_fixtures as fx
 import numpy as np
 import pytest
 import torch
+from support import model_fixtures as fx
 
 from cli.errors import UserError
 from mmcd_data import schema
+from mmcd_data.errors import DataError
 from mmcd_model.data import loader
 from mmcd_model.data.case_folder import check_collaboration, check_modalities, open_split
 from mmcd_model.nets.config import ModelConfig
@@ -172,6 +173,22 @@ def test_case_folder_errors(tmp_path):
     assert open_split(d / "test").case.name == "D"  # from the folder name
     (d / schema.RESOLVED_CONFIG).write_text(json.dumps({"case": "B"}))
     assert open_split(d / "test").case.name == "B"  # the saved config wins over the name
+    # a config.json that does not name a known case is refused, never read around to the name
+    config = d / schema.RESOLVED_CONFIG
+    for record, problem in [
+        ({"solo": True}, "no 'case' (case folder config)"),
+        ({"case": {"name": "B"}}, "'case' is an object, not a string"),
+        ({"case": "B", "solo": "yes"}, "'solo' is a string, not true or false"),
+        ({"case": "E"}, "unknown case 'E'"),
+    ]:
+        config.write_text(json.dumps(record))
+        with pytest.raises(DataError) as refused:
+            open_split(d / "test")
+        assert str(refused.value).startswith(f"{config}: {problem}")
+    config.write_text("{not json")
+    with pytest.raises(DataError, match="config.json: not a JSON case folder config"):
+        open_split(d / "test")
+    config.write_text(json.dumps({"case": "B"}))
     bad = tmp_path / "cases" / "weird"
     (bad / "test").mkdir(parents=True)
     with pytest.raises(UserError, match="not a case folder"):

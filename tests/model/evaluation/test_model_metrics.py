@@ -9,11 +9,12 @@ from mmcd_data.report import metrics as data_metrics
 from mmcd_model.evaluation.metrics import (
     OVERALL,
     accident_detection_rate,
-    balanced_accuracy,
     format_size,
     imitation_rate,
     metrics_by_scenario,
+    predictions,
 )
+from mmcd_model.training.trainer import chunk_stats
 
 
 def test_adr_is_recall_and_ir_is_accuracy():
@@ -32,18 +33,42 @@ def test_balanced_accuracy_is_the_mean_recall_of_brake_and_drive_frames():
     y = [1, 1, 0, 1, 0]  # brake recall 2/3, drive recall 1/2
     assert data_metrics.balanced_accuracy(pred, y) == pytest.approx((2 / 3 + 1 / 2) / 2)
     assert data_metrics.balanced_accuracy([True] * 5, y) == 0.5  # a constant answer
-    # the model's version is the same number on the logits' decisions (logit ≥ 0: brake)
+    # on a model's logits, the same number of their decisions (σ(logit) ≥ 0.5: brake)
     logits = torch.tensor([2.0, -1.0, 0.5, 3.0, -0.2])
-    assert balanced_accuracy(logits, torch.tensor(y, dtype=torch.float32)) == pytest.approx(
-        (2 / 3 + 1 / 2) / 2
-    )
+    assert data_metrics.balanced_accuracy(
+        predictions(logits), torch.tensor(y, dtype=torch.float32)
+    ) == pytest.approx((2 / 3 + 1 / 2) / 2)
 
 
 def test_balanced_accuracy_of_one_kind_of_frame_is_its_recall():
     assert data_metrics.balanced_accuracy([False, True, False, False], [0, 0, 0, 0]) == 0.75
     assert data_metrics.balanced_accuracy([True, False], [1, 1]) == 0.5
-    assert balanced_accuracy(torch.tensor([-1.0, 1.0, -1.0, -1.0]), torch.zeros(4)) == 0.75
+    assert data_metrics.balanced_accuracy(
+        predictions(torch.tensor([-1.0, 1.0, -1.0])), [0] * 3
+    ) == (2 / 3)
     assert math.isnan(data_metrics.balanced_accuracy([], []))
+
+
+def test_rates_from_counts_are_the_rates_of_the_frames():
+    """fit's epoch sums `decision_counts` over its chunks and processes: the rates of the sums are
+    the rates of all the frames, to the bit."""
+    pred = [True, False, True, True, False, True, False]
+    y = [1, 1, 0, 1, 0, 0, 1]
+    n, n_brake, detected, correct = data_metrics.decision_counts(pred, y)
+    assert (n, n_brake, detected, correct) == (7, 4, 2, 3)
+    assert data_metrics.adr_of_counts(float(detected), float(n_brake)) == (
+        data_metrics.accident_detection_rate(pred, y)
+    )
+    assert data_metrics.ir_of_counts(float(correct), float(n)) == data_metrics.imitation_rate(
+        pred, y
+    )
+    assert math.isnan(data_metrics.adr_of_counts(0, 0)) and math.isnan(
+        data_metrics.ir_of_counts(0, 0)
+    )
+    # a chunk's row of the epoch's sums: loss × n, then the counts of the logits' decisions
+    logits = torch.tensor([1.0, -1.0, 0.5, 2.0, -3.0, 0.1, -0.1])
+    row = chunk_stats(torch.tensor(0.5), logits, torch.tensor(y, dtype=torch.float32))
+    assert row.tolist() == [3.5, 7, 4, 2, 3]
 
 
 def test_package_sizes_of_the_paper():

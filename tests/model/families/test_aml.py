@@ -134,6 +134,14 @@ def test_a_fit_of_family_aml_runs_evaluates_and_resumes(tmp_path, capsys):
                 resume=True,
             )
         )
+    # `--set aml.rounds=1` reaches the same setting, FitConfig.aml, which the run compares
+    over = train.fit_config(
+        case, tmp_path / "run", preset, epochs=2, family="aml", resume=True,
+        preset_set=("aml.rounds=1",),
+    )  # fmt: skip
+    assert over.aml.rounds == 1 and over.train.family == over.family == "aml"
+    with pytest.raises(UserError, match="different aml"):
+        dispatch.fit(over)
 
 
 def test_aml_needs_the_d_solo_case_and_a_sane_aml_table(tmp_path):

@@ -120,7 +120,7 @@ def test_rgb_rate_scale_applies_to_the_rgb_model_only_and_resumes_exactly(
     recipe = dict(rgb_lr_scale=0.25, lr_schedule="cosine", warmup=0.2)
     cfg = train.fit_config(str(world[1]["C"]), "unused", str(world[2]), **recipe)
     model = build_model(train.model_config(cfg, schema.case("C")))
-    opt = train.make_optimizer(model, cfg.lr, cfg.rgb_lr_scale)
+    opt = train.make_optimizer(model, cfg.train.lr, cfg.train.rgb_lr_scale)
     rgb, rest = opt.param_groups
     assert {id(p) for p in rgb["params"]} == {id(p) for p in model.rgb.parameters()}
     assert not {id(p) for p in rest["params"]} & {id(p) for p in model.rgb.parameters()}
@@ -355,11 +355,11 @@ def test_per_case_settings_apply_to_their_case_folder_only(tmp_path):
     teacher = fx.write_case(tmp_path, "C", trials=1, frames=3)
     solo = fx.write_case(tmp_path, "C-solo", trials=1, frames=3)
     cfg = train.fit_config(str(teacher), "unused", str(preset))
-    assert (cfg.epochs, cfg.lr) == (2, 5e-4)
+    assert (cfg.train.epochs, cfg.train.lr) == (2, 5e-4)
     other = train.fit_config(str(solo), "unused", str(preset))
-    assert (other.epochs, other.lr) == (4, 1e-3)
+    assert (other.train.epochs, other.train.lr) == (4, 1e-3)
     assert (
-        train.fit_config(str(teacher), "unused", str(preset), epochs=3).epochs == 3
+        train.fit_config(str(teacher), "unused", str(preset), epochs=3).train.epochs == 3
     )  # the command line wins
     preset.write_text(preset.read_text().replace("[train.per_case.C]", "[train.per_case.E]"))
     with pytest.raises(UserError, match="unknown case folders E"):
