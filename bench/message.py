@@ -68,6 +68,22 @@ POINTS = {  # name → the [model] message switches over the cpu preset
         "message_lidar_dim": 16,
         "message_rgb_dim": 64,
     },
+    # wider LiDAR parts within 400 B: post-training int4 of the float32 model costs nothing, so
+    # the narrowing (keypoints, feature values), not the codec, is what the ADR pays for
+    "int4-16x32-rgb64": COMPACT
+    | {
+        "message_codec": "int4",
+        "message_tokens": 16,
+        "message_lidar_dim": 32,
+        "message_rgb_dim": 64,
+    },
+    "int4-24x20-rgb64": COMPACT
+    | {
+        "message_codec": "int4",
+        "message_tokens": 24,
+        "message_lidar_dim": 20,
+        "message_rgb_dim": 64,
+    },
 }
 VALIDATION_PIN = Path(__file__).resolve().parents[1] / "manifests/splits/builtin-seed0-val.json"
 REFERENCE_RUNS = {"STG": "STG", "B": "COOPERNAUT (Case B)"}

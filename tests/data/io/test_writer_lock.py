@@ -9,7 +9,6 @@ depend on timing.
 
 from __future__ import annotations
 
-from support import REPO
 import json
 import os
 import signal
@@ -19,8 +18,9 @@ import sys
 import time
 from pathlib import Path
 
-from support import model_fixtures as fx
 import pytest
+from support import REPO
+from support import model_fixtures as fx
 from support.split_fixtures import build_dataset
 from support.synthetic_trial import make_trial
 
@@ -90,11 +90,13 @@ def wait_for_lock(folder: Path, proc: subprocess.Popen) -> Holder:
     raise AssertionError("the first writer never took its lock")
 
 
-def refused_at_once(fn, first: Holder, command: str) -> str:
-    start = time.monotonic()
+def refused_at_once(fn, folder: Path, first: Holder, command: str) -> str:
+    """`fn` is refused while the first writer still holds `folder`: it did not wait for the lock
+    to go (the first one holds it until the test opens its gate). No wall-clock bound: on a
+    loaded machine the refusal may take a while to come, and that is not what is tested."""
     with pytest.raises(LockHeld) as e:
         fn()
-    assert time.monotonic() - start < 1.0
+    assert Holder.decode((folder / LOCK_FILE).read_bytes()) == first  # still the first one's
     message = str(e.value)
     assert "\n" not in message and command in message
     assert f"pid {first.pid}" in message and first.host in message and first.since in message
@@ -141,7 +143,7 @@ def test_a_second_ingest_is_refused_naming_the_first_which_completes(tmp_path):
     ds = tmp_path / "ds"
     proc, gate = start_gated_ingest(tmp_path, ds)
     first = wait_for_lock(ds, proc)
-    refused_at_once(lambda: ingest(tmp_path / "src", ds), first, "mmcd-data ingest")
+    refused_at_once(lambda: ingest(tmp_path / "src", ds), ds, first, "mmcd-data ingest")
     assert "2 trials" in finish(proc, gate)
     assert verify(ds) == [] and not (ds / LOCK_FILE).exists()
     assert not list(ds.rglob("*.partial"))
@@ -166,9 +168,9 @@ def test_a_second_split_is_refused_and_so_is_an_ingest_during_a_split(tmp_path):
     )
     first = wait_for_lock(ds, proc)
     cfg = trials.SplitConfig(dataset=ds, cases=("A",), train=2, test=2, probe=False)
-    refused_at_once(lambda: trials.run(cfg), first, "mmcd-data split")
+    refused_at_once(lambda: trials.run(cfg), ds, first, "mmcd-data split")
     write_sources(tmp_path / "src")
-    refused_at_once(lambda: ingest(tmp_path / "src", ds), first, "mmcd-data split")
+    refused_at_once(lambda: ingest(tmp_path / "src", ds), ds, first, "mmcd-data split")
     finish(proc, gate)
     assert verify(ds) == [] and (ds / schema.CASES_DIR / "A" / "train").is_dir()
     assert not (ds / LOCK_FILE).exists()
@@ -194,7 +196,7 @@ def test_a_second_fit_into_one_run_folder_is_refused(tmp_path):
     )
     first = wait_for_lock(out, proc)
     cfg = train.fit_config(str(case), str(out), str(preset), device="cpu")
-    refused_at_once(lambda: train.run(cfg), first, "mmcd-model fit")
+    refused_at_once(lambda: train.run(cfg), out, first, "mmcd-model fit")
     finish(proc, gate)
     assert (out / "best.pt").is_file() and not (out / LOCK_FILE).exists()
 

@@ -105,7 +105,8 @@ def test_downsample_deterministic_budget_and_order():
 def test_sync_applies_lidar_budget():
     rec = make_recording(n_frames=3, n_points=500)
     trial = synchronise(rec, SyncConfig(max_points=128))
-    assert all(len(af.lidar) == 128 for f in trial.frames for af in f.agents.values())
+    clouds = [af.lidar for f in trial.frames for af in f.agents.values()]
+    assert len(clouds) == 3 * 2 and all(len(c) == 128 for c in clouds)  # 3 frames, ego + cav1
 
 
 def test_speed_from_poses_when_no_speed_stream():

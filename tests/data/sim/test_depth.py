@@ -111,7 +111,8 @@ def test_depth_rides_with_the_camera_in_case_masks():
 
 def test_without_depth_the_trial_has_no_depth_channel():
     trial = simulate(TrialSpec("red_light", 0, 0, True, **SMALL))
-    assert all(obs.depth_mm is None for f in trial.frames for obs in f.agents.values())
+    views = [obs for f in trial.frames for obs in f.agents.values()]
+    assert views and all(obs.depth_mm is None for obs in views)
     assert all(kind != mp.DEPTH for _, kind in channel_layout(trial))
 
 

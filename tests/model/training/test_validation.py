@@ -83,7 +83,8 @@ def test_validation_trials_never_train_and_never_test(tmp_path, monkeypatch):
     assert {trial(k) for k in trained} == train_trials - held  # never a validation or test trial
     ckpt = ck.read_checkpoint(tmp_path / "run" / "best.pt")
     assert ckpt["metrics"]["selection"].startswith("highest validation score")
-    assert all("val_score" in r for r in ckpt["metrics"]["history"])
+    history = ckpt["metrics"]["history"]
+    assert history and all("val_score" in r for r in history)
 
 
 def test_excluded_trials_neither_train_nor_validate(tmp_path):
