@@ -35,9 +35,8 @@ from mmcd_data.dataset import (
 from mmcd_data.errors import DataError, UserError
 from mmcd_data.io import progress
 
-BUILDING = (
-    ".building"  # suffix of a case folder being built; never read by verify / info / the trainer
-)
+# suffix of a case folder being built; never read by verify / info / the trainer
+BUILDING = ".building"
 REPLACED = ".replaced"  # suffix of the previous build while the new one is swapped in
 
 
