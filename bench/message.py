@@ -48,6 +48,15 @@ COMPACT = {"message_codec": "int8", "message_pose": "float16"}
 POINTS = {  # name → the [model] message switches over the cpu preset
     "float32": {},
     "int8": {"message_codec": "int8"},
+    # int4 with nothing narrowed (1280 B): whether the codec in the loop alone costs the teacher
+    "int4": {"message_codec": "int4", "message_pose": "float16"},
+    "int4-32x32-rgb64": COMPACT
+    | {
+        "message_codec": "int4",
+        "message_tokens": 32,
+        "message_lidar_dim": 32,
+        "message_rgb_dim": 64,
+    },
     "int8-32x16-rgb128": COMPACT
     | {"message_tokens": 32, "message_lidar_dim": 16, "message_rgb_dim": 128},
     "int8-16x16-rgb64": COMPACT
