@@ -24,6 +24,7 @@ its lock, so a local folder and an `s3://` prefix are held the same way.
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import datetime as dt
 import json
@@ -104,7 +105,7 @@ class LockHeld(UserError):
     """Another writer holds the folder: one line naming it."""
 
 
-class RecordLock:
+class RecordLock(abc.ABC):
     """The one lock rule, for a lock file and a lease object alike: the holder's record created
     only if absent (which the file system or the store makes atomic), a gone holder's record
     taken over, and only this hold's own record removed on release. A subclass says where the
@@ -124,14 +125,17 @@ class RecordLock:
         self.holder: Holder | None = None
 
     # --- where the records live: a subclass's three operations ---------------------------------
+    @abc.abstractmethod
     def _create(self, name: str, data: bytes) -> bool:
-        raise NotImplementedError
+        """Create record `name` holding `data` only if it is absent; False when it exists."""
 
+    @abc.abstractmethod
     def _read_bytes(self, name: str) -> bytes | None:
-        raise NotImplementedError
+        """Record `name`'s bytes, None when it is absent."""
 
+    @abc.abstractmethod
     def _remove(self, name: str) -> None:
-        raise NotImplementedError
+        """Remove record `name` (absent already is fine)."""
 
     # --- the rule --------------------------------------------------------------------------------
     def acquire(self, holder: Holder) -> Holder | None:

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from mmcd_data import schema
+from mmcd_data.dataset.samples import encode_array
 from mmcd_data.split import cases
 from support.synthetic_trial import make_jpeg
 
@@ -62,12 +63,6 @@ def points(brake: int, seed: int, n: int = 80) -> np.ndarray:
     centre = np.array([4.0, 0.0, 0.0]) if brake else np.array([40.0, 10.0, 0.0])
     xyz = centre + rng.normal(0, 1.0, (n, 3))
     return np.concatenate([xyz, rng.uniform(0, 1, (n, 1))], axis=1).astype(np.float32)
-
-
-def npy(array: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, array, allow_pickle=False)
-    return buf.getvalue()
 
 
 def pose(x: float, y: float = 0.0, yaw: float = 0.0) -> list[list[float]]:
@@ -158,7 +153,7 @@ def sample(
         if schema.MODALITY_RGB in mods:
             out[schema.member(schema.MEMBER_RGB, agent)] = make_jpeg(seed, 40, 30, brake=shown)
         if schema.MODALITY_LIDAR in mods:
-            data = npy(points(shown, seed))
+            data = encode_array(points(shown, seed))
             out[schema.member(schema.MEMBER_LIDAR, agent)] = (
                 b"\x00garbage" if corrupt_lidar else data
             )
@@ -184,7 +179,7 @@ def sample(
         )
     if lidar_targets and cases.trains_rgb(case, split):
         clouds = {
-            schema.member(schema.MEMBER_LIDAR, a): npy(points(
+            schema.member(schema.MEMBER_LIDAR, a): encode_array(points(
                 brake if visible_to is None or a in visible_to else 0,
                 zlib.crc32(f"{trial}/{frame}/{a}".encode()),
             ))
@@ -273,3 +268,13 @@ def interrupted_then_resumed(run: Callable[[bool], dict], monkeypatch, at_epoch:
         run(False)
     monkeypatch.setattr(Trainer, "epoch", epoch)
     return run(True)
+
+
+def fit_teacher_and_student(root: Path, case_c: Path, case_d: Path, preset: Path) -> None:
+    """A Case C teacher in ROOT/teacher and its KD student on case D in ROOT/student, one fit
+    each with `preset` (the runs eval and stress score)."""
+    from mmcd_model.training import train
+
+    train.run(train.fit_config(str(case_c), str(root / "teacher"), str(preset)))
+    teacher = str(root / "teacher" / "best.pt")
+    train.run(train.fit_config(str(case_d), str(root / "student"), str(preset), teacher=teacher))

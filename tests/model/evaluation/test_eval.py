@@ -14,7 +14,6 @@ from mmcd_model.data.case_folder import open_split
 from mmcd_model.evaluation import evaluate
 from mmcd_model.evaluation.metrics import metrics_by_scenario
 from mmcd_model.nets import checkpoint as ck
-from mmcd_model.training import train
 
 # One intra-op thread (tests/conftest.py): on a shared 2-core runner more threads spin.
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -28,15 +27,7 @@ def runs(module_tmp_path):
         for name in ("C", "D")
     }
     preset = fx.tiny_preset(root / "tiny.toml", epochs=1)
-    train.run(train.fit_config(str(cases["C"]), str(root / "teacher"), str(preset)))
-    train.run(
-        train.fit_config(
-            str(cases["D"]),
-            str(root / "student"),
-            str(preset),
-            teacher=str(root / "teacher" / "best.pt"),
-        )
-    )
+    fx.fit_teacher_and_student(root, cases["C"], cases["D"], preset)
     return root, cases
 
 

@@ -32,15 +32,7 @@ def runs(module_tmp_path):
         for n in "ABCD"
     }
     preset = fx.tiny_preset(root / "tiny.toml", epochs=1)
-    train.run(train.fit_config(str(cases["C"]), str(root / "teacher"), str(preset)))
-    train.run(
-        train.fit_config(
-            str(cases["D"]),
-            str(root / "student"),
-            str(preset),
-            teacher=str(root / "teacher" / "best.pt"),
-        )
-    )
+    fx.fit_teacher_and_student(root, cases["C"], cases["D"], preset)
     train.run(train.fit_config(str(cases["B"]), str(root / "lidar_only"), str(preset)))
     train.run(train.fit_config(str(cases["A"]), str(root / "baseline"), str(preset)))
     return root, cases
