@@ -2,6 +2,7 @@
 
     python bench/kfold.py --data DATASET/cases/D --out runs/kfold/NAME --preset cpu
         [--teacher C/best.pt] [--seed 0] [--folds 6] [--cache DIR] [--ckpt last.pt] [--nested]
+        [--set KEY=VALUE ...]
 
 The main job's validation holds out 2 train trials per scenario, one accident-prone and one
 normal, so at the red light its score rests on one runner; holding out 4 leaves too few runners
@@ -26,7 +27,9 @@ without validation trials (`val_trials = 0`, whose out-of-fold score is `--ckpt 
 
 A KD student's teacher was fitted on all train trials, the held-out ones too: the
 student never sees their labels, but its soft targets come from a model that did. Ends with one
-JSON line.
+JSON line. `--set` is `mmcd-model fit --set` (a preset line over the preset, e.g.
+`--set model.message_tokens=24`), so a recipe that differs from a preset by a few lines needs
+no preset file of its own.
 """
 
 from __future__ import annotations
@@ -98,6 +101,10 @@ def main() -> None:
     p.add_argument("--folds", type=int, default=6)
     p.add_argument("--cache", type=Path, help="decoded-cache folder (default OUT/cache)")
     p.add_argument(
+        "--set", dest="preset_set", action="append", default=[], metavar="KEY=VALUE",
+        help="a preset line over the preset, as `mmcd-model fit --set` (repeatable)",
+    )  # fmt: skip
+    p.add_argument(
         "--ckpt",
         default="best.pt",
         help="best.pt (its epoch chosen on the fold's own held-out trials: optimistic) or last.pt",
@@ -124,7 +131,8 @@ def main() -> None:
             options = {"teacher": a.teacher} if a.teacher else {}
             cfg = train.fit_config(
                 str(a.data), str(folder), a.preset, seed=a.seed, val_trials=2,
-                val_pin=str(a.out / f"fold-{k}-pin.json"), cache=str(cache), **options,
+                val_pin=str(a.out / f"fold-{k}-pin.json"), cache=str(cache),
+                preset_set=tuple(a.preset_set), **options,
             )  # fmt: skip
             exclude = validation.held_out(scored) if a.nested else frozenset()
             train.run_as_writer(
@@ -137,6 +145,7 @@ def main() -> None:
     z, y = torch.cat(logits), torch.cat(labels)
     by = metrics_by_scenario(z, y, scenarios)
     out = {"data": str(a.data), "preset": a.preset, "seed": a.seed, "folds": a.folds}
+    out["set"] = a.preset_set
     out["checkpoint"], out["nested"] = a.ckpt, a.nested
     out["overall"] = {"balanced": balanced(z, y), **by[OVERALL]}
     harness.print_header(["scenario", "out-of-fold ADR / IR", "balanced"])

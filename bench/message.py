@@ -40,6 +40,7 @@ PAPERS = {
     "message_tokens": 0,
     "message_lidar_dim": 0,
     "message_rgb_dim": 0,
+    "message_squeeze": "linear",
     "message_codec": "float32",
     "message_pose": "float32",
     "message_budget": 0,
@@ -92,6 +93,27 @@ POINTS = {  # name → the [model] message switches over the cpu preset
         "message_tokens": 24,
         "message_lidar_dim": 20,
         "message_rgb_dim": 64,
+    },
+    # the RGB feature whole at int4 (336 B): whether the RGB narrowing is part of the loss
+    "int4-16x16-rgb256": COMPACT
+    | {"message_codec": "int4", "message_tokens": 16, "message_lidar_dim": 16},
+    # the cpu preset's message with its narrowing maps started as a projection, and with a
+    # residual MLP on the sender before it (message.Squeeze)
+    "int4-16x16-rgb64-projection": COMPACT
+    | {
+        "message_codec": "int4",
+        "message_tokens": 16,
+        "message_lidar_dim": 16,
+        "message_rgb_dim": 64,
+        "message_squeeze": "projection",
+    },
+    "int4-16x16-rgb64-mlp": COMPACT
+    | {
+        "message_codec": "int4",
+        "message_tokens": 16,
+        "message_lidar_dim": 16,
+        "message_rgb_dim": 64,
+        "message_squeeze": "mlp",
     },
 }
 VALIDATION_PIN = Path(__file__).resolve().parents[1] / "manifests/splits/builtin-seed0-val.json"

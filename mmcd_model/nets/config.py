@@ -53,6 +53,9 @@ class ModelConfig:
     message_tokens: int = 0  # LiDAR keypoints sent: the top-k by a learnt score; 0 = all
     message_lidar_dim: int = 0  # keypoint feature values sent (the ego expands); 0 = all
     message_rgb_dim: int = 0  # RGB feature values sent (the ego expands); 0 = all
+    # How the narrowing maps start and what the sender may do (message.Squeeze): "linear",
+    # "projection" or "mlp"; no effect without message_lidar_dim / message_rgb_dim.
+    message_squeeze: str = "linear"
     message_codec: str = "float32"  # float32 | float16 | int8 | int4; lossy ones train in the loop
     message_pose: str = "float32"  # the view pose's 4 values: float32 (16 B) or float16 (8 B)
     message_budget: int = 0  # bytes per collaborator a message may take; 0 = no limit
@@ -116,6 +119,11 @@ class ModelConfig:
             raise UserError(
                 f"message_codec must be one of {', '.join(message_codec.CODECS)}, "
                 f"not {self.message_codec!r}"
+            )
+        if self.message_squeeze not in message.SQUEEZES:
+            raise UserError(
+                f"message_squeeze must be one of {', '.join(message.SQUEEZES)}, "
+                f"not {self.message_squeeze!r}"
             )
         if self.message_pose not in message.POSE_CODECS:
             raise UserError(

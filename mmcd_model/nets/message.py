@@ -7,7 +7,8 @@ Sender side, per vehicle, each step a switch of `ModelConfig` (all off is the pa
   so the score learns through what it keeps.
 - `message_lidar_dim` d and `message_rgb_dim` r: a linear map to d (keypoint features) or r
   (the RGB feature) values; the ego maps them back to the model's width (`Squeeze.receive`), so
-  only the sender's side is narrow.
+  only the sender's side is narrow. `message_squeeze` says how the two maps start (at random,
+  or as a projection and its transpose) and whether the sender bends the feature first (`Squeeze`).
 - `message_codec`: how the features cross the link (`message_codec`: float32, float16, int8,
   int4); keypoint xyz never coarser than int8. `message_pose`: the pose's four values as float32
   or float16.
@@ -177,14 +178,50 @@ def layout_of(cfg) -> MessageLayout:
     return MessageLayout(tuple(parts))
 
 
-class Squeeze(nn.Module):
-    """A feature of `width` values sent as `sent` values: a linear map on the sender, its
-    expansion back to `width` on the ego."""
+SQUEEZES = ("linear", "projection", "mlp")
 
-    def __init__(self, width: int, sent: int) -> None:
+
+class Squeeze(nn.Module):
+    """A feature of `width` values sent as `sent` values: a map on the sender (`squeeze`), its
+    expansion back to `width` on the ego (`receive`).
+
+    `kind` (ModelConfig.message_squeeze) says how the two start and what the sender may do:
+    - "linear": two linear maps with PyTorch's default (random) weights, so at the start the
+      ego's view of a collaborator's feature is a random mix of its values;
+    - "projection": the same maps started as an orthonormal projection and its transpose, so
+      `receive(send(x))` starts as x's nearest point in a d-dimensional subspace: the ego holds
+      the collaborator's feature as nearly as d values can say it from the first step;
+    - "mlp": "projection" after a residual two-layer MLP on the sender, x + MLP(x), its last
+      layer at zero so it starts as "projection": the sender may bend its feature non-linearly
+      into what d values carry, which no map on the ego's side can do after the projection
+      dropped it."""
+
+    def __init__(self, width: int, sent: int, kind: str = "linear") -> None:
         super().__init__()
         self.send = nn.Linear(width, sent)
         self.receive = nn.Linear(sent, width)
+        self.refine = None
+        if kind == "linear":
+            return
+        with torch.no_grad():
+            nn.init.orthogonal_(self.send.weight)  # (sent, width), orthonormal rows
+            self.receive.weight.copy_(self.send.weight.t())
+            self.send.bias.zero_()
+            self.receive.bias.zero_()
+        if kind == "mlp":
+            self.refine = nn.Sequential(nn.Linear(width, width), nn.ReLU(), nn.Linear(width, width))
+            nn.init.zeros_(self.refine[-1].weight)
+            nn.init.zeros_(self.refine[-1].bias)
+
+    @property
+    def sent(self) -> int:
+        return self.send.out_features
+
+    def squeeze(self, features: torch.Tensor) -> torch.Tensor:
+        """(..., width) → the (..., sent) values a vehicle sends."""
+        if self.refine is not None:
+            features = features + self.refine(features)
+        return self.send(features)
 
 
 class TokenSelector(nn.Module):
@@ -235,7 +272,7 @@ class MessageCompression(nn.Module):
 
     def send_rgb(self, features: torch.Tensor) -> torch.Tensor:
         """(..., C) → what a vehicle sends, (..., r)."""
-        return features if self.rgb is None else self.rgb.send(features)
+        return features if self.rgb is None else self.rgb.squeeze(features)
 
     def send_lidar(self, keypoints: torch.Tensor) -> torch.Tensor:
         """(..., K, D + 3) → what a vehicle sends, (..., k, d + 3)."""
@@ -243,7 +280,7 @@ class MessageCompression(nn.Module):
             keypoints = self.tokens(keypoints)
         if self.lidar is None:
             return keypoints
-        return torch.cat((self.lidar.send(keypoints[..., :-XYZ]), keypoints[..., -XYZ:]), dim=-1)
+        return torch.cat((self.lidar.squeeze(keypoints[..., :-XYZ]), keypoints[..., -XYZ:]), dim=-1)
 
     def outgoing(self, messages: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Every vehicle's full features {"rgb": (B, V, C), "lidar": (B, V, K, D + 3)} → the
@@ -263,11 +300,11 @@ class MessageCompression(nn.Module):
             return messages
         out = dict(messages)
         if self.rgb is not None and "rgb" in out:
-            t, r = out["rgb"], self.rgb.send.out_features
+            t, r = out["rgb"], self.rgb.sent
             out["rgb"] = torch.cat((t[:, :1], self.rgb.receive(t[:, 1:, :r])), dim=1)
         if self.lidar is not None and "lidar" in out:
             t = out["lidar"]
-            d = self.lidar.send.out_features
+            d = self.lidar.sent
             features = self.lidar.receive(t[:, 1:, :, :d])  # zero slots beyond k: masked later
             out["lidar"] = torch.cat(
                 (t[:, :1], torch.cat((features, t[:, 1:, :, -XYZ:]), dim=-1)), dim=1
@@ -321,11 +358,11 @@ def build_compression(cfg) -> MessageCompression:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(torch.initial_seed() + MESSAGE_SEED_OFFSET)
         if cfg.use_rgb and cfg.message_rgb_dim:
-            rgb = Squeeze(cfg.rgb_feature_dim, cfg.message_rgb_dim)
+            rgb = Squeeze(cfg.rgb_feature_dim, cfg.message_rgb_dim, cfg.message_squeeze)
         if cfg.use_lidar and cfg.message_tokens:
             tokens = TokenSelector(cfg.lidar_feature_dim, cfg.message_tokens)
         if cfg.use_lidar and cfg.message_lidar_dim:
-            lidar = Squeeze(cfg.lidar_feature_dim, cfg.message_lidar_dim)
+            lidar = Squeeze(cfg.lidar_feature_dim, cfg.message_lidar_dim, cfg.message_squeeze)
     return MessageCompression(layout_of(cfg), rgb, tokens, lidar)
 
 

@@ -208,11 +208,15 @@ def test_a_solo_model_computes_as_without_the_message_steps_which_say_what_it_wo
     assert all(torch.equal(g, out["compact"][1][k]) for k, g in out["plain"][1].items())
 
 
-def test_the_switches_learn_through_the_link():
+@pytest.mark.parametrize("squeeze", message.SQUEEZES)
+def test_the_switches_learn_through_the_link(squeeze):
     torch.manual_seed(0)
-    model = build_model(ModelConfig(**SMALL, **COMPACT)).train()
+    model = build_model(ModelConfig(**SMALL, **COMPACT, message_squeeze=squeeze)).train()
     model(batch_of()).sum().backward()
-    for name in ("tokens.score", "rgb.send", "rgb.receive", "lidar.send", "lidar.receive"):
+    names = ["tokens.score", "rgb.send", "rgb.receive", "lidar.send", "lidar.receive"]
+    if squeeze == "mlp":  # its last layer starts at zero, so only it has a gradient at first
+        names += ["rgb.refine.2", "lidar.refine.2"]
+    for name in names:
         weight = model.message.get_submodule(name).weight
         assert weight.grad is not None and float(weight.grad.abs().sum()) > 0, name
 
@@ -220,7 +224,13 @@ def test_the_switches_learn_through_the_link():
 @pytest.fixture(scope="module")
 def world(module_tmp_path):
     root = module_tmp_path
-    model = {**COMPACT, "message_tokens": 8, "message_rgb_dim": 8, "view_pose": True}
+    model = {
+        **COMPACT,
+        "message_tokens": 8,
+        "message_rgb_dim": 8,
+        "message_squeeze": "mlp",  # every part a message step has
+        "view_pose": True,
+    }
     return root, fx.write_case(root, "C"), fx.tiny_preset(root / "compact.toml", model=model)
 
 
@@ -270,3 +280,33 @@ def test_the_message_steps_leave_the_other_weights_and_the_data_order_as_without
     torch.manual_seed(4)  # another seed: other message weights
     other = build_model(ModelConfig(**SMALL, **COMPACT)).state_dict()
     assert not torch.equal(other["message.rgb.send.weight"], theirs["message.rgb.send.weight"])
+
+
+def test_a_projection_squeeze_starts_as_the_nearest_point_of_its_subspace():
+    torch.manual_seed(0)
+    squeeze = message.Squeeze(32, 8, "projection")
+    x = torch.randn(5, 32)
+    with torch.no_grad():
+        held = squeeze.receive(squeeze.squeeze(x))  # what the ego holds of x at the start
+        again = squeeze.receive(squeeze.squeeze(held))
+    assert torch.allclose(again, held, atol=1e-5)  # P·P = P
+    residual = (x - held) @ squeeze.send.weight.detach().t()  # orthogonal to the subspace
+    assert torch.allclose(residual, torch.zeros(5, 8), atol=1e-5)
+    assert float((x - held).norm()) > 0.1  # 8 of 32 values: not the identity
+
+
+def test_an_mlp_squeeze_starts_as_the_projection_and_its_sender_mlp_learns():
+    torch.manual_seed(0)
+    projection = message.Squeeze(32, 8, "projection")
+    torch.manual_seed(0)
+    mlp = message.Squeeze(32, 8, "mlp")
+    x = torch.randn(5, 32)
+    assert torch.equal(mlp.send.weight, projection.send.weight)
+    assert torch.equal(mlp.squeeze(x), projection.squeeze(x))
+    mlp.receive(mlp.squeeze(x)).square().sum().backward()
+    assert float(mlp.refine[-1].weight.grad.abs().sum()) > 0
+
+
+def test_an_unknown_squeeze_is_refused():
+    with pytest.raises(UserError, match="message_squeeze must be one of linear, projection, mlp"):
+        ModelConfig(**SMALL, **COMPACT, message_squeeze="pca")
