@@ -40,6 +40,7 @@ PAPERS = {
     "message_tokens": 0,
     "message_lidar_dim": 0,
     "message_rgb_dim": 0,
+    "message_token_choice": "score",
     "message_squeeze": "linear",
     "message_codec": "float32",
     "message_pose": "float32",
@@ -114,6 +115,24 @@ POINTS = {  # name → the [model] message switches over the cpu preset
         "message_lidar_dim": 16,
         "message_rgb_dim": 64,
         "message_squeeze": "mlp",
+    },
+    # every keypoint at 12 values (352 B): all of the encoder's 32 places, fewer values each
+    "int4-32x12-rgb64-projection": COMPACT
+    | {
+        "message_codec": "int4",
+        "message_lidar_dim": 12,
+        "message_rgb_dim": 64,
+        "message_squeeze": "projection",
+    },
+    # the 16 farthest keypoints, each pooling its neighbours (message.TokenPool), not the top 16
+    "int4-16x16-rgb64-pool": COMPACT
+    | {
+        "message_codec": "int4",
+        "message_tokens": 16,
+        "message_lidar_dim": 16,
+        "message_rgb_dim": 64,
+        "message_token_choice": "pool",
+        "message_squeeze": "projection",
     },
 }
 VALIDATION_PIN = Path(__file__).resolve().parents[1] / "manifests/splits/builtin-seed0-val.json"

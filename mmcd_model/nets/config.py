@@ -51,6 +51,9 @@ class ModelConfig:
     # The collaborator message (mmcd_model.nets.message, docs/model.md §2, "The collaborator
     # message"); the defaults are the paper's message: every keypoint, the full widths, float32.
     message_tokens: int = 0  # LiDAR keypoints sent: the top-k by a learnt score; 0 = all
+    # How those k are made: "score" (the top-k, message.TokenSelector) or "pool" (the k farthest,
+    # each pooling its neighbours, message.TokenPool); no effect without message_tokens.
+    message_token_choice: str = "score"
     message_lidar_dim: int = 0  # keypoint feature values sent (the ego expands); 0 = all
     message_rgb_dim: int = 0  # RGB feature values sent (the ego expands); 0 = all
     # How the narrowing maps start and what the sender may do (message.Squeeze): "linear",
@@ -119,6 +122,11 @@ class ModelConfig:
             raise UserError(
                 f"message_codec must be one of {', '.join(message_codec.CODECS)}, "
                 f"not {self.message_codec!r}"
+            )
+        if self.message_token_choice not in message.TOKEN_CHOICES:
+            raise UserError(
+                f"message_token_choice must be one of {', '.join(message.TOKEN_CHOICES)}, "
+                f"not {self.message_token_choice!r}"
             )
         if self.message_squeeze not in message.SQUEEZES:
             raise UserError(

@@ -4,7 +4,8 @@ sends, how it is made small, and what the ego does with it.
 Sender side, per vehicle, each step a switch of `ModelConfig` (all off is the paper's message):
 - `message_tokens` k: of the LiDAR encoder's K keypoints, the k with the highest learnt score
   (a linear score of each keypoint's feature). The kept features are multiplied by σ(score),
-  so the score learns through what it keeps.
+  so the score learns through what it keeps. With `message_token_choice = "pool"` instead, the
+  k farthest keypoints, each with what its neighbours saw pooled into it (`TokenPool`).
 - `message_lidar_dim` d and `message_rgb_dim` r: a linear map to d (keypoint features) or r
   (the RGB feature) values; the ego maps them back to the model's width (`Squeeze.receive`), so
   only the sender's side is narrow. `message_squeeze` says how the two maps start (at random,
@@ -27,6 +28,7 @@ import torch
 from torch import nn
 
 from mmcd_model.nets import message_codec
+from mmcd_model.nets.lidar import TransitionDown, farthest_point_sample, gather
 
 XYZ = 3
 POSE = "pose"  # the collaborator's pose in the ego frame: x, y, z, yaw
@@ -179,6 +181,7 @@ def layout_of(cfg) -> MessageLayout:
 
 
 SQUEEZES = ("linear", "projection", "mlp")
+TOKEN_CHOICES = ("score", "pool")
 
 
 class Squeeze(nn.Module):
@@ -243,6 +246,29 @@ class TokenSelector(nn.Module):
         return torch.cat((features * torch.sigmoid(kept).unsqueeze(-1), xyz), dim=-1)
 
 
+class TokenPool(nn.Module):
+    """(..., K, D + 3) keypoints → `keep` tokens that summarise them all: the `keep` farthest
+    keypoints, each its own feature plus a transition-down stage's max-pool over its
+    `neighbours` nearest keypoints (`lidar.TransitionDown`, the encoder's own downsampling).
+    Where `TokenSelector` drops the keypoints it does not keep, and what they saw with them, here
+    every keypoint within reach of a kept one reaches the ego through it; the sum keeps a token in
+    the space of the encoder's features, which the ego's own keypoints are in."""
+
+    def __init__(self, feature_dim: int, keep: int, neighbours: int) -> None:
+        super().__init__()
+        self.keep = keep
+        self.down = TransitionDown(feature_dim, feature_dim, keep, neighbours)
+
+    def forward(self, keypoints: torch.Tensor) -> torch.Tensor:
+        lead, (k, width) = keypoints.shape[:-2], keypoints.shape[-2:]
+        flat = keypoints.reshape(-1, k, width)  # (M, K, D + 3)
+        features, xyz = flat[..., :-XYZ], flat[..., -XYZ:].contiguous()
+        index = farthest_point_sample(xyz, self.keep)  # (M, k): what down's centres are
+        centres, pooled = self.down(xyz, features)  # (M, k, 3), (M, k, D)
+        tokens = torch.cat((gather(features, index) + pooled, centres), dim=-1)
+        return tokens.reshape(*lead, self.keep, width)
+
+
 class MessageCompression(nn.Module):
     """The sender's steps, the link and the ego's steps for the collaborators' slots (agent 1 on)
     of a batch's messages; the ego's slot (agent 0) is its own full feature throughout.
@@ -256,7 +282,7 @@ class MessageCompression(nn.Module):
         self,
         layout: MessageLayout,
         rgb: Squeeze | None,
-        tokens: TokenSelector | None,
+        tokens: TokenSelector | TokenPool | None,
         lidar: Squeeze | None,
     ) -> None:
         super().__init__()
@@ -359,7 +385,9 @@ def build_compression(cfg) -> MessageCompression:
         torch.manual_seed(torch.initial_seed() + MESSAGE_SEED_OFFSET)
         if cfg.use_rgb and cfg.message_rgb_dim:
             rgb = Squeeze(cfg.rgb_feature_dim, cfg.message_rgb_dim, cfg.message_squeeze)
-        if cfg.use_lidar and cfg.message_tokens:
+        if cfg.use_lidar and cfg.message_tokens and cfg.message_token_choice == "pool":
+            tokens = TokenPool(cfg.lidar_feature_dim, cfg.message_tokens, cfg.lidar_neighbors)
+        elif cfg.use_lidar and cfg.message_tokens:
             tokens = TokenSelector(cfg.lidar_feature_dim, cfg.message_tokens)
         if cfg.use_lidar and cfg.message_lidar_dim:
             lidar = Squeeze(cfg.lidar_feature_dim, cfg.message_lidar_dim, cfg.message_squeeze)

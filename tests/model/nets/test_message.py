@@ -13,7 +13,7 @@ from mmcd_data import schema
 from mmcd_data.errors import UserError
 from mmcd_model.evaluation import evaluate
 from mmcd_model.nets import checkpoint as ck
-from mmcd_model.nets import message, message_codec
+from mmcd_model.nets import lidar, message, message_codec
 from mmcd_model.nets.config import ModelConfig
 from mmcd_model.nets.model import build_model
 from mmcd_model.training import train
@@ -208,12 +208,16 @@ def test_a_solo_model_computes_as_without_the_message_steps_which_say_what_it_wo
     assert all(torch.equal(g, out["compact"][1][k]) for k, g in out["plain"][1].items())
 
 
-@pytest.mark.parametrize("squeeze", message.SQUEEZES)
-def test_the_switches_learn_through_the_link(squeeze):
+@pytest.mark.parametrize(
+    ("squeeze", "choice"), [(s, "score") for s in message.SQUEEZES] + [("linear", "pool")]
+)
+def test_the_switches_learn_through_the_link(squeeze, choice):
     torch.manual_seed(0)
-    model = build_model(ModelConfig(**SMALL, **COMPACT, message_squeeze=squeeze)).train()
+    cfg = ModelConfig(**SMALL, **COMPACT, message_squeeze=squeeze, message_token_choice=choice)
+    model = build_model(cfg).train()
     model(batch_of()).sum().backward()
-    names = ["tokens.score", "rgb.send", "rgb.receive", "lidar.send", "lidar.receive"]
+    tokens = "tokens.score" if choice == "score" else "tokens.down.from_features"
+    names = [tokens, "rgb.send", "rgb.receive", "lidar.send", "lidar.receive"]
     if squeeze == "mlp":  # its last layer starts at zero, so only it has a gradient at first
         names += ["rgb.refine.2", "lidar.refine.2"]
     for name in names:
@@ -307,6 +311,23 @@ def test_an_mlp_squeeze_starts_as_the_projection_and_its_sender_mlp_learns():
     assert float(mlp.refine[-1].weight.grad.abs().sum()) > 0
 
 
-def test_an_unknown_squeeze_is_refused():
+def test_an_unknown_squeeze_or_token_choice_is_refused():
     with pytest.raises(UserError, match="message_squeeze must be one of linear, projection, mlp"):
         ModelConfig(**SMALL, **COMPACT, message_squeeze="pca")
+    with pytest.raises(UserError, match="message_token_choice must be one of score, pool"):
+        ModelConfig(**SMALL, **COMPACT, message_token_choice="random")
+
+
+def test_pooled_tokens_are_the_farthest_keypoints_and_carry_what_their_neighbours_saw():
+    torch.manual_seed(0)
+    keypoints = torch.randn(2, 32, 16 + 3, requires_grad=True)
+    tokens = message.TokenPool(16, 8, neighbours=4)(keypoints)
+    assert tokens.shape == (2, 8, 19)
+    far = lidar.farthest_point_sample(keypoints[..., -3:].detach(), 8)
+    assert torch.equal(tokens[..., -3:], lidar.gather(keypoints[..., -3:], far))
+    tokens[..., :-3].sum().backward()
+    dropped = torch.ones(2, 32, dtype=torch.bool).scatter(1, far, False)
+    reached = keypoints.grad[..., :-3].abs().sum(-1) > 0  # (2, 32)
+    assert bool((reached & dropped).any())  # a keypoint not sent reaches the ego all the same
+    chosen = message.TokenSelector(16, 8)(keypoints.detach().requires_grad_())
+    assert chosen.shape == (2, 8, 19)
