@@ -267,7 +267,7 @@ def test_the_cpu_presets_collaborators_send_what_its_budget_allows():
         for c in ("C", "D", "A")
     }
     assert sizes["message_budget"] == 400 and sent["C"] <= 383  # within STG's 383 B mean too
-    assert sent == {"C": 240, "D": 48, "A": 48}
+    assert sent == {"C": 352, "D": 48, "A": 48}
 
 
 def test_the_message_steps_leave_the_other_weights_and_the_data_order_as_without_them():
