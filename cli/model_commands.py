@@ -258,7 +258,7 @@ def stress(
     perturbation: list[str] | None = typer.Option(
         None,
         show_default="all of them",
-        help="lidar_failure, dropout, pose_translation, pose_yaw, latency, compression "
+        help="lidar_failure, dropout, pose_translation, pose_yaw, latency, link, compression "
         "(repeatable)",
     ),
     frame_stride: int = typer.Option(

@@ -114,6 +114,14 @@ def test_help_shows_the_model_defaults_it_used_to_write_twice():
     assert "[default: 256]" in help_text(data_app, "generate")  # GenerateConfig's LiDAR azimuths
 
 
+def test_stress_help_names_every_perturbation_it_runs():
+    from mmcd_model.evaluation.perturb import PERTURBATIONS
+
+    line = next(x for x in help_text(model_app, "stress").splitlines() if "--perturbation" in x)
+    named = set(re.findall(r"[a-z_]+", line.split("<list[str]>")[1].split("(repeatable)")[0]))
+    assert named == set(PERTURBATIONS)
+
+
 def test_every_fit_option_is_a_setting_of_the_fit_config_tree():
     """`fit`'s options are FitConfig's own fields and its [train] settings, by name (the loader's
     workers are [train] workers); an option a preset sets is passed only when given."""
