@@ -35,9 +35,9 @@ def preset_set_option():
         "--set",
         metavar="KEY=VALUE",
         help="a setting over the preset, dotted as its TOML nests it, e.g. epochs=3, aux.cell=0 or "
-        "kd.alpha=0.25 (repeatable); a [train] key the preset's [train.per_case.X] table sets "
-        "for this case folder is set there, e.g. train.per_case.C.val_trials=2, or by its own "
-        "option (--val-trials)",
+        "kd.alpha=0.25 (repeatable); a [train] key that the preset's [train.per_case.X] table "
+        "sets for case X is set there, e.g. train.per_case.C.val_trials=2, or by its own option "
+        "(--val-trials)",
     )
 
 
