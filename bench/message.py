@@ -47,14 +47,14 @@ PAPERS = {
     "message_budget": 0,
 }
 COMPACT = {"message_codec": "int8", "message_pose": "float16"}
+INT4 = COMPACT | {"message_codec": "int4"}
 POINTS = {  # name → the [model] message switches over the cpu preset
     "float32": {},
     "int8": {"message_codec": "int8"},
     # int4 with nothing narrowed (1280 B): whether the codec in the loop alone costs the teacher
-    "int4": {"message_codec": "int4", "message_pose": "float16"},
-    "int4-32x32-rgb64": COMPACT
+    "int4": INT4,
+    "int4-32x32-rgb64": INT4
     | {
-        "message_codec": "int4",
         "message_tokens": 32,
         "message_lidar_dim": 32,
         "message_rgb_dim": 64,
@@ -65,69 +65,60 @@ POINTS = {  # name → the [model] message switches over the cpu preset
     | {"message_tokens": 16, "message_lidar_dim": 16, "message_rgb_dim": 64},
     "int8-16x8-rgb32": COMPACT
     | {"message_tokens": 16, "message_lidar_dim": 8, "message_rgb_dim": 32},
-    "int4-24x16-rgb64": COMPACT
+    "int4-24x16-rgb64": INT4
     | {
-        "message_codec": "int4",
         "message_tokens": 24,
         "message_lidar_dim": 16,
         "message_rgb_dim": 64,
     },
-    "int4-16x16-rgb64": COMPACT
+    "int4-16x16-rgb64": INT4
     | {
-        "message_codec": "int4",
         "message_tokens": 16,
         "message_lidar_dim": 16,
         "message_rgb_dim": 64,
     },
     # wider LiDAR parts within 400 B: post-training int4 of the float32 model costs nothing, so
     # the narrowing (keypoints, feature values), not the codec, is what the ADR pays for
-    "int4-16x32-rgb64": COMPACT
+    "int4-16x32-rgb64": INT4
     | {
-        "message_codec": "int4",
         "message_tokens": 16,
         "message_lidar_dim": 32,
         "message_rgb_dim": 64,
     },
-    "int4-24x20-rgb64": COMPACT
+    "int4-24x20-rgb64": INT4
     | {
-        "message_codec": "int4",
         "message_tokens": 24,
         "message_lidar_dim": 20,
         "message_rgb_dim": 64,
     },
     # the RGB feature whole at int4 (336 B): whether the RGB narrowing is part of the loss
-    "int4-16x16-rgb256": COMPACT
-    | {"message_codec": "int4", "message_tokens": 16, "message_lidar_dim": 16},
-    # the cpu preset's message with its narrowing maps started as a projection, and with a
-    # residual MLP on the sender before it (message.Squeeze)
-    "int4-16x16-rgb64-projection": COMPACT
+    "int4-16x16-rgb256": INT4 | {"message_tokens": 16, "message_lidar_dim": 16},
+    # the 240 B message (the cpu preset's before) with its narrowing maps started as a
+    # projection, and with a residual MLP on the sender before it (message.Squeeze)
+    "int4-16x16-rgb64-projection": INT4
     | {
-        "message_codec": "int4",
         "message_tokens": 16,
         "message_lidar_dim": 16,
         "message_rgb_dim": 64,
         "message_squeeze": "projection",
     },
-    "int4-16x16-rgb64-mlp": COMPACT
+    "int4-16x16-rgb64-mlp": INT4
     | {
-        "message_codec": "int4",
         "message_tokens": 16,
         "message_lidar_dim": 16,
         "message_rgb_dim": 64,
         "message_squeeze": "mlp",
     },
     # every keypoint at 12 values (352 B): all of the encoder's 32 places, fewer values each
-    "int4-32x12-rgb64-projection": COMPACT
+    "int4-32x12-rgb64-projection": INT4
     | {
-        "message_codec": "int4",
         "message_lidar_dim": 12,
         "message_rgb_dim": 64,
         "message_squeeze": "projection",
     },
     # the 16 farthest keypoints, each pooling its neighbours (message.TokenPool), not the top 16
-    "int4-16x16-rgb64-pool": COMPACT
+    "int4-16x16-rgb64-pool": INT4
     | {
-        "message_codec": "int4",
         "message_tokens": 16,
         "message_lidar_dim": 16,
         "message_rgb_dim": 64,

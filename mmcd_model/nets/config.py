@@ -118,26 +118,16 @@ class ModelConfig:
             value = getattr(self, name)
             if not 0 <= value <= limit:
                 raise UserError(f"{name} must be between 0 (all) and {limit}, got {value}")
-        if self.message_codec not in message_codec.CODECS:
-            raise UserError(
-                f"message_codec must be one of {', '.join(message_codec.CODECS)}, "
-                f"not {self.message_codec!r}"
-            )
-        if self.message_token_choice not in message.TOKEN_CHOICES:
-            raise UserError(
-                f"message_token_choice must be one of {', '.join(message.TOKEN_CHOICES)}, "
-                f"not {self.message_token_choice!r}"
-            )
-        if self.message_squeeze not in message.SQUEEZES:
-            raise UserError(
-                f"message_squeeze must be one of {', '.join(message.SQUEEZES)}, "
-                f"not {self.message_squeeze!r}"
-            )
-        if self.message_pose not in message.POSE_CODECS:
-            raise UserError(
-                f"message_pose must be one of {', '.join(message.POSE_CODECS)}, "
-                f"not {self.message_pose!r}"
-            )
+        for name, allowed in (
+            ("message_codec", message_codec.CODECS),
+            ("message_token_choice", message.TOKEN_CHOICES),
+            ("message_squeeze", message.SQUEEZES),
+            ("message_pose", message.POSE_CODECS),
+        ):
+            if getattr(self, name) not in allowed:
+                raise UserError(
+                    f"{name} must be one of {', '.join(allowed)}, not {getattr(self, name)!r}"
+                )
         if self.message_budget < 0:
             raise UserError(f"message_budget must be ≥ 0 (0: no limit), got {self.message_budget}")
         layout = message.layout_of(self)

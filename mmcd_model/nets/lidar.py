@@ -82,8 +82,17 @@ class TransitionDown(nn.Module):
     def forward(
         self, xyz: torch.Tensor, features: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.around(
+            xyz, features, farthest_point_sample(xyz, min(self.samples, xyz.shape[1]))
+        )
+
+    def around(
+        self, xyz: torch.Tensor, features: torch.Tensor, index: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The stage at given centres, index (M, S) into the N points (`forward`: the farthest
+        points), for a caller that needs the index itself."""
         n = xyz.shape[1]
-        centres = gather(xyz, farthest_point_sample(xyz, min(self.samples, n)))  # (M, S, 3)
+        centres = gather(xyz, index)  # (M, S, 3)
         group = nearest_neighbours(centres, xyz, min(self.neighbours, n))  # (M, S, k)
         per_point = self.from_xyz(xyz) + self.from_features(features)  # (M, N, D)
         h = self.relu(

@@ -263,8 +263,8 @@ class TokenPool(nn.Module):
         lead, (k, width) = keypoints.shape[:-2], keypoints.shape[-2:]
         flat = keypoints.reshape(-1, k, width)  # (M, K, D + 3)
         features, xyz = flat[..., :-XYZ], flat[..., -XYZ:].contiguous()
-        index = farthest_point_sample(xyz, self.keep)  # (M, k): what down's centres are
-        centres, pooled = self.down(xyz, features)  # (M, k, 3), (M, k, D)
+        index = farthest_point_sample(xyz, self.keep)  # (M, k)
+        centres, pooled = self.down.around(xyz, features, index)  # (M, k, 3), (M, k, D)
         tokens = torch.cat((gather(features, index) + pooled, centres), dim=-1)
         return tokens.reshape(*lead, self.keep, width)
 
